@@ -1,0 +1,10 @@
+# KITTI odometry / raw: weights from the authors' KITTI scripts (VO, dv, IMU-rot, txv).
+data:
+  format: auto
+backend:
+  w_vo: 1.0
+  w_dv: 0.1
+  w_imu_rot: 10.0
+  w_tv: 0.1
+loop:
+  min_frame_gap: 100

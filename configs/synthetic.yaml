@@ -1,0 +1,10 @@
+# Sequences made by `islam-gtsam synth` (EuRoC ASL layout, EuRoC-like IMU).
+data:
+  format: euroc
+backend:
+  w_vo: 4.0
+  w_dv: 0.1
+  w_imu_rot: 2.0
+  w_tv: 0.1
+learning:
+  iterations: 4

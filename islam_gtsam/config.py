@@ -1,0 +1,298 @@
+"""Typed, frozen run configuration.
+
+Resolution order: dataclass defaults < YAML preset in `configs/` (or a YAML file) < CLI flags.
+Every field carries its help text in `metadata["help"]` (shown by `islam-gtsam config --help-fields`).
+An unknown or mistyped key is an `IslamError` naming the key and the file it came from.
+The resolved config is written into every run's output folder (`config.yaml`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+import yaml
+
+from islam_gtsam.errors import IslamError
+from islam_gtsam.paths import repo_root
+
+
+def _f(default: Any, help: str) -> Any:  # noqa: A002 - mirrors argparse's name
+    """A dataclass field with a default and its help text."""
+    if isinstance(default, (list, dict)):
+        raise TypeError("mutable defaults are not allowed; use tuples")
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which sequence to read and how."""
+
+    format: Literal["auto", "euroc", "kitti", "kitti_raw", "tartanair"] = _f(
+        "auto", "Sequence format; 'auto' detects it from the folder layout.")
+    image_width_px: int = _f(640, "Width the rectified frames are resized to for the front-end.")
+    image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end.")
+    start_frame: int = _f(0, "First stereo frame used.")
+    max_frames: int = _f(0, "Number of frames used after start_frame (0 = all).")
+    stride: int = _f(1, "Use every stride-th frame.")
+    groundtruth: str = _f("", "Optional ground-truth trajectory file (TUM) overriding the sequence's own.")
+    max_imu_gap_s: float = _f(0.05, "Largest allowed gap between IMU samples before the reader rejects the log.")
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """Learned VO, stereo scale corrector and IMU denoiser."""
+
+    flow: Literal["dis", "learned"] = _f("dis", "Optical-flow estimator.")
+    disparity: Literal["sgbm", "learned"] = _f("sgbm", "Stereo disparity estimator.")
+    pose_checkpoint: str = _f("", "Pose-network checkpoint ('' = the shipped one).")
+    denoiser_checkpoint: str = _f("", "IMU-denoiser checkpoint ('' = the shipped one).")
+    scale_min_disparity_px: float = _f(1.0, "Pixels with a smaller disparity (far or sky) are left out of the scale fit.")
+    scale_canny_low: int = _f(50, "Lower Canny threshold of the edge mask used by the scale corrector.")
+    scale_canny_high: int = _f(150, "Upper Canny threshold of the edge mask used by the scale corrector.")
+    imu_window: int = _f(200, "IMU samples seen by the denoiser per window.")
+    device: str = _f("cpu", "Torch device of the front-end.")
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Pose-velocity graph (PVGO) and its solver."""
+
+    backend: Literal["gtsam", "pypose"] = _f("gtsam", "Which library solves the graph.")
+    solver: Literal["lm", "isam2", "window"] = _f("lm", "Batch LM, incremental iSAM2, or chained windows.")
+    imu_frame: Literal["graph", "dead_reckoning"] = _f(
+        "graph", "How body-frame IMU deltas reach the world frame (DESIGN.md section 2).")
+    init: Literal["imu", "vo"] = _f("imu", "Initial values: IMU dead reckoning or VO chaining.")
+    w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges); sigma = 1/w.")
+    w_dv: float = _f(0.1, "Weight w2 of C_dv.")
+    w_imu_rot: float = _f(2.0, "Weight w3 of C_IMU^R.")
+    w_tv: float = _f(0.1, "Weight w4 of C_txv.")
+    use_covariances: bool = _f(False, "Use per-edge covariances (preintegration, denoiser) instead of the weights.")
+    loop_robust: Literal["none", "huber", "cauchy"] = _f("huber", "Robust kernel on loop edges.")
+    loop_robust_k: float = _f(1.345, "Parameter of the loop-edge robust kernel (whitened units).")
+    prior_sigma_rot: float = _f(1e-3, "Sigma (rad) of the prior on the first rotation.")
+    prior_sigma_pos_m: float = _f(1e-3, "Sigma (m) of the prior on the first position.")
+    prior_sigma_vel_m_s: float = _f(0.1, "Sigma (m/s) of the prior on the first velocity.")
+    window_size: int = _f(8, "Frames per window for solver 'window' (the authors' N = 8).")
+    max_iterations: int = _f(50, "Most LM iterations.")
+    relative_tolerance: float = _f(1e-8, "LM stops when the relative cost decrease is below this.")
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Imperative (bilevel, one-step) self-supervised learning."""
+
+    iterations: int = _f(0, "Imperative iterations (0 = inference only).")
+    schedule: Literal["alternate", "vo", "imu", "both"] = _f(
+        "alternate", "Which network each iteration trains; 'alternate' switches every epoch.")
+    lr_vo: float = _f(3e-6, "Adam learning rate of the pose network (paper: 3e-6).")
+    lr_imu: float = _f(3e-6, "Adam learning rate of the IMU denoiser.")
+    gradient: Literal["one_step", "unrolled"] = _f("one_step", "One-step (stationary point) or unrolled gradient.")
+    unrolled_iterations: int = _f(10, "Solver iterations differentiated through when gradient = unrolled.")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop closure: place recognition and geometric verification."""
+
+    enabled: bool = _f(False, "Detect loops and add loop edges.")
+    min_frame_gap: int = _f(50, "Smallest frame gap between a loop's two frames.")
+    min_inliers: int = _f(30, "Smallest number of verified feature inliers for a loop edge.")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Trajectory evaluation."""
+
+    ate_alignment: Literal["se3", "sim3", "none"] = _f(
+        "se3", "Alignment before ATE; stereo-inertial scale is observable, so SE(3) by default.")
+    rpe_delta_frames: int = _f(1, "Frame gap of the relative pose error.")
+    plots: bool = _f(True, "Write trajectory plots (PNG).")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole resolved configuration of one run."""
+
+    preset: str = _f("default", "Name of the preset or file this config was resolved from.")
+    seed: int = _f(0, "Seed of every random generator in the run.")
+    data: DataConfig = field(default_factory=DataConfig, metadata={"help": "Sequence reading."})
+    frontend: FrontendConfig = field(default_factory=FrontendConfig, metadata={"help": "Front-end."})
+    backend: BackendConfig = field(default_factory=BackendConfig, metadata={"help": "Back-end."})
+    learning: LearningConfig = field(default_factory=LearningConfig, metadata={"help": "Learning."})
+    loop: LoopConfig = field(default_factory=LoopConfig, metadata={"help": "Loop closure."})
+    eval: EvalConfig = field(default_factory=EvalConfig, metadata={"help": "Evaluation."})
+
+
+PRESETS = ("euroc", "kitti", "tartanair", "synthetic", "smoke")
+
+
+def presets_dir() -> Path:
+    """The folder of the YAML presets."""
+    return repo_root() / "configs"
+
+
+def load_config(source: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Resolve a config from defaults, a preset name or YAML path, and dotted overrides.
+
+    Args:
+        source: a preset name ('euroc', ...), a path to a YAML file, or None for the defaults.
+        overrides: {"backend.solver": "isam2", ...}; values may be strings (parsed as YAML scalars).
+    """
+    cfg = Config()
+    if source:
+        path = _resolve_source(source)
+        data = _read_yaml(path)
+        cfg = merge(cfg, data, origin=str(path))
+        cfg = dataclasses.replace(cfg, preset=data.get("preset", Path(path).stem))
+    if overrides:
+        nested: dict[str, Any] = {}
+        for key, value in overrides.items():
+            if isinstance(value, str):
+                value = _parse_scalar(value)
+            _set_dotted(nested, key, value)
+        cfg = merge(cfg, nested, origin="command line")
+    return cfg
+
+
+def _resolve_source(source: str | Path) -> Path:
+    path = Path(source)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        if not path.is_file():
+            raise IslamError(f"config file {path} does not exist; give a preset ({', '.join(PRESETS)}) or a YAML path")
+        return path
+    preset = presets_dir() / f"{source}.yaml"
+    if not preset.is_file():
+        raise IslamError(f"unknown config preset '{source}'; choose one of {', '.join(PRESETS)} or give a YAML path")
+    return preset
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        where = f" line {line + 1}" if line is not None else ""
+        raise IslamError(f"{path}{where}: not valid YAML; fix the syntax") from None
+    if not isinstance(data, dict):
+        raise IslamError(f"{path}: a config must be a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def _parse_scalar(text: str) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def _set_dotted(target: dict[str, Any], dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    for part in parts[:-1]:
+        target = target.setdefault(part, {})
+    target[parts[-1]] = value
+
+
+def merge(cfg: Any, data: Mapping[str, Any], origin: str, prefix: str = "") -> Any:
+    """Return a copy of dataclass `cfg` with `data` applied; strict about keys and types."""
+    if not isinstance(data, Mapping):
+        raise IslamError(f"{origin}: '{prefix.rstrip('.')}' must be a mapping")
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    hints = typing.get_type_hints(type(cfg))
+    changes: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if key not in fields:
+            close = ", ".join(sorted(fields))
+            raise IslamError(f"{origin}: unknown config key '{name}'; valid keys here: {close}")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current):
+            changes[key] = merge(current, value, origin, prefix=f"{name}.")
+        else:
+            changes[key] = _coerce(value, hints[key], name, origin)
+    return dataclasses.replace(cfg, **changes)
+
+
+def _coerce(value: Any, hint: Any, name: str, origin: str) -> Any:
+    """Check `value` against the field type; ints are accepted for floats, nothing else is cast."""
+    origin_type = typing.get_origin(hint)
+    if origin_type is Literal:
+        choices = typing.get_args(hint)
+        if value not in choices:
+            raise IslamError(f"{origin}: '{name}' must be one of {', '.join(map(str, choices))}, got {value!r}")
+        return value
+    if origin_type in (tuple,):
+        if not isinstance(value, (list, tuple)):
+            raise IslamError(f"{origin}: '{name}' must be a list, got {value!r}")
+        args = typing.get_args(hint)
+        item = args[0] if args else Any
+        return tuple(_coerce(v, item, name, origin) for v in value)
+    if origin_type in (typing.Union, types.UnionType):
+        for arg in typing.get_args(hint):
+            try:
+                return _coerce(value, arg, name, origin)
+            except IslamError:
+                continue
+        raise IslamError(f"{origin}: '{name}' has the wrong type: {value!r}")
+    if hint is Any:
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise IslamError(f"{origin}: '{name}' must be true or false, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise IslamError(f"{origin}: '{name}' must be a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise IslamError(f"{origin}: '{name}' must be an integer, got {value!r}")
+        return value
+    if hint is str:
+        if value is None:
+            return ""
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise IslamError(f"{origin}: '{name}' must be a string, got {value!r}")
+        return str(value)
+    if type(hint) is type and isinstance(value, hint):
+        return value
+    raise IslamError(f"{origin}: '{name}' has the wrong type: {value!r}")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """The config as plain nested dicts (tuples become lists)."""
+    def convert(v: Any) -> Any:
+        if isinstance(v, tuple):
+            return [convert(x) for x in v]
+        return v
+    return {k: (to_dict(v) if dataclasses.is_dataclass(v) else convert(v))
+            for k, v in ((f.name, getattr(cfg, f.name)) for f in dataclasses.fields(cfg))}
+
+
+def to_yaml(cfg: Config) -> str:
+    """The resolved config as YAML, loadable by `load_config`."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def write_config(cfg: Config, out_dir: str | Path) -> Path:
+    """Write the resolved config to OUT/config.yaml atomically."""
+    from islam_gtsam.io_utils import write_text_atomic
+
+    return write_text_atomic(Path(out_dir) / "config.yaml", to_yaml(cfg))
+
+
+def field_help(cfg_type: type = Config, prefix: str = "") -> list[tuple[str, str, str]]:
+    """(dotted key, default, help) for every leaf field, for `islam-gtsam config`."""
+    rows: list[tuple[str, str, str]] = []
+    instance = cfg_type()
+    for f in dataclasses.fields(cfg_type):
+        value = getattr(instance, f.name)
+        if dataclasses.is_dataclass(value):
+            rows += field_help(type(value), prefix=f"{prefix}{f.name}.")
+        else:
+            rows.append((f"{prefix}{f.name}", repr(value), f.metadata.get("help", "")))
+    return rows
