@@ -1,0 +1,93 @@
+"""The back-end's input: per-frame-pair measurements of the PVGO (DESIGN.md section 2).
+
+All arrays are float64 numpy. Frame pair k links nodes k and k+1 (k = 0..N-2).
+IMU deltas are preintegrated per camera interval from a zero state in the body frame of
+frame k, without gravity and without the v_k * dt term: the graph adds those
+(Δp̂^world = R_k Δp_k + ½ g Δt², Δv̂^world = R_k Δv_k + g Δt for imu_frame 'graph').
+Covariances use gtsam tangent orders: Pose3 [omega, v]; IMU [dR, dp, dv] (NavState order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LoopEdge:
+    """A relative-pose constraint between non-consecutive frames i < j: T_bi_bj [4, 4]."""
+
+    i: int
+    j: int
+    T_bi_bj: np.ndarray
+    covariance: np.ndarray | None = None  # [6, 6] gtsam order, None = isotropic weight w_vo
+
+
+@dataclass
+class PVGOProblem:
+    """Measurements of N frames.
+
+    Attributes:
+        dt_s: [N-1] camera intervals.
+        T_vo: [N-1, 4, 4] VO motion T_bk_bk+1, already conjugated into the body frame.
+        dR_imu: [N-1, 3, 3] preintegrated rotation R_bk_bk+1.
+        dp_imu: [N-1, 3] preintegrated position delta in body frame k (zero start velocity, no gravity).
+        dv_imu: [N-1, 3] preintegrated velocity delta in body frame k (no gravity).
+        gravity_world: [3] gravity in the world frame.
+        T_world_body0: [4, 4] prior (and gauge anchor) on the first pose.
+        v_world0: [3] prior on the first velocity, or None when unknown.
+        R_world_body_dr: [N, 3, 3] the IMU's own dead-reckoned orientation (used by
+            imu_frame 'dead_reckoning' and by IMU initialization), or None.
+        cov_vo: [N-1, 6, 6] VO covariances (gtsam order) or None.
+        cov_imu: [N-1, 9, 9] preintegration covariances [dR, dp, dv] or None.
+        vo_valid: [N-1] bool; False drops the VO edge of that pair (IMU-only edge).
+        loops: loop edges.
+    """
+
+    dt_s: np.ndarray
+    T_vo: np.ndarray
+    dR_imu: np.ndarray
+    dp_imu: np.ndarray
+    dv_imu: np.ndarray
+    gravity_world: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
+    T_world_body0: np.ndarray = field(default_factory=lambda: np.eye(4))
+    v_world0: np.ndarray | None = None
+    R_world_body_dr: np.ndarray | None = None
+    cov_vo: np.ndarray | None = None
+    cov_imu: np.ndarray | None = None
+    vo_valid: np.ndarray | None = None
+    loops: list[LoopEdge] = field(default_factory=list)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.dt_s.shape[0]) + 1
+
+
+@dataclass
+class PVGOResult:
+    """The solved graph P* and how the solve went.
+
+    Attributes:
+        T_world_body: [N, 4, 4] optimized poses.
+        v_world: [N, 3] optimized velocities.
+        cost: final L (= 2 * graph.error()).
+        cost_initial: L at the initial values.
+        residual_norms: {'vo', 'dv', 'imu_rot', 'tv', 'loop', 'prior'} -> sum of squared whitened residuals.
+        iterations: solver iterations (or updates for iSAM2).
+        converged: whether the stopping criterion was met (never silently False).
+        time_s: wall time of the solve.
+        solver: 'lm' | 'isam2' | 'window' | 'pypose-lm'.
+        info: solver-specific extras (e.g. iSAM2 per-update latencies).
+    """
+
+    T_world_body: np.ndarray
+    v_world: np.ndarray
+    cost: float
+    cost_initial: float
+    residual_norms: dict[str, float]
+    iterations: int
+    converged: bool
+    time_s: float
+    solver: str
+    info: dict = field(default_factory=dict)
