@@ -51,7 +51,8 @@ def _so3_log_single(R: np.ndarray) -> np.ndarray:
     vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     if cos_theta > 1.0 - 1e-10:
         return 0.5 * vee  # first order near identity
-    theta = np.arccos(cos_theta)
+    # atan2 keeps theta accurate at both ends, where arccos loses half the digits
+    theta = np.arctan2(0.5 * np.linalg.norm(vee), cos_theta)
     if theta < np.pi - 1e-4:
         return theta / (2.0 * np.sin(theta)) * vee
     # Near pi: axis from the symmetric part, sign from the skew part.
