@@ -58,6 +58,86 @@ def config_cmd(
 # ---- subcommands of later issues are added below, each a thin wrapper ----
 
 
+@app.command("synth")
+def synth_cmd(
+    out: Path = typer.Argument(..., help="Output folder (absent or empty); EuRoC ASL layout."),
+    trajectory: Optional[Path] = typer.Option(None, "--trajectory", "-t", help="Ground truth to follow: TUM, EuRoC csv / ASL folder, KITTI poses."),
+    profile: Optional[str] = typer.Option(None, "--profile", "-p", help="Procedural trajectory: room | street."),
+    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="Sequence length (s)."),
+    camera: Optional[str] = typer.Option(None, "--camera", help="Camera preset: euroc | kitti."),
+    width: Optional[int] = typer.Option(None, "--width", help="Image width (px); intrinsics scale."),
+    height: Optional[int] = typer.Option(None, "--height", help="Image height (px)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of every random choice (default: config seed)."),
+    real_imu: bool = typer.Option(False, "--real-imu", help="Use the IMU log recorded with the trajectory."),
+    depth: bool = typer.Option(False, "--depth", help="Write ground-truth depth (depth0/, depth1/)."),
+    flow: bool = typer.Option(False, "--flow", help="Write ground-truth optical flow (flow0/)."),
+    config: Optional[str] = ConfigOption,
+    set_: Optional[List[str]] = SetOption,
+) -> None:
+    """Render a synthetic stereo-inertial sequence with ground truth (resumes an interrupted render)."""
+    from tqdm import tqdm
+
+    from islam_gtsam.config import load_config, to_yaml
+    from islam_gtsam.sim.synth import synthesize
+
+    if (trajectory is None) == (profile is None):
+        raise IslamError("give exactly one of --trajectory FILE or --profile room|street")
+    flags = {"sim.trajectory": str(trajectory) if trajectory else None, "sim.profile": profile,
+             "sim.duration_s": duration_s, "sim.camera": camera, "sim.width_px": width, "sim.height_px": height,
+             "sim.real_imu": real_imu or None, "sim.depth": depth or None, "sim.flow": flow or None, "seed": seed}
+    overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
+    cfg = load_config(config, overrides)
+    with tqdm(total=0, unit="frame", desc="synth") as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        path = synthesize(out, cfg.sim, cfg.seed, progress=progress, config_yaml=to_yaml(cfg))
+    typer.echo(f"wrote {path}")
+
+
+@app.command("info")
+def info_cmd(
+    sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL, KITTI odometry / raw, TartanAir)."),
+    groundtruth: Optional[Path] = typer.Option(None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own."),
+    config: Optional[str] = ConfigOption,
+    set_: Optional[List[str]] = SetOption,
+) -> None:
+    """Detect the format and print frames, duration, rates, calibration and ground-truth presence."""
+    import dataclasses
+
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.describe import describe_sequence
+    from islam_gtsam.data.detect import open_sequence
+
+    data_cfg = load_config(config, parse_overrides(set_)).data
+    if groundtruth is not None:
+        data_cfg = dataclasses.replace(data_cfg, groundtruth=str(groundtruth))
+    typer.echo(describe_sequence(open_sequence(sequence, data_cfg)), nl=False)
+
+
+@app.command("eval")
+def eval_cmd(
+    gt: Path = typer.Argument(..., help="Ground-truth trajectory: TUM, KITTI poses or EuRoC csv."),
+    est: List[Path] = typer.Argument(..., help="One or more estimated trajectories."),
+    align: str = typer.Option("se3", "--align", "-a", help="Alignment before ATE: se3 | sim3 | none."),
+    fmt: str = typer.Option("auto", "--format", "-f", help="File format of all files: tum | kitti | euroc | auto."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for metrics.json and the PNG plots."),
+    max_diff: float = typer.Option(0.01, "--max-diff", help="Largest time difference (s) of associated poses."),
+    delta: int = typer.Option(1, "--delta", help="RPE frame gap."),
+    plane: str = typer.Option("auto", "--plane", help="Top-view plane of the plot: auto | xy | xz | yz."),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Write plots into --out."),
+) -> None:
+    """Evaluate trajectories against ground truth: ATE, RPE, KITTI drift, TartanAir RME."""
+    from islam_gtsam.evaluation.report import evaluate_files, format_table
+
+    report = evaluate_files(gt, est, align, fmt, out_dir=out, plots=plots, plot_plane=plane,
+                            max_diff_s=max_diff, rpe_delta_frames=delta)
+    typer.echo(format_table(report))
+    for kind, path in report.get("files", {}).items():
+        typer.echo(f"wrote {kind}: {path}")
+
+
 def main(argv: Optional[List[str]] = None) -> None:
     """Console entry point: runs the app, turning IslamError into one line and exit code 1."""
     try:

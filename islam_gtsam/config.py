@@ -56,6 +56,21 @@ class FrontendConfig:
     scale_canny_high: int = _f(150, "Upper Canny threshold of the edge mask used by the scale corrector.")
     imu_window: int = _f(200, "IMU samples seen by the denoiser per window.")
     device: str = _f("cpu", "Torch device of the front-end.")
+    flow_dis_preset: Literal["ultrafast", "fast", "medium"] = _f(
+        "medium", "OpenCV DIS preset of the 'dis' flow (speed vs accuracy).")
+    scale_refine_iterations: int = _f(
+        8, "IRLS steps of the scale fit towards the robust reprojection error (0 = the paper's closed form).")
+    scale_robust: Literal["none", "huber", "cauchy"] = _f(
+        "cauchy", "Robust kernel of the scale IRLS on the per-pixel reprojection error.")
+    scale_robust_px: float = _f(1.0, "Width of the scale fit's robust kernel, in working-resolution pixels.")
+    scale_min_pixels: int = _f(50, "Fewest kept pixels for a valid scale; fewer flag the pair (IMU-only edge).")
+    vo_max_speed_m_s: float = _f(50.0, "VO translations faster than this are flagged as unusable.")
+    vo_max_rotation_rad: float = _f(1.0, "VO rotations larger than this per frame pair are flagged as unusable.")
+    preintegration_scheme: Literal["euler", "midpoint"] = _f(
+        "euler", "IMU integration per sample: 'euler' (gtsam's scheme) or 'midpoint' (VINS-Mono's).")
+    imu_context: int = _f(20, "Samples before each denoiser window that warm up its GRU (discarded).")
+    gyro_noise_density: float = _f(1.6968e-4, "Gyro white-noise density (rad/s/sqrt(Hz)); EuRoC's datasheet value.")
+    accel_noise_density: float = _f(2.0e-3, "Accelerometer white-noise density (m/s^2/sqrt(Hz)); EuRoC's value.")
 
 
 @dataclass(frozen=True)
@@ -80,6 +95,17 @@ class BackendConfig:
     window_size: int = _f(8, "Frames per window for solver 'window' (the authors' N = 8).")
     max_iterations: int = _f(50, "Most LM iterations.")
     relative_tolerance: float = _f(1e-8, "LM stops when the relative cost decrease is below this.")
+    isam2_relinearize_threshold: float = _f(
+        0.01, "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).")
+    isam2_relinearize_skip: int = _f(1, "solver 'isam2': check for relinearization every this many updates.")
+    isam2_final_updates: int = _f(
+        10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
+    isam2_tolerance: float = _f(
+        1e-4, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less than this fraction.")
+    pypose_max_jacobian_mb: float = _f(
+        2048.0, "backend 'pypose': refuse problems whose dense Jacobian (PyPose's LM is dense) exceeds this many MB.")
+    pypose_time_limit_s: float = _f(0.0, "backend 'pypose': stop LM after this wall time, marked not converged (0 = no limit).")
+    pypose_device: str = _f("cpu", "backend 'pypose': torch device of the solve.")
 
 
 @dataclass(frozen=True)
@@ -112,6 +138,43 @@ class EvalConfig:
         "se3", "Alignment before ATE; stereo-inertial scale is observable, so SE(3) by default.")
     rpe_delta_frames: int = _f(1, "Frame gap of the relative pose error.")
     plots: bool = _f(True, "Write trajectory plots (PNG).")
+    max_time_diff_s: float = _f(0.01, "Largest time difference of poses associated by timestamp (evo's max_diff).")
+    rme_scale_align: bool = _f(True, "Scale-align the estimate before the TartanAir relative motion error, "
+                                     "as the TartanAir tools do.")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulator behind `islam-gtsam synth` (docs/simulator.md)."""
+
+    profile: Literal["room", "street"] = _f(
+        "room", "Procedural trajectory when no trajectory file is given: drone/handheld flight in a room, or a car on a street.")
+    trajectory: str = _f("", "Ground-truth file (TUM .txt, EuRoC .csv or ASL folder, KITTI poses .txt) to follow instead of a profile.")
+    world: Literal["auto", "room", "street"] = _f(
+        "auto", "Scene built around the trajectory; 'auto' = the profile's, or street for KITTI files and paths over 40 m.")
+    camera: Literal["euroc", "kitti"] = _f("euroc", "Camera preset: EuRoC-like (752x480, 0.11 m) or KITTI-like (1241x376, 0.54 m).")
+    width_px: int = _f(0, "Image width (0 = the preset's); intrinsics scale with it unless sim.intrinsics is given.")
+    height_px: int = _f(0, "Image height (0 = the preset's).")
+    intrinsics: tuple[float, ...] = _f((), "Rectified pinhole [fx, fy, cx, cy] in pixels of the output size (empty = preset).")
+    baseline_m: float = _f(0.0, "Stereo baseline in metres (0 = the preset's).")
+    camera_rate_hz: float = _f(0.0, "Stereo frame rate (0 = the preset's: 20 Hz EuRoC, 10 Hz KITTI).")
+    imu_rate_hz: float = _f(200.0, "Synthetic IMU rate.")
+    duration_s: float = _f(0.0, "Length of the sequence (0 = the whole trajectory; profiles default to 20 s).")
+    start_s: float = _f(0.0, "Skip this much of the trajectory file before the first frame.")
+    real_imu: bool = _f(False, "Use the real IMU log recorded with the trajectory (EuRoC ASL folder with imu0) instead of synthesizing one.")
+    imu_yaml: str = _f("", "Kalibr/EuRoC imu yaml with the noise densities ('' = EuRoC ADIS16448 values).")
+    imu_noise_scale: float = _f(1.0, "Multiplies every IMU noise density (0 = noise-free IMU).")
+    bias0_gyro_sigma: float = _f(5e-3, "Sigma (rad/s) of the random initial gyro bias.")
+    bias0_acc_sigma: float = _f(5e-2, "Sigma (m/s^2) of the random initial accelerometer bias.")
+    knot_spacing_s: float = _f(0.0, "B-spline knot spacing (0 = max(0.05 s, the file's sample interval)).")
+    spline_smoothing: float = _f(1e-3, "Weight of the spline's second-difference penalty (smooths motion-capture jitter).")
+    depth: bool = _f(False, "Write ground-truth depth (depth0/, depth1/: uint16 PNG, metres x 256, 0 = none).")
+    flow: bool = _f(False, "Write ground-truth optical flow cam0 k -> k+1 (flow0/: KITTI flow PNG).")
+    clutter: int = _f(25, "Number of clutter boxes in a room world.")
+    exposure_change: float = _f(0.0, "Std-dev of the log exposure gain's random walk per second (0 = constant exposure).")
+    image_noise_dn: float = _f(0.0, "Std-dev of Gaussian sensor noise in 8-bit grey levels (0 = none).")
+    motion_blur_samples: int = _f(1, "Renders averaged over the exposure time (1 = no motion blur).")
+    exposure_time_s: float = _f(0.005, "Exposure time used for motion blur.")
 
 
 @dataclass(frozen=True)
@@ -126,6 +189,7 @@ class Config:
     learning: LearningConfig = field(default_factory=LearningConfig, metadata={"help": "Learning."})
     loop: LoopConfig = field(default_factory=LoopConfig, metadata={"help": "Loop closure."})
     eval: EvalConfig = field(default_factory=EvalConfig, metadata={"help": "Evaluation."})
+    sim: SimConfig = field(default_factory=SimConfig, metadata={"help": "Simulator (islam-gtsam synth)."})
 
 
 PRESETS = ("euroc", "kitti", "tartanair", "synthetic", "smoke")

@@ -96,6 +96,8 @@ class Sequence:
         gravity_world: [3] gravity vector in the world frame (default [0, 0, -9.81]).
         groundtruth: body-frame ground truth, or None.
         metadata: free-form facts (real vs synthetic parts, source files, notes).
+        load_left: optional loader of the left image alone, for folders where some frames lack
+            their right image (the KITTI 06 excerpt); None = take it from `load_stereo`.
     """
 
     name: str
@@ -110,6 +112,7 @@ class Sequence:
     gravity_world: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_M_S2]))
     groundtruth: GroundTruth | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+    load_left: Callable[[int], np.ndarray] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
@@ -120,11 +123,40 @@ class Sequence:
             raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
         return self.load_stereo(k)
 
-    def frames(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-        """Iterate (k, left, right) lazily, one pair in memory at a time."""
-        for k in range(len(self)):
-            left, right = self.stereo(k)
-            yield k, left, right
+    def left(self, k: int) -> np.ndarray:
+        """Rectified left grayscale uint8 image [H, W] of frame k (needs no right image)."""
+        if not 0 <= k < len(self):
+            raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
+        return self.load_left(k) if self.load_left is not None else self.load_stereo(k)[0]
+
+    def frames(self, prefetch: int = 1) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        """Iterate (k, left, right) lazily: at most 1 + prefetch pairs in memory.
+
+        With prefetch > 0 a background thread reads (and rectifies) the next pairs while the
+        caller works on the current one; OpenCV releases the GIL in imread / remap, so reading
+        overlaps computing. prefetch=0 reads each pair on demand in the calling thread.
+        """
+        if prefetch <= 0:
+            for k in range(len(self)):
+                left, right = self.stereo(k)
+                yield k, left, right
+            return
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sequence-prefetch") as pool:
+            pending: deque = deque()
+            next_k = 0
+            try:
+                for k in range(len(self)):
+                    while next_k < len(self) and next_k <= k + prefetch:
+                        pending.append(pool.submit(self.stereo, next_k))
+                        next_k += 1
+                    left, right = pending.popleft().result()
+                    yield k, left, right
+            finally:  # a consumer that stops early must not leave reads running
+                for future in pending:
+                    future.cancel()
 
     @property
     def duration_s(self) -> float:
@@ -135,17 +167,22 @@ class Sequence:
         return float(1e9 / np.median(np.diff(self.t_ns))) if len(self) > 1 else 0.0
 
     def subset(self, start: int = 0, count: int = 0, stride: int = 1) -> "Sequence":
-        """A view on frames start, start+stride, ... (count of them, 0 = to the end)."""
+        """A view on frames start, start+stride, ... (count of them, 0 = to the end).
+
+        Per-frame metadata (numpy arrays of length N, e.g. 'frame_index') are sliced with it.
+        """
         idx = np.arange(start, len(self), max(1, stride))
         if count > 0:
             idx = idx[:count]
-        parent = self.load_stereo
+        parent, parent_left = self.load_stereo, self.load_left
         return Sequence(
             name=self.name, format=self.format, root=self.root, t_ns=self.t_ns[idx].copy(),
             camera=self.camera, baseline_m=self.baseline_m, T_body_cam0=self.T_body_cam0,
             load_stereo=lambda k: parent(int(idx[k])), imu=self.imu,
             gravity_world=self.gravity_world, groundtruth=self.groundtruth,
-            metadata=dict(self.metadata, subset=dict(start=start, count=count, stride=stride)),
+            metadata=dict(_slice_per_frame(self.metadata, len(self), idx),
+                          subset=dict(start=start, count=count, stride=stride)),
+            load_left=None if parent_left is None else (lambda k: parent_left(int(idx[k]))),
         )
 
     def groundtruth_at_frames(self) -> GroundTruth | None:
@@ -155,3 +192,66 @@ class Sequence:
         from islam_gtsam.data.interpolate import interpolate_groundtruth
 
         return interpolate_groundtruth(self.groundtruth, self.t_ns)
+
+
+def _slice_per_frame(metadata: dict[str, Any], n_frames: int, idx: np.ndarray) -> dict[str, Any]:
+    """metadata with every per-frame array (ndarray of length n_frames) indexed by idx."""
+    return {key: value[idx] if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n_frames
+            else value for key, value in metadata.items()}
+
+
+# ------------------------------------------------------------------ reader building blocks
+# Shared by the readers (euroc, kitti, tartanair) so every one reports bad input the same way:
+# one IslamError line naming the file and the problem.
+
+
+def check_increasing(t_ns: np.ndarray, source: str) -> None:
+    """Raise IslamError if t_ns [N] is not strictly increasing (names the file and the row)."""
+    from islam_gtsam.errors import IslamError
+
+    t_ns = np.asarray(t_ns)
+    if t_ns.size >= 2:
+        bad = np.flatnonzero(np.diff(t_ns) <= 0)
+        if bad.size:
+            i = int(bad[0])
+            raise IslamError(f"{source}: timestamps are not strictly increasing at sample {i + 1} "
+                             f"({int(t_ns[i])} then {int(t_ns[i + 1])} ns); fix or re-export the file")
+
+
+def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
+    """Raise IslamError for a log that is empty, non-finite, non-monotonic or has a gap > max_gap_s."""
+    from islam_gtsam.errors import IslamError
+
+    if len(imu) == 0:
+        raise IslamError(f"{source}: the IMU log holds no samples")
+    check_increasing(imu.t_ns, source)
+    finite = np.isfinite(imu.gyro_rad_s).all(axis=1) & np.isfinite(imu.accel_m_s2).all(axis=1)
+    if not finite.all():
+        i = int(np.flatnonzero(~finite)[0])
+        raise IslamError(f"{source}: IMU sample {i} (t={int(imu.t_ns[i])} ns) is not finite")
+    if len(imu) >= 2 and max_gap_s > 0:
+        gaps_s = np.diff(imu.t_ns) * 1e-9
+        i = int(np.argmax(gaps_s))
+        if gaps_s[i] > max_gap_s:
+            raise IslamError(f"{source}: IMU gap of {gaps_s[i]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
+                             f"data.max_imu_gap_s={max_gap_s:g}; raise it if the log is meant to be this sparse")
+
+
+def read_gray(path: str) -> np.ndarray:
+    """Read one image as grayscale uint8 [H, W]; an unreadable file is an IslamError naming it."""
+    import cv2
+
+    from islam_gtsam.errors import IslamError
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise IslamError(f"{path}: cannot read the image (missing, truncated or not an image)")
+    if image.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(image, code)
+    if image.dtype != np.uint8:  # 16-bit PNGs (some simulators) scaled to 8 bits
+        if np.issubdtype(image.dtype, np.integer):
+            image = (image.astype(np.float32) * (255.0 / np.iinfo(image.dtype).max)).round()
+        image = np.clip(image, 0, 255).astype(np.uint8)
+    return image
+

@@ -8,13 +8,13 @@ File layout (a plain dict of tensors and primitives):
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from islam_gtsam.errors import IslamError
+from islam_gtsam.io_utils import atomic_open
 
 CHECKPOINT_FORMAT = "islam-gtsam-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -29,16 +29,8 @@ def save_checkpoint(path: str | os.PathLike, kind: str, state_dict: dict[str, An
     payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind,
                "model_config": dict(model_config or {}), "state_dict": state_dict,
                "meta": dict(meta or {}), **extra}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as handle:
+        torch.save(payload, handle)
     return path
 
 

@@ -1,0 +1,172 @@
+"""Vectorized evaluation of the custom PVGO terms (C_txv, and C_dv for imu_frame 'graph') for the
+Python-driven LM.
+
+A CustomFactor calls into Python once per factor and linearization (about 30-100 us each on these
+machines, growing with the Values), while the same residuals and Jacobians for ALL pairs cost a few
+numpy operations on [M, 3] arrays plus one JacobianFactor per factor (about 10 us). The LM therefore
+optimizes `PVGOObjective` = the graph of built-in factors (C++) + these batched terms; the
+CustomFactor graph of build_graph stays the reference (tests check both give the same error and the
+same linear system to 1e-9) and is what iSAM2 uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from factors.pvgo import V, X
+from islam_gtsam.backend.graph import FactorIndex, ImuConstants
+from islam_gtsam.backend.problem import PVGOProblem
+
+CUSTOM_KINDS = {"graph": ("tv", "dv"), "dead_reckoning": ("tv",)}
+
+
+def _hat_batch(w: np.ndarray) -> np.ndarray:
+    """[M, 3] -> [M, 3, 3] skew matrices."""
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -w[..., 2], w[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = w[..., 2], -w[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -w[..., 1], w[..., 0]
+    return out
+
+
+@dataclass
+class _Terms:
+    """One kind's factors: pairs k [M], frames i = k, j = k+1, whitening W [M, 3, 3]."""
+
+    kind: str
+    k: np.ndarray
+    W: np.ndarray
+
+
+class BatchedImuTerms:
+    """C_txv (and C_dv for imu_frame 'graph') of the slots of `index`, evaluated with numpy."""
+
+    def __init__(self, problem: PVGOProblem, imu_frame: str, consts: ImuConstants, index: FactorIndex,
+                 frames: np.ndarray):
+        self.imu_frame = imu_frame
+        self.frames = np.asarray(frames, dtype=np.int64)  # sorted frames present in the Values
+        self.dt = np.asarray(problem.dt_s, dtype=np.float64)
+        self.g = np.asarray(problem.gravity_world, dtype=np.float64)
+        self.dp_body = np.asarray(problem.dp_imu, dtype=np.float64)
+        self.dv_body = np.asarray(problem.dv_imu, dtype=np.float64)
+        self.dp_world = consts.dp_world
+        self.terms: list[_Terms] = []
+        w_cache: dict[int, np.ndarray] = {}
+        for kind in CUSTOM_KINDS[imu_frame]:
+            slots = index.slots(kind)
+            if slots.size == 0:
+                continue
+            ks = np.array([index.measurement[s] for s in slots], dtype=np.int64)
+            W = np.empty((slots.size, 3, 3))
+            for n, s in enumerate(slots):
+                model = index.models[s]
+                key = id(model)
+                if key not in w_cache:  # isotropic models are shared: whiten once
+                    w_cache[key] = np.asarray(model.Whiten(np.eye(3)), dtype=np.float64)
+                W[n] = w_cache[key]
+            self.terms.append(_Terms(kind, ks, W))
+
+    def _states(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(R [F, 3, 3], t [F, 3], v [F, 3]) in the order of self.frames."""
+        P = gtsam.utilities.extractPose3(values)  # [F, 12]: rows of R, then t, in key order
+        v = gtsam.utilities.extractPoint3(values)
+        if P.shape[0] != self.frames.size or v.shape[0] != self.frames.size:
+            raise ValueError(f"Values hold {P.shape[0]} poses / {v.shape[0]} velocities, expected {self.frames.size}")
+        return P[:, :9].reshape(-1, 3, 3), P[:, 9:], v
+
+    def _rows(self, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i = np.searchsorted(self.frames, k)
+        return i, i + 1
+
+    def residuals(self, values: gtsam.Values, jacobians: bool = False) -> list[tuple]:
+        """Per kind (kind, k, whitened r [M, 3], and if asked the whitened Jacobian blocks)."""
+        R, t, v = self._states(values)
+        out = []
+        for term in self.terms:
+            k = term.k
+            i, j = self._rows(k)
+            dt = self.dt[k][:, None]
+            Ri = R[i]
+            if term.kind == "tv":
+                if self.imu_frame == "graph":
+                    Rdp = np.einsum("kab,kb->ka", Ri, self.dp_body[k])
+                    pred = Rdp + 0.5 * dt * dt * self.g
+                else:
+                    pred = self.dp_world[k]
+                r = (t[j] - t[i]) - (v[i] * dt + pred)
+            else:
+                Rdv = np.einsum("kab,kb->ka", Ri, self.dv_body[k])
+                r = (Rdv + dt * self.g) - (v[j] - v[i])
+            W = term.W
+            rw = np.einsum("kab,kb->ka", W, r)
+            if not jacobians:
+                out.append((term.kind, k, rw, None))
+                continue
+            m = k.size
+            if term.kind == "tv":
+                Hi = np.zeros((m, 3, 6))
+                if self.imu_frame == "graph":
+                    Hi[:, :, :3] = _hat_batch(Rdp) @ Ri
+                Hi[:, :, 3:] = -Ri
+                Hj = np.zeros((m, 3, 6))
+                Hj[:, :, 3:] = R[j]
+                Hv = -dt[:, :, None] * np.eye(3)
+                blocks = ((X, i, W @ Hi), (X, j, W @ Hj), (V, i, W @ Hv))
+            else:
+                Hi = np.zeros((m, 3, 6))
+                Hi[:, :, :3] = -_hat_batch(Rdv) @ Ri
+                blocks = ((X, i, W @ Hi), (V, i, W), (V, j, -W))
+            out.append((term.kind, k, rw, blocks))
+        return out
+
+    def error(self, values: gtsam.Values) -> float:
+        """0.5 * sum of squared whitened residuals (what the CustomFactors' graph.error adds)."""
+        return 0.5 * sum(float(np.sum(rw * rw)) for _, _, rw, _ in self.residuals(values))
+
+    def add_linear(self, gfg: gtsam.GaussianFactorGraph, values: gtsam.Values) -> None:
+        """Append one whitened JacobianFactor per term: min |A delta - b|^2 with b = -r_w."""
+        unit = gtsam.noiseModel.Unit.Create(3)
+        for _, _, rw, blocks in self.residuals(values, jacobians=True):
+            (s1, i1, A1), (s2, i2, A2), (s3, i3, A3) = blocks
+            f1, f2, f3 = self.frames[i1], self.frames[i2], self.frames[i3]
+            b = -rw
+            for n in range(rw.shape[0]):
+                gfg.add(s1(int(f1[n])), A1[n], s2(int(f2[n])), A2[n], s3(int(f3[n])), A3[n], b[n], unit)
+
+
+class GraphObjective:
+    """The LM objective of a plain factor graph."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph):
+        self.graph = graph
+
+    def error(self, values: gtsam.Values) -> float:
+        return self.graph.error(values)
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        return self.graph.linearize(values)
+
+
+class PVGOObjective:
+    """Built-in factors of a PVGO graph (C++) + its custom terms evaluated in batch (same cost)."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
+                 imu_frame: str, consts: ImuConstants, frames: np.ndarray):
+        custom = set(CUSTOM_KINDS[imu_frame])
+        self.builtin = gtsam.NonlinearFactorGraph()
+        for slot, kind in enumerate(index.kinds):
+            if kind not in custom:
+                self.builtin.add(graph.at(slot))
+        self.batched = BatchedImuTerms(problem, imu_frame, consts, index, frames)
+        self.graph = graph
+
+    def error(self, values: gtsam.Values) -> float:
+        return self.builtin.error(values) + self.batched.error(values)
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        gfg = self.builtin.linearize(values)
+        self.batched.add_linear(gfg, values)
+        return gfg

@@ -1,0 +1,334 @@
+"""Build the PVGO factor graph of a PVGOProblem (DESIGN.md sections 2 and 7).
+
+Which factor computes which constraint is in factors/pvgo.py; this module decides the noise
+model of every factor (weights or per-edge covariances), the initial values, and records in a
+FactorIndex which graph slot holds which constraint of which frame pair.
+
+Covariances (BackendConfig.use_covariances): C_VO and loops take their [6, 6] covariance;
+C_IMU^R the [dR, dR] block of the preintegration covariance; C_txv and C_dv its [dp, dp] and
+[dv, dv] blocks, rotated into the world frame with the dead-reckoned R_k (a Gaussian noise
+model cannot depend on the state; the dp-dv cross-correlation is dropped because the two
+constraints are separate factors with separate weights in the paper).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factors import noise, pvgo
+from factors.pvgo import V, X
+from islam_gtsam.backend.problem import PVGOProblem
+from islam_gtsam.config import BackendConfig
+from islam_gtsam.errors import IslamError
+
+log = logging.getLogger(__name__)
+
+KINDS = ("vo", "imu_rot", "tv", "dv", "loop", "prior")
+
+
+@dataclass
+class FactorIndex:
+    """What each slot of the graph is.
+
+    Attributes:
+        kinds: per factor slot, one of KINDS.
+        frames: per slot (i, j), the frames it links (priors: (k, k)).
+        measurement: per slot, the index of its measurement: the pair k for vo/imu_rot/tv/dv,
+            the position in problem.loops for loop, 0 (pose) or 1 (velocity) for prior.
+        models: per slot, the noise model the factor was built with.
+    """
+
+    kinds: list[str] = field(default_factory=list)
+    frames: list[tuple[int, int]] = field(default_factory=list)
+    measurement: list[int] = field(default_factory=list)
+    models: list[gtsam.noiseModel.Base] = field(default_factory=list)
+
+    def append(self, kind: str, i: int, j: int, m: int, model: gtsam.noiseModel.Base) -> None:
+        self.kinds.append(kind)
+        self.frames.append((i, j))
+        self.measurement.append(m)
+        self.models.append(model)
+
+    def __len__(self) -> int:
+        return len(self.kinds)
+
+    def slots(self, kind: str) -> np.ndarray:
+        """Graph slots of one kind, [M] int."""
+        return np.array([s for s, k in enumerate(self.kinds) if k == kind], dtype=np.int64)
+
+    def residual_sums(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> dict[str, float]:
+        """Per kind, 2 * sum of factor errors: the sum of squared whitened residuals (robust cost for
+        robust loops), so the values add up to the total cost L = 2 * graph.error()."""
+        sums = dict.fromkeys(KINDS, 0.0)
+        for slot, kind in enumerate(self.kinds):
+            sums[kind] += 2.0 * graph.at(slot).error(values)
+        return sums
+
+
+@dataclass
+class ImuConstants:
+    """Per-pair constants derived once from the problem (float64).
+
+    Attributes:
+        R_world_body_dr: [N, 3, 3] dead-reckoned orientation (given, or chained from dR).
+        dp_world: [N-1, 3] R_dr_k dp_k + g dt^2 / 2 (imu_frame dead_reckoning).
+        dv_world: [N-1, 3] R_dr_k dv_k + g dt (imu_frame dead_reckoning).
+    """
+
+    R_world_body_dr: np.ndarray
+    dp_world: np.ndarray
+    dv_world: np.ndarray
+
+
+def dead_reckoned_rotations(problem: PVGOProblem) -> np.ndarray:
+    """R_world_body [N, 3, 3]: the problem's own, or the first pose's rotation chained with dR."""
+    if problem.R_world_body_dr is not None:
+        return np.asarray(problem.R_world_body_dr, dtype=np.float64)
+    R = np.empty((problem.num_frames, 3, 3))
+    R[0] = problem.T_world_body0[:3, :3]
+    for k, dR in enumerate(problem.dR_imu):
+        R[k + 1] = R[k] @ dR
+    return R
+
+
+def imu_constants(problem: PVGOProblem) -> ImuConstants:
+    """World-frame IMU deltas rotated by the dead-reckoned orientation, with gravity."""
+    R = dead_reckoned_rotations(problem)
+    dt = problem.dt_s[:, None]
+    g = np.asarray(problem.gravity_world, dtype=np.float64)[None, :]
+    dp_world = np.einsum("kij,kj->ki", R[:-1], problem.dp_imu) + 0.5 * dt**2 * g
+    dv_world = np.einsum("kij,kj->ki", R[:-1], problem.dv_imu) + dt * g
+    return ImuConstants(R, dp_world, dv_world)
+
+
+# ---------------------------------------------------------------- noise models
+class NoiseModels:
+    """The noise model of every factor, one place for the graph and the linearization."""
+
+    def __init__(self, problem: PVGOProblem, cfg: BackendConfig, consts: ImuConstants):
+        self.problem, self.cfg, self.consts = problem, cfg, consts
+        want_cov = cfg.use_covariances
+        self.cov_vo = problem.cov_vo if want_cov else None
+        self.cov_imu = problem.cov_imu if want_cov else None
+        if want_cov and problem.cov_vo is None and problem.cov_imu is None:
+            log.warning("backend.use_covariances is set but the problem carries no covariances; using the weights")
+        for name in ("w_vo", "w_dv", "w_imu_rot", "w_tv"):
+            w = getattr(cfg, name)
+            if not np.isfinite(w) or w < 0:
+                raise IslamError(f"backend.{name} must be a finite number >= 0, got {w!r}")
+        # Shared isotropic models: one object for all factors of a kind.
+        self._iso = {
+            "vo": noise.isotropic(cfg.w_vo, 6) if cfg.w_vo > 0 else None,
+            "tv": noise.isotropic(cfg.w_tv, 3) if cfg.w_tv > 0 else None,
+            "dv": noise.isotropic(cfg.w_dv, 3) if cfg.w_dv > 0 else None,
+            "imu_rot": noise.rotation_only_pose3(cfg.w_imu_rot) if cfg.w_imu_rot > 0 else None,
+        }
+        self._loop_iso = (noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k)
+                          if self._iso["vo"] is not None else None)
+
+    def enabled(self, kind: str) -> bool:
+        """A kind with weight 0 is left out of the graph (unless covariances are given for it)."""
+        if kind == "vo":
+            return self.cfg.w_vo > 0 or self.cov_vo is not None
+        if kind == "loop":
+            return self.cfg.w_vo > 0 or any(e.covariance is not None for e in self.problem.loops)
+        if kind in ("imu_rot", "tv", "dv"):
+            return self._iso[kind] is not None or self.cov_imu is not None
+        return True
+
+    def vo(self, k: int) -> gtsam.noiseModel.Base:
+        if self.cov_vo is not None:
+            return noise.gaussian(self.cov_vo[k], f"frame {k} factor vo")
+        return self._iso["vo"]
+
+    def loop(self, n: int) -> gtsam.noiseModel.Base:
+        edge = self.problem.loops[n]
+        if edge.covariance is not None:
+            base = noise.gaussian(edge.covariance, f"loop {n} (frames {edge.i}-{edge.j}) factor loop")
+            return noise.robust(base, self.cfg.loop_robust, self.cfg.loop_robust_k)
+        if self._loop_iso is None:
+            raise IslamError(f"loop {n} has no covariance and backend.w_vo is 0; give a covariance or a weight")
+        return self._loop_iso
+
+    def imu_rot(self, k: int) -> gtsam.noiseModel.Base:
+        if self.cov_imu is not None:
+            return noise.rotation_only_pose3(rot_cov=self.cov_imu[k][:3, :3], what=f"frame {k} factor imu_rot")
+        return self._iso["imu_rot"]
+
+    def _world_block(self, k: int, sl: slice, kind: str) -> gtsam.noiseModel.Base:
+        R = self.consts.R_world_body_dr[k]
+        cov = noise.check_covariance(self.cov_imu[k][sl, sl], f"frame {k} factor {kind}")
+        return noise.gaussian(R @ cov @ R.T, f"frame {k} factor {kind}")
+
+    def tv(self, k: int) -> gtsam.noiseModel.Base:
+        if self.cov_imu is not None:
+            return self._world_block(k, slice(3, 6), "tv")
+        return self._iso["tv"]
+
+    def dv(self, k: int) -> gtsam.noiseModel.Base:
+        if self.cov_imu is not None:
+            return self._world_block(k, slice(6, 9), "dv")
+        return self._iso["dv"]
+
+    def prior_pose(self) -> gtsam.noiseModel.Base:
+        c = self.cfg
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array([c.prior_sigma_rot] * 3 + [c.prior_sigma_pos_m] * 3))
+
+    def prior_vel(self) -> gtsam.noiseModel.Base:
+        return gtsam.noiseModel.Isotropic.Sigma(3, self.cfg.prior_sigma_vel_m_s)
+
+
+# ---------------------------------------------------------------- factors
+def add_pair_factors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
+                     cfg: BackendConfig, models: NoiseModels, k: int) -> None:
+    """Append the factors of frame pair k (k -> k+1) to `graph` and `index`."""
+    consts = models.consts
+    vo_ok = problem.vo_valid is None or bool(problem.vo_valid[k])
+    if vo_ok and models.enabled("vo"):
+        m = models.vo(k)
+        graph.add(pvgo.vo_factor(k, k + 1, problem.T_vo[k], m))
+        index.append("vo", k, k + 1, k, m)
+    if models.enabled("imu_rot"):
+        m = models.imu_rot(k)
+        graph.add(pvgo.imu_rot_factor(k, problem.dR_imu[k], m))
+        index.append("imu_rot", k, k + 1, k, m)
+    dt = float(problem.dt_s[k])
+    if models.enabled("tv"):
+        m = models.tv(k)
+        if cfg.imu_frame == "graph":
+            graph.add(pvgo.tv_graph_factor(k, dt, problem.dp_imu[k], problem.gravity_world, m))
+        else:
+            graph.add(pvgo.tv_dead_reckoning_factor(k, dt, consts.dp_world[k], m))
+        index.append("tv", k, k + 1, k, m)
+    if models.enabled("dv"):
+        m = models.dv(k)
+        if cfg.imu_frame == "graph":
+            graph.add(pvgo.dv_graph_factor(k, dt, problem.dv_imu[k], problem.gravity_world, m))
+        else:
+            graph.add(pvgo.dv_dead_reckoning_factor(k, consts.dv_world[k], m))
+        index.append("dv", k, k + 1, k, m)
+
+
+def add_loop_factor(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
+                    models: NoiseModels, n: int) -> None:
+    """Append loop edge n of problem.loops."""
+    edge = problem.loops[n]
+    m = models.loop(n)
+    graph.add(pvgo.vo_factor(edge.i, edge.j, edge.T_bi_bj, m))
+    index.append("loop", edge.i, edge.j, n, m)
+
+
+def add_priors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: NoiseModels, k: int,
+               T_world_body: np.ndarray, v_world: np.ndarray | None) -> None:
+    """Prior on X(k) (and V(k) when v_world is given): the gauge anchor."""
+    m = models.prior_pose()
+    T = np.asarray(T_world_body, dtype=np.float64)
+    graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()), m))
+    index.append("prior", k, k, 0, m)
+    if v_world is not None:
+        m = models.prior_vel()
+        graph.add(gtsam.PriorFactorPoint3(V(k), np.asarray(v_world, dtype=np.float64).copy(), m))
+        index.append("prior", k, k, 1, m)
+
+
+# ---------------------------------------------------------------- initial values
+def predict_next(problem: PVGOProblem, cfg: BackendConfig, k: int, T_k: np.ndarray, v_k: np.ndarray,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Predict (T_world_bk+1 [4, 4], v_world_k+1 [3]) from frame k's state by cfg.init.
+
+    'imu': dead reckoning with gravity from the current R_k; 'vo': T_k T_vo_k (IMU rotation
+    and IMU translation where the VO edge is invalid), velocity from the IMU.
+    """
+    dt = float(problem.dt_s[k])
+    g = np.asarray(problem.gravity_world, dtype=np.float64)
+    R_k, t_k = T_k[:3, :3], T_k[:3, 3]
+    T_next = np.eye(4)
+    v_imu = v_k + R_k @ problem.dv_imu[k] + g * dt
+    vo_ok = problem.vo_valid is None or bool(problem.vo_valid[k])
+    if cfg.init == "vo" and vo_ok:
+        T_next = T_k @ problem.T_vo[k]
+    else:
+        T_next[:3, :3] = R_k @ problem.dR_imu[k]
+        T_next[:3, 3] = t_k + v_k * dt + R_k @ problem.dp_imu[k] + 0.5 * g * dt * dt
+    return T_next, v_imu
+
+
+def initial_velocity0(problem: PVGOProblem) -> np.ndarray:
+    """v_world0 when known, else the first VO (or IMU) displacement over dt."""
+    if problem.v_world0 is not None:
+        return np.asarray(problem.v_world0, dtype=np.float64)
+    R0 = problem.T_world_body0[:3, :3]
+    vo_ok = problem.vo_valid is None or bool(problem.vo_valid[0])
+    if vo_ok:
+        return R0 @ problem.T_vo[0][:3, 3] / float(problem.dt_s[0])
+    # Without VO nothing observes v0 before the solve: start at rest and let the graph fix it.
+    return np.zeros(3)
+
+
+def initial_states(problem: PVGOProblem, cfg: BackendConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Initial (T_world_body [N, 4, 4], v_world [N, 3]) by cfg.init ('imu' or 'vo')."""
+    n = problem.num_frames
+    T = np.empty((n, 4, 4))
+    v = np.empty((n, 3))
+    T[0] = problem.T_world_body0
+    v[0] = initial_velocity0(problem)
+    for k in range(n - 1):
+        T[k + 1], v[k + 1] = predict_next(problem, cfg, k, T[k], v[k])
+    if cfg.init == "vo":
+        # VO chaining: velocities as central differences of the chained positions.
+        t = T[:, :3, 3]
+        dt = problem.dt_s
+        if n >= 2:
+            fwd = (t[1:] - t[:-1]) / dt[:, None]
+            v[:-1] = fwd
+            v[-1] = fwd[-1]
+            if problem.v_world0 is not None:
+                v[0] = problem.v_world0
+    return T, v
+
+
+def insert_states(values: gtsam.Values, T: np.ndarray, v: np.ndarray, frames: range | None = None) -> None:
+    """Insert X(k), V(k) for k in frames (default all) from [N, 4, 4] and [N, 3]."""
+    for k in frames if frames is not None else range(T.shape[0]):
+        values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T[k, :3, :3]), T[k, :3, 3].copy()))
+        values.insert(V(k), np.asarray(v[k], dtype=np.float64).copy())
+
+
+def extract_states(values: gtsam.Values, frames: range) -> tuple[np.ndarray, np.ndarray]:
+    """(T_world_body [M, 4, 4], v_world [M, 3]) of `frames` from a Values."""
+    T = np.stack([values.atPose3(X(k)).matrix() for k in frames])
+    v = np.stack([np.asarray(values.atPoint3(V(k)), dtype=np.float64) for k in frames])
+    return T, v
+
+
+# ---------------------------------------------------------------- the whole graph
+def build_graph(problem: PVGOProblem, cfg: BackendConfig, *, validate: bool = True,
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorIndex]:
+    """The full PVGO: priors on frame 0, the factors of every pair, every loop edge.
+
+    Returns:
+        (graph, initial values from cfg.init, FactorIndex of the graph's slots).
+    """
+    from islam_gtsam.backend.validate import check_graph, validate_problem
+
+    if validate:
+        validate_problem(problem)
+    models = NoiseModels(problem, cfg, imu_constants(problem))
+    graph = gtsam.NonlinearFactorGraph()
+    index = FactorIndex()
+    add_priors(graph, index, models, 0, problem.T_world_body0, problem.v_world0)
+    for k in range(problem.num_frames - 1):
+        add_pair_factors(graph, index, problem, cfg, models, k)
+    if models.enabled("loop"):
+        for n in range(len(problem.loops)):
+            add_loop_factor(graph, index, problem, models, n)
+    T0, v0 = initial_states(problem, cfg)
+    values = gtsam.Values()
+    insert_states(values, T0, v0)
+    if validate:
+        check_graph(graph, values)
+    return graph, values, index

@@ -1,0 +1,370 @@
+"""Synthetic PVGO problems built from a REAL ground-truth trajectory, for tests and benchmarks.
+
+The trajectory is real (EuRoC V1_01 vicon ground truth with velocities, or KITTI 00 poses); only
+the measurements are synthesized: the true per-frame-pair quantities of the PVGO (DESIGN.md
+section 2) plus seeded Gaussian noise.
+
+For frames k, k+1 (R_k, p_k, v_k of the body in the world, g = gravity_world, dt = t_k+1 - t_k):
+- VO:  T_bk_bk+1 = T_world_bk^-1 T_world_bk+1, perturbed on the right by Exp(n), n ~ N(0, diag(s_rot², s_trans²))
+  in gtsam order [omega, v], so `cov_vo` is exactly the noise covariance in gtsam's tangent.
+- IMU: dR = R_k^T R_k+1, dv = R_k^T (v_k+1 - v_k - g dt), dp = R_k^T (p_k+1 - p_k - v_k dt - ½ g dt²),
+  i.e. preintegration from a zero state without gravity (backend/problem.py), plus noise
+  (dR on the right by Exp(n_R)); `cov_imu` is the [dR, dp, dv] noise covariance.
+- R_world_body_dr: the true first rotation chained with the NOISY dR (the IMU's own dead reckoning).
+- Loops: pairs (i, j) with ||p_i - p_j|| < radius and j - i >= min_gap, drawn without replacement,
+  with the noisy true relative pose; a chosen fraction replaced by random (outlier) poses.
+
+KITTI odometry has no IMU and its poses are T_world_cam0 of the first camera (x right, y down,
+z forward). The body here is cam0 with axes turned to x forward, y left, z up (same origin) and
+the world is that frame at time 0, so gravity is close to -z as DESIGN.md section 4 requires
+(KITTI's first camera is nearly level; the residual tilt only changes the world's gravity
+direction, which the synthesized IMU deltas use consistently, so the measurements remain exact).
+Velocities of KITTI come from central differences of the positions over the real timestamps.
+
+Everything is deterministic for a given seed.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
+from islam_gtsam.data.sequence import GRAVITY_M_S2, GroundTruth
+from islam_gtsam.errors import IslamError
+from islam_gtsam.geometry.lie import invert_se3, make_se3, quat_wxyz_to_rotmat, se3_exp, so3_exp
+from islam_gtsam.paths import data_root
+
+log = logging.getLogger(__name__)
+
+Source = Literal["euroc", "kitti"]
+
+# Real ground-truth files (relative to data_root()), both already at their camera's rate
+# (V1_01 csv: 20 Hz; KITTI 00: one pose per 9.65 Hz camera frame, real timestamps).
+SOURCE_FILES: dict[str, str] = {
+    "euroc": "euroc/groundtruth/V1_01_easy.csv",
+    "kitti": "kitti/poses/00.txt",
+}
+KITTI_TIMES_FILE = "kitti/poses/00_times.txt"
+
+# Body axes (x forward, y left, z up) expressed in KITTI's cam0 axes (x right, y down, z forward).
+R_CAM_FLU = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class SyntheticNoise:
+    """Standard deviations of the synthesized measurement noise (per frame pair / loop edge)."""
+
+    vo_rot_rad: float = 0.005
+    vo_trans_m: float = 0.01
+    imu_rot_rad: float = 5e-4
+    imu_dp_m: float = 5e-4
+    imu_dv_m_s: float = 2e-3
+    loop_rot_rad: float = 0.01
+    loop_trans_m: float = 0.05
+
+
+# EuRoC moves ~5 cm per 50 ms frame indoors, KITTI ~1 m per 100 ms frame: VO noise scales with it.
+DEFAULT_NOISE: dict[str, SyntheticNoise] = {
+    "euroc": SyntheticNoise(),
+    "kitti": SyntheticNoise(vo_rot_rad=0.002, vo_trans_m=0.03, loop_rot_rad=0.01, loop_trans_m=0.2),
+}
+DEFAULT_LOOP_RADIUS_M: dict[str, float] = {"euroc": 0.5, "kitti": 5.0}
+DEFAULT_LOOP_MIN_GAP: dict[str, int] = {"euroc": 100, "kitti": 100}
+
+
+@dataclass
+class SyntheticProblem:
+    """A PVGO problem with the truth it was synthesized from.
+
+    Attributes:
+        problem: the measurements.
+        t_ns: [N] int64 frame timestamps.
+        T_world_body: [N, 4, 4] true poses.
+        v_world: [N, 3] true velocities.
+        source: 'euroc' | 'kitti' | 'groundtruth'.
+        rate_hz: camera rate of the frames.
+        loop_outlier: [M] bool, which loop edges are outliers.
+        metadata: seed, noise, file, stride / interpolation, loop settings.
+    """
+
+    problem: PVGOProblem
+    t_ns: np.ndarray
+    T_world_body: np.ndarray
+    v_world: np.ndarray
+    source: str
+    rate_hz: float
+    loop_outlier: np.ndarray
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.t_ns.shape[0])
+
+
+# ---------------------------------------------------------------- reading the real trajectories
+def load_source_groundtruth(source: Source, root: Path | None = None) -> GroundTruth:
+    """The real ground truth of `source` with velocities: EuRoC V1_01 (csv) or KITTI 00 (body = cam0 in FLU)."""
+    if source not in SOURCE_FILES:
+        raise IslamError(f"unknown synthetic source '{source}'; choose one of {', '.join(SOURCE_FILES)}")
+    root = data_root() if root is None else Path(root)
+    path = root / SOURCE_FILES[source]
+    if not path.is_file():
+        raise IslamError(f"ground truth {path} is absent; set ISLAM_DATA to the shared data folder")
+    if source == "euroc":
+        return read_euroc_groundtruth_csv(path)
+    return read_kitti_groundtruth(path, root / KITTI_TIMES_FILE)
+
+
+def _loadtxt(path: Path, delimiter: str | None, min_cols: int) -> np.ndarray:
+    try:
+        table = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2)
+    except ValueError as exc:
+        raise IslamError(f"{path}: not a numeric table ({exc}); give the original file") from None
+    if table.shape[0] < 2 or table.shape[1] < min_cols:
+        raise IslamError(f"{path}: expected at least 2 rows of {min_cols} columns, got {table.shape}")
+    if not np.all(np.isfinite(table)):
+        raise IslamError(f"{path}: contains NaN or infinite values")
+    return table
+
+
+def read_euroc_groundtruth_csv(path: Path) -> GroundTruth:
+    """EuRoC ground-truth csv (t_ns, p[3], q_wxyz[4], v[3], ...) -> GroundTruth with v_world."""
+    path = Path(path)
+    table = _loadtxt(path, ",", 11)
+    # Nanosecond stamps exceed float64's exact integers; re-read column 0 as int64.
+    t_ns = np.loadtxt(path, delimiter=",", comments="#", usecols=0, dtype=np.int64, ndmin=1)
+    if np.any(np.diff(t_ns) <= 0):
+        raise IslamError(f"{path}: timestamps are not strictly increasing")
+    T = make_se3(quat_wxyz_to_rotmat(table[:, 4:8]), table[:, 1:4])
+    return GroundTruth(t_ns, T, table[:, 8:11].copy())
+
+
+def read_kitti_groundtruth(poses_path: Path, times_path: Path) -> GroundTruth:
+    """KITTI poses (T_world_cam0, 3x4 per line) + times -> GroundTruth of the FLU body (see module doc)."""
+    poses_path, times_path = Path(poses_path), Path(times_path)
+    table = _loadtxt(poses_path, None, 12)
+    if not times_path.is_file():
+        raise IslamError(f"timestamps {times_path} are absent; KITTI poses need their times.txt")
+    t_s = np.loadtxt(times_path, ndmin=1)
+    if t_s.shape[0] != table.shape[0]:
+        raise IslamError(f"{times_path}: {t_s.shape[0]} times for {table.shape[0]} poses in {poses_path}")
+    t_ns = np.round(t_s * 1e9).astype(np.int64)
+    if np.any(np.diff(t_ns) <= 0):
+        raise IslamError(f"{times_path}: timestamps are not strictly increasing")
+    T_cw_c = np.tile(np.eye(4), (table.shape[0], 1, 1))
+    T_cw_c[:, :3, :] = table[:, :12].reshape(-1, 3, 4)
+    A = make_se3(R_CAM_FLU, np.zeros(3))  # T_cam_body
+    T_world_body = invert_se3(A) @ T_cw_c @ A
+    v_world = np.gradient(T_world_body[:, :3, 3], t_ns * 1e-9, axis=0)
+    return GroundTruth(t_ns, T_world_body, v_world)
+
+
+# ---------------------------------------------------------------- resampling
+def sample_frames(gt: GroundTruth, num_frames: int, rate_hz: float | None = None, start_index: int = 0
+                  ) -> tuple[GroundTruth, dict]:
+    """Frames at `rate_hz` from ground truth: a stride of the real samples when the rates divide
+    (None = every sample, for files already at camera rate), else interpolation (slerp / linear)
+    on a uniform grid. Returns (frames, how it was done)."""
+    if gt.v_world is None:
+        raise IslamError("the ground truth has no velocities; synthetic PVGO problems need them")
+    if num_frames < 2:
+        raise IslamError(f"a PVGO problem needs at least 2 frames, got {num_frames}")
+    if not 0 <= start_index < len(gt) - 1:
+        raise IslamError(f"start_index {start_index} is outside the {len(gt)} ground-truth samples")
+    src_rate = 1e9 / float(np.median(np.diff(gt.t_ns)))
+    if rate_hz is None:
+        rate_hz = src_rate
+    if rate_hz <= 0:
+        raise IslamError(f"rate_hz must be positive, got {rate_hz}")
+    stride = src_rate / rate_hz
+    if abs(stride - round(stride)) < 0.02 and round(stride) >= 1:
+        stride_i = int(round(stride))
+        idx = np.arange(start_index, len(gt), stride_i)[:num_frames]
+        if idx.shape[0] < num_frames:
+            raise _too_long(num_frames, idx.shape[0], rate_hz)
+        frames = GroundTruth(gt.t_ns[idx], gt.T_world_body[idx], gt.v_world[idx])
+        return frames, {"resampling": f"stride {stride_i} of {src_rate:.1f} Hz samples"}
+    from islam_gtsam.data.interpolate import interpolate_groundtruth
+
+    t0 = int(gt.t_ns[min(start_index, len(gt) - 1)])
+    query = t0 + np.round(np.arange(num_frames) * 1e9 / rate_hz).astype(np.int64)
+    frames = interpolate_groundtruth(gt, query)
+    if len(frames) < num_frames:
+        raise _too_long(num_frames, len(frames), rate_hz)
+    return frames, {"resampling": f"interpolated from {src_rate:.1f} Hz to {rate_hz:g} Hz"}
+
+
+def _too_long(wanted: int, available: int, rate_hz: float) -> IslamError:
+    return IslamError(f"the ground truth holds only {available} frames at {rate_hz:g} Hz, {wanted} asked; "
+                      f"ask for fewer frames or a higher rate_hz")
+
+
+# ---------------------------------------------------------------- measurements
+def true_measurements(T_world_body: np.ndarray, v_world: np.ndarray, dt_s: np.ndarray,
+                      gravity_world: np.ndarray) -> dict[str, np.ndarray]:
+    """Noise-free PVGO measurements of a trajectory.
+
+    Args: T_world_body [N, 4, 4], v_world [N, 3], dt_s [N-1], gravity_world [3].
+    Returns: T_vo [N-1, 4, 4], dR [N-1, 3, 3], dp [N-1, 3], dv [N-1, 3] (body frame k, no gravity).
+    """
+    R, p = T_world_body[:, :3, :3], T_world_body[:, :3, 3]
+    Rk_T = np.swapaxes(R[:-1], -1, -2)
+    dt = dt_s[:, None]
+    g = np.asarray(gravity_world, dtype=np.float64)[None]
+    T_vo = invert_se3(T_world_body[:-1]) @ T_world_body[1:]
+    dR = Rk_T @ R[1:]
+    dv = (Rk_T @ (v_world[1:] - v_world[:-1] - g * dt)[..., None])[..., 0]
+    dp = (Rk_T @ (p[1:] - p[:-1] - v_world[:-1] * dt - 0.5 * g * dt**2)[..., None])[..., 0]
+    return {"T_vo": T_vo, "dR": dR, "dp": dp, "dv": dv}
+
+
+def _perturb_poses(T: np.ndarray, sigma_rot: float, sigma_trans: float, rng: np.random.Generator) -> np.ndarray:
+    """T [K, 4, 4] @ Exp(n), n in gtsam order [omega, v]."""
+    n = np.concatenate([rng.normal(0, sigma_rot, (T.shape[0], 3)), rng.normal(0, sigma_trans, (T.shape[0], 3))], 1)
+    return np.stack([Ti @ se3_exp(ni) for Ti, ni in zip(T, n)]) if T.shape[0] else T.copy()
+
+
+def _pose_cov(sigma_rot: float, sigma_trans: float, count: int) -> np.ndarray:
+    """[count, 6, 6] diagonal covariance in gtsam order [omega, v]."""
+    return np.tile(np.diag([sigma_rot**2] * 3 + [sigma_trans**2] * 3), (count, 1, 1))
+
+
+def select_loop_pairs(positions: np.ndarray, num_loops: int, radius_m: float, min_gap: int,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Up to `num_loops` pairs (i < j) with ||p_i - p_j|| < radius and j - i >= min_gap. [M, 2] int."""
+    if num_loops <= 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(positions).query_pairs(r=radius_m, output_type="ndarray")
+    pairs = np.sort(pairs, axis=1) if pairs.size else np.zeros((0, 2), dtype=np.int64)
+    pairs = pairs[(pairs[:, 1] - pairs[:, 0]) >= min_gap]
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]  # canonical order before sampling: determinism
+    if pairs.shape[0] < num_loops:
+        log.info("only %d loop candidates within %.2f m and >= %d frames apart (%d asked)",
+                 pairs.shape[0], radius_m, min_gap, num_loops)
+        return pairs.astype(np.int64)
+    chosen = rng.choice(pairs.shape[0], size=num_loops, replace=False)
+    return pairs[np.sort(chosen)].astype(np.int64)
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return quat_wxyz_to_rotmat(q / np.linalg.norm(q))
+
+
+def make_problem_from_groundtruth(
+    frames: GroundTruth,
+    *,
+    noise: SyntheticNoise = SyntheticNoise(),
+    num_loops: int = 0,
+    loop_radius_m: float = 0.5,
+    loop_min_gap: int = 100,
+    loop_outlier_fraction: float = 0.0,
+    gravity_world: np.ndarray | None = None,
+    seed: int = 0,
+) -> tuple[PVGOProblem, np.ndarray]:
+    """Noisy PVGO measurements of the frames `frames` (already at camera rate).
+
+    Returns (problem, loop_outlier [M] bool).
+    """
+    if not 0.0 <= loop_outlier_fraction <= 1.0:
+        raise IslamError(f"loop_outlier_fraction must be in [0, 1], got {loop_outlier_fraction}")
+    rng = np.random.default_rng(seed)
+    g = np.array([0.0, 0.0, -GRAVITY_M_S2]) if gravity_world is None else np.asarray(gravity_world, float)
+    T, v = np.asarray(frames.T_world_body, float), np.asarray(frames.v_world, float)
+    dt_s = np.diff(frames.t_ns).astype(np.float64) * 1e-9
+    true = true_measurements(T, v, dt_s, g)
+    M = dt_s.shape[0]
+
+    T_vo = _perturb_poses(true["T_vo"], noise.vo_rot_rad, noise.vo_trans_m, rng)
+    dR = true["dR"] @ so3_exp(rng.normal(0, noise.imu_rot_rad, (M, 3)))
+    dp = true["dp"] + rng.normal(0, noise.imu_dp_m, (M, 3))
+    dv = true["dv"] + rng.normal(0, noise.imu_dv_m_s, (M, 3))
+
+    R_dr = np.empty((M + 1, 3, 3))
+    R_dr[0] = T[0, :3, :3]
+    for k in range(M):
+        R_dr[k + 1] = R_dr[k] @ dR[k]
+
+    cov_imu = np.tile(np.diag([noise.imu_rot_rad**2] * 3 + [noise.imu_dp_m**2] * 3
+                              + [noise.imu_dv_m_s**2] * 3), (M, 1, 1))
+    loops, outlier = _make_loops(T, num_loops, loop_radius_m, loop_min_gap, loop_outlier_fraction, noise, rng)
+    problem = PVGOProblem(
+        dt_s=dt_s, T_vo=T_vo, dR_imu=dR, dp_imu=dp, dv_imu=dv, gravity_world=g,
+        T_world_body0=T[0].copy(), v_world0=v[0].copy(), R_world_body_dr=R_dr,
+        cov_vo=_pose_cov(noise.vo_rot_rad, noise.vo_trans_m, M), cov_imu=cov_imu,
+        vo_valid=np.ones(M, dtype=bool), loops=loops,
+    )
+    return problem, outlier
+
+
+def _make_loops(T: np.ndarray, num_loops: int, radius_m: float, min_gap: int, outlier_fraction: float,
+                noise: SyntheticNoise, rng: np.random.Generator) -> tuple[list[LoopEdge], np.ndarray]:
+    pairs = select_loop_pairs(T[:, :3, 3], num_loops, radius_m, min_gap, rng)
+    if pairs.shape[0] == 0:
+        return [], np.zeros(0, dtype=bool)
+    T_rel = invert_se3(T[pairs[:, 0]]) @ T[pairs[:, 1]]
+    T_rel = _perturb_poses(T_rel, noise.loop_rot_rad, noise.loop_trans_m, rng)
+    outlier = np.zeros(pairs.shape[0], dtype=bool)
+    n_out = int(round(outlier_fraction * pairs.shape[0]))
+    if n_out:
+        outlier[rng.choice(pairs.shape[0], size=n_out, replace=False)] = True
+        for m in np.flatnonzero(outlier):  # a wrong place match: random rotation, offset within the radius
+            T_rel[m] = make_se3(_random_rotation(rng), rng.uniform(-radius_m, radius_m, 3))
+    cov = _pose_cov(noise.loop_rot_rad, noise.loop_trans_m, 1)[0]
+    loops = [LoopEdge(int(i), int(j), T_rel[m], cov.copy()) for m, (i, j) in enumerate(pairs)]
+    return loops, outlier
+
+
+def make_synthetic_problem(
+    source: Source,
+    num_frames: int,
+    *,
+    num_loops: int = 0,
+    rate_hz: float | None = None,
+    start_index: int = 0,
+    noise: SyntheticNoise | None = None,
+    loop_radius_m: float | None = None,
+    loop_min_gap: int | None = None,
+    loop_outlier_fraction: float = 0.0,
+    seed: int = 0,
+    root: Path | None = None,
+) -> SyntheticProblem:
+    """An N-frame PVGO problem from the real EuRoC V1_01 or KITTI 00 ground truth.
+
+    Args:
+        source: 'euroc' (V1_01, 20 Hz camera, 2895 frames) or 'kitti' (00, 9.65 Hz, 4541 frames).
+        num_frames: N; the first N frames from `start_index` at `rate_hz`.
+        num_loops: loop edges wanted (fewer when the trajectory has fewer revisits; logged).
+        rate_hz: camera rate; None = every ground-truth sample (the files are at camera rate:
+            EuRoC 20 Hz, KITTI 9.65 Hz with its real timestamps). EuRoC V1_01 spans 145 s, so
+            N > 2895 needs a higher rate (e.g. 30 Hz), which interpolates the ground truth.
+        noise, loop_radius_m, loop_min_gap: defaults per source (DEFAULT_NOISE, ...).
+        loop_outlier_fraction: share of loop edges replaced by random relative poses.
+        seed: the one seed of all noise and loop sampling.
+    """
+    gt = load_source_groundtruth(source, root)
+    frames, how = sample_frames(gt, num_frames, rate_hz, start_index)
+    rate = 1e9 / float(np.median(np.diff(frames.t_ns)))
+    noise = DEFAULT_NOISE[source] if noise is None else noise
+    radius = DEFAULT_LOOP_RADIUS_M[source] if loop_radius_m is None else loop_radius_m
+    gap = DEFAULT_LOOP_MIN_GAP[source] if loop_min_gap is None else loop_min_gap
+    problem, outlier = make_problem_from_groundtruth(
+        frames, noise=noise, num_loops=num_loops, loop_radius_m=radius, loop_min_gap=gap,
+        loop_outlier_fraction=loop_outlier_fraction, seed=seed)
+    meta = dict(how, file=SOURCE_FILES[source], seed=seed, noise=noise.__dict__, loops_asked=num_loops,
+                loops=len(problem.loops), loop_radius_m=radius, loop_min_gap=gap,
+                loop_outlier_fraction=loop_outlier_fraction)
+    return SyntheticProblem(problem, frames.t_ns, frames.T_world_body, frames.v_world, source, rate, outlier, meta)
+
+
+def without_loops(synth: SyntheticProblem) -> SyntheticProblem:
+    """The same problem and truth with the loop edges removed."""
+    return replace(synth, problem=replace(synth.problem, loops=[]), loop_outlier=np.zeros(0, dtype=bool),
+                   metadata=dict(synth.metadata, loops=0))

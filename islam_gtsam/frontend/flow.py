@@ -1,0 +1,124 @@
+"""Optical-flow estimators behind one interface, with OpenCV DIS as the fast CPU default.
+
+Every estimator maps two grayscale images of the same size to the flow of the first to the
+second: `estimate(img0, img1) -> flow [2, H, W]` (float32 torch, px; channel 0 = du, 1 = dv), so
+img0(u, v) ~ img1(u + du, v + dv). Images are uint8 numpy [H, W] or float torch [H, W] / [1, H, W]
+in [0, 1]. A learned estimator (any torch module taking [B, 2, H, W] normalized images and
+returning [B, 2, H, W] flow) plugs in through `TorchFlowEstimator`, so the VO module never
+needs to know which one it runs.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from islam_gtsam.errors import IslamError
+
+
+@runtime_checkable
+class FlowEstimator(Protocol):
+    """estimate(img0, img1) -> flow [2, H, W] float32 px (img0 -> img1)."""
+
+    name: str
+
+    def estimate(self, img0: np.ndarray | torch.Tensor, img1: np.ndarray | torch.Tensor) -> torch.Tensor:
+        ...
+
+
+def to_gray_u8(img: np.ndarray | torch.Tensor) -> np.ndarray:
+    """A grayscale image as contiguous uint8 [H, W] (torch floats are taken in [0, 1])."""
+    if torch.is_tensor(img):
+        t = img.detach().cpu()
+        if t.ndim == 3 and t.shape[0] == 1:
+            t = t[0]
+        if t.is_floating_point():
+            t = (t.clamp(0, 1) * 255.0).round()
+        img = t.to(torch.uint8).numpy()
+    img = np.asarray(img)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    if img.ndim != 2:
+        raise IslamError(f"expected a grayscale image [H, W], got shape {img.shape}")
+    if img.dtype != np.uint8:
+        raise IslamError(f"expected a uint8 image, got {img.dtype}; scale float images to [0, 1] torch tensors")
+    return np.ascontiguousarray(img)
+
+
+def to_gray_float(img: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """A grayscale image as float32 torch [1, H, W] in [0, 1]."""
+    if torch.is_tensor(img) and img.is_floating_point():
+        t = img.float()
+        return t[None] if t.ndim == 2 else t
+    return torch.from_numpy(to_gray_u8(img).astype(np.float32) / 255.0)[None]
+
+
+def _check_pair(img0: np.ndarray, img1: np.ndarray) -> None:
+    if img0.shape != img1.shape:
+        raise IslamError(f"the two images differ in size: {img0.shape} vs {img1.shape}")
+
+
+class DISFlow:
+    """OpenCV Dense Inverse Search (Kroeger et al. 2016): a fast CPU dense flow.
+
+    Args:
+        preset: 'ultrafast' | 'fast' | 'medium' (OpenCV's presets: accuracy vs speed).
+        variational_iterations: refinement iterations (None = the preset's).
+    """
+
+    _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+                "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+    def __init__(self, preset: str = "medium", variational_iterations: int | None = None):
+        if preset not in self._PRESETS:
+            raise IslamError(f"unknown DIS preset '{preset}'; choose one of {', '.join(self._PRESETS)}")
+        self.name = f"dis-{preset}"
+        self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
+        if variational_iterations is not None:
+            self._dis.setVariationalRefinementIterations(int(variational_iterations))
+
+    def estimate(self, img0, img1) -> torch.Tensor:
+        a, b = to_gray_u8(img0), to_gray_u8(img1)
+        _check_pair(a, b)
+        flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
+        return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
+
+
+class TorchFlowEstimator:
+    """Adapter for a learned flow network: module([B, 2, H, W] images in [0, 1]) -> [B, 2, H, W] px.
+
+    The module runs under `torch.inference_mode` unless `differentiable` is True.
+    """
+
+    def __init__(self, module: nn.Module, name: str = "learned", device: str | torch.device = "cpu",
+                 differentiable: bool = False):
+        self.module = module.to(device)
+        self.name = name
+        self.device = torch.device(device)
+        self.differentiable = differentiable
+
+    def estimate(self, img0, img1) -> torch.Tensor:
+        a, b = to_gray_float(img0), to_gray_float(img1)
+        if a.shape != b.shape:
+            raise IslamError(f"the two images differ in size: {tuple(a.shape)} vs {tuple(b.shape)}")
+        x = torch.cat([a, b], 0)[None].to(self.device)
+        ctx = torch.enable_grad() if self.differentiable else torch.inference_mode()
+        with ctx:
+            flow = self.module(x)
+        if flow.shape != (1, 2) + tuple(a.shape[-2:]):
+            raise ValueError(f"flow module returned {tuple(flow.shape)}, expected [1, 2, {a.shape[-2]}, {a.shape[-1]}]")
+        return flow[0].float()
+
+
+def make_flow_estimator(name: str) -> FlowEstimator:
+    """The estimator named by FrontendConfig.flow ('dis'; 'learned' needs a module: use TorchFlowEstimator)."""
+    if name == "dis":
+        return DISFlow()
+    if name == "learned":
+        raise IslamError("frontend.flow 'learned' needs a flow network; none is shipped yet, use 'dis'")
+    raise IslamError(f"unknown flow estimator '{name}'; use 'dis'")

@@ -1,0 +1,128 @@
+"""IMU module: denoiser -> preintegration per camera interval, producing the PVGO's IMU arrays.
+
+`ImuFrontend.measure(imu, t_cam_ns)` returns torch tensors (differentiable into the denoiser)
+and `.to_problem_arrays()` the float64 numpy arrays `PVGOProblem` takes (dR_imu, dp_imu, dv_imu,
+cov_imu). Every interval is checked before it leaves: finite, and bounded by physically
+plausible rates (a body that turns faster than `max_rate_rad_s` or accelerates more than
+`max_accel_m_s2` is a bad log, not a motion); an interval failing a check is flagged in `valid`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from islam_gtsam.data.sequence import ImuSamples
+from islam_gtsam.errors import IslamError
+from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
+from islam_gtsam.frontend.preintegration import Preintegrated, Scheme, preintegrate
+from islam_gtsam.frontend.torch_lie import so3_log
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ImuMeasurements:
+    """Per-interval IMU measurements of K = N - 1 frame pairs (torch).
+
+    Attributes: dt_s [K]; dR [K, 3, 3] R_bk_bk+1; dp, dv [K, 3] in body frame k (no gravity);
+    cov [K, 9, 9] NavState order/convention [dR, dp, dv] or None; valid [K] bool.
+    """
+
+    dt_s: torch.Tensor
+    dR: torch.Tensor
+    dp: torch.Tensor
+    dv: torch.Tensor
+    cov: torch.Tensor | None
+    valid: torch.Tensor
+
+    def to_problem_arrays(self) -> dict[str, np.ndarray | None]:
+        """float64 numpy arrays keyed as PVGOProblem's fields (plus 'imu_valid')."""
+        def np64(x: torch.Tensor | None) -> np.ndarray | None:
+            return None if x is None else x.detach().cpu().double().numpy()
+        return {"dt_s": np64(self.dt_s), "dR_imu": np64(self.dR), "dp_imu": np64(self.dp),
+                "dv_imu": np64(self.dv), "cov_imu": np64(self.cov),
+                "imu_valid": self.valid.detach().cpu().numpy().astype(bool)}
+
+
+def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:
+    """Chain preintegrated rotations [K, 3, 3] from R_world_body0 -> R_world_body [K + 1, 3, 3]."""
+    out = np.empty((dR.shape[0] + 1, 3, 3))
+    out[0] = R_world_body0
+    for k in range(dR.shape[0]):
+        out[k + 1] = out[k] @ dR[k]
+    return out
+
+
+class ImuFrontend:
+    """Denoiser (optional) + preintegration.
+
+    Args:
+        denoiser: an ImuDenoiser or None (raw measurements, prior variances).
+        gyro_var, acc_var: per-sample variances used when there is no denoiser.
+        scheme: preintegration scheme ('euler' = gtsam's; see preintegration.py).
+        window, context: denoiser windowing.
+        max_rate_rad_s, max_accel_m_s2: plausibility bounds of the per-interval checks.
+        dtype: float64 by default: the deltas go straight into the float64 back-end.
+    """
+
+    def __init__(self, denoiser: ImuDenoiser | None = None, gyro_var: float = 1.6968e-4**2 * 200,
+                 acc_var: float = 2.0e-3**2 * 200, scheme: Scheme = "euler", window: int = 200,
+                 context: int = 20, max_gap_s: float = 0.05, max_rate_rad_s: float = 20.0,
+                 max_accel_m_s2: float = 160.0, dtype: torch.dtype = torch.float64):
+        self.denoiser = denoiser
+        self.gyro_var, self.acc_var = gyro_var, acc_var
+        self.scheme = scheme
+        self.window, self.context = window, context
+        self.max_gap_s = max_gap_s
+        self.max_rate_rad_s, self.max_accel_m_s2 = max_rate_rad_s, max_accel_m_s2
+        self.dtype = dtype
+
+    def measure(self, imu: ImuSamples, t_cam_ns: np.ndarray, bias_gyro: np.ndarray | None = None,
+                bias_acc: np.ndarray | None = None) -> ImuMeasurements:
+        """Measurements of every camera interval of t_cam_ns [N] (gradients reach the denoiser)."""
+        if imu is None or len(imu) < 2:
+            raise IslamError("this sequence has no IMU log; run VO only or give a sequence with imu0")
+        gyro = torch.as_tensor(np.asarray(imu.gyro_rad_s), dtype=self.dtype)
+        acc = torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype)
+        if self.denoiser is not None:
+            param = next(self.denoiser.parameters())
+            g, a, var = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context)
+            gyro, acc, var = g.to(self.dtype), a.to(self.dtype), var.to(self.dtype)
+            gyro_var, acc_var = var[:, :3], var[:, 3:]
+        else:
+            gyro_var, acc_var = self.gyro_var, self.acc_var
+        pre = preintegrate(imu.t_ns, gyro, acc, np.asarray(t_cam_ns, dtype=np.int64), bias_gyro, bias_acc,
+                           gyro_var, acc_var, scheme=self.scheme, max_gap_s=self.max_gap_s)
+        valid = pre.valid & self._plausible(pre)
+        if not bool(valid.all()):
+            log.warning("IMU: %d of %d intervals flagged as unusable", int((~valid).sum()), len(valid))
+        return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid)
+
+    def _plausible(self, pre: Preintegrated) -> torch.Tensor:
+        """Bounded rotation and velocity change per interval; finite, positive-diagonal covariance."""
+        with torch.no_grad():
+            angle = so3_log(pre.dR).norm(dim=-1)
+            ok = angle <= self.max_rate_rad_s * pre.dt_s
+            ok &= pre.dv.norm(dim=-1) <= self.max_accel_m_s2 * pre.dt_s
+            ok &= pre.dp.norm(dim=-1) <= self.max_accel_m_s2 * pre.dt_s**2
+            if pre.cov is not None:
+                diag = torch.diagonal(pre.cov, dim1=-2, dim2=-1)
+                ok &= torch.isfinite(pre.cov).flatten(1).all(1) & (diag > 0).all(1)
+            return ok
+
+
+def build_imu_frontend(cfg, imu_rate_hz: float, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
+    """An ImuFrontend from a resolved `Config`; the datasheet densities become per-sample variances."""
+    from islam_gtsam.frontend.preintegration import noise_density_to_variance
+
+    fe = cfg.frontend
+    if imu_rate_hz <= 0:
+        raise IslamError(f"IMU rate must be positive, got {imu_rate_hz} Hz; check the IMU timestamps")
+    return ImuFrontend(denoiser, gyro_var=noise_density_to_variance(fe.gyro_noise_density, imu_rate_hz),
+                       acc_var=noise_density_to_variance(fe.accel_noise_density, imu_rate_hz),
+                       scheme=fe.preintegration_scheme, window=fe.imu_window, context=fe.imu_context,
+                       max_gap_s=cfg.data.max_imu_gap_s)

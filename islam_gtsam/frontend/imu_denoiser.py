@@ -1,0 +1,110 @@
+"""AirIMU-style IMU denoiser: 1-D convolution encoder, GRU, MLP heads.
+
+Input: a window of raw IMU samples [B, T, 6] = [gyro (rad/s), accel (m/s^2)] of the body frame.
+Output per sample: additive corrections [B, T, 6] (corrected = raw + correction, in the same
+[gyro, accel] order; a constant correction is minus a bias) and a diagonal, positive noise
+variance [B, T, 6] ((rad/s)^2, (m/s^2)^2, per sample) for the preintegration covariance.
+
+The correction head's last layer is zero-initialized, so an untrained model returns the raw
+measurements exactly; the variance head's last layer is zero-weighted with its bias set so that
+an untrained model returns the prior variances (the sensor's datasheet noise), and a bounded
+log-scale (`max_log_ratio`) keeps every variance within a factor exp(+-max_log_ratio) of that
+prior, so a network can never output zero, negative or exploding covariances.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+# inputs are normalized with fixed, physically meaningful scales (not learned statistics), so one
+# model serves sequences whose gravity direction in the body frame differs
+GYRO_SCALE_RAD_S = 1.0
+ACCEL_SCALE_M_S2 = 9.81
+
+
+class ImuDenoiser(nn.Module):
+    """[B, T, 6] raw IMU -> (correction [B, T, 6], variance [B, T, 6]).
+
+    Args:
+        gyro_var, acc_var: prior per-sample variances (rad/s)^2 and (m/s^2)^2 of the untrained model.
+        hidden: channels of the encoder and the GRU.
+        kernel: temporal kernel of the convolutions (odd; 'same' padding keeps T).
+        max_correction: corrections are bounded by tanh to +- this (gyro rad/s, accel m/s^2 x 10).
+        max_log_ratio: bound of the learned log-variance offset.
+    """
+
+    def __init__(self, gyro_var: float = 1.6968e-4**2 * 200, acc_var: float = 2.0e-3**2 * 200,
+                 hidden: int = 64, kernel: int = 7, max_correction: float = 0.1,
+                 max_log_ratio: float = 4.0):
+        super().__init__()
+        if kernel % 2 == 0:
+            raise ValueError("kernel must be odd")
+        pad = kernel // 2
+        self.encoder = nn.Sequential(
+            nn.Conv1d(6, hidden, kernel, padding=pad), nn.GELU(),
+            nn.Conv1d(hidden, hidden, kernel, padding=pad), nn.GELU(),
+        )
+        self.gru = nn.GRU(hidden, hidden, batch_first=True)
+        self.correction_head = nn.Sequential(nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, 6))
+        self.variance_head = nn.Sequential(nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, 6))
+        self.max_correction = float(max_correction)
+        self.max_log_ratio = float(max_log_ratio)
+        prior = torch.tensor([gyro_var] * 3 + [acc_var] * 3, dtype=torch.float32)
+        if not bool((prior > 0).all()):
+            raise ValueError("prior variances must be positive")
+        self.register_buffer("log_prior_var", prior.log())
+        # accel corrections are allowed 10x the gyro bound (m/s^2 vs rad/s magnitudes of biases)
+        self.register_buffer("correction_bound", torch.tensor([1.0] * 3 + [10.0] * 3) * self.max_correction)
+        self.config = {"gyro_var": gyro_var, "acc_var": acc_var, "hidden": hidden, "kernel": kernel,
+                       "max_correction": max_correction, "max_log_ratio": max_log_ratio}
+        nn.init.zeros_(self.correction_head[-1].weight)
+        nn.init.zeros_(self.correction_head[-1].bias)
+        nn.init.zeros_(self.variance_head[-1].weight)
+        nn.init.zeros_(self.variance_head[-1].bias)
+
+    def forward(self, imu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if imu.ndim != 3 or imu.shape[-1] != 6:
+            raise ValueError(f"imu must be [B, T, 6] ([gyro, accel]), got {tuple(imu.shape)}")
+        scale = imu.new_tensor([GYRO_SCALE_RAD_S] * 3 + [ACCEL_SCALE_M_S2] * 3)
+        x = self.encoder((imu / scale).transpose(1, 2)).transpose(1, 2)  # [B, T, hidden]
+        h, _ = self.gru(x)
+        # tanh(0) = 0: zero last layer -> zero correction, i.e. the identity
+        correction = torch.tanh(self.correction_head(h)) * self.correction_bound.to(imu.dtype)
+        log_ratio = self.max_log_ratio * torch.tanh(self.variance_head(h) / self.max_log_ratio)
+        variance = torch.exp(self.log_prior_var.to(imu.dtype) + log_ratio)
+        return correction, variance
+
+
+def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
+                     window: int = 200, context: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Run the denoiser over a whole log in windows, batched, keeping gradients.
+
+    The log is cut into windows of `window` samples; each window also sees `context` samples
+    before it (discarded from the output) so the GRU is warmed up at window starts.
+
+    Args:
+        gyro_rad_s, accel_m_s2: [M, 3].
+    Returns:
+        (gyro corrected [M, 3], accel corrected [M, 3], variance [M, 6] in [gyro, accel] order).
+    """
+    if gyro_rad_s.shape != accel_m_s2.shape or gyro_rad_s.ndim != 2 or gyro_rad_s.shape[1] != 3:
+        raise ValueError(f"gyro and accel must both be [M, 3], got {tuple(gyro_rad_s.shape)}, {tuple(accel_m_s2.shape)}")
+    if window < 1 or context < 0:
+        raise ValueError("window must be >= 1 and context >= 0")
+    raw = torch.cat([gyro_rad_s, accel_m_s2], 1)
+    M = raw.shape[0]
+    n_win = math.ceil(M / window)
+    total = n_win * window
+    # pad: context replicated from the first sample at the start, the last sample at the end
+    padded = torch.cat([raw[:1].expand(context, 6), raw, raw[-1:].expand(total - M, 6)], 0)
+    starts = torch.arange(n_win, device=raw.device) * window
+    idx = starts[:, None] + torch.arange(window + context, device=raw.device)[None]  # [n_win, window+context]
+    batch = padded[idx]
+    corr, var = model(batch)
+    corr = corr[:, context:].reshape(total, 6)[:M]
+    var = var[:, context:].reshape(total, 6)[:M]
+    corrected = raw + corr
+    return corrected[:, :3], corrected[:, 3:], var

@@ -1,0 +1,297 @@
+"""Differentiable IMU preintegration per camera interval, from a zero state, batched in torch.
+
+For every camera interval [t_k, t_k+1] the IMU is integrated from R = I, p = 0, v = 0 in the
+body frame of frame k, WITHOUT gravity and without the v_k * dt term (the back-end adds both,
+see islam_gtsam/backend/problem.py). All intervals of a sequence are integrated at once: the
+IMU samples are cut into segments at the camera timestamps, laid out as a padded [K, S] grid
+(K intervals, S = most segments in one interval; padding has dt = 0 and is an exact no-op),
+and one vectorized step per segment column is taken, so the cost is S small batched steps.
+
+Two integration schemes (`scheme`):
+- 'euler': each segment holds the last sample at or before its start (zero-order hold) and
+  takes one Euler step: p += v dt + 1/2 R a dt^2, v += R a dt, R <- R Exp(w dt). This is exactly
+  gtsam's PreintegratedImuMeasurements.integrateMeasurement(a, w, dt) on the same segments.
+- 'midpoint' (default): the measurements are linearly interpolated to both ends of each segment
+  and averaged (w_mid for the rotation, the mean of the two rotated accelerations for v, p), as
+  VINS-Mono does. It is second-order accurate in dt, where the Euler step is first order.
+
+Covariance: first-order propagation of the per-sample measurement noise in gtsam's NavState
+tangent convention [dR, dp, dv]: the true delta is  R = dR_hat Exp(phi), p = dp_hat + dR_hat dp,
+v = dv_hat + dR_hat dv, i.e. dp, dv are expressed in the body frame at the END of the interval,
+exactly as gtsam's preintMeasCov. `covariance_in_frame_k` rotates dp, dv into body frame k.
+Noise enters as a per-sample discrete variance [M, 3] ((rad/s)^2, (m/s^2)^2); for a white-noise
+density sigma_c (units/sqrt(Hz)) at rate f that is sigma_c^2 * f. A segment shorter than the
+sampling period (at the camera timestamps) gets var * period / dt, i.e. sigma_c^2 / dt as in gtsam.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from islam_gtsam.errors import IslamError
+from islam_gtsam.frontend.torch_lie import hat, so3_exp, so3_right_jacobian
+
+log = logging.getLogger(__name__)
+
+Scheme = Literal["euler", "midpoint"]
+
+
+@dataclass(frozen=True)
+class SegmentGrid:
+    """IMU samples cut at camera timestamps into a padded grid of segments.
+
+    Attributes:
+        dt_s: [K, S] segment durations (0 on padding).
+        idx0: [K, S] int64 sample index held over the segment (zero-order hold, Euler).
+        idx_a, w_a: [K, S] left sample index and weight of the linear interpolation at the segment start.
+        idx_b, w_b: [K, S] the same at the segment end (value = (1-w) x[idx] + w x[idx+1]).
+        period_s: [K, S] sampling period of the sample held over the segment (to scale its noise).
+        interval_dt_s: [K] camera intervals.
+        coverage_ok: [K] bool, False where the IMU does not cover the interval or has a gap.
+    """
+
+    dt_s: np.ndarray
+    idx0: np.ndarray
+    idx_a: np.ndarray
+    w_a: np.ndarray
+    idx_b: np.ndarray
+    w_b: np.ndarray
+    period_s: np.ndarray
+    interval_dt_s: np.ndarray
+    coverage_ok: np.ndarray
+
+
+def _interp_index(t_imu_ns: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Left index i and weight w with t = (1-w) t_i + w t_i+1 (clamped to the log's span)."""
+    i = np.clip(np.searchsorted(t_imu_ns, t_ns, side="right") - 1, 0, len(t_imu_ns) - 2)
+    span = (t_imu_ns[i + 1] - t_imu_ns[i]).astype(np.float64)
+    w = np.clip((t_ns - t_imu_ns[i]).astype(np.float64) / span, 0.0, 1.0)
+    return i, w
+
+
+def build_segments(t_imu_ns: np.ndarray, t_cam_ns: np.ndarray, max_gap_s: float = 0.05) -> SegmentGrid:
+    """Cut the IMU timeline at the camera timestamps.
+
+    Args:
+        t_imu_ns: [M] int64 increasing IMU timestamps.
+        t_cam_ns: [N] int64 increasing camera timestamps (N >= 2).
+        max_gap_s: an interval containing a larger gap between IMU samples is flagged.
+    """
+    t_imu_ns = np.asarray(t_imu_ns, dtype=np.int64)
+    t_cam_ns = np.asarray(t_cam_ns, dtype=np.int64)
+    if t_imu_ns.ndim != 1 or len(t_imu_ns) < 2:
+        raise IslamError("the IMU log needs at least 2 samples; check the sequence's imu0/data.csv")
+    if t_cam_ns.ndim != 1 or len(t_cam_ns) < 2:
+        raise IslamError("preintegration needs at least 2 camera timestamps")
+    if np.any(np.diff(t_imu_ns) <= 0) or np.any(np.diff(t_cam_ns) <= 0):
+        raise IslamError("IMU and camera timestamps must be strictly increasing; sort or deduplicate the log")
+    K = len(t_cam_ns) - 1
+    # segment boundaries of interval k: t_k, the IMU samples strictly inside, t_k+1
+    first = np.searchsorted(t_imu_ns, t_cam_ns[:-1], side="right")
+    last = np.searchsorted(t_imu_ns, t_cam_ns[1:], side="left")
+    inner = np.maximum(last - first, 0)
+    S = int(inner.max()) + 1
+    bounds = np.empty((K, S + 1), dtype=np.int64)
+    cols = np.arange(S + 1)[None, :]
+    sample_idx = np.clip(first[:, None] + cols - 1, 0, len(t_imu_ns) - 1)
+    bounds[:] = np.where(cols <= inner[:, None], t_imu_ns[sample_idx], t_cam_ns[1:, None])
+    bounds[:, 0] = t_cam_ns[:-1]
+    bounds = np.minimum(bounds, t_cam_ns[1:, None])
+    dt = (np.diff(bounds, axis=1)).astype(np.float64) * 1e-9
+    start = bounds[:, :-1]
+    idx0 = np.clip(np.searchsorted(t_imu_ns, start, side="right") - 1, 0, len(t_imu_ns) - 1)
+    idx_a, w_a = _interp_index(t_imu_ns, start)
+    idx_b, w_b = _interp_index(t_imu_ns, bounds[:, 1:])
+    nxt = np.clip(idx0 + 1, 0, len(t_imu_ns) - 1)
+    period = np.where(nxt > idx0, t_imu_ns[nxt] - t_imu_ns[idx0], np.median(np.diff(t_imu_ns))) * 1e-9
+    covered = (t_imu_ns[0] <= t_cam_ns[:-1]) & (t_imu_ns[-1] >= t_cam_ns[1:])
+    gaps = np.diff(bounds, axis=1).max(axis=1) * 1e-9 <= max_gap_s
+    return SegmentGrid(dt, idx0, idx_a, w_a, idx_b, w_b, period.astype(np.float64), np.diff(t_cam_ns) * 1e-9, covered & gaps)
+
+
+@dataclass
+class Preintegrated:
+    """Per-interval preintegrated deltas (torch, differentiable).
+
+    Attributes:
+        dR: [K, 3, 3] R_bk_bk+1.
+        dp: [K, 3] position delta in body frame k (zero start velocity, no gravity).
+        dv: [K, 3] velocity delta in body frame k (no gravity).
+        cov: [K, 9, 9] covariance in gtsam NavState tangent order/convention [dR, dp, dv], or None.
+        dt_s: [K] interval durations.
+        valid: [K] bool, IMU covers the interval without gaps and the numbers are finite.
+    """
+
+    dR: torch.Tensor
+    dp: torch.Tensor
+    dv: torch.Tensor
+    cov: torch.Tensor | None
+    dt_s: torch.Tensor
+    valid: torch.Tensor
+
+
+def _per_sample(x: torch.Tensor | np.ndarray | None, M: int, like: torch.Tensor, name: str) -> torch.Tensor:
+    """A scalar, [3] or [M, 3] quantity as a [M, 3] tensor (zeros for None)."""
+    if x is None:
+        return torch.zeros((M, 3), dtype=like.dtype, device=like.device)
+    x = torch.as_tensor(x, dtype=like.dtype, device=like.device)
+    if x.shape in ((), (3,)):
+        return x.expand(M, 3)
+    if x.shape != (M, 3):
+        raise ValueError(f"{name} must be [3] or [{M}, 3], got {tuple(x.shape)}")
+    return x
+
+
+def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
+                 t_cam_ns: np.ndarray, bias_gyro: torch.Tensor | np.ndarray | None = None,
+                 bias_acc: torch.Tensor | np.ndarray | None = None,
+                 gyro_var: torch.Tensor | np.ndarray | None = None,
+                 acc_var: torch.Tensor | np.ndarray | None = None,
+                 scheme: Scheme = "midpoint", max_gap_s: float = 0.05,
+                 integration_var: float = 0.0) -> Preintegrated:
+    """Preintegrate the IMU over every camera interval from a zero state.
+
+    Args:
+        t_imu_ns: [M] int64 IMU timestamps.
+        gyro_rad_s, accel_m_s2: [M, 3] measurements (torch keeps the autograd graph; numpy is
+            converted to float64).
+        t_cam_ns: [N] int64 camera timestamps -> K = N - 1 intervals.
+        bias_gyro, bias_acc: [3] or [M, 3] biases subtracted from the measurements.
+        gyro_var, acc_var: scalar, [3] or [M, 3] per-sample discrete noise variances; None = no covariance.
+        scheme: 'midpoint' (default) or 'euler' (identical to gtsam's integration).
+        integration_var: gtsam's integrationCovariance (m^2/s), added as var * dt to the dp block.
+    Returns:
+        Preintegrated with K intervals.
+    """
+    if scheme not in ("euler", "midpoint"):
+        raise IslamError(f"unknown preintegration scheme '{scheme}'; use 'euler' or 'midpoint'")
+    gyro = torch.as_tensor(gyro_rad_s) if not torch.is_tensor(gyro_rad_s) else gyro_rad_s
+    if not torch.is_floating_point(gyro):
+        gyro = gyro.double()
+    acc = torch.as_tensor(accel_m_s2, dtype=gyro.dtype, device=gyro.device)
+    M = len(t_imu_ns)
+    if gyro.shape != (M, 3) or acc.shape != (M, 3):
+        raise ValueError(f"gyro and accel must be [{M}, 3], got {tuple(gyro.shape)} and {tuple(acc.shape)}")
+    grid = build_segments(t_imu_ns, t_cam_ns, max_gap_s)
+    gyro = gyro - _per_sample(bias_gyro, M, gyro, "bias_gyro")
+    acc = acc - _per_sample(bias_acc, M, gyro, "bias_acc")
+    with_cov = gyro_var is not None or acc_var is not None
+    gvar = _per_sample(gyro_var, M, gyro, "gyro_var")
+    avar = _per_sample(acc_var, M, gyro, "acc_var")
+    out = _integrate(grid, gyro, acc, gvar, avar, scheme, with_cov, integration_var)
+    finite = torch.isfinite(out[0]).flatten(1).all(1) & torch.isfinite(out[1]).all(1) & torch.isfinite(out[2]).all(1)
+    valid = torch.as_tensor(grid.coverage_ok, device=gyro.device) & finite
+    if not bool(valid.all()):
+        log.warning("preintegration: %d of %d intervals flagged (IMU gap, not covered or non-finite)",
+                    int((~valid).sum()), len(valid))
+    dt_s = torch.as_tensor(grid.interval_dt_s, dtype=gyro.dtype, device=gyro.device)
+    return Preintegrated(out[0], out[1], out[2], out[3] if with_cov else None, dt_s, valid)
+
+
+def _gather(x: torch.Tensor, idx: np.ndarray, w: np.ndarray | None = None) -> torch.Tensor:
+    """x [M, 3] sampled on the grid: [K, S, 3] (linear interpolation when w is given)."""
+    i = torch.as_tensor(idx, device=x.device)
+    if w is None:
+        return x[i]
+    wt = torch.as_tensor(w, dtype=x.dtype, device=x.device)[..., None]
+    return (1.0 - wt) * x[i] + wt * x[torch.clamp(i + 1, max=x.shape[0] - 1)]
+
+
+def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gvar: torch.Tensor,
+               avar: torch.Tensor, scheme: Scheme, with_cov: bool, integration_var: float):
+    K, S = grid.dt_s.shape
+    dtype, device = gyro.dtype, gyro.device
+    dt_all = torch.as_tensor(grid.dt_s, dtype=dtype, device=device)
+    if scheme == "euler":
+        w0 = w1 = _gather(gyro, grid.idx0)
+        a0 = a1 = _gather(acc, grid.idx0)
+    else:
+        w0, w1 = _gather(gyro, grid.idx_a, grid.w_a), _gather(gyro, grid.idx_b, grid.w_b)
+        a0, a1 = _gather(acc, grid.idx_a, grid.w_a), _gather(acc, grid.idx_b, grid.w_b)
+    # White noise: a sample's discrete variance is density^2 / period, so a segment of length dt
+    # built from it has variance var * period / dt (as gtsam's aCov / dt on the same segment).
+    period = torch.as_tensor(grid.period_s, dtype=dtype, device=device)[..., None]
+    seg_scale = period / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all))[..., None]
+    gv, av = _gather(gvar, grid.idx0) * seg_scale, _gather(avar, grid.idx0) * seg_scale
+    eye = torch.eye(3, dtype=dtype, device=device)
+    R = eye.expand(K, 3, 3)
+    p = torch.zeros((K, 3), dtype=dtype, device=device)
+    v = torch.zeros((K, 3), dtype=dtype, device=device)
+    cov = torch.zeros((K, 9, 9), dtype=dtype, device=device)
+    for j in range(S):
+        dt = dt_all[:, j, None]
+        w_mid = 0.5 * (w0[:, j] + w1[:, j])
+        E = so3_exp(w_mid * dt)
+        R_next = R @ E
+        # body-frame-k acceleration over the segment: rotated at the start (Euler, as gtsam),
+        # or the mean of both ends, each rotated by its own orientation (midpoint)
+        if scheme == "euler":
+            a_k = (R @ a0[:, j, :, None])[..., 0]
+        else:
+            a_k = 0.5 * ((R @ a0[:, j, :, None]) + (R_next @ a1[:, j, :, None]))[..., 0]
+        if with_cov:
+            a_body = 0.5 * (a0[:, j] + a1[:, j])
+            cov = _propagate_cov(cov, E, a_body, w_mid, dt, gv[:, j], av[:, j], integration_var)
+        p = p + v * dt + 0.5 * a_k * dt * dt
+        v = v + a_k * dt
+        R = R_next
+    return R, p, v, cov
+
+
+def _propagate_cov(cov: torch.Tensor, E: torch.Tensor, a: torch.Tensor, w: torch.Tensor, dt: torch.Tensor,
+                   gvar: torch.Tensor, avar: torch.Tensor, integration_var: float) -> torch.Tensor:
+    """One first-order step in NavState-local coordinates (derivation in the module docstring).
+
+    phi+ = E^T phi + Jr(w dt) dt n_g;  dv+ = E^T (dv - [a]x phi dt + n_a dt);
+    dp+ = E^T (dp + dv dt - 1/2 [a]x phi dt^2 + 1/2 n_a dt^2).
+    """
+    K = cov.shape[0]
+    Et = E.transpose(-1, -2)
+    ax = hat(a)
+    dt3 = dt[..., None]
+    A = torch.zeros((K, 9, 9), dtype=cov.dtype, device=cov.device)
+    A[:, 0:3, 0:3] = Et
+    A[:, 3:6, 0:3] = -0.5 * Et @ ax * dt3 * dt3
+    A[:, 3:6, 3:6] = Et
+    A[:, 3:6, 6:9] = Et * dt3
+    A[:, 6:9, 0:3] = -Et @ ax * dt3
+    A[:, 6:9, 6:9] = Et
+    Bg = so3_right_jacobian(w * dt) * dt3  # [K, 3, 3] on phi
+    Ba_p, Ba_v = 0.5 * Et * dt3 * dt3, Et * dt3
+    new = A @ cov @ A.transpose(-1, -2)
+    noise = torch.zeros_like(cov)
+    noise[:, 0:3, 0:3] = Bg @ (gvar[..., None] * Bg.transpose(-1, -2))
+    Ba = torch.cat([Ba_p, Ba_v], 1)  # [K, 6, 3] on [dp, dv]
+    noise[:, 3:9, 3:9] = Ba @ (avar[..., None] * Ba.transpose(-1, -2))
+    if integration_var:
+        noise[:, 3:6, 3:6] += integration_var * dt3 * eye_like(cov)
+    # padded segments have dt = 0: E = I, A = I and zero noise, so they change nothing
+    return new + noise
+
+
+def eye_like(t: torch.Tensor) -> torch.Tensor:
+    return torch.eye(3, dtype=t.dtype, device=t.device)
+
+
+def covariance_in_frame_k(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
+    """Re-express [K, 9, 9] NavState-convention covariances with dp, dv perturbations in body frame k.
+
+    With dp_true = dp_hat + dR_hat delta_p (gtsam), the additive frame-k perturbation is
+    dR_hat delta_p, so J = blockdiag(I, dR, dR) and cov_k = J cov J^T (the rotation block is unchanged).
+    """
+    K = cov.shape[0]
+    J = torch.zeros((K, 9, 9), dtype=cov.dtype, device=cov.device)
+    J[:, 0:3, 0:3] = torch.eye(3, dtype=cov.dtype, device=cov.device)
+    J[:, 3:6, 3:6] = dR
+    J[:, 6:9, 6:9] = dR
+    return J @ cov @ J.transpose(-1, -2)
+
+
+def noise_density_to_variance(density: float, rate_hz: float) -> float:
+    """Continuous white-noise density (units/sqrt(Hz)) -> discrete per-sample variance at rate_hz."""
+    return float(density) ** 2 * float(rate_hz)

@@ -1,0 +1,181 @@
+"""Exact pinhole ray casting of a box world, vectorized per image in numpy.
+
+Rays are r(z) = o + z d with d = R_world_cam [(u - cx)/fx, (v - cy)/fy, 1], so the ray
+parameter of a hit IS the z-depth in the camera frame. Each box is intersected with the slab
+method in its own frame, only over the pixels inside its projected bounding rectangle; the
+nearest hit wins. Shading is albedo (trilinear mip lookup, footprint from depth and incidence)
+times ambient + Lambert light. Pixel (u, v) samples the ray through its centre (integer
+coordinates are pixel centres, the convention of PinholeCamera and OpenCV).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from islam_gtsam.data.sequence import PinholeCamera
+from islam_gtsam.sim.textures import MipTexture, sample_trilinear
+from islam_gtsam.sim.world import Box, World
+
+NEAR_M = 0.05
+FAR_M = 300.0
+
+
+@dataclass(frozen=True)
+class RenderOutput:
+    """intensity [H, W] float32 in [0, 1], depth_m [H, W] float32 (z in cam; 0 = no surface / sky)."""
+
+    intensity: np.ndarray
+    depth_m: np.ndarray
+
+
+def pixel_rays(camera: PinholeCamera) -> np.ndarray:
+    """Ray directions in the camera frame with z = 1. [H*W, 3] float64, row-major pixels."""
+    v, u = np.mgrid[0:camera.height_px, 0:camera.width_px].astype(np.float64)
+    d = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
+    return d.reshape(-1, 3)
+
+
+def _box_corners_world(box: Box) -> np.ndarray:
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+    return box.centre_world + (signs * box.half_extent_m) @ box.R_world_box.T
+
+
+def _pixel_rect(box: Box, T_cam_world: np.ndarray, camera: PinholeCamera) -> tuple[int, int, int, int] | None:
+    """Projected bounding rectangle (x0, x1, y0, y1) of a box, None if fully behind; whole image if straddling."""
+    W, H = camera.width_px, camera.height_px
+    if box.inside:
+        return 0, W, 0, H
+    pc = _box_corners_world(box) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = pc[:, 2]
+    if np.all(z <= NEAR_M):
+        return None
+    if np.any(z <= NEAR_M):
+        return 0, W, 0, H
+    u = camera.fx * pc[:, 0] / z + camera.cx
+    v = camera.fy * pc[:, 1] / z + camera.cy
+    x0, x1 = int(max(0, np.floor(u.min()))), int(min(W, np.ceil(u.max()) + 1))
+    y0, y1 = int(max(0, np.floor(v.min()))), int(min(H, np.ceil(v.max()) + 1))
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return x0, x1, y0, y1
+
+
+def _slab(o_local: np.ndarray, d_local: np.ndarray, half: np.ndarray, inside: bool) -> np.ndarray:
+    """Ray parameter of the visible face of a box (inf where missed). o_local [3], d_local [3, P].
+
+    Works on rows (one per axis) with elementwise min/max: numpy reductions over a length-3
+    axis are several times slower. fmin/fmax ignore the NaN of 0 * inf (ray on a slab plane).
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d_local
+        t1 = (-half[:, None] - o_local[:, None]) * inv
+        t2 = (half[:, None] - o_local[:, None]) * inv
+    lo = np.fmin(t1, t2)
+    hi = np.fmax(t1, t2)
+    t_exit = np.fmin(np.fmin(hi[0], hi[1]), hi[2])
+    if inside:
+        return np.where(t_exit > NEAR_M, t_exit, np.inf)
+    t_enter = np.fmax(np.fmax(lo[0], lo[1]), lo[2])
+    return np.where((t_enter <= t_exit) & (t_enter > NEAR_M), t_enter, np.inf)
+
+
+def _face_of_hits(hit_local: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis (0..2) and side (+axis face?) of hit points [P, 3] on a box's surface."""
+    axis = np.argmax(np.abs(hit_local) / half, axis=1)
+    positive = hit_local[np.arange(len(axis)), axis] > 0
+    return axis, positive
+
+
+def _visible_boxes(world: World, T_world_cam: np.ndarray, far_m: float) -> list[int]:
+    centre_cam = T_world_cam[:3, 3]
+    keep = []
+    for i, b in enumerate(world.boxes):
+        radius = float(np.linalg.norm(b.half_extent_m))
+        if b.inside or np.linalg.norm(b.centre_world - centre_cam) - radius < far_m:
+            keep.append(i)
+    return keep
+
+
+def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera, T_world_cam: np.ndarray,
+           rays_cam: np.ndarray | None = None, far_m: float = FAR_M) -> RenderOutput:
+    """Render intensity and z-depth of `world` seen from T_world_cam [4, 4]."""
+    H, W = camera.height_px, camera.width_px
+    rays_cam = pixel_rays(camera) if rays_cam is None else rays_cam
+    R_wc, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    T_cam_world = np.linalg.inv(T_world_cam)
+    d_world = rays_cam @ R_wc.T                                  # [P, 3]
+    d_rows = np.ascontiguousarray(d_world.T)                     # [3, P]
+    best_t = np.full(H * W, np.inf)
+    best_box = np.full(H * W, -1, np.int64)
+    pix = np.arange(H * W).reshape(H, W)
+    for i in _visible_boxes(world, T_world_cam, far_m):
+        box = world.boxes[i]
+        rect = _pixel_rect(box, T_cam_world, camera)
+        if rect is None:
+            continue
+        x0, x1, y0, y1 = rect
+        full = (x1 - x0) * (y1 - y0) == H * W
+        idx = None if full else pix[y0:y1, x0:x1].ravel()
+        o_local = box.R_world_box.T @ (o - box.centre_world)
+        d_local = box.R_world_box.T @ (d_rows if full else d_rows[:, idx])
+        t = _slab(o_local, d_local, box.half_extent_m, box.inside)
+        if full:
+            closer = t < best_t
+            best_t[closer] = t[closer]
+            best_box[closer] = i
+        else:
+            closer = t < best_t[idx]
+            sel = idx[closer]
+            best_t[sel] = t[closer]
+            best_box[sel] = i
+    hit = np.isfinite(best_t) & (best_t < far_m)
+    depth = np.where(hit, best_t, 0.0)
+    intensity = _sky(d_world) if world.sky else np.full(H * W, 0.05, np.float32)
+    order = np.argsort(best_box, kind="stable")
+    bounds = np.searchsorted(best_box[order], np.arange(len(world.boxes) + 1))
+    for i in range(len(world.boxes)):
+        idx = order[bounds[i]:bounds[i + 1]]
+        idx = idx[hit[idx]]
+        if len(idx):
+            intensity[idx] = _shade(world, world.boxes[i], textures, o, d_world[idx], best_t[idx], camera)
+    return RenderOutput(intensity.reshape(H, W).astype(np.float32), depth.reshape(H, W).astype(np.float32))
+
+
+def _sky(d_world: np.ndarray) -> np.ndarray:
+    elev = d_world[:, 2] / np.linalg.norm(d_world, axis=1)
+    return (0.75 + 0.2 * np.clip(elev, 0, 1)).astype(np.float32)
+
+
+def _shade(world: World, box: Box, textures: dict[str, MipTexture], o: np.ndarray, d_world: np.ndarray,
+           t: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """Albedo x lighting of the hits of one box. d_world [P, 3] (z-normalized in cam), t [P]."""
+    hit_local = (o + t[:, None] * d_world - box.centre_world) @ box.R_world_box
+    axis, positive = _face_of_hits(hit_local, box.half_extent_m)
+    normal_local = np.zeros_like(hit_local)
+    normal_local[np.arange(len(t)), axis] = np.where(positive, 1.0, -1.0)
+    if box.inside:
+        normal_local = -normal_local  # walls seen from inside face the room centre
+    normal_world = normal_local @ box.R_world_box.T
+    ray_len = np.linalg.norm(d_world, axis=1)
+    cos_inc = np.clip(np.abs(np.sum(normal_world * d_world, 1)) / ray_len, 0.05, 1.0)
+    # Pixel footprint on the surface: depth / f across, stretched by 1/cos along the slope;
+    # the geometric mean of the two is an isotropic compromise between blur and aliasing.
+    footprint = t / camera.fx / np.sqrt(cos_inc)
+    out = np.empty(len(t), np.float32)
+    # In-plane texture axes per face axis: x-face -> (y, z), y-face -> (x, z), z-face -> (x, y).
+    planes = {0: (1, 2), 1: (0, 2), 2: (0, 1)}
+    for a in range(3):
+        for pos in (False, True):
+            sel = (axis == a) & (positive == pos)
+            if not sel.any():
+                continue
+            mat = box.face_material(a, pos)  # `positive` names the +axis face, seen from either side
+            ua, va = planes[a]
+            u = hit_local[sel, ua] + box.half_extent_m[ua] + box.uv_offset_m[0]
+            v = hit_local[sel, va] + box.half_extent_m[va] + box.uv_offset_m[1]
+            out[sel] = sample_trilinear(textures[mat], u, v, footprint[sel])
+    light = np.clip(normal_world @ np.asarray(world.light_dir_world), 0.0, 1.0)
+    shade = 0.55 + 0.45 * light
+    return out * shade.astype(np.float32)

@@ -1,0 +1,444 @@
+"""`synthesize(out_dir, sim, seed)`: plan a sequence, render it frame by frame, write EuRoC layout.
+
+A plan fixes everything cheap and global up front (spline, IMU, world, textures, exposure
+gains, frame times), from one seed split into independent streams; frames are then rendered
+one at a time and streamed to OUT.partial/, so memory stays bounded for any length. Each
+frame's pixel noise uses its own generator seeded by (seed, frame), so a resumed render gives
+the same bytes as an uninterrupted one. The folder is renamed to OUT only when complete,
+with metadata.json last; rerunning the same command on an interrupted render resumes it
+(frames already on disk and decodable are kept), a different command is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from islam_gtsam.config import SimConfig, to_dict
+from islam_gtsam.data.sequence import ImuSamples, PinholeCamera
+from islam_gtsam.errors import IslamError
+from islam_gtsam.geometry.lie import invert_se3, make_se3
+from islam_gtsam.io_utils import provenance, write_json_atomic, write_text_atomic
+from islam_gtsam.sim import writer
+from islam_gtsam.sim.imu_sim import ImuNoise, read_imu_yaml, read_real_imu_csv, synthesize_imu
+from islam_gtsam.sim.profiles import camera_preset, resolve_camera, room_flight, street_drive
+from islam_gtsam.sim.render import RenderOutput, pixel_rays, render
+from islam_gtsam.sim.spline import TrajectorySpline, fit_residuals, fit_spline
+from islam_gtsam.sim.textures import MipTexture, make_material_textures
+from islam_gtsam.sim.trajectory_source import SourceTrajectory, load_trajectory
+from islam_gtsam.sim.world import World, room_world, street_world
+
+log = logging.getLogger(__name__)
+
+PROFILE_DEFAULT_DURATION_S = 20.0
+_STREAMS = ("trajectory", "world", "textures", "imu", "exposure")
+
+
+@dataclass
+class SynthPlan:
+    """Everything a render needs, fixed before the first frame."""
+
+    sim: SimConfig
+    seed: int
+    camera: PinholeCamera
+    baseline_m: float
+    T_body_cam0: np.ndarray
+    rate_hz: float
+    spline: TrajectorySpline
+    t_origin_ns: int                 # timestamp of spline time 0
+    frame_t_ns: np.ndarray           # [N] int64
+    imu: ImuSamples
+    imu_real: bool
+    noise: ImuNoise
+    gt_t_ns: np.ndarray              # [M] ground-truth sample times (= IMU times)
+    gt_bias_gyro: np.ndarray         # [M, 3]
+    gt_bias_acc: np.ndarray          # [M, 3]
+    world: World
+    textures: dict[str, MipTexture] = field(repr=False)
+    exposure_gain: np.ndarray = field(repr=False)   # [N]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def T_cam0_cam1(self) -> np.ndarray:
+        return make_se3(np.eye(3), np.array([self.baseline_m, 0.0, 0.0]))
+
+    def seconds(self, t_ns: np.ndarray | int) -> np.ndarray:
+        return (np.asarray(t_ns, dtype=np.int64) - self.t_origin_ns) * 1e-9
+
+    def T_world_cam0(self, t_ns: np.ndarray | int) -> np.ndarray:
+        """[N, 4, 4] left-camera poses at t_ns."""
+        return self.spline.sample(self.seconds(np.atleast_1d(t_ns))).T_world_body @ self.T_body_cam0
+
+
+def _streams(seed: int) -> dict[str, np.random.Generator]:
+    children = np.random.SeedSequence(seed).spawn(len(_STREAMS))
+    return {name: np.random.default_rng(s) for name, s in zip(_STREAMS, children)}
+
+
+def _source(sim: SimConfig, T_body_cam0: np.ndarray, body_height_m: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, SourceTrajectory | None, str]:
+    """(t_ns [K], T_world_body [K, 4, 4], source or None, description)."""
+    if sim.trajectory:
+        src = load_trajectory(sim.trajectory, T_body_cam0)
+        return src.t_ns, src.T_world_body, src, f"{src.format} file {src.path}"
+    duration = sim.duration_s or PROFILE_DEFAULT_DURATION_S
+    pad = 1.0  # beyond the sequence, so the spline's ends stay outside the used span
+    if sim.profile == "room":
+        t_s, T = room_flight(duration + 2 * pad, rng, T_body_cam0)
+    else:
+        t_s, T = street_drive(duration + 2 * pad, rng, T_body_cam0, body_height_m)
+    t0_ns = 1_000_000_000_000  # a plausible non-zero clock start (1000 s)
+    return t0_ns + np.round(t_s * 1e9).astype(np.int64), T, None, f"procedural profile '{sim.profile}'"
+
+
+def _fit_window(t_ns: np.ndarray, T: np.ndarray, sim: SimConfig, src: SourceTrajectory | None):
+    """Restrict a file to [start_s - 1 s, start_s + duration + 1 s] before fitting."""
+    if src is None:
+        return t_ns, T
+    lo = t_ns[0] + int((sim.start_s - 1.0) * 1e9)
+    hi = t_ns[-1] if not sim.duration_s else t_ns[0] + int((sim.start_s + sim.duration_s + 1.0) * 1e9)
+    keep = (t_ns >= lo) & (t_ns <= hi)
+    if keep.sum() < 4:
+        raise IslamError(f"sim.start_s={sim.start_s} leaves fewer than 4 poses of the trajectory; lower it")
+    return t_ns[keep], T[keep]
+
+
+def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
+    """Resolve camera, trajectory spline, IMU, world and per-frame exposure for `sim`."""
+    _validate(sim)
+    rng = _streams(seed)
+    preset = camera_preset(sim.camera)
+    camera = resolve_camera(preset, sim.width_px, sim.height_px, sim.intrinsics)
+    baseline = sim.baseline_m or preset.baseline_m
+    rate = sim.camera_rate_hz or preset.rate_hz
+    t_ns, T, src, described = _source(sim, preset.T_body_cam0, preset.body_height_m, rng["trajectory"])
+    t_ns, T = _fit_window(t_ns, T, sim, src)
+    t_origin = int(t_ns[0])
+    t_s = (t_ns - t_origin) * 1e-9
+    knot = sim.knot_spacing_s or max(0.05, float(np.median(np.diff(t_s))))
+    spline = fit_spline(t_s, T, knot, sim.spline_smoothing)
+    residual = fit_residuals(spline, t_s, T)
+    if src is not None and (residual["position_rms_m"] > 0.05 or residual["rotation_rms_rad"] > 0.02):
+        log.warning("the spline departs from the trajectory file by %.3f m / %.3f rad RMS; "
+                    "lower sim.knot_spacing_s or sim.spline_smoothing if that matters", residual["position_rms_m"],
+                    residual["rotation_rms_rad"])
+    noise = read_imu_yaml(sim.imu_yaml) if sim.imu_yaml else ImuNoise()
+    noise = noise.scaled(sim.imu_noise_scale)
+    margin_ns = int(round(spline.dt_s * 1e9))  # one knot inside each end
+    t_lo = t_origin + margin_ns + (int(sim.start_s * 1e9) if src is not None else int(1e9))
+    t_hi = t_origin + int(spline.t_end_s * 1e9) - margin_ns
+    if src is None or sim.duration_s:
+        duration = sim.duration_s or PROFILE_DEFAULT_DURATION_S
+        t_hi = min(t_hi, t_lo + int(duration * 1e9))
+    if sim.real_imu:
+        frame_t, imu, gt_t, bg, ba, imu_note = _real_imu(src, t_lo, t_hi, rate)
+    else:
+        frame_t, imu, gt_t, bg, ba, imu_note = _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng["imu"])
+    if len(frame_t) < 2:
+        raise IslamError("the trajectory is too short for two frames; give a longer file or sim.duration_s")
+    world = _world(sim, src, spline, t_origin, frame_t, preset, rng["world"])
+    textures = make_material_textures(rng["textures"], world.materials)
+    gains = _exposure_gains(len(frame_t), rate, sim.exposure_change, rng["exposure"])
+    meta = {
+        "generator": "islam-gtsam synth",
+        "trajectory": described,
+        "real": [p for p, real in (("trajectory", src is not None), ("imu", sim.real_imu)) if real],
+        "synthetic": ["images", "depth", "flow", "world"] + [p for p, real in (
+            ("trajectory", src is not None), ("imu", sim.real_imu)) if not real],
+        "imu": imu_note,
+        "groundtruth": ("sampled from a C2 cubic B-spline (R^3 x SO(3)) fitted to the trajectory; "
+                        "images, synthetic IMU and this file all come from the spline"),
+        "spline": {"knot_spacing_s": spline.dt_s, "smoothing": sim.spline_smoothing,
+                   "fit_to_source": residual if src is not None else "procedural (fitted to closed-form samples)",
+                   **({"fit_residual": residual} if src is None else {})},
+        "world": {"kind": world.kind, "boxes": len(world.boxes), "materials": list(world.materials),
+                  "textures": "procedural (seeded value-noise fBm and patterns), trilinear mipmapped lookup"},
+        "camera": {"preset": preset.name, "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
+                   "width_px": camera.width_px, "height_px": camera.height_px, "baseline_m": baseline,
+                   "rate_hz": rate, "T_body_cam0": preset.T_body_cam0},
+        "seed": seed, "profile": sim.profile if src is None else None,
+        "frames": len(frame_t), "imu_samples": len(imu),
+        "duration_s": float((frame_t[-1] - frame_t[0]) * 1e-9),
+        "versions": _versions(),
+    }
+    return SynthPlan(sim, seed, camera, baseline, preset.T_body_cam0, rate, spline, t_origin, frame_t, imu,
+                     sim.real_imu, noise, gt_t, bg, ba, world, textures, gains, meta)
+
+
+def _validate(sim: SimConfig) -> None:
+    checks = [(sim.imu_rate_hz > 0, "sim.imu_rate_hz must be positive"),
+              (sim.camera_rate_hz >= 0, "sim.camera_rate_hz must be >= 0"),
+              (sim.duration_s >= 0 and sim.start_s >= 0, "sim.duration_s and sim.start_s must be >= 0"),
+              (sim.baseline_m >= 0, "sim.baseline_m must be >= 0"),
+              (sim.imu_noise_scale >= 0, "sim.imu_noise_scale must be >= 0"),
+              (sim.motion_blur_samples >= 1, "sim.motion_blur_samples must be >= 1"),
+              (sim.image_noise_dn >= 0 and sim.exposure_change >= 0, "image noise and exposure change must be >= 0"),
+              (not sim.real_imu or bool(sim.trajectory), "--real-imu needs --trajectory with a recorded IMU log")]
+    for ok, message in checks:
+        if not ok:
+            raise IslamError(message)
+
+
+def _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng):
+    step_imu = int(round(1e9 / sim.imu_rate_hz))
+    t_first = t_origin + int(np.ceil((t_lo - t_origin) / step_imu)) * step_imu
+    t_imu = np.arange(t_first, t_hi + 1, step_imu, dtype=np.int64)
+    frame_step = int(round(1e9 / rate))
+    frame_t = np.arange(t_first, t_imu[-1] + 1, frame_step, dtype=np.int64)
+    b0g = rng.standard_normal(3) * sim.bias0_gyro_sigma
+    b0a = rng.standard_normal(3) * sim.bias0_acc_sigma
+    syn = synthesize_imu(spline, t_imu, t_origin, noise, rng, b0g, b0a)
+    note = (f"synthetic from the spline at {sim.imu_rate_hz:g} Hz: white noise and bias random walk of "
+            f"imu0/sensor.yaml, initial bias drawn with sigma {sim.bias0_gyro_sigma:g} rad/s, "
+            f"{sim.bias0_acc_sigma:g} m/s^2; true biases in state_groundtruth_estimate0")
+    return frame_t, syn.samples, t_imu, syn.bias_gyro, syn.bias_acc, note
+
+
+def _real_imu(src: SourceTrajectory | None, t_lo: int, t_hi: int, rate: float):
+    if src is None or src.imu_csv is None:
+        raise IslamError("--real-imu needs a trajectory recorded with an IMU: an EuRoC ASL folder or its "
+                         "mav0/*/data.csv next to mav0/imu0/data.csv")
+    real = read_real_imu_csv(src.imu_csv)
+    imu = real.between(t_lo, t_hi + 1)
+    if len(imu) < 2:
+        raise IslamError(f"{src.imu_csv} does not overlap the trajectory in time; it is not the same recording")
+    step = max(1, int(round(imu.rate_hz / rate)))
+    frame_t = imu.t_ns[::step]  # frames on IMU ticks, as the EuRoC hardware triggers them
+    tf = imu.t_ns.astype(np.float64)
+
+    def interp(values):
+        if values is None:
+            return np.zeros((len(imu), 3))
+        ts = src.t_ns.astype(np.float64)
+        return np.stack([np.interp(tf, ts, values[:, i]) for i in range(3)], 1)
+
+    note = f"real: {src.imu_csv} (same recording as the trajectory, timestamps as recorded)"
+    if src.bias_gyro is None:
+        note += "; biases unknown, written as 0 in the ground truth"
+    return frame_t, imu, imu.t_ns, interp(src.bias_gyro), interp(src.bias_acc), note
+
+
+def _world(sim, src, spline, t_origin, frame_t, preset, rng) -> World:
+    t = np.linspace((frame_t[0] - t_origin) * 1e-9, (frame_t[-1] - t_origin) * 1e-9,
+                    max(50, int((frame_t[-1] - frame_t[0]) * 1e-8)))
+    T_wb = spline.sample(t).T_world_body
+    path = np.concatenate([T_wb[:, :3, 3], (T_wb @ preset.T_body_cam0)[:, :3, 3]])
+    kind = sim.world
+    if kind == "auto":
+        if src is None:
+            kind = sim.profile
+        else:
+            extent = np.ptp(path[:, :2], axis=0).max()
+            kind = "street" if src.format == "kitti" or extent > 40.0 else "room"
+    if kind == "room":
+        return room_world(path, rng, n_clutter=sim.clutter)
+    return street_world(T_wb[:, :3, 3], rng, preset.body_height_m)
+
+
+def _exposure_gains(n: int, rate: float, change: float, rng: np.random.Generator) -> np.ndarray:
+    """Per-frame gain: exp of a random walk with std `change` per sqrt(s), kept in [0.5, 2]."""
+    steps = rng.standard_normal(n) * change / np.sqrt(rate)
+    steps[0] = 0.0
+    return np.exp(np.clip(np.cumsum(steps), np.log(0.5), np.log(2.0)))
+
+
+def _versions() -> dict[str, str]:
+    import scipy
+
+    return {**provenance(), "numpy": np.__version__, "scipy": scipy.__version__, "opencv": cv2.__version__}
+
+
+# ---- rendering ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """left, right uint8 [H, W]; depth0, depth1 float32 [H, W] (m, 0 = none)."""
+
+    left: np.ndarray
+    right: np.ndarray
+    depth0: np.ndarray
+    depth1: np.ndarray
+
+
+def render_camera(plan: SynthPlan, t_ns: int, right: bool, rays: np.ndarray | None = None) -> RenderOutput:
+    """Noise-free render of cam0 (or cam1) at t_ns, motion-blurred over the exposure if asked."""
+    T_cam = plan.T_world_cam0(t_ns)[0]
+    if right:
+        T_cam = T_cam @ plan.T_cam0_cam1
+    out = render(plan.world, plan.textures, plan.camera, T_cam, rays)
+    n = plan.sim.motion_blur_samples
+    if n <= 1:
+        return out
+    acc = np.zeros_like(out.intensity)
+    for j in range(n):
+        dt = (j / (n - 1) - 0.5) * plan.sim.exposure_time_s
+        t = int(t_ns + round(dt * 1e9))
+        t = int(np.clip(t, plan.t_origin_ns, plan.t_origin_ns + int(plan.spline.t_end_s * 1e9)))
+        T_j = plan.T_world_cam0(t)[0] @ (plan.T_cam0_cam1 if right else np.eye(4))
+        acc += render(plan.world, plan.textures, plan.camera, T_j, rays).intensity
+    return RenderOutput(acc / n, out.depth_m)
+
+
+def _to_uint8(plan: SynthPlan, intensity: np.ndarray, k: int, side: int) -> np.ndarray:
+    img = intensity * (255.0 * plan.exposure_gain[k])
+    if plan.sim.image_noise_dn > 0:
+        rng = np.random.default_rng([plan.seed, 1000 + side, k])
+        img = img + rng.standard_normal(img.shape) * plan.sim.image_noise_dn
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def render_frame(plan: SynthPlan, k: int, rays: np.ndarray | None = None) -> StereoFrame:
+    """Stereo pair k with exposure and noise effects applied."""
+    t = int(plan.frame_t_ns[k])
+    left = render_camera(plan, t, False, rays)
+    right = render_camera(plan, t, True, rays)
+    return StereoFrame(_to_uint8(plan, left.intensity, k, 0), _to_uint8(plan, right.intensity, k, 1),
+                       left.depth_m, right.depth_m)
+
+
+def flow_from_depth(camera: PinholeCamera, depth_m: np.ndarray, T_cam_b_cam_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flow [H, W, 2] (px) of a static scene from view a (depth [H, W]) to view b, and its valid mask.
+
+    Valid where a surface is seen in a and lies in front of b (it may leave the image or be occluded in b).
+    """
+    H, W = depth_m.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    z = depth_m.astype(np.float64)
+    X = np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], -1)
+    Xb = X @ T_cam_b_cam_a[:3, :3].T + T_cam_b_cam_a[:3, 3]
+    zb = Xb[..., 2]
+    valid = (z > 0) & (zb > 1e-3)
+    zs = np.where(valid, zb, 1.0)
+    ub = camera.fx * Xb[..., 0] / zs + camera.cx
+    vb = camera.fy * Xb[..., 1] / zs + camera.cy
+    flow = np.stack([ub - u, vb - v], -1)
+    flow[~valid] = 0.0
+    return flow.astype(np.float32), valid
+
+
+def frame_flow(plan: SynthPlan, k: int, depth0_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth flow of cam0 from frame k to k+1."""
+    T_a, T_b = plan.T_world_cam0(plan.frame_t_ns[k:k + 2])
+    return flow_from_depth(plan.camera, depth0_k, invert_se3(T_b) @ T_a)
+
+
+# ---- output ------------------------------------------------------------------------------------
+
+
+def fingerprint(sim: SimConfig, seed: int) -> str:
+    """Hash of everything that determines the output (settings, seed, input file bytes, code version)."""
+    h = hashlib.sha256(json.dumps({"sim": to_dict(sim), "seed": seed,
+                                   "version": provenance()["package_version"]}, sort_keys=True).encode())
+    if sim.trajectory:
+        src = Path(sim.trajectory)
+        files = [p for p in sorted(src.rglob("*.csv"))] if src.is_dir() else [src]
+        for p in files:
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+ProgressCallback = Callable[[int, int], None]
+
+
+def synthesize(out_dir: str | Path, sim: SimConfig, seed: int = 0, progress: ProgressCallback | None = None,
+               config_yaml: str | None = None) -> Path:
+    """Render the sequence of `sim` into out_dir (EuRoC layout); resumes an interrupted render.
+
+    progress(done, total) is called after every frame (the CLI draws a bar from it).
+    """
+    out_dir = Path(out_dir)
+    writer.check_output_folder(out_dir)
+    partial = out_dir.with_name(out_dir.name + ".partial")
+    plan = make_plan(sim, seed)  # user errors surface here, before anything is written
+    fp = fingerprint(sim, seed)
+    _prepare_partial(partial, fp)
+    mav0 = partial / "mav0"
+    _write_static(plan, mav0)
+    rays = pixel_rays(plan.camera)
+    n = len(plan.frame_t_ns)
+    for k in range(n):
+        _write_frame(plan, mav0, k, rays)
+        if progress is not None:
+            progress(k + 1, n)
+    for name in ("cam0", "cam1") + (("depth0", "depth1") if sim.depth else ()):
+        writer.write_frame_csv(mav0 / name / "data.csv", plan.frame_t_ns)
+    if sim.flow:
+        writer.write_frame_csv(mav0 / "flow0" / "data.csv", plan.frame_t_ns[:-1])
+    if config_yaml is not None:
+        write_text_atomic(partial / "config.yaml", config_yaml)
+    write_json_atomic(partial / "metadata.json", dict(plan.metadata, fingerprint=fp, complete=True))
+    (partial / "plan.json").unlink()
+    if out_dir.exists():
+        out_dir.rmdir()  # empty, checked above
+    os.replace(partial, out_dir)
+    log.info("wrote %d stereo frames to %s", n, out_dir)
+    return out_dir
+
+
+def _prepare_partial(partial: Path, fp: str) -> None:
+    marker = partial / "plan.json"
+    if partial.exists():
+        try:
+            previous = json.loads(marker.read_text()).get("fingerprint")
+        except (OSError, ValueError):
+            previous = None
+        if previous != fp:
+            raise IslamError(f"{partial} holds an unfinished render with other settings; delete it or rerun "
+                             "the command that started it")
+        log.info("resuming the unfinished render in %s", partial)
+        return
+    partial.mkdir(parents=True)
+    write_json_atomic(marker, {"fingerprint": fp})
+
+
+def _write_static(plan: SynthPlan, mav0: Path) -> None:
+    """Sensor yamls, IMU and ground truth (cheap; rewritten on resume, identical bytes)."""
+    T_body_cam1 = plan.T_body_cam0 @ plan.T_cam0_cam1
+    writer.write_sensor_files(mav0, plan.camera, plan.T_body_cam0, T_body_cam1, plan.rate_hz, plan.noise,
+                              plan.imu.rate_hz, plan.imu_real)
+    writer.write_imu_csv(mav0 / "imu0" / "data.csv", plan.imu)
+    s = plan.spline.sample(plan.seconds(plan.gt_t_ns))
+    writer.write_groundtruth_csv(mav0 / "state_groundtruth_estimate0" / "data.csv", plan.gt_t_ns,
+                                 s.T_world_body, s.v_world, plan.gt_bias_gyro, plan.gt_bias_acc)
+
+
+def _write_frame(plan: SynthPlan, mav0: Path, k: int, rays: np.ndarray) -> None:
+    t = int(plan.frame_t_ns[k])
+    paths = {"cam0": mav0 / "cam0" / "data" / f"{t}.png", "cam1": mav0 / "cam1" / "data" / f"{t}.png"}
+    if plan.sim.depth:
+        paths["depth0"] = mav0 / "depth0" / "data" / f"{t}.png"
+        paths["depth1"] = mav0 / "depth1" / "data" / f"{t}.png"
+    if plan.sim.flow and k + 1 < len(plan.frame_t_ns):
+        paths["flow0"] = mav0 / "flow0" / "data" / f"{t}.png"
+    if all(writer.png_is_valid(p) for p in paths.values()):
+        return  # written by an earlier, interrupted run
+    frame = render_frame(plan, k, rays)
+    writer.write_png(paths["cam0"], frame.left)
+    writer.write_png(paths["cam1"], frame.right)
+    if "depth0" in paths:
+        writer.write_png(paths["depth0"], writer.encode_depth(frame.depth0))
+        writer.write_png(paths["depth1"], writer.encode_depth(frame.depth1))
+    if "flow0" in paths:
+        flow, valid = frame_flow(plan, k, frame.depth0)
+        writer.write_png(paths["flow0"], writer.encode_flow(flow, valid))
+
+
+def discard_partial(out_dir: str | Path) -> None:
+    """Remove an unfinished render of out_dir (OUT.partial), if any."""
+    partial = Path(out_dir).with_name(Path(out_dir).name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+
+
+__all__ = ["SynthPlan", "make_plan", "render_frame", "render_camera", "frame_flow", "flow_from_depth",
+           "synthesize", "fingerprint", "discard_partial"]

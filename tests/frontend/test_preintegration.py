@@ -1,0 +1,215 @@
+"""Preintegration against gtsam's PreintegratedImuMeasurements on real EuRoC V1_02 and KITTI IMU,
+1 s predictions against EuRoC ground truth, gradients, segment tiling."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from islam_gtsam.frontend.preintegration import (build_segments, covariance_in_frame_k,
+                                                  noise_density_to_variance, preintegrate)
+from islam_gtsam.geometry.lie import quat_wxyz_to_rotmat, so3_log
+
+gtsam = pytest.importorskip("gtsam")
+
+GYRO_DENSITY, ACC_DENSITY = 1.6968e-4, 2.0e-3  # EuRoC ADIS16448 datasheet (imu0/sensor.yaml)
+
+
+def _euroc_v102(real_data):
+    root = real_data("euroc/V1_02_medium_40s/mav0")
+    imu = np.loadtxt(root / "imu0" / "data.csv", delimiter=",", comments="#")
+    gt = np.loadtxt(root / "gt0" / "data.csv", delimiter=",", comments="#")
+    return imu[:, 0].astype(np.int64), imu[:, 1:4], imu[:, 4:7], gt
+
+
+def _kitti_gtsam_imu():
+    """gtsam's real KITTI 00 IMU (Time dt accelXYZ omegaXYZ, 100 Hz); first row's dt is bogus."""
+    data = np.loadtxt(gtsam.findExampleDataFile("KittiEquivBiasedImu.txt"), skiprows=1)[1:]
+    t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
+    return t_ns, data[:, 5:8], data[:, 2:5]
+
+
+def _gtsam_intervals(grid, gyro, acc, bias_gyro, bias_acc, rate_hz):
+    """gtsam's PreintegratedImuMeasurements on exactly the same segments (zero-order hold)."""
+    params = gtsam.PreintegrationParams.MakeSharedU(0.0)  # no gravity: the back-end adds it
+    params.setGyroscopeCovariance(GYRO_DENSITY**2 * np.eye(3))
+    params.setAccelerometerCovariance(ACC_DENSITY**2 * np.eye(3))
+    params.setIntegrationCovariance(np.zeros((3, 3)))
+    bias = gtsam.imuBias.ConstantBias(bias_acc, bias_gyro)
+    out = []
+    for k in range(grid.dt_s.shape[0]):
+        pim = gtsam.PreintegratedImuMeasurements(params, bias)
+        for j in np.flatnonzero(grid.dt_s[k] > 0):
+            i = grid.idx0[k, j]
+            pim.integrateMeasurement(acc[i], gyro[i], grid.dt_s[k, j])
+        out.append((pim.deltaRij().matrix(), pim.deltaPij(), pim.deltaVij(), pim.preintMeasCov()))
+    return out
+
+
+def _sigma(cov):
+    return np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
+
+
+def _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc, rate_hz):
+    var_g = noise_density_to_variance(GYRO_DENSITY, rate_hz)
+    var_a = noise_density_to_variance(ACC_DENSITY, rate_hz)
+    res = {}
+    for scheme in ("euler", "midpoint"):
+        res[scheme] = preintegrate(t_ns, torch.tensor(gyro), torch.tensor(acc), t_cam, bias_gyro, bias_acc,
+                                   var_g, var_a, scheme=scheme, max_gap_s=0.5)
+    ref = _gtsam_intervals(build_segments(t_ns, t_cam, 0.5), gyro, acc, bias_gyro, bias_acc, rate_hz)
+    R_ref = np.stack([r[0] for r in ref])
+    p_ref = np.stack([r[1] for r in ref])
+    v_ref = np.stack([r[2] for r in ref])
+    C_ref = np.stack([r[3] for r in ref])
+    err = {}
+    for scheme, out in res.items():
+        dR = out.dR.numpy()
+        err[scheme] = np.stack([
+            np.linalg.norm(so3_log(np.swapaxes(R_ref, 1, 2) @ dR), axis=-1),
+            np.linalg.norm(out.dp.numpy() - p_ref, axis=-1),
+            np.linalg.norm(out.dv.numpy() - v_ref, axis=-1)], 1)  # [K, 3]: rad, m, m/s
+    sigma = _sigma(C_ref)  # [K, 9] gtsam's own propagated white-noise sigmas
+    sig3 = np.stack([sigma[:, 0:3].min(1), sigma[:, 3:6].min(1), sigma[:, 6:9].min(1)], 1)
+    return res, err, sig3, C_ref
+
+
+def test_matches_gtsam_on_real_euroc_v102(real_data):
+    t_ns, gyro, acc, gt = _euroc_v102(real_data)
+    # 20 Hz camera times offset from the IMU clock, as in real EuRoC (partial segments at both ends)
+    t_cam = np.arange(t_ns[0] + 3_000_000, t_ns[-1] - 10**8, 50_000_000, dtype=np.int64)
+    bias_gyro, bias_acc = gt[0, 11:14], gt[0, 14:17]
+    res, err, sig3, C_ref = _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc, 200.0)
+    ratio = err["euler"] / sig3
+    logging.getLogger(__name__).info("euler vs gtsam: max |dR| %.2e rad, |dp| %.2e m, |dv| %.2e m/s; "
+                                     "max ratio to sigma %s", *err["euler"].max(0), ratio.max(0))
+    # Same scheme as gtsam; what is left is gtsam's tangent-space rotation update
+    # (theta += H(theta)^-1 w dt, second order in w dt) against our R Exp(w dt): < 1e-6 rad per
+    # 50 ms, below 1 % of the white-noise sigma of every component.
+    assert err["euler"][:, 0].max() < 1e-6
+    assert err["euler"][:, 1].max() < 1e-8 and err["euler"][:, 2].max() < 1e-6
+    assert ratio.max() < 0.01
+    # the covariance equals gtsam's first-order propagation (same NavState convention)
+    C = res["euler"].cov.numpy()
+    assert np.abs(C - C_ref).max() < 1e-3 * np.abs(C_ref).max()
+    assert np.allclose(np.diagonal(C, axis1=1, axis2=2), np.diagonal(C_ref, axis1=1, axis2=2), rtol=1e-3)
+    # midpoint differs from gtsam's zero-order hold by about a half-sample (2.5 ms) shift of the
+    # signal: on this vibrating MAV that is well above the white-noise sigma (a modelling choice,
+    # not an error), but still small in absolute terms
+    assert err["midpoint"][:, 0].max() < 5e-3 and err["midpoint"][:, 2].max() < 3e-2
+
+
+def test_matches_gtsam_on_real_kitti_imu():
+    t_ns, gyro, acc = _kitti_gtsam_imu()
+    t_ns, gyro, acc = t_ns[:6000], gyro[:6000], acc[:6000]  # 60 s at 100 Hz
+    t_cam = np.arange(t_ns[0] + 1_234_567, t_ns[-1] - 10**8, 100_000_000, dtype=np.int64)  # 10 Hz
+    bg, ba = np.array([1e-3, -2e-3, 5e-4]), np.array([0.05, -0.02, 0.1])
+    res, err, sig3, _ = _compare(t_ns, gyro, acc, t_cam, bg, ba, 100.0)
+    assert err["euler"][:, 0].max() < 1e-6 and err["euler"][:, 2].max() < 1e-6
+    assert (err["euler"] / sig3).max() < 0.01
+    # a car's IMU is smooth: here even the midpoint scheme stays within 0.5 sigma of gtsam
+    assert (err["midpoint"] / sig3).max() < 0.5
+
+
+@pytest.mark.parametrize("scheme", ["euler", "midpoint"])
+def test_one_second_predictions_land_within_centimetres_on_v102(real_data, scheme, caplog):
+    t_ns, gyro, acc, gt = _euroc_v102(real_data)
+    tg = gt[:, 0].astype(np.int64)
+    P, R, V, BG, BA = gt[:, 1:4], quat_wxyz_to_rotmat(gt[:, 4:8]), gt[:, 8:11], gt[:, 11:14], gt[:, 14:17]
+    g = np.array([0.0, 0.0, -9.81])
+    last = np.searchsorted(tg, t_ns[-1]) - 41
+    starts = np.arange(0, last, 10)
+    pos_err, rot_err, const_vel_err = [], [], []
+    for i0 in starts:
+        i1 = i0 + 40  # ground truth at 40 Hz: exactly 1 s later
+        dt = (tg[i1] - tg[i0]) * 1e-9
+        out = preintegrate(t_ns, torch.tensor(gyro), torch.tensor(acc), tg[[i0, i1]], BG[i0], BA[i0], scheme=scheme)
+        assert out.valid.all()
+        p1 = P[i0] + V[i0] * dt + 0.5 * g * dt**2 + R[i0] @ out.dp[0].numpy()
+        R1 = R[i0] @ out.dR[0].numpy()
+        pos_err.append(np.linalg.norm(p1 - P[i1]))
+        rot_err.append(np.linalg.norm(so3_log(R1.T @ R[i1])))
+        const_vel_err.append(np.linalg.norm(P[i0] + V[i0] * dt - P[i1]))
+    pos_err = np.array(pos_err)
+    assert len(pos_err) > 100
+    # limited by the ground truth's own velocity (finite differences of it disagree by ~1.5 cm/s)
+    assert np.median(pos_err) < 0.04 and np.percentile(pos_err, 90) < 0.06 and pos_err.max() < 0.10
+    assert np.median(rot_err) < np.deg2rad(0.5)
+    assert np.median(pos_err) < 0.2 * np.median(const_vel_err)  # the IMU carries the information
+
+
+def test_segments_tile_every_interval_exactly():
+    t_imu = np.arange(0, 1_000_000_000, 5_000_000, dtype=np.int64) + 1_000
+    t_cam = np.array([2_000_000, 51_000_000, 100_000_000, 100_500_000, 400_000_000], dtype=np.int64)
+    grid = build_segments(t_imu, t_cam)
+    assert np.allclose(grid.dt_s.sum(1), np.diff(t_cam) * 1e-9, atol=1e-15)
+    assert (grid.dt_s >= 0).all() and grid.coverage_ok.all()
+    # the held sample starts at or before its segment
+    starts = t_cam[:-1, None] + np.concatenate([np.zeros((4, 1)), np.cumsum(grid.dt_s, 1)[:, :-1] * 1e9], 1)
+    assert (t_imu[grid.idx0] <= np.round(starts) + 1).all()
+
+
+def test_uncovered_and_gappy_intervals_are_flagged():
+    t_imu = np.concatenate([np.arange(0, 500, 5), np.arange(700, 1000, 5)]).astype(np.int64) * 1_000_000
+    t_cam = np.array([10, 100, 400, 800, 1200], dtype=np.int64) * 1_000_000
+    out = preintegrate(t_imu, torch.zeros(len(t_imu), 3), torch.zeros(len(t_imu), 3), t_cam)
+    assert out.valid.tolist() == [True, False, True, False]
+    assert torch.isfinite(out.dp).all()
+
+
+def test_constant_motion_matches_closed_form():
+    """Constant body rate and specific force: R = Exp(w T), v = int R(t) a dt in closed form."""
+    rate, T = 200.0, 0.5
+    t_imu = np.arange(0, int(T * 1e9) + 1, int(1e9 / rate), dtype=np.int64)
+    w = np.array([0.0, 0.0, 0.8])
+    a = np.array([1.0, 0.0, 9.81])
+    out = preintegrate(t_imu, torch.tensor(np.tile(w, (len(t_imu), 1))), torch.tensor(np.tile(a, (len(t_imu), 1))),
+                       t_imu[[0, -1]], scheme="midpoint")
+    wz = w[2]
+    v_true = np.array([np.sin(wz * T), 1 - np.cos(wz * T), 0.0]) / wz * a[0] + np.array([0, 0, a[2] * T])
+    p_true = (np.array([(1 - np.cos(wz * T)) / wz**2, T / wz - np.sin(wz * T) / wz**2, 0.0]) * a[0]
+              + np.array([0, 0, 0.5 * a[2] * T**2]))
+    assert np.allclose(out.dR[0].numpy(), quat_wxyz_to_rotmat(np.array([np.cos(wz * T / 2), 0, 0, np.sin(wz * T / 2)])),
+                       atol=1e-12)
+    assert np.allclose(out.dv[0].numpy(), v_true, atol=1e-5)
+    assert np.allclose(out.dp[0].numpy(), p_true, atol=1e-5)
+
+
+@pytest.mark.parametrize("scheme", ["euler", "midpoint"])
+def test_gradcheck_wrt_measurements_and_biases(scheme):
+    rng = np.random.default_rng(2)
+    t_imu = np.arange(0, 120_000_000, 10_000_000, dtype=np.int64)
+    t_cam = np.array([3_000_000, 52_000_000, 101_000_000], dtype=np.int64)
+    gyro = torch.tensor(rng.normal(0, 0.5, (len(t_imu), 3)), requires_grad=True)
+    acc = torch.tensor(rng.normal(0, 2.0, (len(t_imu), 3)) + [0, 0, 9.81], requires_grad=True)
+    bg = torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64, requires_grad=True)
+
+    def fn(gyro, acc, bg):
+        out = preintegrate(t_imu, gyro, acc, t_cam, bias_gyro=bg, gyro_var=1e-4, acc_var=1e-2, scheme=scheme)
+        return out.dR, out.dp, out.dv, out.cov
+
+    assert torch.autograd.gradcheck(fn, (gyro, acc, bg), eps=1e-6, atol=1e-6)
+
+
+def test_covariance_in_frame_k_matches_additive_monte_carlo():
+    """Sample noisy measurements; the spread of dp, dv in frame k matches covariance_in_frame_k."""
+    rng = np.random.default_rng(5)
+    t_imu = np.arange(0, 210_000_000, 5_000_000, dtype=np.int64)
+    t_cam = t_imu[[0, 40]]
+    gyro = np.tile([0.3, -0.5, 1.0], (len(t_imu), 1))
+    acc = np.tile([2.0, 1.0, 9.81], (len(t_imu), 1))
+    var_g, var_a = 1e-3, 1e-2
+    nominal = preintegrate(t_imu, torch.tensor(gyro), torch.tensor(acc), t_cam, gyro_var=var_g, acc_var=var_a)
+    C = covariance_in_frame_k(nominal.cov, nominal.dR)[0].numpy()
+    samples = []
+    for _ in range(3000):
+        g = gyro + rng.normal(0, np.sqrt(var_g), gyro.shape)
+        a = acc + rng.normal(0, np.sqrt(var_a), acc.shape)
+        o = preintegrate(t_imu, torch.tensor(g), torch.tensor(a), t_cam)
+        phi = so3_log(nominal.dR[0].numpy().T @ o.dR[0].numpy())
+        samples.append(np.concatenate([phi, (o.dp - nominal.dp)[0].numpy(), (o.dv - nominal.dv)[0].numpy()]))
+    C_mc = np.cov(np.array(samples).T)
+    assert np.allclose(np.sqrt(np.diag(C_mc)), np.sqrt(np.diag(C)), rtol=0.08)
