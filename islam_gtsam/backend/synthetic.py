@@ -229,9 +229,17 @@ def _perturb_poses(T: np.ndarray, sigma_rot: float, sigma_trans: float, rng: np.
     return np.stack([Ti @ se3_exp(ni) for Ti, ni in zip(T, n)]) if T.shape[0] else T.copy()
 
 
+# Covariances use at least this sigma, so noise-free measurements still have invertible ones.
+SIGMA_FLOOR = 1e-6
+
+
+def _var(sigma: float) -> float:
+    return max(float(sigma), SIGMA_FLOOR) ** 2
+
+
 def _pose_cov(sigma_rot: float, sigma_trans: float, count: int) -> np.ndarray:
     """[count, 6, 6] diagonal covariance in gtsam order [omega, v]."""
-    return np.tile(np.diag([sigma_rot**2] * 3 + [sigma_trans**2] * 3), (count, 1, 1))
+    return np.tile(np.diag([_var(sigma_rot)] * 3 + [_var(sigma_trans)] * 3), (count, 1, 1))
 
 
 def select_loop_pairs(positions: np.ndarray, num_loops: int, radius_m: float, min_gap: int,
@@ -292,8 +300,8 @@ def make_problem_from_groundtruth(
     for k in range(M):
         R_dr[k + 1] = R_dr[k] @ dR[k]
 
-    cov_imu = np.tile(np.diag([noise.imu_rot_rad**2] * 3 + [noise.imu_dp_m**2] * 3
-                              + [noise.imu_dv_m_s**2] * 3), (M, 1, 1))
+    cov_imu = np.tile(np.diag([_var(noise.imu_rot_rad)] * 3 + [_var(noise.imu_dp_m)] * 3
+                              + [_var(noise.imu_dv_m_s)] * 3), (M, 1, 1))
     loops, outlier = _make_loops(T, num_loops, loop_radius_m, loop_min_gap, loop_outlier_fraction, noise, rng)
     problem = PVGOProblem(
         dt_s=dt_s, T_vo=T_vo, dR_imu=dR, dp_imu=dp, dv_imu=dv, gravity_world=g,

@@ -53,6 +53,8 @@ def read_csv_table(path: Path, n_columns: int) -> tuple[np.ndarray, np.ndarray]:
             if not line or line.startswith("#"):
                 continue
             cells = [c.strip() for c in line.split(",")]
+            if not t_list and not cells[0].lstrip("+-").isdigit():
+                continue  # a header line written without its leading '#'
             if len(cells) < n_columns:
                 raise IslamError(f"{path}:{line_no}: expected {n_columns} comma-separated columns, got {len(cells)}")
             try:
@@ -166,9 +168,9 @@ def rectify_stereo(cam0: CameraCalibration, cam1: CameraCalibration) -> StereoRe
         raise IslamError("cam1 is not to the right of cam0 after rectification (T_BS of the cameras swapped?)")
     baseline_m = float(-P2[0, 3] / P2[0, 0])
     camera = PinholeCamera(float(P1[0, 0]), float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]), *size)
-    identity = (np.allclose(R1, np.eye(3), atol=1e-12) and np.allclose(R2, np.eye(3), atol=1e-12)
+    identity = (np.allclose(R1, np.eye(3), atol=1e-9) and np.allclose(R2, np.eye(3), atol=1e-9)
                 and not cam0.distortion.any() and not cam1.distortion.any()
-                and np.allclose(P1[:3, :3], cam0.K, atol=1e-9) and np.allclose(P2[:3, :3], cam1.K, atol=1e-9))
+                and np.allclose(P1[:3, :3], cam0.K, atol=1e-6) and np.allclose(P2[:3, :3], cam1.K, atol=1e-6))
     maps = None
     if not identity:
         maps = (cv2.initUndistortRectifyMap(cam0.K, cam0.distortion, R1, P1[:3, :3], size, cv2.CV_16SC2),
@@ -221,6 +223,8 @@ def read_camera_csv(cam_dir: Path) -> tuple[np.ndarray, list[Path]]:
             if not line or line.startswith("#"):
                 continue
             stamp, _, name = line.partition(",")
+            if not t_list and not missing and not stamp.strip().isdigit():
+                continue  # a header line written without its leading '#'
             try:
                 t_ns = int(stamp.strip())
             except ValueError:

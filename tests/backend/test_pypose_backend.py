@@ -35,12 +35,12 @@ def _perturbed_state(synth, rng, rot=0.05, trans=0.1, vel=0.1):
     return T, synth.v_world + rng.normal(0, vel, synth.v_world.shape)
 
 
-def _residuals(problem, cfg, T, v):
+def _residuals(problem, cfg, T, v, whiten=True):
     meas = PB.problem_tensors(problem)
     weights = PB.problem_weights(problem, cfg)
     with torch.no_grad():
-        r = PB.pvgo_residuals_torch(meas, convert.se3_lietensor_from_matrix(T), torch.as_tensor(v), weights,
-                                    cfg.imu_frame)
+        r = PB.pvgo_residuals_torch(meas, convert.se3_lietensor_from_matrix(T), torch.as_tensor(v),
+                                    weights if whiten else None, cfg.imu_frame)
     return r, weights
 
 
@@ -60,9 +60,11 @@ def test_residuals_vanish_at_truth_with_exact_measurements(real_data, imu_frame)
     zero = SyntheticNoise(0, 0, 0, 0, 0, 0, 0)
     s = make_synthetic_problem("euroc", 15, num_loops=3, loop_min_gap=5, loop_radius_m=2.0, noise=zero)
     assert len(s.problem.loops) == 3
-    r, _ = _residuals(s.problem, BackendConfig(imu_frame=imu_frame), s.T_world_body, s.v_world)
+    r, _ = _residuals(s.problem, BackendConfig(imu_frame=imu_frame), s.T_world_body, s.v_world, whiten=False)
+    assert set(r) == set(PB.RESIDUAL_KEYS)
     for key, val in r.items():
-        assert val.abs().max().item() < 1e-9 if val.numel() else True, key
+        assert val.numel() > 0, key
+        assert val.abs().max().item() < 1e-9, key
 
 
 @pytest.mark.parametrize("imu_frame", FRAMES)

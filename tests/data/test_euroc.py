@@ -223,3 +223,21 @@ def test_unsupported_distortion_model(tmp_path, rng):
     yaml_path.write_text(yaml_path.read_text().replace("radial-tangential", "equidistant"))
     with pytest.raises(IslamError, match="distortion_model 'equidistant' is not supported"):
         read_euroc(tmp_path / "sim")
+
+
+def test_headers_without_hash_and_bad_rows(tmp_path, rng):
+    written = write_euroc(tmp_path / "sim", rng)
+    imu_csv = tmp_path / "sim" / "mav0" / "imu0" / "data.csv"
+    imu_csv.write_text(imu_csv.read_text().lstrip("#"))
+    cam_csv = tmp_path / "sim" / "mav0" / "cam0" / "data.csv"
+    cam_csv.write_text(cam_csv.read_text().lstrip("#"))
+    seq = read_euroc(tmp_path / "sim")
+    assert len(seq) == len(written["t_ns"]) and len(seq.imu) == len(written["imu_t_ns"])
+    lines = imu_csv.read_text().splitlines()
+    lines[5] = lines[5].rsplit(",", 1)[0] + ",abc"
+    imu_csv.write_text("\n".join(lines) + "\n")
+    with pytest.raises(IslamError, match=r"imu0/data.csv:6: non-numeric value"):
+        read_euroc(tmp_path / "sim")
+    imu_csv.write_text("\n".join(lines[:5] + ["1,2,3"]) + "\n")
+    with pytest.raises(IslamError, match=r"imu0/data.csv:6: expected 7 comma-separated columns, got 3"):
+        read_euroc(tmp_path / "sim")
