@@ -58,6 +58,83 @@ def config_cmd(
 # ---- subcommands of later issues are added below, each a thin wrapper ----
 
 
+class _StageBars:
+    """One tqdm bar per pipeline stage, fed by the library's progress(stage, done, total) callback."""
+
+    def __init__(self) -> None:
+        self.bars: dict = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        from tqdm import tqdm
+
+        bar = self.bars.get(stage)
+        if bar is None or bar.total != total:
+            if bar is not None:
+                bar.close()
+            bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:8s}", unit="frame" if total > 1 else "step")
+        bar.update(max(0, done - bar.n))
+        if done >= total:  # a stage may run again (eval before and after learning): next call opens a new bar
+            self.bars.pop(stage).close()
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+
+
+def _echo_run(result) -> None:
+    from islam_gtsam.pipeline import format_table
+
+    if result.ate_m:
+        typer.echo(format_table(result.ate_before_m, result.ate_m))
+    typer.echo(f"system: {result.fps_system:.1f} frames/s ({result.num_frames} frames); "
+               f"wrote {result.out_dir} (report.md)")
+
+
+@app.command("run")
+def run_cmd(
+    sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL / synthetic, KITTI odometry / raw, TartanAir)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: runs/<sequence name>)."),
+    iterations: Optional[int] = typer.Option(None, "--iterations", "-n", help="Imperative learning iterations (learning.iterations)."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="Back-end library: gtsam | pypose."),
+    solver: Optional[str] = typer.Option(None, "--solver", help="GTSAM solver: lm | isam2 | window."),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Use only the first N frames (data.max_frames)."),
+    config: Optional[str] = ConfigOption,
+    set_: Optional[List[str]] = SetOption,
+) -> None:
+    """Run front-end, back-end, imperative learning and evaluation on a sequence (preset: from its format)."""
+    from islam_gtsam.config import load_config
+    from islam_gtsam.pipeline import default_preset, run_sequence
+
+    flags = {"learning.iterations": iterations, "backend.backend": backend, "backend.solver": solver,
+             "data.max_frames": max_frames}
+    overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
+    cfg = load_config(config or default_preset(sequence), overrides)
+    bars = _StageBars()
+    try:
+        result = run_sequence(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars)
+    finally:
+        bars.close()
+    _echo_run(result)
+
+
+@app.command("demo")
+def demo_cmd(
+    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Output folder; the sequence goes to OUT/sequence."),
+    config: Optional[str] = ConfigOption,
+    set_: Optional[List[str]] = SetOption,
+) -> None:
+    """Synthesize a short stereo-inertial sequence and run the whole system on it; prints before/after ATE."""
+    from islam_gtsam.demo import demo_config, run_demo
+
+    cfg = demo_config(config, parse_overrides(set_))
+    bars = _StageBars()
+    try:
+        result = run_demo(out, cfg, progress=bars)
+    finally:
+        bars.close()
+    _echo_run(result)
+
+
 @app.command("synth")
 def synth_cmd(
     out: Path = typer.Argument(..., help="Output folder (absent or empty); EuRoC ASL layout."),
@@ -87,12 +164,18 @@ def synth_cmd(
              "sim.real_imu": real_imu or None, "sim.depth": depth or None, "sim.flow": flow or None, "seed": seed}
     overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
     cfg = load_config(config, overrides)
-    with tqdm(total=0, unit="frame", desc="synth") as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
+    bars: list = []  # the bar opens with the first frame, after the plan (and its errors)
 
+    def progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, unit="frame", desc="synth"))
+        bars[0].update(done - bars[0].n)
+
+    try:
         path = synthesize(out, cfg.sim, cfg.seed, progress=progress, config_yaml=to_yaml(cfg))
+    finally:
+        for bar in bars:
+            bar.close()
     typer.echo(f"wrote {path}")
 
 

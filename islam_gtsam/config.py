@@ -39,7 +39,7 @@ class DataConfig:
     start_frame: int = _f(0, "First stereo frame used.")
     max_frames: int = _f(0, "Number of frames used after start_frame (0 = all).")
     stride: int = _f(1, "Use every stride-th frame.")
-    groundtruth: str = _f("", "Optional ground-truth trajectory file (TUM) overriding the sequence's own.")
+    groundtruth: str = _f("", "Optional ground truth of the body (TUM, or EuRoC csv with velocities) overriding the sequence's own.")
     max_imu_gap_s: float = _f(0.05, "Largest allowed gap between IMU samples before the reader rejects the log.")
 
 
@@ -119,6 +119,11 @@ class LearningConfig:
     lr_imu: float = _f(3e-6, "Adam learning rate of the IMU denoiser.")
     gradient: Literal["one_step", "unrolled"] = _f("one_step", "One-step (stationary point) or unrolled gradient.")
     unrolled_iterations: int = _f(10, "Solver iterations differentiated through when gradient = unrolled.")
+    epoch_iterations: int = _f(1, "Imperative iterations per epoch; schedule 'alternate' trains VO on even epochs, IMU on odd ones.")
+    one_step_method: Literal["torch", "gtsam"] = _f(
+        "torch", "One-step dL/dz from torch autograd of U at P*, or injected from GTSAM's linearization (equal; tested).")
+    unrolled_damping: float = _f(1e-4, "Marquardt damping of the unrolled Gauss-Newton steps.")
+    max_grad_norm: float = _f(0.0, "Clip each network's gradient to this norm before the Adam step (0 = no clipping).")
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ def detect_format(path: str | Path) -> str:
         raise IslamError(f"{root}: is a file; give the sequence folder")
     if (root / "mav0" / "cam0").is_dir() or ((root / "cam0").is_dir() and (root / "cam1").is_dir()):
         return "euroc"
-    if (root / "image_00").is_dir() and (root / "oxts").is_dir():
+    if (root / "image_00" / "data").is_dir() or ((root / "image_00").is_dir() and (root / "oxts").is_dir()):
         return "kitti_raw"
     if (root / "image_0").is_dir() and (root / "image_1").is_dir():
         return "kitti"

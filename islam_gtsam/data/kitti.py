@@ -14,7 +14,8 @@ ground truth and stamps are matched by frame index N. Frames without a right ima
 with `Sequence.left(k)`; `stereo(k)` on them is an IslamError.
 
 KITTI raw (`<date>/<date>_drive_XXXX_sync/`): `image_00/`, `image_01/` (`data/*.png`,
-`timestamps.txt`), `oxts/` (`data/*.txt`, `timestamps.txt`), calibration `calib_cam_to_cam.txt`,
+`timestamps.txt`), `oxts/` (`data/*.txt`, `timestamps.txt`; without it the drive has no IMU and
+no ground truth), calibration `calib_cam_to_cam.txt`,
 `calib_imu_to_velo.txt`, `calib_velo_to_cam.txt` in the date folder (or the drive folder). A
 sibling `..._extract/oxts/` (100 Hz) is preferred over the synced 10 Hz one when present.
 body = IMU; T_body_cam0 = (R_rect_00 T_cam0_velo T_velo_imu)^-1; gyro (wf, wl, wu) and specific
@@ -325,16 +326,20 @@ def read_kitti_raw(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
     calib_dir = drive if (drive / "calib_cam_to_cam.txt").is_file() else drive.parent
     camera, baseline_m, T_imu_cam0 = read_kitti_raw_calibration(calib_dir)
     oxts_dir = _raw_oxts_dir(drive)
-    imu_t_ns, packets = read_oxts(oxts_dir)
-    imu = ImuSamples(imu_t_ns, packets[:, 20:23].copy(), packets[:, 14:17].copy())
-    check_imu(imu, max_imu_gap_s, str(oxts_dir))
-    groundtruth = GroundTruth(imu_t_ns.copy(), oxts_to_poses(packets),
-                              v_world=packets[:, [7, 6, 10]].copy())  # (ve, vn, vu): ENU world
+    imu, groundtruth = None, None
+    if oxts_dir.is_dir():
+        imu_t_ns, packets = read_oxts(oxts_dir)
+        imu = ImuSamples(imu_t_ns, packets[:, 20:23].copy(), packets[:, 14:17].copy())
+        check_imu(imu, max_imu_gap_s, str(oxts_dir))
+        groundtruth = GroundTruth(imu_t_ns.copy(), oxts_to_poses(packets),
+                                  v_world=packets[:, [7, 6, 10]].copy())  # (ve, vn, vu): ENU world
+    else:
+        log.warning("%s: no oxts/ folder; the drive has neither IMU nor ground truth", drive)
     return Sequence(
         name=drive.name, format="kitti_raw", root=str(drive), t_ns=t_ns, camera=camera,
         baseline_m=baseline_m, T_body_cam0=T_imu_cam0, load_stereo=_pair_loader(left, right),
         load_left=lambda k: read_gray(left[k]), imu=imu, groundtruth=groundtruth,
-        metadata={"source": "KITTI raw", "oxts": str(oxts_dir),
+        metadata={"source": "KITTI raw", "oxts": str(oxts_dir) if imu is not None else "",
                   "world": "ENU (Mercator) at the first OXTS position, z up"},
     )
 

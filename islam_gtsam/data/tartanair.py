@@ -1,7 +1,9 @@
 """TartanAir reader: `image_left/`, `image_right/`, `pose_left.txt` (NED), optional `imu/`.
 
-Frames: `image_left/*.png` and `image_right/*.png` sorted by name (equal counts), 640x480,
-fx = fy = 320, cx = 320, cy = 240, baseline 0.25 m (the dataset's fixed rig). TartanAir has no
+Frames: `image_left/*.png` and `image_right/*.png` sorted by name (equal counts). Every TartanAir
+camera is a 90 deg horizontal-FoV pinhole, so the intrinsics follow from the image size W x H:
+fx = fy = W / 2, cx = W / 2, cy = H / 2 (640x480: 320, 320, 320, 240; TartanAir v2's 640x640:
+cx = cy = 320); baseline 0.25 m (the dataset's fixed rig). TartanAir has no
 frame stamps; frames are at 10 Hz from t = 0 (the dataset's rate) unless a `times.txt` (seconds,
 one per frame) lies in the folder.
 
@@ -11,11 +13,13 @@ z down. The project uses a z-up world and the optical camera frame, so
     world = NED rotated 180 deg about x (x north, y west, z up):  T_world_ned = diag(1, -1, -1)
     cam0  = optical (x right, y down, z forward):  R_nedcam_cam0 = [[0,0,1],[1,0,0],[0,1,0]]
     T_world_cam0 = T_world_ned @ T_ned_nedcam @ T_nedcam_cam0.
-body = cam0 (T_body_cam0 = I): TartanAir's IMU is synthesised at the left camera.
+body = cam0 (T_body_cam0 = I): the IMU is taken to sit at the left camera.
 
-IMU (`imu/`), two layouts are understood; anything else is ignored with a warning:
+IMU (`imu/`), two layouts are understood; anything else is ignored with a warning. TartanAir's IMU
+is simulated, not measured; the frame and gravity conventions below are this reader's documented
+ASSUMPTIONS about those files (no real TartanAir folder was available to check them):
 1. `acc.npy` [M, 3] (specific force, gravity included) and `gyro.npy` [M, 3] in the NED camera body
-   frame (TartanAir v2), with `imu_time.npy` (or `time.npy`, seconds) when present, else evenly
+   frame (x forward, y right, z down; TartanAir v2), with `imu_time.npy` (or `time.npy`, seconds) when present, else evenly
    spaced from t = 0 at frame_rate * round(M / N) Hz (v2 logs 10 samples per frame at 100 Hz).
 2. `accel_left.npy`, `gyro_left.npy` [N, 3] and optional `vel_left.npy` (the iSLAM authors'
    layout): one sample per frame, in the optical camera frame, acceleration WITHOUT gravity
@@ -40,7 +44,6 @@ from islam_gtsam.geometry.lie import make_se3, quat_xyzw_to_rotmat
 log = logging.getLogger(__name__)
 
 FRAME_RATE_HZ = 10.0
-CAMERA = PinholeCamera(320.0, 320.0, 320.0, 240.0, 640, 480)
 BASELINE_M = 0.25
 T_WORLD_NED = np.diag([1.0, -1.0, -1.0, 1.0])
 R_NEDCAM_CAM0 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -53,6 +56,22 @@ def ned_poses_to_world_cam0(pose_ned: np.ndarray) -> np.ndarray:
     quat_xyzw = pose_ned[:, 3:7] / np.linalg.norm(pose_ned[:, 3:7], axis=1, keepdims=True)
     T_ned_nedcam = make_se3(quat_xyzw_to_rotmat(quat_xyzw), pose_ned[:, 0:3])
     return T_WORLD_NED @ T_ned_nedcam @ make_se3(R_NEDCAM_CAM0, np.zeros(3))
+
+
+def camera_for_size(width_px: int, height_px: int) -> PinholeCamera:
+    """TartanAir's 90 deg horizontal-FoV pinhole for a W x H image (640x480 -> fx = fy = cx = 320, cy = 240)."""
+    return PinholeCamera(width_px / 2.0, width_px / 2.0, width_px / 2.0, height_px / 2.0, width_px, height_px)
+
+
+def _checked_loader(files: list[Path], shape: tuple[int, int]):
+    def load(k: int) -> np.ndarray:
+        image = read_gray(files[k])
+        if image.shape != shape:
+            raise IslamError(f"{files[k]}: image is {image.shape[1]}x{image.shape[0]}, "
+                             f"the sequence's first frame is {shape[1]}x{shape[0]}")
+        return image
+
+    return load
 
 
 def _images(folder: Path) -> list[Path]:
@@ -159,10 +178,12 @@ def read_tartanair(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
     if (root / "imu").is_dir():
         imu, v_world = read_tartanair_imu(root / "imu", t_ns, T_world_cam0, max_imu_gap_s)
     groundtruth = None if T_world_cam0 is None else GroundTruth(t_ns.copy(), T_world_cam0, v_world)
+    first = read_gray(left[0])  # one read for the size; frames stay lazy
+    load_left, load_right = _checked_loader(left, first.shape), _checked_loader(right, first.shape)
     return Sequence(
         name=f"{root.parent.parent.name}_{root.parent.name}_{root.name}".strip("_"), format="tartanair",
-        root=str(root), t_ns=t_ns, camera=CAMERA, baseline_m=BASELINE_M, T_body_cam0=np.eye(4),
-        load_stereo=lambda k: (read_gray(left[k]), read_gray(right[k])), load_left=lambda k: read_gray(left[k]),
+        root=str(root), t_ns=t_ns, camera=camera_for_size(first.shape[1], first.shape[0]), baseline_m=BASELINE_M,
+        T_body_cam0=np.eye(4), load_stereo=lambda k: (load_left(k), load_right(k)), load_left=load_left,
         imu=imu, groundtruth=groundtruth,
         metadata={"source": "TartanAir", "world": "NED rotated 180 deg about x (x north, y west, z up)"},
     )

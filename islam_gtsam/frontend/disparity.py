@@ -33,20 +33,27 @@ class SGBMDisparity:
     """OpenCV semi-global block matching (Hirschmueller 2008).
 
     Args:
-        max_disparity_px: search range (rounded up to a multiple of 16).
+        max_disparity_px: search range in input pixels (rounded up to a multiple of 16 at the
+            matching resolution).
         block_size: matching window (odd).
         mode: 'sgbm' (5 directions) | 'hh' (8 directions, slower) | '3way' (fastest).
+        downscale: match at 1/downscale of the input and upsample the result (nearest, values
+            x downscale). The front-end only needs disparity at 1/4 of the working size, and
+            matching 640x448 at full size costs ~8x more (0.3-0.5 s vs 0.06 s per pair on 2 cores).
     """
 
     _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
               "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY}
 
-    def __init__(self, max_disparity_px: int = 128, block_size: int = 5, mode: str = "sgbm"):
+    def __init__(self, max_disparity_px: int = 128, block_size: int = 5, mode: str = "sgbm", downscale: int = 2):
         if mode not in self._MODES:
             raise IslamError(f"unknown SGBM mode '{mode}'; choose one of {', '.join(self._MODES)}")
         if block_size < 1 or block_size % 2 == 0:
             raise IslamError(f"SGBM block_size must be odd and positive, got {block_size}")
-        num = int(np.ceil(max(16, max_disparity_px) / 16.0)) * 16
+        if downscale < 1:
+            raise IslamError(f"SGBM downscale must be >= 1, got {downscale}")
+        self.downscale = int(downscale)
+        num = int(np.ceil(max(16, max_disparity_px / downscale) / 16.0)) * 16
         self.name = f"sgbm-{mode}"
         self._sgbm = cv2.StereoSGBM_create(
             minDisparity=0, numDisparities=num, blockSize=block_size,
@@ -57,9 +64,18 @@ class SGBMDisparity:
         a, b = to_gray_u8(left), to_gray_u8(right)
         if a.shape != b.shape:
             raise IslamError(f"left and right images differ in size: {a.shape} vs {b.shape}")
+        f = self.downscale
+        H, W = a.shape
+        if f > 1:
+            if H % f or W % f:
+                raise IslamError(f"image {W}x{H} is not divisible by the SGBM downscale {f}; resize it first")
+            a = cv2.resize(a, (W // f, H // f), interpolation=cv2.INTER_AREA)
+            b = cv2.resize(b, (W // f, H // f), interpolation=cv2.INTER_AREA)
         raw = self._sgbm.compute(a, b)  # int16, 4 fractional bits; invalid < 0
-        disp = raw.astype(np.float32) / 16.0
+        disp = raw.astype(np.float32) * (f / 16.0)
         disp[raw <= 0] = np.nan
+        if f > 1:
+            disp = np.repeat(np.repeat(disp, f, axis=0), f, axis=1)
         return torch.from_numpy(disp)
 
 

@@ -23,6 +23,8 @@ from islam_gtsam.frontend.torch_lie import so3_log
 
 log = logging.getLogger(__name__)
 
+INVALID_SIGMA = 1e3  # sigma (rad, m, m/s) given to flagged intervals: no information
+
 
 @dataclass
 class ImuMeasurements:
@@ -40,12 +42,21 @@ class ImuMeasurements:
     valid: torch.Tensor
 
     def to_problem_arrays(self) -> dict[str, np.ndarray | None]:
-        """float64 numpy arrays keyed as PVGOProblem's fields (plus 'imu_valid')."""
+        """float64 numpy arrays keyed as PVGOProblem's fields (plus 'imu_valid').
+
+        Flagged intervals never carry their (possibly non-finite) numbers on: they become the
+        zero-motion delta with an uninformative covariance (INVALID_SIGMA^2 on the diagonal).
+        """
         def np64(x: torch.Tensor | None) -> np.ndarray | None:
-            return None if x is None else x.detach().cpu().double().numpy()
-        return {"dt_s": np64(self.dt_s), "dR_imu": np64(self.dR), "dp_imu": np64(self.dp),
-                "dv_imu": np64(self.dv), "cov_imu": np64(self.cov),
-                "imu_valid": self.valid.detach().cpu().numpy().astype(bool)}
+            return None if x is None else x.detach().cpu().double().numpy().copy()
+        valid = self.valid.detach().cpu().numpy().astype(bool)
+        dR, dp, dv, cov = np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov)
+        bad = ~valid
+        dR[bad], dp[bad], dv[bad] = np.eye(3), 0.0, 0.0
+        if cov is not None:
+            cov[bad] = np.eye(9) * INVALID_SIGMA**2
+        return {"dt_s": np64(self.dt_s), "dR_imu": dR, "dp_imu": dp, "dv_imu": dv, "cov_imu": cov,
+                "imu_valid": valid}
 
 
 def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:
@@ -97,10 +108,28 @@ class ImuFrontend:
             gyro_var, acc_var = self.gyro_var, self.acc_var
         pre = preintegrate(imu.t_ns, gyro, acc, np.asarray(t_cam_ns, dtype=np.int64), bias_gyro, bias_acc,
                            gyro_var, acc_var, scheme=self.scheme, max_gap_s=self.max_gap_s)
-        valid = pre.valid & self._plausible(pre)
+        valid = pre.valid & self._plausible(pre) & self._samples_ok(imu, t_cam_ns)
         if not bool(valid.all()):
             log.warning("IMU: %d of %d intervals flagged as unusable", int((~valid).sum()), len(valid))
         return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid)
+
+    def _samples_ok(self, imu: ImuSamples, t_cam_ns: np.ndarray) -> torch.Tensor:
+        """False for intervals holding a non-finite or out-of-range raw sample.
+
+        Checked on the samples themselves: a burst of rotation can wrap around 2 pi and leave
+        a harmless-looking dR.
+        """
+        gyro, acc = np.asarray(imu.gyro_rad_s), np.asarray(imu.accel_m_s2)
+        bad = ~(np.isfinite(gyro).all(1) & np.isfinite(acc).all(1))
+        with np.errstate(invalid="ignore"):
+            bad |= np.linalg.norm(gyro, axis=1) > self.max_rate_rad_s
+            bad |= np.linalg.norm(acc, axis=1) > self.max_accel_m_s2
+        cum = np.concatenate([[0], np.cumsum(bad)])
+        t_cam_ns = np.asarray(t_cam_ns, dtype=np.int64)
+        # samples used by interval k: the one held at t_k (index first - 1) up to those before t_k+1
+        first = np.clip(np.searchsorted(imu.t_ns, t_cam_ns[:-1], side="right") - 1, 0, len(bad))
+        last = np.searchsorted(imu.t_ns, t_cam_ns[1:], side="left")
+        return torch.as_tensor(cum[np.maximum(last, first + 1)] - cum[first] == 0)
 
     def _plausible(self, pre: Preintegrated) -> torch.Tensor:
         """Bounded rotation and velocity change per interval; finite, positive-diagonal covariance."""

@@ -121,6 +121,7 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     baseline = sim.baseline_m or preset.baseline_m
     rate = sim.camera_rate_hz or preset.rate_hz
     t_ns, T, src, described = _source(sim, preset.T_body_cam0, preset.body_height_m, rng["trajectory"])
+    t_file0 = int(t_ns[0])
     t_ns, T = _fit_window(t_ns, T, sim, src)
     t_origin = int(t_ns[0])
     t_s = (t_ns - t_origin) * 1e-9
@@ -134,7 +135,8 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     noise = read_imu_yaml(sim.imu_yaml) if sim.imu_yaml else ImuNoise()
     noise = noise.scaled(sim.imu_noise_scale)
     margin_ns = int(round(spline.dt_s * 1e9))  # one knot inside each end
-    t_lo = t_origin + margin_ns + (int(sim.start_s * 1e9) if src is not None else int(1e9))
+    # Profiles are sampled 1 s beyond both ends; a file starts sim.start_s after its first pose.
+    t_lo = max(t_origin + margin_ns, t_file0 + (int(sim.start_s * 1e9) if src is not None else int(1e9)))
     t_hi = t_origin + int(spline.t_end_s * 1e9) - margin_ns
     if src is None or sim.duration_s:
         duration = sim.duration_s or PROFILE_DEFAULT_DURATION_S

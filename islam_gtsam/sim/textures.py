@@ -47,7 +47,8 @@ def fractal_noise(rng: np.random.Generator, size: int = TEXTURE_SIZE, base_cells
 
 
 def _plaster(rng, s):
-    return 0.55 + 0.25 * fractal_noise(rng, s, 4, 7, 0.6)
+    """Stained plaster: broad blotches plus fine grain (the grain is what flow locks on to)."""
+    return 0.3 + 0.35 * fractal_noise(rng, s, 4, 4, 0.5) + 0.3 * fractal_noise(rng, s, 32, 4, 0.7)
 
 
 def _floor_tiles(rng, s):

@@ -98,7 +98,7 @@ def room_world(path_world: np.ndarray, rng: np.random.Generator, clearance_m: fl
             half[axis] = rng.uniform(0.03, 0.15)
             c[axis] = lo[axis] + half[axis] if rng.random() < 0.5 else hi[axis] - half[axis]
         else:
-            c[2] = lo[2] + half[2] if rng.random() < 0.7 else c[2]  # most stand on the floor
+            c[2] = lo[2] + half[2]  # furniture and crates stand on the floor
         R = np.eye(3) if on_wall else _yaw(float(rng.uniform(-np.pi, np.pi)))
         if not _clear_of_path(c, R, half, path_world, clearance_m):
             continue

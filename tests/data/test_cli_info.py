@@ -20,6 +20,7 @@ def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
     return int(exc.value.code or 0), out, err
 
 
+@pytest.mark.data
 def test_info_euroc_with_groundtruth(real_data, capsys):
     gt = real_data("euroc/groundtruth") / "V1_01_easy.csv"
     code, out, _ = run_cli(["info", str(real_data("euroc/V1_01_easy_micro")), "--groundtruth", str(gt)], capsys)
@@ -40,6 +41,7 @@ def test_info_euroc_with_groundtruth(real_data, capsys):
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
 
 
+@pytest.mark.data
 def test_info_kitti_frames_and_frame_selection(real_data, capsys):
     code, out, _ = run_cli(["info", str(real_data("kitti/06_frames")), "--set", "data.max_frames=2"], capsys)
     assert code == 0

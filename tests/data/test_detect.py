@@ -3,8 +3,6 @@ ground-truth files (TUM .txt and .csv of the same runs must agree)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
@@ -19,6 +17,7 @@ from tests.data.test_tartanair import ned_rows, write_tartanair
 V1_01 = "euroc/V1_01_easy_micro"
 
 
+@pytest.mark.data
 def test_detect_each_layout(tmp_path, rng, real_data):
     assert detect_format(real_data(V1_01)) == "euroc"
     assert detect_format(real_data(V1_01) / "mav0") == "euroc"
@@ -48,6 +47,7 @@ def test_detect_bad_paths(tmp_path):
         detect_format(tmp_path / "dataset")
 
 
+@pytest.mark.data
 def test_open_sequence_frame_selection(real_data):
     full = open_sequence(real_data(V1_01))
     sub = open_sequence(real_data(V1_01), DataConfig(start_frame=10, max_frames=5, stride=2))
@@ -61,11 +61,13 @@ def test_open_sequence_frame_selection(real_data):
         open_sequence(real_data(V1_01), DataConfig(stride=0))
 
 
+@pytest.mark.data
 def test_open_sequence_format_override(tmp_path, rng, real_data):
     with pytest.raises(IslamError, match="not an EuRoC ASL folder"):
         open_sequence(real_data("kitti/06_frames"), DataConfig(format="euroc"))
 
 
+@pytest.mark.data
 def test_groundtruth_override_tum_and_csv_agree(real_data):
     gt_dir = real_data("euroc/groundtruth")
     tum = open_sequence(real_data(V1_01), DataConfig(groundtruth=str(gt_dir / "V1_01_easy.txt")))
@@ -83,6 +85,7 @@ def test_groundtruth_override_tum_and_csv_agree(real_data):
 
 
 @pytest.mark.parametrize("name", ["MH_01_easy", "MH_04_difficult", "V1_02_medium", "V1_03_difficult"])
+@pytest.mark.data
 def test_euroc_groundtruth_files(real_data, name):
     gt_dir = real_data("euroc/groundtruth")
     tum = read_groundtruth_file(gt_dir / f"{name}.txt")
@@ -103,6 +106,7 @@ def test_euroc_groundtruth_files(real_data, name):
         assert np.median(error) < 0.01 < np.median(np.linalg.norm(v_fd, axis=1))
 
 
+@pytest.mark.data
 def test_groundtruth_override_of_another_sequence_is_refused(real_data):
     other = real_data("euroc/groundtruth") / "MH_01_easy.txt"
     with pytest.raises(IslamError, match="does not overlap the frames"):

@@ -39,6 +39,7 @@ def v1_01(request):
     return read_euroc(_require(data_root() / V1_01))
 
 
+@pytest.mark.data
 def test_real_v1_01_frames_rates_and_skipped_rows(real_data, caplog):
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.data.euroc"):
         seq = read_euroc(real_data(V1_01))
@@ -51,6 +52,7 @@ def test_real_v1_01_frames_rates_and_skipped_rows(real_data, caplog):
     np.testing.assert_array_equal(seq.gravity_world, [0.0, 0.0, -9.81])
 
 
+@pytest.mark.data
 def test_real_v1_01_rectified_rows_agree_and_baseline(v1_01):
     seq = v1_01
     assert seq.baseline_m == pytest.approx(0.110, abs=0.001)
@@ -69,6 +71,7 @@ def test_real_v1_01_rectified_rows_agree_and_baseline(v1_01):
         assert np.median(np.abs(raw_dy)) > 5.0
 
 
+@pytest.mark.data
 def test_real_v1_01_T_body_cam0_is_the_rectified_left_camera(v1_01, real_data):
     mav = real_data(V1_01) / "mav0"
     T_B_c1 = read_camera_yaml(mav / "cam1" / "sensor.yaml").T_body_cam
@@ -82,6 +85,7 @@ def test_real_v1_01_T_body_cam0_is_the_rectified_left_camera(v1_01, real_data):
     assert 1e-4 < angle < np.deg2rad(3)
 
 
+@pytest.mark.data
 def test_real_v1_01_frames_are_read_lazily(real_data, monkeypatch):
     calls = []
     original = euroc.read_gray
@@ -92,6 +96,7 @@ def test_real_v1_01_frames_are_read_lazily(real_data, monkeypatch):
     assert len(calls) == 2 and "cam0" in str(calls[0]) and "cam1" in str(calls[1])
 
 
+@pytest.mark.data
 def test_real_v1_02_imu_agrees_with_gt0(real_data):
     mav = real_data("euroc/V1_02_medium_40s") / "mav0"
     imu = read_imu_csv(mav / "imu0" / "data.csv", max_gap_s=0.05)

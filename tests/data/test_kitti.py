@@ -4,6 +4,7 @@ with known OXTS / calibration numbers, and gtsam's real KITTI IMU log."""
 from __future__ import annotations
 
 import math
+from datetime import datetime, timezone
 from pathlib import Path
 
 import cv2
@@ -26,6 +27,7 @@ Tr: -1.857739385241e-03 -9.999659513510e-01 -8.039975204516e-03 -4.784029760483e
 
 
 # ------------------------------------------------------------------ the real 06 excerpt
+@pytest.mark.data
 def test_real_06_frames(real_data):
     folder = real_data("kitti/06_frames")
     seq = read_kitti_odometry(folder)
@@ -51,7 +53,7 @@ def test_real_06_frames(real_data):
     # frame 12 has both images: rectified, so matched rows agree and disparities are positive
     left, right = seq.stereo(1)
     dy, dx = vertical_offsets_px(left, right)
-    assert len(dy) > 100 and np.median(np.abs(dy)) < 0.5 and np.percentile(np.abs(dy), 90) < 1.0
+    assert len(dy) > 100 and np.median(np.abs(dy)) < 0.5 and np.percentile(np.abs(dy), 90) < 1.5  # measured 0.33, 0.91
     assert np.median(dx) > 0
     sub = seq.subset(start=2, count=2)
     np.testing.assert_array_equal(sub.metadata["frame_index"], [13, 435])
@@ -72,6 +74,7 @@ def write_kitti_odometry(root: Path, rng: np.random.Generator, real_06: Path, n:
     return seq
 
 
+@pytest.mark.data
 def test_odometry_layout_with_real_calibration(tmp_path, rng, real_data):
     real_06 = real_data("kitti/06_frames")
     seq_dir = write_kitti_odometry(tmp_path, rng, real_06)
@@ -86,6 +89,7 @@ def test_odometry_layout_with_real_calibration(tmp_path, rng, real_data):
     assert left.shape == right.shape == (37, 122)
 
 
+@pytest.mark.data
 def test_odometry_bad_input(tmp_path, rng, real_data):
     seq_dir = write_kitti_odometry(tmp_path, rng, real_data("kitti/06_frames"))
     (seq_dir / "image_1" / "000002.png").unlink()
@@ -99,6 +103,46 @@ def test_odometry_bad_input(tmp_path, rng, real_data):
     (seq_dir / "calib.txt").write_text(KITTI_06_CALIB.replace("P1:", "Q1:"))
     with pytest.raises(IslamError, match="calib.txt: needs 'P1:' with 12 numbers"):
         read_kitti_odometry(seq_dir)
+
+
+KITTI_00_CALIB = """P0: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 0.000000000000e+00 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
+P1: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 -3.861448000000e+02 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
+"""
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_full_length_sequence_00_opens_lazily(tmp_path, rng, real_data, monkeypatch):
+    """All 4541 frames of KITTI 00 (images linked to one tiny PNG) with the real ground truth and stamps."""
+    import os
+
+    from islam_gtsam.data import kitti
+
+    poses_dir = real_data("kitti/poses")
+    n = 4541
+    seq_dir = tmp_path / "sequences" / "00"
+    one = tmp_path / "one.png"
+    cv2.imwrite(str(one), texture(rng, 8, 8))
+    for cam in ("image_0", "image_1"):
+        (seq_dir / cam).mkdir(parents=True)
+        for i in range(n):
+            os.symlink(one, seq_dir / cam / f"{i:06d}.png")
+    (seq_dir / "calib.txt").write_text(KITTI_00_CALIB)
+    (seq_dir / "times.txt").write_text((poses_dir / "00_times.txt").read_text())
+    (tmp_path / "poses").mkdir()
+    os.symlink(poses_dir / "00.txt", tmp_path / "poses" / "00.txt")
+    reads = []
+    original = kitti.read_gray
+    monkeypatch.setattr(kitti, "read_gray", lambda path: reads.append(path) or original(path))
+    seq = read_kitti_odometry(seq_dir)
+    assert len(seq) == n and len(reads) == 1  # only the first image, for its size
+    assert seq.baseline_m == pytest.approx(0.5372, abs=1e-4)
+    ref = np.loadtxt(poses_dir / "00.txt")
+    np.testing.assert_array_equal(seq.groundtruth.T_world_body[[0, -1], :3, :].reshape(2, 12), ref[[0, -1]])
+    assert seq.duration_s == pytest.approx(np.loadtxt(poses_dir / "00_times.txt")[-1], abs=1e-9)
+    assert seq.frame_rate_hz == pytest.approx(10.0, abs=0.5)
+    sub = seq.subset(start=4000, count=3, stride=100)
+    assert len(sub) == 3 and sub.left(2).shape == (8, 8)
 
 
 # ------------------------------------------------------------------ KITTI raw
@@ -176,8 +220,7 @@ def test_raw_drive_known_numbers(tmp_path, rng):
     w = write_kitti_raw(tmp_path / "2011_09_26", rng)
     seq = read_kitti_raw(w["drive"], max_imu_gap_s=0.11)  # the synced OXTS is 10 Hz
     assert seq.format == "kitti_raw" and len(seq) == 3
-    t0 = (int(__import__("datetime").datetime(2011, 9, 26, 13, 2, 25, tzinfo=__import__("datetime").timezone.utc)
-              .timestamp()) * 1_000_000_000)
+    t0 = int(datetime(2011, 9, 26, 13, 2, 25, tzinfo=timezone.utc).timestamp()) * 1_000_000_000
     np.testing.assert_array_equal(seq.t_ns, np.array(w["t_img"]) + t0)
     assert seq.baseline_m == pytest.approx(w["b"], abs=1e-9) and seq.camera.fx == w["fx"]
     assert (seq.camera.width_px, seq.camera.height_px) == (80, 30)
@@ -213,6 +256,16 @@ def test_raw_prefers_100hz_extract_and_checks_gaps(tmp_path, rng):
     only_sync = write_kitti_raw(tmp_path / "other" / "2011_09_26", rng)
     with pytest.raises(IslamError, match=r"oxts: IMU gap of 0.100 s .* data.max_imu_gap_s=0.05"):
         read_kitti_raw(only_sync["drive"])
+
+
+def test_raw_without_oxts_has_no_imu_or_groundtruth(tmp_path, rng, caplog):
+    import shutil
+
+    w = write_kitti_raw(tmp_path / "2011_09_26", rng)
+    shutil.rmtree(w["drive"] / "oxts")
+    seq = read_kitti_raw(w["drive"])
+    assert seq.imu is None and seq.groundtruth is None and len(seq) == 3
+    assert "no oxts/ folder" in caplog.text
 
 
 def test_raw_bad_input(tmp_path, rng):

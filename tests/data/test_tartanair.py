@@ -42,8 +42,8 @@ def test_frames_poses_and_calibration(tmp_path, rng):
     seq = read_tartanair(write_tartanair(tmp_path / "P000", rng, pose))
     assert seq.format == "tartanair" and len(seq) == 4
     np.testing.assert_array_equal(seq.t_ns, [0, 100_000_000, 200_000_000, 300_000_000])
-    cam = seq.camera
-    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.width_px, cam.height_px) == (320, 320, 320, 240, 640, 480)
+    cam = seq.camera  # 90 deg horizontal FoV at the written 64x48
+    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.width_px, cam.height_px) == (32, 32, 32, 24, 64, 48)
     assert seq.baseline_m == 0.25 and seq.imu is None
     T = seq.groundtruth.T_world_body
     # altitude 5 m (NED z = -5) is world z = +5; north stays +x; east is world -y
@@ -91,6 +91,22 @@ def test_imu_islam_layout_restores_gravity(tmp_path, rng):
         np.testing.assert_allclose(R @ seq.imu.accel_m_s2[k] + seq.gravity_world, 0.0, atol=1e-12)
     # optical world (x=east, y=down, z=north) -> z-up world (x north, y west, z up)
     np.testing.assert_allclose(seq.groundtruth.v_world[0], [3.0, -1.0, -2.0], atol=1e-12)
+
+
+def test_full_size_intrinsics_and_size_check(tmp_path, rng):
+    root = tmp_path / "P004"
+    for side in ("left", "right"):
+        (root / f"image_{side}").mkdir(parents=True)
+        for i in range(2):
+            cv2.imwrite(str(root / f"image_{side}" / f"{i:06d}_{side}.png"), np.zeros((480, 640), np.uint8))
+    seq = read_tartanair(root)
+    cam = seq.camera
+    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.width_px, cam.height_px) == (320, 320, 320, 240, 640, 480)
+    assert seq.groundtruth is None
+    cv2.imwrite(str(root / "image_right" / "000001_right.png"), np.zeros((48, 64), np.uint8))
+    seq.stereo(0)
+    with pytest.raises(IslamError, match="000001_right.png: image is 64x48, the sequence's first frame is 640x480"):
+        seq.stereo(1)
 
 
 def test_bad_input(tmp_path, rng):

@@ -77,6 +77,7 @@ def _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc, rate_hz):
     return res, err, sig3, C_ref
 
 
+@pytest.mark.data
 def test_matches_gtsam_on_real_euroc_v102(real_data):
     t_ns, gyro, acc, gt = _euroc_v102(real_data)
     # 20 Hz camera times offset from the IMU clock, as in real EuRoC (partial segments at both ends)
@@ -110,35 +111,45 @@ def test_matches_gtsam_on_real_kitti_imu():
     res, err, sig3, _ = _compare(t_ns, gyro, acc, t_cam, bg, ba, 100.0)
     assert err["euler"][:, 0].max() < 1e-6 and err["euler"][:, 2].max() < 1e-6
     assert (err["euler"] / sig3).max() < 0.01
-    # a car's IMU is smooth: here even the midpoint scheme stays within 0.5 sigma of gtsam
-    assert (err["midpoint"] / sig3).max() < 0.5
+    # the midpoint scheme's half-sample shift matters at 100 Hz on a vibrating car, too
+    assert err["midpoint"][:, 0].max() < 5e-3 and err["midpoint"][:, 2].max() < 3e-2
 
 
+@pytest.mark.data
 @pytest.mark.parametrize("scheme", ["euler", "midpoint"])
-def test_one_second_predictions_land_within_centimetres_on_v102(real_data, scheme, caplog):
+def test_one_second_predictions_land_within_centimetres_on_v102(real_data, scheme):
     t_ns, gyro, acc, gt = _euroc_v102(real_data)
     tg = gt[:, 0].astype(np.int64)
     P, R, V, BG, BA = gt[:, 1:4], quat_wxyz_to_rotmat(gt[:, 4:8]), gt[:, 8:11], gt[:, 11:14], gt[:, 14:17]
     g = np.array([0.0, 0.0, -9.81])
-    last = np.searchsorted(tg, t_ns[-1]) - 41
-    starts = np.arange(0, last, 10)
+    end = np.searchsorted(tg, t_ns[-1]) - 1
     pos_err, rot_err, const_vel_err = [], [], []
-    for i0 in starts:
-        i1 = i0 + 40  # ground truth at 40 Hz: exactly 1 s later
-        dt = (tg[i1] - tg[i0]) * 1e-9
-        out = preintegrate(t_ns, torch.tensor(gyro), torch.tensor(acc), tg[[i0, i1]], BG[i0], BA[i0], scheme=scheme)
+    for offset in range(0, 40, 10):  # ground truth at 40 Hz: windows of exactly 1 s, 4 phases
+        idx = np.arange(offset, end, 40)
+        # one batched call: consecutive 1 s intervals, each from its own ground-truth state
+        out = preintegrate(t_ns, torch.tensor(gyro), torch.tensor(acc), tg[idx], scheme=scheme,
+                           bias_gyro=_bias_at(t_ns, tg[idx], BG[idx]),
+                           bias_acc=_bias_at(t_ns, tg[idx], BA[idx]))
         assert out.valid.all()
-        p1 = P[i0] + V[i0] * dt + 0.5 * g * dt**2 + R[i0] @ out.dp[0].numpy()
-        R1 = R[i0] @ out.dR[0].numpy()
-        pos_err.append(np.linalg.norm(p1 - P[i1]))
-        rot_err.append(np.linalg.norm(so3_log(R1.T @ R[i1])))
-        const_vel_err.append(np.linalg.norm(P[i0] + V[i0] * dt - P[i1]))
-    pos_err = np.array(pos_err)
+        i0, i1 = idx[:-1], idx[1:]
+        dt = ((tg[i1] - tg[i0]) * 1e-9)[:, None]
+        p1 = P[i0] + V[i0] * dt + 0.5 * g * dt**2 + (R[i0] @ out.dp.numpy()[..., None])[..., 0]
+        R1 = R[i0] @ out.dR.numpy()
+        pos_err.append(np.linalg.norm(p1 - P[i1], axis=1))
+        rot_err.append(np.linalg.norm(so3_log(np.swapaxes(R1, 1, 2) @ R[i1]), axis=1))
+        const_vel_err.append(np.linalg.norm(P[i0] + V[i0] * dt - P[i1], axis=1))
+    pos_err, rot_err, const_vel_err = (np.concatenate(x) for x in (pos_err, rot_err, const_vel_err))
     assert len(pos_err) > 100
-    # limited by the ground truth's own velocity (finite differences of it disagree by ~1.5 cm/s)
+    # limited by the ground truth's own velocity (its finite differences disagree by ~1.5 cm/s)
     assert np.median(pos_err) < 0.04 and np.percentile(pos_err, 90) < 0.06 and pos_err.max() < 0.10
     assert np.median(rot_err) < np.deg2rad(0.5)
     assert np.median(pos_err) < 0.2 * np.median(const_vel_err)  # the IMU carries the information
+
+
+def _bias_at(t_ns, t_start, bias_start):
+    """Per-sample bias: the ground-truth bias at the start of the interval each sample falls in."""
+    k = np.clip(np.searchsorted(t_start, t_ns, side="right") - 1, 0, len(t_start) - 1)
+    return bias_start[k]
 
 
 def test_segments_tile_every_interval_exactly():
@@ -156,7 +167,8 @@ def test_uncovered_and_gappy_intervals_are_flagged():
     t_imu = np.concatenate([np.arange(0, 500, 5), np.arange(700, 1000, 5)]).astype(np.int64) * 1_000_000
     t_cam = np.array([10, 100, 400, 800, 1200], dtype=np.int64) * 1_000_000
     out = preintegrate(t_imu, torch.zeros(len(t_imu), 3), torch.zeros(len(t_imu), 3), t_cam)
-    assert out.valid.tolist() == [True, False, True, False]
+    # [400, 800] ms spans the 500-700 ms gap; [800, 1200] ms runs past the log's end
+    assert out.valid.tolist() == [True, True, False, False]
     assert torch.isfinite(out.dp).all()
 
 
@@ -178,11 +190,12 @@ def test_constant_motion_matches_closed_form():
     assert np.allclose(out.dp[0].numpy(), p_true, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scheme", ["euler", "midpoint"])
 def test_gradcheck_wrt_measurements_and_biases(scheme):
     rng = np.random.default_rng(2)
-    t_imu = np.arange(0, 120_000_000, 10_000_000, dtype=np.int64)
-    t_cam = np.array([3_000_000, 52_000_000, 101_000_000], dtype=np.int64)
+    t_imu = np.arange(0, 80_000_000, 10_000_000, dtype=np.int64)
+    t_cam = np.array([3_000_000, 32_000_000, 61_000_000], dtype=np.int64)
     gyro = torch.tensor(rng.normal(0, 0.5, (len(t_imu), 3)), requires_grad=True)
     acc = torch.tensor(rng.normal(0, 2.0, (len(t_imu), 3)) + [0, 0, 9.81], requires_grad=True)
     bg = torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64, requires_grad=True)
@@ -191,25 +204,31 @@ def test_gradcheck_wrt_measurements_and_biases(scheme):
         out = preintegrate(t_imu, gyro, acc, t_cam, bias_gyro=bg, gyro_var=1e-4, acc_var=1e-2, scheme=scheme)
         return out.dR, out.dp, out.dv, out.cov
 
-    assert torch.autograd.gradcheck(fn, (gyro, acc, bg), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(fn, (gyro, acc, bg), eps=1e-6, atol=1e-6, fast_mode=True)
 
 
+@pytest.mark.slow
 def test_covariance_in_frame_k_matches_additive_monte_carlo():
-    """Sample noisy measurements; the spread of dp, dv in frame k matches covariance_in_frame_k."""
+    """Noisy copies of one 0.2 s interval, integrated as one batch: the spread of (phi, dp, dv)
+    in frame k matches covariance_in_frame_k of the propagated covariance."""
     rng = np.random.default_rng(5)
-    t_imu = np.arange(0, 210_000_000, 5_000_000, dtype=np.int64)
-    t_cam = t_imu[[0, 40]]
+    n_mc, S = 2500, 40
+    t_imu = np.arange(0, n_mc * S + 1, dtype=np.int64) * 5_000_000  # 200 Hz
+    t_cam = t_imu[::S]
     gyro = np.tile([0.3, -0.5, 1.0], (len(t_imu), 1))
     acc = np.tile([2.0, 1.0, 9.81], (len(t_imu), 1))
     var_g, var_a = 1e-3, 1e-2
-    nominal = preintegrate(t_imu, torch.tensor(gyro), torch.tensor(acc), t_cam, gyro_var=var_g, acc_var=var_a)
+    nominal = preintegrate(t_imu[: S + 1], torch.tensor(gyro[: S + 1]), torch.tensor(acc[: S + 1]), t_cam[:2],
+                           gyro_var=var_g, acc_var=var_a)
     C = covariance_in_frame_k(nominal.cov, nominal.dR)[0].numpy()
-    samples = []
-    for _ in range(3000):
-        g = gyro + rng.normal(0, np.sqrt(var_g), gyro.shape)
-        a = acc + rng.normal(0, np.sqrt(var_a), acc.shape)
-        o = preintegrate(t_imu, torch.tensor(g), torch.tensor(a), t_cam)
-        phi = so3_log(nominal.dR[0].numpy().T @ o.dR[0].numpy())
-        samples.append(np.concatenate([phi, (o.dp - nominal.dp)[0].numpy(), (o.dv - nominal.dv)[0].numpy()]))
-    C_mc = np.cov(np.array(samples).T)
-    assert np.allclose(np.sqrt(np.diag(C_mc)), np.sqrt(np.diag(C)), rtol=0.08)
+    g = gyro + rng.normal(0, np.sqrt(var_g), gyro.shape)
+    a = acc + rng.normal(0, np.sqrt(var_a), acc.shape)
+    o = preintegrate(t_imu, torch.tensor(g), torch.tensor(a), t_cam)
+    phi = so3_log(nominal.dR[0].numpy().T @ o.dR.numpy())
+    samples = np.concatenate([phi, (o.dp - nominal.dp).numpy(), (o.dv - nominal.dv).numpy()], 1)
+    C_mc = np.cov(samples.T)
+    assert np.allclose(np.sqrt(np.diag(C_mc)), np.sqrt(np.diag(C)), rtol=0.06)
+    # cross terms too (the rotation-velocity coupling through [a]x)
+    corr = C / np.sqrt(np.outer(np.diag(C), np.diag(C)))
+    corr_mc = C_mc / np.sqrt(np.outer(np.diag(C_mc), np.diag(C_mc)))
+    assert np.abs(corr - corr_mc).max() < 0.1

@@ -131,6 +131,7 @@ def test_shapes_are_checked():
         solve_scale(flow, depth, depth > 0, K, R, t[:, :2])
 
 
+@pytest.mark.data
 def test_real_kitti06_stereo_scale_within_2_percent(real_data):
     """DIS flow + SGBM depth on real KITTI 06 frames 12 -> 13 (the excerpt has the right image of
     12) at 640x448, ground-truth direction and rotation: the paper's closed form alone is ~15 %

@@ -185,8 +185,10 @@ def test_cli_errors_are_one_line(tmp_path, capsys, argv, message):
 
 
 def test_cli_renders_a_profile(tmp_path, capsys):
-    main(["synth", str(tmp_path / "street"), "--profile", "street", "--duration-s", "0.3", "--camera", "kitti",
-          "--width", "124", "--height", "38", "--seed", "2"])
+    with pytest.raises(SystemExit) as exc:
+        main(["synth", str(tmp_path / "street"), "--profile", "street", "--duration-s", "0.3", "--camera", "kitti",
+              "--width", "124", "--height", "38", "--seed", "2"])
+    assert exc.value.code == 0
     seq = open_sequence(tmp_path / "street")
     assert len(seq) == 4 and seq.baseline_m == pytest.approx(0.54)
     meta = json.loads((tmp_path / "street" / "metadata.json").read_text())

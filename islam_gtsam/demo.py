@@ -1,0 +1,78 @@
+"""`islam-gtsam demo`: synthesize a short stereo-inertial sequence, run the whole pipeline on it.
+
+OUT/sequence/   the synthetic sequence (EuRoC ASL layout, with ground truth); rendered once and
+                reused by later demos with the same settings (an interrupted render resumes)
+OUT/            the run's outputs (see islam_gtsam.pipeline): trajectories, metrics, plots, report.md
+
+The settings are the `synthetic` preset with the small-image overrides of `DEMO_OVERRIDES`
+(a 5 s drone-like flight in a room at 160 x 112 px), so the demo finishes in a few minutes on
+2 CPU cores; `--config` / `--set` override them like any run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any, Mapping
+
+from islam_gtsam.config import Config, load_config, to_yaml
+from islam_gtsam.errors import IslamError
+from islam_gtsam.pipeline import ProgressCallback, RunResult, run_sequence
+
+log = logging.getLogger(__name__)
+
+SEQUENCE_DIR = "sequence"
+DEMO_PRESET = "synthetic"
+DEMO_OVERRIDES: dict[str, Any] = {
+    "sim.profile": "room",
+    "sim.duration_s": 5.0,
+    "sim.width_px": 160,
+    "sim.height_px": 112,
+    # the front-end works at the rendered size: nothing is lost to resizing, flow and pose at 40 x 28
+    "data.image_width_px": 160,
+    "data.image_height_px": 112,
+    "learning.iterations": 2,
+}
+
+
+def demo_config(config: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
+    """The demo's config: `config` (default: the synthetic preset) < DEMO_OVERRIDES < overrides."""
+    cfg = load_config(config or DEMO_PRESET, {**DEMO_OVERRIDES, **dict(overrides or {})})
+    return cfg
+
+
+def ensure_sequence(sequence_dir: Path, cfg: Config, progress: ProgressCallback | None = None) -> Path:
+    """Render the demo sequence into sequence_dir unless a complete render with the same settings is there."""
+    from islam_gtsam.sim.synth import fingerprint, synthesize
+
+    wanted = fingerprint(cfg.sim, cfg.seed)
+    meta_path = sequence_dir / "metadata.json"
+    if meta_path.is_file():
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError):
+            meta = {}
+        if meta.get("complete") and meta.get("fingerprint") == wanted:
+            log.info("reusing the synthetic sequence in %s", sequence_dir)
+            return sequence_dir
+        raise IslamError(f"{sequence_dir} holds a sequence rendered with other settings; delete it or choose another --out")
+
+    def synth_progress(done: int, total: int) -> None:
+        if progress is not None:
+            progress("synth", done, total)
+
+    return synthesize(sequence_dir, cfg.sim, cfg.seed, progress=synth_progress, config_yaml=to_yaml(cfg))
+
+
+def run_demo(out_dir: str | Path, cfg: Config | None = None, progress: ProgressCallback | None = None) -> RunResult:
+    """Synthesize (if needed) and run the pipeline; returns the pipeline's RunResult."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise IslamError(f"output path {out_dir} is a file; give a folder for --out")
+    cfg = cfg or demo_config()
+    sequence = ensure_sequence(out_dir / SEQUENCE_DIR, cfg, progress)
+    return run_sequence(sequence, cfg, out_dir, progress)
+
+
+__all__ = ["DEMO_OVERRIDES", "demo_config", "ensure_sequence", "run_demo"]

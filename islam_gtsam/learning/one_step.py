@@ -1,0 +1,164 @@
+"""The one-step gradient of the bilevel problem (paper eq. 1-3, DESIGN.md section 1).
+
+    min_theta U(f_theta, P*)   s.t.   P* = argmin_P L(f_theta(x), P),   U = L.
+
+At the converged P* the graph is stationary, dL/dP* = 0, so the total derivative
+dU*/dtheta = dL/dz . dz/dtheta + dL/dP* . dP*/dtheta reduces to its first term: evaluate L with
+P* held constant (detached) and the measurements z live, and back-propagate. No derivative of
+the solver is needed (contrast learning/unrolled.py).
+
+Two equivalent ways to get dL/dz (both tested equal):
+- 'torch': L is re-evaluated in torch with the back-end's own residuals and weights
+  (`pvgo_residuals_torch`, `problem_weights`: the same noise models as the GTSAM graph, so
+  U == 2 * graph.error(P*)), and autograd gives dL/dz;
+- 'gtsam': GTSAM's converged linearization with respect to the measurements
+  (`measurement_linearization`: dL/dz = 2 rho' J_z^T r_w per factor) is injected as the
+  upstream gradient of the live tangents; torch only back-propagates it into theta.
+
+The weights / covariances are constants of U: letting the denoiser's covariances change U's
+weights would let it lower U by inflating them (a degenerate direction), so the covariances only
+shape the solve (as in the paper, whose U uses the fixed weights w1..w4).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
+from islam_gtsam.config import BackendConfig
+from islam_gtsam.errors import IslamError
+from islam_gtsam.geometry import convert
+from islam_gtsam.learning.measurements import LiveMeasurements, LiveTangents, live_tensors
+
+log = logging.getLogger(__name__)
+
+# pypose residual groups -> the factor-type names of PVGOResult.residual_norms
+NORM_KEYS = {"vo": "vo", "imu_rot": "imu_rot", "tv": "tv", "dv": "dv", "loop": "loop",
+             "prior_pose": "prior", "prior_vel": "prior"}
+
+
+@dataclass
+class Objective:
+    """U (= L) and its parts, as torch scalars with the autograd graph to the live measurements.
+
+    Attributes:
+        U: the upper-level cost (= 2 * graph.error(P) of the GTSAM graph at the state used).
+        parts: factor type ('vo', 'imu_rot', 'tv', 'dv', 'loop', 'prior') -> its share of U.
+        tangents: the live tangents U was formed from.
+    """
+
+    U: torch.Tensor
+    parts: dict[str, torch.Tensor]
+    tangents: LiveTangents
+
+    def parts_float(self) -> dict[str, float]:
+        return {k: float(v.detach()) for k, v in self.parts.items()}
+
+
+def state_tensors(T_world_body: np.ndarray, v_world: np.ndarray, device: str = "cpu"):
+    """Detached float64 state: (pypose SE3 [N, 7], v [N, 3]) from T [N, 4, 4], v [N, 3]."""
+    T = convert.se3_lietensor_from_matrix(np.asarray(T_world_body, float), dtype=torch.float64, device=device)
+    return T, torch.as_tensor(np.asarray(v_world, float), dtype=torch.float64, device=device)
+
+
+def grouped_cost(meas, T, v, weights, imu_frame: str) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """L and its per-factor-type parts from the back-end's torch residuals (robust kernel on loops)."""
+    from islam_gtsam.backend.pypose_backend import pvgo_cost_torch, pvgo_residuals_torch
+
+    costs = pvgo_cost_torch(pvgo_residuals_torch(meas, T, v, weights, imu_frame), weights)
+    parts: dict[str, torch.Tensor] = {}
+    for key, val in costs.items():
+        name = NORM_KEYS[key]
+        parts[name] = parts[name] + val if name in parts else val
+    return sum(parts.values()), parts
+
+
+def one_step_objective(problem: PVGOProblem, T_world_body: np.ndarray, v_world: np.ndarray, cfg: BackendConfig,
+                       live: LiveMeasurements | None = None, tangents: LiveTangents | None = None) -> Objective:
+    """U evaluated in torch at the fixed state P* = (T_world_body [N, 4, 4], v_world [N, 3]).
+
+    Args:
+        problem: the detached problem that was solved (its measurements are the live values).
+        T_world_body, v_world: the converged state (constants).
+        cfg: the back-end config of the solve (weights, covariances, imu_frame, priors, loop kernel).
+        live / tangents: the differentiable measurements (see measurements.live_tensors).
+    """
+    from islam_gtsam.backend.pypose_backend import problem_weights
+
+    meas, tangents = live_tensors(problem, live, tangents)
+    weights = problem_weights(problem, cfg)
+    T, v = state_tensors(T_world_body, v_world)
+    U, parts = grouped_cost(meas, T, v, weights, cfg.imu_frame)
+    return Objective(U, parts, tangents)
+
+
+def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, v_world: np.ndarray,
+                                cfg: BackendConfig) -> dict[str, np.ndarray]:
+    """dL/dz from GTSAM's linearization at the state, per measurement kind, in the live tangents' layout.
+
+    Returns {'xi_vo' [K_valid, 6] (PYPOSE order [tau, phi]), 'w_rot' [K, 3], 'dp' [K, 3], 'dv' [K, 3]}:
+    gtsam's right-perturbation gradients [omega, v] permuted at this boundary; for dp / dv the
+    measurement is additive in the body frame, as in the torch tangents.
+    """
+    from islam_gtsam.backend.linearization import measurement_linearization
+
+    lin = measurement_linearization(problem, cfg, T_world_body, v_world)
+    K = problem.num_frames - 1
+    valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
+    out = {"xi_vo": np.zeros((int(valid.sum()), 6)), "w_rot": np.zeros((K, 3)), "dp": np.zeros((K, 3)),
+           "dv": np.zeros((K, 3))}
+    # pair index k -> row of the VO tangent (only valid pairs have a VO factor)
+    row_of_pair = np.full(K, -1)
+    row_of_pair[valid] = np.arange(int(valid.sum()))
+    targets = {"vo": "xi_vo", "imu_rot": "w_rot", "tv": "dp", "dv": "dv"}
+    for kind, name in targets.items():
+        if kind not in lin.kinds:
+            continue
+        kl = lin[kind]
+        grad = kl.gradient()
+        rows = row_of_pair[kl.measurement] if kind == "vo" else kl.measurement
+        if kind == "vo":
+            grad = convert.tangent_gtsam_to_pypose(grad)
+        np.add.at(out[name], rows, grad)
+    return out
+
+
+def backward_one_step(tangents: LiveTangents, grads: dict[str, np.ndarray]) -> None:
+    """Back-propagate given dL/dz (e.g. from `gtsam_measurement_gradients`) into whatever the live
+    tangents depend on (accumulates into .grad like `U.backward()`)."""
+    pairs = [(getattr(tangents, name), torch.as_tensor(g, dtype=torch.float64))
+             for name, g in grads.items() if getattr(tangents, name).requires_grad]
+    if not pairs:
+        raise IslamError("no live measurement requires a gradient; enable gradients of the network being trained")
+    torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
+
+
+def one_step_backward(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, live: LiveMeasurements,
+                      method: str = "torch") -> dict[str, float]:
+    """One-step gradient of U at the solved P* into the live measurements' parameters (accumulated in .grad).
+
+    Args:
+        problem, result: the solved problem and its solution P*.
+        cfg: the back-end config of the solve.
+        live: differentiable measurements (must equal the problem's values).
+        method: 'torch' (evaluate U in torch and call backward) or 'gtsam' (inject GTSAM's dL/dz).
+    Returns:
+        U and its parts (floats), evaluated in torch at P*.
+    """
+    if not result.converged:
+        # the stationarity argument needs dL/dP* = 0; the gradient is still a descent direction
+        # of L at fixed P, but no longer the gradient of U*(theta)
+        log.warning("one-step gradient at a solve that did not converge (%s); it approximates dU*/dtheta only",
+                    result.info.get("reason", result.solver))
+    obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, live)
+    if method == "torch":
+        obj.U.backward()
+    elif method == "gtsam":
+        backward_one_step(obj.tangents, gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg))
+    else:
+        raise IslamError(f"unknown one-step method '{method}'; choose torch or gtsam")
+    return {"U": float(obj.U.detach()), **obj.parts_float()}

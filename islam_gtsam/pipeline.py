@@ -1,0 +1,665 @@
+"""`run_sequence(sequence_path, cfg, out_dir)`: the whole iSLAM system on one sequence. Glue only.
+
+Stages, each timed (frames per second in report.md) and reported through `progress(stage, done, total)`:
+
+    read      detect the format, open the sequence lazily (frames are read by the VO stage)
+    vo        flow + disparity + pose net + scale corrector per frame pair -> T_bk_bk+1
+    imu       IMU denoiser + preintegration per camera interval (skipped without an IMU log)
+    backend   PVGO solve (GTSAM lm | isam2 | window, or PyPose) (skipped without an IMU log)
+    learning  imperative (one-step bilevel) iterations, when the trainer is available
+    eval      ATE / RPE / drift against ground truth, when the sequence has it
+
+Outputs in OUT (every file written atomically, see io_utils):
+    run.json          status 'running' -> 'complete' | 'interrupted' | 'failed', stage, files so far
+    config.yaml       the resolved config
+    vo.tum imu.tum pvgo.tum    trajectories of the body frame (TUM, t_s x y z qx qy qz qw)
+    checkpoints/posenet.pt, checkpoints/imu_denoiser.pt   the models of this run (adapted when learning ran)
+    metrics.json      evaluation (islam_gtsam.evaluation) + solve summary + stage speeds
+    trajectories.png ate_over_time.png   plots (with ground truth)
+    report.md         before/after table, frames/s per stage, provenance
+
+The VO trajectory chains the VO motions from the first state; the IMU trajectory dead-reckons
+from it. The first state is the ground truth at frame 0 where the sequence has one (the gauge
+every estimate shares, so ATE compares like with like), otherwise the identity at rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+from islam_gtsam.config import Config, write_config
+from islam_gtsam.errors import IslamError
+from islam_gtsam.io_utils import provenance, write_json_atomic, write_text_atomic
+
+log = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[str, int, int], None]
+"""progress(stage, done, total): called as a stage advances (the CLI draws one bar per stage)."""
+
+STAGES = ("read", "vo", "imu", "backend", "learning", "eval")
+ESTIMATES = ("VO", "IMU", "PVGO")
+TRAJECTORY_FILES = {"VO": "vo.tum", "IMU": "imu.tum", "PVGO": "pvgo.tum"}
+RUN_FILE = "run.json"
+REPORT_FILE = "report.md"
+CHECKPOINT_DIR = "checkpoints"
+SHIPPED_CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+# IMU samples kept beyond the frame span: the denoiser's warm-up context and the interpolation at
+# the interval ends need a few samples outside [t_first, t_last]
+IMU_MARGIN_S = 0.25
+LEVEL_WINDOW_S = 0.5  # accelerometer averaging window that levels the first pose without ground truth
+
+
+# ---------------------------------------------------------------------------------------------- types
+@dataclass
+class StageTiming:
+    """Wall time of one stage over `frames` frames (frame pairs for vo / imu)."""
+
+    seconds: float
+    frames: int
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+
+@dataclass
+class RunResult:
+    """What one run produced.
+
+    Attributes:
+        out_dir: the output folder.
+        status: 'complete' (interrupted and failed runs raise; their run.json says so).
+        sequence_name, sequence_format, num_frames: what was run.
+        t_ns: [N] frame timestamps; trajectories: name ('VO' | 'IMU' | 'PVGO') -> T_world_body [N, 4, 4].
+        ate_m: name -> ATE RMSE (m) after learning, where ground truth exists; ate_before_m likewise
+            before learning (equal to ate_m when no iteration ran).
+        timings: stage -> StageTiming; fps_system: frames per second of vo + imu + backend.
+        backend: the PVGOResult summary dict, or None when skipped.
+        learning: what imperative learning did (iterations run, or why it was skipped).
+        notes: logged facts a reader of report.md needs (skipped stages, flagged frames).
+        files: kind -> path of every output written.
+    """
+
+    out_dir: Path
+    status: str
+    sequence_name: str
+    sequence_format: str
+    num_frames: int
+    t_ns: np.ndarray
+    trajectories: dict[str, np.ndarray]
+    ate_m: dict[str, float]
+    ate_before_m: dict[str, float]
+    timings: dict[str, StageTiming]
+    fps_system: float
+    backend: dict[str, Any] | None
+    learning: dict[str, Any]
+    notes: list[str] = field(default_factory=list)
+    files: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class _Models:
+    """The front-end networks and where their weights came from."""
+
+    posenet: Any
+    denoiser: Any
+    posenet_source: str
+    denoiser_source: str
+
+
+class _RunState:
+    """run.json bookkeeping: the current stage and the files written so far, rewritten atomically."""
+
+    def __init__(self, out_dir: Path, sequence_path: Path, cfg: Config):
+        self.out_dir = out_dir
+        self.path = out_dir / RUN_FILE
+        self.started = time.time()
+        self.info: dict[str, Any] = {"status": "running", "stage": "read", "sequence": str(sequence_path),
+                                     "preset": cfg.preset, "files": {}, "provenance": provenance(),
+                                     "started_unix_s": self.started}
+        self.write()
+
+    def stage(self, name: str) -> None:
+        self.info["stage"] = name
+        self.write()
+
+    def add_file(self, kind: str, path: Path) -> None:
+        self.info["files"][kind] = str(path.relative_to(self.out_dir) if path.is_relative_to(self.out_dir) else path)
+        self.write()
+
+    def finish(self, status: str, **extra: Any) -> None:
+        self.info.update(status=status, elapsed_s=time.time() - self.started, **extra)
+        self.write()
+
+    def write(self) -> None:
+        write_json_atomic(self.path, self.info)
+
+
+# ---------------------------------------------------------------------------------------------- entry
+def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
+                 progress: ProgressCallback | None = None) -> RunResult:
+    """Run front-end, back-end, imperative learning and evaluation on one sequence folder.
+
+    Args:
+        sequence_path: a sequence folder (EuRoC ASL / synthetic, KITTI odometry or raw, TartanAir).
+        cfg: the resolved config.
+        out_dir: output folder (created; files of an earlier run there are replaced).
+        progress: optional progress(stage, done, total) callback.
+    Returns:
+        RunResult. Ctrl-C (KeyboardInterrupt) marks run.json 'interrupted' and re-raises; any
+        other error marks it 'failed' with the message and re-raises.
+    """
+    sequence_path, out_dir = Path(sequence_path), Path(out_dir)
+    _prepare_out_dir(out_dir)
+    state = _RunState(out_dir, sequence_path, cfg)
+    try:
+        result = _run(sequence_path, cfg, out_dir, state, progress or _no_progress)
+    except KeyboardInterrupt:
+        state.finish("interrupted")
+        log.warning("interrupted during stage '%s'; %s lists the complete outputs", state.info["stage"], state.path)
+        raise
+    except BaseException as exc:
+        state.finish("failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+    state.finish("complete", ate_m=result.ate_m, fps_system=result.fps_system)
+    return result
+
+
+def _no_progress(stage: str, done: int, total: int) -> None:
+    return None
+
+
+def _prepare_out_dir(out_dir: Path) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise IslamError(f"output path {out_dir} is a file; give a folder for --out")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise IslamError(f"cannot create the output folder {out_dir} ({exc.strerror}); choose another --out") from None
+
+
+def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: _RunState, progress: ProgressCallback) -> RunResult:
+    import torch
+
+    torch.manual_seed(cfg.seed)
+    timings: dict[str, StageTiming] = {}
+    notes: list[str] = []
+    state.add_file("config", write_config(cfg, out_dir))
+
+    t0 = time.perf_counter()
+    progress("read", 0, 1)
+    sequence = _open(sequence_path, cfg)
+    N = len(sequence)
+    progress("read", 1, 1)
+    timings["read"] = StageTiming(time.perf_counter() - t0, N)
+    log.info("%s (%s): %d frames, %.1f s, IMU %s, ground truth %s", sequence.name, sequence.format, N,
+             sequence.duration_s, "yes" if sequence.imu is not None else "no",
+             "yes" if sequence.groundtruth is not None else "no")
+    T0, v0 = _first_state(sequence)
+    models = _load_models(cfg, sequence, notes)
+
+    state.stage("vo")
+    t0 = time.perf_counter()
+    vo_meas = _run_vo(cfg, sequence, models.posenet, progress)
+    timings["vo"] = StageTiming(time.perf_counter() - t0, N - 1)
+    if not vo_meas.vo_valid.all():
+        notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
+                     "(identity motion in vo.tum; IMU-only edges in the graph)")
+    trajectories = {"VO": chain_motions(T0, vo_meas.T_vo)}
+    backend_summary: dict[str, Any] | None = None
+    problem = None
+
+    if sequence.imu is None:
+        note = "no IMU log: VO only (the IMU stage, the back-end and imperative learning are skipped)"
+        log.warning(note)
+        notes.append(note)
+    else:
+        state.stage("imu")
+        t0 = time.perf_counter()
+        progress("imu", 0, 1)
+        imu_arrays = _run_imu(cfg, sequence, models.denoiser, notes)
+        progress("imu", 1, 1)
+        timings["imu"] = StageTiming(time.perf_counter() - t0, N - 1)
+        problem = build_problem(vo_meas, imu_arrays, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
+        trajectories["IMU"] = imu_dead_reckoning(problem, cfg)
+
+        state.stage("backend")
+        t0 = time.perf_counter()
+        progress("backend", 0, 1)
+        solved = _solve(problem, cfg, notes)
+        progress("backend", 1, 1)
+        timings["backend"] = StageTiming(time.perf_counter() - t0, N)
+        trajectories["PVGO"] = solved.T_world_body
+        backend_summary = _backend_summary(solved)
+
+    files = _write_trajectories(out_dir, sequence.t_ns, trajectories, state, suffix="")
+    gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
+    if gt is not None and len(gt) < 2:
+        notes.append("ground truth covers fewer than 2 frames: no evaluation")
+        gt = None
+
+    state.stage("learning")
+    trajectories_before = dict(trajectories)
+    learning = _learning(cfg, problem, notes, progress, timings)
+    state.add_file("checkpoint_posenet", _save_model(out_dir, "posenet", models.posenet, models.posenet_source, learning))
+    state.add_file("checkpoint_imu_denoiser", _save_model(out_dir, "imu_denoiser", models.denoiser,
+                                                          models.denoiser_source, learning))
+
+    state.stage("eval")
+    report = _evaluate(gt, sequence.t_ns, trajectories, cfg, out_dir, progress, timings, "eval")
+    report_before = report
+    if learning.get("iterations", 0) > 0:
+        files.update(_write_trajectories(out_dir, sequence.t_ns, trajectories_before, state, suffix="_before"))
+        report_before = _evaluate(gt, sequence.t_ns, trajectories_before, cfg, None, progress, timings, "eval_before")
+    fps_system = _system_fps(timings, N)
+    speed = {name: {"seconds": t.seconds, "frames": t.frames, "fps": t.fps} for name, t in timings.items()}
+    metrics = _metrics_json(report, report_before, backend_summary, speed, fps_system, learning, sequence, notes)
+    files["metrics"] = str(write_json_atomic(out_dir / "metrics.json", metrics))
+    state.add_file("metrics", out_dir / "metrics.json")
+    for kind in ("trajectories", "ate_over_time"):
+        if report and kind in report.get("files", {}):
+            files[kind] = report["files"][kind]
+            state.add_file(kind, Path(report["files"][kind]))
+
+    result = RunResult(out_dir=out_dir, status="complete", sequence_name=sequence.name, sequence_format=sequence.format,
+                       num_frames=N, t_ns=sequence.t_ns, trajectories=trajectories, ate_m=_ate_rmse(report),
+                       ate_before_m=_ate_rmse(report_before), timings=timings, fps_system=fps_system,
+                       backend=backend_summary, learning=learning, notes=notes, files=files)
+    result.files["report"] = str(write_text_atomic(out_dir / REPORT_FILE, format_report(result, cfg, models)))
+    state.add_file("report", out_dir / REPORT_FILE)
+    return result
+
+
+# ---------------------------------------------------------------------------------------------- stages
+def _open(sequence_path: Path, cfg: Config):
+    from islam_gtsam.data.detect import open_sequence
+
+    sequence = open_sequence(sequence_path, cfg.data)
+    if len(sequence) < 2:
+        raise IslamError(f"{sequence_path}: {len(sequence)} frame(s) selected; the pipeline needs at least 2 "
+                         "(check data.start_frame / data.max_frames)")
+    return sequence
+
+
+def _first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
+    """(T_world_body0 [4, 4], v_world0 [3] or None): the ground truth at the first frame; without
+    it the origin, levelled by the accelerometer where there is an IMU (else the identity)."""
+    gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
+    if gt is not None and len(gt) and int(gt.t_ns[0]) == int(sequence.t_ns[0]):
+        v0 = None if gt.v_world is None else np.asarray(gt.v_world[0], dtype=np.float64)
+        return np.asarray(gt.T_world_body[0], dtype=np.float64), v0
+    T0 = np.eye(4)
+    if sequence.imu is not None:
+        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world)
+        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer")
+    else:
+        log.info("no ground truth at the first frame: trajectories start at the identity pose")
+    return T0, None
+
+
+def gravity_aligned_rotation(imu, t0_ns: int, gravity_world: np.ndarray, window_s: float = LEVEL_WINDOW_S) -> np.ndarray:
+    """R_world_body [3, 3] turning the mean specific force of [t0, t0 + window) onto -gravity (yaw 0).
+
+    The body is assumed not to accelerate much over the window (the mean of a hovering or
+    slowly moving body's specific force is -g): the usual static initialization of VIO.
+    """
+    from islam_gtsam.geometry.lie import so3_exp
+
+    window = imu.between(t0_ns, t0_ns + int(window_s * 1e9))
+    if len(window) == 0:
+        return np.eye(3)
+    f_body = window.accel_m_s2.mean(axis=0)
+    up_world = -np.asarray(gravity_world, dtype=np.float64)
+    a, b = f_body / np.linalg.norm(f_body), up_world / np.linalg.norm(up_world)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:  # parallel or anti-parallel
+        return np.eye(3) if c > 0 else so3_exp(np.pi * _orthogonal_unit(a))
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+def _orthogonal_unit(a: np.ndarray) -> np.ndarray:
+    v = np.cross(a, [1.0, 0.0, 0.0])
+    if np.linalg.norm(v) < 1e-6:
+        v = np.cross(a, [0.0, 1.0, 0.0])
+    return v / np.linalg.norm(v)
+
+
+def _run_vo(cfg: Config, sequence, posenet, progress: ProgressCallback):
+    from islam_gtsam.frontend.vo import build_vo
+
+    vo = build_vo(cfg, sequence, posenet)
+    total = len(sequence) - 1
+
+    def ticking(ks: Iterable[int]) -> Iterator[int]:
+        progress("vo", 0, total)
+        for k in ks:
+            yield k
+            progress("vo", k + 1, total)
+
+    return vo.measure(sequence, progress=ticking)
+
+
+def _imu_window(sequence):
+    """The IMU samples around the selected frames (a subset keeps the whole log otherwise)."""
+    imu = sequence.imu
+    margin_ns = int(IMU_MARGIN_S * 1e9)
+    return imu.between(int(sequence.t_ns[0]) - margin_ns, int(sequence.t_ns[-1]) + margin_ns)
+
+
+def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]) -> dict[str, np.ndarray | None]:
+    import torch
+
+    from islam_gtsam.frontend.imu import build_imu_frontend
+
+    imu = _imu_window(sequence)
+    if len(imu) < 2 or imu.t_ns[0] > sequence.t_ns[0] or imu.t_ns[-1] < sequence.t_ns[-1]:
+        raise IslamError(f"{sequence.root}: the IMU log does not cover the selected frames "
+                         f"({sequence.t_ns[0]}..{sequence.t_ns[-1]} ns); check the IMU file or data.start_frame")
+    frontend = build_imu_frontend(cfg, imu.rate_hz, denoiser)
+    with torch.no_grad():
+        arrays = frontend.measure(imu, sequence.t_ns).to_problem_arrays()
+    valid = arrays["imu_valid"]
+    if not valid.all():
+        notes.append(f"IMU: {int((~valid).sum())} of {valid.size} intervals flagged implausible")
+    return arrays
+
+
+def build_problem(vo_meas, imu_arrays: dict[str, np.ndarray | None], gravity_world: np.ndarray,
+                  T_world_body0: np.ndarray, v_world0: np.ndarray | None, use_covariances: bool):
+    """PVGOProblem from the VO measurements (VOMeasurements) and the IMU arrays (ImuMeasurements.to_problem_arrays)."""
+    from islam_gtsam.backend.problem import PVGOProblem
+    from islam_gtsam.frontend.imu import dead_reckon_rotations
+
+    dR = imu_arrays["dR_imu"]
+    bad = ~(np.isfinite(dR).all(axis=(1, 2)) & np.isfinite(imu_arrays["dp_imu"]).all(1)
+            & np.isfinite(imu_arrays["dv_imu"]).all(1))
+    if bad.any():
+        raise IslamError(f"IMU interval {int(np.flatnonzero(bad)[0])} has non-finite preintegrated values; "
+                         "the IMU log is unusable there (check imu0/data.csv)")
+    return PVGOProblem(dt_s=np.asarray(vo_meas.dt_s, dtype=np.float64), T_vo=vo_meas.T_vo, dR_imu=dR,
+                       dp_imu=imu_arrays["dp_imu"], dv_imu=imu_arrays["dv_imu"],
+                       gravity_world=np.asarray(gravity_world, dtype=np.float64), T_world_body0=T_world_body0,
+                       v_world0=v_world0, R_world_body_dr=dead_reckon_rotations(dR, T_world_body0[:3, :3]),
+                       cov_imu=imu_arrays["cov_imu"] if use_covariances else None,
+                       vo_valid=np.asarray(vo_meas.vo_valid, dtype=bool))
+
+
+def chain_motions(T_world_body0: np.ndarray, T_bk_bk1: np.ndarray) -> np.ndarray:
+    """Chain relative body motions [K, 4, 4] from T_world_body0 -> T_world_body [K + 1, 4, 4]."""
+    out = np.empty((T_bk_bk1.shape[0] + 1, 4, 4))
+    out[0] = T_world_body0
+    for k in range(T_bk_bk1.shape[0]):
+        out[k + 1] = out[k] @ T_bk_bk1[k]
+    return out
+
+
+def imu_dead_reckoning(problem, cfg: Config) -> np.ndarray:
+    """T_world_body [N, 4, 4] of the IMU alone, dead-reckoned with gravity from the first state."""
+    from islam_gtsam.backend.graph import initial_states
+
+    imu_only = dataclasses.replace(problem, vo_valid=np.zeros(problem.num_frames - 1, dtype=bool))
+    T, _ = initial_states(imu_only, dataclasses.replace(cfg.backend, init="imu"))
+    return T
+
+
+def _solve(problem, cfg: Config, notes: list[str]):
+    from islam_gtsam.backend import solve
+
+    if cfg.loop.enabled:
+        notes.append("loop closure requested (loop.enabled) but no loop detector is available yet: no loop edges")
+        log.warning(notes[-1])
+    result = solve(problem, cfg.backend)
+    if not result.converged:
+        notes.append(f"back-end ({result.solver}) stopped without converging after {result.iterations} iterations "
+                     f"({result.info.get('reason', 'no reason given')})")
+        log.warning(notes[-1])
+    return result
+
+
+def _backend_summary(result) -> dict[str, Any]:
+    return {"solver": result.solver, "cost_initial": result.cost_initial, "cost": result.cost,
+            "residuals": dict(result.residual_norms), "iterations": result.iterations,
+            "converged": result.converged, "time_s": result.time_s,
+            "reason": result.info.get("reason", "")}
+
+
+def _learning(cfg: Config, problem, notes: list[str], progress: ProgressCallback,
+              timings: dict[str, StageTiming]) -> dict[str, Any]:
+    """Imperative iterations. Until the trainer (islam_gtsam.learning.trainer) lands, a requested
+    run is skipped with a logged note, never silently."""
+    n = cfg.learning.iterations
+    if n <= 0:
+        return {"iterations": 0, "status": "not requested"}
+    if problem is None:
+        return {"iterations": 0, "status": "skipped: needs the IMU and the back-end"}
+    try:
+        from islam_gtsam.learning import trainer  # noqa: F401
+    except ImportError:
+        note = (f"imperative learning: {n} iteration(s) requested, but islam_gtsam.learning.trainer is not "
+                "available in this build; the models are the initial ones (before = after)")
+        log.warning(note)
+        notes.append(note)
+        return {"iterations": 0, "requested": n, "status": "skipped: trainer not available"}
+    note = "imperative learning: islam_gtsam.learning.trainer exists but is not wired into the pipeline yet"
+    log.warning(note)
+    notes.append(note)
+    return {"iterations": 0, "requested": n, "status": "skipped: trainer not wired"}
+
+
+def _evaluate(gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], cfg: Config, out_dir: Path | None,
+              progress: ProgressCallback, timings: dict[str, StageTiming], stage: str) -> dict[str, Any] | None:
+    if gt is None:
+        return None
+    from islam_gtsam.evaluation.report import evaluate_with_config
+
+    t0 = time.perf_counter()
+    progress("eval", 0, 1)
+    estimates = {name: (t_ns, T) for name, T in trajectories.items()}
+    report = evaluate_with_config(gt, estimates, cfg.eval, out_dir)
+    progress("eval", 1, 1)
+    timings[stage] = StageTiming(time.perf_counter() - t0, len(t_ns))
+    return report
+
+
+def _ate_rmse(report: dict[str, Any] | None) -> dict[str, float]:
+    if not report:
+        return {}
+    return {name: float(m["ate_m"]["rmse"]) for name, m in report["estimates"].items()}
+
+
+def _system_fps(timings: dict[str, StageTiming], num_frames: int) -> float:
+    seconds = sum(timings[s].seconds for s in ("read", "vo", "imu", "backend") if s in timings)
+    return num_frames / seconds if seconds > 0 else float("inf")
+
+
+# ---------------------------------------------------------------------------------------------- models
+def _shipped_checkpoint(kind: str) -> Path | None:
+    """islam_gtsam/checkpoints/<kind>.pt, else the only *.pt there whose header says `kind`."""
+    named = SHIPPED_CHECKPOINTS / f"{kind}.pt"
+    if named.is_file():
+        return named
+    if not SHIPPED_CHECKPOINTS.is_dir():
+        return None
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+
+    matches = []
+    for path in sorted(SHIPPED_CHECKPOINTS.glob("*.pt")):
+        try:
+            if load_checkpoint(path).get("kind") == kind:
+                matches.append(path)
+        except IslamError:
+            log.warning("ignoring the unreadable shipped checkpoint %s", path)
+    if len(matches) > 1:
+        log.warning("several shipped %s checkpoints (%s); using %s", kind, ", ".join(p.name for p in matches),
+                    matches[0].name)
+    return matches[0] if matches else None
+
+
+def _load_model(kind: str, configured: str, factory: Callable[[dict[str, Any]], Any]) -> tuple[Any, str]:
+    """(module, source): the configured checkpoint, the shipped one, or an untrained model (warned)."""
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+
+    path = Path(configured) if configured else _shipped_checkpoint(kind)
+    if path is None:
+        log.warning("no %s checkpoint given or shipped (islam_gtsam/checkpoints/%s.pt): using an untrained model",
+                    kind, kind)
+        return factory({}), "untrained (no checkpoint)"
+    payload = load_checkpoint(path, kind)
+    try:
+        module = factory(dict(payload.get("model_config") or {}))
+        module.load_state_dict(payload["state_dict"], strict=True)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise IslamError(f"checkpoint {path} does not fit the {kind} model ({first}); "
+                         "was it made with another version?") from None
+    log.info("%s: weights from %s", kind, path)
+    return module, str(path)
+
+
+def _load_models(cfg: Config, sequence, notes: list[str]) -> _Models:
+    from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
+    from islam_gtsam.frontend.posenet import PoseNet
+
+    posenet, posenet_src = _load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**_posenet_kwargs(c)))
+    denoiser_src = "none (no IMU)"
+    denoiser = None
+    if sequence.imu is not None:
+        rate = sequence.imu.rate_hz
+        prior = _denoiser_prior(cfg, rate)
+        denoiser, denoiser_src = _load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
+                                             lambda c: ImuDenoiser(**{**prior, **c}))
+    for name, src in (("pose network", posenet_src), ("IMU denoiser", denoiser_src)):
+        if src.startswith("untrained"):
+            notes.append(f"{name}: untrained (no checkpoint shipped or given): its output is the model's prior")
+    return _Models(posenet, denoiser, posenet_src, denoiser_src)
+
+
+def _posenet_kwargs(model_config: dict[str, Any]) -> dict[str, Any]:
+    kwargs = dict(model_config)
+    if "channels" in kwargs:
+        kwargs["channels"] = tuple(kwargs["channels"])
+    return kwargs
+
+
+def _denoiser_prior(cfg: Config, imu_rate_hz: float) -> dict[str, float]:
+    """Prior per-sample variances of an untrained denoiser: the configured datasheet densities."""
+    from islam_gtsam.frontend.preintegration import noise_density_to_variance
+
+    return {"gyro_var": noise_density_to_variance(cfg.frontend.gyro_noise_density, imu_rate_hz),
+            "acc_var": noise_density_to_variance(cfg.frontend.accel_noise_density, imu_rate_hz)}
+
+
+def _save_model(out_dir: Path, kind: str, module, source: str, learning: dict[str, Any]) -> Path:
+    from islam_gtsam.learning.checkpoint import save_checkpoint
+
+    path = out_dir / CHECKPOINT_DIR / f"{kind}.pt"
+    if module is None:
+        return path
+    meta = {"source": source, "imperative_iterations": int(learning.get("iterations", 0)), **provenance()}
+    return save_checkpoint(path, kind, module.state_dict(), getattr(module, "config", {}), meta)
+
+
+# ---------------------------------------------------------------------------------------------- outputs
+def _write_trajectories(out_dir: Path, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], state: _RunState,
+                        suffix: str) -> dict[str, str]:
+    from islam_gtsam.data.trajectory_io import write_tum
+
+    files = {}
+    for name, T in trajectories.items():
+        path = out_dir / TRAJECTORY_FILES[name].replace(".tum", f"{suffix}.tum")
+        write_tum(path, np.asarray(t_ns, dtype=np.int64), T)
+        files[f"trajectory_{name}"] = str(path)
+        state.add_file(f"trajectory_{name}{suffix}", path)
+    return files
+
+
+def _metrics_json(report, report_before, backend_summary, speed, fps_system, learning, sequence, notes) -> dict:
+    out: dict[str, Any] = dict(report) if report else {"estimates": {}, "note": "no ground truth: nothing evaluated"}
+    out.pop("files", None)
+    out["ate_rmse_m"] = _ate_rmse(report)
+    out["ate_rmse_before_learning_m"] = _ate_rmse(report_before)
+    out["sequence"] = {"name": sequence.name, "format": sequence.format, "root": sequence.root,
+                       "num_frames": len(sequence), "duration_s": sequence.duration_s}
+    out["backend"] = backend_summary
+    out["learning"] = learning
+    out["speed"] = {"stages": speed, "system_fps": fps_system}
+    out["notes"] = list(notes)
+    out["provenance"] = provenance()
+    return out
+
+
+def format_table(ate_before_m: dict[str, float], ate_after_m: dict[str, float]) -> str:
+    """Markdown before/after table of the ATE RMSE of each estimate."""
+    lines = ["| estimate | ATE before [m] | ATE after [m] | change |", "|---|---:|---:|---:|"]
+    for name in ESTIMATES:
+        if name not in ate_after_m:
+            continue
+        before, after = ate_before_m.get(name, float("nan")), ate_after_m[name]
+        change = f"{100.0 * (after - before) / before:+.1f} %" if before > 0 else "-"
+        lines.append(f"| {name} | {before:.4f} | {after:.4f} | {change} |")
+    return "\n".join(lines)
+
+
+def format_report(result: RunResult, cfg: Config, models: _Models) -> str:
+    """report.md: what ran, the before/after table, frames/s of each stage, provenance."""
+    prov = provenance()
+    lines = [f"# islam-gtsam run: {result.sequence_name}", "",
+             f"- sequence: `{result.sequence_name}` ({result.sequence_format}), {result.num_frames} frames",
+             f"- preset: `{cfg.preset}`; backend {cfg.backend.backend} / solver {cfg.backend.solver}; "
+             f"imperative iterations: {result.learning.get('iterations', 0)} ({result.learning.get('status', '')})",
+             f"- pose network: {models.posenet_source}; IMU denoiser: {models.denoiser_source}",
+             f"- package {prov['package_version']}, git {prov['git_revision']}", ""]
+    lines += ["## Accuracy (ATE RMSE, %s alignment)" % cfg.eval.ate_alignment, ""]
+    if result.ate_m:
+        lines += [format_table(result.ate_before_m, result.ate_m), ""]
+    else:
+        lines += ["No ground truth: nothing evaluated.", ""]
+    if result.backend:
+        b = result.backend
+        lines += [f"Back-end `{b['solver']}`: cost {b['cost_initial']:.4g} -> {b['cost']:.4g} in "
+                  f"{b['iterations']} iterations, converged: {b['converged']}.", ""]
+    lines += ["## Speed", "", "| stage | frames | seconds | frames/s |", "|---|---:|---:|---:|"]
+    for name, t in result.timings.items():
+        lines.append(f"| {name} | {t.frames} | {t.seconds:.3f} | {t.fps:.1f} |")
+    lines += [f"| **system** (read + vo + imu + backend) | {result.num_frames} | "
+              f"{result.num_frames / result.fps_system:.3f} | {result.fps_system:.1f} |", "",
+              "Timings are wall-clock on this machine (torch threads: %d); shared machines make them noisy." %
+              _torch_threads(), ""]
+    if result.notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
+    return "\n".join(lines)
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def default_preset(sequence_path: str | Path) -> str:
+    """The preset matching a sequence folder: synthetic (islam-gtsam synth), euroc, kitti or tartanair."""
+    import json
+
+    from islam_gtsam.data.detect import detect_format
+
+    fmt = detect_format(sequence_path)
+    if fmt == "euroc":
+        meta = Path(sequence_path) / "metadata.json"
+        try:
+            generator = json.loads(meta.read_text()).get("generator", "") if meta.is_file() else ""
+        except (OSError, ValueError):
+            generator = ""
+        return "synthetic" if generator == "islam-gtsam synth" else "euroc"
+    return {"kitti": "kitti", "kitti_raw": "kitti", "tartanair": "tartanair"}[fmt]
+
+
+__all__ = ["run_sequence", "RunResult", "StageTiming", "ProgressCallback", "build_problem", "chain_motions",
+           "imu_dead_reckoning", "gravity_aligned_rotation", "default_preset", "format_table", "format_report", "STAGES"]

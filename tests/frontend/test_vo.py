@@ -1,0 +1,113 @@
+"""VO module glue on real KITTI 06 frames (with an oracle pose module standing in for a trained
+network), validity flags, PVGOProblem arrays."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from islam_gtsam.config import load_config
+from islam_gtsam.data.sequence import PinholeCamera, Sequence
+from islam_gtsam.errors import IslamError
+from islam_gtsam.frontend.disparity import SGBMDisparity
+from islam_gtsam.frontend.flow import DISFlow
+from islam_gtsam.frontend.posenet import PoseNet
+from islam_gtsam.frontend.vo import StereoVO, build_vo
+from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp, so3_log
+
+KITTI_CAM = PinholeCamera(707.0912, 707.0912, 601.8873, 183.1104, 1226, 370)
+KITTI_BASELINE_M = 0.537150
+# a non-trivial body frame (x forward, z up, camera 1.2 m ahead) so the conjugation matters
+T_BODY_CAM0 = make_se3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ so3_exp([0.01, -0.02, 0.03]),
+                       np.array([1.2, 0.1, -0.3]))
+
+
+class OraclePose(nn.Module):
+    """Returns a fixed camera motion T_cam0k_cam0k+1 as (omega, unit t): a perfectly trained net."""
+
+    def __init__(self, T_c: np.ndarray):
+        super().__init__()
+        self.omega = torch.tensor(so3_log(T_c[:, :3, :3]), dtype=torch.float32)
+        t = T_c[:, :3, 3]
+        self.t_unit = torch.tensor(t / np.linalg.norm(t, axis=1, keepdims=True), dtype=torch.float32)
+        self.calls = 0
+
+    def forward(self, flow, intrinsics):
+        B = flow.shape[0]
+        out = self.omega[self.calls:self.calls + B], self.t_unit[self.calls:self.calls + B]
+        self.calls += B
+        return out
+
+
+def _kitti(real_data):
+    root = real_data("kitti/06_frames")
+    poses = np.loadtxt(root / "06_poses.txt").reshape(-1, 3, 4)
+    T_world_cam0 = np.tile(np.eye(4), (len(poses), 1, 1))
+    T_world_cam0[:, :3] = poses
+    img = {name: cv2.imread(str(root / f"kitti06-{name}.png"), cv2.IMREAD_GRAYSCALE) for name in ("12", "13", "12-R")}
+    return T_world_cam0, img
+
+
+def _sequence(frames, t_ns):
+    return Sequence(name="kitti06-excerpt", format="kitti", root="", t_ns=np.asarray(t_ns, np.int64), camera=KITTI_CAM,
+                    baseline_m=KITTI_BASELINE_M, T_body_cam0=T_BODY_CAM0, load_stereo=lambda k: frames[k])
+
+
+@pytest.mark.data
+def test_stereo_vo_on_real_kitti06_pair(real_data):
+    T_wc, img = _kitti(real_data)
+    T_c = invert_se3(T_wc[12]) @ T_wc[13]  # camera motion 12 -> 13 (1.19 m)
+    # frame 13's right image is not needed for the pair 12 -> 13 (stereo of frame k only)
+    seq = _sequence([(img["12"], img["12-R"]), (img["13"], img["13"])], [0, 103_000_000])
+    vo = build_vo(load_config(), seq, OraclePose(T_c[None]),
+                  flow=DISFlow("medium"), disparity=SGBMDisparity())
+    meas = vo.measure(seq)
+    assert meas.T_vo.shape == (1, 4, 4) and meas.T_vo.dtype == np.float64
+    assert meas.vo_valid.all()
+    truth_body = T_BODY_CAM0 @ T_c @ invert_se3(T_BODY_CAM0)
+    assert np.allclose(meas.T_vo[0, :3, :3], truth_body[:3, :3], atol=1e-5)
+    true_len = np.linalg.norm(T_c[:3, 3])
+    assert abs(meas.scale[0] - true_len) / true_len < 0.02
+    # the body-frame translation is the conjugated camera translation at the stereo scale
+    assert np.linalg.norm(meas.T_vo[0, :3, 3] - truth_body[:3, 3]) < 0.03 * true_len + 0.03 * np.linalg.norm(
+        T_BODY_CAM0[:3, 3])
+    assert meas.num_pixels[0] > 1000 and 0 < meas.rms_px[0] < 5
+
+
+def test_textureless_pair_is_flagged_with_identity_motion():
+    flat = np.full((370, 1226), 128, np.uint8)
+    seq = _sequence([(flat, flat)] * 3, [0, 100_000_000, 200_000_000])
+    vo = StereoVO(KITTI_CAM, KITTI_BASELINE_M, T_BODY_CAM0, DISFlow("ultrafast"), SGBMDisparity(), PoseNet())
+    meas = vo.measure(seq, batch_size=1)
+    assert meas.vo_valid.tolist() == [False, False]
+    assert np.allclose(meas.T_vo, np.eye(4)) and np.isfinite(meas.T_vo).all()
+
+
+def test_implausible_motion_is_flagged():
+    """A scale of 10 m in 0.1 s (100 m/s) from the corrector is rejected by the speed bound."""
+    from tests.frontend._synthetic import scene
+
+    depth, flow, K, R, t = scene(B=1, h=28, w=40, dtype=torch.float32)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R[0].numpy(), t[0].numpy() * 10 / float(t.norm())  # a 10 m step
+    T_c = invert_se3(T)  # the pose net predicts T_cam0k_cam0k+1
+    vo = StereoVO(PinholeCamera(36.0, 36.0, 19.5, 13.5, 40, 28), 0.5, np.eye(4), DISFlow(), SGBMDisparity(),
+                  OraclePose(T_c[None]), working_size=(40, 28), factor=1, min_pixels=10)
+    from islam_gtsam.frontend.vo import PairInputs
+
+    depth_scaled = depth * 10 / float(t.norm())  # consistent scene at the larger scale
+    disparity = torch.full_like(depth, 5.0)  # above the mask threshold everywhere
+    inputs = PairInputs(flow, disparity, depth_scaled, torch.ones_like(depth, dtype=torch.bool), K)
+    out = vo.forward(inputs, torch.tensor([0.1]))
+    assert float(out.scale) == pytest.approx(10.0, rel=1e-3)
+    assert not out.valid.any()
+    vo.posenet.calls = 0
+    assert vo.forward(inputs, torch.tensor([1.0])).valid.all()  # 10 m/s is plausible
+
+
+def test_bad_working_size_is_a_user_error():
+    with pytest.raises(IslamError, match="divisible"):
+        StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), working_size=(642, 448))

@@ -1,0 +1,313 @@
+"""The pipeline glue (islam_gtsam.pipeline): outputs of a whole run, their sanity, status on Ctrl-C.
+
+A tiny clean synthetic sequence (1.5 s, 160 x 112 px, noise-free IMU with zero bias) is rendered
+once per session by the project's own simulator; runs use the smoke preset (12 frames).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from islam_gtsam.config import load_config
+from islam_gtsam.data.detect import open_sequence
+from islam_gtsam.data.trajectory_io import read_tum
+from islam_gtsam.errors import IslamError
+from islam_gtsam.geometry.lie import invert_se3, make_se3
+from islam_gtsam.pipeline import (
+    TRAJECTORY_FILES, build_problem, chain_motions, default_preset, format_table, imu_dead_reckoning, run_sequence,
+)
+
+CLEAN_SIM = {"sim.profile": "room", "sim.duration_s": 1.5, "sim.width_px": 160, "sim.height_px": 112,
+             "sim.imu_noise_scale": 0.0, "sim.bias0_gyro_sigma": 0.0, "sim.bias0_acc_sigma": 0.0}
+SMALL = {"data.image_width_px": 160, "data.image_height_px": 112}
+
+
+@pytest.fixture(scope="session")
+def tiny_sequence(tmp_path_factory) -> Path:
+    """A clean synthetic stereo-inertial sequence in EuRoC layout (31 frames), with ground truth."""
+    import torch
+
+    from islam_gtsam.sim.synth import synthesize
+
+    torch.set_num_threads(1)
+    cfg = load_config("synthetic", CLEAN_SIM)
+    return synthesize(tmp_path_factory.mktemp("pipeline") / "room_clean", cfg.sim, seed=3)
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tiny_sequence, tmp_path_factory):
+    """One complete smoke run (12 frames), shared by the output checks."""
+    cfg = load_config("smoke", {"data.format": "auto"})
+    out = tmp_path_factory.mktemp("smoke_run")
+    seen: list[tuple[str, int, int]] = []
+    result = run_sequence(tiny_sequence, cfg, out, progress=lambda *a: seen.append(a))
+    return result, out, seen
+
+
+# ------------------------------------------------------------------------------- fast units
+def test_chain_motions_composes_in_order():
+    rng = np.random.default_rng(0)
+    from islam_gtsam.geometry.lie import so3_exp
+
+    T = np.stack([make_se3(so3_exp(rng.normal(size=3) * 0.3), rng.normal(size=3)) for _ in range(4)])
+    T0 = make_se3(so3_exp(np.array([0.1, -0.2, 0.3])), np.array([1.0, 2.0, 3.0]))
+    chained = chain_motions(T0, T)
+    assert chained.shape == (5, 4, 4)
+    np.testing.assert_allclose(chained[0], T0)
+    np.testing.assert_allclose(chained[-1], T0 @ T[0] @ T[1] @ T[2] @ T[3], atol=1e-12)
+    # relative motions are recovered exactly: the body-frame convention T_bk_bk+1
+    np.testing.assert_allclose(invert_se3(chained[2]) @ chained[3], T[2], atol=1e-12)
+
+
+def test_format_table_reports_relative_change():
+    table = format_table({"VO": 2.0, "IMU": 1.0, "PVGO": 0.5}, {"VO": 1.5, "IMU": 1.0, "PVGO": 0.55})
+    lines = table.splitlines()
+    assert lines[0].startswith("| estimate")
+    assert "| VO | 2.0000 | 1.5000 | -25.0 % |" in lines
+    assert "| PVGO | 0.5000 | 0.5500 | +10.0 % |" in lines
+
+
+def test_default_preset_by_layout(tmp_path):
+    (tmp_path / "kitti" / "image_0").mkdir(parents=True)
+    (tmp_path / "kitti" / "image_1").mkdir()
+    assert default_preset(tmp_path / "kitti") == "kitti"
+    (tmp_path / "asl" / "mav0" / "cam0").mkdir(parents=True)
+    assert default_preset(tmp_path / "asl") == "euroc"
+    (tmp_path / "asl" / "metadata.json").write_text(json.dumps({"generator": "islam-gtsam synth"}))
+    assert default_preset(tmp_path / "asl") == "synthetic"
+    with pytest.raises(IslamError, match="unknown sequence format"):
+        default_preset(tmp_path)
+
+
+def test_out_dir_that_is_a_file_is_refused(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(IslamError, match="is a file"):
+        run_sequence(tmp_path, load_config("smoke"), tmp_path / "file")
+
+
+# ------------------------------------------------------------------------------- whole runs
+@pytest.mark.slow
+def test_smoke_run_writes_every_output(smoke_run, tiny_sequence):
+    result, out, seen = smoke_run
+    N = 12
+    assert result.status == "complete" and result.num_frames == N
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "complete"
+    for kind in ("config", "trajectory_VO", "trajectory_IMU", "trajectory_PVGO", "checkpoint_posenet",
+                 "checkpoint_imu_denoiser", "metrics", "trajectories", "ate_over_time", "report"):
+        assert (out / run["files"][kind]).is_file(), kind
+    assert not list(out.rglob("*.tmp")), "a temporary file was left behind"
+
+    # trajectories: N poses at the frame stamps, first pose the ground truth's
+    seq = open_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto"}).data)
+    gt = seq.groundtruth_at_frames()
+    for name, filename in TRAJECTORY_FILES.items():
+        t_ns, T = read_tum(out / filename)
+        np.testing.assert_array_equal(t_ns, seq.t_ns)
+        assert T.shape == (N, 4, 4) and np.isfinite(T).all()
+        np.testing.assert_allclose(T[0], gt.T_world_body[0], atol=1e-6)
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["estimates"]) == {"VO", "IMU", "PVGO"}
+    for name in ("VO", "IMU", "PVGO"):
+        ate = metrics["estimates"][name]["ate_m"]["rmse"]
+        assert np.isfinite(ate) and ate >= 0
+        assert metrics["estimates"][name]["num_matched"] == N
+        assert metrics["ate_rmse_m"][name] == pytest.approx(ate)
+    assert metrics["backend"]["converged"] and metrics["backend"]["cost"] <= metrics["backend"]["cost_initial"]
+    assert {"read", "vo", "imu", "backend", "eval"} <= set(metrics["speed"]["stages"])
+    assert metrics["speed"]["system_fps"] > 0
+    assert metrics["provenance"]["git_revision"]
+
+    cfg_back = load_config(out / "config.yaml")
+    assert cfg_back.data.max_frames == N and cfg_back.data.image_width_px == 160
+
+    report = (out / "report.md").read_text()
+    assert "| PVGO |" in report and "frames/s" in report and "git" in report
+    # one progress stream per stage, each ending complete
+    stages = {s for s, _, _ in seen}
+    assert {"read", "vo", "imu", "backend", "eval"} <= stages
+    vo_ticks = [(d, t) for s, d, t in seen if s == "vo"]
+    assert vo_ticks[-1] == (N - 1, N - 1)
+
+
+@pytest.mark.slow
+def test_checkpoints_load_back_into_the_models(smoke_run):
+    from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
+    from islam_gtsam.frontend.posenet import PoseNet
+    from islam_gtsam.learning.checkpoint import load_checkpoint, load_into
+
+    _, out, _ = smoke_run
+    payload = load_checkpoint(out / "checkpoints" / "posenet.pt", "posenet")
+    load_into(PoseNet(**{**payload["model_config"], "channels": tuple(payload["model_config"]["channels"])}),
+              out / "checkpoints" / "posenet.pt", "posenet")
+    payload = load_checkpoint(out / "checkpoints" / "imu_denoiser.pt", "imu_denoiser")
+    load_into(ImuDenoiser(**payload["model_config"]), out / "checkpoints" / "imu_denoiser.pt", "imu_denoiser")
+    assert payload["meta"]["imperative_iterations"] == 0
+
+
+@pytest.mark.slow
+def test_clean_imu_dead_reckoning_follows_ground_truth(smoke_run, tiny_sequence):
+    """Noise-free, bias-free IMU from the true first state: the IMU trajectory is the truth (glue of
+    first state, gravity, IMU window and preintegration intervals)."""
+    result, _, _ = smoke_run
+    seq = open_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto"}).data)
+    gt = seq.groundtruth_at_frames().T_world_body
+    err_m = np.linalg.norm(result.trajectories["IMU"][:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert err_m.max() < 5e-3, err_m
+    assert result.ate_m["IMU"] < 5e-3
+
+
+@pytest.mark.slow
+def test_pvgo_not_worse_than_the_worse_input(smoke_run):
+    result, _, _ = smoke_run
+    ate = result.ate_m
+    assert ate["PVGO"] <= max(ate["VO"], ate["IMU"]) + 1e-9, ate
+
+
+@pytest.mark.slow
+def test_build_problem_with_true_vo_is_solved_to_the_truth(tiny_sequence):
+    """The problem the glue builds, fed true VO motions, solves to the ground truth (frames, gravity
+    and the conventions of PVGOProblem agree end to end)."""
+    from islam_gtsam.backend import solve
+    from islam_gtsam.frontend.vo import VOMeasurements
+    from islam_gtsam.pipeline import _run_imu
+
+    cfg = load_config("smoke", {"data.format": "auto"})
+    seq = open_sequence(tiny_sequence, cfg.data)
+    gt = seq.groundtruth_at_frames()
+    T = gt.T_world_body
+    T_rel = np.stack([invert_se3(T[k]) @ T[k + 1] for k in range(len(T) - 1)])
+    K = len(T_rel)
+    vo = VOMeasurements(np.diff(seq.t_ns) * 1e-9, T_rel, np.ones(K, bool), np.ones(K), np.ones(K), np.zeros(K))
+    problem = build_problem(vo, _run_imu(cfg, seq, None, []), seq.gravity_world, T[0], gt.v_world[0], False)
+    np.testing.assert_allclose(imu_dead_reckoning(problem, cfg)[:, :3, 3], T[:, :3, 3], atol=5e-3)
+    solved = solve(problem, cfg.backend)
+    assert solved.converged
+    np.testing.assert_allclose(solved.T_world_body[:, :3, 3], T[:, :3, 3], atol=2e-3)
+
+
+@pytest.mark.slow
+def test_interrupt_marks_the_folder_and_keeps_complete_files(tiny_sequence, tmp_path):
+    cfg = load_config("smoke", {"data.format": "auto"})
+
+    def interrupt_at_eval(stage: str, done: int, total: int) -> None:
+        if stage == "eval":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sequence(tiny_sequence, cfg, tmp_path, progress=interrupt_at_eval)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["status"] == "interrupted" and run["stage"] == "eval"
+    assert not (tmp_path / "report.md").exists()  # not listed, not written
+    for kind in ("trajectory_VO", "trajectory_IMU", "trajectory_PVGO"):
+        t_ns, T = read_tum(tmp_path / run["files"][kind])  # complete and parseable
+        assert T.shape == (12, 4, 4)
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_interrupt_during_vo(real_data, tmp_path):
+    cfg = load_config("smoke")
+    euroc = real_data("euroc/V1_01_easy_micro")
+
+    def interrupt_in_vo(stage: str, done: int, total: int) -> None:
+        if stage == "vo" and done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sequence(euroc, cfg, tmp_path, progress=interrupt_in_vo)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["status"] == "interrupted" and run["stage"] == "vo"
+    assert set(run["files"]) == {"config"}
+    assert not (tmp_path / "vo.tum").exists()
+
+
+def test_a_failure_is_recorded(real_data, tmp_path):
+    cfg = load_config("smoke", {"data.max_frames": 1})
+    with pytest.raises(IslamError, match="at least 2"):
+        run_sequence(real_data("euroc/V1_01_easy_micro"), cfg, tmp_path)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["status"] == "failed" and "at least 2" in run["error"]
+
+
+@pytest.mark.slow
+def test_sequence_without_imu_runs_vo_only(tiny_sequence, tmp_path):
+    """A KITTI-odometry layout (no IMU) made from the synthetic frames: VO only, back-end skipped."""
+    kitti = _as_kitti_odometry(tiny_sequence, tmp_path / "kitti_like", n_frames=6)
+    cfg = load_config("kitti", SMALL)
+    result = run_sequence(kitti, cfg, tmp_path / "out")
+    assert set(result.trajectories) == {"VO"} and result.backend is None
+    assert any("no IMU log" in n for n in result.notes)
+    assert (tmp_path / "out" / "vo.tum").is_file()
+    assert not (tmp_path / "out" / "pvgo.tum").exists() and not (tmp_path / "out" / "imu.tum").exists()
+    assert np.isfinite(result.ate_m["VO"])
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["backend"] is None and set(metrics["estimates"]) == {"VO"}
+
+
+def _as_kitti_odometry(euroc_dir: Path, out: Path, n_frames: int) -> Path:
+    """Copy the first frames of a synthetic EuRoC sequence into KITTI odometry layout with poses."""
+    import cv2
+
+    seq = open_sequence(euroc_dir)
+    for side in ("image_0", "image_1"):
+        (out / side).mkdir(parents=True)
+    cam = seq.camera
+    for k in range(n_frames):
+        for side, image in zip(("image_0", "image_1"), seq.stereo(k)):
+            cv2.imwrite(str(out / side / f"{k:06d}.png"), image)
+    fx, fy, cx, cy, b = cam.fx, cam.fy, cam.cx, cam.cy, seq.baseline_m
+    P0 = f"{fx} 0 {cx} 0 0 {fy} {cy} 0 0 0 1 0"
+    P1 = f"{fx} 0 {cx} {-fx * b} 0 {fy} {cy} 0 0 0 1 0"
+    (out / "calib.txt").write_text(f"P0: {P0}\nP1: {P1}\nP2: {P0}\nP3: {P1}\n")
+    t_s = (seq.t_ns[:n_frames] - seq.t_ns[0]) * 1e-9
+    (out / "times.txt").write_text("".join(f"{t:.6e}\n" for t in t_s))
+    # KITTI poses: cam0 in the first cam0 frame
+    T_w_c = seq.groundtruth_at_frames().T_world_body[:n_frames] @ seq.T_body_cam0
+    T_c0_c = invert_se3(T_w_c[0]) @ T_w_c
+    (out / "poses.txt").write_text("".join(" ".join(f"{v:.9e}" for v in T[:3].ravel()) + "\n" for T in T_c0_c))
+    return out
+
+
+@pytest.mark.slow
+def test_real_euroc_without_groundtruth(real_data, tmp_path):
+    """The real EuRoC excerpt (stereo + IMU, no ground truth): front-end, back-end, no evaluation."""
+    result = run_sequence(real_data("euroc/V1_01_easy_micro"), load_config("smoke"), tmp_path)
+    assert set(result.trajectories) == {"VO", "IMU", "PVGO"} and result.ate_m == {}
+    assert result.backend is not None and np.isfinite(result.backend["cost"])
+    for name, filename in TRAJECTORY_FILES.items():
+        t_ns, T = read_tum(tmp_path / filename)
+        assert T.shape == (12, 4, 4) and np.isfinite(T).all()
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["estimates"] == {} and "no ground truth" in metrics["note"]
+    assert "No ground truth" in (tmp_path / "report.md").read_text()
+    # no ground truth: the first pose is the origin, levelled by the accelerometer (the first
+    # PVGO pose is held there by the prior)
+    T0 = result.trajectories["PVGO"][0]
+    np.testing.assert_allclose(T0[:3, 3], 0.0, atol=1e-2)
+    seq = open_sequence(real_data("euroc/V1_01_easy_micro"))
+    f_body = seq.imu.between(int(seq.t_ns[0]), int(seq.t_ns[0]) + int(0.5e9)).accel_m_s2.mean(0)
+    up = T0[:3, :3] @ f_body / np.linalg.norm(f_body)
+    np.testing.assert_allclose(up, [0.0, 0.0, 1.0], atol=1e-2)
+
+
+def test_gravity_aligned_rotation_levels_a_tilted_body():
+    from islam_gtsam.data.sequence import ImuSamples
+    from islam_gtsam.geometry.lie import so3_exp
+    from islam_gtsam.pipeline import gravity_aligned_rotation
+
+    g = np.array([0.0, 0.0, -9.81])
+    for omega in ([0.3, -0.5, 1.0], [np.pi, 0.0, 0.0], [0.0, 0.0, 0.0], [2.0, 0.1, 0.0]):
+        R_true = so3_exp(np.array(omega))
+        f_body = R_true.T @ -g  # specific force of a body at rest
+        t = np.arange(100, dtype=np.int64) * 5_000_000
+        imu = ImuSamples(t, np.zeros((100, 3)), np.tile(f_body, (100, 1)))
+        R = gravity_aligned_rotation(imu, 0, g)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(R @ f_body, -g, atol=1e-9)
+        # only the unobservable yaw may differ from the truth: roll and pitch agree
+        np.testing.assert_allclose(R[2], R_true[2], atol=1e-9)
