@@ -75,10 +75,10 @@ def miscalibrated_frontend(problem) -> StandInFrontend:
     """A stand-in whose parameters start away from the calibration the truth implies (theta* = 0)."""
     fe = StandInFrontend(problem)
     with torch.no_grad():
-        fe.vo.log_gain.copy_(torch.tensor([0.08, -0.05, 0.06], dtype=torch.float64))
-        fe.vo.rot_offset.copy_(torch.tensor([0.004, -0.003, 0.002], dtype=torch.float64))
-        fe.imu.gyro_corr.copy_(torch.tensor([0.02, -0.01, 0.015], dtype=torch.float64))
-        fe.imu.acc_corr.copy_(torch.tensor([0.05, 0.03, -0.04], dtype=torch.float64))
+        fe.vo.log_gain.copy_(torch.tensor([0.2, -0.15, 0.15], dtype=torch.float64))
+        fe.vo.rot_offset.copy_(torch.tensor([0.02, -0.015, 0.01], dtype=torch.float64))
+        fe.imu.gyro_corr.copy_(torch.tensor([0.05, -0.04, 0.03], dtype=torch.float64))
+        fe.imu.acc_corr.copy_(torch.tensor([0.3, 0.2, -0.25], dtype=torch.float64))
     return fe
 
 
@@ -89,9 +89,9 @@ def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient
     from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import GroundTruthPoses, ImperativeTrainer
 
-    synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11)
+    synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11, start_index=600)
     fe = miscalibrated_frontend(synth.problem)
-    cfg = LearningConfig(iterations=iterations, schedule=schedule, lr_vo=5e-3, lr_imu=5e-3, gradient=gradient,
+    cfg = LearningConfig(iterations=iterations, schedule=schedule, lr_vo=3e-2, lr_imu=3e-2, gradient=gradient,
                          **learning)
-    return ImperativeTrainer(fe, ProblemExtras.from_problem(synth.problem), BackendConfig(), cfg, out_dir,
+    return ImperativeTrainer(fe, ProblemExtras.from_problem(synth.problem), BackendConfig(use_covariances=True), cfg, out_dir,
                              GroundTruthPoses(synth.t_ns, synth.T_world_body))
