@@ -105,12 +105,18 @@ def run_pose_graph(path: Path, label: str) -> list[dict]:
     """Our BetweenFactorPose3 graph with the Python-driven LM vs gtsam.readG2o + LevenbergMarquardtOptimizer."""
     import gtsam
 
-    from islam_gtsam.backend.g2o import non_positive_definite_edges, pose_graph_factors, read_g2o_3d
+    from islam_gtsam.backend.g2o import (non_positive_definite_edges, pose_graph_factors, pose_graph_from_gtsam,
+                                         read_g2o_3d)
     from islam_gtsam.backend.solvers import LMParams, levenberg_marquardt
 
     max_iterations, rel_tol = 100, 1e-8
     t = time.perf_counter()
-    graph = read_g2o_3d(path)
+    toro = path.suffix == ".txt"  # gtsam's sphere2500.txt: TORO EDGE3 lines, no vertices
+    if toro:
+        ref_graph, _ = gtsam.readG2o(str(path), True)
+        graph = pose_graph_from_gtsam(ref_graph, None, path.stem)
+    else:
+        graph = read_g2o_3d(path)
     size = f"{graph.num_vertices} poses, {graph.num_edges} edges"
     row = {"problem": label, "loops": graph.num_edges - graph.num_vertices + 1, "solver": "ours: C_VO/loop + LM"}
     bad = non_positive_definite_edges(graph)
@@ -131,6 +137,10 @@ def run_pose_graph(path: Path, label: str) -> list[dict]:
         rows = [row]
     t = time.perf_counter()
     ref_graph, ref_values = gtsam.readG2o(str(path), True)
+    if toro:  # no vertices in the file: the same chained start as ours
+        ref_values = gtsam.Values()
+        for key, T in zip(graph.vertex_ids, graph.T_world_vertex):
+            ref_values.insert(int(key), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
     first = int(graph.vertex_ids[0])
     ref_graph.add(gtsam.PriorFactorPose3(first, ref_values.atPose3(first),
                                          gtsam.noiseModel.Diagonal.Sigmas(np.full(6, 1e-6))))
@@ -189,6 +199,8 @@ def compare_backends(sizes=SIZES, num_loops: int = 50, sources=("euroc", "kitti"
             if progress:
                 progress(label)
             rows += run_pose_graph(path, label)
+            if progress:
+                progress("  " + "; ".join(f"{r['solver']}: {r.get('time_s', float('nan')):.2f} s" for r in rows[-2:]))
     return format_table(rows), rows
 
 

@@ -58,6 +58,23 @@ def config_cmd(
 # ---- subcommands of later issues are added below, each a thin wrapper ----
 
 
+@app.command("factor-costs")
+def factor_costs_cmd(
+    factors: int = typer.Option(2000, "--factors", "-n", help="Factors of each type (on an N-frame Values)."),
+    repeats: int = typer.Option(3, "--repeats", help="Timing repeats (best is shown)."),
+) -> None:
+    """Per-call cost of each PVGO factor (graph.linearize / graph.error over N factors, divided by N)."""
+    from factors.timing import factor_costs, format_costs
+    from islam_gtsam.backend.batched import batched_costs
+
+    if factors < 1 or repeats < 1:
+        raise IslamError("--factors and --repeats must be >= 1")
+    costs = factor_costs(factors, repeats)
+    costs.update(batched_costs(factors, repeats))
+    typer.echo(format_costs(costs))
+
+
+
 class _StageBars:
     """One tqdm bar per pipeline stage, fed by the library's progress(stage, done, total) callback."""
 

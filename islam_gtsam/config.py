@@ -97,7 +97,7 @@ class BackendConfig:
     relative_tolerance: float = _f(1e-8, "LM stops when the relative cost decrease is below this.")
     isam2_relinearize_threshold: float = _f(
         0.01, "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).")
-    isam2_relinearize_skip: int = _f(1, "solver 'isam2': check for relinearization every this many updates.")
+    isam2_relinearize_skip: int = _f(10, "solver 'isam2': check for relinearization every this many updates (GTSAM default).")
     isam2_final_updates: int = _f(
         10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
     isam2_tolerance: float = _f(

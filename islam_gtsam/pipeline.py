@@ -49,10 +49,12 @@ TRAJECTORY_FILES = {"VO": "vo.tum", "IMU": "imu.tum", "PVGO": "pvgo.tum"}
 RUN_FILE = "run.json"
 REPORT_FILE = "report.md"
 CHECKPOINT_DIR = "checkpoints"
+LEARNING_DIR = "learning"
 SHIPPED_CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 # IMU samples kept beyond the frame span: the denoiser's warm-up context and the interpolation at
 # the interval ends need a few samples outside [t_first, t_last]
 IMU_MARGIN_S = 0.25
+VO_BATCH = 16  # frame pairs per pose-network batch
 LEVEL_WINDOW_S = 0.5  # accelerometer averaging window that levels the first pose without ground truth
 
 
@@ -79,7 +81,7 @@ class RunResult:
         sequence_name, sequence_format, num_frames: what was run.
         t_ns: [N] frame timestamps; trajectories: name ('VO' | 'IMU' | 'PVGO') -> T_world_body [N, 4, 4].
         ate_m: name -> ATE RMSE (m) after learning, where ground truth exists; ate_before_m likewise
-            before learning (equal to ate_m when no iteration ran).
+            before learning (equal to ate_m when no iteration ran); ate_alignment: the alignment used.
         timings: stage -> StageTiming; fps_system: frames per second of vo + imu + backend.
         backend: the PVGOResult summary dict, or None when skipped.
         learning: what imperative learning did (iterations run, or why it was skipped).
@@ -102,6 +104,7 @@ class RunResult:
     learning: dict[str, Any]
     notes: list[str] = field(default_factory=list)
     files: dict[str, str] = field(default_factory=dict)
+    ate_alignment: str = ""
 
 
 @dataclass
@@ -205,16 +208,18 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: _RunState, prog
     T0, v0 = _first_state(sequence)
     models = _load_models(cfg, sequence, notes)
 
+    learn = cfg.learning.iterations > 0 and sequence.imu is not None
     state.stage("vo")
     t0 = time.perf_counter()
-    vo_meas = _run_vo(cfg, sequence, models.posenet, progress)
+    vo = _build_vo(cfg, sequence, models.posenet)
+    vo_meas, vo_inputs = _run_vo(vo, sequence, progress, keep_inputs=learn)
     timings["vo"] = StageTiming(time.perf_counter() - t0, N - 1)
     if not vo_meas.vo_valid.all():
         notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
                      "(identity motion in vo.tum; IMU-only edges in the graph)")
     trajectories = {"VO": chain_motions(T0, vo_meas.T_vo)}
     backend_summary: dict[str, Any] | None = None
-    problem = None
+    problem = imu_frontend = imu = None
 
     if sequence.imu is None:
         note = "no IMU log: VO only (the IMU stage, the back-end and imperative learning are skipped)"
@@ -224,7 +229,7 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: _RunState, prog
         state.stage("imu")
         t0 = time.perf_counter()
         progress("imu", 0, 1)
-        imu_arrays = _run_imu(cfg, sequence, models.denoiser, notes)
+        imu, imu_frontend, imu_arrays = _run_imu(cfg, sequence, models.denoiser, notes)
         progress("imu", 1, 1)
         timings["imu"] = StageTiming(time.perf_counter() - t0, N - 1)
         problem = build_problem(vo_meas, imu_arrays, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
@@ -245,19 +250,46 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: _RunState, prog
         notes.append("ground truth covers fewer than 2 frames: no evaluation")
         gt = None
 
-    state.stage("learning")
     trajectories_before = dict(trajectories)
-    learning = _learning(cfg, problem, notes, progress, timings)
+    learning: dict[str, Any] = {"iterations": 0, "status": "not requested"}
+    if cfg.learning.iterations > 0 and not learn:
+        learning["status"] = "skipped: imperative learning needs the IMU and the back-end"
+        notes.append(f"imperative learning: {learning['status']}")
+    report_before = None
+    if learn:
+        # the before-learning figures first: their alignment (se3, or none where an estimate is
+        # degenerate for it) is the one the trainer's per-iteration ATE columns can use
+        state.stage("eval")
+        report_before = _evaluate(gt, sequence.t_ns, trajectories_before, cfg, None, progress, timings,
+                                  "eval_before", notes)
+        state.stage("learning")
+        t0 = time.perf_counter()
+        frontend = _learning_frontend(vo, vo_inputs, imu_frontend, imu, sequence.t_ns)
+        alignment = report_before["alignment"] if report_before else cfg.eval.ate_alignment
+        learning = _learn(cfg, frontend, problem, gt, sequence.t_ns, out_dir / LEARNING_DIR, progress, alignment)
+        timings["learning"] = StageTiming(time.perf_counter() - t0, N * max(1, learning["iterations_this_run"]))
+        for kind in ("trainer_checkpoint", "learning_metrics", "learning_plot"):
+            if learning["files"].get(kind):
+                state.add_file(kind, Path(learning["files"][kind]))
+        # the adapted models, once more through the front-end (cached inputs) and the back-end
+        problem_after, solved_after = _after_learning(frontend, problem, cfg, notes)
+        trajectories = {"VO": chain_motions(T0, problem_after.T_vo), "IMU": imu_dead_reckoning(problem_after, cfg),
+                        "PVGO": solved_after.T_world_body}
+        backend_summary = {**_backend_summary(solved_after), "before_learning": backend_summary}
+        files.update(_write_trajectories(out_dir, sequence.t_ns, trajectories_before, state, suffix="_before"))
+        files.update(_write_trajectories(out_dir, sequence.t_ns, trajectories, state, suffix=""))
     state.add_file("checkpoint_posenet", _save_model(out_dir, "posenet", models.posenet, models.posenet_source, learning))
     state.add_file("checkpoint_imu_denoiser", _save_model(out_dir, "imu_denoiser", models.denoiser,
                                                           models.denoiser_source, learning))
 
     state.stage("eval")
-    report = _evaluate(gt, sequence.t_ns, trajectories, cfg, out_dir, progress, timings, "eval")
-    report_before = report
-    if learning.get("iterations", 0) > 0:
-        files.update(_write_trajectories(out_dir, sequence.t_ns, trajectories_before, state, suffix="_before"))
-        report_before = _evaluate(gt, sequence.t_ns, trajectories_before, cfg, None, progress, timings, "eval_before")
+    report = _evaluate(gt, sequence.t_ns, trajectories, cfg, out_dir, progress, timings, "eval", notes,
+                       alignment=report_before["alignment"] if report_before else None)
+    if report_before is None:
+        report_before = report
+    elif report and report["alignment"] != report_before["alignment"]:  # one table, one alignment
+        report_before = _evaluate(gt, sequence.t_ns, trajectories_before, cfg, None, progress, timings,
+                                  "eval_before", notes, alignment=report["alignment"])
     fps_system = _system_fps(timings, N)
     speed = {name: {"seconds": t.seconds, "frames": t.frames, "fps": t.fps} for name, t in timings.items()}
     metrics = _metrics_json(report, report_before, backend_summary, speed, fps_system, learning, sequence, notes)
@@ -271,7 +303,8 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: _RunState, prog
     result = RunResult(out_dir=out_dir, status="complete", sequence_name=sequence.name, sequence_format=sequence.format,
                        num_frames=N, t_ns=sequence.t_ns, trajectories=trajectories, ate_m=_ate_rmse(report),
                        ate_before_m=_ate_rmse(report_before), timings=timings, fps_system=fps_system,
-                       backend=backend_summary, learning=learning, notes=notes, files=files)
+                       backend=backend_summary, learning=learning, notes=notes, files=files,
+                       ate_alignment=report["alignment"] if report else "")
     result.files["report"] = str(write_text_atomic(out_dir / REPORT_FILE, format_report(result, cfg, models)))
     state.add_file("report", out_dir / REPORT_FILE)
     return result
@@ -332,19 +365,48 @@ def _orthogonal_unit(a: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _run_vo(cfg: Config, sequence, posenet, progress: ProgressCallback):
+def _build_vo(cfg: Config, sequence, posenet):
     from islam_gtsam.frontend.vo import build_vo
 
-    vo = build_vo(cfg, sequence, posenet)
-    total = len(sequence) - 1
+    return build_vo(cfg, sequence, posenet)
 
-    def ticking(ks: Iterable[int]) -> Iterator[int]:
-        progress("vo", 0, total)
-        for k in ks:
-            yield k
-            progress("vo", k + 1, total)
 
-    return vo.measure(sequence, progress=ticking)
+def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_size: int = VO_BATCH):
+    """VO of every consecutive pair, frames read lazily (StereoVO.measure's loop, keeping the 1/4-resolution
+    network inputs when imperative learning will need them).
+
+    Returns (VOMeasurements with K = N - 1 pairs, stacked PairInputs [K, ...] or None).
+    """
+    import torch
+
+    from islam_gtsam.frontend.vo import PairInputs, VOMeasurements
+
+    N = len(sequence)
+    dt_s = np.diff(sequence.t_ns).astype(np.float64) * 1e-9
+    vo.posenet.eval()
+    outputs, pending, kept = [], [], []
+    progress("vo", 0, N - 1)
+    prev_left, prev_right = sequence.stereo(0)
+    for k in range(N - 1):
+        left, right = sequence.stereo(k + 1)
+        pending.append(vo.pair_inputs(prev_left, left, prev_right))
+        prev_left, prev_right = left, right
+        if len(pending) == batch_size or k == N - 2:
+            k0 = k + 1 - len(pending)
+            batch = PairInputs.stack(pending)
+            with torch.inference_mode():
+                out = vo.forward(batch, torch.as_tensor(dt_s[k0:k + 1]))
+            outputs.append((out.T_body.double().numpy(), out.valid.numpy().astype(bool), out.scale.double().numpy(),
+                            out.num_pixels.numpy(), out.rms_px.double().numpy()))
+            if keep_inputs:
+                kept.append(batch)
+            pending = []
+        progress("vo", k + 1, N - 1)
+    T_vo, valid, scale, num_pixels, rms_px = (np.concatenate(parts) for parts in zip(*outputs))
+    T_vo[~valid] = np.eye(4)  # never pass an unusable motion on, even with its flag
+    if not valid.all():
+        log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
+    return VOMeasurements(dt_s, T_vo, valid, scale, num_pixels, rms_px), (PairInputs.stack(kept) if keep_inputs else None)
 
 
 def _imu_window(sequence):
@@ -354,7 +416,8 @@ def _imu_window(sequence):
     return imu.between(int(sequence.t_ns[0]) - margin_ns, int(sequence.t_ns[-1]) + margin_ns)
 
 
-def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]) -> dict[str, np.ndarray | None]:
+def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]):
+    """(IMU window, ImuFrontend, its float64 arrays for PVGOProblem) of the selected frames."""
     import torch
 
     from islam_gtsam.frontend.imu import build_imu_frontend
@@ -363,13 +426,13 @@ def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]) -> dict[str, np.
     if len(imu) < 2 or imu.t_ns[0] > sequence.t_ns[0] or imu.t_ns[-1] < sequence.t_ns[-1]:
         raise IslamError(f"{sequence.root}: the IMU log does not cover the selected frames "
                          f"({sequence.t_ns[0]}..{sequence.t_ns[-1]} ns); check the IMU file or data.start_frame")
-    frontend = build_imu_frontend(cfg, imu.rate_hz, denoiser)
+    frontend = build_imu_frontend(cfg, denoiser)
     with torch.no_grad():
         arrays = frontend.measure(imu, sequence.t_ns).to_problem_arrays()
     valid = arrays["imu_valid"]
     if not valid.all():
         notes.append(f"IMU: {int((~valid).sum())} of {valid.size} intervals flagged implausible")
-    return arrays
+    return imu, frontend, arrays
 
 
 def build_problem(vo_meas, imu_arrays: dict[str, np.ndarray | None], gravity_world: np.ndarray,
@@ -431,31 +494,62 @@ def _backend_summary(result) -> dict[str, Any]:
             "reason": result.info.get("reason", "")}
 
 
-def _learning(cfg: Config, problem, notes: list[str], progress: ProgressCallback,
-              timings: dict[str, StageTiming]) -> dict[str, Any]:
-    """Imperative iterations. Until the trainer (islam_gtsam.learning.trainer) lands, a requested
-    run is skipped with a logged note, never silently."""
-    n = cfg.learning.iterations
-    if n <= 0:
-        return {"iterations": 0, "status": "not requested"}
-    if problem is None:
-        return {"iterations": 0, "status": "skipped: needs the IMU and the back-end"}
-    try:
-        from islam_gtsam.learning import trainer  # noqa: F401
-    except ImportError:
-        note = (f"imperative learning: {n} iteration(s) requested, but islam_gtsam.learning.trainer is not "
-                "available in this build; the models are the initial ones (before = after)")
-        log.warning(note)
-        notes.append(note)
-        return {"iterations": 0, "requested": n, "status": "skipped: trainer not available"}
-    note = "imperative learning: islam_gtsam.learning.trainer exists but is not wired into the pipeline yet"
-    log.warning(note)
-    notes.append(note)
-    return {"iterations": 0, "requested": n, "status": "skipped: trainer not wired"}
+def _learning_frontend(vo, vo_inputs, imu_frontend, imu, t_ns: np.ndarray):
+    """The trainer's view of the front-end: the networks over the cached per-pair inputs."""
+    from islam_gtsam.learning.trainer import PipelineFrontend
+
+    return PipelineFrontend(vo, vo_inputs, imu_frontend, imu, t_ns, batch_size=VO_BATCH)
+
+
+def _learn(cfg: Config, frontend, problem, gt, t_ns: np.ndarray, learning_dir: Path,
+           progress: ProgressCallback, ate_alignment: str) -> dict[str, Any]:
+    """cfg.learning.iterations imperative iterations (resuming learning_dir/trainer.pt when there)."""
+    from islam_gtsam.learning.measurements import ProblemExtras
+    from islam_gtsam.learning.trainer import (
+        CHECKPOINT_NAME, METRICS_NAME, PLOT_NAME, GroundTruthPoses, ImperativeTrainer,
+    )
+
+    gt_poses = None
+    if gt is not None and len(gt) == len(t_ns) and np.array_equal(gt.t_ns, t_ns):
+        gt_poses = GroundTruthPoses(np.asarray(t_ns, dtype=np.int64), gt.T_world_body)
+    trainer = ImperativeTrainer(frontend, ProblemExtras.from_problem(problem), cfg.backend, cfg.learning,
+                                out_dir=learning_dir, groundtruth=gt_poses, ate_alignment=ate_alignment)
+    total, start = cfg.learning.iterations, trainer.iteration
+    progress("learning", min(start, total), total)
+    rows = trainer.run(total, callback=lambda row: progress("learning", row["iteration"] + 1, total),
+                       plot=cfg.eval.plots)
+    files = {"trainer_checkpoint": learning_dir / CHECKPOINT_NAME, "learning_metrics": learning_dir / METRICS_NAME,
+             "learning_plot": learning_dir / PLOT_NAME}
+    return {"iterations": trainer.iteration, "requested": total, "resumed_from": start,
+            "iterations_this_run": max(0, trainer.iteration - start),
+            "status": f"complete ({cfg.learning.gradient}, schedule {cfg.learning.schedule})",
+            "U_first": rows[0]["U"] if rows else None, "U_last": rows[-1]["U"] if rows else None,
+            "files": {k: str(p) for k, p in files.items() if p.is_file()}}
+
+
+def _after_learning(frontend, problem, cfg: Config, notes: list[str]):
+    """(PVGOProblem, PVGOResult) of the adapted networks on the same cached inputs."""
+    import torch
+
+    from islam_gtsam.learning.measurements import ProblemExtras, to_problem
+
+    with torch.no_grad():
+        live = frontend.forward(frozenset())
+    problem_after = to_problem(live, ProblemExtras.from_problem(problem))
+    if not cfg.backend.use_covariances:
+        problem_after.cov_imu = None
+    return problem_after, _solve(problem_after, cfg, notes)
 
 
 def _evaluate(gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], cfg: Config, out_dir: Path | None,
-              progress: ProgressCallback, timings: dict[str, StageTiming], stage: str) -> dict[str, Any] | None:
+              progress: ProgressCallback, timings: dict[str, StageTiming], stage: str,
+              notes: list[str], alignment: str | None = None) -> dict[str, Any] | None:
+    """The evaluation report of the estimates, or None without ground truth.
+
+    An estimate the configured alignment cannot handle (an untrained VO standing still is
+    degenerate for Umeyama) makes the whole table unaligned, noted: every estimate starts at the
+    first ground-truth pose, so unaligned ATE still compares them like with like.
+    """
     if gt is None:
         return None
     from islam_gtsam.evaluation.report import evaluate_with_config
@@ -463,7 +557,16 @@ def _evaluate(gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], cfg: Co
     t0 = time.perf_counter()
     progress("eval", 0, 1)
     estimates = {name: (t_ns, T) for name, T in trajectories.items()}
-    report = evaluate_with_config(gt, estimates, cfg.eval, out_dir)
+    eval_cfg = dataclasses.replace(cfg.eval, ate_alignment=alignment or cfg.eval.ate_alignment)
+    try:
+        report = evaluate_with_config(gt, estimates, eval_cfg, out_dir)
+    except IslamError as exc:
+        if eval_cfg.ate_alignment == "none":
+            raise
+        note = f"evaluation with {eval_cfg.ate_alignment} alignment failed ({exc}); ATE figures are unaligned"
+        log.warning(note)
+        notes.append(note)
+        report = evaluate_with_config(gt, estimates, dataclasses.replace(cfg.eval, ate_alignment="none"), out_dir)
     progress("eval", 1, 1)
     timings[stage] = StageTiming(time.perf_counter() - t0, len(t_ns))
     return report
@@ -532,8 +635,7 @@ def _load_models(cfg: Config, sequence, notes: list[str]) -> _Models:
     denoiser_src = "none (no IMU)"
     denoiser = None
     if sequence.imu is not None:
-        rate = sequence.imu.rate_hz
-        prior = _denoiser_prior(cfg, rate)
+        prior = _denoiser_prior(cfg)
         denoiser, denoiser_src = _load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
                                              lambda c: ImuDenoiser(**{**prior, **c}))
     for name, src in (("pose network", posenet_src), ("IMU denoiser", denoiser_src)):
@@ -549,12 +651,9 @@ def _posenet_kwargs(model_config: dict[str, Any]) -> dict[str, Any]:
     return kwargs
 
 
-def _denoiser_prior(cfg: Config, imu_rate_hz: float) -> dict[str, float]:
-    """Prior per-sample variances of an untrained denoiser: the configured datasheet densities."""
-    from islam_gtsam.frontend.preintegration import noise_density_to_variance
-
-    return {"gyro_var": noise_density_to_variance(cfg.frontend.gyro_noise_density, imu_rate_hz),
-            "acc_var": noise_density_to_variance(cfg.frontend.accel_noise_density, imu_rate_hz)}
+def _denoiser_prior(cfg: Config) -> dict[str, float]:
+    """Prior noise PSDs of an untrained denoiser: the configured datasheet densities, squared."""
+    return {"gyro_psd": cfg.frontend.gyro_noise_density ** 2, "acc_psd": cfg.frontend.accel_noise_density ** 2}
 
 
 def _save_model(out_dir: Path, kind: str, module, source: str, learning: dict[str, Any]) -> Path:
@@ -617,7 +716,7 @@ def format_report(result: RunResult, cfg: Config, models: _Models) -> str:
              f"imperative iterations: {result.learning.get('iterations', 0)} ({result.learning.get('status', '')})",
              f"- pose network: {models.posenet_source}; IMU denoiser: {models.denoiser_source}",
              f"- package {prov['package_version']}, git {prov['git_revision']}", ""]
-    lines += ["## Accuracy (ATE RMSE, %s alignment)" % cfg.eval.ate_alignment, ""]
+    lines += [f"## Accuracy (ATE RMSE, {result.ate_alignment} alignment)", ""]
     if result.ate_m:
         lines += [format_table(result.ate_before_m, result.ate_m), ""]
     else:

@@ -147,7 +147,35 @@ def test_checkpoints_load_back_into_the_models(smoke_run):
               out / "checkpoints" / "posenet.pt", "posenet")
     payload = load_checkpoint(out / "checkpoints" / "imu_denoiser.pt", "imu_denoiser")
     load_into(ImuDenoiser(**payload["model_config"]), out / "checkpoints" / "imu_denoiser.pt", "imu_denoiser")
-    assert payload["meta"]["imperative_iterations"] == 0
+    assert payload["meta"]["imperative_iterations"] == 2  # the smoke preset's imperative iterations
+
+
+@pytest.mark.slow
+def test_smoke_run_learns_and_keeps_the_before_state(smoke_run, tiny_sequence):
+    """The smoke preset runs 2 imperative iterations: trainer outputs, before/after trajectories and table."""
+    import csv
+
+    result, out, seen = smoke_run
+    assert result.learning["iterations"] == 2 and result.learning["iterations_this_run"] == 2
+    run = json.loads((out / "run.json").read_text())
+    for kind in ("trainer_checkpoint", "learning_metrics", "trajectory_VO_before", "trajectory_PVGO_before"):
+        assert (out / run["files"][kind]).is_file(), kind
+    rows = list(csv.DictReader((out / run["files"]["learning_metrics"]).open()))
+    assert [int(r["iteration"]) for r in rows] == [0, 1]
+    assert all(np.isfinite(float(r["U"])) for r in rows)
+    assert [d for s, d, t in seen if s == "learning"][-1] == 2
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["ate_rmse_before_learning_m"]) == {"VO", "IMU", "PVGO"}
+    assert metrics["learning"]["iterations"] == 2 and "before_learning" in metrics["backend"]
+    # the before figures are those of the *_before.tum files, recomputed here from the files
+    from islam_gtsam.evaluation import evaluate
+
+    gt = open_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto"}).data).groundtruth_at_frames()
+    before = {name: read_tum(out / TRAJECTORY_FILES[name].replace(".tum", "_before.tum")) for name in TRAJECTORY_FILES}
+    again = evaluate(gt, before, metrics["alignment"])
+    for name in TRAJECTORY_FILES:
+        assert again["estimates"][name]["ate_m"]["rmse"] == pytest.approx(metrics["ate_rmse_before_learning_m"][name])
+    assert "ATE before" in (out / "report.md").read_text()
 
 
 @pytest.mark.slow
@@ -184,7 +212,8 @@ def test_build_problem_with_true_vo_is_solved_to_the_truth(tiny_sequence):
     T_rel = np.stack([invert_se3(T[k]) @ T[k + 1] for k in range(len(T) - 1)])
     K = len(T_rel)
     vo = VOMeasurements(np.diff(seq.t_ns) * 1e-9, T_rel, np.ones(K, bool), np.ones(K), np.ones(K), np.zeros(K))
-    problem = build_problem(vo, _run_imu(cfg, seq, None, []), seq.gravity_world, T[0], gt.v_world[0], False)
+    _, _, imu_arrays = _run_imu(cfg, seq, None, [])
+    problem = build_problem(vo, imu_arrays, seq.gravity_world, T[0], gt.v_world[0], False)
     np.testing.assert_allclose(imu_dead_reckoning(problem, cfg)[:, :3, 3], T[:, :3, 3], atol=5e-3)
     solved = solve(problem, cfg.backend)
     assert solved.converged
@@ -238,10 +267,11 @@ def test_a_failure_is_recorded(real_data, tmp_path):
 def test_sequence_without_imu_runs_vo_only(tiny_sequence, tmp_path):
     """A KITTI-odometry layout (no IMU) made from the synthetic frames: VO only, back-end skipped."""
     kitti = _as_kitti_odometry(tiny_sequence, tmp_path / "kitti_like", n_frames=6)
-    cfg = load_config("kitti", SMALL)
+    cfg = load_config("kitti", {**SMALL, "learning.iterations": 3})  # learning needs the IMU: skipped, noted
     result = run_sequence(kitti, cfg, tmp_path / "out")
     assert set(result.trajectories) == {"VO"} and result.backend is None
     assert any("no IMU log" in n for n in result.notes)
+    assert result.learning["iterations"] == 0 and "skipped" in result.learning["status"]
     assert (tmp_path / "out" / "vo.tum").is_file()
     assert not (tmp_path / "out" / "pvgo.tum").exists() and not (tmp_path / "out" / "imu.tum").exists()
     assert np.isfinite(result.ate_m["VO"])
@@ -276,7 +306,8 @@ def _as_kitti_odometry(euroc_dir: Path, out: Path, n_frames: int) -> Path:
 @pytest.mark.slow
 def test_real_euroc_without_groundtruth(real_data, tmp_path):
     """The real EuRoC excerpt (stereo + IMU, no ground truth): front-end, back-end, no evaluation."""
-    result = run_sequence(real_data("euroc/V1_01_easy_micro"), load_config("smoke"), tmp_path)
+    result = run_sequence(real_data("euroc/V1_01_easy_micro"), load_config("smoke", {"learning.iterations": 0}),
+                          tmp_path)
     assert set(result.trajectories) == {"VO", "IMU", "PVGO"} and result.ate_m == {}
     assert result.backend is not None and np.isfinite(result.backend["cost"])
     for name, filename in TRAJECTORY_FILES.items():
@@ -311,3 +342,25 @@ def test_gravity_aligned_rotation_levels_a_tilted_body():
         np.testing.assert_allclose(R @ f_body, -g, atol=1e-9)
         # only the unobservable yaw may differ from the truth: roll and pitch agree
         np.testing.assert_allclose(R[2], R_true[2], atol=1e-9)
+
+
+@pytest.mark.slow
+def test_interrupted_learning_resumes_on_rerun(tiny_sequence, tmp_path):
+    """Ctrl-C after the first imperative iteration; the same command again continues from the trainer's
+    checkpoint instead of starting over, and completes the folder."""
+    cfg = load_config("smoke", {"data.format": "auto", "data.max_frames": 8})
+
+    def interrupt_after_first_iteration(stage: str, done: int, total: int) -> None:
+        if stage == "learning" and done == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sequence(tiny_sequence, cfg, tmp_path, progress=interrupt_after_first_iteration)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["status"] == "interrupted" and run["stage"] == "learning"
+    assert (tmp_path / "learning" / "trainer.pt").is_file()
+
+    result = run_sequence(tiny_sequence, cfg, tmp_path)
+    assert result.learning["resumed_from"] == 1 and result.learning["iterations"] == 2
+    assert result.learning["iterations_this_run"] == 1
+    assert json.loads((tmp_path / "run.json").read_text())["status"] == "complete"

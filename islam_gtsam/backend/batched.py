@@ -34,11 +34,13 @@ def _hat_batch(w: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Terms:
-    """One kind's factors: pairs k [M], frames i = k, j = k+1, whitening W [M, 3, 3]."""
+    """One kind's factors: pairs k [M] (frames k, k+1), whitening W [M, 3, 3], and the gtsam keys
+    of the three Jacobian blocks per factor (tv: X_k, X_k+1, V_k; dv: X_k, V_k, V_k+1)."""
 
     kind: str
     k: np.ndarray
     W: np.ndarray
+    keys: list[tuple[int, int, int]]
 
 
 class BatchedImuTerms:
@@ -67,7 +69,11 @@ class BatchedImuTerms:
                 if key not in w_cache:  # isotropic models are shared: whiten once
                     w_cache[key] = np.asarray(model.Whiten(np.eye(3)), dtype=np.float64)
                 W[n] = w_cache[key]
-            self.terms.append(_Terms(kind, ks, W))
+            if kind == "tv":
+                keys = [(X(int(k)), X(int(k) + 1), V(int(k))) for k in ks]
+            else:
+                keys = [(X(int(k)), V(int(k)), V(int(k) + 1)) for k in ks]
+            self.terms.append(_Terms(kind, ks, W, keys))
 
     def _states(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(R [F, 3, 3], t [F, 3], v [F, 3]) in the order of self.frames."""
@@ -82,7 +88,7 @@ class BatchedImuTerms:
         return i, i + 1
 
     def residuals(self, values: gtsam.Values, jacobians: bool = False) -> list[tuple]:
-        """Per kind (kind, k, whitened r [M, 3], and if asked the whitened Jacobian blocks)."""
+        """Per kind (terms, whitened r [M, 3], and if asked the whitened Jacobian blocks 3 x [M, 3, d])."""
         R, t, v = self._states(values)
         out = []
         for term in self.terms:
@@ -103,7 +109,7 @@ class BatchedImuTerms:
             W = term.W
             rw = np.einsum("kab,kb->ka", W, r)
             if not jacobians:
-                out.append((term.kind, k, rw, None))
+                out.append((term, rw, None))
                 continue
             m = k.size
             if term.kind == "tv":
@@ -114,27 +120,26 @@ class BatchedImuTerms:
                 Hj = np.zeros((m, 3, 6))
                 Hj[:, :, 3:] = R[j]
                 Hv = -dt[:, :, None] * np.eye(3)
-                blocks = ((X, i, W @ Hi), (X, j, W @ Hj), (V, i, W @ Hv))
+                blocks = (W @ Hi, W @ Hj, W @ Hv)
             else:
                 Hi = np.zeros((m, 3, 6))
                 Hi[:, :, :3] = -_hat_batch(Rdv) @ Ri
-                blocks = ((X, i, W @ Hi), (V, i, W), (V, j, -W))
-            out.append((term.kind, k, rw, blocks))
+                blocks = (W @ Hi, W, -W)
+            out.append((term, rw, blocks))
         return out
 
     def error(self, values: gtsam.Values) -> float:
         """0.5 * sum of squared whitened residuals (what the CustomFactors' graph.error adds)."""
-        return 0.5 * sum(float(np.sum(rw * rw)) for _, _, rw, _ in self.residuals(values))
+        return 0.5 * sum(float(np.sum(rw * rw)) for _, rw, _ in self.residuals(values))
 
     def add_linear(self, gfg: gtsam.GaussianFactorGraph, values: gtsam.Values) -> None:
         """Append one whitened JacobianFactor per term: min |A delta - b|^2 with b = -r_w."""
         unit = gtsam.noiseModel.Unit.Create(3)
-        for _, _, rw, blocks in self.residuals(values, jacobians=True):
-            (s1, i1, A1), (s2, i2, A2), (s3, i3, A3) = blocks
-            f1, f2, f3 = self.frames[i1], self.frames[i2], self.frames[i3]
+        add = gfg.add
+        for term, rw, (A1, A2, A3) in self.residuals(values, jacobians=True):
             b = -rw
-            for n in range(rw.shape[0]):
-                gfg.add(s1(int(f1[n])), A1[n], s2(int(f2[n])), A2[n], s3(int(f3[n])), A3[n], b[n], unit)
+            for n, (k1, k2, k3) in enumerate(term.keys):
+                add(k1, A1[n], k2, A2[n], k3, A3[n], b[n], unit)
 
 
 class GraphObjective:
@@ -170,3 +175,37 @@ class PVGOObjective:
         gfg = self.builtin.linearize(values)
         self.batched.add_linear(gfg, values)
         return gfg
+
+
+def batched_costs(num_pairs: int = 2000, repeats: int = 3) -> dict[str, tuple[float, float]]:
+    """Per-factor cost (us) of the batched custom terms: (add_linear, error) / number of terms,
+    on an N-pair PVGO, for each imu_frame. Compare with factors.timing.factor_costs."""
+    import time
+
+    from islam_gtsam.backend.graph import build_graph, imu_constants
+    from islam_gtsam.config import BackendConfig
+
+    m = num_pairs
+    T_vo = np.tile(np.eye(4), (m, 1, 1))
+    T_vo[:, 0, 3] = 0.1
+    problem = PVGOProblem(dt_s=np.full(m, 0.1), T_vo=T_vo, dR_imu=np.tile(np.eye(3), (m, 1, 1)),
+                          dp_imu=np.full((m, 3), 0.01), dv_imu=np.full((m, 3), 0.02), v_world0=np.zeros(3))
+    out = {}
+    for imu_frame in ("dead_reckoning", "graph"):
+        graph, values, index = build_graph(problem, BackendConfig(imu_frame=imu_frame))
+        objective = PVGOObjective(graph, index, problem, imu_frame, imu_constants(problem), np.arange(m + 1))
+        terms = objective.batched
+        count = sum(t.k.size for t in terms.terms)
+
+        def best(fn):
+            times = []
+            for _ in range(repeats):
+                t = time.process_time()
+                fn()
+                times.append(time.process_time() - t)
+            return 1e6 * min(times) / count
+
+        lin = best(lambda: terms.add_linear(gtsam.GaussianFactorGraph(), values))
+        err = best(lambda: terms.error(values))
+        out[f"{'+'.join(CUSTOM_KINDS[imu_frame])} {imu_frame} (batched numpy)"] = (lin, err)
+    return out

@@ -167,3 +167,43 @@ def pose_graph_factors(graph: PoseGraph3D, prior_sigmas: np.ndarray | None = Non
     for n, T in enumerate(graph.T_world_vertex):
         values.insert(X(n), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
     return nfg, values
+
+
+def pose_graph_from_gtsam(nfg, values=None, name: str = "") -> PoseGraph3D:
+    """A PoseGraph3D from a graph of BetweenFactorPose3 (e.g. gtsam.readG2o of a TORO EDGE3 file).
+
+    Information comes from each factor's noise model (gtsam order). Where `values` lacks poses
+    (TORO files have no vertices), the initial poses chain the edges from the first key at the
+    identity, in file order, as the edge list's spanning tree.
+    """
+    import gtsam
+
+    edges = [nfg.at(n) for n in range(nfg.size())]
+    keys = sorted({int(k) for f in edges for k in f.keys()})
+    if not edges or not keys:
+        raise IslamError(f"pose graph {name or ''} has no BetweenFactorPose3 edges")
+    position = {k: n for n, k in enumerate(keys)}
+    ei = np.array([position[int(f.keys()[0])] for f in edges], dtype=np.int64)
+    ej = np.array([position[int(f.keys()[1])] for f in edges], dtype=np.int64)
+    T_ij = np.stack([f.measured().matrix() for f in edges])
+    info = np.stack([f.noiseModel().information() for f in edges])
+    T = np.full((len(keys), 4, 4), np.nan)
+    if values is not None and all(values.exists(k) for k in keys):
+        T = np.stack([values.atPose3(k).matrix() for k in keys])
+    else:
+        T[0] = np.eye(4)
+        known = np.zeros(len(keys), dtype=bool)
+        known[0] = True
+        changed = True
+        while changed and not known.all():  # chain along edges until every pose is reached
+            changed = False
+            for e in range(len(edges)):
+                i, j = ei[e], ej[e]
+                if known[i] and not known[j]:
+                    T[j], known[j], changed = T[i] @ T_ij[e], True, True
+                elif known[j] and not known[i]:
+                    T[i], known[i], changed = T[j] @ np.linalg.inv(T_ij[e]), True, True
+        if not known.all():
+            raise IslamError(f"pose graph {name}: {int((~known).sum())} poses are not connected to the first")
+    del gtsam
+    return PoseGraph3D(np.asarray(keys, dtype=np.int64), T, ei, ej, T_ij, info, name=name)

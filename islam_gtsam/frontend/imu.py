@@ -31,7 +31,8 @@ class ImuMeasurements:
     """Per-interval IMU measurements of K = N - 1 frame pairs (torch).
 
     Attributes: dt_s [K]; dR [K, 3, 3] R_bk_bk+1; dp, dv [K, 3] in body frame k (no gravity);
-    cov [K, 9, 9] NavState order/convention [dR, dp, dv] or None; valid [K] bool.
+    cov [K, 9, 9] [phi, dp, dv] in the frame-k convention of preintegration.py (R = dR Exp(phi),
+    dp, dv additive in body frame k) or None; valid [K] bool.
     """
 
     dt_s: torch.Tensor
@@ -73,7 +74,7 @@ class ImuFrontend:
 
     Args:
         denoiser: an ImuDenoiser or None (raw measurements, prior variances).
-        gyro_var, acc_var: per-sample variances used when there is no denoiser.
+        gyro_var, acc_var: per-sample variances (at the nominal rate) used when there is no denoiser.
         scheme: preintegration scheme ('euler' = gtsam's; see preintegration.py).
         window, context: denoiser windowing.
         max_rate_rad_s, max_accel_m_s2: plausibility bounds of the per-interval checks.
@@ -149,8 +150,10 @@ def build_imu_frontend(cfg, imu_rate_hz: float, denoiser: ImuDenoiser | None = N
     from islam_gtsam.frontend.preintegration import noise_density_to_variance
 
     fe = cfg.frontend
-    if imu_rate_hz <= 0:
+    if not imu_rate_hz > 0:
         raise IslamError(f"IMU rate must be positive, got {imu_rate_hz} Hz; check the IMU timestamps")
+    if fe.gyro_noise_density <= 0 or fe.accel_noise_density <= 0:
+        raise IslamError("frontend.gyro_noise_density and accel_noise_density must be positive")
     return ImuFrontend(denoiser, gyro_var=noise_density_to_variance(fe.gyro_noise_density, imu_rate_hz),
                        acc_var=noise_density_to_variance(fe.accel_noise_density, imu_rate_hz),
                        scheme=fe.preintegration_scheme, window=fe.imu_window, context=fe.imu_context,

@@ -3,7 +3,8 @@
 Input: a window of raw IMU samples [B, T, 6] = [gyro (rad/s), accel (m/s^2)] of the body frame.
 Output per sample: additive corrections [B, T, 6] (corrected = raw + correction, in the same
 [gyro, accel] order; a constant correction is minus a bias) and a diagonal, positive noise
-variance [B, T, 6] ((rad/s)^2, (m/s^2)^2, per sample) for the preintegration covariance.
+variance [B, T, 6] ((rad/s)^2, (m/s^2)^2 per sample at the log's nominal rate, the convention of
+preintegration.py) for the preintegration covariance.
 
 The correction head's last layer is zero-initialized, so an untrained model returns the raw
 measurements exactly; the variance head's last layer is zero-weighted with its bias set so that
@@ -29,7 +30,8 @@ class ImuDenoiser(nn.Module):
     """[B, T, 6] raw IMU -> (correction [B, T, 6], variance [B, T, 6]).
 
     Args:
-        gyro_var, acc_var: prior per-sample variances (rad/s)^2 and (m/s^2)^2 of the untrained model.
+        gyro_var, acc_var: prior per-sample variances (rad/s)^2 and (m/s^2)^2 of the untrained
+            model (defaults: EuRoC's ADIS16448 densities at 200 Hz).
         hidden: channels of the encoder and the GRU.
         kernel: temporal kernel of the convolutions (odd; 'same' padding keeps T).
         max_correction: corrections are bounded by tanh to +- this (gyro rad/s, accel m/s^2 x 10).
@@ -52,10 +54,10 @@ class ImuDenoiser(nn.Module):
         self.variance_head = nn.Sequential(nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, 6))
         self.max_correction = float(max_correction)
         self.max_log_ratio = float(max_log_ratio)
-        prior = torch.tensor([gyro_var] * 3 + [acc_var] * 3, dtype=torch.float32)
+        prior = torch.tensor([gyro_var] * 3 + [acc_var] * 3, dtype=torch.float64)
         if not bool((prior > 0).all()):
             raise ValueError("prior variances must be positive")
-        self.register_buffer("log_prior_var", prior.log())
+        self.register_buffer("log_prior_var", prior.log().float())
         # accel corrections are allowed 10x the gyro bound (m/s^2 vs rad/s magnitudes of biases)
         self.register_buffer("correction_bound", torch.tensor([1.0] * 3 + [10.0] * 3) * self.max_correction)
         self.config = {"gyro_var": gyro_var, "acc_var": acc_var, "hidden": hidden, "kernel": kernel,

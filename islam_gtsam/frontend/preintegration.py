@@ -15,13 +15,21 @@ Two integration schemes (`scheme`):
   and averaged (w_mid for the rotation, the mean of the two rotated accelerations for v, p), as
   VINS-Mono does. It is second-order accurate in dt, where the Euler step is first order.
 
-Covariance: first-order propagation of the per-sample measurement noise in gtsam's NavState
-tangent convention [dR, dp, dv]: the true delta is  R = dR_hat Exp(phi), p = dp_hat + dR_hat dp,
-v = dv_hat + dR_hat dv, i.e. dp, dv are expressed in the body frame at the END of the interval,
-exactly as gtsam's preintMeasCov. `covariance_in_frame_k` rotates dp, dv into body frame k.
-Noise enters as a per-sample discrete variance [M, 3] ((rad/s)^2, (m/s^2)^2); for a white-noise
-density sigma_c (units/sqrt(Hz)) at rate f that is sigma_c^2 * f. A segment shorter than the
-sampling period (at the camera timestamps) gets var * period / dt, i.e. sigma_c^2 / dt as in gtsam.
+Covariance: first-order propagation of the per-sample measurement noise, returned in the
+frame-k convention [phi, dp, dv]: the true delta is  R = dR_hat Exp(phi), p = dp_hat + dp,
+v = dv_hat + dv, with dp, dv additive in body frame k -- the frame in which the back-end's
+C_t×v / C_Δv residuals see them after rotating by R_k. It is gtsam's TangentPreintegration
+preintMeasCov (the 4.3 wheel's scheme: additive p, v in frame i, rotation on theta = Log dR)
+with its rotation block mapped by the right Jacobian, Sigma_phi = Jr(theta) Sigma_theta Jr^T;
+tests/frontend/test_preintegration.py checks that to 1e-6 (correlation-normalized).
+Internally the propagation runs in NavState-local coordinates (dp, dv in the frame at the end
+of the interval, as gtsam's NavState.retract), converted at the end; `covariance_to_navstate`
+gives that convention back.
+Noise enters as a per-sample discrete variance [M, 3] ((rad/s)^2, (m/s^2)^2) at the log's
+nominal rate f = 1 / median sample period; for a white-noise density sigma_c (units/sqrt(Hz),
+gtsam's and pypose's covariance parameters are sigma_c^2) that is sigma_c^2 * f
+(`noise_density_to_variance`). A segment of length dt then gets var / (f dt) = sigma_c^2 / dt,
+exactly gtsam's aCov / dt, also where the sampling jitters or a camera timestamp splits a sample.
 """
 
 from __future__ import annotations
@@ -50,7 +58,7 @@ class SegmentGrid:
         idx0: [K, S] int64 sample index held over the segment (zero-order hold, Euler).
         idx_a, w_a: [K, S] left sample index and weight of the linear interpolation at the segment start.
         idx_b, w_b: [K, S] the same at the segment end (value = (1-w) x[idx] + w x[idx+1]).
-        period_s: [K, S] sampling period of the sample held over the segment (to scale its noise).
+        nominal_period_s: median sampling period of the IMU log.
         interval_dt_s: [K] camera intervals.
         coverage_ok: [K] bool, False where the IMU does not cover the interval or has a gap.
     """
@@ -61,7 +69,7 @@ class SegmentGrid:
     w_a: np.ndarray
     idx_b: np.ndarray
     w_b: np.ndarray
-    period_s: np.ndarray
+    nominal_period_s: float
     interval_dt_s: np.ndarray
     coverage_ok: np.ndarray
 
@@ -107,11 +115,9 @@ def build_segments(t_imu_ns: np.ndarray, t_cam_ns: np.ndarray, max_gap_s: float 
     idx0 = np.clip(np.searchsorted(t_imu_ns, start, side="right") - 1, 0, len(t_imu_ns) - 1)
     idx_a, w_a = _interp_index(t_imu_ns, start)
     idx_b, w_b = _interp_index(t_imu_ns, bounds[:, 1:])
-    nxt = np.clip(idx0 + 1, 0, len(t_imu_ns) - 1)
-    period = np.where(nxt > idx0, t_imu_ns[nxt] - t_imu_ns[idx0], np.median(np.diff(t_imu_ns))) * 1e-9
     covered = (t_imu_ns[0] <= t_cam_ns[:-1]) & (t_imu_ns[-1] >= t_cam_ns[1:])
     gaps = np.diff(bounds, axis=1).max(axis=1) * 1e-9 <= max_gap_s
-    return SegmentGrid(dt, idx0, idx_a, w_a, idx_b, w_b, period.astype(np.float64), np.diff(t_cam_ns) * 1e-9, covered & gaps)
+    return SegmentGrid(dt, idx0, idx_a, w_a, idx_b, w_b, float(np.median(np.diff(t_imu_ns))) * 1e-9, np.diff(t_cam_ns) * 1e-9, covered & gaps)
 
 
 @dataclass
@@ -122,7 +128,7 @@ class Preintegrated:
         dR: [K, 3, 3] R_bk_bk+1.
         dp: [K, 3] position delta in body frame k (zero start velocity, no gravity).
         dv: [K, 3] velocity delta in body frame k (no gravity).
-        cov: [K, 9, 9] covariance in gtsam NavState tangent order/convention [dR, dp, dv], or None.
+        cov: [K, 9, 9] covariance [phi, dp, dv] in the frame-k convention (module docstring), or None.
         dt_s: [K] interval durations.
         valid: [K] bool, IMU covers the interval without gaps and the numbers are finite.
     """
@@ -150,8 +156,8 @@ def _per_sample(x: torch.Tensor | np.ndarray | None, M: int, like: torch.Tensor,
 def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
                  t_cam_ns: np.ndarray, bias_gyro: torch.Tensor | np.ndarray | None = None,
                  bias_acc: torch.Tensor | np.ndarray | None = None,
-                 gyro_var: torch.Tensor | np.ndarray | None = None,
-                 acc_var: torch.Tensor | np.ndarray | None = None,
+                 gyro_var: torch.Tensor | np.ndarray | float | None = None,
+                 acc_var: torch.Tensor | np.ndarray | float | None = None,
                  scheme: Scheme = "midpoint", max_gap_s: float = 0.05,
                  integration_var: float = 0.0) -> Preintegrated:
     """Preintegrate the IMU over every camera interval from a zero state.
@@ -162,7 +168,8 @@ def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: tor
             converted to float64).
         t_cam_ns: [N] int64 camera timestamps -> K = N - 1 intervals.
         bias_gyro, bias_acc: [3] or [M, 3] biases subtracted from the measurements.
-        gyro_var, acc_var: scalar, [3] or [M, 3] per-sample discrete noise variances; None = no covariance.
+        gyro_var, acc_var: scalar, [3] or [M, 3] per-sample noise variances at the nominal rate
+            (module docstring); None = no covariance.
         scheme: 'midpoint' (default) or 'euler' (identical to gtsam's integration).
         integration_var: gtsam's integrationCovariance (m^2/s), added as var * dt to the dp block.
     Returns:
@@ -213,11 +220,11 @@ def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gvar: t
     else:
         w0, w1 = _gather(gyro, grid.idx_a, grid.w_a), _gather(gyro, grid.idx_b, grid.w_b)
         a0, a1 = _gather(acc, grid.idx_a, grid.w_a), _gather(acc, grid.idx_b, grid.w_b)
-    # White noise: a sample's discrete variance is density^2 / period, so a segment of length dt
-    # built from it has variance var * period / dt (as gtsam's aCov / dt on the same segment).
-    period = torch.as_tensor(grid.period_s, dtype=dtype, device=device)[..., None]
-    seg_scale = period / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all))[..., None]
-    gv, av = _gather(gvar, grid.idx0) * seg_scale, _gather(avar, grid.idx0) * seg_scale
+    # white noise of PSD q = var * T averaged over a segment of length dt has variance q / dt
+    # (gtsam: aCov / dt); padding (dt = 0) gets 0, and its B matrices are 0 anyway
+    scale = torch.where(dt_all > 0, grid.nominal_period_s / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all)),
+                        torch.zeros_like(dt_all))[..., None]
+    gv, av = _gather(gvar, grid.idx0) * scale, _gather(avar, grid.idx0) * scale
     eye = torch.eye(3, dtype=dtype, device=device)
     R = eye.expand(K, 3, 3)
     p = torch.zeros((K, 3), dtype=dtype, device=device)
@@ -240,6 +247,8 @@ def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gvar: t
         p = p + v * dt + 0.5 * a_k * dt * dt
         v = v + a_k * dt
         R = R_next
+    if with_cov:
+        cov = _navstate_to_frame_k(cov, R)
     return R, p, v, cov
 
 
@@ -269,29 +278,36 @@ def _propagate_cov(cov: torch.Tensor, E: torch.Tensor, a: torch.Tensor, w: torch
     Ba = torch.cat([Ba_p, Ba_v], 1)  # [K, 6, 3] on [dp, dv]
     noise[:, 3:9, 3:9] = Ba @ (avar[..., None] * Ba.transpose(-1, -2))
     if integration_var:
-        noise[:, 3:6, 3:6] += integration_var * dt3 * eye_like(cov)
+        noise[:, 3:6, 3:6] += integration_var * dt3 * _eye3_like(cov)
     # padded segments have dt = 0: E = I, A = I and zero noise, so they change nothing
     return new + noise
 
 
-def eye_like(t: torch.Tensor) -> torch.Tensor:
+def _eye3_like(t: torch.Tensor) -> torch.Tensor:
     return torch.eye(3, dtype=t.dtype, device=t.device)
 
 
-def covariance_in_frame_k(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
-    """Re-express [K, 9, 9] NavState-convention covariances with dp, dv perturbations in body frame k.
-
-    With dp_true = dp_hat + dR_hat delta_p (gtsam), the additive frame-k perturbation is
-    dR_hat delta_p, so J = blockdiag(I, dR, dR) and cov_k = J cov J^T (the rotation block is unchanged).
-    """
+def _rotate_pv(cov: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """J cov J^T with J = blockdiag(I, M, M): re-express the dp, dv perturbations by M [K, 3, 3]."""
     K = cov.shape[0]
     J = torch.zeros((K, 9, 9), dtype=cov.dtype, device=cov.device)
-    J[:, 0:3, 0:3] = torch.eye(3, dtype=cov.dtype, device=cov.device)
-    J[:, 3:6, 3:6] = dR
-    J[:, 6:9, 6:9] = dR
+    J[:, 0:3, 0:3] = _eye3_like(cov)
+    J[:, 3:6, 3:6] = M
+    J[:, 6:9, 6:9] = M
     return J @ cov @ J.transpose(-1, -2)
 
 
+def _navstate_to_frame_k(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
+    # NavState-local dp_true = dp_hat + dR_hat delta: the frame-k perturbation is dR_hat delta
+    return _rotate_pv(cov, dR)
+
+
+def covariance_to_navstate(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
+    """Frame-k covariances [K, 9, 9] -> gtsam NavState-local convention (dp, dv perturbations in the
+    body frame at the end of the interval, as NavState.retract applies them): J = blockdiag(I, dR^T, dR^T)."""
+    return _rotate_pv(cov, dR.transpose(-1, -2))
+
+
 def noise_density_to_variance(density: float, rate_hz: float) -> float:
-    """Continuous white-noise density (units/sqrt(Hz)) -> discrete per-sample variance at rate_hz."""
+    """Continuous white-noise density (units/sqrt(Hz)) -> per-sample variance at the nominal rate."""
     return float(density) ** 2 * float(rate_hz)

@@ -404,3 +404,59 @@ def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]]) -> Path:
     with atomic_open(path, "wb") as handle:
         fig.savefig(handle, format="png")
     return path
+
+
+# ---------------------------------------------------------------- the real front-end, cached
+def cache_pair_inputs(vo, sequence, progress: Callable | None = None):
+    """Flow, disparity, depth and edges of every consecutive pair, computed once (frames read lazily).
+
+    The cached PairInputs are the fixed inputs x of the imperative iterations: only the pose net
+    (and the scale corrector on top of it) is re-run on them. Returns PairInputs of K = N - 1 pairs.
+    """
+    from islam_gtsam.frontend.vo import PairInputs
+
+    N = len(sequence)
+    if N < 2:
+        raise IslamError(f"sequence {sequence.name} has {N} frame(s); imperative learning needs at least 2")
+    items = []
+    prev_left, prev_right = sequence.stereo(0)
+    ks = range(N - 1)
+    for k in (progress(ks) if progress else ks):
+        left, right = sequence.stereo(k + 1)
+        items.append(vo.pair_inputs(prev_left, left, prev_right))
+        prev_left, prev_right = left, right
+    return PairInputs.stack(items)
+
+
+def build_pipeline_trainer(cfg, sequence, posenet, denoiser=None, out_dir: str | Path | None = None,
+                           progress: Callable | None = None, resume: bool = True) -> ImperativeTrainer:
+    """An ImperativeTrainer over a whole sequence with the real modules (resolved `Config`).
+
+    The first pose (and velocity) prior comes from the ground truth when the sequence has one
+    (the gauge of every evaluation), else the identity at rest. The ATE columns are filled when
+    ground truth exists.
+    """
+    from islam_gtsam.frontend.imu import build_imu_frontend
+    from islam_gtsam.frontend.vo import build_vo
+
+    if sequence.imu is None:
+        raise IslamError(f"sequence {sequence.name} has no IMU log; imperative learning through the PVGO needs one")
+    vo = build_vo(cfg, sequence, posenet)
+    inputs = cache_pair_inputs(vo, sequence, progress)
+    imu_fe = build_imu_frontend(cfg, sequence.imu.rate_hz, denoiser)
+    frontend = PipelineFrontend(vo, inputs, imu_fe, sequence.imu, sequence.t_ns)
+    gt_frames = sequence.groundtruth_at_frames()
+    if gt_frames is not None and len(gt_frames) != len(sequence):
+        log.warning("ground truth covers %d of %d frames; no ATE columns and no ground-truth prior",
+                    len(gt_frames), len(sequence))
+        gt_frames = None
+    if gt_frames is not None:
+        extras = ProblemExtras(np.asarray(gt_frames.T_world_body[0], float),
+                               None if gt_frames.v_world is None else np.asarray(gt_frames.v_world[0], float),
+                               np.asarray(sequence.gravity_world, float))
+        gt = GroundTruthPoses(np.asarray(sequence.t_ns, np.int64), np.asarray(gt_frames.T_world_body, float))
+    else:
+        extras = ProblemExtras(np.eye(4), np.zeros(3), np.asarray(sequence.gravity_world, float))
+        gt = None
+    return ImperativeTrainer(frontend, extras, cfg.backend, cfg.learning, out_dir, gt,
+                             ate_alignment=cfg.eval.ate_alignment, resume=resume)

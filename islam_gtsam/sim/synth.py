@@ -154,7 +154,8 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         "generator": "islam-gtsam synth",
         "trajectory": described,
         "real": [p for p, real in (("trajectory", src is not None), ("imu", sim.real_imu)) if real],
-        "synthetic": ["images", "depth", "flow", "world"] + [p for p, real in (
+        "synthetic": ["images", "world"] + [p for p, on in (("depth", sim.depth), ("flow", sim.flow)) if on]
+        + [p for p, real in (
             ("trajectory", src is not None), ("imu", sim.real_imu)) if not real],
         "imu": imu_note,
         "groundtruth": ("sampled from a C2 cubic B-spline (R^3 x SO(3)) fitted to the trajectory; "

@@ -48,7 +48,7 @@ def test_variances_stay_positive_and_bounded_for_any_weights():
 def test_gradients_reach_every_denoiser_parameter_from_the_deltas():
     """The authors ran their denoiser without gradients; here dR, dp, dv each reach it."""
     torch.manual_seed(2)
-    model = ImuDenoiser().double()
+    model = ImuDenoiser(hidden=16).double()  # small: the mechanism, not the capacity, is tested
     t_ns, gyro, acc = _log(M=210)
     t_cam = t_ns[::10]
     targets = {"dR": lambda o: o.dR.sum(), "dp": lambda o: o.dp.sum(), "dv": lambda o: o.dv.sum()}
@@ -90,7 +90,7 @@ def test_a_learned_constant_correction_removes_a_bias():
 
 
 def test_windowing_covers_logs_of_any_length():
-    model = ImuDenoiser()
+    model = ImuDenoiser(hidden=16)
     for M in (1, 199, 200, 201, 1000):
         _, gyro, acc = _log(M=M)
         g, a, var = denoise_sequence(model, gyro, acc, window=200, context=5)

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from islam_gtsam.frontend.preintegration import (build_segments, covariance_in_frame_k,
+from islam_gtsam.frontend.preintegration import (build_segments, covariance_to_navstate,
                                                   noise_density_to_variance, preintegrate)
+from islam_gtsam.frontend.torch_lie import so3_right_jacobian
 from islam_gtsam.geometry.lie import quat_wxyz_to_rotmat, so3_log
 
 gtsam = pytest.importorskip("gtsam")
@@ -45,7 +46,11 @@ def _gtsam_intervals(grid, gyro, acc, bias_gyro, bias_acc, rate_hz):
         for j in np.flatnonzero(grid.dt_s[k] > 0):
             i = grid.idx0[k, j]
             pim.integrateMeasurement(acc[i], gyro[i], grid.dt_s[k, j])
-        out.append((pim.deltaRij().matrix(), pim.deltaPij(), pim.deltaVij(), pim.preintMeasCov()))
+        # gtsam's (tangent) covariance is on theta = Log dR with p, v additive in frame i; map its
+        # rotation block to the right perturbation phi = Jr(theta) delta_theta of our convention
+        J = np.eye(9)
+        J[:3, :3] = so3_right_jacobian(torch.tensor(pim.preintegrated()[:3])).numpy()
+        out.append((pim.deltaRij().matrix(), pim.deltaPij(), pim.deltaVij(), J @ pim.preintMeasCov() @ J.T))
     return out
 
 
@@ -93,14 +98,25 @@ def test_matches_gtsam_on_real_euroc_v102(real_data):
     assert err["euler"][:, 0].max() < 1e-6
     assert err["euler"][:, 1].max() < 1e-8 and err["euler"][:, 2].max() < 1e-6
     assert ratio.max() < 0.01
-    # the covariance equals gtsam's first-order propagation (same NavState convention)
-    C = res["euler"].cov.numpy()
-    assert np.abs(C - C_ref).max() < 1e-3 * np.abs(C_ref).max()
-    assert np.allclose(np.diagonal(C, axis1=1, axis2=2), np.diagonal(C_ref, axis1=1, axis2=2), rtol=1e-3)
+    # the covariance equals gtsam's first-order propagation, every entry relative to its scale
+    _assert_cov_close(res["euler"].cov.numpy(), C_ref, 1e-5)
+    # while the NavState-local convention differs visibly: the check can tell conventions apart
+    navstate = covariance_to_navstate(res["euler"].cov, res["euler"].dR).numpy()
+    assert _cov_distance(navstate, C_ref) > 1e-5
     # midpoint differs from gtsam's zero-order hold by about a half-sample (2.5 ms) shift of the
     # signal: on this vibrating MAV that is well above the white-noise sigma (a modelling choice,
     # not an error), but still small in absolute terms
     assert err["midpoint"][:, 0].max() < 5e-3 and err["midpoint"][:, 2].max() < 3e-2
+
+
+def _cov_distance(C, C_ref):
+    """Largest |C - C_ref| entry normalized by sqrt(C_ii C_jj) (a correlation-scale error)."""
+    d = np.sqrt(np.diagonal(C_ref, axis1=1, axis2=2))
+    return float(np.abs((C - C_ref) / (d[:, :, None] * d[:, None, :])).max())
+
+
+def _assert_cov_close(C, C_ref, tol):
+    assert _cov_distance(C, C_ref) < tol
 
 
 def test_matches_gtsam_on_real_kitti_imu():
@@ -108,9 +124,10 @@ def test_matches_gtsam_on_real_kitti_imu():
     t_ns, gyro, acc = t_ns[:6000], gyro[:6000], acc[:6000]  # 60 s at 100 Hz
     t_cam = np.arange(t_ns[0] + 1_234_567, t_ns[-1] - 10**8, 100_000_000, dtype=np.int64)  # 10 Hz
     bg, ba = np.array([1e-3, -2e-3, 5e-4]), np.array([0.05, -0.02, 0.1])
-    res, err, sig3, _ = _compare(t_ns, gyro, acc, t_cam, bg, ba, 100.0)
+    res, err, sig3, C_ref = _compare(t_ns, gyro, acc, t_cam, bg, ba, 100.0)
     assert err["euler"][:, 0].max() < 1e-6 and err["euler"][:, 2].max() < 1e-6
     assert (err["euler"] / sig3).max() < 0.01
+    _assert_cov_close(res["euler"].cov.numpy(), C_ref, 1e-5)
     # the midpoint scheme's half-sample shift matters at 100 Hz on a vibrating car, too
     assert err["midpoint"][:, 0].max() < 5e-3 and err["midpoint"][:, 2].max() < 3e-2
 
@@ -208,9 +225,9 @@ def test_gradcheck_wrt_measurements_and_biases(scheme):
 
 
 @pytest.mark.slow
-def test_covariance_in_frame_k_matches_additive_monte_carlo():
+def test_covariance_matches_monte_carlo_in_frame_k():
     """Noisy copies of one 0.2 s interval, integrated as one batch: the spread of (phi, dp, dv)
-    in frame k matches covariance_in_frame_k of the propagated covariance."""
+    in frame k matches the propagated covariance."""
     rng = np.random.default_rng(5)
     n_mc, S = 2500, 40
     t_imu = np.arange(0, n_mc * S + 1, dtype=np.int64) * 5_000_000  # 200 Hz
@@ -220,7 +237,7 @@ def test_covariance_in_frame_k_matches_additive_monte_carlo():
     var_g, var_a = 1e-3, 1e-2
     nominal = preintegrate(t_imu[: S + 1], torch.tensor(gyro[: S + 1]), torch.tensor(acc[: S + 1]), t_cam[:2],
                            gyro_var=var_g, acc_var=var_a)
-    C = covariance_in_frame_k(nominal.cov, nominal.dR)[0].numpy()
+    C = nominal.cov[0].numpy()
     g = gyro + rng.normal(0, np.sqrt(var_g), gyro.shape)
     a = acc + rng.normal(0, np.sqrt(var_a), acc.shape)
     o = preintegrate(t_imu, torch.tensor(g), torch.tensor(a), t_cam)

@@ -68,7 +68,8 @@ class StandInFrontend:
         with torch.set_grad_enabled("imu" in train):
             dR, dp, dv = self.imu(self.dR, self.dp, self.dv, self.dt)
         valid = np.ones(T_vo.shape[0], bool) if self.problem.vo_valid is None else self.problem.vo_valid
-        return LiveMeasurements(self.dt, T_vo, valid, dR, dp, dv, None)
+        cov = None if self.problem.cov_imu is None else torch.as_tensor(self.problem.cov_imu)
+        return LiveMeasurements(self.dt, T_vo, valid, dR, dp, dv, cov)
 
 
 def miscalibrated_frontend(problem) -> StandInFrontend:
@@ -91,7 +92,7 @@ def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient
 
     synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11, start_index=600)
     fe = miscalibrated_frontend(synth.problem)
-    cfg = LearningConfig(iterations=iterations, schedule=schedule, lr_vo=3e-2, lr_imu=3e-2, gradient=gradient,
+    cfg = LearningConfig(iterations=iterations, schedule=schedule, lr_vo=1e-2, lr_imu=1e-2, gradient=gradient,
                          **learning)
     return ImperativeTrainer(fe, ProblemExtras.from_problem(synth.problem), BackendConfig(use_covariances=True), cfg, out_dir,
                              GroundTruthPoses(synth.t_ns, synth.T_world_body))

@@ -98,6 +98,7 @@ def test_checkpoint_of_other_networks_is_islam_error(tmp_path):
         trainer.load(tmp_path / "trainer.pt")
 
 
+@pytest.mark.slow
 def test_unrolled_gradient_option_trains(tmp_path):
     torch.set_num_threads(1)
     rows = _make(None, 3, schedule="both", gradient="unrolled", unrolled_iterations=3).run()

@@ -54,6 +54,7 @@ def test_unrolled_solve_reaches_gtsam_optimum(synth):
     np.testing.assert_allclose(out.v_world, res.v_world, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_unrolled_gradient_is_derivative_of_unrolled_cost(synth):
     """Finite differences of U_K(theta) (K = 2 steps: far from converged, so the path through P_K matters)."""
     cfg = BackendConfig()
@@ -92,6 +93,7 @@ def test_unrolled_gradient_is_derivative_of_unrolled_cost(synth):
     np.testing.assert_allclose(g, g_fd, rtol=1e-4, atol=1e-5 * np.abs(g_fd).max())
 
 
+@pytest.mark.slow
 def test_unrolled_gradient_converges_to_one_step(synth):
     cfg = BackendConfig(relative_tolerance=1e-14, max_iterations=100)
     grads = {}

@@ -1,0 +1,252 @@
+"""Supervised pretraining of the pose network on procedural synthetic pairs (pretrain_data.py).
+
+Loss (TartanVO's up-to-scale loss): w_rot * |omega_hat - omega| + |t_hat - t / |t||, the
+rotation vector in rad and the unit translation direction; scale is not learned (the stereo
+scale corrector supplies it). Pairs whose translation is under `MIN_TRANSLATION_M` carry no
+direction and only train the rotation.
+
+Augmentation at no render cost: horizontal and vertical mirroring of the flow field with the
+matching change of intrinsics and motion (x -> -x: omega -> (wx, -wy, -wz), t -> (-tx, ty, tz)).
+
+Evaluation (`evaluate`): rotation error = angle of R_hat^T R (deg), direction error = angle
+between t_hat and t (deg), against two trivial baselines that need no flow: zero motion
+(identity rotation; its direction is undefined, so the untrained prior's +z is used) and the
+mean motion of the training set (mean rotation vector, mean unit direction).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from islam_gtsam.frontend.flow import DISFlow
+from islam_gtsam.frontend.posenet import PoseNet, intrinsics_layer
+from islam_gtsam.frontend.torch_lie import so3_exp
+from islam_gtsam.learning import pretrain_data as pdata
+
+log = logging.getLogger(__name__)
+
+MIN_TRANSLATION_M = 2e-3
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class PoseNetSettings:
+    """How much synthetic data, which model, how long to train."""
+
+    scenes: int = 48                       # procedural scenes (room flights / street drives)
+    street_fraction: float = 0.4
+    gt_pairs: int = 2400                   # degraded geometric-flow pairs (cheap)
+    dis_pairs: int = 96                    # DIS pairs at a reduced working size (costly renders)
+    dis_q_sizes: tuple[tuple[int, int], ...] = ((80, 56), (96, 64))
+    eval_scenes: int = 6
+    eval_pairs: int = 24                   # held-out DIS pairs at the working resolution
+    eval_q_size: tuple[int, int] = (160, 112)
+    channels: tuple[int, ...] = (16, 32, 64, 96, 128)
+    hidden: int = 96
+    steps: int = 450
+    batch_size: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    w_rot: float = 10.0
+
+
+# ---------------------------------------------------------------------------------------- data
+def _scene_kinds(rng: np.random.Generator, n: int, street_fraction: float) -> list[str]:
+    n_street = int(round(n * street_fraction))
+    kinds = ["street"] * n_street + ["room"] * (n - n_street)
+    rng.shuffle(kinds)
+    return kinds
+
+
+def make_scenes(rng: np.random.Generator, n: int, street_fraction: float, scenes_per_texture: int = 8) -> list[pdata.Scene]:
+    """n procedural scenes; one texture bank is shared by `scenes_per_texture` scenes (textures cost ~1 s)."""
+    scenes, textures = [], None
+    for i, kind in enumerate(_scene_kinds(rng, n, street_fraction)):
+        if i % scenes_per_texture == 0:
+            textures = pdata.make_textures(rng)
+        scenes.append(pdata.make_scene(rng, kind, textures))
+    return scenes
+
+
+def generate_pairs(rng: np.random.Generator, scenes: list[pdata.Scene], n_gt: int, n_dis: int,
+                   dis_q_sizes: tuple[tuple[int, int], ...], progress: Progress | None = None,
+                   stage: str = "posenet data") -> list[pdata.PairSample]:
+    """n_gt degraded-geometric-flow pairs (random 1/4 sizes) and n_dis DIS pairs, over the scenes round-robin."""
+    dis = DISFlow("medium") if n_dis else None
+    out: list[pdata.PairSample] = []
+    total = n_gt + n_dis
+    for i in range(total):
+        scene = scenes[i % len(scenes)]
+        if i < n_gt:
+            size = pdata.Q_SIZES[int(rng.choice(len(pdata.Q_SIZES), p=pdata.Q_SIZE_WEIGHTS))]
+            out.append(pdata.sample_gt_pair(rng, scene, size))
+        else:
+            size = dis_q_sizes[int(rng.integers(0, len(dis_q_sizes)))]
+            out.append(pdata.sample_dis_pair(rng, scene, size, dis))
+        if progress is not None:
+            progress(stage, i + 1, total)
+    return out
+
+
+def generate_eval_pairs(rng: np.random.Generator, settings: PoseNetSettings,
+                        progress: Progress | None = None) -> list[pdata.PairSample]:
+    """Held-out DIS pairs at the working resolution from scenes of their own seed stream."""
+    scenes = make_scenes(rng, settings.eval_scenes, 0.5)
+    return generate_pairs(rng, scenes, 0, settings.eval_pairs, (settings.eval_q_size,), progress, "posenet eval data")
+
+
+def _buckets(pairs: list[pdata.PairSample]) -> dict[tuple[int, int], list[int]]:
+    out: dict[tuple[int, int], list[int]] = {}
+    for i, p in enumerate(pairs):
+        out.setdefault(p.flow.shape[1:], []).append(i)
+    return out
+
+
+def mirror(batch: dict[str, torch.Tensor], horizontal: torch.Tensor, vertical: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Mirror the selected samples of a batch (bool masks [B]) horizontally / vertically.
+
+    Mirroring x -> -x flips the flow field left-right and negates du; cx -> w - 1 - cx; the
+    motion is conjugated by diag(-1, 1, 1): omega -> (wx, -wy, -wz), t -> (-tx, ty, tz). Same for y.
+    """
+    flow, K, omega, t = (batch[k].clone() for k in ("flow", "K", "omega", "t"))
+    h, w = flow.shape[-2:]
+    for axis, mask in ((0, horizontal), (1, vertical)):
+        if not bool(mask.any()):
+            continue
+        dim = 3 if axis == 0 else 2
+        flow[mask] = flow[mask].flip(dim)
+        flow[mask, axis] = -flow[mask, axis]
+        size = w if axis == 0 else h
+        K[mask, axis, 2] = size - 1 - K[mask, axis, 2]
+        sign = torch.ones(3)
+        sign[[a for a in range(3) if a != axis]] = -1.0
+        omega[mask] = omega[mask] * sign
+        t[mask, axis] = -t[mask, axis]
+    return {"flow": flow, "K": K, "omega": omega, "t": t}
+
+
+# ---------------------------------------------------------------------------------------- loss, metrics
+def unit(t: torch.Tensor) -> torch.Tensor:
+    return t / t.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+
+def pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor, t: torch.Tensor,
+              w_rot: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """w_rot |omega_hat - omega| + |t_hat - unit(t)| (mean over the batch; direction only where |t| is usable)."""
+    rot = (omega_hat - omega).norm(dim=-1)
+    has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
+    direction = (t_hat - unit(t)).norm(dim=-1) * has_t
+    loss = w_rot * rot.mean() + direction.sum() / has_t.sum().clamp_min(1)
+    return loss, {"rot_rad": float(rot.mean()), "dir": float(direction.sum() / has_t.sum().clamp_min(1))}
+
+
+def rotation_error_deg(omega_hat: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+    """Angle of R_hat^T R in degrees, [B]."""
+    R = so3_exp(omega_hat.double()).transpose(-1, -2) @ so3_exp(omega.double())
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return torch.rad2deg(torch.arccos(cos))
+
+
+def direction_error_deg(t_hat: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Angle between two directions in degrees, [B]."""
+    cos = (unit(t_hat.double()) * unit(t.double())).sum(-1).clamp(-1.0, 1.0)
+    return torch.rad2deg(torch.arccos(cos))
+
+
+def mean_motion(pairs: list[pdata.PairSample]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean rotation vector and mean unit direction of a set of pairs (the 'mean motion' baseline)."""
+    omega = np.mean([p.omega for p in pairs], 0)
+    dirs = np.array([p.t / np.linalg.norm(p.t) for p in pairs if np.linalg.norm(p.t) > MIN_TRANSLATION_M])
+    d = dirs.mean(0)
+    return omega, d / max(np.linalg.norm(d), 1e-9)
+
+
+def _summary(err: torch.Tensor) -> dict[str, float]:
+    return {"mean": float(err.mean()), "median": float(err.median())}
+
+
+@torch.no_grad()
+def evaluate(model: PoseNet, pairs: list[pdata.PairSample], mean_omega: np.ndarray,
+             mean_dir: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:
+    """Rotation / direction errors (deg, mean and median) of the model and of the trivial baselines."""
+    model.eval()
+    omegas, ts, om_hat, t_hat = [], [], [], []
+    for idx in _buckets(pairs).values():
+        b = pdata.stack_pairs([pairs[i] for i in idx])
+        h, w = b["flow"].shape[-2:]
+        o, t = model(b["flow"], intrinsics_layer(b["K"], h, w))
+        om_hat.append(o)
+        t_hat.append(t)
+        omegas.append(b["omega"])
+        ts.append(b["t"])
+    omega, t, o, th = (torch.cat(x) for x in (omegas, ts, om_hat, t_hat))
+    has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
+    B = len(omega)
+    zero = torch.zeros(B, 3)
+    forward = torch.tensor([0.0, 0.0, 1.0]).expand(B, 3)
+    mo = torch.as_tensor(mean_omega, dtype=torch.float32).expand(B, 3)
+    md = torch.as_tensor(mean_dir, dtype=torch.float32).expand(B, 3)
+    out = {}
+    for name, (oo, tt) in {"model": (o, th), "zero_motion": (zero, forward), "mean_motion": (mo, md)}.items():
+        out[name] = {"rotation_deg": _summary(rotation_error_deg(oo, omega)),
+                     "direction_deg": _summary(direction_error_deg(tt[has_t], t[has_t]))}
+    out["pairs"] = {"count": B, "true_rotation_deg": _summary(torch.rad2deg(omega.norm(dim=-1))),
+                    "true_translation_m": _summary(t.norm(dim=-1))}
+    return out
+
+
+# ---------------------------------------------------------------------------------------- training
+def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
+          progress: Progress | None = None) -> tuple[PoseNet, list[dict[str, float]]]:
+    """Train a fresh PoseNet(settings.channels, settings.hidden) on `pairs`; deterministic given seed.
+
+    Each step draws one size bucket (with probability proportional to its size) and a batch from it.
+    """
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = PoseNet(tuple(settings.channels), settings.hidden)
+    opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    warmup = max(1, settings.steps // 20)
+
+    def lr_at(step: int) -> float:  # linear warm-up, cosine decay to 5 %
+        if step < warmup:
+            return (step + 1) / warmup
+        x = (step - warmup) / max(1, settings.steps - warmup)
+        return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * x))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    buckets = list(_buckets(pairs).values())
+    weights = np.array([len(b) for b in buckets], dtype=np.float64)
+    history: list[dict[str, float]] = []
+    model.train()
+    t0 = time.perf_counter()
+    for step in range(settings.steps):
+        bucket = buckets[int(rng.choice(len(buckets), p=weights / weights.sum()))]
+        idx = rng.choice(bucket, size=min(settings.batch_size, len(bucket)), replace=False)
+        batch = pdata.stack_pairs([pairs[i] for i in idx])
+        n = len(idx)
+        batch = mirror(batch, torch.from_numpy(rng.random(n) < 0.5), torch.from_numpy(rng.random(n) < 0.5))
+        h, w = batch["flow"].shape[-2:]
+        omega_hat, t_hat = model(batch["flow"], intrinsics_layer(batch["K"], h, w))
+        loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        sched.step()
+        if not math.isfinite(float(loss)):
+            raise RuntimeError(f"pose-network pretraining diverged at step {step} (loss {float(loss)})")
+        history.append({"step": step, "loss": float(loss), **parts})
+        if progress is not None:
+            progress("posenet train", step + 1, settings.steps)
+    log.info("posenet: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
+             float(np.mean([h["loss"] for h in history[-20:]])))
+    model.eval()
+    return model, history
