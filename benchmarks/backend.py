@@ -25,7 +25,6 @@ import argparse
 import dataclasses
 import datetime
 import logging
-import math
 import sys
 import time
 from pathlib import Path
@@ -217,10 +216,33 @@ def _write_docs(table: str, command: str) -> Path:
                f"Command: `{command}`  \nDate: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}, "
                f"{platform.processor() or platform.machine()}, torch threads 1, machine shared with other jobs "
                f"(timings noisy).\n\n"
-               "Costs are L = 2 * graph.error() with the dataset's weights (configs/euroc.yaml, kitti.yaml) "
-               "and a Huber kernel on loop edges; ATE after SE(3) alignment. PyPose's dense LM is refused "
-               "above backend.pypose_max_jacobian_mb and stopped after "
-               f"{PYPOSE_TIME_LIMIT_S:g} s. Pose graphs: 'loops' = edges beyond a spanning tree.\n\n"
+               "**Problems.** `islam_gtsam.backend.synthetic.make_synthetic_problem`: real ground truth "
+               "(EuRoC V1_01 vicon csv at 20 Hz with velocities; KITTI 00 poses at 9.65 Hz with their real "
+               "timestamps, body = cam0 turned to x forward / z up, velocities by central differences), true "
+               "VO relative poses and IMU deltas (dR, dp, dv from a zero state without gravity) plus seeded "
+               "Gaussian noise (EuRoC: VO 0.005 rad / 0.01 m, KITTI: 0.002 rad / 0.03 m; IMU 5e-4 rad, "
+               "5e-4 m, 2e-3 m/s per frame pair), R_world_body_dr chained from the noisy dR, loop edges between "
+               "frames < 0.5 m (EuRoC) / 5 m (KITTI) apart and >= 100 frames apart in time (the first N frames "
+               "of KITTI 00 revisit nothing before frame ~1570, so its small problems have 0 loops: the "
+               "'loops' column gives the real count). EuRoC V1_01 has 2895 frames at 20 Hz, so N = 4000 is "
+               "sampled at 30 Hz (interpolated). Seed 0.\n\n"
+               "**Columns.** L = 2 * graph.error() with the dataset's weights (configs/euroc.yaml, kitti.yaml), "
+               "imu_frame graph, IMU dead-reckoning init, Huber (k = 1.345) on loop edges; the same number for "
+               "every solver (the PyPose back-end evaluates the identical residuals, tested to 1e-9). ATE: "
+               "position RMSE after SE(3) Umeyama alignment (evo). 'window' chains windows of 8 frames and "
+               "drops loop edges that span windows (the authors' scheme; its log says so), which is why its "
+               "cost and ATE differ with loops. PyPose's LM (Cholesky, TrustRegion) is dense: refused above "
+               "backend.pypose_max_jacobian_mb (2 GB; estimated as J^T J + 6 dense Jacobians, calibrated at "
+               f"N = 400) and stopped after {PYPOSE_TIME_LIMIT_S:g} s.\n\n"
+               "**Pose graphs.** Our C_VO/loop factors (BetweenFactorPose3 with each edge's information, read by "
+               "`islam_gtsam.backend.g2o`, g2o [t, r] permuted to gtsam [r, t]) solved by the back-end's "
+               "Python-driven LM, against gtsam.readG2o's graph solved by gtsam.LevenbergMarquardtOptimizer; "
+               "both from the file's initial poses (gtsam's sphere2500.txt is TORO EDGE3 without vertices: "
+               "poses chained along the edges), a 1e-6 prior on the first pose, relative tolerance 1e-8, at "
+               "most 100 iterations. 'loops' = edges beyond a spanning tree. cubicle.g2o as published has "
+               "5021 edges whose information matrix is not positive definite; our reader rejects them (a "
+               "clear error), gtsam.readG2o accepts the file and its Cholesky silently builds different "
+               "noise models.\n\n"
                f"{table}\n{marker}\n")
     if marker in old:
         start = old.index(marker)

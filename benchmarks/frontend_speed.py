@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import platform
 import time
 from pathlib import Path
@@ -25,16 +26,22 @@ import numpy as np
 import torch
 
 
-def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
-    """Median seconds of one call."""
+def _time(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[float, float]:
+    """(median wall seconds, median process CPU seconds) of one call.
+
+    On a shared machine the wall time includes waiting for other jobs; the CPU time of this
+    process does not (with 1 thread it is close to the wall time of an idle machine; with more
+    threads it adds all threads' time, spin-waiting included).
+    """
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 def _frames(data: Path, W: int, H: int):
@@ -64,9 +71,10 @@ def run(threads: int, repeats: int) -> list[dict]:
     left0, left1, right0 = _frames(data, W, H)
     rows: list[dict] = []
 
-    def add(module: str, detail: str, seconds_per_frame: float) -> None:
-        rows.append({"module": module, "detail": detail, "ms_per_frame": 1e3 * seconds_per_frame,
-                     "frames_per_s": 1.0 / seconds_per_frame})
+    def add(module: str, detail: str, timing: tuple[float, float], per: int = 1) -> None:
+        wall, cpu = timing[0] / per, timing[1] / per
+        rows.append({"module": module, "detail": detail, "ms_per_frame": 1e3 * wall, "frames_per_s": 1.0 / wall,
+                     "cpu_ms_per_frame": 1e3 * cpu, "frames_per_cpu_s": 1.0 / max(cpu, 1e-9)})
 
     for preset in ("ultrafast", "fast", "medium"):
         dis = DISFlow(preset)
@@ -83,7 +91,7 @@ def run(threads: int, repeats: int) -> list[dict]:
         B = 16
         flowB, KB = torch.randn(B, 2, h, w), K.expand(B, 3, 3)
         add("pose net", f"{w}x{h}, batch {B} (per frame)",
-            _time(lambda: net(flowB, intrinsics_layer(KB, h, w)), max(3, repeats // 4)) / B)
+            _time(lambda: net(flowB, intrinsics_layer(KB, h, w)), max(3, repeats // 4)), per=B)
 
     cam = PinholeCamera(707.0912, 707.0912, 601.8873, 183.1104, 1226, 370)
     vo = StereoVO(cam, 0.53715, np.eye(4), DISFlow("medium"), sgbm, net)
@@ -101,11 +109,11 @@ def run(threads: int, repeats: int) -> list[dict]:
     n_pairs = len(t_cam) - 1
     plain = ImuFrontend(None)
     add("IMU", f"preintegration + cov, {n_pairs} intervals of 50 ms (per interval)",
-        _time(lambda: plain.measure(imu, t_cam), max(3, repeats // 4)) / n_pairs)
+        _time(lambda: plain.measure(imu, t_cam), max(3, repeats // 4)), per=n_pairs)
     learned = ImuFrontend(ImuDenoiser())
     with torch.inference_mode():
         add("IMU", f"denoiser + preintegration + cov, {len(imu)} samples (per interval)",
-            _time(lambda: learned.measure(imu, t_cam), max(3, repeats // 4)) / n_pairs)
+            _time(lambda: learned.measure(imu, t_cam), max(3, repeats // 4)), per=n_pairs)
 
     def vo_pair():
         pi = vo.pair_inputs(left0, left1, right0)
@@ -117,8 +125,10 @@ def run(threads: int, repeats: int) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = ["| module | configuration | ms / frame | frames / s |", "|---|---|---:|---:|"]
-    lines += [f"| {r['module']} | {r['detail']} | {r['ms_per_frame']:.2f} | {r['frames_per_s']:.1f} |" for r in rows]
+    lines = ["| module | configuration | wall ms / frame | frames / s (wall) | CPU ms / frame | frames / CPU-s |",
+             "|---|---|---:|---:|---:|---:|"]
+    lines += [f"| {r['module']} | {r['detail']} | {r['ms_per_frame']:.2f} | {r['frames_per_s']:.1f} | "
+              f"{r['cpu_ms_per_frame']:.2f} | {r['frames_per_cpu_s']:.1f} |" for r in rows]
     return "\n".join(lines)
 
 
@@ -130,8 +140,9 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     rows = run(args.threads, args.repeats)
-    print(f"front-end speed, {args.threads} threads, {platform.processor() or platform.machine()}, "
-          f"torch {torch.__version__}, OpenCV {cv2.__version__}")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"front-end speed, {args.threads} threads, {os.cpu_count()} CPUs ({platform.machine()}), "
+          f"load average {load:.1f}, torch {torch.__version__}, OpenCV {cv2.__version__}")
     print(format_table(rows))
     if args.json:
         from islam_gtsam.io_utils import provenance, write_json_atomic

@@ -58,6 +58,75 @@ def config_cmd(
 # ---- subcommands of later issues are added below, each a thin wrapper ----
 
 
+@app.command("pretrain")
+def pretrain_cmd(
+    out: Path = typer.Option(Path("pretrained"), "--out", "-o", help="Folder for posenet.pt, imu_denoiser.pt and pretrain_report.json."),
+    quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (well under a minute; models are not useful)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of all data generation and training (deterministic)."),
+    what: str = typer.Option("both", "--what", help="posenet | denoiser | both."),
+) -> None:
+    """Pretrain the pose network and the IMU denoiser on procedural synthetic data (docs/pretraining.md)."""
+    from tqdm import tqdm
+
+    from islam_gtsam.learning.pretrain import run_pretrain
+
+    bars: dict = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(total=total, desc=f"{stage:18s}", unit="it")
+        bar.update(done - bar.n)
+        if done >= total:
+            bars.pop(stage).close()
+
+    try:
+        report = run_pretrain(out, what, seed, quick, progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    for part in ("posenet", "denoiser"):
+        if part in report:
+            typer.echo(f"{part}: {out / ('posenet.pt' if part == 'posenet' else 'imu_denoiser.pt')} "
+                       f"({report[part]['wall_s']:.0f} s)")
+    typer.echo(f"report: {out / 'pretrain_report.json'} (total {report['wall_s']:.0f} s)")
+
+
+@app.command("compare-backends")
+def compare_backends_cmd(
+    sizes: str = typer.Option("50,200", "--sizes", help="Comma-separated frame counts N of the synthetic PVGOs."),
+    loops: int = typer.Option(50, "--loops", help="Loop edges of the 'with loops' rows (0 = none)."),
+    source: str = typer.Option("euroc", "--source", help="Ground truth the problems are built from: euroc | kitti."),
+    pose_graphs: bool = typer.Option(False, "--pose-graphs/--no-pose-graphs", help="Also the real 3D pose graphs (minutes)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the measurement noise and loop sampling."),
+) -> None:
+    """GTSAM lm / isam2 / window vs PyPose LM on synthetic PVGOs from real ground truth: one table."""
+    import importlib.util
+
+    from islam_gtsam.paths import repo_root
+
+    try:
+        sizes_n = tuple(int(x) for x in sizes.split(","))
+    except ValueError:
+        raise IslamError(f"--sizes expects comma-separated integers such as 50,200, got '{sizes}'") from None
+    if any(n < 2 for n in sizes_n) or loops < 0:
+        raise IslamError("--sizes must be >= 2 frames each and --loops >= 0")
+    if source not in ("euroc", "kitti"):
+        raise IslamError(f"--source must be euroc or kitti, got '{source}'")
+    script = repo_root() / "benchmarks" / "backend.py"
+    if not script.is_file():
+        raise IslamError(f"{script} is missing; compare-backends runs from a source checkout")
+    spec = importlib.util.spec_from_file_location("islam_benchmarks_backend", script)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)  # type: ignore[union-attr]
+    import torch
+
+    torch.set_num_threads(1)
+    table, _ = bench.compare_backends(sizes_n, loops, (source,), pose_graphs=pose_graphs, seed=seed,
+                                      progress=lambda msg: typer.echo(f"... {msg}", err=True))
+    typer.echo(table)
+
+
 @app.command("factor-costs")
 def factor_costs_cmd(
     factors: int = typer.Option(2000, "--factors", "-n", help="Factors of each type (on an N-frame Values)."),
@@ -88,7 +157,8 @@ class _StageBars:
         if bar is None or bar.total != total:
             if bar is not None:
                 bar.close()
-            bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:8s}", unit="frame" if total > 1 else "step")
+            unit = {"vo": "pair", "learning": "it", "synth": "frame"}.get(stage, "step")
+            bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:8s}", unit=unit)
         bar.update(max(0, done - bar.n))
         if done >= total:  # a stage may run again (eval before and after learning): next call opens a new bar
             self.bars.pop(stage).close()

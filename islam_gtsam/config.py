@@ -122,7 +122,7 @@ class LearningConfig:
     epoch_iterations: int = _f(1, "Imperative iterations per epoch; schedule 'alternate' trains VO on even epochs, IMU on odd ones.")
     one_step_method: Literal["torch", "gtsam"] = _f(
         "torch", "One-step dL/dz from torch autograd of U at P*, or injected from GTSAM's linearization (equal; tested).")
-    unrolled_damping: float = _f(1e-4, "Marquardt damping of the unrolled Gauss-Newton steps.")
+    unrolled_damping: float = _f(0.0, "Marquardt damping lambda of the unrolled Gauss-Newton steps (0 = plain Gauss-Newton).")
     max_grad_norm: float = _f(0.0, "Clip each network's gradient to this norm before the Adam step (0 = no clipping).")
 
 

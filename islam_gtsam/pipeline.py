@@ -55,6 +55,7 @@ SHIPPED_CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 # the interval ends need a few samples outside [t_first, t_last]
 IMU_MARGIN_S = 0.25
 VO_BATCH = 16  # frame pairs per pose-network batch
+VO_PREFETCH = 2  # frames read ahead of the VO
 LEVEL_WINDOW_S = 0.5  # accelerometer averaging window that levels the first pose without ground truth
 
 
@@ -161,7 +162,10 @@ def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
     """
     sequence_path, out_dir = Path(sequence_path), Path(out_dir)
     _prepare_out_dir(out_dir)
+    fingerprint = run_fingerprint(sequence_path, cfg)
+    _check_resumable(out_dir, fingerprint)
     state = _RunState(out_dir, sequence_path, cfg)
+    state.info["fingerprint"] = fingerprint
     try:
         result = _run(sequence_path, cfg, out_dir, state, progress or _no_progress)
     except KeyboardInterrupt:
@@ -188,125 +192,206 @@ def _prepare_out_dir(out_dir: Path) -> None:
         raise IslamError(f"cannot create the output folder {out_dir} ({exc.strerror}); choose another --out") from None
 
 
+def run_fingerprint(sequence_path: Path, cfg: Config) -> str:
+    """Hash of what determines a run's results except the number of imperative iterations (so a
+    rerun may extend the learning of an earlier one in the same folder)."""
+    import hashlib
+
+    from islam_gtsam.config import to_yaml
+
+    key = to_yaml(dataclasses.replace(cfg, learning=dataclasses.replace(cfg.learning, iterations=0)))
+    return hashlib.sha256(f"{Path(sequence_path).resolve()}\n{key}".encode()).hexdigest()[:16]
+
+
+def _check_resumable(out_dir: Path, fingerprint: str) -> None:
+    """Refuse to mix runs: trainer state of a run with other settings must not be resumed."""
+    import json
+
+    if not (out_dir / LEARNING_DIR).exists():
+        return
+    try:
+        previous = json.loads((out_dir / RUN_FILE).read_text()).get("fingerprint")
+    except (OSError, ValueError):
+        previous = None
+    if previous != fingerprint:
+        raise IslamError(f"{out_dir} holds the learning state of a run with other settings (or sequence); "
+                         "choose another --out or delete that folder")
+
+
+@dataclass
+class _Ctx:
+    """What every stage of one run shares: config, output folder, bookkeeping."""
+
+    cfg: Config
+    out_dir: Path
+    state: _RunState
+    progress: ProgressCallback
+    timings: dict[str, StageTiming] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def note(self, text: str) -> None:
+        log.warning(text)
+        self.notes.append(text)
+
+    def timed(self, stage: str, frames: int, t0: float) -> None:
+        self.timings[stage] = StageTiming(time.perf_counter() - t0, frames)
+
+
+@dataclass
+class _Estimates:
+    """The front-end and back-end results of one pass: trajectories [N, 4, 4] by name, the problem,
+    the solve summary, and what imperative learning reuses (VO module, cached inputs, IMU front-end)."""
+
+    trajectories: dict[str, np.ndarray]
+    problem: Any = None
+    backend: dict[str, Any] | None = None
+    vo: Any = None
+    vo_inputs: Any = None
+    imu: Any = None
+    imu_frontend: Any = None
+
+
 def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: _RunState, progress: ProgressCallback) -> RunResult:
     import torch
 
     torch.manual_seed(cfg.seed)
-    timings: dict[str, StageTiming] = {}
-    notes: list[str] = []
+    ctx = _Ctx(cfg, out_dir, state, progress)
     state.add_file("config", write_config(cfg, out_dir))
-
-    t0 = time.perf_counter()
-    progress("read", 0, 1)
-    sequence = _open(sequence_path, cfg)
-    N = len(sequence)
-    progress("read", 1, 1)
-    timings["read"] = StageTiming(time.perf_counter() - t0, N)
-    log.info("%s (%s): %d frames, %.1f s, IMU %s, ground truth %s", sequence.name, sequence.format, N,
-             sequence.duration_s, "yes" if sequence.imu is not None else "no",
-             "yes" if sequence.groundtruth is not None else "no")
-    T0, v0 = _first_state(sequence)
-    models = _load_models(cfg, sequence, notes)
-
+    sequence, T0, v0, models = _read_stage(ctx, sequence_path)
     learn = cfg.learning.iterations > 0 and sequence.imu is not None
-    state.stage("vo")
-    t0 = time.perf_counter()
-    vo = _build_vo(cfg, sequence, models.posenet)
-    vo_meas, vo_inputs = _run_vo(vo, sequence, progress, keep_inputs=learn)
-    timings["vo"] = StageTiming(time.perf_counter() - t0, N - 1)
-    if not vo_meas.vo_valid.all():
-        notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
-                     "(identity motion in vo.tum; IMU-only edges in the graph)")
-    trajectories = {"VO": chain_motions(T0, vo_meas.T_vo)}
-    backend_summary: dict[str, Any] | None = None
-    problem = imu_frontend = imu = None
+    est = _estimate(ctx, sequence, models, T0, v0, keep_inputs=learn)
+    files = _write_trajectories(out_dir, sequence.t_ns, est.trajectories, state, suffix="")
+    gt = _frame_groundtruth(ctx, sequence)
 
-    if sequence.imu is None:
-        note = "no IMU log: VO only (the IMU stage, the back-end and imperative learning are skipped)"
-        log.warning(note)
-        notes.append(note)
-    else:
-        state.stage("imu")
-        t0 = time.perf_counter()
-        progress("imu", 0, 1)
-        imu, imu_frontend, imu_arrays = _run_imu(cfg, sequence, models.denoiser, notes)
-        progress("imu", 1, 1)
-        timings["imu"] = StageTiming(time.perf_counter() - t0, N - 1)
-        problem = build_problem(vo_meas, imu_arrays, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
-        trajectories["IMU"] = imu_dead_reckoning(problem, cfg)
-
-        state.stage("backend")
-        t0 = time.perf_counter()
-        progress("backend", 0, 1)
-        solved = _solve(problem, cfg, notes)
-        progress("backend", 1, 1)
-        timings["backend"] = StageTiming(time.perf_counter() - t0, N)
-        trajectories["PVGO"] = solved.T_world_body
-        backend_summary = _backend_summary(solved)
-
-    files = _write_trajectories(out_dir, sequence.t_ns, trajectories, state, suffix="")
-    gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
-    if gt is not None and len(gt) < 2:
-        notes.append("ground truth covers fewer than 2 frames: no evaluation")
-        gt = None
-
-    trajectories_before = dict(trajectories)
+    before, report_before = est, None
     learning: dict[str, Any] = {"iterations": 0, "status": "not requested"}
     if cfg.learning.iterations > 0 and not learn:
         learning["status"] = "skipped: imperative learning needs the IMU and the back-end"
-        notes.append(f"imperative learning: {learning['status']}")
-    report_before = None
+        ctx.note(f"imperative learning: {learning['status']}")
     if learn:
         # the before-learning figures first: their alignment (se3, or none where an estimate is
         # degenerate for it) is the one the trainer's per-iteration ATE columns can use
         state.stage("eval")
-        report_before = _evaluate(gt, sequence.t_ns, trajectories_before, cfg, None, progress, timings,
-                                  "eval_before", notes)
-        state.stage("learning")
-        t0 = time.perf_counter()
-        frontend = _learning_frontend(vo, vo_inputs, imu_frontend, imu, sequence.t_ns)
-        alignment = report_before["alignment"] if report_before else cfg.eval.ate_alignment
-        learning = _learn(cfg, frontend, problem, gt, sequence.t_ns, out_dir / LEARNING_DIR, progress, alignment)
-        timings["learning"] = StageTiming(time.perf_counter() - t0, N * max(1, learning["iterations_this_run"]))
-        for kind in ("trainer_checkpoint", "learning_metrics", "learning_plot"):
-            if learning["files"].get(kind):
-                state.add_file(kind, Path(learning["files"][kind]))
-        # the adapted models, once more through the front-end (cached inputs) and the back-end
-        problem_after, solved_after = _after_learning(frontend, problem, cfg, notes)
-        trajectories = {"VO": chain_motions(T0, problem_after.T_vo), "IMU": imu_dead_reckoning(problem_after, cfg),
-                        "PVGO": solved_after.T_world_body}
-        backend_summary = {**_backend_summary(solved_after), "before_learning": backend_summary}
-        files.update(_write_trajectories(out_dir, sequence.t_ns, trajectories_before, state, suffix="_before"))
-        files.update(_write_trajectories(out_dir, sequence.t_ns, trajectories, state, suffix=""))
-    state.add_file("checkpoint_posenet", _save_model(out_dir, "posenet", models.posenet, models.posenet_source, learning))
-    state.add_file("checkpoint_imu_denoiser", _save_model(out_dir, "imu_denoiser", models.denoiser,
-                                                          models.denoiser_source, learning))
+        report_before = _evaluate(ctx, gt, sequence.t_ns, before.trajectories, None, "eval_before")
+        learning, est = _learning_stage(ctx, sequence, est, T0, gt, report_before)
+        files.update(_write_trajectories(out_dir, sequence.t_ns, before.trajectories, state, suffix="_before"))
+        files.update(_write_trajectories(out_dir, sequence.t_ns, est.trajectories, state, suffix=""))
+    for kind, module, source in (("posenet", models.posenet, models.posenet_source),
+                                 ("imu_denoiser", models.denoiser, models.denoiser_source)):
+        if module is not None:
+            state.add_file(f"checkpoint_{kind}", _save_model(out_dir, kind, module, source, learning))
 
     state.stage("eval")
-    report = _evaluate(gt, sequence.t_ns, trajectories, cfg, out_dir, progress, timings, "eval", notes,
+    report = _evaluate(ctx, gt, sequence.t_ns, est.trajectories, out_dir, "eval",
                        alignment=report_before["alignment"] if report_before else None)
     if report_before is None:
         report_before = report
     elif report and report["alignment"] != report_before["alignment"]:  # one table, one alignment
-        report_before = _evaluate(gt, sequence.t_ns, trajectories_before, cfg, None, progress, timings,
-                                  "eval_before", notes, alignment=report["alignment"])
-    fps_system = _system_fps(timings, N)
-    speed = {name: {"seconds": t.seconds, "frames": t.frames, "fps": t.fps} for name, t in timings.items()}
-    metrics = _metrics_json(report, report_before, backend_summary, speed, fps_system, learning, sequence, notes)
-    files["metrics"] = str(write_json_atomic(out_dir / "metrics.json", metrics))
-    state.add_file("metrics", out_dir / "metrics.json")
+        report_before = _evaluate(ctx, gt, sequence.t_ns, before.trajectories, None, "eval_before",
+                                  alignment=report["alignment"])
+    return _finish(ctx, sequence, models, est, learning, report, report_before, files)
+
+
+def _read_stage(ctx: _Ctx, sequence_path: Path):
+    """(sequence, T_world_body0 [4, 4], v_world0 [3] or None, models)."""
+    t0 = time.perf_counter()
+    ctx.progress("read", 0, 1)
+    sequence = _open(sequence_path, ctx.cfg)
+    ctx.progress("read", 1, 1)
+    ctx.timed("read", len(sequence), t0)
+    log.info("%s (%s): %d frames, %.1f s, IMU %s, ground truth %s", sequence.name, sequence.format, len(sequence),
+             sequence.duration_s, "yes" if sequence.imu is not None else "no",
+             "yes" if sequence.groundtruth is not None else "no")
+    T0, v0 = _first_state(sequence)
+    return sequence, T0, v0, _load_models(ctx.cfg, sequence, ctx.notes)
+
+
+def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.ndarray | None,
+              keep_inputs: bool) -> _Estimates:
+    """Stages vo, imu, backend: the VO, IMU and PVGO trajectories of the current models."""
+    N, cfg = len(sequence), ctx.cfg
+    ctx.state.stage("vo")
+    t0 = time.perf_counter()
+    vo = _build_vo(cfg, sequence, models.posenet)
+    vo_meas, vo_inputs = _run_vo(vo, sequence, ctx.progress, keep_inputs=keep_inputs)
+    ctx.timed("vo", N - 1, t0)
+    if not vo_meas.vo_valid.all():
+        ctx.notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
+                         "(identity motion in vo.tum; IMU-only edges in the graph)")
+    est = _Estimates({"VO": chain_motions(T0, vo_meas.T_vo)}, vo=vo, vo_inputs=vo_inputs)
+    if sequence.imu is None:
+        ctx.note("no IMU log: VO only (the IMU stage, the back-end and imperative learning are skipped)")
+        return est
+
+    ctx.state.stage("imu")
+    t0 = time.perf_counter()
+    ctx.progress("imu", 0, 1)
+    est.imu, est.imu_frontend, imu_arrays = _run_imu(cfg, sequence, models.denoiser, ctx.notes)
+    ctx.progress("imu", 1, 1)
+    ctx.timed("imu", N - 1, t0)
+    est.problem = build_problem(vo_meas, imu_arrays, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
+    est.trajectories["IMU"] = imu_dead_reckoning(est.problem, cfg)
+
+    ctx.state.stage("backend")
+    t0 = time.perf_counter()
+    ctx.progress("backend", 0, 1)
+    solved = _solve(est.problem, cfg, ctx.notes)
+    ctx.progress("backend", 1, 1)
+    ctx.timed("backend", N, t0)
+    est.trajectories["PVGO"] = solved.T_world_body
+    est.backend = _backend_summary(solved)
+    return est
+
+
+def _frame_groundtruth(ctx: _Ctx, sequence):
+    """Ground truth at the frame stamps, or None (absent, or covering fewer than 2 frames)."""
+    gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
+    if gt is not None and len(gt) < 2:
+        ctx.notes.append("ground truth covers fewer than 2 frames: no evaluation")
+        return None
+    return gt
+
+
+def _learning_stage(ctx: _Ctx, sequence, est: _Estimates, T0: np.ndarray, gt, report_before):
+    """Imperative iterations, then the adapted models once more through the front-end (cached
+    inputs) and the back-end. Returns (learning summary, estimates after learning)."""
+    ctx.state.stage("learning")
+    t0 = time.perf_counter()
+    frontend = _learning_frontend(est.vo, est.vo_inputs, est.imu_frontend, est.imu, sequence.t_ns)
+    alignment = report_before["alignment"] if report_before else ctx.cfg.eval.ate_alignment
+    learning = _learn(ctx.cfg, frontend, est.problem, gt, sequence.t_ns, ctx.out_dir / LEARNING_DIR, ctx.progress,
+                      alignment)
+    # frames column of the learning stage: frames x iterations
+    ctx.timed("learning", len(sequence) * max(1, learning["iterations_this_run"]), t0)
+    for kind in ("trainer_checkpoint", "learning_metrics", "learning_plot"):
+        if learning["files"].get(kind):
+            ctx.state.add_file(kind, Path(learning["files"][kind]))
+    problem_after, solved_after = _after_learning(frontend, est.problem, ctx.cfg, ctx.notes)
+    after = _Estimates({"VO": chain_motions(T0, problem_after.T_vo), "IMU": imu_dead_reckoning(problem_after, ctx.cfg),
+                        "PVGO": solved_after.T_world_body}, problem_after,
+                       {**_backend_summary(solved_after), "before_learning": est.backend})
+    return learning, after
+
+
+def _finish(ctx: _Ctx, sequence, models, est: _Estimates, learning, report, report_before, files) -> RunResult:
+    """metrics.json and report.md; the RunResult."""
+    N = len(sequence)
+    fps_system = _system_fps(ctx.timings, N)
+    speed = {name: {"seconds": t.seconds, "frames": t.frames, "fps": t.fps} for name, t in ctx.timings.items()}
+    metrics = _metrics_json(report, report_before, est.backend, speed, fps_system, learning, sequence, ctx.notes)
+    files["metrics"] = str(write_json_atomic(ctx.out_dir / "metrics.json", metrics))
+    ctx.state.add_file("metrics", ctx.out_dir / "metrics.json")
     for kind in ("trajectories", "ate_over_time"):
         if report and kind in report.get("files", {}):
             files[kind] = report["files"][kind]
-            state.add_file(kind, Path(report["files"][kind]))
-
-    result = RunResult(out_dir=out_dir, status="complete", sequence_name=sequence.name, sequence_format=sequence.format,
-                       num_frames=N, t_ns=sequence.t_ns, trajectories=trajectories, ate_m=_ate_rmse(report),
-                       ate_before_m=_ate_rmse(report_before), timings=timings, fps_system=fps_system,
-                       backend=backend_summary, learning=learning, notes=notes, files=files,
-                       ate_alignment=report["alignment"] if report else "")
-    result.files["report"] = str(write_text_atomic(out_dir / REPORT_FILE, format_report(result, cfg, models)))
-    state.add_file("report", out_dir / REPORT_FILE)
+            ctx.state.add_file(kind, Path(report["files"][kind]))
+    result = RunResult(out_dir=ctx.out_dir, status="complete", sequence_name=sequence.name,
+                       sequence_format=sequence.format, num_frames=N, t_ns=sequence.t_ns,
+                       trajectories=est.trajectories, ate_m=_ate_rmse(report), ate_before_m=_ate_rmse(report_before),
+                       timings=ctx.timings, fps_system=fps_system, backend=est.backend, learning=learning,
+                       notes=ctx.notes, files=files, ate_alignment=report["alignment"] if report else "")
+    result.files["report"] = str(write_text_atomic(ctx.out_dir / REPORT_FILE, format_report(result, ctx.cfg, models)))
+    ctx.state.add_file("report", ctx.out_dir / REPORT_FILE)
     return result
 
 
@@ -386,9 +471,9 @@ def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_s
     vo.posenet.eval()
     outputs, pending, kept = [], [], []
     progress("vo", 0, N - 1)
-    prev_left, prev_right = sequence.stereo(0)
-    for k in range(N - 1):
-        left, right = sequence.stereo(k + 1)
+    frames = _vo_frames(sequence)
+    prev_left, prev_right = next(frames)
+    for k, (left, right) in enumerate(frames):
         pending.append(vo.pair_inputs(prev_left, left, prev_right))
         prev_left, prev_right = left, right
         if len(pending) == batch_size or k == N - 2:
@@ -407,6 +492,32 @@ def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_s
     if not valid.all():
         log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
     return VOMeasurements(dt_s, T_vo, valid, scale, num_pixels, rms_px), (PairInputs.stack(kept) if keep_inputs else None)
+
+
+def _vo_frames(sequence, prefetch: int = VO_PREFETCH) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+    """(left, right) of frames 0..N-1 read ahead in a thread (OpenCV releases the GIL while it
+    decodes and rectifies); the last frame is read without its right image, which no pair needs."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    N = len(sequence)
+
+    def read(k: int):
+        return sequence.stereo(k) if k < N - 1 else (sequence.left(k), None)
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vo-prefetch") as pool:
+        pending: deque = deque(pool.submit(read, k) for k in range(min(N, 1 + prefetch)))
+        next_k = len(pending)
+        try:
+            while pending:
+                frame = pending.popleft().result()
+                if next_k < N:
+                    pending.append(pool.submit(read, next_k))
+                    next_k += 1
+                yield frame
+        finally:  # a consumer that stops early (Ctrl-C) must not leave reads running
+            for future in pending:
+                future.cancel()
 
 
 def _imu_window(sequence):
@@ -541,9 +652,8 @@ def _after_learning(frontend, problem, cfg: Config, notes: list[str]):
     return problem_after, _solve(problem_after, cfg, notes)
 
 
-def _evaluate(gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], cfg: Config, out_dir: Path | None,
-              progress: ProgressCallback, timings: dict[str, StageTiming], stage: str,
-              notes: list[str], alignment: str | None = None) -> dict[str, Any] | None:
+def _evaluate(ctx: _Ctx, gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], out_dir: Path | None,
+              stage: str, alignment: str | None = None) -> dict[str, Any] | None:
     """The evaluation report of the estimates, or None without ground truth.
 
     An estimate the configured alignment cannot handle (an untrained VO standing still is
@@ -555,20 +665,18 @@ def _evaluate(gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], cfg: Co
     from islam_gtsam.evaluation.report import evaluate_with_config
 
     t0 = time.perf_counter()
-    progress("eval", 0, 1)
+    ctx.progress("eval", 0, 1)
     estimates = {name: (t_ns, T) for name, T in trajectories.items()}
-    eval_cfg = dataclasses.replace(cfg.eval, ate_alignment=alignment or cfg.eval.ate_alignment)
+    eval_cfg = dataclasses.replace(ctx.cfg.eval, ate_alignment=alignment or ctx.cfg.eval.ate_alignment)
     try:
         report = evaluate_with_config(gt, estimates, eval_cfg, out_dir)
     except IslamError as exc:
         if eval_cfg.ate_alignment == "none":
             raise
-        note = f"evaluation with {eval_cfg.ate_alignment} alignment failed ({exc}); ATE figures are unaligned"
-        log.warning(note)
-        notes.append(note)
-        report = evaluate_with_config(gt, estimates, dataclasses.replace(cfg.eval, ate_alignment="none"), out_dir)
-    progress("eval", 1, 1)
-    timings[stage] = StageTiming(time.perf_counter() - t0, len(t_ns))
+        ctx.note(f"evaluation with {eval_cfg.ate_alignment} alignment failed ({exc}); ATE figures are unaligned")
+        report = evaluate_with_config(gt, estimates, dataclasses.replace(eval_cfg, ate_alignment="none"), out_dir)
+    ctx.progress("eval", 1, 1)
+    ctx.timed(stage, len(t_ns), t0)
     return report
 
 
@@ -660,8 +768,6 @@ def _save_model(out_dir: Path, kind: str, module, source: str, learning: dict[st
     from islam_gtsam.learning.checkpoint import save_checkpoint
 
     path = out_dir / CHECKPOINT_DIR / f"{kind}.pt"
-    if module is None:
-        return path
     meta = {"source": source, "imperative_iterations": int(learning.get("iterations", 0)), **provenance()}
     return save_checkpoint(path, kind, module.state_dict(), getattr(module, "config", {}), meta)
 

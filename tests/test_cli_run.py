@@ -74,14 +74,16 @@ def test_missing_argument_is_a_usage_error(capsys):
 def test_run_real_euroc(real_data, tmp_path, capsys):
     out = tmp_path / "out"
     code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out),
-                               "--config", "smoke", "--max-frames", "8", "--solver", "isam2"], capsys)
+                               "--config", "smoke", "--max-frames", "8", "--solver", "window",
+                               "--iterations", "0"], capsys)
     assert code == 0
     assert "frames/s" in stdout and str(out) in stdout
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "complete"
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["backend"]["solver"] == "isam2" and metrics["sequence"]["num_frames"] == 8
-    assert (out / "config.yaml").read_text().count("solver: isam2") == 1
+    assert metrics["backend"]["solver"] == "window" and metrics["sequence"]["num_frames"] == 8
+    assert metrics["learning"]["iterations"] == 0
+    assert (out / "config.yaml").read_text().count("solver: window") == 1
 
 
 @pytest.mark.slow
@@ -116,7 +118,7 @@ def test_ctrl_c_leaves_an_interrupted_folder(real_data, tmp_path):
     assert not list(out.rglob("*.tmp"))
 
 
-DEMO_TINY = ["--set", "sim.duration_s=0.6", "--set", "data.max_frames=10"]
+DEMO_TINY = ["--set", "sim.duration_s=0.6", "--set", "data.max_frames=10", "--set", "learning.iterations=1"]
 
 
 @pytest.mark.slow

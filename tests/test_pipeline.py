@@ -359,8 +359,26 @@ def test_interrupted_learning_resumes_on_rerun(tiny_sequence, tmp_path):
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["status"] == "interrupted" and run["stage"] == "learning"
     assert (tmp_path / "learning" / "trainer.pt").is_file()
+    # the learning state of other settings is never resumed
+    with pytest.raises(IslamError, match="other settings"):
+        run_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto", "data.max_frames": 9}), tmp_path)
 
     result = run_sequence(tiny_sequence, cfg, tmp_path)
     assert result.learning["resumed_from"] == 1 and result.learning["iterations"] == 2
     assert result.learning["iterations_this_run"] == 1
     assert json.loads((tmp_path / "run.json").read_text())["status"] == "complete"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, solver, name", [("gtsam", "isam2", "isam2"), ("gtsam", "window", "window"),
+                                                   ("pypose", "lm", "pypose-lm")])
+def test_other_solvers_agree_with_batch_lm(tiny_sequence, tmp_path, backend, solver, name):
+    """--backend / --solver reach the back-end; on the same measurements every solver lands on the
+    same PVGO trajectory as batch LM."""
+    base = {"data.format": "auto", "data.max_frames": 8, "learning.iterations": 0, "eval.plots": False}
+    ref = run_sequence(tiny_sequence, load_config("smoke", base), tmp_path / "lm")
+    other = run_sequence(tiny_sequence, load_config("smoke", {**base, "backend.backend": backend,
+                                                              "backend.solver": solver}), tmp_path / name)
+    assert other.backend["solver"] == name
+    np.testing.assert_allclose(other.trajectories["VO"], ref.trajectories["VO"], atol=1e-9)
+    np.testing.assert_allclose(other.trajectories["PVGO"][:, :3, 3], ref.trajectories["PVGO"][:, :3, 3], atol=2e-3)

@@ -92,39 +92,8 @@ class BatchedImuTerms:
         R, t, v = self._states(values)
         out = []
         for term in self.terms:
-            k = term.k
-            i, j = self._rows(k)
-            dt = self.dt[k][:, None]
-            Ri = R[i]
-            if term.kind == "tv":
-                if self.imu_frame == "graph":
-                    Rdp = np.einsum("kab,kb->ka", Ri, self.dp_body[k])
-                    pred = Rdp + 0.5 * dt * dt * self.g
-                else:
-                    pred = self.dp_world[k]
-                r = (t[j] - t[i]) - (v[i] * dt + pred)
-            else:
-                Rdv = np.einsum("kab,kb->ka", Ri, self.dv_body[k])
-                r = (Rdv + dt * self.g) - (v[j] - v[i])
-            W = term.W
-            rw = np.einsum("kab,kb->ka", W, r)
-            if not jacobians:
-                out.append((term, rw, None))
-                continue
-            m = k.size
-            if term.kind == "tv":
-                Hi = np.zeros((m, 3, 6))
-                if self.imu_frame == "graph":
-                    Hi[:, :, :3] = _hat_batch(Rdp) @ Ri
-                Hi[:, :, 3:] = -Ri
-                Hj = np.zeros((m, 3, 6))
-                Hj[:, :, 3:] = R[j]
-                Hv = -dt[:, :, None] * np.eye(3)
-                blocks = (W @ Hi, W @ Hj, W @ Hv)
-            else:
-                Hi = np.zeros((m, 3, 6))
-                Hi[:, :, :3] = -_hat_batch(Rdv) @ Ri
-                blocks = (W @ Hi, W, -W)
+            i, j = self._rows(term.k)
+            rw, blocks = evaluate_terms(self, term.kind, term.k, term.W, R, t, v, i, j, jacobians)
             out.append((term, rw, blocks))
         return out
 
@@ -140,6 +109,61 @@ class BatchedImuTerms:
             b = -rw
             for n, (k1, k2, k3) in enumerate(term.keys):
                 add(k1, A1[n], k2, A2[n], k3, A3[n], b[n], unit)
+
+
+def evaluate_terms(consts: "BatchedImuTerms | TermConstants", kind: str, k: np.ndarray, W: np.ndarray,
+                   R: np.ndarray, t: np.ndarray, v: np.ndarray, i: np.ndarray, j: np.ndarray,
+                   jacobians: bool) -> tuple[np.ndarray, tuple | None]:
+    """Whitened residuals [M, 3] of the `kind` terms of pairs k at states (R [F, 3, 3], t [F, 3],
+    v [F, 3]), rows i (frame k) and j (frame k+1); with `jacobians`, also the whitened Jacobian
+    blocks (tv: X_k [M, 3, 6], X_k+1 [M, 3, 6], V_k [M, 3, 3]; dv: X_k, V_k, V_k+1)."""
+    dt = consts.dt[k][:, None]
+    Ri = R[i]
+    if kind == "tv":
+        if consts.imu_frame == "graph":
+            Rdp = np.einsum("kab,kb->ka", Ri, consts.dp_body[k])
+            pred = Rdp + 0.5 * dt * dt * consts.g
+        else:
+            pred = consts.dp_world[k]
+        r = (t[j] - t[i]) - (v[i] * dt + pred)
+    else:
+        Rdv = np.einsum("kab,kb->ka", Ri, consts.dv_body[k])
+        r = (Rdv + dt * consts.g) - (v[j] - v[i])
+    rw = np.einsum("kab,kb->ka", W, r)
+    if not jacobians:
+        return rw, None
+    m = k.size
+    Hi = np.zeros((m, 3, 6))
+    if kind == "tv":
+        if consts.imu_frame == "graph":
+            # d(R_i Exp(w) dp)/dw = -[R_i dp]x R_i, and r carries -R_i dp.
+            Hi[:, :, :3] = _hat_batch(Rdp) @ Ri
+        Hi[:, :, 3:] = -Ri
+        Hj = np.zeros((m, 3, 6))
+        Hj[:, :, 3:] = R[j]
+        Hv = -dt[:, :, None] * np.eye(3)
+        return rw, (W @ Hi, W @ Hj, W @ Hv)
+    Hi[:, :, :3] = -_hat_batch(Rdv) @ Ri
+    return rw, (W @ Hi, W, -W)
+
+
+@dataclass
+class TermConstants:
+    """The per-pair constants evaluate_terms reads (BatchedImuTerms carries the same fields)."""
+
+    imu_frame: str
+    dt: np.ndarray
+    g: np.ndarray
+    dp_body: np.ndarray
+    dv_body: np.ndarray
+    dp_world: np.ndarray
+
+    @classmethod
+    def of(cls, problem: PVGOProblem, imu_frame: str, consts: ImuConstants) -> "TermConstants":
+        return cls(imu_frame, np.asarray(problem.dt_s, dtype=np.float64),
+                   np.asarray(problem.gravity_world, dtype=np.float64),
+                   np.asarray(problem.dp_imu, dtype=np.float64), np.asarray(problem.dv_imu, dtype=np.float64),
+                   consts.dp_world)
 
 
 class GraphObjective:

@@ -14,11 +14,15 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import make_se3, quat_xyzw_to_rotmat
+
+if TYPE_CHECKING:  # gtsam is imported where graphs are built, so reading stays numpy-only
+    import gtsam
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +144,8 @@ def non_positive_definite_edges(graph: PoseGraph3D) -> np.ndarray:
     return np.flatnonzero(np.linalg.eigvalsh(graph.information).min(axis=1) <= 0.0)
 
 
-def pose_graph_factors(graph: PoseGraph3D, prior_sigmas: np.ndarray | None = None):
+def pose_graph_factors(graph: PoseGraph3D, prior_sigmas: np.ndarray | None = None
+                       ) -> "tuple[gtsam.NonlinearFactorGraph, gtsam.Values]":
     """Our C_VO / loop factors (factors.pvgo.vo_factor, Gaussian noise from each edge's
     information) plus a prior on the first vertex (the gauge): (NonlinearFactorGraph, Values).
 
@@ -169,15 +174,14 @@ def pose_graph_factors(graph: PoseGraph3D, prior_sigmas: np.ndarray | None = Non
     return nfg, values
 
 
-def pose_graph_from_gtsam(nfg, values=None, name: str = "") -> PoseGraph3D:
+def pose_graph_from_gtsam(nfg: "gtsam.NonlinearFactorGraph", values: "gtsam.Values | None" = None,
+                          name: str = "") -> PoseGraph3D:
     """A PoseGraph3D from a graph of BetweenFactorPose3 (e.g. gtsam.readG2o of a TORO EDGE3 file).
 
     Information comes from each factor's noise model (gtsam order). Where `values` lacks poses
     (TORO files have no vertices), the initial poses chain the edges from the first key at the
     identity, in file order, as the edge list's spanning tree.
     """
-    import gtsam
-
     edges = [nfg.at(n) for n in range(nfg.size())]
     keys = sorted({int(k) for f in edges for k in f.keys()})
     if not edges or not keys:
@@ -205,5 +209,4 @@ def pose_graph_from_gtsam(nfg, values=None, name: str = "") -> PoseGraph3D:
                     T[i], known[i], changed = T[j] @ np.linalg.inv(T_ij[e]), True, True
         if not known.all():
             raise IslamError(f"pose graph {name}: {int((~known).sum())} poses are not connected to the first")
-    del gtsam
     return PoseGraph3D(np.asarray(keys, dtype=np.int64), T, ei, ej, T_ij, info, name=name)

@@ -282,12 +282,12 @@ def initial_states(problem: PVGOProblem, cfg: BackendConfig) -> tuple[np.ndarray
         # VO chaining: velocities as central differences of the chained positions.
         t = T[:, :3, 3]
         dt = problem.dt_s
-        if n >= 2:
-            fwd = (t[1:] - t[:-1]) / dt[:, None]
-            v[:-1] = fwd
-            v[-1] = fwd[-1]
-            if problem.v_world0 is not None:
-                v[0] = problem.v_world0
+        fwd = (t[1:] - t[:-1]) / dt[:, None]
+        v[0], v[-1] = fwd[0], fwd[-1]
+        if n > 2:
+            v[1:-1] = (t[2:] - t[:-2]) / (dt[1:] + dt[:-1])[:, None]
+        if problem.v_world0 is not None:
+            v[0] = problem.v_world0
     return T, v
 
 

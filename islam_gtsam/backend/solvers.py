@@ -204,8 +204,126 @@ def _isam2_params(cfg: BackendConfig) -> gtsam.ISAM2Params:
     return params
 
 
+class _LinearizedCustomTerms:
+    """The custom PVGO terms of an iSAM2 solve, handed to iSAM2 as LinearContainerFactors that this
+    class relinearizes itself, with iSAM2's own rule.
+
+    Why: inside ISAM2 every CustomFactor callback receives a pybind copy of ISAM2's whole Values
+    (DESIGN.md section 7), so each relinearization costs O(N) per factor; at 1000 frames single
+    updates took seconds. A LinearContainerFactor is pure C++. Each variable has a linearization
+    point for these terms (a new frame: its prediction); every `skip` updates the variables whose
+    estimate moved more than `threshold` (max |tangent component|) get the estimate as their new
+    point and every term touching them is relinearized there (vectorized, evaluate_terms) and swapped
+    into iSAM2 (remove + add), as iSAM2 does for its own factors.
+    """
+
+    def __init__(self, problem: PVGOProblem, cfg: BackendConfig, consts: G.ImuConstants):
+        from islam_gtsam.backend.batched import CUSTOM_KINDS, TermConstants
+
+        self.kinds = CUSTOM_KINDS[cfg.imu_frame]
+        self.threshold, self.skip = cfg.isam2_relinearize_threshold, max(1, cfg.isam2_relinearize_skip)
+        self.consts = TermConstants.of(problem, cfg.imu_frame, consts)
+        n = problem.num_frames
+        self.lin_R, self.lin_t, self.lin_v = np.zeros((n, 3, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        self.W = {kind: np.zeros((n - 1, 3, 3)) for kind in self.kinds}
+        self.present = {kind: np.zeros(n - 1, dtype=bool) for kind in self.kinds}
+        self.isam_index = {kind: np.full(n - 1, -1, dtype=np.int64) for kind in self.kinds}
+        self._w_cache: dict[int, np.ndarray] = {}
+        self.num_frames_in = 0
+
+    def set_frame(self, k: int, T: np.ndarray, v: np.ndarray) -> None:
+        """Linearization point of a new frame k: its prediction."""
+        self.lin_R[k], self.lin_t[k], self.lin_v[k] = T[:3, :3], T[:3, 3], v
+        self.num_frames_in = k + 1
+
+    def split(self, new: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
+              first_slot: int) -> tuple[gtsam.NonlinearFactorGraph, list[tuple[str, int]]]:
+        """(built-in factors of `new`, its custom terms as (kind, pair k)); the latter are recorded."""
+        keep = gtsam.NonlinearFactorGraph()
+        terms = []
+        for n in range(new.size()):
+            slot = first_slot + n
+            kind = index.kinds[slot]
+            if kind in self.kinds:
+                k = index.measurement[slot]
+                model = index.models[slot]
+                if id(model) not in self._w_cache:
+                    self._w_cache[id(model)] = np.asarray(model.Whiten(np.eye(3)), dtype=np.float64)
+                self.W[kind][k] = self._w_cache[id(model)]
+                self.present[kind][k] = True
+                terms.append((kind, k))
+            else:
+                keep.add(new.at(n))
+        return keep, terms
+
+    def moved_frames(self, estimate: gtsam.Values) -> np.ndarray:
+        """Frames whose estimate is more than threshold from their linearization point (which moves there)."""
+        n = self.num_frames_in
+        P = gtsam.utilities.extractPose3(estimate)
+        R, t = P[:n, :9].reshape(-1, 3, 3), P[:n, 9:]
+        v = gtsam.utilities.extractPoint3(estimate)[:n]
+        dR = np.swapaxes(self.lin_R[:n], 1, 2) @ R
+        # Small-angle rotation vector and body-frame translation change: enough for a trigger
+        # (a rotation beyond 90 degrees, trace < 1, always triggers).
+        w = 0.5 * np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0], dR[:, 1, 0] - dR[:, 0, 1]], -1)
+        dt = np.einsum("kba,kb->ka", self.lin_R[:n], t - self.lin_t[:n])
+        delta = np.maximum.reduce([np.abs(w).max(1), np.abs(dt).max(1), np.abs(v - self.lin_v[:n]).max(1),
+                                   np.where(np.einsum("kii->k", dR) < 1.0, np.inf, 0.0)])
+        moved = np.flatnonzero(delta > self.threshold)
+        self.lin_R[moved], self.lin_t[moved], self.lin_v[moved] = R[moved], t[moved], v[moved]
+        return moved
+
+    def terms_touching(self, frames: np.ndarray) -> list[tuple[str, int]]:
+        """Terms already in iSAM2 whose pair k has frame k or k+1 in `frames`."""
+        pairs = np.unique(np.concatenate([frames, frames - 1]))
+        out = []
+        for kind in self.kinds:
+            p = pairs[(pairs >= 0) & (pairs < self.present[kind].size)]
+            out += [(kind, int(k)) for k in p[self.present[kind][p] & (self.isam_index[kind][p] >= 0)]]
+        return out
+
+    def linear_factors(self, terms: list[tuple[str, int]]) -> tuple[gtsam.NonlinearFactorGraph, list]:
+        """(LinearContainerFactors of `terms` at the current linearization points, their (kind, k) order)."""
+        from islam_gtsam.backend.batched import evaluate_terms
+
+        graph = gtsam.NonlinearFactorGraph()
+        emitted = []
+        unit = gtsam.noiseModel.Unit.Create(3)
+        for kind in self.kinds:
+            ks = np.array([k for kd, k in terms if kd == kind], dtype=np.int64)
+            if ks.size == 0:
+                continue
+            rw, (A1, A2, A3) = evaluate_terms(self.consts, kind, ks, self.W[kind][ks], self.lin_R, self.lin_t,
+                                              self.lin_v, ks, ks + 1, True)
+            for n, k in enumerate(ks.tolist()):
+                lin = gtsam.Values()
+                lin.insert(X(k), gtsam.Pose3(gtsam.Rot3(self.lin_R[k]), self.lin_t[k].copy()))
+                lin.insert(V(k), self.lin_v[k].copy())
+                if kind == "tv":
+                    lin.insert(X(k + 1), gtsam.Pose3(gtsam.Rot3(self.lin_R[k + 1]), self.lin_t[k + 1].copy()))
+                    jf = gtsam.JacobianFactor(X(k), A1[n], X(k + 1), A2[n], V(k), A3[n], -rw[n], unit)
+                else:
+                    lin.insert(V(k + 1), self.lin_v[k + 1].copy())
+                    jf = gtsam.JacobianFactor(X(k), A1[n], V(k), A2[n], V(k + 1), A3[n], -rw[n], unit)
+                graph.add(gtsam.LinearContainerFactor(jf, lin))
+                emitted.append((kind, k))
+        return graph, emitted
+
+    def update(self, isam: gtsam.ISAM2, builtin: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
+               new_terms: list[tuple[str, int]], refresh: list[tuple[str, int]], force: bool = False) -> None:
+        """One iSAM2 update: built-in factors, new custom terms and the refreshed ones (swapped in)."""
+        linear, emitted = self.linear_factors(list(new_terms) + list(refresh))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.push_back(builtin)
+        graph.push_back(linear)
+        remove = [int(self.isam_index[kind][k]) for kind, k in refresh]
+        result = isam.update(graph, initial, remove, force_relinearize=force)
+        for (kind, k), idx in zip(emitted, list(result.getNewFactorsIndices())[builtin.size():]):
+            self.isam_index[kind][k] = int(idx)
+
+
 def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
-    """Incremental: frame k+1's factors (and loop edges closing at it) in one iSAM2 update."""
+    """Incremental: frame k's factors (and loop edges closing at it) in one iSAM2 update per frame."""
     t0 = time.perf_counter()
     validate_problem(problem)
     models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
@@ -216,38 +334,47 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
         for n, e in enumerate(problem.loops):
             loops_at.setdefault(max(e.i, e.j), []).append(n)
     isam = gtsam.ISAM2(_isam2_params(cfg))
+    terms = _LinearizedCustomTerms(problem, cfg, models.consts)
     latencies = np.empty(problem.num_frames)
-    T0 = np.asarray(problem.T_world_body0, dtype=np.float64)
-    v0 = G.initial_velocity0(problem)
-    initial = _values_for_frame(0, T0, v0)
-    new = gtsam.NonlinearFactorGraph()
-    G.add_priors(new, index, models, 0, T0, problem.v_world0)
-    T_prev, v_prev = T0, v0
-    init_all = [(T0, v0)]
+    T_prev = np.asarray(problem.T_world_body0, dtype=np.float64)
+    v_prev = G.initial_velocity0(problem)
+    init_all = []
+    k = 0
     try:
         for k in range(problem.num_frames):
-            if k > 0:
-                new = gtsam.NonlinearFactorGraph()
+            new = gtsam.NonlinearFactorGraph()
+            first_slot = len(index)
+            if k == 0:
+                T_pred, v_pred = T_prev, v_prev
+                G.add_priors(new, index, models, 0, T_pred, problem.v_world0)
+            else:
                 G.add_pair_factors(new, index, problem, cfg, models, k - 1)
                 for n in loops_at.get(k, ()):
                     G.add_loop_factor(new, index, problem, models, n)
                 T_pred, v_pred = G.predict_next(problem, cfg, k - 1, T_prev, v_prev)
-                init_all.append((T_pred, v_pred))
-                initial = _values_for_frame(k, T_pred, v_pred)
-            t = time.perf_counter()
-            isam.update(new, initial)
-            latencies[k] = time.perf_counter() - t
+            init_all.append((T_pred, v_pred))
             full_graph.push_back(new)
+            t = time.perf_counter()
+            builtin, new_terms = terms.split(new, index, first_slot)
+            refresh = []
+            if k > 0 and k % terms.skip == 0:
+                refresh = terms.terms_touching(terms.moved_frames(isam.calculateEstimate()))
+            terms.set_frame(k, T_pred, v_pred)
+            terms.update(isam, builtin, _values_for_frame(k, T_pred, v_pred), new_terms, refresh)
             T_prev = isam.calculateEstimatePose3(X(k)).matrix()
             v_prev = np.asarray(isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
-        # iSAM2 relinearizes lazily: a few extra updates let the final estimate settle.
+            latencies[k] = time.perf_counter() - t
+        # Settle: relinearize every moved term at the final estimate until the cost stops changing.
+        objective = PVGOObjective(full_graph, index, problem, cfg.imu_frame, models.consts,
+                                  np.arange(problem.num_frames))
         estimate = isam.calculateEstimate()
-        error = full_graph.error(estimate)
+        error = objective.error(estimate)
         extra = 0
         for extra in range(1, cfg.isam2_final_updates + 1):
-            isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+            refresh = terms.terms_touching(terms.moved_frames(estimate))
+            terms.update(isam, gtsam.NonlinearFactorGraph(), gtsam.Values(), [], refresh, force=True)
             new_estimate = isam.calculateEstimate()
-            new_error = full_graph.error(new_estimate)
+            new_error = objective.error(new_estimate)
             change = abs(error - new_error) / max(error, 1e-300)
             estimate, error = new_estimate, new_error
             if change < 1e-9:
@@ -262,7 +389,7 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     converged = gn_decrease < cfg.isam2_tolerance
     init_values = gtsam.Values()
     G.insert_states(init_values, np.stack([a for a, _ in init_all]), np.stack([b for _, b in init_all]))
-    cost_initial = 2.0 * full_graph.error(init_values)
+    cost_initial = 2.0 * objective.error(init_values)
     info = {"reason": (f"a Gauss-Newton step would lower the cost by {gn_decrease:.1e} (relative); "
                        f"tolerance {cfg.isam2_tolerance:.0e}"), "gauss_newton_relative_decrease": gn_decrease,
             "update_latency_s": latencies, "latency_median_s": float(np.median(latencies)),

@@ -158,6 +158,10 @@ def read_kitti_groundtruth(poses_path: Path, times_path: Path) -> GroundTruth:
         raise IslamError(f"{times_path}: timestamps are not strictly increasing")
     T_cw_c = np.tile(np.eye(4), (table.shape[0], 1, 1))
     T_cw_c[:, :3, :] = table[:, :12].reshape(-1, 3, 4)
+    # The file prints 7 significant digits, so its rotations are orthonormal only to ~1e-6:
+    # project each onto SO(3) (nearest rotation, SVD) so the truth is a proper trajectory.
+    U, _, Vt = np.linalg.svd(T_cw_c[:, :3, :3])
+    T_cw_c[:, :3, :3] = U @ Vt
     A = make_se3(R_CAM_FLU, np.zeros(3))  # T_cam_body
     T_world_body = invert_se3(A) @ T_cw_c @ A
     v_world = np.gradient(T_world_body[:, :3, 3], t_ns * 1e-9, axis=0)

@@ -74,19 +74,19 @@ class ImuFrontend:
 
     Args:
         denoiser: an ImuDenoiser or None (raw measurements, prior variances).
-        gyro_var, acc_var: per-sample variances (at the nominal rate) used when there is no denoiser.
+        gyro_psd, acc_psd: white-noise PSDs (density^2) used when there is no denoiser.
         scheme: preintegration scheme ('euler' = gtsam's; see preintegration.py).
         window, context: denoiser windowing.
         max_rate_rad_s, max_accel_m_s2: plausibility bounds of the per-interval checks.
         dtype: float64 by default: the deltas go straight into the float64 back-end.
     """
 
-    def __init__(self, denoiser: ImuDenoiser | None = None, gyro_var: float = 1.6968e-4**2 * 200,
-                 acc_var: float = 2.0e-3**2 * 200, scheme: Scheme = "euler", window: int = 200,
+    def __init__(self, denoiser: ImuDenoiser | None = None, gyro_psd: float = 1.6968e-4**2,
+                 acc_psd: float = 2.0e-3**2, scheme: Scheme = "euler", window: int = 200,
                  context: int = 20, max_gap_s: float = 0.05, max_rate_rad_s: float = 20.0,
                  max_accel_m_s2: float = 160.0, dtype: torch.dtype = torch.float64):
         self.denoiser = denoiser
-        self.gyro_var, self.acc_var = gyro_var, acc_var
+        self.gyro_psd, self.acc_psd = gyro_psd, acc_psd
         self.scheme = scheme
         self.window, self.context = window, context
         self.max_gap_s = max_gap_s
@@ -102,13 +102,13 @@ class ImuFrontend:
         acc = torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype)
         if self.denoiser is not None:
             param = next(self.denoiser.parameters())
-            g, a, var = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context)
-            gyro, acc, var = g.to(self.dtype), a.to(self.dtype), var.to(self.dtype)
-            gyro_var, acc_var = var[:, :3], var[:, 3:]
+            g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context)
+            gyro, acc, psd = g.to(self.dtype), a.to(self.dtype), psd.to(self.dtype)
+            gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:
-            gyro_var, acc_var = self.gyro_var, self.acc_var
+            gyro_psd, acc_psd = self.gyro_psd, self.acc_psd
         pre = preintegrate(imu.t_ns, gyro, acc, np.asarray(t_cam_ns, dtype=np.int64), bias_gyro, bias_acc,
-                           gyro_var, acc_var, scheme=self.scheme, max_gap_s=self.max_gap_s)
+                           gyro_psd, acc_psd, scheme=self.scheme, max_gap_s=self.max_gap_s)
         valid = pre.valid & self._plausible(pre) & self._samples_ok(imu, t_cam_ns)
         if not bool(valid.all()):
             log.warning("IMU: %d of %d intervals flagged as unusable", int((~valid).sum()), len(valid))
@@ -145,16 +145,17 @@ class ImuFrontend:
             return ok
 
 
-def build_imu_frontend(cfg, imu_rate_hz: float, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
-    """An ImuFrontend from a resolved `Config`; the datasheet densities become per-sample variances."""
-    from islam_gtsam.frontend.preintegration import noise_density_to_variance
+def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None, *legacy) -> ImuFrontend:
+    """An ImuFrontend from a resolved `Config` (the datasheet densities squared are the noise PSDs).
 
+    The earlier form build_imu_frontend(cfg, imu_rate_hz, denoiser) is still accepted: with PSDs
+    the rate is no longer needed.
+    """
+    if isinstance(denoiser, (int, float)):  # legacy (cfg, imu_rate_hz, denoiser) call
+        denoiser = legacy[0] if legacy else None
     fe = cfg.frontend
-    if not imu_rate_hz > 0:
-        raise IslamError(f"IMU rate must be positive, got {imu_rate_hz} Hz; check the IMU timestamps")
     if fe.gyro_noise_density <= 0 or fe.accel_noise_density <= 0:
         raise IslamError("frontend.gyro_noise_density and accel_noise_density must be positive")
-    return ImuFrontend(denoiser, gyro_var=noise_density_to_variance(fe.gyro_noise_density, imu_rate_hz),
-                       acc_var=noise_density_to_variance(fe.accel_noise_density, imu_rate_hz),
+    return ImuFrontend(denoiser, gyro_psd=fe.gyro_noise_density**2, acc_psd=fe.accel_noise_density**2,
                        scheme=fe.preintegration_scheme, window=fe.imu_window, context=fe.imu_context,
                        max_gap_s=cfg.data.max_imu_gap_s)

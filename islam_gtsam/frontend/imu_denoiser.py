@@ -2,14 +2,14 @@
 
 Input: a window of raw IMU samples [B, T, 6] = [gyro (rad/s), accel (m/s^2)] of the body frame.
 Output per sample: additive corrections [B, T, 6] (corrected = raw + correction, in the same
-[gyro, accel] order; a constant correction is minus a bias) and a diagonal, positive noise
-variance [B, T, 6] ((rad/s)^2, (m/s^2)^2 per sample at the log's nominal rate, the convention of
-preintegration.py) for the preintegration covariance.
+[gyro, accel] order; a constant correction is minus a bias) and a diagonal, positive white-noise
+PSD [B, T, 6] ((rad/s)^2/Hz, (m/s^2)^2/Hz: a density squared, gtsam's gyroscopeCovariance unit and
+the input of preintegration.py) for the preintegration covariance.
 
 The correction head's last layer is zero-initialized, so an untrained model returns the raw
 measurements exactly; the variance head's last layer is zero-weighted with its bias set so that
-an untrained model returns the prior variances (the sensor's datasheet noise), and a bounded
-log-scale (`max_log_ratio`) keeps every variance within a factor exp(+-max_log_ratio) of that
+an untrained model returns the prior PSDs (the sensor's datasheet noise), and a bounded
+log-scale (`max_log_ratio`) keeps every PSD within a factor exp(+-max_log_ratio) of that
 prior, so a network can never output zero, negative or exploding covariances.
 """
 
@@ -27,18 +27,18 @@ ACCEL_SCALE_M_S2 = 9.81
 
 
 class ImuDenoiser(nn.Module):
-    """[B, T, 6] raw IMU -> (correction [B, T, 6], variance [B, T, 6]).
+    """[B, T, 6] raw IMU -> (correction [B, T, 6], noise PSD [B, T, 6]).
 
     Args:
-        gyro_var, acc_var: prior per-sample variances (rad/s)^2 and (m/s^2)^2 of the untrained
-            model (defaults: EuRoC's ADIS16448 densities at 200 Hz).
+        gyro_psd, acc_psd: prior PSDs ((rad/s)^2/Hz, (m/s^2)^2/Hz) of the untrained model
+            (defaults: EuRoC's ADIS16448 densities squared).
         hidden: channels of the encoder and the GRU.
         kernel: temporal kernel of the convolutions (odd; 'same' padding keeps T).
         max_correction: corrections are bounded by tanh to +- this (gyro rad/s, accel m/s^2 x 10).
-        max_log_ratio: bound of the learned log-variance offset.
+        max_log_ratio: bound of the learned log-PSD offset.
     """
 
-    def __init__(self, gyro_var: float = 1.6968e-4**2 * 200, acc_var: float = 2.0e-3**2 * 200,
+    def __init__(self, gyro_psd: float = 1.6968e-4**2, acc_psd: float = 2.0e-3**2,
                  hidden: int = 64, kernel: int = 7, max_correction: float = 0.1,
                  max_log_ratio: float = 4.0):
         super().__init__()
@@ -54,13 +54,13 @@ class ImuDenoiser(nn.Module):
         self.variance_head = nn.Sequential(nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, 6))
         self.max_correction = float(max_correction)
         self.max_log_ratio = float(max_log_ratio)
-        prior = torch.tensor([gyro_var] * 3 + [acc_var] * 3, dtype=torch.float64)
+        prior = torch.tensor([gyro_psd] * 3 + [acc_psd] * 3, dtype=torch.float64)
         if not bool((prior > 0).all()):
-            raise ValueError("prior variances must be positive")
-        self.register_buffer("log_prior_var", prior.log().float())
+            raise ValueError("prior PSDs must be positive")
+        self.register_buffer("log_prior_psd", prior.log().float())
         # accel corrections are allowed 10x the gyro bound (m/s^2 vs rad/s magnitudes of biases)
         self.register_buffer("correction_bound", torch.tensor([1.0] * 3 + [10.0] * 3) * self.max_correction)
-        self.config = {"gyro_var": gyro_var, "acc_var": acc_var, "hidden": hidden, "kernel": kernel,
+        self.config = {"gyro_psd": gyro_psd, "acc_psd": acc_psd, "hidden": hidden, "kernel": kernel,
                        "max_correction": max_correction, "max_log_ratio": max_log_ratio}
         nn.init.zeros_(self.correction_head[-1].weight)
         nn.init.zeros_(self.correction_head[-1].bias)
@@ -76,8 +76,8 @@ class ImuDenoiser(nn.Module):
         # tanh(0) = 0: zero last layer -> zero correction, i.e. the identity
         correction = torch.tanh(self.correction_head(h)) * self.correction_bound.to(imu.dtype)
         log_ratio = self.max_log_ratio * torch.tanh(self.variance_head(h) / self.max_log_ratio)
-        variance = torch.exp(self.log_prior_var.to(imu.dtype) + log_ratio)
-        return correction, variance
+        psd = torch.exp(self.log_prior_psd.to(imu.dtype) + log_ratio)
+        return correction, psd
 
 
 def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
@@ -90,7 +90,7 @@ def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: t
     Args:
         gyro_rad_s, accel_m_s2: [M, 3].
     Returns:
-        (gyro corrected [M, 3], accel corrected [M, 3], variance [M, 6] in [gyro, accel] order).
+        (gyro corrected [M, 3], accel corrected [M, 3], noise PSD [M, 6] in [gyro, accel] order).
     """
     if gyro_rad_s.shape != accel_m_s2.shape or gyro_rad_s.ndim != 2 or gyro_rad_s.shape[1] != 3:
         raise ValueError(f"gyro and accel must both be [M, 3], got {tuple(gyro_rad_s.shape)}, {tuple(accel_m_s2.shape)}")

@@ -25,11 +25,11 @@ tests/frontend/test_preintegration.py checks that to 1e-6 (correlation-normalize
 Internally the propagation runs in NavState-local coordinates (dp, dv in the frame at the end
 of the interval, as gtsam's NavState.retract), converted at the end; `covariance_to_navstate`
 gives that convention back.
-Noise enters as a per-sample discrete variance [M, 3] ((rad/s)^2, (m/s^2)^2) at the log's
-nominal rate f = 1 / median sample period; for a white-noise density sigma_c (units/sqrt(Hz),
-gtsam's and pypose's covariance parameters are sigma_c^2) that is sigma_c^2 * f
-(`noise_density_to_variance`). A segment of length dt then gets var / (f dt) = sigma_c^2 / dt,
-exactly gtsam's aCov / dt, also where the sampling jitters or a camera timestamp splits a sample.
+Noise enters as a continuous-time power spectral density per sample [M, 3]: sigma_c^2 of a
+white-noise density sigma_c, in (rad/s)^2/Hz and (m/s^2)^2/Hz -- the unit of gtsam's
+setGyroscopeCovariance / setAccelerometerCovariance and of pypose's gyro_cov / acc_cov. A segment
+of length dt gets the discrete variance psd / dt, exactly gtsam's aCov / dt, which stays right
+where the sampling jitters or a camera timestamp splits a sample (a per-sample variance would not).
 """
 
 from __future__ import annotations
@@ -58,7 +58,6 @@ class SegmentGrid:
         idx0: [K, S] int64 sample index held over the segment (zero-order hold, Euler).
         idx_a, w_a: [K, S] left sample index and weight of the linear interpolation at the segment start.
         idx_b, w_b: [K, S] the same at the segment end (value = (1-w) x[idx] + w x[idx+1]).
-        nominal_period_s: median sampling period of the IMU log.
         interval_dt_s: [K] camera intervals.
         coverage_ok: [K] bool, False where the IMU does not cover the interval or has a gap.
     """
@@ -69,7 +68,6 @@ class SegmentGrid:
     w_a: np.ndarray
     idx_b: np.ndarray
     w_b: np.ndarray
-    nominal_period_s: float
     interval_dt_s: np.ndarray
     coverage_ok: np.ndarray
 
@@ -117,7 +115,7 @@ def build_segments(t_imu_ns: np.ndarray, t_cam_ns: np.ndarray, max_gap_s: float 
     idx_b, w_b = _interp_index(t_imu_ns, bounds[:, 1:])
     covered = (t_imu_ns[0] <= t_cam_ns[:-1]) & (t_imu_ns[-1] >= t_cam_ns[1:])
     gaps = np.diff(bounds, axis=1).max(axis=1) * 1e-9 <= max_gap_s
-    return SegmentGrid(dt, idx0, idx_a, w_a, idx_b, w_b, float(np.median(np.diff(t_imu_ns))) * 1e-9, np.diff(t_cam_ns) * 1e-9, covered & gaps)
+    return SegmentGrid(dt, idx0, idx_a, w_a, idx_b, w_b, np.diff(t_cam_ns) * 1e-9, covered & gaps)
 
 
 @dataclass
@@ -156,8 +154,8 @@ def _per_sample(x: torch.Tensor | np.ndarray | None, M: int, like: torch.Tensor,
 def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
                  t_cam_ns: np.ndarray, bias_gyro: torch.Tensor | np.ndarray | None = None,
                  bias_acc: torch.Tensor | np.ndarray | None = None,
-                 gyro_var: torch.Tensor | np.ndarray | float | None = None,
-                 acc_var: torch.Tensor | np.ndarray | float | None = None,
+                 gyro_psd: torch.Tensor | np.ndarray | float | None = None,
+                 acc_psd: torch.Tensor | np.ndarray | float | None = None,
                  scheme: Scheme = "midpoint", max_gap_s: float = 0.05,
                  integration_var: float = 0.0) -> Preintegrated:
     """Preintegrate the IMU over every camera interval from a zero state.
@@ -168,8 +166,8 @@ def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: tor
             converted to float64).
         t_cam_ns: [N] int64 camera timestamps -> K = N - 1 intervals.
         bias_gyro, bias_acc: [3] or [M, 3] biases subtracted from the measurements.
-        gyro_var, acc_var: scalar, [3] or [M, 3] per-sample noise variances at the nominal rate
-            (module docstring); None = no covariance.
+        gyro_psd, acc_psd: scalar, [3] or [M, 3] white-noise PSDs ((rad/s)^2/Hz, (m/s^2)^2/Hz,
+            i.e. density^2) per sample; None = no covariance.
         scheme: 'midpoint' (default) or 'euler' (identical to gtsam's integration).
         integration_var: gtsam's integrationCovariance (m^2/s), added as var * dt to the dp block.
     Returns:
@@ -187,10 +185,10 @@ def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: tor
     grid = build_segments(t_imu_ns, t_cam_ns, max_gap_s)
     gyro = gyro - _per_sample(bias_gyro, M, gyro, "bias_gyro")
     acc = acc - _per_sample(bias_acc, M, gyro, "bias_acc")
-    with_cov = gyro_var is not None or acc_var is not None
-    gvar = _per_sample(gyro_var, M, gyro, "gyro_var")
-    avar = _per_sample(acc_var, M, gyro, "acc_var")
-    out = _integrate(grid, gyro, acc, gvar, avar, scheme, with_cov, integration_var)
+    with_cov = gyro_psd is not None or acc_psd is not None
+    gpsd = _per_sample(gyro_psd, M, gyro, "gyro_psd")
+    apsd = _per_sample(acc_psd, M, gyro, "acc_psd")
+    out = _integrate(grid, gyro, acc, gpsd, apsd, scheme, with_cov, integration_var)
     finite = torch.isfinite(out[0]).flatten(1).all(1) & torch.isfinite(out[1]).all(1) & torch.isfinite(out[2]).all(1)
     valid = torch.as_tensor(grid.coverage_ok, device=gyro.device) & finite
     if not bool(valid.all()):
@@ -209,8 +207,8 @@ def _gather(x: torch.Tensor, idx: np.ndarray, w: np.ndarray | None = None) -> to
     return (1.0 - wt) * x[i] + wt * x[torch.clamp(i + 1, max=x.shape[0] - 1)]
 
 
-def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gvar: torch.Tensor,
-               avar: torch.Tensor, scheme: Scheme, with_cov: bool, integration_var: float):
+def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gpsd: torch.Tensor,
+               apsd: torch.Tensor, scheme: Scheme, with_cov: bool, integration_var: float):
     K, S = grid.dt_s.shape
     dtype, device = gyro.dtype, gyro.device
     dt_all = torch.as_tensor(grid.dt_s, dtype=dtype, device=device)
@@ -220,11 +218,11 @@ def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gvar: t
     else:
         w0, w1 = _gather(gyro, grid.idx_a, grid.w_a), _gather(gyro, grid.idx_b, grid.w_b)
         a0, a1 = _gather(acc, grid.idx_a, grid.w_a), _gather(acc, grid.idx_b, grid.w_b)
-    # white noise of PSD q = var * T averaged over a segment of length dt has variance q / dt
-    # (gtsam: aCov / dt); padding (dt = 0) gets 0, and its B matrices are 0 anyway
-    scale = torch.where(dt_all > 0, grid.nominal_period_s / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all)),
-                        torch.zeros_like(dt_all))[..., None]
-    gv, av = _gather(gvar, grid.idx0) * scale, _gather(avar, grid.idx0) * scale
+    # white noise of PSD q averaged over a segment of length dt has variance q / dt (gtsam: aCov / dt);
+    # padding (dt = 0) gets 0, and its B matrices are 0 anyway
+    inv_dt = torch.where(dt_all > 0, 1.0 / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all)),
+                         torch.zeros_like(dt_all))[..., None]
+    gv, av = _gather(gpsd, grid.idx0) * inv_dt, _gather(apsd, grid.idx0) * inv_dt
     eye = torch.eye(3, dtype=dtype, device=device)
     R = eye.expand(K, 3, 3)
     p = torch.zeros((K, 3), dtype=dtype, device=device)
@@ -307,7 +305,3 @@ def covariance_to_navstate(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
     body frame at the end of the interval, as NavState.retract applies them): J = blockdiag(I, dR^T, dR^T)."""
     return _rotate_pv(cov, dR.transpose(-1, -2))
 
-
-def noise_density_to_variance(density: float, rate_hz: float) -> float:
-    """Continuous white-noise density (units/sqrt(Hz)) -> per-sample variance at the nominal rate."""
-    return float(density) ** 2 * float(rate_hz)

@@ -216,7 +216,7 @@ def denoiser_loss(model: ImuDenoiser, raw: torch.Tensor, clean: torch.Tensor,
     scale = r.new_tensor([settings.bias0_gyro_sigma] * 3 + [settings.bias0_acc_sigma] * 3)
     seg_loss = ((seg / scale) ** 2).mean()
     loss = nll + settings.w_segment * seg_loss
-    return loss, {"nll": float(nll), "segment": float(seg_loss)}
+    return loss, {"nll": nll.item(), "segment": seg_loss.item()}
 
 
 def train(logs: list[SimImu], settings: DenoiserSettings, seed: int,
@@ -240,9 +240,9 @@ def train(logs: list[SimImu], settings: DenoiserSettings, seed: int,
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
         sched.step()
-        if not math.isfinite(float(loss)):
+        if not math.isfinite(loss.item()):
             raise RuntimeError(f"denoiser pretraining diverged at step {step} (loss {float(loss)})")
-        history.append({"step": step, "loss": float(loss), **parts})
+        history.append({"step": step, "loss": loss.item(), **parts})
         if progress is not None:
             progress("denoiser train", step + 1, settings.steps)
     log.info("denoiser: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,

@@ -20,7 +20,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -144,7 +144,9 @@ def pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor,
     has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
     direction = (t_hat - unit(t)).norm(dim=-1) * has_t
     loss = w_rot * rot.mean() + direction.sum() / has_t.sum().clamp_min(1)
-    return loss, {"rot_rad": float(rot.mean()), "dir": float(direction.sum() / has_t.sum().clamp_min(1))}
+    with torch.no_grad():
+        parts = {"rot_rad": rot.mean().item(), "dir": (direction.sum() / has_t.sum().clamp_min(1)).item()}
+    return loss, parts
 
 
 def rotation_error_deg(omega_hat: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
@@ -241,12 +243,40 @@ def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
         sched.step()
-        if not math.isfinite(float(loss)):
+        if not math.isfinite(loss.item()):
             raise RuntimeError(f"pose-network pretraining diverged at step {step} (loss {float(loss)})")
-        history.append({"step": step, "loss": float(loss), **parts})
+        history.append({"step": step, "loss": loss.item(), **parts})
         if progress is not None:
             progress("posenet train", step + 1, settings.steps)
     log.info("posenet: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
              float(np.mean([h["loss"] for h in history[-20:]])))
     model.eval()
     return model, history
+
+
+# ---------------------------------------------------------------------------------------- flow-source study
+def compare_flow_sources(seed: int, settings: PoseNetSettings, progress: Progress | None = None) -> dict[str, Any]:
+    """Which training flow generalizes to held-out DIS flow? Trains one model per variant, same poses:
+
+    - 'gt_clean': geometric flow as is;
+    - 'gt_degraded': the same pairs through `degrade_flow`;
+    - 'gt_degraded+dis': those plus `settings.dis_pairs` DIS pairs (the shipped recipe).
+    All are evaluated on the same held-out DIS pairs at the working resolution (docs/pretraining.md).
+    """
+    rng = np.random.default_rng(seed)
+    scenes = make_scenes(rng, settings.scenes, settings.street_fraction)
+    clean, degraded = [], []
+    for i in range(settings.gt_pairs):
+        size = pdata.Q_SIZES[int(np.random.default_rng([seed, i, 0]).choice(len(pdata.Q_SIZES), p=pdata.Q_SIZE_WEIGHTS))]
+        scene = scenes[i % len(scenes)]
+        clean.append(pdata.sample_gt_pair(np.random.default_rng([seed, i, 1]), scene, size, degrade=False))
+        degraded.append(pdata.sample_gt_pair(np.random.default_rng([seed, i, 1]), scene, size, degrade=True))
+        if progress is not None:
+            progress("gt pairs", i + 1, settings.gt_pairs)
+    dis = generate_pairs(rng, scenes, 0, settings.dis_pairs, settings.dis_q_sizes, progress, "dis pairs")
+    held_out = generate_eval_pairs(np.random.default_rng([seed, 99]), settings, progress)
+    out: dict[str, Any] = {}
+    for name, pairs in {"gt_clean": clean, "gt_degraded": degraded, "gt_degraded+dis": degraded + dis}.items():
+        model, _ = train(pairs, settings, seed, progress)
+        out[name] = evaluate(model, held_out, *mean_motion(pairs))
+    return out

@@ -100,7 +100,7 @@ def gauss_newton_step(meas, weights, imu_frame: str, T, v, damping: float, creat
 
 def unrolled_objective(problem: PVGOProblem, cfg: BackendConfig, iterations: int,
                        live: LiveMeasurements | None = None, tangents: LiveTangents | None = None,
-                       damping: float = 1e-4, differentiable: bool = True,
+                       damping: float = 0.0, differentiable: bool = True,
                        initial: tuple[np.ndarray, np.ndarray] | None = None) -> UnrolledResult:
     """U = L(z, P_K(z)) after K = `iterations` damped Gauss-Newton steps on the live measurements.
 
@@ -109,7 +109,10 @@ def unrolled_objective(problem: PVGOProblem, cfg: BackendConfig, iterations: int
         cfg: back-end config (weights, covariances, imu_frame, priors, loop kernel, init).
         iterations: K >= 1.
         live / tangents: the differentiable measurements (measurements.live_tensors).
-        damping: Marquardt damping lambda of every step.
+        damping: Marquardt damping lambda of every step. 0 (plain Gauss-Newton) is the default: on
+            the benchmark problem Gauss-Newton reaches GTSAM's optimum in 2 steps, while even
+            lambda = 1e-4 (times diag(J^T J)) slows it to a linear crawl, because the strongly
+            weighted priors and VO rows dominate the diagonal of the weakly determined directions.
         differentiable: False runs the same solve without the tape (torch.no_grad), e.g. to pair
             it with the one-step gradient.
         initial: start (T [N, 4, 4], v [N, 3]); default the back-end's initializer.

@@ -68,3 +68,25 @@ def test_malformed_files_are_islam_errors(tmp_path, text, match):
         read_g2o_3d(path)
     with pytest.raises(IslamError, match="does not exist"):
         read_g2o_3d(tmp_path / "absent.g2o")
+
+
+def test_toro_file_through_gtsam_chains_initial_poses():
+    """gtsam's sphere2500.txt (TORO EDGE3, no vertices): poses chained from the edges."""
+    from islam_gtsam.backend.g2o import pose_graph_from_gtsam
+
+    path = gtsam.findExampleDataFile("sphere2500.txt")
+    ref_graph, ref_values = gtsam.readG2o(path, True)
+    assert ref_values.size() == 0
+    g = pose_graph_from_gtsam(ref_graph, None, "sphere2500")
+    assert g.num_vertices == 2500 and g.num_edges == 4949
+    np.testing.assert_allclose(g.T_world_vertex[0], np.eye(4))
+    first = ref_graph.at(0)
+    assert tuple(first.keys()) == (0, 1)
+    np.testing.assert_allclose(g.T_world_vertex[1], first.measured().matrix(), atol=1e-12)
+    np.testing.assert_allclose(g.information[0], first.noiseModel().information())
+    values = gtsam.Values()
+    for key, T in zip(g.vertex_ids, g.T_world_vertex):
+        values.insert(int(key), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
+    nfg, ours_values = pose_graph_factors(g)
+    # Chaining satisfies every odometry edge exactly, so only the loop edges carry cost at the start.
+    assert 2 * nfg.error(ours_values) == pytest.approx(2 * ref_graph.error(values), rel=1e-9)

@@ -73,8 +73,7 @@ def test_residuals_equal_numpy_reference_in_gtsam_order(synth, rng, imu_frame):
     p = synth.problem
     cfg = BackendConfig(imu_frame=imu_frame)
     T, v = _perturbed_state(synth, rng)
-    r, _ = _residuals(p, dataclasses.replace(cfg), T, v)
-    raw = {k: val for k, val in zip(r, r.values())}
+    raw, _ = _residuals(p, cfg, T, v)  # whitened by the isotropic weights (and loop covariances)
     w = {"vo": cfg.w_vo, "imu_rot": cfg.w_imu_rot, "tv": cfg.w_tv, "dv": cfg.w_dv, "loop": cfg.w_vo}
     R_dr = p.R_world_body_dr
     g = p.gravity_world

@@ -29,6 +29,9 @@ def test_kitti_has_4541_frames_body_z_up(real_data):
     s = make_synthetic_problem("kitti", 4541)
     assert s.num_frames == 4541
     np.testing.assert_allclose(s.T_world_body[0], np.eye(4), atol=1e-6)
+    R = s.T_world_body[:, :3, :3]  # the file's 7-digit rotations are projected onto SO(3)
+    np.testing.assert_allclose(np.swapaxes(R, 1, 2) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    assert np.all(np.linalg.det(R) > 0)
     # Body x forward: the car drives along its own +x; z up: it stays near the ground plane.
     fwd = (invert_se3(s.T_world_body[:-1]) @ s.T_world_body[1:])[:, :3, 3]
     moving = np.linalg.norm(fwd, axis=1) > 0.5

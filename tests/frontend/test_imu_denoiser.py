@@ -19,9 +19,9 @@ def _log(M=730, seed=0):
     return t_ns, gyro, acc
 
 
-def test_untrained_model_is_the_identity_with_prior_variances():
+def test_untrained_model_is_the_identity_with_prior_psds():
     torch.manual_seed(0)
-    model = ImuDenoiser(gyro_var=2e-5, acc_var=3e-3)
+    model = ImuDenoiser(gyro_psd=2e-5, acc_psd=3e-3)
     _, gyro, acc = _log()
     g, a, var = denoise_sequence(model, gyro, acc, window=200, context=20)
     assert torch.equal(g, gyro) and torch.equal(a, acc)
@@ -29,9 +29,9 @@ def test_untrained_model_is_the_identity_with_prior_variances():
     assert torch.allclose(var[:, 3:], torch.full_like(var[:, 3:], 3e-3), rtol=1e-5)
 
 
-def test_variances_stay_positive_and_bounded_for_any_weights():
+def test_psds_stay_positive_and_bounded_for_any_weights():
     torch.manual_seed(1)
-    model = ImuDenoiser(gyro_var=1e-4, acc_var=1e-2, max_log_ratio=3.0)
+    model = ImuDenoiser(gyro_psd=1e-4, acc_psd=1e-2, max_log_ratio=3.0)
     with torch.no_grad():
         for p in model.parameters():
             p.normal_(0, 5.0)  # wild weights
@@ -55,21 +55,21 @@ def test_gradients_reach_every_denoiser_parameter_from_the_deltas():
     for name, loss_fn in targets.items():
         model.zero_grad()
         g, a, var = denoise_sequence(model, gyro.double(), acc.double(), window=100, context=10)
-        out = preintegrate(t_ns, g, a, t_cam, gyro_var=var[:, :3], acc_var=var[:, 3:])
+        out = preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:])
         loss_fn(out).backward()
         last = model.correction_head[-1]
         assert last.weight.grad is not None and last.weight.grad.abs().sum() > 0, name
     # the covariance path reaches the variance head
     model.zero_grad()
     g, a, var = denoise_sequence(model, gyro.double(), acc.double(), window=100, context=10)
-    preintegrate(t_ns, g, a, t_cam, gyro_var=var[:, :3], acc_var=var[:, 3:]).cov.diagonal(dim1=1, dim2=2).sum().backward()
+    preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:]).cov.diagonal(dim1=1, dim2=2).sum().backward()
     assert model.variance_head[-1].weight.grad.abs().sum() > 0
     # after one optimizer step (last layers no longer zero) every parameter gets a gradient
     opt = torch.optim.SGD(model.parameters(), lr=1e-2)
     opt.step()
     model.zero_grad()
     g, a, var = denoise_sequence(model, gyro.double(), acc.double(), window=100, context=10)
-    out = preintegrate(t_ns, g, a, t_cam, gyro_var=var[:, :3], acc_var=var[:, 3:])
+    out = preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:])
     (out.dR.sum() + out.dp.sum() + out.dv.sum() + out.cov.diagonal(dim1=1, dim2=2).sum()).backward()
     for pname, p in model.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, pname

@@ -22,14 +22,14 @@ def test_real_euroc_log_gives_problem_arrays(real_data):
     raw = np.loadtxt(root / "imu0" / "data.csv", delimiter=",", comments="#")
     imu = ImuSamples(raw[:, 0].astype(np.int64), raw[:, 1:4], raw[:, 4:7])
     t_cam = np.arange(imu.t_ns[0] + 1_000_000, imu.t_ns[-1], 50_000_000, dtype=np.int64)[:200]
-    front = build_imu_frontend(load_config(), imu.rate_hz, denoiser=ImuDenoiser())
+    front = build_imu_frontend(load_config(), ImuDenoiser())
     meas = front.measure(imu, t_cam)
     arrays = meas.to_problem_arrays()
     K = len(t_cam) - 1
     assert arrays["dR_imu"].shape == (K, 3, 3) and arrays["cov_imu"].shape == (K, 9, 9)
     assert arrays["dR_imu"].dtype == np.float64 and arrays["imu_valid"].all()
     # an untrained denoiser is the identity: same as no denoiser at all
-    plain = ImuFrontend(None, gyro_var=front.gyro_var, acc_var=front.acc_var).measure(imu, t_cam)
+    plain = ImuFrontend(None, gyro_psd=front.gyro_psd, acc_psd=front.acc_psd).measure(imu, t_cam)
     assert np.allclose(arrays["dv_imu"], plain.dv.numpy(), atol=1e-6)
     assert np.allclose(arrays["cov_imu"], plain.cov.numpy(), rtol=1e-4, atol=1e-15)
     fields = {f.name for f in dataclasses.fields(PVGOProblem)}
@@ -68,6 +68,14 @@ def test_non_finite_samples_are_flagged_and_never_leave_as_nan():
     arrays = meas.to_problem_arrays()
     assert arrays["imu_valid"].tolist() == [True, True, False, True]
     assert all(np.isfinite(v).all() for v in arrays.values() if v is not None)
+
+
+def test_build_from_config_accepts_the_earlier_rate_argument():
+    cfg = load_config()
+    model = ImuDenoiser()
+    assert build_imu_frontend(cfg, 200.0, model).denoiser is model
+    front = build_imu_frontend(cfg)
+    assert front.denoiser is None and front.gyro_psd == pytest.approx(cfg.frontend.gyro_noise_density**2)
 
 
 def test_missing_imu_is_a_user_error():

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from islam_gtsam.frontend.preintegration import (build_segments, covariance_to_navstate,
-                                                  noise_density_to_variance, preintegrate)
+from islam_gtsam.frontend.preintegration import build_segments, covariance_to_navstate, preintegrate
 from islam_gtsam.frontend.torch_lie import so3_right_jacobian
 from islam_gtsam.geometry.lie import quat_wxyz_to_rotmat, so3_log
 
@@ -27,13 +26,14 @@ def _euroc_v102(real_data):
 
 
 def _kitti_gtsam_imu():
-    """gtsam's real KITTI 00 IMU (Time dt accelXYZ omegaXYZ, 100 Hz); first row's dt is bogus."""
-    data = np.loadtxt(gtsam.findExampleDataFile("KittiEquivBiasedImu.txt"), skiprows=1)[1:]
-    t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
-    return t_ns, data[:, 5:8], data[:, 2:5]
+    """gtsam's real KITTI 00 IMU (100 Hz) through the project's reader."""
+    from islam_gtsam.data.kitti import read_gtsam_kitti_imu
+
+    imu = read_gtsam_kitti_imu()
+    return imu.t_ns, imu.gyro_rad_s, imu.accel_m_s2
 
 
-def _gtsam_intervals(grid, gyro, acc, bias_gyro, bias_acc, rate_hz):
+def _gtsam_intervals(grid, gyro, acc, bias_gyro, bias_acc):
     """gtsam's PreintegratedImuMeasurements on exactly the same segments (zero-order hold)."""
     params = gtsam.PreintegrationParams.MakeSharedU(0.0)  # no gravity: the back-end adds it
     params.setGyroscopeCovariance(GYRO_DENSITY**2 * np.eye(3))
@@ -58,14 +58,13 @@ def _sigma(cov):
     return np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
 
 
-def _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc, rate_hz):
-    var_g = noise_density_to_variance(GYRO_DENSITY, rate_hz)
-    var_a = noise_density_to_variance(ACC_DENSITY, rate_hz)
+def _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc):
+    var_g, var_a = GYRO_DENSITY**2, ACC_DENSITY**2  # PSDs: gtsam's covariance parameters
     res = {}
     for scheme in ("euler", "midpoint"):
         res[scheme] = preintegrate(t_ns, torch.tensor(gyro), torch.tensor(acc), t_cam, bias_gyro, bias_acc,
                                    var_g, var_a, scheme=scheme, max_gap_s=0.5)
-    ref = _gtsam_intervals(build_segments(t_ns, t_cam, 0.5), gyro, acc, bias_gyro, bias_acc, rate_hz)
+    ref = _gtsam_intervals(build_segments(t_ns, t_cam, 0.5), gyro, acc, bias_gyro, bias_acc)
     R_ref = np.stack([r[0] for r in ref])
     p_ref = np.stack([r[1] for r in ref])
     v_ref = np.stack([r[2] for r in ref])
@@ -88,7 +87,7 @@ def test_matches_gtsam_on_real_euroc_v102(real_data):
     # 20 Hz camera times offset from the IMU clock, as in real EuRoC (partial segments at both ends)
     t_cam = np.arange(t_ns[0] + 3_000_000, t_ns[-1] - 10**8, 50_000_000, dtype=np.int64)
     bias_gyro, bias_acc = gt[0, 11:14], gt[0, 14:17]
-    res, err, sig3, C_ref = _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc, 200.0)
+    res, err, sig3, C_ref = _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc)
     ratio = err["euler"] / sig3
     logging.getLogger(__name__).info("euler vs gtsam: max |dR| %.2e rad, |dp| %.2e m, |dv| %.2e m/s; "
                                      "max ratio to sigma %s", *err["euler"].max(0), ratio.max(0))
@@ -124,7 +123,7 @@ def test_matches_gtsam_on_real_kitti_imu():
     t_ns, gyro, acc = t_ns[:6000], gyro[:6000], acc[:6000]  # 60 s at 100 Hz
     t_cam = np.arange(t_ns[0] + 1_234_567, t_ns[-1] - 10**8, 100_000_000, dtype=np.int64)  # 10 Hz
     bg, ba = np.array([1e-3, -2e-3, 5e-4]), np.array([0.05, -0.02, 0.1])
-    res, err, sig3, C_ref = _compare(t_ns, gyro, acc, t_cam, bg, ba, 100.0)
+    res, err, sig3, C_ref = _compare(t_ns, gyro, acc, t_cam, bg, ba)
     assert err["euler"][:, 0].max() < 1e-6 and err["euler"][:, 2].max() < 1e-6
     assert (err["euler"] / sig3).max() < 0.01
     _assert_cov_close(res["euler"].cov.numpy(), C_ref, 1e-5)
@@ -157,7 +156,7 @@ def test_one_second_predictions_land_within_centimetres_on_v102(real_data, schem
         const_vel_err.append(np.linalg.norm(P[i0] + V[i0] * dt - P[i1], axis=1))
     pos_err, rot_err, const_vel_err = (np.concatenate(x) for x in (pos_err, rot_err, const_vel_err))
     assert len(pos_err) > 100
-    # limited by the ground truth's own velocity (its finite differences disagree by ~1.5 cm/s)
+    # limited by the ground truth's own velocity (its finite differences disagree with it by up to 3 cm/s)
     assert np.median(pos_err) < 0.04 and np.percentile(pos_err, 90) < 0.06 and pos_err.max() < 0.10
     assert np.median(rot_err) < np.deg2rad(0.5)
     assert np.median(pos_err) < 0.2 * np.median(const_vel_err)  # the IMU carries the information
@@ -218,7 +217,7 @@ def test_gradcheck_wrt_measurements_and_biases(scheme):
     bg = torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64, requires_grad=True)
 
     def fn(gyro, acc, bg):
-        out = preintegrate(t_imu, gyro, acc, t_cam, bias_gyro=bg, gyro_var=1e-4, acc_var=1e-2, scheme=scheme)
+        out = preintegrate(t_imu, gyro, acc, t_cam, bias_gyro=bg, gyro_psd=1e-6, acc_psd=1e-4, scheme=scheme)
         return out.dR, out.dp, out.dv, out.cov
 
     assert torch.autograd.gradcheck(fn, (gyro, acc, bg), eps=1e-6, atol=1e-6, fast_mode=True)
@@ -234,9 +233,9 @@ def test_covariance_matches_monte_carlo_in_frame_k():
     t_cam = t_imu[::S]
     gyro = np.tile([0.3, -0.5, 1.0], (len(t_imu), 1))
     acc = np.tile([2.0, 1.0, 9.81], (len(t_imu), 1))
-    var_g, var_a = 1e-3, 1e-2
+    var_g, var_a = 1e-3, 1e-2  # per-sample variances; as PSDs: variance * sample period (5 ms)
     nominal = preintegrate(t_imu[: S + 1], torch.tensor(gyro[: S + 1]), torch.tensor(acc[: S + 1]), t_cam[:2],
-                           gyro_var=var_g, acc_var=var_a)
+                           gyro_psd=var_g * 5e-3, acc_psd=var_a * 5e-3)
     C = nominal.cov[0].numpy()
     g = gyro + rng.normal(0, np.sqrt(var_g), gyro.shape)
     a = acc + rng.normal(0, np.sqrt(var_a), acc.shape)

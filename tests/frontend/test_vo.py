@@ -111,3 +111,23 @@ def test_implausible_motion_is_flagged():
 def test_bad_working_size_is_a_user_error():
     with pytest.raises(IslamError, match="divisible"):
         StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), working_size=(642, 448))
+
+
+def test_vo_forward_is_differentiable_into_the_pose_network():
+    """Gradients of the body-frame motion reach every pose-network parameter through the scale fit."""
+    from islam_gtsam.frontend.vo import PairInputs
+    from tests.frontend._synthetic import scene
+
+    torch.manual_seed(0)
+    depth, flow, K, R, t = scene(B=2, h=28, w=40, dtype=torch.float32)
+    net = PoseNet(channels=(8, 16, 16, 16, 16), hidden=16)
+    with torch.no_grad():
+        net.rot.weight.normal_(0, 1e-2)
+    vo = StereoVO(PinholeCamera(36.0, 36.0, 19.5, 13.5, 40, 28), 0.5, T_BODY_CAM0, DISFlow(), SGBMDisparity(), net,
+                  working_size=(40, 28), factor=1, min_pixels=10)
+    inputs = PairInputs(flow, torch.full_like(depth, 5.0), depth, torch.ones_like(depth, dtype=torch.bool), K)
+    out = vo.forward(inputs)
+    assert out.T_body.shape == (2, 4, 4) and torch.isfinite(out.T_body).all()
+    out.T_body[:, :3, :].sum().backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name

@@ -1,0 +1,198 @@
+"""`islam-gtsam pretrain`: supervised pretraining of the pose network and the IMU denoiser on synthetic data.
+
+- Pose network (pretrain_posenet.py, pretrain_data.py): procedural room flights and street drives
+  (never the EuRoC / KITTI ground truths, which are for evaluation), random cameras; flow inputs
+  are degraded geometric flow plus a share of real OpenCV DIS flow on rendered pairs; loss on
+  rotation and unit translation direction (TartanVO). Evaluated on DIS flow of rendered pairs of
+  held-out scenes at the working resolution, against the zero-motion and mean-motion baselines.
+- IMU denoiser (pretrain_imu.py): simulated ADIS16448-grade IMU with random biases on procedural
+  trajectories with rests; Gaussian NLL + camera-interval error. Evaluated by the preintegration
+  error on held-out simulated logs against the raw IMU (and the true-bias oracle).
+
+Outputs in OUT: posenet.pt and imu_denoiser.pt (kinds 'posenet' / 'imu_denoiser', with the
+model_config that rebuilds the architecture and the held-out metrics in meta), and
+pretrain_report.json. Every file is written atomically. A model whose checkpoint in OUT already
+carries the fingerprint of the same settings and seed is not trained again (a rerun after an
+interruption resumes at the next model). Deterministic given the seed (single-threaded torch).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+import numpy as np
+import torch
+
+from islam_gtsam.errors import IslamError
+from islam_gtsam.io_utils import provenance, write_json_atomic
+from islam_gtsam.learning import pretrain_imu, pretrain_posenet
+from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]
+What = Literal["posenet", "denoiser", "both"]
+CHECKPOINT_FILES = {"posenet": "posenet.pt", "denoiser": "imu_denoiser.pt"}
+CHECKPOINT_KINDS = {"posenet": "posenet", "denoiser": "imu_denoiser"}
+REPORT_FILE = "pretrain_report.json"
+
+
+@dataclass(frozen=True)
+class PretrainSettings:
+    """Everything that determines a pretraining run besides the seed."""
+
+    posenet: pretrain_posenet.PoseNetSettings = field(default_factory=pretrain_posenet.PoseNetSettings)
+    denoiser: pretrain_imu.DenoiserSettings = field(default_factory=pretrain_imu.DenoiserSettings)
+
+
+def default_settings(quick: bool = False) -> PretrainSettings:
+    """The full run (~15 min on 2 shared cores) or the --quick smoke run (well under a minute)."""
+    if not quick:
+        return PretrainSettings()
+    return PretrainSettings(
+        posenet=pretrain_posenet.PoseNetSettings(scenes=3, gt_pairs=48, dis_pairs=4, eval_scenes=2, eval_pairs=4,
+                                                 eval_q_size=(80, 56), steps=12, batch_size=8),
+        denoiser=pretrain_imu.DenoiserSettings(sequences=2, duration_s=20.0, eval_sequences=1, steps=10, batch_size=8))
+
+
+def fingerprint(part: str, settings: Any, seed: int) -> str:
+    """Hash of one model's settings, the seed and the package version."""
+    blob = json.dumps({"part": part, "settings": dataclasses.asdict(settings), "seed": seed,
+                       "version": provenance().get("package_version")}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _seeds(seed: int) -> dict[str, int]:
+    """Independent streams per purpose, so e.g. the held-out data never depends on the training data's size."""
+    names = ("posenet_data", "posenet_eval", "posenet_train", "imu_data", "imu_eval", "imu_train")
+    children = np.random.SeedSequence(seed).spawn(len(names))
+    return {n: int(c.generate_state(1)[0]) for n, c in zip(names, children)}
+
+
+def _existing(path: Path, kind: str, fp: str) -> dict[str, Any] | None:
+    """The checkpoint at path if it is complete and made with the same fingerprint, else None."""
+    if not path.is_file():
+        return None
+    try:
+        payload = load_checkpoint(path, kind)
+    except IslamError as exc:
+        log.warning("%s; training it again", exc)
+        return None
+    return payload if payload.get("meta", {}).get("fingerprint") == fp else None
+
+
+def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSettings, seed: int,
+                          progress: Progress | None = None) -> dict[str, Any]:
+    """Generate data, train, evaluate and save posenet.pt; returns the report entry."""
+    fp = fingerprint("posenet", settings, seed)
+    path = out_dir / CHECKPOINT_FILES["posenet"]
+    done = _existing(path, "posenet", fp)
+    if done is not None:
+        log.info("posenet: %s already holds this run's model (fingerprint %s); not retrained", path, fp)
+        return dict(done["meta"].get("report", {}), resumed=True)
+    seeds = _seeds(seed)
+    t0 = time.perf_counter()
+    data_rng = np.random.default_rng(seeds["posenet_data"])
+    scenes = pretrain_posenet.make_scenes(data_rng, settings.scenes, settings.street_fraction)
+    pairs = pretrain_posenet.generate_pairs(data_rng, scenes, settings.gt_pairs, settings.dis_pairs,
+                                            settings.dis_q_sizes, progress)
+    eval_pairs = pretrain_posenet.generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), settings, progress)
+    t_data = time.perf_counter() - t0
+    model, history = pretrain_posenet.train(pairs, settings, seeds["posenet_train"], progress)
+    mean_omega, mean_dir = pretrain_posenet.mean_motion(pairs)
+    metrics = pretrain_posenet.evaluate(model, eval_pairs, mean_omega, mean_dir)
+    wall = time.perf_counter() - t0
+    report = {"fingerprint": fp, "wall_s": wall, "data_s": t_data, "train_pairs": len(pairs),
+              "train_pairs_dis": sum(p.source == "dis" for p in pairs), "heldout": metrics,
+              "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
+              "parameters": sum(p.numel() for p in model.parameters()),
+              # the 'mean motion' baseline, kept so held-out checks can compare against it later
+              "train_mean_omega": mean_omega.tolist(), "train_mean_direction": mean_dir.tolist()}
+    meta = {"fingerprint": fp, "seed": seed, "settings": _plain(dataclasses.asdict(settings)), "report": _plain(report),
+            "trained_on": "procedural synthetic pairs (islam_gtsam.learning.pretrain_data)", **provenance()}
+    save_checkpoint(path, "posenet", model.state_dict(), model.config, meta)
+    log.info("posenet: wrote %s (%.0f s); held-out rotation %.3f deg, direction %.2f deg (zero motion: %.3f / %.2f)",
+             path, wall, metrics["model"]["rotation_deg"]["mean"], metrics["model"]["direction_deg"]["mean"],
+             metrics["zero_motion"]["rotation_deg"]["mean"], metrics["zero_motion"]["direction_deg"]["mean"])
+    return report
+
+
+def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSettings, seed: int,
+                           progress: Progress | None = None) -> dict[str, Any]:
+    """Simulate, train, evaluate and save imu_denoiser.pt; returns the report entry."""
+    fp = fingerprint("denoiser", settings, seed)
+    path = out_dir / CHECKPOINT_FILES["denoiser"]
+    done = _existing(path, "imu_denoiser", fp)
+    if done is not None:
+        log.info("denoiser: %s already holds this run's model (fingerprint %s); not retrained", path, fp)
+        return dict(done["meta"].get("report", {}), resumed=True)
+    seeds = _seeds(seed)
+    t0 = time.perf_counter()
+    logs = pretrain_imu.simulate(np.random.default_rng(seeds["imu_data"]), settings.sequences, settings)
+    held_out = pretrain_imu.simulate(np.random.default_rng(seeds["imu_eval"]), settings.eval_sequences, settings)
+    model, history = pretrain_imu.train(logs, settings, seeds["imu_train"], progress)
+    metrics = pretrain_imu.evaluate(model, held_out, settings)
+    wall = time.perf_counter() - t0
+    report = {"fingerprint": fp, "wall_s": wall, "train_samples": int(sum(len(lg.t_ns) for lg in logs)),
+              "heldout": metrics, "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
+              "parameters": sum(p.numel() for p in model.parameters())}
+    meta = {"fingerprint": fp, "seed": seed, "settings": _plain(dataclasses.asdict(settings)), "report": _plain(report),
+            "imu_rate_hz": pretrain_imu.IMU_RATE_HZ, "window": settings.window, "context": settings.context,
+            "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.learning.pretrain_imu)",
+            **provenance()}
+    save_checkpoint(path, "imu_denoiser", model.state_dict(), model.config, meta)
+    m50 = metrics["interval_50ms"]
+    log.info("denoiser: wrote %s (%.0f s); held-out 50 ms rotation error %.4f deg (raw %.4f), velocity %.5f m/s (raw %.5f)",
+             path, wall, m50["denoised"]["rotation_deg"], m50["raw"]["rotation_deg"],
+             m50["denoised"]["velocity_m_s"], m50["raw"]["velocity_m_s"])
+    return report
+
+
+def _plain(x: Any) -> Any:
+    """Tuples -> lists, numpy scalars -> floats: a checkpoint's meta must load with weights_only."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return x
+
+
+def run_pretrain(out_dir: str | Path, what: str = "both", seed: int = 0, quick: bool = False,
+                 progress: Progress | None = None, settings: PretrainSettings | None = None) -> dict[str, Any]:
+    """Pretrain the models named by `what` into out_dir; returns (and writes) the report.
+
+    progress(stage, done, total) is called as data is generated and steps are taken.
+    """
+    if what not in ("posenet", "denoiser", "both"):
+        raise IslamError(f"--what must be posenet, denoiser or both, got '{what}'")
+    if seed < 0:
+        raise IslamError(f"--seed must be a non-negative integer, got {seed}")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise IslamError(f"--out {out_dir} is a file; give a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    settings = settings or default_settings(quick)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # determinism and a fair share of a shared machine
+    t0 = time.perf_counter()
+    report: dict[str, Any] = {"seed": seed, "quick": quick, "what": what}
+    try:
+        if what in ("posenet", "both"):
+            report["posenet"] = pretrain_posenet_part(out_dir, settings.posenet, seed, progress)
+        if what in ("denoiser", "both"):
+            report["denoiser"] = pretrain_denoiser_part(out_dir, settings.denoiser, seed, progress)
+    finally:
+        torch.set_num_threads(threads)
+    report["wall_s"] = time.perf_counter() - t0
+    report["provenance"] = provenance()
+    write_json_atomic(out_dir / REPORT_FILE, _plain(report))
+    return report
