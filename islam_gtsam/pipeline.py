@@ -2,25 +2,35 @@
 
 Stages, each timed (frames per second in report.md) and reported through `progress(stage, done, total)`:
 
-    read      detect the format, open the sequence lazily (frames are read by the VO stage)
-    vo        flow + disparity + pose net + scale corrector per frame pair -> T_bk_bk+1
-    imu       IMU denoiser + preintegration per camera interval (skipped without an IMU log)
-    backend   PVGO solve (GTSAM lm | isam2 | window, or PyPose) (skipped without an IMU log)
-    learning  imperative (one-step bilevel) iterations, when the trainer is available
+    read      detect the format, open the sequence lazily (frames are read by the VO stage, prefetched)
+    vo        flow + disparity + pose net + scale corrector per frame pair -> T_bk_bk+1 (body frame)
+    imu       IMU denoiser + preintegration per camera interval
+    backend   PVGO solve (GTSAM lm | isam2 | window, or PyPose)
+    learning  cfg.learning.iterations imperative iterations (islam_gtsam.learning.trainer), then the
+              adapted networks once more through the front-end (cached inputs) and the back-end
     eval      ATE / RPE / drift against ground truth, when the sequence has it
+
+A sequence without IMU (KITTI odometry) runs VO only: imu, backend and learning are skipped, noted.
 
 Outputs in OUT (every file written atomically, see io_utils):
     run.json          status 'running' -> 'complete' | 'interrupted' | 'failed', stage, files so far
     config.yaml       the resolved config
     vo.tum imu.tum pvgo.tum    trajectories of the body frame (TUM, t_s x y z qx qy qz qw)
+    *_before.tum      the same before imperative learning (when it ran)
     checkpoints/posenet.pt, checkpoints/imu_denoiser.pt   the models of this run (adapted when learning ran)
-    metrics.json      evaluation (islam_gtsam.evaluation) + solve summary + stage speeds
+    learning/         the trainer's checkpoint (a rerun resumes it), metrics.csv, learning.png
+    metrics.json      evaluation (islam_gtsam.evaluation), before/after ATE, solve summary, stage speeds
     trajectories.png ate_over_time.png   plots (with ground truth)
     report.md         before/after table, frames/s per stage, provenance
 
 The VO trajectory chains the VO motions from the first state; the IMU trajectory dead-reckons
 from it. The first state is the ground truth at frame 0 where the sequence has one (the gauge
-every estimate shares, so ATE compares like with like), otherwise the identity at rest.
+every estimate shares, so ATE compares like with like); otherwise the origin, levelled by the
+accelerometer (yaw 0) where there is an IMU, else the identity.
+
+Networks: frontend.pose_checkpoint / denoiser_checkpoint when given, else the shipped
+islam_gtsam/checkpoints/posenet.pt and imu_denoiser.pt (or the only *.pt there of that kind),
+else an untrained model, with a logged warning and a note in report.md.
 """
 
 from __future__ import annotations
@@ -313,8 +323,11 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     ctx.state.stage("vo")
     t0 = time.perf_counter()
     vo = _build_vo(cfg, sequence, models.posenet)
-    vo_meas, vo_inputs = _run_vo(vo, sequence, ctx.progress, keep_inputs=keep_inputs)
+    vo_meas, vo_inputs, vo_seconds = _run_vo(vo, sequence, ctx.progress, keep_inputs=keep_inputs)
     ctx.timed("vo", N - 1, t0)
+    # the VO stage's parts (its remainder is reading the frames, overlapped by the prefetch)
+    ctx.timings["vo: flow + disparity"] = StageTiming(vo_seconds["inputs"], N - 1)
+    ctx.timings["vo: pose net + scale"] = StageTiming(vo_seconds["network"], N - 1)
     if not vo_meas.vo_valid.all():
         ctx.notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
                          "(identity motion in vo.tum; IMU-only edges in the graph)")
@@ -460,7 +473,8 @@ def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_s
     """VO of every consecutive pair, frames read lazily (StereoVO.measure's loop, keeping the 1/4-resolution
     network inputs when imperative learning will need them).
 
-    Returns (VOMeasurements with K = N - 1 pairs, stacked PairInputs [K, ...] or None).
+    Returns (VOMeasurements with K = N - 1 pairs, stacked PairInputs [K, ...] or None, seconds spent
+    on {'inputs': resize + flow + disparity + edges, 'network': pose net + scale corrector}).
     """
     import torch
 
@@ -473,14 +487,19 @@ def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_s
     progress("vo", 0, N - 1)
     frames = _vo_frames(sequence)
     prev_left, prev_right = next(frames)
+    seconds = {"inputs": 0.0, "network": 0.0}
     for k, (left, right) in enumerate(frames):
+        t0 = time.perf_counter()
         pending.append(vo.pair_inputs(prev_left, left, prev_right))
+        seconds["inputs"] += time.perf_counter() - t0
         prev_left, prev_right = left, right
         if len(pending) == batch_size or k == N - 2:
             k0 = k + 1 - len(pending)
+            t0 = time.perf_counter()
             batch = PairInputs.stack(pending)
             with torch.inference_mode():
                 out = vo.forward(batch, torch.as_tensor(dt_s[k0:k + 1]))
+            seconds["network"] += time.perf_counter() - t0
             outputs.append((out.T_body.double().numpy(), out.valid.numpy().astype(bool), out.scale.double().numpy(),
                             out.num_pixels.numpy(), out.rms_px.double().numpy()))
             if keep_inputs:
@@ -491,7 +510,8 @@ def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_s
     T_vo[~valid] = np.eye(4)  # never pass an unusable motion on, even with its flag
     if not valid.all():
         log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
-    return VOMeasurements(dt_s, T_vo, valid, scale, num_pixels, rms_px), (PairInputs.stack(kept) if keep_inputs else None)
+    meas = VOMeasurements(dt_s, T_vo, valid, scale, num_pixels, rms_px)
+    return meas, (PairInputs.stack(kept) if keep_inputs else None), seconds
 
 
 def _vo_frames(sequence, prefetch: int = VO_PREFETCH) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
@@ -836,11 +856,21 @@ def format_report(result: RunResult, cfg: Config, models: _Models) -> str:
         lines.append(f"| {name} | {t.frames} | {t.seconds:.3f} | {t.fps:.1f} |")
     lines += [f"| **system** (read + vo + imu + backend) | {result.num_frames} | "
               f"{result.num_frames / result.fps_system:.3f} | {result.fps_system:.1f} |", "",
-              "Timings are wall-clock on this machine (torch threads: %d); shared machines make them noisy." %
-              _torch_threads(), ""]
+              "Timings are wall-clock on this machine (torch threads: %d); shared machines make them noisy. "
+              "The learning row counts frames x imperative iterations; 'vo:' rows are parts of the vo stage."
+              % _torch_threads(), ""]
+    if result.learning.get("files"):
+        lines += ["## Imperative learning", "",
+                  f"{result.learning['iterations']} iterations ({result.learning.get('resumed_from', 0)} resumed); "
+                  f"U {_fmt(result.learning.get('U_first'))} -> {_fmt(result.learning.get('U_last'))} (first and last iteration); "
+                  f"per-iteration figures in `{LEARNING_DIR}/metrics.csv`, curves in `{LEARNING_DIR}/learning.png`.", ""]
     if result.notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
     return "\n".join(lines)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.4g}"
 
 
 def _torch_threads() -> int:
@@ -851,11 +881,17 @@ def _torch_threads() -> int:
 
 def default_preset(sequence_path: str | Path) -> str:
     """The preset matching a sequence folder: synthetic (islam-gtsam synth), euroc, kitti or tartanair."""
-    import json
-
     from islam_gtsam.data.detect import detect_format
 
     fmt = detect_format(sequence_path)
+    preset = _preset_of_format(sequence_path, fmt)
+    log.info("%s: %s layout, preset '%s' (give --config to choose another)", sequence_path, fmt, preset)
+    return preset
+
+
+def _preset_of_format(sequence_path: str | Path, fmt: str) -> str:
+    import json
+
     if fmt == "euroc":
         meta = Path(sequence_path) / "metadata.json"
         try:

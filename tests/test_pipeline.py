@@ -382,3 +382,18 @@ def test_other_solvers_agree_with_batch_lm(tiny_sequence, tmp_path, backend, sol
     assert other.backend["solver"] == name
     np.testing.assert_allclose(other.trajectories["VO"], ref.trajectories["VO"], atol=1e-9)
     np.testing.assert_allclose(other.trajectories["PVGO"][:, :3, 3], ref.trajectories["PVGO"][:, :3, 3], atol=2e-3)
+
+
+@pytest.mark.slow
+def test_real_kitti_pair_vo_only(real_data, tmp_path):
+    """Real KITTI 06 frames 12 -> 13 (no IMU; frame 13 has no right image, which no pair needs):
+    VO only, and the stereo scale makes the step as long as the ground truth's."""
+    cfg = load_config("kitti", {"data.start_frame": 1, "data.max_frames": 2, "data.image_width_px": 640,
+                                "data.image_height_px": 192, "learning.iterations": 0})
+    result = run_sequence(real_data("kitti/06_frames"), cfg, tmp_path)
+    assert set(result.trajectories) == {"VO"} and result.backend is None
+    seq = open_sequence(real_data("kitti/06_frames"), cfg.data)
+    T_gt = seq.groundtruth_at_frames().T_world_body
+    step_gt = np.linalg.norm(T_gt[1, :3, 3] - T_gt[0, :3, 3])
+    step_vo = np.linalg.norm(result.trajectories["VO"][1, :3, 3] - result.trajectories["VO"][0, :3, 3])
+    assert step_vo == pytest.approx(step_gt, rel=0.03)

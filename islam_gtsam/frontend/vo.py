@@ -111,10 +111,11 @@ class StereoVO:
         canny: (low, high) thresholds of the edge mask.
         min_pixels: fewest kept pixels for a valid scale.
         max_speed_m_s, max_rotation_rad: plausibility bounds.
-        refine_iterations: IRLS steps of the scale fit (0 = the paper's closed form).
-        robust, robust_px: robust kernel of the scale IRLS and its width in working pixels.
+        refine_iterations: robust Gauss-Newton steps of the scale fit after the closed form
+            (0 = the paper's closed form alone).
+        robust, robust_px: robust kernel of those steps and its width in working pixels.
             On real KITTI 06 (frames 12 -> 13, ground-truth direction) the plain closed form is
-            15 % short (large-flow outliers dominate G), Cauchy IRLS 0.7 % (tests/frontend/test_scale.py).
+            15 % short (large-flow outliers dominate G), Cauchy 0.5-0.7 % (tests/frontend/test_scale.py).
     """
 
     def __init__(self, camera: PinholeCamera, baseline_m: float, T_body_cam0: np.ndarray,
@@ -128,6 +129,7 @@ class StereoVO:
             raise IslamError(f"working size {W}x{H} must be divisible by {factor}; change data.image_width_px/height_px")
         if baseline_m <= 0:
             raise IslamError(f"stereo baseline must be positive, got {baseline_m} m; check the calibration")
+        self.camera_native = camera
         self.camera_work = camera.resized(W, H)
         self.camera_q = camera.resized(W // factor, H // factor)
         self.baseline_m = float(baseline_m)
@@ -145,6 +147,11 @@ class StereoVO:
     def pair_inputs(self, left_k: np.ndarray, left_k1: np.ndarray, right_k: np.ndarray) -> PairInputs:
         """Flow, disparity, depth, edges of one pair at 1/4 resolution (batch of 1)."""
         W, H = self.working_size
+        native = (self.camera_native.height_px, self.camera_native.width_px)
+        for name, img in (("left k", left_k), ("left k+1", left_k1), ("right k", right_k)):
+            if np.shape(img)[:2] != native:
+                raise IslamError(f"{name} image is {np.shape(img)[1]}x{np.shape(img)[0]} but the calibration is for "
+                                 f"{native[1]}x{native[0]}; give rectified frames at the calibrated size")
         a, b, r = (resize_to(np.asarray(x), W, H) for x in (left_k, left_k1, right_k))
         flow = self.flow.estimate(a, b).float()[None]  # [1, 2, H, W]
         disp = self.disparity.estimate(a, r).float()  # [H, W]

@@ -63,15 +63,16 @@ def _pixel_rect(box: Box, T_cam_world: np.ndarray, camera: PinholeCamera) -> tup
 
 
 def _slab(o_local: np.ndarray, d_local: np.ndarray, half: np.ndarray, inside: bool) -> np.ndarray:
-    """Ray parameter of the visible face of a box (inf where missed). o_local [3], d_local [3, P].
+    """Ray parameter of the visible face of a box (inf where missed). o_local [3], d_local [3, ...].
 
     Works on rows (one per axis) with elementwise min/max: numpy reductions over a length-3
     axis are several times slower. fmin/fmax ignore the NaN of 0 * inf (ray on a slab plane).
     """
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d_local
-        t1 = (-half[:, None] - o_local[:, None]) * inv
-        t2 = (half[:, None] - o_local[:, None]) * inv
+        shape = (3,) + (1,) * (d_local.ndim - 1)
+        t1 = (-half - o_local).reshape(shape) * inv
+        t2 = (half - o_local).reshape(shape) * inv
     lo = np.fmin(t1, t2)
     hi = np.fmax(t1, t2)
     t_exit = np.fmin(np.fmin(hi[0], hi[1]), hi[2])
@@ -106,30 +107,28 @@ def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera,
     R_wc, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
     T_cam_world = np.linalg.inv(T_world_cam)
     d_world = rays_cam @ R_wc.T                                  # [P, 3]
-    d_rows = np.ascontiguousarray(d_world.T)                     # [3, P]
-    best_t = np.full(H * W, np.inf)
-    best_box = np.full(H * W, -1, np.int64)
-    pix = np.arange(H * W).reshape(H, W)
+    # Intersections in float32 on [3, H, W] rows: a box's pixel rectangle is then a view (no
+    # gather), and float32 halves the memory traffic (depth error ~1e-7 relative).
+    d_img = np.ascontiguousarray(d_world.T.reshape(3, H, W), dtype=np.float32)
+    best_t = np.full((H, W), np.inf, np.float32)
+    best_box = np.full((H, W), -1, np.int64)
     for i in _visible_boxes(world, T_world_cam, far_m):
         box = world.boxes[i]
         rect = _pixel_rect(box, T_cam_world, camera)
         if rect is None:
             continue
         x0, x1, y0, y1 = rect
-        full = (x1 - x0) * (y1 - y0) == H * W
-        idx = None if full else pix[y0:y1, x0:x1].ravel()
-        o_local = box.R_world_box.T @ (o - box.centre_world)
-        d_local = box.R_world_box.T @ (d_rows if full else d_rows[:, idx])
-        t = _slab(o_local, d_local, box.half_extent_m, box.inside)
-        if full:
-            closer = t < best_t
-            best_t[closer] = t[closer]
-            best_box[closer] = i
-        else:
-            closer = t < best_t[idx]
-            sel = idx[closer]
-            best_t[sel] = t[closer]
-            best_box[sel] = i
+        R_bw = box.R_world_box.T.astype(np.float32)
+        d_rect = d_img[:, y0:y1, x0:x1]
+        d_local = np.einsum("ij,jhw->ihw", R_bw, d_rect, optimize=False)
+        o_local = (box.R_world_box.T @ (o - box.centre_world)).astype(np.float32)
+        t = _slab(o_local, d_local, box.half_extent_m.astype(np.float32), box.inside)
+        best_rect = best_t[y0:y1, x0:x1]
+        closer = t < best_rect
+        best_rect[closer] = t[closer]
+        best_box[y0:y1, x0:x1][closer] = i
+    best_t = best_t.reshape(-1).astype(np.float64)
+    best_box = best_box.reshape(-1)
     hit = np.isfinite(best_t) & (best_t < far_m)
     depth = np.where(hit, best_t, 0.0)
     intensity = _sky(d_world) if world.sky else np.full(H * W, 0.05, np.float32)
@@ -150,32 +149,34 @@ def _sky(d_world: np.ndarray) -> np.ndarray:
 
 def _shade(world: World, box: Box, textures: dict[str, MipTexture], o: np.ndarray, d_world: np.ndarray,
            t: np.ndarray, camera: PinholeCamera) -> np.ndarray:
-    """Albedo x lighting of the hits of one box. d_world [P, 3] (z-normalized in cam), t [P]."""
-    hit_local = (o + t[:, None] * d_world - box.centre_world) @ box.R_world_box
+    """Albedo x lighting of the hits of one box. d_world [P, 3] (z = 1 in the camera), t [P]."""
+    R = box.R_world_box
+    d_local = (d_world @ R).astype(np.float32)
+    hit_local = ((o - box.centre_world) @ R).astype(np.float32) + t.astype(np.float32)[:, None] * d_local
     axis, positive = _face_of_hits(hit_local, box.half_extent_m)
-    normal_local = np.zeros_like(hit_local)
-    normal_local[np.arange(len(t)), axis] = np.where(positive, 1.0, -1.0)
-    if box.inside:
-        normal_local = -normal_local  # walls seen from inside face the room centre
-    normal_world = normal_local @ box.R_world_box.T
-    ray_len = np.linalg.norm(d_world, axis=1)
-    cos_inc = np.clip(np.abs(np.sum(normal_world * d_world, 1)) / ray_len, 0.05, 1.0)
-    # Pixel footprint on the surface: depth / f across, stretched by 1/cos along the slope;
-    # the geometric mean of the two is an isotropic compromise between blur and aliasing.
-    footprint = t / camera.fx / np.sqrt(cos_inc)
+    code = axis * 2 + positive
+    order = np.argsort(code, kind="stable")
+    bounds = np.searchsorted(code[order], np.arange(7))
+    ray_len = np.sqrt(np.einsum("ij,ij->i", d_local, d_local))
     out = np.empty(len(t), np.float32)
+    light_dir = np.asarray(world.light_dir_world)
     # In-plane texture axes per face axis: x-face -> (y, z), y-face -> (x, z), z-face -> (x, y).
     planes = {0: (1, 2), 1: (0, 2), 2: (0, 1)}
-    for a in range(3):
-        for pos in (False, True):
-            sel = (axis == a) & (positive == pos)
-            if not sel.any():
-                continue
-            mat = box.face_material(a, pos)  # `positive` names the +axis face, seen from either side
-            ua, va = planes[a]
-            u = hit_local[sel, ua] + box.half_extent_m[ua] + box.uv_offset_m[0]
-            v = hit_local[sel, va] + box.half_extent_m[va] + box.uv_offset_m[1]
-            out[sel] = sample_trilinear(textures[mat], u, v, footprint[sel])
-    light = np.clip(normal_world @ np.asarray(world.light_dir_world), 0.0, 1.0)
-    shade = 0.55 + 0.45 * light
-    return out * shade.astype(np.float32)
+    for face in range(6):
+        idx = order[bounds[face]:bounds[face + 1]]
+        if not len(idx):
+            continue
+        a, pos = face // 2, bool(face % 2)
+        sign = (1.0 if pos else -1.0) * (-1.0 if box.inside else 1.0)  # room walls face inwards
+        normal_world = sign * R[:, a]
+        # Pixel footprint on the surface: depth / f across, stretched by 1/cos along the slope;
+        # the geometric mean of the two is an isotropic compromise between blur and aliasing.
+        cos_inc = np.clip(np.abs(d_local[idx, a]) / ray_len[idx], 0.05, 1.0)
+        footprint = t[idx].astype(np.float32) / np.float32(camera.fx) / np.sqrt(cos_inc)
+        ua, va = planes[a]
+        u = hit_local[idx, ua] + np.float32(box.half_extent_m[ua] + box.uv_offset_m[0])
+        v = hit_local[idx, va] + np.float32(box.half_extent_m[va] + box.uv_offset_m[1])
+        albedo = sample_trilinear(textures[box.face_material(a, pos)], u, v, footprint)
+        shade = 0.55 + 0.45 * max(0.0, float(normal_world @ light_dir))  # one directional light
+        out[idx] = albedo * np.float32(shade)
+    return out

@@ -129,10 +129,17 @@ MATERIALS = {  # name -> (generator, metres per texture tile)
 
 @dataclass(frozen=True)
 class MipTexture:
-    """A texture's mip pyramid (levels[0] is full size) and its size in metres per tile."""
+    """A texture's mip pyramid (levels[0] is full size) and its size in metres per tile.
+
+    `flat` holds all levels back to back (level l starts at offsets[l], side sizes[l]), so one
+    vectorized gather serves pixels at any level.
+    """
 
     levels: tuple[np.ndarray, ...]
     metres_per_tile: float
+    flat: np.ndarray
+    offsets: np.ndarray
+    sizes: np.ndarray
 
     @property
     def texels_per_metre(self) -> float:
@@ -141,11 +148,16 @@ class MipTexture:
 
 def build_mip(img: np.ndarray, metres_per_tile: float) -> MipTexture:
     """Box-filtered pyramid down to 1x1 (exact 2x2 averages keep the tiling seamless)."""
+    if img.ndim != 2 or img.shape[0] != img.shape[1] or img.shape[0] & (img.shape[0] - 1):
+        raise ValueError("a texture must be square with a power-of-two side")
     levels = [np.clip(img, 0, 1).astype(np.float32)]
     while levels[-1].shape[0] > 1:
         a = levels[-1]
         levels.append(0.25 * (a[0::2, 0::2] + a[1::2, 0::2] + a[0::2, 1::2] + a[1::2, 1::2]))
-    return MipTexture(tuple(levels), metres_per_tile)
+    sizes = np.array([lv.shape[0] for lv in levels], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes**2)[:-1]]).astype(np.int64)
+    flat = np.concatenate([lv.ravel() for lv in levels])
+    return MipTexture(tuple(levels), metres_per_tile, flat, offsets, sizes)
 
 
 def make_material_textures(rng: np.random.Generator, names: tuple[str, ...],
@@ -158,32 +170,34 @@ def make_material_textures(rng: np.random.Generator, names: tuple[str, ...],
     return out
 
 
-def _bilinear_wrap(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    s = img.shape[0]
-    x, y = u - 0.5, v - 0.5  # texel centres at integer + 0.5
-    x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = x - x0, y - y0
-    x0 = x0.astype(np.int64) % s
-    y0 = y0.astype(np.int64) % s
+def _bilinear_levels(tex: MipTexture, u_texels: np.ndarray, v_texels: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """Bilinear lookups with wrap at per-pixel mip levels [P]; u, v in level-0 texels."""
+    s = tex.sizes[level]
+    scale = (1.0 / (1 << level)).astype(np.float32)
+    x = u_texels * scale - 0.5  # texel centres at integer + 0.5
+    y = v_texels * scale - 0.5
+    x0f, y0f = np.floor(x), np.floor(y)
+    fx, fy = x - x0f, y - y0f
+    x0 = x0f.astype(np.int64) % s
+    y0 = y0f.astype(np.int64) % s
     x1, y1 = (x0 + 1) % s, (y0 + 1) % s
-    top = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
-    bot = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
+    base = tex.offsets[level]
+    f = tex.flat
+    r0, r1 = base + y0 * s, base + y1 * s
+    top = f[r0 + x0] * (1 - fx) + f[r0 + x1] * fx
+    bot = f[r1 + x0] * (1 - fx) + f[r1 + x1] * fx
     return top * (1 - fy) + bot * fy
 
 
 def sample_trilinear(tex: MipTexture, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
     """Albedo at surface coordinates (u_m, v_m) [P] in metres, filtered over footprint_m [P] (m/pixel)."""
-    tpm = tex.texels_per_metre
-    lod = np.log2(np.maximum(footprint_m * tpm, 1.0))
-    lod = np.minimum(lod, len(tex.levels) - 1)
+    tpm = np.float32(tex.texels_per_metre)
+    top = len(tex.levels) - 1
+    lod = np.minimum(np.log2(np.maximum(footprint_m.astype(np.float32) * tpm, 1.0)), top)
     l0 = np.floor(lod).astype(np.int64)
     frac = (lod - l0).astype(np.float32)
-    out = np.zeros(u_m.shape, np.float32)
-    for level in np.unique(l0):
-        sel = l0 == level
-        u, v, f = u_m[sel] * tpm, v_m[sel] * tpm, frac[sel]
-        a = _bilinear_wrap(tex.levels[level], u / 2**level, v / 2**level)
-        nxt = min(level + 1, len(tex.levels) - 1)
-        b = _bilinear_wrap(tex.levels[nxt], u / 2**nxt, v / 2**nxt)
-        out[sel] = (1 - f) * a + f * b
-    return out
+    u = u_m.astype(np.float32) * tpm
+    v = v_m.astype(np.float32) * tpm
+    a = _bilinear_levels(tex, u, v, l0)
+    b = _bilinear_levels(tex, u, v, np.minimum(l0 + 1, top))
+    return ((1 - frac) * a + frac * b).astype(np.float32)

@@ -6,7 +6,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-import torch
 
 from islam_gtsam.backend.problem import PVGOProblem
 from islam_gtsam.config import load_config

@@ -131,3 +131,20 @@ def test_vo_forward_is_differentiable_into_the_pose_network():
     out.T_body[:, :3, :].sum().backward()
     for name, p in net.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
+
+
+def test_images_of_another_size_than_the_calibration_are_a_user_error():
+    vo = StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet())
+    small = np.zeros((100, 200), np.uint8)
+    with pytest.raises(IslamError, match="calibrated size"):
+        vo.pair_inputs(small, small, small)
+
+
+@pytest.mark.slow
+def test_frontend_never_imports_gtsam():
+    import subprocess
+    import sys
+
+    code = ("import sys, islam_gtsam.frontend.vo, islam_gtsam.frontend.imu, islam_gtsam.frontend.scale; "
+            "sys.exit(1 if 'gtsam' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
