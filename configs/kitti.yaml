@@ -6,5 +6,9 @@ backend:
   w_dv: 0.1
   w_imu_rot: 10.0
   w_tv: 0.1
+frontend:
+  # KITTI's OXTS noise as gtsam ships it (KittiEquivBiasedImu_metadata.txt)
+  gyro_noise_density: 1.75e-4
+  accel_noise_density: 1.0e-2
 loop:
   min_frame_gap: 100

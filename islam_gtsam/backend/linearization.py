@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from factors.pvgo import V, X
 from islam_gtsam.backend import graph as G
 from islam_gtsam.backend.problem import PVGOProblem
 from islam_gtsam.config import BackendConfig
