@@ -37,6 +37,10 @@ SIZES = (50, 200, 1000, 4000)
 QUICK_SIZES = (50, 200)
 POSE_GRAPHS = ("parking-garage", "cubicle", "torus3D", "sphere2500")
 PYPOSE_TIME_LIMIT_S = 120.0
+# VO chaining: IMU dead reckoning of the noisy deltas drifts by kilometres over 4000 frames
+# (gravity leaks through the rotation random walk) and leaves LM stuck at L ~ 1e6 (measured:
+# euroc N=4000 with loops, init imu L = 1.02e6 after 14 iterations; init vo L = 1.53 after 6).
+INIT = "vo"
 EUROC_MAX_FRAMES_20HZ = 2895
 
 
@@ -75,7 +79,7 @@ def run_synthetic(source: str, num_frames: int, num_loops: int, seed: int = 0) -
     rows = []
     for solver in ("lm", "isam2", "window", "pypose"):
         row = dict(base, solver=solver if solver != "pypose" else "pypose-lm")
-        cfg = _backend_config(source, solver=solver if solver != "pypose" else "lm",
+        cfg = _backend_config(source, init=INIT, solver=solver if solver != "pypose" else "lm",
                               backend="pypose" if solver == "pypose" else "gtsam",
                               pypose_time_limit_s=PYPOSE_TIME_LIMIT_S)
         if solver == "pypose":
@@ -183,7 +187,10 @@ def compare_backends(sizes=SIZES, num_loops: int = 50, sources=("euroc", "kitti"
             for loops in ((0, num_loops) if num_loops > 0 else (0,)):
                 if progress:
                     progress(f"{source} N={n} loops={loops}")
-                rows += run_synthetic(source, n, loops, seed)
+                new = run_synthetic(source, n, loops, seed)
+                rows += new
+                if progress:  # rows as they finish: a long run shows its results before the end
+                    progress("\n" + format_table(new).split("\n", 2)[2])
     if pose_graphs:
         import gtsam
 
@@ -227,7 +234,8 @@ def _write_docs(table: str, command: str) -> Path:
                "'loops' column gives the real count). EuRoC V1_01 has 2895 frames at 20 Hz, so N = 4000 is "
                "sampled at 30 Hz (interpolated). Seed 0.\n\n"
                "**Columns.** L = 2 * graph.error() with the dataset's weights (configs/euroc.yaml, kitti.yaml), "
-               "imu_frame graph, IMU dead-reckoning init, Huber (k = 1.345) on loop edges; the same number for "
+               "imu_frame graph, VO-chaining init (IMU dead reckoning drifts by kilometres over 4000 frames: "
+               "there LM stalls at L ~ 1e6, measured on euroc N=4000), Huber (k = 1.345) on loop edges; the same number for "
                "every solver (the PyPose back-end evaluates the identical residuals, tested to 1e-9). ATE: "
                "position RMSE after SE(3) Umeyama alignment (evo). 'window' chains windows of 8 frames and "
                "drops loop edges that span windows (the authors' scheme; its log says so), which is why its "

@@ -1,4 +1,6 @@
-# Sequences made by `islam-gtsam synth` (EuRoC ASL layout, EuRoC-like IMU).
+# Sequences made by `islam-gtsam synth` (EuRoC ASL layout, EuRoC-like IMU); `islam-gtsam run`
+# picks this preset for them (metadata.json names the generator). `islam-gtsam demo` uses it
+# with the small-image overrides of islam_gtsam/demo.py.
 data:
   format: euroc
 backend:

@@ -168,6 +168,20 @@ class _StageBars:
             bar.close()
 
 
+ThreadsOption = typer.Option(1, "--threads", "-j", min=0, help="Torch and OpenCV threads (0 = their defaults). "
+                             "1 is fastest on 2 shared cores: frames are prefetched in another thread, and "
+                             "oversubscribed torch threads slow the pose net down several-fold.")
+
+
+def _set_threads(threads: int) -> None:
+    if threads > 0:
+        import cv2
+        import torch
+
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+
+
 def _echo_run(result) -> None:
     from islam_gtsam.pipeline import format_table
 
@@ -187,10 +201,13 @@ def run_cmd(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Use only the first N frames (data.max_frames)."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
+    threads: int = ThreadsOption,
 ) -> None:
     """Run front-end, back-end, imperative learning and evaluation on a sequence (preset: from its format)."""
     from islam_gtsam.config import load_config
     from islam_gtsam.pipeline import default_preset, run_sequence
+
+    _set_threads(threads)
 
     flags = {"learning.iterations": iterations, "backend.backend": backend, "backend.solver": solver,
              "data.max_frames": max_frames}
@@ -209,9 +226,12 @@ def demo_cmd(
     out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Output folder; the sequence goes to OUT/sequence."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
+    threads: int = ThreadsOption,
 ) -> None:
     """Synthesize a short stereo-inertial sequence and run the whole system on it; prints before/after ATE."""
     from islam_gtsam.demo import demo_config, run_demo
+
+    _set_threads(threads)
 
     cfg = demo_config(config, parse_overrides(set_))
     bars = _StageBars()

@@ -253,6 +253,7 @@ class _Estimates:
     the solve summary, and what imperative learning reuses (VO module, cached inputs, IMU front-end)."""
 
     trajectories: dict[str, np.ndarray]
+    vo_valid: np.ndarray
     problem: Any = None
     backend: dict[str, Any] | None = None
     vo: Any = None
@@ -331,7 +332,7 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     if not vo_meas.vo_valid.all():
         ctx.notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
                          "(identity motion in vo.tum; IMU-only edges in the graph)")
-    est = _Estimates({"VO": chain_motions(T0, vo_meas.T_vo)}, vo=vo, vo_inputs=vo_inputs)
+    est = _Estimates({"VO": chain_motions(T0, vo_meas.T_vo)}, vo_meas.vo_valid, vo=vo, vo_inputs=vo_inputs)
     if sequence.imu is None:
         ctx.note("no IMU log: VO only (the IMU stage, the back-end and imperative learning are skipped)")
         return est
@@ -381,7 +382,7 @@ def _learning_stage(ctx: _Ctx, sequence, est: _Estimates, T0: np.ndarray, gt, re
             ctx.state.add_file(kind, Path(learning["files"][kind]))
     problem_after, solved_after = _after_learning(frontend, est.problem, ctx.cfg, ctx.notes)
     after = _Estimates({"VO": chain_motions(T0, problem_after.T_vo), "IMU": imu_dead_reckoning(problem_after, ctx.cfg),
-                        "PVGO": solved_after.T_world_body}, problem_after,
+                        "PVGO": solved_after.T_world_body}, np.asarray(problem_after.vo_valid, bool), problem_after,
                        {**_backend_summary(solved_after), "before_learning": est.backend})
     return learning, after
 
@@ -392,6 +393,7 @@ def _finish(ctx: _Ctx, sequence, models, est: _Estimates, learning, report, repo
     fps_system = _system_fps(ctx.timings, N)
     speed = {name: {"seconds": t.seconds, "frames": t.frames, "fps": t.fps} for name, t in ctx.timings.items()}
     metrics = _metrics_json(report, report_before, est.backend, speed, fps_system, learning, sequence, ctx.notes)
+    metrics["frontend"] = {"pairs": int(est.vo_valid.size), "vo_valid_pairs": int(est.vo_valid.sum())}
     files["metrics"] = str(write_json_atomic(ctx.out_dir / "metrics.json", metrics))
     ctx.state.add_file("metrics", ctx.out_dir / "metrics.json")
     for kind in ("trajectories", "ate_over_time"):

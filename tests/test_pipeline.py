@@ -1,7 +1,9 @@
 """The pipeline glue (islam_gtsam.pipeline): outputs of a whole run, their sanity, status on Ctrl-C.
 
-A tiny clean synthetic sequence (1.5 s, 160 x 112 px, noise-free IMU with zero bias) is rendered
-once per session by the project's own simulator; runs use the smoke preset (12 frames).
+A tiny clean synthetic sequence (a car on a street, 3 s at 10 Hz, 160 x 64 px, noise-free IMU with
+zero bias) is rendered once per session by the project's own simulator; runs use the smoke preset
+(12 frames). Forward motion suits the untrained pose network's prior, so most VO edges are valid
+and the graph really fuses VO and IMU.
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ from islam_gtsam.pipeline import (
     TRAJECTORY_FILES, build_problem, chain_motions, default_preset, format_table, imu_dead_reckoning, run_sequence,
 )
 
-CLEAN_SIM = {"sim.profile": "room", "sim.duration_s": 1.5, "sim.width_px": 160, "sim.height_px": 112,
-             "sim.imu_noise_scale": 0.0, "sim.bias0_gyro_sigma": 0.0, "sim.bias0_acc_sigma": 0.0}
-SMALL = {"data.image_width_px": 160, "data.image_height_px": 112}
+CLEAN_SIM = {"sim.profile": "street", "sim.camera": "kitti", "sim.duration_s": 3.0, "sim.width_px": 160,
+             "sim.height_px": 64, "sim.imu_noise_scale": 0.0, "sim.bias0_gyro_sigma": 0.0, "sim.bias0_acc_sigma": 0.0}
+SMALL = {"data.image_width_px": 160, "data.image_height_px": 64}
+SMOKE = {"data.format": "auto", **SMALL}
 
 
 @pytest.fixture(scope="session")
@@ -41,7 +44,7 @@ def tiny_sequence(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def smoke_run(tiny_sequence, tmp_path_factory):
     """One complete smoke run (12 frames), shared by the output checks."""
-    cfg = load_config("smoke", {"data.format": "auto"})
+    cfg = load_config("smoke", SMOKE)
     out = tmp_path_factory.mktemp("smoke_run")
     seen: list[tuple[str, int, int]] = []
     result = run_sequence(tiny_sequence, cfg, out, progress=lambda *a: seen.append(a))
@@ -103,7 +106,7 @@ def test_smoke_run_writes_every_output(smoke_run, tiny_sequence):
     assert not list(out.rglob("*.tmp")), "a temporary file was left behind"
 
     # trajectories: N poses at the frame stamps, first pose the ground truth's
-    seq = open_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto"}).data)
+    seq = open_sequence(tiny_sequence, load_config("smoke", SMOKE).data)
     gt = seq.groundtruth_at_frames()
     for name, filename in TRAJECTORY_FILES.items():
         t_ns, T = read_tum(out / filename)
@@ -163,6 +166,9 @@ def test_smoke_run_learns_and_keeps_the_before_state(smoke_run, tiny_sequence):
     rows = list(csv.DictReader((out / run["files"]["learning_metrics"]).open()))
     assert [int(r["iteration"]) for r in rows] == [0, 1]
     assert all(np.isfinite(float(r["U"])) for r in rows)
+    # the alternating schedule trained the pose network, then the denoiser, with real gradients
+    assert [r["trained"] for r in rows] == ["vo", "imu"]
+    assert float(rows[0]["grad_norm_vo"]) > 0
     assert [d for s, d, t in seen if s == "learning"][-1] == 2
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["ate_rmse_before_learning_m"]) == {"VO", "IMU", "PVGO"}
@@ -170,7 +176,7 @@ def test_smoke_run_learns_and_keeps_the_before_state(smoke_run, tiny_sequence):
     # the before figures are those of the *_before.tum files, recomputed here from the files
     from islam_gtsam.evaluation import evaluate
 
-    gt = open_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto"}).data).groundtruth_at_frames()
+    gt = open_sequence(tiny_sequence, load_config("smoke", SMOKE).data).groundtruth_at_frames()
     before = {name: read_tum(out / TRAJECTORY_FILES[name].replace(".tum", "_before.tum")) for name in TRAJECTORY_FILES}
     again = evaluate(gt, before, metrics["alignment"])
     for name in TRAJECTORY_FILES:
@@ -183,7 +189,7 @@ def test_clean_imu_dead_reckoning_follows_ground_truth(smoke_run, tiny_sequence)
     """Noise-free, bias-free IMU from the true first state: the IMU trajectory is the truth (glue of
     first state, gravity, IMU window and preintegration intervals)."""
     result, _, _ = smoke_run
-    seq = open_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto"}).data)
+    seq = open_sequence(tiny_sequence, load_config("smoke", SMOKE).data)
     gt = seq.groundtruth_at_frames().T_world_body
     err_m = np.linalg.norm(result.trajectories["IMU"][:, :3, 3] - gt[:, :3, 3], axis=1)
     assert err_m.max() < 5e-3, err_m
@@ -192,7 +198,10 @@ def test_clean_imu_dead_reckoning_follows_ground_truth(smoke_run, tiny_sequence)
 
 @pytest.mark.slow
 def test_pvgo_not_worse_than_the_worse_input(smoke_run):
-    result, _, _ = smoke_run
+    result, out, _ = smoke_run
+    # the graph really fuses both: most pairs keep their VO edge
+    frontend = json.loads((out / "metrics.json").read_text())["frontend"]
+    assert frontend["pairs"] == 11 and frontend["vo_valid_pairs"] >= 8, frontend
     ate = result.ate_m
     assert ate["PVGO"] <= max(ate["VO"], ate["IMU"]) + 1e-9, ate
 
@@ -205,7 +214,7 @@ def test_build_problem_with_true_vo_is_solved_to_the_truth(tiny_sequence):
     from islam_gtsam.frontend.vo import VOMeasurements
     from islam_gtsam.pipeline import _run_imu
 
-    cfg = load_config("smoke", {"data.format": "auto"})
+    cfg = load_config("smoke", SMOKE)
     seq = open_sequence(tiny_sequence, cfg.data)
     gt = seq.groundtruth_at_frames()
     T = gt.T_world_body
@@ -222,7 +231,7 @@ def test_build_problem_with_true_vo_is_solved_to_the_truth(tiny_sequence):
 
 @pytest.mark.slow
 def test_interrupt_marks_the_folder_and_keeps_complete_files(tiny_sequence, tmp_path):
-    cfg = load_config("smoke", {"data.format": "auto"})
+    cfg = load_config("smoke", SMOKE)
 
     def interrupt_at_eval(stage: str, done: int, total: int) -> None:
         if stage == "eval":
@@ -348,7 +357,7 @@ def test_gravity_aligned_rotation_levels_a_tilted_body():
 def test_interrupted_learning_resumes_on_rerun(tiny_sequence, tmp_path):
     """Ctrl-C after the first imperative iteration; the same command again continues from the trainer's
     checkpoint instead of starting over, and completes the folder."""
-    cfg = load_config("smoke", {"data.format": "auto", "data.max_frames": 8})
+    cfg = load_config("smoke", {**SMOKE, "data.max_frames": 8})
 
     def interrupt_after_first_iteration(stage: str, done: int, total: int) -> None:
         if stage == "learning" and done == 1:
@@ -361,7 +370,7 @@ def test_interrupted_learning_resumes_on_rerun(tiny_sequence, tmp_path):
     assert (tmp_path / "learning" / "trainer.pt").is_file()
     # the learning state of other settings is never resumed
     with pytest.raises(IslamError, match="other settings"):
-        run_sequence(tiny_sequence, load_config("smoke", {"data.format": "auto", "data.max_frames": 9}), tmp_path)
+        run_sequence(tiny_sequence, load_config("smoke", {**SMOKE, "data.max_frames": 9}), tmp_path)
 
     result = run_sequence(tiny_sequence, cfg, tmp_path)
     assert result.learning["resumed_from"] == 1 and result.learning["iterations"] == 2
@@ -375,7 +384,7 @@ def test_interrupted_learning_resumes_on_rerun(tiny_sequence, tmp_path):
 def test_other_solvers_agree_with_batch_lm(tiny_sequence, tmp_path, backend, solver, name):
     """--backend / --solver reach the back-end; on the same measurements every solver lands on the
     same PVGO trajectory as batch LM."""
-    base = {"data.format": "auto", "data.max_frames": 8, "learning.iterations": 0, "eval.plots": False}
+    base = {**SMOKE, "data.max_frames": 8, "learning.iterations": 0, "eval.plots": False}
     ref = run_sequence(tiny_sequence, load_config("smoke", base), tmp_path / "lm")
     other = run_sequence(tiny_sequence, load_config("smoke", {**base, "backend.backend": backend,
                                                               "backend.solver": solver}), tmp_path / name)
@@ -397,3 +406,42 @@ def test_real_kitti_pair_vo_only(real_data, tmp_path):
     step_gt = np.linalg.norm(T_gt[1, :3, 3] - T_gt[0, :3, 3])
     step_vo = np.linalg.norm(result.trajectories["VO"][1, :3, 3] - result.trajectories["VO"][0, :3, 3])
     assert step_vo == pytest.approx(step_gt, rel=0.03)
+
+
+def test_models_come_from_config_then_shipped_then_untrained(tmp_path, monkeypatch):
+    """frontend.pose_checkpoint wins; else a shipped checkpoint of the right kind is picked up (by
+    name or by its header); else an untrained model. The weights really are the checkpoint's."""
+    import torch
+
+    from islam_gtsam import pipeline
+    from islam_gtsam.frontend.posenet import PoseNet
+    from islam_gtsam.learning.checkpoint import save_checkpoint
+
+    def posenet_factory(c):
+        return PoseNet(**pipeline._posenet_kwargs(c))
+
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    monkeypatch.setattr(pipeline, "SHIPPED_CHECKPOINTS", shipped)
+    module, source = pipeline._load_model("posenet", "", posenet_factory)
+    assert source.startswith("untrained")
+
+    torch.manual_seed(1)
+    small = PoseNet(channels=(8, 8, 16, 16, 16), hidden=16)
+    (shipped / "broken.pt").write_bytes(b"not a checkpoint")  # ignored, with a warning
+    save_checkpoint(shipped / "posenet_2026.pt", "posenet", small.state_dict(), small.config)
+    module, source = pipeline._load_model("posenet", "", posenet_factory)
+    assert source.endswith("posenet_2026.pt") and module.config["channels"] == [8, 8, 16, 16, 16]
+    for name, tensor in small.state_dict().items():
+        torch.testing.assert_close(module.state_dict()[name], tensor)
+
+    other = PoseNet(channels=(8, 8, 8, 8, 8), hidden=8)
+    given = save_checkpoint(tmp_path / "mine.pt", "posenet", other.state_dict(), other.config)
+    module, source = pipeline._load_model("posenet", str(given), posenet_factory)
+    assert source == str(given) and module.config["hidden"] == 8
+
+    wrong_kind = save_checkpoint(tmp_path / "denoiser.pt", "imu_denoiser", {}, {})
+    with pytest.raises(IslamError, match="expected 'posenet'"):
+        pipeline._load_model("posenet", str(wrong_kind), posenet_factory)
+    with pytest.raises(IslamError, match="does not exist"):
+        pipeline._load_model("posenet", str(tmp_path / "missing.pt"), posenet_factory)

@@ -52,18 +52,19 @@ Progress = Callable[[str, int, int], None]
 class DenoiserSettings:
     """Simulation, model and training of the IMU denoiser."""
 
-    sequences: int = 32
+    sequences: int = 16
     duration_s: float = 60.0
     eval_sequences: int = 6
     bias0_gyro_sigma: float = 0.02        # rad/s, turn-on gyro bias (MEMS: 0.01-0.05)
     bias0_acc_sigma: float = 0.08         # m/s^2
-    rest_fraction: float = 0.25           # share of time at rest
+    rest_fraction: float = 0.3            # share of time at rest (roughly)
+    rest_window_fraction: float = 0.4     # training windows drawn overlapping a rest
     window: int = 200                     # = FrontendConfig.imu_window
     context: int = 20                     # = FrontendConfig.imu_context
     segment: int = 10                     # samples per camera interval (200 Hz / 20 Hz)
     hidden: int = 64
     kernel: int = 7
-    steps: int = 600
+    steps: int = 400
     batch_size: int = 32
     lr: float = 2e-3
     w_segment: float = 1.0
@@ -190,16 +191,33 @@ def per_sample_variance(psd: torch.Tensor) -> torch.Tensor:
     return psd * IMU_RATE_HZ
 
 
-def _batch(rng: np.random.Generator, logs: list[SimImu], settings: DenoiserSettings) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random windows: raw [B, T, 6] and clean [B, T, 6] ([gyro, accel]), T = context + window."""
+def _batch(rng: np.random.Generator, logs: list[SimImu], settings: DenoiserSettings,
+           noise: ImuNoise = ImuNoise()) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random windows: raw [B, T, 6] and clean [B, T, 6] ([gyro, accel]), T = context + window.
+
+    The sensor errors are drawn afresh for every window (turn-on bias, bias random walk, white
+    noise): with one bias per simulated log the network would memorize which trajectory came with
+    which bias instead of learning what a window reveals about it.
+    """
     T = settings.context + settings.window
-    raw, clean = [], []
-    for _ in range(settings.batch_size):
+    B = settings.batch_size
+    dt = 1.0 / IMU_RATE_HZ
+    clean = np.empty((B, T, 6))
+    for j in range(B):
         lg = logs[int(rng.integers(0, len(logs)))]
         i = int(rng.integers(0, len(lg.t_ns) - T))
-        raw.append(np.concatenate([lg.gyro_raw[i:i + T], lg.accel_raw[i:i + T]], 1))
-        clean.append(np.concatenate([lg.gyro_clean[i:i + T], lg.accel_clean[i:i + T]], 1))
-    return torch.from_numpy(np.stack(raw)).float(), torch.from_numpy(np.stack(clean)).float()
+        rest = np.flatnonzero(np.abs(lg.gyro_clean).sum(1) == 0.0)
+        if len(rest) and rng.random() < settings.rest_window_fraction:
+            # a window overlapping a rest at a random phase: where the biases are observable
+            i = int(np.clip(rest[int(rng.integers(0, len(rest)))] - rng.integers(0, T), 0, len(lg.t_ns) - T))
+        clean[j, :, :3] = lg.gyro_clean[i:i + T]
+        clean[j, :, 3:] = lg.accel_clean[i:i + T]
+    sigma0 = np.array([settings.bias0_gyro_sigma] * 3 + [settings.bias0_acc_sigma] * 3)
+    walk = np.array([noise.gyro_random_walk] * 3 + [noise.accel_random_walk] * 3) * math.sqrt(dt)
+    white = np.array([noise.gyro_noise_density] * 3 + [noise.accel_noise_density] * 3) / math.sqrt(dt)
+    bias = rng.normal(0.0, 1.0, (B, 1, 6)) * sigma0 + np.cumsum(rng.normal(0.0, 1.0, (B, T, 6)) * walk, 1)
+    raw = clean + bias + rng.normal(0.0, 1.0, (B, T, 6)) * white
+    return torch.from_numpy(raw).float(), torch.from_numpy(clean).float()
 
 
 def denoiser_loss(model: ImuDenoiser, raw: torch.Tensor, clean: torch.Tensor,

@@ -40,17 +40,17 @@ Progress = Callable[[str, int, int], None]
 class PoseNetSettings:
     """How much synthetic data, which model, how long to train."""
 
-    scenes: int = 48                       # procedural scenes (room flights / street drives)
+    scenes: int = 40                       # procedural scenes (room flights / street drives)
     street_fraction: float = 0.4
-    gt_pairs: int = 2400                   # degraded geometric-flow pairs (cheap)
-    dis_pairs: int = 96                    # DIS pairs at a reduced working size (costly renders)
+    gt_pairs: int = 1600                   # degraded geometric-flow pairs (cheap)
+    dis_pairs: int = 64                    # DIS pairs at a reduced working size (costly renders)
     dis_q_sizes: tuple[tuple[int, int], ...] = ((80, 56), (96, 64))
     eval_scenes: int = 6
-    eval_pairs: int = 24                   # held-out DIS pairs at the working resolution
+    eval_pairs: int = 12                   # held-out DIS pairs at the working resolution
     eval_q_size: tuple[int, int] = (160, 112)
     channels: tuple[int, ...] = (16, 32, 64, 96, 128)
     hidden: int = 96
-    steps: int = 450
+    steps: int = 400
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4

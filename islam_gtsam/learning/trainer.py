@@ -195,6 +195,9 @@ class ImperativeTrainer:
         for name, lr in lrs.items():
             if not (math.isfinite(lr) and lr > 0):
                 raise IslamError(f"learning.lr_{name} must be a positive number, got {lr}")
+        if not trained_modules(learning_cfg.schedule, 0, learning_cfg.epoch_iterations, set(self.modules)):
+            raise IslamError(f"learning.schedule '{learning_cfg.schedule}' trains no network of this front-end "
+                             f"(it has {', '.join(sorted(self.modules))}); choose another schedule")
         self.optimizers = {name: torch.optim.Adam(m.parameters(), lr=lrs[name]) for name, m in self.modules.items()}
         self.iteration = 0  # iterations completed
         self.rows: list[dict[str, Any]] = []

@@ -122,6 +122,9 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     rate = sim.camera_rate_hz or preset.rate_hz
     t_ns, T, src, described = _source(sim, preset.T_body_cam0, preset.body_height_m, rng["trajectory"])
     t_file0 = int(t_ns[0])
+    if sim.real_imu and (src is None or src.imu_csv is None):
+        raise IslamError("--real-imu needs a trajectory recorded with an IMU: an EuRoC ASL folder or its "
+                         "mav0/*/data.csv next to mav0/imu0/data.csv")
     t_ns, T = _fit_window(t_ns, T, sim, src)
     t_origin = int(t_ns[0])
     t_s = (t_ns - t_origin) * 1e-9
@@ -207,9 +210,6 @@ def _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng):
 
 
 def _real_imu(src: SourceTrajectory | None, t_lo: int, t_hi: int, rate: float):
-    if src is None or src.imu_csv is None:
-        raise IslamError("--real-imu needs a trajectory recorded with an IMU: an EuRoC ASL folder or its "
-                         "mav0/*/data.csv next to mav0/imu0/data.csv")
     real = read_real_imu_csv(src.imu_csv)
     imu = real.between(t_lo, t_hi + 1)
     if len(imu) < 2:

@@ -15,7 +15,7 @@ def test_compare_backends_prints_one_table_with_matching_costs(real_data):
     real_data("euroc/groundtruth/V1_01_easy.csv")
     result = CliRunner().invoke(app, ["compare-backends", "--sizes", "12", "--loops", "2", "--source", "euroc"])
     assert result.exit_code == 0, result.output
-    rows = [line for line in result.output.splitlines() if line.startswith("| euroc N=12")]
+    rows = [line for line in result.stdout.splitlines() if line.startswith("| euroc N=12")]  # progress: stderr
     assert len(rows) == 8  # 4 solvers, without and with loops (12 frames have no revisit: 0 loops)
     costs = {}
     for line in rows[:4]:

@@ -83,7 +83,8 @@ def miscalibrated_frontend(problem) -> StandInFrontend:
     return fe
 
 
-def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient: str = "one_step", **learning):
+def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient: str = "one_step",
+                 backend: dict | None = None, **learning):
     """A seeded ImperativeTrainer on a 25-frame synthetic EuRoC problem (identical in every process)."""
     from islam_gtsam.backend.synthetic import make_synthetic_problem
     from islam_gtsam.config import BackendConfig, LearningConfig
@@ -94,5 +95,5 @@ def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient
     fe = miscalibrated_frontend(synth.problem)
     cfg = LearningConfig(iterations=iterations, schedule=schedule, lr_vo=1e-2, lr_imu=1e-2, gradient=gradient,
                          **learning)
-    return ImperativeTrainer(fe, ProblemExtras.from_problem(synth.problem), BackendConfig(use_covariances=True), cfg, out_dir,
+    return ImperativeTrainer(fe, ProblemExtras.from_problem(synth.problem), BackendConfig(use_covariances=True, **(backend or {})), cfg, out_dir,
                              GroundTruthPoses(synth.t_ns, synth.T_world_body))

@@ -83,10 +83,8 @@ def test_U_with_robust_loops_equals_graph_error(synth_loops):
 def test_gradient_wrt_measurements_matches_gtsam_linearization(synth, name):
     cfg = CONFIGS[name]
     # a state away from the optimum (truth) makes every residual and gradient non-trivial
-    for T, v in ((synth.T_world_body, synth.v_world), (solve(synth.problem, cfg).T_world_body, None)):
-        if v is None:
-            res = solve(synth.problem, cfg)
-            T, v = res.T_world_body, res.v_world
+    res = solve(synth.problem, cfg)
+    for T, v in ((synth.T_world_body, synth.v_world), (res.T_world_body, res.v_world)):
         tangents = zero_tangents(synth.problem)
         one_step_objective(synth.problem, T, v, cfg, tangents=tangents).U.backward()
         ref = gtsam_measurement_gradients(synth.problem, T, v, cfg)
@@ -101,7 +99,6 @@ def test_gradient_wrt_measurements_by_finite_differences(synth):
     """Independent of both implementations: central differences of GTSAM's graph.error at fixed P
     with respect to a right perturbation of one VO measurement and one dp."""
     cfg = BackendConfig()
-    res = solve(synth.problem, cfg)
     T, v = synth.T_world_body, synth.v_world  # non-optimal state: larger gradients
     ref = gtsam_measurement_gradients(synth.problem, T, v, cfg)
     k, h = 7, 1e-6
@@ -118,7 +115,6 @@ def test_gradient_wrt_measurements_by_finite_differences(synth):
             T_vo[k] = T_vo[k] @ se3_exp(d)
             costs.append(_graph_cost(dataclasses.replace(synth.problem, T_vo=T_vo), cfg, T, v))
         assert (costs[0] - costs[1]) / (2 * h) == pytest.approx(g_vo[axis], rel=1e-5, abs=1e-8)
-    del res
 
 
 def _U_star(frontend, cfg) -> float:

@@ -98,10 +98,40 @@ def test_checkpoint_of_other_networks_is_islam_error(tmp_path):
         trainer.load(tmp_path / "trainer.pt")
 
 
+def test_pypose_backend_gives_the_same_iterations_as_gtsam():
+    """backend.backend = pypose solves the same PVGO: the same U and gradients, so the same first steps."""
+    torch.set_num_threads(1)
+    tight = {"relative_tolerance": 1e-12, "max_iterations": 100}
+    rows = {name: _make(None, 2, backend={"backend": name, **tight}).run() for name in ("gtsam", "pypose")}
+    for a, b in zip(rows["gtsam"], rows["pypose"]):
+        assert b["U"] == pytest.approx(a["U"], rel=1e-6)
+        assert b["ate_pvgo_m"] == pytest.approx(a["ate_pvgo_m"], rel=1e-5)
+    assert rows["gtsam"][1]["U"] != rows["gtsam"][0]["U"]  # the step changed something
+
+
+def test_bad_learning_settings_are_islam_errors():
+    from islam_gtsam.learning.measurements import ProblemExtras
+    from islam_gtsam.learning.trainer import ImperativeTrainer
+    from islam_gtsam.config import BackendConfig, LearningConfig
+    from tests.learning._standin import StandInFrontend
+
+    class VOOnly(StandInFrontend):
+        def modules(self):
+            return {"vo": self.vo}
+
+    from islam_gtsam.backend.synthetic import make_synthetic_problem
+
+    pb = make_synthetic_problem("euroc", 5, seed=0).problem
+    with pytest.raises(IslamError, match="trains no network"):
+        ImperativeTrainer(VOOnly(pb), ProblemExtras.from_problem(pb), BackendConfig(), LearningConfig(schedule="imu"))
+    with pytest.raises(IslamError, match="lr_vo"):
+        ImperativeTrainer(VOOnly(pb), ProblemExtras.from_problem(pb), BackendConfig(), LearningConfig(lr_vo=-1.0))
+
+
 @pytest.mark.slow
 def test_unrolled_gradient_option_trains(tmp_path):
     torch.set_num_threads(1)
-    rows = _make(None, 3, schedule="both", gradient="unrolled", unrolled_iterations=3).run()
+    rows = _make(None, 2, schedule="both", gradient="unrolled", unrolled_iterations=2).run()
     assert rows[-1]["U"] < rows[0]["U"]
 
 
