@@ -297,6 +297,12 @@ def synthetic_benchmark(spec: SynthSpec, root: Path, posenet, denoiser, denoiser
                                f"path {res.path_m:.1f} m"))
     res.rows.append(("ATE VO alone (SE(3))", f"{ate_se3_m(t_ns, T_gt, chain(T_gt[0], T_vo)):.3f} m "
                                              f"({int(out['valid'].sum())}/{len(T_vo)} pairs valid)"))
+    # the same chain with the ground-truth rotation and direction and the stereo scale: the scale corrector's share
+    T_cam_oracle = T_cam_true.copy()
+    T_cam_oracle[:, :3, 3] *= (np.where(out["oracle_valid"], out["oracle_scale"], 0.0) / np.maximum(true_len, 1e-12))[:, None]
+    T_body_oracle = seq.T_body_cam0 @ T_cam_oracle @ invert_se3(seq.T_body_cam0)
+    res.rows.append(("ATE VO, ground-truth (R, direction) + stereo scale (reference)",
+                     f"{ate_se3_m(t_ns, T_gt, chain(T_gt[0], T_body_oracle)):.3f} m"))
     rot = rotation_error_deg(out["T_cam"][:, :3, :3], T_cam_true[:, :3, :3])
     dirn = direction_error_deg(out["t_unit"][moving], T_cam_true[moving, :3, 3])
     zero_dir = direction_error_deg(np.tile([0.0, 0.0, 1.0], (int(moving.sum()), 1)), T_cam_true[moving, :3, 3])

@@ -171,6 +171,8 @@ def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
         other error marks it 'failed' with the message and re-raises.
     """
     sequence_path, out_dir = Path(sequence_path), Path(out_dir)
+    if cfg.learning.iterations < 0:
+        raise IslamError(f"learning.iterations must be >= 0 (0 = no imperative learning), got {cfg.learning.iterations}")
     _prepare_out_dir(out_dir)
     fingerprint = run_fingerprint(sequence_path, cfg)
     _check_resumable(out_dir, fingerprint)

@@ -51,7 +51,9 @@ def test_unknown_format(tmp_path, capsys):
     (["--set", "backend.nonsense=1"], ("unknown config key", "backend.nonsense")),
     (["--set", "no-equals-sign"], ("KEY=VALUE",)),
     (["--config", "no_such_preset"], ("unknown config preset",)),
-    (["--iterations", "-1", "--max-frames", "1"], ("at least 2",)),
+    (["--max-frames", "1"], ("at least 2",)),
+    (["--iterations", "-1"], ("learning.iterations", "-1")),
+    (["--set", "data.stride=0"], ("data.stride",)),
 ])
 def test_bad_options_are_one_line(real_data, tmp_path, capsys, args, needles):
     euroc = real_data("euroc/V1_01_easy_micro")

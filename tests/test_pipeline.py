@@ -32,11 +32,13 @@ SMOKE = {"data.format": "auto", **SMALL}
 @pytest.fixture(scope="session")
 def tiny_sequence(tmp_path_factory) -> Path:
     """A clean synthetic stereo-inertial sequence in EuRoC layout (31 frames), with ground truth."""
+    import cv2
     import torch
 
     from islam_gtsam.sim.synth import synthesize
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # what the CLI does (--threads 1): oversubscribed threads crawl on 2 cores
+    cv2.setNumThreads(1)
     cfg = load_config("synthetic", CLEAN_SIM)
     return synthesize(tmp_path_factory.mktemp("pipeline") / "room_clean", cfg.sim, seed=3)
 

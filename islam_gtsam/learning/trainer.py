@@ -67,7 +67,7 @@ class PipelineFrontend:
     Args:
         vo: a StereoVO (pose net + scale corrector + body conjugation); its `forward` is used.
         vo_inputs: PairInputs of all K pairs (flow, disparity, depth, edges, K at 1/4 resolution).
-        imu_frontend: an ImuFrontend whose denoiser is trained (or None: raw IMU).
+        imu_frontend: an ImuFrontend; its denoiser (if any) is trained, else the raw IMU is used.
         imu: the sequence's ImuSamples; t_cam_ns: [N] frame timestamps.
         batch_size: pairs per pose-net batch.
     """
@@ -77,13 +77,15 @@ class PipelineFrontend:
         self.t_cam_ns = np.asarray(t_cam_ns, dtype=np.int64)
         self.dt_s = np.diff(self.t_cam_ns).astype(np.float64) * 1e-9
         self.batch_size = int(batch_size)
+        if imu_frontend is None or imu is None:
+            raise IslamError("imperative learning through the PVGO needs the IMU: give an ImuFrontend and the IMU log")
         K = int(vo_inputs.flow.shape[0])
         if K != len(self.t_cam_ns) - 1:
             raise IslamError(f"{K} cached VO pairs for {len(self.t_cam_ns)} frames; re-cache the front-end inputs")
 
     def modules(self) -> dict[str, nn.Module]:
         mods = {"vo": self.vo.posenet}
-        if self.imu_frontend is not None and self.imu_frontend.denoiser is not None:
+        if self.imu_frontend.denoiser is not None:
             mods["imu"] = self.imu_frontend.denoiser
         return mods
 
