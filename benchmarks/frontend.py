@@ -315,7 +315,7 @@ def synthetic_benchmark(spec: SynthSpec, root: Path, posenet, denoiser, denoiser
                          ("scale, ground-truth (R, t)", out["oracle_scale"], out["oracle_valid"])):
         use = ok & moving
         err = 100 * np.abs(s[use] - true_len[use]) / true_len[use]
-        res.rows.append((label, f"|error| median {np.median(err):.1f} %, 90 % {np.percentile(err, 90):.1f} % "
+        res.rows.append((label, f"abs. error median {np.median(err):.1f} %, 90 % {np.percentile(err, 90):.1f} % "
                                 f"({int(use.sum())} pairs valid of {int(moving.sum())})" if use.any() else "no valid pair"))
     # IMU alone from the first ground-truth state
     T0, v0 = T_gt[0], gt.v_world[0]

@@ -121,7 +121,6 @@ def _bound(heldout_mean_deg: float, floor_cap: tuple[float, float]) -> float:
     return float(np.clip(HELDOUT_FACTOR * heldout_mean_deg, *floor_cap))
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("a, b", [(12, 13), (435, 436), (13, 12), (436, 435)])
 def test_shipped_posenet_on_real_pairs(real_data, a, b):
     from islam_gtsam.frontend.posenet import intrinsics_layer
