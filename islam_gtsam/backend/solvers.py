@@ -322,6 +322,27 @@ class _LinearizedCustomTerms:
             self.isam_index[kind][k] = int(idx)
 
 
+WEAK_VELOCITY_SIGMA_M_S = 1e3  # only removes the rank deficiency; its pull on P* is ~1e-6 of the IMU terms
+
+
+def _add_weak_velocity0(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, problem: PVGOProblem,
+                        v_guess: np.ndarray) -> None:
+    """A weak prior on V(0) for iSAM2's first updates when no velocity is known and pair 0 has no VO.
+
+    Why: incrementally, frame 1's position and both velocities are then fixed only by C_txv and
+    C_dv (6 equations, 9 unknowns) until later frames arrive, so the first update is singular.
+    Batch LM sees the whole trajectory and needs no such prior.
+    """
+    first_vo_ok = problem.vo_valid is None or bool(problem.vo_valid[0])
+    if problem.v_world0 is not None or first_vo_ok:
+        return
+    model = gtsam.noiseModel.Isotropic.Sigma(3, WEAK_VELOCITY_SIGMA_M_S)
+    graph.add(gtsam.PriorFactorPoint3(V(0), np.asarray(v_guess, dtype=np.float64).copy(), model))
+    index.append("prior", 0, 0, 1, model)
+    logging.getLogger(__name__).info("iSAM2: no first velocity and no first VO edge; weak prior "
+                                     "(sigma %.0f m/s) on V(0)", WEAK_VELOCITY_SIGMA_M_S)
+
+
 def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     """Incremental: frame k's factors (and loop edges closing at it) in one iSAM2 update per frame."""
     t0 = time.perf_counter()
@@ -347,6 +368,7 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
             if k == 0:
                 T_pred, v_pred = T_prev, v_prev
                 G.add_priors(new, index, models, 0, T_pred, problem.v_world0)
+                _add_weak_velocity0(new, index, problem, v_pred)
             else:
                 G.add_pair_factors(new, index, problem, cfg, models, k - 1)
                 for n in loops_at.get(k, ()):

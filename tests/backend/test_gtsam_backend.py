@@ -239,6 +239,19 @@ def test_isam2_recovers_the_truth_with_exact_measurements():
     np.testing.assert_allclose(result.v_world, v, atol=1e-6)
 
 
+def test_isam2_without_first_velocity_and_first_vo_edge():
+    """Seen on real EuRoC: unknown v0 and an unusable first VO pair made the first update singular."""
+    problem, _, _ = make_problem(30, noise=1.0, with_v0=False, seed=3)
+    valid = np.ones(29, dtype=bool)
+    valid[0] = False
+    problem = dataclasses.replace(problem, vo_valid=valid)
+    result = solve(problem, BackendConfig(solver="isam2"))
+    lm = solve(problem, BackendConfig())
+    assert result.converged
+    assert result.cost == pytest.approx(lm.cost, rel=1e-3)  # the weak prior barely pulls
+    np.testing.assert_allclose(result.T_world_body[:, :3, 3], lm.T_world_body[:, :3, 3], atol=1e-3)
+
+
 # ---------------------------------------------------------------- window
 def test_window_ranges_share_their_boundary_frame():
     ws = window_ranges(22, 8)

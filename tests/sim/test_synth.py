@@ -194,3 +194,18 @@ def test_cli_renders_a_profile(tmp_path, capsys):
     meta = json.loads((tmp_path / "street" / "metadata.json").read_text())
     assert meta["world"]["kind"] == "street" and meta["seed"] == 2
     assert (tmp_path / "street" / "config.yaml").is_file()
+
+
+def test_tum_trajectory_is_followed_in_a_room(real_data):
+    from islam_gtsam.data.trajectory_io import read_tum
+
+    path = real_data("euroc/groundtruth/V1_01_easy.txt")
+    plan = make_plan(SimConfig(trajectory=str(path), width_px=48, height_px=32, duration_s=1.0, start_s=10.0), 0)
+    assert plan.world.kind == "room"
+    t_ns, T = read_tum(path)
+    assert plan.frame_t_ns[0] >= t_ns[0] + 10_000_000_000  # start_s counts from the file's first pose
+    inside = (t_ns >= plan.frame_t_ns[0]) & (t_ns <= plan.frame_t_ns[-1])
+    T_spline = plan.spline.sample(plan.seconds(t_ns[inside])).T_world_body
+    assert np.abs(T_spline[:, :3, 3] - T[inside][:, :3, 3]).max() < 1e-3
+    # the room encloses the flight: every rendered pixel sees a surface
+    assert (render_frame(plan, 0).depth0 > 0).all()
