@@ -180,6 +180,7 @@ class SimConfig:
     image_noise_dn: float = _f(0.0, "Std-dev of Gaussian sensor noise in 8-bit grey levels (0 = none).")
     motion_blur_samples: int = _f(1, "Renders averaged over the exposure time (1 = no motion blur).")
     exposure_time_s: float = _f(0.005, "Exposure time used for motion blur.")
+    supersample: int = _f(1, "Odd sub-pixel factor for edge anti-aliasing (3 = 9 rays per pixel, 9x the cost); depth stays exact.")
 
 
 @dataclass(frozen=True)

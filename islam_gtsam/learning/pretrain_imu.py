@@ -6,7 +6,8 @@ at a light), never a recorded ground truth. The clean IMU comes from the sampled
     gyro_k  = Log(R_k^T R_k+1) / dt                 (the rate that Euler-integrates to R_k+1)
     accel_k = R_k^T ((p_k+2 - 2 p_k+1 + p_k) / dt^2 - g)
 and the measurement adds the sim/imu_sim.py error model: ADIS16448 white noise and bias random
-walk (EuRoC's imu0 densities) on a random turn-on bias per sequence.
+walk (EuRoC's imu0 densities) on a random turn-on bias, drawn afresh for every training window
+(`_batch`) and once per log for the held-out logs (`simulate_sequence`).
 
 The denoiser sees windows of `context + window` samples, as `denoise_sequence` feeds it at run
 time, and is trained on the last `window` of them with
@@ -206,7 +207,7 @@ def _batch(rng: np.random.Generator, logs: list[SimImu], settings: DenoiserSetti
     for j in range(B):
         lg = logs[int(rng.integers(0, len(logs)))]
         i = int(rng.integers(0, len(lg.t_ns) - T))
-        rest = np.flatnonzero(np.abs(lg.gyro_clean).sum(1) == 0.0)
+        rest = np.flatnonzero(np.abs(lg.gyro_clean).sum(1) < 1e-9)  # Log(I) up to rounding
         if len(rest) and rng.random() < settings.rest_window_fraction:
             # a window overlapping a rest at a random phase: where the biases are observable
             i = int(np.clip(rest[int(rng.integers(0, len(rest)))] - rng.integers(0, T), 0, len(lg.t_ns) - T))

@@ -66,6 +66,26 @@ class SynthPlan:
     textures: dict[str, MipTexture] = field(repr=False)
     exposure_gain: np.ndarray = field(repr=False)   # [N]
     metadata: dict[str, Any] = field(default_factory=dict)
+    _rays: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def render_cam(self) -> PinholeCamera:
+        """The camera rays are cast with: the output camera, or sim.supersample times finer.
+
+        With an odd factor s the centre sub-pixel of output pixel (u, v) is (s u + s//2, s v + s//2),
+        whose ray is exactly the output pixel's centre ray (so depth stays exact).
+        """
+        s, c = self.sim.supersample, self.camera
+        if s == 1:
+            return c
+        return PinholeCamera(c.fx * s, c.fy * s, (c.cx + 0.5) * s - 0.5, (c.cy + 0.5) * s - 0.5,
+                             c.width_px * s, c.height_px * s)
+
+    @property
+    def render_rays(self) -> np.ndarray:
+        if self._rays is None:
+            self._rays = pixel_rays(self.render_cam)
+        return self._rays
 
     @property
     def T_cam0_cam1(self) -> np.ndarray:
@@ -166,6 +186,7 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         "spline": {"knot_spacing_s": spline.dt_s, "smoothing": sim.spline_smoothing,
                    "fit_to_source": residual if src is not None else "procedural (fitted to closed-form samples)",
                    **({"fit_residual": residual} if src is None else {})},
+        "supersample": sim.supersample,
         "world": {"kind": world.kind, "boxes": len(world.boxes), "materials": list(world.materials),
                   "textures": "procedural (seeded value-noise fBm and patterns), trilinear mipmapped lookup"},
         "camera": {"preset": preset.name, "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
@@ -187,6 +208,7 @@ def _validate(sim: SimConfig) -> None:
               (sim.baseline_m >= 0, "sim.baseline_m must be >= 0"),
               (sim.imu_noise_scale >= 0, "sim.imu_noise_scale must be >= 0"),
               (sim.motion_blur_samples >= 1, "sim.motion_blur_samples must be >= 1"),
+              (sim.supersample >= 1 and sim.supersample % 2 == 1, "sim.supersample must be an odd number >= 1 (1, 3, 5)"),
               (sim.image_noise_dn >= 0 and sim.exposure_change >= 0, "image noise and exposure change must be >= 0"),
               (not sim.real_imu or bool(sim.trajectory), "--real-imu needs --trajectory with a recorded IMU log")]
     for ok, message in checks:
@@ -273,12 +295,12 @@ class StereoFrame:
     depth1: np.ndarray
 
 
-def render_camera(plan: SynthPlan, t_ns: int, right: bool, rays: np.ndarray | None = None) -> RenderOutput:
-    """Noise-free render of cam0 (or cam1) at t_ns, motion-blurred over the exposure if asked."""
+def render_camera(plan: SynthPlan, t_ns: int, right: bool) -> RenderOutput:
+    """Noise-free render of cam0 (or cam1) at t_ns: supersampled and motion-blurred if asked."""
     T_cam = plan.T_world_cam0(t_ns)[0]
     if right:
         T_cam = T_cam @ plan.T_cam0_cam1
-    out = render(plan.world, plan.textures, plan.camera, T_cam, rays)
+    out = _downsample(plan, render(plan.world, plan.textures, plan.render_cam, T_cam, plan.render_rays))
     n = plan.sim.motion_blur_samples
     if n <= 1:
         return out
@@ -288,8 +310,18 @@ def render_camera(plan: SynthPlan, t_ns: int, right: bool, rays: np.ndarray | No
         t = int(t_ns + round(dt * 1e9))
         t = int(np.clip(t, plan.t_origin_ns, plan.t_origin_ns + int(plan.spline.t_end_s * 1e9)))
         T_j = plan.T_world_cam0(t)[0] @ (plan.T_cam0_cam1 if right else np.eye(4))
-        acc += render(plan.world, plan.textures, plan.camera, T_j, rays).intensity
+        acc += _downsample(plan, render(plan.world, plan.textures, plan.render_cam, T_j, plan.render_rays)).intensity
     return RenderOutput(acc / n, out.depth_m)
+
+
+def _downsample(plan: SynthPlan, out: RenderOutput) -> RenderOutput:
+    """Box-average s x s sub-pixels (edge anti-aliasing); depth of the centre sub-pixel (exact)."""
+    s = plan.sim.supersample
+    if s == 1:
+        return out
+    H, W = plan.camera.height_px, plan.camera.width_px
+    intensity = out.intensity.reshape(H, s, W, s).mean(axis=(1, 3))
+    return RenderOutput(intensity.astype(np.float32), np.ascontiguousarray(out.depth_m[s // 2::s, s // 2::s]))
 
 
 def _to_uint8(plan: SynthPlan, intensity: np.ndarray, k: int, side: int) -> np.ndarray:
@@ -300,11 +332,11 @@ def _to_uint8(plan: SynthPlan, intensity: np.ndarray, k: int, side: int) -> np.n
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
-def render_frame(plan: SynthPlan, k: int, rays: np.ndarray | None = None) -> StereoFrame:
+def render_frame(plan: SynthPlan, k: int) -> StereoFrame:
     """Stereo pair k with exposure and noise effects applied."""
     t = int(plan.frame_t_ns[k])
-    left = render_camera(plan, t, False, rays)
-    right = render_camera(plan, t, True, rays)
+    left = render_camera(plan, t, False)
+    right = render_camera(plan, t, True)
     return StereoFrame(_to_uint8(plan, left.intensity, k, 0), _to_uint8(plan, right.intensity, k, 1),
                        left.depth_m, right.depth_m)
 
@@ -367,10 +399,9 @@ def synthesize(out_dir: str | Path, sim: SimConfig, seed: int = 0, progress: Pro
     _prepare_partial(partial, fp)
     mav0 = partial / "mav0"
     _write_static(plan, mav0)
-    rays = pixel_rays(plan.camera)
     n = len(plan.frame_t_ns)
     for k in range(n):
-        _write_frame(plan, mav0, k, rays)
+        _write_frame(plan, mav0, k)
         if progress is not None:
             progress(k + 1, n)
     for name in ("cam0", "cam1") + (("depth0", "depth1") if sim.depth else ()):
@@ -415,7 +446,7 @@ def _write_static(plan: SynthPlan, mav0: Path) -> None:
                                  s.T_world_body, s.v_world, plan.gt_bias_gyro, plan.gt_bias_acc)
 
 
-def _write_frame(plan: SynthPlan, mav0: Path, k: int, rays: np.ndarray) -> None:
+def _write_frame(plan: SynthPlan, mav0: Path, k: int) -> None:
     t = int(plan.frame_t_ns[k])
     paths = {"cam0": mav0 / "cam0" / "data" / f"{t}.png", "cam1": mav0 / "cam1" / "data" / f"{t}.png"}
     if plan.sim.depth:
@@ -425,7 +456,7 @@ def _write_frame(plan: SynthPlan, mav0: Path, k: int, rays: np.ndarray) -> None:
         paths["flow0"] = mav0 / "flow0" / "data" / f"{t}.png"
     if all(writer.png_is_valid(p) for p in paths.values()):
         return  # written by an earlier, interrupted run
-    frame = render_frame(plan, k, rays)
+    frame = render_frame(plan, k)
     writer.write_png(paths["cam0"], frame.left)
     writer.write_png(paths["cam1"], frame.right)
     if "depth0" in paths:

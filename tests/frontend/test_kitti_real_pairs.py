@@ -23,12 +23,15 @@ from islam_gtsam.geometry.lie import invert_se3, so3_log
 
 pytestmark = pytest.mark.data
 
-# Bounds relative to the checkpoint's own held-out synthetic errors (meta.report.heldout: 24 DIS
+# Bounds relative to the checkpoint's own held-out synthetic errors (meta.report.heldout: the DIS
 # pairs at the working resolution, rooms and streets, never seen in training). Real KITTI adds a
 # domain gap (real photometry, a camera of another field of view than most training pairs), and
 # 4 pairs are a small sample of a distribution whose mean is quoted, hence a factor of 3; the
 # floors keep the bound above the DIS-flow noise floor of a near-zero rotation; the caps keep a
-# badly trained checkpoint (huge held-out errors) from making the check vacuous.
+# badly trained checkpoint (huge held-out errors) from making the check vacuous. The first shipped
+# checkpoint (12 held-out pairs: mean 0.88 deg rotation, 19.4 deg direction, the latter dominated by
+# pairs of a few cm) gives bounds of 2.0 and 30 deg (the caps); on these real pairs it measured
+# 0.28-0.67 deg rotation and 0.57-2.2 deg direction error (docs/frontend.md).
 HELDOUT_FACTOR = 3.0
 ROTATION_BOUND_DEG = (0.25, 2.0)   # (floor, cap)
 DIRECTION_BOUND_DEG = (3.0, 30.0)

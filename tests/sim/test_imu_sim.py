@@ -19,11 +19,9 @@ from islam_gtsam.sim.spline import fit_spline
 @pytest.fixture(scope="module")
 def euroc_spline():
     from islam_gtsam.paths import data_root
+    from tests.conftest import _require  # skips, or fails under CI, like the real_data fixture
 
-    path = data_root() / "euroc/groundtruth/V1_01_easy.csv"
-    if not path.exists():
-        pytest.skip(f"real data {path} is absent")
-    gt = read_euroc_csv(path)
+    gt = read_euroc_csv(_require(data_root() / "euroc/groundtruth/V1_01_easy.csv"))
     keep = slice(300, 600)  # 15 s of the real V1_01 flight, with its motion
     t_s = (gt.t_ns[keep] - gt.t_ns[keep][0]) * 1e-9
     return fit_spline(t_s, gt.T_world_body[keep], 0.05)

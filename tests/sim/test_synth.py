@@ -209,3 +209,33 @@ def test_tum_trajectory_is_followed_in_a_room(real_data):
     assert np.abs(T_spline[:, :3, 3] - T[inside][:, :3, 3]).max() < 1e-3
     # the room encloses the flight: every rendered pixel sees a surface
     assert (render_frame(plan, 0).depth0 > 0).all()
+
+
+def test_hard_effects_change_the_images_deterministically():
+    base = SimConfig(width_px=64, height_px=48, duration_s=2.0, clutter=5)
+    clean = make_plan(base, 1)
+    exposure = make_plan(dataclasses.replace(base, exposure_change=0.5), 1)
+    gains = exposure.exposure_gain
+    assert gains[0] == 1.0 and np.ptp(gains) > 0.05 and 0.5 <= gains.min() and gains.max() <= 2.0
+    k = int(np.argmax(np.abs(np.log(gains))))
+    ratio = render_frame(exposure, k).left.astype(float).mean() / render_frame(clean, k).left.astype(float).mean()
+    assert ratio == pytest.approx(gains[k], rel=0.05)  # exposure is a gain on the radiance (up to clipping)
+    noisy = make_plan(dataclasses.replace(base, image_noise_dn=3.0), 1)
+    diff = render_frame(noisy, 2).left.astype(float) - render_frame(clean, 2).left.astype(float)
+    assert np.std(diff) == pytest.approx(3.0, rel=0.2)
+    np.testing.assert_array_equal(render_frame(noisy, 2).left, render_frame(noisy, 2).left)
+    blurred = make_plan(dataclasses.replace(base, motion_blur_samples=5, exposure_time_s=0.05), 1)
+    sharp_grad = np.abs(np.diff(render_frame(clean, 10).left.astype(float), axis=1)).mean()
+    blur_grad = np.abs(np.diff(render_frame(blurred, 10).left.astype(float), axis=1)).mean()
+    assert blur_grad < sharp_grad
+
+
+def test_supersampling_keeps_depth_exact_and_smooths_edges():
+    base = SimConfig(width_px=64, height_px=48, duration_s=0.5, clutter=8)
+    plain = render_frame(make_plan(base, 2), 3)
+    fine = render_frame(make_plan(dataclasses.replace(base, supersample=3), 2), 3)
+    np.testing.assert_array_equal(fine.depth0, plain.depth0)  # centre sub-pixel = pixel centre ray
+    diff = np.abs(fine.left.astype(float) - plain.left.astype(float))
+    assert 0 < np.median(diff) < 10 and diff.max() > 10   # alike on surfaces, different on edges
+    with pytest.raises(IslamError, match="odd"):
+        make_plan(dataclasses.replace(base, supersample=2), 0)
