@@ -363,6 +363,7 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
     from islam_gtsam.data.detect import open_sequence
     from islam_gtsam.frontend.posenet import intrinsics_layer, invert_motion, motion_matrix
     from islam_gtsam.frontend.scale import downsample_flow, scale_mask, solve_scale
+    from islam_gtsam.frontend.torch_lie import so3_exp, so3_log
     from islam_gtsam.frontend.vo import PairInputs, build_vo, resize_to
     from islam_gtsam.geometry.lie import invert_se3
     from islam_gtsam.paths import data_root
@@ -388,19 +389,29 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
                 vo_out = vo.forward(PairInputs.stack([inputs]), torch.tensor([(seq.t_ns[ib] - seq.t_ns[ia]) * 1e-9]))
                 omega, t_unit = vo_out.omega, vo_out.t_unit
                 s_net = float(vo_out.scale[0]) if bool(vo_out.valid[0]) else None
-                T_inv = invert_motion(torch.as_tensor(T_true[None], dtype=torch.float32))
                 mask = scale_mask(inputs.edges, inputs.disparity, vo.min_disparity_px / vo.factor)
-                res = solve_scale(inputs.flow, inputs.depth, mask, inputs.K, T_inv[:, :3, :3],
-                                  T_inv[:, :3, 3] / true_len, min_pixels=vo.min_pixels,
-                                  refine_iterations=vo.refine_iterations, robust=vo.robust,
-                                  robust_scale_px=vo.robust_px_q)
-                s_gt = float(res.s[0]) if bool(res.valid[0]) else None
+
+                def stereo_scale(R_c_c1: torch.Tensor, t_unit_c_c1: torch.Tensor) -> float | None:
+                    """s* of the VO's scale fit for a unit camera motion T_cam0a_cam0b = (R, t)."""
+                    T_inv = invert_motion(motion_matrix(so3_log(R_c_c1[None]), t_unit_c_c1[None]))
+                    res = solve_scale(inputs.flow, inputs.depth, mask, inputs.K, T_inv[:, :3, :3], T_inv[:, :3, 3],
+                                      min_pixels=vo.min_pixels, refine_iterations=vo.refine_iterations,
+                                      robust=vo.robust, robust_scale_px=vo.robust_px_q)
+                    return float(res.s[0]) if bool(res.valid[0]) else None
+
+                R_true = torch.as_tensor(T_true[:3, :3], dtype=torch.float32)
+                t_true_unit = torch.as_tensor(T_true[:3, 3] / true_len, dtype=torch.float32)
+                R_net = so3_exp(omega)[0]
+                s_gt = stereo_scale(R_true, t_true_unit)
+                # which of the network's two outputs costs the scale: swap one for the truth at a time
+                s_gt_rot = stereo_scale(R_true, t_unit[0])
+                s_gt_dir = stereo_scale(R_net, t_true_unit)
             else:
                 flow = vo.flow.estimate(resize_to(left_a, W, H), resize_to(left_b, W, H)).float()[None]
                 flow_q = downsample_flow(flow, vo.factor)
                 K = torch.as_tensor(vo.camera_q.K, dtype=torch.float32)[None]
                 omega, t_unit = posenet(flow_q, intrinsics_layer(K, *flow_q.shape[-2:]))
-                s_net = s_gt = None
+                s_net = s_gt = s_gt_rot = s_gt_dir = None
         T_est = motion_matrix(omega, t_unit)[0].double().numpy()  # unit translation: direction only
         pct = lambda s: None if s is None else 100.0 * (s - true_len) / true_len  # noqa: E731
         rot = float(rotation_error_deg(T_est[None, :3, :3], T_true[None, :3, :3])[0])
@@ -415,6 +426,15 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
             out.append({"pair": (a, b), "method": "(b) ground-truth R, direction + scale corrector", "rot_deg": 0.0,
                         "dir_deg": 0.0, "len_pct": pct(s_gt), "len_note": "scale fit flagged the pair",
                         "true_len_m": true_len})
+        if has_right[ia]:
+            rot_net = float(rotation_error_deg(T_est[None, :3, :3], T_true[None, :3, :3])[0])
+            dir_net = float(direction_error_deg(T_est[None, :3, 3], T_true[None, :3, 3])[0])
+            out.append({"pair": (a, b), "method": "(c) ground-truth R, pose-net direction + scale corrector",
+                        "rot_deg": 0.0, "dir_deg": dir_net, "len_pct": pct(s_gt_rot),
+                        "len_note": "scale fit flagged the pair", "true_len_m": true_len})
+            out.append({"pair": (a, b), "method": "(d) pose-net R, ground-truth direction + scale corrector",
+                        "rot_deg": rot_net, "dir_deg": 0.0, "len_pct": pct(s_gt_dir),
+                        "len_note": "scale fit flagged the pair", "true_len_m": true_len})
         out.append({"pair": (a, b), "method": "identity rotation, +z direction (untrained prior)",
                     "rot_deg": prior_rot, "dir_deg": prior_dir, "len_pct": None, "len_note": "the prior has no scale",
                     "true_len_m": true_len})
