@@ -199,6 +199,8 @@ def run_cmd(
     backend: Optional[str] = typer.Option(None, "--backend", help="Back-end library: gtsam | pypose."),
     solver: Optional[str] = typer.Option(None, "--solver", help="GTSAM solver: lm | isam2 | window."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Use only the first N frames (data.max_frames)."),
+    frontend_only: bool = typer.Option(False, "--frontend-only",
+                                       help="Only the front-end: VO and IMU trajectories, no back-end, no learning."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
     threads: int = ThreadsOption,
@@ -211,6 +213,8 @@ def run_cmd(
 
     flags = {"learning.iterations": iterations, "backend.backend": backend, "backend.solver": solver,
              "data.max_frames": max_frames}
+    if frontend_only:
+        flags.update({"backend.enabled": False, "learning.iterations": 0})
     overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
     cfg = load_config(config or default_preset(sequence), overrides)
     bars = _StageBars()

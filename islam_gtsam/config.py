@@ -77,6 +77,7 @@ class FrontendConfig:
 class BackendConfig:
     """Pose-velocity graph (PVGO) and its solver."""
 
+    enabled: bool = _f(True, "Solve the PVGO; false = front-end only (VO and IMU trajectories, no learning).")
     backend: Literal["gtsam", "pypose"] = _f("gtsam", "Which library solves the graph.")
     solver: Literal["lm", "isam2", "window"] = _f("lm", "Batch LM, incremental iSAM2, or chained windows.")
     imu_frame: Literal["graph", "dead_reckoning"] = _f(

@@ -271,7 +271,7 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: _RunState, prog
     ctx = _Ctx(cfg, out_dir, state, progress)
     state.add_file("config", write_config(cfg, out_dir))
     sequence, T0, v0, models = _read_stage(ctx, sequence_path)
-    learn = cfg.learning.iterations > 0 and sequence.imu is not None
+    learn = cfg.learning.iterations > 0 and sequence.imu is not None and cfg.backend.enabled
     est = _estimate(ctx, sequence, models, T0, v0, keep_inputs=learn)
     files = _write_trajectories(out_dir, sequence.t_ns, est.trajectories, state, suffix="")
     gt = _frame_groundtruth(ctx, sequence)
@@ -347,6 +347,9 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     ctx.timed("imu", N - 1, t0)
     est.problem = build_problem(vo_meas, imu_arrays, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
     est.trajectories["IMU"] = imu_dead_reckoning(est.problem, cfg)
+    if not cfg.backend.enabled:
+        ctx.note("front-end only (backend.enabled false): the back-end and imperative learning are skipped")
+        return est
 
     ctx.state.stage("backend")
     t0 = time.perf_counter()

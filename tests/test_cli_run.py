@@ -88,6 +88,21 @@ def test_run_real_euroc(real_data, tmp_path, capsys):
     assert (out / "config.yaml").read_text().count("solver: window") == 1
 
 
+def test_frontend_only_writes_vo_and_imu_but_no_pvgo(real_data, tmp_path, capsys):
+    out = tmp_path / "fo"
+    gt = real_data("euroc/groundtruth/V1_01_easy.csv")
+    code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out),
+                               "--config", "smoke", "--max-frames", "8", "--frontend-only",
+                               "--set", f"data.groundtruth={gt}"], capsys)
+    assert code == 0, stdout
+    assert (out / "vo.tum").is_file() and (out / "imu.tum").is_file()
+    assert not (out / "pvgo.tum").exists()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["backend"] is None and metrics["learning"]["iterations"] == 0
+    assert "enabled: false" in (out / "config.yaml").read_text()
+    assert "front-end only" in (out / "report.md").read_text()
+
+
 @pytest.mark.slow
 def test_ctrl_c_leaves_an_interrupted_folder(real_data, tmp_path):
     """A real SIGINT to a running `islam-gtsam run`: exit 130, run.json 'interrupted', no partial files."""
