@@ -156,9 +156,11 @@ def run_pose_graph(path: Path, label: str) -> list[dict]:
     optimizer = gtsam.LevenbergMarquardtOptimizer(ref_graph, ref_values, params)
     result = optimizer.optimize()
     t_ref = time.perf_counter() - t
+    hit_max = optimizer.iterations() >= max_iterations
     rows.append({"problem": label, "loops": rows[0]["loops"], "solver": "gtsam readG2o + LM optimizer",
                  "cost": 2.0 * ref_graph.error(result), "time_s": t_ref, "iterations": optimizer.iterations(),
-                 "converged": True, "note": f"readG2o {t_read:.2f} s"})
+                 "converged": not hit_max, "note": f"readG2o {t_read:.2f} s"
+                 + (f"; not converged (stopped at max_iterations={max_iterations})" if hit_max else "")})
     return rows
 
 
