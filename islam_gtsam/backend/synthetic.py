@@ -35,6 +35,7 @@ import numpy as np
 
 from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
 from islam_gtsam.data.sequence import GRAVITY_M_S2, GroundTruth
+from islam_gtsam.data.trajectory_io import read_euroc_csv, read_kitti_poses, read_kitti_times
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3, quat_wxyz_to_rotmat, se3_exp, so3_exp
 from islam_gtsam.paths import data_root
@@ -120,44 +121,23 @@ def load_source_groundtruth(source: Source, root: Path | None = None) -> GroundT
     return read_kitti_groundtruth(path, root / KITTI_TIMES_FILE)
 
 
-def _loadtxt(path: Path, delimiter: str | None, min_cols: int) -> np.ndarray:
-    try:
-        table = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2)
-    except ValueError as exc:
-        raise IslamError(f"{path}: not a numeric table ({exc}); give the original file") from None
-    if table.shape[0] < 2 or table.shape[1] < min_cols:
-        raise IslamError(f"{path}: expected at least 2 rows of {min_cols} columns, got {table.shape}")
-    if not np.all(np.isfinite(table)):
-        raise IslamError(f"{path}: contains NaN or infinite values")
-    return table
-
-
 def read_euroc_groundtruth_csv(path: Path) -> GroundTruth:
     """EuRoC ground-truth csv (t_ns, p[3], q_wxyz[4], v[3], ...) -> GroundTruth with v_world."""
-    path = Path(path)
-    table = _loadtxt(path, ",", 11)
-    # Nanosecond stamps exceed float64's exact integers; re-read column 0 as int64.
-    t_ns = np.loadtxt(path, delimiter=",", comments="#", usecols=0, dtype=np.int64, ndmin=1)
-    if np.any(np.diff(t_ns) <= 0):
-        raise IslamError(f"{path}: timestamps are not strictly increasing")
-    T = make_se3(quat_wxyz_to_rotmat(table[:, 4:8]), table[:, 1:4])
-    return GroundTruth(t_ns, T, table[:, 8:11].copy())
+    gt = read_euroc_csv(path)
+    if gt.v_world is None:
+        raise IslamError(f"{path}: has no velocity columns; synthetic PVGO problems need EuRoC csv with velocities")
+    return gt
 
 
 def read_kitti_groundtruth(poses_path: Path, times_path: Path) -> GroundTruth:
     """KITTI poses (T_world_cam0, 3x4 per line) + times -> GroundTruth of the FLU body (see module doc)."""
     poses_path, times_path = Path(poses_path), Path(times_path)
-    table = _loadtxt(poses_path, None, 12)
+    T_cw_c = read_kitti_poses(poses_path).copy()
     if not times_path.is_file():
         raise IslamError(f"timestamps {times_path} are absent; KITTI poses need their times.txt")
-    t_s = np.loadtxt(times_path, ndmin=1)
-    if t_s.shape[0] != table.shape[0]:
-        raise IslamError(f"{times_path}: {t_s.shape[0]} times for {table.shape[0]} poses in {poses_path}")
-    t_ns = np.round(t_s * 1e9).astype(np.int64)
-    if np.any(np.diff(t_ns) <= 0):
-        raise IslamError(f"{times_path}: timestamps are not strictly increasing")
-    T_cw_c = np.tile(np.eye(4), (table.shape[0], 1, 1))
-    T_cw_c[:, :3, :] = table[:, :12].reshape(-1, 3, 4)
+    t_ns = read_kitti_times(times_path)
+    if t_ns.shape[0] != T_cw_c.shape[0]:
+        raise IslamError(f"{times_path}: {t_ns.shape[0]} times for {T_cw_c.shape[0]} poses in {poses_path}")
     # The file prints 7 significant digits, so its rotations are orthonormal only to ~1e-6:
     # project each onto SO(3) (nearest rotation, SVD) so the truth is a proper trajectory.
     U, _, Vt = np.linalg.svd(T_cw_c[:, :3, :3])
