@@ -316,6 +316,12 @@ def _coerce(value: Any, hint: Any, name: str, origin: str) -> Any:
             raise IslamError(f"{origin}: '{name}' must be true or false, got {value!r}")
         return value
     if hint is float:
+        if isinstance(value, str):
+            # YAML 1.1 reads '3e-4' (no dot) as a string; accept what Python reads as a number
+            try:
+                return float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise IslamError(f"{origin}: '{name}' must be a number, got {value!r}")
         return float(value)

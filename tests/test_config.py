@@ -25,6 +25,15 @@ def test_preset_overrides_defaults_and_cli_overrides_preset():
     assert Config().backend.w_imu_rot == 2.0  # default untouched
 
 
+def test_exponent_without_dot_is_a_number(tmp_path: Path):
+    assert load_config(None, {"learning.lr_vo": "3e-4"}).learning.lr_vo == 3e-4
+    preset = tmp_path / "lr.yaml"
+    preset.write_text("learning:\n  lr_imu: 1e-5\n")
+    assert load_config(preset).learning.lr_imu == 1e-5
+    with pytest.raises(IslamError, match="must be a number"):
+        load_config(None, {"learning.lr_vo": "fast"})
+
+
 def test_unknown_key_names_key_and_file(tmp_path: Path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("backend:\n  solvr: lm\n")

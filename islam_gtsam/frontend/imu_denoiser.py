@@ -21,9 +21,13 @@ import torch
 from torch import nn
 
 # inputs are normalized with fixed, physically meaningful scales (not learned statistics), so one
-# model serves sequences whose gravity direction in the body frame differs
-GYRO_SCALE_RAD_S = 1.0
-ACCEL_SCALE_M_S2 = 9.81
+# model serves sequences whose gravity direction in the body frame differs. The scales are those of
+# what the network must see, the biases: a MEMS gyro's turn-on bias is ~0.01-0.05 rad/s, so 0.02
+# rad/s makes a typical gyro bias an O(1) input (at 1 rad/s it was a 0.02 input, and the model
+# learned no correction within the pretraining budget; docs/pretraining.md), and 1 m/s^2 keeps an
+# accelerometer bias of ~0.1 m/s^2 a visible 0.1 next to gravity's 9.81.
+GYRO_SCALE_RAD_S = 0.02
+ACCEL_SCALE_M_S2 = 1.0
 
 
 class ImuDenoiser(nn.Module):
@@ -36,11 +40,15 @@ class ImuDenoiser(nn.Module):
         kernel: temporal kernel of the convolutions (odd; 'same' padding keeps T).
         max_correction: corrections are bounded by tanh to +- this (gyro rad/s, accel m/s^2 x 10).
         max_log_ratio: bound of the learned log-PSD offset.
+        gyro_scale, accel_scale: fixed input normalization (rad/s, m/s^2), the network sees
+            [gyro / gyro_scale, accel / accel_scale]; stored in `config`, so a checkpoint's
+            model_config rebuilds the scales it was trained with.
     """
 
     def __init__(self, gyro_psd: float = 1.6968e-4**2, acc_psd: float = 2.0e-3**2,
                  hidden: int = 64, kernel: int = 7, max_correction: float = 0.1,
-                 max_log_ratio: float = 4.0):
+                 max_log_ratio: float = 4.0, gyro_scale: float = GYRO_SCALE_RAD_S,
+                 accel_scale: float = ACCEL_SCALE_M_S2):
         super().__init__()
         if kernel % 2 == 0:
             raise ValueError("kernel must be odd")
@@ -58,10 +66,14 @@ class ImuDenoiser(nn.Module):
         if not bool((prior > 0).all()):
             raise ValueError("prior PSDs must be positive")
         self.register_buffer("log_prior_psd", prior.log().float())
+        if not (gyro_scale > 0 and accel_scale > 0):
+            raise ValueError("input scales must be positive")
+        self.input_scale = (float(gyro_scale),) * 3 + (float(accel_scale),) * 3
         # accel corrections are allowed 10x the gyro bound (m/s^2 vs rad/s magnitudes of biases)
         self.register_buffer("correction_bound", torch.tensor([1.0] * 3 + [10.0] * 3) * self.max_correction)
         self.config = {"gyro_psd": gyro_psd, "acc_psd": acc_psd, "hidden": hidden, "kernel": kernel,
-                       "max_correction": max_correction, "max_log_ratio": max_log_ratio}
+                       "max_correction": max_correction, "max_log_ratio": max_log_ratio,
+                       "gyro_scale": float(gyro_scale), "accel_scale": float(accel_scale)}
         nn.init.zeros_(self.correction_head[-1].weight)
         nn.init.zeros_(self.correction_head[-1].bias)
         nn.init.zeros_(self.variance_head[-1].weight)
@@ -70,7 +82,7 @@ class ImuDenoiser(nn.Module):
     def forward(self, imu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if imu.ndim != 3 or imu.shape[-1] != 6:
             raise ValueError(f"imu must be [B, T, 6] ([gyro, accel]), got {tuple(imu.shape)}")
-        scale = imu.new_tensor([GYRO_SCALE_RAD_S] * 3 + [ACCEL_SCALE_M_S2] * 3)
+        scale = imu.new_tensor(self.input_scale)
         x = self.encoder((imu / scale).transpose(1, 2)).transpose(1, 2)  # [B, T, hidden]
         h, _ = self.gru(x)
         # tanh(0) = 0: zero last layer -> zero correction, i.e. the identity
