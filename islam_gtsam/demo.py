@@ -32,7 +32,12 @@ DEMO_OVERRIDES: dict[str, Any] = {
     # the front-end works at the rendered size: nothing is lost to resizing, flow and pose at 40 x 28
     "data.image_width_px": 160,
     "data.image_height_px": 112,
-    "learning.iterations": 2,
+    # The shipped networks are small starting models, not the paper's TartanVO: the paper's lr 3e-6
+    # barely moves them in a few iterations. 3e-4 for the pose net is the rate docs/learning.md
+    # found best; the IMU denoiser gets less (at 3e-4 its IMU ATE rose by 5 % in this demo).
+    "learning.iterations": 6,
+    "learning.lr_vo": 3e-4,
+    "learning.lr_imu": 3e-5,
 }
 
 
