@@ -62,10 +62,13 @@ def default_settings(quick: bool = False) -> PretrainSettings:
         denoiser=pretrain_imu.DenoiserSettings(sequences=2, duration_s=20.0, eval_sequences=1, steps=10, batch_size=8))
 
 
-def fingerprint(part: str, settings: Any, seed: int) -> str:
-    """Hash of one model's settings, the seed and the package version."""
-    blob = json.dumps({"part": part, "settings": dataclasses.asdict(settings), "seed": seed,
-                       "version": provenance().get("package_version")}, sort_keys=True, default=str)
+def fingerprint(part: str, settings: Any, seed: int, model_config: dict[str, Any] | None = None) -> str:
+    """Hash of one model's settings, the seed, the package version and (if given) its model_config."""
+    content = {"part": part, "settings": dataclasses.asdict(settings), "seed": seed,
+               "version": provenance().get("package_version")}
+    if model_config is not None:  # e.g. the denoiser's fixed input scales, which are not settings
+        content["model_config"] = model_config
+    blob = json.dumps(content, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -127,7 +130,7 @@ def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSetti
 def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSettings, seed: int,
                            progress: Progress | None = None) -> dict[str, Any]:
     """Simulate, train, evaluate and save imu_denoiser.pt; returns the report entry."""
-    fp = fingerprint("denoiser", settings, seed)
+    fp = fingerprint("denoiser", settings, seed, pretrain_imu.make_model(settings).config)
     path = out_dir / CHECKPOINT_FILES["denoiser"]
     done = _existing(path, "imu_denoiser", fp)
     if done is not None:

@@ -29,6 +29,16 @@ def test_untrained_model_is_the_identity_with_prior_psds():
     assert torch.allclose(var[:, 3:], torch.full_like(var[:, 3:], 3e-3), rtol=1e-5)
 
 
+def test_input_scales_are_fixed_bias_sized_and_rebuilt_from_the_config():
+    """A ~0.02 rad/s gyro bias must reach the network as an O(1) input (at 1 rad/s it learned nothing)."""
+    model = ImuDenoiser(gyro_scale=0.05, accel_scale=2.0)
+    assert model.config["gyro_scale"] == 0.05 and model.config["accel_scale"] == 2.0
+    assert ImuDenoiser(**model.config).config == model.config
+    assert ImuDenoiser().config["gyro_scale"] <= 0.05  # default: bias-sized
+    with pytest.raises(ValueError, match="scales"):
+        ImuDenoiser(gyro_scale=0.0)
+
+
 def test_psds_stay_positive_and_bounded_for_any_weights():
     torch.manual_seed(1)
     model = ImuDenoiser(gyro_psd=1e-4, acc_psd=1e-2, max_log_ratio=3.0)

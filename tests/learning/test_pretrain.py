@@ -256,6 +256,8 @@ def test_shipped_denoiser_keeps_preintegration_at_least_as_good_as_the_raw_imu()
     covariances against leaving the prior's bounds.
     """
     payload = load_checkpoint(_shipped("imu_denoiser.pt"), "imu_denoiser")
+    # the input scales it was trained with are explicit, never the model's (changed) defaults
+    assert {"gyro_scale", "accel_scale"} <= set(payload["model_config"])
     model = ImuDenoiser(**payload["model_config"])
     model.load_state_dict(payload["state_dict"])
     settings = pretrain_imu.DenoiserSettings(duration_s=30.0)
