@@ -36,7 +36,7 @@ import numpy as np
 import yaml
 
 from islam_gtsam.data.sequence import (GroundTruth, ImuSamples, PinholeCamera, Sequence, check_imu,
-                                       check_increasing, read_gray)
+                                       check_increasing, list_images, read_gray)
 from islam_gtsam.data.trajectory_io import read_kitti_poses, read_kitti_times, seconds_text_to_ns
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3
@@ -98,15 +98,6 @@ def read_datetime_file(path: Path) -> np.ndarray:
     return t_ns
 
 
-def _pngs(folder: Path) -> list[Path]:
-    if not folder.is_dir():
-        raise IslamError(f"{folder}: folder not found")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg"))
-    if not files:
-        raise IslamError(f"{folder}: no images")
-    return files
-
-
 def _pair_loader(left: list[Path], right: list[Path]):
     return lambda k: (read_gray(left[k]), read_gray(right[k]))
 
@@ -129,7 +120,7 @@ def read_kitti_odometry(path: str | Path) -> Sequence:
         raise IslamError(f"{seq}: folder not found")
     if is_kitti_frames_excerpt(seq):
         return read_kitti_frames_excerpt(seq)
-    left, right = _pngs(seq / "image_0"), _pngs(seq / "image_1")
+    left, right = list_images(seq / "image_0"), list_images(seq / "image_1")
     if len(left) != len(right):
         raise IslamError(f"{seq}: stereo count mismatch: image_0 has {len(left)} images, image_1 {len(right)}")
     calib_path = seq / "calib.txt"
@@ -316,8 +307,8 @@ def read_kitti_raw(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
     drive = Path(path)
     if not drive.is_dir():
         raise IslamError(f"{drive}: folder not found")
-    left = _pngs(drive / "image_00" / "data")
-    right = _pngs(drive / "image_01" / "data")
+    left = list_images(drive / "image_00" / "data")
+    right = list_images(drive / "image_01" / "data")
     if len(left) != len(right):
         raise IslamError(f"{drive}: stereo count mismatch: image_00 has {len(left)} images, image_01 {len(right)}")
     t_ns = read_datetime_file(drive / "image_00" / "timestamps.txt")

@@ -8,6 +8,7 @@ samples, gravity in the world frame (z up) and optional ground truth of the body
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
@@ -235,6 +236,18 @@ def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
         if gaps_s[i] > max_gap_s:
             raise IslamError(f"{source}: IMU gap of {gaps_s[i]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
                              f"data.max_imu_gap_s={max_gap_s:g}; raise it if the log is meant to be this sparse")
+
+
+def list_images(folder: Path) -> list[Path]:
+    """The PNG / JPEG files of an image folder, sorted by name; IslamError when absent or empty."""
+    from islam_gtsam.errors import IslamError
+
+    if not folder.is_dir():
+        raise IslamError(f"{folder}: folder not found")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg"))
+    if not files:
+        raise IslamError(f"{folder}: no images")
+    return files
 
 
 def read_gray(path: str) -> np.ndarray:

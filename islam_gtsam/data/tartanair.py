@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from islam_gtsam.data.sequence import GRAVITY_M_S2, GroundTruth, ImuSamples, PinholeCamera, Sequence, check_imu, read_gray
+from islam_gtsam.data.sequence import GRAVITY_M_S2, GroundTruth, ImuSamples, PinholeCamera, Sequence, check_imu, list_images, read_gray
 from islam_gtsam.data.trajectory_io import read_kitti_times
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import make_se3, quat_xyzw_to_rotmat
@@ -72,15 +72,6 @@ def _checked_loader(files: list[Path], shape: tuple[int, int]):
         return image
 
     return load
-
-
-def _images(folder: Path) -> list[Path]:
-    if not folder.is_dir():
-        raise IslamError(f"{folder}: folder not found")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg"))
-    if not files:
-        raise IslamError(f"{folder}: no images")
-    return files
 
 
 def _read_pose_file(path: Path) -> np.ndarray:
@@ -158,7 +149,7 @@ def read_tartanair(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
     root = Path(path)
     if not root.is_dir():
         raise IslamError(f"{root}: folder not found")
-    left, right = _images(root / "image_left"), _images(root / "image_right")
+    left, right = list_images(root / "image_left"), list_images(root / "image_right")
     if len(left) != len(right):
         raise IslamError(f"{root}: stereo count mismatch: image_left has {len(left)} images, image_right {len(right)}")
     n = len(left)
