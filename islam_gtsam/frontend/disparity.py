@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.flow import to_gray_float, to_gray_u8
+from islam_gtsam.frontend.flow import run_pair_module, to_gray_u8
 
 
 @runtime_checkable
@@ -90,13 +90,7 @@ class TorchDisparityEstimator:
         self.differentiable = differentiable
 
     def estimate(self, left, right) -> torch.Tensor:
-        a, b = to_gray_float(left), to_gray_float(right)
-        if a.shape != b.shape:
-            raise IslamError(f"left and right images differ in size: {tuple(a.shape)} vs {tuple(b.shape)}")
-        x = torch.cat([a, b], 0)[None].to(self.device)
-        ctx = torch.enable_grad() if self.differentiable else torch.inference_mode()
-        with ctx:
-            disp = self.module(x)
+        a, disp = run_pair_module(self.module, left, right, self.device, self.differentiable)
         if disp.shape != (1, 1) + tuple(a.shape[-2:]):
             raise ValueError(f"disparity module returned {tuple(disp.shape)}, expected [1, 1, H, W]")
         disp = disp[0, 0].float()

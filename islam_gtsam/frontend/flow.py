@@ -89,6 +89,20 @@ class DISFlow:
         return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
 
 
+def run_pair_module(module: nn.Module, img0, img1, device: torch.device,
+                    differentiable: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run a learned two-image module on ([1, H, W] img0, img1) stacked as [1, 2, H, W] in [0, 1].
+
+    Returns (img0 as [1, H, W] float, the module's output); no autograd graph unless differentiable.
+    """
+    a, b = to_gray_float(img0), to_gray_float(img1)
+    if a.shape != b.shape:
+        raise IslamError(f"the two images differ in size: {tuple(a.shape)} vs {tuple(b.shape)}")
+    x = torch.cat([a, b], 0)[None].to(device)
+    with torch.enable_grad() if differentiable else torch.inference_mode():
+        return a, module(x)
+
+
 class TorchFlowEstimator:
     """Adapter for a learned flow network: module([B, 2, H, W] images in [0, 1]) -> [B, 2, H, W] px.
 
@@ -103,13 +117,7 @@ class TorchFlowEstimator:
         self.differentiable = differentiable
 
     def estimate(self, img0, img1) -> torch.Tensor:
-        a, b = to_gray_float(img0), to_gray_float(img1)
-        if a.shape != b.shape:
-            raise IslamError(f"the two images differ in size: {tuple(a.shape)} vs {tuple(b.shape)}")
-        x = torch.cat([a, b], 0)[None].to(self.device)
-        ctx = torch.enable_grad() if self.differentiable else torch.inference_mode()
-        with ctx:
-            flow = self.module(x)
+        a, flow = run_pair_module(self.module, img0, img1, self.device, self.differentiable)
         if flow.shape != (1, 2) + tuple(a.shape[-2:]):
             raise ValueError(f"flow module returned {tuple(flow.shape)}, expected [1, 2, {a.shape[-2]}, {a.shape[-1]}]")
         return flow[0].float()
