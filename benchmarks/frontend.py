@@ -41,6 +41,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from islam_gtsam.geometry.lie import compose_chain
 import torch
 from torch import nn
 
@@ -181,11 +182,7 @@ def direction_error_deg(t_est: np.ndarray, t_true: np.ndarray) -> np.ndarray:
 
 def chain(T0: np.ndarray, T_rel: np.ndarray) -> np.ndarray:
     """T_world_body [K + 1, 4, 4] from T0 and relative motions T_bk_bk+1 [K, 4, 4]."""
-    out = np.empty((len(T_rel) + 1, 4, 4))
-    out[0] = T0
-    for k, T in enumerate(T_rel):
-        out[k + 1] = out[k] @ T
-    return out
+    return compose_chain(T0, np.asarray(T_rel))
 
 
 def dead_reckon(T0: np.ndarray, v0: np.ndarray, dt_s: np.ndarray, dR: np.ndarray, dp: np.ndarray, dv: np.ndarray,

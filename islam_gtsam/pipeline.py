@@ -46,6 +46,7 @@ import numpy as np
 
 from islam_gtsam.config import Config, write_config
 from islam_gtsam.errors import IslamError
+from islam_gtsam.geometry.lie import compose_chain
 from islam_gtsam.io_utils import provenance, write_json_atomic, write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -595,11 +596,7 @@ def build_problem(vo_meas, imu_arrays: dict[str, np.ndarray | None], gravity_wor
 
 def chain_motions(T_world_body0: np.ndarray, T_bk_bk1: np.ndarray) -> np.ndarray:
     """Chain relative body motions [K, 4, 4] from T_world_body0 -> T_world_body [K + 1, 4, 4]."""
-    out = np.empty((T_bk_bk1.shape[0] + 1, 4, 4))
-    out[0] = T_world_body0
-    for k in range(T_bk_bk1.shape[0]):
-        out[k + 1] = out[k] @ T_bk_bk1[k]
-    return out
+    return compose_chain(T_world_body0, T_bk_bk1)
 
 
 def imu_dead_reckoning(problem, cfg: Config) -> np.ndarray:

@@ -24,6 +24,7 @@ from factors.pvgo import V, X
 from islam_gtsam.backend.problem import PVGOProblem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
+from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger(__name__)
 
@@ -88,11 +89,7 @@ def dead_reckoned_rotations(problem: PVGOProblem) -> np.ndarray:
     """R_world_body [N, 3, 3]: the problem's own, or the first pose's rotation chained with dR."""
     if problem.R_world_body_dr is not None:
         return np.asarray(problem.R_world_body_dr, dtype=np.float64)
-    R = np.empty((problem.num_frames, 3, 3))
-    R[0] = problem.T_world_body0[:3, :3]
-    for k, dR in enumerate(problem.dR_imu):
-        R[k + 1] = R[k] @ dR
-    return R
+    return compose_chain(problem.T_world_body0[:3, :3], problem.dR_imu)
 
 
 def imu_constants(problem: PVGOProblem) -> ImuConstants:

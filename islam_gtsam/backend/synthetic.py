@@ -37,7 +37,7 @@ from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
 from islam_gtsam.data.sequence import GRAVITY_M_S2, GroundTruth
 from islam_gtsam.data.trajectory_io import read_euroc_csv, read_kitti_poses, read_kitti_times
 from islam_gtsam.errors import IslamError
-from islam_gtsam.geometry.lie import invert_se3, make_se3, quat_wxyz_to_rotmat, se3_exp, so3_exp
+from islam_gtsam.geometry.lie import compose_chain, invert_se3, make_se3, quat_wxyz_to_rotmat, se3_exp, so3_exp
 from islam_gtsam.paths import data_root
 
 log = logging.getLogger(__name__)
@@ -279,10 +279,7 @@ def make_problem_from_groundtruth(
     dp = true["dp"] + rng.normal(0, noise.imu_dp_m, (M, 3))
     dv = true["dv"] + rng.normal(0, noise.imu_dv_m_s, (M, 3))
 
-    R_dr = np.empty((M + 1, 3, 3))
-    R_dr[0] = T[0, :3, :3]
-    for k in range(M):
-        R_dr[k + 1] = R_dr[k] @ dR[k]
+    R_dr = compose_chain(T[0, :3, :3], dR)
 
     cov_imu = np.tile(np.diag([_var(noise.imu_rot_rad)] * 3 + [_var(noise.imu_dp_m)] * 3
                               + [_var(noise.imu_dv_m_s)] * 3), (M, 1, 1))

@@ -20,6 +20,7 @@ from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
 from islam_gtsam.frontend.preintegration import Preintegrated, Scheme, preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
+from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger(__name__)
 
@@ -62,11 +63,7 @@ class ImuMeasurements:
 
 def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:
     """Chain preintegrated rotations [K, 3, 3] from R_world_body0 -> R_world_body [K + 1, 3, 3]."""
-    out = np.empty((dR.shape[0] + 1, 3, 3))
-    out[0] = R_world_body0
-    for k in range(dR.shape[0]):
-        out[k + 1] = out[k] @ dR[k]
-    return out
+    return compose_chain(R_world_body0, dR)
 
 
 class ImuFrontend:

@@ -6,6 +6,7 @@ quaternion order is in the name (`quat_wxyz`, `quat_xyzw`).
 """
 
 from islam_gtsam.geometry.lie import (
+    compose_chain,
     hat,
     invert_se3,
     make_se3,
@@ -20,6 +21,6 @@ from islam_gtsam.geometry.lie import (
 )
 
 __all__ = [
-    "hat", "invert_se3", "make_se3", "quat_wxyz_to_rotmat", "quat_xyzw_to_rotmat",
+    "compose_chain", "hat", "invert_se3", "make_se3", "quat_wxyz_to_rotmat", "quat_xyzw_to_rotmat",
     "rotmat_to_quat_wxyz", "rotmat_to_quat_xyzw", "so3_exp", "so3_log", "se3_exp", "se3_log",
 ]

@@ -101,6 +101,19 @@ def make_se3(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def compose_chain(M0: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """Chain relative motions: out[0] = M0, out[k+1] = out[k] @ deltas[k].
+
+    M0 [d, d], deltas [K, d, d] -> [K + 1, d, d]; serves poses (d = 4) and rotations (d = 3).
+    """
+    deltas = np.asarray(deltas, dtype=np.float64)
+    out = np.empty((deltas.shape[0] + 1,) + np.shape(M0))
+    out[0] = M0
+    for k in range(deltas.shape[0]):
+        out[k + 1] = out[k] @ deltas[k]
+    return out
+
+
 def invert_se3(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid transforms T [..., 4, 4]."""
     T = np.asarray(T, dtype=np.float64)

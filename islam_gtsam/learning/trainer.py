@@ -36,6 +36,7 @@ from torch import nn
 from islam_gtsam.config import BackendConfig, LearningConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import write_text_atomic
+from islam_gtsam.geometry.lie import compose_chain
 from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
 from islam_gtsam.learning.measurements import LiveMeasurements, ProblemExtras, to_problem
 
@@ -117,11 +118,8 @@ class GroundTruthPoses:
 
 def chain_vo(T_world_body0: np.ndarray, T_vo: np.ndarray, vo_valid: np.ndarray) -> np.ndarray:
     """VO-only trajectory [N, 4, 4]: T_vo [K, 4, 4] chained from the first pose (unusable pairs: identity)."""
-    out = np.empty((T_vo.shape[0] + 1, 4, 4))
-    out[0] = T_world_body0
-    for k in range(T_vo.shape[0]):
-        out[k + 1] = out[k] @ (T_vo[k] if vo_valid[k] else np.eye(4))
-    return out
+    T_used = np.where(np.asarray(vo_valid, dtype=bool)[:, None, None], T_vo, np.eye(4))
+    return compose_chain(T_world_body0, T_used)
 
 
 def ate_rmse(gt: GroundTruthPoses, T_est: np.ndarray, alignment: str = "se3") -> float:

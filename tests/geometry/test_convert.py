@@ -134,3 +134,16 @@ def test_imu_bias_vector_is_acc_then_gyro():
     np.testing.assert_array_equal(bias.vector(), [1, 2, 3, 4, 5, 6])
     np.testing.assert_array_equal(bias.accelerometer(), [1, 2, 3])
     np.testing.assert_array_equal(bias.gyroscope(), [4, 5, 6])
+
+
+def test_compose_chain_for_poses_and_rotations(rng):
+    from islam_gtsam.geometry.lie import compose_chain
+
+    T0, deltas = random_pose(rng), np.stack([random_pose(rng) for _ in range(4)])
+    chained = compose_chain(T0, deltas)
+    assert chained.shape == (5, 4, 4)
+    np.testing.assert_allclose(chained[0], T0)
+    np.testing.assert_allclose(chained[-1], T0 @ deltas[0] @ deltas[1] @ deltas[2] @ deltas[3], atol=1e-12)
+    R = compose_chain(np.eye(3), deltas[:, :3, :3])
+    np.testing.assert_allclose(R[2], deltas[0, :3, :3] @ deltas[1, :3, :3], atol=1e-12)
+    assert compose_chain(T0, np.zeros((0, 4, 4))).shape == (1, 4, 4)
