@@ -41,9 +41,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from islam_gtsam.geometry.lie import compose_chain
 import torch
 from torch import nn
+
+from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger("benchmarks.frontend")
 
