@@ -60,7 +60,8 @@ def run(seq_dir: Path, out_dir: Path, spec: dict, iterations: int, lr_vo: float,
     t0 = time.time()
     res = run_sequence(seq_dir, cfg, out_dir)
     row = {"frames": res.num_frames, "wall_s": time.time() - t0, "VO": res.ate_m.get("VO"),
-           "PVGO": res.ate_m.get("PVGO"), "checkpoint": str(out_dir / CHECKPOINT_DIR / "posenet.pt")}
+           "PVGO": res.ate_m.get("PVGO"), "VO_before": res.ate_before_m.get("VO"),
+           "PVGO_before": res.ate_before_m.get("PVGO"), "checkpoint": str(out_dir / CHECKPOINT_DIR / "posenet.pt")}
     result_file.write_text(json.dumps(row))
     return row
 
@@ -84,6 +85,10 @@ def pct(before: float | None, after: float | None) -> float:
     if before is None or after is None or not before or not math.isfinite(before) or not math.isfinite(after):
         return float("nan")
     return 100.0 * (after - before) / before
+
+
+def _m(x: float | None) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.3f}"
 
 
 def main() -> None:
@@ -117,15 +122,16 @@ def main() -> None:
     train_size = args.train_size or len(args.sequences) // 2
     rows = []
     for train, test in splits(args.sequences, args.splits, train_size, args.seed):
-        checkpoint, chain = "", []
+        checkpoint, chain, fit = "", [], {}
         for num in train:
             spec, d = renders[num]
             chain.append(num)
             out = cache / "runs" / f"adapt_{'-'.join(chain)}_{tag}"
-            checkpoint = run(d, out, spec, args.iterations, args.lr_vo, checkpoint)["checkpoint"]
+            adapt = run(d, out, spec, args.iterations, args.lr_vo, checkpoint)
+            checkpoint, fit[num] = adapt["checkpoint"], (adapt.get("VO_before"), adapt["VO"])
         adapted = {num: run(renders[num][1], cache / "runs" / f"test_{num}_after_{'-'.join(train)}_{tag}",
                             renders[num][0], 0, args.lr_vo, checkpoint) for num in test}
-        row = {"train": train, "test": test, "per_sequence": {}}
+        row = {"train": train, "test": test, "per_sequence": {}, "fit": fit}
         for est in ("VO", "PVGO"):
             b = [pre[n][est] for n in test]
             a = [adapted[n][est] for n in test]
@@ -151,7 +157,8 @@ def main() -> None:
     print("Per held-out sequence, VO ATE pretrained -> adapted (m):")
     for r in rows:
         cells = ", ".join(f"{n}: {v['VO'][0]:.3f} -> {v['VO'][1]:.3f}" for n, v in r["per_sequence"].items())
-        print(f"- trained on {', '.join(r['train'])}: {cells}")
+        fitted = ", ".join(f"{n}: {_m(b)} -> {_m(a)}" for n, (b, a) in r["fit"].items())
+        print(f"- trained on {', '.join(r['train'])}: {cells} (training sequences while adapting: {fitted})")
     print(f"\n{args.iterations} imperative iterations (schedule vo, lr_vo {args.lr_vo:g}) per training sequence; "
           f"renders {renders[args.sequences[0]][0]['width']} x {renders[args.sequences[0]][0]['height']}, "
           f"{args.duration_s:g} s each from {args.start_s:g} s; change = (adapted - pretrained) / pretrained, "
