@@ -58,6 +58,37 @@ def config_cmd(
 # ---- subcommands of later issues are added below, each a thin wrapper ----
 
 
+@app.command("loops")
+def loops_cmd(
+    sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC, KITTI, TartanAir, synthetic), or a loop-pair folder."),
+    config: Optional[str] = ConfigOption,
+    set_: Optional[List[str]] = SetOption,
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write edges, verifications and stats as JSON here."),
+) -> None:
+    """Detect loop closures (ORB bag of words + stereo PnP) and print the verified edges (docs/loop.md)."""
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.io_utils import write_json_atomic
+    from islam_gtsam.loop import detect_loops
+    from islam_gtsam.loop.detector import detection_to_dict
+    from islam_gtsam.loop.pairs import read_loop_pairs
+
+    cfg = load_config(config, parse_overrides(set_))
+    is_pairs = (sequence / "groundtruth.yaml").is_file() and (sequence / "left_img_0.png").is_file()
+    seq = read_loop_pairs(sequence).sequence if is_pairs else open_sequence(sequence, cfg.data)
+    det = detect_loops(seq, cfg.loop, seed=cfg.seed)
+    for e in det.edges:
+        v = next(v for v in det.verifications if (v.match, v.query) == (e.i, e.j))
+        typer.echo(f"{e.i:6d} -> {e.j:6d}  |t| {float((e.T_bi_bj[:3, 3] ** 2).sum() ** 0.5):6.3f} m  "
+                   f"{v.inliers:4d} inliers  {v.rms_px:.2f} px")
+    s = det.stats
+    typer.echo(f"{len(det.edges)} loop edges from {s.queries} queries of {s.frames} frames; "
+               f"{s.ms_features_per_frame:.0f} ms/frame features, {s.ms_per_query:.0f} ms/query")
+    if out is not None:
+        write_json_atomic(out, detection_to_dict(det))
+        typer.echo(f"wrote {out}")
+
+
 @app.command("pretrain")
 def pretrain_cmd(
     out: Path = typer.Option(Path("pretrained"), "--out", "-o", help="Folder for posenet.pt, imu_denoiser.pt and pretrain_report.json."),

@@ -1,0 +1,179 @@
+"""Loop closure: precision / recall and speed on a rendered revisiting sequence, the real EuRoC
+loop pairs against ground truth, and the PVGO's ATE with and without the detected loops.
+
+    .venv/bin/python benchmarks/loop.py [--laps 2 --rate 5 --words 100,200,500]
+
+Prints one table per part (docs/loop.md shows one run). Timings are wall clock on whatever
+machine runs it; on a shared 2-core machine they are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import time
+
+import numpy as np
+
+from islam_gtsam.config import BackendConfig, LoopConfig
+from islam_gtsam.geometry.lie import invert_se3, se3_exp
+from islam_gtsam.loop import detect_loops
+from islam_gtsam.loop.detector import LoopStats, extract_features, retrieve
+from islam_gtsam.loop.synthetic import RevisitSequence, revisit_sequence, rotation_error_deg
+from islam_gtsam.loop.verify import verify_pair
+from islam_gtsam.loop.vocabulary import train_vocabulary
+
+
+def synthetic_rows(rs: RevisitSequence, cfg: LoopConfig, words: list[int]) -> list[dict]:
+    """Per vocabulary size: retrieval recall@1 / @k, then detection precision / recall and timings."""
+    gap = cfg.min_frame_gap
+    loose = {tuple(p) for p in rs.true_revisits(gap, radius_m=1.0, angle_deg=40.0)}
+    strict = rs.true_revisits(gap, radius_m=0.5, angle_deg=25.0)
+    strict_queries = {int(q) for _, q in strict}
+    ids = np.arange(len(rs.sequence))
+    feats = extract_features(rs.sequence, ids, cfg, LoopStats())  # features shared by the rows (timed below)
+    rows = []
+    for k in words:
+        c = dataclasses.replace(cfg, vocabulary_words=k)
+        vocab = train_vocabulary([f.descriptors for f in feats], k, c.vocabulary_iterations, c.vocabulary_samples,
+                                 np.random.default_rng(0))
+        bows = np.stack([vocab.transform(f.descriptors) for f in feats])
+        hit1 = hitk = 0
+        for q in sorted(strict_queries):
+            cands = [m for m, _ in retrieve(q, ids, bows, c)]
+            hit1 += bool(cands) and (cands[0], q) in loose
+            hitk += any((m, q) in loose for m in cands)
+        det = detect_loops(rs.sequence, c)
+        good = [e for e in det.edges if (e.i, e.j) in loose]
+        accurate = [e for e in det.edges if _pose_ok(rs, e)]
+        found = {e.j for e in det.edges} & strict_queries
+        rot = [rotation_error_deg(rs.relative_pose(e.i, e.j), e.T_bi_bj) for e in det.edges]
+        trans = [np.linalg.norm(rs.relative_pose(e.i, e.j)[:3, 3] - e.T_bi_bj[:3, 3]) for e in det.edges]
+        rows.append(dict(words=k, recall1=hit1 / max(1, len(strict_queries)), recallk=hitk / max(1, len(strict_queries)),
+                         edges=len(det.edges), precision=len(good) / max(1, len(det.edges)),
+                         accurate=len(accurate) / max(1, len(det.edges)),
+                         recall=len(found) / max(1, len(strict_queries)),
+                         rot_med=float(np.median(rot)) if rot else np.nan,
+                         trans_med_cm=100 * float(np.median(trans)) if trans else np.nan,
+                         ms_frame=det.stats.ms_features_per_frame, ms_vocab=det.stats.ms_vocabulary,
+                         ms_query=det.stats.ms_per_query, ms_retrieval=det.stats.ms_retrieval_per_query,
+                         queries=det.stats.queries, cpu_s=det.stats.cpu_s, det=det))
+    return rows
+
+
+def _pose_ok(rs: RevisitSequence, e) -> bool:
+    T = rs.relative_pose(e.i, e.j)
+    return rotation_error_deg(T, e.T_bi_bj) < 1.0 and np.linalg.norm(T[:3, 3] - e.T_bi_bj[:3, 3]) < 0.06
+
+
+def real_pair_rows(cfg: LoopConfig) -> list[dict]:
+    """The two real EuRoC loop pairs and the non-loop combinations, against both ground truths."""
+    from islam_gtsam.data.interpolate import interpolate_groundtruth
+    from islam_gtsam.data.trajectory_io import read_euroc_csv
+    from islam_gtsam.loop.pairs import read_loop_pairs
+    from islam_gtsam.paths import data_root
+
+    folder = data_root() / "euroc" / "V1_01_easy_loop_pairs"
+    if not folder.is_dir():
+        return []
+    lp = read_loop_pairs(folder)
+    feats = extract_features(lp.sequence, np.arange(len(lp.sequence)), cfg, LoopStats())
+    vicon = interpolate_groundtruth(read_euroc_csv(data_root() / "euroc/groundtruth/V1_01_easy.csv"),
+                                    lp.sequence.t_ns).T_world_body
+    rows = []
+    for m, q in [(0, 1), (2, 3), (0, 2), (0, 3), (1, 2), (1, 3)]:
+        t0 = time.perf_counter()
+        v = verify_pair(m, q, feats[m], feats[q], lp.sequence.camera.K, lp.sequence.T_body_cam0, cfg)
+        ms = 1e3 * (time.perf_counter() - t0)
+        row = dict(pair=f"{m}-{q}", loop=(m, q) in {(0, 1), (2, 3)}, accepted=v.accepted, inliers=v.inliers,
+                   matches=v.matches, rms=v.rms_px, ms=ms, code=v.code or "accepted")
+        for name, T in (("yaml", lp.T_world_body), ("vicon2gt", vicon)):
+            if v.accepted:
+                T_true = invert_se3(T[m]) @ T[q]
+                row[f"rot_{name}"] = rotation_error_deg(T_true, v.T_bm_bq)
+                row[f"trans_{name}_cm"] = 100 * float(np.linalg.norm(T_true[:3, 3] - v.T_bm_bq[:3, 3]))
+        if v.accepted:
+            row["sigma_rot_deg"] = float(np.degrees(np.sqrt(np.trace(v.covariance[:3, :3]))))
+            row["sigma_trans_cm"] = 100 * float(np.sqrt(np.trace(v.covariance[3:, 3:])))
+        rows.append(row)
+    return rows
+
+
+def ate_rows(rs: RevisitSequence, edges, drift_deg: float = 1.0) -> list[dict]:
+    """PVGO on the synthetic truth with a drifting VO, without and with the detected loop edges."""
+    from islam_gtsam.backend import solve
+    from islam_gtsam.backend.synthetic import SyntheticNoise, make_problem_from_groundtruth
+    from islam_gtsam.data.sequence import GroundTruth
+    from islam_gtsam.evaluation.metrics import ate
+
+    truth = GroundTruth(rs.sequence.t_ns, rs.T_world_body, rs.v_world)
+    noise = SyntheticNoise(vo_rot_rad=0.01, vo_trans_m=0.02, imu_rot_rad=0.01, imu_dp_m=0.02, imu_dv_m_s=0.05)
+    problem, _ = make_problem_from_groundtruth(truth, noise=noise, seed=0)
+    bias = se3_exp(np.array([0.0, 0.0, np.radians(drift_deg), 0.0, 0.0, 0.0]))
+    problem = dataclasses.replace(problem, T_vo=problem.T_vo @ bias)
+    rows = []
+    for name, loops in (("without loops", []), (f"with {len(edges)} loop edges", edges)):
+        r = solve(dataclasses.replace(problem, loops=loops), BackendConfig())
+        rows.append(dict(name=name, ate=ate(rs.T_world_body, r.T_world_body)[0]["rmse"], converged=r.converged,
+                         ms=1e3 * r.time_s))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--laps", type=float, default=2.0)
+    parser.add_argument("--period", type=float, default=8.0, help="Seconds per lap.")
+    parser.add_argument("--rate", type=float, default=5.0, help="Camera rate (Hz) of the rendered sequence.")
+    parser.add_argument("--width", type=int, default=376)
+    parser.add_argument("--height", type=int, default=240)
+    parser.add_argument("--words", default="100,200,500", help="Vocabulary sizes to compare.")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    import torch
+
+    torch.set_num_threads(1)
+    words = [int(w) for w in args.words.split(",")]
+    rs = revisit_sequence(laps=args.laps, period_s=args.period, rate_hz=args.rate, width_px=args.width,
+                          height_px=args.height)
+    gap = int(round(args.period * args.rate / 2))
+    cfg = LoopConfig(min_frame_gap=gap)
+    t0 = time.perf_counter()
+    for k in range(len(rs.sequence)):
+        rs.sequence.stereo(k)
+    render_s = time.perf_counter() - t0
+    print(f"synthetic: {len(rs.sequence)} frames {args.width}x{args.height}, {args.laps:g} laps of {args.period:g} s "
+          f"at {args.rate:g} Hz (rendered in {render_s:.0f} s), min_frame_gap {gap}; "
+          f"revisit truth: cameras within 0.5 m / 25 deg (recall), 1 m / 40 deg (precision); accurate: pose within 1 deg / 6 cm")
+    rows = synthetic_rows(rs, cfg, words)
+    print(f"| words | retrieval recall@1 | recall@{cfg.top_k} | edges | precision | recall | accurate | median rot err deg "
+          f"| median trans err cm | ms/frame features | ms vocabulary | ms/query (retrieval) | CPU s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['words']} | {r['recall1']:.2f} | {r['recallk']:.2f} | {r['edges']} | {r['precision']:.2f} | "
+              f"{r['recall']:.2f} | {r['accurate']:.2f} | {r['rot_med']:.2f} | {r['trans_med_cm']:.2f} | {r['ms_frame']:.0f} | "
+              f"{r['ms_vocab']:.0f} | {r['ms_query']:.1f} ({r['ms_retrieval']:.2f}) | {r['cpu_s']:.1f} |")
+    print()
+    pairs = real_pair_rows(LoopConfig())
+    if pairs:
+        print("real EuRoC V1_01 loop pairs (752x480), errors against groundtruth.yaml | OpenVINS vicon2gt:")
+        print("| pair | loop | result | matches | inliers | RMS px | rot err deg | trans err cm | sigma rot deg "
+              "| sigma trans cm | ms |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in pairs:
+            errs = (f"{r['rot_yaml']:.2f} / {r['rot_vicon2gt']:.2f} | {r['trans_yaml_cm']:.2f} / "
+                    f"{r['trans_vicon2gt_cm']:.2f} | {r['sigma_rot_deg']:.3f} | {r['sigma_trans_cm']:.2f}"
+                    if r["accepted"] else "- | - | - | -")
+            print(f"| {r['pair']} | {'yes' if r['loop'] else 'no'} | {r['code']} | {r['matches']} | {r['inliers']} | "
+                  f"{r['rms']:.2f} | {errs} | {r['ms']:.0f} |")
+        print()
+    best = max(rows, key=lambda r: (r["precision"], r["accurate"], r["recall"]))
+    print(f"PVGO on the synthetic truth, VO drifting 1 deg of yaw per frame pair (edges of {best['words']} words):")
+    print("| graph | ATE RMSE m | converged | solve ms |")
+    print("|---|---|---|---|")
+    for r in ate_rows(rs, best["det"].edges):
+        print(f"| {r['name']} | {r['ate']:.3f} | {r['converged']} | {r['ms']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()

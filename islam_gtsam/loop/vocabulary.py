@@ -1,0 +1,134 @@
+"""A flat binary bag-of-words vocabulary for ORB, trained on the sequence's own frames.
+
+Words are cluster centres of k-majority (k-means for binary vectors under the Hamming
+distance: assign each descriptor to its nearest centre, then each centre bit becomes the
+majority bit of its members), seeded with k-means++ on a sample of the descriptors. A frame
+becomes an L1-normalized tf-idf vector (DBoW2's weighting, idf = log(F / F_w) over the F
+training frames); two frames score s = sum_w min(a_w, b_w) = 1 - ||a - b||_1 / 2, DBoW2's L1
+score, in [0, 1].
+
+Training on the sequence itself (offline, before the PVGO solve) needs no shipped vocabulary
+file and adapts the words to the scene; docs/loop.md measures it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from islam_gtsam.errors import IslamError
+
+log = logging.getLogger(__name__)
+
+KMEANSPP_SAMPLES = 4000
+
+
+def unpack_bits(descriptors: np.ndarray) -> np.ndarray:
+    """[N, 32] uint8 -> [N, 256] float32 of 0/1."""
+    return np.unpackbits(np.asarray(descriptors, np.uint8), axis=1).astype(np.float32)
+
+
+def hamming_to_words(bits: np.ndarray, word_bits: np.ndarray) -> np.ndarray:
+    """Hamming distances [N, K] of unpacked descriptors bits [N, 256] to words [K, 256] (float32, exact)."""
+    return bits.sum(1)[:, None] + word_bits.sum(1)[None] - 2.0 * (bits @ word_bits.T)
+
+
+@dataclass(frozen=True)
+class Vocabulary:
+    """words: [K, 256] float32 0/1 bits; idf: [K] float64 inverse document frequency."""
+
+    words: np.ndarray
+    idf: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.words.shape[0])
+
+    def assign(self, descriptors: np.ndarray) -> np.ndarray:
+        """Word index [N] of each descriptor [N, 32] uint8."""
+        if descriptors.shape[0] == 0:
+            return np.zeros(0, np.int64)
+        return np.argmin(hamming_to_words(unpack_bits(descriptors), self.words), axis=1)
+
+    def transform(self, descriptors: np.ndarray) -> np.ndarray:
+        """L1-normalized tf-idf vector [K] float32 of a frame's descriptors (zeros when none)."""
+        return bow_vector(self.assign(descriptors), self.idf)
+
+
+def bow_vector(word_ids: np.ndarray, idf: np.ndarray) -> np.ndarray:
+    """tf-idf of word occurrences word_ids [N] with idf [K], L1-normalized -> [K] float32."""
+    v = np.bincount(word_ids, minlength=idf.shape[0]).astype(np.float64) * idf
+    total = v.sum()
+    return (v / total if total > 0 else v).astype(np.float32)
+
+
+def train_vocabulary(descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int,
+                     max_samples: int, rng: np.random.Generator) -> Vocabulary:
+    """k-majority words from a sample of the frames' descriptors, and idf over those frames.
+
+    descriptors_per_frame: one [N_f, 32] uint8 array per frame.
+    """
+    if num_words < 2:
+        raise IslamError(f"loop.vocabulary_words must be >= 2, got {num_words}")
+    all_desc = [d for d in descriptors_per_frame if d.shape[0]]
+    if not all_desc:
+        raise IslamError("no frame has ORB features; the vocabulary cannot be trained")
+    pool = np.concatenate(all_desc)
+    if pool.shape[0] > max_samples:
+        pool = pool[rng.choice(pool.shape[0], size=max_samples, replace=False)]
+    bits = unpack_bits(pool)
+    k = min(num_words, bits.shape[0])
+    # k-means++ seeding on a subsample: it is sequential in k, so it runs on at most
+    # KMEANSPP_SAMPLES descriptors; the k-majority iterations then use the whole sample.
+    seed_pool = bits if bits.shape[0] <= KMEANSPP_SAMPLES else bits[rng.choice(bits.shape[0], KMEANSPP_SAMPLES, replace=False)]
+    words = _kmeanspp(seed_pool, k, rng)
+    for _ in range(max(0, iterations)):
+        dist = hamming_to_words(bits, words)
+        assign = np.argmin(dist, axis=1)
+        dist_min = dist[np.arange(bits.shape[0]), assign]
+        counts = np.bincount(assign, minlength=k).astype(np.float32)
+        members = sparse.csr_matrix((np.ones(assign.size, np.float32), (assign, np.arange(assign.size))),
+                                    shape=(k, assign.size))
+        sums = np.asarray(members @ bits)
+        filled = counts > 0
+        new = words.copy()
+        new[filled] = (sums[filled] / counts[filled, None] > 0.5).astype(np.float32)
+        # An empty cluster takes the descriptor farthest from its centre (keeps all words used).
+        if (~filled).any():
+            far = np.argsort(-dist_min)[:int((~filled).sum())]
+            new[~filled] = bits[far]
+        if np.array_equal(new, words):
+            break
+        words = new
+    vocab = Vocabulary(words, np.ones(k))
+    present = np.zeros(k)
+    for d in descriptors_per_frame:
+        if d.shape[0]:
+            present[np.unique(vocab.assign(d))] += 1
+    frames = max(1, sum(1 for d in descriptors_per_frame if d.shape[0]))
+    idf = np.log(frames / np.maximum(present, 1.0))
+    log.debug("vocabulary: %d words from %d descriptors of %d frames", k, bits.shape[0], frames)
+    return Vocabulary(words, idf)
+
+
+def _kmeanspp(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k-means++ seeding under the Hamming distance: [k, 256] float32 centres."""
+    n = bits.shape[0]
+    centres = [int(rng.integers(n))]
+    d2 = hamming_to_words(bits, bits[centres]).ravel() ** 2
+    for _ in range(1, k):
+        total = d2.sum()
+        nxt = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.integers(n))
+        centres.append(nxt)
+        d2 = np.minimum(d2, hamming_to_words(bits, bits[[nxt]]).ravel() ** 2)
+    return bits[centres].copy()
+
+
+def similarity(query: np.ndarray, database: np.ndarray) -> np.ndarray:
+    """DBoW2's L1 score of a query [K] against database rows [F, K] -> [F] in [0, 1]."""
+    if database.shape[0] == 0:
+        return np.zeros(0, np.float32)
+    return np.minimum(database, query[None]).sum(axis=1)

@@ -1,0 +1,93 @@
+"""Loop detection on a rendered sequence that revisits its start, and the PVGO it corrects.
+
+The sequence (islam_gtsam.loop.synthetic) flies 1.45 laps of a shrinking circle in a simulated
+room at 4 Hz (47 frames, 32 per lap). Measured with the settings below: 17 edges, every one
+between overlapping views (precision 1.0); median pose error 0.12 deg / 0.6 cm, all but one
+within 0.35 deg / 1.8 cm, the worst (0, 29: 34 deg and 0.9 m apart, frame 0 dominated by a
+texture that runs along the rows, which stereo matching handles badly) 1.41 deg / 10.4 cm; all
+16 queries that have a revisit within 0.5 m and 25 deg get an edge (recall 1.0). The PVGO's
+ATE on a VO drifting 1 deg of yaw per frame pair drops from 0.59 m to 0.078 m with the edges.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from islam_gtsam.config import BackendConfig, LoopConfig
+from islam_gtsam.loop import detect_loops
+from islam_gtsam.loop.synthetic import rotation_error_deg
+
+pytestmark = pytest.mark.slow
+
+GAP = 16  # half a lap: frames closer in time are odometry's business
+CFG = LoopConfig(min_frame_gap=GAP, vocabulary_words=200, vocabulary_samples=8000)
+
+
+@pytest.fixture(scope="module")
+def detection():
+    import torch
+
+    torch.set_num_threads(1)
+    from islam_gtsam.loop.synthetic import revisit_sequence
+
+    rs = revisit_sequence(laps=1.45, period_s=8.0, rate_hz=4.0)
+    return rs, detect_loops(rs.sequence, CFG)
+
+
+def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
+    rs, det = detection
+    # Precision against overlapping views (cameras within 1 m and 40 deg); recall over the
+    # queries with a close revisit (0.5 m, 25 deg).
+    loose = {tuple(p) for p in rs.true_revisits(GAP, radius_m=1.0, angle_deg=40.0)}
+    strict_queries = {int(q) for _, q in rs.true_revisits(GAP, radius_m=0.5, angle_deg=25.0)}
+    assert len(det.edges) >= 10
+    rot_deg, trans_m = [], []
+    for e in det.edges:
+        assert (e.i, e.j) in loose, (e.i, e.j)
+        assert e.j - e.i >= GAP
+        T_true = rs.relative_pose(e.i, e.j)
+        rot_deg.append(rotation_error_deg(T_true, e.T_bi_bj))
+        trans_m.append(np.linalg.norm(T_true[:3, 3] - e.T_bi_bj[:3, 3]))
+    rot_deg, trans_m = np.array(rot_deg), np.array(trans_m)
+    assert rot_deg.max() < 2.0 and trans_m.max() < 0.12, (rot_deg.max(), trans_m.max())
+    assert np.median(rot_deg) < 0.3 and np.median(trans_m) < 0.015
+    assert np.mean((rot_deg < 0.5) & (trans_m < 0.03)) >= 0.9
+    found = {e.j for e in det.edges}
+    recall = len(found & strict_queries) / len(strict_queries)
+    assert len(strict_queries) >= 10 and recall >= 0.9, recall
+    assert det.stats.accepted == len(det.edges) and det.stats.queries == len(rs.sequence) - GAP
+
+
+def test_no_edge_between_frames_closer_than_the_gap(detection):
+    rs, _ = detection
+    cfg = dataclasses.replace(CFG, min_frame_gap=36, vocabulary_words=100, vocabulary_samples=3000)
+    det = detect_loops(rs.sequence, cfg, frame_ids=np.arange(0, len(rs.sequence), 2))
+    assert det.edges and all(e.j - e.i >= 36 for e in det.edges)
+    assert all(e.i % 2 == 0 and e.j % 2 == 0 for e in det.edges)  # edges name sequence frames
+
+
+def test_loop_edges_reduce_the_pvgo_drift(detection):
+    from islam_gtsam.backend import solve
+    from islam_gtsam.backend.synthetic import SyntheticNoise, make_problem_from_groundtruth
+    from islam_gtsam.data.sequence import GroundTruth
+    from islam_gtsam.evaluation.metrics import ate
+    from islam_gtsam.geometry.lie import se3_exp
+
+    rs, det = detection
+    truth = GroundTruth(rs.sequence.t_ns, rs.T_world_body, rs.v_world)
+    noise = SyntheticNoise(vo_rot_rad=0.01, vo_trans_m=0.02, imu_rot_rad=0.01, imu_dp_m=0.02, imu_dv_m_s=0.05)
+    problem, _ = make_problem_from_groundtruth(truth, noise=noise, seed=0)
+    # A drifting VO: 1 deg of extra yaw per frame pair on top of the noise.
+    bias = se3_exp(np.array([0.0, 0.0, np.radians(1.0), 0.0, 0.0, 0.0]))
+    problem = dataclasses.replace(problem, T_vo=problem.T_vo @ bias)
+    cfg = BackendConfig()
+    without = solve(problem, cfg)
+    with_loops = solve(dataclasses.replace(problem, loops=det.edges), cfg)
+    assert without.converged and with_loops.converged
+    ate_without = ate(rs.T_world_body, without.T_world_body)[0]["rmse"]
+    ate_with = ate(rs.T_world_body, with_loops.T_world_body)[0]["rmse"]
+    assert ate_without > 0.3  # the VO really drifts
+    assert ate_with < 0.25 * ate_without, (ate_with, ate_without)
