@@ -54,11 +54,12 @@ log = logging.getLogger(__name__)
 ProgressCallback = Callable[[str, int, int], None]
 """progress(stage, done, total): called as a stage advances (the CLI draws one bar per stage)."""
 
-STAGES = ("read", "vo", "imu", "backend", "learning", "eval")
+STAGES = ("read", "vo", "imu", "loops", "backend", "learning", "eval")
 ESTIMATES = ("VO", "IMU", "PVGO")
 TRAJECTORY_FILES = {"VO": "vo.tum", "IMU": "imu.tum", "PVGO": "pvgo.tum"}
 RUN_FILE = "run.json"
 REPORT_FILE = "report.md"
+LOOPS_FILE = "loops.json"
 CHECKPOINT_DIR = "checkpoints"
 LEARNING_DIR = "learning"
 SHIPPED_CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
@@ -352,6 +353,8 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
         ctx.note("front-end only (backend.enabled false): the back-end and imperative learning are skipped")
         return est
 
+    if cfg.loop.enabled:
+        est.problem = _loop_stage(ctx, sequence, est.problem)
     ctx.state.stage("backend")
     t0 = time.perf_counter()
     ctx.progress("backend", 0, 1)
@@ -361,6 +364,24 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     est.trajectories["PVGO"] = solved.T_world_body
     est.backend = _backend_summary(solved)
     return est
+
+
+def _loop_stage(ctx: _Ctx, sequence, problem):
+    """Stage loops: detect and verify loop closures; the problem with their edges, loops.json written."""
+    from islam_gtsam.loop import detect_loops
+
+    ctx.state.stage("loops")
+    t0 = time.perf_counter()
+    ctx.progress("loops", 0, 1)
+    detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed)
+    ctx.progress("loops", 1, 1)
+    ctx.timed("loops", len(sequence), t0)
+    edges = [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist()} for e in detection.edges]
+    path = write_json_atomic(ctx.out_dir / LOOPS_FILE, {"edges": edges, "stats": detection.stats.as_dict()})
+    ctx.state.add_file("loops", path)
+    ctx.note(f"loop closure: {len(detection.edges)} loop edges from {detection.stats.candidates} verified "
+             f"candidates over {detection.stats.frames} frames ({LOOPS_FILE})")
+    return dataclasses.replace(problem, loops=list(problem.loops) + list(detection.edges))
 
 
 def _frame_groundtruth(ctx: _Ctx, sequence):
@@ -611,9 +632,6 @@ def imu_dead_reckoning(problem, cfg: Config) -> np.ndarray:
 def _solve(problem, cfg: Config, notes: list[str]):
     from islam_gtsam.backend import solve
 
-    if cfg.loop.enabled:
-        notes.append("loop closure requested (loop.enabled) but no loop detector is available yet: no loop edges")
-        log.warning(notes[-1])
     result = solve(problem, cfg.backend)
     if not result.converged:
         notes.append(f"back-end ({result.solver}) stopped without converging after {result.iterations} iterations "
@@ -711,7 +729,7 @@ def _ate_rmse(report: dict[str, Any] | None) -> dict[str, float]:
 
 
 def _system_fps(timings: dict[str, StageTiming], num_frames: int) -> float:
-    seconds = sum(timings[s].seconds for s in ("read", "vo", "imu", "backend") if s in timings)
+    seconds = sum(timings[s].seconds for s in ("read", "vo", "imu", "loops", "backend") if s in timings)
     return num_frames / seconds if seconds > 0 else float("inf")
 
 
