@@ -232,6 +232,7 @@ def run_cmd(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Use only the first N frames (data.max_frames)."),
     frontend_only: bool = typer.Option(False, "--frontend-only",
                                        help="Only the front-end: VO and IMU trajectories, no back-end, no learning."),
+    loops: bool = typer.Option(False, "--loops", help="Detect loop closures and add them to the graph (loop.enabled)."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
     threads: int = ThreadsOption,
@@ -246,6 +247,8 @@ def run_cmd(
              "data.max_frames": max_frames}
     if frontend_only:
         flags.update({"backend.enabled": False, "learning.iterations": 0})
+    if loops:
+        flags["loop.enabled"] = True
     overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
     cfg = load_config(config or default_preset(sequence), overrides)
     bars = _StageBars()
