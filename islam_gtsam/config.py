@@ -69,6 +69,21 @@ class FrontendConfig:
     preintegration_scheme: Literal["euler", "midpoint"] = _f(
         "euler", "IMU integration per sample: 'euler' (gtsam's scheme) or 'midpoint' (VINS-Mono's).")
     imu_context: int = _f(20, "Samples before each denoiser window that warm up its GRU (discarded).")
+    flow_compute_scale: Literal[0, 1, 2, 4] = _f(
+        0, "Flow runs on the working-size images shrunk by this factor and is pooled to the 1/4 grid the pose net "
+           "sees (2: DIS 'medium' then finishes at that grid; 1: flow at the full working size, 4x the cost; "
+           "0 = auto: 2 from a working width of 480 px, else 1).")
+    disparity_compute_scale: Literal[1, 2, 4] = _f(
+        2, "Stereo is matched on the working-size images shrunk by this factor; disparity is rescaled to 1/4 pixels.")
+    sgbm_mode: Literal["sgbm", "hh", "3way"] = _f(
+        "3way", "OpenCV SGBM path aggregation: '3way' (fastest, the default), 'sgbm' (5 paths), 'hh' (8 paths, slowest).")
+    sgbm_max_disparity_px: int = _f(128, "SGBM search range in working-resolution pixels (nearest depth fx*b/range).")
+    edge_compute_scale: Literal[0, 1, 2, 4] = _f(
+        0, "Canny edges of the scale mask are found on the working-size left image shrunk by this factor, then "
+           "max-pooled to 1/4 (0 = auto: 2 from a working width of 480 px, else 1: small images keep their edges).")
+    frontend_threads: int = _f(
+        2, "Threads of the VO: 2 runs flow beside disparity + edges (OpenCV releases the GIL) and the pose net beside "
+           "the next batch; 1 = sequential (same numbers); more than 2 adds nothing.")
     gyro_noise_density: float = _f(1.6968e-4, "Gyro white-noise density (rad/s/sqrt(Hz)); EuRoC's datasheet value.")
     accel_noise_density: float = _f(2.0e-3, "Accelerometer white-noise density (m/s^2/sqrt(Hz)); EuRoC's value.")
 

@@ -241,6 +241,7 @@ class _Ctx:
     state: _RunState
     progress: ProgressCallback
     timings: dict[str, StageTiming] = field(default_factory=dict)
+    cpu_ms_per_pair: dict[str, float] = field(default_factory=dict)  # timing name -> thread CPU ms per frame pair
     notes: list[str] = field(default_factory=list)
 
     def note(self, text: str) -> None:
@@ -328,11 +329,13 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     ctx.state.stage("vo")
     t0 = time.perf_counter()
     vo = _build_vo(cfg, sequence, models.posenet)
-    vo_meas, vo_inputs, vo_seconds = _run_vo(vo, sequence, ctx.progress, keep_inputs=keep_inputs)
+    vo_meas, vo_inputs, vo_ms = _run_vo(vo, sequence, ctx.progress, keep_inputs=keep_inputs)
     ctx.timed("vo", N - 1, t0)
-    # the VO stage's parts (its remainder is reading the frames, overlapped by the prefetch)
-    ctx.timings["vo: flow + disparity"] = StageTiming(vo_seconds["inputs"], N - 1)
-    ctx.timings["vo: pose net + scale"] = StageTiming(vo_seconds["network"], N - 1)
+    # the VO stage's parts, wall time per pair summed over threads (they overlap: flow beside disparity,
+    # the pose net beside the next batch), so the parts may add up to more than the stage
+    for part, ms in vo_ms.items():
+        ctx.timings[f"vo: {part}"] = StageTiming(ms["wall_ms"] * 1e-3 * (N - 1), N - 1)
+        ctx.cpu_ms_per_pair[f"vo: {part}"] = ms["cpu_ms"]
     if not vo_meas.vo_valid.all():
         ctx.notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
                          "(identity motion in vo.tum; IMU-only edges in the graph)")
@@ -419,6 +422,8 @@ def _finish(ctx: _Ctx, sequence, models, est: _Estimates, learning, report, repo
     N = len(sequence)
     fps_system = _system_fps(ctx.timings, N)
     speed = {name: {"seconds": t.seconds, "frames": t.frames, "fps": t.fps} for name, t in ctx.timings.items()}
+    for name, cpu_ms in ctx.cpu_ms_per_pair.items():
+        speed[name]["cpu_ms_per_pair"] = cpu_ms
     metrics = _metrics_json(report, report_before, est.backend, speed, fps_system, learning, sequence, ctx.notes)
     metrics["frontend"] = {"pairs": int(est.vo_valid.size), "vo_valid_pairs": int(est.vo_valid.sum())}
     files["metrics"] = str(write_json_atomic(ctx.out_dir / "metrics.json", metrics))
@@ -499,48 +504,41 @@ def _build_vo(cfg: Config, sequence, posenet):
 
 
 def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_size: int = VO_BATCH):
-    """VO of every consecutive pair, frames read lazily (StereoVO.measure's loop, keeping the 1/4-resolution
-    network inputs when imperative learning will need them).
+    """VO of every consecutive pair, frames read lazily, keeping the 1/4-resolution network inputs when
+    imperative learning will need them. StereoVO.iter_batches overlaps the pose net of one batch with
+    the flow and disparity of the next (frontend.frontend_threads).
 
-    Returns (VOMeasurements with K = N - 1 pairs, stacked PairInputs [K, ...] or None, seconds spent
-    on {'inputs': resize + flow + disparity + edges, 'network': pose net + scale corrector}).
+    Returns (VOMeasurements with K = N - 1 pairs, stacked PairInputs [K, ...] or None,
+    StereoVO.timer.per_pair_ms: stage -> {'wall_ms', 'cpu_ms'} per pair).
     """
-    import torch
-
     from islam_gtsam.frontend.vo import PairInputs, VOMeasurements
 
     N = len(sequence)
     dt_s = np.diff(sequence.t_ns).astype(np.float64) * 1e-9
     vo.posenet.eval()
-    outputs, pending, kept = [], [], []
+    vo.timer.reset()
+    outputs, kept = [], []
     progress("vo", 0, N - 1)
-    frames = _vo_frames(sequence)
-    prev_left, prev_right = next(frames)
-    seconds = {"inputs": 0.0, "network": 0.0}
-    for k, (left, right) in enumerate(frames):
-        t0 = time.perf_counter()
-        pending.append(vo.pair_inputs(prev_left, left, prev_right))
-        seconds["inputs"] += time.perf_counter() - t0
-        prev_left, prev_right = left, right
-        if len(pending) == batch_size or k == N - 2:
-            k0 = k + 1 - len(pending)
-            t0 = time.perf_counter()
-            batch = PairInputs.stack(pending)
-            with torch.inference_mode():
-                out = vo.forward(batch, torch.as_tensor(dt_s[k0:k + 1]))
-            seconds["network"] += time.perf_counter() - t0
-            outputs.append((out.T_body.double().numpy(), out.valid.numpy().astype(bool), out.scale.double().numpy(),
-                            out.num_pixels.numpy(), out.rms_px.double().numpy()))
-            if keep_inputs:
-                kept.append(batch)
-            pending = []
-        progress("vo", k + 1, N - 1)
+    for k0, batch, out in vo.iter_batches(_counted(_vo_frames(sequence), lambda n: progress("vo", n - 1, N - 1)),
+                                          dt_s, batch_size):
+        outputs.append((out.T_body.double().numpy(), out.valid.numpy().astype(bool), out.scale.double().numpy(),
+                        out.num_pixels.numpy(), out.rms_px.double().numpy()))
+        if keep_inputs:
+            kept.append(batch)
+    progress("vo", N - 1, N - 1)
     T_vo, valid, scale, num_pixels, rms_px = (np.concatenate(parts) for parts in zip(*outputs))
     T_vo[~valid] = np.eye(4)  # never pass an unusable motion on, even with its flag
     if not valid.all():
         log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
     meas = VOMeasurements(dt_s, T_vo, valid, scale, num_pixels, rms_px)
-    return meas, (PairInputs.stack(kept) if keep_inputs else None), seconds
+    return meas, (PairInputs.stack(kept) if keep_inputs else None), vo.timer.per_pair_ms(N - 1)
+
+
+def _counted(items: Iterable, on_item: Callable[[int], None]) -> Iterator:
+    """Yield items, calling on_item(number of items so far) after each (max(0, ...) for the first)."""
+    for n, item in enumerate(items, start=1):
+        yield item
+        on_item(max(0, n - 1))
 
 
 def _vo_frames(sequence, prefetch: int = VO_PREFETCH) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:

@@ -119,6 +119,8 @@ def downsample_disparity(disparity_px: torch.Tensor, factor: int, min_valid_frac
     scale fit uses exactly the edge pixels. A block with fewer than min_valid_fraction valid
     pixels is NaN.
     """
+    if factor == 1:  # a block of one pixel: its own value (NaN stays NaN)
+        return disparity_px
     x = disparity_px[None] if disparity_px.ndim == 2 else disparity_px
     B, H, W = x.shape
     if H % factor or W % factor:
@@ -131,10 +133,11 @@ def downsample_disparity(disparity_px: torch.Tensor, factor: int, min_valid_frac
     return out[0] if disparity_px.ndim == 2 else out
 
 
-def make_disparity_estimator(name: str) -> DisparityEstimator:
-    """The estimator named by FrontendConfig.disparity ('sgbm'; 'learned' needs a module)."""
+def make_disparity_estimator(name: str, **sgbm_options) -> DisparityEstimator:
+    """The estimator named by FrontendConfig.disparity ('sgbm', with SGBMDisparity's keyword
+    arguments; 'learned' needs a module)."""
     if name == "sgbm":
-        return SGBMDisparity()
+        return SGBMDisparity(**sgbm_options)
     if name == "learned":
         raise IslamError("frontend.disparity 'learned' needs a stereo network; none is shipped yet, use 'sgbm'")
     raise IslamError(f"unknown disparity estimator '{name}'; use 'sgbm'")

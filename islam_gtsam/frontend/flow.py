@@ -15,6 +15,7 @@ from typing import Protocol, runtime_checkable
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from islam_gtsam.errors import IslamError
@@ -68,25 +69,63 @@ class DISFlow:
     Args:
         preset: 'ultrafast' | 'fast' | 'medium' (OpenCV's presets: accuracy vs speed).
         variational_iterations: refinement iterations (None = the preset's).
+        finest_scale: finest pyramid level DIS computes (0 = the input size; None = the preset's:
+            'medium' stops at 1/2 of its input, 'fast' / 'ultrafast' at 1/4) before upsampling the
+            flow to the input size. On images shrunk to 1/2 of the working size, 'medium' therefore
+            finishes on the 1/4 grid the pose network sees (`flow_on_grid`, FrontendConfig.flow_compute_scale).
     """
 
     _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
                 "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
                 "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
-    def __init__(self, preset: str = "medium", variational_iterations: int | None = None):
+    def __init__(self, preset: str = "medium", variational_iterations: int | None = None,
+                 finest_scale: int | None = None):
         if preset not in self._PRESETS:
             raise IslamError(f"unknown DIS preset '{preset}'; choose one of {', '.join(self._PRESETS)}")
+        if finest_scale is not None and finest_scale < 0:
+            raise IslamError(f"DIS finest_scale must be >= 0, got {finest_scale}")
         self.name = f"dis-{preset}"
         self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
         if variational_iterations is not None:
             self._dis.setVariationalRefinementIterations(int(variational_iterations))
+        if finest_scale is not None:
+            self._dis.setFinestScale(int(finest_scale))
 
     def estimate(self, img0, img1) -> torch.Tensor:
         a, b = to_gray_u8(img0), to_gray_u8(img1)
         _check_pair(a, b)
         flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
         return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
+
+
+def shrink(image_u8: np.ndarray, scale: int) -> np.ndarray:
+    """A uint8 image [H, W] shrunk by an integer factor -> [H / scale, W / scale] (block means, INTER_AREA)."""
+    if scale == 1:
+        return image_u8
+    H, W = image_u8.shape[:2]
+    if scale < 1 or H % scale or W % scale:
+        raise IslamError(f"image {W}x{H} cannot be shrunk by {scale}; use a working size divisible by it")
+    return cv2.resize(image_u8, (W // scale, H // scale), interpolation=cv2.INTER_AREA)
+
+
+def pool_flow(flow_px: torch.Tensor, pool: int) -> torch.Tensor:
+    """Flow [B, 2, H, W] (px) average-pooled by `pool` and rescaled to the pixels of the coarse grid."""
+    return flow_px if pool == 1 else F.avg_pool2d(flow_px, pool) / pool
+
+
+def flow_on_grid(estimator: FlowEstimator, img0: np.ndarray, img1: np.ndarray, factor: int = 4,
+                 compute_scale: int = 1) -> torch.Tensor:
+    """Flow of two working-size images on the 1/factor grid: [1, 2, H / factor, W / factor], px of that grid.
+
+    The estimator runs on the images shrunk by `compute_scale` (which must divide `factor`); its
+    flow is average-pooled to the grid. This is the chain of `StereoVO.pair_inputs` (which caches
+    the shrunk images per frame); a pose network trained on flow made elsewhere should use it.
+    """
+    if factor % compute_scale:
+        raise IslamError(f"flow compute scale {compute_scale} must divide the pose-net factor {factor}")
+    a, b = (shrink(to_gray_u8(x), compute_scale) for x in (img0, img1))
+    return pool_flow(estimator.estimate(a, b).float()[None], factor // compute_scale)
 
 
 def run_pair_module(module: nn.Module, img0, img1, device: torch.device,

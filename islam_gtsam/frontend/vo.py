@@ -2,9 +2,12 @@
 
 Per frame pair k, k+1 of a rectified stereo sequence:
 1. Both left images (and the right image of k) are resized to the working size (640 x 448 by
-   default); flow (left k -> left k+1) and disparity (left k vs right k) are estimated there.
-2. Flow, disparity and the Canny edge mask are brought to 1/4 resolution (`factor`); depth is
-   fx * b / d at that resolution.
+   default), each frame once (a frame's images are kept for the next pair). Flow (left k -> left
+   k+1), disparity (left k vs right k) and the Canny edges of left k are computed on the working
+   images shrunk by `flow_scale`, `disparity_scale`, `edge_scale` (1 = the working size), flow in
+   one thread while disparity and edges run in another (`threads` = 2; OpenCV releases the GIL).
+2. Flow, disparity and the edge mask are brought to 1/4 resolution (`factor`): flow average-pooled,
+   disparity a block median, edges max-pooled, values in 1/4-grid pixels; depth is fx * b / d there.
 3. The pose network sees the 1/4 flow and the intrinsics layer, and predicts the camera
    motion T_cam0k_cam0k+1 as (omega, unit t).
 4. The scale corrector fits s* with (R, tau) of the inverse motion T_cam0k+1_cam0k (the map of
@@ -14,13 +17,22 @@ Per frame pair k, k+1 of a rectified stereo sequence:
 Numbers are checked before they leave: finite, translation below `max_speed_m_s` * dt, rotation
 below `max_rotation_rad`; a pair failing any check (or the scale fit) gets vo_valid False and
 the identity motion, so the back-end uses an IMU-only edge for it.
+
+`StereoVO.timer` accumulates wall and thread-CPU seconds per stage (resize, flow, disparity,
+edges, pose net, scale); `iter_batches` overlaps the pose network of one batch with the flow and
+disparity of the next.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-from typing import Callable, Iterable
+import threading
+import time
+import weakref
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -29,9 +41,9 @@ import torch
 from islam_gtsam.data.sequence import PinholeCamera, Sequence
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.disparity import DisparityEstimator, disparity_to_depth, downsample_disparity
-from islam_gtsam.frontend.flow import FlowEstimator
+from islam_gtsam.frontend.flow import FlowEstimator, pool_flow, shrink
 from islam_gtsam.frontend.posenet import PoseNet, camera_to_body_motion, intrinsics_layer, invert_motion, motion_matrix
-from islam_gtsam.frontend.scale import downsample_flow, edge_mask, scale_mask, solve_scale
+from islam_gtsam.frontend.scale import edge_mask, scale_mask, solve_scale
 from islam_gtsam.frontend.torch_lie import so3_log
 
 log = logging.getLogger(__name__)
@@ -88,6 +100,76 @@ class VOMeasurements:
     rms_px: np.ndarray
 
 
+STAGES = ("resize", "flow", "disparity", "edges", "pose net", "scale")
+"""Stages timed by StereoVO.timer (resize: working-size and shrunk images, once per frame)."""
+
+
+@dataclass
+class StageClock:
+    """Accumulated wall and CPU seconds of one stage over `calls` calls covering `items` pairs.
+
+    cpu_s is the CPU time of the thread that ran the stage (time.thread_time), so stages running
+    concurrently in different threads are each charged their own work only.
+    """
+
+    wall_s: float = 0.0
+    cpu_s: float = 0.0
+    calls: int = 0
+    items: int = 0
+
+
+@dataclass
+class StageTimer:
+    """Thread-safe per-stage clocks: `with timer("flow"): ...`."""
+
+    clocks: dict[str, StageClock] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @contextmanager
+    def __call__(self, stage: str, items: int = 1):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        try:
+            yield
+        finally:
+            wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+            with self._lock:
+                clock = self.clocks.setdefault(stage, StageClock())
+                clock.wall_s += wall
+                clock.cpu_s += cpu
+                clock.calls += 1
+                clock.items += items
+
+    def reset(self) -> None:
+        with self._lock:
+            self.clocks.clear()
+
+    def per_pair_ms(self, pairs: int) -> dict[str, dict[str, float]]:
+        """stage -> {'wall_ms', 'cpu_ms'} per frame pair (over `pairs` pairs)."""
+        with self._lock:
+            return {name: {"wall_ms": 1e3 * c.wall_s / max(pairs, 1), "cpu_ms": 1e3 * c.cpu_s / max(pairs, 1)}
+                    for name, c in self.clocks.items()}
+
+
+class _FrameImages:
+    """One frame's left image at the working size and shrunk by each scale used, made once.
+
+    Matched by content (a private copy of the native image), so a caller that refills one buffer
+    in place never gets another frame's images.
+    """
+
+    def __init__(self, native: np.ndarray, working: np.ndarray):
+        self.native = np.array(native, copy=True)
+        self.images = {1: working}
+
+    def matches(self, native: np.ndarray) -> bool:
+        return self.native.shape == native.shape and np.array_equal(self.native, native)
+
+    def prepare(self, scales: Iterable[int]) -> None:
+        for scale in scales:
+            if scale not in self.images:
+                self.images[scale] = shrink(self.images[1], scale)
+
+
 def resize_to(image: np.ndarray, width: int, height: int) -> np.ndarray:
     """Resize a grayscale image to width x height (area filter when shrinking)."""
     if image.shape[:2] == (height, width):
@@ -116,6 +198,14 @@ class StereoVO:
         robust, robust_px: robust kernel of those steps and its width in working pixels.
             On real KITTI 06 (frames 12 -> 13, ground-truth direction) the plain closed form is
             15 % short (large-flow outliers dominate G), Cauchy 0.5-0.7 % (tests/frontend/test_scale.py).
+        flow_scale, disparity_scale, edge_scale: the flow, disparity and edge estimators see the
+            working images shrunk by these factors (each divides `factor`; 1 = the working size).
+            The disparity estimator's result is then in the pixels of its input. `build_vo` sets
+            them from FrontendConfig (2, 2, 2 by default); constructed directly they default to 1.
+        threads: 2 computes flow in the calling thread while disparity and edges run in a worker
+            (and `iter_batches` runs the pose network of one batch beside the next); 1 = sequential.
+            The numbers do not depend on it. One caller at a time: the instance keeps the last
+            two frames' images and its worker threads to itself.
     """
 
     def __init__(self, camera: PinholeCamera, baseline_m: float, T_body_cam0: np.ndarray,
@@ -123,10 +213,17 @@ class StereoVO:
                  working_size: tuple[int, int] = (640, 448), factor: int = 4,
                  min_disparity_px: float = 1.0, canny: tuple[int, int] = (50, 150),
                  min_pixels: int = 50, max_speed_m_s: float = 50.0, max_rotation_rad: float = 1.0,
-                 refine_iterations: int = 8, robust: str = "cauchy", robust_px: float = 1.0):
+                 refine_iterations: int = 8, robust: str = "cauchy", robust_px: float = 1.0,
+                 flow_scale: int = 1, disparity_scale: int = 1, edge_scale: int = 1, threads: int = 1):
         W, H = working_size
         if W % factor or H % factor:
             raise IslamError(f"working size {W}x{H} must be divisible by {factor}; change data.image_width_px/height_px")
+        for name, scale in (("flow", flow_scale), ("disparity", disparity_scale), ("edge", edge_scale)):
+            if scale < 1 or factor % scale:
+                raise IslamError(f"frontend.{name}_compute_scale {scale} must divide the pose-net factor {factor} "
+                                 "(use 1, 2 or 4)")
+        if threads < 1:
+            raise IslamError(f"frontend.frontend_threads must be >= 1, got {threads}")
         if baseline_m <= 0:
             raise IslamError(f"stereo baseline must be positive, got {baseline_m} m; check the calibration")
         self.camera_native = camera
@@ -142,32 +239,95 @@ class StereoVO:
         self.max_speed_m_s, self.max_rotation_rad = max_speed_m_s, max_rotation_rad
         self.refine_iterations = refine_iterations
         self.robust, self.robust_px_q = robust, float(robust_px) / factor
+        self.flow_scale, self.disparity_scale, self.edge_scale = int(flow_scale), int(disparity_scale), int(edge_scale)
+        self.threads = int(threads)
+        self.timer = StageTimer()
+        self._frames: list[_FrameImages] = []  # the last two frames seen (left k+1 of one pair is left k of the next)
+        self._workers: ThreadPoolExecutor | None = None
+
+    # ------------------------------------------------------------------ threads
+    def _pool(self) -> ThreadPoolExecutor:
+        """Two workers: the disparity + edges of a pair, and the pose network of a batch (iter_batches)."""
+        if self._workers is None:
+            self._workers = ThreadPoolExecutor(max_workers=2, thread_name_prefix="stereo-vo")
+            weakref.finalize(self, self._workers.shutdown, wait=False)
+        return self._workers
+
+    def close(self) -> None:
+        """Stop the worker threads (a later call starts them again)."""
+        if self._workers is not None:
+            self._workers.shutdown(wait=True)
+            self._workers = None
 
     # ------------------------------------------------------------------ inputs
-    def pair_inputs(self, left_k: np.ndarray, left_k1: np.ndarray, right_k: np.ndarray) -> PairInputs:
-        """Flow, disparity, depth, edges of one pair at 1/4 resolution (batch of 1)."""
+    def _frame(self, native: np.ndarray) -> _FrameImages:
+        for frame in self._frames:
+            if frame.matches(native):
+                return frame
         W, H = self.working_size
+        with self.timer("resize", 0):
+            frame = _FrameImages(native, resize_to(native, W, H))
+        self._frames = (self._frames + [frame])[-2:]
+        return frame
+
+    def pair_inputs(self, left_k: np.ndarray, left_k1: np.ndarray, right_k: np.ndarray) -> PairInputs:
+        """Flow, disparity, depth, edges of one pair at 1/4 resolution (batch of 1).
+
+        Images are native-size rectified uint8 [H, W]; a frame passed again (left k+1 of the
+        previous pair) reuses its resized images.
+        """
         native = (self.camera_native.height_px, self.camera_native.width_px)
         for name, img in (("left k", left_k), ("left k+1", left_k1), ("right k", right_k)):
             if np.shape(img)[:2] != native:
                 raise IslamError(f"{name} image is {np.shape(img)[1]}x{np.shape(img)[0]} but the calibration is for "
                                  f"{native[1]}x{native[0]}; give rectified frames at the calibrated size")
-        a, b, r = (resize_to(np.asarray(x), W, H) for x in (left_k, left_k1, right_k))
-        flow = self.flow.estimate(a, b).float()[None]  # [1, 2, H, W]
-        disp = self.disparity.estimate(a, r).float()  # [H, W]
-        h, w = H // self.factor, W // self.factor
-        flow_q = downsample_flow(flow, self.factor)
-        disp_q = downsample_disparity(disp, self.factor)[None]
+        W, H = self.working_size
+        frame_k, frame_k1 = self._frame(np.asarray(left_k)), self._frame(np.asarray(left_k1))
+        with self.timer("resize"):
+            frame_k.prepare({self.flow_scale, self.disparity_scale, self.edge_scale})
+            frame_k1.prepare({self.flow_scale})
+            right = shrink(resize_to(np.asarray(right_k), W, H), self.disparity_scale)
+        stereo_job = lambda: self._stereo_part(frame_k, right)  # noqa: E731
+        if self.threads > 1:
+            stereo: Future = self._pool().submit(stereo_job)
+            flow_q = self._flow_part(frame_k, frame_k1)
+            disp_q, edges = stereo.result()
+        else:
+            flow_q = self._flow_part(frame_k, frame_k1)
+            disp_q, edges = stereo_job()
         depth_q, _ = disparity_to_depth(disp_q, self.camera_q.fx, self.baseline_m)
-        edges = torch.from_numpy(edge_mask(a, (h, w), *self.canny))[None]
         K = torch.as_tensor(self.camera_q.K, dtype=torch.float32)[None]
         return PairInputs(flow_q, disp_q, depth_q, edges, K)
+
+    def _flow_part(self, frame_k: _FrameImages, frame_k1: _FrameImages) -> torch.Tensor:
+        """[1, 2, h, w] flow on the 1/4 grid, in its pixels (the chain of flow.flow_on_grid)."""
+        s = self.flow_scale
+        with self.timer("flow"):
+            flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s]).float()[None]
+            return pool_flow(flow, self.factor // s)
+
+    def _stereo_part(self, frame_k: _FrameImages, right: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """([1, h, w] disparity in 1/4-grid px, NaN invalid; [1, h, w] bool edges)."""
+        W, H = self.working_size
+        h, w = H // self.factor, W // self.factor
+        with self.timer("disparity"):
+            disp = self.disparity.estimate(frame_k.images[self.disparity_scale], right).float()
+            disp_q = downsample_disparity(disp, self.factor // self.disparity_scale)[None]
+        with self.timer("edges"):
+            edges = torch.from_numpy(edge_mask(frame_k.images[self.edge_scale], (h, w), *self.canny))[None]
+        return disp_q, edges
 
     # ------------------------------------------------------------------ differentiable core
     def forward(self, inputs: PairInputs, dt_s: torch.Tensor | None = None) -> VOOutput:
         """Pose net + scale corrector + body-frame conjugation on a batch (keeps gradients)."""
         B, _, h, w = inputs.flow.shape
-        omega, t_unit = self.posenet(inputs.flow, intrinsics_layer(inputs.K, h, w))
+        with self.timer("pose net", B):
+            omega, t_unit = self.posenet(inputs.flow, intrinsics_layer(inputs.K, h, w))
+        with self.timer("scale", B):
+            return self._scaled_motion(inputs, omega, t_unit, dt_s)
+
+    def _scaled_motion(self, inputs: PairInputs, omega: torch.Tensor, t_unit: torch.Tensor,
+                       dt_s: torch.Tensor | None) -> VOOutput:
         T_unit = motion_matrix(omega, t_unit)  # T_cam0k_cam0k+1 with |t| = 1
         T_inv = invert_motion(T_unit)  # T_cam0k+1_cam0k: X_k+1 = R X_k + tau (eq. 5)
         # the threshold is in working pixels; the disparity here is at 1/factor of that
@@ -198,19 +358,10 @@ class StereoVO:
             raise IslamError(f"sequence {sequence.name} has {N} frame(s); VO needs at least 2")
         dt_all = np.diff(sequence.t_ns).astype(np.float64) * 1e-9
         self.posenet.eval()
-        chunks: list[VOOutput] = []
-        pending: list[PairInputs] = []
-        ks = range(N - 1)
-        prev_left, prev_right = sequence.stereo(0)
-        for k in (progress(ks) if progress else ks):
-            left, right = sequence.stereo(k + 1)
-            pending.append(self.pair_inputs(prev_left, left, prev_right))
-            prev_left, prev_right = left, right
-            if len(pending) == batch_size or k == N - 2:
-                k0 = k + 1 - len(pending)
-                with torch.inference_mode():
-                    chunks.append(self.forward(PairInputs.stack(pending), torch.as_tensor(dt_all[k0:k + 1])))
-                pending = []
+        frames = ((left, right) for _, left, right in sequence.frames(prefetch=2))
+        if progress is not None:
+            frames = _with_progress(frames, progress, N)
+        chunks = [out for _, _, out in self.iter_batches(frames, dt_all, batch_size)]
         out = {f: torch.cat([getattr(c, f) for c in chunks], 0) for f in ("T_body", "valid", "scale", "num_pixels", "rms_px")}
         T_vo = out["T_body"].double().numpy()
         valid = out["valid"].numpy().astype(bool)
@@ -219,6 +370,73 @@ class StereoVO:
             log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
         return VOMeasurements(dt_all, T_vo, valid, out["scale"].double().numpy(),
                               out["num_pixels"].numpy(), out["rms_px"].double().numpy())
+
+    def iter_batches(self, frames: Iterable[tuple[np.ndarray, np.ndarray | None]], dt_s: np.ndarray,
+                     batch_size: int = 16) -> Iterator[tuple[int, PairInputs, VOOutput]]:
+        """(k0, inputs [B, ...], outputs) per batch of consecutive pairs k0 .. k0 + B - 1, in order.
+
+        frames: (left, right) of frames 0 .. N-1 (the last right image is not used and may be None);
+        dt_s: [N - 1] frame intervals. The outputs carry no autograd graph (inference mode). With
+        threads > 1 the pose network and scale fit of one batch run in a worker thread while the
+        flow and disparity of the next batch are computed, so neither core idles on the network.
+        """
+        frames = iter(frames)
+        try:
+            prev_left, prev_right = next(frames)
+        except StopIteration:
+            return
+        pending: list[PairInputs] = []
+        running: tuple[int, PairInputs, Future] | None = None
+        k = -1
+        for k, (left, right) in enumerate(frames):
+            pending.append(self.pair_inputs(prev_left, left, prev_right))
+            prev_left, prev_right = left, right
+            if len(pending) < batch_size:
+                continue
+            if running is not None:
+                yield running[0], running[1], running[2].result()
+            running = self._submit_network(k + 1 - len(pending), PairInputs.stack(pending), dt_s)
+            pending = []
+        if running is not None:
+            yield running[0], running[1], running[2].result()
+        if pending:
+            k0 = k + 1 - len(pending)
+            batch = PairInputs.stack(pending)
+            yield k0, batch, self._network(batch, dt_s[k0:k0 + len(pending)])
+
+    def _network(self, batch: PairInputs, dt_s: np.ndarray) -> VOOutput:
+        with torch.inference_mode():  # thread-local: entered in the thread that runs it
+            return self.forward(batch, torch.as_tensor(dt_s))
+
+    def _submit_network(self, k0: int, batch: PairInputs, dt_s: np.ndarray) -> tuple[int, PairInputs, Future]:
+        dt = dt_s[k0:k0 + batch.flow.shape[0]]
+        if self.threads > 1:
+            return k0, batch, self._pool().submit(self._network, batch, dt)
+        done: Future = Future()
+        done.set_result(self._network(batch, dt))
+        return k0, batch, done
+
+
+def _with_progress(frames: Iterator, progress: Callable[[Iterable], Iterable], n_frames: int) -> Iterator:
+    """Frames, advancing `progress` (a tqdm-like wrapper over the pair indices) once per pair."""
+    ticks = iter(progress(range(n_frames - 1)))
+    for i, frame in enumerate(frames):
+        if i > 0:
+            next(ticks, None)
+        yield frame
+    next(ticks, None)  # let a tqdm-like wrapper close
+
+
+AUTO_SHRINK_MIN_WIDTH_PX = 480
+
+
+def auto_compute_scale(scale: int, working_width_px: int) -> int:
+    """A configured compute scale, with 0 (auto) resolved: shrink by 2 only from a working width of
+    480 px; smaller images lose too many edge pixels and too much flow detail (measured: at 160 x 64
+    half of a smoke sequence's pairs fell below the scale fit's 50 edge pixels)."""
+    if scale:
+        return int(scale)
+    return 2 if working_width_px >= AUTO_SHRINK_MIN_WIDTH_PX else 1
 
 
 def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | None = None,
@@ -230,11 +448,20 @@ def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | No
     fe = cfg.frontend
     if flow is None:
         flow = DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)
-    disparity = disparity or make_disparity_estimator(fe.disparity)
+    if disparity is None:
+        # the VO shrinks the images itself (disparity_compute_scale): SGBM matches what it is given
+        options = {"max_disparity_px": max(16, fe.sgbm_max_disparity_px // fe.disparity_compute_scale),
+                   "mode": fe.sgbm_mode, "downscale": 1} if fe.disparity == "sgbm" else {}
+        disparity = make_disparity_estimator(fe.disparity, **options)
     factor = 4
+    width_px = cfg.data.image_width_px
     return StereoVO(sequence.camera, sequence.baseline_m, sequence.T_body_cam0, flow, disparity, posenet,
                     working_size=(cfg.data.image_width_px, cfg.data.image_height_px), factor=factor,
                     min_disparity_px=fe.scale_min_disparity_px, canny=(fe.scale_canny_low, fe.scale_canny_high),
                     min_pixels=fe.scale_min_pixels, max_speed_m_s=fe.vo_max_speed_m_s,
                     max_rotation_rad=fe.vo_max_rotation_rad, refine_iterations=fe.scale_refine_iterations,
-                    robust=fe.scale_robust, robust_px=fe.scale_robust_px)
+                    robust=fe.scale_robust, robust_px=fe.scale_robust_px,
+                    flow_scale=auto_compute_scale(fe.flow_compute_scale, width_px),
+                    disparity_scale=fe.disparity_compute_scale,
+                    edge_scale=auto_compute_scale(fe.edge_compute_scale, width_px),
+                    threads=fe.frontend_threads)

@@ -138,3 +138,77 @@ def test_user_errors_are_one_line_islam_errors():
         make_disparity_estimator("bm")
     with pytest.raises(IslamError, match="odd"):
         SGBMDisparity(block_size=4)
+
+
+# ---------------------------------------------------------------- reduced-resolution chain (issue 6, section 4)
+def test_shrink_is_a_block_mean_and_rejects_indivisible_sizes():
+    from islam_gtsam.frontend.flow import shrink
+
+    img = _texture(64, 96, seed=3)
+    small = shrink(img, 2)
+    ref = img.reshape(32, 2, 48, 2).astype(np.float64).mean(axis=(1, 3))
+    assert small.shape == (32, 48) and small.dtype == np.uint8
+    assert np.abs(small.astype(np.float64) - ref).max() <= 0.5 + 1e-9  # rounding of the exact mean only
+    assert shrink(img, 1) is img
+    with pytest.raises(IslamError, match="cannot be shrunk"):
+        shrink(_texture(63, 96), 2)
+
+
+@pytest.mark.parametrize("compute_scale", [1, 2, 4])
+def test_flow_on_grid_recovers_a_known_shift_in_quarter_pixels(compute_scale):
+    """DIS on the working images shrunk by 1, 2 or 4, pooled to the 1/4 grid: the same motion in 1/4 px."""
+    from islam_gtsam.frontend.flow import flow_on_grid
+
+    img0 = _texture(seed=4)
+    img1 = _shift(img0, 6.0, -2.8)
+    q = flow_on_grid(DISFlow("medium"), img0, img1, factor=4, compute_scale=compute_scale)
+    assert q.shape == (1, 2, 112, 160) and q.dtype == torch.float32
+    inner = q[0, :, 12:-12, 12:-12]
+    assert float(inner[0].median()) == pytest.approx(6.0 / 4, abs=0.03)
+    assert float(inner[1].median()) == pytest.approx(-2.8 / 4, abs=0.03)
+    with pytest.raises(IslamError, match="divide"):
+        flow_on_grid(DISFlow("medium"), img0, img1, factor=4, compute_scale=3)
+
+
+def test_dis_finest_scale_is_applied_and_checked():
+    img0 = _texture(seed=5)
+    img1 = _shift(img0, 2.5, 1.0)
+    full = DISFlow("medium", finest_scale=0).estimate(img0, img1)
+    coarse = DISFlow("medium", finest_scale=3).estimate(img0, img1)
+    assert full.shape == coarse.shape == (2, 448, 640)
+    # both find the motion; stopping at 1/8 of the input gives a visibly different (coarser) field
+    for flow in (full, coarse):
+        assert float(flow[0, 40:-40, 40:-40].median()) == pytest.approx(2.5, abs=0.1)
+    assert float((full - coarse).abs().mean()) > 1e-3
+    with pytest.raises(IslamError, match="finest_scale"):
+        DISFlow("medium", finest_scale=-1)
+
+
+def test_sgbm_on_shrunk_images_reproduces_the_old_half_size_matching_exactly():
+    """The VO now shrinks the images itself (disparity_compute_scale = 2) and SGBM matches what it is
+    given; the old path (SGBMDisparity(downscale=2) on the working images, upsampled, pooled by 4)
+    gives the very same 1/4-grid disparity."""
+    from islam_gtsam.frontend.flow import shrink
+
+    left = _texture(seed=6)
+    right = _shift(left, -18.5, 0.0)
+    old = downsample_disparity(SGBMDisparity(max_disparity_px=128, downscale=2).estimate(left, right), 4)
+    new_px = SGBMDisparity(max_disparity_px=64, downscale=1).estimate(shrink(left, 2), shrink(right, 2))
+    new = downsample_disparity(new_px, 2)
+    assert new.shape == old.shape == (112, 160)
+    assert torch.equal(torch.isnan(old), torch.isnan(new))
+    assert torch.allclose(old[~torch.isnan(old)], new[~torch.isnan(new)])
+    assert float(new[10:-10, 50:-10].nanmedian()) == pytest.approx(18.5 / 4, abs=0.1)
+    assert downsample_disparity(new, 1) is new  # a factor of 1 is the grid itself
+
+
+def test_sgbm_3way_at_half_size_recovers_a_known_disparity():
+    from islam_gtsam.frontend.flow import shrink
+
+    left = _texture(seed=7)
+    right = _shift(left, -22.0, 0.0)
+    est = make_disparity_estimator("sgbm", max_disparity_px=64, mode="3way", downscale=1)
+    q = downsample_disparity(est.estimate(shrink(left, 2), shrink(right, 2)), 2)
+    inner = q[10:-10, 50:-10]
+    assert torch.isfinite(inner).float().mean() > 0.95
+    assert float(inner.nanmedian()) == pytest.approx(22.0 / 4, abs=0.06)

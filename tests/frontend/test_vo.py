@@ -62,17 +62,18 @@ def test_stereo_vo_on_real_kitti06_pair(real_data):
     T_c = invert_se3(T_wc[12]) @ T_wc[13]  # camera motion 12 -> 13 (1.19 m)
     # frame 13's right image is not needed for the pair 12 -> 13 (stereo of frame k only)
     seq = _sequence([(img["12"], img["12-R"]), (img["13"], img["13"])], [0, 103_000_000])
-    vo = build_vo(load_config(), seq, OraclePose(T_c[None]),
-                  flow=DISFlow("medium"), disparity=SGBMDisparity())
+    # the configured defaults (flow, stereo and edges on 320x224, two threads); measured -2.2 % on
+    # this pair, the full-resolution path -0.5 % (test below; docs/frontend.md, speed section)
+    vo = build_vo(load_config(), seq, OraclePose(T_c[None]))
     meas = vo.measure(seq)
     assert meas.T_vo.shape == (1, 4, 4) and meas.T_vo.dtype == np.float64
     assert meas.vo_valid.all()
     truth_body = T_BODY_CAM0 @ T_c @ invert_se3(T_BODY_CAM0)
     assert np.allclose(meas.T_vo[0, :3, :3], truth_body[:3, :3], atol=1e-5)
     true_len = np.linalg.norm(T_c[:3, 3])
-    assert abs(meas.scale[0] - true_len) / true_len < 0.02
+    assert abs(meas.scale[0] - true_len) / true_len < 0.04
     # the body-frame translation is the conjugated camera translation at the stereo scale
-    assert np.linalg.norm(meas.T_vo[0, :3, 3] - truth_body[:3, 3]) < 0.03 * true_len + 0.03 * np.linalg.norm(
+    assert np.linalg.norm(meas.T_vo[0, :3, 3] - truth_body[:3, 3]) < 0.05 * true_len + 0.05 * np.linalg.norm(
         T_BODY_CAM0[:3, 3])
     assert meas.num_pixels[0] > 1000 and 0 < meas.rms_px[0] < 5
 
@@ -148,3 +149,108 @@ def test_frontend_never_imports_gtsam():
     code = ("import sys, islam_gtsam.frontend.vo, islam_gtsam.frontend.imu, islam_gtsam.frontend.scale; "
             "sys.exit(1 if 'gtsam' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+# ---------------------------------------------------------------- reduced resolution, threads, frame reuse
+OLD_FRONTEND = {"frontend.flow_compute_scale": 1, "frontend.disparity_compute_scale": 2, "frontend.sgbm_mode": "sgbm",
+                "frontend.edge_compute_scale": 1, "frontend.frontend_threads": 1}
+
+
+@pytest.mark.data
+def test_full_resolution_path_stays_selectable_and_accurate(real_data):
+    """The pre-issue-6 front-end (flow at 640x448, SGBM at 320x224, Canny at 640x448, sequential) through
+    config overrides: on the real pair 12 -> 13 its stereo scale is within 1 % (measured -0.5 %)."""
+    T_wc, img = _kitti(real_data)
+    T_c = invert_se3(T_wc[12]) @ T_wc[13]
+    seq = _sequence([(img["12"], img["12-R"]), (img["13"], img["13"])], [0, 103_000_000])
+    vo = build_vo(load_config(None, OLD_FRONTEND), seq, OraclePose(T_c[None]))
+    assert (vo.flow_scale, vo.disparity_scale, vo.edge_scale, vo.threads) == (1, 2, 1, 1)
+    meas = vo.measure(seq)
+    true_len = np.linalg.norm(T_c[:3, 3])
+    assert meas.vo_valid.all() and abs(meas.scale[0] - true_len) / true_len < 0.01
+
+
+def _textured_sequence(n=5, h=370, w=1226, step_px=3.0, disparity_px=20.0):
+    """n frames of a random texture translating left by step_px per frame, with a constant disparity."""
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.random((h, w + 200)).astype(np.float32), (0, 0), 2.0)
+    base = ((base - base.min()) / (base.max() - base.min()) * 255).astype(np.uint8)
+
+    def at(offset):
+        M = np.float32([[1, 0, -offset], [0, 1, 0]])
+        return cv2.warpAffine(base, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+    frames = [(at(50 + k * step_px), at(50 + k * step_px + disparity_px)) for k in range(n)]
+    return _sequence(frames, np.arange(n) * 100_000_000)
+
+
+def test_threads_and_pipelined_batches_give_the_same_numbers_as_sequential():
+    """frontend_threads 2 (flow beside disparity + edges, pose net beside the next batch) is a schedule,
+    not an approximation: identical measurements to the sequential run, batches of 2 over 5 frames
+    (two full batches and a remainder)."""
+    seq = _textured_sequence()
+    results, ticks = [], []
+
+    def progress(pairs):  # a tqdm-like wrapper: measure advances it once per pair
+        for i in pairs:
+            ticks.append(i)
+            yield i
+
+    for threads in (1, 2):
+        cfg = load_config(None, {"frontend.frontend_threads": threads})
+        vo = build_vo(cfg, seq, PoseNet())
+        results.append(vo.measure(seq, batch_size=2, progress=progress if threads == 2 else None))
+        vo.close()
+    assert ticks == [0, 1, 2, 3]
+    a, b = results
+    assert a.T_vo.shape == (4, 4, 4)
+    for field in ("T_vo", "vo_valid", "scale", "num_pixels", "rms_px"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+
+
+def test_each_frame_is_resized_once_and_a_refilled_buffer_is_not_mistaken(monkeypatch):
+    import islam_gtsam.frontend.vo as vo_module
+
+    calls = []
+    real = vo_module.resize_to
+    monkeypatch.setattr(vo_module, "resize_to", lambda img, w, h: calls.append(img.shape) or real(img, w, h))
+    seq = _textured_sequence(n=4)
+    vo = build_vo(load_config(), seq, PoseNet())
+    vo.measure(seq, batch_size=16)
+    assert len(calls) == 4 + 3  # every left image once, the right image of each pair's first frame once
+    # a reader that refills one buffer in place: left k of each pair arrives in the same array object,
+    # so a cache keyed by identity would hand pair 1 the images of frame 0; content decides instead
+    frames = [seq.stereo(k) for k in range(3)]
+    fresh = [vo.pair_inputs(frames[k][0], frames[k + 1][0], frames[k][1]) for k in range(2)]
+    buf = np.empty_like(frames[0][0])
+    for k in range(2):
+        buf[...] = frames[k][0]
+        refilled = vo.pair_inputs(buf, frames[k + 1][0].copy(), frames[k][1])
+        assert torch.equal(refilled.flow, fresh[k].flow) and torch.equal(refilled.edges, fresh[k].edges)
+    vo.close()
+
+
+def test_reduced_resolution_inputs_are_on_the_quarter_grid_in_its_pixels():
+    """Default chain on a pure image translation of 3 px per frame and a 20 px disparity (working px
+    of the 1226-wide native frames resized to 640): flow and disparity on the 160x112 grid in its pixels."""
+    seq = _textured_sequence(n=2)
+    vo = build_vo(load_config(), seq, PoseNet())
+    (left0, right0), (left1, _) = seq.stereo(0), seq.stereo(1)
+    inputs = vo.pair_inputs(left0, left1, right0)
+    sx = 640 / 1226 / 4  # native px -> 1/4-grid px
+    assert inputs.flow.shape == (1, 2, 112, 160) and inputs.disparity.shape == (1, 112, 160)
+    inner = (slice(10, -10), slice(20, -10))
+    assert float(inputs.flow[0, 0][inner].median()) == pytest.approx(-3.0 * sx, abs=0.03)
+    assert float(inputs.flow[0, 1][inner].median()) == pytest.approx(0.0, abs=0.03)
+    assert float(inputs.disparity[0][inner].nanmedian()) == pytest.approx(20.0 * sx, abs=0.08)
+    stages = vo.timer.per_pair_ms(1)
+    assert {"resize", "flow", "disparity", "edges"} <= set(stages)
+    assert all(v["wall_ms"] >= 0 and v["cpu_ms"] >= 0 for v in stages.values())
+    vo.close()
+
+
+def test_compute_scales_that_do_not_divide_the_grid_are_user_errors():
+    with pytest.raises(IslamError, match="divide"):
+        StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), flow_scale=3)
+    with pytest.raises(IslamError, match="threads"):
+        StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), threads=0)
