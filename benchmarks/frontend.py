@@ -12,7 +12,8 @@ with EuRoC ADIS16448 noise and random initial biases):
 - per-pair errors of the pose net (rotation, translation direction) and of the stereo scale,
   both with the pose net's (R, t) and with the ground-truth (R, t) (the scale corrector alone);
 - frame rates of flow, disparity, pose net, scale corrector and IMU module on these sequences.
-Part 2, the real KITTI 06 frames of shared/data (pairs 12->13 and 435->436, the right image of 12):
+Part 2, the real KITTI 06 frames of shared/data (pairs 12->13 and 435->436, the right image of 12),
+at the default 640x448 working size and at 640x192 (KITTI's aspect, as tests/test_pipeline.py runs it):
 relative-pose errors of (a) the pose net + scale corrector and (b) the ground-truth rotation
 and direction + scale corrector, against the KITTI ground truth. Only frame 12 has a right image,
 so the stereo scale exists for 12->13 only; 435->436 gets rotation and direction errors.
@@ -21,7 +22,8 @@ Networks: the shipped checkpoints (islam_gtsam/checkpoints/posenet.pt, imu_denoi
 present, else the untrained models (the table says which). Renders are cached in --cache.
 
 Usage:
-    .venv/bin/python benchmarks/frontend.py [--quick] [--cache DIR] [--json out.json]
+    .venv/bin/python benchmarks/frontend.py [--quick] [--cache DIR] [--json out.json] [--posenet CKPT] [--kitti-only]
+        [--untrained-denoiser]
 Timings on a shared machine are noisy: report the command, the load and the machine with them.
 """
 
@@ -146,10 +148,11 @@ def render_cached(spec: SynthSpec, cache: Path, quick: bool, seed: int = 0) -> P
     return synthesize(out, sim, seed)  # resumes an interrupted render of the same settings
 
 
-def load_networks(cfg):
+def load_networks(cfg, untrained_denoiser: bool = False):
     """(posenet, denoiser, posenet source, denoiser source): shipped checkpoints, else untrained models.
 
-    The pipeline's own loader, so the benchmark runs exactly the models `islam-gtsam run` would.
+    The pipeline's own loader, so the benchmark runs exactly the models `islam-gtsam run` would;
+    untrained_denoiser skips the denoiser checkpoint (e.g. while it is being retrained).
     """
     from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
     from islam_gtsam.frontend.posenet import PoseNet
@@ -157,8 +160,11 @@ def load_networks(cfg):
 
     posenet, pose_src = _load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**_posenet_kwargs(c)))
     prior = _denoiser_prior(cfg)
-    denoiser, den_src = _load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
-                                    lambda c: ImuDenoiser(**{**prior, **c}))
+    if untrained_denoiser:
+        denoiser, den_src = ImuDenoiser(**prior), "untrained (--untrained-denoiser)"
+    else:
+        denoiser, den_src = _load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
+                                        lambda c: ImuDenoiser(**{**prior, **c}))
     return posenet.eval(), denoiser.eval(), _short(pose_src), _short(den_src)
 
 
@@ -341,18 +347,22 @@ def synthetic_benchmark(spec: SynthSpec, root: Path, posenet, denoiser, denoiser
 
 
 # ------------------------------------------------------------------------------------------ part 2
-def kitti_pair_errors(posenet, flow_preset: str | None = None) -> list[tuple[str, str, str]]:
+def kitti_pair_errors(posenet, flow_preset: str | None = None,
+                      working_size: tuple[int, int] | None = None) -> list[tuple[str, str, str]]:
     """Relative-pose errors on the real KITTI 06 pairs (see the module docstring); rows (pair, method, errors)."""
     rows = []
-    for r in kitti_real_pairs(posenet, flow_preset):
+    for r in kitti_real_pairs(posenet, flow_preset, working_size=working_size):
         length = f"length {r['len_pct']:+.1f} %" if r["len_pct"] is not None else f"length n/a ({r['len_note']})"
         errs = f"rotation {r['rot_deg']:.3f} deg, direction {r['dir_deg']:.2f} deg, {length}"
         rows.append((f"{r['pair'][0]}->{r['pair'][1]}", r["method"], errs))
     return rows
 
 
-def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (435, 436))) -> list[dict]:
+def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (435, 436)),
+                     working_size: tuple[int, int] | None = None) -> list[dict]:
     """For each pair: the pose net + scale, the ground-truth (R, direction) + scale, and the untrained prior.
+
+    working_size (width, height) overrides the config's (640 x 448; 640 x 192 keeps KITTI's aspect).
 
     Pairs whose first frame has a right image go through the whole VO (`StereoVO.forward`); others get
     the pose net on the flow alone (rotation and direction; no stereo, so no scale).
@@ -360,13 +370,15 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
     from islam_gtsam.frontend.posenet import intrinsics_layer, invert_motion, motion_matrix
-    from islam_gtsam.frontend.scale import downsample_flow, scale_mask, solve_scale
+    from islam_gtsam.frontend.flow import flow_on_grid
+    from islam_gtsam.frontend.scale import scale_mask, solve_scale
     from islam_gtsam.frontend.torch_lie import so3_exp, so3_log
     from islam_gtsam.frontend.vo import PairInputs, build_vo, resize_to
     from islam_gtsam.geometry.lie import invert_se3
     from islam_gtsam.paths import data_root
 
-    cfg = load_config("kitti")
+    cfg = load_config("kitti") if working_size is None else load_config(
+        "kitti", {"data.image_width_px": working_size[0], "data.image_height_px": working_size[1]})
     if flow_preset:
         cfg = dataclasses.replace(cfg, frontend=dataclasses.replace(cfg.frontend, flow_dis_preset=flow_preset))
     seq = open_sequence(data_root() / "kitti" / "06_frames", cfg.data)
@@ -405,8 +417,9 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
                 s_gt_rot = stereo_scale(R_true, t_unit[0])
                 s_gt_dir = stereo_scale(R_net, t_true_unit)
             else:
-                flow = vo.flow.estimate(resize_to(left_a, W, H), resize_to(left_b, W, H)).float()[None]
-                flow_q = downsample_flow(flow, vo.factor)
+                # the chain of StereoVO.pair_inputs: flow on the shrunk images, pooled to the 1/4 grid
+                flow_q = flow_on_grid(vo.flow, resize_to(left_a, W, H), resize_to(left_b, W, H), vo.factor,
+                                      vo.flow_scale)
                 K = torch.as_tensor(vo.camera_q.K, dtype=torch.float32)[None]
                 omega, t_unit = posenet(flow_q, intrinsics_layer(K, *flow_q.shape[-2:]))
                 s_net = s_gt = s_gt_rot = s_gt_dir = None
@@ -446,6 +459,9 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"render cache (default {DEFAULT_CACHE})")
     parser.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1: shared cores)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows (and provenance) here")
+    parser.add_argument("--posenet", type=Path, default=None, help="pose-net checkpoint (default: the shipped one)")
+    parser.add_argument("--kitti-only", action="store_true", help="only part 2, the real KITTI 06 pairs")
+    parser.add_argument("--untrained-denoiser", action="store_true", help="do not load the denoiser checkpoint")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
@@ -454,13 +470,17 @@ def main() -> None:
     from islam_gtsam.errors import IslamError
 
     try:
-        posenet, denoiser, pose_src, den_src = load_networks(load_config("synthetic"))
+        overrides = {"frontend.pose_checkpoint": str(args.posenet)} if args.posenet else {}
+        posenet, denoiser, pose_src, den_src = load_networks(load_config("synthetic", overrides),
+                                                             args.untrained_denoiser)
         rows: list[tuple[str, str, str]] = []
-        for spec in SYNTH:
+        for spec in () if args.kitti_only else SYNTH:
             root = render_cached(spec, args.cache, args.quick)
             result = synthetic_benchmark(spec, root, posenet, denoiser, den_src)
             rows += [(spec.name, k, v) for k, v in result.rows]
-        rows += [(f"KITTI 06 real {pair}", method, errs) for pair, method, errs in kitti_pair_errors(posenet)]
+        for size in ((640, 448), (640, 192)):  # the default working size, and KITTI's aspect kept
+            rows += [(f"KITTI 06 real {pair} at {size[0]}x{size[1]}", method, errs)
+                     for pair, method, errs in kitti_pair_errors(posenet, working_size=size)]
     except IslamError as exc:
         raise SystemExit(f"error: {exc}") from None
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

@@ -407,14 +407,11 @@ def test_real_kitti_pair_vo_only(real_data, tmp_path):
     T_gt = seq.groundtruth_at_frames().T_world_body
     step_gt = np.linalg.norm(T_gt[1, :3, 3] - T_gt[0, :3, 3])
     step_vo = np.linalg.norm(result.trajectories["VO"][1, :3, 3] - result.trajectories["VO"][0, :3, 3])
-    # With the shipped pose net this pair measures -22 % (its 0.4 deg rotation error biases the
-    # stereo scale: docs/frontend.md); the scale corrector alone, fed the true rotation and
-    # direction, is within 0.5 % (tests/frontend/test_kitti_real_pairs.py). Guard what we have,
-    # and mark the 3 % target as the known gap until the pose net is better.
+    # The scale corrector alone, fed the true rotation and direction, is within 0.5 %
+    # (tests/frontend/test_kitti_real_pairs.py); the kitti preset computes the flow at the full
+    # working size, where the shipped pose net (with its epipolar refinement) gives -0.6 %.
     rel_err = abs(step_vo - step_gt) / step_gt
-    assert rel_err < 0.3, f"VO step {step_vo:.3f} m vs ground truth {step_gt:.3f} m"
-    if rel_err > 0.03:
-        pytest.xfail(f"pose-net rotation error: VO step {100 * (step_vo / step_gt - 1):+.1f} % (target 3 %)")
+    assert rel_err < 0.03, f"VO step {step_vo:.3f} m vs ground truth {step_gt:.3f} m ({100 * (step_vo / step_gt - 1):+.1f} %)"
 
 
 def test_models_come_from_config_then_shipped_then_untrained(tmp_path, monkeypatch):

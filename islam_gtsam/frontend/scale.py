@@ -84,7 +84,7 @@ def _rows(flow, depth, K, R, tau):
 def solve_scale(flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
                 R: torch.Tensor, tau: torch.Tensor, min_pixels: int = 20, fallback: float = 0.0,
                 refine_iterations: int = 0, robust: RobustKernel = "none", robust_scale_px: float = 1.0,
-                rel_eps: float = 1e-9) -> ScaleResult:
+                rel_eps: float = 1e-9, allow_negative: bool = False) -> ScaleResult:
     """Optimal scale s* of eq. 9 for a batch of frame pairs.
 
     Args:
@@ -102,6 +102,8 @@ def solve_scale(flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K: 
             dominate the fit, since G grows with the flow.
         robust_scale_px: kernel width in pixels of this resolution.
         rel_eps: G^T G below rel_eps * sum over kept pixels of |alpha|^2 counts as degenerate.
+        allow_negative: a negative s* is valid (the motion is along -tau: the stereo depth settles
+            the sign that monocular flow leaves open); otherwise it flags the pair.
     """
     _check_inputs(flow, depth, mask, K, R, tau)
     B = flow.shape[0]
@@ -116,7 +118,8 @@ def solve_scale(flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K: 
         s = _gauss_newton_step(s, alpha, beta, target, keep, robust, robust_scale_px)
     gtg = (weight * G * G).sum((1, 2))
     scale_ref = (weight.sum((1, 2)) * (alpha * alpha).sum(-1)).clamp_min(torch.finfo(flow.dtype).tiny)
-    valid = (n >= min_pixels) & (gtg > rel_eps * scale_ref) & torch.isfinite(s) & (s > 0)
+    signed_ok = (s != 0) if allow_negative else (s > 0)
+    valid = (n >= min_pixels) & (gtg > rel_eps * scale_ref) & torch.isfinite(s) & signed_ok
     s_out = torch.where(valid, s, torch.full_like(s, fallback))
     rms = _reprojection_rms(s_out, alpha, beta, target, keep, valid)
     return ScaleResult(s_out, valid, n.long(), rms)

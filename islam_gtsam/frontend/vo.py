@@ -334,11 +334,15 @@ class StereoVO:
         mask = scale_mask(inputs.edges, inputs.disparity, self.min_disparity_px / self.factor)
         res = solve_scale(inputs.flow, inputs.depth, mask, inputs.K, T_inv[:, :3, :3], T_inv[:, :3, 3],
                           min_pixels=self.min_pixels, fallback=0.0, refine_iterations=self.refine_iterations,
-                          robust=self.robust, robust_scale_px=self.robust_px_q)
+                          robust=self.robust, robust_scale_px=self.robust_px_q, allow_negative=True)
+        # a negative s* says the camera moved along -t_unit: flow alone cannot tell the sign of a
+        # small translation, the stereo depth can
         T_cam = motion_matrix(omega, res.s[:, None] * t_unit)
+        sign = torch.where(res.s < 0, -torch.ones_like(res.s), torch.ones_like(res.s))
+        t_unit, scale = sign[:, None] * t_unit, sign * res.s
         T_body = camera_to_body_motion(T_cam, torch.as_tensor(self.T_body_cam0, dtype=T_cam.dtype))
-        valid = res.valid & self._plausible(omega, res.s, T_body, dt_s)
-        return VOOutput(T_cam, T_body, omega, t_unit, res.s, valid, res.num_pixels, res.rms_px)
+        valid = res.valid & self._plausible(omega, scale, T_body, dt_s)
+        return VOOutput(T_cam, T_body, omega, t_unit, scale, valid, res.num_pixels, res.rms_px)
 
     def _plausible(self, omega, s, T_body, dt_s) -> torch.Tensor:
         with torch.no_grad():

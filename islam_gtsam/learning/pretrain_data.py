@@ -12,8 +12,9 @@ Two kinds of flow input, both at 1/4 of the working resolution (what `StereoVO` 
   (points at infinity, sky, take the rotation-only flow), degraded by `degrade_flow` to look like
   DIS: smoothing across motion boundaries, correlated and white noise, blobs of outliers.
   Cheap (one small render per pair).
-- 'dis': both views rendered at the working resolution, OpenCV DIS between them, average-pooled
-  by 4 exactly as `StereoVO.pair_inputs` does. Expensive (two full renders per pair).
+- 'dis': both views rendered at the working resolution, the configured flow estimator (OpenCV DIS)
+  between them through `flow.flow_on_grid`, the chain of `StereoVO.pair_inputs` (the images shrunk
+  by FrontendConfig.flow_compute_scale, the flow pooled to the 1/4 grid). Expensive (two renders).
 
 Label: the camera motion T_cam_a_cam_b (pose of b in a) as a rotation vector omega [3] and a
 translation t [3] (m); the network is trained on the unit direction t / |t|.
@@ -29,8 +30,7 @@ import numpy as np
 import torch
 
 from islam_gtsam.data.sequence import PinholeCamera
-from islam_gtsam.frontend.flow import DISFlow
-from islam_gtsam.frontend.scale import downsample_flow
+from islam_gtsam.frontend.flow import DISFlow, FlowEstimator, flow_on_grid, make_flow_estimator
 from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp, so3_log
 from islam_gtsam.sim.profiles import camera_preset, room_flight, street_drive
 from islam_gtsam.sim.render import pixel_rays, render
@@ -41,9 +41,10 @@ log = logging.getLogger(__name__)
 
 FACTOR = 4  # flow and pose at 1/4 of the working resolution (TartanVO, StereoVO)
 # 1/4-resolution image sizes (w, h) and their sampling weights: the default 640x448 working size
-# (160 x 112) dominates; the others teach the network that the image size is not fixed.
-Q_SIZES = ((160, 112), (128, 96), (192, 96), (112, 80))
-Q_SIZE_WEIGHTS = (0.55, 0.15, 0.15, 0.15)
+# (160 x 112) dominates; 160 x 48 is KITTI's 1241x376 at a 640x192 working size (its aspect kept);
+# the others teach the network that the image size is not fixed.
+Q_SIZES = ((160, 112), (160, 48), (128, 96), (192, 96), (112, 80))
+Q_SIZE_WEIGHTS = (0.45, 0.2, 0.1, 0.15, 0.1)
 ALL_MATERIALS = ("asphalt", "brick", "car", "ceiling", "floor_tiles", "plaster", "poster", "wood")
 
 
@@ -219,22 +220,39 @@ def working_camera(cam_q: PinholeCamera) -> PinholeCamera:
                          (cam_q.cy + 0.5) * FACTOR - 0.5, cam_q.width_px * FACTOR, cam_q.height_px * FACTOR)
 
 
-def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, int], dis: DISFlow) -> PairSample:
-    """A pair with OpenCV DIS flow between two renders at the working resolution, pooled to 1/4.
-
-    The same chain as StereoVO.pair_inputs: DIS at working size, average pool by 4, values / 4.
+def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, int], dis: FlowEstimator,
+                    compute_scale: int | None = None) -> PairSample:
+    """A pair with estimated flow (`dis`: OpenCV DIS or any FlowEstimator) between two renders at
+    the working resolution, brought to the 1/4 grid exactly as StereoVO.pair_inputs does it
+    (`flow.flow_on_grid`: the estimator on the images shrunk by `compute_scale`, default the
+    configured FrontendConfig.flow_compute_scale, then average-pooled to the grid).
     """
     cam_q = random_camera_q(rng, size_q)
     cam = working_camera(cam_q)
+    if compute_scale is None:
+        from islam_gtsam.config import FrontendConfig
+        from islam_gtsam.frontend.vo import auto_compute_scale
+
+        # what StereoVO uses at this working width (0 = auto)
+        compute_scale = auto_compute_scale(FrontendConfig().flow_compute_scale, int(cam.width_px))
     rays = pixel_rays(cam)
     T_a, T_b = sample_poses(rng, scene)
     gain = float(np.exp(rng.normal(0.0, 0.15)))
     img_a = _image_u8(rng, render(scene.world, scene.textures, cam, T_a, rays).intensity, gain)
     img_b = _image_u8(rng, render(scene.world, scene.textures, cam, T_b, rays).intensity,
                       gain * float(np.exp(rng.normal(0.0, 0.03))))
-    flow = downsample_flow(dis.estimate(img_a, img_b)[None], FACTOR)[0].numpy()
+    flow = flow_on_grid(dis, img_a, img_b, FACTOR, compute_scale)[0].numpy()
     omega, t = motion_label(T_a, T_b)
     return PairSample(flow, cam_q.K.astype(np.float32), omega, t, "dis")
+
+
+def configured_flow() -> FlowEstimator:
+    """The flow estimator the pipeline runs by default (FrontendConfig's flow and DIS preset), built
+    the way `build_vo` builds it, so DIS pairs follow any change of flow.py or of the defaults."""
+    from islam_gtsam.config import FrontendConfig
+
+    fe = FrontendConfig()
+    return DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)
 
 
 def stack_pairs(pairs: list[PairSample]) -> dict[str, torch.Tensor]:

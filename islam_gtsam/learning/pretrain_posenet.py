@@ -8,10 +8,15 @@ direction and only train the rotation.
 Augmentation at no render cost: horizontal and vertical mirroring of the flow field with the
 matching change of intrinsics and motion (x -> -x: omega -> (wx, -wy, -wz), t -> (-tx, ty, tz)).
 
+Only the regression (`PoseNet.regress`) is trained; the model is saved with its epipolar
+refinement switched on (`refine_iterations`, `refine_stride` in its model_config), which has no
+weights and polishes the regressed motion against the flow at run time (frontend/posenet.py).
+
 Evaluation (`evaluate`): rotation error = angle of R_hat^T R (deg), direction error = angle
-between t_hat and t (deg), against two trivial baselines that need no flow: zero motion
-(identity rotation; its direction is undefined, so the untrained prior's +z is used) and the
-mean motion of the training set (mean rotation vector, mean unit direction).
+between t_hat and t (deg), of the model as it runs and of its regression alone, against two
+trivial baselines that need no flow: zero motion (identity rotation; its direction is undefined,
+so the untrained prior's +z is used) and the mean motion of the training set (mean rotation
+vector, mean unit direction).
 """
 
 from __future__ import annotations
@@ -25,7 +30,6 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from islam_gtsam.frontend.flow import DISFlow
 from islam_gtsam.frontend.posenet import PoseNet, intrinsics_layer
 from islam_gtsam.frontend.torch_lie import so3_exp
 from islam_gtsam.learning import pretrain_data as pdata
@@ -38,23 +42,26 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass(frozen=True)
 class PoseNetSettings:
-    """How much synthetic data, which model, how long to train."""
+    """How much synthetic data, which model, how long to train (docs/pretraining.md says why)."""
 
-    scenes: int = 40                       # procedural scenes (room flights / street drives)
-    street_fraction: float = 0.4
-    gt_pairs: int = 1600                   # degraded geometric-flow pairs (cheap)
-    dis_pairs: int = 64                    # DIS pairs at a reduced working size (costly renders)
-    dis_q_sizes: tuple[tuple[int, int], ...] = ((80, 56), (96, 64))
-    eval_scenes: int = 6
-    eval_pairs: int = 12                   # held-out DIS pairs at the working resolution
+    scenes: int = 60                       # procedural scenes (room flights / street drives)
+    street_fraction: float = 0.5
+    gt_pairs: int = 8000                   # degraded geometric-flow pairs (cheap: ~25 ms each)
+    dis_pairs: int = 320                   # DIS pairs at reduced working sizes (two renders each: ~0.3 s)
+    dis_q_sizes: tuple[tuple[int, int], ...] = ((80, 56), (96, 64), (160, 48))
+    eval_scenes: int = 8
+    eval_pairs: int = 24                   # held-out DIS pairs at the working resolution
     eval_q_size: tuple[int, int] = (160, 112)
+    eval_gt_pairs: int = 48                # held-out degraded geometric pairs (the analytic-vs-DIS gap)
     channels: tuple[int, ...] = (16, 32, 64, 96, 128)
     hidden: int = 96
-    steps: int = 400
+    steps: int = 1200
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4
     w_rot: float = 10.0
+    refine_iterations: int = 8             # PoseNet's epipolar refinement at run time (not trained through)
+    refine_stride: int = 2
 
 
 # ---------------------------------------------------------------------------------------- data
@@ -79,7 +86,7 @@ def generate_pairs(rng: np.random.Generator, scenes: list[pdata.Scene], n_gt: in
                    dis_q_sizes: tuple[tuple[int, int], ...], progress: Progress | None = None,
                    stage: str = "posenet data") -> list[pdata.PairSample]:
     """n_gt degraded-geometric-flow pairs (random 1/4 sizes) and n_dis DIS pairs, over the scenes round-robin."""
-    dis = DISFlow("medium") if n_dis else None
+    dis = pdata.configured_flow() if n_dis else None
     out: list[pdata.PairSample] = []
     total = n_gt + n_dis
     for i in range(total):
@@ -97,9 +104,13 @@ def generate_pairs(rng: np.random.Generator, scenes: list[pdata.Scene], n_gt: in
 
 def generate_eval_pairs(rng: np.random.Generator, settings: PoseNetSettings,
                         progress: Progress | None = None) -> list[pdata.PairSample]:
-    """Held-out DIS pairs at the working resolution from scenes of their own seed stream."""
+    """Held-out pairs from scenes of their own seed stream: DIS pairs at the working resolution
+    (the headline metrics), then degraded geometric pairs of the same scenes (the domain gap)."""
     scenes = make_scenes(rng, settings.eval_scenes, 0.5)
-    return generate_pairs(rng, scenes, 0, settings.eval_pairs, (settings.eval_q_size,), progress, "posenet eval data")
+    pairs = generate_pairs(rng, scenes, 0, settings.eval_pairs, (settings.eval_q_size,), progress, "posenet eval data")
+    for i in range(settings.eval_gt_pairs):
+        pairs.append(pdata.sample_gt_pair(rng, scenes[i % len(scenes)], settings.eval_q_size))
+    return pairs
 
 
 def _buckets(pairs: list[pdata.PairSample]) -> dict[tuple[int, int], list[int]]:
@@ -174,46 +185,76 @@ def _summary(err: torch.Tensor) -> dict[str, float]:
     return {"mean": float(err.mean()), "median": float(err.median())}
 
 
-@torch.no_grad()
-def evaluate(model: PoseNet, pairs: list[pdata.PairSample], mean_omega: np.ndarray,
-             mean_dir: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:
-    """Rotation / direction errors (deg, mean and median) of the model and of the trivial baselines."""
-    model.eval()
-    omegas, ts, om_hat, t_hat = [], [], [], []
+def _predict(model: PoseNet, pairs: list[pdata.PairSample]) -> dict[str, torch.Tensor]:
+    """Truth and predictions of the model (as it runs) and of its regression alone, in pair order."""
+    out = {k: torch.zeros(len(pairs), 3) for k in ("omega", "t", "omega_hat", "t_hat", "omega_reg", "t_reg")}
     for idx in _buckets(pairs).values():
         b = pdata.stack_pairs([pairs[i] for i in idx])
         h, w = b["flow"].shape[-2:]
-        o, t = model(b["flow"], intrinsics_layer(b["K"], h, w))
-        om_hat.append(o)
-        t_hat.append(t)
-        omegas.append(b["omega"])
-        ts.append(b["t"])
-    omega, t, o, th = (torch.cat(x) for x in (omegas, ts, om_hat, t_hat))
+        intr = intrinsics_layer(b["K"], h, w)
+        o_reg, t_reg = model.regress(b["flow"], intr)
+        o, t = model(b["flow"], intr)
+        for k, v in (("omega", b["omega"]), ("t", b["t"]), ("omega_hat", o), ("t_hat", t),
+                     ("omega_reg", o_reg), ("t_reg", t_reg)):
+            out[k][idx] = v.float()
+    return out
+
+
+def _errors(omega_hat, t_hat, omega, t) -> dict[str, dict[str, float]]:
     has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
+    return {"rotation_deg": _summary(rotation_error_deg(omega_hat, omega)),
+            "direction_deg": _summary(direction_error_deg(t_hat[has_t], t[has_t]))}
+
+
+@torch.no_grad()
+def evaluate(model: PoseNet, pairs: list[pdata.PairSample], mean_omega: np.ndarray,
+             mean_dir: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:
+    """Rotation / direction errors (deg, mean and median) of the model and of the trivial baselines.
+
+    Headline keys ('model': as it runs, with its refinement; 'regression': the network alone;
+    'zero_motion', 'mean_motion'; 'large_motion': the model on pairs translating > 0.1 m) are over
+    the DIS pairs when there are any (what the pipeline feeds), else over all. 'geometric_flow' holds
+    the model and regression on the degraded geometric pairs, if any: the analytic-vs-DIS gap.
+    """
+    model.eval()
+    p = _predict(model, pairs)
+    is_dis = torch.tensor([q.source == "dis" for q in pairs])
+    head = is_dis if bool(is_dis.any()) else torch.ones(len(pairs), dtype=torch.bool)
+    omega, t = p["omega"][head], p["t"][head]
     B = len(omega)
     zero = torch.zeros(B, 3)
     forward = torch.tensor([0.0, 0.0, 1.0]).expand(B, 3)
     mo = torch.as_tensor(mean_omega, dtype=torch.float32).expand(B, 3)
     md = torch.as_tensor(mean_dir, dtype=torch.float32).expand(B, 3)
-    out = {}
-    for name, (oo, tt) in {"model": (o, th), "zero_motion": (zero, forward), "mean_motion": (mo, md)}.items():
-        out[name] = {"rotation_deg": _summary(rotation_error_deg(oo, omega)),
-                     "direction_deg": _summary(direction_error_deg(tt[has_t], t[has_t]))}
+    out: dict = {}
+    for name, (oo, tt) in {"model": (p["omega_hat"][head], p["t_hat"][head]),
+                           "regression": (p["omega_reg"][head], p["t_reg"][head]),
+                           "zero_motion": (zero, forward), "mean_motion": (mo, md)}.items():
+        out[name] = _errors(oo, tt, omega, t)
+    large = t.norm(dim=-1) > 0.1
+    if bool(large.any()):
+        out["large_motion"] = {"count": int(large.sum()),
+                               **_errors(p["omega_hat"][head][large], p["t_hat"][head][large], omega[large], t[large])}
     out["pairs"] = {"count": B, "true_rotation_deg": _summary(torch.rad2deg(omega.norm(dim=-1))),
                     "true_translation_m": _summary(t.norm(dim=-1))}
+    geo = torch.tensor([q.source == "gt" for q in pairs]) & ~head
+    if bool(geo.any()):
+        out["geometric_flow"] = {"count": int(geo.sum()),
+                                 "model": _errors(p["omega_hat"][geo], p["t_hat"][geo], p["omega"][geo], p["t"][geo]),
+                                 "regression": _errors(p["omega_reg"][geo], p["t_reg"][geo], p["omega"][geo], p["t"][geo])}
     return out
 
 
 # ---------------------------------------------------------------------------------------- training
 def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
           progress: Progress | None = None) -> tuple[PoseNet, list[dict[str, float]]]:
-    """Train a fresh PoseNet(settings.channels, settings.hidden) on `pairs`; deterministic given seed.
+    """Train a fresh PoseNet(settings.channels, settings.hidden, refinement) on `pairs`; deterministic given seed.
 
     Each step draws one size bucket (with probability proportional to its size) and a batch from it.
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = PoseNet(tuple(settings.channels), settings.hidden)
+    model = PoseNet(tuple(settings.channels), settings.hidden, settings.refine_iterations, settings.refine_stride)
     opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     warmup = max(1, settings.steps // 20)
 
@@ -236,7 +277,8 @@ def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
         n = len(idx)
         batch = mirror(batch, torch.from_numpy(rng.random(n) < 0.5), torch.from_numpy(rng.random(n) < 0.5))
         h, w = batch["flow"].shape[-2:]
-        omega_hat, t_hat = model(batch["flow"], intrinsics_layer(batch["K"], h, w))
+        # the regression is trained; the refinement layer has no weights and would only slow this down
+        omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
         loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
         opt.zero_grad(set_to_none=True)
         loss.backward()

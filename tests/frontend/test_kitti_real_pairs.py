@@ -5,7 +5,7 @@
   ground-truth rotation and translation direction, is within 5 % of the true 1.19 m.
 - Shipped pose network (skipped until islam_gtsam/checkpoints/posenet.pt exists): rotation and
   translation-direction errors on 12 -> 13 and 435 -> 436, and on the reversed pairs 13 -> 12 and
-  436 -> 435. Both forward pairs are nearly straight driving (0.12 and 0.05 deg of rotation, 1.3 and
+  436 -> 435; and with it (not the ground truth) the stereo-scaled step of 12 -> 13 within 5 %. Both forward pairs are nearly straight driving (0.12 and 0.05 deg of rotation, 1.3 and
   1.7 deg from +z), so the untrained prior (identity, +z) would pass them; the reversed pairs
   (the car seen driving backwards, direction -z) are what an untrained or collapsed network fails
   by ~178 deg.
@@ -29,9 +29,9 @@ pytestmark = pytest.mark.data
 # 4 pairs are a small sample of a distribution whose mean is quoted, hence a factor of 3; the
 # floors keep the bound above the DIS-flow noise floor of a near-zero rotation; the caps keep a
 # badly trained checkpoint (huge held-out errors) from making the check vacuous. The first shipped
-# checkpoint (12 held-out pairs: mean 0.88 deg rotation, 19.4 deg direction, the latter dominated by
-# pairs of a few cm) gives bounds of 2.0 and 30 deg (the caps); on these real pairs it measured
-# 0.28-0.67 deg rotation and 0.57-2.2 deg direction error (docs/frontend.md).
+# checkpoint (regression only; held-out 0.88 deg rotation, 19.4 deg direction) measured 0.28-0.67 deg
+# rotation and 0.57-2.2 deg direction error here; the second (regression + epipolar refinement,
+# docs/pretraining.md) measures a few hundredths of a degree of rotation error.
 HELDOUT_FACTOR = 3.0
 ROTATION_BOUND_DEG = (0.25, 2.0)   # (floor, cap)
 DIRECTION_BOUND_DEG = (3.0, 30.0)
@@ -127,7 +127,7 @@ def _bound(heldout_mean_deg: float, floor_cap: tuple[float, float]) -> float:
 @pytest.mark.parametrize("a, b", [(12, 13), (435, 436), (13, 12), (436, 435)])
 def test_shipped_posenet_on_real_pairs(real_data, a, b):
     from islam_gtsam.frontend.posenet import intrinsics_layer
-    from islam_gtsam.frontend.scale import downsample_flow
+    from islam_gtsam.frontend.flow import flow_on_grid
     from islam_gtsam.frontend.torch_lie import so3_exp
     from islam_gtsam.frontend.vo import build_vo, resize_to
 
@@ -136,8 +136,9 @@ def test_shipped_posenet_on_real_pairs(real_data, a, b):
     T_true = invert_se3(T_wc[a]) @ T_wc[b]  # T_cam0a_cam0b, what the network predicts
     vo = build_vo(load_config("kitti"), seq, model)
     W, H = vo.working_size
-    flow = vo.flow.estimate(resize_to(seq.left(index[a]), W, H), resize_to(seq.left(index[b]), W, H))
-    flow_q = downsample_flow(flow.float()[None], vo.factor)
+    # the chain of StereoVO.pair_inputs: flow on the images shrunk by the compute scale, pooled to 1/4
+    flow_q = flow_on_grid(vo.flow, resize_to(seq.left(index[a]), W, H), resize_to(seq.left(index[b]), W, H),
+                          vo.factor, vo.flow_scale)
     K = torch.as_tensor(vo.camera_q.K, dtype=torch.float32)[None]
     with torch.no_grad():
         omega, t_unit = model(flow_q, intrinsics_layer(K, *flow_q.shape[-2:]))
@@ -149,3 +150,32 @@ def test_shipped_posenet_on_real_pairs(real_data, a, b):
     dir_bound = _bound(heldout["direction_deg"]["mean"], DIRECTION_BOUND_DEG)
     assert rot_err < rot_bound, f"{a}->{b}: rotation error {rot_err:.3f} deg >= {rot_bound:.3f}"
     assert dir_err < dir_bound, f"{a}->{b}: direction error {dir_err:.2f} deg >= {dir_bound:.2f}"
+
+
+@pytest.mark.parametrize("overrides", [
+    {},  # the kitti preset as shipped: 640 x 448, flow computed at half of it
+    # KITTI's aspect kept, as tests/test_pipeline.py runs it; with the flow at the full working size,
+    # since at half of 640 x 192 the scale fit itself is 5.5 % short even with the TRUE rotation and
+    # direction (benchmarks/frontend.py, row (b)): this case measures the pose network alone
+    {"data.image_height_px": 192, "frontend.flow_compute_scale": 1},
+], ids=["640x448", "640x192-full-res-flow"])
+def test_shipped_posenet_with_stereo_scale_is_within_5_percent_on_real_pair(real_data, overrides):
+    """The issue's acceptance: on real KITTI 06 12 -> 13 the whole VO path with the SHIPPED pose
+    network (its rotation and direction, not the truth's) gives a step within 5 % of the true length."""
+    from islam_gtsam.frontend.vo import PairInputs, build_vo
+
+    model, _ = _shipped_posenet()
+    seq, index, T_wc = _kitti06(real_data)
+    T_true = invert_se3(T_wc[12]) @ T_wc[13]
+    true_len = float(np.linalg.norm(T_true[:3, 3]))
+    cfg = load_config("kitti", overrides)
+    vo = build_vo(cfg, seq, model)
+    left12, right12 = seq.stereo(index[12])
+    inputs = vo.pair_inputs(left12, seq.left(index[13]), right12)
+    dt = torch.tensor([(seq.t_ns[index[13]] - seq.t_ns[index[12]]) * 1e-9])
+    with torch.no_grad():
+        out = vo.forward(PairInputs.stack([inputs]), dt)
+    assert bool(out.valid[0]), "the VO flagged a well-textured real pair"
+    s = float(out.scale[0])
+    assert abs(s - true_len) / true_len < 0.05, f"VO step {s:.3f} m vs true {true_len:.3f} m"
+    assert np.linalg.norm(out.T_cam[0, :3, 3].double().numpy() - T_true[:3, 3]) < 0.05 * true_len

@@ -126,3 +126,149 @@ def test_se3_exp_consistency_with_motion_matrix():
     T = se3_exp(xi)
     M = motion_matrix(torch.tensor(xi[None, :3]), torch.tensor(T[None, :3, 3]))[0].numpy()
     assert np.allclose(M, T, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------ epipolar refinement
+def _exact_pair(seed: int, t_m: np.ndarray, omega: np.ndarray, size=(80, 56)):
+    """Exact flow [1, 2, h, w] of a random depth map under T_cam_a_cam_b = (Exp(omega), t), non-square pixels."""
+    from islam_gtsam.data.sequence import PinholeCamera
+    from islam_gtsam.learning.pretrain_data import geometric_flow
+
+    rng = np.random.default_rng(seed)
+    w, h = size
+    cam = PinholeCamera(52.0, 97.0, w / 2 - 1.3, h / 2 + 0.7, w, h)
+    depth = np.exp(rng.uniform(np.log(2.0), np.log(30.0), (h // 8 + 1, w // 8 + 1))).astype(np.float32)
+    import cv2
+
+    depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
+    T_a_b = make_se3(np_so3_exp(omega), t_m)
+    flow = torch.from_numpy(geometric_flow(cam, depth, invert_se3(T_a_b)))[None]
+    K = torch.tensor(cam.K, dtype=torch.float32)[None]
+    return flow, intrinsics_layer(K, h, w)
+
+
+def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.double() / a.double().norm(), b.double() / b.double().norm()
+    return float(torch.rad2deg(torch.atan2(torch.linalg.cross(a, b).norm(), (a * b).sum())))
+
+
+def _rot_err_deg(omega_hat: torch.Tensor, omega: np.ndarray) -> float:
+    R = so3_exp(omega_hat.double()).T @ torch.tensor(np_so3_exp(omega))
+    return float(torch.rad2deg(so3_log(R).norm()))
+
+
+@pytest.mark.parametrize("seed, t_m", [(0, [0.05, -0.02, 0.9]), (1, [-0.3, 0.05, -0.4]), (2, [0.12, 0.08, 0.02])])
+def test_epipolar_refinement_recovers_the_motion_of_exact_flow(seed, t_m):
+    """From a regression-sized error (~1 deg, ~10 deg off in direction) to the true motion, forward,
+    backward and sideways, on exact flow of a random scene seen by a non-square camera."""
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    omega = np.array([0.01, -0.02, 0.005])
+    t_m = np.asarray(t_m)
+    flow, intr = _exact_pair(seed, t_m, omega)
+    omega0 = torch.tensor(omega + np.deg2rad([0.6, -0.7, 0.5]), dtype=torch.float32)[None]
+    t0 = torch.tensor(t_m / np.linalg.norm(t_m) + [0.12, -0.1, 0.05], dtype=torch.float32)[None]
+    assert _rot_err_deg(omega0[0], omega) > 0.8 and _angle_deg(t0[0], torch.tensor(t_m)) > 5.0
+    o, t = epipolar_refine(flow, intr, omega0, t0 / t0.norm())
+    assert o.dtype == torch.float32 and torch.allclose(t.norm(dim=-1), torch.ones(1))
+    assert _rot_err_deg(o[0], omega) < 0.02
+    assert _angle_deg(t[0], torch.tensor(t_m)) < 0.3
+
+
+def test_epipolar_refinement_fixes_the_sign_of_the_translation():
+    """The epipolar error cannot tell t from -t; the cheirality vote can (points in front)."""
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    omega, t_m = np.array([0.0, 0.01, 0.0]), np.array([0.1, 0.0, 1.0])
+    flow, intr = _exact_pair(3, t_m, omega)
+    wrong = -torch.tensor(t_m / np.linalg.norm(t_m), dtype=torch.float32)[None]
+    _, t = epipolar_refine(flow, intr, torch.tensor(omega, dtype=torch.float32)[None], wrong)
+    assert _angle_deg(t[0], torch.tensor(t_m)) < 0.3
+
+
+def test_epipolar_refinement_without_parallax_keeps_the_prior_direction_and_finds_the_rotation():
+    """A pure rotation leaves the direction unobservable: it stays at the network's, within the prior,
+    while the rotation is still recovered from the flow."""
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    omega = np.array([0.02, -0.01, 0.01])
+    flow, intr = _exact_pair(4, np.zeros(3), omega)
+    t0 = torch.tensor([[0.2, 0.0, 1.0]])
+    t0 = t0 / t0.norm()
+    o, t = epipolar_refine(flow, intr, torch.tensor(omega + np.deg2rad([0.5, 0.5, -0.3]), dtype=torch.float32)[None], t0)
+    assert _rot_err_deg(o[0], omega) < 0.1
+    assert _angle_deg(t[0], t0[0]) < 10.0
+
+
+def test_epipolar_refinement_is_differentiable_in_its_initial_value():
+    """Gradients reach the network through the refinement (prior and initial value): gradcheck in float64."""
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([0.2, 0.0, 1.0])
+    flow, intr = _exact_pair(5, t_m, omega, size=(24, 16))
+    flow = flow.double() + 0.3 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    omega0 = torch.tensor(omega + 0.01, dtype=torch.float64)[None].requires_grad_()
+    t0 = torch.tensor(t_m / np.linalg.norm(t_m) + 0.05, dtype=torch.float64)[None].requires_grad_()
+
+    def f(o0, tt0):
+        o, t = epipolar_refine(flow, intr.double(), o0, tt0 / tt0.norm(dim=-1, keepdim=True), iterations=3)
+        return torch.cat([o, t], -1)
+
+    assert torch.autograd.gradcheck(f, (omega0, t0), eps=1e-6, atol=1e-5)
+    o, t = epipolar_refine(flow, intr.double(), omega0, t0 / t0.norm(), iterations=3)
+    (o.sum() + t.sum()).backward()
+    assert omega0.grad.abs().sum() > 0 and t0.grad.abs().sum() > 0
+
+
+def test_refinement_is_part_of_the_model_config():
+    net = PoseNet(channels=(8, 8, 8, 8, 8), hidden=8, refine_iterations=4, refine_stride=2)
+    assert net.config["refine_iterations"] == 4 and net.config["refine_stride"] == 2
+    assert PoseNet(**{**net.config, "channels": tuple(net.config["channels"])}).refine_iterations == 4
+    with pytest.raises(ValueError, match="refine"):
+        PoseNet(refine_iterations=-1)
+
+
+# ------------------------------------------------------------------------------------------ shipped checkpoint
+def test_shipped_checkpoint_beats_zero_motion_on_fresh_held_out_pairs():
+    """The SHIPPED posenet.pt, as the pipeline builds it from its model_config, on DIS pairs of
+    freshly generated scenes (a seed never used to train) at a reduced working size (384 x 256):
+    rotation and direction errors (means) at most half the zero-motion baseline's (identity, +z),
+    and a median rotation error only the epipolar refinement reaches."""
+    from islam_gtsam.learning import pretrain_data as pdata
+    from islam_gtsam.learning import pretrain_posenet
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+    from islam_gtsam.pipeline import _posenet_kwargs, _shipped_checkpoint
+
+    path = _shipped_checkpoint("posenet")
+    if path is None:
+        pytest.skip("no shipped islam_gtsam/checkpoints/posenet.pt")
+    payload = load_checkpoint(path, "posenet")
+    model = PoseNet(**_posenet_kwargs(payload["model_config"]))
+    model.load_state_dict(payload["state_dict"])
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(777001)  # held out: the shipped model was trained with --seed 0
+    textures = pdata.make_textures(rng)
+    scenes = [pdata.make_scene(rng, kind, textures, duration_s=8.0) for kind in ("room", "street")]
+    flow = pdata.configured_flow()
+    pairs = [pdata.sample_dis_pair(rng, scenes[i % 2], (96, 64), flow) for i in range(6)]
+    m = pretrain_posenet.evaluate(model, pairs, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    for metric in ("rotation_deg", "direction_deg"):
+        assert m["model"][metric]["mean"] < 0.5 * m["zero_motion"][metric]["mean"], (metric, m)
+    # the regression alone has a median of ~0.5 deg (docs/pretraining.md): this needs the refinement at work
+    assert m["model"]["rotation_deg"]["median"] < 0.2, m
+
+
+def test_epipolar_refinement_keeps_the_initial_value_of_a_pair_with_unusable_flow():
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    omega, t_m = np.array([0.01, 0.0, 0.0]), np.array([0.0, 0.1, 1.0])
+    flow, intr = _exact_pair(6, t_m, omega)
+    flow = torch.cat([flow, flow]).clone()
+    flow[1, :, 3:9, 5:20] = float("nan")
+    intr = torch.cat([intr, intr])
+    omega0 = torch.tensor([[0.012, 0.003, -0.002]] * 2)
+    t0 = torch.tensor([[0.0, 0.0, 1.0]] * 2)
+    o, t = epipolar_refine(flow, intr, omega0, t0)
+    assert torch.isfinite(o).all() and torch.isfinite(t).all()
+    assert torch.equal(o[1], omega0[1]) and torch.equal(t[1], t0[1])
+    assert _rot_err_deg(o[0], omega) < 0.02  # the other pair of the batch is unaffected

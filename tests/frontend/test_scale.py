@@ -123,6 +123,17 @@ def test_negative_scale_is_flagged():
     _assert_flagged(res, 0.0)
 
 
+@pytest.mark.parametrize("refine", [0, 3])
+def test_reversed_direction_gives_the_signed_scale_when_allowed(refine):
+    """The flow of a small translation barely tells +tau from -tau; the stereo depth does: with
+    allow_negative the fit returns s* = -|t| for the reversed direction (the VO then flips it)."""
+    depth, flow, K, R, t = scene(B=2, dtype=torch.float64)
+    mask = torch.ones_like(depth, dtype=torch.bool)
+    res = solve_scale(flow, depth, mask, K, R, -_unit(t), allow_negative=True, refine_iterations=refine)
+    assert res.valid.all()
+    assert torch.allclose(res.s, -t.norm(dim=-1), rtol=1e-9, atol=0)
+
+
 def test_shapes_are_checked():
     depth, flow, K, R, t = scene(B=1)
     with pytest.raises(ValueError, match="flow"):

@@ -196,9 +196,11 @@ def test_threads_and_pipelined_batches_give_the_same_numbers_as_sequential():
             ticks.append(i)
             yield i
 
+    torch.manual_seed(0)
+    net = PoseNet()  # one network for both schedules (a fresh one would have other random weights)
     for threads in (1, 2):
         cfg = load_config(None, {"frontend.frontend_threads": threads})
-        vo = build_vo(cfg, seq, PoseNet())
+        vo = build_vo(cfg, seq, net)
         results.append(vo.measure(seq, batch_size=2, progress=progress if threads == 2 else None))
         vo.close()
     assert ticks == [0, 1, 2, 3]
