@@ -68,7 +68,7 @@ def render(spec: dict, cache: Path, seed: int) -> Path:
 
 
 def run_one(spec: dict, seq_dir: Path, out_dir: Path, iterations: int,
-            lr_vo: float = 3e-4, lr_imu: float = 3e-5) -> dict:
+            lr_vo: float = 3e-4, lr_imu: float = 3e-5, extra: dict | None = None) -> dict:
     from islam_gtsam.config import load_config
     from islam_gtsam.pipeline import run_sequence
 
@@ -78,6 +78,7 @@ def run_one(spec: dict, seq_dir: Path, out_dir: Path, iterations: int,
         "learning.iterations": iterations,
         "learning.lr_vo": lr_vo,
         "learning.lr_imu": lr_imu,
+        **(extra or {}),
     })
     t0 = time.time()
     res = run_sequence(seq_dir, cfg, out_dir)
@@ -140,6 +141,8 @@ def main() -> None:
     ap.add_argument("--scale", type=int, default=1, help="render size factor: 1 = 160 x 112 (EuRoC), 256 x 80 (KITTI)")
     ap.add_argument("--cache", default="/tmp/islam-imperative-bench", help="render + run folder")
     ap.add_argument("--json", default="", help="also write the rows to this JSON file")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra config overrides of every run (e.g. frontend.pose_refine_iterations=0)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -151,15 +154,18 @@ def main() -> None:
         dur = 5.0 if args.quick else (args.kitti_duration_s if name.upper().startswith("KITTI_") else args.duration_s)
         spec = sequence_spec(name, dur, args.scale)
         seq_dir = render(spec, cache, args.seed)
-        out_dir = cache / "runs" / f"{seq_dir.name}_it{args.iterations}_lr{args.lr_vo:g}_{args.lr_imu:g}"
+        extra = dict(item.split("=", 1) for item in args.overrides)
+        suffix = "".join(f"_{k.split('.')[-1]}{v}" for k, v in sorted(extra.items()))
+        out_dir = cache / "runs" / f"{seq_dir.name}_it{args.iterations}_lr{args.lr_vo:g}_{args.lr_imu:g}{suffix}"
         print(f"running {name} ({seq_dir}) -> {out_dir}", flush=True)
-        row = run_one(spec, seq_dir, out_dir, args.iterations, args.lr_vo, args.lr_imu)
+        row = run_one(spec, seq_dir, out_dir, args.iterations, args.lr_vo, args.lr_imu, extra)
         print(f"  {name}: {row['frames']} frames, {row['wall_s']:.0f} s, "
               + ", ".join(f"{e} {fmt_m(row[e][0])} -> {fmt_m(row[e][1])}" for e in ESTIMATES), flush=True)
         rows.append(row)
     print()
     print(table(rows, args.iterations))
-    print(f"lr_vo {args.lr_vo:g}, lr_imu {args.lr_imu:g}, seed {args.seed}, render scale {args.scale}")
+    print(f"lr_vo {args.lr_vo:g}, lr_imu {args.lr_imu:g}, seed {args.seed}, render scale {args.scale}"
+          + (f", overrides {' '.join(args.overrides)}" if args.overrides else ""))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
 

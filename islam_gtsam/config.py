@@ -50,6 +50,9 @@ class FrontendConfig:
     flow: Literal["dis", "learned"] = _f("dis", "Optical-flow estimator.")
     disparity: Literal["sgbm", "learned"] = _f("sgbm", "Stereo disparity estimator.")
     pose_checkpoint: str = _f("", "Pose-network checkpoint ('' = the shipped one).")
+    pose_refine_iterations: int = _f(
+        -1, "Epipolar Gauss-Newton steps after the pose network's regression (-1 = the checkpoint's setting; "
+            "0 = the network alone, the paper's purely learned VO).")
     denoiser_checkpoint: str = _f("", "IMU-denoiser checkpoint ('' = the shipped one).")
     scale_min_disparity_px: float = _f(1.0, "Pixels with a smaller disparity (far or sky) are left out of the scale fit.")
     scale_canny_low: int = _f(50, "Lower Canny threshold of the edge mask used by the scale corrector.")

@@ -780,6 +780,8 @@ def _load_models(cfg: Config, sequence, notes: list[str]) -> _Models:
     from islam_gtsam.frontend.posenet import PoseNet
 
     posenet, posenet_src = _load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**_posenet_kwargs(c)))
+    if cfg.frontend.pose_refine_iterations >= 0:
+        posenet.refine_iterations = int(cfg.frontend.pose_refine_iterations)
     denoiser_src = "none (no IMU)"
     denoiser = None
     if sequence.imu is not None:
