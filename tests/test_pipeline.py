@@ -451,3 +451,15 @@ def test_models_come_from_config_then_shipped_then_untrained(tmp_path, monkeypat
         pipeline._load_model("posenet", str(wrong_kind), posenet_factory)
     with pytest.raises(IslamError, match="does not exist"):
         pipeline._load_model("posenet", str(tmp_path / "missing.pt"), posenet_factory)
+
+
+def test_pose_refine_iterations_overrides_the_checkpoint(tiny_sequence):
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+    from islam_gtsam.pipeline import SHIPPED_CHECKPOINTS, _load_models
+
+    shipped = load_checkpoint(SHIPPED_CHECKPOINTS / "posenet.pt", "posenet")["model_config"].get("refine_iterations", 0)
+    seq = open_sequence(tiny_sequence)
+    for value, expected in ((-1, shipped), (0, 0), (3, 3)):
+        cfg = load_config("synthetic", {"frontend.pose_refine_iterations": value})
+        assert _load_models(cfg, seq, []).posenet.refine_iterations == expected
