@@ -27,11 +27,13 @@ DEMO_PRESET = "synthetic"
 DEMO_OVERRIDES: dict[str, Any] = {
     "sim.profile": "room",
     "sim.duration_s": 5.0,
-    "sim.width_px": 160,
-    "sim.height_px": 112,
-    # the front-end works at the rendered size: nothing is lost to resizing, flow and pose at 40 x 28
-    "data.image_width_px": 160,
-    "data.image_height_px": 112,
+    # Half the paper's 640 x 448: flow and pose at 80 x 56. At 160 x 112 (40 x 28) the VO of the
+    # shipped pose net starts at 0.94 m ATE on this sequence (0.37 m here), for a 4x cheaper render.
+    "sim.width_px": 320,
+    "sim.height_px": 224,
+    # the front-end works at the rendered size: nothing is lost to resizing
+    "data.image_width_px": 320,
+    "data.image_height_px": 224,
     # The shipped networks are small starting models, not the paper's TartanVO: the paper's lr 3e-6
     # barely moves them in a few iterations. 3e-4 for the pose net is the rate docs/learning.md
     # found best; the IMU denoiser gets less (at 3e-4 its IMU ATE rose by 5 % in this demo).
