@@ -5,13 +5,14 @@
   are degraded geometric flow plus a share of real OpenCV DIS flow on rendered pairs; loss on
   rotation and unit translation direction (TartanVO). Evaluated on DIS flow of rendered pairs of
   held-out scenes at the working resolution, against the zero-motion and mean-motion baselines.
-- IMU denoiser (pretrain_imu.py): simulated ADIS16448-grade IMU with random biases on procedural
-  trajectories with rests; Gaussian NLL + camera-interval error. Evaluated by the preintegration
-  error on held-out simulated logs against the raw IMU (and the true-bias oracle).
+- IMU denoiser (pretrain_imu.py): simulated ADIS16448-grade IMU with log-uniform biases on procedural
+  trajectories with rests; its rest detector is trained against the simulator's truth (weighted BCE)
+  and its PSDs by a camera-interval NLL. Evaluated by the preintegration error on held-out simulated
+  logs of three bias regimes against the raw IMU (and the true-bias oracles).
 
 Outputs in OUT: posenet.pt and imu_denoiser.pt (kinds 'posenet' / 'imu_denoiser', with the
 model_config that rebuilds the architecture and the held-out metrics in meta), and
-pretrain_report.json. Every file is written atomically. A model whose checkpoint in OUT already
+pretrain_report.json (merged: a run of one part keeps the other part's entry). Every file is written atomically. A model whose checkpoint in OUT already
 carries the fingerprint of the same settings and seed is not trained again (a rerun after an
 interruption resumes at the next model). Deterministic given the seed (single-threaded torch).
 """
@@ -139,9 +140,9 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
     seeds = _seeds(seed)
     t0 = time.perf_counter()
     logs = pretrain_imu.simulate(np.random.default_rng(seeds["imu_data"]), settings.sequences, settings)
-    held_out = pretrain_imu.simulate(np.random.default_rng(seeds["imu_eval"]), settings.eval_sequences, settings)
+    held_out = pretrain_imu.heldout_logs(seeds["imu_eval"], settings)
     model, history = pretrain_imu.train(logs, settings, seeds["imu_train"], progress)
-    metrics = pretrain_imu.evaluate(model, held_out, settings)
+    metrics = pretrain_imu.evaluate_regimes(model, held_out, settings)
     wall = time.perf_counter() - t0
     report = {"fingerprint": fp, "wall_s": wall, "train_samples": int(sum(len(lg.t_ns) for lg in logs)),
               "heldout": metrics, "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
@@ -151,10 +152,12 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
             "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.learning.pretrain_imu)",
             **provenance()}
     save_checkpoint(path, "imu_denoiser", model.state_dict(), model.config, meta)
-    m50 = metrics["interval_50ms"]
-    log.info("denoiser: wrote %s (%.0f s); held-out 50 ms rotation error %.4f deg (raw %.4f), velocity %.5f m/s (raw %.5f)",
-             path, wall, m50["denoised"]["rotation_deg"], m50["raw"]["rotation_deg"],
-             m50["denoised"]["velocity_m_s"], m50["raw"]["velocity_m_s"])
+    for regime, spans in metrics.items():
+        m1 = spans["interval_1s"]
+        log.info("denoiser: held-out %s, 1 s rotation error %.4f deg (raw %.4f), velocity %.5f m/s (raw %.5f)",
+                 regime, m1["denoised"]["rotation_deg"], m1["raw"]["rotation_deg"],
+                 m1["denoised"]["velocity_m_s"], m1["raw"]["velocity_m_s"])
+    log.info("denoiser: wrote %s (%.0f s)", path, wall)
     return report
 
 
@@ -197,5 +200,29 @@ def run_pretrain(out_dir: str | Path, what: str = "both", seed: int = 0, quick: 
         torch.set_num_threads(threads)
     report["wall_s"] = time.perf_counter() - t0
     report["provenance"] = provenance()
-    write_json_atomic(out_dir / REPORT_FILE, _plain(report))
+    write_json_atomic(out_dir / REPORT_FILE, _plain(_merged_report(out_dir / REPORT_FILE, report)))
     return report
+
+
+def _merged_report(path: Path, report: dict[str, Any]) -> dict[str, Any]:
+    """The report to write: this run's parts replace theirs in the existing report at path; the parts
+    this run did not train (e.g. the pose network's entry after --what denoiser) are kept as they are.
+
+    Top-level run fields (seed, what, wall_s, provenance) describe the last run; `runs` keeps them per part.
+    """
+    old: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            loaded = json.loads(path.read_text())
+            old = loaded if isinstance(loaded, dict) else {}
+        except (OSError, ValueError):
+            log.warning("%s is not valid JSON; writing a fresh report", path)
+    merged = dict(old)
+    merged.update(report)
+    runs = dict(old.get("runs", {})) if isinstance(old.get("runs"), dict) else {}
+    for part in ("posenet", "denoiser"):
+        if part in report:
+            runs[part] = {"seed": report["seed"], "quick": report["quick"], "what": report["what"],
+                          "provenance": report["provenance"]}
+    merged["runs"] = runs
+    return merged

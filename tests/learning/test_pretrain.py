@@ -186,6 +186,36 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert err.startswith("error:") and "is a file" in err and len(err.splitlines()) == 1
 
 
+@pytest.mark.slow
+def test_pretraining_one_part_keeps_the_other_parts_report_entry(tmp_path):
+    """--what denoiser must not drop the pose network's entry of pretrain_report.json (and vice versa)."""
+    posenet_entry = {"fingerprint": "0123456789abcdef", "wall_s": 321.0, "heldout": {"model": {"rotation_deg": {"mean": 0.9}}}}
+    (tmp_path / "pretrain_report.json").write_text(json.dumps({"seed": 0, "what": "both", "posenet": posenet_entry}))
+    report = run_pretrain(tmp_path, "denoiser", seed=0, settings=_tiny_settings())
+    written = json.loads((tmp_path / "pretrain_report.json").read_text())
+    assert written["posenet"] == posenet_entry
+    assert written["denoiser"]["fingerprint"] == report["denoiser"]["fingerprint"]
+    assert written["what"] == "denoiser" and written["runs"]["denoiser"]["what"] == "denoiser"
+    # a report that is not JSON is replaced, not a crash
+    (tmp_path / "pretrain_report.json").write_text("{half")
+    run_pretrain(tmp_path, "denoiser", seed=0, settings=_tiny_settings())
+    assert "posenet" not in json.loads((tmp_path / "pretrain_report.json").read_text())
+
+
+def test_bias_priors_draw_what_they_say():
+    rng = np.random.default_rng(0)
+    wide = pretrain_imu.BiasPrior("log_uniform", (1e-3, 1e-1), (3e-3, 0.3), zero_fraction=0.25)
+    b = wide.draw(rng, 4000)
+    nonzero = np.abs(b).sum(1) > 0
+    assert abs(nonzero.mean() - 0.75) < 0.03
+    g = np.abs(b[nonzero, :3])
+    assert g.min() >= 1e-3 and g.max() <= 1e-1
+    # log-uniform: each decade holds half of the magnitudes
+    assert abs((g < 1e-2).mean() - 0.5) < 0.03 and abs(np.sign(b[nonzero]).mean()) < 0.05
+    gauss = pretrain_imu.BiasPrior("gaussian", (0.0, 5e-3), (0.0, 5e-2)).draw(rng, 20000)
+    np.testing.assert_allclose(gauss.std(0), [5e-3] * 3 + [5e-2] * 3, rtol=0.03)
+
+
 def test_a_corrupt_checkpoint_in_out_is_retrained_not_trusted(tmp_path):
     (tmp_path / "imu_denoiser.pt").write_bytes(b"half a checkpoint")
     settings = _tiny_settings()
@@ -248,26 +278,27 @@ def test_shipped_posenet_beats_trivial_baselines_on_held_out_dis_pairs():
 
 
 @pytest.mark.slow
-def test_shipped_denoiser_keeps_preintegration_at_least_as_good_as_the_raw_imu():
-    """On held-out simulated logs the shipped denoiser must not make preintegration worse.
-
-    It does NOT yet beat the raw IMU measurably (docs/pretraining.md: within the 15-minute budget
-    it learns next to no bias correction); this guards the checkpoint against doing harm, and its
-    covariances against leaving the prior's bounds.
-    """
+def test_shipped_denoiser_beats_the_raw_imu_on_held_out_logs_of_both_bias_regimes():
+    """Held-out simulated logs (a seed never used in training) in the simulator's bias regime and a wide
+    one: no preintegration error worse than the raw IMU's (1 % slack), the rotation clearly better."""
     payload = load_checkpoint(_shipped("imu_denoiser.pt"), "imu_denoiser")
-    # the input scales it was trained with are explicit, never the model's (changed) defaults
-    assert {"gyro_scale", "accel_scale"} <= set(payload["model_config"])
+    # the configuration it was trained and evaluated with is explicit, never the model's (changeable) defaults
+    assert {"gyro_scale", "accel_scale", "rest_threshold", "correct_accel"} <= set(payload["model_config"])
     model = ImuDenoiser(**payload["model_config"])
     model.load_state_dict(payload["state_dict"])
-    settings = pretrain_imu.DenoiserSettings(duration_s=30.0)
-    logs = pretrain_imu.simulate(np.random.default_rng(HELD_OUT_SEED), 3, settings)
-    m = pretrain_imu.evaluate(model, logs, settings)
+    settings = pretrain_imu.DenoiserSettings(duration_s=25.0, eval_sequences=2)
+    m = pretrain_imu.evaluate_regimes(model, pretrain_imu.heldout_logs(HELD_OUT_SEED, settings), settings)
+    for regime, spans in m.items():
+        for span, names in spans.items():
+            for q in ("rotation_deg", "velocity_m_s", "position_m"):
+                assert names["denoised"][q] <= 1.01 * names["raw"][q], (regime, span, q, names)
     for span in ("interval_50ms", "interval_1s"):
-        for q in ("rotation_deg", "velocity_m_s", "position_m"):
-            assert m[span]["denoised"][q] <= 1.01 * m[span]["raw"][q], (span, q, m[span])
-            assert m[span]["oracle"][q] < m[span]["raw"][q]  # the metric sees a removable bias
+        assert m["wide_bias"][span]["denoised"]["rotation_deg"] < 0.6 * m["wide_bias"][span]["raw"]["rotation_deg"]
+        assert m["wide_bias"][span]["oracle"]["rotation_deg"] < m["wide_bias"][span]["raw"]["rotation_deg"]
+    report = payload["meta"]["report"]["heldout"]
+    assert set(report) == {"sim_bias", "wide_bias", "unbiased_moving"}
     with torch.no_grad():
-        raw = torch.from_numpy(np.concatenate([logs[0].gyro_raw, logs[0].accel_raw], 1)[None, :220]).float()
+        lg = pretrain_imu.heldout_logs(HELD_OUT_SEED, settings)["sim_bias"][0]
+        raw = torch.from_numpy(np.concatenate([lg.gyro_raw, lg.accel_raw], 1)[None, :220]).float()
         _, psd = model(raw)
     assert torch.isfinite(psd).all() and (psd > 0).all()
