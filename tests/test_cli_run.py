@@ -110,7 +110,10 @@ def test_ctrl_c_leaves_an_interrupted_folder(real_data, tmp_path):
     cmd = [sys.executable, "-m", "islam_gtsam.cli", "run", str(real_data("euroc/V1_01_easy_micro")),
            "--out", str(out), "--config", "euroc"]  # 95 frames at 640 x 448: VO runs for a while
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    # a shell that started this test run in the background (CI, nohup, `&`) hands SIGINT down ignored,
+    # and Python then never installs its Ctrl-C handler: give the child the default disposition
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
