@@ -58,6 +58,40 @@ def config_cmd(
 # ---- subcommands of later issues are added below, each a thin wrapper ----
 
 
+@app.command("pretrain-weight-head")
+def pretrain_weight_head_cmd(
+    source: Optional[Path] = typer.Option(None, "--from", help="PoseNet checkpoint to add the head to (default: the shipped posenet.pt)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Where to write the PoseNet checkpoint with its trained weight head (.pt)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the synthetic data and the training (as `pretrain --seed`)."),
+    steps: int = typer.Option(200, "--steps", help="Training steps of the head (batch 8, through the refinement)."),
+) -> None:
+    """Train per-pixel confidence weights for the pose net's epipolar refinement, the regression frozen (docs/pretraining.md)."""
+    from tqdm import tqdm
+
+    from islam_gtsam.learning.pretrain_posenet import WeightHeadSettings, pretrain_weight_head
+
+    src = source if source is not None else Path(__file__).resolve().parent / "checkpoints" / "posenet.pt"
+    bars: dict = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(total=total, desc=f"{stage:18s}", unit="it")
+        bar.update(done - bar.n)
+        if done >= total:
+            bars.pop(stage).close()
+
+    try:
+        report = pretrain_weight_head(src, out, seed, WeightHeadSettings(steps=steps), progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    b, a = report["heldout_before"]["model"], report["heldout"]["model"]
+    typer.echo(f"held-out rotation {b['rotation_deg']['mean']:.3f} -> {a['rotation_deg']['mean']:.3f} deg, "
+               f"direction {b['direction_deg']['mean']:.2f} -> {a['direction_deg']['mean']:.2f} deg (means)")
+    typer.echo(f"wrote {out} ({report['wall_s']:.0f} s)")
+
+
 @app.command("loops")
 def loops_cmd(
     sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC, KITTI, TartanAir, synthetic), or a loop-pair folder."),

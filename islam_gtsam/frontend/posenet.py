@@ -24,6 +24,12 @@ parallax; the prior keeps the directions the flow cannot observe (tiny translati
 network's values. The layer is plain torch arithmetic, so gradients reach the network through
 the prior and the initial value, but only faintly where the flow determines the motion
 (docs/pretraining.md measures it): set `refine_iterations` to 0 for the pure regression.
+
+With `weight_head=True` (in the model_config) a small convolutional head (`ConfidenceHead`) outputs
+per-pixel confidences on the same 1/4 grid that multiply the refinement's robust weights, so the
+refined pose depends differentiably on learned parameters wherever the flow determines it
+(DROID-SLAM's learning through the geometry): the path by which imperative learning's gradient
+reaches the front-end.
 """
 
 from __future__ import annotations
@@ -89,8 +95,11 @@ def _sampson_px(P, x_a, x_b, inv_f, E):
     return e / grad_px, grad_px
 
 
-def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust_px, prior):
-    """Robust GN steps from (R, t) with a Gaussian prior at (R_prior, t_prior); returns (R, t, weights [B, N])."""
+def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust_px, prior, conf=None):
+    """Robust GN steps from (R, t) with a Gaussian prior at (R_prior, t_prior); returns (R, t, weights [B, N]).
+
+    conf [B, N] (or None): per-point confidences multiplying the Cauchy IRLS weights (learned, `PoseNet`).
+    """
     B = R.shape[0]
     hat_axes = hat(torch.eye(3, dtype=R.dtype, device=R.device))  # [3, 3, 3]: hat(e_k)
     w = torch.ones(P.shape[:2], dtype=R.dtype, device=R.device)
@@ -104,6 +113,8 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
         dE = torch.cat([-(hat_axes[None] @ E[:, None]), Rt[:, None] @ hat(basis.transpose(1, 2))], 1)  # [B, 5, 3, 3]
         J = (P @ dE.reshape(B, 5, 9).transpose(1, 2)) / grad_px[..., None]  # [B, N, 5]
         w = 1.0 / (1.0 + (r / c).square()) / (c * c)  # Cauchy IRLS weight, residuals in units of c
+        if conf is not None:
+            w = w * conf
         H = (J * w[..., None]).transpose(1, 2) @ J
         g = ((w * r)[:, None] @ J)[:, 0]
         deviation = torch.cat([so3_log(R_prior.transpose(1, 2) @ R), (basis * (t - t_prior)[..., None]).sum(1)], -1)
@@ -114,10 +125,11 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
     return R, t, w
 
 
-def _cauchy_cost(P, x_a, x_b, inv_f, R, t, c: float) -> torch.Tensor:
-    """Sum over points of log(1 + (r / c)^2), the robust cost of (R, t) [B]."""
+def _cauchy_cost(P, x_a, x_b, inv_f, R, t, c: float, conf=None) -> torch.Tensor:
+    """Sum over points of (conf *) log(1 + (r / c)^2), the robust cost of (R, t) [B]."""
     r, _ = _sampson_px(P, x_a, x_b, inv_f, R.transpose(1, 2) @ hat(t))
-    return torch.log1p((r / c).square()).sum(-1)
+    cost = torch.log1p((r / c).square())
+    return (cost if conf is None else cost * conf).sum(-1)
 
 
 # directions tried besides the network's, by the multi-start stage: the six axis directions
@@ -125,7 +137,7 @@ def _cauchy_cost(P, x_a, x_b, inv_f, R, t, c: float) -> torch.Tensor:
 _START_AXES = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
-def _multi_start(P, x_a, x_b, inv_f, R0, t0, iterations, robust_px, prior, margin):
+def _multi_start(P, x_a, x_b, inv_f, R0, t0, iterations, robust_px, prior, margin, conf=None):
     """The best of short refinements from the network's direction and from the axis directions.
 
     Sideways and oblique motions have a second minimum of the epipolar error (the rotation /
@@ -140,8 +152,9 @@ def _multi_start(P, x_a, x_b, inv_f, R0, t0, iterations, robust_px, prior, margi
     R_s = rep(R0)
     prior_s = prior.repeat_interleave(S, 0) if prior.shape[0] == B else prior[:1].expand(B * S, 5, 5)
     Pr, xa, xb, f = rep(P), rep(x_a), rep(x_b), rep(inv_f)
-    R_s, t_s, _ = _gauss_newton(Pr, xa, xb, f, R_s, t_s, R_s, t_s, iterations, robust_px, prior_s)
-    cost = _cauchy_cost(Pr, xa, xb, f, R_s, t_s, robust_px[-1]).reshape(B, S).clone()
+    conf_s = None if conf is None else rep(conf)
+    R_s, t_s, _ = _gauss_newton(Pr, xa, xb, f, R_s, t_s, R_s, t_s, iterations, robust_px, prior_s, conf_s)
+    cost = _cauchy_cost(Pr, xa, xb, f, R_s, t_s, robust_px[-1], conf_s).reshape(B, S).clone()
     cost[:, 0] = cost[:, 0] * (1.0 - margin)
     best = cost.argmin(1)
     pick = torch.arange(B, device=best.device) * S + best
@@ -151,8 +164,8 @@ def _multi_start(P, x_a, x_b, inv_f, R0, t0, iterations, robust_px, prior, margi
 def epipolar_refine(flow: torch.Tensor, intrinsics: torch.Tensor, omega: torch.Tensor, t_unit: torch.Tensor,
                     iterations: int = 8, robust_px: tuple[float, ...] = (2.0, 1.0, 0.5, 0.3, 0.2),
                     prior_rot_rad: float = 0.01, prior_dir_rad: float = 0.05,
-                    stride: int = 1, multi_start: bool = True, start_margin: float = 0.05
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
+                    stride: int = 1, multi_start: bool = True, start_margin: float = 0.05,
+                    weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Robust Gauss-Newton on the Sampson epipolar error of a flow field, from (omega, t_unit).
 
     Args:
@@ -169,6 +182,10 @@ def epipolar_refine(flow: torch.Tensor, intrinsics: torch.Tensor, omega: torch.T
         multi_start: first try short refinements (at twice the stride) from the network's direction
             and from the axis directions and continue from the best (`_multi_start`).
         start_margin: relative robust-cost advantage an axis start needs to replace the network's.
+        weights: optional [B, 1, h, w] non-negative per-pixel confidences on the flow's grid that
+            multiply the Cauchy weights of every step, the multi-start costs and the cheirality
+            vote (`PoseNet`'s learned head); None, or all ones, is the unweighted refinement
+            exactly. The refined pose is differentiable in them.
     Returns:
         (omega [B, 3], t_unit [B, 3]) refined, in the dtype of the input; the sign of t is then
         set by a cheirality vote (`_cheirality_sign`), which the epipolar error cannot see. A pair
@@ -184,6 +201,9 @@ def epipolar_refine(flow: torch.Tensor, intrinsics: torch.Tensor, omega: torch.T
                          f"got {tuple(flow.shape)}, {tuple(intrinsics.shape)}")
     if flow.shape[-1] < 2 or flow.shape[-2] < 2:
         raise ValueError(f"flow of {tuple(flow.shape[-2:])} px is too small to refine")
+    if weights is not None and weights.shape != (flow.shape[0], 1, *flow.shape[-2:]):
+        raise ValueError(f"weights must be [B, 1, h, w] = {(flow.shape[0], 1, *flow.shape[-2:])}, "
+                         f"got {tuple(weights.shape)}")
     dtype = flow.dtype
     # float64: normal equations sum ~1e4 squared residuals
     flow, intrinsics, omega0, t0 = (x.double() for x in (flow, intrinsics, omega, t_unit))
@@ -192,13 +212,16 @@ def epipolar_refine(flow: torch.Tensor, intrinsics: torch.Tensor, omega: torch.T
     t0 = t0 / t0.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     prior = torch.diag(torch.tensor([prior_rot_rad ** -2] * 3 + [prior_dir_rad ** -2] * 2, dtype=torch.float64,
                                     device=flow.device)).expand(B, 5, 5)
+    weights = None if weights is None else weights.double()
+    sample = lambda s: None if weights is None else weights[:, 0, ::s, ::s].flatten(1)  # noqa: E731  [B, N] like _points
     R_start, t_start = R0, t0
     if multi_start and iterations:
         coarse = _points(flow, intrinsics, 2 * stride)
         R_start, t_start = _multi_start(coarse[2], coarse[0], coarse[1], coarse[3], R0, t0,
-                                        min(iterations, 4), robust_px[:3], prior, start_margin)
+                                        min(iterations, 4), robust_px[:3], prior, start_margin, sample(2 * stride))
     x_a, x_b, P, inv_f = _points(flow, intrinsics, stride)
-    R, t, w = _gauss_newton(P, x_a, x_b, inv_f, R_start, t_start, R0, t_start, iterations, robust_px, prior)
+    R, t, w = _gauss_newton(P, x_a, x_b, inv_f, R_start, t_start, R0, t_start, iterations, robust_px, prior,
+                            sample(stride))
     if iterations:
         t = _cheirality_sign(x_a, x_b, R, t, w, inv_f) * t
     omega_out = so3_log(R)
@@ -239,6 +262,34 @@ class _ResBlock(nn.Module):
         return self.act(self.conv2(y) + self.skip(x))
 
 
+class ConfidenceHead(nn.Module):
+    """Per-pixel confidence of the flow: (flow, intrinsics) [B, 2, h, w] each -> sigmoid [B, 1, h, w].
+
+    Input channels: the network's own input (flow / FLOW_SCALE_PX, the intrinsics layer) and the
+    flow's deviation from its 3x3 mean (|du|, |dv| in px / FLOW_SCALE_PX), which marks motion
+    boundaries and outlier blobs, the pixels DIS gets wrong. Three 3x3 convolutions (dilations 1, 2, 4:
+    a 15 px receptive field) at the full 1/4 grid and a 1x1 output. The output layer starts at zero, so
+    an untrained head gives 0.5 everywhere: after the mean normalization in `PoseNet.confidence`, the
+    unweighted refinement exactly.
+    """
+
+    def __init__(self, width: int = 12):
+        super().__init__()
+        act = lambda: nn.LeakyReLU(0.1, inplace=True)  # noqa: E731
+        self.net = nn.Sequential(nn.Conv2d(6, width, 3, padding=1), act(),
+                                 nn.Conv2d(width, width, 3, padding=2, dilation=2), act(),
+                                 nn.Conv2d(width, width, 3, padding=4, dilation=4), act(),
+                                 nn.Conv2d(width, 1, 1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, flow: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
+        scaled = flow / FLOW_SCALE_PX
+        local_mean = nn.functional.avg_pool2d(scaled, 3, stride=1, padding=1, count_include_pad=False)
+        x = torch.cat([scaled, intrinsics, (scaled - local_mean).abs()], 1)
+        return torch.sigmoid(self.net(x))
+
+
 class PoseNet(nn.Module):
     """flow [B, 2, h, w] + intrinsics layer [B, 2, h, w] -> (omega [B, 3], t_unit [B, 3]).
 
@@ -247,10 +298,13 @@ class PoseNet(nn.Module):
         hidden: width of the MLP head.
         refine_iterations: Gauss-Newton steps of `epipolar_refine` after the regression (0: none).
         refine_stride: pixel stride of the refinement (speed).
+        weight_head: learn per-pixel confidences (`ConfidenceHead`) that weight the refinement's
+            residuals, so the refined pose depends differentiably on learned parameters (learning
+            through the geometry, as DROID-SLAM does); False (old checkpoints): unweighted.
     """
 
     def __init__(self, channels: tuple[int, ...] = (32, 64, 96, 128, 192), hidden: int = 128,
-                 refine_iterations: int = 0, refine_stride: int = 1):
+                 refine_iterations: int = 0, refine_stride: int = 1, weight_head: bool = False):
         super().__init__()
         stages, c = [], 4
         for c_out in channels:
@@ -267,6 +321,10 @@ class PoseNet(nn.Module):
         self.refine_iterations, self.refine_stride = int(refine_iterations), int(refine_stride)
         self.config = {"channels": list(channels), "hidden": hidden,
                        "refine_iterations": self.refine_iterations, "refine_stride": self.refine_stride}
+        # only a model with a head records it, so old model_configs and state_dicts stay as they were
+        self.weight_head = ConfidenceHead() if weight_head else None
+        if weight_head:
+            self.config["weight_head"] = True
         self._init_output()
 
     def _init_output(self) -> None:
@@ -285,8 +343,17 @@ class PoseNet(nn.Module):
         omega, t_unit = self.regress(flow, intrinsics)
         if self.refine_iterations:
             omega, t_unit = epipolar_refine(flow, intrinsics, omega, t_unit, self.refine_iterations,
-                                            stride=self.refine_stride)
+                                            stride=self.refine_stride, weights=self.confidence(flow, intrinsics))
         return omega, t_unit
+
+    def confidence(self, flow: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor | None:
+        """Weights [B, 1, h, w] for `epipolar_refine` (None without a head): the head's sigmoid
+        confidences divided by their mean over the image, so only their relative values matter and
+        the balance between the flow and the refinement's prior stays that of the unweighted layer."""
+        if self.weight_head is None:
+            return None
+        conf = self.weight_head(flow, intrinsics)
+        return conf / conf.mean(dim=(2, 3), keepdim=True).clamp_min(1e-6)
 
     def regress(self, flow: torch.Tensor, intrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's own output, before any refinement: (omega [B, 3], t_unit [B, 3])."""

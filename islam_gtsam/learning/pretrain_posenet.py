@@ -12,6 +12,11 @@ Only the regression (`PoseNet.regress`) is trained; the model is saved with its 
 refinement switched on (`refine_iterations`, `refine_stride` in its model_config), which has no
 weights and polishes the regressed motion against the flow at run time (frontend/posenet.py).
 
+The per-pixel weight head of the refinement (`PoseNet(weight_head=True)`) is trained afterwards and
+alone, through the refinement, from a trained checkpoint (`train_weight_head`, `pretrain_weight_head`,
+`islam-gtsam pretrain-weight-head`); `refinement_sensitivity` measures how strongly the refined pose
+depends on the network's output, the weights and the parameters.
+
 Evaluation (`evaluate`): rotation error = angle of R_hat^T R (deg), direction error = angle
 between t_hat and t (deg), of the model as it runs and of its regression alone, against two
 trivial baselines that need no flow: zero motion (identity rotation; its direction is undefined,
@@ -21,10 +26,12 @@ vector, mean unit direction).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -62,6 +69,23 @@ class PoseNetSettings:
     w_rot: float = 10.0
     refine_iterations: int = 8             # PoseNet's epipolar refinement at run time (not trained through)
     refine_stride: int = 2
+
+
+@dataclass(frozen=True)
+class WeightHeadSettings:
+    """Pretraining of the confidence head alone, THROUGH the refinement, from a trained PoseNet
+    (`train_weight_head`; docs/pretraining.md): a short run on a small cached set of pairs."""
+
+    scenes: int = 16
+    gt_pairs: int = 384                    # degraded geometric pairs (cheap; drawn first from the data stream)
+    dis_pairs: int = 96                    # DIS pairs at the reduced sizes of PoseNetSettings.dis_q_sizes
+    sources: tuple[str, ...] = ("dis",)    # which pairs train the head: with the geometric ones too, the
+                                           # held-out DIS result got worse (docs/pretraining.md)
+    steps: int = 200
+    batch_size: int = 8
+    lr: float = 3e-3
+    rot_scale_rad: float = 1e-3            # `refined_pose_loss` widths: errors far above them weigh little
+    dir_scale: float = 5e-2
 
 
 # ---------------------------------------------------------------------------------------- data
@@ -157,6 +181,21 @@ def pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor,
     loss = w_rot * rot.mean() + direction.sum() / has_t.sum().clamp_min(1)
     with torch.no_grad():
         parts = {"rot_rad": rot.mean().item(), "dir": (direction.sum() / has_t.sum().clamp_min(1)).item()}
+    return loss, parts
+
+
+def refined_pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor, t: torch.Tensor,
+                      rot_scale_rad: float, dir_scale: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """mean of log(1 + |omega_hat - omega| / rot_scale) + log(1 + |t_hat - unit(t)| / dir_scale) (direction only
+    where |t| is usable): a robust loss for the refined pose. Its gradient 1 / (scale + error) favours the
+    precision of the pairs the refinement gets nearly right; a pair in the wrong basin of the epipolar
+    error (tens of degrees off), which per-pixel weights cannot repair, weighs little."""
+    rot = (omega_hat - omega).norm(dim=-1)
+    has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
+    direction = (t_hat - unit(t)).norm(dim=-1)
+    loss = torch.log1p(rot / rot_scale_rad).mean() + (torch.log1p(direction / dir_scale) * has_t).sum() / has_t.sum().clamp_min(1)
+    with torch.no_grad():
+        parts = {"rot_rad": rot.mean().item(), "dir": (direction * has_t).sum().item() / max(1, int(has_t.sum()))}
     return loss, parts
 
 
@@ -294,6 +333,173 @@ def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
              float(np.mean([h["loss"] for h in history[-20:]])))
     model.eval()
     return model, history
+
+
+def train_weight_head(model: PoseNet, pairs: list[pdata.PairSample], settings: WeightHeadSettings, seed: int,
+                      progress: Progress | None = None) -> tuple[PoseNet, list[dict[str, float]]]:
+    """Train `model.weight_head` only (the regression frozen) through the epipolar refinement.
+
+    The loss is `refined_pose_loss` of the REFINED pose, so the head learns which pixels' flow to trust
+    for the geometry; the regression's weights are left as they were. Deterministic given seed.
+    """
+    if model.weight_head is None or not model.refine_iterations:
+        raise ValueError("train_weight_head needs a PoseNet with weight_head=True and refine_iterations > 0")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.startswith("weight_head."))
+    params = list(model.weight_head.parameters())
+    opt = torch.optim.Adam(params, lr=settings.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * k / max(1, settings.steps))))
+    buckets = list(_buckets(pairs).values())
+    weights = np.array([len(b) for b in buckets], dtype=np.float64)
+    history: list[dict[str, float]] = []
+    model.eval()  # no batch norm / dropout anywhere; eval only documents that the regression is fixed
+    t0 = time.perf_counter()
+    for step in range(settings.steps):
+        bucket = buckets[int(rng.choice(len(buckets), p=weights / weights.sum()))]
+        idx = rng.choice(bucket, size=min(settings.batch_size, len(bucket)), replace=False)
+        batch = pdata.stack_pairs([pairs[i] for i in idx])
+        n = len(idx)
+        batch = mirror(batch, torch.from_numpy(rng.random(n) < 0.5), torch.from_numpy(rng.random(n) < 0.5))
+        h, w = batch["flow"].shape[-2:]
+        omega_hat, t_hat = model(batch["flow"], intrinsics_layer(batch["K"], h, w))
+        loss, parts = refined_pose_loss(omega_hat, t_hat, batch["omega"], batch["t"],
+                                        settings.rot_scale_rad, settings.dir_scale)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        if not math.isfinite(loss.item()):
+            raise RuntimeError(f"weight-head pretraining diverged at step {step} (loss {float(loss)})")
+        history.append({"step": step, "loss": loss.item(), **parts})
+        if progress is not None:
+            progress("posenet weight head", step + 1, settings.steps)
+    for p in model.parameters():
+        p.requires_grad_(True)
+    log.info("posenet weight head: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
+             float(np.mean([h["loss"] for h in history[-20:]])))
+    return model, history
+
+
+def refinement_sensitivity(model: PoseNet, pairs: list[pdata.PairSample]) -> dict[str, dict[str, float]]:
+    """How strongly the refined pose (omega, t_unit) [6] depends on what is learned, per pair (median, max):
+
+    - 'd_pose_d_network_output': Frobenius norm of d(refined) / d(regressed omega, t_unit) [6 x 6];
+    - 'd_pose_d_weights': of d(refined) / d(per-pixel weights) [6 x h*w] (needs a refinement);
+    - 'd_pose_d_regression_params', 'd_pose_d_head_params': of d(refined) / d(parameters) of the
+      regression and of the confidence head (the paths a one-step gradient can take).
+    Float64 Jacobians by reverse mode, one pair at a time at its own size.
+    """
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    out: dict[str, list[float]] = {}
+    head = [p for n, p in model.named_parameters() if n.startswith("weight_head.")]
+    reg = [p for n, p in model.named_parameters() if not n.startswith("weight_head.")]
+    for pair in pairs:
+        b = pdata.stack_pairs([pair])
+        h, w = b["flow"].shape[-2:]
+        flow, intr = b["flow"], intrinsics_layer(b["K"], h, w)
+        with torch.no_grad():
+            o0, t0 = model.regress(flow, intr)
+            conf = model.confidence(flow, intr)
+        o0, t0 = o0.double().requires_grad_(), t0.double().requires_grad_()
+        wts = (torch.ones(1, 1, h, w, dtype=torch.float64) if conf is None else conf.double()).requires_grad_()
+        o, t = epipolar_refine(flow.double(), intr.double(), o0, t0, model.refine_iterations,
+                               stride=model.refine_stride, weights=wts)
+        y = torch.cat([o, t], -1)[0]
+        o_m, t_m = model(flow, intr)
+        y_m = torch.cat([o_m, t_m], -1)[0]
+        rows = {k: [] for k in ("d_pose_d_network_output", "d_pose_d_weights",
+                                "d_pose_d_regression_params", "d_pose_d_head_params")}
+        for i in range(6):
+            g_o, g_t, g_w = torch.autograd.grad(y[i], (o0, t0, wts), retain_graph=True)
+            rows["d_pose_d_network_output"].append(float(torch.cat([g_o, g_t], -1).square().sum()))
+            rows["d_pose_d_weights"].append(float(g_w.square().sum()))
+            grads = torch.autograd.grad(y_m[i], reg + head, retain_graph=True, allow_unused=True)
+            sq = [0.0 if g is None else float(g.double().square().sum()) for g in grads]
+            rows["d_pose_d_regression_params"].append(sum(sq[:len(reg)]))
+            rows["d_pose_d_head_params"].append(sum(sq[len(reg):]))
+        for k, v in rows.items():
+            out.setdefault(k, []).append(math.sqrt(sum(v)))
+    return {k: {"median": float(np.median(v)), "max": float(np.max(v))} for k, v in out.items()}
+
+
+def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
+                         settings: WeightHeadSettings = WeightHeadSettings(),
+                         progress: Progress | None = None) -> dict[str, Any]:
+    """Add a confidence head to the PoseNet checkpoint `source`, train it (`train_weight_head`) and save to `out`.
+
+    Data: `settings.scenes` procedural scenes of the seed's 'posenet_data' stream (the stream the
+    regression was trained on; never a recorded ground truth); held-out: the 'posenet_eval' pairs of
+    `islam-gtsam pretrain` with the same seed, so the before / after metrics compare with its report.
+    A head already in `source` is replaced by a fresh one (the run is deterministic). Returns the report,
+    also stored in the checkpoint's meta["weight_head"].
+    """
+    from islam_gtsam.errors import IslamError
+    from islam_gtsam.io_utils import provenance
+    from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
+    from islam_gtsam.learning.pretrain import _seeds
+
+    payload = load_checkpoint(source, "posenet")
+    config = dict(payload.get("model_config") or {})
+    config["channels"] = tuple(config.get("channels", PoseNet().config["channels"]))
+    config["weight_head"] = True
+    if not config.get("refine_iterations"):
+        raise IslamError(f"checkpoint {source} has no epipolar refinement (refine_iterations 0): "
+                         "a weight head needs one; give a refined posenet.pt")
+    model = PoseNet(**config)
+    regression = {k: v for k, v in payload["state_dict"].items() if not k.startswith("weight_head.")}
+    missing, unexpected = model.load_state_dict(regression, strict=False)
+    if unexpected or any(not k.startswith("weight_head.") for k in missing):
+        raise IslamError(f"checkpoint {source} does not fit PoseNet({config}); was it made with another version?")
+    seeds = _seeds(seed)
+    t0 = time.perf_counter()
+    data_rng = np.random.default_rng(seeds["posenet_data"])
+    scenes = make_scenes(data_rng, settings.scenes, 0.5)
+    pairs = generate_pairs(data_rng, scenes, settings.gt_pairs, settings.dis_pairs, PoseNetSettings().dis_q_sizes,
+                           progress, "weight head data")
+    eval_pairs = generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), PoseNetSettings(), progress)
+    t_data = time.perf_counter() - t0
+    train_pairs = [p for p in pairs if p.source in settings.sources]
+    if not train_pairs:
+        raise IslamError(f"no training pairs of sources {settings.sources}; use 'gt' and/or 'dis' with pairs > 0")
+    old_report = dict(payload.get("meta", {}).get("report") or {})
+    mean = (np.asarray(old_report["train_mean_omega"]), np.asarray(old_report["train_mean_direction"])) \
+        if "train_mean_omega" in old_report else mean_motion(pairs)
+    before = evaluate(model, eval_pairs, *mean)  # the fresh head gives exactly the unweighted refinement
+    dis_eval = [p for p in eval_pairs if p.source == "dis"][:8]
+    sens_before = refinement_sensitivity(model, dis_eval)
+    model, history = train_weight_head(model, train_pairs, settings, seed, progress)
+    after = evaluate(model, eval_pairs, *mean)
+    report = {"seed": seed, "source": str(source), "wall_s": time.perf_counter() - t0, "data_s": t_data,
+              "train_pairs": len(train_pairs), "heldout_before": before, "heldout": after,
+              "sensitivity_before": sens_before, "sensitivity": refinement_sensitivity(model, dis_eval),
+              "head_parameters": sum(p.numel() for p in model.weight_head.parameters()),
+              "first_loss": float(np.mean([h["loss"] for h in history[:20]])),
+              "final_loss": float(np.mean([h["loss"] for h in history[-20:]]))}
+    meta = dict(payload.get("meta") or {})
+    meta["report"] = _plain({**old_report, "heldout": after})
+    meta["weight_head"] = _plain({**report, "settings": dataclasses.asdict(settings)})
+    meta.update(provenance())
+    save_checkpoint(out, "posenet", model.state_dict(), model.config, meta)
+    log.info("posenet weight head: wrote %s (%.0f s); held-out rotation %.3f -> %.3f deg, direction %.2f -> %.2f deg",
+             out, report["wall_s"], before["model"]["rotation_deg"]["mean"], after["model"]["rotation_deg"]["mean"],
+             before["model"]["direction_deg"]["mean"], after["model"]["direction_deg"]["mean"])
+    return report
+
+
+def _plain(x: Any) -> Any:
+    """JSON-able copy (tuples -> lists, numpy scalars -> floats) for checkpoint meta."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
 
 
 # ---------------------------------------------------------------------------------------- flow-source study

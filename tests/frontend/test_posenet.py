@@ -272,3 +272,169 @@ def test_epipolar_refinement_keeps_the_initial_value_of_a_pair_with_unusable_flo
     assert torch.isfinite(o).all() and torch.isfinite(t).all()
     assert torch.equal(o[1], omega0[1]) and torch.equal(t[1], t0[1])
     assert _rot_err_deg(o[0], omega) < 0.02  # the other pair of the batch is unaffected
+
+
+# ------------------------------------------------------------------------------------------ learned per-pixel weights
+def _noisy_pair(seed: int, size=(16, 12), noise_px: float = 0.3):
+    omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([0.2, 0.0, 1.0])
+    flow, intr = _exact_pair(seed, t_m, omega, size=size)
+    noise = torch.randn(flow.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    return flow.double() + noise_px * noise, intr.double(), omega, t_m
+
+
+@pytest.mark.slow
+def test_refined_pose_is_differentiable_in_the_per_pixel_weights():
+    """d(refined pose) / d(weights) against central differences (gradcheck, float64)."""
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    flow, intr, omega, t_m = _noisy_pair(7)
+    omega0 = torch.tensor(omega + 0.01, dtype=torch.float64)[None]
+    t0 = torch.tensor(t_m / np.linalg.norm(t_m) + 0.05, dtype=torch.float64)[None]
+    t0 = t0 / t0.norm()
+    rng = torch.Generator().manual_seed(1)
+    weights = (0.5 + torch.rand((1, 1, *flow.shape[-2:]), generator=rng, dtype=torch.float64)).requires_grad_()
+
+    def f(wts):
+        o, t = epipolar_refine(flow, intr, omega0, t0, iterations=3, weights=wts)
+        return torch.cat([o, t], -1)
+
+    # all 192 weights at once in fast mode (central differences along random directions), and every
+    # Jacobian entry of a 4 x 4 block in full mode
+    assert torch.autograd.gradcheck(f, (weights,), eps=1e-6, atol=1e-6, fast_mode=True)
+    block = weights[..., 4:8, 6:10].detach().clone().requires_grad_()
+
+    def f_block(b):
+        wts = weights.detach().clone()
+        wts[..., 4:8, 6:10] = b
+        return f(wts)
+
+    assert torch.autograd.gradcheck(f_block, (block,), eps=1e-6, atol=1e-6)
+    f(weights).square().sum().backward()
+    assert weights.grad.abs().max() > 1e-6  # the weights really steer the pose
+
+
+def test_weights_of_one_reproduce_the_unweighted_refinement_exactly():
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([-0.3, 0.05, -0.4])
+    flow, intr = _exact_pair(8, t_m, omega)
+    flow = flow + 0.4 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(2))
+    omega0 = torch.tensor(omega + np.deg2rad([0.6, -0.7, 0.5]), dtype=torch.float32)[None]
+    t0 = torch.tensor([[0.1, 0.3, -0.9]])
+    t0 = t0 / t0.norm()
+    for stride in (1, 2):
+        ref = epipolar_refine(flow, intr, omega0, t0, stride=stride)
+        ones = epipolar_refine(flow, intr, omega0, t0, stride=stride, weights=torch.ones(1, 1, *flow.shape[-2:]))
+        assert torch.equal(ref[0], ones[0]) and torch.equal(ref[1], ones[1])
+    with pytest.raises(ValueError, match="weights"):
+        epipolar_refine(flow, intr, omega0, t0, weights=torch.ones(1, 2, *flow.shape[-2:]))
+
+
+def test_zero_weights_on_corrupted_flow_recover_the_clean_result():
+    """A block of wrong flow (a moving object) biases the unweighted refinement; weighting it out
+    gives the refinement of the clean flow back (robust weights alone do not remove all of it)."""
+    from islam_gtsam.frontend.posenet import epipolar_refine
+
+    omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([0.3, 0.0, 0.6])
+    flow, intr = _exact_pair(9, t_m, omega)
+    bad = flow.clone()
+    bad[:, 0, 10:40, 5:45] += 1.5  # consistent, plausible-looking wrong motion: not an isolated outlier
+    weights = torch.ones(1, 1, *flow.shape[-2:])
+    weights[:, :, 10:40, 5:45] = 0.0
+    omega0 = torch.tensor(omega + np.deg2rad([0.5, -0.5, 0.3]), dtype=torch.float32)[None]
+    t0 = torch.tensor(t_m / np.linalg.norm(t_m) + [0.05, -0.05, 0.0], dtype=torch.float32)[None]
+    t0 = t0 / t0.norm()
+    o_bad, t_bad = epipolar_refine(bad, intr, omega0, t0)
+    o_w, t_w = epipolar_refine(bad, intr, omega0, t0, weights=weights)
+    err_bad = _rot_err_deg(o_bad[0], omega) + _angle_deg(t_bad[0], torch.tensor(t_m))
+    err_w = _rot_err_deg(o_w[0], omega) + _angle_deg(t_w[0], torch.tensor(t_m))
+    assert err_w < 0.3 and err_w < 0.2 * err_bad, (err_w, err_bad)
+
+
+def test_model_without_a_head_keeps_its_config_and_state_dict():
+    """Old checkpoints (no 'weight_head' in model_config) load strictly into the same modules."""
+    old = PoseNet(channels=(8, 8, 8, 8, 8), hidden=8, refine_iterations=4, refine_stride=2)
+    assert "weight_head" not in old.config and old.weight_head is None
+    assert not any(k.startswith("weight_head") for k in old.state_dict())
+    again = PoseNet(**{**old.config, "channels": tuple(old.config["channels"])})
+    again.load_state_dict(old.state_dict(), strict=True)
+    new = PoseNet(**{**old.config, "channels": tuple(old.config["channels"]), "weight_head": True})
+    assert new.config["weight_head"] is True
+    with pytest.raises(RuntimeError):
+        new.load_state_dict(old.state_dict(), strict=True)  # a headed config needs a headed state_dict
+
+
+def test_untrained_head_gives_exactly_the_model_without_it_and_is_trained_through_the_refinement():
+    omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([0.2, 0.0, 1.0])
+    flow, intr = _exact_pair(10, t_m, omega, size=(48, 32))
+    flow = flow + 0.3 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(3))
+    torch.manual_seed(0)
+    old = PoseNet(channels=(8, 8, 8, 8, 8), hidden=8, refine_iterations=4, refine_stride=2)
+    new = PoseNet(**{**old.config, "channels": tuple(old.config["channels"]), "weight_head": True})
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert all(k.startswith("weight_head.") for k in missing) and not unexpected
+    with torch.no_grad():
+        a, b = old(flow, intr), new(flow, intr)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    conf = new.confidence(flow, intr)
+    assert conf.shape == (1, 1, 32, 48) and torch.equal(conf, torch.ones_like(conf))
+    o, t = new(flow, intr)
+    (o.sum() + t.sum()).backward()
+    assert new.weight_head.net[-1].weight.grad.abs().sum() > 0
+
+
+def test_refinement_sensitivity_reports_both_paths():
+    from islam_gtsam.learning import pretrain_data as pdata
+    from islam_gtsam.learning.pretrain_posenet import refinement_sensitivity
+
+    omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([0.2, 0.0, 1.0])
+    flow, intr = _exact_pair(11, t_m, omega, size=(32, 24))
+    # the camera of _exact_pair
+    K = np.array([[52.0, 0.0, 32 / 2 - 1.3], [0.0, 97.0, 24 / 2 + 0.7], [0.0, 0.0, 1.0]], dtype=np.float32)
+    pair = pdata.PairSample(flow[0].numpy(), K, omega, t_m, "gt")
+    torch.manual_seed(0)
+    net = PoseNet(channels=(8, 8, 8, 8, 8), hidden=8, refine_iterations=4, refine_stride=1, weight_head=True)
+    s = refinement_sensitivity(net, [pair])
+    for key in ("d_pose_d_network_output", "d_pose_d_weights", "d_pose_d_regression_params", "d_pose_d_head_params"):
+        assert np.isfinite(s[key]["median"]) and s[key]["median"] > 0, (key, s)
+
+
+@pytest.mark.slow
+def test_weight_head_training_moves_only_the_head_and_lowers_the_refined_pose_loss():
+    """train_weight_head on corrupted exact-flow pairs: the regression stays bit-identical, the head
+    learns to weight out the corruption (the refined pose's loss falls)."""
+    from islam_gtsam.learning import pretrain_data as pdata
+    from islam_gtsam.learning.pretrain_posenet import WeightHeadSettings, refined_pose_loss, train_weight_head
+
+    pairs = []
+    K = np.array([[52.0, 0.0, 48 / 2 - 1.3], [0.0, 97.0, 32 / 2 + 0.7], [0.0, 0.0, 1.0]], dtype=np.float32)
+    for seed in range(4):
+        omega, t_m = np.array([0.01, -0.02, 0.005]) * (seed - 1.5), np.array([0.3, 0.05 * seed, 0.6])
+        flow, _ = _exact_pair(20 + seed, t_m, omega, size=(48, 32))
+        flow = flow[0].numpy().copy()
+        flow[:, 4:20, 10:30] += 8.0  # gross, locally obvious corruption the head can learn to spot
+        pairs.append(pdata.PairSample(flow, K, omega, t_m, "gt"))
+    torch.manual_seed(0)
+    net = PoseNet(channels=(8, 8, 8, 8, 8), hidden=8, refine_iterations=4, refine_stride=1, weight_head=True)
+    regression = {k: v.clone() for k, v in net.state_dict().items() if not k.startswith("weight_head.")}
+    batch = pdata.stack_pairs(pairs)
+    intr = intrinsics_layer(batch["K"], 32, 48)
+
+    settings = WeightHeadSettings(steps=15, batch_size=4, lr=1e-2)
+
+    def loss() -> float:
+        with torch.no_grad():
+            return float(refined_pose_loss(*net(batch["flow"], intr), batch["omega"], batch["t"],
+                                           settings.rot_scale_rad, settings.dir_scale)[0])
+
+    before = loss()
+    train_weight_head(net, pairs, settings, seed=0)
+    assert all(torch.equal(v, net.state_dict()[k]) for k, v in regression.items())
+    assert all(p.requires_grad for p in net.parameters())  # unfrozen again for imperative learning
+    assert loss() < before, (loss(), before)
+    with torch.no_grad():
+        conf = net.confidence(batch["flow"], intr)[:, 0]
+    corrupted = torch.zeros(32, 48, dtype=torch.bool)
+    corrupted[4:20, 10:30] = True
+    inside, outside = conf[:, corrupted].mean(), conf[:, ~corrupted].mean()
+    assert inside < 0.9 * outside, (float(inside), float(outside))  # it learned to distrust the corruption

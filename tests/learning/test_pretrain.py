@@ -34,7 +34,8 @@ HELD_OUT_SEED = 424242  # never a training seed: the shipped models were made wi
 
 def _posenet_from(payload: dict) -> PoseNet:
     cfg = dict(payload["model_config"])
-    return PoseNet(tuple(cfg["channels"]), cfg["hidden"])
+    # the whole model_config, as the pipeline builds it (refinement, weight head)
+    return PoseNet(**{**cfg, "channels": tuple(cfg["channels"])})
 
 
 def _tiny_settings() -> PretrainSettings:
