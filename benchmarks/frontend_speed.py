@@ -42,8 +42,6 @@ import platform
 import sys
 import tempfile
 import time
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator
 
@@ -118,23 +116,11 @@ def networks(cfg):
 
 
 def timed_frames(sequence, timer, prefetch: int = PREFETCH) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
-    """(left, right) of every frame, read and rectified ahead in one thread (as the pipeline does),
-    each read timed under 'read + rectify'; the last frame's right image is not read (no pair needs it)."""
-    N = len(sequence)
+    """(left, right) of every frame, read and rectified ahead in one thread as the pipeline does it
+    (`pipeline._vo_frames`), each read timed under 'read + rectify'."""
+    from islam_gtsam.pipeline import _vo_frames
 
-    def read(k: int):
-        with timer("read + rectify"):
-            return sequence.stereo(k) if k < N - 1 else (sequence.left(k), None)
-
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="bench-read") as pool:
-        pending = deque(pool.submit(read, k) for k in range(min(N, 1 + prefetch)))
-        next_k = len(pending)
-        while pending:
-            frame = pending.popleft().result()
-            if next_k < N:
-                pending.append(pool.submit(read, next_k))
-                next_k += 1
-            yield frame
+    return _vo_frames(sequence, prefetch, timed=timer)
 
 
 def system_pass(cfg, sequence, posenet, denoiser) -> dict:

@@ -66,26 +66,14 @@ def pretrain_weight_head_cmd(
     steps: int = typer.Option(200, "--steps", help="Training steps of the head (batch 8, through the refinement)."),
 ) -> None:
     """Train per-pixel confidence weights for the pose net's epipolar refinement, the regression frozen (docs/pretraining.md)."""
-    from tqdm import tqdm
-
     from islam_gtsam.learning.pretrain_posenet import WeightHeadSettings, pretrain_weight_head
 
     src = source if source is not None else Path(__file__).resolve().parent / "checkpoints" / "posenet.pt"
-    bars: dict = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        bar = bars.get(stage)
-        if bar is None:
-            bar = bars[stage] = tqdm(total=total, desc=f"{stage:18s}", unit="it")
-        bar.update(done - bar.n)
-        if done >= total:
-            bars.pop(stage).close()
-
+    progress = _StageBars(width=18)
     try:
         report = pretrain_weight_head(src, out, seed, WeightHeadSettings(steps=steps), progress)
     finally:
-        for bar in bars.values():
-            bar.close()
+        progress.close()
     b, a = report["heldout_before"]["model"], report["heldout"]["model"]
     typer.echo(f"held-out rotation {b['rotation_deg']['mean']:.3f} -> {a['rotation_deg']['mean']:.3f} deg, "
                f"direction {b['direction_deg']['mean']:.2f} -> {a['direction_deg']['mean']:.2f} deg (means)")
@@ -131,25 +119,13 @@ def pretrain_cmd(
     what: str = typer.Option("both", "--what", help="posenet | denoiser | both."),
 ) -> None:
     """Pretrain the pose network and the IMU denoiser on procedural synthetic data (docs/pretraining.md)."""
-    from tqdm import tqdm
-
     from islam_gtsam.learning.pretrain import run_pretrain
 
-    bars: dict = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        bar = bars.get(stage)
-        if bar is None:
-            bar = bars[stage] = tqdm(total=total, desc=f"{stage:18s}", unit="it")
-        bar.update(done - bar.n)
-        if done >= total:
-            bars.pop(stage).close()
-
+    progress = _StageBars(width=18)
     try:
         report = run_pretrain(out, what, seed, quick, progress)
     finally:
-        for bar in bars.values():
-            bar.close()
+        progress.close()
     for part in ("posenet", "denoiser"):
         if part in report:
             typer.echo(f"{part}: {out / ('posenet.pt' if part == 'posenet' else 'imu_denoiser.pt')} "
@@ -212,8 +188,9 @@ def factor_costs_cmd(
 class _StageBars:
     """One tqdm bar per pipeline stage, fed by the library's progress(stage, done, total) callback."""
 
-    def __init__(self) -> None:
+    def __init__(self, width: int = 8) -> None:
         self.bars: dict = {}
+        self.width = width  # of the stage name in each bar's description
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         from tqdm import tqdm
@@ -223,7 +200,7 @@ class _StageBars:
             if bar is not None:
                 bar.close()
             unit = {"vo": "pair", "learning": "it", "synth": "frame"}.get(stage, "step")
-            bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:8s}", unit=unit)
+            bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:{self.width}s}", unit=unit)
         bar.update(max(0, done - bar.n))
         if done >= total:  # a stage may run again (eval before and after learning): next call opens a new bar
             self.bars.pop(stage).close()

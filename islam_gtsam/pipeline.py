@@ -541,16 +541,20 @@ def _counted(items: Iterable, on_item: Callable[[int], None]) -> Iterator:
         on_item(max(0, n - 1))
 
 
-def _vo_frames(sequence, prefetch: int = VO_PREFETCH) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+def _vo_frames(sequence, prefetch: int = VO_PREFETCH,
+               timed: Callable[[str], Any] | None = None) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
     """(left, right) of frames 0..N-1 read ahead in a thread (OpenCV releases the GIL while it
-    decodes and rectifies); the last frame is read without its right image, which no pair needs."""
+    decodes and rectifies); the last frame is read without its right image, which no pair needs.
+    `timed(name)`, e.g. a StereoVO.timer, gives a context manager that times each read."""
+    import contextlib
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
     N = len(sequence)
 
     def read(k: int):
-        return sequence.stereo(k) if k < N - 1 else (sequence.left(k), None)
+        with timed("read + rectify") if timed is not None else contextlib.nullcontext():
+            return sequence.stereo(k) if k < N - 1 else (sequence.left(k), None)
 
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vo-prefetch") as pool:
         pending: deque = deque(pool.submit(read, k) for k in range(min(N, 1 + prefetch)))

@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from islam_gtsam.errors import IslamError
@@ -66,3 +67,15 @@ def load_into(module: torch.nn.Module, path: str | os.PathLike, kind: str) -> di
         raise IslamError(f"checkpoint {path} does not fit this {kind} model ({first}); "
                          "was it made with another model_config?") from None
     return payload
+
+
+def plain(x: Any) -> Any:
+    """JSON-able copy for checkpoint meta and reports (dict keys -> str, tuples -> lists, numpy
+    scalars -> Python numbers): a checkpoint's meta must load with torch.load(weights_only=True)."""
+    if isinstance(x, dict):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

@@ -34,7 +34,7 @@ import torch
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import provenance, write_json_atomic
 from islam_gtsam.learning import pretrain_imu, pretrain_posenet
-from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
+from islam_gtsam.learning.checkpoint import load_checkpoint, plain, save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -119,7 +119,7 @@ def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSetti
               "parameters": sum(p.numel() for p in model.parameters()),
               # the 'mean motion' baseline, kept so held-out checks can compare against it later
               "train_mean_omega": mean_omega.tolist(), "train_mean_direction": mean_dir.tolist()}
-    meta = {"fingerprint": fp, "seed": seed, "settings": _plain(dataclasses.asdict(settings)), "report": _plain(report),
+    meta = {"fingerprint": fp, "seed": seed, "settings": plain(dataclasses.asdict(settings)), "report": plain(report),
             "trained_on": "procedural synthetic pairs (islam_gtsam.learning.pretrain_data)", **provenance()}
     save_checkpoint(path, "posenet", model.state_dict(), model.config, meta)
     log.info("posenet: wrote %s (%.0f s); held-out rotation %.3f deg, direction %.2f deg (zero motion: %.3f / %.2f)",
@@ -147,7 +147,7 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
     report = {"fingerprint": fp, "wall_s": wall, "train_samples": int(sum(len(lg.t_ns) for lg in logs)),
               "heldout": metrics, "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
               "parameters": sum(p.numel() for p in model.parameters())}
-    meta = {"fingerprint": fp, "seed": seed, "settings": _plain(dataclasses.asdict(settings)), "report": _plain(report),
+    meta = {"fingerprint": fp, "seed": seed, "settings": plain(dataclasses.asdict(settings)), "report": plain(report),
             "imu_rate_hz": pretrain_imu.IMU_RATE_HZ, "window": settings.window, "context": settings.context,
             "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.learning.pretrain_imu)",
             **provenance()}
@@ -159,17 +159,6 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
                  m1["denoised"]["velocity_m_s"], m1["raw"]["velocity_m_s"])
     log.info("denoiser: wrote %s (%.0f s)", path, wall)
     return report
-
-
-def _plain(x: Any) -> Any:
-    """Tuples -> lists, numpy scalars -> floats: a checkpoint's meta must load with weights_only."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    return x
 
 
 def run_pretrain(out_dir: str | Path, what: str = "both", seed: int = 0, quick: bool = False,
@@ -200,7 +189,7 @@ def run_pretrain(out_dir: str | Path, what: str = "both", seed: int = 0, quick: 
         torch.set_num_threads(threads)
     report["wall_s"] = time.perf_counter() - t0
     report["provenance"] = provenance()
-    write_json_atomic(out_dir / REPORT_FILE, _plain(_merged_report(out_dir / REPORT_FILE, report)))
+    write_json_atomic(out_dir / REPORT_FILE, plain(_merged_report(out_dir / REPORT_FILE, report)))
     return report
 
 

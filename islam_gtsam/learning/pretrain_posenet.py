@@ -40,6 +40,7 @@ import torch
 from islam_gtsam.frontend.posenet import PoseNet, intrinsics_layer
 from islam_gtsam.frontend.torch_lie import so3_exp
 from islam_gtsam.learning import pretrain_data as pdata
+from islam_gtsam.learning.checkpoint import plain
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +166,16 @@ def mirror(batch: dict[str, torch.Tensor], horizontal: torch.Tensor, vertical: t
         omega[mask] = omega[mask] * sign
         t[mask, axis] = -t[mask, axis]
     return {"flow": flow, "K": K, "omega": omega, "t": t}
+
+
+def _sample_batch(rng: np.random.Generator, buckets: list, weights: np.ndarray, pairs: list, batch_size: int) -> dict:
+    """One training batch: a bucket (pairs of one size) drawn by its share, then up to batch_size of its
+    pairs, each mirrored left-right and/or up-down at random."""
+    bucket = buckets[int(rng.choice(len(buckets), p=weights / weights.sum()))]
+    idx = rng.choice(bucket, size=min(batch_size, len(bucket)), replace=False)
+    batch = pdata.stack_pairs([pairs[i] for i in idx])
+    n = len(idx)
+    return mirror(batch, torch.from_numpy(rng.random(n) < 0.5), torch.from_numpy(rng.random(n) < 0.5))
 
 
 # ---------------------------------------------------------------------------------------- loss, metrics
@@ -310,11 +321,7 @@ def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
     model.train()
     t0 = time.perf_counter()
     for step in range(settings.steps):
-        bucket = buckets[int(rng.choice(len(buckets), p=weights / weights.sum()))]
-        idx = rng.choice(bucket, size=min(settings.batch_size, len(bucket)), replace=False)
-        batch = pdata.stack_pairs([pairs[i] for i in idx])
-        n = len(idx)
-        batch = mirror(batch, torch.from_numpy(rng.random(n) < 0.5), torch.from_numpy(rng.random(n) < 0.5))
+        batch = _sample_batch(rng, buckets, weights, pairs, settings.batch_size)
         h, w = batch["flow"].shape[-2:]
         # the regression is trained; the refinement layer has no weights and would only slow this down
         omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
@@ -358,11 +365,7 @@ def train_weight_head(model: PoseNet, pairs: list[pdata.PairSample], settings: W
     model.eval()  # no batch norm / dropout anywhere; eval only documents that the regression is fixed
     t0 = time.perf_counter()
     for step in range(settings.steps):
-        bucket = buckets[int(rng.choice(len(buckets), p=weights / weights.sum()))]
-        idx = rng.choice(bucket, size=min(settings.batch_size, len(bucket)), replace=False)
-        batch = pdata.stack_pairs([pairs[i] for i in idx])
-        n = len(idx)
-        batch = mirror(batch, torch.from_numpy(rng.random(n) < 0.5), torch.from_numpy(rng.random(n) < 0.5))
+        batch = _sample_batch(rng, buckets, weights, pairs, settings.batch_size)
         h, w = batch["flow"].shape[-2:]
         omega_hat, t_hat = model(batch["flow"], intrinsics_layer(batch["K"], h, w))
         loss, parts = refined_pose_loss(omega_hat, t_hat, batch["omega"], batch["t"],
@@ -481,25 +484,14 @@ def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
               "first_loss": float(np.mean([h["loss"] for h in history[:20]])),
               "final_loss": float(np.mean([h["loss"] for h in history[-20:]]))}
     meta = dict(payload.get("meta") or {})
-    meta["report"] = _plain({**old_report, "heldout": after})
-    meta["weight_head"] = _plain({**report, "settings": dataclasses.asdict(settings)})
+    meta["report"] = plain({**old_report, "heldout": after})
+    meta["weight_head"] = plain({**report, "settings": dataclasses.asdict(settings)})
     meta.update(provenance())
     save_checkpoint(out, "posenet", model.state_dict(), model.config, meta)
     log.info("posenet weight head: wrote %s (%.0f s); held-out rotation %.3f -> %.3f deg, direction %.2f -> %.2f deg",
              out, report["wall_s"], before["model"]["rotation_deg"]["mean"], after["model"]["rotation_deg"]["mean"],
              before["model"]["direction_deg"]["mean"], after["model"]["direction_deg"]["mean"])
     return report
-
-
-def _plain(x: Any) -> Any:
-    """JSON-able copy (tuples -> lists, numpy scalars -> floats) for checkpoint meta."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
 
 
 # ---------------------------------------------------------------------------------------- flow-source study
