@@ -815,7 +815,10 @@ def _save_model(out_dir: Path, kind: str, module, source: str, learning: dict[st
 
     path = out_dir / CHECKPOINT_DIR / f"{kind}.pt"
     meta = {"source": source, "imperative_iterations": int(learning.get("iterations", 0)), **provenance()}
-    return save_checkpoint(path, kind, module.state_dict(), getattr(module, "config", {}), meta)
+    model_config = dict(getattr(module, "config", {}))
+    if "refine_iterations" in model_config:  # what this run used (frontend.pose_refine_iterations)
+        model_config["refine_iterations"] = int(module.refine_iterations)
+    return save_checkpoint(path, kind, module.state_dict(), model_config, meta)
 
 
 # ---------------------------------------------------------------------------------------------- outputs

@@ -463,3 +463,18 @@ def test_pose_refine_iterations_overrides_the_checkpoint(tiny_sequence):
     for value, expected in ((-1, shipped), (0, 0), (3, 3)):
         cfg = load_config("synthetic", {"frontend.pose_refine_iterations": value})
         assert _load_models(cfg, seq, []).posenet.refine_iterations == expected
+
+
+def test_saved_pose_checkpoint_records_the_refinement_the_run_used(tmp_path):
+    from islam_gtsam.frontend.posenet import PoseNet
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+    from islam_gtsam.pipeline import _save_model
+
+    net = PoseNet(refine_iterations=8, refine_stride=2)
+    net.refine_iterations = 0  # as frontend.pose_refine_iterations=0 sets it
+    path = _save_model(tmp_path, "posenet", net, "test", {"iterations": 3})
+    payload = load_checkpoint(path, "posenet")
+    assert payload["model_config"]["refine_iterations"] == 0
+    assert payload["model_config"]["refine_stride"] == 2
+    assert PoseNet(**{**payload["model_config"], "channels": tuple(payload["model_config"]["channels"])}).refine_iterations == 0
+
