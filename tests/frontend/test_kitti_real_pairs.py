@@ -59,19 +59,24 @@ def _kitti06(real_data):
     return seq, index, seq.groundtruth.T_world_body  # body = cam0 for KITTI odometry
 
 
-def test_stereo_scale_from_ground_truth_motion_is_within_5_percent(real_data):
+def _vo_pair_12_13(seq, index, cfg, posenet):
+    """StereoVO output (batch of 1) of KITTI 06 frames 12 -> 13 with this config and pose network."""
     from islam_gtsam.frontend.vo import PairInputs, build_vo
 
+    vo = build_vo(cfg, seq, posenet)
+    left12, right12 = seq.stereo(index[12])
+    inputs = vo.pair_inputs(left12, seq.left(index[13]), right12)
+    dt = torch.tensor([(seq.t_ns[index[13]] - seq.t_ns[index[12]]) * 1e-9])
+    with torch.no_grad():
+        return vo.forward(PairInputs.stack([inputs]), dt)
+
+
+def test_stereo_scale_from_ground_truth_motion_is_within_5_percent(real_data):
     seq, index, T_wc = _kitti06(real_data)
     T_true = invert_se3(T_wc[12]) @ T_wc[13]
     true_len = float(np.linalg.norm(T_true[:3, 3]))
     assert 1.1 < true_len < 1.3  # the ground truth was read right (KITTI 06, 10 Hz, ~43 km/h)
-    left12, right12 = seq.stereo(index[12])
-    vo = build_vo(load_config("kitti"), seq, FixedPose(T_true))
-    inputs = vo.pair_inputs(left12, seq.left(index[13]), right12)
-    dt = torch.tensor([(seq.t_ns[index[13]] - seq.t_ns[index[12]]) * 1e-9])
-    with torch.no_grad():
-        out = vo.forward(PairInputs.stack([inputs]), dt)
+    out = _vo_pair_12_13(seq, index, load_config("kitti"), FixedPose(T_true))
     assert bool(out.valid[0]), "the scale fit flagged a well-textured real pair"
     s = float(out.scale[0])
     assert abs(s - true_len) / true_len < 0.05, f"stereo scale {s:.3f} m vs true {true_len:.3f} m"
@@ -162,19 +167,11 @@ def test_shipped_posenet_on_real_pairs(real_data, a, b):
 def test_shipped_posenet_with_stereo_scale_is_within_5_percent_on_real_pair(real_data, overrides):
     """The issue's acceptance: on real KITTI 06 12 -> 13 the whole VO path with the SHIPPED pose
     network (its rotation and direction, not the truth's) gives a step within 5 % of the true length."""
-    from islam_gtsam.frontend.vo import PairInputs, build_vo
-
     model, _ = _shipped_posenet()
     seq, index, T_wc = _kitti06(real_data)
     T_true = invert_se3(T_wc[12]) @ T_wc[13]
     true_len = float(np.linalg.norm(T_true[:3, 3]))
-    cfg = load_config("kitti", overrides)
-    vo = build_vo(cfg, seq, model)
-    left12, right12 = seq.stereo(index[12])
-    inputs = vo.pair_inputs(left12, seq.left(index[13]), right12)
-    dt = torch.tensor([(seq.t_ns[index[13]] - seq.t_ns[index[12]]) * 1e-9])
-    with torch.no_grad():
-        out = vo.forward(PairInputs.stack([inputs]), dt)
+    out = _vo_pair_12_13(seq, index, load_config("kitti", overrides), model)
     assert bool(out.valid[0]), "the VO flagged a well-textured real pair"
     s = float(out.scale[0])
     assert abs(s - true_len) / true_len < 0.05, f"VO step {s:.3f} m vs true {true_len:.3f} m"
