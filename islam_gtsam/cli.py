@@ -88,6 +88,8 @@ def loops_cmd(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write edges, verifications and stats as JSON here."),
 ) -> None:
     """Detect loop closures (ORB bag of words + stereo PnP) and print the verified edges (docs/loop.md)."""
+    import dataclasses
+
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
     from islam_gtsam.io_utils import write_json_atomic
@@ -98,14 +100,21 @@ def loops_cmd(
     cfg = load_config(config, parse_overrides(set_))
     is_pairs = (sequence / "groundtruth.yaml").is_file() and (sequence / "left_img_0.png").is_file()
     seq = read_loop_pairs(sequence).sequence if is_pairs else open_sequence(sequence, cfg.data)
-    det = detect_loops(seq, cfg.loop, seed=cfg.seed)
+    loop_cfg = cfg.loop
+    if is_pairs and loop_cfg.temporal_min_support:
+        # isolated pairs have no neighbouring frames: the temporal check cannot apply
+        typer.echo("loop-pair folder: temporal consistency check off (isolated pairs)")
+        loop_cfg = dataclasses.replace(loop_cfg, temporal_min_support=0)
+    # no odometry here: the odometry and PCM checks need a run's VO (`islam-gtsam run --loops`)
+    det = detect_loops(seq, loop_cfg, seed=cfg.seed)
     for e in det.edges:
         v = next(v for v in det.verifications if (v.match, v.query) == (e.i, e.j))
         typer.echo(f"{e.i:6d} -> {e.j:6d}  |t| {float((e.T_bi_bj[:3, 3] ** 2).sum() ** 0.5):6.3f} m  "
                    f"{v.inliers:4d} inliers  {v.rms_px:.2f} px")
     s = det.stats
     typer.echo(f"{len(det.edges)} loop edges from {s.queries} queries of {s.frames} frames; "
-               f"{s.ms_features_per_frame:.0f} ms/frame features, {s.ms_per_query:.0f} ms/query")
+               f"{s.ms_features_per_frame:.0f} ms/frame features, {s.ms_per_query:.0f} ms/query; "
+               f"rejected by: {s.rejected_by or 'none'}")
     if out is not None:
         write_json_atomic(out, detection_to_dict(det))
         typer.echo(f"wrote {out}")

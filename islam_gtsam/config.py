@@ -172,6 +172,42 @@ class LoopConfig:
     pixel_sigma_px: float = _f(1.0, "Keypoint localization sigma (px) at ORB octave 0, times 1.2 per octave, for the edge covariance.")
     disparity_sigma_px: float = _f(0.3, "Stereo disparity sigma (px) of the match frame's 3-D points, for the edge covariance.")
     covariance_scale: float = _f(1.0, "Multiplies the loop-edge covariance from the inlier geometry (>1 = trust loops less).")
+    temporal_window: int = _f(
+        5, "Temporal consistency: verified candidates (m', q') support (m, q) when |q - q'| and |m - m'| are at most "
+           "this many keyframes (ORB-SLAM's consecutive consistent candidates, offline).")
+    temporal_min_support: int = _f(
+        2, "Temporal consistency: other supporting verified candidates an edge needs (0 = check off; ORB-SLAM: 2).")
+    consistency_probability: float = _f(
+        0.99, "Odometry and pairwise (PCM) checks: chi-square quantile (6 dof) of the Mahalanobis gate.")
+    odometry_check: bool = _f(True, "Reject an edge that disagrees with the chained odometry between its frames "
+                                    "(within the odometry's drift covariance); needs the odometry (the run's VO).")
+    pcm: bool = _f(True, "Pairwise consistency maximization (Mangelson et al. 2018): keep the largest set of edges "
+                         "that are pairwise consistent through the odometry; needs the odometry.")
+    pcm_max_candidates: int = _f(
+        1500, "Most edges entering PCM (the ones with most inliers); the clique search is exact below this size.")
+    odometry_trans_drift: float = _f(
+        0.10, "1-sigma translation drift of the odometry as a fraction of the distance travelled (10 %: a poor VO).")
+    odometry_rot_drift_deg_per_m: float = _f(
+        0.1, "1-sigma rotation drift of the odometry per metre travelled (deg/m).")
+    odometry_rot_drift_frac: float = _f(
+        0.05, "1-sigma rotation drift of the odometry as a fraction of the rotation angle turned.")
+    odometry_sigma_rot_deg: float = _f(0.2, "Per-frame-pair rotation sigma (deg) of the odometry (random walk).")
+    odometry_sigma_trans_m: float = _f(0.01, "Per-frame-pair translation sigma (m) of the odometry (random walk).")
+    robust: Literal["gnc", "dcs", "kernel"] = _f(
+        "gnc", "How the back-end can switch a wrong loop edge off: 'gnc' = graduated non-convexity with a truncated "
+               "least-squares cost over the loop edges (rejected edges get weight 0), 'dcs' = dynamic covariance "
+               "scaling, 'kernel' = only the M-estimator backend.loop_robust (Huber by default).")
+    robust_probability: float = _f(
+        0.99, "gnc / dcs: chi-square quantile (6 dof) of a loop edge's whitened residual that is still an inlier.")
+    gnc_max_iterations: int = _f(40, "gnc: most reweighting rounds (each a warm-started LM solve).")
+    gnc_mu_step: float = _f(1.4, "gnc: factor by which the control parameter mu grows each round (Yang et al. 2020).")
+    eval_max_rot_deg: float = _f(2.0, "Evaluation with ground truth: an accepted edge off by more than this rotation is wrong.")
+    eval_max_trans_m: float = _f(
+        0.0, "Evaluation with ground truth: an accepted edge off by more than this translation is wrong "
+             "(0 = auto: 0.5 m for a stereo baseline over 0.3 m, as KITTI's, else 0.2 m).")
+    eval_revisit_radius_m: float = _f(
+        0.0, "Evaluation: a true revisit has camera centres within this distance (0 = auto: 10 stereo baselines).")
+    eval_revisit_angle_deg: float = _f(30.0, "Evaluation: a true revisit has optical axes within this angle.")
 
 
 @dataclass(frozen=True)

@@ -118,6 +118,7 @@ class RunResult:
     notes: list[str] = field(default_factory=list)
     files: dict[str, str] = field(default_factory=dict)
     ate_alignment: str = ""
+    loops: dict[str, Any] | None = None  # the loop stage's summary (loops.json), when it ran
 
 
 @dataclass
@@ -243,6 +244,7 @@ class _Ctx:
     timings: dict[str, StageTiming] = field(default_factory=dict)
     cpu_ms_per_pair: dict[str, float] = field(default_factory=dict)  # timing name -> thread CPU ms per frame pair
     notes: list[str] = field(default_factory=list)
+    loops: Any = None  # _LoopRecord of the loop stage, when it ran
 
     def note(self, text: str) -> None:
         log.warning(text)
@@ -364,27 +366,100 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     solved = _solve(est.problem, cfg, ctx.notes)
     ctx.progress("backend", 1, 1)
     ctx.timed("backend", N, t0)
+    if ctx.loops is not None:
+        est.problem = ctx.loops.after_solve(ctx, est.problem, solved)
     est.trajectories["PVGO"] = solved.T_world_body
     est.backend = _backend_summary(solved)
     return est
 
 
 def _loop_stage(ctx: _Ctx, sequence, problem):
-    """Stage loops: detect and verify loop closures; the problem with their edges, loops.json written."""
+    """Stage loops: detect, verify and check loop closures against the run's VO (loop/consistency.py);
+    the problem with their edges; loops.json written (every candidate, the check that decided it and,
+    with ground truth, its error and the revisit precision / recall)."""
     from islam_gtsam.loop import detect_loops
+    from islam_gtsam.loop.odometry import Odometry
 
     ctx.state.stage("loops")
     t0 = time.perf_counter()
     ctx.progress("loops", 0, 1)
-    detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed)
+    odometry = Odometry(problem.T_vo, problem.vo_valid, ctx.cfg.loop)
+    detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry)
     ctx.progress("loops", 1, 1)
     ctx.timed("loops", len(sequence), t0)
-    edges = [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist()} for e in detection.edges]
-    path = write_json_atomic(ctx.out_dir / LOOPS_FILE, {"edges": edges, "stats": detection.stats.as_dict()})
-    ctx.state.add_file("loops", path)
-    ctx.note(f"loop closure: {len(detection.edges)} loop edges from {detection.stats.candidates} verified "
-             f"candidates over {detection.stats.frames} frames ({LOOPS_FILE})")
+    ctx.loops = _LoopRecord(detection, _loop_truth(sequence), sequence.T_body_cam0, float(sequence.baseline_m),
+                            len(problem.loops))
+    ctx.loops.write(ctx)
+    st = detection.stats
+    ctx.note(f"loop closure: {len(detection.edges)} loop edges accepted of {len(detection.candidates)} proposed, "
+             f"{st.verified} verified (rejected by: {st.rejected_by or 'none'}) over {st.frames} frames ({LOOPS_FILE})")
     return dataclasses.replace(problem, loops=list(problem.loops) + list(detection.edges))
+
+
+def _loop_truth(sequence) -> np.ndarray | None:
+    """Ground truth T_world_body [N, 4, 4] at every frame, or None (absent or not covering every frame)."""
+    gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
+    if gt is None or len(gt) != len(sequence) or not np.array_equal(gt.t_ns, sequence.t_ns):
+        return None
+    return np.asarray(gt.T_world_body, dtype=np.float64)
+
+
+@dataclass
+class _LoopRecord:
+    """What loops.json reports: the detection, the truth for its evaluation, and (after the solve)
+    which edges the back-end switched off. offset: loop edges the problem had before this stage."""
+
+    detection: Any
+    truth: np.ndarray | None
+    T_body_cam0: np.ndarray
+    baseline_m: float
+    offset: int = 0
+    evaluation: dict | None = None
+    record: dict | None = None
+
+    def write(self, ctx: "_Ctx") -> None:
+        from islam_gtsam.loop.detector import detection_to_dict
+        from islam_gtsam.loop.evaluate import evaluate_candidates
+
+        record = detection_to_dict(self.detection)
+        if self.truth is not None:
+            ids = np.arange(0, len(self.truth), ctx.cfg.loop.keyframe_stride)
+            ev = evaluate_candidates(self.detection.candidates, self.truth, self.T_body_cam0, ids, ctx.cfg.loop,
+                                     self.baseline_m)
+            for entry, err in zip(record["candidates"], ev.pop("errors")):
+                if err is not None:
+                    entry.update(err)
+            self.evaluation = ev
+            record["groundtruth"] = ev
+        record["stage_seconds"] = ctx.timings["loops"].seconds if "loops" in ctx.timings else None
+        ctx.state.add_file("loops", write_json_atomic(ctx.out_dir / LOOPS_FILE, record))
+        self.record = record
+
+    def summary(self) -> dict:
+        """loops.json's record, for report.md."""
+        return self.record
+
+    def after_solve(self, ctx: "_Ctx", problem, solved):
+        """Mark the edges the back-end switched off (gnc / dcs) and their weights, rewrite loops.json,
+        and return the problem without them (so learning and later solves never see them)."""
+        info = (solved.info or {}).get("robust_loops") if solved is not None else None
+        if not info:
+            return problem
+        accepted = [c for c in self.detection.candidates if c.accepted]
+        weights = info["weights"][self.offset:self.offset + len(accepted)]
+        off = {k - self.offset for k in info["switched_off"]}
+        for n, (c, w) in enumerate(zip(accepted, weights)):
+            c.weight = float(w)
+            if n in off:
+                c.reject(info["method"], f"switched off by the back-end ({info['method']} weight {w:.3g})")
+        self.detection.stats.accepted = sum(c.accepted for c in self.detection.candidates)
+        self.detection.stats.rejected_by[info["method"]] = len(off)
+        self.write(ctx)
+        if off:
+            ctx.note(f"loop closure: the back-end ({info['method']}) switched off {len(off)} of {len(accepted)} "
+                     f"loop edges ({LOOPS_FILE})")
+        keep = set(range(len(problem.loops))) - set(info["switched_off"])
+        return dataclasses.replace(problem, loops=[e for n, e in enumerate(problem.loops) if n in keep])
 
 
 def _frame_groundtruth(ctx: _Ctx, sequence):
@@ -436,7 +511,8 @@ def _finish(ctx: _Ctx, sequence, models, est: _Estimates, learning, report, repo
                        sequence_format=sequence.format, num_frames=N, t_ns=sequence.t_ns,
                        trajectories=est.trajectories, ate_m=_ate_rmse(report), ate_before_m=_ate_rmse(report_before),
                        timings=ctx.timings, fps_system=fps_system, backend=est.backend, learning=learning,
-                       notes=ctx.notes, files=files, ate_alignment=report["alignment"] if report else "")
+                       notes=ctx.notes, files=files, ate_alignment=report["alignment"] if report else "",
+                       loops=ctx.loops.summary() if ctx.loops is not None else None)
     result.files["report"] = str(write_text_atomic(ctx.out_dir / REPORT_FILE, format_report(result, ctx.cfg, models)))
     ctx.state.add_file("report", ctx.out_dir / REPORT_FILE)
     return result
@@ -634,7 +710,7 @@ def imu_dead_reckoning(problem, cfg: Config) -> np.ndarray:
 def _solve(problem, cfg: Config, notes: list[str]):
     from islam_gtsam.backend import solve
 
-    result = solve(problem, cfg.backend)
+    result = solve(problem, cfg.backend, loop_cfg=cfg.loop if cfg.loop.enabled else None)
     if not result.converged:
         notes.append(f"back-end ({result.solver}) stopped without converging after {result.iterations} iterations "
                      f"({result.info.get('reason', 'no reason given')})")
@@ -893,6 +969,10 @@ def format_report(result: RunResult, cfg: Config, models: _Models) -> str:
                   f"{result.learning['iterations']} iterations ({result.learning.get('resumed_from', 0)} resumed); "
                   f"U {_fmt(result.learning.get('U_first'))} -> {_fmt(result.learning.get('U_last'))} (first and last iteration); "
                   f"per-iteration figures in `{LEARNING_DIR}/metrics.csv`, curves in `{LEARNING_DIR}/learning.png`.", ""]
+    if result.loops is not None:
+        from islam_gtsam.evaluation.report import format_loop_section
+
+        lines += format_loop_section(result.loops, LOOPS_FILE)
     if result.notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
     return "\n".join(lines)

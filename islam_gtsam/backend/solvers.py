@@ -511,8 +511,16 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
 _SOLVERS = {"lm": solve_lm, "isam2": solve_isam2, "window": solve_window}
 
 
-def solve(problem: PVGOProblem, backend_cfg: BackendConfig) -> PVGOResult:
-    """Solve the PVGO with the GTSAM solver named by backend_cfg.solver ('lm' | 'isam2' | 'window')."""
+def solve(problem: PVGOProblem, backend_cfg: BackendConfig, loop_cfg=None) -> PVGOResult:
+    """Solve the PVGO with the GTSAM solver named by backend_cfg.solver ('lm' | 'isam2' | 'window').
+
+    loop_cfg (a LoopConfig, optional): with loop_cfg.robust 'gnc' or 'dcs' and loop edges in the
+    problem, the loop edges are reweighted by backend/robust.py (a wrong edge switched off).
+    """
+    if loop_cfg is not None and problem.loops and getattr(loop_cfg, "robust", "kernel") != "kernel":
+        from islam_gtsam.backend.robust import RobustLoopSettings, solve_robust_loops
+
+        return solve_robust_loops(problem, backend_cfg, RobustLoopSettings.from_loop_config(loop_cfg))
     if backend_cfg.backend != "gtsam":
         from islam_gtsam.backend.pypose_backend import solve_pypose  # owned by the PyPose back-end
 

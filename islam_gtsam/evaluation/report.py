@@ -165,6 +165,45 @@ def _rpe_delta(report: Mapping[str, Any]) -> str:
     return "-"
 
 
+def format_loop_section(record: Mapping[str, Any], loops_file: str = "loops.json", max_rows: int = 60) -> list[str]:
+    """report.md lines of the loop stage: counts per check, the accepted edges and the rejected ones
+    that passed geometric verification (with their error against the ground truth where known), and
+    the revisit precision / recall. `record` is loops.json's content."""
+    stats = record.get("stats", {})
+    cands = record.get("candidates", [])
+    gt = record.get("groundtruth")
+    by = stats.get("rejected_by", {})
+    lines = ["## Loop closure", "",
+             f"{len(cands)} candidates proposed by the bag of words, {stats.get('verified', 0)} passed geometric "
+             f"verification, **{sum(c['accepted'] for c in cands)} accepted**; stage time "
+             f"{_cell(record.get('stage_seconds'), 1)} s. Rejected by (first failed check): "
+             + (", ".join(f"{k} {v}" for k, v in sorted(by.items())) or "none") + f". Every candidate: `{loops_file}`.", ""]
+    if gt:
+        th = gt["thresholds"]
+        lines += [f"Against the ground truth (wrong = off by more than {th['max_rot_deg']:g} deg or "
+                  f"{th['max_trans_m']:g} m; a true revisit = cameras within {th['revisit_radius_m']:.2f} m and "
+                  f"{th['revisit_angle_deg']:g} deg, docs/loop.md): **{gt['wrong']} wrong** of {gt['accepted']} accepted "
+                  f"(precision {_cell(gt['precision'])}); recall {_cell(gt['recall'])} "
+                  f"({gt['revisit_queries_found']} of {gt['revisit_queries']} revisit queries); "
+                  f"{gt['verified_wrong']} of {gt['verified']} verified candidates were wrong, "
+                  f"{gt['rejected_wrong']} of them rejected; {gt['rejected_correct']} correct ones rejected. "
+                  f"Largest accepted error {_cell(gt['max_rot_err_deg'], 2)} deg / {_cell(gt['max_trans_err_m'])} m.", ""]
+    shown = [c for c in cands if c.get("inliers") is not None and (c["accepted"] or
+                                                                   not c["rejected_by"].startswith("verification"))]
+    if shown:
+        lines += ["| i | j | result | inliers | BoW | odometry d2 | temporal | PCM | weight | rot err deg | trans err m |",
+                  "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for c in shown[:max_rows]:
+            lines.append(f"| {c['i']} | {c['j']} | {'accepted' if c['accepted'] else c['rejected_by']} | {c['inliers']} | "
+                         f"{_cell(c['bow_score'])} | {_cell(c['odometry_d2'], 1)} | {_cell(c['temporal_support'])} | "
+                         f"{_cell(c['pcm_consistent'])} | {_cell(c['weight'], 2)} | {_cell(c.get('rot_err_deg'), 2)} | "
+                         f"{_cell(c.get('trans_err_m'))} |")
+        if len(shown) > max_rows:
+            lines.append(f"| ... | | {len(shown) - max_rows} more in `{loops_file}` | | | | | | | | |")
+        lines.append("")
+    return lines
+
+
 def estimate_names(paths: list[Path]) -> list[str]:
     """Labels for estimate files: their stems, made unique by their parent folders where they clash."""
     stems = [p.stem for p in paths]

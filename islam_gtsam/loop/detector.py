@@ -6,8 +6,11 @@ Three passes over the chosen frames (keyframes), each frame read once through th
    one L1-normalized tf-idf vector per frame (loop/vocabulary.py);
 3. queries: for each frame q, the earlier frames m with q - m >= loop.min_frame_gap (in sequence
    frame indices) are scored against q, the top_k above min_score are verified geometrically
-   (loop/verify.py), and up to edges_per_query verified candidates (most inliers) become
-   LoopEdge(i=m, j=q, T_bi_bj=T_bm_bq, covariance).
+   (loop/verify.py).
+Then the verified candidates are checked (`check_candidates`, loop/consistency.py): against the
+chained odometry between their frames, for temporal support by neighbouring candidates, one per
+query (most inliers), and by pairwise consistency maximization (PCM). What survives becomes
+LoopEdge(i=m, j=q, T_bi_bj=T_bm_bq, covariance); every candidate records the check that decided it.
 
 Bad input never raises: a frame whose right image is missing or unreadable keeps its left
 features (it can still be a query) and has no 3-D points; frames without features drop out;
@@ -27,7 +30,10 @@ from islam_gtsam.backend.problem import LoopEdge
 from islam_gtsam.config import LoopConfig
 from islam_gtsam.data.sequence import Sequence
 from islam_gtsam.errors import IslamError
+from islam_gtsam.loop.consistency import chi2_quantile, max_clique, odometry_distances, pairwise_distances, \
+    temporal_support
 from islam_gtsam.loop.features import FrameFeatures, extract_frame, make_orb
+from islam_gtsam.loop.odometry import Odometry
 from islam_gtsam.loop.verify import Verification, verify_pair
 from islam_gtsam.loop.vocabulary import similarity, train_vocabulary
 
@@ -54,19 +60,69 @@ class LoopStats:
     ms_vocabulary: float = 0.0
     ms_per_query: float = 0.0
     ms_retrieval_per_query: float = 0.0
+    ms_checks: float = 0.0  # odometry, temporal and PCM checks together
+    verified: int = 0  # candidates that passed geometric verification
+    rejected_by: dict[str, int] = field(default_factory=dict)  # first failed check -> count (all candidates)
+    pcm_exact: bool = True  # the PCM clique search finished (else: best clique after its node budget)
     cpu_s: float = 0.0  # process CPU seconds of the whole detection (steadier than wall time under load)
+    wall_s: float = 0.0  # wall seconds of the whole detection
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
 
 
 @dataclass
+class Candidate:
+    """One retrieved pair (match m < query q, sequence frame indices) and what became of it.
+
+    pos_m / pos_q: positions in the keyframe list; score: bag-of-words similarity; verification:
+    the geometric verification (None when the score was too low); rejected_by: the first check it
+    failed ('' = accepted): bow_score, verification:<code>, odometry, temporal, per_query, pcm, and
+    after the solve gnc / dcs; reason: why; odometry_d2: squared Mahalanobis distance from the
+    odometry; temporal_support: supporting candidates; pcm_consistent: edges it is consistent with;
+    weight: the back-end's final weight of the edge (gnc / dcs), None before the solve.
+    """
+
+    match: int
+    query: int
+    pos_m: int
+    pos_q: int
+    score: float
+    verification: Verification | None
+    rejected_by: str = ""
+    reason: str = ""
+    odometry_d2: float | None = None
+    temporal_support: int | None = None
+    pcm_consistent: int | None = None
+    weight: float | None = None
+
+    @property
+    def accepted(self) -> bool:
+        return self.rejected_by == ""
+
+    def reject(self, check: str, reason: str) -> None:
+        self.rejected_by, self.reason = check, reason
+
+    def as_dict(self) -> dict:
+        v = self.verification
+        return {"i": self.match, "j": self.query, "accepted": self.accepted, "rejected_by": self.rejected_by,
+                "reason": self.reason, "bow_score": self.score,
+                "matches": None if v is None else v.matches, "inliers": None if v is None else v.inliers,
+                "rms_px": None if v is None or not np.isfinite(v.rms_px) else v.rms_px,
+                "odometry_d2": self.odometry_d2, "temporal_support": self.temporal_support,
+                "pcm_consistent": self.pcm_consistent, "weight": self.weight,
+                "T_bi_bj": None if v is None or v.T_bm_bq is None else np.asarray(v.T_bm_bq).tolist()}
+
+
+@dataclass
 class LoopDetection:
-    """Loop edges (sequence frame indices, i < j), every verification tried, and stats."""
+    """Loop edges (sequence frame indices, i < j), every candidate with its fate, every verification
+    tried, and stats."""
 
     edges: list[LoopEdge]
     verifications: list[Verification]
     stats: LoopStats
+    candidates: list[Candidate] = field(default_factory=list)
 
 
 def check_loop_config(cfg: LoopConfig) -> None:
@@ -87,6 +143,16 @@ def check_loop_config(cfg: LoopConfig) -> None:
         (cfg.vocabulary_samples >= cfg.vocabulary_words, "loop.vocabulary_samples must be >= loop.vocabulary_words"),
         (cfg.stereo_max_row_px >= 0 and cfg.stereo_min_disparity_px > 0,
          "loop.stereo_max_row_px must be >= 0 and loop.stereo_min_disparity_px > 0"),
+        (cfg.temporal_window >= 0 and cfg.temporal_min_support >= 0,
+         "loop.temporal_window and loop.temporal_min_support must be >= 0"),
+        (0.0 < cfg.consistency_probability < 1.0 and 0.0 < cfg.robust_probability < 1.0,
+         "loop.consistency_probability and loop.robust_probability must be in (0, 1)"),
+        (cfg.pcm_max_candidates >= 2, "loop.pcm_max_candidates must be >= 2"),
+        (min(cfg.odometry_trans_drift, cfg.odometry_rot_drift_deg_per_m, cfg.odometry_rot_drift_frac) >= 0
+         and cfg.odometry_sigma_rot_deg > 0 and cfg.odometry_sigma_trans_m > 0,
+         "loop.odometry_* drifts must be >= 0 and loop.odometry_sigma_* > 0"),
+        (cfg.gnc_max_iterations >= 1 and cfg.gnc_mu_step > 1.0,
+         "loop.gnc_max_iterations must be >= 1 and loop.gnc_mu_step > 1"),
     ]
     for ok, message in checks:
         if not ok:
@@ -143,8 +209,9 @@ def _resolve_frame_ids(sequence: Sequence, frame_ids, stride: int) -> np.ndarray
     return ids
 
 
-def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0) -> LoopDetection:
-    """Detect and verify loop closures among the frames of `sequence`.
+def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0,
+                 odometry: Odometry | None = None) -> LoopDetection:
+    """Detect, verify and check loop closures among the frames of `sequence`.
 
     Args:
         sequence: rectified stereo sequence (frames read lazily, each once).
@@ -153,15 +220,21 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
             loop.keyframe_stride-th frame.
             min_frame_gap counts sequence frames, not positions in frame_ids.
         seed: seed of the vocabulary's sampling and seeding (results are deterministic).
+        odometry: the chained odometry of the sequence's frames (loop/odometry.py), e.g. the run's
+            VO; None skips the odometry and PCM checks (logged).
 
     Returns:
         LoopDetection: edges (LoopEdge(i, j, T_bi_bj [4, 4] body frame, covariance [6, 6] gtsam
-        order [omega, v]), i < j sequence frame indices), every verification, and LoopStats.
+        order [omega, v]), i < j sequence frame indices), every candidate with the check that
+        decided it, every verification, and LoopStats.
     """
     check_loop_config(cfg)
     ids = _resolve_frame_ids(sequence, frame_ids, cfg.keyframe_stride)
+    if odometry is not None and len(odometry) != len(sequence):
+        raise IslamError(f"the odometry has {len(odometry)} frames, the sequence {len(sequence)}")
     stats = LoopStats(frames=int(ids.size))
     cpu0 = time.process_time()
+    t_start = time.perf_counter()
     if ids.size < 2 or ids[-1] - ids[0] < cfg.min_frame_gap:
         log.info("loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
                  ids.size, cfg.min_frame_gap)
@@ -176,27 +249,39 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
                              cfg.vocabulary_samples, np.random.default_rng(seed))
     bows = np.stack([vocab.transform(f.descriptors) for f in feats])  # [F, K]
     stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
-    edges, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
+    candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
+    t0 = time.perf_counter()
+    check_candidates(candidates, ids, cfg, odometry, stats)
+    stats.ms_checks = 1e3 * (time.perf_counter() - t0)
+    edges = [LoopEdge(c.match, c.query, c.verification.T_bm_bq, c.verification.covariance)
+             for c in candidates if c.accepted]
+    stats.accepted = len(edges)
     stats.cpu_s = time.process_time() - cpu0
-    log.info("loop: %d edges from %d queries (%d candidates verified; rejected: %s)", len(edges), stats.queries,
-             stats.candidates, stats.rejected or "none")
-    return LoopDetection(edges, verifications, stats)
+    stats.wall_s = time.perf_counter() - t_start
+    log.info("loop: %d edges from %d queries (%d candidates verified; rejected by check: %s)", len(edges),
+             stats.queries, stats.candidates, stats.rejected_by or "none")
+    return LoopDetection(edges, verifications, stats, candidates)
 
 
-def retrieve(q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig) -> list[tuple[int, float]]:
-    """Top-k earlier positions m (ids[q] - ids[m] >= min_frame_gap) by similarity > min_score: [(m, score)]."""
+def retrieve(q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig, with_low: bool = False
+             ) -> list[tuple[int, float]]:
+    """Top-k earlier positions m (ids[q] - ids[m] >= min_frame_gap) by similarity > min_score: [(m, score)].
+
+    with_low: also return the top-k that score at most min_score (the caller records them as
+    rejected by the bag-of-words score)."""
     last = int(np.searchsorted(ids, ids[q] - cfg.min_frame_gap, side="right"))
     if last == 0 or not bows[q].any():
         return []
     scores = similarity(bows[q], bows[:last])
     order = np.argsort(-scores, kind="stable")[:cfg.top_k]
-    return [(int(m), float(scores[m])) for m in order if scores[m] > cfg.min_score]
+    return [(int(m), float(scores[m])) for m in order if with_low or scores[m] > cfg.min_score]
 
 
 def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], bows: np.ndarray,
-               cfg: LoopConfig, stats: LoopStats) -> tuple[list[LoopEdge], list[Verification]]:
+               cfg: LoopConfig, stats: LoopStats) -> tuple[list[Candidate], list[Verification]]:
+    """Retrieval and geometric verification of every query: one Candidate per retrieved pair."""
     K = sequence.camera.K
-    edges: list[LoopEdge] = []
+    candidates: list[Candidate] = []
     verifications: list[Verification] = []
     rejected: Counter = Counter()
     t_query = t_retrieval = 0.0
@@ -205,43 +290,114 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
             continue
         stats.queries += 1
         t0 = time.perf_counter()
-        candidates = retrieve(q, ids, bows, cfg)
+        retrieved = retrieve(q, ids, bows, cfg, with_low=True)
         t_retrieval += time.perf_counter() - t0
-        accepted = []
-        for m, _score in candidates:
+        for m, score in retrieved:
+            if score <= cfg.min_score:
+                candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "bow_score",
+                                            f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
+                rejected["bow_score"] += 1
+                continue
             v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg,
                             sequence.baseline_m)
             verifications.append(v)
             stats.candidates += 1
             if v.accepted:
-                accepted.append(v)
+                candidates.append(Candidate(v.match, v.query, m, q, score, v))
             else:
                 rejected[v.code] += 1
-        for v in sorted(accepted, key=lambda v: -v.inliers)[:cfg.edges_per_query]:
-            edges.append(LoopEdge(v.match, v.query, v.T_bm_bq, v.covariance))
+                candidates.append(Candidate(v.match, v.query, m, q, score, v, "verification:" + v.code, v.reason))
         t_query += time.perf_counter() - t0
-    stats.accepted = len(edges)
+    stats.verified = sum(c.rejected_by == "" for c in candidates)
     stats.rejected = dict(rejected)
     stats.ms_per_query = 1e3 * t_query / max(1, stats.queries)
     stats.ms_retrieval_per_query = 1e3 * t_retrieval / max(1, stats.queries)
-    return edges, verifications
+    return candidates, verifications
+
+
+def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConfig, odometry: Odometry | None,
+                     stats: LoopStats) -> None:
+    """The checks after geometric verification, in order (each sees only what passed the one before):
+
+    1. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
+    2. temporal: at least temporal_min_support other candidates that passed 1 lie within
+       temporal_window keyframes of it in both match and query;
+    3. per query: the edges_per_query candidates with most inliers are kept;
+    4. PCM: the largest set of pairwise-consistent edges (maximum clique) is kept.
+    A candidate rejected by check X gets rejected_by = X and a reason; the accepted keep ''.
+    """
+    gate = chi2_quantile(cfg.consistency_probability)
+    alive = [c for c in candidates if c.rejected_by == ""]
+    if odometry is None and (cfg.odometry_check or cfg.pcm) and alive:
+        log.info("loop: no odometry given: the odometry and PCM checks are skipped")
+    if odometry is not None and cfg.odometry_check and alive:
+        d2 = odometry_distances(*_edge_arrays(alive), odometry)
+        for c, d in zip(alive, d2):
+            c.odometry_d2 = float(d)
+            if not d <= gate:
+                c.reject("odometry", f"disagrees with the chained odometry: Mahalanobis^2 {d:.1f} > {gate:.1f}")
+        alive = [c for c in alive if c.rejected_by == ""]
+    if cfg.temporal_min_support > 0 and alive:
+        support = temporal_support([c.pos_m for c in alive], [c.pos_q for c in alive], cfg.temporal_window)
+        for c, s in zip(alive, support):
+            c.temporal_support = int(s)
+            if s < cfg.temporal_min_support:
+                c.reject("temporal", f"{s} supporting candidates within {cfg.temporal_window} keyframes "
+                                     f"< temporal_min_support={cfg.temporal_min_support}")
+        alive = [c for c in alive if c.rejected_by == ""]
+    by_query: dict[int, list[Candidate]] = {}
+    for c in alive:
+        by_query.setdefault(c.query, []).append(c)
+    for group in by_query.values():
+        for c in sorted(group, key=lambda c: -c.verification.inliers)[cfg.edges_per_query:]:
+            c.reject("per_query", f"another candidate of this query has more inliers "
+                                  f"(edges_per_query={cfg.edges_per_query})")
+    alive = [c for c in alive if c.rejected_by == ""]
+    if odometry is not None and cfg.pcm and len(alive) > 1:
+        if len(alive) > cfg.pcm_max_candidates:
+            alive.sort(key=lambda c: -c.verification.inliers)
+            for c in alive[cfg.pcm_max_candidates:]:
+                c.reject("pcm", f"beyond pcm_max_candidates={cfg.pcm_max_candidates} (fewest inliers)")
+            alive = alive[:cfg.pcm_max_candidates]
+        d2 = pairwise_distances(*_edge_arrays(alive), odometry)
+        clique, exact = max_clique(d2 <= gate)
+        stats.pcm_exact = bool(exact)
+        inside = np.zeros(len(alive), bool)
+        inside[clique] = True
+        consistent = (d2 <= gate).sum(1) - 1
+        for n, c in enumerate(alive):
+            c.pcm_consistent = int(consistent[n])
+            if not inside[n]:
+                c.reject("pcm", f"not in the largest pairwise-consistent set ({clique.size} edges); "
+                                f"consistent with {int(consistent[n])} of {len(alive) - 1} others")
+    rejected_by: Counter = Counter(c.rejected_by.split(":")[0] for c in candidates if c.rejected_by)
+    stats.rejected_by = dict(rejected_by)
+
+
+def _edge_arrays(cands: list[Candidate]):
+    i = np.array([c.match for c in cands], np.int64)
+    j = np.array([c.query for c in cands], np.int64)
+    Z = np.stack([c.verification.T_bm_bq for c in cands])
+    cov = np.stack([c.verification.covariance for c in cands])
+    return i, j, Z, cov
 
 
 def detection_to_dict(detection: LoopDetection) -> dict:
-    """A JSON-ready record: edges (i, j, T_bi_bj row-major, covariance in gtsam order), rejections, stats."""
+    """A JSON-ready record: edges (i, j, T_bi_bj row-major, covariance in gtsam order), every candidate
+    with the check that rejected it (or accepted), and the stats."""
     return {
         "convention": "T_bi_bj maps points of body frame j into body frame i (i < j, sequence frame indices); "
                       "covariance [6, 6] in gtsam Pose3 tangent order [omega, v], right perturbation",
+        "checks": "a candidate's rejected_by names the first check it failed: bow_score, verification:<code> "
+                  "(ORB matches / PnP inliers / RMS ...), odometry, temporal, per_query, pcm; after the solve, "
+                  "gnc / dcs (the back-end switched the edge off); '' = accepted",
         "edges": [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist(),
                    "covariance": None if e.covariance is None else np.asarray(e.covariance).tolist()}
                   for e in detection.edges],
-        "verifications": [{"match": v.match, "query": v.query, "accepted": v.accepted, "code": v.code,
-                           "reason": v.reason, "matches": v.matches, "inliers": v.inliers,
-                           "rms_px": None if not np.isfinite(v.rms_px) else v.rms_px}
-                          for v in detection.verifications],
+        "candidates": [c.as_dict() for c in detection.candidates],
         "stats": detection.stats.as_dict(),
     }
 
 
-__all__ = ["detection_to_dict", "detect_loops", "LoopDetection", "LoopStats", "check_loop_config",
-           "extract_features", "retrieve"]
+__all__ = ["Candidate", "check_candidates", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
+           "check_loop_config", "extract_features", "retrieve"]

@@ -83,7 +83,8 @@ def test_non_loop_combinations_are_rejected(pairs_data, pair):
 
 def test_detect_loops_finds_exactly_the_two_pairs(pairs_data):
     lp, _, _ = pairs_data
-    det = detect_loops(lp.sequence, LoopConfig(min_frame_gap=1, vocabulary_words=100))
+    # isolated pairs: no neighbouring frames can support a candidate, so the temporal check is off
+    det = detect_loops(lp.sequence, LoopConfig(min_frame_gap=1, vocabulary_words=100, temporal_min_support=0))
     assert sorted((e.i, e.j) for e in det.edges) == [(0, 1), (2, 3)]
     assert det.stats.accepted == 2 and det.stats.queries == 3
     for e in det.edges:

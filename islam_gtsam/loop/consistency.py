@@ -1,0 +1,254 @@
+"""Checks of verified loop candidates against time, the odometry and each other.
+
+- `temporal_support`: how many other verified candidates lie near a candidate in (match, query)
+  keyframe positions: a true revisit is seen by several consecutive queries against neighbouring
+  match frames (ORB-SLAM's consecutive consistent candidates, here offline and symmetric in time).
+- `odometry_distances`: squared Mahalanobis distance of each edge from the chained odometry between
+  its frames, with the odometry's drift covariance (loop/odometry.py) and the edge's own.
+- `pairwise_distances` + `max_clique`: pairwise consistency maximization (PCM, Mangelson et al.,
+  ICRA 2018). Two edges a = (i, j), b = (k, l) are consistent when the cycle
+  Z_a . O(j -> l) . Z_b^-1 . O(k -> i) is the identity within its covariance; the largest set of
+  mutually consistent edges (a maximum clique of the consistency graph) is kept.
+
+Covariances are in gtsam's Pose3 order [omega, v], right perturbation (T Exp(delta)); a cycle's
+covariance is propagated term by term with adjoints. The residual of a cycle E is taken as
+(Log_SO3(R_E), t_E), equal to Log(E) to first order near the identity (and any cycle far from it
+fails the gate either way).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from islam_gtsam.geometry.lie import invert_se3, make_se3
+from islam_gtsam.loop.odometry import Odometry
+
+log = logging.getLogger(__name__)
+
+_PAIR_CHUNK = 20000  # pairs per vectorized block (memory: ~20 [P, 6, 6] arrays)
+
+
+def chi2_quantile(probability: float, dof: int = 6) -> float:
+    """The chi-square quantile (even dof) used as the squared-Mahalanobis gate, by bisection of the
+    closed-form CDF 1 - exp(-x/2) sum_{i < dof/2} (x/2)^i / i! (no scipy import on the hot path)."""
+    if dof % 2 or dof <= 0 or not 0.0 < probability < 1.0:
+        raise ValueError("chi2_quantile needs an even dof > 0 and a probability in (0, 1)")
+
+    def cdf(x: float) -> float:
+        term, total = 1.0, 1.0
+        for i in range(1, dof // 2):
+            term *= 0.5 * x / i
+            total += term
+        return 1.0 - np.exp(-0.5 * x) * total
+
+    lo, hi = 0.0, 10.0 * dof + 100.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if cdf(mid) < probability else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def temporal_support(pos_m: np.ndarray, pos_q: np.ndarray, window: int) -> np.ndarray:
+    """[n] number of OTHER candidates (m', q') with |q - q'| <= window and |m - m'| <= window
+    (positions in the keyframe list), for candidates given by pos_m [n], pos_q [n]."""
+    pos_m, pos_q = np.asarray(pos_m, np.int64), np.asarray(pos_q, np.int64)
+    n = pos_m.size
+    out = np.zeros(n, np.int64)
+    order = np.argsort(pos_q, kind="stable")
+    q_sorted = pos_q[order]
+    for a in range(n):
+        lo = np.searchsorted(q_sorted, pos_q[a] - window, side="left")
+        hi = np.searchsorted(q_sorted, pos_q[a] + window, side="right")
+        near = order[lo:hi]
+        out[a] = int(np.count_nonzero(np.abs(pos_m[near] - pos_m[a]) <= window)) - 1
+    return out
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """Adjoint [..., 6, 6] of T [..., 4, 4] in gtsam's tangent order [omega, v]: [[R, 0], [t^ R, R]]."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    hat = np.zeros(T.shape[:-2] + (3, 3))
+    hat[..., 0, 1], hat[..., 0, 2], hat[..., 1, 2] = -t[..., 2], t[..., 1], -t[..., 0]
+    hat[..., 1, 0], hat[..., 2, 0], hat[..., 2, 1] = t[..., 2], -t[..., 1], t[..., 0]
+    out = np.zeros(T.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., 3:, :3] = hat @ R
+    return out
+
+
+def _rot_log(R: np.ndarray) -> np.ndarray:
+    """Vectorized Log of rotations [..., 3, 3] -> [..., 3] (near pi the axis is approximate: such a
+    rotation is an inconsistency whatever its exact axis)."""
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0, 1.0)
+    theta = np.arccos(cos)
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = np.sin(theta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(s > 1e-7, theta / (2.0 * s), 0.5 + theta**2 / 12.0)
+    out = k[..., None] * w
+    near_pi = (s <= 1e-7) & (theta > 1.0)
+    if np.any(near_pi):  # axis from the diagonal of (R + I) / 2 = a a^T
+        diag = np.sqrt(np.clip((np.diagonal(R[near_pi], axis1=-2, axis2=-1) + 1.0) * 0.5, 0.0, None))
+        out[near_pi] = np.pi * diag
+    return out
+
+
+def _residual(E: np.ndarray) -> np.ndarray:
+    return np.concatenate([_rot_log(E[..., :3, :3]), E[..., :3, 3]], -1)
+
+
+def _iso(var_rot: np.ndarray, var_trans: np.ndarray) -> np.ndarray:
+    out = np.zeros(np.shape(var_rot) + (6, 6))
+    idx = np.arange(3)
+    out[..., idx, idx] = np.asarray(var_rot)[..., None]
+    out[..., idx + 3, idx + 3] = np.asarray(var_trans)[..., None]
+    return out
+
+
+def _push(Ad: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    return Ad @ cov @ np.swapaxes(Ad, -1, -2)
+
+
+def _mahalanobis2(r: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + 1e-12 * np.eye(6)
+    try:
+        return np.einsum("ni,ni->n", r, np.linalg.solve(cov, r[..., None])[..., 0])
+    except np.linalg.LinAlgError:
+        out = np.full(r.shape[0], np.inf)
+        for n in range(r.shape[0]):
+            try:
+                out[n] = float(r[n] @ np.linalg.solve(cov[n], r[n]))
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def odometry_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.ndarray, odo: Odometry) -> np.ndarray:
+    """[n] squared Mahalanobis distances of loop edges Z [n, 4, 4] = T_bi_bj (covariances cov_Z
+    [n, 6, 6]) from the chained odometry O = T_i_j: residual Log(Z^-1 O), covariance
+    Ad_{D^-1} cov_Z Ad^T + cov_O with D = Z^-1 O."""
+    seg = odo.segment(i, j)
+    D = invert_se3(Z) @ seg.T_a_b
+    cov = _push(adjoint(invert_se3(D)), cov_Z) + _iso(seg.var_rot, seg.var_trans)
+    return _mahalanobis2(_residual(D), cov)
+
+
+def pairwise_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.ndarray, odo: Odometry
+                       ) -> np.ndarray:
+    """[n, n] symmetric squared Mahalanobis distances of the cycles of every pair of edges
+    (module docstring); the diagonal is 0."""
+    n = int(np.size(i))
+    out = np.zeros((n, n))
+    if n < 2:
+        return out
+    a_all, b_all = np.triu_indices(n, 1)
+    Z_inv = invert_se3(Z)
+    cov_inv = _push(adjoint(Z), cov_Z)  # covariance of Z^-1 (right perturbation)
+    for s in range(0, a_all.size, _PAIR_CHUNK):
+        a, b = a_all[s:s + _PAIR_CHUNK], b_all[s:s + _PAIR_CHUNK]
+        B = odo.segment(j[a], j[b])      # O(j -> l)
+        D = odo.segment(i[b], i[a])      # O(k -> i)
+        C = Z_inv[b]
+        CD = C @ D.T_a_b
+        BCD = B.T_a_b @ CD
+        E = Z[a] @ BCD
+        cov = (_push(adjoint(invert_se3(BCD)), cov_Z[a])
+               + _push(adjoint(invert_se3(CD)), _iso(B.var_rot, B.var_trans))
+               + _push(adjoint(invert_se3(D.T_a_b)), cov_inv[b])
+               + _iso(D.var_rot, D.var_trans))
+        d2 = _mahalanobis2(_residual(E), cov)
+        out[a, b] = d2
+        out[b, a] = d2
+    return out
+
+
+def max_clique(adjacent: np.ndarray, max_nodes: int = 200_000) -> tuple[np.ndarray, bool]:
+    """Largest clique of the graph adjacent [n, n] (bool, symmetric, diagonal ignored).
+
+    Exact branch and bound of Pattabiraman et al. (2015), the one PCM uses, seeded with a greedy
+    clique and pruned by degree and by |clique| + |candidates|; after max_nodes search nodes it
+    stops with the best clique so far. Returns (sorted vertex indices, exact).
+    """
+    adj = np.asarray(adjacent, bool).copy()
+    n = adj.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64), True
+    np.fill_diagonal(adj, False)
+    deg = adj.sum(1)
+    nb = [sum(1 << int(k) for k in np.flatnonzero(adj[v])) for v in range(n)]
+    best = _greedy_clique(adj, deg)
+    nodes = 0
+    exact = True
+
+    def bits(x: int):
+        while x:
+            low = x & -x
+            yield low.bit_length() - 1
+            x ^= low
+
+    def expand(size: int, members: list[int], cand: int) -> None:
+        nonlocal best, nodes, exact
+        if cand == 0:
+            if size > len(best):
+                best = list(members)
+            return
+        while cand:
+            if size + cand.bit_count() <= len(best):
+                return
+            nodes += 1
+            if nodes > max_nodes:
+                exact = False
+                return
+            u = cand.bit_length() - 1
+            cand &= ~(1 << u)
+            nxt = 0
+            for w in bits(cand & nb[u]):
+                if deg[w] >= len(best):
+                    nxt |= 1 << w
+            members.append(u)
+            expand(size + 1, members, nxt)
+            members.pop()
+            if not exact:
+                return
+
+    for v in np.argsort(-deg, kind="stable"):
+        v = int(v)
+        if deg[v] < len(best):
+            continue
+        cand = 0
+        for w in bits(nb[v]):
+            if w > v and deg[w] >= len(best):
+                cand |= 1 << w
+        # every clique is found from its lowest-index vertex, whatever order the vertices come in
+        expand(1, [v], cand)
+        if not exact:
+            break
+    if not exact:
+        log.warning("PCM: clique search stopped after %d nodes; using the best clique found (%d edges)",
+                    max_nodes, len(best))
+    return np.array(sorted(best), np.int64), exact
+
+
+def _greedy_clique(adj: np.ndarray, deg: np.ndarray) -> list[int]:
+    """A large clique: from each of the 10 highest-degree vertices, add the candidate with most
+    neighbours among the remaining candidates until none is left; keep the largest."""
+    best: list[int] = []
+    for v in np.argsort(-deg, kind="stable")[:10]:
+        members = [int(v)]
+        cand = adj[v].copy()
+        while cand.any():
+            idx = np.flatnonzero(cand)
+            w = int(idx[np.argmax(adj[np.ix_(idx, idx)].sum(1))])
+            members.append(w)
+            cand &= adj[w]
+            cand[w] = False
+        if len(members) > len(best):
+            best = members
+    return best
+
+
+__all__ = ["adjoint", "chi2_quantile", "max_clique", "odometry_distances", "pairwise_distances",
+           "temporal_support"]
