@@ -1,0 +1,179 @@
+"""Checks of loop candidates against time, the odometry and each other (loop/consistency.py, odometry.py).
+
+References: scipy's chi-square quantile, gtsam's Pose3.AdjointMap, networkx's exact maximum clique,
+and the real KITTI 00 ground truth (its first revisits, frames ~1570 on, of frames ~0-200), with
+aliased edges made as repeated facades make them: the same view one facade period further on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import networkx as nx
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from islam_gtsam.config import LoopConfig
+from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp
+from islam_gtsam.loop.consistency import (
+    adjoint, chi2_quantile, max_clique, odometry_distances, pairwise_distances, temporal_support,
+)
+from islam_gtsam.loop.detector import Candidate, LoopStats, check_candidates
+from islam_gtsam.loop.odometry import Odometry
+from islam_gtsam.loop.verify import Verification
+
+CFG = LoopConfig()
+
+
+@pytest.mark.parametrize("p,dof", [(0.99, 6), (0.5, 6), (0.999, 2), (0.9, 4)])
+def test_chi2_quantile_matches_scipy(p, dof):
+    assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-9)
+
+
+def test_adjoint_matches_gtsam(rng):
+    T = se3_exp(rng.normal(0, 1.0, 6))
+    assert np.allclose(adjoint(T), gtsam.Pose3(T).AdjointMap(), atol=1e-12)
+    assert np.allclose(adjoint(np.stack([T, T]))[1], gtsam.Pose3(T).AdjointMap(), atol=1e-12)
+
+
+def test_odometry_segments_chain_and_invert(rng):
+    motions = np.stack([se3_exp(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.5, 3)]) for _ in range(30)])
+    odo = Odometry(motions, None, CFG)
+    seg = odo.segment(3, 17)
+    expected = np.eye(4)
+    for k in range(3, 17):
+        expected = expected @ motions[k]
+    assert np.allclose(seg.T_a_b, expected, atol=1e-12)
+    back = odo.segment(17, 3)
+    assert np.allclose(back.T_a_b, invert_se3(expected), atol=1e-12)
+    assert back.var_rot == pytest.approx(seg.var_rot) and back.var_trans == pytest.approx(seg.var_trans)
+    longer = odo.segment(3, 25)
+    assert longer.var_rot > seg.var_rot and longer.var_trans > seg.var_trans
+    assert odo.segment(5, 5).var_trans == 0.0
+
+
+def test_unusable_vo_pairs_loosen_the_odometry():
+    motions = np.tile(make_se3(np.eye(3), [1.0, 0, 0]), (10, 1, 1))
+    valid = np.ones(10, bool)
+    tight = Odometry(motions, valid, CFG).segment(0, 10)
+    valid[4] = False
+    loose = Odometry(motions, valid, CFG).segment(0, 10)
+    assert loose.var_rot > 10 * tight.var_rot
+    assert loose.T_a_b[0, 3] == pytest.approx(9.0)  # the unusable pair is identity
+
+
+def test_max_clique_is_exact_on_random_graphs(rng):
+    for trial in range(30):
+        n = int(rng.integers(5, 40))
+        adj = rng.random((n, n)) < rng.uniform(0.2, 0.9)
+        adj = np.triu(adj, 1)
+        adj = adj | adj.T
+        clique, exact = max_clique(adj)
+        assert exact
+        assert all(adj[a, b] for a in clique for b in clique if a != b)
+        g = nx.from_numpy_array(adj.astype(int))
+        _, size = nx.max_weight_clique(g, weight=None)
+        assert clique.size == size, trial
+
+
+def test_temporal_support_counts_neighbours_in_both_frames():
+    pos_m = np.array([10, 11, 12, 40, 90])
+    pos_q = np.array([100, 101, 103, 102, 300])
+    support = temporal_support(pos_m, pos_q, window=3)
+    assert support.tolist() == [2, 2, 2, 0, 0]
+
+
+# ------------------------------------------------------------------ KITTI 00's first revisit
+def _kitti00(real_data):
+    from islam_gtsam.backend.synthetic import read_kitti_groundtruth
+
+    root = real_data("kitti/poses")
+    return read_kitti_groundtruth(root / "00.txt", root / "00_times.txt").T_world_body
+
+
+def _revisits(T, first=1540, last=1640, radius=4.0):
+    """(m, q) pairs of KITTI 00's first revisit: q in [first, last), m the nearest frame < q - 500."""
+    pairs = []
+    for q in range(first, last, 2):
+        d = np.linalg.norm(T[: q - 500, :3, 3] - T[q, :3, 3], axis=1)
+        m = int(np.argmin(d))
+        if d[m] < radius:
+            pairs.append((m, q))
+    return pairs
+
+
+def _candidate(m, q, T_bm_bq, sigma_rot=0.003, sigma_t=0.03, inliers=100):
+    cov = np.diag([sigma_rot**2] * 3 + [sigma_t**2] * 3)
+    v = Verification(m, q, True, "", inliers + 20, inliers, 0.8, "", T_bm_bq, cov)
+    return Candidate(m, q, m, q, 0.3, v)
+
+
+def _drifting_odometry(T, rng, scale=1.03, yaw_per_frame=2e-4):
+    """VO of the truth with a 3 % scale error, a yaw drift and white noise: a poor VO (~ KITTI-like 5-10 %)."""
+    motions = invert_se3(T[:-1]) @ T[1:]
+    out = motions.copy()
+    out[:, :3, 3] *= scale
+    for k in range(out.shape[0]):
+        out[k] = out[k] @ se3_exp(np.r_[0.0, 0.0, yaw_per_frame, 0, 0, 0] + np.r_[rng.normal(0, 5e-4, 3),
+                                                                                     rng.normal(0, 5e-3, 3)])
+    return out
+
+
+def test_checks_keep_the_true_kitti_revisit_and_reject_repeated_facades(real_data, rng):
+    T = _kitti00(real_data)[:1700]
+    odo = Odometry(_drifting_odometry(T, rng), None, CFG)
+    pairs = _revisits(T)
+    assert len(pairs) > 20
+    cands = []
+    for m, q in pairs:
+        true = invert_se3(T[m]) @ T[q]
+        cands.append(_candidate(m, q, true @ se3_exp(np.r_[rng.normal(0, 0.002, 3), rng.normal(0, 0.02, 3)])))
+    truth_count = len(cands)
+    # repeated facades: query q matched to the frame one facade period (12 m) further along the road,
+    # seen from the same place, so the edge claims a pose 12 m off along the direction of travel
+    for m, q in pairs[5:15]:
+        true = invert_se3(T[m]) @ T[q]
+        cands.append(_candidate(m + 1, q + 1, make_se3(np.eye(3), [12.0, 0, 0]) @ true, inliers=150))
+    # a gross outlier far from any revisit (a wrong place)
+    cands.append(_candidate(300, 1600, se3_exp(np.r_[0.3, -0.2, 2.0, 50.0, 20.0, 1.0]), inliers=300))
+    stats = LoopStats()
+    check_candidates(cands, np.arange(len(T)), dataclasses.replace(CFG, temporal_min_support=0), odo, stats)
+    accepted = [n for n, c in enumerate(cands) if c.accepted]
+    assert all(n < truth_count for n in accepted), [cands[n].rejected_by for n in range(truth_count, len(cands))]
+    assert len(accepted) >= 0.9 * truth_count
+    assert cands[-1].rejected_by in ("odometry", "pcm")
+    assert {c.rejected_by for c in cands[truth_count:-1]} <= {"odometry", "pcm", "per_query"}
+
+
+def test_odometry_check_rejects_a_texture_period_offset_on_a_short_segment(rng):
+    """The demo render's aliasing: the same rotation, the translation off by a 2 m texture period,
+    53 frames (2.65 s, ~3 m) after the match frame."""
+    steps = np.stack([se3_exp(np.r_[rng.normal(0, 0.02, 3), 0.06 + rng.normal(0, 0.01), rng.normal(0, 0.01, 2)])
+                      for _ in range(60)])
+    odo = Odometry(steps, None, CFG)
+    true = odo.segment(7, 60).T_a_b
+    good = _candidate(7, 60, true, sigma_rot=0.004, sigma_t=0.02)
+    alias = _candidate(7, 60, true @ make_se3(np.eye(3), [-1.5, 0.1, 1.3]), sigma_rot=0.004, sigma_t=0.02)
+    i, j = np.array([7, 7]), np.array([60, 60])
+    Z = np.stack([good.verification.T_bm_bq, alias.verification.T_bm_bq])
+    cov = np.stack([good.verification.covariance, alias.verification.covariance])
+    d2 = odometry_distances(i, j, Z, cov, odo)
+    gate = chi2_quantile(CFG.consistency_probability)
+    assert d2[0] < gate < d2[1]
+
+
+def test_pairwise_distance_is_small_for_consistent_and_large_for_inconsistent_edges(rng):
+    steps = np.stack([se3_exp(np.r_[rng.normal(0, 0.01, 3), 1.0, rng.normal(0, 0.02, 2)]) for _ in range(200)])
+    odo = Odometry(steps, None, CFG)
+    edges = [(10, 150), (12, 152), (14, 154)]
+    Z = [odo.segment(a, b).T_a_b for a, b in edges]
+    Z[2] = Z[2] @ make_se3(np.eye(3), [12.0, 0.0, 0.0])  # aliased
+    i, j = np.array([a for a, _ in edges]), np.array([b for _, b in edges])
+    cov = np.tile(np.diag([1e-5] * 3 + [1e-3] * 3), (3, 1, 1))
+    d2 = pairwise_distances(i, j, np.stack(Z), cov, odo)
+    gate = chi2_quantile(0.99)
+    assert d2[0, 1] < gate
+    assert d2[0, 2] > gate and d2[1, 2] > gate
+    assert np.allclose(d2, d2.T)
