@@ -91,3 +91,28 @@ def test_loop_edges_reduce_the_pvgo_drift(detection):
     ate_with = ate(rs.T_world_body, with_loops.T_world_body)[0]["rmse"]
     assert ate_without > 0.3  # the VO really drifts
     assert ate_with < 0.25 * ate_without, (ate_with, ate_without)
+
+
+def test_odometry_and_pcm_keep_the_revisits_and_reject_texture_period_aliases(detection):
+    """The demo render's wrong edges had the right rotation and a translation off by one period of
+    a tiled texture (~2 m): the same pixels seen from another place. With an odometry (the truth
+    with VO-like noise) the checks must reject such edges and keep the real ones."""
+    from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp
+    from islam_gtsam.loop.detector import LoopStats, check_candidates
+    from islam_gtsam.loop.odometry import Odometry
+
+    rs, det = detection
+    rng = np.random.default_rng(0)
+    T = rs.T_world_body
+    motions = np.stack([invert_se3(T[k]) @ T[k + 1] @ se3_exp(np.r_[rng.normal(0, 0.003, 3), rng.normal(0, 0.01, 3)])
+                        for k in range(len(T) - 1)])
+    real = [dataclasses.replace(c, rejected_by="", reason="") for c in det.candidates if c.accepted]
+    aliases = []
+    for c in real[::3]:
+        v = dataclasses.replace(c.verification, T_bm_bq=c.verification.T_bm_bq @ make_se3(np.eye(3), [2.0, 0.0, 0.5]))
+        aliases.append(dataclasses.replace(c, query=c.query, verification=v))
+    cands = real + aliases
+    check_candidates(cands, np.arange(len(rs.sequence)), dataclasses.replace(CFG, edges_per_query=2),
+                     Odometry(motions, None, CFG), LoopStats())
+    assert all(not c.accepted for c in aliases), [c.rejected_by for c in aliases]
+    assert np.mean([c.accepted for c in real]) >= 0.9, [c.rejected_by for c in real]
