@@ -2,6 +2,12 @@
 loop pairs against ground truth, and the PVGO's ATE with and without the detected loops.
 
     .venv/bin/python benchmarks/loop.py [--laps 2 --rate 5 --words 100,200,500]
+    .venv/bin/python benchmarks/loop.py --runs RUN_DIR [RUN_DIR ...]
+
+--runs: one row per finished `islam-gtsam run --loops` folder (this version's loops.json, or the
+edges-only loops.json of earlier versions): proposed / verified / accepted / wrong edges, the
+largest error of an accepted edge, revisit recall (definitions: islam_gtsam/loop/evaluate.py and
+docs/loop.md), the loop stage's time and the PVGO's ATE.
 
 Prints one table per part (docs/loop.md shows one run). Timings are wall clock on whatever
 machine runs it; on a shared 2-core machine they are noisy.
@@ -120,8 +126,72 @@ def ate_rows(rs: RevisitSequence, edges, drift_deg: float = 1.0) -> list[dict]:
     return rows
 
 
+def run_row(run_dir: str) -> dict:
+    """Loop figures of one run folder against its sequence's ground truth."""
+    import json
+    from pathlib import Path
+
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.loop.evaluate import edge_error, thresholds, true_revisits
+
+    run = Path(run_dir)
+    info = json.loads((run / "run.json").read_text())
+    loops = json.loads((run / "loops.json").read_text())
+    cfg = load_config(str(run / "config.yaml"))
+    seq = open_sequence(info["sequence"], cfg.data)
+    gt = seq.groundtruth_at_frames()
+    T = np.asarray(gt.T_world_body)
+    th = thresholds(cfg.loop, float(seq.baseline_m))
+    stats = loops.get("stats", {})
+    cands = loops.get("candidates")
+    if cands is not None:  # this version: every candidate, the back-end's switch-offs included
+        accepted = [(c["i"], c["j"], np.array(c["T_bi_bj"])) for c in cands if c["accepted"]]
+        proposed, verified = len(cands), stats.get("verified", 0)
+    else:  # earlier versions wrote only the accepted edges
+        accepted = [(e["i"], e["j"], np.array(e["T_bi_bj"])) for e in loops["edges"]]
+        proposed, verified = None, stats.get("accepted", len(accepted))
+    errs = [edge_error(T, i, j, Z) for i, j, Z in accepted]
+    wrong = [e for e in errs if e[0] > th["max_rot_deg"] or e[1] > th["max_trans_m"]]
+    ids = np.arange(0, len(seq), cfg.loop.keyframe_stride)
+    revisit_q = {int(q) for q in true_revisits(T, seq.T_body_cam0, ids, cfg.loop.min_frame_gap,
+                                                th["revisit_radius_m"], th["revisit_angle_deg"])[:, 1]}
+    found = {j for (i, j, _), e in zip(accepted, errs) if e[0] <= th["max_rot_deg"] and e[1] <= th["max_trans_m"]}
+    timing = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else {}
+    return dict(run=run.name, frames=len(seq), proposed=proposed, verified=verified, accepted=len(accepted),
+                wrong=len(wrong), max_rot=max((e[0] for e in errs), default=float("nan")),
+                max_trans=max((e[1] for e in errs), default=float("nan")),
+                revisits=len(revisit_q), recall=len(found & revisit_q) / len(revisit_q) if revisit_q else float("nan"),
+                loop_s=_stage_seconds(run), ate=info.get("ate_m", {}), th=th, metrics=timing)
+
+
+def _stage_seconds(run) -> float:
+    """The loops row of report.md's speed table (seconds)."""
+    for line in (run / "report.md").read_text().splitlines():
+        if line.startswith("| loops |"):
+            return float(line.split("|")[3])
+    return float("nan")
+
+
+def runs_table(run_dirs: list[str]) -> None:
+    print("| run | frames | proposed | verified | accepted | wrong | max err deg / m | revisit queries | recall "
+          "| loop stage s | VO ATE m | PVGO ATE m |")
+    print("|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|")
+    for d in run_dirs:
+        r = run_row(d)
+        print(f"| {r['run']} | {r['frames']} | {'-' if r['proposed'] is None else r['proposed']} | {r['verified']} | "
+              f"{r['accepted']} | {r['wrong']} | {r['max_rot']:.2f} / {r['max_trans']:.2f} | {r['revisits']} | "
+              f"{r['recall']:.2f} | {r['loop_s']:.1f} | {r['ate'].get('VO', float('nan')):.3f} | "
+              f"{r['ate'].get('PVGO', float('nan')):.3f} |")
+    print("\nwrong: an accepted edge off by more than loop.eval_max_rot_deg / eval_max_trans_m (auto 0.2 m, "
+          "0.5 m for a baseline > 0.3 m); revisit: cameras within 10 baselines and 30 deg (docs/loop.md). "
+          "'proposed' is '-' for runs of versions that did not record candidates; their 'verified' is the "
+          "edges they accepted.")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", nargs="+", help="Only tabulate these finished run folders (see above).")
     parser.add_argument("--laps", type=float, default=2.0)
     parser.add_argument("--period", type=float, default=8.0, help="Seconds per lap.")
     parser.add_argument("--rate", type=float, default=5.0, help="Camera rate (Hz) of the rendered sequence.")
@@ -130,6 +200,9 @@ def main() -> None:
     parser.add_argument("--words", default="100,200,500", help="Vocabulary sizes to compare.")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    if args.runs:
+        runs_table(args.runs)
+        return
     import torch
 
     torch.set_num_threads(1)
