@@ -5,14 +5,19 @@ made from seeded band-limited noise and patterns (plaster, floor tiles, wood, po
 with windows, asphalt with lane marks, car paint). Lookups are trilinear over a mip pyramid
 whose level follows the pixel footprint on the surface, so distant and grazing surfaces are
 filtered instead of aliased. Coordinates are in texels; textures repeat (wrap addressing).
+The lookup is compiled with numba (`trilinear_at`), so the renderer runs it per pixel in its own
+loop over the whole image.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
 import numpy as np
+from numba import njit
 
 TEXTURE_SIZE = 512
 
@@ -170,34 +175,108 @@ def make_material_textures(rng: np.random.Generator, names: tuple[str, ...],
     return out
 
 
-def _bilinear_levels(tex: MipTexture, u_texels: np.ndarray, v_texels: np.ndarray, level: np.ndarray) -> np.ndarray:
-    """Bilinear lookups with wrap at per-pixel mip levels [P]; u, v in level-0 texels."""
-    s = tex.sizes[level]
-    scale = (1.0 / (1 << level)).astype(np.float32)
+@dataclass(frozen=True)
+class TextureAtlas:
+    """Several MipTextures as the flat arrays compiled lookups read (T textures, at most L levels).
+
+    Texture k's level l is the square tex_flat[offsets[k, l]:][:sizes[k, l]**2] (row-major).
+    """
+
+    names: tuple[str, ...]
+    flat: np.ndarray          # [sum of all levels] float32
+    offsets: np.ndarray       # [T, L] int64
+    sizes: np.ndarray         # [T, L] int64 (1 past a texture's last level)
+    n_levels: np.ndarray      # [T] int64
+    texels_per_metre: np.ndarray  # [T] float64, of level 0
+
+
+def make_atlas(textures: dict[str, MipTexture]) -> TextureAtlas:
+    """The textures in sorted name order as one atlas (a single texture's flat array is used as it is)."""
+    names = tuple(sorted(textures))
+    n_lev = max(len(textures[k].levels) for k in names)
+    offsets = np.zeros((len(names), n_lev), np.int64)
+    sizes = np.ones((len(names), n_lev), np.int64)
+    start = 0
+    for t, name in enumerate(names):
+        tex = textures[name]
+        offsets[t, :len(tex.offsets)] = tex.offsets + start
+        sizes[t, :len(tex.sizes)] = tex.sizes
+        start += len(tex.flat)
+    flats = [textures[k].flat for k in names]
+    flat = flats[0] if len(flats) == 1 else np.concatenate(flats)
+    return TextureAtlas(names, np.ascontiguousarray(flat, np.float32), offsets, sizes,
+                        np.array([len(textures[k].levels) for k in names], np.int64),
+                        np.array([textures[k].texels_per_metre for k in names], np.float64))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _bilinear_at(flat: np.ndarray, base: int, size: int, level: int, u_texels: float, v_texels: float) -> float:
+    """Bilinear lookup with wrap in one mip level (starting at flat[base], side `size`); u, v in level-0 texels."""
+    scale = 1.0 / (1 << level)
     x = u_texels * scale - 0.5  # texel centres at integer + 0.5
     y = v_texels * scale - 0.5
-    x0f, y0f = np.floor(x), np.floor(y)
-    fx, fy = x - x0f, y - y0f
-    x0 = x0f.astype(np.int64) % s
-    y0 = y0f.astype(np.int64) % s
-    x1, y1 = (x0 + 1) % s, (y0 + 1) % s
-    base = tex.offsets[level]
-    f = tex.flat
-    r0, r1 = base + y0 * s, base + y1 * s
-    top = f[r0 + x0] * (1 - fx) + f[r0 + x1] * fx
-    bot = f[r1 + x0] * (1 - fx) + f[r1 + x1] * fx
-    return top * (1 - fy) + bot * fy
+    x0f = math.floor(x)
+    y0f = math.floor(y)
+    fx = x - x0f
+    fy = y - y0f
+    mask = size - 1  # sides are powers of two: & is the wrap (also for negative coordinates)
+    x0 = x0f & mask
+    y0 = y0f & mask
+    x1 = (x0 + 1) & mask
+    y1 = (y0 + 1) & mask
+    r0 = base + y0 * size
+    r1 = base + y1 * size
+    top = flat[r0 + x0] * (1.0 - fx) + flat[r0 + x1] * fx
+    bot = flat[r1 + x0] * (1.0 - fx) + flat[r1 + x1] * fx
+    return top * (1.0 - fy) + bot * fy
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sample_atlas(flat, offsets, sizes, n_levels, tpm, k, u_m, v_m, footprint_m, gain, out):
+    """out[i] = gain[i] x albedo of texture k[i] at (u_m[i], v_m[i]) over footprint_m[i], where k[i] >= 0.
+
+    Trilinear: the mip level is log2 of the footprint in level-0 texels (clamped to [0, top]);
+    the two levels around it are blended linearly (one lookup where the second's weight is 0).
+    """
+    for i in range(len(k)):
+        t = k[i]
+        if t < 0:
+            continue
+        top = n_levels[t] - 1
+        tp = tpm[t]
+        texels = footprint_m[i] * tp
+        lod = math.log2(texels) if texels > 1.0 else 0.0  # magnified: level 0 (and no log)
+        if lod > top:
+            lod = float(top)
+        l0 = int(math.floor(lod))
+        frac = lod - l0
+        u = u_m[i] * tp
+        v = v_m[i] * tp
+        a = _bilinear_at(flat, offsets[t, l0], sizes[t, l0], l0, u, v)
+        if frac != 0.0:
+            l1 = min(l0 + 1, top)
+            a = (1.0 - frac) * a + frac * _bilinear_at(flat, offsets[t, l1], sizes[t, l1], l1, u, v)
+        out[i] = gain[i] * a
+
+
+def sample_atlas(atlas: TextureAtlas, k: np.ndarray, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray,
+                 gain: np.ndarray, out: np.ndarray) -> None:
+    """Fill out[i] (float32 [P]) with gain[i] x the trilinear albedo of texture k[i] (int64 [P]) where k[i] >= 0.
+
+    u_m, v_m [P] surface coordinates in metres, footprint_m [P] metres per pixel, gain [P]: float64.
+    """
+    _sample_atlas(atlas.flat, atlas.offsets, atlas.sizes, atlas.n_levels, atlas.texels_per_metre,
+                  k, u_m, v_m, footprint_m, gain, out)
 
 
 def sample_trilinear(tex: MipTexture, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
-    """Albedo at surface coordinates (u_m, v_m) [P] in metres, filtered over footprint_m [P] (m/pixel)."""
-    tpm = np.float32(tex.texels_per_metre)
-    top = len(tex.levels) - 1
-    lod = np.minimum(np.log2(np.maximum(footprint_m.astype(np.float32) * tpm, 1.0)), top)
-    l0 = np.floor(lod).astype(np.int64)
-    frac = (lod - l0).astype(np.float32)
-    u = u_m.astype(np.float32) * tpm
-    v = v_m.astype(np.float32) * tpm
-    a = _bilinear_levels(tex, u, v, l0)
-    b = _bilinear_levels(tex, u, v, np.minimum(l0 + 1, top))
-    return ((1 - frac) * a + frac * b).astype(np.float32)
+    """Albedo at surface coordinates (u_m, v_m) [P] in metres, filtered over footprint_m [P] (m/pixel). float32 [P].
+
+    The compiled lookup the renderer uses (float64 arithmetic on float32 texels).
+    """
+    shape = np.shape(u_m)
+    u, v, fp = (np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float64), shape)).reshape(-1)
+                for a in (u_m, v_m, footprint_m))
+    out = np.empty(len(u), np.float32)
+    sample_atlas(make_atlas({"": tex}), np.zeros(len(u), np.int64), u, v, fp, np.ones(len(u)), out)
+    return out.reshape(shape)
