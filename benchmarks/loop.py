@@ -153,7 +153,8 @@ def run_row(run_dir: str) -> dict:
         proposed, verified = None, stats.get("accepted", len(accepted))
     errs = [edge_error(T, i, j, Z) for i, j, Z in accepted]
     wrong = [e for e in errs if e[0] > th["max_rot_deg"] or e[1] > th["max_trans_m"]]
-    ids = np.arange(0, len(seq), cfg.loop.keyframe_stride)
+    ids = np.asarray(loops["keyframes"]) if loops.get("keyframes") else \
+        np.arange(0, len(seq), max(1, cfg.loop.keyframe_stride))
     revisit_q = {int(q) for q in true_revisits(T, seq.T_body_cam0, ids, cfg.loop.min_frame_gap,
                                                 th["revisit_radius_m"], th["revisit_angle_deg"])[:, 1]}
     found = {j for (i, j, _), e in zip(accepted, errs) if e[0] <= th["max_rot_deg"] and e[1] <= th["max_trans_m"]}

@@ -152,7 +152,10 @@ class LoopConfig:
     enabled: bool = _f(False, "Detect loops and add loop edges.")
     min_frame_gap: int = _f(50, "Smallest frame gap between a loop's two frames.")
     min_inliers: int = _f(30, "Smallest number of verified feature inliers for a loop edge.")
-    keyframe_stride: int = _f(1, "Every n-th frame is a loop keyframe when no frame list is given (1 = all frames).")
+    keyframe_stride: int = _f(
+        0, "Every n-th frame is a loop keyframe when no frame list is given (1 = all frames; 0 = auto: the stride "
+           "that gives about loop.keyframe_rate_hz keyframes per second).")
+    keyframe_rate_hz: float = _f(5.0, "keyframe_stride 0: the keyframe rate aimed at (frames faster than this are thinned).")
     orb_features: int = _f(1000, "ORB keypoints detected per left (and right) image.")
     vocabulary_words: int = _f(500, "Words of the binary bag-of-words vocabulary trained on the sequence's own frames.")
     vocabulary_iterations: int = _f(6, "k-majority iterations of the vocabulary training.")
@@ -188,7 +191,7 @@ class LoopConfig:
     odometry_trans_drift: float = _f(
         0.10, "1-sigma translation drift of the odometry as a fraction of the distance travelled (10 %: a poor VO).")
     odometry_rot_drift_deg_per_m: float = _f(
-        0.1, "1-sigma rotation drift of the odometry per metre travelled (deg/m).")
+        0.05, "1-sigma rotation drift of the odometry per metre travelled (deg/m; 0.05 = 5 deg per 100 m).")
     odometry_rot_drift_frac: float = _f(
         0.05, "1-sigma rotation drift of the odometry as a fraction of the rotation angle turned.")
     odometry_sigma_rot_deg: float = _f(0.2, "Per-frame-pair rotation sigma (deg) of the odometry (random walk).")

@@ -422,8 +422,8 @@ class _LoopRecord:
         from islam_gtsam.loop.evaluate import evaluate_candidates
 
         record = detection_to_dict(self.detection)
-        if self.truth is not None:
-            ids = np.arange(0, len(self.truth), ctx.cfg.loop.keyframe_stride)
+        if self.truth is not None and self.detection.keyframes is not None:
+            ids = self.detection.keyframes
             ev = evaluate_candidates(self.detection.candidates, self.truth, self.T_body_cam0, ids, ctx.cfg.loop,
                                      self.baseline_m)
             for entry, err in zip(record["candidates"], ev.pop("errors")):

@@ -76,3 +76,22 @@ def test_loop_edges_reach_the_graph_and_lower_the_pvgo_error(runs):
     # the front-end is deterministic: the same VO in both runs, only the loop edges differ
     np.testing.assert_allclose(with_loops.trajectories["VO"], without.trajectories["VO"], atol=1e-9)
     assert with_loops.ate_m["PVGO"] < without.ate_m["PVGO"], (with_loops.ate_m, without.ate_m)
+
+
+def test_loops_json_and_report_list_every_candidate_with_its_check_and_error(runs):
+    result = runs[True]
+    payload = json.loads((result.out_dir / LOOPS_FILE).read_text())
+    cands = payload["candidates"]
+    accepted = [c for c in cands if c["accepted"]]
+    assert len(accepted) == len(payload["edges"])
+    assert all(c["rejected_by"] == "" for c in accepted) and all(c["rejected_by"] for c in cands if not c["accepted"])
+    checks = {c["rejected_by"].split(":")[0] for c in cands if not c["accepted"]}
+    assert checks <= {"bow_score", "verification", "odometry", "temporal", "per_query", "pcm", "gnc"}
+    # every verified candidate got its error against the ground truth; no accepted edge is wrong
+    gt = payload["groundtruth"]
+    assert gt["wrong"] == 0 and gt["accepted"] == len(accepted)
+    assert all("trans_err_m" in c for c in cands if c["inliers"] is not None and c["T_bi_bj"] is not None)
+    assert gt["revisit_queries"] >= 8 and gt["recall"] >= 0.5, gt
+    assert all(c["odometry_d2"] is not None for c in accepted)
+    report = (result.out_dir / "report.md").read_text()
+    assert "## Loop closure" in report and f"**{len(accepted)} accepted**" in report

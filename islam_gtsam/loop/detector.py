@@ -123,13 +123,15 @@ class LoopDetection:
     verifications: list[Verification]
     stats: LoopStats
     candidates: list[Candidate] = field(default_factory=list)
+    keyframes: np.ndarray | None = None  # the sequence frame indices used (keyframes)
 
 
 def check_loop_config(cfg: LoopConfig) -> None:
     """IslamError for loop settings that cannot work (names the key and what to do)."""
     checks = [
         (cfg.min_frame_gap >= 1, "loop.min_frame_gap must be >= 1"),
-        (cfg.keyframe_stride >= 1, "loop.keyframe_stride must be >= 1"),
+        (cfg.keyframe_stride >= 0 and cfg.keyframe_rate_hz > 0,
+         "loop.keyframe_stride must be >= 0 (0 = auto) and loop.keyframe_rate_hz > 0"),
         (cfg.min_inliers >= 6, "loop.min_inliers must be >= 6 (a PnP pose needs at least 6 points)"),
         (cfg.orb_features >= 10, "loop.orb_features must be >= 10"),
         (cfg.top_k >= 1 and cfg.edges_per_query >= 1, "loop.top_k and loop.edges_per_query must be >= 1"),
@@ -198,6 +200,18 @@ def extract_features(sequence: Sequence, frame_ids: np.ndarray, cfg: LoopConfig,
     return out
 
 
+def keyframe_stride(sequence: Sequence, cfg: LoopConfig) -> int:
+    """loop.keyframe_stride, or for 0 the stride giving about loop.keyframe_rate_hz keyframes per second
+    (1 for sequences at or below that rate or without usable timestamps)."""
+    if cfg.keyframe_stride > 0:
+        return int(cfg.keyframe_stride)
+    t = np.asarray(sequence.t_ns, dtype=np.int64)
+    if t.size < 2:
+        return 1
+    rate_hz = 1e9 / float(np.median(np.diff(t)))
+    return max(1, int(round(rate_hz / cfg.keyframe_rate_hz))) if np.isfinite(rate_hz) and rate_hz > 0 else 1
+
+
 def _resolve_frame_ids(sequence: Sequence, frame_ids, stride: int) -> np.ndarray:
     if frame_ids is None:
         return np.arange(0, len(sequence), stride, dtype=np.int64)
@@ -217,7 +231,7 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         sequence: rectified stereo sequence (frames read lazily, each once).
         cfg: the loop section of the config (min_frame_gap and min_inliers among others).
         frame_ids: increasing sequence frame indices to use (keyframes), None = every
-            loop.keyframe_stride-th frame.
+            keyframe_stride(sequence, cfg)-th frame.
             min_frame_gap counts sequence frames, not positions in frame_ids.
         seed: seed of the vocabulary's sampling and seeding (results are deterministic).
         odometry: the chained odometry of the sequence's frames (loop/odometry.py), e.g. the run's
@@ -229,7 +243,7 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         decided it, every verification, and LoopStats.
     """
     check_loop_config(cfg)
-    ids = _resolve_frame_ids(sequence, frame_ids, cfg.keyframe_stride)
+    ids = _resolve_frame_ids(sequence, frame_ids, keyframe_stride(sequence, cfg))
     if odometry is not None and len(odometry) != len(sequence):
         raise IslamError(f"the odometry has {len(odometry)} frames, the sequence {len(sequence)}")
     stats = LoopStats(frames=int(ids.size))
@@ -238,12 +252,12 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
     if ids.size < 2 or ids[-1] - ids[0] < cfg.min_frame_gap:
         log.info("loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
                  ids.size, cfg.min_frame_gap)
-        return LoopDetection([], [], stats)
+        return LoopDetection([], [], stats, keyframes=ids)
     feats = extract_features(sequence, ids, cfg, stats)
     usable = [f.descriptors for f in feats if len(f) > 0]
     if len(usable) < 2:
         log.warning("loop: only %d frames have ORB features: no loop edges", len(usable))
-        return LoopDetection([], [], stats)
+        return LoopDetection([], [], stats, keyframes=ids)
     t0 = time.perf_counter()
     vocab = train_vocabulary([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
                              cfg.vocabulary_samples, np.random.default_rng(seed))
@@ -260,7 +274,7 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
     stats.wall_s = time.perf_counter() - t_start
     log.info("loop: %d edges from %d queries (%d candidates verified; rejected by check: %s)", len(edges),
              stats.queries, stats.candidates, stats.rejected_by or "none")
-    return LoopDetection(edges, verifications, stats, candidates)
+    return LoopDetection(edges, verifications, stats, candidates, keyframes=ids)
 
 
 def retrieve(q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig, with_low: bool = False
@@ -396,8 +410,9 @@ def detection_to_dict(detection: LoopDetection) -> dict:
                   for e in detection.edges],
         "candidates": [c.as_dict() for c in detection.candidates],
         "stats": detection.stats.as_dict(),
+        "keyframes": None if detection.keyframes is None else [int(k) for k in detection.keyframes],
     }
 
 
-__all__ = ["Candidate", "check_candidates", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
+__all__ = ["Candidate", "check_candidates", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
            "check_loop_config", "extract_features", "retrieve"]

@@ -14,7 +14,7 @@ from islam_gtsam.errors import IslamError
 from islam_gtsam.loop import detect_loops
 from islam_gtsam.loop.pairs import read_loop_pairs
 
-CFG = LoopConfig(min_frame_gap=1, vocabulary_words=100)
+CFG = LoopConfig(min_frame_gap=1, vocabulary_words=100, keyframe_stride=1)  # every frame is examined
 
 
 @pytest.fixture
