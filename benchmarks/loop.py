@@ -3,6 +3,7 @@ loop pairs against ground truth, and the PVGO's ATE with and without the detecte
 
     .venv/bin/python benchmarks/loop.py [--laps 2 --rate 5 --words 100,200,500]
     .venv/bin/python benchmarks/loop.py --runs RUN_DIR [RUN_DIR ...]
+    .venv/bin/python benchmarks/loop.py --gnc [--gnc-frames 2000 --gnc-loops 60 --gnc-outliers 0.3]
 
 --runs: one row per finished `islam-gtsam run --loops` folder (this version's loops.json, or the
 edges-only loops.json of earlier versions): proposed / verified / accepted / wrong edges, the
@@ -190,9 +191,50 @@ def runs_table(run_dirs: list[str]) -> None:
           "edges they accepted.")
 
 
+def gnc_table(source: str, frames: int, loops: int, outliers: float, seed: int = 0) -> None:
+    """Loop edges with a share replaced by wrong poses (backend.synthetic on real ground truth): ATE
+    against the truth and against the oracle (only the correct edges), time, edges switched off."""
+    from islam_gtsam.backend.solvers import solve
+    from islam_gtsam.backend.synthetic import make_synthetic_problem
+
+    sp = make_synthetic_problem(source, frames, num_loops=loops, loop_outlier_fraction=outliers, seed=seed)
+    cfg = BackendConfig(use_covariances=True)
+    bad = set(np.flatnonzero(sp.loop_outlier).tolist())
+    oracle_problem = dataclasses.replace(sp.problem, loops=[e for n, e in enumerate(sp.problem.loops) if n not in bad])
+
+    def ate(T):
+        return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - sp.T_world_body[:, :3, 3]) ** 2, axis=1))))
+
+    print(f"{source}: {frames} frames, {len(sp.problem.loops)} loop edges, {len(bad)} wrong (random poses); "
+          f"VO/IMU noise of backend.synthetic; covariances; batch LM")
+    print("| loop handling | ATE m | ATE vs oracle m | wrong switched off | right switched off | rounds | solve s |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    t0 = time.perf_counter()
+    oracle = solve(oracle_problem, dataclasses.replace(cfg, loop_robust="none"))
+    rows = [("oracle (correct edges only)", oracle, time.perf_counter() - t0)]
+    for name, bc, lc in [("huber kernel", cfg, None), ("cauchy kernel", dataclasses.replace(cfg, loop_robust="cauchy"), None),
+                         ("gnc (TLS)", cfg, LoopConfig(robust="gnc")),
+                         ("gnc, mu step 2", cfg, LoopConfig(robust="gnc", gnc_mu_step=2.0)),
+                         ("dcs", cfg, LoopConfig(robust="dcs"))]:
+        t0 = time.perf_counter()
+        rows.append((name, solve(sp.problem, bc, lc), time.perf_counter() - t0))
+    for name, r, sec in rows:
+        info = r.info.get("robust_loops")
+        off = set(info["switched_off"]) if info else set()
+        print(f"| {name} | {ate(r.T_world_body):.3f} | "
+              f"{float(np.sqrt(np.mean(np.sum((r.T_world_body[:, :3, 3] - oracle.T_world_body[:, :3, 3]) ** 2, 1)))):.3f} | "
+              f"{len(off & bad) if info else '-'} | {len(off - bad) if info else '-'} | "
+              f"{len(info['rounds']) if info else '-'} | {sec:.1f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", nargs="+", help="Only tabulate these finished run folders (see above).")
+    parser.add_argument("--gnc", action="store_true", help="Only the robust back-end table (see above).")
+    parser.add_argument("--gnc-source", default="kitti", choices=["kitti", "euroc"])
+    parser.add_argument("--gnc-frames", type=int, default=2000)
+    parser.add_argument("--gnc-loops", type=int, default=60)
+    parser.add_argument("--gnc-outliers", type=float, default=0.3)
     parser.add_argument("--laps", type=float, default=2.0)
     parser.add_argument("--period", type=float, default=8.0, help="Seconds per lap.")
     parser.add_argument("--rate", type=float, default=5.0, help="Camera rate (Hz) of the rendered sequence.")
@@ -203,6 +245,9 @@ def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     if args.runs:
         runs_table(args.runs)
+        return
+    if args.gnc:
+        gnc_table(args.gnc_source, args.gnc_frames, args.gnc_loops, args.gnc_outliers)
         return
     import torch
 

@@ -186,7 +186,7 @@ def format_loop_section(record: Mapping[str, Any], loops_file: str = "loops.json
                   f"(precision {_cell(gt['precision'])}); recall {_cell(gt['recall'])} "
                   f"({gt['revisit_queries_found']} of {gt['revisit_queries']} revisit queries); "
                   f"{gt['verified_wrong']} of {gt['verified']} verified candidates were wrong, "
-                  f"{gt['rejected_wrong']} of them rejected; {gt['rejected_correct']} correct ones rejected. "
+                  f"{gt['rejected_wrong']} of them rejected; {gt['rejected_correct']} correct ones not accepted (per-query duplicates included). "
                   f"Largest accepted error {_cell(gt['max_rot_err_deg'], 2)} deg / {_cell(gt['max_trans_err_m'])} m.", ""]
     shown = [c for c in cands if c.get("inliers") is not None and (c["accepted"] or
                                                                    not c["rejected_by"].startswith("verification"))]
