@@ -9,7 +9,7 @@ edge is the body-frame relative pose
 
 Covariance (gtsam order [omega, v], right perturbation T_bm_bq Exp(delta), the tangent of
 BetweenFactorPose3): Sigma = f (J^T W J)^-1, J the Jacobian of the inliers' reprojection
-residuals with respect to delta (central differences through the exact projection), W the
+residuals with respect to delta (analytic, checked against central differences), W the
 inverse of each residual's predicted 2x2 covariance: the query keypoint's noise
 (loop.pixel_sigma_px * 1.2^octave) plus the match point's stereo covariance (its keypoint noise
 and loop.disparity_sigma_px) pushed through the projection. f = max(1, chi^2 / dof) inflates it
@@ -148,13 +148,68 @@ def _stacked_residuals(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarr
     return np.concatenate([project(K, T_cq_cm if o.forward else T_cm_cq, o.points) - o.uv for o in observations])
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[n, 3] -> [n, 3, 3] cross-product matrices."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def _project_with_jacobian(K: np.ndarray, p: np.ndarray, dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels [n, 2] of camera points p [n, 3] and d pixel / d delta [n, 2, 6] from dp [n, 3, 6]."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]], 1)
+        J_pi = np.zeros((p.shape[0], 2, 3))
+        J_pi[:, 0, 0] = K[0, 0] / z
+        J_pi[:, 0, 2] = -K[0, 0] * x / z**2
+        J_pi[:, 1, 1] = K[1, 1] / z
+        J_pi[:, 1, 2] = -K[1, 1] * y / z**2
+    uv[z <= 1e-9] = np.inf
+    return uv, J_pi @ dp
+
+
+def _residuals_and_jacobian(K, T_bm_bq, T_body_cam0, observations):
+    """Residuals r [n, 2] and Jacobian J [n, 2, 6] with respect to delta (T_bm_bq Exp(delta), gtsam
+    order [omega, v]), analytic:
+    - forward (match point X seen by the query): p = C^-1 Exp(-delta) y, y = T^-1 C X, so
+      dp/d delta = R_C^T [y^, -I];
+    - backward (query point X seen by the match): p = C^-1 T Exp(delta) z, z = C X, so
+      dp/d delta = R_C^T R_T [-z^, I];
+    with C = T_body_cam0, T = T_bm_bq (tests/loop/test_verify.py checks them against central differences)."""
+    C_inv = invert_se3(T_body_cam0)
+    T_inv = invert_se3(T_bm_bq)
+    R_Ct = C_inv[:3, :3]
+    rs, Js = [], []
+    eye = np.eye(3)
+    for o in observations:
+        X = o.points
+        if o.forward:
+            A = T_inv @ T_body_cam0
+            y = X @ A[:3, :3].T + A[:3, 3]
+            d = np.concatenate([_skew(y), np.broadcast_to(-eye, y.shape[:1] + (3, 3))], axis=2)
+            dp = R_Ct @ d
+            B = C_inv @ A
+        else:
+            z = X @ T_body_cam0[:3, :3].T + T_body_cam0[:3, 3]
+            d = np.concatenate([-_skew(z), np.broadcast_to(eye, z.shape[:1] + (3, 3))], axis=2)
+            dp = (R_Ct @ T_bm_bq[:3, :3]) @ d
+            B = C_inv @ T_bm_bq @ T_body_cam0
+        p = X @ B[:3, :3].T + B[:3, 3]
+        uv, J = _project_with_jacobian(K, p, dp)
+        rs.append(uv - o.uv)
+        Js.append(J)
+    return np.concatenate(rs), np.concatenate(Js)
+
+
 _STEP = 1e-6
 # Exp(+-h e_a) of the central differences: constants, computed once.
 _PERTURBATIONS = [(se3_exp(_STEP * np.eye(6)[a]), se3_exp(-_STEP * np.eye(6)[a])) for a in range(6)]
 
 
-def _residuals_and_jacobian(K, T_bm_bq, T_body_cam0, observations):
-    """Residuals r [n, 2] and Jacobian J [n, 2, 6] with respect to delta (T_bm_bq Exp(delta))."""
+def _numerical_jacobian(K, T_bm_bq, T_body_cam0, observations):
+    """Central differences of the stacked residuals (the reference of the analytic Jacobian)."""
     r = _stacked_residuals(K, T_bm_bq, T_body_cam0, observations)
     J = np.empty(r.shape + (6,))
     for a, (plus, minus) in enumerate(_PERTURBATIONS):

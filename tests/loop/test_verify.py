@@ -124,3 +124,17 @@ def test_covariance_matches_monte_carlo_spread():
     assert 0.55 < ratio.min() and ratio.max() < 1.6, ratio  # 300 samples: extremes spread by ~0.2
     nees = np.mean([e @ np.linalg.solve(C, e) for e, C in zip(errors, covs)])
     assert 5.0 < nees < 7.2, nees
+
+
+def test_analytic_refinement_jacobian_matches_central_differences(rng):
+    from islam_gtsam.loop.verify import _numerical_jacobian, _Observations, _residuals_and_jacobian
+
+    K = np.array([[400.0, 0, 320], [0, 410.0, 240], [0, 0, 1]])
+    T = se3_exp(np.r_[rng.normal(0, 0.2, 3), rng.normal(0, 0.5, 3)])
+    X = np.c_[rng.uniform(-2, 2, (40, 2)), rng.uniform(3, 8, 40)]
+    obs = [_Observations(X, rng.uniform(0, 600, (40, 2)), np.tile(np.eye(2), (40, 1, 1)), True),
+           _Observations(X[:25] * 0.9, rng.uniform(0, 600, (25, 2)), np.tile(np.eye(2), (25, 1, 1)), False)]
+    r, J = _residuals_and_jacobian(K, T, T_BODY_CAM0, obs)
+    r_num, J_num = _numerical_jacobian(K, T, T_BODY_CAM0, obs)
+    np.testing.assert_allclose(r, r_num, atol=1e-9)
+    np.testing.assert_allclose(J, J_num, rtol=1e-5, atol=1e-4)
