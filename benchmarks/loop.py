@@ -168,7 +168,9 @@ def run_row(run_dir: str) -> dict:
 
 
 def _stage_seconds(run) -> float:
-    """The loops row of report.md's speed table (seconds)."""
+    """The loops row of report.md's speed table (seconds); NaN without report.md (a failed run)."""
+    if not (run / "report.md").is_file():
+        return float("nan")
     for line in (run / "report.md").read_text().splitlines():
         if line.startswith("| loops |"):
             return float(line.split("|")[3])
