@@ -100,7 +100,14 @@ class BackendConfig:
     solver: Literal["lm", "isam2", "window"] = _f("lm", "Batch LM, incremental iSAM2, or chained windows.")
     imu_frame: Literal["graph", "dead_reckoning"] = _f(
         "graph", "How body-frame IMU deltas reach the world frame (DESIGN.md section 2).")
-    init: Literal["imu", "vo"] = _f("imu", "Initial values: IMU dead reckoning or VO chaining.")
+    init: Literal["imu", "vo"] = _f(
+        "vo", "Initial values. 'vo': poses chained from VO (IMU across pairs without VO), velocities from smoothed "
+              "VO finite differences; holds on long sequences. 'imu': IMU dead reckoning from the first pose; unsafe "
+              "beyond a few seconds when the IMU bias is unknown (its error grows with t^2 to t^3 and LM may not "
+              "recover), e.g. on long sequences or any that starts in flight.")
+    init_velocity_window_s: float = _f(
+        0.25, "init 'vo': initial velocities are centered differences of the chained positions over +- this many "
+              "seconds (at least the neighbouring frames).")
     w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges); sigma = 1/w.")
     w_dv: float = _f(0.1, "Weight w2 of C_dv.")
     w_imu_rot: float = _f(2.0, "Weight w3 of C_IMU^R.")
@@ -114,6 +121,11 @@ class BackendConfig:
     window_size: int = _f(8, "Frames per window for solver 'window' (the authors' N = 8).")
     max_iterations: int = _f(50, "Most LM iterations.")
     relative_tolerance: float = _f(1e-8, "LM stops when the relative cost decrease is below this.")
+    lm_lambda_initial: float = _f(
+        1e-9, "LM's first damping lambda (whitened units, GTSAM's default is 1e-5; 1e-9 measured faster on PVGO, "
+              "docs/backend_gtsam.md).")
+    lm_lambda_factor: float = _f(10.0, "LM divides lambda by this after an accepted step and multiplies it after a "
+                                       "rejected one (GTSAM's fixed factor).")
     isam2_relinearize_threshold: float = _f(
         0.01, "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).")
     isam2_relinearize_skip: int = _f(10, "solver 'isam2': check for relinearization every this many updates (GTSAM default).")
@@ -121,6 +133,9 @@ class BackendConfig:
         10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
     isam2_tolerance: float = _f(
         1e-4, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less than this fraction.")
+    isam2_final_batch: bool = _f(
+        True, "solver 'isam2': when the final estimate fails that test, finish with batch LM from it (the result is "
+              "then the batch optimum; the per-frame estimates stay iSAM2's).")
     pypose_max_jacobian_mb: float = _f(
         2048.0, "backend 'pypose': refuse problems whose dense Jacobian (PyPose's LM is dense) exceeds this many MB.")
     pypose_time_limit_s: float = _f(0.0, "backend 'pypose': stop LM after this wall time, marked not converged (0 = no limit).")

@@ -233,58 +233,103 @@ def add_priors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: No
 
 
 # ---------------------------------------------------------------- initial values
-def predict_next(problem: PVGOProblem, cfg: BackendConfig, k: int, T_k: np.ndarray, v_k: np.ndarray,
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Predict (T_world_bk+1 [4, 4], v_world_k+1 [3]) from frame k's state by cfg.init.
+def _vo_ok(problem: PVGOProblem, k: int) -> bool:
+    return problem.vo_valid is None or bool(problem.vo_valid[k])
 
-    'imu': dead reckoning with gravity from the current R_k; 'vo': T_k T_vo_k (IMU rotation
-    and IMU translation where the VO edge is invalid), velocity from the IMU.
-    """
+
+def _imu_step(problem: PVGOProblem, k: int, T_k: np.ndarray, v_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """IMU dead reckoning of one pair from (T_k, v_k), gravity with the current R_k: (T_k+1, v_k+1)."""
     dt = float(problem.dt_s[k])
     g = np.asarray(problem.gravity_world, dtype=np.float64)
     R_k, t_k = T_k[:3, :3], T_k[:3, 3]
     T_next = np.eye(4)
-    v_imu = v_k + R_k @ problem.dv_imu[k] + g * dt
-    vo_ok = problem.vo_valid is None or bool(problem.vo_valid[k])
-    if cfg.init == "vo" and vo_ok:
-        T_next = T_k @ problem.T_vo[k]
-    else:
-        T_next[:3, :3] = R_k @ problem.dR_imu[k]
-        T_next[:3, 3] = t_k + v_k * dt + R_k @ problem.dp_imu[k] + 0.5 * g * dt * dt
-    return T_next, v_imu
+    T_next[:3, :3] = R_k @ problem.dR_imu[k]
+    T_next[:3, 3] = t_k + v_k * dt + R_k @ problem.dp_imu[k] + 0.5 * g * dt * dt
+    return T_next, v_k + R_k @ problem.dv_imu[k] + g * dt
+
+
+def predict_next(problem: PVGOProblem, cfg: BackendConfig, k: int, T_k: np.ndarray, v_k: np.ndarray,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Predict (T_world_bk+1 [4, 4], v_world_k+1 [3]) from frame k's current estimate by cfg.init.
+
+    'imu': IMU dead reckoning with gravity from the current R_k. 'vo': the pose T_k T_vo_k (IMU
+    dead reckoning where the VO edge is invalid), the velocity propagated by one IMU step. One step
+    from an estimate that the solver keeps correcting (iSAM2, windows) cannot drift; for a whole
+    trajectory use initial_states.
+    """
+    T_imu, v_imu = _imu_step(problem, k, T_k, v_k)
+    if cfg.init == "vo" and _vo_ok(problem, k):
+        return T_k @ problem.T_vo[k], v_imu
+    return T_imu, v_imu
 
 
 def initial_velocity0(problem: PVGOProblem) -> np.ndarray:
-    """v_world0 when known, else the first VO (or IMU) displacement over dt."""
+    """v_world0 when known, else the first VO displacement over dt (zero without a first VO edge)."""
     if problem.v_world0 is not None:
         return np.asarray(problem.v_world0, dtype=np.float64)
     R0 = problem.T_world_body0[:3, :3]
-    vo_ok = problem.vo_valid is None or bool(problem.vo_valid[0])
-    if vo_ok:
+    if _vo_ok(problem, 0):
         return R0 @ problem.T_vo[0][:3, 3] / float(problem.dt_s[0])
     # Without VO nothing observes v0 before the solve: start at rest and let the graph fix it.
     return np.zeros(3)
 
 
+def _velocity_at_end(problem: PVGOProblem, T: np.ndarray, time_s: np.ndarray, k: int, half: float) -> np.ndarray:
+    """v_world at frame k from the chained positions of frames j..k (j: half seconds back, at least k-1):
+    their mean velocity plus the IMU's velocity changes weighted by how late in the span they happen
+    (v_k = v_mean + sum_l dv_l (mid_l - t_j) / (t_k - t_j) for piecewise-constant acceleration)."""
+    j = min(int(np.searchsorted(time_s, time_s[k] - half)), k - 1)
+    span = time_s[k] - time_s[j]
+    v = (T[k, :3, 3] - T[j, :3, 3]) / span
+    g = np.asarray(problem.gravity_world, dtype=np.float64)
+    for m in range(j, k):
+        dt = float(problem.dt_s[m])
+        dv_world = T[m, :3, :3] @ problem.dv_imu[m] + g * dt
+        v = v + dv_world * (time_s[m] + 0.5 * dt - time_s[j]) / span
+    return v
+
+
 def initial_states(problem: PVGOProblem, cfg: BackendConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Initial (T_world_body [N, 4, 4], v_world [N, 3]) by cfg.init ('imu' or 'vo')."""
+    """Initial (T_world_body [N, 4, 4], v_world [N, 3]) by cfg.init.
+
+    'imu': dead reckoning of the whole trajectory from the first pose and velocity. Its error grows
+    with t^2 (accelerometer bias) and t^3 (gyro bias through gravity), so with an unknown bias it
+    leaves LM kilometres from the minimum on sequences longer than a few seconds.
+
+    'vo' (default): poses chained from the VO motions, IMU dead reckoning across pairs whose VO is
+    invalid (from the velocity at the gap's start, _velocity_at_end); velocities are centered differences of the
+    chained positions over +-cfg.init_velocity_window_s (at least the neighbouring frames), i.e. VO
+    finite differences smoothed by a box filter, with v_world0 at frame 0 when known. The IMU's
+    velocity deltas are left to the graph: rotated into the world with a chained rotation they would
+    leak gravity through its drift (0.1 rad of VO heading drift is ~1 m/s^2), so VO alone gives the
+    start and nothing in it drifts faster than VO.
+    """
     n = problem.num_frames
     T = np.empty((n, 4, 4))
     v = np.empty((n, 3))
     T[0] = problem.T_world_body0
     v[0] = initial_velocity0(problem)
+    if cfg.init != "vo":
+        for k in range(n - 1):
+            T[k + 1], v[k + 1] = _imu_step(problem, k, T[k], v[k])
+        return T, v
+    time_s = np.concatenate([[0.0], np.cumsum(problem.dt_s)])
+    half = max(float(cfg.init_velocity_window_s), 0.0)
+    v_gap = v[0]  # velocity an IMU-only stretch starts from
     for k in range(n - 1):
-        T[k + 1], v[k + 1] = predict_next(problem, cfg, k, T[k], v[k])
-    if cfg.init == "vo":
-        # VO chaining: velocities as central differences of the chained positions.
-        t = T[:, :3, 3]
-        dt = problem.dt_s
-        fwd = (t[1:] - t[:-1]) / dt[:, None]
-        v[0], v[-1] = fwd[0], fwd[-1]
-        if n > 2:
-            v[1:-1] = (t[2:] - t[:-2]) / (dt[1:] + dt[:-1])[:, None]
-        if problem.v_world0 is not None:
-            v[0] = problem.v_world0
+        if _vo_ok(problem, k):
+            T[k + 1] = T[k] @ problem.T_vo[k]
+            continue
+        if k > 0 and _vo_ok(problem, k - 1):  # a gap starts: the velocity at frame k from the frames before
+            v_gap = _velocity_at_end(problem, T, time_s, k, half)
+        T[k + 1], v_gap = _imu_step(problem, k, T[k], v_gap)
+    idx = np.arange(n)
+    lo = np.minimum(np.searchsorted(time_s, time_s - half, side="left"), np.maximum(idx - 1, 0))
+    hi = np.maximum(np.searchsorted(time_s, time_s + half, side="right") - 1, np.minimum(idx + 1, n - 1))
+    t = T[:, :3, 3]
+    v = (t[hi] - t[lo]) / (time_s[hi] - time_s[lo])[:, None]
+    if problem.v_world0 is not None:
+        v[0] = problem.v_world0
     return T, v
 
 

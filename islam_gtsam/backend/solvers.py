@@ -4,7 +4,8 @@ Why LM is driven from Python (DESIGN.md section 7): GTSAM's own LevenbergMarquar
 hands its C++-owned Values to every CustomFactor callback by copy, so each callback grows
 with the graph. Here the Values is Python-owned; each iteration is graph.linearize ->
 add damping sqrt(lambda) I per variable -> sparse multifrontal elimination (COLAMD order,
-computed once) -> retract -> accept if the cost drops, with Nielsen's gain-ratio update of lambda.
+computed once) -> retract -> accept if the cost drops, lambda 10x down on success and 10x up on a
+rejected step (GTSAM's schedule). A damped system that cannot be factorized is a rejected step.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import gtsam
 import numpy as np
@@ -31,14 +33,31 @@ log = logging.getLogger(__name__)
 # ---------------------------------------------------------------- Levenberg-Marquardt
 @dataclass(frozen=True)
 class LMParams:
-    """Stopping and damping parameters of `levenberg_marquardt`."""
+    """Stopping and damping parameters of `levenberg_marquardt`.
+
+    Damping `schedule` 'gtsam' (default) is GTSAM's LevenbergMarquardtOptimizer with its default
+    `useFixedLambdaFactor`: lambda / lambda_factor after an accepted step, lambda * lambda_factor
+    after a rejected one. 'nielsen' is Nielsen's gain-ratio rule (lambda * max(1/3, 1 - (2 rho - 1)^3)
+    on acceptance, doubling factor on rejection), the schedule of the first back-end: at 4541
+    frames it took 13 iterations where 'gtsam' with lambda_initial 1e-9 takes 5 (docs/backend_gtsam.md).
+    A step is rejected when its cost does not drop, when it is not finite, when its gain ratio is
+    below min_model_fidelity ('gtsam'), or when the damped linear system cannot be factorized
+    (GTSAM's IndeterminantLinearSystem): LM then raises lambda and tries again, up to lambda_max /
+    max_rejections, and never raises. After qr_after_failures failed Cholesky factorizations in
+    one iteration the same lambda is tried with QR elimination, used from then on if it succeeds.
+    """
 
     max_iterations: int = 50
     relative_tolerance: float = 1e-8
     absolute_tolerance: float = 1e-12
-    lambda_initial: float = 1e-5
+    lambda_initial: float = 1e-9
+    lambda_factor: float = 10.0
+    lambda_min: float = 1e-15
     lambda_max: float = 1e10
     max_rejections: int = 30
+    min_model_fidelity: float = 1e-3
+    qr_after_failures: int = 3
+    schedule: Literal["gtsam", "nielsen"] = "gtsam"
 
 
 @dataclass
@@ -52,43 +71,68 @@ class LMStats:
     lambda_final: float = math.nan
     reason: str = ""
     errors: list[float] = field(default_factory=list)
+    rejected_steps: int = 0
+    failed_factorizations: int = 0
+    qr: bool = False  # switched from Cholesky to QR elimination after a failed factorization
     linearize_s: float = 0.0
     solve_s: float = 0.0
     error_s: float = 0.0
 
 
 def lm_params_from(cfg: BackendConfig) -> LMParams:
-    return LMParams(max_iterations=cfg.max_iterations, relative_tolerance=cfg.relative_tolerance)
+    return LMParams(max_iterations=cfg.max_iterations, relative_tolerance=cfg.relative_tolerance,
+                    lambda_initial=cfg.lm_lambda_initial, lambda_factor=cfg.lm_lambda_factor)
 
 
 class _Damping:
     """sqrt(lambda) I_d priors on every variable (the LM term lambda |delta|^2).
 
     The identity blocks and zero right-hand sides are shared and lambda enters through one shared
-    isotropic noise model per dimension, so a new lambda costs one pybind call per variable.
+    isotropic noise model per dimension. With the fixed-factor schedule lambda lives on a grid
+    (lambda_initial * factor^n), so the few most recent damping graphs are kept and a retried or
+    revisited lambda costs nothing.
     """
 
-    def __init__(self, dims: list[tuple[int, int]]):
+    def __init__(self, dims: list[tuple[int, int]], keep: int = 4):
         self.dims = dims
         self._eye = {d: np.eye(d) for _, d in dims}
         self._zero = {d: np.zeros(d) for _, d in dims}
+        self._cache: dict[float, gtsam.GaussianFactorGraph] = {}
+        self._keep = keep
 
     def graph(self, lam: float) -> gtsam.GaussianFactorGraph:
+        if lam in self._cache:
+            return self._cache[lam]
         models = {d: gtsam.noiseModel.Isotropic.Sigma(d, 1.0 / math.sqrt(lam)) for d in self._eye}
         damp = gtsam.GaussianFactorGraph()
         eye, zero = self._eye, self._zero
         for key, d in self.dims:
             damp.add(key, eye[d], zero[d], models[d])
+        if len(self._cache) >= self._keep:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[lam] = damp
         return damp
 
 
+def exception_summary(exc: BaseException) -> str:
+    """The first sentence of an exception's message on one line (GTSAM's messages start with a
+    newline and wrap: 'Indeterminate linear system detected while working near variable
+    8646911284551352321 (Symbol: x1).'), or the exception's type name when it has no message."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    text = " ".join(lines)
+    end = text.find(". ")
+    return text if end < 0 else text[:end + 1]
+
+
 def _solve_linear(gfg: gtsam.GaussianFactorGraph, ordering: gtsam.Ordering) -> gtsam.VectorValues:
+    """gfg.optimize(ordering); a system GTSAM cannot factorize is an IslamError naming where."""
     try:
         return gfg.optimize(ordering)
     except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise IslamError(f"the linear system is singular ({msg}); a variable is unconstrained: "
-                         "check priors, zero weights and vo_valid flags") from None
+        raise IslamError(f"the linear system is singular ({exception_summary(exc)}); a variable is "
+                         "unconstrained: check priors, zero weights and vo_valid flags") from None
 
 
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
@@ -96,9 +140,15 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                         objective: "GraphObjective | PVGOObjective | None" = None) -> tuple[gtsam.Values, LMStats]:
     """Minimize graph.error over `values` (not modified); returns (optimized Values, stats).
 
-    Any graph works (PVGO, pose graphs). `check` runs validate.check_graph first. `objective`
-    (default: the graph itself) supplies error() and linearize(); PVGOObjective evaluates the
-    same cost with the custom terms batched.
+    Any graph works (PVGO, pose graphs, a GNC-reweighted graph). `check` runs
+    validate.check_graph first. `objective` (default: the graph itself) supplies error() and
+    linearize(); PVGOObjective evaluates the same cost with the custom terms batched; any object
+    with those two methods over the same variables works. The COLAMD ordering comes from `graph`.
+
+    Never raises on a graph whose initial cost is finite: a step whose damped system cannot be
+    factorized, or whose cost is not finite or not lower, is rejected and lambda raised. When no
+    lambda up to params.lambda_max gives a decrease, the run stops: converged if the gradient is
+    zero to rounding (a minimum), else converged=False with the reason logged.
     """
     if check:
         check_graph(graph, values)
@@ -114,42 +164,82 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     stats.errors.append(error)
     if not math.isfinite(error):
         raise IslamError(f"the initial cost is {error}; the initial values or measurements are not finite")
-    lam, nu = params.lambda_initial, 2.0
+    lam, nu = float(params.lambda_initial), 2.0
+    eliminate = None  # GTSAM's default EliminatePreferCholesky (not exposed to Python), or EliminateQR
+    factor = float(params.lambda_factor)
     for it in range(params.max_iterations):
         stats.iterations = it + 1
         t = time.perf_counter()
         gfg = objective.linearize(values)
+        # The linear model's own cost at delta = 0 (below the nonlinear cost for robust kernels).
+        linear_error0 = gfg.error(zero)
         stats.linearize_s += time.perf_counter() - t
-        accepted = False
+        accepted, last_failure, failures_here = False, "", 0
         for _ in range(params.max_rejections):
             t = time.perf_counter()
             damped = gtsam.GaussianFactorGraph()
             damped.push_back(gfg)
             damped.push_back(damping.graph(lam))
-            delta = _solve_linear(damped, ordering)
-            # Predicted decrease of the undamped linear model (Gauss-Newton model of the cost).
-            predicted = error - gfg.error(delta)
-            stats.solve_s += time.perf_counter() - t
-            t = time.perf_counter()
-            candidate = values.retract(delta)
-            new_error = objective.error(candidate)
-            stats.error_s += time.perf_counter() - t
-            actual = error - new_error
-            if math.isfinite(new_error) and actual > 0:
-                rho = actual / predicted if predicted > 0 else 1.0
-                lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-15)
-                nu = 2.0
-                accepted = True
-                break
-            lam *= nu
-            nu *= 2.0
+            delta = None
+            try:
+                delta = damped.optimize(ordering) if eliminate is None else damped.optimize(ordering, eliminate)
+            except RuntimeError as exc:  # IndeterminantLinearSystem: too little damping for this system
+                stats.failed_factorizations += 1
+                last_failure = exception_summary(exc)
+                failures_here += 1
+                if eliminate is None and failures_here >= params.qr_after_failures:
+                    # Cholesky of J^T J squares J's condition number; QR on J does not. An ill-conditioned
+                    # (not singular) system, e.g. loop edges 1e6 x stiffer than the velocity terms, then
+                    # solves at the same lambda; the rest of this run uses QR (about 2.4x slower per solve
+                    # on the hover graph of tests/backend/test_solvers.py, so not the first resort).
+                    try:
+                        delta = damped.optimize(ordering, gtsam.EliminateQR)
+                        eliminate = gtsam.EliminateQR
+                        stats.qr = True
+                        log.info("LM iteration %d: Cholesky failed at lambda %.1e (%s); using QR elimination",
+                                 it + 1, lam, last_failure)
+                    except RuntimeError as exc_qr:
+                        last_failure = exception_summary(exc_qr)
+                if delta is None:
+                    log.debug("LM iteration %d: damped system not factorizable at lambda %.1e (%s); raising lambda",
+                              it + 1, lam, last_failure)
+            if delta is None:
+                stats.solve_s += time.perf_counter() - t
+            else:
+                # Predicted decrease of the undamped linear model (Gauss-Newton model of the cost).
+                predicted = linear_error0 - gfg.error(delta)
+                stats.solve_s += time.perf_counter() - t
+                t = time.perf_counter()
+                candidate = values.retract(delta)
+                new_error = objective.error(candidate)
+                stats.error_s += time.perf_counter() - t
+                actual = error - new_error
+                if math.isfinite(new_error) and actual > 0:
+                    rho = actual / predicted if predicted > 0 else 1.0
+                    if params.schedule == "nielsen":
+                        lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), params.lambda_min)
+                        nu, accepted = 2.0, True
+                    elif rho > params.min_model_fidelity:
+                        lam, accepted = max(lam / factor, params.lambda_min), True
+                    if accepted:
+                        break
+            stats.rejected_steps += 1
+            if params.schedule == "nielsen":
+                lam *= nu
+                nu *= 2.0
+            else:
+                lam *= factor
             if lam > params.lambda_max:
                 break
         if not accepted:
             # No step lowers the cost: a minimum to machine precision if the gradient is tiny.
             grad = np.abs(gfg.gradientAtZero().vector()).max(initial=0.0)
-            stats.converged = bool(grad <= 1e-6 * max(1.0, error))
+            stats.converged = bool(math.isfinite(grad) and grad <= 1e-6 * max(1.0, error))
             stats.reason = f"no decrease possible (lambda {lam:.1e}, max |gradient| {grad:.2e})"
+            if last_failure:
+                stats.reason += f"; last factorization failure: {last_failure}"
+            if not stats.converged:
+                log.warning("LM stopped at iteration %d without converging: %s", it + 1, stats.reason)
             break
         values = candidate
         stats.errors.append(new_error)
@@ -191,6 +281,8 @@ def solve_lm(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     optimized, stats = levenberg_marquardt(graph, values, lm_params_from(cfg), check=False, objective=objective)
     info = {"reason": stats.reason, "build_s": t_build, "linearize_s": stats.linearize_s,
             "linear_solve_s": stats.solve_s, "error_eval_s": stats.error_s, "lambda_final": stats.lambda_final,
+            "lm_rejected_steps": stats.rejected_steps, "lm_failed_factorizations": stats.failed_factorizations,
+            "lm_qr": stats.qr,
             "cost_history": [2.0 * e for e in stats.errors]}
     return _result(problem, cfg, graph, index, optimized, 2.0 * stats.error_initial, stats.iterations,
                    stats.converged, t0, "lm", info)
@@ -343,8 +435,118 @@ def _add_weak_velocity0(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
                                      "(sigma %.0f m/s) on V(0)", WEAK_VELOCITY_SIGMA_M_S)
 
 
+class _Isam2Run:
+    """An iSAM2 instance, its custom-term bookkeeping, and the recovery from a failed update.
+
+    A failed update (GTSAM cannot factorize the system iSAM2 eliminates, e.g. loop edges 1e6 times
+    stiffer than the velocity terms make Cholesky lose positive definiteness) does not stop the solve:
+    the graph of the frames so far is re-solved in batch by `levenberg_marquardt` (which rejects
+    such steps and raises its damping), and a fresh iSAM2 is seeded with every factor so far,
+    linearized at that solution. From the second failure on the fresh iSAM2 factorizes by QR
+    (slower, but it works on J, not on J^T J, so it does not square the condition number). Only a
+    re-seed that fails with QR too, a graph with a truly unconstrained variable, is an IslamError.
+    """
+
+    def __init__(self, problem: PVGOProblem, cfg: BackendConfig, models: G.NoiseModels):
+        self.problem, self.cfg, self.models = problem, cfg, models
+        self.qr = False
+        self.recoveries: list[dict] = []
+        self._start()
+
+    def _start(self) -> None:
+        params = _isam2_params(self.cfg)
+        if self.qr:
+            params.setFactorization("QR")
+        self.isam = gtsam.ISAM2(params)
+        self.terms = _LinearizedCustomTerms(self.problem, self.cfg, self.models.consts)
+
+    def update_frame(self, k: int, new: gtsam.NonlinearFactorGraph, index: G.FactorIndex, first_slot: int,
+                     T_pred: np.ndarray, v_pred: np.ndarray, full_graph: gtsam.NonlinearFactorGraph,
+                     init_all: list) -> None:
+        """Add frame k (its factors `new` at graph slots first_slot...) with its prediction."""
+        terms = self.terms
+        builtin, new_terms = terms.split(new, index, first_slot)
+        try:
+            refresh = []
+            if k > 0 and k % terms.skip == 0:
+                refresh = terms.terms_touching(terms.moved_frames(self.isam.calculateEstimate()))
+            terms.set_frame(k, T_pred, v_pred)
+            terms.update(self.isam, builtin, _values_for_frame(k, T_pred, v_pred), new_terms, refresh)
+        except RuntimeError as exc:
+            self.recover(k, exc, full_graph, index, init_all)
+
+    def settle(self, estimate: gtsam.Values, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
+               init_all: list) -> None:
+        """One settling update: relinearize every term whose frames moved, at `estimate`."""
+        try:
+            refresh = self.terms.terms_touching(self.terms.moved_frames(estimate))
+            self.terms.update(self.isam, gtsam.NonlinearFactorGraph(), gtsam.Values(), [], refresh, force=True)
+        except RuntimeError as exc:
+            self.recover(self.problem.num_frames - 1, exc, full_graph, index, init_all)
+
+    def recover(self, k: int, exc: RuntimeError, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
+                init_all: list) -> None:
+        """Batch-solve frames 0..k, then restart iSAM2 from that solution (QR from the second failure)."""
+        what = exception_summary(exc)
+        frames = np.arange(k + 1)
+        values = self._last_estimate(frames, init_all)
+        objective = PVGOObjective(full_graph, index, self.problem, self.cfg.imu_frame, self.models.consts, frames)
+        solution, stats = levenberg_marquardt(full_graph, values, lm_params_from(self.cfg), check=False,
+                                              objective=objective)
+        if self.recoveries:
+            self.qr = True
+        log.warning("iSAM2 update at frame %d failed (%s); re-solved frames 0-%d in batch (LM, %d iterations, %s) "
+                    "and restarted iSAM2 from it%s", k, what, k, stats.iterations,
+                    "converged" if stats.converged else "not converged", " with QR factorization" if self.qr else "")
+        self.recoveries.append({"frame": k, "error": what, "lm_iterations": stats.iterations,
+                                "lm_converged": stats.converged, "qr": self.qr})
+        while True:
+            self._start()
+            try:
+                self._seed(full_graph, index, solution, k)
+                return
+            except RuntimeError as exc2:
+                if self.qr:
+                    raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a batch "
+                                     f"re-solve ({exception_summary(exc2)}); a variable is unconstrained: check "
+                                     "priors, zero weights and vo_valid flags") from None
+                self.qr = True
+                log.warning("iSAM2 restart at frame %d failed (%s); restarting with QR factorization", k,
+                            exception_summary(exc2))
+
+    def _seed(self, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, solution: gtsam.Values,
+              k: int) -> None:
+        """Every factor so far in one update, custom terms linearized at `solution`."""
+        T, v = G.extract_states(solution, range(k + 1))
+        for f in range(k + 1):
+            self.terms.set_frame(f, T[f], v[f])
+        builtin, new_terms = self.terms.split(full_graph, index, 0)
+        initial = gtsam.Values()
+        G.insert_states(initial, T, v)
+        self.terms.update(self.isam, builtin, initial, new_terms, [])
+
+    def _last_estimate(self, frames: np.ndarray, init_all: list) -> gtsam.Values:
+        """iSAM2's estimate of `frames` where it has one, else their predictions."""
+        try:
+            estimate = self.isam.calculateEstimate()
+        except RuntimeError:
+            estimate = gtsam.Values()
+        values = gtsam.Values()
+        for f in frames.tolist():
+            if estimate.exists(X(f)) and estimate.exists(V(f)):
+                values.insert(X(f), estimate.atPose3(X(f)))
+                values.insert(V(f), estimate.atPoint3(V(f)))
+            else:
+                T, v = init_all[f]
+                values.insert(X(f), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
+                values.insert(V(f), np.asarray(v, dtype=np.float64).copy())
+        return values
+
+
 def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
-    """Incremental: frame k's factors (and loop edges closing at it) in one iSAM2 update per frame."""
+    """Incremental: frame k's factors (and loop edges closing at it) in one iSAM2 update per frame.
+
+    A failed update is recovered (batch re-solve, restart; see _Isam2Run), never a stop."""
     t0 = time.perf_counter()
     validate_problem(problem)
     models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
@@ -354,80 +556,93 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     if models.enabled("loop"):
         for n, e in enumerate(problem.loops):
             loops_at.setdefault(max(e.i, e.j), []).append(n)
-    isam = gtsam.ISAM2(_isam2_params(cfg))
-    terms = _LinearizedCustomTerms(problem, cfg, models.consts)
+    run = _Isam2Run(problem, cfg, models)
     latencies = np.empty(problem.num_frames)
     T_prev = np.asarray(problem.T_world_body0, dtype=np.float64)
     v_prev = G.initial_velocity0(problem)
     init_all = []
-    k = 0
-    try:
-        for k in range(problem.num_frames):
-            new = gtsam.NonlinearFactorGraph()
-            first_slot = len(index)
-            if k == 0:
-                T_pred, v_pred = T_prev, v_prev
-                G.add_priors(new, index, models, 0, T_pred, problem.v_world0)
-                _add_weak_velocity0(new, index, problem, v_pred)
-            else:
-                G.add_pair_factors(new, index, problem, cfg, models, k - 1)
-                for n in loops_at.get(k, ()):
-                    G.add_loop_factor(new, index, problem, models, n)
-                T_pred, v_pred = G.predict_next(problem, cfg, k - 1, T_prev, v_prev)
-            init_all.append((T_pred, v_pred))
-            full_graph.push_back(new)
-            t = time.perf_counter()
-            builtin, new_terms = terms.split(new, index, first_slot)
-            refresh = []
-            if k > 0 and k % terms.skip == 0:
-                refresh = terms.terms_touching(terms.moved_frames(isam.calculateEstimate()))
-            terms.set_frame(k, T_pred, v_pred)
-            terms.update(isam, builtin, _values_for_frame(k, T_pred, v_pred), new_terms, refresh)
-            T_prev = isam.calculateEstimatePose3(X(k)).matrix()
-            v_prev = np.asarray(isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
-            latencies[k] = time.perf_counter() - t
-        # Settle: relinearize every moved term at the final estimate until the cost stops changing.
-        objective = PVGOObjective(full_graph, index, problem, cfg.imu_frame, models.consts,
-                                  np.arange(problem.num_frames))
-        estimate = isam.calculateEstimate()
-        error = objective.error(estimate)
-        extra = 0
-        for extra in range(1, cfg.isam2_final_updates + 1):
-            refresh = terms.terms_touching(terms.moved_frames(estimate))
-            terms.update(isam, gtsam.NonlinearFactorGraph(), gtsam.Values(), [], refresh, force=True)
-            new_estimate = isam.calculateEstimate()
-            new_error = objective.error(new_estimate)
-            change = abs(error - new_error) / max(error, 1e-300)
-            estimate, error = new_estimate, new_error
-            if change < 1e-9:
-                break
-    except RuntimeError as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise IslamError(f"iSAM2 failed at frame {k} ({msg}); a variable is unconstrained: "
-                         "check priors, zero weights and vo_valid flags") from None
+    for k in range(problem.num_frames):
+        new = gtsam.NonlinearFactorGraph()
+        first_slot = len(index)
+        if k == 0:
+            T_pred, v_pred = T_prev, v_prev
+            G.add_priors(new, index, models, 0, T_pred, problem.v_world0)
+            _add_weak_velocity0(new, index, problem, v_pred)
+        else:
+            G.add_pair_factors(new, index, problem, cfg, models, k - 1)
+            for n in loops_at.get(k, ()):
+                G.add_loop_factor(new, index, problem, models, n)
+            T_pred, v_pred = G.predict_next(problem, cfg, k - 1, T_prev, v_prev)
+        init_all.append((T_pred, v_pred))
+        full_graph.push_back(new)
+        t = time.perf_counter()
+        run.update_frame(k, new, index, first_slot, T_pred, v_pred, full_graph, init_all)
+        T_prev = run.isam.calculateEstimatePose3(X(k)).matrix()
+        v_prev = np.asarray(run.isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
+        latencies[k] = time.perf_counter() - t
+    # Settle: relinearize every moved term at the final estimate until the cost stops changing.
+    objective = PVGOObjective(full_graph, index, problem, cfg.imu_frame, models.consts,
+                              np.arange(problem.num_frames))
+    estimate = run.isam.calculateEstimate()
+    error = objective.error(estimate)
+    extra = 0
+    for extra in range(1, cfg.isam2_final_updates + 1):
+        run.settle(estimate, full_graph, index, init_all)
+        new_estimate = run.isam.calculateEstimate()
+        new_error = objective.error(new_estimate)
+        change = abs(error - new_error) / max(error, 1e-300)
+        estimate, error = new_estimate, new_error
+        if change < 1e-9:
+            break
     # A settled estimate is not necessarily a minimum (variables below the relinearization threshold
     # keep their old linearization point): certify it with one batch Gauss-Newton step.
-    gn_decrease = _gauss_newton_decrease(full_graph, index, problem, cfg, estimate, error)
-    converged = gn_decrease < cfg.isam2_tolerance
+    gn_decrease = _gauss_newton_decrease(full_graph, index, problem, cfg, estimate)
+    converged = bool(gn_decrease < cfg.isam2_tolerance)
+    reason = (f"a Gauss-Newton step would lower the cost by {gn_decrease:.1e} (relative); "
+              f"tolerance {cfg.isam2_tolerance:.0e}")
+    final_batch = None
+    if not converged and cfg.isam2_final_batch:
+        # iSAM2's estimate is not a minimum (e.g. stiff loop edges move the cost more than the
+        # relinearization threshold lets iSAM2 see): finish with batch LM from it.
+        isam_cost = 2.0 * error
+        estimate, stats = levenberg_marquardt(full_graph, estimate, lm_params_from(cfg), check=False,
+                                              objective=objective)
+        converged = stats.converged
+        final_batch = {"isam2_cost": isam_cost, "lm_iterations": stats.iterations, "lm_converged": stats.converged,
+                       "lm_reason": stats.reason}
+        log.info("iSAM2 estimate not converged (%s); batch LM from it: cost %.6g -> %.6g in %d iterations",
+                 reason, isam_cost, 2.0 * stats.error_final, stats.iterations)
+        reason += f"; then batch LM from the iSAM2 estimate: {stats.reason}"
     init_values = gtsam.Values()
     G.insert_states(init_values, np.stack([a for a, _ in init_all]), np.stack([b for _, b in init_all]))
     cost_initial = 2.0 * objective.error(init_values)
-    info = {"reason": (f"a Gauss-Newton step would lower the cost by {gn_decrease:.1e} (relative); "
-                       f"tolerance {cfg.isam2_tolerance:.0e}"), "gauss_newton_relative_decrease": gn_decrease,
+    info = {"reason": reason, "gauss_newton_relative_decrease": gn_decrease, "final_batch_lm": final_batch,
             "update_latency_s": latencies, "latency_median_s": float(np.median(latencies)),
-            "latency_max_s": float(latencies.max()), "extra_updates": extra}
+            "latency_max_s": float(latencies.max()), "extra_updates": extra,
+            "recoveries": run.recoveries, "qr": run.qr}
     return _result(problem, cfg, full_graph, index, estimate, cost_initial, problem.num_frames, converged, t0,
                    "isam2", info)
 
 
 def _gauss_newton_decrease(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, problem: PVGOProblem,
-                           cfg: BackendConfig, values: gtsam.Values, error: float) -> float:
-    """Relative cost decrease the Gauss-Newton model predicts for one step from `values`."""
+                           cfg: BackendConfig, values: gtsam.Values) -> float:
+    """Relative decrease of the linear model's cost that one Gauss-Newton step from `values` predicts
+    (relative to the nonlinear cost; the model's own cost at zero, so robust kernels count right).
+    Cholesky first, then QR; inf when neither can factorize the system."""
     objective = PVGOObjective(graph, index, problem, cfg.imu_frame, G.imu_constants(problem),
                               np.arange(problem.num_frames))
     gfg = objective.linearize(values)
-    delta = _solve_linear(gfg, graph.orderingCOLAMD())
-    return max(0.0, error - gfg.error(delta)) / max(error, 1e-300)
+    ordering = graph.orderingCOLAMD()
+    try:
+        delta = gfg.optimize(ordering)
+    except RuntimeError:
+        try:
+            delta = gfg.optimize(ordering, gtsam.EliminateQR)
+        except RuntimeError as exc:
+            log.warning("iSAM2 certificate: the Gauss-Newton system is singular (%s)", exception_summary(exc))
+            return math.inf
+    error = objective.error(values)
+    return max(0.0, gfg.error(values.zeroVectors()) - gfg.error(delta)) / max(error, 1e-300)
 
 
 def _values_for_frame(k: int, T: np.ndarray, v: np.ndarray) -> gtsam.Values:

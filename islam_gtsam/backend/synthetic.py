@@ -227,15 +227,17 @@ def _pose_cov(sigma_rot: float, sigma_trans: float, count: int) -> np.ndarray:
 
 
 def select_loop_pairs(positions: np.ndarray, num_loops: int, radius_m: float, min_gap: int,
-                      rng: np.random.Generator) -> np.ndarray:
-    """Up to `num_loops` pairs (i < j) with ||p_i - p_j|| < radius and j - i >= min_gap. [M, 2] int."""
+                      rng: np.random.Generator, max_gap: int | None = None) -> np.ndarray:
+    """Up to `num_loops` pairs (i < j) with ||p_i - p_j|| < radius and min_gap <= j - i (<= max_gap
+    when given: short loops, as a hovering camera revisits). [M, 2] int."""
     if num_loops <= 0:
         return np.zeros((0, 2), dtype=np.int64)
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(positions).query_pairs(r=radius_m, output_type="ndarray")
     pairs = np.sort(pairs, axis=1) if pairs.size else np.zeros((0, 2), dtype=np.int64)
-    pairs = pairs[(pairs[:, 1] - pairs[:, 0]) >= min_gap]
+    gap = pairs[:, 1] - pairs[:, 0]
+    pairs = pairs[(gap >= min_gap) & (gap <= (max_gap if max_gap is not None else np.inf))]
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]  # canonical order before sampling: determinism
     if pairs.shape[0] < num_loops:
         log.info("only %d loop candidates within %.2f m and >= %d frames apart (%d asked)",
@@ -260,8 +262,11 @@ def make_problem_from_groundtruth(
     loop_outlier_fraction: float = 0.0,
     gravity_world: np.ndarray | None = None,
     seed: int = 0,
+    loop_max_gap: int | None = None,
 ) -> tuple[PVGOProblem, np.ndarray]:
     """Noisy PVGO measurements of the frames `frames` (already at camera rate).
+
+    Loops join frames closer than loop_radius_m, from loop_min_gap (to loop_max_gap, None = any) apart.
 
     Returns (problem, loop_outlier [M] bool).
     """
@@ -283,7 +288,8 @@ def make_problem_from_groundtruth(
 
     cov_imu = np.tile(np.diag([_var(noise.imu_rot_rad)] * 3 + [_var(noise.imu_dp_m)] * 3
                               + [_var(noise.imu_dv_m_s)] * 3), (M, 1, 1))
-    loops, outlier = _make_loops(T, num_loops, loop_radius_m, loop_min_gap, loop_outlier_fraction, noise, rng)
+    loops, outlier = _make_loops(T, num_loops, loop_radius_m, loop_min_gap, loop_outlier_fraction, noise, rng,
+                                 loop_max_gap)
     problem = PVGOProblem(
         dt_s=dt_s, T_vo=T_vo, dR_imu=dR, dp_imu=dp, dv_imu=dv, gravity_world=g,
         T_world_body0=T[0].copy(), v_world0=v[0].copy(), R_world_body_dr=R_dr,
@@ -294,8 +300,9 @@ def make_problem_from_groundtruth(
 
 
 def _make_loops(T: np.ndarray, num_loops: int, radius_m: float, min_gap: int, outlier_fraction: float,
-                noise: SyntheticNoise, rng: np.random.Generator) -> tuple[list[LoopEdge], np.ndarray]:
-    pairs = select_loop_pairs(T[:, :3, 3], num_loops, radius_m, min_gap, rng)
+                noise: SyntheticNoise, rng: np.random.Generator, max_gap: int | None = None,
+                ) -> tuple[list[LoopEdge], np.ndarray]:
+    pairs = select_loop_pairs(T[:, :3, 3], num_loops, radius_m, min_gap, rng, max_gap)
     if pairs.shape[0] == 0:
         return [], np.zeros(0, dtype=bool)
     T_rel = invert_se3(T[pairs[:, 0]]) @ T[pairs[:, 1]]
