@@ -1,6 +1,9 @@
 # KITTI odometry / raw: weights from the authors' KITTI scripts (VO, dv, IMU-rot, txv).
 data:
   format: auto
+  # KITTI's 1241 x 376 (aspect 3.3) shrunk by 0.516 on both sides; frames smaller than this are never upsampled
+  image_width_px: 640
+  image_height_px: 192
 backend:
   w_vo: 1.0
   w_dv: 0.1

@@ -34,8 +34,11 @@ class DataConfig:
 
     format: Literal["auto", "euroc", "kitti", "kitti_raw", "tartanair"] = _f(
         "auto", "Sequence format; 'auto' detects it from the folder layout.")
-    image_width_px: int = _f(640, "Width the rectified frames are resized to for the front-end.")
-    image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end.")
+    image_width_px: int = _f(
+        640, "Width the rectified frames are resized to for the front-end. Frames are never upsampled: when this "
+             "size would enlarge them in either direction they are shrunk uniformly (aspect kept) to fit inside it "
+             "instead, e.g. KITTI's 1241x376 to 640x192 (frontend.vo.working_size_for).")
+    image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end (see image_width_px).")
     start_frame: int = _f(0, "First stereo frame used.")
     max_frames: int = _f(0, "Number of frames used after start_frame (0 = all).")
     stride: int = _f(1, "Use every stride-th frame.")

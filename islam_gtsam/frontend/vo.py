@@ -26,6 +26,7 @@ disparity of the next.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import weakref
@@ -443,6 +444,29 @@ def auto_compute_scale(scale: int, working_width_px: int) -> int:
     return 2 if working_width_px >= AUTO_SHRINK_MIN_WIDTH_PX else 1
 
 
+def working_size_for(native_wh: tuple[int, int], requested_wh: tuple[int, int], factor: int = 4) -> tuple[int, int]:
+    """The (width, height) the front-end resizes a sequence's frames to. Never upsamples.
+
+    The requested size (data.image_width_px x image_height_px) when it enlarges the native frames in
+    neither direction: a shrink, also a non-uniform one as asked (EuRoC's 752 x 480 to 640 x 448, the
+    paper's input). When it would enlarge either side (a 640 x 192 render, or KITTI's 1241 x 376 asked
+    at 640 x 448), the native frames are shrunk uniformly instead, aspect kept, by the largest factor
+    s <= 1 that fits them inside the requested box: s = min(W_req / W, H_req / H, 1); each side is
+    rounded down to a multiple of `factor` (the pose net's grid), so KITTI becomes 640 x 192 and a
+    small render keeps its own size.
+    """
+    (W, H), (Wr, Hr) = (int(native_wh[0]), int(native_wh[1])), (int(requested_wh[0]), int(requested_wh[1]))
+    if min(W, H, Wr, Hr) <= 0:
+        raise IslamError(f"image sizes must be positive: frames {W}x{H}, working size {Wr}x{Hr}; "
+                         "check data.image_width_px/height_px and the calibration")
+    if Wr <= W and Hr <= H:
+        return Wr, Hr
+    s = min(Wr / W, Hr / H, 1.0)
+    # 1e-9: Wr / W * W can land just below Wr in floating point
+    out = tuple(max(factor, int(math.floor(n * s + 1e-9)) // factor * factor) for n in (W, H))
+    return out[0], out[1]
+
+
 def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | None = None,
              disparity: DisparityEstimator | None = None) -> StereoVO:
     """A StereoVO for `sequence` from a resolved `Config` (data.image_*_px and the frontend section)."""
@@ -458,9 +482,15 @@ def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | No
                    "mode": fe.sgbm_mode, "downscale": 1} if fe.disparity == "sgbm" else {}
         disparity = make_disparity_estimator(fe.disparity, **options)
     factor = 4
-    width_px = cfg.data.image_width_px
+    native = (sequence.camera.width_px, sequence.camera.height_px)
+    requested = (cfg.data.image_width_px, cfg.data.image_height_px)
+    working = working_size_for(native, requested, factor)
+    if working != requested:
+        log.info("frames are %dx%d: working size %dx%d instead of the requested %dx%d (never upsampled, aspect kept)",
+                 *native, *working, *requested)
+    width_px = working[0]
     return StereoVO(sequence.camera, sequence.baseline_m, sequence.T_body_cam0, flow, disparity, posenet,
-                    working_size=(cfg.data.image_width_px, cfg.data.image_height_px), factor=factor,
+                    working_size=working, factor=factor,
                     min_disparity_px=fe.scale_min_disparity_px, canny=(fe.scale_canny_low, fe.scale_canny_high),
                     min_pixels=fe.scale_min_pixels, max_speed_m_s=fe.vo_max_speed_m_s,
                     max_rotation_rad=fe.vo_max_rotation_rad, refine_iterations=fe.scale_refine_iterations,

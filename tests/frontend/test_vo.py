@@ -62,9 +62,10 @@ def test_stereo_vo_on_real_kitti06_pair(real_data):
     T_c = invert_se3(T_wc[12]) @ T_wc[13]  # camera motion 12 -> 13 (1.19 m)
     # frame 13's right image is not needed for the pair 12 -> 13 (stereo of frame k only)
     seq = _sequence([(img["12"], img["12-R"]), (img["13"], img["13"])], [0, 103_000_000])
-    # the configured defaults (flow, stereo and edges on 320x224, two threads); measured -2.2 % on
-    # this pair, the full-resolution path -0.5 % (test below; docs/frontend.md, speed section)
-    vo = build_vo(load_config(), seq, OraclePose(T_c[None]))
+    # the kitti preset (working size 640x192: KITTI is never stretched to 640x448; flow and edges at
+    # 640x192, stereo at 320x96, two threads); measured -1.3 % on this pair
+    vo = build_vo(load_config("kitti"), seq, OraclePose(T_c[None]))
+    assert vo.working_size == (640, 192)
     meas = vo.measure(seq)
     assert meas.T_vo.shape == (1, 4, 4) and meas.T_vo.dtype == np.float64
     assert meas.vo_valid.all()
@@ -234,13 +235,14 @@ def test_each_frame_is_resized_once_and_a_refilled_buffer_is_not_mistaken(monkey
 
 def test_reduced_resolution_inputs_are_on_the_quarter_grid_in_its_pixels():
     """Default chain on a pure image translation of 3 px per frame and a 20 px disparity (working px
-    of the 1226-wide native frames resized to 640): flow and disparity on the 160x112 grid in its pixels."""
+    of the 1226x370 native frames; 640x448 asked, so 640x192, aspect kept, never an upsampled height):
+    flow and disparity on the 160x48 grid in its pixels."""
     seq = _textured_sequence(n=2)
     vo = build_vo(load_config(), seq, PoseNet())
     (left0, right0), (left1, _) = seq.stereo(0), seq.stereo(1)
     inputs = vo.pair_inputs(left0, left1, right0)
     sx = 640 / 1226 / 4  # native px -> 1/4-grid px
-    assert inputs.flow.shape == (1, 2, 112, 160) and inputs.disparity.shape == (1, 112, 160)
+    assert inputs.flow.shape == (1, 2, 48, 160) and inputs.disparity.shape == (1, 48, 160)
     inner = (slice(10, -10), slice(20, -10))
     assert float(inputs.flow[0, 0][inner].median()) == pytest.approx(-3.0 * sx, abs=0.03)
     assert float(inputs.flow[0, 1][inner].median()) == pytest.approx(0.0, abs=0.03)
