@@ -189,6 +189,10 @@ class LoopConfig:
     min_inlier_ratio: float = _f(0.25, "Smallest share of the descriptor matches that are PnP inliers.")
     max_rms_px: float = _f(1.5, "Largest RMS reprojection error (px) of the refined inliers.")
     max_translation_m: float = _f(0.0, "Largest translation of an accepted loop edge (0 = no limit).")
+    max_translation_baselines: float = _f(
+        40.0, "Largest translation of a loop edge in stereo baselines (0 = no limit): beyond ORB-SLAM's 'close' "
+              "range of 40 baselines a stereo depth is too coarse for an accurate edge, and two frames that far "
+              "apart are odometry, not a revisit (4.4 m EuRoC-like, 21.6 m KITTI-like).")
     edges_per_query: int = _f(1, "Verified edges kept per query frame (the ones with most inliers).")
     pixel_sigma_px: float = _f(1.0, "Keypoint localization sigma (px) at ORB octave 0, times 1.2 per octave, for the edge covariance.")
     disparity_sigma_px: float = _f(0.3, "Stereo disparity sigma (px) of the match frame's 3-D points, for the edge covariance.")

@@ -337,6 +337,11 @@ def verify_pair(match: int, query: int, feats_m: FrameFeatures, feats_q: FrameFe
     if cfg.max_translation_m > 0 and np.linalg.norm(T_bm_bq[:3, 3]) > cfg.max_translation_m:
         return Verification(accepted=False, reason=f"translation {np.linalg.norm(T_bm_bq[:3, 3]):.2f} m > "
                                                    f"max_translation_m={cfg.max_translation_m}", code="translation", **base)
+    if (cfg.max_translation_baselines > 0 and baseline_m is not None and baseline_m > 0
+            and np.linalg.norm(T_bm_bq[:3, 3]) > cfg.max_translation_baselines * baseline_m):
+        return Verification(accepted=False, reason=f"translation {np.linalg.norm(T_bm_bq[:3, 3]):.2f} m > "
+                                                   f"max_translation_baselines={cfg.max_translation_baselines:g} x "
+                                                   f"{baseline_m:.3f} m", code="translation", **base)
     try:
         observations = _two_view_observations(K, T_cq_cm, feats_m, feats_q, idx_m[pairs[inliers, 1]],
                                               pairs[inliers, 0], baseline_m, cfg)

@@ -138,3 +138,13 @@ def test_analytic_refinement_jacobian_matches_central_differences(rng):
     r_num, J_num = _numerical_jacobian(K, T, T_BODY_CAM0, obs)
     np.testing.assert_allclose(r, r_num, atol=1e-9)
     np.testing.assert_allclose(J, J_num, rtol=1e-5, atol=1e-4)
+
+
+def test_an_edge_longer_than_the_stereo_range_is_rejected(rng):
+    """|t| of T_BM_BQ is 0.31 m: 2.8 baselines of 0.11 m. With a 0.005 m baseline it would be 62
+    baselines, past ORB-SLAM's 40-baseline 'close' range: a translation rejection."""
+    match, query = _scene(rng, 200, 0.5)
+    assert verify_pair(3, 90, match, query, K, T_BODY_CAM0, LoopConfig(), 0.11).accepted
+    v = verify_pair(3, 90, match, query, K, T_BODY_CAM0, LoopConfig(), 0.005)
+    assert not v.accepted and v.code == "translation" and "max_translation_baselines" in v.reason
+    assert verify_pair(3, 90, match, query, K, T_BODY_CAM0, LoopConfig(max_translation_baselines=0), 0.005).accepted
