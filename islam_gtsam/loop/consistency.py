@@ -51,8 +51,9 @@ def chi2_quantile(probability: float, dof: int = 6) -> float:
 
 
 def temporal_support(pos_m: np.ndarray, pos_q: np.ndarray, window: int) -> np.ndarray:
-    """[n] number of OTHER candidates (m', q') with |q - q'| <= window and |m - m'| <= window
-    (positions in the keyframe list), for candidates given by pos_m [n], pos_q [n]."""
+    """[n] number of candidates (m', q') of OTHER queries (q' != q) with |q - q'| <= window and
+    |m - m'| <= window (positions in the keyframe list), for candidates pos_m [n], pos_q [n]: a
+    query's own top-k candidates do not support each other."""
     pos_m, pos_q = np.asarray(pos_m, np.int64), np.asarray(pos_q, np.int64)
     n = pos_m.size
     out = np.zeros(n, np.int64)
@@ -62,7 +63,8 @@ def temporal_support(pos_m: np.ndarray, pos_q: np.ndarray, window: int) -> np.nd
         lo = np.searchsorted(q_sorted, pos_q[a] - window, side="left")
         hi = np.searchsorted(q_sorted, pos_q[a] + window, side="right")
         near = order[lo:hi]
-        out[a] = int(np.count_nonzero(np.abs(pos_m[near] - pos_m[a]) <= window)) - 1
+        near = near[pos_q[near] != pos_q[a]]  # support comes from other queries (consecutive detections)
+        out[a] = int(np.count_nonzero(np.abs(pos_m[near] - pos_m[a]) <= window))
     return out
 
 

@@ -79,10 +79,10 @@ def test_max_clique_is_exact_on_random_graphs(rng):
 
 
 def test_temporal_support_counts_neighbours_in_both_frames():
-    pos_m = np.array([10, 11, 12, 40, 90])
-    pos_q = np.array([100, 101, 103, 102, 300])
+    pos_m = np.array([10, 11, 12, 40, 90, 91, 92])
+    pos_q = np.array([100, 101, 103, 102, 300, 300, 300])
     support = temporal_support(pos_m, pos_q, window=3)
-    assert support.tolist() == [2, 2, 2, 0, 0]
+    assert support.tolist() == [2, 2, 2, 0, 0, 0, 0]  # one query's own candidates do not count
 
 
 # ------------------------------------------------------------------ KITTI 00's first revisit
