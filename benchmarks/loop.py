@@ -4,6 +4,12 @@ loop pairs against ground truth, and the PVGO's ATE with and without the detecte
     .venv/bin/python benchmarks/loop.py [--laps 2 --rate 5 --words 100,200,500]
     .venv/bin/python benchmarks/loop.py --runs RUN_DIR [RUN_DIR ...]
     .venv/bin/python benchmarks/loop.py --gnc [--gnc-frames 2000 --gnc-loops 60 --gnc-outliers 0.3]
+    .venv/bin/python benchmarks/loop.py --cpu SEQUENCE [--cpu-frames 120]
+
+--cpu: thread CPU milliseconds of each part of the loop stage per keyframe (read + rectify, ORB,
+stereo points, bag-of-words vector, one verification) and of the vocabulary training, on the
+first frames of a sequence at the config's keyframe stride: CPU time, so the figures hold on a
+loaded machine where wall time does not.
 
 --runs: one row per finished `islam-gtsam run --loops` folder (this version's loops.json, or the
 edges-only loops.json of earlier versions): proposed / verified / accepted / wrong edges, the
@@ -229,10 +235,59 @@ def gnc_table(source: str, frames: int, loops: int, outliers: float, seed: int =
               f"{len(info['rounds']) if info else '-'} | {sec:.1f} |")
 
 
+def cpu_table(sequence_path: str, frames: int) -> None:
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.loop.detector import keyframe_stride
+    from islam_gtsam.loop.features import detect_orb, extract_frame, make_orb
+
+    cfg = load_config("synthetic", {}).loop
+    seq = open_sequence(sequence_path)
+    stride = keyframe_stride(seq, cfg)
+    ids = np.arange(0, min(frames, len(seq)), stride)
+    clock = time.thread_time
+    t = clock()
+    images = [seq.stereo(int(k)) for k in ids]
+    read_ms = 1e3 * (clock() - t) / ids.size
+    orb = make_orb(cfg)
+    t = clock()
+    for left, _ in images:
+        detect_orb(orb, left)
+    orb_ms = 1e3 * (clock() - t) / ids.size
+    t = clock()
+    feats = [extract_frame(orb, left, right, seq.camera, seq.baseline_m, cfg) for left, right in images]
+    feat_ms = 1e3 * (clock() - t) / ids.size
+    t = clock()
+    vocab = train_vocabulary([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
+                             cfg.vocabulary_samples, np.random.default_rng(0))
+    vocab_s = clock() - t
+    t = clock()
+    for f in feats:
+        vocab.transform(f.descriptors)
+    bow_ms = 1e3 * (clock() - t) / ids.size
+    n, t = 0, clock()
+    for q in range(ids.size):
+        for m in range(0, max(0, q - 3), 5):
+            verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], seq.camera.K, seq.T_body_cam0, cfg, seq.baseline_m)
+            n += 1
+    verify_ms = 1e3 * (clock() - t) / max(1, n)
+    rate = 1e9 / float(np.median(np.diff(seq.t_ns)))
+    per_kf = read_ms + feat_ms + bow_ms + cfg.top_k * verify_ms
+    print(f"{seq.name}: {seq.camera.width_px}x{seq.camera.height_px}, {rate:.0f} Hz, keyframe stride {stride}, "
+          f"{ids.size} keyframes, {n} verifications; thread CPU ms")
+    print("| read + rectify | ORB left | features (ORB L+R + stereo) | BoW vector | one verification "
+          "| per keyframe (top_k verifications) | per sequence frame | vocabulary s |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| {read_ms:.1f} | {orb_ms:.1f} | {feat_ms:.1f} | {bow_ms:.1f} | {verify_ms:.1f} | {per_kf:.0f} | "
+          f"{per_kf / stride:.0f} | {vocab_s:.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", nargs="+", help="Only tabulate these finished run folders (see above).")
     parser.add_argument("--gnc", action="store_true", help="Only the robust back-end table (see above).")
+    parser.add_argument("--cpu", help="Only the CPU cost per part of the loop stage on this sequence (see above).")
+    parser.add_argument("--cpu-frames", type=int, default=120)
     parser.add_argument("--gnc-source", default="kitti", choices=["kitti", "euroc"])
     parser.add_argument("--gnc-frames", type=int, default=2000)
     parser.add_argument("--gnc-loops", type=int, default=60)
@@ -250,6 +305,9 @@ def main() -> None:
         return
     if args.gnc:
         gnc_table(args.gnc_source, args.gnc_frames, args.gnc_loops, args.gnc_outliers)
+        return
+    if args.cpu:
+        cpu_table(args.cpu, args.cpu_frames)
         return
     import torch
 
