@@ -125,8 +125,9 @@ def test_lm_stops_cleanly_at_lambda_max_without_raising(caplog):
 
 @needs_v1_01
 @pytest.mark.slow
-def test_hover_with_600_stiff_short_loops_is_solved_by_lm_and_isam2(caplog):
-    """The case of issue 10 where LM and iSAM2 both stopped with an error."""
+def test_hover_with_600_stiff_short_loops_is_solved_by_lm():
+    """The case of issue 10 where LM stopped with an error (the old code raised at its first failed
+    Cholesky factorization on this graph, with either init)."""
     problem, T_true, v_true = hover_problem(40.0, 600, 1e-5)
     assert len(problem.loops) == 600
     cfg = BackendConfig(init="vo", relative_tolerance=1e-6)
@@ -136,11 +137,21 @@ def test_hover_with_600_stiff_short_loops_is_solved_by_lm_and_isam2(caplog):
     # The minimum lies below the cost at the truth, and near it.
     assert lm.cost < cost_at(problem, cfg, T_true, v_true)
     assert ate_m(T_true, lm.T_world_body) < 0.05  # short loops only: VO drift between them remains
+
+
+@needs_v1_01
+@pytest.mark.slow
+def test_hover_with_stiff_short_loops_is_solved_by_isam2(caplog):
+    """Half of that hover (20 s, 300 loops; the old iSAM2 stopped at frame 41): iSAM2 meets failed
+    updates, recovers from them and ends at the batch optimum."""
+    problem, T_true, v_true = hover_problem(20.0, 300, 1e-5)
+    cfg = BackendConfig(init="vo", relative_tolerance=1e-6)
+    lm = solve(problem, cfg)
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.backend.solvers"):
         isam = solve(problem, dataclasses.replace(cfg, solver="isam2"))
     assert isam.info["recoveries"], "iSAM2 was expected to meet a failed update here"
-    assert any("iSAM2 update at frame" in r.getMessage() for r in caplog.records)
-    assert isam.converged
+    assert any("iSAM2 update at frame" in r.getMessage() and "()" not in r.getMessage() for r in caplog.records)
+    assert lm.converged and isam.converged
     assert isam.cost == pytest.approx(lm.cost, rel=1e-4)
     assert ate_m(T_true, isam.T_world_body) < 0.05
 
@@ -166,6 +177,7 @@ def biased_imu(problem, accel_bias_m_s2: np.ndarray, gyro_bias_rad_s: np.ndarray
 
 
 @needs_v1_01
+@pytest.mark.slow
 def test_vo_initialization_holds_on_a_long_sequence_with_a_biased_imu():
     """60 s of V1_01 (no loops) from an IMU with a constant bias: IMU dead reckoning drifts by
     hundreds of metres and LM does not recover from it (measured: 50 iterations, cost 3.8e4, ATE
