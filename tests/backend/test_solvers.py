@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 
 import gtsam
 import numpy as np
@@ -105,14 +106,15 @@ def test_lm_returns_when_the_system_is_singular_at_small_lambda(caplog):
     assert 2.0 * graph.error(out) == pytest.approx(2.0 * graph.error(reference), rel=1e-6)
 
 
-def test_lm_stops_cleanly_at_lambda_max_without_raising(caplog):
-    """A graph whose cost no step can lower from a non-minimum (a factor whose error grows whatever
-    the step: the objective lies) ends with converged False and a warning, not an exception."""
+@pytest.mark.parametrize("penalty", [1e9, math.nan, math.inf])
+def test_lm_stops_cleanly_at_lambda_max_without_raising(caplog, penalty):
+    """An objective that no step can lower from a non-minimum (every step costs more, or is not
+    finite) ends with converged False and a warning, not an exception."""
     problem, cfg, graph, values, T, v = _free_velocity_gauge_graph()
 
     class Liar:
         def error(self, vals):
-            return graph.error(vals) if vals is values else graph.error(vals) + 1e9
+            return graph.error(vals) if vals is values else graph.error(vals) + penalty
 
         def linearize(self, vals):
             return graph.linearize(vals)
