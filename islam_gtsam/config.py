@@ -39,6 +39,10 @@ class DataConfig:
              "size would enlarge them in either direction they are shrunk uniformly (aspect kept) to fit inside it "
              "instead, e.g. KITTI's 1241x376 to 640x192 (frontend.vo.working_size_for).")
     image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end (see image_width_px).")
+    allow_upsample: bool = _f(
+        False, "Resize frames smaller than the working size up to it anyway (the behaviour before issue 10). Measured "
+               "on the 320x224 demo render (euroc preset): VO ATE 0.067 m upsampled to 640x448, 0.373 m at 320x224; "
+               "the shipped pose net was trained mostly on the 160x112 grid of 640x448.")
     start_frame: int = _f(0, "First stereo frame used.")
     max_frames: int = _f(0, "Number of frames used after start_frame (0 = all).")
     stride: int = _f(1, "Use every stride-th frame.")

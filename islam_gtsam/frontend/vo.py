@@ -484,7 +484,7 @@ def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | No
     factor = 4
     native = (sequence.camera.width_px, sequence.camera.height_px)
     requested = (cfg.data.image_width_px, cfg.data.image_height_px)
-    working = working_size_for(native, requested, factor)
+    working = requested if getattr(cfg.data, "allow_upsample", False) else working_size_for(native, requested, factor)
     if working != requested:
         log.info("frames are %dx%d: working size %dx%d instead of the requested %dx%d (never upsampled, aspect kept)",
                  *native, *working, *requested)

@@ -69,3 +69,10 @@ def test_build_vo_keeps_a_small_sequence_at_its_own_size(caplog):
     inputs = vo.pair_inputs(frames[0][0], frames[1][0], frames[0][1])
     assert tuple(inputs.flow.shape) == (1, 2, 28, 40)
     vo.close()
+
+
+def test_allow_upsample_restores_the_requested_size():
+    seq, _ = _small_sequence()
+    vo = build_vo(load_config("euroc", {"data.allow_upsample": True}), seq, PoseNet())
+    assert vo.working_size == (640, 448)
+    vo.close()
