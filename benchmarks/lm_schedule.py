@@ -83,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
                  "gtsam 10x, lambda0 1e-5": LMParams(relative_tolerance=rel_tol, lambda_initial=1e-5),
                  "gtsam 10x, lambda0 1e-9 (default)": LMParams(relative_tolerance=rel_tol, lambda_initial=1e-9)}
     for name, params in schedules.items():
-        (out, stats), dt = _best(lambda: levenberg_marquardt(graph, values, params, check=False,
-                                                             objective=objective), args.repeats)
+        (out, stats), dt = _best(lambda params=params: levenberg_marquardt(graph, values, params, check=False,
+                                                                           objective=objective), args.repeats)
         rows.append(("full PVGO", f"ours, {name}", stats.iterations, stats.rejected_steps, dt,
                      2.0 * stats.error_final, stats.converged))
     res = solve(problem, base)
@@ -95,11 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     native_cfg = dataclasses.replace(base, imu_frame="dead_reckoning", w_tv=0.0)
     ngraph, nvalues, _ = build_graph(problem, native_cfg)
     for lam0 in (1e-5, 1e-9):
-        (out, iters, _), dt = _best(lambda: _gtsam_lm(ngraph, nvalues, rel_tol, 100, lam0), args.repeats)
+        (out, iters, _), dt = _best(lambda lam0=lam0: _gtsam_lm(ngraph, nvalues, rel_tol, 100, lam0), args.repeats)
         rows.append(("built-in only", f"GTSAM LevenbergMarquardtOptimizer, lambda0 {lam0:g}", iters, None, dt,
                      2.0 * ngraph.error(out), iters < 100))
     for name, params in schedules.items():
-        (out, stats), dt = _best(lambda: levenberg_marquardt(ngraph, nvalues, dataclasses.replace(params, max_iterations=100),
+        (out, stats), dt = _best(lambda params=params: levenberg_marquardt(ngraph, nvalues, dataclasses.replace(params, max_iterations=100),
                                                              check=False), args.repeats)
         rows.append(("built-in only", f"ours, {name}", stats.iterations, stats.rejected_steps, dt,
                      2.0 * stats.error_final, stats.converged))

@@ -126,18 +126,9 @@ def exception_summary(exc: BaseException) -> str:
     return text if end < 0 else text[:end + 1]
 
 
-def _solve_linear(gfg: gtsam.GaussianFactorGraph, ordering: gtsam.Ordering) -> gtsam.VectorValues:
-    """gfg.optimize(ordering); a system GTSAM cannot factorize is an IslamError naming where."""
-    try:
-        return gfg.optimize(ordering)
-    except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
-        raise IslamError(f"the linear system is singular ({exception_summary(exc)}); a variable is "
-                         "unconstrained: check priors, zero weights and vo_valid flags") from None
-
-
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                         params: LMParams = LMParams(), check: bool = True,
-                        objective: "GraphObjective | PVGOObjective | None" = None) -> tuple[gtsam.Values, LMStats]:
+                        objective: GraphObjective | PVGOObjective | None = None) -> tuple[gtsam.Values, LMStats]:
     """Minimize graph.error over `values` (not modified); returns (optimized Values, stats).
 
     Any graph works (PVGO, pose graphs, a GNC-reweighted graph). `check` runs
@@ -156,7 +147,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     stats = LMStats()
     ordering = graph.orderingCOLAMD()
     zero = values.zeroVectors()
-    damping = _Damping([(key, int(zero.at(key).shape[0])) for key in values.keys()])
+    damping = _Damping([(key, int(zero.at(key).shape[0])) for key in values.keys()])  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
     t = time.perf_counter()
     error = objective.error(values)
     stats.error_s += time.perf_counter() - t
@@ -729,7 +720,9 @@ _SOLVERS = {"lm": solve_lm, "isam2": solve_isam2, "window": solve_window}
 def solve(problem: PVGOProblem, backend_cfg: BackendConfig) -> PVGOResult:
     """Solve the PVGO with the GTSAM solver named by backend_cfg.solver ('lm' | 'isam2' | 'window')."""
     if backend_cfg.backend != "gtsam":
-        from islam_gtsam.backend.pypose_backend import solve_pypose  # owned by the PyPose back-end
+        from islam_gtsam.backend.pypose_backend import (
+            solve_pypose,  # owned by the PyPose back-end
+        )
 
         return solve_pypose(problem, backend_cfg)
     try:

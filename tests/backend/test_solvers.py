@@ -34,8 +34,12 @@ needs_v1_01 = pytest.mark.skipif(not V1_01.is_file(), reason=f"shared ground tru
 
 def hover_problem(seconds: float, num_loops: int, loop_sigma: float, seed: int = 0):
     """(problem, truth T [N, 4, 4], v [N, 3]): a hover from V1_01's ground truth, short loops, unknown v0."""
-    from islam_gtsam.backend.synthetic import (SyntheticNoise, load_source_groundtruth,
-                                               make_problem_from_groundtruth, sample_frames)
+    from islam_gtsam.backend.synthetic import (
+        SyntheticNoise,
+        load_source_groundtruth,
+        make_problem_from_groundtruth,
+        sample_frames,
+    )
 
     gt = load_source_groundtruth("euroc")
     frames, _ = sample_frames(gt, int(seconds * 20), None, start_index=100)  # 20 Hz, in flight
@@ -79,12 +83,12 @@ def _free_velocity_gauge_graph():
 
     problem, T, v = make_problem(30, noise=1.0, with_v0=False, seed=4)
     cfg = BackendConfig(w_tv=0.0, init="vo")
-    graph, values, index = build_graph(problem, cfg, validate=False)
+    graph, values, _ = build_graph(problem, cfg, validate=False)
     return problem, cfg, graph, values, T, v
 
 
 def test_lm_returns_when_the_system_is_singular_at_small_lambda(caplog):
-    problem, cfg, graph, values, T, v = _free_velocity_gauge_graph()
+    _, _, graph, values, _, v = _free_velocity_gauge_graph()
     # The undamped system cannot be factorized: that is what LM meets at a tiny lambda.
     with pytest.raises(RuntimeError):
         graph.linearize(values).optimize()
@@ -110,7 +114,7 @@ def test_lm_returns_when_the_system_is_singular_at_small_lambda(caplog):
 def test_lm_stops_cleanly_at_lambda_max_without_raising(caplog, penalty):
     """An objective that no step can lower from a non-minimum (every step costs more, or is not
     finite) ends with converged False and a warning, not an exception."""
-    problem, cfg, graph, values, T, v = _free_velocity_gauge_graph()
+    _, _, graph, values, _, _ = _free_velocity_gauge_graph()
 
     class Liar:
         def error(self, vals):
@@ -120,7 +124,7 @@ def test_lm_stops_cleanly_at_lambda_max_without_raising(caplog, penalty):
             return graph.linearize(vals)
 
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.backend.solvers"):
-        out, stats = levenberg_marquardt(graph, values, LMParams(lambda_max=1e3), check=False, objective=Liar())
+        _, stats = levenberg_marquardt(graph, values, LMParams(lambda_max=1e3), check=False, objective=Liar())
     assert not stats.converged and "no decrease possible" in stats.reason
     assert any("without converging" in r.getMessage() for r in caplog.records)
 
@@ -146,7 +150,7 @@ def test_hover_with_600_stiff_short_loops_is_solved_by_lm():
 def test_hover_with_stiff_short_loops_is_solved_by_isam2(caplog):
     """Half of that hover (20 s, 300 loops; the old iSAM2 stopped at frame 41): iSAM2 meets failed
     updates, recovers from them and ends at the batch optimum."""
-    problem, T_true, v_true = hover_problem(20.0, 300, 1e-5)
+    problem, T_true, _ = hover_problem(20.0, 300, 1e-5)
     cfg = BackendConfig(init="vo", relative_tolerance=1e-6)
     lm = solve(problem, cfg)
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.backend.solvers"):
