@@ -223,9 +223,11 @@ class LoopConfig:
     odometry_sigma_rot_deg: float = _f(0.2, "Per-frame-pair rotation sigma (deg) of the odometry (random walk).")
     odometry_sigma_trans_m: float = _f(0.01, "Per-frame-pair translation sigma (m) of the odometry (random walk).")
     robust: Literal["gnc", "dcs", "kernel"] = _f(
-        "gnc", "How the back-end can switch a wrong loop edge off: 'gnc' = graduated non-convexity with a truncated "
+        "dcs", "How the back-end can switch a wrong loop edge off: 'gnc' = graduated non-convexity with a truncated "
                "least-squares cost over the loop edges (rejected edges get weight 0), 'dcs' = dynamic covariance "
-               "scaling, 'kernel' = only the M-estimator backend.loop_robust (Huber by default).")
+               "scaling (default: on a KITTI-length PVGO with 18 of 60 edges wrong it switched off all 18 and no "
+               "right one, GNC-TLS also 2 right ones; docs/loop.md), 'kernel' = only the M-estimator "
+               "backend.loop_robust (Huber by default).")
     robust_probability: float = _f(
         0.99, "gnc / dcs: chi-square quantile (6 dof) of a loop edge's whitened residual that is still an inlier.")
     gnc_max_iterations: int = _f(40, "gnc: most reweighting rounds (each a warm-started LM solve).")

@@ -51,7 +51,7 @@ class RobustLoopSettings:
     """method 'gnc' | 'dcs'; probability: chi-square quantile (6 dof) of the inlier threshold c^2;
     max_iterations: most reweighting rounds; mu_step: growth of GNC's mu per round."""
 
-    method: str = "gnc"
+    method: str = "dcs"
     probability: float = 0.99
     max_iterations: int = 40
     mu_step: float = 1.4
