@@ -462,8 +462,15 @@ def _first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
         return np.asarray(gt.T_world_body[0], dtype=np.float64), v0
     T0 = np.eye(4)
     if sequence.imu is not None:
-        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world)
-        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer")
+        from islam_gtsam.frontend.imu import standstill_duration_s
+
+        # a static initialization: level over the whole standstill the log starts with, not only its
+        # first LEVEL_WINDOW_S (0.5 s of a vibrating drone's accelerometer tilts the start by ~5 mrad)
+        still_s = standstill_duration_s(sequence.imu, int(sequence.t_ns[0]), min_s=LEVEL_WINDOW_S)
+        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world,
+                                              window_s=still_s)
+        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer "
+                 "over the first %.2f s (standstill)", still_s)
     else:
         log.info("no ground truth at the first frame: trajectories start at the identity pose")
     return T0, None

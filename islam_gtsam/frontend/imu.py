@@ -61,6 +61,49 @@ class ImuMeasurements:
                 "imu_valid": valid}
 
 
+def standstill_duration_s(imu: ImuSamples, t0_ns: int, min_s: float = 0.5, max_s: float = 30.0,
+                          block_s: float = 0.1, n_sigma: float = 4.0, gyro_psd: float = 1.6968e-4**2,
+                          acc_psd: float = 2.0e-3**2) -> float:
+    """How long the body stands still from t0_ns (s), min_s to max_s: what a static initialization averages.
+
+    The first min_s are assumed still (the levelling window's assumption); the standstill extends block
+    by block (block_s) while every block's mean gyro and specific force stays within n_sigma of the
+    standstill's running mean, in units of the noise of a block mean. That noise comes from the first
+    min_s and from the block itself (the larger): the white-noise variance by successive differences
+    (von Neumann; never below the datasheet PSD x rate), which sees a drone's rotor vibration (5-25x
+    the datasheet on EuRoC, changing as the rotors spin up) but not a slow motion. The first block that moves ends the standstill: a motion of ~n_sigma block sigmas (a few
+    mrad/s, a few cm/s^2 on a quiet IMU) is detected within one block.
+    """
+    t0_ns = int(t0_ns)
+    window = imu.between(t0_ns, t0_ns + int(max_s * 1e9))
+    if len(window) < 4:
+        return float(min_s)
+    dt_s = float(np.median(np.diff(window.t_ns))) * 1e-9 if len(window) > 1 else 0.005
+    x = np.concatenate([np.asarray(window.gyro_rad_s, float), np.asarray(window.accel_m_s2, float)], 1)
+    L = max(2, int(round(block_s / dt_s)))
+    n0 = max(2 * L, int(round(min_s / dt_s)))
+    nb = len(x) // L
+    if nb * L <= n0:
+        return float(min_s)
+    head = x[:n0]
+    white = 0.5 * np.mean(np.diff(head, axis=0) ** 2, axis=0)
+    floor = np.array([gyro_psd] * 3 + [acc_psd] * 3) / dt_s
+    blocks = x[: nb * L].reshape(nb, L, 6)
+    means = blocks.mean(1)
+    # each block's own white noise as well: a drone's vibration changes as its rotors spin up
+    white_block = 0.5 * np.mean(np.diff(blocks, axis=1) ** 2, axis=1)
+    sigma_block = np.sqrt(np.maximum(np.maximum(white, floor), white_block) / L)
+    first = n0 // L
+    total = means[:first].sum(0)
+    count = first
+    for b in range(first, nb):
+        if np.any(np.abs(means[b] - total / count) > n_sigma * sigma_block[b]):
+            break
+        total += means[b]
+        count += 1
+    return float(max(min_s, count * L * dt_s))
+
+
 def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:
     """Chain preintegrated rotations [K, 3, 3] from R_world_body0 -> R_world_body [K + 1, 3, 3]."""
     return compose_chain(R_world_body0, dR)
@@ -75,13 +118,15 @@ class ImuFrontend:
         scheme: preintegration scheme ('euler' = gtsam's; see preintegration.py).
         window, context: denoiser windowing.
         max_rate_rad_s, max_accel_m_s2: plausibility bounds of the per-interval checks.
+        smooth_bias: the denoiser's bias filter uses the whole log (a smoother, default: `measure`
+            sees the whole log at once) instead of only the past (causal).
         dtype: float64 by default: the deltas go straight into the float64 back-end.
     """
 
     def __init__(self, denoiser: ImuDenoiser | None = None, gyro_psd: float = 1.6968e-4**2,
                  acc_psd: float = 2.0e-3**2, scheme: Scheme = "euler", window: int = 200,
                  context: int = 20, max_gap_s: float = 0.05, max_rate_rad_s: float = 20.0,
-                 max_accel_m_s2: float = 160.0, dtype: torch.dtype = torch.float64):
+                 max_accel_m_s2: float = 160.0, dtype: torch.dtype = torch.float64, smooth_bias: bool = True):
         self.denoiser = denoiser
         self.gyro_psd, self.acc_psd = gyro_psd, acc_psd
         self.scheme = scheme
@@ -89,6 +134,7 @@ class ImuFrontend:
         self.max_gap_s = max_gap_s
         self.max_rate_rad_s, self.max_accel_m_s2 = max_rate_rad_s, max_accel_m_s2
         self.dtype = dtype
+        self.smooth_bias = bool(smooth_bias)
 
     def measure(self, imu: ImuSamples, t_cam_ns: np.ndarray, bias_gyro: np.ndarray | None = None,
                 bias_acc: np.ndarray | None = None) -> ImuMeasurements:
@@ -99,7 +145,8 @@ class ImuFrontend:
         acc = torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype)
         if self.denoiser is not None:
             param = next(self.denoiser.parameters())
-            g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context)
+            g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
+                                         smooth=self.smooth_bias)
             gyro, acc, psd = g.to(self.dtype), a.to(self.dtype), psd.to(self.dtype)
             gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:

@@ -16,10 +16,12 @@ So the network does what is observable, and a filter does the rest:
 - per sample t the network gives a rest probability p_t for the gyro (not rotating) and for the
   accelerometer (not accelerating), trained against the simulator's truth, and a rest weight
   r_t = max(0, (p_t - tau) / (1 - tau)) with a dead zone below tau (`rest_threshold`);
-- each weighted sample is a measurement of the bias under the rest hypothesis, with the
-  datasheet white-noise variance s2 = psd x rate_hz of one sample:
+- each weighted sample is a measurement of the bias under the rest hypothesis, with the per-sample
+  white-noise variance s2 (the datasheet's psd x rate_hz, or the samples' own where they are
+  noisier: `_window_gate`):
       gyro:   b_g = w_t                           (H = I)
-      accel:  f_hat . b_a = |f_t| - g             (H = f_hat^T, f_hat = f_t / |f_t|)
+      accel:  f_hat . b_a = |f_mean| - g          (H = f_hat^T, f_hat = f_mean / |f_mean|, f_mean the
+                                                   rest-weighted mean specific force of the window)
   summed into an information matrix Lam = sum r_t H^T H / s2 and vector eta = sum r_t H^T z / s2;
 - the bias posterior N(m, P) from the prior N(0, diag(bias_sigma^2)) is a Kalman (information)
   update, and the correction is -m, constant over the window: it cannot add noise in the motion
@@ -93,6 +95,9 @@ class ImuDenoiser(nn.Module):
             noise): the filter carries a bias for the rest of the log, so one burst of false rests
             in motion must not count (measured: 13 samples in a turn put 2 deg/s of error into a
             moving log's remaining 40 s).
+        rest_consistency, rest_block: the test for an IMU noisier than its datasheet (a drone's rotors,
+            a car's engine): the means of rest_block-sample blocks scatter at most rest_consistency x
+            what the samples' own measured white noise predicts (`_window_gate`).
     All arguments are stored in `config`, so a checkpoint's model_config rebuilds the model.
     """
 
@@ -104,7 +109,8 @@ class ImuDenoiser(nn.Module):
                  gyro_random_walk: float = 1.9393e-5, acc_random_walk: float = 3.0e-3,
                  rate_hz: float = 200.0, rest_threshold: float = 0.7,
                  acc_rest_threshold: float = 0.9, correct_accel: bool = True,
-                 min_rest_samples: int = 40, max_rest_spread: float = 4.0):
+                 min_rest_samples: int = 40, max_rest_spread: float = 4.0, rest_consistency: float = 2.0,
+                 rest_block: int = 20):
         super().__init__()
         if kernel % 2 == 0:
             raise ValueError("kernel must be odd")
@@ -153,6 +159,12 @@ class ImuDenoiser(nn.Module):
             raise ValueError("min_rest_samples must be >= 1 and max_rest_spread > 0")
         self.min_rest_samples = int(min_rest_samples)
         self.max_rest_spread = float(max_rest_spread)
+        if rest_consistency < 1.0:
+            raise ValueError("rest_consistency must be >= 1 (a ratio of variances)")
+        self.rest_consistency = float(rest_consistency)
+        if rest_block < 2:
+            raise ValueError("rest_block must be >= 2 samples")
+        self.rest_block = int(rest_block)
         self.config = {"gyro_psd": gyro_psd, "acc_psd": acc_psd, "hidden": hidden, "kernel": kernel,
                        "max_correction": max_correction, "max_log_ratio": max_log_ratio,
                        "gyro_scale": float(gyro_scale), "accel_scale": float(accel_scale),
@@ -161,7 +173,8 @@ class ImuDenoiser(nn.Module):
                        "acc_random_walk": float(acc_random_walk), "rate_hz": float(rate_hz),
                        "rest_threshold": float(rest_threshold), "acc_rest_threshold": float(acc_rest_threshold),
                        "correct_accel": bool(correct_accel), "min_rest_samples": int(min_rest_samples),
-                       "max_rest_spread": float(max_rest_spread)}
+                       "max_rest_spread": float(max_rest_spread), "rest_consistency": float(rest_consistency),
+                       "rest_block": int(rest_block)}
         nn.init.zeros_(self.variance_head[-1].weight)
         nn.init.zeros_(self.variance_head[-1].bias)
 
@@ -214,35 +227,77 @@ class ImuDenoiser(nn.Module):
             r = r * mask[..., None].to(r.dtype)
         r = r.double()
         gyro, acc = imu[..., :3].double(), imu[..., 3:].double()
-        norm = acc.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        f_hat = acc / norm
-        var_g, var_a = self.sample_var
+        norm_dev = acc.norm(dim=-1, keepdim=True) - GRAVITY_M_S2
+        gate, s2 = self._window_gate(r, gyro, norm_dev)  # [B, 2] each, no gradient
+        r = r * gate[:, None, :]
+        n = r.sum(1)  # [B, 2] rest samples that count
         eye = torch.eye(3, dtype=torch.float64, device=imu.device)
-        r = r * self._window_gate(r, gyro, norm - GRAVITY_M_S2)[:, None, :]
-        lam_g = r[..., 0].sum(1)[:, None, None] * eye / var_g
-        eta_g = (r[..., :1] * gyro).sum(1) / var_g
-        ra = r[..., 1:]
-        lam_a = torch.einsum("bt,bti,btj->bij", ra[..., 0], f_hat, f_hat) / var_a
-        eta_a = (ra * f_hat * (norm - GRAVITY_M_S2)).sum(1) / var_a
+        lam_g = (n[:, 0] / s2[:, 0])[:, None, None] * eye
+        eta_g = (r[..., :1] * gyro).sum(1) / s2[:, :1]
+        # |f| = g on the rest-weighted MEAN specific force: the mean of |f_t| is raised by vibration
+        # (by ~ sigma_perp^2 / 2g: 0.04 m/s^2 on a real EuRoC drone with its rotors on), the norm of
+        # the mean is not; on a quiet IMU the two agree to sigma^2 / 2g (~4e-5 m/s^2)
+        f_mean = (r[..., 1:] * acc).sum(1) / n[:, 1:].clamp_min(1e-12)
+        f_norm = f_mean.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        f_hat = f_mean / f_norm
+        w_a = (n[:, 1] / s2[:, 1])[:, None]
+        lam_a = w_a[..., None] * f_hat[:, :, None] * f_hat[:, None, :]
+        eta_a = w_a * f_hat * (f_norm - GRAVITY_M_S2)
         return torch.stack([lam_g, lam_a], 1), torch.stack([eta_g, eta_a], 1), logits, psd
 
     @torch.no_grad()
-    def _window_gate(self, r: torch.Tensor, gyro: torch.Tensor, norm_dev: torch.Tensor) -> torch.Tensor:
-        """[B, 2] weight of each window's evidence: enough rest samples, and mutually consistent ones.
+    def _window_gate(self, r: torch.Tensor, gyro: torch.Tensor, norm_dev: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per window [B, 2] ([gyro, accel]): the weight of its evidence, and the per-sample noise variance
+        the evidence is weighted with. A gate, not a learned quantity: no gradient flows through it.
 
-        r: [B, T, 2] rest weights; gyro [B, T, 3]; norm_dev [B, T, 1] = |f| - g. A gate, not a learned
-        quantity: no gradient flows through it.
+        r: [B, T, 2] rest weights; gyro [B, T, 3]; norm_dev [B, T, 1] = |f| - g.
+
+        The evidence counts if the rest weights add up to a standstill (full weight from
+        2 x min_rest_samples, none below min_rest_samples) and the rest samples are consistent with
+        a constant signal plus noise, by either of two tests:
+        - quiet IMU: their spread around their mean is at most max_rest_spread^2 x the datasheet
+          variance of one sample;
+        - noisy IMU: the means of consecutive blocks of `rest_block` samples scatter at most
+          rest_consistency x what the samples' own white noise predicts for them. That noise is
+          measured from successive differences (E|x_t - x_t-1|^2 / 2, von Neumann), which a slow motion
+          barely raises. Why: a drone at rest with its rotors spinning reads 5-25x the datasheet noise
+          (EuRoC V1_01: gyro up to 0.08 rad/s, accel 0.6 m/s^2 per sample against 2.4e-3 and 2.8e-2),
+          partly coloured, and the quiet test rejects every such window, so the bias filter never
+          engaged on that real log; averaging over a block (0.1 s) removes the rotor band, and what
+          remains of the block means is motion.
+        The noise variance that weights the evidence is the measured one, never below the datasheet's,
+        so a vibrating standstill gives honest (smaller) information.
         """
         n = r.sum(1)  # [B, 2]
         enough = ((n - self.min_rest_samples) / self.min_rest_samples).clamp(0.0, 1.0)
-        spread = []
+        datasheet = torch.tensor(self.sample_var, dtype=r.dtype, device=r.device)
+        L = self.rest_block
+        nb = r.shape[1] // L
+        quiet, consistent, white = [], [], []
         for k, h in ((0, gyro), (1, norm_dev)):
             w = r[..., k:k + 1]
+            dims = h.shape[-1]
             mean = (w * h).sum(1, keepdim=True) / n[:, None, k:k + 1].clamp_min(1e-12)
-            spread.append(((w * (h - mean) ** 2).sum((1, 2)) / (h.shape[-1] * n[:, k].clamp_min(1e-12))))
-        var = torch.stack(spread, 1)
-        limit = torch.tensor(self.sample_var, dtype=var.dtype, device=var.device) * self.max_rest_spread**2
-        return enough * (var <= limit).to(enough.dtype)
+            spread = (w * (h - mean) ** 2).sum((1, 2)) / (dims * n[:, k].clamp_min(1e-12))
+            quiet.append(spread <= datasheet[k] * self.max_rest_spread**2)
+            pair = w[:, 1:] * w[:, :-1]  # both samples of a difference at rest
+            hf = (pair * (h[:, 1:] - h[:, :-1]) ** 2).sum((1, 2)) / (2.0 * dims * pair.sum((1, 2)).clamp_min(1e-12))
+            white.append(hf)
+            if nb >= 2:
+                wb, hb = w[:, :nb * L].reshape(-1, nb, L, 1), h[:, :nb * L].reshape(-1, nb, L, dims)
+                sb = wb.sum(2)  # [B, nb, 1] block weights
+                mb = (wb * hb).sum(2) / sb.clamp_min(1e-12)
+                unit_var = (wb * wb).sum(2) / sb.clamp_min(1e-12) ** 2  # var of a block mean per unit noise
+                use = (sb > 0.5 * L).to(h.dtype)  # blocks mostly at rest
+                z = use * (mb - mean) ** 2 / unit_var.clamp_min(1e-12)
+                stat = z.sum((1, 2)) / (dims * use.sum((1, 2)).clamp_min(1e-12))
+                consistent.append((use.sum((1, 2)) >= 2) & (stat <= self.rest_consistency * hf))
+            else:
+                consistent.append(torch.zeros_like(hf, dtype=torch.bool))
+        ok = torch.stack(quiet, 1) | torch.stack(consistent, 1)
+        s2 = torch.maximum(torch.stack(white, 1), datasheet)
+        return enough * ok.to(enough.dtype), s2
 
     def prior_precision(self, device=None) -> torch.Tensor:
         """[2, 3, 3] float64: diag(1 / bias_sigma^2) of the gyro and accel blocks."""
@@ -266,20 +321,25 @@ class ImuDenoiser(nn.Module):
         return correction.expand(-1, imu.shape[1], -1), psd
 
 
-def filter_bias(model: ImuDenoiser, lam: torch.Tensor, eta: torch.Tensor, window_s: float) -> torch.Tensor:
-    """Causal Kalman filter of a constant-plus-random-walk bias over consecutive windows.
+def filter_bias(model: ImuDenoiser, lam: torch.Tensor, eta: torch.Tensor, window_s: float,
+                smooth: bool = False) -> torch.Tensor:
+    """Kalman filter (or, with `smooth`, Rauch-Tung-Striebel smoother) of a constant-plus-random-walk
+    bias over consecutive windows.
 
     Args:
         lam, eta: [W, 2, 3, 3], [W, 2, 3] float64 evidence of W consecutive windows (ImuDenoiser.evidence).
         window_s: window length (s); the process noise per window is random_walk^2 x window_s.
+        smooth: False: causal, the estimate after each window (its own evidence included); True: every
+            window's estimate from the evidence of the whole log (a standstill anywhere corrects the
+            motion before it too; for batch use, where the whole log is at hand).
     Returns:
-        [W, 2, 3] posterior bias mean after each window (its own evidence included).
+        [W, 2, 3] posterior bias mean of each window.
     """
     P_inv = model.prior_precision(lam.device)
     q = torch.tensor(model.random_walk, dtype=torch.float64, device=lam.device) ** 2 * window_s
     Q = torch.eye(3, dtype=torch.float64, device=lam.device) * q[:, None, None]
     m = torch.zeros(2, 3, dtype=torch.float64, device=lam.device)
-    out = []
+    out, covs = [], []
     for w in range(lam.shape[0]):
         if w:
             P_inv = torch.linalg.inv(torch.linalg.inv(P_inv) + Q)  # predict: P += Q
@@ -287,11 +347,18 @@ def filter_bias(model: ImuDenoiser, lam: torch.Tensor, eta: torch.Tensor, window
         P_inv = P_inv + lam[w]
         m = torch.linalg.solve(P_inv, info + eta[w][..., None])[..., 0]
         out.append(m)
-    return torch.stack(out, 0)
+        covs.append(torch.linalg.inv(P_inv))
+    if not smooth:
+        return torch.stack(out, 0)
+    smoothed = [out[-1]]
+    for w in range(lam.shape[0] - 2, -1, -1):
+        gain = covs[w] @ torch.linalg.inv(covs[w] + Q)  # P_w (P_w + Q)^-1; the prediction of w + 1 is m_w
+        smoothed.append(out[w] + (gain @ (smoothed[-1] - out[w])[..., None])[..., 0])
+    return torch.stack(smoothed[::-1], 0)
 
 
 def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
-                     window: int = 200, context: int = 0, carry_bias: bool = True
+                     window: int = 200, context: int = 0, carry_bias: bool = True, smooth: bool = False
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run the denoiser over a whole log in windows, batched, keeping gradients.
 
@@ -299,7 +366,8 @@ def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: t
     before it (discarded from the output) so the GRU is warmed up at window starts. Padding (before
     the first and after the last sample) and context samples never count as evidence.
     With carry_bias (default) the bias evidence is filtered causally across windows (filter_bias);
-    without it every window is corrected from its own evidence only.
+    without it every window is corrected from its own evidence only. `smooth` (with carry_bias)
+    uses the whole log's evidence for every window (filter_bias).
 
     Args:
         gyro_rad_s, accel_m_s2: [M, 3].
@@ -322,7 +390,7 @@ def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: t
     evidence_mask = real & (torch.arange(window + context, device=raw.device)[None] >= context)
     lam, eta, _, psd = model.evidence(padded[idx], evidence_mask)
     if carry_bias:
-        bias = filter_bias(model, lam, eta, window / model.rate_hz)
+        bias = filter_bias(model, lam, eta, window / model.rate_hz, smooth=smooth)
     else:
         bias = torch.linalg.solve(model.prior_precision(raw.device) + lam, eta[..., None])[..., 0]
     corr = -model.clamp_bias(bias + model.offset()).reshape(n_win, 1, 6).to(raw.dtype).expand(-1, window, -1).reshape(total, 6)[:M]

@@ -30,13 +30,29 @@ def _log(M=730, seed=0, still=False):
     return t_ns, gyro, acc
 
 
+def _smooth_motion(M=220, seed=0, amplitude=0.3, noise=(2e-3, 0.02)):
+    """gyro, acc [M, 3] of a smooth (band-limited) motion at 200 Hz with white noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(M)[:, None] / 200.0
+    f = rng.uniform(0.3, 2.0, (1, 3))
+    ph = rng.uniform(0, 2 * np.pi, (2, 3))
+    gyro = amplitude * np.sin(2 * np.pi * f * t + ph[0]) + rng.normal(0, noise[0], (M, 3))
+    acc = 3 * amplitude * np.sin(2 * np.pi * f * t + ph[1]) + [0.0, 0.0, G] + rng.normal(0, noise[1], (M, 3))
+    return torch.tensor(gyro, dtype=torch.float32), torch.tensor(acc, dtype=torch.float32)
+
+
 def test_a_window_of_inconsistent_or_few_rests_gives_no_evidence():
-    """The gates: rest weights on a moving log (spread far above the noise) or on a handful of samples
-    count for nothing; the same weights on a still log do."""
+    """The gates: rest weights on a moving log (its block means wander far beyond the noise) or on a
+    handful of samples count for nothing; the same weights on a still log do."""
     model = ImuDenoiser().arm(rest_logit=5.0)  # the detector claims rest everywhere
-    _, gyro, acc = _log(M=220)
-    lam, eta, _, _ = model.evidence(torch.cat([gyro, acc], 1)[None])
-    assert lam.abs().max() == 0 and eta.abs().max() == 0
+    for noise in ((2e-3, 0.02), (0.05, 0.6)):  # a quiet IMU, and one vibrating 20x its datasheet
+        gyro, acc = _smooth_motion(noise=noise)
+        lam, eta, _, _ = model.evidence(torch.cat([gyro, acc], 1)[None])
+        assert lam.abs().max() == 0 and eta.abs().max() == 0, noise
+        # a slow turn too: 0.05 rad/s swings are far above a block mean's noise (gyro block)
+        gyro, acc = _smooth_motion(amplitude=0.05, noise=noise)
+        lam, eta, _, _ = model.evidence(torch.cat([gyro, acc], 1)[None])
+        assert lam[:, 0].abs().max() == 0 and eta[:, 0].abs().max() == 0, noise
     _, gyro, acc = _log(M=220, still=True)
     lam, _, _, _ = model.evidence(torch.cat([gyro, acc], 1)[None])
     assert (torch.diagonal(lam, dim1=-2, dim2=-1) > 0).any(-1).all()
@@ -44,6 +60,22 @@ def test_a_window_of_inconsistent_or_few_rests_gives_no_evidence():
     few[0, :30] = True
     lam, _, _, _ = model.evidence(torch.cat([gyro, acc], 1)[None], few)
     assert lam.abs().max() == 0
+
+
+def test_a_vibrating_standstill_counts_with_its_own_noise():
+    """A drone at rest with its rotors on (noise 20x the datasheet, as real EuRoC V1_01): the window
+    passes the consistency test and its information is n / (measured variance), not n / datasheet."""
+    model = ImuDenoiser().arm(rest_logit=5.0)
+    rng = np.random.default_rng(7)
+    b_g = np.array([0.002, -0.02, 0.08])
+    gyro = torch.tensor(rng.normal(0, 0.05, (400, 3)) + b_g, dtype=torch.float32)
+    acc = torch.tensor(rng.normal(0, 0.6, (400, 3)) + [0.0, 0.0, G], dtype=torch.float32)
+    with torch.no_grad():
+        lam, eta, _, _ = model.evidence(torch.cat([gyro, acc], 1)[None])
+    info = float(lam[0, 0, 0, 0])
+    assert 400 / 0.05**2 * 0.85 < info < 400 / 0.05**2 * 1.15  # not 400 / (datasheet 2.4e-3)^2
+    bias = torch.linalg.solve(model.prior_precision() + lam, eta[..., None])[0, 0, :, 0].numpy()
+    np.testing.assert_allclose(bias, b_g, atol=4 * 0.05 / np.sqrt(400))
 
 
 class _StillnessOracle(ImuDenoiser):
@@ -137,6 +169,17 @@ def test_filter_without_random_walk_equals_the_batch_posterior_of_all_windows():
     for w in range(W):
         expected = np.linalg.solve(prior + lam[: w + 1].sum(0), eta[: w + 1].sum(0)[..., None])[..., 0]
         np.testing.assert_allclose(out[w].numpy(), expected, rtol=1e-9, atol=1e-15)
+    # the smoother gives every window the posterior of all windows
+    smooth = filter_bias(model, torch.from_numpy(lam), torch.from_numpy(eta), window_s=1.0, smooth=True)
+    expected = np.linalg.solve(prior + lam.sum(0), eta.sum(0)[..., None])[..., 0]
+    for w in range(W):
+        np.testing.assert_allclose(smooth[w].numpy(), expected, rtol=1e-9, atol=1e-15)
+    # with a random walk, the smoother's last window is the filter's
+    walk = ImuDenoiser(gyro_random_walk=1e-2, acc_random_walk=1e-1)
+    f = filter_bias(walk, torch.from_numpy(lam), torch.from_numpy(eta), window_s=1.0)
+    sm = filter_bias(walk, torch.from_numpy(lam), torch.from_numpy(eta), window_s=1.0, smooth=True)
+    np.testing.assert_allclose(sm[-1].numpy(), f[-1].numpy(), rtol=1e-12)
+    assert not np.allclose(sm[0].numpy(), f[0].numpy())
 
 
 def test_a_bias_seen_at_rest_is_removed_from_the_motion_that_follows():
@@ -155,7 +198,8 @@ def test_a_bias_seen_at_rest_is_removed_from_the_motion_that_follows():
     corrected = g.detach().numpy()
     np.testing.assert_array_equal(corrected[:200], gyro[:200])  # before any rest: untouched
     np.testing.assert_allclose(corrected[400:] - (gyro[400:] - b), 0.0, atol=1e-5)  # carried on
-    assert torch.equal(a, torch.from_numpy(acc))  # at rest |f| = g exactly: no accelerometer bias to remove
+    # at rest |f| = g exactly: no accelerometer bias to remove (to rounding of the rest-weighted mean)
+    np.testing.assert_allclose(a.detach().numpy(), acc, rtol=0, atol=1e-9)
     per_window = denoise_sequence(model, torch.from_numpy(gyro), torch.from_numpy(acc), 200, 20, carry_bias=False)[0]
     np.testing.assert_array_equal(per_window[600:].detach().numpy(), gyro[600:])  # without the filter: nothing to see
     # a log that ends at rest: the replicated last sample is padding, not 100 more samples of evidence

@@ -80,3 +80,68 @@ def test_build_from_config_accepts_the_earlier_rate_argument():
 def test_missing_imu_is_a_user_error():
     with pytest.raises(IslamError, match="no IMU"):
         ImuFrontend().measure(None, np.array([0, 1]))
+
+
+@pytest.mark.data
+def test_imu_only_stays_put_on_the_real_static_euroc_excerpt(real_data):
+    """Real EuRoC V1_01, the first 4.7 s: the drone stands still with its rotors on (gyro and accel
+    noise 5-25x the datasheet's). With the shipped denoiser and the pipeline's static levelling, IMU
+    dead reckoning from rest drifts less than 0.2 m and 0.5 deg (raw: about 12 m and 22 deg, the gyro
+    bias; before the denoiser's consistency gate saw vibration, it never engaged on this log)."""
+    from pathlib import Path
+
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.frontend.imu import standstill_duration_s
+    from islam_gtsam.geometry.lie import so3_log
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+    from islam_gtsam.pipeline import gravity_aligned_rotation, imu_dead_reckoning
+
+    seq = open_sequence(real_data("euroc/V1_01_easy_micro"))
+    cfg = load_config("euroc")
+    payload = load_checkpoint(Path(__file__).resolve().parents[2] / "islam_gtsam/checkpoints/imu_denoiser.pt",
+                              "imu_denoiser")
+    denoiser = ImuDenoiser(**payload["model_config"])
+    denoiser.load_state_dict(payload["state_dict"])
+    t0 = int(seq.t_ns[0])
+    imu = seq.imu.between(t0 - 500_000_000, int(seq.t_ns[-1]) + 500_000_000)
+    still_s = standstill_duration_s(seq.imu, t0)
+    assert still_s >= 1.0  # the whole excerpt is a standstill; the vibration must not end it at once
+    T0 = np.eye(4)
+    T0[:3, :3] = gravity_aligned_rotation(seq.imu, t0, seq.gravity_world, window_s=still_s)
+
+    def drift(denoise):
+        import torch
+
+        with torch.no_grad():
+            arrays = build_imu_frontend(cfg, denoiser if denoise else None).measure(imu, seq.t_ns).to_problem_arrays()
+        K = len(seq.t_ns) - 1
+        problem = PVGOProblem(dt_s=arrays["dt_s"], T_vo=np.tile(np.eye(4), (K, 1, 1)), dR_imu=arrays["dR_imu"],
+                              dp_imu=arrays["dp_imu"], dv_imu=arrays["dv_imu"], gravity_world=seq.gravity_world,
+                              T_world_body0=T0, v_world0=np.zeros(3))
+        T = imu_dead_reckoning(problem, cfg)
+        pos = np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1).max()
+        ang = max(np.degrees(np.linalg.norm(so3_log(T[0, :3, :3].T @ R))) for R in T[:, :3, :3])
+        return pos, ang
+
+    pos, ang = drift(True)
+    assert pos < 0.2 and ang < 0.5, (pos, ang)
+    raw_pos, raw_ang = drift(False)
+    assert raw_pos > 5.0 and raw_ang > 15.0  # the bias is there to remove
+
+
+def test_standstill_ends_where_the_motion_starts_even_on_a_vibrating_imu():
+    from islam_gtsam.frontend.imu import standstill_duration_s
+
+    rng = np.random.default_rng(3)
+    M = 1200  # 6 s at 200 Hz: 3 s still, then a gentle turn of 0.05 rad/s and a 0.2 m/s^2 push
+    t_ns = np.arange(M, dtype=np.int64) * 5_000_000
+    for noise in ((2.4e-3, 0.028), (0.05, 0.6)):  # datasheet-quiet, and rotors on (20x)
+        gyro = rng.normal(0, noise[0], (M, 3)) + [0.01, -0.02, 0.05]
+        acc = rng.normal(0, noise[1], (M, 3)) + [0.0, 0.0, 9.81]
+        gyro[600:, 2] += 0.05 * np.minimum(1.0, (np.arange(M - 600) + 1) / 20.0)
+        acc[600:, 0] += 0.2 * np.minimum(1.0, (np.arange(M - 600) + 1) / 20.0)
+        d = standstill_duration_s(ImuSamples(t_ns, gyro, acc), 0)
+        assert 2.8 <= d <= 3.3, (noise, d)
+        # all still: the whole log (up to max_s)
+        d_all = standstill_duration_s(ImuSamples(t_ns, gyro[:600], acc[:600]), 0)
+        assert d_all >= 2.9, (noise, d_all)
