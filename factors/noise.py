@@ -11,7 +11,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from islam_gtsam.errors import IslamError
+from factors.errors import IslamError
 
 ROBUST_KINDS = ("none", "huber", "cauchy")
 

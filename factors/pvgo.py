@@ -13,8 +13,19 @@ moves by R dv and its rotation by R Exp(domega).
 | C_txv, dead_reckoning | CustomFactor `tv_dead_reckoning` | (t_k+1 - t_k) - (v_k dt + dp_w) |
 | C_txv, graph | CustomFactor `tv_graph` | (t_k+1 - t_k) - (v_k dt + R_k dp + g dt^2 / 2) |
 
-The CustomFactor bodies are bound to precomputed constants with functools.partial, read their
-keys from the closure (not `this.keys()`), and reuse constant Jacobian blocks.
+With bias states B(k) (gtsam.imuBias.ConstantBias, backend.imu_bias 'estimate'):
+
+| constraint | factor | residual |
+|---|---|---|
+| C_IMU^R | CustomFactor `imu_rot_bias` (X_k, X_k+1, B_k), 3-D | Log((dR Exp(J_R^g db_g))^-1 R_k^-1 R_k+1) |
+| C_txv | CustomFactor `tv` (+ B_k) | as above with dp(b) = dp + J_p^a db_a + J_p^g db_g |
+| C_dv | CustomFactor `dv` (+ B_k) | R_ref dv(b) + g dt - (v_k+1 - v_k) |
+| random walk | BetweenFactorConstantBias | b_k+1 - b_k |
+| bias prior | PriorFactorConstantBias on B(0) | b_0 - b_prior |
+
+Every custom residual is computed by its kernel in factors/kernels.py (batch of one here); the
+bodies are bound to precomputed constants with functools.partial and read their keys from the
+closure (not `this.keys()`).
 """
 
 from __future__ import annotations
@@ -24,16 +35,11 @@ from functools import partial
 import gtsam
 import numpy as np
 
+from factors import kernels
+
 X = gtsam.symbol_shorthand.X
 V = gtsam.symbol_shorthand.V
-
-_I3 = np.eye(3)
-_NEG_I3 = -np.eye(3)
-
-
-def _hat(w: np.ndarray) -> np.ndarray:
-    """Skew matrix of a [3] vector."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+B = gtsam.symbol_shorthand.B
 
 
 # ---------------------------------------------------------------- built-in factors
@@ -62,104 +68,134 @@ def dv_dead_reckoning_factor(k: int, dv_world: np.ndarray,
     return gtsam.BetweenFactorPoint3(V(k), V(k + 1), np.asarray(dv_world, dtype=np.float64).copy(), model)
 
 
-# ---------------------------------------------------------------- custom factors
-def _tv_dead_reckoning_error(keys: tuple[int, int, int], dt: float, c: np.ndarray, neg_dt_I: np.ndarray,
-                             this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None) -> np.ndarray:
-    """r = t_j - t_i - v_i dt - c with c = dp_world (gravity included)."""
+# ---------------------------------------------------------------- custom factors (factors/kernels.py)
+def _poses(values: gtsam.Values, key_i: int, key_j: int) -> tuple[np.ndarray, np.ndarray]:
     # One matrix() call per pose gives R and t together: each pybind call costs about 1 us.
-    Mi = values.atPose3(keys[0]).matrix()
-    Mj = values.atPose3(keys[1]).matrix()
-    r = (Mj[:3, 3] - Mi[:3, 3]) - (dt * values.atPoint3(keys[2]) + c)
-    if jacobians is not None:
-        Hi = np.zeros((3, 6))
-        np.negative(Mi[:3, :3], out=Hi[:, 3:])
-        Hj = np.zeros((3, 6))
-        Hj[:, 3:] = Mj[:3, :3]
-        jacobians[0] = Hi
-        jacobians[1] = Hj
-        jacobians[2] = neg_dt_I
-    return r
+    return values.atPose3(key_i).matrix()[None], values.atPose3(key_j).matrix()[None]
+
+
+def _bias(values: gtsam.Values, key: int | None) -> np.ndarray | None:
+    return None if key is None else values.atConstantBias(key).vector()[None]
+
+
+def _tv_error(keys: tuple, dt: np.ndarray, dp: np.ndarray, g: np.ndarray, R_ref: np.ndarray | None,
+              bias_jac: np.ndarray | None, this: gtsam.CustomFactor, values: gtsam.Values,
+              jacobians: list | None) -> np.ndarray:
+    Mi, Mj = _poses(values, keys[0], keys[1])
+    vi = values.atPoint3(keys[2])[None]
+    db = _bias(values, keys[3] if bias_jac is not None else None)
+    out = kernels.tv(Mi[:, :3, :3], Mi[:, :3, 3], Mj[:, :3, :3], Mj[:, :3, 3], vi, dt, dp, g, R_ref, bias_jac, db,
+                     jacobians is not None)
+    if jacobians is None:
+        return out[0]
+    r, H = out
+    for n in range(len(keys)):
+        jacobians[n] = H[n][0]
+    return r[0]
+
+
+def tv_factor(k: int, dt_s: float, dp_body: np.ndarray, gravity_world: np.ndarray, model: gtsam.noiseModel.Base,
+              R_ref: np.ndarray | None = None, bias_jac: np.ndarray | None = None) -> gtsam.CustomFactor:
+    """C_txv (kernels.tv). Keys X(k), X(k+1), V(k) and, with bias_jac [9, 6], B(k).
+
+    R_ref: None rotates dp by the graph's own R_k (imu_frame 'graph'); a [3, 3] constant (the
+    dead-reckoned R_dr_k) for 'dead_reckoning'.
+    """
+    keys = (X(k), X(k + 1), V(k)) + ((B(k),) if bias_jac is not None else ())
+    fn = partial(_tv_error, keys, np.array([float(dt_s)]), np.asarray(dp_body, dtype=np.float64).reshape(1, 3).copy(),
+                 np.asarray(gravity_world, dtype=np.float64).copy(),
+                 None if R_ref is None else np.asarray(R_ref, dtype=np.float64).reshape(1, 3, 3).copy(),
+                 None if bias_jac is None else np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy())
+    return gtsam.CustomFactor(model, list(keys), fn)
+
+
+def _dv_error(keys: tuple, dt: np.ndarray, dv_body: np.ndarray, g: np.ndarray, R_ref: np.ndarray | None,
+              bias_jac: np.ndarray | None, this: gtsam.CustomFactor, values: gtsam.Values,
+              jacobians: list | None) -> np.ndarray:
+    Ri = values.atPose3(keys[0]).rotation().matrix()[None]
+    vi, vj = values.atPoint3(keys[1])[None], values.atPoint3(keys[2])[None]
+    db = _bias(values, keys[3] if bias_jac is not None else None)
+    out = kernels.dv(Ri, vi, vj, dt, dv_body, g, R_ref, bias_jac, db, jacobians is not None)
+    if jacobians is None:
+        return out[0]
+    r, H = out
+    for n in range(len(keys)):
+        jacobians[n] = np.ascontiguousarray(H[n][0])
+    return r[0]
+
+
+def dv_factor(k: int, dt_s: float, dv_body: np.ndarray, gravity_world: np.ndarray, model: gtsam.noiseModel.Base,
+              R_ref: np.ndarray | None = None, bias_jac: np.ndarray | None = None) -> gtsam.CustomFactor:
+    """C_dv (kernels.dv): R_ref dv(b) + g dt - (v_k+1 - v_k). Keys X(k), V(k), V(k+1) [, B(k)]."""
+    keys = (X(k), V(k), V(k + 1)) + ((B(k),) if bias_jac is not None else ())
+    fn = partial(_dv_error, keys, np.array([float(dt_s)]), np.asarray(dv_body, dtype=np.float64).reshape(1, 3).copy(),
+                 np.asarray(gravity_world, dtype=np.float64).copy(),
+                 None if R_ref is None else np.asarray(R_ref, dtype=np.float64).reshape(1, 3, 3).copy(),
+                 None if bias_jac is None else np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy())
+    return gtsam.CustomFactor(model, list(keys), fn)
+
+
+def _imu_rot_bias_error(keys: tuple, dR: np.ndarray, bias_jac: np.ndarray, this: gtsam.CustomFactor,
+                        values: gtsam.Values, jacobians: list | None) -> np.ndarray:
+    Ri = values.atPose3(keys[0]).rotation().matrix()[None]
+    Rj = values.atPose3(keys[1]).rotation().matrix()[None]
+    db = _bias(values, keys[2])
+    out = kernels.imu_rot(Ri, Rj, dR, bias_jac, db, jacobians is not None)
+    if jacobians is None:
+        return out[0]
+    r, H = out
+    for n in range(3):
+        jacobians[n] = H[n][0]
+    return r[0]
+
+
+def imu_rot_bias_factor(k: int, dR: np.ndarray, bias_jac: np.ndarray,
+                        model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    """Bias-aware C_IMU^R (kernels.imu_rot): Log((dR Exp(J_R^g db_g))^-1 R_k^-1 R_k+1), a 3-D model.
+    Keys X(k), X(k+1), B(k). With a zero bias it equals imu_rot_factor's rotation block."""
+    keys = (X(k), X(k + 1), B(k))
+    fn = partial(_imu_rot_bias_error, keys, np.asarray(dR, dtype=np.float64).reshape(1, 3, 3).copy(),
+                 np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy())
+    return gtsam.CustomFactor(model, list(keys), fn)
 
 
 def tv_dead_reckoning_factor(k: int, dt_s: float, dp_world: np.ndarray,
                              model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
-    """C_txv with a constant world-frame displacement dp_world = R_dr_k dp_k + g dt^2 / 2.
-
-    Keys X(k), X(k+1), V(k).
-    """
-    keys = (X(k), X(k + 1), V(k))
-    fn = partial(_tv_dead_reckoning_error, keys, float(dt_s), np.asarray(dp_world, dtype=np.float64).copy(),
-                 -float(dt_s) * _I3)
-    return gtsam.CustomFactor(model, list(keys), fn)
-
-
-def _tv_graph_error(keys: tuple[int, int, int], dt: float, dp_body: np.ndarray, half_g_dt2: np.ndarray,
-                    neg_dt_I: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values,
-                    jacobians: list | None) -> np.ndarray:
-    """r = t_j - t_i - v_i dt - R_i dp - g dt^2 / 2."""
-    Mi = values.atPose3(keys[0]).matrix()
-    Mj = values.atPose3(keys[1]).matrix()
-    Ri = Mi[:3, :3]
-    Rdp = Ri @ dp_body
-    r = (Mj[:3, 3] - Mi[:3, 3]) - (dt * values.atPoint3(keys[2]) + Rdp + half_g_dt2)
-    if jacobians is not None:
-        Hi = np.empty((3, 6))
-        # d(R_i Exp(w) dp)/dw = -R_i [dp]x = -[R_i dp]x R_i, and r carries -R_i dp.
-        Hi[:, :3] = _hat(Rdp) @ Ri
-        np.negative(Ri, out=Hi[:, 3:])
-        Hj = np.zeros((3, 6))
-        Hj[:, 3:] = Mj[:3, :3]
-        jacobians[0] = Hi
-        jacobians[1] = Hj
-        jacobians[2] = neg_dt_I
-    return r
+    """C_txv with a constant world-frame displacement dp_world = R_dr_k dp_k + g dt^2 / 2 (gravity
+    included): tv_factor with R_ref = I and no gravity term. Keys X(k), X(k+1), V(k)."""
+    return tv_factor(k, dt_s, dp_world, np.zeros(3), model, R_ref=np.eye(3))
 
 
 def tv_graph_factor(k: int, dt_s: float, dp_body: np.ndarray, gravity_world: np.ndarray,
                     model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
     """C_txv with the body-frame dp rotated by the graph's own R_k. Keys X(k), X(k+1), V(k)."""
-    keys = (X(k), X(k + 1), V(k))
-    dt = float(dt_s)
-    fn = partial(_tv_graph_error, keys, dt, np.asarray(dp_body, dtype=np.float64).copy(),
-                 0.5 * dt * dt * np.asarray(gravity_world, dtype=np.float64), -dt * _I3)
-    return gtsam.CustomFactor(model, list(keys), fn)
-
-
-def _dv_graph_error(keys: tuple[int, int, int], dv_body: np.ndarray, g_dt: np.ndarray, this: gtsam.CustomFactor,
-                    values: gtsam.Values, jacobians: list | None) -> np.ndarray:
-    """r = R_i dv + g dt - (v_j - v_i)."""
-    Ri = values.atPose3(keys[0]).rotation().matrix()
-    Rdv = Ri @ dv_body
-    r = (Rdv + g_dt) - (values.atPoint3(keys[2]) - values.atPoint3(keys[1]))
-    if jacobians is not None:
-        Hi = np.zeros((3, 6))
-        # d(R_i Exp(w) dv)/dw = -[R_i dv]x R_i.
-        Hi[:, :3] = _hat(-Rdv) @ Ri
-        jacobians[0] = Hi
-        jacobians[1] = _I3
-        jacobians[2] = _NEG_I3
-    return r
+    return tv_factor(k, dt_s, dp_body, gravity_world, model)
 
 
 def dv_graph_factor(k: int, dt_s: float, dv_body: np.ndarray, gravity_world: np.ndarray,
                     model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
     """C_dv with the body-frame dv rotated by the graph's own R_k. Keys X(k), V(k), V(k+1)."""
-    keys = (X(k), V(k), V(k + 1))
-    fn = partial(_dv_graph_error, keys, np.asarray(dv_body, dtype=np.float64).copy(),
-                 float(dt_s) * np.asarray(gravity_world, dtype=np.float64))
-    return gtsam.CustomFactor(model, list(keys), fn)
+    return dv_factor(k, dt_s, dv_body, gravity_world, model)
+
+
+# ---------------------------------------------------------------- bias states
+def bias_between_factor(k: int, model: gtsam.noiseModel.Base) -> gtsam.BetweenFactorConstantBias:
+    """Random walk B(k) -> B(k+1): built-in BetweenFactorConstantBias with a zero measurement."""
+    return gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(), model)
+
+
+def bias_prior_factor(k: int, bias: np.ndarray, model: gtsam.noiseModel.Base) -> gtsam.PriorFactorConstantBias:
+    """Prior on B(k) at bias [6] ([acc, gyro])."""
+    b = np.asarray(bias, dtype=np.float64)
+    return gtsam.PriorFactorConstantBias(B(k), gtsam.imuBias.ConstantBias(b[:3].copy(), b[3:].copy()), model)
 
 
 # ---------------------------------------------------------------- reference residuals (section 2, numpy)
 def residual_vo(T_i: np.ndarray, T_j: np.ndarray, T_meas: np.ndarray) -> np.ndarray:
     """Log(T_meas^-1 T_i^-1 T_j) [6] in gtsam order, from numpy [4, 4] matrices."""
-    from islam_gtsam.geometry.lie import invert_se3, se3_log
-
-    return se3_log(invert_se3(T_meas) @ invert_se3(T_i) @ T_j)
+    return kernels.vo(np.asarray(T_i)[None], np.asarray(T_j)[None], np.asarray(T_meas)[None])[0]
 
 
 def residual_imu_rot(R_i: np.ndarray, R_j: np.ndarray, dR: np.ndarray) -> np.ndarray:
     """Log(dR^-1 R_i^-1 R_j) [3]."""
-    from islam_gtsam.geometry.lie import so3_log
-
-    return so3_log(dR.T @ R_i.T @ R_j)
+    return kernels.imu_rot(np.asarray(R_i)[None], np.asarray(R_j)[None], np.asarray(dR)[None])[0]

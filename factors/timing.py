@@ -14,7 +14,7 @@ import gtsam
 import numpy as np
 
 from factors import noise, pvgo
-from factors.pvgo import V, X
+from factors.pvgo import B, V, X
 
 G = np.array([0.0, 0.0, -9.81])
 
@@ -24,6 +24,7 @@ def _values(n: int, rng: np.random.Generator) -> gtsam.Values:
     for k in range(n + 1):
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 1, 3)), rng.normal(0, 5, 3)))
         values.insert(V(k), rng.normal(0, 1, 3))
+        values.insert(B(k), gtsam.imuBias.ConstantBias(rng.normal(0, 0.1, 3), rng.normal(0, 0.01, 3)))
     return values
 
 
@@ -34,6 +35,8 @@ def factor_makers() -> dict[str, Callable[[int], gtsam.NonlinearFactor]]:
     dR = np.eye(3)
     d3 = np.array([0.1, 0.2, 0.3])
     iso6, iso3, rot = noise.isotropic(4.0, 6), noise.isotropic(0.1, 3), noise.rotation_only_pose3(2.0)
+    J = np.eye(9, 6) * -0.1  # bias Jacobians [9, 6]
+    walk = gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)
     return {
         "vo BetweenFactorPose3 (built-in)": lambda k: pvgo.vo_factor(k, k + 1, T, iso6),
         "imu_rot BetweenFactorPose3 rotation-only (built-in)": lambda k: pvgo.imu_rot_factor(k, dR, rot),
@@ -41,6 +44,10 @@ def factor_makers() -> dict[str, Callable[[int], gtsam.NonlinearFactor]]:
         "tv dead_reckoning (CustomFactor)": lambda k: pvgo.tv_dead_reckoning_factor(k, 0.1, d3, iso3),
         "tv graph (CustomFactor)": lambda k: pvgo.tv_graph_factor(k, 0.1, d3, G, iso3),
         "dv graph (CustomFactor)": lambda k: pvgo.dv_graph_factor(k, 0.1, d3, G, iso3),
+        "imu_rot + bias (CustomFactor)": lambda k: pvgo.imu_rot_bias_factor(k, dR, J, iso3),
+        "tv graph + bias (CustomFactor)": lambda k: pvgo.tv_factor(k, 0.1, d3, G, iso3, None, J),
+        "dv graph + bias (CustomFactor)": lambda k: pvgo.dv_factor(k, 0.1, d3, G, iso3, None, J),
+        "bias random walk BetweenFactorConstantBias (built-in)": lambda k: pvgo.bias_between_factor(k, walk),
     }
 
 

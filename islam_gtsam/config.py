@@ -106,6 +106,17 @@ class BackendConfig:
     w_imu_rot: float = _f(2.0, "Weight w3 of C_IMU^R.")
     w_tv: float = _f(0.1, "Weight w4 of C_txv.")
     use_covariances: bool = _f(False, "Use per-edge covariances (preintegration, denoiser) instead of the weights.")
+    imu_bias: Literal["none", "estimate"] = _f(
+        "estimate", "IMU bias states B(k) with a random walk and bias-aware IMU constraints ('estimate'), or the "
+        "paper's four-constraint graph without biases ('none'). Needs the preintegration's bias Jacobians.")
+    bias_prior_sigma_gyro: float = _f(
+        0.05, "Sigma (rad/s) of the weak prior on the first gyro bias, physical units (with weights, scaled as the IMU terms).")
+    bias_prior_sigma_acc: float = _f(
+        0.5, "Sigma (m/s^2) of the weak prior on the first accelerometer bias (physical; scaled like the gyro's).")
+    bias_random_walk_gyro: float = _f(
+        1.9393e-5, "Gyro bias random walk (rad/s^2/sqrt(Hz)) between consecutive bias states; EuRoC's datasheet value.")
+    bias_random_walk_acc: float = _f(
+        3.0e-3, "Accelerometer bias random walk (m/s^3/sqrt(Hz)) between consecutive bias states; EuRoC's value.")
     loop_robust: Literal["none", "huber", "cauchy"] = _f("huber", "Robust kernel on loop edges.")
     loop_robust_k: float = _f(1.345, "Parameter of the loop-edge robust kernel (whitened units).")
     prior_sigma_rot: float = _f(1e-3, "Sigma (rad) of the prior on the first rotation.")

@@ -2,13 +2,12 @@
 
 Its message is a single line that says what is wrong and what to do; the CLI prints it without
 a traceback and exits non-zero. Programming errors keep their ordinary exception types.
+The class is defined in `factors.errors` (the lowest layer, which imports nothing of the package)
+and is the same class here.
 """
 
 from __future__ import annotations
 
+from factors.errors import IslamError
 
-class IslamError(Exception):
-    """A user-facing error with a one-line, actionable message."""
-
-    def __init__(self, message: str):
-        super().__init__(" ".join(str(message).split()))
+__all__ = ["IslamError"]

@@ -1,63 +1,143 @@
-"""Vectorized evaluation of the custom PVGO terms (C_txv, and C_dv for imu_frame 'graph') for the
-Python-driven LM.
+"""Vectorized evaluation of the custom PVGO terms (C_txv, C_dv for imu_frame 'graph', and with bias
+states all three IMU constraints) for the Python-driven LM.
 
 A CustomFactor calls into Python once per factor and linearization (about 30-100 us each on these
 machines, growing with the Values), while the same residuals and Jacobians for ALL pairs cost a few
-numpy operations on [M, 3] arrays plus one JacobianFactor per factor (about 10 us). The LM therefore
+numpy operations on [M, 3] arrays (the kernels of factors/kernels.py, the ones the CustomFactors
+call with a batch of one) plus one JacobianFactor per factor (about 10 us). The LM therefore
 optimizes `PVGOObjective` = the graph of built-in factors (C++) + these batched terms; the
 CustomFactor graph of build_graph stays the reference (tests check both give the same error and the
-same linear system to 1e-9) and is what iSAM2 uses.
+same linear system to 1e-9).
+
+Terms with four keys (C_txv and C_dv with a bias key) cannot be added as a JacobianFactor from
+Python (its constructors stop at three keys): they are linearized through persistent CustomFactors
+whose body only hands back the batched whitened residual and blocks (a lookup, no arithmetic).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import gtsam
 import numpy as np
 
-from factors.pvgo import V, X
+from factors import kernels
+from factors.pvgo import B, V, X
 from islam_gtsam.backend.graph import FactorIndex, ImuConstants
 from islam_gtsam.backend.problem import PVGOProblem
 
 CUSTOM_KINDS = {"graph": ("tv", "dv"), "dead_reckoning": ("tv",)}
+BIAS_KINDS = ("imu_rot", "tv", "dv")
 
 
-def _hat_batch(w: np.ndarray) -> np.ndarray:
-    """[M, 3] -> [M, 3, 3] skew matrices."""
-    out = np.zeros(w.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -w[..., 2], w[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = w[..., 2], -w[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -w[..., 1], w[..., 0]
-    return out
+def custom_kinds(imu_frame: str, has_bias: bool) -> tuple[str, ...]:
+    """The kinds a graph builds as CustomFactors (the rest are built-in)."""
+    return BIAS_KINDS if has_bias else CUSTOM_KINDS[imu_frame]
+
+
+def term_keys(kind: str, k: int, has_bias: bool) -> tuple[int, ...]:
+    """gtsam keys of the Jacobian blocks of one term, in the kernel's block order."""
+    if kind == "tv":
+        keys = (X(k), X(k + 1), V(k))
+    elif kind == "dv":
+        keys = (X(k), V(k), V(k + 1))
+    else:  # imu_rot (custom only with a bias)
+        keys = (X(k), X(k + 1))
+    return keys + ((B(k),) if has_bias else ())
+
+
+@dataclass
+class TermConstants:
+    """The per-pair constants evaluate_terms reads.
+
+    Attributes: imu_frame; dt [N-1]; g [3]; dR [N-1, 3, 3]; dp_body, dv_body [N-1, 3];
+    R_dr [N, 3, 3] dead-reckoned orientation (the R_ref of imu_frame 'dead_reckoning');
+    bias_jac [N-1, 9, 6] or None (no bias states).
+    """
+
+    imu_frame: str
+    dt: np.ndarray
+    g: np.ndarray
+    dR: np.ndarray
+    dp_body: np.ndarray
+    dv_body: np.ndarray
+    R_dr: np.ndarray
+    bias_jac: np.ndarray | None
+
+    @property
+    def has_bias(self) -> bool:
+        return self.bias_jac is not None
+
+    @classmethod
+    def of(cls, problem: PVGOProblem, imu_frame: str, consts: ImuConstants, has_bias: bool = False) -> "TermConstants":
+        return cls(imu_frame, np.asarray(problem.dt_s, dtype=np.float64),
+                   np.asarray(problem.gravity_world, dtype=np.float64), np.asarray(problem.dR_imu, dtype=np.float64),
+                   np.asarray(problem.dp_imu, dtype=np.float64), np.asarray(problem.dv_imu, dtype=np.float64),
+                   consts.R_world_body_dr,
+                   np.asarray(problem.bias_jac, dtype=np.float64) if has_bias else None)
+
+
+def evaluate_terms(consts: TermConstants, kind: str, k: np.ndarray, W: np.ndarray, R: np.ndarray, t: np.ndarray,
+                   v: np.ndarray, i: np.ndarray, j: np.ndarray, jacobians: bool,
+                   b: np.ndarray | None = None) -> tuple[np.ndarray, tuple | None]:
+    """Whitened residuals [M, 3] of the `kind` terms of pairs k at states (R [F, 3, 3], t [F, 3],
+    v [F, 3], biases b [F, 6] when consts.has_bias), rows i (frame k) and j (frame k+1); with
+    `jacobians`, also the whitened Jacobian blocks in the order of term_keys."""
+    dt = consts.dt[k]
+    R_ref = None if consts.imu_frame == "graph" else consts.R_dr[k]
+    J = consts.bias_jac[k] if consts.has_bias else None
+    db = b[i] if consts.has_bias else None
+    if kind == "tv":
+        out = kernels.tv(R[i], t[i], R[j], t[j], v[i], dt, consts.dp_body[k], consts.g, R_ref, J, db, jacobians)
+    elif kind == "dv":
+        out = kernels.dv(R[i], v[i], v[j], dt, consts.dv_body[k], consts.g, R_ref, J, db, jacobians)
+    elif kind == "imu_rot":
+        out = kernels.imu_rot(R[i], R[j], consts.dR[k], J, db, jacobians)
+    else:
+        raise ValueError(f"no batched kernel for kind '{kind}'")
+    if not jacobians:
+        return np.einsum("kab,kb->ka", W, out), None
+    r, blocks = out
+    rw = np.einsum("kab,kb->ka", W, r)
+    return rw, tuple(W @ H for H in blocks if H is not None)
 
 
 @dataclass
 class _Terms:
     """One kind's factors: pairs k [M] (frames k, k+1), whitening W [M, 3, 3], and the gtsam keys
-    of the three Jacobian blocks per factor (tv: X_k, X_k+1, V_k; dv: X_k, V_k, V_k+1)."""
+    of the Jacobian blocks per factor (term_keys)."""
 
     kind: str
     k: np.ndarray
     W: np.ndarray
-    keys: list[tuple[int, int, int]]
+    keys: list[tuple[int, ...]]
+
+
+def _lookup_error(buf: dict, kind: str, n: int, this: gtsam.CustomFactor, values: gtsam.Values,
+                  jacobians: list | None) -> np.ndarray:
+    """Body of a four-key term's linearization proxy: the batched whitened residual and blocks."""
+    if jacobians is not None:
+        for m, H in enumerate(buf[kind][1]):
+            jacobians[m] = H[n]
+    return buf[kind][0][n]
 
 
 class BatchedImuTerms:
-    """C_txv (and C_dv for imu_frame 'graph') of the slots of `index`, evaluated with numpy."""
+    """The custom IMU terms of the slots of `index`, evaluated with the kernels in batch."""
 
     def __init__(self, problem: PVGOProblem, imu_frame: str, consts: ImuConstants, index: FactorIndex,
                  frames: np.ndarray):
         self.imu_frame = imu_frame
+        self.has_bias = bool(index.has_bias)
         self.frames = np.asarray(frames, dtype=np.int64)  # sorted frames present in the Values
-        self.dt = np.asarray(problem.dt_s, dtype=np.float64)
-        self.g = np.asarray(problem.gravity_world, dtype=np.float64)
-        self.dp_body = np.asarray(problem.dp_imu, dtype=np.float64)
-        self.dv_body = np.asarray(problem.dv_imu, dtype=np.float64)
-        self.dp_world = consts.dp_world
+        self.consts = TermConstants.of(problem, imu_frame, consts, self.has_bias)
         self.terms: list[_Terms] = []
+        self._buf: dict[str, tuple] = {}
+        self._proxy = gtsam.NonlinearFactorGraph()
         w_cache: dict[int, np.ndarray] = {}
-        for kind in CUSTOM_KINDS[imu_frame]:
+        unit = gtsam.noiseModel.Unit.Create(3)
+        for kind in custom_kinds(imu_frame, self.has_bias):
             slots = index.slots(kind)
             if slots.size == 0:
                 continue
@@ -69,31 +149,34 @@ class BatchedImuTerms:
                 if key not in w_cache:  # isotropic models are shared: whiten once
                     w_cache[key] = np.asarray(model.Whiten(np.eye(3)), dtype=np.float64)
                 W[n] = w_cache[key]
-            if kind == "tv":
-                keys = [(X(int(k)), X(int(k) + 1), V(int(k))) for k in ks]
-            else:
-                keys = [(X(int(k)), V(int(k)), V(int(k) + 1)) for k in ks]
+            keys = [term_keys(kind, int(k), self.has_bias) for k in ks]
             self.terms.append(_Terms(kind, ks, W, keys))
+            if len(keys[0]) > 3:
+                for n, kk in enumerate(keys):
+                    self._proxy.add(gtsam.CustomFactor(unit, list(kk), partial(_lookup_error, self._buf, kind, n)))
 
-    def _states(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(R [F, 3, 3], t [F, 3], v [F, 3]) in the order of self.frames."""
+    def _states(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """(R [F, 3, 3], t [F, 3], v [F, 3], b [F, 6] or None) in the order of self.frames."""
         P = gtsam.utilities.extractPose3(values)  # [F, 12]: rows of R, then t, in key order
         v = gtsam.utilities.extractPoint3(values)
         if P.shape[0] != self.frames.size or v.shape[0] != self.frames.size:
             raise ValueError(f"Values hold {P.shape[0]} poses / {v.shape[0]} velocities, expected {self.frames.size}")
-        return P[:, :9].reshape(-1, 3, 3), P[:, 9:], v
+        b = None
+        if self.has_bias:
+            b = np.stack([values.atConstantBias(B(int(k))).vector() for k in self.frames])
+        return P[:, :9].reshape(-1, 3, 3), P[:, 9:], v, b
 
     def _rows(self, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         i = np.searchsorted(self.frames, k)
         return i, i + 1
 
     def residuals(self, values: gtsam.Values, jacobians: bool = False) -> list[tuple]:
-        """Per kind (terms, whitened r [M, 3], and if asked the whitened Jacobian blocks 3 x [M, 3, d])."""
-        R, t, v = self._states(values)
+        """Per kind (terms, whitened r [M, 3], and if asked the whitened Jacobian blocks)."""
+        R, t, v, b = self._states(values)
         out = []
         for term in self.terms:
             i, j = self._rows(term.k)
-            rw, blocks = evaluate_terms(self, term.kind, term.k, term.W, R, t, v, i, j, jacobians)
+            rw, blocks = evaluate_terms(self.consts, term.kind, term.k, term.W, R, t, v, i, j, jacobians, b)
             out.append((term, rw, blocks))
         return out
 
@@ -105,65 +188,23 @@ class BatchedImuTerms:
         """Append one whitened JacobianFactor per term: min |A delta - b|^2 with b = -r_w."""
         unit = gtsam.noiseModel.Unit.Create(3)
         add = gfg.add
-        for term, rw, (A1, A2, A3) in self.residuals(values, jacobians=True):
+        proxied = False
+        for term, rw, blocks in self.residuals(values, jacobians=True):
+            if len(blocks) > 3:
+                self._buf[term.kind] = (rw, blocks)
+                proxied = True
+                continue
             b = -rw
-            for n, (k1, k2, k3) in enumerate(term.keys):
-                add(k1, A1[n], k2, A2[n], k3, A3[n], b[n], unit)
-
-
-def evaluate_terms(consts: "BatchedImuTerms | TermConstants", kind: str, k: np.ndarray, W: np.ndarray,
-                   R: np.ndarray, t: np.ndarray, v: np.ndarray, i: np.ndarray, j: np.ndarray,
-                   jacobians: bool) -> tuple[np.ndarray, tuple | None]:
-    """Whitened residuals [M, 3] of the `kind` terms of pairs k at states (R [F, 3, 3], t [F, 3],
-    v [F, 3]), rows i (frame k) and j (frame k+1); with `jacobians`, also the whitened Jacobian
-    blocks (tv: X_k [M, 3, 6], X_k+1 [M, 3, 6], V_k [M, 3, 3]; dv: X_k, V_k, V_k+1)."""
-    dt = consts.dt[k][:, None]
-    Ri = R[i]
-    if kind == "tv":
-        if consts.imu_frame == "graph":
-            Rdp = np.einsum("kab,kb->ka", Ri, consts.dp_body[k])
-            pred = Rdp + 0.5 * dt * dt * consts.g
-        else:
-            pred = consts.dp_world[k]
-        r = (t[j] - t[i]) - (v[i] * dt + pred)
-    else:
-        Rdv = np.einsum("kab,kb->ka", Ri, consts.dv_body[k])
-        r = (Rdv + dt * consts.g) - (v[j] - v[i])
-    rw = np.einsum("kab,kb->ka", W, r)
-    if not jacobians:
-        return rw, None
-    m = k.size
-    Hi = np.zeros((m, 3, 6))
-    if kind == "tv":
-        if consts.imu_frame == "graph":
-            # d(R_i Exp(w) dp)/dw = -[R_i dp]x R_i, and r carries -R_i dp.
-            Hi[:, :, :3] = _hat_batch(Rdp) @ Ri
-        Hi[:, :, 3:] = -Ri
-        Hj = np.zeros((m, 3, 6))
-        Hj[:, :, 3:] = R[j]
-        Hv = -dt[:, :, None] * np.eye(3)
-        return rw, (W @ Hi, W @ Hj, W @ Hv)
-    Hi[:, :, :3] = -_hat_batch(Rdv) @ Ri
-    return rw, (W @ Hi, W, -W)
-
-
-@dataclass
-class TermConstants:
-    """The per-pair constants evaluate_terms reads (BatchedImuTerms carries the same fields)."""
-
-    imu_frame: str
-    dt: np.ndarray
-    g: np.ndarray
-    dp_body: np.ndarray
-    dv_body: np.ndarray
-    dp_world: np.ndarray
-
-    @classmethod
-    def of(cls, problem: PVGOProblem, imu_frame: str, consts: ImuConstants) -> "TermConstants":
-        return cls(imu_frame, np.asarray(problem.dt_s, dtype=np.float64),
-                   np.asarray(problem.gravity_world, dtype=np.float64),
-                   np.asarray(problem.dp_imu, dtype=np.float64), np.asarray(problem.dv_imu, dtype=np.float64),
-                   consts.dp_world)
+            if len(blocks) == 3:
+                A1, A2, A3 = blocks
+                for n, (k1, k2, k3) in enumerate(term.keys):
+                    add(k1, A1[n], k2, A2[n], k3, A3[n], b[n], unit)
+            else:
+                A1, A2 = blocks
+                for n, (k1, k2) in enumerate(term.keys):
+                    add(k1, A1[n], k2, A2[n], b[n], unit)
+        if proxied:
+            gfg.push_back(self._proxy.linearize(values))
 
 
 class GraphObjective:
@@ -184,7 +225,7 @@ class PVGOObjective:
 
     def __init__(self, graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
                  imu_frame: str, consts: ImuConstants, frames: np.ndarray):
-        custom = set(CUSTOM_KINDS[imu_frame])
+        custom = set(custom_kinds(imu_frame, index.has_bias))
         self.builtin = gtsam.NonlinearFactorGraph()
         for slot, kind in enumerate(index.kinds):
             if kind not in custom:
@@ -203,7 +244,8 @@ class PVGOObjective:
 
 def batched_costs(num_pairs: int = 2000, repeats: int = 3) -> dict[str, tuple[float, float]]:
     """Per-factor cost (us) of the batched custom terms: (add_linear, error) / number of terms,
-    on an N-pair PVGO, for each imu_frame. Compare with factors.timing.factor_costs."""
+    on an N-pair PVGO, for each imu_frame (and with bias states). Compare with factors.timing.factor_costs."""
+    import dataclasses
     import time
 
     from islam_gtsam.backend.graph import build_graph, imu_constants
@@ -214,10 +256,12 @@ def batched_costs(num_pairs: int = 2000, repeats: int = 3) -> dict[str, tuple[fl
     T_vo[:, 0, 3] = 0.1
     problem = PVGOProblem(dt_s=np.full(m, 0.1), T_vo=T_vo, dR_imu=np.tile(np.eye(3), (m, 1, 1)),
                           dp_imu=np.full((m, 3), 0.01), dv_imu=np.full((m, 3), 0.02), v_world0=np.zeros(3))
+    biased = dataclasses.replace(problem, bias_jac=np.tile(np.eye(9, 6) * -0.1, (m, 1, 1)))
     out = {}
-    for imu_frame in ("dead_reckoning", "graph"):
-        graph, values, index = build_graph(problem, BackendConfig(imu_frame=imu_frame))
-        objective = PVGOObjective(graph, index, problem, imu_frame, imu_constants(problem), np.arange(m + 1))
+    for imu_frame, prob, mode in (("dead_reckoning", problem, "none"), ("graph", problem, "none"),
+                                  ("graph", biased, "estimate")):
+        graph, values, index = build_graph(prob, BackendConfig(imu_frame=imu_frame, imu_bias=mode))
+        objective = PVGOObjective(graph, index, prob, imu_frame, imu_constants(prob), np.arange(m + 1))
         terms = objective.batched
         count = sum(t.k.size for t in terms.terms)
 
@@ -231,5 +275,7 @@ def batched_costs(num_pairs: int = 2000, repeats: int = 3) -> dict[str, tuple[fl
 
         lin = best(lambda: terms.add_linear(gtsam.GaussianFactorGraph(), values))
         err = best(lambda: terms.error(values))
-        out[f"{'+'.join(CUSTOM_KINDS[imu_frame])} {imu_frame} (batched numpy)"] = (lin, err)
+        kinds = custom_kinds(imu_frame, index.has_bias)
+        label = f"{'+'.join(kinds)} {imu_frame}{' + bias' if index.has_bias else ''} (batched numpy)"
+        out[label] = (lin, err)
     return out

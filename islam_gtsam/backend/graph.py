@@ -9,18 +9,35 @@ C_IMU^R the [dR, dR] block of the preintegration covariance; C_txv and C_dv its 
 [dv, dv] blocks, rotated into the world frame with the dead-reckoned R_k (a Gaussian noise
 model cannot depend on the state; the dp-dv cross-correlation is dropped because the two
 constraints are separate factors with separate weights in the paper).
+
+IMU biases (BackendConfig.imu_bias 'estimate', the default): a bias state B(k) per frame
+(gtsam.imuBias.ConstantBias, [acc, gyro], relative to the biases the preintegration used), a
+random walk BetweenFactorConstantBias between B(k) and B(k+1) with sigma = random_walk sqrt(dt_k),
+a weak prior on B(0), and the three IMU constraints in their bias-aware form (factors/kernels.py).
+Why the paper's three constraints with first-order bias Jacobians rather than GTSAM's ImuFactor /
+CombinedImuFactor: those put rotation, position and velocity under one 9-D noise model, while
+the paper (and the learning's U) weighs C_IMU^R, C_txv and C_dv separately (w3, w4, w2) and keeps
+C_txv / C_dv in the world frame; with isotropic weights the two are the same cost (a rotation does
+not change an isotropic norm), which tests/factors check against ImuFactor on the same preintegrated
+measurement. The noise of the bias factors: with covariances, the physical random walk and prior;
+with weights the random walk stays physical (how fast a bias can change is a property of the
+sensor, not a weighting) and the prior's sigmas are scaled by the ratio between the weighted IMU
+terms' sigma and their physical sigma (datasheet density x sqrt(dt)), so that it weighs against
+them as the physical prior weighs against the physical terms: weak. `none` is exactly the paper's
+four-constraint graph.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
 from factors import noise, pvgo
-from factors.pvgo import V, X
+from factors.pvgo import B, V, X
 from islam_gtsam.backend.problem import PVGOProblem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
@@ -28,7 +45,22 @@ from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger(__name__)
 
-KINDS = ("vo", "imu_rot", "tv", "dv", "loop", "prior")
+KINDS = ("vo", "imu_rot", "tv", "dv", "loop", "prior", "bias")
+# EuRoC's ADIS16448 datasheet densities (gyro rad/s/sqrt(Hz), accel m/s^2/sqrt(Hz)): the scale of the
+# bias prior under weights when the problem does not carry its IMU's densities
+DEFAULT_IMU_NOISE_DENSITY = np.array([1.6968e-4, 2.0e-3])
+
+
+def bias_enabled(problem: PVGOProblem, cfg: BackendConfig) -> bool:
+    """Whether the graph has bias states: imu_bias 'estimate' and the problem carries bias Jacobians."""
+    if cfg.imu_bias not in ("none", "estimate"):
+        raise IslamError(f"unknown backend.imu_bias '{cfg.imu_bias}'; choose none or estimate")
+    if cfg.imu_bias == "none":
+        return False
+    if problem.bias_jac is None:
+        log.info("backend.imu_bias is 'estimate' but the problem carries no bias Jacobians: no bias states")
+        return False
+    return True
 
 
 @dataclass
@@ -38,15 +70,18 @@ class FactorIndex:
     Attributes:
         kinds: per factor slot, one of KINDS.
         frames: per slot (i, j), the frames it links (priors: (k, k)).
-        measurement: per slot, the index of its measurement: the pair k for vo/imu_rot/tv/dv,
-            the position in problem.loops for loop, 0 (pose) or 1 (velocity) for prior.
+        measurement: per slot, the index of its measurement: the pair k for vo/imu_rot/tv/dv/bias
+            (the random walk B(k) -> B(k+1)), the position in problem.loops for loop, 0 (pose),
+            1 (velocity) or 2 (bias) for prior.
         models: per slot, the noise model the factor was built with.
+        has_bias: whether the graph has bias states B(k) (its IMU constraints are the bias-aware ones).
     """
 
     kinds: list[str] = field(default_factory=list)
     frames: list[tuple[int, int]] = field(default_factory=list)
     measurement: list[int] = field(default_factory=list)
     models: list[gtsam.noiseModel.Base] = field(default_factory=list)
+    has_bias: bool = False
 
     def append(self, kind: str, i: int, j: int, m: int, model: gtsam.noiseModel.Base) -> None:
         self.kinds.append(kind)
@@ -126,6 +161,11 @@ class NoiseModels:
         }
         self._loop_iso = (noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k)
                           if self._iso["vo"] is not None else None)
+        self._iso3_rot = noise.isotropic(cfg.w_imu_rot, 3) if cfg.w_imu_rot > 0 else None
+        for name in ("bias_prior_sigma_gyro", "bias_prior_sigma_acc", "bias_random_walk_gyro", "bias_random_walk_acc"):
+            val = getattr(cfg, name)
+            if not np.isfinite(val) or val <= 0:
+                raise IslamError(f"backend.{name} must be a positive finite number, got {val!r}")
 
     def enabled(self, kind: str) -> bool:
         """A kind with weight 0 is left out of the graph (unless covariances are given for it)."""
@@ -171,6 +211,33 @@ class NoiseModels:
             return self._world_block(k, slice(6, 9), "dv")
         return self._iso["dv"]
 
+    def imu_rot3(self, k: int) -> gtsam.noiseModel.Base:
+        """3-D model of the bias-aware C_IMU^R (a CustomFactor with a 3-D residual)."""
+        if self.cov_imu is not None:
+            return noise.gaussian(self.cov_imu[k][:3, :3], f"frame {k} factor imu_rot")
+        return self._iso3_rot
+
+    def bias_walk(self, k: int) -> gtsam.noiseModel.Base:
+        """Random walk B(k) -> B(k+1): sigma = density sqrt(dt_k), [acc, gyro]."""
+        c = self.cfg
+        sq = math.sqrt(float(self.problem.dt_s[k]))
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array([c.bias_random_walk_acc * sq] * 3
+                                                         + [c.bias_random_walk_gyro * sq] * 3))
+
+    def bias_prior(self) -> gtsam.noiseModel.Base:
+        """The weak prior on B(0) (module doc: physical with covariances, scaled like the IMU terms with weights)."""
+        c = self.cfg
+        sig_g, sig_a = c.bias_prior_sigma_gyro, c.bias_prior_sigma_acc
+        if self.cov_imu is None:
+            dens = (np.asarray(self.problem.imu_noise_density, dtype=np.float64)
+                    if self.problem.imu_noise_density is not None else DEFAULT_IMU_NOISE_DENSITY)
+            sq = math.sqrt(float(np.median(self.problem.dt_s)))
+            if c.w_imu_rot > 0:
+                sig_g *= (1.0 / c.w_imu_rot) / (dens[0] * sq)
+            if c.w_dv > 0:
+                sig_a *= (1.0 / c.w_dv) / (dens[1] * sq)
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array([sig_a] * 3 + [sig_g] * 3))
+
     def prior_pose(self) -> gtsam.noiseModel.Base:
         c = self.cfg
         return gtsam.noiseModel.Diagonal.Sigmas(np.array([c.prior_sigma_rot] * 3 + [c.prior_sigma_pos_m] * 3))
@@ -182,32 +249,47 @@ class NoiseModels:
 # ---------------------------------------------------------------- factors
 def add_pair_factors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
                      cfg: BackendConfig, models: NoiseModels, k: int) -> None:
-    """Append the factors of frame pair k (k -> k+1) to `graph` and `index`."""
+    """Append the factors of frame pair k (k -> k+1) to `graph` and `index` (with bias states when
+    index.has_bias: the bias-aware IMU constraints and the random walk B(k) -> B(k+1))."""
     consts = models.consts
     vo_ok = problem.vo_valid is None or bool(problem.vo_valid[k])
+    J = problem.bias_jac[k] if index.has_bias else None
+    R_ref = None if cfg.imu_frame == "graph" else consts.R_world_body_dr[k]
     if vo_ok and models.enabled("vo"):
         m = models.vo(k)
         graph.add(pvgo.vo_factor(k, k + 1, problem.T_vo[k], m))
         index.append("vo", k, k + 1, k, m)
     if models.enabled("imu_rot"):
-        m = models.imu_rot(k)
-        graph.add(pvgo.imu_rot_factor(k, problem.dR_imu[k], m))
+        if J is None:
+            m = models.imu_rot(k)
+            graph.add(pvgo.imu_rot_factor(k, problem.dR_imu[k], m))
+        else:
+            m = models.imu_rot3(k)
+            graph.add(pvgo.imu_rot_bias_factor(k, problem.dR_imu[k], J, m))
         index.append("imu_rot", k, k + 1, k, m)
     dt = float(problem.dt_s[k])
     if models.enabled("tv"):
         m = models.tv(k)
-        if cfg.imu_frame == "graph":
+        if J is not None:
+            graph.add(pvgo.tv_factor(k, dt, problem.dp_imu[k], problem.gravity_world, m, R_ref, J))
+        elif cfg.imu_frame == "graph":
             graph.add(pvgo.tv_graph_factor(k, dt, problem.dp_imu[k], problem.gravity_world, m))
         else:
             graph.add(pvgo.tv_dead_reckoning_factor(k, dt, consts.dp_world[k], m))
         index.append("tv", k, k + 1, k, m)
     if models.enabled("dv"):
         m = models.dv(k)
-        if cfg.imu_frame == "graph":
+        if J is not None:
+            graph.add(pvgo.dv_factor(k, dt, problem.dv_imu[k], problem.gravity_world, m, R_ref, J))
+        elif cfg.imu_frame == "graph":
             graph.add(pvgo.dv_graph_factor(k, dt, problem.dv_imu[k], problem.gravity_world, m))
         else:
             graph.add(pvgo.dv_dead_reckoning_factor(k, consts.dv_world[k], m))
         index.append("dv", k, k + 1, k, m)
+    if index.has_bias:
+        m = models.bias_walk(k)
+        graph.add(pvgo.bias_between_factor(k, m))
+        index.append("bias", k, k + 1, k, m)
 
 
 def add_loop_factor(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
@@ -230,6 +312,14 @@ def add_priors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: No
         m = models.prior_vel()
         graph.add(gtsam.PriorFactorPoint3(V(k), np.asarray(v_world, dtype=np.float64).copy(), m))
         index.append("prior", k, k, 1, m)
+
+
+def add_bias_prior(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: NoiseModels, k: int,
+                   bias: np.ndarray | None = None) -> None:
+    """The weak prior on B(k) (at `bias` [6], default zero: the preintegration's own biases)."""
+    m = models.bias_prior()
+    graph.add(pvgo.bias_prior_factor(k, np.zeros(6) if bias is None else bias, m))
+    index.append("prior", k, k, 2, m)
 
 
 # ---------------------------------------------------------------- initial values
@@ -288,11 +378,15 @@ def initial_states(problem: PVGOProblem, cfg: BackendConfig) -> tuple[np.ndarray
     return T, v
 
 
-def insert_states(values: gtsam.Values, T: np.ndarray, v: np.ndarray, frames: range | None = None) -> None:
-    """Insert X(k), V(k) for k in frames (default all) from [N, 4, 4] and [N, 3]."""
+def insert_states(values: gtsam.Values, T: np.ndarray, v: np.ndarray, frames: range | None = None,
+                  bias: np.ndarray | None = None) -> None:
+    """Insert X(k), V(k) (and B(k) when bias [N, 6] is given) for k in frames (default all) from
+    [N, 4, 4] and [N, 3]."""
     for k in frames if frames is not None else range(T.shape[0]):
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T[k, :3, :3]), T[k, :3, 3].copy()))
         values.insert(V(k), np.asarray(v[k], dtype=np.float64).copy())
+        if bias is not None:
+            values.insert(B(k), gtsam.imuBias.ConstantBias(bias[k, :3].copy(), bias[k, 3:].copy()))
 
 
 def extract_states(values: gtsam.Values, frames: range) -> tuple[np.ndarray, np.ndarray]:
@@ -300,6 +394,13 @@ def extract_states(values: gtsam.Values, frames: range) -> tuple[np.ndarray, np.
     T = np.stack([values.atPose3(X(k)).matrix() for k in frames])
     v = np.stack([np.asarray(values.atPoint3(V(k)), dtype=np.float64) for k in frames])
     return T, v
+
+
+def extract_biases(values: gtsam.Values, frames: range) -> np.ndarray | None:
+    """B(k) of `frames` [M, 6] ([acc, gyro]), or None when the Values has no bias states."""
+    if len(frames) == 0 or not values.exists(B(frames[0])):
+        return None
+    return np.stack([values.atConstantBias(B(k)).vector() for k in frames])
 
 
 # ---------------------------------------------------------------- the whole graph
@@ -316,8 +417,10 @@ def build_graph(problem: PVGOProblem, cfg: BackendConfig, *, validate: bool = Tr
         validate_problem(problem)
     models = NoiseModels(problem, cfg, imu_constants(problem))
     graph = gtsam.NonlinearFactorGraph()
-    index = FactorIndex()
+    index = FactorIndex(has_bias=bias_enabled(problem, cfg))
     add_priors(graph, index, models, 0, problem.T_world_body0, problem.v_world0)
+    if index.has_bias:
+        add_bias_prior(graph, index, models, 0)
     for k in range(problem.num_frames - 1):
         add_pair_factors(graph, index, problem, cfg, models, k)
     if models.enabled("loop"):
@@ -325,7 +428,7 @@ def build_graph(problem: PVGOProblem, cfg: BackendConfig, *, validate: bool = Tr
             add_loop_factor(graph, index, problem, models, n)
     T0, v0 = initial_states(problem, cfg)
     values = gtsam.Values()
-    insert_states(values, T0, v0)
+    insert_states(values, T0, v0, bias=np.zeros((problem.num_frames, 6)) if index.has_bias else None)
     if validate:
         check_graph(graph, values)
     return graph, values, index

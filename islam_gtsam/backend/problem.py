@@ -43,6 +43,12 @@ class PVGOProblem:
         cov_imu: [N-1, 9, 9] preintegration covariances [dR, dp, dv] or None.
         vo_valid: [N-1] bool; False drops the VO edge of that pair (IMU-only edge).
         loops: loop edges.
+        bias_jac: [N-1, 9, 6] first-order bias Jacobians of the deltas, rows [dR (right
+            perturbation), dp, dv] in body frame k, columns [b_acc, b_gyro] (gtsam ConstantBias order;
+            frontend/preintegration.py), or None: backend.imu_bias 'estimate' needs them.
+        imu_noise_density: [2] white-noise densities [gyro rad/s/sqrt(Hz), accel m/s^2/sqrt(Hz)] of
+            the IMU, or None (EuRoC's datasheet values): with weights they set the scale of the bias
+            prior against the weighted IMU terms (backend/graph.py, NoiseModels).
     """
 
     dt_s: np.ndarray
@@ -58,6 +64,8 @@ class PVGOProblem:
     cov_imu: np.ndarray | None = None
     vo_valid: np.ndarray | None = None
     loops: list[LoopEdge] = field(default_factory=list)
+    bias_jac: np.ndarray | None = None
+    imu_noise_density: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -71,6 +79,8 @@ class PVGOResult:
     Attributes:
         T_world_body: [N, 4, 4] optimized poses.
         v_world: [N, 3] optimized velocities.
+        bias: [N, 6] optimized IMU biases ([acc, gyro], relative to the biases the preintegration
+            used) with backend.imu_bias 'estimate', else None.
         cost: final L (= 2 * graph.error()).
         cost_initial: L at the initial values.
         residual_norms: {'vo', 'dv', 'imu_rot', 'tv', 'loop', 'prior'} -> sum of squared whitened residuals.
@@ -91,3 +101,4 @@ class PVGOResult:
     time_s: float
     solver: str
     info: dict = field(default_factory=dict)
+    bias: np.ndarray | None = None

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors.pvgo import V, X
+from factors.pvgo import B, V, X
 from islam_gtsam.backend import graph as G
 from islam_gtsam.backend.batched import GraphObjective, PVGOObjective
 from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
@@ -171,14 +171,33 @@ def _result(problem: PVGOProblem, cfg: BackendConfig, graph: gtsam.NonlinearFact
             values: gtsam.Values, cost_initial: float, iterations: int, converged: bool, t0: float,
             solver: str, info: dict) -> PVGOResult:
     T, v = G.extract_states(values, range(problem.num_frames))
-    sums = index.residual_sums(graph, values)
-    cost = 2.0 * graph.error(values)
+    bias = G.extract_biases(values, range(problem.num_frames)) if index.has_bias else None
+    sums = _residual_sums(graph, index, problem, cfg, values)
+    cost = sum(sums.values())
     if not converged:
         log.warning("PVGO %s solve did not converge (%s); cost %.6g -> %.6g", solver, info.get("reason", "?"),
                     cost_initial, cost)
     return PVGOResult(T_world_body=T, v_world=v, cost=cost, cost_initial=cost_initial, residual_norms=sums,
                       iterations=iterations, converged=converged, time_s=time.perf_counter() - t0,
-                      solver=solver, info=info)
+                      solver=solver, info=info, bias=bias)
+
+
+def _residual_sums(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, problem: PVGOProblem,
+                   cfg: BackendConfig, values: gtsam.Values) -> dict[str, float]:
+    """index.residual_sums, with the custom IMU terms evaluated in batch (the same numbers; one Python
+    callback per custom factor would cost ~0.1-0.3 ms each)."""
+    from islam_gtsam.backend.batched import BatchedImuTerms, custom_kinds
+
+    custom = set(custom_kinds(cfg.imu_frame, index.has_bias))
+    sums = dict.fromkeys(G.KINDS, 0.0)
+    for slot, kind in enumerate(index.kinds):
+        if kind not in custom:
+            sums[kind] += 2.0 * graph.at(slot).error(values)
+    frames = np.arange(problem.num_frames)
+    terms = BatchedImuTerms(problem, cfg.imu_frame, G.imu_constants(problem), index, frames)
+    for term, rw, _ in terms.residuals(values):
+        sums[term.kind] += float(np.sum(rw * rw))
+    return sums
 
 
 def solve_lm(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
@@ -217,23 +236,27 @@ class _LinearizedCustomTerms:
     into iSAM2 (remove + add), as iSAM2 does for its own factors.
     """
 
-    def __init__(self, problem: PVGOProblem, cfg: BackendConfig, consts: G.ImuConstants):
-        from islam_gtsam.backend.batched import CUSTOM_KINDS, TermConstants
+    def __init__(self, problem: PVGOProblem, cfg: BackendConfig, consts: G.ImuConstants, has_bias: bool = False):
+        from islam_gtsam.backend.batched import TermConstants, custom_kinds
 
-        self.kinds = CUSTOM_KINDS[cfg.imu_frame]
+        self.has_bias = bool(has_bias)
+        self.kinds = custom_kinds(cfg.imu_frame, self.has_bias)
         self.threshold, self.skip = cfg.isam2_relinearize_threshold, max(1, cfg.isam2_relinearize_skip)
-        self.consts = TermConstants.of(problem, cfg.imu_frame, consts)
+        self.consts = TermConstants.of(problem, cfg.imu_frame, consts, self.has_bias)
         n = problem.num_frames
         self.lin_R, self.lin_t, self.lin_v = np.zeros((n, 3, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        self.lin_b = np.zeros((n, 6))
         self.W = {kind: np.zeros((n - 1, 3, 3)) for kind in self.kinds}
         self.present = {kind: np.zeros(n - 1, dtype=bool) for kind in self.kinds}
         self.isam_index = {kind: np.full(n - 1, -1, dtype=np.int64) for kind in self.kinds}
         self._w_cache: dict[int, np.ndarray] = {}
         self.num_frames_in = 0
 
-    def set_frame(self, k: int, T: np.ndarray, v: np.ndarray) -> None:
+    def set_frame(self, k: int, T: np.ndarray, v: np.ndarray, b: np.ndarray | None = None) -> None:
         """Linearization point of a new frame k: its prediction."""
         self.lin_R[k], self.lin_t[k], self.lin_v[k] = T[:3, :3], T[:3, 3], v
+        if b is not None:
+            self.lin_b[k] = b
         self.num_frames_in = k + 1
 
     def split(self, new: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
@@ -267,10 +290,16 @@ class _LinearizedCustomTerms:
         # (a rotation beyond 90 degrees, trace < 1, always triggers).
         w = 0.5 * np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0], dR[:, 1, 0] - dR[:, 0, 1]], -1)
         dt = np.einsum("kba,kb->ka", self.lin_R[:n], t - self.lin_t[:n])
-        delta = np.maximum.reduce([np.abs(w).max(1), np.abs(dt).max(1), np.abs(v - self.lin_v[:n]).max(1),
-                                   np.where(np.einsum("kii->k", dR) < 1.0, np.inf, 0.0)])
+        parts = [np.abs(w).max(1), np.abs(dt).max(1), np.abs(v - self.lin_v[:n]).max(1),
+                 np.where(np.einsum("kii->k", dR) < 1.0, np.inf, 0.0)]
+        if self.has_bias:
+            b = np.stack([estimate.atConstantBias(B(k)).vector() for k in range(n)])
+            parts.append(np.abs(b - self.lin_b[:n]).max(1))
+        delta = np.maximum.reduce(parts)
         moved = np.flatnonzero(delta > self.threshold)
         self.lin_R[moved], self.lin_t[moved], self.lin_v[moved] = R[moved], t[moved], v[moved]
+        if self.has_bias:
+            self.lin_b[moved] = b[moved]
         return moved
 
     def terms_touching(self, frames: np.ndarray) -> list[tuple[str, int]]:
@@ -282,9 +311,22 @@ class _LinearizedCustomTerms:
             out += [(kind, int(k)) for k in p[self.present[kind][p] & (self.isam_index[kind][p] >= 0)]]
         return out
 
+    def _lin_value(self, values: gtsam.Values, key: int) -> None:
+        sym = gtsam.Symbol(key)
+        k = int(sym.index())
+        c = chr(sym.chr())
+        if c == "x":
+            values.insert(key, gtsam.Pose3(gtsam.Rot3(self.lin_R[k]), self.lin_t[k].copy()))
+        elif c == "v":
+            values.insert(key, self.lin_v[k].copy())
+        else:
+            values.insert(key, gtsam.imuBias.ConstantBias(self.lin_b[k, :3].copy(), self.lin_b[k, 3:].copy()))
+
     def linear_factors(self, terms: list[tuple[str, int]]) -> tuple[gtsam.NonlinearFactorGraph, list]:
         """(LinearContainerFactors of `terms` at the current linearization points, their (kind, k) order)."""
-        from islam_gtsam.backend.batched import evaluate_terms
+        from functools import partial
+
+        from islam_gtsam.backend.batched import _lookup_error, evaluate_terms, term_keys
 
         graph = gtsam.NonlinearFactorGraph()
         emitted = []
@@ -293,18 +335,19 @@ class _LinearizedCustomTerms:
             ks = np.array([k for kd, k in terms if kd == kind], dtype=np.int64)
             if ks.size == 0:
                 continue
-            rw, (A1, A2, A3) = evaluate_terms(self.consts, kind, ks, self.W[kind][ks], self.lin_R, self.lin_t,
-                                              self.lin_v, ks, ks + 1, True)
+            rw, blocks = evaluate_terms(self.consts, kind, ks, self.W[kind][ks], self.lin_R, self.lin_t,
+                                        self.lin_v, ks, ks + 1, True, self.lin_b if self.has_bias else None)
+            buf = {kind: (rw, blocks)}
             for n, k in enumerate(ks.tolist()):
+                keys = term_keys(kind, k, self.has_bias)
                 lin = gtsam.Values()
-                lin.insert(X(k), gtsam.Pose3(gtsam.Rot3(self.lin_R[k]), self.lin_t[k].copy()))
-                lin.insert(V(k), self.lin_v[k].copy())
-                if kind == "tv":
-                    lin.insert(X(k + 1), gtsam.Pose3(gtsam.Rot3(self.lin_R[k + 1]), self.lin_t[k + 1].copy()))
-                    jf = gtsam.JacobianFactor(X(k), A1[n], X(k + 1), A2[n], V(k), A3[n], -rw[n], unit)
-                else:
-                    lin.insert(V(k + 1), self.lin_v[k + 1].copy())
-                    jf = gtsam.JacobianFactor(X(k), A1[n], V(k), A2[n], V(k + 1), A3[n], -rw[n], unit)
+                for key in keys:
+                    self._lin_value(lin, key)
+                if len(keys) == 3:
+                    jf = gtsam.JacobianFactor(keys[0], blocks[0][n], keys[1], blocks[1][n], keys[2], blocks[2][n],
+                                              -rw[n], unit)
+                else:  # four keys: no such JacobianFactor constructor in Python; linearize a lookup proxy
+                    jf = gtsam.CustomFactor(unit, list(keys), partial(_lookup_error, buf, kind, n)).linearize(lin)
                 graph.add(gtsam.LinearContainerFactor(jf, lin))
                 emitted.append((kind, k))
         return graph, emitted
@@ -349,16 +392,17 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     validate_problem(problem)
     models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
     full_graph = gtsam.NonlinearFactorGraph()
-    index = G.FactorIndex()
+    index = G.FactorIndex(has_bias=G.bias_enabled(problem, cfg))
     loops_at: dict[int, list[int]] = {}
     if models.enabled("loop"):
         for n, e in enumerate(problem.loops):
             loops_at.setdefault(max(e.i, e.j), []).append(n)
     isam = gtsam.ISAM2(_isam2_params(cfg))
-    terms = _LinearizedCustomTerms(problem, cfg, models.consts)
+    terms = _LinearizedCustomTerms(problem, cfg, models.consts, index.has_bias)
     latencies = np.empty(problem.num_frames)
     T_prev = np.asarray(problem.T_world_body0, dtype=np.float64)
     v_prev = G.initial_velocity0(problem)
+    b_prev = np.zeros(6) if index.has_bias else None
     init_all = []
     k = 0
     try:
@@ -368,6 +412,8 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
             if k == 0:
                 T_pred, v_pred = T_prev, v_prev
                 G.add_priors(new, index, models, 0, T_pred, problem.v_world0)
+                if index.has_bias:
+                    G.add_bias_prior(new, index, models, 0)
                 _add_weak_velocity0(new, index, problem, v_pred)
             else:
                 G.add_pair_factors(new, index, problem, cfg, models, k - 1)
@@ -381,10 +427,12 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
             refresh = []
             if k > 0 and k % terms.skip == 0:
                 refresh = terms.terms_touching(terms.moved_frames(isam.calculateEstimate()))
-            terms.set_frame(k, T_pred, v_pred)
-            terms.update(isam, builtin, _values_for_frame(k, T_pred, v_pred), new_terms, refresh)
+            terms.set_frame(k, T_pred, v_pred, b_prev)
+            terms.update(isam, builtin, _values_for_frame(k, T_pred, v_pred, b_prev), new_terms, refresh)
             T_prev = isam.calculateEstimatePose3(X(k)).matrix()
             v_prev = np.asarray(isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
+            if index.has_bias:  # the next frame's bias starts at this one's estimate (a random walk)
+                b_prev = isam.calculateEstimateConstantBias(B(k)).vector()
             latencies[k] = time.perf_counter() - t
         # Settle: relinearize every moved term at the final estimate until the cost stops changing.
         objective = PVGOObjective(full_graph, index, problem, cfg.imu_frame, models.consts,
@@ -410,7 +458,8 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     gn_decrease = _gauss_newton_decrease(full_graph, index, problem, cfg, estimate, error)
     converged = gn_decrease < cfg.isam2_tolerance
     init_values = gtsam.Values()
-    G.insert_states(init_values, np.stack([a for a, _ in init_all]), np.stack([b for _, b in init_all]))
+    G.insert_states(init_values, np.stack([a for a, _ in init_all]), np.stack([b for _, b in init_all]),
+                    bias=np.zeros((problem.num_frames, 6)) if index.has_bias else None)
     cost_initial = 2.0 * objective.error(init_values)
     info = {"reason": (f"a Gauss-Newton step would lower the cost by {gn_decrease:.1e} (relative); "
                        f"tolerance {cfg.isam2_tolerance:.0e}"), "gauss_newton_relative_decrease": gn_decrease,
@@ -430,10 +479,12 @@ def _gauss_newton_decrease(graph: gtsam.NonlinearFactorGraph, index: G.FactorInd
     return max(0.0, error - gfg.error(delta)) / max(error, 1e-300)
 
 
-def _values_for_frame(k: int, T: np.ndarray, v: np.ndarray) -> gtsam.Values:
+def _values_for_frame(k: int, T: np.ndarray, v: np.ndarray, b: np.ndarray | None = None) -> gtsam.Values:
     values = gtsam.Values()
     values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
     values.insert(V(k), np.asarray(v, dtype=np.float64).copy())
+    if b is not None:
+        values.insert(B(k), gtsam.imuBias.ConstantBias(b[:3].copy(), b[3:].copy()))
     return values
 
 
@@ -462,6 +513,8 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     v = np.empty((n, 3))
     T_init, v_init = G.initial_states(problem, cfg)
     T[0], v[0] = T_init[0], v_init[0]
+    has_bias = G.bias_enabled(problem, cfg)
+    bias = np.zeros((n, 6)) if has_bias else None
     used_loops = [ln for ln, e in enumerate(problem.loops)
                   if any(min(e.i, e.j) >= w.start and max(e.i, e.j) < w.stop for w in windows)]
     dropped = len(problem.loops) - len(used_loops)
@@ -472,9 +525,11 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     iterations, all_converged, reasons = 0, True, []
     for w_idx, w in enumerate(windows):
         graph = gtsam.NonlinearFactorGraph()
-        index = G.FactorIndex()
+        index = G.FactorIndex(has_bias=has_bias)
         v_anchor = problem.v_world0 if w_idx == 0 else v[w.start]
         G.add_priors(graph, index, models, w.start, T[w.start], v_anchor)
+        if has_bias:  # the weak prior, at the previous window's estimate after the first window
+            G.add_bias_prior(graph, index, models, w.start, bias[w.start])
         for k in range(w.start, w.stop - 1):
             G.add_pair_factors(graph, index, problem, cfg, models, k)
         if models.enabled("loop"):
@@ -490,6 +545,8 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
         for i, k in enumerate(w):
             values.insert(X(k), gtsam.Pose3(gtsam.Rot3(Tw[i, :3, :3]), Tw[i, :3, 3].copy()))
             values.insert(V(k), vw[i].copy())
+            if has_bias:
+                values.insert(B(k), gtsam.imuBias.ConstantBias(bias[w.start, :3].copy(), bias[w.start, 3:].copy()))
         objective = PVGOObjective(graph, index, problem, cfg.imu_frame, models.consts, np.arange(w.start, w.stop))
         optimized, stats = levenberg_marquardt(graph, values, params, check=True, objective=objective)
         iterations += stats.iterations
@@ -497,10 +554,12 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
             all_converged = False
             reasons.append(f"window {w_idx}: {stats.reason}")
         T[w.start:w.stop], v[w.start:w.stop] = G.extract_states(optimized, w)
+        if has_bias:
+            bias[w.start:w.stop] = G.extract_biases(optimized, w)
     full_graph, init_values, full_index = G.build_graph(problem, cfg, validate=False)
     cost_initial = 2.0 * full_graph.error(init_values)
     solution = gtsam.Values()
-    G.insert_states(solution, T, v)
+    G.insert_states(solution, T, v, bias=bias)
     info = {"reason": "; ".join(reasons) if reasons else "every window converged", "windows": len(windows),
             "loops_dropped": dropped}
     return _result(problem, cfg, full_graph, full_index, solution, cost_initial, iterations, all_converged, t0,

@@ -129,6 +129,11 @@ class Preintegrated:
         cov: [K, 9, 9] covariance [phi, dp, dv] in the frame-k convention (module docstring), or None.
         dt_s: [K] interval durations.
         valid: [K] bool, IMU covers the interval without gaps and the numbers are finite.
+        bias_jac: [K, 9, 6] first-order bias Jacobians d[phi, dp, dv] / d[b_acc, b_gyro] (rows in the
+            frame-k convention of `cov`, columns in gtsam.imuBias.ConstantBias order): the deltas of
+            biases b_hat + db (b_hat = the biases the samples were corrected with) are
+            dR Exp(J_R^g db_g), dp + J_p^a db_a + J_p^g db_g, dv + J_v^a db_a + J_v^g db_g
+            (Forster et al. 2017, eqs. 44; J_R^a = 0).
     """
 
     dR: torch.Tensor
@@ -137,6 +142,7 @@ class Preintegrated:
     cov: torch.Tensor | None
     dt_s: torch.Tensor
     valid: torch.Tensor
+    bias_jac: torch.Tensor | None = None
 
 
 def _per_sample(x: torch.Tensor | np.ndarray | None, M: int, like: torch.Tensor, name: str) -> torch.Tensor:
@@ -195,7 +201,7 @@ def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: tor
         log.warning("preintegration: %d of %d intervals flagged (IMU gap, not covered or non-finite)",
                     int((~valid).sum()), len(valid))
     dt_s = torch.as_tensor(grid.interval_dt_s, dtype=gyro.dtype, device=gyro.device)
-    return Preintegrated(out[0], out[1], out[2], out[3] if with_cov else None, dt_s, valid)
+    return Preintegrated(out[0], out[1], out[2], out[3] if with_cov else None, dt_s, valid, out[4])
 
 
 def _gather(x: torch.Tensor, idx: np.ndarray, w: np.ndarray | None = None) -> torch.Tensor:
@@ -228,26 +234,44 @@ def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gpsd: t
     p = torch.zeros((K, 3), dtype=dtype, device=device)
     v = torch.zeros((K, 3), dtype=dtype, device=device)
     cov = torch.zeros((K, 9, 9), dtype=dtype, device=device)
+    # bias Jacobians (module doc of Preintegrated.bias_jac): J_R = dphi/db_g, J_pa, J_pg, J_va, J_vg
+    zero3 = torch.zeros((K, 3, 3), dtype=dtype, device=device)
+    J_R, J_pa, J_pg, J_va, J_vg = zero3, zero3, zero3, zero3, zero3
     for j in range(S):
         dt = dt_all[:, j, None]
         w_mid = 0.5 * (w0[:, j] + w1[:, j])
         E = so3_exp(w_mid * dt)
         R_next = R @ E
+        dt3 = dt[..., None]
+        # R(b) = R_hat Exp(J_R db_g); one step: J_R+ = E^T J_R - Jr(w dt) dt
+        J_R_next = E.transpose(-1, -2) @ J_R - so3_right_jacobian(w_mid * dt) * dt3
         # body-frame-k acceleration over the segment: rotated at the start (Euler, as gtsam),
         # or the mean of both ends, each rotated by its own orientation (midpoint)
         if scheme == "euler":
             a_k = (R @ a0[:, j, :, None])[..., 0]
+            A_a = -R  # d a_k / d b_a
+            A_g = -R @ hat(a0[:, j]) @ J_R  # d(R Exp(J_R db) a) / d b_g = -R [a]x J_R
         else:
             a_k = 0.5 * ((R @ a0[:, j, :, None]) + (R_next @ a1[:, j, :, None]))[..., 0]
+            A_a = -0.5 * (R + R_next)
+            A_g = -0.5 * (R @ hat(a0[:, j]) @ J_R + R_next @ hat(a1[:, j]) @ J_R_next)
         if with_cov:
             a_body = 0.5 * (a0[:, j] + a1[:, j])
             cov = _propagate_cov(cov, E, a_body, w_mid, dt, gv[:, j], av[:, j], integration_var)
         p = p + v * dt + 0.5 * a_k * dt * dt
         v = v + a_k * dt
-        R = R_next
+        J_pa = J_pa + J_va * dt3 + 0.5 * A_a * dt3 * dt3
+        J_pg = J_pg + J_vg * dt3 + 0.5 * A_g * dt3 * dt3
+        J_va = J_va + A_a * dt3
+        J_vg = J_vg + A_g * dt3
+        R, J_R = R_next, J_R_next
     if with_cov:
         cov = _navstate_to_frame_k(cov, R)
-    return R, p, v, cov
+    bias_jac = torch.zeros((K, 9, 6), dtype=dtype, device=device)
+    bias_jac[:, 0:3, 3:6] = J_R
+    bias_jac[:, 3:6, 0:3], bias_jac[:, 3:6, 3:6] = J_pa, J_pg
+    bias_jac[:, 6:9, 0:3], bias_jac[:, 6:9, 3:6] = J_va, J_vg
+    return R, p, v, cov, bias_jac
 
 
 def _propagate_cov(cov: torch.Tensor, E: torch.Tensor, a: torch.Tensor, w: torch.Tensor, dt: torch.Tensor,

@@ -248,3 +248,58 @@ def test_covariance_matches_monte_carlo_in_frame_k():
     corr = C / np.sqrt(np.outer(np.diag(C), np.diag(C)))
     corr_mc = C_mc / np.sqrt(np.outer(np.diag(C_mc), np.diag(C_mc)))
     assert np.abs(corr - corr_mc).max() < 0.1
+
+
+def _moving_log(M=400, seed=11):
+    rng = np.random.default_rng(seed)
+    t_ns = np.cumsum(rng.integers(4_900_000, 5_100_000, M)).astype(np.int64)  # jittered 200 Hz
+    t = (t_ns - t_ns[0]) * 1e-9
+    gyro = np.column_stack([0.8 * np.sin(1.3 * t + k) for k in range(3)]) + rng.normal(0, 0.01, (M, 3))
+    acc = np.column_stack([2.0 * np.cos(0.9 * t + k) for k in range(3)]) + [0.0, 0.0, 9.81]
+    t_cam = np.linspace(t_ns[2], t_ns[-3], 9).astype(np.int64)
+    return t_ns, gyro, acc, t_cam
+
+
+@pytest.mark.parametrize("scheme", ["euler", "midpoint"])
+def test_bias_jacobians_match_central_differences(scheme):
+    """d[phi, dp, dv] / d[b_acc, b_gyro] of every interval against re-preintegrating with perturbed biases."""
+    t_ns, gyro, acc, t_cam = _moving_log()
+    b_g, b_a = np.array([0.01, -0.02, 0.015]), np.array([0.1, -0.05, 0.2])
+    base = preintegrate(t_ns, gyro, acc, t_cam, b_g, b_a, scheme=scheme)
+    J = base.bias_jac.numpy()
+    h = 1e-6
+    for col in range(6):
+        e = np.zeros(6)
+        e[col] = h
+        plus = preintegrate(t_ns, gyro, acc, t_cam, b_g + e[3:], b_a + e[:3], scheme=scheme)
+        minus = preintegrate(t_ns, gyro, acc, t_cam, b_g - e[3:], b_a - e[:3], scheme=scheme)
+        R0 = base.dR.numpy()
+        dphi = np.stack([so3_log(R0[k].T @ plus.dR[k].numpy()) - so3_log(R0[k].T @ minus.dR[k].numpy())
+                         for k in range(len(R0))]) / (2 * h)
+        ddp = (plus.dp - minus.dp).numpy() / (2 * h)
+        ddv = (plus.dv - minus.dv).numpy() / (2 * h)
+        np.testing.assert_allclose(J[:, 0:3, col], dphi, atol=1e-7)
+        np.testing.assert_allclose(J[:, 3:6, col], ddp, atol=1e-7)
+        np.testing.assert_allclose(J[:, 6:9, col], ddv, atol=1e-7)
+
+
+def test_bias_corrected_deltas_match_gtsam_predict():
+    """gtsam's PreintegratedImuMeasurements corrects its deltas to first order in the bias (its tangent
+    H matrices approximate the rotation's effect slightly differently); ours, from the same samples,
+    agree to far below the correction itself (~1e-3 m, m/s here)."""
+    t_ns, gyro, acc, t_cam = _moving_log()
+    ours = preintegrate(t_ns, gyro, acc, t_cam, scheme="euler")
+    grid = build_segments(t_ns, t_cam)
+    db = np.array([0.05, -0.03, 0.02, 0.004, -0.002, 0.003])  # [acc, gyro]
+    params = gtsam.PreintegrationParams.MakeSharedU(0.0)
+    for k in range(len(t_cam) - 1):
+        pim = gtsam.PreintegratedImuMeasurements(params, gtsam.imuBias.ConstantBias())
+        for j in np.flatnonzero(grid.dt_s[k] > 0):
+            i = grid.idx0[k, j]
+            pim.integrateMeasurement(acc[i], gyro[i], grid.dt_s[k, j])
+        pred = pim.predict(gtsam.NavState(), gtsam.imuBias.ConstantBias(db[:3], db[3:]))
+        J = ours.bias_jac[k].numpy()
+        np.testing.assert_allclose(ours.dp[k].numpy() + J[3:6] @ db, pred.position(), atol=1e-6)
+        np.testing.assert_allclose(ours.dv[k].numpy() + J[6:9] @ db, pred.velocity(), atol=1e-6)
+        R = ours.dR[k].numpy() @ gtsam.Rot3.Expmap(J[0:3] @ db).matrix()
+        assert np.linalg.norm(so3_log(R.T @ pred.attitude().matrix())) < 1e-5  # second order in db
