@@ -33,7 +33,8 @@ class ImuMeasurements:
 
     Attributes: dt_s [K]; dR [K, 3, 3] R_bk_bk+1; dp, dv [K, 3] in body frame k (no gravity);
     cov [K, 9, 9] [phi, dp, dv] in the frame-k convention of preintegration.py (R = dR Exp(phi),
-    dp, dv additive in body frame k) or None; valid [K] bool.
+    dp, dv additive in body frame k) or None; valid [K] bool; bias_jac [K, 9, 6] the deltas'
+    first-order bias Jacobians (Preintegrated.bias_jac) or None.
     """
 
     dt_s: torch.Tensor
@@ -42,23 +43,28 @@ class ImuMeasurements:
     dv: torch.Tensor
     cov: torch.Tensor | None
     valid: torch.Tensor
+    bias_jac: torch.Tensor | None = None
 
     def to_problem_arrays(self) -> dict[str, np.ndarray | None]:
         """float64 numpy arrays keyed as PVGOProblem's fields (plus 'imu_valid').
 
         Flagged intervals never carry their (possibly non-finite) numbers on: they become the
-        zero-motion delta with an uninformative covariance (INVALID_SIGMA^2 on the diagonal).
+        zero-motion delta with an uninformative covariance (INVALID_SIGMA^2 on the diagonal) and
+        zero bias Jacobians.
         """
         def np64(x: torch.Tensor | None) -> np.ndarray | None:
             return None if x is None else x.detach().cpu().double().numpy().copy()
         valid = self.valid.detach().cpu().numpy().astype(bool)
         dR, dp, dv, cov = np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov)
+        bias_jac = np64(self.bias_jac)
         bad = ~valid
         dR[bad], dp[bad], dv[bad] = np.eye(3), 0.0, 0.0
         if cov is not None:
             cov[bad] = np.eye(9) * INVALID_SIGMA**2
+        if bias_jac is not None:
+            bias_jac[bad] = 0.0
         return {"dt_s": np64(self.dt_s), "dR_imu": dR, "dp_imu": dp, "dv_imu": dv, "cov_imu": cov,
-                "imu_valid": valid}
+                "imu_valid": valid, "bias_jac": bias_jac}
 
 
 def standstill_duration_s(imu: ImuSamples, t0_ns: int, min_s: float = 0.5, max_s: float = 30.0,
@@ -156,7 +162,7 @@ class ImuFrontend:
         valid = pre.valid & self._plausible(pre) & self._samples_ok(imu, t_cam_ns)
         if not bool(valid.all()):
             log.warning("IMU: %d of %d intervals flagged as unusable", int((~valid).sum()), len(valid))
-        return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid)
+        return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid, pre.bias_jac)
 
     def _samples_ok(self, imu: ImuSamples, t_cam_ns: np.ndarray) -> torch.Tensor:
         """False for intervals holding a non-finite or out-of-range raw sample.
