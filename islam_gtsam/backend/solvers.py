@@ -437,13 +437,16 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
         # Settle: relinearize every moved term at the final estimate until the cost stops changing.
         objective = PVGOObjective(full_graph, index, problem, cfg.imu_frame, models.consts,
                                   np.arange(problem.num_frames))
-        estimate = isam.calculateEstimate()
+        # the best estimate (full back-substitution): calculateEstimate stops propagating changes below
+        # iSAM2's wildfire threshold (1e-3), far above what a bias random walk of ~1e-5 per step resolves
+        best = isam.calculateBestEstimate if index.has_bias else isam.calculateEstimate
+        estimate = best()
         error = objective.error(estimate)
         extra = 0
         for extra in range(1, cfg.isam2_final_updates + 1):
             refresh = terms.terms_touching(terms.moved_frames(estimate))
             terms.update(isam, gtsam.NonlinearFactorGraph(), gtsam.Values(), [], refresh, force=True)
-            new_estimate = isam.calculateEstimate()
+            new_estimate = best()
             new_error = objective.error(new_estimate)
             change = abs(error - new_error) / max(error, 1e-300)
             estimate, error = new_estimate, new_error

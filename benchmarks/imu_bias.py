@@ -1,0 +1,121 @@
+"""IMU bias estimation on a render with a biased IMU: backend.imu_bias none vs estimate, side by side.
+
+Runs the pipeline's front-end once on a sequence (cached: the PVGO problem is saved to
+--cache), then solves the same problem with imu_bias none / estimate (and, with --covariances,
+with the preintegration's covariances instead of the weights), and prints per variant: ATE RMSE of
+PVGO (SE(3)-aligned, as `islam-gtsam run`), the IMU-only ATE, the estimated bias (denoiser's
+correction + the back-end's bias state, mean over the sequence) against the render's true bias.
+
+    python benchmarks/imu_bias.py /work/cache/renders/euroc_MH_01_30s --cache /tmp/mh01_problem.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+
+
+def _problem(seq_path: Path, cache: Path):
+    from islam_gtsam import pipeline
+    from islam_gtsam.backend.problem import PVGOProblem
+    from islam_gtsam.config import load_config
+
+    fields = [f.name for f in dataclasses.fields(PVGOProblem) if f.name != "loops"]
+    if cache.is_file():
+        z = np.load(cache, allow_pickle=False)
+        return PVGOProblem(**{k: (z[k] if k in z.files else None) for k in fields}), z["t_ns"]
+    captured = {}
+    original = pipeline._solve
+
+    def capture(problem, cfg, notes):
+        captured.setdefault("problem", problem)
+        return original(problem, cfg, notes)
+
+    pipeline._solve = capture
+    try:
+        cfg = load_config(None, {"learning.iterations": 0, "eval.plots": False, "backend.use_covariances": True})
+        result = pipeline.run_sequence(seq_path, cfg, cache.with_suffix(".run"))
+    finally:
+        pipeline._solve = original
+    problem = captured["problem"]
+    arrays = {k: getattr(problem, k) for k in fields if getattr(problem, k) is not None}
+    np.savez(cache, t_ns=result.t_ns, **arrays)
+    return problem, result.t_ns
+
+
+def _denoiser_bias(seq_path: Path) -> np.ndarray:
+    """[6] mean correction ([acc, gyro]) the shipped denoiser subtracts over the run's IMU window."""
+    import torch
+
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+
+    seq = open_sequence(seq_path)
+    imu = seq.imu.between(int(seq.t_ns[0]) - 500_000_000, int(seq.t_ns[-1]) + 500_000_000)
+    p = load_checkpoint(Path(__file__).resolve().parents[1] / "islam_gtsam/checkpoints/imu_denoiser.pt", "imu_denoiser")
+    model = ImuDenoiser(**p["model_config"])
+    model.load_state_dict(p["state_dict"])
+    with torch.no_grad():
+        g, a, _ = denoise_sequence(model, torch.as_tensor(imu.gyro_rad_s, dtype=torch.float32),
+                                   torch.as_tensor(imu.accel_m_s2, dtype=torch.float32), 200, 20, smooth=True)
+    return np.r_[(imu.accel_m_s2 - a.double().numpy()).mean(0), (imu.gyro_rad_s - g.double().numpy()).mean(0)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sequence", type=Path)
+    ap.add_argument("--cache", type=Path, required=True, help="npz of the PVGO problem (written on the first run)")
+    ap.add_argument("--covariances", action="store_true", help="also solve with the preintegration covariances")
+    ap.add_argument("--solvers", default="lm", help="comma-separated: lm,isam2,window")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+
+    from islam_gtsam.backend.solvers import solve
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.pipeline import imu_dead_reckoning
+
+    problem, t_ns = _problem(args.sequence, args.cache)
+    seq = open_sequence(args.sequence)
+    gt = seq.groundtruth_at_frames()
+    raw = np.loadtxt(args.sequence / "mav0/state_groundtruth_estimate0/data.csv", delimiter=",", comments="#")
+    true_bias = np.r_[raw[:, 14:17].mean(0), raw[:, 11:14].mean(0)]
+    den = _denoiser_bias(args.sequence)
+    cfg = load_config()
+    rows = []
+    imu_T = imu_dead_reckoning(problem, cfg)
+    variants = [("weights", False)] + ([("covariances", True)] if args.covariances else [])
+    for solver in args.solvers.split(","):
+        for label, use_cov in variants:
+            for mode in ("none", "estimate"):
+                bcfg = dataclasses.replace(cfg.backend, imu_bias=mode, solver=solver, use_covariances=use_cov)
+                p = problem if use_cov else dataclasses.replace(problem, cov_imu=None)
+                res = solve(p, bcfg)
+                est = den + (res.bias.mean(0) if res.bias is not None else 0.0)
+                rows.append((solver, label, mode, _ate(gt, t_ns, res.T_world_body), est, res.converged, res.time_s))
+    print(f"true bias (render mean) [acc m/s^2 | gyro rad/s]: {np.array2string(true_bias, precision=4)}")
+    print(f"denoiser correction alone:                       {np.array2string(den, precision=4)}")
+    print(f"IMU-only ATE {_ate(gt, t_ns, imu_T):.3f} m")
+    print(f"{'solver':7s} {'noise':12s} {'imu_bias':9s} {'PVGO ATE m':>10s} {'|b_g err| rad/s':>15s} {'|b_a err| m/s^2':>15s}"
+          f"  estimated bias [acc | gyro]{'':14s} conv  time s")
+    for solver, label, mode, a, est, conv, t in rows:
+        err = est - true_bias
+        print(f"{solver:7s} {label:12s} {mode:9s} {a:10.4f} {np.linalg.norm(err[3:]):15.5f} {np.linalg.norm(err[:3]):15.4f}"
+              f"  {np.array2string(est, precision=4, suppress_small=True):40s} {str(conv):5s} {t:6.2f}")
+
+
+def _ate(gt, t_ns, T) -> float:
+    """ATE RMSE (m) after SE(3) alignment, as `islam-gtsam run` reports it."""
+    from islam_gtsam.evaluation.report import evaluate
+
+    report = evaluate(gt, {"est": (np.asarray(t_ns, dtype=np.int64), T)}, "se3", plots=False)
+    return float(report["estimates"]["est"]["ate_m"]["rmse"])
+
+
+if __name__ == "__main__":
+    main()
