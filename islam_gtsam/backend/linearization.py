@@ -13,6 +13,9 @@ Measurements and their perturbations (state is held fixed at P*):
 Residual signs follow DESIGN.md section 2 for every kind (for imu_frame 'dead_reckoning' the
 BetweenFactorPoint3 used for C_dv computes the negative; it is flipped here).
 For imu_rot the residual is the 3-D rotation block (the factor's zero translation rows dropped).
+With bias states (backend.imu_bias 'estimate') the residuals are the bias-aware ones of
+factors/kernels.py at the given biases; the measurements and their perturbations stay the same
+(dR Exp(delta), dp + delta, dv + delta); the random walk and bias prior have no measurement.
 """
 
 from __future__ import annotations
@@ -86,17 +89,24 @@ def _rot_meas_jacobian(Z: gtsam.Rot3, E: gtsam.Rot3) -> tuple[np.ndarray, np.nda
 
 
 def measurement_linearization(problem: PVGOProblem, cfg: BackendConfig, T_world_body: np.ndarray,
-                              v_world: np.ndarray) -> MeasurementLinearization:
+                              v_world: np.ndarray, bias: np.ndarray | None = None) -> MeasurementLinearization:
     """Linearize every factor of build_graph(problem, cfg) at the state (T_world_body [N, 4, 4],
-    v_world [N, 3]) with respect to its measurement; see the module docstring for conventions."""
+    v_world [N, 3], bias [N, 6] = PVGOResult.bias when the graph has bias states, else ignored; None
+    there means zero biases) with respect to its measurement; see the module docstring for conventions."""
+    from factors import kernels
+
     graph, _, index = G.build_graph(problem, cfg, validate=False)
+    b = None
+    if index.has_bias:
+        b = np.zeros((problem.num_frames, 6)) if bias is None else np.asarray(bias, dtype=np.float64)
+        corr = np.einsum("kab,kb->ka", problem.bias_jac, b[:-1])  # [N-1, 9]: [dphi, dp, dv] of the biases
     consts = G.imu_constants(problem)
     T = np.asarray(T_world_body, dtype=np.float64)
     v = np.asarray(v_world, dtype=np.float64)
     poses = [gtsam.Pose3(gtsam.Rot3(Tk[:3, :3]), Tk[:3, 3].copy()) for Tk in T]
     rows: dict[str, list] = {k: [] for k in ("vo", "imu_rot", "tv", "dv", "loop")}
     for slot, kind in enumerate(index.kinds):
-        if kind == "prior":
+        if kind in ("prior", "bias"):
             continue
         i, j = index.frames[slot]
         m = index.measurement[slot]
@@ -106,6 +116,12 @@ def measurement_linearization(problem: PVGOProblem, cfg: BackendConfig, T_world_
             Z = gtsam.Pose3(gtsam.Rot3(Zm[:3, :3]), Zm[:3, 3].copy())
             r, J = _pose_meas_jacobian(Z, poses[i].between(poses[j]))
             W, robust = _noise_parts(model, 6)
+        elif kind == "imu_rot" and b is not None:
+            # Z = dR E, E = Exp(J db); dR Exp(delta) E = Z Exp(E^T delta)
+            E = kernels.so3_exp(corr[m:m + 1, 0:3])[0]
+            r, J = _rot_meas_jacobian(gtsam.Rot3(problem.dR_imu[m] @ E), poses[i].rotation().between(poses[j].rotation()))
+            J = J @ E.T
+            W, robust = _noise_parts(model, 3)
         elif kind == "imu_rot":
             r, J = _rot_meas_jacobian(gtsam.Rot3(problem.dR_imu[m]), poses[i].rotation().between(poses[j].rotation()))
             W6, robust = _noise_parts(model, 6)
@@ -114,11 +130,13 @@ def measurement_linearization(problem: PVGOProblem, cfg: BackendConfig, T_world_
             R_ref = T[i, :3, :3] if cfg.imu_frame == "graph" else consts.R_world_body_dr[i]
             dt = float(problem.dt_s[m])
             g = np.asarray(problem.gravity_world, dtype=np.float64)
+            dp = problem.dp_imu[m] + (corr[m, 3:6] if b is not None else 0.0)
+            dv = problem.dv_imu[m] + (corr[m, 6:9] if b is not None else 0.0)
             if kind == "tv":
-                r = (T[j, :3, 3] - T[i, :3, 3]) - (v[i] * dt + R_ref @ problem.dp_imu[m] + 0.5 * g * dt * dt)
+                r = (T[j, :3, 3] - T[i, :3, 3]) - (v[i] * dt + R_ref @ dp + 0.5 * g * dt * dt)
                 J = -R_ref
             else:
-                r = R_ref @ problem.dv_imu[m] + g * dt - (v[j] - v[i])
+                r = R_ref @ dv + g * dt - (v[j] - v[i])
                 J = R_ref
             W, robust = _noise_parts(model, 3)
         rw = W @ r

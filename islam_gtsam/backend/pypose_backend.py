@@ -39,10 +39,10 @@ from islam_gtsam.geometry import convert
 log = logging.getLogger(__name__)
 
 # Residual groups, in the order the model returns them to pypose.optim.LM.
-RESIDUAL_KEYS = ("vo", "imu_rot", "tv", "dv", "loop", "prior_pose", "prior_vel")
+RESIDUAL_KEYS = ("vo", "imu_rot", "tv", "dv", "loop", "prior_pose", "prior_vel", "bias", "prior_bias")
 # Which PVGOResult.residual_norms entry each group adds to.
 NORM_KEYS = {"vo": "vo", "imu_rot": "imu_rot", "tv": "tv", "dv": "dv", "loop": "loop",
-             "prior_pose": "prior", "prior_vel": "prior"}
+             "prior_pose": "prior", "prior_vel": "prior", "bias": "bias", "prior_bias": "prior"}
 
 
 @dataclass
@@ -59,6 +59,7 @@ class PVGOTensors:
             first pose, as the GTSAM graph does); used by imu_frame 'dead_reckoning'.
         loop_i, loop_j: [L] long; T_loop: pypose SE3 [L, 7], T_bi_bj.
         T_prior: pypose SE3 [1, 7]; v_prior: [1, 3] or None.
+        bias_jac: [M, 9, 6] first-order bias Jacobians of the deltas (PVGOProblem.bias_jac), or None.
     """
 
     dt_s: Any
@@ -74,6 +75,7 @@ class PVGOTensors:
     T_loop: Any
     T_prior: Any
     v_prior: Any
+    bias_jac: Any = None
 
 
 @dataclass
@@ -95,6 +97,8 @@ class PVGOWeights:
     prior_vel: Any
     loop_robust: str = "none"
     loop_robust_k: float = 1.345
+    bias: Any = 1.0  # random walk B(k) -> B(k+1): [M, 6, 6] diagonal square-root information ([acc, gyro])
+    prior_bias: Any = 1.0  # weak prior on B(0): [1, 6, 6]
 
 
 # ---------------------------------------------------------------- numpy -> torch
@@ -127,6 +131,7 @@ def problem_tensors(problem: PVGOProblem, dtype: Any = None, device: str = "cpu"
         T_loop=convert.se3_lietensor_from_matrix(T_loop, dtype=dtype, device=device),
         T_prior=convert.se3_lietensor_from_matrix(problem.T_world_body0[None], dtype=dtype, device=device),
         v_prior=None if problem.v_world0 is None else t(np.asarray(problem.v_world0)[None]),
+        bias_jac=None if problem.bias_jac is None else t(problem.bias_jac),
     )
 
 
@@ -178,6 +183,12 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
             _sqrt_information(e.covariance, f"loop {e.i}-{e.j} factor loop")) for e in problem.loops]))
     common = dict(prior_pose=prior_pose, prior_vel=prior_vel, loop=loop_w,
                   loop_robust=cfg.loop_robust, loop_robust_k=cfg.loop_robust_k)
+    from islam_gtsam.backend import graph as G
+
+    if G.bias_enabled(problem, cfg):  # the graph's own noise models: one place for the bias sigmas
+        models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
+        common["bias"] = torch.diag_embed(t(np.stack([1.0 / models.bias_walk(k).sigmas() for k in range(M)])))
+        common["prior_bias"] = torch.diag_embed(t(1.0 / models.bias_prior().sigmas()[None]))
     if not cfg.use_covariances:
         return PVGOWeights(vo=float(cfg.w_vo), imu_rot=float(cfg.w_imu_rot), tv=float(cfg.w_tv),
                            dv=float(cfg.w_dv), **common)
@@ -216,17 +227,23 @@ def _whiten(r: "torch.Tensor", W: Any) -> "torch.Tensor":
 
 
 def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, weights: PVGOWeights | None,
-                         imu_frame: str = "graph") -> dict[str, "torch.Tensor"]:
+                         imu_frame: str = "graph", bias: Any = None) -> dict[str, "torch.Tensor"]:
     """The residuals of DESIGN.md section 2, whitened (unless weights is None), differentiable.
+
+    The torch twin of factors/kernels.py (tests/backend/test_pypose_backend.py checks them equal).
 
     Args:
         meas: measurement tensors (problem_tensors); may require grad.
         T_world_body: pypose SE3 [N, 7]; v_world: [N, 3].
         weights: PVGOWeights, or None for the raw residuals.
         imu_frame: 'graph' (rotate body deltas by the graph's R_k) or 'dead_reckoning' (by meas.R_dr).
+        bias: [N, 6] IMU bias states ([acc, gyro], PVGOResult.bias) or None (backend.imu_bias 'none', or a
+            problem without bias Jacobians): the IMU constraints take their bias-aware form
+            (factors/kernels.py) and the random walk and bias prior groups are added.
     Returns:
         {'vo' [K, 6], 'loop' [L, 6], 'prior_pose' [1, 6] (pypose order [tau, phi]),
-         'imu_rot' [M, 3], 'tv' [M, 3], 'dv' [M, 3], 'prior_vel' [1, 3] or [0, 3]}.
+         'imu_rot' [M, 3], 'tv' [M, 3], 'dv' [M, 3], 'prior_vel' [1, 3] or [0, 3],
+         'bias' [M, 6] or [0, 6], 'prior_bias' [1, 6] or [0, 6]}.
     """
     import pypose as pp
     import torch
@@ -250,12 +267,24 @@ def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, wei
     # translation would drop its -[t]x rotation term and LM would stall short of the minimum.
     p = T.Act(v_world.new_zeros(v_world.shape))
     k = meas.vo_index
+    dR, dp, dv = meas.dR, meas.dp, meas.dv
+    no_bias = v_world.new_zeros((0, 6))
+    r_bias, r_prior_bias = no_bias, no_bias
+    if bias is not None and meas.bias_jac is not None:
+        if bias.shape != (N, 6):
+            raise ValueError(f"bias must be [{N}, 6] ([acc, gyro]), got {tuple(bias.shape)}")
+        corr = (meas.bias_jac @ bias[:-1].unsqueeze(-1)).squeeze(-1)  # [M, 9]: [dphi, dp, dv] of db
+        dR = dR @ pp.so3(corr[:, 0:3]).Exp()
+        dp, dv = dp + corr[:, 3:6], dv + corr[:, 6:9]
+        r_bias, r_prior_bias = bias[1:] - bias[:-1], bias[:1]
     r = {
         "vo": (meas.T_vo.Inv() @ Ti[k].Inv() @ Tj[k]).Log().tensor(),
-        "imu_rot": (meas.dR.Inv() @ Ti.rotation().Inv() @ Tj.rotation()).Log().tensor(),
+        "imu_rot": (dR.Inv() @ Ti.rotation().Inv() @ Tj.rotation()).Log().tensor(),
         "tv": (p[1:] - p[:-1])
-        - (v_world[:-1] * dt + R_ref.Act(meas.dp) + 0.5 * g * dt * dt),
-        "dv": (R_ref.Act(meas.dv) + g * dt) - (v_world[1:] - v_world[:-1]),
+        - (v_world[:-1] * dt + R_ref.Act(dp) + 0.5 * g * dt * dt),
+        "dv": (R_ref.Act(dv) + g * dt) - (v_world[1:] - v_world[:-1]),
+        "bias": r_bias,
+        "prior_bias": r_prior_bias,
         "loop": (meas.T_loop.Inv() @ T[meas.loop_i].Inv() @ T[meas.loop_j]).Log().tensor()
         if meas.loop_i.numel() else v_world.new_zeros((0, 6)),
         "prior_pose": (meas.T_prior.Inv() @ T[:1]).Log().tensor(),
@@ -311,26 +340,29 @@ def dense_problem_size(problem: PVGOProblem) -> tuple[int, int, float]:
     K = M if problem.vo_valid is None else int(np.count_nonzero(problem.vo_valid))
     rows = 6 * K + 9 * M + 6 * len(problem.loops) + 6 + (3 if problem.v_world0 is not None else 0)
     cols = 7 * N + 3 * N  # pypose differentiates the 7 stored numbers of each SE3
+    if problem.bias_jac is not None:  # with bias states (an upper bound when imu_bias is 'none')
+        rows, cols = rows + 6 * M + 6, cols + 6 * N
     mb = 8.0 * (6.0 * rows * cols + cols * cols) / 1e6
     return rows, cols, mb
 
 
-def _make_model(T0: Any, v0: Any, meas: PVGOTensors, weights: PVGOWeights, imu_frame: str) -> Any:
+def _make_model(T0: Any, v0: Any, meas: PVGOTensors, weights: PVGOWeights, imu_frame: str, b0: Any = None) -> Any:
     import pypose as pp
     import torch
 
     class PVGOModule(torch.nn.Module):
-        """State P = (T_world_body, v_world); forward returns the whitened residual groups."""
+        """State P = (T_world_body, v_world[, bias]); forward returns the whitened residual groups."""
 
         def __init__(self) -> None:
             super().__init__()
             self.T_world_body = pp.Parameter(T0)
             self.v_world = torch.nn.Parameter(v0)
-            r = pvgo_residuals_torch(meas, T0, v0, weights, imu_frame)
+            self.bias = None if b0 is None else torch.nn.Parameter(b0)
+            r = pvgo_residuals_torch(meas, T0, v0, weights, imu_frame, b0)
             self.keys = tuple(k for k in RESIDUAL_KEYS if r[k].numel())
 
         def forward(self, _input: Any) -> tuple:
-            r = pvgo_residuals_torch(meas, self.T_world_body, self.v_world, weights, imu_frame)
+            r = pvgo_residuals_torch(meas, self.T_world_body, self.v_world, weights, imu_frame, self.bias)
             return tuple(r[k] for k in self.keys)
 
     return PVGOModule()
@@ -366,7 +398,10 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
     weights = problem_weights(problem, cfg, dtype=dtype, device=device)
     T0 = convert.se3_lietensor_from_matrix(np.asarray(T_init), dtype=dtype, device=device)
     v0 = torch.as_tensor(np.asarray(v_init, float), dtype=dtype, device=device)
-    model = _make_model(T0, v0, meas, weights, cfg.imu_frame)
+    from islam_gtsam.backend.graph import bias_enabled
+
+    b0 = torch.zeros((problem.num_frames, 6), dtype=dtype, device=device) if bias_enabled(problem, cfg) else None
+    model = _make_model(T0, v0, meas, weights, cfg.imu_frame, b0)
     optimizer = pp.optim.LM(model, solver=pp.optim.solver.Cholesky(), strategy=pp.optim.strategy.TrustRegion(),
                             **_kernel_arguments(model.keys, weights))
     dummy = torch.zeros(1, dtype=dtype, device=device)
@@ -386,8 +421,8 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
     elapsed = time.perf_counter() - t_start
     with torch.no_grad():
         parts = pvgo_cost_torch(pvgo_residuals_torch(meas, model.T_world_body, model.v_world, weights,
-                                                     cfg.imu_frame), weights)
-    norms = {name: 0.0 for name in ("vo", "dv", "imu_rot", "tv", "loop", "prior")}
+                                                     cfg.imu_frame, model.bias), weights)
+    norms = {name: 0.0 for name in ("vo", "dv", "imu_rot", "tv", "loop", "prior", "bias")}
     for key, val in parts.items():
         norms[NORM_KEYS[key]] += float(val)
     cost = float(sum(norms.values()))
@@ -400,12 +435,13 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
         cost=cost, cost_initial=cost_initial, residual_norms=norms, iterations=iterations,
         converged=converged, time_s=elapsed, solver="pypose-lm",
         info={"stopped_by": stop, "dense_rows": rows, "dense_cols": cols, "dense_mb": mb, "device": str(device)},
+        bias=None if model.bias is None else model.bias.detach().cpu().double().numpy().copy(),
     )
 
 
 def _cost(model: Any, meas: PVGOTensors, weights: PVGOWeights, cfg: BackendConfig) -> float:
     parts = pvgo_cost_torch(pvgo_residuals_torch(meas, model.T_world_body, model.v_world, weights,
-                                                 cfg.imu_frame), weights)
+                                                 cfg.imu_frame, model.bias), weights)
     return float(sum(parts.values()))
 
 

@@ -50,7 +50,7 @@ def whitened_residual(problem, cfg, values, kind, m):
     r = base.whiten(factor.unwhitenedError(values))
     if kind == "imu_rot":
         r = r[:3]
-    if kind == "dv" and cfg.imu_frame == "dead_reckoning":
+    if kind == "dv" and cfg.imu_frame == "dead_reckoning" and not index.has_bias:
         r = -r  # BetweenFactorPoint3's error is the negative of section 2's residual
     return r
 
@@ -135,3 +135,44 @@ def test_shapes_and_frames():
     assert lin["tv"].residual.shape == (9, 3) and lin["loop"].frames.tolist() == [[1, 8]]
     np.testing.assert_array_equal(lin["dv"].measurement, np.arange(9))
     np.testing.assert_array_equal(lin["vo"].frames[:, 1] - lin["vo"].frames[:, 0], 1)
+
+
+@pytest.mark.parametrize("imu_frame", ["graph", "dead_reckoning"])
+def test_measurement_jacobians_with_bias_states_match_numerical_derivatives(imu_frame):
+    """backend.imu_bias 'estimate': the bias-aware residuals at given biases, and their derivatives with
+    respect to the same measurements (dR, dp, dv), against central differences on the GTSAM graph."""
+    from factors.pvgo import B
+
+    problem, _, _ = make_problem(8, noise=1.0, seed=12)
+    rng = np.random.default_rng(2)
+    J = np.zeros((7, 9, 6))
+    J[:, 0:3, 3:6] = -0.1 * np.eye(3) + rng.normal(0, 0.01, (7, 3, 3))
+    J[:, 3:9, :] = rng.normal(0, 0.05, (7, 6, 6))
+    problem = dataclasses.replace(problem, bias_jac=J)
+    cfg = BackendConfig(imu_frame=imu_frame, loop_robust="none", imu_bias="estimate")
+    result = solve(problem, cfg)
+    assert result.bias is not None
+    T = np.stack([Tk @ se3_exp(rng.normal(0, 0.05, 6)) for Tk in result.T_world_body])
+    v = result.v_world + rng.normal(0, 0.05, result.v_world.shape)
+    b = result.bias + rng.normal(0, 0.05, result.bias.shape)
+    lin = measurement_linearization(problem, cfg, T, v, b)
+    values = gtsam.Values()
+    for k in range(T.shape[0]):
+        values.insert(X(k), gtsam.Pose3(T[k]))
+        values.insert(V(k), v[k].copy())
+        values.insert(B(k), gtsam.imuBias.ConstantBias(b[k, :3], b[k, 3:]))
+    h = 1e-6
+    for kind in ("imu_rot", "tv", "dv"):
+        kl = lin[kind]
+        for row in (0, len(kl.measurement) - 1):
+            m = int(kl.measurement[row])
+            np.testing.assert_allclose(kl.residual[row], whitened_residual(problem, cfg, values, kind, m), atol=1e-9)
+            J_num = np.empty((3, 3))
+            for c in range(3):
+                d = np.zeros(3)
+                d[c] = h
+                rp = whitened_residual(perturb_measurement(problem, kind, m, d), cfg, values, kind, m)
+                rm = whitened_residual(perturb_measurement(problem, kind, m, -d), cfg, values, kind, m)
+                J_num[:, c] = (rp - rm) / (2 * h)
+            np.testing.assert_allclose(kl.jacobian[row], J_num, atol=1e-6 * max(1.0, np.abs(J_num).max()),
+                                       err_msg=f"{kind} {m}")

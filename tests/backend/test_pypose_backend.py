@@ -63,6 +63,9 @@ def test_residuals_vanish_at_truth_with_exact_measurements(real_data, imu_frame)
     r, _ = _residuals(s.problem, BackendConfig(imu_frame=imu_frame), s.T_world_body, s.v_world, whiten=False)
     assert set(r) == set(PB.RESIDUAL_KEYS)
     for key, val in r.items():
+        if key in ("bias", "prior_bias"):  # no bias states in this problem (no bias Jacobians)
+            assert val.numel() == 0, key
+            continue
         assert val.numel() > 0, key
         assert val.abs().max().item() < 1e-9, key
 
@@ -208,3 +211,48 @@ def test_bad_input_and_size_bound(synth):
         PB.solve_pypose(bad, BackendConfig())
     with pytest.raises(IslamError, match="pypose_max_jacobian_mb"):
         PB.solve_pypose(synth.problem, BackendConfig(pypose_max_jacobian_mb=0.01))
+
+
+@pytest.mark.parametrize("imu_frame", ["graph", "dead_reckoning"])
+def test_bias_aware_twin_equals_the_kernels_and_the_gtsam_graph(imu_frame):
+    """With bias states the torch residuals are factors/kernels.py's (per pair, raw) and their cost is
+    2 * graph.error of the GTSAM graph with bias keys (random walk and bias prior included)."""
+    import sys
+    from pathlib import Path
+
+    from factors import kernels
+    from factors.pvgo import B
+    from islam_gtsam.backend.graph import build_graph, dead_reckoned_rotations
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_bias_backend import biased_flight
+
+    problem, _ = biased_flight(seconds=1.0, vo_noise=1e-3)
+    cfg = BackendConfig(imu_frame=imu_frame, init="vo")
+    graph, values, index = build_graph(problem, cfg)
+    rng = np.random.default_rng(3)
+    N = problem.num_frames
+    T = np.stack([values.atPose3(gtsam.symbol_shorthand.X(k)).matrix() @ se3_exp(rng.normal(0, 1e-2, 6))
+                  for k in range(N)])
+    v = np.stack([values.atPoint3(gtsam.symbol_shorthand.V(k)) for k in range(N)]) + rng.normal(0, 1e-2, (N, 3))
+    b = np.r_[[0.05, -0.02, 0.1, 0.004, -0.003, 0.002]] + rng.normal(0, 1e-3, (N, 6))
+    moved = gtsam.Values()
+    for k in range(N):
+        moved.insert(gtsam.symbol_shorthand.X(k), gtsam.Pose3(T[k]))
+        moved.insert(gtsam.symbol_shorthand.V(k), v[k])
+        moved.insert(B(k), gtsam.imuBias.ConstantBias(b[k, :3], b[k, 3:]))
+    meas = PB.problem_tensors(problem)
+    Tt = convert.se3_lietensor_from_matrix(T, dtype=torch.float64)
+    raw = PB.pvgo_residuals_torch(meas, Tt, torch.tensor(v), None, imu_frame, torch.tensor(b))
+    R_ref = None if imu_frame == "graph" else dead_reckoned_rotations(problem)[:-1]
+    J, dt = problem.bias_jac, problem.dt_s
+    ref = {"imu_rot": kernels.imu_rot(T[:-1, :3, :3], T[1:, :3, :3], problem.dR_imu, J, b[:-1]),
+           "tv": kernels.tv(T[:-1, :3, :3], T[:-1, :3, 3], T[1:, :3, :3], T[1:, :3, 3], v[:-1], dt, problem.dp_imu,
+                            problem.gravity_world, R_ref, J, b[:-1]),
+           "dv": kernels.dv(T[:-1, :3, :3], v[:-1], v[1:], dt, problem.dv_imu, problem.gravity_world, R_ref, J, b[:-1])}
+    for key, r in ref.items():
+        np.testing.assert_allclose(raw[key].detach().numpy(), r, atol=1e-10, err_msg=key)
+    weights = PB.problem_weights(problem, cfg)
+    whitened = PB.pvgo_residuals_torch(meas, Tt, torch.tensor(v), weights, imu_frame, torch.tensor(b))
+    cost = float(sum(PB.pvgo_cost_torch(whitened, weights).values()))
+    assert cost == pytest.approx(2.0 * graph.error(moved), rel=1e-9)
