@@ -110,10 +110,9 @@ class BackendConfig:
         "estimate", "IMU bias states B(k) with a random walk and bias-aware IMU constraints ('estimate'), or the "
         "paper's four-constraint graph without biases ('none'). Needs the preintegration's bias Jacobians.")
     bias_prior_sigma_gyro: float = _f(
-        0.01, "Sigma (rad/s) of the weak prior on the first gyro bias (what remains after the denoiser), physical units; "
-        "with weights, scaled as the IMU terms (backend/graph.py).")
+        0.01, "Sigma (rad/s) of the weak prior on the first gyro bias (what remains after the denoiser).")
     bias_prior_sigma_acc: float = _f(
-        0.05, "Sigma (m/s^2) of the weak prior on the first accelerometer bias (physical; scaled like the gyro's).")
+        0.05, "Sigma (m/s^2) of the weak prior on the first accelerometer bias (what remains after the denoiser).")
     bias_random_walk_gyro: float = _f(
         1.9393e-5, "Gyro bias random walk (rad/s^2/sqrt(Hz)) between consecutive bias states; EuRoC's datasheet value.")
     bias_random_walk_acc: float = _f(

@@ -598,7 +598,6 @@ def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]):
     frontend = build_imu_frontend(cfg, denoiser)
     with torch.no_grad():
         arrays = frontend.measure(imu, sequence.t_ns).to_problem_arrays()
-    arrays["noise_density"] = np.array([cfg.frontend.gyro_noise_density, cfg.frontend.accel_noise_density])
     valid = arrays["imu_valid"]
     if not valid.all():
         notes.append(f"IMU: {int((~valid).sum())} of {valid.size} intervals flagged implausible")
@@ -622,8 +621,7 @@ def build_problem(vo_meas, imu_arrays: dict[str, np.ndarray | None], gravity_wor
                        gravity_world=np.asarray(gravity_world, dtype=np.float64), T_world_body0=T_world_body0,
                        v_world0=v_world0, R_world_body_dr=dead_reckon_rotations(dR, T_world_body0[:3, :3]),
                        cov_imu=imu_arrays["cov_imu"] if use_covariances else None,
-                       vo_valid=np.asarray(vo_meas.vo_valid, dtype=bool), bias_jac=imu_arrays.get("bias_jac"),
-                       imu_noise_density=imu_arrays.get("noise_density"))
+                       vo_valid=np.asarray(vo_meas.vo_valid, dtype=bool), bias_jac=imu_arrays.get("bias_jac"))
 
 
 def chain_motions(T_world_body0: np.ndarray, T_bk_bk1: np.ndarray) -> np.ndarray:

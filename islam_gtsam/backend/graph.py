@@ -19,12 +19,14 @@ CombinedImuFactor: those put rotation, position and velocity under one 9-D noise
 the paper (and the learning's U) weighs C_IMU^R, C_txv and C_dv separately (w3, w4, w2) and keeps
 C_txv / C_dv in the world frame; with isotropic weights the two are the same cost (a rotation does
 not change an isotropic norm), which tests/factors check against ImuFactor on the same preintegrated
-measurement. The noise of the bias factors: with covariances, the physical random walk and prior;
-with weights the random walk stays physical (how fast a bias can change is a property of the
-sensor, not a weighting) and the prior's sigmas are scaled by the ratio between the weighted IMU
-terms' sigma and their physical sigma (datasheet density x sqrt(dt)), so that it weighs against
-them as the physical prior weighs against the physical terms: weak. `none` is exactly the paper's
-four-constraint graph.
+measurement. The bias factors are physical (the sensor's random walk, a prior of the size of the
+biases left after the denoiser) in both noise modes. With covariances the IMU terms are physical
+too and the bias is estimated from the data. With the paper's weights the IMU terms carry little
+information (w3 = 2 is a rotation sigma of 0.5 rad per frame pair, ~10^4 x the gyro's noise), so the
+prior holds the biases near the denoiser's estimate: measured, a prior scaled down to the weights'
+units let the bias absorb the VO's rotation drift (MH_01 render: gyro bias error 0.0004 -> 0.004 rad/s)
+and left iSAM2's bias chain numerically singular (docs/backend_gtsam.md). `none` is exactly the
+paper's four-constraint graph.
 """
 
 from __future__ import annotations
@@ -46,9 +48,6 @@ from islam_gtsam.geometry.lie import compose_chain
 log = logging.getLogger(__name__)
 
 KINDS = ("vo", "imu_rot", "tv", "dv", "loop", "prior", "bias")
-# EuRoC's ADIS16448 datasheet densities (gyro rad/s/sqrt(Hz), accel m/s^2/sqrt(Hz)): the scale of the
-# bias prior under weights when the problem does not carry its IMU's densities
-DEFAULT_IMU_NOISE_DENSITY = np.array([1.6968e-4, 2.0e-3])
 
 
 def bias_enabled(problem: PVGOProblem, cfg: BackendConfig) -> bool:
@@ -225,18 +224,9 @@ class NoiseModels:
                                                          + [c.bias_random_walk_gyro * sq] * 3))
 
     def bias_prior(self) -> gtsam.noiseModel.Base:
-        """The weak prior on B(0) (module doc: physical with covariances, scaled like the IMU terms with weights)."""
+        """The weak prior on B(0), [acc, gyro] (physical sigmas; module doc)."""
         c = self.cfg
-        sig_g, sig_a = c.bias_prior_sigma_gyro, c.bias_prior_sigma_acc
-        if self.cov_imu is None:
-            dens = (np.asarray(self.problem.imu_noise_density, dtype=np.float64)
-                    if self.problem.imu_noise_density is not None else DEFAULT_IMU_NOISE_DENSITY)
-            sq = math.sqrt(float(np.median(self.problem.dt_s)))
-            if c.w_imu_rot > 0:
-                sig_g *= (1.0 / c.w_imu_rot) / (dens[0] * sq)
-            if c.w_dv > 0:
-                sig_a *= (1.0 / c.w_dv) / (dens[1] * sq)
-        return gtsam.noiseModel.Diagonal.Sigmas(np.array([sig_a] * 3 + [sig_g] * 3))
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array([c.bias_prior_sigma_acc] * 3 + [c.bias_prior_sigma_gyro] * 3))
 
     def prior_pose(self) -> gtsam.noiseModel.Base:
         c = self.cfg

@@ -46,9 +46,6 @@ class PVGOProblem:
         bias_jac: [N-1, 9, 6] first-order bias Jacobians of the deltas, rows [dR (right
             perturbation), dp, dv] in body frame k, columns [b_acc, b_gyro] (gtsam ConstantBias order;
             frontend/preintegration.py), or None: backend.imu_bias 'estimate' needs them.
-        imu_noise_density: [2] white-noise densities [gyro rad/s/sqrt(Hz), accel m/s^2/sqrt(Hz)] of
-            the IMU, or None (EuRoC's datasheet values): with weights they set the scale of the bias
-            prior against the weighted IMU terms (backend/graph.py, NoiseModels).
     """
 
     dt_s: np.ndarray
@@ -65,7 +62,6 @@ class PVGOProblem:
     vo_valid: np.ndarray | None = None
     loops: list[LoopEdge] = field(default_factory=list)
     bias_jac: np.ndarray | None = None
-    imu_noise_density: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
