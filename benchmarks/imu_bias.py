@@ -78,6 +78,7 @@ def main() -> None:
     from islam_gtsam.backend.solvers import solve
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.errors import IslamError
     from islam_gtsam.pipeline import imu_dead_reckoning
 
     problem, t_ns = _problem(args.sequence, args.cache)
@@ -95,7 +96,11 @@ def main() -> None:
             for mode in ("none", "estimate"):
                 bcfg = dataclasses.replace(cfg.backend, imu_bias=mode, solver=solver, use_covariances=use_cov)
                 p = problem if use_cov else dataclasses.replace(problem, cov_imu=None)
-                res = solve(p, bcfg)
+                try:
+                    res = solve(p, bcfg)
+                except IslamError as exc:  # reported, not fatal: the table shows which variant failed
+                    rows.append((solver, label, mode, float("nan"), np.full(6, np.nan), f"error: {exc}"[:60], 0.0))
+                    continue
                 est = den + (res.bias.mean(0) if res.bias is not None else 0.0)
                 rows.append((solver, label, mode, _ate(gt, t_ns, res.T_world_body), est, res.converged, res.time_s))
     print(f"true bias (render mean) [acc m/s^2 | gyro rad/s]: {np.array2string(true_bias, precision=4)}")

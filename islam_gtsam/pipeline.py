@@ -704,6 +704,8 @@ def _after_learning(frontend, problem, cfg: Config, notes: list[str]):
     problem_after = to_problem(live, ProblemExtras.from_problem(problem))
     if not cfg.backend.use_covariances:
         problem_after.cov_imu = None
+    if problem_after.bias_jac is None:  # the bias Jacobians barely change with the adapted denoiser
+        problem_after.bias_jac = problem.bias_jac
     return problem_after, _solve(problem_after, cfg, notes)
 
 
