@@ -120,9 +120,9 @@ class BackendConfig:
         "estimate", "IMU bias states B(k) with a random walk and bias-aware IMU constraints ('estimate'), or the "
         "paper's four-constraint graph without biases ('none'). Needs the preintegration's bias Jacobians.")
     bias_prior_sigma_gyro: float = _f(
-        0.01, "Sigma (rad/s) of the weak prior on the first gyro bias (what remains after the denoiser).")
+        1.0, "Sigma (rad/s) of the weak prior on the first gyro bias: a gauge, not a belief (docs/imu_bias.md).")
     bias_prior_sigma_acc: float = _f(
-        0.05, "Sigma (m/s^2) of the weak prior on the first accelerometer bias (what remains after the denoiser).")
+        5.0, "Sigma (m/s^2) of the weak prior on the first accelerometer bias: a gauge (docs/imu_bias.md).")
     bias_random_walk_gyro: float = _f(
         1.9393e-5, "Gyro bias random walk (rad/s^2/sqrt(Hz)) between consecutive bias states; EuRoC's datasheet value.")
     bias_random_walk_acc: float = _f(

@@ -19,6 +19,7 @@ from typing import Literal
 import gtsam
 import numpy as np
 
+from factors import pvgo
 from factors.pvgo import B, V, X
 from islam_gtsam.backend import graph as G
 from islam_gtsam.backend.batched import GraphObjective, PVGOObjective
@@ -739,6 +740,7 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     T[0], v[0] = T_init[0], v_init[0]
     has_bias = G.bias_enabled(problem, cfg)
     bias = np.zeros((n, 6)) if has_bias else None
+    bias_model = None  # after the first window: the previous window's marginal of its last bias
     used_loops = [ln for ln, e in enumerate(problem.loops)
                   if any(min(e.i, e.j) >= w.start and max(e.i, e.j) < w.stop for w in windows)]
     dropped = len(problem.loops) - len(used_loops)
@@ -752,8 +754,12 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
         index = G.FactorIndex(has_bias=has_bias)
         v_anchor = problem.v_world0 if w_idx == 0 else v[w.start]
         G.add_priors(graph, index, models, w.start, T[w.start], v_anchor)
-        if has_bias:  # the weak prior, at the previous window's estimate after the first window
-            G.add_bias_prior(graph, index, models, w.start, bias[w.start])
+        if has_bias:  # the weak prior; later windows: the previous window's estimate and marginal covariance
+            if bias_model is None:
+                G.add_bias_prior(graph, index, models, w.start, bias[w.start])
+            else:
+                graph.add(pvgo.bias_prior_factor(w.start, bias[w.start], bias_model))
+                index.append("prior", w.start, w.start, 2, bias_model)
         for k in range(w.start, w.stop - 1):
             G.add_pair_factors(graph, index, problem, cfg, models, k)
         if models.enabled("loop"):
@@ -780,6 +786,11 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
         T[w.start:w.stop], v[w.start:w.stop] = G.extract_states(optimized, w)
         if has_bias:
             bias[w.start:w.stop] = G.extract_biases(optimized, w)
+            try:  # what this window knows about its last bias carries over (as a batch solve would)
+                cov = gtsam.Marginals(graph, optimized).marginalCovariance(B(w.stop - 1))
+                bias_model = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
+            except RuntimeError:
+                bias_model = None
     full_graph, init_values, full_index = G.build_graph(problem, cfg, validate=False)
     cost_initial = 2.0 * full_graph.error(init_values)
     solution = gtsam.Values()

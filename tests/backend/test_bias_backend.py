@@ -73,7 +73,8 @@ def _rot_err_deg(T, T_true):
 
 @pytest.mark.parametrize("solver", ["lm", "isam2", "window"])
 def test_a_small_graph_recovers_a_known_bias(solver):
-    """5 s of flight, VO with 1 mrad / 1 mm noise per frame pair: every solver finds the IMU's bias and the
+    """5 s of flight, VO with 1 mrad / 1 mm noise per frame pair (1.5e-3 rad/s of bias noise over 5 s):
+    every solver finds the IMU's bias and the
     trajectory is several times closer to the truth than without bias states."""
     problem, T_true = biased_flight(seconds=5.0, vo_noise=1e-3)
     res = solve(problem, _cfg(solver=solver, window_size=40))
@@ -81,22 +82,26 @@ def test_a_small_graph_recovers_a_known_bias(solver):
         assert res.converged
     assert res.bias is not None and res.bias.shape == (problem.num_frames, 6)
     est = res.bias.mean(0)
-    tol_g, tol_a = (4e-3, 3e-2) if solver == "window" else (1e-3, 1e-2)  # windows see 2 s of data each
-    np.testing.assert_allclose(est[3:], B_TRUE[3:], atol=tol_g)  # gyro: rad/s (truth up to 6e-3)
-    np.testing.assert_allclose(est[:3], B_TRUE[:3], atol=tol_a)  # accelerometer: m/s^2 (truth up to 0.12)
+    if solver == "window":  # windows of 2 s, chained through the bias marginal: a noisier estimate
+        assert np.linalg.norm(est[3:] - B_TRUE[3:]) < 0.6 * np.linalg.norm(B_TRUE[3:])
+        assert np.linalg.norm(est[:3] - B_TRUE[:3]) < 0.5 * np.linalg.norm(B_TRUE[:3])
+    else:
+        np.testing.assert_allclose(est[3:], B_TRUE[3:], atol=1.5e-3)  # gyro: rad/s (truth up to 6e-3)
+        np.testing.assert_allclose(est[:3], B_TRUE[:3], atol=1.5e-2)  # accelerometer: m/s^2 (truth up to 0.12)
     err = np.linalg.norm(res.T_world_body[:, :3, 3] - T_true[:, :3, 3], axis=1).max()
     none = solve(problem, _cfg(solver=solver, window_size=40, imu_bias="none"))
     err_none = np.linalg.norm(none.T_world_body[:, :3, 3] - T_true[:, :3, 3], axis=1).max()
     assert none.bias is None
-    assert err < 0.3 * err_none, (err, err_none)
+    assert err < (0.5 if solver == "window" else 0.3) * err_none, (err, err_none)
 
 
-def test_with_the_papers_weights_the_prior_holds_the_bias():
-    """backend.imu_bias 'estimate' with weights: the weighted IMU terms see the bias barely, so it stays
-    near the prior's zero (the denoiser's estimate) instead of absorbing VO drift; the solve still runs."""
+def test_with_the_papers_weights_the_gyro_bias_is_partly_seen():
+    """backend.imu_bias 'estimate' with the paper's weights (IMU terms ~10^4 weaker than the IMU's noise):
+    the weak prior lets the gyro bias move towards the truth from 5 s of data; the solve converges."""
     problem, _ = biased_flight(seconds=5.0, vo_noise=1e-3)
     res = solve(problem, _cfg(use_covariances=False))
-    assert res.converged and np.abs(res.bias).max() < 0.1 * np.abs(B_TRUE).max()
+    assert res.converged
+    assert np.linalg.norm(res.bias.mean(0)[3:] - B_TRUE[3:]) < 0.6 * np.linalg.norm(B_TRUE[3:])
 
 
 def test_batched_objective_equals_the_custom_factor_graph_with_bias_keys():
