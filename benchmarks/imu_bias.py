@@ -3,7 +3,8 @@
 Runs the pipeline's front-end once on a sequence (cached: the PVGO problem is saved to
 --cache), then solves the same problem with imu_bias none / estimate (and, with --covariances,
 with the preintegration's covariances instead of the weights), and prints per variant: ATE RMSE of
-PVGO (SE(3)-aligned, as `islam-gtsam run`), the IMU-only ATE, the estimated bias (denoiser's
+PVGO (SE(3)-aligned, as `islam-gtsam run`), the IMU-only ATE (with imu_bias estimate: of the IMU deltas
+corrected by the estimated biases), the estimated bias (denoiser's
 correction + the back-end's bias state, mean over the sequence) against the render's true bias.
 
     python benchmarks/imu_bias.py /work/cache/renders/euroc_MH_01_30s --cache /tmp/mh01_problem.npz
@@ -99,19 +100,35 @@ def main() -> None:
                 try:
                     res = solve(p, bcfg)
                 except IslamError as exc:  # reported, not fatal: the table shows which variant failed
-                    rows.append((solver, label, mode, float("nan"), np.full(6, np.nan), f"error: {exc}"[:60], 0.0))
+                    rows.append((solver, label, mode, float("nan"), np.full(6, np.nan), f"error: {exc}"[:60], 0.0,
+                                 float("nan")))
                     continue
                 est = den + (res.bias.mean(0) if res.bias is not None else 0.0)
-                rows.append((solver, label, mode, _ate(gt, t_ns, res.T_world_body), est, res.converged, res.time_s))
+                imu_ate = _ate(gt, t_ns, imu_dead_reckoning(_corrected(problem, res.bias), cfg)) \
+                    if res.bias is not None else _ate(gt, t_ns, imu_T)
+                rows.append((solver, label, mode, _ate(gt, t_ns, res.T_world_body), est, res.converged, res.time_s,
+                             imu_ate))
     print(f"true bias (render mean) [acc m/s^2 | gyro rad/s]: {np.array2string(true_bias, precision=4)}")
     print(f"denoiser correction alone:                       {np.array2string(den, precision=4)}")
     print(f"IMU-only ATE {_ate(gt, t_ns, imu_T):.3f} m")
-    print(f"{'solver':7s} {'noise':12s} {'imu_bias':9s} {'PVGO ATE m':>10s} {'|b_g err| rad/s':>15s} {'|b_a err| m/s^2':>15s}"
-          f"  estimated bias [acc | gyro]{'':14s} conv  time s")
-    for solver, label, mode, a, est, conv, t in rows:
+    print(f"{'solver':7s} {'noise':12s} {'imu_bias':9s} {'PVGO ATE m':>10s} {'IMU ATE m':>10s} {'|b_g err| rad/s':>15s}"
+          f" {'|b_a err| m/s^2':>15s}  estimated bias [acc | gyro]{'':14s} conv  time s")
+    for solver, label, mode, a, est, conv, t, imu_ate in rows:
         err = est - true_bias
-        print(f"{solver:7s} {label:12s} {mode:9s} {a:10.4f} {np.linalg.norm(err[3:]):15.5f} {np.linalg.norm(err[:3]):15.4f}"
-              f"  {np.array2string(est, precision=4, suppress_small=True):40s} {str(conv):5s} {t:6.2f}")
+        print(f"{solver:7s} {label:12s} {mode:9s} {a:10.4f} {imu_ate:10.3f} {np.linalg.norm(err[3:]):15.5f}"
+              f" {np.linalg.norm(err[:3]):15.4f}  {np.array2string(est, precision=4, suppress_small=True):40s}"
+              f" {str(conv):5s} {t:6.2f}")
+
+
+def _corrected(problem, bias: np.ndarray):
+    """The problem's IMU deltas corrected to first order by the estimated biases [N, 6] (kernels' model):
+    its IMU-only dead reckoning shows what the bias estimate is worth to the IMU alone."""
+    from factors import kernels
+
+    corr = np.einsum("kab,kb->ka", problem.bias_jac, bias[:-1])
+    dR = problem.dR_imu @ kernels.so3_exp(corr[:, 0:3])
+    return dataclasses.replace(problem, dR_imu=dR, dp_imu=problem.dp_imu + corr[:, 3:6],
+                               dv_imu=problem.dv_imu + corr[:, 6:9], R_world_body_dr=None)
 
 
 def _ate(gt, t_ns, T) -> float:
