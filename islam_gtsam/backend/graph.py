@@ -19,14 +19,12 @@ CombinedImuFactor: those put rotation, position and velocity under one 9-D noise
 the paper (and the learning's U) weighs C_IMU^R, C_txv and C_dv separately (w3, w4, w2) and keeps
 C_txv / C_dv in the world frame; with isotropic weights the two are the same cost (a rotation does
 not change an isotropic norm), which tests/factors check against ImuFactor on the same preintegrated
-measurement. The bias factors are physical (the sensor's random walk, a prior of the size of the
-biases left after the denoiser) in both noise modes. With covariances the IMU terms are physical
-too and the bias is estimated from the data. With the paper's weights the IMU terms carry little
-information (w3 = 2 is a rotation sigma of 0.5 rad per frame pair, ~10^4 x the gyro's noise), so the
-prior holds the biases near the denoiser's estimate: measured, a prior scaled down to the weights'
-units let the bias absorb the VO's rotation drift (MH_01 render: gyro bias error 0.0004 -> 0.004 rad/s)
-and left iSAM2's bias chain numerically singular (docs/backend_gtsam.md). `none` is exactly the
-paper's four-constraint graph.
+measurement. The random walk is physical (the sensor's datasheet density) in both noise modes;
+the prior on B(0) is weak, a gauge (backend.bias_prior_sigma_*: 1 rad/s, 5 m/s^2): with the paper's
+weights the IMU terms carry ~10^4 x less information than the IMU's noise warrants, and a
+physical prior (0.01 rad/s) held the bias at zero where the denoiser had not seen it (real V1_02
+IMU render: gyro bias error 0.079 rad/s left as it was; with the weak prior 0.014,
+docs/imu_bias.md). `none` is exactly the paper's four-constraint graph.
 """
 
 from __future__ import annotations

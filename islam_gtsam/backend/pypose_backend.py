@@ -242,8 +242,8 @@ def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, wei
             (factors/kernels.py) and the random walk and bias prior groups are added.
     Returns:
         {'vo' [K, 6], 'loop' [L, 6], 'prior_pose' [1, 6] (pypose order [tau, phi]),
-         'imu_rot' [M, 3], 'tv' [M, 3], 'dv' [M, 3], 'prior_vel' [1, 3] or [0, 3],
-         'bias' [M, 6] or [0, 6], 'prior_bias' [1, 6] or [0, 6]}.
+         'imu_rot' [M, 3], 'tv' [M, 3], 'dv' [M, 3], 'prior_vel' [1, 3] or [0, 3], and with bias states
+         'bias' [M, 6] (random walk), 'prior_bias' [1, 6]}.
     """
     import pypose as pp
     import torch
@@ -268,28 +268,27 @@ def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, wei
     p = T.Act(v_world.new_zeros(v_world.shape))
     k = meas.vo_index
     dR, dp, dv = meas.dR, meas.dp, meas.dv
-    no_bias = v_world.new_zeros((0, 6))
-    r_bias, r_prior_bias = no_bias, no_bias
+    r_bias = None
     if bias is not None and meas.bias_jac is not None:
         if bias.shape != (N, 6):
             raise ValueError(f"bias must be [{N}, 6] ([acc, gyro]), got {tuple(bias.shape)}")
         corr = (meas.bias_jac @ bias[:-1].unsqueeze(-1)).squeeze(-1)  # [M, 9]: [dphi, dp, dv] of db
         dR = dR @ pp.so3(corr[:, 0:3]).Exp()
         dp, dv = dp + corr[:, 3:6], dv + corr[:, 6:9]
-        r_bias, r_prior_bias = bias[1:] - bias[:-1], bias[:1]
+        r_bias = {"bias": bias[1:] - bias[:-1], "prior_bias": bias[:1]}
     r = {
         "vo": (meas.T_vo.Inv() @ Ti[k].Inv() @ Tj[k]).Log().tensor(),
         "imu_rot": (dR.Inv() @ Ti.rotation().Inv() @ Tj.rotation()).Log().tensor(),
         "tv": (p[1:] - p[:-1])
         - (v_world[:-1] * dt + R_ref.Act(dp) + 0.5 * g * dt * dt),
         "dv": (R_ref.Act(dv) + g * dt) - (v_world[1:] - v_world[:-1]),
-        "bias": r_bias,
-        "prior_bias": r_prior_bias,
         "loop": (meas.T_loop.Inv() @ T[meas.loop_i].Inv() @ T[meas.loop_j]).Log().tensor()
         if meas.loop_i.numel() else v_world.new_zeros((0, 6)),
         "prior_pose": (meas.T_prior.Inv() @ T[:1]).Log().tensor(),
         "prior_vel": v_world[:1] - meas.v_prior if meas.v_prior is not None else v_world.new_zeros((0, 3)),
     }
+    if r_bias is not None:
+        r.update(r_bias)
     if weights is None:
         return r
     return {key: _whiten(val, getattr(weights, key)) for key, val in r.items()}
@@ -359,7 +358,7 @@ def _make_model(T0: Any, v0: Any, meas: PVGOTensors, weights: PVGOWeights, imu_f
             self.v_world = torch.nn.Parameter(v0)
             self.bias = None if b0 is None else torch.nn.Parameter(b0)
             r = pvgo_residuals_torch(meas, T0, v0, weights, imu_frame, b0)
-            self.keys = tuple(k for k in RESIDUAL_KEYS if r[k].numel())
+            self.keys = tuple(k for k in RESIDUAL_KEYS if k in r and r[k].numel())
 
         def forward(self, _input: Any) -> tuple:
             r = pvgo_residuals_torch(meas, self.T_world_body, self.v_world, weights, imu_frame, self.bias)

@@ -61,11 +61,8 @@ def test_residuals_vanish_at_truth_with_exact_measurements(real_data, imu_frame)
     s = make_synthetic_problem("euroc", 15, num_loops=3, loop_min_gap=5, loop_radius_m=2.0, noise=zero)
     assert len(s.problem.loops) == 3
     r, _ = _residuals(s.problem, BackendConfig(imu_frame=imu_frame), s.T_world_body, s.v_world, whiten=False)
-    assert set(r) == set(PB.RESIDUAL_KEYS)
+    assert set(r) == set(PB.RESIDUAL_KEYS) - {"bias", "prior_bias"}  # no bias states in this problem
     for key, val in r.items():
-        if key in ("bias", "prior_bias"):  # no bias states in this problem (no bias Jacobians)
-            assert val.numel() == 0, key
-            continue
         assert val.numel() > 0, key
         assert val.abs().max().item() < 1e-9, key
 
