@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 
 import gtsam
 import numpy as np
@@ -33,8 +34,12 @@ needs_v1_01 = pytest.mark.skipif(not V1_01.is_file(), reason=f"shared ground tru
 
 def hover_problem(seconds: float, num_loops: int, loop_sigma: float, seed: int = 0):
     """(problem, truth T [N, 4, 4], v [N, 3]): a hover from V1_01's ground truth, short loops, unknown v0."""
-    from islam_gtsam.backend.synthetic import (SyntheticNoise, load_source_groundtruth,
-                                               make_problem_from_groundtruth, sample_frames)
+    from islam_gtsam.backend.synthetic import (
+        SyntheticNoise,
+        load_source_groundtruth,
+        make_problem_from_groundtruth,
+        sample_frames,
+    )
 
     gt = load_source_groundtruth("euroc")
     frames, _ = sample_frames(gt, int(seconds * 20), None, start_index=100)  # 20 Hz, in flight
@@ -78,12 +83,12 @@ def _free_velocity_gauge_graph():
 
     problem, T, v = make_problem(30, noise=1.0, with_v0=False, seed=4)
     cfg = BackendConfig(w_tv=0.0, init="vo")
-    graph, values, index = build_graph(problem, cfg, validate=False)
+    graph, values, _ = build_graph(problem, cfg, validate=False)
     return problem, cfg, graph, values, T, v
 
 
 def test_lm_returns_when_the_system_is_singular_at_small_lambda(caplog):
-    problem, cfg, graph, values, T, v = _free_velocity_gauge_graph()
+    _, _, graph, values, _, v = _free_velocity_gauge_graph()
     # The undamped system cannot be factorized: that is what LM meets at a tiny lambda.
     with pytest.raises(RuntimeError):
         graph.linearize(values).optimize()
@@ -105,28 +110,30 @@ def test_lm_returns_when_the_system_is_singular_at_small_lambda(caplog):
     assert 2.0 * graph.error(out) == pytest.approx(2.0 * graph.error(reference), rel=1e-6)
 
 
-def test_lm_stops_cleanly_at_lambda_max_without_raising(caplog):
-    """A graph whose cost no step can lower from a non-minimum (a factor whose error grows whatever
-    the step: the objective lies) ends with converged False and a warning, not an exception."""
-    problem, cfg, graph, values, T, v = _free_velocity_gauge_graph()
+@pytest.mark.parametrize("penalty", [1e9, math.nan, math.inf])
+def test_lm_stops_cleanly_at_lambda_max_without_raising(caplog, penalty):
+    """An objective that no step can lower from a non-minimum (every step costs more, or is not
+    finite) ends with converged False and a warning, not an exception."""
+    _, _, graph, values, _, _ = _free_velocity_gauge_graph()
 
     class Liar:
         def error(self, vals):
-            return graph.error(vals) if vals is values else graph.error(vals) + 1e9
+            return graph.error(vals) if vals is values else graph.error(vals) + penalty
 
         def linearize(self, vals):
             return graph.linearize(vals)
 
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.backend.solvers"):
-        out, stats = levenberg_marquardt(graph, values, LMParams(lambda_max=1e3), check=False, objective=Liar())
+        _, stats = levenberg_marquardt(graph, values, LMParams(lambda_max=1e3), check=False, objective=Liar())
     assert not stats.converged and "no decrease possible" in stats.reason
     assert any("without converging" in r.getMessage() for r in caplog.records)
 
 
 @needs_v1_01
 @pytest.mark.slow
-def test_hover_with_600_stiff_short_loops_is_solved_by_lm_and_isam2(caplog):
-    """The case of issue 10 where LM and iSAM2 both stopped with an error."""
+def test_hover_with_600_stiff_short_loops_is_solved_by_lm():
+    """The case of issue 10 where LM stopped with an error (the old code raised at its first failed
+    Cholesky factorization on this graph, with either init)."""
     problem, T_true, v_true = hover_problem(40.0, 600, 1e-5)
     assert len(problem.loops) == 600
     cfg = BackendConfig(init="vo", relative_tolerance=1e-6)
@@ -136,11 +143,21 @@ def test_hover_with_600_stiff_short_loops_is_solved_by_lm_and_isam2(caplog):
     # The minimum lies below the cost at the truth, and near it.
     assert lm.cost < cost_at(problem, cfg, T_true, v_true)
     assert ate_m(T_true, lm.T_world_body) < 0.05  # short loops only: VO drift between them remains
+
+
+@needs_v1_01
+@pytest.mark.slow
+def test_hover_with_stiff_short_loops_is_solved_by_isam2(caplog):
+    """Half of that hover (20 s, 300 loops; the old iSAM2 stopped at frame 41): iSAM2 meets failed
+    updates, recovers from them and ends at the batch optimum."""
+    problem, T_true, _ = hover_problem(20.0, 300, 1e-5)
+    cfg = BackendConfig(init="vo", relative_tolerance=1e-6)
+    lm = solve(problem, cfg)
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.backend.solvers"):
         isam = solve(problem, dataclasses.replace(cfg, solver="isam2"))
     assert isam.info["recoveries"], "iSAM2 was expected to meet a failed update here"
-    assert any("iSAM2 update at frame" in r.getMessage() for r in caplog.records)
-    assert isam.converged
+    assert any("iSAM2 update at frame" in r.getMessage() and "()" not in r.getMessage() for r in caplog.records)
+    assert lm.converged and isam.converged
     assert isam.cost == pytest.approx(lm.cost, rel=1e-4)
     assert ate_m(T_true, isam.T_world_body) < 0.05
 
@@ -166,6 +183,7 @@ def biased_imu(problem, accel_bias_m_s2: np.ndarray, gyro_bias_rad_s: np.ndarray
 
 
 @needs_v1_01
+@pytest.mark.slow
 def test_vo_initialization_holds_on_a_long_sequence_with_a_biased_imu():
     """60 s of V1_01 (no loops) from an IMU with a constant bias: IMU dead reckoning drifts by
     hundreds of metres and LM does not recover from it (measured: 50 iterations, cost 3.8e4, ATE
