@@ -136,7 +136,6 @@ class BatchedImuTerms:
         self._buf: dict[str, tuple] = {}
         self._proxy = gtsam.NonlinearFactorGraph()
         w_cache: dict[int, np.ndarray] = {}
-        unit = gtsam.noiseModel.Unit.Create(3)
         for kind in custom_kinds(imu_frame, self.has_bias):
             slots = index.slots(kind)
             if slots.size == 0:
@@ -151,9 +150,15 @@ class BatchedImuTerms:
                 W[n] = w_cache[key]
             keys = [term_keys(kind, int(k), self.has_bias) for k in ks]
             self.terms.append(_Terms(kind, ks, W, keys))
-            if len(keys[0]) > 3:
-                for n, kk in enumerate(keys):
-                    self._proxy.add(gtsam.CustomFactor(unit, list(kk), partial(_lookup_error, self._buf, kind, n)))
+        self._proxied = False  # the lookup proxies are built on the first add_linear (error() needs none)
+
+    def _build_proxies(self) -> None:
+        unit = gtsam.noiseModel.Unit.Create(3)
+        for term in self.terms:
+            if len(term.keys[0]) > 3:
+                for n, kk in enumerate(term.keys):
+                    self._proxy.add(gtsam.CustomFactor(unit, list(kk), partial(_lookup_error, self._buf, term.kind, n)))
+        self._proxied = True
 
     def _states(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """(R [F, 3, 3], t [F, 3], v [F, 3], b [F, 6] or None) in the order of self.frames."""
@@ -189,6 +194,8 @@ class BatchedImuTerms:
         unit = gtsam.noiseModel.Unit.Create(3)
         add = gfg.add
         proxied = False
+        if not self._proxied:
+            self._build_proxies()
         for term, rw, blocks in self.residuals(values, jacobians=True):
             if len(blocks) > 3:
                 self._buf[term.kind] = (rw, blocks)
