@@ -73,6 +73,8 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, required=True, help="npz of the PVGO problem (written on the first run)")
     ap.add_argument("--covariances", action="store_true", help="also solve with the preintegration covariances")
     ap.add_argument("--solvers", default="lm", help="comma-separated: lm,isam2,window")
+    ap.add_argument("--weights", default="", help="w_vo,w_dv,w_imu_rot,w_tv instead of the preset's")
+    ap.add_argument("--prior", default="", help="bias_prior_sigma_gyro,bias_prior_sigma_acc instead of the defaults")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -88,7 +90,14 @@ def main() -> None:
     raw = np.loadtxt(args.sequence / "mav0/state_groundtruth_estimate0/data.csv", delimiter=",", comments="#")
     true_bias = np.r_[raw[:, 14:17].mean(0), raw[:, 11:14].mean(0)]
     den = _denoiser_bias(args.sequence)
-    cfg = load_config()
+    overrides = {}
+    if args.weights:
+        overrides.update(zip(("backend.w_vo", "backend.w_dv", "backend.w_imu_rot", "backend.w_tv"),
+                             map(float, args.weights.split(","))))
+    if args.prior:
+        overrides.update(zip(("backend.bias_prior_sigma_gyro", "backend.bias_prior_sigma_acc"),
+                             map(float, args.prior.split(","))))
+    cfg = load_config(None, overrides)
     rows = []
     imu_T = imu_dead_reckoning(problem, cfg)
     variants = [("weights", False)] + ([("covariances", True)] if args.covariances else [])
