@@ -57,9 +57,29 @@ class RobustLoopSettings:
     mu_step: float = 1.4
 
     @staticmethod
-    def from_loop_config(loop_cfg) -> "RobustLoopSettings":
+    def from_loop_config(loop_cfg) -> RobustLoopSettings:
         return RobustLoopSettings(loop_cfg.robust, loop_cfg.robust_probability, loop_cfg.gnc_max_iterations,
                                   loop_cfg.gnc_mu_step)
+
+
+def chi2_quantile(probability: float, dof: int = 6) -> float:
+    """The chi-square quantile (even dof) used as the squared-Mahalanobis gate, by bisection of the
+    closed-form CDF 1 - exp(-x/2) sum_{i < dof/2} (x/2)^i / i! (no scipy import on the hot path)."""
+    if dof % 2 or dof <= 0 or not 0.0 < probability < 1.0:
+        raise ValueError("chi2_quantile needs an even dof > 0 and a probability in (0, 1)")
+
+    def cdf(x: float) -> float:
+        term, total = 1.0, 1.0
+        for i in range(1, dof // 2):
+            term *= 0.5 * x / i
+            total += term
+        return 1.0 - np.exp(-0.5 * x) * total
+
+    lo, hi = 0.0, 10.0 * dof + 100.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if cdf(mid) < probability else (lo, mid)
+    return 0.5 * (lo + hi)
 
 
 def tls_weights(r2: np.ndarray, mu: float, c2: float) -> np.ndarray:
@@ -173,7 +193,6 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
     """Solve the PVGO with reweighted loop edges (module docstring); result.info['robust_loops'] holds
     the method, the rounds, each edge's final weight and residual, and which edges were switched off."""
     from islam_gtsam.backend.solvers import solve
-    from islam_gtsam.loop.consistency import chi2_quantile
 
     if settings.method not in METHODS:
         raise IslamError(f"unknown robust loop method '{settings.method}'; choose one of {', '.join(METHODS)}")
@@ -236,4 +255,4 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
     return result
 
 
-__all__ = ["RobustLoopSettings", "dcs_weights", "solve_robust_loops", "tls_weights"]
+__all__ = ["RobustLoopSettings", "chi2_quantile", "dcs_weights", "solve_robust_loops", "tls_weights"]

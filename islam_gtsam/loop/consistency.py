@@ -22,32 +22,13 @@ import logging
 
 import numpy as np
 
-from islam_gtsam.geometry.lie import invert_se3, make_se3
+from islam_gtsam.backend.robust import chi2_quantile
+from islam_gtsam.geometry.lie import invert_se3
 from islam_gtsam.loop.odometry import Odometry
 
 log = logging.getLogger(__name__)
 
 _PAIR_CHUNK = 20000  # pairs per vectorized block (memory: ~20 [P, 6, 6] arrays)
-
-
-def chi2_quantile(probability: float, dof: int = 6) -> float:
-    """The chi-square quantile (even dof) used as the squared-Mahalanobis gate, by bisection of the
-    closed-form CDF 1 - exp(-x/2) sum_{i < dof/2} (x/2)^i / i! (no scipy import on the hot path)."""
-    if dof % 2 or dof <= 0 or not 0.0 < probability < 1.0:
-        raise ValueError("chi2_quantile needs an even dof > 0 and a probability in (0, 1)")
-
-    def cdf(x: float) -> float:
-        term, total = 1.0, 1.0
-        for i in range(1, dof // 2):
-            term *= 0.5 * x / i
-            total += term
-        return 1.0 - np.exp(-0.5 * x) * total
-
-    lo, hi = 0.0, 10.0 * dof + 100.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if cdf(mid) < probability else (lo, mid)
-    return 0.5 * (lo + hi)
 
 
 def temporal_support(pos_m: np.ndarray, pos_q: np.ndarray, window: int) -> np.ndarray:

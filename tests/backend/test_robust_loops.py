@@ -12,7 +12,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from islam_gtsam.backend.robust import RobustLoopSettings, dcs_weights, solve_robust_loops, tls_weights
+from islam_gtsam.backend.robust import (
+    RobustLoopSettings,
+    dcs_weights,
+    solve_robust_loops,
+    tls_weights,
+)
 from islam_gtsam.backend.solvers import solve
 from islam_gtsam.config import BackendConfig, LoopConfig
 

@@ -18,7 +18,12 @@ from scipy.stats import chi2
 from islam_gtsam.config import LoopConfig
 from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp
 from islam_gtsam.loop.consistency import (
-    adjoint, chi2_quantile, max_clique, odometry_distances, pairwise_distances, temporal_support,
+    adjoint,
+    chi2_quantile,
+    max_clique,
+    odometry_distances,
+    pairwise_distances,
+    temporal_support,
 )
 from islam_gtsam.loop.detector import Candidate, LoopStats, check_candidates
 from islam_gtsam.loop.odometry import Odometry

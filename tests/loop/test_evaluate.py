@@ -7,7 +7,12 @@ import numpy as np
 from islam_gtsam.config import LoopConfig
 from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp, so3_exp
 from islam_gtsam.loop.detector import Candidate
-from islam_gtsam.loop.evaluate import edge_error, evaluate_candidates, thresholds, true_revisits
+from islam_gtsam.loop.evaluate import (
+    edge_error,
+    evaluate_candidates,
+    thresholds,
+    true_revisits,
+)
 from islam_gtsam.loop.verify import Verification
 
 T_BODY_CAM0 = np.eye(4)
@@ -41,8 +46,8 @@ def test_true_revisits_match_a_brute_force_search():
     assert got == want and len(want) > 10  # the second lap revisits the first
 
 
-def _cand(T, m, q, error=np.zeros(6), accepted=True):
-    Z = invert_se3(T[m]) @ T[q] @ se3_exp(error)
+def _cand(T, m, q, error=(0.0,) * 6, accepted=True):
+    Z = invert_se3(T[m]) @ T[q] @ se3_exp(np.asarray(error, dtype=float))
     v = Verification(m, q, True, "", 100, 80, 0.9, "", Z, np.eye(6) * 1e-4)
     c = Candidate(m, q, m, q, 0.4, v)
     if not accepted:
