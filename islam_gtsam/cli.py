@@ -304,10 +304,13 @@ def synth_cmd(
     real_imu: bool = typer.Option(False, "--real-imu", help="Use the IMU log recorded with the trajectory."),
     depth: bool = typer.Option(False, "--depth", help="Write ground-truth depth (depth0/, depth1/)."),
     flow: bool = typer.Option(False, "--flow", help="Write ground-truth optical flow (flow0/)."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Render frames in this many processes (same bytes as 1; 0 = one per CPU)."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
 ) -> None:
     """Render a synthetic stereo-inertial sequence with ground truth (resumes an interrupted render)."""
+    import os
+
     from tqdm import tqdm
 
     from islam_gtsam.config import load_config, to_yaml
@@ -328,7 +331,8 @@ def synth_cmd(
         bars[0].update(done - bars[0].n)
 
     try:
-        path = synthesize(out, cfg.sim, cfg.seed, progress=progress, config_yaml=to_yaml(cfg))
+        path = synthesize(out, cfg.sim, cfg.seed, progress=progress, config_yaml=to_yaml(cfg),
+                          jobs=jobs if jobs != 0 else (os.cpu_count() or 1))
     finally:
         for bar in bars:
             bar.close()

@@ -31,7 +31,7 @@ from islam_gtsam.io_utils import provenance, write_json_atomic, write_text_atomi
 from islam_gtsam.sim import writer
 from islam_gtsam.sim.imu_sim import ImuNoise, read_imu_yaml, read_real_imu_csv, synthesize_imu
 from islam_gtsam.sim.profiles import camera_preset, resolve_camera, room_flight, street_drive
-from islam_gtsam.sim.render import RenderOutput, pixel_rays, render
+from islam_gtsam.sim.render import RenderOutput, render
 from islam_gtsam.sim.spline import TrajectorySpline, fit_residuals, fit_spline
 from islam_gtsam.sim.textures import MipTexture, make_material_textures
 from islam_gtsam.sim.trajectory_source import SourceTrajectory, load_trajectory
@@ -66,7 +66,6 @@ class SynthPlan:
     textures: dict[str, MipTexture] = field(repr=False)
     exposure_gain: np.ndarray = field(repr=False)   # [N]
     metadata: dict[str, Any] = field(default_factory=dict)
-    _rays: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def render_cam(self) -> PinholeCamera:
@@ -80,12 +79,6 @@ class SynthPlan:
             return c
         return PinholeCamera(c.fx * s, c.fy * s, (c.cx + 0.5) * s - 0.5, (c.cy + 0.5) * s - 0.5,
                              c.width_px * s, c.height_px * s)
-
-    @property
-    def render_rays(self) -> np.ndarray:
-        if self._rays is None:
-            self._rays = pixel_rays(self.render_cam)
-        return self._rays
 
     @property
     def T_cam0_cam1(self) -> np.ndarray:
@@ -300,7 +293,7 @@ def render_camera(plan: SynthPlan, t_ns: int, right: bool) -> RenderOutput:
     T_cam = plan.T_world_cam0(t_ns)[0]
     if right:
         T_cam = T_cam @ plan.T_cam0_cam1
-    out = _downsample(plan, render(plan.world, plan.textures, plan.render_cam, T_cam, plan.render_rays))
+    out = _downsample(plan, render(plan.world, plan.textures, plan.render_cam, T_cam))
     n = plan.sim.motion_blur_samples
     if n <= 1:
         return out
@@ -310,7 +303,7 @@ def render_camera(plan: SynthPlan, t_ns: int, right: bool) -> RenderOutput:
         t = int(t_ns + round(dt * 1e9))
         t = int(np.clip(t, plan.t_origin_ns, plan.t_origin_ns + int(plan.spline.t_end_s * 1e9)))
         T_j = plan.T_world_cam0(t)[0] @ (plan.T_cam0_cam1 if right else np.eye(4))
-        acc += _downsample(plan, render(plan.world, plan.textures, plan.render_cam, T_j, plan.render_rays)).intensity
+        acc += _downsample(plan, render(plan.world, plan.textures, plan.render_cam, T_j)).intensity
     return RenderOutput(acc / n, out.depth_m)
 
 
@@ -386,11 +379,15 @@ ProgressCallback = Callable[[int, int], None]
 
 
 def synthesize(out_dir: str | Path, sim: SimConfig, seed: int = 0, progress: ProgressCallback | None = None,
-               config_yaml: str | None = None) -> Path:
+               config_yaml: str | None = None, jobs: int = 1) -> Path:
     """Render the sequence of `sim` into out_dir (EuRoC layout); resumes an interrupted render.
 
-    progress(done, total) is called after every frame (the CLI draws a bar from it).
+    progress(done, total) is called after every frame (the CLI draws a bar from it). jobs > 1
+    renders frames in that many worker processes; the output is byte-identical to jobs=1 (each
+    frame depends only on the plan and its index) and resumes the same way.
     """
+    if jobs < 1:
+        raise IslamError(f"--jobs must be >= 1 (on the command line 0 = one per CPU), got {jobs}")
     out_dir = Path(out_dir)
     writer.check_output_folder(out_dir)
     partial = out_dir.with_name(out_dir.name + ".partial")
@@ -400,10 +397,13 @@ def synthesize(out_dir: str | Path, sim: SimConfig, seed: int = 0, progress: Pro
     mav0 = partial / "mav0"
     _write_static(plan, mav0)
     n = len(plan.frame_t_ns)
-    for k in range(n):
-        _write_frame(plan, mav0, k)
-        if progress is not None:
-            progress(k + 1, n)
+    if jobs == 1:
+        for k in range(n):
+            _write_frame(plan, mav0, k)
+            if progress is not None:
+                progress(k + 1, n)
+    else:
+        _write_frames_parallel(plan, mav0, jobs, progress)
     for name in ("cam0", "cam1") + (("depth0", "depth1") if sim.depth else ()):
         writer.write_frame_csv(mav0 / name / "data.csv", plan.frame_t_ns)
     if sim.flow:
@@ -419,6 +419,59 @@ def synthesize(out_dir: str | Path, sim: SimConfig, seed: int = 0, progress: Pro
     return out_dir
 
 
+# Worker processes of synthesize(jobs > 1): each holds the plan (sent once, pickled) and writes whole frames.
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(plan: SynthPlan, mav0: str) -> None:
+    _WORKER["plan"], _WORKER["mav0"] = plan, Path(mav0)
+
+
+def _worker_frame(k: int) -> int:
+    _write_frame(_WORKER["plan"], _WORKER["mav0"], k)
+    return k
+
+
+def _write_frames_parallel(plan: SynthPlan, mav0: Path, jobs: int, progress: ProgressCallback | None) -> None:
+    """Frames not yet on disk, rendered and written by `jobs` spawned processes, a few in flight per process.
+
+    Each frame is written atomically by the worker that renders it, so an interruption (of the
+    parent or a worker) leaves only complete frames, which a rerun keeps.
+    """
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    n = len(plan.frame_t_ns)
+    todo = [k for k in range(n) if not _frame_done(plan, mav0, k)]
+    done = n - len(todo)
+    if progress is not None and done:
+        progress(done, n)
+    if not todo:
+        return
+    # spawn, not fork: a fresh interpreter per worker does not inherit the parent's threads or locks
+    pool = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init, initargs=(plan, str(mav0)))
+    pending: set = set()
+    queue = iter(todo)
+    try:
+        for k in queue:
+            pending.add(pool.submit(_worker_frame, k))
+            if len(pending) >= 2 * jobs:
+                break
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                f.result()  # a worker's exception surfaces here
+                done += 1
+                if progress is not None:
+                    progress(done, n)
+                k = next(queue, None)
+                if k is not None:
+                    pending.add(pool.submit(_worker_frame, k))
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # frames in flight finish (each a few 0.01 s)
+
+
 def _prepare_partial(partial: Path, fp: str) -> None:
     marker = partial / "plan.json"
     if partial.exists():
@@ -429,7 +482,11 @@ def _prepare_partial(partial: Path, fp: str) -> None:
         if previous != fp:
             raise IslamError(f"{partial} holds an unfinished render with other settings; delete it or rerun "
                              "the command that started it")
-        log.info("resuming the unfinished render in %s", partial)
+        stale = list(partial.rglob(".*.tmp"))  # temporaries of a process killed mid-write
+        for tmp in stale:
+            tmp.unlink()
+        log.info("resuming the unfinished render in %s%s", partial,
+                 f" (removed {len(stale)} stale temporary files)" if stale else "")
         return
     partial.mkdir(parents=True)
     write_json_atomic(marker, {"fingerprint": fp})
@@ -446,7 +503,7 @@ def _write_static(plan: SynthPlan, mav0: Path) -> None:
                                  s.T_world_body, s.v_world, plan.gt_bias_gyro, plan.gt_bias_acc)
 
 
-def _write_frame(plan: SynthPlan, mav0: Path, k: int) -> None:
+def _frame_paths(plan: SynthPlan, mav0: Path, k: int) -> dict[str, Path]:
     t = int(plan.frame_t_ns[k])
     paths = {"cam0": mav0 / "cam0" / "data" / f"{t}.png", "cam1": mav0 / "cam1" / "data" / f"{t}.png"}
     if plan.sim.depth:
@@ -454,6 +511,16 @@ def _write_frame(plan: SynthPlan, mav0: Path, k: int) -> None:
         paths["depth1"] = mav0 / "depth1" / "data" / f"{t}.png"
     if plan.sim.flow and k + 1 < len(plan.frame_t_ns):
         paths["flow0"] = mav0 / "flow0" / "data" / f"{t}.png"
+    return paths
+
+
+def _frame_done(plan: SynthPlan, mav0: Path, k: int) -> bool:
+    """Every file of frame k is on disk and decodes (written by an earlier, interrupted run)."""
+    return all(writer.png_is_valid(p) for p in _frame_paths(plan, mav0, k).values())
+
+
+def _write_frame(plan: SynthPlan, mav0: Path, k: int) -> None:
+    paths = _frame_paths(plan, mav0, k)
     if all(writer.png_is_valid(p) for p in paths.values()):
         return  # written by an earlier, interrupted run
     frame = render_frame(plan, k)

@@ -139,3 +139,135 @@ def test_mip_lookup_filters_to_the_mean_when_far():
     a = sample_trilinear(tex, u, v, np.full(1000, 0.02))
     b = sample_trilinear(tex, u + 1.0, v - 2.0, np.full(1000, 0.02))
     np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def _brute_force_depth(world: World, camera: PinholeCamera, T_world_cam: np.ndarray, far_m: float) -> np.ndarray:
+    """Independent reference: every pixel's ray against every box (slab method, float64), no culling."""
+    from islam_gtsam.sim.render import NEAR_M, pixel_rays
+
+    d_world = pixel_rays(camera) @ T_world_cam[:3, :3].T
+    o = T_world_cam[:3, 3]
+    best = np.full(len(d_world), np.inf)
+    for b in world.boxes:
+        if not b.inside and np.linalg.norm(b.centre_world - o) - np.linalg.norm(b.half_extent_m) >= far_m:
+            continue  # the renderer's far culling (bounding sphere beyond far_m)
+        d = d_world @ b.R_world_box
+        ol = (o - b.centre_world) @ b.R_world_box
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (-b.half_extent_m - ol) / d
+            t2 = (b.half_extent_m - ol) / d
+        t_enter = np.nanmax(np.minimum(t1, t2), axis=1)
+        t_exit = np.nanmin(np.maximum(t1, t2), axis=1)
+        if b.inside:
+            t = np.where(t_exit > NEAR_M, t_exit, np.inf)
+        else:
+            t = np.where((t_enter <= t_exit) & (t_enter > NEAR_M), t_enter, np.inf)
+        best = np.minimum(best, t)
+    depth = np.where(best < far_m, best, 0.0)
+    return depth.reshape(camera.height_px, camera.width_px)
+
+
+def test_culling_gives_the_depth_of_casting_every_ray_at_every_box():
+    """Boxes around, behind, straddling the near plane and beyond far: the culled caster = brute force."""
+    rng = np.random.default_rng(11)
+    boxes = []
+    for _ in range(40):
+        centre = rng.uniform([-15, -15, -3], [15, 15, 3])
+        if np.linalg.norm(centre) < 2.0:
+            continue
+        boxes.append(Box(centre, so3_exp(rng.normal(0, 1.0, 3)), rng.uniform(0.1, 1.5, 3), "plaster"))
+    # a floor slab under the camera reaching behind it (straddles the near plane), and far boxes
+    boxes.append(Box(np.array([0.0, 0.0, -1.5]), np.eye(3), np.array([30.0, 30.0, 0.2]), "plaster"))
+    boxes.append(Box(np.array([60.0, 5.0, 0.0]), np.eye(3), np.array([2.0, 2.0, 2.0]), "plaster"))
+    world = World("test", tuple(boxes))
+    tex = make_material_textures(np.random.default_rng(0), world.materials)
+    hit_fraction = []
+    for yaw, pitch in ((0.0, 0.0), (1.3, -0.4), (-2.5, 0.3)):
+        T = _camera_at([0.0, 0.0, 0.0], yaw=yaw, pitch=pitch)
+        out = render(world, tex, CAM, T, far_m=50.0)
+        ref = _brute_force_depth(world, CAM, T, far_m=50.0)
+        np.testing.assert_array_equal(out.depth_m > 0, ref > 0)
+        np.testing.assert_allclose(out.depth_m, ref, rtol=1e-6)
+        hit_fraction.append(np.mean(ref > 0))
+    assert 0.3 < np.mean(hit_fraction) < 0.95  # a mix of surfaces and background
+
+
+def test_coplanar_overlap_shows_the_first_box():
+    """Two slabs with the same top face overlapping (as road tiles do): the first listed wins at every pose,
+    also where the other is nearer to the camera and so cast first, and its frame rounds differently."""
+    a = Box(np.array([4.0, 0.0, -1.2]), np.eye(3), np.array([3.0, 5.0, 0.2]), "plaster")
+    b = Box(np.array([9.0, 0.0, -1.2]), so3_exp(np.array([0.0, 0.0, np.pi / 2])), np.array([5.0, 3.0, 0.2]),
+            "wood")  # top faces both at z = -1.0; overlap x in [6, 7]
+    tex = make_material_textures(np.random.default_rng(0), ("plaster", "wood"))
+    for dz in (0.0, 1e-4, 3e-4):
+        T = _camera_at([11.0, 0.3, 0.4 + dz], yaw=np.pi, pitch=0.3)  # above b, looking back over a
+        both = render(World("t", (a, b)), tex, CAM, T)
+        only_a = render(World("t", (a,)), tex, CAM, T)
+        only_b = render(World("t", (b,)), tex, CAM, T)
+        # where both top faces are seen (a's side face at x = 7 lies behind b's top and is not a tie)
+        overlap = (only_a.depth_m > 0) & (np.abs(only_a.depth_m - only_b.depth_m) < 1e-5 * only_a.depth_m)
+        assert overlap.sum() > 300
+        np.testing.assert_array_equal(both.intensity[overlap], only_a.intensity[overlap])
+        assert np.mean(only_b.intensity[overlap] != only_a.intensity[overlap]) > 0.9  # the textures differ
+
+
+def test_trilinear_lookup_equals_an_explicit_blend_of_two_bilinear_levels():
+    rng = np.random.default_rng(3)
+    tex = build_mip(fractal_noise(rng, 64, 4, 5), metres_per_tile=2.0)
+    n = 500
+    u, v = rng.uniform(-5, 5, n), rng.uniform(-5, 5, n)
+    footprint = np.exp(rng.uniform(np.log(1e-3), np.log(3.0), n))
+
+    def bilinear(level, x_t, y_t):  # x_t, y_t in level-0 texels; wrap addressing
+        img = tex.levels[level]
+        s = img.shape[0]
+        x, y = x_t / 2**level - 0.5, y_t / 2**level - 0.5
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - x0, y - y0
+        g = lambda yy, xx: img[yy % s, xx % s].astype(np.float64)  # noqa: E731
+        return ((g(y0, x0) * (1 - fx) + g(y0, x0 + 1) * fx) * (1 - fy)
+                + (g(y0 + 1, x0) * (1 - fx) + g(y0 + 1, x0 + 1) * fx) * fy)
+
+    top = len(tex.levels) - 1
+    lod = np.clip(np.log2(np.maximum(footprint * tex.texels_per_metre, 1.0)), 0, top)
+    l0 = np.floor(lod).astype(int)
+    frac = lod - l0
+    x_t, y_t = u * tex.texels_per_metre, v * tex.texels_per_metre
+    expected = np.array([(1 - f) * bilinear(l, x, y) + f * bilinear(min(l + 1, top), x, y)
+                         for l, f, x, y in zip(l0, frac, x_t, y_t)])
+    np.testing.assert_allclose(sample_trilinear(tex, u, v, footprint), expected, atol=2e-6)
+
+
+@pytest.fixture(scope="module")
+def numpy_renderer():
+    """The renderer before the compiled caster (benchmarks/render_numpy_reference.py), for the comparison."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "render_numpy_reference.py"
+    if not path.is_file():
+        pytest.skip(f"{path} is not in this checkout")
+    spec = importlib.util.spec_from_file_location("render_numpy_reference", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("profile, camera", [("room", "euroc"), ("street", "kitti")])
+def test_images_equal_those_of_the_numpy_renderer(numpy_renderer, profile, camera):
+    from islam_gtsam.config import SimConfig
+    from islam_gtsam.sim.render import pixel_rays
+    from islam_gtsam.sim.synth import make_plan
+
+    plan = make_plan(SimConfig(profile=profile, camera=camera, width_px=160, height_px=112 if camera == "euroc" else 48,
+                               duration_s=4.0), 0)
+    cam = plan.render_cam
+    for k in (0, len(plan.frame_t_ns) // 2, len(plan.frame_t_ns) - 1):
+        T = plan.T_world_cam0(plan.frame_t_ns[k])[0]
+        new = render(plan.world, plan.textures, cam, T)
+        old = numpy_renderer.render(plan.world, plan.textures, cam, T, pixel_rays(cam))
+        np.testing.assert_array_equal(new.depth_m > 0, old.depth_m > 0)
+        hit = new.depth_m > 0
+        np.testing.assert_allclose(new.depth_m[hit], old.depth_m[hit], rtol=1e-5)  # old: float32 slabs
+        mse = np.mean((new.intensity.astype(np.float64) - old.intensity) ** 2)
+        assert mse < 1e-8  # PSNR > 80 dB (measured 110-125 dB at 640 px; see docs/simulator.md)

@@ -121,6 +121,30 @@ def test_interrupted_render_resumes_to_identical_output(tmp_path, room_seq):
         synthesize(out, SMALL, seed=3)
 
 
+@pytest.mark.slow
+def test_parallel_render_gives_the_same_bytes_and_resumes(tmp_path, room_seq):
+    """--jobs 2 (spawned workers): the bytes of --jobs 1, also across an interruption."""
+    out = tmp_path / "par"
+
+    def interrupt(done: int, total: int) -> None:
+        if done == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        synthesize(out, SMALL, seed=3, progress=interrupt, jobs=2)
+    partial = tmp_path / "par.partial"
+    assert not out.exists()
+    kept = len(list((partial / "mav0" / "cam0" / "data").iterdir()))
+    assert 4 <= kept < 11  # the frames in flight finished, the rest were cancelled
+    assert not list(partial.rglob(".*.tmp"))
+    calls = []
+    synthesize(out, SMALL, seed=3, progress=lambda done, total: calls.append(done), jobs=2)
+    assert calls[0] == kept and calls[-1] == 11  # kept frames counted once, then one call per frame
+    assert _files(out) == _files(room_seq)
+    with pytest.raises(IslamError, match="jobs"):
+        synthesize(tmp_path / "bad", SMALL, seed=3, jobs=0)
+
+
 def test_real_imu_is_the_recording_time_aligned(tmp_path, real_data):
     src = real_data("euroc/V1_02_medium_40s")
     sim = SimConfig(trajectory=str(src), real_imu=True, width_px=64, height_px=48, duration_s=0.5, start_s=2.0)
@@ -175,6 +199,7 @@ def test_kitti_trajectory_gives_the_kitti_camera_motion(tmp_path, real_data):
     (["synth", "{out}", "--trajectory", "/nonexistent/traj.txt"], "does not exist"),
     (["synth", "{out}", "--profile", "room", "--width", "4"], "too small"),
     (["synth", "{out}", "--profile", "room", "--set", "sim.camera=fisheye"], "must be one of"),
+    (["synth", "{out}", "--profile", "room", "--jobs", "-2"], "--jobs must be >= 1"),
 ])
 def test_cli_errors_are_one_line(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
