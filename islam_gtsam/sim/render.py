@@ -257,6 +257,8 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
              face_shade, sky, depth, intensity, tex, u_m, v_m, footprint, gain):
     """Per pixel p = v W + u: depth [H, W]; at a hit the texture lookup's arguments tex, u_m, v_m,
     footprint and gain (light) [H W]; elsewhere tex = -1 and the sky's (or no surface's) intensity."""
+    inv_half = 1.0 / half
+    inv_fx = 1.0 / fx
     ax = np.empty(W)
     for u in range(W):
         ax[u] = (u - cx) / fx
@@ -287,10 +289,12 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
             # face: the axis along which the hit is farthest out relative to the half extent
             axis = 0
             dd = d0
-            r = abs(p0) / half[i, 0]
-            if abs(p1) / half[i, 1] > r:
-                axis, dd, r = 1, d1, abs(p1) / half[i, 1]
-            if abs(p2) / half[i, 2] > r:
+            r = abs(p0) * inv_half[i, 0]
+            r1 = abs(p1) * inv_half[i, 1]
+            r2 = abs(p2) * inv_half[i, 2]
+            if r1 > r:
+                axis, dd, r = 1, d1, r1
+            if r2 > r:
                 axis, dd = 2, d2
             if axis == 0:
                 pa, su, sv, hu, hv = p0, p1, p2, half[i, 1], half[i, 2]
@@ -303,7 +307,7 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
             # the geometric mean of the two is an isotropic compromise between blur and aliasing
             ray_len = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             cos_inc = min(max(abs(dd) / ray_len, 0.05), 1.0)
-            footprint[p] = t / fx / np.sqrt(cos_inc)
+            footprint[p] = t * inv_fx / np.sqrt(cos_inc)
             tex[p] = face_texture[i, face]
             u_m[p] = su + hu + uv_offset[i, 0]
             v_m[p] = sv + hv + uv_offset[i, 1]

@@ -175,6 +175,9 @@ def make_material_textures(rng: np.random.Generator, names: tuple[str, ...],
     return out
 
 
+_LEVEL_SCALE = 0.5 ** np.arange(40)
+
+
 @dataclass(frozen=True)
 class TextureAtlas:
     """Several MipTextures as the flat arrays compiled lookups read (T textures, at most L levels).
@@ -212,7 +215,7 @@ def make_atlas(textures: dict[str, MipTexture]) -> TextureAtlas:
 @njit(cache=True, nogil=True, error_model="numpy")
 def _bilinear_at(flat: np.ndarray, base: int, size: int, level: int, u_texels: float, v_texels: float) -> float:
     """Bilinear lookup with wrap in one mip level (starting at flat[base], side `size`); u, v in level-0 texels."""
-    scale = 1.0 / (1 << level)
+    scale = _LEVEL_SCALE[level]
     x = u_texels * scale - 0.5  # texel centres at integer + 0.5
     y = v_texels * scale - 0.5
     x0f = math.floor(x)
