@@ -153,24 +153,36 @@ def part_jobs(duration_s: float, repeats: int) -> None:
           f"whole call, interleaved ({_load()}, {os.cpu_count()} CPUs)\n")
     root = Path(tempfile.mkdtemp(prefix="islam_sim_jobs_"))
     wall = {1: [], 2: []}
+    cpu = {1: [], 2: []}
     outputs = {}
     try:
         for r in range(repeats):
             for jobs in (1, 2):
                 out = root / f"j{jobs}_{r}"
-                w0 = time.perf_counter()
+                c0, w0 = _cpu_with_children(), time.perf_counter()
                 synth.synthesize(out, sim, seed=0, jobs=jobs)
                 wall[jobs].append(time.perf_counter() - w0)
+                cpu[jobs].append(_cpu_with_children() - c0)
                 outputs.setdefault(jobs, out)
         same = _tree_bytes(outputs[1]) == _tree_bytes(outputs[2])
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    print("| jobs | wall s min | wall s median | wall s per stereo frame (median) | speed-up vs 1 (median) |")
-    print("|---|---|---|---|---|")
+    print("| jobs | wall s min | wall s median | wall s per stereo frame (median) | speed-up vs 1 (median) "
+          "| CPU s, all processes (median) |")
+    print("|---|---|---|---|---|---|")
     for jobs in (1, 2):
         med = np.median(wall[jobs])
-        print(f"| {jobs} | {min(wall[jobs]):.1f} | {med:.1f} | {med / n:.3f} | {np.median(wall[1]) / med:.2f}x |")
+        print(f"| {jobs} | {min(wall[jobs]):.1f} | {med:.1f} | {med / n:.3f} | {np.median(wall[1]) / med:.2f}x "
+              f"| {np.median(cpu[jobs]):.1f} |")
     print(f"\noutputs of jobs=1 and jobs=2 byte-identical (metadata.json aside): {same}; {_load()}")
+
+
+def _cpu_with_children() -> float:
+    """User + system seconds of this process and of its finished children (the pool's workers)."""
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _tree_bytes(root: Path) -> dict[str, bytes]:

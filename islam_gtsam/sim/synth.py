@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -384,7 +385,8 @@ def synthesize(out_dir: str | Path, sim: SimConfig, seed: int = 0, progress: Pro
 
     progress(done, total) is called after every frame (the CLI draws a bar from it). jobs > 1
     renders frames in that many worker processes; the output is byte-identical to jobs=1 (each
-    frame depends only on the plan and its index) and resumes the same way.
+    frame depends only on the plan and its index) and resumes the same way. Workers are forked on
+    Linux and spawned elsewhere (where a script calling this needs the `if __name__ == "__main__":` guard).
     """
     if jobs < 1:
         raise IslamError(f"--jobs must be >= 1 (on the command line 0 = one per CPU), got {jobs}")
@@ -432,13 +434,22 @@ def _worker_frame(k: int) -> int:
     return k
 
 
+def _worker_context():
+    """fork on Linux (a worker starts in milliseconds and shares the plan's memory; the pool forks all
+    its workers before it starts a thread, and they run only numpy / OpenCV / compiled numba code),
+    spawn elsewhere (fresh interpreters, the plan pickled to each; ~2 s of start-up a worker)."""
+    import multiprocessing
+
+    method = "fork" if sys.platform.startswith("linux") else "spawn"
+    return multiprocessing.get_context(method)
+
+
 def _write_frames_parallel(plan: SynthPlan, mav0: Path, jobs: int, progress: ProgressCallback | None) -> None:
-    """Frames not yet on disk, rendered and written by `jobs` spawned processes, a few in flight per process.
+    """Frames not yet on disk, rendered and written by `jobs` worker processes, a few in flight per process.
 
     Each frame is written atomically by the worker that renders it, so an interruption (of the
     parent or a worker) leaves only complete frames, which a rerun keeps.
     """
-    import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     n = len(plan.frame_t_ns)
@@ -448,8 +459,7 @@ def _write_frames_parallel(plan: SynthPlan, mav0: Path, jobs: int, progress: Pro
         progress(done, n)
     if not todo:
         return
-    # spawn, not fork: a fresh interpreter per worker does not inherit the parent's threads or locks
-    pool = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+    pool = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_worker_context(),
                                initializer=_worker_init, initargs=(plan, str(mav0)))
     pending: set = set()
     queue = iter(todo)

@@ -121,9 +121,8 @@ def test_interrupted_render_resumes_to_identical_output(tmp_path, room_seq):
         synthesize(out, SMALL, seed=3)
 
 
-@pytest.mark.slow
 def test_parallel_render_gives_the_same_bytes_and_resumes(tmp_path, room_seq):
-    """--jobs 2 (spawned workers): the bytes of --jobs 1, also across an interruption."""
+    """--jobs 2 (forked workers on Linux): the bytes of --jobs 1, also across an interruption."""
     out = tmp_path / "par"
 
     def interrupt(done: int, total: int) -> None:
@@ -143,6 +142,18 @@ def test_parallel_render_gives_the_same_bytes_and_resumes(tmp_path, room_seq):
     assert _files(out) == _files(room_seq)
     with pytest.raises(IslamError, match="jobs"):
         synthesize(tmp_path / "bad", SMALL, seed=3, jobs=0)
+
+
+@pytest.mark.slow
+def test_parallel_render_with_spawned_workers(tmp_path, room_seq, monkeypatch):
+    """The start method used where fork is not (macOS, Windows): fresh interpreters, the plan pickled."""
+    import multiprocessing
+
+    import islam_gtsam.sim.synth as synth_module
+
+    monkeypatch.setattr(synth_module, "_worker_context", lambda: multiprocessing.get_context("spawn"))
+    out = synthesize(tmp_path / "spawned", SMALL, seed=3, jobs=2)
+    assert _files(out) == _files(room_seq)
 
 
 def test_real_imu_is_the_recording_time_aligned(tmp_path, real_data):
