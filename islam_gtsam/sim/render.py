@@ -23,6 +23,7 @@ so such overlaps do not flicker from frame to frame with rounding noise.
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -317,6 +318,22 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
 # ---- the renderer ------------------------------------------------------------------------------
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(H: int, W: int) -> tuple[np.ndarray, ...]:
+    """Working arrays of one image size, kept per thread between calls: allocating ~16 MB afresh
+    for every 640x448 image (page faults, zeroing) cost up to a quarter of the render here."""
+    key = (H, W)
+    bufs = getattr(_SCRATCH, "bufs", None)
+    if bufs is None or bufs[0] != key:
+        P = H * W
+        bufs = (key, (np.empty((H, W)), np.empty((H, W), np.int64), np.empty(P, np.int64), np.empty(P), np.empty(P),
+                      np.empty(P), np.empty(P)))
+        _SCRATCH.bufs = bufs
+    return bufs[1]
+
+
 def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera, T_world_cam: np.ndarray,
            rays_cam: np.ndarray | None = None, far_m: float = FAR_M) -> RenderOutput:
     """Render intensity and z-depth of `world` seen from T_world_cam [4, 4].
@@ -347,14 +364,13 @@ def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera,
     intensity = np.empty((H, W), np.float32)
     depth = np.empty((H, W), np.float32)
     order = candidates[by_depth]
-    best_t = np.full((H, W), np.inf)
-    best_i = np.full((H, W), -1, np.int64)
+    best_t, best_i, tex, u_m, v_m, footprint, gain = _scratch(H, W)
+    best_t.fill(np.inf)
+    best_i.fill(-1)
     _cast(W, H, camera.fx, camera.fy, camera.cx, camera.cy, NEAR_M, TIE_REL, order,
           np.ascontiguousarray(rects[by_depth]), np.ascontiguousarray(zmin[by_depth]), M, o_local, scene.half,
           scene.inside, best_t, best_i)
     P = H * W
-    tex, u_m, v_m = np.empty(P, np.int64), np.empty(P), np.empty(P)
-    footprint, gain = np.empty(P), np.empty(P)
     _surface(W, H, camera.fx, camera.fy, camera.cx, camera.cy, np.ascontiguousarray(R_wc), far_m, best_t, best_i,
              M, o_local, scene.half, scene.uv_offset, scene.face_texture, scene.face_shade, scene.sky, depth,
              intensity.reshape(P), tex, u_m, v_m, footprint, gain)
