@@ -34,8 +34,15 @@ class DataConfig:
 
     format: Literal["auto", "euroc", "kitti", "kitti_raw", "tartanair"] = _f(
         "auto", "Sequence format; 'auto' detects it from the folder layout.")
-    image_width_px: int = _f(640, "Width the rectified frames are resized to for the front-end.")
-    image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end.")
+    image_width_px: int = _f(
+        640, "Width the rectified frames are resized to for the front-end. Frames are never upsampled: when this "
+             "size would enlarge them in either direction they are shrunk uniformly (aspect kept) to fit inside it "
+             "instead, e.g. KITTI's 1241x376 to 640x192 (frontend.vo.working_size_for).")
+    image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end (see image_width_px).")
+    allow_upsample: bool = _f(
+        False, "Resize frames smaller than the working size up to it anyway (the behaviour before issue 10). Measured "
+               "on the 320x224 demo render (euroc preset): VO ATE 0.067 m upsampled to 640x448, 0.373 m at 320x224; "
+               "the shipped pose net was trained mostly on the 160x112 grid of 640x448.")
     start_frame: int = _f(0, "First stereo frame used.")
     max_frames: int = _f(0, "Number of frames used after start_frame (0 = all).")
     stride: int = _f(1, "Use every stride-th frame.")
@@ -100,12 +107,30 @@ class BackendConfig:
     solver: Literal["lm", "isam2", "window"] = _f("lm", "Batch LM, incremental iSAM2, or chained windows.")
     imu_frame: Literal["graph", "dead_reckoning"] = _f(
         "graph", "How body-frame IMU deltas reach the world frame (DESIGN.md section 2).")
-    init: Literal["imu", "vo"] = _f("imu", "Initial values: IMU dead reckoning or VO chaining.")
+    init: Literal["imu", "vo"] = _f(
+        "vo", "Initial values. 'vo': poses chained from VO (IMU across pairs without VO), velocities from smoothed "
+              "VO finite differences; holds on long sequences. 'imu': IMU dead reckoning from the first pose; unsafe "
+              "beyond a few seconds when the IMU bias is unknown (its error grows with t^2 to t^3 and LM may not "
+              "recover), e.g. on long sequences or any that starts in flight.")
+    init_velocity_window_s: float = _f(
+        0.25, "init 'vo': initial velocities are centered differences of the chained positions over +- this many "
+              "seconds (at least the neighbouring frames).")
     w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges); sigma = 1/w.")
     w_dv: float = _f(0.1, "Weight w2 of C_dv.")
     w_imu_rot: float = _f(2.0, "Weight w3 of C_IMU^R.")
     w_tv: float = _f(0.1, "Weight w4 of C_txv.")
     use_covariances: bool = _f(False, "Use per-edge covariances (preintegration, denoiser) instead of the weights.")
+    imu_bias: Literal["none", "estimate"] = _f(
+        "estimate", "IMU bias states B(k) with a random walk and bias-aware IMU constraints ('estimate'), or the "
+        "paper's four-constraint graph without biases ('none'). Needs the preintegration's bias Jacobians.")
+    bias_prior_sigma_gyro: float = _f(
+        1.0, "Sigma (rad/s) of the weak prior on the first gyro bias: a gauge, not a belief (docs/imu_bias.md).")
+    bias_prior_sigma_acc: float = _f(
+        5.0, "Sigma (m/s^2) of the weak prior on the first accelerometer bias: a gauge (docs/imu_bias.md).")
+    bias_random_walk_gyro: float = _f(
+        1.9393e-5, "Gyro bias random walk (rad/s^2/sqrt(Hz)) between consecutive bias states; EuRoC's datasheet value.")
+    bias_random_walk_acc: float = _f(
+        3.0e-3, "Accelerometer bias random walk (m/s^3/sqrt(Hz)) between consecutive bias states; EuRoC's value.")
     loop_robust: Literal["none", "huber", "cauchy"] = _f("huber", "Robust kernel on loop edges.")
     loop_robust_k: float = _f(1.345, "Parameter of the loop-edge robust kernel (whitened units).")
     prior_sigma_rot: float = _f(1e-3, "Sigma (rad) of the prior on the first rotation.")
@@ -114,6 +139,11 @@ class BackendConfig:
     window_size: int = _f(8, "Frames per window for solver 'window' (the authors' N = 8).")
     max_iterations: int = _f(50, "Most LM iterations.")
     relative_tolerance: float = _f(1e-8, "LM stops when the relative cost decrease is below this.")
+    lm_lambda_initial: float = _f(
+        1e-9, "LM's first damping lambda (whitened units, GTSAM's default is 1e-5; 1e-9 measured faster on PVGO, "
+              "docs/backend_gtsam.md).")
+    lm_lambda_factor: float = _f(10.0, "LM divides lambda by this after an accepted step and multiplies it after a "
+                                       "rejected one (GTSAM's fixed factor).")
     isam2_relinearize_threshold: float = _f(
         0.01, "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).")
     isam2_relinearize_skip: int = _f(10, "solver 'isam2': check for relinearization every this many updates (GTSAM default).")
@@ -121,6 +151,9 @@ class BackendConfig:
         10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
     isam2_tolerance: float = _f(
         1e-4, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less than this fraction.")
+    isam2_final_batch: bool = _f(
+        True, "solver 'isam2': when the final estimate fails that test, finish with batch LM from it (the result is "
+              "then the batch optimum; the per-frame estimates stay iSAM2's).")
     pypose_max_jacobian_mb: float = _f(
         2048.0, "backend 'pypose': refuse problems whose dense Jacobian (PyPose's LM is dense) exceeds this many MB.")
     pypose_time_limit_s: float = _f(0.0, "backend 'pypose': stop LM after this wall time, marked not converged (0 = no limit).")

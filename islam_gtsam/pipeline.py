@@ -462,8 +462,15 @@ def _first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
         return np.asarray(gt.T_world_body[0], dtype=np.float64), v0
     T0 = np.eye(4)
     if sequence.imu is not None:
-        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world)
-        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer")
+        from islam_gtsam.frontend.imu import standstill_duration_s
+
+        # a static initialization: level over the whole standstill the log starts with, not only its
+        # first LEVEL_WINDOW_S (0.5 s of a vibrating drone's accelerometer tilts the start by ~5 mrad)
+        still_s = standstill_duration_s(sequence.imu, int(sequence.t_ns[0]), min_s=LEVEL_WINDOW_S)
+        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world,
+                                              window_s=still_s)
+        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer "
+                 "over the first %.2f s (standstill)", still_s)
     else:
         log.info("no ground truth at the first frame: trajectories start at the identity pose")
     return T0, None
@@ -614,7 +621,7 @@ def build_problem(vo_meas, imu_arrays: dict[str, np.ndarray | None], gravity_wor
                        gravity_world=np.asarray(gravity_world, dtype=np.float64), T_world_body0=T_world_body0,
                        v_world0=v_world0, R_world_body_dr=dead_reckon_rotations(dR, T_world_body0[:3, :3]),
                        cov_imu=imu_arrays["cov_imu"] if use_covariances else None,
-                       vo_valid=np.asarray(vo_meas.vo_valid, dtype=bool))
+                       vo_valid=np.asarray(vo_meas.vo_valid, dtype=bool), bias_jac=imu_arrays.get("bias_jac"))
 
 
 def chain_motions(T_world_body0: np.ndarray, T_bk_bk1: np.ndarray) -> np.ndarray:
@@ -643,7 +650,11 @@ def _solve(problem, cfg: Config, notes: list[str]):
 
 
 def _backend_summary(result) -> dict[str, Any]:
-    return {"solver": result.solver, "cost_initial": result.cost_initial, "cost": result.cost,
+    bias = getattr(result, "bias", None)
+    extra = {} if bias is None else {
+        # estimated IMU biases ([acc, gyro], on top of the denoiser's correction): first and last frame, mean
+        "bias_first": bias[0].tolist(), "bias_last": bias[-1].tolist(), "bias_mean": bias.mean(0).tolist()}
+    return {**extra, "solver": result.solver, "cost_initial": result.cost_initial, "cost": result.cost,
             "residuals": dict(result.residual_norms), "iterations": result.iterations,
             "converged": result.converged, "time_s": result.time_s,
             "reason": result.info.get("reason", "")}
@@ -693,6 +704,8 @@ def _after_learning(frontend, problem, cfg: Config, notes: list[str]):
     problem_after = to_problem(live, ProblemExtras.from_problem(problem))
     if not cfg.backend.use_covariances:
         problem_after.cov_imu = None
+    if problem_after.bias_jac is None:  # the bias Jacobians barely change with the adapted denoiser
+        problem_after.bias_jac = problem.bias_jac
     return problem_after, _solve(problem_after, cfg, notes)
 
 
