@@ -37,21 +37,35 @@ def so3_exp(omega: np.ndarray) -> np.ndarray:
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Inverse of so3_exp, stable near 0 and pi. R [..., 3, 3] -> omega [..., 3]."""
+    """Inverse of so3_exp, stable near 0 and pi. R [..., 3, 3] -> omega [..., 3].
+
+    Vectorized over the batch (the simulator's spline fit calls it on tens of thousands of
+    rotations); each element takes the same branch _so3_log_single would take.
+    """
     R = np.asarray(R, dtype=np.float64)
     flat = R.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 3))
-    for i, Ri in enumerate(flat):
-        out[i] = _so3_log_single(Ri)
+    cos_theta = np.clip((np.trace(flat, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
+    vee = np.stack([flat[:, 2, 1] - flat[:, 1, 2], flat[:, 0, 2] - flat[:, 2, 0],
+                    flat[:, 1, 0] - flat[:, 0, 1]], axis=-1)
+    # atan2 keeps theta accurate at both ends, where arccos loses half the digits
+    theta = np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), cos_theta)
+    near_zero = cos_theta > 1.0 - 1e-10
+    near_pi = ~near_zero & (theta >= np.pi - 1e-4)
+    scale = np.full_like(theta, 0.5)  # first order near identity
+    regular = ~near_zero & ~near_pi
+    scale[regular] = theta[regular] / (2.0 * np.sin(theta[regular]))
+    out = scale[:, None] * vee
+    for i in np.flatnonzero(near_pi):  # rare: the axis comes from the symmetric part
+        out[i] = _so3_log_single(flat[i])
     return out.reshape(R.shape[:-2] + (3,))
 
 
 def _so3_log_single(R: np.ndarray) -> np.ndarray:
+    """Reference for one rotation; so3_log uses it only near pi."""
     cos_theta = np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)
     vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     if cos_theta > 1.0 - 1e-10:
         return 0.5 * vee  # first order near identity
-    # atan2 keeps theta accurate at both ends, where arccos loses half the digits
     theta = np.arctan2(0.5 * np.linalg.norm(vee), cos_theta)
     if theta < np.pi - 1e-4:
         return theta / (2.0 * np.sin(theta)) * vee
