@@ -1,0 +1,81 @@
+"""`islam-gtsam run` that also saves the PVGO problem it solves (problem.npz in the run folder).
+
+    python benchmarks/fusion_capture.py run SEQUENCE -c euroc --loops -o OUT   # same flags as the CLI
+
+The run itself is unchanged (same code path, same outputs); the back-end's input is written as
+well, so benchmarks/fusion_weights.py can re-solve it with other weights without the front-end.
+Where the pipeline has no `_solve` hook (a future refactor), it runs without saving and says so.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("fusion_capture")
+
+
+def problem_arrays(problem) -> dict[str, np.ndarray]:
+    """A PVGOProblem as plain arrays (no pickle): loops as i, j, T [L, 4, 4]."""
+    out = {}
+    for name in ("dt_s", "T_vo", "dR_imu", "dp_imu", "dv_imu", "gravity_world", "T_world_body0", "v_world0",
+                 "R_world_body_dr", "cov_vo", "cov_imu", "vo_valid"):
+        value = getattr(problem, name, None)
+        if value is not None:
+            out[name] = np.asarray(value)
+    loops = list(getattr(problem, "loops", []))
+    out["loop_i"] = np.array([e.i for e in loops], dtype=np.int64)
+    out["loop_j"] = np.array([e.j for e in loops], dtype=np.int64)
+    out["loop_T"] = np.array([np.asarray(e.T_bi_bj) for e in loops], dtype=np.float64).reshape(-1, 4, 4)
+    return out
+
+
+def load_problem(path: str | Path, with_loops: bool = True):
+    """PVGOProblem from a problem.npz written here."""
+    from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
+
+    z = np.load(path, allow_pickle=False)
+    kw = {k: z[k] for k in z.files if not k.startswith("loop_")}
+    if "vo_valid" in kw:
+        kw["vo_valid"] = kw["vo_valid"].astype(bool)
+    loops = [LoopEdge(int(i), int(j), T) for i, j, T in zip(z["loop_i"], z["loop_j"], z["loop_T"])] if with_loops else []
+    return PVGOProblem(**kw, loops=loops)
+
+
+def _install(out_dir: Path) -> bool:
+    from islam_gtsam import pipeline
+
+    original = getattr(pipeline, "_solve", None)
+    if original is None:
+        log.warning("islam_gtsam.pipeline has no _solve: running without saving problem.npz")
+        return False
+
+    def solve_and_save(problem, cfg, notes, *args, **kwargs):
+        from islam_gtsam.io_utils import atomic_open
+
+        with atomic_open(out_dir / "problem.npz", "wb") as fh:
+            np.savez_compressed(fh, **problem_arrays(problem))
+        return original(problem, cfg, notes, *args, **kwargs)
+
+    pipeline._solve = solve_and_save
+    return True
+
+
+def main(argv: list[str]) -> None:
+    out = None
+    for flag in ("-o", "--out"):
+        if flag in argv:
+            out = Path(argv[argv.index(flag) + 1])
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        _install(out)
+    from islam_gtsam.cli import main as cli_main
+
+    cli_main(argv)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

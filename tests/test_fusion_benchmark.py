@@ -1,0 +1,152 @@
+"""benchmarks/fusion.py's own logic: flight start, render cache, loop-edge errors, table, targets;
+and the two presets that keep the authors' weights."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from islam_gtsam.config import load_config
+from islam_gtsam.geometry.lie import se3_exp, so3_exp
+from islam_gtsam.paths import data_root
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+import fusion  # noqa: E402
+
+
+# ------------------------------------------------------------------ flight start
+def test_flight_start_after_rest_and_short_shakes():
+    t = np.arange(0.0, 20.0, 0.005)
+    p = np.zeros((len(t), 3))
+    shake = (t > 2.0) & (t < 2.4)  # a 0.4 s shake at rest (IMU initialization) is not the flight
+    p[shake, 2] = 0.05 * np.sin((t[shake] - 2.0) * 2 * np.pi / 0.4)
+    moving = t >= 6.0
+    p[moving, 0] = 0.8 * (t[moving] - 6.0)  # 0.8 m/s from 6 s on
+    p += np.random.default_rng(0).normal(0, 2e-4, p.shape)  # motion-capture jitter
+    assert fusion.flight_start_s(t, p) == pytest.approx(6.0, abs=0.15)
+
+
+def test_flight_start_zero_when_moving_from_the_first_pose():
+    t = np.arange(0.0, 5.0, 0.01)
+    p = np.stack([t, np.zeros_like(t), np.zeros_like(t)], 1)
+    assert fusion.flight_start_s(t, p) == pytest.approx(0.0, abs=0.11)
+
+
+def test_flight_start_on_real_euroc_against_its_recorded_velocity():
+    csv = data_root() / "euroc" / "groundtruth" / "V1_03_difficult.csv"
+    if not csv.is_file():
+        pytest.skip(f"{csv} absent (set ISLAM_DATA)")
+    from islam_gtsam.data.trajectory_io import read_euroc_csv
+
+    gt = read_euroc_csv(csv)
+    t = (gt.t_ns - gt.t_ns[0]) * 1e-9
+    start = fusion.trajectory_flight_start_s(csv)  # from positions only
+    speed = np.linalg.norm(gt.v_world, axis=1)  # the file's own velocity: an independent reference
+    assert np.median(speed[t < start - 0.5]) < 0.1
+    assert np.all(speed[(t > start + 0.2) & (t < start + 1.0)] > 0.1)
+
+
+# ------------------------------------------------------------------ render cache
+def test_render_reuses_a_complete_render_and_resumes_a_partial_one(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_run(cmd, **kw):
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("synth") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metadata.json").write_text("{}")
+        return type("P", (), {"returncode": 0, "stdout": ""})()
+
+    monkeypatch.setattr(fusion.subprocess, "run", fake_run)
+    spec = fusion.Spec("tiny", tmp_path / "traj.txt", "euroc", 1.0)
+    (tmp_path / "renders" / "done").mkdir(parents=True)
+    (tmp_path / "renders" / "done" / "metadata.json").write_text("{}")
+    done = fusion.Spec("done", tmp_path / "traj.txt", "euroc", 1.0)
+    got = fusion.render_all([spec, done], tmp_path / "renders", sys.executable, jobs=2)
+    synth_calls = [c for c in calls if "--help" not in c]
+    assert len(synth_calls) == 1 and str(tmp_path / "renders" / "tiny") in synth_calls[0]
+    assert got == {"tiny": tmp_path / "renders" / "tiny", "done": tmp_path / "renders" / "done"}
+    calls.clear()
+    fusion.render_all([spec, done], tmp_path / "renders", sys.executable, jobs=2)
+    assert [c for c in calls if "--help" not in c] == []  # both cached now
+
+
+def test_failed_render_is_reported_not_raised(tmp_path, monkeypatch):
+    monkeypatch.setattr(fusion.subprocess, "run", lambda cmd, **kw: type("P", (), {"returncode": 1, "stdout": ""})())
+    spec = fusion.Spec("broken", tmp_path / "traj.txt", "euroc", 1.0)
+    got = fusion.render_all([spec], tmp_path / "renders", sys.executable, jobs=1)
+    assert isinstance(got["broken"], Exception)
+
+
+# ------------------------------------------------------------------ loop edges
+def test_loop_edge_errors_against_ground_truth():
+    rng = np.random.default_rng(1)
+    T = np.stack([se3_exp(rng.normal(0, 1, 6)) for _ in range(4)])
+    T_true = np.linalg.inv(T[0]) @ T[3]
+    wrong = T_true.copy()
+    wrong[:3, :3] = T_true[:3, :3] @ so3_exp(np.radians([0.0, 3.0, 0.0]))
+    wrong[:3, 3] += [0.3, 0.0, 0.4]
+    errs = fusion.loop_edge_errors([{"i": 0, "j": 3, "T_bi_bj": T_true.tolist()},
+                                    {"i": 0, "j": 3, "T_bi_bj": wrong.tolist()}], T)
+    assert errs[0] == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert errs[1] == pytest.approx((3.0, 0.5), abs=1e-6)
+
+
+# ------------------------------------------------------------------ table and targets
+def _fake_run(folder: Path, vo: float, pvgo: float, kitti: bool = False, returncode: int = 0):
+    folder.mkdir(parents=True)
+    est = {name: {"ate_m": {"rmse": v},
+                  "kitti_drift": {"t_rel_percent": 10 * v, "r_rel_deg_per_100m": v} if kitti else {}}
+           for name, v in (("VO", vo), ("IMU", 9.0), ("PVGO", pvgo))}
+    (folder / "metrics.json").write_text(json.dumps({"estimates": est, "sequence": {"num_frames": 7},
+                                                     "backend": {"converged": True}}))
+    (folder / "bench.json").write_text(json.dumps({"returncode": returncode, "wall_s": 12.0, "peak_rss_mib": 300.0}))
+
+
+def test_table_reports_every_sequence_the_means_and_the_targets(tmp_path):
+    specs = [fusion.Spec("a", Path("a"), "euroc", 1.0), fusion.Spec("b", Path("b"), "euroc", 1.0),
+             fusion.Spec("k", Path("k"), "kitti", 1.0)]
+    _fake_run(tmp_path / "a", vo=0.20, pvgo=0.10)
+    _fake_run(tmp_path / "b", vo=0.10, pvgo=0.12)  # worse: must be listed, not hidden
+    _fake_run(tmp_path / "k", vo=1.0, pvgo=0.5, kitti=True)
+    rows = [fusion.read_row(s, tmp_path / "no-render", tmp_path / s.name) for s in specs]
+    assert [r["pvgo"] for r in rows] == [0.10, 0.12, 0.5]
+    assert rows[2]["t_rel"] == 5.0 and rows[2]["t_rel_vo"] == 10.0
+    table = fusion.format_table(rows)
+    lines = table.splitlines()
+    assert len(lines) == 2 + 3 + 3  # header, 3 sequences, mean + mean per preset
+    assert "| b | 7 | 0.100 | 9 | 0.120 | 1.20 |" in table
+    mean = next(ln for ln in lines if ln.startswith("| **mean** (3)"))
+    assert f"| {np.mean([0.5, 1.2, 0.5]):.2f} |" in mean  # mean of the per-sequence ratios
+    verdict = "\n".join(fusion.verdict(rows))
+    assert "PVGO below VO on every sequence: no (b)" in verdict
+    assert "KITTI PVGO t_rel <= 2.0 %: no (5.00 %)" in verdict
+    assert "EuRoC PVGO ATE <= 0.10 m on average: no (0.110 m)" in verdict
+
+
+def test_failed_run_is_a_row_with_its_reason(tmp_path):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "bench.json").write_text(json.dumps({"returncode": 1, "error": "error: boom", "wall_s": 3.0,
+                                                           "peak_rss_mib": 10.0}))
+    row = fusion.read_row(fusion.Spec("x", Path("x"), "euroc", 1.0), tmp_path, tmp_path / "x")
+    assert row["status"] == "failed: error: boom"
+    assert "no run stopped with an error: no (x)" in fusion.verdict([row])
+
+
+# ------------------------------------------------------------------ the authors' weights
+@pytest.mark.parametrize("preset, weights", [("euroc_paper", (4.0, 0.1, 2.0, 0.1)),
+                                             ("kitti_paper", (1.0, 0.1, 10.0, 0.1))])
+def test_paper_presets_keep_the_authors_weights_and_differ_from_their_preset_only_there(preset, weights):
+    paper = load_config(preset)
+    b = paper.backend
+    assert (b.w_vo, b.w_dv, b.w_imu_rot, b.w_tv) == weights  # DESIGN.md section 2
+    default = load_config(preset.removesuffix("_paper"))
+    keys = ("w_vo", "w_dv", "w_imu_rot", "w_tv", "use_covariances")
+    strip = lambda c: {**c.__dict__, "preset": None,  # noqa: E731
+                       "backend": {k: v for k, v in c.backend.__dict__.items() if k not in keys}}
+    assert strip(paper) == strip(default)
