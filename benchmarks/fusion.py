@@ -486,10 +486,11 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             p.error(f"not in the {tier} tier: {', '.join(sorted(unknown))}")
         specs = [s for s in specs if s.name in keep]
+    args.renders, args.code = args.renders.resolve(), args.code.resolve()
     renders = render_all(specs, args.renders, args.python, args.jobs)
     if args.render_only:
         return 0 if all(isinstance(v, Path) for v in renders.values()) else 1
-    out = args.out or REPO / "runs" / "fusion" / tier
+    out = (args.out or REPO / "runs" / "fusion" / tier).resolve()  # the runs' cwd is --code
     extra = [x for s in args.sets for x in ("--set", s)]
     rows = []
     for spec in specs:

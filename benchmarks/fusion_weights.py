@@ -152,6 +152,28 @@ def study(run_dir: Path, weight_specs: list[str], extra: dict, loop_modes=("none
     return rows
 
 
+def white_equivalent_sigmas(dt_s: float, gyro_density: float, accel_density: float, bias_gyro: float,
+                            bias_acc: float, horizon_s: float) -> dict[str, float]:
+    """Per-pair sigmas of the three IMU constraints for a graph without bias states.
+
+    White noise of density sigma over an interval dt gives sigma*sqrt(dt) in a velocity / rotation
+    increment and sigma*dt^1.5/sqrt(3) in a position increment. An unestimated constant bias b adds
+    b*dt (b*dt^2/2) to every interval, the same sign every time: over a horizon of n = T/dt intervals
+    it accumulates to n*b*dt, which white noise reaches with a per-interval sigma of sqrt(n)*b*dt.
+    Returns sigma_imu_rot (rad), sigma_dv (m/s), sigma_tv (m).
+    """
+    n = max(1.0, horizon_s / dt_s)
+    return {"imu_rot": float(np.sqrt(gyro_density**2 * dt_s + n * (bias_gyro * dt_s) ** 2)),
+            "dv": float(np.sqrt(accel_density**2 * dt_s + n * (bias_acc * dt_s) ** 2)),
+            "tv": float(np.sqrt(accel_density**2 * dt_s**3 / 3.0 + n * (0.5 * bias_acc * dt_s**2) ** 2))}
+
+
+def derived_weights(sigma_vo: float, **imu) -> dict[str, float]:
+    """Weights 1/sigma (backend.w_*) from the VO's per-pair sigma and white_equivalent_sigmas(**imu)."""
+    s = white_equivalent_sigmas(**imu)
+    return {"w_vo": 1.0 / sigma_vo, "w_dv": 1.0 / s["dv"], "w_imu_rot": 1.0 / s["imu_rot"], "w_tv": 1.0 / s["tv"]}
+
+
 def _chain(problem) -> np.ndarray:
     from islam_gtsam.geometry.lie import compose_chain
 

@@ -57,6 +57,8 @@ def test_render_reuses_a_complete_render_and_resumes_a_partial_one(tmp_path, mon
 
     def fake_run(cmd, **kw):
         calls.append(cmd)
+        if "--help" in cmd:  # the probe for synth --jobs
+            return type("P", (), {"returncode": 0, "stdout": ""})()
         out = Path(cmd[cmd.index("synth") + 1])
         out.mkdir(parents=True, exist_ok=True)
         (out / "metadata.json").write_text("{}")
