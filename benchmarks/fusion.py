@@ -147,6 +147,11 @@ def quick_specs() -> list[Spec]:
             _kitti("00", 2000)]
 
 
+def heldout_specs() -> list[Spec]:
+    """Sequences no weight was derived on (docs/fusion.md): 30 s of V1_01 and the whole of KITTI 04."""
+    return [_kitti("04"), _euroc("euroc_V1_01_30s", "V1_01_easy.txt", 30.0)]
+
+
 def full_specs() -> list[Spec]:
     euroc = [("MH_01", "MH_01_easy.txt"), ("MH_02", "MH_02_easy.txt"), ("MH_03", "MH_03_medium.txt"),
              ("MH_04", "MH_04_difficult.txt"), ("MH_05", "MH_05_difficult.txt"), ("V1_01", "V1_01_easy.txt"),
@@ -466,6 +471,7 @@ def verdict(rows: list[dict]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="MH_01, V1_02 (real IMU), V1_03 30 s each + KITTI 00 f0-2000")
+    p.add_argument("--heldout", action="store_true", help="V1_01 30 s + KITTI 04: sequences the weights were not derived on")
     p.add_argument("--only", default="", help="comma-separated sequence names (a subset of the tier)")
     p.add_argument("--jobs", type=int, default=2, help="render processes at a time (or synth --jobs where it has it)")
     p.add_argument("--renders", type=Path, default=DEFAULT_RENDERS, help="render cache (env ISLAM_RENDERS)")
@@ -478,8 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--python", default=sys.executable)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    tier = "quick" if args.quick else "full"
-    specs = quick_specs() if args.quick else full_specs()
+    tier = "quick" if args.quick else "heldout" if args.heldout else "full"
+    specs = {"quick": quick_specs, "heldout": heldout_specs, "full": full_specs}[tier]()
     if args.only:
         keep = set(args.only.split(","))
         unknown = keep - {s.name for s in specs}

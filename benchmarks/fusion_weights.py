@@ -194,7 +194,7 @@ def format_rows(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", type=Path)
-    p.add_argument("--weights", default="", help="comma-separated weight sets (default: <preset>_paper and <preset>)")
+    p.add_argument("--weights", default="", help="weight sets separated by ; (default: <preset>_paper and <preset>)")
     p.add_argument("--set", dest="sets", action="append", default=[], help="backend.KEY=VALUE for every re-solve")
     p.add_argument("--loops", default="none,right,all")
     args = p.parse_args(argv)
@@ -207,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for run in args.runs:
         _, preset = run_info(run)
-        specs = args.weights.split(",") if args.weights else [f"configs/{preset}_paper.yaml", preset]
+        specs = args.weights.split(";") if args.weights else [f"configs/{preset}_paper.yaml", preset]
         rows += study(run, [str(REPO / s) if s.startswith("configs/") else s for s in specs], extra,
                       tuple(args.loops.split(",")))
     print()
