@@ -2,6 +2,9 @@
 # paper's setting, kept for comparison. configs/kitti.yaml is the same preset with the project's default weights.
 data:
   format: auto
+  # KITTI's 1241 x 376 (aspect 3.3) shrunk by 0.516 on both sides; frames smaller than this are never upsampled
+  image_width_px: 640
+  image_height_px: 192
 backend:
   w_vo: 1.0
   w_dv: 0.1
