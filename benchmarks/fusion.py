@@ -30,8 +30,8 @@ log = logging.getLogger("fusion")
 
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(REPO))
+if str(REPO) not in sys.path:  # run as a script from anywhere (after PYTHONPATH)
+    sys.path.append(str(REPO))
 DEFAULT_RENDERS = Path(os.environ.get("ISLAM_RENDERS", "/work/cache/renders"))
 
 
@@ -325,6 +325,16 @@ def frame_groundtruth(render_dir: Path) -> np.ndarray | None:
     return gt.T_world_body
 
 
+def true_bias_mean(render_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(accelerometer, gyro) bias of the render's ground truth, mean over the sequence, or None."""
+    from islam_gtsam.data.detect import open_sequence
+
+    gt = open_sequence(render_dir).groundtruth
+    if gt is None or gt.bias_acc is None or gt.bias_gyro is None:
+        return None
+    return np.asarray(gt.bias_acc).mean(0), np.asarray(gt.bias_gyro).mean(0)
+
+
 def _find_bias_error(metrics: dict) -> dict:
     """Bias errors the run reports (the bias branch's keys are not fixed here): every numeric leaf
     whose path names a bias and an error."""
@@ -378,6 +388,12 @@ def read_row(spec: Spec, render_dir: Path, out_dir: Path) -> dict:
             row["loops_wrong"] = sum(1 for r, t in errs if not (r <= max_deg and t <= max_m))
             if errs:
                 row["loop_err_max"] = f"{max(r for r, _ in errs):.1f} deg / {max(t for _, t in errs):.2f} m"
+    bias_mean = _get(m, "backend", "bias_mean")  # the bias branch: estimated [acc, gyro] on top of the denoiser's
+    if bias_mean is not None:
+        truth = true_bias_mean(render_dir)
+        if truth is not None:
+            row["bias_acc"] = float(np.linalg.norm(np.asarray(bias_mean[:3]) - truth[0]))
+            row["bias_gyro"] = float(np.linalg.norm(np.asarray(bias_mean[3:]) - truth[1]))
     for path, value in _find_bias_error(m).items():
         p = path.lower()
         if "gyro" in p or "_w" in p or "omega" in p:

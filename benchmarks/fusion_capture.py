@@ -20,12 +20,13 @@ log = logging.getLogger("fusion_capture")
 
 def problem_arrays(problem) -> dict[str, np.ndarray]:
     """A PVGOProblem as plain arrays (no pickle): loops as i, j, T [L, 4, 4]."""
+    import dataclasses
+
     out = {}
-    for name in ("dt_s", "T_vo", "dR_imu", "dp_imu", "dv_imu", "gravity_world", "T_world_body0", "v_world0",
-                 "R_world_body_dr", "cov_vo", "cov_imu", "vo_valid"):
-        value = getattr(problem, name, None)
-        if value is not None:
-            out[name] = np.asarray(value)
+    for f in dataclasses.fields(problem):  # every array field, also ones later branches add (bias Jacobians)
+        value = getattr(problem, f.name)
+        if f.name != "loops" and value is not None:
+            out[f.name] = np.asarray(value)
     loops = list(getattr(problem, "loops", []))
     out["loop_i"] = np.array([e.i for e in loops], dtype=np.int64)
     out["loop_j"] = np.array([e.j for e in loops], dtype=np.int64)
@@ -40,8 +41,11 @@ def load_problem(path: str | Path, with_loops: bool = True):
     """PVGOProblem from a problem.npz written here."""
     from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
 
+    import dataclasses
+
     z = np.load(path, allow_pickle=False)
-    kw = {k: z[k] for k in z.files if not k.startswith("loop_")}
+    known = {f.name for f in dataclasses.fields(PVGOProblem)}
+    kw = {k: z[k] for k in z.files if not k.startswith("loop_") and k in known}
     if "vo_valid" in kw:
         kw["vo_valid"] = kw["vo_valid"].astype(bool)
     covs = z["loop_cov"] if "loop_cov" in z.files else np.full((len(z["loop_i"]), 6, 6), np.nan)

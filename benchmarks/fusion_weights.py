@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-for p in (REPO, REPO / "benchmarks"):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
+sys.path.insert(0, str(REPO / "benchmarks"))
+if str(REPO) not in sys.path:  # after PYTHONPATH: PYTHONPATH=OTHER_CHECKOUT re-solves with that checkout's back-end
+    sys.path.append(str(REPO))
 
 from fusion import WRONG_EDGE, loop_edge_errors  # noqa: E402
 from fusion_capture import load_problem  # noqa: E402
@@ -191,13 +191,55 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def pooled_vo_sigma(runs: list[Path]) -> float:
+    """The isotropic VO sigma that fits the VO residuals at the ground truth of `runs` best:
+    sqrt of the mean squared residual over all 6 components of all pairs (the ML estimate of
+    one variance for a 6-D isotropic Gaussian)."""
+    from islam_gtsam.data.detect import open_sequence
+
+    sq, n = 0.0, 0
+    for run in runs:
+        render, _ = run_info(run)
+        gt = open_sequence(render).groundtruth_at_frames()
+        e = constraint_errors(load_problem(run / "problem.npz", with_loops=False), gt.T_world_body, None)
+        both = np.concatenate([e["vo_rot"], e["vo_trans"]], axis=1)
+        sq, n = sq + float((both**2).sum()), n + both.size
+    return float(np.sqrt(sq / n))
+
+
+def derive(preset: str, runs: list[Path], horizon_s: float, bias_gyro: float | None, bias_acc: float | None) -> dict:
+    """The preset's weights from first principles: VO sigma measured on `runs`, IMU sigmas from the
+    preset's noise densities, its camera rate and the expected unestimated bias (per axis)."""
+    from islam_gtsam.config import SimConfig, load_config
+    from islam_gtsam.sim.profiles import camera_preset
+
+    cfg = load_config(preset)
+    sim = SimConfig()
+    dt = 1.0 / camera_preset("kitti" if preset.startswith("kitti") else "euroc").rate_hz
+    imu = dict(dt_s=dt, gyro_density=cfg.frontend.gyro_noise_density, accel_density=cfg.frontend.accel_noise_density,
+               bias_gyro=sim.bias0_gyro_sigma if bias_gyro is None else bias_gyro,
+               bias_acc=sim.bias0_acc_sigma if bias_acc is None else bias_acc, horizon_s=horizon_s)
+    sigma_vo = pooled_vo_sigma(runs)
+    return {"inputs": {**imu, "sigma_vo": sigma_vo, "runs": [r.name for r in runs]},
+            "sigmas": {"vo": sigma_vo, **white_equivalent_sigmas(**imu)}, "weights": derived_weights(sigma_vo, **imu)}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", type=Path)
     p.add_argument("--weights", default="", help="weight sets separated by ; (default: <preset>_paper and <preset>)")
     p.add_argument("--set", dest="sets", action="append", default=[], help="backend.KEY=VALUE for every re-solve")
     p.add_argument("--loops", default="none,right,all")
+    p.add_argument("--derive", default="", help="print the derived weights of this preset (euroc | kitti) from RUNS' VO")
+    p.add_argument("--horizon-s", type=float, default=30.0, help="--derive: horizon of the bias term (s)")
+    p.add_argument("--bias-gyro", type=float, default=None, help="--derive: expected gyro bias per axis (rad/s; default: the simulator's prior)")
+    p.add_argument("--bias-acc", type=float, default=None, help="--derive: expected accel bias per axis (m/s^2)")
     args = p.parse_args(argv)
+    if args.derive:
+        d = derive(args.derive, args.runs, args.horizon_s, args.bias_gyro, args.bias_acc)
+        print(json.dumps(d, indent=1))
+        print("backend:\n" + "".join(f"  {k}: {v:.4g}\n" for k, v in d["weights"].items()))
+        return 0
     logging.basicConfig(level=logging.WARNING)
     extra = {}
     for s in args.sets:
