@@ -37,6 +37,7 @@ def test_flight_start_zero_when_moving_from_the_first_pose():
     assert fusion.flight_start_s(t, p) == pytest.approx(0.0, abs=0.11)
 
 
+@pytest.mark.slow  # reads 20 k ground-truth rows: ~3 s idle, more on a loaded machine
 def test_flight_start_on_real_euroc_against_its_recorded_velocity():
     csv = data_root() / "euroc" / "groundtruth" / "V1_03_difficult.csv"
     if not csv.is_file():
@@ -152,3 +153,25 @@ def test_paper_presets_keep_the_authors_weights_and_differ_from_their_preset_onl
     strip = lambda c: {**c.__dict__, "preset": None,  # noqa: E731
                        "backend": {k: v for k, v in c.backend.__dict__.items() if k not in keys}}
     assert strip(paper) == strip(default)
+
+
+# ------------------------------------------------------------------ derived weights
+def test_white_equivalent_sigmas_match_white_noise_and_an_accumulated_constant_bias():
+    import fusion_weights as fw
+
+    dt, T = 0.05, 30.0
+    white = fw.white_equivalent_sigmas(dt, gyro_density=2e-4, accel_density=3e-3, bias_gyro=0.0, bias_acc=0.0, horizon_s=T)
+    assert white["imu_rot"] == pytest.approx(2e-4 * np.sqrt(dt))
+    assert white["dv"] == pytest.approx(3e-3 * np.sqrt(dt))
+    # position increment of white acceleration noise over one interval, by simulation
+    rng = np.random.default_rng(0)
+    sub = 200
+    a = rng.normal(0, 3e-3 / np.sqrt(dt / sub), (20000, sub))
+    v = np.cumsum(a, 1) * (dt / sub)
+    p = v.sum(1) * (dt / sub)
+    assert white["tv"] == pytest.approx(p.std(), rel=0.03)
+    # bias only: n intervals of white noise with that sigma add up to the variance of n * b * dt
+    bias = fw.white_equivalent_sigmas(dt, 0.0, 0.0, bias_gyro=0.01, bias_acc=0.1, horizon_s=T)
+    n = T / dt
+    assert np.sqrt(n) * bias["imu_rot"] == pytest.approx(n * 0.01 * dt)
+    assert np.sqrt(n) * bias["dv"] == pytest.approx(n * 0.1 * dt)
