@@ -145,9 +145,14 @@ def study(run_dir: Path, weight_specs: list[str], extra: dict, loop_modes=("none
             if mode != "none" and not problem_all.loops:
                 continue
             prob = dataclasses.replace(problem_all, loops=loops)
-            res = resolve(prob, {**w, **extra}, preset)
-            rows.append({"run": run_dir.name, "weights": label, "loops": f"{mode} ({len(loops)})",
-                         "converged": res.converged, **evaluate(seq.t_ns, T_gt, res.T_world_body, preset == "kitti")})
+            row = {"run": run_dir.name, "weights": label, "loops": f"{mode} ({len(loops)})"}
+            try:
+                res = resolve(prob, {**w, **extra}, preset)
+            except Exception as exc:  # a solver that fails is a row, not the end of the study
+                rows.append({**row, "ate": float("nan"), "converged": f"failed: {str(exc)[:60]}"})
+                continue
+            rows.append({**row, "converged": res.converged,
+                         **evaluate(seq.t_ns, T_gt, res.T_world_body, preset == "kitti")})
             log.info("%s %s %s: %s", run_dir.name, label, mode, rows[-1])
     return rows
 
@@ -207,6 +212,22 @@ def pooled_vo_sigma(runs: list[Path]) -> float:
     return float(np.sqrt(sq / n))
 
 
+def bias_per_axis_from_groundtruth(folder: Path) -> tuple[float, float]:
+    """(gyro rad/s, accel m/s^2): per-axis RMS of the mean bias of every EuRoC ground-truth csv in
+    `folder` (their columns b_w, b_a): the size of the real sensor's bias left unestimated."""
+    from islam_gtsam.data.trajectory_io import read_euroc_csv
+
+    bg, ba = [], []
+    for f in sorted(Path(folder).glob("*.csv")):
+        gt = read_euroc_csv(f)
+        if gt.bias_gyro is not None and gt.bias_acc is not None:
+            bg.append(np.mean(gt.bias_gyro, 0))
+            ba.append(np.mean(gt.bias_acc, 0))
+    if not bg:
+        raise SystemExit(f"no EuRoC csv with biases in {folder}")
+    return float(np.sqrt(np.mean(np.square(bg)))), float(np.sqrt(np.mean(np.square(ba))))
+
+
 def derive(preset: str, runs: list[Path], horizon_s: float, bias_gyro: float | None, bias_acc: float | None) -> dict:
     """The preset's weights from first principles: VO sigma measured on `runs`, IMU sigmas from the
     preset's noise densities, its camera rate and the expected unestimated bias (per axis)."""
@@ -234,7 +255,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon-s", type=float, default=30.0, help="--derive: horizon of the bias term (s)")
     p.add_argument("--bias-gyro", type=float, default=None, help="--derive: expected gyro bias per axis (rad/s; default: the simulator's prior)")
     p.add_argument("--bias-acc", type=float, default=None, help="--derive: expected accel bias per axis (m/s^2)")
+    p.add_argument("--bias-from", type=Path, default=None, help="--derive: take both from the EuRoC ground-truth csvs here")
     args = p.parse_args(argv)
+    if args.bias_from:
+        args.bias_gyro, args.bias_acc = bias_per_axis_from_groundtruth(args.bias_from)
     if args.derive:
         d = derive(args.derive, args.runs, args.horizon_s, args.bias_gyro, args.bias_acc)
         print(json.dumps(d, indent=1))

@@ -20,7 +20,7 @@ def test_every_preset_loads(preset):
 
 def test_preset_overrides_defaults_and_cli_overrides_preset():
     cfg = load_config("kitti", {"backend.w_vo": "2.5"})
-    assert cfg.backend.w_imu_rot == 10.0  # from the preset
+    assert cfg.backend.w_imu_rot == 115.0  # from the preset
     assert cfg.backend.w_vo == 2.5  # from the command line
     assert Config().backend.w_imu_rot == 2.0  # default untouched
 
