@@ -89,12 +89,10 @@ def weight_set(spec: str):
 
 
 def run_info(run_dir: Path) -> tuple[Path, str]:
-    """(render folder, preset) of a fusion run folder."""
-    rec = json.loads((run_dir / "bench.json").read_text())
-    args = rec["command"].split()
-    render = Path(args[args.index("run") + 1])
-    preset = args[args.index("-c") + 1]
-    return render, preset
+    """(render folder, preset) of a run folder (the run's own run.json)."""
+    info = json.loads((run_dir / "run.json").read_text())
+    preset = str(info["preset"]).removesuffix("_paper")
+    return Path(info["sequence"]), "kitti" if preset.startswith("kitti") else "euroc"
 
 
 def evaluate(t_ns: np.ndarray, T_gt: np.ndarray, T_est: np.ndarray, kitti: bool) -> dict[str, float]:
