@@ -194,20 +194,30 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def pooled_vo_sigma(runs: list[Path]) -> float:
-    """The isotropic VO sigma that fits the VO residuals at the ground truth of `runs` best:
-    sqrt of the mean squared residual over all 6 components of all pairs (the ML estimate of
-    one variance for a 6-D isotropic Gaussian)."""
+def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0) -> dict[str, float]:
+    """The isotropic VO sigma from the VO's residuals at the ground truth of `runs`.
+
+    white: sqrt of the mean squared residual over all 6 components of all pairs (the ML estimate of
+    one variance for a 6-D isotropic Gaussian); systematic: the RMS over components and runs of each
+    run's mean residual (the VO's bias per pair: scale and rotation drift that does not average out);
+    sigma: the white-equivalent over the horizon, as for the IMU biases (white_equivalent_sigmas).
+    """
     from islam_gtsam.data.detect import open_sequence
 
-    sq, n = 0.0, 0
+    sq, n, means, dts = 0.0, 0, [], []
     for run in runs:
         render, _ = run_info(run)
         gt = open_sequence(render).groundtruth_at_frames()
-        e = constraint_errors(load_problem(run / "problem.npz", with_loops=False), gt.T_world_body, None)
+        problem = load_problem(run / "problem.npz", with_loops=False)
+        e = constraint_errors(problem, gt.T_world_body, None)
         both = np.concatenate([e["vo_rot"], e["vo_trans"]], axis=1)
         sq, n = sq + float((both**2).sum()), n + both.size
-    return float(np.sqrt(sq / n))
+        means.append(both.mean(0))
+        dts.append(float(np.median(problem.dt_s)))
+    white = float(np.sqrt(sq / n))
+    systematic = float(np.sqrt(np.mean(np.square(means))))
+    k = max(1.0, horizon_s / float(np.median(dts))) if horizon_s > 0 else 0.0
+    return {"white": white, "systematic": systematic, "sigma": float(np.sqrt(white**2 + k * systematic**2))}
 
 
 def bias_per_axis_from_groundtruth(folder: Path) -> tuple[float, float]:
@@ -238,8 +248,9 @@ def derive(preset: str, runs: list[Path], horizon_s: float, bias_gyro: float | N
     imu = dict(dt_s=dt, gyro_density=cfg.frontend.gyro_noise_density, accel_density=cfg.frontend.accel_noise_density,
                bias_gyro=sim.bias0_gyro_sigma if bias_gyro is None else bias_gyro,
                bias_acc=sim.bias0_acc_sigma if bias_acc is None else bias_acc, horizon_s=horizon_s)
-    sigma_vo = pooled_vo_sigma(runs)
-    return {"inputs": {**imu, "sigma_vo": sigma_vo, "runs": [r.name for r in runs]},
+    vo = pooled_vo_sigma(runs, horizon_s)
+    sigma_vo = vo["sigma"]
+    return {"inputs": {**imu, "vo": vo, "runs": [r.name for r in runs]},
             "sigmas": {"vo": sigma_vo, **white_equivalent_sigmas(**imu)}, "weights": derived_weights(sigma_vo, **imu)}
 
 

@@ -1,14 +1,15 @@
 # KITTI odometry / raw. PVGO weights = 1/sigma in SI units, derived in docs/fusion.md
-# (benchmarks/fusion_weights.py --derive kitti): VO sigma fitted to the VO's residuals on a KITTI 00 render
-# (frames 2330-3430: in neither the quick nor the held-out tier); IMU sigmas from the OXTS densities below at 10 Hz plus the
-# simulator's bias prior as a constant error over a 30 s horizon. The authors' values: configs/kitti_paper.yaml.
+# (benchmarks/fusion_weights.py --derive kitti): each sigma = white noise + a systematic error per frame pair
+# accumulated over a 30 s horizon. VO: both fitted to the VO's residuals on a KITTI 00 render (frames
+# 2330-3430: in neither the quick nor the held-out tier); IMU: the OXTS densities below at 10 Hz and the
+# simulator's bias prior (no real KITTI bias is at hand). The authors' values: configs/kitti_paper.yaml.
 data:
   format: auto
   # KITTI's 1241 x 376 (aspect 3.3) shrunk by 0.516 on both sides; frames smaller than this are never upsampled
   image_width_px: 640
   image_height_px: 192
 backend:
-  w_vo: 59.8  # VO sigma 0.0167 (rad and m per frame pair)
+  w_vo: 42.9  # VO sigma 0.0233 (rad and m per frame pair): white 0.0167, systematic 9.4e-4
   w_dv: 11.5  # dv sigma 0.087 m/s
   w_imu_rot: 115.0  # gyro sigma 8.7e-3 rad
   w_tv: 231.0  # txv sigma 4.3e-3 m
