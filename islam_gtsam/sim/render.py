@@ -23,6 +23,7 @@ so such overlaps do not flicker from frame to frame with rounding noise.
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -257,6 +258,8 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
              face_shade, sky, depth, intensity, tex, u_m, v_m, footprint, gain):
     """Per pixel p = v W + u: depth [H, W]; at a hit the texture lookup's arguments tex, u_m, v_m,
     footprint and gain (light) [H W]; elsewhere tex = -1 and the sky's (or no surface's) intensity."""
+    inv_half = 1.0 / half
+    inv_fx = 1.0 / fx
     ax = np.empty(W)
     for u in range(W):
         ax[u] = (u - cx) / fx
@@ -287,10 +290,12 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
             # face: the axis along which the hit is farthest out relative to the half extent
             axis = 0
             dd = d0
-            r = abs(p0) / half[i, 0]
-            if abs(p1) / half[i, 1] > r:
-                axis, dd, r = 1, d1, abs(p1) / half[i, 1]
-            if abs(p2) / half[i, 2] > r:
+            r = abs(p0) * inv_half[i, 0]
+            r1 = abs(p1) * inv_half[i, 1]
+            r2 = abs(p2) * inv_half[i, 2]
+            if r1 > r:
+                axis, dd, r = 1, d1, r1
+            if r2 > r:
                 axis, dd = 2, d2
             if axis == 0:
                 pa, su, sv, hu, hv = p0, p1, p2, half[i, 1], half[i, 2]
@@ -303,7 +308,7 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
             # the geometric mean of the two is an isotropic compromise between blur and aliasing
             ray_len = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             cos_inc = min(max(abs(dd) / ray_len, 0.05), 1.0)
-            footprint[p] = t / fx / np.sqrt(cos_inc)
+            footprint[p] = t * inv_fx / np.sqrt(cos_inc)
             tex[p] = face_texture[i, face]
             u_m[p] = su + hu + uv_offset[i, 0]
             v_m[p] = sv + hv + uv_offset[i, 1]
@@ -311,6 +316,22 @@ def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half
 
 
 # ---- the renderer ------------------------------------------------------------------------------
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(H: int, W: int) -> tuple[np.ndarray, ...]:
+    """Working arrays of one image size, kept per thread between calls: allocating ~16 MB afresh
+    for every 640x448 image (page faults, zeroing) cost up to a quarter of the render here."""
+    key = (H, W)
+    bufs = getattr(_SCRATCH, "bufs", None)
+    if bufs is None or bufs[0] != key:
+        P = H * W
+        bufs = (key, (np.empty((H, W)), np.empty((H, W), np.int64), np.empty(P, np.int64), np.empty(P), np.empty(P),
+                      np.empty(P), np.empty(P)))
+        _SCRATCH.bufs = bufs
+    return bufs[1]
 
 
 def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera, T_world_cam: np.ndarray,
@@ -343,14 +364,13 @@ def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera,
     intensity = np.empty((H, W), np.float32)
     depth = np.empty((H, W), np.float32)
     order = candidates[by_depth]
-    best_t = np.full((H, W), np.inf)
-    best_i = np.full((H, W), -1, np.int64)
+    best_t, best_i, tex, u_m, v_m, footprint, gain = _scratch(H, W)
+    best_t.fill(np.inf)
+    best_i.fill(-1)
     _cast(W, H, camera.fx, camera.fy, camera.cx, camera.cy, NEAR_M, TIE_REL, order,
           np.ascontiguousarray(rects[by_depth]), np.ascontiguousarray(zmin[by_depth]), M, o_local, scene.half,
           scene.inside, best_t, best_i)
     P = H * W
-    tex, u_m, v_m = np.empty(P, np.int64), np.empty(P), np.empty(P)
-    footprint, gain = np.empty(P), np.empty(P)
     _surface(W, H, camera.fx, camera.fy, camera.cx, camera.cy, np.ascontiguousarray(R_wc), far_m, best_t, best_i,
              M, o_local, scene.half, scene.uv_offset, scene.face_texture, scene.face_shade, scene.sky, depth,
              intensity.reshape(P), tex, u_m, v_m, footprint, gain)
