@@ -216,7 +216,8 @@ class LoopConfig:
         5, "Temporal consistency: verified candidates (m', q') support (m, q) when |q - q'| and |m - m'| are at most "
            "this many keyframes (ORB-SLAM's consecutive consistent candidates, offline).")
     temporal_min_support: int = _f(
-        2, "Temporal consistency: other supporting verified candidates an edge needs (0 = check off; ORB-SLAM: 2).")
+        2, "Temporal consistency: other queries with a supporting verified candidate an edge needs (each query counts "
+           "once; 0 = check off; ORB-SLAM: 2).")
     consistency_probability: float = _f(
         0.99, "Odometry and pairwise (PCM) checks: chi-square quantile (6 dof) of the Mahalanobis gate.")
     odometry_check: bool = _f(True, "Reject an edge that disagrees with the chained odometry between its frames "

@@ -32,9 +32,12 @@ _PAIR_CHUNK = 20000  # pairs per vectorized block (memory: ~20 [P, 6, 6] arrays)
 
 
 def temporal_support(pos_m: np.ndarray, pos_q: np.ndarray, window: int) -> np.ndarray:
-    """[n] number of candidates (m', q') of OTHER queries (q' != q) with |q - q'| <= window and
-    |m - m'| <= window (positions in the keyframe list), for candidates pos_m [n], pos_q [n]: a
-    query's own top-k candidates do not support each other."""
+    """[n] number of OTHER queries q' != q with at least one candidate (m', q') such that
+    |q - q'| <= window and |m - m'| <= window (positions in the keyframe list), for candidates
+    pos_m [n], pos_q [n]. A query's own top-k candidates do not support each other, and the top-k
+    candidates of one other query count once: support is the number of separate detections of the
+    revisit, not of retrieved frames (a single aliased neighbour query with two candidates near the
+    same wrong place would otherwise give support 2)."""
     pos_m, pos_q = np.asarray(pos_m, np.int64), np.asarray(pos_q, np.int64)
     n = pos_m.size
     out = np.zeros(n, np.int64)
@@ -45,7 +48,8 @@ def temporal_support(pos_m: np.ndarray, pos_q: np.ndarray, window: int) -> np.nd
         hi = np.searchsorted(q_sorted, pos_q[a] + window, side="right")
         near = order[lo:hi]
         near = near[pos_q[near] != pos_q[a]]  # support comes from other queries (consecutive detections)
-        out[a] = int(np.count_nonzero(np.abs(pos_m[near] - pos_m[a]) <= window))
+        near = near[np.abs(pos_m[near] - pos_m[a]) <= window]
+        out[a] = int(np.unique(pos_q[near]).size)  # each supporting query once
     return out
 
 

@@ -90,6 +90,33 @@ def test_temporal_support_counts_neighbours_in_both_frames():
     assert support.tolist() == [2, 2, 2, 0, 0, 0, 0]  # one query's own candidates do not count
 
 
+def test_temporal_support_counts_each_supporting_query_once():
+    # candidates 0 and 3 have three neighbours each, two of them the top-k of one query (q = 51):
+    # 2 supporting queries each (counting candidates would give 3)
+    pos_m = np.array([10, 10, 12, 11, 30])
+    pos_q = np.array([50, 51, 51, 53, 52])
+    assert temporal_support(pos_m, pos_q, window=3).tolist() == [2, 2, 2, 2, 0]
+
+
+def test_temporal_check_rejects_an_alias_seen_by_a_single_neighbour_query():
+    """The KITTI 00 render's failure (fusion quick tier, frames 0-2000, keyframe stride 2): the wrong
+    edge (114, 610) was 'supported' only by the two top-k candidates (114, 608), (106, 608) of the one
+    query 608; a true revisit is detected by several consecutive queries and keeps its support."""
+    def cand(m, q):
+        v = Verification(m, q, True, "", 120, 100, 0.8, "", np.eye(4), np.eye(6) * 1e-4)
+        return Candidate(m, q, m // 2, q // 2, 0.3, v)  # positions in the keyframe list (stride 2)
+
+    alias = [cand(114, 610), cand(114, 608), cand(106, 608)]
+    revisit = [cand(130 + 2 * k, 1622 + 2 * k) for k in range(4)]
+    cands = alias + revisit
+    cfg = dataclasses.replace(CFG, temporal_window=5, temporal_min_support=2)
+    check_candidates(cands, np.arange(0, 2000, 2), cfg, None, LoopStats())  # no odometry: temporal alone
+    assert [c.temporal_support for c in alias] == [1, 1, 1]
+    assert [c.rejected_by for c in alias] == ["temporal", "temporal", "temporal"]
+    assert all(c.accepted for c in revisit), [c.reason for c in revisit]
+    assert [c.temporal_support for c in revisit] == [3, 3, 3, 3]
+
+
 # ------------------------------------------------------------------ KITTI 00's first revisit
 def _kitti00(real_data):
     from islam_gtsam.backend.synthetic import read_kitti_groundtruth
