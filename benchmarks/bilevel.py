@@ -51,7 +51,7 @@ def tiny_frontend(frames: int, seed: int):
 
     from islam_gtsam.backend.synthetic import make_synthetic_problem
     from islam_gtsam.frontend.torch_lie import so3_exp
-    from islam_gtsam.learning.measurements import LiveMeasurements, ProblemExtras
+    from islam_gtsam.frontend.measurements import Measurements, ProblemExtras
 
     synth = make_synthetic_problem("euroc", frames, num_loops=0, seed=seed, start_index=600)
     pb = synth.problem
@@ -80,8 +80,8 @@ def tiny_frontend(frames: int, seed: int):
         T[:, :3, 3] = T_raw[:, :3, 3] * torch.exp(c_vo[:, :3])
         c_imu = model.imu(feats_imu / 0.05)
         R = dR @ so3_exp(0.05 * c_imu[:, :3] * dt[:, None])
-        return LiveMeasurements(dt, T, np.ones(frames - 1, bool), R, dp + 0.1 * c_imu[:, 3:] * dt[:, None] ** 2,
-                                dv + 0.2 * c_imu[:, 3:] * dt[:, None], torch.as_tensor(pb.cov_imu))
+        return Measurements(dt, T, np.ones(frames - 1, bool), R, dp + 0.1 * c_imu[:, 3:] * dt[:, None] ** 2,
+                            dv + 0.2 * c_imu[:, 3:] * dt[:, None], cov_imu=torch.as_tensor(pb.cov_imu))
 
     return forward, list(model.parameters()), ProblemExtras.from_problem(pb)
 
@@ -94,13 +94,13 @@ def real_frontend(frames: int, seed: int):
     from islam_gtsam.data.detect import read_sequence
     from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
     from islam_gtsam.frontend.posenet import PoseNet
-    from islam_gtsam.learning.trainer import build_pipeline_trainer
     from islam_gtsam.paths import data_root
+    from islam_gtsam.pipeline import learning_setup
 
     seq = read_sequence(data_root() / "euroc/V1_01_easy_micro").subset(0, frames)
     cfg = load_config("euroc", {"data.image_width_px": 320, "data.image_height_px": 224})
     torch.manual_seed(seed)
-    trainer = build_pipeline_trainer(cfg, seq, PoseNet(), ImuDenoiser())
+    trainer = learning_setup(seq, cfg, PoseNet(), ImuDenoiser()).trainer()
     params = [p for m in trainer.modules.values() for p in m.parameters()]
     return (lambda: trainer.frontend.forward(frozenset({"vo", "imu"}))), params, trainer.extras
 
@@ -112,7 +112,7 @@ def run_method(method: str, frontend: str, frames: int, repeats: int, seed: int)
     torch.set_num_threads(1)
     from islam_gtsam.backend import solve
     from islam_gtsam.config import BackendConfig
-    from islam_gtsam.learning.measurements import to_problem
+    from islam_gtsam.frontend.measurements import to_problem
     from islam_gtsam.learning.one_step import one_step_objective
     from islam_gtsam.learning.unrolled import unrolled_objective
 

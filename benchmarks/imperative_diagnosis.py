@@ -47,12 +47,10 @@ class Setup:
     def __init__(self, seq_dir: Path, preset: str, overrides: dict, vo_sigmas: tuple[float, float] | None):
         from islam_gtsam import pipeline
         from islam_gtsam.config import load_config
-        from islam_gtsam.learning.trainer import build_pipeline_trainer
-
         self.cfg = load_config(preset, overrides)
-        self.sequence = pipeline._open(seq_dir, self.cfg)
-        models = pipeline._load_models(self.cfg, self.sequence, [])
-        trainer = build_pipeline_trainer(self.cfg, self.sequence, models.posenet, models.denoiser)
+        setup = pipeline.learning_setup(seq_dir, self.cfg)
+        self.sequence = setup.sequence
+        trainer = setup.trainer()
         if trainer.groundtruth is None:
             raise SystemExit(f"{seq_dir}: no ground truth at the frames; the diagnosis needs one")
         self.frontend, self.gt, self.extras = trainer.frontend, trainer.groundtruth, trainer.extras
@@ -70,7 +68,7 @@ class Setup:
 
     def one_step_gradient(self) -> tuple[torch.Tensor, float]:
         from islam_gtsam.backend import solve
-        from islam_gtsam.learning.measurements import to_problem
+        from islam_gtsam.frontend.measurements import to_problem
         from islam_gtsam.learning.one_step import one_step_backward
 
         self.net.zero_grad()
@@ -93,7 +91,7 @@ class Setup:
     def evaluate(self) -> dict[str, float]:
         """U* of the re-solved graph, VO / PVGO ATE and the VO's errors against ground truth."""
         from islam_gtsam.backend import solve
-        from islam_gtsam.learning.measurements import to_problem
+        from islam_gtsam.frontend.measurements import to_problem
         from islam_gtsam.learning.trainer import ate_rmse, chain_vo
 
         with torch.no_grad():

@@ -35,7 +35,7 @@ def main() -> None:
     from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
     from islam_gtsam.frontend.posenet import PoseNet
     from islam_gtsam.learning.checkpoint import load_into
-    from islam_gtsam.learning.trainer import build_pipeline_trainer
+    from islam_gtsam.pipeline import learning_setup
 
     seq = read_sequence(args.sequence)
     if args.frames:
@@ -56,7 +56,7 @@ def main() -> None:
         if args.denoiser:
             load_into(denoiser, args.denoiser, "imu_denoiser")
         if trainer is None:
-            trainer = build_pipeline_trainer(cfg, seq, posenet, denoiser)
+            trainer = learning_setup(seq, cfg, posenet, denoiser).trainer()
             frontend = trainer.frontend
         else:  # reuse the cached inputs; fresh networks, optimizers and rows
             frontend.vo.posenet = posenet

@@ -329,7 +329,8 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     ctx.state.stage("vo")
     t0 = time.perf_counter()
     vo = _build_vo(cfg, sequence, models.posenet)
-    vo_meas, vo_inputs, vo_ms = _run_vo(vo, sequence, ctx.progress, keep_inputs=keep_inputs)
+    vo_meas, vo_inputs, vo_ms = _run_vo(vo, sequence, ctx.progress,
+                                        keep_inputs=_input_cache(cfg, sequence, ctx.out_dir) if keep_inputs else None)
     ctx.timed("vo", N - 1, t0)
     # the VO stage's parts, wall time per pair summed over threads (they overlap: flow beside disparity,
     # the pose net beside the next batch), so the parts may add up to more than the stage
@@ -347,10 +348,10 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     ctx.state.stage("imu")
     t0 = time.perf_counter()
     ctx.progress("imu", 0, 1)
-    est.imu, est.imu_frontend, imu_arrays = _run_imu(cfg, sequence, models.denoiser, ctx.notes)
+    est.imu, est.imu_frontend, imu_meas = _run_imu(cfg, sequence, models.denoiser, ctx.notes)
     ctx.progress("imu", 1, 1)
     ctx.timed("imu", N - 1, t0)
-    est.problem = build_problem(vo_meas, imu_arrays, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
+    est.problem = build_problem(vo_meas, imu_meas, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
     est.trajectories["IMU"] = imu_dead_reckoning(est.problem, cfg)
     if not cfg.backend.enabled:
         ctx.note("front-end only (backend.enabled false): the back-end and imperative learning are skipped")
@@ -369,6 +370,77 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     return est
 
 
+class _NoRunState:
+    """Run bookkeeping of a first pass that writes no run folder (learning_setup)."""
+
+    def stage(self, name: str) -> None:
+        return None
+
+    def add_file(self, kind: str, path: Path) -> None:
+        return None
+
+
+@dataclass
+class LearningSetup:
+    """What imperative learning on one sequence starts from: the first pass of `run_sequence`.
+
+    Attributes:
+        cfg, sequence: the resolved config and the (lazily read) sequence.
+        frontend: the PipelineFrontend over the first pass's cached inputs.
+        problem: the first pass's PVGOProblem (its extras are fixed during learning).
+        groundtruth: ground truth at the frames, or None.
+        backend: the first solve's summary.
+        models: the networks (frontend.modules() holds the same objects).
+    """
+
+    cfg: Config
+    sequence: Any
+    frontend: Any
+    problem: Any
+    groundtruth: Any
+    backend: dict[str, Any] | None
+    models: "_Models"
+
+    def trainer(self, out_dir: str | Path | None = None, learning=None):
+        """An ImperativeTrainer over this setup (learning: a LearningConfig replacing cfg.learning)."""
+        cfg = self.cfg if learning is None else dataclasses.replace(self.cfg, learning=learning)
+        return make_trainer(cfg, self.frontend, self.problem, self.groundtruth, self.sequence.t_ns,
+                            None if out_dir is None else Path(out_dir))
+
+
+def learning_setup(sequence, cfg: Config, posenet=None, denoiser=None, out_dir: str | Path | None = None,
+                   progress: ProgressCallback | None = None) -> LearningSetup:
+    """The first pass of `run_sequence` (VO with its inputs cached, IMU, PVGO solve), with the same
+    rules (first state, IMU window, read-ahead, sanitize), without writing a run folder: the start
+    of imperative learning for benchmarks and tests.
+
+    Args:
+        sequence: a sequence folder, or an opened Sequence (e.g. a subset).
+        cfg: the resolved config.
+        posenet, denoiser: networks to use instead of the configured / shipped checkpoints.
+        out_dir: where a disk input cache goes (learning.input_cache); default the system temp folder.
+    """
+    if isinstance(sequence, (str, Path)):
+        sequence = _open(Path(sequence), cfg)
+    if sequence.imu is None or not cfg.backend.enabled:
+        raise IslamError(f"sequence {sequence.name}: imperative learning needs the IMU log and the back-end")
+    notes: list[str] = []
+    if posenet is None or (denoiser is None and sequence.imu is not None):
+        models = _load_models(cfg, sequence, notes)
+    else:
+        models = _Models(posenet, denoiser, "given", "given")
+    if posenet is not None:
+        models.posenet, models.posenet_source = posenet, "given"
+    if denoiser is not None:
+        models.denoiser, models.denoiser_source = denoiser, "given"
+    T0, v0 = _first_state(sequence)
+    ctx = _Ctx(cfg, None if out_dir is None else Path(out_dir), _NoRunState(), progress or _no_progress)
+    est = _estimate(ctx, sequence, models, T0, v0, keep_inputs=True)
+    frontend = _learning_frontend(est.vo, est.vo_inputs, est.imu_frontend, est.imu, sequence.t_ns)
+    return LearningSetup(cfg, sequence, frontend, est.problem, _frame_groundtruth(ctx, sequence), est.backend,
+                         models)
+
+
 def _loop_stage(ctx: _Ctx, sequence, problem):
     """Stage loops: detect and verify loop closures; the problem with their edges, loops.json written."""
     from islam_gtsam.loop import detect_loops
@@ -380,8 +452,9 @@ def _loop_stage(ctx: _Ctx, sequence, problem):
     ctx.progress("loops", 1, 1)
     ctx.timed("loops", len(sequence), t0)
     edges = [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist()} for e in detection.edges]
-    path = write_json_atomic(ctx.out_dir / LOOPS_FILE, {"edges": edges, "stats": detection.stats.as_dict()})
-    ctx.state.add_file("loops", path)
+    if ctx.out_dir is not None:
+        path = write_json_atomic(ctx.out_dir / LOOPS_FILE, {"edges": edges, "stats": detection.stats.as_dict()})
+        ctx.state.add_file("loops", path)
     ctx.note(f"loop closure: {len(detection.edges)} loop edges from {detection.stats.candidates} verified "
              f"candidates over {detection.stats.frames} frames ({LOOPS_FILE})")
     return dataclasses.replace(problem, loops=list(problem.loops) + list(detection.edges))
@@ -411,6 +484,7 @@ def _learning_stage(ctx: _Ctx, sequence, est: _Estimates, T0: np.ndarray, gt, re
         if learning["files"].get(kind):
             ctx.state.add_file(kind, Path(learning["files"][kind]))
     problem_after, solved_after = _after_learning(frontend, est.problem, ctx.cfg, ctx.notes)
+    frontend.inputs.close()  # the cached inputs (a disk cache's files) are not needed any more
     after = _Estimates({"VO": chain_motions(T0, problem_after.T_vo), "IMU": imu_dead_reckoning(problem_after, ctx.cfg),
                         "PVGO": solved_after.T_world_body}, np.asarray(problem_after.vo_valid, bool), problem_after,
                        {**_backend_summary(solved_after), "before_learning": est.backend})
@@ -503,35 +577,54 @@ def _build_vo(cfg: Config, sequence, posenet):
     return build_vo(cfg, sequence, posenet)
 
 
-def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs: bool, batch_size: int = VO_BATCH):
-    """VO of every consecutive pair, frames read lazily, keeping the 1/4-resolution network inputs when
-    imperative learning will need them. StereoVO.iter_batches overlaps the pose net of one batch with
-    the flow and disparity of the next (frontend.frontend_threads).
+def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs=None, batch_size: int = VO_BATCH):
+    """VO of every consecutive pair, frames read lazily, appending the 1/4-resolution network inputs
+    to `keep_inputs` (a PairInputCache) when imperative learning will need them. StereoVO.iter_batches
+    overlaps the pose net of one batch with the flow and disparity of the next (frontend.frontend_threads).
 
-    Returns (VOMeasurements with K = N - 1 pairs, stacked PairInputs [K, ...] or None,
+    Returns (VOMeasurements with K = N - 1 pairs, the PairInputCache or None,
     StereoVO.timer.per_pair_ms: stage -> {'wall_ms', 'cpu_ms'} per pair).
     """
-    from islam_gtsam.frontend.vo import PairInputs, VOMeasurements
+    from islam_gtsam.frontend.vo import VOMeasurements
 
     N = len(sequence)
     dt_s = np.diff(sequence.t_ns).astype(np.float64) * 1e-9
     vo.posenet.eval()
     vo.timer.reset()
-    outputs, kept = [], []
+    outputs = []
     progress("vo", 0, N - 1)
     for k0, batch, out in vo.iter_batches(_counted(_vo_frames(sequence), lambda n: progress("vo", n - 1, N - 1)),
                                           dt_s, batch_size):
         outputs.append((out.T_body.double().numpy(), out.valid.numpy().astype(bool), out.scale.double().numpy(),
                         out.num_pixels.numpy(), out.rms_px.double().numpy()))
-        if keep_inputs:
-            kept.append(batch)
+        if keep_inputs is not None:
+            keep_inputs.append(batch)
     progress("vo", N - 1, N - 1)
     T_vo, valid, scale, num_pixels, rms_px = (np.concatenate(parts) for parts in zip(*outputs))
     T_vo[~valid] = np.eye(4)  # never pass an unusable motion on, even with its flag
     if not valid.all():
         log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
     meas = VOMeasurements(dt_s, T_vo, valid, scale, num_pixels, rms_px)
-    return meas, (PairInputs.stack(kept) if keep_inputs else None), vo.timer.per_pair_ms(N - 1)
+    return meas, keep_inputs, vo.timer.per_pair_ms(N - 1)
+
+
+def _input_cache(cfg: Config, sequence, out_dir: Path | None):
+    """An empty PairInputCache for the learning inputs: in memory, or on disk in the run folder
+    (learning.input_cache; 'auto' goes to disk above learning.input_cache_memory_mb)."""
+    from islam_gtsam.frontend.cached import PairInputCache
+
+    mode = cfg.learning.input_cache
+    h, w = cfg.data.image_height_px // 4, cfg.data.image_width_px // 4
+    # flow (2) + disparity + depth float32, edges bool, K 3 x 3 float32 per pair
+    mb = (len(sequence) - 1) * (h * w * (4 * 4 + 1) + 36) / 2**20
+    if mode == "auto":
+        mode = "disk" if mb > cfg.learning.input_cache_memory_mb else "memory"
+    log.info("learning inputs: %.0f MB cached in %s", mb, mode)
+    if mode == "disk":
+        import tempfile
+
+        return PairInputCache(out_dir / LEARNING_DIR if out_dir is not None else tempfile.gettempdir())
+    return PairInputCache()
 
 
 def _counted(items: Iterable, on_item: Callable[[int], None]) -> Iterator:
@@ -579,7 +672,7 @@ def _imu_window(sequence):
 
 
 def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]):
-    """(IMU window, ImuFrontend, its float64 arrays for PVGOProblem) of the selected frames."""
+    """(IMU window, ImuFrontend, its ImuMeasurements without autograd) of the selected frames."""
     import torch
 
     from islam_gtsam.frontend.imu import build_imu_frontend
@@ -590,31 +683,30 @@ def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]):
                          f"({sequence.t_ns[0]}..{sequence.t_ns[-1]} ns); check the IMU file or data.start_frame")
     frontend = build_imu_frontend(cfg, denoiser)
     with torch.no_grad():
-        arrays = frontend.measure(imu, sequence.t_ns).to_problem_arrays()
-    valid = arrays["imu_valid"]
+        meas = frontend.measure(imu, sequence.t_ns)
+    valid = meas.valid.cpu().numpy().astype(bool)
     if not valid.all():
         notes.append(f"IMU: {int((~valid).sum())} of {valid.size} intervals flagged implausible")
-    return imu, frontend, arrays
+    return imu, frontend, meas
 
 
-def build_problem(vo_meas, imu_arrays: dict[str, np.ndarray | None], gravity_world: np.ndarray,
-                  T_world_body0: np.ndarray, v_world0: np.ndarray | None, use_covariances: bool):
-    """PVGOProblem from the VO measurements (VOMeasurements) and the IMU arrays (ImuMeasurements.to_problem_arrays)."""
-    from islam_gtsam.backend.problem import PVGOProblem
-    from islam_gtsam.frontend.imu import dead_reckon_rotations
+def build_problem(vo_meas, imu_meas, gravity_world: np.ndarray, T_world_body0: np.ndarray,
+                  v_world0: np.ndarray | None, use_covariances: bool, loops: tuple = ()):
+    """PVGOProblem of the first pass: the VO measurements (VOMeasurements) and the IMU measurements
+    (ImuMeasurements, or the dict of ImuMeasurements.to_problem_arrays) through
+    frontend.measurements.to_problem, the same sanitize + assembly every learning solve uses."""
+    from islam_gtsam.frontend.measurements import Measurements, ProblemExtras, to_problem
 
-    dR = imu_arrays["dR_imu"]
-    bad = ~(np.isfinite(dR).all(axis=(1, 2)) & np.isfinite(imu_arrays["dp_imu"]).all(1)
-            & np.isfinite(imu_arrays["dv_imu"]).all(1))
-    if bad.any():
-        raise IslamError(f"IMU interval {int(np.flatnonzero(bad)[0])} has non-finite preintegrated values; "
-                         "the IMU log is unusable there (check imu0/data.csv)")
-    return PVGOProblem(dt_s=np.asarray(vo_meas.dt_s, dtype=np.float64), T_vo=vo_meas.T_vo, dR_imu=dR,
-                       dp_imu=imu_arrays["dp_imu"], dv_imu=imu_arrays["dv_imu"],
-                       gravity_world=np.asarray(gravity_world, dtype=np.float64), T_world_body0=T_world_body0,
-                       v_world0=v_world0, R_world_body_dr=dead_reckon_rotations(dR, T_world_body0[:3, :3]),
-                       cov_imu=imu_arrays["cov_imu"] if use_covariances else None,
-                       vo_valid=np.asarray(vo_meas.vo_valid, dtype=bool))
+    if isinstance(imu_meas, dict):
+        imu = (imu_meas["dR_imu"], imu_meas["dp_imu"], imu_meas["dv_imu"], imu_meas.get("imu_valid"),
+               imu_meas.get("cov_imu"))
+    else:
+        imu = (imu_meas.dR, imu_meas.dp, imu_meas.dv, imu_meas.valid, imu_meas.cov)
+    meas = Measurements(np.asarray(vo_meas.dt_s, dtype=np.float64), vo_meas.T_vo, vo_meas.vo_valid, *imu)
+    extras = ProblemExtras(np.asarray(T_world_body0, dtype=np.float64),
+                           None if v_world0 is None else np.asarray(v_world0, dtype=np.float64),
+                           np.asarray(gravity_world, dtype=np.float64), tuple(loops))
+    return to_problem(meas, extras, use_covariances)
 
 
 def chain_motions(T_world_body0: np.ndarray, T_bk_bk1: np.ndarray) -> np.ndarray:
@@ -651,7 +743,7 @@ def _backend_summary(result) -> dict[str, Any]:
 
 def _learning_frontend(vo, vo_inputs, imu_frontend, imu, t_ns: np.ndarray):
     """The trainer's view of the front-end: the networks over the cached per-pair inputs."""
-    from islam_gtsam.learning.trainer import PipelineFrontend
+    from islam_gtsam.frontend.cached import PipelineFrontend
 
     return PipelineFrontend(vo, vo_inputs, imu_frontend, imu, t_ns, batch_size=VO_BATCH)
 
@@ -659,16 +751,9 @@ def _learning_frontend(vo, vo_inputs, imu_frontend, imu, t_ns: np.ndarray):
 def _learn(cfg: Config, frontend, problem, gt, t_ns: np.ndarray, learning_dir: Path,
            progress: ProgressCallback, ate_alignment: str) -> dict[str, Any]:
     """cfg.learning.iterations imperative iterations (resuming learning_dir/trainer.pt when there)."""
-    from islam_gtsam.learning.measurements import ProblemExtras
-    from islam_gtsam.learning.trainer import (
-        CHECKPOINT_NAME, METRICS_NAME, PLOT_NAME, GroundTruthPoses, ImperativeTrainer,
-    )
+    from islam_gtsam.learning.trainer import CHECKPOINT_NAME, METRICS_NAME, PLOT_NAME
 
-    gt_poses = None
-    if gt is not None and len(gt) == len(t_ns) and np.array_equal(gt.t_ns, t_ns):
-        gt_poses = GroundTruthPoses(np.asarray(t_ns, dtype=np.int64), gt.T_world_body)
-    trainer = ImperativeTrainer(frontend, ProblemExtras.from_problem(problem), cfg.backend, cfg.learning,
-                                out_dir=learning_dir, groundtruth=gt_poses, ate_alignment=ate_alignment)
+    trainer = make_trainer(cfg, frontend, problem, gt, t_ns, learning_dir, ate_alignment)
     total, start = cfg.learning.iterations, trainer.iteration
     progress("learning", min(start, total), total)
     rows = trainer.run(total, callback=lambda row: progress("learning", row["iteration"] + 1, total),
@@ -682,17 +767,31 @@ def _learn(cfg: Config, frontend, problem, gt, t_ns: np.ndarray, learning_dir: P
             "files": {k: str(p) for k, p in files.items() if p.is_file()}}
 
 
+def make_trainer(cfg: Config, frontend, problem, gt, t_ns: np.ndarray, learning_dir: Path | None,
+                 ate_alignment: str | None = None):
+    """The ImperativeTrainer of a run: the first pass's problem gives the fixed extras (first state,
+    gravity, loops); the ATE columns use the frame ground truth `gt` when it covers every frame."""
+    from islam_gtsam.frontend.measurements import ProblemExtras
+    from islam_gtsam.learning.trainer import GroundTruthPoses, ImperativeTrainer
+
+    gt_poses = None
+    if gt is not None and len(gt) == len(t_ns) and np.array_equal(gt.t_ns, t_ns):
+        gt_poses = GroundTruthPoses(np.asarray(t_ns, dtype=np.int64), gt.T_world_body)
+    return ImperativeTrainer(frontend, ProblemExtras.from_problem(problem), cfg.backend, cfg.learning,
+                             out_dir=learning_dir, groundtruth=gt_poses,
+                             ate_alignment=ate_alignment or cfg.eval.ate_alignment)
+
+
 def _after_learning(frontend, problem, cfg: Config, notes: list[str]):
-    """(PVGOProblem, PVGOResult) of the adapted networks on the same cached inputs."""
+    """(PVGOProblem, PVGOResult) of the adapted networks on the same cached inputs (the same
+    sanitize + assembly as the first pass and every learning solve)."""
     import torch
 
-    from islam_gtsam.learning.measurements import ProblemExtras, to_problem
+    from islam_gtsam.frontend.measurements import ProblemExtras, to_problem
 
     with torch.no_grad():
-        live = frontend.forward(frozenset())
-    problem_after = to_problem(live, ProblemExtras.from_problem(problem))
-    if not cfg.backend.use_covariances:
-        problem_after.cov_imu = None
+        meas = frontend.forward(frozenset())
+    problem_after = to_problem(meas, ProblemExtras.from_problem(problem), cfg.backend.use_covariances)
     return problem_after, _solve(problem_after, cfg, notes)
 
 
@@ -932,4 +1031,5 @@ def _preset_of_format(sequence_path: str | Path, fmt: str) -> str:
 
 
 __all__ = ["run_sequence", "RunResult", "StageTiming", "ProgressCallback", "build_problem", "chain_motions",
+           "learning_setup", "LearningSetup", "make_trainer",
            "imu_dead_reckoning", "gravity_aligned_rotation", "default_preset", "format_table", "format_report", "STAGES"]

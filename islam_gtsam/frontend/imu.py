@@ -1,8 +1,8 @@
 """IMU module: denoiser -> preintegration per camera interval, producing the PVGO's IMU arrays.
 
-`ImuFrontend.measure(imu, t_cam_ns)` returns torch tensors (differentiable into the denoiser)
-and `.to_problem_arrays()` the float64 numpy arrays `PVGOProblem` takes (dR_imu, dp_imu, dv_imu,
-cov_imu). Every interval is checked before it leaves: finite, and bounded by physically
+`ImuFrontend.measure(imu, t_cam_ns)` returns torch tensors (differentiable into the denoiser);
+they reach the back-end as part of `frontend.measurements.Measurements` (whose `sanitize()` is the
+one rule for flagged intervals); `.to_problem_arrays()` gives the sanitized float64 arrays alone. Every interval is checked before it leaves: finite, and bounded by physically
 plausible rates (a body that turns faster than `max_rate_rad_s` or accelerates more than
 `max_accel_m_s2` is a bad log, not a motion); an interval failing a check is flagged in `valid`.
 """
@@ -18,13 +18,13 @@ import torch
 from islam_gtsam.data.sequence import ImuSamples
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
+from islam_gtsam.frontend.measurements import INVALID_SIGMA, sanitize_imu  # noqa: F401 (INVALID_SIGMA re-exported)
 from islam_gtsam.frontend.preintegration import Preintegrated, Scheme, preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
 from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger(__name__)
 
-INVALID_SIGMA = 1e3  # sigma (rad, m, m/s) given to flagged intervals: no information
 
 
 @dataclass
@@ -47,16 +47,12 @@ class ImuMeasurements:
         """float64 numpy arrays keyed as PVGOProblem's fields (plus 'imu_valid').
 
         Flagged intervals never carry their (possibly non-finite) numbers on: they become the
-        zero-motion delta with an uninformative covariance (INVALID_SIGMA^2 on the diagonal).
+        zero-motion delta with an uninformative covariance (INVALID_SIGMA^2 on the diagonal), by
+        the rule of `Measurements.sanitize` (frontend/measurements.py).
         """
         def np64(x: torch.Tensor | None) -> np.ndarray | None:
             return None if x is None else x.detach().cpu().double().numpy().copy()
-        valid = self.valid.detach().cpu().numpy().astype(bool)
-        dR, dp, dv, cov = np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov)
-        bad = ~valid
-        dR[bad], dp[bad], dv[bad] = np.eye(3), 0.0, 0.0
-        if cov is not None:
-            cov[bad] = np.eye(9) * INVALID_SIGMA**2
+        dR, dp, dv, cov, valid = sanitize_imu(np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov), self.valid)
         return {"dt_s": np64(self.dt_s), "dR_imu": dR, "dp_imu": dp, "dv_imu": dv, "cov_imu": cov,
                 "imu_valid": valid}
 
@@ -142,14 +138,8 @@ class ImuFrontend:
             return ok
 
 
-def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None, *legacy) -> ImuFrontend:
-    """An ImuFrontend from a resolved `Config` (the datasheet densities squared are the noise PSDs).
-
-    The earlier form build_imu_frontend(cfg, imu_rate_hz, denoiser) is still accepted: with PSDs
-    the rate is no longer needed.
-    """
-    if isinstance(denoiser, (int, float)):  # legacy (cfg, imu_rate_hz, denoiser) call
-        denoiser = legacy[0] if legacy else None
+def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
+    """An ImuFrontend from a resolved `Config` (the datasheet densities squared are the noise PSDs)."""
     fe = cfg.frontend
     if fe.gyro_noise_density <= 0 or fe.accel_noise_density <= 0:
         raise IslamError("frontend.gyro_noise_density and accel_noise_density must be positive")

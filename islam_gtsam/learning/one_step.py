@@ -32,11 +32,18 @@ from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry import convert
-from islam_gtsam.learning.measurements import LiveMeasurements, LiveTangents, live_tensors
+from islam_gtsam.frontend.measurements import MeasurementGradient, Measurements
+from islam_gtsam.learning.measurements import LiveTangents, live_tensors, zero_tangents
 
 log = logging.getLogger(__name__)
 
 # pypose residual groups -> the factor-type names of PVGOResult.residual_norms
+# factor kinds of the measurement linearization -> the live tangent their measurement is; kinds whose
+# measurement no network produces (loop edges, priors, bias random walks, ...) feed no gradient
+MEASUREMENT_OF_KIND = {"vo": "xi_vo", "imu_rot": "w_rot", "tv": "dp", "dv": "dv"}
+CONSTANT_KINDS = {"loop", "prior", "bias", "prior_bias"}
+_warned_kinds: set[str] = set()
+
 NORM_KEYS = {"vo": "vo", "imu_rot": "imu_rot", "tv": "tv", "dv": "dv", "loop": "loop",
              "prior_pose": "prior", "prior_vel": "prior"}
 
@@ -78,7 +85,7 @@ def grouped_cost(meas, T, v, weights, imu_frame: str) -> tuple[torch.Tensor, dic
 
 
 def one_step_objective(problem: PVGOProblem, T_world_body: np.ndarray, v_world: np.ndarray, cfg: BackendConfig,
-                       live: LiveMeasurements | None = None, tangents: LiveTangents | None = None) -> Objective:
+                       live: Measurements | None = None, tangents: LiveTangents | None = None) -> Objective:
     """U evaluated in torch at the fixed state P* = (T_world_body [N, 4, 4], v_world [N, 3]).
 
     Args:
@@ -114,10 +121,14 @@ def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, 
     # pair index k -> row of the VO tangent (only valid pairs have a VO factor)
     row_of_pair = np.full(K, -1)
     row_of_pair[valid] = np.arange(int(valid.sum()))
-    targets = {"vo": "xi_vo", "imu_rot": "w_rot", "tv": "dp", "dv": "dv"}
-    for kind, name in targets.items():
-        if kind not in lin.kinds:
+    for kind in lin.kinds:
+        if kind not in MEASUREMENT_OF_KIND:
+            if kind not in CONSTANT_KINDS and kind not in _warned_kinds:
+                _warned_kinds.add(kind)
+                log.warning("factor kind '%s' has no learned measurement in the one-step gradient; "
+                            "its dU/dz is left out", kind)
             continue
+        name = MEASUREMENT_OF_KIND[kind]
         kl = lin[kind]
         grad = kl.gradient()
         rows = row_of_pair[kl.measurement] if kind == "vo" else kl.measurement
@@ -137,7 +148,7 @@ def backward_one_step(tangents: LiveTangents, grads: dict[str, np.ndarray]) -> N
     torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
 
 
-def one_step_backward(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, live: LiveMeasurements,
+def one_step_backward(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, live: Measurements,
                       method: str = "torch") -> dict[str, float]:
     """One-step gradient of U at the solved P* into the live measurements' parameters (accumulated in .grad).
 
@@ -162,3 +173,43 @@ def one_step_backward(problem: PVGOProblem, result: PVGOResult, cfg: BackendConf
     else:
         raise IslamError(f"unknown one-step method '{method}'; choose torch or gtsam")
     return {"U": float(obj.U.detach()), **obj.parts_float()}
+
+
+def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, method: str = "torch"
+                         ) -> tuple[MeasurementGradient, dict[str, float]]:
+    """dU/dz per frame pair at the solved P* (no network involved), and U with its parts.
+
+    The first factor of the one-step gradient dU/dtheta = sum_k (dU/dz_k)(dz_k/dtheta): the
+    front-end pulls it back into the networks batch by batch (PipelineFrontend.backward), so the
+    networks' activations are never alive for the whole sequence at once.
+
+    Args:
+        method: 'torch' (autograd of U, evaluated in torch at P*, w.r.t. leaf tangents of the
+            measurements) or 'gtsam' (GTSAM's converged linearization, `gtsam_measurement_gradients`).
+    Returns:
+        (MeasurementGradient with xi_vo [K, 6] zero where VO is flagged, {'U': ..., parts}).
+    """
+    if not result.converged:
+        log.warning("one-step gradient at a solve that did not converge (%s); it approximates dU*/dtheta only",
+                    result.info.get("reason", result.solver))
+    K = problem.num_frames - 1
+    valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
+    grad = MeasurementGradient.zeros(K)
+    if method == "torch":
+        leaves = zero_tangents(problem, requires_grad=True)
+        obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, tangents=leaves)
+        obj.U.backward()
+        parts = {"U": float(obj.U.detach()), **obj.parts_float()}
+        got = {n: (getattr(leaves, n).grad if getattr(leaves, n).grad is not None
+                   else torch.zeros_like(getattr(leaves, n))).numpy() for n in ("xi_vo", "w_rot", "dp", "dv")}
+    elif method == "gtsam":
+        with torch.no_grad():
+            obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg,
+                                     tangents=zero_tangents(problem, requires_grad=False))
+        parts = {"U": float(obj.U), **obj.parts_float()}
+        got = gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg)
+    else:
+        raise IslamError(f"unknown one-step method '{method}'; choose torch or gtsam")
+    grad.xi_vo[valid] = got["xi_vo"]
+    grad.w_rot[:], grad.dp[:], grad.dv[:] = got["w_rot"], got["dp"], got["dv"]
+    return grad, parts

@@ -2,10 +2,15 @@
 the PVGO (paper section III-A, Fig. 2 and 4).
 
 One imperative iteration:
-    forward over the whole trajectory (cached front-end inputs) -> live measurements z = f_theta(x)
-    -> detached PVGOProblem -> back-end solve (GTSAM, or PyPose when backend.backend = 'pypose')
-    -> one-step U at P* (learning/one_step.py; or the unrolled U, learning.gradient = 'unrolled')
-    -> backward -> Adam step of the network(s) this iteration trains.
+    forward over the whole trajectory (cached front-end inputs, no autograd) -> measurements
+    z = f_theta(x) -> sanitize + the detached PVGOProblem (frontend/measurements.py, the same rule
+    as the first pass) -> back-end solve (GTSAM, or PyPose when backend.backend = 'pypose')
+    -> dU/dz per frame pair at P* (learning/one_step.py) -> the front-end's batchwise
+    vector-Jacobian product dU/dtheta = sum_k (dU/dz_k)(dz_k/dtheta), re-running the networks batch
+    by batch, so memory does not grow with the sequence (DESIGN.md section 8)
+    -> Adam step of the network(s) this iteration trains.
+The unrolled baseline (learning.gradient = 'unrolled') differentiates through the solver and so
+keeps the whole trajectory's activations: it is for short sequences.
 VO and IMU epochs alternate (LearningConfig.schedule, epoch_iterations).
 
 Outputs in `out_dir` (every write atomic; see DESIGN.md section 8):
@@ -35,10 +40,10 @@ from torch import nn
 
 from islam_gtsam.config import BackendConfig, LearningConfig
 from islam_gtsam.errors import IslamError
-from islam_gtsam.io_utils import write_text_atomic
+from islam_gtsam.frontend.measurements import Measurements, ProblemExtras, backward_measurements, to_problem
 from islam_gtsam.geometry.lie import compose_chain
+from islam_gtsam.io_utils import write_text_atomic
 from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
-from islam_gtsam.learning.measurements import LiveMeasurements, ProblemExtras, to_problem
 
 log = logging.getLogger(__name__)
 
@@ -58,54 +63,12 @@ class Frontend(Protocol):
     def modules(self) -> dict[str, nn.Module]:
         """'vo' -> pose network, 'imu' -> IMU denoiser (either may be absent)."""
 
-    def forward(self, train: frozenset[str]) -> LiveMeasurements:
+    def forward(self, train: frozenset[str]) -> Measurements:
         """Measurements of every frame pair; gradients are kept for the modules named in `train`."""
 
-
-class PipelineFrontend:
-    """The real front-end (StereoVO + ImuFrontend) over cached per-pair inputs.
-
-    Args:
-        vo: a StereoVO (pose net + scale corrector + body conjugation); its `forward` is used.
-        vo_inputs: PairInputs of all K pairs (flow, disparity, depth, edges, K at 1/4 resolution).
-        imu_frontend: an ImuFrontend; its denoiser (if any) is trained, else the raw IMU is used.
-        imu: the sequence's ImuSamples; t_cam_ns: [N] frame timestamps.
-        batch_size: pairs per pose-net batch.
-    """
-
-    def __init__(self, vo, vo_inputs, imu_frontend, imu, t_cam_ns: np.ndarray, batch_size: int = 16):
-        self.vo, self.vo_inputs, self.imu_frontend, self.imu = vo, vo_inputs, imu_frontend, imu
-        self.t_cam_ns = np.asarray(t_cam_ns, dtype=np.int64)
-        self.dt_s = np.diff(self.t_cam_ns).astype(np.float64) * 1e-9
-        self.batch_size = int(batch_size)
-        if imu_frontend is None or imu is None:
-            raise IslamError("imperative learning through the PVGO needs the IMU: give an ImuFrontend and the IMU log")
-        K = int(vo_inputs.flow.shape[0])
-        if K != len(self.t_cam_ns) - 1:
-            raise IslamError(f"{K} cached VO pairs for {len(self.t_cam_ns)} frames; re-cache the front-end inputs")
-
-    def modules(self) -> dict[str, nn.Module]:
-        mods = {"vo": self.vo.posenet}
-        if self.imu_frontend.denoiser is not None:
-            mods["imu"] = self.imu_frontend.denoiser
-        return mods
-
-    def forward(self, train: frozenset[str]) -> LiveMeasurements:
-        from islam_gtsam.frontend.vo import PairInputs
-
-        T_body, valid = [], []
-        K = len(self.dt_s)
-        with torch.set_grad_enabled("vo" in train):
-            for k0 in range(0, K, self.batch_size):
-                sl = slice(k0, min(K, k0 + self.batch_size))
-                batch = PairInputs(*(getattr(self.vo_inputs, f)[sl] for f in ("flow", "disparity", "depth", "edges", "K")))
-                out = self.vo.forward(batch, torch.as_tensor(self.dt_s[sl]))
-                T_body.append(out.T_body)
-                valid.append(out.valid)
-        with torch.set_grad_enabled("imu" in train):
-            imu = self.imu_frontend.measure(self.imu, self.t_cam_ns)
-        return LiveMeasurements(self.dt_s, torch.cat(T_body), torch.cat(valid).cpu().numpy().astype(bool),
-                                imu.dR, imu.dp, imu.dv, imu.cov)
+    # optional: backward(problem, grad: MeasurementGradient, train) -> None, the batchwise
+    # vector-Jacobian product of the one-step gradient (frontend/cached.py: PipelineFrontend).
+    # A front-end without it is pulled back all at once (forward(train) + backward_measurements).
 
 
 @dataclass(frozen=True)
@@ -286,12 +249,13 @@ class ImperativeTrainer:
         train = trained_modules(self.cfg.schedule, it, self.cfg.epoch_iterations, set(self.modules))
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
-        live = self.frontend.forward(train)
-        problem = to_problem(live, self.extras)
-        t1 = time.perf_counter()
+        use_cov = self.backend_cfg.use_covariances
         if self.cfg.gradient == "unrolled":
             from islam_gtsam.learning.unrolled import unrolled_objective
 
+            live = self.frontend.forward(train)
+            problem = to_problem(live, self.extras, use_cov)
+            t1 = time.perf_counter()
             out = unrolled_objective(problem, self.backend_cfg, self.cfg.unrolled_iterations, live=live,
                                      damping=self.cfg.unrolled_damping)
             t2 = time.perf_counter()
@@ -299,11 +263,15 @@ class ImperativeTrainer:
             parts = {"U": float(out.objective.U.detach()), **out.objective.parts_float()}
             T_star, solver_its, converged = out.T_world_body, self.cfg.unrolled_iterations, None
         elif self.cfg.gradient == "one_step":
-            from islam_gtsam.learning.one_step import one_step_backward
+            from islam_gtsam.learning.one_step import measurement_gradient
 
+            with torch.no_grad():
+                problem = to_problem(self.frontend.forward(frozenset()), self.extras, use_cov)
+            t1 = time.perf_counter()
             result = solve(problem, self.backend_cfg)
             t2 = time.perf_counter()
-            parts = one_step_backward(problem, result, self.backend_cfg, live, method=self.cfg.one_step_method)
+            grad, parts = measurement_gradient(problem, result, self.backend_cfg, method=self.cfg.one_step_method)
+            self._pull_back(problem, grad, train)
             T_star, solver_its, converged = result.T_world_body, result.iterations, bool(result.converged)
         else:
             raise IslamError(f"unknown learning.gradient '{self.cfg.gradient}'; choose one_step or unrolled")
@@ -324,6 +292,16 @@ class ImperativeTrainer:
             self.save(self.checkpoint_path)
             self._write_metrics()
         return row
+
+    def _pull_back(self, problem, grad, train: frozenset[str]) -> None:
+        """dU/dz -> the trained networks' .grad: batchwise when the front-end can, else all at once."""
+        if not train:
+            return
+        backward = getattr(self.frontend, "backward", None)
+        if backward is not None:
+            backward(problem, grad, train)
+        elif not backward_measurements(self.frontend.forward(train), problem, grad):
+            raise IslamError("no live measurement requires a gradient; enable gradients of the network being trained")
 
     def _optimizer_step(self, train: frozenset[str], norms: dict[str, float | None]) -> None:
         for name in train:
@@ -407,59 +385,3 @@ def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]]) -> Path:
     with atomic_open(path, "wb") as handle:
         fig.savefig(handle, format="png")
     return path
-
-
-# ---------------------------------------------------------------- the real front-end, cached
-def cache_pair_inputs(vo, sequence, progress: Callable | None = None):
-    """Flow, disparity, depth and edges of every consecutive pair, computed once (frames read lazily).
-
-    The cached PairInputs are the fixed inputs x of the imperative iterations: only the pose net
-    (and the scale corrector on top of it) is re-run on them. Returns PairInputs of K = N - 1 pairs.
-    """
-    from islam_gtsam.frontend.vo import PairInputs
-
-    N = len(sequence)
-    if N < 2:
-        raise IslamError(f"sequence {sequence.name} has {N} frame(s); imperative learning needs at least 2")
-    items = []
-    prev_left, prev_right = sequence.stereo(0)
-    ks = range(N - 1)
-    for k in (progress(ks) if progress else ks):
-        left, right = sequence.stereo(k + 1)
-        items.append(vo.pair_inputs(prev_left, left, prev_right))
-        prev_left, prev_right = left, right
-    return PairInputs.stack(items)
-
-
-def build_pipeline_trainer(cfg, sequence, posenet, denoiser=None, out_dir: str | Path | None = None,
-                           progress: Callable | None = None, resume: bool = True) -> ImperativeTrainer:
-    """An ImperativeTrainer over a whole sequence with the real modules (resolved `Config`).
-
-    The first pose (and velocity) prior comes from the ground truth when the sequence has one
-    (the gauge of every evaluation), else the identity at rest. The ATE columns are filled when
-    ground truth exists.
-    """
-    from islam_gtsam.frontend.imu import build_imu_frontend
-    from islam_gtsam.frontend.vo import build_vo
-
-    if sequence.imu is None:
-        raise IslamError(f"sequence {sequence.name} has no IMU log; imperative learning through the PVGO needs one")
-    vo = build_vo(cfg, sequence, posenet)
-    inputs = cache_pair_inputs(vo, sequence, progress)
-    imu_fe = build_imu_frontend(cfg, sequence.imu.rate_hz, denoiser)
-    frontend = PipelineFrontend(vo, inputs, imu_fe, sequence.imu, sequence.t_ns)
-    gt_frames = sequence.groundtruth_at_frames()
-    if gt_frames is not None and len(gt_frames) != len(sequence):
-        log.warning("ground truth covers %d of %d frames; no ATE columns and no ground-truth prior",
-                    len(gt_frames), len(sequence))
-        gt_frames = None
-    if gt_frames is not None:
-        extras = ProblemExtras(np.asarray(gt_frames.T_world_body[0], float),
-                               None if gt_frames.v_world is None else np.asarray(gt_frames.v_world[0], float),
-                               np.asarray(sequence.gravity_world, float))
-        gt = GroundTruthPoses(np.asarray(sequence.t_ns, np.int64), np.asarray(gt_frames.T_world_body, float))
-    else:
-        extras = ProblemExtras(np.eye(4), np.zeros(3), np.asarray(sequence.gravity_world, float))
-        gt = None
-    return ImperativeTrainer(frontend, extras, cfg.backend, cfg.learning, out_dir, gt,
-                             ate_alignment=cfg.eval.ate_alignment, resume=resume)

@@ -28,7 +28,8 @@ import torch
 from islam_gtsam.backend.problem import PVGOProblem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
-from islam_gtsam.learning.measurements import LiveMeasurements, LiveTangents, live_tensors
+from islam_gtsam.frontend.measurements import Measurements
+from islam_gtsam.learning.measurements import LiveTangents, live_tensors
 from islam_gtsam.learning.one_step import Objective, grouped_cost, state_tensors
 
 log = logging.getLogger(__name__)
@@ -99,7 +100,7 @@ def gauss_newton_step(meas, weights, imu_frame: str, T, v, damping: float, creat
 
 
 def unrolled_objective(problem: PVGOProblem, cfg: BackendConfig, iterations: int,
-                       live: LiveMeasurements | None = None, tangents: LiveTangents | None = None,
+                       live: Measurements | None = None, tangents: LiveTangents | None = None,
                        damping: float = 0.0, differentiable: bool = True,
                        initial: tuple[np.ndarray, np.ndarray] | None = None) -> UnrolledResult:
     """U = L(z, P_K(z)) after K = `iterations` damped Gauss-Newton steps on the live measurements.

@@ -69,10 +69,12 @@ def test_non_finite_samples_are_flagged_and_never_leave_as_nan():
     assert all(np.isfinite(v).all() for v in arrays.values() if v is not None)
 
 
-def test_build_from_config_accepts_the_earlier_rate_argument():
+def test_build_from_config():
     cfg = load_config()
     model = ImuDenoiser()
-    assert build_imu_frontend(cfg, 200.0, model).denoiser is model
+    assert build_imu_frontend(cfg, model).denoiser is model
+    with pytest.raises(TypeError):  # the earlier (cfg, imu_rate_hz, denoiser) form is gone
+        build_imu_frontend(cfg, 200.0, model)
     front = build_imu_frontend(cfg)
     assert front.denoiser is None and front.gyro_psd == pytest.approx(cfg.frontend.gyro_noise_density**2)
 

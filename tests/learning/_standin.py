@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from islam_gtsam.frontend.torch_lie import so3_exp
-from islam_gtsam.learning.measurements import LiveMeasurements
+from islam_gtsam.frontend.measurements import Measurements
 
 
 class StandInVO(nn.Module):
@@ -62,14 +62,14 @@ class StandInFrontend:
     def modules(self) -> dict[str, nn.Module]:
         return {"vo": self.vo, "imu": self.imu}
 
-    def forward(self, train: set[str] | frozenset = frozenset({"vo", "imu"})) -> LiveMeasurements:
+    def forward(self, train: set[str] | frozenset = frozenset({"vo", "imu"})) -> Measurements:
         with torch.set_grad_enabled("vo" in train):
             T_vo = self.vo(self.T_raw)
         with torch.set_grad_enabled("imu" in train):
             dR, dp, dv = self.imu(self.dR, self.dp, self.dv, self.dt)
         valid = np.ones(T_vo.shape[0], bool) if self.problem.vo_valid is None else self.problem.vo_valid
         cov = None if self.problem.cov_imu is None else torch.as_tensor(self.problem.cov_imu)
-        return LiveMeasurements(self.dt, T_vo, valid, dR, dp, dv, cov)
+        return Measurements(self.dt, T_vo, valid, dR, dp, dv, None, cov)
 
 
 def miscalibrated_frontend(problem) -> StandInFrontend:
@@ -88,7 +88,7 @@ def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient
     """A seeded ImperativeTrainer on a 25-frame synthetic EuRoC problem (identical in every process)."""
     from islam_gtsam.backend.synthetic import make_synthetic_problem
     from islam_gtsam.config import BackendConfig, LearningConfig
-    from islam_gtsam.learning.measurements import ProblemExtras
+    from islam_gtsam.frontend.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import GroundTruthPoses, ImperativeTrainer
 
     synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11, start_index=600)

@@ -10,9 +10,9 @@ import torch
 from islam_gtsam.config import load_config
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
 from islam_gtsam.frontend.posenet import PoseNet
-from islam_gtsam.learning.measurements import to_problem
+from islam_gtsam.frontend.measurements import to_problem
 from islam_gtsam.learning.one_step import one_step_backward
-from islam_gtsam.learning.trainer import build_pipeline_trainer
+from islam_gtsam.pipeline import learning_setup
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def micro_trainer_parts(tmp_path_factory):
 
 def test_real_networks_get_the_one_step_gradient(micro_trainer_parts):
     cfg, seq, posenet, denoiser = micro_trainer_parts
-    trainer = build_pipeline_trainer(cfg, seq, posenet, denoiser)
+    trainer = learning_setup(seq, cfg, posenet, denoiser).trainer()
     from islam_gtsam.backend import solve
 
     grads = {}
@@ -53,7 +53,7 @@ def test_real_networks_get_the_one_step_gradient(micro_trainer_parts):
 
 def test_real_iteration_updates_only_the_trained_network(micro_trainer_parts, tmp_path):
     cfg, seq, posenet, denoiser = micro_trainer_parts
-    trainer = build_pipeline_trainer(cfg, seq, posenet, denoiser, out_dir=tmp_path)
+    trainer = learning_setup(seq, cfg, posenet, denoiser).trainer(tmp_path)
     before = {n: [p.detach().clone() for p in m.parameters()] for n, m in trainer.modules.items()}
     row = trainer.step()  # iteration 0 of 'alternate': VO
     assert row["trained"] == "vo" and row["U"] > 0

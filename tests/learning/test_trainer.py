@@ -110,7 +110,7 @@ def test_pypose_backend_gives_the_same_iterations_as_gtsam():
 
 
 def test_bad_learning_settings_are_islam_errors():
-    from islam_gtsam.learning.measurements import ProblemExtras
+    from islam_gtsam.frontend.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import ImperativeTrainer
     from islam_gtsam.config import BackendConfig, LearningConfig
     from tests.learning._standin import StandInFrontend

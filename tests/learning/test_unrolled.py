@@ -12,7 +12,7 @@ import torch
 from islam_gtsam.backend import solve
 from islam_gtsam.backend.synthetic import make_synthetic_problem
 from islam_gtsam.config import BackendConfig
-from islam_gtsam.learning.measurements import ProblemExtras, to_problem
+from islam_gtsam.frontend.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.one_step import one_step_backward
 from islam_gtsam.learning.unrolled import unrolled_objective
 from tests.learning._standin import StandInFrontend
