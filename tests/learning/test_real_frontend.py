@@ -62,3 +62,49 @@ def test_real_iteration_updates_only_the_trained_network(micro_trainer_parts, tm
                for n, m in trainer.modules.items()}
     assert changed == {"vo": True, "imu": False}
     assert (tmp_path / "trainer.pt").is_file() and (tmp_path / "metrics.csv").is_file()
+
+
+def _flat_grads(modules) -> dict[str, torch.Tensor]:
+    return {n: torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in m.parameters()])
+            for n, m in modules.items()}
+
+
+@pytest.mark.parametrize("disk", [False, True], ids=["memory_cache", "disk_cache"])
+def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_trainer_parts, tmp_path, disk):
+    """dU/dtheta = sum_k (dU/dz_k)(dz_k/dtheta), taken batch by batch (3 pose-net batches here), equals
+    today's one backward through the whole sequence, for both networks and both dU/dz routes."""
+    from islam_gtsam.backend import solve
+    from islam_gtsam.frontend.cached import PairInputCache
+    from islam_gtsam.learning.one_step import measurement_gradient
+
+    cfg, seq, posenet, denoiser = micro_trainer_parts
+    setup = learning_setup(seq, cfg, posenet, denoiser)
+    fe = setup.frontend
+    if disk:  # the same inputs, read back from files
+        cache = PairInputCache(tmp_path)
+        for k0 in range(0, len(fe.inputs), 5):
+            cache.append(fe.inputs.get(k0, min(len(fe.inputs), k0 + 5)))
+        assert cache.on_disk and cache.nbytes > 0
+        fe.inputs = cache
+    fe.batch_size = 4  # 9 pairs: batches of 4, 4, 1
+    modules = fe.modules()
+    with torch.no_grad():
+        problem = to_problem(fe.forward(), setup.trainer().extras, cfg.backend.use_covariances)
+    result = solve(problem, cfg.backend)
+    train = frozenset({"vo", "imu"})
+
+    for m in modules.values():
+        m.zero_grad(set_to_none=True)
+    one_step_backward(problem, result, cfg.backend, fe.forward(train), method="torch")
+    reference = _flat_grads(modules)
+    for method in ("torch", "gtsam"):
+        for m in modules.values():
+            m.zero_grad(set_to_none=True)
+        grad, parts = measurement_gradient(problem, result, cfg.backend, method=method)
+        fe.backward(problem, grad, train)
+        got = _flat_grads(modules)
+        assert parts["U"] > 0
+        for name in ("vo", "imu"):
+            g = reference[name]
+            assert g.norm() > 0, name
+            torch.testing.assert_close(got[name], g, rtol=1e-5, atol=1e-7 * float(g.abs().max()))
