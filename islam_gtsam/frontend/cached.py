@@ -33,6 +33,7 @@ from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.measurements import (
     MeasurementGradient, Measurements, imu_tangent_pairs, sanitize_imu, vo_tangent_pairs,
 )
+from islam_gtsam.frontend.imu_denoiser import sequence_windows
 from islam_gtsam.frontend.vo import PairInputs
 
 log = logging.getLogger(__name__)
@@ -165,19 +166,20 @@ class PipelineFrontend:
         imu_frontend: an ImuFrontend; its denoiser (if any) is trained, else the raw IMU is used.
         imu: the sequence's ImuSamples; t_cam_ns: [N] frame timestamps.
         batch_size: pairs per pose-net batch (of the forward and of the batchwise backward).
+        imu_window_chunk: denoiser windows per chunk of the batchwise backward.
     """
 
     def __init__(self, vo, inputs: PairInputCache | PairInputs, imu_frontend, imu, t_cam_ns: np.ndarray,
-                 batch_size: int = 16):
+                 batch_size: int = 16, imu_window_chunk: int = 32):
         if imu_frontend is None or imu is None:
             raise IslamError("imperative learning through the PVGO needs the IMU: give an ImuFrontend and the IMU log")
         self.vo, self.imu_frontend, self.imu = vo, imu_frontend, imu
         self.inputs = inputs if isinstance(inputs, PairInputCache) else PairInputCache.of(inputs)
         self.t_cam_ns = np.asarray(t_cam_ns, dtype=np.int64)
         self.dt_s = np.diff(self.t_cam_ns).astype(np.float64) * 1e-9
-        self.batch_size = int(batch_size)
-        if self.batch_size < 1:
-            raise IslamError(f"the pose-net batch size must be >= 1, got {batch_size}")
+        self.batch_size, self.imu_window_chunk = int(batch_size), int(imu_window_chunk)
+        if self.batch_size < 1 or self.imu_window_chunk < 1:
+            raise IslamError(f"batch sizes must be >= 1, got {batch_size} pairs, {imu_window_chunk} IMU windows")
         if len(self.inputs) != len(self.t_cam_ns) - 1:
             raise IslamError(f"{len(self.inputs)} cached VO pairs for {len(self.t_cam_ns)} frames; "
                              "re-cache the front-end inputs")
@@ -213,8 +215,9 @@ class PipelineFrontend:
         problem: the solved problem (its measurements are this front-end's sanitized values at the
         current parameters, e.g. `to_problem(self.forward())`); grad: dU/dz per pair. The pose
         network is re-run batch by batch with gradients and each batch's vector-Jacobian product
-        is taken at once, so memory does not grow with the sequence. The IMU path (denoiser over
-        the log + preintegration, no images) is pulled back in one piece.
+        is taken at once, so memory does not grow with the sequence. The IMU denoiser is re-run in
+        chunks of windows the same way (`_backward_imu`); its preintegration (small per-sample
+        tensors, no network) is pulled back in one piece.
         """
         valid = np.ones(len(self.dt_s), bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
         T0 = np.asarray(problem.T_vo)
@@ -228,9 +231,32 @@ class PipelineFrontend:
                     if pairs:
                         torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
         if "imu" in train and self.imu_frontend.denoiser is not None:
-            with torch.enable_grad():
-                imu = self.imu_frontend.measure(self.imu, self.t_cam_ns)
-                dR, dp, dv, _, _ = sanitize_imu(imu.dR, imu.dp, imu.dv, imu.cov, imu.valid)
-                pairs = imu_tangent_pairs(dR, dp, dv, np.asarray(problem.dR_imu), grad)
-                if pairs:
-                    torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
+            self._backward_imu(problem, grad)
+
+    def _backward_imu(self, problem: PVGOProblem, grad: MeasurementGradient) -> None:
+        """The IMU half of `backward`, split at the denoiser's per-window outputs (lam, eta, psd):
+        (1) the network over every window without a tape; (2) the bias filter + preintegration from
+        those outputs as leaves, pulled back from dU/dz (small per-sample tensors); (3) the network
+        re-run `imu_window_chunk` windows at a time, each chunk's vector-Jacobian product at once."""
+        fe, model = self.imu_frontend, self.imu_frontend.denoiser
+        param = next(model.parameters())
+        gyro, acc = fe.raw_tensors(self.imu)
+        windows, mask = sequence_windows(torch.cat([gyro, acc], 1).to(param), fe.window, fe.context)
+        chunks = [slice(w0, min(len(windows), w0 + self.imu_window_chunk))
+                  for w0 in range(0, len(windows), self.imu_window_chunk)]
+        with torch.no_grad():
+            outs = [model.evidence(windows[c], mask[c]) for c in chunks]
+        leaves = [torch.cat([o[i] for o in outs]).requires_grad_(True) for i in (0, 1, 3)]  # lam, eta, psd
+        with torch.enable_grad():
+            imu = fe.measure(self.imu, self.t_cam_ns, evidence=tuple(leaves))
+            dR, dp, dv, _, _ = sanitize_imu(imu.dR, imu.dp, imu.dv, imu.cov, imu.valid)
+            pairs = imu_tangent_pairs(dR, dp, dv, np.asarray(problem.dR_imu), grad)
+            if not pairs:
+                return
+            torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
+            del imu, dR, dp, dv, pairs
+            for c in chunks:
+                lam, eta, _, psd = model.evidence(windows[c], mask[c])
+                outs_grads = [(x, leaf.grad[c]) for x, leaf in zip((lam, eta, psd), leaves) if leaf.grad is not None]
+                if outs_grads:
+                    torch.autograd.backward([x for x, _ in outs_grads], [g for _, g in outs_grads])

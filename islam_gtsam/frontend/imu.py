@@ -86,16 +86,24 @@ class ImuFrontend:
         self.max_rate_rad_s, self.max_accel_m_s2 = max_rate_rad_s, max_accel_m_s2
         self.dtype = dtype
 
+    def raw_tensors(self, imu: ImuSamples) -> tuple[torch.Tensor, torch.Tensor]:
+        """(gyro [M, 3], accel [M, 3]) of the log in this front-end's dtype."""
+        return (torch.as_tensor(np.asarray(imu.gyro_rad_s), dtype=self.dtype),
+                torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype))
+
     def measure(self, imu: ImuSamples, t_cam_ns: np.ndarray, bias_gyro: np.ndarray | None = None,
-                bias_acc: np.ndarray | None = None) -> ImuMeasurements:
-        """Measurements of every camera interval of t_cam_ns [N] (gradients reach the denoiser)."""
+                bias_acc: np.ndarray | None = None, evidence=None) -> ImuMeasurements:
+        """Measurements of every camera interval of t_cam_ns [N] (gradients reach the denoiser).
+
+        evidence: the denoiser's per-window outputs to use instead of running it (see
+        imu_denoiser.denoise_sequence; for the batchwise backward of frontend/cached.py)."""
         if imu is None or len(imu) < 2:
             raise IslamError("this sequence has no IMU log; run VO only or give a sequence with imu0")
-        gyro = torch.as_tensor(np.asarray(imu.gyro_rad_s), dtype=self.dtype)
-        acc = torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype)
+        gyro, acc = self.raw_tensors(imu)
         if self.denoiser is not None:
             param = next(self.denoiser.parameters())
-            g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context)
+            g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
+                                         evidence=evidence)
             gyro, acc, psd = g.to(self.dtype), a.to(self.dtype), psd.to(self.dtype)
             gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:

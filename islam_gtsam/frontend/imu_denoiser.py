@@ -290,8 +290,23 @@ def filter_bias(model: ImuDenoiser, lam: torch.Tensor, eta: torch.Tensor, window
     return torch.stack(out, 0)
 
 
+def sequence_windows(raw: torch.Tensor, window: int, context: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The windows `denoise_sequence` runs the network on: ([W, window + context, 6] samples, [W, window +
+    context] bool evidence mask) of raw [M, 6]; padding and context samples never count as evidence."""
+    M = raw.shape[0]
+    n_win = math.ceil(M / window)
+    total = n_win * window
+    # pad: context replicated from the first sample at the start, the last sample at the end
+    padded = torch.cat([raw[:1].expand(context, 6), raw, raw[-1:].expand(total - M, 6)], 0)
+    starts = torch.arange(n_win, device=raw.device) * window
+    idx = starts[:, None] + torch.arange(window + context, device=raw.device)[None]  # [n_win, window+context]
+    real = (idx >= context) & (idx < context + M)
+    evidence_mask = real & (torch.arange(window + context, device=raw.device)[None] >= context)
+    return padded[idx], evidence_mask
+
+
 def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
-                     window: int = 200, context: int = 0, carry_bias: bool = True
+                     window: int = 200, context: int = 0, carry_bias: bool = True, evidence=None
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run the denoiser over a whole log in windows, batched, keeping gradients.
 
@@ -303,6 +318,9 @@ def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: t
 
     Args:
         gyro_rad_s, accel_m_s2: [M, 3].
+        evidence: optional (lam [W, 2, 3, 3], eta [W, 2, 3], psd [W, window + context, 6]) of the
+            windows of `sequence_windows`, used instead of running the network (e.g. leaves of a
+            batchwise vector-Jacobian product, frontend/cached.py).
     Returns:
         (gyro corrected [M, 3], accel corrected [M, 3], noise PSD [M, 6] in [gyro, accel] order).
     """
@@ -314,13 +332,10 @@ def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: t
     M = raw.shape[0]
     n_win = math.ceil(M / window)
     total = n_win * window
-    # pad: context replicated from the first sample at the start, the last sample at the end
-    padded = torch.cat([raw[:1].expand(context, 6), raw, raw[-1:].expand(total - M, 6)], 0)
-    starts = torch.arange(n_win, device=raw.device) * window
-    idx = starts[:, None] + torch.arange(window + context, device=raw.device)[None]  # [n_win, window+context]
-    real = (idx >= context) & (idx < context + M)
-    evidence_mask = real & (torch.arange(window + context, device=raw.device)[None] >= context)
-    lam, eta, _, psd = model.evidence(padded[idx], evidence_mask)
+    if evidence is None:
+        lam, eta, _, psd = model.evidence(*sequence_windows(raw, window, context))
+    else:
+        lam, eta, psd = evidence
     if carry_bias:
         bias = filter_bias(model, lam, eta, window / model.rate_hz)
     else:

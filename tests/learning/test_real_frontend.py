@@ -77,8 +77,10 @@ def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_train
     from islam_gtsam.frontend.cached import PairInputCache
     from islam_gtsam.learning.one_step import measurement_gradient
 
-    cfg, seq, posenet, denoiser = micro_trainer_parts
-    setup = learning_setup(seq, cfg, posenet, denoiser)
+    cfg, seq, posenet, _ = micro_trainer_parts
+    # the shipped denoiser: it sees the rests at the start of V1_01, so the bias filter's evidence
+    # (and with it the chunked re-run of the network) carries gradient
+    setup = learning_setup(seq, cfg, posenet)
     fe = setup.frontend
     if disk:  # the same inputs, read back from files
         cache = PairInputCache(tmp_path)
@@ -87,6 +89,8 @@ def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_train
         assert cache.on_disk and cache.nbytes > 0
         fe.inputs = cache
     fe.batch_size = 4  # 9 pairs: batches of 4, 4, 1
+    fe.imu_frontend.window, fe.imu_window_chunk = 20, 2  # 8 denoiser windows, backward 2 at a time
+    fe.imu_frontend.denoiser.min_rest_samples = 4  # so that 20-sample windows can hold a rest
     modules = fe.modules()
     with torch.no_grad():
         problem = to_problem(fe.forward(), setup.trainer().extras, cfg.backend.use_covariances)
@@ -97,6 +101,8 @@ def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_train
         m.zero_grad(set_to_none=True)
     one_step_backward(problem, result, cfg.backend, fe.forward(train), method="torch")
     reference = _flat_grads(modules)
+    # the network part of the denoiser (not only its bias offset) carries gradient here
+    assert _flat_grads({"enc": fe.imu_frontend.denoiser.encoder})["enc"].norm() > 0
     for method in ("torch", "gtsam"):
         for m in modules.values():
             m.zero_grad(set_to_none=True)
