@@ -54,7 +54,7 @@ MODEL_KINDS = {"vo": ("posenet", "posenet.pt"), "imu": ("imu_denoiser", "imu_den
 FACTOR_TYPES = ("vo", "imu_rot", "tv", "dv", "loop", "prior")
 CSV_COLUMNS = ("iteration", "epoch", "trained", "U", *(f"U_{k}" for k in FACTOR_TYPES), "solver_iterations",
                "converged", "grad_norm_vo", "grad_norm_imu", "forward_time_s", "solve_time_s", "backward_time_s",
-               "iteration_time_s", "ate_vo_m", "ate_imu_m", "ate_pvgo_m")
+               "iteration_time_s", "ate_vo_m", "ate_imu_m", "ate_pvgo_m", "step_fraction", "U_after_step")
 
 
 class Frontend(Protocol):
@@ -163,6 +163,7 @@ class ImperativeTrainer:
                              f"(it has {', '.join(sorted(self.modules))}); choose another schedule")
         self.optimizers = {name: torch.optim.Adam(m.parameters(), lr=lrs[name]) for name, m in self.modules.items()}
         self.iteration = 0  # iterations completed
+        self._evaluated = None  # (problem, result) at the current parameters, from the safe step's check
         self.rows: list[dict[str, Any]] = []
         if resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
             self.load(self.checkpoint_path)
@@ -199,6 +200,7 @@ class ImperativeTrainer:
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise IslamError(f"checkpoint {path} does not fit these networks ({first}); use another --out folder") from None
         meta = payload["meta"]
+        self._evaluated = None
         self.iteration = int(meta["iteration"])
         self.rows = list(meta.get("rows", []))
         _set_rng_state(meta["rng"])
@@ -265,11 +267,13 @@ class ImperativeTrainer:
         elif self.cfg.gradient == "one_step":
             from islam_gtsam.learning.one_step import measurement_gradient
 
-            with torch.no_grad():
-                problem = to_problem(self.frontend.forward(frozenset()), self.extras, use_cov)
-            t1 = time.perf_counter()
-            result = solve(problem, self.backend_cfg)
-            t2 = time.perf_counter()
+            if self._evaluated is not None:  # the safe step's check already solved these parameters
+                problem, result = self._evaluated
+                t1 = t2 = time.perf_counter()
+            else:
+                problem, result, t1 = self._evaluate(solve_too=False)
+                result = solve(problem, self.backend_cfg)
+                t2 = time.perf_counter()
             grad, parts = measurement_gradient(problem, result, self.backend_cfg, method=self.cfg.one_step_method)
             self._pull_back(problem, grad, train)
             T_star, solver_its, converged = result.T_world_body, result.iterations, bool(result.converged)
@@ -277,13 +281,19 @@ class ImperativeTrainer:
             raise IslamError(f"unknown learning.gradient '{self.cfg.gradient}'; choose one_step or unrolled")
         t3 = time.perf_counter()
         norms = {name: _grad_norm(self.modules[name]) if name in train else None for name in ("vo", "imu")}
-        self._optimizer_step(train, norms)
+        self._evaluated = None
+        if self.cfg.safe_step and self.cfg.gradient == "one_step" and train:
+            safe = self._safe_step(train, norms, result.cost)
+        else:
+            self._optimizer_step(train, norms)
+            safe = {"step_fraction": None, "U_after_step": None}
         row = {"iteration": it, "epoch": it // self.cfg.epoch_iterations, "trained": "+".join(sorted(train)),
                "U": parts["U"], **{f"U_{k}": parts.get(k, 0.0) for k in FACTOR_TYPES},
                "solver_iterations": solver_its, "converged": converged,
                "grad_norm_vo": norms["vo"], "grad_norm_imu": norms["imu"],
                "forward_time_s": t1 - t0, "solve_time_s": t2 - t1, "backward_time_s": t3 - t2}
         row.update(self._ate_columns(problem, T_star))
+        row.update(safe)
         row["iteration_time_s"] = time.perf_counter() - t0
         self.iteration += 1
         self.rows.append(row)
@@ -292,6 +302,55 @@ class ImperativeTrainer:
             self.save(self.checkpoint_path)
             self._write_metrics()
         return row
+
+    def _evaluate(self, solve_too: bool = True):
+        """(problem, result or None, time after the forward) at the current parameters, without a tape."""
+        from islam_gtsam.backend import solve
+
+        with torch.no_grad():
+            problem = to_problem(self.frontend.forward(frozenset()), self.extras, self.backend_cfg.use_covariances)
+        t = time.perf_counter()
+        return problem, (solve(problem, self.backend_cfg) if solve_too else None), t
+
+    def _safe_step(self, train: frozenset[str], norms: dict[str, float | None], U_before: float) -> dict[str, Any]:
+        """The optimizer's step, kept only if U* (L at the re-solved optimum) does not rise; otherwise
+        the step is halved up to safe_step_backtracks times, then rejected (parameters and optimizer
+        states restored). The learning rate follows the step that worked (a trust region in
+        parameter space, capped at the configured rate). The accepted evaluation is reused by the
+        next iteration, so an accepted full step costs no extra solve."""
+        import copy
+
+        params = {n: [p.detach().clone() for p in self.modules[n].parameters()] for n in train}
+        opt_states = {n: copy.deepcopy(self.optimizers[n].state_dict()) for n in train}
+        self._optimizer_step(train, norms)
+        stepped = {n: [p.detach().clone() for p in self.modules[n].parameters()] for n in train}
+        fraction = 1.0
+        for attempt in range(self.cfg.safe_step_backtracks + 1):
+            problem, result, _ = self._evaluate()
+            if math.isfinite(result.cost) and result.cost <= U_before:
+                self._evaluated = (problem, result)
+                # a trust region on the learning rate: shrink it to the step that worked, grow it back
+                # (at most to the configured rate) after a full step
+                self._scale_lr(train, fraction if fraction < 1 else 2.0)
+                return {"step_fraction": fraction, "U_after_step": float(result.cost)}
+            fraction *= 0.5
+            with torch.no_grad():
+                for n in train:
+                    for p, p0, p1 in zip(self.modules[n].parameters(), params[n], stepped[n]):
+                        p.copy_(p0 + fraction * (p1 - p0) if attempt < self.cfg.safe_step_backtracks else p0)
+        for n in train:
+            self.optimizers[n].load_state_dict(opt_states[n])
+        self._scale_lr(train, fraction)
+        log.info("iteration %d: no step of the %s update lowered U*; rejected", self.iteration, "+".join(sorted(train)))
+        return {"step_fraction": 0.0, "U_after_step": None}
+
+    def _scale_lr(self, train: frozenset[str], factor: float) -> None:
+        """Learning rates of the networks in `train` times factor, capped at the configured rates
+        (kept in the optimizer states, so a resumed run continues with them)."""
+        caps = {"vo": self.cfg.lr_vo, "imu": self.cfg.lr_imu}
+        for n in train:
+            for group in self.optimizers[n].param_groups:
+                group["lr"] = min(caps[n], group["lr"] * factor)
 
     def _pull_back(self, problem, grad, train: frozenset[str]) -> None:
         """dU/dz -> the trained networks' .grad: batchwise when the front-end can, else all at once."""

@@ -93,7 +93,7 @@ def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient
 
     synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11, start_index=600)
     fe = miscalibrated_frontend(synth.problem)
-    cfg = LearningConfig(iterations=iterations, schedule=schedule, lr_vo=1e-2, lr_imu=1e-2, gradient=gradient,
-                         **learning)
+    cfg = LearningConfig(**{"iterations": iterations, "schedule": schedule, "lr_vo": 1e-2, "lr_imu": 1e-2,
+                            "gradient": gradient, **learning})
     return ImperativeTrainer(fe, ProblemExtras.from_problem(synth.problem), BackendConfig(use_covariances=True, **(backend or {})), cfg, out_dir,
                              GroundTruthPoses(synth.t_ns, synth.T_world_body))

@@ -174,3 +174,19 @@ def test_sigkill_mid_run_then_resume(tmp_path):
     for key, value in _states(full).items():
         torch.testing.assert_close(_states(resumed)[key], value, rtol=0, atol=0)
     np.testing.assert_array_equal([r["U"] for r in resumed.rows], [r["U"] for r in full.rows])
+
+
+def test_safe_step_never_raises_U_star_where_plain_adam_does(tmp_path):
+    """With a far too large learning rate plain Adam raises U* (L at the re-solved optimum); the safe
+    step accepts a (halved) step only where U* does not rise, and otherwise restores the parameters."""
+    torch.set_num_threads(1)
+    plain = _make(None, 6, schedule="both", lr_vo=0.5, lr_imu=0.5).run()
+    assert any(b["U"] > a["U"] for a, b in zip(plain, plain[1:]))
+    trainer = _make(None, 6, schedule="both", lr_vo=0.5, lr_imu=0.5, safe_step=True, safe_step_backtracks=3)
+    rows = trainer.run()
+    assert all(b["U"] <= a["U"] * (1 + 1e-9) for a, b in zip(rows, rows[1:]))
+    for a, b in zip(rows, rows[1:]):
+        if a["step_fraction"] > 0:  # the accepted step's check is the next iteration's solve
+            assert b["U"] == pytest.approx(a["U_after_step"], rel=1e-9)
+    assert rows[-1]["U"] < rows[0]["U"]
+    assert any(r["step_fraction"] < 1 for r in rows)  # some step had to be halved or rejected
