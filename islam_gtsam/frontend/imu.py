@@ -2,7 +2,8 @@
 
 `ImuFrontend.measure(imu, t_cam_ns)` returns torch tensors (differentiable into the denoiser);
 they reach the back-end as part of `frontend.measurements.Measurements` (whose `sanitize()` is the
-one rule for flagged intervals); `.to_problem_arrays()` gives the sanitized float64 arrays alone. Every interval is checked before it leaves: finite, and bounded by physically
+one rule for flagged intervals); `.to_problem_arrays()` gives the sanitized float64 arrays alone.
+Every interval is checked before it leaves: finite, and bounded by physically
 plausible rates (a body that turns faster than `max_rate_rad_s` or accelerates more than
 `max_accel_m_s2` is a bad log, not a motion); an interval failing a check is flagged in `valid`.
 """
