@@ -15,6 +15,12 @@ Two equivalent ways to get dL/dz (both tested equal):
   (`measurement_linearization`: dL/dz = 2 rho' J_z^T r_w per factor) is injected as the
   upstream gradient of the live tangents; torch only back-propagates it into theta.
 
+Batch by batch: dU/dtheta = sum_k (dU/dz_k)(dz_k/dtheta) over frame pairs, so the trainer takes
+dU/dz at P* first (`measurement_gradient`, by either route, with no network involved) and the
+front-end pulls it back one batch of pairs at a time (frontend/cached.py, PipelineFrontend.backward):
+at most one batch's activations are alive. `one_step_backward` is the all-at-once form (live
+measurements of the whole sequence), kept as the reference the batchwise one is tested against.
+
 The weights / covariances are constants of U: letting the denoiser's covariances change U's
 weights would let it lower U by inflating them (a degenerate direction), so the covariances only
 shape the solve (as in the paper, whose U uses the fixed weights w1..w4).
