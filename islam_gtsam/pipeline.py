@@ -330,7 +330,7 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
     t0 = time.perf_counter()
     vo = _build_vo(cfg, sequence, models.posenet)
     vo_meas, vo_inputs, vo_ms = _run_vo(vo, sequence, ctx.progress,
-                                        keep_inputs=_input_cache(cfg, sequence, ctx.out_dir) if keep_inputs else None)
+                                        keep_inputs=_input_cache(cfg, sequence, vo, ctx.out_dir) if keep_inputs else None)
     ctx.timed("vo", N - 1, t0)
     # the VO stage's parts, wall time per pair summed over threads (they overlap: flow beside disparity,
     # the pose net beside the next batch), so the parts may add up to more than the stage
@@ -608,13 +608,13 @@ def _run_vo(vo, sequence, progress: ProgressCallback, keep_inputs=None, batch_si
     return meas, keep_inputs, vo.timer.per_pair_ms(N - 1)
 
 
-def _input_cache(cfg: Config, sequence, out_dir: Path | None):
+def _input_cache(cfg: Config, sequence, vo, out_dir: Path | None):
     """An empty PairInputCache for the learning inputs: in memory, or on disk in the run folder
     (learning.input_cache; 'auto' goes to disk above learning.input_cache_memory_mb)."""
     from islam_gtsam.frontend.cached import PairInputCache
 
     mode = cfg.learning.input_cache
-    h, w = cfg.data.image_height_px // 4, cfg.data.image_width_px // 4
+    w, h = (n // vo.factor for n in vo.working_size)
     # flow (2) + disparity + depth float32, edges bool, K 3 x 3 float32 per pair
     mb = (len(sequence) - 1) * (h * w * (4 * 4 + 1) + 36) / 2**20
     if mode == "auto":

@@ -97,13 +97,13 @@ def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_train
     result = solve(problem, cfg.backend)
     train = frozenset({"vo", "imu"})
 
-    for m in modules.values():
-        m.zero_grad(set_to_none=True)
-    one_step_backward(problem, result, cfg.backend, fe.forward(train), method="torch")
-    reference = _flat_grads(modules)
-    # the network part of the denoiser (not only its bias offset) carries gradient here
-    assert _flat_grads({"enc": fe.imu_frontend.denoiser.encoder})["enc"].norm() > 0
-    for method in ("torch", "gtsam"):
+    for method in ("torch", "gtsam"):  # each dU/dz route, batchwise against all at once
+        for m in modules.values():
+            m.zero_grad(set_to_none=True)
+        one_step_backward(problem, result, cfg.backend, fe.forward(train), method=method)
+        reference = _flat_grads(modules)
+        # the network part of the denoiser (not only its bias offset) carries gradient here
+        assert _flat_grads({"enc": fe.imu_frontend.denoiser.encoder})["enc"].norm() > 0
         for m in modules.values():
             m.zero_grad(set_to_none=True)
         grad, parts = measurement_gradient(problem, result, cfg.backend, method=method)
@@ -113,4 +113,5 @@ def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_train
         for name in ("vo", "imu"):
             g = reference[name]
             assert g.norm() > 0, name
-            torch.testing.assert_close(got[name], g, rtol=1e-5, atol=1e-7 * float(g.abs().max()))
+            torch.testing.assert_close(got[name], g, rtol=1e-5, atol=1e-7 * float(g.abs().max()),
+                                       msg=lambda m, name=name: f"{method} {name}: {m}")
