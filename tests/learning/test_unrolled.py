@@ -42,7 +42,8 @@ def _params(fe):
 
 
 def test_unrolled_solve_reaches_gtsam_optimum(synth):
-    cfg = BackendConfig(relative_tolerance=1e-14)
+    # start from IMU dead reckoning: the default VO start is already close to the optimum
+    cfg = BackendConfig(relative_tolerance=1e-14, init="imu")
     res = solve(synth.problem, cfg)
     with torch.no_grad():
         out = unrolled_objective(synth.problem, cfg, 8, tangents=None, live=StandInFrontend(synth.problem).forward(),
