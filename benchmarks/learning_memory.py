@@ -105,7 +105,7 @@ def main() -> None:
         cmd = [sys.executable, __file__, args.sequence, "--worker", "--frames", str(n), "--width", str(args.width),
                "--height", str(args.height), "--iterations", str(args.iterations), "--preset", args.preset,
                "--route", args.route, "--input-cache", args.input_cache] + [f"--set={s}" for s in args.set]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env={**os.environ, "OMP_NUM_THREADS": "1"})
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode != 0 or not lines:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["?"]
@@ -113,7 +113,7 @@ def main() -> None:
             continue
         r = json.loads(lines[0][len("RESULT "):])
 
-        def per(kind: str) -> str:
+        def per(kind: str, r: dict = r) -> str:
             its = [it for it in r["iterations"] if it["trained"] == kind]
             if not its:
                 return "-"

@@ -695,7 +695,11 @@ def build_problem(vo_meas, imu_meas, gravity_world: np.ndarray, T_world_body0: n
     """PVGOProblem of the first pass: the VO measurements (VOMeasurements) and the IMU measurements
     (ImuMeasurements, or the dict of ImuMeasurements.to_problem_arrays) through
     frontend.measurements.to_problem, the same sanitize + assembly every learning solve uses."""
-    from islam_gtsam.frontend.measurements import Measurements, ProblemExtras, to_problem
+    from islam_gtsam.frontend.measurements import (
+        Measurements,
+        ProblemExtras,
+        to_problem,
+    )
 
     if isinstance(imu_meas, dict):
         imu = (imu_meas["dR_imu"], imu_meas["dp_imu"], imu_meas["dv_imu"], imu_meas.get("imu_valid"),

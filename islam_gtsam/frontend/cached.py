@@ -21,8 +21,8 @@ import logging
 import shutil
 import tempfile
 import weakref
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -30,10 +30,14 @@ from torch import nn
 
 from islam_gtsam.backend.problem import PVGOProblem
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.measurements import (
-    MeasurementGradient, Measurements, imu_tangent_pairs, sanitize_imu, vo_tangent_pairs,
-)
 from islam_gtsam.frontend.imu_denoiser import sequence_windows
+from islam_gtsam.frontend.measurements import (
+    MeasurementGradient,
+    Measurements,
+    imu_tangent_pairs,
+    sanitize_imu,
+    vo_tangent_pairs,
+)
 from islam_gtsam.frontend.vo import PairInputs
 
 log = logging.getLogger(__name__)
@@ -124,7 +128,7 @@ class PairInputCache:
             self._finalizer()
 
     @staticmethod
-    def of(inputs: PairInputs) -> "PairInputCache":
+    def of(inputs: PairInputs) -> PairInputCache:
         """A memory cache holding `inputs` (all pairs at once)."""
         cache = PairInputCache()
         cache.append(inputs)

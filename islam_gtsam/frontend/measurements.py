@@ -128,11 +128,11 @@ class Measurements:
         return int(self.T_vo.shape[0])
 
     @staticmethod
-    def combine(dt_s: Array, T_vo: Array, vo_valid: Array, imu: Any) -> "Measurements":
+    def combine(dt_s: Array, T_vo: Array, vo_valid: Array, imu: Any) -> Measurements:
         """Measurements of VO outputs and an ImuMeasurements-like `imu` (dR, dp, dv, cov, valid)."""
         return Measurements(dt_s, T_vo, vo_valid, imu.dR, imu.dp, imu.dv, imu.valid, imu.cov)
 
-    def sanitize(self) -> "Measurements":
+    def sanitize(self) -> Measurements:
         """The measurements the graph may see: a pair whose VO (IMU) is flagged, or non-finite,
         gets vo_valid (imu_valid) False and neutral numbers (identity motion; zero-motion IMU delta
         with covariance INVALID_SIGMA^2 I). Gradients of the kept rows are untouched; replaced rows
@@ -181,7 +181,7 @@ class ProblemExtras:
     cov_vo: np.ndarray | None = None
 
     @staticmethod
-    def from_problem(problem: PVGOProblem) -> "ProblemExtras":
+    def from_problem(problem: PVGOProblem) -> ProblemExtras:
         return ProblemExtras(np.asarray(problem.T_world_body0, float).copy(),
                              None if problem.v_world0 is None else np.asarray(problem.v_world0, float).copy(),
                              np.asarray(problem.gravity_world, float).copy(), tuple(problem.loops),
@@ -251,10 +251,10 @@ class MeasurementGradient:
     dv: np.ndarray
 
     @staticmethod
-    def zeros(K: int) -> "MeasurementGradient":
+    def zeros(K: int) -> MeasurementGradient:
         return MeasurementGradient(np.zeros((K, 6)), np.zeros((K, 3)), np.zeros((K, 3)), np.zeros((K, 3)))
 
-    def rows(self, sl: slice) -> "MeasurementGradient":
+    def rows(self, sl: slice) -> MeasurementGradient:
         return MeasurementGradient(self.xi_vo[sl], self.w_rot[sl], self.dp[sl], self.dv[sl])
 
 
@@ -305,6 +305,16 @@ def backward_measurements(meas: Measurements, problem: PVGOProblem, grad: Measur
     return True
 
 
-__all__ = ["Measurements", "ProblemExtras", "MeasurementGradient", "to_problem", "sanitize_imu", "INVALID_SIGMA",
-           "rotation_tangent", "pose_tangent_pypose", "backward_measurements", "vo_tangent_pairs",
-           "imu_tangent_pairs"]
+__all__ = [
+    "INVALID_SIGMA",
+    "MeasurementGradient",
+    "Measurements",
+    "ProblemExtras",
+    "backward_measurements",
+    "imu_tangent_pairs",
+    "pose_tangent_pypose",
+    "rotation_tangent",
+    "sanitize_imu",
+    "to_problem",
+    "vo_tangent_pairs",
+]

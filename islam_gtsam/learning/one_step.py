@@ -37,8 +37,8 @@ import torch
 from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
-from islam_gtsam.geometry import convert
 from islam_gtsam.frontend.measurements import MeasurementGradient, Measurements
+from islam_gtsam.geometry import convert
 from islam_gtsam.learning.measurements import LiveTangents, live_tensors, zero_tangents
 
 log = logging.getLogger(__name__)

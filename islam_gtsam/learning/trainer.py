@@ -40,7 +40,12 @@ from torch import nn
 
 from islam_gtsam.config import BackendConfig, LearningConfig
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.measurements import Measurements, ProblemExtras, backward_measurements, to_problem
+from islam_gtsam.frontend.measurements import (
+    Measurements,
+    ProblemExtras,
+    backward_measurements,
+    to_problem,
+)
 from islam_gtsam.geometry.lie import compose_chain
 from islam_gtsam.io_utils import write_text_atomic
 from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint

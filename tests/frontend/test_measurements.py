@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from islam_gtsam.frontend.measurements import INVALID_SIGMA, Measurements, ProblemExtras, to_problem
+from islam_gtsam.frontend.measurements import (
+    INVALID_SIGMA,
+    Measurements,
+    ProblemExtras,
+    to_problem,
+)
 from islam_gtsam.geometry.lie import compose_chain, make_se3, so3_exp
 
 
@@ -88,4 +93,4 @@ def test_shapes_are_checked():
 def test_the_measurement_module_does_not_import_gtsam():
     code = ("import sys, islam_gtsam.frontend.measurements, islam_gtsam.frontend.cached; "
             "sys.exit(1 if 'gtsam' in sys.modules else 0)")
-    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

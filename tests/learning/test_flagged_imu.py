@@ -46,7 +46,7 @@ def corrupted_sequence(tmp_path_factory):
 @pytest.mark.parametrize("use_covariances", [False, True], ids=["weights", "covariances"])
 def test_a_flagged_imu_interval_is_the_same_in_every_solve(corrupted_sequence, tmp_path, monkeypatch,
                                                           use_covariances):
-    import islam_gtsam.backend.solvers as solvers
+    from islam_gtsam.backend import solvers
 
     solved = []
     real_solve = solvers.solve

@@ -4,7 +4,6 @@ one-step gradient."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
