@@ -19,6 +19,7 @@ Outputs in OUT (every file written atomically, see io_utils):
     *_before.tum      the same before imperative learning (when it ran)
     checkpoints/posenet.pt, checkpoints/imu_denoiser.pt   the models of this run (adapted when learning ran)
     learning/         the trainer's checkpoint (a rerun resumes it), metrics.csv, learning.png
+    input_cache/      learning's cached front-end inputs with learning.input_cache disk (emptied at the end)
     metrics.json      evaluation (islam_gtsam.evaluation), before/after ATE, solve summary, stage speeds
     trajectories.png ate_over_time.png   plots (with ground truth)
     report.md         before/after table, frames/s per stage, provenance
@@ -623,7 +624,9 @@ def _input_cache(cfg: Config, sequence, vo, out_dir: Path | None):
     if mode == "disk":
         import tempfile
 
-        return PairInputCache(out_dir / LEARNING_DIR if out_dir is not None else tempfile.gettempdir())
+        # a private temporary folder, removed when learning is done (not LEARNING_DIR: its presence
+        # marks resumable trainer state)
+        return PairInputCache(out_dir / "input_cache" if out_dir is not None else tempfile.gettempdir())
     return PairInputCache()
 
 

@@ -56,9 +56,13 @@ def test_a_flagged_imu_interval_is_the_same_in_every_solve(corrupted_sequence, t
         return real_solve(problem, cfg)
 
     monkeypatch.setattr(solvers, "solve", recording_solve)
+    # the covariances variant also keeps the learning inputs on disk (same numbers, files removed after)
     cfg = load_config("smoke", {"data.image_width_px": 160, "data.image_height_px": 64,
-                                "learning.iterations": 2, "backend.use_covariances": use_covariances})
+                                "learning.iterations": 2, "backend.use_covariances": use_covariances,
+                                "learning.input_cache": "disk" if use_covariances else "memory"})
     result = run_sequence(corrupted_sequence, cfg, tmp_path / "run")
+    if use_covariances:
+        assert (tmp_path / "run/input_cache").is_dir() and not any((tmp_path / "run/input_cache").iterdir())
     assert result.learning["iterations"] == 2
     assert any("IMU: 1 of" in n for n in result.notes)
     assert len(solved) == 4  # first pass, 2 learning iterations, after learning
