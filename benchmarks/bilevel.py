@@ -51,7 +51,8 @@ def tiny_frontend(frames: int, seed: int):
 
     from islam_gtsam.backend.synthetic import make_synthetic_problem
     from islam_gtsam.frontend.torch_lie import so3_exp
-    from islam_gtsam.frontend.measurements import Measurements, ProblemExtras
+    from islam_gtsam.frontend.measurements import Measurements
+    from islam_gtsam.learning.measurements import ProblemExtras
 
     synth = make_synthetic_problem("euroc", frames, num_loops=0, seed=seed, start_index=600)
     pb = synth.problem
@@ -112,7 +113,7 @@ def run_method(method: str, frontend: str, frames: int, repeats: int, seed: int)
     torch.set_num_threads(1)
     from islam_gtsam.backend import solve
     from islam_gtsam.config import BackendConfig
-    from islam_gtsam.frontend.measurements import to_problem
+    from islam_gtsam.learning.measurements import to_problem
     from islam_gtsam.learning.one_step import one_step_objective
     from islam_gtsam.learning.unrolled import unrolled_objective
 

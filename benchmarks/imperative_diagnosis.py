@@ -68,7 +68,7 @@ class Setup:
 
     def one_step_gradient(self) -> tuple[torch.Tensor, float]:
         from islam_gtsam.backend import solve
-        from islam_gtsam.frontend.measurements import to_problem
+        from islam_gtsam.learning.measurements import to_problem
         from islam_gtsam.learning.one_step import one_step_backward
 
         self.net.zero_grad()
@@ -91,7 +91,7 @@ class Setup:
     def evaluate(self) -> dict[str, float]:
         """U* of the re-solved graph, VO / PVGO ATE and the VO's errors against ground truth."""
         from islam_gtsam.backend import solve
-        from islam_gtsam.frontend.measurements import to_problem
+        from islam_gtsam.learning.measurements import to_problem
         from islam_gtsam.learning.trainer import ate_rmse, chain_vo
 
         with torch.no_grad():

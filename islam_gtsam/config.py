@@ -39,6 +39,10 @@ class DataConfig:
              "size would enlarge them in either direction they are shrunk uniformly (aspect kept) to fit inside it "
              "instead, e.g. KITTI's 1241x376 to 640x192 (frontend.vo.working_size_for).")
     image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end (see image_width_px).")
+    allow_upsample: bool = _f(
+        False, "Resize frames smaller than the working size up to it anyway (the behaviour before issue 10). Measured "
+               "on the 320x224 demo render (euroc preset): VO ATE 0.067 m upsampled to 640x448, 0.373 m at 320x224; "
+               "the shipped pose net was trained mostly on the 160x112 grid of 640x448.")
     start_frame: int = _f(0, "First stereo frame used.")
     max_frames: int = _f(0, "Number of frames used after start_frame (0 = all).")
     stride: int = _f(1, "Use every stride-th frame.")
@@ -116,6 +120,17 @@ class BackendConfig:
     w_imu_rot: float = _f(2.0, "Weight w3 of C_IMU^R.")
     w_tv: float = _f(0.1, "Weight w4 of C_txv.")
     use_covariances: bool = _f(False, "Use per-edge covariances (preintegration, denoiser) instead of the weights.")
+    imu_bias: Literal["none", "estimate"] = _f(
+        "estimate", "IMU bias states B(k) with a random walk and bias-aware IMU constraints ('estimate'), or the "
+        "paper's four-constraint graph without biases ('none'). Needs the preintegration's bias Jacobians.")
+    bias_prior_sigma_gyro: float = _f(
+        1.0, "Sigma (rad/s) of the weak prior on the first gyro bias: a gauge, not a belief (docs/imu_bias.md).")
+    bias_prior_sigma_acc: float = _f(
+        5.0, "Sigma (m/s^2) of the weak prior on the first accelerometer bias: a gauge (docs/imu_bias.md).")
+    bias_random_walk_gyro: float = _f(
+        1.9393e-5, "Gyro bias random walk (rad/s^2/sqrt(Hz)) between consecutive bias states; EuRoC's datasheet value.")
+    bias_random_walk_acc: float = _f(
+        3.0e-3, "Accelerometer bias random walk (m/s^3/sqrt(Hz)) between consecutive bias states; EuRoC's value.")
     loop_robust: Literal["none", "huber", "cauchy"] = _f("huber", "Robust kernel on loop edges.")
     loop_robust_k: float = _f(1.345, "Parameter of the loop-edge robust kernel (whitened units).")
     prior_sigma_rot: float = _f(1e-3, "Sigma (rad) of the prior on the first rotation.")

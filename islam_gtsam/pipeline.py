@@ -537,8 +537,15 @@ def _first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
         return np.asarray(gt.T_world_body[0], dtype=np.float64), v0
     T0 = np.eye(4)
     if sequence.imu is not None:
-        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world)
-        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer")
+        from islam_gtsam.frontend.imu import standstill_duration_s
+
+        # a static initialization: level over the whole standstill the log starts with, not only its
+        # first LEVEL_WINDOW_S (0.5 s of a vibrating drone's accelerometer tilts the start by ~5 mrad)
+        still_s = standstill_duration_s(sequence.imu, int(sequence.t_ns[0]), min_s=LEVEL_WINDOW_S)
+        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world,
+                                              window_s=still_s)
+        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer "
+                 "over the first %.2f s (standstill)", still_s)
     else:
         log.info("no ground truth at the first frame: trajectories start at the identity pose")
     return T0, None
@@ -697,18 +704,15 @@ def build_problem(vo_meas, imu_meas, gravity_world: np.ndarray, T_world_body0: n
                   v_world0: np.ndarray | None, use_covariances: bool, loops: tuple = ()):
     """PVGOProblem of the first pass: the VO measurements (VOMeasurements) and the IMU measurements
     (ImuMeasurements, or the dict of ImuMeasurements.to_problem_arrays) through
-    frontend.measurements.to_problem, the same sanitize + assembly every learning solve uses."""
-    from islam_gtsam.frontend.measurements import (
-        Measurements,
-        ProblemExtras,
-        to_problem,
-    )
+    learning.measurements.to_problem, the same sanitize + assembly every learning solve uses."""
+    from islam_gtsam.frontend.measurements import Measurements
+    from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 
     if isinstance(imu_meas, dict):
         imu = (imu_meas["dR_imu"], imu_meas["dp_imu"], imu_meas["dv_imu"], imu_meas.get("imu_valid"),
-               imu_meas.get("cov_imu"))
+               imu_meas.get("cov_imu"), imu_meas.get("bias_jac"))
     else:
-        imu = (imu_meas.dR, imu_meas.dp, imu_meas.dv, imu_meas.valid, imu_meas.cov)
+        imu = (imu_meas.dR, imu_meas.dp, imu_meas.dv, imu_meas.valid, imu_meas.cov, imu_meas.bias_jac)
     meas = Measurements(np.asarray(vo_meas.dt_s, dtype=np.float64), vo_meas.T_vo, vo_meas.vo_valid, *imu)
     extras = ProblemExtras(np.asarray(T_world_body0, dtype=np.float64),
                            None if v_world0 is None else np.asarray(v_world0, dtype=np.float64),
@@ -742,7 +746,11 @@ def _solve(problem, cfg: Config, notes: list[str]):
 
 
 def _backend_summary(result) -> dict[str, Any]:
-    return {"solver": result.solver, "cost_initial": result.cost_initial, "cost": result.cost,
+    bias = getattr(result, "bias", None)
+    extra = {} if bias is None else {
+        # estimated IMU biases ([acc, gyro], on top of the denoiser's correction): first and last frame, mean
+        "bias_first": bias[0].tolist(), "bias_last": bias[-1].tolist(), "bias_mean": bias.mean(0).tolist()}
+    return {**extra, "solver": result.solver, "cost_initial": result.cost_initial, "cost": result.cost,
             "residuals": dict(result.residual_norms), "iterations": result.iterations,
             "converged": result.converged, "time_s": result.time_s,
             "reason": result.info.get("reason", "")}
@@ -778,7 +786,7 @@ def make_trainer(cfg: Config, frontend, problem, gt, t_ns: np.ndarray, learning_
                  ate_alignment: str | None = None):
     """The ImperativeTrainer of a run: the first pass's problem gives the fixed extras (first state,
     gravity, loops); the ATE columns use the frame ground truth `gt` when it covers every frame."""
-    from islam_gtsam.frontend.measurements import ProblemExtras
+    from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import GroundTruthPoses, ImperativeTrainer
 
     gt_poses = None
@@ -794,10 +802,11 @@ def _after_learning(frontend, problem, cfg: Config, notes: list[str]):
     sanitize + assembly as the first pass and every learning solve)."""
     import torch
 
-    from islam_gtsam.frontend.measurements import ProblemExtras, to_problem
+    from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 
     with torch.no_grad():
         meas = frontend.forward(frozenset())
+    # a front-end without bias Jacobians keeps the first pass's (ProblemExtras.bias_jac)
     problem_after = to_problem(meas, ProblemExtras.from_problem(problem), cfg.backend.use_covariances)
     return problem_after, _solve(problem_after, cfg, notes)
 

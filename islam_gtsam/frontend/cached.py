@@ -22,13 +22,13 @@ import shutil
 import tempfile
 import weakref
 from collections.abc import Callable
+from typing import Any
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from islam_gtsam.backend.problem import PVGOProblem
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.imu_denoiser import sequence_windows
 from islam_gtsam.frontend.measurements import (
@@ -213,10 +213,11 @@ class PipelineFrontend:
             imu = self.imu_frontend.measure(self.imu, self.t_cam_ns)
         return Measurements.combine(self.dt_s, torch.cat(T_body), torch.cat(valid).cpu().numpy().astype(bool), imu)
 
-    def backward(self, problem: PVGOProblem, grad: MeasurementGradient, train: frozenset[str]) -> None:
+    def backward(self, problem: Any, grad: MeasurementGradient, train: frozenset[str]) -> None:
         """Accumulate dU/dtheta = sum_k (dU/dz_k)(dz_k/dtheta) into the .grad of the networks in `train`.
 
-        problem: the solved problem (its measurements are this front-end's sanitized values at the
+        problem: the solved PVGOProblem (T_vo, vo_valid, dR_imu are read; its measurements are this
+        front-end's sanitized values at the
         current parameters, e.g. `to_problem(self.forward())`); grad: dU/dz per pair. The pose
         network is re-run batch by batch with gradients and each batch's vector-Jacobian product
         is taken at once, so memory does not grow with the sequence. The IMU denoiser is re-run in
@@ -237,7 +238,7 @@ class PipelineFrontend:
         if "imu" in train and self.imu_frontend.denoiser is not None:
             self._backward_imu(problem, grad)
 
-    def _backward_imu(self, problem: PVGOProblem, grad: MeasurementGradient) -> None:
+    def _backward_imu(self, problem: Any, grad: MeasurementGradient) -> None:
         """The IMU half of `backward`, split at the denoiser's per-window outputs (lam, eta, psd):
         (1) the network over every window without a tape; (2) the bias filter + preintegration from
         those outputs as leaves, pulled back from dU/dz (small per-sample tensors); (3) the network
@@ -253,7 +254,7 @@ class PipelineFrontend:
         leaves = [torch.cat([o[i] for o in outs]).requires_grad_(True) for i in (0, 1, 3)]  # lam, eta, psd
         with torch.enable_grad():
             imu = fe.measure(self.imu, self.t_cam_ns, evidence=tuple(leaves))
-            dR, dp, dv, _, _ = sanitize_imu(imu.dR, imu.dp, imu.dv, imu.cov, imu.valid)
+            dR, dp, dv, _, _, _ = sanitize_imu(imu.dR, imu.dp, imu.dv, imu.cov, imu.valid)
             pairs = imu_tangent_pairs(dR, dp, dv, np.asarray(problem.dR_imu), grad)
             if not pairs:
                 return

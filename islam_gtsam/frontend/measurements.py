@@ -1,5 +1,4 @@
-"""The measurement seam: what the front-end measures, z = f_theta(x), and the one way it becomes the
-back-end's `PVGOProblem`.
+"""The measurement seam: what the front-end measures, z = f_theta(x), and the one rule for flagged pairs.
 
 One type, `Measurements`, carries the VO and IMU measurements of K = N - 1 frame pairs with their
 validity flags (`vo_valid`, `imu_valid`). Its fields are torch tensors while they still carry
@@ -10,17 +9,19 @@ after-learning solve) goes through the same two steps:
     meas.sanitize()        flagged pairs lose their numbers: VO -> identity motion (the graph leaves
                            the VO edge out), IMU -> zero-motion delta with an uninformative
                            covariance (INVALID_SIGMA); a non-finite value flags its pair
-    to_problem(meas, ...)  the detached float64 PVGOProblem (the only place one is assembled)
+    to_problem(meas, ...)  the detached float64 PVGOProblem (the only place one is assembled:
+                           islam_gtsam/learning/measurements.py, see below)
 
 so a flagged interval is handled identically everywhere (DESIGN.md section 8). The tangent helpers
 (`pose_tangent_pypose`, `rotation_tangent`) and `MeasurementGradient` + `backward_measurements`
 are the other half of the seam: dU/dz, computed by the learning side at the converged state, is
 pulled back into the networks through these tangents, batch by batch (islam_gtsam/frontend/cached.py).
 
-Why here, in the front-end: the type is the front-end's output, and `PipelineFrontend` (front-end)
-must build it, so it cannot live above the front-end. Its only import from the back-end is the
-plain numpy data class `backend.problem.PVGOProblem` (no gtsam, no solver: `backend/__init__`
-imports nothing else eagerly), so the front-end still never imports gtsam (tested).
+Where it lives (DESIGN.md section 3, tests/test_layering.py): the type is the front-end's output
+and `PipelineFrontend` (front-end) builds it, so it lives in the front-end; the front-end may not
+import the back-end (a sibling), so `to_problem()` and `ProblemExtras`, which need `PVGOProblem`,
+live in the first layer that sees both, `learning/measurements.py`, which the pipeline's first
+pass imports too. Nothing here imports gtsam (tested).
 
 Why the tangent trick: pypose's LieTensor operations read the gradient of a LieTensor as a
 tangent vector, so a LieTensor built from a network's matrix with a Euclidean map would receive
@@ -35,14 +36,11 @@ gtsam's Pose3 is [omega, v].
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
-
-from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
-from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +96,8 @@ class Measurements:
         dp, dv: [K, 3] preintegrated deltas in body frame k, zero start velocity, no gravity.
         imu_valid: [K] bool; False marks an interval whose IMU numbers are unusable.
         cov_imu: [K, 9, 9] preintegration covariance [dR, dp, dv] or None (a constant for the solve).
+        bias_jac: [K, 9, 6] first-order bias Jacobians of the deltas (PVGOProblem.bias_jac) or None
+            (a constant for the solve).
     """
 
     dt_s: Array
@@ -108,6 +108,7 @@ class Measurements:
     dv: Array
     imu_valid: Array | None = None
     cov_imu: Array | None = None
+    bias_jac: Array | None = None
 
     def __post_init__(self) -> None:
         K = int(self.T_vo.shape[0])
@@ -115,6 +116,8 @@ class Measurements:
                   "dv": (self.dv, (K, 3))}
         if self.cov_imu is not None:
             checks["cov_imu"] = (self.cov_imu, (K, 9, 9))
+        if self.bias_jac is not None:
+            checks["bias_jac"] = (self.bias_jac, (K, 9, 6))
         for name, (x, shape) in checks.items():
             if tuple(x.shape) != shape:
                 raise ValueError(f"Measurements.{name} must be {list(shape)}, got {list(x.shape)}")
@@ -129,27 +132,31 @@ class Measurements:
 
     @staticmethod
     def combine(dt_s: Array, T_vo: Array, vo_valid: Array, imu: Any) -> Measurements:
-        """Measurements of VO outputs and an ImuMeasurements-like `imu` (dR, dp, dv, cov, valid)."""
-        return Measurements(dt_s, T_vo, vo_valid, imu.dR, imu.dp, imu.dv, imu.valid, imu.cov)
+        """Measurements of VO outputs and an ImuMeasurements-like `imu` (dR, dp, dv, cov, valid, bias_jac)."""
+        return Measurements(dt_s, T_vo, vo_valid, imu.dR, imu.dp, imu.dv, imu.valid, imu.cov,
+                            getattr(imu, "bias_jac", None))
 
     def sanitize(self) -> Measurements:
         """The measurements the graph may see: a pair whose VO (IMU) is flagged, or non-finite,
         gets vo_valid (imu_valid) False and neutral numbers (identity motion; zero-motion IMU delta
-        with covariance INVALID_SIGMA^2 I). Gradients of the kept rows are untouched; replaced rows
+        with covariance INVALID_SIGMA^2 I and zero bias Jacobians). Gradients of the kept rows are untouched; replaced rows
         are constants (a flagged pair feeds no gradient). Idempotent."""
         K = self.num_pairs
         vo_given = _bool_np(self.vo_valid, K)
         vo_ok = vo_given & _finite_rows(self.T_vo)
         if int((vo_given & ~vo_ok).sum()):
             log.warning("VO: %d of %d pairs carry non-finite numbers; flagged unusable", int((vo_given & ~vo_ok).sum()), K)
-        dR, dp, dv, cov, imu_ok = sanitize_imu(self.dR, self.dp, self.dv, self.cov_imu, self.imu_valid)
-        return Measurements(self.dt_s, _where_rows(vo_ok, self.T_vo, np.eye(4)), vo_ok, dR, dp, dv, imu_ok, cov)
+        dR, dp, dv, cov, imu_ok, bias_jac = sanitize_imu(self.dR, self.dp, self.dv, self.cov_imu, self.imu_valid,
+                                                         self.bias_jac)
+        return Measurements(self.dt_s, _where_rows(vo_ok, self.T_vo, np.eye(4)), vo_ok, dR, dp, dv, imu_ok, cov,
+                            bias_jac)
 
 
-def sanitize_imu(dR: Array, dp: Array, dv: Array, cov: Array | None, valid: Array | None
-                 ) -> tuple[Array, Array, Array, Array | None, np.ndarray]:
+def sanitize_imu(dR: Array, dp: Array, dv: Array, cov: Array | None, valid: Array | None,
+                 bias_jac: Array | None = None
+                 ) -> tuple[Array, Array, Array, Array | None, np.ndarray, Array | None]:
     """The IMU half of `Measurements.sanitize` (one rule for every caller):
-    (dR, dp, dv, cov, valid [K] bool numpy), flagged or non-finite intervals neutralised."""
+    (dR, dp, dv, cov, valid [K] bool numpy, bias_jac), flagged or non-finite intervals neutralised."""
     K = int(dR.shape[0])
     given = _bool_np(valid, K)
     ok = given & _finite_rows(dR) & _finite_rows(dp) & _finite_rows(dv)
@@ -158,56 +165,9 @@ def sanitize_imu(dR: Array, dp: Array, dv: Array, cov: Array | None, valid: Arra
     if int((given & ~ok).sum()):
         log.warning("IMU: %d of %d intervals carry non-finite numbers; flagged unusable", int((given & ~ok).sum()), K)
     cov_out = None if cov is None else _where_rows(ok, cov, np.eye(9) * INVALID_SIGMA**2)
+    jac_out = None if bias_jac is None else _where_rows(ok, bias_jac, np.zeros((9, 6)))
     return (_where_rows(ok, dR, np.eye(3)), _where_rows(ok, dp, np.zeros(3)), _where_rows(ok, dv, np.zeros(3)),
-            cov_out, ok)
-
-
-@dataclass(frozen=True)
-class ProblemExtras:
-    """What the back-end needs beyond the front-end's measurements (fixed during learning).
-
-    Attributes:
-        T_world_body0: [4, 4] prior / gauge anchor on the first pose.
-        v_world0: [3] prior on the first velocity, or None.
-        gravity_world: [3].
-        loops: loop edges (not learned).
-        cov_vo: [K, 6, 6] VO covariances (gtsam order) or None.
-    """
-
-    T_world_body0: np.ndarray
-    v_world0: np.ndarray | None = None
-    gravity_world: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
-    loops: tuple[LoopEdge, ...] = ()
-    cov_vo: np.ndarray | None = None
-
-    @staticmethod
-    def from_problem(problem: PVGOProblem) -> ProblemExtras:
-        return ProblemExtras(np.asarray(problem.T_world_body0, float).copy(),
-                             None if problem.v_world0 is None else np.asarray(problem.v_world0, float).copy(),
-                             np.asarray(problem.gravity_world, float).copy(), tuple(problem.loops),
-                             None if problem.cov_vo is None else np.asarray(problem.cov_vo, float).copy())
-
-
-def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool = True) -> PVGOProblem:
-    """The detached float64 `PVGOProblem` of the (sanitized) measurements: the only assembly of one.
-
-    Args:
-        meas: the measurements (sanitized here again; sanitize is idempotent).
-        extras: first state, gravity, loops, VO covariances.
-        use_covariances: False leaves cov_imu out (backend.use_covariances; the graph then uses the
-            weights, and a flagged IMU interval enters as the zero-motion delta at that weight).
-    The IMU's dead-reckoned orientation R_world_body_dr chains the sanitized dR from the first pose.
-    """
-    m = meas.sanitize()
-    T0 = np.asarray(extras.T_world_body0, dtype=np.float64)
-    dR = _np64(m.dR)
-    return PVGOProblem(
-        dt_s=_np64(m.dt_s), T_vo=_np64(m.T_vo), dR_imu=dR, dp_imu=_np64(m.dp), dv_imu=_np64(m.dv),
-        gravity_world=np.asarray(extras.gravity_world, dtype=np.float64), T_world_body0=T0,
-        v_world0=None if extras.v_world0 is None else np.asarray(extras.v_world0, dtype=np.float64),
-        R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,
-        cov_imu=_np64(m.cov_imu) if use_covariances else None,
-        vo_valid=np.asarray(m.vo_valid, bool), loops=list(extras.loops))
+            cov_out, ok, jac_out)
 
 
 # ---------------------------------------------------------------- first-order tangents
@@ -286,11 +246,12 @@ def imu_tangent_pairs(dR: torch.Tensor, dp: torch.Tensor, dv: torch.Tensor, dR0:
     return out
 
 
-def backward_measurements(meas: Measurements, problem: PVGOProblem, grad: MeasurementGradient) -> bool:
+def backward_measurements(meas: Measurements, problem: Any, grad: MeasurementGradient) -> bool:
     """Pull dU/dz back through live measurements of ALL pairs at once (accumulates into .grad).
 
     The all-at-once route, for front-ends without a batchwise `backward` (memory grows with K);
-    `meas` must be the live measurements whose values `problem` holds. Returns whether anything
+    `meas` must be the live measurements whose values `problem` (a PVGOProblem: T_vo, dR_imu are
+    read) holds. Returns whether anything
     required a gradient.
     """
     live = meas.sanitize()
@@ -309,12 +270,10 @@ __all__ = [
     "INVALID_SIGMA",
     "MeasurementGradient",
     "Measurements",
-    "ProblemExtras",
     "backward_measurements",
     "imu_tangent_pairs",
     "pose_tangent_pypose",
     "rotation_tangent",
     "sanitize_imu",
-    "to_problem",
     "vo_tangent_pairs",
 ]

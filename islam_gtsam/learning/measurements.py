@@ -1,7 +1,9 @@
-"""Live (differentiable) measurements as the torch side of U sees them.
+"""The only assembly of a back-end problem from measurements, and live measurements as torch's U sees them.
 
-The measurement type itself, its `sanitize()` and the only `to_problem()` live in
-islam_gtsam/frontend/measurements.py. Here: `live_tensors(problem, meas)` gives `PVGOTensors` for
+The measurement type itself and its `sanitize()` live in islam_gtsam/frontend/measurements.py (the
+front-end's output). `to_problem(meas, extras)` lives here, in the first layer that sees both the
+front-end and the back-end (DESIGN.md section 3: siblings do not import each other); the pipeline's
+first pass, every learning solve and the final solve all call it. Here: `live_tensors(problem, meas)` gives `PVGOTensors` for
 `pvgo_residuals_torch` whose VO / IMU entries are differentiable, through the tangent trick
 explained there (Z_live = Z0 . Exp(xi), xi = 0 in value with the exact first derivative); the
 gradient with respect to xi is the gradient with respect to the measurement in the
@@ -11,15 +13,74 @@ right-perturbation tangent that GTSAM's linearization uses (xi_vo in PYPOSE orde
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
-from islam_gtsam.backend.problem import PVGOProblem
-from islam_gtsam.frontend.measurements import Measurements, pose_tangent_pypose, rotation_tangent
+from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
+from islam_gtsam.frontend.measurements import (
+    Measurements,
+    _np64,
+    pose_tangent_pypose,
+    rotation_tangent,
+)
+from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ProblemExtras:
+    """What the back-end needs beyond the front-end's measurements (fixed during learning).
+
+    Attributes:
+        T_world_body0: [4, 4] prior / gauge anchor on the first pose.
+        v_world0: [3] prior on the first velocity, or None.
+        gravity_world: [3].
+        loops: loop edges (not learned).
+        cov_vo: [K, 6, 6] VO covariances (gtsam order) or None.
+        bias_jac: [K, 9, 6] bias Jacobians for measurements that carry none (a front-end without
+            them keeps the first pass's: they barely change as the denoiser adapts), or None.
+    """
+
+    T_world_body0: np.ndarray
+    v_world0: np.ndarray | None = None
+    gravity_world: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
+    loops: tuple[LoopEdge, ...] = ()
+    cov_vo: np.ndarray | None = None
+    bias_jac: np.ndarray | None = None
+
+    @staticmethod
+    def from_problem(problem: PVGOProblem) -> ProblemExtras:
+        return ProblemExtras(np.asarray(problem.T_world_body0, float).copy(),
+                             None if problem.v_world0 is None else np.asarray(problem.v_world0, float).copy(),
+                             np.asarray(problem.gravity_world, float).copy(), tuple(problem.loops),
+                             None if problem.cov_vo is None else np.asarray(problem.cov_vo, float).copy(),
+                             None if problem.bias_jac is None else np.asarray(problem.bias_jac, float).copy())
+
+
+def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool = True) -> PVGOProblem:
+    """The detached float64 `PVGOProblem` of the (sanitized) measurements: the only assembly of one.
+
+    Args:
+        meas: the measurements (sanitized here again; sanitize is idempotent).
+        extras: first state, gravity, loops, VO covariances.
+        use_covariances: False leaves cov_imu out (backend.use_covariances; the graph then uses the
+            weights, and a flagged IMU interval enters as the zero-motion delta at that weight).
+    The IMU's dead-reckoned orientation R_world_body_dr chains the sanitized dR from the first pose.
+    """
+    m = meas.sanitize()
+    T0 = np.asarray(extras.T_world_body0, dtype=np.float64)
+    dR = _np64(m.dR)
+    return PVGOProblem(
+        dt_s=_np64(m.dt_s), T_vo=_np64(m.T_vo), dR_imu=dR, dp_imu=_np64(m.dp), dv_imu=_np64(m.dv),
+        gravity_world=np.asarray(extras.gravity_world, dtype=np.float64), T_world_body0=T0,
+        v_world0=None if extras.v_world0 is None else np.asarray(extras.v_world0, dtype=np.float64),
+        R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,
+        cov_imu=_np64(m.cov_imu) if use_covariances else None,
+        vo_valid=np.asarray(m.vo_valid, bool), loops=list(extras.loops),
+        bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac)
 
 
 @dataclass

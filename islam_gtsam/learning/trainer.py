@@ -30,9 +30,10 @@ import logging
 import math
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -40,15 +41,11 @@ from torch import nn
 
 from islam_gtsam.config import BackendConfig, LearningConfig
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.measurements import (
-    Measurements,
-    ProblemExtras,
-    backward_measurements,
-    to_problem,
-)
+from islam_gtsam.frontend.measurements import Measurements, backward_measurements
 from islam_gtsam.geometry.lie import compose_chain
 from islam_gtsam.io_utils import write_text_atomic
 from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
+from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 
 log = logging.getLogger(__name__)
 

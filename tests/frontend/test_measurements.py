@@ -9,13 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from islam_gtsam.frontend.measurements import (
-    INVALID_SIGMA,
-    Measurements,
-    ProblemExtras,
-    to_problem,
-)
+from islam_gtsam.frontend.measurements import INVALID_SIGMA, Measurements
 from islam_gtsam.geometry.lie import compose_chain, make_se3, so3_exp
+from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 
 
 def _meas(K: int = 5, torch_fields: bool = False, seed: int = 0) -> Measurements:

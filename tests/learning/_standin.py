@@ -88,7 +88,7 @@ def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient
     """A seeded ImperativeTrainer on a 25-frame synthetic EuRoC problem (identical in every process)."""
     from islam_gtsam.backend.synthetic import make_synthetic_problem
     from islam_gtsam.config import BackendConfig, LearningConfig
-    from islam_gtsam.frontend.measurements import ProblemExtras
+    from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import GroundTruthPoses, ImperativeTrainer
 
     synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11, start_index=600)

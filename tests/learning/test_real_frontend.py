@@ -10,7 +10,7 @@ import torch
 from islam_gtsam.config import load_config
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
 from islam_gtsam.frontend.posenet import PoseNet
-from islam_gtsam.frontend.measurements import to_problem
+from islam_gtsam.learning.measurements import to_problem
 from islam_gtsam.learning.one_step import one_step_backward
 from islam_gtsam.pipeline import learning_setup
 

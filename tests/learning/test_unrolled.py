@@ -11,7 +11,7 @@ import torch
 from islam_gtsam.backend import solve
 from islam_gtsam.backend.synthetic import make_synthetic_problem
 from islam_gtsam.config import BackendConfig
-from islam_gtsam.frontend.measurements import ProblemExtras, to_problem
+from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.one_step import one_step_backward
 from islam_gtsam.learning.unrolled import unrolled_objective
 from tests.learning._standin import StandInFrontend
@@ -41,7 +41,7 @@ def _params(fe):
 
 
 def test_unrolled_solve_reaches_gtsam_optimum(synth):
-    # start from IMU dead reckoning: the default VO start is already close to the optimum
+    # IMU dead reckoning: a start far enough from the optimum for the unrolled steps to have work to do
     cfg = BackendConfig(relative_tolerance=1e-14, init="imu")
     res = solve(synth.problem, cfg)
     with torch.no_grad():
