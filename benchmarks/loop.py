@@ -2,6 +2,19 @@
 loop pairs against ground truth, and the PVGO's ATE with and without the detected loops.
 
     .venv/bin/python benchmarks/loop.py [--laps 2 --rate 5 --words 100,200,500]
+    .venv/bin/python benchmarks/loop.py --runs RUN_DIR [RUN_DIR ...]
+    .venv/bin/python benchmarks/loop.py --gnc [--gnc-frames 2000 --gnc-loops 60 --gnc-outliers 0.3]
+    .venv/bin/python benchmarks/loop.py --cpu SEQUENCE [--cpu-frames 120]
+
+--cpu: thread CPU milliseconds of each part of the loop stage per keyframe (read + rectify, ORB,
+stereo points, bag-of-words vector, one verification) and of the vocabulary training, on the
+first frames of a sequence at the config's keyframe stride: CPU time, so the figures hold on a
+loaded machine where wall time does not.
+
+--runs: one row per finished `islam-gtsam run --loops` folder (this version's loops.json, or the
+edges-only loops.json of earlier versions): proposed / verified / accepted / wrong edges, the
+largest error of an accepted edge, revisit recall (definitions: islam_gtsam/loop/evaluate.py and
+docs/loop.md), the loop stage's time and the PVGO's ATE.
 
 Prints one table per part (docs/loop.md shows one run). Timings are wall clock on whatever
 machine runs it; on a shared 2-core machine they are noisy.
@@ -120,8 +133,165 @@ def ate_rows(rs: RevisitSequence, edges, drift_deg: float = 1.0) -> list[dict]:
     return rows
 
 
+def run_row(run_dir: str) -> dict:
+    """Loop figures of one run folder against its sequence's ground truth."""
+    import json
+    from pathlib import Path
+
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.loop.evaluate import edge_error, thresholds, true_revisits
+
+    run = Path(run_dir)
+    info = json.loads((run / "run.json").read_text())
+    loops = json.loads((run / "loops.json").read_text())
+    cfg = load_config(str(run / "config.yaml"))
+    seq = open_sequence(info["sequence"], cfg.data)
+    gt = seq.groundtruth_at_frames()
+    T = np.asarray(gt.T_world_body)
+    th = thresholds(cfg.loop, float(seq.baseline_m))
+    stats = loops.get("stats", {})
+    cands = loops.get("candidates")
+    if cands is not None:  # this version: every candidate, the back-end's switch-offs included
+        accepted = [(c["i"], c["j"], np.array(c["T_bi_bj"])) for c in cands if c["accepted"]]
+        proposed, verified = len(cands), stats.get("verified", 0)
+    else:  # earlier versions wrote only the accepted edges
+        accepted = [(e["i"], e["j"], np.array(e["T_bi_bj"])) for e in loops["edges"]]
+        proposed, verified = None, stats.get("accepted", len(accepted))
+    errs = [edge_error(T, i, j, Z) for i, j, Z in accepted]
+    wrong = [e for e in errs if e[0] > th["max_rot_deg"] or e[1] > th["max_trans_m"]]
+    ids = np.asarray(loops["keyframes"]) if loops.get("keyframes") else \
+        np.arange(0, len(seq), max(1, cfg.loop.keyframe_stride))
+    revisit_q = {int(q) for q in true_revisits(T, seq.T_body_cam0, ids, cfg.loop.min_frame_gap,
+                                                th["revisit_radius_m"], th["revisit_angle_deg"])[:, 1]}
+    found = {j for (i, j, _), e in zip(accepted, errs) if e[0] <= th["max_rot_deg"] and e[1] <= th["max_trans_m"]}
+    timing = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else {}
+    return dict(run=run.name, frames=len(seq), proposed=proposed, verified=verified, accepted=len(accepted),
+                wrong=len(wrong), max_rot=max((e[0] for e in errs), default=float("nan")),
+                max_trans=max((e[1] for e in errs), default=float("nan")),
+                revisits=len(revisit_q), recall=len(found & revisit_q) / len(revisit_q) if revisit_q else float("nan"),
+                loop_s=_stage_seconds(run), ate=info.get("ate_m", {}), th=th, metrics=timing)
+
+
+def _stage_seconds(run) -> float:
+    """The loops row of report.md's speed table (seconds); NaN without report.md (a failed run)."""
+    if not (run / "report.md").is_file():
+        return float("nan")
+    for line in (run / "report.md").read_text().splitlines():
+        if line.startswith("| loops |"):
+            return float(line.split("|")[3])
+    return float("nan")
+
+
+def runs_table(run_dirs: list[str]) -> None:
+    print("| run | frames | proposed | verified | accepted | wrong | max err deg / m | revisit queries | recall "
+          "| loop stage s | VO ATE m | PVGO ATE m |")
+    print("|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|")
+    for d in run_dirs:
+        r = run_row(d)
+        print(f"| {r['run']} | {r['frames']} | {'-' if r['proposed'] is None else r['proposed']} | {r['verified']} | "
+              f"{r['accepted']} | {r['wrong']} | {r['max_rot']:.2f} / {r['max_trans']:.2f} | {r['revisits']} | "
+              f"{r['recall']:.2f} | {r['loop_s']:.1f} | {r['ate'].get('VO', float('nan')):.3f} | "
+              f"{r['ate'].get('PVGO', float('nan')):.3f} |")
+    print("\nwrong: an accepted edge off by more than loop.eval_max_rot_deg / eval_max_trans_m (auto 0.2 m, "
+          "0.5 m for a baseline > 0.3 m); revisit: cameras within 10 baselines and 30 deg (docs/loop.md). "
+          "'proposed' is '-' for runs of versions that did not record candidates; their 'verified' is the "
+          "edges they accepted.")
+
+
+def gnc_table(source: str, frames: int, loops: int, outliers: float, seed: int = 0) -> None:
+    """Loop edges with a share replaced by wrong poses (backend.synthetic on real ground truth): ATE
+    against the truth and against the oracle (only the correct edges), time, edges switched off."""
+    from islam_gtsam.backend.solvers import solve
+    from islam_gtsam.backend.synthetic import make_synthetic_problem
+
+    sp = make_synthetic_problem(source, frames, num_loops=loops, loop_outlier_fraction=outliers, seed=seed)
+    cfg = BackendConfig(use_covariances=True)
+    bad = set(np.flatnonzero(sp.loop_outlier).tolist())
+    oracle_problem = dataclasses.replace(sp.problem, loops=[e for n, e in enumerate(sp.problem.loops) if n not in bad])
+
+    def ate(T):
+        return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - sp.T_world_body[:, :3, 3]) ** 2, axis=1))))
+
+    print(f"{source}: {frames} frames, {len(sp.problem.loops)} loop edges, {len(bad)} wrong (random poses); "
+          f"VO/IMU noise of backend.synthetic; covariances; batch LM")
+    print("| loop handling | ATE m | ATE vs oracle m | wrong switched off | right switched off | rounds | solve s |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    t0 = time.perf_counter()
+    oracle = solve(oracle_problem, dataclasses.replace(cfg, loop_robust="none"))
+    rows = [("oracle (correct edges only)", oracle, time.perf_counter() - t0)]
+    for name, bc, lc in [("huber kernel", cfg, None), ("cauchy kernel", dataclasses.replace(cfg, loop_robust="cauchy"), None),
+                         ("gnc (TLS)", cfg, LoopConfig(robust="gnc")),
+                         ("gnc, mu step 2", cfg, LoopConfig(robust="gnc", gnc_mu_step=2.0)),
+                         ("dcs", cfg, LoopConfig(robust="dcs"))]:
+        t0 = time.perf_counter()
+        rows.append((name, solve(sp.problem, bc, lc), time.perf_counter() - t0))
+    for name, r, sec in rows:
+        info = r.info.get("robust_loops")
+        off = set(info["switched_off"]) if info else set()
+        print(f"| {name} | {ate(r.T_world_body):.3f} | "
+              f"{float(np.sqrt(np.mean(np.sum((r.T_world_body[:, :3, 3] - oracle.T_world_body[:, :3, 3]) ** 2, 1)))):.3f} | "
+              f"{len(off & bad) if info else '-'} | {len(off - bad) if info else '-'} | "
+              f"{len(info['rounds']) if info else '-'} | {sec:.1f} |")
+
+
+def cpu_table(sequence_path: str, frames: int) -> None:
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.loop.detector import keyframe_stride
+    from islam_gtsam.loop.features import detect_orb, extract_frame, make_orb
+
+    cfg = load_config("synthetic", {}).loop
+    seq = open_sequence(sequence_path)
+    stride = keyframe_stride(seq, cfg)
+    ids = np.arange(0, min(frames, len(seq)), stride)
+    clock = time.thread_time
+    t = clock()
+    images = [seq.stereo(int(k)) for k in ids]
+    read_ms = 1e3 * (clock() - t) / ids.size
+    orb = make_orb(cfg)
+    t = clock()
+    for left, _ in images:
+        detect_orb(orb, left)
+    orb_ms = 1e3 * (clock() - t) / ids.size
+    t = clock()
+    feats = [extract_frame(orb, left, right, seq.camera, seq.baseline_m, cfg) for left, right in images]
+    feat_ms = 1e3 * (clock() - t) / ids.size
+    t = clock()
+    vocab = train_vocabulary([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
+                             cfg.vocabulary_samples, np.random.default_rng(0))
+    vocab_s = clock() - t
+    t = clock()
+    for f in feats:
+        vocab.transform(f.descriptors)
+    bow_ms = 1e3 * (clock() - t) / ids.size
+    n, t = 0, clock()
+    for q in range(ids.size):
+        for m in range(0, max(0, q - 3), 5):
+            verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], seq.camera.K, seq.T_body_cam0, cfg, seq.baseline_m)
+            n += 1
+    verify_ms = 1e3 * (clock() - t) / max(1, n)
+    rate = 1e9 / float(np.median(np.diff(seq.t_ns)))
+    per_kf = read_ms + feat_ms + bow_ms + cfg.top_k * verify_ms
+    print(f"{seq.name}: {seq.camera.width_px}x{seq.camera.height_px}, {rate:.0f} Hz, keyframe stride {stride}, "
+          f"{ids.size} keyframes, {n} verifications; thread CPU ms")
+    print("| read + rectify | ORB left | features (ORB L+R + stereo) | BoW vector | one verification "
+          "| per keyframe (top_k verifications) | per sequence frame | vocabulary s |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| {read_ms:.1f} | {orb_ms:.1f} | {feat_ms:.1f} | {bow_ms:.1f} | {verify_ms:.1f} | {per_kf:.0f} | "
+          f"{per_kf / stride:.0f} | {vocab_s:.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", nargs="+", help="Only tabulate these finished run folders (see above).")
+    parser.add_argument("--gnc", action="store_true", help="Only the robust back-end table (see above).")
+    parser.add_argument("--cpu", help="Only the CPU cost per part of the loop stage on this sequence (see above).")
+    parser.add_argument("--cpu-frames", type=int, default=120)
+    parser.add_argument("--gnc-source", default="kitti", choices=["kitti", "euroc"])
+    parser.add_argument("--gnc-frames", type=int, default=2000)
+    parser.add_argument("--gnc-loops", type=int, default=60)
+    parser.add_argument("--gnc-outliers", type=float, default=0.3)
     parser.add_argument("--laps", type=float, default=2.0)
     parser.add_argument("--period", type=float, default=8.0, help="Seconds per lap.")
     parser.add_argument("--rate", type=float, default=5.0, help="Camera rate (Hz) of the rendered sequence.")
@@ -130,6 +300,15 @@ def main() -> None:
     parser.add_argument("--words", default="100,200,500", help="Vocabulary sizes to compare.")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    if args.runs:
+        runs_table(args.runs)
+        return
+    if args.gnc:
+        gnc_table(args.gnc_source, args.gnc_frames, args.gnc_loops, args.gnc_outliers)
+        return
+    if args.cpu:
+        cpu_table(args.cpu, args.cpu_frames)
+        return
     import torch
 
     torch.set_num_threads(1)

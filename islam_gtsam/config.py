@@ -190,7 +190,10 @@ class LoopConfig:
     enabled: bool = _f(False, "Detect loops and add loop edges.")
     min_frame_gap: int = _f(50, "Smallest frame gap between a loop's two frames.")
     min_inliers: int = _f(30, "Smallest number of verified feature inliers for a loop edge.")
-    keyframe_stride: int = _f(1, "Every n-th frame is a loop keyframe when no frame list is given (1 = all frames).")
+    keyframe_stride: int = _f(
+        0, "Every n-th frame is a loop keyframe when no frame list is given (1 = all frames; 0 = auto: the stride "
+           "that gives about loop.keyframe_rate_hz keyframes per second).")
+    keyframe_rate_hz: float = _f(5.0, "keyframe_stride 0: the keyframe rate aimed at (frames faster than this are thinned).")
     orb_features: int = _f(1000, "ORB keypoints detected per left (and right) image.")
     vocabulary_words: int = _f(500, "Words of the binary bag-of-words vocabulary trained on the sequence's own frames.")
     vocabulary_iterations: int = _f(6, "k-majority iterations of the vocabulary training.")
@@ -206,10 +209,52 @@ class LoopConfig:
     min_inlier_ratio: float = _f(0.25, "Smallest share of the descriptor matches that are PnP inliers.")
     max_rms_px: float = _f(1.5, "Largest RMS reprojection error (px) of the refined inliers.")
     max_translation_m: float = _f(0.0, "Largest translation of an accepted loop edge (0 = no limit).")
+    max_translation_baselines: float = _f(
+        40.0, "Largest translation of a loop edge in stereo baselines (0 = no limit): beyond ORB-SLAM's 'close' "
+              "range of 40 baselines a stereo depth is too coarse for an accurate edge, and two frames that far "
+              "apart are odometry, not a revisit (4.4 m EuRoC-like, 21.6 m KITTI-like).")
     edges_per_query: int = _f(1, "Verified edges kept per query frame (the ones with most inliers).")
     pixel_sigma_px: float = _f(1.0, "Keypoint localization sigma (px) at ORB octave 0, times 1.2 per octave, for the edge covariance.")
     disparity_sigma_px: float = _f(0.3, "Stereo disparity sigma (px) of the match frame's 3-D points, for the edge covariance.")
     covariance_scale: float = _f(1.0, "Multiplies the loop-edge covariance from the inlier geometry (>1 = trust loops less).")
+    temporal_window: int = _f(
+        5, "Temporal consistency: verified candidates (m', q') support (m, q) when |q - q'| and |m - m'| are at most "
+           "this many keyframes (ORB-SLAM's consecutive consistent candidates, offline).")
+    temporal_min_support: int = _f(
+        2, "Temporal consistency: other supporting verified candidates an edge needs (0 = check off; ORB-SLAM: 2).")
+    consistency_probability: float = _f(
+        0.99, "Odometry and pairwise (PCM) checks: chi-square quantile (6 dof) of the Mahalanobis gate.")
+    odometry_check: bool = _f(True, "Reject an edge that disagrees with the chained odometry between its frames "
+                                    "(within the odometry's drift covariance); needs the odometry (the run's VO).")
+    pcm: bool = _f(True, "Pairwise consistency maximization (Mangelson et al. 2018): keep the largest set of edges "
+                         "that are pairwise consistent through the odometry; needs the odometry.")
+    pcm_max_candidates: int = _f(
+        1500, "Most edges entering PCM (the ones with most inliers); the clique search is exact below this size.")
+    odometry_trans_drift: float = _f(
+        0.10, "1-sigma translation drift of the odometry as a fraction of the distance travelled (10 %: a poor VO).")
+    odometry_rot_drift_deg_per_m: float = _f(
+        0.05, "1-sigma rotation drift of the odometry per metre travelled (deg/m; 0.05 = 5 deg per 100 m).")
+    odometry_rot_drift_frac: float = _f(
+        0.05, "1-sigma rotation drift of the odometry as a fraction of the rotation angle turned.")
+    odometry_sigma_rot_deg: float = _f(0.2, "Per-frame-pair rotation sigma (deg) of the odometry (random walk).")
+    odometry_sigma_trans_m: float = _f(0.01, "Per-frame-pair translation sigma (m) of the odometry (random walk).")
+    robust: Literal["gnc", "dcs", "kernel"] = _f(
+        "dcs", "How the back-end can switch a wrong loop edge off: 'gnc' = graduated non-convexity with a truncated "
+               "least-squares cost over the loop edges (rejected edges get weight 0), 'dcs' = dynamic covariance "
+               "scaling (default: on a KITTI-length PVGO with 18 of 60 edges wrong it switched off all 18 and no "
+               "right one, GNC-TLS also 2 right ones; docs/loop.md), 'kernel' = only the M-estimator "
+               "backend.loop_robust (Huber by default).")
+    robust_probability: float = _f(
+        0.99, "gnc / dcs: chi-square quantile (6 dof) of a loop edge's whitened residual that is still an inlier.")
+    gnc_max_iterations: int = _f(40, "gnc: most reweighting rounds (each a warm-started LM solve).")
+    gnc_mu_step: float = _f(1.4, "gnc: factor by which the control parameter mu grows each round (Yang et al. 2020).")
+    eval_max_rot_deg: float = _f(2.0, "Evaluation with ground truth: an accepted edge off by more than this rotation is wrong.")
+    eval_max_trans_m: float = _f(
+        0.0, "Evaluation with ground truth: an accepted edge off by more than this translation is wrong "
+             "(0 = auto: 0.5 m for a stereo baseline over 0.3 m, as KITTI's, else 0.2 m).")
+    eval_revisit_radius_m: float = _f(
+        0.0, "Evaluation: a true revisit has camera centres within this distance (0 = auto: 10 stereo baselines).")
+    eval_revisit_angle_deg: float = _f(30.0, "Evaluation: a true revisit has optical axes within this angle.")
 
 
 @dataclass(frozen=True)

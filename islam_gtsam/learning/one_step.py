@@ -51,7 +51,7 @@ CONSTANT_KINDS = {"loop", "prior", "bias", "prior_bias"}
 _warned_kinds: set[str] = set()
 
 NORM_KEYS = {"vo": "vo", "imu_rot": "imu_rot", "tv": "tv", "dv": "dv", "loop": "loop",
-             "prior_pose": "prior", "prior_vel": "prior"}
+             "prior_pose": "prior", "prior_vel": "prior", "bias": "bias", "prior_bias": "prior"}
 
 
 @dataclass
@@ -78,11 +78,11 @@ def state_tensors(T_world_body: np.ndarray, v_world: np.ndarray, device: str = "
     return T, torch.as_tensor(np.asarray(v_world, float), dtype=torch.float64, device=device)
 
 
-def grouped_cost(meas, T, v, weights, imu_frame: str) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def grouped_cost(meas, T, v, weights, imu_frame: str, bias=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L and its per-factor-type parts from the back-end's torch residuals (robust kernel on loops)."""
     from islam_gtsam.backend.pypose_backend import pvgo_cost_torch, pvgo_residuals_torch
 
-    costs = pvgo_cost_torch(pvgo_residuals_torch(meas, T, v, weights, imu_frame), weights)
+    costs = pvgo_cost_torch(pvgo_residuals_torch(meas, T, v, weights, imu_frame, bias=bias), weights)
     parts: dict[str, torch.Tensor] = {}
     for key, val in costs.items():
         name = NORM_KEYS[key]
@@ -91,8 +91,10 @@ def grouped_cost(meas, T, v, weights, imu_frame: str) -> tuple[torch.Tensor, dic
 
 
 def one_step_objective(problem: PVGOProblem, T_world_body: np.ndarray, v_world: np.ndarray, cfg: BackendConfig,
-                       live: Measurements | None = None, tangents: LiveTangents | None = None) -> Objective:
-    """U evaluated in torch at the fixed state P* = (T_world_body [N, 4, 4], v_world [N, 3]).
+                       live: Measurements | None = None, tangents: LiveTangents | None = None,
+                       bias: np.ndarray | None = None) -> Objective:
+    """U evaluated in torch at the fixed state P* = (T_world_body [N, 4, 4], v_world [N, 3], bias [N, 6]
+    = PVGOResult.bias when the graph has bias states, else None).
 
     Args:
         problem: the detached problem that was solved (its measurements are the live values).
@@ -105,12 +107,13 @@ def one_step_objective(problem: PVGOProblem, T_world_body: np.ndarray, v_world: 
     meas, tangents = live_tensors(problem, live, tangents)
     weights = problem_weights(problem, cfg)
     T, v = state_tensors(T_world_body, v_world)
-    U, parts = grouped_cost(meas, T, v, weights, cfg.imu_frame)
+    b = None if bias is None else torch.as_tensor(np.asarray(bias), dtype=torch.float64)
+    U, parts = grouped_cost(meas, T, v, weights, cfg.imu_frame, b)
     return Objective(U, parts, tangents)
 
 
 def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, v_world: np.ndarray,
-                                cfg: BackendConfig) -> dict[str, np.ndarray]:
+                                cfg: BackendConfig, bias: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """dL/dz from GTSAM's linearization at the state, per measurement kind, in the live tangents' layout.
 
     Returns {'xi_vo' [K_valid, 6] (PYPOSE order [tau, phi]), 'w_rot' [K, 3], 'dp' [K, 3], 'dv' [K, 3]}:
@@ -119,7 +122,7 @@ def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, 
     """
     from islam_gtsam.backend.linearization import measurement_linearization
 
-    lin = measurement_linearization(problem, cfg, T_world_body, v_world)
+    lin = measurement_linearization(problem, cfg, T_world_body, v_world, bias)
     K = problem.num_frames - 1
     valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
     out = {"xi_vo": np.zeros((int(valid.sum()), 6)), "w_rot": np.zeros((K, 3)), "dp": np.zeros((K, 3)),
@@ -171,11 +174,13 @@ def one_step_backward(problem: PVGOProblem, result: PVGOResult, cfg: BackendConf
         # of L at fixed P, but no longer the gradient of U*(theta)
         log.warning("one-step gradient at a solve that did not converge (%s); it approximates dU*/dtheta only",
                     result.info.get("reason", result.solver))
-    obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, live)
+    bias = getattr(result, "bias", None)
+    obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, live, bias=bias)
     if method == "torch":
         obj.U.backward()
     elif method == "gtsam":
-        backward_one_step(obj.tangents, gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg))
+        backward_one_step(obj.tangents, gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg,
+                                                                    bias))
     else:
         raise IslamError(f"unknown one-step method '{method}'; choose torch or gtsam")
     return {"U": float(obj.U.detach()), **obj.parts_float()}
@@ -201,9 +206,10 @@ def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendC
     K = problem.num_frames - 1
     valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
     grad = MeasurementGradient.zeros(K)
+    bias = getattr(result, "bias", None)  # the bias states of P*, when the graph has them
     if method == "torch":
         leaves = zero_tangents(problem, requires_grad=True)
-        obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, tangents=leaves)
+        obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, tangents=leaves, bias=bias)
         obj.U.backward()
         parts = {"U": float(obj.U.detach()), **obj.parts_float()}
         got = {n: (getattr(leaves, n).grad if getattr(leaves, n).grad is not None
@@ -211,9 +217,9 @@ def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendC
     elif method == "gtsam":
         with torch.no_grad():
             obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg,
-                                     tangents=zero_tangents(problem, requires_grad=False))
+                                     tangents=zero_tangents(problem, requires_grad=False), bias=bias)
         parts = {"U": float(obj.U), **obj.parts_float()}
-        got = gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg)
+        got = gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg, bias)
     else:
         raise IslamError(f"unknown one-step method '{method}'; choose torch or gtsam")
     grad.xi_vo[valid] = got["xi_vo"]

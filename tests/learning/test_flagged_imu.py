@@ -51,9 +51,9 @@ def test_a_flagged_imu_interval_is_the_same_in_every_solve(corrupted_sequence, t
     solved = []
     real_solve = solvers.solve
 
-    def recording_solve(problem, cfg):
+    def recording_solve(problem, cfg, **kwargs):
         solved.append(problem)
-        return real_solve(problem, cfg)
+        return real_solve(problem, cfg, **kwargs)
 
     monkeypatch.setattr(solvers, "solve", recording_solve)
     # the covariances variant also keeps the learning inputs on disk (same numbers, files removed after)
