@@ -31,15 +31,11 @@ def micro_trainer_parts(tmp_path_factory):
     return cfg, seq, PoseNet(), ImuDenoiser()
 
 
-@pytest.mark.xfail(strict=False, reason="after merging main (2026-12-18 09:55): on this branch's first-pass problem "
-                   "GTSAM's linearization and torch's U give dU/d(dp_imu) differing by 1.3e-3 of 1.7 (C_txv), also "
-                   "with backend.imu_bias none; each route batchwise equals itself all at once (next tests). "
-                   "Reported to the lead; a back-end twin question, not the learning code")
-def test_real_networks_get_the_one_step_gradient(micro_trainer_parts):
-    cfg, seq, posenet, denoiser = micro_trainer_parts
-    trainer = learning_setup(seq, cfg, posenet, denoiser).trainer()
+def _assert_routes_agree(cfg, seq, posenet, denoiser) -> None:
+    """The 'gtsam' and 'torch' one-step routes give the same parameter gradients of both networks."""
     from islam_gtsam.backend import solve
 
+    trainer = learning_setup(seq, cfg, posenet, denoiser).trainer()
     grads = {}
     for method in ("torch", "gtsam"):
         for m in trainer.modules.values():
@@ -53,6 +49,22 @@ def test_real_networks_get_the_one_step_gradient(micro_trainer_parts):
         g = grads["torch"][name]
         assert torch.isfinite(g).all() and g.norm() > 0, name
         torch.testing.assert_close(grads["gtsam"][name], g, rtol=1e-4, atol=1e-6 * float(g.abs().max()))
+
+
+@pytest.mark.xfail(strict=False, reason="with the derived euroc weights (w_tv 350, w_vo 63.7) the routes give "
+                   "dU/d(dp_imu) 1.3e-3 of 1.7 apart (8e-4 relative, above rtol 1e-4); with the authors' weights "
+                   "(next test) they agree: a precision question of the float32 front-end at 1e4x larger weights, "
+                   "to be settled (issue 11)")
+def test_real_networks_get_the_one_step_gradient(micro_trainer_parts):
+    _assert_routes_agree(*micro_trainer_parts)
+
+
+def test_real_networks_get_the_one_step_gradient_at_the_authors_weights(micro_trainer_parts):
+    from islam_gtsam.config import load_config as load
+
+    cfg, seq, posenet, denoiser = micro_trainer_parts
+    paper = load("euroc_paper", {"data.image_width_px": 320, "data.image_height_px": 224})
+    _assert_routes_agree(paper, seq, posenet, denoiser)
 
 
 def test_real_iteration_updates_only_the_trained_network(micro_trainer_parts, tmp_path):
