@@ -212,6 +212,19 @@ class LoopConfig:
     pixel_sigma_px: float = _f(1.0, "Keypoint localization sigma (px) at ORB octave 0, times 1.2 per octave, for the edge covariance.")
     disparity_sigma_px: float = _f(0.3, "Stereo disparity sigma (px) of the match frame's 3-D points, for the edge covariance.")
     covariance_scale: float = _f(1.0, "Multiplies the loop-edge covariance from the inlier geometry (>1 = trust loops less).")
+    bidirectional_check: bool = _f(
+        True, "Forward/backward stereo consistency: also solve PnP the other way round (the query frame's stereo "
+              "points in the match image) and reject the edge when the two poses disagree beyond their own "
+              "covariances (and beyond the floors below); a passing edge is re-estimated from both directions.")
+    bidirectional_probability: float = _f(
+        0.99, "Bidirectional check: chi-square quantile (6 dof) of the Mahalanobis gate on the forward-backward "
+              "disagreement under the sum of both directions' covariances.")
+    bidirectional_min_rot_deg: float = _f(
+        1.0, "Bidirectional check: a disagreement below this rotation (deg) and below bidirectional_min_trans_m is "
+             "never rejected, however significant (half of the 2 deg at which an evaluated edge counts as wrong).")
+    bidirectional_min_trans_m: float = _f(
+        0.05, "Bidirectional check: a disagreement below this translation (m) and below bidirectional_min_rot_deg is "
+              "never rejected (a few cm: the stereo depth error of a point a few metres away).")
     temporal_window: int = _f(
         5, "Temporal consistency: verified candidates (m', q') support (m, q) when |q - q'| and |m - m'| are at most "
            "this many keyframes (ORB-SLAM's consecutive consistent candidates, offline).")

@@ -19,6 +19,7 @@ each reason is logged and counted in LoopStats. Config values that cannot work a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import Counter
@@ -34,7 +35,7 @@ from islam_gtsam.loop.consistency import chi2_quantile, max_clique, odometry_dis
     temporal_support
 from islam_gtsam.loop.features import FrameFeatures, extract_frame, make_orb
 from islam_gtsam.loop.odometry import Odometry
-from islam_gtsam.loop.verify import Verification, verify_pair
+from islam_gtsam.loop.verify import Bidirectional, Verification, check_bidirectional, verify_pair
 from islam_gtsam.loop.vocabulary import similarity, train_vocabulary
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,10 @@ class LoopStats:
     pcm_exact: bool = True  # the PCM clique search finished (else: best clique after its node budget)
     cpu_s: float = 0.0  # process CPU seconds of the whole detection (steadier than wall time under load)
     wall_s: float = 0.0  # wall seconds of the whole detection
+    ms_verify_per_candidate: float = 0.0  # forward geometric verification of one candidate
+    bidirectional_checked: int = 0  # verified candidates that went through the backward PnP
+    bidirectional_skipped: int = 0  # ... of which the query had too few 3-D points (edge kept unchecked)
+    ms_bidirectional_per_check: float = 0.0  # the backward PnP, the test and the joint refinement of one
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -77,9 +82,10 @@ class Candidate:
 
     pos_m / pos_q: positions in the keyframe list; score: bag-of-words similarity; verification:
     the geometric verification (None when the score was too low); rejected_by: the first check it
-    failed ('' = accepted): bow_score, verification:<code>, odometry, temporal, per_query, pcm, and
+    failed ('' = accepted): bow_score, verification:<code>, bidirectional, odometry, temporal, per_query, pcm, and
     after the solve gnc / dcs; reason: why; odometry_d2: squared Mahalanobis distance from the
-    odometry; temporal_support: supporting candidates; pcm_consistent: edges it is consistent with;
+    odometry; bidirectional: the forward/backward check (None when not run);
+    temporal_support: supporting candidates; pcm_consistent: edges it is consistent with;
     weight: the back-end's final weight of the edge (gnc / dcs), None before the solve.
     """
 
@@ -95,6 +101,7 @@ class Candidate:
     temporal_support: int | None = None
     pcm_consistent: int | None = None
     weight: float | None = None
+    bidirectional: Bidirectional | None = None
 
     @property
     def accepted(self) -> bool:
@@ -111,6 +118,7 @@ class Candidate:
                 "rms_px": None if v is None or not np.isfinite(v.rms_px) else v.rms_px,
                 "odometry_d2": self.odometry_d2, "temporal_support": self.temporal_support,
                 "pcm_consistent": self.pcm_consistent, "weight": self.weight,
+                **_bidirectional_dict(self.bidirectional),
                 "T_bi_bj": None if v is None or v.T_bm_bq is None else np.asarray(v.T_bm_bq).tolist()}
 
 
@@ -298,7 +306,7 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
     candidates: list[Candidate] = []
     verifications: list[Verification] = []
     rejected: Counter = Counter()
-    t_query = t_retrieval = 0.0
+    t_query = t_retrieval = t_verify = t_bidir = 0.0
     for q in range(ids.size):
         if ids[q] - ids[0] < cfg.min_frame_gap:
             continue
@@ -312,11 +320,27 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
                                             f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
                 rejected["bow_score"] += 1
                 continue
+            t1 = time.perf_counter()
             v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg,
                             sequence.baseline_m)
+            t_verify += time.perf_counter() - t1
             verifications.append(v)
             stats.candidates += 1
-            if v.accepted:
+            if v.accepted and cfg.bidirectional_check:
+                t1 = time.perf_counter()
+                b = check_bidirectional(v, feats[m], feats[q], K, sequence.T_body_cam0, cfg, sequence.baseline_m)
+                t_bidir += time.perf_counter() - t1
+                stats.bidirectional_checked += 1
+                stats.bidirectional_skipped += int(b.skipped)
+                if not b.accepted:
+                    log.debug("loop: (%d, %d) %s", v.match, v.query, b.reason)
+                    candidates.append(Candidate(v.match, v.query, m, q, score, v, "bidirectional", b.reason,
+                                                bidirectional=b))
+                    continue
+                if b.T_bm_bq is not None:  # the joint estimate of both directions
+                    v = dataclasses.replace(v, T_bm_bq=b.T_bm_bq, covariance=b.covariance)
+                candidates.append(Candidate(v.match, v.query, m, q, score, v, bidirectional=b))
+            elif v.accepted:
                 candidates.append(Candidate(v.match, v.query, m, q, score, v))
             else:
                 rejected[v.code] += 1
@@ -326,6 +350,8 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
     stats.rejected = dict(rejected)
     stats.ms_per_query = 1e3 * t_query / max(1, stats.queries)
     stats.ms_retrieval_per_query = 1e3 * t_retrieval / max(1, stats.queries)
+    stats.ms_verify_per_candidate = 1e3 * t_verify / max(1, stats.candidates)
+    stats.ms_bidirectional_per_check = 1e3 * t_bidir / max(1, stats.bidirectional_checked)
     return candidates, verifications
 
 
@@ -388,6 +414,15 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
     stats.rejected_by = dict(rejected_by)
 
 
+def _bidirectional_dict(b: Bidirectional | None) -> dict:
+    """The forward/backward check's figures for loops.json (None when it did not run or was skipped)."""
+    def num(x: float | None) -> float | None:
+        return None if b is None or b.skipped or x is None or not np.isfinite(x) else float(x)
+    return {"bidirectional_rot_deg": num(None if b is None else b.rot_deg),
+            "bidirectional_trans_m": num(None if b is None else b.trans_m),
+            "bidirectional_d2": num(None if b is None else b.d2)}
+
+
 def _edge_arrays(cands: list[Candidate]):
     i = np.array([c.match for c in cands], np.int64)
     j = np.array([c.query for c in cands], np.int64)
@@ -403,7 +438,7 @@ def detection_to_dict(detection: LoopDetection) -> dict:
         "convention": "T_bi_bj maps points of body frame j into body frame i (i < j, sequence frame indices); "
                       "covariance [6, 6] in gtsam Pose3 tangent order [omega, v], right perturbation",
         "checks": "a candidate's rejected_by names the first check it failed: bow_score, verification:<code> "
-                  "(ORB matches / PnP inliers / RMS ...), odometry, temporal, per_query, pcm; after the solve, "
+                  "(ORB matches / PnP inliers / RMS ...), bidirectional (forward and backward PnP disagree), odometry, temporal, per_query, pcm; after the solve, "
                   "gnc / dcs (the back-end switched the edge off); '' = accepted",
         "edges": [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist(),
                    "covariance": None if e.covariance is None else np.asarray(e.covariance).tolist()}

@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 
 from islam_gtsam.config import LoopConfig
-from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp
+from islam_gtsam.backend.robust import chi2_quantile
+from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp, se3_log
 from islam_gtsam.loop.features import FrameFeatures
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,32 @@ class Verification:
     inliers: int = 0
     rms_px: float = float("nan")
     code: str = ""
+    T_bm_bq: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    observations: tuple | None = None  # the refinement's residuals (_Observations), when accepted
+
+
+@dataclass(frozen=True)
+class Bidirectional:
+    """Outcome of the forward/backward (stereo-consistency) check of an accepted Verification.
+
+    accepted: the two directions agree; reason: why not ('' when accepted or skipped); skipped: the
+    query frame has too few 3-D points for the backward verification (the edge stands unchecked);
+    rot_deg / trans_m: rotation angle and translation norm of the disagreement
+    delta = Log(T_forward^-1 T_backward) (body frame); d2: its squared Mahalanobis distance under
+    the covariance of the difference (check_bidirectional); gate: the chi-square quantile it is
+    compared with; backward_inliers: PnP inliers of the backward verification; T_bm_bq /
+    covariance: the joint estimate from both directions' residuals (None when rejected or skipped).
+    """
+
+    accepted: bool
+    reason: str = ""
+    skipped: bool = False
+    rot_deg: float = float("nan")
+    trans_m: float = float("nan")
+    d2: float = float("nan")
+    gate: float = float("nan")
+    backward_inliers: int = 0
     T_bm_bq: np.ndarray | None = None
     covariance: np.ndarray | None = None
 
@@ -139,6 +166,7 @@ class _Observations:
     uv: np.ndarray
     cov: np.ndarray
     forward: bool
+    keys: np.ndarray | None = None  # [n, 2] (match feature, query feature) of each correspondence
 
 
 def _stacked_residuals(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray,
@@ -268,7 +296,7 @@ def _two_view_observations(K: np.ndarray, T_cq_cm: np.ndarray, feats_m: FrameFea
     X_m = feats_m.points_cam0[idx_m]
     obs = [_Observations(X_m, feats_q.keypoints_px[idx_q],
                          _residual_covariances(K, T_cq_cm, X_m, feats_m.octaves[idx_m], feats_q.octaves[idx_q],
-                                               baseline_m, cfg), True)]
+                                               baseline_m, cfg), True, np.stack([idx_m, idx_q], 1))]
     both = np.isfinite(feats_q.points_cam0[idx_q, 2])
     if both.any():
         jq, jm = idx_q[both], idx_m[both]
@@ -281,8 +309,30 @@ def _two_view_observations(K: np.ndarray, T_cq_cm: np.ndarray, feats_m: FrameFea
         chi2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(cov), r)
         keep = chi2 < CHI2_GATE_2DOF
         if keep.any():
-            obs.append(_Observations(X_q[keep], uv_m[keep], cov[keep], False))
+            obs.append(_Observations(X_q[keep], uv_m[keep], cov[keep], False, np.stack([jm[keep], jq[keep]], 1)))
     return obs
+
+
+def _solve_pnp(points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: LoopConfig
+               ) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """PnP RANSAC of pixels uv [n, 2] of points [n, 3], LM-refined on its inliers: (T_cam_points, inlier
+    indices, inlier RMS px), None when RANSAC finds no pose."""
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        points.astype(np.float64), uv.astype(np.float64), K, None, iterationsCount=int(cfg.pnp_iterations),
+        reprojectionError=float(cfg.pnp_threshold_px), confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < 6:
+        return None
+    inliers = inl.ravel()
+    # Refine on the inliers, re-select inliers at the refined pose, refine once more.
+    for _ in range(2):
+        rvec, tvec = cv2.solvePnPRefineLM(points[inliers], uv[inliers], K, None, rvec, tvec)
+        err = np.linalg.norm(project(K, _pose_from_rt(rvec, tvec), points) - uv, axis=1)
+        inliers = np.flatnonzero(err < cfg.pnp_threshold_px)
+        if inliers.size < 6:
+            break
+    T = _pose_from_rt(rvec, tvec)
+    err = np.linalg.norm(project(K, T, points[inliers]) - uv[inliers], axis=1) if inliers.size else np.zeros(0)
+    return T, inliers, (float(np.sqrt(np.mean(err**2))) if inliers.size else float("nan"))
 
 
 def verify_pair(match: int, query: int, feats_m: FrameFeatures, feats_q: FrameFeatures, K: np.ndarray,
@@ -306,23 +356,11 @@ def verify_pair(match: int, query: int, feats_m: FrameFeatures, feats_q: FrameFe
                             pairs.shape[0], code="few_matches")
     points = feats_m.points_cam0[idx_m[pairs[:, 1]]]
     uv = feats_q.keypoints_px[pairs[:, 0]]
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        points.astype(np.float64), uv.astype(np.float64), K, None, iterationsCount=int(cfg.pnp_iterations),
-        reprojectionError=float(cfg.pnp_threshold_px), confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-    if not ok or inl is None or len(inl) < 6:
+    solved = _solve_pnp(points, uv, K, cfg)
+    if solved is None:
         return Verification(match, query, False, "PnP RANSAC found no pose", pairs.shape[0], code="pnp_failed")
-    inliers = inl.ravel()
-    # Refine on the inliers, re-select inliers at the refined pose, refine once more.
-    for _ in range(2):
-        rvec, tvec = cv2.solvePnPRefineLM(points[inliers], uv[inliers], K, None, rvec, tvec)
-        err = np.linalg.norm(project(K, _pose_from_rt(rvec, tvec), points) - uv, axis=1)
-        inliers = np.flatnonzero(err < cfg.pnp_threshold_px)
-        if inliers.size < 6:
-            break
+    T_cq_cm, inliers, rms = solved
     n_in = int(inliers.size)
-    T_cq_cm = _pose_from_rt(rvec, tvec)
-    err = np.linalg.norm(project(K, T_cq_cm, points[inliers]) - uv[inliers], axis=1) if n_in else np.zeros(0)
-    rms = float(np.sqrt(np.mean(err**2))) if n_in else float("nan")
     base = dict(match=match, query=query, matches=int(pairs.shape[0]), inliers=n_in, rms_px=rms)
     if n_in < cfg.min_inliers:
         return Verification(accepted=False, reason=f"{n_in} PnP inliers < min_inliers={cfg.min_inliers}",
@@ -353,4 +391,155 @@ def verify_pair(match: int, query: int, feats_m: FrameFeatures, feats_q: FrameFe
     if not (np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)):
         return Verification(accepted=False, reason="degenerate inlier geometry (covariance not positive)",
                             code="degenerate", **base)
-    return Verification(accepted=True, reason="", T_bm_bq=T_bm_bq, covariance=cov, **base)
+    return Verification(accepted=True, reason="", T_bm_bq=T_bm_bq, covariance=cov, observations=tuple(observations),
+                        **base)
+
+
+def _point_wrt_measurement(K: np.ndarray, points: np.ndarray, baseline_m: float | None) -> np.ndarray:
+    """d X / d (u, v, disparity) [n, 3, 3] of stereo points X = (b / d) (u - cx, (v - cy) fx / fy, fx)
+    (the disparity column is zero without a baseline, as in point_covariances)."""
+    z = points[:, 2]
+    D = np.zeros((points.shape[0], 3, 3))
+    D[:, 0, 0] = z / K[0, 0]                    # b / d = z / fx
+    D[:, 1, 1] = z / K[1, 1]                    # (b / d) fx / fy
+    if baseline_m is not None and baseline_m > 0:
+        D[:, :, 2] = -points * (z / (K[0, 0] * baseline_m))[:, None]
+    return D
+
+
+def pose_sensitivity(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations,
+                     baseline_m: float | None) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Linearized dependence of the weighted least-squares pose on the measurements.
+
+    Returns G [n, 6, 6], keys [n, 2] (match feature, query feature) of each residual, chi^2 and its dof:
+    the refined pose is T_bm_bq Exp(sum_n G_n e_n) (gtsam order) for small noises e_n = (u_m, v_m,
+    disparity_m, u_q, v_q, disparity_q) of residual n's correspondence, i.e. G = -H^-1 J^T W dr/de
+    at the optimum (H = J^T W J). A forward residual depends on the match point's pixel and disparity
+    and the query keypoint, a backward one on the query point's and the match keypoint.
+    """
+    W = np.linalg.inv(np.concatenate([o.cov for o in observations]))
+    r, J = _residuals_and_jacobian(K, T_bm_bq, T_body_cam0, observations)
+    H = np.einsum("nia,nij,njb->ab", J, W, J)
+    chi2 = float(np.einsum("ni,nij,nj->", r, W, r))
+    T_cq_cm = camera_relative_pose(T_bm_bq, T_body_cam0)
+    blocks = []
+    for o in observations:
+        T_cam = T_cq_cm if o.forward else invert_se3(T_cq_cm)
+        d = np.zeros((o.points.shape[0], 2, 6))
+        own, other = (slice(0, 3), slice(3, 5)) if o.forward else (slice(3, 6), slice(0, 2))
+        d[:, :, own] = _projection_jacobian_wrt_point(K, T_cam, o.points) @ _point_wrt_measurement(K, o.points,
+                                                                                                   baseline_m)
+        d[:, :, other] = -np.eye(2)
+        blocks.append(d)
+    n = r.shape[0]
+    A = np.einsum("nia,nij,njk->ank", J, W, np.concatenate(blocks)).reshape(6, -1)
+    G = -np.linalg.solve(H, A).reshape(6, n, 6).transpose(1, 0, 2)
+    return G, np.concatenate([o.keys for o in observations]), chi2, 2 * n - 6
+
+
+def difference_covariance(G_f: np.ndarray, keys_f: np.ndarray, G_b: np.ndarray, keys_b: np.ndarray,
+                          octaves_m: np.ndarray, octaves_q: np.ndarray, cfg: LoopConfig) -> np.ndarray:
+    """Covariance [6, 6] of delta_b - delta_f for two pose estimates linearized in the same measurements
+    (pose_sensitivity, both in the T_bm_bq tangent): a correspondence used by both estimates enters with
+    G_b - G_f, so the noise they share (mostly the keypoints) cancels; each measurement's variance is
+    (pixel_sigma_px 1.2^octave)^2 for u and v, disparity_sigma_px^2 for the disparity.
+    octaves_m / octaves_q: ORB octave of every feature of the match / query frame."""
+    keys = np.concatenate([keys_f, keys_b])
+    union, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    G = np.zeros((union.shape[0], 6, 6))
+    np.add.at(G, inverse[:keys_f.shape[0]], -G_f)
+    np.add.at(G, inverse[keys_f.shape[0]:], G_b)
+    s_m = cfg.pixel_sigma_px * 1.2 ** octaves_m[union[:, 0]].astype(np.float64)
+    s_q = cfg.pixel_sigma_px * 1.2 ** octaves_q[union[:, 1]].astype(np.float64)
+    d2 = np.full(union.shape[0], cfg.disparity_sigma_px ** 2)
+    var = np.column_stack([s_m**2, s_m**2, d2, s_q**2, s_q**2, d2])
+    cov = np.einsum("nak,nk,nbk->ab", G, var, G)
+    return 0.5 * (cov + cov.T)
+
+
+def _swap_roles(o: _Observations) -> _Observations:
+    """A residual of the verification q -> m as one of m -> q (same numbers, opposite direction)."""
+    return _Observations(o.points, o.uv, o.cov, not o.forward, o.keys[:, ::-1])
+
+
+def _merge(observations: list[_Observations], extra: list[_Observations]) -> list[_Observations]:
+    """observations plus the residuals of extra that are not among them (same correspondence, same direction)."""
+    seen = {fw: {tuple(k) for o in observations if o.forward == fw for k in o.keys} for fw in (True, False)}
+    out = list(observations)
+    for o in extra:
+        new = np.array([tuple(k) not in seen[o.forward] for k in o.keys], bool)
+        if new.any():
+            out.append(_Observations(o.points[new], o.uv[new], o.cov[new], o.forward, o.keys[new]))
+    return out
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """Adjoint [6, 6] of T in gtsam order [omega, v]: [[R, 0], [t^ R, R]]."""
+    out = np.zeros((6, 6))
+    out[:3, :3] = out[3:, 3:] = T[:3, :3]
+    out[3:, :3] = _skew(T[:3, 3][None])[0] @ T[:3, :3]
+    return out
+
+
+def check_bidirectional(v: Verification, feats_m: FrameFeatures, feats_q: FrameFeatures, K: np.ndarray,
+                        T_body_cam0: np.ndarray, cfg: LoopConfig, baseline_m: float | None = None) -> Bidirectional:
+    """Forward/backward stereo consistency of an accepted verification v (match m < query q).
+
+    The pair is verified the other way round too (verify_pair(q, m): q's stereo points in m's image,
+    then its own refinement), giving T_b = (T_bq_bm)^-1 next to v's T_f. A biased stereo frame (e.g.
+    a texture along the rows, where the left-right match slides) or correspondences that only one
+    direction's RANSAC accepts pull the two apart. Both estimates are linearized in the same
+    measurements (pose_sensitivity): the covariance S of their difference counts the shared keypoint
+    noise once, so S is not the (much larger) sum of the two covariances; it is scaled by the
+    a-posteriori variance factor chi^2 / dof of both refinements' residuals (the noise level the
+    inliers show, where the edge covariance only ever inflates the pixel_sigma_px model). The edge is
+    rejected when delta = Log(T_f^-1 T_b) has delta^T S^-1 delta above the chi-square quantile
+    (6 dof) of loop.bidirectional_probability AND its rotation or translation exceeds the floor
+    loop.bidirectional_min_rot_deg / loop.bidirectional_min_trans_m (a smaller disagreement does not
+    matter, however significant: the stereo errors are not all random). A backward verification
+    that fails rejects the edge; a query frame with too few 3-D points skips the check. A passing
+    edge is re-estimated from both refinements' residuals together (weighted Gauss-Newton).
+    """
+    if not v.accepted or v.observations is None:
+        raise ValueError("check_bidirectional needs an accepted Verification")
+    gate = chi2_quantile(cfg.bidirectional_probability, 6)
+    vb = verify_pair(v.query, v.match, feats_q, feats_m, K, T_body_cam0, cfg, baseline_m)
+    if not vb.accepted:
+        if vb.code == "no_points":
+            return Bidirectional(True, skipped=True, gate=gate)
+        return Bidirectional(False, f"backward verification failed: {vb.reason}", gate=gate,
+                             backward_inliers=vb.inliers)
+    X = vb.T_bm_bq                    # T_bq_bm
+    T_f, T_b = v.T_bm_bq, invert_se3(X)
+    D = invert_se3(T_f) @ T_b
+    delta = se3_log(D)
+    base = dict(rot_deg=float(np.degrees(np.linalg.norm(delta[:3]))), trans_m=float(np.linalg.norm(D[:3, 3])),
+                gate=gate, backward_inliers=vb.inliers)
+    back = [_swap_roles(o) for o in vb.observations]
+    try:
+        G_f, keys_f, chi2_f, dof_f = pose_sensitivity(K, T_f, T_body_cam0, list(v.observations), baseline_m)
+        G_b, keys_b, chi2_b, dof_b = pose_sensitivity(K, X, T_body_cam0, list(vb.observations), baseline_m)
+        # vb's tangent and noise order are q -> m: T_bm_bq = X^-1 Exp(-Ad_X eps), noise (q, m) -> (m, q).
+        G_b = -np.einsum("ab,nbk->nak", _adjoint(X), G_b)[:, :, [3, 4, 5, 0, 1, 2]]
+        S = difference_covariance(G_f, keys_f, G_b, keys_b[:, ::-1], feats_m.octaves, feats_q.octaves, cfg)
+        # The noise level the residuals show (a-posteriori variance factor of both refinements), not the
+        # pixel_sigma_px model alone: that one is a conservative bound (the edge covariance never shrinks
+        # below it), which would make the test blind on clean images.
+        S *= (chi2_f + chi2_b) / max(1, dof_f + dof_b)
+        d2 = float(delta @ np.linalg.solve(S, delta))
+    except np.linalg.LinAlgError:
+        return Bidirectional(False, "degenerate inlier geometry (singular difference covariance)", **base)
+    base["d2"] = d2
+    if d2 > gate and (base["rot_deg"] > cfg.bidirectional_min_rot_deg or base["trans_m"] > cfg.bidirectional_min_trans_m):
+        return Bidirectional(False, f"forward and backward verification disagree by {base['rot_deg']:.2f} deg / "
+                                    f"{100 * base['trans_m']:.1f} cm: Mahalanobis^2 {d2:.1f} > {gate:.1f}", **base)
+    try:
+        observations = _merge(list(v.observations), back)
+        T_bm_bq = refine_weighted(K, T_f @ se3_exp(0.5 * delta), T_body_cam0, observations)
+        cov, _ = pose_covariance(K, T_bm_bq, T_body_cam0, observations, cfg.covariance_scale)
+    except np.linalg.LinAlgError:
+        return Bidirectional(False, "degenerate inlier geometry (singular covariance)", **base)
+    if not (np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)):
+        return Bidirectional(False, "degenerate inlier geometry (covariance not positive)", **base)
+    return Bidirectional(True, T_bm_bq=T_bm_bq, covariance=cov, **base)
