@@ -158,6 +158,9 @@ def check_loop_config(cfg: LoopConfig) -> None:
         (0.0 < cfg.consistency_probability < 1.0 and 0.0 < cfg.robust_probability < 1.0,
          "loop.consistency_probability and loop.robust_probability must be in (0, 1)"),
         (cfg.pcm_max_candidates >= 2, "loop.pcm_max_candidates must be >= 2"),
+        (0.0 < cfg.bidirectional_probability < 1.0 and cfg.bidirectional_min_rot_deg >= 0
+         and cfg.bidirectional_min_trans_m >= 0,
+         "loop.bidirectional_probability must be in (0, 1), loop.bidirectional_min_* >= 0"),
         (min(cfg.odometry_trans_drift, cfg.odometry_rot_drift_deg_per_m, cfg.odometry_rot_drift_frac) >= 0
          and cfg.odometry_sigma_rot_deg > 0 and cfg.odometry_sigma_trans_m > 0,
          "loop.odometry_* drifts must be >= 0 and loop.odometry_sigma_* > 0"),

@@ -1,12 +1,14 @@
 """Loop detection on a rendered sequence that revisits its start, and the PVGO it corrects.
 
 The sequence (islam_gtsam.loop.synthetic) flies 1.45 laps of a shrinking circle in a simulated
-room at 4 Hz (47 frames, 32 per lap). Measured with the settings below: 17 edges, every one
-between overlapping views (precision 1.0); median pose error 0.12 deg / 0.6 cm, all but one
-within 0.35 deg / 1.8 cm, the worst (0, 29: 34 deg and 0.9 m apart, frame 0 dominated by a
-texture that runs along the rows, which stereo matching handles badly) 1.41 deg / 10.4 cm; all
-16 queries that have a revisit within 0.5 m and 25 deg get an edge (recall 1.0). The PVGO's
-ATE on a VO drifting 1 deg of yaw per frame pair drops from 0.59 m to 0.078 m with the edges.
+room at 4 Hz (47 frames, 32 per lap). Measured with the settings below (main's numba renderer):
+16 edges, every one between overlapping views (precision 1.0); median pose error 0.11 deg /
+0.6 cm, the worst 0.31 deg / 1.7 cm; all 16 queries that have a revisit within 0.5 m and 25 deg
+get an edge (recall 1.0). The forward/backward check rejects (0, 29) and (0, 30) (4.25 and 2.02 deg
+off; frame 0 is dominated by a texture that runs along the rows, which stereo matching handles
+badly): their two directions disagree by 4.5 and 2.1 deg (good edges: at most 0.2 deg / 1.2 cm).
+Without the check they stay, and the PVGO's ATE on a VO drifting 1 deg of yaw per frame pair drops
+from 0.588 m only to 0.165 m; with it, to 0.072 m.
 """
 
 from __future__ import annotations
@@ -37,11 +39,6 @@ def detection():
     return rs, detect_loops(rs.sequence, CFG)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "since main's numba renderer (7f28318) the edges (0, 29) and (0, 30) are 4.25 and 2.02 deg off "
-    "(frame 0's row-aligned wall texture); b541f80's loop code gives the same edges on the new renders. "
-    "Their forward and backward PnP poses disagree by 2.4 and 3.0 deg (0.1-0.7 deg for the good edges): "
-    "a stereo-consistency check is the open fix (docs/loop.md, Limits)"))
 def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
     rs, det = detection
     # Precision against overlapping views (cameras within 1 m and 40 deg); recall over the
@@ -64,6 +61,17 @@ def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
     recall = len(found & strict_queries) / len(strict_queries)
     assert len(strict_queries) >= 10 and recall >= 0.9, recall
     assert det.stats.accepted == len(det.edges) and det.stats.queries == len(rs.sequence) - GAP
+    # The forward/backward check ran on every verified candidate; its rejections are counted under
+    # their own name and recorded with the disagreement (loops.json).
+    from islam_gtsam.loop.detector import detection_to_dict
+
+    by_check = [c for c in det.candidates if c.rejected_by == "bidirectional"]
+    assert det.stats.rejected_by.get("bidirectional", 0) == len(by_check) >= 1
+    assert det.stats.bidirectional_checked == len(by_check) + det.stats.verified
+    record = {(c["i"], c["j"]): c for c in detection_to_dict(det)["candidates"]}
+    for c in by_check:
+        r = record[(c.match, c.query)]
+        assert r["bidirectional_d2"] > c.bidirectional.gate and r["bidirectional_rot_deg"] >= 0
 
 
 def test_no_edge_between_frames_closer_than_the_gap(detection):
@@ -76,10 +84,6 @@ def test_no_edge_between_frames_closer_than_the_gap(detection):
     assert all(e.i % 2 == 0 and e.j % 2 == 0 for e in det.edges)  # edges name sequence frames
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the frame-0 edges (0, 29) and (0, 30), 4.25 and 2.02 deg off since main's numba renderer, pull the "
-    "PVGO to 0.165 m (0.071 m without them, 0.588 m without loops); neither the checks nor GNC remove them "
-    "(see test_detected_loops_are_true_revisits_with_accurate_poses)"))
 def test_loop_edges_reduce_the_pvgo_drift(detection):
     from islam_gtsam.backend import solve
     from islam_gtsam.backend.synthetic import SyntheticNoise, make_problem_from_groundtruth

@@ -4,7 +4,9 @@ groundtruth.yaml holds the EuRoC ground truth shipped with the pairs; the OpenVI
 trajectory of V1_01 (euroc/groundtruth/V1_01_easy.csv) is a second, more accurate one. Measured
 errors (loop.* defaults): pair (0, 1) 1.94 deg / 5.32 cm against groundtruth.yaml and
 0.50 deg / 1.88 cm against vicon2gt; pair (2, 3) 0.52 deg / 4.15 cm and 0.45 deg / 1.33 cm.
-The two ground truths disagree with each other by 1.5 deg on pair (0, 1).
+The two ground truths disagree with each other by 1.5 deg on pair (0, 1). Both pairs pass the
+forward/backward check (the two directions agree within 0.2 deg / 1.2 cm); its joint estimate is
+0.38 deg / 1.39 cm and 0.25 deg / 0.80 cm off vicon2gt.
 """
 
 from __future__ import annotations
@@ -89,3 +91,24 @@ def test_detect_loops_finds_exactly_the_two_pairs(pairs_data):
     assert det.stats.accepted == 2 and det.stats.queries == 3
     for e in det.edges:
         assert e.i < e.j and e.T_bi_bj.shape == (4, 4)
+
+
+@pytest.mark.parametrize("pair", [(0, 1), (2, 3)])
+def test_real_loop_pairs_pass_the_bidirectional_check(pairs_data, pair):
+    """Both directions of a real revisit agree; the joint estimate keeps the accuracy bounds."""
+    from islam_gtsam.loop.verify import check_bidirectional
+
+    lp, feats, cfg = pairs_data
+    m, q = pair
+    K, C = lp.sequence.camera.K, lp.sequence.T_body_cam0
+    v = verify_pair(m, q, feats[m], feats[q], K, C, cfg, lp.sequence.baseline_m)
+    b = check_bidirectional(v, feats[m], feats[q], K, C, cfg, lp.sequence.baseline_m)
+    assert b.accepted and not b.skipped, b.reason
+    assert b.backward_inliers >= cfg.min_inliers
+    rot, trans = _errors(b.T_bm_bq, invert_se3(lp.T_world_body[m]) @ lp.T_world_body[q])
+    assert rot < BOUNDS_YAML[pair][0] and trans < BOUNDS_YAML[pair][1], (rot, trans)
+    T_vicon = _vicon2gt(lp)
+    if T_vicon is not None:
+        rot, trans = _errors(b.T_bm_bq, invert_se3(T_vicon[m]) @ T_vicon[q])
+        assert rot < BOUNDS_VICON2GT[pair][0] and trans < BOUNDS_VICON2GT[pair][1], (rot, trans)
+    assert np.all(np.linalg.eigvalsh(b.covariance) > 0)
