@@ -21,7 +21,10 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from islam_gtsam.backend import solve
-    from islam_gtsam.backend.synthetic import SyntheticNoise, make_problem_from_groundtruth
+    from islam_gtsam.backend.synthetic import (
+        SyntheticNoise,
+        make_problem_from_groundtruth,
+    )
     from islam_gtsam.config import BackendConfig
     from islam_gtsam.data.sequence import GroundTruth
     from islam_gtsam.evaluation.metrics import ate

@@ -31,11 +31,21 @@ from islam_gtsam.backend.problem import LoopEdge
 from islam_gtsam.config import LoopConfig
 from islam_gtsam.data.sequence import Sequence
 from islam_gtsam.errors import IslamError
-from islam_gtsam.loop.consistency import chi2_quantile, max_clique, odometry_distances, pairwise_distances, \
-    temporal_support
+from islam_gtsam.loop.consistency import (
+    chi2_quantile,
+    max_clique,
+    odometry_distances,
+    pairwise_distances,
+    temporal_support,
+)
 from islam_gtsam.loop.features import FrameFeatures, extract_frame, make_orb
 from islam_gtsam.loop.odometry import Odometry
-from islam_gtsam.loop.verify import Bidirectional, Verification, check_bidirectional, verify_pair
+from islam_gtsam.loop.verify import (
+    Bidirectional,
+    Verification,
+    check_bidirectional,
+    verify_pair,
+)
 from islam_gtsam.loop.vocabulary import similarity, train_vocabulary
 
 log = logging.getLogger(__name__)

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from islam_gtsam.config import LoopConfig
 from islam_gtsam.backend.robust import chi2_quantile
+from islam_gtsam.config import LoopConfig
 from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp, se3_log
 from islam_gtsam.loop.features import FrameFeatures
 

@@ -17,9 +17,18 @@ from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, se3_exp, se3_log
 from islam_gtsam.loop.detector import check_loop_config
 from islam_gtsam.loop.features import FrameFeatures
-from islam_gtsam.loop.verify import (_Observations, _residual_covariances, camera_relative_pose, check_bidirectional,
-                                     difference_covariance, pose_sensitivity, project, refine_weighted, verify_pair)
-from tests.loop.test_verify import K, T_BM_BQ, T_BODY_CAM0
+from islam_gtsam.loop.verify import (
+    _Observations,
+    _residual_covariances,
+    camera_relative_pose,
+    check_bidirectional,
+    difference_covariance,
+    pose_sensitivity,
+    project,
+    refine_weighted,
+    verify_pair,
+)
+from tests.loop.test_verify import T_BM_BQ, T_BODY_CAM0, K
 
 BASELINE = 0.11
 
