@@ -176,6 +176,11 @@ class LearningConfig:
         "torch", "One-step dL/dz from torch autograd of U at P*, or injected from GTSAM's linearization (equal; tested).")
     unrolled_damping: float = _f(0.0, "Marquardt damping lambda of the unrolled Gauss-Newton steps (0 = plain Gauss-Newton).")
     max_grad_norm: float = _f(0.0, "Clip each network's gradient to this norm before the Adam step (0 = no clipping).")
+    safe_step: bool = _f(False, "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu).")
+    safe_step_backtracks: int = _f(3, "learning.safe_step: step halvings tried before a step is rejected.")
+    input_cache: Literal["auto", "memory", "disk"] = _f(
+        "auto", "Where the cached front-end inputs of learning live: memory, disk (the run folder), or auto (disk above input_cache_memory_mb).")
+    input_cache_memory_mb: float = _f(1024.0, "learning.input_cache auto: keep the cached inputs in memory up to this size (MB).")
 
 
 @dataclass(frozen=True)
@@ -212,6 +217,19 @@ class LoopConfig:
     pixel_sigma_px: float = _f(1.0, "Keypoint localization sigma (px) at ORB octave 0, times 1.2 per octave, for the edge covariance.")
     disparity_sigma_px: float = _f(0.3, "Stereo disparity sigma (px) of the match frame's 3-D points, for the edge covariance.")
     covariance_scale: float = _f(1.0, "Multiplies the loop-edge covariance from the inlier geometry (>1 = trust loops less).")
+    bidirectional_check: bool = _f(
+        True, "Forward/backward stereo consistency: also solve PnP the other way round (the query frame's stereo "
+              "points in the match image) and reject the edge when the two poses disagree beyond their own "
+              "covariances (and beyond the floors below); a passing edge is re-estimated from both directions.")
+    bidirectional_probability: float = _f(
+        0.99, "Bidirectional check: chi-square quantile (6 dof) of the Mahalanobis gate on the forward-backward "
+              "disagreement under the sum of both directions' covariances.")
+    bidirectional_min_rot_deg: float = _f(
+        1.0, "Bidirectional check: a disagreement below this rotation (deg) and below bidirectional_min_trans_m is "
+             "never rejected, however significant (half of the 2 deg at which an evaluated edge counts as wrong).")
+    bidirectional_min_trans_m: float = _f(
+        0.05, "Bidirectional check: a disagreement below this translation (m) and below bidirectional_min_rot_deg is "
+              "never rejected (a few cm: the stereo depth error of a point a few metres away).")
     temporal_window: int = _f(
         5, "Temporal consistency: verified candidates (m', q') support (m, q) when |q - q'| and |m - m'| are at most "
            "this many keyframes (ORB-SLAM's consecutive consistent candidates, offline).")

@@ -1,8 +1,9 @@
 """IMU module: denoiser -> preintegration per camera interval, producing the PVGO's IMU arrays.
 
-`ImuFrontend.measure(imu, t_cam_ns)` returns torch tensors (differentiable into the denoiser)
-and `.to_problem_arrays()` the float64 numpy arrays `PVGOProblem` takes (dR_imu, dp_imu, dv_imu,
-cov_imu). Every interval is checked before it leaves: finite, and bounded by physically
+`ImuFrontend.measure(imu, t_cam_ns)` returns torch tensors (differentiable into the denoiser);
+they reach the back-end as part of `frontend.measurements.Measurements` (whose `sanitize()` is the
+one rule for flagged intervals); `.to_problem_arrays()` gives the sanitized float64 arrays alone.
+Every interval is checked before it leaves: finite, and bounded by physically
 plausible rates (a body that turns faster than `max_rate_rad_s` or accelerates more than
 `max_accel_m_s2` is a bad log, not a motion); an interval failing a check is flagged in `valid`.
 """
@@ -18,13 +19,13 @@ import torch
 from islam_gtsam.data.sequence import ImuSamples
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
+from islam_gtsam.frontend.measurements import INVALID_SIGMA, sanitize_imu  # noqa: F401 (INVALID_SIGMA re-exported)
 from islam_gtsam.frontend.preintegration import Preintegrated, Scheme, preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
 from islam_gtsam.geometry.lie import compose_chain
 
 log = logging.getLogger(__name__)
 
-INVALID_SIGMA = 1e3  # sigma (rad, m, m/s) given to flagged intervals: no information
 
 
 @dataclass
@@ -50,19 +51,12 @@ class ImuMeasurements:
 
         Flagged intervals never carry their (possibly non-finite) numbers on: they become the
         zero-motion delta with an uninformative covariance (INVALID_SIGMA^2 on the diagonal) and
-        zero bias Jacobians.
+        zero bias Jacobians, by the rule of `Measurements.sanitize` (frontend/measurements.py).
         """
         def np64(x: torch.Tensor | None) -> np.ndarray | None:
             return None if x is None else x.detach().cpu().double().numpy().copy()
-        valid = self.valid.detach().cpu().numpy().astype(bool)
-        dR, dp, dv, cov = np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov)
-        bias_jac = np64(self.bias_jac)
-        bad = ~valid
-        dR[bad], dp[bad], dv[bad] = np.eye(3), 0.0, 0.0
-        if cov is not None:
-            cov[bad] = np.eye(9) * INVALID_SIGMA**2
-        if bias_jac is not None:
-            bias_jac[bad] = 0.0
+        dR, dp, dv, cov, valid, bias_jac = sanitize_imu(np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov),
+                                                        self.valid, np64(self.bias_jac))
         return {"dt_s": np64(self.dt_s), "dR_imu": dR, "dp_imu": dp, "dv_imu": dv, "cov_imu": cov,
                 "imu_valid": valid, "bias_jac": bias_jac}
 
@@ -142,17 +136,24 @@ class ImuFrontend:
         self.dtype = dtype
         self.smooth_bias = bool(smooth_bias)
 
+    def raw_tensors(self, imu: ImuSamples) -> tuple[torch.Tensor, torch.Tensor]:
+        """(gyro [M, 3], accel [M, 3]) of the log in this front-end's dtype."""
+        return (torch.as_tensor(np.asarray(imu.gyro_rad_s), dtype=self.dtype),
+                torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype))
+
     def measure(self, imu: ImuSamples, t_cam_ns: np.ndarray, bias_gyro: np.ndarray | None = None,
-                bias_acc: np.ndarray | None = None) -> ImuMeasurements:
-        """Measurements of every camera interval of t_cam_ns [N] (gradients reach the denoiser)."""
+                bias_acc: np.ndarray | None = None, evidence=None) -> ImuMeasurements:
+        """Measurements of every camera interval of t_cam_ns [N] (gradients reach the denoiser).
+
+        evidence: the denoiser's per-window outputs to use instead of running it (see
+        imu_denoiser.denoise_sequence; for the batchwise backward of frontend/cached.py)."""
         if imu is None or len(imu) < 2:
             raise IslamError("this sequence has no IMU log; run VO only or give a sequence with imu0")
-        gyro = torch.as_tensor(np.asarray(imu.gyro_rad_s), dtype=self.dtype)
-        acc = torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype)
+        gyro, acc = self.raw_tensors(imu)
         if self.denoiser is not None:
             param = next(self.denoiser.parameters())
             g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
-                                         smooth=self.smooth_bias)
+                                         smooth=self.smooth_bias, evidence=evidence)
             gyro, acc, psd = g.to(self.dtype), a.to(self.dtype), psd.to(self.dtype)
             gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:
@@ -195,14 +196,8 @@ class ImuFrontend:
             return ok
 
 
-def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None, *legacy) -> ImuFrontend:
-    """An ImuFrontend from a resolved `Config` (the datasheet densities squared are the noise PSDs).
-
-    The earlier form build_imu_frontend(cfg, imu_rate_hz, denoiser) is still accepted: with PSDs
-    the rate is no longer needed.
-    """
-    if isinstance(denoiser, (int, float)):  # legacy (cfg, imu_rate_hz, denoiser) call
-        denoiser = legacy[0] if legacy else None
+def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
+    """An ImuFrontend from a resolved `Config` (the datasheet densities squared are the noise PSDs)."""
     fe = cfg.frontend
     if fe.gyro_noise_density <= 0 or fe.accel_noise_density <= 0:
         raise IslamError("frontend.gyro_noise_density and accel_noise_density must be positive")
