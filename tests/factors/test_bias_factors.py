@@ -7,11 +7,11 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from gtsam.utils.numerical_derivative import numericalDerivative11
 
 from factors import kernels, noise, pvgo
 from factors.pvgo import B, V, X
 from islam_gtsam.geometry.lie import se3_exp, so3_exp
+from tests.factors.test_pvgo_factors import numerical_jacobians
 
 G = np.array([0.0, 0.0, -9.81])
 DT = 0.05
@@ -71,21 +71,6 @@ def test_bias_factors_are_zero_at_truth_and_not_elsewhere(frame):
         assert np.linalg.norm(f.unwhitenedError(moved)) > 1e-4, name
 
 
-def _numerical(factor, values):
-    out = []
-    for key in factor.keys():
-        c = chr(gtsam.Symbol(key).chr())
-        x0 = {"x": values.atPose3, "v": values.atPoint3, "b": values.atConstantBias}[c](key)
-
-        def h(x, key=key):
-            vals = gtsam.Values(values)
-            vals.update(key, x)
-            return factor.unwhitenedError(vals)
-
-        out.append(numericalDerivative11(h, x0, delta=1e-6))
-    return out
-
-
 @pytest.mark.parametrize("frame", ["graph", "dead_reckoning"])
 def test_bias_factor_jacobians_match_numerical_derivatives(frame):
     rng = np.random.default_rng(2)
@@ -99,7 +84,7 @@ def test_bias_factor_jacobians_match_numerical_derivatives(frame):
             A = lin.jacobian()[0] / 2.0  # unwhiten the isotropic weight
             dims = [6 if chr(gtsam.Symbol(k).chr()) in "xb" else 3 for k in f.keys()]
             blocks = np.split(A, np.cumsum(dims)[:-1], axis=1)
-            for key, Ha, Hn in zip(f.keys(), blocks, _numerical(f, values)):
+            for key, Ha, Hn in zip(f.keys(), blocks, numerical_jacobians(f, values)):
                 np.testing.assert_allclose(Ha, Hn, atol=1e-6, err_msg=f"{name} {gtsam.Symbol(key)} trial {trial}")
 
 
@@ -204,11 +189,11 @@ def test_bias_aware_constraints_equal_gtsam_imu_factor():
     for f in ours.values():
         np.testing.assert_allclose(f.unwhitenedError(values), 0.0, atol=1e-6)  # gtsam's dR: to 1e-7 rad
     # linearizations, per key: ours = S @ ImuFactor's block rows (S = -I, -R_j, +R_j)
-    H_imu = dict(zip(imu.keys(), _numerical(imu, values)))
+    H_imu = dict(zip(imu.keys(), numerical_jacobians(imu, values)))
     rows = {"imu_rot": (slice(0, 3), -np.eye(3)), "tv": (slice(3, 6), -Rj), "dv": (slice(6, 9), Rj)}
     for name, f in ours.items():
         sl, S = rows[name]
-        for key, H in zip(f.keys(), _numerical(f, values)):
+        for key, H in zip(f.keys(), numerical_jacobians(f, values)):
             np.testing.assert_allclose(H, S @ H_imu[key][sl], atol=2e-5, err_msg=f"{name} {gtsam.Symbol(key)}")
     # and near it, the residuals themselves to first order
     values.update(X(1), gtsam.Pose3(pred.pose().matrix() @ se3_exp(rng.normal(0, 1e-3, 6))))

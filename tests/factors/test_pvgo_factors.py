@@ -33,8 +33,8 @@ def numerical_jacobians(factor: gtsam.NonlinearFactor, values: gtsam.Values) -> 
     """d unwhitenedError / d (tangent of each key), by central differences (gtsam's numericalDerivative11)."""
     out = []
     for key in factor.keys():
-        sym = gtsam.Symbol(key)
-        x0 = values.atPose3(key) if sym.chr() == ord("x") else values.atPoint3(key)
+        c = chr(gtsam.Symbol(key).chr())
+        x0 = {"x": values.atPose3, "v": values.atPoint3, "b": values.atConstantBias}[c](key)
 
         def h(x, key=key):
             vals = gtsam.Values(values)
