@@ -2,36 +2,21 @@
 islam_gtsam.sim.render in benchmarks/simulator.py. Not used by the package.
 
 Copied verbatim from islam_gtsam/sim/render.py and the numpy trilinear lookup of
-islam_gtsam/sim/textures.py as they were before the compiled ray caster (issue 16).
+islam_gtsam/sim/textures.py as they were before the compiled ray caster (issue 16); the output
+type and the ray grid are imported, since the new caster shares them unchanged.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from islam_gtsam.data.sequence import PinholeCamera
+from islam_gtsam.sim.render import RenderOutput, pixel_rays  # shared, unchanged by the new caster
 from islam_gtsam.sim.textures import MipTexture
 from islam_gtsam.sim.world import Box, World
 
 NEAR_M = 0.05
 FAR_M = 300.0
-
-
-@dataclass(frozen=True)
-class RenderOutput:
-    """intensity [H, W] float32 in [0, 1], depth_m [H, W] float32 (z in cam; 0 = no surface / sky)."""
-
-    intensity: np.ndarray
-    depth_m: np.ndarray
-
-
-def pixel_rays(camera: PinholeCamera) -> np.ndarray:
-    """Ray directions in the camera frame with z = 1. [H*W, 3] float64, row-major pixels."""
-    v, u = np.mgrid[0:camera.height_px, 0:camera.width_px].astype(np.float64)
-    d = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
-    return d.reshape(-1, 3)
 
 
 def _box_corners_world(box: Box) -> np.ndarray:
