@@ -38,7 +38,7 @@ import numpy as np
 
 from factors import noise, pvgo
 from factors.pvgo import B, V, X
-from islam_gtsam.backend.problem import PVGOProblem
+from islam_gtsam.backend.problem import INVALID_IMU_SIGMA, PVGOProblem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import compose_chain
@@ -159,6 +159,12 @@ class NoiseModels:
         self._loop_iso = (noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k)
                           if self._iso["vo"] is not None else None)
         self._iso3_rot = noise.isotropic(cfg.w_imu_rot, 3) if cfg.w_imu_rot > 0 else None
+        # a flagged IMU interval (problem.imu_valid False) whitened by the weights gets sigma
+        # INVALID_IMU_SIGMA instead of 1/w: no information, as its sanitized covariance would give
+        self._flagged = problem.imu_flagged()
+        w_bad = 1.0 / INVALID_IMU_SIGMA
+        self._iso_flagged = {"tv": noise.isotropic(w_bad, 3), "dv": noise.isotropic(w_bad, 3),
+                             "imu_rot": noise.rotation_only_pose3(w_bad), "imu_rot3": noise.isotropic(w_bad, 3)}
         for name in ("bias_prior_sigma_gyro", "bias_prior_sigma_acc", "bias_random_walk_gyro", "bias_random_walk_acc"):
             val = getattr(cfg, name)
             if not np.isfinite(val) or val <= 0:
@@ -191,7 +197,7 @@ class NoiseModels:
     def imu_rot(self, k: int) -> gtsam.noiseModel.Base:
         if self.cov_imu is not None:
             return noise.rotation_only_pose3(rot_cov=self.cov_imu[k][:3, :3], what=f"frame {k} factor imu_rot")
-        return self._iso["imu_rot"]
+        return self._iso_flagged["imu_rot"] if self._flagged[k] else self._iso["imu_rot"]
 
     def _world_block(self, k: int, sl: slice, kind: str) -> gtsam.noiseModel.Base:
         R = self.consts.R_world_body_dr[k]
@@ -201,18 +207,18 @@ class NoiseModels:
     def tv(self, k: int) -> gtsam.noiseModel.Base:
         if self.cov_imu is not None:
             return self._world_block(k, slice(3, 6), "tv")
-        return self._iso["tv"]
+        return self._iso_flagged["tv"] if self._flagged[k] else self._iso["tv"]
 
     def dv(self, k: int) -> gtsam.noiseModel.Base:
         if self.cov_imu is not None:
             return self._world_block(k, slice(6, 9), "dv")
-        return self._iso["dv"]
+        return self._iso_flagged["dv"] if self._flagged[k] else self._iso["dv"]
 
     def imu_rot3(self, k: int) -> gtsam.noiseModel.Base:
         """3-D model of the bias-aware C_IMU^R (a CustomFactor with a 3-D residual)."""
         if self.cov_imu is not None:
             return noise.gaussian(self.cov_imu[k][:3, :3], f"frame {k} factor imu_rot")
-        return self._iso3_rot
+        return self._iso_flagged["imu_rot3"] if self._flagged[k] else self._iso3_rot
 
     def bias_walk(self, k: int) -> gtsam.noiseModel.Base:
         """Random walk B(k) -> B(k+1): sigma = density sqrt(dt_k), [acc, gyro]."""

@@ -13,6 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# sigma (rad, m, m/s) of the IMU terms of a flagged interval (imu_valid False) when the graph uses the
+# config weights: the same "no information" as the covariance frontend.measurements.sanitize gives
+# it (INVALID_SIGMA there; equal, tested), so a flagged interval weighs the same with or without
+# backend.use_covariances and never enters at full weight
+INVALID_IMU_SIGMA = 1e3
+
 
 @dataclass(frozen=True)
 class LoopEdge:
@@ -42,6 +48,10 @@ class PVGOProblem:
         cov_vo: [N-1, 6, 6] VO covariances (gtsam order) or None.
         cov_imu: [N-1, 9, 9] preintegration covariances [dR, dp, dv] or None.
         vo_valid: [N-1] bool; False drops the VO edge of that pair (IMU-only edge).
+        imu_valid: [N-1] bool, or None (all valid); False marks an implausible IMU interval: its IMU
+            terms are whitened with sigma INVALID_IMU_SIGMA wherever the weights (not cov_imu) whiten
+            them (graph.NoiseModels, pypose_backend.problem_weights; cov_imu of a flagged interval is
+            already that uninformative, see frontend.measurements.sanitize).
         loops: loop edges.
         bias_jac: [N-1, 9, 6] first-order bias Jacobians of the deltas, rows [dR (right
             perturbation), dp, dv] in body frame k, columns [b_acc, b_gyro] (gtsam ConstantBias order;
@@ -62,10 +72,17 @@ class PVGOProblem:
     vo_valid: np.ndarray | None = None
     loops: list[LoopEdge] = field(default_factory=list)
     bias_jac: np.ndarray | None = None
+    imu_valid: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
         return int(self.dt_s.shape[0]) + 1
+
+    def imu_flagged(self) -> np.ndarray:
+        """[N-1] bool: True where the IMU interval is flagged (imu_valid False)."""
+        if self.imu_valid is None:
+            return np.zeros(self.num_frames - 1, dtype=bool)
+        return ~np.asarray(self.imu_valid, dtype=bool).reshape(self.num_frames - 1)
 
 
 @dataclass

@@ -27,11 +27,11 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
+from islam_gtsam.backend.problem import INVALID_IMU_SIGMA, PVGOProblem, PVGOResult
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry import convert
@@ -190,8 +190,7 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
         common["bias"] = torch.diag_embed(t(np.stack([1.0 / models.bias_walk(k).sigmas() for k in range(M)])))
         common["prior_bias"] = torch.diag_embed(t(1.0 / models.bias_prior().sigmas()[None]))
     if not cfg.use_covariances:
-        return PVGOWeights(vo=float(cfg.w_vo), imu_rot=float(cfg.w_imu_rot), tv=float(cfg.w_tv),
-                           dv=float(cfg.w_dv), **common)
+        return PVGOWeights(vo=float(cfg.w_vo), **_imu_weights(problem, cfg, t), **common)
     if problem.cov_vo is None and problem.cov_imu is None:
         log.warning("backend.use_covariances is set but the problem carries no covariances; using the weights")
     W_vo: Any = float(cfg.w_vo)
@@ -199,9 +198,8 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
         # P W P^T is a square root of the permuted information P C^-1 P^T (P a permutation).
         W_vo = t(convert.information_gtsam_to_pypose(
             _batched_sqrt_information(np.asarray(problem.cov_vo)[vo_frames], "vo", vo_frames)))
-    W_rot: Any = float(cfg.w_imu_rot)
-    W_tv: Any = float(cfg.w_tv)
-    W_dv: Any = float(cfg.w_dv)
+    imu = _imu_weights(problem, cfg, t)
+    W_rot, W_tv, W_dv = imu["imu_rot"], imu["tv"], imu["dv"]
     if problem.cov_imu is not None:
         from islam_gtsam.backend.graph import dead_reckoned_rotations
 
@@ -214,6 +212,20 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
         W_tv = t(_batched_sqrt_information(cov_imu[:, 3:6, 3:6], "tv", frames) @ R_ref_T)
         W_dv = t(_batched_sqrt_information(cov_imu[:, 6:9, 6:9], "dv", frames) @ R_ref_T)
     return PVGOWeights(vo=W_vo, imu_rot=W_rot, tv=W_tv, dv=W_dv, **common)
+
+
+def _imu_weights(problem: PVGOProblem, cfg: BackendConfig, t: Callable[[np.ndarray], Any]) -> dict[str, Any]:
+    """The config weights of the IMU groups (imu_rot, tv, dv): floats, or per-edge diagonal W [K, 3, 3]
+    where the problem flags IMU intervals (sigma INVALID_IMU_SIGMA there, as graph.NoiseModels)."""
+    weights = {"imu_rot": float(cfg.w_imu_rot), "tv": float(cfg.w_tv), "dv": float(cfg.w_dv)}
+    flagged = problem.imu_flagged()
+    if not flagged.any():
+        return weights
+    out: dict[str, Any] = {}
+    for key, w in weights.items():
+        per_edge = np.where(flagged, 1.0 / INVALID_IMU_SIGMA if w > 0 else 0.0, w)
+        out[key] = t(per_edge[:, None, None] * np.eye(3))
+    return out
 
 
 # ---------------------------------------------------------------- residuals (torch)

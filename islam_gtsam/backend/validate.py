@@ -83,6 +83,8 @@ def validate_problem(problem: PVGOProblem) -> None:
     if problem.vo_valid is not None:
         valid = _shape("vo_valid", problem.vo_valid, (m,)).astype(bool)
     skip = None if valid is None else ~valid
+    if problem.imu_valid is not None:
+        _shape("imu_valid", problem.imu_valid, (m,))
     T_vo = _shape("T_vo", problem.T_vo, (m, 4, 4))
     _check_finite("the VO motion T_vo", T_vo, "vo", skip)
     _check_rotations("the VO rotation", np.nan_to_num(T_vo[:, :3, :3]), "vo", skip)

@@ -67,7 +67,8 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
         meas: the measurements (sanitized here again; sanitize is idempotent).
         extras: first state, gravity, loops, VO covariances.
         use_covariances: False leaves cov_imu out (backend.use_covariances; the graph then uses the
-            weights, and a flagged IMU interval enters as the zero-motion delta at that weight).
+            weights, and a flagged IMU interval, imu_valid False on the problem, enters as the
+            zero-motion delta with sigma INVALID_IMU_SIGMA instead of the weight: never at full weight).
     The IMU's dead-reckoned orientation R_world_body_dr chains the sanitized dR from the first pose.
     """
     m = meas.sanitize()
@@ -80,7 +81,8 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
         R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,
         cov_imu=_np64(m.cov_imu) if use_covariances else None,
         vo_valid=np.asarray(m.vo_valid, bool), loops=list(extras.loops),
-        bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac)
+        bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac,
+        imu_valid=np.asarray(m.imu_valid, bool))
 
 
 @dataclass
