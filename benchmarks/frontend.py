@@ -156,14 +156,18 @@ def load_networks(cfg, untrained_denoiser: bool = False):
     """
     from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
     from islam_gtsam.frontend.posenet import PoseNet
-    from islam_gtsam.pipeline import _denoiser_prior, _load_model, _posenet_kwargs
+    from islam_gtsam.learning.checkpoint import (
+        denoiser_prior,
+        load_model,
+        posenet_kwargs,
+    )
 
-    posenet, pose_src = _load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**_posenet_kwargs(c)))
-    prior = _denoiser_prior(cfg)
+    posenet, pose_src = load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
+    prior = denoiser_prior(cfg)
     if untrained_denoiser:
         denoiser, den_src = ImuDenoiser(**prior), "untrained (--untrained-denoiser)"
     else:
-        denoiser, den_src = _load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
+        denoiser, den_src = load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
                                         lambda c: ImuDenoiser(**{**prior, **c}))
     return posenet.eval(), denoiser.eval(), _short(pose_src), _short(den_src)
 
@@ -369,8 +373,12 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
     """
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
-    from islam_gtsam.frontend.posenet import intrinsics_layer, invert_motion, motion_matrix
     from islam_gtsam.frontend.flow import flow_on_grid
+    from islam_gtsam.frontend.posenet import (
+        intrinsics_layer,
+        invert_motion,
+        motion_matrix,
+    )
     from islam_gtsam.frontend.scale import scale_mask, solve_scale
     from islam_gtsam.frontend.torch_lie import so3_exp, so3_log
     from islam_gtsam.frontend.vo import PairInputs, build_vo, resize_to

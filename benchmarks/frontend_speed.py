@@ -103,24 +103,26 @@ def networks(cfg):
     from islam_gtsam.errors import IslamError
     from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
     from islam_gtsam.frontend.posenet import PoseNet
-    from islam_gtsam.pipeline import _denoiser_prior, _load_model, _posenet_kwargs
+    from islam_gtsam.learning.checkpoint import (
+        denoiser_prior,
+        load_model,
+        posenet_kwargs,
+    )
 
-    posenet, pose_src = _load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**_posenet_kwargs(c)))
+    posenet, pose_src = load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
     try:
-        denoiser, den_src = _load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
-                                        lambda c: ImuDenoiser(**{**_denoiser_prior(cfg), **c}))
+        denoiser, den_src = load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
+                                        lambda c: ImuDenoiser(**{**denoiser_prior(cfg), **c}))
     except IslamError as exc:
         log.warning("%s; timing an untrained denoiser instead", exc)
-        denoiser, den_src = ImuDenoiser(**_denoiser_prior(cfg)), "untrained (shipped checkpoint did not load)"
+        denoiser, den_src = ImuDenoiser(**denoiser_prior(cfg)), "untrained (shipped checkpoint did not load)"
     return posenet.eval(), denoiser.eval(), Path(pose_src).name, Path(den_src).name if den_src.endswith(".pt") else den_src
 
 
 def timed_frames(sequence, timer, prefetch: int = PREFETCH) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
     """(left, right) of every frame, read and rectified ahead in one thread as the pipeline does it
-    (`pipeline._vo_frames`), each read timed under 'read + rectify'."""
-    from islam_gtsam.pipeline import _vo_frames
-
-    return _vo_frames(sequence, prefetch, timed=timer)
+    (`Sequence.frames` as StereoVO.measure reads them), each read timed under 'read + rectify'."""
+    return ((left, right) for _, left, right in sequence.frames(prefetch, last_right=False, timed=timer))
 
 
 def system_pass(cfg, sequence, posenet, denoiser) -> dict:

@@ -20,8 +20,14 @@ from islam_gtsam.data.trajectory_io import read_tum
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3
 from islam_gtsam.pipeline import (
-    TRAJECTORY_FILES, build_problem, chain_motions, default_preset, format_table, imu_dead_reckoning, run_sequence,
+    build_problem,
+    chain_motions,
+    default_preset,
+    format_table,
+    imu_dead_reckoning,
+    run_sequence,
 )
+from islam_gtsam.run_state import TRAJECTORY_FILES
 
 CLEAN_SIM = {"sim.profile": "street", "sim.camera": "kitti", "sim.duration_s": 3.0, "sim.width_px": 160,
              "sim.height_px": 64, "sim.imu_noise_scale": 0.0, "sim.bias0_gyro_sigma": 0.0, "sim.bias0_acc_sigma": 0.0}
@@ -419,60 +425,62 @@ def test_models_come_from_config_then_shipped_then_untrained(tmp_path, monkeypat
     name or by its header); else an untrained model. The weights really are the checkpoint's."""
     import torch
 
-    from islam_gtsam import pipeline
     from islam_gtsam.frontend.posenet import PoseNet
+    from islam_gtsam.learning import checkpoint
     from islam_gtsam.learning.checkpoint import save_checkpoint
 
     def posenet_factory(c):
-        return PoseNet(**pipeline._posenet_kwargs(c))
+        return PoseNet(**checkpoint.posenet_kwargs(c))
 
     shipped = tmp_path / "shipped"
     shipped.mkdir()
-    monkeypatch.setattr(pipeline, "SHIPPED_CHECKPOINTS", shipped)
-    module, source = pipeline._load_model("posenet", "", posenet_factory)
+    monkeypatch.setattr(checkpoint, "SHIPPED_CHECKPOINTS", shipped)
+    module, source = checkpoint.load_model("posenet", "", posenet_factory)
     assert source.startswith("untrained")
 
     torch.manual_seed(1)
     small = PoseNet(channels=(8, 8, 16, 16, 16), hidden=16)
     (shipped / "broken.pt").write_bytes(b"not a checkpoint")  # ignored, with a warning
     save_checkpoint(shipped / "posenet_2026.pt", "posenet", small.state_dict(), small.config)
-    module, source = pipeline._load_model("posenet", "", posenet_factory)
+    module, source = checkpoint.load_model("posenet", "", posenet_factory)
     assert source.endswith("posenet_2026.pt") and module.config["channels"] == [8, 8, 16, 16, 16]
     for name, tensor in small.state_dict().items():
         torch.testing.assert_close(module.state_dict()[name], tensor)
 
     other = PoseNet(channels=(8, 8, 8, 8, 8), hidden=8)
     given = save_checkpoint(tmp_path / "mine.pt", "posenet", other.state_dict(), other.config)
-    module, source = pipeline._load_model("posenet", str(given), posenet_factory)
+    module, source = checkpoint.load_model("posenet", str(given), posenet_factory)
     assert source == str(given) and module.config["hidden"] == 8
 
     wrong_kind = save_checkpoint(tmp_path / "denoiser.pt", "imu_denoiser", {}, {})
     with pytest.raises(IslamError, match="expected 'posenet'"):
-        pipeline._load_model("posenet", str(wrong_kind), posenet_factory)
+        checkpoint.load_model("posenet", str(wrong_kind), posenet_factory)
     with pytest.raises(IslamError, match="does not exist"):
-        pipeline._load_model("posenet", str(tmp_path / "missing.pt"), posenet_factory)
+        checkpoint.load_model("posenet", str(tmp_path / "missing.pt"), posenet_factory)
 
 
 def test_pose_refine_iterations_overrides_the_checkpoint(tiny_sequence):
     from islam_gtsam.data.detect import open_sequence
-    from islam_gtsam.learning.checkpoint import load_checkpoint
-    from islam_gtsam.pipeline import SHIPPED_CHECKPOINTS, _load_models
+    from islam_gtsam.learning.checkpoint import (
+        SHIPPED_CHECKPOINTS,
+        load_checkpoint,
+        load_models,
+    )
 
     shipped = load_checkpoint(SHIPPED_CHECKPOINTS / "posenet.pt", "posenet")["model_config"].get("refine_iterations", 0)
     seq = open_sequence(tiny_sequence)
     for value, expected in ((-1, shipped), (0, 0), (3, 3)):
         cfg = load_config("synthetic", {"frontend.pose_refine_iterations": value})
-        assert _load_models(cfg, seq, []).posenet.refine_iterations == expected
+        assert load_models(cfg, seq.imu is not None, []).posenet.refine_iterations == expected
 
 
 def test_saved_pose_checkpoint_records_the_refinement_the_run_used(tmp_path):
     from islam_gtsam.frontend.posenet import PoseNet
-    from islam_gtsam.learning.checkpoint import load_checkpoint
-    from islam_gtsam.pipeline import _save_model
+    from islam_gtsam.learning.checkpoint import load_checkpoint, save_model
 
     net = PoseNet(refine_iterations=8, refine_stride=2)
     net.refine_iterations = 0  # as frontend.pose_refine_iterations=0 sets it
-    path = _save_model(tmp_path, "posenet", net, "test", {"iterations": 3})
+    path = save_model(tmp_path, "posenet", net, "test", {"iterations": 3})
     payload = load_checkpoint(path, "posenet")
     assert payload["model_config"]["refine_iterations"] == 0
     assert payload["model_config"]["refine_stride"] == 2

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -415,6 +415,13 @@ def initial_states(problem: PVGOProblem, cfg: BackendConfig) -> tuple[np.ndarray
     if problem.v_world0 is not None:
         v[0] = problem.v_world0
     return T, v
+
+
+def imu_dead_reckoning(problem: PVGOProblem, cfg: BackendConfig) -> np.ndarray:
+    """T_world_body [N, 4, 4] of the IMU alone, dead-reckoned with gravity from the first state."""
+    imu_only = replace(problem, vo_valid=np.zeros(problem.num_frames - 1, dtype=bool))
+    T, _ = initial_states(imu_only, replace(cfg, init="imu"))
+    return T
 
 
 def insert_states(values: gtsam.Values, T: np.ndarray, v: np.ndarray, frames: range | None = None,

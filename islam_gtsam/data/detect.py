@@ -8,11 +8,20 @@ stride.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
 from islam_gtsam.config import DataConfig
+from islam_gtsam.data import trajectory_io
+from islam_gtsam.data.euroc import read_euroc
+from islam_gtsam.data.kitti import (
+    is_kitti_frames_excerpt,
+    read_kitti_odometry,
+    read_kitti_raw,
+)
 from islam_gtsam.data.sequence import GroundTruth, Sequence
+from islam_gtsam.data.tartanair import read_tartanair
 from islam_gtsam.errors import IslamError
 
 log = logging.getLogger(__name__)
@@ -29,8 +38,6 @@ _LAYOUTS = (
 
 def detect_format(path: str | Path) -> str:
     """'euroc' | 'kitti' | 'kitti_raw' | 'tartanair' from the folder layout; IslamError otherwise."""
-    from islam_gtsam.data.kitti import is_kitti_frames_excerpt
-
     root = Path(path)
     if not root.exists():
         raise IslamError(f"{root}: folder not found")
@@ -55,28 +62,18 @@ def read_sequence(path: str | Path, fmt: str = "auto", max_imu_gap_s: float = 0.
     """Read the whole sequence folder in the given (or detected) format."""
     fmt = detect_format(path) if fmt == "auto" else fmt
     if fmt == "euroc":
-        from islam_gtsam.data.euroc import read_euroc
-
         return read_euroc(path, max_imu_gap_s)
     if fmt == "kitti":
-        from islam_gtsam.data.kitti import read_kitti_odometry
-
         return read_kitti_odometry(path)
     if fmt == "kitti_raw":
-        from islam_gtsam.data.kitti import read_kitti_raw
-
         return read_kitti_raw(path, max_imu_gap_s)
     if fmt == "tartanair":
-        from islam_gtsam.data.tartanair import read_tartanair
-
         return read_tartanair(path, max_imu_gap_s)
     raise IslamError(f"data.format '{fmt}' is unknown; use auto or one of {', '.join(FORMATS)}")
 
 
 def read_groundtruth_file(path: str | Path) -> GroundTruth:
     """A ground-truth file of the body: TUM (t_s x y z qx qy qz qw) or EuRoC-column CSV (with v, biases)."""
-    from islam_gtsam.data import trajectory_io
-
     path = Path(path)
     if not path.is_file():
         raise IslamError(f"{path}: ground-truth file not found")
@@ -112,3 +109,23 @@ def _check_overlap(sequence: Sequence) -> None:
     if gt is not None and len(gt) and (gt.t_ns[-1] < sequence.t_ns[0] or gt.t_ns[0] > sequence.t_ns[-1]):
         raise IslamError(f"{sequence.metadata['groundtruth_file']}: its time span does not overlap the frames of "
                          f"{sequence.root}; is it the ground truth of another sequence?")
+
+
+def default_preset(sequence_path: str | Path) -> str:
+    """The preset matching a sequence folder: synthetic (islam-gtsam synth), euroc, kitti or tartanair."""
+    fmt = detect_format(sequence_path)
+    preset = preset_of_format(sequence_path, fmt)
+    log.info("%s: %s layout, preset '%s' (give --config to choose another)", sequence_path, fmt, preset)
+    return preset
+
+
+def preset_of_format(sequence_path: str | Path, fmt: str) -> str:
+    """The preset of a folder of layout `fmt` (an EuRoC layout written by `islam-gtsam synth` is 'synthetic')."""
+    if fmt == "euroc":
+        meta = Path(sequence_path) / "metadata.json"
+        try:
+            generator = json.loads(meta.read_text()).get("generator", "") if meta.is_file() else ""
+        except (OSError, ValueError):
+            generator = ""
+        return "synthetic" if generator == "islam-gtsam synth" else "euroc"
+    return {"kitti": "kitti", "kitti_raw": "kitti", "tartanair": "tartanair"}[fmt]

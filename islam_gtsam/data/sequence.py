@@ -7,11 +7,17 @@ samples, gravity in the world frame (z up) and optional ground truth of the body
 
 from __future__ import annotations
 
+import contextlib
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import cv2
 import numpy as np
+
+from islam_gtsam.errors import IslamError
 
 GRAVITY_M_S2 = 9.81
 
@@ -130,28 +136,34 @@ class Sequence:
             raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
         return self.load_left(k) if self.load_left is not None else self.load_stereo(k)[0]
 
-    def frames(self, prefetch: int = 1) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    def frames(self, prefetch: int = 1, last_right: bool = True,
+               timed: Callable[[str], Any] | None = None) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
         """Iterate (k, left, right) lazily: at most 1 + prefetch pairs in memory.
 
         With prefetch > 0 a background thread reads (and rectifies) the next pairs while the
         caller works on the current one; OpenCV releases the GIL in imread / remap, so reading
         overlaps computing. prefetch=0 reads each pair on demand in the calling thread.
+        last_right=False reads the last frame without its right image (None; the VO's pairs never
+        use it). `timed(name)`, e.g. a StereoVO.timer, gives a context manager timing each read.
         """
+        N = len(self)
+
+        def read(k: int) -> tuple[np.ndarray, np.ndarray | None]:
+            with timed("read + rectify") if timed is not None else contextlib.nullcontext():
+                return self.stereo(k) if last_right or k < N - 1 else (self.left(k), None)
+
         if prefetch <= 0:
-            for k in range(len(self)):
-                left, right = self.stereo(k)
+            for k in range(N):
+                left, right = read(k)
                 yield k, left, right
             return
-        from collections import deque
-        from concurrent.futures import ThreadPoolExecutor
-
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sequence-prefetch") as pool:
             pending: deque = deque()
             next_k = 0
             try:
-                for k in range(len(self)):
-                    while next_k < len(self) and next_k <= k + prefetch:
-                        pending.append(pool.submit(self.stereo, next_k))
+                for k in range(N):
+                    while next_k < N and next_k <= k + prefetch:
+                        pending.append(pool.submit(read, next_k))
                         next_k += 1
                     left, right = pending.popleft().result()
                     yield k, left, right
@@ -190,7 +202,9 @@ class Sequence:
         """Ground truth interpolated at the frame timestamps (frames outside its span dropped)."""
         if self.groundtruth is None:
             return None
-        from islam_gtsam.data.interpolate import interpolate_groundtruth
+        from islam_gtsam.data.interpolate import (
+            interpolate_groundtruth,  # lazy: interpolate imports this module
+        )
 
         return interpolate_groundtruth(self.groundtruth, self.t_ns)
 
@@ -208,8 +222,6 @@ def _slice_per_frame(metadata: dict[str, Any], n_frames: int, idx: np.ndarray) -
 
 def check_increasing(t_ns: np.ndarray, source: str) -> None:
     """Raise IslamError if t_ns [N] is not strictly increasing (names the file and the row)."""
-    from islam_gtsam.errors import IslamError
-
     t_ns = np.asarray(t_ns)
     if t_ns.size >= 2:
         bad = np.flatnonzero(np.diff(t_ns) <= 0)
@@ -221,8 +233,6 @@ def check_increasing(t_ns: np.ndarray, source: str) -> None:
 
 def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
     """Raise IslamError for a log that is empty, non-finite, non-monotonic or has a gap > max_gap_s."""
-    from islam_gtsam.errors import IslamError
-
     if len(imu) == 0:
         raise IslamError(f"{source}: the IMU log holds no samples")
     check_increasing(imu.t_ns, source)
@@ -240,8 +250,6 @@ def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
 
 def list_images(folder: Path) -> list[Path]:
     """The PNG / JPEG files of an image folder, sorted by name; IslamError when absent or empty."""
-    from islam_gtsam.errors import IslamError
-
     if not folder.is_dir():
         raise IslamError(f"{folder}: folder not found")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg"))
@@ -252,10 +260,6 @@ def list_images(folder: Path) -> list[Path]:
 
 def read_gray(path: str) -> np.ndarray:
     """Read one image as grayscale uint8 [H, W]; an unreadable file is an IslamError naming it."""
-    import cv2
-
-    from islam_gtsam.errors import IslamError
-
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise IslamError(f"{path}: cannot read the image (missing, truncated or not an image)")

@@ -22,8 +22,8 @@ import shutil
 import tempfile
 import weakref
 from collections.abc import Callable
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -135,11 +135,29 @@ class PairInputCache:
         return cache
 
 
+def learning_input_cache(mode: str, memory_limit_mb: float, num_pairs: int, working_size: tuple[int, int],
+                         factor: int, folder: str | Path | None) -> PairInputCache:
+    """An empty PairInputCache for imperative learning's inputs: in memory, or on disk in `folder`
+    (learning.input_cache; 'auto' goes to disk above learning.input_cache_memory_mb).
+
+    working_size: the VO's (W, H); factor: its 1/factor input grid; folder None = the temp folder.
+    """
+    w, h = (n // factor for n in working_size)
+    # flow (2) + disparity + depth float32, edges bool, K 3 x 3 float32 per pair
+    mb = num_pairs * (h * w * (4 * 4 + 1) + 36) / 2**20
+    if mode == "auto":
+        mode = "disk" if mb > memory_limit_mb else "memory"
+    log.info("learning inputs: %.0f MB cached in %s", mb, mode)
+    if mode == "disk":
+        return PairInputCache(folder if folder is not None else tempfile.gettempdir())
+    return PairInputCache()
+
+
 def cache_pair_inputs(vo, sequence, progress: Callable | None = None, directory: str | Path | None = None,
                       batch_size: int = 16) -> PairInputCache:
     """Flow, disparity, depth and edges of every consecutive pair, computed once (frames read lazily
     with read-ahead, `Sequence.frames`). The first pass of the pipeline fills the same cache as it
-    runs the VO (pipeline._run_vo); this is for a front-end without that pass."""
+    runs the VO (StereoVO.measure(keep_inputs=...)); this is for a front-end without that pass."""
     N = len(sequence)
     if N < 2:
         raise IslamError(f"sequence {sequence.name} has {N} frame(s); imperative learning needs at least 2")

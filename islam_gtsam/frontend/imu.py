@@ -22,10 +22,14 @@ from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
 from islam_gtsam.frontend.measurements import INVALID_SIGMA, sanitize_imu  # noqa: F401 (INVALID_SIGMA re-exported)
 from islam_gtsam.frontend.preintegration import Preintegrated, Scheme, preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
-from islam_gtsam.geometry.lie import compose_chain
+from islam_gtsam.geometry.lie import compose_chain, so3_exp
 
 log = logging.getLogger(__name__)
 
+LEVEL_WINDOW_S = 0.5  # accelerometer averaging window that levels the first pose without ground truth
+# IMU samples kept beyond the frame span: the denoiser's warm-up context and the interpolation at
+# the interval ends need a few samples outside [t_first, t_last]
+IMU_MARGIN_S = 0.25
 
 
 @dataclass
@@ -102,6 +106,65 @@ def standstill_duration_s(imu: ImuSamples, t0_ns: int, min_s: float = 0.5, max_s
         total += means[b]
         count += 1
     return float(max(min_s, count * L * dt_s))
+
+
+def gravity_aligned_rotation(imu: ImuSamples, t0_ns: int, gravity_world: np.ndarray,
+                             window_s: float = LEVEL_WINDOW_S) -> np.ndarray:
+    """R_world_body [3, 3] turning the mean specific force of [t0, t0 + window) onto -gravity (yaw 0).
+
+    The body is assumed not to accelerate much over the window (the mean of a hovering or
+    slowly moving body's specific force is -g): the usual static initialization of VIO.
+    """
+    window = imu.between(t0_ns, t0_ns + int(window_s * 1e9))
+    if len(window) == 0:
+        return np.eye(3)
+    f_body = window.accel_m_s2.mean(axis=0)
+    up_world = -np.asarray(gravity_world, dtype=np.float64)
+    a, b = f_body / np.linalg.norm(f_body), up_world / np.linalg.norm(up_world)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:  # parallel or anti-parallel
+        return np.eye(3) if c > 0 else so3_exp(np.pi * _orthogonal_unit(a))
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+def _orthogonal_unit(a: np.ndarray) -> np.ndarray:
+    v = np.cross(a, [1.0, 0.0, 0.0])
+    if np.linalg.norm(v) < 1e-6:
+        v = np.cross(a, [0.0, 1.0, 0.0])
+    return v / np.linalg.norm(v)
+
+
+def first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
+    """(T_world_body0 [4, 4], v_world0 [3] or None) of a run: the ground truth at the first frame; without
+    it the origin, levelled by the accelerometer where there is an IMU (else the identity)."""
+    gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
+    if gt is not None and len(gt) and int(gt.t_ns[0]) == int(sequence.t_ns[0]):
+        v0 = None if gt.v_world is None else np.asarray(gt.v_world[0], dtype=np.float64)
+        return np.asarray(gt.T_world_body[0], dtype=np.float64), v0
+    T0 = np.eye(4)
+    if sequence.imu is not None:
+        # a static initialization: level over the whole standstill the log starts with, not only its
+        # first LEVEL_WINDOW_S (0.5 s of a vibrating drone's accelerometer tilts the start by ~5 mrad)
+        still_s = standstill_duration_s(sequence.imu, int(sequence.t_ns[0]), min_s=LEVEL_WINDOW_S)
+        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world,
+                                              window_s=still_s)
+        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer "
+                 "over the first %.2f s (standstill)", still_s)
+    else:
+        log.info("no ground truth at the first frame: trajectories start at the identity pose")
+    return T0, None
+
+
+def imu_window(sequence, margin_s: float = IMU_MARGIN_S) -> ImuSamples:
+    """The IMU samples around the selected frames (a subset keeps the whole log otherwise); an
+    IslamError when they do not cover every frame."""
+    margin_ns = int(margin_s * 1e9)
+    imu = sequence.imu.between(int(sequence.t_ns[0]) - margin_ns, int(sequence.t_ns[-1]) + margin_ns)
+    if len(imu) < 2 or imu.t_ns[0] > sequence.t_ns[0] or imu.t_ns[-1] < sequence.t_ns[-1]:
+        raise IslamError(f"{sequence.root}: the IMU log does not cover the selected frames "
+                         f"({sequence.t_ns[0]}..{sequence.t_ns[-1]} ns); check the IMU file or data.start_frame")
+    return imu
 
 
 def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -41,9 +41,19 @@ import torch
 
 from islam_gtsam.data.sequence import PinholeCamera, Sequence
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.disparity import DisparityEstimator, disparity_to_depth, downsample_disparity
+from islam_gtsam.frontend.disparity import (
+    DisparityEstimator,
+    disparity_to_depth,
+    downsample_disparity,
+)
 from islam_gtsam.frontend.flow import FlowEstimator, pool_flow, shrink
-from islam_gtsam.frontend.posenet import PoseNet, camera_to_body_motion, intrinsics_layer, invert_motion, motion_matrix
+from islam_gtsam.frontend.posenet import (
+    PoseNet,
+    camera_to_body_motion,
+    intrinsics_layer,
+    invert_motion,
+    motion_matrix,
+)
 from islam_gtsam.frontend.scale import edge_mask, scale_mask, solve_scale
 from islam_gtsam.frontend.torch_lie import so3_log
 
@@ -355,18 +365,30 @@ class StereoVO:
 
     # ------------------------------------------------------------------ whole sequence
     def measure(self, sequence: Sequence, batch_size: int = 16,
-                progress: Callable[[Iterable], Iterable] | None = None) -> VOMeasurements:
+                progress: Callable[[Iterable], Iterable] | None = None, keep_inputs: Any = None,
+                on_frame: Callable[[int], None] | None = None) -> VOMeasurements:
         """VO of every consecutive pair of `sequence`, frames read lazily (one pair in memory
-        plus a batch of 1/4-resolution inputs)."""
+        plus a batch of 1/4-resolution inputs, read ahead in a thread: `Sequence.frames`).
+
+        progress: a tqdm-like wrapper over the pair indices; on_frame(n): called after the n-th frame
+        is read; keep_inputs: an object with .append(PairInputs) (a PairInputCache) that receives
+        every batch's network inputs (imperative learning reuses them).
+        """
         N = len(sequence)
         if N < 2:
             raise IslamError(f"sequence {sequence.name} has {N} frame(s); VO needs at least 2")
         dt_all = np.diff(sequence.t_ns).astype(np.float64) * 1e-9
         self.posenet.eval()
-        frames = ((left, right) for _, left, right in sequence.frames(prefetch=2))
+        frames: Iterator = ((left, right) for _, left, right in sequence.frames(prefetch=2, last_right=False))
         if progress is not None:
             frames = _with_progress(frames, progress, N)
-        chunks = [out for _, _, out in self.iter_batches(frames, dt_all, batch_size)]
+        if on_frame is not None:
+            frames = _counted(frames, on_frame)
+        chunks = []
+        for _, batch, out in self.iter_batches(frames, dt_all, batch_size):
+            chunks.append(out)
+            if keep_inputs is not None:
+                keep_inputs.append(batch)
         out = {f: torch.cat([getattr(c, f) for c in chunks], 0) for f in ("T_body", "valid", "scale", "num_pixels", "rms_px")}
         T_vo = out["T_body"].double().numpy()
         valid = out["valid"].numpy().astype(bool)
@@ -420,6 +442,13 @@ class StereoVO:
         done: Future = Future()
         done.set_result(self._network(batch, dt))
         return k0, batch, done
+
+
+def _counted(items: Iterable, on_item: Callable[[int], None]) -> Iterator:
+    """Yield items, calling on_item(number of items so far) after each."""
+    for n, item in enumerate(items, start=1):
+        yield item
+        on_item(n)
 
 
 def _with_progress(frames: Iterator, progress: Callable[[Iterable], Iterable], n_frames: int) -> Iterator:

@@ -108,9 +108,9 @@ def test_stereo_scale_follows_the_stereo_depth(real_data):
 def _shipped_posenet():
     from islam_gtsam.frontend.posenet import PoseNet
     from islam_gtsam.learning.checkpoint import load_checkpoint
-    from islam_gtsam.pipeline import _shipped_checkpoint
+    from islam_gtsam.learning.checkpoint import shipped_checkpoint
 
-    path = _shipped_checkpoint("posenet")
+    path = shipped_checkpoint("posenet")
     if path is None:
         pytest.skip("no shipped pose-net checkpoint yet (islam_gtsam/checkpoints/posenet.pt; made by "
                     "`islam-gtsam pretrain`): nothing trained to check on real frames")

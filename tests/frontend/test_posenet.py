@@ -237,13 +237,13 @@ def test_shipped_checkpoint_beats_zero_motion_on_fresh_held_out_pairs():
     from islam_gtsam.learning import pretrain_data as pdata
     from islam_gtsam.learning import pretrain_posenet
     from islam_gtsam.learning.checkpoint import load_checkpoint
-    from islam_gtsam.pipeline import _posenet_kwargs, _shipped_checkpoint
+    from islam_gtsam.learning.checkpoint import posenet_kwargs, shipped_checkpoint
 
-    path = _shipped_checkpoint("posenet")
+    path = shipped_checkpoint("posenet")
     if path is None:
         pytest.skip("no shipped islam_gtsam/checkpoints/posenet.pt")
     payload = load_checkpoint(path, "posenet")
-    model = PoseNet(**_posenet_kwargs(payload["model_config"]))
+    model = PoseNet(**posenet_kwargs(payload["model_config"]))
     model.load_state_dict(payload["state_dict"])
     torch.set_num_threads(1)
     rng = np.random.default_rng(777001)  # held out: the shipped model was trained with --seed 0
