@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/backend.py [--quick] [--sizes 50,200,1000,4000] [--loops 50]
         [--sources euroc,kitti] [--pose-graphs/--no-pose-graphs] [--write-docs]
 
-Part 1, synthetic PVGO problems (islam_gtsam.backend.synthetic) built from the REAL EuRoC V1_01
+Part 1, synthetic PVGO problems (islam_gtsam.testing.problems) built from the REAL EuRoC V1_01
 and KITTI 00 ground truth with noisy VO / IMU measurements, each size with and without loop
 edges: final cost L, ATE RMSE against the truth (SE(3) Umeyama alignment, evo), wall time, and for
 iSAM2 the median / max per-update latency. EuRoC V1_01 holds 2895 frames at 20 Hz, so N > 2895
@@ -68,7 +68,7 @@ def run_synthetic(source: str, num_frames: int, num_loops: int, seed: int = 0) -
     """Rows (one per solver) for one synthetic problem."""
     from islam_gtsam.backend import solve
     from islam_gtsam.backend.pypose_backend import dense_problem_size
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.errors import IslamError
 
     rate = 30.0 if (source == "euroc" and num_frames > EUROC_MAX_FRAMES_20HZ) else None
@@ -108,7 +108,7 @@ def run_pose_graph(path: Path, label: str) -> list[dict]:
     """Our BetweenFactorPose3 graph with the Python-driven LM vs gtsam.readG2o + LevenbergMarquardtOptimizer."""
     import gtsam
 
-    from islam_gtsam.backend.g2o import (non_positive_definite_edges, pose_graph_factors, pose_graph_from_gtsam,
+    from islam_gtsam.data.g2o import (non_positive_definite_edges, pose_graph_factors, pose_graph_from_gtsam,
                                          read_g2o_3d)
     from islam_gtsam.backend.solvers import LMParams, levenberg_marquardt
 
@@ -225,7 +225,7 @@ def _write_docs(table: str, command: str) -> Path:
                f"Command: `{command}`  \nDate: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}, "
                f"{platform.processor() or platform.machine()}, torch threads 1, machine shared with other jobs "
                f"(timings noisy).\n\n"
-               "**Problems.** `islam_gtsam.backend.synthetic.make_synthetic_problem`: real ground truth "
+               "**Problems.** `islam_gtsam.testing.problems.make_synthetic_problem`: real ground truth "
                "(EuRoC V1_01 vicon csv at 20 Hz with velocities; KITTI 00 poses at 9.65 Hz with their real "
                "timestamps, body = cam0 turned to x forward / z up, velocities by central differences), true "
                "VO relative poses and IMU deltas (dR, dp, dv from a zero state without gravity) plus seeded "
@@ -245,7 +245,7 @@ def _write_docs(table: str, command: str) -> Path:
                "backend.pypose_max_jacobian_mb (2 GB; estimated as J^T J + 6 dense Jacobians, calibrated at "
                f"N = 400) and stopped after {PYPOSE_TIME_LIMIT_S:g} s.\n\n"
                "**Pose graphs.** Our C_VO/loop factors (BetweenFactorPose3 with each edge's information, read by "
-               "`islam_gtsam.backend.g2o`, g2o [t, r] permuted to gtsam [r, t]) solved by the back-end's "
+               "`islam_gtsam.data.g2o`, g2o [t, r] permuted to gtsam [r, t]) solved by the back-end's "
                "Python-driven LM, against gtsam.readG2o's graph solved by gtsam.LevenbergMarquardtOptimizer; "
                "both from the file's initial poses (gtsam's sphere2500.txt is TORO EDGE3 without vertices: "
                "poses chained along the edges), a 1e-6 prior on the first pose, relative tolerance 1e-8, at "

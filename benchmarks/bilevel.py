@@ -49,7 +49,7 @@ def tiny_frontend(frames: int, seed: int):
     import torch
     from torch import nn
 
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.frontend.torch_lie import so3_exp
     from islam_gtsam.frontend.measurements import Measurements
     from islam_gtsam.learning.measurements import ProblemExtras

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/lm_schedule.py [--frames 4541] [--loops 50] [--small 200] [--repeats 2]
 
-Part 1: a KITTI-00-length synthetic PVGO (islam_gtsam.backend.synthetic, the real KITTI 00 ground
+Part 1: a KITTI-00-length synthetic PVGO (islam_gtsam.testing.problems, the real KITTI 00 ground
 truth with noisy VO / IMU, `kitti` preset weights, init 'vo') solved by the Python-driven LM with
 - the first back-end's schedule (Nielsen's gain ratio, lambda0 1e-5),
 - GTSAM's fixed 10x schedule from lambda0 1e-5 (GTSAM's default) and from 1e-9 (this project's default).
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     from islam_gtsam.backend.batched import PVGOObjective
     from islam_gtsam.backend.graph import imu_constants
     from islam_gtsam.backend.solvers import LMParams, levenberg_marquardt
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import load_config
 
     synth = make_synthetic_problem("kitti", args.frames, num_loops=args.loops, seed=0)

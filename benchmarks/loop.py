@@ -33,7 +33,7 @@ from islam_gtsam.config import BackendConfig, LoopConfig
 from islam_gtsam.geometry.lie import invert_se3, se3_exp
 from islam_gtsam.loop import detect_loops
 from islam_gtsam.loop.detector import LoopStats, extract_features, retrieve
-from islam_gtsam.loop.synthetic import RevisitSequence, revisit_sequence, rotation_error_deg
+from islam_gtsam.testing.revisit import RevisitSequence, revisit_sequence, rotation_error_deg
 from islam_gtsam.loop.verify import verify_pair
 from islam_gtsam.loop.vocabulary import train_vocabulary
 
@@ -116,7 +116,7 @@ def real_pair_rows(cfg: LoopConfig) -> list[dict]:
 def ate_rows(rs: RevisitSequence, edges, drift_deg: float = 1.0) -> list[dict]:
     """PVGO on the synthetic truth with a drifting VO, without and with the detected loop edges."""
     from islam_gtsam.backend import solve
-    from islam_gtsam.backend.synthetic import SyntheticNoise, make_problem_from_groundtruth
+    from islam_gtsam.testing.problems import SyntheticNoise, make_problem_from_groundtruth
     from islam_gtsam.data.sequence import GroundTruth
     from islam_gtsam.evaluation.metrics import ate
 
@@ -200,10 +200,10 @@ def runs_table(run_dirs: list[str]) -> None:
 
 
 def gnc_table(source: str, frames: int, loops: int, outliers: float, seed: int = 0) -> None:
-    """Loop edges with a share replaced by wrong poses (backend.synthetic on real ground truth): ATE
+    """Loop edges with a share replaced by wrong poses (testing.problems on real ground truth): ATE
     against the truth and against the oracle (only the correct edges), time, edges switched off."""
     from islam_gtsam.backend.solvers import solve
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     sp = make_synthetic_problem(source, frames, num_loops=loops, loop_outlier_fraction=outliers, seed=seed)
     cfg = BackendConfig(use_covariances=True)
@@ -214,7 +214,7 @@ def gnc_table(source: str, frames: int, loops: int, outliers: float, seed: int =
         return float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - sp.T_world_body[:, :3, 3]) ** 2, axis=1))))
 
     print(f"{source}: {frames} frames, {len(sp.problem.loops)} loop edges, {len(bad)} wrong (random poses); "
-          f"VO/IMU noise of backend.synthetic; covariances; batch LM")
+          f"VO/IMU noise of testing.problems; covariances; batch LM")
     print("| loop handling | ATE m | ATE vs oracle m | wrong switched off | right switched off | rounds | solve s |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     t0 = time.perf_counter()

@@ -21,7 +21,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from islam_gtsam.backend import solve
-    from islam_gtsam.backend.synthetic import (
+    from islam_gtsam.testing.problems import (
         SyntheticNoise,
         make_problem_from_groundtruth,
     )
@@ -30,7 +30,7 @@ def main() -> None:
     from islam_gtsam.evaluation.metrics import ate
     from islam_gtsam.geometry.lie import se3_exp
     from islam_gtsam.loop import detect_loops
-    from islam_gtsam.loop.synthetic import revisit_sequence, rotation_error_deg
+    from islam_gtsam.testing.revisit import revisit_sequence, rotation_error_deg
     from tests.loop.test_detect_synthetic import CFG, GAP
 
     rs = revisit_sequence(laps=1.45, period_s=8.0, rate_hz=4.0)

@@ -55,7 +55,7 @@ def config_cmd(
     typer.echo(to_yaml(load_config(config, parse_overrides(set_))), nl=False)
 
 
-# ---- subcommands of later issues are added below, each a thin wrapper ----
+# ---- the other subcommands, each a thin wrapper over one library call ----
 
 
 @app.command("pretrain-weight-head")
@@ -140,41 +140,6 @@ def pretrain_cmd(
             typer.echo(f"{part}: {out / ('posenet.pt' if part == 'posenet' else 'imu_denoiser.pt')} "
                        f"({report[part]['wall_s']:.0f} s)")
     typer.echo(f"report: {out / 'pretrain_report.json'} (total {report['wall_s']:.0f} s)")
-
-
-@app.command("compare-backends")
-def compare_backends_cmd(
-    sizes: str = typer.Option("50,200", "--sizes", help="Comma-separated frame counts N of the synthetic PVGOs."),
-    loops: int = typer.Option(50, "--loops", help="Loop edges of the 'with loops' rows (0 = none)."),
-    source: str = typer.Option("euroc", "--source", help="Ground truth the problems are built from: euroc | kitti."),
-    pose_graphs: bool = typer.Option(False, "--pose-graphs/--no-pose-graphs", help="Also the real 3D pose graphs (minutes)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the measurement noise and loop sampling."),
-) -> None:
-    """GTSAM lm / isam2 / window vs PyPose LM on synthetic PVGOs from real ground truth: one table."""
-    import importlib.util
-
-    from islam_gtsam.paths import repo_root
-
-    try:
-        sizes_n = tuple(int(x) for x in sizes.split(","))
-    except ValueError:
-        raise IslamError(f"--sizes expects comma-separated integers such as 50,200, got '{sizes}'") from None
-    if any(n < 2 for n in sizes_n) or loops < 0:
-        raise IslamError("--sizes must be >= 2 frames each and --loops >= 0")
-    if source not in ("euroc", "kitti"):
-        raise IslamError(f"--source must be euroc or kitti, got '{source}'")
-    script = repo_root() / "benchmarks" / "backend.py"
-    if not script.is_file():
-        raise IslamError(f"{script} is missing; compare-backends runs from a source checkout")
-    spec = importlib.util.spec_from_file_location("islam_benchmarks_backend", script)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)  # type: ignore[union-attr]
-    import torch
-
-    torch.set_num_threads(1)
-    table, _ = bench.compare_backends(sizes_n, loops, (source,), pose_graphs=pose_graphs, seed=seed,
-                                      progress=lambda msg: typer.echo(f"... {msg}", err=True))
-    typer.echo(table)
 
 
 @app.command("factor-costs")

@@ -1,7 +1,7 @@
 """Typed, frozen run configuration.
 
 Resolution order: dataclass defaults < YAML preset in `configs/` (or a YAML file) < CLI flags.
-Every field carries its help text in `metadata["help"]` (shown by `islam-gtsam config --help-fields`).
+Every field carries its help text in `metadata["help"]` (shown by `islam-gtsam config --fields`).
 An unknown or mistyped key is an `IslamError` naming the key and the file it came from.
 The resolved config is written into every run's output folder (`config.yaml`).
 """
@@ -338,7 +338,11 @@ PRESETS = ("euroc", "kitti", "tartanair", "synthetic", "smoke")
 
 
 def presets_dir() -> Path:
-    """The folder of the YAML presets."""
+    """The folder of the YAML presets: the package's configs/ (package data; in a checkout a link to the
+    top-level configs/), else the checkout's configs/ (a source tree whose link was not kept)."""
+    packaged = Path(__file__).resolve().parent / "configs"
+    if (packaged / "smoke.yaml").is_file():
+        return packaged
     return repo_root() / "configs"
 
 

@@ -51,7 +51,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from islam_gtsam.backend import graph, solve
+from islam_gtsam.backend import graph, solvers
 from islam_gtsam.config import Config, write_config
 from islam_gtsam.data.detect import default_preset, open_sequence
 from islam_gtsam.errors import IslamError
@@ -499,7 +499,8 @@ def imu_dead_reckoning(problem, cfg: Config) -> np.ndarray:
 
 def _solve(problem, cfg: Config, notes: list[str]):
     """Every solve of a run goes through here (benchmarks/imu_bias.py and fusion_capture.py wrap it)."""
-    result = solve(problem, cfg.backend, loop_cfg=cfg.loop if cfg.loop.enabled else None)
+    # through the module attribute, so a test that wraps backend.solvers.solve sees every solve of a run
+    result = solvers.solve(problem, cfg.backend, loop_cfg=cfg.loop if cfg.loop.enabled else None)
     if not result.converged:
         notes.append(f"back-end ({result.solver}) stopped without converging after {result.iterations} iterations "
                      f"({result.info.get('reason', 'no reason given')})")

@@ -1,4 +1,4 @@
-"""The pipeline's loop stage on a rendered sequence that revisits its start (islam_gtsam.loop.synthetic).
+"""The pipeline's loop stage on a rendered sequence that revisits its start (islam_gtsam.testing.revisit).
 
 Two runs of the same render, with and without `loop.enabled`: the verified edges land in loops.json,
 match the true relative poses, reach the graph, and the PVGO with them is closer to the truth.
@@ -27,7 +27,7 @@ def circle(tmp_path_factory):
     import torch
 
     from islam_gtsam.data.trajectory_io import write_tum
-    from islam_gtsam.loop.synthetic import circle_trajectory
+    from islam_gtsam.testing.revisit import circle_trajectory
     from islam_gtsam.sim.profiles import camera_preset
     from islam_gtsam.sim.synth import synthesize
 
@@ -52,7 +52,7 @@ def runs(circle, tmp_path_factory):
 def test_loop_edges_are_written_and_match_the_truth(runs, circle):
     from islam_gtsam.data.detect import open_sequence
     from islam_gtsam.geometry.lie import invert_se3
-    from islam_gtsam.loop.synthetic import rotation_error_deg
+    from islam_gtsam.testing.revisit import rotation_error_deg
 
     result = runs[True]
     payload = json.loads((result.out_dir / LOOPS_FILE).read_text())

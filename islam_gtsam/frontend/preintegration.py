@@ -8,10 +8,10 @@ IMU samples are cut into segments at the camera timestamps, laid out as a padded
 and one vectorized step per segment column is taken, so the cost is S small batched steps.
 
 Two integration schemes (`scheme`):
-- 'euler': each segment holds the last sample at or before its start (zero-order hold) and
+- 'euler' (default, as frontend.preintegration_scheme): each segment holds the last sample at or before its start (zero-order hold) and
   takes one Euler step: p += v dt + 1/2 R a dt^2, v += R a dt, R <- R Exp(w dt). This is exactly
   gtsam's PreintegratedImuMeasurements.integrateMeasurement(a, w, dt) on the same segments.
-- 'midpoint' (default): the measurements are linearly interpolated to both ends of each segment
+- 'midpoint': the measurements are linearly interpolated to both ends of each segment
   and averaged (w_mid for the rotation, the mean of the two rotated accelerations for v, p), as
   VINS-Mono does. It is second-order accurate in dt, where the Euler step is first order.
 
@@ -162,7 +162,7 @@ def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: tor
                  bias_acc: torch.Tensor | np.ndarray | None = None,
                  gyro_psd: torch.Tensor | np.ndarray | float | None = None,
                  acc_psd: torch.Tensor | np.ndarray | float | None = None,
-                 scheme: Scheme = "midpoint", max_gap_s: float = 0.05,
+                 scheme: Scheme = "euler", max_gap_s: float = 0.05,
                  integration_var: float = 0.0) -> Preintegrated:
     """Preintegrate the IMU over every camera interval from a zero state.
 
@@ -174,7 +174,8 @@ def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: tor
         bias_gyro, bias_acc: [3] or [M, 3] biases subtracted from the measurements.
         gyro_psd, acc_psd: scalar, [3] or [M, 3] white-noise PSDs ((rad/s)^2/Hz, (m/s^2)^2/Hz,
             i.e. density^2) per sample; None = no covariance.
-        scheme: 'midpoint' (default) or 'euler' (identical to gtsam's integration).
+        scheme: 'euler' (default, as frontend.preintegration_scheme and ImuFrontend; identical to gtsam's
+            integration) or 'midpoint'.
         integration_var: gtsam's integrationCovariance (m^2/s), added as var * dt to the dp block.
     Returns:
         Preintegrated with K intervals.

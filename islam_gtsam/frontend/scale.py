@@ -1,19 +1,19 @@
-"""Closed-form stereo scale of the unit VO translation (paper section III-B, eqs. 4-9), batched.
+"""Closed-form stereo scale of the unit VO translation (paper section III-B, eqs. 3-9), batched.
 
 The pose network gives the rotation R and unit translation tau that map points of camera
 k into camera k+1 (X_k+1 = R X_k + s tau, i.e. T_cam0k+1_cam0k; the network itself predicts the
 camera motion T_cam0k_cam0k+1, whose inverse this is: see vo.py). With pixel p = [u, v, 1] of
 frame k, its depth d (from stereo) and the optical flow F to frame k+1:
 
-    alpha = K tau,  beta = d K R K^-1 p                                     (eq. 6)
-    E(s) = pi(beta + s alpha) - (p + F)                                      (eq. 5)
-    algebraic rows:  (alpha3 u' - alpha1) s = beta1 - beta3 u',  u' = u + F_x  (eq. 7)
-    s* = (G^T G)^-1 G^T eta = sum(G eta) / sum(G^2) over kept pixels          (eqs. 8-9)
+    alpha = K tau,  beta = d K R K^-1 p                                     (eq. 5)
+    E(s) = pi(beta + s alpha) - (p + F)                                      (eq. 4)
+    algebraic rows:  (alpha3 u' - alpha1) s = beta1 - beta3 u',  u' = u + F_x  (eq. 6)
+    s* = (G^T G)^-1 G^T eta = sum(G eta) / sum(G^2) over kept pixels          (eqs. 7-9)
 
-Eq. 7 multiplies the reprojection error of eq. 5 by the projected depth z = beta3 + s alpha3,
+Eq. 6 multiplies the reprojection error of eq. 4 by the projected depth z = beta3 + s alpha3,
 so eq. 9 minimizes an algebraic error; it equals the reprojection minimizer when the data are
 consistent and is close otherwise. `refine_iterations` > 0 continues from s* with Gauss-Newton
-steps on eq. 5 itself (optionally under a robust kernel, iteratively re-weighted), converging to
+steps on eq. 4 itself (optionally under a robust kernel, iteratively re-weighted), converging to
 the minimizer of the (robust) reprojection error; the default 0 is the paper's closed form. Everything stays differentiable in R, tau, flow, depth.
 
 Pixels are kept where `mask` is True (Canny edges with a disparity above a threshold, built by
@@ -39,7 +39,7 @@ RobustKernel = Literal["none", "huber", "cauchy"]
 @dataclass
 class ScaleResult:
     """s: [B] scale (fallback where invalid); valid: [B] bool; num_pixels: [B] kept pixels;
-    rms_px: [B] RMS reprojection error (eq. 5) at s over the kept pixels (0 where invalid)."""
+    rms_px: [B] RMS reprojection error (eq. 4) at s over the kept pixels (0 where invalid)."""
 
     s: torch.Tensor
     valid: torch.Tensor
@@ -68,7 +68,7 @@ def _check_inputs(flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K
 
 
 def _rows(flow, depth, K, R, tau):
-    """G and eta of eq. 8 for every pixel: (G, eta) each [B, 2, h*w], and the pieces of eq. 5."""
+    """G and eta of eq. 8 for every pixel: (G, eta) each [B, 2, h*w], and the pieces of eq. 4."""
     B, _, h, w = flow.shape
     u, v = pixel_grid(h, w, flow.dtype, flow.device)
     p = torch.stack([u.flatten(), v.flatten(), torch.ones_like(u.flatten())], 0)  # [3, N]
@@ -126,7 +126,7 @@ def solve_scale(flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K: 
 
 
 def _gauss_newton_step(s, alpha, beta, target, keep, robust: str, c: float) -> torch.Tensor:
-    """One robust Gauss-Newton step on the reprojection error of eq. 5 in the scalar s.
+    """One robust Gauss-Newton step on the reprojection error of eq. 4 in the scalar s.
 
     e(s) = (beta_12 + s alpha_12) / z - (p + F), z = beta3 + s alpha3, de/ds = (alpha_12 - pi alpha3) / z.
     The robust kernel enters as iteratively re-weighted least squares: w = rho'(|e|) / |e| of the
@@ -165,7 +165,7 @@ def _weighted_solution(G: torch.Tensor, eta: torch.Tensor, weight: torch.Tensor)
 
 
 def _reprojection_rms(s, alpha, beta, target, keep, valid) -> torch.Tensor:
-    """RMS of eq. 5 (px) at s over kept pixels with a positive projected depth."""
+    """RMS of eq. 4 (px) at s over kept pixels with a positive projected depth."""
     with torch.no_grad():
         proj = beta + s[:, None, None] * alpha[..., None]  # [B, 3, N]
         z = proj[:, 2:3]
@@ -177,7 +177,7 @@ def _reprojection_rms(s, alpha, beta, target, keep, valid) -> torch.Tensor:
 
 def reprojection_error(s: torch.Tensor, flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
                        K: torch.Tensor, R: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-    """The objective of eq. 4: sum of squared reprojection errors (eq. 5) per pair, [B] for s [B]."""
+    """The objective of eq. 3: sum of squared reprojection errors (eq. 4) per pair, [B] for s [B]."""
     _check_inputs(flow, depth, mask, K, R, tau)
     B = flow.shape[0]
     keep = (mask.bool() & torch.isfinite(depth) & (depth > 0)).reshape(B, 1, -1).to(flow.dtype)

@@ -11,7 +11,7 @@ Per frame pair k, k+1 of a rectified stereo sequence:
 3. The pose network sees the 1/4 flow and the intrinsics layer, and predicts the camera
    motion T_cam0k_cam0k+1 as (omega, unit t).
 4. The scale corrector fits s* with (R, tau) of the inverse motion T_cam0k+1_cam0k (the map of
-   points of camera k into camera k+1, eq. 5), over edge pixels with disparity >= the threshold.
+   points of camera k into camera k+1, eq. 4), over edge pixels with disparity >= the threshold.
 5. T_cam0k_cam0k+1 = (R, s* t) is conjugated into the body frame with T_body_cam0.
 
 Numbers are checked before they leave: finite, translation below `max_speed_m_s` * dt, rotation
@@ -340,7 +340,7 @@ class StereoVO:
     def _scaled_motion(self, inputs: PairInputs, omega: torch.Tensor, t_unit: torch.Tensor,
                        dt_s: torch.Tensor | None) -> VOOutput:
         T_unit = motion_matrix(omega, t_unit)  # T_cam0k_cam0k+1 with |t| = 1
-        T_inv = invert_motion(T_unit)  # T_cam0k+1_cam0k: X_k+1 = R X_k + tau (eq. 5)
+        T_inv = invert_motion(T_unit)  # T_cam0k+1_cam0k: X_k+1 = R X_k + tau (eq. 4)
         # the threshold is in working pixels; the disparity here is at 1/factor of that
         mask = scale_mask(inputs.edges, inputs.disparity, self.min_disparity_px / self.factor)
         res = solve_scale(inputs.flow, inputs.depth, mask, inputs.K, T_inv[:, :3, :3], T_inv[:, :3, 3],

@@ -38,7 +38,7 @@ SOLVERS = {"lm": BackendConfig(**W), "isam2": BackendConfig(solver="isam2", **W)
 
 @pytest.fixture(scope="module")
 def synth():
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.paths import data_root
 
     if not (data_root() / "euroc/groundtruth/V1_01_easy.csv").is_file():

@@ -6,7 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from islam_gtsam.backend.g2o import information_g2o_to_gtsam, pose_graph_factors, read_g2o_3d
+from islam_gtsam.data.g2o import information_g2o_to_gtsam, pose_graph_factors, read_g2o_3d
 from islam_gtsam.errors import IslamError
 
 
@@ -72,7 +72,7 @@ def test_malformed_files_are_islam_errors(tmp_path, text, match):
 
 def test_toro_file_through_gtsam_chains_initial_poses():
     """gtsam's sphere2500.txt (TORO EDGE3, no vertices): poses chained from the edges."""
-    from islam_gtsam.backend.g2o import pose_graph_from_gtsam
+    from islam_gtsam.data.g2o import pose_graph_from_gtsam
 
     path = gtsam.findExampleDataFile("sphere2500.txt")
     ref_graph, ref_values = gtsam.readG2o(path, True)

@@ -20,7 +20,7 @@ KITTI_WEIGHTS = dict(w_vo=1.0, w_dv=0.1, w_imu_rot=10.0, w_tv=0.1)  # DESIGN.md 
 
 
 def kitti_problem(frames: int, loops: int, seed: int = 0):
-    from islam_gtsam.backend.synthetic import make_synthetic_problem  # the benchmark generator
+    from islam_gtsam.testing.problems import make_synthetic_problem  # the benchmark generator
 
     return make_synthetic_problem("kitti", frames, num_loops=loops, seed=seed)
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from islam_gtsam.backend import pypose_backend as PB
-from islam_gtsam.backend.synthetic import SyntheticNoise, make_synthetic_problem
+from islam_gtsam.testing.problems import SyntheticNoise, make_synthetic_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry import convert

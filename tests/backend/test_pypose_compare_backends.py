@@ -1,21 +1,24 @@
-"""`islam-gtsam compare-backends`: one table, GTSAM solvers and PyPose side by side."""
+"""benchmarks/backend.py: one table, GTSAM solvers and PyPose side by side (a script, not a CLI command:
+the product does not run benchmarks/)."""
 
 from __future__ import annotations
 
 import re
+import sys
+from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
-from islam_gtsam.cli import app
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import backend as backend_benchmark  # noqa: E402
 
 
 @pytest.mark.slow
-def test_compare_backends_prints_one_table_with_matching_costs(real_data):
+def test_compare_backends_prints_one_table_with_matching_costs(real_data, capsys):
     real_data("euroc/groundtruth/V1_01_easy.csv")
-    result = CliRunner().invoke(app, ["compare-backends", "--sizes", "12", "--loops", "2", "--source", "euroc"])
-    assert result.exit_code == 0, result.output
-    rows = [line for line in result.stdout.splitlines() if line.startswith("| euroc N=12")]  # progress: stderr
+    assert backend_benchmark.main(["--sizes", "12", "--loops", "2", "--sources", "euroc", "--no-pose-graphs"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| euroc N=12")]  # progress: stderr
     assert len(rows) == 8  # 4 solvers, without and with loops (12 frames have no revisit: 0 loops)
     costs = {}
     for line in rows[:4]:
@@ -26,18 +29,6 @@ def test_compare_backends_prints_one_table_with_matching_costs(real_data):
     assert costs["pypose-lm"] == pytest.approx(costs["lm"], rel=1e-5)  # the table prints 6 digits
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--sizes", "a,b"], "comma-separated integers"),
-    (["--sizes", "1"], ">= 2 frames"),
-    (["--source", "tum"], "euroc or kitti"),
-    (["--loops", "-1"], "--loops >= 0"),
-])
-def test_compare_backends_rejects_bad_options(capsys, args, message):
-    """One 'error:' line and exit code 1 through the console entry point, no traceback."""
-    from islam_gtsam.cli import main
-
-    with pytest.raises(SystemExit) as exc:
-        main(["compare-backends", *args])
-    assert exc.value.code == 1
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and message in err and "Traceback" not in err
+def test_the_cli_runs_no_benchmark_script():
+    cli = (Path(__file__).resolve().parents[2] / "islam_gtsam" / "cli.py").read_text()
+    assert "benchmarks" not in cli and "spec_from_file_location" not in cli

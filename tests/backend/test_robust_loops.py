@@ -1,6 +1,6 @@
 """Loop edges the back-end switches off (backend/robust.py): GNC-TLS and DCS against an oracle.
 
-The PVGO is built on the real EuRoC V1_01 ground truth (backend.synthetic) with a share of its
+The PVGO is built on the real EuRoC V1_01 ground truth (testing.problems) with a share of its
 loop edges replaced by wrong relative poses; the oracle is the same problem solved with only the
 correct loop edges.
 """
@@ -40,7 +40,7 @@ def test_tls_weights_are_the_gnc_closed_form():
 
 @pytest.fixture(scope="module")
 def outlier_problem():
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     return make_synthetic_problem("euroc", 250, num_loops=24, loop_outlier_fraction=0.25, seed=5)
 

@@ -34,7 +34,7 @@ needs_v1_01 = pytest.mark.skipif(not V1_01.is_file(), reason=f"shared ground tru
 
 def hover_problem(seconds: float, num_loops: int, loop_sigma: float, seed: int = 0):
     """(problem, truth T [N, 4, 4], v [N, 3]): a hover from V1_01's ground truth, short loops, unknown v0."""
-    from islam_gtsam.backend.synthetic import (
+    from islam_gtsam.testing.problems import (
         SyntheticNoise,
         load_source_groundtruth,
         make_problem_from_groundtruth,
@@ -189,7 +189,7 @@ def test_vo_initialization_holds_on_a_long_sequence_with_a_biased_imu():
     hundreds of metres and LM does not recover from it (measured: 50 iterations, cost 3.8e4, ATE
     694 m); VO chaining stays within VO's own drift and LM converges from it to the minimum that LM
     started at the truth finds."""
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     synth = make_synthetic_problem("euroc", 1200, seed=2)
     problem = biased_imu(synth.problem, np.array([0.1, -0.1, 0.1]), np.array([0.005, -0.005, 0.005]))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from islam_gtsam.backend.synthetic import (SyntheticNoise, make_synthetic_problem, true_measurements,
+from islam_gtsam.testing.problems import (SyntheticNoise, make_synthetic_problem, true_measurements,
                                            without_loops)
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, se3_log, so3_log

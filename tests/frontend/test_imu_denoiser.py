@@ -111,12 +111,12 @@ def test_the_learned_offset_shifts_every_correction_and_trains_even_in_a_fresh_m
     t_ns, gyro, acc = _log(M=205)
     g, a, _ = denoise_sequence(model, gyro.double(), acc.double(), window=64, context=8)
     t_cam = t_ns[::20]
-    ours = preintegrate(t_ns, g, a, t_cam)
-    ref = preintegrate(t_ns, gyro.double(), acc.double(), t_cam, bias_gyro=b[:3], bias_acc=b[3:])
+    ours = preintegrate(t_ns, g, a, t_cam, scheme="midpoint")
+    ref = preintegrate(t_ns, gyro.double(), acc.double(), t_cam, bias_gyro=b[:3], bias_acc=b[3:], scheme="midpoint")
     assert torch.allclose(ours.dR, ref.dR, atol=1e-12) and torch.allclose(ours.dv, ref.dv, atol=1e-12)
     fresh = ImuDenoiser().double()
     g, a, _ = denoise_sequence(fresh, gyro.double(), acc.double(), window=64, context=8)
-    preintegrate(t_ns, g, a, t_cam).dv.sum().backward()
+    preintegrate(t_ns, g, a, t_cam, scheme="midpoint").dv.sum().backward()
     assert fresh.bias_offset.grad is not None and fresh.bias_offset.grad[3:].abs().sum() > 0
 
 
@@ -237,21 +237,21 @@ def test_gradients_reach_every_denoiser_parameter_from_the_deltas():
     for name, loss_fn in targets.items():
         model.zero_grad()
         g, a, var = denoise_sequence(model, gyro.double(), acc.double(), window=100, context=10)
-        out = preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:])
+        out = preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:], scheme="midpoint")
         loss_fn(out).backward()
         last = model.rest_head[-1]
         assert last.weight.grad is not None and last.weight.grad.abs().sum() > 0, name
     # the covariance path reaches the variance head
     model.zero_grad()
     g, a, var = denoise_sequence(model, gyro.double(), acc.double(), window=100, context=10)
-    preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:]).cov.diagonal(dim1=1, dim2=2).sum().backward()
+    preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:], scheme="midpoint").cov.diagonal(dim1=1, dim2=2).sum().backward()
     assert model.variance_head[-1].weight.grad.abs().sum() > 0
     # after one optimizer step (variance head no longer zero) every parameter gets a gradient
     opt = torch.optim.SGD(model.parameters(), lr=1e-2)
     opt.step()
     model.zero_grad()
     g, a, var = denoise_sequence(model, gyro.double(), acc.double(), window=100, context=10)
-    out = preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:])
+    out = preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:], scheme="midpoint")
     (out.dR.sum() + out.dp.sum() + out.dv.sum() + out.cov.diagonal(dim1=1, dim2=2).sum()).backward()
     for pname, p in model.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, pname

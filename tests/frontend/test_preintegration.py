@@ -182,7 +182,7 @@ def test_segments_tile_every_interval_exactly():
 def test_uncovered_and_gappy_intervals_are_flagged():
     t_imu = np.concatenate([np.arange(0, 500, 5), np.arange(700, 1000, 5)]).astype(np.int64) * 1_000_000
     t_cam = np.array([10, 100, 400, 800, 1200], dtype=np.int64) * 1_000_000
-    out = preintegrate(t_imu, torch.zeros(len(t_imu), 3), torch.zeros(len(t_imu), 3), t_cam)
+    out = preintegrate(t_imu, torch.zeros(len(t_imu), 3), torch.zeros(len(t_imu), 3), t_cam, scheme="midpoint")
     # [400, 800] ms spans the 500-700 ms gap; [800, 1200] ms runs past the log's end
     assert out.valid.tolist() == [True, True, False, False]
     assert torch.isfinite(out.dp).all()
@@ -235,11 +235,11 @@ def test_covariance_matches_monte_carlo_in_frame_k():
     acc = np.tile([2.0, 1.0, 9.81], (len(t_imu), 1))
     var_g, var_a = 1e-3, 1e-2  # per-sample variances; as PSDs: variance * sample period (5 ms)
     nominal = preintegrate(t_imu[: S + 1], torch.tensor(gyro[: S + 1]), torch.tensor(acc[: S + 1]), t_cam[:2],
-                           gyro_psd=var_g * 5e-3, acc_psd=var_a * 5e-3)
+                           gyro_psd=var_g * 5e-3, acc_psd=var_a * 5e-3, scheme="midpoint")
     C = nominal.cov[0].numpy()
     g = gyro + rng.normal(0, np.sqrt(var_g), gyro.shape)
     a = acc + rng.normal(0, np.sqrt(var_a), acc.shape)
-    o = preintegrate(t_imu, torch.tensor(g), torch.tensor(a), t_cam)
+    o = preintegrate(t_imu, torch.tensor(g), torch.tensor(a), t_cam, scheme="midpoint")
     phi = so3_log(nominal.dR[0].numpy().T @ o.dR.numpy())
     samples = np.concatenate([phi, (o.dp - nominal.dp).numpy(), (o.dv - nominal.dv).numpy()], 1)
     C_mc = np.cov(samples.T)

@@ -86,7 +86,7 @@ def miscalibrated_frontend(problem) -> StandInFrontend:
 def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient: str = "one_step",
                  backend: dict | None = None, **learning):
     """A seeded ImperativeTrainer on a 25-frame synthetic EuRoC problem (identical in every process)."""
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import BackendConfig, LearningConfig
     from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import GroundTruthPoses, ImperativeTrainer

@@ -13,7 +13,7 @@ import torch
 
 from islam_gtsam.backend import build_graph, solve
 from islam_gtsam.backend.graph import insert_states
-from islam_gtsam.backend.synthetic import make_synthetic_problem
+from islam_gtsam.testing.problems import make_synthetic_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem, zero_tangents
 from islam_gtsam.learning.one_step import gtsam_measurement_gradients, one_step_backward, one_step_objective

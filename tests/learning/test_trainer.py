@@ -119,7 +119,7 @@ def test_bad_learning_settings_are_islam_errors():
         def modules(self):
             return {"vo": self.vo}
 
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     pb = make_synthetic_problem("euroc", 5, seed=0).problem
     with pytest.raises(IslamError, match="trains no network"):

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from islam_gtsam.backend import solve
-from islam_gtsam.backend.synthetic import make_synthetic_problem
+from islam_gtsam.testing.problems import make_synthetic_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.one_step import one_step_backward

@@ -119,7 +119,7 @@ def test_temporal_check_rejects_an_alias_seen_by_a_single_neighbour_query():
 
 # ------------------------------------------------------------------ KITTI 00's first revisit
 def _kitti00(real_data):
-    from islam_gtsam.backend.synthetic import read_kitti_groundtruth
+    from islam_gtsam.testing.problems import read_kitti_groundtruth
 
     root = real_data("kitti/poses")
     return read_kitti_groundtruth(root / "00.txt", root / "00_times.txt").T_world_body

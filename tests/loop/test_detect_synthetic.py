@@ -1,6 +1,6 @@
 """Loop detection on a rendered sequence that revisits its start, and the PVGO it corrects.
 
-The sequence (islam_gtsam.loop.synthetic) flies 1.45 laps of a shrinking circle in a simulated
+The sequence (islam_gtsam.testing.revisit) flies 1.45 laps of a shrinking circle in a simulated
 room at 4 Hz (47 frames, 32 per lap). Measured with the settings below (main's numba renderer):
 16 edges, every one between overlapping views (precision 1.0); median pose error 0.11 deg /
 0.6 cm, the worst 0.31 deg / 1.7 cm; all 16 queries that have a revisit within 0.5 m and 25 deg
@@ -20,7 +20,7 @@ import pytest
 
 from islam_gtsam.config import BackendConfig, LoopConfig
 from islam_gtsam.loop import detect_loops
-from islam_gtsam.loop.synthetic import rotation_error_deg
+from islam_gtsam.testing.revisit import rotation_error_deg
 
 pytestmark = pytest.mark.slow
 
@@ -33,7 +33,7 @@ def detection():
     import torch
 
     torch.set_num_threads(1)
-    from islam_gtsam.loop.synthetic import revisit_sequence
+    from islam_gtsam.testing.revisit import revisit_sequence
 
     rs = revisit_sequence(laps=1.45, period_s=8.0, rate_hz=4.0)
     return rs, detect_loops(rs.sequence, CFG)
@@ -86,7 +86,7 @@ def test_no_edge_between_frames_closer_than_the_gap(detection):
 
 def test_loop_edges_reduce_the_pvgo_drift(detection):
     from islam_gtsam.backend import solve
-    from islam_gtsam.backend.synthetic import SyntheticNoise, make_problem_from_groundtruth
+    from islam_gtsam.testing.problems import SyntheticNoise, make_problem_from_groundtruth
     from islam_gtsam.data.sequence import GroundTruth
     from islam_gtsam.evaluation.metrics import ate
     from islam_gtsam.geometry.lie import se3_exp

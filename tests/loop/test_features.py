@@ -24,7 +24,7 @@ def test_hamming_rows_matches_bit_counting(rng):
 
 @pytest.fixture(scope="module")
 def rendered_frame():
-    from islam_gtsam.loop.synthetic import revisit_sequence
+    from islam_gtsam.testing.revisit import revisit_sequence
     from islam_gtsam.sim.synth import render_frame
 
     rs = revisit_sequence(laps=0.2)

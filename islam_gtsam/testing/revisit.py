@@ -22,7 +22,10 @@ import numpy as np
 
 from islam_gtsam.config import SimConfig
 from islam_gtsam.data.sequence import GroundTruth, Sequence
+from islam_gtsam.data.trajectory_io import write_tum
 from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_log
+from islam_gtsam.sim.profiles import body_rotations, camera_preset
+from islam_gtsam.sim.synth import make_plan, render_frame
 
 
 @dataclass
@@ -55,8 +58,6 @@ class RevisitSequence:
 def circle_trajectory(laps: float, period_s: float, T_body_cam0: np.ndarray, rate_hz: float = 100.0
                       ) -> tuple[np.ndarray, np.ndarray]:
     """(t_s [K], T_world_body [K, 4, 4]) of the shrinking, wobbling circle (module docstring)."""
-    from islam_gtsam.sim.profiles import body_rotations
-
     t = np.arange(0.0, (laps + 0.3) * period_s + 2.0, 1.0 / rate_hz)
     angle = 2 * np.pi * t / period_s
     radius = 1.6 - 0.15 * t / period_s
@@ -70,10 +71,6 @@ def circle_trajectory(laps: float, period_s: float, T_body_cam0: np.ndarray, rat
 def revisit_sequence(laps: float = 1.6, period_s: float = 8.0, rate_hz: float = 4.0, width_px: int = 376,
                      height_px: int = 240, seed: int = 0) -> RevisitSequence:
     """Plan (not yet render) a revisiting room flight; frames render on first read."""
-    from islam_gtsam.data.trajectory_io import write_tum
-    from islam_gtsam.sim.profiles import camera_preset
-    from islam_gtsam.sim.synth import make_plan, render_frame
-
     preset = camera_preset("euroc")
     t_s, T = circle_trajectory(laps, period_s, preset.T_body_cam0)
     t0_ns = 1_000_000_000_000
@@ -94,7 +91,7 @@ def revisit_sequence(laps: float = 1.6, period_s: float = 8.0, rate_hz: float = 
         name=f"loop-circle-{laps:g}laps", format="euroc", root="", t_ns=plan.frame_t_ns.copy(),
         camera=plan.camera, baseline_m=plan.baseline_m, T_body_cam0=plan.T_body_cam0, load_stereo=load,
         imu=plan.imu, groundtruth=GroundTruth(plan.frame_t_ns.copy(), samples.T_world_body, samples.v_world),
-        metadata={"source": "islam_gtsam.loop.synthetic", "laps": laps, "period_s": period_s})
+        metadata={"source": "islam_gtsam.testing.revisit", "laps": laps, "period_s": period_s})
     return RevisitSequence(sequence, samples.T_world_body, samples.v_world, plan)
 
 

@@ -1,6 +1,6 @@
 """Per-frame cost of the simulator: CPU and wall seconds per stereo frame, and per flow field.
 
-    python -m islam_gtsam.sim.bench [--width 640 --height 448 --frames 10]
+    python benchmarks/sim_profiles.py [--width 640 --height 448 --frames 10]
 
 Prints one row per profile. CPU time (process_time) is the better figure on a shared machine.
 """
