@@ -66,7 +66,7 @@ def pretrain_weight_head_cmd(
     steps: int = typer.Option(200, "--steps", help="Training steps of the head (batch 8, through the refinement)."),
 ) -> None:
     """Train per-pixel confidence weights for the pose net's epipolar refinement, the regression frozen (docs/pretraining.md)."""
-    from islam_gtsam.learning.pretrain_posenet import WeightHeadSettings, pretrain_weight_head
+    from islam_gtsam.pretraining.posenet import WeightHeadSettings, pretrain_weight_head
 
     src = source if source is not None else Path(__file__).resolve().parent / "checkpoints" / "posenet.pt"
     progress = _StageBars(width=18)
@@ -128,7 +128,7 @@ def pretrain_cmd(
     what: str = typer.Option("both", "--what", help="posenet | denoiser | both."),
 ) -> None:
     """Pretrain the pose network and the IMU denoiser on procedural synthetic data (docs/pretraining.md)."""
-    from islam_gtsam.learning.pretrain import run_pretrain
+    from islam_gtsam.pretraining.run import run_pretrain
 
     progress = _StageBars(width=18)
     try:

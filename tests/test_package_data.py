@@ -27,6 +27,7 @@ def test_presets_are_read_from_the_package_and_are_the_top_level_files():
 
 @pytest.mark.slow
 def test_the_wheel_ships_the_presets_and_py_typed(tmp_path):
+    pytest.importorskip("setuptools", reason="building the wheel offline needs setuptools in this environment")
     src = tmp_path / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):

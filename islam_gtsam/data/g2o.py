@@ -153,7 +153,7 @@ def pose_graph_factors(graph: PoseGraph3D, prior_sigmas: np.ndarray | None = Non
     so the prior fixes the gauge without adding measurable cost). An edge whose information is
     not positive definite is an IslamError naming it (see non_positive_definite_edges).
     """
-    import gtsam
+    import gtsam  # lazy, as the module's TYPE_CHECKING note says: reading a .g2o file stays numpy-only
 
     from factors import noise, pvgo
     from factors.pvgo import X

@@ -45,8 +45,15 @@ from islam_gtsam.frontend.disparity import (
     DisparityEstimator,
     disparity_to_depth,
     downsample_disparity,
+    make_disparity_estimator,
 )
-from islam_gtsam.frontend.flow import FlowEstimator, pool_flow, shrink
+from islam_gtsam.frontend.flow import (
+    DISFlow,
+    FlowEstimator,
+    make_flow_estimator,
+    pool_flow,
+    shrink,
+)
 from islam_gtsam.frontend.posenet import (
     PoseNet,
     camera_to_body_motion,
@@ -499,9 +506,6 @@ def working_size_for(native_wh: tuple[int, int], requested_wh: tuple[int, int], 
 def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | None = None,
              disparity: DisparityEstimator | None = None) -> StereoVO:
     """A StereoVO for `sequence` from a resolved `Config` (data.image_*_px and the frontend section)."""
-    from islam_gtsam.frontend.disparity import make_disparity_estimator
-    from islam_gtsam.frontend.flow import DISFlow, make_flow_estimator
-
     fe = cfg.frontend
     if flow is None:
         flow = DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)

@@ -287,7 +287,7 @@ def _shipped() -> ImuDenoiser:
 def test_shipped_denoiser_beats_raw_rotation_with_wide_biases_and_leaves_unbiased_motion_alone():
     """Fresh simulated logs (seeds never used in pretraining): with a large gyro bias and a rest, the
     1 s rotation error falls well below the raw IMU's; without bias, in motion, nothing gets worse."""
-    from islam_gtsam.learning import pretrain_imu as pi
+    from islam_gtsam.pretraining import imu as pi
 
     model = _shipped()
     settings = pi.DenoiserSettings(duration_s=20.0)
@@ -312,7 +312,7 @@ def test_shipped_denoiser_beats_raw_rotation_with_wide_biases_and_leaves_unbiase
 def test_shipped_denoiser_improves_one_second_predictions_on_real_euroc_v102(real_data):
     """Real ADIS16448 log (V1_02, 40 s: 0.5 s on the ground, then flight): 1 s predictions from the
     ground-truth state, raw vs denoised vs the ground truth's own bias estimate."""
-    from islam_gtsam.learning import pretrain_imu as pi
+    from islam_gtsam.pretraining import imu as pi
 
     root = real_data("euroc/V1_02_medium_40s/mav0")
     imu = np.loadtxt(root / "imu0" / "data.csv", delimiter=",", comments="#")

@@ -7,8 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from islam_gtsam.frontend.posenet import (PoseNet, camera_to_body_motion, intrinsics_layer, invert_motion,
-                                          motion_matrix)
+from islam_gtsam.frontend.posenet import (
+    PoseNet,
+    camera_to_body_motion,
+    intrinsics_layer,
+    invert_motion,
+    motion_matrix,
+)
 from islam_gtsam.frontend.torch_lie import so3_exp, so3_log, so3_right_jacobian
 from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp
 from islam_gtsam.geometry.lie import so3_exp as np_so3_exp
@@ -132,7 +137,7 @@ def test_se3_exp_consistency_with_motion_matrix():
 def _exact_pair(seed: int, t_m: np.ndarray, omega: np.ndarray, size=(80, 56)):
     """Exact flow [1, 2, h, w] of a random depth map under T_cam_a_cam_b = (Exp(omega), t), non-square pixels."""
     from islam_gtsam.data.sequence import PinholeCamera
-    from islam_gtsam.learning.pretrain_data import geometric_flow
+    from islam_gtsam.pretraining.data import geometric_flow
 
     rng = np.random.default_rng(seed)
     w, h = size
@@ -234,10 +239,13 @@ def test_shipped_checkpoint_beats_zero_motion_on_fresh_held_out_pairs():
     freshly generated scenes (a seed never used to train) at a reduced working size (384 x 256):
     rotation and direction errors (means) at most half the zero-motion baseline's (identity, +z),
     and a median rotation error only the epipolar refinement reaches."""
-    from islam_gtsam.learning import pretrain_data as pdata
-    from islam_gtsam.learning import pretrain_posenet
-    from islam_gtsam.learning.checkpoint import load_checkpoint
-    from islam_gtsam.learning.checkpoint import posenet_kwargs, shipped_checkpoint
+    from islam_gtsam.learning.checkpoint import (
+        load_checkpoint,
+        posenet_kwargs,
+        shipped_checkpoint,
+    )
+    from islam_gtsam.pretraining import data as pdata
+    from islam_gtsam.pretraining import posenet as pretrain_posenet
 
     path = shipped_checkpoint("posenet")
     if path is None:
@@ -384,8 +392,8 @@ def test_untrained_head_gives_exactly_the_model_without_it_and_is_trained_throug
 
 
 def test_refinement_sensitivity_reports_both_paths():
-    from islam_gtsam.learning import pretrain_data as pdata
-    from islam_gtsam.learning.pretrain_posenet import refinement_sensitivity
+    from islam_gtsam.pretraining import data as pdata
+    from islam_gtsam.pretraining.posenet import refinement_sensitivity
 
     omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([0.2, 0.0, 1.0])
     flow, intr = _exact_pair(11, t_m, omega, size=(32, 24))
@@ -403,8 +411,12 @@ def test_refinement_sensitivity_reports_both_paths():
 def test_weight_head_training_moves_only_the_head_and_lowers_the_refined_pose_loss():
     """train_weight_head on corrupted exact-flow pairs: the regression stays bit-identical, the head
     learns to weight out the corruption (the refined pose's loss falls)."""
-    from islam_gtsam.learning import pretrain_data as pdata
-    from islam_gtsam.learning.pretrain_posenet import WeightHeadSettings, refined_pose_loss, train_weight_head
+    from islam_gtsam.pretraining import data as pdata
+    from islam_gtsam.pretraining.posenet import (
+        WeightHeadSettings,
+        refined_pose_loss,
+        train_weight_head,
+    )
 
     pairs = []
     K = np.array([[52.0, 0.0, 48 / 2 - 1.3], [0.0, 97.0, 32 / 2 + 0.7], [0.0, 0.0, 1.0]], dtype=np.float32)

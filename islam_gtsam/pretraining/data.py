@@ -30,7 +30,12 @@ import numpy as np
 import torch
 
 from islam_gtsam.data.sequence import PinholeCamera
-from islam_gtsam.frontend.flow import DISFlow, FlowEstimator, flow_on_grid, make_flow_estimator
+from islam_gtsam.frontend.flow import (
+    DISFlow,
+    FlowEstimator,
+    flow_on_grid,
+    make_flow_estimator,
+)
 from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp, so3_log
 from islam_gtsam.sim.profiles import camera_preset, room_flight, street_drive
 from islam_gtsam.sim.render import pixel_rays, render
@@ -261,3 +266,10 @@ def stack_pairs(pairs: list[PairSample]) -> dict[str, torch.Tensor]:
             "K": torch.from_numpy(np.stack([p.K for p in pairs])).float(),
             "omega": torch.from_numpy(np.stack([p.omega for p in pairs])).float(),
             "t": torch.from_numpy(np.stack([p.t for p in pairs])).float()}
+
+
+def seeds(seed: int) -> dict[str, int]:
+    """Independent streams per purpose, so e.g. the held-out data never depends on the training data's size."""
+    names = ("posenet_data", "posenet_eval", "posenet_train", "imu_data", "imu_eval", "imu_train")
+    children = np.random.SeedSequence(seed).spawn(len(names))
+    return {n: int(c.generate_state(1)[0]) for n, c in zip(names, children)}

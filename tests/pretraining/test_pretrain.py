@@ -22,10 +22,15 @@ from islam_gtsam.frontend.imu_denoiser import ImuDenoiser
 from islam_gtsam.frontend.posenet import PoseNet
 from islam_gtsam.frontend.preintegration import preintegrate
 from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp, so3_log
-from islam_gtsam.learning import pretrain_data as pdata
-from islam_gtsam.learning import pretrain_imu, pretrain_posenet
-from islam_gtsam.learning.checkpoint import CHECKPOINT_VERSION, load_checkpoint, load_into
-from islam_gtsam.learning.pretrain import PretrainSettings, default_settings, run_pretrain
+from islam_gtsam.learning.checkpoint import (
+    CHECKPOINT_VERSION,
+    load_checkpoint,
+    load_into,
+)
+from islam_gtsam.pretraining import data as pdata
+from islam_gtsam.pretraining import imu as pretrain_imu
+from islam_gtsam.pretraining import posenet as pretrain_posenet
+from islam_gtsam.pretraining.run import PretrainSettings, default_settings, run_pretrain
 from islam_gtsam.sim.synth import flow_from_depth
 
 SHIPPED = Path(__file__).resolve().parents[2] / "islam_gtsam" / "checkpoints"

@@ -33,8 +33,10 @@ import torch
 
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import provenance, write_json_atomic
-from islam_gtsam.learning import pretrain_imu, pretrain_posenet
 from islam_gtsam.learning.checkpoint import load_checkpoint, plain, save_checkpoint
+from islam_gtsam.pretraining import imu as pretrain_imu
+from islam_gtsam.pretraining import posenet as pretrain_posenet
+from islam_gtsam.pretraining.data import seeds as part_seeds
 
 log = logging.getLogger(__name__)
 
@@ -73,13 +75,6 @@ def fingerprint(part: str, settings: Any, seed: int, model_config: dict[str, Any
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _seeds(seed: int) -> dict[str, int]:
-    """Independent streams per purpose, so e.g. the held-out data never depends on the training data's size."""
-    names = ("posenet_data", "posenet_eval", "posenet_train", "imu_data", "imu_eval", "imu_train")
-    children = np.random.SeedSequence(seed).spawn(len(names))
-    return {n: int(c.generate_state(1)[0]) for n, c in zip(names, children)}
-
-
 def _existing(path: Path, kind: str, fp: str) -> dict[str, Any] | None:
     """The checkpoint at path if it is complete and made with the same fingerprint, else None."""
     if not path.is_file():
@@ -101,7 +96,7 @@ def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSetti
     if done is not None:
         log.info("posenet: %s already holds this run's model (fingerprint %s); not retrained", path, fp)
         return dict(done["meta"].get("report", {}), resumed=True)
-    seeds = _seeds(seed)
+    seeds = part_seeds(seed)
     t0 = time.perf_counter()
     data_rng = np.random.default_rng(seeds["posenet_data"])
     scenes = pretrain_posenet.make_scenes(data_rng, settings.scenes, settings.street_fraction)
@@ -120,7 +115,7 @@ def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSetti
               # the 'mean motion' baseline, kept so held-out checks can compare against it later
               "train_mean_omega": mean_omega.tolist(), "train_mean_direction": mean_dir.tolist()}
     meta = {"fingerprint": fp, "seed": seed, "settings": plain(dataclasses.asdict(settings)), "report": plain(report),
-            "trained_on": "procedural synthetic pairs (islam_gtsam.learning.pretrain_data)", **provenance()}
+            "trained_on": "procedural synthetic pairs (islam_gtsam.pretraining.data)", **provenance()}
     save_checkpoint(path, "posenet", model.state_dict(), model.config, meta)
     log.info("posenet: wrote %s (%.0f s); held-out rotation %.3f deg, direction %.2f deg (zero motion: %.3f / %.2f)",
              path, wall, metrics["model"]["rotation_deg"]["mean"], metrics["model"]["direction_deg"]["mean"],
@@ -137,7 +132,7 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
     if done is not None:
         log.info("denoiser: %s already holds this run's model (fingerprint %s); not retrained", path, fp)
         return dict(done["meta"].get("report", {}), resumed=True)
-    seeds = _seeds(seed)
+    seeds = part_seeds(seed)
     t0 = time.perf_counter()
     logs = pretrain_imu.simulate(np.random.default_rng(seeds["imu_data"]), settings.sequences, settings)
     held_out = pretrain_imu.heldout_logs(seeds["imu_eval"], settings)
@@ -149,7 +144,7 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
               "parameters": sum(p.numel() for p in model.parameters())}
     meta = {"fingerprint": fp, "seed": seed, "settings": plain(dataclasses.asdict(settings)), "report": plain(report),
             "imu_rate_hz": pretrain_imu.IMU_RATE_HZ, "window": settings.window, "context": settings.context,
-            "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.learning.pretrain_imu)",
+            "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.pretraining.imu)",
             **provenance()}
     save_checkpoint(path, "imu_denoiser", model.state_dict(), model.config, meta)
     for regime, spans in metrics.items():

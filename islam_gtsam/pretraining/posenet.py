@@ -39,8 +39,8 @@ import torch
 
 from islam_gtsam.frontend.posenet import PoseNet, intrinsics_layer
 from islam_gtsam.frontend.torch_lie import so3_exp
-from islam_gtsam.learning import pretrain_data as pdata
 from islam_gtsam.learning.checkpoint import plain
+from islam_gtsam.pretraining import data as pdata
 
 log = logging.getLogger(__name__)
 
@@ -444,7 +444,6 @@ def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
     from islam_gtsam.errors import IslamError
     from islam_gtsam.io_utils import provenance
     from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
-    from islam_gtsam.learning.pretrain import _seeds
 
     payload = load_checkpoint(source, "posenet")
     config = dict(payload.get("model_config") or {})
@@ -458,7 +457,7 @@ def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
     missing, unexpected = model.load_state_dict(regression, strict=False)
     if unexpected or any(not k.startswith("weight_head.") for k in missing):
         raise IslamError(f"checkpoint {source} does not fit PoseNet({config}); was it made with another version?")
-    seeds = _seeds(seed)
+    seeds = pdata.seeds(seed)
     t0 = time.perf_counter()
     data_rng = np.random.default_rng(seeds["posenet_data"])
     scenes = make_scenes(data_rng, settings.scenes, 0.5)
