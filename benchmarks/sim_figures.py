@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from islam_gtsam.data.detect import open_sequence  # noqa: E402
+from islam_gtsam.errors import IslamError  # noqa: E402
 from islam_gtsam.io_utils import atomic_open  # noqa: E402
 
 
@@ -89,7 +90,10 @@ def _main() -> None:
     parser.add_argument("--frame", type=int, default=None)
     parser.add_argument("--title", default=None)
     args = parser.parse_args()
-    preview_figure(args.sequence, args.out_png, args.frame, args.title)
+    try:
+        preview_figure(args.sequence, args.out_png, args.frame, args.title)
+    except IslamError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 if __name__ == "__main__":

@@ -140,6 +140,12 @@ class NoiseModels:
 
     def __init__(self, problem: PVGOProblem, cfg: BackendConfig, consts: ImuConstants):
         self.problem, self.cfg, self.consts = problem, cfg, consts
+        # a flagged IMU interval (problem.imu_valid False) whitened by the weights gets sigma
+        # INVALID_IMU_SIGMA instead of 1/w: no information, as its sanitized covariance would give
+        self._flagged = problem.imu_flagged()
+        w_bad = 1.0 / INVALID_IMU_SIGMA
+        self._iso_flagged = {"tv": noise.isotropic(w_bad, 3), "dv": noise.isotropic(w_bad, 3),
+                             "imu_rot": noise.rotation_only_pose3(w_bad), "imu_rot3": noise.isotropic(w_bad, 3)}
         want_cov = cfg.use_covariances
         self.cov_vo = problem.cov_vo if want_cov else None
         self.cov_imu = problem.cov_imu if want_cov else None
@@ -159,12 +165,6 @@ class NoiseModels:
         self._loop_iso = (noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k)
                           if self._iso["vo"] is not None else None)
         self._iso3_rot = noise.isotropic(cfg.w_imu_rot, 3) if cfg.w_imu_rot > 0 else None
-        # a flagged IMU interval (problem.imu_valid False) whitened by the weights gets sigma
-        # INVALID_IMU_SIGMA instead of 1/w: no information, as its sanitized covariance would give
-        self._flagged = problem.imu_flagged()
-        w_bad = 1.0 / INVALID_IMU_SIGMA
-        self._iso_flagged = {"tv": noise.isotropic(w_bad, 3), "dv": noise.isotropic(w_bad, 3),
-                             "imu_rot": noise.rotation_only_pose3(w_bad), "imu_rot3": noise.isotropic(w_bad, 3)}
         for name in ("bias_prior_sigma_gyro", "bias_prior_sigma_acc", "bias_random_walk_gyro", "bias_random_walk_acc"):
             val = getattr(cfg, name)
             if not np.isfinite(val) or val <= 0:

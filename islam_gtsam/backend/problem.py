@@ -70,9 +70,9 @@ class PVGOProblem:
     cov_vo: np.ndarray | None = None
     cov_imu: np.ndarray | None = None
     vo_valid: np.ndarray | None = None
+    imu_valid: np.ndarray | None = None
     loops: list[LoopEdge] = field(default_factory=list)
     bias_jac: np.ndarray | None = None
-    imu_valid: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:

@@ -23,6 +23,7 @@ measurement tensors as well as to the state.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -153,6 +154,19 @@ def _batched_sqrt_information(covs: np.ndarray, factor: str, frames: np.ndarray)
 
 def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.ndarray | None = None,
                     dtype: Any = None, device: str = "cpu") -> PVGOWeights:
+    """`_config_weights`, with a flagged IMU interval (problem.imu_valid False) whitened by sigma
+    INVALID_IMU_SIGMA wherever the IMU groups use the config weights (as graph.NoiseModels)."""
+    import torch
+
+    weights = _config_weights(problem, cfg, R_world_ref, dtype, device)
+    if problem.cov_imu is not None and cfg.use_covariances:  # the sanitized covariance already says it
+        return weights
+    return dataclasses.replace(weights, **_imu_weights(problem, cfg, lambda a: torch.as_tensor(
+        a, dtype=dtype or torch.float64, device=device)))
+
+
+def _config_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.ndarray | None = None,
+                    dtype: Any = None, device: str = "cpu") -> PVGOWeights:
     """Whitening of every residual group from the config weights or the problem's covariances.
 
     Follows islam_gtsam.backend.graph.NoiseModels exactly. With `cfg.use_covariances`, VO / loop
@@ -190,7 +204,8 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
         common["bias"] = torch.diag_embed(t(np.stack([1.0 / models.bias_walk(k).sigmas() for k in range(M)])))
         common["prior_bias"] = torch.diag_embed(t(1.0 / models.bias_prior().sigmas()[None]))
     if not cfg.use_covariances:
-        return PVGOWeights(vo=float(cfg.w_vo), **_imu_weights(problem, cfg, t), **common)
+        return PVGOWeights(vo=float(cfg.w_vo), imu_rot=float(cfg.w_imu_rot), tv=float(cfg.w_tv),
+                           dv=float(cfg.w_dv), **common)
     if problem.cov_vo is None and problem.cov_imu is None:
         log.warning("backend.use_covariances is set but the problem carries no covariances; using the weights")
     W_vo: Any = float(cfg.w_vo)
@@ -198,8 +213,9 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
         # P W P^T is a square root of the permuted information P C^-1 P^T (P a permutation).
         W_vo = t(convert.information_gtsam_to_pypose(
             _batched_sqrt_information(np.asarray(problem.cov_vo)[vo_frames], "vo", vo_frames)))
-    imu = _imu_weights(problem, cfg, t)
-    W_rot, W_tv, W_dv = imu["imu_rot"], imu["tv"], imu["dv"]
+    W_rot: Any = float(cfg.w_imu_rot)
+    W_tv: Any = float(cfg.w_tv)
+    W_dv: Any = float(cfg.w_dv)
     if problem.cov_imu is not None:
         from islam_gtsam.backend.graph import dead_reckoned_rotations
 
@@ -215,12 +231,12 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
 
 
 def _imu_weights(problem: PVGOProblem, cfg: BackendConfig, t: Callable[[np.ndarray], Any]) -> dict[str, Any]:
-    """The config weights of the IMU groups (imu_rot, tv, dv): floats, or per-edge diagonal W [K, 3, 3]
-    where the problem flags IMU intervals (sigma INVALID_IMU_SIGMA there, as graph.NoiseModels)."""
+    """Per-edge diagonal W [K, 3, 3] of the IMU groups (imu_rot, tv, dv) from the config weights, with
+    sigma INVALID_IMU_SIGMA at flagged intervals; {} (keep the weights) where nothing is flagged."""
     weights = {"imu_rot": float(cfg.w_imu_rot), "tv": float(cfg.w_tv), "dv": float(cfg.w_dv)}
     flagged = problem.imu_flagged()
     if not flagged.any():
-        return weights
+        return {}
     out: dict[str, Any] = {}
     for key, w in weights.items():
         per_edge = np.where(flagged, 1.0 / INVALID_IMU_SIGMA if w > 0 else 0.0, w)

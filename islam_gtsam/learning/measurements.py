@@ -76,13 +76,13 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
     dR = _np64(m.dR)
     return PVGOProblem(
         dt_s=_np64(m.dt_s), T_vo=_np64(m.T_vo), dR_imu=dR, dp_imu=_np64(m.dp), dv_imu=_np64(m.dv),
+        imu_valid=np.asarray(m.imu_valid, bool),
         gravity_world=np.asarray(extras.gravity_world, dtype=np.float64), T_world_body0=T0,
         v_world0=None if extras.v_world0 is None else np.asarray(extras.v_world0, dtype=np.float64),
         R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,
         cov_imu=_np64(m.cov_imu) if use_covariances else None,
         vo_valid=np.asarray(m.vo_valid, bool), loops=list(extras.loops),
-        bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac,
-        imu_valid=np.asarray(m.imu_valid, bool))
+        bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac)
 
 
 @dataclass
