@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import torch
 
+from islam_gtsam.config import FrontendConfig
 from islam_gtsam.data.sequence import PinholeCamera
 from islam_gtsam.frontend.flow import (
     DISFlow,
@@ -36,6 +37,7 @@ from islam_gtsam.frontend.flow import (
     flow_on_grid,
     make_flow_estimator,
 )
+from islam_gtsam.frontend.vo import auto_compute_scale
 from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp, so3_log
 from islam_gtsam.sim.profiles import camera_preset, room_flight, street_drive
 from islam_gtsam.sim.render import pixel_rays, render
@@ -235,9 +237,6 @@ def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, i
     cam_q = random_camera_q(rng, size_q)
     cam = working_camera(cam_q)
     if compute_scale is None:
-        from islam_gtsam.config import FrontendConfig
-        from islam_gtsam.frontend.vo import auto_compute_scale
-
         # what StereoVO uses at this working width (0 = auto)
         compute_scale = auto_compute_scale(FrontendConfig().flow_compute_scale, int(cam.width_px))
     rays = pixel_rays(cam)
@@ -254,8 +253,6 @@ def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, i
 def configured_flow() -> FlowEstimator:
     """The flow estimator the pipeline runs by default (FrontendConfig's flow and DIS preset), built
     the way `build_vo` builds it, so DIS pairs follow any change of flow.py or of the defaults."""
-    from islam_gtsam.config import FrontendConfig
-
     fe = FrontendConfig()
     return DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)
 

@@ -37,9 +37,11 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from islam_gtsam.frontend.posenet import PoseNet, intrinsics_layer
+from islam_gtsam.errors import IslamError
+from islam_gtsam.frontend.posenet import PoseNet, epipolar_refine, intrinsics_layer
 from islam_gtsam.frontend.torch_lie import so3_exp
-from islam_gtsam.learning.checkpoint import plain
+from islam_gtsam.io_utils import provenance
+from islam_gtsam.learning.checkpoint import load_checkpoint, plain, save_checkpoint
 from islam_gtsam.pretraining import data as pdata
 
 log = logging.getLogger(__name__)
@@ -396,8 +398,6 @@ def refinement_sensitivity(model: PoseNet, pairs: list[pdata.PairSample]) -> dic
       regression and of the confidence head (the paths a one-step gradient can take).
     Float64 Jacobians by reverse mode, one pair at a time at its own size.
     """
-    from islam_gtsam.frontend.posenet import epipolar_refine
-
     out: dict[str, list[float]] = {}
     head = [p for n, p in model.named_parameters() if n.startswith("weight_head.")]
     reg = [p for n, p in model.named_parameters() if not n.startswith("weight_head.")]
@@ -441,10 +441,6 @@ def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
     A head already in `source` is replaced by a fresh one (the run is deterministic). Returns the report,
     also stored in the checkpoint's meta["weight_head"].
     """
-    from islam_gtsam.errors import IslamError
-    from islam_gtsam.io_utils import provenance
-    from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
-
     payload = load_checkpoint(source, "posenet")
     config = dict(payload.get("model_config") or {})
     config["channels"] = tuple(config.get("channels", PoseNet().config["channels"]))
