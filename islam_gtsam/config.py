@@ -269,6 +269,21 @@ class LoopConfig:
     eval_revisit_radius_m: float = _f(
         0.0, "Evaluation: a true revisit has camera centres within this distance (0 = auto: 10 stereo baselines).")
     eval_revisit_angle_deg: float = _f(30.0, "Evaluation: a true revisit has optical axes within this angle.")
+    measurement: Literal["pnp", "network"] = _f(
+        "pnp", "Where an accepted loop edge's relative pose comes from: 'pnp' = the stereo PnP of the verification "
+               "(a constant during learning), 'network' = the VO network on the pair (flow, pose net, stereo scale: "
+               "the path of C_VO; a C_VO-type edge with C_VO's noise whose measurement is live during learning, so "
+               "the one-step gradient reaches the pose net through it). PnP stays the verifier "
+               "(loop/network_edges.py).")
+    network_probability: float = _f(
+        0.99, "measurement network: chi-square quantile (6 dof) of the gate on the network-vs-PnP disagreement under "
+              "the sum of the PnP covariance and C_VO's; an edge beyond it is dropped.")
+    network_motion_factor: float = _f(
+        2.0, "measurement network: a pair whose PnP translation (rotation) exceeds this many times the largest "
+             "translation (rotation) of the run's own valid VO pairs is beyond the network's range: PnP is kept.")
+    network_max_rms_px: float = _f(
+        1.0, "measurement network: largest reprojection RMS (1/4-grid px) of the network's stereo scale fit on the "
+             "pair (the flow's agreement with the motion); above it PnP is kept.")
 
 
 @dataclass(frozen=True)

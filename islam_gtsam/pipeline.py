@@ -77,6 +77,8 @@ from islam_gtsam.learning.checkpoint import Models, load_models, save_model
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.run import learn, make_trainer
 from islam_gtsam.loop import detect_loops
+from islam_gtsam.loop.network_edges import apply_to_detection, measure_loop_edges
+from islam_gtsam.loop.network_edges import learning_frontend as network_learning_frontend
 from islam_gtsam.loop.odometry import Odometry
 from islam_gtsam.loop.record import LoopRecord, frame_truth
 from islam_gtsam.run_state import (
@@ -178,6 +180,7 @@ class _Estimates:
     vo_inputs: Any = None
     imu: Any = None
     imu_frontend: Any = None
+    loop_inputs: Any = None  # loop.measurement network: the network's PairInputs of the loop pairs, by (i, j)
 
 
 def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: RunState, progress: ProgressCallback) -> RunResult:
@@ -280,7 +283,7 @@ def _estimate(ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarra
         return est
 
     if cfg.loop.enabled:
-        est.problem = _loop_stage(ctx, sequence, est.problem)
+        est.problem, est.loop_inputs = _loop_stage(ctx, sequence, est.problem, vo)
     ctx.state.stage("backend")
     t0 = time.perf_counter()
     ctx.progress("backend", 0, 1)
@@ -355,23 +358,37 @@ def learning_setup(sequence, cfg: Config, posenet=None, denoiser=None, out_dir: 
                          models)
 
 
-def _loop_stage(ctx: _Ctx, sequence, problem):
+def _loop_stage(ctx: _Ctx, sequence, problem, vo=None):
     """Stage loops: detect, verify and check loop closures against the run's VO (loop/consistency.py);
-    the problem with their edges; loops.json written (loop/record.py)."""
+    with loop.measurement network, measure the accepted pairs with the VO network (loop/network_edges.py).
+    Returns (the problem with the loop edges, the network's pair inputs by (i, j) or None); loops.json
+    written (loop/record.py)."""
     ctx.state.stage("loops")
     t0 = time.perf_counter()
     ctx.progress("loops", 0, 1)
     odometry = Odometry(problem.T_vo, problem.vo_valid, ctx.cfg.loop)
     detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry)
+    network = None
+    if ctx.cfg.loop.measurement == "network" and vo is not None:
+        network = measure_loop_edges(vo, sequence, detection.edges, problem.T_vo, problem.vo_valid, ctx.cfg.loop,
+                                     ctx.cfg.backend)
+        apply_to_detection(detection, network)
     ctx.progress("loops", 1, 1)
     ctx.timed("loops", len(sequence), t0)
     ctx.loops = LoopRecord(detection, frame_truth(sequence), sequence.T_body_cam0, float(sequence.baseline_m),
                            len(problem.loops))
+    ctx.loops.measurement = ctx.cfg.loop.measurement
+    if network is not None:
+        ctx.loops.measurements = network.as_dict()
+        counts = network.counts()
+        ctx.note(f"loop edges by the VO network: {counts['network']} network, {counts['pnp-fallback']} PnP fallback, "
+                 f"{counts['dropped']} dropped (network and PnP disagree)")
     _write_loops(ctx)
     st = detection.stats
     ctx.note(f"loop closure: {len(detection.edges)} loop edges accepted of {len(detection.candidates)} proposed, "
              f"{st.verified} verified (rejected by: {st.rejected_by or 'none'}) over {st.frames} frames ({LOOPS_FILE})")
-    return dataclasses.replace(problem, loops=list(problem.loops) + list(detection.edges))
+    return (dataclasses.replace(problem, loops=list(problem.loops) + list(detection.edges)),
+            None if network is None else network.inputs)
 
 
 def _write_loops(ctx: _Ctx) -> None:
@@ -510,7 +527,8 @@ def _solve(problem, cfg: Config, notes: list[str]):
 
 def _learning_frontend(est: _Estimates, t_ns: np.ndarray) -> PipelineFrontend:
     """The trainer's view of the front-end: the networks over the cached per-pair inputs."""
-    return PipelineFrontend(est.vo, est.vo_inputs, est.imu_frontend, est.imu, t_ns, batch_size=VO_BATCH)
+    base = PipelineFrontend(est.vo, est.vo_inputs, est.imu_frontend, est.imu, t_ns, batch_size=VO_BATCH)
+    return network_learning_frontend(base, est.vo, est.problem, est.loop_inputs)
 
 
 def _after_learning(frontend, problem, cfg: Config, notes: list[str]):

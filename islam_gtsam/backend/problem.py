@@ -28,6 +28,7 @@ class LoopEdge:
     j: int
     T_bi_bj: np.ndarray
     covariance: np.ndarray | None = None  # [6, 6] gtsam order, None = isotropic weight w_vo
+    learned: bool = False  # measured by the VO network (loop.measurement network): live during learning
 
 
 @dataclass

@@ -98,6 +98,8 @@ class Measurements:
         cov_imu: [K, 9, 9] preintegration covariance [dR, dp, dv] or None (a constant for the solve).
         bias_jac: [K, 9, 6] first-order bias Jacobians of the deltas (PVGOProblem.bias_jac) or None
             (a constant for the solve).
+        T_loop: [L, 4, 4] the VO network's motions T_bi_bj of the learned loop edges (LoopEdge.learned,
+            in the order of the problem's loops; loop/network_edges.py), or None.
     """
 
     dt_s: Array
@@ -109,6 +111,7 @@ class Measurements:
     imu_valid: Array | None = None
     cov_imu: Array | None = None
     bias_jac: Array | None = None
+    T_loop: Array | None = None
 
     def __post_init__(self) -> None:
         K = int(self.T_vo.shape[0])
@@ -149,7 +152,7 @@ class Measurements:
         dR, dp, dv, cov, imu_ok, bias_jac = sanitize_imu(self.dR, self.dp, self.dv, self.cov_imu, self.imu_valid,
                                                          self.bias_jac)
         return Measurements(self.dt_s, _where_rows(vo_ok, self.T_vo, np.eye(4)), vo_ok, dR, dp, dv, imu_ok, cov,
-                            bias_jac)
+                            bias_jac, self.T_loop)
 
 
 def sanitize_imu(dR: Array, dp: Array, dv: Array, cov: Array | None, valid: Array | None,
@@ -203,12 +206,15 @@ class MeasurementGradient:
         xi_vo: [K, 6] w.r.t. the right perturbation of T_vo, PYPOSE order [tau, phi] (0 where VO is flagged).
         w_rot: [K, 3] w.r.t. the right perturbation of dR.
         dp, dv: [K, 3] w.r.t. the additive body-frame dp, dv.
+        xi_loop: [L, 6] w.r.t. the right perturbation of the learned loop edges' T_bi_bj (PYPOSE
+            order, in the order of Measurements.T_loop), or None when no loop edge is learned.
     """
 
     xi_vo: np.ndarray
     w_rot: np.ndarray
     dp: np.ndarray
     dv: np.ndarray
+    xi_loop: np.ndarray | None = None
 
     @staticmethod
     def zeros(K: int) -> MeasurementGradient:
@@ -246,6 +252,17 @@ def imu_tangent_pairs(dR: torch.Tensor, dp: torch.Tensor, dv: torch.Tensor, dR0:
     return out
 
 
+def loop_tangent_pairs(live_T_loop: torch.Tensor, loops: Any, grad_xi_loop: np.ndarray
+                       ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(tangent, upstream gradient) of the learned loop edges: live_T_loop [L, 4, 4] (differentiable),
+    `loops` the problem's LoopEdges (the learned ones' T_bi_bj are its detached values, in order),
+    grad_xi_loop [L, 6] (PYPOSE order)."""
+    T0 = np.array([e.T_bi_bj for e in loops if getattr(e, "learned", False)], dtype=np.float64).reshape(-1, 4, 4)
+    if T0.shape[0] != live_T_loop.shape[0]:
+        raise ValueError(f"{live_T_loop.shape[0]} live loop motions for {T0.shape[0]} learned loop edges")
+    return vo_tangent_pairs(live_T_loop, T0, grad_xi_loop, np.ones(T0.shape[0], bool))
+
+
 def backward_measurements(meas: Measurements, problem: Any, grad: MeasurementGradient) -> bool:
     """Pull dU/dz back through live measurements of ALL pairs at once (accumulates into .grad).
 
@@ -260,6 +277,8 @@ def backward_measurements(meas: Measurements, problem: Any, grad: MeasurementGra
         pairs += vo_tangent_pairs(live.T_vo, np.asarray(problem.T_vo), grad.xi_vo, np.asarray(live.vo_valid, bool))
     if all(isinstance(x, torch.Tensor) for x in (live.dR, live.dp, live.dv)):
         pairs += imu_tangent_pairs(live.dR, live.dp, live.dv, np.asarray(problem.dR_imu), grad)
+    if isinstance(live.T_loop, torch.Tensor) and grad.xi_loop is not None:
+        pairs += loop_tangent_pairs(live.T_loop, problem.loops, grad.xi_loop)
     if not pairs:
         return False
     torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
@@ -272,6 +291,7 @@ __all__ = [
     "Measurements",
     "backward_measurements",
     "imu_tangent_pairs",
+    "loop_tangent_pairs",
     "pose_tangent_pypose",
     "rotation_tangent",
     "sanitize_imu",

@@ -38,7 +38,8 @@ class ProblemExtras:
         T_world_body0: [4, 4] prior / gauge anchor on the first pose.
         v_world0: [3] prior on the first velocity, or None.
         gravity_world: [3].
-        loops: loop edges (not learned).
+        loops: loop edges; a PnP edge is a constant, a learned one (LoopEdge.learned, loop.measurement
+            network) takes its value from the live Measurements.T_loop in `to_problem`.
         cov_vo: [K, 6, 6] VO covariances (gtsam order) or None.
         bias_jac: [K, 9, 6] bias Jacobians for measurements that carry none (a front-end without
             them keeps the first pass's: they barely change as the denoiser adapts), or None.
@@ -73,6 +74,7 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
     """
     m = meas.sanitize()
     T0 = np.asarray(extras.T_world_body0, dtype=np.float64)
+    loops = learned_loops_from(extras.loops, m.T_loop)
     dR = _np64(m.dR)
     return PVGOProblem(
         dt_s=_np64(m.dt_s), T_vo=_np64(m.T_vo), dR_imu=dR, dp_imu=_np64(m.dp), dv_imu=_np64(m.dv),
@@ -81,20 +83,48 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
         v_world0=None if extras.v_world0 is None else np.asarray(extras.v_world0, dtype=np.float64),
         R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,
         cov_imu=_np64(m.cov_imu) if use_covariances else None,
-        vo_valid=np.asarray(m.vo_valid, bool), loops=list(extras.loops),
+        vo_valid=np.asarray(m.vo_valid, bool), loops=loops,
         bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac)
+
+
+def learned_loop_index(loops) -> np.ndarray:
+    """[L] indices of the learned loop edges (LoopEdge.learned) among `loops`."""
+    return np.array([n for n, e in enumerate(loops) if getattr(e, "learned", False)], dtype=np.int64)
+
+
+def learned_loops_from(loops, T_loop) -> list[LoopEdge]:
+    """The loop edges with the learned ones' T_bi_bj from the live T_loop [L, 4, 4] (detached, float64);
+    a non-finite live motion keeps the edge's previous value (a constant then, with a warning)."""
+    loops = list(loops)
+    if T_loop is None:
+        return loops
+    idx = learned_loop_index(loops)
+    T = _np64(T_loop)
+    if T.shape != (idx.size, 4, 4):
+        raise ValueError(f"Measurements.T_loop must be [{idx.size}, 4, 4] (the learned loop edges), got {list(T.shape)}")
+    for row, n in enumerate(idx):
+        if np.isfinite(T[row]).all():
+            loops[n] = replace(loops[n], T_bi_bj=T[row].copy())
+        else:
+            log.warning("loop edge %d-%d: the network's motion is not finite; its previous value kept", loops[n].i,
+                        loops[n].j)
+    return loops
 
 
 @dataclass
 class LiveTangents:
     """The differentiable leaves U depends on: xi_vo [K_valid, 6] (pypose order), w_rot [K, 3],
-    dp [K, 3], dv [K, 3], all float64; vo_index [K_valid] the pair of each VO row."""
+    dp [K, 3], dv [K, 3], all float64; vo_index [K_valid] the pair of each VO row; xi_loop [L, 6]
+    (pypose order) of the learned loop edges, loop_index [L] their numbers among the problem's loops
+    (None without learned loop edges)."""
 
     xi_vo: torch.Tensor
     w_rot: torch.Tensor
     dp: torch.Tensor
     dv: torch.Tensor
     vo_index: torch.Tensor
+    xi_loop: torch.Tensor | None = None
+    loop_index: torch.Tensor | None = None
 
 
 def live_tangents(problem: PVGOProblem, live: Measurements) -> LiveTangents:
@@ -108,8 +138,15 @@ def live_tangents(problem: PVGOProblem, live: Measurements) -> LiveTangents:
     T0 = torch.as_tensor(np.asarray(problem.T_vo)[valid], dtype=dtype, device=T_live.device)
     R_live = live.dR.to(dtype)
     R0 = torch.as_tensor(np.asarray(problem.dR_imu), dtype=dtype, device=R_live.device)
+    xi_loop = loop_index = None
+    if live.T_loop is not None and isinstance(live.T_loop, torch.Tensor):
+        idx = learned_loop_index(problem.loops)
+        T_loop0 = torch.as_tensor(np.stack([problem.loops[n].T_bi_bj for n in idx]) if idx.size else
+                                  np.zeros((0, 4, 4)), dtype=dtype, device=live.T_loop.device)
+        xi_loop = pose_tangent_pypose(live.T_loop.to(dtype), T_loop0)
+        loop_index = torch.as_tensor(idx, dtype=torch.long)
     return LiveTangents(pose_tangent_pypose(T_live, T0), rotation_tangent(R_live, R0),
-                        live.dp.to(dtype), live.dv.to(dtype), vo_index)
+                        live.dp.to(dtype), live.dv.to(dtype), vo_index, xi_loop, loop_index)
 
 
 def live_tensors(problem: PVGOProblem, live: Measurements | None = None, tangents: LiveTangents | None = None,
@@ -133,6 +170,11 @@ def live_tensors(problem: PVGOProblem, live: Measurements | None = None, tangent
     # value unchanged (Exp(0) = I); gradients enter through the exact Exp backward
     meas = replace(meas, T_vo=meas.T_vo @ pp.se3(tangents.xi_vo).Exp(),
                    dR=meas.dR @ pp.so3(tangents.w_rot).Exp(), dp=tangents.dp, dv=tangents.dv)
+    if tangents.xi_loop is not None and tangents.xi_loop.shape[0]:
+        # the learned loop edges' rows get the live tangent, the PnP ones Exp(0) = I (constants)
+        full = tangents.xi_loop.new_zeros((meas.T_loop.shape[0], 6)).index_put(
+            (tangents.loop_index.to(tangents.xi_loop.device),), tangents.xi_loop)
+        meas = replace(meas, T_loop=meas.T_loop @ pp.se3(full).Exp())
     return meas, tangents
 
 
@@ -144,5 +186,7 @@ def zero_tangents(problem: PVGOProblem, requires_grad: bool = True) -> LiveTange
     def leaf(x: np.ndarray) -> torch.Tensor:
         return torch.tensor(np.asarray(x, dtype=np.float64), requires_grad=requires_grad)
 
+    idx = learned_loop_index(problem.loops)
+    loop = (leaf(np.zeros((idx.size, 6))), torch.as_tensor(idx, dtype=torch.long)) if idx.size else (None, None)
     return LiveTangents(leaf(np.zeros((int(valid.sum()), 6))), leaf(np.zeros((K, 3))), leaf(problem.dp_imu),
-                        leaf(problem.dv_imu), torch.as_tensor(np.flatnonzero(valid), dtype=torch.long))
+                        leaf(problem.dv_imu), torch.as_tensor(np.flatnonzero(valid), dtype=torch.long), *loop)

@@ -39,13 +39,14 @@ from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.measurements import MeasurementGradient, Measurements
 from islam_gtsam.geometry import convert
-from islam_gtsam.learning.measurements import LiveTangents, live_tensors, zero_tangents
+from islam_gtsam.learning.measurements import LiveTangents, learned_loop_index, live_tensors, zero_tangents
 
 log = logging.getLogger(__name__)
 
 # pypose residual groups -> the factor-type names of PVGOResult.residual_norms
 # factor kinds of the measurement linearization -> the live tangent their measurement is; kinds whose
-# measurement no network produces (loop edges, priors, bias random walks, ...) feed no gradient
+# measurement no network produces (PnP loop edges, priors, bias random walks, ...) feed no gradient;
+# the learned loop edges (LoopEdge.learned: measured by the VO network) feed 'xi_loop'.
 MEASUREMENT_OF_KIND = {"vo": "xi_vo", "imu_rot": "w_rot", "tv": "dp", "dv": "dv"}
 CONSTANT_KINDS = {"loop", "prior", "bias", "prior_bias"}
 _warned_kinds: set[str] = set()
@@ -116,7 +117,8 @@ def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, 
                                 cfg: BackendConfig, bias: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """dL/dz from GTSAM's linearization at the state, per measurement kind, in the live tangents' layout.
 
-    Returns {'xi_vo' [K_valid, 6] (PYPOSE order [tau, phi]), 'w_rot' [K, 3], 'dp' [K, 3], 'dv' [K, 3]}:
+    Returns {'xi_vo' [K_valid, 6] (PYPOSE order [tau, phi]), 'w_rot' [K, 3], 'dp' [K, 3], 'dv' [K, 3],
+    and 'xi_loop' [L, 6] (PYPOSE order) where the problem has learned loop edges}:
     gtsam's right-perturbation gradients [omega, v] permuted at this boundary; for dp / dv the
     measurement is additive in the body frame, as in the torch tangents.
     """
@@ -130,7 +132,18 @@ def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, 
     # pair index k -> row of the VO tangent (only valid pairs have a VO factor)
     row_of_pair = np.full(K, -1)
     row_of_pair[valid] = np.arange(int(valid.sum()))
+    loop_idx = learned_loop_index(problem.loops)
+    if loop_idx.size:
+        out["xi_loop"] = np.zeros((loop_idx.size, 6))
+        row_of_loop = np.full(len(problem.loops), -1)
+        row_of_loop[loop_idx] = np.arange(loop_idx.size)
     for kind in lin.kinds:
+        if kind == "loop" and loop_idx.size:
+            kl = lin[kind]
+            rows = row_of_loop[kl.measurement]
+            keep = rows >= 0
+            np.add.at(out["xi_loop"], rows[keep], convert.tangent_gtsam_to_pypose(kl.gradient()[keep]))
+            continue
         if kind not in MEASUREMENT_OF_KIND:
             if kind not in CONSTANT_KINDS and kind not in _warned_kinds:
                 _warned_kinds.add(kind)
@@ -151,7 +164,7 @@ def backward_one_step(tangents: LiveTangents, grads: dict[str, np.ndarray]) -> N
     """Back-propagate given dL/dz (e.g. from `gtsam_measurement_gradients`) into whatever the live
     tangents depend on (accumulates into .grad like `U.backward()`)."""
     pairs = [(getattr(tangents, name), torch.as_tensor(g, dtype=torch.float64))
-             for name, g in grads.items() if getattr(tangents, name).requires_grad]
+             for name, g in grads.items() if getattr(tangents, name) is not None and getattr(tangents, name).requires_grad]
     if not pairs:
         raise IslamError("no live measurement requires a gradient; enable gradients of the network being trained")
     torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
@@ -212,8 +225,9 @@ def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendC
         obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, tangents=leaves, bias=bias)
         obj.U.backward()
         parts = {"U": float(obj.U.detach()), **obj.parts_float()}
+        names = ("xi_vo", "w_rot", "dp", "dv") + (("xi_loop",) if leaves.xi_loop is not None else ())
         got = {n: (getattr(leaves, n).grad if getattr(leaves, n).grad is not None
-                   else torch.zeros_like(getattr(leaves, n))).numpy() for n in ("xi_vo", "w_rot", "dp", "dv")}
+                   else torch.zeros_like(getattr(leaves, n))).numpy() for n in names}
     elif method == "gtsam":
         with torch.no_grad():
             obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg,
@@ -224,4 +238,5 @@ def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendC
         raise IslamError(f"unknown one-step method '{method}'; choose torch or gtsam")
     grad.xi_vo[valid] = got["xi_vo"]
     grad.w_rot[:], grad.dp[:], grad.dv[:] = got["w_rot"], got["dp"], got["dv"]
+    grad.xi_loop = got.get("xi_loop")
     return grad, parts

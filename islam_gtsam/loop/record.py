@@ -38,6 +38,8 @@ class LoopRecord:
     evaluation: dict | None = None
     record: dict | None = None
     switched_off: tuple[str, int, int] | None = None
+    measurement: str = "pnp"  # loop.measurement of the run
+    measurements: dict | None = None  # loop.measurement network: NetworkLoops.as_dict() (loop/network_edges.py)
 
     def build(self, loop_cfg: Any, stage_seconds: float | None) -> dict:
         """loops.json's record (every candidate, the check that decided it and, with ground truth, its
@@ -53,6 +55,14 @@ class LoopRecord:
             self.evaluation = ev
             record["groundtruth"] = ev
         record["stage_seconds"] = stage_seconds
+        # how each edge was measured: 'pnp', or with loop.measurement network 'network' / 'pnp-fallback'
+        # (and the dropped ones under record['edge_measurements'])
+        record["measurement"] = self.measurement
+        how = {(m["i"], m["j"]): m["how"] for m in (self.measurements or {}).get("edges", [])}
+        for entry in record.get("edges", []):
+            entry["measured_by"] = how.get((entry["i"], entry["j"]), "pnp")
+        if self.measurements is not None:
+            record["edge_measurements"] = self.measurements
         self.record = record
         return record
 
