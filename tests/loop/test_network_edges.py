@@ -194,3 +194,85 @@ def test_vo_motion_range_ignores_flagged_pairs():
     # the flagged pair's 9 m, 0.5 rad do not count
     assert t == pytest.approx(np.linalg.norm(T[2][:3, 3])) and t == pytest.approx(0.3, rel=1e-4)
     assert r == pytest.approx(0.02) and np.linalg.norm(se3_log(T[2])[:3]) == pytest.approx(0.02)
+
+
+# ---------------------------------------------------------------------------------------------- loops.json
+class _FakeSequence:
+    """Frames whose pixels are their index, so the fake VO knows which pair it measures."""
+
+    def stereo(self, k):
+        return np.full((2, 2), k, np.uint8), np.full((2, 2), k, np.uint8)
+
+    def left(self, k):
+        return self.stereo(k)[0]
+
+
+class _FakeVO:
+    def __init__(self, motions):
+        self.motions = motions  # (i, j) -> T_bi_bj the 'network' measures
+
+    def pair_inputs(self, left_i, left_j, right_i):
+        return SimpleNamespace(ij=(int(left_i[0, 0]), int(left_j[0, 0])))
+
+    def forward(self, inputs, dt_s=None):
+        T = torch.as_tensor(self.motions[inputs.ij], dtype=torch.float32)[None]
+        return SimpleNamespace(T_body=T, valid=torch.tensor([True]), rms_px=torch.tensor([0.3]))
+
+
+def test_loops_json_records_the_mode_and_how_each_edge_was_measured(tmp_path):
+    import json
+
+    from islam_gtsam.config import Config
+    from islam_gtsam.loop.detector import Candidate, LoopDetection, LoopStats
+    from islam_gtsam.loop.network_edges import apply_to_detection, measure_loop_edges
+    from islam_gtsam.loop.record import LoopRecord
+    from islam_gtsam.loop.verify import Verification
+    from islam_gtsam.pipeline import LOOPS_FILE, _Ctx, _loops_after_solve, _write_loops
+    from islam_gtsam.run_state import RunState
+
+    cfg = Config()
+    cov = np.diag([1e-4] * 3 + [1e-3] * 3)
+    pnp = {(0, 60): se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])),  # the network agrees: network
+           (1, 61): se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])),  # the network is 0.5 m off: dropped
+           (2, 62): se3_exp(np.array([0, 0, 0.01, 3.0, 0, 0]))}  # 3 m: beyond the VO's range, PnP kept
+    net = {(0, 60): pnp[(0, 60)] @ se3_exp(np.array([0, 0, 0, 0.005, 0, 0])),
+           (1, 61): pnp[(1, 61)] @ se3_exp(np.array([0, 0, 0, 0.5, 0, 0])), (2, 62): pnp[(2, 62)]}
+    cands = [Candidate(i, j, i, j, 0.3, Verification(i, j, True, "", 50, 40, 0.8, "", pnp[(i, j)], cov))
+             for i, j in pnp]
+    det = LoopDetection([LoopEdge(c.match, c.query, pnp[(c.match, c.query)], cov) for c in cands], [], LoopStats(),
+                        cands, keyframes=np.arange(70))
+    T_vo = np.tile(se3_exp(np.array([0, 0, 0.02, 0.3, 0, 0])), (69, 1, 1))
+    result = measure_loop_edges(_FakeVO(net), _FakeSequence(), det.edges, T_vo, None, cfg.loop,
+                                BackendConfig(w_vo=20.0))
+    assert result.counts() == {"network": 1, "pnp-fallback": 1, "dropped": 1}
+    apply_to_detection(det, result)
+    assert [(e.i, e.j, e.learned) for e in det.edges] == [(0, 60, True), (2, 62, False)]
+    np.testing.assert_allclose(det.edges[0].T_bi_bj, net[(0, 60)], atol=1e-6)
+    assert det.edges[0].covariance is None  # C_VO's noise
+    assert set(result.inputs) == {(0, 60)}
+
+    ctx = _Ctx(cfg, tmp_path, RunState(tmp_path, tmp_path / "seq", cfg), lambda *a: None)
+    ctx.loops = LoopRecord(det, None, np.eye(4), 0.11, offset=0, measurement="network",
+                           measurements=result.as_dict())
+    _write_loops(ctx)
+    payload = json.loads((tmp_path / LOOPS_FILE).read_text())
+    assert payload["measurement"] == "network"
+    assert [(e["i"], e["measured_by"]) for e in payload["edges"]] == [(0, "network"), (2, "pnp-fallback")]
+    assert payload["edge_measurements"]["counts"]["dropped"] == 1
+    by = {(c["i"], c["j"]): c for c in payload["candidates"]}
+    assert by[(1, 61)]["rejected_by"] == "network" and not by[(1, 61)]["accepted"]
+    assert payload["stats"]["accepted"] == 2 and payload["stats"]["rejected_by"]["network"] == 1
+    # the back-end's switch-off still maps onto the right candidates after the drop
+    solved = SimpleNamespace(info={"robust_loops": {"method": "dcs", "weights": [1.0, 0.0], "switched_off": [1],
+                                                    "edges": []}})
+    out = _loops_after_solve(ctx, _problem_with(det.edges), solved)
+    assert [(e.i, e.j) for e in out.loops] == [(0, 60)]
+    assert json.loads((tmp_path / LOOPS_FILE).read_text())["stats"]["rejected_by"]["dcs"] == 1
+
+
+def _problem_with(loops):
+    from islam_gtsam.backend.problem import PVGOProblem
+
+    T = np.eye(4)
+    return PVGOProblem(np.ones(69), np.tile(T, (69, 1, 1)), np.tile(np.eye(3), (69, 1, 1)), np.zeros((69, 3)),
+                       np.zeros((69, 3)), loops=list(loops))
