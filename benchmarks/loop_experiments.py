@@ -23,14 +23,12 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
 
-import benchmarks.fusion as fusion  # noqa: E402
-from benchmarks.fusion import (  # noqa: E402
+from benchmarks import fusion
+from benchmarks.fusion import (
     WRONG_EDGE,
     Spec,
     _get,
@@ -164,10 +162,12 @@ def plot_run(render_dir: Path, out_dir: Path, path: Path, title: str) -> Path | 
             p = xyz if name == "pvgo" else p
     if p is not None and (out_dir / "loops.json").is_file():
         lj = json.loads((out_dir / "loops.json").read_text())
-        colors = {"network": "g", "pnp-fallback": "m", "pnp": "m"}
-        for e in lj.get("edges", []):
-            c = colors.get(e.get("measured_by", "pnp"), "m")
-            ax.plot([p[e["i"], 0], p[e["j"], 0]], [p[e["i"], 1], p[e["j"], 1]], c + "-", lw=0.6, alpha=0.7)
+        for how, color, lw in (("pnp", "m", 0.5), ("pnp-fallback", "m", 0.5), ("network", "g", 1.5)):
+            edges = [e for e in lj.get("edges", []) if e.get("measured_by", "pnp") == how]
+            for n, e in enumerate(edges):
+                ax.plot([p[e["i"], 0], p[e["j"], 0]], [p[e["i"], 1], p[e["j"], 1]], "-", color=color, lw=lw,
+                        alpha=0.8, zorder=3, marker="." if how == "network" else None, ms=3,
+                        label=f"loop edges: {how} ({len(edges)})" if n == 0 else None)
     ax.set_aspect("equal", "datalim")
     ax.set_title(title, fontsize=8)
     ax.legend(fontsize=6)

@@ -77,8 +77,7 @@ from islam_gtsam.learning.checkpoint import Models, load_models, save_model
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.run import learn, make_trainer
 from islam_gtsam.loop import detect_loops
-from islam_gtsam.loop.network_edges import apply_to_detection, measure_loop_edges
-from islam_gtsam.loop.network_edges import learning_frontend as network_learning_frontend
+from islam_gtsam.loop import network_edges
 from islam_gtsam.loop.odometry import Odometry
 from islam_gtsam.loop.record import LoopRecord, frame_truth
 from islam_gtsam.run_state import (
@@ -370,9 +369,9 @@ def _loop_stage(ctx: _Ctx, sequence, problem, vo=None):
     detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry)
     network = None
     if ctx.cfg.loop.measurement == "network" and vo is not None:
-        network = measure_loop_edges(vo, sequence, detection.edges, problem.T_vo, problem.vo_valid, ctx.cfg.loop,
+        network = network_edges.measure_loop_edges(vo, sequence, detection.edges, problem.T_vo, problem.vo_valid, ctx.cfg.loop,
                                      ctx.cfg.backend)
-        apply_to_detection(detection, network)
+        network_edges.apply_to_detection(detection, network)
     ctx.progress("loops", 1, 1)
     ctx.timed("loops", len(sequence), t0)
     ctx.loops = LoopRecord(detection, frame_truth(sequence), sequence.T_body_cam0, float(sequence.baseline_m),
@@ -528,7 +527,7 @@ def _solve(problem, cfg: Config, notes: list[str]):
 def _learning_frontend(est: _Estimates, t_ns: np.ndarray) -> PipelineFrontend:
     """The trainer's view of the front-end: the networks over the cached per-pair inputs."""
     base = PipelineFrontend(est.vo, est.vo_inputs, est.imu_frontend, est.imu, t_ns, batch_size=VO_BATCH)
-    return network_learning_frontend(base, est.vo, est.problem, est.loop_inputs)
+    return network_edges.learning_frontend(base, est.vo, est.problem, est.loop_inputs)
 
 
 def _after_learning(frontend, problem, cfg: Config, notes: list[str]):

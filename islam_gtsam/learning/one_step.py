@@ -39,7 +39,12 @@ from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.measurements import MeasurementGradient, Measurements
 from islam_gtsam.geometry import convert
-from islam_gtsam.learning.measurements import LiveTangents, learned_loop_index, live_tensors, zero_tangents
+from islam_gtsam.learning.measurements import (
+    LiveTangents,
+    learned_loop_index,
+    live_tensors,
+    zero_tangents,
+)
 
 log = logging.getLogger(__name__)
 

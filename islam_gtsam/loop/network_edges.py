@@ -244,5 +244,16 @@ def learning_frontend(base, vo, problem, loop_inputs: dict[tuple[int, int], Pair
     return NetworkLoopFrontend(base, vo, [loop_inputs[(e.i, e.j)] for e in learned])
 
 
-__all__ = ["EdgeMeasurement", "HOW", "NetworkLoopFrontend", "NetworkLoops", "apply_to_detection", "decide",
-           "learning_frontend", "measure_loop_edges", "network_motion", "vo_motion_range", "vo_noise_covariance"]
+__all__ = [
+    "HOW",
+    "EdgeMeasurement",
+    "NetworkLoopFrontend",
+    "NetworkLoops",
+    "apply_to_detection",
+    "decide",
+    "learning_frontend",
+    "measure_loop_edges",
+    "network_motion",
+    "vo_motion_range",
+    "vo_noise_covariance",
+]

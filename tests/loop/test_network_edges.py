@@ -19,7 +19,12 @@ from islam_gtsam.frontend.vo import PairInputs
 from islam_gtsam.geometry.lie import se3_exp, se3_log
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.one_step import measurement_gradient, one_step_backward
-from islam_gtsam.loop.network_edges import NetworkLoopFrontend, decide, vo_motion_range, vo_noise_covariance
+from islam_gtsam.loop.network_edges import (
+    NetworkLoopFrontend,
+    decide,
+    vo_motion_range,
+    vo_noise_covariance,
+)
 from islam_gtsam.testing.problems import make_synthetic_problem
 from tests.learning._standin import StandInFrontend
 
@@ -125,7 +130,7 @@ def test_batchwise_route_matches_all_at_once_with_network_loops(synth_loops):
     for method in ("torch", "gtsam"):
         for p in _vo_params(fe):
             p.grad = None
-        grad, parts = measurement_gradient(problem, res, cfg, method=method)
+        grad, _ = measurement_gradient(problem, res, cfg, method=method)
         assert grad.xi_loop is not None and grad.xi_loop.shape == (len(problem.loops), 6)
         assert np.abs(grad.xi_loop).max() > 0
         fe.backward(problem, grad, frozenset({"vo"}))
