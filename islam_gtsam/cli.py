@@ -314,6 +314,8 @@ def synth_cmd(
     depth: bool = typer.Option(False, "--depth", help="Write ground-truth depth (depth0/, depth1/)."),
     flow: bool = typer.Option(False, "--flow", help="Write ground-truth optical flow (flow0/)."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Render frames in this many processes (same bytes as 1; 0 = one per CPU)."),
+    gap: Optional[str] = typer.Option(None, "--gap", help="Domain-gap preset: none | euroc_real | kitti_real | strong "
+                                                          "(single keys: --set sim.gap.KEY=VALUE)."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
 ) -> None:
@@ -323,6 +325,7 @@ def synth_cmd(
     from tqdm import tqdm
 
     from islam_gtsam.config import load_config, to_yaml
+    from islam_gtsam.sim.gap import preset_overrides
     from islam_gtsam.sim.synth import synthesize
 
     if (trajectory is None) == (profile is None):
@@ -330,7 +333,9 @@ def synth_cmd(
     flags = {"sim.trajectory": str(trajectory) if trajectory else None, "sim.profile": profile,
              "sim.duration_s": duration_s, "sim.camera": camera, "sim.width_px": width, "sim.height_px": height,
              "sim.real_imu": real_imu or None, "sim.depth": depth or None, "sim.flow": flow or None, "seed": seed}
-    overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
+    # a --gap preset first, then --set sim.gap.KEY=VALUE overrides single keys of it
+    overrides = {**(preset_overrides(gap) if gap else {}), **parse_overrides(set_),
+                 **{k: v for k, v in flags.items() if v is not None}}
     cfg = load_config(config, overrides)
     bars: list = []  # the bar opens with the first frame, after the plan (and its errors)
 

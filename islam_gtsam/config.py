@@ -285,6 +285,57 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class GapConfig:
+    """A domain gap between the pretraining renders and this one (islam_gtsam/sim/gap.py, docs/simulator.md).
+
+    Every field is continuous; 0 (or 1 for the *_scale fields) is the pretraining domain. Random
+    parts (walks, noise, texture patterns, drawn scale factors) come from the render's seed.
+    `synth --gap NAME` fills these from a named preset (sim/gap.py GAP_PRESETS)."""
+
+    name: str = _f("none", "Label of the preset these values came from (recorded, not used).")
+    # photometric: auto-exposure and sensor
+    exposure_walk: float = _f(0.0, "Std-dev of the auto-exposure target's log-gain (stationary, smooth random process).")
+    exposure_walk_tau_s: float = _f(2.0, "Correlation time (s) of that random process.")
+    exposure_jump_hz: float = _f(0.0, "Rate (1/s) of auto-exposure steps (scene brightness changes).")
+    exposure_jump_sigma: float = _f(0.0, "Std-dev of the log-gain of one step.")
+    exposure_lag_s: float = _f(0.0, "Time constant (s) with which the gain follows its target (auto-exposure lag).")
+    stereo_gain_mismatch: float = _f(0.0, "Relative gain of cam1 against cam0 (0.05 = right 5 % brighter).")
+    vignetting: float = _f(0.0, "Irradiance lost at the image corners (0.3 = corners at 70 %), smooth radial falloff.")
+    vignetting_centre_px: float = _f(0.0, "Distance (px) of the vignetting centre from the principal point, direction from the seed.")
+    gamma: float = _f(1.0, "Camera response exponent: out = in^(1/gamma) (1 = linear, as pretraining).")
+    response_s_curve: float = _f(0.0, "Strength of an S-shaped tone curve after the gamma (0 = none, 1 = strong).")
+    black_level_dn: float = _f(0.0, "Residual black offset in grey levels.")
+    shot_noise_dn: float = _f(0.0, "Photon shot noise std-dev (grey levels) at mid grey (128) and unit gain; variance grows with the signal and the gain.")
+    read_noise_dn: float = _f(0.0, "Read noise std-dev (grey levels) at unit gain; grows with the analog gain.")
+    prnu: float = _f(0.0, "Photo-response non-uniformity: std-dev of a fixed per-pixel gain pattern (0.01 = 1 %).")
+    blur_exposure_s: float = _f(0.0, "Exposure time (s) at unit gain for motion blur along the true camera motion (0 = sharp).")
+    blur_max_samples: int = _f(12, "Most samples along a pixel's motion path for the blur.")
+    # optics and calibration
+    distortion_k1: float = _f(0.0, "Residual radial-tangential distortion left in the rectified images: k1.")
+    distortion_k2: float = _f(0.0, "Residual distortion k2.")
+    distortion_p1: float = _f(0.0, "Residual distortion p1.")
+    distortion_p2: float = _f(0.0, "Residual distortion p2.")
+    focal_error: float = _f(0.0, "Relative error of the declared focal length (images rendered with f (1 + e), sensor.yaml says f).")
+    principal_point_error_px: float = _f(0.0, "Error (px) of the declared principal point, direction from the seed.")
+    rectification_error_deg: float = _f(0.0, "Rotation (deg) of cam1 left in the rectified pair, axis from the seed.")
+    # world
+    texture_mix: float = _f(0.0, "Weight of a texture family never used in pretraining in every material (0 = pretraining textures, 1 = only the new family).")
+    texture_beta: float = _f(2.0, "Spectral slope of the new family: power ~ 1/f^beta (2 = natural-image-like; lower = more fine detail).")
+    texture_contrast: float = _f(1.0, "Multiplies every albedo's deviation from its mean (0.5 = washed out, 1.5 = crisp).")
+    texture_scale: float = _f(1.0, "Multiplies the metres per texture tile (2 = features twice as large).")
+    light_ambient: float = _f(0.55, "Ambient share of the shading (pretraining 0.55; the rest is Lambertian).")
+    light_tilt_deg: float = _f(0.0, "Tilt (deg) of the light from vertical, azimuth from the seed.")
+    # IMU
+    gyro_scale_sigma: float = _f(0.0, "Std-dev of the per-axis gyro scale-factor error (0.01 = 1 %), drawn per sequence.")
+    acc_scale_sigma: float = _f(0.0, "Std-dev of the per-axis accelerometer scale-factor error.")
+    gyro_misalignment_rad: float = _f(0.0, "Std-dev of the gyro's axis misalignment (off-diagonal, rad).")
+    acc_misalignment_rad: float = _f(0.0, "Std-dev of the accelerometer's axis misalignment (rad).")
+    imu_bias0_scale: float = _f(1.0, "Multiplies sim.bias0_gyro_sigma and sim.bias0_acc_sigma (the turn-on bias).")
+    imu_bias_walk_scale: float = _f(1.0, "Multiplies the true bias random walk (imu0/sensor.yaml keeps the declared one).")
+    imu_time_offset_s: float = _f(0.0, "IMU clock minus camera clock (s): the IMU samples the motion at t + offset.")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """The simulator behind `islam-gtsam synth` (docs/simulator.md)."""
 
@@ -317,6 +368,7 @@ class SimConfig:
     motion_blur_samples: int = _f(1, "Renders averaged over the exposure time (1 = no motion blur).")
     exposure_time_s: float = _f(0.005, "Exposure time used for motion blur.")
     supersample: int = _f(1, "Odd sub-pixel factor for edge anti-aliasing (3 = 9 rays per pixel, 9x the cost); depth stays exact.")
+    gap: GapConfig = field(default_factory=GapConfig, metadata={"help": "Domain gap to the pretraining renders (synth --gap NAME)."})
 
 
 @dataclass(frozen=True)

@@ -92,14 +92,25 @@ def ideal_imu(spline: TrajectorySpline, t_s: np.ndarray,
 
 def synthesize_imu(spline: TrajectorySpline, t_ns: np.ndarray, t_origin_ns: int, noise: ImuNoise,
                    rng: np.random.Generator, bias0_gyro: np.ndarray, bias0_acc: np.ndarray,
-                   gravity_world: np.ndarray = GRAVITY_WORLD) -> SyntheticImu:
+                   gravity_world: np.ndarray = GRAVITY_WORLD, M_gyro: np.ndarray | None = None,
+                   M_acc: np.ndarray | None = None, time_offset_s: float = 0.0) -> SyntheticImu:
     """IMU at t_ns [M] (int64) with white noise and bias random walk.
 
     t_origin_ns is the timestamp of spline time 0. The random draws are in a fixed order
     (bias walk gyro, accel, then white noise gyro, accel), so a seed fixes the output.
+    Sensor errors (a domain gap, sim/gap.py): M_gyro, M_acc [3, 3] multiply the true rate and specific
+    force (scale factors on the diagonal, axis misalignment off it) before bias and noise are added;
+    time_offset_s shifts the IMU's clock: the sample stamped t measures the motion at t + offset.
     """
     t_s = (t_ns - t_origin_ns) * 1e-9
-    gyro, accel = ideal_imu(spline, t_s, gravity_world)
+    if time_offset_s:
+        gyro, accel = ideal_imu(spline, t_s + time_offset_s, gravity_world)
+    else:
+        gyro, accel = ideal_imu(spline, t_s, gravity_world)
+    if M_gyro is not None:
+        gyro = gyro @ np.asarray(M_gyro, np.float64).T
+    if M_acc is not None:
+        accel = accel @ np.asarray(M_acc, np.float64).T
     m = len(t_ns)
     dt = np.diff(t_s, prepend=t_s[0] - (t_s[1] - t_s[0] if m > 1 else 0.005))
     walk_g = rng.standard_normal((m, 3)) * noise.gyro_random_walk * np.sqrt(dt)[:, None]

@@ -69,7 +69,7 @@ class PackedScene:
     inside: np.ndarray        # [N] bool
     uv_offset: np.ndarray     # [N, 2] float64
     face_texture: np.ndarray  # [N, 6] int64, texture of face 2 * axis + positive
-    face_shade: np.ndarray    # [N, 6] float64, 0.55 + 0.45 max(0, n . light)
+    face_shade: np.ndarray    # [N, 6] float64, ambient + diffuse max(0, n . light) (World.shade_*)
     atlas: TextureAtlas
     sky: bool
 
@@ -83,12 +83,13 @@ def pack_scene(world: World, textures: dict[str, MipTexture]) -> PackedScene:
     face_texture = np.empty((n, 6), np.int64)
     face_shade = np.empty((n, 6), np.float64)
     light = np.asarray(world.light_dir_world, np.float64)
+    ambient, diffuse = float(world.shade_ambient), float(world.shade_diffuse)
     for i, b in enumerate(boxes):
         for a in range(3):
             for pos in (False, True):
                 sign = (1.0 if pos else -1.0) * (-1.0 if b.inside else 1.0)  # room walls face inwards
                 face_texture[i, 2 * a + pos] = index[b.face_material(a, pos)]
-                face_shade[i, 2 * a + pos] = 0.55 + 0.45 * max(0.0, float(sign * b.R_world_box[:, a] @ light))
+                face_shade[i, 2 * a + pos] = ambient + diffuse * max(0.0, float(sign * b.R_world_box[:, a] @ light))
     half = np.array([b.half_extent_m for b in boxes], np.float64).reshape(n, 3)
     return PackedScene(
         centre=np.array([b.centre_world for b in boxes], np.float64).reshape(n, 3),

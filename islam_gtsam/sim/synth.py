@@ -11,6 +11,7 @@ with metadata.json last; rerunning the same command on an interrupted render res
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -29,6 +30,7 @@ from islam_gtsam.data.sequence import ImuSamples, PinholeCamera
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3
 from islam_gtsam.io_utils import provenance, write_json_atomic, write_text_atomic
+from islam_gtsam.sim import gap as gapmod
 from islam_gtsam.sim import writer
 from islam_gtsam.sim.imu_sim import ImuNoise, read_imu_yaml, read_real_imu_csv, synthesize_imu
 from islam_gtsam.sim.profiles import camera_preset, resolve_camera, room_flight, street_drive
@@ -67,6 +69,7 @@ class SynthPlan:
     textures: dict[str, MipTexture] = field(repr=False)
     exposure_gain: np.ndarray = field(repr=False)   # [N]
     metadata: dict[str, Any] = field(default_factory=dict)
+    gap: gapmod.GapPlan | None = field(default=None, repr=False)  # None: the pretraining domain
 
     @property
     def render_cam(self) -> PinholeCamera:
@@ -75,15 +78,28 @@ class SynthPlan:
         With an odd factor s the centre sub-pixel of output pixel (u, v) is (s u + s//2, s v + s//2),
         whose ray is exactly the output pixel's centre ray (so depth stays exact).
         """
-        s, c = self.sim.supersample, self.camera
+        s, c = self.sim.supersample, self.ideal_camera
         if s == 1:
             return c
         return PinholeCamera(c.fx * s, c.fy * s, (c.cx + 0.5) * s - 0.5, (c.cy + 0.5) * s - 0.5,
                              c.width_px * s, c.height_px * s)
 
     @property
+    def ideal_camera(self) -> PinholeCamera:
+        """The pinhole camera images are rendered with before any resampling: the declared camera, or
+        under a calibration gap the true one (padded where residual distortion needs a margin)."""
+        return self.camera if self.gap is None else self.gap.camera
+
+    @property
     def T_cam0_cam1(self) -> np.ndarray:
         return make_se3(np.eye(3), np.array([self.baseline_m, 0.0, 0.0]))
+
+    @property
+    def T_cam0_cam1_rendered(self) -> np.ndarray:
+        """cam1 as rendered: T_cam0_cam1, times the rotation a rectification gap leaves in it."""
+        if self.gap is None:
+            return self.T_cam0_cam1
+        return self.T_cam0_cam1 @ make_se3(self.gap.R_cam1_err, np.zeros(3))
 
     def seconds(self, t_ns: np.ndarray | int) -> np.ndarray:
         return (np.asarray(t_ns, dtype=np.int64) - self.t_origin_ns) * 1e-9
@@ -96,6 +112,16 @@ class SynthPlan:
 def _streams(seed: int) -> dict[str, np.random.Generator]:
     children = np.random.SeedSequence(seed).spawn(len(_STREAMS))
     return {name: np.random.default_rng(s) for name, s in zip(_STREAMS, children)}
+
+
+_GAP_STREAMS = ("camera", "textures", "world", "imu")
+
+
+def _gap_streams(seed: int) -> dict[str, np.random.Generator]:
+    """Streams of the gap's random parts: the seed's child after those of _STREAMS (which it leaves as
+    they are), split per part so that changing one part's settings leaves the others' draws alone."""
+    gap_ss = np.random.SeedSequence(seed).spawn(len(_STREAMS) + 1)[-1]
+    return {name: np.random.default_rng(s) for name, s in zip(_GAP_STREAMS, gap_ss.spawn(len(_GAP_STREAMS)))}
 
 
 def _source(sim: SimConfig, T_body_cam0: np.ndarray, body_height_m: float,
@@ -129,7 +155,10 @@ def _fit_window(t_ns: np.ndarray, T: np.ndarray, sim: SimConfig, src: SourceTraj
 def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     """Resolve camera, trajectory spline, IMU, world and per-frame exposure for `sim`."""
     _validate(sim)
+    gap_cfg = sim.gap
+    gap_on = not gapmod.is_default(gap_cfg)
     rng = _streams(seed)
+    rng_gap = _gap_streams(seed) if gap_on else {}
     preset = camera_preset(sim.camera)
     camera = resolve_camera(preset, sim.width_px, sim.height_px, sim.intrinsics)
     baseline = sim.baseline_m or preset.baseline_m
@@ -160,13 +189,24 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         t_hi = min(t_hi, t_lo + int(duration * 1e9))
     if sim.real_imu:
         frame_t, imu, gt_t, bg, ba, imu_note = _real_imu(src, t_lo, t_hi, rate)
+        imu_gap = None
     else:
-        frame_t, imu, gt_t, bg, ba, imu_note = _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng["imu"])
+        frame_t, imu, gt_t, bg, ba, imu_note, imu_gap = _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise,
+                                                                       rng["imu"], rng_gap.get("imu"))
     if len(frame_t) < 2:
         raise IslamError("the trajectory is too short for two frames; give a longer file or sim.duration_s")
     world = _world(sim, src, spline, t_origin, frame_t, preset, rng["world"])
     textures = make_material_textures(rng["textures"], world.materials)
     gains = _exposure_gains(len(frame_t), rate, sim.exposure_change, rng["exposure"])
+    gap_plan = None
+    if gap_on:
+        gap_plan = gapmod.make_gap_plan(gap_cfg, camera, len(frame_t), rate, rng_gap["camera"])
+        if gap_cfg.texture_mix > 0 or gap_cfg.texture_contrast != 1.0 or gap_cfg.texture_scale != 1.0:
+            textures = gapmod.gap_textures(textures, gap_cfg, rng_gap["textures"])
+        if gap_cfg.light_ambient != 0.55 or gap_cfg.light_tilt_deg != 0.0:
+            world = gapmod.gap_world(world, gap_cfg, rng_gap["world"])
+        gap_plan.realized["light_dir_world"] = list(world.light_dir_world)
+        gap_plan.realized["imu"] = imu_gap
     meta = {
         "generator": "islam-gtsam synth",
         "trajectory": described,
@@ -191,8 +231,11 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         "duration_s": float((frame_t[-1] - frame_t[0]) * 1e-9),
         "versions": _versions(),
     }
+    if gap_plan is not None:
+        meta["gap"] = gap_plan.realized
+        meta["synthetic"].append("domain gap (metadata 'gap')")
     return SynthPlan(sim, seed, camera, baseline, preset.T_body_cam0, rate, spline, t_origin, frame_t, imu,
-                     sim.real_imu, noise, gt_t, bg, ba, world, textures, gains, meta)
+                     sim.real_imu, noise, gt_t, bg, ba, world, textures, gains, meta, gap_plan)
 
 
 def _validate(sim: SimConfig) -> None:
@@ -208,21 +251,41 @@ def _validate(sim: SimConfig) -> None:
     for ok, message in checks:
         if not ok:
             raise IslamError(message)
+    gapmod.validate(sim.gap, sim)
 
 
-def _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng):
+def _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng, rng_gap=None):
+    """Synthetic IMU; with an IMU gap (rng_gap given and sim.gap's IMU keys set) the true sensor has
+    scale-factor and misalignment errors, a larger turn-on bias and bias walk than imu0/sensor.yaml
+    declares (`noise`), and a clock offset."""
     step_imu = int(round(1e9 / sim.imu_rate_hz))
     t_first = t_origin + int(np.ceil((t_lo - t_origin) / step_imu)) * step_imu
     t_imu = np.arange(t_first, t_hi + 1, step_imu, dtype=np.int64)
     frame_step = int(round(1e9 / rate))
     frame_t = np.arange(t_first, t_imu[-1] + 1, frame_step, dtype=np.int64)
-    b0g = rng.standard_normal(3) * sim.bias0_gyro_sigma
-    b0a = rng.standard_normal(3) * sim.bias0_acc_sigma
-    syn = synthesize_imu(spline, t_imu, t_origin, noise, rng, b0g, b0a)
+    g = sim.gap
+    imu_gap = rng_gap is not None and gapmod.imu_active(g)
+    s0 = g.imu_bias0_scale if imu_gap else 1.0
+    b0g = rng.standard_normal(3) * sim.bias0_gyro_sigma * s0
+    b0a = rng.standard_normal(3) * sim.bias0_acc_sigma * s0
     note = (f"synthetic from the spline at {sim.imu_rate_hz:g} Hz: white noise and bias random walk of "
             f"imu0/sensor.yaml, initial bias drawn with sigma {sim.bias0_gyro_sigma:g} rad/s, "
             f"{sim.bias0_acc_sigma:g} m/s^2; true biases in state_groundtruth_estimate0")
-    return frame_t, syn.samples, t_imu, syn.bias_gyro, syn.bias_acc, note
+    if not imu_gap:
+        syn = synthesize_imu(spline, t_imu, t_origin, noise, rng, b0g, b0a)
+        return frame_t, syn.samples, t_imu, syn.bias_gyro, syn.bias_acc, note, None
+    M_g, M_a = gapmod.imu_sensor_matrices(g, rng_gap)
+    w = g.imu_bias_walk_scale
+    true_noise = dataclasses.replace(noise, gyro_random_walk=noise.gyro_random_walk * w,
+                                     accel_random_walk=noise.accel_random_walk * w)
+    syn = synthesize_imu(spline, t_imu, t_origin, true_noise, rng, b0g, b0a, M_gyro=M_g, M_acc=M_a,
+                         time_offset_s=g.imu_time_offset_s)
+    note += (f"; domain gap: turn-on bias sigma x{s0:g} and bias walk x{w:g} of the declared, scale-factor and "
+             f"misalignment errors (measured = M true + bias + noise), clock offset {g.imu_time_offset_s:g} s "
+             "(metadata 'gap')")
+    details = {"M_gyro": M_g.tolist(), "M_acc": M_a.tolist(), "bias0_gyro": b0g.tolist(), "bias0_acc": b0a.tolist(),
+               "bias_walk_scale": w, "time_offset_s": g.imu_time_offset_s}
+    return frame_t, syn.samples, t_imu, syn.bias_gyro, syn.bias_acc, note, details
 
 
 def _real_imu(src: SourceTrajectory | None, t_lo: int, t_hi: int, rate: float):
@@ -289,12 +352,17 @@ class StereoFrame:
     depth1: np.ndarray
 
 
-def render_camera(plan: SynthPlan, t_ns: int, right: bool) -> RenderOutput:
-    """Noise-free render of cam0 (or cam1) at t_ns: supersampled and motion-blurred if asked."""
+def render_camera(plan: SynthPlan, t_ns: int, right: bool, k: int | None = None) -> RenderOutput:
+    """Noise-free render of cam0 (or cam1) at t_ns: supersampled and motion-blurred if asked.
+
+    Under a gap (plan.gap) it is the irradiance on the sensor of frame k: blurred along the true motion
+    over the frame's exposure, resampled through the residual distortion (depth likewise, nearest)."""
     T_cam = plan.T_world_cam0(t_ns)[0]
     if right:
-        T_cam = T_cam @ plan.T_cam0_cam1
+        T_cam = T_cam @ plan.T_cam0_cam1_rendered
     out = _downsample(plan, render(plan.world, plan.textures, plan.render_cam, T_cam))
+    if plan.gap is not None:
+        return _gap_optics(plan, out, t_ns, right, k, T_cam)
     n = plan.sim.motion_blur_samples
     if n <= 1:
         return out
@@ -308,12 +376,30 @@ def render_camera(plan: SynthPlan, t_ns: int, right: bool) -> RenderOutput:
     return RenderOutput(acc / n, out.depth_m)
 
 
+def _gap_optics(plan: SynthPlan, out: RenderOutput, t_ns: int, right: bool, k: int | None,
+                T_world_cam: np.ndarray) -> RenderOutput:
+    gp = plan.gap
+    intensity, depth = out.intensity, out.depth_m
+    if gp.gap.blur_exposure_s > 0:
+        if k is None:
+            k = int(np.searchsorted(plan.frame_t_ns, t_ns))
+        exposure = float(gp.exposure_s[min(k, len(gp.exposure_s) - 1)])
+        m = 2 * gp.gap.blur_max_samples + 1
+        t = t_ns + np.round(np.linspace(-0.5, 0.5, m) * exposure * 1e9).astype(np.int64)
+        t = np.clip(t, plan.t_origin_ns, plan.t_origin_ns + int(plan.spline.t_end_s * 1e9))
+        T_j = plan.T_world_cam0(t) @ (plan.T_cam0_cam1_rendered if right else np.eye(4))
+        intensity = gapmod.motion_blur(intensity, depth, plan.ideal_camera, invert_se3(T_j) @ T_world_cam,
+                                       gp.gap.blur_max_samples)
+    intensity, depth = gapmod.resample(gp, intensity, depth)
+    return RenderOutput(intensity, depth)
+
+
 def _downsample(plan: SynthPlan, out: RenderOutput) -> RenderOutput:
     """Box-average s x s sub-pixels (edge anti-aliasing); depth of the centre sub-pixel (exact)."""
     s = plan.sim.supersample
     if s == 1:
         return out
-    H, W = plan.camera.height_px, plan.camera.width_px
+    H, W = plan.ideal_camera.height_px, plan.ideal_camera.width_px
     intensity = out.intensity.reshape(H, s, W, s).mean(axis=(1, 3))
     return RenderOutput(intensity.astype(np.float32), np.ascontiguousarray(out.depth_m[s // 2::s, s // 2::s]))
 
@@ -329,10 +415,14 @@ def _to_uint8(plan: SynthPlan, intensity: np.ndarray, k: int, side: int) -> np.n
 def render_frame(plan: SynthPlan, k: int) -> StereoFrame:
     """Stereo pair k with exposure and noise effects applied."""
     t = int(plan.frame_t_ns[k])
-    left = render_camera(plan, t, False)
-    right = render_camera(plan, t, True)
-    return StereoFrame(_to_uint8(plan, left.intensity, k, 0), _to_uint8(plan, right.intensity, k, 1),
-                       left.depth_m, right.depth_m)
+    left = render_camera(plan, t, False, k)
+    right = render_camera(plan, t, True, k)
+    if plan.gap is not None and gapmod.photometric_active(plan.gap.gap):
+        images = [gapmod.sensor_image(plan.gap, cam.intensity, k, side, plan.seed, float(plan.exposure_gain[k]),
+                                      plan.sim.image_noise_dn) for side, cam in enumerate((left, right))]
+    else:
+        images = [_to_uint8(plan, cam.intensity, k, side) for side, cam in enumerate((left, right))]
+    return StereoFrame(images[0], images[1], left.depth_m, right.depth_m)
 
 
 def flow_from_depth(camera: PinholeCamera, depth_m: np.ndarray, T_cam_b_cam_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -366,7 +456,10 @@ def frame_flow(plan: SynthPlan, k: int, depth0_k: np.ndarray) -> tuple[np.ndarra
 
 def fingerprint(sim: SimConfig, seed: int) -> str:
     """Hash of everything that determines the output (settings, seed, input file bytes, code version)."""
-    h = hashlib.sha256(json.dumps({"sim": to_dict(sim), "seed": seed,
+    settings = to_dict(sim)
+    if gapmod.is_default(sim.gap):
+        del settings["gap"]  # renders without a gap keep the fingerprint they had before it existed
+    h = hashlib.sha256(json.dumps({"sim": settings, "seed": seed,
                                    "version": provenance()["package_version"]}, sort_keys=True).encode())
     if sim.trajectory:
         src = Path(sim.trajectory)

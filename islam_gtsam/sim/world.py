@@ -48,6 +48,8 @@ class World:
     boxes: tuple[Box, ...]
     light_dir_world: tuple[float, float, float] = (0.0, 0.0, 1.0)
     sky: bool = False
+    shade_ambient: float = 0.55   # shading = ambient + diffuse * max(0, n . light)
+    shade_diffuse: float = 0.45
 
     @property
     def materials(self) -> tuple[str, ...]:
