@@ -344,15 +344,19 @@ def spectral_noise(rng: np.random.Generator, size: int, beta: float) -> np.ndarr
 
 
 def voronoi_cells(rng: np.random.Generator, size: int, n_cells: int) -> np.ndarray:
-    """[size, size] int labels of a tileable Voronoi partition (nearest of n_cells points on the torus)."""
-    from scipy.spatial import cKDTree
-
-    pts = rng.random((n_cells, 2)) * size
-    shifts = np.array([[dx, dy] for dx in (-size, 0, size) for dy in (-size, 0, size)], np.float64)
-    tiled = (pts[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
-    v, u = np.mgrid[0:size, 0:size].astype(np.float64)
-    _, idx = cKDTree(tiled).query(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1))
-    return (idx % n_cells).reshape(size, size)
+    """[size, size] int labels of a tileable Voronoi partition: the nearest of n_cells random points on the
+    torus (OpenCV's distance transform with labels over 3 x 3 tiles, 5x5 L2 mask: boundaries within a
+    fraction of a texel of the exact ones)."""
+    pts = np.minimum((rng.random((n_cells, 2)) * size).astype(np.int64), size - 1)
+    big = np.ones((3 * size, 3 * size), np.uint8)
+    ids = np.full((3 * size, 3 * size), -1, np.int64)
+    for dy in range(3):
+        for dx in range(3):
+            big[pts[:, 1] + dy * size, pts[:, 0] + dx * size] = 0
+            ids[pts[:, 1] + dy * size, pts[:, 0] + dx * size] = np.arange(n_cells)
+    _, labels = cv2.distanceTransformWithLabels(big, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    seeds = ids[big == 0]  # labels 1.. number the zero pixels in raster order
+    return seeds[labels[size:2 * size, size:2 * size] - 1]
 
 
 def target_family(rng: np.random.Generator, size: int, beta: float) -> np.ndarray:
