@@ -59,29 +59,31 @@ GAP_PRESETS: dict[str, dict[str, Any]] = {
     "none": {},
     # EuRoC: MT9V034 global-shutter machine-vision sensor, auto exposure in dark rooms (exposure of
     # several ms, fast drone motion: visible blur), strong vignetting of its wide lens, nearly linear
-    # response, noisy in the dark; textures of a machine hall / lab instead of procedural fBm;
-    # ADIS16448 with datasheet-level scale and misalignment errors.
+    # response, noisy in the dark; walls and floors with much less fine texture than the procedural
+    # grain of pretraining (smoother family, lower contrast, larger features); ADIS16448 with
+    # datasheet-level scale and misalignment errors.
     "euroc_real": dict(
         exposure_walk=0.25, exposure_walk_tau_s=3.0, exposure_jump_hz=0.15, exposure_jump_sigma=0.3,
         exposure_lag_s=0.3, stereo_gain_mismatch=0.06, vignetting=0.35, vignetting_centre_px=8.0,
         gamma=1.1, response_s_curve=0.1, black_level_dn=3.0, shot_noise_dn=2.5, read_noise_dn=1.5, prnu=0.01,
         blur_exposure_s=0.008, distortion_k1=0.004, distortion_k2=-0.002, distortion_p1=0.0005,
         distortion_p2=-0.0004, focal_error=0.004, principal_point_error_px=1.5, rectification_error_deg=0.05,
-        texture_mix=0.7, texture_beta=2.0, texture_contrast=0.8, texture_scale=1.5, light_ambient=0.45,
+        texture_mix=0.7, texture_beta=2.6, texture_contrast=0.6, texture_scale=2.0, light_ambient=0.45,
         light_tilt_deg=25.0,
         gyro_scale_sigma=0.005, acc_scale_sigma=0.005, gyro_misalignment_rad=0.002, acc_misalignment_rad=0.002,
         imu_bias0_scale=4.0, imu_bias_walk_scale=3.0, imu_time_offset_s=0.002),
     # KITTI: Flea2 CCDs outdoors: bright, high-contrast sunlit scenes with auto exposure (short
     # exposures, but 10 Hz at 10 m/s near the road), a gamma response that saturates highlights,
-    # lower noise, moderate vignetting; vegetation and facades with more fine detail (lower beta) and
-    # harder light; an OXTS-grade IMU (small scale errors) on a car-mounted rig.
+    # lower noise, moderate vignetting; road, facades and vegetation of other statistics than the
+    # procedural bricks and asphalt (less fine grain, larger features) under harder light; an
+    # OXTS-grade IMU (small scale errors) on a car-mounted rig.
     "kitti_real": dict(
         exposure_walk=0.3, exposure_walk_tau_s=4.0, exposure_jump_hz=0.2, exposure_jump_sigma=0.35,
         exposure_lag_s=0.4, stereo_gain_mismatch=-0.05, vignetting=0.25, vignetting_centre_px=10.0,
         gamma=2.0, response_s_curve=0.3, black_level_dn=2.0, shot_noise_dn=1.5, read_noise_dn=1.0, prnu=0.005,
         blur_exposure_s=0.004, distortion_k1=-0.003, distortion_k2=0.001, distortion_p1=-0.0004,
         distortion_p2=0.0003, focal_error=-0.003, principal_point_error_px=2.0, rectification_error_deg=0.03,
-        texture_mix=0.8, texture_beta=1.4, texture_contrast=1.3, texture_scale=0.7, light_ambient=0.35,
+        texture_mix=0.8, texture_beta=2.2, texture_contrast=0.75, texture_scale=1.5, light_ambient=0.35,
         light_tilt_deg=40.0,
         gyro_scale_sigma=0.002, acc_scale_sigma=0.002, gyro_misalignment_rad=0.001, acc_misalignment_rad=0.001,
         imu_bias0_scale=3.0, imu_bias_walk_scale=2.0, imu_time_offset_s=-0.003),
@@ -92,7 +94,7 @@ GAP_PRESETS: dict[str, dict[str, Any]] = {
         gamma=2.2, response_s_curve=0.5, black_level_dn=5.0, shot_noise_dn=4.0, read_noise_dn=3.0, prnu=0.02,
         blur_exposure_s=0.015, distortion_k1=0.012, distortion_k2=-0.006, distortion_p1=0.0015,
         distortion_p2=-0.001, focal_error=0.01, principal_point_error_px=4.0, rectification_error_deg=0.12,
-        texture_mix=1.0, texture_beta=1.2, texture_contrast=0.6, texture_scale=2.0, light_ambient=0.3,
+        texture_mix=1.0, texture_beta=3.0, texture_contrast=0.45, texture_scale=2.5, light_ambient=0.3,
         light_tilt_deg=50.0,
         gyro_scale_sigma=0.01, acc_scale_sigma=0.01, gyro_misalignment_rad=0.005, acc_misalignment_rad=0.005,
         imu_bias0_scale=8.0, imu_bias_walk_scale=6.0, imu_time_offset_s=0.005),

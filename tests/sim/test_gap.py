@@ -378,3 +378,16 @@ def test_gap_renders_are_deterministic_and_seeded():
     ref = make_plan(TINY, 11)
     np.testing.assert_array_equal(ref.frame_t_ns, a.frame_t_ns)
     assert [bx.centre_world.tolist() for bx in ref.world.boxes] == [bx.centre_world.tolist() for bx in a.world.boxes]
+
+
+def test_voronoi_cells_are_the_nearest_seed_on_the_torus():
+    from scipy.spatial import cKDTree
+
+    size, n = 128, 30
+    labels = G.voronoi_cells(np.random.default_rng(3), size, n)
+    pts = np.minimum((np.random.default_rng(3).random((n, 2)) * size).astype(np.int64), size - 1).astype(float)
+    shifts = np.array([[dx, dy] for dx in (-size, 0, size) for dy in (-size, 0, size)], float)
+    v, u = np.mgrid[0:size, 0:size]
+    _, idx = cKDTree((pts[None] + shifts[:, None]).reshape(-1, 2)).query(np.stack([u.ravel(), v.ravel()], 1))
+    assert np.mean((idx % n).reshape(size, size) == labels) > 0.97  # all but boundary pixels
+    assert len(np.unique(labels)) == n
