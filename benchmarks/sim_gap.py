@@ -13,7 +13,8 @@ the ground truth:
 Each gap row gives its change against the same scene, trajectory and seed without the gap.
 
     PYTHONPATH=. python benchmarks/sim_gap.py [--presets none,euroc_real,kitti_real,strong] [--scenes room,street]
-        [--duration-s 8] [--seeds 0] [--cache /work/cache/renders] [--pictures docs/img] [--json OUT.json]
+        [--duration-s 8] [--seeds 0] [--start-s room=40,street=100] [--cache /work/cache/renders]
+        [--pictures docs/img] [--json OUT.json]
         [--set sim.gap.KEY=VALUE ...]   # applied on top of every preset but 'none'
 
 --pictures writes one PNG per preset: the same frame of each scene without (left) and with (right) the gap.
@@ -50,8 +51,12 @@ SCENES = {  # name -> (trajectory under ISLAM_DATA, camera preset, width, height
 }
 
 
+START_S: dict[str, float] = {}  # --start-s: scene -> start (s) replacing SCENES' own
+
+
 def sim_config(scene: str, preset: str, duration_s: float, seed: int, extra: dict[str, str]):
     traj, camera, w, h, start, _ = SCENES[scene]
+    start = START_S.get(scene, start)
     overrides = {"sim.trajectory": str(data_root() / traj), "sim.camera": camera, "sim.width_px": w,
                  "sim.height_px": h, "sim.start_s": start, "sim.duration_s": duration_s, "seed": seed}
     if preset != "none":
@@ -63,6 +68,7 @@ def render_name(scene: str, preset: str, duration_s: float, seed: int, cfg) -> s
     from islam_gtsam.sim.synth import fingerprint
 
     traj, _, w, h, start, _ = SCENES[scene]
+    start = START_S.get(scene, start)
     stem = Path(traj).stem.split("_easy")[0]
     src = "euroc" if "euroc" in traj else "kitti"
     fp = fingerprint(cfg.sim, seed)[:8]
@@ -145,6 +151,7 @@ def main() -> None:
     p.add_argument("--pictures", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--start-s", default="", help="scene=seconds,... to start the trajectories elsewhere (e.g. room=40)")
     p.add_argument("--set", dest="sets", action="append", default=[], help="sim.gap.KEY=VALUE on every gap preset")
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
@@ -156,6 +163,7 @@ def main() -> None:
         if name not in GAP_PRESETS:
             raise SystemExit(f"unknown preset {name}; choose from {', '.join(GAP_PRESETS)}")
     extra = dict(kv.split("=", 1) for kv in args.sets)
+    START_S.update({k: float(v) for k, v in (kv.split("=") for kv in args.start_s.split(",") if kv)})
     scenes = args.scenes.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     posenet, _, pose_src, _ = load_networks(load_config("synthetic"))
