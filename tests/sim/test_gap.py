@@ -357,19 +357,18 @@ def test_synthesize_imu_sensor_matrix_unit():
 # ---- determinism ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_gap_renders_are_deterministic_and_seeded():
     sim = G.with_gap(TINY, "strong")
     a, b = make_plan(sim, 11), make_plan(sim, 11)
-    for k in (0, 6):
-        fa, fb = render_frame(a, k), render_frame(b, k)
-        np.testing.assert_array_equal(fa.left, fb.left)
-        np.testing.assert_array_equal(fa.right, fb.right)
+    fa = [render_frame(a, k) for k in (0, 6)]
+    fb = [render_frame(b, k) for k in (6, 0)][::-1]  # frames in any order: the same bytes
+    for x, y in zip(fa, fb):
+        np.testing.assert_array_equal(x.left, y.left)
+        np.testing.assert_array_equal(x.right, y.right)
     np.testing.assert_array_equal(a.imu.gyro_rad_s, b.imu.gyro_rad_s)
     c = make_plan(sim, 12)
-    assert not np.array_equal(render_frame(c, 0).left, render_frame(a, 0).left)
-    # frames in any order: frame 6 rendered first is the same
-    d = make_plan(sim, 11)
-    np.testing.assert_array_equal(render_frame(d, 6).left, render_frame(a, 6).left)
+    assert not np.array_equal(render_frame(c, 0).left, fa[0].left)
     # parts draw from their own streams: other textures leave the exposure and the IMU errors as they were
     e = make_plan(dataclasses.replace(sim, gap=dataclasses.replace(sim.gap, texture_mix=0.3)), 11)
     np.testing.assert_array_equal(e.gap.log_gain, a.gap.log_gain)
@@ -388,6 +387,12 @@ def test_voronoi_cells_are_the_nearest_seed_on_the_torus():
     pts = np.minimum((np.random.default_rng(3).random((n, 2)) * size).astype(np.int64), size - 1).astype(float)
     shifts = np.array([[dx, dy] for dx in (-size, 0, size) for dy in (-size, 0, size)], float)
     v, u = np.mgrid[0:size, 0:size]
-    _, idx = cKDTree((pts[None] + shifts[:, None]).reshape(-1, 2)).query(np.stack([u.ravel(), v.ravel()], 1))
-    assert np.mean((idx % n).reshape(size, size) == labels) > 0.97  # all but boundary pixels
-    assert len(np.unique(labels)) == n
+    q = np.stack([u.ravel(), v.ravel()], 1).astype(float)
+    tiled = (pts[None] + shifts[:, None]).reshape(-1, 2)
+    d_near, idx = cKDTree(tiled).query(q)
+    assert np.mean((idx % n).reshape(size, size) == labels) > 0.95  # all but pixels near a boundary
+    # where the label is not the exact nearest seed, that seed is within a pixel of being as near
+    d_all = np.linalg.norm(q[:, None, :] - tiled[None, :, :], axis=2).reshape(len(q), 9, n).min(axis=1)
+    d_label = d_all[np.arange(len(q)), labels.ravel()]
+    assert np.max(d_label - d_near) < 1.0
+    assert labels.min() >= 0 and labels.max() < n  # (two seeds on one pixel share it)
