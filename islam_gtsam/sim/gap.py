@@ -299,7 +299,7 @@ def make_gap_plan(gap: GapConfig, camera: PinholeCamera, n_frames: int, rate_hz:
     prnu_field = rng.standard_normal((2, H, W)).astype(np.float32)
     prnu = (1.0 + gap.prnu * prnu_field).astype(np.float32) if gap.prnu > 0 else None
     realized = {
-        "preset": gap.name,
+        "preset": gap.name if gap.name != "none" else "none, with single sim.gap keys set",
         "settings": dataclasses.asdict(gap),
         "true_camera": {"fx": true.fx, "fy": true.fy, "cx": true.cx, "cy": true.cy},
         "declared_camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
