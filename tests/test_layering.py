@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Rank of each top-level unit: a unit may import only units of a strictly lower rank, or itself.
 RANK = {
-    "errors": 0, "paths": 0, "__init__": 1, "io_utils": 2, "config": 3,
+    "errors": 0, "paths": 0, "__init__": 1, "io_utils": 2, "devices": 2, "config": 3, "sweep": 3,
     "geometry": 3, "data": 4, "testing": 5,
     "sim": 6, "frontend": 6, "backend": 6, "evaluation": 6,
     "learning": 7, "loop": 7, "pretraining": 8,
