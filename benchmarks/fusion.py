@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/fusion.py --quick [--jobs 2] [--out runs/fusion]
     .venv/bin/python benchmarks/fusion.py            # the full tier (hours on 2 cores)
+    .venv/bin/python benchmarks/fusion.py --quick --workers 2             # 2 sequences at a time
+    .venv/bin/python benchmarks/fusion.py --address ray://head:10001       # on a Ray cluster
 
 Renders stereo-inertial sequences along every shared ground truth (cached under
 $ISLAM_RENDERS, default /work/cache/renders, reused when complete and resumed when partial),
@@ -9,6 +11,11 @@ runs `islam-gtsam run --loops` on each with its preset's defaults (euroc for the
 kitti for the KITTI-like renders), each in its own output folder (skipped when done), and prints
 one row per sequence: VO / IMU / PVGO ATE, KITTI drift, loop edges accepted and wrong, bias error,
 wall time and peak memory of the run, then the mean row. docs/fusion.md shows runs of it.
+
+Each sequence (render, then run) is one task of a sweep (islam_gtsam/sweep.py, docs/scale.md):
+`--workers N` runs N at a time (Ray when installed, else local processes), `--address` on a Ray
+cluster; a finished sequence is skipped on a rerun, a task that dies is retried once. The table is
+the same whatever runs the tasks.
 """
 
 from __future__ import annotations
@@ -33,6 +40,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script from anywhere (after PYTHONPATH)
     sys.path.append(str(REPO))
 DEFAULT_RENDERS = Path(os.environ.get("ISLAM_RENDERS", "/work/cache/renders"))
+
+from islam_gtsam.sweep import add_sweep_arguments, sweep_options  # noqa: E402  (after the path fix above)
 
 
 def data_root() -> Path:
@@ -282,6 +291,72 @@ def _last_error_line(logfile: Path) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
+# the sweep: one task per sequence
+
+
+def sequence_task(out_dir: Path, spec: Spec, renders: Path, python: str, code: Path, extra: list[str],
+                  capture: bool, synth_jobs: int, render_only: bool = False) -> dict:
+    """One sequence: its render (cached, resumed) and, unless render_only, its run in out_dir.
+
+    A failed render raises (the sweep retries it once); a run that exits non-zero is a row with its
+    reason (bench.json), as before the sweep.
+    """
+    rdir = render(spec, renders, python, synth_jobs)
+    if render_only:
+        return {"render": str(rdir)}
+    rec = run_one(spec, rdir, Path(out_dir), python, code, extra, capture)
+    return {"render": str(rdir), "returncode": rec["returncode"]}
+
+
+def task_key(spec: Spec, code: Path, extra: list[str], capture: bool) -> str:
+    """What makes a sequence's run the same run: the render's spec, the code, the overrides, capture.
+    (Not --jobs / --workers / the interpreter: they change how fast, not what.)"""
+    blob = json.dumps({"spec": dataclasses.asdict(spec), "code": str(code), "extra": extra, "capture": capture},
+                      sort_keys=True, default=str)
+    import hashlib
+
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def run_sequences(specs: list[Spec], out: Path, renders: Path, python: str, code: Path, extra: list[str],
+                  capture: bool, jobs: int, render_only: bool = False, workers: int = 1, address: str | None = None,
+                  backend: str = "auto"):
+    """Render and run every spec as a sweep (islam_gtsam.sweep): `workers` sequences at a time, each
+    synth using jobs // workers processes (so --jobs keeps its meaning: the render processes in all)."""
+    from islam_gtsam.sweep import Task, run_sweep
+
+    inner = max(1, jobs // max(1, workers)) if any(not render_done(renders / s.name) for s in specs) \
+        and synth_supports_jobs(python) else 0
+    if not inner and workers == 1:  # an old synth without --jobs: up to `jobs` renders side by side
+        render_all(specs, renders, python, jobs)
+    tasks = [Task(s.name, sequence_task, (s, renders, python, code, extra, capture, inner, render_only),
+                  key=task_key(s, code, extra, capture)) for s in specs]
+    return run_sweep(tasks, out, name="fusion-render" if render_only else "fusion", workers=workers,
+                     address=address, backend=backend)
+
+
+def collect_rows(specs: list[Spec], report, renders: Path, out: Path) -> list[dict]:
+    """The table's rows, in the order of specs, from the run folders (and the sweep's errors)."""
+    rows = []
+    for spec, task in zip(specs, report.results):
+        rdir = renders / spec.name
+        row = read_row(spec, rdir, out / spec.name)
+        if not render_done(rdir):
+            row["status"] = f"render failed: {_task_error(task.error)}"
+        elif not task.ok and row["status"] == "not run":
+            row["status"] = f"failed: {_task_error(task.error)}"
+        rows.append(row)
+    return rows
+
+
+def _task_error(error: str) -> str:
+    """A task's last error without its exception type ('RuntimeError: render of x failed' -> 'render of x failed')."""
+    last = error.split("; ")[-1] if error else "unknown error"
+    head, sep, rest = last.partition(": ")
+    return rest if sep and head.isidentifier() else last
+
+
+# ---------------------------------------------------------------------------------------------
 # reading a run back
 
 
@@ -498,6 +573,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--render-only", action="store_true", help="only make the renders")
     p.add_argument("--table", type=Path, default=None, help="markdown file for the table (default <out>/fusion.md)")
     p.add_argument("--python", default=sys.executable)
+    add_sweep_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     tier = "quick" if args.quick else "heldout" if args.heldout else "full"
@@ -509,21 +585,13 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"not in the {tier} tier: {', '.join(sorted(unknown))}")
         specs = [s for s in specs if s.name in keep]
     args.renders, args.code = args.renders.resolve(), args.code.resolve()
-    renders = render_all(specs, args.renders, args.python, args.jobs)
-    if args.render_only:
-        return 0 if all(isinstance(v, Path) for v in renders.values()) else 1
     out = (args.out or REPO / "runs" / "fusion" / tier).resolve()  # the runs' cwd is --code
     extra = [x for s in args.sets for x in ("--set", s)]
-    rows = []
-    for spec in specs:
-        rdir = renders[spec.name]
-        if isinstance(rdir, Exception):
-            row = read_row(spec, args.renders / spec.name, out / spec.name)
-            row["status"] = f"render failed: {rdir}"
-            rows.append(row)
-            continue
-        run_one(spec, rdir, out / spec.name, args.python, args.code, extra, not args.no_capture)
-        rows.append(read_row(spec, rdir, out / spec.name))
+    report = run_sequences(specs, out, args.renders, args.python, args.code, extra, not args.no_capture, args.jobs,
+                           args.render_only, **sweep_options(args))
+    if args.render_only:
+        return 0 if not report.failed else 1
+    rows = collect_rows(specs, report, args.renders, out)
     table = format_table(rows)
     lines = verdict(rows)
     text = "\n".join([f"fusion benchmark, {tier} tier, code {args.code} (git {_git_rev(args.code)})", "", table, ""]
@@ -538,4 +606,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the module's own copy (importable as `fusion`), so that sweep workers can unpickle its tasks
+    import fusion
+
+    sys.exit(fusion.main())

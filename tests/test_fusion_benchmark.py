@@ -175,3 +175,52 @@ def test_white_equivalent_sigmas_match_white_noise_and_an_accumulated_constant_b
     n = T / dt
     assert np.sqrt(n) * bias["imu_rot"] == pytest.approx(n * 0.01 * dt)
     assert np.sqrt(n) * bias["dv"] == pytest.approx(n * 0.1 * dt)
+
+
+# ------------------------------------------------------------------ the sweep (islam_gtsam/sweep.py)
+FAKE_PYTHON = '''#!{python}
+"""Stands in for the interpreter the fusion benchmark launches: synth writes a render's metadata.json
+(the render named 'flaky' fails once), run writes metrics.json whose ATE depends on the sequence."""
+import json, sys
+from pathlib import Path
+a = sys.argv[1:]
+if "--help" in a:
+    print("--jobs"); sys.exit(0)
+if "synth" in a:
+    out = Path(a[a.index("synth") + 1])
+    flag = out.parent / (out.name + ".failed_once")
+    if out.name == "flaky" and not flag.exists():
+        flag.write_text("1"); sys.exit(2)
+    out.mkdir(parents=True, exist_ok=True); (out / "metadata.json").write_text("{{}}"); sys.exit(0)
+rdir, out = Path(a[a.index("run") + 1]), Path(a[a.index("-o") + 1])
+k = len(rdir.name)
+est = {{n: {{"ate_m": {{"rmse": v}}, "kitti_drift": {{}}}} for n, v in (("VO", 0.1 * k), ("IMU", 2.0), ("PVGO", 0.05 * k))}}
+(out / "metrics.json").write_text(json.dumps({{"estimates": est, "sequence": {{"num_frames": k}}, "backend": {{"converged": True}}}}))
+'''
+
+
+def _table_without_timing(rows):
+    """The printed table with the measured columns (wall time, peak memory) blanked."""
+    return fusion.format_table([{**r, "wall_s": float("nan"), "peak_mib": float("nan")} for r in rows])
+
+
+@pytest.mark.slow  # 2 sweeps of 3 sequences, each task a spawned interpreter launching fake renders and runs: ~15 s
+def test_sweep_on_1_and_2_workers_gives_the_same_table_and_a_rerun_skips(tmp_path):
+    fake = tmp_path / "python"
+    fake.write_text(FAKE_PYTHON.format(python=sys.executable))
+    fake.chmod(0o755)
+    specs = [fusion.Spec(n, tmp_path / "traj.txt", "euroc", 1.0) for n in ("a", "flaky", "ccc")]
+    tables = []
+    for workers in (1, 2):
+        renders, out = tmp_path / f"renders{workers}", tmp_path / f"out{workers}"
+        rep = fusion.run_sequences(specs, out, renders, str(fake), fusion.REPO, [], False, 2, workers=workers,
+                                   backend="process")
+        assert [r.status for r in rep.results] == ["done"] * 3
+        assert rep.by_name()["flaky"].attempts == 2  # its render failed once: retried
+        rows = fusion.collect_rows(specs, rep, renders, out)
+        assert [r["pvgo"] for r in rows] == pytest.approx([0.05, 0.25, 0.15])
+        tables.append(_table_without_timing(rows))
+        again = fusion.run_sequences(specs, out, renders, str(fake), fusion.REPO, [], False, 2, workers=workers,
+                                     backend="process")
+        assert [r.status for r in again.results] == ["skipped"] * 3
+    assert tables[0] == tables[1] and "| flaky | 5 | 0.500 |" in tables[0]
