@@ -15,6 +15,11 @@ model_config that rebuilds the architecture and the held-out metrics in meta), a
 pretrain_report.json (merged: a run of one part keeps the other part's entry). Every file is written atomically. A model whose checkpoint in OUT already
 carries the fingerprint of the same settings and seed is not trained again (a rerun after an
 interruption resumes at the next model). Deterministic given the seed (single-threaded torch).
+
+Under `torchrun` (learning/distributed.py, docs/scale.md) every rank generates the same data and
+trains on its shard of every batch, gradients summed over the ranks (the same model as one process,
+to float rounding); rank 0 alone evaluates and writes the checkpoints and the report, and decides
+which models are already done (all ranks then skip them).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ import torch
 
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import provenance, write_json_atomic
-from islam_gtsam.learning import pretrain_imu, pretrain_posenet
+from islam_gtsam.learning import distributed, pretrain_imu, pretrain_posenet
 from islam_gtsam.learning.checkpoint import load_checkpoint, plain, save_checkpoint
 
 log = logging.getLogger(__name__)
@@ -92,24 +97,39 @@ def _existing(path: Path, kind: str, fp: str) -> dict[str, Any] | None:
     return payload if payload.get("meta", {}).get("fingerprint") == fp else None
 
 
+def _resumed(path: Path, kind: str, fp: str, ctx: distributed.DistContext) -> dict[str, Any] | None:
+    """The report of a model already in path with this fingerprint, or None (train it). Decided on
+    rank 0 and broadcast, so all ranks skip or train together."""
+    report = None
+    if ctx.is_main:
+        done = _existing(path, kind, fp)
+        if done is not None:
+            log.info("%s: %s already holds this run's model (fingerprint %s); not retrained", kind, path, fp)
+            report = dict(done["meta"].get("report", {}), resumed=True)
+    return distributed.broadcast_object(report, ctx)
+
+
 def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSettings, seed: int,
                           progress: Progress | None = None) -> dict[str, Any]:
     """Generate data, train, evaluate and save posenet.pt; returns the report entry."""
     fp = fingerprint("posenet", settings, seed)
     path = out_dir / CHECKPOINT_FILES["posenet"]
-    done = _existing(path, "posenet", fp)
+    ctx = distributed.context()
+    done = _resumed(path, "posenet", fp, ctx)
     if done is not None:
-        log.info("posenet: %s already holds this run's model (fingerprint %s); not retrained", path, fp)
-        return dict(done["meta"].get("report", {}), resumed=True)
+        return done
     seeds = _seeds(seed)
     t0 = time.perf_counter()
     data_rng = np.random.default_rng(seeds["posenet_data"])
     scenes = pretrain_posenet.make_scenes(data_rng, settings.scenes, settings.street_fraction)
     pairs = pretrain_posenet.generate_pairs(data_rng, scenes, settings.gt_pairs, settings.dis_pairs,
                                             settings.dis_q_sizes, progress)
-    eval_pairs = pretrain_posenet.generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), settings, progress)
+    eval_pairs = pretrain_posenet.generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), settings, progress) \
+        if ctx.is_main else []
     t_data = time.perf_counter() - t0
     model, history = pretrain_posenet.train(pairs, settings, seeds["posenet_train"], progress)
+    if not ctx.is_main:  # rank 0 evaluates and writes; the others take its report
+        return distributed.broadcast_object(None, ctx)
     mean_omega, mean_dir = pretrain_posenet.mean_motion(pairs)
     metrics = pretrain_posenet.evaluate(model, eval_pairs, mean_omega, mean_dir)
     wall = time.perf_counter() - t0
@@ -122,6 +142,7 @@ def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSetti
     meta = {"fingerprint": fp, "seed": seed, "settings": plain(dataclasses.asdict(settings)), "report": plain(report),
             "trained_on": "procedural synthetic pairs (islam_gtsam.learning.pretrain_data)", **provenance()}
     save_checkpoint(path, "posenet", model.state_dict(), model.config, meta)
+    distributed.broadcast_object(report, ctx)
     log.info("posenet: wrote %s (%.0f s); held-out rotation %.3f deg, direction %.2f deg (zero motion: %.3f / %.2f)",
              path, wall, metrics["model"]["rotation_deg"]["mean"], metrics["model"]["direction_deg"]["mean"],
              metrics["zero_motion"]["rotation_deg"]["mean"], metrics["zero_motion"]["direction_deg"]["mean"])
@@ -133,15 +154,17 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
     """Simulate, train, evaluate and save imu_denoiser.pt; returns the report entry."""
     fp = fingerprint("denoiser", settings, seed, pretrain_imu.make_model(settings).config)
     path = out_dir / CHECKPOINT_FILES["denoiser"]
-    done = _existing(path, "imu_denoiser", fp)
+    ctx = distributed.context()
+    done = _resumed(path, "imu_denoiser", fp, ctx)
     if done is not None:
-        log.info("denoiser: %s already holds this run's model (fingerprint %s); not retrained", path, fp)
-        return dict(done["meta"].get("report", {}), resumed=True)
+        return done
     seeds = _seeds(seed)
     t0 = time.perf_counter()
     logs = pretrain_imu.simulate(np.random.default_rng(seeds["imu_data"]), settings.sequences, settings)
-    held_out = pretrain_imu.heldout_logs(seeds["imu_eval"], settings)
+    held_out = pretrain_imu.heldout_logs(seeds["imu_eval"], settings) if ctx.is_main else []
     model, history = pretrain_imu.train(logs, settings, seeds["imu_train"], progress)
+    if not ctx.is_main:  # rank 0 evaluates and writes; the others take its report
+        return distributed.broadcast_object(None, ctx)
     metrics = pretrain_imu.evaluate_regimes(model, held_out, settings)
     wall = time.perf_counter() - t0
     report = {"fingerprint": fp, "wall_s": wall, "train_samples": int(sum(len(lg.t_ns) for lg in logs)),
@@ -152,6 +175,7 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
             "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.learning.pretrain_imu)",
             **provenance()}
     save_checkpoint(path, "imu_denoiser", model.state_dict(), model.config, meta)
+    distributed.broadcast_object(report, ctx)
     for regime, spans in metrics.items():
         m1 = spans["interval_1s"]
         log.info("denoiser: held-out %s, 1 s rotation error %.4f deg (raw %.4f), velocity %.5f m/s (raw %.5f)",
@@ -174,7 +198,11 @@ def run_pretrain(out_dir: str | Path, what: str = "both", seed: int = 0, quick: 
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise IslamError(f"--out {out_dir} is a file; give a folder")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ctx = distributed.init_from_env("cpu")  # under torchrun: join the job (gloo); else one process
+    if ctx.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    else:
+        progress = None  # one set of progress bars: rank 0's
     settings = settings or default_settings(quick)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # determinism and a fair share of a shared machine
@@ -189,7 +217,11 @@ def run_pretrain(out_dir: str | Path, what: str = "both", seed: int = 0, quick: 
         torch.set_num_threads(threads)
     report["wall_s"] = time.perf_counter() - t0
     report["provenance"] = provenance()
-    write_json_atomic(out_dir / REPORT_FILE, plain(_merged_report(out_dir / REPORT_FILE, report)))
+    if ctx.enabled:
+        report["world_size"] = ctx.world_size
+    if ctx.is_main:
+        write_json_atomic(out_dir / REPORT_FILE, plain(_merged_report(out_dir / REPORT_FILE, report)))
+    distributed.barrier(ctx)  # the files are in place before any rank returns
     return report
 
 

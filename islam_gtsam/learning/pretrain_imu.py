@@ -46,6 +46,7 @@ from islam_gtsam.data.sequence import GRAVITY_M_S2
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
 from islam_gtsam.frontend.preintegration import preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
+from islam_gtsam.learning import distributed
 from islam_gtsam.geometry.lie import make_se3, quat_wxyz_to_rotmat
 from islam_gtsam.geometry.lie import so3_log as lie_so3_log
 from islam_gtsam.sim.imu_sim import ImuNoise
@@ -342,6 +343,27 @@ def denoiser_loss(model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, 
     return loss, {"bias": bias_loss.item(), "rest": rest_loss.item(), "nll": nll.item()}
 
 
+def shard_batch(batch: Batch, part: slice) -> Batch:
+    """The samples `part` of a batch (every field's first axis)."""
+    return Batch(*(getattr(batch, f.name)[part] for f in dataclasses.fields(Batch)))
+
+
+def _shard_loss(model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, bias_weight: float,
+                ctx: distributed.DistContext) -> tuple[torch.Tensor | None, dict[str, float]]:
+    """This rank's share of the global batch's loss (every term is a mean over samples, so a shard's
+    mean loss weighted by its share of the batch; None when its shard is empty) and the global
+    batch's loss and parts (summed over the ranks)."""
+    n = batch.raw.shape[0]
+    local = shard_batch(batch, distributed.shard(n, ctx))
+    loss, parts = None, {"loss": 0.0, "bias": 0.0, "rest": 0.0, "nll": 0.0}
+    if local.raw.shape[0]:
+        w = distributed.weight_of_shard(local.raw.shape[0], n)
+        mean_loss, mean_parts = denoiser_loss(model, local, settings, bias_weight=bias_weight)
+        loss = mean_loss * w
+        parts = {"loss": loss.item(), **{k: v * w for k, v in mean_parts.items()}}
+    return loss, {k: distributed.sum_scalar(v, ctx) for k, v in parts.items()}
+
+
 def train(logs: list[SimImu], settings: DenoiserSettings, seed: int,
           progress: Progress | None = None) -> tuple[ImuDenoiser, list[dict[str, float]]]:
     """Train a fresh denoiser on windows of `logs`; deterministic given seed."""
@@ -355,24 +377,35 @@ def train(logs: list[SimImu], settings: DenoiserSettings, seed: int,
     history = []
     model.train()
     t0 = time.perf_counter()
+    ctx = distributed.context()  # under torchrun: every rank draws the same batch and trains on its shard
     for step in range(settings.steps):
         batch = _batch(rng, logs, settings)
         # the rest detector learns first (BCE); the bias term, whose errors are huge while the detector
         # still fires in motion, is ramped in over the second quarter of the run
         ramp = float(np.clip((step - settings.steps / 4) / (settings.steps / 4), 0.0, 1.0))
-        loss, parts = denoiser_loss(model, batch, settings, bias_weight=ramp * settings.w_bias)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        if ctx.enabled:
+            loss, parts = _shard_loss(model, batch, settings, ramp * settings.w_bias, ctx)
+            opt.zero_grad(set_to_none=True)
+            if loss is not None:
+                loss.backward()
+            distributed.sum_gradients(model.parameters(), ctx)  # = the global batch's gradient
+            loss_value = parts.pop("loss")
+        else:
+            loss, parts = denoiser_loss(model, batch, settings, bias_weight=ramp * settings.w_bias)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            loss_value = loss.item()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
         sched.step()
-        if not math.isfinite(loss.item()):
-            raise RuntimeError(f"denoiser pretraining diverged at step {step} (loss {float(loss)})")
-        history.append({"step": step, "loss": loss.item(), **parts})
+        if not math.isfinite(loss_value):
+            raise RuntimeError(f"denoiser pretraining diverged at step {step} (loss {loss_value})")
+        history.append({"step": step, "loss": loss_value, **parts})
         if progress is not None:
             progress("denoiser train", step + 1, settings.steps)
     log.info("denoiser: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
              float(np.mean([h["loss"] for h in history[-20:]])))
+    distributed.assert_in_sync(model, ctx)
     model.eval()
     return model, history
 

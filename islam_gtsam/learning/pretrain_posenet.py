@@ -39,6 +39,7 @@ import torch
 
 from islam_gtsam.frontend.posenet import PoseNet, intrinsics_layer
 from islam_gtsam.frontend.torch_lie import so3_exp
+from islam_gtsam.learning import distributed
 from islam_gtsam.learning import pretrain_data as pdata
 from islam_gtsam.learning.checkpoint import plain
 
@@ -184,14 +185,38 @@ def unit(t: torch.Tensor) -> torch.Tensor:
 
 
 def pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor, t: torch.Tensor,
-              w_rot: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """w_rot |omega_hat - omega| + |t_hat - unit(t)| (mean over the batch; direction only where |t| is usable)."""
+              w_rot: float, norm: tuple[int, int] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """w_rot |omega_hat - omega| + |t_hat - unit(t)| (mean over the batch; direction only where |t| is usable).
+
+    norm: (samples, samples with a usable |t|) of the global batch when this batch is one rank's
+    shard of it (learning/distributed.py): the shards' losses then add up to the global batch's.
+    """
     rot = (omega_hat - omega).norm(dim=-1)
     has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
     direction = (t_hat - unit(t)).norm(dim=-1) * has_t
+    if norm is not None:
+        rot_term, dir_term = rot.sum() / max(1, norm[0]), direction.sum() / max(1, norm[1])
+        loss = w_rot * rot_term + dir_term
+        return loss, {"rot_rad": rot_term.item(), "dir": dir_term.item()}
     loss = w_rot * rot.mean() + direction.sum() / has_t.sum().clamp_min(1)
     with torch.no_grad():
         parts = {"rot_rad": rot.mean().item(), "dir": (direction.sum() / has_t.sum().clamp_min(1)).item()}
+    return loss, parts
+
+
+def _shard_loss(model: PoseNet, batch: dict[str, torch.Tensor], settings: PoseNetSettings,
+                ctx: distributed.DistContext) -> tuple[torch.Tensor | None, dict[str, float]]:
+    """This rank's share of the global batch's pose loss (None when its shard is empty) and the global
+    batch's loss parts (summed over the ranks)."""
+    n = batch["flow"].shape[0]
+    n_t = int((batch["t"].norm(dim=-1) > MIN_TRANSLATION_M).sum())
+    local = {k: v[distributed.shard(n, ctx)] for k, v in batch.items()}
+    loss, parts = None, {"rot_rad": 0.0, "dir": 0.0}
+    if local["flow"].shape[0]:
+        h, w = local["flow"].shape[-2:]
+        omega_hat, t_hat = model.regress(local["flow"], intrinsics_layer(local["K"], h, w))
+        loss, parts = pose_loss(omega_hat, t_hat, local["omega"], local["t"], settings.w_rot, norm=(n, n_t))
+    parts = {k: distributed.sum_scalar(v, ctx) for k, v in parts.items()}
     return loss, parts
 
 
@@ -319,25 +344,36 @@ def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
     weights = np.array([len(b) for b in buckets], dtype=np.float64)
     history: list[dict[str, float]] = []
     model.train()
+    ctx = distributed.context()  # under torchrun: every rank draws the same batch and trains on its shard
     t0 = time.perf_counter()
     for step in range(settings.steps):
         batch = _sample_batch(rng, buckets, weights, pairs, settings.batch_size)
-        h, w = batch["flow"].shape[-2:]
-        # the regression is trained; the refinement layer has no weights and would only slow this down
-        omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
-        loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        if ctx.enabled:
+            loss, parts = _shard_loss(model, batch, settings, ctx)
+            opt.zero_grad(set_to_none=True)
+            if loss is not None:
+                loss.backward()
+            distributed.sum_gradients(model.parameters(), ctx)  # = the global batch's gradient
+            loss_value = settings.w_rot * parts["rot_rad"] + parts["dir"]
+        else:
+            h, w = batch["flow"].shape[-2:]
+            # the regression is trained; the refinement layer has no weights and would only slow this down
+            omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
+            loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            loss_value = loss.item()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
         sched.step()
-        if not math.isfinite(loss.item()):
-            raise RuntimeError(f"pose-network pretraining diverged at step {step} (loss {float(loss)})")
-        history.append({"step": step, "loss": loss.item(), **parts})
+        if not math.isfinite(loss_value):
+            raise RuntimeError(f"pose-network pretraining diverged at step {step} (loss {loss_value})")
+        history.append({"step": step, "loss": loss_value, **parts})
         if progress is not None:
             progress("posenet train", step + 1, settings.steps)
     log.info("posenet: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
              float(np.mean([h["loss"] for h in history[-20:]])))
+    distributed.assert_in_sync(model, ctx)
     model.eval()
     return model, history
 
