@@ -224,6 +224,21 @@ ThreadsOption = typer.Option(1, "--threads", "-j", min=0, help="Torch and OpenCV
                              "oversubscribed torch threads slow the pose net down several-fold.")
 
 
+DeviceOption = typer.Option(None, "--device", help="Torch device of the networks and the PyPose back-end: "
+                            "auto | cpu | cuda (auto = CUDA when torch sees it); GTSAM stays on the CPU. "
+                            "Sets frontend.device and backend.pypose_device (docs/scale.md).")
+
+
+def _device_overrides(device: Optional[str]) -> dict[str, str]:
+    """--device -> the two config keys it sets (checked here: a clear line when CUDA is absent)."""
+    if device is None:
+        return {}
+    from islam_gtsam.devices import resolve_device
+
+    resolve_device(device)
+    return {"frontend.device": device, "backend.pypose_device": device}
+
+
 def _set_threads(threads: int) -> None:
     if threads > 0:
         import cv2
@@ -256,6 +271,7 @@ def run_cmd(
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
     threads: int = ThreadsOption,
+    device: Optional[str] = DeviceOption,
 ) -> None:
     """Run front-end, back-end, imperative learning and evaluation on a sequence (preset: from its format)."""
     from islam_gtsam.config import load_config
@@ -269,7 +285,8 @@ def run_cmd(
         flags.update({"backend.enabled": False, "learning.iterations": 0})
     if loops:
         flags["loop.enabled"] = True
-    overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
+    overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None},
+                 **_device_overrides(device)}
     cfg = load_config(config or default_preset(sequence), overrides)
     bars = _StageBars()
     try:
@@ -285,13 +302,14 @@ def demo_cmd(
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
     threads: int = ThreadsOption,
+    device: Optional[str] = DeviceOption,
 ) -> None:
     """Synthesize a short stereo-inertial sequence and run the whole system on it; prints before/after ATE."""
     from islam_gtsam.demo import demo_config, run_demo
 
     _set_threads(threads)
 
-    cfg = demo_config(config, parse_overrides(set_))
+    cfg = demo_config(config, {**parse_overrides(set_), **_device_overrides(device)})
     bars = _StageBars()
     try:
         result = run_demo(out, cfg, progress=bars)

@@ -65,7 +65,8 @@ class FrontendConfig:
     scale_canny_low: int = _f(50, "Lower Canny threshold of the edge mask used by the scale corrector.")
     scale_canny_high: int = _f(150, "Upper Canny threshold of the edge mask used by the scale corrector.")
     imu_window: int = _f(200, "IMU samples seen by the denoiser per window.")
-    device: str = _f("cpu", "Torch device of the front-end.")
+    device: str = _f("cpu", "Torch device of the networks: cpu | cuda | cuda:N | auto (CUDA when torch sees it); "
+                            "everything else stays on the CPU.")
     flow_dis_preset: Literal["ultrafast", "fast", "medium"] = _f(
         "medium", "OpenCV DIS preset of the 'dis' flow (speed vs accuracy).")
     scale_refine_iterations: int = _f(
@@ -157,7 +158,7 @@ class BackendConfig:
     pypose_max_jacobian_mb: float = _f(
         2048.0, "backend 'pypose': refuse problems whose dense Jacobian (PyPose's LM is dense) exceeds this many MB.")
     pypose_time_limit_s: float = _f(0.0, "backend 'pypose': stop LM after this wall time, marked not converged (0 = no limit).")
-    pypose_device: str = _f("cpu", "backend 'pypose': torch device of the solve.")
+    pypose_device: str = _f("cpu", "backend 'pypose': torch device of the solve: cpu | cuda | cuda:N | auto.")
 
 
 @dataclass(frozen=True)

@@ -983,6 +983,13 @@ def _load_models(cfg: Config, sequence, notes: list[str]) -> _Models:
         prior = _denoiser_prior(cfg)
         denoiser, denoiser_src = _load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
                                              lambda c: ImuDenoiser(**{**prior, **c}))
+    from islam_gtsam.devices import describe, resolve_device
+
+    device = resolve_device(cfg.frontend.device)  # --device: the networks only; GTSAM stays on the CPU
+    posenet = posenet.to(device)
+    denoiser = denoiser.to(device) if denoiser is not None else None
+    if device.type != "cpu":
+        log.info("networks on %s", describe(device))
     for name, src in (("pose network", posenet_src), ("IMU denoiser", denoiser_src)):
         if src.startswith("untrained"):
             notes.append(f"{name}: untrained (no checkpoint shipped or given): its output is the model's prior")

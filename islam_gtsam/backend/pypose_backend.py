@@ -390,7 +390,9 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
         raise IslamError(f"PyPose's dense LM needs ~{mb:.0f} MB for {problem.num_frames} frames "
                          f"(limit backend.pypose_max_jacobian_mb={cfg.pypose_max_jacobian_mb:g}); "
                          f"use backend gtsam or raise the limit")
-    dtype, device = torch.float64, cfg.pypose_device
+    from islam_gtsam.devices import resolve_device
+
+    dtype, device = torch.float64, resolve_device(cfg.pypose_device)
     t_start = time.perf_counter()
     T_init, v_init = initial_values(problem, cfg) if initial is None else initial
     meas = problem_tensors(problem, dtype, device)

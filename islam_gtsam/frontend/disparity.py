@@ -84,16 +84,18 @@ class TorchDisparityEstimator:
 
     def __init__(self, module: nn.Module, name: str = "learned", device: str | torch.device = "cpu",
                  differentiable: bool = False):
-        self.module = module.to(device)
+        from islam_gtsam.devices import resolve_device
+
+        self.device = resolve_device(device)
+        self.module = module.to(self.device)
         self.name = name
-        self.device = torch.device(device)
         self.differentiable = differentiable
 
     def estimate(self, left, right) -> torch.Tensor:
         a, disp = run_pair_module(self.module, left, right, self.device, self.differentiable)
         if disp.shape != (1, 1) + tuple(a.shape[-2:]):
             raise ValueError(f"disparity module returned {tuple(disp.shape)}, expected [1, 1, H, W]")
-        disp = disp[0, 0].float()
+        disp = disp[0, 0].float().cpu()  # the rest of the front-end is on the CPU
         return torch.where(disp > 0, disp, torch.full_like(disp, float("nan")))
 
 

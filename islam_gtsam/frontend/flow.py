@@ -150,16 +150,18 @@ class TorchFlowEstimator:
 
     def __init__(self, module: nn.Module, name: str = "learned", device: str | torch.device = "cpu",
                  differentiable: bool = False):
-        self.module = module.to(device)
+        from islam_gtsam.devices import resolve_device
+
+        self.device = resolve_device(device)
+        self.module = module.to(self.device)
         self.name = name
-        self.device = torch.device(device)
         self.differentiable = differentiable
 
     def estimate(self, img0, img1) -> torch.Tensor:
         a, flow = run_pair_module(self.module, img0, img1, self.device, self.differentiable)
         if flow.shape != (1, 2) + tuple(a.shape[-2:]):
             raise ValueError(f"flow module returned {tuple(flow.shape)}, expected [1, 2, {a.shape[-2]}, {a.shape[-1]}]")
-        return flow[0].float()
+        return flow[0].float().cpu()  # the rest of the front-end is on the CPU
 
 
 def make_flow_estimator(name: str) -> FlowEstimator:

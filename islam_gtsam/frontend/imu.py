@@ -154,7 +154,9 @@ class ImuFrontend:
             param = next(self.denoiser.parameters())
             g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
                                          smooth=self.smooth_bias, evidence=evidence)
-            gyro, acc, psd = g.to(self.dtype), a.to(self.dtype), psd.to(self.dtype)
+            # back to the raw samples' device (the CPU) whatever device the network runs on
+            home = gyro.device
+            gyro, acc, psd = (x.to(device=home, dtype=self.dtype) for x in (g, a, psd))
             gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:
             gyro_psd, acc_psd = self.gyro_psd, self.acc_psd

@@ -323,7 +323,9 @@ class StereoVO:
         """Pose net + scale corrector + body-frame conjugation on a batch (keeps gradients)."""
         B, _, h, w = inputs.flow.shape
         with self.timer("pose net", B):
-            omega, t_unit = self.posenet(inputs.flow, intrinsics_layer(inputs.K, h, w))
+            dev = next(self.posenet.parameters()).device  # --device: the network's; the rest stays on the CPU
+            omega, t_unit = self.posenet(inputs.flow.to(dev), intrinsics_layer(inputs.K, h, w).to(dev))
+            omega, t_unit = omega.to(inputs.flow.device), t_unit.to(inputs.flow.device)
         with self.timer("scale", B):
             return self._scaled_motion(inputs, omega, t_unit, dt_s)
 
