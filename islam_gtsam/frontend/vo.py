@@ -323,7 +323,8 @@ class StereoVO:
         """Pose net + scale corrector + body-frame conjugation on a batch (keeps gradients)."""
         B, _, h, w = inputs.flow.shape
         with self.timer("pose net", B):
-            dev = next(self.posenet.parameters()).device  # --device: the network's; the rest stays on the CPU
+            # --device: the network's (a module without parameters runs where its inputs are); the rest stays on the CPU
+            dev = next((p.device for p in self.posenet.parameters()), inputs.flow.device)
             omega, t_unit = self.posenet(inputs.flow.to(dev), intrinsics_layer(inputs.K, h, w).to(dev))
             omega, t_unit = omega.to(inputs.flow.device), t_unit.to(inputs.flow.device)
         with self.timer("scale", B):

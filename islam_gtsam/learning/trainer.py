@@ -44,6 +44,7 @@ from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.measurements import Measurements, backward_measurements
 from islam_gtsam.geometry.lie import compose_chain
 from islam_gtsam.io_utils import write_text_atomic
+from islam_gtsam.learning import distributed
 from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 
@@ -264,6 +265,7 @@ class ImperativeTrainer:
                                      damping=self.cfg.unrolled_damping)
             t2 = time.perf_counter()
             out.objective.U.backward()
+            self._sync_gradients(train)
             parts = {"U": float(out.objective.U.detach()), **out.objective.parts_float()}
             T_star, solver_its, converged = out.T_world_body, self.cfg.unrolled_iterations, None
         elif self.cfg.gradient == "one_step":
@@ -329,7 +331,10 @@ class ImperativeTrainer:
         fraction = 1.0
         for attempt in range(self.cfg.safe_step_backtracks + 1):
             problem, result, _ = self._evaluate()
-            if math.isfinite(result.cost) and result.cost <= U_before:
+            # under torchrun: the step must lower the sum of the ranks' U*, and all ranks decide alike
+            ctx = distributed.context()
+            cost, before = distributed.sum_scalar(result.cost, ctx), distributed.sum_scalar(U_before, ctx)
+            if math.isfinite(cost) and cost <= before:
                 self._evaluated = (problem, result)
                 # a trust region on the learning rate: shrink it to the step that worked, grow it back
                 # (at most to the configured rate) after a full step
@@ -363,6 +368,15 @@ class ImperativeTrainer:
             backward(problem, grad, train)
         elif not backward_measurements(self.frontend.forward(train), problem, grad):
             raise IslamError("no live measurement requires a gradient; enable gradients of the network being trained")
+        self._sync_gradients(train)
+
+    def _sync_gradients(self, train: frozenset[str]) -> None:
+        """Under torchrun, one sequence per rank (learning/distributed.py): every trained network's
+        gradient becomes the mean over the ranks, so all ranks take the same step. A no-op alone."""
+        ctx = distributed.context()
+        if ctx.enabled:
+            for name in sorted(train):
+                distributed.average_gradients(self.modules[name].parameters(), ctx)
 
     def _optimizer_step(self, train: frozenset[str], norms: dict[str, float | None]) -> None:
         for name in train:

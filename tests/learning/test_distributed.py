@@ -57,6 +57,31 @@ def denoiser_batch() -> pretrain_imu.Batch:
     return pretrain_imu._batch(np.random.default_rng(4), logs, s)
 
 
+def sequence_trainer(i: int):
+    """Imperative learning on 'sequence' i: a 20-frame synthetic EuRoC problem of its own (real ground
+    truth, seeded noise), through the stand-in front-end of the learning tests (no files written)."""
+    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.config import BackendConfig, LearningConfig
+    from islam_gtsam.learning.measurements import ProblemExtras
+    from islam_gtsam.learning.trainer import ImperativeTrainer
+    from tests.learning._standin import miscalibrated_frontend
+
+    synth = make_synthetic_problem("euroc", 20, num_loops=0, seed=11 + i, start_index=600 + 400 * i)
+    cfg = LearningConfig(iterations=1, schedule="both", lr_vo=1e-2, lr_imu=1e-2, gradient="one_step")
+    return ImperativeTrainer(miscalibrated_frontend(synth.problem), ProblemExtras.from_problem(synth.problem),
+                             BackendConfig(use_covariances=True), cfg, None)
+
+
+def trainer_gradient(trainer) -> dict[str, list[torch.Tensor]]:
+    """The one-step gradient of U at the trainer's parameters, as step() computes it (synced across ranks)."""
+    from islam_gtsam.learning.one_step import measurement_gradient
+
+    problem, result, _ = trainer._evaluate()
+    grad, _ = measurement_gradient(problem, result, trainer.backend_cfg, method=trainer.cfg.one_step_method)
+    trainer._pull_back(problem, grad, frozenset({"vo", "imu"}))
+    return {n: _grads(m) for n, m in trainer.modules.items()}
+
+
 def _grads(model: torch.nn.Module) -> list[torch.Tensor]:
     return [p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p) for p in model.parameters()]
 
@@ -84,10 +109,21 @@ def _rank_main(rank: int, world: int, port: int, out: str) -> None:
     loss.backward()
     distributed.sum_gradients(den.parameters(), ctx)
     res["denoiser_grad"], res["denoiser_parts"] = _grads(den), parts
+    # multi-sequence imperative learning: this rank's sequence, gradients averaged over the ranks
+    res["trainer_grad"] = trainer_gradient(sequence_trainer(rank))
+    tr = sequence_trainer(rank)
+    res["trainer_row"] = tr.step()  # with the safe step: decided on the sum of the ranks' U*
+    res["trainer_state"] = {n: m.state_dict() for n, m in tr.modules.items()}
     # whole training runs
     trained, history = pretrain_posenet.train(synthetic_pairs(), s, seed=7)
     res["posenet_state"], res["posenet_history"] = trained.state_dict(), history
-    # run_pretrain: rank 0 writes, a rerun on all ranks resumes
+    # run_pretrain: rank 0 writes, a rerun on all ranks resumes. The held-out evaluation is not what
+    # is tested here and costs ~30 s of preintegration: a stand-in that only records who ran it
+    def stub(rank_: float) -> dict:
+        span = {"denoised": {"rotation_deg": rank_, "velocity_m_s": 0.0}, "raw": {"rotation_deg": 0.0, "velocity_m_s": 0.0}}
+        return {"stub": {"interval_1s": span}}
+
+    pretrain_imu.evaluate_regimes = lambda model, logs, settings: stub(float(rank))
     folder = Path(out) / "pretrained"
     settings = PretrainSettings(denoiser=dataclasses.replace(d, eval_sequences=1))
     res["report1"] = run_pretrain(folder, "denoiser", seed=1, settings=settings)
@@ -164,4 +200,25 @@ def test_rank_zero_writes_the_checkpoint_and_every_rank_resumes_it(ranks):
         assert r["report1"]["world_size"] == WORLD and not r["report1"]["denoiser"].get("resumed")
         assert r["report2"]["denoiser"]["resumed"] is True
         assert r["report2"]["denoiser"]["fingerprint"] == r["report1"]["denoiser"]["fingerprint"]
-    assert ranks[1]["report1"]["denoiser"]["heldout"] == ranks[0]["report1"]["denoiser"]["heldout"]
+    # rank 0 alone evaluated; the others carry its report
+    assert ranks[1]["report1"]["denoiser"]["heldout"]["stub"]["interval_1s"]["denoised"]["rotation_deg"] == 0.0
+
+
+@pytest.mark.slow
+def test_imperative_learning_with_one_sequence_per_rank_averages_their_gradients(ranks):
+    from islam_gtsam.paths import data_root
+
+    if not (data_root() / "euroc/groundtruth/V1_01_easy.csv").is_file():
+        pytest.skip("real EuRoC ground truth absent (set ISLAM_DATA)")
+    single = [trainer_gradient(sequence_trainer(i)) for i in range(WORLD)]  # one process, each sequence alone
+    for name in ("vo", "imu"):
+        mean = [sum(g[name][k] for g in single) / WORLD for k in range(len(single[0][name]))]
+        assert any(float(m.abs().sum()) > 0 for m in mean)
+        assert not all(torch.allclose(a, b) for a, b in zip(single[0][name], single[1][name]))  # sequences differ
+        for r in ranks[:WORLD]:
+            for g, ref in zip(r["trainer_grad"][name], mean):
+                torch.testing.assert_close(g, ref, rtol=1e-6, atol=1e-9)
+    for name, state in ranks[0]["trainer_state"].items():  # one step taken alike: the models stay identical
+        for k, v in state.items():
+            assert torch.equal(v, ranks[1]["trainer_state"][name][k])
+    assert ranks[0]["trainer_row"]["step_fraction"] == ranks[1]["trainer_row"]["step_fraction"]
