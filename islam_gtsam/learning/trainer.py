@@ -170,6 +170,28 @@ class ImperativeTrainer:
         self.rows: list[dict[str, Any]] = []
         if resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
             self.load(self.checkpoint_path)
+        self._resume_from_rank0()
+
+    def _resume_from_rank0(self) -> None:
+        """Under torchrun (one sequence per rank, learning/distributed.py): rank 0's networks, optimizer
+        states and iteration count, whatever this rank's own checkpoint held, so all ranks continue
+        alike even when a rank died before writing its last checkpoint. This rank keeps its own rows
+        up to that iteration. A no-op alone."""
+        ctx = distributed.context()
+        if not ctx.enabled:
+            return
+        state = distributed.broadcast_object({**self.state(), "iteration": self.iteration} if ctx.is_main else None, ctx)
+        if ctx.is_main:
+            return
+        for name, module in self.modules.items():
+            module.load_state_dict(state["models"][name], strict=True)
+            self.optimizers[name].load_state_dict(state["optimizers"][name])
+        if state["iteration"] != self.iteration:
+            log.warning("rank %d: own checkpoint at iteration %d, rank 0's at %d: continuing from rank 0's",
+                        ctx.rank, self.iteration, state["iteration"])
+        self.iteration = int(state["iteration"])
+        self.rows = [r for r in self.rows if int(r["iteration"]) < self.iteration]
+        self._evaluated = None
 
     # ------------------------------------------------------------------ persistence
     @property

@@ -57,7 +57,7 @@ def denoiser_batch() -> pretrain_imu.Batch:
     return pretrain_imu._batch(np.random.default_rng(4), logs, s)
 
 
-def sequence_trainer(i: int):
+def sequence_trainer(i: int, out_dir: Path | None = None, iterations: int = 1):
     """Imperative learning on 'sequence' i: a 20-frame synthetic EuRoC problem of its own (real ground
     truth, seeded noise), through the stand-in front-end of the learning tests (no files written)."""
     from islam_gtsam.backend.synthetic import make_synthetic_problem
@@ -67,9 +67,9 @@ def sequence_trainer(i: int):
     from tests.learning._standin import miscalibrated_frontend
 
     synth = make_synthetic_problem("euroc", 20, num_loops=0, seed=11 + i, start_index=600 + 400 * i)
-    cfg = LearningConfig(iterations=1, schedule="both", lr_vo=1e-2, lr_imu=1e-2, gradient="one_step")
+    cfg = LearningConfig(iterations=iterations, schedule="both", lr_vo=1e-2, lr_imu=1e-2, gradient="one_step")
     return ImperativeTrainer(miscalibrated_frontend(synth.problem), ProblemExtras.from_problem(synth.problem),
-                             BackendConfig(use_covariances=True), cfg, None)
+                             BackendConfig(use_covariances=True), cfg, out_dir)
 
 
 def trainer_gradient(trainer) -> dict[str, list[torch.Tensor]]:
@@ -114,6 +114,17 @@ def _rank_main(rank: int, world: int, port: int, out: str) -> None:
     tr = sequence_trainer(rank)
     res["trainer_row"] = tr.step()  # with the safe step: decided on the sum of the ranks' U*
     res["trainer_state"] = {n: m.state_dict() for n, m in tr.modules.items()}
+    # checkpoints: both ranks step twice, then rank 1 "dies" having lost its last checkpoint; resumed
+    # trainers continue from rank 0's networks and iteration on every rank
+    folder = Path(out) / f"trainer{rank}"
+    tr = sequence_trainer(rank, folder, iterations=2)
+    tr.run(plot=False)
+    if rank == 1:
+        (folder / "trainer.pt").unlink()
+    resumed = sequence_trainer(rank, folder, iterations=2)
+    res["resumed"] = {"iteration": resumed.iteration, "rows": len(resumed.rows),
+                      "state": {n: m.state_dict() for n, m in resumed.modules.items()},
+                      "optim": {n: o.state_dict()["state"] for n, o in resumed.optimizers.items()}}
     # whole training runs
     trained, history = pretrain_posenet.train(synthetic_pairs(), s, seed=7)
     res["posenet_state"], res["posenet_history"] = trained.state_dict(), history
@@ -222,3 +233,21 @@ def test_imperative_learning_with_one_sequence_per_rank_averages_their_gradients
         for k, v in state.items():
             assert torch.equal(v, ranks[1]["trainer_state"][name][k])
     assert ranks[0]["trainer_row"]["step_fraction"] == ranks[1]["trainer_row"]["step_fraction"]
+
+
+@pytest.mark.slow
+def test_resumed_imperative_learning_continues_from_rank_zeros_checkpoint_on_every_rank(ranks):
+    from islam_gtsam.paths import data_root
+
+    if not (data_root() / "euroc/groundtruth/V1_01_easy.csv").is_file():
+        pytest.skip("real EuRoC ground truth absent (set ISLAM_DATA)")
+    r0, r1 = ranks[0]["resumed"], ranks[1]["resumed"]
+    assert r0["iteration"] == r1["iteration"] == 2  # rank 1 lost its checkpoint, yet continues at 2
+    assert r0["rows"] == 2 and r1["rows"] == 0  # its own rows went with its checkpoint
+    for name, state in r0["state"].items():
+        for k, v in state.items():
+            assert torch.equal(v, r1["state"][name][k])
+    for name, st in r0["optim"].items():  # Adam's moments too
+        for idx, entry in st.items():
+            for k, v in entry.items():
+                assert torch.equal(torch.as_tensor(v), torch.as_tensor(r1["optim"][name][idx][k]))
