@@ -130,11 +130,15 @@ def pretrain_cmd(
     """Pretrain the pose network and the IMU denoiser on procedural synthetic data (docs/pretraining.md)."""
     from islam_gtsam.learning.pretrain import run_pretrain
 
+    import os
+
     progress = _StageBars(width=18)
     try:
         report = run_pretrain(out, what, seed, quick, progress)
     finally:
         progress.close()
+    if os.environ.get("RANK", "0") != "0":  # under torchrun (docs/scale.md): rank 0 reports
+        return
     for part in ("posenet", "denoiser"):
         if part in report:
             typer.echo(f"{part}: {out / ('posenet.pt' if part == 'posenet' else 'imu_denoiser.pt')} "
