@@ -3,7 +3,7 @@
     torchrun --standalone --nproc-per-node 1 benchmarks/pretrain_ddp.py --part posenet --steps 60
     torchrun --standalone --nproc-per-node 2 benchmarks/pretrain_ddp.py --part posenet --steps 60
 
-The training loops of `islam-gtsam pretrain` (learning/pretrain_posenet.train, pretrain_imu.train)
+The training loops of `islam-gtsam pretrain` (pretraining/posenet.train, pretraining/imu.train)
 with the full-size models and batches, on random inputs of the real shapes (the data generation is
 not what is timed: every rank repeats it, see docs/scale.md). Rank 0 prints one table row: ranks,
 steps, global batch, samples, wall time of the training loop, samples per second, last loss (the
@@ -25,8 +25,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from islam_gtsam.learning import distributed, pretrain_imu, pretrain_posenet  # noqa: E402
-from islam_gtsam.learning import pretrain_data as pdata  # noqa: E402
+from islam_gtsam.learning import distributed  # noqa: E402
+from islam_gtsam.pretraining import imu as pretrain_imu  # noqa: E402
+from islam_gtsam.pretraining import posenet as pretrain_posenet  # noqa: E402
+from islam_gtsam.pretraining import data as pdata  # noqa: E402
 
 
 def random_pairs(n: int, size: tuple[int, int], seed: int = 0) -> list[pdata.PairSample]:

@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 import torch
 
-from islam_gtsam.learning import distributed, pretrain_imu, pretrain_posenet
-from islam_gtsam.learning import pretrain_data as pdata
-from islam_gtsam.learning.pretrain import PretrainSettings, run_pretrain
+from islam_gtsam.learning import distributed
+from islam_gtsam.pretraining import imu as pretrain_imu
+from islam_gtsam.pretraining import posenet as pretrain_posenet
+from islam_gtsam.pretraining import data as pdata
+from islam_gtsam.pretraining.run import PretrainSettings, run_pretrain
 
 WORLD = 2
 
