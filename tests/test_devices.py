@@ -63,7 +63,7 @@ def test_adapters_run_their_module_on_the_device_and_answer_on_the_cpu():
 
 def test_pypose_backend_on_auto_is_the_cpu_solve(monkeypatch):
     from islam_gtsam.backend import pypose_backend as PB
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import BackendConfig
     from islam_gtsam.paths import data_root
 

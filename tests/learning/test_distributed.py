@@ -62,7 +62,7 @@ def denoiser_batch() -> pretrain_imu.Batch:
 def sequence_trainer(i: int, out_dir: Path | None = None, iterations: int = 1):
     """Imperative learning on 'sequence' i: a 20-frame synthetic EuRoC problem of its own (real ground
     truth, seeded noise), through the stand-in front-end of the learning tests (no files written)."""
-    from islam_gtsam.backend.synthetic import make_synthetic_problem
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import BackendConfig, LearningConfig
     from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import ImperativeTrainer
