@@ -6,6 +6,7 @@ traceback. Heavy imports (torch, gtsam) happen inside the commands so `--help` i
 
 from __future__ import annotations
 
+import errno
 import logging
 import sys
 from pathlib import Path
@@ -68,7 +69,12 @@ def pretrain_weight_head_cmd(
     """Train per-pixel confidence weights for the pose net's epipolar refinement, the regression frozen (docs/pretraining.md)."""
     from islam_gtsam.learning.pretrain_posenet import WeightHeadSettings, pretrain_weight_head
 
+    from islam_gtsam.io_utils import ensure_writable_dir
+
     src = source if source is not None else Path(__file__).resolve().parent / "checkpoints" / "posenet.pt"
+    if out.is_dir():
+        raise IslamError(f"--out {out} is a folder; give the checkpoint file to write (.pt)")
+    ensure_writable_dir(out.parent)
     progress = _StageBars(width=18)
     try:
         report = pretrain_weight_head(src, out, seed, WeightHeadSettings(steps=steps), progress)
@@ -85,28 +91,59 @@ def loops_cmd(
     sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC, KITTI, TartanAir, synthetic), or a loop-pair folder."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write edges, verifications and stats as JSON here."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for loops.json (edges, verifications, stats); "
+                                       "a path ending in .json names the file itself."),
 ) -> None:
     """Detect loop closures (ORB bag of words + stereo PnP) and print the verified edges (docs/loop.md)."""
     import dataclasses
 
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
-    from islam_gtsam.io_utils import write_json_atomic
+    from islam_gtsam.io_utils import ensure_writable_dir, write_json_atomic
     from islam_gtsam.loop import detect_loops
-    from islam_gtsam.loop.detector import detection_to_dict
+    from islam_gtsam.loop.detector import detection_to_dict, keyframe_stride
     from islam_gtsam.loop.pairs import read_loop_pairs
+    from islam_gtsam.run_folder import claim_outputs
 
     cfg = load_config(config, parse_overrides(set_))
+    out_file = None
+    if out is not None:  # checked before the work, which takes a while
+        out_file = out if out.suffix == ".json" and not out.is_dir() else out / "loops.json"
+        ensure_writable_dir(out_file.parent)
+        claim_outputs(out_file.parent, [out_file.name])
     is_pairs = (sequence / "groundtruth.yaml").is_file() and (sequence / "left_img_0.png").is_file()
     seq = read_loop_pairs(sequence).sequence if is_pairs else open_sequence(sequence, cfg.data)
     loop_cfg = cfg.loop
-    if is_pairs and loop_cfg.temporal_min_support:
-        # isolated pairs have no neighbouring frames: the temporal check cannot apply
-        typer.echo("loop-pair folder: temporal consistency check off (isolated pairs)")
-        loop_cfg = dataclasses.replace(loop_cfg, temporal_min_support=0)
-    # no odometry here: the odometry and PCM checks need a run's VO (`islam-gtsam run --loops`)
-    det = detect_loops(seq, loop_cfg, seed=cfg.seed)
+    if is_pairs:
+        # isolated pairs (0, 1), (2, 3), ...: no neighbouring frames for the temporal check, and a
+        # pair's frames are 1 apart
+        changes = {}
+        if loop_cfg.temporal_min_support:
+            changes["temporal_min_support"] = 0
+        if loop_cfg.min_frame_gap > 1:
+            changes["min_frame_gap"] = 1
+        if changes:
+            typer.echo("loop-pair folder: " + ", ".join(f"loop.{k}={v}" for k, v in changes.items())
+                       + " (isolated pairs)")
+            loop_cfg = dataclasses.replace(loop_cfg, **changes)
+    # a bar over the keyframes' feature extraction (each keyframe is read once)
+    from tqdm import tqdm
+
+    total = len(range(0, len(seq), keyframe_stride(seq, loop_cfg)))
+    bar = tqdm(total=total, desc="loops: features", unit="frame")
+    parent_loader = seq.load_stereo
+
+    def counted(k: int):
+        frame = parent_loader(k)
+        bar.update(1)
+        return frame
+
+    seq = dataclasses.replace(seq, load_stereo=counted)
+    try:
+        # no odometry here: the odometry and PCM checks need a run's VO (`islam-gtsam run --loops`)
+        det = detect_loops(seq, loop_cfg, seed=cfg.seed)
+    finally:
+        bar.close()
     for e in det.edges:
         v = next(v for v in det.verifications if (v.match, v.query) == (e.i, e.j))
         typer.echo(f"{e.i:6d} -> {e.j:6d}  |t| {float((e.T_bi_bj[:3, 3] ** 2).sum() ** 0.5):6.3f} m  "
@@ -115,9 +152,9 @@ def loops_cmd(
     typer.echo(f"{len(det.edges)} loop edges from {s.queries} queries of {s.frames} frames; "
                f"{s.ms_features_per_frame:.0f} ms/frame features, {s.ms_per_query:.0f} ms/query; "
                f"rejected by: {s.rejected_by or 'none'}")
-    if out is not None:
-        write_json_atomic(out, detection_to_dict(det))
-        typer.echo(f"wrote {out}")
+    if out_file is not None:
+        write_json_atomic(out_file, detection_to_dict(det))
+        typer.echo(f"wrote {out_file}")
 
 
 @app.command("pretrain")
@@ -128,8 +165,12 @@ def pretrain_cmd(
     what: str = typer.Option("both", "--what", help="posenet | denoiser | both."),
 ) -> None:
     """Pretrain the pose network and the IMU denoiser on procedural synthetic data (docs/pretraining.md)."""
+    from islam_gtsam.io_utils import ensure_writable_dir
     from islam_gtsam.learning.pretrain import run_pretrain
+    from islam_gtsam.run_folder import claim_outputs
 
+    ensure_writable_dir(out)  # before minutes of training
+    claim_outputs(out, ["posenet.pt", "imu_denoiser.pt", "pretrain_report.json"])
     progress = _StageBars(width=18)
     try:
         report = run_pretrain(out, what, seed, quick, progress)
@@ -253,6 +294,13 @@ def run_cmd(
     frontend_only: bool = typer.Option(False, "--frontend-only",
                                        help="Only the front-end: VO and IMU trajectories, no back-end, no learning."),
     loops: bool = typer.Option(False, "--loops", help="Detect loop closures and add them to the graph (loop.enabled)."),
+    groundtruth: Optional[Path] = typer.Option(None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own (data.groundtruth)."),
+    start_s: Optional[float] = typer.Option(None, "--start-s", help="Skip the first seconds of the sequence (data.start_s)."),
+    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="Use only this many seconds from there (data.duration_s)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the results of an earlier run in --out (only "
+                                   "files islam-gtsam wrote) instead of resuming or refusing."),
+    save_ply: bool = typer.Option(False, "--save-ply", help="Also write map.ply: a point cloud from the keyframes' "
+                                  "stereo depth, placed by the final trajectory."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
     threads: int = ThreadsOption,
@@ -264,19 +312,25 @@ def run_cmd(
     _set_threads(threads)
 
     flags = {"learning.iterations": iterations, "backend.backend": backend, "backend.solver": solver,
-             "data.max_frames": max_frames}
+             "data.max_frames": max_frames, "data.groundtruth": str(groundtruth) if groundtruth else None,
+             "data.start_s": start_s, "data.duration_s": duration_s}
     if frontend_only:
         flags.update({"backend.enabled": False, "learning.iterations": 0})
     if loops:
         flags["loop.enabled"] = True
     overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
     cfg = load_config(config or default_preset(sequence), overrides)
+    out_dir = out or Path("runs") / sequence.resolve().name
     bars = _StageBars()
     try:
-        result = run_sequence(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars)
+        result = run_sequence(sequence, cfg, out_dir, progress=bars, overwrite=overwrite)
     finally:
         bars.close()
     _echo_run(result)
+    if save_ply:
+        from islam_gtsam.evaluation.map_export import export_run_map
+
+        typer.echo(f"wrote {export_run_map(sequence, cfg, result)}")
 
 
 @app.command("demo")
@@ -339,9 +393,15 @@ def synth_cmd(
             bars.append(tqdm(total=total, unit="frame", desc="synth"))
         bars[0].update(done - bars[0].n)
 
+    from islam_gtsam.io_utils import ensure_writable_dir, write_error
+
+    # OUT.partial/ is made beside OUT, then renamed onto it: the parent must take files
+    ensure_writable_dir(out.resolve().parent)
     try:
         path = synthesize(out, cfg.sim, cfg.seed, progress=progress, config_yaml=to_yaml(cfg),
                           jobs=jobs if jobs != 0 else (os.cpu_count() or 1))
+    except OSError as exc:  # e.g. a folder that cannot be made: the render so far is resumable
+        raise write_error(exc.filename or out, exc) from None
     finally:
         for bar in bars:
             bar.close()
@@ -381,25 +441,74 @@ def eval_cmd(
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write plots into --out."),
 ) -> None:
     """Evaluate trajectories against ground truth: ATE, RPE, KITTI drift, TartanAir RME."""
-    from islam_gtsam.evaluation.report import evaluate_files, format_table
+    from islam_gtsam.evaluation.report import EVAL_OUTPUTS, evaluate_files, format_table
+    from islam_gtsam.io_utils import ensure_writable_dir
+    from islam_gtsam.run_folder import claim_outputs
 
+    if delta < 1:
+        raise IslamError(f"--delta must be >= 1 frame, got {delta}")
+    if out is not None:
+        ensure_writable_dir(out)
+        claim_outputs(out, EVAL_OUTPUTS)
     report = evaluate_files(gt, est, align, fmt, out_dir=out, plots=plots, plot_plane=plane,
                             max_diff_s=max_diff, rpe_delta_frames=delta)
     typer.echo(format_table(report))
+    for name, m in report["estimates"].items():
+        if m.get("rpe") is None:
+            typer.echo(f"note: {name}: RPE needs more than --delta {delta} matched poses "
+                       f"({m['num_matched']} matched); its RPE cells are '-'", err=True)
     for kind, path in report.get("files", {}).items():
         typer.echo(f"wrote {kind}: {path}")
 
 
+def _verbose_first(argv: List[str]) -> List[str]:
+    """-v / --verbose anywhere (before a '--') moved in front of the subcommand, where click reads it."""
+    end = argv.index("--") if "--" in argv else len(argv)
+    flags = [a for a in argv[:end] if a in ("-v", "--verbose")]
+    return flags + [a for a in argv[:end] if a not in ("-v", "--verbose")] + argv[end:]
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """Whether exc is (or was caused by) a KeyboardInterrupt: typer turns Ctrl-C into SystemExit(130)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def main(argv: Optional[List[str]] = None) -> None:
-    """Console entry point: runs the app, turning IslamError into one line and exit code 1."""
+    """Console entry point: runs the app, turning IslamError (and file-system errors) into one line
+    and exit code 1, Ctrl-C into one line and exit code 130."""
+    args = _verbose_first(list(sys.argv[1:] if argv is None else argv))
     try:
-        app(args=argv)  # standalone mode: usage errors print click's one-line message, exit 2
+        app(args=args)  # standalone mode: usage errors print click's one-line message, exit 2
     except IslamError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(1)
     except KeyboardInterrupt:
-        typer.echo("interrupted: outputs written so far are complete; rerun to resume", err=True)
+        typer.echo(INTERRUPTED, err=True)
         sys.exit(130)
+    except SystemExit as exc:
+        if exc.code == 130 and _interrupted(exc):
+            typer.echo(INTERRUPTED, err=True)
+        raise
+    except OSError as exc:  # a file-system error no command turned into an IslamError
+        logging.getLogger(__name__).debug("file-system error", exc_info=True)
+        from islam_gtsam.io_utils import write_error
+
+        where = exc.filename or "a file"
+        if exc.errno is not None and exc.errno == errno.ENOSPC:
+            text = str(write_error(where, exc))
+        else:
+            text = f"{where}: {exc.strerror or exc}"
+        typer.echo(f"error: {text}", err=True)
+        sys.exit(1)
+
+
+INTERRUPTED = "interrupted: the files written so far are complete; rerun the same command to resume"
 
 
 if __name__ == "__main__":

@@ -46,6 +46,8 @@ class DataConfig:
     start_frame: int = _f(0, "First stereo frame used.")
     max_frames: int = _f(0, "Number of frames used after start_frame (0 = all).")
     stride: int = _f(1, "Use every stride-th frame.")
+    start_s: float = _f(0.0, "Skip the frames of the first start_s seconds (after data.start_frame); a time range in seconds.")
+    duration_s: float = _f(0.0, "Use only the frames of this many seconds from the first selected frame (0 = all).")
     groundtruth: str = _f("", "Optional ground truth of the body (TUM, or EuRoC csv with velocities) overriding the sequence's own.")
     max_imu_gap_s: float = _f(0.05, "Largest allowed gap between IMU samples before the reader rejects the log.")
 
@@ -362,7 +364,108 @@ def load_config(source: str | Path | None = None, overrides: Mapping[str, Any] |
                 value = _parse_scalar(value)
             _set_dotted(nested, key, value)
         cfg = merge(cfg, nested, origin="command line")
+    where = [str(source)] if source else []
+    validate(cfg, origin=" + ".join(where + (["command line"] if overrides else [])) or "defaults")
     return cfg
+
+
+# ---------------------------------------------------------------------------------------------- ranges
+# The allowed range of every numeric field, checked when a config is resolved (before any work):
+# ('>', 0) strictly positive, ('>=', 0) non-negative, ('in', lo, hi) closed interval, ('oi', lo, hi)
+# open interval. tests/test_config.py checks that every int / float field has a rule.
+_POS, _NONNEG = (">", 0), (">=", 0)
+RANGES: dict[str, tuple] = {
+    "seed": _NONNEG,
+    "data.image_width_px": (">=", 8), "data.image_height_px": (">=", 8), "data.start_frame": _NONNEG,
+    "data.max_frames": _NONNEG, "data.stride": (">=", 1), "data.max_imu_gap_s": _NONNEG,
+    "data.start_s": _NONNEG, "data.duration_s": _NONNEG,
+    "frontend.pose_refine_iterations": (">=", -1), "frontend.scale_min_disparity_px": _NONNEG,
+    "frontend.scale_canny_low": ("in", 0, 1000), "frontend.scale_canny_high": ("in", 0, 1000),
+    "frontend.imu_window": (">=", 1), "frontend.scale_refine_iterations": _NONNEG, "frontend.scale_robust_px": _POS,
+    "frontend.scale_min_pixels": (">=", 1), "frontend.vo_max_speed_m_s": _POS, "frontend.vo_max_rotation_rad": _POS,
+    "frontend.imu_context": _NONNEG, "frontend.sgbm_max_disparity_px": (">=", 16), "frontend.frontend_threads": (">=", 1),
+    "frontend.gyro_noise_density": _POS, "frontend.accel_noise_density": _POS,
+    "backend.init_velocity_window_s": _POS, "backend.w_vo": _POS, "backend.w_dv": _POS, "backend.w_imu_rot": _POS,
+    "backend.w_tv": _POS, "backend.bias_prior_sigma_gyro": _POS, "backend.bias_prior_sigma_acc": _POS,
+    "backend.bias_random_walk_gyro": _POS, "backend.bias_random_walk_acc": _POS, "backend.loop_robust_k": _POS,
+    "backend.prior_sigma_rot": _POS, "backend.prior_sigma_pos_m": _POS, "backend.prior_sigma_vel_m_s": _POS,
+    "backend.window_size": (">=", 2), "backend.max_iterations": (">=", 1), "backend.relative_tolerance": _NONNEG,
+    "backend.lm_lambda_initial": _POS, "backend.lm_lambda_factor": (">", 1), "backend.isam2_relinearize_threshold": _NONNEG,
+    "backend.isam2_relinearize_skip": (">=", 1), "backend.isam2_final_updates": _NONNEG, "backend.isam2_tolerance": _NONNEG,
+    "backend.pypose_max_jacobian_mb": _POS, "backend.pypose_time_limit_s": _NONNEG,
+    "learning.iterations": _NONNEG, "learning.lr_vo": _NONNEG, "learning.lr_imu": _NONNEG,
+    "learning.unrolled_iterations": (">=", 1), "learning.epoch_iterations": (">=", 1), "learning.unrolled_damping": _NONNEG,
+    "learning.max_grad_norm": _NONNEG, "learning.safe_step_backtracks": _NONNEG, "learning.input_cache_memory_mb": _NONNEG,
+    "loop.min_frame_gap": (">=", 1), "loop.min_inliers": (">=", 3), "loop.keyframe_stride": _NONNEG,
+    "loop.keyframe_rate_hz": _POS, "loop.orb_features": (">=", 1), "loop.vocabulary_words": (">=", 2),
+    "loop.vocabulary_iterations": (">=", 1), "loop.vocabulary_samples": (">=", 1), "loop.top_k": (">=", 1),
+    "loop.min_score": ("in", 0, 1), "loop.ratio_test": ("oc", 0, 1), "loop.max_hamming": ("in", 0, 256),
+    "loop.stereo_max_row_px": _NONNEG, "loop.stereo_min_disparity_px": _NONNEG, "loop.pnp_threshold_px": _POS,
+    "loop.pnp_iterations": (">=", 1), "loop.min_inlier_ratio": ("in", 0, 1), "loop.max_rms_px": _POS,
+    "loop.max_translation_m": _NONNEG, "loop.max_translation_baselines": _NONNEG, "loop.edges_per_query": (">=", 1),
+    "loop.pixel_sigma_px": _POS, "loop.disparity_sigma_px": _POS, "loop.covariance_scale": _POS,
+    "loop.bidirectional_probability": ("oi", 0, 1), "loop.bidirectional_min_rot_deg": _NONNEG,
+    "loop.bidirectional_min_trans_m": _NONNEG, "loop.temporal_window": _NONNEG, "loop.temporal_min_support": _NONNEG,
+    "loop.consistency_probability": ("oi", 0, 1), "loop.pcm_max_candidates": (">=", 1),
+    "loop.odometry_trans_drift": _NONNEG, "loop.odometry_rot_drift_deg_per_m": _NONNEG,
+    "loop.odometry_rot_drift_frac": _NONNEG, "loop.odometry_sigma_rot_deg": _POS, "loop.odometry_sigma_trans_m": _POS,
+    "loop.robust_probability": ("oi", 0, 1), "loop.gnc_max_iterations": (">=", 1), "loop.gnc_mu_step": (">", 1),
+    "loop.eval_max_rot_deg": _POS, "loop.eval_max_trans_m": _NONNEG, "loop.eval_revisit_radius_m": _NONNEG,
+    "loop.eval_revisit_angle_deg": ("oc", 0, 180),
+    "eval.rpe_delta_frames": (">=", 1), "eval.max_time_diff_s": _NONNEG,
+    "sim.width_px": _NONNEG, "sim.height_px": _NONNEG, "sim.intrinsics": _POS, "sim.baseline_m": _NONNEG,
+    "sim.camera_rate_hz": _NONNEG, "sim.imu_rate_hz": _POS, "sim.duration_s": _NONNEG, "sim.start_s": _NONNEG,
+    "sim.imu_noise_scale": _NONNEG, "sim.bias0_gyro_sigma": _NONNEG, "sim.bias0_acc_sigma": _NONNEG,
+    "sim.knot_spacing_s": _NONNEG, "sim.spline_smoothing": _NONNEG, "sim.clutter": _NONNEG,
+    "sim.exposure_change": _NONNEG, "sim.image_noise_dn": _NONNEG, "sim.motion_blur_samples": (">=", 1),
+    "sim.exposure_time_s": _NONNEG, "sim.supersample": (">=", 1),
+}
+_RULE_TEXT = {">": "> {0:g}", ">=": ">= {0:g}", "in": "in [{0:g}, {1:g}]", "oi": "in ({0:g}, {1:g})",
+              "oc": "in ({0:g}, {1:g}]"}
+
+
+def _in_range(x: float, rule: tuple) -> bool:
+    op, *b = rule
+    return {">": lambda: x > b[0], ">=": lambda: x >= b[0], "in": lambda: b[0] <= x <= b[1],
+            "oi": lambda: b[0] < x < b[1], "oc": lambda: b[0] < x <= b[1]}[op]()
+
+
+def validate(cfg: "Config", origin: str = "the config") -> "Config":
+    """Check every numeric value against RANGES and the cross-field rules; one IslamError line naming
+    the key, its value and the allowed range. Called by load_config, so before any work."""
+    import math
+
+    flat = {k: v for k, v in _flatten(to_dict(cfg)).items()}
+    for key, rule in RANGES.items():
+        if key not in flat:
+            continue
+        values = flat[key] if isinstance(flat[key], list) else [flat[key]]
+        for value in values:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if not math.isfinite(value) or not _in_range(value, rule):
+                raise IslamError(f"{origin}: '{key}' must be {_RULE_TEXT[rule[0]].format(*rule[1:])}, got {value!r}")
+    f = cfg.frontend
+    if f.scale_canny_low > f.scale_canny_high:
+        raise IslamError(f"{origin}: 'frontend.scale_canny_low' ({f.scale_canny_low}) must not exceed "
+                         f"'frontend.scale_canny_high' ({f.scale_canny_high})")
+    if cfg.sim.intrinsics and len(cfg.sim.intrinsics) != 4:
+        raise IslamError(f"{origin}: 'sim.intrinsics' must be [fx, fy, cx, cy] (4 numbers), got {list(cfg.sim.intrinsics)}")
+    if cfg.sim.supersample % 2 == 0:
+        raise IslamError(f"{origin}: 'sim.supersample' must be odd (1, 3, 5, ...), got {cfg.sim.supersample}")
+    if cfg.data.duration_s and cfg.data.max_frames:
+        raise IslamError(f"{origin}: give 'data.duration_s' or 'data.max_frames', not both")
+    return cfg
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def _resolve_source(source: str | Path) -> Path:

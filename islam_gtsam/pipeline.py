@@ -135,13 +135,13 @@ class _Models:
 class _RunState:
     """run.json bookkeeping: the current stage and the files written so far, rewritten atomically."""
 
-    def __init__(self, out_dir: Path, sequence_path: Path, cfg: Config):
+    def __init__(self, out_dir: Path, sequence_path: Path, cfg: Config, extra: dict[str, Any] | None = None):
         self.out_dir = out_dir
         self.path = out_dir / RUN_FILE
         self.started = time.time()
         self.info: dict[str, Any] = {"status": "running", "stage": "read", "sequence": str(sequence_path),
                                      "preset": cfg.preset, "files": {}, "provenance": provenance(),
-                                     "started_unix_s": self.started}
+                                     "started_unix_s": self.started, **(extra or {})}
         self.write()
 
     def stage(self, name: str) -> None:
@@ -154,7 +154,10 @@ class _RunState:
 
     def finish(self, status: str, **extra: Any) -> None:
         self.info.update(status=status, elapsed_s=time.time() - self.started, **extra)
-        self.write()
+        try:
+            self.write()
+        except IslamError as exc:  # e.g. the disk filled up: the error that ended the run is what matters
+            log.warning("could not record status '%s' in %s: %s", status, self.path, exc)
 
     def write(self) -> None:
         write_json_atomic(self.path, self.info)
@@ -162,14 +165,17 @@ class _RunState:
 
 # ---------------------------------------------------------------------------------------------- entry
 def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
-                 progress: ProgressCallback | None = None) -> RunResult:
+                 progress: ProgressCallback | None = None, overwrite: bool = False) -> RunResult:
     """Run front-end, back-end, imperative learning and evaluation on one sequence folder.
 
     Args:
         sequence_path: a sequence folder (EuRoC ASL / synthetic, KITTI odometry or raw, TartanAir).
         cfg: the resolved config.
-        out_dir: output folder (created; files of an earlier run there are replaced).
+        out_dir: output folder (created). An earlier run of the same settings there is resumed;
+            one of other settings, a file the project did not write, or a folder in use is refused
+            before any work (islam_gtsam.run_folder).
         progress: optional progress(stage, done, total) callback.
+        overwrite: remove the project's earlier outputs in out_dir (only those) and start afresh.
     Returns:
         RunResult. Ctrl-C (KeyboardInterrupt) marks run.json 'interrupted' and re-raises; any
         other error marks it 'failed' with the message and re-raises.
@@ -177,11 +183,11 @@ def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
     sequence_path, out_dir = Path(sequence_path), Path(out_dir)
     if cfg.learning.iterations < 0:
         raise IslamError(f"learning.iterations must be >= 0 (0 = no imperative learning), got {cfg.learning.iterations}")
-    _prepare_out_dir(out_dir)
+    from islam_gtsam.run_folder import prepare_run_folder
+
     fingerprint = run_fingerprint(sequence_path, cfg)
-    _check_resumable(out_dir, fingerprint)
-    state = _RunState(out_dir, sequence_path, cfg)
-    state.info["fingerprint"] = fingerprint
+    folder = prepare_run_folder(out_dir, fingerprint, cfg, overwrite=overwrite)
+    state = _RunState(out_dir, sequence_path, cfg, {"fingerprint": fingerprint, **folder.owner})
     try:
         result = _run(sequence_path, cfg, out_dir, state, progress or _no_progress)
     except KeyboardInterrupt:
@@ -199,15 +205,6 @@ def _no_progress(stage: str, done: int, total: int) -> None:
     return None
 
 
-def _prepare_out_dir(out_dir: Path) -> None:
-    if out_dir.exists() and not out_dir.is_dir():
-        raise IslamError(f"output path {out_dir} is a file; give a folder for --out")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise IslamError(f"cannot create the output folder {out_dir} ({exc.strerror}); choose another --out") from None
-
-
 def run_fingerprint(sequence_path: Path, cfg: Config) -> str:
     """Hash of what determines a run's results except the number of imperative iterations (so a
     rerun may extend the learning of an earlier one in the same folder)."""
@@ -217,21 +214,6 @@ def run_fingerprint(sequence_path: Path, cfg: Config) -> str:
 
     key = to_yaml(dataclasses.replace(cfg, learning=dataclasses.replace(cfg.learning, iterations=0)))
     return hashlib.sha256(f"{Path(sequence_path).resolve()}\n{key}".encode()).hexdigest()[:16]
-
-
-def _check_resumable(out_dir: Path, fingerprint: str) -> None:
-    """Refuse to mix runs: trainer state of a run with other settings must not be resumed."""
-    import json
-
-    if not (out_dir / LEARNING_DIR).exists():
-        return
-    try:
-        previous = json.loads((out_dir / RUN_FILE).read_text()).get("fingerprint")
-    except (OSError, ValueError):
-        previous = None
-    if previous != fingerprint:
-        raise IslamError(f"{out_dir} holds the learning state of a run with other settings (or sequence); "
-                         "choose another --out or delete that folder")
 
 
 @dataclass
@@ -601,6 +583,13 @@ def _open(sequence_path: Path, cfg: Config):
     if len(sequence) < 2:
         raise IslamError(f"{sequence_path}: {len(sequence)} frame(s) selected; the pipeline needs at least 2 "
                          "(check data.start_frame / data.max_frames)")
+    imu = sequence.imu
+    if imu is not None and (len(imu) < 2 or imu.t_ns[0] > sequence.t_ns[0] or imu.t_ns[-1] < sequence.t_ns[-1]):
+        # before the VO runs: the IMU stage would fail after it
+        raise IslamError(f"{sequence.metadata.get('imu_source', sequence_path)}: the IMU log spans "
+                         f"{imu.t_ns[0] * 1e-9:.3f}..{imu.t_ns[-1] * 1e-9:.3f} s, the selected frames "
+                         f"{sequence.t_ns[0] * 1e-9:.3f}..{sequence.t_ns[-1] * 1e-9:.3f} s; select frames inside "
+                         "the log (data.start_frame, --start-s, --max-frames)")
     return sequence
 
 
@@ -753,8 +742,16 @@ def _vo_frames(sequence, prefetch: int = VO_PREFETCH,
 def _imu_window(sequence):
     """The IMU samples around the selected frames (a subset keeps the whole log otherwise)."""
     imu = sequence.imu
+    if len(imu) == 0:
+        return imu
     margin_ns = int(IMU_MARGIN_S * 1e9)
-    return imu.between(int(sequence.t_ns[0]) - margin_ns, int(sequence.t_ns[-1]) + margin_ns)
+    # widened to the samples around the ends: across an (allowed) gap at either end the window still
+    # brackets the first and last frame
+    i0 = int(np.searchsorted(imu.t_ns, int(sequence.t_ns[0]) - margin_ns, side="left"))
+    i0 = min(i0, max(0, int(np.searchsorted(imu.t_ns, int(sequence.t_ns[0]), side="right")) - 1))
+    i1 = int(np.searchsorted(imu.t_ns, int(sequence.t_ns[-1]) + margin_ns, side="left"))
+    i1 = max(i1, min(len(imu), int(np.searchsorted(imu.t_ns, int(sequence.t_ns[-1]), side="left")) + 1))
+    return imu.between(int(imu.t_ns[i0]), int(imu.t_ns[i1 - 1]) + 1)
 
 
 def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]):

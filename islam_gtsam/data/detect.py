@@ -12,7 +12,7 @@ import logging
 from pathlib import Path
 
 from islam_gtsam.config import DataConfig
-from islam_gtsam.data.sequence import GroundTruth, Sequence
+from islam_gtsam.data.sequence import GroundTruth, Sequence, check_calibration, check_imu
 from islam_gtsam.errors import IslamError
 
 log = logging.getLogger(__name__)
@@ -52,8 +52,14 @@ def detect_format(path: str | Path) -> str:
 
 
 def read_sequence(path: str | Path, fmt: str = "auto", max_imu_gap_s: float = 0.05) -> Sequence:
-    """Read the whole sequence folder in the given (or detected) format."""
+    """Read the whole sequence folder in the given (or detected) format; its calibration checked."""
     fmt = detect_format(path) if fmt == "auto" else fmt
+    sequence = _read(path, fmt, max_imu_gap_s)
+    check_calibration(sequence)
+    return sequence
+
+
+def _read(path: str | Path, fmt: str, max_imu_gap_s: float) -> Sequence:
     if fmt == "euroc":
         from islam_gtsam.data.euroc import read_euroc
 
@@ -95,16 +101,44 @@ def open_sequence(path: str | Path, data_cfg: DataConfig | None = None) -> Seque
     if cfg.start_frame < 0 or cfg.max_frames < 0 or cfg.stride < 1:
         raise IslamError(f"data.start_frame ({cfg.start_frame}) and data.max_frames ({cfg.max_frames}) "
                          f"must be >= 0 and data.stride ({cfg.stride}) >= 1")
-    sequence = read_sequence(path, cfg.format, cfg.max_imu_gap_s)
+    # the IMU gap check waits for the frame selection: a gap where no selected frame is does not matter
+    sequence = read_sequence(path, cfg.format, 0.0)
     if cfg.groundtruth:
         sequence.groundtruth = read_groundtruth_file(cfg.groundtruth)
         sequence.metadata["groundtruth_file"] = str(cfg.groundtruth)
         _check_overlap(sequence)
     if cfg.start_frame >= len(sequence):
         raise IslamError(f"data.start_frame={cfg.start_frame} but {path} has only {len(sequence)} frames")
-    if cfg.start_frame or cfg.max_frames or cfg.stride > 1:
-        sequence = sequence.subset(cfg.start_frame, cfg.max_frames, cfg.stride)
+    start, count = cfg.start_frame, cfg.max_frames
+    if cfg.start_s > 0 or cfg.duration_s > 0:
+        start, count = _time_range(sequence, cfg)
+    if start or count or cfg.stride > 1:
+        sequence = sequence.subset(start, count, cfg.stride)
+    if sequence.imu is not None:
+        check_imu(sequence.imu, cfg.max_imu_gap_s, sequence.metadata.get("imu_source", sequence.root),
+                  span_ns=(int(sequence.t_ns[0]), int(sequence.t_ns[-1])))
     return sequence
+
+
+def _time_range(sequence: Sequence, cfg: DataConfig) -> tuple[int, int]:
+    """(first frame, frame count after the stride) of data.start_s / data.duration_s, counted from
+    frame data.start_frame; with data.max_frames the smaller count."""
+    import numpy as np
+
+    t = sequence.t_ns
+    base = int(t[cfg.start_frame])
+    t_first = base + int(round(cfg.start_s * 1e9))
+    start = int(np.searchsorted(t, t_first, side="left"))
+    end = len(t) if cfg.duration_s <= 0 else int(np.searchsorted(t, t_first + int(round(cfg.duration_s * 1e9)),
+                                                                   side="right"))
+    if start >= len(t) or end - start < 1:
+        span = (int(t[-1]) - base) * 1e-9
+        raise IslamError(f"data.start_s={cfg.start_s:g} / data.duration_s={cfg.duration_s:g} select no frame: "
+                         f"the sequence spans {span:.2f} s from frame {cfg.start_frame}")
+    count = -(-(end - start) // cfg.stride)
+    if cfg.max_frames:
+        count = min(count, cfg.max_frames)
+    return start, count
 
 
 def _check_overlap(sequence: Sequence) -> None:

@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from islam_gtsam.data.sequence import (GroundTruth, ImuSamples, PinholeCamera, Sequence, check_imu,
-                                       check_increasing, read_gray)
+                                       check_increasing, check_intrinsics, check_rigid, read_gray)
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3
 
@@ -92,9 +92,7 @@ def _matrix_4x4(data: dict, key: str, path: Path) -> np.ndarray:
         T = np.asarray(value, dtype=np.float64).reshape(4, 4)
     except (TypeError, ValueError):
         raise IslamError(f"{path}: '{key}' must be a 4x4 matrix (16 numbers)") from None
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise IslamError(f"{path}: '{key}' is not a rigid transform (its rotation is not orthonormal)")
+    check_rigid(T, key, str(path))
     return T
 
 
@@ -131,6 +129,9 @@ def read_camera_yaml(path: Path) -> CameraCalibration:
                          "(use radial-tangential or none)")
     if coeffs.size not in (4, 5):
         raise IslamError(f"{path}: radial-tangential needs 4 or 5 distortion coefficients, got {coeffs.size}")
+    check_intrinsics(fu, fv, cu, cv, width_px, height_px, f"{path} ('intrinsics')")
+    if not np.isfinite(coeffs).all():
+        raise IslamError(f"{path}: distortion_coefficients are not finite")
     K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
     return CameraCalibration(K, coeffs, width_px, height_px, _matrix_4x4(data, "T_BS", path))
 
@@ -348,6 +349,7 @@ def read_euroc(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
         baseline_m=rect.baseline_m, T_body_cam0=T_imu_B @ cam0.T_body_cam @ rect.T_cam0_rect0,
         load_stereo=load_stereo, load_left=load_left, imu=imu, groundtruth=read_groundtruth_folder(mav, T_B_imu),
         metadata={"source": "EuRoC ASL", "resampled": rect.maps is not None,
+                  "imu_source": str(mav / "imu0" / "data.csv"),
                   "raw_K0": cam0.K, "raw_distortion0": cam0.distortion,
                   "raw_K1": cam1.K, "raw_distortion1": cam1.distortion},
     )

@@ -330,7 +330,7 @@ def read_kitti_raw(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
         name=drive.name, format="kitti_raw", root=str(drive), t_ns=t_ns, camera=camera,
         baseline_m=baseline_m, T_body_cam0=T_imu_cam0, load_stereo=_pair_loader(left, right),
         load_left=lambda k: read_gray(left[k]), imu=imu, groundtruth=groundtruth,
-        metadata={"source": "KITTI raw", "oxts": str(oxts_dir) if imu is not None else "",
+        metadata={"source": "KITTI raw", "oxts": str(oxts_dir) if imu is not None else "", "imu_source": str(oxts_dir),
                   "world": "ENU (Mercator) at the first OXTS position, z up"},
     )
 

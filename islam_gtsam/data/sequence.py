@@ -219,8 +219,12 @@ def check_increasing(t_ns: np.ndarray, source: str) -> None:
                              f"({int(t_ns[i])} then {int(t_ns[i + 1])} ns); fix or re-export the file")
 
 
-def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
-    """Raise IslamError for a log that is empty, non-finite, non-monotonic or has a gap > max_gap_s."""
+def check_imu(imu: ImuSamples, max_gap_s: float, source: str, span_ns: tuple[int, int] | None = None) -> None:
+    """Raise IslamError for a log that is empty, non-finite, non-monotonic or has a gap > max_gap_s.
+
+    span_ns (t_first, t_last): check gaps only where the log is used, between the last sample at or
+    before t_first and the first one at or after t_last (a gap outside the frames does not matter).
+    """
     from islam_gtsam.errors import IslamError
 
     if len(imu) == 0:
@@ -231,11 +235,66 @@ def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
         i = int(np.flatnonzero(~finite)[0])
         raise IslamError(f"{source}: IMU sample {i} (t={int(imu.t_ns[i])} ns) is not finite")
     if len(imu) >= 2 and max_gap_s > 0:
-        gaps_s = np.diff(imu.t_ns) * 1e-9
+        i0, i1 = 0, len(imu)
+        if span_ns is not None:
+            i0 = max(0, int(np.searchsorted(imu.t_ns, span_ns[0], side="right")) - 1)
+            i1 = min(len(imu), int(np.searchsorted(imu.t_ns, span_ns[1], side="left")) + 1)
+        if i1 - i0 < 2:
+            return
+        gaps_s = np.diff(imu.t_ns[i0:i1]) * 1e-9
         i = int(np.argmax(gaps_s))
         if gaps_s[i] > max_gap_s:
+            i += i0
             raise IslamError(f"{source}: IMU gap of {gaps_s[i]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
                              f"data.max_imu_gap_s={max_gap_s:g}; raise it if the log is meant to be this sparse")
+
+
+MIN_BASELINE_M, MAX_BASELINE_M = 1e-3, 10.0  # a stereo rig outside this range is a calibration error
+
+
+def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width_px: int, height_px: int, source: str) -> None:
+    """Raise IslamError unless focal lengths are finite and positive and the principal point lies in the image."""
+    from islam_gtsam.errors import IslamError
+
+    values = np.array([fx, fy, cx, cy], dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise IslamError(f"{source}: the intrinsics [fx, fy, cx, cy] = {values.tolist()} are not finite")
+    if width_px <= 0 or height_px <= 0:
+        raise IslamError(f"{source}: the image size {width_px}x{height_px} must be positive")
+    if fx <= 0 or fy <= 0:
+        raise IslamError(f"{source}: focal lengths must be positive, got fx={fx:g}, fy={fy:g} (px); fix the calibration")
+    if not (0 <= cx <= width_px and 0 <= cy <= height_px):
+        raise IslamError(f"{source}: the principal point ({cx:g}, {cy:g}) lies outside the {width_px}x{height_px} "
+                         "image; fix the calibration (are cx, cy given in pixels of this resolution?)")
+
+
+def check_rigid(T: np.ndarray, name: str, source: str) -> None:
+    """Raise IslamError unless T [4, 4] is finite with a proper rotation (orthonormal, det +1) and last row 0 0 0 1."""
+    from islam_gtsam.errors import IslamError
+
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise IslamError(f"{source}: '{name}' must be a finite 4x4 matrix")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) <= 0:
+        raise IslamError(f"{source}: '{name}' is not a rigid transform (its rotation is not a proper orthonormal "
+                         f"matrix, det {np.linalg.det(R):.4g})")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise IslamError(f"{source}: '{name}' must end with the row 0 0 0 1, got {T[3].tolist()}")
+
+
+def check_calibration(sequence: "Sequence") -> None:
+    """The rectified calibration every reader returns: intrinsics, T_body_cam0 and a plausible baseline."""
+    from islam_gtsam.errors import IslamError
+
+    c = sequence.camera
+    source = sequence.root
+    check_intrinsics(c.fx, c.fy, c.cx, c.cy, c.width_px, c.height_px, f"{source} (rectified camera)")
+    check_rigid(sequence.T_body_cam0, "T_body_cam0", source)
+    b = float(sequence.baseline_m)
+    if not (np.isfinite(b) and MIN_BASELINE_M <= b <= MAX_BASELINE_M):
+        raise IslamError(f"{source}: stereo baseline {b:g} m is implausible (expected {MIN_BASELINE_M:g}.."
+                         f"{MAX_BASELINE_M:g} m); check the cameras' extrinsics (metres, not millimetres?)")
 
 
 def list_images(folder: Path) -> list[Path]:

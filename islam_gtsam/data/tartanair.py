@@ -176,5 +176,7 @@ def read_tartanair(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
         root=str(root), t_ns=t_ns, camera=camera_for_size(first.shape[1], first.shape[0]), baseline_m=BASELINE_M,
         T_body_cam0=np.eye(4), load_stereo=lambda k: (load_left(k), load_right(k)), load_left=load_left,
         imu=imu, groundtruth=groundtruth,
-        metadata={"source": "TartanAir", "world": "NED rotated 180 deg about x (x north, y west, z up)"},
+        metadata={"source": "TartanAir", "world": "NED rotated 180 deg about x (x north, y west, z up)",
+                  "imu_source": str(root / "imu") if (root / "imu" / "acc.npy").is_file()
+                  else str(root / "imu" / "accel_left.npy")},
     )

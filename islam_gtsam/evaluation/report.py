@@ -32,7 +32,9 @@ log = logging.getLogger(__name__)
 
 METRICS_FILE = "metrics.json"
 TRAJECTORY_PLOT = "trajectories.png"
+TRAJECTORY_3D_PLOT = "trajectories_3d.png"
 ATE_PLOT = "ate_over_time.png"
+EVAL_OUTPUTS = (METRICS_FILE, TRAJECTORY_PLOT, TRAJECTORY_3D_PLOT, ATE_PLOT)  # what `eval -o` may write
 
 
 @dataclass(frozen=True)

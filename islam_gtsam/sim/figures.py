@@ -30,7 +30,9 @@ def preview_figure(sequence_dir: str | Path, out_png: str | Path, frame: int | N
     left, right = seq.stereo(k)
     gt = seq.groundtruth
     frames_gt = seq.groundtruth_at_frames()
-    cam_xy = (frames_gt.T_world_body @ seq.T_body_cam0)[:, :2, 3]
+    if frames_gt is not None and len(frames_gt) != len(seq):
+        frames_gt = None  # the marker of frame k needs the ground truth at every frame
+    cam_xy = None if frames_gt is None else (frames_gt.T_world_body @ seq.T_body_cam0)[:, :2, 3]
     aspect = left.shape[1] / left.shape[0]
     wide = aspect > 2.0  # KITTI-like: images stacked, trajectory beside them
     h = 1.6 if wide else 2.4
@@ -44,17 +46,23 @@ def preview_figure(sequence_dir: str | Path, out_png: str | Path, frame: int | N
         ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="antialiased")
         ax.set_title(f"{name}, frame {k}", fontsize=8)
         ax.axis("off")
-    xy = gt.T_world_body[:, :2, 3]
-    axes[2].plot(xy[:, 0], xy[:, 1], lw=1.0, color="tab:blue", label="body (ground truth)")
-    axes[2].plot(cam_xy[k, 0], cam_xy[k, 1], "o", color="tab:red", ms=4, label=f"cam0 at frame {k}")
-    heading = (frames_gt.T_world_body[k] @ seq.T_body_cam0)[:2, 2]
-    axes[2].arrow(cam_xy[k, 0], cam_xy[k, 1], *(0.08 * np.ptp(xy, 0).max() * heading / max(np.linalg.norm(heading), 1e-9)),
-                  color="tab:red", width=0.004 * np.ptp(xy, 0).max())
+    if gt is None:  # nothing to draw but the fact
+        axes[2].text(0.5, 0.5, "no ground truth", ha="center", va="center", transform=axes[2].transAxes, fontsize=8)
+    else:
+        xy = gt.T_world_body[:, :2, 3]
+        axes[2].plot(xy[:, 0], xy[:, 1], lw=1.0, color="tab:blue", label="body (ground truth)")
+    if gt is not None and cam_xy is not None:
+        axes[2].plot(cam_xy[k, 0], cam_xy[k, 1], "o", color="tab:red", ms=4, label=f"cam0 at frame {k}")
+        heading = (frames_gt.T_world_body[k] @ seq.T_body_cam0)[:2, 2]
+        size = max(float(np.ptp(xy, 0).max()), 1e-3)
+        axes[2].arrow(cam_xy[k, 0], cam_xy[k, 1], *(0.08 * size * heading / max(np.linalg.norm(heading), 1e-9)),
+                      color="tab:red", width=0.004 * size)
     axes[2].set_aspect("equal", "datalim")
     axes[2].set_xlabel("x [m]", fontsize=8)
     axes[2].set_ylabel("y [m]", fontsize=8)
     axes[2].tick_params(labelsize=7)
-    axes[2].legend(fontsize=6, loc="best")
+    if gt is not None:
+        axes[2].legend(fontsize=6, loc="best")
     axes[2].set_title("trajectory (top view)", fontsize=8)
     if title:
         fig.suptitle(title, fontsize=9)
@@ -73,7 +81,12 @@ def _main() -> None:
     parser.add_argument("--frame", type=int, default=None)
     parser.add_argument("--title", default=None)
     args = parser.parse_args()
-    preview_figure(args.sequence, args.out_png, args.frame, args.title)
+    from islam_gtsam.errors import IslamError
+
+    try:
+        preview_figure(args.sequence, args.out_png, args.frame, args.title)
+    except IslamError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 if __name__ == "__main__":

@@ -1,0 +1,309 @@
+"""The run folder's guard: what a run checks before it does any work, and its manifest.
+
+`prepare_run_folder(out_dir, fingerprint, cfg)` is called by `run_sequence` before the sequence is
+read. In this order it
+
+1. creates the folder and checks that it takes a file (read-only, no permission, disk full: one
+   IslamError line, before the VO runs);
+2. looks at an earlier run.json: 'running' with a live owner on this machine is refused (two runs
+   in one folder); 'running' with a dead owner (SIGKILL, power loss) is marked 'killed', and the
+   temporary files (`.NAME.XXXXXXXX.tmp`) such a kill leaves behind are removed;
+3. refuses to overwrite a file the project did not write: every path a run may write is listed in
+   the folder's manifest (MANIFEST_FILE) before it is written, and an existing path that the
+   manifest does not list is the user's;
+4. checks that the folder's results match this run: a folder of a run with other settings, or one
+   whose learning went further than `learning.iterations` asks, is refused with one line (a rerun
+   never silently returns a stale result); `overwrite=True` removes the project's files listed in
+   the manifest (and only those) and starts afresh;
+5. reads the trainer's resume state (learning/trainer.pt) when learning will resume it, so a corrupt
+   one is reported before the front-end runs, with advice that fits resume state.
+
+`claim_outputs` is the manifest part alone, used by the commands that write into a user-named
+folder (`eval -o`, `loops -o`, `pretrain -o`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import re
+import shutil
+import socket
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+from islam_gtsam.errors import IslamError
+from islam_gtsam.io_utils import ensure_writable_dir, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+MANIFEST_FILE = ".islam-gtsam-files.json"
+RUN_FILE = "run.json"
+LEARNING_DIR = "learning"
+TRAINER_FILE = "learning/trainer.pt"
+# what `run` may write into its folder (a trailing '/' is a folder the project owns as a whole)
+RUN_OUTPUTS = (
+    RUN_FILE, "config.yaml", "metrics.json", "report.md", "loops.json",
+    "vo.tum", "imu.tum", "pvgo.tum", "vo_before.tum", "imu_before.tum", "pvgo_before.tum",
+    "groundtruth.tum", "vo.kitti", "imu.kitti", "pvgo.kitti", "groundtruth.kitti",
+    "trajectories.png", "trajectories_3d.png", "ate_over_time.png", "map.ply",
+    "checkpoints/", "learning/", "input_cache/",
+)
+# JSON records (with a 'provenance' entry) by which older versions' folders are recognized, and
+# the files those versions wrote beside them
+LEGACY_RECORDS = {"pretrain_report.json": ("posenet.pt", "imu_denoiser.pt"),
+                  "metrics.json": ("trajectories.png", "ate_over_time.png")}
+# the names atomic_open gives its temporary files: .NAME.<8 mkstemp characters>.tmp
+_TMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+@dataclass
+class FolderState:
+    """What prepare_run_folder found: the earlier run.json (or {}), what it did about it, and
+    the owner record the new run.json carries."""
+
+    previous: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    owner: dict[str, Any] = field(default_factory=dict)
+    trainer_iteration: int | None = None
+
+
+# ---------------------------------------------------------------------------------------------- manifest
+def read_manifest(out_dir: Path) -> set[str]:
+    """Relative paths the project wrote (or will write) in out_dir. A folder of an older version
+    without a manifest: its run.json's file list, when run.json is a project run record."""
+    path = out_dir / MANIFEST_FILE
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+            return {str(p) for p in data.get("files", [])}
+        except (OSError, ValueError, AttributeError):
+            raise IslamError(f"{path} is unreadable; delete it only if every file in {out_dir} may be "
+                             "overwritten, or choose another --out") from None
+    names: set[str] = set()
+    # the records of older versions, which wrote no manifest: a pretrain or eval folder...
+    for record, owned in LEGACY_RECORDS.items():
+        if _has_provenance(out_dir / record):
+            names |= {record, *owned}
+    run = _read_run_json(out_dir)
+    if run.get("provenance") and isinstance(run.get("files"), dict):  # ... or a run folder
+        names |= {RUN_FILE, "config.yaml"}
+        for value in run["files"].values():
+            rel = Path(value)
+            if not rel.is_absolute():
+                names.add(rel.as_posix())
+                if rel.parts and rel.parts[0] in ("learning", "checkpoints", "input_cache"):
+                    names.add(rel.parts[0] + "/")
+    return names
+
+
+def _has_provenance(path: Path) -> bool:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and isinstance(data.get("provenance"), dict)
+
+
+def _listed(name: str, manifest: set[str]) -> bool:
+    if name in manifest:
+        return True
+    parts = name.rstrip("/").split("/")
+    return any("/".join(parts[:i]) + "/" in manifest for i in range(1, len(parts)))
+
+
+def claim_outputs(out_dir: str | os.PathLike, names: Iterable[str], option: str = "--out") -> Path:
+    """Check that none of `names` (paths relative to out_dir) is a file the project did not write,
+    then record them in the folder's manifest. Returns the manifest's path."""
+    out_dir = Path(out_dir)
+    manifest = read_manifest(out_dir)
+    names = list(names)
+    for name in names:
+        path = out_dir / name.rstrip("/")
+        if (path.exists() or path.is_symlink()) and not _listed(name, manifest):
+            raise IslamError(f"{path} was not written by islam-gtsam (not in {MANIFEST_FILE}); "
+                             f"move it away or choose another {option} folder")
+    if not set(names) <= manifest:
+        write_json_atomic(out_dir / MANIFEST_FILE, {
+            "about": "paths islam-gtsam writes in this folder; it never overwrites a path missing here",
+            "files": sorted(manifest | set(names))})
+    return out_dir / MANIFEST_FILE
+
+
+def remove_outputs(out_dir: Path) -> list[str]:
+    """Delete what the manifest lists (files and project folders), nothing else; the manifest stays."""
+    removed = []
+    for name in sorted(read_manifest(out_dir)):
+        path = out_dir / name.rstrip("/")
+        if path.is_dir() and name.endswith("/"):
+            shutil.rmtree(path)
+        elif path.is_file() or path.is_symlink():
+            path.unlink()
+        else:
+            continue
+        removed.append(name)
+    return removed
+
+
+# ---------------------------------------------------------------------------------------------- owner
+def owner_record() -> dict[str, Any]:
+    """Who runs in the folder: pid and host (a later start tells a killed run from a live one)."""
+    return {"pid": os.getpid(), "host": socket.gethostname()}
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    except OSError:
+        return False
+    return True
+
+
+def _owner_alive(run: dict[str, Any]) -> bool | None:
+    """True / False for an owner on this host; None when unknown (another host, or no record)."""
+    pid, host = run.get("pid"), run.get("host")
+    if not isinstance(pid, int) or host != socket.gethostname():
+        return None
+    if pid == os.getpid():
+        return False  # this very process (a library caller running twice in one folder)
+    return _pid_alive(pid)
+
+
+def remove_stale_temporaries(out_dir: Path, depth: int = 2) -> list[Path]:
+    """Remove the temporary files of interrupted atomic writes (.NAME.XXXXXXXX.tmp) under out_dir."""
+    removed = []
+    folders = [out_dir]
+    for _ in range(depth):
+        nxt = []
+        for folder in folders:
+            try:
+                entries = list(folder.iterdir())
+            except OSError:
+                continue
+            for entry in entries:
+                if entry.is_dir() and not entry.is_symlink():
+                    nxt.append(entry)
+                elif _TMP_NAME.match(entry.name) and entry.is_file():
+                    try:
+                        entry.unlink()
+                        removed.append(entry)
+                    except OSError as exc:
+                        log.warning("cannot remove the stale temporary file %s (%s)", entry, exc.strerror)
+        folders = nxt
+    if removed:
+        log.info("removed %d stale temporary file(s) of an interrupted write in %s", len(removed), out_dir)
+    return removed
+
+
+def _read_run_json(out_dir: Path) -> dict[str, Any]:
+    try:
+        data = json.loads((out_dir / RUN_FILE).read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+# ---------------------------------------------------------------------------------------------- run folder
+def prepare_run_folder(out_dir: str | os.PathLike, fingerprint: str, cfg: Any, overwrite: bool = False) -> FolderState:
+    """Every check a run makes on its folder before any work (module docstring). Returns the FolderState."""
+    out_dir = ensure_writable_dir(out_dir)
+    state = FolderState(owner=owner_record())
+    previous = _read_run_json(out_dir)
+    state.previous = previous
+    if previous.get("status") == "running":
+        alive = _owner_alive(previous)
+        if alive:
+            raise IslamError(f"{out_dir} is in use by a running islam-gtsam (pid {previous['pid']}); "
+                             "wait for it or choose another --out")
+        who = f"pid {previous['pid']}" if "pid" in previous else "an older version"
+        text = (f"the previous run in this folder ({who}) stopped during stage '{previous.get('stage', '?')}' "
+                "without finishing (killed?); its complete outputs are kept")
+        log.warning("%s: %s", out_dir, text)
+        state.notes.append(text)
+        if _listed(RUN_FILE, read_manifest(out_dir)):
+            write_json_atomic(out_dir / RUN_FILE, {**previous, "status": "killed"})
+            previous["status"] = "killed"
+    remove_stale_temporaries(out_dir)
+    if overwrite:
+        removed = remove_outputs(out_dir)
+        if removed:
+            log.info("--overwrite: removed %d earlier output(s) of islam-gtsam from %s", len(removed), out_dir)
+        state.previous = previous = {}
+    claim_outputs(out_dir, RUN_OUTPUTS)
+    _check_matches(out_dir, previous, fingerprint, cfg, state)
+    return state
+
+
+def _check_matches(out_dir: Path, previous: dict[str, Any], fingerprint: str, cfg: Any, state: FolderState) -> None:
+    """Refuse a folder whose results belong to other settings, or to more learning than asked for."""
+    earlier = previous.get("fingerprint")
+    has_learning = (out_dir / LEARNING_DIR).exists()
+    if (earlier is not None and earlier != fingerprint) or (has_learning and earlier is None):
+        changed = _changed_keys(out_dir, cfg)
+        what = f" (changed: {changed})" if changed else ""
+        raise IslamError(f"{out_dir} holds the results of a run with other settings (or sequence){what}; "
+                         "give --overwrite to replace them, or choose another --out")
+    trainer = out_dir / TRAINER_FILE
+    if not trainer.is_file():
+        return
+    iteration = _trainer_iteration(trainer)
+    state.trainer_iteration = iteration
+    asked = int(cfg.learning.iterations)
+    if iteration > asked:
+        raise IslamError(f"{out_dir} holds {iteration} imperative iterations, learning.iterations asks for {asked}: "
+                         f"rerun with -n {iteration} (or more, to continue), give --overwrite to start again, "
+                         "or choose another --out")
+
+
+def _trainer_iteration(path: Path) -> int:
+    """The iteration of the trainer's resume state; a corrupt file is one line saying what to do."""
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+
+    try:
+        payload = load_checkpoint(path, "trainer")
+        return int(payload["meta"]["iteration"])
+    except (IslamError, KeyError, TypeError, ValueError) as exc:
+        reason = str(exc).split(";")[0] if isinstance(exc, IslamError) else f"{type(exc).__name__}: {exc}"
+        raise IslamError(f"{path} is the resume state of an earlier run here and cannot be read ({reason}); "
+                         "give --overwrite to start the learning over, or choose another --out") from None
+
+
+def _changed_keys(out_dir: Path, cfg: Any, limit: int = 4) -> str:
+    """'learning.iterations 8 -> 2, ...': the keys where the folder's config.yaml differs from cfg."""
+    import yaml
+
+    from islam_gtsam.config import to_dict
+
+    try:
+        old = yaml.safe_load((out_dir / "config.yaml").read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return ""
+    new = to_dict(cfg)
+    diffs = [f"{k} {_short(a)} -> {_short(b)}" for k, a, b in _diff(old, new) if k != "preset"]
+    more = f", {len(diffs) - limit} more" if len(diffs) > limit else ""
+    return ", ".join(diffs[:limit]) + more
+
+
+def _diff(old: Any, new: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in sorted(set(old) | set(new)):
+            out += _diff(old.get(key), new.get(key), f"{prefix}{key}.")
+        return out
+    return [] if old == new else [(prefix.rstrip("."), old, new)]
+
+
+def _short(value: Any) -> str:
+    text = repr(value) if isinstance(value, str) else str(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+__all__ = ["prepare_run_folder", "claim_outputs", "read_manifest", "remove_outputs", "remove_stale_temporaries",
+           "owner_record", "FolderState", "MANIFEST_FILE", "RUN_OUTPUTS"]
