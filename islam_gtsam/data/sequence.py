@@ -242,10 +242,10 @@ def check_imu(imu: ImuSamples, max_gap_s: float, source: str, span_ns: tuple[int
         if i1 - i0 < 2:
             return
         gaps_s = np.diff(imu.t_ns[i0:i1]) * 1e-9
-        i = int(np.argmax(gaps_s))
-        if gaps_s[i] > max_gap_s:
-            i += i0
-            raise IslamError(f"{source}: IMU gap of {gaps_s[i]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
+        j = int(np.argmax(gaps_s))
+        if gaps_s[j] > max_gap_s:
+            i = j + i0
+            raise IslamError(f"{source}: IMU gap of {gaps_s[j]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
                              f"data.max_imu_gap_s={max_gap_s:g}; raise it if the log is meant to be this sparse")
 
 
