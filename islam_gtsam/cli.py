@@ -408,6 +408,32 @@ def synth_cmd(
     typer.echo(f"wrote {path}")
 
 
+@app.command("solve-g2o")
+def solve_g2o_cmd(
+    graph: Path = typer.Argument(..., help="A g2o pose graph: VERTEX_SE2 / EDGE_SE2 or VERTEX_SE3:QUAT / EDGE_SE3:QUAT."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for the optimized graph, FILE_optimized.g2o "
+                                       "(default: the current folder); a path ending in .g2o names the file itself."),
+    max_iterations: int = typer.Option(100, "--max-iterations", help="Most Levenberg-Marquardt iterations."),
+) -> None:
+    """Optimize a g2o pose graph with GTSAM (LM, first vertex fixed); prints the cost before and after."""
+    from islam_gtsam.backend.solve_g2o import solve_g2o
+    from islam_gtsam.io_utils import ensure_writable_dir
+    from islam_gtsam.run_folder import claim_outputs
+
+    target = out if out is not None and out.suffix == ".g2o" and not out.is_dir() else \
+        (out or Path(".")) / f"{graph.stem}_optimized.g2o"
+    if target.resolve() == graph.resolve():
+        raise IslamError(f"--out {target} is the input graph; choose another file")
+    ensure_writable_dir(target.parent)
+    claim_outputs(target.parent, [target.name])
+    sol = solve_g2o(graph, target, max_iterations=max_iterations)
+    for text in sol.warnings:
+        typer.echo(f"warning: {text}", err=True)
+    typer.echo(f"{graph.name}: {sol.dim}-D, {sol.vertices} vertices, {sol.edges} edges; cost {sol.cost_initial:.6g} -> "
+               f"{sol.cost:.6g} in {sol.iterations} LM iterations ({sol.time_s:.2f} s)")
+    typer.echo(f"wrote {sol.out_path}")
+
+
 @app.command("info")
 def info_cmd(
     sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL, KITTI odometry / raw, TartanAir)."),

@@ -23,7 +23,7 @@ from islam_gtsam.evaluation.metrics import (
     ALIGNMENTS, AssociatedPair, Alignment, align, as_trajectory, associate, ate, ate_rotation_deg,
     path_length_m, rpe,
 )
-from islam_gtsam.evaluation.plots import plot_errors_over_time, plot_trajectories
+from islam_gtsam.evaluation.plots import plot_errors_over_time, plot_trajectories, plot_trajectories_3d
 from islam_gtsam.evaluation.rme import relative_motion_error
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import provenance, write_json_atomic
@@ -76,7 +76,7 @@ def evaluate_estimate(gt: Trajectory, est: Trajectory, alignment: str = "se3", *
 def evaluate(gt: Any, est_dict: Mapping[str, Any], alignment: str = "se3", *,
              out_dir: str | os.PathLike | None = None, plots: bool = True, plot_plane: str = "auto",
              max_diff_s: float = 0.01, offset_s: float = 0.0, rpe_delta_frames: int = 1,
-             rme_scale_align: bool = True) -> dict[str, Any]:
+             rme_scale_align: bool = True, title: str | None = None, up_axis: int | None = None) -> dict[str, Any]:
     """Evaluate several estimates against one ground truth.
 
     Args:
@@ -84,6 +84,8 @@ def evaluate(gt: Any, est_dict: Mapping[str, Any], alignment: str = "se3", *,
         est_dict: name -> estimate of the same kinds.
         alignment: 'se3' (default), 'sim3' or 'none'.
         out_dir: when given, metrics.json and the PNG plots are written there (atomically).
+        title: what the plots are of (e.g. the sequence name; default the ground truth's name).
+        up_axis: the world axis along gravity, when known: the top view is the plane orthogonal to it.
     Returns:
         The metrics as a JSON-ready dict: {'alignment', 'ground_truth', 'estimates': {name: ...}}.
     """
@@ -105,24 +107,28 @@ def evaluate(gt: Any, est_dict: Mapping[str, Any], alignment: str = "se3", *,
         "estimates": {name: result.metrics for name, result in results.items()},
     }
     if out_dir is not None:
-        report["files"] = write_outputs(out_dir, report, gt_traj, results, plots=plots, plot_plane=plot_plane)
+        report["files"] = write_outputs(out_dir, report, gt_traj, results, plots=plots, plot_plane=plot_plane,
+                                        title=title, up_axis=up_axis)
     return report
 
 
 def write_outputs(out_dir: str | os.PathLike, report: dict[str, Any], gt: Trajectory,
-                  results: Mapping[str, EstimateResult], plots: bool = True, plot_plane: str = "auto") -> dict[str, str]:
-    """Write metrics.json (with provenance) and, if asked, the two plots into out_dir."""
+                  results: Mapping[str, EstimateResult], plots: bool = True, plot_plane: str = "auto",
+                  title: str | None = None, up_axis: int | None = None) -> dict[str, str]:
+    """Write metrics.json (with provenance) and, if asked, the three plots into out_dir."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise IslamError(f"output path {out_dir} exists and is not a folder; give a folder for --out")
     files: dict[str, str] = {}
     if plots:
-        title = f"{gt.name} ({report['alignment']} alignment)"
+        title = f"{title or gt.name} ({report['alignment']} alignment)"
         xyz_est = {name: r.T_est_aligned[:, :3, 3] for name, r in results.items()}
-        files["trajectories"] = str(plot_trajectories(out_dir / TRAJECTORY_PLOT, gt.T_world_body[:, :3, 3],
-                                                      xyz_est, plane=plot_plane, title=title))
+        xyz_gt = gt.T_world_body[:, :3, 3]
+        files["trajectories"] = str(plot_trajectories(out_dir / TRAJECTORY_PLOT, xyz_gt, xyz_est, plane=plot_plane,
+                                                      title=title, up_axis=up_axis))
+        files["trajectories_3d"] = str(plot_trajectories_3d(out_dir / TRAJECTORY_3D_PLOT, xyz_gt, xyz_est, title=title))
         series = {name: (r.pair.t_ns, r.ate_errors_m) for name, r in results.items()}
-        files["ate_over_time"] = str(plot_errors_over_time(out_dir / ATE_PLOT, series, title=title))
+        files["ate_over_time"] = str(plot_errors_over_time(out_dir / ATE_PLOT, series, title=f"ATE: {title}"))
     files["metrics"] = str(out_dir / METRICS_FILE)
     write_json_atomic(out_dir / METRICS_FILE, {**report, "files": files, "provenance": provenance()})
     return files
@@ -136,6 +142,13 @@ def _cell(value: Any, digits: int = 3) -> str:
     return str(value)
 
 
+def _metres(value: Any) -> str:
+    """A length with 4 significant digits (0.000878 m stays 0.000878, not 0.001)."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{float(value):.4g}"
+
+
 def format_table(report: Mapping[str, Any]) -> str:
     """A fixed-width text table of the headline figures of every estimate."""
     header = ["estimate", "matched", "ATE rmse[m]", "ATE mean[m]", "RPE t[m]", "RPE r[deg]",
@@ -145,8 +158,8 @@ def format_table(report: Mapping[str, Any]) -> str:
         rpe_m = m.get("rpe") or {}
         rows.append([
             name, f"{m['num_matched']}/{m['num_poses']}",
-            _cell(m["ate_m"]["rmse"]), _cell(m["ate_m"]["mean"]),
-            _cell(rpe_m.get("translation_m", {}).get("rmse"), 4), _cell(rpe_m.get("rotation_deg", {}).get("rmse"), 4),
+            _metres(m["ate_m"]["rmse"]), _metres(m["ate_m"]["mean"]),
+            _metres(rpe_m.get("translation_m", {}).get("rmse")), _cell(rpe_m.get("rotation_deg", {}).get("rmse"), 4),
             _cell(m["kitti_drift"]["t_rel_percent"]), _cell(m["kitti_drift"]["r_rel_deg_per_100m"]),
             _cell(m["rme"]["t_rel_percent"]), _cell(m["rme"]["r_rel_deg_per_m"], 4),
             _cell(m["alignment"]["scale"], 4),
@@ -231,8 +244,19 @@ def evaluate_files(gt_path: str | os.PathLike, est_paths: list[str | os.PathLike
 
 
 def evaluate_with_config(gt: Any, est_dict: Mapping[str, Any], eval_config: Any,
-                         out_dir: str | os.PathLike | None = None) -> dict[str, Any]:
+                         out_dir: str | os.PathLike | None = None, title: str | None = None,
+                         up_axis: int | None = None) -> dict[str, Any]:
     """`evaluate` with the settings of an `EvalConfig` (the pipeline's entry point)."""
     return evaluate(gt, est_dict, eval_config.ate_alignment, out_dir=out_dir, plots=eval_config.plots,
                     max_diff_s=eval_config.max_time_diff_s, rpe_delta_frames=eval_config.rpe_delta_frames,
-                    rme_scale_align=eval_config.rme_scale_align)
+                    rme_scale_align=eval_config.rme_scale_align, title=title, up_axis=up_axis)
+
+
+def plot_estimates(out_dir: str | os.PathLike, trajectories: Mapping[str, np.ndarray], title: str,
+                   up_axis: int | None = None) -> dict[str, str]:
+    """The trajectory plots of a run without ground truth: the estimates T_world_body [N, 4, 4] alone."""
+    out_dir = Path(out_dir)
+    xyz = {name: np.asarray(T)[:, :3, 3] for name, T in trajectories.items()}
+    title = f"{title} (no ground truth)"
+    return {"trajectories": str(plot_trajectories(out_dir / TRAJECTORY_PLOT, None, xyz, title=title, up_axis=up_axis)),
+            "trajectories_3d": str(plot_trajectories_3d(out_dir / TRAJECTORY_3D_PLOT, None, xyz, title=title))}

@@ -46,12 +46,12 @@ def test_evaluate_several_estimates_writes_metrics_and_plots(tmp_path, real_data
     on_disk = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert on_disk["estimates"]["PVGO"]["ate_m"] == pytest.approx(m["PVGO"]["ate_m"])
     assert on_disk["provenance"]["package_version"] and on_disk["alignment"] == "se3"
-    for name in ("trajectories.png", "ate_over_time.png"):
+    for name in ("trajectories.png", "trajectories_3d.png", "ate_over_time.png"):
         assert (tmp_path / "run" / name).read_bytes()[:8] == PNG_MAGIC
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["ate_over_time.png", "metrics.json",
-                                                                   "trajectories.png"]
+                                                                   "trajectories.png", "trajectories_3d.png"]
     table = format_table(report)
-    assert "PVGO" in table and f"{m['PVGO']['ate_m']['rmse']:.3f}" in table
+    assert "PVGO" in table and f"{m['PVGO']['ate_m']['rmse']:.4g}" in table
 
 
 @pytest.mark.data
