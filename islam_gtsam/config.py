@@ -32,8 +32,14 @@ def _f(default: Any, help: str) -> Any:  # noqa: A002 - mirrors argparse's name
 class DataConfig:
     """Which sequence to read and how."""
 
-    format: Literal["auto", "euroc", "kitti", "kitti_raw", "tartanair"] = _f(
-        "auto", "Sequence format; 'auto' detects it from the folder layout.")
+    format: Literal["auto", "euroc", "kitti", "kitti_raw", "tartanair", "rosbag"] = _f(
+        "auto", "Sequence format; 'auto' detects it from the folder layout (a .bag file or a ROS2 bag folder: rosbag).")
+    rosbag_topics: str = _f(
+        "", "ROS bag topics overriding the EuRoC ASL bag layout, e.g. 'cam0=/left/image_raw,cam1=/right/image_raw,"
+            "imu=/imu,groundtruth=/vicon/pose' (names: cam0, cam1, imu, groundtruth).")
+    calibration: str = _f(
+        "", "ROS bag: folder with the ASL sensor yamls (cam0/sensor.yaml, cam1/sensor.yaml, imu0/sensor.yaml); "
+            "'' = the bag's folder or its mav0/.")
     image_width_px: int = _f(
         640, "Width the rectified frames are resized to for the front-end. Frames are never upsampled: when this "
              "size would enlarge them in either direction they are shrunk uniformly (aspect kept) to fit inside it "

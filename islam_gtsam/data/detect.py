@@ -17,13 +17,14 @@ from islam_gtsam.errors import IslamError
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("euroc", "kitti", "kitti_raw", "tartanair")
+FORMATS = ("euroc", "kitti", "kitti_raw", "tartanair", "rosbag")
 
 _LAYOUTS = (
     "EuRoC ASL (mav0/cam0, mav0/cam1)",
     "KITTI odometry (image_0, image_1, calib.txt, times.txt)",
     "KITTI raw (image_00, image_01, oxts)",
     "TartanAir (image_left, image_right, pose_left.txt)",
+    "ROS bag (a ROS1 .bag file, or a ROS2 bag folder with metadata.yaml)",
 )
 
 
@@ -31,9 +32,13 @@ def detect_format(path: str | Path) -> str:
     """'euroc' | 'kitti' | 'kitti_raw' | 'tartanair' from the folder layout; IslamError otherwise."""
     from islam_gtsam.data.kitti import is_kitti_frames_excerpt
 
+    from islam_gtsam.data.rosbag import is_rosbag
+
     root = Path(path)
     if not root.exists():
         raise IslamError(f"{root}: folder not found")
+    if is_rosbag(root):
+        return "rosbag"
     if not root.is_dir():
         raise IslamError(f"{root}: is a file; give the sequence folder")
     if (root / "mav0" / "cam0").is_dir() or ((root / "cam0").is_dir() and (root / "cam1").is_dir()):
@@ -51,10 +56,17 @@ def detect_format(path: str | Path) -> str:
     raise IslamError(f"{root}: unknown sequence format; expected one of: {'; '.join(_LAYOUTS)}")
 
 
-def read_sequence(path: str | Path, fmt: str = "auto", max_imu_gap_s: float = 0.05) -> Sequence:
-    """Read the whole sequence folder in the given (or detected) format; its calibration checked."""
+def read_sequence(path: str | Path, fmt: str = "auto", max_imu_gap_s: float = 0.05, rosbag_topics: str = "",
+                  calibration: str = "") -> Sequence:
+    """Read the whole sequence folder in the given (or detected) format; its calibration checked.
+    rosbag_topics, calibration: of a ROS bag (islam_gtsam.data.rosbag)."""
     fmt = detect_format(path) if fmt == "auto" else fmt
-    sequence = _read(path, fmt, max_imu_gap_s)
+    if fmt == "rosbag":
+        from islam_gtsam.data.rosbag import read_rosbag
+
+        sequence = read_rosbag(path, rosbag_topics, calibration, max_imu_gap_s)
+    else:
+        sequence = _read(path, fmt, max_imu_gap_s)
     check_calibration(sequence)
     return sequence
 
@@ -102,7 +114,7 @@ def open_sequence(path: str | Path, data_cfg: DataConfig | None = None) -> Seque
         raise IslamError(f"data.start_frame ({cfg.start_frame}) and data.max_frames ({cfg.max_frames}) "
                          f"must be >= 0 and data.stride ({cfg.stride}) >= 1")
     # the IMU gap check waits for the frame selection: a gap where no selected frame is does not matter
-    sequence = read_sequence(path, cfg.format, 0.0)
+    sequence = read_sequence(path, cfg.format, 0.0, cfg.rosbag_topics, cfg.calibration)
     if cfg.groundtruth:
         sequence.groundtruth = read_groundtruth_file(cfg.groundtruth)
         sequence.metadata["groundtruth_file"] = str(cfg.groundtruth)

@@ -268,14 +268,15 @@ def match_stereo(t0_ns: np.ndarray, t1_ns: np.ndarray, tolerance_ns: int, source
     return i0, i1
 
 
-def _stereo_loader(files0: list[Path], files1: list[Path], rect: StereoRectification):
-    """Loaders (k -> (left, right), k -> left) of rectified uint8 images [H, W], reading on each call."""
+def _stereo_loader(files0: list, files1: list, rect: StereoRectification, read=read_gray):
+    """Loaders (k -> (left, right), k -> left) of rectified uint8 images [H, W], reading on each call;
+    read(item) gives the raw grey image of one entry of files0 / files1 (default: a PNG path)."""
     import cv2
 
     size = (rect.camera.height_px, rect.camera.width_px)
 
-    def load_one(path: Path, maps) -> np.ndarray:
-        image = read_gray(path)
+    def load_one(path, maps) -> np.ndarray:
+        image = read(path)
         if image.shape != size:
             raise IslamError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, sensor.yaml says {size[1]}x{size[0]}")
         return image if maps is None else cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR)
