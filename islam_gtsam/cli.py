@@ -19,6 +19,8 @@ from islam_gtsam.errors import IslamError
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="iSLAM stereo-inertial SLAM with a GTSAM back-end.")
 
+TopicsOption = typer.Option(None, "--topics", help="ROS bag topics, e.g. cam0=/left/image_raw,cam1=/right/image_raw,"
+                            "imu=/imu,groundtruth=/vicon/pose (data.rosbag_topics; default: the EuRoC bag layout).")
 SetOption = typer.Option(None, "--set", "-s", help="Override a config key: --set backend.solver=isam2 (repeatable).")
 ConfigOption = typer.Option(None, "--config", "-c", help="Preset (euroc, kitti, tartanair, synthetic, smoke) or YAML file.")
 
@@ -285,7 +287,7 @@ def _echo_run(result) -> None:
 
 @app.command("run")
 def run_cmd(
-    sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL / synthetic, KITTI odometry / raw, TartanAir)."),
+    sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL / synthetic, KITTI odometry / raw, TartanAir) or ROS bag."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: runs/<sequence name>)."),
     iterations: Optional[int] = typer.Option(None, "--iterations", "-n", help="Imperative learning iterations (learning.iterations)."),
     backend: Optional[str] = typer.Option(None, "--backend", help="Back-end library: gtsam | pypose."),
@@ -295,6 +297,7 @@ def run_cmd(
                                        help="Only the front-end: VO and IMU trajectories, no back-end, no learning."),
     loops: bool = typer.Option(False, "--loops", help="Detect loop closures and add them to the graph (loop.enabled)."),
     groundtruth: Optional[Path] = typer.Option(None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own (data.groundtruth)."),
+    topics: Optional[str] = TopicsOption,
     start_s: Optional[float] = typer.Option(None, "--start-s", help="Skip the first seconds of the sequence (data.start_s)."),
     duration_s: Optional[float] = typer.Option(None, "--duration-s", help="Use only this many seconds from there (data.duration_s)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the results of an earlier run in --out (only "
@@ -313,14 +316,14 @@ def run_cmd(
 
     flags = {"learning.iterations": iterations, "backend.backend": backend, "backend.solver": solver,
              "data.max_frames": max_frames, "data.groundtruth": str(groundtruth) if groundtruth else None,
-             "data.start_s": start_s, "data.duration_s": duration_s}
+             "data.start_s": start_s, "data.duration_s": duration_s, "data.rosbag_topics": topics}
     if frontend_only:
         flags.update({"backend.enabled": False, "learning.iterations": 0})
     if loops:
         flags["loop.enabled"] = True
     overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
     cfg = load_config(config or default_preset(sequence), overrides)
-    out_dir = out or Path("runs") / sequence.resolve().name
+    out_dir = out or Path("runs") / (sequence.resolve().stem if sequence.is_file() else sequence.resolve().name)
     bars = _StageBars()
     try:
         result = run_sequence(sequence, cfg, out_dir, progress=bars, overwrite=overwrite)
@@ -438,6 +441,7 @@ def solve_g2o_cmd(
 def info_cmd(
     sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL, KITTI odometry / raw, TartanAir)."),
     groundtruth: Optional[Path] = typer.Option(None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own."),
+    topics: Optional[str] = TopicsOption,
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
 ) -> None:
@@ -451,6 +455,8 @@ def info_cmd(
     data_cfg = load_config(config, parse_overrides(set_)).data
     if groundtruth is not None:
         data_cfg = dataclasses.replace(data_cfg, groundtruth=str(groundtruth))
+    if topics is not None:
+        data_cfg = dataclasses.replace(data_cfg, rosbag_topics=topics)
     typer.echo(describe_sequence(open_sequence(sequence, data_cfg)), nl=False)
 
 

@@ -377,3 +377,29 @@ def test_sim_figure_bad_folder_is_one_line(tmp_path):
                            str(tmp_path / "p.png")], capture_output=True, text=True, timeout=120,
                           env=dict(os.environ, PYTHONPATH=os.getcwd()))
     assert proc.returncode == 1 and proc.stderr.startswith("error:") and "Traceback" not in proc.stderr
+
+
+def test_run_options_reach_the_config(tmp_path, capsys, monkeypatch):
+    """-g, --start-s, --duration-s, --topics and --overwrite, as `info -g` and the config keys."""
+    import islam_gtsam.pipeline as pipeline
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def capture(sequence, cfg, out_dir, progress=None, overwrite=False):
+        seen.update(cfg=cfg, out=out_dir, overwrite=overwrite)
+        raise IslamError("captured")
+
+    monkeypatch.setattr(pipeline, "run_sequence", capture)
+    seq = tmp_path / "seq"
+    write_euroc(seq, np.random.default_rng(0))
+    gt = tmp_path / "gt.txt"
+    gt.write_text("1000.0 0 0 0 0 0 0 1\n")
+    code, _, err = run_cli(["run", str(seq), "-g", str(gt), "--start-s", "0.5", "--duration-s", "2",
+                            "--topics", "imu=/imu", "--overwrite", "-v"], capsys)
+    assert code == 1 and "captured" in err
+    data = seen["cfg"].data
+    assert (data.groundtruth, data.start_s, data.duration_s, data.rosbag_topics) == (str(gt), 0.5, 2.0, "imu=/imu")
+    assert seen["overwrite"] is True and seen["out"] == Path("runs") / "seq"
