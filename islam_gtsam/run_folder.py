@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+import numpy as np
+
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import ensure_writable_dir, write_json_atomic
 
@@ -305,5 +307,33 @@ def _short(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+# ---------------------------------------------------------------------------------------------- outputs
+def write_reference_trajectories(out_dir: Path, sequence, trajectories: dict[str, np.ndarray], gt,
+                                 add_file=None) -> dict[str, str]:
+    """What evo / ORB-SLAM3 / DPVO users expect beside vo.tum ...: the ground truth at the frames as
+    groundtruth.tum (when it covers every frame), and for a KITTI odometry sequence the trajectories
+    (and the ground truth) as KITTI pose files (row-major 3x4 of cam0 = the body, one line per frame).
+    add_file(kind, path) records each file (RunState.add_file). Returns kind -> path."""
+    from islam_gtsam.data.trajectory_io import write_kitti_poses, write_tum
+
+    out_dir = Path(out_dir)
+    t_ns = np.asarray(sequence.t_ns, dtype=np.int64)
+    files: dict[str, str] = {}
+    full_gt = gt is not None and len(gt) == len(t_ns) and np.array_equal(np.asarray(gt.t_ns), t_ns)
+    if full_gt:
+        files["groundtruth"] = str(write_tum(out_dir / "groundtruth.tum", t_ns, gt.T_world_body))
+    elif gt is not None:
+        log.info("ground truth covers %d of %d frames: no groundtruth.tum", len(gt), len(t_ns))
+    if sequence.format == "kitti":  # odometry: body = cam0, what the KITTI devkit and evo_ape kitti read
+        for name, T in trajectories.items():
+            files[f"kitti_{name}"] = str(write_kitti_poses(out_dir / f"{name.lower()}.kitti", T))
+        if full_gt:
+            files["kitti_groundtruth"] = str(write_kitti_poses(out_dir / "groundtruth.kitti", gt.T_world_body))
+    if add_file is not None:
+        for kind, path in files.items():
+            add_file(kind, Path(path))
+    return files
+
+
 __all__ = ["prepare_run_folder", "claim_outputs", "read_manifest", "remove_outputs", "remove_stale_temporaries",
-           "owner_record", "FolderState", "MANIFEST_FILE", "RUN_OUTPUTS"]
+           "owner_record", "write_reference_trajectories", "FolderState", "MANIFEST_FILE", "RUN_OUTPUTS"]

@@ -153,3 +153,27 @@ def test_user_file_in_an_eval_folder_is_kept(real_data, tmp_path, capsys):
         main(["eval", str(kitti / "KITTI_00_gt.txt"), str(kitti / "KITTI_00_ORB.txt"), "-o", str(tmp_path)])
     assert exc.value.code == 1 and "metrics.json was not written by islam-gtsam" in capsys.readouterr().err
     assert (tmp_path / "metrics.json").read_text() == "{}"
+
+
+def test_reference_trajectories_for_evo_and_the_kitti_devkit(tmp_path):
+    from types import SimpleNamespace
+
+    from islam_gtsam.data.sequence import GroundTruth
+    from islam_gtsam.data.trajectory_io import read_kitti_poses, read_tum
+    from islam_gtsam.geometry.lie import make_se3, so3_exp
+    from islam_gtsam.run_folder import write_reference_trajectories
+
+    t = np.arange(5, dtype=np.int64) * 100_000_000 + 10**9
+    T = np.stack([make_se3(so3_exp(np.array([0, 0.1 * k, 0])), np.array([k, 0, 0.5 * k])) for k in range(5)])
+    gt = GroundTruth(t, T)
+    seq = SimpleNamespace(t_ns=t, format="kitti")
+    added = {}
+    files = write_reference_trajectories(tmp_path, seq, {"VO": T, "PVGO": T}, gt, lambda k, p: added.update({k: p}))
+    assert set(files) == {"groundtruth", "kitti_VO", "kitti_PVGO", "kitti_groundtruth"} == set(added)
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "vo.kitti"), T, atol=1e-15)
+    t_back, T_back = read_tum(tmp_path / "groundtruth.tum")
+    np.testing.assert_array_equal(t_back, t)
+    np.testing.assert_allclose(T_back, T, atol=1e-12)
+    seq.format = "euroc"  # no KITTI files elsewhere; ground truth missing a frame: no groundtruth.tum
+    partial = GroundTruth(t[1:], T[1:])
+    assert write_reference_trajectories(tmp_path / "e", seq, {"VO": T}, partial) == {}

@@ -396,7 +396,8 @@ class ImperativeTrainer:
         if self.out_dir is not None:
             self.export_models()
             if plot and self.rows:
-                plot_learning_curves(self.out_dir / PLOT_NAME, self.rows)
+                plot_learning_curves(self.out_dir / PLOT_NAME, self.rows,
+                                     title=f"imperative learning: {self.out_dir.resolve().parent.name}")
         return list(self.rows)
 
 
@@ -416,8 +417,9 @@ def progress_callback(total: int, initial: int = 0, desc: str = "imperative lear
     return callback, bar
 
 
-def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]]) -> Path:
-    """The paper's Fig. 4: ATE of VO, IMU and PVGO (left) and U (right) over imperative iterations."""
+def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]], title: str = "imperative learning") -> Path:
+    """The paper's Fig. 4: ATE of VO, IMU and PVGO (left) and U (right) over imperative iterations,
+    under `title` (the run's name)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -426,7 +428,9 @@ def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]]) -> Path:
     it = np.array([r["iteration"] for r in rows])
     fig = Figure(figsize=(9.0, 3.4), dpi=120)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.15, top=0.9, wspace=0.28)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.15, top=0.82, wspace=0.28)
+    if title:
+        fig.suptitle(title)
     ax_ate, ax_u = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     has_ate = False
     for key, label in (("ate_vo_m", "VO"), ("ate_imu_m", "IMU"), ("ate_pvgo_m", "PVGO")):
