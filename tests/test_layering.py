@@ -19,7 +19,7 @@ RANK = {
     "errors": 0, "paths": 0, "__init__": 1, "io_utils": 2, "config": 3,
     "geometry": 3, "data": 4, "testing": 5,
     "sim": 6, "frontend": 6, "backend": 6, "evaluation": 6,
-    "learning": 7, "loop": 7, "pretraining": 8,
+    "learning": 7, "loop": 7, "pretraining": 8, "run_folder": 8,
     "pipeline": 9, "demo": 10, "cli": 11,
 }
 THIRD_PARTY = ("torch", "gtsam", "pypose")

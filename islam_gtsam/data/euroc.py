@@ -268,7 +268,7 @@ def match_stereo(t0_ns: np.ndarray, t1_ns: np.ndarray, tolerance_ns: int, source
     return i0, i1
 
 
-def _stereo_loader(files0: list, files1: list, rect: StereoRectification, read=read_gray):
+def _stereo_loader(files0: list, files1: list, rect: StereoRectification, read=None):
     """Loaders (k -> (left, right), k -> left) of rectified uint8 images [H, W], reading on each call;
     read(item) gives the raw grey image of one entry of files0 / files1 (default: a PNG path)."""
     import cv2
@@ -276,7 +276,7 @@ def _stereo_loader(files0: list, files1: list, rect: StereoRectification, read=r
     size = (rect.camera.height_px, rect.camera.width_px)
 
     def load_one(path, maps) -> np.ndarray:
-        image = read(path)
+        image = read(path) if read is not None else read_gray(path)  # read_gray looked up now (tests patch it)
         if image.shape != size:
             raise IslamError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, sensor.yaml says {size[1]}x{size[0]}")
         return image if maps is None else cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR)
