@@ -249,8 +249,8 @@ def _check_matches(out_dir: Path, previous: dict[str, Any], fingerprint: str, cf
     has_learning = (out_dir / LEARNING_DIR).exists()
     if (earlier is not None and earlier != fingerprint) or (has_learning and earlier is None):
         changed = _changed_keys(out_dir, cfg)
-        what = f" (changed: {changed})" if changed else ""
-        raise IslamError(f"{out_dir} holds the results of a run with other settings (or sequence){what}; "
+        what = f"other settings ({changed})" if changed else "other settings or another sequence"
+        raise IslamError(f"{out_dir} holds the results of a run with {what}; "
                          "give --overwrite to replace them, or choose another --out")
     trainer = out_dir / TRAINER_FILE
     if not trainer.is_file():

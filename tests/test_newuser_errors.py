@@ -403,3 +403,15 @@ def test_run_options_reach_the_config(tmp_path, capsys, monkeypatch):
     data = seen["cfg"].data
     assert (data.groundtruth, data.start_s, data.duration_s, data.rosbag_topics) == (str(gt), 0.5, 2.0, "imu=/imu")
     assert seen["overwrite"] is True and seen["out"] == Path("runs") / "seq"
+
+
+def test_eval_prints_small_ate_with_significant_digits():
+    from islam_gtsam.evaluation.report import evaluate, format_table
+
+    t = np.arange(50, dtype=np.int64) * 100_000_000
+    T = np.tile(np.eye(4), (50, 1, 1))
+    T[:, 0, 3] = np.linspace(0, 5, 50)
+    est = T.copy()
+    est[::2, 1, 3] += 0.000878 * np.sqrt(2)  # RMSE of the error: 0.000878 m
+    table = format_table(evaluate((t, T), {"est": (t, est)}, "none"))
+    assert "0.000878" in table
