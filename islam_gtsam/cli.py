@@ -105,7 +105,7 @@ def loops_cmd(
     from islam_gtsam.loop import detect_loops
     from islam_gtsam.loop.detector import detection_to_dict, keyframe_stride
     from islam_gtsam.loop.pairs import read_loop_pairs
-    from islam_gtsam.run_folder import claim_outputs
+    from islam_gtsam.run_state import claim_outputs
 
     cfg = load_config(config, parse_overrides(set_))
     out_file = None
@@ -169,7 +169,7 @@ def pretrain_cmd(
     """Pretrain the pose network and the IMU denoiser on procedural synthetic data (docs/pretraining.md)."""
     from islam_gtsam.io_utils import ensure_writable_dir
     from islam_gtsam.learning.pretrain import run_pretrain
-    from islam_gtsam.run_folder import claim_outputs
+    from islam_gtsam.run_state import claim_outputs
 
     ensure_writable_dir(out)  # before minutes of training
     claim_outputs(out, ["posenet.pt", "imu_denoiser.pt", "pretrain_report.json"])
@@ -280,7 +280,7 @@ def _echo_run(result) -> None:
     from islam_gtsam.pipeline import format_table
 
     if result.ate_m:
-        typer.echo(format_table(result.ate_before_m, result.ate_m))
+        typer.echo(format_table(result.ate_before_m, result.ate_m, int(result.learning.get("iterations", 0) or 0) > 0))
     typer.echo(f"system: {result.fps_system:.1f} frames/s ({result.num_frames} frames); "
                f"wrote {result.out_dir} (report.md)")
 
@@ -421,7 +421,7 @@ def solve_g2o_cmd(
     """Optimize a g2o pose graph with GTSAM (LM, first vertex fixed); prints the cost before and after."""
     from islam_gtsam.backend.solve_g2o import solve_g2o
     from islam_gtsam.io_utils import ensure_writable_dir
-    from islam_gtsam.run_folder import claim_outputs
+    from islam_gtsam.run_state import claim_outputs
 
     target = out if out is not None and out.suffix == ".g2o" and not out.is_dir() else \
         (out or Path(".")) / f"{graph.stem}_optimized.g2o"
@@ -475,7 +475,7 @@ def eval_cmd(
     """Evaluate trajectories against ground truth: ATE, RPE, KITTI drift, TartanAir RME."""
     from islam_gtsam.evaluation.report import EVAL_OUTPUTS, evaluate_files, format_table
     from islam_gtsam.io_utils import ensure_writable_dir
-    from islam_gtsam.run_folder import claim_outputs
+    from islam_gtsam.run_state import claim_outputs
 
     if delta < 1:
         raise IslamError(f"--delta must be >= 1 frame, got {delta}")

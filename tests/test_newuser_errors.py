@@ -306,13 +306,13 @@ def test_an_imu_gap_after_the_selected_frames_does_not_matter(tmp_path):
 def test_a_gap_allowed_by_max_imu_gap_still_brackets_the_last_frame(tmp_path):
     from islam_gtsam.config import DataConfig
     from islam_gtsam.data.detect import open_sequence
-    from islam_gtsam.pipeline import _imu_window
+    from islam_gtsam.frontend.imu import imu_window
 
     # the gap starts before the last selected frame (0.20 s) and ends 0.3 s after it, beyond the
     # window's 0.25 s margin
     _euroc_with_imu_hole(tmp_path / "s", hole_after_s=0.19, hole_s=0.31)
     seq = open_sequence(tmp_path / "s", DataConfig(max_imu_gap_s=0.5, max_frames=5))
-    window = _imu_window(seq)
+    window = imu_window(seq)
     assert window.t_ns[0] <= seq.t_ns[0] and window.t_ns[-1] >= seq.t_ns[-1]
 
 

@@ -1,7 +1,17 @@
-"""The run folder's guard: what a run checks before it does any work, and its manifest.
+"""The run folder of `islam_gtsam.pipeline.run_sequence`: its layout, run.json, and the rules that
+keep it honest.
 
-`prepare_run_folder(out_dir, fingerprint, cfg)` is called by `run_sequence` before the sequence is
-read. In this order it
+    run.json          status 'running' -> 'complete' | 'interrupted' | 'failed' (| 'killed', set by the
+                      next start when the owner died), stage, files so far, owner pid and host
+                      (`RunState`, rewritten atomically at every change)
+    .islam-gtsam-files.json   the manifest: every path the project writes here (MANIFEST_FILE)
+    vo.tum imu.tum pvgo.tum (+ *_before.tum)   trajectories (`write_trajectories`); groundtruth.tum,
+                      KITTI pose files of a KITTI run (`write_reference_trajectories`)
+    learning/         the trainer's state: a rerun in the same folder resumes it, but only when the
+                      run's fingerprint (`run_fingerprint`: the sequence and every setting except the
+                      number of imperative iterations) matches the earlier run's
+
+`prepare_run_folder(out_dir, fingerprint, cfg)`, called before the sequence is read, in this order
 
 1. creates the folder and checks that it takes a file (read-only, no permission, disk full: one
    IslamError line, before the VO runs);
@@ -9,50 +19,61 @@ read. In this order it
    in one folder); 'running' with a dead owner (SIGKILL, power loss) is marked 'killed', and the
    temporary files (`.NAME.XXXXXXXX.tmp`) such a kill leaves behind are removed;
 3. refuses to overwrite a file the project did not write: every path a run may write is listed in
-   the folder's manifest (MANIFEST_FILE) before it is written, and an existing path that the
-   manifest does not list is the user's;
+   the manifest before it is written, and an existing path the manifest does not list is the user's;
 4. checks that the folder's results match this run: a folder of a run with other settings, or one
    whose learning went further than `learning.iterations` asks, is refused with one line (a rerun
    never silently returns a stale result); `overwrite=True` removes the project's files listed in
    the manifest (and only those) and starts afresh;
-5. reads the trainer's resume state (learning/trainer.pt) when learning will resume it, so a corrupt
-   one is reported before the front-end runs, with advice that fits resume state.
+5. reads the trainer's resume state (learning/trainer.pt) when there is one, so a corrupt one is
+   reported before the front-end runs, with advice that fits resume state.
 
 `claim_outputs` is the manifest part alone, used by the commands that write into a user-named
-folder (`eval -o`, `loops -o`, `pretrain -o`).
-"""
+folder (`eval -o`, `loops -o`, `pretrain -o`, `solve-g2o -o`).
 
+The pipeline owns what goes into the folder; this module owns how it is kept, and `RunResult`,
+what a run hands back.
+"""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
 import re
 import shutil
 import socket
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
+from islam_gtsam.config import Config, to_yaml
+from islam_gtsam.data.trajectory_io import write_kitti_poses, write_tum
 from islam_gtsam.errors import IslamError
-from islam_gtsam.io_utils import ensure_writable_dir, write_json_atomic
+from islam_gtsam.io_utils import ensure_writable_dir, provenance, write_json_atomic
 
 log = logging.getLogger(__name__)
 
-MANIFEST_FILE = ".islam-gtsam-files.json"
 RUN_FILE = "run.json"
+REPORT_FILE = "report.md"
+METRICS_FILE = "metrics.json"
+LOOPS_FILE = "loops.json"
+CHECKPOINT_DIR = "checkpoints"
 LEARNING_DIR = "learning"
+INPUT_CACHE_DIR = "input_cache"
+TRAJECTORY_FILES = {"VO": "vo.tum", "IMU": "imu.tum", "PVGO": "pvgo.tum"}
+MANIFEST_FILE = ".islam-gtsam-files.json"
 TRAINER_FILE = "learning/trainer.pt"
 # what `run` may write into its folder (a trailing '/' is a folder the project owns as a whole)
 RUN_OUTPUTS = (
-    RUN_FILE, "config.yaml", "metrics.json", "report.md", "loops.json",
+    RUN_FILE, "config.yaml", METRICS_FILE, REPORT_FILE, LOOPS_FILE,
     "vo.tum", "imu.tum", "pvgo.tum", "vo_before.tum", "imu_before.tum", "pvgo_before.tum",
     "groundtruth.tum", "vo.kitti", "imu.kitti", "pvgo.kitti", "groundtruth.kitti",
     "trajectories.png", "trajectories_3d.png", "ate_over_time.png", "map.ply",
-    "checkpoints/", "learning/", "input_cache/",
+    CHECKPOINT_DIR + "/", LEARNING_DIR + "/", INPUT_CACHE_DIR + "/",
 )
 # JSON records (with a 'provenance' entry) by which older versions' folders are recognized, and
 # the files those versions wrote beside them
@@ -60,6 +81,115 @@ LEGACY_RECORDS = {"pretrain_report.json": ("posenet.pt", "imu_denoiser.pt"),
                   "metrics.json": ("trajectories.png", "ate_over_time.png")}
 # the names atomic_open gives its temporary files: .NAME.<8 mkstemp characters>.tmp
 _TMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+@dataclass
+class StageTiming:
+    """Wall time of one stage over `frames` frames (frame pairs for vo / imu)."""
+
+    seconds: float
+    frames: int
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+
+@dataclass
+class RunResult:
+    """What one run produced.
+
+    Attributes:
+        out_dir: the output folder.
+        status: 'complete' (interrupted and failed runs raise; their run.json says so).
+        sequence_name, sequence_format, num_frames: what was run.
+        t_ns: [N] frame timestamps; trajectories: name ('VO' | 'IMU' | 'PVGO') -> T_world_body [N, 4, 4].
+        ate_m: name -> ATE RMSE (m) after learning, where ground truth exists; ate_before_m likewise
+            before learning (equal to ate_m when no iteration ran); ate_alignment: the alignment used.
+        timings: stage -> StageTiming; fps_system: frames per second of vo + imu + backend.
+        backend: the PVGOResult summary dict, or None when skipped.
+        learning: what imperative learning did (iterations run, or why it was skipped).
+        notes: logged facts a reader of report.md needs (skipped stages, flagged frames).
+        files: kind -> path of every output written.
+    """
+
+    out_dir: Path
+    status: str
+    sequence_name: str
+    sequence_format: str
+    num_frames: int
+    t_ns: np.ndarray
+    trajectories: dict[str, np.ndarray]
+    ate_m: dict[str, float]
+    ate_before_m: dict[str, float]
+    timings: dict[str, StageTiming]
+    fps_system: float
+    backend: dict[str, Any] | None
+    learning: dict[str, Any]
+    notes: list[str] = field(default_factory=list)
+    files: dict[str, str] = field(default_factory=dict)
+    ate_alignment: str = ""
+    loops: dict[str, Any] | None = None  # the loop stage's summary (loops.json), when it ran
+
+
+class RunState:
+    """run.json bookkeeping: the current stage and the files written so far, rewritten atomically."""
+
+    def __init__(self, out_dir: Path, sequence_path: Path, cfg: Config, extra: dict[str, Any] | None = None):
+        self.out_dir = out_dir
+        self.path = out_dir / RUN_FILE
+        self.started = time.time()
+        self.info: dict[str, Any] = {"status": "running", "stage": "read", "sequence": str(sequence_path),
+                                     "preset": cfg.preset, "files": {}, "provenance": provenance(),
+                                     "started_unix_s": self.started, **owner_record(), **(extra or {})}
+        self.write()
+
+    def stage(self, name: str) -> None:
+        self.info["stage"] = name
+        self.write()
+
+    def add_file(self, kind: str, path: Path) -> None:
+        self.info["files"][kind] = str(path.relative_to(self.out_dir) if path.is_relative_to(self.out_dir) else path)
+        self.write()
+
+    def finish(self, status: str, **extra: Any) -> None:
+        self.info.update(status=status, elapsed_s=time.time() - self.started, **extra)
+        try:
+            self.write()
+        except IslamError as exc:  # e.g. the disk filled up: the error that ended the run is what matters
+            log.warning("could not record status '%s' in %s: %s", status, self.path, exc)
+
+    def write(self) -> None:
+        write_json_atomic(self.path, self.info)
+
+
+class NoRunState:
+    """Run bookkeeping of a first pass that writes no run folder (pipeline.learning_setup)."""
+
+    def stage(self, name: str) -> None:
+        return None
+
+    def add_file(self, kind: str, path: Path) -> None:
+        return None
+
+
+def run_fingerprint(sequence_path: Path, cfg: Config) -> str:
+    """Hash of what determines a run's results except the number of imperative iterations (so a
+    rerun may extend the learning of an earlier one in the same folder)."""
+    key = to_yaml(dataclasses.replace(cfg, learning=dataclasses.replace(cfg.learning, iterations=0)))
+    return hashlib.sha256(f"{Path(sequence_path).resolve()}\n{key}".encode()).hexdigest()[:16]
+
+
+def write_trajectories(out_dir: Path, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], state: RunState,
+                       suffix: str) -> dict[str, str]:
+    """vo{suffix}.tum, imu{suffix}.tum, pvgo{suffix}.tum of the estimates given; kind -> path."""
+    files = {}
+    for name, T in trajectories.items():
+        path = out_dir / TRAJECTORY_FILES[name].replace(".tum", f"{suffix}.tum")
+        write_tum(path, np.asarray(t_ns, dtype=np.int64), T)
+        files[f"trajectory_{name}"] = str(path)
+        state.add_file(f"trajectory_{name}{suffix}", path)
+    return files
 
 
 @dataclass
@@ -314,8 +444,6 @@ def write_reference_trajectories(out_dir: Path, sequence, trajectories: dict[str
     groundtruth.tum (when it covers every frame), and for a KITTI odometry sequence the trajectories
     (and the ground truth) as KITTI pose files (row-major 3x4 of cam0 = the body, one line per frame).
     add_file(kind, path) records each file (RunState.add_file). Returns kind -> path."""
-    from islam_gtsam.data.trajectory_io import write_kitti_poses, write_tum
-
     out_dir = Path(out_dir)
     t_ns = np.asarray(sequence.t_ns, dtype=np.int64)
     files: dict[str, str] = {}
@@ -333,7 +461,3 @@ def write_reference_trajectories(out_dir: Path, sequence, trajectories: dict[str
         for kind, path in files.items():
             add_file(kind, Path(path))
     return files
-
-
-__all__ = ["prepare_run_folder", "claim_outputs", "read_manifest", "remove_outputs", "remove_stale_temporaries",
-           "owner_record", "write_reference_trajectories", "FolderState", "MANIFEST_FILE", "RUN_OUTPUTS"]

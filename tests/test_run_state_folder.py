@@ -1,4 +1,4 @@
-"""islam_gtsam.run_folder: a run never overwrites a user's file, never returns a stale result, marks a
+"""islam_gtsam.run_state: a run never overwrites a user's file, never returns a stale result, marks a
 killed run and removes its temporary files, and reads the trainer's resume state before the VO."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 
 from islam_gtsam.config import load_config
 from islam_gtsam.errors import IslamError
-from islam_gtsam.run_folder import MANIFEST_FILE, claim_outputs, prepare_run_folder
+from islam_gtsam.run_state import MANIFEST_FILE, claim_outputs, prepare_run_folder
 from tests.data.builders import write_euroc
 
 
@@ -161,7 +161,7 @@ def test_reference_trajectories_for_evo_and_the_kitti_devkit(tmp_path):
     from islam_gtsam.data.sequence import GroundTruth
     from islam_gtsam.data.trajectory_io import read_kitti_poses, read_tum
     from islam_gtsam.geometry.lie import make_se3, so3_exp
-    from islam_gtsam.run_folder import write_reference_trajectories
+    from islam_gtsam.run_state import write_reference_trajectories
 
     t = np.arange(5, dtype=np.int64) * 100_000_000 + 10**9
     T = np.stack([make_se3(so3_exp(np.array([0, 0.1 * k, 0])), np.array([k, 0, 0.5 * k])) for k in range(5)])
