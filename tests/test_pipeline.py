@@ -109,9 +109,13 @@ def test_smoke_run_writes_every_output(smoke_run, tiny_sequence):
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "complete"
     for kind in ("config", "trajectory_VO", "trajectory_IMU", "trajectory_PVGO", "checkpoint_posenet",
-                 "checkpoint_imu_denoiser", "metrics", "trajectories", "ate_over_time", "report"):
+                 "checkpoint_imu_denoiser", "metrics", "trajectories", "trajectories_3d", "ate_over_time",
+                 "groundtruth", "report"):
         assert (out / run["files"][kind]).is_file(), kind
     assert not list(out.rglob("*.tmp")), "a temporary file was left behind"
+    # the ground truth at the frames, beside the estimates, for evo_ape tum groundtruth.tum pvgo.tum
+    t_gt, T_gt = read_tum(out / "groundtruth.tum")
+    assert len(t_gt) == N
 
     # trajectories: N poses at the frame stamps, first pose the ground truth's
     seq = open_sequence(tiny_sequence, load_config("smoke", SMOKE).data)
@@ -332,7 +336,11 @@ def test_real_euroc_without_groundtruth(real_data, tmp_path):
         assert T.shape == (12, 4, 4) and np.isfinite(T).all()
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["estimates"] == {} and "no ground truth" in metrics["note"]
-    assert "No ground truth" in (tmp_path / "report.md").read_text()
+    report = (tmp_path / "report.md").read_text()
+    assert "No ground truth" in report and "( alignment)" not in report
+    # without ground truth the estimates are still drawn, and no groundtruth.tum is made up
+    assert (tmp_path / "trajectories.png").is_file() and (tmp_path / "trajectories_3d.png").is_file()
+    assert not (tmp_path / "groundtruth.tum").exists()
     # no ground truth: the first pose is the origin, levelled by the accelerometer (the first
     # PVGO pose is held there by the prior)
     T0 = result.trajectories["PVGO"][0]
@@ -418,6 +426,11 @@ def test_real_kitti_pair_vo_only(real_data, tmp_path):
     # working size, where the shipped pose net (with its epipolar refinement) gives -0.6 %.
     rel_err = abs(step_vo - step_gt) / step_gt
     assert rel_err < 0.03, f"VO step {step_vo:.3f} m vs ground truth {step_gt:.3f} m ({100 * (step_vo / step_gt - 1):+.1f} %)"
+    # a KITTI run also writes KITTI pose files (cam0 = body), for the devkit and evo_ape kitti
+    from islam_gtsam.data.trajectory_io import read_kitti_poses
+
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "vo.kitti"), result.trajectories["VO"], atol=1e-12)
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "groundtruth.kitti"), T_gt, atol=1e-12)
 
 
 def test_models_come_from_config_then_shipped_then_untrained(tmp_path, monkeypatch):

@@ -146,7 +146,12 @@ def _metres(value: Any) -> str:
     """A length with 4 significant digits (0.000878 m stays 0.000878, not 0.001)."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "-"
-    return f"{float(value):.4g}"
+    return significant(float(value))
+
+
+def significant(value: float, digits: int = 4) -> str:
+    """value with `digits` significant digits, trailing zeros kept (0.3740, 0.000878, 1303)."""
+    return f"{value:#.{digits}g}".rstrip(".")
 
 
 def format_table(report: Mapping[str, Any]) -> str:

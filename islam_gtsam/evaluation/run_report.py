@@ -16,7 +16,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from islam_gtsam.errors import IslamError
-from islam_gtsam.evaluation.report import evaluate_with_config, format_loop_section
+from islam_gtsam.evaluation.report import evaluate_with_config, format_loop_section, significant
 from islam_gtsam.io_utils import provenance
 
 ESTIMATES = ("VO", "IMU", "PVGO")
@@ -72,7 +72,7 @@ def format_ate_table(ate_before_m: dict[str, float], ate_after_m: dict[str, floa
     False) one column, as there is no before and after."""
     if not learned:
         lines = ["| estimate | ATE [m] |", "|---|---:|"]
-        lines += [f"| {name} | {ate_after_m[name]:.4g} |" for name in ESTIMATES if name in ate_after_m]
+        lines += [f"| {name} | {significant(ate_after_m[name])} |" for name in ESTIMATES if name in ate_after_m]
         return "\n".join(lines)
     lines = ["| estimate | ATE before [m] | ATE after [m] | change |", "|---|---:|---:|---:|"]
     for name in ESTIMATES:
