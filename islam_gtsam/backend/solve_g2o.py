@@ -2,7 +2,8 @@
 
 2-D (VERTEX_SE2 / EDGE_SE2) and 3-D (VERTEX_SE3:QUAT / EDGE_SE3:QUAT) files are read by
 `gtsam.readG2o` (which keeps the file's vertex ids); the first vertex gets a tight prior (the
-gauge); the result is written back as g2o by `gtsam.writeG2o`, with the same ids and edges. A
+gauge); the result is the input file with each vertex line replaced by its optimized pose in full
+float64 precision (gtsam.writeG2o keeps 6 digits), edges and other lines verbatim. A
 3-D file whose edge information is not positive definite (cubicle.g2o as distributed) is named
 in a warning: gtsam's noise model then silently differs from the file's.
 """
@@ -36,6 +37,7 @@ class G2oSolution:
     time_s: float
     out_path: Path | None
     warnings: list[str]
+    converged: bool = True  # False: LM stopped at max_iterations (the cost may go lower)
 
 
 def g2o_dimension(path: Path) -> int:
@@ -98,30 +100,55 @@ def solve_g2o(path: str | Path, out_path: str | Path | None = None, max_iteratio
     elapsed = time.perf_counter() - t0
     out = None
     if out_path is not None:
-        out = Path(out_path)
-        _write_atomic(graph, result, out)
+        out = write_solution(path, result, Path(out_path), dim)
+    iterations = int(optimizer.iterations())
+    if iterations >= max_iterations:
+        warnings.append(f"LM stopped at --max-iterations {max_iterations} before converging; the cost may go lower "
+                        "with more")
     return G2oSolution(dim, int(initial.size()), int(graph.size()), cost_initial, float(problem.error(result)),
-                       int(optimizer.iterations()), elapsed, out, warnings)
+                       iterations, elapsed, out, warnings, converged=iterations < max_iterations)
 
 
-def _write_atomic(graph, values, out: Path) -> None:
-    """gtsam.writeG2o into a temporary sibling, renamed onto out (as io_utils.atomic_open does)."""
-    import os
-    import tempfile
+def _vertex_line(tag: str, key: int, values, dim: int) -> str:
+    """A vertex line of the optimized pose in the file's own vertex format, full float64 precision."""
+    def num(x: float) -> str:
+        return repr(float(x))
 
-    import gtsam
+    if dim == 2:
+        p = values.atPose2(key)
+        return f"{tag} {key} {num(p.x())} {num(p.y())} {num(p.theta())}"
+    p = values.atPose3(key)
+    t = p.translation()
+    if tag == "VERTEX3":  # TORO: x y z roll pitch yaw
+        r = p.rotation().rpy()
+        return f"VERTEX3 {key} {num(t[0])} {num(t[1])} {num(t[2])} {num(r[0])} {num(r[1])} {num(r[2])}"
+    from islam_gtsam.geometry.lie import rotmat_to_quat_xyzw
 
+    q = rotmat_to_quat_xyzw(p.rotation().matrix()[None])[0]
+    return f"VERTEX_SE3:QUAT {key} " + " ".join(num(v) for v in (*t, *q))
+
+
+def write_solution(src: Path, values, out: Path, dim: int) -> Path:
+    """The input file with every vertex line replaced by its optimized pose (edges, comments and
+    other lines kept verbatim); vertices the file did not list (edge-only files) are appended."""
     from islam_gtsam.io_utils import atomic_open
 
-    with atomic_open(out, "w") as handle:  # the temporary name, the rename and the error handling
-        fd, scratch = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-        os.close(fd)
-        try:
-            gtsam.writeG2o(graph, values, scratch)
-            with open(scratch, encoding="utf-8") as src:
-                text = src.read()
-        finally:
-            os.unlink(scratch)
-        if not text.strip():
-            raise IslamError(f"gtsam wrote nothing for {out}")
-        handle.write(text)
+    vertex_tags = ("VERTEX_SE2", "VERTEX2") if dim == 2 else ("VERTEX_SE3:QUAT", "VERTEX3")
+    default_tag = vertex_tags[0]
+    written: set[int] = set()
+    lines: list[str] = []
+    with open(src, encoding="utf-8", errors="replace") as handle:
+        for line in handle:
+            tokens = line.split()
+            if len(tokens) >= 2 and tokens[0] in vertex_tags:
+                key = int(tokens[1])
+                if values.exists(key):
+                    lines.append(_vertex_line(tokens[0], key, values, dim) + "\n")
+                    written.add(key)
+                    continue
+            lines.append(line if line.endswith("\n") else line + "\n")
+    missing = sorted(int(k) for k in values.keys() if int(k) not in written)
+    lines = [_vertex_line(default_tag, k, values, dim) + "\n" for k in missing] + lines
+    with atomic_open(out, "w") as handle:
+        handle.writelines(lines)
+    return out

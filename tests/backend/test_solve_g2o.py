@@ -52,8 +52,9 @@ def test_3d_graph_is_solved_to_its_truth_and_written_with_its_ids(tmp_path):
     assert sol.cost_initial > 1.0 and sol.cost < 1e-8
     solved = read_g2o_3d(tmp_path / "out.g2o")
     assert solved.vertex_ids.tolist() == ids
-    # gtsam writes 6 significant digits
-    np.testing.assert_allclose(solved.T_world_vertex, T_true, atol=2e-5 * max(1.0, np.abs(T_true).max()))
+    np.testing.assert_allclose(solved.T_world_vertex, T_true, atol=1e-7)  # full precision written
+    edges_in = [l for l in (tmp_path / "g.g2o").read_text().splitlines() if l.startswith("EDGE")]
+    assert [l for l in (tmp_path / "out.g2o").read_text().splitlines() if l.startswith("EDGE")] == edges_in
 
 
 def test_2d_graph_is_solved(tmp_path):
@@ -71,9 +72,20 @@ def test_2d_graph_is_solved(tmp_path):
         lines.append(f"EDGE_SE2 {a} {b} " + " ".join(f"{v:.17g}" for v in rel(a, b)) + " 100 0 0 100 0 100")
     (tmp_path / "g2.g2o").write_text("\n".join(lines) + "\n")
     sol = solve_g2o(tmp_path / "g2.g2o", tmp_path / "o2.g2o")
-    assert sol.dim == 2 and sol.cost_initial > 1.0 and sol.cost < 1e-10
+    assert sol.dim == 2 and sol.cost_initial > 1.0 and sol.cost < 1e-10 and sol.converged
+    capped = solve_g2o(tmp_path / "g2.g2o", max_iterations=1)
+    assert not capped.converged and "--max-iterations 1" in capped.warnings[-1]
     out = [line.split() for line in (tmp_path / "o2.g2o").read_text().splitlines() if line.startswith("VERTEX_SE2")]
-    np.testing.assert_allclose(np.array([[float(v) for v in r[2:5]] for r in out])[:, :2], poses[:, :2], atol=1e-5)
+    np.testing.assert_allclose(np.array([[float(v) for v in r[2:5]] for r in out])[:, :2], poses[:, :2], atol=1e-8)
+
+
+def test_an_edge_only_file_gets_its_vertices(tmp_path):
+    lines = ["EDGE_SE2 0 1 1 0 0 100 0 0 100 0 100", "EDGE_SE2 1 2 1 0 0 100 0 0 100 0 100"]
+    (tmp_path / "e.g2o").write_text("\n".join(lines) + "\n")
+    solve_g2o(tmp_path / "e.g2o", tmp_path / "eo.g2o")
+    text = (tmp_path / "eo.g2o").read_text().splitlines()
+    assert [l.split()[:2] for l in text if l.startswith("VERTEX")] == [["VERTEX_SE2", str(k)] for k in range(3)]
+    assert [l for l in text if l.startswith("EDGE")] == lines
 
 
 def test_not_a_pose_graph_is_one_line(tmp_path):
