@@ -415,3 +415,40 @@ def test_eval_prints_small_ate_with_significant_digits():
     est[::2, 1, 3] += 0.000878 * np.sqrt(2)  # RMSE of the error: 0.000878 m
     table = format_table(evaluate((t, T), {"est": (t, est)}, "none"))
     assert "0.000878" in table
+
+
+@pytest.mark.slow
+def test_sigkill_then_rerun_marks_the_run_killed_and_finishes(real_data, tmp_path):
+    """A real SIGKILL during `run` leaves run.json 'running'; the next start sees the dead owner, marks
+    it, removes the temporary files of the interrupted writes, and completes the folder."""
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "islam_gtsam.cli", "run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out),
+           "--config", "smoke", "--max-frames", "4", "--frontend-only"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.getcwd())
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                if json.loads((out / "run.json").read_text()).get("stage") == "vo":
+                    break
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert json.loads((out / "run.json").read_text())["status"] == "running"
+    stale = out / ".vo.tum.Ab3dE5g7.tmp"  # what a kill inside an atomic write leaves
+    stale.write_bytes(b"")
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "stopped during stage 'vo' without finishing (killed?)" in done.stderr
+    assert not stale.exists() and not list(out.rglob("*.tmp"))
+    assert json.loads((out / "run.json").read_text())["status"] == "complete"

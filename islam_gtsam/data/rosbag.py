@@ -1,6 +1,6 @@
 """ROS bag reader (ROS1 `.bag`, ROS2 folder with `metadata.yaml`) with `rosbags` (pure Python, no ROS).
 
-EuRoC and TUM-VI are distributed as bags too. The bag gives the streams; the calibration comes
+EuRoC and TUM-VI are distributed as bags too (both use /cam0/image_raw, /cam1/image_raw, /imu0). The bag gives the streams; the calibration comes
 from ASL sensor yamls (a bag carries none): `data.calibration` names a folder with
 `cam0/sensor.yaml`, `cam1/sensor.yaml` (and optionally `imu0/sensor.yaml`, and the T_BS of the
 ground-truth sensor in `vicon0/`, `leica0/` or `state_groundtruth_estimate0/sensor.yaml`);
@@ -32,8 +32,10 @@ from islam_gtsam.errors import IslamError
 log = logging.getLogger(__name__)
 
 DEFAULT_TOPICS = {"cam0": "/cam0/image_raw", "cam1": "/cam1/image_raw", "imu": "/imu0", "groundtruth": ""}
-# ground-truth topics tried in order when none is given (EuRoC V*: vicon; generic names)
-GROUNDTRUTH_CANDIDATES = ("/vicon/firefly_sbx/firefly_sbx", "/groundtruth", "/ground_truth", "/gt", "/leica/position")
+# ground-truth topics tried in order when none is given
+# (EuRoC V*: vicon; TUM-VI: vrpn; generic names)
+GROUNDTRUTH_CANDIDATES = ("/vicon/firefly_sbx/firefly_sbx", "/vrpn_client/raw_transform", "/groundtruth",
+                          "/ground_truth", "/gt", "/leica/position")
 GROUNDTRUTH_SENSORS = ("state_groundtruth_estimate0", "vicon0", "leica0")
 POSE_TYPES = ("geometry_msgs/msg/TransformStamped", "geometry_msgs/msg/PoseStamped",
               "geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry")

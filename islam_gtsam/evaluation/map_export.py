@@ -114,4 +114,21 @@ def export_run_map(sequence_path: str | Path, cfg, result, max_keyframes: int = 
     xyz, grey = stereo_map(sequence, result.trajectories[name], max_keyframes=max_keyframes)
     log.info("map: %d points from %d keyframes placed by the %s trajectory", len(xyz),
              len(keyframe_indices(len(sequence), max_keyframes)), name)
-    return write_ply(Path(result.out_dir) / MAP_FILE, xyz, grey)
+    path = write_ply(Path(result.out_dir) / MAP_FILE, xyz, grey)
+    _record_in_run_json(Path(result.out_dir), path)
+    return path
+
+
+def _record_in_run_json(out_dir: Path, path: Path) -> None:
+    """List map.ply among the run's files in run.json (written after the run finished)."""
+    import json
+
+    from islam_gtsam.io_utils import write_json_atomic
+
+    try:
+        run = json.loads((out_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(run, dict) and isinstance(run.get("files"), dict):
+        run["files"]["map"] = path.name
+        write_json_atomic(out_dir / "run.json", run)
