@@ -78,8 +78,10 @@ def test_format_table_reports_relative_change():
     table = format_table({"VO": 2.0, "IMU": 1.0, "PVGO": 0.5}, {"VO": 1.5, "IMU": 1.0, "PVGO": 0.55})
     lines = table.splitlines()
     assert lines[0].startswith("| estimate")
-    assert "| VO | 2.0000 | 1.5000 | -25.0 % |" in lines
+    assert "| VO | 2.000 | 1.500 | -25.0 % |" in lines
     assert "| PVGO | 0.5000 | 0.5500 | +10.0 % |" in lines
+    small = format_table({"VO": 0.000812}, {"VO": 0.000740}).splitlines()
+    assert "| VO | 0.0008120 | 0.0007400 | -8.9 % |" in small  # 4 significant digits, not 0.0008
 
 
 def test_default_preset_by_layout(tmp_path):

@@ -68,8 +68,9 @@ def metrics_json(report, report_before, backend_summary, speed, fps_system, lear
 
 
 def format_ate_table(ate_before_m: dict[str, float], ate_after_m: dict[str, float], learned: bool = True) -> str:
-    """Markdown before/after table of the ATE RMSE of each estimate; without learning (learned
-    False) one column, as there is no before and after."""
+    """Markdown before/after table of the ATE RMSE of each estimate (4 significant digits: a
+    sub-millimetre ATE keeps its digits); without learning (learned False) one column, as there is
+    no before and after."""
     if not learned:
         lines = ["| estimate | ATE [m] |", "|---|---:|"]
         lines += [f"| {name} | {significant(ate_after_m[name])} |" for name in ESTIMATES if name in ate_after_m]
@@ -80,7 +81,7 @@ def format_ate_table(ate_before_m: dict[str, float], ate_after_m: dict[str, floa
             continue
         before, after = ate_before_m.get(name, float("nan")), ate_after_m[name]
         change = f"{100.0 * (after - before) / before:+.1f} %" if before > 0 else "-"
-        lines.append(f"| {name} | {before:.4f} | {after:.4f} | {change} |")
+        lines.append(f"| {name} | {significant(before)} | {significant(after)} | {change} |")
     return "\n".join(lines)
 
 
