@@ -52,7 +52,7 @@ import numpy as np
 import torch
 
 from islam_gtsam.backend import graph, solve
-from islam_gtsam.config import Config, write_config
+from islam_gtsam.config import Config, validate, write_config
 from islam_gtsam.data.detect import default_preset, open_sequence
 from islam_gtsam.errors import IslamError
 from islam_gtsam.evaluation.run_report import (
@@ -128,6 +128,7 @@ def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
     sequence_path, out_dir = Path(sequence_path), Path(out_dir)
     if cfg.learning.iterations < 0:
         raise IslamError(f"learning.iterations must be >= 0 (0 = no imperative learning), got {cfg.learning.iterations}")
+    validate(cfg)  # a config built in code (dataclasses.replace) is checked too, before any work
     fingerprint = run_fingerprint(sequence_path, cfg)
     folder = prepare_run_folder(out_dir, fingerprint, cfg, overwrite=overwrite)
     state = RunState(out_dir, sequence_path, cfg, {"fingerprint": fingerprint})
