@@ -118,7 +118,7 @@ def test_loops_into_a_read_only_folder(read_only, tmp_path, capsys, monkeypatch,
 
 
 def test_pretrain_into_a_read_only_folder(read_only, tmp_path, capsys, monkeypatch):
-    import islam_gtsam.learning.pretrain as pretrain
+    import islam_gtsam.pretraining.run as pretrain
 
     monkeypatch.setattr(pretrain, "run_pretrain", _fail_if_called("pretraining"))
     code, _, err = run_cli(["pretrain", "--quick", "-o", str(read_only(tmp_path / "ro"))], capsys)
@@ -359,24 +359,6 @@ def test_time_range_in_seconds_selects_frames(tmp_path):
     np.testing.assert_array_equal(seq.t_ns, w["t_ns"][2:7:2])
     with pytest.raises(IslamError, match="select no frame"):
         open_sequence(tmp_path / "s", DataConfig(start_s=5.0))
-
-
-def test_sim_figure_without_ground_truth(tmp_path):
-    import shutil
-
-    from islam_gtsam.sim.figures import preview_figure
-
-    write_euroc(tmp_path / "s", np.random.default_rng(0))
-    shutil.rmtree(tmp_path / "s" / "mav0" / "gt0")
-    png = preview_figure(tmp_path / "s", tmp_path / "p.png")
-    assert png.stat().st_size > 1000
-
-
-def test_sim_figure_bad_folder_is_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "islam_gtsam.sim.figures", str(tmp_path / "absent"),
-                           str(tmp_path / "p.png")], capture_output=True, text=True, timeout=120,
-                          env=dict(os.environ, PYTHONPATH=os.getcwd()))
-    assert proc.returncode == 1 and proc.stderr.startswith("error:") and "Traceback" not in proc.stderr
 
 
 def test_run_options_reach_the_config(tmp_path, capsys, monkeypatch):

@@ -65,7 +65,7 @@ def solve_g2o(path: str | Path, out_path: str | Path | None = None, max_iteratio
     dim = g2o_dimension(path)
     warnings: list[str] = []
     if dim == 3:
-        from islam_gtsam.backend.g2o import non_positive_definite_edges, read_g2o_3d
+        from islam_gtsam.data.g2o import non_positive_definite_edges, read_g2o_3d
 
         try:
             bad = non_positive_definite_edges(read_g2o_3d(path))

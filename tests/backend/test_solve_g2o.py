@@ -38,7 +38,7 @@ def _write_3d(path, T_true, T_init, ids, edges):
 
 
 def test_3d_graph_is_solved_to_its_truth_and_written_with_its_ids(tmp_path):
-    from islam_gtsam.backend.g2o import read_g2o_3d
+    from islam_gtsam.data.g2o import read_g2o_3d
 
     T_true = _truth_3d()
     rng = np.random.default_rng(2)
