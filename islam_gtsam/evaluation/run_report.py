@@ -10,20 +10,24 @@ pipeline).
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from islam_gtsam.errors import IslamError
-from islam_gtsam.evaluation.report import evaluate_with_config, format_loop_section
+from islam_gtsam.evaluation.report import evaluate_with_config, format_loop_section, significant
 from islam_gtsam.io_utils import provenance
 
 ESTIMATES = ("VO", "IMU", "PVGO")
+SYSTEM_STAGES = ("read", "vo", "imu", "loops", "backend")  # the stages of the system frames/s (pipeline._system_fps)
 
 
 def evaluate_estimates(gt: Any, t_ns: np.ndarray, trajectories: Mapping[str, np.ndarray], eval_cfg: Any,
-                       out_dir: Any, note: Callable[[str], None]) -> dict[str, Any]:
-    """The evaluation report of the estimates (name -> T_world_body [N, 4, 4] at t_ns).
+                       out_dir: Any, note: Callable[[str], None], title: str | None = None,
+                       up_axis: int | None = None) -> dict[str, Any]:
+    """The evaluation report of the estimates (name -> T_world_body [N, 4, 4] at t_ns); the plots
+    titled `title` (the sequence's name), drawn in the plane orthogonal to up_axis (gravity's).
 
     An estimate the configured alignment cannot handle (an untrained VO standing still is
     degenerate for Umeyama) makes the whole table unaligned, noted: every estimate starts at the
@@ -31,12 +35,13 @@ def evaluate_estimates(gt: Any, t_ns: np.ndarray, trajectories: Mapping[str, np.
     """
     estimates = {name: (t_ns, T) for name, T in trajectories.items()}
     try:
-        return evaluate_with_config(gt, estimates, eval_cfg, out_dir)
+        return evaluate_with_config(gt, estimates, eval_cfg, out_dir, title=title, up_axis=up_axis)
     except IslamError as exc:
         if eval_cfg.ate_alignment == "none":
             raise
         note(f"evaluation with {eval_cfg.ate_alignment} alignment failed ({exc}); ATE figures are unaligned")
-        return evaluate_with_config(gt, estimates, dataclasses.replace(eval_cfg, ate_alignment="none"), out_dir)
+        return evaluate_with_config(gt, estimates, dataclasses.replace(eval_cfg, ate_alignment="none"), out_dir,
+                                    title=title, up_axis=up_axis)
 
 
 def ate_rmse(report: dict[str, Any] | None) -> dict[str, float]:
@@ -62,15 +67,21 @@ def metrics_json(report, report_before, backend_summary, speed, fps_system, lear
     return out
 
 
-def format_ate_table(ate_before_m: dict[str, float], ate_after_m: dict[str, float]) -> str:
-    """Markdown before/after table of the ATE RMSE of each estimate."""
+def format_ate_table(ate_before_m: dict[str, float], ate_after_m: dict[str, float], learned: bool = True) -> str:
+    """Markdown before/after table of the ATE RMSE of each estimate (4 significant digits: a
+    sub-millimetre ATE keeps its digits); without learning (learned False) one column, as there is
+    no before and after."""
+    if not learned:
+        lines = ["| estimate | ATE [m] |", "|---|---:|"]
+        lines += [f"| {name} | {significant(ate_after_m[name])} |" for name in ESTIMATES if name in ate_after_m]
+        return "\n".join(lines)
     lines = ["| estimate | ATE before [m] | ATE after [m] | change |", "|---|---:|---:|---:|"]
     for name in ESTIMATES:
         if name not in ate_after_m:
             continue
         before, after = ate_before_m.get(name, float("nan")), ate_after_m[name]
         change = f"{100.0 * (after - before) / before:+.1f} %" if before > 0 else "-"
-        lines.append(f"| {name} | {before:.4f} | {after:.4f} | {change} |")
+        lines.append(f"| {name} | {significant(before)} | {significant(after)} | {change} |")
     return "\n".join(lines)
 
 
@@ -87,23 +98,31 @@ def format_report(result: Any, cfg: Any, models: Any, torch_threads: int, learni
              f"imperative iterations: {result.learning.get('iterations', 0)} ({result.learning.get('status', '')})",
              f"- pose network: {models.posenet_source}; IMU denoiser: {models.denoiser_source}",
              f"- package {prov['package_version']}, git {prov['git_revision']}", ""]
-    lines += [f"## Accuracy (ATE RMSE, {result.ate_alignment} alignment)", ""]
+    learned = int(result.learning.get("iterations", 0) or 0) > 0
     if result.ate_m:
-        lines += [format_ate_table(result.ate_before_m, result.ate_m), ""]
+        lines += [f"## Accuracy (ATE RMSE, {result.ate_alignment} alignment)", "",
+                  format_ate_table(result.ate_before_m, result.ate_m, learned), ""]
     else:
-        lines += ["No ground truth: nothing evaluated.", ""]
+        lines += ["## Accuracy", "", "No ground truth: nothing evaluated (give one with `-g FILE`).", ""]
+    plots = [f"`{name}`" for name in ("trajectories.png", "trajectories_3d.png", "ate_over_time.png")
+             if any(Path(p).name == name for p in (result.files or {}).values())]
+    if plots:
+        lines += [f"Plots: {', '.join(plots)}.", ""]
     if result.backend:
         b = result.backend
         lines += [f"Back-end `{b['solver']}`: cost {b['cost_initial']:.4g} -> {b['cost']:.4g} in "
                   f"{b['iterations']} iterations, converged: {b['converged']}.", ""]
     lines += ["## Speed", "", "| stage | frames | seconds | frames/s |", "|---|---:|---:|---:|"]
     for name, t in result.timings.items():
-        lines.append(f"| {name} | {t.frames} | {t.seconds:.3f} | {t.fps:.1f} |")
-    lines += [f"| **system** (read + vo + imu + backend) | {result.num_frames} | "
+        label = f"{name} (overlapping)" if name.startswith("vo: ") else name
+        lines.append(f"| {label} | {t.frames} | {t.seconds:.3f} | {t.fps:.1f} |")
+    system = " + ".join(s for s in SYSTEM_STAGES if s in result.timings)
+    lines += [f"| **system** ({system}) | {result.num_frames} | "
               f"{result.num_frames / result.fps_system:.3f} | {result.fps_system:.1f} |", "",
               "Timings are wall-clock on this machine (torch threads: %d); shared machines make them noisy. "
-              "The learning row counts frames x imperative iterations; 'vo:' rows are parts of the vo stage."
-              % torch_threads, ""]
+              "The learning row counts frames x imperative iterations. The 'vo:' rows are parts of the vo stage "
+              "that run at the same time in its threads (flow beside disparity, the pose net beside the next "
+              "batch), so they add up to more than the vo row." % torch_threads, ""]
     if result.learning.get("files"):
         lines += ["## Imperative learning", "",
                   f"{result.learning['iterations']} iterations ({result.learning.get('resumed_from', 0)} resumed); "
