@@ -166,11 +166,11 @@ def pretrain_cmd(
     what: str = typer.Option("both", "--what", help="posenet | denoiser | both."),
 ) -> None:
     """Pretrain the pose network and the IMU denoiser on procedural synthetic data (docs/pretraining.md)."""
+    import os
+
     from islam_gtsam.io_utils import ensure_writable_dir
     from islam_gtsam.pretraining.run import run_pretrain
     from islam_gtsam.run_state import claim_outputs
-
-    import os
 
     ensure_writable_dir(out)  # before minutes of training
     claim_outputs(out, ["posenet.pt", "imu_denoiser.pt", "pretrain_report.json"])  # every rank: same manifest
