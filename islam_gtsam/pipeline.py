@@ -52,15 +52,18 @@ import numpy as np
 import torch
 
 from islam_gtsam.backend import graph, solvers
-from islam_gtsam.config import Config, write_config
+from islam_gtsam.config import Config, validate, write_config
 from islam_gtsam.data.detect import default_preset, open_sequence
 from islam_gtsam.errors import IslamError
 from islam_gtsam.evaluation.run_report import (
+    SYSTEM_STAGES,
     ate_rmse,
     evaluate_estimates,
     format_ate_table,
     metrics_json,
 )
+from islam_gtsam.evaluation.plots import up_axis_of_gravity
+from islam_gtsam.evaluation.report import plot_estimates
 from islam_gtsam.evaluation.run_report import format_report as _format_report
 from islam_gtsam.frontend.cached import PipelineFrontend, learning_input_cache
 from islam_gtsam.frontend.imu import (
@@ -90,9 +93,9 @@ from islam_gtsam.run_state import (
     RunResult,
     RunState,
     StageTiming,
-    check_resumable,
-    prepare_out_dir,
+    prepare_run_folder,
     run_fingerprint,
+    write_reference_trajectories,
     write_trajectories,
 )
 
@@ -107,14 +110,17 @@ VO_BATCH = 16  # frame pairs per pose-network batch
 
 # ---------------------------------------------------------------------------------------------- entry
 def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
-                 progress: ProgressCallback | None = None) -> RunResult:
+                 progress: ProgressCallback | None = None, overwrite: bool = False) -> RunResult:
     """Run front-end, back-end, imperative learning and evaluation on one sequence folder.
 
     Args:
-        sequence_path: a sequence folder (EuRoC ASL / synthetic, KITTI odometry or raw, TartanAir).
+        sequence_path: a sequence folder (EuRoC ASL / synthetic, KITTI odometry or raw, TartanAir) or ROS bag.
         cfg: the resolved config.
-        out_dir: output folder (created; files of an earlier run there are replaced).
+        out_dir: output folder (created). An earlier run of the same settings there is resumed;
+            one of other settings, a file the project did not write, or a folder in use is refused
+            before any work (run_state.prepare_run_folder).
         progress: optional progress(stage, done, total) callback.
+        overwrite: remove the project's earlier outputs in out_dir (only those) and start afresh.
     Returns:
         RunResult. Ctrl-C (KeyboardInterrupt) marks run.json 'interrupted' and re-raises; any
         other error marks it 'failed' with the message and re-raises.
@@ -122,13 +128,12 @@ def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
     sequence_path, out_dir = Path(sequence_path), Path(out_dir)
     if cfg.learning.iterations < 0:
         raise IslamError(f"learning.iterations must be >= 0 (0 = no imperative learning), got {cfg.learning.iterations}")
-    prepare_out_dir(out_dir)
+    validate(cfg)  # a config built in code (dataclasses.replace) is checked too, before any work
     fingerprint = run_fingerprint(sequence_path, cfg)
-    check_resumable(out_dir, fingerprint)
-    state = RunState(out_dir, sequence_path, cfg)
-    state.info["fingerprint"] = fingerprint
+    folder = prepare_run_folder(out_dir, fingerprint, cfg, overwrite=overwrite)
+    state = RunState(out_dir, sequence_path, cfg, {"fingerprint": fingerprint})
     try:
-        result = _run(sequence_path, cfg, out_dir, state, progress or _no_progress)
+        result = _run(sequence_path, cfg, out_dir, state, progress or _no_progress, folder.notes)
     except KeyboardInterrupt:
         state.finish("interrupted")
         log.warning("interrupted during stage '%s'; %s lists the complete outputs", state.info["stage"], state.path)
@@ -156,6 +161,7 @@ class _Ctx:
     cpu_ms_per_pair: dict[str, float] = field(default_factory=dict)  # timing name -> thread CPU ms per frame pair
     notes: list[str] = field(default_factory=list)
     loops: LoopRecord | None = None  # of the loop stage, when it ran
+    plot: dict[str, Any] = field(default_factory=dict)  # title and up_axis of the run's plots
 
     def note(self, text: str) -> None:
         log.warning(text)
@@ -180,11 +186,13 @@ class _Estimates:
     imu_frontend: Any = None
 
 
-def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: RunState, progress: ProgressCallback) -> RunResult:
+def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: RunState, progress: ProgressCallback,
+         notes: list[str] | None = None) -> RunResult:
     torch.manual_seed(cfg.seed)
-    ctx = _Ctx(cfg, out_dir, state, progress)
+    ctx = _Ctx(cfg, out_dir, state, progress, notes=list(notes or []))
     state.add_file("config", write_config(cfg, out_dir))
     sequence, T0, v0, models = _read_stage(ctx, sequence_path)
+    ctx.plot = {"title": sequence.name, "up_axis": up_axis_of_gravity(sequence.gravity_world)}
     learn_here = cfg.learning.iterations > 0 and sequence.imu is not None and cfg.backend.enabled
     est = _estimate(ctx, sequence, models, T0, v0, keep_inputs=learn_here)
     files = write_trajectories(out_dir, sequence.t_ns, est.trajectories, state, suffix="")
@@ -208,9 +216,15 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: RunState, progr
         if module is not None:
             state.add_file(f"checkpoint_{kind}", save_model(out_dir / CHECKPOINT_DIR, kind, module, source, learning))
 
+    files.update(write_reference_trajectories(out_dir, sequence, est.trajectories, gt, state.add_file))
     state.stage("eval")
     report = _evaluate(ctx, gt, sequence.t_ns, est.trajectories, out_dir, "eval",
                        alignment=report_before["alignment"] if report_before else None)
+    if report is None and cfg.eval.plots:  # no ground truth: the estimates alone
+        report_files = plot_estimates(out_dir, est.trajectories, **ctx.plot)
+        for kind, path in report_files.items():
+            state.add_file(kind, Path(path))
+        files.update(report_files)
     if report_before is None:
         report_before = report
     elif report and report["alignment"] != report_before["alignment"]:  # one table, one alignment
@@ -434,7 +448,7 @@ def _finish(ctx: _Ctx, sequence, models, est: _Estimates, learning, report, repo
     metrics["frontend"] = {"pairs": int(est.vo_valid.size), "vo_valid_pairs": int(est.vo_valid.sum())}
     files["metrics"] = str(write_json_atomic(ctx.out_dir / METRICS_FILE, metrics))
     ctx.state.add_file("metrics", ctx.out_dir / METRICS_FILE)
-    for kind in ("trajectories", "ate_over_time"):
+    for kind in ("trajectories", "trajectories_3d", "ate_over_time"):
         if report and kind in report.get("files", {}):
             files[kind] = report["files"][kind]
             ctx.state.add_file(kind, Path(report["files"][kind]))
@@ -455,6 +469,8 @@ def _open(sequence_path: Path, cfg: Config):
     if len(sequence) < 2:
         raise IslamError(f"{sequence_path}: {len(sequence)} frame(s) selected; the pipeline needs at least 2 "
                          "(check data.start_frame / data.max_frames)")
+    if sequence.imu is not None:
+        imu_window(sequence)  # before the VO runs: an IMU log that does not cover the frames fails here
     return sequence
 
 
@@ -531,20 +547,21 @@ def _evaluate(ctx: _Ctx, gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarra
     t0 = time.perf_counter()
     ctx.progress("eval", 0, 1)
     eval_cfg = dataclasses.replace(ctx.cfg.eval, ate_alignment=alignment or ctx.cfg.eval.ate_alignment)
-    report = evaluate_estimates(gt, t_ns, trajectories, eval_cfg, out_dir, ctx.note)
+    report = evaluate_estimates(gt, t_ns, trajectories, eval_cfg, out_dir, ctx.note, **ctx.plot)
     ctx.progress("eval", 1, 1)
     ctx.timed(stage, len(t_ns), t0)
     return report
 
 
 def _system_fps(timings: dict[str, StageTiming], num_frames: int) -> float:
-    seconds = sum(timings[s].seconds for s in ("read", "vo", "imu", "loops", "backend") if s in timings)
+    seconds = sum(timings[s].seconds for s in SYSTEM_STAGES if s in timings)
     return num_frames / seconds if seconds > 0 else float("inf")
 
 
-def format_table(ate_before_m: dict[str, float], ate_after_m: dict[str, float]) -> str:
-    """Markdown before/after table of the ATE RMSE of each estimate (evaluation/run_report.py)."""
-    return format_ate_table(ate_before_m, ate_after_m)
+def format_table(ate_before_m: dict[str, float], ate_after_m: dict[str, float], learned: bool = True) -> str:
+    """Markdown before/after table of the ATE RMSE of each estimate (one column when nothing was
+    learned; evaluation/run_report.py)."""
+    return format_ate_table(ate_before_m, ate_after_m, learned)
 
 
 def format_report(result: RunResult, cfg: Config, models: Models) -> str:
