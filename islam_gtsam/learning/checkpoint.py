@@ -155,6 +155,13 @@ def load_models(cfg: Config, has_imu: bool, notes: list[str]) -> Models:
         prior = denoiser_prior(cfg)
         denoiser, denoiser_src = load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
                                             lambda c: ImuDenoiser(**{**prior, **c}))
+    from islam_gtsam.devices import describe, resolve_device
+
+    device = resolve_device(cfg.frontend.device)  # --device: the networks only; GTSAM stays on the CPU
+    posenet = posenet.to(device)
+    denoiser = denoiser.to(device) if denoiser is not None else None
+    if device.type != "cpu":
+        log.info("networks on %s", describe(device))
     for name, src in (("pose network", posenet_src), ("IMU denoiser", denoiser_src)):
         if src.startswith("untrained"):
             notes.append(f"{name}: untrained (no checkpoint shipped or given): its output is the model's prior")
