@@ -131,8 +131,8 @@ def format_table(rows: list[dict]) -> str:
     lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(
-            f"| {r['sequence']} | {r['loops']} | {r['learning']} | {_f(r['vo_before'], '.4f')} -> {_f(r['vo'], '.4f')} | "
-            f"{_f(r['pvgo_before'], '.4f')} -> {_f(r['pvgo'], '.4f')} | {_f(r['t_rel'], '.2f')} | {_f(r['r_rel'], '.2f')} | "
+            f"| {r['sequence']} | {r['loops']} | {r['learning']} | {_f(r['vo_before'], '.5f')} -> {_f(r['vo'], '.5f')} | "
+            f"{_f(r['pvgo_before'], '.5f')} -> {_f(r['pvgo'], '.5f')} | {_f(r['t_rel'], '.2f')} | {_f(r['r_rel'], '.2f')} | "
             f"{_f(r['proposed'], 'd')} / {_f(r['verified'], 'd')} / {_f(r['accepted'], 'd')} / {_f(r['wrong'], 'd')} | "
             f"{r['how'] or '-'} | {_f(r['loop_s'], '.1f')} | {_f(r['U_loop_share'], '.3f')} | {r['status']} |")
     return "\n".join(lines)
