@@ -194,6 +194,9 @@ class LoopConfig:
         0, "Every n-th frame is a loop keyframe when no frame list is given (1 = all frames; 0 = auto: the stride "
            "that gives about loop.keyframe_rate_hz keyframes per second).")
     keyframe_rate_hz: float = _f(5.0, "keyframe_stride 0: the keyframe rate aimed at (frames faster than this are thinned).")
+    threads: int = _f(
+        2, "Worker threads of the loop stage's feature extraction and verification (OpenCV releases the GIL); "
+           "1 = sequential, same results.")
     orb_features: int = _f(1000, "ORB keypoints detected per left (and right) image.")
     vocabulary_words: int = _f(500, "Words of the binary bag-of-words vocabulary trained on the sequence's own frames.")
     vocabulary_iterations: int = _f(6, "k-majority iterations of the vocabulary training.")
@@ -217,6 +220,15 @@ class LoopConfig:
     pixel_sigma_px: float = _f(1.0, "Keypoint localization sigma (px) at ORB octave 0, times 1.2 per octave, for the edge covariance.")
     disparity_sigma_px: float = _f(0.3, "Stereo disparity sigma (px) of the match frame's 3-D points, for the edge covariance.")
     covariance_scale: float = _f(1.0, "Multiplies the loop-edge covariance from the inlier geometry (>1 = trust loops less).")
+    max_error_probability: float = _f(
+        0.99, "Accuracy check: an edge is kept only when the confidence ellipsoids of its own covariance at this "
+              "probability (chi-square, 3 dof per block) lie within loop.max_error_rot_deg / loop.max_error_trans_m "
+              "(0 = check off): an edge right on average but too uncertain to be trusted stays out.")
+    max_error_rot_deg: float = _f(2.0, "Accuracy check: largest rotation error (deg) an accepted edge may have "
+                                       "(the issue's bound on a wrong edge).")
+    max_error_trans_m: float = _f(
+        0.0, "Accuracy check: largest translation error (m) an accepted edge may have (0 = auto: 0.5 m for a stereo "
+             "baseline over 0.3 m, KITTI-like, else 0.2 m, as loop.eval_max_trans_m).")
     bidirectional_check: bool = _f(
         True, "Forward/backward stereo consistency: also solve PnP the other way round (the query frame's stereo "
               "points in the match image) and reject the edge when the two poses disagree beyond their own "

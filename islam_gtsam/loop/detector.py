@@ -7,9 +7,11 @@ Three passes over the chosen frames (keyframes), each frame read once through th
 3. queries: for each frame q, the earlier frames m with q - m >= loop.min_frame_gap (in sequence
    frame indices) are scored against q, the top_k above min_score are verified geometrically
    (loop/verify.py).
-Then the verified candidates are checked (`check_candidates`, loop/consistency.py): against the
-chained odometry between their frames, for temporal support by neighbouring candidates, one per
-query (most inliers), and by pairwise consistency maximization (PCM). What survives becomes
+Then the verified candidates are checked (`check_candidates`, loop/consistency.py), cheapest first:
+the edge's own covariance must bound its error (accuracy), it must agree with the chained odometry
+between its frames, have temporal support by neighbouring candidates, pass the forward/backward
+check (run per query, in order of inliers, until one passes), be the one per query, and survive
+pairwise consistency maximization (PCM). What survives becomes
 LoopEdge(i=m, j=q, T_bi_bj=T_bm_bq, covariance); every candidate records the check that decided it.
 
 Bad input never raises: a frame whose right image is missing or unreadable keeps its left
@@ -21,7 +23,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -46,7 +50,7 @@ from islam_gtsam.loop.verify import (
     check_bidirectional,
     verify_pair,
 )
-from islam_gtsam.loop.vocabulary import similarity, train_vocabulary
+from islam_gtsam.loop.vocabulary import frame_vectors, similarity
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +96,7 @@ class Candidate:
 
     pos_m / pos_q: positions in the keyframe list; score: bag-of-words similarity; verification:
     the geometric verification (None when the score was too low); rejected_by: the first check it
-    failed ('' = accepted): bow_score, verification:<code>, bidirectional, odometry, temporal, per_query, pcm, and
+    failed ('' = accepted): bow_score, verification:<code>, accuracy, odometry, temporal, bidirectional, per_query, pcm, and
     after the solve gnc / dcs; reason: why; odometry_d2: squared Mahalanobis distance from the
     odometry; bidirectional: the forward/backward check (None when not run);
     temporal_support: supporting candidates; pcm_consistent: edges it is consistent with;
@@ -150,6 +154,7 @@ def check_loop_config(cfg: LoopConfig) -> None:
         (cfg.min_frame_gap >= 1, "loop.min_frame_gap must be >= 1"),
         (cfg.keyframe_stride >= 0 and cfg.keyframe_rate_hz > 0,
          "loop.keyframe_stride must be >= 0 (0 = auto) and loop.keyframe_rate_hz > 0"),
+        (cfg.threads >= 1, "loop.threads must be >= 1"),
         (cfg.min_inliers >= 6, "loop.min_inliers must be >= 6 (a PnP pose needs at least 6 points)"),
         (cfg.orb_features >= 10, "loop.orb_features must be >= 10"),
         (cfg.top_k >= 1 and cfg.edges_per_query >= 1, "loop.top_k and loop.edges_per_query must be >= 1"),
@@ -168,6 +173,9 @@ def check_loop_config(cfg: LoopConfig) -> None:
         (0.0 < cfg.consistency_probability < 1.0 and 0.0 < cfg.robust_probability < 1.0,
          "loop.consistency_probability and loop.robust_probability must be in (0, 1)"),
         (cfg.pcm_max_candidates >= 2, "loop.pcm_max_candidates must be >= 2"),
+        (0.0 <= cfg.max_error_probability < 1.0 and cfg.max_error_rot_deg > 0 and cfg.max_error_trans_m >= 0,
+         "loop.max_error_probability must be in [0, 1) (0 = check off), loop.max_error_rot_deg > 0, "
+         "loop.max_error_trans_m >= 0 (0 = auto)"),
         (0.0 < cfg.bidirectional_probability < 1.0 and cfg.bidirectional_min_rot_deg >= 0
          and cfg.bidirectional_min_trans_m >= 0,
          "loop.bidirectional_probability must be in (0, 1), loop.bidirectional_min_* >= 0"),
@@ -197,28 +205,41 @@ def _read_frame(sequence: Sequence, k: int) -> tuple[np.ndarray | None, np.ndarr
 
 def extract_features(sequence: Sequence, frame_ids: np.ndarray, cfg: LoopConfig,
                      stats: LoopStats) -> list[FrameFeatures]:
-    """ORB features with stereo points of each frame in frame_ids, read one pair at a time."""
-    orb = make_orb(cfg)
-    out = []
-    t0 = time.perf_counter()
-    for k in frame_ids:
-        left, right, issue = _read_frame(sequence, int(k))
+    """ORB features with stereo points of each frame in frame_ids, read one pair at a time by each of
+    loop.threads worker threads (OpenCV's reading, ORB and most of numpy release the GIL; the result
+    does not depend on the number of threads)."""
+    local = threading.local()
+
+    def one(k: int) -> FrameFeatures:
+        if not hasattr(local, "orb"):
+            local.orb = make_orb(cfg)  # one detector per thread
+        left, right, issue = _read_frame(sequence, k)
         if left is None:
-            feats = FrameFeatures.empty(issue)
-        else:
-            feats = extract_frame(orb, left, right, sequence.camera, sequence.baseline_m, cfg)
-            if issue:
-                feats = FrameFeatures(feats.keypoints_px, feats.octaves, feats.descriptors, feats.points_cam0,
-                                      issue)
+            return FrameFeatures.empty(issue)
+        feats = extract_frame(local.orb, left, right, sequence.camera, sequence.baseline_m, cfg)
+        if issue:
+            feats = FrameFeatures(feats.keypoints_px, feats.octaves, feats.descriptors, feats.points_cam0, issue)
+        return feats
+
+    t0 = time.perf_counter()
+    out = _map(one, [int(k) for k in frame_ids], cfg.threads)
+    for k, feats in zip(frame_ids, out):
         if feats.reason:
             key = feats.reason.split(" (")[0]
             stats.frame_issues[key] = stats.frame_issues.get(key, 0) + 1
             log.debug("loop: frame %d: %s", int(k), feats.reason)
-        out.append(feats)
     stats.ms_features_per_frame = 1e3 * (time.perf_counter() - t0) / max(1, len(frame_ids))
     for reason, count in stats.frame_issues.items():
         log.warning("loop: %d of %d frames: %s", count, len(frame_ids), reason)
     return out
+
+
+def _map(fn, items: list, threads: int) -> list:
+    """[fn(x) for x in items], by `threads` worker threads when more than 1 (same order, same results)."""
+    if threads <= 1 or len(items) < 2:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="loop") as pool:
+        return list(pool.map(fn, items))
 
 
 def keyframe_stride(sequence: Sequence, cfg: LoopConfig) -> int:
@@ -280,13 +301,18 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         log.warning("loop: only %d frames have ORB features: no loop edges", len(usable))
         return LoopDetection([], [], stats, keyframes=ids)
     t0 = time.perf_counter()
-    vocab = train_vocabulary([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
-                             cfg.vocabulary_samples, np.random.default_rng(seed))
-    bows = np.stack([vocab.transform(f.descriptors) for f in feats])  # [F, K]
+    _, bows = frame_vectors([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
+                            cfg.vocabulary_samples, np.random.default_rng(seed))  # [F, K]
     stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
     candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
     t0 = time.perf_counter()
-    check_candidates(candidates, ids, cfg, odometry, stats)
+
+    def bidirectional(c: Candidate) -> Bidirectional:
+        return check_bidirectional(c.verification, feats[c.pos_m], feats[c.pos_q], sequence.camera.K,
+                                   sequence.T_body_cam0, cfg, sequence.baseline_m)
+
+    check_candidates(candidates, ids, cfg, odometry, stats, bidirectional=bidirectional if cfg.bidirectional_check
+                     else None, baseline_m=float(sequence.baseline_m))
     stats.ms_checks = 1e3 * (time.perf_counter() - t0)
     edges = [LoopEdge(c.match, c.query, c.verification.T_bm_bq, c.verification.covariance)
              for c in candidates if c.accepted]
@@ -319,68 +345,98 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
     candidates: list[Candidate] = []
     verifications: list[Verification] = []
     rejected: Counter = Counter()
-    t_query = t_retrieval = t_verify = t_bidir = 0.0
+    t_retrieval = t_verify = 0.0
+    t_start = time.perf_counter()
+    jobs: list[tuple[int, int, float]] = []  # (m, q, score) in query order
     for q in range(ids.size):
         if ids[q] - ids[0] < cfg.min_frame_gap:
             continue
         stats.queries += 1
         t0 = time.perf_counter()
-        retrieved = retrieve(q, ids, bows, cfg, with_low=True)
+        jobs.extend((m, q, score) for m, score in retrieve(q, ids, bows, cfg, with_low=True))
         t_retrieval += time.perf_counter() - t0
-        for m, score in retrieved:
-            if score <= cfg.min_score:
-                candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "bow_score",
-                                            f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
-                rejected["bow_score"] += 1
-                continue
-            t1 = time.perf_counter()
-            v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg,
-                            sequence.baseline_m)
-            t_verify += time.perf_counter() - t1
-            verifications.append(v)
-            stats.candidates += 1
-            if v.accepted and cfg.bidirectional_check:
-                t1 = time.perf_counter()
-                b = check_bidirectional(v, feats[m], feats[q], K, sequence.T_body_cam0, cfg, sequence.baseline_m)
-                t_bidir += time.perf_counter() - t1
-                stats.bidirectional_checked += 1
-                stats.bidirectional_skipped += int(b.skipped)
-                if not b.accepted:
-                    log.debug("loop: (%d, %d) %s", v.match, v.query, b.reason)
-                    candidates.append(Candidate(v.match, v.query, m, q, score, v, "bidirectional", b.reason,
-                                                bidirectional=b))
-                    continue
-                if b.T_bm_bq is not None:  # the joint estimate of both directions
-                    v = dataclasses.replace(v, T_bm_bq=b.T_bm_bq, covariance=b.covariance)
-                candidates.append(Candidate(v.match, v.query, m, q, score, v, bidirectional=b))
-            elif v.accepted:
-                candidates.append(Candidate(v.match, v.query, m, q, score, v))
-            else:
-                rejected[v.code] += 1
-                candidates.append(Candidate(v.match, v.query, m, q, score, v, "verification:" + v.code, v.reason))
-        t_query += time.perf_counter() - t0
+
+    def verify(job: tuple[int, int, float]) -> tuple[Verification, float]:
+        m, q, _ = job
+        t1 = time.perf_counter()
+        v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg,
+                        sequence.baseline_m)
+        return v, time.perf_counter() - t1
+
+    to_verify = [job for job in jobs if job[2] > cfg.min_score]
+    verified = iter(_map(verify, to_verify, cfg.threads))
+    for m, q, score in jobs:
+        if score <= cfg.min_score:
+            candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "bow_score",
+                                        f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
+            rejected["bow_score"] += 1
+            continue
+        v, seconds = next(verified)
+        t_verify += seconds
+        verifications.append(v)
+        stats.candidates += 1
+        if v.accepted:
+            candidates.append(Candidate(v.match, v.query, m, q, score, v))
+        else:
+            rejected[v.code] += 1
+            candidates.append(Candidate(v.match, v.query, m, q, score, v, "verification:" + v.code, v.reason))
+    t_query = time.perf_counter() - t_start
     stats.verified = sum(c.rejected_by == "" for c in candidates)
     stats.rejected = dict(rejected)
     stats.ms_per_query = 1e3 * t_query / max(1, stats.queries)
     stats.ms_retrieval_per_query = 1e3 * t_retrieval / max(1, stats.queries)
     stats.ms_verify_per_candidate = 1e3 * t_verify / max(1, stats.candidates)
-    stats.ms_bidirectional_per_check = 1e3 * t_bidir / max(1, stats.bidirectional_checked)
     return candidates, verifications
 
 
-def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConfig, odometry: Odometry | None,
-                     stats: LoopStats) -> None:
-    """The checks after geometric verification, in order (each sees only what passed the one before):
+def error_bounds(cfg: LoopConfig, baseline_m: float) -> tuple[float, float]:
+    """(rotation rad, translation m) an accepted edge's error must stay within (loop.max_error_*, 'auto'
+    resolved as the evaluation does: 0.5 m for a stereo baseline over 0.3 m, KITTI-like, else 0.2 m)."""
+    trans = cfg.max_error_trans_m or (0.5 if baseline_m > 0.3 else 0.2)
+    return float(np.radians(cfg.max_error_rot_deg)), float(trans)
 
-    1. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
-    2. temporal: at least temporal_min_support other candidates that passed 1 lie within
-       temporal_window keyframes of it in both match and query;
-    3. per query: the edges_per_query candidates with most inliers are kept;
-    4. PCM: the largest set of pairwise-consistent edges (maximum clique) is kept.
-    A candidate rejected by check X gets rejected_by = X and a reason; the accepted keep ''.
+
+def predicted_error(covariance: np.ndarray, probability: float) -> tuple[float, float]:
+    """Radii (rotation rad, translation m) of the probability confidence ellipsoids of an edge's rotation
+    and translation errors under its own covariance [6, 6] (gtsam order [omega, v]): the largest
+    standard deviation of each 3x3 block times sqrt(chi-square quantile, 3 dof). For T Exp(delta) the
+    translation error is R v, so the v block is the translation's covariance."""
+    from scipy.stats import chi2
+
+    k = float(np.sqrt(chi2.ppf(probability, 3)))
+    lam_rot = float(np.linalg.eigvalsh(covariance[:3, :3])[-1])
+    lam_trans = float(np.linalg.eigvalsh(covariance[3:, 3:])[-1])
+    return k * float(np.sqrt(max(lam_rot, 0.0))), k * float(np.sqrt(max(lam_trans, 0.0)))
+
+
+def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConfig, odometry: Odometry | None,
+                     stats: LoopStats, bidirectional=None, baseline_m: float = 0.0) -> None:
+    """The checks after geometric verification, cheapest first (each sees only what passed the ones before):
+
+    1. accuracy: the edge's own covariance bounds its error within loop.max_error_rot_deg /
+       loop.max_error_trans_m at loop.max_error_probability (predicted_error), so that an edge that is
+       right on average but too uncertain to be trusted (e.g. a view of a place 20 m ahead) stays out;
+    2. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
+    3. temporal: at least temporal_min_support other queries with a candidate that passed 1-2 lie
+       within temporal_window keyframes of it in both match and query;
+    4. per query: the query's candidates in order of inliers go through `bidirectional` (a callable
+       Candidate -> Bidirectional, verify.check_bidirectional; None = not run) until edges_per_query
+       pass it; a passing edge takes the joint estimate of both directions; the rest are per_query;
+    5. PCM: the largest set of pairwise-consistent edges (maximum clique) is kept.
+    The expensive backward verification of 4 thus runs on the few candidates that could still become
+    edges. A candidate rejected by check X gets rejected_by = X and a reason; the accepted keep ''.
+    baseline_m: the stereo baseline, for the 'auto' error bound of 1.
     """
     gate = chi2_quantile(cfg.consistency_probability)
     alive = [c for c in candidates if c.rejected_by == ""]
+    if cfg.max_error_probability > 0 and alive:
+        max_rot, max_trans = error_bounds(cfg, baseline_m)
+        for c in alive:
+            rot, trans = predicted_error(c.verification.covariance, cfg.max_error_probability)
+            if rot > max_rot or trans > max_trans:
+                c.reject("accuracy", f"its covariance allows {np.degrees(rot):.2f} deg / {trans:.2f} m at "
+                                     f"p={cfg.max_error_probability:g} > {np.degrees(max_rot):.2f} deg / {max_trans:.2f} m")
+        alive = [c for c in alive if c.rejected_by == ""]
     if odometry is None and (cfg.odometry_check or cfg.pcm) and alive:
         log.info("loop: no odometry given: the odometry and PCM checks are skipped")
     if odometry is not None and cfg.odometry_check and alive:
@@ -401,10 +457,29 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
     by_query: dict[int, list[Candidate]] = {}
     for c in alive:
         by_query.setdefault(c.query, []).append(c)
+    t_bidir = 0.0
     for group in by_query.values():
-        for c in sorted(group, key=lambda c: -c.verification.inliers)[cfg.edges_per_query:]:
-            c.reject("per_query", f"another candidate of this query has more inliers "
-                                  f"(edges_per_query={cfg.edges_per_query})")
+        kept = 0
+        for c in sorted(group, key=lambda c: -c.verification.inliers):
+            if kept >= cfg.edges_per_query:
+                c.reject("per_query", f"another candidate of this query has more inliers "
+                                      f"(edges_per_query={cfg.edges_per_query})")
+                continue
+            if bidirectional is not None:
+                t0 = time.perf_counter()
+                b = bidirectional(c)
+                t_bidir += time.perf_counter() - t0
+                c.bidirectional = b
+                stats.bidirectional_checked += 1
+                stats.bidirectional_skipped += int(b.skipped)
+                if not b.accepted:
+                    log.debug("loop: (%d, %d) %s", c.match, c.query, b.reason)
+                    c.reject("bidirectional", b.reason)
+                    continue
+                if b.T_bm_bq is not None:  # the joint estimate of both directions
+                    c.verification = dataclasses.replace(c.verification, T_bm_bq=b.T_bm_bq, covariance=b.covariance)
+            kept += 1
+    stats.ms_bidirectional_per_check = 1e3 * t_bidir / max(1, stats.bidirectional_checked)
     alive = [c for c in alive if c.rejected_by == ""]
     if odometry is not None and cfg.pcm and len(alive) > 1:
         if len(alive) > cfg.pcm_max_candidates:
@@ -451,7 +526,9 @@ def detection_to_dict(detection: LoopDetection) -> dict:
         "convention": "T_bi_bj maps points of body frame j into body frame i (i < j, sequence frame indices); "
                       "covariance [6, 6] in gtsam Pose3 tangent order [omega, v], right perturbation",
         "checks": "a candidate's rejected_by names the first check it failed: bow_score, verification:<code> "
-                  "(ORB matches / PnP inliers / RMS ...), bidirectional (forward and backward PnP disagree), odometry, temporal, per_query, pcm; after the solve, "
+                  "(ORB matches / PnP inliers / RMS ...), accuracy (the edge's covariance allows more than loop.max_error_*), "
+                  "odometry, temporal, bidirectional (forward and backward PnP disagree; run on a query's candidates "
+                  "in order of inliers until one passes), per_query, pcm; after the solve, "
                   "gnc / dcs (the back-end switched the edge off); '' = accepted",
         "edges": [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist(),
                    "covariance": None if e.covariance is None else np.asarray(e.covariance).tolist()}
@@ -462,5 +539,5 @@ def detection_to_dict(detection: LoopDetection) -> dict:
     }
 
 
-__all__ = ["Candidate", "check_candidates", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
+__all__ = ["Candidate", "check_candidates", "error_bounds", "predicted_error", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
            "check_loop_config", "extract_features", "retrieve"]

@@ -19,6 +19,7 @@ docs/loop.md compares it with the measured errors.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -85,19 +86,28 @@ class Bidirectional:
 
 
 def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_hamming: int) -> np.ndarray:
-    """Ratio-test matches of query [N, 32] to train [M, 32] descriptors -> [P, 2] (query index, train index)."""
+    """Ratio-test matches of query [N, 32] to train [M, 32] descriptors -> [P, 2] (query index, train index),
+    sorted by query index.
+
+    The two nearest train descriptors of every query one (cv2.batchDistance, brute force Hamming, the
+    same neighbours as BFMatcher.knnMatch(k=2)); a match passes max_hamming and best < ratio * second,
+    and each train feature keeps only its closest query feature (ties: the lower query index), so
+    ambiguous repeats drop out.
+    """
     if query.shape[0] == 0 or train.shape[0] < 2:
         return np.zeros((0, 2), np.int64)
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
-    used: dict[int, tuple[int, float]] = {}
-    for best, second in (m for m in matcher.knnMatch(query, train, k=2) if len(m) == 2):
-        if best.distance <= max_hamming and best.distance < ratio * second.distance:
-            # One query feature per train feature: keep the closer one (ambiguous repeats drop out).
-            prev = used.get(best.trainIdx)
-            if prev is None or best.distance < prev[1]:
-                used[best.trainIdx] = (best.queryIdx, best.distance)
-    pairs = [(q, t) for t, (q, _) in used.items()]
-    return np.array(sorted(pairs), np.int64).reshape(-1, 2)
+    dist, nidx = cv2.batchDistance(np.ascontiguousarray(query, np.uint8), np.ascontiguousarray(train, np.uint8),
+                                   cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    best, second, t = dist[:, 0], dist[:, 1], nidx[:, 0].astype(np.int64)
+    q = np.flatnonzero((best <= max_hamming) & (best < ratio * second) & (t >= 0))
+    if q.size == 0:
+        return np.zeros((0, 2), np.int64)
+    # One query feature per train feature: the closest (then the lowest query index).
+    order = np.lexsort((q, best[q], t[q]))
+    q, t_q = q[order], t[q][order]
+    first = np.r_[True, t_q[1:] != t_q[:-1]]
+    pairs = np.stack([q[first], t_q[first]], 1)
+    return pairs[np.argsort(pairs[:, 0], kind="stable")]
 
 
 def project(K: np.ndarray, T_cq_cm: np.ndarray, points_cm: np.ndarray) -> np.ndarray:
@@ -176,6 +186,32 @@ def _stacked_residuals(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarr
     return np.concatenate([project(K, T_cq_cm if o.forward else T_cm_cq, o.points) - o.uv for o in observations])
 
 
+
+def _inv2(cov: np.ndarray) -> np.ndarray:
+    """Inverses [n, 2, 2] of symmetric 2x2 matrices cov [n, 2, 2] (closed form; LinAlgError if singular)."""
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    det = a * c - b * b
+    if not np.all(det > 0):
+        raise np.linalg.LinAlgError("a residual covariance is not positive definite")
+    out = np.empty_like(cov)
+    out[:, 0, 0], out[:, 1, 1] = c / det, a / det
+    out[:, 0, 1] = out[:, 1, 0] = -b / det
+    return out
+
+
+def _normal_equations(J: np.ndarray, W: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """H = sum J_n^T W_n J_n [6, 6], g = sum J_n^T W_n r_n [6] and chi^2 = sum r_n^T W_n r_n of residuals r [n, 2],
+    Jacobians J [n, 2, 6] and symmetric weights W [n, 2, 2]."""
+    WJ = (W @ J).reshape(-1, 6)
+    Wr = (W @ r[:, :, None]).reshape(-1)
+    return J.reshape(-1, 6).T @ WJ, WJ.T @ r.reshape(-1), float(r.reshape(-1) @ Wr)
+
+
+def _chi2_rows(r: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """r_n^T cov_n^-1 r_n [n] of residuals r [n, 2] with 2x2 covariances cov [n, 2, 2]."""
+    return np.einsum("ni,ni->n", r, (_inv2(cov) @ r[:, :, None])[:, :, 0])
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     """[n, 3] -> [n, 3, 3] cross-product matrices."""
     out = np.zeros(v.shape[:-1] + (3, 3))
@@ -249,11 +285,10 @@ def _numerical_jacobian(K, T_bm_bq, T_body_cam0, observations):
 def refine_weighted(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations: list[_Observations],
                     iterations: int = 5) -> np.ndarray:
     """Gauss-Newton on T_bm_bq over all observations, each residual weighted by its inverse covariance."""
-    W = np.linalg.inv(np.concatenate([o.cov for o in observations]))
+    W = _inv2(np.concatenate([o.cov for o in observations]))
     for _ in range(iterations):
         r, J = _residuals_and_jacobian(K, T_bm_bq, T_body_cam0, observations)
-        H = np.einsum("nia,nij,njb->ab", J, W, J)
-        g = np.einsum("nia,nij,nj->a", J, W, r)
+        H, g, _ = _normal_equations(J, W, r)
         delta = -np.linalg.solve(H, g)
         T_bm_bq = T_bm_bq @ se3_exp(delta)
         if np.linalg.norm(delta) < 1e-9:  # converged (PnP already refined it; typically 2 steps)
@@ -269,10 +304,9 @@ def pose_covariance(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray,
     a-posteriori variance factor f = max(1, chi^2 / (2n - 6)): residuals larger than predicted
     inflate the covariance, smaller ones never shrink it.
     """
-    W = np.linalg.inv(np.concatenate([o.cov for o in observations]))
+    W = _inv2(np.concatenate([o.cov for o in observations]))
     r, J = _residuals_and_jacobian(K, T_bm_bq, T_body_cam0, observations)
-    info = np.einsum("nia,nij,njb->ab", J, W, J)
-    chi2 = float(np.einsum("ni,nij,nj->", r, W, r))
+    info, _, chi2 = _normal_equations(J, W, r)
     factor = max(1.0, chi2 / max(1, 2 * r.shape[0] - 6))
     cov = factor * float(scale) * np.linalg.inv(info)
     return 0.5 * (cov + cov.T), factor
@@ -306,7 +340,7 @@ def _two_view_observations(K: np.ndarray, T_cq_cm: np.ndarray, feats_m: FrameFea
         cov = _residual_covariances(K, T_cm_cq, X_q, feats_q.octaves[jq], feats_m.octaves[jm], baseline_m, cfg)
         # Keep the backward residuals that agree with the PnP pose (a wrong query disparity would not).
         r = project(K, T_cm_cq, X_q) - uv_m
-        chi2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(cov), r)
+        chi2 = _chi2_rows(r, cov)
         keep = chi2 < CHI2_GATE_2DOF
         if keep.any():
             obs.append(_Observations(X_q[keep], uv_m[keep], cov[keep], False, np.stack([jm[keep], jq[keep]], 1)))
@@ -417,10 +451,9 @@ def pose_sensitivity(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray
     at the optimum (H = J^T W J). A forward residual depends on the match point's pixel and disparity
     and the query keypoint, a backward one on the query point's and the match keypoint.
     """
-    W = np.linalg.inv(np.concatenate([o.cov for o in observations]))
+    W = _inv2(np.concatenate([o.cov for o in observations]))
     r, J = _residuals_and_jacobian(K, T_bm_bq, T_body_cam0, observations)
-    H = np.einsum("nia,nij,njb->ab", J, W, J)
-    chi2 = float(np.einsum("ni,nij,nj->", r, W, r))
+    H, _, chi2 = _normal_equations(J, W, r)
     T_cq_cm = camera_relative_pose(T_bm_bq, T_body_cam0)
     blocks = []
     for o in observations:
@@ -432,7 +465,7 @@ def pose_sensitivity(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray
         d[:, :, other] = -np.eye(2)
         blocks.append(d)
     n = r.shape[0]
-    A = np.einsum("nia,nij,njk->ank", J, W, np.concatenate(blocks)).reshape(6, -1)
+    A = np.transpose(np.swapaxes(J, 1, 2) @ (W @ np.concatenate(blocks)), (1, 0, 2)).reshape(6, -1)  # [6, n * 6]
     G = -np.linalg.solve(H, A).reshape(6, n, 6).transpose(1, 0, 2)
     return G, np.concatenate([o.keys for o in observations]), chi2, 2 * n - 6
 
@@ -444,9 +477,10 @@ def difference_covariance(G_f: np.ndarray, keys_f: np.ndarray, G_b: np.ndarray, 
     G_b - G_f, so the noise they share (mostly the keypoints) cancels; each measurement's variance is
     (pixel_sigma_px 1.2^octave)^2 for u and v, disparity_sigma_px^2 for the disparity.
     octaves_m / octaves_q: ORB octave of every feature of the match / query frame."""
-    keys = np.concatenate([keys_f, keys_b])
-    union, inverse = np.unique(keys, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
+    keys = np.concatenate([keys_f, keys_b]).astype(np.int64)
+    codes = keys[:, 0] * (int(keys[:, 1].max(initial=0)) + 1) + keys[:, 1]
+    _, first, inverse = np.unique(codes, return_index=True, return_inverse=True)
+    union, inverse = keys[first], inverse.ravel()
     G = np.zeros((union.shape[0], 6, 6))
     np.add.at(G, inverse[:keys_f.shape[0]], -G_f)
     np.add.at(G, inverse[keys_f.shape[0]:], G_b)
@@ -454,7 +488,8 @@ def difference_covariance(G_f: np.ndarray, keys_f: np.ndarray, G_b: np.ndarray, 
     s_q = cfg.pixel_sigma_px * 1.2 ** octaves_q[union[:, 1]].astype(np.float64)
     d2 = np.full(union.shape[0], cfg.disparity_sigma_px ** 2)
     var = np.column_stack([s_m**2, s_m**2, d2, s_q**2, s_q**2, d2])
-    cov = np.einsum("nak,nk,nbk->ab", G, var, G)
+    M = np.transpose(G * np.sqrt(var)[:, None, :], (1, 0, 2)).reshape(6, -1)
+    cov = M @ M.T
     return 0.5 * (cov + cov.T)
 
 
@@ -465,10 +500,13 @@ def _swap_roles(o: _Observations) -> _Observations:
 
 def _merge(observations: list[_Observations], extra: list[_Observations]) -> list[_Observations]:
     """observations plus the residuals of extra that are not among them (same correspondence, same direction)."""
-    seen = {fw: {tuple(k) for o in observations if o.forward == fw for k in o.keys} for fw in (True, False)}
+    def codes(k: np.ndarray) -> np.ndarray:
+        return k[:, 0].astype(np.int64) * (1 << 31) + k[:, 1]
+    seen = {fw: np.concatenate([codes(o.keys) for o in observations if o.forward == fw] + [np.zeros(0, np.int64)])
+            for fw in (True, False)}
     out = list(observations)
     for o in extra:
-        new = np.array([tuple(k) not in seen[o.forward] for k in o.keys], bool)
+        new = ~np.isin(codes(o.keys), seen[o.forward])
         if new.any():
             out.append(_Observations(o.points[new], o.uv[new], o.cov[new], o.forward, o.keys[new]))
     return out
@@ -498,13 +536,17 @@ def check_bidirectional(v: Verification, feats_m: FrameFeatures, feats_q: FrameF
     (6 dof) of loop.bidirectional_probability AND its rotation or translation exceeds the floor
     loop.bidirectional_min_rot_deg / loop.bidirectional_min_trans_m (a smaller disagreement does not
     matter, however significant: the stereo errors are not all random). A backward verification
-    that fails rejects the edge; a query frame with too few 3-D points skips the check. A passing
+    that fails (on anything but its inlier RMS, which is not gated) rejects the edge; a query frame with too few 3-D points skips the check. A passing
     edge is re-estimated from both refinements' residuals together (weighted Gauss-Newton).
     """
     if not v.accepted or v.observations is None:
         raise ValueError("check_bidirectional needs an accepted Verification")
     gate = chi2_quantile(cfg.bidirectional_probability, 6)
-    vb = verify_pair(v.query, v.match, feats_q, feats_m, K, T_body_cam0, cfg, baseline_m)
+    # The backward direction is a check, not the edge: its noise level enters S through its own
+    # chi^2 / dof below, so its inlier RMS is not gated by max_rms_px (a backward RMS just above it
+    # rejected correct edges whose two directions agreed); its inliers must still reach min_inliers.
+    vb = verify_pair(v.query, v.match, feats_q, feats_m, K, T_body_cam0,
+                     dataclasses.replace(cfg, max_rms_px=float("inf")), baseline_m)
     if not vb.accepted:
         if vb.code == "no_points":
             return Bidirectional(True, skipped=True, gate=gate)
@@ -521,7 +563,7 @@ def check_bidirectional(v: Verification, feats_m: FrameFeatures, feats_q: FrameF
         G_f, keys_f, chi2_f, dof_f = pose_sensitivity(K, T_f, T_body_cam0, list(v.observations), baseline_m)
         G_b, keys_b, chi2_b, dof_b = pose_sensitivity(K, X, T_body_cam0, list(vb.observations), baseline_m)
         # vb's tangent and noise order are q -> m: T_bm_bq = X^-1 Exp(-Ad_X eps), noise (q, m) -> (m, q).
-        G_b = -np.einsum("ab,nbk->nak", _adjoint(X), G_b)[:, :, [3, 4, 5, 0, 1, 2]]
+        G_b = -(_adjoint(X) @ G_b)[:, :, [3, 4, 5, 0, 1, 2]]
         S = difference_covariance(G_f, keys_f, G_b, keys_b[:, ::-1], feats_m.octaves, feats_q.octaves, cfg)
         # The noise level the residuals show (a-posteriori variance factor of both refinements), not the
         # pixel_sigma_px model alone: that one is a conservative bound (the edge covariance never shrinks

@@ -71,6 +71,13 @@ def train_vocabulary(descriptors_per_frame: list[np.ndarray], num_words: int, it
 
     descriptors_per_frame: one [N_f, 32] uint8 array per frame.
     """
+    return _with_idf(train_words(descriptors_per_frame, num_words, iterations, max_samples, rng),
+                     descriptors_per_frame)[0]
+
+
+def train_words(descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int, max_samples: int,
+                rng: np.random.Generator) -> np.ndarray:
+    """The k-majority words [K, 256] float32 bits (train_vocabulary without the idf)."""
     if num_words < 2:
         raise IslamError(f"loop.vocabulary_words must be >= 2, got {num_words}")
     all_desc = [d for d in descriptors_per_frame if d.shape[0]]
@@ -103,15 +110,30 @@ def train_vocabulary(descriptors_per_frame: list[np.ndarray], num_words: int, it
         if np.array_equal(new, words):
             break
         words = new
-    vocab = Vocabulary(words, np.ones(k))
+    log.debug("vocabulary: %d words from %d descriptors", k, bits.shape[0])
+    return words
+
+
+def _with_idf(words: np.ndarray, descriptors_per_frame: list[np.ndarray]) -> tuple[Vocabulary, list[np.ndarray]]:
+    """The vocabulary of these words with idf over the frames, and each frame's word ids (assigned once)."""
+    k = words.shape[0]
+    flat = Vocabulary(words, np.ones(k))
+    word_ids = [flat.assign(d) for d in descriptors_per_frame]
     present = np.zeros(k)
-    for d in descriptors_per_frame:
-        if d.shape[0]:
-            present[np.unique(vocab.assign(d))] += 1
-    frames = max(1, sum(1 for d in descriptors_per_frame if d.shape[0]))
-    idf = np.log(frames / np.maximum(present, 1.0))
-    log.debug("vocabulary: %d words from %d descriptors of %d frames", k, bits.shape[0], frames)
-    return Vocabulary(words, idf)
+    for w in word_ids:
+        if w.size:
+            present[np.unique(w)] += 1
+    frames = max(1, sum(1 for w in word_ids if w.size))
+    return Vocabulary(words, np.log(frames / np.maximum(present, 1.0))), word_ids
+
+
+def frame_vectors(descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int, max_samples: int,
+                  rng: np.random.Generator) -> tuple[Vocabulary, np.ndarray]:
+    """train_vocabulary on these frames and their tf-idf vectors [F, K] float32, every frame's descriptors
+    assigned to the words once (the same as vocab.transform of each frame, at half the cost)."""
+    vocab, word_ids = _with_idf(train_words(descriptors_per_frame, num_words, iterations, max_samples, rng),
+                                descriptors_per_frame)
+    return vocab, np.stack([bow_vector(w, vocab.idf) for w in word_ids]).reshape(len(word_ids), vocab.size)
 
 
 def _kmeanspp(bits: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:

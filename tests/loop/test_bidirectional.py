@@ -181,7 +181,13 @@ def test_backward_failure_rejects_and_missing_query_depth_skips():
     garbage = FrameFeatures(query.keypoints_px, query.octaves, query.descriptors,
                             _triangulate(uv_q, np.random.default_rng(8).uniform(2, 40, 200)))
     b = check_bidirectional(v, match, garbage, K, T_BODY_CAM0, cfg, BASELINE)
-    assert not b.accepted and b.reason.startswith("backward verification failed")
+    # Random query depths: the backward PnP still finds a pose (little parallax), far from the forward one.
+    assert not b.accepted and b.d2 > b.gate, b
+    # The match frame's descriptors scrambled: the backward matching fails and that rejects the edge.
+    scrambled = FrameFeatures(match.keypoints_px, match.octaves, np.random.default_rng(9).permutation(match.descriptors),
+                              match.points_cam0)
+    b = check_bidirectional(v, scrambled, query, K, T_BODY_CAM0, cfg, BASELINE)
+    assert not b.accepted and b.reason.startswith("backward verification failed"), b
     no_depth = FrameFeatures(query.keypoints_px, query.octaves, query.descriptors, np.full((200, 3), np.nan))
     b = check_bidirectional(v, match, no_depth, K, T_BODY_CAM0, cfg, BASELINE)
     assert b.accepted and b.skipped and b.T_bm_bq is None

@@ -61,13 +61,17 @@ def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
     recall = len(found & strict_queries) / len(strict_queries)
     assert len(strict_queries) >= 10 and recall >= 0.9, recall
     assert det.stats.accepted == len(det.edges) and det.stats.queries == len(rs.sequence) - GAP
-    # The forward/backward check ran on every verified candidate; its rejections are counted under
-    # their own name and recorded with the disagreement (loops.json).
+    # The forward/backward check ran on the candidates that reached the per-query step, in order of
+    # inliers until one passed; its rejections are counted under their own name and recorded with the
+    # disagreement (loops.json).
     from islam_gtsam.loop.detector import detection_to_dict
 
     by_check = [c for c in det.candidates if c.rejected_by == "bidirectional"]
+    checked = [c for c in det.candidates if c.bidirectional is not None]
     assert det.stats.rejected_by.get("bidirectional", 0) == len(by_check) >= 1
-    assert det.stats.bidirectional_checked == len(by_check) + det.stats.verified
+    assert det.stats.bidirectional_checked == len(checked) <= det.stats.verified
+    assert {c.rejected_by for c in checked} <= {"", "bidirectional", "pcm"}
+    assert all(c.bidirectional is None for c in det.candidates if c.rejected_by in ("odometry", "temporal", "per_query"))
     record = {(c["i"], c["j"]): c for c in detection_to_dict(det)["candidates"]}
     for c in by_check:
         r = record[(c.match, c.query)]

@@ -1,0 +1,93 @@
+"""The loop stage alone on cached renders, with a finished run's VO as the odometry: its cost per
+sequence frame and what it accepts, against the render's ground truth.
+
+    python benchmarks/loop_stage.py RUN:RENDER [RUN:RENDER ...] [--set loop.KEY=VALUE ...]
+        [--profile FILE] [--json FILE]
+
+RUN is a run folder of `islam-gtsam run --loops` (its config.yaml and problem.npz: the VO that the
+odometry and PCM checks use), RENDER the sequence it ran on. Prints one row per sequence: frames,
+keyframes, the stage's process CPU and wall seconds (and per sequence frame), loop edges accepted and
+wrong, revisit recall and the largest error of an accepted edge (loop/evaluate.py's definitions).
+It only uses the loop package's public API (detect_loops, Odometry, evaluate_candidates), so the same
+script times another checkout's code with PYTHONPATH pointing there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from islam_gtsam.config import load_config
+from islam_gtsam.data.detect import open_sequence
+from islam_gtsam.loop.detector import detect_loops
+from islam_gtsam.loop.evaluate import evaluate_candidates
+from islam_gtsam.loop.odometry import Odometry
+
+
+def run_one(run: Path, render: Path, overrides: dict, profile: Path | None = None) -> dict:
+    cfg = load_config(run / "config.yaml", overrides)
+    seq = open_sequence(render, cfg.data)
+    problem = np.load(run / "problem.npz")
+    odometry = Odometry(problem["T_vo"], problem["vo_valid"], cfg.loop)
+    prof = cProfile.Profile() if profile else None
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    if prof:
+        prof.enable()
+    det = detect_loops(seq, cfg.loop, seed=cfg.seed, odometry=odometry)
+    if prof:
+        prof.disable()
+        prof.dump_stats(str(profile))
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    row = {"sequence": render.name, "frames": len(seq), "keyframes": int(det.stats.frames), "cpu_s": cpu,
+           "wall_s": wall, "cpu_ms_per_frame": 1e3 * cpu / len(seq), "wall_ms_per_frame": 1e3 * wall / len(seq),
+           "accepted": len(det.edges), "rejected_by": det.stats.rejected_by,
+           "bidirectional_checked": det.stats.bidirectional_checked}
+    gt = seq.groundtruth_at_frames() if seq.groundtruth is not None else None
+    if gt is not None:
+        ev = evaluate_candidates(det.candidates, np.asarray(gt.T_world_body, np.float64), seq.T_body_cam0,
+                                 det.keyframes, cfg.loop, float(seq.baseline_m))
+        ev.pop("errors")
+        row.update({k: ev[k] for k in ("wrong", "wrong_edges", "recall", "revisit_queries", "revisit_queries_found",
+                                       "max_rot_err_deg", "max_trans_err_m", "median_trans_err_m")})
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("pairs", nargs="+", help="RUN:RENDER")
+    p.add_argument("--set", dest="sets", action="append", default=[], help="loop.KEY=VALUE (repeatable)")
+    p.add_argument("--profile", type=Path, help="cProfile stats of the last sequence to this file")
+    p.add_argument("--json", type=Path, help="write the rows as JSON")
+    args = p.parse_args(argv)
+    overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.sets)}
+    rows = []
+    print("| sequence | frames | keyframes | CPU s | wall s | CPU ms/frame | wall ms/frame | accepted | wrong | "
+          "recall (found / revisit queries) | worst accepted edge |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    for pair in args.pairs:
+        run, render = (Path(x) for x in pair.split(":", 1))
+        r = run_one(run, render, overrides, args.profile)
+        rows.append(r)
+        worst = (f"{r['max_rot_err_deg']:.2f} deg / {r['max_trans_err_m']:.2f} m"
+                 if r.get("max_rot_err_deg") is not None else "-")
+        recall = (f"{r['recall']:.3f} ({r['revisit_queries_found']} / {r['revisit_queries']})"
+                  if r.get("recall") is not None else "-")
+        print(f"| {r['sequence']} | {r['frames']} | {r['keyframes']} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | "
+              f"{r['cpu_ms_per_frame']:.1f} | {r['wall_ms_per_frame']:.1f} | {r['accepted']} | {r.get('wrong', '-')} | "
+              f"{recall} | {worst} |", flush=True)
+    for r in rows:
+        print(f"{r['sequence']}: rejected_by {r['rejected_by']}; bidirectional checks {r['bidirectional_checked']}; "
+              f"wrong edges {r.get('wrong_edges')}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
