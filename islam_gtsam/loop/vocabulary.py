@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import sparse
 
@@ -36,6 +37,22 @@ def hamming_to_words(bits: np.ndarray, word_bits: np.ndarray) -> np.ndarray:
     return bits.sum(1)[:, None] + word_bits.sum(1)[None] - 2.0 * (bits @ word_bits.T)
 
 
+def nearest_words(descriptors: np.ndarray, packed_words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(index [N] int64, Hamming distance [N] int32) of the nearest word of each descriptor [N, 32] uint8
+    among packed_words [K, 32] uint8 (cv2.batchDistance: brute force, the lowest index on ties, as
+    np.argmin of hamming_to_words; several times faster and it releases the GIL)."""
+    if descriptors.shape[0] == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int32)
+    dist, idx = cv2.batchDistance(np.ascontiguousarray(descriptors, np.uint8), packed_words, cv2.CV_32S,
+                                  normType=cv2.NORM_HAMMING, K=1)
+    return idx[:, 0].astype(np.int64), dist[:, 0]
+
+
+def pack_words(word_bits: np.ndarray) -> np.ndarray:
+    """Words [K, 256] of 0/1 -> [K, 32] uint8 (the descriptors' own layout, np.unpackbits' inverse)."""
+    return np.packbits(np.asarray(word_bits) > 0.5, axis=1)
+
+
 @dataclass(frozen=True)
 class Vocabulary:
     """words: [K, 256] float32 0/1 bits; idf: [K] float64 inverse document frequency."""
@@ -48,10 +65,8 @@ class Vocabulary:
         return int(self.words.shape[0])
 
     def assign(self, descriptors: np.ndarray) -> np.ndarray:
-        """Word index [N] of each descriptor [N, 32] uint8."""
-        if descriptors.shape[0] == 0:
-            return np.zeros(0, np.int64)
-        return np.argmin(hamming_to_words(unpack_bits(descriptors), self.words), axis=1)
+        """Word index [N] of each descriptor [N, 32] uint8 (the nearest word, lowest index on ties)."""
+        return nearest_words(descriptors, pack_words(self.words))[0]
 
     def transform(self, descriptors: np.ndarray) -> np.ndarray:
         """L1-normalized tf-idf vector [K] float32 of a frame's descriptors (zeros when none)."""
@@ -92,10 +107,9 @@ def train_words(descriptors_per_frame: list[np.ndarray], num_words: int, iterati
     # KMEANSPP_SAMPLES descriptors; the k-majority iterations then use the whole sample.
     seed_pool = bits if bits.shape[0] <= KMEANSPP_SAMPLES else bits[rng.choice(bits.shape[0], KMEANSPP_SAMPLES, replace=False)]
     words = _kmeanspp(seed_pool, k, rng)
+    pool_packed = np.packbits(bits > 0.5, axis=1)
     for _ in range(max(0, iterations)):
-        dist = hamming_to_words(bits, words)
-        assign = np.argmin(dist, axis=1)
-        dist_min = dist[np.arange(bits.shape[0]), assign]
+        assign, dist_min = nearest_words(pool_packed, pack_words(words))
         counts = np.bincount(assign, minlength=k).astype(np.float32)
         members = sparse.csr_matrix((np.ones(assign.size, np.float32), (assign, np.arange(assign.size))),
                                     shape=(k, assign.size))
@@ -117,8 +131,8 @@ def train_words(descriptors_per_frame: list[np.ndarray], num_words: int, iterati
 def _with_idf(words: np.ndarray, descriptors_per_frame: list[np.ndarray]) -> tuple[Vocabulary, list[np.ndarray]]:
     """The vocabulary of these words with idf over the frames, and each frame's word ids (assigned once)."""
     k = words.shape[0]
-    flat = Vocabulary(words, np.ones(k))
-    word_ids = [flat.assign(d) for d in descriptors_per_frame]
+    packed = pack_words(words)
+    word_ids = [nearest_words(d, packed)[0] for d in descriptors_per_frame]
     present = np.zeros(k)
     for w in word_ids:
         if w.size:
