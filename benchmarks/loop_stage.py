@@ -30,7 +30,8 @@ from islam_gtsam.loop.evaluate import evaluate_candidates
 from islam_gtsam.loop.odometry import Odometry
 
 
-def run_one(run: Path, render: Path, overrides: dict, profile: Path | None = None) -> dict:
+def run_one(run: Path, render: Path, overrides: dict, profile: Path | None = None,
+            loops_dir: Path | None = None) -> dict:
     cfg = load_config(run / "config.yaml", overrides)
     seq = open_sequence(render, cfg.data)
     problem = np.load(run / "problem.npz")
@@ -52,7 +53,16 @@ def run_one(run: Path, render: Path, overrides: dict, profile: Path | None = Non
     if gt is not None:
         ev = evaluate_candidates(det.candidates, np.asarray(gt.T_world_body, np.float64), seq.T_body_cam0,
                                  det.keyframes, cfg.loop, float(seq.baseline_m))
-        ev.pop("errors")
+        errors = ev.pop("errors")
+        if loops_dir is not None:  # loops.json's record, each candidate with its errors against the truth
+            from islam_gtsam.loop.detector import detection_to_dict
+
+            record = detection_to_dict(det)
+            for c, e in zip(record["candidates"], errors):
+                c.update(e or {})
+            record["groundtruth"] = ev
+            loops_dir.mkdir(parents=True, exist_ok=True)
+            (loops_dir / f"{render.name}.json").write_text(json.dumps(record, default=float))
         row.update({k: ev[k] for k in ("wrong", "wrong_edges", "recall", "revisit_queries", "revisit_queries_found",
                                        "max_rot_err_deg", "max_trans_err_m", "median_trans_err_m")})
     return row
@@ -64,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="sets", action="append", default=[], help="loop.KEY=VALUE (repeatable)")
     p.add_argument("--profile", type=Path, help="cProfile stats of the last sequence to this file")
     p.add_argument("--json", type=Path, help="write the rows as JSON")
+    p.add_argument("--loops-dir", type=Path, help="write each sequence's loops.json record (with errors) here")
     args = p.parse_args(argv)
     overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.sets)}
     rows = []
@@ -72,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for pair in args.pairs:
         run, render = (Path(x) for x in pair.split(":", 1))
-        r = run_one(run, render, overrides, args.profile)
+        r = run_one(run, render, overrides, args.profile, args.loops_dir)
         rows.append(r)
         worst = (f"{r['max_rot_err_deg']:.2f} deg / {r['max_trans_err_m']:.2f} m"
                  if r.get("max_rot_err_deg") is not None else "-")

@@ -208,8 +208,10 @@ def _normal_equations(J: np.ndarray, W: np.ndarray, r: np.ndarray) -> tuple[np.n
 
 
 def _chi2_rows(r: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """r_n^T cov_n^-1 r_n [n] of residuals r [n, 2] with 2x2 covariances cov [n, 2, 2]."""
-    return np.einsum("ni,ni->n", r, (_inv2(cov) @ r[:, :, None])[:, :, 0])
+    """r_n^T cov_n^-1 r_n [n] of residuals r [n, 2] with 2x2 covariances cov [n, 2, 2] (NaN where r is not
+    finite: a point behind the camera, which no gate then keeps)."""
+    with np.errstate(invalid="ignore"):
+        return np.einsum("ni,ni->n", r, (_inv2(cov) @ r[:, :, None])[:, :, 0])
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -291,7 +293,7 @@ def refine_weighted(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray,
         H, g, _ = _normal_equations(J, W, r)
         delta = -np.linalg.solve(H, g)
         T_bm_bq = T_bm_bq @ se3_exp(delta)
-        if np.linalg.norm(delta) < 1e-9:  # converged (PnP already refined it; typically 2 steps)
+        if np.linalg.norm(delta) < 1e-7:  # converged: a step below 0.1 urad / 0.1 um (typically after 2-3 steps)
             break
     return T_bm_bq
 
