@@ -85,6 +85,7 @@ class LoopStats:
     bidirectional_checked: int = 0  # verified candidates that went through the backward PnP
     bidirectional_skipped: int = 0  # ... of which the query had too few 3-D points (edge kept unchecked)
     ms_bidirectional_per_check: float = 0.0  # the backward PnP, the test and the joint refinement of one
+    skipped_temporal: int = 0  # retrieved candidates not verified: they could not pass the temporal check
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -363,13 +364,22 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
                         sequence.baseline_m)
         return v, time.perf_counter() - t1
 
-    to_verify = [job for job in jobs if job[2] > cfg.min_score]
-    verified = iter(_map(verify, to_verify, cfg.threads))
+    scored = [job for job in jobs if job[2] > cfg.min_score]
+    needed = _may_pass_temporal(scored, cfg)
+    verified = iter(_map(verify, [job for job, n in zip(scored, needed) if n], cfg.threads))
+    needed = iter(needed)
     for m, q, score in jobs:
         if score <= cfg.min_score:
             candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "bow_score",
                                         f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
             rejected["bow_score"] += 1
+            continue
+        if not next(needed):
+            candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "temporal",
+                                        f"not verified: fewer than temporal_min_support={cfg.temporal_min_support} "
+                                        f"other queries retrieved a candidate within {cfg.temporal_window} keyframes, "
+                                        f"nor did any such neighbour have enough"))
+            stats.skipped_temporal += 1
             continue
         v, seconds = next(verified)
         t_verify += seconds
@@ -387,6 +397,24 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
     stats.ms_retrieval_per_query = 1e3 * t_retrieval / max(1, stats.queries)
     stats.ms_verify_per_candidate = 1e3 * t_verify / max(1, stats.candidates)
     return candidates, verifications
+
+
+def _may_pass_temporal(jobs: list[tuple[int, int, float]], cfg: LoopConfig) -> list[bool]:
+    """Which retrieved candidates (m, q, score) (keyframe positions) need verifying: the temporal check
+    counts supporting queries among verified candidates, a subset of the retrieved ones, so a candidate
+    whose retrieved neighbours come from fewer than temporal_min_support other queries can never pass
+    it, and it can only support neighbours in the same position. Skipping exactly those (neither
+    enough retrieved support of its own nor a neighbour with enough) leaves every accepted edge as it was."""
+    if cfg.temporal_min_support <= 0 or not jobs:
+        return [True] * len(jobs)
+    pm = np.array([j[0] for j in jobs], np.int64)
+    pq = np.array([j[1] for j in jobs], np.int64)
+    alive = temporal_support(pm, pq, cfg.temporal_window) >= cfg.temporal_min_support
+    needed = alive.copy()
+    for a in np.flatnonzero(~alive):
+        near = (np.abs(pq - pq[a]) <= cfg.temporal_window) & (pq != pq[a]) & (np.abs(pm - pm[a]) <= cfg.temporal_window)
+        needed[a] = bool((near & alive).any())
+    return needed.tolist()
 
 
 def error_bounds(cfg: LoopConfig, baseline_m: float) -> tuple[float, float]:

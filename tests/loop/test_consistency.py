@@ -209,3 +209,59 @@ def test_pairwise_distance_is_small_for_consistent_and_large_for_inconsistent_ed
     assert d2[0, 1] < gate
     assert d2[0, 2] > gate and d2[1, 2] > gate
     assert np.allclose(d2, d2.T)
+
+
+# ------------------------------------------------------------------ checks before verification / accuracy
+
+
+def test_candidates_skipped_before_verification_could_never_pass_the_temporal_check():
+    """_may_pass_temporal skips a retrieved candidate only when no outcome of the verification changes
+    the accepted set: for random retrievals and random verification outcomes, the candidates that pass
+    the temporal check are the same whether the skipped ones are verified or not."""
+    from islam_gtsam.loop.detector import _may_pass_temporal
+
+    rng = np.random.default_rng(3)
+    cfg = dataclasses.replace(CFG, temporal_window=5, temporal_min_support=2)
+    skipped_any = False
+    for _ in range(40):
+        n = 60
+        q = np.sort(rng.integers(0, 200, n))
+        m = np.where(rng.random(n) < 0.5, q - 100 + rng.integers(-3, 4, n), rng.integers(0, 100, n))  # revisits + noise
+        jobs = [(int(a), int(b), 0.5) for a, b in zip(m, q)]
+        needed = np.array(_may_pass_temporal(jobs, cfg))
+        skipped_any |= not needed.all()
+        passed = rng.random(n) < 0.7  # which candidates the verification (and the cheap checks) would keep
+        for keep in (passed, passed & needed):
+            idx = np.flatnonzero(keep)
+            ok = temporal_support(m[idx], q[idx], cfg.temporal_window) >= cfg.temporal_min_support
+            if keep is passed:
+                full = set(idx[ok].tolist())
+            else:
+                assert set(idx[ok].tolist()) == full
+    assert skipped_any
+
+
+def test_accuracy_check_rejects_edges_whose_covariance_allows_a_wrong_error():
+    """An edge whose 99 % error ellipsoid reaches beyond the bound (0.2 m EuRoC-like) is rejected by
+    'accuracy'; a precise one passes. predicted_error's radius holds its probability (Monte Carlo)."""
+    from islam_gtsam.loop.detector import predicted_error
+
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T * 1e-4 + np.diag([1e-6, 1e-6, 1e-6, 4e-3, 1e-4, 1e-4])   # one loose translation axis
+    rot, trans = predicted_error(cov, 0.99)
+    e = rng.multivariate_normal(np.zeros(6), cov, 20000)
+    assert np.mean(np.linalg.norm(e[:, 3:], axis=1) > trans) <= 0.01
+    assert np.mean(np.linalg.norm(e[:, :3], axis=1) > rot) <= 0.01
+    assert trans == pytest.approx(np.sqrt(chi2.ppf(0.99, 3) * np.linalg.eigvalsh(cov[3:, 3:])[-1]))
+
+    def cand(q, c):
+        return Candidate(0, q, 0, q, 0.5, Verification(0, q, True, "", 100, 80, 0.8, "", np.eye(4), c))
+
+    loose, tight = cand(100, cov), cand(101, np.eye(6) * 1e-6)
+    cfg = dataclasses.replace(CFG, temporal_min_support=0)
+    check_candidates([loose, tight], np.arange(200), cfg, None, LoopStats(), baseline_m=0.11)
+    assert loose.rejected_by == "accuracy" and "0.20 m" in loose.reason and tight.accepted
+    loose.rejected_by = ""
+    check_candidates([loose], np.arange(200), dataclasses.replace(cfg, max_error_probability=0.0), None, LoopStats())
+    assert loose.accepted
