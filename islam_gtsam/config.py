@@ -194,6 +194,10 @@ class LoopConfig:
         0, "Every n-th frame is a loop keyframe when no frame list is given (1 = all frames; 0 = auto: the stride "
            "that gives about loop.keyframe_rate_hz keyframes per second).")
     keyframe_rate_hz: float = _f(5.0, "keyframe_stride 0: the keyframe rate aimed at (frames faster than this are thinned).")
+    beside_vo: bool = _f(
+        True, "islam-gtsam run: place recognition and forward verification (features, vocabulary, PnP) run in a "
+              "background thread while the VO runs; only the checks that need the VO's odometry wait for it "
+              "(same edges; false = all after the VO).")
     threads: int = _f(
         2, "Worker threads of the loop stage's feature extraction and verification (OpenCV releases the GIL); "
            "1 = sequential, same results.")

@@ -329,6 +329,11 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
               keep_inputs: bool) -> _Estimates:
     """Stages vo, imu, backend: the VO, IMU and PVGO trajectories of the current models."""
     N, cfg = len(sequence), ctx.cfg
+    loop_proposals = None
+    if cfg.loop.enabled and cfg.loop.beside_vo and cfg.backend.enabled and sequence.imu is not None:
+        from islam_gtsam.loop.detector import start_proposals  # place recognition runs while the VO does
+
+        loop_proposals = start_proposals(sequence, cfg.loop, seed=cfg.seed)
     ctx.state.stage("vo")
     t0 = time.perf_counter()
     vo = _build_vo(cfg, sequence, models.posenet)
@@ -361,7 +366,7 @@ def _estimate(ctx: _Ctx, sequence, models: "_Models", T0: np.ndarray, v0: np.nda
         return est
 
     if cfg.loop.enabled:
-        est.problem = _loop_stage(ctx, sequence, est.problem)
+        est.problem = _loop_stage(ctx, sequence, est.problem, loop_proposals)
     ctx.state.stage("backend")
     t0 = time.perf_counter()
     ctx.progress("backend", 0, 1)
@@ -446,7 +451,7 @@ def learning_setup(sequence, cfg: Config, posenet=None, denoiser=None, out_dir: 
                          models)
 
 
-def _loop_stage(ctx: _Ctx, sequence, problem):
+def _loop_stage(ctx: _Ctx, sequence, problem, proposals=None):
     """Stage loops: detect, verify and check loop closures against the run's VO (loop/consistency.py);
     the problem with their edges; loops.json written (every candidate, the check that decided it and,
     with ground truth, its error and the revisit precision / recall)."""
@@ -457,7 +462,7 @@ def _loop_stage(ctx: _Ctx, sequence, problem):
     t0 = time.perf_counter()
     ctx.progress("loops", 0, 1)
     odometry = Odometry(problem.T_vo, problem.vo_valid, ctx.cfg.loop)
-    detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry)
+    detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry, proposals=proposals)
     ctx.progress("loops", 1, 1)
     ctx.timed("loops", len(sequence), t0)
     ctx.loops = _LoopRecord(detection, _loop_truth(sequence), sequence.T_body_cam0, float(sequence.baseline_m),

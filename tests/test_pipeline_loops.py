@@ -86,7 +86,8 @@ def test_loops_json_and_report_list_every_candidate_with_its_check_and_error(run
     assert len(accepted) == len(payload["edges"])
     assert all(c["rejected_by"] == "" for c in accepted) and all(c["rejected_by"] for c in cands if not c["accepted"])
     checks = {c["rejected_by"].split(":")[0] for c in cands if not c["accepted"]}
-    assert checks <= {"bow_score", "verification", "bidirectional", "odometry", "temporal", "per_query", "pcm", "gnc", "dcs"}
+    assert checks <= {"bow_score", "verification", "bidirectional", "accuracy", "odometry", "temporal", "per_query", "pcm",
+                      "gnc", "dcs"}
     # every verified candidate got its error against the ground truth; no accepted edge is wrong
     gt = payload["groundtruth"]
     assert gt["wrong"] == 0 and gt["accepted"] == len(accepted)

@@ -8,10 +8,11 @@ Three passes over the chosen frames (keyframes), each frame read once through th
    frame indices) are scored against q, the top_k above min_score are verified geometrically
    (loop/verify.py).
 Then the verified candidates are checked (`check_candidates`, loop/consistency.py), cheapest first:
-the edge's own covariance must bound its error (accuracy), it must agree with the chained odometry
-between its frames, have temporal support by neighbouring candidates, pass the forward/backward
-check (run per query, in order of inliers, until one passes), be the one per query, and survive
-pairwise consistency maximization (PCM). What survives becomes
+each must agree with the chained odometry between its frames and have temporal support by
+neighbouring candidates; per query, in order of inliers until one passes, the forward/backward check
+and the accuracy check (its covariance bounds its error) decide the one edge; then pairwise
+consistency maximization (PCM). Retrieved candidates that could never pass the temporal check are
+not verified at all. What survives becomes
 LoopEdge(i=m, j=q, T_bi_bj=T_bm_bq, covariance); every candidate records the check that decided it.
 
 Bad input never raises: a frame whose right image is missing or unreadable keeps its left
@@ -25,7 +26,7 @@ import dataclasses
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -86,6 +87,7 @@ class LoopStats:
     bidirectional_skipped: int = 0  # ... of which the query had too few 3-D points (edge kept unchecked)
     ms_bidirectional_per_check: float = 0.0  # the backward PnP, the test and the joint refinement of one
     skipped_temporal: int = 0  # retrieved candidates not verified: they could not pass the temporal check
+    wait_s: float | None = None  # detect_loops' wait for proposals started beside the VO (start_proposals)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -97,7 +99,7 @@ class Candidate:
 
     pos_m / pos_q: positions in the keyframe list; score: bag-of-words similarity; verification:
     the geometric verification (None when the score was too low); rejected_by: the first check it
-    failed ('' = accepted): bow_score, verification:<code>, accuracy, odometry, temporal, bidirectional, per_query, pcm, and
+    failed ('' = accepted): bow_score, verification:<code>, odometry, temporal, bidirectional, accuracy, per_query, pcm, and
     after the solve gnc / dcs; reason: why; odometry_d2: squared Mahalanobis distance from the
     odometry; bidirectional: the forward/backward check (None when not run);
     temporal_support: supporting candidates; pcm_consistent: edges it is consistent with;
@@ -267,7 +269,7 @@ def _resolve_frame_ids(sequence: Sequence, frame_ids, stride: int) -> np.ndarray
 
 
 def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0,
-                 odometry: Odometry | None = None) -> LoopDetection:
+                 odometry: Odometry | None = None, proposals: "LoopProposals | Future | None" = None) -> LoopDetection:
     """Detect, verify and check loop closures among the frames of `sequence`.
 
     Args:
@@ -279,6 +281,8 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         seed: seed of the vocabulary's sampling and seeding (results are deterministic).
         odometry: the chained odometry of the sequence's frames (loop/odometry.py), e.g. the run's
             VO; None skips the odometry and PCM checks (logged).
+        proposals: propose_loops' result, or the Future of start_proposals (waited for here), made
+            with the same sequence, cfg and seed; None = computed now (frame_ids is then used).
 
     Returns:
         LoopDetection: edges (LoopEdge(i, j, T_bi_bj [4, 4] body frame, covariance [6, 6] gtsam
@@ -286,43 +290,88 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         decided it, every verification, and LoopStats.
     """
     check_loop_config(cfg)
-    ids = _resolve_frame_ids(sequence, frame_ids, keyframe_stride(sequence, cfg))
     if odometry is not None and len(odometry) != len(sequence):
         raise IslamError(f"the odometry has {len(odometry)} frames, the sequence {len(sequence)}")
-    stats = LoopStats(frames=int(ids.size))
+    if proposals is None:
+        proposals = propose_loops(sequence, cfg, frame_ids, seed)
+    elif isinstance(proposals, Future):
+        t_wait = time.perf_counter()
+        proposals = proposals.result()
+        proposals.stats.wait_s = time.perf_counter() - t_wait
+    ids, feats, candidates, stats = proposals.keyframes, proposals.features, proposals.candidates, proposals.stats
     cpu0 = time.process_time()
-    t_start = time.perf_counter()
-    if ids.size < 2 or ids[-1] - ids[0] < cfg.min_frame_gap:
-        log.info("loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
-                 ids.size, cfg.min_frame_gap)
-        return LoopDetection([], [], stats, keyframes=ids)
-    feats = extract_features(sequence, ids, cfg, stats)
-    usable = [f.descriptors for f in feats if len(f) > 0]
-    if len(usable) < 2:
-        log.warning("loop: only %d frames have ORB features: no loop edges", len(usable))
-        return LoopDetection([], [], stats, keyframes=ids)
-    t0 = time.perf_counter()
-    _, bows = frame_vectors([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
-                            cfg.vocabulary_samples, np.random.default_rng(seed))  # [F, K]
-    stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
-    candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
     t0 = time.perf_counter()
 
     def bidirectional(c: Candidate) -> Bidirectional:
         return check_bidirectional(c.verification, feats[c.pos_m], feats[c.pos_q], sequence.camera.K,
                                    sequence.T_body_cam0, cfg, sequence.baseline_m)
 
-    check_candidates(candidates, ids, cfg, odometry, stats, bidirectional=bidirectional if cfg.bidirectional_check
-                     else None, baseline_m=float(sequence.baseline_m))
+    if candidates:
+        check_candidates(candidates, ids, cfg, odometry, stats, bidirectional=bidirectional if cfg.bidirectional_check
+                         else None, baseline_m=float(sequence.baseline_m))
     stats.ms_checks = 1e3 * (time.perf_counter() - t0)
     edges = [LoopEdge(c.match, c.query, c.verification.T_bm_bq, c.verification.covariance)
              for c in candidates if c.accepted]
     stats.accepted = len(edges)
-    stats.cpu_s = time.process_time() - cpu0
-    stats.wall_s = time.perf_counter() - t_start
+    stats.cpu_s += time.process_time() - cpu0
+    stats.wall_s += time.perf_counter() - t0
     log.info("loop: %d edges from %d queries (%d candidates verified; rejected by check: %s)", len(edges),
              stats.queries, stats.candidates, stats.rejected_by or "none")
-    return LoopDetection(edges, verifications, stats, candidates, keyframes=ids)
+    return LoopDetection(edges, proposals.verifications, stats, candidates, keyframes=ids)
+
+
+@dataclass
+class LoopProposals:
+    """What place recognition and the forward verification give before any check that needs the
+    odometry: the keyframes (sequence frame indices), their features, every candidate (verified or
+    rejected by bow_score / verification / the temporal pre-check) and every verification."""
+
+    keyframes: np.ndarray
+    features: list[FrameFeatures]
+    candidates: list[Candidate]
+    verifications: list[Verification]
+    stats: LoopStats
+
+
+def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0) -> LoopProposals:
+    """Features, vocabulary, retrieval and forward verification of detect_loops (the part that needs
+    no odometry, so it can run beside the VO: start_proposals)."""
+    check_loop_config(cfg)
+    ids = _resolve_frame_ids(sequence, frame_ids, keyframe_stride(sequence, cfg))
+    stats = LoopStats(frames=int(ids.size))
+    cpu0, t_start = time.process_time(), time.perf_counter()
+
+    def done(feats, candidates, verifications) -> LoopProposals:
+        stats.cpu_s = time.process_time() - cpu0
+        stats.wall_s = time.perf_counter() - t_start
+        return LoopProposals(ids, feats, candidates, verifications, stats)
+
+    if ids.size < 2 or ids[-1] - ids[0] < cfg.min_frame_gap:
+        log.info("loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
+                 ids.size, cfg.min_frame_gap)
+        return done([], [], [])
+    feats = extract_features(sequence, ids, cfg, stats)
+    usable = [f.descriptors for f in feats if len(f) > 0]
+    if len(usable) < 2:
+        log.warning("loop: only %d frames have ORB features: no loop edges", len(usable))
+        return done(feats, [], [])
+    t0 = time.perf_counter()
+    _, bows = frame_vectors([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
+                            cfg.vocabulary_samples, np.random.default_rng(seed))  # [F, K]
+    stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
+    candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
+    return done(feats, candidates, verifications)
+
+
+def start_proposals(sequence: Sequence, cfg: LoopConfig, seed: int = 0) -> Future:
+    """propose_loops in a background thread (a Future of LoopProposals for detect_loops(proposals=...)):
+    the loop stage's features, vocabulary and verification then run while the VO does (OpenCV and
+    most numpy work release the GIL), and only the odometry checks wait for the VO. CPU seconds in
+    its stats are then the process's, VO included; wall_s is its own."""
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-proposals")
+    future = pool.submit(propose_loops, sequence, cfg, None, seed)
+    pool.shutdown(wait=False)
+    return future
 
 
 def retrieve(q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig, with_low: bool = False
@@ -441,30 +490,26 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
                      stats: LoopStats, bidirectional=None, baseline_m: float = 0.0) -> None:
     """The checks after geometric verification, cheapest first (each sees only what passed the ones before):
 
-    1. accuracy: the edge's own covariance bounds its error within loop.max_error_rot_deg /
-       loop.max_error_trans_m at loop.max_error_probability (predicted_error), so that an edge that is
-       right on average but too uncertain to be trusted (e.g. a view of a place 20 m ahead) stays out;
-    2. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
-    3. temporal: at least temporal_min_support other queries with a candidate that passed 1-2 lie
+    1. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
+    2. temporal: at least temporal_min_support other queries with a candidate that passed 1 lie
        within temporal_window keyframes of it in both match and query;
-    4. per query: the query's candidates in order of inliers go through `bidirectional` (a callable
-       Candidate -> Bidirectional, verify.check_bidirectional; None = not run) until edges_per_query
-       pass it; a passing edge takes the joint estimate of both directions; the rest are per_query;
-    5. PCM: the largest set of pairwise-consistent edges (maximum clique) is kept.
-    The expensive backward verification of 4 thus runs on the few candidates that could still become
+    3. per query, the query's candidates in order of inliers, until edges_per_query pass both:
+       - bidirectional: `bidirectional` (a callable Candidate -> Bidirectional,
+         verify.check_bidirectional; None = not run); a passing edge takes the joint estimate of both
+         directions;
+       - accuracy: the edge's own (final) covariance bounds its error within loop.max_error_rot_deg /
+         loop.max_error_trans_m at loop.max_error_probability (predicted_error), so that an edge that
+         is right on average but too uncertain to be trusted (e.g. a view of a place 20 m ahead)
+         stays out;
+       the rest are per_query;
+    4. PCM: the largest set of pairwise-consistent edges (maximum clique) is kept.
+    The expensive backward verification of 3 thus runs on the few candidates that could still become
     edges. A candidate rejected by check X gets rejected_by = X and a reason; the accepted keep ''.
-    baseline_m: the stereo baseline, for the 'auto' error bound of 1.
+    baseline_m: the stereo baseline, for the 'auto' error bound of the accuracy check.
     """
     gate = chi2_quantile(cfg.consistency_probability)
     alive = [c for c in candidates if c.rejected_by == ""]
-    if cfg.max_error_probability > 0 and alive:
-        max_rot, max_trans = error_bounds(cfg, baseline_m)
-        for c in alive:
-            rot, trans = predicted_error(c.verification.covariance, cfg.max_error_probability)
-            if rot > max_rot or trans > max_trans:
-                c.reject("accuracy", f"its covariance allows {np.degrees(rot):.2f} deg / {trans:.2f} m at "
-                                     f"p={cfg.max_error_probability:g} > {np.degrees(max_rot):.2f} deg / {max_trans:.2f} m")
-        alive = [c for c in alive if c.rejected_by == ""]
+    max_rot, max_trans = error_bounds(cfg, baseline_m)
     if odometry is None and (cfg.odometry_check or cfg.pcm) and alive:
         log.info("loop: no odometry given: the odometry and PCM checks are skipped")
     if odometry is not None and cfg.odometry_check and alive:
@@ -506,6 +551,13 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
                     continue
                 if b.T_bm_bq is not None:  # the joint estimate of both directions
                     c.verification = dataclasses.replace(c.verification, T_bm_bq=b.T_bm_bq, covariance=b.covariance)
+            if cfg.max_error_probability > 0:
+                rot, trans = predicted_error(c.verification.covariance, cfg.max_error_probability)
+                if rot > max_rot or trans > max_trans:
+                    c.reject("accuracy", f"its covariance allows {np.degrees(rot):.2f} deg / {trans:.2f} m at "
+                                         f"p={cfg.max_error_probability:g} > {np.degrees(max_rot):.2f} deg / "
+                                         f"{max_trans:.2f} m")
+                    continue
             kept += 1
     stats.ms_bidirectional_per_check = 1e3 * t_bidir / max(1, stats.bidirectional_checked)
     alive = [c for c in alive if c.rejected_by == ""]
@@ -554,9 +606,10 @@ def detection_to_dict(detection: LoopDetection) -> dict:
         "convention": "T_bi_bj maps points of body frame j into body frame i (i < j, sequence frame indices); "
                       "covariance [6, 6] in gtsam Pose3 tangent order [omega, v], right perturbation",
         "checks": "a candidate's rejected_by names the first check it failed: bow_score, verification:<code> "
-                  "(ORB matches / PnP inliers / RMS ...), accuracy (the edge's covariance allows more than loop.max_error_*), "
-                  "odometry, temporal, bidirectional (forward and backward PnP disagree; run on a query's candidates "
-                  "in order of inliers until one passes), per_query, pcm; after the solve, "
+                  "(ORB matches / PnP inliers / RMS ...), odometry, temporal (also 'not verified' when it could never pass), "
+                  "bidirectional (forward and backward PnP disagree) and accuracy (the edge's covariance allows more "
+                  "than loop.max_error_*), both run on a query's candidates in order of inliers until one passes, "
+                  "per_query, pcm; after the solve, "
                   "gnc / dcs (the back-end switched the edge off); '' = accepted",
         "edges": [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist(),
                    "covariance": None if e.covariance is None else np.asarray(e.covariance).tolist()}
@@ -567,5 +620,5 @@ def detection_to_dict(detection: LoopDetection) -> dict:
     }
 
 
-__all__ = ["Candidate", "check_candidates", "error_bounds", "predicted_error", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
+__all__ = ["Candidate", "LoopProposals", "propose_loops", "start_proposals", "check_candidates", "error_bounds", "predicted_error", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
            "check_loop_config", "extract_features", "retrieve"]

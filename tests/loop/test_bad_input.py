@@ -36,7 +36,8 @@ def test_missing_right_images_give_no_edges_and_say_why(loop_pairs, caplog):
 
     broken = dataclasses.replace(seq, load_stereo=no_right)
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.loop"):
-        det = detect_loops(broken, CFG)
+        # isolated pairs: no temporal check (it would leave them unverified, none having neighbours)
+        det = detect_loops(broken, dataclasses.replace(CFG, temporal_min_support=0))
     assert det.edges == []
     assert det.stats.frame_issues == {"stereo pair unreadable": 4}
     assert "stereo pair unreadable" in caplog.text

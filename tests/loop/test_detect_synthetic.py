@@ -70,7 +70,7 @@ def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
     checked = [c for c in det.candidates if c.bidirectional is not None]
     assert det.stats.rejected_by.get("bidirectional", 0) == len(by_check) >= 1
     assert det.stats.bidirectional_checked == len(checked) <= det.stats.verified
-    assert {c.rejected_by for c in checked} <= {"", "bidirectional", "pcm"}
+    assert {c.rejected_by for c in checked} <= {"", "bidirectional", "accuracy", "pcm"}
     assert all(c.bidirectional is None for c in det.candidates if c.rejected_by in ("odometry", "temporal", "per_query"))
     record = {(c["i"], c["j"]): c for c in detection_to_dict(det)["candidates"]}
     for c in by_check:
