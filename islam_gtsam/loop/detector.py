@@ -303,8 +303,10 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
     t0 = time.perf_counter()
 
     def bidirectional(c: Candidate) -> Bidirectional:
-        return check_bidirectional(c.verification, feats[c.pos_m], feats[c.pos_q], sequence.camera.K,
-                                   sequence.T_body_cam0, cfg, sequence.baseline_m)
+        done = proposals.bidirectional.get((c.match, c.query))  # computed ahead (beside the VO)
+        if done is not None:
+            return done
+        return _bidirectional(c, feats, sequence, cfg)
 
     if candidates:
         check_candidates(candidates, ids, cfg, odometry, stats, bidirectional=bidirectional if cfg.bidirectional_check
@@ -331,11 +333,22 @@ class LoopProposals:
     candidates: list[Candidate]
     verifications: list[Verification]
     stats: LoopStats
+    bidirectional: dict = field(default_factory=dict)  # (i, j) -> Bidirectional computed ahead
 
 
-def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0) -> LoopProposals:
+def _bidirectional(c: Candidate, feats: list[FrameFeatures], sequence: Sequence, cfg: LoopConfig) -> Bidirectional:
+    return check_bidirectional(c.verification, feats[c.pos_m], feats[c.pos_q], sequence.camera.K,
+                               sequence.T_body_cam0, cfg, sequence.baseline_m)
+
+
+def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0,
+                  bidirectional_ahead: bool = False) -> LoopProposals:
     """Features, vocabulary, retrieval and forward verification of detect_loops (the part that needs
-    no odometry, so it can run beside the VO: start_proposals)."""
+    no odometry, so it can run beside the VO: start_proposals).
+
+    bidirectional_ahead: also run the forward/backward check on each query's verified candidate with
+    most inliers, the one check_candidates tries first unless the odometry or temporal check removed
+    it (the result is the same whenever it is computed; detect_loops reuses it)."""
     check_loop_config(cfg)
     ids = _resolve_frame_ids(sequence, frame_ids, keyframe_stride(sequence, cfg))
     stats = LoopStats(frames=int(ids.size))
@@ -360,16 +373,30 @@ def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int
                             cfg.vocabulary_samples, np.random.default_rng(seed))  # [F, K]
     stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
     candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
-    return done(feats, candidates, verifications)
+    out = done(feats, candidates, verifications)
+    if bidirectional_ahead and cfg.bidirectional_check:
+        best: dict[int, Candidate] = {}
+        for c in candidates:
+            if c.rejected_by == "" and (c.query not in best or c.verification.inliers > best[c.query].verification.inliers):
+                best[c.query] = c
+        ahead = list(best.values())
+        t0 = time.perf_counter()
+        results = _map(lambda c: _bidirectional(c, feats, sequence, cfg), ahead, cfg.threads)
+        out.bidirectional = {(c.match, c.query): b for c, b in zip(ahead, results)}
+        log.debug("loop: %d forward/backward checks ahead in %.1f s", len(ahead), time.perf_counter() - t0)
+        stats.cpu_s = time.process_time() - cpu0
+        stats.wall_s = time.perf_counter() - t_start
+    return out
 
 
 def start_proposals(sequence: Sequence, cfg: LoopConfig, seed: int = 0) -> Future:
     """propose_loops in a background thread (a Future of LoopProposals for detect_loops(proposals=...)):
     the loop stage's features, vocabulary and verification then run while the VO does (OpenCV and
     most numpy work release the GIL), and only the odometry checks wait for the VO. CPU seconds in
-    its stats are then the process's, VO included; wall_s is its own."""
+    its stats are then the process's, VO included; wall_s is its own. The forward/backward check of
+    each query's best candidate runs there too (propose_loops' bidirectional_ahead)."""
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-proposals")
-    future = pool.submit(propose_loops, sequence, cfg, None, seed)
+    future = pool.submit(propose_loops, sequence, cfg, None, seed, True)
     pool.shutdown(wait=False)
     return future
 

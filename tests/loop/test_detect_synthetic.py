@@ -135,3 +135,20 @@ def test_odometry_and_pcm_keep_the_revisits_and_reject_texture_period_aliases(de
                      Odometry(motions, None, CFG), LoopStats())
     assert all(not c.accepted for c in aliases), [c.rejected_by for c in aliases]
     assert np.mean([c.accepted for c in real]) >= 0.9, [c.rejected_by for c in real]
+
+
+def test_proposals_started_in_the_background_give_the_same_edges(detection):
+    """start_proposals (features, vocabulary, verification and the forward/backward check of each
+    query's best candidate, in a background thread, as beside the VO) then detect_loops(proposals=...)
+    accepts exactly the edges of a plain detect_loops."""
+    from islam_gtsam.loop.detector import start_proposals
+
+    rs, det = detection
+    future = start_proposals(rs.sequence, CFG)
+    again = detect_loops(rs.sequence, CFG, proposals=future)
+    assert again.stats.wait_s is not None and future.result().bidirectional
+    assert [(e.i, e.j) for e in again.edges] == [(e.i, e.j) for e in det.edges]
+    for a, b in zip(again.edges, det.edges):
+        np.testing.assert_allclose(a.T_bi_bj, b.T_bi_bj, atol=1e-12)
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+    assert [c.rejected_by for c in again.candidates] == [c.rejected_by for c in det.candidates]
