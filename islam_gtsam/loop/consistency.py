@@ -155,9 +155,13 @@ def pairwise_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.nd
 def max_clique(adjacent: np.ndarray, max_nodes: int = 200_000) -> tuple[np.ndarray, bool]:
     """Largest clique of the graph adjacent [n, n] (bool, symmetric, diagonal ignored).
 
-    Exact branch and bound of Pattabiraman et al. (2015), the one PCM uses, seeded with a greedy
-    clique and pruned by degree and by |clique| + |candidates|; after max_nodes search nodes it
-    stops with the best clique so far. Returns (sorted vertex indices, exact).
+    Exact branch and bound with a greedy-colouring bound (Tomita and Seki's MCQ, 2003: the vertices
+    of the candidate set are coloured greedily, so no clique among them is larger than the number
+    of colours), seeded with a greedy clique; on the near-complete consistency graphs of a revisit
+    (tens of mutually consistent edges) this bound prunes at once where the plain |clique| +
+    |candidates| bound of Pattabiraman et al. (2015), which PCM uses, ran out of its node budget.
+    After max_nodes search nodes it stops with the best clique so far. Returns (sorted vertex
+    indices, exact).
     """
     adj = np.asarray(adjacent, bool).copy()
     n = adj.shape[0]
@@ -170,49 +174,44 @@ def max_clique(adjacent: np.ndarray, max_nodes: int = 200_000) -> tuple[np.ndarr
     nodes = 0
     exact = True
 
-    def bits(x: int):
-        while x:
-            low = x & -x
-            yield low.bit_length() - 1
-            x ^= low
-
-    def expand(size: int, members: list[int], cand: int) -> None:
-        nonlocal best, nodes, exact
-        if cand == 0:
-            if size > len(best):
-                best = list(members)
-            return
+    def colour_sort(cand: int) -> tuple[list[int], list[int]]:
+        """Vertices of cand in order of increasing greedy colour, and each one's colour (1-based)."""
+        order, colours = [], []
+        colour = 0
         while cand:
-            if size + cand.bit_count() <= len(best):
+            colour += 1
+            free = cand
+            while free:
+                v = (free & -free).bit_length() - 1
+                free &= ~nb[v] & ~(1 << v)
+                cand &= ~(1 << v)
+                order.append(v)
+                colours.append(colour)
+        return order, colours
+
+    def expand(members: list[int], cand: int) -> None:
+        nonlocal best, nodes, exact
+        order, colours = colour_sort(cand)
+        for k in range(len(order) - 1, -1, -1):
+            if len(members) + colours[k] <= len(best):
                 return
             nodes += 1
             if nodes > max_nodes:
                 exact = False
                 return
-            u = cand.bit_length() - 1
-            cand &= ~(1 << u)
-            nxt = 0
-            for w in bits(cand & nb[u]):
-                if deg[w] >= len(best):
-                    nxt |= 1 << w
-            members.append(u)
-            expand(size + 1, members, nxt)
+            v = order[k]
+            members.append(v)
+            nxt = cand & nb[v]
+            if nxt:
+                expand(members, nxt)
+            elif len(members) > len(best):
+                best = list(members)
             members.pop()
             if not exact:
                 return
+            cand &= ~(1 << v)
 
-    for v in np.argsort(-deg, kind="stable"):
-        v = int(v)
-        if deg[v] < len(best):
-            continue
-        cand = 0
-        for w in bits(nb[v]):
-            if w > v and deg[w] >= len(best):
-                cand |= 1 << w
-        # every clique is found from its lowest-index vertex, whatever order the vertices come in
-        expand(1, [v], cand)
-        if not exact:
-            break
+    expand([], (1 << n) - 1)
     if not exact:
         log.warning("PCM: clique search stopped after %d nodes; using the best clique found (%d edges)",
                     max_nodes, len(best))
