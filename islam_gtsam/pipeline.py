@@ -77,6 +77,7 @@ from islam_gtsam.learning.checkpoint import Models, load_models, save_model
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.run import learn, make_trainer
 from islam_gtsam.loop import detect_loops
+from islam_gtsam.loop.detector import start_proposals
 from islam_gtsam.loop.odometry import Odometry
 from islam_gtsam.loop.record import LoopRecord, frame_truth
 from islam_gtsam.run_state import (
@@ -239,9 +240,7 @@ def _estimate(ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarra
     N, cfg = len(sequence), ctx.cfg
     loop_proposals = None
     if cfg.loop.enabled and cfg.loop.beside_vo and cfg.backend.enabled and sequence.imu is not None:
-        from islam_gtsam.loop.detector import start_proposals  # place recognition runs while the VO does
-
-        loop_proposals = start_proposals(sequence, cfg.loop, seed=cfg.seed)
+        loop_proposals = start_proposals(sequence, cfg.loop, seed=cfg.seed)  # place recognition beside the VO
     ctx.state.stage("vo")
     t0 = time.perf_counter()
     vo = build_vo(cfg, sequence, models.posenet)
