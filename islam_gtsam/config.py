@@ -105,6 +105,11 @@ class BackendConfig:
     enabled: bool = _f(True, "Solve the PVGO; false = front-end only (VO and IMU trajectories, no learning).")
     backend: Literal["gtsam", "pypose"] = _f("gtsam", "Which library solves the graph.")
     solver: Literal["lm", "isam2", "window"] = _f("lm", "Batch LM, incremental iSAM2, or chained windows.")
+    formulation: Literal["auto", "custom", "native"] = _f(
+        "auto", "Which factors express the PVGO (GTSAM back-end). 'custom': the paper-exact CustomFactors / batched "
+                "numpy terms (graph.py); 'native': GTSAM's own ImuFactor and BetweenFactorPose3 only, no Python in "
+                "the solver (backend/native.py; the same cost with isotropic weights and imu_bias none, differences "
+                "otherwise stated in factors/native.py); 'auto': native for iSAM2, custom for LM and windows.")
     imu_frame: Literal["graph", "dead_reckoning"] = _f(
         "graph", "How body-frame IMU deltas reach the world frame (DESIGN.md section 2).")
     init: Literal["imu", "vo"] = _f(

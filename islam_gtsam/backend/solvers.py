@@ -283,7 +283,12 @@ def _residual_sums(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, prob
 
 
 def solve_lm(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
-    """Batch LM over the whole trajectory."""
+    """Batch LM over the whole trajectory (GTSAM's own LM on the native graph with backend.formulation
+    'native', backend/native.py)."""
+    from islam_gtsam.backend import native
+
+    if native.use_native(cfg, "lm"):
+        return native.solve_lm_native(problem, cfg)
     t0 = time.perf_counter()
     graph, values, index = G.build_graph(problem, cfg)
     t_build = time.perf_counter() - t0
@@ -587,7 +592,14 @@ class _Isam2Run:
 def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     """Incremental: frame k's factors (and loop edges closing at it) in one iSAM2 update per frame.
 
-    A failed update is recovered (batch re-solve, restart; see _Isam2Run), never a stop."""
+    A failed update is recovered (batch re-solve, restart; see _Isam2Run), never a stop. With
+    backend.formulation 'auto' (default) or 'native' the graph is GTSAM's own factors only
+    (backend/native.py, no Python in iSAM2's relinearization); this custom path remains for
+    imu_frame 'dead_reckoning' and formulation 'custom'."""
+    from islam_gtsam.backend import native
+
+    if native.use_native(cfg, "isam2"):
+        return native.solve_isam2_native(problem, cfg)
     t0 = time.perf_counter()
     validate_problem(problem)
     models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
