@@ -155,7 +155,8 @@ class BackendConfig:
     isam2_final_updates: int = _f(
         10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
     isam2_tolerance: float = _f(
-        1e-4, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less than this fraction.")
+        1e-7, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less "
+              "than this fraction (the batch optimum to about this relative cost; else isam2_final_batch).")
     isam2_final_batch: bool = _f(
         True, "solver 'isam2': when the final estimate fails that test, finish with batch LM from it (the result is "
               "then the batch optimum; the per-frame estimates stay iSAM2's).")
