@@ -14,8 +14,8 @@ Rows, per N, each run in this process one after the other (paired; the order alt
   pose), then `finish`.
 - **native anchor**: the same problem with built-in factors only as in docs/backend_gtsam.md
   (imu_frame 'dead_reckoning', w_tv = 0: BetweenFactorPose3 for C_VO, loops, rotation-only C_IMU^R,
-  BetweenFactorPoint3 for C_dv), factors prebuilt, one ISAM2.update + current pose per frame, same
-  iSAM2 parameters.
+  BetweenFactorPoint3 for C_dv), each frame's factors built when it arrives, one ISAM2.update +
+  current pose per frame, same iSAM2 parameters.
 - **ours, custom** (formulation 'custom', the first back-end's CustomFactor terms relinearized
   from Python): only up to --custom-isam2-max frames (it is O(N^2)).
 
@@ -53,32 +53,38 @@ def anchor_config(base):
 
 
 def run_anchor_isam2(problem, cfg) -> dict:
-    """One ISAM2.update per frame over prebuilt built-in factors (graph.build_graph of anchor_config)."""
+    """One ISAM2.update per frame with built-in factors only (anchor_config), each frame's factors
+    built from the problem's arrays when the frame arrives (graph.add_pair_factors / add_loop_factor,
+    the same constructors ours uses for C_VO and loops), same iSAM2 parameters."""
     import gtsam
 
     from factors.pvgo import V, X
     from islam_gtsam.backend import graph as G
     from islam_gtsam.backend.native import isam2_params
 
-    graph, _, index = G.build_graph(problem, cfg)
-    if any(k in ("tv",) for k in index.kinds):
-        raise RuntimeError("anchor graph has custom factors")
-    by_frame: dict[int, list[int]] = {}
-    for slot, (i, j) in enumerate(index.frames):
-        by_frame.setdefault(max(i, j), []).append(slot)
+    models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
+    index = G.FactorIndex()
+    loops_at: dict[int, list[int]] = {}
+    for n, e in enumerate(problem.loops):
+        loops_at.setdefault(max(e.i, e.j), []).append(n)
+    full = gtsam.NonlinearFactorGraph()
     isam = gtsam.ISAM2(isam2_params(cfg))
     T, v = np.asarray(problem.T_world_body0, float), G.initial_velocity0(problem)
     upd, frame = [], []
     for k in range(problem.num_frames):
         t0 = time.perf_counter()
         new = gtsam.NonlinearFactorGraph()
-        for slot in by_frame.get(k, ()):
-            new.add(graph.at(slot))
-        if k > 0:
+        if k == 0:
+            G.add_priors(new, index, models, 0, T, problem.v_world0)
+        else:
+            G.add_pair_factors(new, index, problem, cfg, models, k - 1)
+            for n in loops_at.get(k, ()):
+                G.add_loop_factor(new, index, problem, models, n)
             T, v = G.predict_next(problem, cfg, k - 1, T, v)
         values = gtsam.Values()
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
         values.insert(V(k), np.asarray(v, float).copy())
+        full.push_back(new)
         t1 = time.perf_counter()
         isam.update(new, values)
         T = isam.calculateEstimatePose3(X(k)).matrix()
@@ -86,9 +92,11 @@ def run_anchor_isam2(problem, cfg) -> dict:
         t2 = time.perf_counter()
         upd.append(t2 - t1)
         frame.append(t2 - t0)
+    if "tv" in index.kinds:
+        raise RuntimeError("the anchor graph has custom factors")
     t = time.perf_counter()
     est = isam.calculateBestEstimate()
-    cost = 2.0 * graph.error(est)
+    cost = 2.0 * full.error(est)
     return {"update": upd, "frame": frame, "finish_s": time.perf_counter() - t, "cost": cost}
 
 

@@ -208,7 +208,7 @@ class _StageBars:
         if bar is None or bar.total != total:
             if bar is not None:
                 bar.close()
-            unit = {"vo": "pair", "learning": "it", "synth": "frame"}.get(stage, "step")
+            unit = {"vo": "pair", "learning": "it", "synth": "frame", "online": "frame"}.get(stage, "step")
             bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:{self.width}s}", unit=unit)
         bar.update(max(0, done - bar.n))
         if done >= total:  # a stage may run again (eval before and after learning): next call opens a new bar
@@ -253,6 +253,8 @@ def run_cmd(
     frontend_only: bool = typer.Option(False, "--frontend-only",
                                        help="Only the front-end: VO and IMU trajectories, no back-end, no learning."),
     loops: bool = typer.Option(False, "--loops", help="Detect loop closures and add them to the graph (loop.enabled)."),
+    online: bool = typer.Option(False, "--online", help="Stream the sequence: one iSAM2 update per frame, the pose "
+                                "after every frame, per-frame latency printed and written (islam_gtsam/online.py)."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
     threads: int = ThreadsOption,
@@ -273,10 +275,17 @@ def run_cmd(
     cfg = load_config(config or default_preset(sequence), overrides)
     bars = _StageBars()
     try:
-        result = run_sequence(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars)
+        if online:
+            from islam_gtsam.online import format_online, run_online
+
+            result = run_online(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars)
+        else:
+            result = run_sequence(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars)
     finally:
         bars.close()
     _echo_run(result)
+    if online:
+        typer.echo(format_online(result))
 
 
 @app.command("demo")

@@ -44,6 +44,15 @@ from islam_gtsam.errors import IslamError
 log = logging.getLogger(__name__)
 
 UNUSED_BIAS_SIGMA = 1.0  # imu_bias 'none': the prior on a bias key that no residual depends on
+# imu_bias 'none': one bias key per pair ('per_pair': a leaf, 6 more dimensions per frame), or one
+# B(0) shared by every ImuFactor ('shared'): measured much slower in iSAM2 (it sits in every clique's
+# separator; 2000 KITTI frames: median update 19 ms against ~1 ms), kept for that comparison
+UNUSED_BIAS = "per_pair"
+
+
+def unused_bias_frame(k: int) -> int:
+    """imu_bias 'none': the frame index of the (decoupled) bias key of pair k's ImuFactor."""
+    return 0 if UNUSED_BIAS == "shared" else k
 
 
 def native_unsupported(cfg: BackendConfig) -> str | None:
@@ -79,6 +88,15 @@ class NativeModels:
         self._iso: gtsam.noiseModel.Base | None = None
         self._iso_done = False
         self.unused_bias = gtsam.noiseModel.Isotropic.Sigma(6, UNUSED_BIAS_SIGMA)
+        self._unused_bias_in: set[int] = set()
+
+    def first_use_of_unused_bias(self, k: int) -> bool:
+        """imu_bias 'none': whether pair k is the first to use its bias key (which then gets its prior)."""
+        key = unused_bias_frame(k)
+        if key in self._unused_bias_in:
+            return False
+        self._unused_bias_in.add(key)
+        return True
 
     def _sqrt_info(self, kind: str, k: int) -> np.ndarray | None:
         if not self.base.enabled(kind):
@@ -134,10 +152,11 @@ def add_pair(graph: gtsam.NonlinearFactorGraph, index: NativeIndex, problem: PVG
         index.append("vo", k, k + 1)
     model = models.imu(k)
     if model is not None:
-        graph.add(nf.imu_factor(k, _pim(problem, k, models.has_bias), model))
+        bias_key = None if models.has_bias else B(unused_bias_frame(k))
+        graph.add(nf.imu_factor(k, _pim(problem, k, models.has_bias), model, bias_key))
         index.append("imu", k, k + 1)
-        if not models.has_bias:
-            graph.add(pvgo.bias_prior_factor(k, np.zeros(6), models.unused_bias))
+        if not models.has_bias and models.first_use_of_unused_bias(k):
+            graph.add(pvgo.bias_prior_factor(unused_bias_frame(k), np.zeros(6), models.unused_bias))
             index.append("prior", k, k)
     if models.has_bias:
         graph.add(pvgo.bias_between_factor(k, base.bias_walk(k)))
@@ -166,7 +185,7 @@ def bias_keys(problem: PVGOProblem, has_bias: bool, models: NativeModels) -> lis
     """Frames whose B(k) exists: all with bias states; pairs with an ImuFactor without."""
     if has_bias:
         return list(range(problem.num_frames))
-    return [k for k in range(problem.num_frames - 1) if models.imu(k) is not None]
+    return sorted({unused_bias_frame(k) for k in range(problem.num_frames - 1) if models.imu(k) is not None})
 
 
 def build_native_graph(problem: PVGOProblem, cfg: BackendConfig, *, validate: bool = True,
@@ -349,8 +368,8 @@ class NativeIsam2:
             T_pred, v_pred = G.predict_next(problem, self.cfg, k - 1, self._T, self._v)
             if self.has_bias:  # a random walk: the new bias starts at the last estimate
                 values.insert(B(k), gtsam.imuBias.ConstantBias(self._b[:3].copy(), self._b[3:].copy()))
-            elif self.index.kinds[first:].count("imu"):
-                values.insert(B(k - 1), gtsam.imuBias.ConstantBias())
+            elif self.index.kinds[first:].count("imu") and not self.initial.exists(B(unused_bias_frame(k - 1))):
+                values.insert(B(unused_bias_frame(k - 1)), gtsam.imuBias.ConstantBias())
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T_pred[:3, :3]), T_pred[:3, 3].copy()))
         values.insert(V(k), np.asarray(v_pred, dtype=np.float64).copy())
         self.initial.insert(values)
@@ -397,10 +416,15 @@ class NativeIsam2:
         log.warning("iSAM2 update at frame %d failed (%s); re-solved frames 0-%d in batch (LM, %d iterations) and "
                     "restarted iSAM2%s", k, what, k, st["iterations"], " with QR" if self.qr else "")
         self.recoveries.append({"frame": k, "error": what, "lm_iterations": st["iterations"], "qr": self.qr})
+        # the newest frame's variables last (at the root), as incremental updates leave them: with a
+        # plain COLAMD of the whole graph the next frames would re-eliminate a deep path every update
+        last = gtsam.KeyGroupMap()
+        for key in (X(k), V(k)) + ((B(k),) if self.has_bias else ()):
+            last.insert2(key, 1)
         while True:
             self.isam = gtsam.ISAM2(isam2_params(self.cfg, self.qr))
             try:
-                self.isam.update(self.graph, solution)
+                self.isam.update(self.graph, solution, [], last)
                 break
             except RuntimeError as exc2:
                 if self.qr:

@@ -1,0 +1,268 @@
+"""`islam-gtsam run --online`: the streaming system, one iSAM2 update per frame.
+
+Frame by frame: read (prefetched in a thread), flow + stereo + pose net + scale of the pair
+(k-1, k) (StereoVO.pair_inputs and its network, batch of one), the IMU front-end over the pair's
+samples (denoiser and preintegration), the pair's measurements sanitized exactly as the batch run
+does (learning.measurements.to_problem), then one update of the native iSAM2 (backend/native.py:
+GTSAM's own factors, no Python in the solver). The current pose of frame k is known when its
+update returns (`OnlineFrame`, handed to an optional callback, e.g. the viewer).
+
+After the last frame the iSAM2 estimate settles (NativeIsam2.finish) and the run writes what the
+batch run writes (config.yaml, run.json, vo/imu/pvgo TUM trajectories, metrics.json, report.md,
+evaluation), plus `pvgo_causal.tum` (each frame's pose as it was known right after its own update)
+and `online_latency.json` (per-frame latency by part; median, p99, max; real-time factor).
+
+What the batch run does that this one does not (stated in the report's notes):
+- imperative learning (it needs the whole sequence's converged graph): learning.iterations is ignored;
+- loop closure: loop.enabled is ignored (the loop stage trains its vocabulary on the sequence);
+- the IMU denoiser sees each pair's samples plus IMU_CONTEXT_S before them, not the whole log, so its
+  smoothing near a pair's start can differ slightly from the batch run's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from islam_gtsam.config import Config
+from islam_gtsam.errors import IslamError
+from islam_gtsam.io_utils import write_json_atomic
+
+log = logging.getLogger(__name__)
+
+IMU_CONTEXT_S = 1.0  # IMU samples before a pair's start the IMU front-end sees (denoiser context)
+CAUSAL_FILE = "pvgo_causal.tum"
+LATENCY_FILE = "online_latency.json"
+
+
+@dataclass
+class OnlineFrame:
+    """What is known right after frame k's update.
+
+    Attributes: k; t_ns; T_world_body [4, 4] (iSAM2's current estimate); T_vo [4, 4] the pair's VO
+    motion (identity at k = 0); left image (uint8, as read); inputs: the pair's PairInputs (flow,
+    disparity, depth on the 1/4 grid) or None at k = 0; latency_s of the frame.
+    """
+
+    k: int
+    t_ns: int
+    T_world_body: np.ndarray
+    T_vo: np.ndarray
+    left: np.ndarray
+    inputs: object
+    latency_s: float
+
+
+def _latency_summary(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return {"median_ms": None, "p99_ms": None, "max_ms": None, "mean_ms": None}
+    return {"median_ms": 1e3 * float(np.median(x)), "p99_ms": 1e3 * float(np.percentile(x, 99)),
+            "max_ms": 1e3 * float(x.max()), "mean_ms": 1e3 * float(x.mean())}
+
+
+class _PairProblem:
+    """The sequence's PVGOProblem, allocated for all N frames and filled pair by pair."""
+
+    def __init__(self, N: int, t_ns: np.ndarray, gravity: np.ndarray, T0: np.ndarray, v0, cfg: Config):
+        from islam_gtsam.backend.problem import PVGOProblem
+
+        K = N - 1
+        R_dr = np.zeros((N, 3, 3))
+        R_dr[0] = np.asarray(T0, dtype=np.float64)[:3, :3]
+        self.problem = PVGOProblem(
+            dt_s=np.diff(np.asarray(t_ns, dtype=np.int64)).astype(np.float64) * 1e-9,
+            T_vo=np.tile(np.eye(4), (K, 1, 1)), dR_imu=np.tile(np.eye(3), (K, 1, 1)), dp_imu=np.zeros((K, 3)),
+            dv_imu=np.zeros((K, 3)), gravity_world=np.asarray(gravity, dtype=np.float64),
+            T_world_body0=np.asarray(T0, dtype=np.float64), v_world0=None if v0 is None else np.asarray(v0, float),
+            R_world_body_dr=R_dr, cov_imu=np.tile(np.eye(9), (K, 1, 1)) if cfg.backend.use_covariances else None,
+            vo_valid=np.ones(K, dtype=bool),
+            bias_jac=np.zeros((K, 9, 6)) if cfg.backend.imu_bias == "estimate" else None)
+
+    def fill(self, k: int, pair) -> None:
+        """Row k (pair k -> k+1) from a one-pair problem `pair` (pipeline.build_problem)."""
+        p = self.problem
+        p.dt_s[k] = pair.dt_s[0]
+        p.T_vo[k], p.vo_valid[k] = pair.T_vo[0], pair.vo_valid[0]
+        p.dR_imu[k], p.dp_imu[k], p.dv_imu[k] = pair.dR_imu[0], pair.dp_imu[0], pair.dv_imu[0]
+        p.R_world_body_dr[k + 1] = p.R_world_body_dr[k] @ pair.dR_imu[0]  # as to_problem chains it
+        if p.cov_imu is not None:
+            if pair.cov_imu is None:
+                raise IslamError("backend.use_covariances needs the IMU front-end's covariances")
+            p.cov_imu[k] = pair.cov_imu[0]
+        if p.bias_jac is not None:
+            if pair.bias_jac is None:
+                raise IslamError("backend.imu_bias 'estimate' needs the preintegration's bias Jacobians; "
+                                 "set backend.imu_bias none")
+            p.bias_jac[k] = pair.bias_jac[0]
+
+
+def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, progress=None,
+               on_frame: Callable[[OnlineFrame], None] | None = None):
+    """Stream a sequence through the front-end and iSAM2, one update per frame (module doc).
+
+    Returns the pipeline's RunResult (backend summary with the online latencies)."""
+    import torch
+
+    from islam_gtsam import pipeline as P
+    from islam_gtsam.backend.native import NativeIsam2, native_unsupported
+    from islam_gtsam.config import write_config
+    from islam_gtsam.frontend.imu import build_imu_frontend
+    from islam_gtsam.frontend.vo import VOMeasurements
+
+    sequence_path, out_dir = Path(sequence_path), Path(out_dir)
+    if not cfg.backend.enabled or cfg.backend.backend != "gtsam":
+        raise IslamError("run --online needs the GTSAM back-end (backend.enabled true, backend.backend gtsam)")
+    cfg = dataclasses.replace(cfg, backend=dataclasses.replace(cfg.backend, solver="isam2"))
+    why = native_unsupported(cfg.backend)
+    if why is not None:
+        raise IslamError(f"run --online runs the native iSAM2, which is not available: {why}")
+    progress = progress or P._no_progress
+    P._prepare_out_dir(out_dir)
+    state = P._RunState(out_dir, sequence_path, cfg)
+    state.info["mode"] = "online"
+    ctx = P._Ctx(cfg, out_dir, state, progress)
+    try:
+        torch.manual_seed(cfg.seed)
+        state.add_file("config", write_config(cfg, out_dir))
+        sequence, T0, v0, models = P._read_stage(ctx, sequence_path)
+        if sequence.imu is None:
+            raise IslamError(f"{sequence_path}: run --online needs an IMU log (the PVGO fuses VO and IMU)")
+        if cfg.learning.iterations > 0:
+            ctx.note("online: imperative learning is not run (batch mode only); learning.iterations ignored")
+        if cfg.loop.enabled:
+            ctx.note("online: loop closure is not run online yet; loop.enabled ignored")
+        result = _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_frontend, VOMeasurements)
+    except KeyboardInterrupt:
+        state.finish("interrupted")
+        raise
+    except BaseException as exc:
+        state.finish("failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+    state.finish("complete", ate_m=result.ate_m, fps_system=result.fps_system)
+    return result
+
+
+def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_frontend, VOMeasurements):
+    import torch
+
+    from islam_gtsam.data.trajectory_io import write_tum
+
+    cfg, N = ctx.cfg, len(sequence)
+    t_ns = np.asarray(sequence.t_ns, dtype=np.int64)
+    dt_all = np.diff(t_ns).astype(np.float64) * 1e-9
+    ctx.state.stage("online")
+    vo = P._build_vo(cfg, sequence, models.posenet)
+    vo.posenet.eval()
+    imu = P._imu_window(sequence)
+    if len(imu) < 2 or imu.t_ns[0] > t_ns[0] or imu.t_ns[-1] < t_ns[-1]:
+        raise IslamError(f"{sequence.root}: the IMU log does not cover the selected frames; check the IMU file")
+    imu_frontend = build_imu_frontend(cfg, models.denoiser)
+    pp = _PairProblem(N, t_ns, sequence.gravity_world, T0, v0, cfg)
+    isam = NativeIsam2(pp.problem, cfg.backend)
+    parts = {name: np.zeros(N) for name in ("read", "vo", "imu", "backend", "callback", "frame")}
+    causal = np.empty((N, 4, 4))
+    ctx_ns = int(IMU_CONTEXT_S * 1e9)
+    margin_ns = int(0.05 * 1e9)
+    t_start = time.perf_counter()
+    frames = P._vo_frames(sequence)
+    prev_left = prev_right = None
+    ctx.progress("online", 0, N)
+    with torch.inference_mode():
+        for k in range(N):
+            t0 = time.perf_counter()
+            left, right = next(frames)
+            t1 = time.perf_counter()
+            parts["read"][k] = t1 - t0
+            inputs, T_vo = None, np.eye(4)
+            if k == 0:
+                T, _ = isam.add_frame(0)
+                t4 = time.perf_counter()
+            else:
+                inputs = vo.pair_inputs(prev_left, left, prev_right)
+                out = vo._network(inputs, dt_all[k - 1:k])
+                valid = out.valid.numpy().astype(bool)
+                T_vo = out.T_body.double().numpy()
+                T_vo[~valid] = np.eye(4)  # as the batch run: never pass an unusable motion on
+                vo_meas = VOMeasurements(dt_all[k - 1:k], T_vo, valid, out.scale.double().numpy(),
+                                         out.num_pixels.numpy(), out.rms_px.double().numpy())
+                T_vo = T_vo[0]
+                t2 = time.perf_counter()
+                window = imu.between(int(t_ns[k - 1]) - ctx_ns, int(t_ns[k]) + margin_ns)
+                imu_meas = imu_frontend.measure(window, t_ns[k - 1:k + 1])
+                pair = P.build_problem(vo_meas, imu_meas, sequence.gravity_world, T0, v0,
+                                       cfg.backend.use_covariances)
+                pp.fill(k - 1, pair)
+                t3 = time.perf_counter()
+                T, _ = isam.add_frame(k)
+                t4 = time.perf_counter()
+                parts["vo"][k], parts["imu"][k], parts["backend"][k] = t2 - t1, t3 - t2, t4 - t3
+            causal[k] = T
+            if on_frame is not None:
+                on_frame(OnlineFrame(k, int(t_ns[k]), T, T_vo, left, inputs, t4 - t0))
+            t5 = time.perf_counter()
+            parts["callback"][k] = t5 - t4
+            parts["frame"][k] = t5 - t0
+            prev_left, prev_right = left, right
+            ctx.progress("online", k + 1, N)
+    stream_s = time.perf_counter() - t_start
+    t = time.perf_counter()
+    estimate, info = isam.finish()
+    finish_s = time.perf_counter() - t
+    from islam_gtsam.backend.native import make_result
+
+    problem = pp.problem
+    solved = make_result(problem, isam.graph, isam.index, estimate, 2.0 * isam.graph.error(isam.initial), N,
+                         info.pop("converged"), t_start, "isam2", info)
+    if not solved.converged:
+        ctx.note(f"back-end (online iSAM2) did not converge ({solved.info.get('reason')})")
+    if not problem.vo_valid.all():
+        ctx.notes.append(f"VO: {int((~problem.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
+                         "(IMU-only edges in the graph)")
+    for stage in ("read", "vo", "imu", "backend"):
+        ctx.timings[stage] = P.StageTiming(float(parts[stage].sum()), N if stage in ("read", "backend") else N - 1)
+    ctx.timings["backend"] = P.StageTiming(float(parts["backend"].sum()) + finish_s, N)
+    duration_s = float((t_ns[-1] - t_ns[0]) * 1e-9)
+    lat = {name: _latency_summary(parts[name][1:]) for name in parts}  # frame 0 has no pair
+    online = {"frames": N, "stream_s": stream_s, "finish_s": finish_s, "duration_s": duration_s,
+              "fps": N / stream_s, "real_time_factor": duration_s / stream_s if stream_s > 0 else float("inf"),
+              "latency": lat, "isam2_update": _latency_summary(np.asarray(isam.update_s)[1:]),
+              "factor_build": _latency_summary(np.asarray(isam.build_s)[1:]),
+              "recoveries": len(isam.recoveries)}
+    write_json_atomic(ctx.out_dir / LATENCY_FILE,
+                      {**online, "per_frame_s": {name: parts[name].tolist() for name in parts}})
+    ctx.state.add_file("online_latency", ctx.out_dir / LATENCY_FILE)
+    write_tum(ctx.out_dir / CAUSAL_FILE, t_ns, causal)
+    ctx.state.add_file("trajectory_PVGO_causal", ctx.out_dir / CAUSAL_FILE)
+
+    est = P._Estimates({"VO": P.chain_motions(T0, problem.T_vo)}, problem.vo_valid.copy(), problem=problem)
+    est.trajectories["IMU"] = P.imu_dead_reckoning(problem, cfg)
+    est.trajectories["PVGO"] = solved.T_world_body
+    est.backend = {**P._backend_summary(solved), "online": online}
+    files = P._write_trajectories(ctx.out_dir, t_ns, est.trajectories, ctx.state, suffix="")
+    files["trajectory_PVGO_causal"] = str(ctx.out_dir / CAUSAL_FILE)
+    gt = P._frame_groundtruth(ctx, sequence)
+    ctx.state.stage("eval")
+    report = P._evaluate(ctx, gt, t_ns, est.trajectories, ctx.out_dir, "eval")
+    learning = {"iterations": 0, "status": "not run online"}
+    result = P._finish(ctx, sequence, models, est, learning, report, report, files)
+    result.backend = est.backend
+    return result
+
+
+def format_online(result) -> str:
+    """The per-frame latency lines the CLI prints after an online run."""
+    o = (result.backend or {}).get("online")
+    if not o:
+        return ""
+    f, u = o["latency"]["frame"], o["isam2_update"]
+    return (f"online: {o['frames']} frames in {o['stream_s']:.1f} s ({o['fps']:.1f} frames/s, real-time factor "
+            f"{o['real_time_factor']:.2f}); frame latency median {f['median_ms']:.1f} ms, p99 {f['p99_ms']:.1f} ms, "
+            f"max {f['max_ms']:.1f} ms; iSAM2 update median {u['median_ms']:.2f} ms, p99 {u['p99_ms']:.2f} ms, "
+            f"max {u['max_ms']:.1f} ms; final settle {o['finish_s']:.2f} s")

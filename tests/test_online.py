@@ -1,0 +1,50 @@
+"""`islam-gtsam run --online` (islam_gtsam/online.py): the streaming run on the real EuRoC excerpt."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from islam_gtsam.data.trajectory_io import read_tum
+from tests.test_cli_run import run_cli
+
+
+def test_online_run_writes_the_batch_outputs_and_latency(real_data, tmp_path, capsys):
+    out = tmp_path / "online"
+    frames = []
+    code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out), "--online",
+                               "--config", "smoke", "--max-frames", "8", "--iterations", "2"], capsys)
+    assert code == 0, stdout
+    assert "online: 8 frames" in stdout and "frame latency median" in stdout
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "complete" and run["mode"] == "online"
+    for name in ("vo.tum", "imu.tum", "pvgo.tum", "pvgo_causal.tum", "metrics.json", "report.md", "config.yaml"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["backend"]["solver"] == "isam2" and metrics["sequence"]["num_frames"] == 8
+    online = metrics["backend"]["online"]
+    assert online["frames"] == 8 and online["recoveries"] == 0
+    lat = json.loads((out / "online_latency.json").read_text())
+    assert len(lat["per_frame_s"]["frame"]) == 8
+    assert lat["latency"]["frame"]["median_ms"] > 0 and lat["isam2_update"]["max_ms"] >= lat["isam2_update"]["median_ms"]
+    assert any("imperative learning is not run" in n for n in metrics["notes"])
+    # the causal trajectory is each frame's pose right after its own update: the last one is the
+    # final estimate before settling, so both trajectories start at the same pose
+    t_c, T_c = read_tum(out / "pvgo_causal.tum")
+    t_f, T_f = read_tum(out / "pvgo.tum")
+    np.testing.assert_array_equal(t_c, t_f)
+    np.testing.assert_allclose(T_c[0], T_f[0], atol=1e-6)
+    del frames
+
+
+def test_online_frames_reach_the_callback(real_data, tmp_path):
+    from islam_gtsam.config import load_config
+    from islam_gtsam.online import run_online
+
+    seen = []
+    cfg = load_config("smoke", {"data.max_frames": 5})
+    result = run_online(real_data("euroc/V1_01_easy_micro"), cfg, tmp_path / "cb", on_frame=seen.append)
+    assert [f.k for f in seen] == list(range(5))
+    assert seen[0].inputs is None and seen[1].inputs is not None
+    np.testing.assert_allclose(seen[-1].T_world_body[:3, 3], result.trajectories["PVGO"][-1][:3, 3], atol=0.05)
