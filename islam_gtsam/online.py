@@ -59,6 +59,44 @@ class OnlineFrame:
     latency_s: float
 
 
+def imu_pair(frontend, imu, t_prev_ns: int, t_now_ns: int, context_ns: int):
+    """ImuMeasurements of one camera interval [t_prev, t_now]: the IMU front-end's denoiser over the
+    samples of [t_prev - context, t_now] (its context), then the preintegration of only the interval's
+    own samples (ImuFrontend.measure preintegrates every sample it is given, ~0.5 ms each here).
+
+    Same numbers as frontend.measure(that window, [t_prev, t_now]) (tests/test_online.py)."""
+    import torch
+
+    from islam_gtsam.frontend.imu import ImuMeasurements
+    from islam_gtsam.frontend.imu_denoiser import denoise_sequence
+    from islam_gtsam.frontend.preintegration import preintegrate
+
+    window = imu.between(t_prev_ns - context_ns, t_now_ns + 1)
+    t_cam = np.array([t_prev_ns, t_now_ns], dtype=np.int64)
+    gyro, acc = frontend.raw_tensors(window)
+    if frontend.denoiser is not None:
+        param = next(frontend.denoiser.parameters())
+        g, a, psd = denoise_sequence(frontend.denoiser, gyro.to(param), acc.to(param), frontend.window,
+                                     frontend.context, smooth=frontend.smooth_bias)
+        gyro, acc, psd = g.to(frontend.dtype), a.to(frontend.dtype), psd.to(frontend.dtype)
+        gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
+    else:
+        gyro_psd, acc_psd = frontend.gyro_psd, frontend.acc_psd
+    # the samples that reach into the interval: from the one held at t_prev (two before, for the
+    # integrator's neighbours) to one after t_now
+    i0 = max(int(np.searchsorted(window.t_ns, t_prev_ns, side="right")) - 3, 0)
+    i1 = min(int(np.searchsorted(window.t_ns, t_now_ns, side="left")) + 2, len(window))
+    sub = slice(i0, i1)
+    per_sample = lambda x: x[sub] if torch.is_tensor(x) and x.ndim == 2 else x  # noqa: E731
+    pre = preintegrate(window.t_ns[sub], gyro[sub], acc[sub], t_cam, None, None, per_sample(gyro_psd),
+                       per_sample(acc_psd), scheme=frontend.scheme, max_gap_s=frontend.max_gap_s)
+    from islam_gtsam.data.sequence import ImuSamples
+
+    samples = ImuSamples(window.t_ns[sub], window.gyro_rad_s[sub], window.accel_m_s2[sub])
+    valid = pre.valid & frontend._plausible(pre) & frontend._samples_ok(samples, t_cam)
+    return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid, pre.bias_jac)
+
+
 def _latency_summary(x: np.ndarray) -> dict:
     x = np.asarray(x, dtype=np.float64)
     if x.size == 0:
@@ -169,7 +207,6 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
     parts = {name: np.zeros(N) for name in ("read", "vo", "imu", "backend", "callback", "frame")}
     causal = np.empty((N, 4, 4))
     ctx_ns = int(IMU_CONTEXT_S * 1e9)
-    margin_ns = int(0.05 * 1e9)
     t_start = time.perf_counter()
     frames = P._vo_frames(sequence)
     prev_left = prev_right = None
@@ -194,8 +231,7 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
                                          out.num_pixels.numpy(), out.rms_px.double().numpy())
                 T_vo = T_vo[0]
                 t2 = time.perf_counter()
-                window = imu.between(int(t_ns[k - 1]) - ctx_ns, int(t_ns[k]) + margin_ns)
-                imu_meas = imu_frontend.measure(window, t_ns[k - 1:k + 1])
+                imu_meas = imu_pair(imu_frontend, imu, int(t_ns[k - 1]), int(t_ns[k]), ctx_ns)
                 pair = P.build_problem(vo_meas, imu_meas, sequence.gravity_world, T0, v0,
                                        cfg.backend.use_covariances)
                 pp.fill(k - 1, pair)

@@ -48,3 +48,29 @@ def test_online_frames_reach_the_callback(real_data, tmp_path):
     assert [f.k for f in seen] == list(range(5))
     assert seen[0].inputs is None and seen[1].inputs is not None
     np.testing.assert_allclose(seen[-1].T_world_body[:3, 3], result.trajectories["PVGO"][-1][:3, 3], atol=0.05)
+
+
+def test_imu_pair_equals_the_front_end_on_the_same_window(real_data):
+    """online.imu_pair preintegrates only the interval's samples: the same deltas, covariance and bias
+    Jacobians as ImuFrontend.measure over the whole context window."""
+    import torch
+
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.frontend.imu import build_imu_frontend
+    from islam_gtsam.online import imu_pair
+    from islam_gtsam.pipeline import _load_models
+
+    cfg = load_config("euroc", {"data.max_frames": 6})
+    seq = open_sequence(real_data("euroc/V1_01_easy_micro"), cfg.data)
+    models = _load_models(cfg, seq, [])
+    fe = build_imu_frontend(cfg, models.denoiser)
+    ctx = int(0.5e9)
+    with torch.no_grad():
+        for k in (1, 4):
+            t0, t1 = int(seq.t_ns[k - 1]), int(seq.t_ns[k])
+            a = imu_pair(fe, seq.imu, t0, t1, ctx)
+            b = fe.measure(seq.imu.between(t0 - ctx, t1 + 1), np.array([t0, t1]))
+            for name in ("dR", "dp", "dv", "cov", "bias_jac"):
+                np.testing.assert_allclose(getattr(a, name).numpy(), getattr(b, name).numpy(), rtol=1e-9, atol=1e-12)
+            assert bool(a.valid.all()) == bool(b.valid.all())
