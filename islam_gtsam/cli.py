@@ -255,6 +255,10 @@ def run_cmd(
     loops: bool = typer.Option(False, "--loops", help="Detect loop closures and add them to the graph (loop.enabled)."),
     online: bool = typer.Option(False, "--online", help="Stream the sequence: one iSAM2 update per frame, the pose "
                                 "after every frame, per-frame latency printed and written (islam_gtsam/online.py)."),
+    viewer: bool = typer.Option(False, "--viewer", help="With --online: show the run live in rerun (needs a display "
+                                "and the 'viewer' extra; without a display it only records, OUT/viewer.rrd)."),
+    save_rrd: Optional[Path] = typer.Option(None, "--save-rrd", help="With --online: write a rerun recording here "
+                                            "(open it later with `rerun FILE`)."),
     config: Optional[str] = ConfigOption,
     set_: Optional[List[str]] = SetOption,
     threads: int = ThreadsOption,
@@ -273,12 +277,15 @@ def run_cmd(
         flags["loop.enabled"] = True
     overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None}}
     cfg = load_config(config or default_preset(sequence), overrides)
+    if (viewer or save_rrd is not None) and not online:
+        raise IslamError("--viewer and --save-rrd show the streaming run: add --online")
     bars = _StageBars()
     try:
         if online:
             from islam_gtsam.online import format_online, run_online
 
-            result = run_online(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars)
+            result = run_online(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars,
+                                rrd_path=save_rrd, spawn_viewer=viewer)
         else:
             result = run_sequence(sequence, cfg, out or Path("runs") / sequence.resolve().name, progress=bars)
     finally:

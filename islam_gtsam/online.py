@@ -142,9 +142,14 @@ class _PairProblem:
 
 
 def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, progress=None,
-               on_frame: Callable[[OnlineFrame], None] | None = None):
+               on_frame: Callable[[OnlineFrame], None] | None = None, rrd_path: str | Path | None = None,
+               spawn_viewer: bool = False):
     """Stream a sequence through the front-end and iSAM2, one update per frame (module doc).
 
+    on_frame: called with each OnlineFrame right after its update. rrd_path / spawn_viewer: record the
+    run with the rerun viewer (islam_gtsam/viewer.py) into that file / also show it live where a
+    display is (spawn_viewer without rrd_path records into the run folder, viewer.rrd); its cost is
+    the 'callback' part of the per-frame latency.
     Returns the pipeline's RunResult (backend summary with the online latencies)."""
     import torch
 
@@ -176,7 +181,29 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
             ctx.note("online: imperative learning is not run (batch mode only); learning.iterations ignored")
         if cfg.loop.enabled:
             ctx.note("online: loop closure is not run online yet; loop.enabled ignored")
-        result = _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_frontend, VOMeasurements)
+        viewer = None
+        if rrd_path is not None or spawn_viewer:
+            from islam_gtsam.viewer import RerunViewer
+
+            gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
+            rrd = Path(rrd_path) if rrd_path is not None else out_dir / "viewer.rrd"
+            viewer = RerunViewer(rrd, spawn=spawn_viewer, groundtruth=None if gt is None else gt.T_world_body,
+                                 T_body_cam0=sequence.T_body_cam0)
+            viewer.set_vo_origin(T0)
+            user = on_frame
+
+            def on_frame(frame, _user=user, _viewer=viewer):  # noqa: ANN001
+                _viewer.on_frame(frame)
+                if _user is not None:
+                    _user(frame)
+        try:
+            result = _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_frontend,
+                             VOMeasurements)
+        finally:
+            if viewer is not None:
+                viewer.close()
+        if viewer is not None:
+            state.add_file("viewer_recording", Path(viewer.rrd_path))
     except KeyboardInterrupt:
         state.finish("interrupted")
         raise

@@ -74,3 +74,23 @@ def test_imu_pair_equals_the_front_end_on_the_same_window(real_data):
             for name in ("dR", "dp", "dv", "cov", "bias_jac"):
                 np.testing.assert_allclose(getattr(a, name).numpy(), getattr(b, name).numpy(), rtol=1e-9, atol=1e-12)
             assert bool(a.valid.all()) == bool(b.valid.all())
+
+
+def test_online_run_records_a_rerun_file(real_data, tmp_path, capsys):
+    import pytest
+
+    pytest.importorskip("rerun")
+    out, rrd = tmp_path / "v", tmp_path / "rec" / "run.rrd"
+    code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out), "--online",
+                               "--save-rrd", str(rrd), "--config", "smoke", "--max-frames", "5"], capsys)
+    assert code == 0, stdout
+    assert rrd.is_file() and rrd.stat().st_size > 10_000
+    assert json.loads((out / "run.json").read_text())["files"]["viewer_recording"] == str(rrd)
+    lat = json.loads((out / "online_latency.json").read_text())
+    assert lat["latency"]["callback"]["max_ms"] > 0  # the viewer's cost per frame is measured
+
+
+def test_viewer_without_online_is_a_one_line_error(real_data, tmp_path, capsys):
+    code, _, err = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(tmp_path / "x"),
+                            "--save-rrd", str(tmp_path / "r.rrd"), "--config", "smoke"], capsys)
+    assert code == 1 and "add --online" in err
