@@ -313,10 +313,10 @@ class NativeIsam2:
     """Online PVGO: `add_frame(k)` after frame k's measurements are in `problem` (pair k-1 and loop
     edges closing at k); the current estimate of frame k is available right after.
 
-    The problem's arrays may be sized for the whole sequence or grown by the caller; only pair k-1
-    (and the loop edges passed) are read at frame k. A failed update (a system GTSAM cannot
-    factorize) is recovered: GTSAM's batch LM re-solves the frames so far and a fresh iSAM2 (QR
-    factorization) is seeded from that solution.
+    The problem's arrays may be sized for the whole sequence or filled by the caller as frames come;
+    only pair k-1 (and the loop edges passed) are read at frame k. A failed update (a system GTSAM's
+    Cholesky cannot factorize) is recovered: a fresh iSAM2 is seeded with every factor so far at the
+    current estimate (QR factorization from the second failure on).
     """
 
     def __init__(self, problem: PVGOProblem, cfg: BackendConfig):
@@ -393,9 +393,9 @@ class NativeIsam2:
         from islam_gtsam.backend.solvers import exception_summary
 
         what = exception_summary(exc)
-        if self.qr:  # already on QR after a batch re-solve: the graph itself is singular
-            raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a batch "
-                             f"re-solve ({what}); a variable is unconstrained: check priors, zero weights and "
+        if self.qr:  # already on QR after a restart: the graph itself is singular
+            raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a restart "
+                             f"({what}); a variable is unconstrained: check priors, zero weights and "
                              "vo_valid flags") from None
         try:
             start = self.isam.calculateEstimate()
@@ -411,11 +411,14 @@ class NativeIsam2:
                 values.insert(key, src.atPoint3(key))
             else:
                 values.insert(key, src.atConstantBias(key))
-        solution, st = gtsam_lm(self.graph, values, self.cfg)
+        # The estimate so far is iSAM2's own (good up to the failed update): a fresh iSAM2 relinearizes
+        # everything there and eliminates once (a batch LM first, as the custom path does, cost seconds
+        # at thousands of frames for no better start).
+        solution = values
         self.qr = self.qr or bool(self.recoveries)
-        log.warning("iSAM2 update at frame %d failed (%s); re-solved frames 0-%d in batch (LM, %d iterations) and "
-                    "restarted iSAM2%s", k, what, k, st["iterations"], " with QR" if self.qr else "")
-        self.recoveries.append({"frame": k, "error": what, "lm_iterations": st["iterations"], "qr": self.qr})
+        log.warning("iSAM2 update at frame %d failed (%s); restarted iSAM2 from its estimate of frames 0-%d%s",
+                    k, what, k, " with QR factorization" if self.qr else "")
+        self.recoveries.append({"frame": k, "error": what, "qr": self.qr})
         # the newest frame's variables last (at the root), as incremental updates leave them: with a
         # plain COLAMD of the whole graph the next frames would re-eliminate a deep path every update
         last = gtsam.KeyGroupMap()
@@ -428,8 +431,8 @@ class NativeIsam2:
                 break
             except RuntimeError as exc2:
                 if self.qr:
-                    raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a batch "
-                                     f"re-solve ({exception_summary(exc2)}); a variable is unconstrained: check "
+                    raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a "
+                                     f"restart ({exception_summary(exc2)}); a variable is unconstrained: check "
                                      "priors, zero weights and vo_valid flags") from None
                 self.qr = True
         self._T = self.isam.calculateEstimatePose3(X(k)).matrix()
