@@ -120,7 +120,7 @@ class _PairProblem:
             dv_imu=np.zeros((K, 3)), gravity_world=np.asarray(gravity, dtype=np.float64),
             T_world_body0=np.asarray(T0, dtype=np.float64), v_world0=None if v0 is None else np.asarray(v0, float),
             R_world_body_dr=R_dr, cov_imu=np.tile(np.eye(9), (K, 1, 1)) if cfg.backend.use_covariances else None,
-            vo_valid=np.ones(K, dtype=bool),
+            vo_valid=np.ones(K, dtype=bool), imu_valid=np.ones(K, dtype=bool),
             bias_jac=np.zeros((K, 9, 6)) if cfg.backend.imu_bias == "estimate" else None)
 
     def fill(self, k: int, pair) -> None:
@@ -129,6 +129,7 @@ class _PairProblem:
         p.dt_s[k] = pair.dt_s[0]
         p.T_vo[k], p.vo_valid[k] = pair.T_vo[0], pair.vo_valid[0]
         p.dR_imu[k], p.dp_imu[k], p.dv_imu[k] = pair.dR_imu[0], pair.dp_imu[0], pair.dv_imu[0]
+        p.imu_valid[k] = True if pair.imu_valid is None else bool(pair.imu_valid[0])
         p.R_world_body_dr[k + 1] = p.R_world_body_dr[k] @ pair.dR_imu[0]  # as to_problem chains it
         if p.cov_imu is not None:
             if pair.cov_imu is None:
@@ -154,6 +155,7 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
     import torch
 
     from islam_gtsam import pipeline as P
+    from islam_gtsam import run_state as RS
     from islam_gtsam.backend.native import NativeIsam2, native_unsupported
     from islam_gtsam.config import write_config
     from islam_gtsam.frontend.imu import build_imu_frontend
@@ -167,8 +169,8 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
     if why is not None:
         raise IslamError(f"run --online runs the native iSAM2, which is not available: {why}")
     progress = progress or P._no_progress
-    P._prepare_out_dir(out_dir)
-    state = P._RunState(out_dir, sequence_path, cfg)
+    RS.prepare_out_dir(out_dir)
+    state = RS.RunState(out_dir, sequence_path, cfg)
     state.info["mode"] = "online"
     ctx = P._Ctx(cfg, out_dir, state, progress)
     try:
@@ -217,15 +219,18 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
 def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_frontend, VOMeasurements):
     import torch
 
+    from islam_gtsam import run_state as RS
     from islam_gtsam.data.trajectory_io import write_tum
+    from islam_gtsam.frontend.imu import imu_window
+    from islam_gtsam.frontend.vo import build_vo
 
     cfg, N = ctx.cfg, len(sequence)
     t_ns = np.asarray(sequence.t_ns, dtype=np.int64)
     dt_all = np.diff(t_ns).astype(np.float64) * 1e-9
     ctx.state.stage("online")
-    vo = P._build_vo(cfg, sequence, models.posenet)
+    vo = build_vo(cfg, sequence, models.posenet)
     vo.posenet.eval()
-    imu = P._imu_window(sequence)
+    imu = imu_window(sequence)
     if len(imu) < 2 or imu.t_ns[0] > t_ns[0] or imu.t_ns[-1] < t_ns[-1]:
         raise IslamError(f"{sequence.root}: the IMU log does not cover the selected frames; check the IMU file")
     imu_frontend = build_imu_frontend(cfg, models.denoiser)
@@ -235,7 +240,7 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
     causal = np.empty((N, 4, 4))
     ctx_ns = int(IMU_CONTEXT_S * 1e9)
     t_start = time.perf_counter()
-    frames = P._vo_frames(sequence)
+    frames = ((left, right) for _, left, right in sequence.frames(prefetch=2, last_right=False))
     prev_left = prev_right = None
     ctx.progress("online", 0, N)
     with torch.inference_mode():
@@ -289,8 +294,8 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
         ctx.notes.append(f"VO: {int((~problem.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
                          "(IMU-only edges in the graph)")
     for stage in ("read", "vo", "imu", "backend"):
-        ctx.timings[stage] = P.StageTiming(float(parts[stage].sum()), N if stage in ("read", "backend") else N - 1)
-    ctx.timings["backend"] = P.StageTiming(float(parts["backend"].sum()) + finish_s, N)
+        ctx.timings[stage] = RS.StageTiming(float(parts[stage].sum()), N if stage in ("read", "backend") else N - 1)
+    ctx.timings["backend"] = RS.StageTiming(float(parts["backend"].sum()) + finish_s, N)
     duration_s = float((t_ns[-1] - t_ns[0]) * 1e-9)
     lat = {name: _latency_summary(parts[name][1:]) for name in parts}  # frame 0 has no pair
     online = {"frames": N, "stream_s": stream_s, "finish_s": finish_s, "duration_s": duration_s,
@@ -307,8 +312,8 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
     est = P._Estimates({"VO": P.chain_motions(T0, problem.T_vo)}, problem.vo_valid.copy(), problem=problem)
     est.trajectories["IMU"] = P.imu_dead_reckoning(problem, cfg)
     est.trajectories["PVGO"] = solved.T_world_body
-    est.backend = {**P._backend_summary(solved), "online": online}
-    files = P._write_trajectories(ctx.out_dir, t_ns, est.trajectories, ctx.state, suffix="")
+    est.backend = {**solved.summary(), "online": online}
+    files = RS.write_trajectories(ctx.out_dir, t_ns, est.trajectories, ctx.state, suffix="")
     files["trajectory_PVGO_causal"] = str(ctx.out_dir / CAUSAL_FILE)
     gt = P._frame_groundtruth(ctx, sequence)
     ctx.state.stage("eval")

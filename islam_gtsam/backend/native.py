@@ -85,8 +85,7 @@ class NativeModels:
     def __init__(self, problem: PVGOProblem, cfg: BackendConfig, has_bias: bool):
         self.base = G.NoiseModels(problem, cfg, G.imu_constants(problem))
         self.problem, self.cfg, self.has_bias = problem, cfg, has_bias
-        self._iso: gtsam.noiseModel.Base | None = None
-        self._iso_done = False
+        self._iso: dict[bool, gtsam.noiseModel.Base | None] = {}
         self.unused_bias = gtsam.noiseModel.Isotropic.Sigma(6, UNUSED_BIAS_SIGMA)
         self._unused_bias_in: set[int] = set()
 
@@ -110,12 +109,15 @@ class NativeModels:
         Weights: the blocks of graph.NoiseModels (isotropic: one shared Diagonal model). Covariances:
         the world-frame C_txv / C_dv models act on R_j^T-rotated residuals here, so their square-root
         information is multiplied by R_dr_k+1 (factors/native.py)."""
-        if self.base.cov_imu is None:
-            if not self._iso_done:
-                self._iso = nf.block_model(self._sqrt_info("imu_rot", k), self._sqrt_info("tv", k),
-                                           self._sqrt_info("dv", k))
-                self._iso_done = True
-            return self._iso
+        valid = self.problem.imu_valid
+        flagged = valid is not None and not bool(valid[k])
+        if self.base._flagged[k] != flagged:  # an online problem is filled after NoiseModels was built
+            self.base._flagged[k] = flagged
+        if self.base.cov_imu is None:  # one shared model per flag state (a flagged interval: sigma 1e3)
+            if flagged not in self._iso:
+                self._iso[flagged] = nf.block_model(self._sqrt_info("imu_rot", k), self._sqrt_info("tv", k),
+                                                    self._sqrt_info("dv", k))
+            return self._iso[flagged]
         R = self.base.consts.R_world_body_dr[k + 1]
         Wp, Wv = self._sqrt_info("tv", k), self._sqrt_info("dv", k)
         return nf.block_model(self._sqrt_info("imu_rot", k), None if Wp is None else Wp @ R,

@@ -222,3 +222,16 @@ def test_online_estimate_is_available_after_every_frame():
         np.testing.assert_allclose(T, T_true[k], atol=1e-6)
     with pytest.raises(IslamError, match="in order"):
         run.add_frame(problem.num_frames + 3)
+
+
+def test_a_flagged_imu_interval_weighs_the_same_in_both_formulations():
+    """problem.imu_valid False: sigma INVALID_IMU_SIGMA on that pair's IMU terms, native as custom."""
+    problem, _, _ = make_problem(20, noise=0.05, seed=6)
+    valid = np.ones(problem.num_frames - 1, dtype=bool)
+    valid[[3, 11]] = False
+    problem = dataclasses.replace(problem, imu_valid=valid)
+    cfg = BackendConfig(imu_bias="none", init="vo")
+    g1, v1, _ = build_graph(problem, cfg)
+    g2, v2, _ = native.build_native_graph(problem, cfg)
+    moved = _moved(v1, np.random.default_rng(7))
+    assert g2.error(_with_biases(moved, v2)) == pytest.approx(g1.error(moved), rel=1e-10)
