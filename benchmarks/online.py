@@ -49,7 +49,8 @@ def _stats_ms(x) -> tuple[float, float, float, float]:
 
 def anchor_config(base):
     """Built-in factors only: imu_frame dead_reckoning, w_tv 0, custom formulation (all BetweenFactors)."""
-    return dataclasses.replace(base, imu_frame="dead_reckoning", w_tv=0.0, formulation="custom", imu_bias="none")
+    return dataclasses.replace(base, imu_frame="dead_reckoning", w_tv=0.0, formulation="custom", imu_bias="none",
+                               isam2_factorization="cholesky")  # GTSAM's default; it never fails on this graph
 
 
 def run_anchor_isam2(problem, cfg) -> dict:
@@ -176,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="run the custom-formulation iSAM2 up to this N (0: never)")
     parser.add_argument("--lm-repeats", type=int, default=2)
     parser.add_argument("--no-lm", action="store_true")
+    parser.add_argument("--cholesky", action="store_true", help="also ours with Cholesky factorization (restarts)")
     args = parser.parse_args(argv)
 
     from islam_gtsam.backend import native
@@ -194,9 +196,13 @@ def main(argv: list[str] | None = None) -> int:
         synth = make_synthetic_problem("kitti", n, num_loops=args.loops, seed=0) if n != max(sizes) else full
         problem = synth.problem
         nat = dataclasses.replace(base, formulation="native")
-        lm_native = native.solve_lm_native(problem, dataclasses.replace(nat, relative_tolerance=1e-12))
-        runs = {"ours, native": lambda p=problem: run_native_isam2(p, nat),
-                "native anchor (built-ins only)": lambda p=problem: run_anchor_isam2(p, anchor_config(base))}
+        lm_native = native.solve_lm_native(problem, dataclasses.replace(nat, relative_tolerance=1e-10,
+                                                                        max_iterations=100))
+        chol = dataclasses.replace(nat, isam2_factorization="cholesky")
+        runs = {"ours, native (QR, default)": lambda p=problem: run_native_isam2(p, nat),
+                "native anchor (built-ins only, Cholesky)": lambda p=problem: run_anchor_isam2(p, anchor_config(base))}
+        if args.cholesky:
+            runs["ours, native, Cholesky"] = lambda p=problem: run_native_isam2(p, chol)
         if n <= args.custom_isam2_max:
             runs["ours, custom (first back-end)"] = lambda p=problem: run_custom_isam2(p, base)
         order = list(runs)
@@ -211,7 +217,9 @@ def main(argv: list[str] | None = None) -> int:
             rel = ""
             if name.startswith("ours"):
                 rel = f"{(r['cost'] - lm_native.cost) / lm_native.cost:+.1e}"
-                if "isam2_cost" in r:
+                if r.get("recoveries"):
+                rel += f"; {r['recoveries']} restart(s)"
+            if "isam2_cost" in r:
                     rel += f" (before finish {(r['isam2_cost'] - lm_native.cost) / lm_native.cost:+.1e}" + \
                            (", batch-LM finish" if r.get("final_batch") else "") + ")"
             print(f"| {n} | {len(problem.loops)} | {name} | {um:.3f} | {up:.2f} | {ux:.1f} | {fm:.3f} | {fp:.2f} | "

@@ -152,6 +152,11 @@ class BackendConfig:
     isam2_relinearize_threshold: float = _f(
         0.01, "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).")
     isam2_relinearize_skip: int = _f(10, "solver 'isam2': check for relinearization every this many updates (GTSAM default).")
+    isam2_factorization: Literal["qr", "cholesky"] = _f(
+        "qr", "solver 'isam2' (native formulation): how iSAM2 factorizes its cliques. GTSAM's Cholesky declares a "
+              "clique indeterminate when its last two pivots differ by more than 2^18, which a long PVGO's weak drift "
+              "direction triggers (KITTI 00 synthetic: at frames 549-557), costing a restart; QR has no such test "
+              "(docs/online.md).")
     isam2_final_updates: int = _f(
         10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
     isam2_tolerance: float = _f(

@@ -289,10 +289,11 @@ def solve_lm_native(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
 
 # ---------------------------------------------------------------- iSAM2
 def isam2_params(cfg: BackendConfig, qr: bool = False) -> gtsam.ISAM2Params:
+    """iSAM2's parameters from the config; QR when `qr` or backend.isam2_factorization is 'qr'."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(cfg.isam2_relinearize_threshold)
     params.relinearizeSkip = cfg.isam2_relinearize_skip
-    if qr:
+    if qr or getattr(cfg, "isam2_factorization", "qr") == "qr":
         params.setFactorization("QR")
     return params
 
@@ -331,7 +332,7 @@ class NativeIsam2:
         self.graph = gtsam.NonlinearFactorGraph()
         self.index = NativeIndex(has_bias=self.has_bias)
         self.initial = gtsam.Values()  # every variable's first prediction (cost_initial)
-        self.qr = False
+        self.qr = getattr(cfg, "isam2_factorization", "qr") == "qr"
         self.recoveries: list[dict] = []
         self.isam = gtsam.ISAM2(isam2_params(cfg))
         self.num_frames = 0
