@@ -218,8 +218,8 @@ def main(argv: list[str] | None = None) -> int:
             if name.startswith("ours"):
                 rel = f"{(r['cost'] - lm_native.cost) / lm_native.cost:+.1e}"
                 if r.get("recoveries"):
-                rel += f"; {r['recoveries']} restart(s)"
-            if "isam2_cost" in r:
+                    rel += f"; {r['recoveries']} restart(s)"
+                if "isam2_cost" in r:
                     rel += f" (before finish {(r['isam2_cost'] - lm_native.cost) / lm_native.cost:+.1e}" + \
                            (", batch-LM finish" if r.get("final_batch") else "") + ")"
             print(f"| {n} | {len(problem.loops)} | {name} | {um:.3f} | {up:.2f} | {ux:.1f} | {fm:.3f} | {fp:.2f} | "
