@@ -71,9 +71,9 @@ def run_anchor_isam2(problem, cfg) -> dict:
     full = gtsam.NonlinearFactorGraph()
     isam = gtsam.ISAM2(isam2_params(cfg))
     T, v = np.asarray(problem.T_world_body0, float), G.initial_velocity0(problem)
-    upd, frame = [], []
+    upd, frame, upd_cpu, frame_cpu = [], [], [], []
     for k in range(problem.num_frames):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         new = gtsam.NonlinearFactorGraph()
         if k == 0:
             G.add_priors(new, index, models, 0, T, problem.v_world0)
@@ -86,19 +86,22 @@ def run_anchor_isam2(problem, cfg) -> dict:
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
         values.insert(V(k), np.asarray(v, float).copy())
         full.push_back(new)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         isam.update(new, values)
         T = isam.calculateEstimatePose3(X(k)).matrix()
         v = np.asarray(isam.calculateEstimatePoint3(V(k)), float)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         upd.append(t2 - t1)
         frame.append(t2 - t0)
+        upd_cpu.append(c2 - c1)
+        frame_cpu.append(c2 - c0)
     if "tv" in index.kinds:
         raise RuntimeError("the anchor graph has custom factors")
     t = time.perf_counter()
     est = isam.calculateBestEstimate()
     cost = 2.0 * full.error(est)
-    return {"update": upd, "frame": frame, "finish_s": time.perf_counter() - t, "cost": cost}
+    return {"update": upd, "frame": frame, "update_cpu": upd_cpu, "frame_cpu": frame_cpu,
+            "finish_s": time.perf_counter() - t, "cost": cost}
 
 
 def run_native_isam2(problem, cfg) -> dict:
@@ -114,7 +117,9 @@ def run_native_isam2(problem, cfg) -> dict:
     est, info = run.finish()
     finish_s = time.perf_counter() - t
     upd = np.asarray(run.update_s)
-    return {"update": upd, "frame": upd + np.asarray(run.build_s), "finish_s": finish_s,
+    cpu = np.asarray(run.update_cpu_s)
+    return {"update": upd, "frame": upd + np.asarray(run.build_s), "update_cpu": cpu,
+            "frame_cpu": cpu + np.asarray(run.build_cpu_s), "finish_s": finish_s,
             "cost": 2.0 * run.graph.error(est), "isam2_cost": info["isam2_cost"],
             "final_batch": info["final_batch_lm"] is not None, "recoveries": len(info["recoveries"]),
             "gn": info["gauss_newton_relative_decrease"]}
@@ -128,7 +133,9 @@ def run_custom_isam2(problem, cfg) -> dict:
     wall = time.perf_counter() - t
     upd = np.asarray(res.info["update_latency_s"])
     fb = res.info.get("final_batch_lm")
-    return {"update": upd, "frame": upd, "finish_s": wall - upd.sum(), "cost": res.cost,
+    nan = np.full(upd.shape, np.nan)  # solve_isam2 times updates by wall clock only
+    return {"update": upd, "frame": upd, "update_cpu": nan, "frame_cpu": nan, "finish_s": wall - upd.sum(),
+            "cost": res.cost,
             "isam2_cost": fb["isam2_cost"] if fb else res.cost, "final_batch": fb is not None}
 
 
@@ -189,9 +196,11 @@ def main(argv: list[str] | None = None) -> int:
     full = make_synthetic_problem("kitti", max(sizes), num_loops=args.loops, seed=0)
     print(f"KITTI 00 synthetic PVGO, {args.loops} loop edges asked, kitti preset weights; iSAM2 relinearize "
           f"threshold {base.isam2_relinearize_threshold}, skip {base.isam2_relinearize_skip}; 2 shared cores\n")
+    print("Wall-clock columns, then the same as this thread's CPU time (cpu), which the load inflates far less.\n")
     print("| N | loops | solver | update median ms | p99 ms | max ms | frame median ms | frame p99 ms | "
-          "frame max ms | total s | finish s | total / N ms | final cost L | vs batch LM (rel) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "frame max ms | total s | finish s | total / N ms | cpu: update median / p99 / max ms | cpu: total s | "
+          "final cost L | vs batch LM (rel) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in sizes:
         synth = make_synthetic_problem("kitti", n, num_loops=args.loops, seed=0) if n != max(sizes) else full
         problem = synth.problem
@@ -222,9 +231,11 @@ def main(argv: list[str] | None = None) -> int:
                 if "isam2_cost" in r:
                     rel += f" (before finish {(r['isam2_cost'] - lm_native.cost) / lm_native.cost:+.1e}" + \
                            (", batch-LM finish" if r.get("final_batch") else "") + ")"
+            cm, cp, cx, _ = _stats_ms(r["update_cpu"])
+            ct = float(np.sum(r["frame_cpu"]))
             print(f"| {n} | {len(problem.loops)} | {name} | {um:.3f} | {up:.2f} | {ux:.1f} | {fm:.3f} | {fp:.2f} | "
-                  f"{fx:.1f} | {ft / 1e3:.2f} | {r['finish_s']:.2f} | {ft / n:.3f} | {r['cost']:.10g} | {rel} |",
-                  flush=True)
+                  f"{fx:.1f} | {ft / 1e3:.2f} | {r['finish_s']:.2f} | {ft / n:.3f} | {cm:.3f} / {cp:.2f} / {cx:.1f} | "
+                  f"{ct:.2f} | {r['cost']:.10g} | {rel} |", flush=True)
     if not args.no_lm:
         n = max(sizes)
         print(f"\nBatch LM, N = {n}, {len(full.problem.loops)} loops (best of {args.lm_repeats}):\n")

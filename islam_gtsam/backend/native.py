@@ -336,8 +336,10 @@ class NativeIsam2:
         self.recoveries: list[dict] = []
         self.isam = gtsam.ISAM2(isam2_params(cfg))
         self.num_frames = 0
-        self.update_s: list[float] = []
-        self.build_s: list[float] = []
+        self.update_s: list[float] = []  # wall time of ISAM2.update + the current estimate, per frame
+        self.build_s: list[float] = []  # wall time of building the frame's factors and values
+        self.update_cpu_s: list[float] = []  # the same as this thread's CPU time (robust to a loaded machine)
+        self.build_cpu_s: list[float] = []
         self._T = np.asarray(problem.T_world_body0, dtype=np.float64)
         self._v = G.initial_velocity0(problem)
         self._b = np.zeros(6)
@@ -347,7 +349,7 @@ class NativeIsam2:
         returns its estimate (T_world_body [4, 4], v_world [3])."""
         if k != self.num_frames:
             raise IslamError(f"frames must be added in order: expected {self.num_frames}, got {k}")
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         problem, models = self.problem, self.models
         new = gtsam.NonlinearFactorGraph()
         first = len(self.index)
@@ -377,7 +379,7 @@ class NativeIsam2:
         values.insert(V(k), np.asarray(v_pred, dtype=np.float64).copy())
         self.initial.insert(values)
         self.graph.push_back(new)
-        t_built = time.perf_counter()
+        t_built, c_built = time.perf_counter(), time.thread_time()
         try:
             self.isam.update(new, values)
             self._T = self.isam.calculateEstimatePose3(X(k)).matrix()
@@ -387,9 +389,11 @@ class NativeIsam2:
         except RuntimeError as exc:
             self._recover(k, exc)
         self.num_frames = k + 1
-        done = time.perf_counter()
+        done, c_done = time.perf_counter(), time.thread_time()
         self.build_s.append(t_built - t)
         self.update_s.append(done - t_built)
+        self.build_cpu_s.append(c_built - c)
+        self.update_cpu_s.append(c_done - c_built)
         return self._T, self._v
 
     def _recover(self, k: int, exc: RuntimeError) -> None:
