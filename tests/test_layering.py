@@ -21,7 +21,7 @@ RANK = {
     "geometry": 3, "data": 4,
     "sim": 6, "frontend": 6, "backend": 6, "evaluation": 6,
     "learning": 7, "loop": 7, "pretraining": 8, "testing": 8,
-    "run_state": 8, "pipeline": 9, "demo": 10, "cli": 11,
+    "run_state": 8, "viewer": 8, "pipeline": 9, "demo": 10, "online": 10, "cli": 11,
 }
 THIRD_PARTY = ("torch", "gtsam", "pypose")
 
