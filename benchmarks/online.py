@@ -47,10 +47,12 @@ def _stats_ms(x) -> tuple[float, float, float, float]:
     return float(np.median(x)), float(np.percentile(x, 99)), float(x.max()), float(x.sum())
 
 
-def anchor_config(base):
-    """Built-in factors only: imu_frame dead_reckoning, w_tv 0, custom formulation (all BetweenFactors)."""
+def anchor_config(base, factorization: str = "cholesky"):
+    """Built-in factors only: imu_frame dead_reckoning, w_tv 0, custom formulation (all BetweenFactors).
+    GTSAM's default Cholesky; at 4541 frames it failed (indeterminate clique at frame 2668), so
+    --anchor-qr runs it on QR like ours."""
     return dataclasses.replace(base, imu_frame="dead_reckoning", w_tv=0.0, formulation="custom", imu_bias="none",
-                               isam2_factorization="cholesky")  # GTSAM's default; it never fails on this graph
+                               isam2_factorization=factorization)
 
 
 def run_anchor_isam2(problem, cfg) -> dict:
@@ -185,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lm-repeats", type=int, default=2)
     parser.add_argument("--no-lm", action="store_true")
     parser.add_argument("--cholesky", action="store_true", help="also ours with Cholesky factorization (restarts)")
+    parser.add_argument("--anchor-qr", action="store_true", help="the anchor's iSAM2 on QR (default: Cholesky)")
     args = parser.parse_args(argv)
 
     from islam_gtsam.backend import native
@@ -208,8 +211,10 @@ def main(argv: list[str] | None = None) -> int:
         lm_native = native.solve_lm_native(problem, dataclasses.replace(nat, relative_tolerance=1e-10,
                                                                         max_iterations=100))
         chol = dataclasses.replace(nat, isam2_factorization="cholesky")
+        anchor_fact = "QR" if args.anchor_qr else "Cholesky"
         runs = {"ours, native (QR, default)": lambda p=problem: run_native_isam2(p, nat),
-                "native anchor (built-ins only, Cholesky)": lambda p=problem: run_anchor_isam2(p, anchor_config(base))}
+                f"native anchor (built-ins only, {anchor_fact})": lambda p=problem: run_anchor_isam2(
+                    p, anchor_config(base, "qr" if args.anchor_qr else "cholesky"))}
         if args.cholesky:
             runs["ours, native, Cholesky"] = lambda p=problem: run_native_isam2(p, chol)
         if n <= args.custom_isam2_max:
