@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/online.py [--sizes 1000,2000,4541] [--loops 50] [--repeats 1]
         [--custom-isam2-max 1000] [--lm-repeats 2]
 
-Problem: the KITTI-00-length synthetic PVGO of the issue (islam_gtsam.backend.synthetic: the real
+Problem: the KITTI-00-length synthetic PVGO of the issue (islam_gtsam.testing.problems: the real
 KITTI 00 ground truth with noisy VO / IMU, `kitti` preset weights, init 'vo', 50 loop edges), the
 first N frames.
 
