@@ -160,11 +160,21 @@ def imu_window(sequence, margin_s: float = IMU_MARGIN_S) -> ImuSamples:
     """The IMU samples around the selected frames (a subset keeps the whole log otherwise); an
     IslamError when they do not cover every frame."""
     margin_ns = int(margin_s * 1e9)
-    imu = sequence.imu.between(int(sequence.t_ns[0]) - margin_ns, int(sequence.t_ns[-1]) + margin_ns)
-    if len(imu) < 2 or imu.t_ns[0] > sequence.t_ns[0] or imu.t_ns[-1] < sequence.t_ns[-1]:
-        raise IslamError(f"{sequence.root}: the IMU log does not cover the selected frames "
-                         f"({sequence.t_ns[0]}..{sequence.t_ns[-1]} ns); check the IMU file or data.start_frame")
-    return imu
+    log_ = sequence.imu
+    t_first, t_last = int(sequence.t_ns[0]), int(sequence.t_ns[-1])
+    if len(log_) < 2 or log_.t_ns[0] > t_first or log_.t_ns[-1] < t_last:
+        source = sequence.metadata.get("imu_source", sequence.root)
+        span = f"{log_.t_ns[0] * 1e-9:.3f}..{log_.t_ns[-1] * 1e-9:.3f} s" if len(log_) else "no samples"
+        raise IslamError(f"{source}: the IMU log spans {span}, the selected frames {t_first * 1e-9:.3f}.."
+                         f"{t_last * 1e-9:.3f} s; select frames inside the log (data.start_frame, --start-s, "
+                         "--max-frames)")
+    # widened to the samples around the ends: across an (allowed) gap at either end the window
+    # still brackets the first and the last frame
+    i0 = int(np.searchsorted(log_.t_ns, t_first - margin_ns, side="left"))
+    i0 = min(i0, max(0, int(np.searchsorted(log_.t_ns, t_first, side="right")) - 1))
+    i1 = int(np.searchsorted(log_.t_ns, t_last + margin_ns, side="left"))
+    i1 = max(i1, min(len(log_), int(np.searchsorted(log_.t_ns, t_last, side="left")) + 1))
+    return log_.between(int(log_.t_ns[i0]), int(log_.t_ns[i1 - 1]) + 1)
 
 
 def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:
@@ -217,7 +227,9 @@ class ImuFrontend:
             param = next(self.denoiser.parameters())
             g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
                                          smooth=self.smooth_bias, evidence=evidence)
-            gyro, acc, psd = g.to(self.dtype), a.to(self.dtype), psd.to(self.dtype)
+            # back to the raw samples' device (the CPU) whatever device the network runs on
+            home = gyro.device
+            gyro, acc, psd = (x.to(device=home, dtype=self.dtype) for x in (g, a, psd))
             gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:
             gyro_psd, acc_psd = self.gyro_psd, self.acc_psd

@@ -44,6 +44,7 @@ from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.measurements import Measurements, backward_measurements
 from islam_gtsam.geometry.lie import compose_chain
 from islam_gtsam.io_utils import write_text_atomic
+from islam_gtsam.learning import distributed
 from islam_gtsam.learning.checkpoint import load_checkpoint, save_checkpoint
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 
@@ -169,6 +170,28 @@ class ImperativeTrainer:
         self.rows: list[dict[str, Any]] = []
         if resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
             self.load(self.checkpoint_path)
+        self._resume_from_rank0()
+
+    def _resume_from_rank0(self) -> None:
+        """Under torchrun (one sequence per rank, learning/distributed.py): rank 0's networks, optimizer
+        states and iteration count, whatever this rank's own checkpoint held, so all ranks continue
+        alike even when a rank died before writing its last checkpoint. This rank keeps its own rows
+        up to that iteration. A no-op alone."""
+        ctx = distributed.context()
+        if not ctx.enabled:
+            return
+        state = distributed.broadcast_object({**self.state(), "iteration": self.iteration} if ctx.is_main else None, ctx)
+        if ctx.is_main:
+            return
+        for name, module in self.modules.items():
+            module.load_state_dict(state["models"][name], strict=True)
+            self.optimizers[name].load_state_dict(state["optimizers"][name])
+        if state["iteration"] != self.iteration:
+            log.warning("rank %d: own checkpoint at iteration %d, rank 0's at %d: continuing from rank 0's",
+                        ctx.rank, self.iteration, state["iteration"])
+        self.iteration = int(state["iteration"])
+        self.rows = [r for r in self.rows if int(r["iteration"]) < self.iteration]
+        self._evaluated = None
 
     # ------------------------------------------------------------------ persistence
     @property
@@ -264,6 +287,7 @@ class ImperativeTrainer:
                                      damping=self.cfg.unrolled_damping)
             t2 = time.perf_counter()
             out.objective.U.backward()
+            self._sync_gradients(train)
             parts = {"U": float(out.objective.U.detach()), **out.objective.parts_float()}
             T_star, solver_its, converged = out.T_world_body, self.cfg.unrolled_iterations, None
         elif self.cfg.gradient == "one_step":
@@ -329,7 +353,10 @@ class ImperativeTrainer:
         fraction = 1.0
         for attempt in range(self.cfg.safe_step_backtracks + 1):
             problem, result, _ = self._evaluate()
-            if math.isfinite(result.cost) and result.cost <= U_before:
+            # under torchrun: the step must lower the sum of the ranks' U*, and all ranks decide alike
+            ctx = distributed.context()
+            cost, before = distributed.sum_scalar(result.cost, ctx), distributed.sum_scalar(U_before, ctx)
+            if math.isfinite(cost) and cost <= before:
                 self._evaluated = (problem, result)
                 # a trust region on the learning rate: shrink it to the step that worked, grow it back
                 # (at most to the configured rate) after a full step
@@ -363,6 +390,15 @@ class ImperativeTrainer:
             backward(problem, grad, train)
         elif not backward_measurements(self.frontend.forward(train), problem, grad):
             raise IslamError("no live measurement requires a gradient; enable gradients of the network being trained")
+        self._sync_gradients(train)
+
+    def _sync_gradients(self, train: frozenset[str]) -> None:
+        """Under torchrun, one sequence per rank (learning/distributed.py): every trained network's
+        gradient becomes the mean over the ranks, so all ranks take the same step. A no-op alone."""
+        ctx = distributed.context()
+        if ctx.enabled:
+            for name in sorted(train):
+                distributed.average_gradients(self.modules[name].parameters(), ctx)
 
     def _optimizer_step(self, train: frozenset[str], norms: dict[str, float | None]) -> None:
         for name in train:
@@ -396,7 +432,8 @@ class ImperativeTrainer:
         if self.out_dir is not None:
             self.export_models()
             if plot and self.rows:
-                plot_learning_curves(self.out_dir / PLOT_NAME, self.rows)
+                plot_learning_curves(self.out_dir / PLOT_NAME, self.rows,
+                                     title=f"imperative learning: {self.out_dir.resolve().parent.name}")
         return list(self.rows)
 
 
@@ -416,8 +453,9 @@ def progress_callback(total: int, initial: int = 0, desc: str = "imperative lear
     return callback, bar
 
 
-def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]]) -> Path:
-    """The paper's Fig. 4: ATE of VO, IMU and PVGO (left) and U (right) over imperative iterations."""
+def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]], title: str = "imperative learning") -> Path:
+    """The paper's Fig. 4: ATE of VO, IMU and PVGO (left) and U (right) over imperative iterations,
+    under `title` (the run's name)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -426,7 +464,9 @@ def plot_learning_curves(path: str | Path, rows: list[dict[str, Any]]) -> Path:
     it = np.array([r["iteration"] for r in rows])
     fig = Figure(figsize=(9.0, 3.4), dpi=120)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.15, top=0.9, wspace=0.28)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.15, top=0.82, wspace=0.28)
+    if title:
+        fig.suptitle(title)
     ax_ate, ax_u = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     has_ate = False
     for key, label in (("ate_vo_m", "VO"), ("ate_imu_m", "IMU"), ("ate_pvgo_m", "PVGO")):
