@@ -322,7 +322,8 @@ def run_cmd(
         if online:
             from islam_gtsam.online import format_online, run_online
 
-            result = run_online(sequence, cfg, out_dir, progress=bars, rrd_path=save_rrd, spawn_viewer=viewer)
+            result = run_online(sequence, cfg, out_dir, progress=bars, rrd_path=save_rrd, spawn_viewer=viewer,
+                                overwrite=overwrite)
         else:
             result = run_sequence(sequence, cfg, out_dir, progress=bars, overwrite=overwrite)
     finally:

@@ -144,7 +144,7 @@ class _PairProblem:
 
 def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, progress=None,
                on_frame: Callable[[OnlineFrame], None] | None = None, rrd_path: str | Path | None = None,
-               spawn_viewer: bool = False):
+               spawn_viewer: bool = False, overwrite: bool = False):
     """Stream a sequence through the front-end and iSAM2, one update per frame (module doc).
 
     on_frame: called with each OnlineFrame right after its update. rrd_path / spawn_viewer: record the
@@ -157,7 +157,7 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
     from islam_gtsam import pipeline as P
     from islam_gtsam import run_state as RS
     from islam_gtsam.backend.native import NativeIsam2, native_unsupported
-    from islam_gtsam.config import write_config
+    from islam_gtsam.config import validate, write_config
     from islam_gtsam.frontend.imu import build_imu_frontend
     from islam_gtsam.frontend.vo import VOMeasurements
 
@@ -169,10 +169,14 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
     if why is not None:
         raise IslamError(f"run --online runs the native iSAM2, which is not available: {why}")
     progress = progress or P._no_progress
-    RS.prepare_out_dir(out_dir)
-    state = RS.RunState(out_dir, sequence_path, cfg)
-    state.info["mode"] = "online"
+    validate(cfg)
+    fingerprint = RS.run_fingerprint(sequence_path, cfg)
+    folder = RS.prepare_run_folder(out_dir, fingerprint, cfg, overwrite=overwrite)
+    extra = [CAUSAL_FILE, LATENCY_FILE] + (["viewer.rrd"] if spawn_viewer and rrd_path is None else [])
+    RS.claim_outputs(out_dir, extra)
+    state = RS.RunState(out_dir, sequence_path, cfg, {"fingerprint": fingerprint, "mode": "online"})
     ctx = P._Ctx(cfg, out_dir, state, progress)
+    ctx.notes.extend(folder.notes)
     try:
         torch.manual_seed(cfg.seed)
         state.add_file("config", write_config(cfg, out_dir))
