@@ -163,7 +163,7 @@ class BackendConfig:
     isam2_relinearize_skip: int = _f(10, "solver 'isam2': check for relinearization every this many updates (GTSAM default).")
     isam2_factorization: Literal["qr", "cholesky"] = _f(
         "qr", "solver 'isam2' (native formulation): how iSAM2 factorizes its cliques. GTSAM's Cholesky declares a "
-              "clique indeterminate when its last two pivots differ by more than 2^18, which a long PVGO's weak drift "
+              "clique indeterminate when the last two diagonal entries of its R differ by 2^12 or more, which a long PVGO's weak drift "
               "direction triggers (KITTI 00 synthetic: at frames 549-557), costing a restart; QR has no such test "
               "(docs/online.md).")
     isam2_final_updates: int = _f(
