@@ -153,7 +153,6 @@ def _best(fn, repeats: int):
 
 
 def lm_rows(problem, base, repeats: int) -> list[tuple]:
-    import gtsam
 
     from islam_gtsam.backend import graph as G
     from islam_gtsam.backend import native, solve
@@ -191,8 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from islam_gtsam.backend import native
-    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import load_config
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     sizes = [int(s) for s in args.sizes.split(",")]
     base = dataclasses.replace(load_config("kitti").backend, init="vo")
@@ -212,11 +211,11 @@ def main(argv: list[str] | None = None) -> int:
                                                                         max_iterations=100))
         chol = dataclasses.replace(nat, isam2_factorization="cholesky")
         anchor_fact = "QR" if args.anchor_qr else "Cholesky"
-        runs = {"ours, native (QR, default)": lambda p=problem: run_native_isam2(p, nat),
+        runs = {"ours, native (QR, default)": lambda p=problem, c=nat: run_native_isam2(p, c),
                 f"native anchor (built-ins only, {anchor_fact})": lambda p=problem: run_anchor_isam2(
                     p, anchor_config(base, "qr" if args.anchor_qr else "cholesky"))}
         if args.cholesky:
-            runs["ours, native, Cholesky"] = lambda p=problem: run_native_isam2(p, chol)
+            runs["ours, native, Cholesky"] = lambda p=problem, c=chol: run_native_isam2(p, c)
         if n <= args.custom_isam2_max:
             runs["ours, custom (first back-end)"] = lambda p=problem: run_custom_isam2(p, base)
         order = list(runs)

@@ -87,7 +87,7 @@ def imu_pair(frontend, imu, t_prev_ns: int, t_now_ns: int, context_ns: int):
     i0 = max(int(np.searchsorted(window.t_ns, t_prev_ns, side="right")) - 3, 0)
     i1 = min(int(np.searchsorted(window.t_ns, t_now_ns, side="left")) + 2, len(window))
     sub = slice(i0, i1)
-    per_sample = lambda x: x[sub] if torch.is_tensor(x) and x.ndim == 2 else x  # noqa: E731
+    per_sample = lambda x: x[sub] if torch.is_tensor(x) and x.ndim == 2 else x
     pre = preintegrate(window.t_ns[sub], gyro[sub], acc[sub], t_cam, None, None, per_sample(gyro_psd),
                        per_sample(acc_psd), scheme=frontend.scheme, max_gap_s=frontend.max_gap_s)
     from islam_gtsam.data.sequence import ImuSamples
@@ -198,7 +198,7 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
             viewer.set_vo_origin(T0)
             user = on_frame
 
-            def on_frame(frame, _user=user, _viewer=viewer):  # noqa: ANN001
+            def on_frame(frame, _user=user, _viewer=viewer):
                 _viewer.on_frame(frame)
                 if _user is not None:
                     _user(frame)

@@ -58,8 +58,8 @@ def test_imu_pair_equals_the_front_end_on_the_same_window(real_data):
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
     from islam_gtsam.frontend.imu import build_imu_frontend
-    from islam_gtsam.online import imu_pair
     from islam_gtsam.learning.checkpoint import load_models
+    from islam_gtsam.online import imu_pair
 
     cfg = load_config("euroc", {"data.max_frames": 6})
     seq = open_sequence(real_data("euroc/V1_01_easy_micro"), cfg.data)

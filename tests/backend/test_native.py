@@ -86,7 +86,7 @@ def test_imu_factor_blocks_are_the_papers_residuals_rotated(with_bias):
 def _moved(values, rng, scale=1e-2):
     delta = gtsam.VectorValues()
     zero = values.zeroVectors()
-    for key in values.keys():
+    for key in values.keys():  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
         delta.insert(key, rng.normal(0, scale, zero.at(key).shape[0]))
     return values.retract(delta)
 
@@ -101,7 +101,7 @@ def _hessian_gradient(gfg, keys):
 
 def _with_biases(values, native_values):
     out = gtsam.Values(values)
-    for key in native_values.keys():
+    for key in native_values.keys():  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
         if not out.exists(key):
             out.insert(key, native_values.atConstantBias(key))
     return out
@@ -112,7 +112,7 @@ def test_native_is_the_same_cost_and_gradient_without_bias():
     at a state off the measurements (the bias keys are decoupled). The Gauss-Newton Hessians differ
     by terms in the residual (e = R_j^T r is another parametrization of the same |r|), so they are
     equal only where the residuals vanish: checked at the truth of exact measurements."""
-    keys_of = lambda n: [X(k) for k in range(n)] + [V(k) for k in range(n)]  # noqa: E731
+    keys_of = lambda n: [X(k) for k in range(n)] + [V(k) for k in range(n)]
     problem, _, _ = make_problem(25, noise=0.05, loops=((2, 20),), seed=3)
     cfg = BackendConfig(imu_bias="none", init="vo")
     g1, v1, _ = build_graph(problem, cfg)
@@ -122,7 +122,7 @@ def test_native_is_the_same_cost_and_gradient_without_bias():
     assert 2 * g2.error(moved2) == pytest.approx(2 * g1.error(moved), rel=1e-10)
     keys = keys_of(problem.num_frames)
     # the native graph's bias keys go last; they couple to nothing but their unit priors
-    bkeys = [k for k in v2.keys() if gtsam.Symbol(k).chr() == ord("b")]
+    bkeys = [k for k in v2.keys() if gtsam.Symbol(k).chr() == ord("b")]  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
     H1, e1 = _hessian_gradient(g1.linearize(moved), keys)
     H2, e2 = _hessian_gradient(g2.linearize(moved2), keys + bkeys)
     n = H1.shape[0]
@@ -171,7 +171,7 @@ def test_isam2_native_reaches_the_batch_optimum():
 def test_with_bias_states_native_and_custom_optima_agree():
     """imu_bias 'estimate': the rotation's bias correction differs at second order, so the optima differ
     by far less than the bias and trajectory errors themselves."""
-    problem, T_true = biased_flight(seconds=3.0, vo_noise=1e-3)
+    problem, _ = biased_flight(seconds=3.0, vo_noise=1e-3)
     cfg = BackendConfig(init="vo", use_covariances=False, relative_tolerance=1e-12, max_iterations=100)
     custom = solve(problem, dataclasses.replace(cfg, formulation="custom"))
     nat = solve(problem, dataclasses.replace(cfg, formulation="native"))
@@ -218,7 +218,7 @@ def test_online_estimate_is_available_after_every_frame():
     problem, T_true, _ = make_problem(20, noise=0.0)
     run = native.NativeIsam2(problem, BackendConfig(imu_bias="none", init="vo"))
     for k in range(problem.num_frames):
-        T, v = run.add_frame(k)
+        T, _ = run.add_frame(k)
         np.testing.assert_allclose(T, T_true[k], atol=1e-6)
     with pytest.raises(IslamError, match="in order"):
         run.add_frame(problem.num_frames + 3)
