@@ -219,7 +219,7 @@ class _StageBars:
         if bar is None or bar.total != total:
             if bar is not None:
                 bar.close()
-            unit = {"vo": "pair", "learning": "it", "synth": "frame"}.get(stage, "step")
+            unit = {"vo": "pair", "learning": "it", "synth": "frame", "online": "frame"}.get(stage, "step")
             bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:{self.width}s}", unit=unit)
         bar.update(max(0, done - bar.n))
         if done >= total:  # a stage may run again (eval before and after learning): next call opens a new bar
@@ -279,6 +279,12 @@ def run_cmd(
     frontend_only: bool = typer.Option(False, "--frontend-only",
                                        help="Only the front-end: VO and IMU trajectories, no back-end, no learning."),
     loops: bool = typer.Option(False, "--loops", help="Detect loop closures and add them to the graph (loop.enabled)."),
+    online: bool = typer.Option(False, "--online", help="Stream the sequence: one iSAM2 update per frame, the pose "
+                                "after every frame, per-frame latency printed and written (islam_gtsam/online.py)."),
+    viewer: bool = typer.Option(False, "--viewer", help="With --online: show the run live in rerun (needs a display "
+                                "and the 'viewer' extra; without a display it only records, OUT/viewer.rrd)."),
+    save_rrd: Optional[Path] = typer.Option(None, "--save-rrd", help="With --online: write a rerun recording here "
+                                            "(open it later with `rerun FILE`)."),
     groundtruth: Optional[Path] = typer.Option(None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own (data.groundtruth)."),
     topics: Optional[str] = TopicsOption,
     start_s: Optional[float] = typer.Option(None, "--start-s", help="Skip the first seconds of the sequence (data.start_s)."),
@@ -308,13 +314,23 @@ def run_cmd(
     overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None},
                  **_device_overrides(device)}
     cfg = load_config(config or default_preset(sequence), overrides)
+    if (viewer or save_rrd is not None) and not online:
+        raise IslamError("--viewer and --save-rrd show the streaming run: add --online")
     out_dir = out or Path("runs") / (sequence.resolve().stem if sequence.is_file() else sequence.resolve().name)
     bars = _StageBars()
     try:
-        result = run_sequence(sequence, cfg, out_dir, progress=bars, overwrite=overwrite)
+        if online:
+            from islam_gtsam.online import format_online, run_online
+
+            result = run_online(sequence, cfg, out_dir, progress=bars, rrd_path=save_rrd, spawn_viewer=viewer,
+                                overwrite=overwrite)
+        else:
+            result = run_sequence(sequence, cfg, out_dir, progress=bars, overwrite=overwrite)
     finally:
         bars.close()
     _echo_run(result)
+    if online:
+        typer.echo(format_online(result))
     if save_ply:
         from islam_gtsam.evaluation.map_export import export_run_map
 

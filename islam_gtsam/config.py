@@ -114,6 +114,11 @@ class BackendConfig:
     enabled: bool = _f(True, "Solve the PVGO; false = front-end only (VO and IMU trajectories, no learning).")
     backend: Literal["gtsam", "pypose"] = _f("gtsam", "Which library solves the graph.")
     solver: Literal["lm", "isam2", "window"] = _f("lm", "Batch LM, incremental iSAM2, or chained windows.")
+    formulation: Literal["auto", "custom", "native"] = _f(
+        "auto", "Which factors express the PVGO (GTSAM back-end). 'custom': the paper-exact CustomFactors / batched "
+                "numpy terms (graph.py); 'native': GTSAM's own ImuFactor and BetweenFactorPose3 only, no Python in "
+                "the solver (backend/native.py; the same cost with isotropic weights and imu_bias none, differences "
+                "otherwise stated in factors/native.py); 'auto': native for iSAM2, custom for LM and windows.")
     imu_frame: Literal["graph", "dead_reckoning"] = _f(
         "graph", "How body-frame IMU deltas reach the world frame (DESIGN.md section 2).")
     init: Literal["imu", "vo"] = _f(
@@ -156,10 +161,16 @@ class BackendConfig:
     isam2_relinearize_threshold: float = _f(
         0.01, "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).")
     isam2_relinearize_skip: int = _f(10, "solver 'isam2': check for relinearization every this many updates (GTSAM default).")
+    isam2_factorization: Literal["qr", "cholesky"] = _f(
+        "qr", "solver 'isam2' (native formulation): how iSAM2 factorizes its cliques. GTSAM's Cholesky declares a "
+              "clique indeterminate when the last two diagonal entries of its R differ by 2^12 or more, which a long PVGO's weak drift "
+              "direction triggers (KITTI 00 synthetic: at frames 549-557), costing a restart; QR has no such test "
+              "(docs/online.md).")
     isam2_final_updates: int = _f(
         10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
     isam2_tolerance: float = _f(
-        1e-4, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less than this fraction.")
+        1e-7, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less "
+              "than this fraction (the batch optimum to about this relative cost; else isam2_final_batch).")
     isam2_final_batch: bool = _f(
         True, "solver 'isam2': when the final estimate fails that test, finish with batch LM from it (the result is "
               "then the batch optimum; the per-frame estimates stay iSAM2's).")
