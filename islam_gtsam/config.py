@@ -114,6 +114,11 @@ class BackendConfig:
     enabled: bool = _f(True, "Solve the PVGO; false = front-end only (VO and IMU trajectories, no learning).")
     backend: Literal["gtsam", "pypose"] = _f("gtsam", "Which library solves the graph.")
     solver: Literal["lm", "isam2", "window"] = _f("lm", "Batch LM, incremental iSAM2, or chained windows.")
+    formulation: Literal["auto", "custom", "native"] = _f(
+        "auto", "Which factors express the PVGO (GTSAM back-end). 'custom': the paper-exact CustomFactors / batched "
+                "numpy terms (graph.py); 'native': GTSAM's own ImuFactor and BetweenFactorPose3 only, no Python in "
+                "the solver (backend/native.py; the same cost with isotropic weights and imu_bias none, differences "
+                "otherwise stated in factors/native.py); 'auto': native for iSAM2, custom for LM and windows.")
     imu_frame: Literal["graph", "dead_reckoning"] = _f(
         "graph", "How body-frame IMU deltas reach the world frame (DESIGN.md section 2).")
     init: Literal["imu", "vo"] = _f(
@@ -156,10 +161,16 @@ class BackendConfig:
     isam2_relinearize_threshold: float = _f(
         0.01, "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).")
     isam2_relinearize_skip: int = _f(10, "solver 'isam2': check for relinearization every this many updates (GTSAM default).")
+    isam2_factorization: Literal["qr", "cholesky"] = _f(
+        "qr", "solver 'isam2' (native formulation): how iSAM2 factorizes its cliques. GTSAM's Cholesky declares a "
+              "clique indeterminate when the last two diagonal entries of its R differ by 2^12 or more, which a long PVGO's weak drift "
+              "direction triggers (KITTI 00 synthetic: at frames 549-557), costing a restart; QR has no such test "
+              "(docs/online.md).")
     isam2_final_updates: int = _f(
         10, "solver 'isam2': most extra updates after the last frame to let the estimate settle (converged flag).")
     isam2_tolerance: float = _f(
-        1e-4, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less than this fraction.")
+        1e-7, "solver 'isam2': converged when one Gauss-Newton step from the final estimate would lower the cost by less "
+              "than this fraction (the batch optimum to about this relative cost; else isam2_final_batch).")
     isam2_final_batch: bool = _f(
         True, "solver 'isam2': when the final estimate fails that test, finish with batch LM from it (the result is "
               "then the batch optimum; the per-frame estimates stay iSAM2's).")
@@ -203,6 +214,13 @@ class LoopConfig:
         0, "Every n-th frame is a loop keyframe when no frame list is given (1 = all frames; 0 = auto: the stride "
            "that gives about loop.keyframe_rate_hz keyframes per second).")
     keyframe_rate_hz: float = _f(5.0, "keyframe_stride 0: the keyframe rate aimed at (frames faster than this are thinned).")
+    beside_vo: bool = _f(
+        True, "islam-gtsam run: place recognition and forward verification (features, vocabulary, PnP) run in a "
+              "background thread while the VO runs; only the checks that need the VO's odometry wait for it "
+              "(same edges; false = all after the VO).")
+    threads: int = _f(
+        2, "Worker threads of the loop stage's feature extraction and verification (OpenCV releases the GIL); "
+           "1 = sequential, same results.")
     orb_features: int = _f(1000, "ORB keypoints detected per left (and right) image.")
     vocabulary_words: int = _f(500, "Words of the binary bag-of-words vocabulary trained on the sequence's own frames.")
     vocabulary_iterations: int = _f(6, "k-majority iterations of the vocabulary training.")
@@ -226,6 +244,15 @@ class LoopConfig:
     pixel_sigma_px: float = _f(1.0, "Keypoint localization sigma (px) at ORB octave 0, times 1.2 per octave, for the edge covariance.")
     disparity_sigma_px: float = _f(0.3, "Stereo disparity sigma (px) of the match frame's 3-D points, for the edge covariance.")
     covariance_scale: float = _f(1.0, "Multiplies the loop-edge covariance from the inlier geometry (>1 = trust loops less).")
+    max_error_probability: float = _f(
+        0.99, "Accuracy check: an edge is kept only when the confidence ellipsoids of its own covariance at this "
+              "probability (chi-square, 3 dof per block) lie within loop.max_error_rot_deg / loop.max_error_trans_m "
+              "(0 = check off): an edge right on average but too uncertain to be trusted stays out.")
+    max_error_rot_deg: float = _f(2.0, "Accuracy check: largest rotation error (deg) an accepted edge may have "
+                                       "(the issue's bound on a wrong edge).")
+    max_error_trans_m: float = _f(
+        0.0, "Accuracy check: largest translation error (m) an accepted edge may have (0 = auto: 0.5 m for a stereo "
+             "baseline over 0.3 m, KITTI-like, else 0.2 m, as loop.eval_max_trans_m).")
     bidirectional_check: bool = _f(
         True, "Forward/backward stereo consistency: also solve PnP the other way round (the query frame's stereo "
               "points in the match image) and reject the edge when the two poses disagree beyond their own "

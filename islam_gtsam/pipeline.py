@@ -81,6 +81,7 @@ from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.run import learn, make_trainer
 from islam_gtsam.loop import detect_loops
 from islam_gtsam.loop import network_edges
+from islam_gtsam.loop.detector import start_proposals
 from islam_gtsam.loop.odometry import Odometry
 from islam_gtsam.loop.record import LoopRecord, frame_truth
 from islam_gtsam.run_state import (
@@ -253,6 +254,9 @@ def _estimate(ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarra
               keep_inputs: bool) -> _Estimates:
     """Stages vo, imu, backend: the VO, IMU and PVGO trajectories of the current models."""
     N, cfg = len(sequence), ctx.cfg
+    loop_proposals = None
+    if cfg.loop.enabled and cfg.loop.beside_vo and cfg.backend.enabled and sequence.imu is not None:
+        loop_proposals = start_proposals(sequence, cfg.loop, seed=cfg.seed)  # place recognition beside the VO
     ctx.state.stage("vo")
     t0 = time.perf_counter()
     vo = build_vo(cfg, sequence, models.posenet)
@@ -296,7 +300,7 @@ def _estimate(ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarra
         return est
 
     if cfg.loop.enabled:
-        est.problem, est.loop_inputs = _loop_stage(ctx, sequence, est.problem, vo)
+        est.problem, est.loop_inputs = _loop_stage(ctx, sequence, est.problem, loop_proposals, vo)
     ctx.state.stage("backend")
     t0 = time.perf_counter()
     ctx.progress("backend", 0, 1)
@@ -371,7 +375,7 @@ def learning_setup(sequence, cfg: Config, posenet=None, denoiser=None, out_dir: 
                          models)
 
 
-def _loop_stage(ctx: _Ctx, sequence, problem, vo=None):
+def _loop_stage(ctx: _Ctx, sequence, problem, proposals=None, vo=None):
     """Stage loops: detect, verify and check loop closures against the run's VO (loop/consistency.py);
     with loop.measurement network, measure the accepted pairs with the VO network (loop/network_edges.py).
     Returns (the problem with the loop edges, the network's pair inputs by (i, j) or None); loops.json
@@ -380,11 +384,11 @@ def _loop_stage(ctx: _Ctx, sequence, problem, vo=None):
     t0 = time.perf_counter()
     ctx.progress("loops", 0, 1)
     odometry = Odometry(problem.T_vo, problem.vo_valid, ctx.cfg.loop)
-    detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry)
+    detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry, proposals=proposals)
     network = None
     if ctx.cfg.loop.measurement == "network" and vo is not None:
-        network = network_edges.measure_loop_edges(vo, sequence, detection.edges, problem.T_vo, problem.vo_valid, ctx.cfg.loop,
-                                     ctx.cfg.backend)
+        network = network_edges.measure_loop_edges(vo, sequence, detection.edges, problem.T_vo, problem.vo_valid,
+                                                   ctx.cfg.loop, ctx.cfg.backend)
         network_edges.apply_to_detection(detection, network)
     ctx.progress("loops", 1, 1)
     ctx.timed("loops", len(sequence), t0)
