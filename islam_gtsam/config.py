@@ -178,6 +178,13 @@ class LearningConfig:
     max_grad_norm: float = _f(0.0, "Clip each network's gradient to this norm before the Adam step (0 = no clipping).")
     safe_step: bool = _f(False, "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu).")
     safe_step_backtracks: int = _f(3, "learning.safe_step: step halvings tried before a step is rejected.")
+    vo_trainable: Literal["all", "head"] = _f(
+        "all", "Pose-network parameters learning moves: all, or only the head (the MLP after the convolutional "
+               "encoder and the rotation / translation outputs; the encoder stays as pretrained).")
+    optimizer: Literal["adam", "sgd"] = _f(
+        "adam", "Optimizer of imperative learning: Adam (the paper's; its first steps move every weight by about "
+                "the learning rate, whatever the gradient's size) or plain SGD (a step proportional to the gradient; "
+                "lr_vo / lr_imu are then SGD rates, on another scale than Adam's).")
     input_cache: Literal["auto", "memory", "disk"] = _f(
         "auto", "Where the cached front-end inputs of learning live: memory, disk (the run folder), or auto (disk above input_cache_memory_mb).")
     input_cache_memory_mb: float = _f(1024.0, "learning.input_cache auto: keep the cached inputs in memory up to this size (MB).")

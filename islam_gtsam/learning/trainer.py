@@ -8,7 +8,8 @@ One imperative iteration:
     -> dU/dz per frame pair at P* (learning/one_step.py) -> the front-end's batchwise
     vector-Jacobian product dU/dtheta = sum_k (dU/dz_k)(dz_k/dtheta), re-running the networks batch
     by batch, so memory does not grow with the sequence (DESIGN.md section 8)
-    -> Adam step of the network(s) this iteration trains.
+    -> optimizer step (Adam, or SGD: learning.optimizer) of the parameters of the network(s) this
+       iteration trains (all, or the pose net's head alone: learning.vo_trainable).
 The unrolled baseline (learning.gradient = 'unrolled') differentiates through the solver and so
 keeps the whole trajectory's activations: it is for short sequences.
 VO and IMU epochs alternate (LearningConfig.schedule, epoch_iterations).
@@ -127,9 +128,39 @@ def _set_rng_state(state: dict[str, Any]) -> None:
     random.setstate((state["python_version"], tuple(state["python"]), None))
 
 
-def _grad_norm(module: nn.Module) -> float:
-    grads = [p.grad.detach().reshape(-1) for p in module.parameters() if p.grad is not None]
+def _grad_norm(params: list[nn.Parameter]) -> float:
+    grads = [p.grad.detach().reshape(-1) for p in params if p.grad is not None]
     return float(torch.cat(grads).norm()) if grads else 0.0
+
+
+HEAD_MODULES = ("head", "rot", "trans")  # PoseNet's layers after the encoder
+
+
+def trainable_parameters(name: str, module: nn.Module, vo_trainable: str = "all") -> list[nn.Parameter]:
+    """The parameters of network `name` ('vo' | 'imu') that learning moves (learning.vo_trainable:
+    'all', or 'head' = the pose net's MLP head and its rotation / translation outputs). The others
+    are frozen (requires_grad False), so the batchwise backward stops at the head."""
+    if vo_trainable not in ("all", "head"):
+        raise IslamError(f"unknown learning.vo_trainable '{vo_trainable}'; choose all or head")
+    if name != "vo" or vo_trainable == "all":
+        return [p for p in module.parameters()]
+    parts = [getattr(module, m, None) for m in HEAD_MODULES]
+    if any(not isinstance(m, nn.Module) for m in parts):
+        raise IslamError("learning.vo_trainable head needs a pose network with head / rot / trans layers; "
+                         "use learning.vo_trainable=all")
+    keep = {id(p) for m in parts for p in m.parameters()}
+    for p in module.parameters():
+        p.requires_grad_(id(p) in keep)
+    return [p for p in module.parameters() if id(p) in keep]
+
+
+def make_optimizer(kind: str, params: list[nn.Parameter], lr: float) -> torch.optim.Optimizer:
+    """learning.optimizer: 'adam' (the paper's) or 'sgd' (plain gradient steps, no momentum)."""
+    if kind == "adam":
+        return torch.optim.Adam(params, lr=lr)
+    if kind == "sgd":
+        return torch.optim.SGD(params, lr=lr)
+    raise IslamError(f"unknown learning.optimizer '{kind}'; choose adam or sgd")
 
 
 class ImperativeTrainer:
@@ -163,7 +194,9 @@ class ImperativeTrainer:
         if not trained_modules(learning_cfg.schedule, 0, learning_cfg.epoch_iterations, set(self.modules)):
             raise IslamError(f"learning.schedule '{learning_cfg.schedule}' trains no network of this front-end "
                              f"(it has {', '.join(sorted(self.modules))}); choose another schedule")
-        self.optimizers = {name: torch.optim.Adam(m.parameters(), lr=lrs[name]) for name, m in self.modules.items()}
+        self.params = {name: trainable_parameters(name, m, learning_cfg.vo_trainable) for name, m in self.modules.items()}
+        self.optimizers = {name: make_optimizer(learning_cfg.optimizer, self.params[name], lrs[name])
+                           for name in self.modules}
         self.iteration = 0  # iterations completed
         self._evaluated = None  # (problem, result) at the current parameters, from the safe step's check
         self.rows: list[dict[str, Any]] = []
@@ -185,7 +218,8 @@ class ImperativeTrainer:
         return save_checkpoint(path, "trainer", st["models"], meta={
             "iteration": self.iteration, "rows": self.rows, "rng": _rng_state(),
             "learning": {k: getattr(self.cfg, k) for k in ("schedule", "lr_vo", "lr_imu", "gradient",
-                                                             "epoch_iterations")}},
+                                                             "epoch_iterations", "vo_trainable", "optimizer",
+                                                             "safe_step")}},
             optimizer=st["optimizers"])
 
     def load(self, path: str | Path) -> None:
@@ -282,7 +316,7 @@ class ImperativeTrainer:
         else:
             raise IslamError(f"unknown learning.gradient '{self.cfg.gradient}'; choose one_step or unrolled")
         t3 = time.perf_counter()
-        norms = {name: _grad_norm(self.modules[name]) if name in train else None for name in ("vo", "imu")}
+        norms = {name: _grad_norm(self.params[name]) if name in train else None for name in ("vo", "imu")}
         self._evaluated = None
         if self.cfg.safe_step and self.cfg.gradient == "one_step" and train:
             safe = self._safe_step(train, norms, result.cost)
@@ -322,10 +356,10 @@ class ImperativeTrainer:
         next iteration, so an accepted full step costs no extra solve."""
         import copy
 
-        params = {n: [p.detach().clone() for p in self.modules[n].parameters()] for n in train}
+        params = {n: [p.detach().clone() for p in self.params[n]] for n in train}
         opt_states = {n: copy.deepcopy(self.optimizers[n].state_dict()) for n in train}
         self._optimizer_step(train, norms)
-        stepped = {n: [p.detach().clone() for p in self.modules[n].parameters()] for n in train}
+        stepped = {n: [p.detach().clone() for p in self.params[n]] for n in train}
         fraction = 1.0
         for attempt in range(self.cfg.safe_step_backtracks + 1):
             problem, result, _ = self._evaluate()
@@ -338,7 +372,7 @@ class ImperativeTrainer:
             fraction *= 0.5
             with torch.no_grad():
                 for n in train:
-                    for p, p0, p1 in zip(self.modules[n].parameters(), params[n], stepped[n]):
+                    for p, p0, p1 in zip(self.params[n], params[n], stepped[n]):
                         p.copy_(p0 + fraction * (p1 - p0) if attempt < self.cfg.safe_step_backtracks else p0)
         for n in train:
             self.optimizers[n].load_state_dict(opt_states[n])
@@ -372,7 +406,7 @@ class ImperativeTrainer:
                 log.warning("iteration %d: %s gradient is not finite; step skipped", self.iteration, name)
                 continue
             if self.cfg.max_grad_norm > 0:
-                torch.nn.utils.clip_grad_norm_(self.modules[name].parameters(), self.cfg.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(self.params[name], self.cfg.max_grad_norm)
             self.optimizers[name].step()
 
     # ------------------------------------------------------------------ the loop

@@ -131,3 +131,24 @@ def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_train
             assert g.norm() > 0, name
             torch.testing.assert_close(got[name], g, rtol=1e-5, atol=1e-7 * float(g.abs().max()),
                                        msg=lambda m, name=name: f"{method} {name}: {m}")
+
+
+def test_head_only_moves_the_head_and_leaves_the_encoder_as_pretrained(micro_trainer_parts, tmp_path):
+    import dataclasses
+
+    from islam_gtsam.learning.trainer import HEAD_MODULES
+
+    cfg, seq, _, denoiser = micro_trainer_parts
+    torch.manual_seed(1)
+    posenet = PoseNet()
+    cfg = dataclasses.replace(cfg, learning=dataclasses.replace(cfg.learning, vo_trainable="head", optimizer="sgd"))
+    trainer = learning_setup(seq, cfg, posenet, denoiser).trainer(tmp_path)
+    before = {n: p.detach().clone() for n, p in posenet.named_parameters()}
+    row = trainer.step()
+    assert row["trained"] == "vo" and row["grad_norm_vo"] > 0
+    head = {n for n, _ in posenet.named_parameters() if n.split(".")[0] in HEAD_MODULES}
+    assert head and len(head) < len(before)
+    moved = {n for n, p in posenet.named_parameters() if not torch.equal(before[n], p.detach())}
+    assert moved and moved <= head  # SGD moves a weight only where its gradient is non-zero
+    assert all(p.grad is None for n, p in posenet.named_parameters() if n not in head)
+    assert isinstance(trainer.optimizers["vo"], torch.optim.SGD)
