@@ -4,9 +4,12 @@ OUT/sequence/   the synthetic sequence (EuRoC ASL layout, with ground truth); re
                 reused by later demos with the same settings (an interrupted render resumes)
 OUT/            the run's outputs (see islam_gtsam.pipeline): trajectories, metrics, plots, report.md
 
-The settings are the `synthetic` preset with the small-image overrides of `DEMO_OVERRIDES`
-(a 5 s drone-like flight in a room at 160 x 112 px), so the demo finishes in a few minutes on
-2 CPU cores; `--config` / `--set` override them like any run.
+The settings are the `synthetic` preset with the overrides of `DEMO_OVERRIDES`: a 5 s drone-like
+flight in a procedural room, rendered at the front-end's default working size (640 x 448, the
+paper's), so the front-end runs on it exactly as on any sequence, with nothing resized. The table's
+"before" is the first pass of the shipped networks and its "after" the same sequence, the same size
+and the same settings after the imperative iterations: like with like. `--config` / `--set`
+override them like any run.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping
 
-from islam_gtsam.config import Config, load_config, to_yaml
+from islam_gtsam.config import Config, DataConfig, load_config, to_yaml
 from islam_gtsam.errors import IslamError
 from islam_gtsam.pipeline import ProgressCallback, RunResult, run_sequence
 
@@ -24,19 +27,13 @@ log = logging.getLogger(__name__)
 
 SEQUENCE_DIR = "sequence"
 DEMO_PRESET = "synthetic"
+_WORKING = DataConfig()
 DEMO_OVERRIDES: dict[str, Any] = {
     "sim.profile": "room",
     "sim.duration_s": 5.0,
-    # Half the paper's 640 x 448: flow and pose at 80 x 56. At 160 x 112 (40 x 28) the VO of the
-    # shipped pose net starts at 0.94 m ATE on this sequence (0.37 m here), for a 4x cheaper render.
-    "sim.width_px": 320,
-    "sim.height_px": 224,
-    # the front-end works at the rendered size: nothing is lost to resizing
-    "data.image_width_px": 320,
-    "data.image_height_px": 224,
-    # The shipped networks are small starting models, not the paper's TartanVO: the paper's lr 3e-6
-    # barely moves them in a few iterations. 3e-4 for the pose net is the rate docs/learning.md
-    # found best; the IMU denoiser gets less (at 3e-4 its IMU ATE rose by 5 % in this demo).
+    # rendered at the default working size: the front-end sees the sequence as any run would
+    "sim.width_px": _WORKING.image_width_px,
+    "sim.height_px": _WORKING.image_height_px,
     "learning.iterations": 6,
     "learning.lr_vo": 3e-4,
     "learning.lr_imu": 3e-5,
