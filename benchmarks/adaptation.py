@@ -1,6 +1,6 @@
 """Adaptation benchmark: the paper's imperative-learning protocol across a domain gap, in one command.
 
-    .venv/bin/python benchmarks/adaptation.py --quick        # 2 EuRoC + 2 KITTI renders of 10 s, reduced size
+    .venv/bin/python benchmarks/adaptation.py --quick        # 1 EuRoC + 2 KITTI renders of 10 s, reduced size
     .venv/bin/python benchmarks/adaptation.py                # full: 4 EuRoC 30 s (640x448) + 3 KITTI 60 s (640x192)
         [--gap NAME] [--modes epipolar,regression] [--variants adam,safe,head] [--parts a,b,c]
         [--epochs-euroc 17] [--epochs-kitti 13] [--lr 3e-6] [--only NAMES] [--renders DIR] [--out DIR]
@@ -135,7 +135,9 @@ def specs_for(tier: str, gap: str, args: tuple[str, ...]) -> list[GapSpec]:
     euroc_gt = {"MH_01": "MH_01_easy.txt", "MH_03": "MH_03_medium.txt", "V1_01": "V1_01_easy.txt",
                 "V1_03": "V1_03_difficult.txt"}
     if tier == "quick":
-        euroc, kitti, e_s, k_s, e_size, k_size = ["MH_01", "V1_01"], ["00", "02"], 10.0, 10.0, (320, 224), (512, 160)
+        # small enough for one session on 2 shared cores: one EuRoC-like (the costlier kind) and two
+        # KITTI-like sequences, so the half split (the paper's Table V is KITTI) has a pair to swap
+        euroc, kitti, e_s, k_s, e_size, k_size = ["MH_01"], ["00", "02"], 10.0, 10.0, (320, 224), (512, 160)
     else:
         euroc, kitti, e_s, k_s, e_size, k_size = ["MH_01", "MH_03", "V1_01", "V1_03"], ["00", "02", "03"], 30.0, 60.0, \
             (640, 448), (640, 192)
@@ -244,6 +246,10 @@ def _f(x, fmt=".3f") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
 
+def step_label(r: dict) -> str:
+    return f"{r['variant']}, lr {r['lr']:g}" if "lr" in r else r["variant"]
+
+
 def _p(x) -> str:
     return "-" if not math.isfinite(x) else f"{x:+.1f} %"
 
@@ -261,17 +267,23 @@ def base_overrides(spec: GapSpec, iterations: int, lr: float, mode: str, variant
 # the three parts
 
 
+def run_tag(mode: str, variant: str, args) -> str:
+    """A run folder's name: pose-net mode (or 'imu'), step variant, learning rate, epochs."""
+    lr = args.sgd_lr if variant == "sgd" else args.lr
+    return f"{mode}_{variant}_lr{lr:g}_ep{args.epochs['euroc']}-{args.epochs['kitti']}"
+
+
 def part_a(specs, renders, args, out: Path) -> list[dict]:
     rows = []
     for spec in specs:
         for mode in args.modes:
             for variant in args.variants:
-                d = out / "a" / spec.name / f"{mode}_{variant}"
+                d = out / "a" / spec.name / run_tag(mode, variant, args)
                 o = base_overrides(spec, args.epochs[spec.preset], args.lr, mode, variant, args.sgd_lr)
                 if not isinstance(renders[spec.name], Exception):
                     run_cli(renders[spec.name], d, spec.preset, o, args.python, args.code)
                 rows.append({"sequence": label(spec), "preset": spec.preset, "mode": mode, "variant": variant,
-                             "dir": str(d), **read_run(d)})
+                             "lr": args.sgd_lr if variant == "sgd" else args.lr, "dir": str(d), **read_run(d)})
     return rows
 
 
@@ -299,7 +311,7 @@ def part_b(specs, renders, args, out: Path, rows_a: list[dict]) -> list[dict]:
                     for name in train[1:]:  # each further training sequence from the previous networks
                         spec = by_name[name]
                         chain.append(name)
-                        d = out / "b" / ("adapt_" + "+".join(label(by_name[c]) for c in chain)) / f"{mode}_{variant}"
+                        d = out / "b" / ("adapt_" + "+".join(label(by_name[c]) for c in chain)) / run_tag(mode, variant, args)
                         o = {**base_overrides(spec, args.epochs[preset], args.lr, mode, variant, args.sgd_lr),
                              **_checkpoints(adapted)}
                         run_cli(renders[name], d, preset, o, args.python, args.code)
@@ -307,14 +319,14 @@ def part_b(specs, renders, args, out: Path, rows_a: list[dict]) -> list[dict]:
                     tag = "+".join(label(by_name[c]) for c in chain)
                     for name in test:
                         spec = by_name[name]
-                        d = out / "b" / f"test_{label(spec)}_after_{tag}" / f"{mode}_{variant}"
+                        d = out / "b" / f"test_{label(spec)}_after_{tag}" / run_tag(mode, variant, args)
                         o = {**base_overrides(spec, 0, args.lr, mode, variant, args.sgd_lr), **_checkpoints(adapted)}
                         if (adapted / fusion.RUN_DONE).is_file() and not isinstance(renders[name], Exception):
                             run_cli(renders[name], d, preset, o, args.python, args.code)
                         shipped = read_run(a_dir[(label(spec), mode, variant)])
                         got = read_run(d)
                         rows.append({"train": tag, "sequence": label(spec), "preset": preset, "mode": mode,
-                                     "variant": variant, "before": shipped["before"], "after": got["after"],
+                                     "variant": variant, "lr": args.sgd_lr if variant == "sgd" else args.lr, "before": shipped["before"], "after": got["after"],
                                      "wall_s": got["wall_s"], "peak_mib": got["peak_mib"], "status": got["status"]})
     return rows
 
@@ -328,13 +340,13 @@ def part_c(specs, renders, args, out: Path) -> list[dict]:
     rows = []
     for spec in specs:
         for variant in [v for v in args.variants if v != "head"] or ["adam"]:  # 'head' is a pose-net subset
-            d = out / "c" / spec.name / f"imu_{variant}"
+            d = out / "c" / spec.name / run_tag("imu", variant, args)
             o = {**base_overrides(spec, args.epochs[spec.preset], args.lr, "epipolar", variant, args.sgd_lr),
                  "learning.schedule": "imu"}
             if not isinstance(renders[spec.name], Exception):
                 run_cli(renders[spec.name], d, spec.preset, o, args.python, args.code)
             rows.append({"sequence": label(spec), "preset": spec.preset, "mode": "epipolar", "variant": variant,
-                         **read_run(d)})
+                         "lr": args.sgd_lr if variant == "sgd" else args.lr, **read_run(d)})
     return rows
 
 
@@ -348,7 +360,7 @@ def table_a(rows: list[dict], title: str) -> str:
     lines = [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         b, a = r["before"], r["after"]
-        lines.append("| " + " | ".join([r["sequence"], r["mode"], r["variant"],
+        lines.append("| " + " | ".join([r["sequence"], r["mode"], step_label(r),
                                         *(f"{_f(b[e])} / {_f(a[e])}" for e in ESTIMATES),
                                         *(_p(pct(b[e], a[e])) for e in ESTIMATES),
                                         f"{_f(r['U'][0], '.4g')} / {_f(r['U'][1], '.4g')}", r["steps"] or "-",
@@ -370,7 +382,7 @@ def summary_table(rows: list[dict]) -> str:
         ch = {e: [c for c in v if math.isfinite(c)] for e, v in ch.items()}
         worse = [r["sequence"] for r in group if any(pct(r["before"][e], r["after"][e]) > WORST_ALLOWED
                                                      for e in ("VO", "PVGO"))]
-        lines.append("| " + " | ".join([mode, variant, str(len(ch["VO"])),
+        lines.append("| " + " | ".join([mode, step_label(group[0]), str(len(ch["VO"])),
                                         *(_p(float(np.mean(ch[e]))) if ch[e] else "-" for e in ESTIMATES),
                                         *(_p(max(ch[e])) if ch[e] else "-" for e in ("VO", "PVGO")),
                                         "no" if not worse else "yes: " + ", ".join(worse)]) + " |")
@@ -386,7 +398,7 @@ def table_curves(rows: list[dict]) -> str:
         if not r["curve"]:
             continue
         marks = "".join("V" if c["trained"] == "vo" else "I" if c["trained"] == "imu" else "-" for c in r["curve"])
-        lines.append(f"- {r['sequence']} {r['mode']} {r['variant']} ({marks}):")
+        lines.append(f"- {r['sequence']} {r['mode']} {step_label(r)} ({marks}):")
         for e in ESTIMATES:
             vals = [c[e] for c in r["curve"]] + [r["after"][e]]
             lines.append(f"  {e}: " + " ".join(_f(v) for v in vals))
@@ -401,7 +413,7 @@ def table_b(rows: list[dict]) -> str:
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         b, a = r["before"], r["after"]
-        lines.append("| " + " | ".join([r["train"], r["sequence"], r["mode"], r["variant"],
+        lines.append("| " + " | ".join([r["train"], r["sequence"], r["mode"], step_label(r),
                                         f"{_f(b['VO'])} / {_f(a['VO'])}", _p(pct(b["VO"], a["VO"])),
                                         f"{_f(b['PVGO'])} / {_f(a['PVGO'])}", _p(pct(b["PVGO"], a["PVGO"])),
                                         _p(pct(b["IMU"], a["IMU"])), r["status"]]) + " |")
@@ -416,7 +428,7 @@ def table_c(rows: list[dict]) -> str:
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         b, a = r["before"], r["after"]
-        lines.append("| " + " | ".join([r["sequence"], r["variant"], f"{_f(b['IMU'])} / {_f(a['IMU'])}",
+        lines.append("| " + " | ".join([r["sequence"], step_label(r), f"{_f(b['IMU'])} / {_f(a['IMU'])}",
                                         _p(pct(b["IMU"], a["IMU"])), f"{_f(b['PVGO'])} / {_f(a['PVGO'])}",
                                         _p(pct(b["PVGO"], a["PVGO"])), _f(r["wall_s"], ".0f"),
                                         _f(r["peak_mib"], ".0f"), r["status"]]) + " |")
@@ -446,7 +458,7 @@ def verdict(rows_a: list[dict], rows_b: list[dict], rows_c: list[dict]) -> list[
         if worst:
             parts.append(f"(a) worst VO/PVGO {max(worst):+.1f} % (at most +{WORST_ALLOWED:g} %: "
                          f"{'met' if max(worst) <= WORST_ALLOWED else 'not met'})")
-        out.append(f"{mode} / {variant}: " + "; ".join(parts))
+        out.append(f"{mode} / {step_label((ga or gb)[0])}: " + "; ".join(parts))
     chc = [c for c in (pct(r["before"]["IMU"], r["after"]["IMU"]) for r in rows_c) if math.isfinite(c)]
     if chc:
         out.append(f"(c) IMU mean {float(np.mean(chc)):+.1f} % (target {TARGETS['IMU']:+.0f} %)")
@@ -458,7 +470,7 @@ def verdict(rows_a: list[dict], rows_b: list[dict], rows_c: list[dict]) -> list[
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="MH_01, V1_01 (320x224) and KITTI 00, 02 (512x160), 10 s each")
+    p.add_argument("--quick", action="store_true", help="MH_01 (320x224) and KITTI 00, 02 (512x160), 10 s each")
     p.add_argument("--gap", default=DEFAULT_GAP, help=f"domain gap: {', '.join(GAPS)}, none, or a synth --gap preset")
     p.add_argument("--modes", default="epipolar,regression", help="pose-net modes: epipolar, regression")
     p.add_argument("--variants", default=DEFAULT_VARIANTS, help=f"step variants: {', '.join(VARIANTS)}")

@@ -64,7 +64,7 @@ def test_read_run_and_tables(tmp_path):
     assert r["status"] == "ok" and r["before"]["VO"] == 0.2 and r["after"]["PVGO"] == 0.25
     assert [c["VO"] for c in r["curve"]] == [0.2, 0.15, 0.12] and r["U"] == (0.5, 0.3)
     assert r["steps"] == "1 full, 1 part, 1 rejected"
-    row = {"sequence": "MH_01", "preset": "euroc", "mode": "epipolar", "variant": "safe", **r}
+    row = {"sequence": "MH_01", "preset": "euroc", "mode": "epipolar", "variant": "safe", "lr": 3e-6, **r}
     text = adaptation.table_a([row], "t")
     assert "-50.0 %" in text and "+25.0 %" in text and "yes: MH_01" in text  # PVGO got worse: reported
     assert "0.200 0.150 0.120 0.100" in adaptation.table_curves([row])
