@@ -176,7 +176,7 @@ class LearningConfig:
         "torch", "One-step dL/dz from torch autograd of U at P*, or injected from GTSAM's linearization (equal; tested).")
     unrolled_damping: float = _f(0.0, "Marquardt damping lambda of the unrolled Gauss-Newton steps (0 = plain Gauss-Newton).")
     max_grad_norm: float = _f(0.0, "Clip each network's gradient to this norm before the Adam step (0 = no clipping).")
-    safe_step: bool = _f(False, "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu).")
+    safe_step: bool = _f(True, "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu). An accepted step costs nothing extra (its check is the next iteration's solve); see docs/imperative.md for the measurement behind the default.")
     safe_step_backtracks: int = _f(3, "learning.safe_step: step halvings tried before a step is rejected.")
     vo_trainable: Literal["all", "head"] = _f(
         "all", "Pose-network parameters learning moves: all, or only the head (the MLP after the convolutional "

@@ -75,3 +75,9 @@ def test_read_run_and_tables(tmp_path):
 def test_a_missing_run_reads_as_not_run(tmp_path):
     r = adaptation.read_run(tmp_path / "absent")
     assert r["status"] == "not run" and r["curve"] == []
+
+
+def test_the_demo_renders_with_the_benchmarks_default_gap():
+    from islam_gtsam.demo import DEMO_GAP
+
+    assert DEMO_GAP == adaptation.GAPS[adaptation.DEFAULT_GAP]

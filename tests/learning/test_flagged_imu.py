@@ -65,7 +65,8 @@ def test_a_flagged_imu_interval_is_the_same_in_every_solve(corrupted_sequence, t
         assert (tmp_path / "run/input_cache").is_dir() and not any((tmp_path / "run/input_cache").iterdir())
     assert result.learning["iterations"] == 2
     assert any("IMU: 1 of" in n for n in result.notes)
-    assert len(solved) == 4  # first pass, 2 learning iterations, after learning
+    # first pass, 2 learning iterations, after learning, and the safe step's checks (learning.safe_step)
+    assert len(solved) >= 4
     first = solved[0]
     for p in solved:
         np.testing.assert_array_equal(p.dR_imu[BAD], np.eye(3))

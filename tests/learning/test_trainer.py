@@ -180,7 +180,7 @@ def test_safe_step_never_raises_U_star_where_plain_adam_does(tmp_path):
     """With a far too large learning rate plain Adam raises U* (L at the re-solved optimum); the safe
     step accepts a (halved) step only where U* does not rise, and otherwise restores the parameters."""
     torch.set_num_threads(1)
-    plain = _make(None, 6, schedule="both", lr_vo=0.5, lr_imu=0.5).run()
+    plain = _make(None, 6, schedule="both", lr_vo=0.5, lr_imu=0.5, safe_step=False).run()
     assert any(b["U"] > a["U"] for a, b in zip(plain, plain[1:]))
     trainer = _make(None, 6, schedule="both", lr_vo=0.5, lr_imu=0.5, safe_step=True, safe_step_backtracks=3)
     rows = trainer.run()
