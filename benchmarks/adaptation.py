@@ -81,7 +81,7 @@ DEFAULT_GAP = "local-photo-imu"
 
 MODES = {"epipolar": {}, "regression": {"frontend.pose_refine_iterations": 0}}
 VARIANTS: dict[str, dict] = {
-    "adam": {},                                                       # the authors': plain Adam
+    "adam": {"learning.safe_step": False},                            # the authors': plain Adam
     "safe": {"learning.safe_step": True},                             # accept a step only if U* falls
     "head": {"learning.safe_step": True, "learning.vo_trainable": "head"},  # ... on the pose head alone
     "sgd": {"learning.safe_step": True, "learning.optimizer": "sgd"},  # plain gradient steps (--sgd-lr)
@@ -520,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{' '.join(specs[0].gap_args) or '(none)'}",
             f"- epochs: EuRoC {args.epochs['euroc']}, KITTI {args.epochs['kitti']}; lr {args.lr:g} "
             f"(sgd variant {args.sgd_lr:g}); schedule alternate (VO epoch first)",
-            f"- variants: " + "; ".join(f"{v} = {VARIANTS[v] or 'plain Adam, whole network'}" for v in args.variants),
+            "- variants: " + "; ".join(f"{v} = {VARIANTS[v]}" for v in args.variants),
             f"- change = (after - before) / before, negative = better; this table took {time.perf_counter() - t0:.0f} s "
             "(cached runs are read back)", ""]
     if rows_a:

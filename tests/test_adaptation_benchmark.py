@@ -81,3 +81,11 @@ def test_the_demo_renders_with_the_benchmarks_default_gap():
     from islam_gtsam.demo import DEMO_GAP
 
     assert DEMO_GAP == adaptation.GAPS[adaptation.DEFAULT_GAP]
+
+
+def test_every_variant_sets_the_safe_step_explicitly():
+    # the config default changed once (learning.safe_step true): a variant that relied on it measured
+    # the safe step under the name adam
+    for name, overrides in adaptation.VARIANTS.items():
+        assert "learning.safe_step" in overrides, name
+    assert adaptation.VARIANTS["adam"]["learning.safe_step"] is False
