@@ -67,7 +67,8 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
         meas: the measurements (sanitized here again; sanitize is idempotent).
         extras: first state, gravity, loops, VO covariances.
         use_covariances: False leaves cov_imu out (backend.use_covariances; the graph then uses the
-            weights, and a flagged IMU interval enters as the zero-motion delta at that weight).
+            weights, and a flagged IMU interval, imu_valid False on the problem, enters as the
+            zero-motion delta with sigma INVALID_IMU_SIGMA instead of the weight: never at full weight).
     The IMU's dead-reckoned orientation R_world_body_dr chains the sanitized dR from the first pose.
     """
     m = meas.sanitize()
@@ -75,6 +76,7 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
     dR = _np64(m.dR)
     return PVGOProblem(
         dt_s=_np64(m.dt_s), T_vo=_np64(m.T_vo), dR_imu=dR, dp_imu=_np64(m.dp), dv_imu=_np64(m.dv),
+        imu_valid=np.asarray(m.imu_valid, bool),
         gravity_world=np.asarray(extras.gravity_world, dtype=np.float64), T_world_body0=T0,
         v_world0=None if extras.v_world0 is None else np.asarray(extras.v_world0, dtype=np.float64),
         R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,

@@ -7,9 +7,12 @@ Three passes over the chosen frames (keyframes), each frame read once through th
 3. queries: for each frame q, the earlier frames m with q - m >= loop.min_frame_gap (in sequence
    frame indices) are scored against q, the top_k above min_score are verified geometrically
    (loop/verify.py).
-Then the verified candidates are checked (`check_candidates`, loop/consistency.py): against the
-chained odometry between their frames, for temporal support by neighbouring candidates, one per
-query (most inliers), and by pairwise consistency maximization (PCM). What survives becomes
+Then the verified candidates are checked (`check_candidates`, loop/consistency.py), cheapest first:
+each must agree with the chained odometry between its frames and have temporal support by
+neighbouring candidates; per query, in order of inliers until one passes, the forward/backward check
+and the accuracy check (its covariance bounds its error) decide the one edge; then pairwise
+consistency maximization (PCM). Retrieved candidates that could never pass the temporal check are
+not verified at all. What survives becomes
 LoopEdge(i=m, j=q, T_bi_bj=T_bm_bq, covariance); every candidate records the check that decided it.
 
 Bad input never raises: a frame whose right image is missing or unreadable keeps its left
@@ -21,7 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -46,7 +51,7 @@ from islam_gtsam.loop.verify import (
     check_bidirectional,
     verify_pair,
 )
-from islam_gtsam.loop.vocabulary import similarity, train_vocabulary
+from islam_gtsam.loop.vocabulary import frame_vectors, similarity
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +86,8 @@ class LoopStats:
     bidirectional_checked: int = 0  # verified candidates that went through the backward PnP
     bidirectional_skipped: int = 0  # ... of which the query had too few 3-D points (edge kept unchecked)
     ms_bidirectional_per_check: float = 0.0  # the backward PnP, the test and the joint refinement of one
+    skipped_temporal: int = 0  # retrieved candidates not verified: they could not pass the temporal check
+    wait_s: float | None = None  # detect_loops' wait for proposals started beside the VO (start_proposals)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -92,7 +99,7 @@ class Candidate:
 
     pos_m / pos_q: positions in the keyframe list; score: bag-of-words similarity; verification:
     the geometric verification (None when the score was too low); rejected_by: the first check it
-    failed ('' = accepted): bow_score, verification:<code>, bidirectional, odometry, temporal, per_query, pcm, and
+    failed ('' = accepted): bow_score, verification:<code>, odometry, temporal, bidirectional, accuracy, per_query, pcm, and
     after the solve gnc / dcs; reason: why; odometry_d2: squared Mahalanobis distance from the
     odometry; bidirectional: the forward/backward check (None when not run);
     temporal_support: supporting candidates; pcm_consistent: edges it is consistent with;
@@ -150,6 +157,7 @@ def check_loop_config(cfg: LoopConfig) -> None:
         (cfg.min_frame_gap >= 1, "loop.min_frame_gap must be >= 1"),
         (cfg.keyframe_stride >= 0 and cfg.keyframe_rate_hz > 0,
          "loop.keyframe_stride must be >= 0 (0 = auto) and loop.keyframe_rate_hz > 0"),
+        (cfg.threads >= 1, "loop.threads must be >= 1"),
         (cfg.min_inliers >= 6, "loop.min_inliers must be >= 6 (a PnP pose needs at least 6 points)"),
         (cfg.orb_features >= 10, "loop.orb_features must be >= 10"),
         (cfg.top_k >= 1 and cfg.edges_per_query >= 1, "loop.top_k and loop.edges_per_query must be >= 1"),
@@ -168,6 +176,9 @@ def check_loop_config(cfg: LoopConfig) -> None:
         (0.0 < cfg.consistency_probability < 1.0 and 0.0 < cfg.robust_probability < 1.0,
          "loop.consistency_probability and loop.robust_probability must be in (0, 1)"),
         (cfg.pcm_max_candidates >= 2, "loop.pcm_max_candidates must be >= 2"),
+        (0.0 <= cfg.max_error_probability < 1.0 and cfg.max_error_rot_deg > 0 and cfg.max_error_trans_m >= 0,
+         "loop.max_error_probability must be in [0, 1) (0 = check off), loop.max_error_rot_deg > 0, "
+         "loop.max_error_trans_m >= 0 (0 = auto)"),
         (0.0 < cfg.bidirectional_probability < 1.0 and cfg.bidirectional_min_rot_deg >= 0
          and cfg.bidirectional_min_trans_m >= 0,
          "loop.bidirectional_probability must be in (0, 1), loop.bidirectional_min_* >= 0"),
@@ -197,28 +208,41 @@ def _read_frame(sequence: Sequence, k: int) -> tuple[np.ndarray | None, np.ndarr
 
 def extract_features(sequence: Sequence, frame_ids: np.ndarray, cfg: LoopConfig,
                      stats: LoopStats) -> list[FrameFeatures]:
-    """ORB features with stereo points of each frame in frame_ids, read one pair at a time."""
-    orb = make_orb(cfg)
-    out = []
-    t0 = time.perf_counter()
-    for k in frame_ids:
-        left, right, issue = _read_frame(sequence, int(k))
+    """ORB features with stereo points of each frame in frame_ids, read one pair at a time by each of
+    loop.threads worker threads (OpenCV's reading, ORB and most of numpy release the GIL; the result
+    does not depend on the number of threads)."""
+    local = threading.local()
+
+    def one(k: int) -> FrameFeatures:
+        if not hasattr(local, "orb"):
+            local.orb = make_orb(cfg)  # one detector per thread
+        left, right, issue = _read_frame(sequence, k)
         if left is None:
-            feats = FrameFeatures.empty(issue)
-        else:
-            feats = extract_frame(orb, left, right, sequence.camera, sequence.baseline_m, cfg)
-            if issue:
-                feats = FrameFeatures(feats.keypoints_px, feats.octaves, feats.descriptors, feats.points_cam0,
-                                      issue)
+            return FrameFeatures.empty(issue)
+        feats = extract_frame(local.orb, left, right, sequence.camera, sequence.baseline_m, cfg)
+        if issue:
+            feats = FrameFeatures(feats.keypoints_px, feats.octaves, feats.descriptors, feats.points_cam0, issue)
+        return feats
+
+    t0 = time.perf_counter()
+    out = _map(one, [int(k) for k in frame_ids], cfg.threads)
+    for k, feats in zip(frame_ids, out):
         if feats.reason:
             key = feats.reason.split(" (")[0]
             stats.frame_issues[key] = stats.frame_issues.get(key, 0) + 1
             log.debug("loop: frame %d: %s", int(k), feats.reason)
-        out.append(feats)
     stats.ms_features_per_frame = 1e3 * (time.perf_counter() - t0) / max(1, len(frame_ids))
     for reason, count in stats.frame_issues.items():
         log.warning("loop: %d of %d frames: %s", count, len(frame_ids), reason)
     return out
+
+
+def _map(fn, items: list, threads: int) -> list:
+    """[fn(x) for x in items], by `threads` worker threads when more than 1 (same order, same results)."""
+    if threads <= 1 or len(items) < 2:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="loop") as pool:
+        return list(pool.map(fn, items))
 
 
 def keyframe_stride(sequence: Sequence, cfg: LoopConfig) -> int:
@@ -245,7 +269,7 @@ def _resolve_frame_ids(sequence: Sequence, frame_ids, stride: int) -> np.ndarray
 
 
 def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0,
-                 odometry: Odometry | None = None) -> LoopDetection:
+                 odometry: Odometry | None = None, proposals: "LoopProposals | Future | None" = None) -> LoopDetection:
     """Detect, verify and check loop closures among the frames of `sequence`.
 
     Args:
@@ -257,6 +281,8 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         seed: seed of the vocabulary's sampling and seeding (results are deterministic).
         odometry: the chained odometry of the sequence's frames (loop/odometry.py), e.g. the run's
             VO; None skips the odometry and PCM checks (logged).
+        proposals: propose_loops' result, or the Future of start_proposals (waited for here), made
+            with the same sequence, cfg and seed; None = computed now (frame_ids is then used).
 
     Returns:
         LoopDetection: edges (LoopEdge(i, j, T_bi_bj [4, 4] body frame, covariance [6, 6] gtsam
@@ -264,38 +290,115 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         decided it, every verification, and LoopStats.
     """
     check_loop_config(cfg)
-    ids = _resolve_frame_ids(sequence, frame_ids, keyframe_stride(sequence, cfg))
     if odometry is not None and len(odometry) != len(sequence):
         raise IslamError(f"the odometry has {len(odometry)} frames, the sequence {len(sequence)}")
-    stats = LoopStats(frames=int(ids.size))
+    if proposals is None:
+        proposals = propose_loops(sequence, cfg, frame_ids, seed)
+    elif isinstance(proposals, Future):
+        t_wait = time.perf_counter()
+        proposals = proposals.result()
+        proposals.stats.wait_s = time.perf_counter() - t_wait
+    ids, feats, candidates, stats = proposals.keyframes, proposals.features, proposals.candidates, proposals.stats
     cpu0 = time.process_time()
-    t_start = time.perf_counter()
-    if ids.size < 2 or ids[-1] - ids[0] < cfg.min_frame_gap:
-        log.info("loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
-                 ids.size, cfg.min_frame_gap)
-        return LoopDetection([], [], stats, keyframes=ids)
-    feats = extract_features(sequence, ids, cfg, stats)
-    usable = [f.descriptors for f in feats if len(f) > 0]
-    if len(usable) < 2:
-        log.warning("loop: only %d frames have ORB features: no loop edges", len(usable))
-        return LoopDetection([], [], stats, keyframes=ids)
     t0 = time.perf_counter()
-    vocab = train_vocabulary([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
-                             cfg.vocabulary_samples, np.random.default_rng(seed))
-    bows = np.stack([vocab.transform(f.descriptors) for f in feats])  # [F, K]
-    stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
-    candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
-    t0 = time.perf_counter()
-    check_candidates(candidates, ids, cfg, odometry, stats)
+
+    def bidirectional(c: Candidate) -> Bidirectional:
+        done = proposals.bidirectional.get((c.match, c.query))  # computed ahead (beside the VO)
+        if done is not None:
+            return done
+        return _bidirectional(c, feats, sequence, cfg)
+
+    if candidates:
+        check_candidates(candidates, ids, cfg, odometry, stats, bidirectional=bidirectional if cfg.bidirectional_check
+                         else None, baseline_m=float(sequence.baseline_m))
     stats.ms_checks = 1e3 * (time.perf_counter() - t0)
     edges = [LoopEdge(c.match, c.query, c.verification.T_bm_bq, c.verification.covariance)
              for c in candidates if c.accepted]
     stats.accepted = len(edges)
-    stats.cpu_s = time.process_time() - cpu0
-    stats.wall_s = time.perf_counter() - t_start
+    stats.cpu_s += time.process_time() - cpu0
+    stats.wall_s += time.perf_counter() - t0
     log.info("loop: %d edges from %d queries (%d candidates verified; rejected by check: %s)", len(edges),
              stats.queries, stats.candidates, stats.rejected_by or "none")
-    return LoopDetection(edges, verifications, stats, candidates, keyframes=ids)
+    return LoopDetection(edges, proposals.verifications, stats, candidates, keyframes=ids)
+
+
+@dataclass
+class LoopProposals:
+    """What place recognition and the forward verification give before any check that needs the
+    odometry: the keyframes (sequence frame indices), their features, every candidate (verified or
+    rejected by bow_score / verification / the temporal pre-check) and every verification."""
+
+    keyframes: np.ndarray
+    features: list[FrameFeatures]
+    candidates: list[Candidate]
+    verifications: list[Verification]
+    stats: LoopStats
+    bidirectional: dict = field(default_factory=dict)  # (i, j) -> Bidirectional computed ahead
+
+
+def _bidirectional(c: Candidate, feats: list[FrameFeatures], sequence: Sequence, cfg: LoopConfig) -> Bidirectional:
+    return check_bidirectional(c.verification, feats[c.pos_m], feats[c.pos_q], sequence.camera.K,
+                               sequence.T_body_cam0, cfg, sequence.baseline_m)
+
+
+def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0,
+                  bidirectional_ahead: bool = False) -> LoopProposals:
+    """Features, vocabulary, retrieval and forward verification of detect_loops (the part that needs
+    no odometry, so it can run beside the VO: start_proposals).
+
+    bidirectional_ahead: also run the forward/backward check on each query's verified candidate with
+    most inliers, the one check_candidates tries first unless the odometry or temporal check removed
+    it (the result is the same whenever it is computed; detect_loops reuses it)."""
+    check_loop_config(cfg)
+    ids = _resolve_frame_ids(sequence, frame_ids, keyframe_stride(sequence, cfg))
+    stats = LoopStats(frames=int(ids.size))
+    cpu0, t_start = time.process_time(), time.perf_counter()
+
+    def done(feats, candidates, verifications) -> LoopProposals:
+        stats.cpu_s = time.process_time() - cpu0
+        stats.wall_s = time.perf_counter() - t_start
+        return LoopProposals(ids, feats, candidates, verifications, stats)
+
+    if ids.size < 2 or ids[-1] - ids[0] < cfg.min_frame_gap:
+        log.info("loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
+                 ids.size, cfg.min_frame_gap)
+        return done([], [], [])
+    feats = extract_features(sequence, ids, cfg, stats)
+    usable = [f.descriptors for f in feats if len(f) > 0]
+    if len(usable) < 2:
+        log.warning("loop: only %d frames have ORB features: no loop edges", len(usable))
+        return done(feats, [], [])
+    t0 = time.perf_counter()
+    _, bows = frame_vectors([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
+                            cfg.vocabulary_samples, np.random.default_rng(seed))  # [F, K]
+    stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
+    candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
+    out = done(feats, candidates, verifications)
+    if bidirectional_ahead and cfg.bidirectional_check:
+        best: dict[int, Candidate] = {}
+        for c in candidates:
+            if c.rejected_by == "" and (c.query not in best or c.verification.inliers > best[c.query].verification.inliers):
+                best[c.query] = c
+        ahead = list(best.values())
+        t0 = time.perf_counter()
+        results = _map(lambda c: _bidirectional(c, feats, sequence, cfg), ahead, cfg.threads)
+        out.bidirectional = {(c.match, c.query): b for c, b in zip(ahead, results)}
+        log.debug("loop: %d forward/backward checks ahead in %.1f s", len(ahead), time.perf_counter() - t0)
+        stats.cpu_s = time.process_time() - cpu0
+        stats.wall_s = time.perf_counter() - t_start
+    return out
+
+
+def start_proposals(sequence: Sequence, cfg: LoopConfig, seed: int = 0) -> Future:
+    """propose_loops in a background thread (a Future of LoopProposals for detect_loops(proposals=...)):
+    the loop stage's features, vocabulary and verification then run while the VO does (OpenCV and
+    most numpy work release the GIL), and only the odometry checks wait for the VO. CPU seconds in
+    its stats are then the process's, VO included; wall_s is its own. The forward/backward check of
+    each query's best candidate runs there too (propose_loops' bidirectional_ahead)."""
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-proposals")
+    future = pool.submit(propose_loops, sequence, cfg, None, seed, True)
+    pool.shutdown(wait=False)
+    return future
 
 
 def retrieve(q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig, with_low: bool = False
@@ -319,68 +422,121 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
     candidates: list[Candidate] = []
     verifications: list[Verification] = []
     rejected: Counter = Counter()
-    t_query = t_retrieval = t_verify = t_bidir = 0.0
+    t_retrieval = t_verify = 0.0
+    t_start = time.perf_counter()
+    jobs: list[tuple[int, int, float]] = []  # (m, q, score) in query order
     for q in range(ids.size):
         if ids[q] - ids[0] < cfg.min_frame_gap:
             continue
         stats.queries += 1
         t0 = time.perf_counter()
-        retrieved = retrieve(q, ids, bows, cfg, with_low=True)
+        jobs.extend((m, q, score) for m, score in retrieve(q, ids, bows, cfg, with_low=True))
         t_retrieval += time.perf_counter() - t0
-        for m, score in retrieved:
-            if score <= cfg.min_score:
-                candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "bow_score",
-                                            f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
-                rejected["bow_score"] += 1
-                continue
-            t1 = time.perf_counter()
-            v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg,
-                            sequence.baseline_m)
-            t_verify += time.perf_counter() - t1
-            verifications.append(v)
-            stats.candidates += 1
-            if v.accepted and cfg.bidirectional_check:
-                t1 = time.perf_counter()
-                b = check_bidirectional(v, feats[m], feats[q], K, sequence.T_body_cam0, cfg, sequence.baseline_m)
-                t_bidir += time.perf_counter() - t1
-                stats.bidirectional_checked += 1
-                stats.bidirectional_skipped += int(b.skipped)
-                if not b.accepted:
-                    log.debug("loop: (%d, %d) %s", v.match, v.query, b.reason)
-                    candidates.append(Candidate(v.match, v.query, m, q, score, v, "bidirectional", b.reason,
-                                                bidirectional=b))
-                    continue
-                if b.T_bm_bq is not None:  # the joint estimate of both directions
-                    v = dataclasses.replace(v, T_bm_bq=b.T_bm_bq, covariance=b.covariance)
-                candidates.append(Candidate(v.match, v.query, m, q, score, v, bidirectional=b))
-            elif v.accepted:
-                candidates.append(Candidate(v.match, v.query, m, q, score, v))
-            else:
-                rejected[v.code] += 1
-                candidates.append(Candidate(v.match, v.query, m, q, score, v, "verification:" + v.code, v.reason))
-        t_query += time.perf_counter() - t0
+
+    def verify(job: tuple[int, int, float]) -> tuple[Verification, float]:
+        m, q, _ = job
+        t1 = time.perf_counter()
+        v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg,
+                        sequence.baseline_m)
+        return v, time.perf_counter() - t1
+
+    scored = [job for job in jobs if job[2] > cfg.min_score]
+    needed = _may_pass_temporal(scored, cfg)
+    verified = iter(_map(verify, [job for job, n in zip(scored, needed) if n], cfg.threads))
+    needed = iter(needed)
+    for m, q, score in jobs:
+        if score <= cfg.min_score:
+            candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "bow_score",
+                                        f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
+            rejected["bow_score"] += 1
+            continue
+        if not next(needed):
+            candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "temporal",
+                                        f"not verified: fewer than temporal_min_support={cfg.temporal_min_support} "
+                                        f"other queries retrieved a candidate within {cfg.temporal_window} keyframes, "
+                                        f"nor did any such neighbour have enough"))
+            stats.skipped_temporal += 1
+            continue
+        v, seconds = next(verified)
+        t_verify += seconds
+        verifications.append(v)
+        stats.candidates += 1
+        if v.accepted:
+            candidates.append(Candidate(v.match, v.query, m, q, score, v))
+        else:
+            rejected[v.code] += 1
+            candidates.append(Candidate(v.match, v.query, m, q, score, v, "verification:" + v.code, v.reason))
+    t_query = time.perf_counter() - t_start
     stats.verified = sum(c.rejected_by == "" for c in candidates)
     stats.rejected = dict(rejected)
     stats.ms_per_query = 1e3 * t_query / max(1, stats.queries)
     stats.ms_retrieval_per_query = 1e3 * t_retrieval / max(1, stats.queries)
     stats.ms_verify_per_candidate = 1e3 * t_verify / max(1, stats.candidates)
-    stats.ms_bidirectional_per_check = 1e3 * t_bidir / max(1, stats.bidirectional_checked)
     return candidates, verifications
 
 
+def _may_pass_temporal(jobs: list[tuple[int, int, float]], cfg: LoopConfig) -> list[bool]:
+    """Which retrieved candidates (m, q, score) (keyframe positions) need verifying: the temporal check
+    counts supporting queries among verified candidates, a subset of the retrieved ones, so a candidate
+    whose retrieved neighbours come from fewer than temporal_min_support other queries can never pass
+    it, and it can only support neighbours in the same position. Skipping exactly those (neither
+    enough retrieved support of its own nor a neighbour with enough) leaves every accepted edge as it was."""
+    if cfg.temporal_min_support <= 0 or not jobs:
+        return [True] * len(jobs)
+    pm = np.array([j[0] for j in jobs], np.int64)
+    pq = np.array([j[1] for j in jobs], np.int64)
+    alive = temporal_support(pm, pq, cfg.temporal_window) >= cfg.temporal_min_support
+    needed = alive.copy()
+    for a in np.flatnonzero(~alive):
+        near = (np.abs(pq - pq[a]) <= cfg.temporal_window) & (pq != pq[a]) & (np.abs(pm - pm[a]) <= cfg.temporal_window)
+        needed[a] = bool((near & alive).any())
+    return needed.tolist()
+
+
+def error_bounds(cfg: LoopConfig, baseline_m: float) -> tuple[float, float]:
+    """(rotation rad, translation m) an accepted edge's error must stay within (loop.max_error_*, 'auto'
+    resolved as the evaluation does: 0.5 m for a stereo baseline over 0.3 m, KITTI-like, else 0.2 m)."""
+    trans = cfg.max_error_trans_m or (0.5 if baseline_m > 0.3 else 0.2)
+    return float(np.radians(cfg.max_error_rot_deg)), float(trans)
+
+
+def predicted_error(covariance: np.ndarray, probability: float) -> tuple[float, float]:
+    """Radii (rotation rad, translation m) of the probability confidence ellipsoids of an edge's rotation
+    and translation errors under its own covariance [6, 6] (gtsam order [omega, v]): the largest
+    standard deviation of each 3x3 block times sqrt(chi-square quantile, 3 dof). For T Exp(delta) the
+    translation error is R v, so the v block is the translation's covariance."""
+    from scipy.stats import chi2
+
+    k = float(np.sqrt(chi2.ppf(probability, 3)))
+    lam_rot = float(np.linalg.eigvalsh(covariance[:3, :3])[-1])
+    lam_trans = float(np.linalg.eigvalsh(covariance[3:, 3:])[-1])
+    return k * float(np.sqrt(max(lam_rot, 0.0))), k * float(np.sqrt(max(lam_trans, 0.0)))
+
+
 def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConfig, odometry: Odometry | None,
-                     stats: LoopStats) -> None:
-    """The checks after geometric verification, in order (each sees only what passed the one before):
+                     stats: LoopStats, bidirectional=None, baseline_m: float = 0.0) -> None:
+    """The checks after geometric verification, cheapest first (each sees only what passed the ones before):
 
     1. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
-    2. temporal: at least temporal_min_support other candidates that passed 1 lie within
-       temporal_window keyframes of it in both match and query;
-    3. per query: the edges_per_query candidates with most inliers are kept;
+    2. temporal: at least temporal_min_support other queries with a candidate that passed 1 lie
+       within temporal_window keyframes of it in both match and query;
+    3. per query, the query's candidates in order of inliers, until edges_per_query pass both:
+       - bidirectional: `bidirectional` (a callable Candidate -> Bidirectional,
+         verify.check_bidirectional; None = not run); a passing edge takes the joint estimate of both
+         directions;
+       - accuracy: the edge's own (final) covariance bounds its error within loop.max_error_rot_deg /
+         loop.max_error_trans_m at loop.max_error_probability (predicted_error), so that an edge that
+         is right on average but too uncertain to be trusted (e.g. a view of a place 20 m ahead)
+         stays out;
+       the rest are per_query;
     4. PCM: the largest set of pairwise-consistent edges (maximum clique) is kept.
-    A candidate rejected by check X gets rejected_by = X and a reason; the accepted keep ''.
+    The expensive backward verification of 3 thus runs on the few candidates that could still become
+    edges. A candidate rejected by check X gets rejected_by = X and a reason; the accepted keep ''.
+    baseline_m: the stereo baseline, for the 'auto' error bound of the accuracy check.
     """
     gate = chi2_quantile(cfg.consistency_probability)
     alive = [c for c in candidates if c.rejected_by == ""]
+    max_rot, max_trans = error_bounds(cfg, baseline_m)
     if odometry is None and (cfg.odometry_check or cfg.pcm) and alive:
         log.info("loop: no odometry given: the odometry and PCM checks are skipped")
     if odometry is not None and cfg.odometry_check and alive:
@@ -401,10 +557,36 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
     by_query: dict[int, list[Candidate]] = {}
     for c in alive:
         by_query.setdefault(c.query, []).append(c)
+    t_bidir = 0.0
     for group in by_query.values():
-        for c in sorted(group, key=lambda c: -c.verification.inliers)[cfg.edges_per_query:]:
-            c.reject("per_query", f"another candidate of this query has more inliers "
-                                  f"(edges_per_query={cfg.edges_per_query})")
+        kept = 0
+        for c in sorted(group, key=lambda c: -c.verification.inliers):
+            if kept >= cfg.edges_per_query:
+                c.reject("per_query", f"another candidate of this query has more inliers "
+                                      f"(edges_per_query={cfg.edges_per_query})")
+                continue
+            if bidirectional is not None:
+                t0 = time.perf_counter()
+                b = bidirectional(c)
+                t_bidir += time.perf_counter() - t0
+                c.bidirectional = b
+                stats.bidirectional_checked += 1
+                stats.bidirectional_skipped += int(b.skipped)
+                if not b.accepted:
+                    log.debug("loop: (%d, %d) %s", c.match, c.query, b.reason)
+                    c.reject("bidirectional", b.reason)
+                    continue
+                if b.T_bm_bq is not None:  # the joint estimate of both directions
+                    c.verification = dataclasses.replace(c.verification, T_bm_bq=b.T_bm_bq, covariance=b.covariance)
+            if cfg.max_error_probability > 0:
+                rot, trans = predicted_error(c.verification.covariance, cfg.max_error_probability)
+                if rot > max_rot or trans > max_trans:
+                    c.reject("accuracy", f"its covariance allows {np.degrees(rot):.2f} deg / {trans:.2f} m at "
+                                         f"p={cfg.max_error_probability:g} > {np.degrees(max_rot):.2f} deg / "
+                                         f"{max_trans:.2f} m")
+                    continue
+            kept += 1
+    stats.ms_bidirectional_per_check = 1e3 * t_bidir / max(1, stats.bidirectional_checked)
     alive = [c for c in alive if c.rejected_by == ""]
     if odometry is not None and cfg.pcm and len(alive) > 1:
         if len(alive) > cfg.pcm_max_candidates:
@@ -451,7 +633,10 @@ def detection_to_dict(detection: LoopDetection) -> dict:
         "convention": "T_bi_bj maps points of body frame j into body frame i (i < j, sequence frame indices); "
                       "covariance [6, 6] in gtsam Pose3 tangent order [omega, v], right perturbation",
         "checks": "a candidate's rejected_by names the first check it failed: bow_score, verification:<code> "
-                  "(ORB matches / PnP inliers / RMS ...), bidirectional (forward and backward PnP disagree), odometry, temporal, per_query, pcm; after the solve, "
+                  "(ORB matches / PnP inliers / RMS ...), odometry, temporal (also 'not verified' when it could never pass), "
+                  "bidirectional (forward and backward PnP disagree) and accuracy (the edge's covariance allows more "
+                  "than loop.max_error_*), both run on a query's candidates in order of inliers until one passes, "
+                  "per_query, pcm; after the solve, "
                   "gnc / dcs (the back-end switched the edge off); '' = accepted",
         "edges": [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist(),
                    "covariance": None if e.covariance is None else np.asarray(e.covariance).tolist()}
@@ -462,5 +647,5 @@ def detection_to_dict(detection: LoopDetection) -> dict:
     }
 
 
-__all__ = ["Candidate", "check_candidates", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
+__all__ = ["Candidate", "LoopProposals", "propose_loops", "start_proposals", "check_candidates", "error_bounds", "predicted_error", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
            "check_loop_config", "extract_features", "retrieve"]

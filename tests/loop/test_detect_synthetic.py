@@ -1,6 +1,6 @@
 """Loop detection on a rendered sequence that revisits its start, and the PVGO it corrects.
 
-The sequence (islam_gtsam.loop.synthetic) flies 1.45 laps of a shrinking circle in a simulated
+The sequence (islam_gtsam.testing.revisit) flies 1.45 laps of a shrinking circle in a simulated
 room at 4 Hz (47 frames, 32 per lap). Measured with the settings below (main's numba renderer):
 16 edges, every one between overlapping views (precision 1.0); median pose error 0.11 deg /
 0.6 cm, the worst 0.31 deg / 1.7 cm; all 16 queries that have a revisit within 0.5 m and 25 deg
@@ -20,7 +20,7 @@ import pytest
 
 from islam_gtsam.config import BackendConfig, LoopConfig
 from islam_gtsam.loop import detect_loops
-from islam_gtsam.loop.synthetic import rotation_error_deg
+from islam_gtsam.testing.revisit import rotation_error_deg
 
 pytestmark = pytest.mark.slow
 
@@ -33,7 +33,7 @@ def detection():
     import torch
 
     torch.set_num_threads(1)
-    from islam_gtsam.loop.synthetic import revisit_sequence
+    from islam_gtsam.testing.revisit import revisit_sequence
 
     rs = revisit_sequence(laps=1.45, period_s=8.0, rate_hz=4.0)
     return rs, detect_loops(rs.sequence, CFG)
@@ -61,13 +61,17 @@ def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
     recall = len(found & strict_queries) / len(strict_queries)
     assert len(strict_queries) >= 10 and recall >= 0.9, recall
     assert det.stats.accepted == len(det.edges) and det.stats.queries == len(rs.sequence) - GAP
-    # The forward/backward check ran on every verified candidate; its rejections are counted under
-    # their own name and recorded with the disagreement (loops.json).
+    # The forward/backward check ran on the candidates that reached the per-query step, in order of
+    # inliers until one passed; its rejections are counted under their own name and recorded with the
+    # disagreement (loops.json).
     from islam_gtsam.loop.detector import detection_to_dict
 
     by_check = [c for c in det.candidates if c.rejected_by == "bidirectional"]
+    checked = [c for c in det.candidates if c.bidirectional is not None]
     assert det.stats.rejected_by.get("bidirectional", 0) == len(by_check) >= 1
-    assert det.stats.bidirectional_checked == len(by_check) + det.stats.verified
+    assert det.stats.bidirectional_checked == len(checked) <= det.stats.verified
+    assert {c.rejected_by for c in checked} <= {"", "bidirectional", "accuracy", "pcm"}
+    assert all(c.bidirectional is None for c in det.candidates if c.rejected_by in ("odometry", "temporal", "per_query"))
     record = {(c["i"], c["j"]): c for c in detection_to_dict(det)["candidates"]}
     for c in by_check:
         r = record[(c.match, c.query)]
@@ -86,7 +90,7 @@ def test_no_edge_between_frames_closer_than_the_gap(detection):
 
 def test_loop_edges_reduce_the_pvgo_drift(detection):
     from islam_gtsam.backend import solve
-    from islam_gtsam.backend.synthetic import SyntheticNoise, make_problem_from_groundtruth
+    from islam_gtsam.testing.problems import SyntheticNoise, make_problem_from_groundtruth
     from islam_gtsam.data.sequence import GroundTruth
     from islam_gtsam.evaluation.metrics import ate
     from islam_gtsam.geometry.lie import se3_exp
@@ -131,3 +135,20 @@ def test_odometry_and_pcm_keep_the_revisits_and_reject_texture_period_aliases(de
                      Odometry(motions, None, CFG), LoopStats())
     assert all(not c.accepted for c in aliases), [c.rejected_by for c in aliases]
     assert np.mean([c.accepted for c in real]) >= 0.9, [c.rejected_by for c in real]
+
+
+def test_proposals_started_in_the_background_give_the_same_edges(detection):
+    """start_proposals (features, vocabulary, verification and the forward/backward check of each
+    query's best candidate, in a background thread, as beside the VO) then detect_loops(proposals=...)
+    accepts exactly the edges of a plain detect_loops."""
+    from islam_gtsam.loop.detector import start_proposals
+
+    rs, det = detection
+    future = start_proposals(rs.sequence, CFG)
+    again = detect_loops(rs.sequence, CFG, proposals=future)
+    assert again.stats.wait_s is not None and future.result().bidirectional
+    assert [(e.i, e.j) for e in again.edges] == [(e.i, e.j) for e in det.edges]
+    for a, b in zip(again.edges, det.edges):
+        np.testing.assert_allclose(a.T_bi_bj, b.T_bi_bj, atol=1e-12)
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+    assert [c.rejected_by for c in again.candidates] == [c.rejected_by for c in det.candidates]
