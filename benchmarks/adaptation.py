@@ -53,7 +53,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
-import fusion  # noqa: E402  (sibling benchmark: render cache, flight start, run bookkeeping)
+import fusion  # sibling benchmark: render cache, flight start, run bookkeeping
 
 log = logging.getLogger("adaptation")
 
@@ -107,7 +107,7 @@ class GapSpec(fusion.Spec):
 
 def synth_has_gap_option(python: str) -> bool:
     out = subprocess.run([python, "-m", "islam_gtsam.cli", "synth", "--help"], capture_output=True, text=True,
-                         cwd=REPO, env=fusion._env())
+                         cwd=REPO, env=fusion._env(), check=False)
     return "--gap" in out.stdout
 
 
@@ -392,8 +392,8 @@ def summary_table(rows: list[dict]) -> str:
 def table_curves(rows: list[dict]) -> str:
     """The per-iteration ATE (m) at the parameters each iteration starts from, then after the last
     step (metrics.json): the paper's Fig. 4 as numbers (learning/learning.png in each run draws it)."""
-    lines = ["### Per-iteration curves (ATE in m at the start of each iteration, then after the last; "
-             "V = a VO epoch, I = an IMU epoch)", ""]
+    lines = [("### Per-iteration curves (ATE in m at the start of each iteration, then after the last; "
+              "V = a VO epoch, I = an IMU epoch)"), ""]
     for r in rows:
         if not r["curve"]:
             continue
@@ -516,13 +516,13 @@ def main(argv: list[str] | None = None) -> int:
     rows_c = part_c(specs, renders, args, out) if "c" in parts else []
     sizes = sorted({f"{s.preset} {s.width}x{s.height} {s.duration_s:g} s" for s in specs})
     text = [f"# adaptation benchmark, {tier} tier, gap {args.gap}, code {args.code} (git {fusion._git_rev(args.code)})",
-            "", f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: "
-                f"{' '.join(specs[0].gap_args) or '(none)'}",
-            f"- epochs: EuRoC {args.epochs['euroc']}, KITTI {args.epochs['kitti']}; lr {args.lr:g} "
-            f"(sgd variant {args.sgd_lr:g}); schedule alternate (VO epoch first)",
+            "", (f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: "
+                 f"{' '.join(specs[0].gap_args) or '(none)'}"),
+            (f"- epochs: EuRoC {args.epochs['euroc']}, KITTI {args.epochs['kitti']}; lr {args.lr:g} "
+             f"(sgd variant {args.sgd_lr:g}); schedule alternate (VO epoch first)"),
             "- variants: " + "; ".join(f"{v} = {VARIANTS[v]}" for v in args.variants),
-            f"- change = (after - before) / before, negative = better; this table took {time.perf_counter() - t0:.0f} s "
-            "(cached runs are read back)", ""]
+            (f"- change = (after - before) / before, negative = better; this table took "
+             f"{time.perf_counter() - t0:.0f} s (cached runs are read back)"), ""]
     if rows_a:
         text += [table_a(rows_a, "(a) Test-time adaptation on the sequence itself"), "", table_curves(rows_a), ""]
     if rows_b:

@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from islam_gtsam.config import Config, DataConfig, load_config, to_yaml
 from islam_gtsam.errors import IslamError

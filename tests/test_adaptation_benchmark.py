@@ -10,7 +10,7 @@ import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
-import adaptation  # noqa: E402
+import adaptation
 
 
 def test_local_gaps_are_sim_options_that_exist():
