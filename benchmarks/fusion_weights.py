@@ -155,6 +155,158 @@ def study(run_dir: Path, weight_specs: list[str], extra: dict, loop_modes=("none
     return rows
 
 
+def run_imu_biases(run_dir: Path, problem) -> np.ndarray:
+    """The biases b_hat [K, 6] ([acc, gyro], per frame pair) the run's preintegration used: the IMU
+    front-end of the run (its config.yaml, the shipped / configured denoiser) recomputed on its render,
+    b_hat = -(the denoiser's correction) averaged over the samples of each interval.
+
+    The graph's bias states are relative to b_hat (graph.py), so the true relative bias of pair k is
+    b_true(t_k) - b_hat_k. Checks that the recomputed rotations are the run's (problem.dR_imu).
+    """
+    import torch
+
+    from islam_gtsam import pipeline
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.frontend.imu import build_imu_frontend
+    from islam_gtsam.frontend.imu_denoiser import denoise_sequence
+
+    cfg = load_config(run_dir / "config.yaml")
+    render, _ = run_info(run_dir)
+    seq = open_sequence(render)
+    models = pipeline._load_models(cfg, seq, [])
+    imu = pipeline._imu_window(seq)
+    frontend = build_imu_frontend(cfg, models.denoiser)
+    t_cam = np.asarray(seq.t_ns, dtype=np.int64)
+    with torch.no_grad():
+        meas = frontend.measure(imu, t_cam)
+        gyro, acc = frontend.raw_tensors(imu)
+        corr = np.zeros((len(imu), 6))
+        if models.denoiser is not None:
+            param = next(models.denoiser.parameters())
+            g, a, _ = denoise_sequence(models.denoiser, gyro.to(param), acc.to(param), frontend.window,
+                                       frontend.context, smooth=frontend.smooth_bias)
+            corr = np.concatenate([(g.double() - gyro.double()).numpy(), (a.double() - acc.double()).numpy()], 1)
+    dR = meas.dR.double().numpy()
+    mismatch = float(np.abs(dR - problem.dR_imu).max())
+    if mismatch > 1e-6:
+        log.warning("%s: the recomputed IMU rotations differ from the run's by %.2g (another denoiser or "
+                    "preintegration?): b_hat is approximate", run_dir.name, mismatch)
+    first = np.searchsorted(imu.t_ns, t_cam[:-1], side="right") - 1
+    last = np.searchsorted(imu.t_ns, t_cam[1:], side="left")
+    cum = np.concatenate([np.zeros((1, 6)), np.cumsum(-corr, 0)])
+    b_hat_gyro_acc = (cum[last] - cum[first]) / np.maximum(last - first, 1)[:, None]
+    return np.concatenate([b_hat_gyro_acc[:, 3:], b_hat_gyro_acc[:, :3]], 1)  # [acc, gyro]
+
+
+def cost_breakdown(problem, cfg, T: np.ndarray, v: np.ndarray, bias: np.ndarray | None) -> dict[str, float]:
+    """Per constraint kind, the sum of squared whitened residuals of the graph build_graph(problem, cfg)
+    makes, at states T [N, 4, 4], v [N, 3] and (with bias states) bias [N, 6] ([acc, gyro], relative to
+    the preintegration's); the values add up to the total cost L = 2 graph.error()."""
+    import gtsam
+
+    from islam_gtsam.backend import graph as G
+    from islam_gtsam.backend.solvers import _residual_sums
+
+    graph, _, index = G.build_graph(problem, cfg, validate=False)
+    values = gtsam.Values()
+    G.insert_states(values, T, v, bias=(np.zeros((problem.num_frames, 6)) if bias is None else bias)
+                    if index.has_bias else None)
+    return _residual_sums(graph, index, problem, cfg, values)
+
+
+def fit_biases(problem, cfg, T: np.ndarray, v: np.ndarray) -> np.ndarray | None:
+    """The bias states [N, 6] that minimize the graph's cost with poses and velocities held at T, v
+    (tight priors hold them; LM over all states), or None without bias states: the best the graph can
+    do at the ground truth when the true relative bias is unknown."""
+    import gtsam
+
+    from islam_gtsam.backend import graph as G
+    from islam_gtsam.backend.batched import PVGOObjective
+    from islam_gtsam.backend.solvers import LMParams, levenberg_marquardt
+
+    graph, _, index = G.build_graph(problem, cfg, validate=False)
+    if not index.has_bias:
+        return None
+    values = gtsam.Values()
+    G.insert_states(values, T, v, bias=np.zeros((problem.num_frames, 6)))
+    pin_pose = gtsam.noiseModel.Isotropic.Sigma(6, 1e-7)
+    pin_vel = gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)
+    from factors.pvgo import V, X
+    for k in range(problem.num_frames):
+        graph.add(gtsam.PriorFactorPose3(X(k), values.atPose3(X(k)), pin_pose))
+        graph.add(gtsam.PriorFactorPoint3(V(k), values.atPoint3(V(k)), pin_vel))
+        index.append("prior", k, k, 0, pin_pose)
+        index.append("prior", k, k, 1, pin_vel)
+    objective = PVGOObjective(graph, index, problem, cfg.imu_frame, G.imu_constants(problem),
+                              np.arange(problem.num_frames))
+    solved, _ = levenberg_marquardt(graph, values, LMParams(max_iterations=20), check=False, objective=objective)
+    return G.extract_biases(solved, range(problem.num_frames))
+
+
+def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, true_bias: bool = True) -> dict:
+    """Model or solver? The graph's cost (no loops) at the ground truth against its cost at LM's solution.
+
+    Rows per constraint kind; columns: at the initial values, at LM's solution, at the ground truth
+    (GT poses and velocities) with the bias states at the true relative bias (b_true - b_hat, from the
+    render's ground truth and run_imu_biases), and with the bias states fitted (fit_biases). If the cost
+    at the ground truth is below the solution's, the solver fails; if above, the model (weights,
+    measurements) prefers a wrong trajectory, and the per-kind columns say which constraint pays.
+    """
+    from islam_gtsam.backend.graph import bias_enabled, initial_states
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+
+    render, _ = run_info(run_dir)
+    gt = open_sequence(render).groundtruth_at_frames()
+    problem = load_problem(run_dir / "problem.npz", with_loops=False)
+    cfg = dataclasses.replace(load_config(base_preset).backend, **backend_changes)
+    cols: dict[str, dict[str, float]] = {}
+    T0, v0 = initial_states(problem, cfg)
+    cols["initial"] = cost_breakdown(problem, cfg, T0, v0, None)
+    res = resolve(problem, backend_changes, base_preset)
+    cols["LM solution"] = cost_breakdown(problem, cfg, res.T_world_body, res.v_world, res.bias)
+    has_bias = bias_enabled(problem, cfg)
+    T_gt, v_gt = gt.T_world_body, gt.v_world
+    out = {"converged": res.converged, "iterations": res.iterations, "bias_true": None}
+    if has_bias and true_bias and gt.bias_gyro is not None and gt.bias_acc is not None:
+        b_hat = run_imu_biases(run_dir, problem)
+        b_true = np.concatenate([gt.bias_acc, gt.bias_gyro], 1)
+        rel = b_true.copy()
+        rel[:-1] -= b_hat
+        rel[-1] -= b_hat[-1]
+        cols["GT, true bias"] = cost_breakdown(problem, cfg, T_gt, v_gt, rel)
+        out["bias_true"] = {"b_hat_mean": b_hat.mean(0).tolist(), "b_true_mean": b_true.mean(0).tolist(),
+                            "relative_rms": np.sqrt(np.mean(rel**2, 0)).tolist()}
+    if has_bias:
+        fitted = fit_biases(problem, cfg, T_gt, v_gt)
+        cols["GT, fitted bias"] = cost_breakdown(problem, cfg, T_gt, v_gt, fitted)
+        if res.bias is not None:
+            out["bias_solution_mean"] = res.bias.mean(0).tolist()
+            out["bias_fitted_mean"] = fitted.mean(0).tolist()
+    else:
+        cols["GT"] = cost_breakdown(problem, cfg, T_gt, v_gt, None)
+    out["columns"] = cols
+    return out
+
+
+def format_cost_table(name: str, study_out: dict) -> str:
+    cols = study_out["columns"]
+    kinds = [k for k in next(iter(cols.values())) if any(c[k] for c in cols.values())]
+    lines = [f"cost at the ground truth, {name} (no loops; sum of squared whitened residuals; "
+             f"LM converged: {study_out['converged']} in {study_out['iterations']} iterations)",
+             "| constraint | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    for k in kinds + ["total"]:
+        vals = [sum(c.values()) if k == "total" else c[k] for c in cols.values()]
+        lines.append(f"| {k} | " + " | ".join(f"{x:.4g}" for x in vals) + " |")
+    sol = sum(cols["LM solution"].values())
+    gts = [(n, sum(c.values())) for n, c in cols.items() if n.startswith("GT")]
+    for n, c in gts:
+        verdict = "the solver fails (a lower minimum exists)" if c < sol else "the model prefers a wrong trajectory"
+        lines.append(f"- {n}: {c:.4g} vs solution {sol:.4g}: {verdict}")
+    return "\n".join(lines)
+
+
 def white_equivalent_sigmas(dt_s: float, gyro_density: float, accel_density: float, bias_gyro: float,
                             bias_acc: float, horizon_s: float) -> dict[str, float]:
     """Per-pair sigmas of the three IMU constraints for a graph without bias states.
@@ -265,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bias-gyro", type=float, default=None, help="--derive: expected gyro bias per axis (rad/s; default: the simulator's prior)")
     p.add_argument("--bias-acc", type=float, default=None, help="--derive: expected accel bias per axis (m/s^2)")
     p.add_argument("--bias-from", type=Path, default=None, help="--derive: take both from the EuRoC ground-truth csvs here")
+    p.add_argument("--cost-at-gt", action="store_true",
+                   help="model or solver: per-constraint cost (no loops) at the initial values, LM's solution and "
+                        "the ground truth, for each weight set")
     args = p.parse_args(argv)
     if args.bias_from:
         args.bias_gyro, args.bias_acc = bias_per_axis_from_groundtruth(args.bias_from)
@@ -283,10 +438,23 @@ def main(argv: list[str] | None = None) -> int:
     for run in args.runs:
         _, preset = run_info(run)
         specs = args.weights.split(";") if args.weights else [f"configs/{preset}_paper.yaml", preset]
+        if args.cost_at_gt:
+            for spec in specs:
+                label, w = weight_set(str(REPO / spec) if spec.startswith("configs/") else spec)
+                out = cost_at_groundtruth(run, {**w, **extra}, preset)
+                print()
+                print(format_cost_table(f"{run.name}, weights {label}", out))
+                if out.get("bias_true"):
+                    print("bias [acc, gyro]:", json.dumps({k: np.round(v, 5).tolist() for k, v in out["bias_true"].items()}))
+                if out.get("bias_solution_mean"):
+                    print("mean relative bias, solution:", np.round(out["bias_solution_mean"], 5).tolist(),
+                          "fitted at GT:", np.round(out["bias_fitted_mean"], 5).tolist())
+            continue
         rows += study(run, [str(REPO / s) if s.startswith("configs/") else s for s in specs], extra,
                       tuple(args.loops.split(",")))
-    print()
-    print(format_rows(rows))
+    if rows:
+        print()
+        print(format_rows(rows))
     return 0
 
 

@@ -23,6 +23,17 @@ def isotropic(weight: float, dim: int) -> gtsam.noiseModel.Isotropic:
     return gtsam.noiseModel.Isotropic.Sigma(dim, 1.0 / float(weight))
 
 
+def pose_diagonal(w_rot: float, w_trans: float) -> gtsam.noiseModel.Base:
+    """A 6-D Pose3 model [omega, v] with sigma 1/w_rot on the rotation rows and 1/w_trans on the
+    translation rows; the isotropic model (the same object kind the paper's weights give) when equal."""
+    for what, w in (("rotation", w_rot), ("translation", w_trans)):
+        if not np.isfinite(w) or w <= 0.0:
+            raise IslamError(f"pose {what} weight must be a positive finite number, got {w!r}")
+    if float(w_rot) == float(w_trans):
+        return isotropic(w_rot, 6)
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0 / w_rot] * 3 + [1.0 / w_trans] * 3))
+
+
 def check_covariance(cov: np.ndarray, what: str) -> np.ndarray:
     """A symmetric positive-definite float64 copy of `cov`, or an IslamError naming `what`.
 

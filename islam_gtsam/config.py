@@ -116,6 +116,12 @@ class BackendConfig:
         0.25, "init 'vo': initial velocities are centered differences of the chained positions over +- this many "
               "seconds (at least the neighbouring frames).")
     w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges); sigma = 1/w.")
+    w_vo_rot: float | None = _f(
+        None, "Weight of C_VO's rotation rows (1/rad) and of loop edges without a covariance; unset (null) = w_vo. "
+              "With w_vo_trans, a diagonal C_VO: a VO whose rotation is far better than its translation (KITTI) "
+              "says so (docs/fusion.md). Both unset is the paper's isotropic C_VO.")
+    w_vo_trans: float | None = _f(
+        None, "Weight of C_VO's translation rows (1/m) and of loop edges without a covariance; unset (null) = w_vo.")
     w_dv: float = _f(0.1, "Weight w2 of C_dv.")
     w_imu_rot: float = _f(2.0, "Weight w3 of C_IMU^R.")
     w_tv: float = _f(0.1, "Weight w4 of C_txv.")

@@ -135,6 +135,28 @@ def imu_constants(problem: PVGOProblem) -> ImuConstants:
 
 
 # ---------------------------------------------------------------- noise models
+def vo_weights(cfg: BackendConfig) -> tuple[float, float]:
+    """(rotation, translation) weights of C_VO and of loop edges without a covariance: backend.w_vo_rot /
+    w_vo_trans, each falling back to w_vo when unset. (0, 0) leaves C_VO out; one zero is an error."""
+    w_rot = cfg.w_vo if cfg.w_vo_rot is None else cfg.w_vo_rot
+    w_trans = cfg.w_vo if cfg.w_vo_trans is None else cfg.w_vo_trans
+    for name, w in (("w_vo_rot", w_rot), ("w_vo_trans", w_trans)):
+        if not np.isfinite(w) or w < 0:
+            raise IslamError(f"backend.{name} (or w_vo) must be a finite number >= 0, got {w!r}")
+    if (w_rot > 0) != (w_trans > 0):
+        raise IslamError(f"backend.w_vo_rot {w_rot:g} and w_vo_trans {w_trans:g}: one of them is 0; set both to 0 "
+                         "(or w_vo 0) to leave C_VO out, or give both a positive weight")
+    return float(w_rot), float(w_trans)
+
+
+def vo_sigmas(cfg: BackendConfig) -> np.ndarray:
+    """[6] sigmas of C_VO in gtsam order [omega, v] (1 / vo_weights); C_VO must be enabled."""
+    w_rot, w_trans = vo_weights(cfg)
+    if w_rot <= 0:
+        raise IslamError("backend.w_vo is 0: C_VO has no sigmas")
+    return np.array([1.0 / w_rot] * 3 + [1.0 / w_trans] * 3)
+
+
 class NoiseModels:
     """The noise model of every factor, one place for the graph and the linearization."""
 
@@ -149,9 +171,11 @@ class NoiseModels:
             w = getattr(cfg, name)
             if not np.isfinite(w) or w < 0:
                 raise IslamError(f"backend.{name} must be a finite number >= 0, got {w!r}")
-        # Shared isotropic models: one object for all factors of a kind.
+        w_vo_rot, w_vo_trans = vo_weights(cfg)
+        self._vo_on = w_vo_rot > 0
+        # Shared weight models: one object for all factors of a kind (C_VO diagonal with w_vo_rot / w_vo_trans).
         self._iso = {
-            "vo": noise.isotropic(cfg.w_vo, 6) if cfg.w_vo > 0 else None,
+            "vo": noise.pose_diagonal(w_vo_rot, w_vo_trans) if self._vo_on else None,
             "tv": noise.isotropic(cfg.w_tv, 3) if cfg.w_tv > 0 else None,
             "dv": noise.isotropic(cfg.w_dv, 3) if cfg.w_dv > 0 else None,
             "imu_rot": noise.rotation_only_pose3(cfg.w_imu_rot) if cfg.w_imu_rot > 0 else None,
@@ -167,9 +191,9 @@ class NoiseModels:
     def enabled(self, kind: str) -> bool:
         """A kind with weight 0 is left out of the graph (unless covariances are given for it)."""
         if kind == "vo":
-            return self.cfg.w_vo > 0 or self.cov_vo is not None
+            return self._vo_on or self.cov_vo is not None
         if kind == "loop":
-            return self.cfg.w_vo > 0 or any(e.covariance is not None for e in self.problem.loops)
+            return self._vo_on or any(e.covariance is not None for e in self.problem.loops)
         if kind in ("imu_rot", "tv", "dv"):
             return self._iso[kind] is not None or self.cov_imu is not None
         return True

@@ -80,8 +80,9 @@ class PVGOTensors:
 
 @dataclass
 class PVGOWeights:
-    """Whitening of each residual group: a float w (whitened = w r, sigma = 1/w) or a tensor
-    W [..., d, d] of square-root information per edge (whitened = W r), 6-D ones in pypose order.
+    """Whitening of each residual group: a float w (whitened = w r, sigma = 1/w), a tensor w [d] of
+    per-component weights (a diagonal model, whitened = w * r; C_VO with w_vo_rot != w_vo_trans), or a
+    tensor W [..., d, d] of square-root information per edge (whitened = W r), 6-D ones in pypose order.
 
     loop_robust / loop_robust_k: the loop-edge kernel ('none' | 'huber' | 'cauchy'), applied to
     the squared whitened norm s of each edge as rho(s) = 2 * gtsam's loss(sqrt(s)), so the cost
@@ -160,7 +161,7 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
     gives its rotation block to C_IMU^R and its dp / dv blocks, rotated into the world by the
     fixed reference orientation `R_world_ref` [N, 3, 3] (default: the dead-reckoned one), to the
     world-frame C_txv / C_dv residuals. A covariance the problem lacks falls back to the weight;
-    loop edges without a covariance use the isotropic w_vo.
+    loop edges without a covariance use C_VO's weights (graph.vo_weights: w_vo_rot / w_vo_trans, else w_vo).
     """
     import torch
 
@@ -175,26 +176,31 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
     M = problem.num_frames - 1
     valid = np.ones(M, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
     vo_frames = np.flatnonzero(valid)
-    loop_w: Any = float(cfg.w_vo)
+    from islam_gtsam.backend import graph as G
+
+    # C_VO's weights (backend.w_vo_rot / w_vo_trans, else w_vo): a float when isotropic (the paper's), else
+    # a [6] vector in pypose order [tau, phi] = [translation, rotation]
+    w_vo_rot, w_vo_trans = G.vo_weights(cfg)
+    w_vo_pp = convert.tangent_gtsam_to_pypose(np.array([w_vo_rot] * 3 + [w_vo_trans] * 3))
+    vo_w: Any = float(w_vo_rot) if w_vo_rot == w_vo_trans else t(w_vo_pp)
+    loop_w: Any = vo_w
     if any(e.covariance is not None for e in problem.loops):
-        iso = np.eye(6) * cfg.w_vo
+        iso = np.diag(w_vo_pp)
         # P W P^T is a square root of the permuted information P C^-1 P^T (P a permutation).
         loop_w = t(np.stack([iso if e.covariance is None else convert.information_gtsam_to_pypose(
             _sqrt_information(e.covariance, f"loop {e.i}-{e.j} factor loop")) for e in problem.loops]))
     common = dict(prior_pose=prior_pose, prior_vel=prior_vel, loop=loop_w,
                   loop_robust=cfg.loop_robust, loop_robust_k=cfg.loop_robust_k)
-    from islam_gtsam.backend import graph as G
-
     if G.bias_enabled(problem, cfg):  # the graph's own noise models: one place for the bias sigmas
         models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
         common["bias"] = torch.diag_embed(t(np.stack([1.0 / models.bias_walk(k).sigmas() for k in range(M)])))
         common["prior_bias"] = torch.diag_embed(t(1.0 / models.bias_prior().sigmas()[None]))
     if not cfg.use_covariances:
-        return PVGOWeights(vo=float(cfg.w_vo), imu_rot=float(cfg.w_imu_rot), tv=float(cfg.w_tv),
+        return PVGOWeights(vo=vo_w, imu_rot=float(cfg.w_imu_rot), tv=float(cfg.w_tv),
                            dv=float(cfg.w_dv), **common)
     if problem.cov_vo is None and problem.cov_imu is None:
         log.warning("backend.use_covariances is set but the problem carries no covariances; using the weights")
-    W_vo: Any = float(cfg.w_vo)
+    W_vo: Any = vo_w
     if problem.cov_vo is not None:
         # P W P^T is a square root of the permuted information P C^-1 P^T (P a permutation).
         W_vo = t(convert.information_gtsam_to_pypose(

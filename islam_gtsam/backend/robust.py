@@ -104,8 +104,8 @@ def _base_covariances(problem: PVGOProblem, cfg: BackendConfig) -> list[np.ndarr
     for n, e in enumerate(problem.loops):
         if e.covariance is not None:
             out.append(np.asarray(e.covariance, dtype=np.float64))
-        elif cfg.w_vo > 0:
-            out.append(np.eye(6) / cfg.w_vo**2)
+        elif G.vo_weights(cfg)[0] > 0:
+            out.append(np.diag(G.vo_sigmas(cfg) ** 2))
         else:
             raise IslamError(f"loop {n} has no covariance and backend.w_vo is 0; give a covariance or a weight")
     return out

@@ -26,6 +26,9 @@ def numpy_cost(problem, cfg, T, v):
     """L = sum_type |w r|^2 from DESIGN.md section 2, written independently in numpy (no robust kernel)."""
     g = problem.gravity_world
     R_dr = problem.R_world_body_dr
+    # C_VO's weights per block: [omega] rows w_vo_rot, [v] rows w_vo_trans (each w_vo when unset)
+    w_rt = np.array([cfg.w_vo if cfg.w_vo_rot is None else cfg.w_vo_rot] * 3
+                    + [cfg.w_vo if cfg.w_vo_trans is None else cfg.w_vo_trans] * 3)
     L = 0.0
     for k in range(problem.num_frames - 1):
         dt = problem.dt_s[k]
@@ -34,11 +37,11 @@ def numpy_cost(problem, cfg, T, v):
         r_rot = so3_log(problem.dR_imu[k].T @ T[k, :3, :3].T @ T[k + 1, :3, :3])
         r_tv = (T[k + 1, :3, 3] - T[k, :3, 3]) - (v[k] * dt + Ri @ problem.dp_imu[k] + 0.5 * g * dt * dt)
         r_dv = Ri @ problem.dv_imu[k] + g * dt - (v[k + 1] - v[k])
-        L += cfg.w_vo**2 * r_vo @ r_vo + cfg.w_imu_rot**2 * r_rot @ r_rot
+        L += np.sum((w_rt * r_vo) ** 2) + cfg.w_imu_rot**2 * r_rot @ r_rot
         L += cfg.w_tv**2 * r_tv @ r_tv + cfg.w_dv**2 * r_dv @ r_dv
     for e in problem.loops:
         r = se3_log(invert_se3(e.T_bi_bj) @ invert_se3(T[e.i]) @ T[e.j])
-        L += cfg.w_vo**2 * r @ r
+        L += np.sum((w_rt * r) ** 2)
     r0 = se3_log(invert_se3(problem.T_world_body0) @ T[0])
     L += r0[:3] @ r0[:3] / cfg.prior_sigma_rot**2 + r0[3:] @ r0[3:] / cfg.prior_sigma_pos_m**2
     if problem.v_world0 is not None:
@@ -65,10 +68,14 @@ def ate(T, T_true):
 
 
 # ---------------------------------------------------------------- graph
+@pytest.mark.parametrize("vo_split", [None, (40.0, 3.0)])
 @pytest.mark.parametrize("imu_frame", ["graph", "dead_reckoning"])
-def test_graph_error_is_half_the_weighted_cost_of_section2(imu_frame):
+def test_graph_error_is_half_the_weighted_cost_of_section2(imu_frame, vo_split):
+    """Also with separate rotation / translation weights of C_VO (and of loop edges without a covariance)."""
     problem, T, v = make_problem(20, noise=1.0, loops=((1, 15), (3, 18)), seed=2)
     cfg = BackendConfig(imu_frame=imu_frame, loop_robust="none", w_vo=4.0, w_dv=0.3, w_imu_rot=2.0, w_tv=0.5)
+    if vo_split is not None:
+        cfg = dataclasses.replace(cfg, w_vo_rot=vo_split[0], w_vo_trans=vo_split[1])
     graph, _, index = build_graph(problem, cfg)
     Tp, vp = perturbed_state(T, v, np.random.default_rng(0))
     values = values_of(Tp, vp)
@@ -77,6 +84,29 @@ def test_graph_error_is_half_the_weighted_cost_of_section2(imu_frame):
     assert sum(sums.values()) == pytest.approx(2.0 * graph.error(values), rel=1e-12)
     n = problem.num_frames - 1
     assert [index.kinds.count(k) for k in ("vo", "imu_rot", "tv", "dv", "loop", "prior")] == [n, n, n, n, 2, 2]
+
+
+def test_vo_weights_fall_back_to_w_vo_and_reject_half_zero():
+    from islam_gtsam.backend.graph import NoiseModels, vo_sigmas, vo_weights
+    from islam_gtsam.errors import IslamError
+
+    assert vo_weights(BackendConfig(w_vo=4.0)) == (4.0, 4.0)
+    assert vo_weights(BackendConfig(w_vo=4.0, w_vo_rot=500.0)) == (500.0, 4.0)
+    assert vo_weights(BackendConfig(w_vo=4.0, w_vo_trans=30.0)) == (4.0, 30.0)
+    np.testing.assert_allclose(vo_sigmas(BackendConfig(w_vo_rot=500.0, w_vo_trans=30.0)), [2e-3] * 3 + [1 / 30] * 3)
+    problem, _, _ = make_problem(5, noise=1.0)
+    # paper-exact: both unset is the isotropic model the paper's weight gives
+    iso = NoiseModels(problem, BackendConfig(w_vo=4.0), imu_constants(problem)).vo(0)
+    assert isinstance(iso, gtsam.noiseModel.Isotropic)
+    diag = NoiseModels(problem, BackendConfig(w_vo_rot=500.0, w_vo_trans=30.0), imu_constants(problem)).vo(0)
+    np.testing.assert_allclose(diag.sigmas(), [2e-3] * 3 + [1 / 30] * 3)
+    with pytest.raises(IslamError, match="one of them is 0"):
+        vo_weights(BackendConfig(w_vo=4.0, w_vo_rot=0.0))
+    with pytest.raises(IslamError, match="w_vo_trans"):
+        vo_weights(BackendConfig(w_vo_trans=float("nan")))
+    # both zero leaves C_VO out, as w_vo 0 does
+    graph, _, index = build_graph(problem, BackendConfig(w_vo_rot=0.0, w_vo_trans=0.0))
+    assert "vo" not in index.kinds
 
 
 @pytest.mark.parametrize("imu_frame", ["graph", "dead_reckoning"])
@@ -230,6 +260,16 @@ def test_isam2_reaches_the_batch_minimum(imu_frame):
     lat = inc.info["update_latency_s"]
     assert lat.shape == (40,) and np.all(lat > 0)
     assert inc.info["latency_median_s"] <= inc.info["latency_max_s"]
+
+
+def test_isam2_reaches_the_batch_minimum_with_a_diagonal_vo():
+    problem, _, _ = make_problem(40, noise=1.0, loops=LOOPS[:1], seed=7)
+    cfg = BackendConfig(w_vo_rot=30.0, w_vo_trans=2.0)
+    lm = solve(problem, cfg)
+    inc = solve(problem, dataclasses.replace(cfg, solver="isam2"))
+    assert lm.converged and inc.converged
+    assert inc.cost == pytest.approx(lm.cost, rel=1e-4)
+    np.testing.assert_allclose(inc.T_world_body[:, :3, 3], lm.T_world_body[:, :3, 3], atol=5e-3)
 
 
 def test_isam2_recovers_the_truth_with_exact_measurements():

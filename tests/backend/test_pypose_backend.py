@@ -94,11 +94,32 @@ def test_residuals_equal_numpy_reference_in_gtsam_order(synth, rng, imu_frame):
         assert np.linalg.norm(raw["loop"][n].numpy()) == pytest.approx(np.linalg.norm(W @ loop), rel=1e-9)
 
 
+def test_diagonal_vo_weights_are_permuted_to_pypose_order(synth, rng):
+    """w_vo_rot / w_vo_trans: the twin whitens [tau, phi] by [w_trans, w_rot], the graph [omega, v] by
+    [w_rot, w_trans]; loop edges without a covariance take the same weights."""
+    p = dataclasses.replace(synth.problem, loops=[dataclasses.replace(e, covariance=None) for e in synth.problem.loops])
+    cfg = BackendConfig(w_vo_rot=50.0, w_vo_trans=3.0)
+    T, v = _perturbed_state(synth, rng)
+    r, weights = _residuals(p, cfg, T, v)
+    w = np.array([50.0] * 3 + [3.0] * 3)
+    for k in range(p.num_frames - 1):
+        vo = se3_log(invert_se3(p.T_vo[k]) @ invert_se3(T[k]) @ T[k + 1])
+        np.testing.assert_allclose(convert.tangent_pypose_to_gtsam(r["vo"][k].numpy()), w * vo, atol=1e-9)
+    for n, e in enumerate(p.loops):
+        loop = se3_log(invert_se3(e.T_bi_bj) @ invert_se3(T[e.i]) @ T[e.j])
+        np.testing.assert_allclose(convert.tangent_pypose_to_gtsam(r["loop"][n].numpy()), w * loop, atol=1e-9)
+    cost = float(sum(PB.pvgo_cost_torch(r, weights).values()))
+    assert cost == pytest.approx(_gtsam_cost(p, cfg, T, v), rel=1e-9)
+
+
+@pytest.mark.parametrize("vo_split", [False, True])
 @pytest.mark.parametrize("use_cov", [False, True])
 @pytest.mark.parametrize("robust", ["none", "huber", "cauchy"])
-def test_cost_equals_twice_gtsam_graph_error(synth, rng, use_cov, robust):
-    """Weights, per-edge covariances (permuted to pypose order) and robust loop kernels."""
+def test_cost_equals_twice_gtsam_graph_error(synth, rng, use_cov, robust, vo_split):
+    """Weights (C_VO isotropic or diagonal), per-edge covariances (permuted to pypose order) and robust loop kernels."""
     cfg = BackendConfig(use_covariances=use_cov, loop_robust=robust, loop_robust_k=0.5)
+    if vo_split:
+        cfg = dataclasses.replace(cfg, w_vo_rot=60.0, w_vo_trans=2.5)
     T, v = _perturbed_state(synth, rng)
     r, weights = _residuals(synth.problem, cfg, T, v)
     cost = float(sum(PB.pvgo_cost_torch(r, weights).values()))

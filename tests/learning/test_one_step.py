@@ -23,6 +23,7 @@ CONFIGS = {
     "weights": BackendConfig(),
     "covariances": BackendConfig(use_covariances=True),
     "dead_reckoning": BackendConfig(imu_frame="dead_reckoning"),
+    "diagonal_vo": BackendConfig(w_vo_rot=40.0, w_vo_trans=3.0),  # separate rotation / translation weights
 }
 
 
