@@ -10,7 +10,10 @@ names its render in config.yaml / run.json). For each it prints
 2. the PVGO ATE (and KITTI drift) re-solved with each weight set, without loops, with only the
    loop edges that are right against the ground truth, and with all detected edges.
 
-A weight set is a preset / YAML file (its backend.* keys) or `name:w_vo,w_dv,w_imu_rot,w_tv`.
+A weight set is a preset / YAML file (its backend.* keys) or `name:w_vo,w_dv,w_imu_rot,w_tv[,w_vo_rot,w_vo_trans]`.
+
+    --derive PRESET RUN...   the preset's weights from the runs' residuals at the ground truth (docs/fusion.md)
+    --cost-at-gt             model or solver: the graph's cost per constraint at the truth and at LM's solution
 """
 
 from __future__ import annotations
@@ -75,17 +78,26 @@ def error_stats(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     return out
 
 
+WEIGHT_KEYS = ("w_vo", "w_dv", "w_imu_rot", "w_tv", "w_vo_rot", "w_vo_trans")
+
+
 def weight_set(spec: str):
-    """(label, {w_vo, w_dv, w_imu_rot, w_tv, and any other backend.* key}) from a preset/YAML or inline."""
+    """(label, {w_vo, w_dv, w_imu_rot, w_tv, w_vo_rot, w_vo_trans, use_covariances}) from a preset / YAML,
+    or inline `label:w_vo,w_dv,w_imu_rot,w_tv[,w_vo_rot,w_vo_trans]` (an isotropic C_VO without the last two)."""
     if ":" in spec:
         label, nums = spec.split(":", 1)
         w = [float(x) for x in nums.split(",")]
-        return label, dict(zip(("w_vo", "w_dv", "w_imu_rot", "w_tv"), w))
+        if len(w) not in (4, 6):
+            raise SystemExit(f"weight set '{spec}': give 4 or 6 numbers ({', '.join(WEIGHT_KEYS)})")
+        out = dict(zip(WEIGHT_KEYS, w))
+        out.setdefault("w_vo_rot", None)
+        out.setdefault("w_vo_trans", None)
+        return label, out
     from islam_gtsam.config import load_config
 
     cfg = load_config(spec)
     b = cfg.backend
-    return Path(spec).stem, {k: getattr(b, k) for k in ("w_vo", "w_dv", "w_imu_rot", "w_tv", "use_covariances")}
+    return Path(spec).stem, {k: getattr(b, k) for k in (*WEIGHT_KEYS, "use_covariances")}
 
 
 def run_info(run_dir: Path) -> tuple[Path, str]:
@@ -323,12 +335,6 @@ def white_equivalent_sigmas(dt_s: float, gyro_density: float, accel_density: flo
             "tv": float(np.sqrt(accel_density**2 * dt_s**3 / 3.0 + n * (0.5 * bias_acc * dt_s**2) ** 2))}
 
 
-def derived_weights(sigma_vo: float, **imu) -> dict[str, float]:
-    """Weights 1/sigma (backend.w_*) from the VO's per-pair sigma and white_equivalent_sigmas(**imu)."""
-    s = white_equivalent_sigmas(**imu)
-    return {"w_vo": 1.0 / sigma_vo, "w_dv": 1.0 / s["dv"], "w_imu_rot": 1.0 / s["imu_rot"], "w_tv": 1.0 / s["tv"]}
-
-
 def _chain(problem) -> np.ndarray:
     from islam_gtsam.geometry.lie import compose_chain
 
@@ -346,30 +352,85 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0) -> dict[str, float]:
-    """The isotropic VO sigma from the VO's residuals at the ground truth of `runs`.
+def white_systematic_sigma(per_run: list[np.ndarray], dt_s: float, horizon_s: float) -> dict[str, float]:
+    """The white + systematic rule for one residual block, from its residuals [K, d] at the ground truth
+    of each run.
 
-    white: sqrt of the mean squared residual over all 6 components of all pairs (the ML estimate of
-    one variance for a 6-D isotropic Gaussian); systematic: the RMS over components and runs of each
-    run's mean residual (the VO's bias per pair: scale and rotation drift that does not average out);
-    sigma: the white-equivalent over the horizon, as for the IMU biases (white_equivalent_sigmas).
+    white: sqrt of the mean squared residual over all components of all pairs (the ML estimate of one
+    variance per component of an isotropic Gaussian); systematic: the RMS over components and runs of
+    each run's mean residual (the error that does not average out: scale or rotation drift of the VO, a
+    bias left unexplained); sigma: the white-equivalent over the horizon of n = T / dt pairs,
+    sqrt(white^2 + n systematic^2), as for the IMU biases (white_equivalent_sigmas).
     """
+    sq = sum(float((e**2).sum()) for e in per_run)
+    n = sum(e.size for e in per_run)
+    white = float(np.sqrt(sq / n))
+    systematic = float(np.sqrt(np.mean(np.square([e.mean(0) for e in per_run]))))
+    k = max(1.0, horizon_s / dt_s) if horizon_s > 0 else 0.0
+    return {"white": white, "systematic": systematic, "sigma": float(np.sqrt(white**2 + k * systematic**2))}
+
+
+def _gt_of_run(run: Path):
     from islam_gtsam.data.detect import open_sequence
 
-    sq, n, means, dts = 0.0, 0, [], []
+    render, _ = run_info(run)
+    return open_sequence(render).groundtruth_at_frames()
+
+
+def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0) -> dict[str, dict[str, float] | float]:
+    """The VO sigmas from the VO's residuals at the ground truth of `runs` (white_systematic_sigma):
+    'rot' (rad) and 'trans' (m) per block, for backend.w_vo_rot / w_vo_trans, and the pooled isotropic one
+    over all six components (white, systematic, sigma at the top level: the paper's single w_vo)."""
+    rot, trans, both, dts = [], [], [], []
     for run in runs:
-        render, _ = run_info(run)
-        gt = open_sequence(render).groundtruth_at_frames()
         problem = load_problem(run / "problem.npz", with_loops=False)
+        gt = _gt_of_run(run)
         e = constraint_errors(problem, gt.T_world_body, None)
-        both = np.concatenate([e["vo_rot"], e["vo_trans"]], axis=1)
-        sq, n = sq + float((both**2).sum()), n + both.size
-        means.append(both.mean(0))
+        rot.append(e["vo_rot"])
+        trans.append(e["vo_trans"])
+        both.append(np.concatenate([e["vo_rot"], e["vo_trans"]], axis=1))
         dts.append(float(np.median(problem.dt_s)))
-    white = float(np.sqrt(sq / n))
-    systematic = float(np.sqrt(np.mean(np.square(means))))
-    k = max(1.0, horizon_s / float(np.median(dts))) if horizon_s > 0 else 0.0
-    return {"white": white, "systematic": systematic, "sigma": float(np.sqrt(white**2 + k * systematic**2))}
+    dt = float(np.median(dts))
+    pooled = white_systematic_sigma(both, dt, horizon_s)
+    return {**pooled, "rot": white_systematic_sigma(rot, dt, horizon_s),
+            "trans": white_systematic_sigma(trans, dt, horizon_s)}
+
+
+def imu_sigmas_after_bias_states(runs: list[Path], preset: str, horizon_s: float) -> dict[str, dict[str, float]]:
+    """The IMU constraints' sigmas for backend.imu_bias 'estimate': the white + systematic rule on their
+    residuals at the ground truth of `runs` after the graph's own bias states took what they can
+    (fit_biases with the preset's backend, poses and velocities at the truth). What is left is what the
+    bias states cannot explain: white noise, and the part of the front-end's bias error that changes
+    faster than the sensor's random walk lets a bias state follow."""
+    from islam_gtsam.config import load_config
+
+    cfg = dataclasses.replace(load_config(preset).backend, imu_bias="estimate")
+    per = {"imu_rot": [], "tv": [], "dv": []}
+    dts = []
+    for run in runs:
+        problem = load_problem(run / "problem.npz", with_loops=False)
+        gt = _gt_of_run(run)
+        fitted = fit_biases(problem, cfg, gt.T_world_body, gt.v_world)
+        if fitted is None:
+            raise SystemExit(f"{run}: the problem has no bias Jacobians; capture it with a bias-estimating back-end")
+        e = bias_aware_errors(problem, gt.T_world_body, gt.v_world, fitted)
+        for name in per:
+            per[name].append(e[name])
+        dts.append(float(np.median(problem.dt_s)))
+    dt = float(np.median(dts))
+    return {name: white_systematic_sigma(e, dt, horizon_s) for name, e in per.items()}
+
+
+def bias_aware_errors(problem, T: np.ndarray, v: np.ndarray, bias: np.ndarray) -> dict[str, np.ndarray]:
+    """The bias-aware IMU residuals [K, 3] (factors/kernels.py, imu_frame 'graph') at states T, v and
+    bias states bias [N, 6]: imu_rot (rad), tv (m), dv (m/s), unwhitened."""
+    from factors import kernels
+
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    J, db, dt, g = problem.bias_jac, bias[:-1], problem.dt_s, np.asarray(problem.gravity_world, dtype=np.float64)
+    return {"imu_rot": kernels.imu_rot(R[:-1], R[1:], problem.dR_imu, J, db),
+            "tv": kernels.tv(R[:-1], t[:-1], R[1:], t[1:], v[:-1], dt, problem.dp_imu, g, None, J, db),
+            "dv": kernels.dv(R[:-1], v[:-1], v[1:], dt, problem.dv_imu, g, None, J, db)}
 
 
 def bias_per_axis_from_groundtruth(folder: Path) -> tuple[float, float]:
@@ -388,22 +449,40 @@ def bias_per_axis_from_groundtruth(folder: Path) -> tuple[float, float]:
     return float(np.sqrt(np.mean(np.square(bg)))), float(np.sqrt(np.mean(np.square(ba))))
 
 
-def derive(preset: str, runs: list[Path], horizon_s: float, bias_gyro: float | None, bias_acc: float | None) -> dict:
-    """The preset's weights from first principles: VO sigma measured on `runs`, IMU sigmas from the
-    preset's noise densities, its camera rate and the expected unestimated bias (per axis)."""
+def derive(preset: str, runs: list[Path], horizon_s: float, bias_gyro: float | None, bias_acc: float | None,
+           imu_bias: str = "estimate") -> dict:
+    """The preset's weights from first principles.
+
+    VO: rotation and translation sigmas (backend.w_vo_rot, w_vo_trans) and the pooled isotropic one
+    (w_vo) measured on `runs` (pooled_vo_sigma). IMU, by the back-end's bias mode:
+    - 'none' (no bias states): the preset's noise densities at its camera rate and the expected
+      unestimated bias per axis (white_equivalent_sigmas);
+    - 'estimate': the residuals at the ground truth of `runs` that the bias states leave
+      (imu_sigmas_after_bias_states), under the same white + systematic rule as the VO.
+    """
     from islam_gtsam.config import SimConfig, load_config
     from islam_gtsam.sim.profiles import camera_preset
 
     cfg = load_config(preset)
     sim = SimConfig()
     dt = 1.0 / camera_preset("kitti" if preset.startswith("kitti") else "euroc").rate_hz
-    imu = dict(dt_s=dt, gyro_density=cfg.frontend.gyro_noise_density, accel_density=cfg.frontend.accel_noise_density,
-               bias_gyro=sim.bias0_gyro_sigma if bias_gyro is None else bias_gyro,
-               bias_acc=sim.bias0_acc_sigma if bias_acc is None else bias_acc, horizon_s=horizon_s)
     vo = pooled_vo_sigma(runs, horizon_s)
-    sigma_vo = vo["sigma"]
-    return {"inputs": {**imu, "vo": vo, "runs": [r.name for r in runs]},
-            "sigmas": {"vo": sigma_vo, **white_equivalent_sigmas(**imu)}, "weights": derived_weights(sigma_vo, **imu)}
+    sig = {"vo": vo["sigma"], "vo_rot": vo["rot"]["sigma"], "vo_trans": vo["trans"]["sigma"]}
+    inputs: dict = {"vo": vo, "runs": [r.name for r in runs], "imu_bias": imu_bias, "horizon_s": horizon_s}
+    if imu_bias == "none":
+        imu = dict(dt_s=dt, gyro_density=cfg.frontend.gyro_noise_density,
+                   accel_density=cfg.frontend.accel_noise_density,
+                   bias_gyro=sim.bias0_gyro_sigma if bias_gyro is None else bias_gyro,
+                   bias_acc=sim.bias0_acc_sigma if bias_acc is None else bias_acc, horizon_s=horizon_s)
+        inputs["imu"] = imu
+        sig.update(white_equivalent_sigmas(**imu))
+    else:
+        imu = imu_sigmas_after_bias_states(runs, preset, horizon_s)
+        inputs["imu"] = imu
+        sig.update({name: s["sigma"] for name, s in imu.items()})
+    weights = {"w_vo": 1.0 / sig["vo"], "w_vo_rot": 1.0 / sig["vo_rot"], "w_vo_trans": 1.0 / sig["vo_trans"],
+               "w_dv": 1.0 / sig["dv"], "w_imu_rot": 1.0 / sig["imu_rot"], "w_tv": 1.0 / sig["tv"]}
+    return {"inputs": inputs, "sigmas": sig, "weights": weights}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -417,6 +496,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bias-gyro", type=float, default=None, help="--derive: expected gyro bias per axis (rad/s; default: the simulator's prior)")
     p.add_argument("--bias-acc", type=float, default=None, help="--derive: expected accel bias per axis (m/s^2)")
     p.add_argument("--bias-from", type=Path, default=None, help="--derive: take both from the EuRoC ground-truth csvs here")
+    p.add_argument("--imu-bias", choices=("estimate", "none"), default="estimate",
+                   help="--derive: the back-end's bias mode the weights are for (default: estimate, the presets')")
     p.add_argument("--cost-at-gt", action="store_true",
                    help="model or solver: per-constraint cost (no loops) at the initial values, LM's solution and "
                         "the ground truth, for each weight set")
@@ -424,7 +505,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.bias_from:
         args.bias_gyro, args.bias_acc = bias_per_axis_from_groundtruth(args.bias_from)
     if args.derive:
-        d = derive(args.derive, args.runs, args.horizon_s, args.bias_gyro, args.bias_acc)
+        d = derive(args.derive, args.runs, args.horizon_s, args.bias_gyro, args.bias_acc, args.imu_bias)
         print(json.dumps(d, indent=1))
         print("backend:\n" + "".join(f"  {k}: {v:.4g}\n" for k, v in d["weights"].items()))
         return 0

@@ -149,7 +149,7 @@ def test_paper_presets_keep_the_authors_weights_and_differ_from_their_preset_onl
     b = paper.backend
     assert (b.w_vo, b.w_dv, b.w_imu_rot, b.w_tv) == weights  # DESIGN.md section 2
     default = load_config(preset.removesuffix("_paper"))
-    keys = ("w_vo", "w_dv", "w_imu_rot", "w_tv", "use_covariances")
+    keys = ("w_vo", "w_dv", "w_imu_rot", "w_tv", "w_vo_rot", "w_vo_trans", "use_covariances")
     strip = lambda c: {**c.__dict__, "preset": None,  # noqa: E731
                        "backend": {k: v for k, v in c.backend.__dict__.items() if k not in keys}}
     assert strip(paper) == strip(default)
@@ -175,3 +175,26 @@ def test_white_equivalent_sigmas_match_white_noise_and_an_accumulated_constant_b
     n = T / dt
     assert np.sqrt(n) * bias["imu_rot"] == pytest.approx(n * 0.01 * dt)
     assert np.sqrt(n) * bias["dv"] == pytest.approx(n * 0.1 * dt)
+
+
+def test_white_systematic_sigma_pools_runs_and_accumulates_the_mean_over_the_horizon():
+    import fusion_weights as fw
+
+    alt = np.tile([[1.0, -1.0], [-1.0, 1.0]], (50, 1))  # zero mean, unit RMS, [100, 2]
+    runs = [alt + 0.1, alt - 0.3]
+    s = fw.white_systematic_sigma(runs, dt_s=0.1, horizon_s=30.0)
+    assert s["white"] == pytest.approx(np.sqrt(np.mean(np.concatenate(runs) ** 2)))
+    assert s["systematic"] == pytest.approx(np.sqrt((0.1**2 + 0.3**2) / 2))
+    assert s["sigma"] == pytest.approx(np.sqrt(s["white"] ** 2 + 300 * s["systematic"] ** 2))
+    assert fw.white_systematic_sigma(runs, 0.1, 0.0)["sigma"] == pytest.approx(s["white"])
+
+
+def test_inline_weight_sets_with_and_without_a_diagonal_vo():
+    import fusion_weights as fw
+
+    label, w = fw.weight_set("paper:1,0.1,10,0.1")
+    assert label == "paper" and w["w_vo"] == 1.0 and w["w_vo_rot"] is None and w["w_vo_trans"] is None
+    _, w = fw.weight_set("split:42.9,11.5,115,231,735,30.4")
+    assert (w["w_vo_rot"], w["w_vo_trans"], w["w_tv"]) == (735.0, 30.4, 231.0)
+    with pytest.raises(SystemExit):
+        fw.weight_set("bad:1,2,3")
