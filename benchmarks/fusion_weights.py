@@ -133,7 +133,7 @@ def study(run_dir: Path, weight_specs: list[str], extra: dict, loop_modes=("none
     render, preset = run_info(run_dir)
     seq = open_sequence(render)
     gt = seq.groundtruth_at_frames()
-    problem_all = load_problem(run_dir / "problem.npz")
+    problem_all = load_run_problem(run_dir)
     T_gt = gt.T_world_body
     stats = error_stats(constraint_errors(problem_all, T_gt, gt.v_world))
     print(f"\n## {run_dir.name} ({preset}, {problem_all.num_frames} frames, dt {np.median(problem_all.dt_s):.3f} s)")
@@ -168,47 +168,48 @@ def study(run_dir: Path, weight_specs: list[str], extra: dict, loop_modes=("none
 
 
 def run_imu_biases(run_dir: Path, problem) -> np.ndarray:
-    """The biases b_hat [K, 6] ([acc, gyro], per frame pair) the run's preintegration used: the IMU
-    front-end of the run (its config.yaml, the shipped / configured denoiser) recomputed on its render,
-    b_hat = -(the denoiser's correction) averaged over the samples of each interval.
+    """The biases b_hat [K, 6] ([acc, gyro], per frame pair) the run's preintegration removed: the IMU
+    front-end of the run (its config.yaml, the shipped / configured denoiser) recomputed on its render
+    (ImuMeasurements.bias_hat, the denoiser's correction time-averaged over each interval).
 
-    The graph's bias states are relative to b_hat (graph.py), so the true relative bias of pair k is
-    b_true(t_k) - b_hat_k. Checks that the recomputed rotations are the run's (problem.dR_imu).
-    """
+    For captures made before PVGOProblem.bias_hat existed. Checks that the recomputed rotations are the
+    run's (problem.dR_imu)."""
     import torch
 
     from islam_gtsam import pipeline
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
     from islam_gtsam.frontend.imu import build_imu_frontend
-    from islam_gtsam.frontend.imu_denoiser import denoise_sequence
 
     cfg = load_config(run_dir / "config.yaml")
     render, _ = run_info(run_dir)
     seq = open_sequence(render)
     models = pipeline._load_models(cfg, seq, [])
-    imu = pipeline._imu_window(seq)
     frontend = build_imu_frontend(cfg, models.denoiser)
-    t_cam = np.asarray(seq.t_ns, dtype=np.int64)
     with torch.no_grad():
-        meas = frontend.measure(imu, t_cam)
-        gyro, acc = frontend.raw_tensors(imu)
-        corr = np.zeros((len(imu), 6))
-        if models.denoiser is not None:
-            param = next(models.denoiser.parameters())
-            g, a, _ = denoise_sequence(models.denoiser, gyro.to(param), acc.to(param), frontend.window,
-                                       frontend.context, smooth=frontend.smooth_bias)
-            corr = np.concatenate([(g.double() - gyro.double()).numpy(), (a.double() - acc.double()).numpy()], 1)
-    dR = meas.dR.double().numpy()
-    mismatch = float(np.abs(dR - problem.dR_imu).max())
+        meas = frontend.measure(pipeline._imu_window(seq), np.asarray(seq.t_ns, dtype=np.int64))
+    mismatch = float(np.abs(meas.dR.double().numpy() - problem.dR_imu).max())
     if mismatch > 1e-6:
         log.warning("%s: the recomputed IMU rotations differ from the run's by %.2g (another denoiser or "
                     "preintegration?): b_hat is approximate", run_dir.name, mismatch)
-    first = np.searchsorted(imu.t_ns, t_cam[:-1], side="right") - 1
-    last = np.searchsorted(imu.t_ns, t_cam[1:], side="left")
-    cum = np.concatenate([np.zeros((1, 6)), np.cumsum(-corr, 0)])
-    b_hat_gyro_acc = (cum[last] - cum[first]) / np.maximum(last - first, 1)[:, None]
-    return np.concatenate([b_hat_gyro_acc[:, 3:], b_hat_gyro_acc[:, :3]], 1)  # [acc, gyro]
+    if meas.bias_hat is None:
+        return np.zeros((problem.num_frames - 1, 6))
+    return meas.bias_hat
+
+
+BIAS_HAT = "auto"  # --bias-hat: 'auto' recomputes a capture's missing bias_hat, 'none' drops it
+
+
+def load_run_problem(run_dir: Path, with_loops: bool = True):
+    """A run's problem.npz; with bias states but without bias_hat (a capture older than it) the biases
+    the front-end removed are recomputed (run_imu_biases) unless --bias-hat none, which also drops a
+    stored one (the random walk relative to them, as before PVGOProblem.bias_hat)."""
+    problem = load_problem(run_dir / "problem.npz", with_loops=with_loops)
+    if BIAS_HAT == "none":
+        return dataclasses.replace(problem, bias_hat=None)
+    if problem.bias_hat is None and problem.bias_jac is not None:
+        problem = dataclasses.replace(problem, bias_hat=run_imu_biases(run_dir, problem))
+    return problem
 
 
 def cost_breakdown(problem, cfg, T: np.ndarray, v: np.ndarray, bias: np.ndarray | None) -> dict[str, float]:
@@ -271,7 +272,7 @@ def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, 
 
     render, _ = run_info(run_dir)
     gt = open_sequence(render).groundtruth_at_frames()
-    problem = load_problem(run_dir / "problem.npz", with_loops=False)
+    problem = load_run_problem(run_dir, with_loops=False)
     cfg = dataclasses.replace(load_config(base_preset).backend, **backend_changes)
     cols: dict[str, dict[str, float]] = {}
     T0, v0 = initial_states(problem, cfg)
@@ -282,7 +283,7 @@ def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, 
     T_gt, v_gt = gt.T_world_body, gt.v_world
     out = {"converged": res.converged, "iterations": res.iterations, "bias_true": None}
     if has_bias and true_bias and gt.bias_gyro is not None and gt.bias_acc is not None:
-        b_hat = run_imu_biases(run_dir, problem)
+        b_hat = problem.bias_hat if problem.bias_hat is not None else run_imu_biases(run_dir, problem)
         b_true = np.concatenate([gt.bias_acc, gt.bias_gyro], 1)
         rel = b_true.copy()
         rel[:-1] -= b_hat
@@ -408,7 +409,7 @@ def imu_sigmas_after_bias_states(runs: list[Path], preset: str, horizon_s: float
     per = {"imu_rot": [], "tv": [], "dv": []}
     dts = []
     for run in runs:
-        problem = load_problem(run / "problem.npz", with_loops=False)
+        problem = load_run_problem(run, with_loops=False)
         gt = _gt_of_run(run)
         fitted = fit_biases(problem, cfg, gt.T_world_body, gt.v_world)
         if fitted is None:
@@ -496,12 +497,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bias-gyro", type=float, default=None, help="--derive: expected gyro bias per axis (rad/s; default: the simulator's prior)")
     p.add_argument("--bias-acc", type=float, default=None, help="--derive: expected accel bias per axis (m/s^2)")
     p.add_argument("--bias-from", type=Path, default=None, help="--derive: take both from the EuRoC ground-truth csvs here")
+    p.add_argument("--bias-hat", choices=("auto", "none"), default="auto",
+                   help="'auto': a capture without PVGOProblem.bias_hat gets the front-end's biases recomputed "
+                        "(the bias random walk on the absolute bias, as a run of this checkout does); 'none': "
+                        "drop them (the walk relative to them, as before)")
     p.add_argument("--imu-bias", choices=("estimate", "none"), default="estimate",
                    help="--derive: the back-end's bias mode the weights are for (default: estimate, the presets')")
     p.add_argument("--cost-at-gt", action="store_true",
                    help="model or solver: per-constraint cost (no loops) at the initial values, LM's solution and "
                         "the ground truth, for each weight set")
     args = p.parse_args(argv)
+    global BIAS_HAT
+    BIAS_HAT = args.bias_hat
     if args.bias_from:
         args.bias_gyro, args.bias_acc = bias_per_axis_from_groundtruth(args.bias_from)
     if args.derive:

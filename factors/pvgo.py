@@ -20,7 +20,7 @@ With bias states B(k) (gtsam.imuBias.ConstantBias, backend.imu_bias 'estimate'):
 | C_IMU^R | CustomFactor `imu_rot_bias` (X_k, X_k+1, B_k), 3-D | Log((dR Exp(J_R^g db_g))^-1 R_k^-1 R_k+1) |
 | C_txv | CustomFactor `tv` (+ B_k) | as above with dp(b) = dp + J_p^a db_a + J_p^g db_g |
 | C_dv | CustomFactor `dv` (+ B_k) | R_ref dv(b) + g dt - (v_k+1 - v_k) |
-| random walk | BetweenFactorConstantBias | b_k+1 - b_k |
+| random walk | BetweenFactorConstantBias | (b_k+1 - b_k) - (b_hat_k - b_hat_k+1) (absolute bias; b_hat: PVGOProblem.bias_hat) |
 | bias prior | PriorFactorConstantBias on B(0) | b_0 - b_prior |
 
 Every custom residual is computed by its kernel in factors/kernels.py (batch of one here); the
@@ -179,9 +179,17 @@ def dv_graph_factor(k: int, dt_s: float, dv_body: np.ndarray, gravity_world: np.
 
 
 # ---------------------------------------------------------------- bias states
-def bias_between_factor(k: int, model: gtsam.noiseModel.Base) -> gtsam.BetweenFactorConstantBias:
-    """Random walk B(k) -> B(k+1): built-in BetweenFactorConstantBias with a zero measurement."""
-    return gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(), model)
+def bias_between_factor(k: int, model: gtsam.noiseModel.Base,
+                        measured: np.ndarray | None = None) -> gtsam.BetweenFactorConstantBias:
+    """Random walk B(k) -> B(k+1): built-in BetweenFactorConstantBias, error (b_k+1 - b_k) - measured.
+
+    measured [6] ([acc, gyro], default zero): b_hat_k - b_hat_k+1 when the bias states are relative to
+    per-pair front-end biases b_hat (PVGOProblem.bias_hat), so that the walk is on the absolute bias."""
+    if measured is None:
+        return gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(), model)
+    m = np.asarray(measured, dtype=np.float64)
+    return gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(m[:3].copy(), m[3:].copy()),
+                                           model)
 
 
 def bias_prior_factor(k: int, bias: np.ndarray, model: gtsam.noiseModel.Base) -> gtsam.PriorFactorConstantBias:

@@ -787,12 +787,15 @@ def build_problem(vo_meas, imu_meas, gravity_world: np.ndarray, T_world_body0: n
     if isinstance(imu_meas, dict):
         imu = (imu_meas["dR_imu"], imu_meas["dp_imu"], imu_meas["dv_imu"], imu_meas.get("imu_valid"),
                imu_meas.get("cov_imu"), imu_meas.get("bias_jac"))
+        bias_hat = imu_meas.get("bias_hat")
     else:
         imu = (imu_meas.dR, imu_meas.dp, imu_meas.dv, imu_meas.valid, imu_meas.cov, imu_meas.bias_jac)
+        bias_hat = getattr(imu_meas, "bias_hat", None)
     meas = Measurements(np.asarray(vo_meas.dt_s, dtype=np.float64), vo_meas.T_vo, vo_meas.vo_valid, *imu)
+    # bias_hat: the biases the IMU front-end removed per interval; the bias random walk is on b_hat + B
     extras = ProblemExtras(np.asarray(T_world_body0, dtype=np.float64),
                            None if v_world0 is None else np.asarray(v_world0, dtype=np.float64),
-                           np.asarray(gravity_world, dtype=np.float64), tuple(loops))
+                           np.asarray(gravity_world, dtype=np.float64), tuple(loops), bias_hat=bias_hat)
     return to_problem(meas, extras, use_covariances)
 
 

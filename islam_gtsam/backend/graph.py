@@ -12,7 +12,10 @@ constraints are separate factors with separate weights in the paper).
 
 IMU biases (BackendConfig.imu_bias 'estimate', the default): a bias state B(k) per frame
 (gtsam.imuBias.ConstantBias, [acc, gyro], relative to the biases the preintegration used), a
-random walk BetweenFactorConstantBias between B(k) and B(k+1) with sigma = random_walk sqrt(dt_k),
+random walk BetweenFactorConstantBias between B(k) and B(k+1) with sigma = random_walk sqrt(dt_k) (on
+the absolute bias: where the front-end's biases b_hat change between pairs, PVGOProblem.bias_hat, the walk
+is measured at b_hat_k - b_hat_k+1; a denoiser whose estimate moves faster than the sensor's walk would
+otherwise force the bias states to undo that move against their random walk),
 a weak prior on B(0), and the three IMU constraints in their bias-aware form (factors/kernels.py).
 Why the paper's three constraints with first-order bias Jacobians rather than GTSAM's ImuFactor /
 CombinedImuFactor: those put rotation, position and velocity under one 9-D noise model, while
@@ -46,6 +49,18 @@ from islam_gtsam.geometry.lie import compose_chain
 log = logging.getLogger(__name__)
 
 KINDS = ("vo", "imu_rot", "tv", "dv", "loop", "prior", "bias")
+
+
+def bias_steps(problem: PVGOProblem) -> np.ndarray | None:
+    """[N-1, 6] measurements of the bias random walks B(k) -> B(k+1): b_hat_k - b_hat_k+1 of the
+    front-end's per-pair biases (PVGOProblem.bias_hat; the last frame's state takes the last pair's
+    b_hat), so that b_hat + B follows the sensor's random walk; None when the problem has no bias_hat
+    (every walk measured at zero)."""
+    if problem.bias_hat is None:
+        return None
+    b = np.asarray(problem.bias_hat, dtype=np.float64)
+    nxt = np.concatenate([b[1:], b[-1:]])
+    return b - nxt
 
 
 def bias_enabled(problem: PVGOProblem, cfg: BackendConfig) -> bool:
@@ -183,6 +198,7 @@ class NoiseModels:
         self._loop_iso = (noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k)
                           if self._iso["vo"] is not None else None)
         self._iso3_rot = noise.isotropic(cfg.w_imu_rot, 3) if cfg.w_imu_rot > 0 else None
+        self.bias_steps = bias_steps(problem)
         for name in ("bias_prior_sigma_gyro", "bias_prior_sigma_acc", "bias_random_walk_gyro", "bias_random_walk_acc"):
             val = getattr(cfg, name)
             if not np.isfinite(val) or val <= 0:
@@ -300,7 +316,7 @@ def add_pair_factors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, prob
         index.append("dv", k, k + 1, k, m)
     if index.has_bias:
         m = models.bias_walk(k)
-        graph.add(pvgo.bias_between_factor(k, m))
+        graph.add(pvgo.bias_between_factor(k, m, None if models.bias_steps is None else models.bias_steps[k]))
         index.append("bias", k, k + 1, k, m)
 
 

@@ -46,6 +46,11 @@ class PVGOProblem:
         bias_jac: [N-1, 9, 6] first-order bias Jacobians of the deltas, rows [dR (right
             perturbation), dp, dv] in body frame k, columns [b_acc, b_gyro] (gtsam ConstantBias order;
             frontend/preintegration.py), or None: backend.imu_bias 'estimate' needs them.
+        bias_hat: [N-1, 6] the biases ([acc, gyro]) the preintegration of pair k removed (the front-end's
+            estimate, e.g. the IMU denoiser's bias filter), or None (zero, or constant over the sequence).
+            The bias states are relative to them, and the sensor's random walk is on the absolute bias
+            b_hat_k + B(k): where the front-end's estimate changes between pairs, the walk B(k) -> B(k+1)
+            is measured at b_hat_k - b_hat_k+1 (graph.py).
     """
 
     dt_s: np.ndarray
@@ -62,6 +67,7 @@ class PVGOProblem:
     vo_valid: np.ndarray | None = None
     loops: list[LoopEdge] = field(default_factory=list)
     bias_jac: np.ndarray | None = None
+    bias_hat: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:

@@ -60,6 +60,8 @@ class PVGOTensors:
         loop_i, loop_j: [L] long; T_loop: pypose SE3 [L, 7], T_bi_bj.
         T_prior: pypose SE3 [1, 7]; v_prior: [1, 3] or None.
         bias_jac: [M, 9, 6] first-order bias Jacobians of the deltas (PVGOProblem.bias_jac), or None.
+        bias_step: [M, 6] measurements of the bias random walks (graph.bias_steps: b_hat_k - b_hat_k+1),
+            or None (zero).
     """
 
     dt_s: Any
@@ -76,6 +78,7 @@ class PVGOTensors:
     T_prior: Any
     v_prior: Any
     bias_jac: Any = None
+    bias_step: Any = None
 
 
 @dataclass
@@ -117,7 +120,7 @@ def problem_tensors(problem: PVGOProblem, dtype: Any = None, device: str = "cpu"
 
     loops = problem.loops
     T_loop = np.stack([e.T_bi_bj for e in loops]) if loops else np.zeros((0, 4, 4))
-    from islam_gtsam.backend.graph import dead_reckoned_rotations
+    from islam_gtsam.backend.graph import bias_steps, dead_reckoned_rotations
 
     R_dr = convert.so3_lietensor_from_matrix(dead_reckoned_rotations(problem), dtype=dtype, device=device)
     return PVGOTensors(
@@ -133,6 +136,7 @@ def problem_tensors(problem: PVGOProblem, dtype: Any = None, device: str = "cpu"
         T_prior=convert.se3_lietensor_from_matrix(problem.T_world_body0[None], dtype=dtype, device=device),
         v_prior=None if problem.v_world0 is None else t(np.asarray(problem.v_world0)[None]),
         bias_jac=None if problem.bias_jac is None else t(problem.bias_jac),
+        bias_step=None if problem.bias_hat is None else t(bias_steps(problem)),
     )
 
 
@@ -281,7 +285,10 @@ def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, wei
         corr = (meas.bias_jac @ bias[:-1].unsqueeze(-1)).squeeze(-1)  # [M, 9]: [dphi, dp, dv] of db
         dR = dR @ pp.so3(corr[:, 0:3]).Exp()
         dp, dv = dp + corr[:, 3:6], dv + corr[:, 6:9]
-        r_bias = {"bias": bias[1:] - bias[:-1], "prior_bias": bias[:1]}
+        walk = bias[1:] - bias[:-1]
+        if meas.bias_step is not None:  # the walk on the absolute bias (graph.bias_steps)
+            walk = walk - meas.bias_step
+        r_bias = {"bias": walk, "prior_bias": bias[:1]}
     r = {
         "vo": (meas.T_vo.Inv() @ Ti[k].Inv() @ Tj[k]).Log().tensor(),
         "imu_rot": (dR.Inv() @ Ti.rotation().Inv() @ Tj.rotation()).Log().tensor(),

@@ -107,6 +107,10 @@ def validate_problem(problem: PVGOProblem) -> None:
         _check_covariances("the VO covariance cov_vo", _shape("cov_vo", problem.cov_vo, (m, 6, 6)), "vo")
     if problem.cov_imu is not None:
         _check_covariances("the IMU covariance cov_imu", _shape("cov_imu", problem.cov_imu, (m, 9, 9)), "imu")
+    if problem.bias_jac is not None:
+        _check_finite("the bias Jacobians bias_jac", _shape("bias_jac", problem.bias_jac, (m, 9, 6)), "imu")
+    if problem.bias_hat is not None:
+        _check_finite("the front-end's biases bias_hat", _shape("bias_hat", problem.bias_hat, (m, 6)), "bias")
     for idx, edge in enumerate(problem.loops):
         what = f"loop {idx} (frames {edge.i}-{edge.j}) factor loop"
         if not (0 <= edge.i < n and 0 <= edge.j < n) or edge.i == edge.j:

@@ -35,7 +35,9 @@ class ImuMeasurements:
     Attributes: dt_s [K]; dR [K, 3, 3] R_bk_bk+1; dp, dv [K, 3] in body frame k (no gravity);
     cov [K, 9, 9] [phi, dp, dv] in the frame-k convention of preintegration.py (R = dR Exp(phi),
     dp, dv additive in body frame k) or None; valid [K] bool; bias_jac [K, 9, 6] the deltas'
-    first-order bias Jacobians (Preintegrated.bias_jac) or None.
+    first-order bias Jacobians (Preintegrated.bias_jac) or None; bias_hat [K, 6] ([acc, gyro], float64
+    numpy, detached) the biases the preintegration of each interval removed (the denoiser's estimate and
+    any given bias, time-averaged over the interval: PVGOProblem.bias_hat) or None (none removed).
     """
 
     dt_s: torch.Tensor
@@ -45,6 +47,7 @@ class ImuMeasurements:
     cov: torch.Tensor | None
     valid: torch.Tensor
     bias_jac: torch.Tensor | None = None
+    bias_hat: np.ndarray | None = None
 
     def to_problem_arrays(self) -> dict[str, np.ndarray | None]:
         """float64 numpy arrays keyed as PVGOProblem's fields (plus 'imu_valid').
@@ -58,7 +61,8 @@ class ImuMeasurements:
         dR, dp, dv, cov, valid, bias_jac = sanitize_imu(np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov),
                                                         self.valid, np64(self.bias_jac))
         return {"dt_s": np64(self.dt_s), "dR_imu": dR, "dp_imu": dp, "dv_imu": dv, "cov_imu": cov,
-                "imu_valid": valid, "bias_jac": bias_jac}
+                "imu_valid": valid, "bias_jac": bias_jac,
+                "bias_hat": None if self.bias_hat is None else np.asarray(self.bias_hat, dtype=np.float64).copy()}
 
 
 def standstill_duration_s(imu: ImuSamples, t0_ns: int, min_s: float = 0.5, max_s: float = 30.0,
@@ -102,6 +106,24 @@ def standstill_duration_s(imu: ImuSamples, t0_ns: int, min_s: float = 0.5, max_s
         total += means[b]
         count += 1
     return float(max(min_s, count * L * dt_s))
+
+
+def interval_means(t_imu_ns: np.ndarray, x: np.ndarray, t_cam_ns: np.ndarray) -> np.ndarray:
+    """Time average over each camera interval [t_k, t_k+1] of per-sample values x [M, d] held from their
+    sample time to the next (the zero-order hold of the 'euler' preintegration): [N-1, d] float64."""
+    t = np.asarray(t_imu_ns, dtype=np.int64)
+    x = np.asarray(x, dtype=np.float64)
+    rel = (t - t[0]).astype(np.float64) * 1e-9
+    area = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x[:-1] * np.diff(rel)[:, None], 0)])
+
+    def integral(tq_ns: np.ndarray) -> np.ndarray:
+        tq = (np.asarray(tq_ns, dtype=np.int64) - t[0]).astype(np.float64) * 1e-9
+        i = np.clip(np.searchsorted(rel, tq, side="right") - 1, 0, len(t) - 1)
+        return area[i] + x[i] * (tq - rel[i])[:, None]
+
+    t_cam = np.asarray(t_cam_ns, dtype=np.int64)
+    span = (t_cam[1:] - t_cam[:-1]).astype(np.float64)[:, None] * 1e-9
+    return (integral(t_cam[1:]) - integral(t_cam[:-1])) / span
 
 
 def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:
@@ -150,6 +172,7 @@ class ImuFrontend:
         if imu is None or len(imu) < 2:
             raise IslamError("this sequence has no IMU log; run VO only or give a sequence with imu0")
         gyro, acc = self.raw_tensors(imu)
+        raw = (gyro, acc)
         if self.denoiser is not None:
             param = next(self.denoiser.parameters())
             g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
@@ -163,7 +186,15 @@ class ImuFrontend:
         valid = pre.valid & self._plausible(pre) & self._samples_ok(imu, t_cam_ns)
         if not bool(valid.all()):
             log.warning("IMU: %d of %d intervals flagged as unusable", int((~valid).sum()), len(valid))
-        return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid, pre.bias_jac)
+        bias_hat = None
+        if self.denoiser is not None or bias_gyro is not None or bias_acc is not None:
+            with torch.no_grad():
+                removed = [(r - c).detach().cpu().double().numpy() for r, c in zip(raw, (gyro, acc))]
+            for n, given in enumerate((bias_gyro, bias_acc)):
+                if given is not None:
+                    removed[n] = removed[n] + np.asarray(torch.as_tensor(given).detach().cpu().double())
+            bias_hat = interval_means(imu.t_ns, np.concatenate([removed[1], removed[0]], 1), t_cam_ns)
+        return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid, pre.bias_jac, bias_hat)
 
     def _samples_ok(self, imu: ImuSamples, t_cam_ns: np.ndarray) -> torch.Tensor:
         """False for intervals holding a non-finite or out-of-range raw sample.

@@ -42,6 +42,8 @@ class ProblemExtras:
         cov_vo: [K, 6, 6] VO covariances (gtsam order) or None.
         bias_jac: [K, 9, 6] bias Jacobians for measurements that carry none (a front-end without
             them keeps the first pass's: they barely change as the denoiser adapts), or None.
+        bias_hat: [K, 6] the front-end's per-pair biases (PVGOProblem.bias_hat) for measurements that
+            carry none (kept from the first pass, a constant of the solve like bias_jac), or None.
     """
 
     T_world_body0: np.ndarray
@@ -50,6 +52,7 @@ class ProblemExtras:
     loops: tuple[LoopEdge, ...] = ()
     cov_vo: np.ndarray | None = None
     bias_jac: np.ndarray | None = None
+    bias_hat: np.ndarray | None = None
 
     @staticmethod
     def from_problem(problem: PVGOProblem) -> ProblemExtras:
@@ -57,7 +60,8 @@ class ProblemExtras:
                              None if problem.v_world0 is None else np.asarray(problem.v_world0, float).copy(),
                              np.asarray(problem.gravity_world, float).copy(), tuple(problem.loops),
                              None if problem.cov_vo is None else np.asarray(problem.cov_vo, float).copy(),
-                             None if problem.bias_jac is None else np.asarray(problem.bias_jac, float).copy())
+                             None if problem.bias_jac is None else np.asarray(problem.bias_jac, float).copy(),
+                             None if problem.bias_hat is None else np.asarray(problem.bias_hat, float).copy())
 
 
 def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool = True) -> PVGOProblem:
@@ -80,7 +84,8 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
         R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,
         cov_imu=_np64(m.cov_imu) if use_covariances else None,
         vo_valid=np.asarray(m.vo_valid, bool), loops=list(extras.loops),
-        bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac)
+        bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac,
+        bias_hat=None if extras.bias_hat is None else np.asarray(extras.bias_hat, dtype=np.float64))
 
 
 @dataclass

@@ -151,3 +151,54 @@ def test_dead_reckoning_frame_with_bias_states_solves():
     res = solve(problem, _cfg(imu_frame="dead_reckoning"))
     assert res.converged and res.bias is not None
     assert np.all(np.isfinite(res.bias)) and np.abs(res.bias[:, 3:]).max() < 0.05
+
+
+def test_the_random_walk_is_on_the_absolute_bias_when_the_front_end_biases_change():
+    """bias_hat (the biases the front-end removed per pair) ramps while the sensor's bias is constant:
+    the states that put b_hat + B at the true bias cost nothing in the random walk; without bias_hat
+    the walk would have to absorb the ramp."""
+    from islam_gtsam.backend.graph import insert_states
+
+    problem, T = biased_flight(seconds=4.0)
+    K = problem.num_frames - 1
+    ramp = np.linspace(0.0, 1.0, K)[:, None] * np.r_[0.05, -0.03, 0.04, 0.02, -0.01, 0.015]
+    problem = dataclasses.replace(problem, bias_hat=ramp)  # only the walk is checked: the deltas stay as they are
+    cfg = _cfg()
+    graph, _, index = build_graph(problem, cfg)
+    b_state = np.concatenate([B_TRUE[None] - ramp, B_TRUE[None] - ramp[-1:]])  # b_hat + B = B_TRUE
+    values = gtsam.Values()
+    v = np.zeros((problem.num_frames, 3))
+    insert_states(values, T, v, bias=b_state)
+    walk = sum(2.0 * graph.at(s).error(values) for s in index.slots("bias"))
+    assert walk < 1e-18
+    no_hat = dataclasses.replace(problem, bias_hat=None)
+    g2, _, i2 = build_graph(no_hat, cfg)
+    assert sum(2.0 * g2.at(s).error(values) for s in i2.slots("bias")) > 1e3
+    # measured walk = b_hat_k - b_hat_k+1, the last state's as the last pair's
+    from islam_gtsam.backend.graph import bias_steps
+
+    steps = bias_steps(problem)
+    np.testing.assert_allclose(steps[:-1], ramp[:-1] - ramp[1:])
+    np.testing.assert_allclose(steps[-1], 0.0)
+
+
+def test_front_end_bias_hat_is_the_time_average_of_what_it_removed():
+    """ImuMeasurements.bias_hat: a given bias is removed everywhere (bias_hat = it, [acc, gyro]); a bias
+    that switches inside an interval is time-averaged over the interval (zero-order hold)."""
+    from islam_gtsam.data.sequence import ImuSamples
+    from islam_gtsam.frontend.imu import ImuFrontend, interval_means
+
+    t_ns = np.arange(0, 1_000_000_001, 5_000_000, dtype=np.int64)  # 200 Hz, 1 s
+    x = np.zeros((len(t_ns), 2))
+    x[t_ns >= 515_000_000, 0] = 1.0  # switches at a sample inside the 0.5-0.6 s interval
+    x[:, 1] = np.arange(len(t_ns))
+    cam = np.arange(0, 1_000_000_001, 100_000_000, dtype=np.int64)
+    m = interval_means(t_ns, x, cam)
+    np.testing.assert_allclose(m[:5, 0], 0.0)
+    assert m[5, 0] == pytest.approx(0.85)  # 85 ms of the 100 ms at 1
+    np.testing.assert_allclose(m[6:, 0], 1.0)
+    np.testing.assert_allclose(m[:, 1], np.arange(10) * 20 + 9.5)  # sample n held over [n, n+1)
+    imu = ImuSamples(t_ns=t_ns, gyro_rad_s=np.zeros((len(t_ns), 3)), accel_m_s2=np.tile([0.0, 0.0, 9.81], (len(t_ns), 1)))
+    meas = ImuFrontend().measure(imu, cam, bias_gyro=np.r_[0.01, 0.02, 0.03], bias_acc=np.r_[0.1, 0.2, 0.3])
+    np.testing.assert_allclose(meas.bias_hat, np.tile([0.1, 0.2, 0.3, 0.01, 0.02, 0.03], (10, 1)), atol=1e-12)
+    assert ImuFrontend().measure(imu, cam).bias_hat is None  # nothing removed

@@ -231,8 +231,9 @@ def test_bad_input_and_size_bound(synth):
         PB.solve_pypose(synth.problem, BackendConfig(pypose_max_jacobian_mb=0.01))
 
 
+@pytest.mark.parametrize("bias_hat", [False, True])
 @pytest.mark.parametrize("imu_frame", ["graph", "dead_reckoning"])
-def test_bias_aware_twin_equals_the_kernels_and_the_gtsam_graph(imu_frame):
+def test_bias_aware_twin_equals_the_kernels_and_the_gtsam_graph(imu_frame, bias_hat):
     """With bias states the torch residuals are factors/kernels.py's (per pair, raw) and their cost is
     2 * graph.error of the GTSAM graph with bias keys (random walk and bias prior included)."""
     import sys
@@ -246,6 +247,9 @@ def test_bias_aware_twin_equals_the_kernels_and_the_gtsam_graph(imu_frame):
     from test_bias_backend import biased_flight
 
     problem, _ = biased_flight(seconds=1.0, vo_noise=1e-3)
+    if bias_hat:  # front-end biases that change between pairs: the random walk on the absolute bias
+        K = problem.num_frames - 1
+        problem = dataclasses.replace(problem, bias_hat=np.linspace(0, 1, K)[:, None] * np.r_[0.02, 0, -0.01, 0.003, 0.001, -0.002])
     cfg = BackendConfig(imu_frame=imu_frame, init="vo")
     graph, values, index = build_graph(problem, cfg)
     rng = np.random.default_rng(3)
