@@ -19,8 +19,13 @@ def test_every_preset_loads(preset):
 
 
 def test_preset_overrides_defaults_and_cli_overrides_preset():
+    import yaml
+
+    from islam_gtsam.config import presets_dir
+
     cfg = load_config("kitti", {"backend.w_vo": "2.5"})
-    assert cfg.backend.w_imu_rot == 115.0  # from the preset
+    preset = yaml.safe_load((presets_dir() / "kitti.yaml").read_text())["backend"]
+    assert cfg.backend.w_imu_rot == preset["w_imu_rot"] != Config().backend.w_imu_rot  # from the preset
     assert cfg.backend.w_vo == 2.5  # from the command line
     assert Config().backend.w_imu_rot == 2.0  # default untouched
 

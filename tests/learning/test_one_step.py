@@ -188,3 +188,31 @@ def test_unknown_method_is_islam_error(synth):
     problem = to_problem(live, ProblemExtras.from_problem(synth.problem))
     with pytest.raises(IslamError, match="choose torch or gtsam"):
         one_step_backward(problem, solve(problem, BackendConfig()), BackendConfig(), live, method="bogus")
+
+
+def test_U_with_bias_states_and_front_end_biases_equals_graph_error():
+    """The learning's U with bias states, a diagonal C_VO and per-pair front-end biases (bias_hat: the
+    random walk on the absolute bias) is 2 graph.error of the graph the solver used, at P*."""
+    import sys
+    from pathlib import Path
+
+    from factors.pvgo import B, V, X
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "backend"))
+    from test_bias_backend import biased_flight
+
+    problem, _ = biased_flight(seconds=2.0, vo_noise=1e-3)
+    K = problem.num_frames - 1
+    problem = dataclasses.replace(problem, bias_hat=np.linspace(0, 1, K)[:, None] * np.r_[0.02, 0, -0.01, 0.003, 0.001, -0.002])
+    cfg = BackendConfig(init="vo", w_vo_rot=300.0, w_vo_trans=100.0, w_imu_rot=50.0, w_tv=200.0, w_dv=20.0)
+    res = solve(problem, cfg)
+    assert res.converged and res.bias is not None
+    obj = one_step_objective(problem, res.T_world_body, res.v_world, cfg, tangents=zero_tangents(problem), bias=res.bias)
+    graph, _, _ = build_graph(problem, cfg)
+    values = gtsam.Values()
+    for k in range(problem.num_frames):
+        values.insert(X(k), gtsam.Pose3(res.T_world_body[k]))
+        values.insert(V(k), res.v_world[k])
+        values.insert(B(k), gtsam.imuBias.ConstantBias(res.bias[k, :3], res.bias[k, 3:]))
+    assert obj.parts_float()["bias"] > 0
+    assert float(obj.U.detach()) == pytest.approx(2.0 * graph.error(values), rel=1e-9)
