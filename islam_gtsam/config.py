@@ -115,7 +115,9 @@ class BackendConfig:
     init_velocity_window_s: float = _f(
         0.25, "init 'vo': initial velocities are centered differences of the chained positions over +- this many "
               "seconds (at least the neighbouring frames).")
-    w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges); sigma = 1/w.")
+    w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges without a covariance); sigma = 1/w. The rotation / "
+                          "translation rows use it only where w_vo_rot / w_vo_trans are unset (the kitti and euroc "
+                          "presets set both).")
     w_vo_rot: float | None = _f(
         None, "Weight of C_VO's rotation rows (1/rad) and of loop edges without a covariance; unset (null) = w_vo. "
               "With w_vo_trans, a diagonal C_VO: a VO whose rotation is far better than its translation (KITTI) "
