@@ -46,6 +46,10 @@ class LMParams:
     (GTSAM's IndeterminantLinearSystem): LM then raises lambda and tries again, up to lambda_max /
     max_rejections, and never raises. After qr_after_failures failed Cholesky factorizations in
     one iteration the same lambda is tried with QR elimination, used from then on if it succeeds.
+    When no step lowers the cost the run has converged if the gradient is zero to rounding, or if the
+    undamped Gauss-Newton step of the last linearization predicts a relative decrease below
+    certificate_tolerance (scale-free: with stiff factors, e.g. IMU weights of 1e4, the gradient at a
+    minimum is at rounding level far above an absolute threshold).
     """
 
     max_iterations: int = 50
@@ -59,6 +63,7 @@ class LMParams:
     min_model_fidelity: float = 1e-3
     qr_after_failures: int = 3
     schedule: Literal["gtsam", "nielsen"] = "gtsam"
+    certificate_tolerance: float = 1e-6
 
 
 @dataclass
@@ -228,6 +233,10 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             grad = np.abs(gfg.gradientAtZero().vector()).max(initial=0.0)
             stats.converged = bool(math.isfinite(grad) and grad <= 1e-6 * max(1.0, error))
             stats.reason = f"no decrease possible (lambda {lam:.1e}, max |gradient| {grad:.2e})"
+            if not stats.converged:
+                gn = _gauss_newton_prediction(gfg, ordering, eliminate, linear_error0) / max(error, 1.0)
+                stats.converged = bool(gn < params.certificate_tolerance)
+                stats.reason += f"; a Gauss-Newton step predicts a relative decrease of {gn:.1e}"
             if last_failure:
                 stats.reason += f"; last factorization failure: {last_failure}"
             if not stats.converged:
@@ -246,6 +255,19 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     stats.error_final = error
     stats.lambda_final = lam
     return values, stats
+
+
+def _gauss_newton_prediction(gfg: gtsam.GaussianFactorGraph, ordering, eliminate, linear_error0: float) -> float:
+    """Decrease of the linear model's cost that the undamped Gauss-Newton step predicts (inf when the
+    system cannot be factorized)."""
+    try:
+        delta = gfg.optimize(ordering) if eliminate is None else gfg.optimize(ordering, eliminate)
+    except RuntimeError:
+        try:
+            delta = gfg.optimize(ordering, gtsam.EliminateQR)
+        except RuntimeError:
+            return math.inf
+    return max(0.0, linear_error0 - gfg.error(delta))
 
 
 # ---------------------------------------------------------------- results

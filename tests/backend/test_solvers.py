@@ -247,3 +247,23 @@ def test_vo_initial_velocities_are_smoothed_vo_differences():
     gap[15:18] = False
     T2, _ = initial_states(dataclasses.replace(problem, vo_valid=gap), BackendConfig(init="vo"))
     assert np.abs(T2[:, :3, 3] - p).max() < 0.05
+
+
+def test_a_stiff_minimum_is_certified_by_the_gauss_newton_step():
+    """At the minimum of a stiff graph (two conflicting 1e-6 priors on a pose 1 km out) the gradient
+    stays at rounding level (~0.2) far above 1e-6 x cost, no step lowers the cost, and LM still reports
+    convergence: the undamped Gauss-Newton step predicts no decrease (LMParams.certificate_tolerance)."""
+    T = gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([1000.0, -700.0, 300.0]))
+    T2 = T.compose(gtsam.Pose3(gtsam.Rot3.Rx(1e-4), np.array([1e-4, 0.0, 0.0])))
+    graph = gtsam.NonlinearFactorGraph()
+    model = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+    graph.add(gtsam.PriorFactorPose3(X(0), T, model))
+    graph.add(gtsam.PriorFactorPose3(X(0), T2, model))
+    values = gtsam.Values()
+    values.insert(X(0), T)
+    solved, stats = levenberg_marquardt(graph, values, LMParams(max_iterations=20))
+    assert stats.converged, stats.reason
+    assert "Gauss-Newton step predicts" in stats.reason
+    assert 2.0 * stats.error_final == pytest.approx(1e4, rel=1e-6)  # the midpoint: (1e-4 / 1e-6)^2 in two rows, halved
+    _, strict = levenberg_marquardt(graph, values, LMParams(max_iterations=20, certificate_tolerance=0.0))
+    assert not strict.converged  # the gradient test alone does not certify it
