@@ -176,18 +176,18 @@ def run_imu_biases(run_dir: Path, problem) -> np.ndarray:
     run's (problem.dR_imu)."""
     import torch
 
-    from islam_gtsam import pipeline
     from islam_gtsam.config import load_config
     from islam_gtsam.data.detect import open_sequence
-    from islam_gtsam.frontend.imu import build_imu_frontend
+    from islam_gtsam.frontend.imu import build_imu_frontend, imu_window
+    from islam_gtsam.learning.checkpoint import load_models
 
     cfg = load_config(run_dir / "config.yaml")
     render, _ = run_info(run_dir)
     seq = open_sequence(render)
-    models = pipeline._load_models(cfg, seq, [])
+    models = load_models(cfg, seq.imu is not None, [])
     frontend = build_imu_frontend(cfg, models.denoiser)
     with torch.no_grad():
-        meas = frontend.measure(pipeline._imu_window(seq), np.asarray(seq.t_ns, dtype=np.int64))
+        meas = frontend.measure(imu_window(seq), np.asarray(seq.t_ns, dtype=np.int64))
     mismatch = float(np.abs(meas.dR.double().numpy() - problem.dR_imu).max())
     if mismatch > 1e-6:
         log.warning("%s: the recomputed IMU rotations differ from the run's by %.2g (another denoiser or "

@@ -23,15 +23,16 @@ measurement tensors as well as to the state.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
+from islam_gtsam.backend.problem import INVALID_IMU_SIGMA, PVGOProblem, PVGOResult
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry import convert
@@ -158,6 +159,19 @@ def _batched_sqrt_information(covs: np.ndarray, factor: str, frames: np.ndarray)
 
 def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.ndarray | None = None,
                     dtype: Any = None, device: str = "cpu") -> PVGOWeights:
+    """`_config_weights`, with a flagged IMU interval (problem.imu_valid False) whitened by sigma
+    INVALID_IMU_SIGMA wherever the IMU groups use the config weights (as graph.NoiseModels)."""
+    import torch
+
+    weights = _config_weights(problem, cfg, R_world_ref, dtype, device)
+    if problem.cov_imu is not None and cfg.use_covariances:  # the sanitized covariance already says it
+        return weights
+    return dataclasses.replace(weights, **_imu_weights(problem, cfg, lambda a: torch.as_tensor(
+        a, dtype=dtype or torch.float64, device=device)))
+
+
+def _config_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.ndarray | None = None,
+                    dtype: Any = None, device: str = "cpu") -> PVGOWeights:
     """Whitening of every residual group from the config weights or the problem's covariances.
 
     Follows islam_gtsam.backend.graph.NoiseModels exactly. With `cfg.use_covariances`, VO / loop
@@ -224,6 +238,20 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
         W_tv = t(_batched_sqrt_information(cov_imu[:, 3:6, 3:6], "tv", frames) @ R_ref_T)
         W_dv = t(_batched_sqrt_information(cov_imu[:, 6:9, 6:9], "dv", frames) @ R_ref_T)
     return PVGOWeights(vo=W_vo, imu_rot=W_rot, tv=W_tv, dv=W_dv, **common)
+
+
+def _imu_weights(problem: PVGOProblem, cfg: BackendConfig, t: Callable[[np.ndarray], Any]) -> dict[str, Any]:
+    """Per-edge diagonal W [K, 3, 3] of the IMU groups (imu_rot, tv, dv) from the config weights, with
+    sigma INVALID_IMU_SIGMA at flagged intervals; {} (keep the weights) where nothing is flagged."""
+    weights = {"imu_rot": float(cfg.w_imu_rot), "tv": float(cfg.w_tv), "dv": float(cfg.w_dv)}
+    flagged = problem.imu_flagged()
+    if not flagged.any():
+        return {}
+    out: dict[str, Any] = {}
+    for key, w in weights.items():
+        per_edge = np.where(flagged, 1.0 / INVALID_IMU_SIGMA if w > 0 else 0.0, w)
+        out[key] = t(per_edge[:, None, None] * np.eye(3))
+    return out
 
 
 # ---------------------------------------------------------------- residuals (torch)
@@ -403,7 +431,9 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
         raise IslamError(f"PyPose's dense LM needs ~{mb:.0f} MB for {problem.num_frames} frames "
                          f"(limit backend.pypose_max_jacobian_mb={cfg.pypose_max_jacobian_mb:g}); "
                          f"use backend gtsam or raise the limit")
-    dtype, device = torch.float64, cfg.pypose_device
+    from islam_gtsam.devices import resolve_device
+
+    dtype, device = torch.float64, resolve_device(cfg.pypose_device)
     t_start = time.perf_counter()
     T_init, v_init = initial_values(problem, cfg) if initial is None else initial
     meas = problem_tensors(problem, dtype, device)

@@ -7,11 +7,17 @@ samples, gravity in the world frame (z up) and optional ground truth of the body
 
 from __future__ import annotations
 
+import contextlib
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import cv2
 import numpy as np
+
+from islam_gtsam.errors import IslamError
 
 GRAVITY_M_S2 = 9.81
 
@@ -130,28 +136,34 @@ class Sequence:
             raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
         return self.load_left(k) if self.load_left is not None else self.load_stereo(k)[0]
 
-    def frames(self, prefetch: int = 1) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    def frames(self, prefetch: int = 1, last_right: bool = True,
+               timed: Callable[[str], Any] | None = None) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
         """Iterate (k, left, right) lazily: at most 1 + prefetch pairs in memory.
 
         With prefetch > 0 a background thread reads (and rectifies) the next pairs while the
         caller works on the current one; OpenCV releases the GIL in imread / remap, so reading
         overlaps computing. prefetch=0 reads each pair on demand in the calling thread.
+        last_right=False reads the last frame without its right image (None; the VO's pairs never
+        use it). `timed(name)`, e.g. a StereoVO.timer, gives a context manager timing each read.
         """
+        N = len(self)
+
+        def read(k: int) -> tuple[np.ndarray, np.ndarray | None]:
+            with timed("read + rectify") if timed is not None else contextlib.nullcontext():
+                return self.stereo(k) if last_right or k < N - 1 else (self.left(k), None)
+
         if prefetch <= 0:
-            for k in range(len(self)):
-                left, right = self.stereo(k)
+            for k in range(N):
+                left, right = read(k)
                 yield k, left, right
             return
-        from collections import deque
-        from concurrent.futures import ThreadPoolExecutor
-
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sequence-prefetch") as pool:
             pending: deque = deque()
             next_k = 0
             try:
-                for k in range(len(self)):
-                    while next_k < len(self) and next_k <= k + prefetch:
-                        pending.append(pool.submit(self.stereo, next_k))
+                for k in range(N):
+                    while next_k < N and next_k <= k + prefetch:
+                        pending.append(pool.submit(read, next_k))
                         next_k += 1
                     left, right = pending.popleft().result()
                     yield k, left, right
@@ -190,7 +202,9 @@ class Sequence:
         """Ground truth interpolated at the frame timestamps (frames outside its span dropped)."""
         if self.groundtruth is None:
             return None
-        from islam_gtsam.data.interpolate import interpolate_groundtruth
+        from islam_gtsam.data.interpolate import (
+            interpolate_groundtruth,  # lazy: interpolate imports this module
+        )
 
         return interpolate_groundtruth(self.groundtruth, self.t_ns)
 
@@ -208,8 +222,6 @@ def _slice_per_frame(metadata: dict[str, Any], n_frames: int, idx: np.ndarray) -
 
 def check_increasing(t_ns: np.ndarray, source: str) -> None:
     """Raise IslamError if t_ns [N] is not strictly increasing (names the file and the row)."""
-    from islam_gtsam.errors import IslamError
-
     t_ns = np.asarray(t_ns)
     if t_ns.size >= 2:
         bad = np.flatnonzero(np.diff(t_ns) <= 0)
@@ -219,10 +231,12 @@ def check_increasing(t_ns: np.ndarray, source: str) -> None:
                              f"({int(t_ns[i])} then {int(t_ns[i + 1])} ns); fix or re-export the file")
 
 
-def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
-    """Raise IslamError for a log that is empty, non-finite, non-monotonic or has a gap > max_gap_s."""
-    from islam_gtsam.errors import IslamError
+def check_imu(imu: ImuSamples, max_gap_s: float, source: str, span_ns: tuple[int, int] | None = None) -> None:
+    """Raise IslamError for a log that is empty, non-finite, non-monotonic or has a gap > max_gap_s.
 
+    span_ns (t_first, t_last): check gaps only where the log is used, between the last sample at or
+    before t_first and the first one at or after t_last (a gap outside the frames does not matter).
+    """
     if len(imu) == 0:
         raise IslamError(f"{source}: the IMU log holds no samples")
     check_increasing(imu.t_ns, source)
@@ -231,17 +245,64 @@ def check_imu(imu: ImuSamples, max_gap_s: float, source: str) -> None:
         i = int(np.flatnonzero(~finite)[0])
         raise IslamError(f"{source}: IMU sample {i} (t={int(imu.t_ns[i])} ns) is not finite")
     if len(imu) >= 2 and max_gap_s > 0:
-        gaps_s = np.diff(imu.t_ns) * 1e-9
-        i = int(np.argmax(gaps_s))
-        if gaps_s[i] > max_gap_s:
-            raise IslamError(f"{source}: IMU gap of {gaps_s[i]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
+        i0, i1 = 0, len(imu)
+        if span_ns is not None:
+            i0 = max(0, int(np.searchsorted(imu.t_ns, span_ns[0], side="right")) - 1)
+            i1 = min(len(imu), int(np.searchsorted(imu.t_ns, span_ns[1], side="left")) + 1)
+        if i1 - i0 < 2:
+            return
+        gaps_s = np.diff(imu.t_ns[i0:i1]) * 1e-9
+        j = int(np.argmax(gaps_s))
+        if gaps_s[j] > max_gap_s:
+            i = j + i0
+            raise IslamError(f"{source}: IMU gap of {gaps_s[j]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
                              f"data.max_imu_gap_s={max_gap_s:g}; raise it if the log is meant to be this sparse")
+
+
+MIN_BASELINE_M, MAX_BASELINE_M = 1e-3, 10.0  # a stereo rig outside this range is a calibration error
+
+
+def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width_px: int, height_px: int, source: str) -> None:
+    """Raise IslamError unless focal lengths are finite and positive and the principal point lies in the image."""
+    values = np.array([fx, fy, cx, cy], dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise IslamError(f"{source}: the intrinsics [fx, fy, cx, cy] = {values.tolist()} are not finite")
+    if width_px <= 0 or height_px <= 0:
+        raise IslamError(f"{source}: the image size {width_px}x{height_px} must be positive")
+    if fx <= 0 or fy <= 0:
+        raise IslamError(f"{source}: focal lengths must be positive, got fx={fx:g}, fy={fy:g} (px); fix the calibration")
+    if not (0 <= cx <= width_px and 0 <= cy <= height_px):
+        raise IslamError(f"{source}: the principal point ({cx:g}, {cy:g}) lies outside the {width_px}x{height_px} "
+                         "image; fix the calibration (are cx, cy given in pixels of this resolution?)")
+
+
+def check_rigid(T: np.ndarray, name: str, source: str) -> None:
+    """Raise IslamError unless T [4, 4] is finite with a proper rotation (orthonormal, det +1) and last row 0 0 0 1."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise IslamError(f"{source}: '{name}' must be a finite 4x4 matrix")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) <= 0:
+        raise IslamError(f"{source}: '{name}' is not a rigid transform (its rotation is not a proper orthonormal "
+                         f"matrix, det {np.linalg.det(R):.4g})")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise IslamError(f"{source}: '{name}' must end with the row 0 0 0 1, got {T[3].tolist()}")
+
+
+def check_calibration(sequence: "Sequence") -> None:
+    """The rectified calibration every reader returns: intrinsics, T_body_cam0 and a plausible baseline."""
+    c = sequence.camera
+    source = sequence.root
+    check_intrinsics(c.fx, c.fy, c.cx, c.cy, c.width_px, c.height_px, f"{source} (rectified camera)")
+    check_rigid(sequence.T_body_cam0, "T_body_cam0", source)
+    b = float(sequence.baseline_m)
+    if not (np.isfinite(b) and MIN_BASELINE_M <= b <= MAX_BASELINE_M):
+        raise IslamError(f"{source}: stereo baseline {b:g} m is implausible (expected {MIN_BASELINE_M:g}.."
+                         f"{MAX_BASELINE_M:g} m); check the cameras' extrinsics (metres, not millimetres?)")
 
 
 def list_images(folder: Path) -> list[Path]:
     """The PNG / JPEG files of an image folder, sorted by name; IslamError when absent or empty."""
-    from islam_gtsam.errors import IslamError
-
     if not folder.is_dir():
         raise IslamError(f"{folder}: folder not found")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg"))
@@ -252,10 +313,6 @@ def list_images(folder: Path) -> list[Path]:
 
 def read_gray(path: str) -> np.ndarray:
     """Read one image as grayscale uint8 [H, W]; an unreadable file is an IslamError naming it."""
-    import cv2
-
-    from islam_gtsam.errors import IslamError
-
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise IslamError(f"{path}: cannot read the image (missing, truncated or not an image)")

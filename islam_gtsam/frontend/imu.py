@@ -22,10 +22,14 @@ from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
 from islam_gtsam.frontend.measurements import INVALID_SIGMA, sanitize_imu  # noqa: F401 (INVALID_SIGMA re-exported)
 from islam_gtsam.frontend.preintegration import Preintegrated, Scheme, preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
-from islam_gtsam.geometry.lie import compose_chain
+from islam_gtsam.geometry.lie import compose_chain, so3_exp
 
 log = logging.getLogger(__name__)
 
+LEVEL_WINDOW_S = 0.5  # accelerometer averaging window that levels the first pose without ground truth
+# IMU samples kept beyond the frame span: the denoiser's warm-up context and the interpolation at
+# the interval ends need a few samples outside [t_first, t_last]
+IMU_MARGIN_S = 0.25
 
 
 @dataclass
@@ -126,6 +130,75 @@ def interval_means(t_imu_ns: np.ndarray, x: np.ndarray, t_cam_ns: np.ndarray) ->
     return (integral(t_cam[1:]) - integral(t_cam[:-1])) / span
 
 
+def gravity_aligned_rotation(imu: ImuSamples, t0_ns: int, gravity_world: np.ndarray,
+                             window_s: float = LEVEL_WINDOW_S) -> np.ndarray:
+    """R_world_body [3, 3] turning the mean specific force of [t0, t0 + window) onto -gravity (yaw 0).
+
+    The body is assumed not to accelerate much over the window (the mean of a hovering or
+    slowly moving body's specific force is -g): the usual static initialization of VIO.
+    """
+    window = imu.between(t0_ns, t0_ns + int(window_s * 1e9))
+    if len(window) == 0:
+        return np.eye(3)
+    f_body = window.accel_m_s2.mean(axis=0)
+    up_world = -np.asarray(gravity_world, dtype=np.float64)
+    a, b = f_body / np.linalg.norm(f_body), up_world / np.linalg.norm(up_world)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:  # parallel or anti-parallel
+        return np.eye(3) if c > 0 else so3_exp(np.pi * _orthogonal_unit(a))
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+def _orthogonal_unit(a: np.ndarray) -> np.ndarray:
+    v = np.cross(a, [1.0, 0.0, 0.0])
+    if np.linalg.norm(v) < 1e-6:
+        v = np.cross(a, [0.0, 1.0, 0.0])
+    return v / np.linalg.norm(v)
+
+
+def first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
+    """(T_world_body0 [4, 4], v_world0 [3] or None) of a run: the ground truth at the first frame; without
+    it the origin, levelled by the accelerometer where there is an IMU (else the identity)."""
+    gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
+    if gt is not None and len(gt) and int(gt.t_ns[0]) == int(sequence.t_ns[0]):
+        v0 = None if gt.v_world is None else np.asarray(gt.v_world[0], dtype=np.float64)
+        return np.asarray(gt.T_world_body[0], dtype=np.float64), v0
+    T0 = np.eye(4)
+    if sequence.imu is not None:
+        # a static initialization: level over the whole standstill the log starts with, not only its
+        # first LEVEL_WINDOW_S (0.5 s of a vibrating drone's accelerometer tilts the start by ~5 mrad)
+        still_s = standstill_duration_s(sequence.imu, int(sequence.t_ns[0]), min_s=LEVEL_WINDOW_S)
+        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world,
+                                              window_s=still_s)
+        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer "
+                 "over the first %.2f s (standstill)", still_s)
+    else:
+        log.info("no ground truth at the first frame: trajectories start at the identity pose")
+    return T0, None
+
+
+def imu_window(sequence, margin_s: float = IMU_MARGIN_S) -> ImuSamples:
+    """The IMU samples around the selected frames (a subset keeps the whole log otherwise); an
+    IslamError when they do not cover every frame."""
+    margin_ns = int(margin_s * 1e9)
+    log_ = sequence.imu
+    t_first, t_last = int(sequence.t_ns[0]), int(sequence.t_ns[-1])
+    if len(log_) < 2 or log_.t_ns[0] > t_first or log_.t_ns[-1] < t_last:
+        source = sequence.metadata.get("imu_source", sequence.root)
+        span = f"{log_.t_ns[0] * 1e-9:.3f}..{log_.t_ns[-1] * 1e-9:.3f} s" if len(log_) else "no samples"
+        raise IslamError(f"{source}: the IMU log spans {span}, the selected frames {t_first * 1e-9:.3f}.."
+                         f"{t_last * 1e-9:.3f} s; select frames inside the log (data.start_frame, --start-s, "
+                         "--max-frames)")
+    # widened to the samples around the ends: across an (allowed) gap at either end the window
+    # still brackets the first and the last frame
+    i0 = int(np.searchsorted(log_.t_ns, t_first - margin_ns, side="left"))
+    i0 = min(i0, max(0, int(np.searchsorted(log_.t_ns, t_first, side="right")) - 1))
+    i1 = int(np.searchsorted(log_.t_ns, t_last + margin_ns, side="left"))
+    i1 = max(i1, min(len(log_), int(np.searchsorted(log_.t_ns, t_last, side="left")) + 1))
+    return log_.between(int(log_.t_ns[i0]), int(log_.t_ns[i1 - 1]) + 1)
+
+
 def dead_reckon_rotations(dR: np.ndarray, R_world_body0: np.ndarray) -> np.ndarray:
     """Chain preintegrated rotations [K, 3, 3] from R_world_body0 -> R_world_body [K + 1, 3, 3]."""
     return compose_chain(R_world_body0, dR)
@@ -177,7 +250,9 @@ class ImuFrontend:
             param = next(self.denoiser.parameters())
             g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
                                          smooth=self.smooth_bias, evidence=evidence)
-            gyro, acc, psd = g.to(self.dtype), a.to(self.dtype), psd.to(self.dtype)
+            # back to the raw samples' device (the CPU) whatever device the network runs on
+            home = gyro.device
+            gyro, acc, psd = (x.to(device=home, dtype=self.dtype) for x in (g, a, psd))
             gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:
             gyro_psd, acc_psd = self.gyro_psd, self.acc_psd

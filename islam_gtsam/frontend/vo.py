@@ -11,7 +11,7 @@ Per frame pair k, k+1 of a rectified stereo sequence:
 3. The pose network sees the 1/4 flow and the intrinsics layer, and predicts the camera
    motion T_cam0k_cam0k+1 as (omega, unit t).
 4. The scale corrector fits s* with (R, tau) of the inverse motion T_cam0k+1_cam0k (the map of
-   points of camera k into camera k+1, eq. 5), over edge pixels with disparity >= the threshold.
+   points of camera k into camera k+1, eq. 4), over edge pixels with disparity >= the threshold.
 5. T_cam0k_cam0k+1 = (R, s* t) is conjugated into the body frame with T_body_cam0.
 
 Numbers are checked before they leave: finite, translation below `max_speed_m_s` * dt, rotation
@@ -33,7 +33,7 @@ import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -41,9 +41,26 @@ import torch
 
 from islam_gtsam.data.sequence import PinholeCamera, Sequence
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.disparity import DisparityEstimator, disparity_to_depth, downsample_disparity
-from islam_gtsam.frontend.flow import FlowEstimator, pool_flow, shrink
-from islam_gtsam.frontend.posenet import PoseNet, camera_to_body_motion, intrinsics_layer, invert_motion, motion_matrix
+from islam_gtsam.frontend.disparity import (
+    DisparityEstimator,
+    disparity_to_depth,
+    downsample_disparity,
+    make_disparity_estimator,
+)
+from islam_gtsam.frontend.flow import (
+    DISFlow,
+    FlowEstimator,
+    make_flow_estimator,
+    pool_flow,
+    shrink,
+)
+from islam_gtsam.frontend.posenet import (
+    PoseNet,
+    camera_to_body_motion,
+    intrinsics_layer,
+    invert_motion,
+    motion_matrix,
+)
 from islam_gtsam.frontend.scale import edge_mask, scale_mask, solve_scale
 from islam_gtsam.frontend.torch_lie import so3_log
 
@@ -323,14 +340,17 @@ class StereoVO:
         """Pose net + scale corrector + body-frame conjugation on a batch (keeps gradients)."""
         B, _, h, w = inputs.flow.shape
         with self.timer("pose net", B):
-            omega, t_unit = self.posenet(inputs.flow, intrinsics_layer(inputs.K, h, w))
+            # --device: the network's (a module without parameters runs where its inputs are); the rest stays on the CPU
+            dev = next((p.device for p in self.posenet.parameters()), inputs.flow.device)
+            omega, t_unit = self.posenet(inputs.flow.to(dev), intrinsics_layer(inputs.K, h, w).to(dev))
+            omega, t_unit = omega.to(inputs.flow.device), t_unit.to(inputs.flow.device)
         with self.timer("scale", B):
             return self._scaled_motion(inputs, omega, t_unit, dt_s)
 
     def _scaled_motion(self, inputs: PairInputs, omega: torch.Tensor, t_unit: torch.Tensor,
                        dt_s: torch.Tensor | None) -> VOOutput:
         T_unit = motion_matrix(omega, t_unit)  # T_cam0k_cam0k+1 with |t| = 1
-        T_inv = invert_motion(T_unit)  # T_cam0k+1_cam0k: X_k+1 = R X_k + tau (eq. 5)
+        T_inv = invert_motion(T_unit)  # T_cam0k+1_cam0k: X_k+1 = R X_k + tau (eq. 4)
         # the threshold is in working pixels; the disparity here is at 1/factor of that
         mask = scale_mask(inputs.edges, inputs.disparity, self.min_disparity_px / self.factor)
         res = solve_scale(inputs.flow, inputs.depth, mask, inputs.K, T_inv[:, :3, :3], T_inv[:, :3, 3],
@@ -355,18 +375,30 @@ class StereoVO:
 
     # ------------------------------------------------------------------ whole sequence
     def measure(self, sequence: Sequence, batch_size: int = 16,
-                progress: Callable[[Iterable], Iterable] | None = None) -> VOMeasurements:
+                progress: Callable[[Iterable], Iterable] | None = None, keep_inputs: Any = None,
+                on_frame: Callable[[int], None] | None = None) -> VOMeasurements:
         """VO of every consecutive pair of `sequence`, frames read lazily (one pair in memory
-        plus a batch of 1/4-resolution inputs)."""
+        plus a batch of 1/4-resolution inputs, read ahead in a thread: `Sequence.frames`).
+
+        progress: a tqdm-like wrapper over the pair indices; on_frame(n): called after the n-th frame
+        is read; keep_inputs: an object with .append(PairInputs) (a PairInputCache) that receives
+        every batch's network inputs (imperative learning reuses them).
+        """
         N = len(sequence)
         if N < 2:
             raise IslamError(f"sequence {sequence.name} has {N} frame(s); VO needs at least 2")
         dt_all = np.diff(sequence.t_ns).astype(np.float64) * 1e-9
         self.posenet.eval()
-        frames = ((left, right) for _, left, right in sequence.frames(prefetch=2))
+        frames: Iterator = ((left, right) for _, left, right in sequence.frames(prefetch=2, last_right=False))
         if progress is not None:
             frames = _with_progress(frames, progress, N)
-        chunks = [out for _, _, out in self.iter_batches(frames, dt_all, batch_size)]
+        if on_frame is not None:
+            frames = _counted(frames, on_frame)
+        chunks = []
+        for _, batch, out in self.iter_batches(frames, dt_all, batch_size):
+            chunks.append(out)
+            if keep_inputs is not None:
+                keep_inputs.append(batch)
         out = {f: torch.cat([getattr(c, f) for c in chunks], 0) for f in ("T_body", "valid", "scale", "num_pixels", "rms_px")}
         T_vo = out["T_body"].double().numpy()
         valid = out["valid"].numpy().astype(bool)
@@ -422,6 +454,13 @@ class StereoVO:
         return k0, batch, done
 
 
+def _counted(items: Iterable, on_item: Callable[[int], None]) -> Iterator:
+    """Yield items, calling on_item(number of items so far) after each."""
+    for n, item in enumerate(items, start=1):
+        yield item
+        on_item(n)
+
+
 def _with_progress(frames: Iterator, progress: Callable[[Iterable], Iterable], n_frames: int) -> Iterator:
     """Frames, advancing `progress` (a tqdm-like wrapper over the pair indices) once per pair."""
     ticks = iter(progress(range(n_frames - 1)))
@@ -470,9 +509,6 @@ def working_size_for(native_wh: tuple[int, int], requested_wh: tuple[int, int], 
 def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | None = None,
              disparity: DisparityEstimator | None = None) -> StereoVO:
     """A StereoVO for `sequence` from a resolved `Config` (data.image_*_px and the frontend section)."""
-    from islam_gtsam.frontend.disparity import make_disparity_estimator
-    from islam_gtsam.frontend.flow import DISFlow, make_flow_estimator
-
     fe = cfg.frontend
     if flow is None:
         flow = DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)

@@ -29,8 +29,15 @@ import cv2
 import numpy as np
 import torch
 
+from islam_gtsam.config import FrontendConfig
 from islam_gtsam.data.sequence import PinholeCamera
-from islam_gtsam.frontend.flow import DISFlow, FlowEstimator, flow_on_grid, make_flow_estimator
+from islam_gtsam.frontend.flow import (
+    DISFlow,
+    FlowEstimator,
+    flow_on_grid,
+    make_flow_estimator,
+)
+from islam_gtsam.frontend.vo import auto_compute_scale
 from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp, so3_log
 from islam_gtsam.sim.profiles import camera_preset, room_flight, street_drive
 from islam_gtsam.sim.render import pixel_rays, render
@@ -230,9 +237,6 @@ def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, i
     cam_q = random_camera_q(rng, size_q)
     cam = working_camera(cam_q)
     if compute_scale is None:
-        from islam_gtsam.config import FrontendConfig
-        from islam_gtsam.frontend.vo import auto_compute_scale
-
         # what StereoVO uses at this working width (0 = auto)
         compute_scale = auto_compute_scale(FrontendConfig().flow_compute_scale, int(cam.width_px))
     rays = pixel_rays(cam)
@@ -249,8 +253,6 @@ def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, i
 def configured_flow() -> FlowEstimator:
     """The flow estimator the pipeline runs by default (FrontendConfig's flow and DIS preset), built
     the way `build_vo` builds it, so DIS pairs follow any change of flow.py or of the defaults."""
-    from islam_gtsam.config import FrontendConfig
-
     fe = FrontendConfig()
     return DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)
 
@@ -261,3 +263,10 @@ def stack_pairs(pairs: list[PairSample]) -> dict[str, torch.Tensor]:
             "K": torch.from_numpy(np.stack([p.K for p in pairs])).float(),
             "omega": torch.from_numpy(np.stack([p.omega for p in pairs])).float(),
             "t": torch.from_numpy(np.stack([p.t for p in pairs])).float()}
+
+
+def seeds(seed: int) -> dict[str, int]:
+    """Independent streams per purpose, so e.g. the held-out data never depends on the training data's size."""
+    names = ("posenet_data", "posenet_eval", "posenet_train", "imu_data", "imu_eval", "imu_train")
+    children = np.random.SeedSequence(seed).spawn(len(names))
+    return {n: int(c.generate_state(1)[0]) for n, c in zip(names, children)}
