@@ -263,8 +263,9 @@ def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, 
     Rows per constraint kind; columns: at the initial values, at LM's solution, at the ground truth
     (GT poses and velocities) with the bias states at the true relative bias (b_true - b_hat, from the
     render's ground truth and run_imu_biases), and with the bias states fitted (fit_biases). If the cost
-    at the ground truth is below the solution's, the solver fails; if above, the model (weights,
-    measurements) prefers a wrong trajectory, and the per-kind columns say which constraint pays.
+    at the ground truth is below the solution's, the solver fails. If above, compare with p (the state
+    dimensions: a correct Gaussian model's optimum lies about p below the truth, chi^2 with p degrees of
+    freedom): the per-kind columns say which constraints the solution bought cheaper than the truth.
     """
     from islam_gtsam.backend.graph import bias_enabled, initial_states
     from islam_gtsam.config import load_config
@@ -281,7 +282,8 @@ def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, 
     cols["LM solution"] = cost_breakdown(problem, cfg, res.T_world_body, res.v_world, res.bias)
     has_bias = bias_enabled(problem, cfg)
     T_gt, v_gt = gt.T_world_body, gt.v_world
-    out = {"converged": res.converged, "iterations": res.iterations, "bias_true": None}
+    out = {"converged": res.converged, "iterations": res.iterations, "bias_true": None,
+           "state_dims": problem.num_frames * (15 if has_bias else 9)}
     if has_bias and true_bias and gt.bias_gyro is not None and gt.bias_acc is not None:
         b_hat = problem.bias_hat if problem.bias_hat is not None else run_imu_biases(run_dir, problem)
         b_true = np.concatenate([gt.bias_acc, gt.bias_gyro], 1)
@@ -313,9 +315,16 @@ def format_cost_table(name: str, study_out: dict) -> str:
         vals = [sum(c.values()) if k == "total" else c[k] for c in cols.values()]
         lines.append(f"| {k} | " + " | ".join(f"{x:.4g}" for x in vals) + " |")
     sol = sum(cols["LM solution"].values())
+    p = study_out.get("state_dims", 0)
     gts = [(n, sum(c.values())) for n, c in cols.items() if n.startswith("GT")]
     for n, c in gts:
-        verdict = "the solver fails (a lower minimum exists)" if c < sol else "the model prefers a wrong trajectory"
+        if c < sol:
+            verdict = "the solver fails: the truth costs less than LM's solution"
+        else:
+            verdict = (f"not a solver failure; a correct Gaussian model's optimum lies below the truth by about "
+                       f"p = {p} (+- {np.sqrt(2 * p):.0f}) from fitting the p state dimensions to noise, so the "
+                       "total alone cannot convict the model: the constraints much cheaper at the solution than "
+                       "at the truth are what the trajectory was bent for")
         lines.append(f"- {n}: {c:.4g} vs solution {sol:.4g}: {verdict}")
     return "\n".join(lines)
 
