@@ -12,7 +12,10 @@ constraints are separate factors with separate weights in the paper).
 
 IMU biases (BackendConfig.imu_bias 'estimate', the default): a bias state B(k) per frame
 (gtsam.imuBias.ConstantBias, [acc, gyro], relative to the biases the preintegration used), a
-random walk BetweenFactorConstantBias between B(k) and B(k+1) with sigma = random_walk sqrt(dt_k),
+random walk BetweenFactorConstantBias between B(k) and B(k+1) with sigma = random_walk sqrt(dt_k) (on
+the absolute bias: where the front-end's biases b_hat change between pairs, PVGOProblem.bias_hat, the walk
+is measured at b_hat_k - b_hat_k+1; a denoiser whose estimate moves faster than the sensor's walk would
+otherwise force the bias states to undo that move against their random walk),
 a weak prior on B(0), and the three IMU constraints in their bias-aware form (factors/kernels.py).
 Why the paper's three constraints with first-order bias Jacobians rather than GTSAM's ImuFactor /
 CombinedImuFactor: those put rotation, position and velocity under one 9-D noise model, while
@@ -46,6 +49,18 @@ from islam_gtsam.geometry.lie import compose_chain
 log = logging.getLogger(__name__)
 
 KINDS = ("vo", "imu_rot", "tv", "dv", "loop", "prior", "bias")
+
+
+def bias_steps(problem: PVGOProblem) -> np.ndarray | None:
+    """[N-1, 6] measurements of the bias random walks B(k) -> B(k+1): b_hat_k - b_hat_k+1 of the
+    front-end's per-pair biases (PVGOProblem.bias_hat; the last frame's state takes the last pair's
+    b_hat), so that b_hat + B follows the sensor's random walk; None when the problem has no bias_hat
+    (every walk measured at zero)."""
+    if problem.bias_hat is None:
+        return None
+    b = np.asarray(problem.bias_hat, dtype=np.float64)
+    nxt = np.concatenate([b[1:], b[-1:]])
+    return b - nxt
 
 
 def bias_enabled(problem: PVGOProblem, cfg: BackendConfig) -> bool:
@@ -135,6 +150,28 @@ def imu_constants(problem: PVGOProblem) -> ImuConstants:
 
 
 # ---------------------------------------------------------------- noise models
+def vo_weights(cfg: BackendConfig) -> tuple[float, float]:
+    """(rotation, translation) weights of C_VO and of loop edges without a covariance: backend.w_vo_rot /
+    w_vo_trans, each falling back to w_vo when unset. (0, 0) leaves C_VO out; one zero is an error."""
+    w_rot = cfg.w_vo if cfg.w_vo_rot is None else cfg.w_vo_rot
+    w_trans = cfg.w_vo if cfg.w_vo_trans is None else cfg.w_vo_trans
+    for name, w in (("w_vo_rot", w_rot), ("w_vo_trans", w_trans)):
+        if not np.isfinite(w) or w < 0:
+            raise IslamError(f"backend.{name} (or w_vo) must be a finite number >= 0, got {w!r}")
+    if (w_rot > 0) != (w_trans > 0):
+        raise IslamError(f"backend.w_vo_rot {w_rot:g} and w_vo_trans {w_trans:g}: one of them is 0; set both to 0 "
+                         "(or w_vo 0) to leave C_VO out, or give both a positive weight")
+    return float(w_rot), float(w_trans)
+
+
+def vo_sigmas(cfg: BackendConfig) -> np.ndarray:
+    """[6] sigmas of C_VO in gtsam order [omega, v] (1 / vo_weights); C_VO must be enabled."""
+    w_rot, w_trans = vo_weights(cfg)
+    if w_rot <= 0:
+        raise IslamError("backend.w_vo is 0: C_VO has no sigmas")
+    return np.array([1.0 / w_rot] * 3 + [1.0 / w_trans] * 3)
+
+
 class NoiseModels:
     """The noise model of every factor, one place for the graph and the linearization."""
 
@@ -155,9 +192,11 @@ class NoiseModels:
             w = getattr(cfg, name)
             if not np.isfinite(w) or w < 0:
                 raise IslamError(f"backend.{name} must be a finite number >= 0, got {w!r}")
-        # Shared isotropic models: one object for all factors of a kind.
+        w_vo_rot, w_vo_trans = vo_weights(cfg)
+        self._vo_on = w_vo_rot > 0
+        # Shared weight models: one object for all factors of a kind (C_VO diagonal with w_vo_rot / w_vo_trans).
         self._iso = {
-            "vo": noise.isotropic(cfg.w_vo, 6) if cfg.w_vo > 0 else None,
+            "vo": noise.pose_diagonal(w_vo_rot, w_vo_trans) if self._vo_on else None,
             "tv": noise.isotropic(cfg.w_tv, 3) if cfg.w_tv > 0 else None,
             "dv": noise.isotropic(cfg.w_dv, 3) if cfg.w_dv > 0 else None,
             "imu_rot": noise.rotation_only_pose3(cfg.w_imu_rot) if cfg.w_imu_rot > 0 else None,
@@ -165,6 +204,7 @@ class NoiseModels:
         self._loop_iso = (noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k)
                           if self._iso["vo"] is not None else None)
         self._iso3_rot = noise.isotropic(cfg.w_imu_rot, 3) if cfg.w_imu_rot > 0 else None
+        self.bias_steps = bias_steps(problem)
         for name in ("bias_prior_sigma_gyro", "bias_prior_sigma_acc", "bias_random_walk_gyro", "bias_random_walk_acc"):
             val = getattr(cfg, name)
             if not np.isfinite(val) or val <= 0:
@@ -173,9 +213,9 @@ class NoiseModels:
     def enabled(self, kind: str) -> bool:
         """A kind with weight 0 is left out of the graph (unless covariances are given for it)."""
         if kind == "vo":
-            return self.cfg.w_vo > 0 or self.cov_vo is not None
+            return self._vo_on or self.cov_vo is not None
         if kind == "loop":
-            return self.cfg.w_vo > 0 or any(e.covariance is not None for e in self.problem.loops)
+            return self._vo_on or any(e.covariance is not None for e in self.problem.loops)
         if kind in ("imu_rot", "tv", "dv"):
             return self._iso[kind] is not None or self.cov_imu is not None
         return True
@@ -282,7 +322,7 @@ def add_pair_factors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, prob
         index.append("dv", k, k + 1, k, m)
     if index.has_bias:
         m = models.bias_walk(k)
-        graph.add(pvgo.bias_between_factor(k, m))
+        graph.add(pvgo.bias_between_factor(k, m, None if models.bias_steps is None else models.bias_steps[k]))
         index.append("bias", k, k + 1, k, m)
 
 
