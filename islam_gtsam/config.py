@@ -129,7 +129,15 @@ class BackendConfig:
     init_velocity_window_s: float = _f(
         0.25, "init 'vo': initial velocities are centered differences of the chained positions over +- this many "
               "seconds (at least the neighbouring frames).")
-    w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges); sigma = 1/w.")
+    w_vo: float = _f(4.0, "Weight w1 of C_VO (and loop edges without a covariance); sigma = 1/w. The rotation / "
+                          "translation rows use it only where w_vo_rot / w_vo_trans are unset (the kitti and euroc "
+                          "presets set both).")
+    w_vo_rot: float | None = _f(
+        None, "Weight of C_VO's rotation rows (1/rad) and of loop edges without a covariance; unset (null) = w_vo. "
+              "With w_vo_trans, a diagonal C_VO: a VO whose rotation is far better than its translation (KITTI) "
+              "says so (docs/fusion.md). Both unset is the paper's isotropic C_VO.")
+    w_vo_trans: float | None = _f(
+        None, "Weight of C_VO's translation rows (1/m) and of loop edges without a covariance; unset (null) = w_vo.")
     w_dv: float = _f(0.1, "Weight w2 of C_dv.")
     w_imu_rot: float = _f(2.0, "Weight w3 of C_IMU^R.")
     w_tv: float = _f(0.1, "Weight w4 of C_txv.")
@@ -196,8 +204,15 @@ class LearningConfig:
         "torch", "One-step dL/dz from torch autograd of U at P*, or injected from GTSAM's linearization (equal; tested).")
     unrolled_damping: float = _f(0.0, "Marquardt damping lambda of the unrolled Gauss-Newton steps (0 = plain Gauss-Newton).")
     max_grad_norm: float = _f(0.0, "Clip each network's gradient to this norm before the Adam step (0 = no clipping).")
-    safe_step: bool = _f(False, "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu).")
+    safe_step: bool = _f(True, "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu). An accepted step costs nothing extra (its check is the next iteration's solve); see docs/imperative.md for the measurement behind the default.")
     safe_step_backtracks: int = _f(3, "learning.safe_step: step halvings tried before a step is rejected.")
+    vo_trainable: Literal["all", "head"] = _f(
+        "all", "Pose-network parameters learning moves: all, or only the head (the MLP after the convolutional "
+               "encoder and the rotation / translation outputs; the encoder stays as pretrained).")
+    optimizer: Literal["adam", "sgd"] = _f(
+        "adam", "Optimizer of imperative learning: Adam (the paper's; its first steps move every weight by about "
+                "the learning rate, whatever the gradient's size) or plain SGD (a step proportional to the gradient; "
+                "lr_vo / lr_imu are then SGD rates, on another scale than Adam's).")
     input_cache: Literal["auto", "memory", "disk"] = _f(
         "auto", "Where the cached front-end inputs of learning live: memory, disk (the run folder), or auto (disk above input_cache_memory_mb).")
     input_cache_memory_mb: float = _f(1024.0, "learning.input_cache auto: keep the cached inputs in memory up to this size (MB).")
