@@ -65,13 +65,17 @@ HALF_SPLIT_TARGET, WORST_ALLOWED = -10.0, 3.0  # issue 11, (b) and item 4 (%)
 # Domain gaps made from the synth options of today (sim.*); each value is a list of `--set` overrides.
 # Pretraining (learning/pretrain_data.py, pretrain_imu.py) saw clean renders at constant exposure, no
 # sensor noise, no blur, and IMU turn-on biases of the simulator's default spread.
-PHOTOMETRIC = {"sim.exposure_change": 0.3,      # log-gain random walk per sqrt(s): auto-exposure drift
-               "sim.image_noise_dn": 3.0,       # read + shot noise of a real CMOS at 8 bit
-               "sim.motion_blur_samples": 3,    # renders averaged over the exposure
-               "sim.exposure_time_s": 0.01}
-IMU_GAP = {"sim.bias0_gyro_sigma": 0.02,        # 4x the default turn-on gyro bias spread (rad/s)
-           "sim.bias0_acc_sigma": 0.2,          # 4x the default accelerometer bias spread (m/s^2)
-           "sim.imu_noise_scale": 2.0}          # twice the datasheet white noise and random walk
+PHOTOMETRIC = {
+    "sim.exposure_change": 0.3,  # log-gain random walk per sqrt(s): auto-exposure drift
+    "sim.image_noise_dn": 3.0,  # read + shot noise of a real CMOS at 8 bit
+    "sim.motion_blur_samples": 3,  # renders averaged over the exposure
+    "sim.exposure_time_s": 0.01,
+}
+IMU_GAP = {
+    "sim.bias0_gyro_sigma": 0.02,  # 4x the default turn-on gyro bias spread (rad/s)
+    "sim.bias0_acc_sigma": 0.2,  # 4x the default accelerometer bias spread (m/s^2)
+    "sim.imu_noise_scale": 2.0,
+}  # twice the datasheet white noise and random walk
 GAPS: dict[str, dict[str, float]] = {
     "local-photo": PHOTOMETRIC,
     "local-imu": IMU_GAP,
@@ -81,8 +85,8 @@ DEFAULT_GAP = "local-photo-imu"
 
 MODES = {"epipolar": {}, "regression": {"frontend.pose_refine_iterations": 0}}
 VARIANTS: dict[str, dict] = {
-    "adam": {"learning.safe_step": False},                            # the authors': plain Adam
-    "safe": {"learning.safe_step": True},                             # accept a step only if U* falls
+    "adam": {"learning.safe_step": False},  # the authors': plain Adam
+    "safe": {"learning.safe_step": True},  # accept a step only if U* falls
     "head": {"learning.safe_step": True, "learning.vo_trainable": "head"},  # ... on the pose head alone
     "sgd": {"learning.safe_step": True, "learning.optimizer": "sgd"},  # plain gradient steps (--sgd-lr)
 }
@@ -106,8 +110,14 @@ class GapSpec(fusion.Spec):
 
 
 def synth_has_gap_option(python: str) -> bool:
-    out = subprocess.run([python, "-m", "islam_gtsam.cli", "synth", "--help"], capture_output=True, text=True,
-                         cwd=REPO, env=fusion._env(), check=False)
+    out = subprocess.run(
+        [python, "-m", "islam_gtsam.cli", "synth", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=fusion._env(),
+        check=False,
+    )
     return "--gap" in out.stdout
 
 
@@ -119,39 +129,74 @@ def gap_args(name: str, python: str) -> tuple[str, ...]:
         return ()
     if synth_has_gap_option(python):
         return ("--gap", name)
-    raise SystemExit(f"unknown gap '{name}': choose one of {', '.join([*GAPS, 'none'])} "
-                     "(synth has no --gap presets in this checkout)")
+    raise SystemExit(
+        f"unknown gap '{name}': choose one of {', '.join([*GAPS, 'none'])} "
+        "(synth has no --gap presets in this checkout)"
+    )
 
 
-def _spec(name: str, trajectory: Path, preset: str, seconds: float, start, width: int, height: int, seed: int,
-          gap: str, args: tuple[str, ...]) -> GapSpec:
+def _spec(
+    name: str,
+    trajectory: Path,
+    preset: str,
+    seconds: float,
+    start,
+    width: int,
+    height: int,
+    seed: int,
+    gap: str,
+    args: tuple[str, ...],
+) -> GapSpec:
     tag = f"adapt_{name}_{seconds:g}s_{width}x{height}_seed{seed}_{gap}"
-    return GapSpec(tag, trajectory, preset, seconds, start, width=width, height=height, seed=seed, gap=gap,
-                   gap_args=args)
+    return GapSpec(
+        tag, trajectory, preset, seconds, start, width=width, height=height, seed=seed, gap=gap, gap_args=args
+    )
 
 
 def specs_for(tier: str, gap: str, args: tuple[str, ...]) -> list[GapSpec]:
     root = fusion.data_root()
-    euroc_gt = {"MH_01": "MH_01_easy.txt", "MH_03": "MH_03_medium.txt", "V1_01": "V1_01_easy.txt",
-                "V1_03": "V1_03_difficult.txt"}
+    euroc_gt = {
+        "MH_01": "MH_01_easy.txt",
+        "MH_03": "MH_03_medium.txt",
+        "V1_01": "V1_01_easy.txt",
+        "V1_03": "V1_03_difficult.txt",
+    }
     if tier == "quick":
         # small enough for one session on 2 shared cores: one EuRoC-like (the costlier kind) and two
         # KITTI-like sequences, so the half split (the paper's Table V is KITTI) has a pair to swap
         euroc, kitti, e_s, k_s, e_size, k_size = ["MH_01"], ["00", "02"], 10.0, 10.0, (320, 224), (512, 160)
     else:
-        euroc, kitti, e_s, k_s, e_size, k_size = ["MH_01", "MH_03", "V1_01", "V1_03"], ["00", "02", "03"], 30.0, 60.0, \
-            (640, 448), (640, 192)
+        euroc, kitti, e_s, k_s, e_size, k_size = (
+            ["MH_01", "MH_03", "V1_01", "V1_03"],
+            ["00", "02", "03"],
+            30.0,
+            60.0,
+            (640, 448),
+            (640, 192),
+        )
     # where the render starts: the detected flight start, except MH_01, whose flight begins with an
     # initialization shake and then rests from 20 s to 45 s (a 10 s render there would hardly move)
     start = {"MH_01": 50.0}
     out, seed = [], 100
     for n in euroc:
-        out.append(_spec(f"euroc_{n}", root / "euroc" / "groundtruth" / euroc_gt[n], "euroc", e_s,
-                         start.get(n, "flight"), *e_size, seed, gap, args))
+        out.append(
+            _spec(
+                f"euroc_{n}",
+                root / "euroc" / "groundtruth" / euroc_gt[n],
+                "euroc",
+                e_s,
+                start.get(n, "flight"),
+                *e_size,
+                seed,
+                gap,
+                args,
+            )
+        )
         seed += 1
     for n in kitti:
-        out.append(_spec(f"kitti_{n}", root / "kitti" / "poses" / f"{n}.txt", "kitti", k_s, 0.0, *k_size, seed,
-                         gap, args))
+        out.append(
+            _spec(f"kitti_{n}", root / "kitti" / "poses" / f"{n}.txt", "kitti", k_s, 0.0, *k_size, seed, gap, args)
+        )
         seed += 1
     return out
 
@@ -185,8 +230,14 @@ def run_cli(render_dir: Path, out_dir: Path, preset: str, overrides: dict, pytho
         proc = subprocess.Popen(["nice", "-n", "5", *cmd], stdout=fh, stderr=subprocess.STDOUT, cwd=code, env=env)
         _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak RSS
         rc = os.waitstatus_to_exitcode(status)
-    record = {"command": " ".join(cmd), "code": str(code), "git": fusion._git_rev(code), "returncode": rc,
-              "wall_s": time.perf_counter() - t0, "peak_rss_mib": usage.ru_maxrss / 1024.0}
+    record = {
+        "command": " ".join(cmd),
+        "code": str(code),
+        "git": fusion._git_rev(code),
+        "returncode": rc,
+        "wall_s": time.perf_counter() - t0,
+        "peak_rss_mib": usage.ru_maxrss / 1024.0,
+    }
     if rc != 0:
         record["error"] = fusion._last_error_line(out_dir / "run.log")
         log.error("%s: run failed (exit %d): %s", out_dir, rc, record["error"])
@@ -199,8 +250,16 @@ def run_cli(render_dir: Path, out_dir: Path, preset: str, overrides: dict, pytho
 def read_run(out_dir: Path) -> dict:
     """ATE before / after of VO, IMU, PVGO, the per-iteration curve, steps accepted, wall, peak."""
     nan = float("nan")
-    row = {"before": {e: nan for e in ESTIMATES}, "after": {e: nan for e in ESTIMATES}, "curve": [],
-           "wall_s": nan, "peak_mib": nan, "status": "not run", "steps": "", "U": (nan, nan)}
+    row = {
+        "before": {e: nan for e in ESTIMATES},
+        "after": {e: nan for e in ESTIMATES},
+        "curve": [],
+        "wall_s": nan,
+        "peak_mib": nan,
+        "status": "not run",
+        "steps": "",
+        "U": (nan, nan),
+    }
     rec_path = out_dir / fusion.BENCH_FILE
     rec = json.loads(rec_path.read_text()) if rec_path.is_file() else {}
     row["wall_s"], row["peak_mib"] = rec.get("wall_s", nan), rec.get("peak_rss_mib", nan)
@@ -217,14 +276,24 @@ def read_run(out_dir: Path) -> dict:
     if curve_file.is_file():
         with open(curve_file) as fh:
             rows = list(csv.DictReader(fh))
-        row["curve"] = [{"trained": r["trained"], "U": _num(r["U"]), "VO": _num(r["ate_vo_m"]),
-                         "IMU": _num(r["ate_imu_m"]), "PVGO": _num(r["ate_pvgo_m"]),
-                         "step": _num(r.get("step_fraction", ""))} for r in rows]
+        row["curve"] = [
+            {
+                "trained": r["trained"],
+                "U": _num(r["U"]),
+                "VO": _num(r["ate_vo_m"]),
+                "IMU": _num(r["ate_imu_m"]),
+                "PVGO": _num(r["ate_pvgo_m"]),
+                "step": _num(r.get("step_fraction", "")),
+            }
+            for r in rows
+        ]
         if rows:
             fractions = [c["step"] for c in row["curve"] if np.isfinite(c["step"])]
             if fractions:
-                row["steps"] = f"{sum(f == 1.0 for f in fractions)} full, {sum(0 < f < 1 for f in fractions)} " \
-                               f"part, {sum(f == 0 for f in fractions)} rejected"
+                row["steps"] = (
+                    f"{sum(f == 1.0 for f in fractions)} full, {sum(0 < f < 1 for f in fractions)} "
+                    f"part, {sum(f == 0 for f in fractions)} rejected"
+                )
             row["U"] = (row["curve"][0]["U"], row["curve"][-1]["U"])
     return row
 
@@ -255,9 +324,17 @@ def _p(x) -> str:
 
 
 def base_overrides(spec: GapSpec, iterations: int, lr: float, mode: str, variant: str, sgd_lr: float) -> dict:
-    o = {"data.image_width_px": spec.width, "data.image_height_px": spec.height, "eval.plots": "false",
-         "learning.iterations": iterations, "learning.schedule": "alternate", "learning.lr_vo": lr,
-         "learning.lr_imu": lr, **MODES[mode], **VARIANTS[variant]}
+    o = {
+        "data.image_width_px": spec.width,
+        "data.image_height_px": spec.height,
+        "eval.plots": "false",
+        "learning.iterations": iterations,
+        "learning.schedule": "alternate",
+        "learning.lr_vo": lr,
+        "learning.lr_imu": lr,
+        **MODES[mode],
+        **VARIANTS[variant],
+    }
     if variant == "sgd":
         o["learning.lr_vo"] = o["learning.lr_imu"] = sgd_lr
     return o
@@ -282,8 +359,17 @@ def part_a(specs, renders, args, out: Path) -> list[dict]:
                 o = base_overrides(spec, args.epochs[spec.preset], args.lr, mode, variant, args.sgd_lr)
                 if not isinstance(renders[spec.name], Exception):
                     run_cli(renders[spec.name], d, spec.preset, o, args.python, args.code)
-                rows.append({"sequence": label(spec), "preset": spec.preset, "mode": mode, "variant": variant,
-                             "lr": args.sgd_lr if variant == "sgd" else args.lr, "dir": str(d), **read_run(d)})
+                rows.append(
+                    {
+                        "sequence": label(spec),
+                        "preset": spec.preset,
+                        "mode": mode,
+                        "variant": variant,
+                        "lr": args.sgd_lr if variant == "sgd" else args.lr,
+                        "dir": str(d),
+                        **read_run(d),
+                    }
+                )
     return rows
 
 
@@ -311,9 +397,16 @@ def part_b(specs, renders, args, out: Path, rows_a: list[dict]) -> list[dict]:
                     for name in train[1:]:  # each further training sequence from the previous networks
                         spec = by_name[name]
                         chain.append(name)
-                        d = out / "b" / ("adapt_" + "+".join(label(by_name[c]) for c in chain)) / run_tag(mode, variant, args)
-                        o = {**base_overrides(spec, args.epochs[preset], args.lr, mode, variant, args.sgd_lr),
-                             **_checkpoints(adapted)}
+                        d = (
+                            out
+                            / "b"
+                            / ("adapt_" + "+".join(label(by_name[c]) for c in chain))
+                            / run_tag(mode, variant, args)
+                        )
+                        o = {
+                            **base_overrides(spec, args.epochs[preset], args.lr, mode, variant, args.sgd_lr),
+                            **_checkpoints(adapted),
+                        }
                         run_cli(renders[name], d, preset, o, args.python, args.code)
                         adapted = d
                     tag = "+".join(label(by_name[c]) for c in chain)
@@ -325,15 +418,30 @@ def part_b(specs, renders, args, out: Path, rows_a: list[dict]) -> list[dict]:
                             run_cli(renders[name], d, preset, o, args.python, args.code)
                         shipped = read_run(a_dir[(label(spec), mode, variant)])
                         got = read_run(d)
-                        rows.append({"train": tag, "sequence": label(spec), "preset": preset, "mode": mode,
-                                     "variant": variant, "lr": args.sgd_lr if variant == "sgd" else args.lr, "before": shipped["before"], "after": got["after"],
-                                     "wall_s": got["wall_s"], "peak_mib": got["peak_mib"], "status": got["status"]})
+                        rows.append(
+                            {
+                                "train": tag,
+                                "sequence": label(spec),
+                                "preset": preset,
+                                "mode": mode,
+                                "variant": variant,
+                                "lr": args.sgd_lr if variant == "sgd" else args.lr,
+                                "before": shipped["before"],
+                                "after": got["after"],
+                                "wall_s": got["wall_s"],
+                                "peak_mib": got["peak_mib"],
+                                "status": got["status"],
+                            }
+                        )
     return rows
 
 
 def _checkpoints(run_dir: Path) -> dict:
     ck = run_dir / "checkpoints"
-    return {"frontend.pose_checkpoint": str(ck / "posenet.pt"), "frontend.denoiser_checkpoint": str(ck / "imu_denoiser.pt")}
+    return {
+        "frontend.pose_checkpoint": str(ck / "posenet.pt"),
+        "frontend.denoiser_checkpoint": str(ck / "imu_denoiser.pt"),
+    }
 
 
 def part_c(specs, renders, args, out: Path) -> list[dict]:
@@ -341,12 +449,22 @@ def part_c(specs, renders, args, out: Path) -> list[dict]:
     for spec in specs:
         for variant in [v for v in args.variants if v != "head"] or ["adam"]:  # 'head' is a pose-net subset
             d = out / "c" / spec.name / run_tag("imu", variant, args)
-            o = {**base_overrides(spec, args.epochs[spec.preset], args.lr, "epipolar", variant, args.sgd_lr),
-                 "learning.schedule": "imu"}
+            o = {
+                **base_overrides(spec, args.epochs[spec.preset], args.lr, "epipolar", variant, args.sgd_lr),
+                "learning.schedule": "imu",
+            }
             if not isinstance(renders[spec.name], Exception):
                 run_cli(renders[spec.name], d, spec.preset, o, args.python, args.code)
-            rows.append({"sequence": label(spec), "preset": spec.preset, "mode": "epipolar", "variant": variant,
-                         "lr": args.sgd_lr if variant == "sgd" else args.lr, **read_run(d)})
+            rows.append(
+                {
+                    "sequence": label(spec),
+                    "preset": spec.preset,
+                    "mode": "epipolar",
+                    "variant": variant,
+                    "lr": args.sgd_lr if variant == "sgd" else args.lr,
+                    **read_run(d),
+                }
+            )
     return rows
 
 
@@ -355,45 +473,93 @@ def part_c(specs, renders, args, out: Path) -> list[dict]:
 
 
 def table_a(rows: list[dict], title: str) -> str:
-    head = ["sequence", "pose net", "step", *(f"{e} before / after [m]" for e in ESTIMATES),
-            *(f"{e} change" for e in ESTIMATES), "U first / last", "safe steps", "wall [s]", "peak [MiB]", "status"]
+    head = [
+        "sequence",
+        "pose net",
+        "step",
+        *(f"{e} before / after [m]" for e in ESTIMATES),
+        *(f"{e} change" for e in ESTIMATES),
+        "U first / last",
+        "safe steps",
+        "wall [s]",
+        "peak [MiB]",
+        "status",
+    ]
     lines = [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         b, a = r["before"], r["after"]
-        lines.append("| " + " | ".join([r["sequence"], r["mode"], step_label(r),
-                                        *(f"{_f(b[e])} / {_f(a[e])}" for e in ESTIMATES),
-                                        *(_p(pct(b[e], a[e])) for e in ESTIMATES),
-                                        f"{_f(r['U'][0], '.4g')} / {_f(r['U'][1], '.4g')}", r["steps"] or "-",
-                                        _f(r["wall_s"], ".0f"), _f(r["peak_mib"], ".0f"), r["status"]]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    r["sequence"],
+                    r["mode"],
+                    step_label(r),
+                    *(f"{_f(b[e])} / {_f(a[e])}" for e in ESTIMATES),
+                    *(_p(pct(b[e], a[e])) for e in ESTIMATES),
+                    f"{_f(r['U'][0], '.4g')} / {_f(r['U'][1], '.4g')}",
+                    r["steps"] or "-",
+                    _f(r["wall_s"], ".0f"),
+                    _f(r["peak_mib"], ".0f"),
+                    r["status"],
+                ]
+            )
+            + " |"
+        )
     lines += ["", summary_table(rows)]
     return "\n".join(lines)
 
 
 def summary_table(rows: list[dict]) -> str:
     """Per pose-net mode and step variant: mean and worst change of each estimate over the sequences."""
-    head = ["pose net", "step", "sequences", *(f"{e} mean change" for e in ESTIMATES),
-            *(f"{e} worst" for e in ("VO", "PVGO")), f"any worse than +{WORST_ALLOWED:g} %"]
+    head = [
+        "pose net",
+        "step",
+        "sequences",
+        *(f"{e} mean change" for e in ESTIMATES),
+        *(f"{e} worst" for e in ("VO", "PVGO")),
+        f"any worse than +{WORST_ALLOWED:g} %",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    keys = sorted({(r["mode"], r["variant"]) for r in rows}, key=lambda k: (list(MODES).index(k[0]),
-                                                                           list(VARIANTS).index(k[1])))
+    keys = sorted(
+        {(r["mode"], r["variant"]) for r in rows}, key=lambda k: (list(MODES).index(k[0]), list(VARIANTS).index(k[1]))
+    )
     for mode, variant in keys:
         group = [r for r in rows if (r["mode"], r["variant"]) == (mode, variant)]
         ch = {e: [pct(r["before"][e], r["after"][e]) for r in group] for e in ESTIMATES}
         ch = {e: [c for c in v if math.isfinite(c)] for e, v in ch.items()}
-        worse = [r["sequence"] for r in group if any(pct(r["before"][e], r["after"][e]) > WORST_ALLOWED
-                                                     for e in ("VO", "PVGO"))]
-        lines.append("| " + " | ".join([mode, step_label(group[0]), str(len(ch["VO"])),
-                                        *(_p(float(np.mean(ch[e]))) if ch[e] else "-" for e in ESTIMATES),
-                                        *(_p(max(ch[e])) if ch[e] else "-" for e in ("VO", "PVGO")),
-                                        "no" if not worse else "yes: " + ", ".join(worse)]) + " |")
+        worse = [
+            r["sequence"]
+            for r in group
+            if any(pct(r["before"][e], r["after"][e]) > WORST_ALLOWED for e in ("VO", "PVGO"))
+        ]
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    mode,
+                    step_label(group[0]),
+                    str(len(ch["VO"])),
+                    *(_p(float(np.mean(ch[e]))) if ch[e] else "-" for e in ESTIMATES),
+                    *(_p(max(ch[e])) if ch[e] else "-" for e in ("VO", "PVGO")),
+                    "no" if not worse else "yes: " + ", ".join(worse),
+                ]
+            )
+            + " |"
+        )
     return "\n".join(lines)
 
 
 def table_curves(rows: list[dict]) -> str:
     """The per-iteration ATE (m) at the parameters each iteration starts from, then after the last
     step (metrics.json): the paper's Fig. 4 as numbers (learning/learning.png in each run draws it)."""
-    lines = [("### Per-iteration curves (ATE in m at the start of each iteration, then after the last; "
-              "V = a VO epoch, I = an IMU epoch)"), ""]
+    lines = [
+        (
+            "### Per-iteration curves (ATE in m at the start of each iteration, then after the last; "
+            "V = a VO epoch, I = an IMU epoch)"
+        ),
+        "",
+    ]
     for r in rows:
         if not r["curve"]:
             continue
@@ -407,31 +573,85 @@ def table_curves(rows: list[dict]) -> str:
 
 
 def table_b(rows: list[dict]) -> str:
-    head = ["trained on", "tested on", "pose net", "step", "VO shipped / adapted [m]", "VO change",
-            "PVGO shipped / adapted [m]", "PVGO change", "IMU change", "status"]
-    lines = ["### (b) Half split: adapted on one half, run without learning on the other", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = [
+        "trained on",
+        "tested on",
+        "pose net",
+        "step",
+        "VO shipped / adapted [m]",
+        "VO change",
+        "PVGO shipped / adapted [m]",
+        "PVGO change",
+        "IMU change",
+        "status",
+    ]
+    lines = [
+        "### (b) Half split: adapted on one half, run without learning on the other",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for r in rows:
         b, a = r["before"], r["after"]
-        lines.append("| " + " | ".join([r["train"], r["sequence"], r["mode"], step_label(r),
-                                        f"{_f(b['VO'])} / {_f(a['VO'])}", _p(pct(b["VO"], a["VO"])),
-                                        f"{_f(b['PVGO'])} / {_f(a['PVGO'])}", _p(pct(b["PVGO"], a["PVGO"])),
-                                        _p(pct(b["IMU"], a["IMU"])), r["status"]]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    r["train"],
+                    r["sequence"],
+                    r["mode"],
+                    step_label(r),
+                    f"{_f(b['VO'])} / {_f(a['VO'])}",
+                    _p(pct(b["VO"], a["VO"])),
+                    f"{_f(b['PVGO'])} / {_f(a['PVGO'])}",
+                    _p(pct(b["PVGO"], a["PVGO"])),
+                    _p(pct(b["IMU"], a["IMU"])),
+                    r["status"],
+                ]
+            )
+            + " |"
+        )
     lines += ["", summary_table(rows)]
     return "\n".join(lines)
 
 
 def table_c(rows: list[dict]) -> str:
-    head = ["sequence", "step", "IMU before / after [m]", "IMU change", "PVGO before / after [m]", "PVGO change",
-            "wall [s]", "peak [MiB]", "status"]
-    lines = ["### (c) IMU adaptation (schedule imu: the denoiser alone learns)", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = [
+        "sequence",
+        "step",
+        "IMU before / after [m]",
+        "IMU change",
+        "PVGO before / after [m]",
+        "PVGO change",
+        "wall [s]",
+        "peak [MiB]",
+        "status",
+    ]
+    lines = [
+        "### (c) IMU adaptation (schedule imu: the denoiser alone learns)",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for r in rows:
         b, a = r["before"], r["after"]
-        lines.append("| " + " | ".join([r["sequence"], step_label(r), f"{_f(b['IMU'])} / {_f(a['IMU'])}",
-                                        _p(pct(b["IMU"], a["IMU"])), f"{_f(b['PVGO'])} / {_f(a['PVGO'])}",
-                                        _p(pct(b["PVGO"], a["PVGO"])), _f(r["wall_s"], ".0f"),
-                                        _f(r["peak_mib"], ".0f"), r["status"]]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    r["sequence"],
+                    step_label(r),
+                    f"{_f(b['IMU'])} / {_f(a['IMU'])}",
+                    _p(pct(b["IMU"], a["IMU"])),
+                    f"{_f(b['PVGO'])} / {_f(a['PVGO'])}",
+                    _p(pct(b["PVGO"], a["PVGO"])),
+                    _f(r["wall_s"], ".0f"),
+                    _f(r["peak_mib"], ".0f"),
+                    r["status"],
+                ]
+            )
+            + " |"
+        )
     return "\n".join(lines)
 
 
@@ -446,18 +666,25 @@ def verdict(rows_a: list[dict], rows_b: list[dict], rows_c: list[dict]) -> list[
             ch = [c for c in (pct(r["before"][e], r["after"][e]) for r in ga) if math.isfinite(c)]
             if ch:
                 m = float(np.mean(ch))
-                parts.append(f"(a) {e} {m:+.1f} % (target {TARGETS[e]:+.0f} %: {'met' if m <= TARGETS[e] else 'not met'})")
+                parts.append(
+                    f"(a) {e} {m:+.1f} % (target {TARGETS[e]:+.0f} %: {'met' if m <= TARGETS[e] else 'not met'})"
+                )
         chb = [c for c in (pct(r["before"]["VO"], r["after"]["VO"]) for r in gb) if math.isfinite(c)]
         if chb:
             m = float(np.mean(chb))
-            parts.append(f"(b) held-out VO {m:+.1f} % (target {HALF_SPLIT_TARGET:+.0f} %: "
-                         f"{'met' if m <= HALF_SPLIT_TARGET else 'not met'}), worst {max(chb):+.1f} % "
-                         f"(at most +{WORST_ALLOWED:g} %: {'met' if max(chb) <= WORST_ALLOWED else 'not met'})")
-        worst = [c for c in (pct(r["before"][e], r["after"][e]) for r in ga for e in ("VO", "PVGO"))
-                 if math.isfinite(c)]
+            parts.append(
+                f"(b) held-out VO {m:+.1f} % (target {HALF_SPLIT_TARGET:+.0f} %: "
+                f"{'met' if m <= HALF_SPLIT_TARGET else 'not met'}), worst {max(chb):+.1f} % "
+                f"(at most +{WORST_ALLOWED:g} %: {'met' if max(chb) <= WORST_ALLOWED else 'not met'})"
+            )
+        worst = [
+            c for c in (pct(r["before"][e], r["after"][e]) for r in ga for e in ("VO", "PVGO")) if math.isfinite(c)
+        ]
         if worst:
-            parts.append(f"(a) worst VO/PVGO {max(worst):+.1f} % (at most +{WORST_ALLOWED:g} %: "
-                         f"{'met' if max(worst) <= WORST_ALLOWED else 'not met'})")
+            parts.append(
+                f"(a) worst VO/PVGO {max(worst):+.1f} % (at most +{WORST_ALLOWED:g} %: "
+                f"{'met' if max(worst) <= WORST_ALLOWED else 'not met'})"
+            )
         out.append(f"{mode} / {step_label((ga or gb)[0])}: " + "; ".join(parts))
     chc = [c for c in (pct(r["before"]["IMU"], r["after"]["IMU"]) for r in rows_c) if math.isfinite(c)]
     if chc:
@@ -515,14 +742,21 @@ def main(argv: list[str] | None = None) -> int:
     rows_b = part_b(specs, renders, args, out, rows_a) if "b" in parts else []
     rows_c = part_c(specs, renders, args, out) if "c" in parts else []
     sizes = sorted({f"{s.preset} {s.width}x{s.height} {s.duration_s:g} s" for s in specs})
-    text = [f"# adaptation benchmark, {tier} tier, gap {args.gap}, code {args.code} (git {fusion._git_rev(args.code)})",
-            "", (f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: "
-                 f"{' '.join(specs[0].gap_args) or '(none)'}"),
-            (f"- epochs: EuRoC {args.epochs['euroc']}, KITTI {args.epochs['kitti']}; lr {args.lr:g} "
-             f"(sgd variant {args.sgd_lr:g}); schedule alternate (VO epoch first)"),
-            "- variants: " + "; ".join(f"{v} = {VARIANTS[v]}" for v in args.variants),
-            (f"- change = (after - before) / before, negative = better; this table took "
-             f"{time.perf_counter() - t0:.0f} s (cached runs are read back)"), ""]
+    text = [
+        f"# adaptation benchmark, {tier} tier, gap {args.gap}, code {args.code} (git {fusion._git_rev(args.code)})",
+        "",
+        (f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: {' '.join(specs[0].gap_args) or '(none)'}"),
+        (
+            f"- epochs: EuRoC {args.epochs['euroc']}, KITTI {args.epochs['kitti']}; lr {args.lr:g} "
+            f"(sgd variant {args.sgd_lr:g}); schedule alternate (VO epoch first)"
+        ),
+        "- variants: " + "; ".join(f"{v} = {VARIANTS[v]}" for v in args.variants),
+        (
+            f"- change = (after - before) / before, negative = better; this table took "
+            f"{time.perf_counter() - t0:.0f} s (cached runs are read back)"
+        ),
+        "",
+    ]
     if rows_a:
         text += [table_a(rows_a, "(a) Test-time adaptation on the sequence itself"), "", table_curves(rows_a), ""]
     if rows_b:

@@ -49,10 +49,10 @@ def tiny_frontend(frames: int, seed: int):
     import torch
     from torch import nn
 
-    from islam_gtsam.testing.problems import make_synthetic_problem
-    from islam_gtsam.frontend.torch_lie import so3_exp
     from islam_gtsam.frontend.measurements import Measurements
+    from islam_gtsam.frontend.torch_lie import so3_exp
     from islam_gtsam.learning.measurements import ProblemExtras
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     synth = make_synthetic_problem("euroc", frames, num_loops=0, seed=seed, start_index=600)
     pb = synth.problem
@@ -81,8 +81,15 @@ def tiny_frontend(frames: int, seed: int):
         T[:, :3, 3] = T_raw[:, :3, 3] * torch.exp(c_vo[:, :3])
         c_imu = model.imu(feats_imu / 0.05)
         R = dR @ so3_exp(0.05 * c_imu[:, :3] * dt[:, None])
-        return Measurements(dt, T, np.ones(frames - 1, bool), R, dp + 0.1 * c_imu[:, 3:] * dt[:, None] ** 2,
-                            dv + 0.2 * c_imu[:, 3:] * dt[:, None], cov_imu=torch.as_tensor(pb.cov_imu))
+        return Measurements(
+            dt,
+            T,
+            np.ones(frames - 1, bool),
+            R,
+            dp + 0.1 * c_imu[:, 3:] * dt[:, None] ** 2,
+            dv + 0.2 * c_imu[:, 3:] * dt[:, None],
+            cov_imu=torch.as_tensor(pb.cov_imu),
+        )
 
     return forward, list(model.parameters()), ProblemExtras.from_problem(pb)
 
@@ -159,8 +166,14 @@ def run_method(method: str, frontend: str, frames: int, repeats: int, seed: int)
     peak = _peak_rss_mb()
     tape_mb = tape["bytes"] / 1e6
     times = [first_time] + [once()[0] for _ in range(repeats - 1)]
-    return {"method": method, "grad": grad.tolist(), "time_s": statistics.median(times), "peak_rss_mb": peak,
-            "rss_after_warmup_mb": rss0, "tape_mb": tape_mb}
+    return {
+        "method": method,
+        "grad": grad.tolist(),
+        "time_s": statistics.median(times),
+        "peak_rss_mb": peak,
+        "rss_after_warmup_mb": rss0,
+        "tape_mb": tape_mb,
+    }
 
 
 # ---------------------------------------------------------------- the table
@@ -180,16 +193,30 @@ def main() -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
     results = {}
     for m in methods:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", m, "--frames", str(args.frames),
-               "--repeats", str(args.repeats), "--frontend", args.frontend, "--seed", str(args.seed)]
+        cmd = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--worker",
+            m,
+            "--frames",
+            str(args.frames),
+            "--repeats",
+            str(args.repeats),
+            "--frontend",
+            args.frontend,
+            "--seed",
+            str(args.seed),
+        ]
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
         if out.returncode != 0:
             sys.exit(f"{m} failed:\n{out.stderr[-3000:]}")
         results[m] = json.loads(out.stdout.strip().splitlines()[-1])
     ref = np.asarray(results["onestep_gtsam"]["grad"])
-    print(f"# bilevel gradients: front-end '{args.frontend}', {args.frames} frames, median of {args.repeats}, "
-          f"1 thread, CPU")
-    print(f"| method | cos vs one-step | rel. diff | time (s) | time / one-step | peak RSS (MB) | tape (MB) |")
+    print(
+        f"# bilevel gradients: front-end '{args.frontend}', {args.frames} frames, median of {args.repeats}, "
+        f"1 thread, CPU"
+    )
+    print("| method | cos vs one-step | rel. diff | time (s) | time / one-step | peak RSS (MB) | tape (MB) |")
     print("|---|---|---|---|---|---|---|")
     t_ref = results["onestep_gtsam"]["time_s"]
     for m in methods:
@@ -197,12 +224,16 @@ def main() -> None:
         g = np.asarray(r["grad"])
         cos = float(g @ ref / (np.linalg.norm(g) * np.linalg.norm(ref)))
         rel = float(np.linalg.norm(g - ref) / np.linalg.norm(ref))
-        print(f"| {m} | {cos:.9f} | {rel:.2e} | {r['time_s']:.3f} | {r['time_s'] / t_ref:.1f}x | "
-              f"{r['peak_rss_mb']:.0f} | {r['tape_mb']:.2f} |")
+        print(
+            f"| {m} | {cos:.9f} | {rel:.2e} | {r['time_s']:.3f} | {r['time_s'] / t_ref:.1f}x | "
+            f"{r['peak_rss_mb']:.0f} | {r['tape_mb']:.2f} |"
+        )
     for k in args.ks:
         a, b = results[f"onestep_torch-{k}"], results[f"unrolled-{k}"]
-        print(f"K={k}: unrolled / one-step (same torch solver) time {b['time_s'] / a['time_s']:.2f}x, "
-              f"tape {b['tape_mb'] / max(a['tape_mb'], 1e-9):.0f}x")
+        print(
+            f"K={k}: unrolled / one-step (same torch solver) time {b['time_s'] / a['time_s']:.2f}x, "
+            f"tape {b['tape_mb'] / max(a['tape_mb'], 1e-9):.0f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -59,19 +59,20 @@ class SynthSpec:
     """One synthetic sequence: a real ground truth followed by the simulator."""
 
     name: str
-    trajectory: str          # relative to ISLAM_DATA
-    camera: str              # simulator camera preset
+    trajectory: str  # relative to ISLAM_DATA
+    camera: str  # simulator camera preset
     width_px: int
     height_px: int
     start_s: float
     duration_s: float
     quick_duration_s: float
-    preset: str              # config preset the front-end runs with
+    preset: str  # config preset the front-end runs with
 
 
 SYNTH = (
-    SynthSpec("EuRoC V1_01 (synthetic)", "euroc/groundtruth/V1_01_easy.txt", "euroc", 320, 224, 10.0, 10.0, 4.0,
-              "synthetic"),
+    SynthSpec(
+        "EuRoC V1_01 (synthetic)", "euroc/groundtruth/V1_01_easy.txt", "euroc", 320, 224, 10.0, 10.0, 4.0, "synthetic"
+    ),
     SynthSpec("KITTI 00 (synthetic)", "kitti/poses/00.txt", "kitti", 620, 188, 0.0, 10.0, 4.0, "synthetic"),
 )
 
@@ -96,8 +97,10 @@ class Clock:
     def rate(self) -> str:
         if self.frames == 0 or self.wall_s <= 0:
             return "n/a"
-        return (f"{1e3 * self.wall_s / self.frames:.1f} ms/frame wall ({self.frames / self.wall_s:.1f} fps), "
-                f"{1e3 * self.cpu_s / self.frames:.1f} ms CPU ({self.frames / max(self.cpu_s, 1e-9):.1f} fps/CPU-s)")
+        return (
+            f"{1e3 * self.wall_s / self.frames:.1f} ms/frame wall ({self.frames / self.wall_s:.1f} fps), "
+            f"{1e3 * self.cpu_s / self.frames:.1f} ms CPU ({self.frames / max(self.cpu_s, 1e-9):.1f} fps/CPU-s)"
+        )
 
 
 class TimedEstimator:
@@ -134,16 +137,23 @@ def render_cached(spec: SynthSpec, cache: Path, quick: bool, seed: int = 0) -> P
     from islam_gtsam.paths import data_root
     from islam_gtsam.sim.synth import synthesize
 
-    sim = dataclasses.replace(load_config().sim, trajectory=str(data_root() / spec.trajectory), camera=spec.camera,
-                              width_px=spec.width_px, height_px=spec.height_px, start_s=spec.start_s,
-                              duration_s=spec.quick_duration_s if quick else spec.duration_s)
+    sim = dataclasses.replace(
+        load_config().sim,
+        trajectory=str(data_root() / spec.trajectory),
+        camera=spec.camera,
+        width_px=spec.width_px,
+        height_px=spec.height_px,
+        start_s=spec.start_s,
+        duration_s=spec.quick_duration_s if quick else spec.duration_s,
+    )
     key = hashlib.sha256(json.dumps([dataclasses.asdict(sim), seed], sort_keys=True).encode()).hexdigest()[:10]
     slug = spec.name.split(" (")[0].lower().replace(" ", "_")
     out = cache / f"{slug}-{'quick' if quick else 'full'}-{key}"
     if (out / "metadata.json").is_file():
         return out
-    log.warning("rendering %s (%.0f s of %s) into %s; later runs reuse it", spec.name, sim.duration_s,
-                spec.trajectory, out)
+    log.warning(
+        "rendering %s (%.0f s of %s) into %s; later runs reuse it", spec.name, sim.duration_s, spec.trajectory, out
+    )
     cache.mkdir(parents=True, exist_ok=True)
     return synthesize(out, sim, seed)  # resumes an interrupted render of the same settings
 
@@ -167,8 +177,9 @@ def load_networks(cfg, untrained_denoiser: bool = False):
     if untrained_denoiser:
         denoiser, den_src = ImuDenoiser(**prior), "untrained (--untrained-denoiser)"
     else:
-        denoiser, den_src = load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
-                                        lambda c: ImuDenoiser(**{**prior, **c}))
+        denoiser, den_src = load_model(
+            "imu_denoiser", cfg.frontend.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c})
+        )
     return posenet.eval(), denoiser.eval(), _short(pose_src), _short(den_src)
 
 
@@ -196,8 +207,15 @@ def chain(T0: np.ndarray, T_rel: np.ndarray) -> np.ndarray:
     return compose_chain(T0, np.asarray(T_rel))
 
 
-def dead_reckon(T0: np.ndarray, v0: np.ndarray, dt_s: np.ndarray, dR: np.ndarray, dp: np.ndarray, dv: np.ndarray,
-                gravity_world: np.ndarray) -> np.ndarray:
+def dead_reckon(
+    T0: np.ndarray,
+    v0: np.ndarray,
+    dt_s: np.ndarray,
+    dR: np.ndarray,
+    dp: np.ndarray,
+    dv: np.ndarray,
+    gravity_world: np.ndarray,
+) -> np.ndarray:
     """IMU alone: T_world_body [K + 1, 4, 4] from the first state and body-frame-k deltas [K, ...].
 
     p+ = p + v dt + 1/2 g dt^2 + R dp,  v+ = v + g dt + R dv,  R+ = R dR (DESIGN.md section 2).
@@ -256,15 +274,24 @@ def run_vo(vo, sequence, T_cam_true: np.ndarray, clocks: dict[str, Clock]):
         pending = []
         with torch.inference_mode():
             with clocks["VO pair"]:
-                outs.append(vo.forward(batch, dt[k0:k + 1]))
+                outs.append(vo.forward(batch, dt[k0 : k + 1]))
             # the scale corrector alone: ground-truth (R, tau) of T_cam0k+1_cam0k, the VO's settings
-            T_inv = invert_motion(torch.as_tensor(T_cam_true[k0:k + 1], dtype=torch.float32))
+            T_inv = invert_motion(torch.as_tensor(T_cam_true[k0 : k + 1], dtype=torch.float32))
             tau = T_inv[:, :3, 3] / T_inv[:, :3, 3].norm(dim=-1, keepdim=True)
             mask = scale_mask(batch.edges, batch.disparity, vo.min_disparity_px / vo.factor)
             with clocks["scale"]:
-                res = solve_scale(batch.flow, batch.depth, mask, batch.K, T_inv[:, :3, :3], tau,
-                                  min_pixels=vo.min_pixels, refine_iterations=vo.refine_iterations,
-                                  robust=vo.robust, robust_scale_px=vo.robust_px_q)
+                res = solve_scale(
+                    batch.flow,
+                    batch.depth,
+                    mask,
+                    batch.K,
+                    T_inv[:, :3, :3],
+                    tau,
+                    min_pixels=vo.min_pixels,
+                    refine_iterations=vo.refine_iterations,
+                    robust=vo.robust,
+                    robust_scale_px=vo.robust_px_q,
+                )
             clocks["scale"].frames += len(res.s)
         oracle_s.append(res.s.double().numpy())
         oracle_valid.append(res.valid.numpy())
@@ -300,59 +327,98 @@ def synthetic_benchmark(spec: SynthSpec, root: Path, posenet, denoiser, denoiser
     moving = true_len > 1e-3  # a direction and a relative scale error need motion
     res = SynthResult(spec, len(seq), float(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1).sum()))
     dur = (t_ns[-1] - t_ns[0]) * 1e-9
-    res.rows.append(("frames", f"{len(seq)} at {seq.camera.width_px}x{seq.camera.height_px} "
-                               f"(VO at {cfg.data.image_width_px}x{cfg.data.image_height_px}), {dur:.1f} s, "
-                               f"path {res.path_m:.1f} m"))
-    res.rows.append(("ATE VO alone (SE(3))", f"{ate_se3_m(t_ns, T_gt, chain(T_gt[0], T_vo)):.3f} m "
-                                             f"({int(out['valid'].sum())}/{len(T_vo)} pairs valid)"))
+    res.rows.append(
+        (
+            "frames",
+            f"{len(seq)} at {seq.camera.width_px}x{seq.camera.height_px} "
+            f"(VO at {cfg.data.image_width_px}x{cfg.data.image_height_px}), {dur:.1f} s, "
+            f"path {res.path_m:.1f} m",
+        )
+    )
+    res.rows.append(
+        (
+            "ATE VO alone (SE(3))",
+            f"{ate_se3_m(t_ns, T_gt, chain(T_gt[0], T_vo)):.3f} m ({int(out['valid'].sum())}/{len(T_vo)} pairs valid)",
+        )
+    )
     # the same chain with the ground-truth rotation and direction and the stereo scale: the scale corrector's share
     T_cam_oracle = T_cam_true.copy()
-    T_cam_oracle[:, :3, 3] *= (np.where(out["oracle_valid"], out["oracle_scale"], 0.0) / np.maximum(true_len, 1e-12))[:, None]
+    T_cam_oracle[:, :3, 3] *= (np.where(out["oracle_valid"], out["oracle_scale"], 0.0) / np.maximum(true_len, 1e-12))[
+        :, None
+    ]
     T_body_oracle = seq.T_body_cam0 @ T_cam_oracle @ invert_se3(seq.T_body_cam0)
-    res.rows.append(("ATE VO, ground-truth (R, direction) + stereo scale (reference)",
-                     f"{ate_se3_m(t_ns, T_gt, chain(T_gt[0], T_body_oracle)):.3f} m"))
+    res.rows.append(
+        (
+            "ATE VO, ground-truth (R, direction) + stereo scale (reference)",
+            f"{ate_se3_m(t_ns, T_gt, chain(T_gt[0], T_body_oracle)):.3f} m",
+        )
+    )
     rot = rotation_error_deg(out["T_cam"][:, :3, :3], T_cam_true[:, :3, :3])
     dirn = direction_error_deg(out["t_unit"][moving], T_cam_true[moving, :3, 3])
     zero_dir = direction_error_deg(np.tile([0.0, 0.0, 1.0], (int(moving.sum()), 1)), T_cam_true[moving, :3, 3])
     true_rot = rotation_error_deg(np.tile(np.eye(3), (len(rot), 1, 1)), T_cam_true[:, :3, :3])
-    res.rows.append(("pose net rotation error", f"median {np.median(rot):.3f} deg, mean {rot.mean():.3f} "
-                                                f"(zero-rotation prior: median {np.median(true_rot):.3f})"))
-    res.rows.append(("pose net direction error", f"median {np.median(dirn):.2f} deg, mean {dirn.mean():.2f} "
-                                                 f"(+z prior: median {np.median(zero_dir):.2f})"))
-    for label, s, ok in (("scale, pose net (R, t)", out["scale"], out["valid"]),
-                         ("scale, ground-truth (R, t)", out["oracle_scale"], out["oracle_valid"])):
+    res.rows.append(
+        (
+            "pose net rotation error",
+            f"median {np.median(rot):.3f} deg, mean {rot.mean():.3f} "
+            f"(zero-rotation prior: median {np.median(true_rot):.3f})",
+        )
+    )
+    res.rows.append(
+        (
+            "pose net direction error",
+            f"median {np.median(dirn):.2f} deg, mean {dirn.mean():.2f} (+z prior: median {np.median(zero_dir):.2f})",
+        )
+    )
+    for label, s, ok in (
+        ("scale, pose net (R, t)", out["scale"], out["valid"]),
+        ("scale, ground-truth (R, t)", out["oracle_scale"], out["oracle_valid"]),
+    ):
         use = ok & moving
         err = 100 * np.abs(s[use] - true_len[use]) / true_len[use]
-        res.rows.append((label, f"abs. error median {np.median(err):.1f} %, 90 % {np.percentile(err, 90):.1f} % "
-                                f"({int(use.sum())} pairs valid of {int(moving.sum())})" if use.any() else "no valid pair"))
+        res.rows.append(
+            (
+                label,
+                f"abs. error median {np.median(err):.1f} %, 90 % {np.percentile(err, 90):.1f} % "
+                f"({int(use.sum())} pairs valid of {int(moving.sum())})"
+                if use.any()
+                else "no valid pair",
+            )
+        )
     # IMU alone from the first ground-truth state
     T0, v0 = T_gt[0], gt.v_world[0]
     imu_rows = [("raw, zero bias", build_imu_frontend(cfg, None), None, None)]
     if denoiser is not None:
         imu_rows.append((f"denoiser ({denoiser_source})", build_imu_frontend(cfg, denoiser), None, None))
-    imu_rows.append(("raw, true initial biases (reference)", build_imu_frontend(cfg, None), gt.bias_gyro[0], gt.bias_acc[0]))
+    imu_rows.append(
+        ("raw, true initial biases (reference)", build_imu_frontend(cfg, None), gt.bias_gyro[0], gt.bias_acc[0])
+    )
     for label, frontend, bg, ba in imu_rows:
         clock = clocks["IMU"] if label.startswith("denoiser") else Clock()
         with clock, torch.inference_mode():
             arrays = frontend.measure(seq.imu, t_ns, bg, ba).to_problem_arrays()
         clock.frames += len(t_ns) - 1
-        T_imu = dead_reckon(T0, v0, arrays["dt_s"], arrays["dR_imu"], arrays["dp_imu"], arrays["dv_imu"],
-                            seq.gravity_world)
+        T_imu = dead_reckon(
+            T0, v0, arrays["dt_s"], arrays["dR_imu"], arrays["dp_imu"], arrays["dv_imu"], seq.gravity_world
+        )
         res.rows.append((f"ATE IMU alone, {label}", f"{ate_se3_m(t_ns, T_gt, T_imu):.3f} m"))
-    details = {"flow": f"DIS {cfg.frontend.flow_dis_preset} at the VO size",
-               "disparity": f"{cfg.frontend.disparity} at half the VO size",
-               "pose net": f"1/4 of the VO size, batch {VO_BATCH}",
-               "scale": f"closed form + {vo.refine_iterations} robust GN steps",
-               "IMU": "denoiser + preintegration + covariance, per camera interval",
-               "VO pair": "resize + flow + disparity + masks + pose net + scale + checks"}
+    details = {
+        "flow": f"DIS {cfg.frontend.flow_dis_preset} at the VO size",
+        "disparity": f"{cfg.frontend.disparity} at half the VO size",
+        "pose net": f"1/4 of the VO size, batch {VO_BATCH}",
+        "scale": f"closed form + {vo.refine_iterations} robust GN steps",
+        "IMU": "denoiser + preintegration + covariance, per camera interval",
+        "VO pair": "resize + flow + disparity + masks + pose net + scale + checks",
+    }
     for module, detail in details.items():
         res.rows.append((f"speed: {module} ({detail})", clocks[module].rate()))
     return res
 
 
 # ------------------------------------------------------------------------------------------ part 2
-def kitti_pair_errors(posenet, flow_preset: str | None = None,
-                      working_size: tuple[int, int] | None = None) -> list[tuple[str, str, str]]:
+def kitti_pair_errors(
+    posenet, flow_preset: str | None = None, working_size: tuple[int, int] | None = None
+) -> list[tuple[str, str, str]]:
     """Relative-pose errors on the real KITTI 06 pairs (see the module docstring); rows (pair, method, errors)."""
     rows = []
     for r in kitti_real_pairs(posenet, flow_preset, working_size=working_size):
@@ -362,8 +428,9 @@ def kitti_pair_errors(posenet, flow_preset: str | None = None,
     return rows
 
 
-def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (435, 436)),
-                     working_size: tuple[int, int] | None = None) -> list[dict]:
+def kitti_real_pairs(
+    posenet, flow_preset: str | None = None, pairs=((12, 13), (435, 436)), working_size: tuple[int, int] | None = None
+) -> list[dict]:
     """For each pair: the pose net + scale, the ground-truth (R, direction) + scale, and the untrained prior.
 
     working_size (width, height) overrides the config's (640 x 448; 640 x 192 keeps KITTI's aspect).
@@ -385,8 +452,11 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
     from islam_gtsam.geometry.lie import invert_se3
     from islam_gtsam.paths import data_root
 
-    cfg = load_config("kitti") if working_size is None else load_config(
-        "kitti", {"data.image_width_px": working_size[0], "data.image_height_px": working_size[1]})
+    cfg = (
+        load_config("kitti")
+        if working_size is None
+        else load_config("kitti", {"data.image_width_px": working_size[0], "data.image_height_px": working_size[1]})
+    )
     if flow_preset:
         cfg = dataclasses.replace(cfg, frontend=dataclasses.replace(cfg.frontend, flow_dis_preset=flow_preset))
     seq = open_sequence(data_root() / "kitti" / "06_frames", cfg.data)
@@ -412,9 +482,18 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
                 def stereo_scale(R_c_c1: torch.Tensor, t_unit_c_c1: torch.Tensor) -> float | None:
                     """s* of the VO's scale fit for a unit camera motion T_cam0a_cam0b = (R, t)."""
                     T_inv = invert_motion(motion_matrix(so3_log(R_c_c1[None]), t_unit_c_c1[None]))
-                    res = solve_scale(inputs.flow, inputs.depth, mask, inputs.K, T_inv[:, :3, :3], T_inv[:, :3, 3],
-                                      min_pixels=vo.min_pixels, refine_iterations=vo.refine_iterations,
-                                      robust=vo.robust, robust_scale_px=vo.robust_px_q)
+                    res = solve_scale(
+                        inputs.flow,
+                        inputs.depth,
+                        mask,
+                        inputs.K,
+                        T_inv[:, :3, :3],
+                        T_inv[:, :3, 3],
+                        min_pixels=vo.min_pixels,
+                        refine_iterations=vo.refine_iterations,
+                        robust=vo.robust,
+                        robust_scale_px=vo.robust_px_q,
+                    )
                     return float(res.s[0]) if bool(res.valid[0]) else None
 
                 R_true = torch.as_tensor(T_true[:3, :3], dtype=torch.float32)
@@ -426,37 +505,80 @@ def kitti_real_pairs(posenet, flow_preset: str | None = None, pairs=((12, 13), (
                 s_gt_dir = stereo_scale(R_net, t_true_unit)
             else:
                 # the chain of StereoVO.pair_inputs: flow on the shrunk images, pooled to the 1/4 grid
-                flow_q = flow_on_grid(vo.flow, resize_to(left_a, W, H), resize_to(left_b, W, H), vo.factor,
-                                      vo.flow_scale)
+                flow_q = flow_on_grid(
+                    vo.flow, resize_to(left_a, W, H), resize_to(left_b, W, H), vo.factor, vo.flow_scale
+                )
                 K = torch.as_tensor(vo.camera_q.K, dtype=torch.float32)[None]
                 omega, t_unit = posenet(flow_q, intrinsics_layer(K, *flow_q.shape[-2:]))
                 s_net = s_gt = s_gt_rot = s_gt_dir = None
         T_est = motion_matrix(omega, t_unit)[0].double().numpy()  # unit translation: direction only
-        pct = lambda s: None if s is None else 100.0 * (s - true_len) / true_len  # noqa: E731
+        pct = lambda s: None if s is None else 100.0 * (s - true_len) / true_len
         rot = float(rotation_error_deg(T_est[None, :3, :3], T_true[None, :3, :3])[0])
         dirn = float(direction_error_deg(T_est[None, :3, 3], T_true[None, :3, 3])[0])
         prior_dir = float(direction_error_deg(np.array([[0.0, 0.0, 1.0]]), T_true[None, :3, 3])[0])
         prior_rot = float(rotation_error_deg(np.eye(3)[None], T_true[None, :3, :3])[0])
-        no_scale = (f"no right image of frame {a}: no stereo depth" if not has_right[ia]
-                    else "scale fit flagged the pair")
-        out.append({"pair": (a, b), "method": "(a) pose net + scale corrector", "rot_deg": rot, "dir_deg": dirn,
-                    "len_pct": pct(s_net), "len_note": no_scale, "true_len_m": true_len})
+        no_scale = (
+            f"no right image of frame {a}: no stereo depth" if not has_right[ia] else "scale fit flagged the pair"
+        )
+        out.append(
+            {
+                "pair": (a, b),
+                "method": "(a) pose net + scale corrector",
+                "rot_deg": rot,
+                "dir_deg": dirn,
+                "len_pct": pct(s_net),
+                "len_note": no_scale,
+                "true_len_m": true_len,
+            }
+        )
         if has_right[ia]:
-            out.append({"pair": (a, b), "method": "(b) ground-truth R, direction + scale corrector", "rot_deg": 0.0,
-                        "dir_deg": 0.0, "len_pct": pct(s_gt), "len_note": "scale fit flagged the pair",
-                        "true_len_m": true_len})
+            out.append(
+                {
+                    "pair": (a, b),
+                    "method": "(b) ground-truth R, direction + scale corrector",
+                    "rot_deg": 0.0,
+                    "dir_deg": 0.0,
+                    "len_pct": pct(s_gt),
+                    "len_note": "scale fit flagged the pair",
+                    "true_len_m": true_len,
+                }
+            )
         if has_right[ia]:
             rot_net = float(rotation_error_deg(T_est[None, :3, :3], T_true[None, :3, :3])[0])
             dir_net = float(direction_error_deg(T_est[None, :3, 3], T_true[None, :3, 3])[0])
-            out.append({"pair": (a, b), "method": "(c) ground-truth R, pose-net direction + scale corrector",
-                        "rot_deg": 0.0, "dir_deg": dir_net, "len_pct": pct(s_gt_rot),
-                        "len_note": "scale fit flagged the pair", "true_len_m": true_len})
-            out.append({"pair": (a, b), "method": "(d) pose-net R, ground-truth direction + scale corrector",
-                        "rot_deg": rot_net, "dir_deg": 0.0, "len_pct": pct(s_gt_dir),
-                        "len_note": "scale fit flagged the pair", "true_len_m": true_len})
-        out.append({"pair": (a, b), "method": "identity rotation, +z direction (untrained prior)",
-                    "rot_deg": prior_rot, "dir_deg": prior_dir, "len_pct": None, "len_note": "the prior has no scale",
-                    "true_len_m": true_len})
+            out.append(
+                {
+                    "pair": (a, b),
+                    "method": "(c) ground-truth R, pose-net direction + scale corrector",
+                    "rot_deg": 0.0,
+                    "dir_deg": dir_net,
+                    "len_pct": pct(s_gt_rot),
+                    "len_note": "scale fit flagged the pair",
+                    "true_len_m": true_len,
+                }
+            )
+            out.append(
+                {
+                    "pair": (a, b),
+                    "method": "(d) pose-net R, ground-truth direction + scale corrector",
+                    "rot_deg": rot_net,
+                    "dir_deg": 0.0,
+                    "len_pct": pct(s_gt_dir),
+                    "len_note": "scale fit flagged the pair",
+                    "true_len_m": true_len,
+                }
+            )
+        out.append(
+            {
+                "pair": (a, b),
+                "method": "identity rotation, +z direction (untrained prior)",
+                "rot_deg": prior_rot,
+                "dir_deg": prior_dir,
+                "len_pct": None,
+                "len_note": "the prior has no scale",
+                "true_len_m": true_len,
+            }
+        )
     return out
 
 
@@ -479,30 +601,43 @@ def main() -> None:
 
     try:
         overrides = {"frontend.pose_checkpoint": str(args.posenet)} if args.posenet else {}
-        posenet, denoiser, pose_src, den_src = load_networks(load_config("synthetic", overrides),
-                                                             args.untrained_denoiser)
+        posenet, denoiser, pose_src, den_src = load_networks(
+            load_config("synthetic", overrides), args.untrained_denoiser
+        )
         rows: list[tuple[str, str, str]] = []
         for spec in () if args.kitti_only else SYNTH:
             root = render_cached(spec, args.cache, args.quick)
             result = synthetic_benchmark(spec, root, posenet, denoiser, den_src)
             rows += [(spec.name, k, v) for k, v in result.rows]
         for size in ((640, 448), (640, 192)):  # the default working size, and KITTI's aspect kept
-            rows += [(f"KITTI 06 real {pair} at {size[0]}x{size[1]}", method, errs)
-                     for pair, method, errs in kitti_pair_errors(posenet, working_size=size)]
+            rows += [
+                (f"KITTI 06 real {pair} at {size[0]}x{size[1]}", method, errs)
+                for pair, method, errs in kitti_pair_errors(posenet, working_size=size)
+            ]
     except IslamError as exc:
         raise SystemExit(f"error: {exc}") from None
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"front-end alone; pose net: {pose_src}; IMU denoiser: {den_src}; {args.threads} thread(s), "
-          f"{os.cpu_count()} CPUs ({platform.machine()}), load average {load:.1f}; "
-          f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    print(
+        f"front-end alone; pose net: {pose_src}; IMU denoiser: {den_src}; {args.threads} thread(s), "
+        f"{os.cpu_count()} CPUs ({platform.machine()}), load average {load:.1f}; "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+    )
     print("| sequence | quantity | value |\n|---|---|---|")
     for seq_name, key, value in rows:
         print(f"| {seq_name} | {key} | {value} |")
     if args.json:
         from islam_gtsam.io_utils import provenance, write_json_atomic
 
-        write_json_atomic(args.json, {"posenet": pose_src, "denoiser": den_src, "quick": args.quick,
-                                      "rows": [list(r) for r in rows], "provenance": provenance()})
+        write_json_atomic(
+            args.json,
+            {
+                "posenet": pose_src,
+                "denoiser": den_src,
+                "quick": args.quick,
+                "rows": [list(r) for r in rows],
+                "provenance": provenance(),
+            },
+        )
 
 
 if __name__ == "__main__":

@@ -42,8 +42,8 @@ import platform
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -58,12 +58,26 @@ W, H = 640, 448
 BATCH = 16
 PREFETCH = 2
 # the front-end before the 1/4-resolution work: every field the new defaults changed
-OLD = {"flow_compute_scale": 1, "disparity_compute_scale": 2, "sgbm_mode": "sgbm", "edge_compute_scale": 1,
-       "frontend_threads": 1}
+OLD = {
+    "flow_compute_scale": 1,
+    "disparity_compute_scale": 2,
+    "sgbm_mode": "sgbm",
+    "edge_compute_scale": 1,
+    "frontend_threads": 1,
+}
 # system modes (FrontendConfig overrides of the defaults): the old front-end, the new one without
 # its threads (what the reduced resolution alone buys), the new defaults, and stereo on the 1/4 grid
-MODES = {"old": OLD, "new, 1 thread": {"frontend_threads": 1}, "new": {}, "new, SGBM /4": {"disparity_compute_scale": 4}}
-ACCURACY_MODES = ("old", "new", "new, SGBM /4")  # threads change the schedule, not the numbers (tests/frontend/test_vo.py)
+MODES = {
+    "old": OLD,
+    "new, 1 thread": {"frontend_threads": 1},
+    "new": {},
+    "new, SGBM /4": {"disparity_compute_scale": 4},
+}
+ACCURACY_MODES = (
+    "old",
+    "new",
+    "new, SGBM /4",
+)  # threads change the schedule, not the numbers (tests/frontend/test_vo.py)
 SPEED_STAGES = ("read + rectify", "resize", "flow", "disparity", "edges", "pose net", "scale", "IMU", "back-end")
 
 
@@ -77,8 +91,10 @@ def mode_config(preset: str, mode: str):
 
 def describe(cfg) -> str:
     fe = cfg.frontend
-    return (f"flow DIS {fe.flow_dis_preset} /{fe.flow_compute_scale}, SGBM {fe.sgbm_mode} /{fe.disparity_compute_scale}, "
-            f"Canny /{fe.edge_compute_scale}, {fe.frontend_threads} thread(s)")
+    return (
+        f"flow DIS {fe.flow_dis_preset} /{fe.flow_compute_scale}, SGBM {fe.sgbm_mode} /{fe.disparity_compute_scale}, "
+        f"Canny /{fe.edge_compute_scale}, {fe.frontend_threads} thread(s)"
+    )
 
 
 class FixedPose(torch.nn.Module):
@@ -111,12 +127,18 @@ def networks(cfg):
 
     posenet, pose_src = load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
     try:
-        denoiser, den_src = load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
-                                        lambda c: ImuDenoiser(**{**denoiser_prior(cfg), **c}))
+        denoiser, den_src = load_model(
+            "imu_denoiser", cfg.frontend.denoiser_checkpoint, lambda c: ImuDenoiser(**{**denoiser_prior(cfg), **c})
+        )
     except IslamError as exc:
         log.warning("%s; timing an untrained denoiser instead", exc)
         denoiser, den_src = ImuDenoiser(**denoiser_prior(cfg)), "untrained (shipped checkpoint did not load)"
-    return posenet.eval(), denoiser.eval(), Path(pose_src).name, Path(den_src).name if den_src.endswith(".pt") else den_src
+    return (
+        posenet.eval(),
+        denoiser.eval(),
+        Path(pose_src).name,
+        Path(den_src).name if den_src.endswith(".pt") else den_src,
+    )
 
 
 def timed_frames(sequence, timer, prefetch: int = PREFETCH) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
@@ -140,8 +162,9 @@ def system_pass(cfg, sequence, posenet, denoiser) -> dict:
     cat = {f: torch.cat([getattr(o, f) for o in outs]) for f in ("T_body", "valid", "scale", "num_pixels", "rms_px")}
     valid = cat["valid"].numpy().astype(bool)
     T_vo = np.where(valid[:, None, None], cat["T_body"].double().numpy(), np.eye(4))
-    meas = VOMeasurements(dt_s, T_vo, valid, cat["scale"].double().numpy(), cat["num_pixels"].numpy(),
-                          cat["rms_px"].double().numpy())
+    meas = VOMeasurements(
+        dt_s, T_vo, valid, cat["scale"].double().numpy(), cat["num_pixels"].numpy(), cat["rms_px"].double().numpy()
+    )
     with vo.timer("IMU"), torch.inference_mode():
         margin = 250_000_000
         imu = sequence.imu.between(int(sequence.t_ns[0]) - margin, int(sequence.t_ns[-1]) + margin)
@@ -153,9 +176,16 @@ def system_pass(cfg, sequence, posenet, denoiser) -> dict:
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     vo.close()
     stages = vo.timer.per_pair_ms(N)  # per frame: N frames, N - 1 pairs, N - 1 IMU intervals
-    return {"stages": stages, "total_wall_ms": 1e3 * wall / N, "total_cpu_ms": 1e3 * cpu / N, "frames": N,
-            "fps_wall": N / wall, "fps_cpu": N / cpu, "vo_valid": f"{int(valid.sum())}/{len(valid)}",
-            "backend": f"{result.solver}, {result.iterations} it, converged {result.converged}"}
+    return {
+        "stages": stages,
+        "total_wall_ms": 1e3 * wall / N,
+        "total_cpu_ms": 1e3 * cpu / N,
+        "frames": N,
+        "fps_wall": N / wall,
+        "fps_cpu": N / cpu,
+        "vo_valid": f"{int(valid.sum())}/{len(valid)}",
+        "backend": f"{result.solver}, {result.iterations} it, converged {result.converged}",
+    }
 
 
 def first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
@@ -180,34 +210,50 @@ def speed_part(repeats: int) -> dict:
         for m in MODES:
             runs[m].append(system_pass(cfgs[m], sequence, posenet, denoiser))
     best = {m: min(r, key=lambda x: x["total_wall_ms"]) for m, r in runs.items()}
-    return {"sequence": f"{root.name}: {len(sequence)} frames {sequence.camera.width_px}x{sequence.camera.height_px} "
-                        f"rectified -> {W}x{H}", "networks": f"pose net {pose_src}, IMU denoiser {den_src}",
-            "modes": {m: describe(cfgs[m]) for m in MODES}, "best": best, "all": runs}
+    return {
+        "sequence": f"{root.name}: {len(sequence)} frames {sequence.camera.width_px}x{sequence.camera.height_px} "
+        f"rectified -> {W}x{H}",
+        "networks": f"pose net {pose_src}, IMU denoiser {den_src}",
+        "modes": {m: describe(cfgs[m]) for m in MODES},
+        "best": best,
+        "all": runs,
+    }
 
 
 def format_speed(res: dict) -> str:
     best = res["best"]
     modes = list(best)
-    lines = [f"{res['sequence']}; {res['networks']}; ms per frame, wall / CPU of the thread that ran the stage",
-             *(f"- {m}: {d}" for m, d in res["modes"].items()),
-             "",
-             "| stage | " + " | ".join(modes) + " |",
-             "|---|" + "---:|" * len(modes)]
+    lines = [
+        f"{res['sequence']}; {res['networks']}; ms per frame, wall / CPU of the thread that ran the stage",
+        *(f"- {m}: {d}" for m, d in res["modes"].items()),
+        "",
+        "| stage | " + " | ".join(modes) + " |",
+        "|---|" + "---:|" * len(modes),
+    ]
     for stage in SPEED_STAGES:
         cells = []
         for m in modes:
             s = best[m]["stages"].get(stage, {"wall_ms": 0.0, "cpu_ms": 0.0})
             cells.append(f"{s['wall_ms']:.1f} / {s['cpu_ms']:.1f}")
         lines.append(f"| {stage} | " + " | ".join(cells) + " |")
-    lines.append("| **total** read -> VO -> IMU -> back-end (wall / process CPU) | "
-                 + " | ".join(f"{best[m]['total_wall_ms']:.1f} / {best[m]['total_cpu_ms']:.1f}" for m in modes) + " |")
-    lines.append("| **frames / s** (wall / per CPU-second) | "
-                 + " | ".join(f"**{best[m]['fps_wall']:.1f}** / {best[m]['fps_cpu']:.1f}" for m in modes) + " |")
+    lines.append(
+        "| **total** read -> VO -> IMU -> back-end (wall / process CPU) | "
+        + " | ".join(f"{best[m]['total_wall_ms']:.1f} / {best[m]['total_cpu_ms']:.1f}" for m in modes)
+        + " |"
+    )
+    lines.append(
+        "| **frames / s** (wall / per CPU-second) | "
+        + " | ".join(f"**{best[m]['fps_wall']:.1f}** / {best[m]['fps_cpu']:.1f}" for m in modes)
+        + " |"
+    )
     lines.append("")
-    lines.append("all passes, frames/s wall: " + "; ".join(
-        f"{m} " + ", ".join(f"{r['fps_wall']:.1f}" for r in res["all"][m]) for m in modes)
-        + "; VO valid pairs " + ", ".join(f"{m} {best[m]['vo_valid']}" for m in modes)
-        + f"; back-end {best['new']['backend']}")
+    lines.append(
+        "all passes, frames/s wall: "
+        + "; ".join(f"{m} " + ", ".join(f"{r['fps_wall']:.1f}" for r in res["all"][m]) for m in modes)
+        + "; VO valid pairs "
+        + ", ".join(f"{m} {best[m]['vo_valid']}" for m in modes)
+        + f"; back-end {best['new']['backend']}"
+    )
     return "\n".join(lines)
 
 
@@ -218,15 +264,28 @@ def render_640(cache: Path, duration_s: float = 10.0, seed: int = 0) -> Path:
     from islam_gtsam.paths import data_root
     from islam_gtsam.sim.synth import synthesize
 
-    sim = dataclasses.replace(load_config().sim, trajectory=str(data_root() / "euroc/groundtruth/V1_01_easy.txt"),
-                              camera="euroc", width_px=W, height_px=H, start_s=10.0, duration_s=duration_s,
-                              flow=True, depth=True)
+    sim = dataclasses.replace(
+        load_config().sim,
+        trajectory=str(data_root() / "euroc/groundtruth/V1_01_easy.txt"),
+        camera="euroc",
+        width_px=W,
+        height_px=H,
+        start_s=10.0,
+        duration_s=duration_s,
+        flow=True,
+        depth=True,
+    )
     key = hashlib.sha256(json.dumps([dataclasses.asdict(sim), seed], sort_keys=True).encode()).hexdigest()[:10]
     out = cache / f"euroc_v1_01-{W}x{H}-gt-{key}"
     if (out / "metadata.json").is_file():
         return out
-    log.warning("rendering %.0f s of V1_01 at %dx%d with ground-truth flow and depth into %s (minutes; reused later)",
-                duration_s, W, H, out)
+    log.warning(
+        "rendering %.0f s of V1_01 at %dx%d with ground-truth flow and depth into %s (minutes; reused later)",
+        duration_s,
+        W,
+        H,
+        out,
+    )
     cache.mkdir(parents=True, exist_ok=True)
     return synthesize(out, sim, seed)
 
@@ -249,7 +308,9 @@ def groundtruth_on_grid(root: Path, sequence, k: int, factor: int = 4):
     valid_q = F.avg_pool2d(torch.from_numpy(valid.astype(np.float32))[None, None], factor)[0, 0] > 0.999
     depth = torch.from_numpy(read_depth_png(root / "mav0" / "depth0" / "data" / f"{t}.png"))
     cam = sequence.camera.resized(W, H)
-    disp = torch.where(depth > 0, cam.fx * sequence.baseline_m / depth.clamp(min=1e-6), torch.full_like(depth, float("nan")))
+    disp = torch.where(
+        depth > 0, cam.fx * sequence.baseline_m / depth.clamp(min=1e-6), torch.full_like(depth, float("nan"))
+    )
     return flow_q, valid_q, downsample_disparity(disp, factor)
 
 
@@ -281,11 +342,19 @@ def flow_disparity_errors(root: Path, posenet, max_pairs: int = 80) -> dict[str,
             edges.append(int(inputs.edges.sum()))
         vo.close()
         e, de, rel = torch.cat(epe), torch.cat(derr), torch.cat(dsigned)
-        out[m] = {"pairs": n, "epe_mean": float(e.mean()), "epe_median": float(e.median()),
-                  "epe_p90": float(e.quantile(0.9)), "epe_gt1": 100.0 * float((e > 1.0).float().mean()),
-                  "disp_mean": float(de.mean()), "disp_median": float(de.median()), "disp_p90": float(de.quantile(0.9)),
-                  "disp_rel_bias_pct": 100.0 * float(rel.median()), "disp_valid_pct": 100.0 * dvalid / max(dtotal, 1),
-                  "edges": float(np.mean(edges))}
+        out[m] = {
+            "pairs": n,
+            "epe_mean": float(e.mean()),
+            "epe_median": float(e.median()),
+            "epe_p90": float(e.quantile(0.9)),
+            "epe_gt1": 100.0 * float((e > 1.0).float().mean()),
+            "disp_mean": float(de.mean()),
+            "disp_median": float(de.median()),
+            "disp_p90": float(de.quantile(0.9)),
+            "disp_rel_bias_pct": 100.0 * float(rel.median()),
+            "disp_valid_pct": 100.0 * dvalid / max(dtotal, 1),
+            "edges": float(np.mean(edges)),
+        }
     return out
 
 
@@ -310,8 +379,13 @@ def kitti_scale() -> dict[str, dict]:
         with torch.no_grad():
             res = vo.forward(PairInputs.stack([inputs]), torch.tensor([0.1]))
         vo.close()
-        out[m] = {"true_m": true_len, "scale_m": float(res.scale[0]), "valid": bool(res.valid[0]),
-                  "error_pct": 100.0 * (float(res.scale[0]) - true_len) / true_len, "pixels": int(res.num_pixels[0])}
+        out[m] = {
+            "true_m": true_len,
+            "scale_m": float(res.scale[0]),
+            "valid": bool(res.valid[0]),
+            "error_pct": 100.0 * (float(res.scale[0]) - true_len) / true_len,
+            "pixels": int(res.num_pixels[0]),
+        }
     return out
 
 
@@ -347,12 +421,15 @@ def vo_ate(root: Path, posenet) -> dict[str, dict]:
             use = ok & moving
             return float(np.median(100 * np.abs(s[use] - true_len[use]) / true_len[use])) if use.any() else float("nan")
 
-        out[m] = {"frames": len(seq), "path_m": float(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1).sum()),
-                  "ate_vo_m": fb.ate_se3_m(seq.t_ns, T_gt, fb.chain(T_gt[0], T_vo)),
-                  "ate_oracle_m": fb.ate_se3_m(seq.t_ns, T_gt, fb.chain(T_gt[0], T_body_oracle)),
-                  "valid": f"{int(res['valid'].sum())}/{len(T_vo)}",
-                  "scale_err_net_pct": med_err(res["scale"], res["valid"]),
-                  "scale_err_oracle_pct": med_err(res["oracle_scale"], res["oracle_valid"])}
+        out[m] = {
+            "frames": len(seq),
+            "path_m": float(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1).sum()),
+            "ate_vo_m": fb.ate_se3_m(seq.t_ns, T_gt, fb.chain(T_gt[0], T_vo)),
+            "ate_oracle_m": fb.ate_se3_m(seq.t_ns, T_gt, fb.chain(T_gt[0], T_body_oracle)),
+            "valid": f"{int(res['valid'].sum())}/{len(T_vo)}",
+            "scale_err_net_pct": med_err(res["scale"], res["valid"]),
+            "scale_err_oracle_pct": med_err(res["oracle_scale"], res["oracle_valid"]),
+        }
     return out
 
 
@@ -414,19 +491,27 @@ def options_part(root: Path, max_pairs: int = 40) -> dict:
     gts = [groundtruth_on_grid(root, seq, k) for k in range(n)]
     vo, k_inputs, (kl, kl1, kr), true_len = _kitti_pair()
     rows = []
-    flows = [("DIS medium on 640x448 (old)", DISFlow("medium"), 1),
-             ("DIS medium on 640x448, finest scale 1/4", DISFlow("medium", finest_scale=2), 1),
-             ("DIS medium on 320x224 (new)", DISFlow("medium"), 2),
-             ("DIS medium on 160x112", DISFlow("medium"), 4),
-             ("DIS fast on 640x448", DISFlow("fast"), 1),
-             ("DIS fast on 320x224", DISFlow("fast"), 2)]
+    flows = [
+        ("DIS medium on 640x448 (old)", DISFlow("medium"), 1),
+        ("DIS medium on 640x448, finest scale 1/4", DISFlow("medium", finest_scale=2), 1),
+        ("DIS medium on 320x224 (new)", DISFlow("medium"), 2),
+        ("DIS medium on 160x112", DISFlow("medium"), 4),
+        ("DIS fast on 640x448", DISFlow("fast"), 1),
+        ("DIS fast on 320x224", DISFlow("fast"), 2),
+    ]
     for name, est, scale in flows:
         outs, cpu = _cpu_ms(lambda k: flow_on_grid(est, frames[k][0], frames[k + 1][0], 4, scale), range(n))
         e = torch.cat([(o[0] - g[0]).norm(dim=0)[g[1]] for o, g in zip(outs, gts)])
         kitti = _kitti_scale_error_pct(vo, k_inputs, true_len, flow=flow_on_grid(est, kl, kl1, 4, scale))
         rows.append(("flow", name, cpu, f"EPE mean {e.mean():.3f}, median {e.median():.3f} (1/4-grid px)", kitti))
-    for mode, scale, note in (("sgbm", 1, ""), ("sgbm", 2, " (old)"), ("3way", 2, " (new)"), ("hh", 2, ""),
-                              ("sgbm", 4, ""), ("3way", 4, "")):
+    for mode, scale, note in (
+        ("sgbm", 1, ""),
+        ("sgbm", 2, " (old)"),
+        ("3way", 2, " (new)"),
+        ("hh", 2, ""),
+        ("sgbm", 4, ""),
+        ("3way", 4, ""),
+    ):
         est = SGBMDisparity(max_disparity_px=128 // scale, mode=mode, downscale=1)
 
         def disp(pair, est=est, scale=scale):
@@ -437,24 +522,41 @@ def options_part(root: Path, max_pairs: int = 40) -> dict:
         rel = torch.cat([((o - g[2]) / g[2])[torch.isfinite(o) & torch.isfinite(g[2])] for o, g in zip(outs, gts)])
         e = torch.cat(err).abs()
         kitti = _kitti_scale_error_pct(vo, k_inputs, true_len, disparity=disp((kl, kr))[None])
-        rows.append(("disparity", f"SGBM {mode} on {W // scale}x{H // scale}{note}", cpu,
-                     f"|error| mean {e.mean():.3f}, median {e.median():.3f} (1/4-grid px), bias {100 * rel.median():+.2f} %",
-                     kitti))
+        rows.append(
+            (
+                "disparity",
+                f"SGBM {mode} on {W // scale}x{H // scale}{note}",
+                cpu,
+                f"|error| mean {e.mean():.3f}, median {e.median():.3f} (1/4-grid px), bias {100 * rel.median():+.2f} %",
+                kitti,
+            )
+        )
     for scale, note in ((1, " (old)"), (2, " (new)"), (4, "")):
         outs, cpu = _cpu_ms(lambda k: edge_mask(shrink(frames[k][0], scale), (H // 4, W // 4)), range(n))
-        kitti = _kitti_scale_error_pct(vo, k_inputs, true_len,
-                                       edges=torch.from_numpy(edge_mask(shrink(kl, scale), (H // 4, W // 4)))[None])
-        rows.append(("edge mask", f"Canny on {W // scale}x{H // scale}, max-pooled{note}", cpu,
-                     f"{np.mean([o.sum() for o in outs]):.0f} edge pixels of {W * H // 16}", kitti))
+        kitti = _kitti_scale_error_pct(
+            vo, k_inputs, true_len, edges=torch.from_numpy(edge_mask(shrink(kl, scale), (H // 4, W // 4)))[None]
+        )
+        rows.append(
+            (
+                "edge mask",
+                f"Canny on {W // scale}x{H // scale}, max-pooled{note}",
+                cpu,
+                f"{np.mean([o.sum() for o in outs]):.0f} edge pixels of {W * H // 16}",
+                kitti,
+            )
+        )
     vo.close()
     return {"pairs": n, "rows": rows}
 
 
 def format_options(res: dict) -> str:
-    lines = [f"each module alone, {res['pairs']} pairs of the 640x448 render; KITTI: the real pair 12 -> 13 with the "
-             "true motion, only this module changed (the others as in the old chain)", "",
-             "| module | option | CPU ms / pair (1 thread) | accuracy vs rendered ground truth | KITTI 12 -> 13 scale error |",
-             "|---|---|---:|---|---:|"]
+    lines = [
+        f"each module alone, {res['pairs']} pairs of the 640x448 render; KITTI: the real pair 12 -> 13 with the "
+        "true motion, only this module changed (the others as in the old chain)",
+        "",
+        "| module | option | CPU ms / pair (1 thread) | accuracy vs rendered ground truth | KITTI 12 -> 13 scale error |",
+        "|---|---|---:|---|---:|",
+    ]
     lines += [f"| {m} | {name} | {cpu:.1f} | {acc} | {kitti:+.2f} % |" for m, name, cpu, acc, kitti in res["rows"]]
     return "\n".join(lines)
 
@@ -464,31 +566,54 @@ def accuracy_part(cache: Path) -> dict:
 
     posenet, _, pose_src, _ = networks(load_config("synthetic"))
     root = render_640(cache)
-    return {"render": str(root), "posenet": pose_src, "flow_disparity": flow_disparity_errors(root, posenet),
-            "kitti": kitti_scale(), "vo": vo_ate(root, posenet), "options": options_part(root)}
+    return {
+        "render": str(root),
+        "posenet": pose_src,
+        "flow_disparity": flow_disparity_errors(root, posenet),
+        "kitti": kitti_scale(),
+        "vo": vo_ate(root, posenet),
+        "options": options_part(root),
+    }
 
 
 def format_accuracy(res: dict) -> str:
     fd, ki, vo = res["flow_disparity"], res["kitti"], res["vo"]
     rows = [
-        ("flow EPE on the 1/4 grid (1/4-grid px): mean / median / 90 %",
-         lambda m: f"{fd[m]['epe_mean']:.3f} / {fd[m]['epe_median']:.3f} / {fd[m]['epe_p90']:.3f}"),
+        (
+            "flow EPE on the 1/4 grid (1/4-grid px): mean / median / 90 %",
+            lambda m: f"{fd[m]['epe_mean']:.3f} / {fd[m]['epe_median']:.3f} / {fd[m]['epe_p90']:.3f}",
+        ),
         ("flow EPE > 1 px (1/4 grid)", lambda m: f"{fd[m]['epe_gt1']:.2f} %"),
-        ("disparity error on the 1/4 grid (1/4-grid px): mean / median / 90 %",
-         lambda m: f"{fd[m]['disp_mean']:.3f} / {fd[m]['disp_median']:.3f} / {fd[m]['disp_p90']:.3f}"),
+        (
+            "disparity error on the 1/4 grid (1/4-grid px): mean / median / 90 %",
+            lambda m: f"{fd[m]['disp_mean']:.3f} / {fd[m]['disp_median']:.3f} / {fd[m]['disp_p90']:.3f}",
+        ),
         ("disparity relative bias (median of (d - d_true) / d_true)", lambda m: f"{fd[m]['disp_rel_bias_pct']:+.2f} %"),
         ("disparity valid (of the rendered surface)", lambda m: f"{fd[m]['disp_valid_pct']:.1f} %"),
         ("edge-mask pixels per pair (1/4 grid)", lambda m: f"{fd[m]['edges']:.0f}"),
-        ("KITTI 06 real 12 -> 13: stereo scale, true R and direction",
-         lambda m: f"{ki[m]['scale_m']:.4f} m vs {ki[m]['true_m']:.4f} m ({ki[m]['error_pct']:+.2f} %, {ki[m]['pixels']} px)"),
-        ("synthetic VO ATE, pose net + stereo scale (SE(3))", lambda m: f"{vo[m]['ate_vo_m']:.3f} m ({vo[m]['valid']} valid)"),
+        (
+            "KITTI 06 real 12 -> 13: stereo scale, true R and direction",
+            lambda m: (
+                f"{ki[m]['scale_m']:.4f} m vs {ki[m]['true_m']:.4f} m ({ki[m]['error_pct']:+.2f} %, {ki[m]['pixels']} px)"
+            ),
+        ),
+        (
+            "synthetic VO ATE, pose net + stereo scale (SE(3))",
+            lambda m: f"{vo[m]['ate_vo_m']:.3f} m ({vo[m]['valid']} valid)",
+        ),
         ("synthetic VO ATE, ground-truth (R, direction) + stereo scale", lambda m: f"{vo[m]['ate_oracle_m']:.4f} m"),
-        ("synthetic scale error, median: pose net (R, t) / ground-truth (R, t)",
-         lambda m: f"{vo[m]['scale_err_net_pct']:.2f} % / {vo[m]['scale_err_oracle_pct']:.2f} %"),
+        (
+            "synthetic scale error, median: pose net (R, t) / ground-truth (R, t)",
+            lambda m: f"{vo[m]['scale_err_net_pct']:.2f} % / {vo[m]['scale_err_oracle_pct']:.2f} %",
+        ),
     ]
-    lines = [f"synthetic: {res['render']} ({vo['new']['frames']} frames, path {vo['new']['path_m']:.2f} m, "
-             f"{fd['new']['pairs']} pairs for flow / disparity); pose net {res['posenet']}",
-             "", "| quantity | " + " | ".join(ACCURACY_MODES) + " |", "|---|" + "---|" * len(ACCURACY_MODES)]
+    lines = [
+        f"synthetic: {res['render']} ({vo['new']['frames']} frames, path {vo['new']['path_m']:.2f} m, "
+        f"{fd['new']['pairs']} pairs for flow / disparity); pose net {res['posenet']}",
+        "",
+        "| quantity | " + " | ".join(ACCURACY_MODES) + " |",
+        "|---|" + "---|" * len(ACCURACY_MODES),
+    ]
     lines += [f"| {name} | " + " | ".join(fn(m) for m in ACCURACY_MODES) + " |" for name, fn in rows]
     return "\n".join(lines) + "\n\n" + format_options(res["options"])
 
@@ -497,9 +622,13 @@ def format_accuracy(res: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--part", choices=("speed", "accuracy", "all"), default="all")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch and OpenCV threads of each stage (default 1, as `islam-gtsam run`; the front-end's "
-                             "own concurrency is frontend.frontend_threads)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch and OpenCV threads of each stage (default 1, as `islam-gtsam run`; the front-end's "
+        "own concurrency is frontend.frontend_threads)",
+    )
     parser.add_argument("--repeats", type=int, default=2, help="passes per mode, interleaved (the fastest is shown)")
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"render cache (default {DEFAULT_CACHE})")
     parser.add_argument("--json", type=Path, default=None, help="also write the results (and provenance) here")
@@ -519,10 +648,12 @@ def main() -> None:
             results["accuracy"] = accuracy_part(args.cache)
     except IslamError as exc:
         raise SystemExit(f"error: {exc}") from None
-    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {args.threads} torch/OpenCV thread(s) per stage, "
-          f"{os.cpu_count()} CPUs ({platform.machine()}), torch {torch.__version__}, OpenCV {cv2.__version__}; "
-          f"load average (1/5/15 min) {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f} at start"
-          + (f", {load1[0]:.1f}/{load1[1]:.1f}/{load1[2]:.1f} after the speed part" if "speed" in results else ""))
+    print(
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {args.threads} torch/OpenCV thread(s) per stage, "
+        f"{os.cpu_count()} CPUs ({platform.machine()}), torch {torch.__version__}, OpenCV {cv2.__version__}; "
+        f"load average (1/5/15 min) {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f} at start"
+        + (f", {load1[0]:.1f}/{load1[1]:.1f}/{load1[2]:.1f} after the speed part" if "speed" in results else "")
+    )
     if "speed" in results:
         print("\n" + format_speed(results["speed"]))
     if "accuracy" in results:
@@ -530,8 +661,9 @@ def main() -> None:
     if args.json:
         from islam_gtsam.io_utils import provenance, write_json_atomic
 
-        write_json_atomic(args.json, {**results, "threads": args.threads, "load_average_start": load0,
-                                      "provenance": provenance()})
+        write_json_atomic(
+            args.json, {**results, "threads": args.threads, "load_average_start": load0, "provenance": provenance()}
+        )
 
 
 if __name__ == "__main__":

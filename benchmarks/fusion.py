@@ -41,7 +41,7 @@ if str(REPO) not in sys.path:  # run as a script from anywhere (after PYTHONPATH
     sys.path.append(str(REPO))
 DEFAULT_RENDERS = Path(os.environ.get("ISLAM_RENDERS", "/work/cache/renders"))
 
-from islam_gtsam.sweep import add_sweep_arguments, sweep_options  # noqa: E402  (after the path fix above)
+from islam_gtsam.sweep import add_sweep_arguments, sweep_options
 
 
 def data_root() -> Path:
@@ -52,8 +52,14 @@ def data_root() -> Path:
 # where the flight begins
 
 
-def flight_start_s(t_s: np.ndarray, positions_xyz: np.ndarray, speed_mps: float = 0.2, hold_s: float = 1.0,
-                   window_s: float = 0.2, step_s: float = 0.05) -> float:
+def flight_start_s(
+    t_s: np.ndarray,
+    positions_xyz: np.ndarray,
+    speed_mps: float = 0.2,
+    hold_s: float = 1.0,
+    window_s: float = 0.2,
+    step_s: float = 0.05,
+) -> float:
     """First time (s since the first sample) from which the speed stays above `speed_mps` for `hold_s`.
 
     The speed is the central difference of the positions, resampled every `step_s`, over `window_s`:
@@ -72,7 +78,7 @@ def flight_start_s(t_s: np.ndarray, positions_xyz: np.ndarray, speed_mps: float 
     p = np.stack([np.interp(grid, t_s, positions_xyz[:, i]) for i in range(3)], axis=1)
     h = max(1, int(round(window_s / step_s / 2)))
     speed = np.zeros(len(grid))
-    speed[h:-h] = np.linalg.norm(p[2 * h:] - p[:-2 * h], axis=1) / (2 * h * step_s)
+    speed[h:-h] = np.linalg.norm(p[2 * h :] - p[: -2 * h], axis=1) / (2 * h * step_s)
     n = max(1, int(round(hold_s / step_s)))
     fast = speed > speed_mps
     run = np.convolve(fast.astype(int), np.ones(n, int), mode="valid")  # run[i] = fast samples in [i, i+n)
@@ -115,8 +121,20 @@ class Spec:
         return t / "mav0" / "gt0" / "data.csv" if t.is_dir() else t
 
     def synth_args(self) -> list[str]:
-        args = ["--trajectory", str(self.trajectory), "--camera", self.preset, "--width", str(self.width),
-                "--height", str(self.height), "--seed", str(self.seed), "--set", f"sim.start_s={self.start_s()}"]
+        args = [
+            "--trajectory",
+            str(self.trajectory),
+            "--camera",
+            self.preset,
+            "--width",
+            str(self.width),
+            "--height",
+            str(self.height),
+            "--seed",
+            str(self.seed),
+            "--set",
+            f"sim.start_s={self.start_s()}",
+        ]
         if self.duration_s:
             args += ["--duration-s", str(self.duration_s)]
         if self.real_imu:
@@ -141,8 +159,15 @@ def _kitti_span_s(seq: str, frames: int | None) -> float:
 
 def _kitti(seq: str, frames: int | None = None) -> Spec:
     tag = f"kitti_{seq}_f0-{frames}" if frames else f"kitti_{seq}_full"
-    return Spec(tag, data_root() / "kitti" / "poses" / f"{seq}.txt", "kitti", _kitti_span_s(seq, frames),
-                0.0, width=640, height=192)
+    return Spec(
+        tag,
+        data_root() / "kitti" / "poses" / f"{seq}.txt",
+        "kitti",
+        _kitti_span_s(seq, frames),
+        0.0,
+        width=640,
+        height=192,
+    )
 
 
 def v102_real(seconds: float, name: str) -> Spec:
@@ -150,10 +175,12 @@ def v102_real(seconds: float, name: str) -> Spec:
 
 
 def quick_specs() -> list[Spec]:
-    return [_euroc("euroc_MH_01_30s", "MH_01_easy.txt", 30.0),
-            v102_real(30.0, "euroc_V1_02_realimu_30s"),
-            _euroc("euroc_V1_03_30s", "V1_03_difficult.txt", 30.0),
-            _kitti("00", 2000)]
+    return [
+        _euroc("euroc_MH_01_30s", "MH_01_easy.txt", 30.0),
+        v102_real(30.0, "euroc_V1_02_realimu_30s"),
+        _euroc("euroc_V1_03_30s", "V1_03_difficult.txt", 30.0),
+        _kitti("00", 2000),
+    ]
 
 
 def heldout_specs() -> list[Spec]:
@@ -162,9 +189,15 @@ def heldout_specs() -> list[Spec]:
 
 
 def full_specs() -> list[Spec]:
-    euroc = [("MH_01", "MH_01_easy.txt"), ("MH_02", "MH_02_easy.txt"), ("MH_03", "MH_03_medium.txt"),
-             ("MH_04", "MH_04_difficult.txt"), ("MH_05", "MH_05_difficult.txt"), ("V1_01", "V1_01_easy.txt"),
-             ("V1_03", "V1_03_difficult.txt")]
+    euroc = [
+        ("MH_01", "MH_01_easy.txt"),
+        ("MH_02", "MH_02_easy.txt"),
+        ("MH_03", "MH_03_medium.txt"),
+        ("MH_04", "MH_04_difficult.txt"),
+        ("MH_05", "MH_05_difficult.txt"),
+        ("V1_01", "V1_01_easy.txt"),
+        ("V1_03", "V1_03_difficult.txt"),
+    ]
     specs = [_euroc(f"euroc_{n}_60s", f, 60.0) for n, f in euroc]
     specs.insert(6, v102_real(0.0, "euroc_V1_02_realimu_full"))  # the real 40 s IMU log, from the flight on
     return specs + [_kitti(s) for s in ("00", "01", "02", "03", "04")]
@@ -179,8 +212,9 @@ def render_done(folder: Path) -> bool:
 
 
 def synth_supports_jobs(python: str) -> bool:
-    out = subprocess.run([python, "-m", "islam_gtsam.cli", "synth", "--help"], capture_output=True, text=True,
-                         cwd=REPO, env=_env())
+    out = subprocess.run(
+        [python, "-m", "islam_gtsam.cli", "synth", "--help"], capture_output=True, text=True, cwd=REPO, env=_env()
+    )
     return "--jobs" in out.stdout
 
 
@@ -242,16 +276,18 @@ BENCH_FILE = "bench.json"  # this benchmark's record of the run: command, wall t
 CAPTURE = Path(__file__).resolve().with_name("fusion_capture.py")
 
 
-def run_command(spec: Spec, render_dir: Path, out_dir: Path, python: str, extra: list[str],
-                capture: bool = True) -> list[str]:
+def run_command(
+    spec: Spec, render_dir: Path, out_dir: Path, python: str, extra: list[str], capture: bool = True
+) -> list[str]:
     """`islam-gtsam run SEQ -c PRESET --loops -o OUT`; with `capture`, through fusion_capture.py,
     which runs the same CLI and also saves the back-end's input (problem.npz) for re-solving."""
     entry = [str(CAPTURE)] if capture else ["-m", "islam_gtsam.cli"]
     return [python, *entry, "run", str(render_dir), "-c", spec.preset, "--loops", "-o", str(out_dir), *extra]
 
 
-def run_one(spec: Spec, render_dir: Path, out_dir: Path, python: str, code: Path, extra: list[str],
-            capture: bool = True) -> dict:
+def run_one(
+    spec: Spec, render_dir: Path, out_dir: Path, python: str, code: Path, extra: list[str], capture: bool = True
+) -> dict:
     """`islam-gtsam run --loops` on one render in its own folder; skipped when already done.
 
     Returns the bench record: command, exit code, wall time (s), peak RSS of the child (MiB).
@@ -269,8 +305,14 @@ def run_one(spec: Spec, render_dir: Path, out_dir: Path, python: str, code: Path
         proc = subprocess.Popen(["nice", "-n", "5", *cmd], stdout=fh, stderr=subprocess.STDOUT, cwd=code, env=env)
         _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage (peak RSS), not all children's
         proc.returncode = os.waitstatus_to_exitcode(status)
-    record = {"command": " ".join(cmd), "code": str(code), "git": _git_rev(code), "returncode": proc.returncode,
-              "wall_s": time.perf_counter() - t0, "peak_rss_mib": usage.ru_maxrss / 1024.0}
+    record = {
+        "command": " ".join(cmd),
+        "code": str(code),
+        "git": _git_rev(code),
+        "returncode": proc.returncode,
+        "wall_s": time.perf_counter() - t0,
+        "peak_rss_mib": usage.ru_maxrss / 1024.0,
+    }
     if proc.returncode != 0:
         record["error"] = _last_error_line(out_dir / "run.log")
         log.error("%s: run failed (exit %d): %s", spec.name, proc.returncode, record["error"])
@@ -294,8 +336,17 @@ def _last_error_line(logfile: Path) -> str:
 # the sweep: one task per sequence
 
 
-def sequence_task(out_dir: Path, spec: Spec, renders: Path, python: str, code: Path, extra: list[str],
-                  capture: bool, synth_jobs: int, render_only: bool = False) -> dict:
+def sequence_task(
+    out_dir: Path,
+    spec: Spec,
+    renders: Path,
+    python: str,
+    code: Path,
+    extra: list[str],
+    capture: bool,
+    synth_jobs: int,
+    render_only: bool = False,
+) -> dict:
     """One sequence: its render (cached, resumed) and, unless render_only, its run in out_dir.
 
     A failed render raises (the sweep retries it once); a run that exits non-zero is a row with its
@@ -311,28 +362,53 @@ def sequence_task(out_dir: Path, spec: Spec, renders: Path, python: str, code: P
 def task_key(spec: Spec, code: Path, extra: list[str], capture: bool) -> str:
     """What makes a sequence's run the same run: the render's spec, the code, the overrides, capture.
     (Not --jobs / --workers / the interpreter: they change how fast, not what.)"""
-    blob = json.dumps({"spec": dataclasses.asdict(spec), "code": str(code), "extra": extra, "capture": capture},
-                      sort_keys=True, default=str)
+    blob = json.dumps(
+        {"spec": dataclasses.asdict(spec), "code": str(code), "extra": extra, "capture": capture},
+        sort_keys=True,
+        default=str,
+    )
     import hashlib
 
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def run_sequences(specs: list[Spec], out: Path, renders: Path, python: str, code: Path, extra: list[str],
-                  capture: bool, jobs: int, render_only: bool = False, workers: int = 1, address: str | None = None,
-                  backend: str = "auto"):
+def run_sequences(
+    specs: list[Spec],
+    out: Path,
+    renders: Path,
+    python: str,
+    code: Path,
+    extra: list[str],
+    capture: bool,
+    jobs: int,
+    render_only: bool = False,
+    workers: int = 1,
+    address: str | None = None,
+    backend: str = "auto",
+):
     """Render and run every spec as a sweep (islam_gtsam.sweep): `workers` sequences at a time, each
     synth using jobs // workers processes (so --jobs keeps its meaning: the render processes in all)."""
     from islam_gtsam.sweep import Task, run_sweep
 
-    inner = max(1, jobs // max(1, workers)) if any(not render_done(renders / s.name) for s in specs) \
-        and synth_supports_jobs(python) else 0
+    inner = (
+        max(1, jobs // max(1, workers))
+        if any(not render_done(renders / s.name) for s in specs) and synth_supports_jobs(python)
+        else 0
+    )
     if not inner and workers == 1:  # an old synth without --jobs: up to `jobs` renders side by side
         render_all(specs, renders, python, jobs)
-    tasks = [Task(s.name, sequence_task, (s, renders, python, code, extra, capture, inner, render_only),
-                  key=task_key(s, code, extra, capture)) for s in specs]
-    return run_sweep(tasks, out, name="fusion-render" if render_only else "fusion", workers=workers,
-                     address=address, backend=backend)
+    tasks = [
+        Task(
+            s.name,
+            sequence_task,
+            (s, renders, python, code, extra, capture, inner, render_only),
+            key=task_key(s, code, extra, capture),
+        )
+        for s in specs
+    ]
+    return run_sweep(
+        tasks, out, name="fusion-render" if render_only else "fusion", workers=workers, address=address, backend=backend
+    )
 
 
 def collect_rows(specs: list[Spec], report, renders: Path, out: Path) -> list[dict]:
@@ -431,9 +507,26 @@ def _find_bias_error(metrics: dict) -> dict:
 def read_row(spec: Spec, render_dir: Path, out_dir: Path) -> dict:
     """One table row from a run folder (NaN where a figure is absent)."""
     nan = float("nan")
-    row = {"sequence": spec.name, "preset": spec.preset, "frames": None, "vo": nan, "imu": nan, "pvgo": nan,
-           "t_rel_vo": nan, "r_rel_vo": nan, "t_rel": nan, "r_rel": nan, "loops": None, "loops_wrong": None,
-           "loop_err_max": "", "bias_gyro": nan, "bias_acc": nan, "wall_s": nan, "peak_mib": nan, "status": "not run"}
+    row = {
+        "sequence": spec.name,
+        "preset": spec.preset,
+        "frames": None,
+        "vo": nan,
+        "imu": nan,
+        "pvgo": nan,
+        "t_rel_vo": nan,
+        "r_rel_vo": nan,
+        "t_rel": nan,
+        "r_rel": nan,
+        "loops": None,
+        "loops_wrong": None,
+        "loop_err_max": "",
+        "bias_gyro": nan,
+        "bias_acc": nan,
+        "wall_s": nan,
+        "peak_mib": nan,
+        "status": "not run",
+    }
     rec = json.loads((out_dir / BENCH_FILE).read_text()) if (out_dir / BENCH_FILE).is_file() else {}
     row["wall_s"], row["peak_mib"] = rec.get("wall_s", nan), rec.get("peak_rss_mib", nan)
     if rec.get("returncode", 0) != 0:
@@ -488,9 +581,24 @@ def _f(x, fmt: str) -> str:
     return format(x, fmt)
 
 
-COLUMNS = ["sequence", "frames", "VO ATE [m]", "IMU ATE [m]", "PVGO ATE [m]", "PVGO/VO", "VO t_rel [%]",
-           "PVGO t_rel [%]", "VO r_rel [deg/100m]", "PVGO r_rel [deg/100m]", "loops (wrong)", "worst loop edge",
-           "bias err gyro / acc", "wall [s]", "peak [MiB]", "status"]
+COLUMNS = [
+    "sequence",
+    "frames",
+    "VO ATE [m]",
+    "IMU ATE [m]",
+    "PVGO ATE [m]",
+    "PVGO/VO",
+    "VO t_rel [%]",
+    "PVGO t_rel [%]",
+    "VO r_rel [deg/100m]",
+    "PVGO r_rel [deg/100m]",
+    "loops (wrong)",
+    "worst loop edge",
+    "bias err gyro / acc",
+    "wall [s]",
+    "peak [MiB]",
+    "status",
+]
 
 
 def _ratio(row: dict) -> float:
@@ -511,12 +619,29 @@ def format_table(rows: list[dict]) -> str:
 
     def line(r: dict, label: str | None = None) -> str:
         loops = "-" if r["loops"] is None else f"{r['loops']} ({'?' if r['loops_wrong'] is None else r['loops_wrong']})"
-        bias = "-" if not (np.isfinite(r["bias_gyro"]) or np.isfinite(r["bias_acc"])) else \
-            f"{_f(r['bias_gyro'], '.2g')} / {_f(r['bias_acc'], '.2g')}"
-        cells = [label or r["sequence"], _f(r["frames"], "d"), _f(r["vo"], ".3f"), _f(r["imu"], ".3g"),
-                 _f(r["pvgo"], ".3f"), _f(r.get("ratio", _ratio(r)), ".2f"), _f(r["t_rel_vo"], ".2f"),
-                 _f(r["t_rel"], ".2f"), _f(r["r_rel_vo"], ".2f"), _f(r["r_rel"], ".2f"), loops,
-                 r.get("loop_err_max") or "-", bias, _f(r["wall_s"], ".0f"), _f(r["peak_mib"], ".0f"), r["status"]]
+        bias = (
+            "-"
+            if not (np.isfinite(r["bias_gyro"]) or np.isfinite(r["bias_acc"]))
+            else f"{_f(r['bias_gyro'], '.2g')} / {_f(r['bias_acc'], '.2g')}"
+        )
+        cells = [
+            label or r["sequence"],
+            _f(r["frames"], "d"),
+            _f(r["vo"], ".3f"),
+            _f(r["imu"], ".3g"),
+            _f(r["pvgo"], ".3f"),
+            _f(r.get("ratio", _ratio(r)), ".2f"),
+            _f(r["t_rel_vo"], ".2f"),
+            _f(r["t_rel"], ".2f"),
+            _f(r["r_rel_vo"], ".2f"),
+            _f(r["r_rel"], ".2f"),
+            loops,
+            r.get("loop_err_max") or "-",
+            bias,
+            _f(r["wall_s"], ".0f"),
+            _f(r["peak_mib"], ".0f"),
+            r["status"],
+        ]
         return "| " + " | ".join(cells) + " |"
 
     lines += [line(r) for r in rows]
@@ -525,10 +650,25 @@ def format_table(rows: list[dict]) -> str:
     if len(presets) > 1:
         groups += [(f"mean {p}", [r for r in rows if r["preset"] == p]) for p in presets]
     for label, group in groups:
-        mean = {k: _mean(group, k) for k in ("vo", "imu", "pvgo", "t_rel_vo", "t_rel", "r_rel_vo", "r_rel",
-                                             "bias_gyro", "bias_acc", "wall_s", "peak_mib")}
-        mean.update(frames=None, loops=None, loops_wrong=None, loop_err_max="", status="",
-                    ratio=_mean(group, _ratio), preset="")
+        mean = {
+            k: _mean(group, k)
+            for k in (
+                "vo",
+                "imu",
+                "pvgo",
+                "t_rel_vo",
+                "t_rel",
+                "r_rel_vo",
+                "r_rel",
+                "bias_gyro",
+                "bias_acc",
+                "wall_s",
+                "peak_mib",
+            )
+        }
+        mean.update(
+            frames=None, loops=None, loops_wrong=None, loop_err_max="", status="", ratio=_mean(group, _ratio), preset=""
+        )
         lines.append(line(mean, f"**{label}** ({len(group)})"))
     return "\n".join(lines)
 
@@ -545,15 +685,19 @@ def verdict(rows: list[dict]) -> list[str]:
     kit = [r for r in ok if r["preset"] == "kitti"]
     if kit:
         t, rr = _mean(kit, "t_rel"), _mean(kit, "r_rel")
-        out.append(f"KITTI PVGO t_rel <= 2.0 %: {'yes' if t <= 2.0 else 'no'} ({t:.2f} %); "
-                   f"r_rel <= 1.0 deg/100 m: {'yes' if rr <= 1.0 else 'no'} ({rr:.2f})")
+        out.append(
+            f"KITTI PVGO t_rel <= 2.0 %: {'yes' if t <= 2.0 else 'no'} ({t:.2f} %); "
+            f"r_rel <= 1.0 deg/100 m: {'yes' if rr <= 1.0 else 'no'} ({rr:.2f})"
+        )
     eu = [r for r in ok if r["preset"] == "euroc"]
     if eu:
         a = _mean(eu, "pvgo")
         out.append(f"EuRoC PVGO ATE <= 0.10 m on average: {'yes' if a <= 0.10 else 'no'} ({a:.3f} m)")
     wrong = [r for r in rows if r["loops_wrong"]]
-    out.append("no wrong loop edge accepted: " + ("yes" if not wrong else
-               "no (" + ", ".join(f"{r['sequence']}: {r['loops_wrong']}" for r in wrong) + ")"))
+    out.append(
+        "no wrong loop edge accepted: "
+        + ("yes" if not wrong else "no (" + ", ".join(f"{r['sequence']}: {r['loops_wrong']}" for r in wrong) + ")")
+    )
     failed = [r["sequence"] for r in rows if r["status"].startswith("failed")]
     out.append("no run stopped with an error: " + ("yes" if not failed else "no (" + ", ".join(failed) + ")"))
     return out
@@ -562,7 +706,9 @@ def verdict(rows: list[dict]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="MH_01, V1_02 (real IMU), V1_03 30 s each + KITTI 00 f0-2000")
-    p.add_argument("--heldout", action="store_true", help="V1_01 30 s + KITTI 04: sequences the weights were not derived on")
+    p.add_argument(
+        "--heldout", action="store_true", help="V1_01 30 s + KITTI 04: sequences the weights were not derived on"
+    )
     p.add_argument("--only", default="", help="comma-separated sequence names (a subset of the tier)")
     p.add_argument("--jobs", type=int, default=2, help="render processes at a time (or synth --jobs where it has it)")
     p.add_argument("--renders", type=Path, default=DEFAULT_RENDERS, help="render cache (env ISLAM_RENDERS)")
@@ -587,15 +733,30 @@ def main(argv: list[str] | None = None) -> int:
     args.renders, args.code = args.renders.resolve(), args.code.resolve()
     out = (args.out or REPO / "runs" / "fusion" / tier).resolve()  # the runs' cwd is --code
     extra = [x for s in args.sets for x in ("--set", s)]
-    report = run_sequences(specs, out, args.renders, args.python, args.code, extra, not args.no_capture, args.jobs,
-                           args.render_only, **sweep_options(args))
+    report = run_sequences(
+        specs,
+        out,
+        args.renders,
+        args.python,
+        args.code,
+        extra,
+        not args.no_capture,
+        args.jobs,
+        args.render_only,
+        **sweep_options(args),
+    )
     if args.render_only:
         return 0 if not report.failed else 1
     rows = collect_rows(specs, report, args.renders, out)
     table = format_table(rows)
     lines = verdict(rows)
-    text = "\n".join([f"fusion benchmark, {tier} tier, code {args.code} (git {_git_rev(args.code)})", "", table, ""]
-                     + [f"- {v}" for v in lines]) + "\n"
+    text = (
+        "\n".join(
+            [f"fusion benchmark, {tier} tier, code {args.code} (git {_git_rev(args.code)})", "", table, ""]
+            + [f"- {v}" for v in lines]
+        )
+        + "\n"
+    )
     print(text)
     from islam_gtsam.io_utils import write_json_atomic, write_text_atomic
 

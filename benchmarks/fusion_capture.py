@@ -32,16 +32,17 @@ def problem_arrays(problem) -> dict[str, np.ndarray]:
     out["loop_j"] = np.array([e.j for e in loops], dtype=np.int64)
     out["loop_T"] = np.array([np.asarray(e.T_bi_bj) for e in loops], dtype=np.float64).reshape(-1, 4, 4)
     # an edge without a covariance (isotropic w_vo in the graph) is stored as NaNs
-    out["loop_cov"] = np.array([np.full((6, 6), np.nan) if e.covariance is None else np.asarray(e.covariance)
-                                for e in loops], dtype=np.float64).reshape(-1, 6, 6)
+    out["loop_cov"] = np.array(
+        [np.full((6, 6), np.nan) if e.covariance is None else np.asarray(e.covariance) for e in loops], dtype=np.float64
+    ).reshape(-1, 6, 6)
     return out
 
 
 def load_problem(path: str | Path, with_loops: bool = True):
     """PVGOProblem from a problem.npz written here."""
-    from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
-
     import dataclasses
+
+    from islam_gtsam.backend.problem import LoopEdge, PVGOProblem
 
     z = np.load(path, allow_pickle=False)
     known = {f.name for f in dataclasses.fields(PVGOProblem)}
@@ -51,8 +52,14 @@ def load_problem(path: str | Path, with_loops: bool = True):
     covs = z["loop_cov"] if "loop_cov" in z.files else np.full((len(z["loop_i"]), 6, 6), np.nan)
     if "loop_cov" not in z.files and len(covs):
         log.warning("%s has no loop covariances (an older capture): its loop edges get the isotropic w_vo", path)
-    loops = [LoopEdge(int(i), int(j), T, None if np.isnan(C).any() else C)
-             for i, j, T, C in zip(z["loop_i"], z["loop_j"], z["loop_T"], covs)] if with_loops else []
+    loops = (
+        [
+            LoopEdge(int(i), int(j), T, None if np.isnan(C).any() else C)
+            for i, j, T, C in zip(z["loop_i"], z["loop_j"], z["loop_T"], covs)
+        ]
+        if with_loops
+        else []
+    )
     return PVGOProblem(**kw, loops=loops)
 
 

@@ -32,8 +32,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 if str(REPO) not in sys.path:  # after PYTHONPATH: PYTHONPATH=OTHER_CHECKOUT re-solves with that checkout's back-end
     sys.path.append(str(REPO))
 
-from fusion import WRONG_EDGE, loop_edge_errors  # noqa: E402
-from fusion_capture import load_problem  # noqa: E402
+from fusion import WRONG_EDGE, loop_edge_errors
+from fusion_capture import load_problem
 
 log = logging.getLogger("fusion_weights")
 
@@ -53,8 +53,11 @@ def constraint_errors(problem, T_gt: np.ndarray, v_gt: np.ndarray | None) -> dic
     Ti, Tj = T_gt[:-1], T_gt[1:]
     T_rel = np.linalg.inv(Ti) @ Tj
     E = np.linalg.inv(problem.T_vo) @ T_rel
-    out = {"vo_rot": _so3_log(E[:, :3, :3]), "vo_trans": problem.T_vo[:, :3, 3] - T_rel[:, :3, 3],
-           "imu_rot": _so3_log(np.swapaxes(problem.dR_imu, 1, 2) @ T_rel[:, :3, :3])}
+    out = {
+        "vo_rot": _so3_log(E[:, :3, :3]),
+        "vo_trans": problem.T_vo[:, :3, 3] - T_rel[:, :3, 3],
+        "imu_rot": _so3_log(np.swapaxes(problem.dR_imu, 1, 2) @ T_rel[:, :3, :3]),
+    }
     if problem.vo_valid is not None:
         ok = np.asarray(problem.vo_valid, bool)
         out["vo_rot"], out["vo_trans"] = out["vo_rot"][ok], out["vo_trans"][ok]
@@ -73,8 +76,11 @@ def error_stats(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     """RMS per component and the mean (the systematic part) of each constraint's residual."""
     out = {}
     for name, e in errors.items():
-        out[name] = {"rms": float(np.sqrt(np.mean(e**2))), "mean_norm": float(np.linalg.norm(e.mean(0))),
-                     "n": int(e.shape[0])}
+        out[name] = {
+            "rms": float(np.sqrt(np.mean(e**2))),
+            "mean_norm": float(np.linalg.norm(e.mean(0))),
+            "n": int(e.shape[0]),
+        }
     return out
 
 
@@ -161,8 +167,9 @@ def study(run_dir: Path, weight_specs: list[str], extra: dict, loop_modes=("none
             except Exception as exc:  # a solver that fails is a row, not the end of the study
                 rows.append({**row, "ate": float("nan"), "converged": f"failed: {str(exc)[:60]}"})
                 continue
-            rows.append({**row, "converged": res.converged,
-                         **evaluate(seq.t_ns, T_gt, res.T_world_body, preset == "kitti")})
+            rows.append(
+                {**row, "converged": res.converged, **evaluate(seq.t_ns, T_gt, res.T_world_body, preset == "kitti")}
+            )
             log.info("%s %s %s: %s", run_dir.name, label, mode, rows[-1])
     return rows
 
@@ -190,8 +197,12 @@ def run_imu_biases(run_dir: Path, problem) -> np.ndarray:
         meas = frontend.measure(imu_window(seq), np.asarray(seq.t_ns, dtype=np.int64))
     mismatch = float(np.abs(meas.dR.double().numpy() - problem.dR_imu).max())
     if mismatch > 1e-6:
-        log.warning("%s: the recomputed IMU rotations differ from the run's by %.2g (another denoiser or "
-                    "preintegration?): b_hat is approximate", run_dir.name, mismatch)
+        log.warning(
+            "%s: the recomputed IMU rotations differ from the run's by %.2g (another denoiser or "
+            "preintegration?): b_hat is approximate",
+            run_dir.name,
+            mismatch,
+        )
     if meas.bias_hat is None:
         return np.zeros((problem.num_frames - 1, 6))
     return meas.bias_hat
@@ -223,8 +234,9 @@ def cost_breakdown(problem, cfg, T: np.ndarray, v: np.ndarray, bias: np.ndarray 
 
     graph, _, index = G.build_graph(problem, cfg, validate=False)
     values = gtsam.Values()
-    G.insert_states(values, T, v, bias=(np.zeros((problem.num_frames, 6)) if bias is None else bias)
-                    if index.has_bias else None)
+    G.insert_states(
+        values, T, v, bias=(np.zeros((problem.num_frames, 6)) if bias is None else bias) if index.has_bias else None
+    )
     return _residual_sums(graph, index, problem, cfg, values)
 
 
@@ -246,13 +258,15 @@ def fit_biases(problem, cfg, T: np.ndarray, v: np.ndarray) -> np.ndarray | None:
     pin_pose = gtsam.noiseModel.Isotropic.Sigma(6, 1e-7)
     pin_vel = gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)
     from factors.pvgo import V, X
+
     for k in range(problem.num_frames):
         graph.add(gtsam.PriorFactorPose3(X(k), values.atPose3(X(k)), pin_pose))
         graph.add(gtsam.PriorFactorPoint3(V(k), values.atPoint3(V(k)), pin_vel))
         index.append("prior", k, k, 0, pin_pose)
         index.append("prior", k, k, 1, pin_vel)
-    objective = PVGOObjective(graph, index, problem, cfg.imu_frame, G.imu_constants(problem),
-                              np.arange(problem.num_frames))
+    objective = PVGOObjective(
+        graph, index, problem, cfg.imu_frame, G.imu_constants(problem), np.arange(problem.num_frames)
+    )
     solved, _ = levenberg_marquardt(graph, values, LMParams(max_iterations=20), check=False, objective=objective)
     return G.extract_biases(solved, range(problem.num_frames))
 
@@ -282,8 +296,12 @@ def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, 
     cols["LM solution"] = cost_breakdown(problem, cfg, res.T_world_body, res.v_world, res.bias)
     has_bias = bias_enabled(problem, cfg)
     T_gt, v_gt = gt.T_world_body, gt.v_world
-    out = {"converged": res.converged, "iterations": res.iterations, "bias_true": None,
-           "state_dims": problem.num_frames * (15 if has_bias else 9)}
+    out = {
+        "converged": res.converged,
+        "iterations": res.iterations,
+        "bias_true": None,
+        "state_dims": problem.num_frames * (15 if has_bias else 9),
+    }
     if has_bias and true_bias and gt.bias_gyro is not None and gt.bias_acc is not None:
         b_hat = problem.bias_hat if problem.bias_hat is not None else run_imu_biases(run_dir, problem)
         b_true = np.concatenate([gt.bias_acc, gt.bias_gyro], 1)
@@ -291,8 +309,11 @@ def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, 
         rel[:-1] -= b_hat
         rel[-1] -= b_hat[-1]
         cols["GT, true bias"] = cost_breakdown(problem, cfg, T_gt, v_gt, rel)
-        out["bias_true"] = {"b_hat_mean": b_hat.mean(0).tolist(), "b_true_mean": b_true.mean(0).tolist(),
-                            "relative_rms": np.sqrt(np.mean(rel**2, 0)).tolist()}
+        out["bias_true"] = {
+            "b_hat_mean": b_hat.mean(0).tolist(),
+            "b_true_mean": b_true.mean(0).tolist(),
+            "relative_rms": np.sqrt(np.mean(rel**2, 0)).tolist(),
+        }
     if has_bias:
         fitted = fit_biases(problem, cfg, T_gt, v_gt)
         cols["GT, fitted bias"] = cost_breakdown(problem, cfg, T_gt, v_gt, fitted)
@@ -308,9 +329,12 @@ def cost_at_groundtruth(run_dir: Path, backend_changes: dict, base_preset: str, 
 def format_cost_table(name: str, study_out: dict) -> str:
     cols = study_out["columns"]
     kinds = [k for k in next(iter(cols.values())) if any(c[k] for c in cols.values())]
-    lines = [f"cost at the ground truth, {name} (no loops; sum of squared whitened residuals; "
-             f"LM converged: {study_out['converged']} in {study_out['iterations']} iterations)",
-             "| constraint | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    lines = [
+        f"cost at the ground truth, {name} (no loops; sum of squared whitened residuals; "
+        f"LM converged: {study_out['converged']} in {study_out['iterations']} iterations)",
+        "| constraint | " + " | ".join(cols) + " |",
+        "|---|" + "---:|" * len(cols),
+    ]
     for k in kinds + ["total"]:
         vals = [sum(c.values()) if k == "total" else c[k] for c in cols.values()]
         lines.append(f"| {k} | " + " | ".join(f"{x:.4g}" for x in vals) + " |")
@@ -321,16 +345,19 @@ def format_cost_table(name: str, study_out: dict) -> str:
         if c < sol:
             verdict = "the solver fails: the truth costs less than LM's solution"
         else:
-            verdict = (f"not a solver failure; a correct Gaussian model's optimum lies below the truth by about "
-                       f"p = {p} (+- {np.sqrt(2 * p):.0f}) from fitting the p state dimensions to noise, so the "
-                       "total alone cannot convict the model: the constraints much cheaper at the solution than "
-                       "at the truth are what the trajectory was bent for")
+            verdict = (
+                f"not a solver failure; a correct Gaussian model's optimum lies below the truth by about "
+                f"p = {p} (+- {np.sqrt(2 * p):.0f}) from fitting the p state dimensions to noise, so the "
+                "total alone cannot convict the model: the constraints much cheaper at the solution than "
+                "at the truth are what the trajectory was bent for"
+            )
         lines.append(f"- {n}: {c:.4g} vs solution {sol:.4g}: {verdict}")
     return "\n".join(lines)
 
 
-def white_equivalent_sigmas(dt_s: float, gyro_density: float, accel_density: float, bias_gyro: float,
-                            bias_acc: float, horizon_s: float) -> dict[str, float]:
+def white_equivalent_sigmas(
+    dt_s: float, gyro_density: float, accel_density: float, bias_gyro: float, bias_acc: float, horizon_s: float
+) -> dict[str, float]:
     """Per-pair sigmas of the three IMU constraints for a graph without bias states.
 
     White noise of density sigma over an interval dt gives sigma*sqrt(dt) in a velocity / rotation
@@ -340,9 +367,11 @@ def white_equivalent_sigmas(dt_s: float, gyro_density: float, accel_density: flo
     Returns sigma_imu_rot (rad), sigma_dv (m/s), sigma_tv (m).
     """
     n = max(1.0, horizon_s / dt_s)
-    return {"imu_rot": float(np.sqrt(gyro_density**2 * dt_s + n * (bias_gyro * dt_s) ** 2)),
-            "dv": float(np.sqrt(accel_density**2 * dt_s + n * (bias_acc * dt_s) ** 2)),
-            "tv": float(np.sqrt(accel_density**2 * dt_s**3 / 3.0 + n * (0.5 * bias_acc * dt_s**2) ** 2))}
+    return {
+        "imu_rot": float(np.sqrt(gyro_density**2 * dt_s + n * (bias_gyro * dt_s) ** 2)),
+        "dv": float(np.sqrt(accel_density**2 * dt_s + n * (bias_acc * dt_s) ** 2)),
+        "tv": float(np.sqrt(accel_density**2 * dt_s**3 / 3.0 + n * (0.5 * bias_acc * dt_s**2) ** 2)),
+    }
 
 
 def _chain(problem) -> np.ndarray:
@@ -352,13 +381,17 @@ def _chain(problem) -> np.ndarray:
 
 
 def format_rows(rows: list[dict]) -> str:
-    lines = ["| run | weights | loops | ATE [m] | PVGO/VO | t_rel [%] | r_rel [deg/100m] | converged |",
-             "|---|---|---|---:|---:|---:|---:|---|"]
+    lines = [
+        "| run | weights | loops | ATE [m] | PVGO/VO | t_rel [%] | r_rel [deg/100m] | converged |",
+        "|---|---|---|---:|---:|---:|---:|---|",
+    ]
     vo = {r["run"]: r["ate"] for r in rows if r["weights"] == "VO alone"}
     for r in rows:
         ratio = r["ate"] / vo[r["run"]] if vo.get(r["run"]) else float("nan")
-        lines.append(f"| {r['run']} | {r['weights']} | {r['loops']} | {r['ate']:.3f} | {ratio:.2f} | "
-                     f"{r.get('t_rel', float('nan')):.2f} | {r.get('r_rel', float('nan')):.2f} | {r.get('converged', '')} |")
+        lines.append(
+            f"| {r['run']} | {r['weights']} | {r['loops']} | {r['ate']:.3f} | {ratio:.2f} | "
+            f"{r.get('t_rel', float('nan')):.2f} | {r.get('r_rel', float('nan')):.2f} | {r.get('converged', '')} |"
+        )
     return "\n".join(lines)
 
 
@@ -402,8 +435,11 @@ def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0) -> dict[str, dict[
         dts.append(float(np.median(problem.dt_s)))
     dt = float(np.median(dts))
     pooled = white_systematic_sigma(both, dt, horizon_s)
-    return {**pooled, "rot": white_systematic_sigma(rot, dt, horizon_s),
-            "trans": white_systematic_sigma(trans, dt, horizon_s)}
+    return {
+        **pooled,
+        "rot": white_systematic_sigma(rot, dt, horizon_s),
+        "trans": white_systematic_sigma(trans, dt, horizon_s),
+    }
 
 
 def imu_sigmas_after_bias_states(runs: list[Path], preset: str, horizon_s: float) -> dict[str, dict[str, float]]:
@@ -438,9 +474,11 @@ def bias_aware_errors(problem, T: np.ndarray, v: np.ndarray, bias: np.ndarray) -
 
     R, t = T[:, :3, :3], T[:, :3, 3]
     J, db, dt, g = problem.bias_jac, bias[:-1], problem.dt_s, np.asarray(problem.gravity_world, dtype=np.float64)
-    return {"imu_rot": kernels.imu_rot(R[:-1], R[1:], problem.dR_imu, J, db),
-            "tv": kernels.tv(R[:-1], t[:-1], R[1:], t[1:], v[:-1], dt, problem.dp_imu, g, None, J, db),
-            "dv": kernels.dv(R[:-1], v[:-1], v[1:], dt, problem.dv_imu, g, None, J, db)}
+    return {
+        "imu_rot": kernels.imu_rot(R[:-1], R[1:], problem.dR_imu, J, db),
+        "tv": kernels.tv(R[:-1], t[:-1], R[1:], t[1:], v[:-1], dt, problem.dp_imu, g, None, J, db),
+        "dv": kernels.dv(R[:-1], v[:-1], v[1:], dt, problem.dv_imu, g, None, J, db),
+    }
 
 
 def bias_per_axis_from_groundtruth(folder: Path) -> tuple[float, float]:
@@ -459,8 +497,14 @@ def bias_per_axis_from_groundtruth(folder: Path) -> tuple[float, float]:
     return float(np.sqrt(np.mean(np.square(bg)))), float(np.sqrt(np.mean(np.square(ba))))
 
 
-def derive(preset: str, runs: list[Path], horizon_s: float, bias_gyro: float | None, bias_acc: float | None,
-           imu_bias: str = "estimate") -> dict:
+def derive(
+    preset: str,
+    runs: list[Path],
+    horizon_s: float,
+    bias_gyro: float | None,
+    bias_acc: float | None,
+    imu_bias: str = "estimate",
+) -> dict:
     """The preset's weights from first principles.
 
     VO: rotation and translation sigmas (backend.w_vo_rot, w_vo_trans) and the pooled isotropic one
@@ -480,18 +524,28 @@ def derive(preset: str, runs: list[Path], horizon_s: float, bias_gyro: float | N
     sig = {"vo": vo["sigma"], "vo_rot": vo["rot"]["sigma"], "vo_trans": vo["trans"]["sigma"]}
     inputs: dict = {"vo": vo, "runs": [r.name for r in runs], "imu_bias": imu_bias, "horizon_s": horizon_s}
     if imu_bias == "none":
-        imu = dict(dt_s=dt, gyro_density=cfg.frontend.gyro_noise_density,
-                   accel_density=cfg.frontend.accel_noise_density,
-                   bias_gyro=sim.bias0_gyro_sigma if bias_gyro is None else bias_gyro,
-                   bias_acc=sim.bias0_acc_sigma if bias_acc is None else bias_acc, horizon_s=horizon_s)
+        imu = dict(
+            dt_s=dt,
+            gyro_density=cfg.frontend.gyro_noise_density,
+            accel_density=cfg.frontend.accel_noise_density,
+            bias_gyro=sim.bias0_gyro_sigma if bias_gyro is None else bias_gyro,
+            bias_acc=sim.bias0_acc_sigma if bias_acc is None else bias_acc,
+            horizon_s=horizon_s,
+        )
         inputs["imu"] = imu
         sig.update(white_equivalent_sigmas(**imu))
     else:
         imu = imu_sigmas_after_bias_states(runs, preset, horizon_s)
         inputs["imu"] = imu
         sig.update({name: s["sigma"] for name, s in imu.items()})
-    weights = {"w_vo": 1.0 / sig["vo"], "w_vo_rot": 1.0 / sig["vo_rot"], "w_vo_trans": 1.0 / sig["vo_trans"],
-               "w_dv": 1.0 / sig["dv"], "w_imu_rot": 1.0 / sig["imu_rot"], "w_tv": 1.0 / sig["tv"]}
+    weights = {
+        "w_vo": 1.0 / sig["vo"],
+        "w_vo_rot": 1.0 / sig["vo_rot"],
+        "w_vo_trans": 1.0 / sig["vo_trans"],
+        "w_dv": 1.0 / sig["dv"],
+        "w_imu_rot": 1.0 / sig["imu_rot"],
+        "w_tv": 1.0 / sig["tv"],
+    }
     return {"inputs": inputs, "sigmas": sig, "weights": weights}
 
 
@@ -501,20 +555,40 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", default="", help="weight sets separated by ; (default: <preset>_paper and <preset>)")
     p.add_argument("--set", dest="sets", action="append", default=[], help="backend.KEY=VALUE for every re-solve")
     p.add_argument("--loops", default="none,right,all")
-    p.add_argument("--derive", default="", help="print the derived weights of this preset (euroc | kitti) from RUNS' VO")
+    p.add_argument(
+        "--derive", default="", help="print the derived weights of this preset (euroc | kitti) from RUNS' VO"
+    )
     p.add_argument("--horizon-s", type=float, default=30.0, help="--derive: horizon of the bias term (s)")
-    p.add_argument("--bias-gyro", type=float, default=None, help="--derive: expected gyro bias per axis (rad/s; default: the simulator's prior)")
+    p.add_argument(
+        "--bias-gyro",
+        type=float,
+        default=None,
+        help="--derive: expected gyro bias per axis (rad/s; default: the simulator's prior)",
+    )
     p.add_argument("--bias-acc", type=float, default=None, help="--derive: expected accel bias per axis (m/s^2)")
-    p.add_argument("--bias-from", type=Path, default=None, help="--derive: take both from the EuRoC ground-truth csvs here")
-    p.add_argument("--bias-hat", choices=("auto", "none"), default="auto",
-                   help="'auto': a capture without PVGOProblem.bias_hat gets the front-end's biases recomputed "
-                        "(the bias random walk on the absolute bias, as a run of this checkout does); 'none': "
-                        "drop them (the walk relative to them, as before)")
-    p.add_argument("--imu-bias", choices=("estimate", "none"), default="estimate",
-                   help="--derive: the back-end's bias mode the weights are for (default: estimate, the presets')")
-    p.add_argument("--cost-at-gt", action="store_true",
-                   help="model or solver: per-constraint cost (no loops) at the initial values, LM's solution and "
-                        "the ground truth, for each weight set")
+    p.add_argument(
+        "--bias-from", type=Path, default=None, help="--derive: take both from the EuRoC ground-truth csvs here"
+    )
+    p.add_argument(
+        "--bias-hat",
+        choices=("auto", "none"),
+        default="auto",
+        help="'auto': a capture without PVGOProblem.bias_hat gets the front-end's biases recomputed "
+        "(the bias random walk on the absolute bias, as a run of this checkout does); 'none': "
+        "drop them (the walk relative to them, as before)",
+    )
+    p.add_argument(
+        "--imu-bias",
+        choices=("estimate", "none"),
+        default="estimate",
+        help="--derive: the back-end's bias mode the weights are for (default: estimate, the presets')",
+    )
+    p.add_argument(
+        "--cost-at-gt",
+        action="store_true",
+        help="model or solver: per-constraint cost (no loops) at the initial values, LM's solution and "
+        "the ground truth, for each weight set",
+    )
     args = p.parse_args(argv)
     global BIAS_HAT
     BIAS_HAT = args.bias_hat
@@ -542,13 +616,21 @@ def main(argv: list[str] | None = None) -> int:
                 print()
                 print(format_cost_table(f"{run.name}, weights {label}", out))
                 if out.get("bias_true"):
-                    print("bias [acc, gyro]:", json.dumps({k: np.round(v, 5).tolist() for k, v in out["bias_true"].items()}))
+                    print(
+                        "bias [acc, gyro]:",
+                        json.dumps({k: np.round(v, 5).tolist() for k, v in out["bias_true"].items()}),
+                    )
                 if out.get("bias_solution_mean"):
-                    print("mean relative bias, solution:", np.round(out["bias_solution_mean"], 5).tolist(),
-                          "fitted at GT:", np.round(out["bias_fitted_mean"], 5).tolist())
+                    print(
+                        "mean relative bias, solution:",
+                        np.round(out["bias_solution_mean"], 5).tolist(),
+                        "fitted at GT:",
+                        np.round(out["bias_fitted_mean"], 5).tolist(),
+                    )
             continue
-        rows += study(run, [str(REPO / s) if s.startswith("configs/") else s for s in specs], extra,
-                      tuple(args.loops.split(",")))
+        rows += study(
+            run, [str(REPO / s) if s.startswith("configs/") else s for s in specs], extra, tuple(args.loops.split(","))
+        )
     if rows:
         print()
         print(format_rows(rows))

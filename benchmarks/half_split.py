@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import imperative  # noqa: E402  (sibling benchmark: render() and the sequence specs)
+import imperative
 
 PAPER_TABLE_V = "-14.0 % to -43.4 % (KITTI, 5 train / 5 test sequences, 4 random splits)"
 
@@ -52,16 +52,29 @@ def run(seq_dir: Path, out_dir: Path, spec: dict, iterations: int, lr_vo: float,
     result_file = out_dir / "half_split_row.json"
     if result_file.is_file():
         return json.loads(result_file.read_text())
-    cfg = load_config(spec["preset"], {
-        "data.image_width_px": spec["width"], "data.image_height_px": spec["height"],
-        "learning.iterations": iterations, "learning.schedule": "vo", "learning.lr_vo": lr_vo,
-        "frontend.pose_checkpoint": pose_checkpoint, "eval.plots": False,
-    })
+    cfg = load_config(
+        spec["preset"],
+        {
+            "data.image_width_px": spec["width"],
+            "data.image_height_px": spec["height"],
+            "learning.iterations": iterations,
+            "learning.schedule": "vo",
+            "learning.lr_vo": lr_vo,
+            "frontend.pose_checkpoint": pose_checkpoint,
+            "eval.plots": False,
+        },
+    )
     t0 = time.time()
     res = run_sequence(seq_dir, cfg, out_dir)
-    row = {"frames": res.num_frames, "wall_s": time.time() - t0, "VO": res.ate_m.get("VO"),
-           "PVGO": res.ate_m.get("PVGO"), "VO_before": res.ate_before_m.get("VO"),
-           "PVGO_before": res.ate_before_m.get("PVGO"), "checkpoint": str(out_dir / CHECKPOINT_DIR / "posenet.pt")}
+    row = {
+        "frames": res.num_frames,
+        "wall_s": time.time() - t0,
+        "VO": res.ate_m.get("VO"),
+        "PVGO": res.ate_m.get("PVGO"),
+        "VO_before": res.ate_before_m.get("VO"),
+        "PVGO_before": res.ate_before_m.get("PVGO"),
+        "checkpoint": str(out_dir / CHECKPOINT_DIR / "posenet.pt"),
+    }
     result_file.write_text(json.dumps(row))
     return row
 
@@ -117,8 +130,9 @@ def main() -> None:
         spec = kitti_spec(num, args.duration_s, args.scale, args.start_s)
         renders[num] = (spec, imperative.render(spec, cache, seed=index))
     tag = f"it{args.iterations}_lr{args.lr_vo:g}"
-    pre = {num: run(d, cache / "runs" / f"{d.name}_pretrained", s, 0, args.lr_vo, "")
-           for num, (s, d) in renders.items()}
+    pre = {
+        num: run(d, cache / "runs" / f"{d.name}_pretrained", s, 0, args.lr_vo, "") for num, (s, d) in renders.items()
+    }
     train_size = args.train_size or len(args.sequences) // 2
     rows = []
     for train, test in splits(args.sequences, args.splits, train_size, args.seed):
@@ -129,26 +143,43 @@ def main() -> None:
             out = cache / "runs" / f"adapt_{'-'.join(chain)}_{tag}"
             adapt = run(d, out, spec, args.iterations, args.lr_vo, checkpoint)
             checkpoint, fit[num] = adapt["checkpoint"], (adapt.get("VO_before"), adapt["VO"])
-        adapted = {num: run(renders[num][1], cache / "runs" / f"test_{num}_after_{'-'.join(train)}_{tag}",
-                            renders[num][0], 0, args.lr_vo, checkpoint) for num in test}
+        adapted = {
+            num: run(
+                renders[num][1],
+                cache / "runs" / f"test_{num}_after_{'-'.join(train)}_{tag}",
+                renders[num][0],
+                0,
+                args.lr_vo,
+                checkpoint,
+            )
+            for num in test
+        }
         row = {"train": train, "test": test, "per_sequence": {}, "fit": fit}
         for est in ("VO", "PVGO"):
             b = [pre[n][est] for n in test]
             a = [adapted[n][est] for n in test]
             row[est] = (statistics.fmean(b), statistics.fmean(a))
-        row["per_sequence"] = {n: {"VO": (pre[n]["VO"], adapted[n]["VO"]),
-                                   "PVGO": (pre[n]["PVGO"], adapted[n]["PVGO"])} for n in test}
+        row["per_sequence"] = {
+            n: {"VO": (pre[n]["VO"], adapted[n]["VO"]), "PVGO": (pre[n]["PVGO"], adapted[n]["PVGO"])} for n in test
+        }
         rows.append(row)
-        print(f"train {train} test {test}: VO {row['VO'][0]:.3f} -> {row['VO'][1]:.3f} m, "
-              f"PVGO {row['PVGO'][0]:.3f} -> {row['PVGO'][1]:.3f} m", flush=True)
+        print(
+            f"train {train} test {test}: VO {row['VO'][0]:.3f} -> {row['VO'][1]:.3f} m, "
+            f"PVGO {row['PVGO'][0]:.3f} -> {row['PVGO'][1]:.3f} m",
+            flush=True,
+        )
 
     print()
-    print("| trained on | tested on | VO ATE pretrained (m) | VO ATE adapted (m) | VO change | "
-          "PVGO pretrained (m) | PVGO adapted (m) | PVGO change |")
+    print(
+        "| trained on | tested on | VO ATE pretrained (m) | VO ATE adapted (m) | VO change | "
+        "PVGO pretrained (m) | PVGO adapted (m) | PVGO change |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {', '.join(r['train'])} | {', '.join(r['test'])} | {r['VO'][0]:.3f} | {r['VO'][1]:.3f} | "
-              f"{pct(*r['VO']):+.1f} % | {r['PVGO'][0]:.3f} | {r['PVGO'][1]:.3f} | {pct(*r['PVGO']):+.1f} % |")
+        print(
+            f"| {', '.join(r['train'])} | {', '.join(r['test'])} | {r['VO'][0]:.3f} | {r['VO'][1]:.3f} | "
+            f"{pct(*r['VO']):+.1f} % | {r['PVGO'][0]:.3f} | {r['PVGO'][1]:.3f} | {pct(*r['PVGO']):+.1f} % |"
+        )
     vo = [pct(*r["VO"]) for r in rows]
     pv = [pct(*r["PVGO"]) for r in rows]
     print(f"| **mean** | | | | **{statistics.fmean(vo):+.1f} %** | | | **{statistics.fmean(pv):+.1f} %** |")
@@ -159,10 +190,12 @@ def main() -> None:
         cells = ", ".join(f"{n}: {v['VO'][0]:.3f} -> {v['VO'][1]:.3f}" for n, v in r["per_sequence"].items())
         fitted = ", ".join(f"{n}: {_m(b)} -> {_m(a)}" for n, (b, a) in r["fit"].items())
         print(f"- trained on {', '.join(r['train'])}: {cells} (training sequences while adapting: {fitted})")
-    print(f"\n{args.iterations} imperative iterations (schedule vo, lr_vo {args.lr_vo:g}) per training sequence; "
-          f"renders {renders[args.sequences[0]][0]['width']} x {renders[args.sequences[0]][0]['height']}, "
-          f"{args.duration_s:g} s each from {args.start_s:g} s; change = (adapted - pretrained) / pretrained, "
-          "negative = better.")
+    print(
+        f"\n{args.iterations} imperative iterations (schedule vo, lr_vo {args.lr_vo:g}) per training sequence; "
+        f"renders {renders[args.sequences[0]][0]['width']} x {renders[args.sequences[0]][0]['height']}, "
+        f"{args.duration_s:g} s each from {args.start_s:g} s; change = (adapted - pretrained) / pretrained, "
+        "negative = better."
+    )
     if args.json:
         Path(args.json).write_text(json.dumps({"pretrained": pre, "splits": rows}, indent=2, default=str))
 

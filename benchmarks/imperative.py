@@ -38,19 +38,37 @@ def sequence_spec(name: str, duration_s: float, scale: int = 1) -> dict:
     """name: 'V1_01', 'MH_01', ... (EuRoC ground truth) or 'KITTI_00' ... (KITTI poses)."""
     if name.upper().startswith("KITTI_"):
         num = name.split("_", 1)[1]
-        return {"name": name, "trajectory": KITTI_POSES / f"{num}.txt", "camera": "kitti", "preset": "kitti",
-                "width": KITTI_WIDTH * scale, "height": KITTI_HEIGHT * scale, "duration_s": duration_s, "start_s": 0.0}
+        return {
+            "name": name,
+            "trajectory": KITTI_POSES / f"{num}.txt",
+            "camera": "kitti",
+            "preset": "kitti",
+            "width": KITTI_WIDTH * scale,
+            "height": KITTI_HEIGHT * scale,
+            "duration_s": duration_s,
+            "start_s": 0.0,
+        }
     matches = sorted(EUROC_GT.glob(f"{name}*.txt"))
     if not matches:
         raise SystemExit(f"no EuRoC ground truth for {name} in {EUROC_GT}")
-    return {"name": name, "trajectory": matches[0], "camera": "euroc", "preset": "synthetic",
-            "width": WIDTH * scale, "height": HEIGHT * scale, "duration_s": duration_s,
-            "start_s": START_S.get(name.upper(), 15.0)}
+    return {
+        "name": name,
+        "trajectory": matches[0],
+        "camera": "euroc",
+        "preset": "synthetic",
+        "width": WIDTH * scale,
+        "height": HEIGHT * scale,
+        "duration_s": duration_s,
+        "start_s": START_S.get(name.upper(), 15.0),
+    }
 
 
 def render(spec: dict, cache: Path, seed: int) -> Path:
     """Render (or reuse) the synthetic sequence with the `islam-gtsam synth` command."""
-    out = cache / f"{spec['name']}_from{spec['start_s']:g}s_{spec['duration_s']:g}s_{spec['width']}x{spec['height']}_s{seed}"
+    out = (
+        cache
+        / f"{spec['name']}_from{spec['start_s']:g}s_{spec['duration_s']:g}s_{spec['width']}x{spec['height']}_s{seed}"
+    )
     meta = out / "metadata.json"
     if meta.is_file():
         try:
@@ -59,31 +77,56 @@ def render(spec: dict, cache: Path, seed: int) -> Path:
         except ValueError:
             pass
     exe = Path(sys.executable).with_name("islam-gtsam")
-    cmd = [str(exe), "synth", str(out), "--trajectory", str(spec["trajectory"]), "--camera", spec["camera"],
-           "--duration-s", str(spec["duration_s"]), "--width", str(spec["width"]), "--height", str(spec["height"]),
-           "--seed", str(seed), "--set", f"sim.start_s={spec['start_s']}"]
+    cmd = [
+        str(exe),
+        "synth",
+        str(out),
+        "--trajectory",
+        str(spec["trajectory"]),
+        "--camera",
+        spec["camera"],
+        "--duration-s",
+        str(spec["duration_s"]),
+        "--width",
+        str(spec["width"]),
+        "--height",
+        str(spec["height"]),
+        "--seed",
+        str(seed),
+        "--set",
+        f"sim.start_s={spec['start_s']}",
+    ]
     print("+", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
     return out
 
 
-def run_one(spec: dict, seq_dir: Path, out_dir: Path, iterations: int,
-            lr_vo: float = 3e-4, lr_imu: float = 3e-5, extra: dict | None = None) -> dict:
+def run_one(
+    spec: dict,
+    seq_dir: Path,
+    out_dir: Path,
+    iterations: int,
+    lr_vo: float = 3e-4,
+    lr_imu: float = 3e-5,
+    extra: dict | None = None,
+) -> dict:
     from islam_gtsam.config import load_config
     from islam_gtsam.pipeline import run_sequence
 
-    cfg = load_config(spec["preset"], {
-        "data.image_width_px": spec["width"],
-        "data.image_height_px": spec["height"],
-        "learning.iterations": iterations,
-        "learning.lr_vo": lr_vo,
-        "learning.lr_imu": lr_imu,
-        **(extra or {}),
-    })
+    cfg = load_config(
+        spec["preset"],
+        {
+            "data.image_width_px": spec["width"],
+            "data.image_height_px": spec["height"],
+            "learning.iterations": iterations,
+            "learning.lr_vo": lr_vo,
+            "learning.lr_imu": lr_imu,
+            **(extra or {}),
+        },
+    )
     t0 = time.time()
     res = run_sequence(seq_dir, cfg, out_dir)
-    row = {"sequence": spec["name"], "frames": res.num_frames, "wall_s": time.time() - t0,
-           "learning": res.learning}
+    row = {"sequence": spec["name"], "frames": res.num_frames, "wall_s": time.time() - t0, "learning": res.learning}
     for est in ESTIMATES:
         before, after = res.ate_before_m.get(est), res.ate_m.get(est)
         row[est] = (before, after)
@@ -101,7 +144,9 @@ def fmt_m(x) -> str:
 
 
 def table(rows: list[dict], iterations: int) -> str:
-    head = "| sequence | frames | " + " | ".join(f"{e} before (m) | {e} after (m) | {e} change" for e in ESTIMATES) + " |"
+    head = (
+        "| sequence | frames | " + " | ".join(f"{e} before (m) | {e} after (m) | {e} change" for e in ESTIMATES) + " |"
+    )
     sep = "|" + "---|" * (2 + 3 * len(ESTIMATES))
     lines = [head, sep]
     changes = {e: [] for e in ESTIMATES}
@@ -131,9 +176,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=6)
     ap.add_argument("--quick", action="store_true", help="EuRoC V1_01 only, 5 s")
-    ap.add_argument("--sequences", nargs="+", default=["V1_01", "MH_01", "KITTI_00"],
-                    help="EuRoC names (V1_01, MH_01, ...) and/or KITTI_NN")
-    ap.add_argument("--duration-s", type=float, default=8.0, help="render length (EuRoC); KITTI uses --kitti-duration-s")
+    ap.add_argument(
+        "--sequences",
+        nargs="+",
+        default=["V1_01", "MH_01", "KITTI_00"],
+        help="EuRoC names (V1_01, MH_01, ...) and/or KITTI_NN",
+    )
+    ap.add_argument(
+        "--duration-s", type=float, default=8.0, help="render length (EuRoC); KITTI uses --kitti-duration-s"
+    )
     ap.add_argument("--kitti-duration-s", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lr-vo", type=float, default=3e-4, help="learning.lr_vo (demo.py's rate)")
@@ -141,8 +192,14 @@ def main() -> None:
     ap.add_argument("--scale", type=int, default=1, help="render size factor: 1 = 160 x 112 (EuRoC), 256 x 80 (KITTI)")
     ap.add_argument("--cache", default="/tmp/islam-imperative-bench", help="render + run folder")
     ap.add_argument("--json", default="", help="also write the rows to this JSON file")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra config overrides of every run (e.g. frontend.pose_refine_iterations=0)")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra config overrides of every run (e.g. frontend.pose_refine_iterations=0)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -159,13 +216,18 @@ def main() -> None:
         out_dir = cache / "runs" / f"{seq_dir.name}_it{args.iterations}_lr{args.lr_vo:g}_{args.lr_imu:g}{suffix}"
         print(f"running {name} ({seq_dir}) -> {out_dir}", flush=True)
         row = run_one(spec, seq_dir, out_dir, args.iterations, args.lr_vo, args.lr_imu, extra)
-        print(f"  {name}: {row['frames']} frames, {row['wall_s']:.0f} s, "
-              + ", ".join(f"{e} {fmt_m(row[e][0])} -> {fmt_m(row[e][1])}" for e in ESTIMATES), flush=True)
+        print(
+            f"  {name}: {row['frames']} frames, {row['wall_s']:.0f} s, "
+            + ", ".join(f"{e} {fmt_m(row[e][0])} -> {fmt_m(row[e][1])}" for e in ESTIMATES),
+            flush=True,
+        )
         rows.append(row)
     print()
     print(table(rows, args.iterations))
-    print(f"lr_vo {args.lr_vo:g}, lr_imu {args.lr_imu:g}, seed {args.seed}, render scale {args.scale}"
-          + (f", overrides {' '.join(args.overrides)}" if args.overrides else ""))
+    print(
+        f"lr_vo {args.lr_vo:g}, lr_imu {args.lr_imu:g}, seed {args.seed}, render scale {args.scale}"
+        + (f", overrides {' '.join(args.overrides)}" if args.overrides else "")
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
 

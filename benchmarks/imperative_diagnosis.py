@@ -47,6 +47,7 @@ class Setup:
     def __init__(self, seq_dir: Path, preset: str, overrides: dict, vo_sigmas: tuple[float, float] | None):
         from islam_gtsam import pipeline
         from islam_gtsam.config import load_config
+
         self.cfg = load_config(preset, overrides)
         setup = pipeline.learning_setup(seq_dir, self.cfg)
         self.sequence = setup.sequence
@@ -98,9 +99,11 @@ class Setup:
             live = self.frontend.forward(frozenset())
         result = solve(to_problem(live, self.extras), self.cfg.backend)
         T_vo = live.T_vo.double().numpy()
-        out = {"U*": float(result.cost),
-               "VO": _safe(lambda: ate_rmse(self.gt, chain_vo(self.extras.T_world_body0, T_vo, live.vo_valid))),
-               "PVGO": _safe(lambda: ate_rmse(self.gt, result.T_world_body))}
+        out = {
+            "U*": float(result.cost),
+            "VO": _safe(lambda: ate_rmse(self.gt, chain_vo(self.extras.T_world_body0, T_vo, live.vo_valid))),
+            "PVGO": _safe(lambda: ate_rmse(self.gt, result.T_world_body)),
+        }
         out.update(vo_errors(torch.as_tensor(T_vo), self.T_rel_gt, np.asarray(live.vo_valid)))
         return out
 
@@ -109,7 +112,7 @@ class Setup:
             offset = 0
             for p in self.net.parameters():
                 n = p.numel()
-                p -= size * direction[offset:offset + n].view_as(p)
+                p -= size * direction[offset : offset + n].view_as(p)
                 offset += n
 
 
@@ -128,8 +131,11 @@ def vo_errors(T_vo: torch.Tensor, T_gt: torch.Tensor, valid: np.ndarray) -> dict
     t, t_gt = T_vo[v, :3, 3], T_gt[v, :3, 3]
     direction = torch.arccos(torch.nn.functional.cosine_similarity(t, t_gt, dim=-1).clamp(-1, 1))
     ratio = t.norm(dim=-1) / t_gt.norm(dim=-1).clamp_min(1e-9)
-    return {"rot_deg": math.degrees(rot.mean()), "dir_deg": math.degrees(direction.mean()),
-            "length_ratio": float(ratio.median())}
+    return {
+        "rot_deg": math.degrees(rot.mean()),
+        "dir_deg": math.degrees(direction.mean()),
+        "length_ratio": float(ratio.median()),
+    }
 
 
 def scale_table(setup: Setup) -> list[tuple[str, float, float, int]]:
@@ -149,11 +155,26 @@ def scale_table(setup: Setup) -> list[tuple[str, float, float, int]]:
     mask = scale_mask(x.edges, x.disparity, vo.min_disparity_px / vo.factor)
     true_length = setup.T_rel_gt[:, :3, 3].norm(dim=-1)
     rows = []
-    for label, R, tau in (("true R, true direction", inv_gt, inv_gt), ("network R, true direction", inv_net, inv_gt),
-                          ("true R, network direction", inv_gt, inv_net), ("network R, network direction", inv_net, inv_net)):
+    for label, R, tau in (
+        ("true R, true direction", inv_gt, inv_gt),
+        ("network R, true direction", inv_net, inv_gt),
+        ("true R, network direction", inv_gt, inv_net),
+        ("network R, network direction", inv_net, inv_net),
+    ):
         t = tau[:, :3, 3] / tau[:, :3, 3].norm(dim=-1, keepdim=True)
-        res = solve_scale(x.flow, x.depth, mask, x.K, R[:, :3, :3], t, min_pixels=vo.min_pixels, fallback=0.0,
-                          refine_iterations=vo.refine_iterations, robust=vo.robust, robust_scale_px=vo.robust_px_q)
+        res = solve_scale(
+            x.flow,
+            x.depth,
+            mask,
+            x.K,
+            R[:, :3, :3],
+            t,
+            min_pixels=vo.min_pixels,
+            fallback=0.0,
+            refine_iterations=vo.refine_iterations,
+            robust=vo.robust,
+            robust_scale_px=vo.robust_px_q,
+        )
         ratio = (res.s.double() / true_length)[res.valid]
         rows.append((label, float(ratio.median()), float((1 - ratio).abs().mean()), int(res.valid.sum())))
     return rows
@@ -169,7 +190,11 @@ def main() -> None:
     ap.add_argument("--vo-sigmas", default="", help="'rot_rad,trans_m': constant VO covariance (with use_covariances)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    overrides = {"data.image_width_px": args.width, "data.image_height_px": args.height, **parse_overrides(args.overrides)}
+    overrides = {
+        "data.image_width_px": args.width,
+        "data.image_height_px": args.height,
+        **parse_overrides(args.overrides),
+    }
     sigmas = tuple(float(s) for s in args.vo_sigmas.split(",")) if args.vo_sigmas else None
     setup = Setup(args.sequence, args.preset, overrides, sigmas)
 
@@ -177,14 +202,18 @@ def main() -> None:
     g_sup = setup.supervised_gradient()
     cosine = float(g_u @ g_sup / (g_u.norm() * g_sup.norm()))
     agree = float((torch.sign(g_u) == torch.sign(g_sup)).float().mean())
-    print(f"## {args.sequence.name} ({args.width} x {args.height}, preset {args.preset}"
-          f"{', ' + ', '.join(args.overrides) if args.overrides else ''}{', VO sigmas ' + args.vo_sigmas if sigmas else ''})\n")
+    print(
+        f"## {args.sequence.name} ({args.width} x {args.height}, preset {args.preset}"
+        f"{', ' + ', '.join(args.overrides) if args.overrides else ''}{', VO sigmas ' + args.vo_sigmas if sigmas else ''})\n"
+    )
     print("| U at P* | norm g_U | norm g_sup | cosine(g_U, g_sup) | sign agreement |")
     print("|---|---|---|---|---|")
     print(f"| {U:.4g} | {g_u.norm():.3e} | {g_sup.norm():.3e} | {cosine:+.3f} | {agree:.3f} |\n")
 
     base = copy.deepcopy(setup.net.state_dict())
-    print("| step | size | U* re-solved | VO ATE (m) | PVGO ATE (m) | VO rot err (deg) | VO dir err (deg) | VO length ratio |")
+    print(
+        "| step | size | U* re-solved | VO ATE (m) | PVGO ATE (m) | VO rot err (deg) | VO dir err (deg) | VO length ratio |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     steps = [("none", None, 0.0)]
     steps += [("-g_U / norm", g_u / g_u.norm(), s) for s in (1e-4, 3e-4, 1e-3, 3e-3)]
@@ -195,8 +224,10 @@ def main() -> None:
         if direction is not None:
             setup.step(direction, size)
         e = setup.evaluate()
-        print(f"| {label} | {size:g} | {e['U*']:.4g} | {e['VO']:.3f} | {e['PVGO']:.3f} | {e['rot_deg']:.3f} | "
-              f"{e['dir_deg']:.2f} | {e['length_ratio']:.3f} |")
+        print(
+            f"| {label} | {size:g} | {e['U*']:.4g} | {e['VO']:.3f} | {e['PVGO']:.3f} | {e['rot_deg']:.3f} | "
+            f"{e['dir_deg']:.2f} | {e['length_ratio']:.3f} |"
+        )
     setup.net.load_state_dict(base)
 
     print("\n| scale corrector fed with | median length / true | mean abs(1 - length / true) | valid pairs |")

@@ -62,8 +62,14 @@ def _denoiser_bias(seq_path: Path) -> np.ndarray:
     model = ImuDenoiser(**p["model_config"])
     model.load_state_dict(p["state_dict"])
     with torch.no_grad():
-        g, a, _ = denoise_sequence(model, torch.as_tensor(imu.gyro_rad_s, dtype=torch.float32),
-                                   torch.as_tensor(imu.accel_m_s2, dtype=torch.float32), 200, 20, smooth=True)
+        g, a, _ = denoise_sequence(
+            model,
+            torch.as_tensor(imu.gyro_rad_s, dtype=torch.float32),
+            torch.as_tensor(imu.accel_m_s2, dtype=torch.float32),
+            200,
+            20,
+            smooth=True,
+        )
     return np.r_[(imu.accel_m_s2 - a.double().numpy()).mean(0), (imu.gyro_rad_s - g.double().numpy()).mean(0)]
 
 
@@ -92,11 +98,16 @@ def main() -> None:
     den = _denoiser_bias(args.sequence)
     overrides = {}
     if args.weights:
-        overrides.update(zip(("backend.w_vo", "backend.w_dv", "backend.w_imu_rot", "backend.w_tv"),
-                             map(float, args.weights.split(","))))
+        overrides.update(
+            zip(
+                ("backend.w_vo", "backend.w_dv", "backend.w_imu_rot", "backend.w_tv"),
+                map(float, args.weights.split(",")),
+            )
+        )
     if args.prior:
-        overrides.update(zip(("backend.bias_prior_sigma_gyro", "backend.bias_prior_sigma_acc"),
-                             map(float, args.prior.split(","))))
+        overrides.update(
+            zip(("backend.bias_prior_sigma_gyro", "backend.bias_prior_sigma_acc"), map(float, args.prior.split(",")))
+        )
     cfg = load_config(None, overrides)
     rows = []
     imu_T = imu_dead_reckoning(problem, cfg)
@@ -109,24 +120,33 @@ def main() -> None:
                 try:
                     res = solve(p, bcfg)
                 except IslamError as exc:  # reported, not fatal: the table shows which variant failed
-                    rows.append((solver, label, mode, float("nan"), np.full(6, np.nan), f"error: {exc}"[:60], 0.0,
-                                 float("nan")))
+                    rows.append(
+                        (solver, label, mode, float("nan"), np.full(6, np.nan), f"error: {exc}"[:60], 0.0, float("nan"))
+                    )
                     continue
                 est = den + (res.bias.mean(0) if res.bias is not None else 0.0)
-                imu_ate = _ate(gt, t_ns, imu_dead_reckoning(_corrected(problem, res.bias), cfg)) \
-                    if res.bias is not None else _ate(gt, t_ns, imu_T)
-                rows.append((solver, label, mode, _ate(gt, t_ns, res.T_world_body), est, res.converged, res.time_s,
-                             imu_ate))
+                imu_ate = (
+                    _ate(gt, t_ns, imu_dead_reckoning(_corrected(problem, res.bias), cfg))
+                    if res.bias is not None
+                    else _ate(gt, t_ns, imu_T)
+                )
+                rows.append(
+                    (solver, label, mode, _ate(gt, t_ns, res.T_world_body), est, res.converged, res.time_s, imu_ate)
+                )
     print(f"true bias (render mean) [acc m/s^2 | gyro rad/s]: {np.array2string(true_bias, precision=4)}")
     print(f"denoiser correction alone:                       {np.array2string(den, precision=4)}")
     print(f"IMU-only ATE {_ate(gt, t_ns, imu_T):.3f} m")
-    print(f"{'solver':7s} {'noise':12s} {'imu_bias':9s} {'PVGO ATE m':>10s} {'IMU ATE m':>10s} {'|b_g err| rad/s':>15s}"
-          f" {'|b_a err| m/s^2':>15s}  estimated bias [acc | gyro]{'':14s} conv  time s")
+    print(
+        f"{'solver':7s} {'noise':12s} {'imu_bias':9s} {'PVGO ATE m':>10s} {'IMU ATE m':>10s} {'|b_g err| rad/s':>15s}"
+        f" {'|b_a err| m/s^2':>15s}  estimated bias [acc | gyro]{'':14s} conv  time s"
+    )
     for solver, label, mode, a, est, conv, t, imu_ate in rows:
         err = est - true_bias
-        print(f"{solver:7s} {label:12s} {mode:9s} {a:10.4f} {imu_ate:10.3f} {np.linalg.norm(err[3:]):15.5f}"
-              f" {np.linalg.norm(err[:3]):15.4f}  {np.array2string(est, precision=4, suppress_small=True):40s}"
-              f" {str(conv):5s} {t:6.2f}")
+        print(
+            f"{solver:7s} {label:12s} {mode:9s} {a:10.4f} {imu_ate:10.3f} {np.linalg.norm(err[3:]):15.5f}"
+            f" {np.linalg.norm(err[:3]):15.4f}  {np.array2string(est, precision=4, suppress_small=True):40s}"
+            f" {conv!s:5s} {t:6.2f}"
+        )
 
 
 def _corrected(problem, bias: np.ndarray):
@@ -136,8 +156,13 @@ def _corrected(problem, bias: np.ndarray):
 
     corr = np.einsum("kab,kb->ka", problem.bias_jac, bias[:-1])
     dR = problem.dR_imu @ kernels.so3_exp(corr[:, 0:3])
-    return dataclasses.replace(problem, dR_imu=dR, dp_imu=problem.dp_imu + corr[:, 3:6],
-                               dv_imu=problem.dv_imu + corr[:, 6:9], R_world_body_dr=None)
+    return dataclasses.replace(
+        problem,
+        dR_imu=dR,
+        dp_imu=problem.dp_imu + corr[:, 3:6],
+        dv_imu=problem.dv_imu + corr[:, 6:9],
+        R_world_body_dr=None,
+    )
 
 
 def _ate(gt, t_ns, T) -> float:

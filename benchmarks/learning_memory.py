@@ -50,9 +50,13 @@ def worker(args) -> dict:
     from islam_gtsam import pipeline
     from islam_gtsam.config import load_config
 
-    overrides = {"data.image_width_px": args.width, "data.image_height_px": args.height,
-                 "data.max_frames": args.frames[0], "learning.iterations": args.iterations,
-                 "learning.input_cache": args.input_cache}
+    overrides = {
+        "data.image_width_px": args.width,
+        "data.image_height_px": args.height,
+        "data.max_frames": args.frames[0],
+        "learning.iterations": args.iterations,
+        "learning.input_cache": args.input_cache,
+    }
     for item in args.set:
         key, _, value = item.partition("=")
         overrides[key] = value
@@ -70,14 +74,21 @@ def worker(args) -> dict:
     for _ in range(args.iterations):
         t, c = time.perf_counter(), time.process_time()
         row = trainer.step()
-        times.append({"trained": row["trained"], "s": time.perf_counter() - t, "cpu_s": time.process_time() - c,
-                      "U": row["U"]})
-    return {"frames": len(setup.sequence), "route": args.route, "first_pass_s": first_pass_s,
-            "rss_after_first_pass_mb": rss_first, "peak_first_pass_mb": peak_first,
-            "learning_peak_mb": _status_mb("VmHWM") if reset else float("nan"),
-            "process_peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-            "cache_mb": setup.frontend.inputs.nbytes / 2**20, "cache_on_disk": setup.frontend.inputs.on_disk,
-            "iterations": times}
+        times.append(
+            {"trained": row["trained"], "s": time.perf_counter() - t, "cpu_s": time.process_time() - c, "U": row["U"]}
+        )
+    return {
+        "frames": len(setup.sequence),
+        "route": args.route,
+        "first_pass_s": first_pass_s,
+        "rss_after_first_pass_mb": rss_first,
+        "peak_first_pass_mb": peak_first,
+        "learning_peak_mb": _status_mb("VmHWM") if reset else float("nan"),
+        "process_peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "cache_mb": setup.frontend.inputs.nbytes / 2**20,
+        "cache_on_disk": setup.frontend.inputs.on_disk,
+        "iterations": times,
+    }
 
 
 def main() -> None:
@@ -96,34 +107,59 @@ def main() -> None:
     if args.worker:
         print("RESULT " + json.dumps(worker(args)), flush=True)
         return
-    print(f"# imperative learning: time and memory against N ({args.sequence}, {args.width}x{args.height}, "
-          f"route {args.route}, input cache {args.input_cache}, {args.iterations} iterations, 1 torch thread)")
-    print("| N frames | first pass s | s / VO iteration (CPU s) | s / IMU iteration (CPU s) | RSS after first pass MB | "
-          "learning peak RSS MB | process peak RSS MB | cached inputs MB |")
+    print(
+        f"# imperative learning: time and memory against N ({args.sequence}, {args.width}x{args.height}, "
+        f"route {args.route}, input cache {args.input_cache}, {args.iterations} iterations, 1 torch thread)"
+    )
+    print(
+        "| N frames | first pass s | s / VO iteration (CPU s) | s / IMU iteration (CPU s) | RSS after first pass MB | "
+        "learning peak RSS MB | process peak RSS MB | cached inputs MB |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in args.frames:
-        cmd = [sys.executable, __file__, args.sequence, "--worker", "--frames", str(n), "--width", str(args.width),
-               "--height", str(args.height), "--iterations", str(args.iterations), "--preset", args.preset,
-               "--route", args.route, "--input-cache", args.input_cache] + [f"--set={s}" for s in args.set]
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        cmd = [
+            sys.executable,
+            __file__,
+            args.sequence,
+            "--worker",
+            "--frames",
+            str(n),
+            "--width",
+            str(args.width),
+            "--height",
+            str(args.height),
+            "--iterations",
+            str(args.iterations),
+            "--preset",
+            args.preset,
+            "--route",
+            args.route,
+            "--input-cache",
+            args.input_cache,
+        ] + [f"--set={s}" for s in args.set]
+        proc = subprocess.run(
+            cmd, capture_output=True, text=True, check=False, env={**os.environ, "OMP_NUM_THREADS": "1"}
+        )
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode != 0 or not lines:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["?"]
             print(f"| {n} | failed (rc {proc.returncode}: {tail[0][:120]}) | | | | | | |", flush=True)
             continue
-        r = json.loads(lines[0][len("RESULT "):])
+        r = json.loads(lines[0][len("RESULT ") :])
 
         def per(kind: str, r: dict = r) -> str:
             its = [it for it in r["iterations"] if it["trained"] == kind]
             if not its:
                 return "-"
-            return (f"{sum(it['s'] for it in its) / len(its):.1f} "
-                    f"({sum(it['cpu_s'] for it in its) / len(its):.1f})")
+            return f"{sum(it['s'] for it in its) / len(its):.1f} ({sum(it['cpu_s'] for it in its) / len(its):.1f})"
 
         disk = " (disk)" if r["cache_on_disk"] else ""
-        print(f"| {r['frames']} | {r['first_pass_s']:.1f} | {per('vo')} | {per('imu')} | "
-              f"{r['rss_after_first_pass_mb']:.0f} | {r['learning_peak_mb']:.0f} | {r['process_peak_mb']:.0f} | "
-              f"{r['cache_mb']:.0f}{disk} |", flush=True)
+        print(
+            f"| {r['frames']} | {r['first_pass_s']:.1f} | {per('vo')} | {per('imu')} | "
+            f"{r['rss_after_first_pass_mb']:.0f} | {r['learning_peak_mb']:.0f} | {r['process_peak_mb']:.0f} | "
+            f"{r['cache_mb']:.0f}{disk} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

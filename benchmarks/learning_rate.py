@@ -40,15 +40,24 @@ def main() -> None:
     seq = read_sequence(args.sequence)
     if args.frames:
         seq = seq.subset(0, args.frames)
-    print(f"# imperative learning-rate sweep: {seq.name}, {len(seq)} frames, {args.iterations} iterations, "
-          f"schedule alternate, 1 thread CPU")
+    print(
+        f"# imperative learning-rate sweep: {seq.name}, {len(seq)} frames, {args.iterations} iterations, "
+        f"schedule alternate, 1 thread CPU"
+    )
     print("| lr | U first | U last | U min | ATE VO first -> last (m) | ATE IMU (m) | ATE PVGO (m) | s / it |")
     print("|---|---|---|---|---|---|---|---|")
     trainer = None
     for lr in args.lrs:
-        cfg = load_config("synthetic", {"data.image_width_px": args.width, "data.image_height_px": args.height,
-                                        "learning.lr_vo": lr, "learning.lr_imu": lr,
-                                        "learning.iterations": args.iterations})
+        cfg = load_config(
+            "synthetic",
+            {
+                "data.image_width_px": args.width,
+                "data.image_height_px": args.height,
+                "learning.lr_vo": lr,
+                "learning.lr_imu": lr,
+                "learning.iterations": args.iterations,
+            },
+        )
         torch.manual_seed(0)
         posenet, denoiser = PoseNet(), ImuDenoiser()
         if args.posenet:
@@ -63,8 +72,9 @@ def main() -> None:
             frontend.imu_frontend.denoiser = denoiser
             from islam_gtsam.learning.trainer import ImperativeTrainer
 
-            trainer = ImperativeTrainer(frontend, trainer.extras, cfg.backend, cfg.learning, None,
-                                        trainer.groundtruth, cfg.eval.ate_alignment)
+            trainer = ImperativeTrainer(
+                frontend, trainer.extras, cfg.backend, cfg.learning, None, trainer.groundtruth, cfg.eval.ate_alignment
+            )
         t0 = time.perf_counter()
         rows = trainer.run()
         per_it = (time.perf_counter() - t0) / max(1, len(rows))
@@ -73,8 +83,11 @@ def main() -> None:
         def ate(key: str) -> str:
             return "n/a" if a[key] is None else f"{a[key]:.3f} -> {b[key]:.3f}"
 
-        print(f"| {lr:g} | {a['U']:.4g} | {b['U']:.4g} | {min(r['U'] for r in rows):.4g} | {ate('ate_vo_m')} | "
-              f"{ate('ate_imu_m')} | {ate('ate_pvgo_m')} | {per_it:.2f} |", flush=True)
+        print(
+            f"| {lr:g} | {a['U']:.4g} | {b['U']:.4g} | {min(r['U'] for r in rows):.4g} | {ate('ate_vo_m')} | "
+            f"{ate('ate_imu_m')} | {ate('ate_pvgo_m')} | {per_it:.2f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -21,15 +21,15 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from islam_gtsam.backend import solve
-    from islam_gtsam.testing.problems import (
-        SyntheticNoise,
-        make_problem_from_groundtruth,
-    )
     from islam_gtsam.config import BackendConfig
     from islam_gtsam.data.sequence import GroundTruth
     from islam_gtsam.evaluation.metrics import ate
     from islam_gtsam.geometry.lie import se3_exp
     from islam_gtsam.loop import detect_loops
+    from islam_gtsam.testing.problems import (
+        SyntheticNoise,
+        make_problem_from_groundtruth,
+    )
     from islam_gtsam.testing.revisit import revisit_sequence, rotation_error_deg
     from tests.loop.test_detect_synthetic import CFG, GAP
 
@@ -42,8 +42,10 @@ def main() -> None:
     ate_none = ate(rs.T_world_body, solve(problem, bcfg).T_world_body)[0]["rmse"]
     strict = {int(q) for _, q in rs.true_revisits(GAP, radius_m=0.5, angle_deg=25.0)}
     print(f"PVGO ATE without loops: {ate_none:.3f} m")
-    print("| check | edges | median err deg / cm | worst edge: err deg / cm | recall | rejected (bidirectional) "
-          "| ms / verification | ms / check | detection CPU s | PVGO ATE m |")
+    print(
+        "| check | edges | median err deg / cm | worst edge: err deg / cm | recall | rejected (bidirectional) "
+        "| ms / verification | ms / check | detection CPU s | PVGO ATE m |"
+    )
     print("|---|---:|---|---|---:|---:|---:|---:|---:|---:|")
     for on in (True, False):
         det = detect_loops(rs.sequence, dataclasses.replace(CFG, bidirectional_check=on))
@@ -51,15 +53,20 @@ def main() -> None:
         trans = np.array([np.linalg.norm(rs.relative_pose(e.i, e.j)[:3, 3] - e.T_bi_bj[:3, 3]) for e in det.edges])
         k = int(np.argmax(rot))
         recall = len({e.j for e in det.edges} & strict) / len(strict)
-        rejected = [f"({c.match}, {c.query}): {c.bidirectional.rot_deg:.2f} deg, d2 {c.bidirectional.d2:.0f}"
-                    for c in det.candidates if c.rejected_by == "bidirectional"]
+        rejected = [
+            f"({c.match}, {c.query}): {c.bidirectional.rot_deg:.2f} deg, d2 {c.bidirectional.d2:.0f}"
+            for c in det.candidates
+            if c.rejected_by == "bidirectional"
+        ]
         ate_loops = ate(rs.T_world_body, solve(dataclasses.replace(problem, loops=det.edges), bcfg).T_world_body)[0]
         st = det.stats
-        print(f"| {'on' if on else 'off'} | {len(det.edges)} | {np.median(rot):.2f} / {100 * np.median(trans):.1f} | "
-              f"({det.edges[k].i}, {det.edges[k].j}): {rot[k]:.2f} / {100 * trans[k]:.1f} | {recall:.2f} | "
-              f"{len(rejected)} {'; '.join(rejected)} | {st.ms_verify_per_candidate:.1f} | "
-              f"{st.ms_bidirectional_per_check:.1f} ({st.bidirectional_checked} checks) | {st.cpu_s:.1f} | "
-              f"{ate_loops['rmse']:.3f} |")
+        print(
+            f"| {'on' if on else 'off'} | {len(det.edges)} | {np.median(rot):.2f} / {100 * np.median(trans):.1f} | "
+            f"({det.edges[k].i}, {det.edges[k].j}): {rot[k]:.2f} / {100 * trans[k]:.1f} | {recall:.2f} | "
+            f"{len(rejected)} {'; '.join(rejected)} | {st.ms_verify_per_candidate:.1f} | "
+            f"{st.ms_bidirectional_per_check:.1f} ({st.bidirectional_checked} checks) | {st.cpu_s:.1f} | "
+            f"{ate_loops['rmse']:.3f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -45,9 +45,11 @@ MODES = ("none", "pnp", "network")
 def specs(quick: bool) -> list[tuple[Spec, str]]:
     """(spec, cached render folder name): sequences that revisit places."""
     dummy = Path("/dev/null")
-    out = [(Spec("demo_room_5s", dummy, "euroc", 5.0, width=320, height=224), "demo_room_5s_320x224_seed0"),
-           (Spec("euroc_MH_01_30s", dummy, "euroc", 30.0), "euroc_MH_01_30s"),
-           (Spec("euroc_V1_01_30s", dummy, "euroc", 30.0), "euroc_V1_01_30s")]
+    out = [
+        (Spec("demo_room_5s", dummy, "euroc", 5.0, width=320, height=224), "demo_room_5s_320x224_seed0"),
+        (Spec("euroc_MH_01_30s", dummy, "euroc", 30.0), "euroc_MH_01_30s"),
+        (Spec("euroc_V1_01_30s", dummy, "euroc", 30.0), "euroc_V1_01_30s"),
+    ]
     if not quick:
         out.append((Spec("kitti_00_f0-2000", dummy, "kitti", 0.0), "kitti_00_f0-2000"))
     return out
@@ -78,9 +80,25 @@ def run_cell(spec: Spec, render_dir: Path, out_dir: Path, python: str, mode: str
 
 def read_cell(spec: Spec, render_dir: Path, out_dir: Path, mode: str, learning: bool) -> dict:
     nan = float("nan")
-    row = {"sequence": spec.name, "loops": mode, "learning": "on" if learning else "off", "vo_before": nan,
-           "vo": nan, "pvgo_before": nan, "pvgo": nan, "t_rel": nan, "r_rel": nan, "proposed": None, "verified": None,
-           "accepted": None, "wrong": None, "how": "", "loop_s": nan, "U_loop_share": nan, "status": "not run"}
+    row = {
+        "sequence": spec.name,
+        "loops": mode,
+        "learning": "on" if learning else "off",
+        "vo_before": nan,
+        "vo": nan,
+        "pvgo_before": nan,
+        "pvgo": nan,
+        "t_rel": nan,
+        "r_rel": nan,
+        "proposed": None,
+        "verified": None,
+        "accepted": None,
+        "wrong": None,
+        "how": "",
+        "loop_s": nan,
+        "U_loop_share": nan,
+        "status": "not run",
+    }
     bench = out_dir / "bench.json"
     rec = json.loads(bench.read_text()) if bench.is_file() else {}
     if rec.get("returncode", 0) != 0:
@@ -125,16 +143,19 @@ def _f(x, fmt: str) -> str:
 
 
 def format_table(rows: list[dict]) -> str:
-    head = ("| sequence | loops | learning | VO ATE before -> after (m) | PVGO ATE before -> after (m) | t_rel % | "
-            "r_rel deg/100m | proposed / verified / accepted / wrong | net / pnp-fallback / dropped | loop stage s | "
-            "U share of loops | status |")
+    head = (
+        "| sequence | loops | learning | VO ATE before -> after (m) | PVGO ATE before -> after (m) | t_rel % | "
+        "r_rel deg/100m | proposed / verified / accepted / wrong | net / pnp-fallback / dropped | loop stage s | "
+        "U share of loops | status |"
+    )
     lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(
             f"| {r['sequence']} | {r['loops']} | {r['learning']} | {_f(r['vo_before'], '.5f')} -> {_f(r['vo'], '.5f')} | "
             f"{_f(r['pvgo_before'], '.5f')} -> {_f(r['pvgo'], '.5f')} | {_f(r['t_rel'], '.2f')} | {_f(r['r_rel'], '.2f')} | "
             f"{_f(r['proposed'], 'd')} / {_f(r['verified'], 'd')} / {_f(r['accepted'], 'd')} / {_f(r['wrong'], 'd')} | "
-            f"{r['how'] or '-'} | {_f(r['loop_s'], '.1f')} | {_f(r['U_loop_share'], '.3f')} | {r['status']} |")
+            f"{r['how'] or '-'} | {_f(r['loop_s'], '.1f')} | {_f(r['U_loop_share'], '.3f')} | {r['status']} |"
+        )
     return "\n".join(lines)
 
 
@@ -165,9 +186,18 @@ def plot_run(render_dir: Path, out_dir: Path, path: Path, title: str) -> Path | 
         for how, color, lw in (("pnp", "m", 0.5), ("pnp-fallback", "m", 0.5), ("network", "g", 1.5)):
             edges = [e for e in lj.get("edges", []) if e.get("measured_by", "pnp") == how]
             for n, e in enumerate(edges):
-                ax.plot([p[e["i"], 0], p[e["j"], 0]], [p[e["i"], 1], p[e["j"], 1]], "-", color=color, lw=lw,
-                        alpha=0.8, zorder=3, marker="." if how == "network" else None, ms=3,
-                        label=f"loop edges: {how} ({len(edges)})" if n == 0 else None)
+                ax.plot(
+                    [p[e["i"], 0], p[e["j"], 0]],
+                    [p[e["i"], 1], p[e["j"], 1]],
+                    "-",
+                    color=color,
+                    lw=lw,
+                    alpha=0.8,
+                    zorder=3,
+                    marker="." if how == "network" else None,
+                    ms=3,
+                    label=f"loop edges: {how} ({len(edges)})" if n == 0 else None,
+                )
     ax.set_aspect("equal", "datalim")
     ax.set_title(title, fontsize=8)
     ax.legend(fontsize=6)
@@ -208,8 +238,14 @@ def main(argv: list[str] | None = None) -> int:
                 out_dir = args.out / spec.name / f"{mode}_{'learn' if learning else 'nolearn'}"
                 if not args.table_only:
                     extra = run_args(mode, args.iterations if learning else 0)
-                    run_cell(spec, render_dir, out_dir, args.python, mode,
-                             extra + [x for s in args.sets for x in ("--set", s)])
+                    run_cell(
+                        spec,
+                        render_dir,
+                        out_dir,
+                        args.python,
+                        mode,
+                        extra + [x for s in args.sets for x in ("--set", s)],
+                    )
                 rows.append(read_cell(spec, render_dir, out_dir, mode, learning))
                 print(format_table(rows[-1:]).splitlines()[-1], flush=True)
         if args.plot is not None:

@@ -25,8 +25,16 @@ from islam_gtsam.loop.evaluate import evaluate_candidates
 from islam_gtsam.loop.odometry import Odometry
 from islam_gtsam.loop.verify import verify_pair
 
-KEYS = ("verified", "verified_wrong", "accepted", "wrong", "wrong_edges", "revisit_queries_found", "revisit_queries",
-        "recall")
+KEYS = (
+    "verified",
+    "verified_wrong",
+    "accepted",
+    "wrong",
+    "wrong_edges",
+    "revisit_queries_found",
+    "revisit_queries",
+    "recall",
+)
 
 
 def replay(run: Path, sequence: Path, overrides: dict, verbose: bool = False) -> dict:
@@ -40,23 +48,37 @@ def replay(run: Path, sequence: Path, overrides: dict, verbose: bool = False) ->
     feats = dict(zip(frames, extract_features(seq, np.asarray(frames, np.int64), cfg.loop, LoopStats())))
     cands = []
     for c in verified:
-        v = verify_pair(c["i"], c["j"], feats[c["i"]], feats[c["j"]], seq.camera.K, seq.T_body_cam0, cfg.loop,
-                        seq.baseline_m)
-        cands.append(Candidate(c["i"], c["j"], pos[c["i"]], pos[c["j"]], c["bow_score"], v,
-                               "" if v.accepted else "verification:" + v.code, v.reason))
+        v = verify_pair(
+            c["i"], c["j"], feats[c["i"]], feats[c["j"]], seq.camera.K, seq.T_body_cam0, cfg.loop, seq.baseline_m
+        )
+        cands.append(
+            Candidate(
+                c["i"],
+                c["j"],
+                pos[c["i"]],
+                pos[c["j"]],
+                c["bow_score"],
+                v,
+                "" if v.accepted else "verification:" + v.code,
+                v.reason,
+            )
+        )
     problem = np.load(run / "problem.npz")
     stats = LoopStats()
     check_candidates(cands, ids, cfg.loop, Odometry(problem["T_vo"], problem["vo_valid"], cfg.loop), stats)
     gt = seq.groundtruth_at_frames()
-    ev = evaluate_candidates(cands, np.asarray(gt.T_world_body, np.float64), seq.T_body_cam0, ids, cfg.loop,
-                             float(seq.baseline_m))
+    ev = evaluate_candidates(
+        cands, np.asarray(gt.T_world_body, np.float64), seq.T_body_cam0, ids, cfg.loop, float(seq.baseline_m)
+    )
     errors = ev.pop("errors")
     if verbose:
         for c, e in zip(cands, errors):
             d2 = "-" if c.odometry_d2 is None else f"{c.odometry_d2:.1f}"
             err = "-" if e is None else f"{e['rot_err_deg']:.1f} deg / {e['trans_err_m']:.2f} m"
-            print(f"{c.match:6d} {c.query:6d} {c.rejected_by or 'accepted':12s} odo_d2 {d2:>6s} "
-                  f"support {c.temporal_support} pcm {c.pcm_consistent}  {err}{'  WRONG' if e and e['wrong'] else ''}")
+            print(
+                f"{c.match:6d} {c.query:6d} {c.rejected_by or 'accepted':12s} odo_d2 {d2:>6s} "
+                f"support {c.temporal_support} pcm {c.pcm_consistent}  {err}{'  WRONG' if e and e['wrong'] else ''}"
+            )
     return {**{k: ev[k] for k in KEYS}, "rejected_by": stats.rejected_by}
 
 
@@ -73,8 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     print("| | accepted | wrong | wrong edges | revisit queries found | recall |")
     print("|---|---:|---:|---|---:|---:|")
     for name, r in (("recorded (loops.json)", before), ("replayed (this code)", after)):
-        print(f"| {name} | {r['accepted']} | {r['wrong']} | {r['wrong_edges']} | "
-              f"{r['revisit_queries_found']} / {r['revisit_queries']} | {r['recall']:.3f} |")
+        print(
+            f"| {name} | {r['accepted']} | {r['wrong']} | {r['wrong_edges']} | "
+            f"{r['revisit_queries_found']} / {r['revisit_queries']} | {r['recall']:.3f} |"
+        )
     print(f"replayed rejected_by: {after['rejected_by']}")
     return 0
 

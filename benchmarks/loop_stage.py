@@ -30,8 +30,9 @@ from islam_gtsam.loop.evaluate import evaluate_candidates
 from islam_gtsam.loop.odometry import Odometry
 
 
-def run_one(run: Path, render: Path, overrides: dict, profile: Path | None = None,
-            loops_dir: Path | None = None) -> dict:
+def run_one(
+    run: Path, render: Path, overrides: dict, profile: Path | None = None, loops_dir: Path | None = None
+) -> dict:
     cfg = load_config(run / "config.yaml", overrides)
     seq = open_sequence(render, cfg.data)
     problem = np.load(run / "problem.npz")
@@ -45,14 +46,28 @@ def run_one(run: Path, render: Path, overrides: dict, profile: Path | None = Non
         prof.disable()
         prof.dump_stats(str(profile))
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-    row = {"sequence": render.name, "frames": len(seq), "keyframes": int(det.stats.frames), "cpu_s": cpu,
-           "wall_s": wall, "cpu_ms_per_frame": 1e3 * cpu / len(seq), "wall_ms_per_frame": 1e3 * wall / len(seq),
-           "accepted": len(det.edges), "rejected_by": det.stats.rejected_by,
-           "bidirectional_checked": det.stats.bidirectional_checked}
+    row = {
+        "sequence": render.name,
+        "frames": len(seq),
+        "keyframes": int(det.stats.frames),
+        "cpu_s": cpu,
+        "wall_s": wall,
+        "cpu_ms_per_frame": 1e3 * cpu / len(seq),
+        "wall_ms_per_frame": 1e3 * wall / len(seq),
+        "accepted": len(det.edges),
+        "rejected_by": det.stats.rejected_by,
+        "bidirectional_checked": det.stats.bidirectional_checked,
+    }
     gt = seq.groundtruth_at_frames() if seq.groundtruth is not None else None
     if gt is not None:
-        ev = evaluate_candidates(det.candidates, np.asarray(gt.T_world_body, np.float64), seq.T_body_cam0,
-                                 det.keyframes, cfg.loop, float(seq.baseline_m))
+        ev = evaluate_candidates(
+            det.candidates,
+            np.asarray(gt.T_world_body, np.float64),
+            seq.T_body_cam0,
+            det.keyframes,
+            cfg.loop,
+            float(seq.baseline_m),
+        )
         errors = ev.pop("errors")
         if loops_dir is not None:  # loops.json's record, each candidate with its errors against the truth
             from islam_gtsam.loop.detector import detection_to_dict
@@ -63,8 +78,21 @@ def run_one(run: Path, render: Path, overrides: dict, profile: Path | None = Non
             record["groundtruth"] = ev
             loops_dir.mkdir(parents=True, exist_ok=True)
             (loops_dir / f"{render.name}.json").write_text(json.dumps(record, default=float))
-        row.update({k: ev[k] for k in ("wrong", "wrong_edges", "recall", "revisit_queries", "revisit_queries_found",
-                                       "max_rot_err_deg", "max_trans_err_m", "median_trans_err_m")})
+        row.update(
+            {
+                k: ev[k]
+                for k in (
+                    "wrong",
+                    "wrong_edges",
+                    "recall",
+                    "revisit_queries",
+                    "revisit_queries_found",
+                    "max_rot_err_deg",
+                    "max_trans_err_m",
+                    "median_trans_err_m",
+                )
+            }
+        )
     return row
 
 
@@ -78,23 +106,36 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.sets)}
     rows = []
-    print("| sequence | frames | keyframes | CPU s | wall s | CPU ms/frame | wall ms/frame | accepted | wrong | "
-          "recall (found / revisit queries) | worst accepted edge |")
+    print(
+        "| sequence | frames | keyframes | CPU s | wall s | CPU ms/frame | wall ms/frame | accepted | wrong | "
+        "recall (found / revisit queries) | worst accepted edge |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for pair in args.pairs:
         run, render = (Path(x) for x in pair.split(":", 1))
         r = run_one(run, render, overrides, args.profile, args.loops_dir)
         rows.append(r)
-        worst = (f"{r['max_rot_err_deg']:.2f} deg / {r['max_trans_err_m']:.2f} m"
-                 if r.get("max_rot_err_deg") is not None else "-")
-        recall = (f"{r['recall']:.3f} ({r['revisit_queries_found']} / {r['revisit_queries']})"
-                  if r.get("recall") is not None else "-")
-        print(f"| {r['sequence']} | {r['frames']} | {r['keyframes']} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | "
-              f"{r['cpu_ms_per_frame']:.1f} | {r['wall_ms_per_frame']:.1f} | {r['accepted']} | {r.get('wrong', '-')} | "
-              f"{recall} | {worst} |", flush=True)
+        worst = (
+            f"{r['max_rot_err_deg']:.2f} deg / {r['max_trans_err_m']:.2f} m"
+            if r.get("max_rot_err_deg") is not None
+            else "-"
+        )
+        recall = (
+            f"{r['recall']:.3f} ({r['revisit_queries_found']} / {r['revisit_queries']})"
+            if r.get("recall") is not None
+            else "-"
+        )
+        print(
+            f"| {r['sequence']} | {r['frames']} | {r['keyframes']} | {r['cpu_s']:.1f} | {r['wall_s']:.1f} | "
+            f"{r['cpu_ms_per_frame']:.1f} | {r['wall_ms_per_frame']:.1f} | {r['accepted']} | {r.get('wrong', '-')} | "
+            f"{recall} | {worst} |",
+            flush=True,
+        )
     for r in rows:
-        print(f"{r['sequence']}: rejected_by {r['rejected_by']}; bidirectional checks {r['bidirectional_checked']}; "
-              f"wrong edges {r.get('wrong_edges')}")
+        print(
+            f"{r['sequence']}: rejected_by {r['rejected_by']}; bidirectional checks {r['bidirectional_checked']}; "
+            f"wrong edges {r.get('wrong_edges')}"
+        )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1, default=float))
     return 0

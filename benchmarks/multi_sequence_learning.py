@@ -23,8 +23,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from islam_gtsam.config import load_config  # noqa: E402
-from islam_gtsam.learning import distributed  # noqa: E402
+from islam_gtsam.config import load_config
+from islam_gtsam.learning import distributed
 
 
 def main() -> int:
@@ -53,8 +53,14 @@ def main() -> int:
         cfg = load_config(args.config or default_preset(seq), overrides)
         res = run_sequence(seq, cfg, args.out / seq.resolve().name)
         m = json.loads((res.out_dir / "metrics.json").read_text())
-        rows.append({"sequence": seq.resolve().name, "learning": m.get("learning", {}),
-                     "ate_before": res.ate_before_m, "ate_after": res.ate_m})
+        rows.append(
+            {
+                "sequence": seq.resolve().name,
+                "learning": m.get("learning", {}),
+                "ate_before": res.ate_before_m,
+                "ate_after": res.ate_m,
+            }
+        )
     gathered = [rows]
     if ctx.enabled:
         import torch.distributed as dist
@@ -66,9 +72,11 @@ def main() -> int:
         print("|---|---:|---:|---:|---:|---:|")
         for r in (r for part in gathered for r in part):
             lr, b, a = r["learning"], r["ate_before"] or {}, r["ate_after"] or {}
-            f = lambda d, k: f"{d[k]:.3f}" if isinstance(d.get(k), (int, float)) else "-"  # noqa: E731
-            print(f"| {r['sequence']} | {lr.get('iterations', '-')} | {lr.get('U_first') or 0:.4g} | "
-                  f"{lr.get('U_last') or 0:.4g} | {f(b, 'VO')} / {f(a, 'VO')} | {f(b, 'PVGO')} / {f(a, 'PVGO')} |")
+            f = lambda d, k: f"{d[k]:.3f}" if isinstance(d.get(k), (int, float)) else "-"
+            print(
+                f"| {r['sequence']} | {lr.get('iterations', '-')} | {lr.get('U_first') or 0:.4g} | "
+                f"{lr.get('U_last') or 0:.4g} | {f(b, 'VO')} / {f(a, 'VO')} | {f(b, 'PVGO')} / {f(a, 'PVGO')} |"
+            )
     distributed.shutdown()
     return 0
 

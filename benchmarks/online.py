@@ -51,8 +51,14 @@ def anchor_config(base, factorization: str = "cholesky"):
     """Built-in factors only: imu_frame dead_reckoning, w_tv 0, custom formulation (all BetweenFactors).
     GTSAM's default Cholesky; at 4541 frames it failed (indeterminate clique at frame 2668), so
     --anchor-qr runs it on QR like ours."""
-    return dataclasses.replace(base, imu_frame="dead_reckoning", w_tv=0.0, formulation="custom", imu_bias="none",
-                               isam2_factorization=factorization)
+    return dataclasses.replace(
+        base,
+        imu_frame="dead_reckoning",
+        w_tv=0.0,
+        formulation="custom",
+        imu_bias="none",
+        isam2_factorization=factorization,
+    )
 
 
 def run_anchor_isam2(problem, cfg) -> dict:
@@ -102,8 +108,14 @@ def run_anchor_isam2(problem, cfg) -> dict:
     t = time.perf_counter()
     est = isam.calculateBestEstimate()
     cost = 2.0 * full.error(est)
-    return {"update": upd, "frame": frame, "update_cpu": upd_cpu, "frame_cpu": frame_cpu,
-            "finish_s": time.perf_counter() - t, "cost": cost}
+    return {
+        "update": upd,
+        "frame": frame,
+        "update_cpu": upd_cpu,
+        "frame_cpu": frame_cpu,
+        "finish_s": time.perf_counter() - t,
+        "cost": cost,
+    }
 
 
 def run_native_isam2(problem, cfg) -> dict:
@@ -120,11 +132,18 @@ def run_native_isam2(problem, cfg) -> dict:
     finish_s = time.perf_counter() - t
     upd = np.asarray(run.update_s)
     cpu = np.asarray(run.update_cpu_s)
-    return {"update": upd, "frame": upd + np.asarray(run.build_s), "update_cpu": cpu,
-            "frame_cpu": cpu + np.asarray(run.build_cpu_s), "finish_s": finish_s,
-            "cost": 2.0 * run.graph.error(est), "isam2_cost": info["isam2_cost"],
-            "final_batch": info["final_batch_lm"] is not None, "recoveries": len(info["recoveries"]),
-            "gn": info["gauss_newton_relative_decrease"]}
+    return {
+        "update": upd,
+        "frame": upd + np.asarray(run.build_s),
+        "update_cpu": cpu,
+        "frame_cpu": cpu + np.asarray(run.build_cpu_s),
+        "finish_s": finish_s,
+        "cost": 2.0 * run.graph.error(est),
+        "isam2_cost": info["isam2_cost"],
+        "final_batch": info["final_batch_lm"] is not None,
+        "recoveries": len(info["recoveries"]),
+        "gn": info["gauss_newton_relative_decrease"],
+    }
 
 
 def run_custom_isam2(problem, cfg) -> dict:
@@ -136,9 +155,16 @@ def run_custom_isam2(problem, cfg) -> dict:
     upd = np.asarray(res.info["update_latency_s"])
     fb = res.info.get("final_batch_lm")
     nan = np.full(upd.shape, np.nan)  # solve_isam2 times updates by wall clock only
-    return {"update": upd, "frame": upd, "update_cpu": nan, "frame_cpu": nan, "finish_s": wall - upd.sum(),
-            "cost": res.cost,
-            "isam2_cost": fb["isam2_cost"] if fb else res.cost, "final_batch": fb is not None}
+    return {
+        "update": upd,
+        "frame": upd,
+        "update_cpu": nan,
+        "frame_cpu": nan,
+        "finish_s": wall - upd.sum(),
+        "cost": res.cost,
+        "isam2_cost": fb["isam2_cost"] if fb else res.cost,
+        "final_batch": fb is not None,
+    }
 
 
 def _best(fn, repeats: int):
@@ -166,13 +192,15 @@ def lm_rows(problem, base, repeats: int) -> list[tuple]:
     rows.append(("  of which build", "", res.info["build_s"], ""))
     graph, values, _ = native.build_native_graph(problem, nat)
     (out, info), dt = _best(lambda: native.gtsam_lm(graph, values, nat), repeats)
-    rows.append(("GTSAM LevenbergMarquardtOptimizer, native graph (prebuilt)", info["iterations"], dt,
-                 2.0 * graph.error(out)))
+    rows.append(
+        ("GTSAM LevenbergMarquardtOptimizer, native graph (prebuilt)", info["iterations"], dt, 2.0 * graph.error(out))
+    )
     acfg = anchor_config(base)
     agraph, avalues, _ = G.build_graph(problem, acfg)
     (out, info), dt = _best(lambda: native.gtsam_lm(agraph, avalues, acfg), repeats)
-    rows.append(("GTSAM LevenbergMarquardtOptimizer, anchor graph (prebuilt)", info["iterations"], dt,
-                 2.0 * agraph.error(out)))
+    rows.append(
+        ("GTSAM LevenbergMarquardtOptimizer, anchor graph (prebuilt)", info["iterations"], dt, 2.0 * agraph.error(out))
+    )
     return rows
 
 
@@ -181,8 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", default="1000,2000,4541")
     parser.add_argument("--loops", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=1)
-    parser.add_argument("--custom-isam2-max", type=int, default=1000,
-                        help="run the custom-formulation iSAM2 up to this N (0: never)")
+    parser.add_argument(
+        "--custom-isam2-max", type=int, default=1000, help="run the custom-formulation iSAM2 up to this N (0: never)"
+    )
     parser.add_argument("--lm-repeats", type=int, default=2)
     parser.add_argument("--no-lm", action="store_true")
     parser.add_argument("--cholesky", action="store_true", help="also ours with Cholesky factorization (restarts)")
@@ -196,24 +225,32 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [int(s) for s in args.sizes.split(",")]
     base = dataclasses.replace(load_config("kitti").backend, init="vo")
     full = make_synthetic_problem("kitti", max(sizes), num_loops=args.loops, seed=0)
-    print(f"KITTI 00 synthetic PVGO, {args.loops} loop edges asked, kitti preset weights; iSAM2 relinearize "
-          f"threshold {base.isam2_relinearize_threshold}, skip {base.isam2_relinearize_skip}; 2 shared cores\n")
+    print(
+        f"KITTI 00 synthetic PVGO, {args.loops} loop edges asked, kitti preset weights; iSAM2 relinearize "
+        f"threshold {base.isam2_relinearize_threshold}, skip {base.isam2_relinearize_skip}; 2 shared cores\n"
+    )
     print("Wall-clock columns, then the same as this thread's CPU time (cpu), which the load inflates far less.\n")
-    print("| N | loops | solver | update median ms | p99 ms | max ms | frame median ms | frame p99 ms | "
-          "frame max ms | total s | finish s | total / N ms | cpu: update median / p99 / max ms | cpu: total s | "
-          "final cost L | vs batch LM (rel) |")
+    print(
+        "| N | loops | solver | update median ms | p99 ms | max ms | frame median ms | frame p99 ms | "
+        "frame max ms | total s | finish s | total / N ms | cpu: update median / p99 / max ms | cpu: total s | "
+        "final cost L | vs batch LM (rel) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in sizes:
         synth = make_synthetic_problem("kitti", n, num_loops=args.loops, seed=0) if n != max(sizes) else full
         problem = synth.problem
         nat = dataclasses.replace(base, formulation="native")
-        lm_native = native.solve_lm_native(problem, dataclasses.replace(nat, relative_tolerance=1e-10,
-                                                                        max_iterations=100))
+        lm_native = native.solve_lm_native(
+            problem, dataclasses.replace(nat, relative_tolerance=1e-10, max_iterations=100)
+        )
         chol = dataclasses.replace(nat, isam2_factorization="cholesky")
         anchor_fact = "QR" if args.anchor_qr else "Cholesky"
-        runs = {"ours, native (QR, default)": lambda p=problem, c=nat: run_native_isam2(p, c),
-                f"native anchor (built-ins only, {anchor_fact})": lambda p=problem: run_anchor_isam2(
-                    p, anchor_config(base, "qr" if args.anchor_qr else "cholesky"))}
+        runs = {
+            "ours, native (QR, default)": lambda p=problem, c=nat: run_native_isam2(p, c),
+            f"native anchor (built-ins only, {anchor_fact})": lambda p=problem: run_anchor_isam2(
+                p, anchor_config(base, "qr" if args.anchor_qr else "cholesky")
+            ),
+        }
         if args.cholesky:
             runs["ours, native, Cholesky"] = lambda p=problem, c=chol: run_native_isam2(p, c)
         if n <= args.custom_isam2_max:
@@ -221,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         order = list(runs)
         results: dict[str, list[dict]] = {name: [] for name in order}
         for rep in range(args.repeats):
-            for name in (order if rep % 2 == 0 else order[::-1]):
+            for name in order if rep % 2 == 0 else order[::-1]:
                 results[name].append(runs[name]())
         for name in order:
             r = min(results[name], key=lambda x: float(np.sum(x["frame"])))
@@ -233,13 +270,19 @@ def main(argv: list[str] | None = None) -> int:
                 if r.get("recoveries"):
                     rel += f"; {r['recoveries']} restart(s)"
                 if "isam2_cost" in r:
-                    rel += f" (before finish {(r['isam2_cost'] - lm_native.cost) / lm_native.cost:+.1e}" + \
-                           (", batch-LM finish" if r.get("final_batch") else "") + ")"
+                    rel += (
+                        f" (before finish {(r['isam2_cost'] - lm_native.cost) / lm_native.cost:+.1e}"
+                        + (", batch-LM finish" if r.get("final_batch") else "")
+                        + ")"
+                    )
             cm, cp, cx, _ = _stats_ms(r["update_cpu"])
             ct = float(np.sum(r["frame_cpu"]))
-            print(f"| {n} | {len(problem.loops)} | {name} | {um:.3f} | {up:.2f} | {ux:.1f} | {fm:.3f} | {fp:.2f} | "
-                  f"{fx:.1f} | {ft / 1e3:.2f} | {r['finish_s']:.2f} | {ft / n:.3f} | {cm:.3f} / {cp:.2f} / {cx:.1f} | "
-                  f"{ct:.2f} | {r['cost']:.10g} | {rel} |", flush=True)
+            print(
+                f"| {n} | {len(problem.loops)} | {name} | {um:.3f} | {up:.2f} | {ux:.1f} | {fm:.3f} | {fp:.2f} | "
+                f"{fx:.1f} | {ft / 1e3:.2f} | {r['finish_s']:.2f} | {ft / n:.3f} | {cm:.3f} / {cp:.2f} / {cx:.1f} | "
+                f"{ct:.2f} | {r['cost']:.10g} | {rel} |",
+                flush=True,
+            )
     if not args.no_lm:
         n = max(sizes)
         print(f"\nBatch LM, N = {n}, {len(full.problem.loops)} loops (best of {args.lm_repeats}):\n")

@@ -25,18 +25,26 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from islam_gtsam.learning import distributed  # noqa: E402
-from islam_gtsam.pretraining import imu as pretrain_imu  # noqa: E402
-from islam_gtsam.pretraining import posenet as pretrain_posenet  # noqa: E402
-from islam_gtsam.pretraining import data as pdata  # noqa: E402
+from islam_gtsam.learning import distributed
+from islam_gtsam.pretraining import data as pdata
+from islam_gtsam.pretraining import imu as pretrain_imu
+from islam_gtsam.pretraining import posenet as pretrain_posenet
 
 
 def random_pairs(n: int, size: tuple[int, int], seed: int = 0) -> list[pdata.PairSample]:
     rng = np.random.default_rng(seed)
     w, h = size
     K = np.array([[w * 0.7, 0, w / 2], [0, w * 0.7, h / 2], [0, 0, 1]], np.float32)
-    return [pdata.PairSample(rng.normal(0, 2, (2, h, w)).astype(np.float32), K, rng.normal(0, 0.02, 3).astype(np.float32),
-                             rng.normal(0, 0.1, 3).astype(np.float32), "gt") for _ in range(n)]
+    return [
+        pdata.PairSample(
+            rng.normal(0, 2, (2, h, w)).astype(np.float32),
+            K,
+            rng.normal(0, 0.02, 3).astype(np.float32),
+            rng.normal(0, 0.1, 3).astype(np.float32),
+            "gt",
+        )
+        for _ in range(n)
+    ]
 
 
 def main() -> int:
@@ -54,8 +62,9 @@ def main() -> int:
         t0 = time.perf_counter()
         _, history = pretrain_posenet.train(data, s, seed=0)
     else:
-        s = dataclasses.replace(pretrain_imu.DenoiserSettings(), steps=args.steps, batch_size=args.batch,
-                                sequences=2, duration_s=30.0)
+        s = dataclasses.replace(
+            pretrain_imu.DenoiserSettings(), steps=args.steps, batch_size=args.batch, sequences=2, duration_s=30.0
+        )
         data = pretrain_imu.simulate(np.random.default_rng(0), s.sequences, s)
         t0 = time.perf_counter()
         _, history = pretrain_imu.train(data, s, seed=0)
@@ -65,8 +74,10 @@ def main() -> int:
         samples = args.steps * args.batch
         print("| part | ranks | steps | global batch | samples | train wall [s] | samples/s | last loss |")
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
-        print(f"| {args.part} | {ctx.world_size} | {args.steps} | {args.batch} | {samples} | {wall:.1f} | "
-              f"{samples / wall:.1f} | {history[-1]['loss']:.6f} |")
+        print(
+            f"| {args.part} | {ctx.world_size} | {args.steps} | {args.batch} | {samples} | {wall:.1f} | "
+            f"{samples / wall:.1f} | {history[-1]['loss']:.6f} |"
+        )
     distributed.shutdown()
     return 0
 

@@ -81,14 +81,20 @@ def _visible_boxes(world: World, T_world_cam: np.ndarray, far_m: float) -> list[
     return keep
 
 
-def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera, T_world_cam: np.ndarray,
-           rays_cam: np.ndarray | None = None, far_m: float = FAR_M) -> RenderOutput:
+def render(
+    world: World,
+    textures: dict[str, MipTexture],
+    camera: PinholeCamera,
+    T_world_cam: np.ndarray,
+    rays_cam: np.ndarray | None = None,
+    far_m: float = FAR_M,
+) -> RenderOutput:
     """Render intensity and z-depth of `world` seen from T_world_cam [4, 4]."""
     H, W = camera.height_px, camera.width_px
     rays_cam = pixel_rays(camera) if rays_cam is None else rays_cam
     R_wc, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
     T_cam_world = np.linalg.inv(T_world_cam)
-    d_world = rays_cam @ R_wc.T                                  # [P, 3]
+    d_world = rays_cam @ R_wc.T  # [P, 3]
     # Intersections in float32 on [3, H, W] rows: a box's pixel rectangle is then a view (no
     # gather), and float32 halves the memory traffic (depth error ~1e-7 relative).
     d_img = np.ascontiguousarray(d_world.T.reshape(3, H, W), dtype=np.float32)
@@ -117,7 +123,7 @@ def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera,
     order = np.argsort(best_box, kind="stable")
     bounds = np.searchsorted(best_box[order], np.arange(len(world.boxes) + 1))
     for i in range(len(world.boxes)):
-        idx = order[bounds[i]:bounds[i + 1]]
+        idx = order[bounds[i] : bounds[i + 1]]
         idx = idx[hit[idx]]
         if len(idx):
             intensity[idx] = _shade(world, world.boxes[i], textures, o, d_world[idx], best_t[idx], camera)
@@ -129,8 +135,15 @@ def _sky(d_world: np.ndarray) -> np.ndarray:
     return (0.75 + 0.2 * np.clip(elev, 0, 1)).astype(np.float32)
 
 
-def _shade(world: World, box: Box, textures: dict[str, MipTexture], o: np.ndarray, d_world: np.ndarray,
-           t: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+def _shade(
+    world: World,
+    box: Box,
+    textures: dict[str, MipTexture],
+    o: np.ndarray,
+    d_world: np.ndarray,
+    t: np.ndarray,
+    camera: PinholeCamera,
+) -> np.ndarray:
     """Albedo x lighting of the hits of one box. d_world [P, 3] (z = 1 in the camera), t [P]."""
     R = box.R_world_box
     d_local = (d_world @ R).astype(np.float32)
@@ -145,7 +158,7 @@ def _shade(world: World, box: Box, textures: dict[str, MipTexture], o: np.ndarra
     # In-plane texture axes per face axis: x-face -> (y, z), y-face -> (x, z), z-face -> (x, y).
     planes = {0: (1, 2), 1: (0, 2), 2: (0, 1)}
     for face in range(6):
-        idx = order[bounds[face]:bounds[face + 1]]
+        idx = order[bounds[face] : bounds[face + 1]]
         if not len(idx):
             continue
         a, pos = face // 2, bool(face % 2)

@@ -15,16 +15,17 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from islam_gtsam.data.detect import open_sequence  # noqa: E402
-from islam_gtsam.errors import IslamError  # noqa: E402
-from islam_gtsam.io_utils import atomic_open  # noqa: E402
+from islam_gtsam.data.detect import open_sequence
+from islam_gtsam.errors import IslamError
+from islam_gtsam.io_utils import atomic_open
 
 
-def preview_figure(sequence_dir: str | Path, out_png: str | Path, frame: int | None = None,
-                   title: str | None = None) -> Path:
+def preview_figure(
+    sequence_dir: str | Path, out_png: str | Path, frame: int | None = None, title: str | None = None
+) -> Path:
     """Write a PNG with left | right images of one frame and the x-y ground-truth path (when there is one)."""
     return sequence_figure(open_sequence(sequence_dir), out_png, frame, title)
 
@@ -36,11 +37,17 @@ def sequence_figure(seq, out_png: str | Path, frame: int | None = None, title: s
     aspect = left.shape[1] / left.shape[0]
     wide = aspect > 2.0  # KITTI-like: images stacked, trajectory beside them
     h = 1.6 if wide else 2.4
-    fig = plt.figure(figsize=((h * aspect + 3.0) if wide else (2 * h * aspect + 3.0), (2 * h + 0.7) if wide else (h + 0.8)))
-    grid = fig.add_gridspec(2 if wide else 1, 2 if wide else 3,
-                            width_ratios=[aspect, 1.2] if wide else [aspect, aspect, 1.2])
-    image_axes = [fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[1, 0])] if wide else \
-        [fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])]
+    fig = plt.figure(
+        figsize=((h * aspect + 3.0) if wide else (2 * h * aspect + 3.0), (2 * h + 0.7) if wide else (h + 0.8))
+    )
+    grid = fig.add_gridspec(
+        2 if wide else 1, 2 if wide else 3, width_ratios=[aspect, 1.2] if wide else [aspect, aspect, 1.2]
+    )
+    image_axes = (
+        [fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[1, 0])]
+        if wide
+        else [fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])]
+    )
     axes = image_axes + [fig.add_subplot(grid[:, 1] if wide else grid[0, 2])]
     for ax, img, name in ((axes[0], left, "cam0 (left)"), (axes[1], right, "cam1 (right)")):
         ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="antialiased")
@@ -63,8 +70,15 @@ def _trajectory_panel(ax, seq, k: int) -> None:
     frames_gt = seq.groundtruth_at_frames() if seq.groundtruth is not None else None
     times = None if frames_gt is None else np.asarray(frames_gt.t_ns)
     if frames_gt is None or k >= len(seq) or int(seq.t_ns[k]) not in set(times.tolist()):
-        ax.text(0.5, 0.5, "no ground truth\nat this frame" if frames_gt is not None else "no ground truth",
-                ha="center", va="center", fontsize=8, transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "no ground truth\nat this frame" if frames_gt is not None else "no ground truth",
+            ha="center",
+            va="center",
+            fontsize=8,
+            transform=ax.transAxes,
+        )
         ax.axis("off")
         return
     i = int(np.flatnonzero(times == int(seq.t_ns[k]))[0])
@@ -74,8 +88,13 @@ def _trajectory_panel(ax, seq, k: int) -> None:
     ax.plot(xy[:, 0], xy[:, 1], lw=1.0, color="tab:blue", label="body (ground truth)")
     ax.plot(cam[0, 3], cam[1, 3], "o", color="tab:red", ms=4, label=f"cam0 at frame {k}")
     heading = cam[:2, 2]
-    ax.arrow(cam[0, 3], cam[1, 3], *(0.08 * extent * heading / max(np.linalg.norm(heading), 1e-9)),
-             color="tab:red", width=0.004 * extent)
+    ax.arrow(
+        cam[0, 3],
+        cam[1, 3],
+        *(0.08 * extent * heading / max(np.linalg.norm(heading), 1e-9)),
+        color="tab:red",
+        width=0.004 * extent,
+    )
     ax.set_aspect("equal", "datalim")
     ax.set_xlabel("x [m]", fontsize=8)
     ax.set_ylabel("y [m]", fontsize=8)

@@ -23,7 +23,6 @@ Each gap row gives its change against the same scene, trajectory and seed withou
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import os
@@ -37,11 +36,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from frontend import ate_se3_m, chain, direction_error_deg, load_networks, rotation_error_deg  # noqa: E402
+from frontend import ate_se3_m, chain, direction_error_deg, load_networks, rotation_error_deg
 
-from islam_gtsam.config import load_config  # noqa: E402
-from islam_gtsam.paths import data_root  # noqa: E402
-from islam_gtsam.sim.gap import GAP_PRESETS, preset_overrides  # noqa: E402
+from islam_gtsam.config import load_config
+from islam_gtsam.paths import data_root
+from islam_gtsam.sim.gap import GAP_PRESETS, preset_overrides
 
 log = logging.getLogger("benchmarks.sim_gap")
 
@@ -57,8 +56,15 @@ START_S: dict[str, float] = {}  # --start-s: scene -> start (s) replacing SCENES
 def sim_config(scene: str, preset: str, duration_s: float, seed: int, extra: dict[str, str]):
     traj, camera, w, h, start, _ = SCENES[scene]
     start = START_S.get(scene, start)
-    overrides = {"sim.trajectory": str(data_root() / traj), "sim.camera": camera, "sim.width_px": w,
-                 "sim.height_px": h, "sim.start_s": start, "sim.duration_s": duration_s, "seed": seed}
+    overrides = {
+        "sim.trajectory": str(data_root() / traj),
+        "sim.camera": camera,
+        "sim.width_px": w,
+        "sim.height_px": h,
+        "sim.start_s": start,
+        "sim.duration_s": duration_s,
+        "seed": seed,
+    }
     if preset != "none":
         overrides = {**preset_overrides(preset), **extra, **overrides}
     return load_config(None, overrides)
@@ -76,8 +82,8 @@ def render_name(scene: str, preset: str, duration_s: float, seed: int, cfg) -> s
 
 
 def render_cached(cache: Path, scene: str, preset: str, duration_s: float, seed: int, extra, jobs: int) -> Path:
-    from islam_gtsam.sim.synth import synthesize
     from islam_gtsam.config import to_yaml
+    from islam_gtsam.sim.synth import synthesize
 
     cfg = sim_config(scene, preset, duration_s, seed, extra)
     out = cache / render_name(scene, preset, duration_s, seed, cfg)
@@ -114,10 +120,15 @@ def pair_errors(root: Path, posenet) -> dict[str, float]:
     rot = rotation_error_deg(T_cam[:, :3, :3], T_cam_true[:, :3, :3])
     dirn = direction_error_deg(t_unit[moving], T_cam_true[moving, :3, 3])
     T_vo = np.where(valid[:, None, None], T_body, np.eye(4))
-    return {"pairs": int(len(rot)), "valid": float(valid.mean()),
-            "rot_median_deg": float(np.median(rot)), "rot_mean_deg": float(rot.mean()),
-            "dir_median_deg": float(np.median(dirn)), "dir_mean_deg": float(dirn.mean()),
-            "ate_vo_m": float(ate_se3_m(seq.t_ns, T_gt, chain(T_gt[0], T_vo)))}
+    return {
+        "pairs": int(len(rot)),
+        "valid": float(valid.mean()),
+        "rot_median_deg": float(np.median(rot)),
+        "rot_mean_deg": float(rot.mean()),
+        "dir_median_deg": float(np.median(dirn)),
+        "dir_mean_deg": float(dirn.mean()),
+        "ate_vo_m": float(ate_se3_m(seq.t_ns, T_gt, chain(T_gt[0], T_vo))),
+    }
 
 
 def picture(path: Path, pairs: list[tuple[np.ndarray, np.ndarray]]) -> None:
@@ -177,30 +188,44 @@ def main() -> None:
                 r["vo_s"] = time.time() - t0
                 r["render"] = root.name
                 results[f"{scene}/{seed}/{preset}"] = r
-                print(f"{scene:6s} seed {seed} {preset:10s} rot med {r['rot_median_deg']:.3f} mean {r['rot_mean_deg']:.3f} "
-                      f"dir med {r['dir_median_deg']:.2f} mean {r['dir_mean_deg']:.2f} ATE {r['ate_vo_m']:.3f} "
-                      f"valid {r['valid']:.2f}", flush=True)
+                print(
+                    f"{scene:6s} seed {seed} {preset:10s} rot med {r['rot_median_deg']:.3f} mean {r['rot_mean_deg']:.3f} "
+                    f"dir med {r['dir_median_deg']:.2f} mean {r['dir_mean_deg']:.2f} ATE {r['ate_vo_m']:.3f} "
+                    f"valid {r['valid']:.2f}",
+                    flush=True,
+                )
     print(f"\npose net: {pose_src}; {args.duration_s:g} s per render; seeds {seeds}\n")
-    print("| scene | gap | pairs | rotation error median / mean (deg) | change of mean | direction error median / mean (deg) "
-          "| change of mean | VO ATE (m) | change |")
+    print(
+        "| scene | gap | pairs | rotation error median / mean (deg) | change of mean | direction error median / mean (deg) "
+        "| change of mean | VO ATE (m) | change |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for scene in scenes:
         for preset in presets:
             rs = [results[f"{scene}/{s}/{preset}"] for s in seeds]
             base = [results[f"{scene}/{s}/none"] for s in seeds]
-            m = {k: float(np.mean([r[k] for r in rs])) for k in ("rot_median_deg", "rot_mean_deg", "dir_median_deg",
-                                                                 "dir_mean_deg", "ate_vo_m")}
+            m = {
+                k: float(np.mean([r[k] for r in rs]))
+                for k in ("rot_median_deg", "rot_mean_deg", "dir_median_deg", "dir_mean_deg", "ate_vo_m")
+            }
             b = {k: float(np.mean([r[k] for r in base])) for k in m}
             ch = {k: ("" if preset == "none" else f"{100 * (m[k] / b[k] - 1):+.0f} %") for k in m}
-            print(f"| {SCENES[scene][5]} | {preset} | {sum(r['pairs'] for r in rs)} | {m['rot_median_deg']:.3f} / "
-                  f"{m['rot_mean_deg']:.3f} | {ch['rot_mean_deg']} | {m['dir_median_deg']:.2f} / {m['dir_mean_deg']:.2f} "
-                  f"| {ch['dir_mean_deg']} | {m['ate_vo_m']:.3f} | {ch['ate_vo_m']} |")
+            print(
+                f"| {SCENES[scene][5]} | {preset} | {sum(r['pairs'] for r in rs)} | {m['rot_median_deg']:.3f} / "
+                f"{m['rot_mean_deg']:.3f} | {ch['rot_mean_deg']} | {m['dir_median_deg']:.2f} / {m['dir_mean_deg']:.2f} "
+                f"| {ch['dir_mean_deg']} | {m['ate_vo_m']:.3f} | {ch['ate_vo_m']} |"
+            )
     if args.pictures is not None:
         for preset in presets:
             if preset == "none":
                 continue
-            pairs = [(middle_frame(args.cache / results[f"{sc}/{seeds[0]}/none"]["render"]),
-                      middle_frame(args.cache / results[f"{sc}/{seeds[0]}/{preset}"]["render"])) for sc in scenes]
+            pairs = [
+                (
+                    middle_frame(args.cache / results[f"{sc}/{seeds[0]}/none"]["render"]),
+                    middle_frame(args.cache / results[f"{sc}/{seeds[0]}/{preset}"]["render"]),
+                )
+                for sc in scenes
+            ]
             out = args.pictures / f"gap_{preset}.png"
             picture(out, pairs)
             print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KB)")

@@ -25,8 +25,12 @@ def time_profile(sim: SimConfig, frames: int, seed: int = 0) -> dict[str, float]
     for k, depth in zip(ks, depths):
         frame_flow(plan, k, depth)
     c2 = time.process_time()
-    return {"frames": len(ks), "cpu_s": (c1 - c0) / len(ks), "wall_s": (w1 - w0) / len(ks),
-            "flow_cpu_s": (c2 - c1) / len(ks)}
+    return {
+        "frames": len(ks),
+        "cpu_s": (c1 - c0) / len(ks),
+        "wall_s": (w1 - w0) / len(ks),
+        "flow_cpu_s": (c2 - c1) / len(ks),
+    }
 
 
 def main() -> None:
@@ -36,8 +40,10 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=10)
     args = parser.parse_args()
     print(f"{'profile':28s} {'CPU s/frame':>12s} {'wall s/frame':>13s} {'flow CPU s':>11s}")
-    for name, sim in (("room, euroc camera", SimConfig(profile="room", camera="euroc")),
-                      ("street, kitti camera", SimConfig(profile="street", camera="kitti"))):
+    for name, sim in (
+        ("room, euroc camera", SimConfig(profile="room", camera="euroc")),
+        ("street, kitti camera", SimConfig(profile="street", camera="kitti")),
+    ):
         sim = SimConfig(**{**sim.__dict__, "width_px": args.width, "height_px": args.height, "duration_s": 20.0})
         r = time_profile(sim, args.frames)
         print(f"{name:28s} {r['cpu_s']:12.3f} {r['wall_s']:13.3f} {r['flow_cpu_s']:11.3f}")

@@ -38,15 +38,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from islam_gtsam.config import SimConfig  # noqa: E402
-from islam_gtsam.sim import synth  # noqa: E402
-from islam_gtsam.sim.render import pixel_rays, render  # noqa: E402
+from islam_gtsam.config import SimConfig
+from islam_gtsam.sim import synth
+from islam_gtsam.sim.render import pixel_rays, render
 
 DATA = Path(os.environ.get("ISLAM_DATA", ROOT.parent / "shared" / "data"))
 
 
 def _load_reference():
-    spec = importlib.util.spec_from_file_location("render_numpy_reference", ROOT / "benchmarks" / "render_numpy_reference.py")
+    spec = importlib.util.spec_from_file_location(
+        "render_numpy_reference", ROOT / "benchmarks" / "render_numpy_reference.py"
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -61,26 +63,40 @@ def _load() -> str:
 
 def _renderers(plan: synth.SynthPlan):
     rays = pixel_rays(plan.render_cam)
-    return {"old (numpy)": lambda T: OLD.render(plan.world, plan.textures, plan.render_cam, T, rays),
-            "new (compiled)": lambda T: render(plan.world, plan.textures, plan.render_cam, T)}
+    return {
+        "old (numpy)": lambda T: OLD.render(plan.world, plan.textures, plan.render_cam, T, rays),
+        "new (compiled)": lambda T: render(plan.world, plan.textures, plan.render_cam, T),
+    }
 
 
 def stereo_frame(plan: synth.SynthPlan, k: int, render_fn) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """render_frame's work for plan k with `render_fn` (no supersampling or motion blur): 8-bit left, right + depths."""
     T0 = plan.T_world_cam0(plan.frame_t_ns[k])[0]
     left, right = render_fn(T0), render_fn(T0 @ plan.T_cam0_cam1)
-    return (synth._to_uint8(plan, left.intensity, k, 0), synth._to_uint8(plan, right.intensity, k, 1),
-            left.depth_m, right.depth_m)
+    return (
+        synth._to_uint8(plan, left.intensity, k, 0),
+        synth._to_uint8(plan, right.intensity, k, 1),
+        left.depth_m,
+        right.depth_m,
+    )
 
 
 def part_speed(frames: int, repeats: int) -> None:
     print(f"\n## Seconds per stereo frame, old vs new renderer, same frames, interleaved ({_load()})\n")
-    print("| scene | renderer | CPU s/frame min | CPU median | wall s/frame min | wall median | CPU speed-up (median) |")
+    print(
+        "| scene | renderer | CPU s/frame min | CPU median | wall s/frame min | wall median | CPU speed-up (median) |"
+    )
     print("|---|---|---|---|---|---|---|")
-    cases = [("room profile, EuRoC camera, 640x448", SimConfig(profile="room", camera="euroc", width_px=640,
-                                                               height_px=448, duration_s=20.0)),
-             ("street profile, KITTI camera, 640x192", SimConfig(profile="street", camera="kitti", width_px=640,
-                                                                 height_px=192, duration_s=20.0))]
+    cases = [
+        (
+            "room profile, EuRoC camera, 640x448",
+            SimConfig(profile="room", camera="euroc", width_px=640, height_px=448, duration_s=20.0),
+        ),
+        (
+            "street profile, KITTI camera, 640x192",
+            SimConfig(profile="street", camera="kitti", width_px=640, height_px=192, duration_s=20.0),
+        ),
+    ]
     for label, sim in cases:
         plan = synth.make_plan(sim, 0)
         n = len(plan.frame_t_ns)
@@ -100,8 +116,10 @@ def part_speed(frames: int, repeats: int) -> None:
         old_med = np.median(cpu["old (numpy)"])
         for name in fns:
             ratio = old_med / np.median(cpu[name])
-            print(f"| {label} ({len(plan.world.boxes)} boxes) | {name} | {min(cpu[name]):.3f} | {np.median(cpu[name]):.3f} "
-                  f"| {min(wall[name]):.3f} | {np.median(wall[name]):.3f} | {ratio:.1f}x |")
+            print(
+                f"| {label} ({len(plan.world.boxes)} boxes) | {name} | {min(cpu[name]):.3f} | {np.median(cpu[name]):.3f} "
+                f"| {min(wall[name]):.3f} | {np.median(wall[name]):.3f} | {ratio:.1f}x |"
+            )
     print(f"\n({len(ks)} frames spread over each 20 s sequence, {repeats} interleaved repeats; {_load()})")
 
 
@@ -112,14 +130,21 @@ def _psnr(a: np.ndarray, b: np.ndarray, peak: float) -> float:
 
 def part_equal(frames: int) -> None:
     print(f"\n## Old vs new images along real trajectories ({_load()})\n")
-    print("| trajectory | images | PSNR float min / median (dB) | PSNR 8-bit min (dB) | 8-bit pixels differing "
-          "| depth rel. diff. max (both hit) | pixels hit by one only |")
+    print(
+        "| trajectory | images | PSNR float min / median (dB) | PSNR 8-bit min (dB) | 8-bit pixels differing "
+        "| depth rel. diff. max (both hit) | pixels hit by one only |"
+    )
     print("|---|---|---|---|---|---|---|")
-    cases = [("EuRoC MH_01 (room world), 640x448",
-              SimConfig(trajectory=str(DATA / "euroc" / "groundtruth" / "MH_01_easy.txt"), width_px=640, height_px=448)),
-             ("KITTI 00 (street world), 640x192",
-              SimConfig(trajectory=str(DATA / "kitti" / "poses" / "00.txt"), camera="kitti", width_px=640,
-                        height_px=192))]
+    cases = [
+        (
+            "EuRoC MH_01 (room world), 640x448",
+            SimConfig(trajectory=str(DATA / "euroc" / "groundtruth" / "MH_01_easy.txt"), width_px=640, height_px=448),
+        ),
+        (
+            "KITTI 00 (street world), 640x192",
+            SimConfig(trajectory=str(DATA / "kitti" / "poses" / "00.txt"), camera="kitti", width_px=640, height_px=192),
+        ),
+    ]
     for label, sim in cases:
         if not Path(sim.trajectory).is_file():
             print(f"| {label} | skipped: {sim.trajectory} is missing (set ISLAM_DATA) | | | | | |")
@@ -142,15 +167,19 @@ def part_equal(frames: int) -> None:
                 rel = np.abs(old.depth_m[both].astype(np.float64) - new.depth_m[both]) / old.depth_m[both]
                 rel_max = max(rel_max, float(rel.max(initial=0.0)))
                 one_only += int(((old.depth_m > 0) != (new.depth_m > 0)).sum())
-        print(f"| {label}, {len(plan.world.boxes)} boxes | {2 * len(ks)} | {min(psnr_f):.1f} / {np.median(psnr_f):.1f} "
-              f"| {min(psnr_8):.1f} | {differing} of {total} ({differing / total:.2e}) | {rel_max:.1e} | {one_only} |")
+        print(
+            f"| {label}, {len(plan.world.boxes)} boxes | {2 * len(ks)} | {min(psnr_f):.1f} / {np.median(psnr_f):.1f} "
+            f"| {min(psnr_8):.1f} | {differing} of {total} ({differing / total:.2e}) | {rel_max:.1e} | {one_only} |"
+        )
 
 
 def part_jobs(duration_s: float, repeats: int) -> None:
     sim = SimConfig(profile="room", camera="euroc", width_px=640, height_px=448, duration_s=duration_s)
     n = len(synth.make_plan(sim, 0).frame_t_ns)
-    print(f"\n## synthesize with jobs = 1 and 2: room profile, 640x448, {n} stereo frames, "
-          f"whole call, interleaved ({_load()}, {os.cpu_count()} CPUs)\n")
+    print(
+        f"\n## synthesize with jobs = 1 and 2: room profile, 640x448, {n} stereo frames, "
+        f"whole call, interleaved ({_load()}, {os.cpu_count()} CPUs)\n"
+    )
     root = Path(tempfile.mkdtemp(prefix="islam_sim_jobs_"))
     wall = {1: [], 2: []}
     cpu = {1: [], 2: []}
@@ -167,13 +196,17 @@ def part_jobs(duration_s: float, repeats: int) -> None:
         same = _tree_bytes(outputs[1]) == _tree_bytes(outputs[2])
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    print("| jobs | wall s min | wall s median | wall s per stereo frame (median) | speed-up vs 1 (median) "
-          "| CPU s, all processes (median) |")
+    print(
+        "| jobs | wall s min | wall s median | wall s per stereo frame (median) | speed-up vs 1 (median) "
+        "| CPU s, all processes (median) |"
+    )
     print("|---|---|---|---|---|---|")
     for jobs in (1, 2):
         med = np.median(wall[jobs])
-        print(f"| {jobs} | {min(wall[jobs]):.1f} | {med:.1f} | {med / n:.3f} | {np.median(wall[1]) / med:.2f}x "
-              f"| {np.median(cpu[jobs]):.1f} |")
+        print(
+            f"| {jobs} | {min(wall[jobs]):.1f} | {med:.1f} | {med / n:.3f} | {np.median(wall[1]) / med:.2f}x "
+            f"| {np.median(cpu[jobs]):.1f} |"
+        )
     print(f"\noutputs of jobs=1 and jobs=2 byte-identical (metadata.json aside): {same}; {_load()}")
 
 
@@ -186,8 +219,11 @@ def _cpu_with_children() -> float:
 
 
 def _tree_bytes(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != "metadata.json"}
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "metadata.json"
+    }
 
 
 def part_embree(frames: int) -> None:
@@ -198,13 +234,16 @@ def part_embree(frames: int) -> None:
         print("\n(embree part skipped: `pip install embreex` to run it)")
         return
     print(f"\n## Embree 4 (embreex) intersection only vs the whole new render, one core ({_load()})\n")
-    print("| scene | Embree intersect, ms/image (median) | new renderer, whole image, ms (median) | depth rel. diff. (median) |")
+    print(
+        "| scene | Embree intersect, ms/image (median) | new renderer, whole image, ms (median) | depth rel. diff. (median) |"
+    )
     print("|---|---|---|---|")
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    for label, sim in (("room 640x448", SimConfig(profile="room", width_px=640, height_px=448, duration_s=20.0)),
-                       ("street 640x192", SimConfig(profile="street", camera="kitti", width_px=640, height_px=192,
-                                                    duration_s=20.0))):
+    for label, sim in (
+        ("room 640x448", SimConfig(profile="room", width_px=640, height_px=448, duration_s=20.0)),
+        ("street 640x192", SimConfig(profile="street", camera="kitti", width_px=640, height_px=192, duration_s=20.0)),
+    ):
         plan = synth.make_plan(sim, 0)
         tris = []
         for b in plan.world.boxes:

@@ -23,7 +23,7 @@ import numpy as np
 def _rows(path: Path) -> tuple[str, list[list[str]]]:
     lines = path.read_text().splitlines()
     header = lines[0] if lines[0].startswith("#") else ""
-    return header, [ln.split(",") for ln in lines[1 if header else 0:] if ln.strip()]
+    return header, [ln.split(",") for ln in lines[1 if header else 0 :] if ln.strip()]
 
 
 def tile(src: Path, out: Path, frames: int) -> Path:
@@ -40,8 +40,12 @@ def tile(src: Path, out: Path, frames: int) -> Path:
             tmp.mkdir(parents=True, exist_ok=True)
             shutil.copy(src / name, tmp / name)
     meta = json.loads((src / "metadata.json").read_text())
-    meta["tiled"] = {"source": str(src), "repetitions": reps, "frames": frames,
-                     "note": "images repeated end to end: memory / time only, the motion jumps at every seam"}
+    meta["tiled"] = {
+        "source": str(src),
+        "repetitions": reps,
+        "frames": frames,
+        "note": "images repeated end to end: memory / time only, the motion jumps at every seam",
+    }
     t_last_frame = t_cam[0] + (frames - 1) // len(t_cam) * period + t_cam[(frames - 1) % len(t_cam)] - t_cam[0]
     for sensor in ("cam0", "cam1"):
         header, rows = _rows(src / f"mav0/{sensor}/data.csv")

@@ -99,8 +99,11 @@ def so3_right_jacobian_inv(w: np.ndarray) -> np.ndarray:
     th, th2 = _theta(w)
     small = th < 1e-4
     ths = np.where(small, 1.0, th)
-    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
-                 1.0 / (ths * ths) - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(np.where(small, 1.0, ths))))
+    c = np.where(
+        small,
+        1.0 / 12.0 + th2 / 720.0,
+        1.0 / (ths * ths) - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(np.where(small, 1.0, ths))),
+    )
     W = hat(w)
     return np.eye(3) + 0.5 * W + c[..., None, None] * (W @ W)
 
@@ -118,8 +121,14 @@ def _split_bias(bias_jac: np.ndarray | None, db: np.ndarray | None, rows: slice)
 
 
 # ---------------------------------------------------------------- the three IMU constraints
-def imu_rot(Ri: np.ndarray, Rj: np.ndarray, dR: np.ndarray, bias_jac: np.ndarray | None = None,
-            db: np.ndarray | None = None, jacobians: bool = False):
+def imu_rot(
+    Ri: np.ndarray,
+    Rj: np.ndarray,
+    dR: np.ndarray,
+    bias_jac: np.ndarray | None = None,
+    db: np.ndarray | None = None,
+    jacobians: bool = False,
+):
     """C_IMU^R: r = Log((dR Exp(J_R^g db_g))^-1 R_i^-1 R_j) [M, 3].
 
     Args:
@@ -151,9 +160,20 @@ def imu_rot(Ri: np.ndarray, Rj: np.ndarray, dR: np.ndarray, bias_jac: np.ndarray
     return r, (Hi, Hj, Hb)
 
 
-def tv(Ri: np.ndarray, ti: np.ndarray, Rj: np.ndarray, tj: np.ndarray, vi: np.ndarray, dt: np.ndarray,
-       dp: np.ndarray, g: np.ndarray, R_ref: np.ndarray | None = None, bias_jac: np.ndarray | None = None,
-       db: np.ndarray | None = None, jacobians: bool = False):
+def tv(
+    Ri: np.ndarray,
+    ti: np.ndarray,
+    Rj: np.ndarray,
+    tj: np.ndarray,
+    vi: np.ndarray,
+    dt: np.ndarray,
+    dp: np.ndarray,
+    g: np.ndarray,
+    R_ref: np.ndarray | None = None,
+    bias_jac: np.ndarray | None = None,
+    db: np.ndarray | None = None,
+    jacobians: bool = False,
+):
     """C_t×v: r = (t_j - t_i) - (v_i dt + R_ref dp(b) + g dt^2 / 2) [M, 3].
 
     Args:
@@ -183,9 +203,18 @@ def tv(Ri: np.ndarray, ti: np.ndarray, Rj: np.ndarray, tj: np.ndarray, vi: np.nd
     return r, (Hi, Hj, Hv, Hb)
 
 
-def dv(Ri: np.ndarray, vi: np.ndarray, vj: np.ndarray, dt: np.ndarray, dv_body: np.ndarray, g: np.ndarray,
-       R_ref: np.ndarray | None = None, bias_jac: np.ndarray | None = None, db: np.ndarray | None = None,
-       jacobians: bool = False):
+def dv(
+    Ri: np.ndarray,
+    vi: np.ndarray,
+    vj: np.ndarray,
+    dt: np.ndarray,
+    dv_body: np.ndarray,
+    g: np.ndarray,
+    R_ref: np.ndarray | None = None,
+    bias_jac: np.ndarray | None = None,
+    db: np.ndarray | None = None,
+    jacobians: bool = False,
+):
     """C_Δv: r = R_ref dv(b) + g dt - (v_j - v_i) [M, 3].
 
     Args: as tv (dv_body [M, 3] in body frame k).

@@ -62,14 +62,16 @@ def _template(gravity: tuple[float, float, float]) -> tuple[list[str], dict[str,
     layout = _layout(toks, probe)
     empty = gtsam.PreintegratedImuMeasurements(params).serialize().split()
     if len(empty) != len(toks):
-        raise IslamError("unexpected gtsam PreintegratedImuMeasurements archive layout; the native back-end "
-                         "needs gtsam 4.3 (set backend.formulation: custom)")
+        raise IslamError(
+            "unexpected gtsam PreintegratedImuMeasurements archive layout; the native back-end "
+            "needs gtsam 4.3 (set backend.formulation: custom)"
+        )
     return empty, layout
 
 
 def _floats(toks: list[str], start: int, n: int) -> np.ndarray | None:
     try:
-        return np.array([float(t) for t in toks[start:start + n]])
+        return np.array([float(t) for t in toks[start : start + n]])
     except ValueError:
         return None
 
@@ -80,8 +82,10 @@ def _find(toks: list[str], target: np.ndarray, after: int = 0) -> int:
         vals = _floats(toks, i, n)
         if vals is not None and np.array_equal(vals, target):
             return i
-    raise IslamError("cannot locate a field in gtsam's PreintegratedImuMeasurements archive; the native "
-                     "back-end needs gtsam 4.3 (set backend.formulation: custom)")
+    raise IslamError(
+        "cannot locate a field in gtsam's PreintegratedImuMeasurements archive; the native "
+        "back-end needs gtsam 4.3 (set backend.formulation: custom)"
+    )
 
 
 def _layout(toks: list[str], pim: gtsam.PreintegratedImuMeasurements) -> dict[str, int]:
@@ -92,15 +96,15 @@ def _layout(toks: list[str], pim: gtsam.PreintegratedImuMeasurements) -> dict[st
     # The bias Jacobians are not exposed to Python: they follow preintegrated as two 9x3 blocks,
     # each preceded by its '9 3' shape; the covariance (9x9) comes last.
     i_ha = i_pre + _N_PRE
-    while toks[i_ha:i_ha + 2] != ["9", "3"]:
+    while toks[i_ha : i_ha + 2] != ["9", "3"]:
         i_ha += 1
     i_ha += 2
     i_hw = i_ha + _N_H
-    if toks[i_hw:i_hw + 2] != ["9", "3"]:
+    if toks[i_hw : i_hw + 2] != ["9", "3"]:
         raise IslamError("unexpected gtsam PreintegratedImuMeasurements archive layout (bias Jacobians)")
     i_hw += 2
     i_cov = i_hw + _N_H
-    while toks[i_cov:i_cov + 2] != ["9", "9"]:
+    while toks[i_cov : i_cov + 2] != ["9", "9"]:
         i_cov += 1
     i_cov += 2
     cov = _floats(toks, i_cov, 81)  # Eigen's column-major order
@@ -135,9 +139,14 @@ def _pieces(gravity: tuple[float, float, float]) -> tuple[str, str, str, str, st
     """The constant text between the fields pim_from_deltas writes (the covariance is I: unused)."""
     toks, at = _template(gravity)
     eye = " ".join("1" if r == c else "0" for c in range(9) for r in range(9))
-    return (" ".join(toks[:at["dt"]]), " ".join(toks[at["dt"] + 1:at["pre"]]),
-            " ".join(toks[at["pre"] + _N_PRE:at["ha"]]), " ".join(toks[at["ha"] + _N_H:at["hw"]]),
-            " ".join(toks[at["hw"] + _N_H:at["cov"]]), eye + " " + " ".join(toks[at["cov"] + 81:]))
+    return (
+        " ".join(toks[: at["dt"]]),
+        " ".join(toks[at["dt"] + 1 : at["pre"]]),
+        " ".join(toks[at["pre"] + _N_PRE : at["ha"]]),
+        " ".join(toks[at["ha"] + _N_H : at["hw"]]),
+        " ".join(toks[at["hw"] + _N_H : at["cov"]]),
+        eye + " " + " ".join(toks[at["cov"] + 81 :]),
+    )
 
 
 _ZERO_H = " ".join(["0"] * _N_H)
@@ -147,8 +156,14 @@ def _text(x: np.ndarray) -> str:
     return " ".join(map(repr, x.tolist()))
 
 
-def pim_from_deltas(gravity_world: np.ndarray, dt_s: float, dR: np.ndarray, dp: np.ndarray, dv: np.ndarray,
-                    bias_jac: np.ndarray | None = None) -> gtsam.PreintegratedImuMeasurements:
+def pim_from_deltas(
+    gravity_world: np.ndarray,
+    dt_s: float,
+    dR: np.ndarray,
+    dp: np.ndarray,
+    dv: np.ndarray,
+    bias_jac: np.ndarray | None = None,
+) -> gtsam.PreintegratedImuMeasurements:
     """A GTSAM PIM holding exactly the given deltas (body frame k, zero start velocity, no gravity).
 
     Args:
@@ -178,15 +193,16 @@ def pim_from_deltas(gravity_world: np.ndarray, dt_s: float, dR: np.ndarray, dp: 
     return pim
 
 
-def block_model(sqrt_info_rot: np.ndarray | None, sqrt_info_p: np.ndarray | None,
-                sqrt_info_v: np.ndarray | None) -> gtsam.noiseModel.Base | None:
+def block_model(
+    sqrt_info_rot: np.ndarray | None, sqrt_info_p: np.ndarray | None, sqrt_info_v: np.ndarray | None
+) -> gtsam.noiseModel.Base | None:
     """The 9-D noise model of an ImuFactor from the [3, 3] square-root information of each block
     ([rot, p, v], already in the factor's residual frame); None = the block carries no weight.
     Diagonal blocks give a Diagonal model (GTSAM's fast path), anything else a Gaussian one."""
     W = np.zeros((9, 9))
     for n, Wb in enumerate((sqrt_info_rot, sqrt_info_p, sqrt_info_v)):
         if Wb is not None:
-            W[3 * n:3 * n + 3, 3 * n:3 * n + 3] = Wb
+            W[3 * n : 3 * n + 3, 3 * n : 3 * n + 3] = Wb
     if not W.any():
         return None
     if np.count_nonzero(W - np.diag(np.diag(W))) == 0:
@@ -194,8 +210,9 @@ def block_model(sqrt_info_rot: np.ndarray | None, sqrt_info_p: np.ndarray | None
     return gtsam.noiseModel.Gaussian.SqrtInformation(W, False)
 
 
-def imu_factor(k: int, pim: gtsam.PreintegratedImuMeasurements, model: gtsam.noiseModel.Base,
-               bias_key: int | None = None) -> gtsam.NonlinearFactor:
+def imu_factor(
+    k: int, pim: gtsam.PreintegratedImuMeasurements, model: gtsam.noiseModel.Base, bias_key: int | None = None
+) -> gtsam.NonlinearFactor:
     """gtsam.ImuFactor on X(k), V(k), X(k+1), V(k+1), B(k) (or bias_key) with noise model `model` [9]."""
     f = gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k) if bias_key is None else bias_key, pim)
     return f.cloneWithNewNoiseModel(model)

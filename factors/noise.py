@@ -19,7 +19,9 @@ ROBUST_KINDS = ("none", "huber", "cauchy")
 def isotropic(weight: float, dim: int) -> gtsam.noiseModel.Isotropic:
     """sigma = 1/weight on all `dim` components; weight must be finite and > 0."""
     if not np.isfinite(weight) or weight <= 0.0:
-        raise IslamError(f"factor weight must be a positive finite number, got {weight!r}; zero weights drop the factor")
+        raise IslamError(
+            f"factor weight must be a positive finite number, got {weight!r}; zero weights drop the factor"
+        )
     return gtsam.noiseModel.Isotropic.Sigma(dim, 1.0 / float(weight))
 
 
@@ -63,8 +65,9 @@ def gaussian(cov: np.ndarray, what: str) -> gtsam.noiseModel.Gaussian:
     return gtsam.noiseModel.Gaussian.Covariance(check_covariance(cov, what))
 
 
-def rotation_only_pose3(rot_noise_weight: float | None = None, rot_cov: np.ndarray | None = None,
-                        what: str = "imu_rot") -> gtsam.noiseModel.Base:
+def rotation_only_pose3(
+    rot_noise_weight: float | None = None, rot_cov: np.ndarray | None = None, what: str = "imu_rot"
+) -> gtsam.noiseModel.Base:
     """A 6-D Pose3 noise model that whitens the rotation block [omega] and zeroes the translation rows.
 
     With it a BetweenFactorPose3 computes exactly Log(dR^-1 R_k^-1 R_k+1) (the rotation block of the

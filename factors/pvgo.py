@@ -58,8 +58,7 @@ def imu_rot_factor(k: int, dR: np.ndarray, model: gtsam.noiseModel.Base) -> gtsa
     return gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(gtsam.Rot3(np.asarray(dR, float)), np.zeros(3)), model)
 
 
-def dv_dead_reckoning_factor(k: int, dv_world: np.ndarray,
-                             model: gtsam.noiseModel.Base) -> gtsam.BetweenFactorPoint3:
+def dv_dead_reckoning_factor(k: int, dv_world: np.ndarray, model: gtsam.noiseModel.Base) -> gtsam.BetweenFactorPoint3:
     """C_dv with constants in the world frame: BetweenFactorPoint3(V(k), V(k+1), dv_world [3]).
 
     Its error vector is (v_k+1 - v_k) - dv_world, the negative of section 2's residual; with a
@@ -78,14 +77,34 @@ def _bias(values: gtsam.Values, key: int | None) -> np.ndarray | None:
     return None if key is None else values.atConstantBias(key).vector()[None]
 
 
-def _tv_error(keys: tuple, dt: np.ndarray, dp: np.ndarray, g: np.ndarray, R_ref: np.ndarray | None,
-              bias_jac: np.ndarray | None, this: gtsam.CustomFactor, values: gtsam.Values,
-              jacobians: list | None) -> np.ndarray:
+def _tv_error(
+    keys: tuple,
+    dt: np.ndarray,
+    dp: np.ndarray,
+    g: np.ndarray,
+    R_ref: np.ndarray | None,
+    bias_jac: np.ndarray | None,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: list | None,
+) -> np.ndarray:
     Mi, Mj = _poses(values, keys[0], keys[1])
     vi = values.atPoint3(keys[2])[None]
     db = _bias(values, keys[3] if bias_jac is not None else None)
-    out = kernels.tv(Mi[:, :3, :3], Mi[:, :3, 3], Mj[:, :3, :3], Mj[:, :3, 3], vi, dt, dp, g, R_ref, bias_jac, db,
-                     jacobians is not None)
+    out = kernels.tv(
+        Mi[:, :3, :3],
+        Mi[:, :3, 3],
+        Mj[:, :3, :3],
+        Mj[:, :3, 3],
+        vi,
+        dt,
+        dp,
+        g,
+        R_ref,
+        bias_jac,
+        db,
+        jacobians is not None,
+    )
     if jacobians is None:
         return out[0]
     r, H = out
@@ -94,24 +113,44 @@ def _tv_error(keys: tuple, dt: np.ndarray, dp: np.ndarray, g: np.ndarray, R_ref:
     return r[0]
 
 
-def tv_factor(k: int, dt_s: float, dp_body: np.ndarray, gravity_world: np.ndarray, model: gtsam.noiseModel.Base,
-              R_ref: np.ndarray | None = None, bias_jac: np.ndarray | None = None) -> gtsam.CustomFactor:
+def tv_factor(
+    k: int,
+    dt_s: float,
+    dp_body: np.ndarray,
+    gravity_world: np.ndarray,
+    model: gtsam.noiseModel.Base,
+    R_ref: np.ndarray | None = None,
+    bias_jac: np.ndarray | None = None,
+) -> gtsam.CustomFactor:
     """C_txv (kernels.tv). Keys X(k), X(k+1), V(k) and, with bias_jac [9, 6], B(k).
 
     R_ref: None rotates dp by the graph's own R_k (imu_frame 'graph'); a [3, 3] constant (the
     dead-reckoned R_dr_k) for 'dead_reckoning'.
     """
     keys = (X(k), X(k + 1), V(k)) + ((B(k),) if bias_jac is not None else ())
-    fn = partial(_tv_error, keys, np.array([float(dt_s)]), np.asarray(dp_body, dtype=np.float64).reshape(1, 3).copy(),
-                 np.asarray(gravity_world, dtype=np.float64).copy(),
-                 None if R_ref is None else np.asarray(R_ref, dtype=np.float64).reshape(1, 3, 3).copy(),
-                 None if bias_jac is None else np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy())
+    fn = partial(
+        _tv_error,
+        keys,
+        np.array([float(dt_s)]),
+        np.asarray(dp_body, dtype=np.float64).reshape(1, 3).copy(),
+        np.asarray(gravity_world, dtype=np.float64).copy(),
+        None if R_ref is None else np.asarray(R_ref, dtype=np.float64).reshape(1, 3, 3).copy(),
+        None if bias_jac is None else np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy(),
+    )
     return gtsam.CustomFactor(model, list(keys), fn)
 
 
-def _dv_error(keys: tuple, dt: np.ndarray, dv_body: np.ndarray, g: np.ndarray, R_ref: np.ndarray | None,
-              bias_jac: np.ndarray | None, this: gtsam.CustomFactor, values: gtsam.Values,
-              jacobians: list | None) -> np.ndarray:
+def _dv_error(
+    keys: tuple,
+    dt: np.ndarray,
+    dv_body: np.ndarray,
+    g: np.ndarray,
+    R_ref: np.ndarray | None,
+    bias_jac: np.ndarray | None,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: list | None,
+) -> np.ndarray:
     Ri = values.atPose3(keys[0]).rotation().matrix()[None]
     vi, vj = values.atPoint3(keys[1])[None], values.atPoint3(keys[2])[None]
     db = _bias(values, keys[3] if bias_jac is not None else None)
@@ -124,19 +163,37 @@ def _dv_error(keys: tuple, dt: np.ndarray, dv_body: np.ndarray, g: np.ndarray, R
     return r[0]
 
 
-def dv_factor(k: int, dt_s: float, dv_body: np.ndarray, gravity_world: np.ndarray, model: gtsam.noiseModel.Base,
-              R_ref: np.ndarray | None = None, bias_jac: np.ndarray | None = None) -> gtsam.CustomFactor:
+def dv_factor(
+    k: int,
+    dt_s: float,
+    dv_body: np.ndarray,
+    gravity_world: np.ndarray,
+    model: gtsam.noiseModel.Base,
+    R_ref: np.ndarray | None = None,
+    bias_jac: np.ndarray | None = None,
+) -> gtsam.CustomFactor:
     """C_dv (kernels.dv): R_ref dv(b) + g dt - (v_k+1 - v_k). Keys X(k), V(k), V(k+1) [, B(k)]."""
     keys = (X(k), V(k), V(k + 1)) + ((B(k),) if bias_jac is not None else ())
-    fn = partial(_dv_error, keys, np.array([float(dt_s)]), np.asarray(dv_body, dtype=np.float64).reshape(1, 3).copy(),
-                 np.asarray(gravity_world, dtype=np.float64).copy(),
-                 None if R_ref is None else np.asarray(R_ref, dtype=np.float64).reshape(1, 3, 3).copy(),
-                 None if bias_jac is None else np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy())
+    fn = partial(
+        _dv_error,
+        keys,
+        np.array([float(dt_s)]),
+        np.asarray(dv_body, dtype=np.float64).reshape(1, 3).copy(),
+        np.asarray(gravity_world, dtype=np.float64).copy(),
+        None if R_ref is None else np.asarray(R_ref, dtype=np.float64).reshape(1, 3, 3).copy(),
+        None if bias_jac is None else np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy(),
+    )
     return gtsam.CustomFactor(model, list(keys), fn)
 
 
-def _imu_rot_bias_error(keys: tuple, dR: np.ndarray, bias_jac: np.ndarray, this: gtsam.CustomFactor,
-                        values: gtsam.Values, jacobians: list | None) -> np.ndarray:
+def _imu_rot_bias_error(
+    keys: tuple,
+    dR: np.ndarray,
+    bias_jac: np.ndarray,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: list | None,
+) -> np.ndarray:
     Ri = values.atPose3(keys[0]).rotation().matrix()[None]
     Rj = values.atPose3(keys[1]).rotation().matrix()[None]
     db = _bias(values, keys[2])
@@ -149,38 +206,47 @@ def _imu_rot_bias_error(keys: tuple, dR: np.ndarray, bias_jac: np.ndarray, this:
     return r[0]
 
 
-def imu_rot_bias_factor(k: int, dR: np.ndarray, bias_jac: np.ndarray,
-                        model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+def imu_rot_bias_factor(
+    k: int, dR: np.ndarray, bias_jac: np.ndarray, model: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
     """Bias-aware C_IMU^R (kernels.imu_rot): Log((dR Exp(J_R^g db_g))^-1 R_k^-1 R_k+1), a 3-D model.
     Keys X(k), X(k+1), B(k). With a zero bias it equals imu_rot_factor's rotation block."""
     keys = (X(k), X(k + 1), B(k))
-    fn = partial(_imu_rot_bias_error, keys, np.asarray(dR, dtype=np.float64).reshape(1, 3, 3).copy(),
-                 np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy())
+    fn = partial(
+        _imu_rot_bias_error,
+        keys,
+        np.asarray(dR, dtype=np.float64).reshape(1, 3, 3).copy(),
+        np.asarray(bias_jac, dtype=np.float64).reshape(1, 9, 6).copy(),
+    )
     return gtsam.CustomFactor(model, list(keys), fn)
 
 
-def tv_dead_reckoning_factor(k: int, dt_s: float, dp_world: np.ndarray,
-                             model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+def tv_dead_reckoning_factor(
+    k: int, dt_s: float, dp_world: np.ndarray, model: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
     """C_txv with a constant world-frame displacement dp_world = R_dr_k dp_k + g dt^2 / 2 (gravity
     included): tv_factor with R_ref = I and no gravity term. Keys X(k), X(k+1), V(k)."""
     return tv_factor(k, dt_s, dp_world, np.zeros(3), model, R_ref=np.eye(3))
 
 
-def tv_graph_factor(k: int, dt_s: float, dp_body: np.ndarray, gravity_world: np.ndarray,
-                    model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+def tv_graph_factor(
+    k: int, dt_s: float, dp_body: np.ndarray, gravity_world: np.ndarray, model: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
     """C_txv with the body-frame dp rotated by the graph's own R_k. Keys X(k), X(k+1), V(k)."""
     return tv_factor(k, dt_s, dp_body, gravity_world, model)
 
 
-def dv_graph_factor(k: int, dt_s: float, dv_body: np.ndarray, gravity_world: np.ndarray,
-                    model: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+def dv_graph_factor(
+    k: int, dt_s: float, dv_body: np.ndarray, gravity_world: np.ndarray, model: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
     """C_dv with the body-frame dv rotated by the graph's own R_k. Keys X(k), V(k), V(k+1)."""
     return dv_factor(k, dt_s, dv_body, gravity_world, model)
 
 
 # ---------------------------------------------------------------- bias states
-def bias_between_factor(k: int, model: gtsam.noiseModel.Base,
-                        measured: np.ndarray | None = None) -> gtsam.BetweenFactorConstantBias:
+def bias_between_factor(
+    k: int, model: gtsam.noiseModel.Base, measured: np.ndarray | None = None
+) -> gtsam.BetweenFactorConstantBias:
     """Random walk B(k) -> B(k+1): built-in BetweenFactorConstantBias, error (b_k+1 - b_k) - measured.
 
     measured [6] ([acc, gyro], default zero): b_hat_k - b_hat_k+1 when the bias states are relative to
@@ -188,8 +254,9 @@ def bias_between_factor(k: int, model: gtsam.noiseModel.Base,
     if measured is None:
         return gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(), model)
     m = np.asarray(measured, dtype=np.float64)
-    return gtsam.BetweenFactorConstantBias(B(k), B(k + 1), gtsam.imuBias.ConstantBias(m[:3].copy(), m[3:].copy()),
-                                           model)
+    return gtsam.BetweenFactorConstantBias(
+        B(k), B(k + 1), gtsam.imuBias.ConstantBias(m[:3].copy(), m[3:].copy()), model
+    )
 
 
 def bias_prior_factor(k: int, bias: np.ndarray, model: gtsam.noiseModel.Base) -> gtsam.PriorFactorConstantBias:

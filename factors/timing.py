@@ -8,7 +8,7 @@ on a shared machine), best of `repeats`.
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import gtsam
 import numpy as np

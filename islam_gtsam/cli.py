@@ -10,22 +10,31 @@ import errno
 import logging
 import sys
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
 from islam_gtsam.errors import IslamError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="iSLAM stereo-inertial SLAM with a GTSAM back-end.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="iSLAM stereo-inertial SLAM with a GTSAM back-end.",
+)
 
-TopicsOption = typer.Option(None, "--topics", help="ROS bag topics, e.g. cam0=/left/image_raw,cam1=/right/image_raw,"
-                            "imu=/imu,groundtruth=/vicon/pose (data.rosbag_topics; default: the EuRoC bag layout).")
+TopicsOption = typer.Option(
+    None,
+    "--topics",
+    help="ROS bag topics, e.g. cam0=/left/image_raw,cam1=/right/image_raw,"
+    "imu=/imu,groundtruth=/vicon/pose (data.rosbag_topics; default: the EuRoC bag layout).",
+)
 SetOption = typer.Option(None, "--set", "-s", help="Override a config key: --set backend.solver=isam2 (repeatable).")
-ConfigOption = typer.Option(None, "--config", "-c", help="Preset (euroc, kitti, tartanair, synthetic, smoke) or YAML file.")
+ConfigOption = typer.Option(
+    None, "--config", "-c", help="Preset (euroc, kitti, tartanair, synthetic, smoke) or YAML file."
+)
 
 
-def parse_overrides(pairs: Optional[List[str]]) -> dict[str, str]:
+def parse_overrides(pairs: list[str] | None) -> dict[str, str]:
     """['a.b=1', ...] -> {'a.b': '1'}; a pair without '=' is an IslamError."""
     out: dict[str, str] = {}
     for pair in pairs or []:
@@ -38,14 +47,13 @@ def parse_overrides(pairs: Optional[List[str]]) -> dict[str, str]:
 
 @app.callback()
 def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages.")) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
 
 @app.command("config")
 def config_cmd(
-    config: Optional[str] = ConfigOption,
-    set_: Optional[List[str]] = SetOption,
+    config: str | None = ConfigOption,
+    set_: list[str] | None = SetOption,
     fields: bool = typer.Option(False, "--fields", help="List every key with its default and help."),
 ) -> None:
     """Print the resolved config (defaults < preset < --set) as YAML."""
@@ -63,8 +71,12 @@ def config_cmd(
 
 @app.command("pretrain-weight-head")
 def pretrain_weight_head_cmd(
-    source: Optional[Path] = typer.Option(None, "--from", help="PoseNet checkpoint to add the head to (default: the shipped posenet.pt)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Where to write the PoseNet checkpoint with its trained weight head (.pt)."),
+    source: Path | None = typer.Option(
+        None, "--from", help="PoseNet checkpoint to add the head to (default: the shipped posenet.pt)."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Where to write the PoseNet checkpoint with its trained weight head (.pt)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic data and the training (as `pretrain --seed`)."),
     steps: int = typer.Option(200, "--steps", help="Training steps of the head (batch 8, through the refinement)."),
 ) -> None:
@@ -82,18 +94,26 @@ def pretrain_weight_head_cmd(
     finally:
         progress.close()
     b, a = report["heldout_before"]["model"], report["heldout"]["model"]
-    typer.echo(f"held-out rotation {b['rotation_deg']['mean']:.3f} -> {a['rotation_deg']['mean']:.3f} deg, "
-               f"direction {b['direction_deg']['mean']:.2f} -> {a['direction_deg']['mean']:.2f} deg (means)")
+    typer.echo(
+        f"held-out rotation {b['rotation_deg']['mean']:.3f} -> {a['rotation_deg']['mean']:.3f} deg, "
+        f"direction {b['direction_deg']['mean']:.2f} -> {a['direction_deg']['mean']:.2f} deg (means)"
+    )
     typer.echo(f"wrote {out} ({report['wall_s']:.0f} s)")
 
 
 @app.command("loops")
 def loops_cmd(
-    sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC, KITTI, TartanAir, synthetic), or a loop-pair folder."),
-    config: Optional[str] = ConfigOption,
-    set_: Optional[List[str]] = SetOption,
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for loops.json (edges, verifications, stats); "
-                                       "a path ending in .json names the file itself."),
+    sequence: Path = typer.Argument(
+        ..., help="Sequence folder (EuRoC, KITTI, TartanAir, synthetic), or a loop-pair folder."
+    ),
+    config: str | None = ConfigOption,
+    set_: list[str] | None = SetOption,
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="Folder for loops.json (edges, verifications, stats); a path ending in .json names the file itself.",
+    ),
 ) -> None:
     """Detect loop closures (ORB bag of words + stereo PnP) and print the verified edges (docs/loop.md)."""
     import dataclasses
@@ -124,8 +144,9 @@ def loops_cmd(
         if loop_cfg.min_frame_gap > 1:
             changes["min_frame_gap"] = 1
         if changes:
-            typer.echo("loop-pair folder: " + ", ".join(f"loop.{k}={v}" for k, v in changes.items())
-                       + " (isolated pairs)")
+            typer.echo(
+                "loop-pair folder: " + ", ".join(f"loop.{k}={v}" for k, v in changes.items()) + " (isolated pairs)"
+            )
             loop_cfg = dataclasses.replace(loop_cfg, **changes)
     # a bar over the keyframes' feature extraction (each keyframe is read once)
     from tqdm import tqdm
@@ -147,12 +168,16 @@ def loops_cmd(
         bar.close()
     for e in det.edges:
         v = next(v for v in det.verifications if (v.match, v.query) == (e.i, e.j))
-        typer.echo(f"{e.i:6d} -> {e.j:6d}  |t| {float((e.T_bi_bj[:3, 3] ** 2).sum() ** 0.5):6.3f} m  "
-                   f"{v.inliers:4d} inliers  {v.rms_px:.2f} px")
+        typer.echo(
+            f"{e.i:6d} -> {e.j:6d}  |t| {float((e.T_bi_bj[:3, 3] ** 2).sum() ** 0.5):6.3f} m  "
+            f"{v.inliers:4d} inliers  {v.rms_px:.2f} px"
+        )
     s = det.stats
-    typer.echo(f"{len(det.edges)} loop edges from {s.queries} queries of {s.frames} frames; "
-               f"{s.ms_features_per_frame:.0f} ms/frame features, {s.ms_per_query:.0f} ms/query; "
-               f"rejected by: {s.rejected_by or 'none'}")
+    typer.echo(
+        f"{len(det.edges)} loop edges from {s.queries} queries of {s.frames} frames; "
+        f"{s.ms_features_per_frame:.0f} ms/frame features, {s.ms_per_query:.0f} ms/query; "
+        f"rejected by: {s.rejected_by or 'none'}"
+    )
     if out_file is not None:
         write_json_atomic(out_file, detection_to_dict(det))
         typer.echo(f"wrote {out_file}")
@@ -160,7 +185,9 @@ def loops_cmd(
 
 @app.command("pretrain")
 def pretrain_cmd(
-    out: Path = typer.Option(Path("pretrained"), "--out", "-o", help="Folder for posenet.pt, imu_denoiser.pt and pretrain_report.json."),
+    out: Path = typer.Option(
+        Path("pretrained"), "--out", "-o", help="Folder for posenet.pt, imu_denoiser.pt and pretrain_report.json."
+    ),
     quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (well under a minute; models are not useful)."),
     seed: int = typer.Option(0, "--seed", help="Seed of all data generation and training (deterministic)."),
     what: str = typer.Option("both", "--what", help="posenet | denoiser | both."),
@@ -183,8 +210,10 @@ def pretrain_cmd(
         return
     for part in ("posenet", "denoiser"):
         if part in report:
-            typer.echo(f"{part}: {out / ('posenet.pt' if part == 'posenet' else 'imu_denoiser.pt')} "
-                       f"({report[part]['wall_s']:.0f} s)")
+            typer.echo(
+                f"{part}: {out / ('posenet.pt' if part == 'posenet' else 'imu_denoiser.pt')} "
+                f"({report[part]['wall_s']:.0f} s)"
+            )
     typer.echo(f"report: {out / 'pretrain_report.json'} (total {report['wall_s']:.0f} s)")
 
 
@@ -202,7 +231,6 @@ def factor_costs_cmd(
     costs = factor_costs(factors, repeats)
     costs.update(batched_costs(factors, repeats))
     typer.echo(format_costs(costs))
-
 
 
 class _StageBars:
@@ -230,17 +258,27 @@ class _StageBars:
             bar.close()
 
 
-ThreadsOption = typer.Option(1, "--threads", "-j", min=0, help="Torch and OpenCV threads (0 = their defaults). "
-                             "1 is fastest on 2 shared cores: frames are prefetched in another thread, and "
-                             "oversubscribed torch threads slow the pose net down several-fold.")
+ThreadsOption = typer.Option(
+    1,
+    "--threads",
+    "-j",
+    min=0,
+    help="Torch and OpenCV threads (0 = their defaults). "
+    "1 is fastest on 2 shared cores: frames are prefetched in another thread, and "
+    "oversubscribed torch threads slow the pose net down several-fold.",
+)
 
 
-DeviceOption = typer.Option(None, "--device", help="Torch device of the networks and the PyPose back-end: "
-                            "auto | cpu | cuda (auto = CUDA when torch sees it); GTSAM stays on the CPU. "
-                            "Sets frontend.device and backend.pypose_device (docs/scale.md).")
+DeviceOption = typer.Option(
+    None,
+    "--device",
+    help="Torch device of the networks and the PyPose back-end: "
+    "auto | cpu | cuda (auto = CUDA when torch sees it); GTSAM stays on the CPU. "
+    "Sets frontend.device and backend.pypose_device (docs/scale.md).",
+)
 
 
-def _device_overrides(device: Optional[str]) -> dict[str, str]:
+def _device_overrides(device: str | None) -> dict[str, str]:
     """--device -> the two config keys it sets (checked here: a clear line when CUDA is absent)."""
     if device is None:
         return {}
@@ -264,39 +302,70 @@ def _echo_run(result) -> None:
 
     if result.ate_m:
         typer.echo(format_table(result.ate_before_m, result.ate_m, int(result.learning.get("iterations", 0) or 0) > 0))
-    typer.echo(f"system: {result.fps_system:.1f} frames/s ({result.num_frames} frames); "
-               f"wrote {result.out_dir} (report.md)")
+    typer.echo(
+        f"system: {result.fps_system:.1f} frames/s ({result.num_frames} frames); wrote {result.out_dir} (report.md)"
+    )
 
 
 @app.command("run")
 def run_cmd(
-    sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL / synthetic, KITTI odometry / raw, TartanAir) or ROS bag."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: runs/<sequence name>)."),
-    iterations: Optional[int] = typer.Option(None, "--iterations", "-n", help="Imperative learning iterations (learning.iterations)."),
-    backend: Optional[str] = typer.Option(None, "--backend", help="Back-end library: gtsam | pypose."),
-    solver: Optional[str] = typer.Option(None, "--solver", help="GTSAM solver: lm | isam2 | window."),
-    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="Use only the first N frames (data.max_frames)."),
-    frontend_only: bool = typer.Option(False, "--frontend-only",
-                                       help="Only the front-end: VO and IMU trajectories, no back-end, no learning."),
+    sequence: Path = typer.Argument(
+        ..., help="Sequence folder (EuRoC ASL / synthetic, KITTI odometry / raw, TartanAir) or ROS bag."
+    ),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Output folder (default: runs/<sequence name>)."),
+    iterations: int | None = typer.Option(
+        None, "--iterations", "-n", help="Imperative learning iterations (learning.iterations)."
+    ),
+    backend: str | None = typer.Option(None, "--backend", help="Back-end library: gtsam | pypose."),
+    solver: str | None = typer.Option(None, "--solver", help="GTSAM solver: lm | isam2 | window."),
+    max_frames: int | None = typer.Option(None, "--max-frames", help="Use only the first N frames (data.max_frames)."),
+    frontend_only: bool = typer.Option(
+        False, "--frontend-only", help="Only the front-end: VO and IMU trajectories, no back-end, no learning."
+    ),
     loops: bool = typer.Option(False, "--loops", help="Detect loop closures and add them to the graph (loop.enabled)."),
-    online: bool = typer.Option(False, "--online", help="Stream the sequence: one iSAM2 update per frame, the pose "
-                                "after every frame, per-frame latency printed and written (islam_gtsam/online.py)."),
-    viewer: bool = typer.Option(False, "--viewer", help="With --online: show the run live in rerun (needs a display "
-                                "and the 'viewer' extra; without a display it only records, OUT/viewer.rrd)."),
-    save_rrd: Optional[Path] = typer.Option(None, "--save-rrd", help="With --online: write a rerun recording here "
-                                            "(open it later with `rerun FILE`)."),
-    groundtruth: Optional[Path] = typer.Option(None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own (data.groundtruth)."),
-    topics: Optional[str] = TopicsOption,
-    start_s: Optional[float] = typer.Option(None, "--start-s", help="Skip the first seconds of the sequence (data.start_s)."),
-    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="Use only this many seconds from there (data.duration_s)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the results of an earlier run in --out (only "
-                                   "files islam-gtsam wrote) instead of resuming or refusing."),
-    save_ply: bool = typer.Option(False, "--save-ply", help="Also write map.ply: a point cloud from the keyframes' "
-                                  "stereo depth, placed by the final trajectory."),
-    config: Optional[str] = ConfigOption,
-    set_: Optional[List[str]] = SetOption,
+    online: bool = typer.Option(
+        False,
+        "--online",
+        help="Stream the sequence: one iSAM2 update per frame, the pose "
+        "after every frame, per-frame latency printed and written (islam_gtsam/online.py).",
+    ),
+    viewer: bool = typer.Option(
+        False,
+        "--viewer",
+        help="With --online: show the run live in rerun (needs a display "
+        "and the 'viewer' extra; without a display it only records, OUT/viewer.rrd).",
+    ),
+    save_rrd: Path | None = typer.Option(
+        None, "--save-rrd", help="With --online: write a rerun recording here (open it later with `rerun FILE`)."
+    ),
+    groundtruth: Path | None = typer.Option(
+        None,
+        "--groundtruth",
+        "-g",
+        help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own (data.groundtruth).",
+    ),
+    topics: str | None = TopicsOption,
+    start_s: float | None = typer.Option(
+        None, "--start-s", help="Skip the first seconds of the sequence (data.start_s)."
+    ),
+    duration_s: float | None = typer.Option(
+        None, "--duration-s", help="Use only this many seconds from there (data.duration_s)."
+    ),
+    overwrite: bool = typer.Option(
+        False,
+        "--overwrite",
+        help="Replace the results of an earlier run in --out (only "
+        "files islam-gtsam wrote) instead of resuming or refusing.",
+    ),
+    save_ply: bool = typer.Option(
+        False,
+        "--save-ply",
+        help="Also write map.ply: a point cloud from the keyframes' stereo depth, placed by the final trajectory.",
+    ),
+    config: str | None = ConfigOption,
+    set_: list[str] | None = SetOption,
     threads: int = ThreadsOption,
-    device: Optional[str] = DeviceOption,
+    device: str | None = DeviceOption,
 ) -> None:
     """Run front-end, back-end, imperative learning and evaluation on a sequence (preset: from its format)."""
     from islam_gtsam.config import load_config
@@ -304,15 +373,25 @@ def run_cmd(
 
     _set_threads(threads)
 
-    flags = {"learning.iterations": iterations, "backend.backend": backend, "backend.solver": solver,
-             "data.max_frames": max_frames, "data.groundtruth": str(groundtruth) if groundtruth else None,
-             "data.start_s": start_s, "data.duration_s": duration_s, "data.rosbag_topics": topics}
+    flags = {
+        "learning.iterations": iterations,
+        "backend.backend": backend,
+        "backend.solver": solver,
+        "data.max_frames": max_frames,
+        "data.groundtruth": str(groundtruth) if groundtruth else None,
+        "data.start_s": start_s,
+        "data.duration_s": duration_s,
+        "data.rosbag_topics": topics,
+    }
     if frontend_only:
         flags.update({"backend.enabled": False, "learning.iterations": 0})
     if loops:
         flags["loop.enabled"] = True
-    overrides = {**parse_overrides(set_), **{k: v for k, v in flags.items() if v is not None},
-                 **_device_overrides(device)}
+    overrides = {
+        **parse_overrides(set_),
+        **{k: v for k, v in flags.items() if v is not None},
+        **_device_overrides(device),
+    }
     cfg = load_config(config or default_preset(sequence), overrides)
     if (viewer or save_rrd is not None) and not online:
         raise IslamError("--viewer and --save-rrd show the streaming run: add --online")
@@ -322,8 +401,9 @@ def run_cmd(
         if online:
             from islam_gtsam.online import format_online, run_online
 
-            result = run_online(sequence, cfg, out_dir, progress=bars, rrd_path=save_rrd, spawn_viewer=viewer,
-                                overwrite=overwrite)
+            result = run_online(
+                sequence, cfg, out_dir, progress=bars, rrd_path=save_rrd, spawn_viewer=viewer, overwrite=overwrite
+            )
         else:
             result = run_sequence(sequence, cfg, out_dir, progress=bars, overwrite=overwrite)
     finally:
@@ -339,11 +419,13 @@ def run_cmd(
 
 @app.command("demo")
 def demo_cmd(
-    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Output folder; the sequence goes to OUT/sequence."),
-    config: Optional[str] = ConfigOption,
-    set_: Optional[List[str]] = SetOption,
+    out: Path = typer.Option(
+        Path("runs/demo"), "--out", "-o", help="Output folder; the sequence goes to OUT/sequence."
+    ),
+    config: str | None = ConfigOption,
+    set_: list[str] | None = SetOption,
     threads: int = ThreadsOption,
-    device: Optional[str] = DeviceOption,
+    device: str | None = DeviceOption,
 ) -> None:
     """Synthesize a short stereo-inertial sequence and run the whole system on it; prints before/after ATE."""
     from islam_gtsam.demo import demo_config, run_demo
@@ -362,21 +444,28 @@ def demo_cmd(
 @app.command("synth")
 def synth_cmd(
     out: Path = typer.Argument(..., help="Output folder (absent or empty); EuRoC ASL layout."),
-    trajectory: Optional[Path] = typer.Option(None, "--trajectory", "-t", help="Ground truth to follow: TUM, EuRoC csv / ASL folder, KITTI poses."),
-    profile: Optional[str] = typer.Option(None, "--profile", "-p", help="Procedural trajectory: room | street."),
-    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="Sequence length (s)."),
-    camera: Optional[str] = typer.Option(None, "--camera", help="Camera preset: euroc | kitti."),
-    width: Optional[int] = typer.Option(None, "--width", help="Image width (px); intrinsics scale."),
-    height: Optional[int] = typer.Option(None, "--height", help="Image height (px)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of every random choice (default: config seed)."),
+    trajectory: Path | None = typer.Option(
+        None, "--trajectory", "-t", help="Ground truth to follow: TUM, EuRoC csv / ASL folder, KITTI poses."
+    ),
+    profile: str | None = typer.Option(None, "--profile", "-p", help="Procedural trajectory: room | street."),
+    duration_s: float | None = typer.Option(None, "--duration-s", help="Sequence length (s)."),
+    camera: str | None = typer.Option(None, "--camera", help="Camera preset: euroc | kitti."),
+    width: int | None = typer.Option(None, "--width", help="Image width (px); intrinsics scale."),
+    height: int | None = typer.Option(None, "--height", help="Image height (px)."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of every random choice (default: config seed)."),
     real_imu: bool = typer.Option(False, "--real-imu", help="Use the IMU log recorded with the trajectory."),
     depth: bool = typer.Option(False, "--depth", help="Write ground-truth depth (depth0/, depth1/)."),
     flow: bool = typer.Option(False, "--flow", help="Write ground-truth optical flow (flow0/)."),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="Render frames in this many processes (same bytes as 1; 0 = one per CPU)."),
-    gap: Optional[str] = typer.Option(None, "--gap", help="Domain-gap preset: none | euroc_real | kitti_real | strong "
-                                                          "(single keys: --set sim.gap.KEY=VALUE)."),
-    config: Optional[str] = ConfigOption,
-    set_: Optional[List[str]] = SetOption,
+    jobs: int = typer.Option(
+        1, "--jobs", "-j", help="Render frames in this many processes (same bytes as 1; 0 = one per CPU)."
+    ),
+    gap: str | None = typer.Option(
+        None,
+        "--gap",
+        help="Domain-gap preset: none | euroc_real | kitti_real | strong (single keys: --set sim.gap.KEY=VALUE).",
+    ),
+    config: str | None = ConfigOption,
+    set_: list[str] | None = SetOption,
 ) -> None:
     """Render a synthetic stereo-inertial sequence with ground truth (resumes an interrupted render)."""
     import os
@@ -389,12 +478,24 @@ def synth_cmd(
 
     if (trajectory is None) == (profile is None):
         raise IslamError("give exactly one of --trajectory FILE or --profile room|street")
-    flags = {"sim.trajectory": str(trajectory) if trajectory else None, "sim.profile": profile,
-             "sim.duration_s": duration_s, "sim.camera": camera, "sim.width_px": width, "sim.height_px": height,
-             "sim.real_imu": real_imu or None, "sim.depth": depth or None, "sim.flow": flow or None, "seed": seed}
+    flags = {
+        "sim.trajectory": str(trajectory) if trajectory else None,
+        "sim.profile": profile,
+        "sim.duration_s": duration_s,
+        "sim.camera": camera,
+        "sim.width_px": width,
+        "sim.height_px": height,
+        "sim.real_imu": real_imu or None,
+        "sim.depth": depth or None,
+        "sim.flow": flow or None,
+        "seed": seed,
+    }
     # a --gap preset first, then --set sim.gap.KEY=VALUE overrides single keys of it
-    overrides = {**(preset_overrides(gap) if gap else {}), **parse_overrides(set_),
-                 **{k: v for k, v in flags.items() if v is not None}}
+    overrides = {
+        **(preset_overrides(gap) if gap else {}),
+        **parse_overrides(set_),
+        **{k: v for k, v in flags.items() if v is not None},
+    }
     cfg = load_config(config, overrides)
     bars: list = []  # the bar opens with the first frame, after the plan (and its errors)
 
@@ -408,8 +509,14 @@ def synth_cmd(
     # OUT.partial/ is made beside OUT, then renamed onto it: the parent must take files
     ensure_writable_dir(out.resolve().parent)
     try:
-        path = synthesize(out, cfg.sim, cfg.seed, progress=progress, config_yaml=to_yaml(cfg),
-                          jobs=jobs if jobs != 0 else (os.cpu_count() or 1))
+        path = synthesize(
+            out,
+            cfg.sim,
+            cfg.seed,
+            progress=progress,
+            config_yaml=to_yaml(cfg),
+            jobs=jobs if jobs != 0 else (os.cpu_count() or 1),
+        )
     except OSError as exc:  # e.g. a folder that cannot be made: the render so far is resumable
         raise write_error(exc.filename or out, exc) from None
     finally:
@@ -420,9 +527,16 @@ def synth_cmd(
 
 @app.command("solve-g2o")
 def solve_g2o_cmd(
-    graph: Path = typer.Argument(..., help="A g2o pose graph: VERTEX_SE2 / EDGE_SE2 or VERTEX_SE3:QUAT / EDGE_SE3:QUAT."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for the optimized graph, FILE_optimized.g2o "
-                                       "(default: the current folder); a path ending in .g2o names the file itself."),
+    graph: Path = typer.Argument(
+        ..., help="A g2o pose graph: VERTEX_SE2 / EDGE_SE2 or VERTEX_SE3:QUAT / EDGE_SE3:QUAT."
+    ),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="Folder for the optimized graph, FILE_optimized.g2o "
+        "(default: the current folder); a path ending in .g2o names the file itself.",
+    ),
     max_iterations: int = typer.Option(100, "--max-iterations", help="Most Levenberg-Marquardt iterations."),
 ) -> None:
     """Optimize a g2o pose graph with GTSAM (LM, first vertex fixed); prints the cost before and after."""
@@ -430,8 +544,11 @@ def solve_g2o_cmd(
     from islam_gtsam.io_utils import ensure_writable_dir
     from islam_gtsam.run_state import claim_outputs
 
-    target = out if out is not None and out.suffix == ".g2o" and not out.is_dir() else \
-        (out or Path(".")) / f"{graph.stem}_optimized.g2o"
+    target = (
+        out
+        if out is not None and out.suffix == ".g2o" and not out.is_dir()
+        else (out or Path(".")) / f"{graph.stem}_optimized.g2o"
+    )
     if target.resolve() == graph.resolve():
         raise IslamError(f"--out {target} is the input graph; choose another file")
     ensure_writable_dir(target.parent)
@@ -439,18 +556,22 @@ def solve_g2o_cmd(
     sol = solve_g2o(graph, target, max_iterations=max_iterations)
     for text in sol.warnings:
         typer.echo(f"warning: {text}", err=True)
-    typer.echo(f"{graph.name}: {sol.dim}-D, {sol.vertices} vertices, {sol.edges} edges; cost {sol.cost_initial:.6g} -> "
-               f"{sol.cost:.6g} in {sol.iterations} LM iterations ({sol.time_s:.2f} s)")
+    typer.echo(
+        f"{graph.name}: {sol.dim}-D, {sol.vertices} vertices, {sol.edges} edges; cost {sol.cost_initial:.6g} -> "
+        f"{sol.cost:.6g} in {sol.iterations} LM iterations ({sol.time_s:.2f} s)"
+    )
     typer.echo(f"wrote {sol.out_path}")
 
 
 @app.command("info")
 def info_cmd(
     sequence: Path = typer.Argument(..., help="Sequence folder (EuRoC ASL, KITTI odometry / raw, TartanAir)."),
-    groundtruth: Optional[Path] = typer.Option(None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own."),
-    topics: Optional[str] = TopicsOption,
-    config: Optional[str] = ConfigOption,
-    set_: Optional[List[str]] = SetOption,
+    groundtruth: Path | None = typer.Option(
+        None, "--groundtruth", "-g", help="Ground truth (TUM or EuRoC csv) to use instead of the sequence's own."
+    ),
+    topics: str | None = TopicsOption,
+    config: str | None = ConfigOption,
+    set_: list[str] | None = SetOption,
 ) -> None:
     """Detect the format and print frames, duration, rates, calibration and ground-truth presence."""
     import dataclasses
@@ -470,10 +591,10 @@ def info_cmd(
 @app.command("eval")
 def eval_cmd(
     gt: Path = typer.Argument(..., help="Ground-truth trajectory: TUM, KITTI poses or EuRoC csv."),
-    est: List[Path] = typer.Argument(..., help="One or more estimated trajectories."),
+    est: list[Path] = typer.Argument(..., help="One or more estimated trajectories."),
     align: str = typer.Option("se3", "--align", "-a", help="Alignment before ATE: se3 | sim3 | none."),
     fmt: str = typer.Option("auto", "--format", "-f", help="File format of all files: tum | kitti | euroc | auto."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for metrics.json and the PNG plots."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for metrics.json and the PNG plots."),
     max_diff: float = typer.Option(0.01, "--max-diff", help="Largest time difference (s) of associated poses."),
     delta: int = typer.Option(1, "--delta", help="RPE frame gap."),
     plane: str = typer.Option("auto", "--plane", help="Top-view plane of the plot: auto | xy | xz | yz."),
@@ -489,18 +610,22 @@ def eval_cmd(
     if out is not None:
         ensure_writable_dir(out)
         claim_outputs(out, EVAL_OUTPUTS)
-    report = evaluate_files(gt, est, align, fmt, out_dir=out, plots=plots, plot_plane=plane,
-                            max_diff_s=max_diff, rpe_delta_frames=delta)
+    report = evaluate_files(
+        gt, est, align, fmt, out_dir=out, plots=plots, plot_plane=plane, max_diff_s=max_diff, rpe_delta_frames=delta
+    )
     typer.echo(format_table(report))
     for name, m in report["estimates"].items():
         if m.get("rpe") is None:
-            typer.echo(f"note: {name}: RPE needs more than --delta {delta} matched poses "
-                       f"({m['num_matched']} matched); its RPE cells are '-'", err=True)
+            typer.echo(
+                f"note: {name}: RPE needs more than --delta {delta} matched poses "
+                f"({m['num_matched']} matched); its RPE cells are '-'",
+                err=True,
+            )
     for kind, path in report.get("files", {}).items():
         typer.echo(f"wrote {kind}: {path}")
 
 
-def _verbose_first(argv: List[str]) -> List[str]:
+def _verbose_first(argv: list[str]) -> list[str]:
     """-v / --verbose anywhere (before a '--') moved in front of the subcommand, where click reads it."""
     end = argv.index("--") if "--" in argv else len(argv)
     flags = [a for a in argv[:end] if a in ("-v", "--verbose")]
@@ -518,7 +643,7 @@ def _interrupted(exc: BaseException) -> bool:
     return False
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     """Console entry point: runs the app, turning IslamError (and file-system errors) into one line
     and exit code 1, Ctrl-C into one line and exit code 130."""
     args = _verbose_first(list(sys.argv[1:] if argv is None else argv))

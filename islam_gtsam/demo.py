@@ -35,13 +35,13 @@ _WORKING = DataConfig()
 # constant exposure, with the simulator's default IMU biases): what a real camera and IMU add, the
 # same settings as benchmarks/adaptation.py's default gap 'local-photo-imu'.
 DEMO_GAP: dict[str, Any] = {
-    "sim.exposure_change": 0.3,      # auto-exposure drift: log-gain random walk per sqrt(s)
-    "sim.image_noise_dn": 3.0,       # sensor noise, 8-bit grey levels
-    "sim.motion_blur_samples": 3,    # renders averaged over the exposure time
+    "sim.exposure_change": 0.3,  # auto-exposure drift: log-gain random walk per sqrt(s)
+    "sim.image_noise_dn": 3.0,  # sensor noise, 8-bit grey levels
+    "sim.motion_blur_samples": 3,  # renders averaged over the exposure time
     "sim.exposure_time_s": 0.01,
-    "sim.bias0_gyro_sigma": 0.02,    # 4x the default turn-on gyro bias spread (rad/s)
-    "sim.bias0_acc_sigma": 0.2,      # 4x the default accelerometer bias spread (m/s^2)
-    "sim.imu_noise_scale": 2.0,      # twice the datasheet IMU noise
+    "sim.bias0_gyro_sigma": 0.02,  # 4x the default turn-on gyro bias spread (rad/s)
+    "sim.bias0_acc_sigma": 0.2,  # 4x the default accelerometer bias spread (m/s^2)
+    "sim.imu_noise_scale": 2.0,  # twice the datasheet IMU noise
 }
 DEMO_OVERRIDES: dict[str, Any] = {
     "sim.profile": "room",
@@ -79,7 +79,9 @@ def ensure_sequence(sequence_dir: Path, cfg: Config, progress: ProgressCallback 
         if meta.get("complete") and meta.get("fingerprint") == wanted:
             log.info("reusing the synthetic sequence in %s", sequence_dir)
             return sequence_dir
-        raise IslamError(f"{sequence_dir} holds a sequence rendered with other settings; delete it or choose another --out")
+        raise IslamError(
+            f"{sequence_dir} holds a sequence rendered with other settings; delete it or choose another --out"
+        )
 
     def synth_progress(done: int, total: int) -> None:
         if progress is not None:

@@ -30,12 +30,15 @@ def resolve_device(name: str | torch.device | None) -> torch.device:
         return torch.device("cpu")
     if name == "cuda" or name.startswith("cuda:"):
         if not torch.cuda.is_available():
-            raise IslamError(f"device '{name}': torch {torch.__version__} sees no CUDA device here; "
-                             "use --device cpu (or auto)")
+            raise IslamError(
+                f"device '{name}': torch {torch.__version__} sees no CUDA device here; use --device cpu (or auto)"
+            )
         dev = torch.device(name)
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise IslamError(f"device '{name}': torch sees {torch.cuda.device_count()} CUDA device(s); "
-                             f"use cuda:0 .. cuda:{torch.cuda.device_count() - 1}")
+            raise IslamError(
+                f"device '{name}': torch sees {torch.cuda.device_count()} CUDA device(s); "
+                f"use cuda:0 .. cuda:{torch.cuda.device_count() - 1}"
+            )
         return dev
     raise IslamError(f"unknown device '{name}'; use auto, cpu, cuda or cuda:N")
 

@@ -13,8 +13,9 @@ import json
 import os
 import subprocess
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any
 
 import numpy as np
 
@@ -72,8 +73,10 @@ def write_error(path: str | os.PathLike, exc: OSError, option: str = "--out") ->
     path = Path(path)
     reason = exc.strerror or type(exc).__name__
     if exc.errno in _NO_SPACE:
-        return IslamError(f"cannot write {path}: {reason} (disk full?); free space on that disk or choose "
-                          f"another {option}; files written before are complete, a rerun resumes")
+        return IslamError(
+            f"cannot write {path}: {reason} (disk full?); free space on that disk or choose "
+            f"another {option}; files written before are complete, a rerun resumes"
+        )
     if exc.errno in _NO_PERMISSION:
         return IslamError(f"cannot write {path}: {reason}; choose a writable {option} folder")
     return IslamError(f"cannot write {path}: {reason}")
@@ -132,7 +135,10 @@ def git_revision(repo_dir: str | os.PathLike | None = None) -> str:
     try:
         rev = subprocess.run(
             ["git", "-C", str(repo_dir), "describe", "--always", "--dirty", "--abbrev=12"],
-            capture_output=True, text=True, timeout=5, check=True,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
         ).stdout.strip()
         return rev or "unknown"
     except (OSError, subprocess.SubprocessError):

@@ -76,8 +76,14 @@ def imu_pair(frontend, imu, t_prev_ns: int, t_now_ns: int, context_ns: int):
     gyro, acc = frontend.raw_tensors(window)
     if frontend.denoiser is not None:
         param = next(frontend.denoiser.parameters())
-        g, a, psd = denoise_sequence(frontend.denoiser, gyro.to(param), acc.to(param), frontend.window,
-                                     frontend.context, smooth=frontend.smooth_bias)
+        g, a, psd = denoise_sequence(
+            frontend.denoiser,
+            gyro.to(param),
+            acc.to(param),
+            frontend.window,
+            frontend.context,
+            smooth=frontend.smooth_bias,
+        )
         gyro, acc, psd = g.to(frontend.dtype), a.to(frontend.dtype), psd.to(frontend.dtype)
         gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
     else:
@@ -88,8 +94,18 @@ def imu_pair(frontend, imu, t_prev_ns: int, t_now_ns: int, context_ns: int):
     i1 = min(int(np.searchsorted(window.t_ns, t_now_ns, side="left")) + 2, len(window))
     sub = slice(i0, i1)
     per_sample = lambda x: x[sub] if torch.is_tensor(x) and x.ndim == 2 else x
-    pre = preintegrate(window.t_ns[sub], gyro[sub], acc[sub], t_cam, None, None, per_sample(gyro_psd),
-                       per_sample(acc_psd), scheme=frontend.scheme, max_gap_s=frontend.max_gap_s)
+    pre = preintegrate(
+        window.t_ns[sub],
+        gyro[sub],
+        acc[sub],
+        t_cam,
+        None,
+        None,
+        per_sample(gyro_psd),
+        per_sample(acc_psd),
+        scheme=frontend.scheme,
+        max_gap_s=frontend.max_gap_s,
+    )
     from islam_gtsam.data.sequence import ImuSamples
 
     samples = ImuSamples(window.t_ns[sub], window.gyro_rad_s[sub], window.accel_m_s2[sub])
@@ -101,8 +117,12 @@ def _latency_summary(x: np.ndarray) -> dict:
     x = np.asarray(x, dtype=np.float64)
     if x.size == 0:
         return {"median_ms": None, "p99_ms": None, "max_ms": None, "mean_ms": None}
-    return {"median_ms": 1e3 * float(np.median(x)), "p99_ms": 1e3 * float(np.percentile(x, 99)),
-            "max_ms": 1e3 * float(x.max()), "mean_ms": 1e3 * float(x.mean())}
+    return {
+        "median_ms": 1e3 * float(np.median(x)),
+        "p99_ms": 1e3 * float(np.percentile(x, 99)),
+        "max_ms": 1e3 * float(x.max()),
+        "mean_ms": 1e3 * float(x.mean()),
+    }
 
 
 class _PairProblem:
@@ -116,12 +136,19 @@ class _PairProblem:
         R_dr[0] = np.asarray(T0, dtype=np.float64)[:3, :3]
         self.problem = PVGOProblem(
             dt_s=np.diff(np.asarray(t_ns, dtype=np.int64)).astype(np.float64) * 1e-9,
-            T_vo=np.tile(np.eye(4), (K, 1, 1)), dR_imu=np.tile(np.eye(3), (K, 1, 1)), dp_imu=np.zeros((K, 3)),
-            dv_imu=np.zeros((K, 3)), gravity_world=np.asarray(gravity, dtype=np.float64),
-            T_world_body0=np.asarray(T0, dtype=np.float64), v_world0=None if v0 is None else np.asarray(v0, float),
-            R_world_body_dr=R_dr, cov_imu=np.tile(np.eye(9), (K, 1, 1)) if cfg.backend.use_covariances else None,
-            vo_valid=np.ones(K, dtype=bool), imu_valid=np.ones(K, dtype=bool),
-            bias_jac=np.zeros((K, 9, 6)) if cfg.backend.imu_bias == "estimate" else None)
+            T_vo=np.tile(np.eye(4), (K, 1, 1)),
+            dR_imu=np.tile(np.eye(3), (K, 1, 1)),
+            dp_imu=np.zeros((K, 3)),
+            dv_imu=np.zeros((K, 3)),
+            gravity_world=np.asarray(gravity, dtype=np.float64),
+            T_world_body0=np.asarray(T0, dtype=np.float64),
+            v_world0=None if v0 is None else np.asarray(v0, float),
+            R_world_body_dr=R_dr,
+            cov_imu=np.tile(np.eye(9), (K, 1, 1)) if cfg.backend.use_covariances else None,
+            vo_valid=np.ones(K, dtype=bool),
+            imu_valid=np.ones(K, dtype=bool),
+            bias_jac=np.zeros((K, 9, 6)) if cfg.backend.imu_bias == "estimate" else None,
+        )
 
     def fill(self, k: int, pair) -> None:
         """Row k (pair k -> k+1) from a one-pair problem `pair` (pipeline.build_problem)."""
@@ -137,14 +164,22 @@ class _PairProblem:
             p.cov_imu[k] = pair.cov_imu[0]
         if p.bias_jac is not None:
             if pair.bias_jac is None:
-                raise IslamError("backend.imu_bias 'estimate' needs the preintegration's bias Jacobians; "
-                                 "set backend.imu_bias none")
+                raise IslamError(
+                    "backend.imu_bias 'estimate' needs the preintegration's bias Jacobians; set backend.imu_bias none"
+                )
             p.bias_jac[k] = pair.bias_jac[0]
 
 
-def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, progress=None,
-               on_frame: Callable[[OnlineFrame], None] | None = None, rrd_path: str | Path | None = None,
-               spawn_viewer: bool = False, overwrite: bool = False):
+def run_online(
+    sequence_path: str | Path,
+    cfg: Config,
+    out_dir: str | Path,
+    progress=None,
+    on_frame: Callable[[OnlineFrame], None] | None = None,
+    rrd_path: str | Path | None = None,
+    spawn_viewer: bool = False,
+    overwrite: bool = False,
+):
     """Stream a sequence through the front-end and iSAM2, one update per frame (module doc).
 
     on_frame: called with each OnlineFrame right after its update. rrd_path / spawn_viewer: record the
@@ -193,8 +228,12 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
 
             gt = sequence.groundtruth_at_frames() if sequence.groundtruth is not None else None
             rrd = Path(rrd_path) if rrd_path is not None else out_dir / "viewer.rrd"
-            viewer = RerunViewer(rrd, spawn=spawn_viewer, groundtruth=None if gt is None else gt.T_world_body,
-                                 T_body_cam0=sequence.T_body_cam0)
+            viewer = RerunViewer(
+                rrd,
+                spawn=spawn_viewer,
+                groundtruth=None if gt is None else gt.T_world_body,
+                T_body_cam0=sequence.T_body_cam0,
+            )
             viewer.set_vo_origin(T0)
             user = on_frame
 
@@ -202,9 +241,11 @@ def run_online(sequence_path: str | Path, cfg: Config, out_dir: str | Path, prog
                 _viewer.on_frame(frame)
                 if _user is not None:
                     _user(frame)
+
         try:
-            result = _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_frontend,
-                             VOMeasurements)
+            result = _stream(
+                ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_frontend, VOMeasurements
+            )
         finally:
             if viewer is not None:
                 viewer.close()
@@ -259,17 +300,22 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
                 t4 = time.perf_counter()
             else:
                 inputs = vo.pair_inputs(prev_left, left, prev_right)
-                out = vo._network(inputs, dt_all[k - 1:k])
+                out = vo._network(inputs, dt_all[k - 1 : k])
                 valid = out.valid.numpy().astype(bool)
                 T_vo = out.T_body.double().numpy()
                 T_vo[~valid] = np.eye(4)  # as the batch run: never pass an unusable motion on
-                vo_meas = VOMeasurements(dt_all[k - 1:k], T_vo, valid, out.scale.double().numpy(),
-                                         out.num_pixels.numpy(), out.rms_px.double().numpy())
+                vo_meas = VOMeasurements(
+                    dt_all[k - 1 : k],
+                    T_vo,
+                    valid,
+                    out.scale.double().numpy(),
+                    out.num_pixels.numpy(),
+                    out.rms_px.double().numpy(),
+                )
                 T_vo = T_vo[0]
                 t2 = time.perf_counter()
                 imu_meas = imu_pair(imu_frontend, imu, int(t_ns[k - 1]), int(t_ns[k]), ctx_ns)
-                pair = P.build_problem(vo_meas, imu_meas, sequence.gravity_world, T0, v0,
-                                       cfg.backend.use_covariances)
+                pair = P.build_problem(vo_meas, imu_meas, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
                 pp.fill(k - 1, pair)
                 t3 = time.perf_counter()
                 T, _ = isam.add_frame(k)
@@ -290,25 +336,45 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
     from islam_gtsam.backend.native import make_result
 
     problem = pp.problem
-    solved = make_result(problem, isam.graph, isam.index, estimate, 2.0 * isam.graph.error(isam.initial), N,
-                         info.pop("converged"), t_start, "isam2", info)
+    solved = make_result(
+        problem,
+        isam.graph,
+        isam.index,
+        estimate,
+        2.0 * isam.graph.error(isam.initial),
+        N,
+        info.pop("converged"),
+        t_start,
+        "isam2",
+        info,
+    )
     if not solved.converged:
         ctx.note(f"back-end (online iSAM2) did not converge ({solved.info.get('reason')})")
     if not problem.vo_valid.all():
-        ctx.notes.append(f"VO: {int((~problem.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
-                         "(IMU-only edges in the graph)")
+        ctx.notes.append(
+            f"VO: {int((~problem.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
+            "(IMU-only edges in the graph)"
+        )
     for stage in ("read", "vo", "imu", "backend"):
         ctx.timings[stage] = RS.StageTiming(float(parts[stage].sum()), N if stage in ("read", "backend") else N - 1)
     ctx.timings["backend"] = RS.StageTiming(float(parts["backend"].sum()) + finish_s, N)
     duration_s = float((t_ns[-1] - t_ns[0]) * 1e-9)
     lat = {name: _latency_summary(parts[name][1:]) for name in parts}  # frame 0 has no pair
-    online = {"frames": N, "stream_s": stream_s, "finish_s": finish_s, "duration_s": duration_s,
-              "fps": N / stream_s, "real_time_factor": duration_s / stream_s if stream_s > 0 else float("inf"),
-              "latency": lat, "isam2_update": _latency_summary(np.asarray(isam.update_s)[1:]),
-              "factor_build": _latency_summary(np.asarray(isam.build_s)[1:]),
-              "recoveries": len(isam.recoveries)}
-    write_json_atomic(ctx.out_dir / LATENCY_FILE,
-                      {**online, "per_frame_s": {name: parts[name].tolist() for name in parts}})
+    online = {
+        "frames": N,
+        "stream_s": stream_s,
+        "finish_s": finish_s,
+        "duration_s": duration_s,
+        "fps": N / stream_s,
+        "real_time_factor": duration_s / stream_s if stream_s > 0 else float("inf"),
+        "latency": lat,
+        "isam2_update": _latency_summary(np.asarray(isam.update_s)[1:]),
+        "factor_build": _latency_summary(np.asarray(isam.build_s)[1:]),
+        "recoveries": len(isam.recoveries),
+    }
+    write_json_atomic(
+        ctx.out_dir / LATENCY_FILE, {**online, "per_frame_s": {name: parts[name].tolist() for name in parts}}
+    )
     ctx.state.add_file("online_latency", ctx.out_dir / LATENCY_FILE)
     write_tum(ctx.out_dir / CAUSAL_FILE, t_ns, causal)
     ctx.state.add_file("trajectory_PVGO_causal", ctx.out_dir / CAUSAL_FILE)
@@ -334,7 +400,9 @@ def format_online(result) -> str:
     if not o:
         return ""
     f, u = o["latency"]["frame"], o["isam2_update"]
-    return (f"online: {o['frames']} frames in {o['stream_s']:.1f} s ({o['fps']:.1f} frames/s, real-time factor "
-            f"{o['real_time_factor']:.2f}); frame latency median {f['median_ms']:.1f} ms, p99 {f['p99_ms']:.1f} ms, "
-            f"max {f['max_ms']:.1f} ms; iSAM2 update median {u['median_ms']:.2f} ms, p99 {u['p99_ms']:.2f} ms, "
-            f"max {u['max_ms']:.1f} ms; final settle {o['finish_s']:.2f} s")
+    return (
+        f"online: {o['frames']} frames in {o['stream_s']:.1f} s ({o['fps']:.1f} frames/s, real-time factor "
+        f"{o['real_time_factor']:.2f}); frame latency median {f['median_ms']:.1f} ms, p99 {f['p99_ms']:.1f} ms, "
+        f"max {f['max_ms']:.1f} ms; iSAM2 update median {u['median_ms']:.2f} ms, p99 {u['p99_ms']:.2f} ms, "
+        f"max {u['max_ms']:.1f} ms; final settle {o['finish_s']:.2f} s"
+    )

@@ -44,9 +44,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,6 +56,8 @@ from islam_gtsam.backend import graph, solvers
 from islam_gtsam.config import Config, validate, write_config
 from islam_gtsam.data.detect import default_preset, open_sequence
 from islam_gtsam.errors import IslamError
+from islam_gtsam.evaluation.plots import up_axis_of_gravity
+from islam_gtsam.evaluation.report import plot_estimates
 from islam_gtsam.evaluation.run_report import (
     SYSTEM_STAGES,
     ate_rmse,
@@ -62,8 +65,6 @@ from islam_gtsam.evaluation.run_report import (
     format_ate_table,
     metrics_json,
 )
-from islam_gtsam.evaluation.plots import up_axis_of_gravity
-from islam_gtsam.evaluation.report import plot_estimates
 from islam_gtsam.evaluation.run_report import format_report as _format_report
 from islam_gtsam.frontend.cached import PipelineFrontend, learning_input_cache
 from islam_gtsam.frontend.imu import (
@@ -79,8 +80,7 @@ from islam_gtsam.io_utils import write_json_atomic, write_text_atomic
 from islam_gtsam.learning.checkpoint import Models, load_models, save_model
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.run import learn, make_trainer
-from islam_gtsam.loop import detect_loops
-from islam_gtsam.loop import network_edges
+from islam_gtsam.loop import detect_loops, network_edges
 from islam_gtsam.loop.detector import start_proposals
 from islam_gtsam.loop.odometry import Odometry
 from islam_gtsam.loop.record import LoopRecord, frame_truth
@@ -111,8 +111,13 @@ VO_BATCH = 16  # frame pairs per pose-network batch
 
 
 # ---------------------------------------------------------------------------------------------- entry
-def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
-                 progress: ProgressCallback | None = None, overwrite: bool = False) -> RunResult:
+def run_sequence(
+    sequence_path: str | Path,
+    cfg: Config,
+    out_dir: str | Path,
+    progress: ProgressCallback | None = None,
+    overwrite: bool = False,
+) -> RunResult:
     """Run front-end, back-end, imperative learning and evaluation on one sequence folder.
 
     Args:
@@ -129,7 +134,9 @@ def run_sequence(sequence_path: str | Path, cfg: Config, out_dir: str | Path,
     """
     sequence_path, out_dir = Path(sequence_path), Path(out_dir)
     if cfg.learning.iterations < 0:
-        raise IslamError(f"learning.iterations must be >= 0 (0 = no imperative learning), got {cfg.learning.iterations}")
+        raise IslamError(
+            f"learning.iterations must be >= 0 (0 = no imperative learning), got {cfg.learning.iterations}"
+        )
     validate(cfg)  # a config built in code (dataclasses.replace) is checked too, before any work
     fingerprint = run_fingerprint(sequence_path, cfg)
     folder = prepare_run_folder(out_dir, fingerprint, cfg, overwrite=overwrite)
@@ -189,8 +196,14 @@ class _Estimates:
     loop_inputs: Any = None  # loop.measurement network: the network's PairInputs of the loop pairs, by (i, j)
 
 
-def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: RunState, progress: ProgressCallback,
-         notes: list[str] | None = None) -> RunResult:
+def _run(
+    sequence_path: Path,
+    cfg: Config,
+    out_dir: Path,
+    state: RunState,
+    progress: ProgressCallback,
+    notes: list[str] | None = None,
+) -> RunResult:
     torch.manual_seed(cfg.seed)
     ctx = _Ctx(cfg, out_dir, state, progress, notes=list(notes or []))
     state.add_file("config", write_config(cfg, out_dir))
@@ -214,15 +227,24 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: RunState, progr
         learning, est = _learning_stage(ctx, sequence, est, T0, gt, report_before)
         files.update(write_trajectories(out_dir, sequence.t_ns, before.trajectories, state, suffix="_before"))
         files.update(write_trajectories(out_dir, sequence.t_ns, est.trajectories, state, suffix=""))
-    for kind, module, source in (("posenet", models.posenet, models.posenet_source),
-                                 ("imu_denoiser", models.denoiser, models.denoiser_source)):
+    for kind, module, source in (
+        ("posenet", models.posenet, models.posenet_source),
+        ("imu_denoiser", models.denoiser, models.denoiser_source),
+    ):
         if module is not None:
             state.add_file(f"checkpoint_{kind}", save_model(out_dir / CHECKPOINT_DIR, kind, module, source, learning))
 
     files.update(write_reference_trajectories(out_dir, sequence, est.trajectories, gt, state.add_file))
     state.stage("eval")
-    report = _evaluate(ctx, gt, sequence.t_ns, est.trajectories, out_dir, "eval",
-                       alignment=report_before["alignment"] if report_before else None)
+    report = _evaluate(
+        ctx,
+        gt,
+        sequence.t_ns,
+        est.trajectories,
+        out_dir,
+        "eval",
+        alignment=report_before["alignment"] if report_before else None,
+    )
     if report is None and cfg.eval.plots:  # no ground truth: the estimates alone
         report_files = plot_estimates(out_dir, est.trajectories, **ctx.plot)
         for kind, path in report_files.items():
@@ -231,8 +253,9 @@ def _run(sequence_path: Path, cfg: Config, out_dir: Path, state: RunState, progr
     if report_before is None:
         report_before = report
     elif report and report["alignment"] != report_before["alignment"]:  # one table, one alignment
-        report_before = _evaluate(ctx, gt, sequence.t_ns, before.trajectories, None, "eval_before",
-                                  alignment=report["alignment"])
+        report_before = _evaluate(
+            ctx, gt, sequence.t_ns, before.trajectories, None, "eval_before", alignment=report["alignment"]
+        )
     return _finish(ctx, sequence, models, est, learning, report, report_before, files)
 
 
@@ -243,15 +266,22 @@ def _read_stage(ctx: _Ctx, sequence_path: Path):
     sequence = _open(sequence_path, ctx.cfg)
     ctx.progress("read", 1, 1)
     ctx.timed("read", len(sequence), t0)
-    log.info("%s (%s): %d frames, %.1f s, IMU %s, ground truth %s", sequence.name, sequence.format, len(sequence),
-             sequence.duration_s, "yes" if sequence.imu is not None else "no",
-             "yes" if sequence.groundtruth is not None else "no")
+    log.info(
+        "%s (%s): %d frames, %.1f s, IMU %s, ground truth %s",
+        sequence.name,
+        sequence.format,
+        len(sequence),
+        sequence.duration_s,
+        "yes" if sequence.imu is not None else "no",
+        "yes" if sequence.groundtruth is not None else "no",
+    )
     T0, v0 = first_state(sequence)
     return sequence, T0, v0, load_models(ctx.cfg, sequence.imu is not None, ctx.notes)
 
 
-def _estimate(ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarray | None,
-              keep_inputs: bool) -> _Estimates:
+def _estimate(
+    ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarray | None, keep_inputs: bool
+) -> _Estimates:
     """Stages vo, imu, backend: the VO, IMU and PVGO trajectories of the current models."""
     N, cfg = len(sequence), ctx.cfg
     loop_proposals = None
@@ -265,13 +295,15 @@ def _estimate(ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarra
         folder = ctx.out_dir / INPUT_CACHE_DIR if ctx.out_dir is not None else None
         # a private temporary folder, removed when learning is done (not LEARNING_DIR: its presence
         # marks resumable trainer state)
-        inputs = learning_input_cache(cfg.learning.input_cache, cfg.learning.input_cache_memory_mb, N - 1,
-                                      vo.working_size, vo.factor, folder)
+        inputs = learning_input_cache(
+            cfg.learning.input_cache, cfg.learning.input_cache_memory_mb, N - 1, vo.working_size, vo.factor, folder
+        )
     vo.timer.reset()
     ctx.progress("vo", 0, N - 1)
     # StereoVO.measure overlaps the pose net of one batch with the flow and disparity of the next
-    vo_meas = vo.measure(sequence, VO_BATCH, keep_inputs=inputs,
-                         on_frame=lambda n: ctx.progress("vo", max(0, n - 2), N - 1))
+    vo_meas = vo.measure(
+        sequence, VO_BATCH, keep_inputs=inputs, on_frame=lambda n: ctx.progress("vo", max(0, n - 2), N - 1)
+    )
     ctx.progress("vo", N - 1, N - 1)
     ctx.timed("vo", N - 1, t0)
     # the VO stage's parts, wall time per pair summed over threads (they overlap: flow beside disparity,
@@ -280,8 +312,10 @@ def _estimate(ctx: _Ctx, sequence, models: Models, T0: np.ndarray, v0: np.ndarra
         ctx.timings[f"vo: {part}"] = StageTiming(ms["wall_ms"] * 1e-3 * (N - 1), N - 1)
         ctx.cpu_ms_per_pair[f"vo: {part}"] = ms["cpu_ms"]
     if not vo_meas.vo_valid.all():
-        ctx.notes.append(f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
-                         "(identity motion in vo.tum; IMU-only edges in the graph)")
+        ctx.notes.append(
+            f"VO: {int((~vo_meas.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
+            "(identity motion in vo.tum; IMU-only edges in the graph)"
+        )
     est = _Estimates({"VO": chain_motions(T0, vo_meas.T_vo)}, vo_meas.vo_valid, vo=vo, vo_inputs=inputs)
     if sequence.imu is None:
         ctx.note("no IMU log: VO only (the IMU stage, the back-end and imperative learning are skipped)")
@@ -338,12 +372,24 @@ class LearningSetup:
     def trainer(self, out_dir: str | Path | None = None, learning=None):
         """An ImperativeTrainer over this setup (learning: a LearningConfig replacing cfg.learning)."""
         cfg = self.cfg if learning is None else dataclasses.replace(self.cfg, learning=learning)
-        return make_trainer(cfg, self.frontend, self.problem, self.groundtruth, self.sequence.t_ns,
-                            None if out_dir is None else Path(out_dir))
+        return make_trainer(
+            cfg,
+            self.frontend,
+            self.problem,
+            self.groundtruth,
+            self.sequence.t_ns,
+            None if out_dir is None else Path(out_dir),
+        )
 
 
-def learning_setup(sequence, cfg: Config, posenet=None, denoiser=None, out_dir: str | Path | None = None,
-                   progress: ProgressCallback | None = None) -> LearningSetup:
+def learning_setup(
+    sequence,
+    cfg: Config,
+    posenet=None,
+    denoiser=None,
+    out_dir: str | Path | None = None,
+    progress: ProgressCallback | None = None,
+) -> LearningSetup:
     """The first pass of `run_sequence` (VO with its inputs cached, IMU, PVGO solve), with the same
     rules (first state, IMU window, read-ahead, sanitize), without writing a run folder: the start
     of imperative learning for benchmarks and tests.
@@ -371,8 +417,7 @@ def learning_setup(sequence, cfg: Config, posenet=None, denoiser=None, out_dir: 
     ctx = _Ctx(cfg, None if out_dir is None else Path(out_dir), NoRunState(), progress or _no_progress)
     est = _estimate(ctx, sequence, models, T0, v0, keep_inputs=True)
     frontend = _learning_frontend(est, sequence.t_ns)
-    return LearningSetup(cfg, sequence, frontend, est.problem, _frame_groundtruth(ctx, sequence), est.backend,
-                         models)
+    return LearningSetup(cfg, sequence, frontend, est.problem, _frame_groundtruth(ctx, sequence), est.backend, models)
 
 
 def _loop_stage(ctx: _Ctx, sequence, problem, proposals=None, vo=None):
@@ -387,25 +432,33 @@ def _loop_stage(ctx: _Ctx, sequence, problem, proposals=None, vo=None):
     detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry, proposals=proposals)
     network = None
     if ctx.cfg.loop.measurement == "network" and vo is not None:
-        network = network_edges.measure_loop_edges(vo, sequence, detection.edges, problem.T_vo, problem.vo_valid,
-                                                   ctx.cfg.loop, ctx.cfg.backend)
+        network = network_edges.measure_loop_edges(
+            vo, sequence, detection.edges, problem.T_vo, problem.vo_valid, ctx.cfg.loop, ctx.cfg.backend
+        )
         network_edges.apply_to_detection(detection, network)
     ctx.progress("loops", 1, 1)
     ctx.timed("loops", len(sequence), t0)
-    ctx.loops = LoopRecord(detection, frame_truth(sequence), sequence.T_body_cam0, float(sequence.baseline_m),
-                           len(problem.loops))
+    ctx.loops = LoopRecord(
+        detection, frame_truth(sequence), sequence.T_body_cam0, float(sequence.baseline_m), len(problem.loops)
+    )
     ctx.loops.measurement = ctx.cfg.loop.measurement
     if network is not None:
         ctx.loops.measurements = network.as_dict()
         counts = network.counts()
-        ctx.note(f"loop edges by the VO network: {counts['network']} network, {counts['pnp-fallback']} PnP fallback, "
-                 f"{counts['dropped']} dropped (network and PnP disagree)")
+        ctx.note(
+            f"loop edges by the VO network: {counts['network']} network, {counts['pnp-fallback']} PnP fallback, "
+            f"{counts['dropped']} dropped (network and PnP disagree)"
+        )
     _write_loops(ctx)
     st = detection.stats
-    ctx.note(f"loop closure: {len(detection.edges)} loop edges accepted of {len(detection.candidates)} proposed, "
-             f"{st.verified} verified (rejected by: {st.rejected_by or 'none'}) over {st.frames} frames ({LOOPS_FILE})")
-    return (dataclasses.replace(problem, loops=list(problem.loops) + list(detection.edges)),
-            None if network is None else network.inputs)
+    ctx.note(
+        f"loop closure: {len(detection.edges)} loop edges accepted of {len(detection.candidates)} proposed, "
+        f"{st.verified} verified (rejected by: {st.rejected_by or 'none'}) over {st.frames} frames ({LOOPS_FILE})"
+    )
+    return (
+        dataclasses.replace(problem, loops=list(problem.loops) + list(detection.edges)),
+        None if network is None else network.inputs,
+    )
 
 
 def _write_loops(ctx: _Ctx) -> None:
@@ -421,7 +474,9 @@ def _loops_after_solve(ctx: _Ctx, problem, solved):
         method, off, accepted = ctx.loops.switched_off
         _write_loops(ctx)
         if off:
-            ctx.note(f"loop closure: the back-end ({method}) switched off {off} of {accepted} loop edges ({LOOPS_FILE})")
+            ctx.note(
+                f"loop closure: the back-end ({method}) switched off {off} of {accepted} loop edges ({LOOPS_FILE})"
+            )
     return problem
 
 
@@ -441,8 +496,9 @@ def _learning_stage(ctx: _Ctx, sequence, est: _Estimates, T0: np.ndarray, gt, re
     t0 = time.perf_counter()
     frontend = _learning_frontend(est, sequence.t_ns)
     alignment = report_before["alignment"] if report_before else ctx.cfg.eval.ate_alignment
-    learning = learn(ctx.cfg, frontend, est.problem, gt, sequence.t_ns, ctx.out_dir / LEARNING_DIR, ctx.progress,
-                     alignment)
+    learning = learn(
+        ctx.cfg, frontend, est.problem, gt, sequence.t_ns, ctx.out_dir / LEARNING_DIR, ctx.progress, alignment
+    )
     # frames column of the learning stage: frames x iterations
     ctx.timed("learning", len(sequence) * max(1, learning["iterations_this_run"]), t0)
     for kind in ("trainer_checkpoint", "learning_metrics", "learning_plot"):
@@ -450,10 +506,16 @@ def _learning_stage(ctx: _Ctx, sequence, est: _Estimates, T0: np.ndarray, gt, re
             ctx.state.add_file(kind, Path(learning["files"][kind]))
     problem_after, solved_after = _after_learning(frontend, est.problem, ctx.cfg, ctx.notes)
     frontend.inputs.close()  # the cached inputs (a disk cache's files) are not needed any more
-    after = _Estimates({"VO": chain_motions(T0, problem_after.T_vo),
-                        "IMU": imu_dead_reckoning(problem_after, ctx.cfg),
-                        "PVGO": solved_after.T_world_body}, np.asarray(problem_after.vo_valid, bool), problem_after,
-                       {**solved_after.summary(), "before_learning": est.backend})
+    after = _Estimates(
+        {
+            "VO": chain_motions(T0, problem_after.T_vo),
+            "IMU": imu_dead_reckoning(problem_after, ctx.cfg),
+            "PVGO": solved_after.T_world_body,
+        },
+        np.asarray(problem_after.vo_valid, bool),
+        problem_after,
+        {**solved_after.summary(), "before_learning": est.backend},
+    )
     return learning, after
 
 
@@ -472,12 +534,25 @@ def _finish(ctx: _Ctx, sequence, models, est: _Estimates, learning, report, repo
         if report and kind in report.get("files", {}):
             files[kind] = report["files"][kind]
             ctx.state.add_file(kind, Path(report["files"][kind]))
-    result = RunResult(out_dir=ctx.out_dir, status="complete", sequence_name=sequence.name,
-                       sequence_format=sequence.format, num_frames=N, t_ns=sequence.t_ns,
-                       trajectories=est.trajectories, ate_m=ate_rmse(report), ate_before_m=ate_rmse(report_before),
-                       timings=ctx.timings, fps_system=fps_system, backend=est.backend, learning=learning,
-                       notes=ctx.notes, files=files, ate_alignment=report["alignment"] if report else "",
-                       loops=ctx.loops.summary() if ctx.loops is not None else None)
+    result = RunResult(
+        out_dir=ctx.out_dir,
+        status="complete",
+        sequence_name=sequence.name,
+        sequence_format=sequence.format,
+        num_frames=N,
+        t_ns=sequence.t_ns,
+        trajectories=est.trajectories,
+        ate_m=ate_rmse(report),
+        ate_before_m=ate_rmse(report_before),
+        timings=ctx.timings,
+        fps_system=fps_system,
+        backend=est.backend,
+        learning=learning,
+        notes=ctx.notes,
+        files=files,
+        ate_alignment=report["alignment"] if report else "",
+        loops=ctx.loops.summary() if ctx.loops is not None else None,
+    )
     result.files["report"] = str(write_text_atomic(ctx.out_dir / REPORT_FILE, format_report(result, ctx.cfg, models)))
     ctx.state.add_file("report", ctx.out_dir / REPORT_FILE)
     return result
@@ -487,8 +562,10 @@ def _finish(ctx: _Ctx, sequence, models, est: _Estimates, learning, report, repo
 def _open(sequence_path: Path, cfg: Config):
     sequence = open_sequence(sequence_path, cfg.data)
     if len(sequence) < 2:
-        raise IslamError(f"{sequence_path}: {len(sequence)} frame(s) selected; the pipeline needs at least 2 "
-                         "(check data.start_frame / data.max_frames)")
+        raise IslamError(
+            f"{sequence_path}: {len(sequence)} frame(s) selected; the pipeline needs at least 2 "
+            "(check data.start_frame / data.max_frames)"
+        )
     if sequence.imu is not None:
         imu_window(sequence)  # before the VO runs: an IMU log that does not cover the frames fails here
     return sequence
@@ -506,23 +583,40 @@ def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]):
     return imu, frontend, meas
 
 
-def build_problem(vo_meas, imu_meas, gravity_world: np.ndarray, T_world_body0: np.ndarray,
-                  v_world0: np.ndarray | None, use_covariances: bool, loops: tuple = ()):
+def build_problem(
+    vo_meas,
+    imu_meas,
+    gravity_world: np.ndarray,
+    T_world_body0: np.ndarray,
+    v_world0: np.ndarray | None,
+    use_covariances: bool,
+    loops: tuple = (),
+):
     """PVGOProblem of the first pass: the VO measurements (VOMeasurements) and the IMU measurements
     (ImuMeasurements, or the dict of ImuMeasurements.to_problem_arrays) through
     learning.measurements.to_problem, the same sanitize + assembly every learning solve uses."""
     if isinstance(imu_meas, dict):
-        imu = (imu_meas["dR_imu"], imu_meas["dp_imu"], imu_meas["dv_imu"], imu_meas.get("imu_valid"),
-               imu_meas.get("cov_imu"), imu_meas.get("bias_jac"))
+        imu = (
+            imu_meas["dR_imu"],
+            imu_meas["dp_imu"],
+            imu_meas["dv_imu"],
+            imu_meas.get("imu_valid"),
+            imu_meas.get("cov_imu"),
+            imu_meas.get("bias_jac"),
+        )
         bias_hat = imu_meas.get("bias_hat")
     else:
         imu = (imu_meas.dR, imu_meas.dp, imu_meas.dv, imu_meas.valid, imu_meas.cov, imu_meas.bias_jac)
         bias_hat = getattr(imu_meas, "bias_hat", None)
     meas = Measurements(np.asarray(vo_meas.dt_s, dtype=np.float64), vo_meas.T_vo, vo_meas.vo_valid, *imu)
     # bias_hat: the biases the IMU front-end removed per interval; the bias random walk is on b_hat + B
-    extras = ProblemExtras(np.asarray(T_world_body0, dtype=np.float64),
-                           None if v_world0 is None else np.asarray(v_world0, dtype=np.float64),
-                           np.asarray(gravity_world, dtype=np.float64), tuple(loops), bias_hat=bias_hat)
+    extras = ProblemExtras(
+        np.asarray(T_world_body0, dtype=np.float64),
+        None if v_world0 is None else np.asarray(v_world0, dtype=np.float64),
+        np.asarray(gravity_world, dtype=np.float64),
+        tuple(loops),
+        bias_hat=bias_hat,
+    )
     return to_problem(meas, extras, use_covariances)
 
 
@@ -541,8 +635,10 @@ def _solve(problem, cfg: Config, notes: list[str]):
     # through the module attribute, so a test that wraps backend.solvers.solve sees every solve of a run
     result = solvers.solve(problem, cfg.backend, loop_cfg=cfg.loop if cfg.loop.enabled else None)
     if not result.converged:
-        notes.append(f"back-end ({result.solver}) stopped without converging after {result.iterations} iterations "
-                     f"({result.info.get('reason', 'no reason given')})")
+        notes.append(
+            f"back-end ({result.solver}) stopped without converging after {result.iterations} iterations "
+            f"({result.info.get('reason', 'no reason given')})"
+        )
         log.warning(notes[-1])
     return result
 
@@ -563,8 +659,15 @@ def _after_learning(frontend, problem, cfg: Config, notes: list[str]):
     return problem_after, _solve(problem_after, cfg, notes)
 
 
-def _evaluate(ctx: _Ctx, gt, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], out_dir: Path | None,
-              stage: str, alignment: str | None = None) -> dict[str, Any] | None:
+def _evaluate(
+    ctx: _Ctx,
+    gt,
+    t_ns: np.ndarray,
+    trajectories: dict[str, np.ndarray],
+    out_dir: Path | None,
+    stage: str,
+    alignment: str | None = None,
+) -> dict[str, Any] | None:
     """The evaluation report of the estimates (evaluation/run_report.py), timed; None without ground truth."""
     if gt is None:
         return None
@@ -593,7 +696,22 @@ def format_report(result: RunResult, cfg: Config, models: Models) -> str:
     return _format_report(result, cfg, models, torch.get_num_threads(), LEARNING_DIR, LOOPS_FILE)
 
 
-__all__ = ["run_sequence", "RunResult", "StageTiming", "ProgressCallback", "build_problem", "chain_motions",
-           "learning_setup", "LearningSetup", "make_trainer",
-           "imu_dead_reckoning", "gravity_aligned_rotation", "default_preset", "format_table", "format_report", "STAGES",
-           "LOOPS_FILE", "CHECKPOINT_DIR"]
+__all__ = [
+    "run_sequence",
+    "RunResult",
+    "StageTiming",
+    "ProgressCallback",
+    "build_problem",
+    "chain_motions",
+    "learning_setup",
+    "LearningSetup",
+    "make_trainer",
+    "imu_dead_reckoning",
+    "gravity_aligned_rotation",
+    "default_preset",
+    "format_table",
+    "format_report",
+    "STAGES",
+    "LOOPS_FILE",
+    "CHECKPOINT_DIR",
+]

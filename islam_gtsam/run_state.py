@@ -33,6 +33,7 @@ folder (`eval -o`, `loops -o`, `pretrain -o`, `solve-g2o -o`).
 The pipeline owns what goes into the folder; this module owns how it is kept, and `RunResult`,
 what a run hands back.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,9 +45,10 @@ import re
 import shutil
 import socket
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -69,16 +71,36 @@ MANIFEST_FILE = ".islam-gtsam-files.json"
 TRAINER_FILE = "learning/trainer.pt"
 # what `run` may write into its folder (a trailing '/' is a folder the project owns as a whole)
 RUN_OUTPUTS = (
-    RUN_FILE, "config.yaml", METRICS_FILE, REPORT_FILE, LOOPS_FILE,
-    "vo.tum", "imu.tum", "pvgo.tum", "vo_before.tum", "imu_before.tum", "pvgo_before.tum",
-    "groundtruth.tum", "vo.kitti", "imu.kitti", "pvgo.kitti", "groundtruth.kitti",
-    "trajectories.png", "trajectories_3d.png", "ate_over_time.png", "map.ply",
-    CHECKPOINT_DIR + "/", LEARNING_DIR + "/", INPUT_CACHE_DIR + "/",
+    RUN_FILE,
+    "config.yaml",
+    METRICS_FILE,
+    REPORT_FILE,
+    LOOPS_FILE,
+    "vo.tum",
+    "imu.tum",
+    "pvgo.tum",
+    "vo_before.tum",
+    "imu_before.tum",
+    "pvgo_before.tum",
+    "groundtruth.tum",
+    "vo.kitti",
+    "imu.kitti",
+    "pvgo.kitti",
+    "groundtruth.kitti",
+    "trajectories.png",
+    "trajectories_3d.png",
+    "ate_over_time.png",
+    "map.ply",
+    CHECKPOINT_DIR + "/",
+    LEARNING_DIR + "/",
+    INPUT_CACHE_DIR + "/",
 )
 # JSON records (with a 'provenance' entry) by which older versions' folders are recognized, and
 # the files those versions wrote beside them
-LEGACY_RECORDS = {"pretrain_report.json": ("posenet.pt", "imu_denoiser.pt"),
-                  "metrics.json": ("trajectories.png", "ate_over_time.png")}
+LEGACY_RECORDS = {
+    "pretrain_report.json": ("posenet.pt", "imu_denoiser.pt"),
+    "metrics.json": ("trajectories.png", "ate_over_time.png"),
+}
 # the names atomic_open gives its temporary files: .NAME.<8 mkstemp characters>.tmp
 _TMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
 
@@ -139,9 +161,17 @@ class RunState:
         self.out_dir = out_dir
         self.path = out_dir / RUN_FILE
         self.started = time.time()
-        self.info: dict[str, Any] = {"status": "running", "stage": "read", "sequence": str(sequence_path),
-                                     "preset": cfg.preset, "files": {}, "provenance": provenance(),
-                                     "started_unix_s": self.started, **owner_record(), **(extra or {})}
+        self.info: dict[str, Any] = {
+            "status": "running",
+            "stage": "read",
+            "sequence": str(sequence_path),
+            "preset": cfg.preset,
+            "files": {},
+            "provenance": provenance(),
+            "started_unix_s": self.started,
+            **owner_record(),
+            **(extra or {}),
+        }
         self.write()
 
     def stage(self, name: str) -> None:
@@ -180,8 +210,9 @@ def run_fingerprint(sequence_path: Path, cfg: Config) -> str:
     return hashlib.sha256(f"{Path(sequence_path).resolve()}\n{key}".encode()).hexdigest()[:16]
 
 
-def write_trajectories(out_dir: Path, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], state: RunState,
-                       suffix: str) -> dict[str, str]:
+def write_trajectories(
+    out_dir: Path, t_ns: np.ndarray, trajectories: dict[str, np.ndarray], state: RunState, suffix: str
+) -> dict[str, str]:
     """vo{suffix}.tum, imu{suffix}.tum, pvgo{suffix}.tum of the estimates given; kind -> path."""
     files = {}
     for name, T in trajectories.items():
@@ -213,8 +244,10 @@ def read_manifest(out_dir: Path) -> set[str]:
             data = json.loads(path.read_text())
             return {str(p) for p in data.get("files", [])}
         except (OSError, ValueError, AttributeError):
-            raise IslamError(f"{path} is unreadable; delete it only if every file in {out_dir} may be "
-                             "overwritten, or choose another --out") from None
+            raise IslamError(
+                f"{path} is unreadable; delete it only if every file in {out_dir} may be "
+                "overwritten, or choose another --out"
+            ) from None
     names: set[str] = set()
     # the records of older versions, which wrote no manifest: a pretrain or eval folder...
     for record, owned in LEGACY_RECORDS.items():
@@ -256,12 +289,18 @@ def claim_outputs(out_dir: str | os.PathLike, names: Iterable[str], option: str 
     for name in names:
         path = out_dir / name.rstrip("/")
         if (path.exists() or path.is_symlink()) and not _listed(name, manifest):
-            raise IslamError(f"{path} was not written by islam-gtsam (not in {MANIFEST_FILE}); "
-                             f"move it away or choose another {option} folder")
+            raise IslamError(
+                f"{path} was not written by islam-gtsam (not in {MANIFEST_FILE}); "
+                f"move it away or choose another {option} folder"
+            )
     if not set(names) <= manifest:
-        write_json_atomic(out_dir / MANIFEST_FILE, {
-            "about": "paths islam-gtsam writes in this folder; it never overwrites a path missing here",
-            "files": sorted(manifest | set(names))})
+        write_json_atomic(
+            out_dir / MANIFEST_FILE,
+            {
+                "about": "paths islam-gtsam writes in this folder; it never overwrites a path missing here",
+                "files": sorted(manifest | set(names)),
+            },
+        )
     return out_dir / MANIFEST_FILE
 
 
@@ -352,11 +391,15 @@ def prepare_run_folder(out_dir: str | os.PathLike, fingerprint: str, cfg: Any, o
     if previous.get("status") == "running":
         alive = _owner_alive(previous)
         if alive:
-            raise IslamError(f"{out_dir} is in use by a running islam-gtsam (pid {previous['pid']}); "
-                             "wait for it or choose another --out")
+            raise IslamError(
+                f"{out_dir} is in use by a running islam-gtsam (pid {previous['pid']}); "
+                "wait for it or choose another --out"
+            )
         who = f"pid {previous['pid']}" if "pid" in previous else "an older version"
-        text = (f"the previous run in this folder ({who}) stopped during stage '{previous.get('stage', '?')}' "
-                "without finishing (killed?); its complete outputs are kept")
+        text = (
+            f"the previous run in this folder ({who}) stopped during stage '{previous.get('stage', '?')}' "
+            "without finishing (killed?); its complete outputs are kept"
+        )
         log.warning("%s: %s", out_dir, text)
         state.notes.append(text)
         if _listed(RUN_FILE, read_manifest(out_dir)):
@@ -380,8 +423,10 @@ def _check_matches(out_dir: Path, previous: dict[str, Any], fingerprint: str, cf
     if (earlier is not None and earlier != fingerprint) or (has_learning and earlier is None):
         changed = _changed_keys(out_dir, cfg)
         what = f"other settings ({changed})" if changed else "other settings or another sequence"
-        raise IslamError(f"{out_dir} holds the results of a run with {what}; "
-                         "give --overwrite to replace them, or choose another --out")
+        raise IslamError(
+            f"{out_dir} holds the results of a run with {what}; "
+            "give --overwrite to replace them, or choose another --out"
+        )
     trainer = out_dir / TRAINER_FILE
     if not trainer.is_file():
         return
@@ -389,9 +434,11 @@ def _check_matches(out_dir: Path, previous: dict[str, Any], fingerprint: str, cf
     state.trainer_iteration = iteration
     asked = int(cfg.learning.iterations)
     if iteration > asked:
-        raise IslamError(f"{out_dir} holds {iteration} imperative iterations, learning.iterations asks for {asked}: "
-                         f"rerun with -n {iteration} (or more, to continue), give --overwrite to start again, "
-                         "or choose another --out")
+        raise IslamError(
+            f"{out_dir} holds {iteration} imperative iterations, learning.iterations asks for {asked}: "
+            f"rerun with -n {iteration} (or more, to continue), give --overwrite to start again, "
+            "or choose another --out"
+        )
 
 
 def _trainer_iteration(path: Path) -> int:
@@ -403,8 +450,10 @@ def _trainer_iteration(path: Path) -> int:
         return int(payload["meta"]["iteration"])
     except (IslamError, KeyError, TypeError, ValueError) as exc:
         reason = str(exc).split(";")[0] if isinstance(exc, IslamError) else f"{type(exc).__name__}: {exc}"
-        raise IslamError(f"{path} is the resume state of an earlier run here and cannot be read ({reason}); "
-                         "give --overwrite to start the learning over, or choose another --out") from None
+        raise IslamError(
+            f"{path} is the resume state of an earlier run here and cannot be read ({reason}); "
+            "give --overwrite to start the learning over, or choose another --out"
+        ) from None
 
 
 def _changed_keys(out_dir: Path, cfg: Any, limit: int = 4) -> str:
@@ -438,8 +487,9 @@ def _short(value: Any) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- outputs
-def write_reference_trajectories(out_dir: Path, sequence, trajectories: dict[str, np.ndarray], gt,
-                                 add_file=None) -> dict[str, str]:
+def write_reference_trajectories(
+    out_dir: Path, sequence, trajectories: dict[str, np.ndarray], gt, add_file=None
+) -> dict[str, str]:
     """What evo / ORB-SLAM3 / DPVO users expect beside vo.tum ...: the ground truth at the frames as
     groundtruth.tum (when it covers every frame), and for a KITTI odometry sequence the trajectories
     (and the ground truth) as KITTI pose files (row-major 3x4 of cam0 = the body, one line per frame).

@@ -59,10 +59,11 @@ import socket
 import sys
 import time
 import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait as mp_wait
 from pathlib import Path
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Literal
 
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import write_json_atomic
@@ -94,8 +95,11 @@ class Task:
     def resolved_key(self) -> str:
         if self.key is not None:
             return self.key
-        blob = json.dumps({"fn": f"{self.fn.__module__}.{self.fn.__qualname__}", "args": self.args,
-                           "kwargs": self.kwargs}, sort_keys=True, default=_key_default)
+        blob = json.dumps(
+            {"fn": f"{self.fn.__module__}.{self.fn.__qualname__}", "args": self.args, "kwargs": self.kwargs},
+            sort_keys=True,
+            default=_key_default,
+        )
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -159,8 +163,9 @@ def read_mark(out_dir: Path, sweep_name: str) -> dict | None:
     return mark if isinstance(mark, dict) and mark.get("status") == "done" else None
 
 
-def execute_task(fn: Callable[..., Any], args: tuple, kwargs: dict, out_dir: str, sweep_name: str, key: str,
-                 attempt: int) -> dict:
+def execute_task(
+    fn: Callable[..., Any], args: tuple, kwargs: dict, out_dir: str, sweep_name: str, key: str, attempt: int
+) -> dict:
     """Run one task in this process and write its finished mark; returns the mark.
 
     Every backend calls this, in whatever process runs the task. A log file of the task's attempt is
@@ -178,9 +183,16 @@ def execute_task(fn: Callable[..., Any], args: tuple, kwargs: dict, out_dir: str
     try:
         log.info("task %s: attempt %d on %s (pid %d)", out.name, attempt, socket.gethostname(), os.getpid())
         result = fn(out, *args, **kwargs)
-        mark = {"status": "done", "name": out.name, "key": key, "result": result, "attempts": attempt,
-                "wall_s": time.perf_counter() - t0, "host": socket.gethostname(),
-                "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        mark = {
+            "status": "done",
+            "name": out.name,
+            "key": key,
+            "result": result,
+            "attempts": attempt,
+            "wall_s": time.perf_counter() - t0,
+            "host": socket.gethostname(),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
         # JSON-serializable or it fails here, as a task error, before the mark exists
         mark = json.loads(json.dumps(mark, default=_json_default))
         write_json_atomic(mark_path(out, sweep_name), mark)
@@ -223,9 +235,10 @@ def _run_inline(jobs: list[_Job], name: str, workers: int, retries: int, finish:
         while True:
             job.attempt += 1
             try:
-                mark = execute_task(job.task.fn, job.task.args, job.task.kwargs, str(job.out_dir), name, job.key,
-                                    job.attempt)
-            except Exception as exc:  # noqa: BLE001 - a task's failure is reported, not raised
+                mark = execute_task(
+                    job.task.fn, job.task.args, job.task.kwargs, str(job.out_dir), name, job.key, job.attempt
+                )
+            except Exception as exc:
                 job.errors.append(_error_line(exc))
                 log.debug("%s", traceback.format_exc())
                 if job.attempt <= retries:
@@ -242,7 +255,7 @@ def _child_main(conn, fn, args, kwargs, out_dir, name, key, attempt) -> None:
     try:
         mark = execute_task(fn, args, kwargs, out_dir, name, key, attempt)
         conn.send(("ok", mark))
-    except BaseException as exc:  # noqa: BLE001 - reported to the parent
+    except BaseException as exc:
         conn.send(("error", _error_line(exc), traceback.format_exc()))
     finally:
         conn.close()
@@ -257,9 +270,12 @@ def _run_processes(jobs: list[_Job], name: str, workers: int, retries: int, fini
     def start(job: _Job) -> None:
         job.attempt += 1
         parent, child = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_child_main, name=f"sweep-{job.task.name}", daemon=False,
-                           args=(child, job.task.fn, job.task.args, job.task.kwargs, str(job.out_dir), name,
-                                 job.key, job.attempt))
+        proc = ctx.Process(
+            target=_child_main,
+            name=f"sweep-{job.task.name}",
+            daemon=False,
+            args=(child, job.task.fn, job.task.args, job.task.kwargs, str(job.out_dir), name, job.key, job.attempt),
+        )
         proc.start()
         child.close()
         running[proc.sentinel] = (job, proc, parent)
@@ -328,12 +344,21 @@ def _run_ray(jobs: list[_Job], name: str, workers: int, retries: int, finish: Ca
     try:
         import ray
     except ImportError:
-        raise IslamError("backend 'ray' needs Ray: pip install 'islam-gtsam[cluster]' (or use --backend process)") from None
+        raise IslamError(
+            "backend 'ray' needs Ray: pip install 'islam-gtsam[cluster]' (or use --backend process)"
+        ) from None
     started = False
     if not ray.is_initialized():
-        runtime_env = {"env_vars": {"PYTHONPATH": _ray_pythonpath(),
-                                    **{k: os.environ[k] for k in ("ISLAM_DATA", "ISLAM_RENDERS", "OMP_NUM_THREADS",
-                                                                  "MKL_NUM_THREADS") if k in os.environ}}}
+        runtime_env = {
+            "env_vars": {
+                "PYTHONPATH": _ray_pythonpath(),
+                **{
+                    k: os.environ[k]
+                    for k in ("ISLAM_DATA", "ISLAM_RENDERS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+                    if k in os.environ
+                },
+            }
+        }
         kwargs: dict[str, Any] = {"runtime_env": runtime_env, "log_to_driver": False, "include_dashboard": False}
         if address:
             kwargs["address"] = address
@@ -343,8 +368,10 @@ def _run_ray(jobs: list[_Job], name: str, workers: int, retries: int, finish: Ca
         try:
             ray.init(**kwargs)
         except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise IslamError(f"cannot reach the Ray cluster at {address}: {_error_line(exc)}; "
-                             "check --address / RAY_ADDRESS or run without it") from None
+            raise IslamError(
+                f"cannot reach the Ray cluster at {address}: {_error_line(exc)}; "
+                "check --address / RAY_ADDRESS or run without it"
+            ) from None
         started = True
     remote = ray.remote(num_cpus=1, max_retries=0)(execute_task)
     pending: dict[Any, _Job] = {}
@@ -363,10 +390,13 @@ def _run_ray(jobs: list[_Job], name: str, workers: int, retries: int, finish: Ca
                 job = pending.pop(ref)
                 try:
                     mark = ray.get(ref)
-                except Exception as exc:  # noqa: BLE001 - RayTaskError (the task raised) or a dead worker
+                except Exception as exc:
                     cause = getattr(exc, "cause", None)
-                    job.errors.append(_error_line(cause) if isinstance(cause, BaseException) else
-                                      f"worker died ({type(exc).__name__})")
+                    job.errors.append(
+                        _error_line(cause)
+                        if isinstance(cause, BaseException)
+                        else f"worker died ({type(exc).__name__})"
+                    )
                     if job.attempt <= retries:
                         log.warning("task %s failed (%s); retrying", job.task.name, job.errors[-1])
                         submit(job)
@@ -398,8 +428,15 @@ def resolve_backend(backend: str, workers: int, address: str | None) -> str:
     return "ray" if workers > 1 and ray_available() else "process"
 
 
-def run_sweep(tasks: Sequence[Task], out_root: str | os.PathLike, name: str = "sweep", workers: int = 1,
-              backend: Backend = "auto", address: str | None = None, retries: int = 1) -> SweepReport:
+def run_sweep(
+    tasks: Sequence[Task],
+    out_root: str | os.PathLike,
+    name: str = "sweep",
+    workers: int = 1,
+    backend: Backend = "auto",
+    address: str | None = None,
+    retries: int = 1,
+) -> SweepReport:
     """Run `tasks`, skipping those finished by an earlier run; returns every task's result in order.
 
     Args:
@@ -435,26 +472,47 @@ def run_sweep(tasks: Sequence[Task], out_root: str | os.PathLike, name: str = "s
         key = task.resolved_key()
         mark = read_mark(out_dir, name)
         if mark is not None and mark.get("key") == key:
-            results[i] = TaskResult(task.name, "skipped", out_dir, mark.get("result"), attempts=0,
-                                    wall_s=float(mark.get("wall_s", 0.0)))
+            results[i] = TaskResult(
+                task.name, "skipped", out_dir, mark.get("result"), attempts=0, wall_s=float(mark.get("wall_s", 0.0))
+            )
         elif mark is not None:
-            results[i] = TaskResult(task.name, "failed", out_dir, error=(
-                f"{mark_path(out_dir, name)} holds a task with other arguments (key {mark.get('key')}, this one "
-                f"{key}); remove that folder or choose another output folder"))
+            results[i] = TaskResult(
+                task.name,
+                "failed",
+                out_dir,
+                error=(
+                    f"{mark_path(out_dir, name)} holds a task with other arguments (key {mark.get('key')}, this one "
+                    f"{key}); remove that folder or choose another output folder"
+                ),
+            )
         else:
             jobs.append(_Job(i, task, out_dir, key))
     skipped = sum(r is not None and r.status == "skipped" for r in results)
-    log.info("sweep %s: %d tasks, %d finished earlier, %d to run on %s (%d workers)", name, len(tasks), skipped,
-             len(jobs), chosen, workers)
+    log.info(
+        "sweep %s: %d tasks, %d finished earlier, %d to run on %s (%d workers)",
+        name,
+        len(tasks),
+        skipped,
+        len(jobs),
+        chosen,
+        workers,
+    )
 
     def finish(job: _Job, mark: dict | None) -> None:
         if mark is None:
-            results[job.index] = TaskResult(job.task.name, "failed", job.out_dir, error="; ".join(job.errors),
-                                            attempts=job.attempt)
+            results[job.index] = TaskResult(
+                job.task.name, "failed", job.out_dir, error="; ".join(job.errors), attempts=job.attempt
+            )
             log.error("task %s failed after %d attempts: %s", job.task.name, job.attempt, job.errors[-1])
         else:
-            results[job.index] = TaskResult(job.task.name, "done", job.out_dir, mark.get("result"),
-                                            attempts=job.attempt, wall_s=float(mark.get("wall_s", 0.0)))
+            results[job.index] = TaskResult(
+                job.task.name,
+                "done",
+                job.out_dir,
+                mark.get("result"),
+                attempts=job.attempt,
+                wall_s=float(mark.get("wall_s", 0.0)),
+            )
             log.info("task %s done in %.1f s", job.task.name, results[job.index].wall_s)
 
     try:
@@ -467,11 +525,21 @@ def run_sweep(tasks: Sequence[Task], out_root: str | os.PathLike, name: str = "s
                 _run_inline(jobs, name, workers, retries, finish)
     finally:
         done = [r for r in results if r is not None]
-        write_json_atomic(out_root / f"{name}{SUMMARY_SUFFIX}", {
-            "sweep": name, "backend": chosen, "workers": workers, "address": address,
-            "wall_s": time.perf_counter() - t0, "complete": len(done) == len(tasks),
-            "tasks": [{"name": r.name, "status": r.status, "attempts": r.attempts, "wall_s": r.wall_s,
-                       "error": r.error} for r in done]})
+        write_json_atomic(
+            out_root / f"{name}{SUMMARY_SUFFIX}",
+            {
+                "sweep": name,
+                "backend": chosen,
+                "workers": workers,
+                "address": address,
+                "wall_s": time.perf_counter() - t0,
+                "complete": len(done) == len(tasks),
+                "tasks": [
+                    {"name": r.name, "status": r.status, "attempts": r.attempts, "wall_s": r.wall_s, "error": r.error}
+                    for r in done
+                ],
+            },
+        )
     report = SweepReport([r for r in results if r is not None], chosen, workers, time.perf_counter() - t0)
     for r in report.failed:
         log.error("sweep %s: task %s failed: %s", name, r.name, r.error)
@@ -484,13 +552,24 @@ def run_sweep(tasks: Sequence[Task], out_root: str | os.PathLike, name: str = "s
 def add_sweep_arguments(parser: argparse.ArgumentParser, default_workers: int = 1) -> None:
     """--workers, --address, --backend on a benchmark script's parser."""
     g = parser.add_argument_group("sweep (islam_gtsam/sweep.py, docs/scale.md)")
-    g.add_argument("--workers", type=int, default=default_workers,
-                   help="tasks (sequences, splits) at a time on this machine (Ray when installed, else processes)")
-    g.add_argument("--address", default=None,
-                   help="run on an existing Ray cluster: ray://HOST:PORT (default: $RAY_ADDRESS, else local)")
-    g.add_argument("--backend", choices=BACKENDS, default="auto",
-                   help="auto: ray when installed and --workers > 1 or --address; process: a local process pool; "
-                        "inline: in this process, one after another")
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=default_workers,
+        help="tasks (sequences, splits) at a time on this machine (Ray when installed, else processes)",
+    )
+    g.add_argument(
+        "--address",
+        default=None,
+        help="run on an existing Ray cluster: ray://HOST:PORT (default: $RAY_ADDRESS, else local)",
+    )
+    g.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help="auto: ray when installed and --workers > 1 or --address; process: a local process pool; "
+        "inline: in this process, one after another",
+    )
 
 
 def sweep_options(args: argparse.Namespace) -> dict[str, Any]:

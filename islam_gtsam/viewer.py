@@ -44,17 +44,25 @@ def flow_to_rgb(flow: np.ndarray) -> np.ndarray:
     i = np.floor(h6).astype(int) % 6
     f = h6 - np.floor(h6)
     p, q, t = np.zeros_like(val), val * (1 - f), val * f
-    rgb = np.choose(i[None], [np.stack(c) for c in ((val, t, p), (q, val, p), (p, val, t), (p, q, val),
-                                                      (t, p, val), (val, p, q))])
+    rgb = np.choose(
+        i[None], [np.stack(c) for c in ((val, t, p), (q, val, p), (p, val, t), (p, q, val), (t, p, val), (val, p, q))]
+    )
     return (np.moveaxis(rgb, 0, -1) * 255).astype(np.uint8)
 
 
 class RerunViewer:
     """A rerun recording of an online run (module doc). Call `on_frame` per frame, `close` at the end."""
 
-    def __init__(self, rrd_path: str | Path | None, spawn: bool = False, groundtruth: np.ndarray | None = None,
-                 keyframe_every: int = 10, points_per_keyframe: int = 300, T_body_cam0: np.ndarray | None = None,
-                 K_q: np.ndarray | None = None):
+    def __init__(
+        self,
+        rrd_path: str | Path | None,
+        spawn: bool = False,
+        groundtruth: np.ndarray | None = None,
+        keyframe_every: int = 10,
+        points_per_keyframe: int = 300,
+        T_body_cam0: np.ndarray | None = None,
+        K_q: np.ndarray | None = None,
+    ):
         rr = _rerun()
         self.rr = rr
         self.rec = rr.RecordingStream("islam-gtsam")
@@ -75,8 +83,11 @@ class RerunViewer:
         self._rng = np.random.default_rng(0)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if groundtruth is not None:
-            self.rec.log("world/groundtruth", rr.LineStrips3D([np.asarray(groundtruth)[:, :3, 3]],
-                                                              colors=[[120, 120, 120]]), static=True)
+            self.rec.log(
+                "world/groundtruth",
+                rr.LineStrips3D([np.asarray(groundtruth)[:, :3, 3]], colors=[[120, 120, 120]]),
+                static=True,
+            )
 
     def on_frame(self, frame) -> None:
         rr, rec = self.rr, self.rec
@@ -127,8 +138,7 @@ class RerunViewer:
 
     def log_loop(self, T_i: np.ndarray, T_j: np.ndarray) -> None:
         """A loop edge accepted between two frames (poses [4, 4])."""
-        self.rec.log("world/loops", self.rr.LineStrips3D([np.stack([T_i[:3, 3], T_j[:3, 3]])],
-                                                         colors=[[255, 40, 40]]))
+        self.rec.log("world/loops", self.rr.LineStrips3D([np.stack([T_i[:3, 3], T_j[:3, 3]])], colors=[[255, 40, 40]]))
 
     def close(self) -> None:
         self.rec.flush()

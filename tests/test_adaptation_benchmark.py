@@ -10,7 +10,7 @@ import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
-import adaptation
+import adaptation  # noqa: E402 (benchmarks/ is put on the path first)
 
 
 def test_local_gaps_are_sim_options_that_exist():
@@ -58,8 +58,12 @@ def _fake_run(d: Path, before: dict, after: dict, curve: list[tuple]) -> None:
 
 def test_read_run_and_tables(tmp_path):
     d = tmp_path / "run"
-    _fake_run(d, {"VO": 0.2, "IMU": 1.0, "PVGO": 0.2}, {"VO": 0.1, "IMU": 1.0, "PVGO": 0.25},
-              [("vo", 0.5, 0.2, 1.0), ("imu", 0.4, 0.15, 0.0), ("vo", 0.3, 0.12, 0.5)])
+    _fake_run(
+        d,
+        {"VO": 0.2, "IMU": 1.0, "PVGO": 0.2},
+        {"VO": 0.1, "IMU": 1.0, "PVGO": 0.25},
+        [("vo", 0.5, 0.2, 1.0), ("imu", 0.4, 0.15, 0.0), ("vo", 0.3, 0.12, 0.5)],
+    )
     r = adaptation.read_run(d)
     assert r["status"] == "ok" and r["before"]["VO"] == 0.2 and r["after"]["PVGO"] == 0.25
     assert [c["VO"] for c in r["curve"]] == [0.2, 0.15, 0.12] and r["U"] == (0.5, 0.3)
@@ -80,7 +84,7 @@ def test_a_missing_run_reads_as_not_run(tmp_path):
 def test_the_demo_renders_with_the_benchmarks_default_gap():
     from islam_gtsam.demo import DEMO_GAP
 
-    assert DEMO_GAP == adaptation.GAPS[adaptation.DEFAULT_GAP]
+    assert adaptation.GAPS[adaptation.DEFAULT_GAP] == DEMO_GAP
 
 
 def test_every_variant_sets_the_safe_step_explicitly():

@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -45,16 +44,19 @@ def test_unknown_format(tmp_path, capsys):
     assert_one_line_error(code, err, "unknown sequence format")
 
 
-@pytest.mark.parametrize("args, needles", [
-    (["--backend", "ceres"], ("backend.backend", "ceres")),
-    (["--solver", "dogleg"], ("backend.solver", "dogleg")),
-    (["--set", "backend.nonsense=1"], ("unknown config key", "backend.nonsense")),
-    (["--set", "no-equals-sign"], ("KEY=VALUE",)),
-    (["--config", "no_such_preset"], ("unknown config preset",)),
-    (["--max-frames", "1"], ("at least 2",)),
-    (["--iterations", "-1"], ("learning.iterations", "-1")),
-    (["--set", "data.stride=0"], ("data.stride",)),
-])
+@pytest.mark.parametrize(
+    "args, needles",
+    [
+        (["--backend", "ceres"], ("backend.backend", "ceres")),
+        (["--solver", "dogleg"], ("backend.solver", "dogleg")),
+        (["--set", "backend.nonsense=1"], ("unknown config key", "backend.nonsense")),
+        (["--set", "no-equals-sign"], ("KEY=VALUE",)),
+        (["--config", "no_such_preset"], ("unknown config preset",)),
+        (["--max-frames", "1"], ("at least 2",)),
+        (["--iterations", "-1"], ("learning.iterations", "-1")),
+        (["--set", "data.stride=0"], ("data.stride",)),
+    ],
+)
 def test_bad_options_are_one_line(real_data, tmp_path, capsys, args, needles):
     euroc = real_data("euroc/V1_01_easy_micro")
     code, _, err = run_cli(["run", str(euroc), "--out", str(tmp_path / "out"), *args], capsys)
@@ -75,9 +77,23 @@ def test_missing_argument_is_a_usage_error(capsys):
 @pytest.mark.slow
 def test_run_real_euroc(real_data, tmp_path, capsys):
     out = tmp_path / "out"
-    code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out),
-                               "--config", "smoke", "--max-frames", "8", "--solver", "window",
-                               "--iterations", "0"], capsys)
+    code, stdout, _ = run_cli(
+        [
+            "run",
+            str(real_data("euroc/V1_01_easy_micro")),
+            "--out",
+            str(out),
+            "--config",
+            "smoke",
+            "--max-frames",
+            "8",
+            "--solver",
+            "window",
+            "--iterations",
+            "0",
+        ],
+        capsys,
+    )
     assert code == 0
     assert "frames/s" in stdout and str(out) in stdout
     run = json.loads((out / "run.json").read_text())
@@ -91,9 +107,22 @@ def test_run_real_euroc(real_data, tmp_path, capsys):
 def test_frontend_only_writes_vo_and_imu_but_no_pvgo(real_data, tmp_path, capsys):
     out = tmp_path / "fo"
     gt = real_data("euroc/groundtruth/V1_01_easy.csv")
-    code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out),
-                               "--config", "smoke", "--max-frames", "8", "--frontend-only",
-                               "--set", f"data.groundtruth={gt}"], capsys)
+    code, stdout, _ = run_cli(
+        [
+            "run",
+            str(real_data("euroc/V1_01_easy_micro")),
+            "--out",
+            str(out),
+            "--config",
+            "smoke",
+            "--max-frames",
+            "8",
+            "--frontend-only",
+            "--set",
+            f"data.groundtruth={gt}",
+        ],
+        capsys,
+    )
     assert code == 0, stdout
     assert (out / "vo.tum").is_file() and (out / "imu.tum").is_file()
     assert not (out / "pvgo.tum").exists()
@@ -107,13 +136,28 @@ def test_frontend_only_writes_vo_and_imu_but_no_pvgo(real_data, tmp_path, capsys
 def test_ctrl_c_leaves_an_interrupted_folder(real_data, tmp_path):
     """A real SIGINT to a running `islam-gtsam run`: exit 130, run.json 'interrupted', no partial files."""
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "islam_gtsam.cli", "run", str(real_data("euroc/V1_01_easy_micro")),
-           "--out", str(out), "--config", "euroc"]  # 95 frames at 640 x 448: VO runs for a while
+    cmd = [
+        sys.executable,
+        "-m",
+        "islam_gtsam.cli",
+        "run",
+        str(real_data("euroc/V1_01_easy_micro")),
+        "--out",
+        str(out),
+        "--config",
+        "euroc",
+    ]  # 95 frames at 640 x 448: VO runs for a while
     env = dict(os.environ, OMP_NUM_THREADS="1")
     # a shell that started this test run in the background (CI, nohup, `&`) hands SIGINT down ignored,
     # and Python then never installs its Ctrl-C handler: give the child the default disposition
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:

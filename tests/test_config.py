@@ -47,13 +47,16 @@ def test_unknown_key_names_key_and_file(tmp_path: Path):
     assert "backend.solvr" in str(exc.value) and str(bad) in str(exc.value)
 
 
-@pytest.mark.parametrize("key,value,fragment", [
-    ("backend.solver", "gn", "must be one of"),
-    ("backend.max_iterations", "1.5", "integer"),
-    ("backend.use_covariances", "3", "true or false"),
-    ("data", "3", "mapping"),
-    ("seed", "x", "integer"),
-])
+@pytest.mark.parametrize(
+    "key,value,fragment",
+    [
+        ("backend.solver", "gn", "must be one of"),
+        ("backend.max_iterations", "1.5", "integer"),
+        ("backend.use_covariances", "3", "true or false"),
+        ("data", "3", "mapping"),
+        ("seed", "x", "integer"),
+    ],
+)
 def test_mistyped_values_are_errors(key, value, fragment):
     with pytest.raises(IslamError, match=fragment):
         load_config(None, {key: value})

@@ -22,8 +22,16 @@ def test_demo_differs_from_its_preset_only_in_the_sequence_and_the_learning():
     cfg, preset = demo_config(), load_config("synthetic")
     for section in ("data", "frontend", "backend", "loop", "eval"):
         assert getattr(cfg, section) == getattr(preset, section), section
-    assert dataclasses.replace(cfg.learning, iterations=preset.learning.iterations, lr_vo=preset.learning.lr_vo,
-                               lr_imu=preset.learning.lr_imu, safe_step=preset.learning.safe_step) == preset.learning
+    assert (
+        dataclasses.replace(
+            cfg.learning,
+            iterations=preset.learning.iterations,
+            lr_vo=preset.learning.lr_vo,
+            lr_imu=preset.learning.lr_imu,
+            safe_step=preset.learning.safe_step,
+        )
+        == preset.learning
+    )
 
 
 def test_demo_overrides_still_win():

@@ -63,9 +63,9 @@ def test_adapters_run_their_module_on_the_device_and_answer_on_the_cpu():
 
 def test_pypose_backend_on_auto_is_the_cpu_solve(monkeypatch):
     from islam_gtsam.backend import pypose_backend as PB
-    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import BackendConfig
     from islam_gtsam.paths import data_root
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     if not (data_root() / "euroc/groundtruth/V1_01_easy.csv").is_file():
         pytest.skip("real EuRoC ground truth absent (set ISLAM_DATA)")

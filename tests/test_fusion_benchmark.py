@@ -94,8 +94,9 @@ def test_loop_edge_errors_against_ground_truth():
     wrong = T_true.copy()
     wrong[:3, :3] = T_true[:3, :3] @ so3_exp(np.radians([0.0, 3.0, 0.0]))
     wrong[:3, 3] += [0.3, 0.0, 0.4]
-    errs = fusion.loop_edge_errors([{"i": 0, "j": 3, "T_bi_bj": T_true.tolist()},
-                                    {"i": 0, "j": 3, "T_bi_bj": wrong.tolist()}], T)
+    errs = fusion.loop_edge_errors(
+        [{"i": 0, "j": 3, "T_bi_bj": T_true.tolist()}, {"i": 0, "j": 3, "T_bi_bj": wrong.tolist()}], T
+    )
     assert errs[0] == pytest.approx((0.0, 0.0), abs=1e-6)
     assert errs[1] == pytest.approx((3.0, 0.5), abs=1e-6)
 
@@ -103,17 +104,22 @@ def test_loop_edge_errors_against_ground_truth():
 # ------------------------------------------------------------------ table and targets
 def _fake_run(folder: Path, vo: float, pvgo: float, kitti: bool = False, returncode: int = 0):
     folder.mkdir(parents=True)
-    est = {name: {"ate_m": {"rmse": v},
-                  "kitti_drift": {"t_rel_percent": 10 * v, "r_rel_deg_per_100m": v} if kitti else {}}
-           for name, v in (("VO", vo), ("IMU", 9.0), ("PVGO", pvgo))}
-    (folder / "metrics.json").write_text(json.dumps({"estimates": est, "sequence": {"num_frames": 7},
-                                                     "backend": {"converged": True}}))
+    est = {
+        name: {"ate_m": {"rmse": v}, "kitti_drift": {"t_rel_percent": 10 * v, "r_rel_deg_per_100m": v} if kitti else {}}
+        for name, v in (("VO", vo), ("IMU", 9.0), ("PVGO", pvgo))
+    }
+    (folder / "metrics.json").write_text(
+        json.dumps({"estimates": est, "sequence": {"num_frames": 7}, "backend": {"converged": True}})
+    )
     (folder / "bench.json").write_text(json.dumps({"returncode": returncode, "wall_s": 12.0, "peak_rss_mib": 300.0}))
 
 
 def test_table_reports_every_sequence_the_means_and_the_targets(tmp_path):
-    specs = [fusion.Spec("a", Path("a"), "euroc", 1.0), fusion.Spec("b", Path("b"), "euroc", 1.0),
-             fusion.Spec("k", Path("k"), "kitti", 1.0)]
+    specs = [
+        fusion.Spec("a", Path("a"), "euroc", 1.0),
+        fusion.Spec("b", Path("b"), "euroc", 1.0),
+        fusion.Spec("k", Path("k"), "kitti", 1.0),
+    ]
     _fake_run(tmp_path / "a", vo=0.20, pvgo=0.10)
     _fake_run(tmp_path / "b", vo=0.10, pvgo=0.12)  # worse: must be listed, not hidden
     _fake_run(tmp_path / "k", vo=1.0, pvgo=0.5, kitti=True)
@@ -134,24 +140,29 @@ def test_table_reports_every_sequence_the_means_and_the_targets(tmp_path):
 
 def test_failed_run_is_a_row_with_its_reason(tmp_path):
     (tmp_path / "x").mkdir()
-    (tmp_path / "x" / "bench.json").write_text(json.dumps({"returncode": 1, "error": "error: boom", "wall_s": 3.0,
-                                                           "peak_rss_mib": 10.0}))
+    (tmp_path / "x" / "bench.json").write_text(
+        json.dumps({"returncode": 1, "error": "error: boom", "wall_s": 3.0, "peak_rss_mib": 10.0})
+    )
     row = fusion.read_row(fusion.Spec("x", Path("x"), "euroc", 1.0), tmp_path, tmp_path / "x")
     assert row["status"] == "failed: error: boom"
     assert "no run stopped with an error: no (x)" in fusion.verdict([row])
 
 
 # ------------------------------------------------------------------ the authors' weights
-@pytest.mark.parametrize("preset, weights", [("euroc_paper", (4.0, 0.1, 2.0, 0.1)),
-                                             ("kitti_paper", (1.0, 0.1, 10.0, 0.1))])
+@pytest.mark.parametrize(
+    "preset, weights", [("euroc_paper", (4.0, 0.1, 2.0, 0.1)), ("kitti_paper", (1.0, 0.1, 10.0, 0.1))]
+)
 def test_paper_presets_keep_the_authors_weights_and_differ_from_their_preset_only_there(preset, weights):
     paper = load_config(preset)
     b = paper.backend
     assert (b.w_vo, b.w_dv, b.w_imu_rot, b.w_tv) == weights  # DESIGN.md section 2
     default = load_config(preset.removesuffix("_paper"))
     keys = ("w_vo", "w_dv", "w_imu_rot", "w_tv", "w_vo_rot", "w_vo_trans", "use_covariances")
-    strip = lambda c: {**c.__dict__, "preset": None,  # noqa: E731
-                       "backend": {k: v for k, v in c.backend.__dict__.items() if k not in keys}}
+    strip = lambda c: {
+        **c.__dict__,
+        "preset": None,
+        "backend": {k: v for k, v in c.backend.__dict__.items() if k not in keys},
+    }
     assert strip(paper) == strip(default)
 
 
@@ -160,7 +171,9 @@ def test_white_equivalent_sigmas_match_white_noise_and_an_accumulated_constant_b
     import fusion_weights as fw
 
     dt, T = 0.05, 30.0
-    white = fw.white_equivalent_sigmas(dt, gyro_density=2e-4, accel_density=3e-3, bias_gyro=0.0, bias_acc=0.0, horizon_s=T)
+    white = fw.white_equivalent_sigmas(
+        dt, gyro_density=2e-4, accel_density=3e-3, bias_gyro=0.0, bias_acc=0.0, horizon_s=T
+    )
     assert white["imu_rot"] == pytest.approx(2e-4 * np.sqrt(dt))
     assert white["dv"] == pytest.approx(3e-3 * np.sqrt(dt))
     # position increment of white acceleration noise over one interval, by simulation
@@ -236,14 +249,16 @@ def test_sweep_on_1_and_2_workers_gives_the_same_table_and_a_rerun_skips(tmp_pat
     tables = []
     for workers in (1, 2):
         renders, out = tmp_path / f"renders{workers}", tmp_path / f"out{workers}"
-        rep = fusion.run_sequences(specs, out, renders, str(fake), fusion.REPO, [], False, 2, workers=workers,
-                                   backend="process")
+        rep = fusion.run_sequences(
+            specs, out, renders, str(fake), fusion.REPO, [], False, 2, workers=workers, backend="process"
+        )
         assert [r.status for r in rep.results] == ["done"] * 3
         assert rep.by_name()["flaky"].attempts == 2  # its render failed once: retried
         rows = fusion.collect_rows(specs, rep, renders, out)
         assert [r["pvgo"] for r in rows] == pytest.approx([0.05, 0.25, 0.15])
         tables.append(_table_without_timing(rows))
-        again = fusion.run_sequences(specs, out, renders, str(fake), fusion.REPO, [], False, 2, workers=workers,
-                                     backend="process")
+        again = fusion.run_sequences(
+            specs, out, renders, str(fake), fusion.REPO, [], False, 2, workers=workers, backend="process"
+        )
         assert [r.status for r in again.results] == ["skipped"] * 3
     assert tables[0] == tables[1] and "| flaky | 5 | 0.500 |" in tables[0]

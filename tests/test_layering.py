@@ -1,9 +1,9 @@
 """DESIGN.md section 3's import rules, enforced on the source (ast, so lazy imports count too).
 
-    geometry <- data <- sim, frontend, backend, evaluation <- learning, loop <- pipeline <- cli
-    factors:  gtsam + numpy only (never torch, never islam_gtsam)
-    frontend: never gtsam; only geometry converts between gtsam, numpy and torch
-    testing:  fixtures for tests and benchmarks; no product unit imports them
+geometry <- data <- sim, frontend, backend, evaluation <- learning, loop <- pipeline <- cli
+factors:  gtsam + numpy only (never torch, never islam_gtsam)
+frontend: never gtsam; only geometry converts between gtsam, numpy and torch
+testing:  fixtures for tests and benchmarks; no product unit imports them
 """
 
 from __future__ import annotations
@@ -17,18 +17,36 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Rank of each top-level unit: a unit may import only units of a strictly lower rank, or itself.
 RANK = {
-    "errors": 0, "paths": 0, "__init__": 1, "io_utils": 2, "devices": 2, "config": 3, "sweep": 3,
-    "geometry": 3, "data": 4,
-    "sim": 6, "frontend": 6, "backend": 6, "evaluation": 6,
-    "learning": 7, "loop": 7, "pretraining": 8, "testing": 8,
-    "run_state": 8, "viewer": 8, "pipeline": 9, "demo": 10, "online": 10, "cli": 11,
+    "errors": 0,
+    "paths": 0,
+    "__init__": 1,
+    "io_utils": 2,
+    "devices": 2,
+    "config": 3,
+    "sweep": 3,
+    "geometry": 3,
+    "data": 4,
+    "sim": 6,
+    "frontend": 6,
+    "backend": 6,
+    "evaluation": 6,
+    "learning": 7,
+    "loop": 7,
+    "pretraining": 8,
+    "testing": 8,
+    "run_state": 8,
+    "viewer": 8,
+    "pipeline": 9,
+    "demo": 10,
+    "online": 10,
+    "cli": 11,
 }
 THIRD_PARTY = ("torch", "gtsam", "pypose")
 
 
 def _unit(path: Path) -> str:
     rel = path.relative_to(ROOT / "islam_gtsam").with_suffix("").parts
-    return rel[0] if len(rel) > 1 else rel[0]
+    return rel[0]
 
 
 def _imports(path: Path) -> list[tuple[int, str]]:
@@ -80,21 +98,34 @@ def test_no_upward_or_sideways_import(path: Path) -> None:
 
 
 def test_factors_need_only_gtsam_and_numpy() -> None:
-    bad = [f"{p.relative_to(ROOT)}:{line} imports {m}" for p in sorted((ROOT / "factors").glob("*.py"))
-           for line, m in _imports(p) if m.split(".")[0] in ("islam_gtsam", "torch", "pypose")]
+    bad = [
+        f"{p.relative_to(ROOT)}:{line} imports {m}"
+        for p in sorted((ROOT / "factors").glob("*.py"))
+        for line, m in _imports(p)
+        if m.split(".")[0] in ("islam_gtsam", "torch", "pypose")
+    ]
     assert not bad, "\n".join(bad)
 
 
 @pytest.mark.parametrize("unit", ["frontend", "sim"])
 def test_torch_side_never_imports_gtsam(unit: str) -> None:
-    bad = [f"{p.relative_to(ROOT)}:{line} imports {m}" for p in sorted((ROOT / "islam_gtsam" / unit).rglob("*.py"))
-           for line, m in _imports(p) if m.split(".")[0] == "gtsam"]
+    bad = [
+        f"{p.relative_to(ROOT)}:{line} imports {m}"
+        for p in sorted((ROOT / "islam_gtsam" / unit).rglob("*.py"))
+        for line, m in _imports(p)
+        if m.split(".")[0] == "gtsam"
+    ]
     assert not bad, "\n".join(bad)
 
 
 def test_no_product_unit_imports_the_test_fixtures() -> None:
-    bad = [f"{p.relative_to(ROOT)}:{line} imports {m}" for p in _package_files() if _unit(p) != "testing"
-           for line, m in _imports(p) if _target(m) == "testing"]
+    bad = [
+        f"{p.relative_to(ROOT)}:{line} imports {m}"
+        for p in _package_files()
+        if _unit(p) != "testing"
+        for line, m in _imports(p)
+        if _target(m) == "testing"
+    ]
     assert not bad, "\n".join(bad)
 
 

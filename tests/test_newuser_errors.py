@@ -50,7 +50,7 @@ def read_only(monkeypatch):
     def under(path) -> bool:
         return any(Path(os.path.abspath(path)).is_relative_to(r) for r in roots)
 
-    def mkstemp(*args, dir=None, **kwargs):  # noqa: A002 - tempfile's name
+    def mkstemp(*args, dir=None, **kwargs):
         if dir is not None and under(dir):
             raise PermissionError(errno.EACCES, "Permission denied", str(dir))
         return real_mkstemp(*args, dir=dir, **kwargs)
@@ -78,6 +78,7 @@ def read_only(monkeypatch):
 def _fail_if_called(name):
     def fail(*args, **kwargs):
         raise AssertionError(f"{name} ran although its output folder cannot be written")
+
     return fail
 
 
@@ -95,8 +96,16 @@ def test_run_into_a_read_only_folder_stops_before_reading(read_only, tmp_path, c
 
 def test_eval_into_a_read_only_folder(read_only, tmp_path, capsys, real_data):
     kitti = real_data("peers/kitti")
-    code, _, err = run_cli(["eval", str(kitti / "KITTI_00_gt.txt"), str(kitti / "KITTI_00_ORB.txt"),
-                            "-o", str(read_only(tmp_path / "ro"))], capsys)
+    code, _, err = run_cli(
+        [
+            "eval",
+            str(kitti / "KITTI_00_gt.txt"),
+            str(kitti / "KITTI_00_ORB.txt"),
+            "-o",
+            str(read_only(tmp_path / "ro")),
+        ],
+        capsys,
+    )
     one_line_error(code, err, "cannot write", "ro", "writable --out")
 
 
@@ -112,8 +121,9 @@ def test_loops_into_a_read_only_folder(read_only, tmp_path, capsys, monkeypatch,
     import islam_gtsam.loop as loop
 
     monkeypatch.setattr(loop, "detect_loops", _fail_if_called("loop detection"))
-    code, _, err = run_cli(["loops", str(real_data("euroc/V1_01_easy_loop_pairs")),
-                            "-o", str(read_only(tmp_path / "ro"))], capsys)
+    code, _, err = run_cli(
+        ["loops", str(real_data("euroc/V1_01_easy_loop_pairs")), "-o", str(read_only(tmp_path / "ro"))], capsys
+    )
     one_line_error(code, err, "cannot write", "Permission denied")
 
 
@@ -158,7 +168,9 @@ def disk_full(monkeypatch):
             handle = real_fdopen(fd, mode, *args, **kwargs)
             name = os.readlink(f"/proc/self/fd/{handle.fileno()}") if os.path.exists("/proc/self/fd") else ""
             return Full(handle) if predicate(name) else handle
+
         monkeypatch.setattr(io_utils.os, "fdopen", fdopen)
+
     return install
 
 
@@ -180,8 +192,20 @@ def test_atomic_writer_reports_a_full_disk_in_one_line(tmp_path, disk_full):
 def test_disk_full_during_a_run_is_one_line_and_recorded(real_data, tmp_path, capsys, disk_full):
     disk_full(lambda name: "/checkpoints/" in name)
     out = tmp_path / "out"
-    code, _, err = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out), "--config", "smoke",
-                            "--max-frames", "3", "--frontend-only"], capsys)
+    code, _, err = run_cli(
+        [
+            "run",
+            str(real_data("euroc/V1_01_easy_micro")),
+            "--out",
+            str(out),
+            "--config",
+            "smoke",
+            "--max-frames",
+            "3",
+            "--frontend-only",
+        ],
+        capsys,
+    )
     line = one_line_error(code, err, "checkpoints", "No space left on device", "free space")
     assert "inline_container" not in line
     run = json.loads((out / "run.json").read_text())
@@ -204,11 +228,14 @@ def _set_yaml(path: Path, key: str, value: str) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize("key, value, message", [
-    ("intrinsics", "[-100.0, 100.0, 79.5, 59.5]", "focal lengths must be positive"),
-    ("intrinsics", "[100.0, 100.0, 400.0, 59.5]", "principal point"),
-    ("intrinsics", "[.nan, 100.0, 79.5, 59.5]", "not finite"),
-])
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("intrinsics", "[-100.0, 100.0, 79.5, 59.5]", "focal lengths must be positive"),
+        ("intrinsics", "[100.0, 100.0, 400.0, 59.5]", "principal point"),
+        ("intrinsics", "[.nan, 100.0, 79.5, 59.5]", "not finite"),
+    ],
+)
 def test_bad_intrinsics_are_rejected(tmp_path, key, value, message):
     from islam_gtsam.data.detect import open_sequence
 
@@ -243,9 +270,16 @@ def test_improper_or_non_finite_extrinsics_and_implausible_baselines_are_rejecte
 
 
 # ---------------------------------------------------------------------------------------------- config
-@pytest.mark.parametrize("key, value", [("backend.w_vo", "-1"), ("backend.max_iterations", "0"),
-                                        ("loop.ratio_test", "1.5"), ("data.duration_s", "-2"),
-                                        ("backend.prior_sigma_rot", ".nan")])
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("backend.w_vo", "-1"),
+        ("backend.max_iterations", "0"),
+        ("loop.ratio_test", "1.5"),
+        ("data.duration_s", "-2"),
+        ("backend.prior_sigma_rot", ".nan"),
+    ],
+)
 def test_config_values_are_checked_when_resolved(key, value):
     with pytest.raises(IslamError, match=rf"'{key}' must be"):
         load_config("smoke", {key: value})
@@ -274,7 +308,9 @@ def test_every_numeric_field_has_a_range():
             hint = hints[f.name]
             if dataclasses.is_dataclass(hint):
                 yield from numeric(hint, f"{prefix}{f.name}.")
-            elif hint in (int, float) or (typing.get_origin(hint) is tuple and typing.get_args(hint)[0] in (int, float)):
+            elif hint in (int, float) or (
+                typing.get_origin(hint) is tuple and typing.get_args(hint)[0] in (int, float)
+            ):
                 yield f"{prefix}{f.name}"
 
     keys = list(numeric(Config))
@@ -340,11 +376,14 @@ def test_verbose_works_after_the_subcommand(tmp_path, capsys):
 
 def test_eval_delta_larger_than_the_trajectory_is_said(real_data, capsys):
     kitti = real_data("peers/kitti")
-    code, out, err = run_cli(["eval", str(kitti / "KITTI_00_gt.txt"), str(kitti / "KITTI_00_ORB.txt"),
-                              "--delta", "100000", "--no-plots"], capsys)
+    code, out, err = run_cli(
+        ["eval", str(kitti / "KITTI_00_gt.txt"), str(kitti / "KITTI_00_ORB.txt"), "--delta", "100000", "--no-plots"],
+        capsys,
+    )
     assert code == 0 and "RPE needs more than --delta 100000 matched poses" in err
-    code, _, err = run_cli(["eval", str(kitti / "KITTI_00_gt.txt"), str(kitti / "KITTI_00_ORB.txt"),
-                            "--delta", "0"], capsys)
+    code, _, err = run_cli(
+        ["eval", str(kitti / "KITTI_00_gt.txt"), str(kitti / "KITTI_00_ORB.txt"), "--delta", "0"], capsys
+    )
     one_line_error(code, err, "--delta")
 
 
@@ -379,8 +418,23 @@ def test_run_options_reach_the_config(tmp_path, capsys, monkeypatch):
     write_euroc(seq, np.random.default_rng(0))
     gt = tmp_path / "gt.txt"
     gt.write_text("1000.0 0 0 0 0 0 0 1\n")
-    code, _, err = run_cli(["run", str(seq), "-g", str(gt), "--start-s", "0.5", "--duration-s", "2",
-                            "--topics", "imu=/imu", "--overwrite", "-v"], capsys)
+    code, _, err = run_cli(
+        [
+            "run",
+            str(seq),
+            "-g",
+            str(gt),
+            "--start-s",
+            "0.5",
+            "--duration-s",
+            "2",
+            "--topics",
+            "imu=/imu",
+            "--overwrite",
+            "-v",
+        ],
+        capsys,
+    )
     assert code == 1 and "captured" in err
     data = seen["cfg"].data
     assert (data.groundtruth, data.start_s, data.duration_s, data.rosbag_topics) == (str(gt), 0.5, 2.0, "imu=/imu")
@@ -407,8 +461,20 @@ def test_sigkill_then_rerun_marks_the_run_killed_and_finishes(real_data, tmp_pat
     import time
 
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "islam_gtsam.cli", "run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out),
-           "--config", "smoke", "--max-frames", "4", "--frontend-only"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "islam_gtsam.cli",
+        "run",
+        str(real_data("euroc/V1_01_easy_micro")),
+        "--out",
+        str(out),
+        "--config",
+        "smoke",
+        "--max-frames",
+        "4",
+        "--frontend-only",
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.getcwd())
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     try:

@@ -13,8 +13,22 @@ from tests.test_cli_run import run_cli
 def test_online_run_writes_the_batch_outputs_and_latency(real_data, tmp_path, capsys):
     out = tmp_path / "online"
     frames = []
-    code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out), "--online",
-                               "--config", "smoke", "--max-frames", "8", "--iterations", "2"], capsys)
+    code, stdout, _ = run_cli(
+        [
+            "run",
+            str(real_data("euroc/V1_01_easy_micro")),
+            "--out",
+            str(out),
+            "--online",
+            "--config",
+            "smoke",
+            "--max-frames",
+            "8",
+            "--iterations",
+            "2",
+        ],
+        capsys,
+    )
     assert code == 0, stdout
     assert "online: 8 frames" in stdout and "frame latency median" in stdout
     run = json.loads((out / "run.json").read_text())
@@ -27,7 +41,9 @@ def test_online_run_writes_the_batch_outputs_and_latency(real_data, tmp_path, ca
     assert online["frames"] == 8 and online["recoveries"] == 0
     lat = json.loads((out / "online_latency.json").read_text())
     assert len(lat["per_frame_s"]["frame"]) == 8
-    assert lat["latency"]["frame"]["median_ms"] > 0 and lat["isam2_update"]["max_ms"] >= lat["isam2_update"]["median_ms"]
+    assert (
+        lat["latency"]["frame"]["median_ms"] > 0 and lat["isam2_update"]["max_ms"] >= lat["isam2_update"]["median_ms"]
+    )
     assert any("imperative learning is not run" in n for n in metrics["notes"])
     # the causal trajectory is each frame's pose right after its own update: the last one is the
     # final estimate before settling, so both trajectories start at the same pose
@@ -81,8 +97,22 @@ def test_online_run_records_a_rerun_file(real_data, tmp_path, capsys):
 
     pytest.importorskip("rerun")
     out, rrd = tmp_path / "v", tmp_path / "rec" / "run.rrd"
-    code, stdout, _ = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(out), "--online",
-                               "--save-rrd", str(rrd), "--config", "smoke", "--max-frames", "5"], capsys)
+    code, stdout, _ = run_cli(
+        [
+            "run",
+            str(real_data("euroc/V1_01_easy_micro")),
+            "--out",
+            str(out),
+            "--online",
+            "--save-rrd",
+            str(rrd),
+            "--config",
+            "smoke",
+            "--max-frames",
+            "5",
+        ],
+        capsys,
+    )
     assert code == 0, stdout
     assert rrd.is_file() and rrd.stat().st_size > 10_000
     assert json.loads((out / "run.json").read_text())["files"]["viewer_recording"] == str(rrd)
@@ -91,6 +121,17 @@ def test_online_run_records_a_rerun_file(real_data, tmp_path, capsys):
 
 
 def test_viewer_without_online_is_a_one_line_error(real_data, tmp_path, capsys):
-    code, _, err = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(tmp_path / "x"),
-                            "--save-rrd", str(tmp_path / "r.rrd"), "--config", "smoke"], capsys)
+    code, _, err = run_cli(
+        [
+            "run",
+            str(real_data("euroc/V1_01_easy_micro")),
+            "--out",
+            str(tmp_path / "x"),
+            "--save-rrd",
+            str(tmp_path / "r.rrd"),
+            "--config",
+            "smoke",
+        ],
+        capsys,
+    )
     assert code == 1 and "add --online" in err

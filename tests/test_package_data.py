@@ -36,8 +36,12 @@ def test_the_wheel_ships_the_presets_and_py_typed(tmp_path):
     for name in ("islam_gtsam", "factors", "configs"):
         shutil.copytree(ROOT / name, src / name, symlinks=True, ignore=ignore)
     out = tmp_path / "wheel"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(out)], check=True, cwd=tmp_path, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation", "-q", "-w", str(out)],
+        check=True,
+        cwd=tmp_path,
+        capture_output=True,
+    )
     (wheel,) = out.glob("*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     with zipfile.ZipFile(wheel) as z:

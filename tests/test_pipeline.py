@@ -29,8 +29,16 @@ from islam_gtsam.pipeline import (
 )
 from islam_gtsam.run_state import TRAJECTORY_FILES
 
-CLEAN_SIM = {"sim.profile": "street", "sim.camera": "kitti", "sim.duration_s": 3.0, "sim.width_px": 160,
-             "sim.height_px": 64, "sim.imu_noise_scale": 0.0, "sim.bias0_gyro_sigma": 0.0, "sim.bias0_acc_sigma": 0.0}
+CLEAN_SIM = {
+    "sim.profile": "street",
+    "sim.camera": "kitti",
+    "sim.duration_s": 3.0,
+    "sim.width_px": 160,
+    "sim.height_px": 64,
+    "sim.imu_noise_scale": 0.0,
+    "sim.bias0_gyro_sigma": 0.0,
+    "sim.bias0_acc_sigma": 0.0,
+}
 SMALL = {"data.image_width_px": 160, "data.image_height_px": 64}
 SMOKE = {"data.format": "auto", **SMALL}
 
@@ -110,9 +118,20 @@ def test_smoke_run_writes_every_output(smoke_run, tiny_sequence):
     assert result.status == "complete" and result.num_frames == N
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "complete"
-    for kind in ("config", "trajectory_VO", "trajectory_IMU", "trajectory_PVGO", "checkpoint_posenet",
-                 "checkpoint_imu_denoiser", "metrics", "trajectories", "trajectories_3d", "ate_over_time",
-                 "groundtruth", "report"):
+    for kind in (
+        "config",
+        "trajectory_VO",
+        "trajectory_IMU",
+        "trajectory_PVGO",
+        "checkpoint_posenet",
+        "checkpoint_imu_denoiser",
+        "metrics",
+        "trajectories",
+        "trajectories_3d",
+        "ate_over_time",
+        "groundtruth",
+        "report",
+    ):
         assert (out / run["files"][kind]).is_file(), kind
     assert not list(out.rglob("*.tmp")), "a temporary file was left behind"
     # the ground truth at the frames, beside the estimates, for evo_ape tum groundtruth.tum pvgo.tum
@@ -122,7 +141,7 @@ def test_smoke_run_writes_every_output(smoke_run, tiny_sequence):
     # trajectories: N poses at the frame stamps, first pose the ground truth's
     seq = open_sequence(tiny_sequence, load_config("smoke", SMOKE).data)
     gt = seq.groundtruth_at_frames()
-    for name, filename in TRAJECTORY_FILES.items():
+    for filename in TRAJECTORY_FILES.values():
         t_ns, T = read_tum(out / filename)
         np.testing.assert_array_equal(t_ns, seq.t_ns)
         assert T.shape == (N, 4, 4) and np.isfinite(T).all()
@@ -160,8 +179,11 @@ def test_checkpoints_load_back_into_the_models(smoke_run):
 
     _, out, _ = smoke_run
     payload = load_checkpoint(out / "checkpoints" / "posenet.pt", "posenet")
-    load_into(PoseNet(**{**payload["model_config"], "channels": tuple(payload["model_config"]["channels"])}),
-              out / "checkpoints" / "posenet.pt", "posenet")
+    load_into(
+        PoseNet(**{**payload["model_config"], "channels": tuple(payload["model_config"]["channels"])}),
+        out / "checkpoints" / "posenet.pt",
+        "posenet",
+    )
     payload = load_checkpoint(out / "checkpoints" / "imu_denoiser.pt", "imu_denoiser")
     load_into(ImuDenoiser(**payload["model_config"]), out / "checkpoints" / "imu_denoiser.pt", "imu_denoiser")
     assert payload["meta"]["imperative_iterations"] == 2  # the smoke preset's imperative iterations
@@ -329,11 +351,12 @@ def _as_kitti_odometry(euroc_dir: Path, out: Path, n_frames: int) -> Path:
 @pytest.mark.slow
 def test_real_euroc_without_groundtruth(real_data, tmp_path):
     """The real EuRoC excerpt (stereo + IMU, no ground truth): front-end, back-end, no evaluation."""
-    result = run_sequence(real_data("euroc/V1_01_easy_micro"), load_config("smoke", {"learning.iterations": 0}),
-                          tmp_path)
+    result = run_sequence(
+        real_data("euroc/V1_01_easy_micro"), load_config("smoke", {"learning.iterations": 0}), tmp_path
+    )
     assert set(result.trajectories) == {"VO", "IMU", "PVGO"} and result.ate_m == {}
     assert result.backend is not None and np.isfinite(result.backend["cost"])
-    for name, filename in TRAJECTORY_FILES.items():
+    for _name, filename in TRAJECTORY_FILES.items():
         t_ns, T = read_tum(tmp_path / filename)
         assert T.shape == (12, 4, 4) and np.isfinite(T).all()
     metrics = json.loads((tmp_path / "metrics.json").read_text())
@@ -397,15 +420,19 @@ def test_interrupted_learning_resumes_on_rerun(tiny_sequence, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend, solver, name", [("gtsam", "isam2", "isam2"), ("gtsam", "window", "window"),
-                                                   ("pypose", "lm", "pypose-lm")])
+@pytest.mark.parametrize(
+    "backend, solver, name", [("gtsam", "isam2", "isam2"), ("gtsam", "window", "window"), ("pypose", "lm", "pypose-lm")]
+)
 def test_other_solvers_agree_with_batch_lm(tiny_sequence, tmp_path, backend, solver, name):
     """--backend / --solver reach the back-end; on the same measurements every solver lands on the
     same PVGO trajectory as batch LM."""
     base = {**SMOKE, "data.max_frames": 8, "learning.iterations": 0, "eval.plots": False}
     ref = run_sequence(tiny_sequence, load_config("smoke", base), tmp_path / "lm")
-    other = run_sequence(tiny_sequence, load_config("smoke", {**base, "backend.backend": backend,
-                                                              "backend.solver": solver}), tmp_path / name)
+    other = run_sequence(
+        tiny_sequence,
+        load_config("smoke", {**base, "backend.backend": backend, "backend.solver": solver}),
+        tmp_path / name,
+    )
     assert other.backend["solver"] == name
     np.testing.assert_allclose(other.trajectories["VO"], ref.trajectories["VO"], atol=1e-9)
     np.testing.assert_allclose(other.trajectories["PVGO"][:, :3, 3], ref.trajectories["PVGO"][:, :3, 3], atol=2e-3)
@@ -415,8 +442,16 @@ def test_other_solvers_agree_with_batch_lm(tiny_sequence, tmp_path, backend, sol
 def test_real_kitti_pair_vo_only(real_data, tmp_path):
     """Real KITTI 06 frames 12 -> 13 (no IMU; frame 13 has no right image, which no pair needs):
     VO only, and the stereo scale makes the step as long as the ground truth's."""
-    cfg = load_config("kitti", {"data.start_frame": 1, "data.max_frames": 2, "data.image_width_px": 640,
-                                "data.image_height_px": 192, "learning.iterations": 0})
+    cfg = load_config(
+        "kitti",
+        {
+            "data.start_frame": 1,
+            "data.max_frames": 2,
+            "data.image_width_px": 640,
+            "data.image_height_px": 192,
+            "learning.iterations": 0,
+        },
+    )
     result = run_sequence(real_data("kitti/06_frames"), cfg, tmp_path)
     assert set(result.trajectories) == {"VO"} and result.backend is None
     seq = open_sequence(real_data("kitti/06_frames"), cfg.data)
@@ -427,7 +462,9 @@ def test_real_kitti_pair_vo_only(real_data, tmp_path):
     # (tests/frontend/test_kitti_real_pairs.py); the kitti preset computes the flow at the full
     # working size, where the shipped pose net (with its epipolar refinement) gives -0.6 %.
     rel_err = abs(step_vo - step_gt) / step_gt
-    assert rel_err < 0.03, f"VO step {step_vo:.3f} m vs ground truth {step_gt:.3f} m ({100 * (step_vo / step_gt - 1):+.1f} %)"
+    assert rel_err < 0.03, (
+        f"VO step {step_vo:.3f} m vs ground truth {step_gt:.3f} m ({100 * (step_vo / step_gt - 1):+.1f} %)"
+    )
     # a KITTI run also writes KITTI pose files (cam0 = body), for the devkit and evo_ape kitti
     from islam_gtsam.data.trajectory_io import read_kitti_poses
 
@@ -499,5 +536,7 @@ def test_saved_pose_checkpoint_records_the_refinement_the_run_used(tmp_path):
     payload = load_checkpoint(path, "posenet")
     assert payload["model_config"]["refine_iterations"] == 0
     assert payload["model_config"]["refine_stride"] == 2
-    assert PoseNet(**{**payload["model_config"], "channels": tuple(payload["model_config"]["channels"])}).refine_iterations == 0
-
+    assert (
+        PoseNet(**{**payload["model_config"], "channels": tuple(payload["model_config"]["channels"])}).refine_iterations
+        == 0
+    )

@@ -17,8 +17,15 @@ from islam_gtsam.pipeline import LOOPS_FILE, run_sequence
 pytestmark = pytest.mark.slow
 
 GAP = 16  # half a lap at 4 Hz
-RUN = {"data.image_width_px": 376, "data.image_height_px": 240, "learning.iterations": 0, "eval.plots": False,
-       "loop.min_frame_gap": GAP, "loop.vocabulary_words": 200, "loop.vocabulary_samples": 8000}
+RUN = {
+    "data.image_width_px": 376,
+    "data.image_height_px": 240,
+    "learning.iterations": 0,
+    "eval.plots": False,
+    "loop.min_frame_gap": GAP,
+    "loop.vocabulary_words": 200,
+    "loop.vocabulary_samples": 8000,
+}
 
 
 @pytest.fixture(scope="module")
@@ -27,16 +34,23 @@ def circle(tmp_path_factory):
     import torch
 
     from islam_gtsam.data.trajectory_io import write_tum
-    from islam_gtsam.testing.revisit import circle_trajectory
     from islam_gtsam.sim.profiles import camera_preset
     from islam_gtsam.sim.synth import synthesize
+    from islam_gtsam.testing.revisit import circle_trajectory
 
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("loop_circle")
     t_s, T = circle_trajectory(1.45, 8.0, camera_preset("euroc").T_body_cam0)
     write_tum(tmp / "circle.txt", 1_000_000_000_000 + np.round(t_s * 1e9).astype(np.int64), T)
-    sim = SimConfig(trajectory=str(tmp / "circle.txt"), world="room", width_px=376, height_px=240,
-                    camera_rate_hz=4.0, duration_s=1.45 * 8.0, clutter=25)
+    sim = SimConfig(
+        trajectory=str(tmp / "circle.txt"),
+        world="room",
+        width_px=376,
+        height_px=240,
+        camera_rate_hz=4.0,
+        duration_s=1.45 * 8.0,
+        clutter=25,
+    )
     return synthesize(tmp / "circle", sim, seed=0)
 
 
@@ -86,8 +100,18 @@ def test_loops_json_and_report_list_every_candidate_with_its_check_and_error(run
     assert len(accepted) == len(payload["edges"])
     assert all(c["rejected_by"] == "" for c in accepted) and all(c["rejected_by"] for c in cands if not c["accepted"])
     checks = {c["rejected_by"].split(":")[0] for c in cands if not c["accepted"]}
-    assert checks <= {"bow_score", "verification", "bidirectional", "accuracy", "odometry", "temporal", "per_query", "pcm",
-                      "gnc", "dcs"}
+    assert checks <= {
+        "bow_score",
+        "verification",
+        "bidirectional",
+        "accuracy",
+        "odometry",
+        "temporal",
+        "per_query",
+        "pcm",
+        "gnc",
+        "dcs",
+    }
     # every verified candidate got its error against the ground truth; no accepted edge is wrong
     gt = payload["groundtruth"]
     assert gt["wrong"] == 0 and gt["accepted"] == len(accepted)

@@ -26,8 +26,14 @@ def _dead_pid() -> int:
 
 def _run_json(folder, **info):
     folder.mkdir(parents=True, exist_ok=True)
-    record = {"status": "complete", "stage": "eval", "files": {}, "provenance": {"package_version": "x"},
-              "fingerprint": "f" * 16, **info}
+    record = {
+        "status": "complete",
+        "stage": "eval",
+        "files": {},
+        "provenance": {"package_version": "x"},
+        "fingerprint": "f" * 16,
+        **info,
+    }
     (folder / "run.json").write_text(json.dumps(record))
     claim_outputs(folder, ["run.json", "config.yaml", "learning/"])
 
@@ -37,8 +43,12 @@ def _trainer_state(folder, iteration: int) -> None:
 
     from islam_gtsam.learning.checkpoint import save_checkpoint
 
-    save_checkpoint(folder / "learning" / "trainer.pt", "trainer", {"vo": {"w": torch.zeros(2)}},
-                    meta={"iteration": iteration, "rows": [], "rng": {}})
+    save_checkpoint(
+        folder / "learning" / "trainer.pt",
+        "trainer",
+        {"vo": {"w": torch.zeros(2)}},
+        meta={"iteration": iteration, "rows": [], "rng": {}},
+    )
 
 
 def test_a_users_own_file_is_never_overwritten(tmp_path):
@@ -71,7 +81,9 @@ def test_a_finished_run_with_other_settings_is_refused_naming_the_change(tmp_pat
 def test_a_smaller_iteration_count_than_the_folder_holds_is_refused(tmp_path):
     _run_json(tmp_path)
     _trainer_state(tmp_path, 8)
-    with pytest.raises(IslamError, match=r"holds 8 imperative iterations, learning.iterations asks for 2: rerun with -n 8"):
+    with pytest.raises(
+        IslamError, match=r"holds 8 imperative iterations, learning.iterations asks for 2: rerun with -n 8"
+    ):
         prepare_run_folder(tmp_path, "f" * 16, load_config("smoke", {"learning.iterations": 2}))
     state = prepare_run_folder(tmp_path, "f" * 16, load_config("smoke", {"learning.iterations": 10}))
     assert state.trainer_iteration == 8  # more iterations continue the learning
@@ -136,9 +148,16 @@ def test_a_folder_in_use_by_a_live_run_is_refused(tmp_path):
 
 
 def test_an_older_versions_run_folder_is_recognized_without_a_manifest(tmp_path):
-    (tmp_path / "run.json").write_text(json.dumps({"status": "complete", "provenance": {"package_version": "0"},
-                                                   "fingerprint": "f" * 16,
-                                                   "files": {"trajectory_VO": "vo.tum", "report": "report.md"}}))
+    (tmp_path / "run.json").write_text(
+        json.dumps(
+            {
+                "status": "complete",
+                "provenance": {"package_version": "0"},
+                "fingerprint": "f" * 16,
+                "files": {"trajectory_VO": "vo.tum", "report": "report.md"},
+            }
+        )
+    )
     (tmp_path / "vo.tum").write_text("old\n")
     prepare_run_folder(tmp_path, "f" * 16, load_config("smoke"))  # its own files: no refusal
     assert (tmp_path / MANIFEST_FILE).is_file()

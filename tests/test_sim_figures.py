@@ -13,7 +13,7 @@ from islam_gtsam.config import DataConfig
 from islam_gtsam.data.detect import open_sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import sim_figures  # noqa: E402
+import sim_figures
 
 
 @pytest.mark.parametrize("with_groundtruth", [True, False], ids=["groundtruth", "no-groundtruth"])

@@ -123,7 +123,9 @@ def test_a_folder_finished_with_other_arguments_is_not_overwritten(tmp_path):
     assert rep.results[0].status == "failed" and "other arguments" in rep.results[0].error
     assert (tmp_path / "a" / "numbers.json").read_text() == before
     # another sweep name has its own marks in the same folders
-    assert run_sweep([Task("a", numbers_task, (0, 3))], tmp_path, name="u", backend="inline").results[0].status == "done"
+    assert (
+        run_sweep([Task("a", numbers_task, (0, 3))], tmp_path, name="u", backend="inline").results[0].status == "done"
+    )
 
 
 def test_inline_and_process_pool_give_identical_outputs(tmp_path):
@@ -155,10 +157,14 @@ def test_backend_choice_and_user_errors(tmp_path, monkeypatch):
 @pytest.mark.slow  # starting a local Ray takes ~10 s on 2 shared cores
 def test_ray_backend_gives_the_process_pools_outputs_and_retries(tmp_path):
     pytest.importorskip("ray", reason="Ray is an optional extra (pip install .[cluster])")
-    tasks = [Task(f"s{i}", numbers_task, (20 + i, 4)) for i in range(2)] + [Task("flaky", flaky_task),
-                                                                          Task("dies", dies_once_task)]
+    tasks = [Task(f"s{i}", numbers_task, (20 + i, 4)) for i in range(2)] + [
+        Task("flaky", flaky_task),
+        Task("dies", dies_once_task),
+    ]
     a = run_sweep(tasks, tmp_path / "proc", name="t", workers=2, backend="process")
     b = run_sweep(tasks, tmp_path / "ray", name="t", workers=2, backend="ray")
     assert b.backend == "ray"
-    assert [(r.status, r.result, r.attempts) for r in a.results] == [(r.status, r.result, r.attempts) for r in b.results]
+    assert [(r.status, r.result, r.attempts) for r in a.results] == [
+        (r.status, r.result, r.attempts) for r in b.results
+    ]
     assert _folder_contents(tmp_path / "proc") == _folder_contents(tmp_path / "ray")

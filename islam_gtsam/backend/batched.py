@@ -71,16 +71,31 @@ class TermConstants:
 
     @classmethod
     def of(cls, problem: PVGOProblem, imu_frame: str, consts: ImuConstants, has_bias: bool = False) -> "TermConstants":
-        return cls(imu_frame, np.asarray(problem.dt_s, dtype=np.float64),
-                   np.asarray(problem.gravity_world, dtype=np.float64), np.asarray(problem.dR_imu, dtype=np.float64),
-                   np.asarray(problem.dp_imu, dtype=np.float64), np.asarray(problem.dv_imu, dtype=np.float64),
-                   consts.R_world_body_dr,
-                   np.asarray(problem.bias_jac, dtype=np.float64) if has_bias else None)
+        return cls(
+            imu_frame,
+            np.asarray(problem.dt_s, dtype=np.float64),
+            np.asarray(problem.gravity_world, dtype=np.float64),
+            np.asarray(problem.dR_imu, dtype=np.float64),
+            np.asarray(problem.dp_imu, dtype=np.float64),
+            np.asarray(problem.dv_imu, dtype=np.float64),
+            consts.R_world_body_dr,
+            np.asarray(problem.bias_jac, dtype=np.float64) if has_bias else None,
+        )
 
 
-def evaluate_terms(consts: TermConstants, kind: str, k: np.ndarray, W: np.ndarray, R: np.ndarray, t: np.ndarray,
-                   v: np.ndarray, i: np.ndarray, j: np.ndarray, jacobians: bool,
-                   b: np.ndarray | None = None) -> tuple[np.ndarray, tuple | None]:
+def evaluate_terms(
+    consts: TermConstants,
+    kind: str,
+    k: np.ndarray,
+    W: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    j: np.ndarray,
+    jacobians: bool,
+    b: np.ndarray | None = None,
+) -> tuple[np.ndarray, tuple | None]:
     """Whitened residuals [M, 3] of the `kind` terms of pairs k at states (R [F, 3, 3], t [F, 3],
     v [F, 3], biases b [F, 6] when consts.has_bias), rows i (frame k) and j (frame k+1); with
     `jacobians`, also the whitened Jacobian blocks in the order of term_keys."""
@@ -114,8 +129,9 @@ class _Terms:
     keys: list[tuple[int, ...]]
 
 
-def _lookup_error(buf: dict, kind: str, n: int, this: gtsam.CustomFactor, values: gtsam.Values,
-                  jacobians: list | None) -> np.ndarray:
+def _lookup_error(
+    buf: dict, kind: str, n: int, this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None
+) -> np.ndarray:
     """Body of a four-key term's linearization proxy: the batched whitened residual and blocks."""
     if jacobians is not None:
         for m, H in enumerate(buf[kind][1]):
@@ -126,8 +142,9 @@ def _lookup_error(buf: dict, kind: str, n: int, this: gtsam.CustomFactor, values
 class BatchedImuTerms:
     """The custom IMU terms of the slots of `index`, evaluated with the kernels in batch."""
 
-    def __init__(self, problem: PVGOProblem, imu_frame: str, consts: ImuConstants, index: FactorIndex,
-                 frames: np.ndarray):
+    def __init__(
+        self, problem: PVGOProblem, imu_frame: str, consts: ImuConstants, index: FactorIndex, frames: np.ndarray
+    ):
         self.imu_frame = imu_frame
         self.has_bias = bool(index.has_bias)
         self.frames = np.asarray(frames, dtype=np.int64)  # sorted frames present in the Values
@@ -230,8 +247,15 @@ class GraphObjective:
 class PVGOObjective:
     """Built-in factors of a PVGO graph (C++) + its custom terms evaluated in batch (same cost)."""
 
-    def __init__(self, graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
-                 imu_frame: str, consts: ImuConstants, frames: np.ndarray):
+    def __init__(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        index: FactorIndex,
+        problem: PVGOProblem,
+        imu_frame: str,
+        consts: ImuConstants,
+        frames: np.ndarray,
+    ):
         custom = set(custom_kinds(imu_frame, index.has_bias))
         self.builtin = gtsam.NonlinearFactorGraph()
         for slot, kind in enumerate(index.kinds):
@@ -261,12 +285,21 @@ def batched_costs(num_pairs: int = 2000, repeats: int = 3) -> dict[str, tuple[fl
     m = num_pairs
     T_vo = np.tile(np.eye(4), (m, 1, 1))
     T_vo[:, 0, 3] = 0.1
-    problem = PVGOProblem(dt_s=np.full(m, 0.1), T_vo=T_vo, dR_imu=np.tile(np.eye(3), (m, 1, 1)),
-                          dp_imu=np.full((m, 3), 0.01), dv_imu=np.full((m, 3), 0.02), v_world0=np.zeros(3))
+    problem = PVGOProblem(
+        dt_s=np.full(m, 0.1),
+        T_vo=T_vo,
+        dR_imu=np.tile(np.eye(3), (m, 1, 1)),
+        dp_imu=np.full((m, 3), 0.01),
+        dv_imu=np.full((m, 3), 0.02),
+        v_world0=np.zeros(3),
+    )
     biased = dataclasses.replace(problem, bias_jac=np.tile(np.eye(9, 6) * -0.1, (m, 1, 1)))
     out = {}
-    for imu_frame, prob, mode in (("dead_reckoning", problem, "none"), ("graph", problem, "none"),
-                                  ("graph", biased, "estimate")):
+    for imu_frame, prob, mode in (
+        ("dead_reckoning", problem, "none"),
+        ("graph", problem, "none"),
+        ("graph", biased, "estimate"),
+    ):
         graph, values, index = build_graph(prob, BackendConfig(imu_frame=imu_frame, imu_bias=mode))
         objective = PVGOObjective(graph, index, prob, imu_frame, imu_constants(prob), np.arange(m + 1))
         terms = objective.batched

@@ -159,8 +159,10 @@ def vo_weights(cfg: BackendConfig) -> tuple[float, float]:
         if not np.isfinite(w) or w < 0:
             raise IslamError(f"backend.{name} (or w_vo) must be a finite number >= 0, got {w!r}")
     if (w_rot > 0) != (w_trans > 0):
-        raise IslamError(f"backend.w_vo_rot {w_rot:g} and w_vo_trans {w_trans:g}: one of them is 0; set both to 0 "
-                         "(or w_vo 0) to leave C_VO out, or give both a positive weight")
+        raise IslamError(
+            f"backend.w_vo_rot {w_rot:g} and w_vo_trans {w_trans:g}: one of them is 0; set both to 0 "
+            "(or w_vo 0) to leave C_VO out, or give both a positive weight"
+        )
     return float(w_rot), float(w_trans)
 
 
@@ -181,8 +183,12 @@ class NoiseModels:
         # INVALID_IMU_SIGMA instead of 1/w: no information, as its sanitized covariance would give
         self._flagged = problem.imu_flagged()
         w_bad = 1.0 / INVALID_IMU_SIGMA
-        self._iso_flagged = {"tv": noise.isotropic(w_bad, 3), "dv": noise.isotropic(w_bad, 3),
-                             "imu_rot": noise.rotation_only_pose3(w_bad), "imu_rot3": noise.isotropic(w_bad, 3)}
+        self._iso_flagged = {
+            "tv": noise.isotropic(w_bad, 3),
+            "dv": noise.isotropic(w_bad, 3),
+            "imu_rot": noise.rotation_only_pose3(w_bad),
+            "imu_rot3": noise.isotropic(w_bad, 3),
+        }
         want_cov = cfg.use_covariances
         self.cov_vo = problem.cov_vo if want_cov else None
         self.cov_imu = problem.cov_imu if want_cov else None
@@ -201,8 +207,9 @@ class NoiseModels:
             "dv": noise.isotropic(cfg.w_dv, 3) if cfg.w_dv > 0 else None,
             "imu_rot": noise.rotation_only_pose3(cfg.w_imu_rot) if cfg.w_imu_rot > 0 else None,
         }
-        self._loop_iso = (noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k)
-                          if self._iso["vo"] is not None else None)
+        self._loop_iso = (
+            noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k) if self._iso["vo"] is not None else None
+        )
         self._iso3_rot = noise.isotropic(cfg.w_imu_rot, 3) if cfg.w_imu_rot > 0 else None
         self.bias_steps = bias_steps(problem)
         for name in ("bias_prior_sigma_gyro", "bias_prior_sigma_acc", "bias_random_walk_gyro", "bias_random_walk_acc"):
@@ -264,8 +271,9 @@ class NoiseModels:
         """Random walk B(k) -> B(k+1): sigma = density sqrt(dt_k), [acc, gyro]."""
         c = self.cfg
         sq = math.sqrt(float(self.problem.dt_s[k]))
-        return gtsam.noiseModel.Diagonal.Sigmas(np.array([c.bias_random_walk_acc * sq] * 3
-                                                         + [c.bias_random_walk_gyro * sq] * 3))
+        return gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([c.bias_random_walk_acc * sq] * 3 + [c.bias_random_walk_gyro * sq] * 3)
+        )
 
     def bias_prior(self) -> gtsam.noiseModel.Base:
         """The weak prior on B(0), [acc, gyro] (physical sigmas; module doc)."""
@@ -281,8 +289,14 @@ class NoiseModels:
 
 
 # ---------------------------------------------------------------- factors
-def add_pair_factors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
-                     cfg: BackendConfig, models: NoiseModels, k: int) -> None:
+def add_pair_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    models: NoiseModels,
+    k: int,
+) -> None:
     """Append the factors of frame pair k (k -> k+1) to `graph` and `index` (with bias states when
     index.has_bias: the bias-aware IMU constraints and the random walk B(k) -> B(k+1))."""
     consts = models.consts
@@ -326,8 +340,9 @@ def add_pair_factors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, prob
         index.append("bias", k, k + 1, k, m)
 
 
-def add_loop_factor(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem,
-                    models: NoiseModels, n: int) -> None:
+def add_loop_factor(
+    graph: gtsam.NonlinearFactorGraph, index: FactorIndex, problem: PVGOProblem, models: NoiseModels, n: int
+) -> None:
     """Append loop edge n of problem.loops."""
     edge = problem.loops[n]
     m = models.loop(n)
@@ -335,8 +350,14 @@ def add_loop_factor(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, probl
     index.append("loop", edge.i, edge.j, n, m)
 
 
-def add_priors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: NoiseModels, k: int,
-               T_world_body: np.ndarray, v_world: np.ndarray | None) -> None:
+def add_priors(
+    graph: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    models: NoiseModels,
+    k: int,
+    T_world_body: np.ndarray,
+    v_world: np.ndarray | None,
+) -> None:
     """Prior on X(k) (and V(k) when v_world is given): the gauge anchor."""
     m = models.prior_pose()
     T = np.asarray(T_world_body, dtype=np.float64)
@@ -348,8 +369,9 @@ def add_priors(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: No
         index.append("prior", k, k, 1, m)
 
 
-def add_bias_prior(graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: NoiseModels, k: int,
-                   bias: np.ndarray | None = None) -> None:
+def add_bias_prior(
+    graph: gtsam.NonlinearFactorGraph, index: FactorIndex, models: NoiseModels, k: int, bias: np.ndarray | None = None
+) -> None:
     """The weak prior on B(k) (at `bias` [6], default zero: the preintegration's own biases)."""
     m = models.bias_prior()
     graph.add(pvgo.bias_prior_factor(k, np.zeros(6) if bias is None else bias, m))
@@ -372,8 +394,13 @@ def _imu_step(problem: PVGOProblem, k: int, T_k: np.ndarray, v_k: np.ndarray) ->
     return T_next, v_k + R_k @ problem.dv_imu[k] + g * dt
 
 
-def predict_next(problem: PVGOProblem, cfg: BackendConfig, k: int, T_k: np.ndarray, v_k: np.ndarray,
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def predict_next(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    k: int,
+    T_k: np.ndarray,
+    v_k: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Predict (T_world_bk+1 [4, 4], v_world_k+1 [3]) from frame k's current estimate by cfg.init.
 
     'imu': IMU dead reckoning with gravity from the current R_k. 'vo': the pose T_k T_vo_k (IMU
@@ -464,8 +491,9 @@ def imu_dead_reckoning(problem: PVGOProblem, cfg: BackendConfig) -> np.ndarray:
     return T
 
 
-def insert_states(values: gtsam.Values, T: np.ndarray, v: np.ndarray, frames: range | None = None,
-                  bias: np.ndarray | None = None) -> None:
+def insert_states(
+    values: gtsam.Values, T: np.ndarray, v: np.ndarray, frames: range | None = None, bias: np.ndarray | None = None
+) -> None:
     """Insert X(k), V(k) (and B(k) when bias [N, 6] is given) for k in frames (default all) from
     [N, 4, 4] and [N, 3]."""
     for k in frames if frames is not None else range(T.shape[0]):
@@ -490,8 +518,12 @@ def extract_biases(values: gtsam.Values, frames: range) -> np.ndarray | None:
 
 
 # ---------------------------------------------------------------- the whole graph
-def build_graph(problem: PVGOProblem, cfg: BackendConfig, *, validate: bool = True,
-                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorIndex]:
+def build_graph(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    *,
+    validate: bool = True,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorIndex]:
     """The full PVGO: priors on frame 0, the factors of every pair, every loop edge.
 
     Returns:

@@ -88,8 +88,13 @@ def _rot_meas_jacobian(Z: gtsam.Rot3, E: gtsam.Rot3) -> tuple[np.ndarray, np.nda
     return r, -H_log @ A.matrix().T
 
 
-def measurement_linearization(problem: PVGOProblem, cfg: BackendConfig, T_world_body: np.ndarray,
-                              v_world: np.ndarray, bias: np.ndarray | None = None) -> MeasurementLinearization:
+def measurement_linearization(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    T_world_body: np.ndarray,
+    v_world: np.ndarray,
+    bias: np.ndarray | None = None,
+) -> MeasurementLinearization:
     """Linearize every factor of build_graph(problem, cfg) at the state (T_world_body [N, 4, 4],
     v_world [N, 3], bias [N, 6] = PVGOResult.bias when the graph has bias states, else ignored; None
     there means zero biases) with respect to its measurement; see the module docstring for conventions."""
@@ -118,8 +123,10 @@ def measurement_linearization(problem: PVGOProblem, cfg: BackendConfig, T_world_
             W, robust = _noise_parts(model, 6)
         elif kind == "imu_rot" and b is not None:
             # Z = dR E, E = Exp(J db); dR Exp(delta) E = Z Exp(E^T delta)
-            E = kernels.so3_exp(corr[m:m + 1, 0:3])[0]
-            r, J = _rot_meas_jacobian(gtsam.Rot3(problem.dR_imu[m] @ E), poses[i].rotation().between(poses[j].rotation()))
+            E = kernels.so3_exp(corr[m : m + 1, 0:3])[0]
+            r, J = _rot_meas_jacobian(
+                gtsam.Rot3(problem.dR_imu[m] @ E), poses[i].rotation().between(poses[j].rotation())
+            )
             J = J @ E.T
             W, robust = _noise_parts(model, 3)
         elif kind == "imu_rot":
@@ -151,5 +158,6 @@ def measurement_linearization(problem: PVGOProblem, cfg: BackendConfig, T_world_
             frames=np.array([it[1] for it in items], dtype=np.int64),
             residual=np.stack([it[2] for it in items]),
             jacobian=np.stack([it[3] for it in items]),
-            robust_weight=np.array([it[4] for it in items]))
+            robust_weight=np.array([it[4] for it in items]),
+        )
     return MeasurementLinearization(out)

@@ -58,8 +58,10 @@ def unused_bias_frame(k: int) -> int:
 def native_unsupported(cfg: BackendConfig) -> str | None:
     """Why `cfg` has no native formulation, or None when it has one."""
     if cfg.imu_frame != "graph":
-        return ("imu_frame 'dead_reckoning' rotates the IMU deltas by constant dead-reckoned rotations; "
-                "GTSAM's ImuFactor always uses the state's own rotation")
+        return (
+            "imu_frame 'dead_reckoning' rotates the IMU deltas by constant dead-reckoned rotations; "
+            "GTSAM's ImuFactor always uses the state's own rotation"
+        )
     return None
 
 
@@ -115,13 +117,15 @@ class NativeModels:
             self.base._flagged[k] = flagged
         if self.base.cov_imu is None:  # one shared model per flag state (a flagged interval: sigma 1e3)
             if flagged not in self._iso:
-                self._iso[flagged] = nf.block_model(self._sqrt_info("imu_rot", k), self._sqrt_info("tv", k),
-                                                    self._sqrt_info("dv", k))
+                self._iso[flagged] = nf.block_model(
+                    self._sqrt_info("imu_rot", k), self._sqrt_info("tv", k), self._sqrt_info("dv", k)
+                )
             return self._iso[flagged]
         R = self.base.consts.R_world_body_dr[k + 1]
         Wp, Wv = self._sqrt_info("tv", k), self._sqrt_info("dv", k)
-        return nf.block_model(self._sqrt_info("imu_rot", k), None if Wp is None else Wp @ R,
-                              None if Wv is None else Wv @ R)
+        return nf.block_model(
+            self._sqrt_info("imu_rot", k), None if Wp is None else Wp @ R, None if Wv is None else Wv @ R
+        )
 
 
 @dataclass
@@ -141,12 +145,19 @@ class NativeIndex:
 
 
 def _pim(problem: PVGOProblem, k: int, has_bias: bool) -> gtsam.PreintegratedImuMeasurements:
-    return nf.pim_from_deltas(problem.gravity_world, float(problem.dt_s[k]), problem.dR_imu[k], problem.dp_imu[k],
-                              problem.dv_imu[k], problem.bias_jac[k] if has_bias else None)
+    return nf.pim_from_deltas(
+        problem.gravity_world,
+        float(problem.dt_s[k]),
+        problem.dR_imu[k],
+        problem.dp_imu[k],
+        problem.dv_imu[k],
+        problem.bias_jac[k] if has_bias else None,
+    )
 
 
-def add_pair(graph: gtsam.NonlinearFactorGraph, index: NativeIndex, problem: PVGOProblem, models: NativeModels,
-             k: int) -> None:
+def add_pair(
+    graph: gtsam.NonlinearFactorGraph, index: NativeIndex, problem: PVGOProblem, models: NativeModels, k: int
+) -> None:
     """The native factors of frame pair k -> k+1."""
     base = models.base
     if (problem.vo_valid is None or bool(problem.vo_valid[k])) and base.enabled("vo"):
@@ -165,15 +176,20 @@ def add_pair(graph: gtsam.NonlinearFactorGraph, index: NativeIndex, problem: PVG
         index.append("bias", k, k + 1)
 
 
-def add_loop(graph: gtsam.NonlinearFactorGraph, index: NativeIndex, problem: PVGOProblem, models: NativeModels,
-             n: int) -> None:
+def add_loop(
+    graph: gtsam.NonlinearFactorGraph, index: NativeIndex, problem: PVGOProblem, models: NativeModels, n: int
+) -> None:
     edge = problem.loops[n]
     graph.add(pvgo.vo_factor(edge.i, edge.j, edge.T_bi_bj, models.base.loop(n)))
     index.append("loop", edge.i, edge.j)
 
 
-def add_first(graph: gtsam.NonlinearFactorGraph, index: NativeIndex, problem: PVGOProblem, models: NativeModels,
-              ) -> None:
+def add_first(
+    graph: gtsam.NonlinearFactorGraph,
+    index: NativeIndex,
+    problem: PVGOProblem,
+    models: NativeModels,
+) -> None:
     """Priors of frame 0 (pose, known velocity, weak bias prior with bias states)."""
     scratch = G.FactorIndex()
     G.add_priors(graph, scratch, models.base, 0, problem.T_world_body0, problem.v_world0)
@@ -190,8 +206,12 @@ def bias_keys(problem: PVGOProblem, has_bias: bool, models: NativeModels) -> lis
     return sorted({unused_bias_frame(k) for k in range(problem.num_frames - 1) if models.imu(k) is not None})
 
 
-def build_native_graph(problem: PVGOProblem, cfg: BackendConfig, *, validate: bool = True,
-                       ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, NativeIndex]:
+def build_native_graph(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    *,
+    validate: bool = True,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, NativeIndex]:
     """The whole native PVGO and its initial values (cfg.init, as graph.build_graph)."""
     why = native_unsupported(cfg)
     if why is not None:
@@ -235,24 +255,51 @@ def residual_sums(graph: gtsam.NonlinearFactorGraph, index: NativeIndex, values:
     return sums
 
 
-def make_result(problem: PVGOProblem, graph: gtsam.NonlinearFactorGraph, index: NativeIndex, values: gtsam.Values,
-                cost_initial: float, iterations: int, converged: bool, t0: float, solver: str,
-                info: dict) -> PVGOResult:
+def make_result(
+    problem: PVGOProblem,
+    graph: gtsam.NonlinearFactorGraph,
+    index: NativeIndex,
+    values: gtsam.Values,
+    cost_initial: float,
+    iterations: int,
+    converged: bool,
+    t0: float,
+    solver: str,
+    info: dict,
+) -> PVGOResult:
     T, v = G.extract_states(values, range(problem.num_frames))
     bias = G.extract_biases(values, range(problem.num_frames)) if index.has_bias else None
     sums = residual_sums(graph, index, values)
     cost = 2.0 * graph.error(values)
     if not converged:
-        log.warning("PVGO %s (native) did not converge (%s); cost %.6g -> %.6g", solver, info.get("reason", "?"),
-                    cost_initial, cost)
-    return PVGOResult(T_world_body=T, v_world=v, cost=cost, cost_initial=cost_initial, residual_norms=sums,
-                      iterations=iterations, converged=converged, time_s=time.perf_counter() - t0,
-                      solver=solver, info=dict(info, formulation="native"), bias=bias)
+        log.warning(
+            "PVGO %s (native) did not converge (%s); cost %.6g -> %.6g",
+            solver,
+            info.get("reason", "?"),
+            cost_initial,
+            cost,
+        )
+    return PVGOResult(
+        T_world_body=T,
+        v_world=v,
+        cost=cost,
+        cost_initial=cost_initial,
+        residual_norms=sums,
+        iterations=iterations,
+        converged=converged,
+        time_s=time.perf_counter() - t0,
+        solver=solver,
+        info=dict(info, formulation="native"),
+        bias=bias,
+    )
 
 
 # ---------------------------------------------------------------- batch LM
-def gtsam_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: BackendConfig,
-             ) -> tuple[gtsam.Values, dict]:
+def gtsam_lm(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    cfg: BackendConfig,
+) -> tuple[gtsam.Values, dict]:
     """GTSAM's LevenbergMarquardtOptimizer with the back-end's damping schedule and tolerances.
 
     GTSAM's LM treats a failed factorization as a rejected step (it raises lambda and retries)."""
@@ -268,10 +315,18 @@ def gtsam_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: Backe
     its = int(opt.iterations())
     error = opt.error()
     converged = its < cfg.max_iterations and math.isfinite(error)
-    return result, {"iterations": its, "converged": converged, "error_initial": error0, "error_final": error,
-                    "lambda_final": float(opt.lambda_()),
-                    "reason": ("relative decrease below tolerance or no further decrease" if converged
-                               else f"stopped at max_iterations={cfg.max_iterations}")}
+    return result, {
+        "iterations": its,
+        "converged": converged,
+        "error_initial": error0,
+        "error_final": error,
+        "lambda_final": float(opt.lambda_()),
+        "reason": (
+            "relative decrease below tolerance or no further decrease"
+            if converged
+            else f"stopped at max_iterations={cfg.max_iterations}"
+        ),
+    }
 
 
 def solve_lm_native(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
@@ -281,10 +336,15 @@ def solve_lm_native(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     t_build = time.perf_counter() - t0
     t = time.perf_counter()
     optimized, st = gtsam_lm(graph, values, cfg)
-    info = {"reason": st["reason"], "build_s": t_build, "optimize_s": time.perf_counter() - t,
-            "lambda_final": st["lambda_final"]}
-    return make_result(problem, graph, index, optimized, 2.0 * st["error_initial"], st["iterations"],
-                       st["converged"], t0, "lm", info)
+    info = {
+        "reason": st["reason"],
+        "build_s": t_build,
+        "optimize_s": time.perf_counter() - t,
+        "lambda_final": st["lambda_final"],
+    }
+    return make_result(
+        problem, graph, index, optimized, 2.0 * st["error_initial"], st["iterations"], st["converged"], t0, "lm", info
+    )
 
 
 # ---------------------------------------------------------------- iSAM2
@@ -401,15 +461,17 @@ class NativeIsam2:
 
         what = exception_summary(exc)
         if self.qr:  # already on QR after a restart: the graph itself is singular
-            raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a restart "
-                             f"({what}); a variable is unconstrained: check priors, zero weights and "
-                             "vo_valid flags") from None
+            raise IslamError(
+                f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a restart "
+                f"({what}); a variable is unconstrained: check priors, zero weights and "
+                "vo_valid flags"
+            ) from None
         try:
             start = self.isam.calculateEstimate()
         except RuntimeError:
             start = gtsam.Values()
         values = gtsam.Values()
-        for key in self.initial.keys():  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
+        for key in self.initial.keys():
             src = start if start.exists(key) else self.initial
             sym = chr(gtsam.Symbol(key).chr())
             if sym == "x":
@@ -423,8 +485,13 @@ class NativeIsam2:
         # at thousands of frames for no better start).
         solution = values
         self.qr = self.qr or bool(self.recoveries)
-        log.warning("iSAM2 update at frame %d failed (%s); restarted iSAM2 from its estimate of frames 0-%d%s",
-                    k, what, k, " with QR factorization" if self.qr else "")
+        log.warning(
+            "iSAM2 update at frame %d failed (%s); restarted iSAM2 from its estimate of frames 0-%d%s",
+            k,
+            what,
+            k,
+            " with QR factorization" if self.qr else "",
+        )
         self.recoveries.append({"frame": k, "error": what, "qr": self.qr})
         # the newest frame's variables last (at the root), as incremental updates leave them: with a
         # plain COLAMD of the whole graph the next frames would re-eliminate a deep path every update
@@ -438,9 +505,11 @@ class NativeIsam2:
                 break
             except RuntimeError as exc2:
                 if self.qr:
-                    raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a "
-                                     f"restart ({exception_summary(exc2)}); a variable is unconstrained: check "
-                                     "priors, zero weights and vo_valid flags") from None
+                    raise IslamError(
+                        f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a "
+                        f"restart ({exception_summary(exc2)}); a variable is unconstrained: check "
+                        "priors, zero weights and vo_valid flags"
+                    ) from None
                 self.qr = True
         self._T = self.isam.calculateEstimatePose3(X(k)).matrix()
         self._v = np.asarray(self.isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
@@ -454,9 +523,11 @@ class NativeIsam2:
         except RuntimeError as exc:
             from islam_gtsam.backend.solvers import exception_summary
 
-            raise IslamError(f"iSAM2 cannot solve the graph of frames 0-{self.num_frames - 1} "
-                             f"({exception_summary(exc)}); a variable is unconstrained: check priors, zero "
-                             "weights and vo_valid flags") from None
+            raise IslamError(
+                f"iSAM2 cannot solve the graph of frames 0-{self.num_frames - 1} "
+                f"({exception_summary(exc)}); a variable is unconstrained: check priors, zero "
+                "weights and vo_valid flags"
+            ) from None
 
     def finish(self) -> tuple[gtsam.Values, dict]:
         """Settle after the last frame: forced relinearizing updates until the cost stops changing,
@@ -466,7 +537,7 @@ class NativeIsam2:
         estimate = self.estimate()
         error = self.graph.error(estimate)
         extra = 0
-        for extra in range(1, cfg.isam2_final_updates + 1):
+        for extra in range(1, cfg.isam2_final_updates + 1):  # noqa: B007 (the count is reported after the loop)
             try:
                 self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             except RuntimeError as exc:
@@ -480,23 +551,37 @@ class NativeIsam2:
         isam_cost = 2.0 * error
         decrease = gauss_newton_decrease(self.graph, estimate)
         converged = bool(decrease < cfg.isam2_tolerance)
-        reason = (f"a Gauss-Newton step would lower the cost by {decrease:.1e} (relative); "
-                  f"tolerance {cfg.isam2_tolerance:.0e}")
+        reason = (
+            f"a Gauss-Newton step would lower the cost by {decrease:.1e} (relative); "
+            f"tolerance {cfg.isam2_tolerance:.0e}"
+        )
         final_batch = None
         if not converged and cfg.isam2_final_batch:
             estimate, st = gtsam_lm(self.graph, estimate, cfg)
             converged = st["converged"]
             final_batch = {"isam2_cost": isam_cost, "lm_iterations": st["iterations"], "lm_converged": converged}
             reason += f"; then batch LM from the iSAM2 estimate: {st['reason']}"
-            log.info("iSAM2 estimate not converged; batch LM from it: cost %.6g -> %.6g in %d iterations",
-                     isam_cost, 2.0 * st["error_final"], st["iterations"])
+            log.info(
+                "iSAM2 estimate not converged; batch LM from it: cost %.6g -> %.6g in %d iterations",
+                isam_cost,
+                2.0 * st["error_final"],
+                st["iterations"],
+            )
         upd = np.asarray(self.update_s)
-        info = {"reason": reason, "converged": converged, "gauss_newton_relative_decrease": decrease,
-                "isam2_cost": isam_cost, "final_batch_lm": final_batch, "extra_updates": extra,
-                "update_latency_s": upd, "build_latency_s": np.asarray(self.build_s),
-                "latency_median_s": float(np.median(upd)) if upd.size else math.nan,
-                "latency_max_s": float(upd.max()) if upd.size else math.nan,
-                "recoveries": self.recoveries, "qr": self.qr}
+        info = {
+            "reason": reason,
+            "converged": converged,
+            "gauss_newton_relative_decrease": decrease,
+            "isam2_cost": isam_cost,
+            "final_batch_lm": final_batch,
+            "extra_updates": extra,
+            "update_latency_s": upd,
+            "build_latency_s": np.asarray(self.build_s),
+            "latency_median_s": float(np.median(upd)) if upd.size else math.nan,
+            "latency_max_s": float(upd.max()) if upd.size else math.nan,
+            "recoveries": self.recoveries,
+            "qr": self.qr,
+        }
         return estimate, info
 
 
@@ -513,5 +598,15 @@ def solve_isam2_native(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
         run.add_frame(k, loops_at.get(k, []))
     estimate, info = run.finish()
     cost_initial = 2.0 * run.graph.error(run.initial)
-    return make_result(problem, run.graph, run.index, estimate, cost_initial, problem.num_frames,
-                       info.pop("converged"), t0, "isam2", info)
+    return make_result(
+        problem,
+        run.graph,
+        run.index,
+        estimate,
+        cost_initial,
+        problem.num_frames,
+        info.pop("converged"),
+        t0,
+        "isam2",
+        info,
+    )

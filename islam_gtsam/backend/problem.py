@@ -125,10 +125,24 @@ class PVGOResult:
 
     def summary(self) -> dict:
         """The JSON-able summary of the solve (metrics.json 'backend', report.md)."""
-        extra = {} if self.bias is None else {
-            # estimated IMU biases ([acc, gyro], on top of the denoiser's correction): first and last frame, mean
-            "bias_first": self.bias[0].tolist(), "bias_last": self.bias[-1].tolist(),
-            "bias_mean": self.bias.mean(0).tolist()}
-        return {**extra, "solver": self.solver, "cost_initial": self.cost_initial, "cost": self.cost,
-                "residuals": dict(self.residual_norms), "iterations": self.iterations,
-                "converged": self.converged, "time_s": self.time_s, "reason": self.info.get("reason", "")}
+        extra = (
+            {}
+            if self.bias is None
+            else {
+                # estimated IMU biases ([acc, gyro], on top of the denoiser's correction): first and last frame, mean
+                "bias_first": self.bias[0].tolist(),
+                "bias_last": self.bias[-1].tolist(),
+                "bias_mean": self.bias.mean(0).tolist(),
+            }
+        )
+        return {
+            **extra,
+            "solver": self.solver,
+            "cost_initial": self.cost_initial,
+            "cost": self.cost,
+            "residuals": dict(self.residual_norms),
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "time_s": self.time_s,
+            "reason": self.info.get("reason", ""),
+        }

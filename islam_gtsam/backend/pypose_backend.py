@@ -27,12 +27,16 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from islam_gtsam.backend.problem import INVALID_IMU_SIGMA, PVGOProblem, PVGOResult
+
+if TYPE_CHECKING:  # torch is imported lazily at run time: the GTSAM-only paths never load it
+    import torch
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry import convert
@@ -42,8 +46,17 @@ log = logging.getLogger(__name__)
 # Residual groups, in the order the model returns them to pypose.optim.LM.
 RESIDUAL_KEYS = ("vo", "imu_rot", "tv", "dv", "loop", "prior_pose", "prior_vel", "bias", "prior_bias")
 # Which PVGOResult.residual_norms entry each group adds to.
-NORM_KEYS = {"vo": "vo", "imu_rot": "imu_rot", "tv": "tv", "dv": "dv", "loop": "loop",
-             "prior_pose": "prior", "prior_vel": "prior", "bias": "bias", "prior_bias": "prior"}
+NORM_KEYS = {
+    "vo": "vo",
+    "imu_rot": "imu_rot",
+    "tv": "tv",
+    "dv": "dv",
+    "loop": "loop",
+    "prior_pose": "prior",
+    "prior_vel": "prior",
+    "bias": "bias",
+    "prior_bias": "prior",
+}
 
 
 @dataclass
@@ -127,10 +140,14 @@ def problem_tensors(problem: PVGOProblem, dtype: Any = None, device: str = "cpu"
     return PVGOTensors(
         dt_s=t(problem.dt_s),
         vo_index=torch.as_tensor(vo_index, dtype=torch.long, device=device),
-        T_vo=convert.se3_lietensor_from_matrix(np.asarray(problem.T_vo)[vo_index].reshape(-1, 4, 4),
-                                               dtype=dtype, device=device),
+        T_vo=convert.se3_lietensor_from_matrix(
+            np.asarray(problem.T_vo)[vo_index].reshape(-1, 4, 4), dtype=dtype, device=device
+        ),
         dR=convert.so3_lietensor_from_matrix(problem.dR_imu, dtype=dtype, device=device),
-        dp=t(problem.dp_imu), dv=t(problem.dv_imu), gravity_world=t(problem.gravity_world), R_dr=R_dr,
+        dp=t(problem.dp_imu),
+        dv=t(problem.dv_imu),
+        gravity_world=t(problem.gravity_world),
+        R_dr=R_dr,
         loop_i=torch.as_tensor([e.i for e in loops], dtype=torch.long, device=device),
         loop_j=torch.as_tensor([e.j for e in loops], dtype=torch.long, device=device),
         T_loop=convert.se3_lietensor_from_matrix(T_loop, dtype=dtype, device=device),
@@ -153,12 +170,20 @@ def _sqrt_information(cov: np.ndarray, what: str) -> np.ndarray:
 
 
 def _batched_sqrt_information(covs: np.ndarray, factor: str, frames: np.ndarray) -> np.ndarray:
-    return np.stack([_sqrt_information(c, f"frame {k} factor {factor}") for c, k in zip(covs, frames)]) \
-        if len(covs) else np.zeros((0,) + np.shape(covs)[1:])
+    return (
+        np.stack([_sqrt_information(c, f"frame {k} factor {factor}") for c, k in zip(covs, frames)])
+        if len(covs)
+        else np.zeros((0,) + np.shape(covs)[1:])
+    )
 
 
-def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.ndarray | None = None,
-                    dtype: Any = None, device: str = "cpu") -> PVGOWeights:
+def problem_weights(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    R_world_ref: np.ndarray | None = None,
+    dtype: Any = None,
+    device: str = "cpu",
+) -> PVGOWeights:
     """`_config_weights`, with a flagged IMU interval (problem.imu_valid False) whitened by sigma
     INVALID_IMU_SIGMA wherever the IMU groups use the config weights (as graph.NoiseModels)."""
     import torch
@@ -166,12 +191,18 @@ def problem_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
     weights = _config_weights(problem, cfg, R_world_ref, dtype, device)
     if problem.cov_imu is not None and cfg.use_covariances:  # the sanitized covariance already says it
         return weights
-    return dataclasses.replace(weights, **_imu_weights(problem, cfg, lambda a: torch.as_tensor(
-        a, dtype=dtype or torch.float64, device=device)))
+    return dataclasses.replace(
+        weights, **_imu_weights(problem, cfg, lambda a: torch.as_tensor(a, dtype=dtype or torch.float64, device=device))
+    )
 
 
-def _config_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.ndarray | None = None,
-                    dtype: Any = None, device: str = "cpu") -> PVGOWeights:
+def _config_weights(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    R_world_ref: np.ndarray | None = None,
+    dtype: Any = None,
+    device: str = "cpu",
+) -> PVGOWeights:
     """Whitening of every residual group from the config weights or the problem's covariances.
 
     Follows islam_gtsam.backend.graph.NoiseModels exactly. With `cfg.use_covariances`, VO / loop
@@ -205,24 +236,41 @@ def _config_weights(problem: PVGOProblem, cfg: BackendConfig, R_world_ref: np.nd
     if any(e.covariance is not None for e in problem.loops):
         iso = np.diag(w_vo_pp)
         # P W P^T is a square root of the permuted information P C^-1 P^T (P a permutation).
-        loop_w = t(np.stack([iso if e.covariance is None else convert.information_gtsam_to_pypose(
-            _sqrt_information(e.covariance, f"loop {e.i}-{e.j} factor loop")) for e in problem.loops]))
-    common = dict(prior_pose=prior_pose, prior_vel=prior_vel, loop=loop_w,
-                  loop_robust=cfg.loop_robust, loop_robust_k=cfg.loop_robust_k)
+        loop_w = t(
+            np.stack(
+                [
+                    iso
+                    if e.covariance is None
+                    else convert.information_gtsam_to_pypose(
+                        _sqrt_information(e.covariance, f"loop {e.i}-{e.j} factor loop")
+                    )
+                    for e in problem.loops
+                ]
+            )
+        )
+    common = dict(
+        prior_pose=prior_pose,
+        prior_vel=prior_vel,
+        loop=loop_w,
+        loop_robust=cfg.loop_robust,
+        loop_robust_k=cfg.loop_robust_k,
+    )
     if G.bias_enabled(problem, cfg):  # the graph's own noise models: one place for the bias sigmas
         models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
         common["bias"] = torch.diag_embed(t(np.stack([1.0 / models.bias_walk(k).sigmas() for k in range(M)])))
         common["prior_bias"] = torch.diag_embed(t(1.0 / models.bias_prior().sigmas()[None]))
     if not cfg.use_covariances:
-        return PVGOWeights(vo=vo_w, imu_rot=float(cfg.w_imu_rot), tv=float(cfg.w_tv),
-                           dv=float(cfg.w_dv), **common)
+        return PVGOWeights(vo=vo_w, imu_rot=float(cfg.w_imu_rot), tv=float(cfg.w_tv), dv=float(cfg.w_dv), **common)
     if problem.cov_vo is None and problem.cov_imu is None:
         log.warning("backend.use_covariances is set but the problem carries no covariances; using the weights")
     W_vo: Any = vo_w
     if problem.cov_vo is not None:
         # P W P^T is a square root of the permuted information P C^-1 P^T (P a permutation).
-        W_vo = t(convert.information_gtsam_to_pypose(
-            _batched_sqrt_information(np.asarray(problem.cov_vo)[vo_frames], "vo", vo_frames)))
+        W_vo = t(
+            convert.information_gtsam_to_pypose(
+                _batched_sqrt_information(np.asarray(problem.cov_vo)[vo_frames], "vo", vo_frames)
+            )
+        )
     W_rot: Any = float(cfg.w_imu_rot)
     W_tv: Any = float(cfg.w_tv)
     W_dv: Any = float(cfg.w_dv)
@@ -264,8 +312,14 @@ def _whiten(r: "torch.Tensor", W: Any) -> "torch.Tensor":
     return r * W
 
 
-def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, weights: PVGOWeights | None,
-                         imu_frame: str = "graph", bias: Any = None) -> dict[str, "torch.Tensor"]:
+def pvgo_residuals_torch(
+    meas: PVGOTensors,
+    T_world_body: Any,
+    v_world: Any,
+    weights: PVGOWeights | None,
+    imu_frame: str = "graph",
+    bias: Any = None,
+) -> dict[str, "torch.Tensor"]:
     """The residuals of DESIGN.md section 2, whitened (unless weights is None), differentiable.
 
     The torch twin of factors/kernels.py (tests/backend/test_pypose_backend.py checks them equal).
@@ -284,12 +338,13 @@ def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, wei
          'bias' [M, 6] (random walk), 'prior_bias' [1, 6]}.
     """
     import pypose as pp
-    import torch
 
     N = v_world.shape[0]
     if T_world_body.shape != (N, 7) or v_world.shape != (N, 3) or meas.dt_s.shape[0] != N - 1:
-        raise ValueError(f"state shapes T {tuple(T_world_body.shape)}, v {tuple(v_world.shape)} do not fit "
-                         f"{meas.dt_s.shape[0]} frame pairs")
+        raise ValueError(
+            f"state shapes T {tuple(T_world_body.shape)}, v {tuple(v_world.shape)} do not fit "
+            f"{meas.dt_s.shape[0]} frame pairs"
+        )
     T = T_world_body if isinstance(T_world_body, pp.LieTensor) else pp.SE3(T_world_body)
     Ti, Tj = T[:-1], T[1:]
     dt = meas.dt_s.unsqueeze(-1)
@@ -320,11 +375,11 @@ def pvgo_residuals_torch(meas: PVGOTensors, T_world_body: Any, v_world: Any, wei
     r = {
         "vo": (meas.T_vo.Inv() @ Ti[k].Inv() @ Tj[k]).Log().tensor(),
         "imu_rot": (dR.Inv() @ Ti.rotation().Inv() @ Tj.rotation()).Log().tensor(),
-        "tv": (p[1:] - p[:-1])
-        - (v_world[:-1] * dt + R_ref.Act(dp) + 0.5 * g * dt * dt),
+        "tv": (p[1:] - p[:-1]) - (v_world[:-1] * dt + R_ref.Act(dp) + 0.5 * g * dt * dt),
         "dv": (R_ref.Act(dv) + g * dt) - (v_world[1:] - v_world[:-1]),
         "loop": (meas.T_loop.Inv() @ T[meas.loop_i].Inv() @ T[meas.loop_j]).Log().tensor()
-        if meas.loop_i.numel() else v_world.new_zeros((0, 6)),
+        if meas.loop_i.numel()
+        else v_world.new_zeros((0, 6)),
         "prior_pose": (meas.T_prior.Inv() @ T[:1]).Log().tensor(),
         "prior_vel": v_world[:1] - meas.v_prior if meas.v_prior is not None else v_world.new_zeros((0, 3)),
     }
@@ -408,8 +463,9 @@ def _make_model(T0: Any, v0: Any, meas: PVGOTensors, weights: PVGOWeights, imu_f
     return PVGOModule()
 
 
-def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
-                 initial: tuple[np.ndarray, np.ndarray] | None = None) -> PVGOResult:
+def solve_pypose(
+    problem: PVGOProblem, cfg: BackendConfig, initial: tuple[np.ndarray, np.ndarray] | None = None
+) -> PVGOResult:
     """Solve the PVGO with pypose.optim.LM (Cholesky, TrustRegion) in float64.
 
     Args:
@@ -428,9 +484,11 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
     validate_problem(problem)  # NaN / inf / non-SPD covariances -> IslamError naming frame and factor
     rows, cols, mb = dense_problem_size(problem)
     if mb > cfg.pypose_max_jacobian_mb:
-        raise IslamError(f"PyPose's dense LM needs ~{mb:.0f} MB for {problem.num_frames} frames "
-                         f"(limit backend.pypose_max_jacobian_mb={cfg.pypose_max_jacobian_mb:g}); "
-                         f"use backend gtsam or raise the limit")
+        raise IslamError(
+            f"PyPose's dense LM needs ~{mb:.0f} MB for {problem.num_frames} frames "
+            f"(limit backend.pypose_max_jacobian_mb={cfg.pypose_max_jacobian_mb:g}); "
+            f"use backend gtsam or raise the limit"
+        )
     from islam_gtsam.devices import resolve_device
 
     dtype, device = torch.float64, resolve_device(cfg.pypose_device)
@@ -444,13 +502,17 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
 
     b0 = torch.zeros((problem.num_frames, 6), dtype=dtype, device=device) if bias_enabled(problem, cfg) else None
     model = _make_model(T0, v0, meas, weights, cfg.imu_frame, b0)
-    optimizer = pp.optim.LM(model, solver=pp.optim.solver.Cholesky(), strategy=pp.optim.strategy.TrustRegion(),
-                            **_kernel_arguments(model.keys, weights))
+    optimizer = pp.optim.LM(
+        model,
+        solver=pp.optim.solver.Cholesky(),
+        strategy=pp.optim.strategy.TrustRegion(),
+        **_kernel_arguments(model.keys, weights),
+    )
     dummy = torch.zeros(1, dtype=dtype, device=device)
     with torch.no_grad():
         cost_initial = _cost(model, meas, weights, cfg)
     cost, converged, stop, iterations = cost_initial, False, "max_iterations", 0
-    for iterations in range(1, cfg.max_iterations + 1):
+    for iterations in range(1, cfg.max_iterations + 1):  # noqa: B007 (the count is reported after the loop)
         new_cost = float(optimizer.step(input=dummy))
         decrease = cost - new_cost
         cost = new_cost
@@ -462,28 +524,34 @@ def solve_pypose(problem: PVGOProblem, cfg: BackendConfig,
             break
     elapsed = time.perf_counter() - t_start
     with torch.no_grad():
-        parts = pvgo_cost_torch(pvgo_residuals_torch(meas, model.T_world_body, model.v_world, weights,
-                                                     cfg.imu_frame, model.bias), weights)
+        parts = pvgo_cost_torch(
+            pvgo_residuals_torch(meas, model.T_world_body, model.v_world, weights, cfg.imu_frame, model.bias), weights
+        )
     norms = {name: 0.0 for name in ("vo", "dv", "imu_rot", "tv", "loop", "prior", "bias")}
     for key, val in parts.items():
         norms[NORM_KEYS[key]] += float(val)
     cost = float(sum(norms.values()))
     if not converged:
-        log.warning("pypose LM did not converge: stopped by %s after %d iterations (cost %.6g)",
-                    stop, iterations, cost)
+        log.warning("pypose LM did not converge: stopped by %s after %d iterations (cost %.6g)", stop, iterations, cost)
     return PVGOResult(
         T_world_body=convert.matrix_from_se3_lietensor(model.T_world_body),
         v_world=model.v_world.detach().cpu().double().numpy().copy(),
-        cost=cost, cost_initial=cost_initial, residual_norms=norms, iterations=iterations,
-        converged=converged, time_s=elapsed, solver="pypose-lm",
+        cost=cost,
+        cost_initial=cost_initial,
+        residual_norms=norms,
+        iterations=iterations,
+        converged=converged,
+        time_s=elapsed,
+        solver="pypose-lm",
         info={"stopped_by": stop, "dense_rows": rows, "dense_cols": cols, "dense_mb": mb, "device": str(device)},
         bias=None if model.bias is None else model.bias.detach().cpu().double().numpy().copy(),
     )
 
 
 def _cost(model: Any, meas: PVGOTensors, weights: PVGOWeights, cfg: BackendConfig) -> float:
-    parts = pvgo_cost_torch(pvgo_residuals_torch(meas, model.T_world_body, model.v_world, weights,
-                                                 cfg.imu_frame, model.bias), weights)
+    parts = pvgo_cost_torch(
+        pvgo_residuals_torch(meas, model.T_world_body, model.v_world, weights, cfg.imu_frame, model.bias), weights
+    )
     return float(sum(parts.values()))
 
 

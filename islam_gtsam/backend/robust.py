@@ -58,8 +58,9 @@ class RobustLoopSettings:
 
     @staticmethod
     def from_loop_config(loop_cfg) -> RobustLoopSettings:
-        return RobustLoopSettings(loop_cfg.robust, loop_cfg.robust_probability, loop_cfg.gnc_max_iterations,
-                                  loop_cfg.gnc_mu_step)
+        return RobustLoopSettings(
+            loop_cfg.robust, loop_cfg.robust_probability, loop_cfg.gnc_max_iterations, loop_cfg.gnc_mu_step
+        )
 
 
 def chi2_quantile(probability: float, dof: int = 6) -> float:
@@ -115,9 +116,12 @@ class _LoopResiduals:
     """Whitened squared residuals r_n^2 of every loop edge under its base covariance (BetweenFactorPose3)."""
 
     def __init__(self, loops: list[LoopEdge], covs: list[np.ndarray]):
-        self.factors = [gtsam.BetweenFactorPose3(X(e.i), X(e.j), gtsam.Pose3(np.asarray(e.T_bi_bj)),
-                                                 gtsam.noiseModel.Gaussian.Covariance(c))
-                        for e, c in zip(loops, covs)]
+        self.factors = [
+            gtsam.BetweenFactorPose3(
+                X(e.i), X(e.j), gtsam.Pose3(np.asarray(e.T_bi_bj)), gtsam.noiseModel.Gaussian.Covariance(c)
+            )
+            for e, c in zip(loops, covs)
+        ]
 
     def __call__(self, values: gtsam.Values) -> np.ndarray:
         return np.array([2.0 * f.error(values) for f in self.factors])
@@ -128,8 +132,11 @@ ROUND_LM_ITERATIONS = 4  # LM iterations of an intermediate round (GNC needs no 
 
 def _weighted_problem(problem: PVGOProblem, covs: list[np.ndarray], weights: np.ndarray) -> PVGOProblem:
     """The problem with loop edge n's covariance covs[n] / weights[n]; edges of weight ~0 left out."""
-    loops = [LoopEdge(e.i, e.j, e.T_bi_bj, covs[n] / weights[n])
-             for n, e in enumerate(problem.loops) if weights[n] > MIN_WEIGHT]
+    loops = [
+        LoopEdge(e.i, e.j, e.T_bi_bj, covs[n] / weights[n])
+        for n, e in enumerate(problem.loops)
+        if weights[n] > MIN_WEIGHT
+    ]
     return dataclasses.replace(problem, loops=loops)
 
 
@@ -146,8 +153,9 @@ class _Rounds:
         self.problem, self.cfg, self.covs = problem, cfg, covs
         base = dataclasses.replace(problem, loops=[])
         self.graph, self.initial, self.index = G.build_graph(base, cfg)
-        self.objective = PVGOObjective(self.graph, self.index, base, cfg.imu_frame, G.imu_constants(base),
-                                       np.arange(problem.num_frames))
+        self.objective = PVGOObjective(
+            self.graph, self.index, base, cfg.imu_frame, G.imu_constants(base), np.arange(problem.num_frames)
+        )
         self.params = lm_params_from(cfg)
         self.ordering_graph = gtsam.NonlinearFactorGraph()  # the same structure every round: one ordering
         self.ordering_graph.push_back(self.graph)
@@ -157,8 +165,14 @@ class _Rounds:
         g = gtsam.NonlinearFactorGraph()
         for n, e in enumerate(self.problem.loops):
             if weights[n] > MIN_WEIGHT:
-                g.add(gtsam.BetweenFactorPose3(X(e.i), X(e.j), gtsam.Pose3(np.asarray(e.T_bi_bj)),
-                                               gtsam.noiseModel.Gaussian.Covariance(self.covs[n] / weights[n])))
+                g.add(
+                    gtsam.BetweenFactorPose3(
+                        X(e.i),
+                        X(e.j),
+                        gtsam.Pose3(np.asarray(e.T_bi_bj)),
+                        gtsam.noiseModel.Gaussian.Covariance(self.covs[n] / weights[n]),
+                    )
+                )
         return g
 
     def solve(self, weights: np.ndarray, values: gtsam.Values | None, max_iterations: int | None = None):
@@ -169,8 +183,13 @@ class _Rounds:
         params = self.params
         if max_iterations is not None:
             params = dataclasses.replace(params, max_iterations=min(params.max_iterations, max_iterations))
-        optimized, stats = levenberg_marquardt(self.ordering_graph, self.initial if values is None else values,
-                                               params, check=False, objective=_WithLoops(self.objective, loops))
+        optimized, stats = levenberg_marquardt(
+            self.ordering_graph,
+            self.initial if values is None else values,
+            params,
+            check=False,
+            objective=_WithLoops(self.objective, loops),
+        )
         return optimized, stats, loops
 
 
@@ -223,8 +242,14 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
             values, stats, _ = runner.solve(weights, values, ROUND_LM_ITERATIONS)
             iterations += stats.iterations
             r2 = residuals(values)
-            rounds.append({"mu": mu, "weights_sum": float(weights.sum()), "max_r2": float(r2.max()),
-                           "lm_iterations": stats.iterations})
+            rounds.append(
+                {
+                    "mu": mu,
+                    "weights_sum": float(weights.sum()),
+                    "max_r2": float(r2.max()),
+                    "lm_iterations": stats.iterations,
+                }
+            )
             if (binary or settings.method == "dcs") and changed < 1e-3:
                 break
             if mu is not None:
@@ -239,19 +264,39 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
         T, v = G.extract_states(values, range(problem.num_frames))
         sums = runner.index.residual_sums(runner.graph, values)
         sums["loop"] = 2.0 * loops.error(values)
-        result = PVGOResult(T_world_body=T, v_world=v, cost=float(sum(sums.values())), cost_initial=cost_initial,
-                            residual_norms=sums, iterations=iterations, converged=stats.converged, time_s=0.0,
-                            solver="lm", info={"reason": stats.reason, "lambda_final": stats.lambda_final})
+        result = PVGOResult(
+            T_world_body=T,
+            v_world=v,
+            cost=float(sum(sums.values())),
+            cost_initial=cost_initial,
+            residual_norms=sums,
+            iterations=iterations,
+            converged=stats.converged,
+            time_s=0.0,
+            solver="lm",
+            info={"reason": stats.reason, "lambda_final": stats.lambda_final},
+        )
     else:
         result = solve(_weighted_problem(problem, covs, weights), cfg)
         result.cost_initial = cost_initial
     result.time_s = time.perf_counter() - t0
     result.info["robust_loops"] = {
-        "method": settings.method, "threshold_r2": c2, "rounds": rounds,
-        "weights": [float(w) for w in weights], "r2": [float(x) for x in r2],
-        "switched_off": switched_off, "edges": [[e.i, e.j] for e in problem.loops]}
-    log.info("%s over %d loop edges: %d switched off, %d rounds, %.2f s", settings.method.upper(), n,
-             len(switched_off), len(rounds), result.time_s)
+        "method": settings.method,
+        "threshold_r2": c2,
+        "rounds": rounds,
+        "weights": [float(w) for w in weights],
+        "r2": [float(x) for x in r2],
+        "switched_off": switched_off,
+        "edges": [[e.i, e.j] for e in problem.loops],
+    }
+    log.info(
+        "%s over %d loop edges: %d switched off, %d rounds, %.2f s",
+        settings.method.upper(),
+        n,
+        len(switched_off),
+        len(rounds),
+        result.time_s,
+    )
     return result
 
 

@@ -52,8 +52,9 @@ def g2o_dimension(path: Path) -> int:
     raise IslamError(f"{path}: no VERTEX_SE2 / EDGE_SE2 or VERTEX_SE3:QUAT / EDGE_SE3:QUAT lines; not a g2o pose graph")
 
 
-def solve_g2o(path: str | Path, out_path: str | Path | None = None, max_iterations: int = 100,
-              relative_tolerance: float = 1e-8) -> G2oSolution:
+def solve_g2o(
+    path: str | Path, out_path: str | Path | None = None, max_iterations: int = 100, relative_tolerance: float = 1e-8
+) -> G2oSolution:
     """Read, optimize (LM) and (when out_path is given) write a g2o pose graph."""
     import gtsam
 
@@ -72,12 +73,16 @@ def solve_g2o(path: str | Path, out_path: str | Path | None = None, max_iteratio
         except IslamError:
             bad = np.zeros(0, dtype=np.int64)  # EDGE3 (TORO) files are gtsam's alone to read
         if bad.size:
-            warnings.append(f"{bad.size} edges have an information matrix that is not positive definite "
-                            f"(first: edge {int(bad[0])}); gtsam uses a different noise model for them")
+            warnings.append(
+                f"{bad.size} edges have an information matrix that is not positive definite "
+                f"(first: edge {int(bad[0])}); gtsam uses a different noise model for them"
+            )
     try:
         graph, initial = gtsam.readG2o(str(path), dim == 3)
     except RuntimeError as exc:
-        raise IslamError(f"{path}: gtsam cannot read it ({str(exc).splitlines()[0] if str(exc) else 'parse error'})") from None
+        raise IslamError(
+            f"{path}: gtsam cannot read it ({str(exc).splitlines()[0] if str(exc) else 'parse error'})"
+        ) from None
     if graph.size() == 0 or initial.size() == 0:
         raise IslamError(f"{path}: no edges or no vertices read")
     keys = sorted(int(k) for k in initial.keys())
@@ -103,14 +108,26 @@ def solve_g2o(path: str | Path, out_path: str | Path | None = None, max_iteratio
         out = write_solution(path, result, Path(out_path), dim)
     iterations = int(optimizer.iterations())
     if iterations >= max_iterations:
-        warnings.append(f"LM stopped at --max-iterations {max_iterations} before converging; the cost may go lower "
-                        "with more")
-    return G2oSolution(dim, int(initial.size()), int(graph.size()), cost_initial, float(problem.error(result)),
-                       iterations, elapsed, out, warnings, converged=iterations < max_iterations)
+        warnings.append(
+            f"LM stopped at --max-iterations {max_iterations} before converging; the cost may go lower with more"
+        )
+    return G2oSolution(
+        dim,
+        int(initial.size()),
+        int(graph.size()),
+        cost_initial,
+        float(problem.error(result)),
+        iterations,
+        elapsed,
+        out,
+        warnings,
+        converged=iterations < max_iterations,
+    )
 
 
 def _vertex_line(tag: str, key: int, values, dim: int) -> str:
     """A vertex line of the optimized pose in the file's own vertex format, full float64 precision."""
+
     def num(x: float) -> str:
         return repr(float(x))
 

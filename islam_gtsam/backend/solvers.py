@@ -86,8 +86,12 @@ class LMStats:
 
 
 def lm_params_from(cfg: BackendConfig) -> LMParams:
-    return LMParams(max_iterations=cfg.max_iterations, relative_tolerance=cfg.relative_tolerance,
-                    lambda_initial=cfg.lm_lambda_initial, lambda_factor=cfg.lm_lambda_factor)
+    return LMParams(
+        max_iterations=cfg.max_iterations,
+        relative_tolerance=cfg.relative_tolerance,
+        lambda_initial=cfg.lm_lambda_initial,
+        lambda_factor=cfg.lm_lambda_factor,
+    )
 
 
 class _Damping:
@@ -129,12 +133,16 @@ def exception_summary(exc: BaseException) -> str:
         return type(exc).__name__
     text = " ".join(lines)
     end = text.find(". ")
-    return text if end < 0 else text[:end + 1]
+    return text if end < 0 else text[: end + 1]
 
 
-def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                        params: LMParams = LMParams(), check: bool = True,
-                        objective: GraphObjective | PVGOObjective | None = None) -> tuple[gtsam.Values, LMStats]:
+def levenberg_marquardt(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    params: LMParams = LMParams(),
+    check: bool = True,
+    objective: GraphObjective | PVGOObjective | None = None,
+) -> tuple[gtsam.Values, LMStats]:
     """Minimize graph.error over `values` (not modified); returns (optimized Values, stats).
 
     Any graph works (PVGO, pose graphs, a GNC-reweighted graph). `check` runs
@@ -153,7 +161,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     stats = LMStats()
     ordering = graph.orderingCOLAMD()
     zero = values.zeroVectors()
-    damping = _Damping([(key, int(zero.at(key).shape[0])) for key in values.keys()])  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
+    damping = _Damping([(key, int(zero.at(key).shape[0])) for key in values.keys()])
     t = time.perf_counter()
     error = objective.error(values)
     stats.error_s += time.perf_counter() - t
@@ -193,13 +201,21 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                         delta = damped.optimize(ordering, gtsam.EliminateQR)
                         eliminate = gtsam.EliminateQR
                         stats.qr = True
-                        log.info("LM iteration %d: Cholesky failed at lambda %.1e (%s); using QR elimination",
-                                 it + 1, lam, last_failure)
+                        log.info(
+                            "LM iteration %d: Cholesky failed at lambda %.1e (%s); using QR elimination",
+                            it + 1,
+                            lam,
+                            last_failure,
+                        )
                     except RuntimeError as exc_qr:
                         last_failure = exception_summary(exc_qr)
                 if delta is None:
-                    log.debug("LM iteration %d: damped system not factorizable at lambda %.1e (%s); raising lambda",
-                              it + 1, lam, last_failure)
+                    log.debug(
+                        "LM iteration %d: damped system not factorizable at lambda %.1e (%s); raising lambda",
+                        it + 1,
+                        lam,
+                        last_failure,
+                    )
             if delta is None:
                 stats.solve_s += time.perf_counter() - t
             else:
@@ -271,23 +287,53 @@ def _gauss_newton_prediction(gfg: gtsam.GaussianFactorGraph, ordering, eliminate
 
 
 # ---------------------------------------------------------------- results
-def _result(problem: PVGOProblem, cfg: BackendConfig, graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
-            values: gtsam.Values, cost_initial: float, iterations: int, converged: bool, t0: float,
-            solver: str, info: dict) -> PVGOResult:
+def _result(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    graph: gtsam.NonlinearFactorGraph,
+    index: G.FactorIndex,
+    values: gtsam.Values,
+    cost_initial: float,
+    iterations: int,
+    converged: bool,
+    t0: float,
+    solver: str,
+    info: dict,
+) -> PVGOResult:
     T, v = G.extract_states(values, range(problem.num_frames))
     bias = G.extract_biases(values, range(problem.num_frames)) if index.has_bias else None
     sums = _residual_sums(graph, index, problem, cfg, values)
     cost = sum(sums.values())
     if not converged:
-        log.warning("PVGO %s solve did not converge (%s); cost %.6g -> %.6g", solver, info.get("reason", "?"),
-                    cost_initial, cost)
-    return PVGOResult(T_world_body=T, v_world=v, cost=cost, cost_initial=cost_initial, residual_norms=sums,
-                      iterations=iterations, converged=converged, time_s=time.perf_counter() - t0,
-                      solver=solver, info=info, bias=bias)
+        log.warning(
+            "PVGO %s solve did not converge (%s); cost %.6g -> %.6g",
+            solver,
+            info.get("reason", "?"),
+            cost_initial,
+            cost,
+        )
+    return PVGOResult(
+        T_world_body=T,
+        v_world=v,
+        cost=cost,
+        cost_initial=cost_initial,
+        residual_norms=sums,
+        iterations=iterations,
+        converged=converged,
+        time_s=time.perf_counter() - t0,
+        solver=solver,
+        info=info,
+        bias=bias,
+    )
 
 
-def _residual_sums(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, problem: PVGOProblem,
-                   cfg: BackendConfig, values: gtsam.Values) -> dict[str, float]:
+def _residual_sums(
+    graph: gtsam.NonlinearFactorGraph,
+    index: G.FactorIndex,
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    values: gtsam.Values,
+) -> dict[str, float]:
     """index.residual_sums, with the custom IMU terms evaluated in batch (the same numbers; one Python
     callback per custom factor would cost ~0.1-0.3 ms each)."""
     from islam_gtsam.backend.batched import BatchedImuTerms, custom_kinds
@@ -314,16 +360,35 @@ def solve_lm(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     t0 = time.perf_counter()
     graph, values, index = G.build_graph(problem, cfg)
     t_build = time.perf_counter() - t0
-    objective = PVGOObjective(graph, index, problem, cfg.imu_frame, G.imu_constants(problem),
-                              np.arange(problem.num_frames))
+    objective = PVGOObjective(
+        graph, index, problem, cfg.imu_frame, G.imu_constants(problem), np.arange(problem.num_frames)
+    )
     optimized, stats = levenberg_marquardt(graph, values, lm_params_from(cfg), check=False, objective=objective)
-    info = {"reason": stats.reason, "build_s": t_build, "linearize_s": stats.linearize_s,
-            "linear_solve_s": stats.solve_s, "error_eval_s": stats.error_s, "lambda_final": stats.lambda_final,
-            "lm_rejected_steps": stats.rejected_steps, "lm_failed_factorizations": stats.failed_factorizations,
-            "lm_qr": stats.qr,
-            "cost_history": [2.0 * e for e in stats.errors]}
-    return _result(problem, cfg, graph, index, optimized, 2.0 * stats.error_initial, stats.iterations,
-                   stats.converged, t0, "lm", info)
+    info = {
+        "reason": stats.reason,
+        "build_s": t_build,
+        "linearize_s": stats.linearize_s,
+        "linear_solve_s": stats.solve_s,
+        "error_eval_s": stats.error_s,
+        "lambda_final": stats.lambda_final,
+        "lm_rejected_steps": stats.rejected_steps,
+        "lm_failed_factorizations": stats.failed_factorizations,
+        "lm_qr": stats.qr,
+        "cost_history": [2.0 * e for e in stats.errors],
+    }
+    return _result(
+        problem,
+        cfg,
+        graph,
+        index,
+        optimized,
+        2.0 * stats.error_initial,
+        stats.iterations,
+        stats.converged,
+        t0,
+        "lm",
+        info,
+    )
 
 
 # ---------------------------------------------------------------- iSAM2
@@ -370,8 +435,9 @@ class _LinearizedCustomTerms:
             self.lin_b[k] = b
         self.num_frames_in = k + 1
 
-    def split(self, new: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
-              first_slot: int) -> tuple[gtsam.NonlinearFactorGraph, list[tuple[str, int]]]:
+    def split(
+        self, new: gtsam.NonlinearFactorGraph, index: G.FactorIndex, first_slot: int
+    ) -> tuple[gtsam.NonlinearFactorGraph, list[tuple[str, int]]]:
         """(built-in factors of `new`, its custom terms as (kind, pair k)); the latter are recorded."""
         keep = gtsam.NonlinearFactorGraph()
         terms = []
@@ -401,8 +467,12 @@ class _LinearizedCustomTerms:
         # (a rotation beyond 90 degrees, trace < 1, always triggers).
         w = 0.5 * np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0], dR[:, 1, 0] - dR[:, 0, 1]], -1)
         dt = np.einsum("kba,kb->ka", self.lin_R[:n], t - self.lin_t[:n])
-        parts = [np.abs(w).max(1), np.abs(dt).max(1), np.abs(v - self.lin_v[:n]).max(1),
-                 np.where(np.einsum("kii->k", dR) < 1.0, np.inf, 0.0)]
+        parts = [
+            np.abs(w).max(1),
+            np.abs(dt).max(1),
+            np.abs(v - self.lin_v[:n]).max(1),
+            np.where(np.einsum("kii->k", dR) < 1.0, np.inf, 0.0),
+        ]
         if self.has_bias:
             b = np.stack([estimate.atConstantBias(B(k)).vector() for k in range(n)])
             parts.append(np.abs(b - self.lin_b[:n]).max(1))
@@ -446,8 +516,19 @@ class _LinearizedCustomTerms:
             ks = np.array([k for kd, k in terms if kd == kind], dtype=np.int64)
             if ks.size == 0:
                 continue
-            rw, blocks = evaluate_terms(self.consts, kind, ks, self.W[kind][ks], self.lin_R, self.lin_t,
-                                        self.lin_v, ks, ks + 1, True, self.lin_b if self.has_bias else None)
+            rw, blocks = evaluate_terms(
+                self.consts,
+                kind,
+                ks,
+                self.W[kind][ks],
+                self.lin_R,
+                self.lin_t,
+                self.lin_v,
+                ks,
+                ks + 1,
+                True,
+                self.lin_b if self.has_bias else None,
+            )
             buf = {kind: (rw, blocks)}
             for n, k in enumerate(ks.tolist()):
                 keys = term_keys(kind, k, self.has_bias)
@@ -455,16 +536,24 @@ class _LinearizedCustomTerms:
                 for key in keys:
                     self._lin_value(lin, key)
                 if len(keys) == 3:
-                    jf = gtsam.JacobianFactor(keys[0], blocks[0][n], keys[1], blocks[1][n], keys[2], blocks[2][n],
-                                              -rw[n], unit)
+                    jf = gtsam.JacobianFactor(
+                        keys[0], blocks[0][n], keys[1], blocks[1][n], keys[2], blocks[2][n], -rw[n], unit
+                    )
                 else:  # four keys: no such JacobianFactor constructor in Python; linearize a lookup proxy
                     jf = gtsam.CustomFactor(unit, list(keys), partial(_lookup_error, buf, kind, n)).linearize(lin)
                 graph.add(gtsam.LinearContainerFactor(jf, lin))
                 emitted.append((kind, k))
         return graph, emitted
 
-    def update(self, isam: gtsam.ISAM2, builtin: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
-               new_terms: list[tuple[str, int]], refresh: list[tuple[str, int]], force: bool = False) -> None:
+    def update(
+        self,
+        isam: gtsam.ISAM2,
+        builtin: gtsam.NonlinearFactorGraph,
+        initial: gtsam.Values,
+        new_terms: list[tuple[str, int]],
+        refresh: list[tuple[str, int]],
+        force: bool = False,
+    ) -> None:
         """One iSAM2 update: built-in factors, new custom terms and the refreshed ones (swapped in)."""
         linear, emitted = self.linear_factors(list(new_terms) + list(refresh))
         graph = gtsam.NonlinearFactorGraph()
@@ -472,15 +561,16 @@ class _LinearizedCustomTerms:
         graph.push_back(linear)
         remove = [int(self.isam_index[kind][k]) for kind, k in refresh]
         result = isam.update(graph, initial, remove, force_relinearize=force)
-        for (kind, k), idx in zip(emitted, list(result.getNewFactorsIndices())[builtin.size():]):
+        for (kind, k), idx in zip(emitted, list(result.getNewFactorsIndices())[builtin.size() :]):
             self.isam_index[kind][k] = int(idx)
 
 
 WEAK_VELOCITY_SIGMA_M_S = 1e3  # only removes the rank deficiency; its pull on P* is ~1e-6 of the IMU terms
 
 
-def _add_weak_velocity0(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, problem: PVGOProblem,
-                        v_guess: np.ndarray) -> None:
+def _add_weak_velocity0(
+    graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, problem: PVGOProblem, v_guess: np.ndarray
+) -> None:
     """A weak prior on V(0) for iSAM2's first updates when no velocity is known and pair 0 has no VO.
 
     Why: incrementally, frame 1's position and both velocities are then fixed only by C_txv and
@@ -493,8 +583,9 @@ def _add_weak_velocity0(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
     model = gtsam.noiseModel.Isotropic.Sigma(3, WEAK_VELOCITY_SIGMA_M_S)
     graph.add(gtsam.PriorFactorPoint3(V(0), np.asarray(v_guess, dtype=np.float64).copy(), model))
     index.append("prior", 0, 0, 1, model)
-    logging.getLogger(__name__).info("iSAM2: no first velocity and no first VO edge; weak prior "
-                                     "(sigma %.0f m/s) on V(0)", WEAK_VELOCITY_SIGMA_M_S)
+    logging.getLogger(__name__).info(
+        "iSAM2: no first velocity and no first VO edge; weak prior (sigma %.0f m/s) on V(0)", WEAK_VELOCITY_SIGMA_M_S
+    )
 
 
 class _Isam2Run:
@@ -523,9 +614,18 @@ class _Isam2Run:
         self.isam = gtsam.ISAM2(params)
         self.terms = _LinearizedCustomTerms(self.problem, self.cfg, self.models.consts, self.has_bias)
 
-    def update_frame(self, k: int, new: gtsam.NonlinearFactorGraph, index: G.FactorIndex, first_slot: int,
-                     T_pred: np.ndarray, v_pred: np.ndarray, full_graph: gtsam.NonlinearFactorGraph,
-                     init_all: list, b_pred: np.ndarray | None = None) -> None:
+    def update_frame(
+        self,
+        k: int,
+        new: gtsam.NonlinearFactorGraph,
+        index: G.FactorIndex,
+        first_slot: int,
+        T_pred: np.ndarray,
+        v_pred: np.ndarray,
+        full_graph: gtsam.NonlinearFactorGraph,
+        init_all: list,
+        b_pred: np.ndarray | None = None,
+    ) -> None:
         """Add frame k (its factors `new` at graph slots first_slot...) with its prediction (and bias
         prediction b_pred [6] when the graph has bias states)."""
         terms = self.terms
@@ -539,8 +639,9 @@ class _Isam2Run:
         except RuntimeError as exc:
             self.recover(k, exc, full_graph, index, init_all)
 
-    def settle(self, estimate: gtsam.Values, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
-               init_all: list) -> None:
+    def settle(
+        self, estimate: gtsam.Values, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, init_all: list
+    ) -> None:
         """One settling update: relinearize every term whose frames moved, at `estimate`."""
         try:
             refresh = self.terms.terms_touching(self.terms.moved_frames(estimate))
@@ -548,22 +649,38 @@ class _Isam2Run:
         except RuntimeError as exc:
             self.recover(self.problem.num_frames - 1, exc, full_graph, index, init_all)
 
-    def recover(self, k: int, exc: RuntimeError, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex,
-                init_all: list) -> None:
+    def recover(
+        self, k: int, exc: RuntimeError, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, init_all: list
+    ) -> None:
         """Batch-solve frames 0..k, then restart iSAM2 from that solution (QR from the second failure)."""
         what = exception_summary(exc)
         frames = np.arange(k + 1)
         values = self._last_estimate(frames, init_all)
         objective = PVGOObjective(full_graph, index, self.problem, self.cfg.imu_frame, self.models.consts, frames)
-        solution, stats = levenberg_marquardt(full_graph, values, lm_params_from(self.cfg), check=False,
-                                              objective=objective)
+        solution, stats = levenberg_marquardt(
+            full_graph, values, lm_params_from(self.cfg), check=False, objective=objective
+        )
         if self.recoveries:
             self.qr = True
-        log.warning("iSAM2 update at frame %d failed (%s); re-solved frames 0-%d in batch (LM, %d iterations, %s) "
-                    "and restarted iSAM2 from it%s", k, what, k, stats.iterations,
-                    "converged" if stats.converged else "not converged", " with QR factorization" if self.qr else "")
-        self.recoveries.append({"frame": k, "error": what, "lm_iterations": stats.iterations,
-                                "lm_converged": stats.converged, "qr": self.qr})
+        log.warning(
+            "iSAM2 update at frame %d failed (%s); re-solved frames 0-%d in batch (LM, %d iterations, %s) "
+            "and restarted iSAM2 from it%s",
+            k,
+            what,
+            k,
+            stats.iterations,
+            "converged" if stats.converged else "not converged",
+            " with QR factorization" if self.qr else "",
+        )
+        self.recoveries.append(
+            {
+                "frame": k,
+                "error": what,
+                "lm_iterations": stats.iterations,
+                "lm_converged": stats.converged,
+                "qr": self.qr,
+            }
+        )
         while True:
             self._start()
             try:
@@ -571,15 +688,21 @@ class _Isam2Run:
                 return
             except RuntimeError as exc2:
                 if self.qr:
-                    raise IslamError(f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a batch "
-                                     f"re-solve ({exception_summary(exc2)}); a variable is unconstrained: check "
-                                     "priors, zero weights and vo_valid flags") from None
+                    raise IslamError(
+                        f"iSAM2 cannot factorize the graph of frames 0-{k} even with QR after a batch "
+                        f"re-solve ({exception_summary(exc2)}); a variable is unconstrained: check "
+                        "priors, zero weights and vo_valid flags"
+                    ) from None
                 self.qr = True
-                log.warning("iSAM2 restart at frame %d failed (%s); restarting with QR factorization", k,
-                            exception_summary(exc2))
+                log.warning(
+                    "iSAM2 restart at frame %d failed (%s); restarting with QR factorization",
+                    k,
+                    exception_summary(exc2),
+                )
 
-    def _seed(self, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, solution: gtsam.Values,
-              k: int) -> None:
+    def _seed(
+        self, full_graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, solution: gtsam.Values, k: int
+    ) -> None:
         """Every factor so far in one update, custom terms linearized at `solution`."""
         T, v = G.extract_states(solution, range(k + 1))
         b = G.extract_biases(solution, range(k + 1)) if self.has_bias else None
@@ -606,8 +729,9 @@ class _Isam2Run:
                 values.insert(X(f), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
                 values.insert(V(f), np.asarray(v, dtype=np.float64).copy())
             if self.has_bias:
-                values.insert(B(f), estimate.atConstantBias(B(f)) if estimate.exists(B(f))
-                              else gtsam.imuBias.ConstantBias())
+                values.insert(
+                    B(f), estimate.atConstantBias(B(f)) if estimate.exists(B(f)) else gtsam.imuBias.ConstantBias()
+                )
         return values
 
 
@@ -661,15 +785,14 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
             b_prev = run.isam.calculateEstimateConstantBias(B(k)).vector()
         latencies[k] = time.perf_counter() - t
     # Settle: relinearize every moved term at the final estimate until the cost stops changing.
-    objective = PVGOObjective(full_graph, index, problem, cfg.imu_frame, models.consts,
-                              np.arange(problem.num_frames))
+    objective = PVGOObjective(full_graph, index, problem, cfg.imu_frame, models.consts, np.arange(problem.num_frames))
     # with bias states the best estimate (full back-substitution): calculateEstimate stops propagating
     # changes below iSAM2's wildfire threshold (1e-3), far above what a bias random walk (~1e-5) resolves
     best = run.isam.calculateBestEstimate if index.has_bias else run.isam.calculateEstimate
     estimate = best()
     error = objective.error(estimate)
     extra = 0
-    for extra in range(1, cfg.isam2_final_updates + 1):
+    for extra in range(1, cfg.isam2_final_updates + 1):  # noqa: B007 (the count is reported after the loop)
         run.settle(estimate, full_graph, index, init_all)
         new_estimate = best()
         new_error = objective.error(new_estimate)
@@ -681,40 +804,69 @@ def solve_isam2(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     # keep their old linearization point): certify it with one batch Gauss-Newton step.
     gn_decrease = _gauss_newton_decrease(full_graph, index, problem, cfg, estimate)
     converged = bool(gn_decrease < cfg.isam2_tolerance)
-    reason = (f"a Gauss-Newton step would lower the cost by {gn_decrease:.1e} (relative); "
-              f"tolerance {cfg.isam2_tolerance:.0e}")
+    reason = (
+        f"a Gauss-Newton step would lower the cost by {gn_decrease:.1e} (relative); tolerance {cfg.isam2_tolerance:.0e}"
+    )
     final_batch = None
     if not converged and cfg.isam2_final_batch:
         # iSAM2's estimate is not a minimum (e.g. stiff loop edges move the cost more than the
         # relinearization threshold lets iSAM2 see): finish with batch LM from it.
         isam_cost = 2.0 * error
-        estimate, stats = levenberg_marquardt(full_graph, estimate, lm_params_from(cfg), check=False,
-                                              objective=objective)
+        estimate, stats = levenberg_marquardt(
+            full_graph, estimate, lm_params_from(cfg), check=False, objective=objective
+        )
         converged = stats.converged
-        final_batch = {"isam2_cost": isam_cost, "lm_iterations": stats.iterations, "lm_converged": stats.converged,
-                       "lm_reason": stats.reason}
-        log.info("iSAM2 estimate not converged (%s); batch LM from it: cost %.6g -> %.6g in %d iterations",
-                 reason, isam_cost, 2.0 * stats.error_final, stats.iterations)
+        final_batch = {
+            "isam2_cost": isam_cost,
+            "lm_iterations": stats.iterations,
+            "lm_converged": stats.converged,
+            "lm_reason": stats.reason,
+        }
+        log.info(
+            "iSAM2 estimate not converged (%s); batch LM from it: cost %.6g -> %.6g in %d iterations",
+            reason,
+            isam_cost,
+            2.0 * stats.error_final,
+            stats.iterations,
+        )
         reason += f"; then batch LM from the iSAM2 estimate: {stats.reason}"
     init_values = gtsam.Values()
-    G.insert_states(init_values, np.stack([a for a, _ in init_all]), np.stack([b for _, b in init_all]),
-                    bias=np.zeros((problem.num_frames, 6)) if index.has_bias else None)
+    G.insert_states(
+        init_values,
+        np.stack([a for a, _ in init_all]),
+        np.stack([b for _, b in init_all]),
+        bias=np.zeros((problem.num_frames, 6)) if index.has_bias else None,
+    )
     cost_initial = 2.0 * objective.error(init_values)
-    info = {"reason": reason, "gauss_newton_relative_decrease": gn_decrease, "final_batch_lm": final_batch,
-            "update_latency_s": latencies, "latency_median_s": float(np.median(latencies)),
-            "latency_max_s": float(latencies.max()), "extra_updates": extra,
-            "recoveries": run.recoveries, "qr": run.qr}
-    return _result(problem, cfg, full_graph, index, estimate, cost_initial, problem.num_frames, converged, t0,
-                   "isam2", info)
+    info = {
+        "reason": reason,
+        "gauss_newton_relative_decrease": gn_decrease,
+        "final_batch_lm": final_batch,
+        "update_latency_s": latencies,
+        "latency_median_s": float(np.median(latencies)),
+        "latency_max_s": float(latencies.max()),
+        "extra_updates": extra,
+        "recoveries": run.recoveries,
+        "qr": run.qr,
+    }
+    return _result(
+        problem, cfg, full_graph, index, estimate, cost_initial, problem.num_frames, converged, t0, "isam2", info
+    )
 
 
-def _gauss_newton_decrease(graph: gtsam.NonlinearFactorGraph, index: G.FactorIndex, problem: PVGOProblem,
-                           cfg: BackendConfig, values: gtsam.Values) -> float:
+def _gauss_newton_decrease(
+    graph: gtsam.NonlinearFactorGraph,
+    index: G.FactorIndex,
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    values: gtsam.Values,
+) -> float:
     """Relative decrease of the linear model's cost that one Gauss-Newton step from `values` predicts
     (relative to the nonlinear cost; the model's own cost at zero, so robust kernels count right).
     Cholesky first, then QR; inf when neither can factorize the system."""
-    objective = PVGOObjective(graph, index, problem, cfg.imu_frame, G.imu_constants(problem),
-                              np.arange(problem.num_frames))
+    objective = PVGOObjective(
+        graph, index, problem, cfg.imu_frame, G.imu_constants(problem), np.arange(problem.num_frames)
+    )
     gfg = objective.linearize(values)
     ordering = graph.orderingCOLAMD()
     try:
@@ -766,12 +918,16 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     has_bias = G.bias_enabled(problem, cfg)
     bias = np.zeros((n, 6)) if has_bias else None
     bias_model = None  # after the first window: the previous window's marginal of its last bias
-    used_loops = [ln for ln, e in enumerate(problem.loops)
-                  if any(min(e.i, e.j) >= w.start and max(e.i, e.j) < w.stop for w in windows)]
+    used_loops = [
+        ln
+        for ln, e in enumerate(problem.loops)
+        if any(min(e.i, e.j) >= w.start and max(e.i, e.j) < w.stop for w in windows)
+    ]
     dropped = len(problem.loops) - len(used_loops)
     if dropped and models.enabled("loop"):
-        log.warning("window solver: %d of %d loop edges span several windows and are left out",
-                    dropped, len(problem.loops))
+        log.warning(
+            "window solver: %d of %d loop edges span several windows and are left out", dropped, len(problem.loops)
+        )
     params = lm_params_from(cfg)
     iterations, all_converged, reasons = 0, True, []
     for w_idx, w in enumerate(windows):
@@ -808,9 +964,9 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
         if not stats.converged:
             all_converged = False
             reasons.append(f"window {w_idx}: {stats.reason}")
-        T[w.start:w.stop], v[w.start:w.stop] = G.extract_states(optimized, w)
+        T[w.start : w.stop], v[w.start : w.stop] = G.extract_states(optimized, w)
         if has_bias:
-            bias[w.start:w.stop] = G.extract_biases(optimized, w)
+            bias[w.start : w.stop] = G.extract_biases(optimized, w)
             try:  # what this window knows about its last bias carries over (as a batch solve would)
                 cov = gtsam.Marginals(graph, optimized).marginalCovariance(B(w.stop - 1))
                 bias_model = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
@@ -820,10 +976,14 @@ def solve_window(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     cost_initial = 2.0 * full_graph.error(init_values)
     solution = gtsam.Values()
     G.insert_states(solution, T, v, bias=bias)
-    info = {"reason": "; ".join(reasons) if reasons else "every window converged", "windows": len(windows),
-            "loops_dropped": dropped}
-    return _result(problem, cfg, full_graph, full_index, solution, cost_initial, iterations, all_converged, t0,
-                   "window", info)
+    info = {
+        "reason": "; ".join(reasons) if reasons else "every window converged",
+        "windows": len(windows),
+        "loops_dropped": dropped,
+    }
+    return _result(
+        problem, cfg, full_graph, full_index, solution, cost_initial, iterations, all_converged, t0, "window", info
+    )
 
 
 # ---------------------------------------------------------------- dispatch
@@ -849,5 +1009,7 @@ def solve(problem: PVGOProblem, backend_cfg: BackendConfig, loop_cfg=None) -> PV
     try:
         fn = _SOLVERS[backend_cfg.solver]
     except KeyError:
-        raise IslamError(f"unknown backend.solver '{backend_cfg.solver}'; choose one of {', '.join(_SOLVERS)}") from None
+        raise IslamError(
+            f"unknown backend.solver '{backend_cfg.solver}'; choose one of {', '.join(_SOLVERS)}"
+        ) from None
     return fn(problem, backend_cfg)

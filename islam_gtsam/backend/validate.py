@@ -38,8 +38,10 @@ def _check_finite(name: str, a: np.ndarray, factor: str, skip: np.ndarray | None
         bad &= ~skip
     if bad.any():
         k = _first_bad(bad)
-        raise IslamError(f"frame {k} factor {factor}: {name} has NaN or infinite entries; "
-                         "flag the frame (vo_valid=False) or fix the measurement")
+        raise IslamError(
+            f"frame {k} factor {factor}: {name} has NaN or infinite entries; "
+            "flag the frame (vo_valid=False) or fix the measurement"
+        )
 
 
 def _check_rotations(name: str, R: np.ndarray, factor: str, skip: np.ndarray | None = None) -> None:
@@ -50,8 +52,9 @@ def _check_rotations(name: str, R: np.ndarray, factor: str, skip: np.ndarray | N
         bad &= ~skip
     if bad.any():
         k = _first_bad(bad)
-        raise IslamError(f"frame {k} factor {factor}: {name} is not a rotation (|R^T R - I| = {err[k]:.2g}); "
-                         "re-orthonormalize it")
+        raise IslamError(
+            f"frame {k} factor {factor}: {name} is not a rotation (|R^T R - I| = {err[k]:.2g}); re-orthonormalize it"
+        )
 
 
 def _check_covariances(name: str, C: np.ndarray, factor: str) -> None:
@@ -166,12 +169,15 @@ def check_graph(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None
                 parent[ra] = rb
     for key in value_keys:
         if key not in used:
-            raise IslamError(f"variable {_key_name(key)} is not constrained by any factor "
-                             "(check the weights and vo_valid flags)")
+            raise IslamError(
+                f"variable {_key_name(key)} is not constrained by any factor (check the weights and vo_valid flags)"
+            )
     anchored_roots = {find(k) for k in anchored}
     if not anchored_roots:
         raise IslamError("the graph has no prior: add a prior on the first pose to fix the gauge")
     for key in value_keys:
         if find(key) not in anchored_roots:
-            raise IslamError(f"variable {_key_name(key)} is not connected to any prior "
-                             "(the graph falls apart into pieces; add the missing edge or a prior)")
+            raise IslamError(
+                f"variable {_key_name(key)} is not connected to any prior "
+                "(the graph falls apart into pieces; add the missing edge or a prior)"
+            )

@@ -54,8 +54,10 @@ def _imu_lines(seq: Sequence) -> list[str]:
         return ["imu           absent"]
     covers = bool(len(seq)) and imu.t_ns[0] <= seq.t_ns[0] and imu.t_ns[-1] >= seq.t_ns[-1]
     gaps_s = np.diff(imu.t_ns) * 1e-9 if len(imu) > 1 else np.zeros(1)
-    return [f"imu           {len(imu)} samples at {imu.rate_hz:.3f} Hz (median), span {_span(imu.t_ns)}",
-            f"              largest gap {gaps_s.max():.4f} s; covers all frames: {'yes' if covers else 'NO'}"]
+    return [
+        f"imu           {len(imu)} samples at {imu.rate_hz:.3f} Hz (median), span {_span(imu.t_ns)}",
+        f"              largest gap {gaps_s.max():.4f} s; covers all frames: {'yes' if covers else 'NO'}",
+    ]
 
 
 def _groundtruth_lines(seq: Sequence) -> list[str]:
@@ -65,10 +67,12 @@ def _groundtruth_lines(seq: Sequence) -> list[str]:
     at_frames = seq.groundtruth_at_frames()
     n_frames = 0 if at_frames is None else len(at_frames)
     source = seq.metadata.get("groundtruth_file", "from the sequence")
-    return [f"groundtruth   present: {len(gt)} poses, span {_span(gt.t_ns)}, {source}",
-            f"              covers {n_frames} of {len(seq)} frames; velocities: "
-            f"{'yes' if gt.v_world is not None else 'no'}; IMU biases: "
-            f"{'yes' if gt.bias_gyro is not None else 'no'}"]
+    return [
+        f"groundtruth   present: {len(gt)} poses, span {_span(gt.t_ns)}, {source}",
+        f"              covers {n_frames} of {len(seq)} frames; velocities: "
+        f"{'yes' if gt.v_world is not None else 'no'}; IMU biases: "
+        f"{'yes' if gt.bias_gyro is not None else 'no'}",
+    ]
 
 
 def _notes(seq: Sequence) -> list[str]:

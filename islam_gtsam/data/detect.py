@@ -62,8 +62,9 @@ def detect_format(path: str | Path) -> str:
     raise IslamError(f"{root}: unknown sequence format; expected one of: {'; '.join(_LAYOUTS)}")
 
 
-def read_sequence(path: str | Path, fmt: str = "auto", max_imu_gap_s: float = 0.05, rosbag_topics: str = "",
-                  calibration: str = "") -> Sequence:
+def read_sequence(
+    path: str | Path, fmt: str = "auto", max_imu_gap_s: float = 0.05, rosbag_topics: str = "", calibration: str = ""
+) -> Sequence:
     """Read the whole sequence folder in the given (or detected) format; its calibration checked.
     rosbag_topics, calibration: of a ROS bag (islam_gtsam.data.rosbag)."""
     fmt = detect_format(path) if fmt == "auto" else fmt
@@ -105,8 +106,10 @@ def open_sequence(path: str | Path, data_cfg: DataConfig | None = None) -> Seque
     """Open a sequence folder with DataConfig's format, IMU gap limit, ground truth and frame selection."""
     cfg = data_cfg or DataConfig()
     if cfg.start_frame < 0 or cfg.max_frames < 0 or cfg.stride < 1:
-        raise IslamError(f"data.start_frame ({cfg.start_frame}) and data.max_frames ({cfg.max_frames}) "
-                         f"must be >= 0 and data.stride ({cfg.stride}) >= 1")
+        raise IslamError(
+            f"data.start_frame ({cfg.start_frame}) and data.max_frames ({cfg.max_frames}) "
+            f"must be >= 0 and data.stride ({cfg.stride}) >= 1"
+        )
     # the IMU gap check waits for the frame selection: a gap where no selected frame is does not matter
     sequence = read_sequence(path, cfg.format, 0.0, cfg.rosbag_topics, cfg.calibration)
     if cfg.groundtruth:
@@ -121,8 +124,12 @@ def open_sequence(path: str | Path, data_cfg: DataConfig | None = None) -> Seque
     if start or count or cfg.stride > 1:
         sequence = sequence.subset(start, count, cfg.stride)
     if sequence.imu is not None:
-        check_imu(sequence.imu, cfg.max_imu_gap_s, sequence.metadata.get("imu_source", sequence.root),
-                  span_ns=(int(sequence.t_ns[0]), int(sequence.t_ns[-1])))
+        check_imu(
+            sequence.imu,
+            cfg.max_imu_gap_s,
+            sequence.metadata.get("imu_source", sequence.root),
+            span_ns=(int(sequence.t_ns[0]), int(sequence.t_ns[-1])),
+        )
     return sequence
 
 
@@ -135,12 +142,17 @@ def _time_range(sequence: Sequence, cfg: DataConfig) -> tuple[int, int]:
     base = int(t[cfg.start_frame])
     t_first = base + int(round(cfg.start_s * 1e9))
     start = int(np.searchsorted(t, t_first, side="left"))
-    end = len(t) if cfg.duration_s <= 0 else int(np.searchsorted(t, t_first + int(round(cfg.duration_s * 1e9)),
-                                                                   side="right"))
+    end = (
+        len(t)
+        if cfg.duration_s <= 0
+        else int(np.searchsorted(t, t_first + int(round(cfg.duration_s * 1e9)), side="right"))
+    )
     if start >= len(t) or end - start < 1:
         span = (int(t[-1]) - base) * 1e-9
-        raise IslamError(f"data.start_s={cfg.start_s:g} / data.duration_s={cfg.duration_s:g} select no frame: "
-                         f"the sequence spans {span:.2f} s from frame {cfg.start_frame}")
+        raise IslamError(
+            f"data.start_s={cfg.start_s:g} / data.duration_s={cfg.duration_s:g} select no frame: "
+            f"the sequence spans {span:.2f} s from frame {cfg.start_frame}"
+        )
     count = -(-(end - start) // cfg.stride)
     if cfg.max_frames:
         count = min(count, cfg.max_frames)
@@ -150,8 +162,10 @@ def _time_range(sequence: Sequence, cfg: DataConfig) -> tuple[int, int]:
 def _check_overlap(sequence: Sequence) -> None:
     gt = sequence.groundtruth
     if gt is not None and len(gt) and (gt.t_ns[-1] < sequence.t_ns[0] or gt.t_ns[0] > sequence.t_ns[-1]):
-        raise IslamError(f"{sequence.metadata['groundtruth_file']}: its time span does not overlap the frames of "
-                         f"{sequence.root}; is it the ground truth of another sequence?")
+        raise IslamError(
+            f"{sequence.metadata['groundtruth_file']}: its time span does not overlap the frames of "
+            f"{sequence.root}; is it the ground truth of another sequence?"
+        )
 
 
 def default_preset(sequence_path: str | Path) -> str:

@@ -25,8 +25,17 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from islam_gtsam.data.sequence import (GroundTruth, ImuSamples, PinholeCamera, Sequence, check_imu,
-                                       check_increasing, check_intrinsics, check_rigid, read_gray)
+from islam_gtsam.data.sequence import (
+    GroundTruth,
+    ImuSamples,
+    PinholeCamera,
+    Sequence,
+    check_imu,
+    check_increasing,
+    check_intrinsics,
+    check_rigid,
+    read_gray,
+)
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3
 
@@ -125,8 +134,7 @@ def read_camera_yaml(path: Path) -> CameraCalibration:
     if dist_model in ("none", ""):
         coeffs = np.zeros(4)
     elif dist_model not in ("radial-tangential", "radtan", "plumb_bob"):
-        raise IslamError(f"{path}: distortion_model '{dist_model}' is not supported "
-                         "(use radial-tangential or none)")
+        raise IslamError(f"{path}: distortion_model '{dist_model}' is not supported (use radial-tangential or none)")
     if coeffs.size not in (4, 5):
         raise IslamError(f"{path}: radial-tangential needs 4 or 5 distortion coefficients, got {coeffs.size}")
     check_intrinsics(fu, fv, cu, cv, width_px, height_px, f"{path} ('intrinsics')")
@@ -156,26 +164,42 @@ def rectify_stereo(cam0: CameraCalibration, cam1: CameraCalibration) -> StereoRe
     import cv2
 
     if (cam0.width_px, cam0.height_px) != (cam1.width_px, cam1.height_px):
-        raise IslamError(f"cam0 is {cam0.width_px}x{cam0.height_px} but cam1 is {cam1.width_px}x{cam1.height_px}; "
-                         "both cameras must share one resolution")
+        raise IslamError(
+            f"cam0 is {cam0.width_px}x{cam0.height_px} but cam1 is {cam1.width_px}x{cam1.height_px}; "
+            "both cameras must share one resolution"
+        )
     # OpenCV wants the motion taking points of cam0 into cam1: p_cam1 = R p_cam0 + T.
     T_cam1_cam0 = invert_se3(cam1.T_body_cam) @ cam0.T_body_cam
     size = (cam0.width_px, cam0.height_px)
     R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(
-        cam0.K, cam0.distortion, cam1.K, cam1.distortion, size,
-        T_cam1_cam0[:3, :3].copy(), T_cam1_cam0[:3, 3].reshape(3, 1).copy(),
-        flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+        cam0.K,
+        cam0.distortion,
+        cam1.K,
+        cam1.distortion,
+        size,
+        T_cam1_cam0[:3, :3].copy(),
+        T_cam1_cam0[:3, 3].reshape(3, 1).copy(),
+        flags=cv2.CALIB_ZERO_DISPARITY,
+        alpha=0,
+    )
     if P2[0, 3] >= 0:
         raise IslamError("cam1 is not to the right of cam0 after rectification (T_BS of the cameras swapped?)")
     baseline_m = float(-P2[0, 3] / P2[0, 0])
     camera = PinholeCamera(float(P1[0, 0]), float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]), *size)
-    identity = (np.allclose(R1, np.eye(3), atol=1e-9) and np.allclose(R2, np.eye(3), atol=1e-9)
-                and not cam0.distortion.any() and not cam1.distortion.any()
-                and np.allclose(P1[:3, :3], cam0.K, atol=1e-6) and np.allclose(P2[:3, :3], cam1.K, atol=1e-6))
+    identity = (
+        np.allclose(R1, np.eye(3), atol=1e-9)
+        and np.allclose(R2, np.eye(3), atol=1e-9)
+        and not cam0.distortion.any()
+        and not cam1.distortion.any()
+        and np.allclose(P1[:3, :3], cam0.K, atol=1e-6)
+        and np.allclose(P2[:3, :3], cam1.K, atol=1e-6)
+    )
     maps = None
     if not identity:
-        maps = (cv2.initUndistortRectifyMap(cam0.K, cam0.distortion, R1, P1[:3, :3], size, cv2.CV_16SC2),
-                cv2.initUndistortRectifyMap(cam1.K, cam1.distortion, R2, P2[:3, :3], size, cv2.CV_16SC2))
+        maps = (
+            cv2.initUndistortRectifyMap(cam0.K, cam0.distortion, R1, P1[:3, :3], size, cv2.CV_16SC2),
+            cv2.initUndistortRectifyMap(cam1.K, cam1.distortion, R2, P2[:3, :3], size, cv2.CV_16SC2),
+        )
     return StereoRectification(camera, baseline_m, make_se3(R1.T, np.zeros(3)), maps)
 
 
@@ -260,11 +284,17 @@ def match_stereo(t0_ns: np.ndarray, t1_ns: np.ndarray, tolerance_ns: int, source
         raise IslamError(f"{source}: several left images match one right image; the stereo timestamps are ambiguous")
     short = min(len(t0_ns), len(t1_ns))
     if len(i0) < short:
-        raise IslamError(f"{source}: stereo count mismatch that cannot be matched: cam0 has {len(t0_ns)} images, "
-                         f"cam1 {len(t1_ns)}, only {len(i0)} pairs agree within {tolerance_ns * 1e-6:g} ms")
+        raise IslamError(
+            f"{source}: stereo count mismatch that cannot be matched: cam0 has {len(t0_ns)} images, "
+            f"cam1 {len(t1_ns)}, only {len(i0)} pairs agree within {tolerance_ns * 1e-6:g} ms"
+        )
     if len(i0) < max(len(t0_ns), len(t1_ns)):
-        log.warning("%s: %d cam0 and %d cam1 images have no partner and are skipped", source,
-                    len(t0_ns) - len(i0), len(t1_ns) - len(i1))
+        log.warning(
+            "%s: %d cam0 and %d cam1 images have no partner and are skipped",
+            source,
+            len(t0_ns) - len(i0),
+            len(t1_ns) - len(i1),
+        )
     return i0, i1
 
 
@@ -278,7 +308,9 @@ def _stereo_loader(files0: list, files1: list, rect: StereoRectification, read=N
     def load_one(path, maps) -> np.ndarray:
         image = read(path) if read is not None else read_gray(path)  # read_gray looked up now (tests patch it)
         if image.shape != size:
-            raise IslamError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, sensor.yaml says {size[1]}x{size[0]}")
+            raise IslamError(
+                f"{path}: image is {image.shape[1]}x{image.shape[0]}, sensor.yaml says {size[1]}x{size[0]}"
+            )
         return image if maps is None else cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR)
 
     def load_left(k: int) -> np.ndarray:
@@ -341,16 +373,35 @@ def read_euroc(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
     T_imu_B = invert_se3(T_B_imu)
     t_ns = t0_ns[i0]
     if imu is not None and (imu.t_ns[0] > t_ns[0] or imu.t_ns[-1] < t_ns[-1]):
-        log.warning("%s: the IMU log (%.3f..%.3f s) does not cover all frames (%.3f..%.3f s)", mav,
-                    imu.t_ns[0] * 1e-9, imu.t_ns[-1] * 1e-9, t_ns[0] * 1e-9, t_ns[-1] * 1e-9)
+        log.warning(
+            "%s: the IMU log (%.3f..%.3f s) does not cover all frames (%.3f..%.3f s)",
+            mav,
+            imu.t_ns[0] * 1e-9,
+            imu.t_ns[-1] * 1e-9,
+            t_ns[0] * 1e-9,
+            t_ns[-1] * 1e-9,
+        )
     name = mav.parent.name if mav.name == "mav0" else mav.name
     load_stereo, load_left = _stereo_loader([files0[i] for i in i0], [files1[i] for i in i1], rect)
     return Sequence(
-        name=name, format="euroc", root=str(mav), t_ns=t_ns, camera=rect.camera,
-        baseline_m=rect.baseline_m, T_body_cam0=T_imu_B @ cam0.T_body_cam @ rect.T_cam0_rect0,
-        load_stereo=load_stereo, load_left=load_left, imu=imu, groundtruth=read_groundtruth_folder(mav, T_B_imu),
-        metadata={"source": "EuRoC ASL", "resampled": rect.maps is not None,
-                  "imu_source": str(mav / "imu0" / "data.csv"),
-                  "raw_K0": cam0.K, "raw_distortion0": cam0.distortion,
-                  "raw_K1": cam1.K, "raw_distortion1": cam1.distortion},
+        name=name,
+        format="euroc",
+        root=str(mav),
+        t_ns=t_ns,
+        camera=rect.camera,
+        baseline_m=rect.baseline_m,
+        T_body_cam0=T_imu_B @ cam0.T_body_cam @ rect.T_cam0_rect0,
+        load_stereo=load_stereo,
+        load_left=load_left,
+        imu=imu,
+        groundtruth=read_groundtruth_folder(mav, T_B_imu),
+        metadata={
+            "source": "EuRoC ASL",
+            "resampled": rect.maps is not None,
+            "imu_source": str(mav / "imu0" / "data.csv"),
+            "raw_K0": cam0.K,
+            "raw_distortion0": cam0.distortion,
+            "raw_K1": cam1.K,
+            "raw_distortion1": cam1.distortion,
+        },
     )

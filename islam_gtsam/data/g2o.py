@@ -128,8 +128,11 @@ def read_g2o_3d(path: str | Path) -> PoseGraph3D:
         raise IslamError(f"{path}: an edge refers to vertex {exc.args[0]}, which the file does not define") from None
     T_world = make_se3(quat_xyzw_to_rotmat(poses_a[order, 3:7]), poses_a[order, :3])
     T_ij = make_se3(quat_xyzw_to_rotmat(meas_a[:, 3:7]), meas_a[:, :3]) if len(meas) else np.zeros((0, 4, 4))
-    info = information_g2o_to_gtsam(np.stack([_upper_to_full(np.asarray(x)) for x in infos])) \
-        if infos else np.zeros((0, 6, 6))
+    info = (
+        information_g2o_to_gtsam(np.stack([_upper_to_full(np.asarray(x)) for x in infos]))
+        if infos
+        else np.zeros((0, 6, 6))
+    )
     return PoseGraph3D(vertex_ids, T_world, ei, ej, T_ij, info, name=path.stem)
 
 
@@ -144,8 +147,9 @@ def non_positive_definite_edges(graph: PoseGraph3D) -> np.ndarray:
     return np.flatnonzero(np.linalg.eigvalsh(graph.information).min(axis=1) <= 0.0)
 
 
-def pose_graph_factors(graph: PoseGraph3D, prior_sigmas: np.ndarray | None = None
-                       ) -> "tuple[gtsam.NonlinearFactorGraph, gtsam.Values]":
+def pose_graph_factors(
+    graph: PoseGraph3D, prior_sigmas: np.ndarray | None = None
+) -> "tuple[gtsam.NonlinearFactorGraph, gtsam.Values]":
     """Our C_VO / loop factors (factors.pvgo.vo_factor, Gaussian noise from each edge's
     information) plus a prior on the first vertex (the gauge): (NonlinearFactorGraph, Values).
 
@@ -162,20 +166,27 @@ def pose_graph_factors(graph: PoseGraph3D, prior_sigmas: np.ndarray | None = Non
     for e in range(graph.num_edges):
         what = f"edge {e} ({graph.vertex_ids[graph.edge_i[e]]}-{graph.vertex_ids[graph.edge_j[e]]}) factor loop"
         cov = np.linalg.inv(noise.check_covariance(graph.information[e], what))
-        nfg.add(pvgo.vo_factor(int(graph.edge_i[e]), int(graph.edge_j[e]), graph.T_i_j[e],
-                               noise.gaussian(0.5 * (cov + cov.T), what)))
+        nfg.add(
+            pvgo.vo_factor(
+                int(graph.edge_i[e]), int(graph.edge_j[e]), graph.T_i_j[e], noise.gaussian(0.5 * (cov + cov.T), what)
+            )
+        )
     sig = np.full(6, 1e-6) if prior_sigmas is None else np.asarray(prior_sigmas, float)
     T0 = graph.T_world_vertex[0]
-    nfg.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(T0[:3, :3]), T0[:3, 3].copy()),
-                                   gtsam.noiseModel.Diagonal.Sigmas(sig)))
+    nfg.add(
+        gtsam.PriorFactorPose3(
+            X(0), gtsam.Pose3(gtsam.Rot3(T0[:3, :3]), T0[:3, 3].copy()), gtsam.noiseModel.Diagonal.Sigmas(sig)
+        )
+    )
     values = gtsam.Values()
     for n, T in enumerate(graph.T_world_vertex):
         values.insert(X(n), gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy()))
     return nfg, values
 
 
-def pose_graph_from_gtsam(nfg: "gtsam.NonlinearFactorGraph", values: "gtsam.Values | None" = None,
-                          name: str = "") -> PoseGraph3D:
+def pose_graph_from_gtsam(
+    nfg: "gtsam.NonlinearFactorGraph", values: "gtsam.Values | None" = None, name: str = ""
+) -> PoseGraph3D:
     """A PoseGraph3D from a graph of BetweenFactorPose3 (e.g. gtsam.readG2o of a TORO EDGE3 file).
 
     Information comes from each factor's noise model (gtsam order). Where `values` lacks poses

@@ -83,8 +83,9 @@ def read_kitti_groundtruth(poses_path: Path, times_path: Path) -> GroundTruth:
 
 
 # ---------------------------------------------------------------- resampling
-def sample_frames(gt: GroundTruth, num_frames: int, rate_hz: float | None = None, start_index: int = 0
-                  ) -> tuple[GroundTruth, dict]:
+def sample_frames(
+    gt: GroundTruth, num_frames: int, rate_hz: float | None = None, start_index: int = 0
+) -> tuple[GroundTruth, dict]:
     """Frames at `rate_hz` from ground truth: a stride of the real samples when the rates divide
     (None = every sample, for files already at camera rate), else interpolation (slerp / linear)
     on a uniform grid. Returns (frames, how it was done)."""
@@ -116,5 +117,7 @@ def sample_frames(gt: GroundTruth, num_frames: int, rate_hz: float | None = None
 
 
 def _too_long(wanted: int, available: int, rate_hz: float) -> IslamError:
-    return IslamError(f"the ground truth holds only {available} frames at {rate_hz:g} Hz, {wanted} asked; "
-                      f"ask for fewer frames or a higher rate_hz")
+    return IslamError(
+        f"the ground truth holds only {available} frames at {rate_hz:g} Hz, {wanted} asked; "
+        f"ask for fewer frames or a higher rate_hz"
+    )

@@ -29,14 +29,22 @@ from __future__ import annotations
 
 import logging
 import re
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from islam_gtsam.data.sequence import (GroundTruth, ImuSamples, PinholeCamera, Sequence, check_imu,
-                                       check_increasing, list_images, read_gray)
+from islam_gtsam.data.sequence import (
+    GroundTruth,
+    ImuSamples,
+    PinholeCamera,
+    Sequence,
+    check_imu,
+    check_increasing,
+    list_images,
+    read_gray,
+)
 from islam_gtsam.data.trajectory_io import read_kitti_poses, read_kitti_times, seconds_text_to_ns
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3
@@ -76,7 +84,7 @@ def _datetime_to_ns(text: str) -> int:
     """'2011-09-26 13:02:25.964389445' (UTC) -> int ns, keeping all nine fraction digits."""
     stamp = text.strip()
     whole, _, fraction = stamp.partition(".")
-    seconds = datetime.strptime(whole, "%Y-%m-%d %H:%M:%S").replace(tzinfo=timezone.utc).timestamp()
+    seconds = datetime.strptime(whole, "%Y-%m-%d %H:%M:%S").replace(tzinfo=UTC).timestamp()
     digits = (fraction + "000000000")[:9] if fraction else "0"
     return int(round(seconds)) * 1_000_000_000 + int(digits)
 
@@ -92,7 +100,9 @@ def read_datetime_file(path: Path) -> np.ndarray:
             try:
                 out.append(_datetime_to_ns(line))
             except ValueError:
-                raise IslamError(f"{path}:{line_no}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got '{line[:40]}'") from None
+                raise IslamError(
+                    f"{path}:{line_no}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got '{line[:40]}'"
+                ) from None
     t_ns = np.asarray(out, dtype=np.int64)
     check_increasing(t_ns, str(path))
     return t_ns
@@ -137,14 +147,23 @@ def read_kitti_odometry(path: str | Path) -> Sequence:
             raise IslamError(f"{poses_path}: {len(T)} poses for {len(t_ns)} frames")
         groundtruth = GroundTruth(t_ns.copy(), T)
     return Sequence(
-        name=seq.name, format="kitti", root=str(seq), t_ns=t_ns,
+        name=seq.name,
+        format="kitti",
+        root=str(seq),
+        t_ns=t_ns,
         camera=PinholeCamera(P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2], width, height),
-        baseline_m=_baseline_from_projections(P0, P1, calib_path), T_body_cam0=np.eye(4),
-        load_stereo=_pair_loader(left, right), load_left=lambda k: read_gray(left[k]), imu=None,
+        baseline_m=_baseline_from_projections(P0, P1, calib_path),
+        T_body_cam0=np.eye(4),
+        load_stereo=_pair_loader(left, right),
+        load_left=lambda k: read_gray(left[k]),
+        imu=None,
         gravity_world=KITTI_ODOMETRY_GRAVITY.copy(),
         groundtruth=groundtruth,
-        metadata={"source": "KITTI odometry", "poses_file": str(poses_path) if poses_path else "",
-                  "world": "first cam0 frame of the poses file (y down)"},
+        metadata={
+            "source": "KITTI odometry",
+            "poses_file": str(poses_path) if poses_path else "",
+            "world": "first cam0 frame of the poses file (y down)",
+        },
     )
 
 
@@ -201,17 +220,30 @@ def read_kitti_frames_excerpt(folder: Path) -> Sequence:
 
     def load_stereo(k: int) -> tuple[np.ndarray, np.ndarray]:
         if right_files[k] is None:
-            raise IslamError(f"{folder}: frame {index[k]} has no right image "
-                             f"(right images exist for frames {sorted(right)}); use Sequence.left(k)")
+            raise IslamError(
+                f"{folder}: frame {index[k]} has no right image "
+                f"(right images exist for frames {sorted(right)}); use Sequence.left(k)"
+            )
         return read_gray(left_files[k]), read_gray(right_files[k])
 
     return Sequence(
-        name=folder.name, format="kitti", root=str(folder), t_ns=times_ns[index],
-        camera=PinholeCamera(fx, fy, cx, cy, width, height), baseline_m=baseline_m, T_body_cam0=np.eye(4),
-        load_stereo=load_stereo, imu=None, gravity_world=KITTI_ODOMETRY_GRAVITY.copy(), groundtruth=groundtruth,
-        metadata={"source": "KITTI odometry (sparse-frame excerpt)", "frame_index": index,
-                  "has_right": np.array([f is not None for f in right_files]),
-                  "world": "first cam0 frame of the poses file (y down)"},
+        name=folder.name,
+        format="kitti",
+        root=str(folder),
+        t_ns=times_ns[index],
+        camera=PinholeCamera(fx, fy, cx, cy, width, height),
+        baseline_m=baseline_m,
+        T_body_cam0=np.eye(4),
+        load_stereo=load_stereo,
+        imu=None,
+        gravity_world=KITTI_ODOMETRY_GRAVITY.copy(),
+        groundtruth=groundtruth,
+        metadata={
+            "source": "KITTI odometry (sparse-frame excerpt)",
+            "frame_index": index,
+            "has_right": np.array([f is not None for f in right_files]),
+            "world": "first cam0 frame of the poses file (y down)",
+        },
         load_left=lambda k: read_gray(left_files[k]),
     )
 
@@ -241,7 +273,7 @@ def read_oxts(oxts_dir: Path) -> tuple[np.ndarray, np.ndarray]:
         if len(row) < 23:
             raise IslamError(f"{f}: OXTS packet has {len(row)} values, expected 30")
         packets[i, : len(row[:30])] = row[:30]
-        packets[i, len(row[:30]):] = np.nan
+        packets[i, len(row[:30]) :] = np.nan
     return t_ns, packets
 
 
@@ -322,16 +354,29 @@ def read_kitti_raw(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
         imu_t_ns, packets = read_oxts(oxts_dir)
         imu = ImuSamples(imu_t_ns, packets[:, 20:23].copy(), packets[:, 14:17].copy())
         check_imu(imu, max_imu_gap_s, str(oxts_dir))
-        groundtruth = GroundTruth(imu_t_ns.copy(), oxts_to_poses(packets),
-                                  v_world=packets[:, [7, 6, 10]].copy())  # (ve, vn, vu): ENU world
+        groundtruth = GroundTruth(
+            imu_t_ns.copy(), oxts_to_poses(packets), v_world=packets[:, [7, 6, 10]].copy()
+        )  # (ve, vn, vu): ENU world
     else:
         log.warning("%s: no oxts/ folder; the drive has neither IMU nor ground truth", drive)
     return Sequence(
-        name=drive.name, format="kitti_raw", root=str(drive), t_ns=t_ns, camera=camera,
-        baseline_m=baseline_m, T_body_cam0=T_imu_cam0, load_stereo=_pair_loader(left, right),
-        load_left=lambda k: read_gray(left[k]), imu=imu, groundtruth=groundtruth,
-        metadata={"source": "KITTI raw", "oxts": str(oxts_dir) if imu is not None else "", "imu_source": str(oxts_dir),
-                  "world": "ENU (Mercator) at the first OXTS position, z up"},
+        name=drive.name,
+        format="kitti_raw",
+        root=str(drive),
+        t_ns=t_ns,
+        camera=camera,
+        baseline_m=baseline_m,
+        T_body_cam0=T_imu_cam0,
+        load_stereo=_pair_loader(left, right),
+        load_left=lambda k: read_gray(left[k]),
+        imu=imu,
+        groundtruth=groundtruth,
+        metadata={
+            "source": "KITTI raw",
+            "oxts": str(oxts_dir) if imu is not None else "",
+            "imu_source": str(oxts_dir),
+            "world": "ENU (Mercator) at the first OXTS position, z up",
+        },
     )
 
 

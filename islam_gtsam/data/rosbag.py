@@ -34,11 +34,21 @@ log = logging.getLogger(__name__)
 DEFAULT_TOPICS = {"cam0": "/cam0/image_raw", "cam1": "/cam1/image_raw", "imu": "/imu0", "groundtruth": ""}
 # ground-truth topics tried in order when none is given
 # (EuRoC V*: vicon; TUM-VI: vrpn; generic names)
-GROUNDTRUTH_CANDIDATES = ("/vicon/firefly_sbx/firefly_sbx", "/vrpn_client/raw_transform", "/groundtruth",
-                          "/ground_truth", "/gt", "/leica/position")
+GROUNDTRUTH_CANDIDATES = (
+    "/vicon/firefly_sbx/firefly_sbx",
+    "/vrpn_client/raw_transform",
+    "/groundtruth",
+    "/ground_truth",
+    "/gt",
+    "/leica/position",
+)
 GROUNDTRUTH_SENSORS = ("state_groundtruth_estimate0", "vicon0", "leica0")
-POSE_TYPES = ("geometry_msgs/msg/TransformStamped", "geometry_msgs/msg/PoseStamped",
-              "geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry")
+POSE_TYPES = (
+    "geometry_msgs/msg/TransformStamped",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "nav_msgs/msg/Odometry",
+)
 
 
 def is_rosbag(path: str | Path) -> bool:
@@ -46,8 +56,9 @@ def is_rosbag(path: str | Path) -> bool:
     path = Path(path)
     if path.is_file():
         return path.suffix == ".bag"
-    return path.is_dir() and (path / "metadata.yaml").is_file() and (
-        any(path.glob("*.db3")) or any(path.glob("*.mcap")))
+    return (
+        path.is_dir() and (path / "metadata.yaml").is_file() and (any(path.glob("*.db3")) or any(path.glob("*.mcap")))
+    )
 
 
 def parse_topics(text: str) -> dict[str, str]:
@@ -57,8 +68,10 @@ def parse_topics(text: str) -> dict[str, str]:
         key, sep, value = item.partition("=")
         key = key.strip()
         if not sep or key not in DEFAULT_TOPICS or not value.strip().startswith("/"):
-            raise IslamError(f"--topics entry '{item}' must be NAME=/topic with NAME one of "
-                             f"{', '.join(DEFAULT_TOPICS)} (e.g. cam0=/left/image_raw)")
+            raise IslamError(
+                f"--topics entry '{item}' must be NAME=/topic with NAME one of "
+                f"{', '.join(DEFAULT_TOPICS)} (e.g. cam0=/left/image_raw)"
+            )
         topics[key] = value.strip()
     return topics
 
@@ -87,7 +100,7 @@ def image_to_gray(msg, source: str) -> np.ndarray:
         raise IslamError(f"{source}: image encoding '{msg.encoding}' is not supported (mono8, mono16, rgb8, bgr8)")
     if data.size < h * step or step < w * channels[enc]:
         raise IslamError(f"{source}: image message holds {data.size} bytes, expected {h} rows of {step}")
-    rows = data[:h * step].reshape(h, step)[:, :w * channels[enc]]
+    rows = data[: h * step].reshape(h, step)[:, : w * channels[enc]]
     if enc in ("mono8", "8uc1"):
         return np.ascontiguousarray(rows)
     if enc in ("mono16", "16uc1"):
@@ -95,8 +108,12 @@ def image_to_gray(msg, source: str) -> np.ndarray:
         img16 = rows.copy().view(">u2" if big else "<u2").reshape(h, w).astype(np.float32)
         return np.clip(np.round(img16 * (255.0 / 65535.0)), 0, 255).astype(np.uint8)
     img = rows.reshape(h, w, channels[enc])
-    code = {"rgb8": cv2.COLOR_RGB2GRAY, "bgr8": cv2.COLOR_BGR2GRAY, "rgba8": cv2.COLOR_RGBA2GRAY,
-            "bgra8": cv2.COLOR_BGRA2GRAY}[enc]
+    code = {
+        "rgb8": cv2.COLOR_RGB2GRAY,
+        "bgr8": cv2.COLOR_BGR2GRAY,
+        "rgba8": cv2.COLOR_RGBA2GRAY,
+        "bgra8": cv2.COLOR_BGRA2GRAY,
+    }[enc]
     return cv2.cvtColor(np.ascontiguousarray(img), code)
 
 
@@ -130,17 +147,26 @@ def _calibration_dir(bag: Path, configured: str) -> Path:
         if (folder / "cam0" / "sensor.yaml").is_file() and (folder / "cam1" / "sensor.yaml").is_file():
             return folder
     where = configured or f"{base} (or its mav0/)"
-    raise IslamError(f"{bag}: a bag holds no calibration and {where} has no cam0/sensor.yaml and cam1/sensor.yaml; "
-                     "give data.calibration=FOLDER (EuRoC ASL sensor yamls, e.g. an ASL sequence's mav0/)")
+    raise IslamError(
+        f"{bag}: a bag holds no calibration and {where} has no cam0/sensor.yaml and cam1/sensor.yaml; "
+        "give data.calibration=FOLDER (EuRoC ASL sensor yamls, e.g. an ASL sequence's mav0/)"
+    )
 
 
-def read_rosbag(path: str | Path, topics: str | dict | None = None, calibration: str = "",
-                max_imu_gap_s: float = 0.05) -> Sequence:
+def read_rosbag(
+    path: str | Path, topics: str | dict | None = None, calibration: str = "", max_imu_gap_s: float = 0.05
+) -> Sequence:
     """Read a ROS1 / ROS2 bag of a stereo-inertial recording -> rectified Sequence (module docstring)."""
     from rosbags.highlevel import AnyReader
 
-    from islam_gtsam.data.euroc import (_matrix_4x4, _stereo_loader, match_stereo, read_asl_yaml,
-                                        read_camera_yaml, rectify_stereo)
+    from islam_gtsam.data.euroc import (
+        _matrix_4x4,
+        _stereo_loader,
+        match_stereo,
+        read_asl_yaml,
+        read_camera_yaml,
+        rectify_stereo,
+    )
     from islam_gtsam.geometry.lie import invert_se3
 
     bag = Path(path)
@@ -158,7 +184,9 @@ def read_rosbag(path: str | Path, topics: str | dict | None = None, calibration:
         reader = AnyReader([bag])
         reader.open()
     except Exception as exc:  # rosbags raises its own error types for unreadable bags
-        raise IslamError(f"{bag}: not a readable ROS bag ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+        raise IslamError(
+            f"{bag}: not a readable ROS bag ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from None
     by_topic: dict[str, list] = {}
     for conn in reader.connections:
         by_topic.setdefault(conn.topic, []).append(conn)
@@ -168,8 +196,10 @@ def read_rosbag(path: str | Path, topics: str | dict | None = None, calibration:
         if topic not in by_topic:
             if required:
                 reader.close()
-                raise IslamError(f"{bag}: no topic {topic} for {role} (topics: {', '.join(sorted(by_topic))}); "
-                                 f"give --topics {role}=/your/topic")
+                raise IslamError(
+                    f"{bag}: no topic {topic} for {role} (topics: {', '.join(sorted(by_topic))}); "
+                    f"give --topics {role}=/your/topic"
+                )
             return None
         return _Stream(by_topic[topic], by_topic[topic][0].msgtype)
 
@@ -225,11 +255,24 @@ def read_rosbag(path: str | Path, topics: str | dict | None = None, calibration:
     T_imu_B = invert_se3(T_B_imu)
     name = bag.stem if bag.is_file() else bag.name
     return Sequence(
-        name=name, format="euroc", root=str(bag), t_ns=t0_ns[i0], camera=rect.camera, baseline_m=rect.baseline_m,
-        T_body_cam0=T_imu_B @ cam0.T_body_cam @ rect.T_cam0_rect0, load_stereo=load_stereo, load_left=load_left,
-        imu=imu, groundtruth=groundtruth,
-        metadata={"source": "ROS bag", "calibration": str(calib), "topics": names, "resampled": rect.maps is not None,
-                  "imu_source": f"{bag}:{names['imu']}"},
+        name=name,
+        format="euroc",
+        root=str(bag),
+        t_ns=t0_ns[i0],
+        camera=rect.camera,
+        baseline_m=rect.baseline_m,
+        T_body_cam0=T_imu_B @ cam0.T_body_cam @ rect.T_cam0_rect0,
+        load_stereo=load_stereo,
+        load_left=load_left,
+        imu=imu,
+        groundtruth=groundtruth,
+        metadata={
+            "source": "ROS bag",
+            "calibration": str(calib),
+            "topics": names,
+            "resampled": rect.maps is not None,
+            "imu_source": f"{bag}:{names['imu']}",
+        },
     )
 
 
@@ -258,7 +301,9 @@ def _read_groundtruth(reader, by_topic, names, calib: Path, T_B_imu: np.ndarray,
     for cand in candidates:
         conns = by_topic[cand]
         if conns[0].msgtype not in POSE_TYPES:
-            log.warning("%s: ground-truth topic %s is %s, which has no orientation; skipped", bag, cand, conns[0].msgtype)
+            log.warning(
+                "%s: ground-truth topic %s is %s, which has no orientation; skipped", bag, cand, conns[0].msgtype
+            )
             continue
         t_list, T_list = [], []
         for conn, t_ns, raw in reader.messages(connections=conns):

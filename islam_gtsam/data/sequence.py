@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import contextlib
 from collections import deque
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -41,8 +42,9 @@ class PinholeCamera:
     def resized(self, width_px: int, height_px: int) -> "PinholeCamera":
         """Intrinsics after resizing the image to width x height (pixel-corner convention)."""
         sx, sy = width_px / self.width_px, height_px / self.height_px
-        return PinholeCamera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
-                             (self.cy + 0.5) * sy - 0.5, width_px, height_px)
+        return PinholeCamera(
+            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, width_px, height_px
+        )
 
 
 @dataclass(frozen=True)
@@ -136,8 +138,9 @@ class Sequence:
             raise IndexError(f"frame {k} out of range 0..{len(self) - 1}")
         return self.load_left(k) if self.load_left is not None else self.load_stereo(k)[0]
 
-    def frames(self, prefetch: int = 1, last_right: bool = True,
-               timed: Callable[[str], Any] | None = None) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
+    def frames(
+        self, prefetch: int = 1, last_right: bool = True, timed: Callable[[str], Any] | None = None
+    ) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
         """Iterate (k, left, right) lazily: at most 1 + prefetch pairs in memory.
 
         With prefetch > 0 a background thread reads (and rectifies) the next pairs while the
@@ -189,12 +192,20 @@ class Sequence:
             idx = idx[:count]
         parent, parent_left = self.load_stereo, self.load_left
         return Sequence(
-            name=self.name, format=self.format, root=self.root, t_ns=self.t_ns[idx].copy(),
-            camera=self.camera, baseline_m=self.baseline_m, T_body_cam0=self.T_body_cam0,
-            load_stereo=lambda k: parent(int(idx[k])), imu=self.imu,
-            gravity_world=self.gravity_world, groundtruth=self.groundtruth,
-            metadata=dict(_slice_per_frame(self.metadata, len(self), idx),
-                          subset=dict(start=start, count=count, stride=stride)),
+            name=self.name,
+            format=self.format,
+            root=self.root,
+            t_ns=self.t_ns[idx].copy(),
+            camera=self.camera,
+            baseline_m=self.baseline_m,
+            T_body_cam0=self.T_body_cam0,
+            load_stereo=lambda k: parent(int(idx[k])),
+            imu=self.imu,
+            gravity_world=self.gravity_world,
+            groundtruth=self.groundtruth,
+            metadata=dict(
+                _slice_per_frame(self.metadata, len(self), idx), subset=dict(start=start, count=count, stride=stride)
+            ),
             load_left=None if parent_left is None else (lambda k: parent_left(int(idx[k]))),
         )
 
@@ -211,8 +222,10 @@ class Sequence:
 
 def _slice_per_frame(metadata: dict[str, Any], n_frames: int, idx: np.ndarray) -> dict[str, Any]:
     """metadata with every per-frame array (ndarray of length n_frames) indexed by idx."""
-    return {key: value[idx] if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n_frames
-            else value for key, value in metadata.items()}
+    return {
+        key: value[idx] if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n_frames else value
+        for key, value in metadata.items()
+    }
 
 
 # ------------------------------------------------------------------ reader building blocks
@@ -227,8 +240,10 @@ def check_increasing(t_ns: np.ndarray, source: str) -> None:
         bad = np.flatnonzero(np.diff(t_ns) <= 0)
         if bad.size:
             i = int(bad[0])
-            raise IslamError(f"{source}: timestamps are not strictly increasing at sample {i + 1} "
-                             f"({int(t_ns[i])} then {int(t_ns[i + 1])} ns); fix or re-export the file")
+            raise IslamError(
+                f"{source}: timestamps are not strictly increasing at sample {i + 1} "
+                f"({int(t_ns[i])} then {int(t_ns[i + 1])} ns); fix or re-export the file"
+            )
 
 
 def check_imu(imu: ImuSamples, max_gap_s: float, source: str, span_ns: tuple[int, int] | None = None) -> None:
@@ -255,8 +270,10 @@ def check_imu(imu: ImuSamples, max_gap_s: float, source: str, span_ns: tuple[int
         j = int(np.argmax(gaps_s))
         if gaps_s[j] > max_gap_s:
             i = j + i0
-            raise IslamError(f"{source}: IMU gap of {gaps_s[j]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
-                             f"data.max_imu_gap_s={max_gap_s:g}; raise it if the log is meant to be this sparse")
+            raise IslamError(
+                f"{source}: IMU gap of {gaps_s[j]:.3f} s after t={int(imu.t_ns[i])} ns exceeds "
+                f"data.max_imu_gap_s={max_gap_s:g}; raise it if the log is meant to be this sparse"
+            )
 
 
 MIN_BASELINE_M, MAX_BASELINE_M = 1e-3, 10.0  # a stereo rig outside this range is a calibration error
@@ -270,10 +287,14 @@ def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width_px: int, 
     if width_px <= 0 or height_px <= 0:
         raise IslamError(f"{source}: the image size {width_px}x{height_px} must be positive")
     if fx <= 0 or fy <= 0:
-        raise IslamError(f"{source}: focal lengths must be positive, got fx={fx:g}, fy={fy:g} (px); fix the calibration")
+        raise IslamError(
+            f"{source}: focal lengths must be positive, got fx={fx:g}, fy={fy:g} (px); fix the calibration"
+        )
     if not (0 <= cx <= width_px and 0 <= cy <= height_px):
-        raise IslamError(f"{source}: the principal point ({cx:g}, {cy:g}) lies outside the {width_px}x{height_px} "
-                         "image; fix the calibration (are cx, cy given in pixels of this resolution?)")
+        raise IslamError(
+            f"{source}: the principal point ({cx:g}, {cy:g}) lies outside the {width_px}x{height_px} "
+            "image; fix the calibration (are cx, cy given in pixels of this resolution?)"
+        )
 
 
 def check_rigid(T: np.ndarray, name: str, source: str) -> None:
@@ -283,8 +304,10 @@ def check_rigid(T: np.ndarray, name: str, source: str) -> None:
         raise IslamError(f"{source}: '{name}' must be a finite 4x4 matrix")
     R = T[:3, :3]
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) <= 0:
-        raise IslamError(f"{source}: '{name}' is not a rigid transform (its rotation is not a proper orthonormal "
-                         f"matrix, det {np.linalg.det(R):.4g})")
+        raise IslamError(
+            f"{source}: '{name}' is not a rigid transform (its rotation is not a proper orthonormal "
+            f"matrix, det {np.linalg.det(R):.4g})"
+        )
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise IslamError(f"{source}: '{name}' must end with the row 0 0 0 1, got {T[3].tolist()}")
 
@@ -297,8 +320,10 @@ def check_calibration(sequence: "Sequence") -> None:
     check_rigid(sequence.T_body_cam0, "T_body_cam0", source)
     b = float(sequence.baseline_m)
     if not (np.isfinite(b) and MIN_BASELINE_M <= b <= MAX_BASELINE_M):
-        raise IslamError(f"{source}: stereo baseline {b:g} m is implausible (expected {MIN_BASELINE_M:g}.."
-                         f"{MAX_BASELINE_M:g} m); check the cameras' extrinsics (metres, not millimetres?)")
+        raise IslamError(
+            f"{source}: stereo baseline {b:g} m is implausible (expected {MIN_BASELINE_M:g}.."
+            f"{MAX_BASELINE_M:g} m); check the cameras' extrinsics (metres, not millimetres?)"
+        )
 
 
 def list_images(folder: Path) -> list[Path]:
@@ -324,4 +349,3 @@ def read_gray(path: str) -> np.ndarray:
             image = (image.astype(np.float32) * (255.0 / np.iinfo(image.dtype).max)).round()
         image = np.clip(image, 0, 255).astype(np.uint8)
     return image
-

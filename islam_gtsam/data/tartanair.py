@@ -36,7 +36,16 @@ from pathlib import Path
 
 import numpy as np
 
-from islam_gtsam.data.sequence import GRAVITY_M_S2, GroundTruth, ImuSamples, PinholeCamera, Sequence, check_imu, list_images, read_gray
+from islam_gtsam.data.sequence import (
+    GRAVITY_M_S2,
+    GroundTruth,
+    ImuSamples,
+    PinholeCamera,
+    Sequence,
+    check_imu,
+    list_images,
+    read_gray,
+)
 from islam_gtsam.data.trajectory_io import read_kitti_times
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import make_se3, quat_xyzw_to_rotmat
@@ -67,8 +76,10 @@ def _checked_loader(files: list[Path], shape: tuple[int, int]):
     def load(k: int) -> np.ndarray:
         image = read_gray(files[k])
         if image.shape != shape:
-            raise IslamError(f"{files[k]}: image is {image.shape[1]}x{image.shape[0]}, "
-                             f"the sequence's first frame is {shape[1]}x{shape[0]}")
+            raise IslamError(
+                f"{files[k]}: image is {image.shape[1]}x{image.shape[0]}, "
+                f"the sequence's first frame is {shape[1]}x{shape[0]}"
+            )
         return image
 
     return load
@@ -100,8 +111,9 @@ def _load_npy(path: Path, rows: int | None = None) -> np.ndarray:
     return array
 
 
-def read_tartanair_imu(imu_dir: Path, t_frames_ns: np.ndarray, T_world_body: np.ndarray | None,
-                       max_gap_s: float) -> tuple[ImuSamples | None, np.ndarray | None]:
+def read_tartanair_imu(
+    imu_dir: Path, t_frames_ns: np.ndarray, T_world_body: np.ndarray | None, max_gap_s: float
+) -> tuple[ImuSamples | None, np.ndarray | None]:
     """(IMU log in the cam0/body frame, v_world [N, 3] or None) from imu/ (see the module docstring)."""
     n = len(t_frames_ns)
     if (imu_dir / "acc.npy").is_file() and (imu_dir / "gyro.npy").is_file():
@@ -140,7 +152,9 @@ def _imu_times(imu_dir: Path, m: int, n: int, t_frames_ns: np.ndarray) -> np.nda
             return np.round(seconds * 1e9).astype(np.int64)
     per_frame = max(1, int(round(m / max(1, n))))
     rate_hz = FRAME_RATE_HZ * per_frame
-    log.info("%s: no IMU stamps; assuming %g Hz from the first frame (%d samples per frame)", imu_dir, rate_hz, per_frame)
+    log.info(
+        "%s: no IMU stamps; assuming %g Hz from the first frame (%d samples per frame)", imu_dir, rate_hz, per_frame
+    )
     return t_frames_ns[0] + np.round(np.arange(m) * (1e9 / rate_hz)).astype(np.int64)
 
 
@@ -172,11 +186,22 @@ def read_tartanair(path: str | Path, max_imu_gap_s: float = 0.05) -> Sequence:
     first = read_gray(left[0])  # one read for the size; frames stay lazy
     load_left, load_right = _checked_loader(left, first.shape), _checked_loader(right, first.shape)
     return Sequence(
-        name=f"{root.parent.parent.name}_{root.parent.name}_{root.name}".strip("_"), format="tartanair",
-        root=str(root), t_ns=t_ns, camera=camera_for_size(first.shape[1], first.shape[0]), baseline_m=BASELINE_M,
-        T_body_cam0=np.eye(4), load_stereo=lambda k: (load_left(k), load_right(k)), load_left=load_left,
-        imu=imu, groundtruth=groundtruth,
-        metadata={"source": "TartanAir", "world": "NED rotated 180 deg about x (x north, y west, z up)",
-                  "imu_source": str(root / "imu") if (root / "imu" / "acc.npy").is_file()
-                  else str(root / "imu" / "accel_left.npy")},
+        name=f"{root.parent.parent.name}_{root.parent.name}_{root.name}".strip("_"),
+        format="tartanair",
+        root=str(root),
+        t_ns=t_ns,
+        camera=camera_for_size(first.shape[1], first.shape[0]),
+        baseline_m=BASELINE_M,
+        T_body_cam0=np.eye(4),
+        load_stereo=lambda k: (load_left(k), load_right(k)),
+        load_left=load_left,
+        imu=imu,
+        groundtruth=groundtruth,
+        metadata={
+            "source": "TartanAir",
+            "world": "NED rotated 180 deg about x (x north, y west, z up)",
+            "imu_source": str(root / "imu")
+            if (root / "imu" / "acc.npy").is_file()
+            else str(root / "imu" / "accel_left.npy"),
+        },
     )

@@ -129,9 +129,11 @@ def _check_increasing(path: Path, t_ns: np.ndarray, linenos: list[int]) -> None:
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise IslamError(f"{path}:{linenos[i]}: timestamp {ns_to_seconds_text(t_ns[i])} s is not after "
-                         f"the previous one ({ns_to_seconds_text(t_ns[i - 1])} s); sort the file by time "
-                         "and drop duplicates")
+        raise IslamError(
+            f"{path}:{linenos[i]}: timestamp {ns_to_seconds_text(t_ns[i])} s is not after "
+            f"the previous one ({ns_to_seconds_text(t_ns[i - 1])} s); sort the file by time "
+            "and drop duplicates"
+        )
 
 
 def _rotations_from_quats(path: Path, linenos: list[int], quat_wxyz: np.ndarray) -> np.ndarray:
@@ -143,8 +145,13 @@ def _rotations_from_quats(path: Path, linenos: list[int], quat_wxyz: np.ndarray)
     far = np.flatnonzero(np.abs(norm - 1.0) > 1e-2)
     if far.size:
         # Files print few digits, so small deviations are normal; large ones mean wrong columns.
-        log.warning("%s:%d: quaternion norm %.4f is far from 1 (normalized; %d such lines); check the "
-                    "column order", path, linenos[int(far[0])], norm[far[0]], far.size)
+        log.warning(
+            "%s:%d: quaternion norm %.4f is far from 1 (normalized; %d such lines); check the column order",
+            path,
+            linenos[int(far[0])],
+            norm[far[0]],
+            far.size,
+        )
     return quat_wxyz_to_rotmat(quat_wxyz / norm[:, None])
 
 
@@ -180,8 +187,7 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     values = np.empty((len(rows), 7))
     for i, (lineno, tokens) in enumerate(rows):
         if len(tokens) != 8:
-            raise IslamError(f"{path}:{lineno}: a TUM line has 8 values 't_s x y z qx qy qz qw', "
-                             f"found {len(tokens)}")
+            raise IslamError(f"{path}:{lineno}: a TUM line has 8 values 't_s x y z qx qy qz qw', found {len(tokens)}")
         t_ns[i] = _parse_ns(path, lineno, tokens[0], "s")
         values[i] = _floats(path, lineno, tokens[1:], "x y z qx qy qz qw")
     linenos = [lineno for lineno, _ in rows]
@@ -191,8 +197,7 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     return t_ns, T
 
 
-def write_tum(path: str | os.PathLike, t_ns: np.ndarray, T_world_body: np.ndarray,
-              header: bool = True) -> Path:
+def write_tum(path: str | os.PathLike, t_ns: np.ndarray, T_world_body: np.ndarray, header: bool = True) -> Path:
     """Write poses T_world_body [N, 4, 4] at t_ns [N] (int64 ns) as a TUM file, atomically.
 
     Timestamps are written as seconds with 9 decimals (nanosecond-exact); positions and
@@ -228,15 +233,18 @@ def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     for i, (lineno, tokens) in enumerate(rows):
         if len(tokens) != 12:
-            raise IslamError(f"{path}:{lineno}: a KITTI pose line has 12 values (row-major 3x4 [R|t]), "
-                             f"found {len(tokens)}")
+            raise IslamError(
+                f"{path}:{lineno}: a KITTI pose line has 12 values (row-major 3x4 [R|t]), found {len(tokens)}"
+            )
         T[i, :3, :] = _floats(path, lineno, tokens, "r11 r12 r13 tx r21 ... tz").reshape(3, 4)
     R = T[:, :3, :3]
     deviation = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
     bad = np.flatnonzero(deviation > _ORTHONORMAL_TOL)
     if bad.size:
-        raise IslamError(f"{path}:{rows[int(bad[0])][0]}: the 3x3 block is not a rotation "
-                         f"(|R^T R - I| = {deviation[bad[0]]:.3g}); is this a KITTI pose file?")
+        raise IslamError(
+            f"{path}:{rows[int(bad[0])][0]}: the 3x3 block is not a rotation "
+            f"(|R^T R - I| = {deviation[bad[0]]:.3g}); is this a KITTI pose file?"
+        )
     return T
 
 
@@ -280,14 +288,17 @@ def read_euroc_csv(path: str | os.PathLike) -> GroundTruth:
     rows = _data_lines(path)
     ncol = len(rows[0][1])
     if ncol not in _EUROC_COLUMNS:
-        raise IslamError(f"{path}:{rows[0][0]}: an EuRoC csv line has 8, 11 or 17 values "
-                         f"({_EUROC_COLUMNS[17]}), found {ncol}")
+        raise IslamError(
+            f"{path}:{rows[0][0]}: an EuRoC csv line has 8, 11 or 17 values ({_EUROC_COLUMNS[17]}), found {ncol}"
+        )
     t_ns = np.empty(len(rows), dtype=np.int64)
     values = np.empty((len(rows), ncol - 1))
     for i, (lineno, tokens) in enumerate(rows):
         if len(tokens) != ncol:
-            raise IslamError(f"{path}:{lineno}: expected {ncol} values like the first line "
-                             f"({_EUROC_COLUMNS[ncol]}), found {len(tokens)}")
+            raise IslamError(
+                f"{path}:{lineno}: expected {ncol} values like the first line "
+                f"({_EUROC_COLUMNS[ncol]}), found {len(tokens)}"
+            )
         t_ns[i] = _parse_ns(path, lineno, tokens[0], "ns")
         values[i] = _floats(path, lineno, tokens[1:], _EUROC_COLUMNS[ncol])
     linenos = [lineno for lineno, _ in rows]
@@ -319,12 +330,15 @@ def detect_format(path: str | os.PathLike) -> str:
         if first.isdigit() and len(first) >= 11:
             return "euroc"
         return "tum"
-    raise IslamError(f"{path}:{lineno}: cannot tell the format from {n} values per line; expected 8 "
-                     "(TUM: t x y z qx qy qz qw), 12 (KITTI 3x4) or 17 (EuRoC csv); or pass the format")
+    raise IslamError(
+        f"{path}:{lineno}: cannot tell the format from {n} values per line; expected 8 "
+        "(TUM: t x y z qx qy qz qw), 12 (KITTI 3x4) or 17 (EuRoC csv); or pass the format"
+    )
 
 
-def read_trajectory(path: str | os.PathLike, fmt: str = "auto", name: str | None = None,
-                    times_path: str | os.PathLike | None = None) -> Trajectory:
+def read_trajectory(
+    path: str | os.PathLike, fmt: str = "auto", name: str | None = None, times_path: str | os.PathLike | None = None
+) -> Trajectory:
     """Read a TUM, KITTI or EuRoC csv trajectory file; fmt='auto' detects it.
 
     For KITTI, `times_path` (a times.txt) adds timestamps.
@@ -346,6 +360,8 @@ def read_trajectory(path: str | os.PathLike, fmt: str = "auto", name: str | None
     if times_path is not None:
         t_ns = read_kitti_times(times_path)
         if t_ns.shape[0] != T.shape[0]:
-            raise IslamError(f"{times_path} has {t_ns.shape[0]} times but {path} has {T.shape[0]} poses; "
-                             "give the times.txt of the same sequence")
+            raise IslamError(
+                f"{times_path} has {t_ns.shape[0]} times but {path} has {T.shape[0]} poses; "
+                "give the times.txt of the same sequence"
+            )
     return Trajectory(T, t_ns, "kitti", label)

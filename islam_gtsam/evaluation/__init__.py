@@ -12,6 +12,17 @@ from islam_gtsam.evaluation.report import evaluate, evaluate_estimate, evaluate_
 from islam_gtsam.evaluation.rme import relative_motion_error
 
 __all__ = [
-    "ALIGNMENTS", "align", "as_trajectory", "associate", "ate", "evaluate", "evaluate_estimate",
-    "evaluate_with_config", "format_table", "kitti_drift", "relative_motion_error", "rpe", "segment_errors",
+    "ALIGNMENTS",
+    "align",
+    "as_trajectory",
+    "associate",
+    "ate",
+    "evaluate",
+    "evaluate_estimate",
+    "evaluate_with_config",
+    "format_table",
+    "kitti_drift",
+    "relative_motion_error",
+    "rpe",
+    "segment_errors",
 ]

@@ -63,8 +63,9 @@ def _relative(T: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
     return out
 
 
-def segment_errors(T_gt: np.ndarray, T_est: np.ndarray, lengths_m=KITTI_LENGTHS_M,
-                   step_frames: int = KITTI_STEP_FRAMES) -> SegmentErrors:
+def segment_errors(
+    T_gt: np.ndarray, T_est: np.ndarray, lengths_m=KITTI_LENGTHS_M, step_frames: int = KITTI_STEP_FRAMES
+) -> SegmentErrors:
     """Relative-motion errors over segments of the given ground-truth lengths (devkit rules).
 
     Args:
@@ -104,8 +105,9 @@ def segment_errors(T_gt: np.ndarray, T_est: np.ndarray, lengths_m=KITTI_LENGTHS_
     return SegmentErrors(first, last, length_m, np.linalg.norm(t_err, axis=1), np.arccos(cos_angle))
 
 
-def kitti_drift(T_gt: np.ndarray, T_est: np.ndarray, lengths_m=KITTI_LENGTHS_M,
-                step_frames: int = KITTI_STEP_FRAMES) -> dict[str, Any]:
+def kitti_drift(
+    T_gt: np.ndarray, T_est: np.ndarray, lengths_m=KITTI_LENGTHS_M, step_frames: int = KITTI_STEP_FRAMES
+) -> dict[str, Any]:
     """KITTI t_rel (%) and r_rel (deg/100 m), means over all segments, plus per-length means.
 
     A trajectory shorter than the shortest length has no segments: the figures are None.
@@ -113,8 +115,12 @@ def kitti_drift(T_gt: np.ndarray, T_est: np.ndarray, lengths_m=KITTI_LENGTHS_M,
     seg = segment_errors(T_gt, T_est, lengths_m, step_frames)
     out: dict[str, Any] = {
         "definition": "KITTI devkit: mean over all segments",
-        "lengths_m": [float(x) for x in lengths_m], "step_frames": int(step_frames),
-        "num_segments": len(seg), "t_rel_percent": None, "r_rel_deg_per_100m": None, "per_length": {},
+        "lengths_m": [float(x) for x in lengths_m],
+        "step_frames": int(step_frames),
+        "num_segments": len(seg),
+        "t_rel_percent": None,
+        "r_rel_deg_per_100m": None,
+        "per_length": {},
     }
     if len(seg) == 0:
         return out

@@ -32,16 +32,35 @@ def keyframe_indices(num_frames: int, max_keyframes: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, num_frames - 1, min(num_frames, max_keyframes))).astype(np.int64))
 
 
-def stereo_points(left: np.ndarray, right: np.ndarray, fx: float, fy: float, cx: float, cy: float, baseline_m: float,
-                  step: int = 4, min_disparity_px: float = 1.0, max_depth_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+def stereo_points(
+    left: np.ndarray,
+    right: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    baseline_m: float,
+    step: int = 4,
+    min_disparity_px: float = 1.0,
+    max_depth_m: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray]:
     """(points in the rectified left camera [P, 3], grey levels [P] uint8) of one rectified pair."""
     import cv2
 
     h, w = left.shape
     num_disp = int(min(256, max(16, 16 * int(np.ceil(w / 8 / 16)))))
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disp, blockSize=5, P1=8 * 25, P2=32 * 25,
-                                 disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=num_disp,
+        blockSize=5,
+        P1=8 * 25,
+        P2=32 * 25,
+        disp12MaxDiff=1,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
     disp = sgbm.compute(left, right).astype(np.float32) / 16.0
     v, u = np.mgrid[0:h:step, 0:w:step]
     d = disp[v, u]
@@ -53,8 +72,14 @@ def stereo_points(left: np.ndarray, right: np.ndarray, fx: float, fy: float, cx:
     return pts, left[v.astype(int), u.astype(int)]
 
 
-def stereo_map(sequence, T_world_body: np.ndarray, max_keyframes: int = 40, step: int = 4,
-               max_depth_baselines: float = 40.0, progress=None) -> tuple[np.ndarray, np.ndarray]:
+def stereo_map(
+    sequence,
+    T_world_body: np.ndarray,
+    max_keyframes: int = 40,
+    step: int = 4,
+    max_depth_baselines: float = 40.0,
+    progress=None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(world points [P, 3] float64, grey [P] uint8) of the keyframes of `sequence` placed by T_world_body [N, 4, 4]."""
     T_world_body = np.asarray(T_world_body, dtype=np.float64)
     if len(T_world_body) != len(sequence):
@@ -65,8 +90,9 @@ def stereo_map(sequence, T_world_body: np.ndarray, max_keyframes: int = 40, step
     xyz, grey = [], []
     for n, k in enumerate(keys):
         left, right = sequence.stereo(int(k))
-        pts, g = stereo_points(left, right, c.fx, c.fy, c.cx, c.cy, float(sequence.baseline_m), step=step,
-                               max_depth_m=max_depth)
+        pts, g = stereo_points(
+            left, right, c.fx, c.fy, c.cx, c.cy, float(sequence.baseline_m), step=step, max_depth_m=max_depth
+        )
         T = T_world_body[k] @ sequence.T_body_cam0
         xyz.append(pts @ T[:3, :3].T + T[:3, 3])
         grey.append(g)
@@ -84,9 +110,11 @@ def write_ply(path: str | Path, xyz: np.ndarray, grey: np.ndarray | None = None)
     rec = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
     rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     rec["r"] = rec["g"] = rec["b"] = grey
-    header = ("ply\nformat binary_little_endian 1.0\ncomment islam-gtsam map: keyframe stereo depth\n"
-              f"element vertex {len(rec)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment islam-gtsam map: keyframe stereo depth\n"
+        f"element vertex {len(rec)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     path = Path(path)
     with atomic_open(path, "wb") as handle:
         handle.write(header.encode("ascii"))
@@ -98,10 +126,12 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(points [P, 3] float32, grey [P] uint8) of a PLY written by write_ply."""
     data = Path(path).read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
-    count = int(next(line.split()[2] for line in data[:end].decode("ascii").splitlines()
-                     if line.startswith("element vertex")))
-    rec = np.frombuffer(data[end:], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
-                                          ("b", "u1")], count=count)
+    count = int(
+        next(line.split()[2] for line in data[:end].decode("ascii").splitlines() if line.startswith("element vertex"))
+    )
+    rec = np.frombuffer(
+        data[end:], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")], count=count
+    )
     return np.stack([rec["x"], rec["y"], rec["z"]], axis=1), rec["r"].copy()
 
 
@@ -112,8 +142,12 @@ def export_run_map(sequence_path: str | Path, cfg, result, max_keyframes: int = 
     name = "PVGO" if "PVGO" in result.trajectories else "VO"
     sequence = open_sequence(sequence_path, cfg.data)
     xyz, grey = stereo_map(sequence, result.trajectories[name], max_keyframes=max_keyframes)
-    log.info("map: %d points from %d keyframes placed by the %s trajectory", len(xyz),
-             len(keyframe_indices(len(sequence), max_keyframes)), name)
+    log.info(
+        "map: %d points from %d keyframes placed by the %s trajectory",
+        len(xyz),
+        len(keyframe_indices(len(sequence), max_keyframes)),
+        name,
+    )
     path = write_ply(Path(result.out_dir) / MAP_FILE, xyz, grey)
     _record_in_run_json(Path(result.out_dir), path)
     return path

@@ -69,8 +69,12 @@ class Alignment:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {"method": self.method, "rotation": self.R.tolist(), "translation_m": self.t.tolist(),
-                "scale": float(self.scale)}
+        return {
+            "method": self.method,
+            "rotation": self.R.tolist(),
+            "translation_m": self.t.tolist(),
+            "scale": float(self.scale),
+        }
 
 
 def as_trajectory(obj: Any, name: str = "trajectory") -> Trajectory:
@@ -81,8 +85,10 @@ def as_trajectory(obj: Any, name: str = "trajectory") -> Trajectory:
     traj = _as_trajectory(obj, name)
     bad = ~np.all(np.isfinite(traj.T_world_body), axis=(1, 2))
     if bad.any():
-        raise IslamError(f"'{traj.name}' has {int(bad.sum())} non-finite poses of {len(traj)} (first at index "
-                         f"{int(np.flatnonzero(bad)[0])}); it diverged, so there is nothing to evaluate")
+        raise IslamError(
+            f"'{traj.name}' has {int(bad.sum())} non-finite poses of {len(traj)} (first at index "
+            f"{int(np.flatnonzero(bad)[0])}); it diverged, so there is nothing to evaluate"
+        )
     if len(traj) == 0:
         raise IslamError(f"'{traj.name}' has no poses")
     return traj
@@ -92,8 +98,9 @@ def _as_trajectory(obj: Any, name: str) -> Trajectory:
     if isinstance(obj, Trajectory):
         return obj
     if isinstance(obj, GroundTruth):
-        return Trajectory(np.asarray(obj.T_world_body, dtype=np.float64), np.asarray(obj.t_ns, dtype=np.int64),
-                          "memory", name)
+        return Trajectory(
+            np.asarray(obj.T_world_body, dtype=np.float64), np.asarray(obj.t_ns, dtype=np.int64), "memory", name
+        )
     if isinstance(obj, tuple) and len(obj) == 2:
         t_ns, T = obj
         T = np.asarray(T, dtype=np.float64)
@@ -128,22 +135,27 @@ def associate(gt: Trajectory, est: Trajectory, max_diff_s: float = 0.01, offset_
         if idx_gt.size == 0:
             raise IslamError(
                 f"no timestamps of '{est.name}' match '{gt.name}' within {max_diff_s} s; check both use the "
-                "same clock and time unit, or raise --max-diff")
-        pair = AssociatedPair(gt.T_world_body[idx_gt], est.T_world_body[idx_est], est.t_ns[idx_est],
-                              "timestamps", len(est), len(gt))
+                "same clock and time unit, or raise --max-diff"
+            )
+        pair = AssociatedPair(
+            gt.T_world_body[idx_gt], est.T_world_body[idx_est], est.t_ns[idx_est], "timestamps", len(est), len(gt)
+        )
     else:
         if len(gt) != len(est):
             raise IslamError(
                 f"'{est.name}' has {len(est)} poses and '{gt.name}' {len(gt)}, and without timestamps on both "
-                "they are paired by index; give TUM files (with times) or trajectories of equal length")
-        pair = AssociatedPair(gt.T_world_body, est.T_world_body, est.t_ns if est.t_ns is not None else gt.t_ns,
-                              "index", len(est), len(gt))
+                "they are paired by index; give TUM files (with times) or trajectories of equal length"
+            )
+        pair = AssociatedPair(
+            gt.T_world_body, est.T_world_body, est.t_ns if est.t_ns is not None else gt.t_ns, "index", len(est), len(gt)
+        )
     log.debug("associated %d of %d estimate poses with %s (%s)", len(pair), len(est), gt.name, pair.method)
     return pair
 
 
-def _match_timestamps(gt_ns: np.ndarray, est_ns: np.ndarray, max_diff_s: float,
-                      offset_s: float) -> tuple[np.ndarray, np.ndarray]:
+def _match_timestamps(
+    gt_ns: np.ndarray, est_ns: np.ndarray, max_diff_s: float, offset_s: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Indices (into gt, into est) of evo's nearest-timestamp matches.
 
     This is what `evo.core.sync.associate_trajectories` does (it walks the trajectory with fewer
@@ -175,16 +187,21 @@ def align(pair: AssociatedPair, method: str = "se3") -> tuple[np.ndarray, Alignm
         identity = Alignment("none", np.eye(3), np.zeros(3), 1.0)
         return np.array(pair.T_est, dtype=np.float64), identity
     if len(pair) < 3:
-        raise IslamError(f"{method} alignment needs at least 3 matched poses, got {len(pair)}; "
-                         "use --align none or a longer trajectory")
+        raise IslamError(
+            f"{method} alignment needs at least 3 matched poses, got {len(pair)}; "
+            "use --align none or a longer trajectory"
+        )
     from evo.core import geometry
 
     try:
-        R, t, s = geometry.umeyama_alignment(pair.T_est[:, :3, 3].T, pair.T_gt[:, :3, 3].T,
-                                             with_scale=(method == "sim3"))
+        R, t, s = geometry.umeyama_alignment(
+            pair.T_est[:, :3, 3].T, pair.T_gt[:, :3, 3].T, with_scale=(method == "sim3")
+        )
     except geometry.GeometryException as exc:
-        raise IslamError(f"{method} alignment failed ({exc}); the positions may be degenerate "
-                         "(a standing still or straight-line estimate): use --align none") from None
+        raise IslamError(
+            f"{method} alignment failed ({exc}); the positions may be degenerate "
+            "(a standing still or straight-line estimate): use --align none"
+        ) from None
     alignment = Alignment(method, np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64), float(s))
     return alignment.apply(pair.T_est), alignment
 
@@ -196,8 +213,14 @@ def _stats(metric) -> dict[str, float]:
 
 def _array_stats(err: np.ndarray) -> dict[str, float]:
     """evo's statistics (population std) of an error array."""
-    return {"rmse": float(np.sqrt(np.mean(err**2))), "mean": float(np.mean(err)), "median": float(np.median(err)),
-            "std": float(np.std(err)), "min": float(np.min(err)), "max": float(np.max(err))}
+    return {
+        "rmse": float(np.sqrt(np.mean(err**2))),
+        "mean": float(np.mean(err)),
+        "median": float(np.median(err)),
+        "std": float(np.std(err)),
+        "min": float(np.min(err)),
+        "max": float(np.max(err)),
+    }
 
 
 def ate(T_gt: np.ndarray, T_est_aligned: np.ndarray) -> tuple[dict[str, float], np.ndarray]:
@@ -218,8 +241,9 @@ def ate(T_gt: np.ndarray, T_est_aligned: np.ndarray) -> tuple[dict[str, float], 
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     """Rotation angles (deg) of R [N, 3, 3]; atan2 form, accurate near 0 and 180 degrees."""
     R = np.asarray(R, dtype=np.float64)
-    sin_2 = np.linalg.norm(np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
-                                     R[:, 1, 0] - R[:, 0, 1]], axis=1), axis=1)
+    sin_2 = np.linalg.norm(
+        np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1), axis=1
+    )
     cos_2 = np.trace(R, axis1=1, axis2=2) - 1.0
     return np.degrees(np.arctan2(sin_2, cos_2))
 
@@ -246,16 +270,23 @@ def rpe(T_gt: np.ndarray, T_est: np.ndarray, delta_frames: int = 1, all_pairs: b
     if delta_frames < 1:
         raise IslamError(f"RPE delta must be at least 1 frame, got {delta_frames}")
     if T_gt.shape[0] <= delta_frames:
-        raise IslamError(f"RPE over {delta_frames} frames needs more than {delta_frames} matched poses, "
-                         f"got {T_gt.shape[0]}")
-    metric = metrics.RPE(metrics.PoseRelation.translation_part, delta=delta_frames,
-                         delta_unit=metrics.Unit.frames, all_pairs=all_pairs)
+        raise IslamError(
+            f"RPE over {delta_frames} frames needs more than {delta_frames} matched poses, got {T_gt.shape[0]}"
+        )
+    metric = metrics.RPE(
+        metrics.PoseRelation.translation_part, delta=delta_frames, delta_unit=metrics.Unit.frames, all_pairs=all_pairs
+    )
     metric.process_data((_evo_trajectory(T_gt, None, "gt"), _evo_trajectory(T_est, None, "est")))
     # evo keeps every pair's full error transform E; its rotation angles are taken from those
     # same matrices, vectorized (evo's own per-pair scipy path costs ~0.3 ms a pair; tested equal).
     E = np.asarray(metric.E, dtype=np.float64)
-    return {"delta_frames": int(delta_frames), "all_pairs": bool(all_pairs), "num_pairs": int(E.shape[0]),
-            "translation_m": _stats(metric), "rotation_deg": _array_stats(rotation_angle_deg(E[:, :3, :3]))}
+    return {
+        "delta_frames": int(delta_frames),
+        "all_pairs": bool(all_pairs),
+        "num_pairs": int(E.shape[0]),
+        "translation_m": _stats(metric),
+        "rotation_deg": _array_stats(rotation_angle_deg(E[:, :3, :3])),
+    }
 
 
 def path_length_m(T: np.ndarray) -> float:

@@ -17,8 +17,8 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
@@ -87,12 +87,17 @@ def _save_png(fig, path: str | os.PathLike) -> Path:
 def _styles(names) -> dict[str, dict]:
     """Line style of each estimate: widest first (drawn first), narrower ones on top."""
     names = list(names)
-    widths = np.linspace(3.4, 1.1, max(len(names), 2))[:len(names)] if len(names) > 1 else [1.4]
+    widths = np.linspace(3.4, 1.1, max(len(names), 2))[: len(names)] if len(names) > 1 else [1.4]
     out, spare = {}, iter(_CYCLE)
     for n, (name, width) in enumerate(zip(names, widths)):
         color = COLORS.get(name) or next(spare, "tab:gray")
-        out[name] = {"color": color, "linewidth": float(width), "linestyle": _STYLES[n % len(_STYLES)],
-                     "alpha": 0.85 if n == 0 or len(names) == 1 else 0.95, "zorder": 2 + n}
+        out[name] = {
+            "color": color,
+            "linewidth": float(width),
+            "linestyle": _STYLES[n % len(_STYLES)],
+            "alpha": 0.85 if n == 0 or len(names) == 1 else 0.95,
+            "zorder": 2 + n,
+        }
     return out
 
 
@@ -126,8 +131,14 @@ def _escapes(xyz: np.ndarray, box: np.ndarray, axes) -> bool:
     return bool(len(pts)) and bool((np.abs(pts - centre) > half).any())
 
 
-def plot_trajectories(path: str | os.PathLike, xyz_gt: np.ndarray | None, xyz_est: Mapping[str, np.ndarray],
-                      plane: str = "auto", title: str = "", up_axis: int | None = None) -> Path:
+def plot_trajectories(
+    path: str | os.PathLike,
+    xyz_gt: np.ndarray | None,
+    xyz_est: Mapping[str, np.ndarray],
+    plane: str = "auto",
+    title: str = "",
+    up_axis: int | None = None,
+) -> Path:
     """Top view of positions: ground truth xyz_gt [N, 3] (or None) and each estimate's xyz [M, 3]."""
     ref, ref_name = _reference(xyz_gt, xyz_est)
     i, j = choose_plane(ref, plane, up_axis)
@@ -141,8 +152,15 @@ def plot_trajectories(path: str | os.PathLike, xyz_gt: np.ndarray | None, xyz_es
     for p in range(panels):
         ax = fig.add_subplot(1, panels, p + 1)
         if xyz_gt is not None:
-            ax.plot(xyz_gt[:, i], xyz_gt[:, j], color="black", linestyle="--", linewidth=1.2, label="ground truth",
-                    zorder=20)
+            ax.plot(
+                xyz_gt[:, i],
+                xyz_gt[:, j],
+                color="black",
+                linestyle="--",
+                linewidth=1.2,
+                label="ground truth",
+                zorder=20,
+            )
         for name, xyz in xyz_est.items():
             xyz = np.asarray(xyz)
             label = f"{name} (leaves this view)" if p == 0 and name in far else name
@@ -168,8 +186,9 @@ def plot_trajectories(path: str | os.PathLike, xyz_gt: np.ndarray | None, xyz_es
     return _save_png(fig, path)
 
 
-def plot_trajectories_3d(path: str | os.PathLike, xyz_gt: np.ndarray | None, xyz_est: Mapping[str, np.ndarray],
-                         title: str = "") -> Path:
+def plot_trajectories_3d(
+    path: str | os.PathLike, xyz_gt: np.ndarray | None, xyz_est: Mapping[str, np.ndarray], title: str = ""
+) -> Path:
     """3-D view of the ground truth (or None) and the estimates, equal axis scale, zoomed on the
     reference (the parts of an estimate far outside it are left out, said in the legend)."""
     from mpl_toolkits.mplot3d import Axes3D  # noqa: F401 - registers the '3d' projection
@@ -194,12 +213,18 @@ def plot_trajectories_3d(path: str | os.PathLike, xyz_gt: np.ndarray | None, xyz
         return out, bool(outside.any())
 
     if xyz_gt is not None:
-        ax.plot(xyz_gt[:, 0], xyz_gt[:, 1], xyz_gt[:, 2], color="black", linestyle="--", linewidth=1.2,
-                label="ground truth")
+        ax.plot(
+            xyz_gt[:, 0], xyz_gt[:, 1], xyz_gt[:, 2], color="black", linestyle="--", linewidth=1.2, label="ground truth"
+        )
     for name, xyz in xyz_est.items():
         shown, cut = clipped(np.asarray(xyz))
-        ax.plot(shown[:, 0], shown[:, 1], shown[:, 2], label=f"{name} (partly outside)" if cut else name,
-                **{k: v for k, v in styles[name].items() if k != "zorder"})
+        ax.plot(
+            shown[:, 0],
+            shown[:, 1],
+            shown[:, 2],
+            label=f"{name} (partly outside)" if cut else name,
+            **{k: v for k, v in styles[name].items() if k != "zorder"},
+        )
     if box is not None:
         ax.set_xlim(*box[0])
         ax.set_ylim(*box[1])
@@ -214,8 +239,12 @@ def plot_trajectories_3d(path: str | os.PathLike, xyz_gt: np.ndarray | None, xyz
     return _save_png(fig, path)
 
 
-def plot_errors_over_time(path: str | os.PathLike, series: Mapping[str, tuple[np.ndarray | None, np.ndarray]],
-                          ylabel: str = "ATE [m]", title: str = "") -> Path:
+def plot_errors_over_time(
+    path: str | os.PathLike,
+    series: Mapping[str, tuple[np.ndarray | None, np.ndarray]],
+    ylabel: str = "ATE [m]",
+    title: str = "",
+) -> Path:
     """Per-pose errors over time: series maps name -> (t_ns [M] or None, error [M])."""
     fig = _new_figure(7.2, 3.6)
     fig.subplots_adjust(top=0.88)

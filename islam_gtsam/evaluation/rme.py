@@ -48,8 +48,13 @@ def tartanair_scale(T_gt: np.ndarray, T_est: np.ndarray) -> float:
     return 1.0 / ratio if ratio > 0 else 1.0
 
 
-def relative_motion_error(T_gt: np.ndarray, T_est: np.ndarray, scale_align: bool = True,
-                          lengths_m=TARTANAIR_LENGTHS_M, step_frames: int = TARTANAIR_STEP_FRAMES) -> dict[str, Any]:
+def relative_motion_error(
+    T_gt: np.ndarray,
+    T_est: np.ndarray,
+    scale_align: bool = True,
+    lengths_m=TARTANAIR_LENGTHS_M,
+    step_frames: int = TARTANAIR_STEP_FRAMES,
+) -> dict[str, Any]:
     """TartanAir RME of associated poses T_gt, T_est [N, 4, 4] (see the module docstring).
 
     Returns {'t_rel_percent', 'r_rel_deg_per_m', 'scale', 'num_segments', 'per_length', ...};
@@ -62,9 +67,14 @@ def relative_motion_error(T_gt: np.ndarray, T_est: np.ndarray, scale_align: bool
     seg = segment_errors(gt, est, lengths_m, step_frames)
     out: dict[str, Any] = {
         "definition": "TartanAir tools: mean over lengths of per-length means",
-        "lengths_m": [float(x) for x in lengths_m], "step_frames": int(step_frames),
-        "scale_aligned": bool(scale_align), "scale": float(scale), "num_segments": len(seg),
-        "t_rel_percent": None, "r_rel_deg_per_m": None, "per_length": {},
+        "lengths_m": [float(x) for x in lengths_m],
+        "step_frames": int(step_frames),
+        "scale_aligned": bool(scale_align),
+        "scale": float(scale),
+        "num_segments": len(seg),
+        "t_rel_percent": None,
+        "r_rel_deg_per_m": None,
+        "per_length": {},
     }
     t_means, r_means = [], []
     for length in lengths_m:
@@ -75,8 +85,11 @@ def relative_motion_error(T_gt: np.ndarray, T_est: np.ndarray, scale_align: bool
         r_mean = float(np.degrees(np.mean(seg.r_err_rad[mask] / length)))
         t_means.append(t_mean)
         r_means.append(r_mean)
-        out["per_length"][f"{float(length):g}"] = {"num_segments": int(mask.sum()),
-                                                   "t_rel_percent": 100.0 * t_mean, "r_rel_deg_per_m": r_mean}
+        out["per_length"][f"{float(length):g}"] = {
+            "num_segments": int(mask.sum()),
+            "t_rel_percent": 100.0 * t_mean,
+            "r_rel_deg_per_m": r_mean,
+        }
     if t_means:
         out["t_rel_percent"] = 100.0 * float(np.mean(t_means))
         out["r_rel_deg_per_m"] = float(np.mean(r_means))

@@ -10,8 +10,9 @@ pipeline).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -23,9 +24,16 @@ ESTIMATES = ("VO", "IMU", "PVGO")
 SYSTEM_STAGES = ("read", "vo", "imu", "loops", "backend")  # the stages of the system frames/s (pipeline._system_fps)
 
 
-def evaluate_estimates(gt: Any, t_ns: np.ndarray, trajectories: Mapping[str, np.ndarray], eval_cfg: Any,
-                       out_dir: Any, note: Callable[[str], None], title: str | None = None,
-                       up_axis: int | None = None) -> dict[str, Any]:
+def evaluate_estimates(
+    gt: Any,
+    t_ns: np.ndarray,
+    trajectories: Mapping[str, np.ndarray],
+    eval_cfg: Any,
+    out_dir: Any,
+    note: Callable[[str], None],
+    title: str | None = None,
+    up_axis: int | None = None,
+) -> dict[str, Any]:
     """The evaluation report of the estimates (name -> T_world_body [N, 4, 4] at t_ns); the plots
     titled `title` (the sequence's name), drawn in the plane orthogonal to up_axis (gravity's).
 
@@ -40,8 +48,9 @@ def evaluate_estimates(gt: Any, t_ns: np.ndarray, trajectories: Mapping[str, np.
         if eval_cfg.ate_alignment == "none":
             raise
         note(f"evaluation with {eval_cfg.ate_alignment} alignment failed ({exc}); ATE figures are unaligned")
-        return evaluate_with_config(gt, estimates, dataclasses.replace(eval_cfg, ate_alignment="none"), out_dir,
-                                    title=title, up_axis=up_axis)
+        return evaluate_with_config(
+            gt, estimates, dataclasses.replace(eval_cfg, ate_alignment="none"), out_dir, title=title, up_axis=up_axis
+        )
 
 
 def ate_rmse(report: dict[str, Any] | None) -> dict[str, float]:
@@ -57,8 +66,13 @@ def metrics_json(report, report_before, backend_summary, speed, fps_system, lear
     out.pop("files", None)
     out["ate_rmse_m"] = ate_rmse(report)
     out["ate_rmse_before_learning_m"] = ate_rmse(report_before)
-    out["sequence"] = {"name": sequence.name, "format": sequence.format, "root": sequence.root,
-                       "num_frames": len(sequence), "duration_s": sequence.duration_s}
+    out["sequence"] = {
+        "name": sequence.name,
+        "format": sequence.format,
+        "root": sequence.root,
+        "num_frames": len(sequence),
+        "duration_s": sequence.duration_s,
+    }
     out["backend"] = backend_summary
     out["learning"] = learning
     out["speed"] = {"stages": speed, "system_fps": fps_system}
@@ -85,49 +99,77 @@ def format_ate_table(ate_before_m: dict[str, float], ate_after_m: dict[str, floa
     return "\n".join(lines)
 
 
-def format_report(result: Any, cfg: Any, models: Any, torch_threads: int, learning_dir: str = "learning",
-                  loops_file: str = "loops.json") -> str:
+def format_report(
+    result: Any,
+    cfg: Any,
+    models: Any,
+    torch_threads: int,
+    learning_dir: str = "learning",
+    loops_file: str = "loops.json",
+) -> str:
     """report.md: what ran, the before/after table, frames/s of each stage, provenance.
 
     result: a pipeline RunResult; models: its learning.checkpoint.Models (the weights' sources).
     """
     prov = provenance()
-    lines = [f"# islam-gtsam run: {result.sequence_name}", "",
-             f"- sequence: `{result.sequence_name}` ({result.sequence_format}), {result.num_frames} frames",
-             f"- preset: `{cfg.preset}`; backend {cfg.backend.backend} / solver {cfg.backend.solver}; "
-             f"imperative iterations: {result.learning.get('iterations', 0)} ({result.learning.get('status', '')})",
-             f"- pose network: {models.posenet_source}; IMU denoiser: {models.denoiser_source}",
-             f"- package {prov['package_version']}, git {prov['git_revision']}", ""]
+    lines = [
+        f"# islam-gtsam run: {result.sequence_name}",
+        "",
+        f"- sequence: `{result.sequence_name}` ({result.sequence_format}), {result.num_frames} frames",
+        f"- preset: `{cfg.preset}`; backend {cfg.backend.backend} / solver {cfg.backend.solver}; "
+        f"imperative iterations: {result.learning.get('iterations', 0)} ({result.learning.get('status', '')})",
+        f"- pose network: {models.posenet_source}; IMU denoiser: {models.denoiser_source}",
+        f"- package {prov['package_version']}, git {prov['git_revision']}",
+        "",
+    ]
     learned = int(result.learning.get("iterations", 0) or 0) > 0
     if result.ate_m:
-        lines += [f"## Accuracy (ATE RMSE, {result.ate_alignment} alignment)", "",
-                  format_ate_table(result.ate_before_m, result.ate_m, learned), ""]
+        lines += [
+            f"## Accuracy (ATE RMSE, {result.ate_alignment} alignment)",
+            "",
+            format_ate_table(result.ate_before_m, result.ate_m, learned),
+            "",
+        ]
     else:
         lines += ["## Accuracy", "", "No ground truth: nothing evaluated (give one with `-g FILE`).", ""]
-    plots = [f"`{name}`" for name in ("trajectories.png", "trajectories_3d.png", "ate_over_time.png")
-             if any(Path(p).name == name for p in (result.files or {}).values())]
+    plots = [
+        f"`{name}`"
+        for name in ("trajectories.png", "trajectories_3d.png", "ate_over_time.png")
+        if any(Path(p).name == name for p in (result.files or {}).values())
+    ]
     if plots:
         lines += [f"Plots: {', '.join(plots)}.", ""]
     if result.backend:
         b = result.backend
-        lines += [f"Back-end `{b['solver']}`: cost {b['cost_initial']:.4g} -> {b['cost']:.4g} in "
-                  f"{b['iterations']} iterations, converged: {b['converged']}.", ""]
+        lines += [
+            f"Back-end `{b['solver']}`: cost {b['cost_initial']:.4g} -> {b['cost']:.4g} in "
+            f"{b['iterations']} iterations, converged: {b['converged']}.",
+            "",
+        ]
     lines += ["## Speed", "", "| stage | frames | seconds | frames/s |", "|---|---:|---:|---:|"]
     for name, t in result.timings.items():
         label = f"{name} (overlapping)" if name.startswith("vo: ") else name
         lines.append(f"| {label} | {t.frames} | {t.seconds:.3f} | {t.fps:.1f} |")
     system = " + ".join(s for s in SYSTEM_STAGES if s in result.timings)
-    lines += [f"| **system** ({system}) | {result.num_frames} | "
-              f"{result.num_frames / result.fps_system:.3f} | {result.fps_system:.1f} |", "",
-              "Timings are wall-clock on this machine (torch threads: %d); shared machines make them noisy. "
-              "The learning row counts frames x imperative iterations. The 'vo:' rows are parts of the vo stage "
-              "that run at the same time in its threads (flow beside disparity, the pose net beside the next "
-              "batch), so they add up to more than the vo row." % torch_threads, ""]
+    lines += [
+        f"| **system** ({system}) | {result.num_frames} | "
+        f"{result.num_frames / result.fps_system:.3f} | {result.fps_system:.1f} |",
+        "",
+        f"Timings are wall-clock on this machine (torch threads: {torch_threads}); shared machines make them noisy. "
+        "The learning row counts frames x imperative iterations. The 'vo:' rows are parts of the vo stage "
+        "that run at the same time in its threads (flow beside disparity, the pose net beside the next "
+        "batch), so they add up to more than the vo row.",
+        "",
+    ]
     if result.learning.get("files"):
-        lines += ["## Imperative learning", "",
-                  f"{result.learning['iterations']} iterations ({result.learning.get('resumed_from', 0)} resumed); "
-                  f"U {_fmt(result.learning.get('U_first'))} -> {_fmt(result.learning.get('U_last'))} (first and last iteration); "
-                  f"per-iteration figures in `{learning_dir}/metrics.csv`, curves in `{learning_dir}/learning.png`.", ""]
+        lines += [
+            "## Imperative learning",
+            "",
+            f"{result.learning['iterations']} iterations ({result.learning.get('resumed_from', 0)} resumed); "
+            f"U {_fmt(result.learning.get('U_first'))} -> {_fmt(result.learning.get('U_last'))} (first and last iteration); "
+            f"per-iteration figures in `{learning_dir}/metrics.csv`, curves in `{learning_dir}/learning.png`.",
+            "",
+        ]
     if result.loops is not None:
         lines += format_loop_section(result.loops, loops_file)
     if result.notes:

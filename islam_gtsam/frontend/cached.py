@@ -118,7 +118,7 @@ class PairInputCache:
             chunk, start = self._chunks[i], self._starts[i]
             n = int(chunk.flow.shape[0])
             hi = min(k1, start + n)
-            parts.append(PairInputs(*(getattr(chunk, f)[k - start:hi - start] for f in FIELDS)))
+            parts.append(PairInputs(*(getattr(chunk, f)[k - start : hi - start] for f in FIELDS)))
             k, i = hi, i + 1
         return parts[0] if len(parts) == 1 else PairInputs.stack(parts)
 
@@ -135,8 +135,14 @@ class PairInputCache:
         return cache
 
 
-def learning_input_cache(mode: str, memory_limit_mb: float, num_pairs: int, working_size: tuple[int, int],
-                         factor: int, folder: str | Path | None) -> PairInputCache:
+def learning_input_cache(
+    mode: str,
+    memory_limit_mb: float,
+    num_pairs: int,
+    working_size: tuple[int, int],
+    factor: int,
+    folder: str | Path | None,
+) -> PairInputCache:
     """An empty PairInputCache for imperative learning's inputs: in memory, or on disk in `folder`
     (learning.input_cache; 'auto' goes to disk above learning.input_cache_memory_mb).
 
@@ -153,8 +159,9 @@ def learning_input_cache(mode: str, memory_limit_mb: float, num_pairs: int, work
     return PairInputCache()
 
 
-def cache_pair_inputs(vo, sequence, progress: Callable | None = None, directory: str | Path | None = None,
-                      batch_size: int = 16) -> PairInputCache:
+def cache_pair_inputs(
+    vo, sequence, progress: Callable | None = None, directory: str | Path | None = None, batch_size: int = 16
+) -> PairInputCache:
     """Flow, disparity, depth and edges of every consecutive pair, computed once (frames read lazily
     with read-ahead, `Sequence.frames`). The first pass of the pipeline fills the same cache as it
     runs the VO (StereoVO.measure(keep_inputs=...)); this is for a front-end without that pass."""
@@ -191,8 +198,16 @@ class PipelineFrontend:
         imu_window_chunk: denoiser windows per chunk of the batchwise backward.
     """
 
-    def __init__(self, vo, inputs: PairInputCache | PairInputs, imu_frontend, imu, t_cam_ns: np.ndarray,
-                 batch_size: int = 16, imu_window_chunk: int = 32):
+    def __init__(
+        self,
+        vo,
+        inputs: PairInputCache | PairInputs,
+        imu_frontend,
+        imu,
+        t_cam_ns: np.ndarray,
+        batch_size: int = 16,
+        imu_window_chunk: int = 32,
+    ):
         if imu_frontend is None or imu is None:
             raise IslamError("imperative learning through the PVGO needs the IMU: give an ImuFrontend and the IMU log")
         self.vo, self.imu_frontend, self.imu = vo, imu_frontend, imu
@@ -203,8 +218,9 @@ class PipelineFrontend:
         if self.batch_size < 1 or self.imu_window_chunk < 1:
             raise IslamError(f"batch sizes must be >= 1, got {batch_size} pairs, {imu_window_chunk} IMU windows")
         if len(self.inputs) != len(self.t_cam_ns) - 1:
-            raise IslamError(f"{len(self.inputs)} cached VO pairs for {len(self.t_cam_ns)} frames; "
-                             "re-cache the front-end inputs")
+            raise IslamError(
+                f"{len(self.inputs)} cached VO pairs for {len(self.t_cam_ns)} frames; re-cache the front-end inputs"
+            )
 
     def modules(self) -> dict[str, nn.Module]:
         mods = {"vo": self.vo.posenet}
@@ -265,8 +281,10 @@ class PipelineFrontend:
         param = next(model.parameters())
         gyro, acc = fe.raw_tensors(self.imu)
         windows, mask = sequence_windows(torch.cat([gyro, acc], 1).to(param), fe.window, fe.context)
-        chunks = [slice(w0, min(len(windows), w0 + self.imu_window_chunk))
-                  for w0 in range(0, len(windows), self.imu_window_chunk)]
+        chunks = [
+            slice(w0, min(len(windows), w0 + self.imu_window_chunk))
+            for w0 in range(0, len(windows), self.imu_window_chunk)
+        ]
         with torch.no_grad():
             outs = [model.evidence(windows[c], mask[c]) for c in chunks]
         leaves = [torch.cat([o[i] for o in outs]).requires_grad_(True) for i in (0, 1, 3)]  # lam, eta, psd

@@ -25,8 +25,7 @@ class DisparityEstimator(Protocol):
 
     name: str
 
-    def estimate(self, left: np.ndarray | torch.Tensor, right: np.ndarray | torch.Tensor) -> torch.Tensor:
-        ...
+    def estimate(self, left: np.ndarray | torch.Tensor, right: np.ndarray | torch.Tensor) -> torch.Tensor: ...
 
 
 class SGBMDisparity:
@@ -42,8 +41,7 @@ class SGBMDisparity:
             matching 640x448 at full size costs ~8x more (0.3-0.5 s vs 0.06 s per pair on 2 cores).
     """
 
-    _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
-              "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY}
+    _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY}
 
     def __init__(self, max_disparity_px: int = 128, block_size: int = 5, mode: str = "sgbm", downscale: int = 2):
         if mode not in self._MODES:
@@ -56,9 +54,17 @@ class SGBMDisparity:
         num = int(np.ceil(max(16, max_disparity_px / downscale) / 16.0)) * 16
         self.name = f"sgbm-{mode}"
         self._sgbm = cv2.StereoSGBM_create(
-            minDisparity=0, numDisparities=num, blockSize=block_size,
-            P1=8 * block_size**2, P2=32 * block_size**2, disp12MaxDiff=1,
-            uniquenessRatio=10, speckleWindowSize=100, speckleRange=2, mode=self._MODES[mode])
+            minDisparity=0,
+            numDisparities=num,
+            blockSize=block_size,
+            P1=8 * block_size**2,
+            P2=32 * block_size**2,
+            disp12MaxDiff=1,
+            uniquenessRatio=10,
+            speckleWindowSize=100,
+            speckleRange=2,
+            mode=self._MODES[mode],
+        )
 
     def estimate(self, left, right) -> torch.Tensor:
         a, b = to_gray_u8(left), to_gray_u8(right)
@@ -82,8 +88,9 @@ class SGBMDisparity:
 class TorchDisparityEstimator:
     """Adapter for a learned stereo network: module([B, 2, H, W] left/right in [0, 1]) -> [B, 1, H, W] px."""
 
-    def __init__(self, module: nn.Module, name: str = "learned", device: str | torch.device = "cpu",
-                 differentiable: bool = False):
+    def __init__(
+        self, module: nn.Module, name: str = "learned", device: str | torch.device = "cpu", differentiable: bool = False
+    ):
         from islam_gtsam.devices import resolve_device
 
         self.device = resolve_device(device)
@@ -99,8 +106,9 @@ class TorchDisparityEstimator:
         return torch.where(disp > 0, disp, torch.full_like(disp, float("nan")))
 
 
-def disparity_to_depth(disparity_px: torch.Tensor, fx_px: float, baseline_m: float,
-                       min_disparity_px: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+def disparity_to_depth(
+    disparity_px: torch.Tensor, fx_px: float, baseline_m: float, min_disparity_px: float = 1e-3
+) -> tuple[torch.Tensor, torch.Tensor]:
     """depth = fx * b / d for disparity [..., H, W] -> (depth_m, valid); invalid depth is NaN.
 
     Disparity and fx must be in the pixels of the same resolution.

@@ -27,8 +27,7 @@ class FlowEstimator(Protocol):
 
     name: str
 
-    def estimate(self, img0: np.ndarray | torch.Tensor, img1: np.ndarray | torch.Tensor) -> torch.Tensor:
-        ...
+    def estimate(self, img0: np.ndarray | torch.Tensor, img1: np.ndarray | torch.Tensor) -> torch.Tensor: ...
 
 
 def to_gray_u8(img: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -75,12 +74,15 @@ class DISFlow:
             finishes on the 1/4 grid the pose network sees (`flow_on_grid`, FrontendConfig.flow_compute_scale).
     """
 
-    _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-                "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+    _PRESETS = {
+        "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+        "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+        "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+    }
 
-    def __init__(self, preset: str = "medium", variational_iterations: int | None = None,
-                 finest_scale: int | None = None):
+    def __init__(
+        self, preset: str = "medium", variational_iterations: int | None = None, finest_scale: int | None = None
+    ):
         if preset not in self._PRESETS:
             raise IslamError(f"unknown DIS preset '{preset}'; choose one of {', '.join(self._PRESETS)}")
         if finest_scale is not None and finest_scale < 0:
@@ -114,8 +116,9 @@ def pool_flow(flow_px: torch.Tensor, pool: int) -> torch.Tensor:
     return flow_px if pool == 1 else F.avg_pool2d(flow_px, pool) / pool
 
 
-def flow_on_grid(estimator: FlowEstimator, img0: np.ndarray, img1: np.ndarray, factor: int = 4,
-                 compute_scale: int = 1) -> torch.Tensor:
+def flow_on_grid(
+    estimator: FlowEstimator, img0: np.ndarray, img1: np.ndarray, factor: int = 4, compute_scale: int = 1
+) -> torch.Tensor:
     """Flow of two working-size images on the 1/factor grid: [1, 2, H / factor, W / factor], px of that grid.
 
     The estimator runs on the images shrunk by `compute_scale` (which must divide `factor`); its
@@ -128,8 +131,9 @@ def flow_on_grid(estimator: FlowEstimator, img0: np.ndarray, img1: np.ndarray, f
     return pool_flow(estimator.estimate(a, b).float()[None], factor // compute_scale)
 
 
-def run_pair_module(module: nn.Module, img0, img1, device: torch.device,
-                    differentiable: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def run_pair_module(
+    module: nn.Module, img0, img1, device: torch.device, differentiable: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Run a learned two-image module on ([1, H, W] img0, img1) stacked as [1, 2, H, W] in [0, 1].
 
     Returns (img0 as [1, H, W] float, the module's output); no autograd graph unless differentiable.
@@ -148,8 +152,9 @@ class TorchFlowEstimator:
     The module runs under `torch.inference_mode` unless `differentiable` is True.
     """
 
-    def __init__(self, module: nn.Module, name: str = "learned", device: str | torch.device = "cpu",
-                 differentiable: bool = False):
+    def __init__(
+        self, module: nn.Module, name: str = "learned", device: str | torch.device = "cpu", differentiable: bool = False
+    ):
         from islam_gtsam.devices import resolve_device
 
         self.device = resolve_device(device)

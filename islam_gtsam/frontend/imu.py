@@ -60,18 +60,35 @@ class ImuMeasurements:
         zero-motion delta with an uninformative covariance (INVALID_SIGMA^2 on the diagonal) and
         zero bias Jacobians, by the rule of `Measurements.sanitize` (frontend/measurements.py).
         """
+
         def np64(x: torch.Tensor | None) -> np.ndarray | None:
             return None if x is None else x.detach().cpu().double().numpy().copy()
-        dR, dp, dv, cov, valid, bias_jac = sanitize_imu(np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov),
-                                                        self.valid, np64(self.bias_jac))
-        return {"dt_s": np64(self.dt_s), "dR_imu": dR, "dp_imu": dp, "dv_imu": dv, "cov_imu": cov,
-                "imu_valid": valid, "bias_jac": bias_jac,
-                "bias_hat": None if self.bias_hat is None else np.asarray(self.bias_hat, dtype=np.float64).copy()}
+
+        dR, dp, dv, cov, valid, bias_jac = sanitize_imu(
+            np64(self.dR), np64(self.dp), np64(self.dv), np64(self.cov), self.valid, np64(self.bias_jac)
+        )
+        return {
+            "dt_s": np64(self.dt_s),
+            "dR_imu": dR,
+            "dp_imu": dp,
+            "dv_imu": dv,
+            "cov_imu": cov,
+            "imu_valid": valid,
+            "bias_jac": bias_jac,
+            "bias_hat": None if self.bias_hat is None else np.asarray(self.bias_hat, dtype=np.float64).copy(),
+        }
 
 
-def standstill_duration_s(imu: ImuSamples, t0_ns: int, min_s: float = 0.5, max_s: float = 30.0,
-                          block_s: float = 0.1, n_sigma: float = 4.0, gyro_psd: float = 1.6968e-4**2,
-                          acc_psd: float = 2.0e-3**2) -> float:
+def standstill_duration_s(
+    imu: ImuSamples,
+    t0_ns: int,
+    min_s: float = 0.5,
+    max_s: float = 30.0,
+    block_s: float = 0.1,
+    n_sigma: float = 4.0,
+    gyro_psd: float = 1.6968e-4**2,
+    acc_psd: float = 2.0e-3**2,
+) -> float:
     """How long the body stands still from t0_ns (s), min_s to max_s: what a static initialization averages.
 
     The first min_s are assumed still (the levelling window's assumption); the standstill extends block
@@ -130,8 +147,9 @@ def interval_means(t_imu_ns: np.ndarray, x: np.ndarray, t_cam_ns: np.ndarray) ->
     return (integral(t_cam[1:]) - integral(t_cam[:-1])) / span
 
 
-def gravity_aligned_rotation(imu: ImuSamples, t0_ns: int, gravity_world: np.ndarray,
-                             window_s: float = LEVEL_WINDOW_S) -> np.ndarray:
+def gravity_aligned_rotation(
+    imu: ImuSamples, t0_ns: int, gravity_world: np.ndarray, window_s: float = LEVEL_WINDOW_S
+) -> np.ndarray:
     """R_world_body [3, 3] turning the mean specific force of [t0, t0 + window) onto -gravity (yaw 0).
 
     The body is assumed not to accelerate much over the window (the mean of a hovering or
@@ -169,10 +187,14 @@ def first_state(sequence) -> tuple[np.ndarray, np.ndarray | None]:
         # a static initialization: level over the whole standstill the log starts with, not only its
         # first LEVEL_WINDOW_S (0.5 s of a vibrating drone's accelerometer tilts the start by ~5 mrad)
         still_s = standstill_duration_s(sequence.imu, int(sequence.t_ns[0]), min_s=LEVEL_WINDOW_S)
-        T0[:3, :3] = gravity_aligned_rotation(sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world,
-                                              window_s=still_s)
-        log.info("no ground truth at the first frame: start at the origin, levelled by the accelerometer "
-                 "over the first %.2f s (standstill)", still_s)
+        T0[:3, :3] = gravity_aligned_rotation(
+            sequence.imu, int(sequence.t_ns[0]), sequence.gravity_world, window_s=still_s
+        )
+        log.info(
+            "no ground truth at the first frame: start at the origin, levelled by the accelerometer "
+            "over the first %.2f s (standstill)",
+            still_s,
+        )
     else:
         log.info("no ground truth at the first frame: trajectories start at the identity pose")
     return T0, None
@@ -187,9 +209,11 @@ def imu_window(sequence, margin_s: float = IMU_MARGIN_S) -> ImuSamples:
     if len(log_) < 2 or log_.t_ns[0] > t_first or log_.t_ns[-1] < t_last:
         source = sequence.metadata.get("imu_source", sequence.root)
         span = f"{log_.t_ns[0] * 1e-9:.3f}..{log_.t_ns[-1] * 1e-9:.3f} s" if len(log_) else "no samples"
-        raise IslamError(f"{source}: the IMU log spans {span}, the selected frames {t_first * 1e-9:.3f}.."
-                         f"{t_last * 1e-9:.3f} s; select frames inside the log (data.start_frame, --start-s, "
-                         "--max-frames)")
+        raise IslamError(
+            f"{source}: the IMU log spans {span}, the selected frames {t_first * 1e-9:.3f}.."
+            f"{t_last * 1e-9:.3f} s; select frames inside the log (data.start_frame, --start-s, "
+            "--max-frames)"
+        )
     # widened to the samples around the ends: across an (allowed) gap at either end the window
     # still brackets the first and the last frame
     i0 = int(np.searchsorted(log_.t_ns, t_first - margin_ns, side="left"))
@@ -218,10 +242,20 @@ class ImuFrontend:
         dtype: float64 by default: the deltas go straight into the float64 back-end.
     """
 
-    def __init__(self, denoiser: ImuDenoiser | None = None, gyro_psd: float = 1.6968e-4**2,
-                 acc_psd: float = 2.0e-3**2, scheme: Scheme = "euler", window: int = 200,
-                 context: int = 20, max_gap_s: float = 0.05, max_rate_rad_s: float = 20.0,
-                 max_accel_m_s2: float = 160.0, dtype: torch.dtype = torch.float64, smooth_bias: bool = True):
+    def __init__(
+        self,
+        denoiser: ImuDenoiser | None = None,
+        gyro_psd: float = 1.6968e-4**2,
+        acc_psd: float = 2.0e-3**2,
+        scheme: Scheme = "euler",
+        window: int = 200,
+        context: int = 20,
+        max_gap_s: float = 0.05,
+        max_rate_rad_s: float = 20.0,
+        max_accel_m_s2: float = 160.0,
+        dtype: torch.dtype = torch.float64,
+        smooth_bias: bool = True,
+    ):
         self.denoiser = denoiser
         self.gyro_psd, self.acc_psd = gyro_psd, acc_psd
         self.scheme = scheme
@@ -233,11 +267,19 @@ class ImuFrontend:
 
     def raw_tensors(self, imu: ImuSamples) -> tuple[torch.Tensor, torch.Tensor]:
         """(gyro [M, 3], accel [M, 3]) of the log in this front-end's dtype."""
-        return (torch.as_tensor(np.asarray(imu.gyro_rad_s), dtype=self.dtype),
-                torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype))
+        return (
+            torch.as_tensor(np.asarray(imu.gyro_rad_s), dtype=self.dtype),
+            torch.as_tensor(np.asarray(imu.accel_m_s2), dtype=self.dtype),
+        )
 
-    def measure(self, imu: ImuSamples, t_cam_ns: np.ndarray, bias_gyro: np.ndarray | None = None,
-                bias_acc: np.ndarray | None = None, evidence=None) -> ImuMeasurements:
+    def measure(
+        self,
+        imu: ImuSamples,
+        t_cam_ns: np.ndarray,
+        bias_gyro: np.ndarray | None = None,
+        bias_acc: np.ndarray | None = None,
+        evidence=None,
+    ) -> ImuMeasurements:
         """Measurements of every camera interval of t_cam_ns [N] (gradients reach the denoiser).
 
         evidence: the denoiser's per-window outputs to use instead of running it (see
@@ -248,16 +290,33 @@ class ImuFrontend:
         raw = (gyro, acc)
         if self.denoiser is not None:
             param = next(self.denoiser.parameters())
-            g, a, psd = denoise_sequence(self.denoiser, gyro.to(param), acc.to(param), self.window, self.context,
-                                         smooth=self.smooth_bias, evidence=evidence)
+            g, a, psd = denoise_sequence(
+                self.denoiser,
+                gyro.to(param),
+                acc.to(param),
+                self.window,
+                self.context,
+                smooth=self.smooth_bias,
+                evidence=evidence,
+            )
             # back to the raw samples' device (the CPU) whatever device the network runs on
             home = gyro.device
             gyro, acc, psd = (x.to(device=home, dtype=self.dtype) for x in (g, a, psd))
             gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
         else:
             gyro_psd, acc_psd = self.gyro_psd, self.acc_psd
-        pre = preintegrate(imu.t_ns, gyro, acc, np.asarray(t_cam_ns, dtype=np.int64), bias_gyro, bias_acc,
-                           gyro_psd, acc_psd, scheme=self.scheme, max_gap_s=self.max_gap_s)
+        pre = preintegrate(
+            imu.t_ns,
+            gyro,
+            acc,
+            np.asarray(t_cam_ns, dtype=np.int64),
+            bias_gyro,
+            bias_acc,
+            gyro_psd,
+            acc_psd,
+            scheme=self.scheme,
+            max_gap_s=self.max_gap_s,
+        )
         valid = pre.valid & self._plausible(pre) & self._samples_ok(imu, t_cam_ns)
         if not bool(valid.all()):
             log.warning("IMU: %d of %d intervals flagged as unusable", int((~valid).sum()), len(valid))
@@ -307,6 +366,12 @@ def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
     fe = cfg.frontend
     if fe.gyro_noise_density <= 0 or fe.accel_noise_density <= 0:
         raise IslamError("frontend.gyro_noise_density and accel_noise_density must be positive")
-    return ImuFrontend(denoiser, gyro_psd=fe.gyro_noise_density**2, acc_psd=fe.accel_noise_density**2,
-                       scheme=fe.preintegration_scheme, window=fe.imu_window, context=fe.imu_context,
-                       max_gap_s=cfg.data.max_imu_gap_s)
+    return ImuFrontend(
+        denoiser,
+        gyro_psd=fe.gyro_noise_density**2,
+        acc_psd=fe.accel_noise_density**2,
+        scheme=fe.preintegration_scheme,
+        window=fe.imu_window,
+        context=fe.imu_context,
+        max_gap_s=cfg.data.max_imu_gap_s,
+    )

@@ -101,16 +101,30 @@ class ImuDenoiser(nn.Module):
     All arguments are stored in `config`, so a checkpoint's model_config rebuilds the model.
     """
 
-    def __init__(self, gyro_psd: float = 1.6968e-4**2, acc_psd: float = 2.0e-3**2,
-                 hidden: int = 48, kernel: int = 7, max_correction: float = 0.2,
-                 max_log_ratio: float = 4.0, gyro_scale: float = GYRO_SCALE_RAD_S,
-                 accel_scale: float = ACCEL_SCALE_M_S2, norm_scale: float = NORM_SCALE_M_S2,
-                 gyro_bias_sigma: float = 0.05, acc_bias_sigma: float = 0.02,
-                 gyro_random_walk: float = 1.9393e-5, acc_random_walk: float = 3.0e-3,
-                 rate_hz: float = 200.0, rest_threshold: float = 0.7,
-                 acc_rest_threshold: float = 0.9, correct_accel: bool = True,
-                 min_rest_samples: int = 40, max_rest_spread: float = 4.0, rest_consistency: float = 2.0,
-                 rest_block: int = 20):
+    def __init__(
+        self,
+        gyro_psd: float = 1.6968e-4**2,
+        acc_psd: float = 2.0e-3**2,
+        hidden: int = 48,
+        kernel: int = 7,
+        max_correction: float = 0.2,
+        max_log_ratio: float = 4.0,
+        gyro_scale: float = GYRO_SCALE_RAD_S,
+        accel_scale: float = ACCEL_SCALE_M_S2,
+        norm_scale: float = NORM_SCALE_M_S2,
+        gyro_bias_sigma: float = 0.05,
+        acc_bias_sigma: float = 0.02,
+        gyro_random_walk: float = 1.9393e-5,
+        acc_random_walk: float = 3.0e-3,
+        rate_hz: float = 200.0,
+        rest_threshold: float = 0.7,
+        acc_rest_threshold: float = 0.9,
+        correct_accel: bool = True,
+        min_rest_samples: int = 40,
+        max_rest_spread: float = 4.0,
+        rest_consistency: float = 2.0,
+        rest_block: int = 20,
+    ):
         super().__init__()
         if kernel % 2 == 0:
             raise ValueError("kernel must be odd")
@@ -128,9 +142,12 @@ class ImuDenoiser(nn.Module):
         # dilations 1, 4, 16: a +-0.3 s view at 200 Hz, so that "constant up to white noise" (rest) is
         # seen where one sample's change of a slow motion (~1e-3 rad/s) is below the noise (2.4e-3)
         self.encoder = nn.Sequential(
-            nn.Conv1d(7, hidden, kernel, padding=pad), nn.GELU(),
-            nn.Conv1d(hidden, hidden, kernel, padding=4 * pad, dilation=4), nn.GELU(),
-            nn.Conv1d(hidden, hidden, kernel, padding=16 * pad, dilation=16), nn.GELU(),
+            nn.Conv1d(7, hidden, kernel, padding=pad),
+            nn.GELU(),
+            nn.Conv1d(hidden, hidden, kernel, padding=4 * pad, dilation=4),
+            nn.GELU(),
+            nn.Conv1d(hidden, hidden, kernel, padding=16 * pad, dilation=16),
+            nn.GELU(),
         )
         # bidirectional: whether a sample is at rest depends on what follows it as much as on what precedes it
         self.gru = nn.GRU(hidden, hidden, batch_first=True, bidirectional=True)
@@ -165,16 +182,29 @@ class ImuDenoiser(nn.Module):
         if rest_block < 2:
             raise ValueError("rest_block must be >= 2 samples")
         self.rest_block = int(rest_block)
-        self.config = {"gyro_psd": gyro_psd, "acc_psd": acc_psd, "hidden": hidden, "kernel": kernel,
-                       "max_correction": max_correction, "max_log_ratio": max_log_ratio,
-                       "gyro_scale": float(gyro_scale), "accel_scale": float(accel_scale),
-                       "norm_scale": float(norm_scale), "gyro_bias_sigma": float(gyro_bias_sigma),
-                       "acc_bias_sigma": float(acc_bias_sigma), "gyro_random_walk": float(gyro_random_walk),
-                       "acc_random_walk": float(acc_random_walk), "rate_hz": float(rate_hz),
-                       "rest_threshold": float(rest_threshold), "acc_rest_threshold": float(acc_rest_threshold),
-                       "correct_accel": bool(correct_accel), "min_rest_samples": int(min_rest_samples),
-                       "max_rest_spread": float(max_rest_spread), "rest_consistency": float(rest_consistency),
-                       "rest_block": int(rest_block)}
+        self.config = {
+            "gyro_psd": gyro_psd,
+            "acc_psd": acc_psd,
+            "hidden": hidden,
+            "kernel": kernel,
+            "max_correction": max_correction,
+            "max_log_ratio": max_log_ratio,
+            "gyro_scale": float(gyro_scale),
+            "accel_scale": float(accel_scale),
+            "norm_scale": float(norm_scale),
+            "gyro_bias_sigma": float(gyro_bias_sigma),
+            "acc_bias_sigma": float(acc_bias_sigma),
+            "gyro_random_walk": float(gyro_random_walk),
+            "acc_random_walk": float(acc_random_walk),
+            "rate_hz": float(rate_hz),
+            "rest_threshold": float(rest_threshold),
+            "acc_rest_threshold": float(acc_rest_threshold),
+            "correct_accel": bool(correct_accel),
+            "min_rest_samples": int(min_rest_samples),
+            "max_rest_spread": float(max_rest_spread),
+            "rest_consistency": float(rest_consistency),
+            "rest_block": int(rest_block),
+        }
         nn.init.zeros_(self.variance_head[-1].weight)
         nn.init.zeros_(self.variance_head[-1].bias)
 
@@ -205,8 +235,9 @@ class ImuDenoiser(nn.Module):
         psd = torch.exp(self.log_prior_psd.to(imu.dtype) + log_ratio)
         return self.rest_head(h), psd
 
-    def evidence(self, imu: torch.Tensor, mask: torch.Tensor | None = None
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def evidence(
+        self, imu: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Bias information of each window under the learned rest weights.
 
         Args:
@@ -246,8 +277,9 @@ class ImuDenoiser(nn.Module):
         return torch.stack([lam_g, lam_a], 1), torch.stack([eta_g, eta_a], 1), logits, psd
 
     @torch.no_grad()
-    def _window_gate(self, r: torch.Tensor, gyro: torch.Tensor, norm_dev: torch.Tensor
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _window_gate(
+        self, r: torch.Tensor, gyro: torch.Tensor, norm_dev: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Per window [B, 2] ([gyro, accel]): the weight of its evidence, and the per-sample noise variance
         the evidence is weighted with. A gate, not a learned quantity: no gradient flows through it.
 
@@ -276,16 +308,16 @@ class ImuDenoiser(nn.Module):
         nb = r.shape[1] // L
         quiet, consistent, white = [], [], []
         for k, h in ((0, gyro), (1, norm_dev)):
-            w = r[..., k:k + 1]
+            w = r[..., k : k + 1]
             dims = h.shape[-1]
-            mean = (w * h).sum(1, keepdim=True) / n[:, None, k:k + 1].clamp_min(1e-12)
+            mean = (w * h).sum(1, keepdim=True) / n[:, None, k : k + 1].clamp_min(1e-12)
             spread = (w * (h - mean) ** 2).sum((1, 2)) / (dims * n[:, k].clamp_min(1e-12))
             quiet.append(spread <= datasheet[k] * self.max_rest_spread**2)
             pair = w[:, 1:] * w[:, :-1]  # both samples of a difference at rest
             hf = (pair * (h[:, 1:] - h[:, :-1]) ** 2).sum((1, 2)) / (2.0 * dims * pair.sum((1, 2)).clamp_min(1e-12))
             white.append(hf)
             if nb >= 2:
-                wb, hb = w[:, :nb * L].reshape(-1, nb, L, 1), h[:, :nb * L].reshape(-1, nb, L, dims)
+                wb, hb = w[:, : nb * L].reshape(-1, nb, L, 1), h[:, : nb * L].reshape(-1, nb, L, dims)
                 sb = wb.sum(2)  # [B, nb, 1] block weights
                 mb = (wb * hb).sum(2) / sb.clamp_min(1e-12)
                 unit_var = (wb * wb).sum(2) / sb.clamp_min(1e-12) ** 2  # var of a block mean per unit noise
@@ -321,8 +353,9 @@ class ImuDenoiser(nn.Module):
         return correction.expand(-1, imu.shape[1], -1), psd
 
 
-def filter_bias(model: ImuDenoiser, lam: torch.Tensor, eta: torch.Tensor, window_s: float,
-                smooth: bool = False) -> torch.Tensor:
+def filter_bias(
+    model: ImuDenoiser, lam: torch.Tensor, eta: torch.Tensor, window_s: float, smooth: bool = False
+) -> torch.Tensor:
     """Kalman filter (or, with `smooth`, Rauch-Tung-Striebel smoother) of a constant-plus-random-walk
     bias over consecutive windows.
 
@@ -372,10 +405,16 @@ def sequence_windows(raw: torch.Tensor, window: int, context: int) -> tuple[torc
     return padded[idx], evidence_mask
 
 
-def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
-                     window: int = 200, context: int = 0, carry_bias: bool = True, smooth: bool = False,
-                     evidence=None
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def denoise_sequence(
+    model: ImuDenoiser,
+    gyro_rad_s: torch.Tensor,
+    accel_m_s2: torch.Tensor,
+    window: int = 200,
+    context: int = 0,
+    carry_bias: bool = True,
+    smooth: bool = False,
+    evidence=None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run the denoiser over a whole log in windows, batched, keeping gradients.
 
     The log is cut into windows of `window` samples; each window also sees `context` samples
@@ -394,7 +433,9 @@ def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: t
         (gyro corrected [M, 3], accel corrected [M, 3], noise PSD [M, 6] in [gyro, accel] order).
     """
     if gyro_rad_s.shape != accel_m_s2.shape or gyro_rad_s.ndim != 2 or gyro_rad_s.shape[1] != 3:
-        raise ValueError(f"gyro and accel must both be [M, 3], got {tuple(gyro_rad_s.shape)}, {tuple(accel_m_s2.shape)}")
+        raise ValueError(
+            f"gyro and accel must both be [M, 3], got {tuple(gyro_rad_s.shape)}, {tuple(accel_m_s2.shape)}"
+        )
     if window < 1 or context < 0:
         raise ValueError("window must be >= 1 and context >= 0")
     raw = torch.cat([gyro_rad_s, accel_m_s2], 1)
@@ -409,7 +450,13 @@ def denoise_sequence(model: ImuDenoiser, gyro_rad_s: torch.Tensor, accel_m_s2: t
         bias = filter_bias(model, lam, eta, window / model.rate_hz, smooth=smooth)
     else:
         bias = torch.linalg.solve(model.prior_precision(raw.device) + lam, eta[..., None])[..., 0]
-    corr = -model.clamp_bias(bias + model.offset()).reshape(n_win, 1, 6).to(raw.dtype).expand(-1, window, -1).reshape(total, 6)[:M]
+    corr = (
+        -model.clamp_bias(bias + model.offset())
+        .reshape(n_win, 1, 6)
+        .to(raw.dtype)
+        .expand(-1, window, -1)
+        .reshape(total, 6)[:M]
+    )
     psd = psd[:, context:].reshape(total, 6)[:M]
     corrected = raw + corr
     return corrected[:, :3], corrected[:, 3:], psd

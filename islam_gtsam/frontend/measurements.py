@@ -115,8 +115,12 @@ class Measurements:
 
     def __post_init__(self) -> None:
         K = int(self.T_vo.shape[0])
-        checks = {"T_vo": (self.T_vo, (K, 4, 4)), "dR": (self.dR, (K, 3, 3)), "dp": (self.dp, (K, 3)),
-                  "dv": (self.dv, (K, 3))}
+        checks = {
+            "T_vo": (self.T_vo, (K, 4, 4)),
+            "dR": (self.dR, (K, 3, 3)),
+            "dp": (self.dp, (K, 3)),
+            "dv": (self.dv, (K, 3)),
+        }
         if self.cov_imu is not None:
             checks["cov_imu"] = (self.cov_imu, (K, 9, 9))
         if self.bias_jac is not None:
@@ -136,8 +140,9 @@ class Measurements:
     @staticmethod
     def combine(dt_s: Array, T_vo: Array, vo_valid: Array, imu: Any) -> Measurements:
         """Measurements of VO outputs and an ImuMeasurements-like `imu` (dR, dp, dv, cov, valid, bias_jac)."""
-        return Measurements(dt_s, T_vo, vo_valid, imu.dR, imu.dp, imu.dv, imu.valid, imu.cov,
-                            getattr(imu, "bias_jac", None))
+        return Measurements(
+            dt_s, T_vo, vo_valid, imu.dR, imu.dp, imu.dv, imu.valid, imu.cov, getattr(imu, "bias_jac", None)
+        )
 
     def sanitize(self) -> Measurements:
         """The measurements the graph may see: a pair whose VO (IMU) is flagged, or non-finite,
@@ -148,16 +153,20 @@ class Measurements:
         vo_given = _bool_np(self.vo_valid, K)
         vo_ok = vo_given & _finite_rows(self.T_vo)
         if int((vo_given & ~vo_ok).sum()):
-            log.warning("VO: %d of %d pairs carry non-finite numbers; flagged unusable", int((vo_given & ~vo_ok).sum()), K)
-        dR, dp, dv, cov, imu_ok, bias_jac = sanitize_imu(self.dR, self.dp, self.dv, self.cov_imu, self.imu_valid,
-                                                         self.bias_jac)
-        return Measurements(self.dt_s, _where_rows(vo_ok, self.T_vo, np.eye(4)), vo_ok, dR, dp, dv, imu_ok, cov,
-                            bias_jac, self.T_loop)
+            log.warning(
+                "VO: %d of %d pairs carry non-finite numbers; flagged unusable", int((vo_given & ~vo_ok).sum()), K
+            )
+        dR, dp, dv, cov, imu_ok, bias_jac = sanitize_imu(
+            self.dR, self.dp, self.dv, self.cov_imu, self.imu_valid, self.bias_jac
+        )
+        return Measurements(
+            self.dt_s, _where_rows(vo_ok, self.T_vo, np.eye(4)), vo_ok, dR, dp, dv, imu_ok, cov, bias_jac, self.T_loop
+        )
 
 
-def sanitize_imu(dR: Array, dp: Array, dv: Array, cov: Array | None, valid: Array | None,
-                 bias_jac: Array | None = None
-                 ) -> tuple[Array, Array, Array, Array | None, np.ndarray, Array | None]:
+def sanitize_imu(
+    dR: Array, dp: Array, dv: Array, cov: Array | None, valid: Array | None, bias_jac: Array | None = None
+) -> tuple[Array, Array, Array, Array | None, np.ndarray, Array | None]:
     """The IMU half of `Measurements.sanitize` (one rule for every caller):
     (dR, dp, dv, cov, valid [K] bool numpy, bias_jac), flagged or non-finite intervals neutralised."""
     K = int(dR.shape[0])
@@ -169,15 +178,22 @@ def sanitize_imu(dR: Array, dp: Array, dv: Array, cov: Array | None, valid: Arra
         log.warning("IMU: %d of %d intervals carry non-finite numbers; flagged unusable", int((given & ~ok).sum()), K)
     cov_out = None if cov is None else _where_rows(ok, cov, np.eye(9) * INVALID_SIGMA**2)
     jac_out = None if bias_jac is None else _where_rows(ok, bias_jac, np.zeros((9, 6)))
-    return (_where_rows(ok, dR, np.eye(3)), _where_rows(ok, dp, np.zeros(3)), _where_rows(ok, dv, np.zeros(3)),
-            cov_out, ok, jac_out)
+    return (
+        _where_rows(ok, dR, np.eye(3)),
+        _where_rows(ok, dp, np.zeros(3)),
+        _where_rows(ok, dv, np.zeros(3)),
+        cov_out,
+        ok,
+        jac_out,
+    )
 
 
 # ---------------------------------------------------------------- first-order tangents
 def _vee_skew(A: torch.Tensor) -> torch.Tensor:
     """vee of the skew part of A [..., 3, 3] -> [..., 3]."""
-    return 0.5 * torch.stack([A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0],
-                              A[..., 1, 0] - A[..., 0, 1]], -1)
+    return 0.5 * torch.stack(
+        [A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0], A[..., 1, 0] - A[..., 0, 1]], -1
+    )
 
 
 def rotation_tangent(R_live: torch.Tensor, R0: torch.Tensor) -> torch.Tensor:
@@ -224,8 +240,9 @@ class MeasurementGradient:
         return MeasurementGradient(self.xi_vo[sl], self.w_rot[sl], self.dp[sl], self.dv[sl])
 
 
-def vo_tangent_pairs(live_T_vo: torch.Tensor, T0: np.ndarray, grad_xi: np.ndarray, valid: np.ndarray
-                     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def vo_tangent_pairs(
+    live_T_vo: torch.Tensor, T0: np.ndarray, grad_xi: np.ndarray, valid: np.ndarray
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """(tangent, upstream gradient) of the valid VO rows of one batch, for torch.autograd.backward.
 
     live_T_vo [B, 4, 4] (differentiable), T0 [B, 4, 4] its detached (sanitized) value, grad_xi [B, 6]
@@ -239,21 +256,27 @@ def vo_tangent_pairs(live_T_vo: torch.Tensor, T0: np.ndarray, grad_xi: np.ndarra
     return [(xi, torch.as_tensor(grad_xi[idx], dtype=torch.float64))]
 
 
-def imu_tangent_pairs(dR: torch.Tensor, dp: torch.Tensor, dv: torch.Tensor, dR0: np.ndarray,
-                      grad: MeasurementGradient) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def imu_tangent_pairs(
+    dR: torch.Tensor, dp: torch.Tensor, dv: torch.Tensor, dR0: np.ndarray, grad: MeasurementGradient
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """(tangent, upstream gradient) of the IMU measurements [K, ...] (those that carry gradients)."""
     out = []
     if dR.requires_grad:
-        out.append((rotation_tangent(dR.to(torch.float64), torch.as_tensor(dR0, dtype=torch.float64)),
-                    torch.as_tensor(grad.w_rot, dtype=torch.float64)))
+        out.append(
+            (
+                rotation_tangent(dR.to(torch.float64), torch.as_tensor(dR0, dtype=torch.float64)),
+                torch.as_tensor(grad.w_rot, dtype=torch.float64),
+            )
+        )
     for x, g in ((dp, grad.dp), (dv, grad.dv)):
         if x.requires_grad:
             out.append((x.to(torch.float64), torch.as_tensor(g, dtype=torch.float64)))
     return out
 
 
-def loop_tangent_pairs(live_T_loop: torch.Tensor, loops: Any, grad_xi_loop: np.ndarray
-                       ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def loop_tangent_pairs(
+    live_T_loop: torch.Tensor, loops: Any, grad_xi_loop: np.ndarray
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """(tangent, upstream gradient) of the learned loop edges: live_T_loop [L, 4, 4] (differentiable),
     `loops` the problem's LoopEdges (the learned ones' T_bi_bj are its detached values, in order),
     grad_xi_loop [L, 6] (PYPOSE order)."""

@@ -53,8 +53,16 @@ def _tangent_basis(t_unit: torch.Tensor) -> torch.Tensor:
     return torch.stack([b1, torch.linalg.cross(t_unit, b1)], -1)
 
 
-def _cheirality_sign(x_a: torch.Tensor, x_b: torch.Tensor, R: torch.Tensor, t: torch.Tensor, w: torch.Tensor,
-                     inv_f: torch.Tensor, min_parallax_px: float = 0.5, decisive: float = 0.2) -> torch.Tensor:
+def _cheirality_sign(
+    x_a: torch.Tensor,
+    x_b: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    w: torch.Tensor,
+    inv_f: torch.Tensor,
+    min_parallax_px: float = 0.5,
+    decisive: float = 0.2,
+) -> torch.Tensor:
     """+1 or -1 per pair [B, 1]: the sign of t that puts the points in front of the camera.
 
     The epipolar error cannot tell t from -t. With R x_b ~ z x_a - t, the depth of a point has
@@ -72,8 +80,9 @@ def _cheirality_sign(x_a: torch.Tensor, x_b: torch.Tensor, R: torch.Tensor, t: t
 
 def _points(flow: torch.Tensor, intrinsics: torch.Tensor, stride: int):
     """(x_a, x_b [B, N, 3] homogeneous normalized points, P [B, N, 9] = x_b x_a^T flattened, 1/f [B, 2])."""
-    inv_f = torch.stack([intrinsics[:, 0, 0, 1] - intrinsics[:, 0, 0, 0],
-                         intrinsics[:, 1, 1, 0] - intrinsics[:, 1, 0, 0]], -1)  # 1/fx, 1/fy
+    inv_f = torch.stack(
+        [intrinsics[:, 0, 0, 1] - intrinsics[:, 0, 0, 0], intrinsics[:, 1, 1, 0] - intrinsics[:, 1, 0, 0]], -1
+    )  # 1/fx, 1/fy
     xy_a = intrinsics[:, :, ::stride, ::stride].flatten(2).transpose(1, 2)
     xy_b = xy_a + flow[:, :, ::stride, ::stride].flatten(2).transpose(1, 2) * inv_f[:, None]
     ones = torch.ones_like(xy_a[..., :1])
@@ -90,8 +99,11 @@ def _sampson_px(P, x_a, x_b, inv_f, E):
     l_b = x_a @ E.transpose(1, 2)  # epipolar line of x_a in view b
     l_a = x_b @ E  # and of x_b in view a
     # line coefficients scaled by 1/fx, 1/fy: distances in px even for non-square pixels
-    grad_px = ((l_b[..., :2] * inv_f[:, None]).square().sum(-1)
-               + (l_a[..., :2] * inv_f[:, None]).square().sum(-1)).clamp_min(1e-18).sqrt()
+    grad_px = (
+        ((l_b[..., :2] * inv_f[:, None]).square().sum(-1) + (l_a[..., :2] * inv_f[:, None]).square().sum(-1))
+        .clamp_min(1e-18)
+        .sqrt()
+    )
     return e / grad_px, grad_px
 
 
@@ -148,7 +160,7 @@ def _multi_start(P, x_a, x_b, inv_f, R0, t0, iterations, robust_px, prior, margi
     B, S = R0.shape[0], 1 + len(_START_AXES)
     axes = torch.tensor(_START_AXES, dtype=t0.dtype, device=t0.device)
     t_s = torch.cat([t0[:, None], axes[None].expand(B, -1, -1)], 1).reshape(B * S, 3)
-    rep = lambda x: x.repeat_interleave(S, 0)  # noqa: E731
+    rep = lambda x: x.repeat_interleave(S, 0)
     R_s = rep(R0)
     prior_s = prior.repeat_interleave(S, 0) if prior.shape[0] == B else prior[:1].expand(B * S, 5, 5)
     Pr, xa, xb, f = rep(P), rep(x_a), rep(x_b), rep(inv_f)
@@ -161,11 +173,20 @@ def _multi_start(P, x_a, x_b, inv_f, R0, t0, iterations, robust_px, prior, margi
     return R_s[pick], t_s[pick]
 
 
-def epipolar_refine(flow: torch.Tensor, intrinsics: torch.Tensor, omega: torch.Tensor, t_unit: torch.Tensor,
-                    iterations: int = 8, robust_px: tuple[float, ...] = (2.0, 1.0, 0.5, 0.3, 0.2),
-                    prior_rot_rad: float = 0.01, prior_dir_rad: float = 0.05,
-                    stride: int = 1, multi_start: bool = True, start_margin: float = 0.05,
-                    weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def epipolar_refine(
+    flow: torch.Tensor,
+    intrinsics: torch.Tensor,
+    omega: torch.Tensor,
+    t_unit: torch.Tensor,
+    iterations: int = 8,
+    robust_px: tuple[float, ...] = (2.0, 1.0, 0.5, 0.3, 0.2),
+    prior_rot_rad: float = 0.01,
+    prior_dir_rad: float = 0.05,
+    stride: int = 1,
+    multi_start: bool = True,
+    start_margin: float = 0.05,
+    weights: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Robust Gauss-Newton on the Sampson epipolar error of a flow field, from (omega, t_unit).
 
     Args:
@@ -197,31 +218,46 @@ def epipolar_refine(flow: torch.Tensor, intrinsics: torch.Tensor, omega: torch.T
     R <- R Exp(d_omega).
     """
     if flow.ndim != 4 or flow.shape[1] != 2 or intrinsics.shape != flow.shape:
-        raise ValueError(f"flow and intrinsics must both be [B, 2, h, w], "
-                         f"got {tuple(flow.shape)}, {tuple(intrinsics.shape)}")
+        raise ValueError(
+            f"flow and intrinsics must both be [B, 2, h, w], got {tuple(flow.shape)}, {tuple(intrinsics.shape)}"
+        )
     if flow.shape[-1] < 2 or flow.shape[-2] < 2:
         raise ValueError(f"flow of {tuple(flow.shape[-2:])} px is too small to refine")
     if weights is not None and weights.shape != (flow.shape[0], 1, *flow.shape[-2:]):
-        raise ValueError(f"weights must be [B, 1, h, w] = {(flow.shape[0], 1, *flow.shape[-2:])}, "
-                         f"got {tuple(weights.shape)}")
+        raise ValueError(
+            f"weights must be [B, 1, h, w] = {(flow.shape[0], 1, *flow.shape[-2:])}, got {tuple(weights.shape)}"
+        )
     dtype = flow.dtype
     # float64: normal equations sum ~1e4 squared residuals
     flow, intrinsics, omega0, t0 = (x.double() for x in (flow, intrinsics, omega, t_unit))
     B = flow.shape[0]
     R0 = so3_exp(omega0)
     t0 = t0 / t0.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    prior = torch.diag(torch.tensor([prior_rot_rad ** -2] * 3 + [prior_dir_rad ** -2] * 2, dtype=torch.float64,
-                                    device=flow.device)).expand(B, 5, 5)
+    prior = torch.diag(
+        torch.tensor([prior_rot_rad**-2] * 3 + [prior_dir_rad**-2] * 2, dtype=torch.float64, device=flow.device)
+    ).expand(B, 5, 5)
     weights = None if weights is None else weights.double()
-    sample = lambda s: None if weights is None else weights[:, 0, ::s, ::s].flatten(1)  # noqa: E731  [B, N] like _points
+    sample = lambda s: None if weights is None else weights[:, 0, ::s, ::s].flatten(1)
     R_start, t_start = R0, t0
     if multi_start and iterations:
         coarse = _points(flow, intrinsics, 2 * stride)
-        R_start, t_start = _multi_start(coarse[2], coarse[0], coarse[1], coarse[3], R0, t0,
-                                        min(iterations, 4), robust_px[:3], prior, start_margin, sample(2 * stride))
+        R_start, t_start = _multi_start(
+            coarse[2],
+            coarse[0],
+            coarse[1],
+            coarse[3],
+            R0,
+            t0,
+            min(iterations, 4),
+            robust_px[:3],
+            prior,
+            start_margin,
+            sample(2 * stride),
+        )
     x_a, x_b, P, inv_f = _points(flow, intrinsics, stride)
-    R, t, w = _gauss_newton(P, x_a, x_b, inv_f, R_start, t_start, R0, t_start, iterations, robust_px, prior,
-                            sample(stride))
+    R, t, w = _gauss_newton(
+        P, x_a, x_b, inv_f, R_start, t_start, R0, t_start, iterations, robust_px, prior, sample(stride)
+    )
     if iterations:
         t = _cheirality_sign(x_a, x_b, R, t, w, inv_f) * t
     omega_out = so3_log(R)
@@ -239,8 +275,9 @@ def intrinsics_layer(K: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """
     if K.ndim != 3 or K.shape[1:] != (3, 3):
         raise ValueError(f"K must be [B, 3, 3], got {tuple(K.shape)}")
-    v, u = torch.meshgrid(torch.arange(h, dtype=K.dtype, device=K.device),
-                          torch.arange(w, dtype=K.dtype, device=K.device), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=K.dtype, device=K.device), torch.arange(w, dtype=K.dtype, device=K.device), indexing="ij"
+    )
     fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
     x = (u[None] - cx[:, None, None]) / fx[:, None, None]
     y = (v[None] - cy[:, None, None]) / fy[:, None, None]
@@ -275,11 +312,16 @@ class ConfidenceHead(nn.Module):
 
     def __init__(self, width: int = 12):
         super().__init__()
-        act = lambda: nn.LeakyReLU(0.1, inplace=True)  # noqa: E731
-        self.net = nn.Sequential(nn.Conv2d(6, width, 3, padding=1), act(),
-                                 nn.Conv2d(width, width, 3, padding=2, dilation=2), act(),
-                                 nn.Conv2d(width, width, 3, padding=4, dilation=4), act(),
-                                 nn.Conv2d(width, 1, 1))
+        act = lambda: nn.LeakyReLU(0.1, inplace=True)
+        self.net = nn.Sequential(
+            nn.Conv2d(6, width, 3, padding=1),
+            act(),
+            nn.Conv2d(width, width, 3, padding=2, dilation=2),
+            act(),
+            nn.Conv2d(width, width, 3, padding=4, dilation=4),
+            act(),
+            nn.Conv2d(width, 1, 1),
+        )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
 
@@ -303,8 +345,14 @@ class PoseNet(nn.Module):
             through the geometry, as DROID-SLAM does); False (old checkpoints): unweighted.
     """
 
-    def __init__(self, channels: tuple[int, ...] = (32, 64, 96, 128, 192), hidden: int = 128,
-                 refine_iterations: int = 0, refine_stride: int = 1, weight_head: bool = False):
+    def __init__(
+        self,
+        channels: tuple[int, ...] = (32, 64, 96, 128, 192),
+        hidden: int = 128,
+        refine_iterations: int = 0,
+        refine_stride: int = 1,
+        weight_head: bool = False,
+    ):
         super().__init__()
         stages, c = [], 4
         for c_out in channels:
@@ -316,11 +364,16 @@ class PoseNet(nn.Module):
         self.rot = nn.Linear(hidden, 3)
         self.trans = nn.Linear(hidden, 3)
         if refine_iterations < 0 or refine_stride < 1:
-            raise ValueError(f"refine_iterations must be >= 0 and refine_stride >= 1, "
-                             f"got {refine_iterations}, {refine_stride}")
+            raise ValueError(
+                f"refine_iterations must be >= 0 and refine_stride >= 1, got {refine_iterations}, {refine_stride}"
+            )
         self.refine_iterations, self.refine_stride = int(refine_iterations), int(refine_stride)
-        self.config = {"channels": list(channels), "hidden": hidden,
-                       "refine_iterations": self.refine_iterations, "refine_stride": self.refine_stride}
+        self.config = {
+            "channels": list(channels),
+            "hidden": hidden,
+            "refine_iterations": self.refine_iterations,
+            "refine_stride": self.refine_stride,
+        }
         # only a model with a head records it, so old model_configs and state_dicts stay as they were
         self.weight_head = ConfidenceHead() if weight_head else None
         if weight_head:
@@ -342,8 +395,15 @@ class PoseNet(nn.Module):
             raise ValueError(f"intrinsics layer must be {tuple(flow.shape)}, got {tuple(intrinsics.shape)}")
         omega, t_unit = self.regress(flow, intrinsics)
         if self.refine_iterations:
-            omega, t_unit = epipolar_refine(flow, intrinsics, omega, t_unit, self.refine_iterations,
-                                            stride=self.refine_stride, weights=self.confidence(flow, intrinsics))
+            omega, t_unit = epipolar_refine(
+                flow,
+                intrinsics,
+                omega,
+                t_unit,
+                self.refine_iterations,
+                stride=self.refine_stride,
+                weights=self.confidence(flow, intrinsics),
+            )
         return omega, t_unit
 
     def confidence(self, flow: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor | None:

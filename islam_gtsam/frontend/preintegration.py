@@ -157,13 +157,19 @@ def _per_sample(x: torch.Tensor | np.ndarray | None, M: int, like: torch.Tensor,
     return x
 
 
-def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: torch.Tensor,
-                 t_cam_ns: np.ndarray, bias_gyro: torch.Tensor | np.ndarray | None = None,
-                 bias_acc: torch.Tensor | np.ndarray | None = None,
-                 gyro_psd: torch.Tensor | np.ndarray | float | None = None,
-                 acc_psd: torch.Tensor | np.ndarray | float | None = None,
-                 scheme: Scheme = "euler", max_gap_s: float = 0.05,
-                 integration_var: float = 0.0) -> Preintegrated:
+def preintegrate(
+    t_imu_ns: np.ndarray,
+    gyro_rad_s: torch.Tensor,
+    accel_m_s2: torch.Tensor,
+    t_cam_ns: np.ndarray,
+    bias_gyro: torch.Tensor | np.ndarray | None = None,
+    bias_acc: torch.Tensor | np.ndarray | None = None,
+    gyro_psd: torch.Tensor | np.ndarray | float | None = None,
+    acc_psd: torch.Tensor | np.ndarray | float | None = None,
+    scheme: Scheme = "euler",
+    max_gap_s: float = 0.05,
+    integration_var: float = 0.0,
+) -> Preintegrated:
     """Preintegrate the IMU over every camera interval from a zero state.
 
     Args:
@@ -199,8 +205,11 @@ def preintegrate(t_imu_ns: np.ndarray, gyro_rad_s: torch.Tensor, accel_m_s2: tor
     finite = torch.isfinite(out[0]).flatten(1).all(1) & torch.isfinite(out[1]).all(1) & torch.isfinite(out[2]).all(1)
     valid = torch.as_tensor(grid.coverage_ok, device=gyro.device) & finite
     if not bool(valid.all()):
-        log.warning("preintegration: %d of %d intervals flagged (IMU gap, not covered or non-finite)",
-                    int((~valid).sum()), len(valid))
+        log.warning(
+            "preintegration: %d of %d intervals flagged (IMU gap, not covered or non-finite)",
+            int((~valid).sum()),
+            len(valid),
+        )
     dt_s = torch.as_tensor(grid.interval_dt_s, dtype=gyro.dtype, device=gyro.device)
     return Preintegrated(out[0], out[1], out[2], out[3] if with_cov else None, dt_s, valid, out[4])
 
@@ -214,8 +223,16 @@ def _gather(x: torch.Tensor, idx: np.ndarray, w: np.ndarray | None = None) -> to
     return (1.0 - wt) * x[i] + wt * x[torch.clamp(i + 1, max=x.shape[0] - 1)]
 
 
-def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gpsd: torch.Tensor,
-               apsd: torch.Tensor, scheme: Scheme, with_cov: bool, integration_var: float):
+def _integrate(
+    grid: SegmentGrid,
+    gyro: torch.Tensor,
+    acc: torch.Tensor,
+    gpsd: torch.Tensor,
+    apsd: torch.Tensor,
+    scheme: Scheme,
+    with_cov: bool,
+    integration_var: float,
+):
     K, S = grid.dt_s.shape
     dtype, device = gyro.dtype, gyro.device
     dt_all = torch.as_tensor(grid.dt_s, dtype=dtype, device=device)
@@ -227,8 +244,9 @@ def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gpsd: t
         a0, a1 = _gather(acc, grid.idx_a, grid.w_a), _gather(acc, grid.idx_b, grid.w_b)
     # white noise of PSD q averaged over a segment of length dt has variance q / dt (gtsam: aCov / dt);
     # padding (dt = 0) gets 0, and its B matrices are 0 anyway
-    inv_dt = torch.where(dt_all > 0, 1.0 / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all)),
-                         torch.zeros_like(dt_all))[..., None]
+    inv_dt = torch.where(
+        dt_all > 0, 1.0 / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all)), torch.zeros_like(dt_all)
+    )[..., None]
     gv, av = _gather(gpsd, grid.idx0) * inv_dt, _gather(apsd, grid.idx0) * inv_dt
     eye = torch.eye(3, dtype=dtype, device=device)
     R = eye.expand(K, 3, 3)
@@ -275,8 +293,16 @@ def _integrate(grid: SegmentGrid, gyro: torch.Tensor, acc: torch.Tensor, gpsd: t
     return R, p, v, cov, bias_jac
 
 
-def _propagate_cov(cov: torch.Tensor, E: torch.Tensor, a: torch.Tensor, w: torch.Tensor, dt: torch.Tensor,
-                   gvar: torch.Tensor, avar: torch.Tensor, integration_var: float) -> torch.Tensor:
+def _propagate_cov(
+    cov: torch.Tensor,
+    E: torch.Tensor,
+    a: torch.Tensor,
+    w: torch.Tensor,
+    dt: torch.Tensor,
+    gvar: torch.Tensor,
+    avar: torch.Tensor,
+    integration_var: float,
+) -> torch.Tensor:
     """One first-order step in NavState-local coordinates (derivation in the module docstring).
 
     phi+ = E^T phi + Jr(w dt) dt n_g;  dv+ = E^T (dv - [a]x phi dt + n_a dt);
@@ -329,4 +355,3 @@ def covariance_to_navstate(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
     """Frame-k covariances [K, 9, 9] -> gtsam NavState-local convention (dp, dv perturbations in the
     body frame at the end of the interval, as NavState.retract applies them): J = blockdiag(I, dR^T, dR^T)."""
     return _rotate_pv(cov, dR.transpose(-1, -2))
-

@@ -47,21 +47,29 @@ class ScaleResult:
     rms_px: torch.Tensor
 
 
-def pixel_grid(h: int, w: int, dtype: torch.dtype = torch.float32,
-               device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+def pixel_grid(
+    h: int, w: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Pixel-centre coordinates u [h, w] (column) and v [h, w] (row)."""
-    v, u = torch.meshgrid(torch.arange(h, dtype=dtype, device=device),
-                          torch.arange(w, dtype=dtype, device=device), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=dtype, device=device), torch.arange(w, dtype=dtype, device=device), indexing="ij"
+    )
     return u, v
 
 
-def _check_inputs(flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
-                  R: torch.Tensor, tau: torch.Tensor) -> None:
+def _check_inputs(
+    flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K: torch.Tensor, R: torch.Tensor, tau: torch.Tensor
+) -> None:
     if flow.ndim != 4 or flow.shape[1] != 2:
         raise ValueError(f"flow must be [B, 2, h, w], got {tuple(flow.shape)}")
     B, _, h, w = flow.shape
-    expect = {"depth": (depth, (B, h, w)), "mask": (mask, (B, h, w)), "K": (K, (B, 3, 3)),
-              "R": (R, (B, 3, 3)), "tau": (tau, (B, 3))}
+    expect = {
+        "depth": (depth, (B, h, w)),
+        "mask": (mask, (B, h, w)),
+        "K": (K, (B, 3, 3)),
+        "R": (R, (B, 3, 3)),
+        "tau": (tau, (B, 3)),
+    }
     for name, (x, shape) in expect.items():
         if tuple(x.shape) != shape:
             raise ValueError(f"{name} must be {list(shape)}, got {tuple(x.shape)}")
@@ -81,10 +89,21 @@ def _rows(flow, depth, K, R, tau):
     return G, eta, alpha, beta, target
 
 
-def solve_scale(flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
-                R: torch.Tensor, tau: torch.Tensor, min_pixels: int = 20, fallback: float = 0.0,
-                refine_iterations: int = 0, robust: RobustKernel = "none", robust_scale_px: float = 1.0,
-                rel_eps: float = 1e-9, allow_negative: bool = False) -> ScaleResult:
+def solve_scale(
+    flow: torch.Tensor,
+    depth: torch.Tensor,
+    mask: torch.Tensor,
+    K: torch.Tensor,
+    R: torch.Tensor,
+    tau: torch.Tensor,
+    min_pixels: int = 20,
+    fallback: float = 0.0,
+    refine_iterations: int = 0,
+    robust: RobustKernel = "none",
+    robust_scale_px: float = 1.0,
+    rel_eps: float = 1e-9,
+    allow_negative: bool = False,
+) -> ScaleResult:
     """Optimal scale s* of eq. 9 for a batch of frame pairs.
 
     Args:
@@ -175,8 +194,15 @@ def _reprojection_rms(s, alpha, beta, target, keep, valid) -> torch.Tensor:
         return torch.where(valid, torch.sqrt(sq), torch.zeros_like(sq))
 
 
-def reprojection_error(s: torch.Tensor, flow: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor,
-                       K: torch.Tensor, R: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+def reprojection_error(
+    s: torch.Tensor,
+    flow: torch.Tensor,
+    depth: torch.Tensor,
+    mask: torch.Tensor,
+    K: torch.Tensor,
+    R: torch.Tensor,
+    tau: torch.Tensor,
+) -> torch.Tensor:
     """The objective of eq. 3: sum of squared reprojection errors (eq. 4) per pair, [B] for s [B]."""
     _check_inputs(flow, depth, mask, K, R, tau)
     B = flow.shape[0]

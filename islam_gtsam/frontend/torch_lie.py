@@ -17,11 +17,14 @@ def hat(omega: torch.Tensor) -> torch.Tensor:
     """Skew matrices. omega [..., 3] -> [..., 3, 3]."""
     x, y, z = omega.unbind(-1)
     zero = torch.zeros_like(x)
-    return torch.stack([
-        torch.stack([zero, -z, y], -1),
-        torch.stack([z, zero, -x], -1),
-        torch.stack([-y, x, zero], -1),
-    ], -2)
+    return torch.stack(
+        [
+            torch.stack([zero, -z, y], -1),
+            torch.stack([z, zero, -x], -1),
+            torch.stack([-y, x, zero], -1),
+        ],
+        -2,
+    )
 
 
 def _theta_and_safe(omega: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -58,8 +61,7 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     Uses atan2(|vee|, trace part) so it stays accurate at small angles; near pi the axis
     would be ill-conditioned, which frame-to-frame motions never reach.
     """
-    vee = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                       R[..., 1, 0] - R[..., 0, 1]], -1)
+    vee = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
     cos_theta = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
     sin2 = (vee * vee).sum(-1)  # = (2 sin theta)^2
     small = sin2 < (2 * _SMALL_RAD) ** 2

@@ -30,10 +30,11 @@ import math
 import threading
 import time
 import weakref
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -83,8 +84,9 @@ class PairInputs:
 
     @staticmethod
     def stack(items: list["PairInputs"]) -> "PairInputs":
-        return PairInputs(*(torch.cat([getattr(i, f) for i in items], 0)
-                            for f in ("flow", "disparity", "depth", "edges", "K")))
+        return PairInputs(
+            *(torch.cat([getattr(i, f) for i in items], 0) for f in ("flow", "disparity", "depth", "edges", "K"))
+        )
 
 
 @dataclass
@@ -164,8 +166,10 @@ class StageTimer:
     def per_pair_ms(self, pairs: int) -> dict[str, dict[str, float]]:
         """stage -> {'wall_ms', 'cpu_ms'} per frame pair (over `pairs` pairs)."""
         with self._lock:
-            return {name: {"wall_ms": 1e3 * c.wall_s / max(pairs, 1), "cpu_ms": 1e3 * c.cpu_s / max(pairs, 1)}
-                    for name, c in self.clocks.items()}
+            return {
+                name: {"wall_ms": 1e3 * c.wall_s / max(pairs, 1), "cpu_ms": 1e3 * c.cpu_s / max(pairs, 1)}
+                for name, c in self.clocks.items()
+            }
 
 
 class _FrameImages:
@@ -226,20 +230,39 @@ class StereoVO:
             two frames' images and its worker threads to itself.
     """
 
-    def __init__(self, camera: PinholeCamera, baseline_m: float, T_body_cam0: np.ndarray,
-                 flow: FlowEstimator, disparity: DisparityEstimator, posenet: PoseNet,
-                 working_size: tuple[int, int] = (640, 448), factor: int = 4,
-                 min_disparity_px: float = 1.0, canny: tuple[int, int] = (50, 150),
-                 min_pixels: int = 50, max_speed_m_s: float = 50.0, max_rotation_rad: float = 1.0,
-                 refine_iterations: int = 8, robust: str = "cauchy", robust_px: float = 1.0,
-                 flow_scale: int = 1, disparity_scale: int = 1, edge_scale: int = 1, threads: int = 1):
+    def __init__(
+        self,
+        camera: PinholeCamera,
+        baseline_m: float,
+        T_body_cam0: np.ndarray,
+        flow: FlowEstimator,
+        disparity: DisparityEstimator,
+        posenet: PoseNet,
+        working_size: tuple[int, int] = (640, 448),
+        factor: int = 4,
+        min_disparity_px: float = 1.0,
+        canny: tuple[int, int] = (50, 150),
+        min_pixels: int = 50,
+        max_speed_m_s: float = 50.0,
+        max_rotation_rad: float = 1.0,
+        refine_iterations: int = 8,
+        robust: str = "cauchy",
+        robust_px: float = 1.0,
+        flow_scale: int = 1,
+        disparity_scale: int = 1,
+        edge_scale: int = 1,
+        threads: int = 1,
+    ):
         W, H = working_size
         if W % factor or H % factor:
-            raise IslamError(f"working size {W}x{H} must be divisible by {factor}; change data.image_width_px/height_px")
+            raise IslamError(
+                f"working size {W}x{H} must be divisible by {factor}; change data.image_width_px/height_px"
+            )
         for name, scale in (("flow", flow_scale), ("disparity", disparity_scale), ("edge", edge_scale)):
             if scale < 1 or factor % scale:
-                raise IslamError(f"frontend.{name}_compute_scale {scale} must divide the pose-net factor {factor} "
-                                 "(use 1, 2 or 4)")
+                raise IslamError(
+                    f"frontend.{name}_compute_scale {scale} must divide the pose-net factor {factor} (use 1, 2 or 4)"
+                )
         if threads < 1:
             raise IslamError(f"frontend.frontend_threads must be >= 1, got {threads}")
         if baseline_m <= 0:
@@ -297,15 +320,17 @@ class StereoVO:
         native = (self.camera_native.height_px, self.camera_native.width_px)
         for name, img in (("left k", left_k), ("left k+1", left_k1), ("right k", right_k)):
             if np.shape(img)[:2] != native:
-                raise IslamError(f"{name} image is {np.shape(img)[1]}x{np.shape(img)[0]} but the calibration is for "
-                                 f"{native[1]}x{native[0]}; give rectified frames at the calibrated size")
+                raise IslamError(
+                    f"{name} image is {np.shape(img)[1]}x{np.shape(img)[0]} but the calibration is for "
+                    f"{native[1]}x{native[0]}; give rectified frames at the calibrated size"
+                )
         W, H = self.working_size
         frame_k, frame_k1 = self._frame(np.asarray(left_k)), self._frame(np.asarray(left_k1))
         with self.timer("resize"):
             frame_k.prepare({self.flow_scale, self.disparity_scale, self.edge_scale})
             frame_k1.prepare({self.flow_scale})
             right = shrink(resize_to(np.asarray(right_k), W, H), self.disparity_scale)
-        stereo_job = lambda: self._stereo_part(frame_k, right)  # noqa: E731
+        stereo_job = lambda: self._stereo_part(frame_k, right)
         if self.threads > 1:
             stereo: Future = self._pool().submit(stereo_job)
             flow_q = self._flow_part(frame_k, frame_k1)
@@ -347,15 +372,27 @@ class StereoVO:
         with self.timer("scale", B):
             return self._scaled_motion(inputs, omega, t_unit, dt_s)
 
-    def _scaled_motion(self, inputs: PairInputs, omega: torch.Tensor, t_unit: torch.Tensor,
-                       dt_s: torch.Tensor | None) -> VOOutput:
+    def _scaled_motion(
+        self, inputs: PairInputs, omega: torch.Tensor, t_unit: torch.Tensor, dt_s: torch.Tensor | None
+    ) -> VOOutput:
         T_unit = motion_matrix(omega, t_unit)  # T_cam0k_cam0k+1 with |t| = 1
         T_inv = invert_motion(T_unit)  # T_cam0k+1_cam0k: X_k+1 = R X_k + tau (eq. 4)
         # the threshold is in working pixels; the disparity here is at 1/factor of that
         mask = scale_mask(inputs.edges, inputs.disparity, self.min_disparity_px / self.factor)
-        res = solve_scale(inputs.flow, inputs.depth, mask, inputs.K, T_inv[:, :3, :3], T_inv[:, :3, 3],
-                          min_pixels=self.min_pixels, fallback=0.0, refine_iterations=self.refine_iterations,
-                          robust=self.robust, robust_scale_px=self.robust_px_q, allow_negative=True)
+        res = solve_scale(
+            inputs.flow,
+            inputs.depth,
+            mask,
+            inputs.K,
+            T_inv[:, :3, :3],
+            T_inv[:, :3, 3],
+            min_pixels=self.min_pixels,
+            fallback=0.0,
+            refine_iterations=self.refine_iterations,
+            robust=self.robust,
+            robust_scale_px=self.robust_px_q,
+            allow_negative=True,
+        )
         # a negative s* says the camera moved along -t_unit: flow alone cannot tell the sign of a
         # small translation, the stereo depth can
         T_cam = motion_matrix(omega, res.s[:, None] * t_unit)
@@ -374,9 +411,14 @@ class StereoVO:
             return ok
 
     # ------------------------------------------------------------------ whole sequence
-    def measure(self, sequence: Sequence, batch_size: int = 16,
-                progress: Callable[[Iterable], Iterable] | None = None, keep_inputs: Any = None,
-                on_frame: Callable[[int], None] | None = None) -> VOMeasurements:
+    def measure(
+        self,
+        sequence: Sequence,
+        batch_size: int = 16,
+        progress: Callable[[Iterable], Iterable] | None = None,
+        keep_inputs: Any = None,
+        on_frame: Callable[[int], None] | None = None,
+    ) -> VOMeasurements:
         """VO of every consecutive pair of `sequence`, frames read lazily (one pair in memory
         plus a batch of 1/4-resolution inputs, read ahead in a thread: `Sequence.frames`).
 
@@ -399,17 +441,27 @@ class StereoVO:
             chunks.append(out)
             if keep_inputs is not None:
                 keep_inputs.append(batch)
-        out = {f: torch.cat([getattr(c, f) for c in chunks], 0) for f in ("T_body", "valid", "scale", "num_pixels", "rms_px")}
+        out = {
+            f: torch.cat([getattr(c, f) for c in chunks], 0)
+            for f in ("T_body", "valid", "scale", "num_pixels", "rms_px")
+        }
         T_vo = out["T_body"].double().numpy()
         valid = out["valid"].numpy().astype(bool)
         T_vo[~valid] = np.eye(4)  # never pass an unusable motion on, even with its flag
         if not valid.all():
             log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
-        return VOMeasurements(dt_all, T_vo, valid, out["scale"].double().numpy(),
-                              out["num_pixels"].numpy(), out["rms_px"].double().numpy())
+        return VOMeasurements(
+            dt_all,
+            T_vo,
+            valid,
+            out["scale"].double().numpy(),
+            out["num_pixels"].numpy(),
+            out["rms_px"].double().numpy(),
+        )
 
-    def iter_batches(self, frames: Iterable[tuple[np.ndarray, np.ndarray | None]], dt_s: np.ndarray,
-                     batch_size: int = 16) -> Iterator[tuple[int, PairInputs, VOOutput]]:
+    def iter_batches(
+        self, frames: Iterable[tuple[np.ndarray, np.ndarray | None]], dt_s: np.ndarray, batch_size: int = 16
+    ) -> Iterator[tuple[int, PairInputs, VOOutput]]:
         """(k0, inputs [B, ...], outputs) per batch of consecutive pairs k0 .. k0 + B - 1, in order.
 
         frames: (left, right) of frames 0 .. N-1 (the last right image is not used and may be None);
@@ -439,14 +491,14 @@ class StereoVO:
         if pending:
             k0 = k + 1 - len(pending)
             batch = PairInputs.stack(pending)
-            yield k0, batch, self._network(batch, dt_s[k0:k0 + len(pending)])
+            yield k0, batch, self._network(batch, dt_s[k0 : k0 + len(pending)])
 
     def _network(self, batch: PairInputs, dt_s: np.ndarray) -> VOOutput:
         with torch.inference_mode():  # thread-local: entered in the thread that runs it
             return self.forward(batch, torch.as_tensor(dt_s))
 
     def _submit_network(self, k0: int, batch: PairInputs, dt_s: np.ndarray) -> tuple[int, PairInputs, Future]:
-        dt = dt_s[k0:k0 + batch.flow.shape[0]]
+        dt = dt_s[k0 : k0 + batch.flow.shape[0]]
         if self.threads > 1:
             return k0, batch, self._pool().submit(self._network, batch, dt)
         done: Future = Future()
@@ -496,8 +548,10 @@ def working_size_for(native_wh: tuple[int, int], requested_wh: tuple[int, int], 
     """
     (W, H), (Wr, Hr) = (int(native_wh[0]), int(native_wh[1])), (int(requested_wh[0]), int(requested_wh[1]))
     if min(W, H, Wr, Hr) <= 0:
-        raise IslamError(f"image sizes must be positive: frames {W}x{H}, working size {Wr}x{Hr}; "
-                         "check data.image_width_px/height_px and the calibration")
+        raise IslamError(
+            f"image sizes must be positive: frames {W}x{H}, working size {Wr}x{Hr}; "
+            "check data.image_width_px/height_px and the calibration"
+        )
     if Wr <= W and Hr <= H:
         return Wr, Hr
     s = min(Wr / W, Hr / H, 1.0)
@@ -506,32 +560,60 @@ def working_size_for(native_wh: tuple[int, int], requested_wh: tuple[int, int], 
     return out[0], out[1]
 
 
-def build_vo(cfg, sequence: Sequence, posenet: PoseNet, flow: FlowEstimator | None = None,
-             disparity: DisparityEstimator | None = None) -> StereoVO:
+def build_vo(
+    cfg,
+    sequence: Sequence,
+    posenet: PoseNet,
+    flow: FlowEstimator | None = None,
+    disparity: DisparityEstimator | None = None,
+) -> StereoVO:
     """A StereoVO for `sequence` from a resolved `Config` (data.image_*_px and the frontend section)."""
     fe = cfg.frontend
     if flow is None:
         flow = DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)
     if disparity is None:
         # the VO shrinks the images itself (disparity_compute_scale): SGBM matches what it is given
-        options = {"max_disparity_px": max(16, fe.sgbm_max_disparity_px // fe.disparity_compute_scale),
-                   "mode": fe.sgbm_mode, "downscale": 1} if fe.disparity == "sgbm" else {}
+        options = (
+            {
+                "max_disparity_px": max(16, fe.sgbm_max_disparity_px // fe.disparity_compute_scale),
+                "mode": fe.sgbm_mode,
+                "downscale": 1,
+            }
+            if fe.disparity == "sgbm"
+            else {}
+        )
         disparity = make_disparity_estimator(fe.disparity, **options)
     factor = 4
     native = (sequence.camera.width_px, sequence.camera.height_px)
     requested = (cfg.data.image_width_px, cfg.data.image_height_px)
     working = requested if getattr(cfg.data, "allow_upsample", False) else working_size_for(native, requested, factor)
     if working != requested:
-        log.info("frames are %dx%d: working size %dx%d instead of the requested %dx%d (never upsampled, aspect kept)",
-                 *native, *working, *requested)
+        log.info(
+            "frames are %dx%d: working size %dx%d instead of the requested %dx%d (never upsampled, aspect kept)",
+            *native,
+            *working,
+            *requested,
+        )
     width_px = working[0]
-    return StereoVO(sequence.camera, sequence.baseline_m, sequence.T_body_cam0, flow, disparity, posenet,
-                    working_size=working, factor=factor,
-                    min_disparity_px=fe.scale_min_disparity_px, canny=(fe.scale_canny_low, fe.scale_canny_high),
-                    min_pixels=fe.scale_min_pixels, max_speed_m_s=fe.vo_max_speed_m_s,
-                    max_rotation_rad=fe.vo_max_rotation_rad, refine_iterations=fe.scale_refine_iterations,
-                    robust=fe.scale_robust, robust_px=fe.scale_robust_px,
-                    flow_scale=auto_compute_scale(fe.flow_compute_scale, width_px),
-                    disparity_scale=fe.disparity_compute_scale,
-                    edge_scale=auto_compute_scale(fe.edge_compute_scale, width_px),
-                    threads=fe.frontend_threads)
+    return StereoVO(
+        sequence.camera,
+        sequence.baseline_m,
+        sequence.T_body_cam0,
+        flow,
+        disparity,
+        posenet,
+        working_size=working,
+        factor=factor,
+        min_disparity_px=fe.scale_min_disparity_px,
+        canny=(fe.scale_canny_low, fe.scale_canny_high),
+        min_pixels=fe.scale_min_pixels,
+        max_speed_m_s=fe.vo_max_speed_m_s,
+        max_rotation_rad=fe.vo_max_rotation_rad,
+        refine_iterations=fe.scale_refine_iterations,
+        robust=fe.scale_robust,
+        robust_px=fe.scale_robust_px,
+        flow_scale=auto_compute_scale(fe.flow_compute_scale, width_px),
+        disparity_scale=fe.disparity_compute_scale,
+        edge_scale=auto_compute_scale(fe.edge_compute_scale, width_px),
+        threads=fe.frontend_threads,
+    )

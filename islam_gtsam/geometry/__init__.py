@@ -14,13 +14,23 @@ from islam_gtsam.geometry.lie import (
     quat_xyzw_to_rotmat,
     rotmat_to_quat_wxyz,
     rotmat_to_quat_xyzw,
-    so3_exp,
-    so3_log,
     se3_exp,
     se3_log,
+    so3_exp,
+    so3_log,
 )
 
 __all__ = [
-    "compose_chain", "hat", "invert_se3", "make_se3", "quat_wxyz_to_rotmat", "quat_xyzw_to_rotmat",
-    "rotmat_to_quat_wxyz", "rotmat_to_quat_xyzw", "so3_exp", "so3_log", "se3_exp", "se3_log",
+    "compose_chain",
+    "hat",
+    "invert_se3",
+    "make_se3",
+    "quat_wxyz_to_rotmat",
+    "quat_xyzw_to_rotmat",
+    "rotmat_to_quat_wxyz",
+    "rotmat_to_quat_xyzw",
+    "so3_exp",
+    "so3_log",
+    "se3_exp",
+    "se3_log",
 ]

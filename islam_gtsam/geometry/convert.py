@@ -110,8 +110,9 @@ def information_pypose_to_gtsam(info_pypose: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- numpy <-> torch / pypose
-def se3_lietensor_from_matrix(T: np.ndarray, dtype: "torch.dtype | None" = None,
-                              device: "torch.device | str" = "cpu") -> "torch.Tensor":
+def se3_lietensor_from_matrix(
+    T: np.ndarray, dtype: "torch.dtype | None" = None, device: "torch.device | str" = "cpu"
+) -> "torch.Tensor":
     """numpy [..., 4, 4] -> pypose SE3 LieTensor [..., 7] ([t, quat_xyzw])."""
     import pypose as pp
     import torch
@@ -128,8 +129,9 @@ def matrix_from_se3_lietensor(X: "torch.Tensor") -> np.ndarray:
     return make_se3(quat_xyzw_to_rotmat(data[..., 3:]), data[..., :3])
 
 
-def so3_lietensor_from_matrix(R: np.ndarray, dtype: "torch.dtype | None" = None,
-                              device: "torch.device | str" = "cpu") -> "torch.Tensor":
+def so3_lietensor_from_matrix(
+    R: np.ndarray, dtype: "torch.dtype | None" = None, device: "torch.device | str" = "cpu"
+) -> "torch.Tensor":
     """numpy [..., 3, 3] -> pypose SO3 LieTensor [..., 4] (quat_xyzw)."""
     import pypose as pp
     import torch

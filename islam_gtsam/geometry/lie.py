@@ -16,11 +16,14 @@ def hat(omega: np.ndarray) -> np.ndarray:
     omega = np.asarray(omega, dtype=np.float64)
     x, y, z = omega[..., 0], omega[..., 1], omega[..., 2]
     zero = np.zeros_like(x)
-    return np.stack([
-        np.stack([zero, -z, y], -1),
-        np.stack([z, zero, -x], -1),
-        np.stack([-y, x, zero], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([zero, -z, y], -1),
+            np.stack([z, zero, -x], -1),
+            np.stack([-y, x, zero], -1),
+        ],
+        -2,
+    )
 
 
 def so3_exp(omega: np.ndarray) -> np.ndarray:
@@ -45,8 +48,9 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     flat = R.reshape(-1, 3, 3)
     cos_theta = np.clip((np.trace(flat, axis1=1, axis2=2) - 1.0) * 0.5, -1.0, 1.0)
-    vee = np.stack([flat[:, 2, 1] - flat[:, 1, 2], flat[:, 0, 2] - flat[:, 2, 0],
-                    flat[:, 1, 0] - flat[:, 0, 1]], axis=-1)
+    vee = np.stack(
+        [flat[:, 2, 1] - flat[:, 1, 2], flat[:, 0, 2] - flat[:, 2, 0], flat[:, 1, 0] - flat[:, 0, 1]], axis=-1
+    )
     # atan2 keeps theta accurate at both ends, where arccos loses half the digits
     theta = np.arctan2(0.5 * np.linalg.norm(vee, axis=-1), cos_theta)
     near_zero = cos_theta > 1.0 - 1e-10
@@ -83,8 +87,7 @@ def _so3_left_jacobian(omega: np.ndarray) -> np.ndarray:
     K = hat(omega)
     if theta < 1e-8:
         return np.eye(3) + 0.5 * K + K @ K / 6.0
-    return (np.eye(3) + (1.0 - np.cos(theta)) / theta**2 * K
-            + (theta - np.sin(theta)) / theta**3 * (K @ K))
+    return np.eye(3) + (1.0 - np.cos(theta)) / theta**2 * K + (theta - np.sin(theta)) / theta**3 * (K @ K)
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
@@ -140,11 +143,14 @@ def quat_wxyz_to_rotmat(quat_wxyz: np.ndarray) -> np.ndarray:
     q = np.asarray(quat_wxyz, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def quat_xyzw_to_rotmat(quat_xyzw: np.ndarray) -> np.ndarray:

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,15 +35,26 @@ CHECKPOINT_VERSION = 1
 SHIPPED_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
-def save_checkpoint(path: str | os.PathLike, kind: str, state_dict: dict[str, Any],
-                    model_config: dict[str, Any] | None = None, meta: dict[str, Any] | None = None,
-                    **extra: Any) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike,
+    kind: str,
+    state_dict: dict[str, Any],
+    model_config: dict[str, Any] | None = None,
+    meta: dict[str, Any] | None = None,
+    **extra: Any,
+) -> Path:
     """Write a checkpoint atomically (temporary sibling, fsync, rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind,
-               "model_config": dict(model_config or {}), "state_dict": state_dict,
-               "meta": dict(meta or {}), **extra}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "kind": kind,
+        "model_config": dict(model_config or {}),
+        "state_dict": state_dict,
+        "meta": dict(meta or {}),
+        **extra,
+    }
     with atomic_open(path, "wb") as handle:
         torch.save(payload, handle)
     return path
@@ -56,13 +68,17 @@ def load_checkpoint(path: str | os.PathLike, kind: str | None = None) -> dict[st
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt, truncated or not a torch file
-        raise IslamError(f"checkpoint {path} is corrupt or not an islam-gtsam checkpoint "
-                         f"({type(exc).__name__}); re-create it with `islam-gtsam pretrain`") from None
+        raise IslamError(
+            f"checkpoint {path} is corrupt or not an islam-gtsam checkpoint "
+            f"({type(exc).__name__}); re-create it with `islam-gtsam pretrain`"
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise IslamError(f"checkpoint {path} is not an islam-gtsam checkpoint (no '{CHECKPOINT_FORMAT}' header)")
     if payload.get("version") != CHECKPOINT_VERSION:
-        raise IslamError(f"checkpoint {path} has format version {payload.get('version')}, this islam-gtsam reads "
-                         f"version {CHECKPOINT_VERSION}; re-create it with this version's `islam-gtsam pretrain`")
+        raise IslamError(
+            f"checkpoint {path} has format version {payload.get('version')}, this islam-gtsam reads "
+            f"version {CHECKPOINT_VERSION}; re-create it with this version's `islam-gtsam pretrain`"
+        )
     if kind is not None and payload.get("kind") != kind:
         raise IslamError(f"checkpoint {path} holds a '{payload.get('kind')}' model, expected '{kind}'")
     if not isinstance(payload.get("state_dict"), dict):
@@ -77,8 +93,9 @@ def load_into(module: torch.nn.Module, path: str | os.PathLike, kind: str) -> di
         module.load_state_dict(payload["state_dict"], strict=True)
     except RuntimeError as exc:
         first = str(exc).splitlines()[0] if str(exc) else "state mismatch"
-        raise IslamError(f"checkpoint {path} does not fit this {kind} model ({first}); "
-                         "was it made with another model_config?") from None
+        raise IslamError(
+            f"checkpoint {path} does not fit this {kind} model ({first}); was it made with another model_config?"
+        ) from None
     return payload
 
 
@@ -120,8 +137,9 @@ def shipped_checkpoint(kind: str) -> Path | None:
         except IslamError:
             log.warning("ignoring the unreadable shipped checkpoint %s", path)
     if len(matches) > 1:
-        log.warning("several shipped %s checkpoints (%s); using %s", kind, ", ".join(p.name for p in matches),
-                    matches[0].name)
+        log.warning(
+            "several shipped %s checkpoints (%s); using %s", kind, ", ".join(p.name for p in matches), matches[0].name
+        )
     return matches[0] if matches else None
 
 
@@ -129,8 +147,9 @@ def load_model(kind: str, configured: str, factory: Callable[[dict[str, Any]], A
     """(module, source): the configured checkpoint, the shipped one, or an untrained model (warned)."""
     path = Path(configured) if configured else shipped_checkpoint(kind)
     if path is None:
-        log.warning("no %s checkpoint given or shipped (islam_gtsam/checkpoints/%s.pt): using an untrained model",
-                    kind, kind)
+        log.warning(
+            "no %s checkpoint given or shipped (islam_gtsam/checkpoints/%s.pt): using an untrained model", kind, kind
+        )
         return factory({}), "untrained (no checkpoint)"
     payload = load_checkpoint(path, kind)
     try:
@@ -138,8 +157,9 @@ def load_model(kind: str, configured: str, factory: Callable[[dict[str, Any]], A
         module.load_state_dict(payload["state_dict"], strict=True)
     except (TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise IslamError(f"checkpoint {path} does not fit the {kind} model ({first}); "
-                         "was it made with another version?") from None
+        raise IslamError(
+            f"checkpoint {path} does not fit the {kind} model ({first}); was it made with another version?"
+        ) from None
     log.info("%s: weights from %s", kind, path)
     return module, str(path)
 
@@ -153,8 +173,9 @@ def load_models(cfg: Config, has_imu: bool, notes: list[str]) -> Models:
     denoiser = None
     if has_imu:
         prior = denoiser_prior(cfg)
-        denoiser, denoiser_src = load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint,
-                                            lambda c: ImuDenoiser(**{**prior, **c}))
+        denoiser, denoiser_src = load_model(
+            "imu_denoiser", cfg.frontend.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c})
+        )
     from islam_gtsam.devices import describe, resolve_device
 
     device = resolve_device(cfg.frontend.device)  # --device: the networks only; GTSAM stays on the CPU
@@ -178,7 +199,7 @@ def posenet_kwargs(model_config: dict[str, Any]) -> dict[str, Any]:
 
 def denoiser_prior(cfg: Config) -> dict[str, float]:
     """Prior noise PSDs of an untrained denoiser: the configured datasheet densities, squared."""
-    return {"gyro_psd": cfg.frontend.gyro_noise_density ** 2, "acc_psd": cfg.frontend.accel_noise_density ** 2}
+    return {"gyro_psd": cfg.frontend.gyro_noise_density**2, "acc_psd": cfg.frontend.accel_noise_density**2}
 
 
 def save_model(folder: Path, kind: str, module, source: str, learning: dict[str, Any]) -> Path:

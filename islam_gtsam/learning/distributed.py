@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any
 
 import torch
 
@@ -126,7 +127,7 @@ def sum_gradients(params: Iterable[torch.nn.Parameter], ctx: DistContext) -> Non
     offset = 0
     for p in ps:
         n = p.numel()
-        g = flat[offset:offset + n].view_as(p)
+        g = flat[offset : offset + n].view_as(p)
         if p.grad is None:
             p.grad = g.clone()
         else:
@@ -186,4 +187,6 @@ def assert_in_sync(module: torch.nn.Module, ctx: DistContext) -> None:
     dist.all_reduce(hi, op=dist.ReduceOp.MAX)
     dist.all_reduce(lo, op=dist.ReduceOp.MIN)
     if not torch.equal(hi, lo):
-        raise RuntimeError(f"rank {ctx.rank}: the ranks' models differ after training (checksums {lo.item()} .. {hi.item()})")
+        raise RuntimeError(
+            f"rank {ctx.rank}: the ranks' models differ after training (checksums {lo.item()} .. {hi.item()})"
+        )

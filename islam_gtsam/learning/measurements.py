@@ -57,12 +57,15 @@ class ProblemExtras:
 
     @staticmethod
     def from_problem(problem: PVGOProblem) -> ProblemExtras:
-        return ProblemExtras(np.asarray(problem.T_world_body0, float).copy(),
-                             None if problem.v_world0 is None else np.asarray(problem.v_world0, float).copy(),
-                             np.asarray(problem.gravity_world, float).copy(), tuple(problem.loops),
-                             None if problem.cov_vo is None else np.asarray(problem.cov_vo, float).copy(),
-                             None if problem.bias_jac is None else np.asarray(problem.bias_jac, float).copy(),
-                             None if problem.bias_hat is None else np.asarray(problem.bias_hat, float).copy())
+        return ProblemExtras(
+            np.asarray(problem.T_world_body0, float).copy(),
+            None if problem.v_world0 is None else np.asarray(problem.v_world0, float).copy(),
+            np.asarray(problem.gravity_world, float).copy(),
+            tuple(problem.loops),
+            None if problem.cov_vo is None else np.asarray(problem.cov_vo, float).copy(),
+            None if problem.bias_jac is None else np.asarray(problem.bias_jac, float).copy(),
+            None if problem.bias_hat is None else np.asarray(problem.bias_hat, float).copy(),
+        )
 
 
 def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool = True) -> PVGOProblem:
@@ -81,15 +84,23 @@ def to_problem(meas: Measurements, extras: ProblemExtras, use_covariances: bool 
     loops = learned_loops_from(extras.loops, m.T_loop)
     dR = _np64(m.dR)
     return PVGOProblem(
-        dt_s=_np64(m.dt_s), T_vo=_np64(m.T_vo), dR_imu=dR, dp_imu=_np64(m.dp), dv_imu=_np64(m.dv),
+        dt_s=_np64(m.dt_s),
+        T_vo=_np64(m.T_vo),
+        dR_imu=dR,
+        dp_imu=_np64(m.dp),
+        dv_imu=_np64(m.dv),
         imu_valid=np.asarray(m.imu_valid, bool),
-        gravity_world=np.asarray(extras.gravity_world, dtype=np.float64), T_world_body0=T0,
+        gravity_world=np.asarray(extras.gravity_world, dtype=np.float64),
+        T_world_body0=T0,
         v_world0=None if extras.v_world0 is None else np.asarray(extras.v_world0, dtype=np.float64),
-        R_world_body_dr=compose_chain(T0[:3, :3], dR), cov_vo=extras.cov_vo,
+        R_world_body_dr=compose_chain(T0[:3, :3], dR),
+        cov_vo=extras.cov_vo,
         cov_imu=_np64(m.cov_imu) if use_covariances else None,
-        vo_valid=np.asarray(m.vo_valid, bool), loops=loops,
+        vo_valid=np.asarray(m.vo_valid, bool),
+        loops=loops,
         bias_jac=_np64(m.bias_jac) if m.bias_jac is not None else extras.bias_jac,
-        bias_hat=None if extras.bias_hat is None else np.asarray(extras.bias_hat, dtype=np.float64))
+        bias_hat=None if extras.bias_hat is None else np.asarray(extras.bias_hat, dtype=np.float64),
+    )
 
 
 def learned_loop_index(loops) -> np.ndarray:
@@ -106,13 +117,16 @@ def learned_loops_from(loops, T_loop) -> list[LoopEdge]:
     idx = learned_loop_index(loops)
     T = _np64(T_loop)
     if T.shape != (idx.size, 4, 4):
-        raise ValueError(f"Measurements.T_loop must be [{idx.size}, 4, 4] (the learned loop edges), got {list(T.shape)}")
+        raise ValueError(
+            f"Measurements.T_loop must be [{idx.size}, 4, 4] (the learned loop edges), got {list(T.shape)}"
+        )
     for row, n in enumerate(idx):
         if np.isfinite(T[row]).all():
             loops[n] = replace(loops[n], T_bi_bj=T[row].copy())
         else:
-            log.warning("loop edge %d-%d: the network's motion is not finite; its previous value kept", loops[n].i,
-                        loops[n].j)
+            log.warning(
+                "loop edge %d-%d: the network's motion is not finite; its previous value kept", loops[n].i, loops[n].j
+            )
     return loops
 
 
@@ -146,16 +160,27 @@ def live_tangents(problem: PVGOProblem, live: Measurements) -> LiveTangents:
     xi_loop = loop_index = None
     if live.T_loop is not None and isinstance(live.T_loop, torch.Tensor):
         idx = learned_loop_index(problem.loops)
-        T_loop0 = torch.as_tensor(np.stack([problem.loops[n].T_bi_bj for n in idx]) if idx.size else
-                                  np.zeros((0, 4, 4)), dtype=dtype, device=live.T_loop.device)
+        T_loop0 = torch.as_tensor(
+            np.stack([problem.loops[n].T_bi_bj for n in idx]) if idx.size else np.zeros((0, 4, 4)),
+            dtype=dtype,
+            device=live.T_loop.device,
+        )
         xi_loop = pose_tangent_pypose(live.T_loop.to(dtype), T_loop0)
         loop_index = torch.as_tensor(idx, dtype=torch.long)
-    return LiveTangents(pose_tangent_pypose(T_live, T0), rotation_tangent(R_live, R0),
-                        live.dp.to(dtype), live.dv.to(dtype), vo_index, xi_loop, loop_index)
+    return LiveTangents(
+        pose_tangent_pypose(T_live, T0),
+        rotation_tangent(R_live, R0),
+        live.dp.to(dtype),
+        live.dv.to(dtype),
+        vo_index,
+        xi_loop,
+        loop_index,
+    )
 
 
-def live_tensors(problem: PVGOProblem, live: Measurements | None = None, tangents: LiveTangents | None = None,
-                 device: str = "cpu"):
+def live_tensors(
+    problem: PVGOProblem, live: Measurements | None = None, tangents: LiveTangents | None = None, device: str = "cpu"
+):
     """`PVGOTensors` of `problem` whose VO and IMU measurements carry the live gradients.
 
     Give either `live` (tangents are formed here) or ready `tangents` (e.g. leaf tensors of a test).
@@ -173,12 +198,18 @@ def live_tensors(problem: PVGOProblem, live: Measurements | None = None, tangent
     if tangents.xi_vo.shape != (meas.T_vo.shape[0], 6):
         raise ValueError(f"xi_vo must be [{meas.T_vo.shape[0]}, 6], got {list(tangents.xi_vo.shape)}")
     # value unchanged (Exp(0) = I); gradients enter through the exact Exp backward
-    meas = replace(meas, T_vo=meas.T_vo @ pp.se3(tangents.xi_vo).Exp(),
-                   dR=meas.dR @ pp.so3(tangents.w_rot).Exp(), dp=tangents.dp, dv=tangents.dv)
+    meas = replace(
+        meas,
+        T_vo=meas.T_vo @ pp.se3(tangents.xi_vo).Exp(),
+        dR=meas.dR @ pp.so3(tangents.w_rot).Exp(),
+        dp=tangents.dp,
+        dv=tangents.dv,
+    )
     if tangents.xi_loop is not None and tangents.xi_loop.shape[0]:
         # the learned loop edges' rows get the live tangent, the PnP ones Exp(0) = I (constants)
         full = tangents.xi_loop.new_zeros((meas.T_loop.shape[0], 6)).index_put(
-            (tangents.loop_index.to(tangents.xi_loop.device),), tangents.xi_loop)
+            (tangents.loop_index.to(tangents.xi_loop.device),), tangents.xi_loop
+        )
         meas = replace(meas, T_loop=meas.T_loop @ pp.se3(full).Exp())
     return meas, tangents
 
@@ -193,5 +224,11 @@ def zero_tangents(problem: PVGOProblem, requires_grad: bool = True) -> LiveTange
 
     idx = learned_loop_index(problem.loops)
     loop = (leaf(np.zeros((idx.size, 6))), torch.as_tensor(idx, dtype=torch.long)) if idx.size else (None, None)
-    return LiveTangents(leaf(np.zeros((int(valid.sum()), 6))), leaf(np.zeros((K, 3))), leaf(problem.dp_imu),
-                        leaf(problem.dv_imu), torch.as_tensor(np.flatnonzero(valid), dtype=torch.long), *loop)
+    return LiveTangents(
+        leaf(np.zeros((int(valid.sum()), 6))),
+        leaf(np.zeros((K, 3))),
+        leaf(problem.dp_imu),
+        leaf(problem.dv_imu),
+        torch.as_tensor(np.flatnonzero(valid), dtype=torch.long),
+        *loop,
+    )

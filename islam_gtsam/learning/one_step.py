@@ -56,8 +56,17 @@ MEASUREMENT_OF_KIND = {"vo": "xi_vo", "imu_rot": "w_rot", "tv": "dp", "dv": "dv"
 CONSTANT_KINDS = {"loop", "prior", "bias", "prior_bias"}
 _warned_kinds: set[str] = set()
 
-NORM_KEYS = {"vo": "vo", "imu_rot": "imu_rot", "tv": "tv", "dv": "dv", "loop": "loop",
-             "prior_pose": "prior", "prior_vel": "prior", "bias": "bias", "prior_bias": "prior"}
+NORM_KEYS = {
+    "vo": "vo",
+    "imu_rot": "imu_rot",
+    "tv": "tv",
+    "dv": "dv",
+    "loop": "loop",
+    "prior_pose": "prior",
+    "prior_vel": "prior",
+    "bias": "bias",
+    "prior_bias": "prior",
+}
 
 
 @dataclass
@@ -96,9 +105,15 @@ def grouped_cost(meas, T, v, weights, imu_frame: str, bias=None) -> tuple[torch.
     return sum(parts.values()), parts
 
 
-def one_step_objective(problem: PVGOProblem, T_world_body: np.ndarray, v_world: np.ndarray, cfg: BackendConfig,
-                       live: Measurements | None = None, tangents: LiveTangents | None = None,
-                       bias: np.ndarray | None = None) -> Objective:
+def one_step_objective(
+    problem: PVGOProblem,
+    T_world_body: np.ndarray,
+    v_world: np.ndarray,
+    cfg: BackendConfig,
+    live: Measurements | None = None,
+    tangents: LiveTangents | None = None,
+    bias: np.ndarray | None = None,
+) -> Objective:
     """U evaluated in torch at the fixed state P* = (T_world_body [N, 4, 4], v_world [N, 3], bias [N, 6]
     = PVGOResult.bias when the graph has bias states, else None).
 
@@ -118,8 +133,13 @@ def one_step_objective(problem: PVGOProblem, T_world_body: np.ndarray, v_world: 
     return Objective(U, parts, tangents)
 
 
-def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, v_world: np.ndarray,
-                                cfg: BackendConfig, bias: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def gtsam_measurement_gradients(
+    problem: PVGOProblem,
+    T_world_body: np.ndarray,
+    v_world: np.ndarray,
+    cfg: BackendConfig,
+    bias: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """dL/dz from GTSAM's linearization at the state, per measurement kind, in the live tangents' layout.
 
     Returns {'xi_vo' [K_valid, 6] (PYPOSE order [tau, phi]), 'w_rot' [K, 3], 'dp' [K, 3], 'dv' [K, 3],
@@ -132,8 +152,12 @@ def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, 
     lin = measurement_linearization(problem, cfg, T_world_body, v_world, bias)
     K = problem.num_frames - 1
     valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
-    out = {"xi_vo": np.zeros((int(valid.sum()), 6)), "w_rot": np.zeros((K, 3)), "dp": np.zeros((K, 3)),
-           "dv": np.zeros((K, 3))}
+    out = {
+        "xi_vo": np.zeros((int(valid.sum()), 6)),
+        "w_rot": np.zeros((K, 3)),
+        "dp": np.zeros((K, 3)),
+        "dv": np.zeros((K, 3)),
+    }
     # pair index k -> row of the VO tangent (only valid pairs have a VO factor)
     row_of_pair = np.full(K, -1)
     row_of_pair[valid] = np.arange(int(valid.sum()))
@@ -152,8 +176,9 @@ def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, 
         if kind not in MEASUREMENT_OF_KIND:
             if kind not in CONSTANT_KINDS and kind not in _warned_kinds:
                 _warned_kinds.add(kind)
-                log.warning("factor kind '%s' has no learned measurement in the one-step gradient; "
-                            "its dU/dz is left out", kind)
+                log.warning(
+                    "factor kind '%s' has no learned measurement in the one-step gradient; its dU/dz is left out", kind
+                )
             continue
         name = MEASUREMENT_OF_KIND[kind]
         kl = lin[kind]
@@ -168,15 +193,19 @@ def gtsam_measurement_gradients(problem: PVGOProblem, T_world_body: np.ndarray, 
 def backward_one_step(tangents: LiveTangents, grads: dict[str, np.ndarray]) -> None:
     """Back-propagate given dL/dz (e.g. from `gtsam_measurement_gradients`) into whatever the live
     tangents depend on (accumulates into .grad like `U.backward()`)."""
-    pairs = [(getattr(tangents, name), torch.as_tensor(g, dtype=torch.float64))
-             for name, g in grads.items() if getattr(tangents, name) is not None and getattr(tangents, name).requires_grad]
+    pairs = [
+        (getattr(tangents, name), torch.as_tensor(g, dtype=torch.float64))
+        for name, g in grads.items()
+        if getattr(tangents, name) is not None and getattr(tangents, name).requires_grad
+    ]
     if not pairs:
         raise IslamError("no live measurement requires a gradient; enable gradients of the network being trained")
     torch.autograd.backward([p[0] for p in pairs], [p[1] for p in pairs])
 
 
-def one_step_backward(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, live: Measurements,
-                      method: str = "torch") -> dict[str, float]:
+def one_step_backward(
+    problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, live: Measurements, method: str = "torch"
+) -> dict[str, float]:
     """One-step gradient of U at the solved P* into the live measurements' parameters (accumulated in .grad).
 
     Args:
@@ -190,22 +219,26 @@ def one_step_backward(problem: PVGOProblem, result: PVGOResult, cfg: BackendConf
     if not result.converged:
         # the stationarity argument needs dL/dP* = 0; the gradient is still a descent direction
         # of L at fixed P, but no longer the gradient of U*(theta)
-        log.warning("one-step gradient at a solve that did not converge (%s); it approximates dU*/dtheta only",
-                    result.info.get("reason", result.solver))
+        log.warning(
+            "one-step gradient at a solve that did not converge (%s); it approximates dU*/dtheta only",
+            result.info.get("reason", result.solver),
+        )
     bias = getattr(result, "bias", None)
     obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg, live, bias=bias)
     if method == "torch":
         obj.U.backward()
     elif method == "gtsam":
-        backward_one_step(obj.tangents, gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg,
-                                                                    bias))
+        backward_one_step(
+            obj.tangents, gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg, bias)
+        )
     else:
         raise IslamError(f"unknown one-step method '{method}'; choose torch or gtsam")
     return {"U": float(obj.U.detach()), **obj.parts_float()}
 
 
-def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, method: str = "torch"
-                         ) -> tuple[MeasurementGradient, dict[str, float]]:
+def measurement_gradient(
+    problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig, method: str = "torch"
+) -> tuple[MeasurementGradient, dict[str, float]]:
     """dU/dz per frame pair at the solved P* (no network involved), and U with its parts.
 
     The first factor of the one-step gradient dU/dtheta = sum_k (dU/dz_k)(dz_k/dtheta): the
@@ -219,8 +252,10 @@ def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendC
         (MeasurementGradient with xi_vo [K, 6] zero where VO is flagged, {'U': ..., parts}).
     """
     if not result.converged:
-        log.warning("one-step gradient at a solve that did not converge (%s); it approximates dU*/dtheta only",
-                    result.info.get("reason", result.solver))
+        log.warning(
+            "one-step gradient at a solve that did not converge (%s); it approximates dU*/dtheta only",
+            result.info.get("reason", result.solver),
+        )
     K = problem.num_frames - 1
     valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
     grad = MeasurementGradient.zeros(K)
@@ -231,12 +266,22 @@ def measurement_gradient(problem: PVGOProblem, result: PVGOResult, cfg: BackendC
         obj.U.backward()
         parts = {"U": float(obj.U.detach()), **obj.parts_float()}
         names = ("xi_vo", "w_rot", "dp", "dv") + (("xi_loop",) if leaves.xi_loop is not None else ())
-        got = {n: (getattr(leaves, n).grad if getattr(leaves, n).grad is not None
-                   else torch.zeros_like(getattr(leaves, n))).numpy() for n in names}
+        got = {
+            n: (
+                getattr(leaves, n).grad if getattr(leaves, n).grad is not None else torch.zeros_like(getattr(leaves, n))
+            ).numpy()
+            for n in names
+        }
     elif method == "gtsam":
         with torch.no_grad():
-            obj = one_step_objective(problem, result.T_world_body, result.v_world, cfg,
-                                     tangents=zero_tangents(problem, requires_grad=False), bias=bias)
+            obj = one_step_objective(
+                problem,
+                result.T_world_body,
+                result.v_world,
+                cfg,
+                tangents=zero_tangents(problem, requires_grad=False),
+                bias=bias,
+            )
         parts = {"U": float(obj.U), **obj.parts_float()}
         got = gtsam_measurement_gradients(problem, result.T_world_body, result.v_world, cfg, bias)
     else:

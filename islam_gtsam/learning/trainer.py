@@ -56,9 +56,26 @@ METRICS_NAME = "metrics.csv"
 PLOT_NAME = "learning.png"
 MODEL_KINDS = {"vo": ("posenet", "posenet.pt"), "imu": ("imu_denoiser", "imu_denoiser.pt")}
 FACTOR_TYPES = ("vo", "imu_rot", "tv", "dv", "loop", "prior")
-CSV_COLUMNS = ("iteration", "epoch", "trained", "U", *(f"U_{k}" for k in FACTOR_TYPES), "solver_iterations",
-               "converged", "grad_norm_vo", "grad_norm_imu", "forward_time_s", "solve_time_s", "backward_time_s",
-               "iteration_time_s", "ate_vo_m", "ate_imu_m", "ate_pvgo_m", "step_fraction", "U_after_step")
+CSV_COLUMNS = (
+    "iteration",
+    "epoch",
+    "trained",
+    "U",
+    *(f"U_{k}" for k in FACTOR_TYPES),
+    "solver_iterations",
+    "converged",
+    "grad_norm_vo",
+    "grad_norm_imu",
+    "forward_time_s",
+    "solve_time_s",
+    "backward_time_s",
+    "iteration_time_s",
+    "ate_vo_m",
+    "ate_imu_m",
+    "ate_pvgo_m",
+    "step_fraction",
+    "U_after_step",
+)
 
 
 class Frontend(Protocol):
@@ -117,15 +134,27 @@ def trained_modules(schedule: str, iteration: int, epoch_iterations: int, availa
 
 def _rng_state() -> dict[str, Any]:
     np_state = np.random.get_state()
-    return {"torch": torch.get_rng_state(), "numpy_keys": torch.as_tensor(np_state[1].astype(np.int64)),
-            "numpy_pos": int(np_state[2]), "numpy_gauss": [int(np_state[3]), float(np_state[4])],
-            "python": list(random.getstate()[1]), "python_version": int(random.getstate()[0])}
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.as_tensor(np_state[1].astype(np.int64)),
+        "numpy_pos": int(np_state[2]),
+        "numpy_gauss": [int(np_state[3]), float(np_state[4])],
+        "python": list(random.getstate()[1]),
+        "python_version": int(random.getstate()[0]),
+    }
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(("MT19937", state["numpy_keys"].numpy().astype(np.uint32), state["numpy_pos"],
-                         state["numpy_gauss"][0], state["numpy_gauss"][1]))
+    np.random.set_state(
+        (
+            "MT19937",
+            state["numpy_keys"].numpy().astype(np.uint32),
+            state["numpy_pos"],
+            state["numpy_gauss"][0],
+            state["numpy_gauss"][1],
+        )
+    )
     random.setstate((state["python_version"], tuple(state["python"]), None))
 
 
@@ -147,8 +176,10 @@ def trainable_parameters(name: str, module: nn.Module, vo_trainable: str = "all"
         return [p for p in module.parameters()]
     parts = [getattr(module, m, None) for m in HEAD_MODULES]
     if any(not isinstance(m, nn.Module) for m in parts):
-        raise IslamError("learning.vo_trainable head needs a pose network with head / rot / trans layers; "
-                         "use learning.vo_trainable=all")
+        raise IslamError(
+            "learning.vo_trainable head needs a pose network with head / rot / trans layers; "
+            "use learning.vo_trainable=all"
+        )
     keep = {id(p) for m in parts for p in m.parameters()}
     for p in module.parameters():
         p.requires_grad_(id(p) in keep)
@@ -178,9 +209,17 @@ class ImperativeTrainer:
         resume: continue from out_dir/trainer.pt when it exists.
     """
 
-    def __init__(self, frontend: Frontend, extras: ProblemExtras, backend_cfg: BackendConfig,
-                 learning_cfg: LearningConfig, out_dir: str | Path | None = None,
-                 groundtruth: GroundTruthPoses | None = None, ate_alignment: str = "se3", resume: bool = True):
+    def __init__(
+        self,
+        frontend: Frontend,
+        extras: ProblemExtras,
+        backend_cfg: BackendConfig,
+        learning_cfg: LearningConfig,
+        out_dir: str | Path | None = None,
+        groundtruth: GroundTruthPoses | None = None,
+        ate_alignment: str = "se3",
+        resume: bool = True,
+    ):
         self.frontend, self.extras = frontend, extras
         self.backend_cfg, self.cfg = backend_cfg, learning_cfg
         self.out_dir = None if out_dir is None else Path(out_dir)
@@ -193,11 +232,16 @@ class ImperativeTrainer:
             if not (math.isfinite(lr) and lr > 0):
                 raise IslamError(f"learning.lr_{name} must be a positive number, got {lr}")
         if not trained_modules(learning_cfg.schedule, 0, learning_cfg.epoch_iterations, set(self.modules)):
-            raise IslamError(f"learning.schedule '{learning_cfg.schedule}' trains no network of this front-end "
-                             f"(it has {', '.join(sorted(self.modules))}); choose another schedule")
-        self.params = {name: trainable_parameters(name, m, learning_cfg.vo_trainable) for name, m in self.modules.items()}
-        self.optimizers = {name: make_optimizer(learning_cfg.optimizer, self.params[name], lrs[name])
-                           for name in self.modules}
+            raise IslamError(
+                f"learning.schedule '{learning_cfg.schedule}' trains no network of this front-end "
+                f"(it has {', '.join(sorted(self.modules))}); choose another schedule"
+            )
+        self.params = {
+            name: trainable_parameters(name, m, learning_cfg.vo_trainable) for name, m in self.modules.items()
+        }
+        self.optimizers = {
+            name: make_optimizer(learning_cfg.optimizer, self.params[name], lrs[name]) for name in self.modules
+        }
         self.iteration = 0  # iterations completed
         self._evaluated = None  # (problem, result) at the current parameters, from the safe step's check
         self.rows: list[dict[str, Any]] = []
@@ -213,15 +257,21 @@ class ImperativeTrainer:
         ctx = distributed.context()
         if not ctx.enabled:
             return
-        state = distributed.broadcast_object({**self.state(), "iteration": self.iteration} if ctx.is_main else None, ctx)
+        state = distributed.broadcast_object(
+            {**self.state(), "iteration": self.iteration} if ctx.is_main else None, ctx
+        )
         if ctx.is_main:
             return
         for name, module in self.modules.items():
             module.load_state_dict(state["models"][name], strict=True)
             self.optimizers[name].load_state_dict(state["optimizers"][name])
         if state["iteration"] != self.iteration:
-            log.warning("rank %d: own checkpoint at iteration %d, rank 0's at %d: continuing from rank 0's",
-                        ctx.rank, self.iteration, state["iteration"])
+            log.warning(
+                "rank %d: own checkpoint at iteration %d, rank 0's at %d: continuing from rank 0's",
+                ctx.rank,
+                self.iteration,
+                state["iteration"],
+            )
         self.iteration = int(state["iteration"])
         self.rows = [r for r in self.rows if int(r["iteration"]) < self.iteration]
         self._evaluated = None
@@ -232,32 +282,56 @@ class ImperativeTrainer:
         return None if self.out_dir is None else self.out_dir / CHECKPOINT_NAME
 
     def state(self) -> dict[str, Any]:
-        return {"models": {n: m.state_dict() for n, m in self.modules.items()},
-                "optimizers": {n: o.state_dict() for n, o in self.optimizers.items()}}
+        return {
+            "models": {n: m.state_dict() for n, m in self.modules.items()},
+            "optimizers": {n: o.state_dict() for n, o in self.optimizers.items()},
+        }
 
     def save(self, path: str | Path) -> Path:
         """Atomic checkpoint of everything a resume needs."""
         st = self.state()
-        return save_checkpoint(path, "trainer", st["models"], meta={
-            "iteration": self.iteration, "rows": self.rows, "rng": _rng_state(),
-            "learning": {k: getattr(self.cfg, k) for k in ("schedule", "lr_vo", "lr_imu", "gradient",
-                                                             "epoch_iterations", "vo_trainable", "optimizer",
-                                                             "safe_step")}},
-            optimizer=st["optimizers"])
+        return save_checkpoint(
+            path,
+            "trainer",
+            st["models"],
+            meta={
+                "iteration": self.iteration,
+                "rows": self.rows,
+                "rng": _rng_state(),
+                "learning": {
+                    k: getattr(self.cfg, k)
+                    for k in (
+                        "schedule",
+                        "lr_vo",
+                        "lr_imu",
+                        "gradient",
+                        "epoch_iterations",
+                        "vo_trainable",
+                        "optimizer",
+                        "safe_step",
+                    )
+                },
+            },
+            optimizer=st["optimizers"],
+        )
 
     def load(self, path: str | Path) -> None:
         payload = load_checkpoint(path, "trainer")
         models, optimizers = payload["state_dict"], payload.get("optimizer", {})
         if set(models) != set(self.modules):
-            raise IslamError(f"checkpoint {path} holds networks {sorted(models)}, this run trains "
-                             f"{sorted(self.modules)}; use another --out folder")
+            raise IslamError(
+                f"checkpoint {path} holds networks {sorted(models)}, this run trains "
+                f"{sorted(self.modules)}; use another --out folder"
+            )
         try:
             for name, module in self.modules.items():
                 module.load_state_dict(models[name], strict=True)
                 self.optimizers[name].load_state_dict(optimizers[name])
         except (RuntimeError, KeyError, ValueError) as exc:
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise IslamError(f"checkpoint {path} does not fit these networks ({first}); use another --out folder") from None
+            raise IslamError(
+                f"checkpoint {path} does not fit these networks ({first}); use another --out folder"
+            ) from None
         meta = payload["meta"]
         self._evaluated = None
         self.iteration = int(meta["iteration"])
@@ -272,9 +346,13 @@ class ImperativeTrainer:
         out = {}
         for name, module in self.modules.items():
             kind, filename = MODEL_KINDS[name]
-            out[name] = save_checkpoint(self.out_dir / filename, kind, module.state_dict(),
-                                        model_config=getattr(module, "config", {}),
-                                        meta={"imperative_iterations": self.iteration})
+            out[name] = save_checkpoint(
+                self.out_dir / filename,
+                kind,
+                module.state_dict(),
+                model_config=getattr(module, "config", {}),
+                meta={"imperative_iterations": self.iteration},
+            )
         return out
 
     def _write_metrics(self) -> None:
@@ -297,9 +375,11 @@ class ImperativeTrainer:
 
         T_vo = chain_vo(problem.T_world_body0, problem.T_vo, problem.vo_valid)
         T_imu, _ = initial_states(problem, replace(self.backend_cfg, init="imu"))
-        return {"ate_vo_m": ate_rmse(self.groundtruth, T_vo, self.ate_alignment),
-                "ate_imu_m": ate_rmse(self.groundtruth, T_imu, self.ate_alignment),
-                "ate_pvgo_m": ate_rmse(self.groundtruth, result_T, self.ate_alignment)}
+        return {
+            "ate_vo_m": ate_rmse(self.groundtruth, T_vo, self.ate_alignment),
+            "ate_imu_m": ate_rmse(self.groundtruth, T_imu, self.ate_alignment),
+            "ate_pvgo_m": ate_rmse(self.groundtruth, result_T, self.ate_alignment),
+        }
 
     def step(self) -> dict[str, Any]:
         """One imperative iteration; returns its metrics row (U etc. at the parameters before the step)."""
@@ -317,8 +397,9 @@ class ImperativeTrainer:
             live = self.frontend.forward(train)
             problem = to_problem(live, self.extras, use_cov)
             t1 = time.perf_counter()
-            out = unrolled_objective(problem, self.backend_cfg, self.cfg.unrolled_iterations, live=live,
-                                     damping=self.cfg.unrolled_damping)
+            out = unrolled_objective(
+                problem, self.backend_cfg, self.cfg.unrolled_iterations, live=live, damping=self.cfg.unrolled_damping
+            )
             t2 = time.perf_counter()
             out.objective.U.backward()
             self._sync_gradients(train)
@@ -347,11 +428,20 @@ class ImperativeTrainer:
         else:
             self._optimizer_step(train, norms)
             safe = {"step_fraction": None, "U_after_step": None}
-        row = {"iteration": it, "epoch": it // self.cfg.epoch_iterations, "trained": "+".join(sorted(train)),
-               "U": parts["U"], **{f"U_{k}": parts.get(k, 0.0) for k in FACTOR_TYPES},
-               "solver_iterations": solver_its, "converged": converged,
-               "grad_norm_vo": norms["vo"], "grad_norm_imu": norms["imu"],
-               "forward_time_s": t1 - t0, "solve_time_s": t2 - t1, "backward_time_s": t3 - t2}
+        row = {
+            "iteration": it,
+            "epoch": it // self.cfg.epoch_iterations,
+            "trained": "+".join(sorted(train)),
+            "U": parts["U"],
+            **{f"U_{k}": parts.get(k, 0.0) for k in FACTOR_TYPES},
+            "solver_iterations": solver_its,
+            "converged": converged,
+            "grad_norm_vo": norms["vo"],
+            "grad_norm_imu": norms["imu"],
+            "forward_time_s": t1 - t0,
+            "solve_time_s": t2 - t1,
+            "backward_time_s": t3 - t2,
+        }
         row.update(self._ate_columns(problem, T_star))
         row.update(safe)
         row["iteration_time_s"] = time.perf_counter() - t0
@@ -446,8 +536,9 @@ class ImperativeTrainer:
             self.optimizers[name].step()
 
     # ------------------------------------------------------------------ the loop
-    def run(self, iterations: int | None = None, callback: Callable[[dict[str, Any]], None] | None = None,
-            plot: bool = True) -> list[dict[str, Any]]:
+    def run(
+        self, iterations: int | None = None, callback: Callable[[dict[str, Any]], None] | None = None, plot: bool = True
+    ) -> list[dict[str, Any]]:
         """Iterate until `iterations` (default learning.iterations) are done in total (resumed ones count).
 
         `callback(row)` is called after every iteration (e.g. a tqdm bar, see `progress_callback`).
@@ -466,8 +557,11 @@ class ImperativeTrainer:
         if self.out_dir is not None:
             self.export_models()
             if plot and self.rows:
-                plot_learning_curves(self.out_dir / PLOT_NAME, self.rows,
-                                     title=f"imperative learning: {self.out_dir.resolve().parent.name}")
+                plot_learning_curves(
+                    self.out_dir / PLOT_NAME,
+                    self.rows,
+                    title=f"imperative learning: {self.out_dir.resolve().parent.name}",
+                )
         return list(self.rows)
 
 

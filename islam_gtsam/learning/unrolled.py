@@ -86,7 +86,7 @@ def gauss_newton_step(meas, weights, imu_frame: str, T, v, damping: float, creat
     N = v.shape[0]
 
     def residual(x: torch.Tensor) -> torch.Tensor:
-        xi, dv = x[: 6 * N].view(N, 6), x[6 * N:].view(N, 3)
+        xi, dv = x[: 6 * N].view(N, 6), x[6 * N :].view(N, 3)
         return _stacked_residual(meas, weights, imu_frame, T @ pp.se3(xi).Exp(), v + dv)
 
     x0 = torch.zeros(9 * N, dtype=v.dtype, device=v.device)
@@ -96,13 +96,19 @@ def gauss_newton_step(meas, weights, imu_frame: str, T, v, damping: float, creat
     # Marquardt scaling plus a tiny ridge: the priors fix the gauge, so H is regular in exact math
     A = H + damping * torch.diag(torch.diagonal(H)) + 1e-12 * torch.eye(9 * N, dtype=H.dtype, device=H.device)
     delta = torch.linalg.solve(A, -(J.T @ r))
-    return T @ pp.se3(delta[: 6 * N].view(N, 6)).Exp(), v + delta[6 * N:].view(N, 3)
+    return T @ pp.se3(delta[: 6 * N].view(N, 6)).Exp(), v + delta[6 * N :].view(N, 3)
 
 
-def unrolled_objective(problem: PVGOProblem, cfg: BackendConfig, iterations: int,
-                       live: Measurements | None = None, tangents: LiveTangents | None = None,
-                       damping: float = 0.0, differentiable: bool = True,
-                       initial: tuple[np.ndarray, np.ndarray] | None = None) -> UnrolledResult:
+def unrolled_objective(
+    problem: PVGOProblem,
+    cfg: BackendConfig,
+    iterations: int,
+    live: Measurements | None = None,
+    tangents: LiveTangents | None = None,
+    damping: float = 0.0,
+    differentiable: bool = True,
+    initial: tuple[np.ndarray, np.ndarray] | None = None,
+) -> UnrolledResult:
     """U = L(z, P_K(z)) after K = `iterations` damped Gauss-Newton steps on the live measurements.
 
     Args:
@@ -144,5 +150,10 @@ def unrolled_objective(problem: PVGOProblem, cfg: BackendConfig, iterations: int
         log.warning("unrolled Gauss-Newton increased the cost (%.6g -> %.6g); raise the damping", costs[0], costs[-1])
     from islam_gtsam.geometry import convert
 
-    return UnrolledResult(Objective(U, parts, tangents), convert.matrix_from_se3_lietensor(T),
-                          v.detach().cpu().numpy().copy(), costs, elapsed)
+    return UnrolledResult(
+        Objective(U, parts, tangents),
+        convert.matrix_from_se3_lietensor(T),
+        v.detach().cpu().numpy().copy(),
+        costs,
+        elapsed,
+    )

@@ -123,8 +123,7 @@ def odometry_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.nd
     return _mahalanobis2(_residual(D), cov)
 
 
-def pairwise_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.ndarray, odo: Odometry
-                       ) -> np.ndarray:
+def pairwise_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.ndarray, odo: Odometry) -> np.ndarray:
     """[n, n] symmetric squared Mahalanobis distances of the cycles of every pair of edges
     (module docstring); the diagonal is 0."""
     n = int(np.size(i))
@@ -135,17 +134,19 @@ def pairwise_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.nd
     Z_inv = invert_se3(Z)
     cov_inv = _push(adjoint(Z), cov_Z)  # covariance of Z^-1 (right perturbation)
     for s in range(0, a_all.size, _PAIR_CHUNK):
-        a, b = a_all[s:s + _PAIR_CHUNK], b_all[s:s + _PAIR_CHUNK]
-        B = odo.segment(j[a], j[b])      # O(j -> l)
-        D = odo.segment(i[b], i[a])      # O(k -> i)
+        a, b = a_all[s : s + _PAIR_CHUNK], b_all[s : s + _PAIR_CHUNK]
+        B = odo.segment(j[a], j[b])  # O(j -> l)
+        D = odo.segment(i[b], i[a])  # O(k -> i)
         C = Z_inv[b]
         CD = C @ D.T_a_b
         BCD = B.T_a_b @ CD
         E = Z[a] @ BCD
-        cov = (_push(adjoint(invert_se3(BCD)), cov_Z[a])
-               + _push(adjoint(invert_se3(CD)), _iso(B.var_rot, B.var_trans))
-               + _push(adjoint(invert_se3(D.T_a_b)), cov_inv[b])
-               + _iso(D.var_rot, D.var_trans))
+        cov = (
+            _push(adjoint(invert_se3(BCD)), cov_Z[a])
+            + _push(adjoint(invert_se3(CD)), _iso(B.var_rot, B.var_trans))
+            + _push(adjoint(invert_se3(D.T_a_b)), cov_inv[b])
+            + _iso(D.var_rot, D.var_trans)
+        )
         d2 = _mahalanobis2(_residual(E), cov)
         out[a, b] = d2
         out[b, a] = d2
@@ -213,8 +214,9 @@ def max_clique(adjacent: np.ndarray, max_nodes: int = 200_000) -> tuple[np.ndarr
 
     expand([], (1 << n) - 1)
     if not exact:
-        log.warning("PCM: clique search stopped after %d nodes; using the best clique found (%d edges)",
-                    max_nodes, len(best))
+        log.warning(
+            "PCM: clique search stopped after %d nodes; using the best clique found (%d edges)", max_nodes, len(best)
+        )
     return np.array(sorted(best), np.int64), exact
 
 
@@ -236,5 +238,4 @@ def _greedy_clique(adj: np.ndarray, deg: np.ndarray) -> list[int]:
     return best
 
 
-__all__ = ["adjoint", "chi2_quantile", "max_clique", "odometry_distances", "pairwise_distances",
-           "temporal_support"]
+__all__ = ["adjoint", "chi2_quantile", "max_clique", "odometry_distances", "pairwise_distances", "temporal_support"]

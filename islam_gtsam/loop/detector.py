@@ -26,8 +26,8 @@ import dataclasses
 import logging
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from collections import Counter
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -129,14 +129,23 @@ class Candidate:
 
     def as_dict(self) -> dict:
         v = self.verification
-        return {"i": self.match, "j": self.query, "accepted": self.accepted, "rejected_by": self.rejected_by,
-                "reason": self.reason, "bow_score": self.score,
-                "matches": None if v is None else v.matches, "inliers": None if v is None else v.inliers,
-                "rms_px": None if v is None or not np.isfinite(v.rms_px) else v.rms_px,
-                "odometry_d2": self.odometry_d2, "temporal_support": self.temporal_support,
-                "pcm_consistent": self.pcm_consistent, "weight": self.weight,
-                **_bidirectional_dict(self.bidirectional),
-                "T_bi_bj": None if v is None or v.T_bm_bq is None else np.asarray(v.T_bm_bq).tolist()}
+        return {
+            "i": self.match,
+            "j": self.query,
+            "accepted": self.accepted,
+            "rejected_by": self.rejected_by,
+            "reason": self.reason,
+            "bow_score": self.score,
+            "matches": None if v is None else v.matches,
+            "inliers": None if v is None else v.inliers,
+            "rms_px": None if v is None or not np.isfinite(v.rms_px) else v.rms_px,
+            "odometry_d2": self.odometry_d2,
+            "temporal_support": self.temporal_support,
+            "pcm_consistent": self.pcm_consistent,
+            "weight": self.weight,
+            **_bidirectional_dict(self.bidirectional),
+            "T_bi_bj": None if v is None or v.T_bm_bq is None else np.asarray(v.T_bm_bq).tolist(),
+        }
 
 
 @dataclass
@@ -155,8 +164,10 @@ def check_loop_config(cfg: LoopConfig) -> None:
     """IslamError for loop settings that cannot work (names the key and what to do)."""
     checks = [
         (cfg.min_frame_gap >= 1, "loop.min_frame_gap must be >= 1"),
-        (cfg.keyframe_stride >= 0 and cfg.keyframe_rate_hz > 0,
-         "loop.keyframe_stride must be >= 0 (0 = auto) and loop.keyframe_rate_hz > 0"),
+        (
+            cfg.keyframe_stride >= 0 and cfg.keyframe_rate_hz > 0,
+            "loop.keyframe_stride must be >= 0 (0 = auto) and loop.keyframe_rate_hz > 0",
+        ),
         (cfg.threads >= 1, "loop.threads must be >= 1"),
         (cfg.min_inliers >= 6, "loop.min_inliers must be >= 6 (a PnP pose needs at least 6 points)"),
         (cfg.orb_features >= 10, "loop.orb_features must be >= 10"),
@@ -166,27 +177,45 @@ def check_loop_config(cfg: LoopConfig) -> None:
         (cfg.pnp_threshold_px > 0 and cfg.max_rms_px > 0, "loop.pnp_threshold_px and loop.max_rms_px must be > 0"),
         (cfg.pnp_iterations >= 1, "loop.pnp_iterations must be >= 1"),
         (0.0 <= cfg.min_inlier_ratio <= 1.0, "loop.min_inlier_ratio must be in [0, 1]"),
-        (cfg.covariance_scale > 0 and cfg.pixel_sigma_px > 0 and cfg.disparity_sigma_px >= 0,
-         "loop.covariance_scale and loop.pixel_sigma_px must be > 0, loop.disparity_sigma_px >= 0"),
+        (
+            cfg.covariance_scale > 0 and cfg.pixel_sigma_px > 0 and cfg.disparity_sigma_px >= 0,
+            "loop.covariance_scale and loop.pixel_sigma_px must be > 0, loop.disparity_sigma_px >= 0",
+        ),
         (cfg.vocabulary_samples >= cfg.vocabulary_words, "loop.vocabulary_samples must be >= loop.vocabulary_words"),
-        (cfg.stereo_max_row_px >= 0 and cfg.stereo_min_disparity_px > 0,
-         "loop.stereo_max_row_px must be >= 0 and loop.stereo_min_disparity_px > 0"),
-        (cfg.temporal_window >= 0 and cfg.temporal_min_support >= 0,
-         "loop.temporal_window and loop.temporal_min_support must be >= 0"),
-        (0.0 < cfg.consistency_probability < 1.0 and 0.0 < cfg.robust_probability < 1.0,
-         "loop.consistency_probability and loop.robust_probability must be in (0, 1)"),
+        (
+            cfg.stereo_max_row_px >= 0 and cfg.stereo_min_disparity_px > 0,
+            "loop.stereo_max_row_px must be >= 0 and loop.stereo_min_disparity_px > 0",
+        ),
+        (
+            cfg.temporal_window >= 0 and cfg.temporal_min_support >= 0,
+            "loop.temporal_window and loop.temporal_min_support must be >= 0",
+        ),
+        (
+            0.0 < cfg.consistency_probability < 1.0 and 0.0 < cfg.robust_probability < 1.0,
+            "loop.consistency_probability and loop.robust_probability must be in (0, 1)",
+        ),
         (cfg.pcm_max_candidates >= 2, "loop.pcm_max_candidates must be >= 2"),
-        (0.0 <= cfg.max_error_probability < 1.0 and cfg.max_error_rot_deg > 0 and cfg.max_error_trans_m >= 0,
-         "loop.max_error_probability must be in [0, 1) (0 = check off), loop.max_error_rot_deg > 0, "
-         "loop.max_error_trans_m >= 0 (0 = auto)"),
-        (0.0 < cfg.bidirectional_probability < 1.0 and cfg.bidirectional_min_rot_deg >= 0
-         and cfg.bidirectional_min_trans_m >= 0,
-         "loop.bidirectional_probability must be in (0, 1), loop.bidirectional_min_* >= 0"),
-        (min(cfg.odometry_trans_drift, cfg.odometry_rot_drift_deg_per_m, cfg.odometry_rot_drift_frac) >= 0
-         and cfg.odometry_sigma_rot_deg > 0 and cfg.odometry_sigma_trans_m > 0,
-         "loop.odometry_* drifts must be >= 0 and loop.odometry_sigma_* > 0"),
-        (cfg.gnc_max_iterations >= 1 and cfg.gnc_mu_step > 1.0,
-         "loop.gnc_max_iterations must be >= 1 and loop.gnc_mu_step > 1"),
+        (
+            0.0 <= cfg.max_error_probability < 1.0 and cfg.max_error_rot_deg > 0 and cfg.max_error_trans_m >= 0,
+            "loop.max_error_probability must be in [0, 1) (0 = check off), loop.max_error_rot_deg > 0, "
+            "loop.max_error_trans_m >= 0 (0 = auto)",
+        ),
+        (
+            0.0 < cfg.bidirectional_probability < 1.0
+            and cfg.bidirectional_min_rot_deg >= 0
+            and cfg.bidirectional_min_trans_m >= 0,
+            "loop.bidirectional_probability must be in (0, 1), loop.bidirectional_min_* >= 0",
+        ),
+        (
+            min(cfg.odometry_trans_drift, cfg.odometry_rot_drift_deg_per_m, cfg.odometry_rot_drift_frac) >= 0
+            and cfg.odometry_sigma_rot_deg > 0
+            and cfg.odometry_sigma_trans_m > 0,
+            "loop.odometry_* drifts must be >= 0 and loop.odometry_sigma_* > 0",
+        ),
+        (
+            cfg.gnc_max_iterations >= 1 and cfg.gnc_mu_step > 1.0,
+            "loop.gnc_max_iterations must be >= 1 and loop.gnc_mu_step > 1",
+        ),
     ]
     for ok, message in checks:
         if not ok:
@@ -206,8 +235,9 @@ def _read_frame(sequence: Sequence, k: int) -> tuple[np.ndarray | None, np.ndarr
         return None, None, f"left image unreadable ({exc})"
 
 
-def extract_features(sequence: Sequence, frame_ids: np.ndarray, cfg: LoopConfig,
-                     stats: LoopStats) -> list[FrameFeatures]:
+def extract_features(
+    sequence: Sequence, frame_ids: np.ndarray, cfg: LoopConfig, stats: LoopStats
+) -> list[FrameFeatures]:
     """ORB features with stereo points of each frame in frame_ids, read one pair at a time by each of
     loop.threads worker threads (OpenCV's reading, ORB and most of numpy release the GIL; the result
     does not depend on the number of threads)."""
@@ -268,8 +298,14 @@ def _resolve_frame_ids(sequence: Sequence, frame_ids, stride: int) -> np.ndarray
     return ids
 
 
-def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0,
-                 odometry: Odometry | None = None, proposals: "LoopProposals | Future | None" = None) -> LoopDetection:
+def detect_loops(
+    sequence: Sequence,
+    cfg: LoopConfig,
+    frame_ids=None,
+    seed: int = 0,
+    odometry: Odometry | None = None,
+    proposals: "LoopProposals | Future | None" = None,
+) -> LoopDetection:
     """Detect, verify and check loop closures among the frames of `sequence`.
 
     Args:
@@ -309,16 +345,29 @@ def detect_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int 
         return _bidirectional(c, feats, sequence, cfg)
 
     if candidates:
-        check_candidates(candidates, ids, cfg, odometry, stats, bidirectional=bidirectional if cfg.bidirectional_check
-                         else None, baseline_m=float(sequence.baseline_m))
+        check_candidates(
+            candidates,
+            ids,
+            cfg,
+            odometry,
+            stats,
+            bidirectional=bidirectional if cfg.bidirectional_check else None,
+            baseline_m=float(sequence.baseline_m),
+        )
     stats.ms_checks = 1e3 * (time.perf_counter() - t0)
-    edges = [LoopEdge(c.match, c.query, c.verification.T_bm_bq, c.verification.covariance)
-             for c in candidates if c.accepted]
+    edges = [
+        LoopEdge(c.match, c.query, c.verification.T_bm_bq, c.verification.covariance) for c in candidates if c.accepted
+    ]
     stats.accepted = len(edges)
     stats.cpu_s += time.process_time() - cpu0
     stats.wall_s += time.perf_counter() - t0
-    log.info("loop: %d edges from %d queries (%d candidates verified; rejected by check: %s)", len(edges),
-             stats.queries, stats.candidates, stats.rejected_by or "none")
+    log.info(
+        "loop: %d edges from %d queries (%d candidates verified; rejected by check: %s)",
+        len(edges),
+        stats.queries,
+        stats.candidates,
+        stats.rejected_by or "none",
+    )
     return LoopDetection(edges, proposals.verifications, stats, candidates, keyframes=ids)
 
 
@@ -337,12 +386,20 @@ class LoopProposals:
 
 
 def _bidirectional(c: Candidate, feats: list[FrameFeatures], sequence: Sequence, cfg: LoopConfig) -> Bidirectional:
-    return check_bidirectional(c.verification, feats[c.pos_m], feats[c.pos_q], sequence.camera.K,
-                               sequence.T_body_cam0, cfg, sequence.baseline_m)
+    return check_bidirectional(
+        c.verification,
+        feats[c.pos_m],
+        feats[c.pos_q],
+        sequence.camera.K,
+        sequence.T_body_cam0,
+        cfg,
+        sequence.baseline_m,
+    )
 
 
-def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0,
-                  bidirectional_ahead: bool = False) -> LoopProposals:
+def propose_loops(
+    sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int = 0, bidirectional_ahead: bool = False
+) -> LoopProposals:
     """Features, vocabulary, retrieval and forward verification of detect_loops (the part that needs
     no odometry, so it can run beside the VO: start_proposals).
 
@@ -360,8 +417,11 @@ def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int
         return LoopProposals(ids, feats, candidates, verifications, stats)
 
     if ids.size < 2 or ids[-1] - ids[0] < cfg.min_frame_gap:
-        log.info("loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
-                 ids.size, cfg.min_frame_gap)
+        log.info(
+            "loop: %d frames spanning fewer than min_frame_gap=%d frames: no loop candidates",
+            ids.size,
+            cfg.min_frame_gap,
+        )
         return done([], [], [])
     feats = extract_features(sequence, ids, cfg, stats)
     usable = [f.descriptors for f in feats if len(f) > 0]
@@ -369,15 +429,22 @@ def propose_loops(sequence: Sequence, cfg: LoopConfig, frame_ids=None, seed: int
         log.warning("loop: only %d frames have ORB features: no loop edges", len(usable))
         return done(feats, [], [])
     t0 = time.perf_counter()
-    _, bows = frame_vectors([f.descriptors for f in feats], cfg.vocabulary_words, cfg.vocabulary_iterations,
-                            cfg.vocabulary_samples, np.random.default_rng(seed))  # [F, K]
+    _, bows = frame_vectors(
+        [f.descriptors for f in feats],
+        cfg.vocabulary_words,
+        cfg.vocabulary_iterations,
+        cfg.vocabulary_samples,
+        np.random.default_rng(seed),
+    )  # [F, K]
     stats.ms_vocabulary = 1e3 * (time.perf_counter() - t0)
     candidates, verifications = _query_all(sequence, ids, feats, bows, cfg, stats)
     out = done(feats, candidates, verifications)
     if bidirectional_ahead and cfg.bidirectional_check:
         best: dict[int, Candidate] = {}
         for c in candidates:
-            if c.rejected_by == "" and (c.query not in best or c.verification.inliers > best[c.query].verification.inliers):
+            if c.rejected_by == "" and (
+                c.query not in best or c.verification.inliers > best[c.query].verification.inliers
+            ):
                 best[c.query] = c
         ahead = list(best.values())
         t0 = time.perf_counter()
@@ -401,8 +468,9 @@ def start_proposals(sequence: Sequence, cfg: LoopConfig, seed: int = 0) -> Futur
     return future
 
 
-def retrieve(q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig, with_low: bool = False
-             ) -> list[tuple[int, float]]:
+def retrieve(
+    q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig, with_low: bool = False
+) -> list[tuple[int, float]]:
     """Top-k earlier positions m (ids[q] - ids[m] >= min_frame_gap) by similarity > min_score: [(m, score)].
 
     with_low: also return the top-k that score at most min_score (the caller records them as
@@ -411,12 +479,13 @@ def retrieve(q: int, ids: np.ndarray, bows: np.ndarray, cfg: LoopConfig, with_lo
     if last == 0 or not bows[q].any():
         return []
     scores = similarity(bows[q], bows[:last])
-    order = np.argsort(-scores, kind="stable")[:cfg.top_k]
+    order = np.argsort(-scores, kind="stable")[: cfg.top_k]
     return [(int(m), float(scores[m])) for m in order if with_low or scores[m] > cfg.min_score]
 
 
-def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], bows: np.ndarray,
-               cfg: LoopConfig, stats: LoopStats) -> tuple[list[Candidate], list[Verification]]:
+def _query_all(
+    sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], bows: np.ndarray, cfg: LoopConfig, stats: LoopStats
+) -> tuple[list[Candidate], list[Verification]]:
     """Retrieval and geometric verification of every query: one Candidate per retrieved pair."""
     K = sequence.camera.K
     candidates: list[Candidate] = []
@@ -436,8 +505,7 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
     def verify(job: tuple[int, int, float]) -> tuple[Verification, float]:
         m, q, _ = job
         t1 = time.perf_counter()
-        v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg,
-                        sequence.baseline_m)
+        v = verify_pair(int(ids[m]), int(ids[q]), feats[m], feats[q], K, sequence.T_body_cam0, cfg, sequence.baseline_m)
         return v, time.perf_counter() - t1
 
     scored = [job for job in jobs if job[2] > cfg.min_score]
@@ -446,15 +514,35 @@ def _query_all(sequence: Sequence, ids: np.ndarray, feats: list[FrameFeatures], 
     needed = iter(needed)
     for m, q, score in jobs:
         if score <= cfg.min_score:
-            candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "bow_score",
-                                        f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}"))
+            candidates.append(
+                Candidate(
+                    int(ids[m]),
+                    int(ids[q]),
+                    m,
+                    q,
+                    score,
+                    None,
+                    "bow_score",
+                    f"bag-of-words score {score:.3f} <= min_score={cfg.min_score}",
+                )
+            )
             rejected["bow_score"] += 1
             continue
         if not next(needed):
-            candidates.append(Candidate(int(ids[m]), int(ids[q]), m, q, score, None, "temporal",
-                                        f"not verified: fewer than temporal_min_support={cfg.temporal_min_support} "
-                                        f"other queries retrieved a candidate within {cfg.temporal_window} keyframes, "
-                                        f"nor did any such neighbour have enough"))
+            candidates.append(
+                Candidate(
+                    int(ids[m]),
+                    int(ids[q]),
+                    m,
+                    q,
+                    score,
+                    None,
+                    "temporal",
+                    f"not verified: fewer than temporal_min_support={cfg.temporal_min_support} "
+                    f"other queries retrieved a candidate within {cfg.temporal_window} keyframes, "
+                    f"nor did any such neighbour have enough",
+                )
+            )
             stats.skipped_temporal += 1
             continue
         v, seconds = next(verified)
@@ -513,8 +601,15 @@ def predicted_error(covariance: np.ndarray, probability: float) -> tuple[float, 
     return k * float(np.sqrt(max(lam_rot, 0.0))), k * float(np.sqrt(max(lam_trans, 0.0)))
 
 
-def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConfig, odometry: Odometry | None,
-                     stats: LoopStats, bidirectional=None, baseline_m: float = 0.0) -> None:
+def check_candidates(
+    candidates: list[Candidate],
+    ids: np.ndarray,
+    cfg: LoopConfig,
+    odometry: Odometry | None,
+    stats: LoopStats,
+    bidirectional=None,
+    baseline_m: float = 0.0,
+) -> None:
     """The checks after geometric verification, cheapest first (each sees only what passed the ones before):
 
     1. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
@@ -551,8 +646,11 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
         for c, s in zip(alive, support):
             c.temporal_support = int(s)
             if s < cfg.temporal_min_support:
-                c.reject("temporal", f"{s} supporting candidates within {cfg.temporal_window} keyframes "
-                                     f"< temporal_min_support={cfg.temporal_min_support}")
+                c.reject(
+                    "temporal",
+                    f"{s} supporting candidates within {cfg.temporal_window} keyframes "
+                    f"< temporal_min_support={cfg.temporal_min_support}",
+                )
         alive = [c for c in alive if c.rejected_by == ""]
     by_query: dict[int, list[Candidate]] = {}
     for c in alive:
@@ -562,8 +660,10 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
         kept = 0
         for c in sorted(group, key=lambda c: -c.verification.inliers):
             if kept >= cfg.edges_per_query:
-                c.reject("per_query", f"another candidate of this query has more inliers "
-                                      f"(edges_per_query={cfg.edges_per_query})")
+                c.reject(
+                    "per_query",
+                    f"another candidate of this query has more inliers (edges_per_query={cfg.edges_per_query})",
+                )
                 continue
             if bidirectional is not None:
                 t0 = time.perf_counter()
@@ -581,9 +681,12 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
             if cfg.max_error_probability > 0:
                 rot, trans = predicted_error(c.verification.covariance, cfg.max_error_probability)
                 if rot > max_rot or trans > max_trans:
-                    c.reject("accuracy", f"its covariance allows {np.degrees(rot):.2f} deg / {trans:.2f} m at "
-                                         f"p={cfg.max_error_probability:g} > {np.degrees(max_rot):.2f} deg / "
-                                         f"{max_trans:.2f} m")
+                    c.reject(
+                        "accuracy",
+                        f"its covariance allows {np.degrees(rot):.2f} deg / {trans:.2f} m at "
+                        f"p={cfg.max_error_probability:g} > {np.degrees(max_rot):.2f} deg / "
+                        f"{max_trans:.2f} m",
+                    )
                     continue
             kept += 1
     stats.ms_bidirectional_per_check = 1e3 * t_bidir / max(1, stats.bidirectional_checked)
@@ -591,9 +694,9 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
     if odometry is not None and cfg.pcm and len(alive) > 1:
         if len(alive) > cfg.pcm_max_candidates:
             alive.sort(key=lambda c: -c.verification.inliers)
-            for c in alive[cfg.pcm_max_candidates:]:
+            for c in alive[cfg.pcm_max_candidates :]:
                 c.reject("pcm", f"beyond pcm_max_candidates={cfg.pcm_max_candidates} (fewest inliers)")
-            alive = alive[:cfg.pcm_max_candidates]
+            alive = alive[: cfg.pcm_max_candidates]
         d2 = pairwise_distances(*_edge_arrays(alive), odometry)
         clique, exact = max_clique(d2 <= gate)
         stats.pcm_exact = bool(exact)
@@ -603,19 +706,26 @@ def check_candidates(candidates: list[Candidate], ids: np.ndarray, cfg: LoopConf
         for n, c in enumerate(alive):
             c.pcm_consistent = int(consistent[n])
             if not inside[n]:
-                c.reject("pcm", f"not in the largest pairwise-consistent set ({clique.size} edges); "
-                                f"consistent with {int(consistent[n])} of {len(alive) - 1} others")
+                c.reject(
+                    "pcm",
+                    f"not in the largest pairwise-consistent set ({clique.size} edges); "
+                    f"consistent with {int(consistent[n])} of {len(alive) - 1} others",
+                )
     rejected_by: Counter = Counter(c.rejected_by.split(":")[0] for c in candidates if c.rejected_by)
     stats.rejected_by = dict(rejected_by)
 
 
 def _bidirectional_dict(b: Bidirectional | None) -> dict:
     """The forward/backward check's figures for loops.json (None when it did not run or was skipped)."""
+
     def num(x: float | None) -> float | None:
         return None if b is None or b.skipped or x is None or not np.isfinite(x) else float(x)
-    return {"bidirectional_rot_deg": num(None if b is None else b.rot_deg),
-            "bidirectional_trans_m": num(None if b is None else b.trans_m),
-            "bidirectional_d2": num(None if b is None else b.d2)}
+
+    return {
+        "bidirectional_rot_deg": num(None if b is None else b.rot_deg),
+        "bidirectional_trans_m": num(None if b is None else b.trans_m),
+        "bidirectional_d2": num(None if b is None else b.d2),
+    }
 
 
 def _edge_arrays(cands: list[Candidate]):
@@ -631,21 +741,42 @@ def detection_to_dict(detection: LoopDetection) -> dict:
     with the check that rejected it (or accepted), and the stats."""
     return {
         "convention": "T_bi_bj maps points of body frame j into body frame i (i < j, sequence frame indices); "
-                      "covariance [6, 6] in gtsam Pose3 tangent order [omega, v], right perturbation",
+        "covariance [6, 6] in gtsam Pose3 tangent order [omega, v], right perturbation",
         "checks": "a candidate's rejected_by names the first check it failed: bow_score, verification:<code> "
-                  "(ORB matches / PnP inliers / RMS ...), odometry, temporal (also 'not verified' when it could never pass), "
-                  "bidirectional (forward and backward PnP disagree) and accuracy (the edge's covariance allows more "
-                  "than loop.max_error_*), both run on a query's candidates in order of inliers until one passes, "
-                  "per_query, pcm; after the solve, "
-                  "gnc / dcs (the back-end switched the edge off); '' = accepted",
-        "edges": [{"i": e.i, "j": e.j, "T_bi_bj": np.asarray(e.T_bi_bj).tolist(),
-                   "covariance": None if e.covariance is None else np.asarray(e.covariance).tolist()}
-                  for e in detection.edges],
+        "(ORB matches / PnP inliers / RMS ...), odometry, temporal (also 'not verified' when it could never pass), "
+        "bidirectional (forward and backward PnP disagree) and accuracy (the edge's covariance allows more "
+        "than loop.max_error_*), both run on a query's candidates in order of inliers until one passes, "
+        "per_query, pcm; after the solve, "
+        "gnc / dcs (the back-end switched the edge off); '' = accepted",
+        "edges": [
+            {
+                "i": e.i,
+                "j": e.j,
+                "T_bi_bj": np.asarray(e.T_bi_bj).tolist(),
+                "covariance": None if e.covariance is None else np.asarray(e.covariance).tolist(),
+            }
+            for e in detection.edges
+        ],
         "candidates": [c.as_dict() for c in detection.candidates],
         "stats": detection.stats.as_dict(),
         "keyframes": None if detection.keyframes is None else [int(k) for k in detection.keyframes],
     }
 
 
-__all__ = ["Candidate", "LoopProposals", "propose_loops", "start_proposals", "check_candidates", "error_bounds", "predicted_error", "keyframe_stride", "detection_to_dict", "detect_loops", "LoopDetection", "LoopStats",
-           "check_loop_config", "extract_features", "retrieve"]
+__all__ = [
+    "Candidate",
+    "LoopProposals",
+    "propose_loops",
+    "start_proposals",
+    "check_candidates",
+    "error_bounds",
+    "predicted_error",
+    "keyframe_stride",
+    "detection_to_dict",
+    "detect_loops",
+    "LoopDetection",
+    "LoopStats",
+    "check_loop_config",
+    "extract_features",
+    "retrieve",
+]

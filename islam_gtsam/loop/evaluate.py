@@ -22,10 +22,12 @@ from islam_gtsam.geometry.lie import invert_se3, so3_log
 
 def thresholds(cfg: LoopConfig, baseline_m: float) -> dict[str, float]:
     """The evaluation thresholds with the 'auto' values resolved for this stereo baseline."""
-    return {"max_rot_deg": cfg.eval_max_rot_deg,
-            "max_trans_m": cfg.eval_max_trans_m or (0.5 if baseline_m > 0.3 else 0.2),
-            "revisit_radius_m": cfg.eval_revisit_radius_m or 10.0 * baseline_m,
-            "revisit_angle_deg": cfg.eval_revisit_angle_deg}
+    return {
+        "max_rot_deg": cfg.eval_max_rot_deg,
+        "max_trans_m": cfg.eval_max_trans_m or (0.5 if baseline_m > 0.3 else 0.2),
+        "revisit_radius_m": cfg.eval_revisit_radius_m or 10.0 * baseline_m,
+        "revisit_angle_deg": cfg.eval_revisit_angle_deg,
+    }
 
 
 def edge_error(T_world_body: np.ndarray, i: int, j: int, T_bi_bj: np.ndarray) -> tuple[float, float]:
@@ -34,8 +36,14 @@ def edge_error(T_world_body: np.ndarray, i: int, j: int, T_bi_bj: np.ndarray) ->
     return float(np.degrees(np.linalg.norm(so3_log(E[:3, :3])))), float(np.linalg.norm(E[:3, 3]))
 
 
-def true_revisits(T_world_body: np.ndarray, T_body_cam0: np.ndarray, frame_ids: np.ndarray, min_frame_gap: int,
-                  radius_m: float, angle_deg: float) -> np.ndarray:
+def true_revisits(
+    T_world_body: np.ndarray,
+    T_body_cam0: np.ndarray,
+    frame_ids: np.ndarray,
+    min_frame_gap: int,
+    radius_m: float,
+    angle_deg: float,
+) -> np.ndarray:
     """[P, 2] keyframe pairs (m, q) (sequence frame indices) that are true revisits (module docstring)."""
     ids = np.asarray(frame_ids, np.int64)
     T_wc = T_world_body[ids] @ T_body_cam0
@@ -51,8 +59,14 @@ def true_revisits(T_world_body: np.ndarray, T_body_cam0: np.ndarray, frame_ids: 
     return np.array(out, np.int64).reshape(-1, 2)
 
 
-def evaluate_candidates(candidates, T_world_body: np.ndarray, T_body_cam0: np.ndarray, frame_ids: np.ndarray,
-                        cfg: LoopConfig, baseline_m: float) -> dict:
+def evaluate_candidates(
+    candidates,
+    T_world_body: np.ndarray,
+    T_body_cam0: np.ndarray,
+    frame_ids: np.ndarray,
+    cfg: LoopConfig,
+    baseline_m: float,
+) -> dict:
     """Errors of every candidate with a pose (written into each candidate's record as rot_err_deg /
     trans_err_m / wrong), counts per stage, and revisit precision / recall.
 
@@ -68,12 +82,18 @@ def evaluate_candidates(candidates, T_world_body: np.ndarray, T_body_cam0: np.nd
             errors.append(None)
             continue
         rot, trans = edge_error(T_world_body, c.match, c.query, v.T_bm_bq)
-        errors.append({"rot_err_deg": rot, "trans_err_m": trans,
-                       "wrong": bool(rot > th["max_rot_deg"] or trans > th["max_trans_m"])})
+        errors.append(
+            {
+                "rot_err_deg": rot,
+                "trans_err_m": trans,
+                "wrong": bool(rot > th["max_rot_deg"] or trans > th["max_trans_m"]),
+            }
+        )
     accepted = [n for n, c in enumerate(candidates) if c.accepted]
     wrong = [n for n in accepted if errors[n] is not None and errors[n]["wrong"]]
-    revisits = true_revisits(T_world_body, T_body_cam0, frame_ids, cfg.min_frame_gap, th["revisit_radius_m"],
-                             th["revisit_angle_deg"])
+    revisits = true_revisits(
+        T_world_body, T_body_cam0, frame_ids, cfg.min_frame_gap, th["revisit_radius_m"], th["revisit_angle_deg"]
+    )
     revisit_queries = {int(q) for q in revisits[:, 1]}
     found = {candidates[n].query for n in accepted if not errors[n]["wrong"]} & revisit_queries
     verified = [n for n, e in enumerate(errors) if e is not None]

@@ -52,14 +52,16 @@ class FrameFeatures:
 
     @staticmethod
     def empty(reason: str) -> "FrameFeatures":
-        return FrameFeatures(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 32), np.uint8),
-                             np.zeros((0, 3)), reason)
+        return FrameFeatures(
+            np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 32), np.uint8), np.zeros((0, 3)), reason
+        )
 
 
 def make_orb(cfg: LoopConfig) -> cv2.ORB:
     """The ORB detector: 8 levels at scale 1.2 (ORB-SLAM's settings), FAST threshold 10."""
-    return cv2.ORB_create(nfeatures=int(cfg.orb_features), scaleFactor=1.2, nlevels=8, edgeThreshold=19,
-                          patchSize=31, fastThreshold=10)
+    return cv2.ORB_create(
+        nfeatures=int(cfg.orb_features), scaleFactor=1.2, nlevels=8, edgeThreshold=19, patchSize=31, fastThreshold=10
+    )
 
 
 def detect_orb(orb: cv2.ORB, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,10 +92,22 @@ def _band_pairs(v_left: np.ndarray, v_right: np.ndarray, half_px: np.ndarray) ->
     return left, order[np.repeat(lo, counts) + offsets]
 
 
-def stereo_points(left: np.ndarray, right: np.ndarray, uv_left: np.ndarray, octaves: np.ndarray,
-                  desc_left: np.ndarray, uv_right: np.ndarray, octaves_right: np.ndarray,
-                  desc_right: np.ndarray, fx: float, cx: float, cy: float, fy: float,
-                  baseline_m: float, cfg: LoopConfig) -> np.ndarray:
+def stereo_points(
+    left: np.ndarray,
+    right: np.ndarray,
+    uv_left: np.ndarray,
+    octaves: np.ndarray,
+    desc_left: np.ndarray,
+    uv_right: np.ndarray,
+    octaves_right: np.ndarray,
+    desc_right: np.ndarray,
+    fx: float,
+    cx: float,
+    cy: float,
+    fy: float,
+    baseline_m: float,
+    cfg: LoopConfig,
+) -> np.ndarray:
     """3-D points in cam0 [N, 3] (NaN where unmatched) of the left keypoints, from right-image ORB matches."""
     n = uv_left.shape[0]
     points = np.full((n, 3), np.nan)
@@ -144,14 +158,14 @@ def _refine_disparities(left: np.ndarray, right: np.ndarray, uv: np.ndarray, u_r
     if idx.size == 0:
         return out
     dy = np.arange(-r, r + 1)
-    rows = (v[idx, None] + dy)[:, :, None]                                           # [G, 11, 1]
-    patch = left[rows, (u[idx, None] + dy)[:, None, :]].astype(np.float32)           # [G, 11, 11]
+    rows = (v[idx, None] + dy)[:, :, None]  # [G, 11, 1]
+    patch = left[rows, (u[idx, None] + dy)[:, None, :]].astype(np.float32)  # [G, 11, 11]
     strip = right[rows, (ur[idx, None] + np.arange(-r - s, r + s + 1))[:, None, :]].astype(np.float32)
-    windows = np.lib.stride_tricks.sliding_window_view(strip, 2 * r + 1, axis=2)     # [G, 11, 11 shifts, 11]
+    windows = np.lib.stride_tricks.sliding_window_view(strip, 2 * r + 1, axis=2)  # [G, 11, 11 shifts, 11]
     # Zero-mean patches, so an exposure difference between the cameras does not bias the SAD.
     patch = patch - patch.mean(axis=(1, 2), keepdims=True)
     windows = windows - windows.mean(axis=(1, 3), keepdims=True)
-    costs = np.abs(windows - patch[:, :, None, :]).sum(axis=(1, 3))                  # [G, 11 shifts]
+    costs = np.abs(windows - patch[:, :, None, :]).sum(axis=(1, 3))  # [G, 11 shifts]
     best = np.argmin(costs, axis=1)
     interior = (best > 0) & (best < costs.shape[1] - 1)
     b = np.clip(best, 1, costs.shape[1] - 2)
@@ -166,8 +180,9 @@ def _refine_disparities(left: np.ndarray, right: np.ndarray, uv: np.ndarray, u_r
     return out
 
 
-def extract_frame(orb: cv2.ORB, left: np.ndarray, right: np.ndarray | None, camera, baseline_m: float,
-                  cfg: LoopConfig) -> FrameFeatures:
+def extract_frame(
+    orb: cv2.ORB, left: np.ndarray, right: np.ndarray | None, camera, baseline_m: float, cfg: LoopConfig
+) -> FrameFeatures:
     """Left ORB features with stereo 3-D points (right may be None: no points, reason recorded)."""
     uv, octaves, desc = detect_orb(orb, left)
     if uv.shape[0] == 0:
@@ -177,13 +192,29 @@ def extract_frame(orb: cv2.ORB, left: np.ndarray, right: np.ndarray | None, came
     if right is None:
         reason = "no right image: no 3-D points"
     elif right.shape != left.shape:
-        reason = f"right image is {right.shape[1]}x{right.shape[0]}, left {left.shape[1]}x{left.shape[0]}: no 3-D points"
+        reason = (
+            f"right image is {right.shape[1]}x{right.shape[0]}, left {left.shape[1]}x{left.shape[0]}: no 3-D points"
+        )
     elif not baseline_m > 0:
         reason = f"stereo baseline {baseline_m} m is not positive: no 3-D points"
     else:
         uv_r, oct_r, desc_r = detect_orb(orb, right)
-        points = stereo_points(left, right, uv, octaves, desc, uv_r, oct_r, desc_r, camera.fx, camera.cx,
-                               camera.cy, camera.fy, baseline_m, cfg)
+        points = stereo_points(
+            left,
+            right,
+            uv,
+            octaves,
+            desc,
+            uv_r,
+            oct_r,
+            desc_r,
+            camera.fx,
+            camera.cx,
+            camera.cy,
+            camera.fy,
+            baseline_m,
+            cfg,
+        )
         if not np.isfinite(points[:, 2]).any():
             reason = "no left-right ORB match: no 3-D points"
     return FrameFeatures(uv, octaves, desc, points, reason)

@@ -84,42 +84,73 @@ def vo_noise_covariance(backend_cfg: Any) -> np.ndarray:
     return np.diag([1.0 / w_rot**2] * 3 + [1.0 / w_trans**2] * 3)
 
 
-def decide(edge: LoopEdge, T_net: np.ndarray | None, net_valid: bool, rms_px: float | None,
-           motion_range: tuple[float, float], cov_net: np.ndarray, loop_cfg: Any) -> EdgeMeasurement:
+def decide(
+    edge: LoopEdge,
+    T_net: np.ndarray | None,
+    net_valid: bool,
+    rms_px: float | None,
+    motion_range: tuple[float, float],
+    cov_net: np.ndarray,
+    loop_cfg: Any,
+) -> EdgeMeasurement:
     """How the accepted PnP `edge` is measured, given the network's T_net [4, 4] (T_bi_bj) on its pair."""
     T_pnp = np.asarray(edge.T_bi_bj, dtype=np.float64)
     t_pnp = float(np.linalg.norm(T_pnp[:3, 3]))
     r_pnp = float(np.linalg.norm(so3_log(T_pnp[:3, :3])))
-    out = EdgeMeasurement(edge.i, edge.j, "network", "", rms_px=None if rms_px is None else float(rms_px),
-                          pnp_trans_m=t_pnp, pnp_rot_deg=float(np.degrees(r_pnp)))
+    out = EdgeMeasurement(
+        edge.i,
+        edge.j,
+        "network",
+        "",
+        rms_px=None if rms_px is None else float(rms_px),
+        pnp_trans_m=t_pnp,
+        pnp_rot_deg=float(np.degrees(r_pnp)),
+    )
     factor = float(loop_cfg.network_motion_factor)
     max_t, max_r = motion_range
     if t_pnp > factor * max_t:
-        out.how, out.reason = "pnp-fallback", (f"PnP translation {t_pnp:.3g} m beyond {factor:g} x the VO's largest "
-                                               f"pair translation {max_t:.3g} m")
+        out.how, out.reason = (
+            "pnp-fallback",
+            (f"PnP translation {t_pnp:.3g} m beyond {factor:g} x the VO's largest pair translation {max_t:.3g} m"),
+        )
         return out
     if r_pnp > factor * max_r:
-        out.how, out.reason = "pnp-fallback", (f"PnP rotation {np.degrees(r_pnp):.3g} deg beyond {factor:g} x the VO's "
-                                               f"largest pair rotation {np.degrees(max_r):.3g} deg")
+        out.how, out.reason = (
+            "pnp-fallback",
+            (
+                f"PnP rotation {np.degrees(r_pnp):.3g} deg beyond {factor:g} x the VO's "
+                f"largest pair rotation {np.degrees(max_r):.3g} deg"
+            ),
+        )
         return out
     if T_net is None or not net_valid or not np.isfinite(T_net).all():
         out.how, out.reason = "pnp-fallback", "the network's scale fit on the pair is invalid"
         return out
     if rms_px is None or not np.isfinite(rms_px) or rms_px > float(loop_cfg.network_max_rms_px):
-        out.how, out.reason = "pnp-fallback", (f"low flow confidence: scale-fit RMS {rms_px:.3g} px > "
-                                               f"{float(loop_cfg.network_max_rms_px):g} px")
+        out.how, out.reason = (
+            "pnp-fallback",
+            (f"low flow confidence: scale-fit RMS {rms_px:.3g} px > {float(loop_cfg.network_max_rms_px):g} px"),
+        )
         return out
     D = invert_se3(T_pnp) @ np.asarray(T_net, dtype=np.float64)
     d = se3_log(D)
     cov_pnp = np.zeros((6, 6)) if edge.covariance is None else np.asarray(edge.covariance, dtype=np.float64)
     chi2 = float(d @ np.linalg.solve(cov_pnp + cov_net, d))
-    out.chi2, out.diff_trans_m, out.diff_rot_deg = chi2, float(np.linalg.norm(D[:3, 3])), float(np.degrees(
-        np.linalg.norm(d[:3])))
+    out.chi2, out.diff_trans_m, out.diff_rot_deg = (
+        chi2,
+        float(np.linalg.norm(D[:3, 3])),
+        float(np.degrees(np.linalg.norm(d[:3]))),
+    )
     gate = chi2_quantile(float(loop_cfg.network_probability), 6)
     if chi2 > gate:
-        out.how, out.reason = "dropped", (f"network and PnP disagree: chi2 {chi2:.3g} > {gate:.3g} "
-                                          f"(p {loop_cfg.network_probability:g}, 6 dof; {out.diff_trans_m:.3g} m, "
-                                          f"{out.diff_rot_deg:.3g} deg)")
+        out.how, out.reason = (
+            "dropped",
+            (
+                f"network and PnP disagree: chi2 {chi2:.3g} > {gate:.3g} "
+                f"(p {loop_cfg.network_probability:g}, 6 dof; {out.diff_trans_m:.3g} m, "
+                f"{out.diff_rot_deg:.3g} deg)"
+            ),
+        )
     return out
 
 
@@ -149,8 +180,9 @@ def network_motion(vo, sequence, i: int, j: int) -> tuple[PairInputs, np.ndarray
     return inputs, out.T_body[0].detach().cpu().double().numpy(), bool(out.valid[0]), float(out.rms_px[0])
 
 
-def measure_loop_edges(vo, sequence, edges: list[LoopEdge], T_vo: np.ndarray, vo_valid: np.ndarray | None,
-                       loop_cfg: Any, backend_cfg: Any) -> NetworkLoops:
+def measure_loop_edges(
+    vo, sequence, edges: list[LoopEdge], T_vo: np.ndarray, vo_valid: np.ndarray | None, loop_cfg: Any, backend_cfg: Any
+) -> NetworkLoops:
     """Measure every accepted PnP loop edge with the VO network and decide per edge (`decide`)."""
     motion_range = vo_motion_range(T_vo, vo_valid)
     cov_net = vo_noise_covariance(backend_cfg)

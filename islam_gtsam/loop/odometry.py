@@ -61,14 +61,14 @@ class Odometry:
         valid = np.ones(T_k_k1.shape[0], bool) if valid is None else np.asarray(valid, bool)
         T = T_k_k1.copy()
         T[~valid] = np.eye(4)
-        self.T_world = compose_chain(np.eye(4), T)                       # [N, 4, 4]
+        self.T_world = compose_chain(np.eye(4), T)  # [N, 4, 4]
         step_m = np.linalg.norm(T[:, :3, 3], axis=1)
         step_rad = np.linalg.norm(so3_log(T[:, :3, :3]), axis=-1)
         s_rot = np.where(valid, np.radians(cfg.odometry_sigma_rot_deg), UNUSABLE_SIGMA_ROT_RAD)
         s_trans = np.where(valid, cfg.odometry_sigma_trans_m, UNUSABLE_SIGMA_TRANS_M)
         zero = np.zeros(1)
-        self._dist = np.concatenate([zero, np.cumsum(step_m)])          # distance travelled to frame k
-        self._turn = np.concatenate([zero, np.cumsum(step_rad)])        # angle turned to frame k
+        self._dist = np.concatenate([zero, np.cumsum(step_m)])  # distance travelled to frame k
+        self._turn = np.concatenate([zero, np.cumsum(step_rad)])  # angle turned to frame k
         self._var_rot = np.concatenate([zero, np.cumsum(s_rot**2)])
         self._var_trans = np.concatenate([zero, np.cumsum(s_trans**2)])
         self.trans_drift = float(cfg.odometry_trans_drift)

@@ -44,11 +44,19 @@ def read_loop_pairs(folder: str | Path) -> LoopPairs:
         pairs = np.array([[int(p["match"]), int(p["query"])] for p in gt["pairs"]], np.int64).reshape(-1, 2)
         ids = sorted(frames)
         t_ns = np.array([int(frames[k]["timestamp_ns"]) for k in ids], np.int64)
-        T = np.stack([make_se3(quat_wxyz_to_rotmat(np.asarray(frames[k]["quat_wxyz_world_body"], float)),
-                               np.asarray(frames[k]["p_world_body"], float)) for k in ids])
+        T = np.stack(
+            [
+                make_se3(
+                    quat_wxyz_to_rotmat(np.asarray(frames[k]["quat_wxyz_world_body"], float)),
+                    np.asarray(frames[k]["p_world_body"], float),
+                )
+                for k in ids
+            ]
+        )
     except (yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
-        raise IslamError(f"{gt_path}: expected 'pairs' and 'frames' with timestamp_ns, p_world_body, "
-                         f"quat_wxyz_world_body ({exc})") from None
+        raise IslamError(
+            f"{gt_path}: expected 'pairs' and 'frames' with timestamp_ns, p_world_body, quat_wxyz_world_body ({exc})"
+        ) from None
     if ids != list(range(len(ids))):
         raise IslamError(f"{gt_path}: frames must be numbered 0..{len(ids) - 1}")
     cam0 = read_camera_yaml(folder / "sensorLeft.yaml")
@@ -62,8 +70,16 @@ def read_loop_pairs(folder: str | Path) -> LoopPairs:
         return rectified(folder / f"left_img_{k}.png", 0), rectified(folder / f"right_img_{k}.png", 1)
 
     sequence = Sequence(
-        name=folder.name, format="euroc", root=str(folder), t_ns=t_ns, camera=rect.camera,
-        baseline_m=rect.baseline_m, T_body_cam0=cam0.T_body_cam @ rect.T_cam0_rect0, load_stereo=load_stereo,
+        name=folder.name,
+        format="euroc",
+        root=str(folder),
+        t_ns=t_ns,
+        camera=rect.camera,
+        baseline_m=rect.baseline_m,
+        T_body_cam0=cam0.T_body_cam @ rect.T_cam0_rect0,
+        load_stereo=load_stereo,
         load_left=lambda k: rectified(folder / f"left_img_{k}.png", 0),
-        groundtruth=GroundTruth(t_ns, T), metadata={"source": "loop pairs", "pairs": pairs})
+        groundtruth=GroundTruth(t_ns, T),
+        metadata={"source": "loop pairs", "pairs": pairs},
+    )
     return LoopPairs(sequence, pairs, T)

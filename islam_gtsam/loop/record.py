@@ -47,8 +47,9 @@ class LoopRecord:
         record = detection_to_dict(self.detection)
         if self.truth is not None and self.detection.keyframes is not None:
             ids = self.detection.keyframes
-            ev = evaluate_candidates(self.detection.candidates, self.truth, self.T_body_cam0, ids, loop_cfg,
-                                     self.baseline_m)
+            ev = evaluate_candidates(
+                self.detection.candidates, self.truth, self.T_body_cam0, ids, loop_cfg, self.baseline_m
+            )
             for entry, err in zip(record["candidates"], ev.pop("errors")):
                 if err is not None:
                     entry.update(err)
@@ -79,7 +80,7 @@ class LoopRecord:
         if not info:
             return problem
         accepted = [c for c in self.detection.candidates if c.accepted]
-        weights = info["weights"][self.offset:self.offset + len(accepted)]
+        weights = info["weights"][self.offset : self.offset + len(accepted)]
         off = {k - self.offset for k in info["switched_off"]}
         for n, (c, w) in enumerate(zip(accepted, weights)):
             c.weight = float(w)

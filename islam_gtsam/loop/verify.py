@@ -96,8 +96,13 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_ha
     """
     if query.shape[0] == 0 or train.shape[0] < 2:
         return np.zeros((0, 2), np.int64)
-    dist, nidx = cv2.batchDistance(np.ascontiguousarray(query, np.uint8), np.ascontiguousarray(train, np.uint8),
-                                   cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    dist, nidx = cv2.batchDistance(
+        np.ascontiguousarray(query, np.uint8),
+        np.ascontiguousarray(train, np.uint8),
+        cv2.CV_32S,
+        normType=cv2.NORM_HAMMING,
+        K=2,
+    )
     best, second, t = dist[:, 0], dist[:, 1], nidx[:, 0].astype(np.int64)
     q = np.flatnonzero((best <= max_hamming) & (best < ratio * second) & (t >= 0))
     if q.size == 0:
@@ -147,8 +152,14 @@ def _projection_jacobian_wrt_point(K: np.ndarray, T_cq_cm: np.ndarray, points_cm
     return J_pi @ R
 
 
-def point_covariances(K: np.ndarray, points_cm: np.ndarray, octaves_m: np.ndarray, baseline_m: float | None,
-                      pixel_sigma_px: float, disparity_sigma_px: float) -> np.ndarray:
+def point_covariances(
+    K: np.ndarray,
+    points_cm: np.ndarray,
+    octaves_m: np.ndarray,
+    baseline_m: float | None,
+    pixel_sigma_px: float,
+    disparity_sigma_px: float,
+) -> np.ndarray:
     """Covariance [n, 3, 3] of stereo points X = (b / d) (u - cx, (v - cy) fx / fy, fx) of the match camera.
 
     From the left keypoint's localization noise (sigma_px * 1.2^octave in u and v) and the
@@ -160,7 +171,7 @@ def point_covariances(K: np.ndarray, points_cm: np.ndarray, octaves_m: np.ndarra
     cov[:, 0, 0] = (sig_px * z / K[0, 0]) ** 2
     cov[:, 1, 1] = (sig_px * z / K[1, 1]) ** 2
     if baseline_m is not None and baseline_m > 0 and disparity_sigma_px > 0:
-        dX_dd = -points_cm * (z / (K[0, 0] * baseline_m))[:, None]     # -X / d with d = fx b / z
+        dX_dd = -points_cm * (z / (K[0, 0] * baseline_m))[:, None]  # -X / d with d = fx b / z
         cov += disparity_sigma_px**2 * dX_dd[:, :, None] * dX_dd[:, None, :]
     return cov
 
@@ -179,12 +190,12 @@ class _Observations:
     keys: np.ndarray | None = None  # [n, 2] (match feature, query feature) of each correspondence
 
 
-def _stacked_residuals(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray,
-                       observations: list[_Observations]) -> np.ndarray:
+def _stacked_residuals(
+    K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations: list[_Observations]
+) -> np.ndarray:
     T_cq_cm = camera_relative_pose(T_bm_bq, T_body_cam0)
     T_cm_cq = invert_se3(T_cq_cm)
     return np.concatenate([project(K, T_cq_cm if o.forward else T_cm_cq, o.points) - o.uv for o in observations])
-
 
 
 def _inv2(cov: np.ndarray) -> np.ndarray:
@@ -279,13 +290,16 @@ def _numerical_jacobian(K, T_bm_bq, T_body_cam0, observations):
     r = _stacked_residuals(K, T_bm_bq, T_body_cam0, observations)
     J = np.empty(r.shape + (6,))
     for a, (plus, minus) in enumerate(_PERTURBATIONS):
-        J[:, :, a] = (_stacked_residuals(K, T_bm_bq @ plus, T_body_cam0, observations)
-                      - _stacked_residuals(K, T_bm_bq @ minus, T_body_cam0, observations)) / (2 * _STEP)
+        J[:, :, a] = (
+            _stacked_residuals(K, T_bm_bq @ plus, T_body_cam0, observations)
+            - _stacked_residuals(K, T_bm_bq @ minus, T_body_cam0, observations)
+        ) / (2 * _STEP)
     return r, J
 
 
-def refine_weighted(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations: list[_Observations],
-                    iterations: int = 5) -> np.ndarray:
+def refine_weighted(
+    K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations: list[_Observations], iterations: int = 5
+) -> np.ndarray:
     """Gauss-Newton on T_bm_bq over all observations, each residual weighted by its inverse covariance."""
     W = _inv2(np.concatenate([o.cov for o in observations]))
     for _ in range(iterations):
@@ -298,8 +312,9 @@ def refine_weighted(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray,
     return T_bm_bq
 
 
-def pose_covariance(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations: list[_Observations],
-                    scale: float) -> tuple[np.ndarray, float]:
+def pose_covariance(
+    K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations: list[_Observations], scale: float
+) -> tuple[np.ndarray, float]:
     """Covariance [6, 6] (gtsam order, right perturbation of T_bm_bq) and the variance factor used.
 
     Sigma = f (J^T W J)^-1 with W the inverse predicted covariance of each residual and the
@@ -314,8 +329,15 @@ def pose_covariance(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray,
     return 0.5 * (cov + cov.T), factor
 
 
-def _residual_covariances(K: np.ndarray, T_cq_cm: np.ndarray, points_cm: np.ndarray, octaves_m: np.ndarray,
-                          octaves_q: np.ndarray, baseline_m: float | None, cfg: LoopConfig) -> np.ndarray:
+def _residual_covariances(
+    K: np.ndarray,
+    T_cq_cm: np.ndarray,
+    points_cm: np.ndarray,
+    octaves_m: np.ndarray,
+    octaves_q: np.ndarray,
+    baseline_m: float | None,
+    cfg: LoopConfig,
+) -> np.ndarray:
     """Predicted covariance [n, 2, 2] of each query reprojection residual: the query keypoint's own
     noise plus the match point's covariance pushed through the projection."""
     cov_X = point_covariances(K, points_cm, octaves_m, baseline_m, cfg.pixel_sigma_px, cfg.disparity_sigma_px)
@@ -324,15 +346,28 @@ def _residual_covariances(K: np.ndarray, T_cq_cm: np.ndarray, points_cm: np.ndar
     return J_X @ cov_X @ np.swapaxes(J_X, 1, 2) + sig_q[:, None, None] ** 2 * np.eye(2)
 
 
-def _two_view_observations(K: np.ndarray, T_cq_cm: np.ndarray, feats_m: FrameFeatures, feats_q: FrameFeatures,
-                           idx_m: np.ndarray, idx_q: np.ndarray, baseline_m: float | None,
-                           cfg: LoopConfig) -> list[_Observations]:
+def _two_view_observations(
+    K: np.ndarray,
+    T_cq_cm: np.ndarray,
+    feats_m: FrameFeatures,
+    feats_q: FrameFeatures,
+    idx_m: np.ndarray,
+    idx_q: np.ndarray,
+    baseline_m: float | None,
+    cfg: LoopConfig,
+) -> list[_Observations]:
     """The PnP inliers (match points in the query image) and, where the query keypoint has a stereo
     point too, that point in the match image: both frames' stereo errors then average out."""
     X_m = feats_m.points_cam0[idx_m]
-    obs = [_Observations(X_m, feats_q.keypoints_px[idx_q],
-                         _residual_covariances(K, T_cq_cm, X_m, feats_m.octaves[idx_m], feats_q.octaves[idx_q],
-                                               baseline_m, cfg), True, np.stack([idx_m, idx_q], 1))]
+    obs = [
+        _Observations(
+            X_m,
+            feats_q.keypoints_px[idx_q],
+            _residual_covariances(K, T_cq_cm, X_m, feats_m.octaves[idx_m], feats_q.octaves[idx_q], baseline_m, cfg),
+            True,
+            np.stack([idx_m, idx_q], 1),
+        )
+    ]
     both = np.isfinite(feats_q.points_cam0[idx_q, 2])
     if both.any():
         jq, jm = idx_q[both], idx_m[both]
@@ -349,13 +384,21 @@ def _two_view_observations(K: np.ndarray, T_cq_cm: np.ndarray, feats_m: FrameFea
     return obs
 
 
-def _solve_pnp(points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: LoopConfig
-               ) -> tuple[np.ndarray, np.ndarray, float] | None:
+def _solve_pnp(
+    points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: LoopConfig
+) -> tuple[np.ndarray, np.ndarray, float] | None:
     """PnP RANSAC of pixels uv [n, 2] of points [n, 3], LM-refined on its inliers: (T_cam_points, inlier
     indices, inlier RMS px), None when RANSAC finds no pose."""
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        points.astype(np.float64), uv.astype(np.float64), K, None, iterationsCount=int(cfg.pnp_iterations),
-        reprojectionError=float(cfg.pnp_threshold_px), confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+        points.astype(np.float64),
+        uv.astype(np.float64),
+        K,
+        None,
+        iterationsCount=int(cfg.pnp_iterations),
+        reprojectionError=float(cfg.pnp_threshold_px),
+        confidence=0.999,
+        flags=cv2.SOLVEPNP_EPNP,
+    )
     if not ok or inl is None or len(inl) < 6:
         return None
     inliers = inl.ravel()
@@ -371,8 +414,16 @@ def _solve_pnp(points: np.ndarray, uv: np.ndarray, K: np.ndarray, cfg: LoopConfi
     return T, inliers, (float(np.sqrt(np.mean(err**2))) if inliers.size else float("nan"))
 
 
-def verify_pair(match: int, query: int, feats_m: FrameFeatures, feats_q: FrameFeatures, K: np.ndarray,
-                T_body_cam0: np.ndarray, cfg: LoopConfig, baseline_m: float | None = None) -> Verification:
+def verify_pair(
+    match: int,
+    query: int,
+    feats_m: FrameFeatures,
+    feats_q: FrameFeatures,
+    K: np.ndarray,
+    T_body_cam0: np.ndarray,
+    cfg: LoopConfig,
+    baseline_m: float | None = None,
+) -> Verification:
     """Verify that query frame q sees the 3-D points of match frame m; build the edge if it does.
 
     K [3, 3] intrinsics of the rectified left camera (shared by both frames), T_body_cam0 [4, 4];
@@ -383,13 +434,20 @@ def verify_pair(match: int, query: int, feats_m: FrameFeatures, feats_q: FrameFe
     depth = feats_m.has_depth
     if depth.sum() < cfg.min_inliers:
         why = feats_m.reason or "too few stereo points"
-        return Verification(match, query, False, f"match frame has {int(depth.sum())} 3-D points ({why})",
-                            code="no_points")
+        return Verification(
+            match, query, False, f"match frame has {int(depth.sum())} 3-D points ({why})", code="no_points"
+        )
     idx_m = np.flatnonzero(depth)
     pairs = match_descriptors(feats_q.descriptors, feats_m.descriptors[idx_m], cfg.ratio_test, cfg.max_hamming)
     if pairs.shape[0] < cfg.min_inliers:
-        return Verification(match, query, False, f"{pairs.shape[0]} descriptor matches < min_inliers",
-                            pairs.shape[0], code="few_matches")
+        return Verification(
+            match,
+            query,
+            False,
+            f"{pairs.shape[0]} descriptor matches < min_inliers",
+            pairs.shape[0],
+            code="few_matches",
+        )
     points = feats_m.points_cam0[idx_m[pairs[:, 1]]]
     uv = feats_q.keypoints_px[pairs[:, 0]]
     solved = _solve_pnp(points, uv, K, cfg)
@@ -399,36 +457,59 @@ def verify_pair(match: int, query: int, feats_m: FrameFeatures, feats_q: FrameFe
     n_in = int(inliers.size)
     base = dict(match=match, query=query, matches=int(pairs.shape[0]), inliers=n_in, rms_px=rms)
     if n_in < cfg.min_inliers:
-        return Verification(accepted=False, reason=f"{n_in} PnP inliers < min_inliers={cfg.min_inliers}",
-                            code="few_inliers", **base)
+        return Verification(
+            accepted=False, reason=f"{n_in} PnP inliers < min_inliers={cfg.min_inliers}", code="few_inliers", **base
+        )
     if n_in < cfg.min_inlier_ratio * pairs.shape[0]:
-        return Verification(accepted=False, reason=f"inlier ratio {n_in / pairs.shape[0]:.2f} < "
-                                                   f"min_inlier_ratio={cfg.min_inlier_ratio}", code="low_inlier_ratio", **base)
+        return Verification(
+            accepted=False,
+            reason=f"inlier ratio {n_in / pairs.shape[0]:.2f} < min_inlier_ratio={cfg.min_inlier_ratio}",
+            code="low_inlier_ratio",
+            **base,
+        )
     if not rms <= cfg.max_rms_px:
-        return Verification(accepted=False, reason=f"inlier RMS {rms:.2f} px > max_rms_px={cfg.max_rms_px}",
-                            code="high_rms", **base)
+        return Verification(
+            accepted=False, reason=f"inlier RMS {rms:.2f} px > max_rms_px={cfg.max_rms_px}", code="high_rms", **base
+        )
     T_bm_bq = body_relative_pose(T_cq_cm, T_body_cam0)
     if cfg.max_translation_m > 0 and np.linalg.norm(T_bm_bq[:3, 3]) > cfg.max_translation_m:
-        return Verification(accepted=False, reason=f"translation {np.linalg.norm(T_bm_bq[:3, 3]):.2f} m > "
-                                                   f"max_translation_m={cfg.max_translation_m}", code="translation", **base)
-    if (cfg.max_translation_baselines > 0 and baseline_m is not None and baseline_m > 0
-            and np.linalg.norm(T_bm_bq[:3, 3]) > cfg.max_translation_baselines * baseline_m):
-        return Verification(accepted=False, reason=f"translation {np.linalg.norm(T_bm_bq[:3, 3]):.2f} m > "
-                                                   f"max_translation_baselines={cfg.max_translation_baselines:g} x "
-                                                   f"{baseline_m:.3f} m", code="translation", **base)
+        return Verification(
+            accepted=False,
+            reason=f"translation {np.linalg.norm(T_bm_bq[:3, 3]):.2f} m > max_translation_m={cfg.max_translation_m}",
+            code="translation",
+            **base,
+        )
+    if (
+        cfg.max_translation_baselines > 0
+        and baseline_m is not None
+        and baseline_m > 0
+        and np.linalg.norm(T_bm_bq[:3, 3]) > cfg.max_translation_baselines * baseline_m
+    ):
+        return Verification(
+            accepted=False,
+            reason=f"translation {np.linalg.norm(T_bm_bq[:3, 3]):.2f} m > "
+            f"max_translation_baselines={cfg.max_translation_baselines:g} x "
+            f"{baseline_m:.3f} m",
+            code="translation",
+            **base,
+        )
     try:
-        observations = _two_view_observations(K, T_cq_cm, feats_m, feats_q, idx_m[pairs[inliers, 1]],
-                                              pairs[inliers, 0], baseline_m, cfg)
+        observations = _two_view_observations(
+            K, T_cq_cm, feats_m, feats_q, idx_m[pairs[inliers, 1]], pairs[inliers, 0], baseline_m, cfg
+        )
         T_bm_bq = refine_weighted(K, T_bm_bq, T_body_cam0, observations)
         cov, _ = pose_covariance(K, T_bm_bq, T_body_cam0, observations, cfg.covariance_scale)
     except np.linalg.LinAlgError:
-        return Verification(accepted=False, reason="degenerate inlier geometry (singular covariance)",
-                            code="degenerate", **base)
+        return Verification(
+            accepted=False, reason="degenerate inlier geometry (singular covariance)", code="degenerate", **base
+        )
     if not (np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)):
-        return Verification(accepted=False, reason="degenerate inlier geometry (covariance not positive)",
-                            code="degenerate", **base)
-    return Verification(accepted=True, reason="", T_bm_bq=T_bm_bq, covariance=cov, observations=tuple(observations),
-                        **base)
+        return Verification(
+            accepted=False, reason="degenerate inlier geometry (covariance not positive)", code="degenerate", **base
+        )
+    return Verification(
+        accepted=True, reason="", T_bm_bq=T_bm_bq, covariance=cov, observations=tuple(observations), **base
+    )
 
 
 def _point_wrt_measurement(K: np.ndarray, points: np.ndarray, baseline_m: float | None) -> np.ndarray:
@@ -436,15 +517,16 @@ def _point_wrt_measurement(K: np.ndarray, points: np.ndarray, baseline_m: float 
     (the disparity column is zero without a baseline, as in point_covariances)."""
     z = points[:, 2]
     D = np.zeros((points.shape[0], 3, 3))
-    D[:, 0, 0] = z / K[0, 0]                    # b / d = z / fx
-    D[:, 1, 1] = z / K[1, 1]                    # (b / d) fx / fy
+    D[:, 0, 0] = z / K[0, 0]  # b / d = z / fx
+    D[:, 1, 1] = z / K[1, 1]  # (b / d) fx / fy
     if baseline_m is not None and baseline_m > 0:
         D[:, :, 2] = -points * (z / (K[0, 0] * baseline_m))[:, None]
     return D
 
 
-def pose_sensitivity(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations,
-                     baseline_m: float | None) -> tuple[np.ndarray, np.ndarray, float, int]:
+def pose_sensitivity(
+    K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray, observations, baseline_m: float | None
+) -> tuple[np.ndarray, np.ndarray, float, int]:
     """Linearized dependence of the weighted least-squares pose on the measurements.
 
     Returns G [n, 6, 6], keys [n, 2] (match feature, query feature) of each residual, chi^2 and its dof:
@@ -462,8 +544,9 @@ def pose_sensitivity(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray
         T_cam = T_cq_cm if o.forward else invert_se3(T_cq_cm)
         d = np.zeros((o.points.shape[0], 2, 6))
         own, other = (slice(0, 3), slice(3, 5)) if o.forward else (slice(3, 6), slice(0, 2))
-        d[:, :, own] = _projection_jacobian_wrt_point(K, T_cam, o.points) @ _point_wrt_measurement(K, o.points,
-                                                                                                   baseline_m)
+        d[:, :, own] = _projection_jacobian_wrt_point(K, T_cam, o.points) @ _point_wrt_measurement(
+            K, o.points, baseline_m
+        )
         d[:, :, other] = -np.eye(2)
         blocks.append(d)
     n = r.shape[0]
@@ -472,8 +555,15 @@ def pose_sensitivity(K: np.ndarray, T_bm_bq: np.ndarray, T_body_cam0: np.ndarray
     return G, np.concatenate([o.keys for o in observations]), chi2, 2 * n - 6
 
 
-def difference_covariance(G_f: np.ndarray, keys_f: np.ndarray, G_b: np.ndarray, keys_b: np.ndarray,
-                          octaves_m: np.ndarray, octaves_q: np.ndarray, cfg: LoopConfig) -> np.ndarray:
+def difference_covariance(
+    G_f: np.ndarray,
+    keys_f: np.ndarray,
+    G_b: np.ndarray,
+    keys_b: np.ndarray,
+    octaves_m: np.ndarray,
+    octaves_q: np.ndarray,
+    cfg: LoopConfig,
+) -> np.ndarray:
     """Covariance [6, 6] of delta_b - delta_f for two pose estimates linearized in the same measurements
     (pose_sensitivity, both in the T_bm_bq tangent): a correspondence used by both estimates enters with
     G_b - G_f, so the noise they share (mostly the keypoints) cancels; each measurement's variance is
@@ -484,11 +574,11 @@ def difference_covariance(G_f: np.ndarray, keys_f: np.ndarray, G_b: np.ndarray, 
     _, first, inverse = np.unique(codes, return_index=True, return_inverse=True)
     union, inverse = keys[first], inverse.ravel()
     G = np.zeros((union.shape[0], 6, 6))
-    np.add.at(G, inverse[:keys_f.shape[0]], -G_f)
-    np.add.at(G, inverse[keys_f.shape[0]:], G_b)
+    np.add.at(G, inverse[: keys_f.shape[0]], -G_f)
+    np.add.at(G, inverse[keys_f.shape[0] :], G_b)
     s_m = cfg.pixel_sigma_px * 1.2 ** octaves_m[union[:, 0]].astype(np.float64)
     s_q = cfg.pixel_sigma_px * 1.2 ** octaves_q[union[:, 1]].astype(np.float64)
-    d2 = np.full(union.shape[0], cfg.disparity_sigma_px ** 2)
+    d2 = np.full(union.shape[0], cfg.disparity_sigma_px**2)
     var = np.column_stack([s_m**2, s_m**2, d2, s_q**2, s_q**2, d2])
     M = np.transpose(G * np.sqrt(var)[:, None, :], (1, 0, 2)).reshape(6, -1)
     cov = M @ M.T
@@ -502,10 +592,14 @@ def _swap_roles(o: _Observations) -> _Observations:
 
 def _merge(observations: list[_Observations], extra: list[_Observations]) -> list[_Observations]:
     """observations plus the residuals of extra that are not among them (same correspondence, same direction)."""
+
     def codes(k: np.ndarray) -> np.ndarray:
         return k[:, 0].astype(np.int64) * (1 << 31) + k[:, 1]
-    seen = {fw: np.concatenate([codes(o.keys) for o in observations if o.forward == fw] + [np.zeros(0, np.int64)])
-            for fw in (True, False)}
+
+    seen = {
+        fw: np.concatenate([codes(o.keys) for o in observations if o.forward == fw] + [np.zeros(0, np.int64)])
+        for fw in (True, False)
+    }
     out = list(observations)
     for o in extra:
         new = ~np.isin(codes(o.keys), seen[o.forward])
@@ -522,8 +616,15 @@ def _adjoint(T: np.ndarray) -> np.ndarray:
     return out
 
 
-def check_bidirectional(v: Verification, feats_m: FrameFeatures, feats_q: FrameFeatures, K: np.ndarray,
-                        T_body_cam0: np.ndarray, cfg: LoopConfig, baseline_m: float | None = None) -> Bidirectional:
+def check_bidirectional(
+    v: Verification,
+    feats_m: FrameFeatures,
+    feats_q: FrameFeatures,
+    K: np.ndarray,
+    T_body_cam0: np.ndarray,
+    cfg: LoopConfig,
+    baseline_m: float | None = None,
+) -> Bidirectional:
     """Forward/backward stereo consistency of an accepted verification v (match m < query q).
 
     The pair is verified the other way round too (verify_pair(q, m): q's stereo points in m's image,
@@ -547,19 +648,32 @@ def check_bidirectional(v: Verification, feats_m: FrameFeatures, feats_q: FrameF
     # The backward direction is a check, not the edge: its noise level enters S through its own
     # chi^2 / dof below, so its inlier RMS is not gated by max_rms_px (a backward RMS just above it
     # rejected correct edges whose two directions agreed); its inliers must still reach min_inliers.
-    vb = verify_pair(v.query, v.match, feats_q, feats_m, K, T_body_cam0,
-                     dataclasses.replace(cfg, max_rms_px=float("inf")), baseline_m)
+    vb = verify_pair(
+        v.query,
+        v.match,
+        feats_q,
+        feats_m,
+        K,
+        T_body_cam0,
+        dataclasses.replace(cfg, max_rms_px=float("inf")),
+        baseline_m,
+    )
     if not vb.accepted:
         if vb.code == "no_points":
             return Bidirectional(True, skipped=True, gate=gate)
-        return Bidirectional(False, f"backward verification failed: {vb.reason}", gate=gate,
-                             backward_inliers=vb.inliers)
-    X = vb.T_bm_bq                    # T_bq_bm
+        return Bidirectional(
+            False, f"backward verification failed: {vb.reason}", gate=gate, backward_inliers=vb.inliers
+        )
+    X = vb.T_bm_bq  # T_bq_bm
     T_f, T_b = v.T_bm_bq, invert_se3(X)
     D = invert_se3(T_f) @ T_b
     delta = se3_log(D)
-    base = dict(rot_deg=float(np.degrees(np.linalg.norm(delta[:3]))), trans_m=float(np.linalg.norm(D[:3, 3])),
-                gate=gate, backward_inliers=vb.inliers)
+    base = dict(
+        rot_deg=float(np.degrees(np.linalg.norm(delta[:3]))),
+        trans_m=float(np.linalg.norm(D[:3, 3])),
+        gate=gate,
+        backward_inliers=vb.inliers,
+    )
     back = [_swap_roles(o) for o in vb.observations]
     try:
         G_f, keys_f, chi2_f, dof_f = pose_sensitivity(K, T_f, T_body_cam0, list(v.observations), baseline_m)
@@ -575,9 +689,15 @@ def check_bidirectional(v: Verification, feats_m: FrameFeatures, feats_q: FrameF
     except np.linalg.LinAlgError:
         return Bidirectional(False, "degenerate inlier geometry (singular difference covariance)", **base)
     base["d2"] = d2
-    if d2 > gate and (base["rot_deg"] > cfg.bidirectional_min_rot_deg or base["trans_m"] > cfg.bidirectional_min_trans_m):
-        return Bidirectional(False, f"forward and backward verification disagree by {base['rot_deg']:.2f} deg / "
-                                    f"{100 * base['trans_m']:.1f} cm: Mahalanobis^2 {d2:.1f} > {gate:.1f}", **base)
+    if d2 > gate and (
+        base["rot_deg"] > cfg.bidirectional_min_rot_deg or base["trans_m"] > cfg.bidirectional_min_trans_m
+    ):
+        return Bidirectional(
+            False,
+            f"forward and backward verification disagree by {base['rot_deg']:.2f} deg / "
+            f"{100 * base['trans_m']:.1f} cm: Mahalanobis^2 {d2:.1f} > {gate:.1f}",
+            **base,
+        )
     try:
         observations = _merge(list(v.observations), back)
         T_bm_bq = refine_weighted(K, T_f @ se3_exp(0.5 * delta), T_body_cam0, observations)

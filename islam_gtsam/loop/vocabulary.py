@@ -43,8 +43,9 @@ def nearest_words(descriptors: np.ndarray, packed_words: np.ndarray) -> tuple[np
     np.argmin of hamming_to_words; several times faster and it releases the GIL)."""
     if descriptors.shape[0] == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int32)
-    dist, idx = cv2.batchDistance(np.ascontiguousarray(descriptors, np.uint8), packed_words, cv2.CV_32S,
-                                  normType=cv2.NORM_HAMMING, K=1)
+    dist, idx = cv2.batchDistance(
+        np.ascontiguousarray(descriptors, np.uint8), packed_words, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1
+    )
     return idx[:, 0].astype(np.int64), dist[:, 0]
 
 
@@ -80,18 +81,21 @@ def bow_vector(word_ids: np.ndarray, idf: np.ndarray) -> np.ndarray:
     return (v / total if total > 0 else v).astype(np.float32)
 
 
-def train_vocabulary(descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int,
-                     max_samples: int, rng: np.random.Generator) -> Vocabulary:
+def train_vocabulary(
+    descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int, max_samples: int, rng: np.random.Generator
+) -> Vocabulary:
     """k-majority words from a sample of the frames' descriptors, and idf over those frames.
 
     descriptors_per_frame: one [N_f, 32] uint8 array per frame.
     """
-    return _with_idf(train_words(descriptors_per_frame, num_words, iterations, max_samples, rng),
-                     descriptors_per_frame)[0]
+    return _with_idf(
+        train_words(descriptors_per_frame, num_words, iterations, max_samples, rng), descriptors_per_frame
+    )[0]
 
 
-def train_words(descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int, max_samples: int,
-                rng: np.random.Generator) -> np.ndarray:
+def train_words(
+    descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int, max_samples: int, rng: np.random.Generator
+) -> np.ndarray:
     """The k-majority words [K, 256] float32 bits (train_vocabulary without the idf)."""
     if num_words < 2:
         raise IslamError(f"loop.vocabulary_words must be >= 2, got {num_words}")
@@ -105,21 +109,24 @@ def train_words(descriptors_per_frame: list[np.ndarray], num_words: int, iterati
     k = min(num_words, bits.shape[0])
     # k-means++ seeding on a subsample: it is sequential in k, so it runs on at most
     # KMEANSPP_SAMPLES descriptors; the k-majority iterations then use the whole sample.
-    seed_pool = bits if bits.shape[0] <= KMEANSPP_SAMPLES else bits[rng.choice(bits.shape[0], KMEANSPP_SAMPLES, replace=False)]
+    seed_pool = (
+        bits if bits.shape[0] <= KMEANSPP_SAMPLES else bits[rng.choice(bits.shape[0], KMEANSPP_SAMPLES, replace=False)]
+    )
     words = _kmeanspp(seed_pool, k, rng)
     pool_packed = np.packbits(bits > 0.5, axis=1)
     for _ in range(max(0, iterations)):
         assign, dist_min = nearest_words(pool_packed, pack_words(words))
         counts = np.bincount(assign, minlength=k).astype(np.float32)
-        members = sparse.csr_matrix((np.ones(assign.size, np.float32), (assign, np.arange(assign.size))),
-                                    shape=(k, assign.size))
+        members = sparse.csr_matrix(
+            (np.ones(assign.size, np.float32), (assign, np.arange(assign.size))), shape=(k, assign.size)
+        )
         sums = np.asarray(members @ bits)
         filled = counts > 0
         new = words.copy()
         new[filled] = (sums[filled] / counts[filled, None] > 0.5).astype(np.float32)
         # An empty cluster takes the descriptor farthest from its centre (keeps all words used).
         if (~filled).any():
-            far = np.argsort(-dist_min)[:int((~filled).sum())]
+            far = np.argsort(-dist_min)[: int((~filled).sum())]
             new[~filled] = bits[far]
         if np.array_equal(new, words):
             break
@@ -141,12 +148,14 @@ def _with_idf(words: np.ndarray, descriptors_per_frame: list[np.ndarray]) -> tup
     return Vocabulary(words, np.log(frames / np.maximum(present, 1.0))), word_ids
 
 
-def frame_vectors(descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int, max_samples: int,
-                  rng: np.random.Generator) -> tuple[Vocabulary, np.ndarray]:
+def frame_vectors(
+    descriptors_per_frame: list[np.ndarray], num_words: int, iterations: int, max_samples: int, rng: np.random.Generator
+) -> tuple[Vocabulary, np.ndarray]:
     """train_vocabulary on these frames and their tf-idf vectors [F, K] float32, every frame's descriptors
     assigned to the words once (the same as vocab.transform of each frame, at half the cost)."""
-    vocab, word_ids = _with_idf(train_words(descriptors_per_frame, num_words, iterations, max_samples, rng),
-                                descriptors_per_frame)
+    vocab, word_ids = _with_idf(
+        train_words(descriptors_per_frame, num_words, iterations, max_samples, rng), descriptors_per_frame
+    )
     return vocab, np.stack([bow_vector(w, vocab.idf) for w in word_ids]).reshape(len(word_ids), vocab.size)
 
 

@@ -199,7 +199,7 @@ def degrade_flow(rng: np.random.Generator, flow: np.ndarray, depth_m: np.ndarray
     for _ in range(int(rng.poisson(1.5))):  # outlier blobs: a patch moved by a wrong offset
         bw, bh = int(rng.integers(3, max(4, w // 5))), int(rng.integers(3, max(4, h // 5)))
         x0, y0 = int(rng.integers(0, w - bw + 1)), int(rng.integers(0, h - bh + 1))
-        out[:, y0:y0 + bh, x0:x0 + bw] += rng.normal(0.0, 0.5 * mag + 0.5, (2, 1, 1)).astype(np.float32)
+        out[:, y0 : y0 + bh, x0 : x0 + bw] += rng.normal(0.0, 0.5 * mag + 0.5, (2, 1, 1)).astype(np.float32)
     return out
 
 
@@ -208,8 +208,7 @@ def _image_u8(rng: np.random.Generator, intensity: np.ndarray, gain: float) -> n
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
-def sample_gt_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, int],
-                   degrade: bool = True) -> PairSample:
+def sample_gt_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, int], degrade: bool = True) -> PairSample:
     """A pair with degraded geometric flow at 1/4 resolution (one small depth render)."""
     cam = random_camera_q(rng, size_q)
     T_a, T_b = sample_poses(rng, scene)
@@ -223,12 +222,23 @@ def sample_gt_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, in
 
 def working_camera(cam_q: PinholeCamera) -> PinholeCamera:
     """The working-resolution camera whose 1/4 resize is cam_q (pixel-corner convention, as PinholeCamera.resized)."""
-    return PinholeCamera(cam_q.fx * FACTOR, cam_q.fy * FACTOR, (cam_q.cx + 0.5) * FACTOR - 0.5,
-                         (cam_q.cy + 0.5) * FACTOR - 0.5, cam_q.width_px * FACTOR, cam_q.height_px * FACTOR)
+    return PinholeCamera(
+        cam_q.fx * FACTOR,
+        cam_q.fy * FACTOR,
+        (cam_q.cx + 0.5) * FACTOR - 0.5,
+        (cam_q.cy + 0.5) * FACTOR - 0.5,
+        cam_q.width_px * FACTOR,
+        cam_q.height_px * FACTOR,
+    )
 
 
-def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, int], dis: FlowEstimator,
-                    compute_scale: int | None = None) -> PairSample:
+def sample_dis_pair(
+    rng: np.random.Generator,
+    scene: Scene,
+    size_q: tuple[int, int],
+    dis: FlowEstimator,
+    compute_scale: int | None = None,
+) -> PairSample:
     """A pair with estimated flow (`dis`: OpenCV DIS or any FlowEstimator) between two renders at
     the working resolution, brought to the 1/4 grid exactly as StereoVO.pair_inputs does it
     (`flow.flow_on_grid`: the estimator on the images shrunk by `compute_scale`, default the
@@ -243,8 +253,9 @@ def sample_dis_pair(rng: np.random.Generator, scene: Scene, size_q: tuple[int, i
     T_a, T_b = sample_poses(rng, scene)
     gain = float(np.exp(rng.normal(0.0, 0.15)))
     img_a = _image_u8(rng, render(scene.world, scene.textures, cam, T_a, rays).intensity, gain)
-    img_b = _image_u8(rng, render(scene.world, scene.textures, cam, T_b, rays).intensity,
-                      gain * float(np.exp(rng.normal(0.0, 0.03))))
+    img_b = _image_u8(
+        rng, render(scene.world, scene.textures, cam, T_b, rays).intensity, gain * float(np.exp(rng.normal(0.0, 0.03)))
+    )
     flow = flow_on_grid(dis, img_a, img_b, FACTOR, compute_scale)[0].numpy()
     omega, t = motion_label(T_a, T_b)
     return PairSample(flow, cam_q.K.astype(np.float32), omega, t, "dis")
@@ -259,10 +270,12 @@ def configured_flow() -> FlowEstimator:
 
 def stack_pairs(pairs: list[PairSample]) -> dict[str, torch.Tensor]:
     """Pairs of one size -> flow [B, 2, h, w], K [B, 3, 3], omega [B, 3], t [B, 3] (float32)."""
-    return {"flow": torch.from_numpy(np.stack([p.flow for p in pairs])).float(),
-            "K": torch.from_numpy(np.stack([p.K for p in pairs])).float(),
-            "omega": torch.from_numpy(np.stack([p.omega for p in pairs])).float(),
-            "t": torch.from_numpy(np.stack([p.t for p in pairs])).float()}
+    return {
+        "flow": torch.from_numpy(np.stack([p.flow for p in pairs])).float(),
+        "K": torch.from_numpy(np.stack([p.K for p in pairs])).float(),
+        "omega": torch.from_numpy(np.stack([p.omega for p in pairs])).float(),
+        "t": torch.from_numpy(np.stack([p.t for p in pairs])).float(),
+    }
 
 
 def seeds(seed: int) -> dict[str, int]:

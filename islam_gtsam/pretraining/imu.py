@@ -35,8 +35,8 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -46,9 +46,9 @@ from islam_gtsam.data.sequence import GRAVITY_M_S2
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
 from islam_gtsam.frontend.preintegration import preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
-from islam_gtsam.learning import distributed
 from islam_gtsam.geometry.lie import make_se3, quat_wxyz_to_rotmat
 from islam_gtsam.geometry.lie import so3_log as lie_so3_log
+from islam_gtsam.learning import distributed
 from islam_gtsam.sim.imu_sim import ImuNoise
 from islam_gtsam.sim.profiles import body_rotations, camera_preset
 
@@ -69,8 +69,8 @@ class BiasPrior:
     """
 
     kind: str = "log_uniform"
-    gyro_range: tuple[float, float] = (1e-3, 1e-1)   # rad/s
-    acc_range: tuple[float, float] = (3e-3, 0.3)     # m/s^2
+    gyro_range: tuple[float, float] = (1e-3, 1e-1)  # rad/s
+    acc_range: tuple[float, float] = (3e-3, 0.3)  # m/s^2
     zero_fraction: float = 0.0
 
     def draw(self, rng: np.random.Generator, n: int) -> np.ndarray:
@@ -105,23 +105,23 @@ class DenoiserSettings:
     duration_s: float = 60.0
     eval_sequences: int = 6
     train_bias: BiasPrior = BiasPrior("log_uniform", (1e-3, 1e-1), (3e-3, 0.3), zero_fraction=0.15)
-    eval_bias: BiasPrior = EVAL_REGIMES["sim_bias"]   # bias of the logs `simulate` makes
-    noise_range: tuple[float, float] = (0.5, 3.0)     # white-noise factor of a training window (log-uniform)
-    clean_fraction: float = 0.1                       # training windows without white noise
-    rest_fraction: float = 0.3            # share of time at rest (roughly)
-    rest_window_fraction: float = 0.4     # training windows drawn overlapping a rest
-    window: int = 200                     # = FrontendConfig.imu_window
-    context: int = 20                     # = FrontendConfig.imu_context
-    segment: int = 10                     # samples per camera interval (200 Hz / 20 Hz)
+    eval_bias: BiasPrior = EVAL_REGIMES["sim_bias"]  # bias of the logs `simulate` makes
+    noise_range: tuple[float, float] = (0.5, 3.0)  # white-noise factor of a training window (log-uniform)
+    clean_fraction: float = 0.1  # training windows without white noise
+    rest_fraction: float = 0.3  # share of time at rest (roughly)
+    rest_window_fraction: float = 0.4  # training windows drawn overlapping a rest
+    window: int = 200  # = FrontendConfig.imu_window
+    context: int = 20  # = FrontendConfig.imu_context
+    segment: int = 10  # samples per camera interval (200 Hz / 20 Hz)
     hidden: int = 48
     kernel: int = 7
     steps: int = 500
     batch_size: int = 32
     lr: float = 2e-3
-    floor_gyro: float = 5e-4              # rad/s, floor of the bias-error normalization
-    floor_acc: float = 5e-3               # m/s^2
-    w_bias: float = 0.0                   # normalized bias error (0: logged only; see docs/pretraining.md)
-    max_negative_weight: float = 20.0     # cap of the false-rest BCE weight (rest_weights)
+    floor_gyro: float = 5e-4  # rad/s, floor of the bias-error normalization
+    floor_acc: float = 5e-3  # m/s^2
+    w_bias: float = 0.0  # normalized bias error (0: logged only; see docs/pretraining.md)
+    max_negative_weight: float = 20.0  # cap of the false-rest BCE weight (rest_weights)
     w_rest: float = 1.0
     w_nll: float = 0.05
 
@@ -172,8 +172,11 @@ def room_poses(rng: np.random.Generator, tau: np.ndarray) -> np.ndarray:
     phase = rng.uniform(0, 2 * np.pi, 3)
     amp = np.array([2.2, 1.6, 0.35])
     p = amp * np.sin(2 * np.pi * freq * tau[:, None] + phase) + np.array([0.0, 0.0, 1.4])
-    yaw = rng.uniform(-np.pi, np.pi) + 2 * np.pi * rng.uniform(0.03, 0.06) * tau \
+    yaw = (
+        rng.uniform(-np.pi, np.pi)
+        + 2 * np.pi * rng.uniform(0.03, 0.06) * tau
         + 0.6 * np.sin(2 * np.pi * 0.11 * tau + rng.uniform(0, 6))
+    )
     pitch = 0.12 * np.sin(2 * np.pi * 0.23 * tau + rng.uniform(0, 6)) + 0.05
     roll = 0.08 * np.sin(2 * np.pi * 0.31 * tau + rng.uniform(0, 6))
     return make_se3(body_rotations(yaw, pitch, roll, T_body_cam0), p)
@@ -207,8 +210,13 @@ def clean_imu(T_world_body: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarr
     return gyro, accel
 
 
-def simulate_sequence(rng: np.random.Generator, kind: str, settings: DenoiserSettings,
-                      noise: ImuNoise = ImuNoise(), bias: BiasPrior | None = None) -> SimImu:
+def simulate_sequence(
+    rng: np.random.Generator,
+    kind: str,
+    settings: DenoiserSettings,
+    noise: ImuNoise = ImuNoise(),
+    bias: BiasPrior | None = None,
+) -> SimImu:
     """One procedural log at 200 Hz with rests, ADIS16448 noise and a turn-on bias drawn from
     `bias` (default settings.eval_bias)."""
     dt = 1.0 / IMU_RATE_HZ
@@ -233,8 +241,13 @@ def simulate_sequence(rng: np.random.Generator, kind: str, settings: DenoiserSet
     return SimImu(t_ns, gyro + bg + wg, accel + ba + wa, gyro, accel, bg, ba)
 
 
-def simulate(rng: np.random.Generator, n: int, settings: DenoiserSettings, bias: BiasPrior | None = None,
-             rest_fraction: float | None = None) -> list[SimImu]:
+def simulate(
+    rng: np.random.Generator,
+    n: int,
+    settings: DenoiserSettings,
+    bias: BiasPrior | None = None,
+    rest_fraction: float | None = None,
+) -> list[SimImu]:
     """n logs, alternating room flights and street drives (rest_fraction 0: always moving)."""
     if rest_fraction is not None:
         settings = dataclasses.replace(settings, rest_fraction=rest_fraction)
@@ -269,8 +282,9 @@ class Batch:
 def rest_errors(clean: np.ndarray) -> np.ndarray:
     """[..., T, 6] clean IMU -> [..., T, 2]: the error a sample's rest hypothesis would put into the
     bias estimate, |w| (rad/s) for the gyro and | |f| - g | (m/s^2) for the accelerometer."""
-    return np.stack([np.linalg.norm(clean[..., :3], axis=-1),
-                     np.abs(np.linalg.norm(clean[..., 3:], axis=-1) - GRAVITY_M_S2)], -1)
+    return np.stack(
+        [np.linalg.norm(clean[..., :3], axis=-1), np.abs(np.linalg.norm(clean[..., 3:], axis=-1) - GRAVITY_M_S2)], -1
+    )
 
 
 def rest_labels(clean: np.ndarray) -> np.ndarray:
@@ -288,8 +302,9 @@ def rest_weights(clean: np.ndarray, settings: "DenoiserSettings") -> np.ndarray:
     return np.where(rest_labels(clean) > 0, 1.0, w)
 
 
-def _batch(rng: np.random.Generator, logs: list[SimImu], settings: DenoiserSettings,
-           noise: ImuNoise = ImuNoise()) -> Batch:
+def _batch(
+    rng: np.random.Generator, logs: list[SimImu], settings: DenoiserSettings, noise: ImuNoise = ImuNoise()
+) -> Batch:
     """Random windows, T = context + window, with sensor errors drawn afresh for every window.
 
     With one bias per simulated log the network would memorize which trajectory came with which
@@ -306,8 +321,8 @@ def _batch(rng: np.random.Generator, logs: list[SimImu], settings: DenoiserSetti
         if len(rest) and rng.random() < settings.rest_window_fraction:
             # a window overlapping a rest at a random phase: where the biases are observable
             i = int(np.clip(rest[int(rng.integers(0, len(rest)))] - rng.integers(0, T), 0, len(lg.t_ns) - T))
-        clean[j, :, :3] = lg.gyro_clean[i:i + T]
-        clean[j, :, 3:] = lg.accel_clean[i:i + T]
+        clean[j, :, :3] = lg.gyro_clean[i : i + T]
+        clean[j, :, 3:] = lg.accel_clean[i : i + T]
     b0 = settings.train_bias.draw(rng, B)
     walk = np.array([noise.gyro_random_walk] * 3 + [noise.accel_random_walk] * 3) * math.sqrt(dt)
     white = np.array([noise.gyro_noise_density] * 3 + [noise.accel_noise_density] * 3) / math.sqrt(dt)
@@ -318,13 +333,19 @@ def _batch(rng: np.random.Generator, logs: list[SimImu], settings: DenoiserSetti
     raw = clean + bias + rng.normal(0.0, 1.0, (B, T, 6)) * white * factor[:, None, None]
     floor = np.array([settings.floor_gyro] * 3 + [settings.floor_acc] * 3)
     scale = np.sqrt(b0**2 + floor**2)
-    return Batch(torch.from_numpy(raw).float(), torch.from_numpy(clean).float(),
-                 torch.from_numpy(bias[:, settings.context:].mean(1)), torch.from_numpy(scale),
-                 torch.from_numpy(rest_labels(clean)).float(), torch.from_numpy(rest_weights(clean, settings)).float())
+    return Batch(
+        torch.from_numpy(raw).float(),
+        torch.from_numpy(clean).float(),
+        torch.from_numpy(bias[:, settings.context :].mean(1)),
+        torch.from_numpy(scale),
+        torch.from_numpy(rest_labels(clean)).float(),
+        torch.from_numpy(rest_weights(clean, settings)).float(),
+    )
 
 
-def denoiser_loss(model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, bias_weight: float | None = None
-                  ) -> tuple[torch.Tensor, dict[str, float]]:
+def denoiser_loss(
+    model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, bias_weight: float | None = None
+) -> tuple[torch.Tensor, dict[str, float]]:
     """Normalized bias error (weight bias_weight, default settings.w_bias) + rest BCE + camera-interval NLL (module doc)."""
     lam, eta, logits, psd = model.evidence(batch.raw)
     bias = torch.linalg.solve(model.prior_precision() + lam, eta[..., None])[..., 0]
@@ -339,7 +360,11 @@ def denoiser_loss(model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, 
     seg = r[:, : T // S * S].reshape(B, T // S, S, 6).mean(2)
     var = per_sample_variance(psd[:, c:][:, : T // S * S].reshape(B, T // S, S, 6).mean(2)) / S
     nll = 0.5 * (seg * seg / var + var.log()).mean()
-    loss = (settings.w_bias if bias_weight is None else bias_weight) * bias_loss + settings.w_rest * rest_loss + settings.w_nll * nll
+    loss = (
+        (settings.w_bias if bias_weight is None else bias_weight) * bias_loss
+        + settings.w_rest * rest_loss
+        + settings.w_nll * nll
+    )
     return loss, {"bias": bias_loss.item(), "rest": rest_loss.item(), "nll": nll.item()}
 
 
@@ -348,8 +373,9 @@ def shard_batch(batch: Batch, part: slice) -> Batch:
     return Batch(*(getattr(batch, f.name)[part] for f in dataclasses.fields(Batch)))
 
 
-def _shard_loss(model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, bias_weight: float,
-                ctx: distributed.DistContext) -> tuple[torch.Tensor | None, dict[str, float]]:
+def _shard_loss(
+    model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, bias_weight: float, ctx: distributed.DistContext
+) -> tuple[torch.Tensor | None, dict[str, float]]:
     """This rank's share of the global batch's loss (every term is a mean over samples, so a shard's
     mean loss weighted by its share of the batch; None when its shard is empty) and the global
     batch's loss and parts (summed over the ranks)."""
@@ -364,16 +390,23 @@ def _shard_loss(model: ImuDenoiser, batch: Batch, settings: DenoiserSettings, bi
     return loss, {k: distributed.sum_scalar(v, ctx) for k, v in parts.items()}
 
 
-def train(logs: list[SimImu], settings: DenoiserSettings, seed: int,
-          progress: Progress | None = None) -> tuple[ImuDenoiser, list[dict[str, float]]]:
+def train(
+    logs: list[SimImu], settings: DenoiserSettings, seed: int, progress: Progress | None = None
+) -> tuple[ImuDenoiser, list[dict[str, float]]]:
     """Train a fresh denoiser on windows of `logs`; deterministic given seed."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = make_model(settings)
     opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=1e-5)
     warmup = max(1, settings.steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: (k + 1) / warmup if k < warmup else
-                                              0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * (k - warmup) / max(1, settings.steps - warmup))))
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt,
+        lambda k: (
+            (k + 1) / warmup
+            if k < warmup
+            else 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * (k - warmup) / max(1, settings.steps - warmup)))
+        ),
+    )
     history = []
     model.train()
     t0 = time.perf_counter()
@@ -403,28 +436,41 @@ def train(logs: list[SimImu], settings: DenoiserSettings, seed: int,
         history.append({"step": step, "loss": loss_value, **parts})
         if progress is not None:
             progress("denoiser train", step + 1, settings.steps)
-    log.info("denoiser: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
-             float(np.mean([h["loss"] for h in history[-20:]])))
+    log.info(
+        "denoiser: %d steps in %.0f s, last loss %.4f",
+        settings.steps,
+        time.perf_counter() - t0,
+        float(np.mean([h["loss"] for h in history[-20:]])),
+    )
     distributed.assert_in_sync(model, ctx)
     model.eval()
     return model, history
 
 
 # ---------------------------------------------------------------------------------------- evaluation
-def preintegration_errors(lg: SimImu, gyro: np.ndarray | torch.Tensor, accel: np.ndarray | torch.Tensor,
-                          interval: int) -> dict[str, np.ndarray]:
+def preintegration_errors(
+    lg: SimImu, gyro: np.ndarray | torch.Tensor, accel: np.ndarray | torch.Tensor, interval: int
+) -> dict[str, np.ndarray]:
     """Per-interval errors of Euler preintegration of (gyro, accel) against the clean signals.
 
     Intervals of `interval` samples from a zero state; rotation error = angle of dR_clean^T dR (deg),
     velocity / position errors = norms of the differences (m/s, m). Each [K].
     """
     t_cam = lg.t_ns[::interval]
-    est = preintegrate(lg.t_ns, torch.as_tensor(gyro, dtype=torch.float64), torch.as_tensor(accel, dtype=torch.float64),
-                       t_cam, scheme="euler")
+    est = preintegrate(
+        lg.t_ns,
+        torch.as_tensor(gyro, dtype=torch.float64),
+        torch.as_tensor(accel, dtype=torch.float64),
+        t_cam,
+        scheme="euler",
+    )
     ref = preintegrate(lg.t_ns, torch.as_tensor(lg.gyro_clean), torch.as_tensor(lg.accel_clean), t_cam, scheme="euler")
     rot = torch.rad2deg(so3_log(ref.dR.transpose(-1, -2) @ est.dR).norm(dim=-1))
-    return {"rotation_deg": rot.numpy(), "velocity_m_s": (est.dv - ref.dv).norm(dim=-1).numpy(),
-            "position_m": (est.dp - ref.dp).norm(dim=-1).numpy()}
+    return {
+        "rotation_deg": rot.numpy(),
+        "velocity_m_s": (est.dv - ref.dv).norm(dim=-1).numpy(),
+        "position_m": (est.dp - ref.dp).norm(dim=-1).numpy(),
+    }
 
 
 def _rms(x: np.ndarray) -> float:
@@ -432,8 +478,9 @@ def _rms(x: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def evaluate(model: ImuDenoiser, logs: list[SimImu], settings: DenoiserSettings,
-             intervals: dict[str, int] | None = None) -> dict[str, dict[str, dict[str, float]]]:
+def evaluate(
+    model: ImuDenoiser, logs: list[SimImu], settings: DenoiserSettings, intervals: dict[str, int] | None = None
+) -> dict[str, dict[str, dict[str, float]]]:
     """RMS preintegration errors (per camera interval and per 1 s) of raw, denoised and oracle IMU.
 
     'oracle' subtracts the true biases (what a perfect bias estimate would give: the white-noise floor);
@@ -444,22 +491,33 @@ def evaluate(model: ImuDenoiser, logs: list[SimImu], settings: DenoiserSettings,
     model.eval()
     acc: dict[str, dict[str, dict[str, list[np.ndarray]]]] = {}
     for lg in logs:
-        g, a, _ = denoise_sequence(model, torch.from_numpy(lg.gyro_raw).float(), torch.from_numpy(lg.accel_raw).float(),
-                                   settings.window, settings.context)
-        inputs = {"raw": (lg.gyro_raw, lg.accel_raw), "denoised": (g.double(), a.double()),
-                  "oracle": (lg.gyro_raw - lg.bias_gyro, lg.accel_raw - lg.bias_acc),
-                  "oracle_gyro": (lg.gyro_raw - lg.bias_gyro, lg.accel_raw)}
+        g, a, _ = denoise_sequence(
+            model,
+            torch.from_numpy(lg.gyro_raw).float(),
+            torch.from_numpy(lg.accel_raw).float(),
+            settings.window,
+            settings.context,
+        )
+        inputs = {
+            "raw": (lg.gyro_raw, lg.accel_raw),
+            "denoised": (g.double(), a.double()),
+            "oracle": (lg.gyro_raw - lg.bias_gyro, lg.accel_raw - lg.bias_acc),
+            "oracle_gyro": (lg.gyro_raw - lg.bias_gyro, lg.accel_raw),
+        }
         for span, n in intervals.items():
             for name, (gg, aa) in inputs.items():
                 errs = preintegration_errors(lg, gg, aa, n)
                 for q, e in errs.items():
                     acc.setdefault(span, {}).setdefault(name, {}).setdefault(q, []).append(e)
-    return {span: {name: {q: _rms(np.concatenate(v)) for q, v in qs.items()} for name, qs in names.items()}
-            for span, names in acc.items()}
+    return {
+        span: {name: {q: _rms(np.concatenate(v)) for q, v in qs.items()} for name, qs in names.items()}
+        for span, names in acc.items()
+    }
 
 
-def evaluate_regimes(model: ImuDenoiser, logs_by_regime: dict[str, list[SimImu]], settings: DenoiserSettings
-                     ) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+def evaluate_regimes(
+    model: ImuDenoiser, logs_by_regime: dict[str, list[SimImu]], settings: DenoiserSettings
+) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
     """`evaluate` per bias regime: {regime: {span: {raw | denoised | oracle: {quantity: RMS}}}}."""
     return {name: evaluate(model, logs, settings) for name, logs in logs_by_regime.items()}
 
@@ -469,18 +527,33 @@ def heldout_logs(rng_seed: int, settings: DenoiserSettings) -> dict[str, list[Si
     logs without turn-on bias that never stop (white noise and bias random walk only: nothing a
     window can correct, so the denoiser must leave them alone)."""
     children = np.random.SeedSequence(rng_seed).spawn(len(EVAL_REGIMES) + 1)
-    out = {name: simulate(np.random.default_rng(c), settings.eval_sequences, settings, bias=prior)
-           for (name, prior), c in zip(EVAL_REGIMES.items(), children)}
-    out["unbiased_moving"] = simulate(np.random.default_rng(children[-1]), max(2, settings.eval_sequences // 2),
-                                      settings, bias=BiasPrior("gaussian", (0.0, 0.0), (0.0, 0.0)), rest_fraction=0.0)
+    out = {
+        name: simulate(np.random.default_rng(c), settings.eval_sequences, settings, bias=prior)
+        for (name, prior), c in zip(EVAL_REGIMES.items(), children)
+    }
+    out["unbiased_moving"] = simulate(
+        np.random.default_rng(children[-1]),
+        max(2, settings.eval_sequences // 2),
+        settings,
+        bias=BiasPrior("gaussian", (0.0, 0.0), (0.0, 0.0)),
+        rest_fraction=0.0,
+    )
     return out
 
 
 # ---------------------------------------------------------------------------------------- real logs
 @torch.no_grad()
-def real_log_predictions(model: ImuDenoiser | None, t_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray,
-                         gt: np.ndarray, span_s: float = 1.0, window: int = 200, context: int = 20,
-                         use_gt_bias: bool = False) -> dict[str, float]:
+def real_log_predictions(
+    model: ImuDenoiser | None,
+    t_ns: np.ndarray,
+    gyro_rad_s: np.ndarray,
+    accel_m_s2: np.ndarray,
+    gt: np.ndarray,
+    span_s: float = 1.0,
+    window: int = 200,
+    context: int = 20,
+    use_gt_bias: bool = False,
+) -> dict[str, float]:
     """Predictions over `span_s` from the ground-truth state on a real log, against the ground truth.
 
     The whole log goes through the denoiser (as the pipeline feeds it; model None = raw IMU), then

@@ -30,9 +30,10 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,15 +56,15 @@ Progress = Callable[[str, int, int], None]
 class PoseNetSettings:
     """How much synthetic data, which model, how long to train (docs/pretraining.md says why)."""
 
-    scenes: int = 60                       # procedural scenes (room flights / street drives)
+    scenes: int = 60  # procedural scenes (room flights / street drives)
     street_fraction: float = 0.5
-    gt_pairs: int = 8000                   # degraded geometric-flow pairs (cheap: ~25 ms each)
-    dis_pairs: int = 320                   # DIS pairs at reduced working sizes (two renders each: ~0.3 s)
+    gt_pairs: int = 8000  # degraded geometric-flow pairs (cheap: ~25 ms each)
+    dis_pairs: int = 320  # DIS pairs at reduced working sizes (two renders each: ~0.3 s)
     dis_q_sizes: tuple[tuple[int, int], ...] = ((80, 56), (96, 64), (160, 48))
     eval_scenes: int = 8
-    eval_pairs: int = 24                   # held-out DIS pairs at the working resolution
+    eval_pairs: int = 24  # held-out DIS pairs at the working resolution
     eval_q_size: tuple[int, int] = (160, 112)
-    eval_gt_pairs: int = 48                # held-out degraded geometric pairs (the analytic-vs-DIS gap)
+    eval_gt_pairs: int = 48  # held-out degraded geometric pairs (the analytic-vs-DIS gap)
     channels: tuple[int, ...] = (16, 32, 64, 96, 128)
     hidden: int = 96
     steps: int = 1200
@@ -71,7 +72,7 @@ class PoseNetSettings:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     w_rot: float = 10.0
-    refine_iterations: int = 8             # PoseNet's epipolar refinement at run time (not trained through)
+    refine_iterations: int = 8  # PoseNet's epipolar refinement at run time (not trained through)
     refine_stride: int = 2
 
 
@@ -81,14 +82,14 @@ class WeightHeadSettings:
     (`train_weight_head`; docs/pretraining.md): a short run on a small cached set of pairs."""
 
     scenes: int = 16
-    gt_pairs: int = 384                    # degraded geometric pairs (cheap; drawn first from the data stream)
-    dis_pairs: int = 96                    # DIS pairs at the reduced sizes of PoseNetSettings.dis_q_sizes
-    sources: tuple[str, ...] = ("dis",)    # which pairs train the head: with the geometric ones too, the
-                                           # held-out DIS result got worse (docs/pretraining.md)
+    gt_pairs: int = 384  # degraded geometric pairs (cheap; drawn first from the data stream)
+    dis_pairs: int = 96  # DIS pairs at the reduced sizes of PoseNetSettings.dis_q_sizes
+    sources: tuple[str, ...] = ("dis",)  # which pairs train the head: with the geometric ones too, the
+    # held-out DIS result got worse (docs/pretraining.md)
     steps: int = 200
     batch_size: int = 8
     lr: float = 3e-3
-    rot_scale_rad: float = 1e-3            # `refined_pose_loss` widths: errors far above them weigh little
+    rot_scale_rad: float = 1e-3  # `refined_pose_loss` widths: errors far above them weigh little
     dir_scale: float = 5e-2
 
 
@@ -100,7 +101,9 @@ def _scene_kinds(rng: np.random.Generator, n: int, street_fraction: float) -> li
     return kinds
 
 
-def make_scenes(rng: np.random.Generator, n: int, street_fraction: float, scenes_per_texture: int = 8) -> list[pdata.Scene]:
+def make_scenes(
+    rng: np.random.Generator, n: int, street_fraction: float, scenes_per_texture: int = 8
+) -> list[pdata.Scene]:
     """n procedural scenes; one texture bank is shared by `scenes_per_texture` scenes (textures cost ~1 s)."""
     scenes, textures = [], None
     for i, kind in enumerate(_scene_kinds(rng, n, street_fraction)):
@@ -110,9 +113,15 @@ def make_scenes(rng: np.random.Generator, n: int, street_fraction: float, scenes
     return scenes
 
 
-def generate_pairs(rng: np.random.Generator, scenes: list[pdata.Scene], n_gt: int, n_dis: int,
-                   dis_q_sizes: tuple[tuple[int, int], ...], progress: Progress | None = None,
-                   stage: str = "posenet data") -> list[pdata.PairSample]:
+def generate_pairs(
+    rng: np.random.Generator,
+    scenes: list[pdata.Scene],
+    n_gt: int,
+    n_dis: int,
+    dis_q_sizes: tuple[tuple[int, int], ...],
+    progress: Progress | None = None,
+    stage: str = "posenet data",
+) -> list[pdata.PairSample]:
     """n_gt degraded-geometric-flow pairs (random 1/4 sizes) and n_dis DIS pairs, over the scenes round-robin."""
     dis = pdata.configured_flow() if n_dis else None
     out: list[pdata.PairSample] = []
@@ -130,8 +139,9 @@ def generate_pairs(rng: np.random.Generator, scenes: list[pdata.Scene], n_gt: in
     return out
 
 
-def generate_eval_pairs(rng: np.random.Generator, settings: PoseNetSettings,
-                        progress: Progress | None = None) -> list[pdata.PairSample]:
+def generate_eval_pairs(
+    rng: np.random.Generator, settings: PoseNetSettings, progress: Progress | None = None
+) -> list[pdata.PairSample]:
     """Held-out pairs from scenes of their own seed stream: DIS pairs at the working resolution
     (the headline metrics), then degraded geometric pairs of the same scenes (the domain gap)."""
     scenes = make_scenes(rng, settings.eval_scenes, 0.5)
@@ -186,8 +196,14 @@ def unit(t: torch.Tensor) -> torch.Tensor:
     return t / t.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
 
-def pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor, t: torch.Tensor,
-              w_rot: float, norm: tuple[int, int] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+def pose_loss(
+    omega_hat: torch.Tensor,
+    t_hat: torch.Tensor,
+    omega: torch.Tensor,
+    t: torch.Tensor,
+    w_rot: float,
+    norm: tuple[int, int] | None = None,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """w_rot |omega_hat - omega| + |t_hat - unit(t)| (mean over the batch; direction only where |t| is usable).
 
     norm: (samples, samples with a usable |t|) of the global batch when this batch is one rank's
@@ -206,8 +222,9 @@ def pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor,
     return loss, parts
 
 
-def _shard_loss(model: PoseNet, batch: dict[str, torch.Tensor], settings: PoseNetSettings,
-                ctx: distributed.DistContext) -> tuple[torch.Tensor | None, dict[str, float]]:
+def _shard_loss(
+    model: PoseNet, batch: dict[str, torch.Tensor], settings: PoseNetSettings, ctx: distributed.DistContext
+) -> tuple[torch.Tensor | None, dict[str, float]]:
     """This rank's share of the global batch's pose loss (None when its shard is empty) and the global
     batch's loss parts (summed over the ranks)."""
     n = batch["flow"].shape[0]
@@ -222,8 +239,14 @@ def _shard_loss(model: PoseNet, batch: dict[str, torch.Tensor], settings: PoseNe
     return loss, parts
 
 
-def refined_pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch.Tensor, t: torch.Tensor,
-                      rot_scale_rad: float, dir_scale: float) -> tuple[torch.Tensor, dict[str, float]]:
+def refined_pose_loss(
+    omega_hat: torch.Tensor,
+    t_hat: torch.Tensor,
+    omega: torch.Tensor,
+    t: torch.Tensor,
+    rot_scale_rad: float,
+    dir_scale: float,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """mean of log(1 + |omega_hat - omega| / rot_scale) + log(1 + |t_hat - unit(t)| / dir_scale) (direction only
     where |t| is usable): a robust loss for the refined pose. Its gradient 1 / (scale + error) favours the
     precision of the pairs the refinement gets nearly right; a pair in the wrong basin of the epipolar
@@ -231,7 +254,9 @@ def refined_pose_loss(omega_hat: torch.Tensor, t_hat: torch.Tensor, omega: torch
     rot = (omega_hat - omega).norm(dim=-1)
     has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
     direction = (t_hat - unit(t)).norm(dim=-1)
-    loss = torch.log1p(rot / rot_scale_rad).mean() + (torch.log1p(direction / dir_scale) * has_t).sum() / has_t.sum().clamp_min(1)
+    loss = torch.log1p(rot / rot_scale_rad).mean() + (
+        torch.log1p(direction / dir_scale) * has_t
+    ).sum() / has_t.sum().clamp_min(1)
     with torch.no_grad():
         parts = {"rot_rad": rot.mean().item(), "dir": (direction * has_t).sum().item() / max(1, int(has_t.sum()))}
     return loss, parts
@@ -271,21 +296,30 @@ def _predict(model: PoseNet, pairs: list[pdata.PairSample]) -> dict[str, torch.T
         intr = intrinsics_layer(b["K"], h, w)
         o_reg, t_reg = model.regress(b["flow"], intr)
         o, t = model(b["flow"], intr)
-        for k, v in (("omega", b["omega"]), ("t", b["t"]), ("omega_hat", o), ("t_hat", t),
-                     ("omega_reg", o_reg), ("t_reg", t_reg)):
+        for k, v in (
+            ("omega", b["omega"]),
+            ("t", b["t"]),
+            ("omega_hat", o),
+            ("t_hat", t),
+            ("omega_reg", o_reg),
+            ("t_reg", t_reg),
+        ):
             out[k][idx] = v.float()
     return out
 
 
 def _errors(omega_hat, t_hat, omega, t) -> dict[str, dict[str, float]]:
     has_t = t.norm(dim=-1) > MIN_TRANSLATION_M
-    return {"rotation_deg": _summary(rotation_error_deg(omega_hat, omega)),
-            "direction_deg": _summary(direction_error_deg(t_hat[has_t], t[has_t]))}
+    return {
+        "rotation_deg": _summary(rotation_error_deg(omega_hat, omega)),
+        "direction_deg": _summary(direction_error_deg(t_hat[has_t], t[has_t])),
+    }
 
 
 @torch.no_grad()
-def evaluate(model: PoseNet, pairs: list[pdata.PairSample], mean_omega: np.ndarray,
-             mean_dir: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:
+def evaluate(
+    model: PoseNet, pairs: list[pdata.PairSample], mean_omega: np.ndarray, mean_dir: np.ndarray
+) -> dict[str, dict[str, dict[str, float]]]:
     """Rotation / direction errors (deg, mean and median) of the model and of the trivial baselines.
 
     Headline keys ('model': as it runs, with its refinement; 'regression': the network alone;
@@ -304,27 +338,38 @@ def evaluate(model: PoseNet, pairs: list[pdata.PairSample], mean_omega: np.ndarr
     mo = torch.as_tensor(mean_omega, dtype=torch.float32).expand(B, 3)
     md = torch.as_tensor(mean_dir, dtype=torch.float32).expand(B, 3)
     out: dict = {}
-    for name, (oo, tt) in {"model": (p["omega_hat"][head], p["t_hat"][head]),
-                           "regression": (p["omega_reg"][head], p["t_reg"][head]),
-                           "zero_motion": (zero, forward), "mean_motion": (mo, md)}.items():
+    for name, (oo, tt) in {
+        "model": (p["omega_hat"][head], p["t_hat"][head]),
+        "regression": (p["omega_reg"][head], p["t_reg"][head]),
+        "zero_motion": (zero, forward),
+        "mean_motion": (mo, md),
+    }.items():
         out[name] = _errors(oo, tt, omega, t)
     large = t.norm(dim=-1) > 0.1
     if bool(large.any()):
-        out["large_motion"] = {"count": int(large.sum()),
-                               **_errors(p["omega_hat"][head][large], p["t_hat"][head][large], omega[large], t[large])}
-    out["pairs"] = {"count": B, "true_rotation_deg": _summary(torch.rad2deg(omega.norm(dim=-1))),
-                    "true_translation_m": _summary(t.norm(dim=-1))}
+        out["large_motion"] = {
+            "count": int(large.sum()),
+            **_errors(p["omega_hat"][head][large], p["t_hat"][head][large], omega[large], t[large]),
+        }
+    out["pairs"] = {
+        "count": B,
+        "true_rotation_deg": _summary(torch.rad2deg(omega.norm(dim=-1))),
+        "true_translation_m": _summary(t.norm(dim=-1)),
+    }
     geo = torch.tensor([q.source == "gt" for q in pairs]) & ~head
     if bool(geo.any()):
-        out["geometric_flow"] = {"count": int(geo.sum()),
-                                 "model": _errors(p["omega_hat"][geo], p["t_hat"][geo], p["omega"][geo], p["t"][geo]),
-                                 "regression": _errors(p["omega_reg"][geo], p["t_reg"][geo], p["omega"][geo], p["t"][geo])}
+        out["geometric_flow"] = {
+            "count": int(geo.sum()),
+            "model": _errors(p["omega_hat"][geo], p["t_hat"][geo], p["omega"][geo], p["t"][geo]),
+            "regression": _errors(p["omega_reg"][geo], p["t_reg"][geo], p["omega"][geo], p["t"][geo]),
+        }
     return out
 
 
 # ---------------------------------------------------------------------------------------- training
-def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
-          progress: Progress | None = None) -> tuple[PoseNet, list[dict[str, float]]]:
+def train(
+    pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int, progress: Progress | None = None
+) -> tuple[PoseNet, list[dict[str, float]]]:
     """Train a fresh PoseNet(settings.channels, settings.hidden, refinement) on `pairs`; deterministic given seed.
 
     Each step draws one size bucket (with probability proportional to its size) and a batch from it.
@@ -373,15 +418,24 @@ def train(pairs: list[pdata.PairSample], settings: PoseNetSettings, seed: int,
         history.append({"step": step, "loss": loss_value, **parts})
         if progress is not None:
             progress("posenet train", step + 1, settings.steps)
-    log.info("posenet: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
-             float(np.mean([h["loss"] for h in history[-20:]])))
+    log.info(
+        "posenet: %d steps in %.0f s, last loss %.4f",
+        settings.steps,
+        time.perf_counter() - t0,
+        float(np.mean([h["loss"] for h in history[-20:]])),
+    )
     distributed.assert_in_sync(model, ctx)
     model.eval()
     return model, history
 
 
-def train_weight_head(model: PoseNet, pairs: list[pdata.PairSample], settings: WeightHeadSettings, seed: int,
-                      progress: Progress | None = None) -> tuple[PoseNet, list[dict[str, float]]]:
+def train_weight_head(
+    model: PoseNet,
+    pairs: list[pdata.PairSample],
+    settings: WeightHeadSettings,
+    seed: int,
+    progress: Progress | None = None,
+) -> tuple[PoseNet, list[dict[str, float]]]:
     """Train `model.weight_head` only (the regression frozen) through the epipolar refinement.
 
     The loss is `refined_pose_loss` of the REFINED pose, so the head learns which pixels' flow to trust
@@ -396,7 +450,8 @@ def train_weight_head(model: PoseNet, pairs: list[pdata.PairSample], settings: W
     params = list(model.weight_head.parameters())
     opt = torch.optim.Adam(params, lr=settings.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * k / max(1, settings.steps))))
+        opt, lambda k: 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * k / max(1, settings.steps)))
+    )
     buckets = list(_buckets(pairs).values())
     weights = np.array([len(b) for b in buckets], dtype=np.float64)
     history: list[dict[str, float]] = []
@@ -406,8 +461,9 @@ def train_weight_head(model: PoseNet, pairs: list[pdata.PairSample], settings: W
         batch = _sample_batch(rng, buckets, weights, pairs, settings.batch_size)
         h, w = batch["flow"].shape[-2:]
         omega_hat, t_hat = model(batch["flow"], intrinsics_layer(batch["K"], h, w))
-        loss, parts = refined_pose_loss(omega_hat, t_hat, batch["omega"], batch["t"],
-                                        settings.rot_scale_rad, settings.dir_scale)
+        loss, parts = refined_pose_loss(
+            omega_hat, t_hat, batch["omega"], batch["t"], settings.rot_scale_rad, settings.dir_scale
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -420,8 +476,12 @@ def train_weight_head(model: PoseNet, pairs: list[pdata.PairSample], settings: W
             progress("posenet weight head", step + 1, settings.steps)
     for p in model.parameters():
         p.requires_grad_(True)
-    log.info("posenet weight head: %d steps in %.0f s, last loss %.4f", settings.steps, time.perf_counter() - t0,
-             float(np.mean([h["loss"] for h in history[-20:]])))
+    log.info(
+        "posenet weight head: %d steps in %.0f s, last loss %.4f",
+        settings.steps,
+        time.perf_counter() - t0,
+        float(np.mean([h["loss"] for h in history[-20:]])),
+    )
     return model, history
 
 
@@ -446,29 +506,41 @@ def refinement_sensitivity(model: PoseNet, pairs: list[pdata.PairSample]) -> dic
             conf = model.confidence(flow, intr)
         o0, t0 = o0.double().requires_grad_(), t0.double().requires_grad_()
         wts = (torch.ones(1, 1, h, w, dtype=torch.float64) if conf is None else conf.double()).requires_grad_()
-        o, t = epipolar_refine(flow.double(), intr.double(), o0, t0, model.refine_iterations,
-                               stride=model.refine_stride, weights=wts)
+        o, t = epipolar_refine(
+            flow.double(), intr.double(), o0, t0, model.refine_iterations, stride=model.refine_stride, weights=wts
+        )
         y = torch.cat([o, t], -1)[0]
         o_m, t_m = model(flow, intr)
         y_m = torch.cat([o_m, t_m], -1)[0]
-        rows = {k: [] for k in ("d_pose_d_network_output", "d_pose_d_weights",
-                                "d_pose_d_regression_params", "d_pose_d_head_params")}
+        rows = {
+            k: []
+            for k in (
+                "d_pose_d_network_output",
+                "d_pose_d_weights",
+                "d_pose_d_regression_params",
+                "d_pose_d_head_params",
+            )
+        }
         for i in range(6):
             g_o, g_t, g_w = torch.autograd.grad(y[i], (o0, t0, wts), retain_graph=True)
             rows["d_pose_d_network_output"].append(float(torch.cat([g_o, g_t], -1).square().sum()))
             rows["d_pose_d_weights"].append(float(g_w.square().sum()))
             grads = torch.autograd.grad(y_m[i], reg + head, retain_graph=True, allow_unused=True)
             sq = [0.0 if g is None else float(g.double().square().sum()) for g in grads]
-            rows["d_pose_d_regression_params"].append(sum(sq[:len(reg)]))
-            rows["d_pose_d_head_params"].append(sum(sq[len(reg):]))
+            rows["d_pose_d_regression_params"].append(sum(sq[: len(reg)]))
+            rows["d_pose_d_head_params"].append(sum(sq[len(reg) :]))
         for k, v in rows.items():
             out.setdefault(k, []).append(math.sqrt(sum(v)))
     return {k: {"median": float(np.median(v)), "max": float(np.max(v))} for k, v in out.items()}
 
 
-def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
-                         settings: WeightHeadSettings = WeightHeadSettings(),
-                         progress: Progress | None = None) -> dict[str, Any]:
+def pretrain_weight_head(
+    source: str | Path,
+    out: str | Path,
+    seed: int = 0,
+    settings: WeightHeadSettings = WeightHeadSettings(),
+    progress: Progress | None = None,
+) -> dict[str, Any]:
     """Add a confidence head to the PoseNet checkpoint `source`, train it (`train_weight_head`) and save to `out`.
 
     Data: `settings.scenes` procedural scenes of the seed's 'posenet_data' stream (the stream the
@@ -482,8 +554,10 @@ def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
     config["channels"] = tuple(config.get("channels", PoseNet().config["channels"]))
     config["weight_head"] = True
     if not config.get("refine_iterations"):
-        raise IslamError(f"checkpoint {source} has no epipolar refinement (refine_iterations 0): "
-                         "a weight head needs one; give a refined posenet.pt")
+        raise IslamError(
+            f"checkpoint {source} has no epipolar refinement (refine_iterations 0): "
+            "a weight head needs one; give a refined posenet.pt"
+        )
     model = PoseNet(**config)
     regression = {k: v for k, v in payload["state_dict"].items() if not k.startswith("weight_head.")}
     missing, unexpected = model.load_state_dict(regression, strict=False)
@@ -493,35 +567,59 @@ def pretrain_weight_head(source: str | Path, out: str | Path, seed: int = 0,
     t0 = time.perf_counter()
     data_rng = np.random.default_rng(seeds["posenet_data"])
     scenes = make_scenes(data_rng, settings.scenes, 0.5)
-    pairs = generate_pairs(data_rng, scenes, settings.gt_pairs, settings.dis_pairs, PoseNetSettings().dis_q_sizes,
-                           progress, "weight head data")
+    pairs = generate_pairs(
+        data_rng,
+        scenes,
+        settings.gt_pairs,
+        settings.dis_pairs,
+        PoseNetSettings().dis_q_sizes,
+        progress,
+        "weight head data",
+    )
     eval_pairs = generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), PoseNetSettings(), progress)
     t_data = time.perf_counter() - t0
     train_pairs = [p for p in pairs if p.source in settings.sources]
     if not train_pairs:
         raise IslamError(f"no training pairs of sources {settings.sources}; use 'gt' and/or 'dis' with pairs > 0")
     old_report = dict(payload.get("meta", {}).get("report") or {})
-    mean = (np.asarray(old_report["train_mean_omega"]), np.asarray(old_report["train_mean_direction"])) \
-        if "train_mean_omega" in old_report else mean_motion(pairs)
+    mean = (
+        (np.asarray(old_report["train_mean_omega"]), np.asarray(old_report["train_mean_direction"]))
+        if "train_mean_omega" in old_report
+        else mean_motion(pairs)
+    )
     before = evaluate(model, eval_pairs, *mean)  # the fresh head gives exactly the unweighted refinement
     dis_eval = [p for p in eval_pairs if p.source == "dis"][:8]
     sens_before = refinement_sensitivity(model, dis_eval)
     model, history = train_weight_head(model, train_pairs, settings, seed, progress)
     after = evaluate(model, eval_pairs, *mean)
-    report = {"seed": seed, "source": str(source), "wall_s": time.perf_counter() - t0, "data_s": t_data,
-              "train_pairs": len(train_pairs), "heldout_before": before, "heldout": after,
-              "sensitivity_before": sens_before, "sensitivity": refinement_sensitivity(model, dis_eval),
-              "head_parameters": sum(p.numel() for p in model.weight_head.parameters()),
-              "first_loss": float(np.mean([h["loss"] for h in history[:20]])),
-              "final_loss": float(np.mean([h["loss"] for h in history[-20:]]))}
+    report = {
+        "seed": seed,
+        "source": str(source),
+        "wall_s": time.perf_counter() - t0,
+        "data_s": t_data,
+        "train_pairs": len(train_pairs),
+        "heldout_before": before,
+        "heldout": after,
+        "sensitivity_before": sens_before,
+        "sensitivity": refinement_sensitivity(model, dis_eval),
+        "head_parameters": sum(p.numel() for p in model.weight_head.parameters()),
+        "first_loss": float(np.mean([h["loss"] for h in history[:20]])),
+        "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
+    }
     meta = dict(payload.get("meta") or {})
     meta["report"] = plain({**old_report, "heldout": after})
     meta["weight_head"] = plain({**report, "settings": dataclasses.asdict(settings)})
     meta.update(provenance())
     save_checkpoint(out, "posenet", model.state_dict(), model.config, meta)
-    log.info("posenet weight head: wrote %s (%.0f s); held-out rotation %.3f -> %.3f deg, direction %.2f -> %.2f deg",
-             out, report["wall_s"], before["model"]["rotation_deg"]["mean"], after["model"]["rotation_deg"]["mean"],
-             before["model"]["direction_deg"]["mean"], after["model"]["direction_deg"]["mean"])
+    log.info(
+        "posenet weight head: wrote %s (%.0f s); held-out rotation %.3f -> %.3f deg, direction %.2f -> %.2f deg",
+        out,
+        report["wall_s"],
+        before["model"]["rotation_deg"]["mean"],
+        after["model"]["rotation_deg"]["mean"],
+        before["model"]["direction_deg"]["mean"],
+        after["model"]["direction_deg"]["mean"],
+    )
     return report
 
 
@@ -538,7 +636,9 @@ def compare_flow_sources(seed: int, settings: PoseNetSettings, progress: Progres
     scenes = make_scenes(rng, settings.scenes, settings.street_fraction)
     clean, degraded = [], []
     for i in range(settings.gt_pairs):
-        size = pdata.Q_SIZES[int(np.random.default_rng([seed, i, 0]).choice(len(pdata.Q_SIZES), p=pdata.Q_SIZE_WEIGHTS))]
+        size = pdata.Q_SIZES[
+            int(np.random.default_rng([seed, i, 0]).choice(len(pdata.Q_SIZES), p=pdata.Q_SIZE_WEIGHTS))
+        ]
         scene = scenes[i % len(scenes)]
         clean.append(pdata.sample_gt_pair(np.random.default_rng([seed, i, 1]), scene, size, degrade=False))
         degraded.append(pdata.sample_gt_pair(np.random.default_rng([seed, i, 1]), scene, size, degrade=True))

@@ -29,9 +29,10 @@ import hashlib
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -66,15 +67,28 @@ def default_settings(quick: bool = False) -> PretrainSettings:
     if not quick:
         return PretrainSettings()
     return PretrainSettings(
-        posenet=pretrain_posenet.PoseNetSettings(scenes=3, gt_pairs=48, dis_pairs=4, eval_scenes=2, eval_pairs=4,
-                                                 eval_q_size=(80, 56), steps=12, batch_size=8),
-        denoiser=pretrain_imu.DenoiserSettings(sequences=2, duration_s=20.0, eval_sequences=1, steps=10, batch_size=8))
+        posenet=pretrain_posenet.PoseNetSettings(
+            scenes=3,
+            gt_pairs=48,
+            dis_pairs=4,
+            eval_scenes=2,
+            eval_pairs=4,
+            eval_q_size=(80, 56),
+            steps=12,
+            batch_size=8,
+        ),
+        denoiser=pretrain_imu.DenoiserSettings(sequences=2, duration_s=20.0, eval_sequences=1, steps=10, batch_size=8),
+    )
 
 
 def fingerprint(part: str, settings: Any, seed: int, model_config: dict[str, Any] | None = None) -> str:
     """Hash of one model's settings, the seed, the package version and (if given) its model_config."""
-    content = {"part": part, "settings": dataclasses.asdict(settings), "seed": seed,
-               "version": provenance().get("package_version")}
+    content = {
+        "part": part,
+        "settings": dataclasses.asdict(settings),
+        "seed": seed,
+        "version": provenance().get("package_version"),
+    }
     if model_config is not None:  # e.g. the denoiser's fixed input scales, which are not settings
         content["model_config"] = model_config
     blob = json.dumps(content, sort_keys=True, default=str)
@@ -105,8 +119,9 @@ def _resumed(path: Path, kind: str, fp: str, ctx: distributed.DistContext) -> di
     return distributed.broadcast_object(report, ctx)
 
 
-def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSettings, seed: int,
-                          progress: Progress | None = None) -> dict[str, Any]:
+def pretrain_posenet_part(
+    out_dir: Path, settings: pretrain_posenet.PoseNetSettings, seed: int, progress: Progress | None = None
+) -> dict[str, Any]:
     """Generate data, train, evaluate and save posenet.pt; returns the report entry."""
     fp = fingerprint("posenet", settings, seed)
     path = out_dir / CHECKPOINT_FILES["posenet"]
@@ -118,10 +133,14 @@ def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSetti
     t0 = time.perf_counter()
     data_rng = np.random.default_rng(seeds["posenet_data"])
     scenes = pretrain_posenet.make_scenes(data_rng, settings.scenes, settings.street_fraction)
-    pairs = pretrain_posenet.generate_pairs(data_rng, scenes, settings.gt_pairs, settings.dis_pairs,
-                                            settings.dis_q_sizes, progress)
-    eval_pairs = pretrain_posenet.generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), settings, progress) \
-        if ctx.is_main else []
+    pairs = pretrain_posenet.generate_pairs(
+        data_rng, scenes, settings.gt_pairs, settings.dis_pairs, settings.dis_q_sizes, progress
+    )
+    eval_pairs = (
+        pretrain_posenet.generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), settings, progress)
+        if ctx.is_main
+        else []
+    )
     t_data = time.perf_counter() - t0
     model, history = pretrain_posenet.train(pairs, settings, seeds["posenet_train"], progress)
     if not ctx.is_main:  # rank 0 evaluates and writes; the others take its report
@@ -129,24 +148,44 @@ def pretrain_posenet_part(out_dir: Path, settings: pretrain_posenet.PoseNetSetti
     mean_omega, mean_dir = pretrain_posenet.mean_motion(pairs)
     metrics = pretrain_posenet.evaluate(model, eval_pairs, mean_omega, mean_dir)
     wall = time.perf_counter() - t0
-    report = {"fingerprint": fp, "wall_s": wall, "data_s": t_data, "train_pairs": len(pairs),
-              "train_pairs_dis": sum(p.source == "dis" for p in pairs), "heldout": metrics,
-              "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
-              "parameters": sum(p.numel() for p in model.parameters()),
-              # the 'mean motion' baseline, kept so held-out checks can compare against it later
-              "train_mean_omega": mean_omega.tolist(), "train_mean_direction": mean_dir.tolist()}
-    meta = {"fingerprint": fp, "seed": seed, "settings": plain(dataclasses.asdict(settings)), "report": plain(report),
-            "trained_on": "procedural synthetic pairs (islam_gtsam.pretraining.data)", **provenance()}
+    report = {
+        "fingerprint": fp,
+        "wall_s": wall,
+        "data_s": t_data,
+        "train_pairs": len(pairs),
+        "train_pairs_dis": sum(p.source == "dis" for p in pairs),
+        "heldout": metrics,
+        "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        # the 'mean motion' baseline, kept so held-out checks can compare against it later
+        "train_mean_omega": mean_omega.tolist(),
+        "train_mean_direction": mean_dir.tolist(),
+    }
+    meta = {
+        "fingerprint": fp,
+        "seed": seed,
+        "settings": plain(dataclasses.asdict(settings)),
+        "report": plain(report),
+        "trained_on": "procedural synthetic pairs (islam_gtsam.pretraining.data)",
+        **provenance(),
+    }
     save_checkpoint(path, "posenet", model.state_dict(), model.config, meta)
     distributed.broadcast_object(report, ctx)
-    log.info("posenet: wrote %s (%.0f s); held-out rotation %.3f deg, direction %.2f deg (zero motion: %.3f / %.2f)",
-             path, wall, metrics["model"]["rotation_deg"]["mean"], metrics["model"]["direction_deg"]["mean"],
-             metrics["zero_motion"]["rotation_deg"]["mean"], metrics["zero_motion"]["direction_deg"]["mean"])
+    log.info(
+        "posenet: wrote %s (%.0f s); held-out rotation %.3f deg, direction %.2f deg (zero motion: %.3f / %.2f)",
+        path,
+        wall,
+        metrics["model"]["rotation_deg"]["mean"],
+        metrics["model"]["direction_deg"]["mean"],
+        metrics["zero_motion"]["rotation_deg"]["mean"],
+        metrics["zero_motion"]["direction_deg"]["mean"],
+    )
     return report
 
 
-def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSettings, seed: int,
-                           progress: Progress | None = None) -> dict[str, Any]:
+def pretrain_denoiser_part(
+    out_dir: Path, settings: pretrain_imu.DenoiserSettings, seed: int, progress: Progress | None = None
+) -> dict[str, Any]:
     """Simulate, train, evaluate and save imu_denoiser.pt; returns the report entry."""
     fp = fingerprint("denoiser", settings, seed, pretrain_imu.make_model(settings).config)
     path = out_dir / CHECKPOINT_FILES["denoiser"]
@@ -163,26 +202,49 @@ def pretrain_denoiser_part(out_dir: Path, settings: pretrain_imu.DenoiserSetting
         return distributed.broadcast_object(None, ctx)
     metrics = pretrain_imu.evaluate_regimes(model, held_out, settings)
     wall = time.perf_counter() - t0
-    report = {"fingerprint": fp, "wall_s": wall, "train_samples": int(sum(len(lg.t_ns) for lg in logs)),
-              "heldout": metrics, "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
-              "parameters": sum(p.numel() for p in model.parameters())}
-    meta = {"fingerprint": fp, "seed": seed, "settings": plain(dataclasses.asdict(settings)), "report": plain(report),
-            "imu_rate_hz": pretrain_imu.IMU_RATE_HZ, "window": settings.window, "context": settings.context,
-            "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.pretraining.imu)",
-            **provenance()}
+    report = {
+        "fingerprint": fp,
+        "wall_s": wall,
+        "train_samples": int(sum(len(lg.t_ns) for lg in logs)),
+        "heldout": metrics,
+        "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
+        "parameters": sum(p.numel() for p in model.parameters()),
+    }
+    meta = {
+        "fingerprint": fp,
+        "seed": seed,
+        "settings": plain(dataclasses.asdict(settings)),
+        "report": plain(report),
+        "imu_rate_hz": pretrain_imu.IMU_RATE_HZ,
+        "window": settings.window,
+        "context": settings.context,
+        "trained_on": "simulated ADIS16448-grade IMU on procedural trajectories (islam_gtsam.pretraining.imu)",
+        **provenance(),
+    }
     save_checkpoint(path, "imu_denoiser", model.state_dict(), model.config, meta)
     distributed.broadcast_object(report, ctx)
     for regime, spans in metrics.items():
         m1 = spans["interval_1s"]
-        log.info("denoiser: held-out %s, 1 s rotation error %.4f deg (raw %.4f), velocity %.5f m/s (raw %.5f)",
-                 regime, m1["denoised"]["rotation_deg"], m1["raw"]["rotation_deg"],
-                 m1["denoised"]["velocity_m_s"], m1["raw"]["velocity_m_s"])
+        log.info(
+            "denoiser: held-out %s, 1 s rotation error %.4f deg (raw %.4f), velocity %.5f m/s (raw %.5f)",
+            regime,
+            m1["denoised"]["rotation_deg"],
+            m1["raw"]["rotation_deg"],
+            m1["denoised"]["velocity_m_s"],
+            m1["raw"]["velocity_m_s"],
+        )
     log.info("denoiser: wrote %s (%.0f s)", path, wall)
     return report
 
 
-def run_pretrain(out_dir: str | Path, what: str = "both", seed: int = 0, quick: bool = False,
-                 progress: Progress | None = None, settings: PretrainSettings | None = None) -> dict[str, Any]:
+def run_pretrain(
+    out_dir: str | Path,
+    what: str = "both",
+    seed: int = 0,
+    quick: bool = False,
+    progress: Progress | None = None,
+    settings: PretrainSettings | None = None,
+) -> dict[str, Any]:
     """Pretrain the models named by `what` into out_dir; returns (and writes) the report.
 
     progress(stage, done, total) is called as data is generated and steps are taken.
@@ -239,7 +301,11 @@ def _merged_report(path: Path, report: dict[str, Any]) -> dict[str, Any]:
     runs = dict(old.get("runs", {})) if isinstance(old.get("runs"), dict) else {}
     for part in ("posenet", "denoiser"):
         if part in report:
-            runs[part] = {"seed": report["seed"], "quick": report["quick"], "what": report["what"],
-                          "provenance": report["provenance"]}
+            runs[part] = {
+                "seed": report["seed"],
+                "quick": report["quick"],
+                "what": report["what"],
+                "provenance": report["provenance"],
+            }
     merged["runs"] = runs
     return merged

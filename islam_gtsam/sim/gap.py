@@ -63,47 +63,145 @@ GAP_PRESETS: dict[str, dict[str, Any]] = {
     # grain of pretraining (smoother family, lower contrast, larger features); ADIS16448 with
     # datasheet-level scale and misalignment errors.
     "euroc_real": dict(
-        exposure_walk=0.25, exposure_walk_tau_s=3.0, exposure_jump_hz=0.15, exposure_jump_sigma=0.3,
-        exposure_lag_s=0.3, stereo_gain_mismatch=0.06, vignetting=0.35, vignetting_centre_px=8.0,
-        gamma=1.1, response_s_curve=0.1, black_level_dn=3.0, shot_noise_dn=2.5, read_noise_dn=1.5, prnu=0.01,
-        blur_exposure_s=0.008, distortion_k1=0.004, distortion_k2=-0.002, distortion_p1=0.0005,
-        distortion_p2=-0.0004, focal_error=0.004, principal_point_error_px=1.5, rectification_error_deg=0.05,
-        texture_mix=0.7, texture_beta=2.6, texture_contrast=0.6, texture_scale=2.0, light_ambient=0.45,
+        exposure_walk=0.25,
+        exposure_walk_tau_s=3.0,
+        exposure_jump_hz=0.15,
+        exposure_jump_sigma=0.3,
+        exposure_lag_s=0.3,
+        stereo_gain_mismatch=0.06,
+        vignetting=0.35,
+        vignetting_centre_px=8.0,
+        gamma=1.1,
+        response_s_curve=0.1,
+        black_level_dn=3.0,
+        shot_noise_dn=2.5,
+        read_noise_dn=1.5,
+        prnu=0.01,
+        blur_exposure_s=0.008,
+        distortion_k1=0.004,
+        distortion_k2=-0.002,
+        distortion_p1=0.0005,
+        distortion_p2=-0.0004,
+        focal_error=0.004,
+        principal_point_error_px=1.5,
+        rectification_error_deg=0.05,
+        texture_mix=0.7,
+        texture_beta=2.6,
+        texture_contrast=0.6,
+        texture_scale=2.0,
+        light_ambient=0.45,
         light_tilt_deg=25.0,
-        gyro_scale_sigma=0.005, acc_scale_sigma=0.005, gyro_misalignment_rad=0.002, acc_misalignment_rad=0.002,
-        imu_bias0_scale=4.0, imu_bias_walk_scale=3.0, imu_time_offset_s=0.002),
+        gyro_scale_sigma=0.005,
+        acc_scale_sigma=0.005,
+        gyro_misalignment_rad=0.002,
+        acc_misalignment_rad=0.002,
+        imu_bias0_scale=4.0,
+        imu_bias_walk_scale=3.0,
+        imu_time_offset_s=0.002,
+    ),
     # KITTI: Flea2 CCDs outdoors: bright, high-contrast sunlit scenes with auto exposure (short
     # exposures, but 10 Hz at 10 m/s near the road), a gamma response that saturates highlights,
     # lower noise, moderate vignetting; road, facades and vegetation of other statistics than the
     # procedural bricks and asphalt (less fine grain, larger features) under harder light; an
     # OXTS-grade IMU (small scale errors) on a car-mounted rig.
     "kitti_real": dict(
-        exposure_walk=0.3, exposure_walk_tau_s=4.0, exposure_jump_hz=0.2, exposure_jump_sigma=0.35,
-        exposure_lag_s=0.4, stereo_gain_mismatch=-0.05, vignetting=0.25, vignetting_centre_px=10.0,
-        gamma=2.0, response_s_curve=0.3, black_level_dn=2.0, shot_noise_dn=1.5, read_noise_dn=1.0, prnu=0.005,
-        blur_exposure_s=0.004, distortion_k1=-0.003, distortion_k2=0.001, distortion_p1=-0.0004,
-        distortion_p2=0.0003, focal_error=-0.003, principal_point_error_px=2.0, rectification_error_deg=0.03,
-        texture_mix=0.8, texture_beta=2.2, texture_contrast=0.75, texture_scale=1.5, light_ambient=0.35,
+        exposure_walk=0.3,
+        exposure_walk_tau_s=4.0,
+        exposure_jump_hz=0.2,
+        exposure_jump_sigma=0.35,
+        exposure_lag_s=0.4,
+        stereo_gain_mismatch=-0.05,
+        vignetting=0.25,
+        vignetting_centre_px=10.0,
+        gamma=2.0,
+        response_s_curve=0.3,
+        black_level_dn=2.0,
+        shot_noise_dn=1.5,
+        read_noise_dn=1.0,
+        prnu=0.005,
+        blur_exposure_s=0.004,
+        distortion_k1=-0.003,
+        distortion_k2=0.001,
+        distortion_p1=-0.0004,
+        distortion_p2=0.0003,
+        focal_error=-0.003,
+        principal_point_error_px=2.0,
+        rectification_error_deg=0.03,
+        texture_mix=0.8,
+        texture_beta=2.2,
+        texture_contrast=0.75,
+        texture_scale=1.5,
+        light_ambient=0.35,
         light_tilt_deg=40.0,
-        gyro_scale_sigma=0.002, acc_scale_sigma=0.002, gyro_misalignment_rad=0.001, acc_misalignment_rad=0.001,
-        imu_bias0_scale=3.0, imu_bias_walk_scale=2.0, imu_time_offset_s=-0.003),
+        gyro_scale_sigma=0.002,
+        acc_scale_sigma=0.002,
+        gyro_misalignment_rad=0.001,
+        acc_misalignment_rad=0.001,
+        imu_bias0_scale=3.0,
+        imu_bias_walk_scale=2.0,
+        imu_time_offset_s=-0.003,
+    ),
     # Everything at once, harder than either dataset: the upper end a method should still survive.
     "strong": dict(
-        exposure_walk=0.45, exposure_walk_tau_s=2.0, exposure_jump_hz=0.4, exposure_jump_sigma=0.5,
-        exposure_lag_s=0.25, stereo_gain_mismatch=0.12, vignetting=0.5, vignetting_centre_px=20.0,
-        gamma=2.2, response_s_curve=0.5, black_level_dn=5.0, shot_noise_dn=4.0, read_noise_dn=3.0, prnu=0.02,
-        blur_exposure_s=0.015, distortion_k1=0.012, distortion_k2=-0.006, distortion_p1=0.0015,
-        distortion_p2=-0.001, focal_error=0.01, principal_point_error_px=4.0, rectification_error_deg=0.12,
-        texture_mix=1.0, texture_beta=3.0, texture_contrast=0.45, texture_scale=2.5, light_ambient=0.3,
+        exposure_walk=0.45,
+        exposure_walk_tau_s=2.0,
+        exposure_jump_hz=0.4,
+        exposure_jump_sigma=0.5,
+        exposure_lag_s=0.25,
+        stereo_gain_mismatch=0.12,
+        vignetting=0.5,
+        vignetting_centre_px=20.0,
+        gamma=2.2,
+        response_s_curve=0.5,
+        black_level_dn=5.0,
+        shot_noise_dn=4.0,
+        read_noise_dn=3.0,
+        prnu=0.02,
+        blur_exposure_s=0.015,
+        distortion_k1=0.012,
+        distortion_k2=-0.006,
+        distortion_p1=0.0015,
+        distortion_p2=-0.001,
+        focal_error=0.01,
+        principal_point_error_px=4.0,
+        rectification_error_deg=0.12,
+        texture_mix=1.0,
+        texture_beta=3.0,
+        texture_contrast=0.45,
+        texture_scale=2.5,
+        light_ambient=0.3,
         light_tilt_deg=50.0,
-        gyro_scale_sigma=0.01, acc_scale_sigma=0.01, gyro_misalignment_rad=0.005, acc_misalignment_rad=0.005,
-        imu_bias0_scale=8.0, imu_bias_walk_scale=6.0, imu_time_offset_s=0.005),
+        gyro_scale_sigma=0.01,
+        acc_scale_sigma=0.01,
+        gyro_misalignment_rad=0.005,
+        acc_misalignment_rad=0.005,
+        imu_bias0_scale=8.0,
+        imu_bias_walk_scale=6.0,
+        imu_time_offset_s=0.005,
+    ),
 }
 
-_PHOTOMETRIC = ("exposure_walk", "exposure_jump_sigma", "stereo_gain_mismatch", "vignetting", "black_level_dn",
-                "shot_noise_dn", "read_noise_dn", "prnu", "blur_exposure_s", "response_s_curve")
-_GEOMETRIC = ("distortion_k1", "distortion_k2", "distortion_p1", "distortion_p2", "focal_error",
-              "principal_point_error_px", "rectification_error_deg")
+_PHOTOMETRIC = (
+    "exposure_walk",
+    "exposure_jump_sigma",
+    "stereo_gain_mismatch",
+    "vignetting",
+    "black_level_dn",
+    "shot_noise_dn",
+    "read_noise_dn",
+    "prnu",
+    "blur_exposure_s",
+    "response_s_curve",
+)
+_GEOMETRIC = (
+    "distortion_k1",
+    "distortion_k2",
+    "distortion_p1",
+    "distortion_p2",
+    "focal_error",
+    "principal_point_error_px",
+    "rectification_error_deg",
+)
 _IMU = ("gyro_scale_sigma", "acc_scale_sigma", "gyro_misalignment_rad", "acc_misalignment_rad", "imu_time_offset_s")
 
 
@@ -154,34 +252,56 @@ def imu_active(gap: GapConfig) -> bool:
 def validate(gap: GapConfig, sim: SimConfig) -> None:
     """Raise IslamError for settings outside the model's domain."""
     checks = [
-        (gap.exposure_walk >= 0 and gap.exposure_jump_sigma >= 0 and gap.exposure_jump_hz >= 0,
-         "sim.gap.exposure_walk, exposure_jump_sigma and exposure_jump_hz must be >= 0"),
-        (gap.exposure_walk_tau_s > 0 and gap.exposure_lag_s >= 0,
-         "sim.gap.exposure_walk_tau_s must be > 0 and exposure_lag_s >= 0"),
+        (
+            gap.exposure_walk >= 0 and gap.exposure_jump_sigma >= 0 and gap.exposure_jump_hz >= 0,
+            "sim.gap.exposure_walk, exposure_jump_sigma and exposure_jump_hz must be >= 0",
+        ),
+        (
+            gap.exposure_walk_tau_s > 0 and gap.exposure_lag_s >= 0,
+            "sim.gap.exposure_walk_tau_s must be > 0 and exposure_lag_s >= 0",
+        ),
         (gap.stereo_gain_mismatch > -0.9, "sim.gap.stereo_gain_mismatch must be > -0.9"),
         (0 <= gap.vignetting < 1, "sim.gap.vignetting must be in [0, 1)"),
-        (gap.vignetting_centre_px >= 0 and gap.principal_point_error_px >= 0,
-         "sim.gap.vignetting_centre_px and principal_point_error_px must be >= 0 (the direction comes from the seed)"),
+        (
+            gap.vignetting_centre_px >= 0 and gap.principal_point_error_px >= 0,
+            "sim.gap.vignetting_centre_px and principal_point_error_px must be >= 0 (the direction comes from the seed)",
+        ),
         (0.2 <= gap.gamma <= 5, "sim.gap.gamma must be in [0.2, 5]"),
-        (0 <= gap.response_s_curve <= 1, "sim.gap.response_s_curve must be in [0, 1] (above 1 the curve is not monotone)"),
-        (min(gap.black_level_dn, gap.shot_noise_dn, gap.read_noise_dn, gap.prnu, gap.blur_exposure_s) >= 0,
-         "sim.gap noise, black level, PRNU and blur exposure must be >= 0"),
+        (
+            0 <= gap.response_s_curve <= 1,
+            "sim.gap.response_s_curve must be in [0, 1] (above 1 the curve is not monotone)",
+        ),
+        (
+            min(gap.black_level_dn, gap.shot_noise_dn, gap.read_noise_dn, gap.prnu, gap.blur_exposure_s) >= 0,
+            "sim.gap noise, black level, PRNU and blur exposure must be >= 0",
+        ),
         (gap.blur_max_samples >= 2, "sim.gap.blur_max_samples must be >= 2"),
         (gap.focal_error > -0.5, "sim.gap.focal_error must be > -0.5"),
         (0 <= gap.texture_mix <= 1, "sim.gap.texture_mix must be in [0, 1]"),
-        (gap.texture_beta >= 0 and gap.texture_contrast >= 0 and gap.texture_scale > 0,
-         "sim.gap.texture_beta, texture_contrast must be >= 0 and texture_scale > 0"),
+        (
+            gap.texture_beta >= 0 and gap.texture_contrast >= 0 and gap.texture_scale > 0,
+            "sim.gap.texture_beta, texture_contrast must be >= 0 and texture_scale > 0",
+        ),
         (0 <= gap.light_ambient <= 1, "sim.gap.light_ambient must be in [0, 1]"),
-        (min(gap.gyro_scale_sigma, gap.acc_scale_sigma, gap.gyro_misalignment_rad, gap.acc_misalignment_rad) >= 0,
-         "sim.gap IMU scale and misalignment sigmas must be >= 0"),
+        (
+            min(gap.gyro_scale_sigma, gap.acc_scale_sigma, gap.gyro_misalignment_rad, gap.acc_misalignment_rad) >= 0,
+            "sim.gap IMU scale and misalignment sigmas must be >= 0",
+        ),
         (gap.imu_bias0_scale >= 0 and gap.imu_bias_walk_scale >= 0, "sim.gap IMU bias scales must be >= 0"),
         (abs(gap.imu_time_offset_s) <= 0.04, "|sim.gap.imu_time_offset_s| must be at most 0.04 s"),
-        (not (gap.blur_exposure_s > 0 and sim.motion_blur_samples > 1),
-         "use either sim.motion_blur_samples (averaged renders) or sim.gap.blur_exposure_s, not both"),
-        (not (geometric_active(gap) and sim.flow),
-         "ground-truth flow (--flow) is not written for a camera with a calibration gap; drop --flow or the "
-         "sim.gap distortion / focal / principal point / rectification errors"),
-        (not (imu_active(gap) and sim.real_imu), "the IMU gap needs a synthetic IMU; drop --real-imu or the sim.gap IMU keys"),
+        (
+            not (gap.blur_exposure_s > 0 and sim.motion_blur_samples > 1),
+            "use either sim.motion_blur_samples (averaged renders) or sim.gap.blur_exposure_s, not both",
+        ),
+        (
+            not (geometric_active(gap) and sim.flow),
+            "ground-truth flow (--flow) is not written for a camera with a calibration gap; drop --flow or the "
+            "sim.gap distortion / focal / principal point / rectification errors",
+        ),
+        (
+            not (imu_active(gap) and sim.real_imu),
+            "the IMU gap needs a synthetic IMU; drop --real-imu or the sim.gap IMU keys",
+        ),
     ]
     for ok, message in checks:
         if not ok:
@@ -196,14 +316,14 @@ class GapPlan:
     """A gap realized for one sequence (N frames, output camera H x W)."""
 
     gap: GapConfig
-    camera: PinholeCamera                # the ideal camera the rays are cast with (true intrinsics, padded)
-    log_gain: np.ndarray                 # [N, 2] total log gain of cam0, cam1
-    analog_gain: np.ndarray              # [N] multiplier of the noise (the AE's gain share)
-    exposure_s: np.ndarray               # [N] exposure time for the blur (the AE's exposure share)
-    vignette: np.ndarray | None          # [H, W] float32 irradiance factor
-    prnu: np.ndarray | None              # [2, H, W] float32 per-pixel gain of cam0, cam1
-    map_xy: np.ndarray | None            # [H, W, 2] float32: output pixel -> pixel of `camera`'s image
-    R_cam1_err: np.ndarray               # [3, 3] rotation of cam1 left in the rectified pair
+    camera: PinholeCamera  # the ideal camera the rays are cast with (true intrinsics, padded)
+    log_gain: np.ndarray  # [N, 2] total log gain of cam0, cam1
+    analog_gain: np.ndarray  # [N] multiplier of the noise (the AE's gain share)
+    exposure_s: np.ndarray  # [N] exposure time for the blur (the AE's exposure share)
+    vignette: np.ndarray | None  # [H, W] float32 irradiance factor
+    prnu: np.ndarray | None  # [2, H, W] float32 per-pixel gain of cam0, cam1
+    map_xy: np.ndarray | None  # [H, W, 2] float32: output pixel -> pixel of `camera`'s image
+    R_cam1_err: np.ndarray  # [3, 3] rotation of cam1 left in the rectified pair
     realized: dict[str, Any] = field(default_factory=dict)
 
 
@@ -263,15 +383,22 @@ def distort_normalized(x: np.ndarray, y: np.ndarray, k1: float, k2: float, p1: f
     return xd, yd
 
 
-def make_gap_plan(gap: GapConfig, camera: PinholeCamera, n_frames: int, rate_hz: float,
-                  rng: np.random.Generator) -> GapPlan:
+def make_gap_plan(
+    gap: GapConfig, camera: PinholeCamera, n_frames: int, rate_hz: float, rng: np.random.Generator
+) -> GapPlan:
     """Realize `gap` for a sequence of n_frames seen by the declared `camera`."""
     H, W = camera.height_px, camera.width_px
     # calibration: the true camera differs from the declared one
     pp_dir = _unit_dir2(rng)
     f_true = 1.0 + gap.focal_error
-    true = PinholeCamera(camera.fx * f_true, camera.fy * f_true, camera.cx + gap.principal_point_error_px * pp_dir[0],
-                         camera.cy + gap.principal_point_error_px * pp_dir[1], W, H)
+    true = PinholeCamera(
+        camera.fx * f_true,
+        camera.fy * f_true,
+        camera.cx + gap.principal_point_error_px * pp_dir[0],
+        camera.cy + gap.principal_point_error_px * pp_dir[1],
+        W,
+        H,
+    )
     axis = rng.standard_normal(3)
     axis /= np.linalg.norm(axis)
     R_err = so3_exp(axis * np.deg2rad(gap.rectification_error_deg))
@@ -306,8 +433,7 @@ def make_gap_plan(gap: GapConfig, camera: PinholeCamera, n_frames: int, rate_hz:
         "distortion_k1_k2_p1_p2": list(k),
         "R_cam1_error": R_err.tolist(),
         "vignetting_centre_offset_px": vig_centre.tolist(),
-        "log_gain_cam0": {"min": float(log_gain0.min()), "max": float(log_gain0.max()),
-                          "std": float(log_gain0.std())},
+        "log_gain_cam0": {"min": float(log_gain0.min()), "max": float(log_gain0.max()), "std": float(log_gain0.std())},
     }
     return GapPlan(gap, render_cam, log_gain, analog, exposure, vignette, prnu, map_xy, R_err, realized)
 
@@ -319,8 +445,10 @@ def imu_sensor_matrices(gap: GapConfig, rng: np.random.Generator) -> tuple[np.nd
     """(M_gyro, M_acc) [3, 3]: I + diag(scale errors) + off-diagonal misalignment, drawn per sequence;
     a sensor measures M @ (true rate / specific force)."""
     out = []
-    for s_scale, s_mis in ((gap.gyro_scale_sigma, gap.gyro_misalignment_rad),
-                           (gap.acc_scale_sigma, gap.acc_misalignment_rad)):
+    for s_scale, s_mis in (
+        (gap.gyro_scale_sigma, gap.gyro_misalignment_rad),
+        (gap.acc_scale_sigma, gap.acc_misalignment_rad),
+    ):
         M = np.eye(3) + np.diag(rng.standard_normal(3) * s_scale)
         off = rng.standard_normal((3, 3)) * s_mis
         M += off - np.diag(np.diag(off))
@@ -358,7 +486,7 @@ def voronoi_cells(rng: np.random.Generator, size: int, n_cells: int) -> np.ndarr
             ids[pts[:, 1] + dy * size, pts[:, 0] + dx * size] = np.arange(n_cells)
     _, labels = cv2.distanceTransformWithLabels(big, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
     seeds = ids[big == 0]  # labels 1.. number the zero pixels in raster order
-    return seeds[labels[size:2 * size, size:2 * size] - 1]
+    return seeds[labels[size : 2 * size, size : 2 * size] - 1]
 
 
 def target_family(rng: np.random.Generator, size: int, beta: float) -> np.ndarray:
@@ -404,8 +532,12 @@ def gap_world(world: World, gap: GapConfig, rng: np.random.Generator) -> World:
         perp = np.cross(light, [1.0, 0.0, 0.0])
     perp /= np.linalg.norm(perp)
     light = so3_exp(perp * np.deg2rad(gap.light_tilt_deg)) @ light
-    return dataclasses.replace(world, light_dir_world=tuple(float(x) for x in light),
-                               shade_ambient=gap.light_ambient, shade_diffuse=1.0 - gap.light_ambient)
+    return dataclasses.replace(
+        world,
+        light_dir_world=tuple(float(x) for x in light),
+        shade_ambient=gap.light_ambient,
+        shade_diffuse=1.0 - gap.light_ambient,
+    )
 
 
 # ---- per image ---------------------------------------------------------------------------------
@@ -473,15 +605,25 @@ def _motion_blur(img, depth, fx, fy, cx, cy, R, t, max_samples, out):
             out[v, u] = acc / cnt if cnt > 0 else img[v, u]
 
 
-def motion_blur(img: np.ndarray, depth_m: np.ndarray, camera: PinholeCamera, T_cam_j_cam_mid: np.ndarray,
-                max_samples: int) -> np.ndarray:
+def motion_blur(
+    img: np.ndarray, depth_m: np.ndarray, camera: PinholeCamera, T_cam_j_cam_mid: np.ndarray, max_samples: int
+) -> np.ndarray:
     """Blur img [H, W] float32 along the per-pixel motion of T_cam_j_cam_mid [M, 4, 4] (M odd, symmetric
     sample times around the mid-exposure pose). Returns float32 [H, W]."""
     out = np.empty_like(img, dtype=np.float32)
     T = np.ascontiguousarray(T_cam_j_cam_mid, np.float64)
-    _motion_blur(np.ascontiguousarray(img, np.float32), np.ascontiguousarray(depth_m, np.float32), camera.fx,
-                 camera.fy, camera.cx, camera.cy, np.ascontiguousarray(T[:, :3, :3]),
-                 np.ascontiguousarray(T[:, :3, 3]), int(max_samples), out)
+    _motion_blur(
+        np.ascontiguousarray(img, np.float32),
+        np.ascontiguousarray(depth_m, np.float32),
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        np.ascontiguousarray(T[:, :3, :3]),
+        np.ascontiguousarray(T[:, :3, 3]),
+        int(max_samples),
+        out,
+    )
     return out
 
 
@@ -506,7 +648,7 @@ def _sensor(irr, scale, vignette, prnu, z, z2, shot_var, read_var, black, inv_ga
                 x += math.sqrt(shot_var * max(x, 0.0) + read_var) * z[v, u]
             x = min(max(x + black, 0.0), 255.0) / 255.0
             if inv_gamma != 1.0:
-                x = x ** inv_gamma
+                x = x**inv_gamma
             if k != 0.0:
                 x -= k * math.sin(2.0 * math.pi * x)
             y = x * 255.0
@@ -515,8 +657,15 @@ def _sensor(irr, scale, vignette, prnu, z, z2, shot_var, read_var, black, inv_ga
             out[v, u] = np.uint8(min(max(round(y), 0.0), 255.0))
 
 
-def sensor_image(gp: GapPlan, irradiance: np.ndarray, k: int, side: int, seed: int, extra_gain: float = 1.0,
-                 extra_noise_dn: float = 0.0) -> np.ndarray:
+def sensor_image(
+    gp: GapPlan,
+    irradiance: np.ndarray,
+    k: int,
+    side: int,
+    seed: int,
+    extra_gain: float = 1.0,
+    extra_noise_dn: float = 0.0,
+) -> np.ndarray:
     """8-bit image [H, W] from irradiance [H, W] (the render, blurred and resampled; 1 = full scale at unit
     gain) of frame k, camera side (0 = cam0, 1 = cam1).
 
@@ -536,9 +685,21 @@ def sensor_image(gp: GapPlan, irradiance: np.ndarray, k: int, side: int, seed: i
     z2 = rng.standard_normal((H, W), dtype=np.float32) if extra_noise_dn > 0 else np.broadcast_to(ones, (H, W))
     a = float(gp.analog_gain[k])
     out = np.empty((H, W), np.uint8)
-    _sensor(np.ascontiguousarray(irradiance, np.float32), 255.0 * extra_gain * math.exp(gp.log_gain[k, side]),
-            vignette, prnu, z, z2, g.shot_noise_dn**2 * a / MID_GREY_DN, (g.read_noise_dn * a) ** 2,
-            float(g.black_level_dn), 1.0 / g.gamma, float(g.response_s_curve), float(extra_noise_dn), out)
+    _sensor(
+        np.ascontiguousarray(irradiance, np.float32),
+        255.0 * extra_gain * math.exp(gp.log_gain[k, side]),
+        vignette,
+        prnu,
+        z,
+        z2,
+        g.shot_noise_dn**2 * a / MID_GREY_DN,
+        (g.read_noise_dn * a) ** 2,
+        float(g.black_level_dn),
+        1.0 / g.gamma,
+        float(g.response_s_curve),
+        float(extra_noise_dn),
+        out,
+    )
     return out
 
 
@@ -553,7 +714,26 @@ def resample(gp: GapPlan, intensity: np.ndarray, depth_m: np.ndarray) -> tuple[n
     return img, dep
 
 
-__all__ = ["GAP_PRESETS", "GapPlan", "gap_preset", "preset_overrides", "with_gap", "is_default", "validate",
-           "make_gap_plan", "exposure_process", "vignette_map", "distort_normalized", "imu_sensor_matrices",
-           "spectral_noise", "voronoi_cells", "target_family", "gap_textures", "gap_world", "motion_blur",
-           "response", "sensor_image", "resample"]
+__all__ = [
+    "GAP_PRESETS",
+    "GapPlan",
+    "gap_preset",
+    "preset_overrides",
+    "with_gap",
+    "is_default",
+    "validate",
+    "make_gap_plan",
+    "exposure_process",
+    "vignette_map",
+    "distort_normalized",
+    "imu_sensor_matrices",
+    "spectral_noise",
+    "voronoi_cells",
+    "target_family",
+    "gap_textures",
+    "gap_world",
+    "motion_blur",
+    "response",
+    "sensor_image",
+    "resample",
+]

@@ -31,18 +31,31 @@ GRAVITY_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
 class ImuNoise:
     """Continuous-time IMU noise densities (EuRoC's ADIS16448 values by default)."""
 
-    gyro_noise_density: float = 1.6968e-4      # rad/s/sqrt(Hz)
-    gyro_random_walk: float = 1.9393e-5        # rad/s^2/sqrt(Hz)
-    accel_noise_density: float = 2.0e-3        # m/s^2/sqrt(Hz)
-    accel_random_walk: float = 3.0e-3          # m/s^3/sqrt(Hz)
+    gyro_noise_density: float = 1.6968e-4  # rad/s/sqrt(Hz)
+    gyro_random_walk: float = 1.9393e-5  # rad/s^2/sqrt(Hz)
+    accel_noise_density: float = 2.0e-3  # m/s^2/sqrt(Hz)
+    accel_random_walk: float = 3.0e-3  # m/s^3/sqrt(Hz)
 
     def scaled(self, factor: float) -> "ImuNoise":
-        return ImuNoise(*(factor * v for v in (self.gyro_noise_density, self.gyro_random_walk,
-                                               self.accel_noise_density, self.accel_random_walk)))
+        return ImuNoise(
+            *(
+                factor * v
+                for v in (
+                    self.gyro_noise_density,
+                    self.gyro_random_walk,
+                    self.accel_noise_density,
+                    self.accel_random_walk,
+                )
+            )
+        )
 
 
-_YAML_KEYS = ("gyroscope_noise_density", "gyroscope_random_walk",
-              "accelerometer_noise_density", "accelerometer_random_walk")
+_YAML_KEYS = (
+    "gyroscope_noise_density",
+    "gyroscope_random_walk",
+    "accelerometer_noise_density",
+    "accelerometer_random_walk",
+)
 
 
 def read_imu_yaml(path: str | Path) -> ImuNoise:
@@ -71,8 +84,8 @@ class SyntheticImu:
     """Synthesized IMU and the biases that went into it (ground truth)."""
 
     samples: ImuSamples
-    bias_gyro: np.ndarray      # [M, 3]
-    bias_acc: np.ndarray       # [M, 3]
+    bias_gyro: np.ndarray  # [M, 3]
+    bias_acc: np.ndarray  # [M, 3]
 
 
 def imu_times_ns(t0_ns: int, t1_ns: int, rate_hz: float) -> np.ndarray:
@@ -81,19 +94,29 @@ def imu_times_ns(t0_ns: int, t1_ns: int, rate_hz: float) -> np.ndarray:
     return np.arange(t0_ns, t1_ns + 1, step_ns, dtype=np.int64)
 
 
-def ideal_imu(spline: TrajectorySpline, t_s: np.ndarray,
-              gravity_world: np.ndarray = GRAVITY_WORLD) -> tuple[np.ndarray, np.ndarray]:
+def ideal_imu(
+    spline: TrajectorySpline, t_s: np.ndarray, gravity_world: np.ndarray = GRAVITY_WORLD
+) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free (gyro_rad_s [M, 3], accel_m_s2 [M, 3]) at times t_s [M] (spline seconds)."""
     s = spline.sample(t_s)
     f_world = s.a_world - gravity_world
-    accel = np.einsum("nji,nj->ni", s.R_world_body, f_world)   # R^T (a - g)
+    accel = np.einsum("nji,nj->ni", s.R_world_body, f_world)  # R^T (a - g)
     return s.omega_body, accel
 
 
-def synthesize_imu(spline: TrajectorySpline, t_ns: np.ndarray, t_origin_ns: int, noise: ImuNoise,
-                   rng: np.random.Generator, bias0_gyro: np.ndarray, bias0_acc: np.ndarray,
-                   gravity_world: np.ndarray = GRAVITY_WORLD, M_gyro: np.ndarray | None = None,
-                   M_acc: np.ndarray | None = None, time_offset_s: float = 0.0) -> SyntheticImu:
+def synthesize_imu(
+    spline: TrajectorySpline,
+    t_ns: np.ndarray,
+    t_origin_ns: int,
+    noise: ImuNoise,
+    rng: np.random.Generator,
+    bias0_gyro: np.ndarray,
+    bias0_acc: np.ndarray,
+    gravity_world: np.ndarray = GRAVITY_WORLD,
+    M_gyro: np.ndarray | None = None,
+    M_acc: np.ndarray | None = None,
+    time_offset_s: float = 0.0,
+) -> SyntheticImu:
     """IMU at t_ns [M] (int64) with white noise and bias random walk.
 
     t_origin_ns is the timestamp of spline time 0. The random draws are in a fixed order
@@ -148,8 +171,9 @@ class NavState:
     v_world: np.ndarray
 
 
-def integrate_rk4(imu: ImuSamples, state0: NavState, gravity_world: np.ndarray = GRAVITY_WORLD,
-                  substeps: int = 4) -> list[NavState]:
+def integrate_rk4(
+    imu: ImuSamples, state0: NavState, gravity_world: np.ndarray = GRAVITY_WORLD, substeps: int = 4
+) -> list[NavState]:
     """Dead-reckon the IMU from state0 at imu.t_ns[0]; one state per sample.
 
     Between samples the rates are interpolated linearly; rotation uses the exponential map on
@@ -163,8 +187,8 @@ def integrate_rk4(imu: ImuSamples, state0: NavState, gravity_world: np.ndarray =
         dt = (t_s[k + 1] - t_s[k]) / substeps
         for j in range(substeps):
             a0, a1 = j / substeps, (j + 1) / substeps
-            w = lambda a: (1 - a) * imu.gyro_rad_s[k] + a * imu.gyro_rad_s[k + 1]  # noqa: E731
-            f = lambda a: (1 - a) * imu.accel_m_s2[k] + a * imu.accel_m_s2[k + 1]  # noqa: E731
+            w = lambda a: (1 - a) * imu.gyro_rad_s[k] + a * imu.gyro_rad_s[k + 1]
+            f = lambda a: (1 - a) * imu.accel_m_s2[k] + a * imu.accel_m_s2[k + 1]
             am = 0.5 * (a0 + a1)
             # Rotation at substep start, mid, end (midpoint rate; third-order accurate enough).
             R_mid = R @ so3_exp(0.5 * dt * w(0.5 * (a0 + am)))

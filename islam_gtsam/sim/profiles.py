@@ -21,11 +21,14 @@ from islam_gtsam.geometry.lie import make_se3, so3_exp
 R_HEADING_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 # EuRoC cam0 T_BS (VI-Sensor, from EuRoC's mav0/cam0/sensor.yaml), rotation re-orthonormalized.
-_EUROC_T_BS = np.array([
-    [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
-    [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
-    [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
-    [0.0, 0.0, 0.0, 1.0]])
+_EUROC_T_BS = np.array(
+    [
+        [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+        [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+        [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 
 
 def _orthonormalize(T: np.ndarray) -> np.ndarray:
@@ -60,8 +63,9 @@ def camera_preset(name: str) -> CameraPreset:
     raise IslamError(f"unknown camera preset '{name}'; choose euroc or kitti")
 
 
-def resolve_camera(preset: CameraPreset, width_px: int = 0, height_px: int = 0,
-                   intrinsics: tuple[float, ...] = ()) -> PinholeCamera:
+def resolve_camera(
+    preset: CameraPreset, width_px: int = 0, height_px: int = 0, intrinsics: tuple[float, ...] = ()
+) -> PinholeCamera:
     """The preset's camera at width x height (same horizontal FOV, square pixels), or the given [fx, fy, cx, cy]."""
     w = width_px or preset.camera.width_px
     h = height_px or preset.camera.height_px
@@ -69,7 +73,9 @@ def resolve_camera(preset: CameraPreset, width_px: int = 0, height_px: int = 0,
         raise IslamError(f"image size {w}x{h} is too small; use at least 8x8 pixels")
     if intrinsics:
         if len(intrinsics) != 4 or min(intrinsics[:2]) <= 0:
-            raise IslamError(f"sim.intrinsics must be [fx, fy, cx, cy] with positive focal lengths, got {list(intrinsics)}")
+            raise IslamError(
+                f"sim.intrinsics must be [fx, fy, cx, cy] with positive focal lengths, got {list(intrinsics)}"
+            )
         return PinholeCamera(*map(float, intrinsics), w, h)
     # Keep square pixels (a rectified pair has them) and the horizontal field of view; the
     # principal point scales with the image (pixel-centre convention).
@@ -80,14 +86,17 @@ def resolve_camera(preset: CameraPreset, width_px: int = 0, height_px: int = 0,
 
 def body_rotations(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray, T_body_cam0: np.ndarray) -> np.ndarray:
     """R_world_body [K, 3, 3] for heading angles [K] (rad), camera looking along the heading."""
-    R_world_heading = (so3_exp(np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], 1))
-                       @ so3_exp(np.stack([np.zeros_like(yaw), pitch, np.zeros_like(yaw)], 1))
-                       @ so3_exp(np.stack([roll, np.zeros_like(yaw), np.zeros_like(yaw)], 1)))
+    R_world_heading = (
+        so3_exp(np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], 1))
+        @ so3_exp(np.stack([np.zeros_like(yaw), pitch, np.zeros_like(yaw)], 1))
+        @ so3_exp(np.stack([roll, np.zeros_like(yaw), np.zeros_like(yaw)], 1))
+    )
     return R_world_heading @ R_HEADING_CAM @ T_body_cam0[:3, :3].T
 
 
-def room_flight(duration_s: float, rng: np.random.Generator, T_body_cam0: np.ndarray,
-                rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
+def room_flight(
+    duration_s: float, rng: np.random.Generator, T_body_cam0: np.ndarray, rate_hz: float = 100.0
+) -> tuple[np.ndarray, np.ndarray]:
     """A smooth handheld/drone flight inside about 5 x 4 x 1 m, looking around.
 
     Returns (t_s [K], T_world_body [K, 4, 4]); the room is built around it later.
@@ -99,15 +108,15 @@ def room_flight(duration_s: float, rng: np.random.Generator, T_body_cam0: np.nda
     p = amp * np.sin(2 * np.pi * freq * t[:, None] + phase) + np.array([0.0, 0.0, 1.4])
     # Yaw sweeps around the room; pitch and roll wobble like a hand or a small drone.
     f_yaw = rng.uniform(0.03, 0.06)
-    yaw = (rng.uniform(-np.pi, np.pi) + 2 * np.pi * f_yaw * t
-           + 0.6 * np.sin(2 * np.pi * 0.11 * t + rng.uniform(0, 6)))
+    yaw = rng.uniform(-np.pi, np.pi) + 2 * np.pi * f_yaw * t + 0.6 * np.sin(2 * np.pi * 0.11 * t + rng.uniform(0, 6))
     pitch = 0.12 * np.sin(2 * np.pi * 0.23 * t + rng.uniform(0, 6)) + 0.05
     roll = 0.08 * np.sin(2 * np.pi * 0.31 * t + rng.uniform(0, 6))
     return t, make_se3(body_rotations(yaw, pitch, roll, T_body_cam0), p)
 
 
-def street_drive(duration_s: float, rng: np.random.Generator, T_body_cam0: np.ndarray, body_height_m: float,
-                 rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
+def street_drive(
+    duration_s: float, rng: np.random.Generator, T_body_cam0: np.ndarray, body_height_m: float, rate_hz: float = 100.0
+) -> tuple[np.ndarray, np.ndarray]:
     """A car at 6-12 m/s on a gently curving road, heading along its velocity, with suspension sway."""
     t = np.arange(0.0, duration_s + 1e-9, 1.0 / rate_hz)
     speed = 9.0 + 2.5 * np.sin(2 * np.pi * t / rng.uniform(15, 25) + rng.uniform(0, 6))

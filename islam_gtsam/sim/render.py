@@ -50,7 +50,7 @@ class RenderOutput:
 
 def pixel_rays(camera: PinholeCamera) -> np.ndarray:
     """Ray directions in the camera frame with z = 1. [H*W, 3] float64, row-major pixels."""
-    v, u = np.mgrid[0:camera.height_px, 0:camera.width_px].astype(np.float64)
+    v, u = np.mgrid[0 : camera.height_px, 0 : camera.width_px].astype(np.float64)
     d = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
     return d.reshape(-1, 3)
 
@@ -62,14 +62,14 @@ def pixel_rays(camera: PinholeCamera) -> np.ndarray:
 class PackedScene:
     """A World and its textures as the arrays the compiled caster reads (N boxes, T textures, L levels)."""
 
-    centre: np.ndarray        # [N, 3] float64
-    R_world_box: np.ndarray   # [N, 3, 3] float64
-    half: np.ndarray          # [N, 3] float64
-    radius: np.ndarray        # [N] float64, |half|
-    inside: np.ndarray        # [N] bool
-    uv_offset: np.ndarray     # [N, 2] float64
+    centre: np.ndarray  # [N, 3] float64
+    R_world_box: np.ndarray  # [N, 3, 3] float64
+    half: np.ndarray  # [N, 3] float64
+    radius: np.ndarray  # [N] float64, |half|
+    inside: np.ndarray  # [N] bool
+    uv_offset: np.ndarray  # [N, 2] float64
     face_texture: np.ndarray  # [N, 6] int64, texture of face 2 * axis + positive
-    face_shade: np.ndarray    # [N, 6] float64, ambient + diffuse max(0, n . light) (World.shade_*)
+    face_shade: np.ndarray  # [N, 6] float64, ambient + diffuse max(0, n . light) (World.shade_*)
     atlas: TextureAtlas
     sky: bool
 
@@ -94,11 +94,15 @@ def pack_scene(world: World, textures: dict[str, MipTexture]) -> PackedScene:
     return PackedScene(
         centre=np.array([b.centre_world for b in boxes], np.float64).reshape(n, 3),
         R_world_box=np.array([b.R_world_box for b in boxes], np.float64).reshape(n, 3, 3),
-        half=half, radius=np.linalg.norm(half, axis=1),
+        half=half,
+        radius=np.linalg.norm(half, axis=1),
         inside=np.array([b.inside for b in boxes], bool),
         uv_offset=np.array([b.uv_offset_m for b in boxes], np.float64).reshape(n, 2),
-        face_texture=face_texture, face_shade=face_shade, atlas=atlas,
-        sky=bool(world.sky))
+        face_texture=face_texture,
+        face_shade=face_shade,
+        atlas=atlas,
+        sky=bool(world.sky),
+    )
 
 
 _PACKED: OrderedDict[tuple[int, int], tuple[World, dict, PackedScene]] = OrderedDict()
@@ -255,8 +259,32 @@ def _cast(W, H, fx, fy, cx, cy, near, tie, order, rects, zmin, M, o_local, half,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _surface(W, H, fx, fy, cx, cy, R_wc, far_m, best_t, best_i, M, o_local, half, uv_offset, face_texture,
-             face_shade, sky, depth, intensity, tex, u_m, v_m, footprint, gain):
+def _surface(
+    W,
+    H,
+    fx,
+    fy,
+    cx,
+    cy,
+    R_wc,
+    far_m,
+    best_t,
+    best_i,
+    M,
+    o_local,
+    half,
+    uv_offset,
+    face_texture,
+    face_shade,
+    sky,
+    depth,
+    intensity,
+    tex,
+    u_m,
+    v_m,
+    footprint,
+    gain,
+):
     """Per pixel p = v W + u: depth [H, W]; at a hit the texture lookup's arguments tex, u_m, v_m,
     footprint and gain (light) [H W]; elsewhere tex = -1 and the sky's (or no surface's) intensity."""
     inv_half = 1.0 / half
@@ -329,14 +357,30 @@ def _scratch(H: int, W: int) -> tuple[np.ndarray, ...]:
     bufs = getattr(_SCRATCH, "bufs", None)
     if bufs is None or bufs[0] != key:
         P = H * W
-        bufs = (key, (np.empty((H, W)), np.empty((H, W), np.int64), np.empty(P, np.int64), np.empty(P), np.empty(P),
-                      np.empty(P), np.empty(P)))
+        bufs = (
+            key,
+            (
+                np.empty((H, W)),
+                np.empty((H, W), np.int64),
+                np.empty(P, np.int64),
+                np.empty(P),
+                np.empty(P),
+                np.empty(P),
+                np.empty(P),
+            ),
+        )
         _SCRATCH.bufs = bufs
     return bufs[1]
 
 
-def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera, T_world_cam: np.ndarray,
-           rays_cam: np.ndarray | None = None, far_m: float = FAR_M) -> RenderOutput:
+def render(
+    world: World,
+    textures: dict[str, MipTexture],
+    camera: PinholeCamera,
+    T_world_cam: np.ndarray,
+    rays_cam: np.ndarray | None = None,
+    far_m: float = FAR_M,
+) -> RenderOutput:
     """Render intensity and z-depth of `world` seen from T_world_cam [4, 4].
 
     rays_cam is accepted for compatibility and must be None or pixel_rays(camera): the caster
@@ -354,13 +398,29 @@ def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera,
     candidates = np.nonzero(scene.inside | (near_sphere < far_m))[0].astype(np.int64)
     rects = np.zeros((len(candidates), 4), np.int64)
     zmin = np.zeros(len(candidates))
-    _box_bounds(scene.centre, scene.R_world_box, scene.half, scene.inside, candidates, R_cw, t_cw,
-                camera.fx, camera.fy, camera.cx, camera.cy, W, H, NEAR_M, rects, zmin)
+    _box_bounds(
+        scene.centre,
+        scene.R_world_box,
+        scene.half,
+        scene.inside,
+        candidates,
+        R_cw,
+        t_cw,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        W,
+        H,
+        NEAR_M,
+        rects,
+        zmin,
+    )
     seen = rects[:, 1] > rects[:, 0]
     candidates, rects, zmin = candidates[seen], rects[seen], zmin[seen]
     by_depth = np.argsort(zmin, kind="stable")
     R_bw = np.transpose(scene.R_world_box, (0, 2, 1))
-    M = np.ascontiguousarray(R_bw @ R_wc)                                  # [N, 3, 3]: d_local = M d_cam
+    M = np.ascontiguousarray(R_bw @ R_wc)  # [N, 3, 3]: d_local = M d_cam
     o_local = np.ascontiguousarray(np.einsum("nij,nj->ni", R_bw, o - scene.centre))
     intensity = np.empty((H, W), np.float32)
     depth = np.empty((H, W), np.float32)
@@ -368,12 +428,51 @@ def render(world: World, textures: dict[str, MipTexture], camera: PinholeCamera,
     best_t, best_i, tex, u_m, v_m, footprint, gain = _scratch(H, W)
     best_t.fill(np.inf)
     best_i.fill(-1)
-    _cast(W, H, camera.fx, camera.fy, camera.cx, camera.cy, NEAR_M, TIE_REL, order,
-          np.ascontiguousarray(rects[by_depth]), np.ascontiguousarray(zmin[by_depth]), M, o_local, scene.half,
-          scene.inside, best_t, best_i)
+    _cast(
+        W,
+        H,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        NEAR_M,
+        TIE_REL,
+        order,
+        np.ascontiguousarray(rects[by_depth]),
+        np.ascontiguousarray(zmin[by_depth]),
+        M,
+        o_local,
+        scene.half,
+        scene.inside,
+        best_t,
+        best_i,
+    )
     P = H * W
-    _surface(W, H, camera.fx, camera.fy, camera.cx, camera.cy, np.ascontiguousarray(R_wc), far_m, best_t, best_i,
-             M, o_local, scene.half, scene.uv_offset, scene.face_texture, scene.face_shade, scene.sky, depth,
-             intensity.reshape(P), tex, u_m, v_m, footprint, gain)
+    _surface(
+        W,
+        H,
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        np.ascontiguousarray(R_wc),
+        far_m,
+        best_t,
+        best_i,
+        M,
+        o_local,
+        scene.half,
+        scene.uv_offset,
+        scene.face_texture,
+        scene.face_shade,
+        scene.sky,
+        depth,
+        intensity.reshape(P),
+        tex,
+        u_m,
+        v_m,
+        footprint,
+        gain,
+    )
     sample_atlas(scene.atlas, tex, u_m, v_m, footprint, gain, intensity.reshape(P))
     return RenderOutput(intensity, depth)

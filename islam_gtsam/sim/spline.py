@@ -31,15 +31,9 @@ from islam_gtsam.geometry.lie import make_se3, so3_exp, so3_log
 log = logging.getLogger(__name__)
 
 # Uniform cubic B-spline basis: weights = _M @ [1, u, u^2, u^3].
-_M = np.array([[1.0, 4.0, 1.0, 0.0],
-               [-3.0, 0.0, 3.0, 0.0],
-               [3.0, -6.0, 3.0, 0.0],
-               [-1.0, 3.0, -3.0, 1.0]]).T / 6.0
+_M = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]).T / 6.0
 # Cumulative basis (row j gives B~_j): B~ = _C @ [1, u, u^2, u^3]; B~_0 = 1.
-_C = np.array([[6.0, 0.0, 0.0, 0.0],
-               [5.0, 3.0, -3.0, 1.0],
-               [1.0, 3.0, 3.0, -2.0],
-               [0.0, 0.0, 0.0, 1.0]]) / 6.0
+_C = np.array([[6.0, 0.0, 0.0, 0.0], [5.0, 3.0, -3.0, 1.0], [1.0, 3.0, 3.0, -2.0], [0.0, 0.0, 0.0, 1.0]]) / 6.0
 
 
 def _powers(u: np.ndarray, order: int) -> np.ndarray:
@@ -59,11 +53,11 @@ class PoseSample:
     """Spline state at query times t [N] (s): body pose, velocity, acceleration, body rate."""
 
     t_s: np.ndarray
-    R_world_body: np.ndarray      # [N, 3, 3]
-    p_world: np.ndarray           # [N, 3] body origin in world
-    v_world: np.ndarray           # [N, 3]
-    a_world: np.ndarray           # [N, 3] (kinematic acceleration, no gravity)
-    omega_body: np.ndarray        # [N, 3] rad/s, R^T dR/dt = hat(omega_body)
+    R_world_body: np.ndarray  # [N, 3, 3]
+    p_world: np.ndarray  # [N, 3] body origin in world
+    v_world: np.ndarray  # [N, 3]
+    a_world: np.ndarray  # [N, 3] (kinematic acceleration, no gravity)
+    omega_body: np.ndarray  # [N, 3] rad/s, R^T dR/dt = hat(omega_body)
 
     @property
     def T_world_body(self) -> np.ndarray:
@@ -103,31 +97,30 @@ class TrajectorySpline:
     def position(self, t_s: np.ndarray, order: int = 0) -> np.ndarray:
         """Position (order 0), velocity (1) or acceleration (2) in world. [N] -> [N, 3]."""
         i, u = self._segment(t_s)
-        w = _powers(u, order) @ _M.T / self.dt_s**order          # [N, 4]
+        w = _powers(u, order) @ _M.T / self.dt_s**order  # [N, 4]
         idx = i[:, None] + np.arange(4)[None, :]
         return np.einsum("nj,njk->nk", w, self.ctrl_p[idx])
 
     def rotation(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """R_world_body [N, 3, 3] and body angular rate omega_body [N, 3] (rad/s)."""
         i, u = self._segment(t_s)
-        Bt = _powers(u, 0) @ _C.T                                 # [N, 4]
+        Bt = _powers(u, 0) @ _C.T  # [N, 4]
         dBt = _powers(u, 1) @ _C.T / self.dt_s
         R = self.ctrl_R[i].copy()
         omega = np.zeros((len(i), 3))
         for j in range(1, 4):
             d = so3_log(np.swapaxes(self.ctrl_R[i + j - 1], -1, -2) @ self.ctrl_R[i + j])  # [N, 3]
-            A = so3_exp(Bt[:, j:j + 1] * d)
+            A = so3_exp(Bt[:, j : j + 1] * d)
             R = R @ A
             # Body-frame rate recursion: omega_j = A_j^T omega_{j-1} + dB~_j d_j.
-            omega = np.einsum("nki,nk->ni", A, omega) + dBt[:, j:j + 1] * d
+            omega = np.einsum("nki,nk->ni", A, omega) + dBt[:, j : j + 1] * d
         return R, omega
 
     def sample(self, t_s: np.ndarray) -> PoseSample:
         """Full state at times t_s [N]."""
         t_s = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
         R, omega = self.rotation(t_s)
-        return PoseSample(t_s, R, self.position(t_s, 0), self.position(t_s, 1),
-                          self.position(t_s, 2), omega)
+        return PoseSample(t_s, R, self.position(t_s, 0), self.position(t_s, 1), self.position(t_s, 2), omega)
 
 
 def _basis_matrix(t_s: np.ndarray, t0_s: float, dt_s: float, n_ctrl: int) -> sp.csr_matrix:
@@ -149,8 +142,13 @@ def _second_difference(n: int) -> sp.csr_matrix:
     return sp.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(n - 2, n)).tocsr()
 
 
-def fit_spline(t_s: np.ndarray, T_world_body: np.ndarray, knot_spacing_s: float,
-               smoothing: float = 1e-3, rotation_iterations: int = 6) -> TrajectorySpline:
+def fit_spline(
+    t_s: np.ndarray,
+    T_world_body: np.ndarray,
+    knot_spacing_s: float,
+    smoothing: float = 1e-3,
+    rotation_iterations: int = 6,
+) -> TrajectorySpline:
     """Fit a TrajectorySpline to poses T_world_body [K, 4, 4] sampled at t_s [K] (s, increasing).
 
     The spline covers [t_s[0], t_s[-1]]. `smoothing` weights the second difference of the control
@@ -181,14 +179,14 @@ def fit_spline(t_s: np.ndarray, T_world_body: np.ndarray, knot_spacing_s: float,
     ctrl_p = np.stack([solve(B.T @ p[:, k]) for k in range(3)], 1)
     ctrl_R = _initial_rotations(t_s, T_world_body[:, :3, :3], t0, dt, n)
     R_meas = T_world_body[:, :3, :3]
-    for it in range(rotation_iterations):
+    for _it in range(rotation_iterations):
         spline = TrajectorySpline(t0, dt, ctrl_p, ctrl_R)
         R_fit, _ = spline.rotation(np.clip(t_s, t0, spline.t_end_s))
-        r = so3_log(np.swapaxes(R_fit, -1, -2) @ R_meas)          # [K, 3] right residuals
+        r = so3_log(np.swapaxes(R_fit, -1, -2) @ R_meas)  # [K, 3] right residuals
         # Smoothness: the change of consecutive relative control rotations, a = rel_k - rel_k-1,
         # moves by about (D delta) under right perturbations, so Gauss-Newton solves
         # (B^T B + lambda D^T D) delta = B^T r - lambda D^T a with the positions' matrix.
-        rel = so3_log(np.swapaxes(ctrl_R[:-1], -1, -2) @ ctrl_R[1:])     # [n-1, 3]
+        rel = so3_log(np.swapaxes(ctrl_R[:-1], -1, -2) @ ctrl_R[1:])  # [n-1, 3]
         rhs = B.T @ r - smoothing * samples_per_knot * (D.T @ (rel[1:] - rel[:-1]))
         delta = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
         ctrl_R = ctrl_R @ so3_exp(delta)
@@ -214,8 +212,12 @@ def fit_residuals(spline: TrajectorySpline, t_s: np.ndarray, T_world_body: np.nd
     s = spline.sample(np.clip(t_s, spline.t0_s, spline.t_end_s))
     dp = np.linalg.norm(s.p_world - T_world_body[:, :3, 3], axis=1)
     dr = np.linalg.norm(so3_log(np.swapaxes(s.R_world_body, -1, -2) @ T_world_body[:, :3, :3]), axis=1)
-    return {"position_rms_m": float(np.sqrt(np.mean(dp**2))), "position_max_m": float(dp.max()),
-            "rotation_rms_rad": float(np.sqrt(np.mean(dr**2))), "rotation_max_rad": float(dr.max())}
+    return {
+        "position_rms_m": float(np.sqrt(np.mean(dp**2))),
+        "position_max_m": float(dp.max()),
+        "rotation_rms_rad": float(np.sqrt(np.mean(dr**2))),
+        "rotation_max_rad": float(dr.max()),
+    }
 
 
 __all__ = ["TrajectorySpline", "PoseSample", "fit_spline", "fit_residuals"]

@@ -18,9 +18,10 @@ import logging
 import os
 import shutil
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -57,17 +58,17 @@ class SynthPlan:
     T_body_cam0: np.ndarray
     rate_hz: float
     spline: TrajectorySpline
-    t_origin_ns: int                 # timestamp of spline time 0
-    frame_t_ns: np.ndarray           # [N] int64
+    t_origin_ns: int  # timestamp of spline time 0
+    frame_t_ns: np.ndarray  # [N] int64
     imu: ImuSamples
     imu_real: bool
     noise: ImuNoise
-    gt_t_ns: np.ndarray              # [M] ground-truth sample times (= IMU times)
-    gt_bias_gyro: np.ndarray         # [M, 3]
-    gt_bias_acc: np.ndarray          # [M, 3]
+    gt_t_ns: np.ndarray  # [M] ground-truth sample times (= IMU times)
+    gt_bias_gyro: np.ndarray  # [M, 3]
+    gt_bias_acc: np.ndarray  # [M, 3]
     world: World
     textures: dict[str, MipTexture] = field(repr=False)
-    exposure_gain: np.ndarray = field(repr=False)   # [N]
+    exposure_gain: np.ndarray = field(repr=False)  # [N]
     metadata: dict[str, Any] = field(default_factory=dict)
     gap: gapmod.GapPlan | None = field(default=None, repr=False)  # None: the pretraining domain
 
@@ -81,8 +82,9 @@ class SynthPlan:
         s, c = self.sim.supersample, self.ideal_camera
         if s == 1:
             return c
-        return PinholeCamera(c.fx * s, c.fy * s, (c.cx + 0.5) * s - 0.5, (c.cy + 0.5) * s - 0.5,
-                             c.width_px * s, c.height_px * s)
+        return PinholeCamera(
+            c.fx * s, c.fy * s, (c.cx + 0.5) * s - 0.5, (c.cy + 0.5) * s - 0.5, c.width_px * s, c.height_px * s
+        )
 
     @property
     def ideal_camera(self) -> PinholeCamera:
@@ -124,8 +126,9 @@ def _gap_streams(seed: int) -> dict[str, np.random.Generator]:
     return {name: np.random.default_rng(s) for name, s in zip(_GAP_STREAMS, gap_ss.spawn(len(_GAP_STREAMS)))}
 
 
-def _source(sim: SimConfig, T_body_cam0: np.ndarray, body_height_m: float,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, SourceTrajectory | None, str]:
+def _source(
+    sim: SimConfig, T_body_cam0: np.ndarray, body_height_m: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, SourceTrajectory | None, str]:
     """(t_ns [K], T_world_body [K, 4, 4], source or None, description)."""
     if sim.trajectory:
         src = load_trajectory(sim.trajectory, T_body_cam0)
@@ -166,8 +169,10 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     t_ns, T, src, described = _source(sim, preset.T_body_cam0, preset.body_height_m, rng["trajectory"])
     t_file0 = int(t_ns[0])
     if sim.real_imu and (src is None or src.imu_csv is None):
-        raise IslamError("--real-imu needs a trajectory recorded with an IMU: an EuRoC ASL folder or its "
-                         "mav0/*/data.csv next to mav0/imu0/data.csv")
+        raise IslamError(
+            "--real-imu needs a trajectory recorded with an IMU: an EuRoC ASL folder or its "
+            "mav0/*/data.csv next to mav0/imu0/data.csv"
+        )
     t_ns, T = _fit_window(t_ns, T, sim, src)
     t_origin = int(t_ns[0])
     t_s = (t_ns - t_origin) * 1e-9
@@ -175,9 +180,12 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     spline = fit_spline(t_s, T, knot, sim.spline_smoothing)
     residual = fit_residuals(spline, t_s, T)
     if src is not None and (residual["position_rms_m"] > 0.05 or residual["rotation_rms_rad"] > 0.02):
-        log.warning("the spline departs from the trajectory file by %.3f m / %.3f rad RMS; "
-                    "lower sim.knot_spacing_s or sim.spline_smoothing if that matters", residual["position_rms_m"],
-                    residual["rotation_rms_rad"])
+        log.warning(
+            "the spline departs from the trajectory file by %.3f m / %.3f rad RMS; "
+            "lower sim.knot_spacing_s or sim.spline_smoothing if that matters",
+            residual["position_rms_m"],
+            residual["rotation_rms_rad"],
+        )
     noise = read_imu_yaml(sim.imu_yaml) if sim.imu_yaml else ImuNoise()
     noise = noise.scaled(sim.imu_noise_scale)
     margin_ns = int(round(spline.dt_s * 1e9))  # one knot inside each end
@@ -191,8 +199,9 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         frame_t, imu, gt_t, bg, ba, imu_note = _real_imu(src, t_lo, t_hi, rate)
         imu_gap = None
     else:
-        frame_t, imu, gt_t, bg, ba, imu_note, imu_gap = _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise,
-                                                                       rng["imu"], rng_gap.get("imu"))
+        frame_t, imu, gt_t, bg, ba, imu_note, imu_gap = _synthetic_imu(
+            spline, t_origin, t_lo, t_hi, rate, sim, noise, rng["imu"], rng_gap.get("imu")
+        )
     if len(frame_t) < 2:
         raise IslamError("the trajectory is too short for two frames; give a longer file or sim.duration_s")
     world = _world(sim, src, spline, t_origin, frame_t, preset, rng["world"])
@@ -211,43 +220,85 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         "generator": "islam-gtsam synth",
         "trajectory": described,
         "real": [p for p, real in (("trajectory", src is not None), ("imu", sim.real_imu)) if real],
-        "synthetic": ["images", "world"] + [p for p, on in (("depth", sim.depth), ("flow", sim.flow)) if on]
-        + [p for p, real in (
-            ("trajectory", src is not None), ("imu", sim.real_imu)) if not real],
+        "synthetic": ["images", "world"]
+        + [p for p, on in (("depth", sim.depth), ("flow", sim.flow)) if on]
+        + [p for p, real in (("trajectory", src is not None), ("imu", sim.real_imu)) if not real],
         "imu": imu_note,
-        "groundtruth": ("sampled from a C2 cubic B-spline (R^3 x SO(3)) fitted to the trajectory; "
-                        "images, synthetic IMU and this file all come from the spline"),
-        "spline": {"knot_spacing_s": spline.dt_s, "smoothing": sim.spline_smoothing,
-                   "fit_to_source": residual if src is not None else "procedural (fitted to closed-form samples)",
-                   **({"fit_residual": residual} if src is None else {})},
+        "groundtruth": (
+            "sampled from a C2 cubic B-spline (R^3 x SO(3)) fitted to the trajectory; "
+            "images, synthetic IMU and this file all come from the spline"
+        ),
+        "spline": {
+            "knot_spacing_s": spline.dt_s,
+            "smoothing": sim.spline_smoothing,
+            "fit_to_source": residual if src is not None else "procedural (fitted to closed-form samples)",
+            **({"fit_residual": residual} if src is None else {}),
+        },
         "supersample": sim.supersample,
-        "world": {"kind": world.kind, "boxes": len(world.boxes), "materials": list(world.materials),
-                  "textures": "procedural (seeded value-noise fBm and patterns), trilinear mipmapped lookup"},
-        "camera": {"preset": preset.name, "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
-                   "width_px": camera.width_px, "height_px": camera.height_px, "baseline_m": baseline,
-                   "rate_hz": rate, "T_body_cam0": preset.T_body_cam0},
-        "seed": seed, "profile": sim.profile if src is None else None,
-        "frames": len(frame_t), "imu_samples": len(imu),
+        "world": {
+            "kind": world.kind,
+            "boxes": len(world.boxes),
+            "materials": list(world.materials),
+            "textures": "procedural (seeded value-noise fBm and patterns), trilinear mipmapped lookup",
+        },
+        "camera": {
+            "preset": preset.name,
+            "fx": camera.fx,
+            "fy": camera.fy,
+            "cx": camera.cx,
+            "cy": camera.cy,
+            "width_px": camera.width_px,
+            "height_px": camera.height_px,
+            "baseline_m": baseline,
+            "rate_hz": rate,
+            "T_body_cam0": preset.T_body_cam0,
+        },
+        "seed": seed,
+        "profile": sim.profile if src is None else None,
+        "frames": len(frame_t),
+        "imu_samples": len(imu),
         "duration_s": float((frame_t[-1] - frame_t[0]) * 1e-9),
         "versions": _versions(),
     }
     if gap_plan is not None:
         meta["gap"] = gap_plan.realized
         meta["synthetic"].append("domain gap (metadata 'gap')")
-    return SynthPlan(sim, seed, camera, baseline, preset.T_body_cam0, rate, spline, t_origin, frame_t, imu,
-                     sim.real_imu, noise, gt_t, bg, ba, world, textures, gains, meta, gap_plan)
+    return SynthPlan(
+        sim,
+        seed,
+        camera,
+        baseline,
+        preset.T_body_cam0,
+        rate,
+        spline,
+        t_origin,
+        frame_t,
+        imu,
+        sim.real_imu,
+        noise,
+        gt_t,
+        bg,
+        ba,
+        world,
+        textures,
+        gains,
+        meta,
+        gap_plan,
+    )
 
 
 def _validate(sim: SimConfig) -> None:
-    checks = [(sim.imu_rate_hz > 0, "sim.imu_rate_hz must be positive"),
-              (sim.camera_rate_hz >= 0, "sim.camera_rate_hz must be >= 0"),
-              (sim.duration_s >= 0 and sim.start_s >= 0, "sim.duration_s and sim.start_s must be >= 0"),
-              (sim.baseline_m >= 0, "sim.baseline_m must be >= 0"),
-              (sim.imu_noise_scale >= 0, "sim.imu_noise_scale must be >= 0"),
-              (sim.motion_blur_samples >= 1, "sim.motion_blur_samples must be >= 1"),
-              (sim.supersample >= 1 and sim.supersample % 2 == 1, "sim.supersample must be an odd number >= 1 (1, 3, 5)"),
-              (sim.image_noise_dn >= 0 and sim.exposure_change >= 0, "image noise and exposure change must be >= 0"),
-              (not sim.real_imu or bool(sim.trajectory), "--real-imu needs --trajectory with a recorded IMU log")]
+    checks = [
+        (sim.imu_rate_hz > 0, "sim.imu_rate_hz must be positive"),
+        (sim.camera_rate_hz >= 0, "sim.camera_rate_hz must be >= 0"),
+        (sim.duration_s >= 0 and sim.start_s >= 0, "sim.duration_s and sim.start_s must be >= 0"),
+        (sim.baseline_m >= 0, "sim.baseline_m must be >= 0"),
+        (sim.imu_noise_scale >= 0, "sim.imu_noise_scale must be >= 0"),
+        (sim.motion_blur_samples >= 1, "sim.motion_blur_samples must be >= 1"),
+        (sim.supersample >= 1 and sim.supersample % 2 == 1, "sim.supersample must be an odd number >= 1 (1, 3, 5)"),
+        (sim.image_noise_dn >= 0 and sim.exposure_change >= 0, "image noise and exposure change must be >= 0"),
+        (not sim.real_imu or bool(sim.trajectory), "--real-imu needs --trajectory with a recorded IMU log"),
+    ]
     for ok, message in checks:
         if not ok:
             raise IslamError(message)
@@ -268,23 +319,35 @@ def _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng, rng_gap=
     s0 = g.imu_bias0_scale if imu_gap else 1.0
     b0g = rng.standard_normal(3) * sim.bias0_gyro_sigma * s0
     b0a = rng.standard_normal(3) * sim.bias0_acc_sigma * s0
-    note = (f"synthetic from the spline at {sim.imu_rate_hz:g} Hz: white noise and bias random walk of "
-            f"imu0/sensor.yaml, initial bias drawn with sigma {sim.bias0_gyro_sigma:g} rad/s, "
-            f"{sim.bias0_acc_sigma:g} m/s^2; true biases in state_groundtruth_estimate0")
+    note = (
+        f"synthetic from the spline at {sim.imu_rate_hz:g} Hz: white noise and bias random walk of "
+        f"imu0/sensor.yaml, initial bias drawn with sigma {sim.bias0_gyro_sigma:g} rad/s, "
+        f"{sim.bias0_acc_sigma:g} m/s^2; true biases in state_groundtruth_estimate0"
+    )
     if not imu_gap:
         syn = synthesize_imu(spline, t_imu, t_origin, noise, rng, b0g, b0a)
         return frame_t, syn.samples, t_imu, syn.bias_gyro, syn.bias_acc, note, None
     M_g, M_a = gapmod.imu_sensor_matrices(g, rng_gap)
     w = g.imu_bias_walk_scale
-    true_noise = dataclasses.replace(noise, gyro_random_walk=noise.gyro_random_walk * w,
-                                     accel_random_walk=noise.accel_random_walk * w)
-    syn = synthesize_imu(spline, t_imu, t_origin, true_noise, rng, b0g, b0a, M_gyro=M_g, M_acc=M_a,
-                         time_offset_s=g.imu_time_offset_s)
-    note += (f"; domain gap: turn-on bias sigma x{s0:g} and bias walk x{w:g} of the declared, scale-factor and "
-             f"misalignment errors (measured = M true + bias + noise), clock offset {g.imu_time_offset_s:g} s "
-             "(metadata 'gap')")
-    details = {"M_gyro": M_g.tolist(), "M_acc": M_a.tolist(), "bias0_gyro": b0g.tolist(), "bias0_acc": b0a.tolist(),
-               "bias_walk_scale": w, "time_offset_s": g.imu_time_offset_s}
+    true_noise = dataclasses.replace(
+        noise, gyro_random_walk=noise.gyro_random_walk * w, accel_random_walk=noise.accel_random_walk * w
+    )
+    syn = synthesize_imu(
+        spline, t_imu, t_origin, true_noise, rng, b0g, b0a, M_gyro=M_g, M_acc=M_a, time_offset_s=g.imu_time_offset_s
+    )
+    note += (
+        f"; domain gap: turn-on bias sigma x{s0:g} and bias walk x{w:g} of the declared, scale-factor and "
+        f"misalignment errors (measured = M true + bias + noise), clock offset {g.imu_time_offset_s:g} s "
+        "(metadata 'gap')"
+    )
+    details = {
+        "M_gyro": M_g.tolist(),
+        "M_acc": M_a.tolist(),
+        "bias0_gyro": b0g.tolist(),
+        "bias0_acc": b0a.tolist(),
+        "bias_walk_scale": w,
+        "time_offset_s": g.imu_time_offset_s,
+    }
     return frame_t, syn.samples, t_imu, syn.bias_gyro, syn.bias_acc, note, details
 
 
@@ -310,8 +373,9 @@ def _real_imu(src: SourceTrajectory | None, t_lo: int, t_hi: int, rate: float):
 
 
 def _world(sim, src, spline, t_origin, frame_t, preset, rng) -> World:
-    t = np.linspace((frame_t[0] - t_origin) * 1e-9, (frame_t[-1] - t_origin) * 1e-9,
-                    max(50, int((frame_t[-1] - frame_t[0]) * 1e-8)))
+    t = np.linspace(
+        (frame_t[0] - t_origin) * 1e-9, (frame_t[-1] - t_origin) * 1e-9, max(50, int((frame_t[-1] - frame_t[0]) * 1e-8))
+    )
     T_wb = spline.sample(t).T_world_body
     path = np.concatenate([T_wb[:, :3, 3], (T_wb @ preset.T_body_cam0)[:, :3, 3]])
     kind = sim.world
@@ -376,8 +440,9 @@ def render_camera(plan: SynthPlan, t_ns: int, right: bool, k: int | None = None)
     return RenderOutput(acc / n, out.depth_m)
 
 
-def _gap_optics(plan: SynthPlan, out: RenderOutput, t_ns: int, right: bool, k: int | None,
-                T_world_cam: np.ndarray) -> RenderOutput:
+def _gap_optics(
+    plan: SynthPlan, out: RenderOutput, t_ns: int, right: bool, k: int | None, T_world_cam: np.ndarray
+) -> RenderOutput:
     gp = plan.gap
     intensity, depth = out.intensity, out.depth_m
     if gp.gap.blur_exposure_s > 0:
@@ -388,8 +453,9 @@ def _gap_optics(plan: SynthPlan, out: RenderOutput, t_ns: int, right: bool, k: i
         t = t_ns + np.round(np.linspace(-0.5, 0.5, m) * exposure * 1e9).astype(np.int64)
         t = np.clip(t, plan.t_origin_ns, plan.t_origin_ns + int(plan.spline.t_end_s * 1e9))
         T_j = plan.T_world_cam0(t) @ (plan.T_cam0_cam1_rendered if right else np.eye(4))
-        intensity = gapmod.motion_blur(intensity, depth, plan.ideal_camera, invert_se3(T_j) @ T_world_cam,
-                                       gp.gap.blur_max_samples)
+        intensity = gapmod.motion_blur(
+            intensity, depth, plan.ideal_camera, invert_se3(T_j) @ T_world_cam, gp.gap.blur_max_samples
+        )
     intensity, depth = gapmod.resample(gp, intensity, depth)
     return RenderOutput(intensity, depth)
 
@@ -401,7 +467,7 @@ def _downsample(plan: SynthPlan, out: RenderOutput) -> RenderOutput:
         return out
     H, W = plan.ideal_camera.height_px, plan.ideal_camera.width_px
     intensity = out.intensity.reshape(H, s, W, s).mean(axis=(1, 3))
-    return RenderOutput(intensity.astype(np.float32), np.ascontiguousarray(out.depth_m[s // 2::s, s // 2::s]))
+    return RenderOutput(intensity.astype(np.float32), np.ascontiguousarray(out.depth_m[s // 2 :: s, s // 2 :: s]))
 
 
 def _to_uint8(plan: SynthPlan, intensity: np.ndarray, k: int, side: int) -> np.ndarray:
@@ -418,14 +484,20 @@ def render_frame(plan: SynthPlan, k: int) -> StereoFrame:
     left = render_camera(plan, t, False, k)
     right = render_camera(plan, t, True, k)
     if plan.gap is not None and gapmod.photometric_active(plan.gap.gap):
-        images = [gapmod.sensor_image(plan.gap, cam.intensity, k, side, plan.seed, float(plan.exposure_gain[k]),
-                                      plan.sim.image_noise_dn) for side, cam in enumerate((left, right))]
+        images = [
+            gapmod.sensor_image(
+                plan.gap, cam.intensity, k, side, plan.seed, float(plan.exposure_gain[k]), plan.sim.image_noise_dn
+            )
+            for side, cam in enumerate((left, right))
+        ]
     else:
         images = [_to_uint8(plan, cam.intensity, k, side) for side, cam in enumerate((left, right))]
     return StereoFrame(images[0], images[1], left.depth_m, right.depth_m)
 
 
-def flow_from_depth(camera: PinholeCamera, depth_m: np.ndarray, T_cam_b_cam_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def flow_from_depth(
+    camera: PinholeCamera, depth_m: np.ndarray, T_cam_b_cam_a: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Flow [H, W, 2] (px) of a static scene from view a (depth [H, W]) to view b, and its valid mask.
 
     Valid where a surface is seen in a and lies in front of b (it may leave the image or be occluded in b).
@@ -447,7 +519,7 @@ def flow_from_depth(camera: PinholeCamera, depth_m: np.ndarray, T_cam_b_cam_a: n
 
 def frame_flow(plan: SynthPlan, k: int, depth0_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth flow of cam0 from frame k to k+1."""
-    T_a, T_b = plan.T_world_cam0(plan.frame_t_ns[k:k + 2])
+    T_a, T_b = plan.T_world_cam0(plan.frame_t_ns[k : k + 2])
     return flow_from_depth(plan.camera, depth0_k, invert_se3(T_b) @ T_a)
 
 
@@ -459,8 +531,9 @@ def fingerprint(sim: SimConfig, seed: int) -> str:
     settings = to_dict(sim)
     if gapmod.is_default(sim.gap):
         del settings["gap"]  # renders without a gap keep the fingerprint they had before it existed
-    h = hashlib.sha256(json.dumps({"sim": settings, "seed": seed,
-                                   "version": provenance()["package_version"]}, sort_keys=True).encode())
+    h = hashlib.sha256(
+        json.dumps({"sim": settings, "seed": seed, "version": provenance()["package_version"]}, sort_keys=True).encode()
+    )
     if sim.trajectory:
         src = Path(sim.trajectory)
         files = [p for p in sorted(src.rglob("*.csv"))] if src.is_dir() else [src]
@@ -472,8 +545,14 @@ def fingerprint(sim: SimConfig, seed: int) -> str:
 ProgressCallback = Callable[[int, int], None]
 
 
-def synthesize(out_dir: str | Path, sim: SimConfig, seed: int = 0, progress: ProgressCallback | None = None,
-               config_yaml: str | None = None, jobs: int = 1) -> Path:
+def synthesize(
+    out_dir: str | Path,
+    sim: SimConfig,
+    seed: int = 0,
+    progress: ProgressCallback | None = None,
+    config_yaml: str | None = None,
+    jobs: int = 1,
+) -> Path:
     """Render the sequence of `sim` into out_dir (EuRoC layout); resumes an interrupted render.
 
     progress(done, total) is called after every frame (the CLI draws a bar from it). jobs > 1
@@ -552,8 +631,9 @@ def _write_frames_parallel(plan: SynthPlan, mav0: Path, jobs: int, progress: Pro
         progress(done, n)
     if not todo:
         return
-    pool = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_worker_context(),
-                               initializer=_worker_init, initargs=(plan, str(mav0)))
+    pool = ProcessPoolExecutor(
+        min(jobs, len(todo)), mp_context=_worker_context(), initializer=_worker_init, initargs=(plan, str(mav0))
+    )
     pending: set = set()
     queue = iter(todo)
     try:
@@ -583,13 +663,18 @@ def _prepare_partial(partial: Path, fp: str) -> None:
         except (OSError, ValueError):
             previous = None
         if previous != fp:
-            raise IslamError(f"{partial} holds an unfinished render with other settings; delete it or rerun "
-                             "the command that started it")
+            raise IslamError(
+                f"{partial} holds an unfinished render with other settings; delete it or rerun "
+                "the command that started it"
+            )
         stale = list(partial.rglob(".*.tmp"))  # temporaries of a process killed mid-write
         for tmp in stale:
             tmp.unlink()
-        log.info("resuming the unfinished render in %s%s", partial,
-                 f" (removed {len(stale)} stale temporary files)" if stale else "")
+        log.info(
+            "resuming the unfinished render in %s%s",
+            partial,
+            f" (removed {len(stale)} stale temporary files)" if stale else "",
+        )
         return
     partial.mkdir(parents=True)
     write_json_atomic(marker, {"fingerprint": fp})
@@ -598,12 +683,19 @@ def _prepare_partial(partial: Path, fp: str) -> None:
 def _write_static(plan: SynthPlan, mav0: Path) -> None:
     """Sensor yamls, IMU and ground truth (cheap; rewritten on resume, identical bytes)."""
     T_body_cam1 = plan.T_body_cam0 @ plan.T_cam0_cam1
-    writer.write_sensor_files(mav0, plan.camera, plan.T_body_cam0, T_body_cam1, plan.rate_hz, plan.noise,
-                              plan.imu.rate_hz, plan.imu_real)
+    writer.write_sensor_files(
+        mav0, plan.camera, plan.T_body_cam0, T_body_cam1, plan.rate_hz, plan.noise, plan.imu.rate_hz, plan.imu_real
+    )
     writer.write_imu_csv(mav0 / "imu0" / "data.csv", plan.imu)
     s = plan.spline.sample(plan.seconds(plan.gt_t_ns))
-    writer.write_groundtruth_csv(mav0 / "state_groundtruth_estimate0" / "data.csv", plan.gt_t_ns,
-                                 s.T_world_body, s.v_world, plan.gt_bias_gyro, plan.gt_bias_acc)
+    writer.write_groundtruth_csv(
+        mav0 / "state_groundtruth_estimate0" / "data.csv",
+        plan.gt_t_ns,
+        s.T_world_body,
+        s.v_world,
+        plan.gt_bias_gyro,
+        plan.gt_bias_acc,
+    )
 
 
 def _frame_paths(plan: SynthPlan, mav0: Path, k: int) -> dict[str, Path]:
@@ -644,5 +736,14 @@ def discard_partial(out_dir: str | Path) -> None:
         shutil.rmtree(partial)
 
 
-__all__ = ["SynthPlan", "make_plan", "render_frame", "render_camera", "frame_flow", "flow_from_depth",
-           "synthesize", "fingerprint", "discard_partial"]
+__all__ = [
+    "SynthPlan",
+    "make_plan",
+    "render_frame",
+    "render_camera",
+    "frame_flow",
+    "flow_from_depth",
+    "synthesize",
+    "fingerprint",
+    "discard_partial",
+]

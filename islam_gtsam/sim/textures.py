@@ -11,9 +11,8 @@ loop over the whole image.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -27,14 +26,16 @@ def _noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
     grid = rng.random((cells, cells)).astype(np.float32)
     pad = np.pad(grid, 2, mode="wrap")
     scale = size / cells
-    big = cv2.resize(pad, (int(round(pad.shape[1] * scale)), int(round(pad.shape[0] * scale))),
-                     interpolation=cv2.INTER_CUBIC)
+    big = cv2.resize(
+        pad, (int(round(pad.shape[1] * scale)), int(round(pad.shape[0] * scale))), interpolation=cv2.INTER_CUBIC
+    )
     o = int(round(2 * scale))
-    return big[o:o + size, o:o + size]
+    return big[o : o + size, o : o + size]
 
 
-def fractal_noise(rng: np.random.Generator, size: int = TEXTURE_SIZE, base_cells: int = 4,
-                  octaves: int = 6, persistence: float = 0.55) -> np.ndarray:
+def fractal_noise(
+    rng: np.random.Generator, size: int = TEXTURE_SIZE, base_cells: int = 4, octaves: int = 6, persistence: float = 0.55
+) -> np.ndarray:
     """Tileable fBm in [0, 1]: octaves of value noise down to a few texels (detail for flow)."""
     total = np.zeros((size, size), np.float32)
     amp, norm = 1.0, 0.0
@@ -89,7 +90,7 @@ def _poster(rng, s):
 def _brick(rng, s):
     rows = 32
     y, x = np.mgrid[0:s, 0:s].astype(np.float32) * rows / s
-    x = x / 2 + 0.5 * (y.astype(int) % 2)          # bricks twice as long as high, staggered
+    x = x / 2 + 0.5 * (y.astype(int) % 2)  # bricks twice as long as high, staggered
     mortar = (np.minimum(y % 1, 1 - y % 1) < 0.08) | (np.minimum(x % 1, 1 - x % 1) < 0.04)
     shade = rng.uniform(0.35, 0.7, (rows, rows))
     base = shade[y.astype(int) % rows, x.astype(int) % rows].astype(np.float32)
@@ -165,8 +166,9 @@ def build_mip(img: np.ndarray, metres_per_tile: float) -> MipTexture:
     return MipTexture(tuple(levels), metres_per_tile, flat, offsets, sizes)
 
 
-def make_material_textures(rng: np.random.Generator, names: tuple[str, ...],
-                           size: int = TEXTURE_SIZE) -> dict[str, MipTexture]:
+def make_material_textures(
+    rng: np.random.Generator, names: tuple[str, ...], size: int = TEXTURE_SIZE
+) -> dict[str, MipTexture]:
     """One seeded texture per material name."""
     out = {}
     for name in names:
@@ -186,10 +188,10 @@ class TextureAtlas:
     """
 
     names: tuple[str, ...]
-    flat: np.ndarray          # [sum of all levels] float32
-    offsets: np.ndarray       # [T, L] int64
-    sizes: np.ndarray         # [T, L] int64 (1 past a texture's last level)
-    n_levels: np.ndarray      # [T] int64
+    flat: np.ndarray  # [sum of all levels] float32
+    offsets: np.ndarray  # [T, L] int64
+    sizes: np.ndarray  # [T, L] int64 (1 past a texture's last level)
+    n_levels: np.ndarray  # [T] int64
     texels_per_metre: np.ndarray  # [T] float64, of level 0
 
 
@@ -202,14 +204,19 @@ def make_atlas(textures: dict[str, MipTexture]) -> TextureAtlas:
     start = 0
     for t, name in enumerate(names):
         tex = textures[name]
-        offsets[t, :len(tex.offsets)] = tex.offsets + start
-        sizes[t, :len(tex.sizes)] = tex.sizes
+        offsets[t, : len(tex.offsets)] = tex.offsets + start
+        sizes[t, : len(tex.sizes)] = tex.sizes
         start += len(tex.flat)
     flats = [textures[k].flat for k in names]
     flat = flats[0] if len(flats) == 1 else np.concatenate(flats)
-    return TextureAtlas(names, np.ascontiguousarray(flat, np.float32), offsets, sizes,
-                        np.array([len(textures[k].levels) for k in names], np.int64),
-                        np.array([textures[k].texels_per_metre for k in names], np.float64))
+    return TextureAtlas(
+        names,
+        np.ascontiguousarray(flat, np.float32),
+        offsets,
+        sizes,
+        np.array([len(textures[k].levels) for k in names], np.int64),
+        np.array([textures[k].texels_per_metre for k in names], np.float64),
+    )
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -262,14 +269,32 @@ def _sample_atlas(flat, offsets, sizes, n_levels, tpm, k, u_m, v_m, footprint_m,
         out[i] = gain[i] * a
 
 
-def sample_atlas(atlas: TextureAtlas, k: np.ndarray, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray,
-                 gain: np.ndarray, out: np.ndarray) -> None:
+def sample_atlas(
+    atlas: TextureAtlas,
+    k: np.ndarray,
+    u_m: np.ndarray,
+    v_m: np.ndarray,
+    footprint_m: np.ndarray,
+    gain: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """Fill out[i] (float32 [P]) with gain[i] x the trilinear albedo of texture k[i] (int64 [P]) where k[i] >= 0.
 
     u_m, v_m [P] surface coordinates in metres, footprint_m [P] metres per pixel, gain [P]: float64.
     """
-    _sample_atlas(atlas.flat, atlas.offsets, atlas.sizes, atlas.n_levels, atlas.texels_per_metre,
-                  k, u_m, v_m, footprint_m, gain, out)
+    _sample_atlas(
+        atlas.flat,
+        atlas.offsets,
+        atlas.sizes,
+        atlas.n_levels,
+        atlas.texels_per_metre,
+        k,
+        u_m,
+        v_m,
+        footprint_m,
+        gain,
+        out,
+    )
 
 
 def sample_trilinear(tex: MipTexture, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
@@ -278,8 +303,10 @@ def sample_trilinear(tex: MipTexture, u_m: np.ndarray, v_m: np.ndarray, footprin
     The compiled lookup the renderer uses (float64 arithmetic on float32 texels).
     """
     shape = np.shape(u_m)
-    u, v, fp = (np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float64), shape)).reshape(-1)
-                for a in (u_m, v_m, footprint_m))
+    u, v, fp = (
+        np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float64), shape)).reshape(-1)
+        for a in (u_m, v_m, footprint_m)
+    )
     out = np.empty(len(u), np.float32)
     sample_atlas(make_atlas({"": tex}), np.zeros(len(u), np.int64), u, v, fp, np.ones(len(u)), out)
     return out.reshape(shape)

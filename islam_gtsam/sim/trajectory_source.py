@@ -55,8 +55,10 @@ def load_trajectory(path: str | Path, T_body_cam0: np.ndarray) -> SourceTrajecto
     if path.is_dir():
         found = _asl_groundtruth(path)
         if found is None:
-            raise IslamError(f"{path}: no mav0/state_groundtruth_estimate0/data.csv or mav0/gt0/data.csv inside; "
-                             "give a trajectory file or an EuRoC ASL folder")
+            raise IslamError(
+                f"{path}: no mav0/state_groundtruth_estimate0/data.csv or mav0/gt0/data.csv inside; "
+                "give a trajectory file or an EuRoC ASL folder"
+            )
         return _euroc(found[0], found[1])
     if not path.is_file():
         raise IslamError(f"trajectory {path} does not exist; give a TUM, EuRoC csv or KITTI poses file")
@@ -72,8 +74,7 @@ def load_trajectory(path: str | Path, T_body_cam0: np.ndarray) -> SourceTrajecto
 
 def _euroc(path: Path, imu_csv: Path | None) -> SourceTrajectory:
     gt = trajectory_io.read_euroc_csv(path)
-    return SourceTrajectory(gt.t_ns, gt.T_world_body, "euroc_csv", path, gt.v_world, gt.bias_gyro,
-                            gt.bias_acc, imu_csv)
+    return SourceTrajectory(gt.t_ns, gt.T_world_body, "euroc_csv", path, gt.v_world, gt.bias_gyro, gt.bias_acc, imu_csv)
 
 
 def _kitti_times(path: Path, n: int) -> np.ndarray:

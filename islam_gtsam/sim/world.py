@@ -48,7 +48,7 @@ class World:
     boxes: tuple[Box, ...]
     light_dir_world: tuple[float, float, float] = (0.0, 0.0, 1.0)
     sky: bool = False
-    shade_ambient: float = 0.55   # shading = ambient + diffuse * max(0, n . light)
+    shade_ambient: float = 0.55  # shading = ambient + diffuse * max(0, n . light)
     shade_diffuse: float = 0.45
 
     @property
@@ -76,8 +76,13 @@ def _clear_of_path(centre: np.ndarray, R: np.ndarray, half: np.ndarray, path: np
     return not bool(inside.any())
 
 
-def room_world(path_world: np.ndarray, rng: np.random.Generator, clearance_m: float = 0.6,
-               n_clutter: int = 40, margin_m: float = 1.5) -> World:
+def room_world(
+    path_world: np.ndarray,
+    rng: np.random.Generator,
+    clearance_m: float = 0.6,
+    n_clutter: int = 40,
+    margin_m: float = 1.5,
+) -> World:
     """A room around path_world [K, 3]: walls/floor/ceiling at a margin, clutter off the path."""
     lo = path_world.min(0) - margin_m
     hi = path_world.max(0) + margin_m
@@ -86,8 +91,14 @@ def room_world(path_world: np.ndarray, rng: np.random.Generator, clearance_m: fl
     size = np.maximum(hi - lo, [6.0, 6.0, 3.0])
     centre = 0.5 * (lo + hi)
     lo, hi = centre - size / 2, centre + size / 2
-    room = Box(centre, np.eye(3), size / 2, "plaster", inside=True,
-               materials_per_face=("plaster", "poster", "plaster", "wood", "floor_tiles", "ceiling"))
+    room = Box(
+        centre,
+        np.eye(3),
+        size / 2,
+        "plaster",
+        inside=True,
+        materials_per_face=("plaster", "poster", "plaster", "wood", "floor_tiles", "ceiling"),
+    )
     boxes = [room]
     tries = 0
     while len(boxes) < n_clutter + 1 and tries < 50 * n_clutter:
@@ -126,6 +137,7 @@ def _path_frames(path_world: np.ndarray, step_m: float) -> tuple[np.ndarray, np.
 
 def _extend_path(path_world: np.ndarray, ahead_m: float, behind_m: float) -> np.ndarray:
     """Straight continuations of a path [K, 3] beyond both ends, along its end directions."""
+
     def direction(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         d = b - a
         d[2] = 0.0
@@ -140,8 +152,13 @@ def _extend_path(path_world: np.ndarray, ahead_m: float, behind_m: float) -> np.
     return np.concatenate([behind, path_world, ahead])
 
 
-def street_world(path_world: np.ndarray, rng: np.random.Generator, body_height_m: float,
-                 clearance_m: float = 2.5, road_half_width_m: float = 7.0) -> World:
+def street_world(
+    path_world: np.ndarray,
+    rng: np.random.Generator,
+    body_height_m: float,
+    clearance_m: float = 2.5,
+    road_half_width_m: float = 7.0,
+) -> World:
     """Road tiles under path_world [K, 3] (at body_height_m below it), facades and parked cars beside it."""
     tile_len = 8.0
     path_world = _extend_path(path_world, ahead_m=120.0, behind_m=30.0)  # the camera sees past the ends

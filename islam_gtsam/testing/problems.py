@@ -52,6 +52,7 @@ from islam_gtsam.geometry.lie import (
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class SyntheticNoise:
     """Standard deviations of the synthesized measurement noise (per frame pair / loop edge)."""
@@ -104,8 +105,9 @@ class SyntheticProblem:
 
 
 # ---------------------------------------------------------------- measurements
-def true_measurements(T_world_body: np.ndarray, v_world: np.ndarray, dt_s: np.ndarray,
-                      gravity_world: np.ndarray) -> dict[str, np.ndarray]:
+def true_measurements(
+    T_world_body: np.ndarray, v_world: np.ndarray, dt_s: np.ndarray, gravity_world: np.ndarray
+) -> dict[str, np.ndarray]:
     """Noise-free PVGO measurements of a trajectory.
 
     Args: T_world_body [N, 4, 4], v_world [N, 3], dt_s [N-1], gravity_world [3].
@@ -141,8 +143,14 @@ def _pose_cov(sigma_rot: float, sigma_trans: float, count: int) -> np.ndarray:
     return np.tile(np.diag([_var(sigma_rot)] * 3 + [_var(sigma_trans)] * 3), (count, 1, 1))
 
 
-def select_loop_pairs(positions: np.ndarray, num_loops: int, radius_m: float, min_gap: int,
-                      rng: np.random.Generator, max_gap: int | None = None) -> np.ndarray:
+def select_loop_pairs(
+    positions: np.ndarray,
+    num_loops: int,
+    radius_m: float,
+    min_gap: int,
+    rng: np.random.Generator,
+    max_gap: int | None = None,
+) -> np.ndarray:
     """Up to `num_loops` pairs (i < j) with ||p_i - p_j|| < radius and min_gap <= j - i (<= max_gap
     when given: short loops, as a hovering camera revisits). [M, 2] int."""
     if num_loops <= 0:
@@ -155,8 +163,13 @@ def select_loop_pairs(positions: np.ndarray, num_loops: int, radius_m: float, mi
     pairs = pairs[(gap >= min_gap) & (gap <= (max_gap if max_gap is not None else np.inf))]
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]  # canonical order before sampling: determinism
     if pairs.shape[0] < num_loops:
-        log.info("only %d loop candidates within %.2f m and >= %d frames apart (%d asked)",
-                 pairs.shape[0], radius_m, min_gap, num_loops)
+        log.info(
+            "only %d loop candidates within %.2f m and >= %d frames apart (%d asked)",
+            pairs.shape[0],
+            radius_m,
+            min_gap,
+            num_loops,
+        )
         return pairs.astype(np.int64)
     chosen = rng.choice(pairs.shape[0], size=num_loops, replace=False)
     return pairs[np.sort(chosen)].astype(np.int64)
@@ -201,22 +214,40 @@ def make_problem_from_groundtruth(
 
     R_dr = compose_chain(T[0, :3, :3], dR)
 
-    cov_imu = np.tile(np.diag([_var(noise.imu_rot_rad)] * 3 + [_var(noise.imu_dp_m)] * 3
-                              + [_var(noise.imu_dv_m_s)] * 3), (M, 1, 1))
-    loops, outlier = _make_loops(T, num_loops, loop_radius_m, loop_min_gap, loop_outlier_fraction, noise, rng,
-                                 loop_max_gap)
+    cov_imu = np.tile(
+        np.diag([_var(noise.imu_rot_rad)] * 3 + [_var(noise.imu_dp_m)] * 3 + [_var(noise.imu_dv_m_s)] * 3), (M, 1, 1)
+    )
+    loops, outlier = _make_loops(
+        T, num_loops, loop_radius_m, loop_min_gap, loop_outlier_fraction, noise, rng, loop_max_gap
+    )
     problem = PVGOProblem(
-        dt_s=dt_s, T_vo=T_vo, dR_imu=dR, dp_imu=dp, dv_imu=dv, gravity_world=g,
-        T_world_body0=T[0].copy(), v_world0=v[0].copy(), R_world_body_dr=R_dr,
-        cov_vo=_pose_cov(noise.vo_rot_rad, noise.vo_trans_m, M), cov_imu=cov_imu,
-        vo_valid=np.ones(M, dtype=bool), loops=loops,
+        dt_s=dt_s,
+        T_vo=T_vo,
+        dR_imu=dR,
+        dp_imu=dp,
+        dv_imu=dv,
+        gravity_world=g,
+        T_world_body0=T[0].copy(),
+        v_world0=v[0].copy(),
+        R_world_body_dr=R_dr,
+        cov_vo=_pose_cov(noise.vo_rot_rad, noise.vo_trans_m, M),
+        cov_imu=cov_imu,
+        vo_valid=np.ones(M, dtype=bool),
+        loops=loops,
     )
     return problem, outlier
 
 
-def _make_loops(T: np.ndarray, num_loops: int, radius_m: float, min_gap: int, outlier_fraction: float,
-                noise: SyntheticNoise, rng: np.random.Generator, max_gap: int | None = None,
-                ) -> tuple[list[LoopEdge], np.ndarray]:
+def _make_loops(
+    T: np.ndarray,
+    num_loops: int,
+    radius_m: float,
+    min_gap: int,
+    outlier_fraction: float,
+    noise: SyntheticNoise,
+    rng: np.random.Generator,
+    max_gap: int | None = None,
+) -> tuple[list[LoopEdge], np.ndarray]:
     pairs = select_loop_pairs(T[:, :3, 3], num_loops, radius_m, min_gap, rng, max_gap)
     if pairs.shape[0] == 0:
         return [], np.zeros(0, dtype=bool)
@@ -267,15 +298,33 @@ def make_synthetic_problem(
     radius = DEFAULT_LOOP_RADIUS_M[source] if loop_radius_m is None else loop_radius_m
     gap = DEFAULT_LOOP_MIN_GAP[source] if loop_min_gap is None else loop_min_gap
     problem, outlier = make_problem_from_groundtruth(
-        frames, noise=noise, num_loops=num_loops, loop_radius_m=radius, loop_min_gap=gap,
-        loop_outlier_fraction=loop_outlier_fraction, seed=seed)
-    meta = dict(how, file=SOURCE_FILES[source], seed=seed, noise=noise.__dict__, loops_asked=num_loops,
-                loops=len(problem.loops), loop_radius_m=radius, loop_min_gap=gap,
-                loop_outlier_fraction=loop_outlier_fraction)
+        frames,
+        noise=noise,
+        num_loops=num_loops,
+        loop_radius_m=radius,
+        loop_min_gap=gap,
+        loop_outlier_fraction=loop_outlier_fraction,
+        seed=seed,
+    )
+    meta = dict(
+        how,
+        file=SOURCE_FILES[source],
+        seed=seed,
+        noise=noise.__dict__,
+        loops_asked=num_loops,
+        loops=len(problem.loops),
+        loop_radius_m=radius,
+        loop_min_gap=gap,
+        loop_outlier_fraction=loop_outlier_fraction,
+    )
     return SyntheticProblem(problem, frames.t_ns, frames.T_world_body, frames.v_world, source, rate, outlier, meta)
 
 
 def without_loops(synth: SyntheticProblem) -> SyntheticProblem:
     """The same problem and truth with the loop edges removed."""
-    return replace(synth, problem=replace(synth.problem, loops=[]), loop_outlier=np.zeros(0, dtype=bool),
-                   metadata=dict(synth.metadata, loops=0))
+    return replace(
+        synth,
+        problem=replace(synth.problem, loops=[]),
+        loop_outlier=np.zeros(0, dtype=bool),
+        metadata=dict(synth.metadata, loops=0),
+    )

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import tempfile
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -55,21 +55,30 @@ class RevisitSequence:
         return invert_se3(self.T_world_body[i]) @ self.T_world_body[j]
 
 
-def circle_trajectory(laps: float, period_s: float, T_body_cam0: np.ndarray, rate_hz: float = 100.0
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def circle_trajectory(
+    laps: float, period_s: float, T_body_cam0: np.ndarray, rate_hz: float = 100.0
+) -> tuple[np.ndarray, np.ndarray]:
     """(t_s [K], T_world_body [K, 4, 4]) of the shrinking, wobbling circle (module docstring)."""
     t = np.arange(0.0, (laps + 0.3) * period_s + 2.0, 1.0 / rate_hz)
     angle = 2 * np.pi * t / period_s
     radius = 1.6 - 0.15 * t / period_s
-    p = np.stack([radius * np.cos(angle), radius * np.sin(angle), 1.4 + 0.1 * np.sin(2 * np.pi * t / (1.7 * period_s))], 1)
+    p = np.stack(
+        [radius * np.cos(angle), radius * np.sin(angle), 1.4 + 0.1 * np.sin(2 * np.pi * t / (1.7 * period_s))], 1
+    )
     yaw = angle + np.pi / 2 + 0.08 * np.sin(2 * np.pi * t / (1.3 * period_s))
     pitch = 0.05 + 0.04 * np.sin(2 * np.pi * t / (0.9 * period_s))
     roll = 0.03 * np.sin(2 * np.pi * t / (0.7 * period_s))
     return t, make_se3(body_rotations(yaw, pitch, roll, T_body_cam0), p)
 
 
-def revisit_sequence(laps: float = 1.6, period_s: float = 8.0, rate_hz: float = 4.0, width_px: int = 376,
-                     height_px: int = 240, seed: int = 0) -> RevisitSequence:
+def revisit_sequence(
+    laps: float = 1.6,
+    period_s: float = 8.0,
+    rate_hz: float = 4.0,
+    width_px: int = 376,
+    height_px: int = 240,
+    seed: int = 0,
+) -> RevisitSequence:
     """Plan (not yet render) a revisiting room flight; frames render on first read."""
     preset = camera_preset("euroc")
     t_s, T = circle_trajectory(laps, period_s, preset.T_body_cam0)
@@ -77,21 +86,36 @@ def revisit_sequence(laps: float = 1.6, period_s: float = 8.0, rate_hz: float = 
     with tempfile.TemporaryDirectory(prefix="islam-loop-") as tmp:
         path = Path(tmp) / "circle.txt"
         write_tum(path, t0_ns + np.round(t_s * 1e9).astype(np.int64), T)
-        sim = SimConfig(trajectory=str(path), world="room", width_px=width_px, height_px=height_px,
-                        camera_rate_hz=rate_hz, duration_s=laps * period_s, clutter=25)
+        sim = SimConfig(
+            trajectory=str(path),
+            world="room",
+            width_px=width_px,
+            height_px=height_px,
+            camera_rate_hz=rate_hz,
+            duration_s=laps * period_s,
+            clutter=25,
+        )
         plan = make_plan(sim, seed)
 
-    @lru_cache(maxsize=None)
+    @cache
     def load(k: int) -> tuple[np.ndarray, np.ndarray]:
         frame = render_frame(plan, k)
         return frame.left, frame.right
 
     samples = plan.spline.sample(plan.seconds(plan.frame_t_ns))
     sequence = Sequence(
-        name=f"loop-circle-{laps:g}laps", format="euroc", root="", t_ns=plan.frame_t_ns.copy(),
-        camera=plan.camera, baseline_m=plan.baseline_m, T_body_cam0=plan.T_body_cam0, load_stereo=load,
-        imu=plan.imu, groundtruth=GroundTruth(plan.frame_t_ns.copy(), samples.T_world_body, samples.v_world),
-        metadata={"source": "islam_gtsam.testing.revisit", "laps": laps, "period_s": period_s})
+        name=f"loop-circle-{laps:g}laps",
+        format="euroc",
+        root="",
+        t_ns=plan.frame_t_ns.copy(),
+        camera=plan.camera,
+        baseline_m=plan.baseline_m,
+        T_body_cam0=plan.T_body_cam0,
+        load_stereo=load,
+        imu=plan.imu,
+        groundtruth=GroundTruth(plan.frame_t_ns.copy(), samples.T_world_body, samples.v_world),
+        metadata={"source": "islam_gtsam.testing.revisit", "laps": laps, "period_s": period_s},
+    )
     return RevisitSequence(sequence, samples.T_world_body, samples.v_world, plan)
 
 

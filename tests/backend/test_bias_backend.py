@@ -43,8 +43,15 @@ def biased_flight(seconds=8.0, rate_hz=200, every=10, bias=B_TRUE, vo_noise=0.0,
         R = R @ so3_exp(w[n] * dt)
     t_ns = np.round(t * 1e9).astype(np.int64)
     frames = np.arange(0, M, every)
-    pre = preintegrate(t_ns, torch.tensor(w + bias[3:]), torch.tensor(np.array(f) + bias[:3]), t_ns[frames],
-                       gyro_psd=1.6968e-4**2, acc_psd=2.0e-3**2, scheme="euler")
+    pre = preintegrate(
+        t_ns,
+        torch.tensor(w + bias[3:]),
+        torch.tensor(np.array(f) + bias[:3]),
+        t_ns[frames],
+        gyro_psd=1.6968e-4**2,
+        acc_psd=2.0e-3**2,
+        scheme="euler",
+    )
     T = np.tile(np.eye(4), (len(frames), 1, 1))
     for i, n in enumerate(frames):
         T[i, :3, :3], T[i, :3, 3] = Rs[n], ps[n]
@@ -54,10 +61,19 @@ def biased_flight(seconds=8.0, rate_hz=200, every=10, bias=B_TRUE, vo_noise=0.0,
             T_vo[k, :3, :3] = T_vo[k, :3, :3] @ so3_exp(rng.normal(0, vo_noise, 3))
             T_vo[k, :3, 3] += rng.normal(0, vo_noise, 3)
     sigma_vo = max(vo_noise, 1e-5)
-    problem = PVGOProblem(dt_s=pre.dt_s.numpy(), T_vo=T_vo, dR_imu=pre.dR.numpy(), dp_imu=pre.dp.numpy(),
-                          dv_imu=pre.dv.numpy(), gravity_world=G, T_world_body0=T[0], v_world0=vs[0],
-                          bias_jac=pre.bias_jac.numpy(), cov_imu=pre.cov.numpy(),
-                          cov_vo=np.tile(np.eye(6) * sigma_vo**2, (len(T_vo), 1, 1)))
+    problem = PVGOProblem(
+        dt_s=pre.dt_s.numpy(),
+        T_vo=T_vo,
+        dR_imu=pre.dR.numpy(),
+        dp_imu=pre.dp.numpy(),
+        dv_imu=pre.dv.numpy(),
+        gravity_world=G,
+        T_world_body0=T[0],
+        v_world0=vs[0],
+        bias_jac=pre.bias_jac.numpy(),
+        cov_imu=pre.cov.numpy(),
+        cov_vo=np.tile(np.eye(6) * sigma_vo**2, (len(T_vo), 1, 1)),
+    )
     return problem, T
 
 
@@ -117,8 +133,9 @@ def test_batched_objective_equals_the_custom_factor_graph_with_bias_keys():
     for key in moved.keys():
         delta.insert(key, rng.normal(0, 1e-2, moved.zeroVectors().at(key).shape[0]))
     moved = moved.retract(delta)
-    objective = PVGOObjective(graph, index, problem, cfg.imu_frame, imu_constants(problem),
-                              np.arange(problem.num_frames))
+    objective = PVGOObjective(
+        graph, index, problem, cfg.imu_frame, imu_constants(problem), np.arange(problem.num_frames)
+    )
     assert objective.error(moved) == pytest.approx(graph.error(moved), rel=1e-10)
     ordering = graph.orderingCOLAMD()
     a = objective.linearize(moved).optimize(ordering)
@@ -198,7 +215,9 @@ def test_front_end_bias_hat_is_the_time_average_of_what_it_removed():
     assert m[5, 0] == pytest.approx(0.85)  # 85 ms of the 100 ms at 1
     np.testing.assert_allclose(m[6:, 0], 1.0)
     np.testing.assert_allclose(m[:, 1], np.arange(10) * 20 + 9.5)  # sample n held over [n, n+1)
-    imu = ImuSamples(t_ns=t_ns, gyro_rad_s=np.zeros((len(t_ns), 3)), accel_m_s2=np.tile([0.0, 0.0, 9.81], (len(t_ns), 1)))
+    imu = ImuSamples(
+        t_ns=t_ns, gyro_rad_s=np.zeros((len(t_ns), 3)), accel_m_s2=np.tile([0.0, 0.0, 9.81], (len(t_ns), 1))
+    )
     meas = ImuFrontend().measure(imu, cam, bias_gyro=np.r_[0.01, 0.02, 0.03], bias_acc=np.r_[0.1, 0.2, 0.3])
     np.testing.assert_allclose(meas.bias_hat, np.tile([0.1, 0.2, 0.3, 0.01, 0.02, 0.03], (10, 1)), atol=1e-12)
     assert ImuFrontend().measure(imu, cam).bias_hat is None  # nothing removed

@@ -32,14 +32,17 @@ torch.set_num_threads(1)
 BAD = 12
 # IMU weights that matter next to the VO (the default w_tv = w_dv = 0.1 makes any IMU delta negligible)
 W = {"w_vo": 4.0, "w_tv": 10.0, "w_dv": 10.0, "w_imu_rot": 20.0}
-SOLVERS = {"lm": BackendConfig(**W), "isam2": BackendConfig(solver="isam2", **W),
-           "pypose": BackendConfig(backend="pypose", **W)}
+SOLVERS = {
+    "lm": BackendConfig(**W),
+    "isam2": BackendConfig(solver="isam2", **W),
+    "pypose": BackendConfig(backend="pypose", **W),
+}
 
 
 @pytest.fixture(scope="module")
 def synth():
-    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.paths import data_root
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     if not (data_root() / "euroc/groundtruth/V1_01_easy.csv").is_file():
         pytest.skip("real EuRoC ground truth absent (set ISLAM_DATA)")
@@ -110,9 +113,15 @@ def test_the_twin_and_U_whiten_a_flagged_interval_like_the_graph(synth):
 
 def test_to_problem_carries_imu_valid():
     K = 3
-    meas = Measurements(np.full(K, 0.1), np.tile(np.eye(4), (K, 1, 1)), np.ones(K, bool),
-                        np.tile(np.eye(3), (K, 1, 1)), np.zeros((K, 3)), np.zeros((K, 3)),
-                        np.array([True, False, True]))
+    meas = Measurements(
+        np.full(K, 0.1),
+        np.tile(np.eye(4), (K, 1, 1)),
+        np.ones(K, bool),
+        np.tile(np.eye(3), (K, 1, 1)),
+        np.zeros((K, 3)),
+        np.zeros((K, 3)),
+        np.array([True, False, True]),
+    )
     problem = to_problem(meas, ProblemExtras(np.eye(4)), use_covariances=False)
     np.testing.assert_array_equal(problem.imu_valid, [True, False, True])
     assert problem.cov_imu is None

@@ -20,8 +20,11 @@ def test_parking_garage_equals_gtsam_readg2o(real_data):
         key = int(ours.vertex_ids[n])
         np.testing.assert_allclose(ours.T_world_vertex[n], ref_values.atPose3(key).matrix(), atol=1e-9)
     for e in (0, 1, 3000, 6274):
-        f = gtsam.BetweenFactorPose3.cast(ref_graph.at(e)) if hasattr(gtsam.BetweenFactorPose3, "cast") \
+        f = (
+            gtsam.BetweenFactorPose3.cast(ref_graph.at(e))
+            if hasattr(gtsam.BetweenFactorPose3, "cast")
             else ref_graph.at(e)
+        )
         i, j = f.keys()
         assert (ours.vertex_ids[ours.edge_i[e]], ours.vertex_ids[ours.edge_j[e]]) == (i, j)
         np.testing.assert_allclose(ours.T_i_j[e], f.measured().matrix(), atol=1e-9)
@@ -36,8 +39,10 @@ def test_information_is_permuted_with_cross_terms(tmp_path):
     A = rng.normal(size=(6, 6))
     info_g2o = A @ A.T + 6 * np.eye(6)
     upper = " ".join(f"{x:.17g}" for x in info_g2o[np.triu_indices(6)])
-    text = ("# comment\nVERTEX_SE3:QUAT 7 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 3 1 2 3 0 0 0.7071067811865476 0.7071067811865476\n"
-            f"FIX 7\nEDGE_SE3:QUAT 7 3 1 2 3 0 0 0.7071067811865476 0.7071067811865476 {upper}\n")
+    text = (
+        "# comment\nVERTEX_SE3:QUAT 7 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 3 1 2 3 0 0 0.7071067811865476 0.7071067811865476\n"
+        f"FIX 7\nEDGE_SE3:QUAT 7 3 1 2 3 0 0 0.7071067811865476 0.7071067811865476 {upper}\n"
+    )
     path = tmp_path / "tiny.g2o"
     path.write_text(text)
     g = read_g2o_3d(path)
@@ -54,13 +59,16 @@ def test_information_is_permuted_with_cross_terms(tmp_path):
     np.testing.assert_allclose(R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
 
 
-@pytest.mark.parametrize("text, match", [
-    ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0\n", "line 1"),
-    ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nEDGE_SE3:QUAT 0 5 0 0 0 0 0 0 1 " + "1 " * 21 + "\n", "vertex 5"),
-    ("VERTEX_SE2 0 0 0 0\n", "2D"),
-    ("# nothing\n", "no VERTEX_SE3"),
-    ("VERTEX_SE3:QUAT 0 nan 0 0 0 0 0 1\n", "NaN"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0\n", "line 1"),
+        ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nEDGE_SE3:QUAT 0 5 0 0 0 0 0 0 1 " + "1 " * 21 + "\n", "vertex 5"),
+        ("VERTEX_SE2 0 0 0 0\n", "2D"),
+        ("# nothing\n", "no VERTEX_SE3"),
+        ("VERTEX_SE3:QUAT 0 nan 0 0 0 0 0 1\n", "NaN"),
+    ],
+)
 def test_malformed_files_are_islam_errors(tmp_path, text, match):
     path = tmp_path / "bad.g2o"
     path.write_text(text)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 
 import gtsam
@@ -27,8 +28,10 @@ def numpy_cost(problem, cfg, T, v):
     g = problem.gravity_world
     R_dr = problem.R_world_body_dr
     # C_VO's weights per block: [omega] rows w_vo_rot, [v] rows w_vo_trans (each w_vo when unset)
-    w_rt = np.array([cfg.w_vo if cfg.w_vo_rot is None else cfg.w_vo_rot] * 3
-                    + [cfg.w_vo if cfg.w_vo_trans is None else cfg.w_vo_trans] * 3)
+    w_rt = np.array(
+        [cfg.w_vo if cfg.w_vo_rot is None else cfg.w_vo_rot] * 3
+        + [cfg.w_vo if cfg.w_vo_trans is None else cfg.w_vo_trans] * 3
+    )
     L = 0.0
     for k in range(problem.num_frames - 1):
         dt = problem.dt_s[k]
@@ -200,8 +203,7 @@ def test_lm_returns_to_the_truth_from_a_perturbed_start():
     graph, _, index = build_graph(problem, cfg)
     Tp, vp = perturbed_state(T, v, np.random.default_rng(9), 0.1)
     objective = PVGOObjective(graph, index, problem, cfg.imu_frame, imu_constants(problem), np.arange(30))
-    out, stats = levenberg_marquardt(graph, values_of(Tp, vp), LMParams(relative_tolerance=1e-14),
-                                     objective=objective)
+    out, stats = levenberg_marquardt(graph, values_of(Tp, vp), LMParams(relative_tolerance=1e-14), objective=objective)
     assert stats.converged and stats.error_final < 1e-14
     T_out, v_out = extract_states(out, range(30))
     np.testing.assert_allclose(T_out, T, atol=1e-6)
@@ -297,7 +299,7 @@ def test_window_ranges_share_their_boundary_frame():
     ws = window_ranges(22, 8)
     assert [(w.start, w.stop) for w in ws] == [(0, 8), (7, 15), (14, 22)]
     assert [(w.start, w.stop) for w in window_ranges(9, 8)] == [(0, 8), (7, 9)]
-    for a, b in zip(ws, ws[1:]):
+    for a, b in itertools.pairwise(ws):
         assert a.stop - 1 == b.start
 
 

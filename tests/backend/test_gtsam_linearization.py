@@ -71,8 +71,11 @@ def test_measurement_jacobians_match_numerical_derivatives(imu_frame, use_cov):
         rng = np.random.default_rng(0)
         A = rng.normal(size=(11, 6, 6)) * 0.05
         B = rng.normal(size=(11, 9, 9)) * 0.05
-        problem = dataclasses.replace(problem, cov_vo=A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(6),
-                                      cov_imu=B @ np.swapaxes(B, 1, 2) + 1e-3 * np.eye(9))
+        problem = dataclasses.replace(
+            problem,
+            cov_vo=A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(6),
+            cov_imu=B @ np.swapaxes(B, 1, 2) + 1e-3 * np.eye(9),
+        )
     cfg = BackendConfig(imu_frame=imu_frame, use_covariances=use_cov, loop_robust="none")
     result = solve(problem, cfg)
     # Evaluate away from the optimum too: perturb the state so residuals are not tiny.
@@ -174,5 +177,6 @@ def test_measurement_jacobians_with_bias_states_match_numerical_derivatives(imu_
                 rp = whitened_residual(perturb_measurement(problem, kind, m, d), cfg, values, kind, m)
                 rm = whitened_residual(perturb_measurement(problem, kind, m, -d), cfg, values, kind, m)
                 J_num[:, c] = (rp - rm) / (2 * h)
-            np.testing.assert_allclose(kl.jacobian[row], J_num, atol=1e-6 * max(1.0, np.abs(J_num).max()),
-                                       err_msg=f"{kind} {m}")
+            np.testing.assert_allclose(
+                kl.jacobian[row], J_num, atol=1e-6 * max(1.0, np.abs(J_num).max()), err_msg=f"{kind} {m}"
+            )

@@ -62,10 +62,14 @@ def main() -> None:
     parser.add_argument("--imu-frame", default="graph", choices=["graph", "dead_reckoning"])
     args = parser.parse_args()
     synth = kitti_problem(args.frames, args.loops)
-    print(f"KITTI 00 ground truth, {args.frames} frames, {len(synth.problem.loops)} loop edges, "
-          f"imu_frame={args.imu_frame}")
-    print(f"{'solver':8s} {'cost0':>10s} {'cost':>12s} {'iters':>6s} {'conv':>5s} {'ATE m':>7s} "
-          f"{'wall s':>7s} {'cpu s':>7s}  extra")
+    print(
+        f"KITTI 00 ground truth, {args.frames} frames, {len(synth.problem.loops)} loop edges, "
+        f"imu_frame={args.imu_frame}"
+    )
+    print(
+        f"{'solver':8s} {'cost0':>10s} {'cost':>12s} {'iters':>6s} {'conv':>5s} {'ATE m':>7s} "
+        f"{'wall s':>7s} {'cpu s':>7s}  extra"
+    )
     for solver in args.solvers.split(","):
         cfg = BackendConfig(solver=solver, init="vo", imu_frame=args.imu_frame, **KITTI_WEIGHTS)
         cpu = time.process_time()
@@ -74,13 +78,20 @@ def main() -> None:
         extra = ""
         if solver == "isam2":
             lat = r.info["update_latency_s"]
-            extra = (f"update latency median {1e3 * np.median(lat):.2f} ms, p90 {1e3 * np.percentile(lat, 90):.1f} ms,"
-                     f" max {1e3 * lat.max():.0f} ms")
+            extra = (
+                f"update latency median {1e3 * np.median(lat):.2f} ms, p90 {1e3 * np.percentile(lat, 90):.1f} ms,"
+                f" max {1e3 * lat.max():.0f} ms"
+            )
         elif solver == "lm":
-            extra = (f"linearize {r.info['linearize_s']:.2f} s, linear solves {r.info['linear_solve_s']:.2f} s,"
-                     f" cost evaluations {r.info['error_eval_s']:.2f} s")
-        print(f"{solver:8s} {r.cost_initial:10.4g} {r.cost:12.6g} {r.iterations:6d} {str(r.converged):>5s} "
-              f"{ate_m(r.T_world_body, synth.T_world_body):7.3f} {r.time_s:7.2f} {cpu:7.2f}  {extra}", flush=True)
+            extra = (
+                f"linearize {r.info['linearize_s']:.2f} s, linear solves {r.info['linear_solve_s']:.2f} s,"
+                f" cost evaluations {r.info['error_eval_s']:.2f} s"
+            )
+        print(
+            f"{solver:8s} {r.cost_initial:10.4g} {r.cost:12.6g} {r.iterations:6d} {r.converged!s:>5s} "
+            f"{ate_m(r.T_world_body, synth.T_world_body):7.3f} {r.time_s:7.2f} {cpu:7.2f}  {extra}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

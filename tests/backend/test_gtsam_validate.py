@@ -27,16 +27,19 @@ def _with(problem, name, index, value):
     return dataclasses.replace(problem, **{name: arr})
 
 
-@pytest.mark.parametrize("field,index,value,match", [
-    ("T_vo", (7, 0, 3), np.nan, "frame 7 factor vo"),
-    ("T_vo", (3, 0, 0), 2.0, "frame 3 factor vo.*not a rotation"),
-    ("dR_imu", (2, 1, 1), np.inf, "frame 2 factor imu_rot"),
-    ("dR_imu", (4, 0, 0), -1.0, "frame 4 factor imu_rot.*not a rotation"),
-    ("dp_imu", (3, 2), np.nan, "frame 3 factor tv"),
-    ("dv_imu", (11, 0), -np.inf, "frame 11 factor dv"),
-    ("dt_s", 5, 0.0, "frame 5 .*dt_s"),
-    ("dt_s", 6, np.nan, "frame 6 .*dt_s"),
-])
+@pytest.mark.parametrize(
+    "field,index,value,match",
+    [
+        ("T_vo", (7, 0, 3), np.nan, "frame 7 factor vo"),
+        ("T_vo", (3, 0, 0), 2.0, "frame 3 factor vo.*not a rotation"),
+        ("dR_imu", (2, 1, 1), np.inf, "frame 2 factor imu_rot"),
+        ("dR_imu", (4, 0, 0), -1.0, "frame 4 factor imu_rot.*not a rotation"),
+        ("dp_imu", (3, 2), np.nan, "frame 3 factor tv"),
+        ("dv_imu", (11, 0), -np.inf, "frame 11 factor dv"),
+        ("dt_s", 5, 0.0, "frame 5 .*dt_s"),
+        ("dt_s", 6, np.nan, "frame 6 .*dt_s"),
+    ],
+)
 @pytest.mark.parametrize("solver", ["lm", "isam2", "window"])
 def test_non_finite_or_malformed_measurements_name_frame_and_factor(problem, field, index, value, match, solver):
     bad = _with(problem, field, index, value)
@@ -69,12 +72,15 @@ def test_nan_vo_is_accepted_when_the_edge_is_flagged_invalid(problem):
     assert result.converged and np.isfinite(result.T_world_body).all()
 
 
-@pytest.mark.parametrize("edge,match", [
-    (LoopEdge(3, 25, np.eye(4)), "loop 1 .*in \\[0, 19\\]"),
-    (LoopEdge(4, 4, np.eye(4)), "loop 1 .*distinct"),
-    (LoopEdge(1, 9, np.full((4, 4), np.nan)), "loop 1 .*finite"),
-    (LoopEdge(1, 9, np.eye(4), covariance=-np.eye(6)), "loop 1 .*positive definite"),
-])
+@pytest.mark.parametrize(
+    "edge,match",
+    [
+        (LoopEdge(3, 25, np.eye(4)), "loop 1 .*in \\[0, 19\\]"),
+        (LoopEdge(4, 4, np.eye(4)), "loop 1 .*distinct"),
+        (LoopEdge(1, 9, np.full((4, 4), np.nan)), "loop 1 .*finite"),
+        (LoopEdge(1, 9, np.eye(4), covariance=-np.eye(6)), "loop 1 .*positive definite"),
+    ],
+)
 def test_bad_loop_edges(problem, edge, match):
     with pytest.raises(IslamError, match=match):
         solve(dataclasses.replace(problem, loops=[*problem.loops, edge]), BackendConfig())

@@ -86,7 +86,7 @@ def test_imu_factor_blocks_are_the_papers_residuals_rotated(with_bias):
 def _moved(values, rng, scale=1e-2):
     delta = gtsam.VectorValues()
     zero = values.zeroVectors()
-    for key in values.keys():  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
+    for key in values.keys():
         delta.insert(key, rng.normal(0, scale, zero.at(key).shape[0]))
     return values.retract(delta)
 
@@ -101,7 +101,7 @@ def _hessian_gradient(gfg, keys):
 
 def _with_biases(values, native_values):
     out = gtsam.Values(values)
-    for key in native_values.keys():  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
+    for key in native_values.keys():
         if not out.exists(key):
             out.insert(key, native_values.atConstantBias(key))
     return out
@@ -122,7 +122,7 @@ def test_native_is_the_same_cost_and_gradient_without_bias():
     assert 2 * g2.error(moved2) == pytest.approx(2 * g1.error(moved), rel=1e-10)
     keys = keys_of(problem.num_frames)
     # the native graph's bias keys go last; they couple to nothing but their unit priors
-    bkeys = [k for k in v2.keys() if gtsam.Symbol(k).chr() == ord("b")]  # noqa: SIM118 - gtsam.Values has no __iter__ over keys
+    bkeys = [k for k in v2.keys() if gtsam.Symbol(k).chr() == ord("b")]
     H1, e1 = _hessian_gradient(g1.linearize(moved), keys)
     H2, e2 = _hessian_gradient(g2.linearize(moved2), keys + bkeys)
     n = H1.shape[0]
@@ -200,8 +200,9 @@ def test_covariance_models_match_where_the_graph_follows_the_dead_reckoning():
         vals1.insert(V(k), vel)
         vals2.update(X(k), pose)
         vals2.update(V(k), vel)
-    obj = PVGOObjective(g1, build_graph(problem, cfg)[2], problem, cfg.imu_frame, imu_constants(problem),
-                        np.arange(problem.num_frames))
+    obj = PVGOObjective(
+        g1, build_graph(problem, cfg)[2], problem, cfg.imu_frame, imu_constants(problem), np.arange(problem.num_frames)
+    )
     assert g2.error(vals2) == pytest.approx(obj.error(vals1), rel=1e-9)
 
 

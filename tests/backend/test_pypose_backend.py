@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from islam_gtsam.backend import pypose_backend as PB
-from islam_gtsam.testing.problems import SyntheticNoise, make_synthetic_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry import convert
 from islam_gtsam.geometry.lie import invert_se3, se3_exp, se3_log, so3_log
+from islam_gtsam.testing.problems import SyntheticNoise, make_synthetic_problem
 
 torch.set_num_threads(1)
 FRAMES = ("graph", "dead_reckoning")
@@ -39,8 +39,9 @@ def _residuals(problem, cfg, T, v, whiten=True):
     meas = PB.problem_tensors(problem)
     weights = PB.problem_weights(problem, cfg)
     with torch.no_grad():
-        r = PB.pvgo_residuals_torch(meas, convert.se3_lietensor_from_matrix(T), torch.as_tensor(v),
-                                    weights if whiten else None, cfg.imu_frame)
+        r = PB.pvgo_residuals_torch(
+            meas, convert.se3_lietensor_from_matrix(T), torch.as_tensor(v), weights if whiten else None, cfg.imu_frame
+        )
     return r, weights
 
 
@@ -167,7 +168,7 @@ def test_same_optimum_as_scipy_least_squares(real_data):
     sig = np.r_[[cfg.prior_sigma_rot] * 3, [cfg.prior_sigma_pos_m] * 3]
 
     def unpack(x):
-        xi, dv = x[: 6 * N].reshape(N, 6), x[6 * N:].reshape(N, 3)
+        xi, dv = x[: 6 * N].reshape(N, 6), x[6 * N :].reshape(N, 3)
         return np.stack([T0[k] @ se3_exp(xi[k]) for k in range(N)]), v0 + dv
 
     def residual(x):
@@ -249,13 +250,16 @@ def test_bias_aware_twin_equals_the_kernels_and_the_gtsam_graph(imu_frame, bias_
     problem, _ = biased_flight(seconds=1.0, vo_noise=1e-3)
     if bias_hat:  # front-end biases that change between pairs: the random walk on the absolute bias
         K = problem.num_frames - 1
-        problem = dataclasses.replace(problem, bias_hat=np.linspace(0, 1, K)[:, None] * np.r_[0.02, 0, -0.01, 0.003, 0.001, -0.002])
+        problem = dataclasses.replace(
+            problem, bias_hat=np.linspace(0, 1, K)[:, None] * np.r_[0.02, 0, -0.01, 0.003, 0.001, -0.002]
+        )
     cfg = BackendConfig(imu_frame=imu_frame, init="vo")
     graph, values, index = build_graph(problem, cfg)
     rng = np.random.default_rng(3)
     N = problem.num_frames
-    T = np.stack([values.atPose3(gtsam.symbol_shorthand.X(k)).matrix() @ se3_exp(rng.normal(0, 1e-2, 6))
-                  for k in range(N)])
+    T = np.stack(
+        [values.atPose3(gtsam.symbol_shorthand.X(k)).matrix() @ se3_exp(rng.normal(0, 1e-2, 6)) for k in range(N)]
+    )
     v = np.stack([values.atPoint3(gtsam.symbol_shorthand.V(k)) for k in range(N)]) + rng.normal(0, 1e-2, (N, 3))
     b = np.r_[[0.05, -0.02, 0.1, 0.004, -0.003, 0.002]] + rng.normal(0, 1e-3, (N, 6))
     moved = gtsam.Values()
@@ -268,10 +272,23 @@ def test_bias_aware_twin_equals_the_kernels_and_the_gtsam_graph(imu_frame, bias_
     raw = PB.pvgo_residuals_torch(meas, Tt, torch.tensor(v), None, imu_frame, torch.tensor(b))
     R_ref = None if imu_frame == "graph" else dead_reckoned_rotations(problem)[:-1]
     J, dt = problem.bias_jac, problem.dt_s
-    ref = {"imu_rot": kernels.imu_rot(T[:-1, :3, :3], T[1:, :3, :3], problem.dR_imu, J, b[:-1]),
-           "tv": kernels.tv(T[:-1, :3, :3], T[:-1, :3, 3], T[1:, :3, :3], T[1:, :3, 3], v[:-1], dt, problem.dp_imu,
-                            problem.gravity_world, R_ref, J, b[:-1]),
-           "dv": kernels.dv(T[:-1, :3, :3], v[:-1], v[1:], dt, problem.dv_imu, problem.gravity_world, R_ref, J, b[:-1])}
+    ref = {
+        "imu_rot": kernels.imu_rot(T[:-1, :3, :3], T[1:, :3, :3], problem.dR_imu, J, b[:-1]),
+        "tv": kernels.tv(
+            T[:-1, :3, :3],
+            T[:-1, :3, 3],
+            T[1:, :3, :3],
+            T[1:, :3, 3],
+            v[:-1],
+            dt,
+            problem.dp_imu,
+            problem.gravity_world,
+            R_ref,
+            J,
+            b[:-1],
+        ),
+        "dv": kernels.dv(T[:-1, :3, :3], v[:-1], v[1:], dt, problem.dv_imu, problem.gravity_world, R_ref, J, b[:-1]),
+    }
     for key, r in ref.items():
         np.testing.assert_allclose(raw[key].detach().numpy(), r, atol=1e-10, err_msg=key)
     weights = PB.problem_weights(problem, cfg)

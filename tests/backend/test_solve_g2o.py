@@ -32,8 +32,12 @@ def _write_3d(path, T_true, T_init, ids, edges):
         lines.append(f"VERTEX_SE3:QUAT {i} " + " ".join(f"{v:.17g}" for v in (*T[:3, 3], *_quat_xyzw(T[:3, :3]))))
     for a, b in edges:
         rel = invert_se3(T_true[a]) @ T_true[b]
-        lines.append(f"EDGE_SE3:QUAT {ids[a]} {ids[b]} " + " ".join(f"{v:.17g}" for v in (*rel[:3, 3], *_quat_xyzw(rel[:3, :3])))
-                     + " " + info)
+        lines.append(
+            f"EDGE_SE3:QUAT {ids[a]} {ids[b]} "
+            + " ".join(f"{v:.17g}" for v in (*rel[:3, 3], *_quat_xyzw(rel[:3, :3])))
+            + " "
+            + info
+        )
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -63,8 +67,11 @@ def test_2d_graph_is_solved(tmp_path):
     def rel(a, b):
         c, s = np.cos(poses[a, 2]), np.sin(poses[a, 2])
         d = poses[b, :2] - poses[a, :2]
-        return c * d[0] + s * d[1], -s * d[0] + c * d[1], np.arctan2(np.sin(poses[b, 2] - poses[a, 2]),
-                                                                         np.cos(poses[b, 2] - poses[a, 2]))
+        return (
+            c * d[0] + s * d[1],
+            -s * d[0] + c * d[1],
+            np.arctan2(np.sin(poses[b, 2] - poses[a, 2]), np.cos(poses[b, 2] - poses[a, 2])),
+        )
 
     init = poses + [[0, 0, 0], [0.2, -0.1, 0.1], [-0.1, 0.3, -0.2], [0.2, 0.2, 0.1]]
     lines = [f"VERTEX_SE2 {k} {x} {y} {t}" for k, (x, y, t) in enumerate(init)]

@@ -49,8 +49,9 @@ def hover_problem(seconds: float, num_loops: int, loop_sigma: float, seed: int =
     T[:, :3, 3] = p.mean(0) + shrink * (p - p.mean(0))
     hover = GroundTruth(frames.t_ns, T, shrink * frames.v_world)
     noise = SyntheticNoise(loop_rot_rad=loop_sigma, loop_trans_m=loop_sigma)
-    problem, _ = make_problem_from_groundtruth(hover, noise=noise, num_loops=num_loops, loop_radius_m=0.5,
-                                               loop_min_gap=5, loop_max_gap=60, seed=seed)
+    problem, _ = make_problem_from_groundtruth(
+        hover, noise=noise, num_loops=num_loops, loop_radius_m=0.5, loop_min_gap=5, loop_max_gap=60, seed=seed
+    )
     return dataclasses.replace(problem, v_world0=None), T, hover.v_world
 
 
@@ -69,10 +70,13 @@ def cost_at(problem, cfg, T, v):
 
 # ---------------------------------------------------------------- failed factorizations
 def test_exception_summary_never_empty():
-    exc = RuntimeError("\nIndeterminate linear system detected while working near variable\n"
-                       "8646911284551352321 (Symbol: x1).\n\nThrown when a linear system is ill-posed.")
-    assert exception_summary(exc) == ("Indeterminate linear system detected while working near variable "
-                                      "8646911284551352321 (Symbol: x1).")
+    exc = RuntimeError(
+        "\nIndeterminate linear system detected while working near variable\n"
+        "8646911284551352321 (Symbol: x1).\n\nThrown when a linear system is ill-posed."
+    )
+    assert exception_summary(exc) == (
+        "Indeterminate linear system detected while working near variable 8646911284551352321 (Symbol: x1)."
+    )
     assert exception_summary(RuntimeError("")) == "RuntimeError"
 
 

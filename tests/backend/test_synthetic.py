@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from islam_gtsam.testing.problems import (SyntheticNoise, make_synthetic_problem, true_measurements,
-                                           without_loops)
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, se3_log, so3_log
+from islam_gtsam.testing.problems import SyntheticNoise, make_synthetic_problem, true_measurements, without_loops
 
 EUROC = "euroc/groundtruth/V1_01_easy.csv"
 KITTI = "kitti/poses/00.txt"
@@ -59,8 +58,9 @@ def test_noise_free_measurements_integrate_back_to_the_truth(real_data):
     for k in range(59):
         R, dt = T[k, :3, :3], p.dt_s[k]
         np.testing.assert_allclose(T[k] @ p.T_vo[k], T[k + 1], atol=1e-12)
-        np.testing.assert_allclose(T[k, :3, 3] + v[k] * dt + R @ p.dp_imu[k] + 0.5 * g * dt**2, T[k + 1, :3, 3],
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            T[k, :3, 3] + v[k] * dt + R @ p.dp_imu[k] + 0.5 * g * dt**2, T[k + 1, :3, 3], atol=1e-12
+        )
         np.testing.assert_allclose(v[k] + R @ p.dv_imu[k] + g * dt, v[k + 1], atol=1e-12)
     np.testing.assert_allclose(p.R_world_body_dr, T[:, :3, :3], atol=1e-9)
 

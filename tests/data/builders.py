@@ -10,10 +10,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-T_BS_CAM0 = np.array([[0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
-                      [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
-                      [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
-                      [0.0, 0.0, 0.0, 1.0]])
+T_BS_CAM0 = np.array(
+    [
+        [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+        [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+        [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 
 
 def texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
@@ -26,20 +30,32 @@ def _yaml_matrix(T: np.ndarray) -> str:
     return "  cols: 4\n  rows: 4\n  data: [" + ", ".join(f"{v:.17g}" for v in T.reshape(-1)) + "]\n"
 
 
-def write_camera_yaml(path: Path, K: np.ndarray, size: tuple[int, int], T_BS: np.ndarray,
-                      distortion=(0.0, 0.0, 0.0, 0.0)) -> None:
+def write_camera_yaml(
+    path: Path, K: np.ndarray, size: tuple[int, int], T_BS: np.ndarray, distortion=(0.0, 0.0, 0.0, 0.0)
+) -> None:
     path.write_text(
-        "%YAML:1.0\nsensor_type: camera\nT_BS:\n" + _yaml_matrix(T_BS)
+        "%YAML:1.0\nsensor_type: camera\nT_BS:\n"
+        + _yaml_matrix(T_BS)
         + f"rate_hz: 20\nresolution: [{size[0]}, {size[1]}]\ncamera_model: pinhole\n"
         + f"intrinsics: [{float(K[0, 0])!r}, {float(K[1, 1])!r}, {float(K[0, 2])!r}, {float(K[1, 2])!r}]\n"
         + "distortion_model: radial-tangential\n"
-        + "distortion_coefficients: [" + ", ".join(repr(float(d)) for d in distortion) + "]\n")
+        + "distortion_coefficients: ["
+        + ", ".join(repr(float(d)) for d in distortion)
+        + "]\n"
+    )
 
 
-def write_euroc(root: Path, rng: np.random.Generator, n_frames: int = 4, baseline_m: float = 0.12,
-                K: np.ndarray | None = None, size: tuple[int, int] = (160, 120),
-                T_B_imu: np.ndarray | None = None, imu_rate_hz: float = 200.0,
-                t0_ns: int = 1_000_000_000_000) -> dict:
+def write_euroc(
+    root: Path,
+    rng: np.random.Generator,
+    n_frames: int = 4,
+    baseline_m: float = 0.12,
+    K: np.ndarray | None = None,
+    size: tuple[int, int] = (160, 120),
+    T_B_imu: np.ndarray | None = None,
+    imu_rate_hz: float = 200.0,
+    t0_ns: int = 1_000_000_000_000,
+) -> dict:
     """A simulator-style EuRoC folder: already-rectified pinhole pair (zero distortion), IMU, gt0.
 
     Returns what was written: K, baseline_m, T_B_cam0, t_ns [N], images (left, right) lists.
@@ -75,8 +91,20 @@ def write_euroc(root: Path, rng: np.random.Generator, n_frames: int = 4, baselin
     v = rng.normal(0, 0.1, (len(gt_t), 3))
     bias = np.tile([0.001, 0.002, 0.003, 0.01, 0.02, 0.03], (len(gt_t), 1))
     write_csv(mav / "gt0" / "data.csv", "#timestamp,p,q,v,bw,ba", gt_t, np.hstack([p, quat_wxyz, v, bias]))
-    return dict(K=K, baseline_m=baseline_m, T_B_cam0=T_BS_CAM0, T_B_cam1=T_B_cam1, t_ns=t_ns, images=images,
-                imu_t_ns=imu_t, gyro=gyro, accel=accel, gt_p=p, gt_v=v, T_B_imu=T_B_imu)
+    return dict(
+        K=K,
+        baseline_m=baseline_m,
+        T_B_cam0=T_BS_CAM0,
+        T_B_cam1=T_B_cam1,
+        t_ns=t_ns,
+        images=images,
+        imu_t_ns=imu_t,
+        gyro=gyro,
+        accel=accel,
+        gt_p=p,
+        gt_v=v,
+        T_B_imu=T_B_imu,
+    )
 
 
 def write_csv(path: Path, header: str, t_ns: np.ndarray, values: np.ndarray) -> None:

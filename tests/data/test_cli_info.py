@@ -57,10 +57,13 @@ def test_info_synthetic_folder_without_groundtruth_velocity(tmp_path, rng, capsy
     assert code == 0 and "baseline      0.120000 m" in out and "velocities: yes" in out
 
 
-@pytest.mark.parametrize("make_bad, message", [
-    (lambda p: p / "absent", "folder not found"),
-    (lambda p: (p / "empty").mkdir() or p / "empty", "unknown sequence format"),
-])
+@pytest.mark.parametrize(
+    "make_bad, message",
+    [
+        (lambda p: p / "absent", "folder not found"),
+        (lambda p: (p / "empty").mkdir() or p / "empty", "unknown sequence format"),
+    ],
+)
 def test_info_bad_input_is_one_line_exit_1(tmp_path, capsys, make_bad, message):
     code, out, err = run_cli(["info", str(make_bad(tmp_path))], capsys)
     assert code == 1 and out == ""
@@ -73,8 +76,13 @@ def test_info_bad_input_through_the_console_script(tmp_path, rng):
     lines = csv.read_text().splitlines()
     csv.write_text("\n".join(lines[:10] + lines[30:]) + "\n")  # a 0.1 s hole in the IMU log
     env = dict(os.environ, PYTHONPATH=os.getcwd())
-    proc = subprocess.run([sys.executable, "-m", "islam_gtsam.cli", "info", str(tmp_path / "sim")],
-                          capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "islam_gtsam.cli", "info", str(tmp_path / "sim")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert proc.returncode == 1 and proc.stdout == ""
     assert "Traceback" not in proc.stderr
     error_lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from islam_gtsam.data import euroc
-from islam_gtsam.data.euroc import read_euroc, read_groundtruth_folder, read_imu_csv, rectify_stereo, read_camera_yaml
+from islam_gtsam.data.euroc import read_camera_yaml, read_euroc, read_groundtruth_folder, read_imu_csv, rectify_stereo
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, so3_log
 from tests.data.builders import write_csv, write_euroc
@@ -119,10 +119,10 @@ def test_real_v1_02_imu_agrees_with_gt0(real_data):
 
     omega_gt = so3_log(np.swapaxes(R[:-1], 1, 2) @ R[1:]) / dt[:, None]
     gyro_err = (imu_at(imu.gyro_rad_s) - 0.5 * (gt.bias_gyro[:-1] + gt.bias_gyro[1:]) - omega_gt)[inside]
-    assert np.sqrt(np.mean(gyro_err ** 2)) < 0.05 < np.sqrt(np.mean(omega_gt[inside] ** 2))
+    assert np.sqrt(np.mean(gyro_err**2)) < 0.05 < np.sqrt(np.mean(omega_gt[inside] ** 2))
     f_gt = np.einsum("nji,nj->ni", R[:-1], np.diff(gt.v_world, axis=0) / dt[:, None] - [0.0, 0.0, -9.81])
     acc_err = (imu_at(imu.accel_m_s2) - 0.5 * (gt.bias_acc[:-1] + gt.bias_acc[1:]) - f_gt)[inside]
-    assert np.all(np.sqrt(np.mean(acc_err ** 2, axis=0)) < 0.6)
+    assert np.all(np.sqrt(np.mean(acc_err**2, axis=0)) < 0.6)
 
 
 def test_simulator_layout_is_not_resampled(tmp_path, rng):
@@ -190,8 +190,12 @@ def test_imu_gap(tmp_path, rng):
     t = written["imu_t_ns"].copy()
     keep = np.ones(len(t), bool)
     keep[20:40] = False  # 0.1 s hole in a 200 Hz log
-    write_csv(tmp_path / "sim" / "mav0" / "imu0" / "data.csv", "#t", t[keep],
-              np.hstack([written["gyro"], written["accel"]])[keep])
+    write_csv(
+        tmp_path / "sim" / "mav0" / "imu0" / "data.csv",
+        "#t",
+        t[keep],
+        np.hstack([written["gyro"], written["accel"]])[keep],
+    )
     with pytest.raises(IslamError, match=r"imu0/data.csv: IMU gap of 0.105 s .* data.max_imu_gap_s=0.05"):
         read_euroc(tmp_path / "sim")
     assert len(read_euroc(tmp_path / "sim", max_imu_gap_s=0.2).imu) == keep.sum()

@@ -4,7 +4,7 @@ with known OXTS / calibration numbers, and gtsam's real KITTI IMU log."""
 from __future__ import annotations
 
 import math
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import cv2
@@ -12,8 +12,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from islam_gtsam.data.kitti import (read_gtsam_kitti_imu, read_gtsam_kitti_imu_metadata, read_kitti_odometry,
-                                    read_kitti_raw)
+from islam_gtsam.data.kitti import (
+    read_gtsam_kitti_imu,
+    read_gtsam_kitti_imu_metadata,
+    read_kitti_odometry,
+    read_kitti_raw,
+)
 from islam_gtsam.errors import IslamError
 from tests.data.builders import texture
 from tests.data.test_euroc import vertical_offsets_px
@@ -44,8 +48,9 @@ def test_real_06_frames(real_data):
     assert len(at_frames) == 5
     # atol 1e-6: the file's rotations have 7 digits and interpolation re-orthonormalizes them
     np.testing.assert_allclose(at_frames.T_world_body[:, :3, :], poses[[1, 12, 13, 435, 436]], atol=1e-6)
-    np.testing.assert_array_equal(seq.groundtruth.T_world_body[[1, 12, 13, 435, 436], :3, :],
-                                  poses[[1, 12, 13, 435, 436]])
+    np.testing.assert_array_equal(
+        seq.groundtruth.T_world_body[[1, 12, 13, 435, 436], :3, :], poses[[1, 12, 13, 435, 436]]
+    )
     left = seq.left(0)
     assert left.shape == (370, 1226) and left.dtype == np.uint8
     with pytest.raises(IslamError, match="frame 1 has no right image"):
@@ -83,8 +88,9 @@ def test_odometry_layout_with_real_calibration(tmp_path, rng, real_data):
     assert seq.baseline_m == pytest.approx(0.53715, abs=1e-5)
     assert (seq.camera.fx, seq.camera.cx, seq.camera.cy) == (707.0912, 601.8873, 183.1104)
     np.testing.assert_array_equal(seq.t_ns, [0, 104498900, 207793500])
-    np.testing.assert_allclose(seq.groundtruth.T_world_body[:, :3, :],
-                               np.loadtxt(real_06 / "06_poses.txt")[:3].reshape(3, 3, 4), atol=0)
+    np.testing.assert_allclose(
+        seq.groundtruth.T_world_body[:, :3, :], np.loadtxt(real_06 / "06_poses.txt")[:3].reshape(3, 3, 4), atol=0
+    )
     left, right = seq.stereo(2)
     assert left.shape == right.shape == (37, 122)
 
@@ -154,9 +160,11 @@ def _rigid(rotvec, t) -> np.ndarray:
 
 
 def _write_R_T(path: Path, T: np.ndarray) -> None:
-    path.write_text("calib_time: 25-May-2012 16:47:16\n"
-                    "R: " + " ".join(f"{v:.12e}" for v in T[:3, :3].reshape(-1)) + "\n"
-                    "T: " + " ".join(f"{v:.12e}" for v in T[:3, 3]) + "\n")
+    path.write_text(
+        "calib_time: 25-May-2012 16:47:16\n"
+        "R: " + " ".join(f"{v:.12e}" for v in T[:3, :3].reshape(-1)) + "\n"
+        "T: " + " ".join(f"{v:.12e}" for v in T[:3, 3]) + "\n"
+    )
 
 
 def _stamp(base_s: int, offset_ns: int) -> str:
@@ -197,8 +205,10 @@ def write_kitti_raw(date_dir: Path, rng: np.random.Generator, n_images: int = 3,
         write_oxts(date_dir / "2011_09_26_drive_0001_extract" / "oxts", 10_000_000, 10 * n_images)
     T_velo_imu = _rigid([0.01, 0.02, 0.03], [-0.81, 0.32, -0.80])
     T_cam0_velo = _rigid([0.0, 0.0, 0.0], [0.0, -0.07, -0.27])
-    T_cam0_velo[:3, :3] = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]) @ \
-        Rotation.from_rotvec([0.001, -0.002, 0.003]).as_matrix()
+    T_cam0_velo[:3, :3] = (
+        np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+        @ Rotation.from_rotvec([0.001, -0.002, 0.003]).as_matrix()
+    )
     R_rect = Rotation.from_rotvec([0.004, 0.0, -0.001]).as_matrix()
     _write_R_T(date_dir / "calib_imu_to_velo.txt", T_velo_imu)
     _write_R_T(date_dir / "calib_velo_to_cam.txt", T_cam0_velo)
@@ -211,16 +221,16 @@ def write_kitti_raw(date_dir: Path, rng: np.random.Generator, n_images: int = 3,
         "S_rect_00: 8.000000e+01 3.000000e+01\n"
         "R_rect_00: " + " ".join(f"{v:.12e}" for v in R_rect.reshape(-1)) + "\n"
         "P_rect_00: " + " ".join(f"{v:.12e}" for v in P0) + "\n"
-        "P_rect_01: " + " ".join(f"{v:.12e}" for v in P1) + "\n")
-    return dict(drive=drive, T_velo_imu=T_velo_imu, T_cam0_velo=T_cam0_velo, R_rect=R_rect, fx=fx, b=b,
-                t_img=t_img)
+        "P_rect_01: " + " ".join(f"{v:.12e}" for v in P1) + "\n"
+    )
+    return dict(drive=drive, T_velo_imu=T_velo_imu, T_cam0_velo=T_cam0_velo, R_rect=R_rect, fx=fx, b=b, t_img=t_img)
 
 
 def test_raw_drive_known_numbers(tmp_path, rng):
     w = write_kitti_raw(tmp_path / "2011_09_26", rng)
     seq = read_kitti_raw(w["drive"], max_imu_gap_s=0.11)  # the synced OXTS is 10 Hz
     assert seq.format == "kitti_raw" and len(seq) == 3
-    t0 = int(datetime(2011, 9, 26, 13, 2, 25, tzinfo=timezone.utc).timestamp()) * 1_000_000_000
+    t0 = int(datetime(2011, 9, 26, 13, 2, 25, tzinfo=UTC).timestamp()) * 1_000_000_000
     np.testing.assert_array_equal(seq.t_ns, np.array(w["t_img"]) + t0)
     assert seq.baseline_m == pytest.approx(w["b"], abs=1e-9) and seq.camera.fx == w["fx"]
     assert (seq.camera.width_px, seq.camera.height_px) == (80, 30)

@@ -17,8 +17,14 @@ N_FRAMES = 6
 GT_TOPIC = "/vicon/firefly_sbx/firefly_sbx"
 
 
-def write_euroc_bag(mav: Path, gt_tum: Path, out: Path, n_frames: int = N_FRAMES, ros2: bool = False,
-                    topics=("/cam0/image_raw", "/cam1/image_raw", "/imu0")) -> Path:
+def write_euroc_bag(
+    mav: Path,
+    gt_tum: Path,
+    out: Path,
+    n_frames: int = N_FRAMES,
+    ros2: bool = False,
+    topics=("/cam0/image_raw", "/cam1/image_raw", "/imu0"),
+) -> Path:
     """A bag of the first n_frames stereo pairs of an ASL folder, its IMU over them (+- 0.3 s) and the
     TUM ground truth as TransformStamped on the vicon topic; header stamps = the ASL stamps."""
     import cv2
@@ -46,28 +52,42 @@ def write_euroc_bag(mav: Path, gt_tum: Path, out: Path, n_frames: int = N_FRAMES
             if t > t_frames[-1]:
                 break
             img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
-            msg = T["sensor_msgs/msg/Image"](header=header(int(t), cam), height=img.shape[0], width=img.shape[1],
-                                             encoding="mono8", is_bigendian=0, step=img.shape[1],
-                                             data=np.ascontiguousarray(img).reshape(-1))
+            msg = T["sensor_msgs/msg/Image"](
+                header=header(int(t), cam),
+                height=img.shape[0],
+                width=img.shape[1],
+                encoding="mono8",
+                is_bigendian=0,
+                step=img.shape[1],
+                data=np.ascontiguousarray(img).reshape(-1),
+            )
             messages.append((int(t) + 3_000_000, topic, "sensor_msgs/msg/Image", msg))  # received 3 ms later
     t_imu, vals = read_csv_table(mav / "imu0" / "data.csv", 7)
     sel = (t_imu >= t_frames[0] - 300_000_000) & (t_imu <= t_frames[-1] + 300_000_000)
     cov = np.zeros(9)
     for t, v in zip(t_imu[sel], vals[sel]):
-        msg = T["sensor_msgs/msg/Imu"](header=header(int(t), "imu4"), orientation=Quat(x=0, y=0, z=0, w=1),
-                                       orientation_covariance=cov, angular_velocity=Vec3(x=v[0], y=v[1], z=v[2]),
-                                       angular_velocity_covariance=cov,
-                                       linear_acceleration=Vec3(x=v[3], y=v[4], z=v[5]),
-                                       linear_acceleration_covariance=cov)
+        msg = T["sensor_msgs/msg/Imu"](
+            header=header(int(t), "imu4"),
+            orientation=Quat(x=0, y=0, z=0, w=1),
+            orientation_covariance=cov,
+            angular_velocity=Vec3(x=v[0], y=v[1], z=v[2]),
+            angular_velocity_covariance=cov,
+            linear_acceleration=Vec3(x=v[3], y=v[4], z=v[5]),
+            linear_acceleration_covariance=cov,
+        )
         messages.append((int(t) + 1_000_000, topics[2], "sensor_msgs/msg/Imu", msg))
     t_gt, T_gt = read_tum(gt_tum)
     sel = (t_gt >= t_frames[0] - 300_000_000) & (t_gt <= t_frames[-1] + 300_000_000)
     for t, pose in zip(t_gt[sel], T_gt[sel]):
         q = rotmat_to_quat_xyzw(pose[None, :3, :3])[0]
         msg = T["geometry_msgs/msg/TransformStamped"](
-            header=header(int(t), "world"), child_frame_id="vicon",
-            transform=T["geometry_msgs/msg/Transform"](translation=Vec3(x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
-                                                        rotation=Quat(x=q[0], y=q[1], z=q[2], w=q[3])))
+            header=header(int(t), "world"),
+            child_frame_id="vicon",
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=Vec3(x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
+                rotation=Quat(x=q[0], y=q[1], z=q[2], w=q[3]),
+            ),
+        )
         messages.append((int(t) + 2_000_000, GT_TOPIC, "geometry_msgs/msg/TransformStamped", msg))
     messages.sort(key=lambda m: m[0])
     if ros2:

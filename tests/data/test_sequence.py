@@ -27,8 +27,17 @@ def counting_sequence(n: int, fail_at: int = -1):
             raise IslamError(f"frame {k}: cannot read the image")
         return np.full((2, 3), k, np.uint8), np.full((2, 3), 100 + k, np.uint8)
 
-    seq = Sequence("s", "euroc", "/x", np.arange(n, dtype=np.int64) * 50_000_000, PinholeCamera(1, 1, 1, 1, 3, 2),
-                   0.1, np.eye(4), load, metadata={"frame_index": np.arange(n) * 10, "note": "kept"})
+    seq = Sequence(
+        "s",
+        "euroc",
+        "/x",
+        np.arange(n, dtype=np.int64) * 50_000_000,
+        PinholeCamera(1, 1, 1, 1, 3, 2),
+        0.1,
+        np.eye(4),
+        load,
+        metadata={"frame_index": np.arange(n) * 10, "note": "kept"},
+    )
     return seq, started
 
 

@@ -38,7 +38,9 @@ def ned_rows(positions_ned: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
 
 
 def test_frames_poses_and_calibration(tmp_path, rng):
-    pose = ned_rows(np.array([[0.0, 0, -5], [1.0, 0, -5], [2.0, 0.5, -5], [3.0, 1, -6]]), np.array([0, 0, 0, np.pi / 2]))
+    pose = ned_rows(
+        np.array([[0.0, 0, -5], [1.0, 0, -5], [2.0, 0.5, -5], [3.0, 1, -6]]), np.array([0, 0, 0, np.pi / 2])
+    )
     seq = read_tartanair(write_tartanair(tmp_path / "P000", rng, pose))
     assert seq.format == "tartanair" and len(seq) == 4
     np.testing.assert_array_equal(seq.t_ns, [0, 100_000_000, 200_000_000, 300_000_000])

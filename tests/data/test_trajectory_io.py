@@ -8,8 +8,16 @@ import numpy as np
 import pytest
 
 from islam_gtsam.data.trajectory_io import (
-    detect_format, ns_to_seconds_text, read_euroc_csv, read_kitti_poses, read_kitti_times,
-    read_trajectory, read_tum, seconds_text_to_ns, write_kitti_poses, write_tum,
+    detect_format,
+    ns_to_seconds_text,
+    read_euroc_csv,
+    read_kitti_poses,
+    read_kitti_times,
+    read_trajectory,
+    read_tum,
+    seconds_text_to_ns,
+    write_kitti_poses,
+    write_tum,
 )
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import make_se3, so3_exp
@@ -105,24 +113,29 @@ def test_real_euroc_asl_groundtruth_csv(real_data):
 
 def test_eight_column_euroc_csv_is_detected(tmp_path):
     path = tmp_path / "pose_only.csv"
-    path.write_text("#t_ns,px,py,pz,qw,qx,qy,qz\n1403715273262142976,1,2,3,1,0,0,0\n1403715273312143104,1,2,3,1,0,0,0\n")
+    path.write_text(
+        "#t_ns,px,py,pz,qw,qx,qy,qz\n1403715273262142976,1,2,3,1,0,0,0\n1403715273312143104,1,2,3,1,0,0,0\n"
+    )
     assert detect_format(path) == "euroc"
     traj = read_trajectory(path)
     assert traj.t_ns[1] == 1403715273312143104 and traj.fmt == "euroc"
 
 
-@pytest.mark.parametrize("content, reader, fragment", [
-    ("1 2 3\n", read_tum, ":1: a TUM line has 8 values"),
-    ("# c\n1 0 0 0 0 0 0 1\n2 0 0 zero 0 0 0 1\n", read_tum, ":3: expected numbers"),
-    ("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", read_tum, ":2: timestamp 1.000000000 s is not after"),
-    ("1 0 0 0 0 0 0 0\n", read_tum, ":1: quaternion has zero length"),
-    ("1 0 0 nan 0 0 0 1\n", read_tum, ":1: non-finite value"),
-    ("# only a comment\n", read_tum, "holds no poses"),
-    ("1 0 0 0 0 1 0 0 0 0 1\n", read_kitti_poses, ":1: a KITTI pose line has 12 values"),
-    ("5 0 0 0 0 5 0 0 0 0 5 0\n", read_kitti_poses, ":1: the 3x3 block is not a rotation"),
-    ("1,2,3\n", read_euroc_csv, ":1: an EuRoC csv line has 8, 11 or 17 values"),
-    ("1 2 3 4 5\n", detect_format, "cannot tell the format from 5 values"),
-])
+@pytest.mark.parametrize(
+    "content, reader, fragment",
+    [
+        ("1 2 3\n", read_tum, ":1: a TUM line has 8 values"),
+        ("# c\n1 0 0 0 0 0 0 1\n2 0 0 zero 0 0 0 1\n", read_tum, ":3: expected numbers"),
+        ("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", read_tum, ":2: timestamp 1.000000000 s is not after"),
+        ("1 0 0 0 0 0 0 0\n", read_tum, ":1: quaternion has zero length"),
+        ("1 0 0 nan 0 0 0 1\n", read_tum, ":1: non-finite value"),
+        ("# only a comment\n", read_tum, "holds no poses"),
+        ("1 0 0 0 0 1 0 0 0 0 1\n", read_kitti_poses, ":1: a KITTI pose line has 12 values"),
+        ("5 0 0 0 0 5 0 0 0 0 5 0\n", read_kitti_poses, ":1: the 3x3 block is not a rotation"),
+        ("1,2,3\n", read_euroc_csv, ":1: an EuRoC csv line has 8, 11 or 17 values"),
+        ("1 2 3 4 5\n", detect_format, "cannot tell the format from 5 values"),
+    ],
+)
 def test_bad_files_name_file_and_line(tmp_path, content, reader, fragment):
     path = tmp_path / "bad.txt"
     path.write_text(content)

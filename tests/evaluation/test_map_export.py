@@ -23,20 +23,25 @@ def _plane_pair(depth_m: float, fx: float, baseline_m: float, size=(240, 320)):
     tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     d = fx * baseline_m / depth_m
     assert abs(d - round(d)) < 1e-9
-    left = tex[:, 32:32 + w].copy()
-    right = tex[:, 32 + int(round(d)):32 + int(round(d)) + w].copy()  # x_r = x_l - d
+    left = tex[:, 32 : 32 + w].copy()
+    right = tex[:, 32 + int(round(d)) : 32 + int(round(d)) + w].copy()  # x_r = x_l - d
     return left, right
 
 
 def test_plane_points_sit_at_their_depth_and_move_with_the_pose(tmp_path):
     fx, b, Z = 200.0, 0.1, 1.0  # disparity 20 px
     left, right = _plane_pair(Z, fx, b)
+
     class TwoFrames(SimpleNamespace):  # the parts of a Sequence stereo_map uses
         def __len__(self):
             return 2
 
-    seq = TwoFrames(camera=PinholeCamera(fx, fx, 159.5, 119.5, 320, 240), baseline_m=b, T_body_cam0=np.eye(4),
-                    stereo=lambda k: (left, right))
+    seq = TwoFrames(
+        camera=PinholeCamera(fx, fx, 159.5, 119.5, 320, 240),
+        baseline_m=b,
+        T_body_cam0=np.eye(4),
+        stereo=lambda k: (left, right),
+    )
     T = np.stack([np.eye(4), make_se3(so3_exp(np.array([0.0, 0.3, 0.0])), np.array([1.0, 2.0, 3.0]))])
     xyz, grey = stereo_map(seq, T, max_keyframes=2, step=4)
     half = len(xyz) // 2

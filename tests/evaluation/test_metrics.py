@@ -15,7 +15,12 @@ import pytest
 from islam_gtsam.data.trajectory_io import Trajectory, read_kitti_poses, read_trajectory, read_tum
 from islam_gtsam.errors import IslamError
 from islam_gtsam.evaluation.metrics import (
-    align, associate, ate, ate_rotation_deg, rotation_angle_deg, rpe,
+    align,
+    associate,
+    ate,
+    ate_rotation_deg,
+    rotation_angle_deg,
+    rpe,
 )
 from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp
 
@@ -26,8 +31,15 @@ def run_evo_ape(tmp_path: Path, mode: str, gt: Path, est: Path, *flags: str) -> 
     """Run evo's own CLI and read the statistics it saved."""
     result_zip = tmp_path / f"{est.stem}.zip"
     env = dict(os.environ, MPLBACKEND="Agg", HOME=str(tmp_path))  # evo writes settings into ~/.evo
-    subprocess.run([str(EVO_APE), mode, str(gt), str(est), *flags, "--save_results", str(result_zip),
-                    "--no_warnings"], check=True, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    subprocess.run(
+        [str(EVO_APE), mode, str(gt), str(est), *flags, "--save_results", str(result_zip), "--no_warnings"],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )
     with zipfile.ZipFile(result_zip) as archive:
         return json.loads(archive.read("stats.json"))
 
@@ -187,8 +199,10 @@ def test_rpe_equals_evo_rpe_in_translation_and_rotation(real_data):
     T_gt = read_kitti_poses(folder / "KITTI_00_gt.txt")[:1500]
     T_est = read_kitti_poses(folder / "KITTI_00_SPTAM.txt")[:1500]
     ours = rpe(T_gt, T_est, delta_frames=5, all_pairs=True)
-    for key, relation in (("translation_m", metrics.PoseRelation.translation_part),
-                          ("rotation_deg", metrics.PoseRelation.rotation_angle_deg)):
+    for key, relation in (
+        ("translation_m", metrics.PoseRelation.translation_part),
+        ("rotation_deg", metrics.PoseRelation.rotation_angle_deg),
+    ):
         evo_rpe = metrics.RPE(relation, delta=5, delta_unit=metrics.Unit.frames, all_pairs=True)
         evo_rpe.process_data((PosePath3D(poses_se3=list(T_gt)), PosePath3D(poses_se3=list(T_est))))
         for stat, value in ours[key].items():

@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from islam_gtsam.evaluation.plots import (choose_plane, plot_errors_over_time, plot_trajectories,
-                                          plot_trajectories_3d, up_axis_of_gravity)
+from islam_gtsam.evaluation.plots import (
+    choose_plane,
+    plot_errors_over_time,
+    plot_trajectories,
+    plot_trajectories_3d,
+    up_axis_of_gravity,
+)
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

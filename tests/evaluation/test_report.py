@@ -30,8 +30,11 @@ def perturbed(gt: Trajectory, rng, every: int, noise_m: float, name: str, scale:
 @pytest.mark.data
 def test_evaluate_several_estimates_writes_metrics_and_plots(tmp_path, real_data, rng):
     gt = read_trajectory(real_data("euroc/groundtruth") / "V1_01_easy.csv")
-    estimates = {"VO": perturbed(gt, rng, 2, 0.10, "VO"), "IMU": perturbed(gt, rng, 1, 0.30, "IMU"),
-                 "PVGO": perturbed(gt, rng, 2, 0.02, "PVGO")}
+    estimates = {
+        "VO": perturbed(gt, rng, 2, 0.10, "VO"),
+        "IMU": perturbed(gt, rng, 1, 0.30, "IMU"),
+        "PVGO": perturbed(gt, rng, 2, 0.02, "PVGO"),
+    }
     report = evaluate(gt, estimates, "se3", out_dir=tmp_path / "run")
     m = report["estimates"]
     assert list(m) == ["VO", "IMU", "PVGO"]
@@ -48,8 +51,12 @@ def test_evaluate_several_estimates_writes_metrics_and_plots(tmp_path, real_data
     assert on_disk["provenance"]["package_version"] and on_disk["alignment"] == "se3"
     for name in ("trajectories.png", "trajectories_3d.png", "ate_over_time.png"):
         assert (tmp_path / "run" / name).read_bytes()[:8] == PNG_MAGIC
-    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["ate_over_time.png", "metrics.json",
-                                                                   "trajectories.png", "trajectories_3d.png"]
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [
+        "ate_over_time.png",
+        "metrics.json",
+        "trajectories.png",
+        "trajectories_3d.png",
+    ]
     table = format_table(report)
     assert "PVGO" in table and f"{m['PVGO']['ate_m']['rmse']:.4g}" in table
 
@@ -107,8 +114,16 @@ def test_estimate_names_are_unique(tmp_path):
 def test_cli_eval_prints_the_table_and_writes_outputs(tmp_path, real_data, capsys):
     folder = real_data("peers/kitti")
     with pytest.raises(SystemExit) as info:
-        main(["eval", str(folder / "KITTI_00_gt.txt"), str(folder / "KITTI_00_ORB.txt"),
-              str(folder / "KITTI_00_SPTAM.txt"), "--out", str(tmp_path / "out")])
+        main(
+            [
+                "eval",
+                str(folder / "KITTI_00_gt.txt"),
+                str(folder / "KITTI_00_ORB.txt"),
+                str(folder / "KITTI_00_SPTAM.txt"),
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
     assert info.value.code == 0
     out = capsys.readouterr().out
     orb_line = next(line for line in out.splitlines() if line.startswith("KITTI_00_ORB"))
@@ -129,8 +144,18 @@ def test_cli_eval_on_tum_files_with_sim3(tmp_path, rng, capsys):
     write_tum(tmp_path / "gt.txt", t_ns, T_gt)
     write_tum(tmp_path / "est.txt", t_ns[::2] + 2_000_000, T_est[::2])  # 2 ms later, half rate
     with pytest.raises(SystemExit) as info:
-        main(["eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--align", "sim3", "--no-plots",
-              "--out", str(tmp_path / "o")])
+        main(
+            [
+                "eval",
+                str(tmp_path / "gt.txt"),
+                str(tmp_path / "est.txt"),
+                "--align",
+                "sim3",
+                "--no-plots",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
     assert info.value.code == 0
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())["estimates"]["est"]
     assert metrics["num_matched"] == n // 2 and metrics["association"] == "timestamps"
@@ -139,11 +164,14 @@ def test_cli_eval_on_tum_files_with_sim3(tmp_path, rng, capsys):
     assert not (tmp_path / "o" / "trajectories.png").exists()
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["missing_gt.txt", "missing_est.txt"], "does not exist"),
-    (["{gt}", "{gt}", "--align", "scale"], "unknown alignment 'scale'"),
-    (["{gt}", "{gt}", "--format", "g2o"], "unknown trajectory format 'g2o'"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["missing_gt.txt", "missing_est.txt"], "does not exist"),
+        (["{gt}", "{gt}", "--align", "scale"], "unknown alignment 'scale'"),
+        (["{gt}", "{gt}", "--format", "g2o"], "unknown trajectory format 'g2o'"),
+    ],
+)
 def test_cli_eval_bad_input_is_one_line_and_exit_1(tmp_path, capsys, args, fragment):
     gt = tmp_path / "gt.txt"
     write_tum(gt, np.arange(5, dtype=np.int64) * 10**8, np.tile(np.eye(4), (5, 1, 1)))

@@ -11,12 +11,29 @@ from islam_gtsam.run_state import StageTiming
 
 
 def _result(**kw):
-    timings = {"read": StageTiming(1.0, 10), "vo": StageTiming(2.0, 9), "vo: flow": StageTiming(1.5, 9),
-               "vo: pose net": StageTiming(1.2, 9), "imu": StageTiming(0.5, 9), "backend": StageTiming(0.5, 10)}
-    base = dict(sequence_name="seq", sequence_format="euroc", num_frames=10, learning={"iterations": 0},
-                ate_m={"VO": 0.01, "PVGO": 0.008}, ate_before_m={"VO": 0.01, "PVGO": 0.008}, ate_alignment="se3",
-                backend=None, timings=timings, fps_system=2.5, files={"trajectories": "/x/trajectories.png"},
-                loops=None, notes=[])
+    timings = {
+        "read": StageTiming(1.0, 10),
+        "vo": StageTiming(2.0, 9),
+        "vo: flow": StageTiming(1.5, 9),
+        "vo: pose net": StageTiming(1.2, 9),
+        "imu": StageTiming(0.5, 9),
+        "backend": StageTiming(0.5, 10),
+    }
+    base = dict(
+        sequence_name="seq",
+        sequence_format="euroc",
+        num_frames=10,
+        learning={"iterations": 0},
+        ate_m={"VO": 0.01, "PVGO": 0.008},
+        ate_before_m={"VO": 0.01, "PVGO": 0.008},
+        ate_alignment="se3",
+        backend=None,
+        timings=timings,
+        fps_system=2.5,
+        files={"trajectories": "/x/trajectories.png"},
+        loops=None,
+        notes=[],
+    )
     base.update(kw)
     return SimpleNamespace(**base)
 
@@ -31,8 +48,9 @@ def test_without_learning_one_ate_column():
 
 
 def test_with_learning_the_before_after_table():
-    text = format_report(_result(learning={"iterations": 3}, ate_before_m={"VO": 0.02, "PVGO": 0.01}),
-                         load_config("smoke"), MODELS, 1)
+    text = format_report(
+        _result(learning={"iterations": 3}, ate_before_m={"VO": 0.02, "PVGO": 0.01}), load_config("smoke"), MODELS, 1
+    )
     assert "| estimate | ATE before [m] | ATE after [m] | change |" in text and "-50.0 %" in text
 
 

@@ -36,8 +36,14 @@ def measurements_from_truth(T: np.ndarray, v: np.ndarray, dt: np.ndarray, g: np.
     return {"T_vo": T_vo, "dR_imu": dR, "dp_imu": dp, "dv_imu": dv}
 
 
-def make_problem(num_frames: int = 30, noise: float = 0.0, loops: tuple[tuple[int, int], ...] = (), seed: int = 0,
-                 with_v0: bool = True, dead_reckoning_truth: bool = True) -> tuple[PVGOProblem, np.ndarray, np.ndarray]:
+def make_problem(
+    num_frames: int = 30,
+    noise: float = 0.0,
+    loops: tuple[tuple[int, int], ...] = (),
+    seed: int = 0,
+    with_v0: bool = True,
+    dead_reckoning_truth: bool = True,
+) -> tuple[PVGOProblem, np.ndarray, np.ndarray]:
     """(problem, T_true [N, 4, 4], v_true [N, 3]); `noise` scales the measurement noise (0 = exact)."""
     T, v, dt = true_trajectory(num_frames, seed=seed)
     m = measurements_from_truth(T, v, dt)
@@ -54,10 +60,15 @@ def make_problem(num_frames: int = 30, noise: float = 0.0, loops: tuple[tuple[in
         if noise > 0:
             Z = Z @ se3_exp(rng.normal(0, 0.01 * noise, 6))
         loop_edges.append(LoopEdge(i, j, Z))
-    problem = PVGOProblem(dt_s=dt, gravity_world=GRAVITY.copy(), T_world_body0=T[0].copy(),
-                          v_world0=v[0].copy() if with_v0 else None,
-                          R_world_body_dr=T[:, :3, :3].copy() if dead_reckoning_truth else None,
-                          loops=loop_edges, **m)
+    problem = PVGOProblem(
+        dt_s=dt,
+        gravity_world=GRAVITY.copy(),
+        T_world_body0=T[0].copy(),
+        v_world0=v[0].copy() if with_v0 else None,
+        R_world_body_dr=T[:, :3, :3].copy() if dead_reckoning_truth else None,
+        loops=loop_edges,
+        **m,
+    )
     return problem, T, v
 
 

@@ -53,9 +53,11 @@ def _truth_measurements(Ti, Tj, vi, vj, b, J, R_ref=None):
 
 def _factors(dR, dp, dv, J, R_ref=None):
     iso = noise.isotropic(2.0, 3)
-    return {"imu_rot": pvgo.imu_rot_bias_factor(0, dR, J, iso),
-            "tv": pvgo.tv_factor(0, DT, dp, G, iso, R_ref, J),
-            "dv": pvgo.dv_factor(0, DT, dv, G, iso, R_ref, J)}
+    return {
+        "imu_rot": pvgo.imu_rot_bias_factor(0, dR, J, iso),
+        "tv": pvgo.tv_factor(0, DT, dp, G, iso, R_ref, J),
+        "dv": pvgo.dv_factor(0, DT, dv, G, iso, R_ref, J),
+    }
 
 
 @pytest.mark.parametrize("frame", ["graph", "dead_reckoning"])
@@ -98,13 +100,20 @@ def test_without_bias_the_kernels_are_the_papers_residuals():
     J = _bias_jac(rng)
     with_bias = _factors(dR, dp, dv, J)
     builtin = pvgo.imu_rot_factor(0, dR, noise.rotation_only_pose3(2.0))
-    np.testing.assert_allclose(with_bias["imu_rot"].unwhitenedError(values), builtin.unwhitenedError(values)[:3],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        with_bias["imu_rot"].unwhitenedError(values), builtin.unwhitenedError(values)[:3], atol=1e-12
+    )
     iso = noise.isotropic(2.0, 3)
-    np.testing.assert_allclose(with_bias["tv"].unwhitenedError(values),
-                               pvgo.tv_graph_factor(0, DT, dp, G, iso).unwhitenedError(values), atol=1e-12)
-    np.testing.assert_allclose(with_bias["dv"].unwhitenedError(values),
-                               pvgo.dv_graph_factor(0, DT, dv, G, iso).unwhitenedError(values), atol=1e-12)
+    np.testing.assert_allclose(
+        with_bias["tv"].unwhitenedError(values),
+        pvgo.tv_graph_factor(0, DT, dp, G, iso).unwhitenedError(values),
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(
+        with_bias["dv"].unwhitenedError(values),
+        pvgo.dv_graph_factor(0, DT, dv, G, iso).unwhitenedError(values),
+        atol=1e-12,
+    )
 
 
 def test_kernels_agree_for_any_batch_size():
@@ -118,13 +127,18 @@ def test_kernels_agree_for_any_batch_size():
         J = np.stack([_bias_jac(rng) for _ in range(M)])
         db = rng.normal(0, 0.05, (M, 6))
         dt = np.full(M, DT)
-        batch = [kernels.imu_rot(Ri, Rj, dR, J, db, True), kernels.tv(Ri, ti, Rj, tj, vi, dt, dp, G, None, J, db, True),
-                 kernels.dv(Ri, vi, vj, dt, dv, G, None, J, db, True)]
+        batch = [
+            kernels.imu_rot(Ri, Rj, dR, J, db, True),
+            kernels.tv(Ri, ti, Rj, tj, vi, dt, dp, G, None, J, db, True),
+            kernels.dv(Ri, vi, vj, dt, dv, G, None, J, db, True),
+        ]
         for m in range(M):
             s = slice(m, m + 1)
-            one = [kernels.imu_rot(Ri[s], Rj[s], dR[s], J[s], db[s], True),
-                   kernels.tv(Ri[s], ti[s], Rj[s], tj[s], vi[s], dt[s], dp[s], G, None, J[s], db[s], True),
-                   kernels.dv(Ri[s], vi[s], vj[s], dt[s], dv[s], G, None, J[s], db[s], True)]
+            one = [
+                kernels.imu_rot(Ri[s], Rj[s], dR[s], J[s], db[s], True),
+                kernels.tv(Ri[s], ti[s], Rj[s], tj[s], vi[s], dt[s], dp[s], G, None, J[s], db[s], True),
+                kernels.dv(Ri[s], vi[s], vj[s], dt[s], dv[s], G, None, J[s], db[s], True),
+            ]
             for (rb, Hb), (r1, H1) in zip(batch, one):
                 np.testing.assert_allclose(rb[m], r1[0], atol=1e-14)
                 for a, c in zip(Hb, H1):
@@ -137,11 +151,11 @@ def test_so3_helpers_match_gtsam():
     R = kernels.so3_exp(w)
     for n in range(len(w)):
         np.testing.assert_allclose(R[n], gtsam.Rot3.Expmap(w[n]).matrix(), atol=1e-12)
-        np.testing.assert_allclose(kernels.so3_log(R[n:n + 1])[0], gtsam.Rot3.Logmap(gtsam.Rot3(R[n])), atol=1e-7)
+        np.testing.assert_allclose(kernels.so3_log(R[n : n + 1])[0], gtsam.Rot3.Logmap(gtsam.Rot3(R[n])), atol=1e-7)
         H = np.zeros((3, 3), order="F")
         gtsam.Rot3.Expmap(w[n], H)
-        np.testing.assert_allclose(kernels.so3_right_jacobian(w[n:n + 1])[0], H, atol=1e-9)
-        np.testing.assert_allclose(kernels.so3_right_jacobian_inv(w[n:n + 1])[0] @ H, np.eye(3), atol=1e-7)
+        np.testing.assert_allclose(kernels.so3_right_jacobian(w[n : n + 1])[0], H, atol=1e-9)
+        np.testing.assert_allclose(kernels.so3_right_jacobian_inv(w[n : n + 1])[0] @ H, np.eye(3), atol=1e-7)
 
 
 def _imu_log(rng, M=41):
@@ -177,8 +191,11 @@ def test_bias_aware_constraints_equal_gtsam_imu_factor():
         pim.integrateMeasurement(acc[n], gyro[n], t[n + 1] - t[n])
     imu = gtsam.ImuFactor(X(0), V(0), X(1), V(1), B(0), pim)
     iso = noise.isotropic(1.0, 3)
-    ours = {"imu_rot": pvgo.imu_rot_bias_factor(0, dR, J, iso), "tv": pvgo.tv_factor(0, dt, dp, G, iso, None, J),
-            "dv": pvgo.dv_factor(0, dt, dv, G, iso, None, J)}
+    ours = {
+        "imu_rot": pvgo.imu_rot_bias_factor(0, dR, J, iso),
+        "tv": pvgo.tv_factor(0, dt, dp, G, iso, None, J),
+        "dv": pvgo.dv_factor(0, dt, dv, G, iso, None, J),
+    }
     values, Ti, Tj, vi, vj, _ = _state(rng)
     values.update(B(0), gtsam.imuBias.ConstantBias())
     pred = pim.predict(gtsam.NavState(gtsam.Pose3(Ti), vi), gtsam.imuBias.ConstantBias())

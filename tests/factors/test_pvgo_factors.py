@@ -62,19 +62,38 @@ def custom_factor_cases(rng):
     w = 3.0
     iso3 = noise.isotropic(w, 3)
     return [
-        ("vo", pvgo.vo_factor(0, 1, Z, noise.isotropic(w, 6)), w,
-         lambda Ti, Tj, vi, vj: pvgo.residual_vo(Ti, Tj, Z)),
-        ("imu_rot", pvgo.imu_rot_factor(0, dR, noise.rotation_only_pose3(w)), w,
-         lambda Ti, Tj, vi, vj: np.r_[pvgo.residual_imu_rot(Ti[:3, :3], Tj[:3, :3], dR), 0, 0, 0]),
-        ("tv_dead_reckoning", pvgo.tv_dead_reckoning_factor(0, dt, dp_w, iso3), w,
-         lambda Ti, Tj, vi, vj: (Tj[:3, 3] - Ti[:3, 3]) - (vi * dt + dp_w)),
-        ("tv_graph", pvgo.tv_graph_factor(0, dt, dp, G, iso3), w,
-         lambda Ti, Tj, vi, vj: (Tj[:3, 3] - Ti[:3, 3]) - (vi * dt + Ti[:3, :3] @ dp + 0.5 * G * dt * dt)),
-        ("dv_graph", pvgo.dv_graph_factor(0, dt, dv, G, iso3), w,
-         lambda Ti, Tj, vi, vj: Ti[:3, :3] @ dv + G * dt - (vj - vi)),
+        ("vo", pvgo.vo_factor(0, 1, Z, noise.isotropic(w, 6)), w, lambda Ti, Tj, vi, vj: pvgo.residual_vo(Ti, Tj, Z)),
+        (
+            "imu_rot",
+            pvgo.imu_rot_factor(0, dR, noise.rotation_only_pose3(w)),
+            w,
+            lambda Ti, Tj, vi, vj: np.r_[pvgo.residual_imu_rot(Ti[:3, :3], Tj[:3, :3], dR), 0, 0, 0],
+        ),
+        (
+            "tv_dead_reckoning",
+            pvgo.tv_dead_reckoning_factor(0, dt, dp_w, iso3),
+            w,
+            lambda Ti, Tj, vi, vj: (Tj[:3, 3] - Ti[:3, 3]) - (vi * dt + dp_w),
+        ),
+        (
+            "tv_graph",
+            pvgo.tv_graph_factor(0, dt, dp, G, iso3),
+            w,
+            lambda Ti, Tj, vi, vj: (Tj[:3, 3] - Ti[:3, 3]) - (vi * dt + Ti[:3, :3] @ dp + 0.5 * G * dt * dt),
+        ),
+        (
+            "dv_graph",
+            pvgo.dv_graph_factor(0, dt, dv, G, iso3),
+            w,
+            lambda Ti, Tj, vi, vj: Ti[:3, :3] @ dv + G * dt - (vj - vi),
+        ),
         # BetweenFactorPoint3 computes the negative of section 2's residual (same cost).
-        ("dv_dead_reckoning", pvgo.dv_dead_reckoning_factor(0, dv_w, iso3), w,
-         lambda Ti, Tj, vi, vj: -(dv_w - (vj - vi))),
+        (
+            "dv_dead_reckoning",
+            pvgo.dv_dead_reckoning_factor(0, dv_w, iso3),
+            w,
+            lambda Ti, Tj, vi, vj: -(dv_w - (vj - vi)),
+        ),
     ]
 
 
@@ -88,8 +107,11 @@ def test_residual_matches_section2_and_error_is_half_weighted_square(case):
         values, Ti, Tj, vi, vj = random_state(rng)
         name, factor, w, ref = custom_factor_cases(rng)[case]
         r = ref(Ti, Tj, vi, vj)
-        np.testing.assert_allclose(factor.unwhitenedError(values)[: r.size] if name != "imu_rot"
-                                   else factor.whitenedError(values) / w, r, atol=1e-9)
+        np.testing.assert_allclose(
+            factor.unwhitenedError(values)[: r.size] if name != "imu_rot" else factor.whitenedError(values) / w,
+            r,
+            atol=1e-9,
+        )
         assert factor.error(values) == pytest.approx(0.5 * w**2 * float(r @ r), rel=1e-9, abs=1e-12)
 
 
@@ -161,7 +183,9 @@ def test_imu_rot_between_trick_equals_rotation_only_factor(use_cov):
         dR = so3_exp(rng.normal(0, 0.3, 3))
         model6 = noise.rotation_only_pose3(w, cov)
         trick = pvgo.imu_rot_factor(0, dR, model6)
-        model3 = gtsam.noiseModel.Isotropic.Sigma(3, 1 / w) if cov is None else gtsam.noiseModel.Gaussian.Covariance(cov)
+        model3 = (
+            gtsam.noiseModel.Isotropic.Sigma(3, 1 / w) if cov is None else gtsam.noiseModel.Gaussian.Covariance(cov)
+        )
         rot_vals = gtsam.Values()
         rot_vals.insert(1, gtsam.Rot3(Ti[:3, :3]))
         rot_vals.insert(2, gtsam.Rot3(Tj[:3, :3]))
@@ -266,9 +290,15 @@ def test_gaussian_whitening_is_inverse_covariance():
     np.testing.assert_allclose(W.T @ W, np.linalg.inv(cov), atol=1e-10)
 
 
-@pytest.mark.parametrize("bad", [np.diag([1.0, -1.0, 1.0]), np.diag([1.0, 0.0, 1.0]),
-                                 np.array([[1.0, 2.0, 0], [0, 1.0, 0], [0, 0, 1.0]]),
-                                 np.diag([1.0, np.nan, 1.0])])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.diag([1.0, -1.0, 1.0]),
+        np.diag([1.0, 0.0, 1.0]),
+        np.array([[1.0, 2.0, 0], [0, 1.0, 0], [0, 0, 1.0]]),
+        np.diag([1.0, np.nan, 1.0]),
+    ],
+)
 def test_bad_covariances_are_rejected_with_their_label(bad):
     with pytest.raises(IslamError, match="frame 3 factor vo"):
         noise.gaussian(bad, "frame 3 factor vo")

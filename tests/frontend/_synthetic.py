@@ -8,8 +8,9 @@ import torch
 from islam_gtsam.geometry.lie import so3_exp
 
 
-def scene(B: int = 2, h: int = 28, w: int = 40, noise_px: float = 0.0, seed: int = 0,
-          dtype: torch.dtype = torch.float64):
+def scene(
+    B: int = 2, h: int = 28, w: int = 40, noise_px: float = 0.0, seed: int = 0, dtype: torch.dtype = torch.float64
+):
     """Depth [B, h, w], flow [B, 2, h, w] of a known motion, K [B, 3, 3], R [B, 3, 3], t [B, 3].
 
     (R, t) maps points of camera k into camera k+1 (T_cam0k+1_cam0k); the depth is a slanted
@@ -30,6 +31,9 @@ def scene(B: int = 2, h: int = 28, w: int = 40, noise_px: float = 0.0, seed: int
         Y = K @ (R @ X + t[:, None])
         proj = Y[:2] / Y[2]
         flow = (proj - p[:2]).reshape(2, h, w) + rng.normal(0, noise_px, (2, h, w))
-        depths.append(d); flows.append(flow); Rs.append(R); ts.append(t)
-    T = lambda x: torch.as_tensor(np.stack(x), dtype=dtype)  # noqa: E731
+        depths.append(d)
+        flows.append(flow)
+        Rs.append(R)
+        ts.append(t)
+    T = lambda x: torch.as_tensor(np.stack(x), dtype=dtype)
     return T(depths), T(flows), T([K] * B), T(Rs), T(ts)

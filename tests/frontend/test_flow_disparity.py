@@ -10,8 +10,14 @@ import torch
 from torch import nn
 
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.disparity import (DisparityEstimator, SGBMDisparity, TorchDisparityEstimator,
-                                            disparity_to_depth, downsample_disparity, make_disparity_estimator)
+from islam_gtsam.frontend.disparity import (
+    DisparityEstimator,
+    SGBMDisparity,
+    TorchDisparityEstimator,
+    disparity_to_depth,
+    downsample_disparity,
+    make_disparity_estimator,
+)
 from islam_gtsam.frontend.flow import DISFlow, FlowEstimator, TorchFlowEstimator, make_flow_estimator
 from islam_gtsam.frontend.scale import downsample_flow, edge_mask
 

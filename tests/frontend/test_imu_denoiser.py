@@ -204,7 +204,9 @@ def test_a_bias_seen_at_rest_is_removed_from_the_motion_that_follows():
     np.testing.assert_array_equal(per_window[600:].detach().numpy(), gyro[600:])  # without the filter: nothing to see
     # a log that ends at rest: the replicated last sample is padding, not 100 more samples of evidence
     still = np.tile(b, (150, 1))
-    g_end, _, _ = denoise_sequence(model, torch.from_numpy(still), torch.zeros(150, 3, dtype=torch.float64) + G, 200, 20)
+    g_end, _, _ = denoise_sequence(
+        model, torch.from_numpy(still), torch.zeros(150, 3, dtype=torch.float64) + G, 200, 20
+    )
     s2 = model.sample_var[0]
     n = 150  # every real sample (the replicated padding makes the first and last look still), no padding
     np.testing.assert_allclose(b - g_end[0].detach().numpy(), b * n / s2 / (1 / 0.05**2 + n / s2), rtol=1e-9)
@@ -244,7 +246,9 @@ def test_gradients_reach_every_denoiser_parameter_from_the_deltas():
     # the covariance path reaches the variance head
     model.zero_grad()
     g, a, var = denoise_sequence(model, gyro.double(), acc.double(), window=100, context=10)
-    preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:], scheme="midpoint").cov.diagonal(dim1=1, dim2=2).sum().backward()
+    preintegrate(t_ns, g, a, t_cam, gyro_psd=var[:, :3], acc_psd=var[:, 3:], scheme="midpoint").cov.diagonal(
+        dim1=1, dim2=2
+    ).sum().backward()
     assert model.variance_head[-1].weight.grad.abs().sum() > 0
     # after one optimizer step (variance head no longer zero) every parameter gets a gradient
     opt = torch.optim.SGD(model.parameters(), lr=1e-2)
@@ -299,8 +303,9 @@ def test_shipped_denoiser_beats_raw_rotation_with_wide_biases_and_leaves_unbiase
     assert m["denoised"]["rotation_deg"] < 0.7 * m["raw"]["rotation_deg"], m
     for q in ("velocity_m_s", "position_m"):
         assert m["denoised"][q] <= 1.01 * m["raw"][q], (q, m)
-    moving = pi.simulate(np.random.default_rng(3141), 2, settings, bias=pi.BiasPrior("gaussian", (0, 0), (0, 0)),
-                         rest_fraction=0.0)
+    moving = pi.simulate(
+        np.random.default_rng(3141), 2, settings, bias=pi.BiasPrior("gaussian", (0, 0), (0, 0)), rest_fraction=0.0
+    )
     m = pi.evaluate(model, moving, settings)
     for span in m:
         for q in ("rotation_deg", "velocity_m_s", "position_m"):
@@ -318,8 +323,10 @@ def test_shipped_denoiser_improves_one_second_predictions_on_real_euroc_v102(rea
     imu = np.loadtxt(root / "imu0" / "data.csv", delimiter=",", comments="#")
     gt = np.loadtxt(root / "gt0" / "data.csv", delimiter=",", comments="#")
     t_ns = imu[:, 0].astype(np.int64)
-    runs = {name: pi.real_log_predictions(model, t_ns, imu[:, 1:4], imu[:, 4:7], gt, use_gt_bias=oracle)
-            for name, model, oracle in (("raw", None, False), ("denoised", _shipped(), False), ("gt_bias", None, True))}
+    runs = {
+        name: pi.real_log_predictions(model, t_ns, imu[:, 1:4], imu[:, 4:7], gt, use_gt_bias=oracle)
+        for name, model, oracle in (("raw", None, False), ("denoised", _shipped(), False), ("gt_bias", None, True))
+    }
     raw, den, ref = runs["raw"], runs["denoised"], runs["gt_bias"]
     assert raw["count"] > 1000
     # the gyro bias (0.078 rad/s) is learned at the standstill and carried through the flight

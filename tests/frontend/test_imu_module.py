@@ -32,9 +32,11 @@ def test_real_euroc_log_gives_problem_arrays(real_data):
     assert np.allclose(arrays["dv_imu"], plain.dv.numpy(), atol=1e-6)
     assert np.allclose(arrays["cov_imu"], plain.cov.numpy(), rtol=1e-4, atol=1e-15)
     fields = {f.name for f in dataclasses.fields(PVGOProblem)}
-    problem = PVGOProblem(T_vo=np.tile(np.eye(4), (K, 1, 1)),
-                          R_world_body_dr=dead_reckon_rotations(arrays["dR_imu"], np.eye(3)),
-                          **{k: v for k, v in arrays.items() if k in fields})
+    problem = PVGOProblem(
+        T_vo=np.tile(np.eye(4), (K, 1, 1)),
+        R_world_body_dr=dead_reckon_rotations(arrays["dR_imu"], np.eye(3)),
+        **{k: v for k, v in arrays.items() if k in fields},
+    )
     assert problem.num_frames == len(t_cam)
     assert np.allclose(problem.dt_s, np.diff(t_cam) * 1e-9)
     # the body holds gravity in hover: |dv| ~ 9.81 m/s^2 * dt
@@ -100,8 +102,9 @@ def test_imu_only_stays_put_on_the_real_static_euroc_excerpt(real_data):
 
     seq = open_sequence(real_data("euroc/V1_01_easy_micro"))
     cfg = load_config("euroc")
-    payload = load_checkpoint(Path(__file__).resolve().parents[2] / "islam_gtsam/checkpoints/imu_denoiser.pt",
-                              "imu_denoiser")
+    payload = load_checkpoint(
+        Path(__file__).resolve().parents[2] / "islam_gtsam/checkpoints/imu_denoiser.pt", "imu_denoiser"
+    )
     denoiser = ImuDenoiser(**payload["model_config"])
     denoiser.load_state_dict(payload["state_dict"])
     t0 = int(seq.t_ns[0])
@@ -117,9 +120,16 @@ def test_imu_only_stays_put_on_the_real_static_euroc_excerpt(real_data):
         with torch.no_grad():
             arrays = build_imu_frontend(cfg, denoiser if denoise else None).measure(imu, seq.t_ns).to_problem_arrays()
         K = len(seq.t_ns) - 1
-        problem = PVGOProblem(dt_s=arrays["dt_s"], T_vo=np.tile(np.eye(4), (K, 1, 1)), dR_imu=arrays["dR_imu"],
-                              dp_imu=arrays["dp_imu"], dv_imu=arrays["dv_imu"], gravity_world=seq.gravity_world,
-                              T_world_body0=T0, v_world0=np.zeros(3))
+        problem = PVGOProblem(
+            dt_s=arrays["dt_s"],
+            T_vo=np.tile(np.eye(4), (K, 1, 1)),
+            dR_imu=arrays["dR_imu"],
+            dp_imu=arrays["dp_imu"],
+            dv_imu=arrays["dv_imu"],
+            gravity_world=seq.gravity_world,
+            T_world_body0=T0,
+            v_world0=np.zeros(3),
+        )
         T = imu_dead_reckoning(problem, cfg)
         pos = np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1).max()
         ang = max(np.degrees(np.linalg.norm(so3_log(T[0, :3, :3].T @ R))) for R in T[:, :3, :3])

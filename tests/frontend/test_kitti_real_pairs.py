@@ -33,7 +33,7 @@ pytestmark = pytest.mark.data
 # rotation and 0.57-2.2 deg direction error here; the second (regression + epipolar refinement,
 # docs/pretraining.md) measures a few hundredths of a degree of rotation error.
 HELDOUT_FACTOR = 3.0
-ROTATION_BOUND_DEG = (0.25, 2.0)   # (floor, cap)
+ROTATION_BOUND_DEG = (0.25, 2.0)  # (floor, cap)
 DIRECTION_BOUND_DEG = (3.0, 30.0)
 
 
@@ -107,13 +107,14 @@ def test_stereo_scale_follows_the_stereo_depth(real_data):
 
 def _shipped_posenet():
     from islam_gtsam.frontend.posenet import PoseNet
-    from islam_gtsam.learning.checkpoint import load_checkpoint
-    from islam_gtsam.learning.checkpoint import shipped_checkpoint
+    from islam_gtsam.learning.checkpoint import load_checkpoint, shipped_checkpoint
 
     path = shipped_checkpoint("posenet")
     if path is None:
-        pytest.skip("no shipped pose-net checkpoint yet (islam_gtsam/checkpoints/posenet.pt; made by "
-                    "`islam-gtsam pretrain`): nothing trained to check on real frames")
+        pytest.skip(
+            "no shipped pose-net checkpoint yet (islam_gtsam/checkpoints/posenet.pt; made by "
+            "`islam-gtsam pretrain`): nothing trained to check on real frames"
+        )
     payload = load_checkpoint(path, "posenet")
     config = dict(payload.get("model_config") or {})
     if "channels" in config:
@@ -131,8 +132,8 @@ def _bound(heldout_mean_deg: float, floor_cap: tuple[float, float]) -> float:
 
 @pytest.mark.parametrize("a, b", [(12, 13), (435, 436), (13, 12), (436, 435)])
 def test_shipped_posenet_on_real_pairs(real_data, a, b):
-    from islam_gtsam.frontend.posenet import intrinsics_layer
     from islam_gtsam.frontend.flow import flow_on_grid
+    from islam_gtsam.frontend.posenet import intrinsics_layer
     from islam_gtsam.frontend.torch_lie import so3_exp
     from islam_gtsam.frontend.vo import build_vo, resize_to
 
@@ -142,8 +143,9 @@ def test_shipped_posenet_on_real_pairs(real_data, a, b):
     vo = build_vo(load_config("kitti"), seq, model)
     W, H = vo.working_size
     # the chain of StereoVO.pair_inputs: flow on the images shrunk by the compute scale, pooled to 1/4
-    flow_q = flow_on_grid(vo.flow, resize_to(seq.left(index[a]), W, H), resize_to(seq.left(index[b]), W, H),
-                          vo.factor, vo.flow_scale)
+    flow_q = flow_on_grid(
+        vo.flow, resize_to(seq.left(index[a]), W, H), resize_to(seq.left(index[b]), W, H), vo.factor, vo.flow_scale
+    )
     K = torch.as_tensor(vo.camera_q.K, dtype=torch.float32)[None]
     with torch.no_grad():
         omega, t_unit = model(flow_q, intrinsics_layer(K, *flow_q.shape[-2:]))
@@ -157,13 +159,17 @@ def test_shipped_posenet_on_real_pairs(real_data, a, b):
     assert dir_err < dir_bound, f"{a}->{b}: direction error {dir_err:.2f} deg >= {dir_bound:.2f}"
 
 
-@pytest.mark.parametrize("overrides", [
-    {},  # the kitti preset as shipped: 640 x 448, flow computed at half of it
-    # KITTI's aspect kept, as tests/test_pipeline.py runs it; with the flow at the full working size,
-    # since at half of 640 x 192 the scale fit itself is 5.5 % short even with the TRUE rotation and
-    # direction (benchmarks/frontend.py, row (b)): this case measures the pose network alone
-    {"data.image_height_px": 192, "frontend.flow_compute_scale": 1},
-], ids=["640x448", "640x192-full-res-flow"])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},  # the kitti preset as shipped: 640 x 448, flow computed at half of it
+        # KITTI's aspect kept, as tests/test_pipeline.py runs it; with the flow at the full working size,
+        # since at half of 640 x 192 the scale fit itself is 5.5 % short even with the TRUE rotation and
+        # direction (benchmarks/frontend.py, row (b)): this case measures the pose network alone
+        {"data.image_height_px": 192, "frontend.flow_compute_scale": 1},
+    ],
+    ids=["640x448", "640x192-full-res-flow"],
+)
 def test_shipped_posenet_with_stereo_scale_is_within_5_percent_on_real_pair(real_data, overrides):
     """The issue's acceptance: on real KITTI 06 12 -> 13 the whole VO path with the SHIPPED pose
     network (its rotation and direction, not the truth's) gives a step within 5 % of the true length."""

@@ -70,9 +70,14 @@ def test_to_problem_is_the_sanitized_float64_problem():
     assert p.vo_valid.dtype == bool and p.num_frames == 6
     assert to_problem(m, extras, use_covariances=False).cov_imu is None
     # torch measurements give the same problem as their numpy values
-    mt = Measurements(m.dt_s, *(torch.as_tensor(getattr(m, f)) for f in ("T_vo",)), m.vo_valid,
-                      *(torch.as_tensor(getattr(m, f)) for f in ("dR", "dp", "dv")), m.imu_valid,
-                      torch.as_tensor(m.cov_imu))
+    mt = Measurements(
+        m.dt_s,
+        *(torch.as_tensor(getattr(m, f)) for f in ("T_vo",)),
+        m.vo_valid,
+        *(torch.as_tensor(getattr(m, f)) for f in ("dR", "dp", "dv")),
+        m.imu_valid,
+        torch.as_tensor(m.cov_imu),
+    )
     pt = to_problem(mt, extras)
     for f in ("T_vo", "dR_imu", "dp_imu", "dv_imu", "cov_imu", "R_world_body_dr"):
         np.testing.assert_array_equal(getattr(pt, f), getattr(p, f))
@@ -87,6 +92,8 @@ def test_shapes_are_checked():
 
 
 def test_the_measurement_module_does_not_import_gtsam():
-    code = ("import sys, islam_gtsam.frontend.measurements, islam_gtsam.frontend.cached; "
-            "sys.exit(1 if 'gtsam' in sys.modules else 0)")
+    code = (
+        "import sys, islam_gtsam.frontend.measurements, islam_gtsam.frontend.cached; "
+        "sys.exit(1 if 'gtsam' in sys.modules else 0)"
+    )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

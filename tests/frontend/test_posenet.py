@@ -102,8 +102,8 @@ def test_body_motion_conjugation_on_real_euroc_groundtruth(real_data):
     T_world_body = make_se3(quat_xyzw_to_rotmat(gt[:, 4:8]), gt[:, 1:4])
     # EuRoC's cam0 extrinsics, T_BS of the real cam0/sensor.yaml
     text = (real_data("euroc/V1_01_easy_micro/mav0/cam0") / "sensor.yaml").read_text()
-    block = text[text.index("T_BS"):]
-    numbers = block[block.index("[") + 1:block.index("]")]
+    block = text[text.index("T_BS") :]
+    numbers = block[block.index("[") + 1 : block.index("]")]
     T_body_cam0 = np.array([float(x) for x in numbers.split(",")]).reshape(4, 4)
     T_world_cam = T_world_body @ T_body_cam0
     T_c = invert_se3(T_world_cam[:-1]) @ T_world_cam[1:]
@@ -200,7 +200,9 @@ def test_epipolar_refinement_without_parallax_keeps_the_prior_direction_and_find
     flow, intr = _exact_pair(4, np.zeros(3), omega)
     t0 = torch.tensor([[0.2, 0.0, 1.0]])
     t0 = t0 / t0.norm()
-    o, t = epipolar_refine(flow, intr, torch.tensor(omega + np.deg2rad([0.5, 0.5, -0.3]), dtype=torch.float32)[None], t0)
+    o, t = epipolar_refine(
+        flow, intr, torch.tensor(omega + np.deg2rad([0.5, 0.5, -0.3]), dtype=torch.float32)[None], t0
+    )
     assert _rot_err_deg(o[0], omega) < 0.1
     assert _angle_deg(t[0], t0[0]) < 10.0
 
@@ -211,7 +213,9 @@ def test_epipolar_refinement_is_differentiable_in_its_initial_value():
 
     omega, t_m = np.array([0.01, -0.02, 0.005]), np.array([0.2, 0.0, 1.0])
     flow, intr = _exact_pair(5, t_m, omega, size=(24, 16))
-    flow = flow.double() + 0.3 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    flow = flow.double() + 0.3 * torch.randn(
+        flow.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64
+    )
     omega0 = torch.tensor(omega + 0.01, dtype=torch.float64)[None].requires_grad_()
     t0 = torch.tensor(t_m / np.linalg.norm(t_m) + 0.05, dtype=torch.float64)[None].requires_grad_()
 
@@ -436,8 +440,11 @@ def test_weight_head_training_moves_only_the_head_and_lowers_the_refined_pose_lo
 
     def loss() -> float:
         with torch.no_grad():
-            return float(refined_pose_loss(*net(batch["flow"], intr), batch["omega"], batch["t"],
-                                           settings.rot_scale_rad, settings.dir_scale)[0])
+            return float(
+                refined_pose_loss(
+                    *net(batch["flow"], intr), batch["omega"], batch["t"], settings.rot_scale_rad, settings.dir_scale
+                )[0]
+            )
 
     before = loss()
     train_weight_head(net, pairs, settings, seed=0)

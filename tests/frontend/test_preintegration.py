@@ -62,8 +62,18 @@ def _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc):
     var_g, var_a = GYRO_DENSITY**2, ACC_DENSITY**2  # PSDs: gtsam's covariance parameters
     res = {}
     for scheme in ("euler", "midpoint"):
-        res[scheme] = preintegrate(t_ns, torch.tensor(gyro), torch.tensor(acc), t_cam, bias_gyro, bias_acc,
-                                   var_g, var_a, scheme=scheme, max_gap_s=0.5)
+        res[scheme] = preintegrate(
+            t_ns,
+            torch.tensor(gyro),
+            torch.tensor(acc),
+            t_cam,
+            bias_gyro,
+            bias_acc,
+            var_g,
+            var_a,
+            scheme=scheme,
+            max_gap_s=0.5,
+        )
     ref = _gtsam_intervals(build_segments(t_ns, t_cam, 0.5), gyro, acc, bias_gyro, bias_acc)
     R_ref = np.stack([r[0] for r in ref])
     p_ref = np.stack([r[1] for r in ref])
@@ -72,10 +82,14 @@ def _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc):
     err = {}
     for scheme, out in res.items():
         dR = out.dR.numpy()
-        err[scheme] = np.stack([
-            np.linalg.norm(so3_log(np.swapaxes(R_ref, 1, 2) @ dR), axis=-1),
-            np.linalg.norm(out.dp.numpy() - p_ref, axis=-1),
-            np.linalg.norm(out.dv.numpy() - v_ref, axis=-1)], 1)  # [K, 3]: rad, m, m/s
+        err[scheme] = np.stack(
+            [
+                np.linalg.norm(so3_log(np.swapaxes(R_ref, 1, 2) @ dR), axis=-1),
+                np.linalg.norm(out.dp.numpy() - p_ref, axis=-1),
+                np.linalg.norm(out.dv.numpy() - v_ref, axis=-1),
+            ],
+            1,
+        )  # [K, 3]: rad, m, m/s
     sigma = _sigma(C_ref)  # [K, 9] gtsam's own propagated white-noise sigmas
     sig3 = np.stack([sigma[:, 0:3].min(1), sigma[:, 3:6].min(1), sigma[:, 6:9].min(1)], 1)
     return res, err, sig3, C_ref
@@ -89,8 +103,11 @@ def test_matches_gtsam_on_real_euroc_v102(real_data):
     bias_gyro, bias_acc = gt[0, 11:14], gt[0, 14:17]
     res, err, sig3, C_ref = _compare(t_ns, gyro, acc, t_cam, bias_gyro, bias_acc)
     ratio = err["euler"] / sig3
-    logging.getLogger(__name__).info("euler vs gtsam: max |dR| %.2e rad, |dp| %.2e m, |dv| %.2e m/s; "
-                                     "max ratio to sigma %s", *err["euler"].max(0), ratio.max(0))
+    logging.getLogger(__name__).info(
+        "euler vs gtsam: max |dR| %.2e rad, |dp| %.2e m, |dv| %.2e m/s; max ratio to sigma %s",
+        *err["euler"].max(0),
+        ratio.max(0),
+    )
     # Same scheme as gtsam; what is left is gtsam's tangent-space rotation update
     # (theta += H(theta)^-1 w dt, second order in w dt) against our R Exp(w dt): < 1e-6 rad per
     # 50 ms, below 1 % of the white-noise sigma of every component.
@@ -143,9 +160,15 @@ def test_one_second_predictions_land_within_centimetres_on_v102(real_data, schem
     for offset in range(0, 40, 10):  # ground truth at 40 Hz: windows of exactly 1 s, 4 phases
         idx = np.arange(offset, end, 40)
         # one batched call: consecutive 1 s intervals, each from its own ground-truth state
-        out = preintegrate(t_ns, torch.tensor(gyro), torch.tensor(acc), tg[idx], scheme=scheme,
-                           bias_gyro=_bias_at(t_ns, tg[idx], BG[idx]),
-                           bias_acc=_bias_at(t_ns, tg[idx], BA[idx]))
+        out = preintegrate(
+            t_ns,
+            torch.tensor(gyro),
+            torch.tensor(acc),
+            tg[idx],
+            scheme=scheme,
+            bias_gyro=_bias_at(t_ns, tg[idx], BG[idx]),
+            bias_acc=_bias_at(t_ns, tg[idx], BA[idx]),
+        )
         assert out.valid.all()
         i0, i1 = idx[:-1], idx[1:]
         dt = ((tg[i1] - tg[i0]) * 1e-9)[:, None]
@@ -194,14 +217,21 @@ def test_constant_motion_matches_closed_form():
     t_imu = np.arange(0, int(T * 1e9) + 1, int(1e9 / rate), dtype=np.int64)
     w = np.array([0.0, 0.0, 0.8])
     a = np.array([1.0, 0.0, 9.81])
-    out = preintegrate(t_imu, torch.tensor(np.tile(w, (len(t_imu), 1))), torch.tensor(np.tile(a, (len(t_imu), 1))),
-                       t_imu[[0, -1]], scheme="midpoint")
+    out = preintegrate(
+        t_imu,
+        torch.tensor(np.tile(w, (len(t_imu), 1))),
+        torch.tensor(np.tile(a, (len(t_imu), 1))),
+        t_imu[[0, -1]],
+        scheme="midpoint",
+    )
     wz = w[2]
     v_true = np.array([np.sin(wz * T), 1 - np.cos(wz * T), 0.0]) / wz * a[0] + np.array([0, 0, a[2] * T])
-    p_true = (np.array([(1 - np.cos(wz * T)) / wz**2, T / wz - np.sin(wz * T) / wz**2, 0.0]) * a[0]
-              + np.array([0, 0, 0.5 * a[2] * T**2]))
-    assert np.allclose(out.dR[0].numpy(), quat_wxyz_to_rotmat(np.array([np.cos(wz * T / 2), 0, 0, np.sin(wz * T / 2)])),
-                       atol=1e-12)
+    p_true = np.array([(1 - np.cos(wz * T)) / wz**2, T / wz - np.sin(wz * T) / wz**2, 0.0]) * a[0] + np.array(
+        [0, 0, 0.5 * a[2] * T**2]
+    )
+    assert np.allclose(
+        out.dR[0].numpy(), quat_wxyz_to_rotmat(np.array([np.cos(wz * T / 2), 0, 0, np.sin(wz * T / 2)])), atol=1e-12
+    )
     assert np.allclose(out.dv[0].numpy(), v_true, atol=1e-5)
     assert np.allclose(out.dp[0].numpy(), p_true, atol=1e-5)
 
@@ -234,8 +264,15 @@ def test_covariance_matches_monte_carlo_in_frame_k():
     gyro = np.tile([0.3, -0.5, 1.0], (len(t_imu), 1))
     acc = np.tile([2.0, 1.0, 9.81], (len(t_imu), 1))
     var_g, var_a = 1e-3, 1e-2  # per-sample variances; as PSDs: variance * sample period (5 ms)
-    nominal = preintegrate(t_imu[: S + 1], torch.tensor(gyro[: S + 1]), torch.tensor(acc[: S + 1]), t_cam[:2],
-                           gyro_psd=var_g * 5e-3, acc_psd=var_a * 5e-3, scheme="midpoint")
+    nominal = preintegrate(
+        t_imu[: S + 1],
+        torch.tensor(gyro[: S + 1]),
+        torch.tensor(acc[: S + 1]),
+        t_cam[:2],
+        gyro_psd=var_g * 5e-3,
+        acc_psd=var_a * 5e-3,
+        scheme="midpoint",
+    )
     C = nominal.cov[0].numpy()
     g = gyro + rng.normal(0, np.sqrt(var_g), gyro.shape)
     a = acc + rng.normal(0, np.sqrt(var_a), acc.shape)
@@ -274,8 +311,9 @@ def test_bias_jacobians_match_central_differences(scheme):
         plus = preintegrate(t_ns, gyro, acc, t_cam, b_g + e[3:], b_a + e[:3], scheme=scheme)
         minus = preintegrate(t_ns, gyro, acc, t_cam, b_g - e[3:], b_a - e[:3], scheme=scheme)
         R0 = base.dR.numpy()
-        dphi = np.stack([so3_log(R0[k].T @ plus.dR[k].numpy()) - so3_log(R0[k].T @ minus.dR[k].numpy())
-                         for k in range(len(R0))]) / (2 * h)
+        dphi = np.stack(
+            [so3_log(R0[k].T @ plus.dR[k].numpy()) - so3_log(R0[k].T @ minus.dR[k].numpy()) for k in range(len(R0))]
+        ) / (2 * h)
         ddp = (plus.dp - minus.dp).numpy() / (2 * h)
         ddv = (plus.dv - minus.dv).numpy() / (2 * h)
         np.testing.assert_allclose(J[:, 0:3, col], dphi, atol=1e-7)

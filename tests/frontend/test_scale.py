@@ -47,13 +47,17 @@ def test_closed_form_equals_brute_force_minimum_of_eq8_and_irls_that_of_eq5():
     mask = torch.ones_like(depth, dtype=torch.bool)
     true = float(t.norm())
     closed = float(solve_scale(flow, depth, mask, K, R, tau).s)
-    alg = minimize_scalar(lambda s: _algebraic(s, flow, depth, K, R, tau), bounds=(0.01, 5), method="bounded",
-                          options={"xatol": 1e-10})
+    alg = minimize_scalar(
+        lambda s: _algebraic(s, flow, depth, K, R, tau), bounds=(0.01, 5), method="bounded", options={"xatol": 1e-10}
+    )
     assert closed == pytest.approx(alg.x, rel=1e-6)
     # eq. 5 itself (reprojection error in pixels) by brute force vs the IRLS refinement
-    geo = minimize_scalar(lambda s: float(reprojection_error(torch.tensor([s], dtype=torch.float64), flow, depth,
-                                                              mask, K, R, tau)),
-                          bounds=(0.01, 5), method="bounded", options={"xatol": 1e-10})
+    geo = minimize_scalar(
+        lambda s: float(reprojection_error(torch.tensor([s], dtype=torch.float64), flow, depth, mask, K, R, tau)),
+        bounds=(0.01, 5),
+        method="bounded",
+        options={"xatol": 1e-10},
+    )
     refined = float(solve_scale(flow, depth, mask, K, R, tau, refine_iterations=20).s)
     assert refined == pytest.approx(geo.x, rel=1e-6)
     # with 0.3 px flow noise both are close to the truth, and to each other
@@ -69,8 +73,9 @@ def test_robust_irls_ignores_flow_outliers():
     flow = flow + bad[:, None] * torch.as_tensor(rng.normal(0, 8.0, flow.shape))
     mask = torch.ones_like(depth, dtype=torch.bool)
     plain = float(solve_scale(flow, depth, mask, K, R, tau).s)
-    robust = float(solve_scale(flow, depth, mask, K, R, tau, refine_iterations=10, robust="cauchy",
-                               robust_scale_px=0.5).s)
+    robust = float(
+        solve_scale(flow, depth, mask, K, R, tau, refine_iterations=10, robust="cauchy", robust_scale_px=0.5).s
+    )
     assert abs(robust - true) / true < 5e-3
     assert abs(robust - true) < abs(plain - true)
 
@@ -84,8 +89,9 @@ def test_gradcheck_wrt_rotation_tangent_and_translation(refine, robust):
 
     def fn(omega, tau):
         # R perturbed on the right in its so3 tangent: R Exp(omega)
-        return solve_scale(flow, depth, mask, K, R @ so3_exp(omega), tau, refine_iterations=refine,
-                           robust=robust, robust_scale_px=0.5).s
+        return solve_scale(
+            flow, depth, mask, K, R @ so3_exp(omega), tau, refine_iterations=refine, robust=robust, robust_scale_px=0.5
+        ).s
 
     assert torch.autograd.gradcheck(fn, (omega, tau), eps=1e-6, atol=1e-6, rtol=1e-5)
 

@@ -21,8 +21,10 @@ from islam_gtsam.geometry.lie import invert_se3, make_se3, so3_exp, so3_log
 KITTI_CAM = PinholeCamera(707.0912, 707.0912, 601.8873, 183.1104, 1226, 370)
 KITTI_BASELINE_M = 0.537150
 # a non-trivial body frame (x forward, z up, camera 1.2 m ahead) so the conjugation matters
-T_BODY_CAM0 = make_se3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ so3_exp([0.01, -0.02, 0.03]),
-                       np.array([1.2, 0.1, -0.3]))
+T_BODY_CAM0 = make_se3(
+    np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ so3_exp([0.01, -0.02, 0.03]),
+    np.array([1.2, 0.1, -0.3]),
+)
 
 
 class OraclePose(nn.Module):
@@ -37,7 +39,7 @@ class OraclePose(nn.Module):
 
     def forward(self, flow, intrinsics):
         B = flow.shape[0]
-        out = self.omega[self.calls:self.calls + B], self.t_unit[self.calls:self.calls + B]
+        out = self.omega[self.calls : self.calls + B], self.t_unit[self.calls : self.calls + B]
         self.calls += B
         return out
 
@@ -52,8 +54,16 @@ def _kitti(real_data):
 
 
 def _sequence(frames, t_ns):
-    return Sequence(name="kitti06-excerpt", format="kitti", root="", t_ns=np.asarray(t_ns, np.int64), camera=KITTI_CAM,
-                    baseline_m=KITTI_BASELINE_M, T_body_cam0=T_BODY_CAM0, load_stereo=lambda k: frames[k])
+    return Sequence(
+        name="kitti06-excerpt",
+        format="kitti",
+        root="",
+        t_ns=np.asarray(t_ns, np.int64),
+        camera=KITTI_CAM,
+        baseline_m=KITTI_BASELINE_M,
+        T_body_cam0=T_BODY_CAM0,
+        load_stereo=lambda k: frames[k],
+    )
 
 
 @pytest.mark.data
@@ -75,7 +85,8 @@ def test_stereo_vo_on_real_kitti06_pair(real_data):
     assert abs(meas.scale[0] - true_len) / true_len < 0.04
     # the body-frame translation is the conjugated camera translation at the stereo scale
     assert np.linalg.norm(meas.T_vo[0, :3, 3] - truth_body[:3, 3]) < 0.05 * true_len + 0.05 * np.linalg.norm(
-        T_BODY_CAM0[:3, 3])
+        T_BODY_CAM0[:3, 3]
+    )
     assert meas.num_pixels[0] > 1000 and 0 < meas.rms_px[0] < 5
 
 
@@ -96,8 +107,17 @@ def test_implausible_motion_is_flagged():
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R[0].numpy(), t[0].numpy() * 10 / float(t.norm())  # a 10 m step
     T_c = invert_se3(T)  # the pose net predicts T_cam0k_cam0k+1
-    vo = StereoVO(PinholeCamera(36.0, 36.0, 19.5, 13.5, 40, 28), 0.5, np.eye(4), DISFlow(), SGBMDisparity(),
-                  OraclePose(T_c[None]), working_size=(40, 28), factor=1, min_pixels=10)
+    vo = StereoVO(
+        PinholeCamera(36.0, 36.0, 19.5, 13.5, 40, 28),
+        0.5,
+        np.eye(4),
+        DISFlow(),
+        SGBMDisparity(),
+        OraclePose(T_c[None]),
+        working_size=(40, 28),
+        factor=1,
+        min_pixels=10,
+    )
     from islam_gtsam.frontend.vo import PairInputs
 
     depth_scaled = depth * 10 / float(t.norm())  # consistent scene at the larger scale
@@ -125,8 +145,17 @@ def test_vo_forward_is_differentiable_into_the_pose_network():
     net = PoseNet(channels=(8, 16, 16, 16, 16), hidden=16)
     with torch.no_grad():
         net.rot.weight.normal_(0, 1e-2)
-    vo = StereoVO(PinholeCamera(36.0, 36.0, 19.5, 13.5, 40, 28), 0.5, T_BODY_CAM0, DISFlow(), SGBMDisparity(), net,
-                  working_size=(40, 28), factor=1, min_pixels=10)
+    vo = StereoVO(
+        PinholeCamera(36.0, 36.0, 19.5, 13.5, 40, 28),
+        0.5,
+        T_BODY_CAM0,
+        DISFlow(),
+        SGBMDisparity(),
+        net,
+        working_size=(40, 28),
+        factor=1,
+        min_pixels=10,
+    )
     inputs = PairInputs(flow, torch.full_like(depth, 5.0), depth, torch.ones_like(depth, dtype=torch.bool), K)
     out = vo.forward(inputs)
     assert out.T_body.shape == (2, 4, 4) and torch.isfinite(out.T_body).all()
@@ -147,14 +176,21 @@ def test_frontend_never_imports_gtsam():
     import subprocess
     import sys
 
-    code = ("import sys, islam_gtsam.frontend.vo, islam_gtsam.frontend.imu, islam_gtsam.frontend.scale; "
-            "sys.exit(1 if 'gtsam' in sys.modules else 0)")
+    code = (
+        "import sys, islam_gtsam.frontend.vo, islam_gtsam.frontend.imu, islam_gtsam.frontend.scale; "
+        "sys.exit(1 if 'gtsam' in sys.modules else 0)"
+    )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
 
 # ---------------------------------------------------------------- reduced resolution, threads, frame reuse
-OLD_FRONTEND = {"frontend.flow_compute_scale": 1, "frontend.disparity_compute_scale": 2, "frontend.sgbm_mode": "sgbm",
-                "frontend.edge_compute_scale": 1, "frontend.frontend_threads": 1}
+OLD_FRONTEND = {
+    "frontend.flow_compute_scale": 1,
+    "frontend.disparity_compute_scale": 2,
+    "frontend.sgbm_mode": "sgbm",
+    "frontend.edge_compute_scale": 1,
+    "frontend.frontend_threads": 1,
+}
 
 
 @pytest.mark.data

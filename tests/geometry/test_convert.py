@@ -8,8 +8,15 @@ import torch
 
 from islam_gtsam.geometry import convert as cv
 from islam_gtsam.geometry.lie import (
-    invert_se3, quat_wxyz_to_rotmat, quat_xyzw_to_rotmat, rotmat_to_quat_wxyz, rotmat_to_quat_xyzw,
-    se3_exp, se3_log, so3_exp, so3_log,
+    invert_se3,
+    quat_wxyz_to_rotmat,
+    quat_xyzw_to_rotmat,
+    rotmat_to_quat_wxyz,
+    rotmat_to_quat_xyzw,
+    se3_exp,
+    se3_log,
+    so3_exp,
+    so3_log,
 )
 
 
@@ -109,8 +116,9 @@ def test_frame_naming_composes(rng):
     via_body = T_world_body[:3, :3] @ (T_body_cam0[:3, :3] @ p_cam0 + T_body_cam0[:3, 3]) + T_world_body[:3, 3]
     np.testing.assert_allclose(p_world, via_body, atol=1e-12)
     np.testing.assert_allclose(invert_se3(T_world_cam0) @ T_world_cam0, np.eye(4), atol=1e-12)
-    np.testing.assert_allclose(cv.matrix_from_pose3(gtsam.Pose3(T_world_body).compose(gtsam.Pose3(T_body_cam0))),
-                               T_world_cam0, atol=1e-12)
+    np.testing.assert_allclose(
+        cv.matrix_from_pose3(gtsam.Pose3(T_world_body).compose(gtsam.Pose3(T_body_cam0))), T_world_cam0, atol=1e-12
+    )
 
 
 def test_navstate_tangent_order_is_rotation_position_velocity(rng):

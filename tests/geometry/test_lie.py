@@ -8,10 +8,10 @@ from islam_gtsam.geometry.lie import so3_exp, so3_log
 
 def _rotations_in_every_branch(rng: np.random.Generator) -> np.ndarray:
     generic = rng.normal(size=(200, 3))
-    tiny = rng.normal(size=(50, 3)) * 1e-9                       # first-order branch
+    tiny = rng.normal(size=(50, 3)) * 1e-9  # first-order branch
     axis = rng.normal(size=(50, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    near_pi = axis * (np.pi - rng.uniform(0.0, 5e-5, (50, 1)))   # symmetric-part branch
+    near_pi = axis * (np.pi - rng.uniform(0.0, 5e-5, (50, 1)))  # symmetric-part branch
     return so3_exp(np.concatenate([generic, tiny, near_pi]))
 
 

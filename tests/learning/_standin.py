@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from islam_gtsam.frontend.torch_lie import so3_exp
 from islam_gtsam.frontend.measurements import Measurements
+from islam_gtsam.frontend.torch_lie import so3_exp
 
 
 class StandInVO(nn.Module):
@@ -83,17 +83,37 @@ def miscalibrated_frontend(problem) -> StandInFrontend:
     return fe
 
 
-def make_trainer(out_dir, iterations: int, schedule: str = "alternate", gradient: str = "one_step",
-                 backend: dict | None = None, **learning):
+def make_trainer(
+    out_dir,
+    iterations: int,
+    schedule: str = "alternate",
+    gradient: str = "one_step",
+    backend: dict | None = None,
+    **learning,
+):
     """A seeded ImperativeTrainer on a 25-frame synthetic EuRoC problem (identical in every process)."""
-    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import BackendConfig, LearningConfig
     from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import GroundTruthPoses, ImperativeTrainer
+    from islam_gtsam.testing.problems import make_synthetic_problem
 
     synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11, start_index=600)
     fe = miscalibrated_frontend(synth.problem)
-    cfg = LearningConfig(**{"iterations": iterations, "schedule": schedule, "lr_vo": 1e-2, "lr_imu": 1e-2,
-                            "gradient": gradient, **learning})
-    return ImperativeTrainer(fe, ProblemExtras.from_problem(synth.problem), BackendConfig(use_covariances=True, **(backend or {})), cfg, out_dir,
-                             GroundTruthPoses(synth.t_ns, synth.T_world_body))
+    cfg = LearningConfig(
+        **{
+            "iterations": iterations,
+            "schedule": schedule,
+            "lr_vo": 1e-2,
+            "lr_imu": 1e-2,
+            "gradient": gradient,
+            **learning,
+        }
+    )
+    return ImperativeTrainer(
+        fe,
+        ProblemExtras.from_problem(synth.problem),
+        BackendConfig(use_covariances=True, **(backend or {})),
+        cfg,
+        out_dir,
+        GroundTruthPoses(synth.t_ns, synth.T_world_body),
+    )

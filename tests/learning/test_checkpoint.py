@@ -47,7 +47,8 @@ def test_refuses_pickled_code(tmp_path):
             return (print, ("executed",))
 
     path = tmp_path / "evil.pt"
-    torch.save({"format": "islam-gtsam-checkpoint", "version": 1, "kind": "posenet",
-                "state_dict": {}, "payload": Evil()}, path)
+    torch.save(
+        {"format": "islam-gtsam-checkpoint", "version": 1, "kind": "posenet", "state_dict": {}, "payload": Evil()}, path
+    )
     with pytest.raises(IslamError, match="corrupt"):
         load_checkpoint(path)

@@ -8,6 +8,8 @@ it; the references are computed here, in one plain process, by today's single-pr
 from __future__ import annotations
 
 import dataclasses
+import functools
+import operator
 import os
 import socket
 from pathlib import Path
@@ -17,9 +19,9 @@ import pytest
 import torch
 
 from islam_gtsam.learning import distributed
+from islam_gtsam.pretraining import data as pdata
 from islam_gtsam.pretraining import imu as pretrain_imu
 from islam_gtsam.pretraining import posenet as pretrain_posenet
-from islam_gtsam.pretraining import data as pdata
 from islam_gtsam.pretraining.run import PretrainSettings, run_pretrain
 
 WORLD = 2
@@ -30,8 +32,17 @@ def tiny_posenet() -> pretrain_posenet.PoseNetSettings:
 
 
 def tiny_denoiser() -> pretrain_imu.DenoiserSettings:
-    return pretrain_imu.DenoiserSettings(sequences=2, duration_s=4.0, eval_sequences=1, window=40, context=10,
-                                         segment=10, hidden=8, steps=3, batch_size=5)
+    return pretrain_imu.DenoiserSettings(
+        sequences=2,
+        duration_s=4.0,
+        eval_sequences=1,
+        window=40,
+        context=10,
+        segment=10,
+        hidden=8,
+        steps=3,
+        batch_size=5,
+    )
 
 
 def synthetic_pairs(seed: int = 0) -> list[pdata.PairSample]:
@@ -42,8 +53,15 @@ def synthetic_pairs(seed: int = 0) -> list[pdata.PairSample]:
         h, w = (12, 16) if i % 3 else (8, 20)
         K = np.array([[20.0, 0, w / 2], [0, 20.0, h / 2], [0, 0, 1]], np.float32)
         t = rng.normal(0, 0.1, 3) * (0.0 if i % 5 == 0 else 1.0)
-        out.append(pdata.PairSample(rng.normal(0, 2, (2, h, w)).astype(np.float32), K,
-                                    rng.normal(0, 0.02, 3).astype(np.float32), t.astype(np.float32), "gt"))
+        out.append(
+            pdata.PairSample(
+                rng.normal(0, 2, (2, h, w)).astype(np.float32),
+                K,
+                rng.normal(0, 0.02, 3).astype(np.float32),
+                t.astype(np.float32),
+                "gt",
+            )
+        )
     return out
 
 
@@ -62,16 +80,21 @@ def denoiser_batch() -> pretrain_imu.Batch:
 def sequence_trainer(i: int, out_dir: Path | None = None, iterations: int = 1):
     """Imperative learning on 'sequence' i: a 20-frame synthetic EuRoC problem of its own (real ground
     truth, seeded noise), through the stand-in front-end of the learning tests (no files written)."""
-    from islam_gtsam.testing.problems import make_synthetic_problem
     from islam_gtsam.config import BackendConfig, LearningConfig
     from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import ImperativeTrainer
+    from islam_gtsam.testing.problems import make_synthetic_problem
     from tests.learning._standin import miscalibrated_frontend
 
     synth = make_synthetic_problem("euroc", 20, num_loops=0, seed=11 + i, start_index=600 + 400 * i)
     cfg = LearningConfig(iterations=iterations, schedule="both", lr_vo=1e-2, lr_imu=1e-2, gradient="one_step")
-    return ImperativeTrainer(miscalibrated_frontend(synth.problem), ProblemExtras.from_problem(synth.problem),
-                             BackendConfig(use_covariances=True), cfg, out_dir)
+    return ImperativeTrainer(
+        miscalibrated_frontend(synth.problem),
+        ProblemExtras.from_problem(synth.problem),
+        BackendConfig(use_covariances=True),
+        cfg,
+        out_dir,
+    )
 
 
 def trainer_gradient(trainer) -> dict[str, list[torch.Tensor]]:
@@ -90,8 +113,9 @@ def _grads(model: torch.nn.Module) -> list[torch.Tensor]:
 
 # ------------------------------------------------------------------ what each rank does
 def _rank_main(rank: int, world: int, port: int, out: str) -> None:
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
     torch.set_num_threads(1)
     ctx = distributed.init_from_env("cpu")
     assert ctx == distributed.DistContext(rank, world, rank)
@@ -124,16 +148,23 @@ def _rank_main(rank: int, world: int, port: int, out: str) -> None:
     if rank == 1:
         (folder / "trainer.pt").unlink()
     resumed = sequence_trainer(rank, folder, iterations=2)
-    res["resumed"] = {"iteration": resumed.iteration, "rows": len(resumed.rows),
-                      "state": {n: m.state_dict() for n, m in resumed.modules.items()},
-                      "optim": {n: o.state_dict()["state"] for n, o in resumed.optimizers.items()}}
+    res["resumed"] = {
+        "iteration": resumed.iteration,
+        "rows": len(resumed.rows),
+        "state": {n: m.state_dict() for n, m in resumed.modules.items()},
+        "optim": {n: o.state_dict()["state"] for n, o in resumed.optimizers.items()},
+    }
     # whole training runs
     trained, history = pretrain_posenet.train(synthetic_pairs(), s, seed=7)
     res["posenet_state"], res["posenet_history"] = trained.state_dict(), history
+
     # run_pretrain: rank 0 writes, a rerun on all ranks resumes. The held-out evaluation is not what
     # is tested here and costs ~30 s of preintegration: a stand-in that only records who ran it
     def stub(rank_: float) -> dict:
-        span = {"denoised": {"rotation_deg": rank_, "velocity_m_s": 0.0}, "raw": {"rotation_deg": 0.0, "velocity_m_s": 0.0}}
+        span = {
+            "denoised": {"rotation_deg": rank_, "velocity_m_s": 0.0},
+            "raw": {"rotation_deg": 0.0, "velocity_m_s": 0.0},
+        }
         return {"stub": {"interval_1s": span}}
 
     pretrain_imu.evaluate_regimes = lambda model, logs, settings: stub(float(rank))
@@ -162,7 +193,7 @@ def ranks(tmp_path_factory) -> list[dict]:
 def test_shards_cover_the_batch_once():
     for n in (0, 1, 5, 32):
         parts = [distributed.shard(n, distributed.DistContext(r, 3)) for r in range(3)]
-        assert sum((list(range(n))[p] for p in parts), []) == list(range(n))
+        assert functools.reduce(operator.iadd, (list(range(n))[p] for p in parts), []) == list(range(n))
     assert not distributed.DistContext().enabled and distributed.init_from_env() == distributed.SINGLE
 
 

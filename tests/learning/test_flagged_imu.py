@@ -13,8 +13,16 @@ from islam_gtsam.config import load_config
 from islam_gtsam.frontend.measurements import INVALID_SIGMA
 from islam_gtsam.pipeline import run_sequence
 
-CLEAN_SIM = {"sim.profile": "street", "sim.camera": "kitti", "sim.duration_s": 1.5, "sim.width_px": 160,
-             "sim.height_px": 64, "sim.imu_noise_scale": 0.0, "sim.bias0_gyro_sigma": 0.0, "sim.bias0_acc_sigma": 0.0}
+CLEAN_SIM = {
+    "sim.profile": "street",
+    "sim.camera": "kitti",
+    "sim.duration_s": 1.5,
+    "sim.width_px": 160,
+    "sim.height_px": 64,
+    "sim.imu_noise_scale": 0.0,
+    "sim.bias0_gyro_sigma": 0.0,
+    "sim.bias0_acc_sigma": 0.0,
+}
 BAD = 4  # the frame interval whose IMU log is corrupted
 
 
@@ -44,8 +52,7 @@ def corrupted_sequence(tmp_path_factory):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("use_covariances", [False, True], ids=["weights", "covariances"])
-def test_a_flagged_imu_interval_is_the_same_in_every_solve(corrupted_sequence, tmp_path, monkeypatch,
-                                                          use_covariances):
+def test_a_flagged_imu_interval_is_the_same_in_every_solve(corrupted_sequence, tmp_path, monkeypatch, use_covariances):
     from islam_gtsam.backend import solvers
 
     solved = []
@@ -57,9 +64,16 @@ def test_a_flagged_imu_interval_is_the_same_in_every_solve(corrupted_sequence, t
 
     monkeypatch.setattr(solvers, "solve", recording_solve)
     # the covariances variant also keeps the learning inputs on disk (same numbers, files removed after)
-    cfg = load_config("smoke", {"data.image_width_px": 160, "data.image_height_px": 64,
-                                "learning.iterations": 2, "backend.use_covariances": use_covariances,
-                                "learning.input_cache": "disk" if use_covariances else "memory"})
+    cfg = load_config(
+        "smoke",
+        {
+            "data.image_width_px": 160,
+            "data.image_height_px": 64,
+            "learning.iterations": 2,
+            "backend.use_covariances": use_covariances,
+            "learning.input_cache": "disk" if use_covariances else "memory",
+        },
+    )
     result = run_sequence(corrupted_sequence, cfg, tmp_path / "run")
     if use_covariances:
         assert (tmp_path / "run/input_cache").is_dir() and not any((tmp_path / "run/input_cache").iterdir())

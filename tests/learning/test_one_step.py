@@ -13,10 +13,10 @@ import torch
 
 from islam_gtsam.backend import build_graph, solve
 from islam_gtsam.backend.graph import insert_states
-from islam_gtsam.testing.problems import make_synthetic_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem, zero_tangents
 from islam_gtsam.learning.one_step import gtsam_measurement_gradients, one_step_backward, one_step_objective
+from islam_gtsam.testing.problems import make_synthetic_problem
 from tests.learning._standin import StandInFrontend
 
 CONFIGS = {
@@ -59,13 +59,16 @@ def test_torch_U_equals_twice_graph_error(synth, name):
     res = solve(synth.problem, cfg)
     assert res.converged
     obj = one_step_objective(synth.problem, res.T_world_body, res.v_world, cfg, tangents=zero_tangents(synth.problem))
-    assert float(obj.U.detach()) == pytest.approx(_graph_cost(synth.problem, cfg, res.T_world_body, res.v_world),
-                                                  rel=1e-10)
+    assert float(obj.U.detach()) == pytest.approx(
+        _graph_cost(synth.problem, cfg, res.T_world_body, res.v_world), rel=1e-10
+    )
     # away from the optimum too (the truth), and per factor type against the solver's own norms
-    obj_true = one_step_objective(synth.problem, synth.T_world_body, synth.v_world, cfg,
-                                  tangents=zero_tangents(synth.problem))
+    obj_true = one_step_objective(
+        synth.problem, synth.T_world_body, synth.v_world, cfg, tangents=zero_tangents(synth.problem)
+    )
     assert float(obj_true.U.detach()) == pytest.approx(
-        _graph_cost(synth.problem, cfg, synth.T_world_body, synth.v_world), rel=1e-10)
+        _graph_cost(synth.problem, cfg, synth.T_world_body, synth.v_world), rel=1e-10
+    )
     for key, val in obj.parts_float().items():
         assert val == pytest.approx(res.residual_norms[key], rel=1e-8, abs=1e-14)
 
@@ -73,11 +76,13 @@ def test_torch_U_equals_twice_graph_error(synth, name):
 def test_U_with_robust_loops_equals_graph_error(synth_loops):
     cfg = BackendConfig()
     res = solve(synth_loops.problem, cfg)
-    obj = one_step_objective(synth_loops.problem, res.T_world_body, res.v_world, cfg,
-                             tangents=zero_tangents(synth_loops.problem))
+    obj = one_step_objective(
+        synth_loops.problem, res.T_world_body, res.v_world, cfg, tangents=zero_tangents(synth_loops.problem)
+    )
     assert obj.parts_float()["loop"] > 0
     assert float(obj.U.detach()) == pytest.approx(
-        _graph_cost(synth_loops.problem, cfg, res.T_world_body, res.v_world), rel=1e-10)
+        _graph_cost(synth_loops.problem, cfg, res.T_world_body, res.v_world), rel=1e-10
+    )
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
@@ -203,11 +208,15 @@ def test_U_with_bias_states_and_front_end_biases_equals_graph_error():
 
     problem, _ = biased_flight(seconds=2.0, vo_noise=1e-3)
     K = problem.num_frames - 1
-    problem = dataclasses.replace(problem, bias_hat=np.linspace(0, 1, K)[:, None] * np.r_[0.02, 0, -0.01, 0.003, 0.001, -0.002])
+    problem = dataclasses.replace(
+        problem, bias_hat=np.linspace(0, 1, K)[:, None] * np.r_[0.02, 0, -0.01, 0.003, 0.001, -0.002]
+    )
     cfg = BackendConfig(init="vo", w_vo_rot=300.0, w_vo_trans=100.0, w_imu_rot=50.0, w_tv=200.0, w_dv=20.0)
     res = solve(problem, cfg)
     assert res.converged and res.bias is not None
-    obj = one_step_objective(problem, res.T_world_body, res.v_world, cfg, tangents=zero_tangents(problem), bias=res.bias)
+    obj = one_step_objective(
+        problem, res.T_world_body, res.v_world, cfg, tangents=zero_tangents(problem), bias=res.bias
+    )
     graph, _, _ = build_graph(problem, cfg)
     values = gtsam.Values()
     for k in range(problem.num_frames):

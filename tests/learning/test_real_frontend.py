@@ -25,8 +25,10 @@ def micro_trainer_parts(tmp_path_factory):
         pytest.skip(f"real data {path} is absent (set ISLAM_DATA)")
     torch.set_num_threads(1)
     seq = read_sequence(path).subset(0, 10)
-    cfg = load_config("euroc", {"data.image_width_px": 320, "data.image_height_px": 224,
-                                "learning.lr_vo": 1e-4, "learning.lr_imu": 1e-4})
+    cfg = load_config(
+        "euroc",
+        {"data.image_width_px": 320, "data.image_height_px": 224, "learning.lr_vo": 1e-4, "learning.lr_imu": 1e-4},
+    )
     torch.manual_seed(0)
     return cfg, seq, PoseNet(), ImuDenoiser()
 
@@ -43,18 +45,23 @@ def _assert_routes_agree(cfg, seq, posenet, denoiser) -> None:
         live = trainer.frontend.forward(frozenset({"vo", "imu"}))
         problem = to_problem(live, trainer.extras)
         one_step_backward(problem, solve(problem, cfg.backend), cfg.backend, live, method=method)
-        grads[method] = {n: torch.cat([p.grad.reshape(-1) for p in m.parameters() if p.grad is not None])
-                         for n, m in trainer.modules.items()}
+        grads[method] = {
+            n: torch.cat([p.grad.reshape(-1) for p in m.parameters() if p.grad is not None])
+            for n, m in trainer.modules.items()
+        }
     for name in ("vo", "imu"):
         g = grads["torch"][name]
         assert torch.isfinite(g).all() and g.norm() > 0, name
         torch.testing.assert_close(grads["gtsam"][name], g, rtol=1e-4, atol=1e-6 * float(g.abs().max()))
 
 
-@pytest.mark.xfail(strict=False, reason="with the derived euroc weights (w_tv 350, w_vo 63.7) the routes give "
-                   "dU/d(dp_imu) 1.3e-3 of 1.7 apart (8e-4 relative, above rtol 1e-4); with the authors' weights "
-                   "(next test) they agree: a precision question of the float32 front-end at 1e4x larger weights, "
-                   "to be settled (issue 11)")
+@pytest.mark.xfail(
+    strict=False,
+    reason="with the derived euroc weights (w_tv 350, w_vo 63.7) the routes give "
+    "dU/d(dp_imu) 1.3e-3 of 1.7 apart (8e-4 relative, above rtol 1e-4); with the authors' weights "
+    "(next test) they agree: a precision question of the float32 front-end at 1e4x larger weights, "
+    "to be settled (issue 11)",
+)
 def test_real_networks_get_the_one_step_gradient(micro_trainer_parts):
     _assert_routes_agree(*micro_trainer_parts)
 
@@ -74,15 +81,18 @@ def test_real_iteration_updates_only_the_trained_network(micro_trainer_parts, tm
     row = trainer.step()  # iteration 0 of 'alternate': VO
     assert row["trained"] == "vo" and row["U"] > 0
     assert (row["ate_pvgo_m"] is None) == (seq.groundtruth_at_frames() is None)
-    changed = {n: any(not torch.equal(a, b) for a, b in zip(before[n], m.parameters()))
-               for n, m in trainer.modules.items()}
+    changed = {
+        n: any(not torch.equal(a, b) for a, b in zip(before[n], m.parameters())) for n, m in trainer.modules.items()
+    }
     assert changed == {"vo": True, "imu": False}
     assert (tmp_path / "trainer.pt").is_file() and (tmp_path / "metrics.csv").is_file()
 
 
 def _flat_grads(modules) -> dict[str, torch.Tensor]:
-    return {n: torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in m.parameters()])
-            for n, m in modules.items()}
+    return {
+        n: torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in m.parameters()])
+        for n, m in modules.items()
+    }
 
 
 @pytest.mark.parametrize("disk", [False, True], ids=["memory_cache", "disk_cache"])
@@ -129,8 +139,13 @@ def test_batchwise_one_step_gradient_equals_the_all_at_once_gradient(micro_train
         for name in ("vo", "imu"):
             g = reference[name]
             assert g.norm() > 0, name
-            torch.testing.assert_close(got[name], g, rtol=1e-5, atol=1e-7 * float(g.abs().max()),
-                                       msg=lambda m, name=name: f"{method} {name}: {m}")
+            torch.testing.assert_close(
+                got[name],
+                g,
+                rtol=1e-5,
+                atol=1e-7 * float(g.abs().max()),
+                msg=lambda m, name=name: f"{method} {name}: {m}",
+            )
 
 
 def test_head_only_moves_the_head_and_leaves_the_encoder_as_pretrained(micro_trainer_parts, tmp_path):

@@ -4,6 +4,7 @@ consistent, and a SIGKILLed run resumes where it stopped with the same final sta
 from __future__ import annotations
 
 import csv
+import itertools
 import os
 import signal
 import subprocess
@@ -20,8 +21,10 @@ from islam_gtsam.learning.checkpoint import load_checkpoint
 from islam_gtsam.learning.trainer import CSV_COLUMNS, trained_modules
 from islam_gtsam.paths import data_root, repo_root
 
-pytestmark = pytest.mark.skipif(not (data_root() / "euroc/groundtruth/V1_01_easy.csv").is_file(),
-                                reason="real EuRoC ground truth absent (set ISLAM_DATA)")
+pytestmark = pytest.mark.skipif(
+    not (data_root() / "euroc/groundtruth/V1_01_easy.csv").is_file(),
+    reason="real EuRoC ground truth absent (set ISLAM_DATA)",
+)
 
 
 def _make(*args, **kwargs):
@@ -41,8 +44,13 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 
 def test_schedule():
     both = {"vo", "imu"}
-    assert [sorted(trained_modules("alternate", i, 2, both)) for i in range(5)] == \
-        [["vo"], ["vo"], ["imu"], ["imu"], ["vo"]]
+    assert [sorted(trained_modules("alternate", i, 2, both)) for i in range(5)] == [
+        ["vo"],
+        ["vo"],
+        ["imu"],
+        ["imu"],
+        ["vo"],
+    ]
     assert trained_modules("both", 3, 1, both) == frozenset(both)
     assert trained_modules("alternate", 1, 1, {"vo"}) == frozenset({"vo"})  # no denoiser: VO every epoch
     with pytest.raises(IslamError, match="schedule"):
@@ -110,9 +118,9 @@ def test_pypose_backend_gives_the_same_iterations_as_gtsam():
 
 
 def test_bad_learning_settings_are_islam_errors():
+    from islam_gtsam.config import BackendConfig, LearningConfig
     from islam_gtsam.learning.measurements import ProblemExtras
     from islam_gtsam.learning.trainer import ImperativeTrainer
-    from islam_gtsam.config import BackendConfig, LearningConfig
     from tests.learning._standin import StandInFrontend
 
     class VOOnly(StandInFrontend):
@@ -143,8 +151,13 @@ def test_sigkill_mid_run_then_resume(tmp_path):
     total = 8
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(repo_root()), OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "tests.learning._train_script", str(out), str(total), "0.5"],
-                            cwd=repo_root(), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tests.learning._train_script", str(out), str(total), "0.5"],
+        cwd=repo_root(),
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     ckpt = out / "trainer.pt"
     deadline = time.monotonic() + 120
     done = 0
@@ -159,7 +172,9 @@ def test_sigkill_mid_run_then_resume(tmp_path):
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
         output = proc.communicate()[0].decode(errors="replace")
-    assert proc.returncode == -signal.SIGKILL, f"the run was not killed mid-run (rc {proc.returncode}): {output[-2000:]}"
+    assert proc.returncode == -signal.SIGKILL, (
+        f"the run was not killed mid-run (rc {proc.returncode}): {output[-2000:]}"
+    )
     stopped_at = load_checkpoint(ckpt, "trainer")["meta"]["iteration"]
     assert 2 <= stopped_at < total
     assert len(_read_csv(out / "metrics.csv")) == stopped_at  # never more rows than the checkpoint holds
@@ -181,11 +196,11 @@ def test_safe_step_never_raises_U_star_where_plain_adam_does(tmp_path):
     step accepts a (halved) step only where U* does not rise, and otherwise restores the parameters."""
     torch.set_num_threads(1)
     plain = _make(None, 6, schedule="both", lr_vo=0.5, lr_imu=0.5, safe_step=False).run()
-    assert any(b["U"] > a["U"] for a, b in zip(plain, plain[1:]))
+    assert any(b["U"] > a["U"] for a, b in itertools.pairwise(plain))
     trainer = _make(None, 6, schedule="both", lr_vo=0.5, lr_imu=0.5, safe_step=True, safe_step_backtracks=3)
     rows = trainer.run()
-    assert all(b["U"] <= a["U"] * (1 + 1e-9) for a, b in zip(rows, rows[1:]))
-    for a, b in zip(rows, rows[1:]):
+    assert all(b["U"] <= a["U"] * (1 + 1e-9) for a, b in itertools.pairwise(rows))
+    for a, b in itertools.pairwise(rows):
         if a["step_fraction"] > 0:  # the accepted step's check is the next iteration's solve
             assert b["U"] == pytest.approx(a["U_after_step"], rel=1e-9)
     assert rows[-1]["U"] < rows[0]["U"]

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from islam_gtsam.backend import solve
-from islam_gtsam.testing.problems import make_synthetic_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.one_step import one_step_backward
 from islam_gtsam.learning.unrolled import unrolled_objective
+from islam_gtsam.testing.problems import make_synthetic_problem
 from tests.learning._standin import StandInFrontend
 
 
@@ -45,8 +45,9 @@ def test_unrolled_solve_reaches_gtsam_optimum(synth):
     cfg = BackendConfig(relative_tolerance=1e-14, init="imu")
     res = solve(synth.problem, cfg)
     with torch.no_grad():
-        out = unrolled_objective(synth.problem, cfg, 8, tangents=None, live=StandInFrontend(synth.problem).forward(),
-                                 differentiable=False)
+        out = unrolled_objective(
+            synth.problem, cfg, 8, tangents=None, live=StandInFrontend(synth.problem).forward(), differentiable=False
+        )
     assert out.costs[-1] == pytest.approx(res.cost, rel=1e-8)
     assert out.costs[0] > 10 * out.costs[-1]  # it did have work to do
     np.testing.assert_allclose(out.T_world_body[:, :3, 3], res.T_world_body[:, :3, 3], atol=1e-7)
@@ -70,8 +71,11 @@ def test_unrolled_gradient_is_derivative_of_unrolled_cost(synth):
             lv = fe.forward()
             pr = to_problem(lv, ProblemExtras.from_problem(synth.problem))
             # the same start as the differentiated run: the start is a constant of U_K
-            return float(unrolled_objective(pr, cfg, K, live=lv, differentiable=False,
-                                            initial=(out_start[0], out_start[1])).objective.U)
+            return float(
+                unrolled_objective(
+                    pr, cfg, K, live=lv, differentiable=False, initial=(out_start[0], out_start[1])
+                ).objective.U
+            )
 
     from islam_gtsam.backend.graph import initial_states
 

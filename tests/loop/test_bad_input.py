@@ -24,8 +24,16 @@ def loop_pairs(real_data):
 
 def _blank_sequence(n: int, image: np.ndarray | None = None) -> Sequence:
     image = np.full((240, 376), 128, np.uint8) if image is None else image
-    return Sequence("blank", "euroc", "", np.arange(n, dtype=np.int64) * 50_000_000,
-                    PinholeCamera(200, 200, 188, 120, 376, 240), 0.11, np.eye(4), lambda k: (image, image))
+    return Sequence(
+        "blank",
+        "euroc",
+        "",
+        np.arange(n, dtype=np.int64) * 50_000_000,
+        PinholeCamera(200, 200, 188, 120, 376, 240),
+        0.11,
+        np.eye(4),
+        lambda k: (image, image),
+    )
 
 
 def test_missing_right_images_give_no_edges_and_say_why(loop_pairs, caplog):
@@ -81,8 +89,10 @@ def test_zero_baseline_and_short_sequences_give_no_edges(loop_pairs, caplog):
     assert det.edges == [] and "no loop candidates" in caplog.text
 
 
-@pytest.mark.parametrize("change", [dict(min_inliers=3), dict(ratio_test=1.5), dict(top_k=0),
-                                    dict(covariance_scale=0.0), dict(vocabulary_samples=10)])
+@pytest.mark.parametrize(
+    "change",
+    [dict(min_inliers=3), dict(ratio_test=1.5), dict(top_k=0), dict(covariance_scale=0.0), dict(vocabulary_samples=10)],
+)
 def test_bad_settings_are_one_islam_error(change):
     with pytest.raises(IslamError, match="loop\\."):
         detect_loops(_blank_sequence(3), dataclasses.replace(CFG, **change))

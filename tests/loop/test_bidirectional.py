@@ -44,22 +44,32 @@ def _clean(n: int, seed: int = 1):
     X_m = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(2, 6, n)])
     T_cq_cm = camera_relative_pose(T_BM_BQ, T_BODY_CAM0)
     X_q = X_m @ T_cq_cm[:3, :3].T + T_cq_cm[:3, 3]
-    return (project(K, np.eye(4), X_m), K[0, 0] * BASELINE / X_m[:, 2], project(K, T_cq_cm, X_m),
-            K[0, 0] * BASELINE / X_q[:, 2])
+    return (
+        project(K, np.eye(4), X_m),
+        K[0, 0] * BASELINE / X_m[:, 2],
+        project(K, T_cq_cm, X_m),
+        K[0, 0] * BASELINE / X_q[:, 2],
+    )
 
 
 def _frames(uv_m, d_m, uv_q, d_q, seed: int = 2):
     n = uv_m.shape[0]
     desc = np.random.default_rng(seed).integers(0, 256, (n, 32), dtype=np.uint8)
     octaves = np.zeros(n, np.int64)
-    return (FrameFeatures(uv_m, octaves, desc, _triangulate(uv_m, d_m)),
-            FrameFeatures(uv_q, octaves, desc.copy(), _triangulate(uv_q, d_q)))
+    return (
+        FrameFeatures(uv_m, octaves, desc, _triangulate(uv_m, d_m)),
+        FrameFeatures(uv_q, octaves, desc.copy(), _triangulate(uv_q, d_q)),
+    )
 
 
 def _noisy(rng, clean, sigma_px, sigma_d):
     uv_m, d_m, uv_q, d_q = clean
-    return (uv_m + rng.normal(0, sigma_px, uv_m.shape), d_m + rng.normal(0, sigma_d, d_m.shape),
-            uv_q + rng.normal(0, sigma_px, uv_q.shape), d_q + rng.normal(0, sigma_d, d_q.shape))
+    return (
+        uv_m + rng.normal(0, sigma_px, uv_m.shape),
+        d_m + rng.normal(0, sigma_d, d_m.shape),
+        uv_q + rng.normal(0, sigma_px, uv_q.shape),
+        d_q + rng.normal(0, sigma_d, d_q.shape),
+    )
 
 
 def _observations(meas, cfg, forward: bool, backward: bool, T=T_BM_BQ):
@@ -71,11 +81,21 @@ def _observations(meas, cfg, forward: bool, backward: bool, T=T_BM_BQ):
     octaves, keys = np.zeros(n, np.int64), np.stack([np.arange(n), np.arange(n)], 1)
     obs = []
     if forward:
-        obs.append(_Observations(X_m, uv_q, _residual_covariances(K, T_cq_cm, X_m, octaves, octaves, BASELINE, cfg),
-                                 True, keys))
+        obs.append(
+            _Observations(
+                X_m, uv_q, _residual_covariances(K, T_cq_cm, X_m, octaves, octaves, BASELINE, cfg), True, keys
+            )
+        )
     if backward:
-        obs.append(_Observations(X_q, uv_m, _residual_covariances(K, invert_se3(T_cq_cm), X_q, octaves, octaves,
-                                                                  BASELINE, cfg), False, keys))
+        obs.append(
+            _Observations(
+                X_q,
+                uv_m,
+                _residual_covariances(K, invert_se3(T_cq_cm), X_q, octaves, octaves, BASELINE, cfg),
+                False,
+                keys,
+            )
+        )
     return obs
 
 
@@ -87,7 +107,7 @@ def test_pose_sensitivity_matches_central_differences():
     obs = _observations(meas, cfg, True, True)
     T_hat = T_BM_BQ
     G, keys, _, _ = pose_sensitivity(K, T_hat, T_BODY_CAM0, obs, BASELINE)
-    G0 = G[(keys == [0, 0]).all(1)].sum(0)         # both residuals of correspondence 0
+    G0 = G[(keys == [0, 0]).all(1)].sum(0)  # both residuals of correspondence 0
     h = 1e-4
     for col, (array, index) in enumerate([(0, (0, 0)), (0, (0, 1)), (1, (0,)), (2, (0, 0)), (2, (0, 1)), (3, (0,))]):
         ends = []
@@ -95,8 +115,10 @@ def test_pose_sensitivity_matches_central_differences():
             nudged = [m.copy() for m in meas]
             nudged[array][index] += sign * h
             # the residual covariances stay those of the unperturbed measurements (as in the linearization)
-            o = [dataclasses.replace(a, points=b.points, uv=b.uv) for a, b in
-                 zip(obs, _observations(nudged, cfg, True, True))]
+            o = [
+                dataclasses.replace(a, points=b.points, uv=b.uv)
+                for a, b in zip(obs, _observations(nudged, cfg, True, True))
+            ]
             ends.append(se3_log(invert_se3(T_hat) @ refine_weighted(K, T_hat, T_BODY_CAM0, o, iterations=20)))
         np.testing.assert_allclose(G0[:, col], (ends[0] - ends[1]) / (2 * h), rtol=2e-3, atol=1e-8)
 
@@ -124,14 +146,15 @@ def test_difference_covariance_matches_monte_carlo():
     S = difference_covariance(G_f, keys_f, G_b, keys_b, octaves, octaves, cfg)
     L = np.linalg.cholesky(np.linalg.inv(S))
     ratio = np.linalg.eigvalsh(L.T @ np.cov(diffs.T) @ L)
-    assert 0.6 < ratio.min() and ratio.max() < 1.6, ratio
+    assert ratio.min() > 0.6 and ratio.max() < 1.6, ratio
     # Both estimates carry the small bias of depth from disparity (z ~ 1 / d): whitened, it stays well
     # under one sigma of the difference.
     assert np.linalg.norm(L.T @ diffs.mean(0)) < 0.5, L.T @ diffs.mean(0)
     S_sum = np.zeros((6, 6))
     for G in (G_f, G_b):
-        S_sum += difference_covariance(G, keys_f, np.zeros((0, 6, 6)), np.zeros((0, 2), np.int64), octaves, octaves,
-                                       cfg)
+        S_sum += difference_covariance(
+            G, keys_f, np.zeros((0, 6, 6)), np.zeros((0, 2), np.int64), octaves, octaves, cfg
+        )
     assert np.trace(S_sum) > 4 * np.trace(S)  # the naive bound would hide a real disagreement
 
 
@@ -160,8 +183,12 @@ def test_a_corrupted_query_stereo_is_rejected():
     off, far beyond the uncertainty of their difference."""
     cfg = LoopConfig()
     match, query = _frames(*_noisy(np.random.default_rng(6), _clean(200), 0.5, 0.2))
-    query = FrameFeatures(query.keypoints_px, query.octaves, query.descriptors,
-                          query.points_cam0 @ se3_exp(np.radians([0.0, 3.0, 0.0, 0, 0, 0]))[:3, :3].T)
+    query = FrameFeatures(
+        query.keypoints_px,
+        query.octaves,
+        query.descriptors,
+        query.points_cam0 @ se3_exp(np.radians([0.0, 3.0, 0.0, 0, 0, 0]))[:3, :3].T,
+    )
     v, match, query = _verified((match, query), cfg)
     assert np.degrees(np.linalg.norm(se3_log(invert_se3(v.T_bm_bq) @ T_BM_BQ)[:3])) < 0.2  # forward is right
     b = check_bidirectional(v, match, query, K, T_BODY_CAM0, cfg, BASELINE)
@@ -178,14 +205,19 @@ def test_backward_failure_rejects_and_missing_query_depth_skips():
     uv_m, d_m, uv_q, d_q = _noisy(np.random.default_rng(7), _clean(200), 0.5, 0.2)
     match, query = _frames(uv_m, d_m, uv_q, d_q)
     v, _, _ = _verified((match, query), cfg)
-    garbage = FrameFeatures(query.keypoints_px, query.octaves, query.descriptors,
-                            _triangulate(uv_q, np.random.default_rng(8).uniform(2, 40, 200)))
+    garbage = FrameFeatures(
+        query.keypoints_px,
+        query.octaves,
+        query.descriptors,
+        _triangulate(uv_q, np.random.default_rng(8).uniform(2, 40, 200)),
+    )
     b = check_bidirectional(v, match, garbage, K, T_BODY_CAM0, cfg, BASELINE)
     # Random query depths: the backward PnP still finds a pose (little parallax), far from the forward one.
     assert not b.accepted and b.d2 > b.gate, b
     # The match frame's descriptors scrambled: the backward matching fails and that rejects the edge.
-    scrambled = FrameFeatures(match.keypoints_px, match.octaves, np.random.default_rng(9).permutation(match.descriptors),
-                              match.points_cam0)
+    scrambled = FrameFeatures(
+        match.keypoints_px, match.octaves, np.random.default_rng(9).permutation(match.descriptors), match.points_cam0
+    )
     b = check_bidirectional(v, scrambled, query, K, T_BODY_CAM0, cfg, BASELINE)
     assert not b.accepted and b.reason.startswith("backward verification failed"), b
     no_depth = FrameFeatures(query.keypoints_px, query.octaves, query.descriptors, np.full((200, 3), np.nan))
@@ -194,7 +226,10 @@ def test_backward_failure_rejects_and_missing_query_depth_skips():
 
 
 def test_bidirectional_config_is_checked():
-    for bad in (dict(bidirectional_probability=1.0), dict(bidirectional_min_rot_deg=-1.0),
-                dict(bidirectional_min_trans_m=-0.1)):
+    for bad in (
+        dict(bidirectional_probability=1.0),
+        dict(bidirectional_min_rot_deg=-1.0),
+        dict(bidirectional_min_trans_m=-0.1),
+    ):
         with pytest.raises(IslamError, match="bidirectional"):
             check_loop_config(LoopConfig(**bad))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from typer.testing import CliRunner
 
 from islam_gtsam.cli import app
@@ -37,7 +36,8 @@ def test_loops_command_bad_path_is_one_line(tmp_path, capsys):
 
 def test_loops_output_file_name_still_works(real_data, tmp_path):
     folder = real_data("euroc/V1_01_easy_loop_pairs")
-    result = CliRunner().invoke(app, ["loops", str(folder), "--set", "loop.vocabulary_words=100",
-                                      "-o", str(tmp_path / "edges.json")])
+    result = CliRunner().invoke(
+        app, ["loops", str(folder), "--set", "loop.vocabulary_words=100", "-o", str(tmp_path / "edges.json")]
+    )
     assert result.exit_code == 0, result.output
     assert json.loads((tmp_path / "edges.json").read_text())["stats"]["accepted"] == 2

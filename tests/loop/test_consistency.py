@@ -102,6 +102,7 @@ def test_temporal_check_rejects_an_alias_seen_by_a_single_neighbour_query():
     """The KITTI 00 render's failure (fusion quick tier, frames 0-2000, keyframe stride 2): the wrong
     edge (114, 610) was 'supported' only by the two top-k candidates (114, 608), (106, 608) of the one
     query 608; a true revisit is detected by several consecutive queries and keeps its support."""
+
     def cand(m, q):
         v = Verification(m, q, True, "", 120, 100, 0.8, "", np.eye(4), np.eye(6) * 1e-4)
         return Candidate(m, q, m // 2, q // 2, 0.3, v)  # positions in the keyframe list (stride 2)
@@ -148,8 +149,9 @@ def _drifting_odometry(T, rng, scale=1.03, yaw_per_frame=2e-4):
     out = motions.copy()
     out[:, :3, 3] *= scale
     for k in range(out.shape[0]):
-        out[k] = out[k] @ se3_exp(np.r_[0.0, 0.0, yaw_per_frame, 0, 0, 0] + np.r_[rng.normal(0, 5e-4, 3),
-                                                                                     rng.normal(0, 5e-3, 3)])
+        out[k] = out[k] @ se3_exp(
+            np.r_[0.0, 0.0, yaw_per_frame, 0, 0, 0] + np.r_[rng.normal(0, 5e-4, 3), rng.normal(0, 5e-3, 3)]
+        )
     return out
 
 
@@ -182,8 +184,9 @@ def test_checks_keep_the_true_kitti_revisit_and_reject_repeated_facades(real_dat
 def test_odometry_check_rejects_a_texture_period_offset_on_a_short_segment(rng):
     """The demo render's aliasing: the same rotation, the translation off by a 2 m texture period,
     53 frames (2.65 s, ~3 m) after the match frame."""
-    steps = np.stack([se3_exp(np.r_[rng.normal(0, 0.02, 3), 0.06 + rng.normal(0, 0.01), rng.normal(0, 0.01, 2)])
-                      for _ in range(60)])
+    steps = np.stack(
+        [se3_exp(np.r_[rng.normal(0, 0.02, 3), 0.06 + rng.normal(0, 0.01), rng.normal(0, 0.01, 2)]) for _ in range(60)]
+    )
     odo = Odometry(steps, None, CFG)
     true = odo.segment(7, 60).T_a_b
     good = _candidate(7, 60, true, sigma_rot=0.004, sigma_t=0.02)
@@ -248,7 +251,7 @@ def test_accuracy_check_rejects_edges_whose_covariance_allows_a_wrong_error():
 
     rng = np.random.default_rng(0)
     A = rng.normal(size=(6, 6))
-    cov = A @ A.T * 1e-4 + np.diag([1e-6, 1e-6, 1e-6, 4e-3, 1e-4, 1e-4])   # one loose translation axis
+    cov = A @ A.T * 1e-4 + np.diag([1e-6, 1e-6, 1e-6, 4e-3, 1e-4, 1e-4])  # one loose translation axis
     rot, trans = predicted_error(cov, 0.99)
     e = rng.multivariate_normal(np.zeros(6), cov, 20000)
     assert np.mean(np.linalg.norm(e[:, 3:], axis=1) > trans) <= 0.01

@@ -71,7 +71,9 @@ def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
     assert det.stats.rejected_by.get("bidirectional", 0) == len(by_check) >= 1
     assert det.stats.bidirectional_checked == len(checked) <= det.stats.verified
     assert {c.rejected_by for c in checked} <= {"", "bidirectional", "accuracy", "pcm"}
-    assert all(c.bidirectional is None for c in det.candidates if c.rejected_by in ("odometry", "temporal", "per_query"))
+    assert all(
+        c.bidirectional is None for c in det.candidates if c.rejected_by in ("odometry", "temporal", "per_query")
+    )
     record = {(c["i"], c["j"]): c for c in detection_to_dict(det)["candidates"]}
     for c in by_check:
         r = record[(c.match, c.query)]
@@ -81,8 +83,9 @@ def test_detected_loops_are_true_revisits_with_accurate_poses(detection):
 def test_no_edge_between_frames_closer_than_the_gap(detection):
     rs, _ = detection
     # 5 queries only: their 2 verified candidates cannot reach temporal support 2 (not this test's subject)
-    cfg = dataclasses.replace(CFG, min_frame_gap=36, vocabulary_words=100, vocabulary_samples=3000,
-                              temporal_min_support=0)
+    cfg = dataclasses.replace(
+        CFG, min_frame_gap=36, vocabulary_words=100, vocabulary_samples=3000, temporal_min_support=0
+    )
     det = detect_loops(rs.sequence, cfg, frame_ids=np.arange(0, len(rs.sequence), 2))
     assert det.edges and all(e.j - e.i >= 36 for e in det.edges)
     assert all(e.i % 2 == 0 and e.j % 2 == 0 for e in det.edges)  # edges name sequence frames
@@ -90,10 +93,10 @@ def test_no_edge_between_frames_closer_than_the_gap(detection):
 
 def test_loop_edges_reduce_the_pvgo_drift(detection):
     from islam_gtsam.backend import solve
-    from islam_gtsam.testing.problems import SyntheticNoise, make_problem_from_groundtruth
     from islam_gtsam.data.sequence import GroundTruth
     from islam_gtsam.evaluation.metrics import ate
     from islam_gtsam.geometry.lie import se3_exp
+    from islam_gtsam.testing.problems import SyntheticNoise, make_problem_from_groundtruth
 
     rs, det = detection
     truth = GroundTruth(rs.sequence.t_ns, rs.T_world_body, rs.v_world)
@@ -123,16 +126,25 @@ def test_odometry_and_pcm_keep_the_revisits_and_reject_texture_period_aliases(de
     rs, det = detection
     rng = np.random.default_rng(0)
     T = rs.T_world_body
-    motions = np.stack([invert_se3(T[k]) @ T[k + 1] @ se3_exp(np.r_[rng.normal(0, 0.003, 3), rng.normal(0, 0.01, 3)])
-                        for k in range(len(T) - 1)])
+    motions = np.stack(
+        [
+            invert_se3(T[k]) @ T[k + 1] @ se3_exp(np.r_[rng.normal(0, 0.003, 3), rng.normal(0, 0.01, 3)])
+            for k in range(len(T) - 1)
+        ]
+    )
     real = [dataclasses.replace(c, rejected_by="", reason="") for c in det.candidates if c.accepted]
     aliases = []
     for c in real[::3]:
         v = dataclasses.replace(c.verification, T_bm_bq=c.verification.T_bm_bq @ make_se3(np.eye(3), [2.0, 0.0, 0.5]))
         aliases.append(dataclasses.replace(c, query=c.query, verification=v))
     cands = real + aliases
-    check_candidates(cands, np.arange(len(rs.sequence)), dataclasses.replace(CFG, edges_per_query=2),
-                     Odometry(motions, None, CFG), LoopStats())
+    check_candidates(
+        cands,
+        np.arange(len(rs.sequence)),
+        dataclasses.replace(CFG, edges_per_query=2),
+        Odometry(motions, None, CFG),
+        LoopStats(),
+    )
     assert all(not c.accepted for c in aliases), [c.rejected_by for c in aliases]
     assert np.mean([c.accepted for c in real]) >= 0.9, [c.rejected_by for c in real]
 

@@ -24,8 +24,8 @@ def test_hamming_rows_matches_bit_counting(rng):
 
 @pytest.fixture(scope="module")
 def rendered_frame():
-    from islam_gtsam.testing.revisit import revisit_sequence
     from islam_gtsam.sim.synth import render_frame
+    from islam_gtsam.testing.revisit import revisit_sequence
 
     rs = revisit_sequence(laps=0.2)
     return rs, render_frame(rs.plan, 0)
@@ -42,8 +42,13 @@ def test_stereo_points_match_rendered_depth(rendered_frame):
     v = np.rint(feats.keypoints_px[ok, 1]).astype(int)
     depth = frame.depth0
     # Compare where the true depth is smooth (ORB corners sit on occlusion edges too).
-    win = np.stack([depth[np.clip(v + dv, 0, depth.shape[0] - 1), np.clip(u + du, 0, depth.shape[1] - 1)]
-                    for dv in (-2, 0, 2) for du in (-2, 0, 2)])
+    win = np.stack(
+        [
+            depth[np.clip(v + dv, 0, depth.shape[0] - 1), np.clip(u + du, 0, depth.shape[1] - 1)]
+            for dv in (-2, 0, 2)
+            for du in (-2, 0, 2)
+        ]
+    )
     smooth = (win.max(0) - win.min(0)) < 0.03 * win.mean(0)
     z_true = depth[v, u][smooth]
     rel = np.abs(feats.points_cam0[ok, 2][smooth] - z_true) / z_true
@@ -57,8 +62,9 @@ def test_stereo_points_match_rendered_depth(rendered_frame):
 
 def test_no_right_image_gives_features_without_points(rendered_frame):
     rs, frame = rendered_frame
-    feats = extract_frame(make_orb(LoopConfig()), frame.left, None, rs.sequence.camera, rs.sequence.baseline_m,
-                          LoopConfig())
+    feats = extract_frame(
+        make_orb(LoopConfig()), frame.left, None, rs.sequence.camera, rs.sequence.baseline_m, LoopConfig()
+    )
     assert len(feats) > 100 and not feats.has_depth.any() and "no right image" in feats.reason
 
 
@@ -66,8 +72,9 @@ def test_blank_image_has_no_features():
     blank = np.full((240, 376), 128, np.uint8)
     from islam_gtsam.data.sequence import PinholeCamera
 
-    feats = extract_frame(make_orb(LoopConfig()), blank, blank, PinholeCamera(200, 200, 188, 120, 376, 240), 0.11,
-                          LoopConfig())
+    feats = extract_frame(
+        make_orb(LoopConfig()), blank, blank, PinholeCamera(200, 200, 188, 120, 376, 240), 0.11, LoopConfig()
+    )
     assert len(feats) == 0 and feats.reason
 
 

@@ -65,8 +65,16 @@ def _frontend(synth, learned: bool):
     if not learned:
         return base, extras
     T_raw = torch.as_tensor(np.stack([e.T_bi_bj for e in loops]), dtype=torch.float64)
-    dummy = [PairInputs(torch.zeros(1, 2, 2, 2), torch.zeros(1, 2, 2), torch.zeros(1, 2, 2),
-                        torch.zeros(1, 2, 2, dtype=torch.bool), torch.eye(3)[None]) for _ in loops]
+    dummy = [
+        PairInputs(
+            torch.zeros(1, 2, 2, 2),
+            torch.zeros(1, 2, 2),
+            torch.zeros(1, 2, 2),
+            torch.zeros(1, 2, 2, dtype=torch.bool),
+            torch.eye(3)[None],
+        )
+        for _ in loops
+    ]
     return NetworkLoopFrontend(base, _LoopVO(base.vo, T_raw), dummy), extras
 
 
@@ -180,12 +188,15 @@ def test_network_edge_dropped_beyond_the_chi2_gate():
         assert m.chi2 == pytest.approx(factor**2 * gate, rel=1e-3)
 
 
-@pytest.mark.parametrize("xi, valid, rms, reason", [
-    ([0.0, 0.0, 0.0, 0.5, 0.0, 0.0], True, 0.3, "translation"),  # 0.5 m > 2 x 0.2 m
-    ([0.0, 0.2, 0.0, 0.1, 0.0, 0.0], True, 0.3, "rotation"),  # 0.2 rad > 2 x 0.05 rad
-    ([0.0, 0.0, 0.0, 0.1, 0.0, 0.0], False, 0.3, "invalid"),
-    ([0.0, 0.0, 0.0, 0.1, 0.0, 0.0], True, 5.0, "flow confidence"),
-])
+@pytest.mark.parametrize(
+    "xi, valid, rms, reason",
+    [
+        ([0.0, 0.0, 0.0, 0.5, 0.0, 0.0], True, 0.3, "translation"),  # 0.5 m > 2 x 0.2 m
+        ([0.0, 0.2, 0.0, 0.1, 0.0, 0.0], True, 0.3, "rotation"),  # 0.2 rad > 2 x 0.05 rad
+        ([0.0, 0.0, 0.0, 0.1, 0.0, 0.0], False, 0.3, "invalid"),
+        ([0.0, 0.0, 0.0, 0.1, 0.0, 0.0], True, 5.0, "flow confidence"),
+    ],
+)
 def test_pnp_fallback_where_the_network_cannot_measure(xi, valid, rms, reason):
     e = _edge(xi)
     m = decide(e, e.T_bi_bj.copy(), valid, rms, RANGE, vo_noise_covariance(BackendConfig()), LoopConfig())
@@ -193,8 +204,13 @@ def test_pnp_fallback_where_the_network_cannot_measure(xi, valid, rms, reason):
 
 
 def test_vo_motion_range_ignores_flagged_pairs():
-    T = np.stack([se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])), se3_exp(np.array([0, 0.5, 0, 9.0, 0, 0])),
-                  se3_exp(np.array([0.02, 0, 0, 0, 0.3, 0]))])
+    T = np.stack(
+        [
+            se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])),
+            se3_exp(np.array([0, 0.5, 0, 9.0, 0, 0])),
+            se3_exp(np.array([0.02, 0, 0, 0, 0.3, 0])),
+        ]
+    )
     t, r = vo_motion_range(T, np.array([True, False, True]))
     # the flagged pair's 9 m, 0.5 rad do not count
     assert t == pytest.approx(np.linalg.norm(T[2][:3, 3])) and t == pytest.approx(0.3, rel=1e-4)
@@ -237,18 +253,30 @@ def test_loops_json_records_the_mode_and_how_each_edge_was_measured(tmp_path):
 
     cfg = Config()
     cov = np.diag([1e-4] * 3 + [1e-3] * 3)
-    pnp = {(0, 60): se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])),  # the network agrees: network
-           (1, 61): se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])),  # the network is 0.5 m off: dropped
-           (2, 62): se3_exp(np.array([0, 0, 0.01, 3.0, 0, 0]))}  # 3 m: beyond the VO's range, PnP kept
-    net = {(0, 60): pnp[(0, 60)] @ se3_exp(np.array([0, 0, 0, 0.005, 0, 0])),
-           (1, 61): pnp[(1, 61)] @ se3_exp(np.array([0, 0, 0, 0.5, 0, 0])), (2, 62): pnp[(2, 62)]}
-    cands = [Candidate(i, j, i, j, 0.3, Verification(i, j, True, "", 50, 40, 0.8, "", pnp[(i, j)], cov))
-             for i, j in pnp]
-    det = LoopDetection([LoopEdge(c.match, c.query, pnp[(c.match, c.query)], cov) for c in cands], [], LoopStats(),
-                        cands, keyframes=np.arange(70))
+    pnp = {
+        (0, 60): se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])),  # the network agrees: network
+        (1, 61): se3_exp(np.array([0, 0, 0.01, 0.1, 0, 0])),  # the network is 0.5 m off: dropped
+        (2, 62): se3_exp(np.array([0, 0, 0.01, 3.0, 0, 0])),
+    }  # 3 m: beyond the VO's range, PnP kept
+    net = {
+        (0, 60): pnp[(0, 60)] @ se3_exp(np.array([0, 0, 0, 0.005, 0, 0])),
+        (1, 61): pnp[(1, 61)] @ se3_exp(np.array([0, 0, 0, 0.5, 0, 0])),
+        (2, 62): pnp[(2, 62)],
+    }
+    cands = [
+        Candidate(i, j, i, j, 0.3, Verification(i, j, True, "", 50, 40, 0.8, "", pnp[(i, j)], cov)) for i, j in pnp
+    ]
+    det = LoopDetection(
+        [LoopEdge(c.match, c.query, pnp[(c.match, c.query)], cov) for c in cands],
+        [],
+        LoopStats(),
+        cands,
+        keyframes=np.arange(70),
+    )
     T_vo = np.tile(se3_exp(np.array([0, 0, 0.02, 0.3, 0, 0])), (69, 1, 1))
-    result = measure_loop_edges(_FakeVO(net), _FakeSequence(), det.edges, T_vo, None, cfg.loop,
-                                BackendConfig(w_vo=20.0))
+    result = measure_loop_edges(
+        _FakeVO(net), _FakeSequence(), det.edges, T_vo, None, cfg.loop, BackendConfig(w_vo=20.0)
+    )
     assert result.counts() == {"network": 1, "pnp-fallback": 1, "dropped": 1}
     apply_to_detection(det, result)
     assert [(e.i, e.j, e.learned) for e in det.edges] == [(0, 60, True), (2, 62, False)]
@@ -257,8 +285,7 @@ def test_loops_json_records_the_mode_and_how_each_edge_was_measured(tmp_path):
     assert set(result.inputs) == {(0, 60)}
 
     ctx = _Ctx(cfg, tmp_path, RunState(tmp_path, tmp_path / "seq", cfg), lambda *a: None)
-    ctx.loops = LoopRecord(det, None, np.eye(4), 0.11, offset=0, measurement="network",
-                           measurements=result.as_dict())
+    ctx.loops = LoopRecord(det, None, np.eye(4), 0.11, offset=0, measurement="network", measurements=result.as_dict())
     _write_loops(ctx)
     payload = json.loads((tmp_path / LOOPS_FILE).read_text())
     assert payload["measurement"] == "network"
@@ -268,8 +295,9 @@ def test_loops_json_records_the_mode_and_how_each_edge_was_measured(tmp_path):
     assert by[(1, 61)]["rejected_by"] == "network" and not by[(1, 61)]["accepted"]
     assert payload["stats"]["accepted"] == 2 and payload["stats"]["rejected_by"]["network"] == 1
     # the back-end's switch-off still maps onto the right candidates after the drop
-    solved = SimpleNamespace(info={"robust_loops": {"method": "dcs", "weights": [1.0, 0.0], "switched_off": [1],
-                                                    "edges": []}})
+    solved = SimpleNamespace(
+        info={"robust_loops": {"method": "dcs", "weights": [1.0, 0.0], "switched_off": [1], "edges": []}}
+    )
     out = _loops_after_solve(ctx, _problem_with(det.edges), solved)
     assert [(e.i, e.j) for e in out.loops] == [(0, 60)]
     assert json.loads((tmp_path / LOOPS_FILE).read_text())["stats"]["rejected_by"]["dcs"] == 1
@@ -279,5 +307,11 @@ def _problem_with(loops):
     from islam_gtsam.backend.problem import PVGOProblem
 
     T = np.eye(4)
-    return PVGOProblem(np.ones(69), np.tile(T, (69, 1, 1)), np.tile(np.eye(3), (69, 1, 1)), np.zeros((69, 3)),
-                       np.zeros((69, 3)), loops=list(loops))
+    return PVGOProblem(
+        np.ones(69),
+        np.tile(T, (69, 1, 1)),
+        np.tile(np.eye(3), (69, 1, 1)),
+        np.zeros((69, 3)),
+        np.zeros((69, 3)),
+        loops=list(loops),
+    )

@@ -20,17 +20,27 @@ def test_switched_off_edges_are_marked_and_dropped(tmp_path):
     cfg = Config()
     ctx = _Ctx(cfg, tmp_path, RunState(tmp_path, tmp_path / "seq", cfg), lambda *a: None)
     T = np.eye(4)
-    cands = [Candidate(i, i + 60, i, i + 60, 0.3, Verification(i, i + 60, True, "", 50, 40, 0.8, "", T, np.eye(6)))
-             for i in range(3)]
-    det = LoopDetection([LoopEdge(c.match, c.query, T, np.eye(6)) for c in cands], [], LoopStats(), cands,
-                        keyframes=np.arange(70))
+    cands = [
+        Candidate(i, i + 60, i, i + 60, 0.3, Verification(i, i + 60, True, "", 50, 40, 0.8, "", T, np.eye(6)))
+        for i in range(3)
+    ]
+    det = LoopDetection(
+        [LoopEdge(c.match, c.query, T, np.eye(6)) for c in cands], [], LoopStats(), cands, keyframes=np.arange(70)
+    )
     prior = LoopEdge(0, 5, T, np.eye(6))  # an edge the problem had before the loop stage
     ctx.loops = LoopRecord(det, None, np.eye(4), 0.11, offset=1)
     _write_loops(ctx)
-    problem = PVGOProblem(np.ones(69), np.tile(T, (69, 1, 1)), np.tile(np.eye(3), (69, 1, 1)), np.zeros((69, 3)),
-                          np.zeros((69, 3)), loops=[prior, *det.edges])
-    solved = SimpleNamespace(info={"robust_loops": {"method": "gnc", "weights": [1.0, 1.0, 0.0, 1.0],
-                                                    "switched_off": [2], "edges": []}})
+    problem = PVGOProblem(
+        np.ones(69),
+        np.tile(T, (69, 1, 1)),
+        np.tile(np.eye(3), (69, 1, 1)),
+        np.zeros((69, 3)),
+        np.zeros((69, 3)),
+        loops=[prior, *det.edges],
+    )
+    solved = SimpleNamespace(
+        info={"robust_loops": {"method": "gnc", "weights": [1.0, 1.0, 0.0, 1.0], "switched_off": [2], "edges": []}}
+    )
     out = _loops_after_solve(ctx, problem, solved)
     assert [(e.i, e.j) for e in out.loops] == [(0, 5), (0, 60), (2, 62)]
     payload = json.loads((tmp_path / LOOPS_FILE).read_text())

@@ -58,11 +58,10 @@ def test_query_stereo_points_join_the_refinement(rng):
     match, query = _scene(rng, 150, 0.5)
     T_cq_cm = camera_relative_pose(T_BM_BQ, T_BODY_CAM0)
     X_q = match.points_cam0 @ T_cq_cm[:3, :3].T + T_cq_cm[:3, 3]
-    X_q *= (1.0 + rng.normal(0, 0.005, (150, 1)))  # 0.5 % depth noise along the ray
-    X_q[:10] *= 1.5                                # ten wrong disparities
+    X_q *= 1.0 + rng.normal(0, 0.005, (150, 1))  # 0.5 % depth noise along the ray
+    X_q[:10] *= 1.5  # ten wrong disparities
     query = FrameFeatures(query.keypoints_px, query.octaves, query.descriptors, X_q)
-    match = FrameFeatures(project(K, np.eye(4), match.points_cam0), match.octaves, match.descriptors,
-                          match.points_cam0)
+    match = FrameFeatures(project(K, np.eye(4), match.points_cam0), match.octaves, match.descriptors, match.points_cam0)
     v = verify_pair(3, 90, match, query, K, T_BODY_CAM0, LoopConfig(), 0.11)
     assert v.accepted, v.reason
     err = gtsam.Pose3.Logmap(gtsam.Pose3(v.T_bm_bq).between(gtsam.Pose3(T_BM_BQ)))
@@ -75,8 +74,9 @@ def test_verify_rejects_too_few_matches_and_pure_outliers(rng):
     assert not v.accepted and v.code == "no_points"  # 20 stereo points cannot give 30 inliers
     match, query = _scene(rng, 200, 0.5)
     foreign = rng.integers(0, 256, (180, 32), dtype=np.uint8)  # only 20 query features look alike
-    query = FrameFeatures(query.keypoints_px, query.octaves, np.concatenate([query.descriptors[:20], foreign]),
-                          query.points_cam0)
+    query = FrameFeatures(
+        query.keypoints_px, query.octaves, np.concatenate([query.descriptors[:20], foreign]), query.points_cam0
+    )
     v = verify_pair(0, 60, match, query, K, T_BODY_CAM0, LoopConfig(min_inliers=30))
     assert not v.accepted and v.code == "few_matches" and v.matches < 30
     match, query = _scene(rng, 200, 0.5, outliers=200)
@@ -98,7 +98,7 @@ def test_covariance_matches_monte_carlo_spread():
     rng = np.random.default_rng(7)
     sigma_px, sigma_d, baseline_m = 0.7, 0.3, 0.11
     cfg = LoopConfig(pixel_sigma_px=sigma_px, disparity_sigma_px=sigma_d, pnp_threshold_px=6.0, max_rms_px=4.0)
-    truth = _scene(np.random.default_rng(1), 120, 0.0)[0]     # one fixed scene, fresh noise per run
+    truth = _scene(np.random.default_rng(1), 120, 0.0)[0]  # one fixed scene, fresh noise per run
     X = truth.points_cam0
     uv_m = X[:, :2] / X[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
     d = K[0, 0] * baseline_m / X[:, 2]
@@ -109,8 +109,12 @@ def test_covariance_matches_monte_carlo_spread():
         z = K[0, 0] * baseline_m / (d + rng.normal(0, sigma_d, d.shape))
         X_noisy = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
         match = FrameFeatures(uv_m, truth.octaves, truth.descriptors, X_noisy)
-        query = FrameFeatures(clean_uv_q + rng.normal(0, sigma_px, clean_uv_q.shape), truth.octaves,
-                              truth.descriptors.copy(), np.full_like(X, np.nan))
+        query = FrameFeatures(
+            clean_uv_q + rng.normal(0, sigma_px, clean_uv_q.shape),
+            truth.octaves,
+            truth.descriptors.copy(),
+            np.full_like(X, np.nan),
+        )
         v = verify_pair(0, 100, match, query, K, T_BODY_CAM0, cfg, baseline_m)
         assert v.accepted and v.inliers >= 115
         # delta with T_true = T_est Exp(delta), gtsam order [omega, v]
@@ -121,7 +125,7 @@ def test_covariance_matches_monte_carlo_spread():
     C_emp = errors.T @ errors / errors.shape[0]
     L = np.linalg.cholesky(np.linalg.inv(C_pred))
     ratio = np.linalg.eigvalsh(L.T @ C_emp @ L)
-    assert 0.55 < ratio.min() and ratio.max() < 1.6, ratio  # 300 samples: extremes spread by ~0.2
+    assert ratio.min() > 0.55 and ratio.max() < 1.6, ratio  # 300 samples: extremes spread by ~0.2
     nees = np.mean([e @ np.linalg.solve(C, e) for e, C in zip(errors, covs)])
     assert 5.0 < nees < 7.2, nees
 
@@ -132,8 +136,10 @@ def test_analytic_refinement_jacobian_matches_central_differences(rng):
     K = np.array([[400.0, 0, 320], [0, 410.0, 240], [0, 0, 1]])
     T = se3_exp(np.r_[rng.normal(0, 0.2, 3), rng.normal(0, 0.5, 3)])
     X = np.c_[rng.uniform(-2, 2, (40, 2)), rng.uniform(3, 8, 40)]
-    obs = [_Observations(X, rng.uniform(0, 600, (40, 2)), np.tile(np.eye(2), (40, 1, 1)), True),
-           _Observations(X[:25] * 0.9, rng.uniform(0, 600, (25, 2)), np.tile(np.eye(2), (25, 1, 1)), False)]
+    obs = [
+        _Observations(X, rng.uniform(0, 600, (40, 2)), np.tile(np.eye(2), (40, 1, 1)), True),
+        _Observations(X[:25] * 0.9, rng.uniform(0, 600, (25, 2)), np.tile(np.eye(2), (25, 1, 1)), False),
+    ]
     r, J = _residuals_and_jacobian(K, T, T_BODY_CAM0, obs)
     r_num, J_num = _numerical_jacobian(K, T, T_BODY_CAM0, obs)
     np.testing.assert_allclose(r, r_num, atol=1e-9)

@@ -46,10 +46,19 @@ def _posenet_from(payload: dict) -> PoseNet:
 def _tiny_settings() -> PretrainSettings:
     quick = default_settings(quick=True)
     return PretrainSettings(
-        posenet=pretrain_posenet.PoseNetSettings(scenes=2, gt_pairs=8, dis_pairs=1, eval_scenes=1, eval_pairs=1,
-                                                 eval_q_size=(64, 48), dis_q_sizes=((64, 48),), steps=3,
-                                                 batch_size=4),
-        denoiser=quick.denoiser)
+        posenet=pretrain_posenet.PoseNetSettings(
+            scenes=2,
+            gt_pairs=8,
+            dis_pairs=1,
+            eval_scenes=1,
+            eval_pairs=1,
+            eval_q_size=(64, 48),
+            dis_q_sizes=((64, 48),),
+            steps=3,
+            batch_size=4,
+        ),
+        denoiser=quick.denoiser,
+    )
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -76,8 +85,12 @@ def test_mirror_augmentation_equals_flow_of_the_mirrored_world(horizontal, verti
     depth = rng.uniform(1.0, 5.0, (100, 140)).astype(np.float32)
     omega, t = rng.normal(0, 0.05, 3), rng.normal(0, 0.1, 3)
     flow = pdata.geometric_flow(cam, depth, invert_se3(make_se3(so3_exp(omega), t)))
-    batch = {"flow": torch.from_numpy(flow)[None], "K": torch.from_numpy(cam.K).float()[None],
-             "omega": torch.tensor(omega).float()[None], "t": torch.tensor(t).float()[None]}
+    batch = {
+        "flow": torch.from_numpy(flow)[None],
+        "K": torch.from_numpy(cam.K).float()[None],
+        "omega": torch.tensor(omega).float()[None],
+        "t": torch.tensor(t).float()[None],
+    }
     m = pretrain_posenet.mirror(batch, torch.tensor([horizontal]), torch.tensor([vertical]))
     K = m["K"][0].double().numpy()
     cam_m = PinholeCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 140, 100)
@@ -147,8 +160,10 @@ def test_rest_periods_are_truly_static():
 @pytest.mark.slow
 def test_quick_pretrain_writes_loadable_checkpoints_and_report(tmp_path):
     report = run_pretrain(tmp_path, "both", seed=0, quick=True)
-    for name, kind, build in (("posenet.pt", "posenet", _posenet_from),
-                              ("imu_denoiser.pt", "imu_denoiser", lambda p: ImuDenoiser(**p["model_config"]))):
+    for name, kind, build in (
+        ("posenet.pt", "posenet", _posenet_from),
+        ("imu_denoiser.pt", "imu_denoiser", lambda p: ImuDenoiser(**p["model_config"])),
+    ):
         payload = load_checkpoint(tmp_path / name, kind)
         assert payload["version"] == CHECKPOINT_VERSION and payload["kind"] == kind
         module = build(payload)
@@ -167,7 +182,7 @@ def test_pretrain_is_deterministic_given_the_seed(tmp_path):
     settings = _tiny_settings()
     a = run_pretrain(tmp_path / "a", "both", seed=3, settings=settings)
     b = run_pretrain(tmp_path / "b", "both", seed=3, settings=settings)
-    c = run_pretrain(tmp_path / "c", "denoiser", seed=4, settings=settings)
+    run_pretrain(tmp_path / "c", "denoiser", seed=4, settings=settings)
     for name, kind in (("posenet.pt", "posenet"), ("imu_denoiser.pt", "imu_denoiser")):
         sa = load_checkpoint(tmp_path / "a" / name, kind)["state_dict"]
         sb = load_checkpoint(tmp_path / "b" / name, kind)["state_dict"]
@@ -195,7 +210,11 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
 @pytest.mark.slow
 def test_pretraining_one_part_keeps_the_other_parts_report_entry(tmp_path):
     """--what denoiser must not drop the pose network's entry of pretrain_report.json (and vice versa)."""
-    posenet_entry = {"fingerprint": "0123456789abcdef", "wall_s": 321.0, "heldout": {"model": {"rotation_deg": {"mean": 0.9}}}}
+    posenet_entry = {
+        "fingerprint": "0123456789abcdef",
+        "wall_s": 321.0,
+        "heldout": {"model": {"rotation_deg": {"mean": 0.9}}},
+    }
     (tmp_path / "pretrain_report.json").write_text(json.dumps({"seed": 0, "what": "both", "posenet": posenet_entry}))
     report = run_pretrain(tmp_path, "denoiser", seed=0, settings=_tiny_settings())
     written = json.loads((tmp_path / "pretrain_report.json").read_text())
@@ -276,8 +295,9 @@ def test_shipped_posenet_beats_trivial_baselines_on_held_out_dis_pairs():
     dis = DISFlow("medium")
     # 448 x 320 working size (112 x 80 at 1/4): another camera than the default, held-out scenes
     pairs = [pdata.sample_dis_pair(rng, scenes[i % 3], (112, 80), dis) for i in range(9)]
-    m = pretrain_posenet.evaluate(model, pairs, np.asarray(report["train_mean_omega"]),
-                                  np.asarray(report["train_mean_direction"]))
+    m = pretrain_posenet.evaluate(
+        model, pairs, np.asarray(report["train_mean_omega"]), np.asarray(report["train_mean_direction"])
+    )
     for metric in ("rotation_deg", "direction_deg"):
         for baseline in ("zero_motion", "mean_motion"):
             assert m["model"][metric]["mean"] < 0.7 * m[baseline][metric]["mean"], (metric, baseline, m)

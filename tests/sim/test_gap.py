@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
 import math
 from pathlib import Path
@@ -14,13 +15,13 @@ import pytest
 
 from islam_gtsam.cli import main
 from islam_gtsam.config import GapConfig, SimConfig, load_config
+from islam_gtsam.data.detect import open_sequence
+from islam_gtsam.data.sequence import PinholeCamera
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import make_se3, so3_exp
 from islam_gtsam.sim import gap as G
 from islam_gtsam.sim.imu_sim import ImuNoise, ideal_imu, synthesize_imu
 from islam_gtsam.sim.synth import fingerprint, make_plan, render_frame, synthesize
-from islam_gtsam.data.detect import open_sequence
-from islam_gtsam.data.sequence import PinholeCamera
 
 TINY = SimConfig(width_px=96, height_px=64, duration_s=0.5, clutter=10)
 CAM = PinholeCamera(100.0, 100.0, 47.5, 31.5, 96, 64)
@@ -40,12 +41,34 @@ def _mav0_hash(root: Path) -> str:
 # sha256 of every file under mav0/ and the fingerprint, made by the code before the gap existed
 # (main 5c8ddf4) with the same venv (numpy, numba, OpenCV): the gap must not change these renders.
 NO_GAP_RENDERS = [
-    (SimConfig(width_px=96, height_px=64, duration_s=0.5, depth=True, flow=True, clutter=10, image_noise_dn=1.5,
-               exposure_change=0.2),
-     "3e7d5bc550be0c3e374c91d8e92daaa97f190921fae8fdd80cdb016a169362fe", "021ddcc8cee56b40"),
-    (SimConfig(profile="street", camera="kitti", width_px=128, height_px=40, duration_s=0.6, depth=True,
-               supersample=3, motion_blur_samples=3),
-     "579e4d819cf84b91c78e1bc40e4faf0ae3514ded4391ebdedd9c750c567a4a52", "6c417079ca8bff55"),
+    (
+        SimConfig(
+            width_px=96,
+            height_px=64,
+            duration_s=0.5,
+            depth=True,
+            flow=True,
+            clutter=10,
+            image_noise_dn=1.5,
+            exposure_change=0.2,
+        ),
+        "3e7d5bc550be0c3e374c91d8e92daaa97f190921fae8fdd80cdb016a169362fe",
+        "021ddcc8cee56b40",
+    ),
+    (
+        SimConfig(
+            profile="street",
+            camera="kitti",
+            width_px=128,
+            height_px=40,
+            duration_s=0.6,
+            depth=True,
+            supersample=3,
+            motion_blur_samples=3,
+        ),
+        "579e4d819cf84b91c78e1bc40e4faf0ae3514ded4391ebdedd9c750c567a4a52",
+        "6c417079ca8bff55",
+    ),
 ]
 
 
@@ -75,12 +98,15 @@ def test_presets_resolve_and_single_keys_override_them():
         G.validate(G.gap_preset(name), TINY)
 
 
-@pytest.mark.parametrize("changes,message", [
-    (dict(flow=True, gap=GapConfig(distortion_k1=0.01)), "--flow"),
-    (dict(motion_blur_samples=3, gap=GapConfig(blur_exposure_s=0.01)), "not both"),
-    (dict(gap=GapConfig(response_s_curve=1.5)), "monotone"),
-    (dict(gap=GapConfig(vignetting=1.0)), "vignetting"),
-])
+@pytest.mark.parametrize(
+    "changes,message",
+    [
+        (dict(flow=True, gap=GapConfig(distortion_k1=0.01)), "--flow"),
+        (dict(motion_blur_samples=3, gap=GapConfig(blur_exposure_s=0.01)), "not both"),
+        (dict(gap=GapConfig(response_s_curve=1.5)), "monotone"),
+        (dict(gap=GapConfig(vignetting=1.0)), "vignetting"),
+    ],
+)
 def test_settings_outside_the_model_are_user_errors(changes, message):
     with pytest.raises(IslamError, match=message):
         make_plan(dataclasses.replace(TINY, **changes), 0)
@@ -89,8 +115,26 @@ def test_settings_outside_the_model_are_user_errors(changes, message):
 def test_cli_gap_preset_with_a_single_key_override(tmp_path, capsys):
     out = tmp_path / "g"
     with pytest.raises(SystemExit) as exc:
-        main(["synth", str(out), "--profile", "room", "--duration-s", "0.3", "--width", "64", "--height", "48",
-              "--gap", "kitti_real", "--set", "sim.gap.vignetting=0.1", "--set", "sim.clutter=5"])
+        main(
+            [
+                "synth",
+                str(out),
+                "--profile",
+                "room",
+                "--duration-s",
+                "0.3",
+                "--width",
+                "64",
+                "--height",
+                "48",
+                "--gap",
+                "kitti_real",
+                "--set",
+                "sim.gap.vignetting=0.1",
+                "--set",
+                "sim.clutter=5",
+            ]
+        )
     assert exc.value.code == 0
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["gap"]["preset"] == "kitti_real"
@@ -171,8 +215,9 @@ def test_exposure_process_statistics_lag_and_stereo_mismatch():
     assert lag1 == pytest.approx(math.exp(-0.05), abs=0.01)
     lagged = G.exposure_process(200_000, 20.0, dataclasses.replace(g, exposure_lag_s=0.5), np.random.default_rng(1))
     assert np.abs(np.diff(lagged)).mean() < 0.5 * np.abs(np.diff(x)).mean()  # smoother
-    jumps = G.exposure_process(20_000, 20.0, GapConfig(exposure_jump_hz=0.5, exposure_jump_sigma=2.0),
-                               np.random.default_rng(2))
+    jumps = G.exposure_process(
+        20_000, 20.0, GapConfig(exposure_jump_hz=0.5, exposure_jump_sigma=2.0), np.random.default_rng(2)
+    )
     assert np.abs(jumps).max() <= math.log(4) + 1e-12  # kept in [1/4, 4]
     assert 0.2 < np.mean(np.diff(jumps) != 0) * 20 < 0.9  # steps at about 0.5 per second
     gp = _gap_plan(n=50, exposure_walk=0.2, stereo_gain_mismatch=0.07)
@@ -276,7 +321,7 @@ def test_spectral_noise_has_its_power_law(beta):
     fx = np.fft.rfftfreq(256)[None, :]
     f = np.sqrt(fx**2 + fy**2)
     bins = np.geomspace(4 / 256, 0.3, 10)
-    pw = [P[(f >= lo) & (f < hi)].mean() for lo, hi in zip(bins[:-1], bins[1:])]
+    pw = [P[(f >= lo) & (f < hi)].mean() for lo, hi in itertools.pairwise(bins)]
     centres = np.sqrt(bins[:-1] * bins[1:])
     slope = np.polyfit(np.log(centres), np.log(pw), 1)[0]
     assert slope == pytest.approx(-beta, abs=0.3)
@@ -302,8 +347,11 @@ def test_gap_textures_mix_contrast_and_scale():
 def test_light_tilt_and_ambient():
     from islam_gtsam.sim.world import World
 
-    w = G.gap_world(World("room", (), light_dir_world=(0.0, 0.0, 1.0)), GapConfig(light_tilt_deg=30.0, light_ambient=0.3),
-                    np.random.default_rng(0))
+    w = G.gap_world(
+        World("room", (), light_dir_world=(0.0, 0.0, 1.0)),
+        GapConfig(light_tilt_deg=30.0, light_ambient=0.3),
+        np.random.default_rng(0),
+    )
     assert math.degrees(math.acos(w.light_dir_world[2])) == pytest.approx(30.0)
     assert w.shade_ambient == 0.3 and w.shade_diffuse == pytest.approx(0.7)
 
@@ -312,9 +360,20 @@ def test_light_tilt_and_ambient():
 
 
 def test_imu_scale_factor_misalignment_and_clock_offset_show_in_the_measurements():
-    sim = dataclasses.replace(TINY, duration_s=2.0, imu_noise_scale=0.0, bias0_gyro_sigma=0.0, bias0_acc_sigma=0.0,
-                              gap=GapConfig(gyro_scale_sigma=0.02, acc_scale_sigma=0.03, gyro_misalignment_rad=0.01,
-                                            acc_misalignment_rad=0.01, imu_time_offset_s=0.01))
+    sim = dataclasses.replace(
+        TINY,
+        duration_s=2.0,
+        imu_noise_scale=0.0,
+        bias0_gyro_sigma=0.0,
+        bias0_acc_sigma=0.0,
+        gap=GapConfig(
+            gyro_scale_sigma=0.02,
+            acc_scale_sigma=0.03,
+            gyro_misalignment_rad=0.01,
+            acc_misalignment_rad=0.01,
+            imu_time_offset_s=0.01,
+        ),
+    )
     plan = make_plan(sim, 4)
     info = plan.metadata["gap"]["imu"]
     M_g, M_a = np.array(info["M_gyro"]), np.array(info["M_acc"])
@@ -344,12 +403,15 @@ def test_synthesize_imu_sensor_matrix_unit():
     from islam_gtsam.sim.spline import fit_spline
 
     t = np.linspace(0, 3, 61)
-    T = np.stack([make_se3(so3_exp(np.array([0.1 * s, 0.2 * np.sin(s), 0.0])), np.array([s, 0.5 * s * s, 0.0])) for s in t])
+    T = np.stack(
+        [make_se3(so3_exp(np.array([0.1 * s, 0.2 * np.sin(s), 0.0])), np.array([s, 0.5 * s * s, 0.0])) for s in t]
+    )
     spline = fit_spline(t, T, 0.1, 0.0)
     t_ns = np.arange(int(0.5e9), int(2.5e9), 5_000_000, dtype=np.int64)
     M = np.diag([1.01, 0.99, 1.0])
-    syn = synthesize_imu(spline, t_ns, 0, ImuNoise().scaled(0.0), np.random.default_rng(0), np.zeros(3), np.zeros(3),
-                         M_gyro=M)
+    syn = synthesize_imu(
+        spline, t_ns, 0, ImuNoise().scaled(0.0), np.random.default_rng(0), np.zeros(3), np.zeros(3), M_gyro=M
+    )
     gyro, _ = ideal_imu(spline, t_ns * 1e-9)
     np.testing.assert_allclose(syn.samples.gyro_rad_s, gyro * [1.01, 0.99, 1.0], atol=1e-12)
 

@@ -10,8 +10,15 @@ from islam_gtsam.data.sequence import ImuSamples
 from islam_gtsam.data.trajectory_io import read_euroc_csv
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import make_se3, so3_exp, so3_log
-from islam_gtsam.sim.imu_sim import (ImuNoise, NavState, ideal_imu, imu_times_ns, integrate_rk4,
-                                     read_imu_yaml, synthesize_imu)
+from islam_gtsam.sim.imu_sim import (
+    ImuNoise,
+    NavState,
+    ideal_imu,
+    imu_times_ns,
+    integrate_rk4,
+    read_imu_yaml,
+    synthesize_imu,
+)
 from islam_gtsam.sim.profiles import camera_preset, room_flight
 from islam_gtsam.sim.spline import fit_spline
 
@@ -56,8 +63,9 @@ def test_noise_free_imu_matches_gtsam_preintegration(euroc_spline):
         setter(1e-8 * np.eye(3))
     pim = gtsam.PreintegratedImuMeasurements(params, gtsam.imuBias.ConstantBias())
     for k in range(len(t_ns) - 1):
-        pim.integrateMeasurement(0.5 * (accel[k] + accel[k + 1]), 0.5 * (gyro[k] + gyro[k + 1]),
-                                 (t_ns[k + 1] - t_ns[k]) * 1e-9)
+        pim.integrateMeasurement(
+            0.5 * (accel[k] + accel[k + 1]), 0.5 * (gyro[k] + gyro[k + 1]), (t_ns[k + 1] - t_ns[k]) * 1e-9
+        )
     s0, _ = _state(euroc_spline, 2.0)
     start = gtsam.NavState(gtsam.Rot3(s0.R_world_body[0]), s0.p_world[0], s0.v_world[0])
     end = pim.predict(start, gtsam.imuBias.ConstantBias())

@@ -40,7 +40,7 @@ def test_depth_of_a_fronto_parallel_wall_is_exact():
     # tilted camera: z-depth of pixel (u, v) on the plane x = 4.5 follows from the ray geometry
     T = _camera_at([0.0, 0.0, 0.0], yaw=0.3, pitch=0.1)
     out = render(world, tex, CAM, T)
-    v, u = np.mgrid[0:CAM.height_px, 0:CAM.width_px]
+    v, u = np.mgrid[0 : CAM.height_px, 0 : CAM.width_px]
     d_cam = np.stack([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, np.ones(u.shape)], -1)
     d_world_x = d_cam @ T[0, :3]  # x component of R_world_cam @ d
     np.testing.assert_allclose(out.depth_m, 4.5 / d_world_x, rtol=1e-5)
@@ -64,7 +64,7 @@ def test_stereo_reprojection_is_consistent(room):
     T_right = T_left @ make_se3(np.eye(3), np.array([baseline, 0.0, 0.0]))
     left = render(world, tex, CAM, T_left)
     right = render(world, tex, CAM, T_right)
-    v, u = np.mgrid[0:CAM.height_px, 0:CAM.width_px].astype(np.float64)
+    v, u = np.mgrid[0 : CAM.height_px, 0 : CAM.width_px].astype(np.float64)
     z = left.depth_m.astype(np.float64)
     u_r = u - CAM.fx * baseline / z
     inside = (u_r >= 0) & (u_r <= CAM.width_px - 1)
@@ -90,7 +90,7 @@ def test_flow_equals_the_warp_of_depth_and_motion(room):
     flow, valid = flow_from_depth(CAM, a.depth_m, T_b_a)
     assert valid.all()
     # independent reference: OpenCV's projectPoints of the back-projected depth
-    v, u = np.mgrid[0:CAM.height_px, 0:CAM.width_px].astype(np.float64)
+    v, u = np.mgrid[0 : CAM.height_px, 0 : CAM.width_px].astype(np.float64)
     z = a.depth_m.astype(np.float64)
     X = np.stack([(u - CAM.cx) / CAM.fx * z, (v - CAM.cy) / CAM.fy * z, z], -1).reshape(-1, 3)
     rvec, _ = cv2.Rodrigues(T_b_a[:3, :3])
@@ -129,7 +129,7 @@ def test_mip_lookup_filters_to_the_mean_when_far():
     tex = build_mip(img, metres_per_tile=1.0)
     u = rng.uniform(0, 10, 1000)
     v = rng.uniform(0, 10, 1000)
-    far = sample_trilinear(tex, u, v, np.full(1000, 100.0))   # footprint >> tile: the 1x1 level
+    far = sample_trilinear(tex, u, v, np.full(1000, 100.0))  # footprint >> tile: the 1x1 level
     np.testing.assert_allclose(far, img.mean(), atol=1e-5)
     # at texel scale it reproduces texels (centres at (i + 0.5) / 64 m)
     i, j = rng.integers(0, 64, 2, endpoint=False)
@@ -196,8 +196,9 @@ def test_coplanar_overlap_shows_the_first_box():
     """Two slabs with the same top face overlapping (as road tiles do): the first listed wins at every pose,
     also where the other is nearer to the camera and so cast first, and its frame rounds differently."""
     a = Box(np.array([4.0, 0.0, -1.2]), np.eye(3), np.array([3.0, 5.0, 0.2]), "plaster")
-    b = Box(np.array([9.0, 0.0, -1.2]), so3_exp(np.array([0.0, 0.0, np.pi / 2])), np.array([5.0, 3.0, 0.2]),
-            "wood")  # top faces both at z = -1.0; overlap x in [6, 7]
+    b = Box(
+        np.array([9.0, 0.0, -1.2]), so3_exp(np.array([0.0, 0.0, np.pi / 2])), np.array([5.0, 3.0, 0.2]), "wood"
+    )  # top faces both at z = -1.0; overlap x in [6, 7]
     tex = make_material_textures(np.random.default_rng(0), ("plaster", "wood"))
     for dz in (0.0, 1e-4, 3e-4):
         T = _camera_at([11.0, 0.3, 0.4 + dz], yaw=np.pi, pitch=0.3)  # above b, looking back over a
@@ -224,17 +225,19 @@ def test_trilinear_lookup_equals_an_explicit_blend_of_two_bilinear_levels():
         x, y = x_t / 2**level - 0.5, y_t / 2**level - 0.5
         x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
         fx, fy = x - x0, y - y0
-        g = lambda yy, xx: img[yy % s, xx % s].astype(np.float64)  # noqa: E731
-        return ((g(y0, x0) * (1 - fx) + g(y0, x0 + 1) * fx) * (1 - fy)
-                + (g(y0 + 1, x0) * (1 - fx) + g(y0 + 1, x0 + 1) * fx) * fy)
+        g = lambda yy, xx: img[yy % s, xx % s].astype(np.float64)
+        return (g(y0, x0) * (1 - fx) + g(y0, x0 + 1) * fx) * (1 - fy) + (
+            g(y0 + 1, x0) * (1 - fx) + g(y0 + 1, x0 + 1) * fx
+        ) * fy
 
     top = len(tex.levels) - 1
     lod = np.clip(np.log2(np.maximum(footprint * tex.texels_per_metre, 1.0)), 0, top)
     l0 = np.floor(lod).astype(int)
     frac = lod - l0
     x_t, y_t = u * tex.texels_per_metre, v * tex.texels_per_metre
-    expected = np.array([(1 - f) * bilinear(l, x, y) + f * bilinear(min(l + 1, top), x, y)
-                         for l, f, x, y in zip(l0, frac, x_t, y_t)])
+    expected = np.array(
+        [(1 - f) * bilinear(l, x, y) + f * bilinear(min(l + 1, top), x, y) for l, f, x, y in zip(l0, frac, x_t, y_t)]
+    )
     np.testing.assert_allclose(sample_trilinear(tex, u, v, footprint), expected, atol=2e-6)
 
 
@@ -259,8 +262,12 @@ def test_images_equal_those_of_the_numpy_renderer(numpy_renderer, profile, camer
     from islam_gtsam.sim.render import pixel_rays
     from islam_gtsam.sim.synth import make_plan
 
-    plan = make_plan(SimConfig(profile=profile, camera=camera, width_px=160, height_px=112 if camera == "euroc" else 48,
-                               duration_s=4.0), 0)
+    plan = make_plan(
+        SimConfig(
+            profile=profile, camera=camera, width_px=160, height_px=112 if camera == "euroc" else 48, duration_s=4.0
+        ),
+        0,
+    )
     cam = plan.render_cam
     for k in (0, len(plan.frame_t_ns) // 2, len(plan.frame_t_ns) - 1):
         T = plan.T_world_cam0(plan.frame_t_ns[k])[0]

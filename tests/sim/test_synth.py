@@ -31,8 +31,11 @@ def room_seq(tmp_path_factory) -> Path:
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != "metadata.json"}
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "metadata.json"
+    }
 
 
 def test_output_reads_back_as_a_euroc_sequence(room_seq):
@@ -164,8 +167,8 @@ def test_real_imu_is_the_recording_time_aligned(tmp_path, real_data):
     real = np.loadtxt(src / "mav0" / "imu0" / "data.csv", delimiter=",", comments="#")
     real_t = np.loadtxt(src / "mav0" / "imu0" / "data.csv", delimiter=",", comments="#", usecols=0, dtype=np.int64)
     i0 = np.searchsorted(real_t, seq.imu.t_ns[0])
-    np.testing.assert_array_equal(seq.imu.t_ns, real_t[i0:i0 + len(seq.imu)])
-    np.testing.assert_allclose(seq.imu.gyro_rad_s, real[i0:i0 + len(seq.imu), 1:4], rtol=1e-12)
+    np.testing.assert_array_equal(seq.imu.t_ns, real_t[i0 : i0 + len(seq.imu)])
+    np.testing.assert_allclose(seq.imu.gyro_rad_s, real[i0 : i0 + len(seq.imu), 1:4], rtol=1e-12)
     assert np.isin(seq.t_ns, real_t).all()  # frames on IMU ticks
     # the ground truth follows the real one (same clock)
     real_gt = read_euroc_csv(src / "mav0" / "gt0" / "data.csv")
@@ -204,14 +207,17 @@ def test_kitti_trajectory_gives_the_kitti_camera_motion(tmp_path, real_data):
     assert (frame.depth0 > 0).mean() > 0.4 and frame.left.std() > 10
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["synth", "{out}"], "exactly one of"),
-    (["synth", "{out}", "--profile", "room", "--trajectory", "x.txt"], "exactly one of"),
-    (["synth", "{out}", "--trajectory", "/nonexistent/traj.txt"], "does not exist"),
-    (["synth", "{out}", "--profile", "room", "--width", "4"], "too small"),
-    (["synth", "{out}", "--profile", "room", "--set", "sim.camera=fisheye"], "must be one of"),
-    (["synth", "{out}", "--profile", "room", "--jobs", "-2"], "--jobs must be >= 1"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["synth", "{out}"], "exactly one of"),
+        (["synth", "{out}", "--profile", "room", "--trajectory", "x.txt"], "exactly one of"),
+        (["synth", "{out}", "--trajectory", "/nonexistent/traj.txt"], "does not exist"),
+        (["synth", "{out}", "--profile", "room", "--width", "4"], "too small"),
+        (["synth", "{out}", "--profile", "room", "--set", "sim.camera=fisheye"], "must be one of"),
+        (["synth", "{out}", "--profile", "room", "--jobs", "-2"], "--jobs must be >= 1"),
+    ],
+)
 def test_cli_errors_are_one_line(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as exc:
         main([a.format(out=tmp_path / "o") for a in argv])
@@ -222,8 +228,24 @@ def test_cli_errors_are_one_line(tmp_path, capsys, argv, message):
 
 def test_cli_renders_a_profile(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
-        main(["synth", str(tmp_path / "street"), "--profile", "street", "--duration-s", "0.3", "--camera", "kitti",
-              "--width", "124", "--height", "38", "--seed", "2"])
+        main(
+            [
+                "synth",
+                str(tmp_path / "street"),
+                "--profile",
+                "street",
+                "--duration-s",
+                "0.3",
+                "--camera",
+                "kitti",
+                "--width",
+                "124",
+                "--height",
+                "38",
+                "--seed",
+                "2",
+            ]
+        )
     assert exc.value.code == 0
     seq = open_sequence(tmp_path / "street")
     assert len(seq) == 4 and seq.baseline_m == pytest.approx(0.54)
@@ -252,7 +274,7 @@ def test_hard_effects_change_the_images_deterministically():
     clean = make_plan(base, 1)
     exposure = make_plan(dataclasses.replace(base, exposure_change=0.5), 1)
     gains = exposure.exposure_gain
-    assert gains[0] == 1.0 and np.ptp(gains) > 0.05 and 0.5 <= gains.min() and gains.max() <= 2.0
+    assert gains[0] == 1.0 and np.ptp(gains) > 0.05 and gains.min() >= 0.5 and gains.max() <= 2.0
     k = int(np.argmax(np.abs(np.log(gains))))
     ratio = render_frame(exposure, k).left.astype(float).mean() / render_frame(clean, k).left.astype(float).mean()
     assert ratio == pytest.approx(gains[k], rel=0.05)  # exposure is a gain on the radiance (up to clipping)
@@ -272,6 +294,6 @@ def test_supersampling_keeps_depth_exact_and_smooths_edges():
     fine = render_frame(make_plan(dataclasses.replace(base, supersample=3), 2), 3)
     np.testing.assert_array_equal(fine.depth0, plain.depth0)  # centre sub-pixel = pixel centre ray
     diff = np.abs(fine.left.astype(float) - plain.left.astype(float))
-    assert 0 < np.median(diff) < 10 and diff.max() > 10   # alike on surfaces, different on edges
+    assert 0 < np.median(diff) < 10 and diff.max() > 10  # alike on surfaces, different on edges
     with pytest.raises(IslamError, match="odd"):
         make_plan(dataclasses.replace(base, supersample=2), 0)
