@@ -9,6 +9,7 @@ The resolved config is written into every run's output folder (`config.yaml`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -692,7 +693,7 @@ def load_config(source: str | Path | None = None, overrides: Mapping[str, Any] |
 # ---------------------------------------------------------------------------------------------- ranges
 # The allowed range of every numeric field, checked when a config is resolved (before any work):
 # ('>', 0) strictly positive, ('>=', 0) non-negative, ('in', lo, hi) closed interval, ('oi', lo, hi)
-# open interval. tests/test_config.py checks that every int / float field has a rule.
+# open interval, ('finite',) any finite number. tests/test_config.py checks that every int / float field has a rule.
 _POS, _NONNEG = (">", 0), (">=", 0)
 RANGES: dict[str, tuple] = {
     "seed": _NONNEG,
@@ -816,6 +817,49 @@ RANGES: dict[str, tuple] = {
     "sim.motion_blur_samples": (">=", 1),
     "sim.exposure_time_s": _NONNEG,
     "sim.supersample": (">=", 1),
+    "loop.threads": (">=", 1),
+    "loop.max_error_probability": ("oi", 0, 1),
+    "loop.max_error_rot_deg": _POS,
+    "loop.max_error_trans_m": _NONNEG,
+    "loop.network_probability": ("oi", 0, 1),
+    "loop.network_motion_factor": _POS,
+    "loop.network_max_rms_px": _POS,
+    "sim.gap.exposure_walk": _NONNEG,
+    "sim.gap.exposure_walk_tau_s": _POS,
+    "sim.gap.exposure_jump_hz": _NONNEG,
+    "sim.gap.exposure_jump_sigma": _NONNEG,
+    "sim.gap.exposure_lag_s": _NONNEG,
+    "sim.gap.stereo_gain_mismatch": (">", -1),
+    "sim.gap.vignetting": ("in", 0, 1),
+    "sim.gap.vignetting_centre_px": _NONNEG,
+    "sim.gap.gamma": _POS,
+    "sim.gap.response_s_curve": _NONNEG,
+    "sim.gap.black_level_dn": ("finite",),
+    "sim.gap.shot_noise_dn": _NONNEG,
+    "sim.gap.read_noise_dn": _NONNEG,
+    "sim.gap.prnu": _NONNEG,
+    "sim.gap.blur_exposure_s": _NONNEG,
+    "sim.gap.blur_max_samples": (">=", 1),
+    "sim.gap.distortion_k1": ("finite",),
+    "sim.gap.distortion_k2": ("finite",),
+    "sim.gap.distortion_p1": ("finite",),
+    "sim.gap.distortion_p2": ("finite",),
+    "sim.gap.focal_error": (">", -1),
+    "sim.gap.principal_point_error_px": _NONNEG,
+    "sim.gap.rectification_error_deg": _NONNEG,
+    "sim.gap.texture_mix": ("in", 0, 1),
+    "sim.gap.texture_beta": _NONNEG,
+    "sim.gap.texture_contrast": _NONNEG,
+    "sim.gap.texture_scale": _POS,
+    "sim.gap.light_ambient": ("in", 0, 1),
+    "sim.gap.light_tilt_deg": ("finite",),
+    "sim.gap.gyro_scale_sigma": _NONNEG,
+    "sim.gap.acc_scale_sigma": _NONNEG,
+    "sim.gap.gyro_misalignment_rad": _NONNEG,
+    "sim.gap.acc_misalignment_rad": _NONNEG,
+    "sim.gap.imu_bias0_scale": _NONNEG,
+    "sim.gap.imu_bias_walk_scale": _NONNEG,
+    "sim.gap.imu_time_offset_s": ("finite",),
 }
 _RULE_TEXT = {
     ">": "> {0:g}",
@@ -823,6 +867,7 @@ _RULE_TEXT = {
     "in": "in [{0:g}, {1:g}]",
     "oi": "in ({0:g}, {1:g})",
     "oc": "in ({0:g}, {1:g}]",
+    "finite": "a finite number",
 }
 
 
@@ -834,6 +879,7 @@ def _in_range(x: float, rule: tuple) -> bool:
         "in": lambda: b[0] <= x <= b[1],
         "oi": lambda: b[0] < x < b[1],
         "oc": lambda: b[0] < x <= b[1],
+        "finite": lambda: math.isfinite(x),
     }[op]()
 
 

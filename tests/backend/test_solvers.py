@@ -157,13 +157,18 @@ def test_hover_with_stiff_short_loops_is_solved_by_isam2(caplog):
     problem, T_true, _ = hover_problem(20.0, 300, 1e-5)
     cfg = BackendConfig(init="vo", relative_tolerance=1e-6)
     lm = solve(problem, cfg)
+    # the custom-factor iSAM2 on Cholesky is the path that meets failed updates and must recover
+    custom = dataclasses.replace(cfg, solver="isam2", formulation="custom", isam2_factorization="cholesky")
     with caplog.at_level(logging.WARNING, logger="islam_gtsam.backend.solvers"):
-        isam = solve(problem, dataclasses.replace(cfg, solver="isam2"))
+        isam = solve(problem, custom)
     assert isam.info["recoveries"], "iSAM2 was expected to meet a failed update here"
     assert any("iSAM2 update at frame" in r.getMessage() and "()" not in r.getMessage() for r in caplog.records)
     assert lm.converged and isam.converged
     assert isam.cost == pytest.approx(lm.cost, rel=1e-4)
     assert ate_m(T_true, isam.T_world_body) < 0.05
+    # the default iSAM2 (native factors, QR) solves the same graph to the same optimum
+    native = solve(problem, dataclasses.replace(cfg, solver="isam2"))
+    assert native.converged and native.cost == pytest.approx(lm.cost, rel=1e-4)
 
 
 def test_isam2_on_a_truly_unconstrained_graph_is_still_a_clear_error():
