@@ -22,7 +22,7 @@ from islam_gtsam.config import load_config
 from islam_gtsam.data.detect import open_sequence
 from islam_gtsam.loop.detector import Candidate, LoopStats, check_candidates, extract_features
 from islam_gtsam.loop.evaluate import evaluate_candidates
-from islam_gtsam.loop.odometry import Odometry
+from islam_gtsam.loop.odometry import loop_odometry
 from islam_gtsam.loop.verify import verify_pair
 
 KEYS = (
@@ -65,7 +65,16 @@ def replay(run: Path, sequence: Path, overrides: dict, verbose: bool = False) ->
         )
     problem = np.load(run / "problem.npz")
     stats = LoopStats()
-    check_candidates(cands, ids, cfg.loop, Odometry(problem["T_vo"], problem["vo_valid"], cfg.loop), stats)
+    odometry = loop_odometry(
+        problem["T_vo"],
+        problem["vo_valid"],
+        cfg.loop,
+        problem["dt_s"],
+        problem["dR_imu"] if seq.imu is not None else None,
+        problem["imu_valid"],
+        cfg.frontend.gyro_noise_density,
+    )
+    check_candidates(cands, ids, cfg.loop, odometry, stats)
     gt = seq.groundtruth_at_frames()
     ev = evaluate_candidates(
         cands, np.asarray(gt.T_world_body, np.float64), seq.T_body_cam0, ids, cfg.loop, float(seq.baseline_m)

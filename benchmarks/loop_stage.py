@@ -2,7 +2,7 @@
 sequence frame and what it accepts, against the render's ground truth.
 
     python benchmarks/loop_stage.py RUN:RENDER [RUN:RENDER ...] [--set loop.KEY=VALUE ...]
-        [--profile FILE] [--json FILE]
+        [--profile FILE] [--json FILE] [--loops-dir DIR] [--cache DIR]
 
 RUN is a run folder of `islam-gtsam run --loops` (its config.yaml and problem.npz: the VO that the
 odometry and PCM checks use), RENDER the sequence it ran on. Prints one row per sequence: frames,
@@ -10,6 +10,13 @@ keyframes, the stage's process CPU and wall seconds (and per sequence frame), lo
 wrong, revisit recall and the largest error of an accepted edge (loop/evaluate.py's definitions).
 It only uses the loop package's public API (detect_loops, Odometry, evaluate_candidates), so the same
 script times another checkout's code with PYTHONPATH pointing there.
+
+--cache DIR keeps each sequence's proposals (features, retrieval, forward verification: what needs
+no odometry) and every forward/backward check computed so far in DIR/<render>.pkl, so that a rerun
+with other settings of the checks (odometry, temporal, per query, accuracy, PCM) takes seconds; the
+checks see exactly what they would in a full run. Only for settings that leave the proposals as
+they are (not the features, vocabulary, retrieval or verification ones), and the timings of a
+cached run are those of the checks alone.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
+import pickle
 import time
 from pathlib import Path
 
@@ -25,23 +33,54 @@ import yaml
 
 from islam_gtsam.config import load_config
 from islam_gtsam.data.detect import open_sequence
-from islam_gtsam.loop.detector import detect_loops
+from islam_gtsam.loop.detector import detect_loops, propose_loops
 from islam_gtsam.loop.evaluate import evaluate_candidates
-from islam_gtsam.loop.odometry import Odometry
+from islam_gtsam.loop.odometry import loop_odometry
 
 
 def run_one(
-    run: Path, render: Path, overrides: dict, profile: Path | None = None, loops_dir: Path | None = None
+    run: Path,
+    render: Path,
+    overrides: dict,
+    profile: Path | None = None,
+    loops_dir: Path | None = None,
+    cache: Path | None = None,
 ) -> dict:
     cfg = load_config(run / "config.yaml", overrides)
     seq = open_sequence(render, cfg.data)
     problem = np.load(run / "problem.npz")
-    odometry = Odometry(problem["T_vo"], problem["vo_valid"], cfg.loop)
+    odometry = loop_odometry(
+        problem["T_vo"],
+        problem["vo_valid"],
+        cfg.loop,
+        problem["dt_s"],
+        problem["dR_imu"] if seq.imu is not None else None,
+        problem["imu_valid"],
+        cfg.frontend.gyro_noise_density,
+    )
     prof = cProfile.Profile() if profile else None
     cpu0, wall0 = time.process_time(), time.perf_counter()
     if prof:
         prof.enable()
-    det = detect_loops(seq, cfg.loop, seed=cfg.seed, odometry=odometry)
+    proposals = None
+    cached = None if cache is None else cache / f"{render.name}.pkl"
+    if cached is not None:
+        if cached.exists():
+            proposals = pickle.loads(cached.read_bytes())
+        else:
+            proposals = propose_loops(seq, cfg.loop, seed=cfg.seed)
+            cache.mkdir(parents=True, exist_ok=True)
+            cached.write_bytes(pickle.dumps(proposals))
+        proposals_pristine = cached.read_bytes()
+    det = detect_loops(seq, cfg.loop, seed=cfg.seed, odometry=odometry, proposals=proposals)
+    if cached is not None:  # keep the backward checks computed here for the next run
+        fresh = pickle.loads(proposals_pristine)
+        fresh.bidirectional.update(
+            {(c.match, c.query): c.bidirectional for c in det.candidates if c.bidirectional is not None}
+        )
+        tmp = cached.with_suffix(".tmp")
+        tmp.write_bytes(pickle.dumps(fresh))
+        tmp.replace(cached)
     if prof:
         prof.disable()
         prof.dump_stats(str(profile))
@@ -103,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", type=Path, help="cProfile stats of the last sequence to this file")
     p.add_argument("--json", type=Path, help="write the rows as JSON")
     p.add_argument("--loops-dir", type=Path, help="write each sequence's loops.json record (with errors) here")
+    p.add_argument("--cache", type=Path, help="cache of the proposals and backward checks (docstring)")
     args = p.parse_args(argv)
     overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.sets)}
     rows = []
@@ -113,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for pair in args.pairs:
         run, render = (Path(x) for x in pair.split(":", 1))
-        r = run_one(run, render, overrides, args.profile, args.loops_dir)
+        r = run_one(run, render, overrides, args.profile, args.loops_dir, args.cache)
         rows.append(r)
         worst = (
             f"{r['max_rot_err_deg']:.2f} deg / {r['max_trans_err_m']:.2f} m"

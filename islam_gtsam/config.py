@@ -432,14 +432,34 @@ class LoopConfig:
     pcm_max_candidates: int = _f(
         1500, "Most edges entering PCM (the ones with most inliers); the clique search is exact below this size."
     )
+    odometry_rotation: Literal["vo", "gyro"] = _f(
+        "vo",
+        "Rotation of the odometry the loop checks use: 'vo' = the VO's; 'gyro' = the IMU's preintegrated rotation "
+        "with its bias fitted to the VO's rotations (loop/odometry.py gyro_rotation_motions; the VO's where the "
+        "IMU is absent or unusable), for platforms whose VO rotation drifts more than a gyro (a drone turning fast: "
+        "the euroc preset); the translation is the VO's either way.",
+    )
     odometry_trans_drift: float = _f(
-        0.10, "1-sigma translation drift of the odometry as a fraction of the distance travelled (10 %: a poor VO)."
+        0.10,
+        "1-sigma translation scale error of the odometry (10 %: a poor VO), constant along a segment: it moves the "
+        "end point along the net displacement.",
     )
     odometry_rot_drift_deg_per_m: float = _f(
         0.05, "1-sigma rotation drift of the odometry per metre travelled (deg/m; 0.05 = 5 deg per 100 m)."
     )
     odometry_rot_drift_frac: float = _f(
         0.05, "1-sigma rotation drift of the odometry as a fraction of the rotation angle turned."
+    )
+    odometry_rot_bias_rad_per_s: float = _f(
+        5e-3,
+        "1-sigma rotation-rate bias of the odometry, per body axis (rad/s), constant along a segment: with "
+        "loop.odometry_rotation gyro the gyro bias left after its fit to the VO's rotations, which is the size "
+        "of the VO's own rotation drift per second.",
+    )
+    odometry_trans_bias_per_m: float = _f(
+        0.05,
+        "1-sigma translation bias of the odometry per metre travelled, per body axis (m/m; a sideways or "
+        "vertical drift while moving), constant along a segment.",
     )
     odometry_sigma_rot_deg: float = _f(0.2, "Per-frame-pair rotation sigma (deg) of the odometry (random walk).")
     odometry_sigma_trans_m: float = _f(0.01, "Per-frame-pair translation sigma (m) of the odometry (random walk).")
@@ -787,6 +807,8 @@ RANGES: dict[str, tuple] = {
     "loop.odometry_trans_drift": _NONNEG,
     "loop.odometry_rot_drift_deg_per_m": _NONNEG,
     "loop.odometry_rot_drift_frac": _NONNEG,
+    "loop.odometry_trans_bias_per_m": _NONNEG,
+    "loop.odometry_rot_bias_rad_per_s": _NONNEG,
     "loop.odometry_sigma_rot_deg": _POS,
     "loop.odometry_sigma_trans_m": _POS,
     "loop.robust_probability": ("oi", 0, 1),

@@ -82,7 +82,7 @@ from islam_gtsam.learning.measurements import ProblemExtras, to_problem
 from islam_gtsam.learning.run import learn, make_trainer
 from islam_gtsam.loop import detect_loops, network_edges
 from islam_gtsam.loop.detector import start_proposals
-from islam_gtsam.loop.odometry import Odometry
+from islam_gtsam.loop.odometry import loop_odometry
 from islam_gtsam.loop.record import LoopRecord, frame_truth
 from islam_gtsam.run_state import (
     CHECKPOINT_DIR,
@@ -428,7 +428,15 @@ def _loop_stage(ctx: _Ctx, sequence, problem, proposals=None, vo=None):
     ctx.state.stage("loops")
     t0 = time.perf_counter()
     ctx.progress("loops", 0, 1)
-    odometry = Odometry(problem.T_vo, problem.vo_valid, ctx.cfg.loop)
+    odometry = loop_odometry(
+        problem.T_vo,
+        problem.vo_valid,
+        ctx.cfg.loop,
+        problem.dt_s,
+        problem.dR_imu if sequence.imu is not None else None,
+        problem.imu_valid,
+        ctx.cfg.frontend.gyro_noise_density,
+    )
     detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry, proposals=proposals)
     network = None
     if ctx.cfg.loop.measurement == "network" and vo is not None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from islam_gtsam.backend.robust import chi2_quantile
 from islam_gtsam.geometry.lie import invert_se3
-from islam_gtsam.loop.odometry import Odometry
+from islam_gtsam.loop.odometry import Odometry, adjoint
 
 log = logging.getLogger(__name__)
 
@@ -53,19 +53,6 @@ def temporal_support(pos_m: np.ndarray, pos_q: np.ndarray, window: int) -> np.nd
     return out
 
 
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """Adjoint [..., 6, 6] of T [..., 4, 4] in gtsam's tangent order [omega, v]: [[R, 0], [t^ R, R]]."""
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    hat = np.zeros(T.shape[:-2] + (3, 3))
-    hat[..., 0, 1], hat[..., 0, 2], hat[..., 1, 2] = -t[..., 2], t[..., 1], -t[..., 0]
-    hat[..., 1, 0], hat[..., 2, 0], hat[..., 2, 1] = t[..., 2], -t[..., 1], t[..., 0]
-    out = np.zeros(T.shape[:-2] + (6, 6))
-    out[..., :3, :3] = R
-    out[..., 3:, 3:] = R
-    out[..., 3:, :3] = hat @ R
-    return out
-
-
 def _rot_log(R: np.ndarray) -> np.ndarray:
     """Vectorized Log of rotations [..., 3, 3] -> [..., 3] (near pi the axis is approximate: such a
     rotation is an inconsistency whatever its exact axis)."""
@@ -85,14 +72,6 @@ def _rot_log(R: np.ndarray) -> np.ndarray:
 
 def _residual(E: np.ndarray) -> np.ndarray:
     return np.concatenate([_rot_log(E[..., :3, :3]), E[..., :3, 3]], -1)
-
-
-def _iso(var_rot: np.ndarray, var_trans: np.ndarray) -> np.ndarray:
-    out = np.zeros(np.shape(var_rot) + (6, 6))
-    idx = np.arange(3)
-    out[..., idx, idx] = np.asarray(var_rot)[..., None]
-    out[..., idx + 3, idx + 3] = np.asarray(var_trans)[..., None]
-    return out
 
 
 def _push(Ad: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -119,7 +98,7 @@ def odometry_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.nd
     Ad_{D^-1} cov_Z Ad^T + cov_O with D = Z^-1 O."""
     seg = odo.segment(i, j)
     D = invert_se3(Z) @ seg.T_a_b
-    cov = _push(adjoint(invert_se3(D)), cov_Z) + _iso(seg.var_rot, seg.var_trans)
+    cov = _push(adjoint(invert_se3(D)), cov_Z) + seg.cov
     return _mahalanobis2(_residual(D), cov)
 
 
@@ -143,9 +122,9 @@ def pairwise_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.nd
         E = Z[a] @ BCD
         cov = (
             _push(adjoint(invert_se3(BCD)), cov_Z[a])
-            + _push(adjoint(invert_se3(CD)), _iso(B.var_rot, B.var_trans))
+            + _push(adjoint(invert_se3(CD)), B.cov)
             + _push(adjoint(invert_se3(D.T_a_b)), cov_inv[b])
-            + _iso(D.var_rot, D.var_trans)
+            + D.cov
         )
         d2 = _mahalanobis2(_residual(E), cov)
         out[a, b] = d2

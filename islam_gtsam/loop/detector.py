@@ -207,7 +207,13 @@ def check_loop_config(cfg: LoopConfig) -> None:
             "loop.bidirectional_probability must be in (0, 1), loop.bidirectional_min_* >= 0",
         ),
         (
-            min(cfg.odometry_trans_drift, cfg.odometry_rot_drift_deg_per_m, cfg.odometry_rot_drift_frac) >= 0
+            min(
+                cfg.odometry_trans_drift,
+                cfg.odometry_rot_drift_deg_per_m,
+                cfg.odometry_rot_drift_frac,
+                cfg.odometry_trans_bias_per_m,
+            )
+            >= 0
             and cfg.odometry_sigma_rot_deg > 0
             and cfg.odometry_sigma_trans_m > 0,
             "loop.odometry_* drifts must be >= 0 and loop.odometry_sigma_* > 0",

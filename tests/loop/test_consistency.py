@@ -53,10 +53,124 @@ def test_odometry_segments_chain_and_invert(rng):
     assert np.allclose(seg.T_a_b, expected, atol=1e-12)
     back = odo.segment(17, 3)
     assert np.allclose(back.T_a_b, invert_se3(expected), atol=1e-12)
-    assert back.var_rot == pytest.approx(seg.var_rot) and back.var_trans == pytest.approx(seg.var_trans)
+    # the inverse's right perturbation is -Ad(T) delta (gtsam: Pose3.AdjointMap)
+    Ad = gtsam.Pose3(expected).AdjointMap()
+    assert np.allclose(back.cov, Ad @ seg.cov @ Ad.T, rtol=1e-9, atol=1e-15)
+    assert back.var_rot == pytest.approx(seg.var_rot)
+    both = odo.segment(np.array([3, 17]), np.array([17, 3]))
+    assert np.allclose(both.cov[0], seg.cov) and np.allclose(both.cov[1], back.cov)
     longer = odo.segment(3, 25)
     assert longer.var_rot > seg.var_rot and longer.var_trans > seg.var_trans
     assert odo.segment(5, 5).var_trans == 0.0
+
+
+def _room_loop(n=240, radius=2.5, height_wobble=0.2):
+    """A drone-like loop in a room: a circle of the given radius flown twice, the body yawing with the
+    path plus a wobble: frame k and k + n / 2 are at the same place (a revisit)."""
+    T = []
+    for k in range(n + 1):
+        a = 4 * np.pi * k / n
+        R = se3_exp(np.r_[0.05 * np.sin(3 * a), 0.04 * np.cos(2 * a), a + 0.3 * np.sin(5 * a), 0, 0, 0])[:3, :3]
+        T.append(make_se3(R, [radius * np.cos(a), radius * np.sin(a), 1.0 + height_wobble * np.sin(2 * a)]))
+    T = np.stack(T)
+    return T, invert_se3(T[:-1]) @ T[1:]
+
+
+def _perturbed_chains(motions, cfg, rng, samples, dt=1.0):
+    """Monte Carlo of the drift model: each sample draws the white per-pair errors and one value of each
+    systematic bias, and chains the perturbed motions T_k Exp(delta_k)."""
+    from islam_gtsam.geometry.lie import so3_log
+
+    n = motions.shape[0]
+    step = np.linalg.norm(motions[:, :3, 3], axis=1)
+    omega = so3_log(motions[:, :3, :3])
+    delta = np.concatenate(
+        [
+            rng.normal(0, np.radians(cfg.odometry_sigma_rot_deg), (samples, n, 3)),
+            rng.normal(0, cfg.odometry_sigma_trans_m, (samples, n, 3)),
+        ],
+        2,
+    )
+    delta[..., :3] += np.radians(cfg.odometry_rot_drift_deg_per_m) * rng.normal(size=(samples, 1, 3)) * step[:, None]
+    delta[..., :3] += cfg.odometry_rot_bias_rad_per_s * rng.normal(size=(samples, 1, 3)) * dt
+    delta[..., :3] += cfg.odometry_rot_drift_frac * rng.normal(size=(samples, 1, 1)) * omega
+    delta[..., 3:] += cfg.odometry_trans_drift * rng.normal(size=(samples, 1, 1)) * motions[:, :3, 3]
+    delta[..., 3:] += cfg.odometry_trans_bias_per_m * rng.normal(size=(samples, 1, 3)) * step[:, None]
+    T = np.tile(np.eye(4), (samples, 1, 1))
+    chain = [T]
+    for k in range(n):
+        T = T @ motions[k] @ _se3_exp_batch(delta[:, k])
+        chain.append(T)
+    return np.stack(chain, 1)  # [samples, n + 1, 4, 4]
+
+
+def _se3_exp_batch(xi):
+    """Exp of [S, 6] twists [omega, v] (the closed form of se3_exp, batched; checked against it below)."""
+    from islam_gtsam.geometry.lie import hat, so3_exp
+
+    w, v = xi[:, :3], xi[:, 3:]
+    th = np.linalg.norm(w, axis=1)[:, None, None]
+    K = hat(w)
+    th = np.maximum(th, 1e-12)
+    J = np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
+    out = np.tile(np.eye(4), (xi.shape[0], 1, 1))
+    out[:, :3, :3] = so3_exp(w)
+    out[:, :3, 3] = (J @ v[..., None])[..., 0]
+    return out
+
+
+def test_odometry_covariance_matches_monte_carlo_of_its_drift_model():
+    """The propagated covariance (prefix sums through adjoints) against the spread of chains perturbed
+    as the model says, on a room loop: forward and backward segments, a short and a long one."""
+    from islam_gtsam.loop.consistency import _residual
+
+    rng = np.random.default_rng(7)
+    T, motions = _room_loop(n=120)
+    cfg = dataclasses.replace(
+        CFG,
+        odometry_sigma_rot_deg=0.1,
+        odometry_sigma_trans_m=0.005,
+        odometry_rot_drift_deg_per_m=0.02,
+        odometry_rot_drift_frac=0.01,
+        odometry_trans_drift=0.02,
+        odometry_trans_bias_per_m=0.005,
+        odometry_rot_bias_rad_per_s=0.01,
+    )
+    xi = rng.normal(0, 0.3, (4, 6))
+    assert np.allclose(_se3_exp_batch(xi), np.stack([se3_exp(x) for x in xi]), atol=1e-12)
+    odo = Odometry(motions, None, cfg, dt_s=np.full(len(motions), 0.05))
+    chains = _perturbed_chains(motions, cfg, rng, 2000, dt=0.05)
+    for a, b in ((10, 40), (5, 115), (100, 20)):
+        seg = odo.segment(a, b)
+        noisy = invert_se3(chains[:, a]) @ chains[:, b]
+        r = _residual(invert_se3(seg.T_a_b)[None] @ noisy)
+        sample = np.cov(r.T)
+        scale = np.sqrt(np.outer(np.diag(seg.cov), np.diag(seg.cov)))
+        corr_err = np.abs(sample - seg.cov) / scale  # error of each entry relative to its sigmas' product
+        assert corr_err.max() < 0.12, (a, b, corr_err.max())
+        assert np.diag(sample) == pytest.approx(np.diag(seg.cov), rel=0.12)
+
+
+def test_odometry_gate_rejects_a_texture_period_alias_on_a_room_revisit():
+    """EuRoC-like aliasing (fusion full tier, V1_01 60 s: (24, 672), 4.57 m off at under 1.5 deg, odometry
+    Mahalanobis^2 1.4 under the isotropic model): a revisit 30 s after the match frame, with the query
+    matched to a wall one 4 m texture period away, so the edge has the right rotation and a translation
+    4 m off. The gate keeps the true edge of a VO that drifts as the model says and rejects the alias."""
+    rng = np.random.default_rng(3)
+    T, motions = _room_loop(n=600)  # 20 Hz: a 2.5 m circle twice in 30 s
+    odo_true = Odometry(motions, None, CFG)
+    dt = np.full(len(motions), 0.05)
+    chain = _perturbed_chains(motions, CFG, rng, 1, dt=0.05)[0]
+    vo = invert_se3(chain[:-1]) @ chain[1:]
+    odo = Odometry(vo, None, CFG, dt_s=dt)
+    a, b = 0, 300  # the same place
+    assert np.linalg.norm(T[a, :3, 3] - T[b, :3, 3]) < 0.2
+    true = odo_true.segment(a, b).T_a_b
+    cov = np.diag([np.radians(0.2) ** 2] * 3 + [0.02**2] * 3)
+    alias = make_se3(np.eye(3), [0.0, 4.0, 0.0]) @ true  # 4 m along a wall, same orientation
+    d2 = odometry_distances(np.array([a, a]), np.array([b, b]), np.stack([true, alias]), np.stack([cov, cov]), odo)
+    gate = chi2_quantile(CFG.consistency_probability)
+    assert d2[0] < gate < d2[1], d2
 
 
 def test_unusable_vo_pairs_loosen_the_odometry():
