@@ -96,6 +96,7 @@ def run_one(
         "accepted": len(det.edges),
         "rejected_by": det.stats.rejected_by,
         "bidirectional_checked": det.stats.bidirectional_checked,
+        "_edges": [(e.i, e.j, e.T_bi_bj, e.covariance) for e in det.edges],  # for loop_resolve.py; not printed
     }
     gt = seq.groundtruth_at_frames() if seq.groundtruth is not None else None
     if gt is not None:
@@ -177,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             f"wrong edges {r.get('wrong_edges')}"
         )
     if args.json:
+        rows = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
         args.json.write_text(json.dumps(rows, indent=1, default=float))
     return 0
 
