@@ -12,7 +12,3 @@ backend:
   w_dv: 65.0  # dv sigma 0.0154 m/s (after the bias states)
   w_imu_rot: 2895.0  # gyro sigma 3.5e-4 rad (after the bias states)
   w_tv: 2837.0  # txv sigma 3.5e-4 m (after the bias states)
-loop:
-  # the loop checks' odometry turns with the gyro (bias fitted to the VO), moves with the VO: on the EuRoC-like
-  # renders the VO's rotation drifts 4-77 deg in 30 s, the gyro's 0.3-10 deg (docs/loop.md, "The odometry")
-  odometry_rotation: gyro

@@ -436,8 +436,9 @@ class LoopConfig:
         "vo",
         "Rotation of the odometry the loop checks use: 'vo' = the VO's; 'gyro' = the IMU's preintegrated rotation "
         "with its bias fitted to the VO's rotations (loop/odometry.py gyro_rotation_motions; the VO's where the "
-        "IMU is absent or unusable), for platforms whose VO rotation drifts more than a gyro (a drone turning fast: "
-        "the euroc preset); the translation is the VO's either way.",
+        "IMU is absent or unusable): a model closer to the truth where the VO's rotation drifts more than a gyro (a "
+        "drone turning fast), which keeps more long-gap revisits and also more aliases within the translation "
+        "drift (docs/loop.md); the translation is the VO's either way.",
     )
     odometry_trans_drift: float = _f(
         0.10,
