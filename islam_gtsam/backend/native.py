@@ -400,6 +400,9 @@ class NativeIsam2:
         self.build_s: list[float] = []  # wall time of building the frame's factors and values
         self.update_cpu_s: list[float] = []  # the same as this thread's CPU time (robust to a loaded machine)
         self.build_cpu_s: list[float] = []
+        # per update, from GTSAM's ISAM2Result: variables relinearized, variables re-eliminated
+        self.relinearized: list[int] = []
+        self.reeliminated: list[int] = []
         self._T = np.asarray(problem.T_world_body0, dtype=np.float64)
         self._v = G.initial_velocity0(problem)
         self._b = np.zeros(6)
@@ -440,14 +443,18 @@ class NativeIsam2:
         self.initial.insert(values)
         self.graph.push_back(new)
         t_built, c_built = time.perf_counter(), time.thread_time()
+        relin = reelim = -1  # -1: the update failed (a restart, _recover)
         try:
-            self.isam.update(new, values)
+            result = self.isam.update(new, values)
+            relin, reelim = result.getVariablesRelinearized(), result.getVariablesReeliminated()
             self._T = self.isam.calculateEstimatePose3(X(k)).matrix()
             self._v = np.asarray(self.isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
             if self.has_bias:
                 self._b = self.isam.calculateEstimateConstantBias(B(k)).vector()
         except RuntimeError as exc:
             self._recover(k, exc)
+        self.relinearized.append(relin)
+        self.reeliminated.append(reelim)
         self.num_frames = k + 1
         done, c_done = time.perf_counter(), time.thread_time()
         self.build_s.append(t_built - t)
