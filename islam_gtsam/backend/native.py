@@ -50,6 +50,9 @@ UNUSED_BIAS_SIGMA = 1.0  # imu_bias 'none': the prior on a bias key that no resi
 UNUSED_BIAS = "per_pair"
 
 
+CONSTRAIN_NEWEST = False
+
+
 def unused_bias_frame(k: int) -> int:
     """imu_bias 'none': the frame index of the (decoupled) bias key of pair k's ImuFactor."""
     return 0 if UNUSED_BIAS == "shared" else k
@@ -232,7 +235,7 @@ def build_native_graph(
     values = gtsam.Values()
     G.insert_states(values, T0, v0)
     for k in bias_keys(problem, has_bias, models):
-        values.insert(B(k), gtsam.imuBias.ConstantBias())
+        values.insert(j=B(k), constant_bias=gtsam.imuBias.ConstantBias())
     if validate:
         check_graph(graph, values)
     return graph, values, index
@@ -349,10 +352,22 @@ def solve_lm_native(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
 
 # ---------------------------------------------------------------- iSAM2
 def isam2_params(cfg: BackendConfig, qr: bool = False) -> gtsam.ISAM2Params:
-    """iSAM2's parameters from the config; QR when `qr` or backend.isam2_factorization is 'qr'."""
+    """iSAM2's parameters from the config; QR when `qr` or backend.isam2_factorization is 'qr'.
+
+    Wildfire threshold = the relinearization threshold (GTSAM's default 0.001 is 10x below our 0.01):
+    after an update iSAM2 back-substitutes into a subtree only while its delta changed by more than
+    this. The newest frame's variables sit in the root clique, which is always solved exactly, so the
+    current pose does not depend on it; only older variables' deltas may lag by up to this much between
+    relinearization checks (calculateBestEstimate, used for every full estimate, back-substitutes all).
+    Measured at 1500 KITTI frames without loops: the per-frame back-substitution behind the current
+    pose took 1.6 ms CPU at 0.001 and 0.24 ms at 0.01 (the weakly observed drift direction moves every
+    old variable by a little at each frame); docs/online.md."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(cfg.isam2_relinearize_threshold)
     params.relinearizeSkip = cfg.isam2_relinearize_skip
+    gauss_newton = gtsam.ISAM2GaussNewtonParams()
+    gauss_newton.setWildfireThreshold(max(float(cfg.isam2_relinearize_threshold), 1e-12))
+    params.setOptimizationParams(gauss_newton)
     if qr or getattr(cfg, "isam2_factorization", "qr") == "qr":
         params.setFactorization("QR")
     return params
@@ -427,7 +442,7 @@ class NativeIsam2:
                 self.index.append("prior", 0, 0)
             T_pred, v_pred = self._T, self._v
             if self.has_bias:
-                values.insert(B(0), gtsam.imuBias.ConstantBias())
+                values.insert(j=B(0), constant_bias=gtsam.imuBias.ConstantBias())
         else:
             add_pair(new, self.index, problem, models, k - 1)
             if models.base.enabled("loop"):
@@ -435,17 +450,26 @@ class NativeIsam2:
                     add_loop(new, self.index, problem, models, n)
             T_pred, v_pred = G.predict_next(problem, self.cfg, k - 1, self._T, self._v)
             if self.has_bias:  # a random walk: the new bias starts at the last estimate
-                values.insert(B(k), gtsam.imuBias.ConstantBias(self._b[:3].copy(), self._b[3:].copy()))
+                values.insert(j=B(k), constant_bias=gtsam.imuBias.ConstantBias(self._b[:3].copy(), self._b[3:].copy()))
             elif self.index.kinds[first:].count("imu") and not self.initial.exists(B(unused_bias_frame(k - 1))):
-                values.insert(B(unused_bias_frame(k - 1)), gtsam.imuBias.ConstantBias())
-        values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T_pred[:3, :3]), T_pred[:3, 3].copy()))
+                values.insert(j=B(unused_bias_frame(k - 1)), constant_bias=gtsam.imuBias.ConstantBias())
+        # keywords pick the overload at once: gtsam.Values.insert has ~50, and a ConstantBias passed
+        # positionally is tried against each (measured 280 us against 90 us; Pose3 40 against 22 us)
+        values.insert(j=X(k), pose3=gtsam.Pose3(gtsam.Rot3(T_pred[:3, :3]), T_pred[:3, 3].copy()))
         values.insert(V(k), np.asarray(v_pred, dtype=np.float64).copy())
         self.initial.insert(values)
         self.graph.push_back(new)
         t_built, c_built = time.perf_counter(), time.thread_time()
         relin = reelim = -1  # -1: the update failed (a restart, _recover)
         try:
-            result = self.isam.update(new, values)
+            if CONSTRAIN_NEWEST:
+                last = gtsam.KeyGroupMap()
+                for key in values.keys():
+                    if gtsam.Symbol(key).index() == k:
+                        last.insert2(key, 1)
+                result = self.isam.update(new, values, [], last)
+            else:
+                result = self.isam.update(new, values)
             relin, reelim = result.getVariablesRelinearized(), result.getVariablesReeliminated()
             self._T = self.isam.calculateEstimatePose3(X(k)).matrix()
             self._v = np.asarray(self.isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
