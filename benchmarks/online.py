@@ -80,6 +80,7 @@ def run_anchor_isam2(problem, cfg) -> dict:
     isam = gtsam.ISAM2(isam2_params(cfg))
     T, v = np.asarray(problem.T_world_body0, float), G.initial_velocity0(problem)
     upd, frame, upd_cpu, frame_cpu = [], [], [], []
+    causal = np.empty((problem.num_frames, 3))
     for k in range(problem.num_frames):
         t0, c0 = time.perf_counter(), time.thread_time()
         new = gtsam.NonlinearFactorGraph()
@@ -99,6 +100,7 @@ def run_anchor_isam2(problem, cfg) -> dict:
         T = isam.calculateEstimatePose3(X(k)).matrix()
         v = np.asarray(isam.calculateEstimatePoint3(V(k)), float)
         t2, c2 = time.perf_counter(), time.thread_time()
+        causal[k] = T[:3, 3]
         upd.append(t2 - t1)
         frame.append(t2 - t0)
         upd_cpu.append(c2 - c1)
@@ -115,6 +117,7 @@ def run_anchor_isam2(problem, cfg) -> dict:
         "frame_cpu": frame_cpu,
         "finish_s": time.perf_counter() - t,
         "cost": cost,
+        "causal": causal,
     }
 
 
@@ -125,8 +128,9 @@ def run_native_isam2(problem, cfg) -> dict:
     loops_at: dict[int, list[int]] = {}
     for n, e in enumerate(problem.loops):
         loops_at.setdefault(max(e.i, e.j), []).append(n)
+    causal = np.empty((problem.num_frames, 3))
     for k in range(problem.num_frames):
-        run.add_frame(k, loops_at.get(k, []))
+        causal[k] = run.add_frame(k, loops_at.get(k, []))[0][:3, 3]
     t = time.perf_counter()
     est, info = run.finish()
     finish_s = time.perf_counter() - t
@@ -143,6 +147,7 @@ def run_native_isam2(problem, cfg) -> dict:
         "final_batch": info["final_batch_lm"] is not None,
         "recoveries": len(info["recoveries"]),
         "gn": info["gauss_newton_relative_decrease"],
+        "causal": causal,
     }
 
 
@@ -216,6 +221,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-lm", action="store_true")
     parser.add_argument("--cholesky", action="store_true", help="also ours with Cholesky factorization (restarts)")
     parser.add_argument("--anchor-qr", action="store_true", help="the anchor's iSAM2 on QR (default: Cholesky)")
+    parser.add_argument(
+        "--linear-threshold",
+        type=float,
+        default=None,
+        help="also ours with this backend.isam2_relinearize_threshold_linear (e.g. 0.01: one threshold for all)",
+    )
     args = parser.parse_args(argv)
 
     from islam_gtsam.backend import native
@@ -227,15 +238,16 @@ def main(argv: list[str] | None = None) -> int:
     full = make_synthetic_problem("kitti", max(sizes), num_loops=args.loops, seed=0)
     print(
         f"KITTI 00 synthetic PVGO, {args.loops} loop edges asked, kitti preset weights; iSAM2 relinearize "
-        f"threshold {base.isam2_relinearize_threshold}, skip {base.isam2_relinearize_skip}; 2 shared cores\n"
+        f"threshold {base.isam2_relinearize_threshold} (rotations; translations, velocities, biases: "
+        f"{base.isam2_relinearize_threshold_linear}), skip {base.isam2_relinearize_skip}; 2 shared cores\n"
     )
     print("Wall-clock columns, then the same as this thread's CPU time (cpu), which the load inflates far less.\n")
     print(
         "| N | loops | solver | update median ms | p99 ms | max ms | frame median ms | frame p99 ms | "
         "frame max ms | total s | finish s | total / N ms | cpu: update median / p99 / max ms | cpu: total s | "
-        "final cost L | vs batch LM (rel) |"
+        "final cost L | vs batch LM (rel) | causal position RMSE m |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in sizes:
         synth = make_synthetic_problem("kitti", n, num_loops=args.loops, seed=0) if n != max(sizes) else full
         problem = synth.problem
@@ -251,6 +263,11 @@ def main(argv: list[str] | None = None) -> int:
                 p, anchor_config(base, "qr" if args.anchor_qr else "cholesky")
             ),
         }
+        if args.linear_threshold is not None:
+            lin = dataclasses.replace(nat, isam2_relinearize_threshold_linear=args.linear_threshold)
+            runs[f"ours, native, linear threshold {args.linear_threshold:g}"] = lambda p=problem, c=lin: (
+                run_native_isam2(p, c)
+            )
         if args.cholesky:
             runs["ours, native, Cholesky"] = lambda p=problem, c=chol: run_native_isam2(p, c)
         if n <= args.custom_isam2_max:
@@ -277,10 +294,12 @@ def main(argv: list[str] | None = None) -> int:
                     )
             cm, cp, cx, _ = _stats_ms(r["update_cpu"])
             ct = float(np.sum(r["frame_cpu"]))
+            err = r["causal"] - synth.T_world_body[:, :3, 3]
+            rmse = float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
             print(
                 f"| {n} | {len(problem.loops)} | {name} | {um:.3f} | {up:.2f} | {ux:.1f} | {fm:.3f} | {fp:.2f} | "
                 f"{fx:.1f} | {ft / 1e3:.2f} | {r['finish_s']:.2f} | {ft / n:.3f} | {cm:.3f} / {cp:.2f} / {cx:.1f} | "
-                f"{ct:.2f} | {r['cost']:.10g} | {rel} |",
+                f"{ct:.2f} | {r['cost']:.10g} | {rel} | {rmse:.4f} |",
                 flush=True,
             )
     if not args.no_lm:

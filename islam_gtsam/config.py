@@ -229,6 +229,13 @@ class BackendConfig:
         0.01,
         "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).",
     )
+    isam2_relinearize_threshold_linear: float | None = _f(
+        0.1,
+        "solver 'isam2' (native formulation): the relinearization threshold of translations (m), velocities (m/s) "
+        "and biases, which enter the residuals linearly for fixed rotations (GTSAM's default 0.1); "
+        "isam2_relinearize_threshold then applies to rotations (rad) only. null = isam2_relinearize_threshold for "
+        "every variable (docs/online.md: the tail latency it costs).",
+    )
     isam2_relinearize_skip: int = _f(
         10, "solver 'isam2': check for relinearization every this many updates (GTSAM default)."
     )
@@ -739,6 +746,7 @@ RANGES: dict[str, tuple] = {
     "backend.lm_lambda_initial": _POS,
     "backend.lm_lambda_factor": (">", 1),
     "backend.isam2_relinearize_threshold": _NONNEG,
+    "backend.isam2_relinearize_threshold_linear": _NONNEG,
     "backend.isam2_relinearize_skip": (">=", 1),
     "backend.isam2_final_updates": _NONNEG,
     "backend.isam2_tolerance": _NONNEG,

@@ -363,10 +363,20 @@ def isam2_params(cfg: BackendConfig, qr: bool = False) -> gtsam.ISAM2Params:
     pose took 1.6 ms CPU at 0.001 and 0.24 ms at 0.01 (the weakly observed drift direction moves every
     old variable by a little at each frame); docs/online.md."""
     params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(cfg.isam2_relinearize_threshold)
+    rot = float(cfg.isam2_relinearize_threshold)
+    lin = getattr(cfg, "isam2_relinearize_threshold_linear", None)
+    lin = rot if lin is None else float(lin)
+    if lin == rot:
+        params.setRelinearizeThreshold(rot)
+    else:  # per variable type: X = [omega, v] (rotation, translation), V (velocity), B (bias)
+        thresholds = gtsam.ISAM2ThresholdMap()
+        thresholds.insert(("x", np.array([rot, rot, rot, lin, lin, lin])))
+        thresholds.insert(("v", np.full(3, lin)))
+        thresholds.insert(("b", np.full(6, lin)))
+        params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = cfg.isam2_relinearize_skip
     gauss_newton = gtsam.ISAM2GaussNewtonParams()
-    gauss_newton.setWildfireThreshold(max(float(cfg.isam2_relinearize_threshold), 1e-12))
+    gauss_newton.setWildfireThreshold(max(min(rot, lin), 1e-12))
     params.setOptimizationParams(gauss_newton)
     if qr or getattr(cfg, "isam2_factorization", "qr") == "qr":
         params.setFactorization("QR")

@@ -236,3 +236,43 @@ def test_a_flagged_imu_interval_weighs_the_same_in_both_formulations():
     g2, v2, _ = native.build_native_graph(problem, cfg)
     moved = _moved(v1, np.random.default_rng(7))
     assert g2.error(_with_biases(moved, v2)) == pytest.approx(g1.error(moved), rel=1e-10)
+
+
+@pytest.mark.parametrize(
+    ("offset", "linear", "relinearized"),
+    [
+        ("translation", 0.1, False),  # 0.05 m below the translation threshold
+        ("translation", None, True),  # one threshold (0.01) for everything
+        ("rotation", 0.1, True),  # 0.05 rad above the rotation threshold
+    ],
+)
+def test_isam2_thresholds_by_variable_type(offset, linear, relinearized):
+    """backend.isam2_relinearize_threshold_linear: translations, velocities and biases get their own
+    relinearization threshold, rotations keep isam2_relinearize_threshold (GTSAM's own check decides)."""
+    cfg = BackendConfig(isam2_relinearize_threshold=0.01, isam2_relinearize_threshold_linear=linear)
+    params = native.isam2_params(cfg)
+    isam = gtsam.ISAM2(params)
+    graph = gtsam.NonlinearFactorGraph()
+    tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), tight))
+    graph.add(gtsam.BetweenFactorPose3(X(0), X(1), gtsam.Pose3(), tight))
+    start = gtsam.Values()
+    start.insert(X(0), gtsam.Pose3())
+    if offset == "translation":
+        start.insert(X(1), gtsam.Pose3(gtsam.Rot3(), np.array([0.05, 0.0, 0.0])))
+    else:
+        start.insert(X(1), gtsam.Pose3(gtsam.Rot3.Rz(0.05), np.zeros(3)))
+    isam.update(graph, start)
+    result = isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+    assert (result.getVariablesRelinearized() > 0) == relinearized
+
+
+def test_isam2_updates_record_what_they_relinearized():
+    problem, _, _ = make_problem(30, noise=0.05, loops=((3, 25),), seed=2)
+    run = native.NativeIsam2(problem, BackendConfig(imu_bias="none", init="vo", isam2_relinearize_skip=1))
+    for k in range(problem.num_frames):
+        run.add_frame(k, [0] if k == 25 else [])
+    assert len(run.relinearized) == len(run.reeliminated) == problem.num_frames
+    # every update re-eliminates at least the new frame's variables; the loop edge re-eliminates the
+    # path from frame 3 up to the root
+    assert min(run.reeliminated) >= 1 and run.reeliminated[25] > 2 * (25 - 3)
