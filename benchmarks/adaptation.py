@@ -26,7 +26,7 @@ and the child's peak RSS):
 (c) IMU adaptation under the IMU gap: schedule imu only, the denoiser alone learns.
 
 Each of (a) and (b) runs for both pose-net modes (with the epipolar layer, the default, and the
-regression alone: frontend.pose_refine_iterations=0) and for each step variant (VARIANTS: the
+regression alone: frontend.vo.pose_refine_iterations=0) and for each step variant (VARIANTS: the
 authors' plain Adam, the safe step, the safe step on the pose net's head alone, ...), so the step
 choices are measured side by side. It prints before / after ATE of VO, IMU and PVGO per sequence
 (every sequence, also those that got worse), the curves, time and peak memory, and the targets of
@@ -83,7 +83,7 @@ GAPS: dict[str, dict[str, float]] = {
 }
 DEFAULT_GAP = "local-photo-imu"
 
-MODES = {"epipolar": {}, "regression": {"frontend.pose_refine_iterations": 0}}
+MODES = {"epipolar": {}, "regression": {"frontend.vo.pose_refine_iterations": 0}}
 VARIANTS: dict[str, dict] = {
     "adam": {"learning.safe_step": False},  # the authors': plain Adam
     "safe": {"learning.safe_step": True},  # accept a step only if U* falls
@@ -439,8 +439,8 @@ def part_b(specs, renders, args, out: Path, rows_a: list[dict]) -> list[dict]:
 def _checkpoints(run_dir: Path) -> dict:
     ck = run_dir / "checkpoints"
     return {
-        "frontend.pose_checkpoint": str(ck / "posenet.pt"),
-        "frontend.denoiser_checkpoint": str(ck / "imu_denoiser.pt"),
+        "frontend.vo.pose_checkpoint": str(ck / "posenet.pt"),
+        "frontend.imu.denoiser_checkpoint": str(ck / "imu_denoiser.pt"),
     }
 
 

@@ -172,13 +172,13 @@ def load_networks(cfg, untrained_denoiser: bool = False):
         posenet_kwargs,
     )
 
-    posenet, pose_src = load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
+    posenet, pose_src = load_model("posenet", cfg.frontend.vo.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
     prior = denoiser_prior(cfg)
     if untrained_denoiser:
         denoiser, den_src = ImuDenoiser(**prior), "untrained (--untrained-denoiser)"
     else:
         denoiser, den_src = load_model(
-            "imu_denoiser", cfg.frontend.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c})
+            "imu_denoiser", cfg.frontend.imu.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c})
         )
     return posenet.eval(), denoiser.eval(), _short(pose_src), _short(den_src)
 
@@ -318,8 +318,8 @@ def synthetic_benchmark(spec: SynthSpec, root: Path, posenet, denoiser, denoiser
     T_wc = T_gt @ seq.T_body_cam0
     T_cam_true = invert_se3(T_wc[:-1]) @ T_wc[1:]
     clocks = {m: Clock() for m in ("flow", "disparity", "pose net", "scale", "IMU", "VO pair")}
-    flow = TimedEstimator(DISFlow(cfg.frontend.flow_dis_preset), clocks["flow"])
-    disparity = TimedEstimator(make_disparity_estimator(cfg.frontend.disparity), clocks["disparity"])
+    flow = TimedEstimator(DISFlow(cfg.frontend.vo.dis_preset), clocks["flow"])
+    disparity = TimedEstimator(make_disparity_estimator(cfg.frontend.stereo.disparity), clocks["disparity"])
     vo = build_vo(cfg, seq, TimedModule(posenet, clocks["pose net"]), flow=flow, disparity=disparity)
     out = run_vo(vo, seq, T_cam_true, clocks)
     T_vo = np.where(out["valid"][:, None, None], out["T_body"], np.eye(4))
@@ -403,8 +403,8 @@ def synthetic_benchmark(spec: SynthSpec, root: Path, posenet, denoiser, denoiser
         )
         res.rows.append((f"ATE IMU alone, {label}", f"{ate_se3_m(t_ns, T_gt, T_imu):.3f} m"))
     details = {
-        "flow": f"DIS {cfg.frontend.flow_dis_preset} at the VO size",
-        "disparity": f"{cfg.frontend.disparity} at half the VO size",
+        "flow": f"DIS {cfg.frontend.vo.dis_preset} at the VO size",
+        "disparity": f"{cfg.frontend.stereo.disparity} at half the VO size",
         "pose net": f"1/4 of the VO size, batch {VO_BATCH}",
         "scale": f"closed form + {vo.refine_iterations} robust GN steps",
         "IMU": "denoiser + preintegration + covariance, per camera interval",
@@ -458,7 +458,10 @@ def kitti_real_pairs(
         else load_config("kitti", {"data.image_width_px": working_size[0], "data.image_height_px": working_size[1]})
     )
     if flow_preset:
-        cfg = dataclasses.replace(cfg, frontend=dataclasses.replace(cfg.frontend, flow_dis_preset=flow_preset))
+        fe = cfg.frontend
+        cfg = dataclasses.replace(
+            cfg, frontend=dataclasses.replace(fe, vo=dataclasses.replace(fe.vo, dis_preset=flow_preset))
+        )
     seq = open_sequence(data_root() / "kitti" / "06_frames", cfg.data)
     index = list(seq.metadata["frame_index"])
     has_right = seq.metadata["has_right"]
@@ -600,7 +603,7 @@ def main() -> None:
     from islam_gtsam.errors import IslamError
 
     try:
-        overrides = {"frontend.pose_checkpoint": str(args.posenet)} if args.posenet else {}
+        overrides = {"frontend.vo.pose_checkpoint": str(args.posenet)} if args.posenet else {}
         posenet, denoiser, pose_src, den_src = load_networks(
             load_config("synthetic", overrides), args.untrained_denoiser
         )

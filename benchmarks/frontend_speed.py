@@ -1,6 +1,6 @@
 """The whole system at the paper's input size (640x448) on the CPU: per-stage cost and accuracy, old vs new front-end.
 
-Two front-end modes run side by side in one process (FrontendConfig fields; `--set` them on the CLI):
+Two front-end modes run side by side in one process (frontend.vo / stereo / scale fields; `--set` them on the CLI):
 - old: flow (DIS 'medium') at the full working size, SGBM ('sgbm', 5 paths) at 1/2, Canny at the
   working size, everything sequential (the front-end before issue 6 section 4);
 - new (the defaults): flow, SGBM ('3way') and Canny on the working images shrunk to 1/2
@@ -59,19 +59,19 @@ BATCH = 16
 PREFETCH = 2
 # the front-end before the 1/4-resolution work: every field the new defaults changed
 OLD = {
-    "flow_compute_scale": 1,
-    "disparity_compute_scale": 2,
-    "sgbm_mode": "sgbm",
-    "edge_compute_scale": 1,
-    "frontend_threads": 1,
+    "frontend.vo.flow_compute_scale": 1,
+    "frontend.stereo.compute_scale": 2,
+    "frontend.stereo.sgbm_mode": "sgbm",
+    "frontend.scale.edge_compute_scale": 1,
+    "frontend.vo.threads": 1,
 }
-# system modes (FrontendConfig overrides of the defaults): the old front-end, the new one without
+# system modes (config overrides of the front-end defaults): the old front-end, the new one without
 # its threads (what the reduced resolution alone buys), the new defaults, and stereo on the 1/4 grid
 MODES = {
     "old": OLD,
-    "new, 1 thread": {"frontend_threads": 1},
+    "new, 1 thread": {"frontend.vo.threads": 1},
     "new": {},
-    "new, SGBM /4": {"disparity_compute_scale": 4},
+    "new, SGBM /4": {"frontend.stereo.compute_scale": 4},
 }
 ACCURACY_MODES = (
     "old",
@@ -85,15 +85,14 @@ def mode_config(preset: str, mode: str):
     """The config of `preset` at 640x448 in front-end mode 'old' or 'new' (the defaults)."""
     from islam_gtsam.config import load_config
 
-    cfg = load_config(preset, {"data.image_width_px": W, "data.image_height_px": H})
-    return dataclasses.replace(cfg, frontend=dataclasses.replace(cfg.frontend, **MODES[mode]))
+    return load_config(preset, {"data.image_width_px": W, "data.image_height_px": H, **MODES[mode]})
 
 
 def describe(cfg) -> str:
     fe = cfg.frontend
     return (
-        f"flow DIS {fe.flow_dis_preset} /{fe.flow_compute_scale}, SGBM {fe.sgbm_mode} /{fe.disparity_compute_scale}, "
-        f"Canny /{fe.edge_compute_scale}, {fe.frontend_threads} thread(s)"
+        f"flow DIS {fe.vo.dis_preset} /{fe.vo.flow_compute_scale}, SGBM {fe.stereo.sgbm_mode} "
+        f"/{fe.stereo.compute_scale}, Canny /{fe.scale.edge_compute_scale}, {fe.vo.threads} thread(s)"
     )
 
 
@@ -125,10 +124,10 @@ def networks(cfg):
         posenet_kwargs,
     )
 
-    posenet, pose_src = load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
+    posenet, pose_src = load_model("posenet", cfg.frontend.vo.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
     try:
         denoiser, den_src = load_model(
-            "imu_denoiser", cfg.frontend.denoiser_checkpoint, lambda c: ImuDenoiser(**{**denoiser_prior(cfg), **c})
+            "imu_denoiser", cfg.frontend.imu.denoiser_checkpoint, lambda c: ImuDenoiser(**{**denoiser_prior(cfg), **c})
         )
     except IslamError as exc:
         log.warning("%s; timing an untrained denoiser instead", exc)
@@ -627,7 +626,7 @@ def main() -> None:
         type=int,
         default=1,
         help="torch and OpenCV threads of each stage (default 1, as `islam-gtsam run`; the front-end's "
-        "own concurrency is frontend.frontend_threads)",
+        "own concurrency is frontend.vo.threads)",
     )
     parser.add_argument("--repeats", type=int, default=2, help="passes per mode, interleaved (the fastest is shown)")
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help=f"render cache (default {DEFAULT_CACHE})")

@@ -526,8 +526,8 @@ def derive(
     if imu_bias == "none":
         imu = dict(
             dt_s=dt,
-            gyro_density=cfg.frontend.gyro_noise_density,
-            accel_density=cfg.frontend.accel_noise_density,
+            gyro_density=cfg.frontend.imu.gyro_noise_density,
+            accel_density=cfg.frontend.imu.accel_noise_density,
             bias_gyro=sim.bias0_gyro_sigma if bias_gyro is None else bias_gyro,
             bias_acc=sim.bias0_acc_sigma if bias_acc is None else bias_acc,
             horizon_s=horizon_s,

@@ -12,7 +12,7 @@ street world: the render seed is the sequence's index) along one of the real KIT
 1. adapt: `run_sequence` on each training render in turn, `learning.schedule=vo`, N iterations,
    each run starting from the checkpoint the previous one wrote (`out/checkpoints/posenet.pt`), the
    first from the shipped pose network: what a user does with `islam-gtsam run --iterations N`
-   and `--set frontend.pose_checkpoint=...`;
+   and `--set frontend.vo.pose_checkpoint=...`;
 2. test: `run_sequence` with 0 iterations on each held-out render, once with the shipped and once with
    the adapted pose network; the VO and PVGO ATE (SE(3)-aligned RMSE) of both.
 
@@ -60,7 +60,7 @@ def run(seq_dir: Path, out_dir: Path, spec: dict, iterations: int, lr_vo: float,
             "learning.iterations": iterations,
             "learning.schedule": "vo",
             "learning.lr_vo": lr_vo,
-            "frontend.pose_checkpoint": pose_checkpoint,
+            "frontend.vo.pose_checkpoint": pose_checkpoint,
             "eval.plots": False,
         },
     )

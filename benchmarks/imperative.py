@@ -198,7 +198,7 @@ def main() -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="extra config overrides of every run (e.g. frontend.pose_refine_iterations=0)",
+        help="extra config overrides of every run (e.g. frontend.vo.pose_refine_iterations=0)",
     )
     args = ap.parse_args()
     torch.set_num_threads(1)

@@ -16,11 +16,13 @@ backend:
   w_imu_rot: 10570.0  # gyro sigma 9.5e-5 rad (after the bias states)
   w_tv: 2108.0  # txv sigma 4.7e-4 m (after the bias states)
 frontend:
-  # KITTI frames resized to 640 x 192 have 43 % of 640 x 448's pixels: flow at the full working size
-  # (measured on KITTI 06 12->13 with the shipped pose net: step -0.6 %, against -5.2 % at half size)
-  flow_compute_scale: 1
-  # KITTI's OXTS noise as gtsam ships it (KittiEquivBiasedImu_metadata.txt)
-  gyro_noise_density: 1.75e-4
-  accel_noise_density: 1.0e-2
+  vo:
+    # KITTI frames resized to 640 x 192 have 43 % of 640 x 448's pixels: flow at the full working size
+    # (measured on KITTI 06 12->13 with the shipped pose net: step -0.6 %, against -5.2 % at half size)
+    flow_compute_scale: 1
+  imu:
+    # KITTI's OXTS noise as gtsam ships it (KittiEquivBiasedImu_metadata.txt)
+    gyro_noise_density: 1.75e-4
+    accel_noise_density: 1.0e-2
 loop:
   min_frame_gap: 100

@@ -11,11 +11,13 @@ backend:
   w_imu_rot: 10.0
   w_tv: 0.1
 frontend:
-  # KITTI frames resized to 640 x 192 have 43 % of 640 x 448's pixels: flow at the full working size
-  # (measured on KITTI 06 12->13 with the shipped pose net: step -0.6 %, against -5.2 % at half size)
-  flow_compute_scale: 1
-  # KITTI's OXTS noise as gtsam ships it (KittiEquivBiasedImu_metadata.txt)
-  gyro_noise_density: 1.75e-4
-  accel_noise_density: 1.0e-2
+  vo:
+    # KITTI frames resized to 640 x 192 have 43 % of 640 x 448's pixels: flow at the full working size
+    # (measured on KITTI 06 12->13 with the shipped pose net: step -0.6 %, against -5.2 % at half size)
+    flow_compute_scale: 1
+  imu:
+    # KITTI's OXTS noise as gtsam ships it (KittiEquivBiasedImu_metadata.txt)
+    gyro_noise_density: 1.75e-4
+    accel_noise_density: 1.0e-2
 loop:
   min_frame_gap: 100

@@ -51,7 +51,7 @@ class DataConfig:
         640,
         "Width the rectified frames are resized to for the front-end. Frames are never upsampled: when this "
         "size would enlarge them in either direction they are shrunk uniformly (aspect kept) to fit inside it "
-        "instead, e.g. KITTI's 1241x376 to 640x192 (frontend.vo.working_size_for).",
+        "instead, e.g. KITTI's 1241x376 to 640x192 (working_size_for in islam_gtsam/frontend/vo.py).",
     )
     image_height_px: int = _f(448, "Height the rectified frames are resized to for the front-end (see image_width_px).")
     allow_upsample: bool = _f(
@@ -74,53 +74,40 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
-class FrontendConfig:
-    """Learned VO, stereo scale corrector and IMU denoiser."""
+class VOConfig:
+    """Stereo VO (`frontend.vo`): optical flow, pose network and the VO's plausibility flags."""
 
     flow: Literal["dis", "learned"] = _f("dis", "Optical-flow estimator.")
-    disparity: Literal["sgbm", "learned"] = _f("sgbm", "Stereo disparity estimator.")
-    pose_checkpoint: str = _f("", "Pose-network checkpoint ('' = the shipped one).")
-    pose_refine_iterations: int = _f(
-        -1,
-        "Epipolar Gauss-Newton steps after the pose network's regression (-1 = the checkpoint's setting; "
-        "0 = the network alone, the paper's purely learned VO).",
-    )
-    denoiser_checkpoint: str = _f("", "IMU-denoiser checkpoint ('' = the shipped one).")
-    scale_min_disparity_px: float = _f(
-        1.0, "Pixels with a smaller disparity (far or sky) are left out of the scale fit."
-    )
-    scale_canny_low: int = _f(50, "Lower Canny threshold of the edge mask used by the scale corrector.")
-    scale_canny_high: int = _f(150, "Upper Canny threshold of the edge mask used by the scale corrector.")
-    imu_window: int = _f(200, "IMU samples seen by the denoiser per window.")
-    device: str = _f(
-        "cpu",
-        "Torch device of the networks: cpu | cuda | cuda:N | auto (CUDA when torch sees it); "
-        "everything else stays on the CPU.",
-    )
-    flow_dis_preset: Literal["ultrafast", "fast", "medium"] = _f(
+    dis_preset: Literal["ultrafast", "fast", "medium"] = _f(
         "medium", "OpenCV DIS preset of the 'dis' flow (speed vs accuracy)."
     )
-    scale_refine_iterations: int = _f(
-        8, "IRLS steps of the scale fit towards the robust reprojection error (0 = the paper's closed form)."
-    )
-    scale_robust: Literal["none", "huber", "cauchy"] = _f(
-        "cauchy", "Robust kernel of the scale IRLS on the per-pixel reprojection error."
-    )
-    scale_robust_px: float = _f(1.0, "Width of the scale fit's robust kernel, in working-resolution pixels.")
-    scale_min_pixels: int = _f(50, "Fewest kept pixels for a valid scale; fewer flag the pair (IMU-only edge).")
-    vo_max_speed_m_s: float = _f(50.0, "VO translations faster than this are flagged as unusable.")
-    vo_max_rotation_rad: float = _f(1.0, "VO rotations larger than this per frame pair are flagged as unusable.")
-    preintegration_scheme: Literal["euler", "midpoint"] = _f(
-        "euler", "IMU integration per sample: 'euler' (gtsam's scheme) or 'midpoint' (VINS-Mono's)."
-    )
-    imu_context: int = _f(20, "Samples before each denoiser window that warm up its GRU (discarded).")
     flow_compute_scale: Literal[0, 1, 2, 4] = _f(
         0,
         "Flow runs on the working-size images shrunk by this factor and is pooled to the 1/4 grid the pose net "
         "sees (2: DIS 'medium' then finishes at that grid; 1: flow at the full working size, 4x the cost; "
         "0 = auto: 2 from a working width of 480 px, else 1).",
     )
-    disparity_compute_scale: Literal[1, 2, 4] = _f(
+    pose_checkpoint: str = _f("", "Pose-network checkpoint ('' = the shipped one).")
+    pose_refine_iterations: int = _f(
+        -1,
+        "Epipolar Gauss-Newton steps after the pose network's regression (-1 = the checkpoint's setting; "
+        "0 = the network alone, the paper's purely learned VO).",
+    )
+    max_speed_m_s: float = _f(50.0, "VO translations faster than this are flagged as unusable.")
+    max_rotation_rad: float = _f(1.0, "VO rotations larger than this per frame pair are flagged as unusable.")
+    threads: int = _f(
+        2,
+        "Threads of the VO: 2 runs flow beside disparity + edges (OpenCV releases the GIL) and the pose net beside "
+        "the next batch; 1 = sequential (same numbers); more than 2 adds nothing.",
+    )
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """Stereo disparity (`frontend.stereo`), the depth behind the VO's metric scale."""
+
+    disparity: Literal["sgbm", "learned"] = _f("sgbm", "Stereo disparity estimator.")
+    compute_scale: Literal[1, 2, 4] = _f(
         2, "Stereo is matched on the working-size images shrunk by this factor; disparity is rescaled to 1/4 pixels."
     )
     sgbm_mode: Literal["sgbm", "hh", "3way"] = _f(
@@ -128,18 +115,89 @@ class FrontendConfig:
         "OpenCV SGBM path aggregation: '3way' (fastest, the default), 'sgbm' (5 paths), 'hh' (8 paths, slowest).",
     )
     sgbm_max_disparity_px: int = _f(128, "SGBM search range in working-resolution pixels (nearest depth fx*b/range).")
+
+
+@dataclass(frozen=True)
+class ScaleConfig:
+    """Stereo scale corrector (`frontend.scale`): the edge mask and the robust scale fit (docs/scale.md)."""
+
+    min_disparity_px: float = _f(1.0, "Pixels with a smaller disparity (far or sky) are left out of the scale fit.")
+    canny_low: int = _f(50, "Lower Canny threshold of the edge mask used by the scale corrector.")
+    canny_high: int = _f(150, "Upper Canny threshold of the edge mask used by the scale corrector.")
     edge_compute_scale: Literal[0, 1, 2, 4] = _f(
         0,
         "Canny edges of the scale mask are found on the working-size left image shrunk by this factor, then "
         "max-pooled to 1/4 (0 = auto: 2 from a working width of 480 px, else 1: small images keep their edges).",
     )
-    frontend_threads: int = _f(
-        2,
-        "Threads of the VO: 2 runs flow beside disparity + edges (OpenCV releases the GIL) and the pose net beside "
-        "the next batch; 1 = sequential (same numbers); more than 2 adds nothing.",
+    refine_iterations: int = _f(
+        8, "IRLS steps of the scale fit towards the robust reprojection error (0 = the paper's closed form)."
+    )
+    robust: Literal["none", "huber", "cauchy"] = _f(
+        "cauchy", "Robust kernel of the scale IRLS on the per-pixel reprojection error."
+    )
+    robust_px: float = _f(1.0, "Width of the scale fit's robust kernel, in working-resolution pixels.")
+    min_pixels: int = _f(50, "Fewest kept pixels for a valid scale; fewer flag the pair (IMU-only edge).")
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """IMU front-end (`frontend.imu`): the denoiser's windows and the preintegration."""
+
+    denoiser_checkpoint: str = _f("", "IMU-denoiser checkpoint ('' = the shipped one).")
+    window: int = _f(200, "IMU samples seen by the denoiser per window.")
+    context: int = _f(20, "Samples before each denoiser window that warm up its GRU (discarded).")
+    preintegration_scheme: Literal["euler", "midpoint"] = _f(
+        "euler", "IMU integration per sample: 'euler' (gtsam's scheme) or 'midpoint' (VINS-Mono's)."
     )
     gyro_noise_density: float = _f(1.6968e-4, "Gyro white-noise density (rad/s/sqrt(Hz)); EuRoC's datasheet value.")
     accel_noise_density: float = _f(2.0e-3, "Accelerometer white-noise density (m/s^2/sqrt(Hz)); EuRoC's value.")
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """Learned VO, stereo scale corrector and IMU denoiser."""
+
+    device: str = _f(
+        "cpu",
+        "Torch device of the networks: cpu | cuda | cuda:N | auto (CUDA when torch sees it); "
+        "everything else stays on the CPU.",
+    )
+    vo: VOConfig = field(default_factory=VOConfig, metadata={"help": "Stereo VO: flow, pose network, flags."})
+    stereo: StereoConfig = field(default_factory=StereoConfig, metadata={"help": "Stereo disparity."})
+    scale: ScaleConfig = field(default_factory=ScaleConfig, metadata={"help": "Stereo scale corrector."})
+    imu: ImuConfig = field(default_factory=ImuConfig, metadata={"help": "IMU denoiser and preintegration."})
+
+
+# Where the keys of the flat FrontendConfig (before the nested sections) live now: an old key in a
+# YAML file or a --set is an IslamError naming its new key (merge; tests/test_config_moved_keys.py).
+MOVED_KEYS: dict[str, str] = {
+    "frontend.flow": "frontend.vo.flow",
+    "frontend.flow_dis_preset": "frontend.vo.dis_preset",
+    "frontend.flow_compute_scale": "frontend.vo.flow_compute_scale",
+    "frontend.pose_checkpoint": "frontend.vo.pose_checkpoint",
+    "frontend.pose_refine_iterations": "frontend.vo.pose_refine_iterations",
+    "frontend.vo_max_speed_m_s": "frontend.vo.max_speed_m_s",
+    "frontend.vo_max_rotation_rad": "frontend.vo.max_rotation_rad",
+    "frontend.frontend_threads": "frontend.vo.threads",
+    "frontend.disparity": "frontend.stereo.disparity",
+    "frontend.disparity_compute_scale": "frontend.stereo.compute_scale",
+    "frontend.sgbm_mode": "frontend.stereo.sgbm_mode",
+    "frontend.sgbm_max_disparity_px": "frontend.stereo.sgbm_max_disparity_px",
+    "frontend.scale_min_disparity_px": "frontend.scale.min_disparity_px",
+    "frontend.scale_canny_low": "frontend.scale.canny_low",
+    "frontend.scale_canny_high": "frontend.scale.canny_high",
+    "frontend.edge_compute_scale": "frontend.scale.edge_compute_scale",
+    "frontend.scale_refine_iterations": "frontend.scale.refine_iterations",
+    "frontend.scale_robust": "frontend.scale.robust",
+    "frontend.scale_robust_px": "frontend.scale.robust_px",
+    "frontend.scale_min_pixels": "frontend.scale.min_pixels",
+    "frontend.denoiser_checkpoint": "frontend.imu.denoiser_checkpoint",
+    "frontend.imu_window": "frontend.imu.window",
+    "frontend.imu_context": "frontend.imu.context",
+    "frontend.preintegration_scheme": "frontend.imu.preintegration_scheme",
+    "frontend.gyro_noise_density": "frontend.imu.gyro_noise_density",
+    "frontend.accel_noise_density": "frontend.imu.accel_noise_density",
+}
 
 
 @dataclass(frozen=True)
@@ -705,21 +763,21 @@ RANGES: dict[str, tuple] = {
     "data.max_imu_gap_s": _NONNEG,
     "data.start_s": _NONNEG,
     "data.duration_s": _NONNEG,
-    "frontend.pose_refine_iterations": (">=", -1),
-    "frontend.scale_min_disparity_px": _NONNEG,
-    "frontend.scale_canny_low": ("in", 0, 1000),
-    "frontend.scale_canny_high": ("in", 0, 1000),
-    "frontend.imu_window": (">=", 1),
-    "frontend.scale_refine_iterations": _NONNEG,
-    "frontend.scale_robust_px": _POS,
-    "frontend.scale_min_pixels": (">=", 1),
-    "frontend.vo_max_speed_m_s": _POS,
-    "frontend.vo_max_rotation_rad": _POS,
-    "frontend.imu_context": _NONNEG,
-    "frontend.sgbm_max_disparity_px": (">=", 16),
-    "frontend.frontend_threads": (">=", 1),
-    "frontend.gyro_noise_density": _POS,
-    "frontend.accel_noise_density": _POS,
+    "frontend.vo.pose_refine_iterations": (">=", -1),
+    "frontend.scale.min_disparity_px": _NONNEG,
+    "frontend.scale.canny_low": ("in", 0, 1000),
+    "frontend.scale.canny_high": ("in", 0, 1000),
+    "frontend.imu.window": (">=", 1),
+    "frontend.scale.refine_iterations": _NONNEG,
+    "frontend.scale.robust_px": _POS,
+    "frontend.scale.min_pixels": (">=", 1),
+    "frontend.vo.max_speed_m_s": _POS,
+    "frontend.vo.max_rotation_rad": _POS,
+    "frontend.imu.context": _NONNEG,
+    "frontend.stereo.sgbm_max_disparity_px": (">=", 16),
+    "frontend.vo.threads": (">=", 1),
+    "frontend.imu.gyro_noise_density": _POS,
+    "frontend.imu.accel_noise_density": _POS,
     "backend.init_velocity_window_s": _POS,
     "backend.w_vo": _POS,
     "backend.w_dv": _POS,
@@ -898,11 +956,11 @@ def validate(cfg: "Config", origin: str = "the config") -> "Config":
                 continue
             if not math.isfinite(value) or not _in_range(value, rule):
                 raise IslamError(f"{origin}: '{key}' must be {_RULE_TEXT[rule[0]].format(*rule[1:])}, got {value!r}")
-    f = cfg.frontend
-    if f.scale_canny_low > f.scale_canny_high:
+    sc = cfg.frontend.scale
+    if sc.canny_low > sc.canny_high:
         raise IslamError(
-            f"{origin}: 'frontend.scale_canny_low' ({f.scale_canny_low}) must not exceed "
-            f"'frontend.scale_canny_high' ({f.scale_canny_high})"
+            f"{origin}: 'frontend.scale.canny_low' ({sc.canny_low}) must not exceed "
+            f"'frontend.scale.canny_high' ({sc.canny_high})"
         )
     if cfg.sim.intrinsics and len(cfg.sim.intrinsics) != 4:
         raise IslamError(
@@ -973,6 +1031,8 @@ def merge(cfg: Any, data: Mapping[str, Any], origin: str, prefix: str = "") -> A
     for key, value in data.items():
         name = f"{prefix}{key}"
         if key not in fields:
+            if name in MOVED_KEYS:
+                raise IslamError(f"{origin}: config key '{name}' is now '{MOVED_KEYS[name]}'; rename it there")
             close = ", ".join(sorted(fields))
             raise IslamError(f"{origin}: unknown config key '{name}'; valid keys here: {close}")
         current = getattr(cfg, key)

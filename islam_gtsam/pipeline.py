@@ -29,7 +29,7 @@ from it. The first state is the ground truth at frame 0 where the sequence has o
 every estimate shares, so ATE compares like with like); otherwise the origin, levelled by the
 accelerometer (yaw 0) where there is an IMU, else the identity.
 
-Networks: frontend.pose_checkpoint / denoiser_checkpoint when given, else the shipped
+Networks: frontend.vo.pose_checkpoint / denoiser_checkpoint when given, else the shipped
 islam_gtsam/checkpoints/posenet.pt and imu_denoiser.pt (or the only *.pt there of that kind),
 else an untrained model, with a logged warning and a note in report.md (learning/checkpoint.py).
 

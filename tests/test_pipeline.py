@@ -473,7 +473,7 @@ def test_real_kitti_pair_vo_only(real_data, tmp_path):
 
 
 def test_models_come_from_config_then_shipped_then_untrained(tmp_path, monkeypatch):
-    """frontend.pose_checkpoint wins; else a shipped checkpoint of the right kind is picked up (by
+    """frontend.vo.pose_checkpoint wins; else a shipped checkpoint of the right kind is picked up (by
     name or by its header); else an untrained model. The weights really are the checkpoint's."""
     import torch
 
@@ -522,7 +522,7 @@ def test_pose_refine_iterations_overrides_the_checkpoint(tiny_sequence):
     shipped = load_checkpoint(SHIPPED_CHECKPOINTS / "posenet.pt", "posenet")["model_config"].get("refine_iterations", 0)
     seq = open_sequence(tiny_sequence)
     for value, expected in ((-1, shipped), (0, 0), (3, 3)):
-        cfg = load_config("synthetic", {"frontend.pose_refine_iterations": value})
+        cfg = load_config("synthetic", {"frontend.vo.pose_refine_iterations": value})
         assert load_models(cfg, seq.imu is not None, []).posenet.refine_iterations == expected
 
 
@@ -531,7 +531,7 @@ def test_saved_pose_checkpoint_records_the_refinement_the_run_used(tmp_path):
     from islam_gtsam.learning.checkpoint import load_checkpoint, save_model
 
     net = PoseNet(refine_iterations=8, refine_stride=2)
-    net.refine_iterations = 0  # as frontend.pose_refine_iterations=0 sets it
+    net.refine_iterations = 0  # as frontend.vo.pose_refine_iterations=0 sets it
     path = save_model(tmp_path, "posenet", net, "test", {"iterations": 3})
     payload = load_checkpoint(path, "posenet")
     assert payload["model_config"]["refine_iterations"] == 0

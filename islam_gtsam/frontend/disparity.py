@@ -144,10 +144,10 @@ def downsample_disparity(disparity_px: torch.Tensor, factor: int, min_valid_frac
 
 
 def make_disparity_estimator(name: str, **sgbm_options) -> DisparityEstimator:
-    """The estimator named by FrontendConfig.disparity ('sgbm', with SGBMDisparity's keyword
+    """The estimator named by frontend.stereo.disparity ('sgbm', with SGBMDisparity's keyword
     arguments; 'learned' needs a module)."""
     if name == "sgbm":
         return SGBMDisparity(**sgbm_options)
     if name == "learned":
-        raise IslamError("frontend.disparity 'learned' needs a stereo network; none is shipped yet, use 'sgbm'")
+        raise IslamError("frontend.stereo.disparity 'learned' needs a stereo network; none is shipped yet, use 'sgbm'")
     raise IslamError(f"unknown disparity estimator '{name}'; use 'sgbm'")

@@ -71,7 +71,7 @@ class DISFlow:
         finest_scale: finest pyramid level DIS computes (0 = the input size; None = the preset's:
             'medium' stops at 1/2 of its input, 'fast' / 'ultrafast' at 1/4) before upsampling the
             flow to the input size. On images shrunk to 1/2 of the working size, 'medium' therefore
-            finishes on the 1/4 grid the pose network sees (`flow_on_grid`, FrontendConfig.flow_compute_scale).
+            finishes on the 1/4 grid the pose network sees (`flow_on_grid`, frontend.vo.flow_compute_scale).
     """
 
     _PRESETS = {
@@ -170,9 +170,9 @@ class TorchFlowEstimator:
 
 
 def make_flow_estimator(name: str) -> FlowEstimator:
-    """The estimator named by FrontendConfig.flow ('dis'; 'learned' needs a module: use TorchFlowEstimator)."""
+    """The estimator named by frontend.vo.flow ('dis'; 'learned' needs a module: use TorchFlowEstimator)."""
     if name == "dis":
         return DISFlow()
     if name == "learned":
-        raise IslamError("frontend.flow 'learned' needs a flow network; none is shipped yet, use 'dis'")
+        raise IslamError("frontend.vo.flow 'learned' needs a flow network; none is shipped yet, use 'dis'")
     raise IslamError(f"unknown flow estimator '{name}'; use 'dis'")

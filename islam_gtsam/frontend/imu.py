@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from islam_gtsam.config import DataConfig, ImuConfig
 from islam_gtsam.data.sequence import ImuSamples
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
@@ -233,9 +234,11 @@ class ImuFrontend:
 
     Args:
         denoiser: an ImuDenoiser or None (raw measurements, prior variances).
-        gyro_psd, acc_psd: white-noise PSDs (density^2) used when there is no denoiser.
-        scheme: preintegration scheme ('euler' = gtsam's; see preintegration.py).
-        window, context: denoiser windowing.
+        config: the `frontend.imu` section (islam_gtsam/config.py holds its defaults; None = them):
+            gyro_noise_density / accel_noise_density squared are the white-noise PSDs used when
+            there is no denoiser (`gyro_psd`, `acc_psd`); preintegration_scheme ('euler' = gtsam's;
+            see preintegration.py); window / context, the denoiser windowing.
+        max_gap_s: largest allowed gap between IMU samples (data.max_imu_gap_s).
         max_rate_rad_s, max_accel_m_s2: plausibility bounds of the per-interval checks.
         smooth_bias: the denoiser's bias filter uses the whole log (a smoother, default: `measure`
             sees the whole log at once) instead of only the past (causal).
@@ -245,21 +248,21 @@ class ImuFrontend:
     def __init__(
         self,
         denoiser: ImuDenoiser | None = None,
-        gyro_psd: float = 1.6968e-4**2,
-        acc_psd: float = 2.0e-3**2,
-        scheme: Scheme = "euler",
-        window: int = 200,
-        context: int = 20,
-        max_gap_s: float = 0.05,
+        config: ImuConfig | None = None,
+        max_gap_s: float = DataConfig.max_imu_gap_s,
         max_rate_rad_s: float = 20.0,
         max_accel_m_s2: float = 160.0,
         dtype: torch.dtype = torch.float64,
         smooth_bias: bool = True,
     ):
+        config = config or ImuConfig()
+        if config.gyro_noise_density <= 0 or config.accel_noise_density <= 0:
+            raise IslamError("frontend.imu.gyro_noise_density and accel_noise_density must be positive")
+        self.config = config
         self.denoiser = denoiser
-        self.gyro_psd, self.acc_psd = gyro_psd, acc_psd
-        self.scheme = scheme
-        self.window, self.context = window, context
+        self.gyro_psd, self.acc_psd = config.gyro_noise_density**2, config.accel_noise_density**2
+        self.scheme: Scheme = config.preintegration_scheme
+        self.window, self.context = config.window, config.context
         self.max_gap_s = max_gap_s
         self.max_rate_rad_s, self.max_accel_m_s2 = max_rate_rad_s, max_accel_m_s2
         self.dtype = dtype
@@ -362,16 +365,5 @@ class ImuFrontend:
 
 
 def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
-    """An ImuFrontend from a resolved `Config` (the datasheet densities squared are the noise PSDs)."""
-    fe = cfg.frontend
-    if fe.gyro_noise_density <= 0 or fe.accel_noise_density <= 0:
-        raise IslamError("frontend.gyro_noise_density and accel_noise_density must be positive")
-    return ImuFrontend(
-        denoiser,
-        gyro_psd=fe.gyro_noise_density**2,
-        acc_psd=fe.accel_noise_density**2,
-        scheme=fe.preintegration_scheme,
-        window=fe.imu_window,
-        context=fe.imu_context,
-        max_gap_s=cfg.data.max_imu_gap_s,
-    )
+    """An ImuFrontend from a resolved `Config` (frontend.imu; data.max_imu_gap_s)."""
+    return ImuFrontend(denoiser, cfg.frontend.imu, max_gap_s=cfg.data.max_imu_gap_s)

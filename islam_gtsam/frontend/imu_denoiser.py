@@ -49,6 +49,7 @@ import math
 import torch
 from torch import nn
 
+from islam_gtsam.config import ImuConfig
 from islam_gtsam.data.sequence import GRAVITY_M_S2
 
 # inputs are compressed with fixed, physically meaningful scales (no learned statistics), so one model
@@ -66,7 +67,8 @@ class ImuDenoiser(nn.Module):
 
     Args:
         gyro_psd, acc_psd: white-noise PSDs ((rad/s)^2/Hz, (m/s^2)^2/Hz): the variance head's prior and
-            the per-sample measurement noise of the bias filter (defaults: EuRoC's ADIS16448 densities squared).
+            the per-sample measurement noise of the bias filter (defaults: frontend.imu's densities squared,
+            EuRoC's ADIS16448).
         hidden: channels of the encoder and of each direction of the GRU.
         kernel: temporal kernel of the convolutions (odd; 'same' padding keeps T).
         max_correction: the bias estimate is clamped to +- this (gyro rad/s; accel 10x this, m/s^2).
@@ -103,8 +105,8 @@ class ImuDenoiser(nn.Module):
 
     def __init__(
         self,
-        gyro_psd: float = 1.6968e-4**2,
-        acc_psd: float = 2.0e-3**2,
+        gyro_psd: float = ImuConfig.gyro_noise_density**2,
+        acc_psd: float = ImuConfig.accel_noise_density**2,
         hidden: int = 48,
         kernel: int = 7,
         max_correction: float = 0.2,

@@ -8,7 +8,7 @@ IMU samples are cut into segments at the camera timestamps, laid out as a padded
 and one vectorized step per segment column is taken, so the cost is S small batched steps.
 
 Two integration schemes (`scheme`):
-- 'euler' (default, as frontend.preintegration_scheme): each segment holds the last sample at or before its start (zero-order hold) and
+- 'euler' (default, as frontend.imu.preintegration_scheme): each segment holds the last sample at or before its start (zero-order hold) and
   takes one Euler step: p += v dt + 1/2 R a dt^2, v += R a dt, R <- R Exp(w dt). This is exactly
   gtsam's PreintegratedImuMeasurements.integrateMeasurement(a, w, dt) on the same segments.
 - 'midpoint': the measurements are linearly interpolated to both ends of each segment
@@ -180,7 +180,7 @@ def preintegrate(
         bias_gyro, bias_acc: [3] or [M, 3] biases subtracted from the measurements.
         gyro_psd, acc_psd: scalar, [3] or [M, 3] white-noise PSDs ((rad/s)^2/Hz, (m/s^2)^2/Hz,
             i.e. density^2) per sample; None = no covariance.
-        scheme: 'euler' (default, as frontend.preintegration_scheme and ImuFrontend; identical to gtsam's
+        scheme: 'euler' (default, as frontend.imu.preintegration_scheme and ImuFrontend; identical to gtsam's
             integration) or 'midpoint'.
         integration_var: gtsam's integrationCovariance (m^2/s), added as var * dt to the dp block.
     Returns:

@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 import torch
 
+from islam_gtsam.config import ScaleConfig, StereoConfig, VOConfig
 from islam_gtsam.data.sequence import PinholeCamera, Sequence
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.disparity import (
@@ -211,20 +212,23 @@ class StereoVO:
         posenet: the pose network (eval mode is set by `measure`).
         working_size: (width, height) the images are resized to; both divisible by `factor`.
         factor: resolution divisor of flow, disparity and pose (TartanVO: 4).
-        min_disparity_px: disparity threshold of the scale mask, in working-resolution pixels.
-        canny: (low, high) thresholds of the edge mask.
-        min_pixels: fewest kept pixels for a valid scale.
-        max_speed_m_s, max_rotation_rad: plausibility bounds.
-        refine_iterations: robust Gauss-Newton steps of the scale fit after the closed form
-            (0 = the paper's closed form alone).
-        robust, robust_px: robust kernel of those steps and its width in working pixels.
-            On real KITTI 06 (frames 12 -> 13, ground-truth direction) the plain closed form is
-            15 % short (large-flow outliers dominate G), Cauchy 0.5-0.7 % (tests/frontend/test_scale.py).
-        flow_scale, disparity_scale, edge_scale: the flow, disparity and edge estimators see the
-            working images shrunk by these factors (each divides `factor`; 1 = the working size).
-            The disparity estimator's result is then in the pixels of its input. `build_vo` sets
-            them from FrontendConfig (2, 2, 2 by default); constructed directly they default to 1.
-        threads: 2 computes flow in the calling thread while disparity and edges run in a worker
+        vo, stereo, scale: the `frontend.vo`, `frontend.stereo` and `frontend.scale` sections of the
+            config (islam_gtsam/config.py holds their defaults and help; None = the defaults), e.g.
+            `StereoVO(..., scale=ScaleConfig(min_pixels=10))`. Used here:
+            scale.min_disparity_px, the disparity threshold of the scale mask in working pixels;
+            scale.canny_low / canny_high, the edge mask; scale.min_pixels, the fewest kept pixels of a
+            valid scale; vo.max_speed_m_s / max_rotation_rad, the plausibility bounds;
+            scale.refine_iterations, robust Gauss-Newton steps of the scale fit after the closed form
+            (0 = the paper's closed form alone); scale.robust / robust_px, their kernel and its width
+            in working pixels. On real KITTI 06 (frames 12 -> 13, ground-truth direction) the plain
+            closed form is 15 % short (large-flow outliers dominate G), Cauchy 0.5-0.7 %
+            (tests/frontend/test_scale.py).
+            vo.flow_compute_scale, stereo.compute_scale, scale.edge_compute_scale: the flow, disparity
+            and edge estimators see the working images shrunk by these factors (`flow_scale`,
+            `disparity_scale`, `edge_scale`; each divides `factor`; 1 = the working size; 0 = auto from
+            the working width, `auto_compute_scale`). The disparity estimator's result is then in the
+            pixels of its input.
+        vo.threads: 2 computes flow in the calling thread while disparity and edges run in a worker
             (and `iter_batches` runs the pose network of one batch beside the next); 1 = sequential.
             The numbers do not depend on it. One caller at a time: the instance keeps the last
             two frames' images and its worker threads to itself.
@@ -240,31 +244,27 @@ class StereoVO:
         posenet: PoseNet,
         working_size: tuple[int, int] = (640, 448),
         factor: int = 4,
-        min_disparity_px: float = 1.0,
-        canny: tuple[int, int] = (50, 150),
-        min_pixels: int = 50,
-        max_speed_m_s: float = 50.0,
-        max_rotation_rad: float = 1.0,
-        refine_iterations: int = 8,
-        robust: str = "cauchy",
-        robust_px: float = 1.0,
-        flow_scale: int = 1,
-        disparity_scale: int = 1,
-        edge_scale: int = 1,
-        threads: int = 1,
+        vo: VOConfig | None = None,
+        stereo: StereoConfig | None = None,
+        scale: ScaleConfig | None = None,
     ):
+        vo, stereo, scale = vo or VOConfig(), stereo or StereoConfig(), scale or ScaleConfig()
         W, H = working_size
         if W % factor or H % factor:
             raise IslamError(
                 f"working size {W}x{H} must be divisible by {factor}; change data.image_width_px/height_px"
             )
-        for name, scale in (("flow", flow_scale), ("disparity", disparity_scale), ("edge", edge_scale)):
-            if scale < 1 or factor % scale:
-                raise IslamError(
-                    f"frontend.{name}_compute_scale {scale} must divide the pose-net factor {factor} (use 1, 2 or 4)"
-                )
-        if threads < 1:
-            raise IslamError(f"frontend.frontend_threads must be >= 1, got {threads}")
+        flow_scale = auto_compute_scale(vo.flow_compute_scale, W)
+        edge_scale = auto_compute_scale(scale.edge_compute_scale, W)
+        for name, value in (
+            ("vo.flow_compute_scale", flow_scale),
+            ("stereo.compute_scale", stereo.compute_scale),
+            ("scale.edge_compute_scale", edge_scale),
+        ):
+            if value < 1 or factor % value:
+                raise IslamError(f"frontend.{name} {value} must divide the pose-net factor {factor} (use 1, 2 or 4)")
+        if vo.threads < 1:
+            raise IslamError(f"frontend.vo.threads must be >= 1, got {vo.threads}")
         if baseline_m <= 0:
             raise IslamError(f"stereo baseline must be positive, got {baseline_m} m; check the calibration")
         self.camera_native = camera
@@ -274,14 +274,15 @@ class StereoVO:
         self.T_body_cam0 = np.asarray(T_body_cam0, dtype=np.float64)
         self.flow, self.disparity, self.posenet = flow, disparity, posenet
         self.working_size, self.factor = (W, H), factor
-        self.min_disparity_px = float(min_disparity_px)
-        self.canny = canny
-        self.min_pixels = min_pixels
-        self.max_speed_m_s, self.max_rotation_rad = max_speed_m_s, max_rotation_rad
-        self.refine_iterations = refine_iterations
-        self.robust, self.robust_px_q = robust, float(robust_px) / factor
-        self.flow_scale, self.disparity_scale, self.edge_scale = int(flow_scale), int(disparity_scale), int(edge_scale)
-        self.threads = int(threads)
+        self.min_disparity_px = float(scale.min_disparity_px)
+        self.canny = (scale.canny_low, scale.canny_high)
+        self.min_pixels = scale.min_pixels
+        self.max_speed_m_s, self.max_rotation_rad = vo.max_speed_m_s, vo.max_rotation_rad
+        self.refine_iterations = scale.refine_iterations
+        self.robust, self.robust_px_q = scale.robust, float(scale.robust_px) / factor
+        self.flow_scale, self.edge_scale = int(flow_scale), int(edge_scale)
+        self.disparity_scale = int(stereo.compute_scale)
+        self.threads = int(vo.threads)
         self.timer = StageTimer()
         self._frames: list[_FrameImages] = []  # the last two frames seen (left k+1 of one pair is left k of the next)
         self._workers: ThreadPoolExecutor | None = None
@@ -570,19 +571,20 @@ def build_vo(
     """A StereoVO for `sequence` from a resolved `Config` (data.image_*_px and the frontend section)."""
     fe = cfg.frontend
     if flow is None:
-        flow = DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)
+        flow = DISFlow(fe.vo.dis_preset) if fe.vo.flow == "dis" else make_flow_estimator(fe.vo.flow)
     if disparity is None:
-        # the VO shrinks the images itself (disparity_compute_scale): SGBM matches what it is given
+        # the VO shrinks the images itself (stereo.compute_scale): SGBM matches what it is given
+        st = fe.stereo
         options = (
             {
-                "max_disparity_px": max(16, fe.sgbm_max_disparity_px // fe.disparity_compute_scale),
-                "mode": fe.sgbm_mode,
+                "max_disparity_px": max(16, st.sgbm_max_disparity_px // st.compute_scale),
+                "mode": st.sgbm_mode,
                 "downscale": 1,
             }
-            if fe.disparity == "sgbm"
+            if st.disparity == "sgbm"
             else {}
         )
-        disparity = make_disparity_estimator(fe.disparity, **options)
+        disparity = make_disparity_estimator(st.disparity, **options)
     factor = 4
     native = (sequence.camera.width_px, sequence.camera.height_px)
     requested = (cfg.data.image_width_px, cfg.data.image_height_px)
@@ -594,7 +596,6 @@ def build_vo(
             *working,
             *requested,
         )
-    width_px = working[0]
     return StereoVO(
         sequence.camera,
         sequence.baseline_m,
@@ -604,16 +605,7 @@ def build_vo(
         posenet,
         working_size=working,
         factor=factor,
-        min_disparity_px=fe.scale_min_disparity_px,
-        canny=(fe.scale_canny_low, fe.scale_canny_high),
-        min_pixels=fe.scale_min_pixels,
-        max_speed_m_s=fe.vo_max_speed_m_s,
-        max_rotation_rad=fe.vo_max_rotation_rad,
-        refine_iterations=fe.scale_refine_iterations,
-        robust=fe.scale_robust,
-        robust_px=fe.scale_robust_px,
-        flow_scale=auto_compute_scale(fe.flow_compute_scale, width_px),
-        disparity_scale=fe.disparity_compute_scale,
-        edge_scale=auto_compute_scale(fe.edge_compute_scale, width_px),
-        threads=fe.frontend_threads,
+        vo=fe.vo,
+        stereo=fe.stereo,
+        scale=fe.scale,
     )

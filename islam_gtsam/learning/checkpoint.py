@@ -4,7 +4,7 @@ File layout (a plain dict of tensors and primitives):
     {"format": "islam-gtsam-checkpoint", "version": 1, "kind": "posenet" | "imu_denoiser" | "trainer",
      "model_config": {...}, "state_dict": {...}, "meta": {...}, optional "optimizer": {...}}
 
-The front-end networks of a run (`load_models`): frontend.pose_checkpoint / denoiser_checkpoint
+The front-end networks of a run (`load_models`): frontend.vo.pose_checkpoint / denoiser_checkpoint
 when given, else the shipped islam_gtsam/checkpoints/posenet.pt and imu_denoiser.pt (or the only
 *.pt there of that kind, `shipped_checkpoint`), else an untrained model, with a logged warning and
 a note; `save_model` writes a run's (possibly adapted) networks with their provenance.
@@ -166,15 +166,17 @@ def load_model(kind: str, configured: str, factory: Callable[[dict[str, Any]], A
 
 def load_models(cfg: Config, has_imu: bool, notes: list[str]) -> Models:
     """The pose network and (with an IMU) the IMU denoiser of a run; an untrained one is noted."""
-    posenet, posenet_src = load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
-    if cfg.frontend.pose_refine_iterations >= 0:
-        posenet.refine_iterations = int(cfg.frontend.pose_refine_iterations)
+    posenet, posenet_src = load_model(
+        "posenet", cfg.frontend.vo.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c))
+    )
+    if cfg.frontend.vo.pose_refine_iterations >= 0:
+        posenet.refine_iterations = int(cfg.frontend.vo.pose_refine_iterations)
     denoiser_src = "none (no IMU)"
     denoiser = None
     if has_imu:
         prior = denoiser_prior(cfg)
         denoiser, denoiser_src = load_model(
-            "imu_denoiser", cfg.frontend.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c})
+            "imu_denoiser", cfg.frontend.imu.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c})
         )
     from islam_gtsam.devices import describe, resolve_device
 
@@ -199,7 +201,7 @@ def posenet_kwargs(model_config: dict[str, Any]) -> dict[str, Any]:
 
 def denoiser_prior(cfg: Config) -> dict[str, float]:
     """Prior noise PSDs of an untrained denoiser: the configured datasheet densities, squared."""
-    return {"gyro_psd": cfg.frontend.gyro_noise_density**2, "acc_psd": cfg.frontend.accel_noise_density**2}
+    return {"gyro_psd": cfg.frontend.imu.gyro_noise_density**2, "acc_psd": cfg.frontend.imu.accel_noise_density**2}
 
 
 def save_model(folder: Path, kind: str, module, source: str, learning: dict[str, Any]) -> Path:
@@ -207,6 +209,6 @@ def save_model(folder: Path, kind: str, module, source: str, learning: dict[str,
     path = folder / f"{kind}.pt"
     meta = {"source": source, "imperative_iterations": int(learning.get("iterations", 0)), **provenance()}
     model_config = dict(getattr(module, "config", {}))
-    if "refine_iterations" in model_config:  # what this run used (frontend.pose_refine_iterations)
+    if "refine_iterations" in model_config:  # what this run used (frontend.vo.pose_refine_iterations)
         model_config["refine_iterations"] = int(module.refine_iterations)
     return save_checkpoint(path, kind, module.state_dict(), model_config, meta)

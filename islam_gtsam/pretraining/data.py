@@ -14,7 +14,7 @@ Two kinds of flow input, both at 1/4 of the working resolution (what `StereoVO` 
   Cheap (one small render per pair).
 - 'dis': both views rendered at the working resolution, the configured flow estimator (OpenCV DIS)
   between them through `flow.flow_on_grid`, the chain of `StereoVO.pair_inputs` (the images shrunk
-  by FrontendConfig.flow_compute_scale, the flow pooled to the 1/4 grid). Expensive (two renders).
+  by frontend.vo.flow_compute_scale, the flow pooled to the 1/4 grid). Expensive (two renders).
 
 Label: the camera motion T_cam_a_cam_b (pose of b in a) as a rotation vector omega [3] and a
 translation t [3] (m); the network is trained on the unit direction t / |t|.
@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import torch
 
-from islam_gtsam.config import FrontendConfig
+from islam_gtsam.config import VOConfig
 from islam_gtsam.data.sequence import PinholeCamera
 from islam_gtsam.frontend.flow import (
     DISFlow,
@@ -242,13 +242,13 @@ def sample_dis_pair(
     """A pair with estimated flow (`dis`: OpenCV DIS or any FlowEstimator) between two renders at
     the working resolution, brought to the 1/4 grid exactly as StereoVO.pair_inputs does it
     (`flow.flow_on_grid`: the estimator on the images shrunk by `compute_scale`, default the
-    configured FrontendConfig.flow_compute_scale, then average-pooled to the grid).
+    configured frontend.vo.flow_compute_scale, then average-pooled to the grid).
     """
     cam_q = random_camera_q(rng, size_q)
     cam = working_camera(cam_q)
     if compute_scale is None:
         # what StereoVO uses at this working width (0 = auto)
-        compute_scale = auto_compute_scale(FrontendConfig().flow_compute_scale, int(cam.width_px))
+        compute_scale = auto_compute_scale(VOConfig().flow_compute_scale, int(cam.width_px))
     rays = pixel_rays(cam)
     T_a, T_b = sample_poses(rng, scene)
     gain = float(np.exp(rng.normal(0.0, 0.15)))
@@ -262,10 +262,10 @@ def sample_dis_pair(
 
 
 def configured_flow() -> FlowEstimator:
-    """The flow estimator the pipeline runs by default (FrontendConfig's flow and DIS preset), built
+    """The flow estimator the pipeline runs by default (frontend.vo's flow and DIS preset), built
     the way `build_vo` builds it, so DIS pairs follow any change of flow.py or of the defaults."""
-    fe = FrontendConfig()
-    return DISFlow(fe.flow_dis_preset) if fe.flow == "dis" else make_flow_estimator(fe.flow)
+    vo = VOConfig()
+    return DISFlow(vo.dis_preset) if vo.flow == "dis" else make_flow_estimator(vo.flow)
 
 
 def stack_pairs(pairs: list[PairSample]) -> dict[str, torch.Tensor]:

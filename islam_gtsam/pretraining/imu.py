@@ -110,8 +110,8 @@ class DenoiserSettings:
     clean_fraction: float = 0.1  # training windows without white noise
     rest_fraction: float = 0.3  # share of time at rest (roughly)
     rest_window_fraction: float = 0.4  # training windows drawn overlapping a rest
-    window: int = 200  # = FrontendConfig.imu_window
-    context: int = 20  # = FrontendConfig.imu_context
+    window: int = 200  # = frontend.imu.window
+    context: int = 20  # = frontend.imu.context
     segment: int = 10  # samples per camera interval (200 Hz / 20 Hz)
     hidden: int = 48
     kernel: int = 7

@@ -191,7 +191,7 @@ def test_dis_finest_scale_is_applied_and_checked():
 
 
 def test_sgbm_on_shrunk_images_reproduces_the_old_half_size_matching_exactly():
-    """The VO now shrinks the images itself (disparity_compute_scale = 2) and SGBM matches what it is
+    """The VO now shrinks the images itself (frontend.stereo.compute_scale = 2) and SGBM matches what it is
     given; the old path (SGBMDisparity(downscale=2) on the working images, upsampled, pooled by 4)
     gives the very same 1/4-grid disparity."""
     from islam_gtsam.frontend.flow import shrink

@@ -28,7 +28,7 @@ def test_real_euroc_log_gives_problem_arrays(real_data):
     assert arrays["dR_imu"].shape == (K, 3, 3) and arrays["cov_imu"].shape == (K, 9, 9)
     assert arrays["dR_imu"].dtype == np.float64 and arrays["imu_valid"].all()
     # an untrained denoiser is the identity: same as no denoiser at all
-    plain = ImuFrontend(None, gyro_psd=front.gyro_psd, acc_psd=front.acc_psd).measure(imu, t_cam)
+    plain = ImuFrontend(None, front.config).measure(imu, t_cam)
     assert np.allclose(arrays["dv_imu"], plain.dv.numpy(), atol=1e-6)
     assert np.allclose(arrays["cov_imu"], plain.cov.numpy(), rtol=1e-4, atol=1e-15)
     fields = {f.name for f in dataclasses.fields(PVGOProblem)}
@@ -78,7 +78,7 @@ def test_build_from_config():
     with pytest.raises(TypeError):  # the earlier (cfg, imu_rate_hz, denoiser) form is gone
         build_imu_frontend(cfg, 200.0, model)
     front = build_imu_frontend(cfg)
-    assert front.denoiser is None and front.gyro_psd == pytest.approx(cfg.frontend.gyro_noise_density**2)
+    assert front.denoiser is None and front.gyro_psd == pytest.approx(cfg.frontend.imu.gyro_noise_density**2)
 
 
 def test_missing_imu_is_a_user_error():

@@ -166,7 +166,7 @@ def test_shipped_posenet_on_real_pairs(real_data, a, b):
         # KITTI's aspect kept, as tests/test_pipeline.py runs it; with the flow at the full working size,
         # since at half of 640 x 192 the scale fit itself is 5.5 % short even with the TRUE rotation and
         # direction (benchmarks/frontend.py, row (b)): this case measures the pose network alone
-        {"data.image_height_px": 192, "frontend.flow_compute_scale": 1},
+        {"data.image_height_px": 192, "frontend.vo.flow_compute_scale": 1},
     ],
     ids=["640x448", "640x192-full-res-flow"],
 )

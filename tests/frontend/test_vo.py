@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from islam_gtsam.config import load_config
+from islam_gtsam.config import ScaleConfig, StereoConfig, VOConfig, load_config
 from islam_gtsam.data.sequence import PinholeCamera, Sequence
 from islam_gtsam.errors import IslamError
 from islam_gtsam.frontend.disparity import SGBMDisparity
@@ -116,7 +116,8 @@ def test_implausible_motion_is_flagged():
         OraclePose(T_c[None]),
         working_size=(40, 28),
         factor=1,
-        min_pixels=10,
+        stereo=StereoConfig(compute_scale=1),
+        scale=ScaleConfig(min_pixels=10),
     )
     from islam_gtsam.frontend.vo import PairInputs
 
@@ -154,7 +155,8 @@ def test_vo_forward_is_differentiable_into_the_pose_network():
         net,
         working_size=(40, 28),
         factor=1,
-        min_pixels=10,
+        stereo=StereoConfig(compute_scale=1),
+        scale=ScaleConfig(min_pixels=10),
     )
     inputs = PairInputs(flow, torch.full_like(depth, 5.0), depth, torch.ones_like(depth, dtype=torch.bool), K)
     out = vo.forward(inputs)
@@ -185,11 +187,11 @@ def test_frontend_never_imports_gtsam():
 
 # ---------------------------------------------------------------- reduced resolution, threads, frame reuse
 OLD_FRONTEND = {
-    "frontend.flow_compute_scale": 1,
-    "frontend.disparity_compute_scale": 2,
-    "frontend.sgbm_mode": "sgbm",
-    "frontend.edge_compute_scale": 1,
-    "frontend.frontend_threads": 1,
+    "frontend.vo.flow_compute_scale": 1,
+    "frontend.stereo.compute_scale": 2,
+    "frontend.stereo.sgbm_mode": "sgbm",
+    "frontend.scale.edge_compute_scale": 1,
+    "frontend.vo.threads": 1,
 }
 
 
@@ -222,7 +224,7 @@ def _textured_sequence(n=5, h=370, w=1226, step_px=3.0, disparity_px=20.0):
 
 
 def test_threads_and_pipelined_batches_give_the_same_numbers_as_sequential():
-    """frontend_threads 2 (flow beside disparity + edges, pose net beside the next batch) is a schedule,
+    """frontend.vo.threads 2 (flow beside disparity + edges, pose net beside the next batch) is a schedule,
     not an approximation: identical measurements to the sequential run, batches of 2 over 5 frames
     (two full batches and a remainder)."""
     seq = _textured_sequence()
@@ -236,7 +238,7 @@ def test_threads_and_pipelined_batches_give_the_same_numbers_as_sequential():
     torch.manual_seed(0)
     net = PoseNet()  # one network for both schedules (a fresh one would have other random weights)
     for threads in (1, 2):
-        cfg = load_config(None, {"frontend.frontend_threads": threads})
+        cfg = load_config(None, {"frontend.vo.threads": threads})
         vo = build_vo(cfg, seq, net)
         results.append(vo.measure(seq, batch_size=2, progress=progress if threads == 2 else None))
         vo.close()
@@ -291,6 +293,14 @@ def test_reduced_resolution_inputs_are_on_the_quarter_grid_in_its_pixels():
 
 def test_compute_scales_that_do_not_divide_the_grid_are_user_errors():
     with pytest.raises(IslamError, match="divide"):
-        StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), flow_scale=3)
+        StereoVO(
+            KITTI_CAM,
+            KITTI_BASELINE_M,
+            np.eye(4),
+            DISFlow(),
+            SGBMDisparity(),
+            PoseNet(),
+            vo=VOConfig(flow_compute_scale=3),
+        )
     with pytest.raises(IslamError, match="threads"):
-        StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), threads=0)
+        StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), vo=VOConfig(threads=0))
