@@ -1,4 +1,5 @@
-"""Shared fixtures: the real-data folder (ISLAM_DATA) and small helpers.
+"""Shared fixtures: the real-data folder (ISLAM_DATA) and small helpers (`run_cli`, `one_line_error`:
+`from tests.conftest import run_cli, one_line_error`).
 
 Tests that need real data use `real_data("euroc/V1_01_easy_micro")`: outside CI a missing
 folder skips with a reason; under CI (CI=true) it is a failure, so a wrong path cannot hide them.
@@ -33,3 +34,25 @@ def real_data():
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
+    """Run `islam-gtsam ARGS` in-process (islam_gtsam.cli.main): (exit code, stdout, stderr)."""
+    from islam_gtsam.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    captured = capsys.readouterr()
+    code = exc.value.code
+    return (0 if code is None else int(code)), captured.out, captured.err
+
+
+def one_line_error(code: int, err: str, *needles: str) -> str:
+    """Exit code 1 and exactly one 'error:' line on stderr, no traceback, containing every needle;
+    returns that line."""
+    assert code == 1, err
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]

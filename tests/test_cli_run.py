@@ -12,36 +12,19 @@ import time
 
 import pytest
 
-from islam_gtsam.cli import main
-
-
-def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    captured = capsys.readouterr()
-    code = exc.value.code
-    return (0 if code is None else int(code)), captured.out, captured.err
-
-
-def assert_one_line_error(code: int, err: str, *needles: str) -> None:
-    assert code == 1
-    lines = [line for line in err.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    for needle in needles:
-        assert needle in lines[0], lines[0]
+from tests.conftest import one_line_error, run_cli
 
 
 def test_missing_sequence_folder(tmp_path, capsys):
     code, _, err = run_cli(["run", str(tmp_path / "nope"), "--out", str(tmp_path / "out")], capsys)
-    assert_one_line_error(code, err, "nope", "not found")
+    one_line_error(code, err, "nope", "not found")
 
 
 def test_unknown_format(tmp_path, capsys):
     (tmp_path / "seq").mkdir()
     (tmp_path / "seq" / "readme.txt").write_text("not a sequence")
     code, _, err = run_cli(["run", str(tmp_path / "seq"), "--out", str(tmp_path / "out")], capsys)
-    assert_one_line_error(code, err, "unknown sequence format")
+    one_line_error(code, err, "unknown sequence format")
 
 
 @pytest.mark.parametrize(
@@ -60,13 +43,13 @@ def test_unknown_format(tmp_path, capsys):
 def test_bad_options_are_one_line(real_data, tmp_path, capsys, args, needles):
     euroc = real_data("euroc/V1_01_easy_micro")
     code, _, err = run_cli(["run", str(euroc), "--out", str(tmp_path / "out"), *args], capsys)
-    assert_one_line_error(code, err, *needles)
+    one_line_error(code, err, *needles)
 
 
 def test_out_is_a_file(real_data, tmp_path, capsys):
     (tmp_path / "taken").write_text("x")
     code, _, err = run_cli(["run", str(real_data("euroc/V1_01_easy_micro")), "--out", str(tmp_path / "taken")], capsys)
-    assert_one_line_error(code, err, "is a file")
+    one_line_error(code, err, "is a file")
 
 
 def test_missing_argument_is_a_usage_error(capsys):
@@ -200,4 +183,4 @@ def test_demo_prints_the_table_and_reuses_its_sequence(tmp_path, capsys):
     assert code == 0 and png.stat().st_mtime_ns == mtime  # not rendered again
 
     code, _, err = run_cli(["demo", "--out", str(out), "--set", "sim.duration_s=0.8"], capsys)
-    assert_one_line_error(code, err, "other settings")
+    one_line_error(code, err, "other settings")

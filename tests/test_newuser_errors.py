@@ -19,26 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from islam_gtsam.cli import main
 from islam_gtsam.config import load_config
 from islam_gtsam.errors import IslamError
+from tests.conftest import one_line_error, run_cli
 from tests.data.builders import write_csv, write_euroc
-
-
-def run_cli(args, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    captured = capsys.readouterr()
-    return (0 if exc.value.code is None else int(exc.value.code)), captured.out, captured.err
-
-
-def one_line_error(code, err, *needles):
-    assert code == 1, err
-    lines = [line for line in err.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and "Traceback" not in err, err
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture

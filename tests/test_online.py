@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from islam_gtsam.data.trajectory_io import read_tum
-from tests.test_cli_run import run_cli
+from tests.conftest import run_cli
 
 
 def test_online_run_writes_the_batch_outputs_and_latency(real_data, tmp_path, capsys):

@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -49,6 +48,7 @@ from islam_gtsam.frontend.torch_lie import so3_log
 from islam_gtsam.geometry.lie import make_se3, quat_wxyz_to_rotmat
 from islam_gtsam.geometry.lie import so3_log as lie_so3_log
 from islam_gtsam.learning import distributed
+from islam_gtsam.pretraining.steps import train_steps, warmup_cosine
 from islam_gtsam.sim.imu_sim import ImuNoise
 from islam_gtsam.sim.profiles import body_rotations, camera_preset
 
@@ -398,52 +398,21 @@ def train(
     rng = np.random.default_rng(seed)
     model = make_model(settings)
     opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=1e-5)
-    warmup = max(1, settings.steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt,
-        lambda k: (
-            (k + 1) / warmup
-            if k < warmup
-            else 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * (k - warmup) / max(1, settings.steps - warmup)))
-        ),
-    )
-    history = []
-    model.train()
-    t0 = time.perf_counter()
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(settings.steps))
     ctx = distributed.context()  # under torchrun: every rank draws the same batch and trains on its shard
-    for step in range(settings.steps):
+
+    def step_loss(step: int) -> tuple[torch.Tensor | None, float, dict[str, float]]:
         batch = _batch(rng, logs, settings)
         # the rest detector learns first (BCE); the bias term, whose errors are huge while the detector
         # still fires in motion, is ramped in over the second quarter of the run
         ramp = float(np.clip((step - settings.steps / 4) / (settings.steps / 4), 0.0, 1.0))
         if ctx.enabled:
-            loss, parts = _shard_loss(model, batch, settings, ramp * settings.w_bias, ctx)
-            opt.zero_grad(set_to_none=True)
-            if loss is not None:
-                loss.backward()
-            distributed.sum_gradients(model.parameters(), ctx)  # = the global batch's gradient
-            loss_value = parts.pop("loss")
-        else:
-            loss, parts = denoiser_loss(model, batch, settings, bias_weight=ramp * settings.w_bias)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            loss_value = loss.item()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-        opt.step()
-        sched.step()
-        if not math.isfinite(loss_value):
-            raise RuntimeError(f"denoiser pretraining diverged at step {step} (loss {loss_value})")
-        history.append({"step": step, "loss": loss_value, **parts})
-        if progress is not None:
-            progress("denoiser train", step + 1, settings.steps)
-    log.info(
-        "denoiser: %d steps in %.0f s, last loss %.4f",
-        settings.steps,
-        time.perf_counter() - t0,
-        float(np.mean([h["loss"] for h in history[-20:]])),
-    )
-    distributed.assert_in_sync(model, ctx)
-    model.eval()
+            shard_loss, parts = _shard_loss(model, batch, settings, ramp * settings.w_bias, ctx)
+            return shard_loss, parts.pop("loss"), parts
+        loss, parts = denoiser_loss(model, batch, settings, bias_weight=ramp * settings.w_bias)
+        return loss, loss.item(), parts
+
+    history = train_steps(model, opt, sched, settings.steps, step_loss, "denoiser", ctx, progress)
     return model, history
 
 

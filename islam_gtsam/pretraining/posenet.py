@@ -45,6 +45,7 @@ from islam_gtsam.io_utils import provenance
 from islam_gtsam.learning import distributed
 from islam_gtsam.learning.checkpoint import load_checkpoint, plain, save_checkpoint
 from islam_gtsam.pretraining import data as pdata
+from islam_gtsam.pretraining.steps import train_steps, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -378,54 +379,23 @@ def train(
     rng = np.random.default_rng(seed)
     model = PoseNet(tuple(settings.channels), settings.hidden, settings.refine_iterations, settings.refine_stride)
     opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
-    warmup = max(1, settings.steps // 20)
-
-    def lr_at(step: int) -> float:  # linear warm-up, cosine decay to 5 %
-        if step < warmup:
-            return (step + 1) / warmup
-        x = (step - warmup) / max(1, settings.steps - warmup)
-        return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * x))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(settings.steps))  # linear warm-up, cosine to 5 %
     buckets = list(_buckets(pairs).values())
     weights = np.array([len(b) for b in buckets], dtype=np.float64)
-    history: list[dict[str, float]] = []
-    model.train()
     ctx = distributed.context()  # under torchrun: every rank draws the same batch and trains on its shard
-    t0 = time.perf_counter()
-    for step in range(settings.steps):
+
+    def step_loss(step: int) -> tuple[torch.Tensor | None, float, dict[str, float]]:
         batch = _sample_batch(rng, buckets, weights, pairs, settings.batch_size)
         if ctx.enabled:
-            loss, parts = _shard_loss(model, batch, settings, ctx)
-            opt.zero_grad(set_to_none=True)
-            if loss is not None:
-                loss.backward()
-            distributed.sum_gradients(model.parameters(), ctx)  # = the global batch's gradient
-            loss_value = settings.w_rot * parts["rot_rad"] + parts["dir"]
-        else:
-            h, w = batch["flow"].shape[-2:]
-            # the regression is trained; the refinement layer has no weights and would only slow this down
-            omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
-            loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            loss_value = loss.item()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-        opt.step()
-        sched.step()
-        if not math.isfinite(loss_value):
-            raise RuntimeError(f"pose-network pretraining diverged at step {step} (loss {loss_value})")
-        history.append({"step": step, "loss": loss_value, **parts})
-        if progress is not None:
-            progress("posenet train", step + 1, settings.steps)
-    log.info(
-        "posenet: %d steps in %.0f s, last loss %.4f",
-        settings.steps,
-        time.perf_counter() - t0,
-        float(np.mean([h["loss"] for h in history[-20:]])),
-    )
-    distributed.assert_in_sync(model, ctx)
-    model.eval()
+            shard_loss, parts = _shard_loss(model, batch, settings, ctx)
+            return shard_loss, settings.w_rot * parts["rot_rad"] + parts["dir"], parts
+        h, w = batch["flow"].shape[-2:]
+        # the regression is trained; the refinement layer has no weights and would only slow this down
+        omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
+        loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
+        return loss, loss.item(), parts
+
+    history = train_steps(model, opt, sched, settings.steps, step_loss, "posenet", ctx, progress)
     return model, history
 
 

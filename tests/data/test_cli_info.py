@@ -9,15 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from islam_gtsam.cli import main
+from tests.conftest import run_cli
 from tests.data.builders import write_euroc
-
-
-def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    out, err = capsys.readouterr()
-    return int(exc.value.code or 0), out, err
 
 
 @pytest.mark.data
