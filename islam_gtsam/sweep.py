@@ -449,6 +449,42 @@ def run_sweep(
         address: a Ray cluster ('ray://HOST:PORT', 'auto', 'HOST:PORT'); default $RAY_ADDRESS.
         retries: extra attempts of a failed task (1: retried once).
     """
+    _check_tasks(tasks, workers, retries)
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    chosen = resolve_backend(backend, workers, address)
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results, jobs = _plan(tasks, out_root, name)
+    skipped = sum(r is not None and r.status == "skipped" for r in results)
+    log.info(
+        "sweep %s: %d tasks, %d finished earlier, %d to run on %s (%d workers)",
+        name,
+        len(tasks),
+        skipped,
+        len(jobs),
+        chosen,
+        workers,
+    )
+    finish = _finisher(results)
+    try:
+        if jobs:
+            if chosen == "ray":
+                _run_ray(jobs, name, workers, retries, finish, address)
+            elif chosen == "process":
+                _run_processes(jobs, name, min(workers, len(jobs)), retries, finish)
+            else:
+                _run_inline(jobs, name, workers, retries, finish)
+    finally:
+        _write_summary(out_root, name, chosen, workers, address, time.perf_counter() - t0, results)
+    report = SweepReport([r for r in results if r is not None], chosen, workers, time.perf_counter() - t0)
+    for r in report.failed:
+        log.error("sweep %s: task %s failed: %s", name, r.name, r.error)
+    return report
+
+
+def _check_tasks(tasks: Sequence[Task], workers: int, retries: int) -> None:
+    """Errors for a bad worker / retry count and for task names that are not unique plain folder names."""
     if workers < 1:
         raise IslamError(f"--workers must be >= 1, got {workers}")
     if retries < 0:
@@ -460,11 +496,11 @@ def run_sweep(
     bad = [n for n in names if not n or n in (".", "..") or os.sep in n or (os.altsep and os.altsep in n)]
     if bad:
         raise ValueError(f"task names must be plain folder names: {bad}")
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    chosen = resolve_backend(backend, workers, address)
-    out_root = Path(out_root)
-    out_root.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+
+
+def _plan(tasks: Sequence[Task], out_root: Path, name: str) -> tuple[list[TaskResult | None], list[_Job]]:
+    """Per task: 'skipped' when its folder's mark has the same key, 'failed' when it holds a task with
+    other arguments, else a job to run (results[i] None until it finishes)."""
     results: list[TaskResult | None] = [None] * len(tasks)
     jobs: list[_Job] = []
     for i, task in enumerate(tasks):
@@ -487,16 +523,12 @@ def run_sweep(
             )
         else:
             jobs.append(_Job(i, task, out_dir, key))
-    skipped = sum(r is not None and r.status == "skipped" for r in results)
-    log.info(
-        "sweep %s: %d tasks, %d finished earlier, %d to run on %s (%d workers)",
-        name,
-        len(tasks),
-        skipped,
-        len(jobs),
-        chosen,
-        workers,
-    )
+    return results, jobs
+
+
+def _finisher(results: list[TaskResult | None]) -> Callable[[_Job, dict | None], None]:
+    """The callback the backends call once per job: its mark (None = failed after its retries) becomes
+    results[job.index]."""
 
     def finish(job: _Job, mark: dict | None) -> None:
         if mark is None:
@@ -505,7 +537,7 @@ def run_sweep(
             )
             log.error("task %s failed after %d attempts: %s", job.task.name, job.attempt, job.errors[-1])
         else:
-            results[job.index] = TaskResult(
+            done = TaskResult(
                 job.task.name,
                 "done",
                 job.out_dir,
@@ -513,37 +545,39 @@ def run_sweep(
                 attempts=job.attempt,
                 wall_s=float(mark.get("wall_s", 0.0)),
             )
-            log.info("task %s done in %.1f s", job.task.name, results[job.index].wall_s)
+            results[job.index] = done
+            log.info("task %s done in %.1f s", job.task.name, done.wall_s)
 
-    try:
-        if jobs:
-            if chosen == "ray":
-                _run_ray(jobs, name, workers, retries, finish, address)
-            elif chosen == "process":
-                _run_processes(jobs, name, min(workers, len(jobs)), retries, finish)
-            else:
-                _run_inline(jobs, name, workers, retries, finish)
-    finally:
-        done = [r for r in results if r is not None]
-        write_json_atomic(
-            out_root / f"{name}{SUMMARY_SUFFIX}",
-            {
-                "sweep": name,
-                "backend": chosen,
-                "workers": workers,
-                "address": address,
-                "wall_s": time.perf_counter() - t0,
-                "complete": len(done) == len(tasks),
-                "tasks": [
-                    {"name": r.name, "status": r.status, "attempts": r.attempts, "wall_s": r.wall_s, "error": r.error}
-                    for r in done
-                ],
-            },
-        )
-    report = SweepReport([r for r in results if r is not None], chosen, workers, time.perf_counter() - t0)
-    for r in report.failed:
-        log.error("sweep %s: task %s failed: %s", name, r.name, r.error)
-    return report
+    return finish
+
+
+def _write_summary(
+    out_root: Path,
+    name: str,
+    chosen: str,
+    workers: int,
+    address: str | None,
+    wall_s: float,
+    results: list[TaskResult | None],
+) -> None:
+    """out_root/<name>.json: the sweep's backend and every finished task's status (written also when
+    the sweep is interrupted)."""
+    done = [r for r in results if r is not None]
+    write_json_atomic(
+        out_root / f"{name}{SUMMARY_SUFFIX}",
+        {
+            "sweep": name,
+            "backend": chosen,
+            "workers": workers,
+            "address": address,
+            "wall_s": wall_s,
+            "complete": len(done) == len(results),
+            "tasks": [
+                {"name": r.name, "status": r.status, "attempts": r.attempts, "wall_s": r.wall_s, "error": r.error}
+                for r in done
+            ],
+        },
+    )
 
 
 # ------------------------------------------------------------------------------------------ CLI helpers

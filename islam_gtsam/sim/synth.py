@@ -176,25 +176,10 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     t_ns, T = _fit_window(t_ns, T, sim, src)
     t_origin = int(t_ns[0])
     t_s = (t_ns - t_origin) * 1e-9
-    knot = sim.knot_spacing_s or max(0.05, float(np.median(np.diff(t_s))))
-    spline = fit_spline(t_s, T, knot, sim.spline_smoothing)
-    residual = fit_residuals(spline, t_s, T)
-    if src is not None and (residual["position_rms_m"] > 0.05 or residual["rotation_rms_rad"] > 0.02):
-        log.warning(
-            "the spline departs from the trajectory file by %.3f m / %.3f rad RMS; "
-            "lower sim.knot_spacing_s or sim.spline_smoothing if that matters",
-            residual["position_rms_m"],
-            residual["rotation_rms_rad"],
-        )
+    spline, residual = _fit_trajectory(t_s, T, sim, src)
     noise = read_imu_yaml(sim.imu_yaml) if sim.imu_yaml else ImuNoise()
     noise = noise.scaled(sim.imu_noise_scale)
-    margin_ns = int(round(spline.dt_s * 1e9))  # one knot inside each end
-    # Profiles are sampled 1 s beyond both ends; a file starts sim.start_s after its first pose.
-    t_lo = max(t_origin + margin_ns, t_file0 + (int(sim.start_s * 1e9) if src is not None else int(1e9)))
-    t_hi = t_origin + int(spline.t_end_s * 1e9) - margin_ns
-    if src is None or sim.duration_s:
-        duration = sim.duration_s or PROFILE_DEFAULT_DURATION_S
-        t_hi = min(t_hi, t_lo + int(duration * 1e9))
+    t_lo, t_hi = _time_span(spline, t_origin, t_file0, sim, src)
     if sim.real_imu:
         frame_t, imu, gt_t, bg, ba, imu_note = _real_imu(src, t_lo, t_hi, rate)
         imu_gap = None
@@ -209,14 +194,94 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     gains = _exposure_gains(len(frame_t), rate, sim.exposure_change, rng["exposure"])
     gap_plan = None
     if gap_on:
-        gap_plan = gapmod.make_gap_plan(gap_cfg, camera, len(frame_t), rate, rng_gap["camera"])
-        if gap_cfg.texture_mix > 0 or gap_cfg.texture_contrast != 1.0 or gap_cfg.texture_scale != 1.0:
-            textures = gapmod.gap_textures(textures, gap_cfg, rng_gap["textures"])
-        if gap_cfg.light_ambient != 0.55 or gap_cfg.light_tilt_deg != 0.0:
-            world = gapmod.gap_world(world, gap_cfg, rng_gap["world"])
-        gap_plan.realized["light_dir_world"] = list(world.light_dir_world)
-        gap_plan.realized["imu"] = imu_gap
-    meta = {
+        gap_plan, world, textures = _apply_gap(gap_cfg, camera, len(frame_t), rate, rng_gap, world, textures, imu_gap)
+    meta = _metadata(
+        sim, seed, described, src, imu_note, spline, residual, world, preset, camera, baseline, rate, frame_t, imu
+    )
+    if gap_plan is not None:
+        meta["gap"] = gap_plan.realized
+        meta["synthetic"].append("domain gap (metadata 'gap')")
+    return SynthPlan(
+        sim,
+        seed,
+        camera,
+        baseline,
+        preset.T_body_cam0,
+        rate,
+        spline,
+        t_origin,
+        frame_t,
+        imu,
+        sim.real_imu,
+        noise,
+        gt_t,
+        bg,
+        ba,
+        world,
+        textures,
+        gains,
+        meta,
+        gap_plan,
+    )
+
+
+def _fit_trajectory(t_s: np.ndarray, T: np.ndarray, sim: SimConfig, src: SourceTrajectory | None):
+    """(spline, fit residuals) of the trajectory samples; a warning when it departs from a file."""
+    knot = sim.knot_spacing_s or max(0.05, float(np.median(np.diff(t_s))))
+    spline = fit_spline(t_s, T, knot, sim.spline_smoothing)
+    residual = fit_residuals(spline, t_s, T)
+    if src is not None and (residual["position_rms_m"] > 0.05 or residual["rotation_rms_rad"] > 0.02):
+        log.warning(
+            "the spline departs from the trajectory file by %.3f m / %.3f rad RMS; "
+            "lower sim.knot_spacing_s or sim.spline_smoothing if that matters",
+            residual["position_rms_m"],
+            residual["rotation_rms_rad"],
+        )
+    return spline, residual
+
+
+def _time_span(spline, t_origin: int, t_file0: int, sim: SimConfig, src: SourceTrajectory | None) -> tuple[int, int]:
+    """(t_lo, t_hi) [ns] of the frames: one knot inside each end of the spline. Profiles are sampled
+    1 s beyond both ends; a file starts sim.start_s after its first pose."""
+    margin_ns = int(round(spline.dt_s * 1e9))
+    t_lo = max(t_origin + margin_ns, t_file0 + (int(sim.start_s * 1e9) if src is not None else int(1e9)))
+    t_hi = t_origin + int(spline.t_end_s * 1e9) - margin_ns
+    if src is None or sim.duration_s:
+        duration = sim.duration_s or PROFILE_DEFAULT_DURATION_S
+        t_hi = min(t_hi, t_lo + int(duration * 1e9))
+    return t_lo, t_hi
+
+
+def _apply_gap(gap_cfg, camera, n_frames: int, rate: float, rng_gap: dict, world, textures, imu_gap):
+    """(gap plan, world, textures) with the domain gap's camera plan, textures and lighting."""
+    gap_plan = gapmod.make_gap_plan(gap_cfg, camera, n_frames, rate, rng_gap["camera"])
+    if gap_cfg.texture_mix > 0 or gap_cfg.texture_contrast != 1.0 or gap_cfg.texture_scale != 1.0:
+        textures = gapmod.gap_textures(textures, gap_cfg, rng_gap["textures"])
+    if gap_cfg.light_ambient != 0.55 or gap_cfg.light_tilt_deg != 0.0:
+        world = gapmod.gap_world(world, gap_cfg, rng_gap["world"])
+    gap_plan.realized["light_dir_world"] = list(world.light_dir_world)
+    gap_plan.realized["imu"] = imu_gap
+    return gap_plan, world, textures
+
+
+def _metadata(
+    sim: SimConfig,
+    seed: int,
+    described: str,
+    src: SourceTrajectory | None,
+    imu_note: str,
+    spline,
+    residual: dict,
+    world,
+    preset,
+    camera,
+    baseline: float,
+    rate: float,
+    frame_t: np.ndarray,
+    imu,
+) -> dict:
+    """metadata.json of the render (without the domain gap's part)."""
+    return {
         "generator": "islam-gtsam synth",
         "trajectory": described,
         "real": [p for p, real in (("trajectory", src is not None), ("imu", sim.real_imu)) if real],
@@ -260,31 +325,6 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         "duration_s": float((frame_t[-1] - frame_t[0]) * 1e-9),
         "versions": _versions(),
     }
-    if gap_plan is not None:
-        meta["gap"] = gap_plan.realized
-        meta["synthetic"].append("domain gap (metadata 'gap')")
-    return SynthPlan(
-        sim,
-        seed,
-        camera,
-        baseline,
-        preset.T_body_cam0,
-        rate,
-        spline,
-        t_origin,
-        frame_t,
-        imu,
-        sim.real_imu,
-        noise,
-        gt_t,
-        bg,
-        ba,
-        world,
-        textures,
-        gains,
-        meta,
-        gap_plan,
-    )
 
 
 def _validate(sim: SimConfig) -> None:
