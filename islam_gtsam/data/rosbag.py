@@ -153,6 +153,31 @@ def _calibration_dir(bag: Path, configured: str) -> Path:
     )
 
 
+def _image_stamps(reader, s: _Stream) -> tuple[np.ndarray, np.ndarray]:
+    """(header stamps [N], bag receive times [N]) of an image stream, in bag order."""
+    t_head, t_bag = [], []
+    for conn, t_ns, raw in reader.messages(connections=s.connections):
+        msg = reader.deserialize(raw, conn.msgtype)
+        t_head.append(_stamp_ns(msg, t_ns))
+        t_bag.append(t_ns)
+    return np.asarray(t_head, dtype=np.int64), np.asarray(t_bag, dtype=np.int64)
+
+
+def _read_imu(reader, s: _Stream, max_imu_gap_s: float, source: str) -> ImuSamples | None:
+    """The IMU stream's samples (None when it holds no messages), checked for order and gaps."""
+    rows = []
+    for conn, t_ns, raw in reader.messages(connections=s.connections):
+        m = reader.deserialize(raw, conn.msgtype)
+        w, a = m.angular_velocity, m.linear_acceleration
+        rows.append((_stamp_ns(m, t_ns), w.x, w.y, w.z, a.x, a.y, a.z))
+    if not rows:
+        return None
+    arr = np.asarray([r[1:] for r in rows], dtype=np.float64)
+    imu = ImuSamples(np.asarray([r[0] for r in rows], dtype=np.int64), arr[:, :3].copy(), arr[:, 3:].copy())
+    check_imu(imu, max_imu_gap_s, source)
+    return imu
+
+
 def read_rosbag(
     path: str | Path, topics: str | dict | None = None, calibration: str = "", max_imu_gap_s: float = 0.05
 ) -> Sequence:
@@ -205,17 +230,8 @@ def read_rosbag(
 
     s0, s1, s_imu = stream("cam0", True), stream("cam1", True), stream("imu", False)
 
-    def stamps(s: _Stream) -> tuple[np.ndarray, np.ndarray]:
-        """(header stamps [N], bag receive times [N]) of an image stream, in bag order."""
-        t_head, t_bag = [], []
-        for conn, t_ns, raw in reader.messages(connections=s.connections):
-            msg = reader.deserialize(raw, conn.msgtype)
-            t_head.append(_stamp_ns(msg, t_ns))
-            t_bag.append(t_ns)
-        return np.asarray(t_head, dtype=np.int64), np.asarray(t_bag, dtype=np.int64)
-
-    t0_ns, bag0_ns = stamps(s0)
-    t1_ns, bag1_ns = stamps(s1)
+    t0_ns, bag0_ns = _image_stamps(reader, s0)
+    t1_ns, bag1_ns = _image_stamps(reader, s1)
     if len(t0_ns) == 0 or len(t1_ns) == 0:
         reader.close()
         raise IslamError(f"{bag}: the image topics {names['cam0']} / {names['cam1']} hold no messages")
@@ -224,17 +240,7 @@ def read_rosbag(
     period_ns = int(np.median(np.diff(t0_ns))) if len(t0_ns) > 1 else 10**8
     i0, i1 = match_stereo(t0_ns, t1_ns, min(2_000_000, period_ns // 4), str(bag))
 
-    imu = None
-    if s_imu is not None:
-        rows = []
-        for conn, t_ns, raw in reader.messages(connections=s_imu.connections):
-            m = reader.deserialize(raw, conn.msgtype)
-            w, a = m.angular_velocity, m.linear_acceleration
-            rows.append((_stamp_ns(m, t_ns), w.x, w.y, w.z, a.x, a.y, a.z))
-        if rows:
-            arr = np.asarray([r[1:] for r in rows], dtype=np.float64)
-            imu = ImuSamples(np.asarray([r[0] for r in rows], dtype=np.int64), arr[:, :3].copy(), arr[:, 3:].copy())
-            check_imu(imu, max_imu_gap_s, f"{bag}:{names['imu']}")
+    imu = None if s_imu is None else _read_imu(reader, s_imu, max_imu_gap_s, f"{bag}:{names['imu']}")
     if imu is None:
         log.warning("%s: no IMU messages on %s; the sequence has no IMU", bag, names["imu"])
 
