@@ -504,6 +504,24 @@ def refinement_sensitivity(model: PoseNet, pairs: list[pdata.PairSample]) -> dic
     return {k: {"median": float(np.median(v)), "max": float(np.max(v))} for k, v in out.items()}
 
 
+def _with_fresh_weight_head(payload: dict[str, Any], source: str | Path) -> PoseNet:
+    """The checkpoint's PoseNet (its regression weights) with a fresh confidence head."""
+    config = dict(payload.get("model_config") or {})
+    config["channels"] = tuple(config.get("channels", PoseNet().config["channels"]))
+    config["weight_head"] = True
+    if not config.get("refine_iterations"):
+        raise IslamError(
+            f"checkpoint {source} has no epipolar refinement (refine_iterations 0): "
+            "a weight head needs one; give a refined posenet.pt"
+        )
+    model = PoseNet(**config)
+    regression = {k: v for k, v in payload["state_dict"].items() if not k.startswith("weight_head.")}
+    missing, unexpected = model.load_state_dict(regression, strict=False)
+    if unexpected or any(not k.startswith("weight_head.") for k in missing):
+        raise IslamError(f"checkpoint {source} does not fit PoseNet({config}); was it made with another version?")
+    return model
+
+
 def pretrain_weight_head(
     source: str | Path,
     out: str | Path,
@@ -520,19 +538,7 @@ def pretrain_weight_head(
     also stored in the checkpoint's meta["weight_head"].
     """
     payload = load_checkpoint(source, "posenet")
-    config = dict(payload.get("model_config") or {})
-    config["channels"] = tuple(config.get("channels", PoseNet().config["channels"]))
-    config["weight_head"] = True
-    if not config.get("refine_iterations"):
-        raise IslamError(
-            f"checkpoint {source} has no epipolar refinement (refine_iterations 0): "
-            "a weight head needs one; give a refined posenet.pt"
-        )
-    model = PoseNet(**config)
-    regression = {k: v for k, v in payload["state_dict"].items() if not k.startswith("weight_head.")}
-    missing, unexpected = model.load_state_dict(regression, strict=False)
-    if unexpected or any(not k.startswith("weight_head.") for k in missing):
-        raise IslamError(f"checkpoint {source} does not fit PoseNet({config}); was it made with another version?")
+    model = _with_fresh_weight_head(payload, source)
     seeds = pdata.seeds(seed)
     t0 = time.perf_counter()
     data_rng = np.random.default_rng(seeds["posenet_data"])
