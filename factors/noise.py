@@ -94,6 +94,7 @@ def robust(base: gtsam.noiseModel.Base, kind: str, k: float) -> gtsam.noiseModel
         return base
     if not np.isfinite(k) or k <= 0:
         raise IslamError(f"robust kernel parameter must be positive, got {k!r}")
+    m_est: gtsam.noiseModel.mEstimator.Base
     if kind == "huber":
         m_est = gtsam.noiseModel.mEstimator.Huber.Create(float(k))
     elif kind == "cauchy":

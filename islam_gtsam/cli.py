@@ -10,6 +10,7 @@ import errno
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -138,7 +139,7 @@ def loops_cmd(
     if is_pairs:
         # isolated pairs (0, 1), (2, 3), ...: no neighbouring frames for the temporal check, and a
         # pair's frames are 1 apart
-        changes = {}
+        changes: dict[str, Any] = {}
         if loop_cfg.temporal_min_support:
             changes["temporal_min_support"] = 0
         if loop_cfg.min_frame_gap > 1:
@@ -632,7 +633,7 @@ def _verbose_first(argv: list[str]) -> list[str]:
     return flags + [a for a in argv[:end] if a not in ("-v", "--verbose")] + argv[end:]
 
 
-def _interrupted(exc: BaseException) -> bool:
+def _interrupted(exc: BaseException | None) -> bool:
     """Whether exc is (or was caused by) a KeyboardInterrupt: typer turns Ctrl-C into SystemExit(130)."""
     seen = set()
     while exc is not None and id(exc) not in seen:

@@ -57,7 +57,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO[Any]]:
         raise
 
 
-def _os_error_in_chain(exc: BaseException) -> OSError | None:
+def _os_error_in_chain(exc: BaseException | None) -> OSError | None:
     """The file-system OSError behind `exc` (itself, or its __cause__ / __context__ chain), if any."""
     seen: set[int] = set()
     while exc is not None and id(exc) not in seen:

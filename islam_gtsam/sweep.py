@@ -284,13 +284,13 @@ def _run_processes(jobs: list[_Job], name: str, workers: int, retries: int, fini
         while queue or running:
             while queue and len(running) < workers:
                 start(queue.pop(0))
-            conns = {entry[2]: entry[0] for entry in running.values()}
+            conns: dict[Any, tuple[_Job, Any]] = {entry[2]: (entry[0], entry[2]) for entry in running.values()}
             ready = mp_wait(list(running) + list(conns))
             for obj in ready:
                 if obj in conns:  # read the message first: a large one would block the child's exit
-                    job = conns[obj]
+                    job, pipe = conns[obj]
                     try:
-                        messages[job.index] = obj.recv()
+                        messages[job.index] = pipe.recv()
                     except (EOFError, OSError):
                         pass
             for obj in ready:

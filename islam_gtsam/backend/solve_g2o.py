@@ -87,6 +87,7 @@ def solve_g2o(
         raise IslamError(f"{path}: no edges or no vertices read")
     keys = sorted(int(k) for k in initial.keys())
     first = keys[0]
+    prior: gtsam.NonlinearFactor
     if dim == 3:
         prior = gtsam.PriorFactorPose3(first, initial.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA))
     else:

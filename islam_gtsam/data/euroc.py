@@ -241,7 +241,9 @@ def read_camera_csv(cam_dir: Path) -> tuple[np.ndarray, list[Path]]:
     csv_path = cam_dir / "data.csv"
     if not csv_path.is_file():
         raise IslamError(f"{csv_path}: file not found")
-    t_list, files, missing = [], [], []
+    t_list: list[int] = []
+    files: list[Path] = []
+    missing: list[str] = []
     with open(csv_path, encoding="utf-8", errors="replace") as handle:
         for line_no, line in enumerate(handle, 1):
             line = line.strip()
@@ -264,9 +266,9 @@ def read_camera_csv(cam_dir: Path) -> tuple[np.ndarray, list[Path]]:
         log.warning("%s: %d rows without an image skipped (first: %s)", csv_path, len(missing), missing[0])
     if not files:
         raise IslamError(f"{csv_path}: none of its rows has an image in {cam_dir / 'data'}")
-    t_ns = np.asarray(t_list, dtype=np.int64)
-    check_increasing(t_ns, str(csv_path))
-    return t_ns, files
+    times = np.asarray(t_list, dtype=np.int64)
+    check_increasing(times, str(csv_path))
+    return times, files
 
 
 def match_stereo(t0_ns: np.ndarray, t1_ns: np.ndarray, tolerance_ns: int, source: str) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -193,7 +193,8 @@ def pose_graph_from_gtsam(
     (TORO files have no vertices), the initial poses chain the edges from the first key at the
     identity, in file order, as the edge list's spanning tree.
     """
-    edges = [nfg.at(n) for n in range(nfg.size())]
+    # pybind hands back each factor as its own class (BetweenFactorPose3); the stubs say NonlinearFactor
+    edges = [cast("gtsam.BetweenFactorPose3", nfg.at(n)) for n in range(nfg.size())]
     keys = sorted({int(k) for f in edges for k in f.keys()})
     if not edges or not keys:
         raise IslamError(f"pose graph {name or ''} has no BetweenFactorPose3 edges")
@@ -201,7 +202,7 @@ def pose_graph_from_gtsam(
     ei = np.array([position[int(f.keys()[0])] for f in edges], dtype=np.int64)
     ej = np.array([position[int(f.keys()[1])] for f in edges], dtype=np.int64)
     T_ij = np.stack([f.measured().matrix() for f in edges])
-    info = np.stack([f.noiseModel().information() for f in edges])
+    info = np.stack([cast("gtsam.noiseModel.Gaussian", f.noiseModel()).information() for f in edges])
     T = np.full((len(keys), 4, 4), np.nan)
     if values is not None and all(values.exists(k) for k in keys):
         T = np.stack([values.atPose3(k).matrix() for k in keys])

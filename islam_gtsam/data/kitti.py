@@ -206,6 +206,7 @@ def read_kitti_frames_excerpt(folder: Path) -> Sequence:
     if index.size == 0:
         raise IslamError(f"{folder}: no left frames <prefix>-<N>.png")
     times_path, poses_path = _one_file(folder, "*_times.txt"), _one_file(folder, "*_poses.txt")
+    assert times_path is not None  # _one_file raises for a missing timestamps file
     times_ns = read_kitti_times(times_path)
     if index[-1] >= len(times_ns):
         raise IslamError(f"{times_path}: {len(times_ns)} stamps, but frame {index[-1]} is present")
@@ -219,12 +220,13 @@ def read_kitti_frames_excerpt(folder: Path) -> Sequence:
     right_files = [right.get(int(i)) for i in index]
 
     def load_stereo(k: int) -> tuple[np.ndarray, np.ndarray]:
-        if right_files[k] is None:
+        right_file = right_files[k]
+        if right_file is None:
             raise IslamError(
                 f"{folder}: frame {index[k]} has no right image "
                 f"(right images exist for frames {sorted(right)}); use Sequence.left(k)"
             )
-        return read_gray(left_files[k]), read_gray(right_files[k])
+        return read_gray(left_files[k]), read_gray(right_file)
 
     return Sequence(
         name=folder.name,

@@ -61,7 +61,7 @@ def is_rosbag(path: str | Path) -> bool:
     )
 
 
-def parse_topics(text: str) -> dict[str, str]:
+def parse_topics(text: str | None) -> dict[str, str]:
     """'cam0=/a,imu=/b' -> the default topics with those replaced; IslamError naming a bad entry."""
     topics = dict(DEFAULT_TOPICS)
     for item in filter(None, (part.strip() for part in (text or "").split(","))):
@@ -81,9 +81,9 @@ def _stamp_ns(msg, fallback_ns: int) -> int:
     stamp = getattr(header, "stamp", None)
     if stamp is None:
         return int(fallback_ns)
-    sec = getattr(stamp, "sec", None)
-    nsec = getattr(stamp, "nanosec", None)
-    if sec is None:  # ROS1 Time as rosbags models it
+    if getattr(stamp, "sec", None) is not None:
+        sec, nsec = stamp.sec, getattr(stamp, "nanosec", 0)
+    else:  # ROS1 Time as rosbags models it
         sec, nsec = getattr(stamp, "secs", 0), getattr(stamp, "nsecs", 0)
     value = int(sec) * 1_000_000_000 + int(nsec)
     return value if value > 0 else int(fallback_ns)
@@ -229,6 +229,7 @@ def read_rosbag(
         return _Stream(by_topic[topic], by_topic[topic][0].msgtype)
 
     s0, s1, s_imu = stream("cam0", True), stream("cam1", True), stream("imu", False)
+    assert s0 is not None and s1 is not None  # a missing required stream raised
 
     t0_ns, bag0_ns = _image_stamps(reader, s0)
     t1_ns, bag1_ns = _image_stamps(reader, s1)

@@ -8,6 +8,7 @@ samples, gravity in the world frame (z up) and optional ground truth of the body
 from __future__ import annotations
 
 import contextlib
+import os
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -336,7 +337,7 @@ def list_images(folder: Path) -> list[Path]:
     return files
 
 
-def read_gray(path: str) -> np.ndarray:
+def read_gray(path: str | os.PathLike) -> np.ndarray:
     """Read one image as grayscale uint8 [H, W]; an unreadable file is an IslamError naming it."""
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
@@ -346,6 +347,7 @@ def read_gray(path: str) -> np.ndarray:
         image = cv2.cvtColor(image, code)
     if image.dtype != np.uint8:  # 16-bit PNGs (some simulators) scaled to 8 bits
         if np.issubdtype(image.dtype, np.integer):
-            image = (image.astype(np.float32) * (255.0 / np.iinfo(image.dtype).max)).round()
+            top = float(np.iinfo(str(image.dtype)).max)  # an integer dtype here
+            image = (image.astype(np.float32) * (255.0 / top)).round()
         image = np.clip(image, 0, 255).astype(np.uint8)
     return image

@@ -356,12 +356,12 @@ def read_trajectory(
         gt = read_euroc_csv(path)
         return Trajectory(gt.T_world_body, gt.t_ns, "euroc", label)
     T = read_kitti_poses(path)
-    t_ns = None
-    if times_path is not None:
-        t_ns = read_kitti_times(times_path)
-        if t_ns.shape[0] != T.shape[0]:
-            raise IslamError(
-                f"{times_path} has {t_ns.shape[0]} times but {path} has {T.shape[0]} poses; "
-                "give the times.txt of the same sequence"
-            )
-    return Trajectory(T, t_ns, "kitti", label)
+    if times_path is None:
+        return Trajectory(T, None, "kitti", label)
+    times = read_kitti_times(times_path)
+    if times.shape[0] != T.shape[0]:
+        raise IslamError(
+            f"{times_path} has {times.shape[0]} times but {path} has {T.shape[0]} poses; "
+            "give the times.txt of the same sequence"
+        )
+    return Trajectory(T, times, "kitti", label)

@@ -49,7 +49,7 @@ def stereo_points(
 
     h, w = left.shape
     num_disp = int(min(256, max(16, 16 * int(np.ceil(w / 8 / 16)))))
-    sgbm = cv2.StereoSGBM_create(
+    sgbm = cv2.StereoSGBM.create(
         minDisparity=0,
         numDisparities=num_disp,
         blockSize=5,

@@ -171,7 +171,7 @@ def plot_trajectories(
         ax.set_xlabel(f"{_AXIS_NAMES[i]} [m]")
         ax.set_ylabel(f"{_AXIS_NAMES[j]} [m]")
         ax.grid(True, alpha=0.3)
-        if p == 0 and panels == 2:
+        if p == 0 and box is not None and panels == 2:
             ax.set_xlim(*box[0])
             ax.set_ylim(*box[1])
             ax.set_aspect("equal", adjustable="box")
@@ -250,7 +250,7 @@ def plot_errors_over_time(
     fig.subplots_adjust(top=0.88)
     ax = fig.add_subplot(1, 1, 1)
     use_time = all(t is not None for t, _ in series.values())
-    origin = min(int(t[0]) for t, _ in series.values()) if use_time and series else 0
+    origin = min(int(t[0]) for t, _ in series.values() if t is not None) if use_time and series else 0
     styles = _styles(series)
     for name, (t_ns, err) in series.items():
         x = (np.asarray(t_ns) - origin) * 1e-9 if use_time else np.arange(len(err))

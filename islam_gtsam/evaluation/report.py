@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -328,7 +328,7 @@ def estimate_names(paths: list[Path]) -> list[str]:
 
 def evaluate_files(
     gt_path: str | os.PathLike,
-    est_paths: list[str | os.PathLike],
+    est_paths: Sequence[str | os.PathLike],
     alignment: str = "se3",
     fmt: str = "auto",
     **kwargs: Any,

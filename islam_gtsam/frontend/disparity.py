@@ -53,7 +53,7 @@ class SGBMDisparity:
         self.downscale = int(downscale)
         num = int(np.ceil(max(16, max_disparity_px / downscale) / 16.0)) * 16
         self.name = f"sgbm-{mode}"
-        self._sgbm = cv2.StereoSGBM_create(
+        self._sgbm = cv2.StereoSGBM.create(
             minDisparity=0,
             numDisparities=num,
             blockSize=block_size,

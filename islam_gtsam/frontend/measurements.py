@@ -298,7 +298,7 @@ def backward_measurements(meas: Measurements, problem: Any, grad: MeasurementGra
     pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
     if isinstance(live.T_vo, torch.Tensor):
         pairs += vo_tangent_pairs(live.T_vo, np.asarray(problem.T_vo), grad.xi_vo, np.asarray(live.vo_valid, bool))
-    if all(isinstance(x, torch.Tensor) for x in (live.dR, live.dp, live.dv)):
+    if isinstance(live.dR, torch.Tensor) and isinstance(live.dp, torch.Tensor) and isinstance(live.dv, torch.Tensor):
         pairs += imu_tangent_pairs(live.dR, live.dp, live.dv, np.asarray(problem.dR_imu), grad)
     if isinstance(live.T_loop, torch.Tensor) and grad.xi_loop is not None:
         pairs += loop_tangent_pairs(live.T_loop, problem.loops, grad.xi_loop)

@@ -322,8 +322,10 @@ class ConfidenceHead(nn.Module):
             act(),
             nn.Conv2d(width, 1, 1),
         )
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
+        last = self.net[-1]
+        assert isinstance(last, nn.Conv2d) and last.bias is not None
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
 
     def forward(self, flow: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
         scaled = flow / FLOW_SCALE_PX

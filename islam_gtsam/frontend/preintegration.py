@@ -145,7 +145,7 @@ class Preintegrated:
     bias_jac: torch.Tensor | None = None
 
 
-def _per_sample(x: torch.Tensor | np.ndarray | None, M: int, like: torch.Tensor, name: str) -> torch.Tensor:
+def _per_sample(x: torch.Tensor | np.ndarray | float | None, M: int, like: torch.Tensor, name: str) -> torch.Tensor:
     """A scalar, [3] or [M, 3] quantity as a [M, 3] tensor (zeros for None)."""
     if x is None:
         return torch.zeros((M, 3), dtype=like.dtype, device=like.device)

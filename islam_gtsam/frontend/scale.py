@@ -226,7 +226,7 @@ def edge_mask(image_u8: np.ndarray, out_hw: tuple[int, int], low: int = 50, high
     h, w = out_hw
     if H % h or W % w:
         raise IslamError(f"image {W}x{H} is not a multiple of the {w}x{h} working grid; resize it first")
-    return edges.reshape(h, H // h, w, W // w).any(axis=(1, 3))
+    return np.asarray(edges.reshape(h, H // h, w, W // w).any(axis=(1, 3)))
 
 
 def scale_mask(edges: torch.Tensor, disparity_px: torch.Tensor, min_disparity_px: float) -> torch.Tensor:

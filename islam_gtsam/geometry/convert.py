@@ -11,7 +11,7 @@ Both libraries use the same SE(3) exponential; only the order of the 6 component
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -62,7 +62,8 @@ def rot3_from_quat_wxyz(quat_wxyz: np.ndarray) -> "gtsam.Rot3":
 
 def quat_wxyz_from_rot3(rot: "gtsam.Rot3") -> np.ndarray:
     """gtsam.Rot3 -> (w, x, y, z) with w >= 0."""
-    q = np.asarray(rot.toQuaternion().coeffs(), dtype=np.float64)  # Eigen coeffs are xyzw
+    quat: Any = rot.toQuaternion()  # gtsam's stubs do not declare Eigen's Quaternion
+    q = np.asarray(quat.coeffs(), dtype=np.float64)  # Eigen coeffs are xyzw
     q = np.concatenate([q[3:], q[:3]])
     return -q if q[0] < 0 else q
 

@@ -36,6 +36,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -550,7 +551,7 @@ def real_log_predictions(
         idx = inside[offset::step]
         if len(idx) < 2:
             continue
-        kwargs = {}
+        kwargs: dict[str, Any] = {}
         if use_gt_bias:
             k = np.clip(np.searchsorted(tg[idx], t_ns, side="right") - 1, 0, len(idx) - 1)
             kwargs = {"bias_gyro": torch.from_numpy(BG[idx][k]), "bias_acc": torch.from_numpy(BA[idx][k])}

@@ -110,6 +110,7 @@ def make_scenes(
     for i, kind in enumerate(_scene_kinds(rng, n, street_fraction)):
         if i % scenes_per_texture == 0:
             textures = pdata.make_textures(rng)
+        assert textures is not None  # made at i = 0
         scenes.append(pdata.make_scene(rng, kind, textures))
     return scenes
 
@@ -134,6 +135,7 @@ def generate_pairs(
             out.append(pdata.sample_gt_pair(rng, scene, size))
         else:
             size = dis_q_sizes[int(rng.integers(0, len(dis_q_sizes)))]
+            assert dis is not None  # n_dis > 0 here
             out.append(pdata.sample_dis_pair(rng, scene, size, dis))
         if progress is not None:
             progress(stage, i + 1, total)
@@ -482,7 +484,7 @@ def refinement_sensitivity(model: PoseNet, pairs: list[pdata.PairSample]) -> dic
         y = torch.cat([o, t], -1)[0]
         o_m, t_m = model(flow, intr)
         y_m = torch.cat([o_m, t_m], -1)[0]
-        rows = {
+        rows: dict[str, list[float]] = {
             k: []
             for k in (
                 "d_pose_d_network_output",
@@ -567,6 +569,8 @@ def pretrain_weight_head(
     dis_eval = [p for p in eval_pairs if p.source == "dis"][:8]
     sens_before = refinement_sensitivity(model, dis_eval)
     model, history = train_weight_head(model, train_pairs, settings, seed, progress)
+    head = model.weight_head
+    assert head is not None
     after = evaluate(model, eval_pairs, *mean)
     report = {
         "seed": seed,
@@ -578,7 +582,7 @@ def pretrain_weight_head(
         "heldout": after,
         "sensitivity_before": sens_before,
         "sensitivity": refinement_sensitivity(model, dis_eval),
-        "head_parameters": sum(p.numel() for p in model.weight_head.parameters()),
+        "head_parameters": sum(p.numel() for p in head.parameters()),
         "first_loss": float(np.mean([h["loss"] for h in history[:20]])),
         "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
     }

@@ -196,7 +196,7 @@ def pretrain_denoiser_part(
     seeds = part_seeds(seed)
     t0 = time.perf_counter()
     logs = pretrain_imu.simulate(np.random.default_rng(seeds["imu_data"]), settings.sequences, settings)
-    held_out = pretrain_imu.heldout_logs(seeds["imu_eval"], settings) if ctx.is_main else []
+    held_out = pretrain_imu.heldout_logs(seeds["imu_eval"], settings) if ctx.is_main else {}
     model, history = pretrain_imu.train(logs, settings, seeds["imu_train"], progress)
     if not ctx.is_main:  # rank 0 evaluates and writes; the others take its report
         return distributed.broadcast_object(None, ctx)

@@ -534,7 +534,7 @@ def gap_world(world: World, gap: GapConfig, rng: np.random.Generator) -> World:
     light = so3_exp(perp * np.deg2rad(gap.light_tilt_deg)) @ light
     return dataclasses.replace(
         world,
-        light_dir_world=tuple(float(x) for x in light),
+        light_dir_world=(float(light[0]), float(light[1]), float(light[2])),
         shade_ambient=gap.light_ambient,
         shade_diffuse=1.0 - gap.light_ambient,
     )

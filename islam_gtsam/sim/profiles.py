@@ -76,7 +76,8 @@ def resolve_camera(
             raise IslamError(
                 f"sim.intrinsics must be [fx, fy, cx, cy] with positive focal lengths, got {list(intrinsics)}"
             )
-        return PinholeCamera(*map(float, intrinsics), w, h)
+        fx, fy, cx, cy = (float(v) for v in intrinsics)
+        return PinholeCamera(fx, fy, cx, cy, w, h)
     # Keep square pixels (a rectified pair has them) and the horizontal field of view; the
     # principal point scales with the image (pixel-centre convention).
     c = preset.camera

@@ -392,6 +392,7 @@ def _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng, rng_gap=
 
 
 def _real_imu(src: SourceTrajectory | None, t_lo: int, t_hi: int, rate: float):
+    assert src is not None and src.imu_csv is not None  # make_plan checked (--real-imu needs both)
     real = read_real_imu_csv(src.imu_csv)
     imu = real.between(t_lo, t_hi + 1)
     if len(imu) < 2:
@@ -484,6 +485,7 @@ def _gap_optics(
     plan: SynthPlan, out: RenderOutput, t_ns: int, right: bool, k: int | None, T_world_cam: np.ndarray
 ) -> RenderOutput:
     gp = plan.gap
+    assert gp is not None  # called only with a domain gap
     intensity, depth = out.intensity, out.depth_m
     if gp.gap.blur_exposure_s > 0:
         if k is None:
@@ -688,9 +690,9 @@ def _write_frames_parallel(plan: SynthPlan, mav0: Path, jobs: int, progress: Pro
                 done += 1
                 if progress is not None:
                     progress(done, n)
-                k = next(queue, None)
-                if k is not None:
-                    pending.add(pool.submit(_worker_frame, k))
+                following = next(queue, None)
+                if following is not None:
+                    pending.add(pool.submit(_worker_frame, following))
     finally:
         pool.shutdown(wait=True, cancel_futures=True)  # frames in flight finish (each a few 0.01 s)
 

@@ -293,6 +293,7 @@ def make_synthetic_problem(
     """
     gt = load_source_groundtruth(source, root)
     frames, how = sample_frames(gt, num_frames, rate_hz, start_index)
+    assert frames.v_world is not None  # both sources carry (or derive) velocities
     rate = 1e9 / float(np.median(np.diff(frames.t_ns)))
     noise = DEFAULT_NOISE[source] if noise is None else noise
     radius = DEFAULT_LOOP_RADIUS_M[source] if loop_radius_m is None else loop_radius_m
