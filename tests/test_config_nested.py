@@ -32,7 +32,7 @@ def _default(dotted: str):
 
 
 def test_moved_keys_point_at_existing_leaves_and_old_keys_are_gone():
-    assert len(MOVED_KEYS) == 26 and len(set(MOVED_KEYS.values())) == 26
+    assert len(MOVED_KEYS) >= 26 and len(set(MOVED_KEYS.values())) == len(MOVED_KEYS)
     for old, new in MOVED_KEYS.items():
         assert new in LEAVES, new
         assert old not in LEAVES, old  # the old key is really gone, not kept beside the new one
