@@ -442,12 +442,12 @@ class StereoVO:
             chunks.append(out)
             if keep_inputs is not None:
                 keep_inputs.append(batch)
-        out = {
+        merged = {
             f: torch.cat([getattr(c, f) for c in chunks], 0)
             for f in ("T_body", "valid", "scale", "num_pixels", "rms_px")
         }
-        T_vo = out["T_body"].double().numpy()
-        valid = out["valid"].numpy().astype(bool)
+        T_vo = merged["T_body"].double().numpy()
+        valid = merged["valid"].numpy().astype(bool)
         T_vo[~valid] = np.eye(4)  # never pass an unusable motion on, even with its flag
         if not valid.all():
             log.warning("VO: %d of %d pairs flagged as unusable", int((~valid).sum()), len(valid))
@@ -455,9 +455,9 @@ class StereoVO:
             dt_all,
             T_vo,
             valid,
-            out["scale"].double().numpy(),
-            out["num_pixels"].numpy(),
-            out["rms_px"].double().numpy(),
+            merged["scale"].double().numpy(),
+            merged["num_pixels"].numpy(),
+            merged["rms_px"].double().numpy(),
         )
 
     def iter_batches(
@@ -479,6 +479,8 @@ class StereoVO:
         running: tuple[int, PairInputs, Future] | None = None
         k = -1
         for k, (left, right) in enumerate(frames):
+            if prev_right is None:
+                raise IslamError(f"frame {k} has no right image (only the last frame may lack one)")
             pending.append(self.pair_inputs(prev_left, left, prev_right))
             prev_left, prev_right = left, right
             if len(pending) < batch_size:
