@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field, replace
 
 import gtsam
@@ -41,7 +42,7 @@ import numpy as np
 
 from factors import noise, pvgo
 from factors.pvgo import B, V, X
-from islam_gtsam.backend.problem import INVALID_IMU_SIGMA, PVGOProblem
+from islam_gtsam.backend.problem import INVALID_IMU_SIGMA, PVGOProblem, PVGOResult
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import compose_chain
@@ -515,6 +516,45 @@ def extract_biases(values: gtsam.Values, frames: range) -> np.ndarray | None:
     if len(frames) == 0 or not values.exists(B(frames[0])):
         return None
     return np.stack([values.atConstantBias(B(k)).vector() for k in frames])
+
+
+def result_from_values(
+    problem: PVGOProblem,
+    values: gtsam.Values,
+    has_bias: bool,
+    residual_norms: dict[str, float],
+    cost: float,
+    cost_initial: float,
+    iterations: int,
+    converged: bool,
+    t0: float,
+    solver: str,
+    info: dict,
+    what: str,
+    logger: logging.Logger = log,
+) -> PVGOResult:
+    """The PVGOResult of a finished GTSAM solve (custom or native factors): the states (and biases)
+    read from `values`, the wall time since t0 (time.perf_counter), and a warning naming `what`
+    ('lm solve', 'isam2 (native)', ...) on `logger` when it did not converge."""
+    T, v = extract_states(values, range(problem.num_frames))
+    bias = extract_biases(values, range(problem.num_frames)) if has_bias else None
+    if not converged:
+        logger.warning(
+            "PVGO %s did not converge (%s); cost %.6g -> %.6g", what, info.get("reason", "?"), cost_initial, cost
+        )
+    return PVGOResult(
+        T_world_body=T,
+        v_world=v,
+        cost=cost,
+        cost_initial=cost_initial,
+        residual_norms=residual_norms,
+        iterations=iterations,
+        converged=converged,
+        time_s=time.perf_counter() - t0,
+        solver=solver,
+        info=info,
+        bias=bias,
+    )
 
 
 # ---------------------------------------------------------------- the whole graph

@@ -267,30 +267,23 @@ def make_result(
     solver: str,
     info: dict,
 ) -> PVGOResult:
-    T, v = G.extract_states(values, range(problem.num_frames))
-    bias = G.extract_biases(values, range(problem.num_frames)) if index.has_bias else None
     sums = residual_sums(graph, index, values)
     cost = 2.0 * graph.error(values)
-    if not converged:
-        log.warning(
-            "PVGO %s (native) did not converge (%s); cost %.6g -> %.6g",
-            solver,
-            info.get("reason", "?"),
-            cost_initial,
-            cost,
-        )
-    return PVGOResult(
-        T_world_body=T,
-        v_world=v,
-        cost=cost,
-        cost_initial=cost_initial,
-        residual_norms=sums,
-        iterations=iterations,
-        converged=converged,
-        time_s=time.perf_counter() - t0,
-        solver=solver,
-        info=dict(info, formulation="native"),
-        bias=bias,
+    info = dict(info, formulation="native")
+    return G.result_from_values(
+        problem,
+        values,
+        index.has_bias,
+        sums,
+        cost,
+        cost_initial,
+        iterations,
+        converged,
+        t0,
+        solver,
+        info,
+        f"{solver} (native)",
+        log,
     )
 
 

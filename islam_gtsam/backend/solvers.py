@@ -300,30 +300,21 @@ def _result(
     solver: str,
     info: dict,
 ) -> PVGOResult:
-    T, v = G.extract_states(values, range(problem.num_frames))
-    bias = G.extract_biases(values, range(problem.num_frames)) if index.has_bias else None
     sums = _residual_sums(graph, index, problem, cfg, values)
-    cost = sum(sums.values())
-    if not converged:
-        log.warning(
-            "PVGO %s solve did not converge (%s); cost %.6g -> %.6g",
-            solver,
-            info.get("reason", "?"),
-            cost_initial,
-            cost,
-        )
-    return PVGOResult(
-        T_world_body=T,
-        v_world=v,
-        cost=cost,
-        cost_initial=cost_initial,
-        residual_norms=sums,
-        iterations=iterations,
-        converged=converged,
-        time_s=time.perf_counter() - t0,
-        solver=solver,
-        info=info,
-        bias=bias,
+    return G.result_from_values(
+        problem,
+        values,
+        index.has_bias,
+        sums,
+        sum(sums.values()),
+        cost_initial,
+        iterations,
+        converged,
+        t0,
+        solver,
+        info,
+        f"{solver} solve",
+        log,
     )
 
 
