@@ -50,9 +50,6 @@ UNUSED_BIAS_SIGMA = 1.0  # imu_bias 'none': the prior on a bias key that no resi
 UNUSED_BIAS = "per_pair"
 
 
-CONSTRAIN_NEWEST = False
-
-
 def unused_bias_frame(k: int) -> int:
     """imu_bias 'none': the frame index of the (decoupled) bias key of pair k's ImuFactor."""
     return 0 if UNUSED_BIAS == "shared" else k
@@ -465,14 +462,7 @@ class NativeIsam2:
         t_built, c_built = time.perf_counter(), time.thread_time()
         relin = reelim = -1  # -1: the update failed (a restart, _recover)
         try:
-            if CONSTRAIN_NEWEST:
-                last = gtsam.KeyGroupMap()
-                for key in values.keys():
-                    if gtsam.Symbol(key).index() == k:
-                        last.insert2(key, 1)
-                result = self.isam.update(new, values, [], last)
-            else:
-                result = self.isam.update(new, values)
+            result = self.isam.update(new, values)
             relin, reelim = result.getVariablesRelinearized(), result.getVariablesReeliminated()
             self._T = self.isam.calculateEstimatePose3(X(k)).matrix()
             self._v = np.asarray(self.isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
