@@ -100,6 +100,11 @@ class FrontendConfig:
     flow_dis_preset: Literal["ultrafast", "fast", "medium"] = _f(
         "medium", "OpenCV DIS preset of the 'dis' flow (speed vs accuracy)."
     )
+    flow_temporal_init: bool = _f(
+        True,
+        "DIS flow of a frame pair starts from the previous pair's flow as a candidate (large displacements of "
+        "fast driving); false: every pair from zero.",
+    )
     scale_refine_iterations: int = _f(
         8, "IRLS steps of the scale fit towards the robust reprojection error (0 = the paper's closed form)."
     )
@@ -114,6 +119,11 @@ class FrontendConfig:
         "euler", "IMU integration per sample: 'euler' (gtsam's scheme) or 'midpoint' (VINS-Mono's)."
     )
     imu_context: int = _f(20, "Samples before each denoiser window that warm up its GRU (discarded).")
+    imu_rest_max_vo_speed_m_s: float = _f(
+        0.1,
+        "The IMU denoiser's bias filter takes no rest evidence from camera intervals where the VO moves faster "
+        "than this (a car driving straight at constant speed looks at rest to the IMU).",
+    )
     flow_compute_scale: Literal[0, 1, 2, 4] = _f(
         0,
         "Flow runs on the working-size images shrunk by this factor and is pooled to the 1/4 grid the pose net "
@@ -716,6 +726,7 @@ RANGES: dict[str, tuple] = {
     "frontend.vo_max_speed_m_s": _POS,
     "frontend.vo_max_rotation_rad": _POS,
     "frontend.imu_context": _NONNEG,
+    "frontend.imu_rest_max_vo_speed_m_s": _POS,
     "frontend.sgbm_max_disparity_px": (">=", 16),
     "frontend.frontend_threads": (">=", 1),
     "frontend.gyro_noise_density": _POS,

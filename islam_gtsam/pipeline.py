@@ -324,7 +324,7 @@ def _estimate(
     ctx.state.stage("imu")
     t0 = time.perf_counter()
     ctx.progress("imu", 0, 1)
-    est.imu, est.imu_frontend, imu_meas = _run_imu(cfg, sequence, models.denoiser, ctx.notes)
+    est.imu, est.imu_frontend, imu_meas = _run_imu(cfg, sequence, models.denoiser, ctx.notes, vo_meas)
     ctx.progress("imu", 1, 1)
     ctx.timed("imu", N - 1, t0)
     est.problem = build_problem(vo_meas, imu_meas, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
@@ -571,10 +571,13 @@ def _open(sequence_path: Path, cfg: Config):
     return sequence
 
 
-def _run_imu(cfg: Config, sequence, denoiser, notes: list[str]):
-    """(IMU window, ImuFrontend, its ImuMeasurements without autograd) of the selected frames."""
+def _run_imu(cfg: Config, sequence, denoiser, notes: list[str], vo_meas=None):
+    """(IMU window, ImuFrontend, its ImuMeasurements without autograd) of the selected frames; with the
+    VO's measurements, the denoiser takes no rest evidence where the VO moves (ImuFrontend.set_vo_motion)."""
     imu = imu_window(sequence)
     frontend = build_imu_frontend(cfg, denoiser)
+    if vo_meas is not None and denoiser is not None:
+        frontend.set_vo_motion(sequence.t_ns, vo_meas.T_vo, vo_meas.vo_valid)
     with torch.no_grad():
         meas = frontend.measure(imu, sequence.t_ns)
     valid = meas.valid.cpu().numpy().astype(bool)

@@ -30,7 +30,6 @@ import torch
 from torch import nn
 
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.imu_denoiser import sequence_windows
 from islam_gtsam.frontend.measurements import (
     MeasurementGradient,
     Measurements,
@@ -278,9 +277,7 @@ class PipelineFrontend:
         those outputs as leaves, pulled back from dU/dz (small per-sample tensors); (3) the network
         re-run `imu_window_chunk` windows at a time, each chunk's vector-Jacobian product at once."""
         fe, model = self.imu_frontend, self.imu_frontend.denoiser
-        param = next(model.parameters())
-        gyro, acc = fe.raw_tensors(self.imu)
-        windows, mask = sequence_windows(torch.cat([gyro, acc], 1).to(param), fe.window, fe.context)
+        windows, mask = fe.evidence_windows(self.imu)  # with the VO's rest veto, as `measure` uses
         chunks = [
             slice(w0, min(len(windows), w0 + self.imu_window_chunk))
             for w0 in range(0, len(windows), self.imu_window_chunk)

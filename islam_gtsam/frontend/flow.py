@@ -74,6 +74,8 @@ class DISFlow:
             finishes on the 1/4 grid the pose network sees (`flow_on_grid`, FrontendConfig.flow_compute_scale).
     """
 
+    accepts_initial = True  # estimate(..., initial=): StereoVO passes the previous pair's flow
+
     _PRESETS = {
         "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
         "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -89,15 +91,35 @@ class DISFlow:
             raise IslamError(f"DIS finest_scale must be >= 0, got {finest_scale}")
         self.name = f"dis-{preset}"
         self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
+        self._seeded = False  # an initial flow was given once (estimate)
         if variational_iterations is not None:
             self._dis.setVariationalRefinementIterations(int(variational_iterations))
         if finest_scale is not None:
             self._dis.setFinestScale(int(finest_scale))
 
-    def estimate(self, img0, img1) -> torch.Tensor:
+    def estimate(self, img0, img1, initial: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
+        """Flow [2, H, W] of img0 -> img1; `initial` [2, H, W] (px, e.g. the previous frame pair's flow)
+        is DIS's temporal candidate: at every pyramid level each patch starts from whichever of it and
+        the coarser level's flow matches better (SSD), so a good guess extends DIS's reach to the large
+        displacements of fast forward motion and a bad one costs nothing but a comparison."""
         a, b = to_gray_u8(img0), to_gray_u8(img1)
         _check_pair(a, b)
-        flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
+        if initial is None:
+            if not self._seeded:
+                flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
+                return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
+            # DIS keeps the temporal candidates of its last call with an initial flow: once seeded, a zero
+            # guess stands for none, so that a stale one is never reused
+            init = np.zeros(a.shape + (2,), np.float32)
+        else:
+            self._seeded = True
+            init = np.asarray(initial.detach().cpu().numpy() if torch.is_tensor(initial) else initial, np.float32)
+            if init.shape != (2,) + a.shape:
+                raise IslamError(f"initial flow must be [2, {a.shape[0]}, {a.shape[1]}], got {tuple(init.shape)}")
+            init = np.ascontiguousarray(init.transpose(1, 2, 0))
+            if not np.isfinite(init).all():
+                init = np.nan_to_num(init, nan=0.0, posinf=0.0, neginf=0.0)
+        flow = self._dis.calc(a, b, init)  # [H, W, 2] float32, written into init
         return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
 
 

@@ -18,7 +18,7 @@ import torch
 
 from islam_gtsam.data.sequence import ImuSamples
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence
+from islam_gtsam.frontend.imu_denoiser import ImuDenoiser, denoise_sequence, sequence_windows
 from islam_gtsam.frontend.measurements import INVALID_SIGMA, sanitize_imu  # noqa: F401 (INVALID_SIGMA re-exported)
 from islam_gtsam.frontend.preintegration import Preintegrated, Scheme, preintegrate
 from islam_gtsam.frontend.torch_lie import so3_log
@@ -240,6 +240,11 @@ class ImuFrontend:
         smooth_bias: the denoiser's bias filter uses the whole log (a smoother, default: `measure`
             sees the whole log at once) instead of only the past (causal).
         dtype: float64 by default: the deltas go straight into the float64 back-end.
+        rest_max_vo_speed_m_s: after `set_vo_motion`, IMU samples of camera intervals (and of their
+            neighbours) where the VO moves faster than this never count as rest evidence of the
+            denoiser's bias filter. Why: to an accelerometer and a gyro, driving straight at a
+            constant speed is a standstill (no rotation, |f| = g), and a long, gentle highway bend or
+            a slow speed change is a standstill with a wrong bias; only the camera sees the motion.
     """
 
     def __init__(
@@ -255,6 +260,7 @@ class ImuFrontend:
         max_accel_m_s2: float = 160.0,
         dtype: torch.dtype = torch.float64,
         smooth_bias: bool = True,
+        rest_max_vo_speed_m_s: float = 0.1,
     ):
         self.denoiser = denoiser
         self.gyro_psd, self.acc_psd = gyro_psd, acc_psd
@@ -264,6 +270,59 @@ class ImuFrontend:
         self.max_rate_rad_s, self.max_accel_m_s2 = max_rate_rad_s, max_accel_m_s2
         self.dtype = dtype
         self.smooth_bias = bool(smooth_bias)
+        if not rest_max_vo_speed_m_s > 0:
+            raise IslamError(f"frontend.imu_rest_max_vo_speed_m_s must be positive, got {rest_max_vo_speed_m_s}")
+        self.rest_max_vo_speed_m_s = float(rest_max_vo_speed_m_s)
+        self._vo_moving: tuple[np.ndarray, np.ndarray] | None = None  # (t_cam_ns [N], moving [N - 1])
+
+    def set_vo_motion(self, t_cam_ns: np.ndarray, T_vo: np.ndarray, vo_valid: np.ndarray | None = None) -> int:
+        """Veto the denoiser's rests where the VO says the body moves; every later `measure` uses it.
+
+        t_cam_ns [N]: frame times; T_vo [N - 1, 4, 4]: the VO's relative motions (any frame: only
+        |t| / dt is read); vo_valid [N - 1]: pairs the VO vouches for (a flagged pair vetoes nothing:
+        the IMU's own test decides there). An interval moving faster than rest_max_vo_speed_m_s, and
+        its two neighbours (a standstill's edges), give no rest evidence. Returns the number of
+        vetoed intervals.
+        """
+        t = np.asarray(t_cam_ns, dtype=np.int64)
+        T = np.asarray(T_vo, dtype=np.float64)
+        if t.ndim != 1 or T.shape != (len(t) - 1, 4, 4):
+            raise IslamError(f"set_vo_motion needs N frame times and N - 1 motions, got {t.shape} and {T.shape}")
+        valid = np.ones(len(T), bool) if vo_valid is None else np.asarray(vo_valid, bool)
+        dt = np.maximum(np.diff(t).astype(np.float64) * 1e-9, 1e-9)
+        with np.errstate(invalid="ignore"):
+            speed = np.linalg.norm(T[:, :3, 3], axis=1) / dt
+        moving = valid & ~(speed <= self.rest_max_vo_speed_m_s)  # a non-finite speed of a valid pair moves
+        dilated = moving.copy()
+        dilated[1:] |= moving[:-1]
+        dilated[:-1] |= moving[1:]
+        self._vo_moving = (t, dilated)
+        if dilated.any():
+            log.info(
+                "IMU rests vetoed by the VO in %d of %d camera intervals (faster than %.3g m/s)",
+                int(dilated.sum()),
+                len(dilated),
+                self.rest_max_vo_speed_m_s,
+            )
+        return int(dilated.sum())
+
+    def rest_sample_mask(self, imu: ImuSamples) -> torch.Tensor | None:
+        """[M] bool: samples that may count as rest evidence (None: no VO veto set). Samples before the
+        first or after the last frame take the veto of the nearest interval."""
+        if self._vo_moving is None:
+            return None
+        t_cam, moving = self._vo_moving
+        k = np.clip(np.searchsorted(t_cam, np.asarray(imu.t_ns, dtype=np.int64), side="right") - 1, 0, len(moving) - 1)
+        return torch.as_tensor(~moving[k])
+
+    def evidence_windows(self, imu: ImuSamples) -> tuple[torch.Tensor, torch.Tensor]:
+        """The denoiser's windows of this log and their evidence mask (with the VO veto), on the
+        denoiser's device: what `measure` runs the network on (imu_denoiser.sequence_windows)."""
+        gyro, acc = self.raw_tensors(imu)
+        raw = torch.cat([gyro, acc], 1)
+        if self.denoiser is not None:
+            raw = raw.to(next(self.denoiser.parameters()))
+        return sequence_windows(raw, self.window, self.context, self.rest_sample_mask(imu))
 
     def raw_tensors(self, imu: ImuSamples) -> tuple[torch.Tensor, torch.Tensor]:
         """(gyro [M, 3], accel [M, 3]) of the log in this front-end's dtype."""
@@ -298,6 +357,7 @@ class ImuFrontend:
                 self.context,
                 smooth=self.smooth_bias,
                 evidence=evidence,
+                sample_mask=self.rest_sample_mask(imu),
             )
             # back to the raw samples' device (the CPU) whatever device the network runs on
             home = gyro.device
@@ -374,4 +434,5 @@ def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
         window=fe.imu_window,
         context=fe.imu_context,
         max_gap_s=cfg.data.max_imu_gap_s,
+        rest_max_vo_speed_m_s=fe.imu_rest_max_vo_speed_m_s,
     )

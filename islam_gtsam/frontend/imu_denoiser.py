@@ -390,9 +390,13 @@ def filter_bias(
     return torch.stack(smoothed[::-1], 0)
 
 
-def sequence_windows(raw: torch.Tensor, window: int, context: int) -> tuple[torch.Tensor, torch.Tensor]:
+def sequence_windows(
+    raw: torch.Tensor, window: int, context: int, sample_mask: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The windows `denoise_sequence` runs the network on: ([W, window + context, 6] samples, [W, window +
-    context] bool evidence mask) of raw [M, 6]; padding and context samples never count as evidence."""
+    context] bool evidence mask) of raw [M, 6]; padding and context samples never count as evidence, nor
+    do the samples where `sample_mask` [M] (bool, None = all) is False (e.g. where the VO says the body
+    moves: ImuFrontend.set_vo_motion)."""
     M = raw.shape[0]
     n_win = math.ceil(M / window)
     total = n_win * window
@@ -402,6 +406,17 @@ def sequence_windows(raw: torch.Tensor, window: int, context: int) -> tuple[torc
     idx = starts[:, None] + torch.arange(window + context, device=raw.device)[None]  # [n_win, window+context]
     real = (idx >= context) & (idx < context + M)
     evidence_mask = real & (torch.arange(window + context, device=raw.device)[None] >= context)
+    if sample_mask is not None:
+        if tuple(sample_mask.shape) != (M,):
+            raise ValueError(f"sample_mask must be [{M}], got {tuple(sample_mask.shape)}")
+        allowed = torch.cat(
+            [
+                torch.zeros(context, dtype=torch.bool, device=raw.device),
+                sample_mask.to(device=raw.device, dtype=torch.bool),
+                torch.zeros(total - M, dtype=torch.bool, device=raw.device),
+            ]
+        )
+        evidence_mask = evidence_mask & allowed[idx]
     return padded[idx], evidence_mask
 
 
@@ -414,6 +429,7 @@ def denoise_sequence(
     carry_bias: bool = True,
     smooth: bool = False,
     evidence=None,
+    sample_mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run the denoiser over a whole log in windows, batched, keeping gradients.
 
@@ -429,6 +445,7 @@ def denoise_sequence(
         evidence: optional (lam [W, 2, 3, 3], eta [W, 2, 3], psd [W, window + context, 6]) of the
             windows of `sequence_windows`, used instead of running the network (e.g. leaves of a
             batchwise vector-Jacobian product, frontend/cached.py).
+        sample_mask: [M] bool, samples that may count as rest evidence (None = all; `sequence_windows`).
     Returns:
         (gyro corrected [M, 3], accel corrected [M, 3], noise PSD [M, 6] in [gyro, accel] order).
     """
@@ -443,7 +460,7 @@ def denoise_sequence(
     n_win = math.ceil(M / window)
     total = n_win * window
     if evidence is None:
-        lam, eta, _, psd = model.evidence(*sequence_windows(raw, window, context))
+        lam, eta, _, psd = model.evidence(*sequence_windows(raw, window, context, sample_mask))
     else:
         lam, eta, psd = evidence
     if carry_bias:

@@ -252,6 +252,7 @@ class StereoVO:
         disparity_scale: int = 1,
         edge_scale: int = 1,
         threads: int = 1,
+        temporal_flow: bool = False,
     ):
         W, H = working_size
         if W % factor or H % factor:
@@ -282,6 +283,8 @@ class StereoVO:
         self.robust, self.robust_px_q = robust, float(robust_px) / factor
         self.flow_scale, self.disparity_scale, self.edge_scale = int(flow_scale), int(disparity_scale), int(edge_scale)
         self.threads = int(threads)
+        self.temporal_flow = bool(temporal_flow) and bool(getattr(flow, "accepts_initial", False))
+        self._last_flow: tuple[_FrameImages, torch.Tensor] | None = None  # (left k+1, flow k -> k+1) of the last pair
         self.timer = StageTimer()
         self._frames: list[_FrameImages] = []  # the last two frames seen (left k+1 of one pair is left k of the next)
         self._workers: ThreadPoolExecutor | None = None
@@ -346,7 +349,17 @@ class StereoVO:
         """[1, 2, h, w] flow on the 1/4 grid, in its pixels (the chain of flow.flow_on_grid)."""
         s = self.flow_scale
         with self.timer("flow"):
-            flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s]).float()[None]
+            if self.temporal_flow:
+                # consecutive pairs: the flow of k-1 -> k at the same pixels seeds k -> k+1 (DIS's
+                # temporal candidates): a driving camera's flow field changes little from one pair to
+                # the next, and a highway's 2.5 m per frame moves the road by more than DIS finds alone
+                last = self._last_flow
+                initial = last[1] if last is not None and last[0] is frame_k else None
+                flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s], initial=initial).float()
+                self._last_flow = (frame_k1, flow)
+                flow = flow[None]
+            else:
+                flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s]).float()[None]
             return pool_flow(flow, self.factor // s)
 
     def _stereo_part(self, frame_k: _FrameImages, right: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -616,4 +629,5 @@ def build_vo(
         disparity_scale=fe.disparity_compute_scale,
         edge_scale=auto_compute_scale(fe.edge_compute_scale, width_px),
         threads=fe.frontend_threads,
+        temporal_flow=fe.flow_temporal_init,
     )

@@ -87,11 +87,14 @@ def test_missing_imu_is_a_user_error():
 
 
 @pytest.mark.data
-def test_imu_only_stays_put_on_the_real_static_euroc_excerpt(real_data):
+@pytest.mark.parametrize("vo_veto", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_imu_only_stays_put_on_the_real_static_euroc_excerpt(real_data, vo_veto):
     """Real EuRoC V1_01, the first 4.7 s: the drone stands still with its rotors on (gyro and accel
     noise 5-25x the datasheet's). With the shipped denoiser and the pipeline's static levelling, IMU
     dead reckoning from rest drifts less than 0.2 m and 0.5 deg (raw: about 12 m and 22 deg, the gyro
-    bias; before the denoiser's consistency gate saw vibration, it never engaged on this log)."""
+    bias; before the denoiser's consistency gate saw vibration, it never engaged on this log).
+    vo_veto: as the pipeline runs it, the real VO of the excerpt (shipped pose net) vetoes rests where it
+    moves (ImuFrontend.set_vo_motion): it must not veto this standstill."""
     from pathlib import Path
 
     from islam_gtsam.data.detect import open_sequence
@@ -114,11 +117,26 @@ def test_imu_only_stays_put_on_the_real_static_euroc_excerpt(real_data):
     T0 = np.eye(4)
     T0[:3, :3] = gravity_aligned_rotation(seq.imu, t0, seq.gravity_world, window_s=still_s)
 
+    front = build_imu_frontend(cfg, denoiser)
+    if vo_veto:
+        from islam_gtsam.frontend.posenet import PoseNet
+        from islam_gtsam.frontend.vo import build_vo
+        from islam_gtsam.learning.checkpoint import load_model, posenet_kwargs
+
+        posenet, _ = load_model("posenet", "", lambda c: PoseNet(**posenet_kwargs(c)))
+        vo = build_vo(cfg, seq, posenet)
+        meas = vo.measure(seq)
+        vo.close()
+        speed = np.linalg.norm(meas.T_vo[:, :3, 3], axis=1) / meas.dt_s
+        front.set_vo_motion(seq.t_ns, meas.T_vo, meas.vo_valid)
+        allowed = front.rest_sample_mask(imu).numpy()
+        assert allowed.mean() > 0.9, (allowed.mean(), np.percentile(speed, [50, 90, 100]))
+
     def drift(denoise):
         import torch
 
         with torch.no_grad():
-            arrays = build_imu_frontend(cfg, denoiser if denoise else None).measure(imu, seq.t_ns).to_problem_arrays()
+            arrays = (front if denoise else build_imu_frontend(cfg, None)).measure(imu, seq.t_ns).to_problem_arrays()
         K = len(seq.t_ns) - 1
         problem = PVGOProblem(
             dt_s=arrays["dt_s"],
@@ -157,3 +175,70 @@ def test_standstill_ends_where_the_motion_starts_even_on_a_vibrating_imu():
         # all still: the whole log (up to max_s)
         d_all = standstill_duration_s(ImuSamples(t_ns, gyro[:600], acc[:600]), 0)
         assert d_all >= 2.9, (noise, d_all)
+
+
+def _shipped_denoiser():
+    from pathlib import Path
+
+    from islam_gtsam.learning.checkpoint import load_checkpoint
+
+    path = Path(__file__).resolve().parents[2] / "islam_gtsam/checkpoints/imu_denoiser.pt"
+    if not path.exists():
+        pytest.skip("no shipped imu_denoiser.pt")
+    payload = load_checkpoint(path, "imu_denoiser")
+    denoiser = ImuDenoiser(**payload["model_config"])
+    denoiser.load_state_dict(payload["state_dict"])
+    return denoiser.eval()
+
+
+def _straight_drive(seconds: float = 12.0, speed_m_s: float = 20.0, seed: int = 5):
+    """A level car driving straight at a constant speed: to its IMU (datasheet noise, a gyro bias) the
+    same log as a standstill. Returns (ImuSamples, t_cam_ns at 10 Hz, T_vo [K, 4, 4] of that drive, gyro bias)."""
+    rng = np.random.default_rng(seed)
+    rate = 200
+    M = int(seconds * rate)
+    t_ns = np.arange(M, dtype=np.int64) * (1_000_000_000 // rate)
+    bias = np.array([0.004, -0.003, 0.006])
+    gyro = rng.normal(0, 1.7e-4 * np.sqrt(rate), (M, 3)) + bias
+    acc = rng.normal(0, 2e-3 * np.sqrt(rate), (M, 3)) + [0.0, 0.0, 9.81]
+    t_cam = t_ns[20:-20:20]
+    T_vo = np.tile(np.eye(4), (len(t_cam) - 1, 1, 1))
+    T_vo[:, 0, 3] = speed_m_s * np.diff(t_cam) * 1e-9
+    return ImuSamples(t_ns, gyro, acc), t_cam, T_vo, bias
+
+
+def test_a_straight_constant_speed_drive_gives_no_rest_when_the_vo_sees_the_motion():
+    """The denoiser alone takes a straight drive at constant speed for a standstill (its gyro bias is
+    estimated from it); with the VO's motions (20 m/s) it takes no rest evidence: the correction is
+    exactly the prior mean, zero. A standstill the VO confirms in the middle of the drive is used."""
+    denoiser = _shipped_denoiser()
+    imu, t_cam, T_vo, bias = _straight_drive()
+    cfg = load_config("kitti")
+    import torch
+
+    with torch.no_grad():
+        alone = build_imu_frontend(cfg, denoiser).measure(imu, t_cam)
+        # the IMU alone sees a rest: the bias it removes is the gyro's (within 30 %)
+        g_alone = alone.bias_hat[:, 3:].mean(0)
+        assert np.linalg.norm(g_alone - bias) < 0.3 * np.linalg.norm(bias), g_alone
+        front = build_imu_frontend(cfg, denoiser)
+        assert front.set_vo_motion(t_cam, T_vo, np.ones(len(T_vo), bool)) == len(T_vo)
+        vetoed = front.measure(imu, t_cam)
+        windows, mask = front.evidence_windows(imu)
+        assert not mask.any()
+        assert np.abs(vetoed.bias_hat).max() == 0.0
+        # the car stops for 5 s in the middle: the VO says so, and the rest evidence there counts
+        stop = T_vo.copy()
+        k = np.arange(len(stop))
+        stop[(k >= 35) & (k < 85), 0, 3] = 0.002  # VO noise at rest: 2 mm per pair
+        front.set_vo_motion(t_cam, stop, np.ones(len(T_vo), bool))
+        _, mask = front.evidence_windows(imu)
+        allowed = front.rest_sample_mask(imu).numpy()
+        t_rel = (imu.t_ns - t_cam[0]) * 1e-9
+        assert allowed[(t_rel > 3.7) & (t_rel < 8.3)].all() and not allowed[(t_rel < 3.3) | (t_rel > 8.7)].any()
+        stopped = front.measure(imu, t_cam)
+        assert np.linalg.norm(stopped.bias_hat[:, 3:].mean(0) - bias) < 0.3 * np.linalg.norm(bias)
+    # a flagged VO pair vetoes nothing; the VO's speed check is configurable
+    with pytest.raises(IslamError, match="imu_rest_max_vo_speed_m_s"):
+        ImuFrontend(rest_max_vo_speed_m_s=0.0)
+    assert ImuFrontend().set_vo_motion(t_cam, T_vo, np.zeros(len(T_vo), bool)) == 0
