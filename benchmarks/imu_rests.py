@@ -114,6 +114,7 @@ def main() -> None:
     print("| window | t s | true speed m/s | true rate rad/s | mean p(rest, gyro) | gyro evidence sigma rad/s | accel evidence sigma m/s^2 |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     idx = range(len(rows)) if args.rows <= 0 else np.unique(np.linspace(0, len(rows) - 1, args.rows).astype(int))
+    idx = sorted(set(idx) | set(np.nonzero(ev_g | ev_a)[0].tolist()))  # every window with evidence
     for i in idx:
         w, t, v, r, p, ig, ia = rows[i]
         sg = f"{1 / np.sqrt(ig):.2e}" if ig > 0 else "-"

@@ -210,7 +210,7 @@ def _straight_drive(seconds: float = 12.0, speed_m_s: float = 20.0, seed: int = 
 def test_a_straight_constant_speed_drive_gives_no_rest_when_the_vo_sees_the_motion():
     """The denoiser alone takes a straight drive at constant speed for a standstill (its gyro bias is
     estimated from it); with the VO's motions (20 m/s) it takes no rest evidence: the correction is
-    exactly the prior mean, zero. A standstill the VO confirms in the middle of the drive is used."""
+    the prior mean, zero. A standstill the VO confirms in the middle of the drive is used."""
     denoiser = _shipped_denoiser()
     imu, t_cam, T_vo, bias = _straight_drive()
     cfg = load_config("kitti")
@@ -226,7 +226,7 @@ def test_a_straight_constant_speed_drive_gives_no_rest_when_the_vo_sees_the_moti
         vetoed = front.measure(imu, t_cam)
         windows, mask = front.evidence_windows(imu)
         assert not mask.any()
-        assert np.abs(vetoed.bias_hat).max() == 0.0
+        assert np.abs(vetoed.bias_hat).max() < 1e-5  # zero up to the float32 network's round-off
         # the car stops for 5 s in the middle: the VO says so, and the rest evidence there counts
         stop = T_vo.copy()
         k = np.arange(len(stop))
