@@ -123,6 +123,20 @@ class DISFlow:
         return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
 
 
+def photometric_residual(img0_u8: np.ndarray, img1_u8: np.ndarray, flow: torch.Tensor | np.ndarray) -> float:
+    """Mean |img1(p + F(p)) - img0(p)| (grey levels, bilinear) over the pixels whose target lies inside img1:
+    how well a flow [2, H, W] explains the second image (nan if no pixel does)."""
+    f = flow.detach().cpu().numpy() if torch.is_tensor(flow) else np.asarray(flow)
+    H, W = img0_u8.shape
+    gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    mx, my = gx + f[0].astype(np.float32), gy + f[1].astype(np.float32)
+    inside = (mx >= 0) & (my >= 0) & (mx <= W - 1) & (my <= H - 1)
+    if not inside.any():
+        return float("nan")
+    warped = cv2.remap(img1_u8.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return float(np.abs(warped - img0_u8.astype(np.float32))[inside].mean())
+
+
 def shrink(image_u8: np.ndarray, scale: int) -> np.ndarray:
     """A uint8 image [H, W] shrunk by an integer factor -> [H / scale, W / scale] (block means, INTER_AREA)."""
     if scale == 1:

@@ -52,6 +52,7 @@ from islam_gtsam.frontend.flow import (
     DISFlow,
     FlowEstimator,
     make_flow_estimator,
+    photometric_residual,
     pool_flow,
     shrink,
 )
@@ -119,6 +120,11 @@ class VOMeasurements:
     num_pixels: np.ndarray
     rms_px: np.ndarray
 
+
+RESEED_RATIO = 1.3
+"""A seeded flow whose photometric residual exceeds this x the median of the last RESEED_HISTORY is redone
+from zero (StereoVO._temporal_flow); a false alarm costs one more DIS call, never accuracy."""
+RESEED_HISTORY = 8
 
 STAGES = ("resize", "flow", "disparity", "edges", "pose net", "scale")
 """Stages timed by StereoVO.timer (resize: working-size and shrunk images, once per frame)."""
@@ -285,6 +291,8 @@ class StereoVO:
         self.threads = int(threads)
         self.temporal_flow = bool(temporal_flow) and bool(getattr(flow, "accepts_initial", False))
         self._last_flow: tuple[_FrameImages, torch.Tensor] | None = None  # (left k+1, flow k -> k+1) of the last pair
+        self._flow_residuals: list[float] = []  # photometric residuals of the last accepted flows (temporal_flow)
+        self.flow_reseeds = 0  # seeded flows re-done from zero (temporal_flow), for diagnostics
         self.timer = StageTimer()
         self._frames: list[_FrameImages] = []  # the last two frames seen (left k+1 of one pair is left k of the next)
         self._workers: ThreadPoolExecutor | None = None
@@ -350,17 +358,37 @@ class StereoVO:
         s = self.flow_scale
         with self.timer("flow"):
             if self.temporal_flow:
-                # consecutive pairs: the flow of k-1 -> k at the same pixels seeds k -> k+1 (DIS's
-                # temporal candidates): a driving camera's flow field changes little from one pair to
-                # the next, and a highway's 2.5 m per frame moves the road by more than DIS finds alone
-                last = self._last_flow
-                initial = last[1] if last is not None and last[0] is frame_k else None
-                flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s], initial=initial).float()
-                self._last_flow = (frame_k1, flow)
-                flow = flow[None]
+                flow = self._temporal_flow(frame_k, frame_k1, s)[None]
             else:
                 flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s]).float()[None]
             return pool_flow(flow, self.factor // s)
+
+    def _temporal_flow(self, frame_k: _FrameImages, frame_k1: _FrameImages, s: int) -> torch.Tensor:
+        """[2, H, W] flow k -> k+1 at compute scale s, seeded by the flow of k-1 -> k at the same pixels.
+
+        DIS takes the seed as its temporal candidate (flow.DISFlow.estimate): a driving camera's flow
+        field changes little from one pair to the next, and a highway's 2.5 m per frame moves the road
+        by more than DIS finds from zero. A wrong seed (a sudden turn, a stop) can mislead DIS, and a
+        wrong flow would seed the next pair: so when the seeded flow explains the second image worse
+        than the recent flows did (photometric residual over RESEED_RATIO x their median), the pair is
+        redone from zero and the flow with the smaller residual is kept.
+        """
+        a, b = frame_k.images[s], frame_k1.images[s]
+        last = self._last_flow
+        seed = last[1] if last is not None and last[0] is frame_k else None
+        flow = self.flow.estimate(a, b, initial=seed).float()
+        residual = photometric_residual(a, b, flow)
+        history = self._flow_residuals
+        if seed is not None and history and not residual <= RESEED_RATIO * float(np.median(history)):
+            fresh = self.flow.estimate(a, b, initial=None).float()
+            fresh_residual = photometric_residual(a, b, fresh)
+            if fresh_residual < residual or not np.isfinite(residual):
+                flow, residual = fresh, fresh_residual
+                self.flow_reseeds += 1
+        self._last_flow = (frame_k1, flow)
+        if np.isfinite(residual):
+            self._flow_residuals = (history + [residual])[-RESEED_HISTORY:]
+        return flow
 
     def _stereo_part(self, frame_k: _FrameImages, right: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """([1, h, w] disparity in 1/4-grid px, NaN invalid; [1, h, w] bool edges)."""

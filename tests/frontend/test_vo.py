@@ -294,3 +294,38 @@ def test_compute_scales_that_do_not_divide_the_grid_are_user_errors():
         StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), flow_scale=3)
     with pytest.raises(IslamError, match="threads"):
         StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), threads=0)
+
+
+def _dis_texture(h=192, w=640, seed=7):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 2.0)
+    return ((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)
+
+
+def _moved(img, du):
+    M = np.float32([[1, 0, du], [0, 1, 0]])
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_temporal_flow_reaches_displacements_dis_misses_and_recovers_from_a_wrong_seed():
+    """DIS from zero loses a 90 px shift on 640x192 (its coarsest level is 1/16); seeded by the previous
+    pair's flow (the same motion before) it finds it. When the motion reverses, the seed is wrong: the
+    photometric guard redoes the pair from zero and keeps the right flow."""
+    cam = PinholeCamera(370.0, 370.0, 319.5, 95.5, 640, 192)
+    vo = StereoVO(cam, 0.54, np.eye(4), DISFlow("medium"), SGBMDisparity(), PoseNet(), (640, 192), temporal_flow=True)
+    plain = StereoVO(cam, 0.54, np.eye(4), DISFlow("medium"), SGBMDisparity(), PoseNet(), (640, 192))
+    inner = (slice(10, -10), slice(30, -30))  # 1/4 grid, away from the borders the shift uncovers
+    f0 = _dis_texture()
+    frames = [f0]
+    for du in (60.0, 90.0, 90.0, -20.0):
+        frames.append(_moved(frames[-1], du))
+    got = []
+    for k in range(4):
+        q = vo._flow_part(vo._frame(frames[k]), vo._frame(frames[k + 1]))[0, 0][inner]
+        got.append(float(q.median()) * 4)
+    plain_90 = float(plain._flow_part(plain._frame(frames[1]), plain._frame(frames[2]))[0, 0][inner].median()) * 4
+    assert abs(plain_90 - 90.0) > 10.0  # from zero, DIS misses it
+    assert got[0] == pytest.approx(60.0, abs=0.5)  # from zero: within DIS's reach
+    assert got[1] == pytest.approx(90.0, abs=0.5) and got[2] == pytest.approx(90.0, abs=0.5)
+    assert got[3] == pytest.approx(-20.0, abs=0.5)  # the +90 seed was wrong: redone from zero
+    assert vo.flow_reseeds == 1
