@@ -90,51 +90,91 @@ class DISFlow:
         if finest_scale is not None and finest_scale < 0:
             raise IslamError(f"DIS finest_scale must be >= 0, got {finest_scale}")
         self.name = f"dis-{preset}"
-        self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
-        self._seeded = False  # an initial flow was given once (estimate)
+        self._settings = (self._PRESETS[preset], variational_iterations, finest_scale)
+        self._dis = self._make()
+        self._dis_seeded = None  # the instance of seeded calls, made on the first (estimate)
+
+    def _make(self):
+        preset, variational_iterations, finest_scale = self._settings
+        dis = cv2.DISOpticalFlow_create(preset)
         if variational_iterations is not None:
-            self._dis.setVariationalRefinementIterations(int(variational_iterations))
+            dis.setVariationalRefinementIterations(int(variational_iterations))
         if finest_scale is not None:
-            self._dis.setFinestScale(int(finest_scale))
+            dis.setFinestScale(int(finest_scale))
+        return dis
 
     def estimate(self, img0, img1, initial: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
         """Flow [2, H, W] of img0 -> img1; `initial` [2, H, W] (px, e.g. the previous frame pair's flow)
         is DIS's temporal candidate: at every pyramid level each patch starts from whichever of it and
         the coarser level's flow matches better (SSD), so a good guess extends DIS's reach to the large
-        displacements of fast forward motion and a bad one costs nothing but a comparison."""
+        displacements of fast forward motion (and a bad one can mislead it: `StereoVO._temporal_flow`).
+
+        Seeded calls run on a second DIS instance: OpenCV's DIS keeps the temporal candidates of its last
+        seeded call, and even a zero seed is not neutral (a zero candidate at every level pulls
+        ambiguous patches to zero), so the instance for unseeded calls is never given one."""
         a, b = to_gray_u8(img0), to_gray_u8(img1)
         _check_pair(a, b)
         if initial is None:
-            if not self._seeded:
-                flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
-                return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
-            # DIS keeps the temporal candidates of its last call with an initial flow: once seeded, a zero
-            # guess stands for none, so that a stale one is never reused
-            init = np.zeros(a.shape + (2,), np.float32)
-        else:
-            self._seeded = True
-            init = np.asarray(initial.detach().cpu().numpy() if torch.is_tensor(initial) else initial, np.float32)
-            if init.shape != (2,) + a.shape:
-                raise IslamError(f"initial flow must be [2, {a.shape[0]}, {a.shape[1]}], got {tuple(init.shape)}")
-            init = np.ascontiguousarray(init.transpose(1, 2, 0))
-            if not np.isfinite(init).all():
-                init = np.nan_to_num(init, nan=0.0, posinf=0.0, neginf=0.0)
-        flow = self._dis.calc(a, b, init)  # [H, W, 2] float32, written into init
+            flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
+            return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
+        init = np.asarray(initial.detach().cpu().numpy() if torch.is_tensor(initial) else initial, np.float32)
+        if init.shape != (2,) + a.shape:
+            raise IslamError(f"initial flow must be [2, {a.shape[0]}, {a.shape[1]}], got {tuple(init.shape)}")
+        init = np.ascontiguousarray(np.nan_to_num(init, nan=0.0, posinf=0.0, neginf=0.0).transpose(1, 2, 0))
+        if self._dis_seeded is None:
+            self._dis_seeded = self._make()
+        flow = self._dis_seeded.calc(a, b, init)  # [H, W, 2] float32, written into init
         return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
 
 
-def photometric_residual(img0_u8: np.ndarray, img1_u8: np.ndarray, flow: torch.Tensor | np.ndarray) -> float:
-    """Mean |img1(p + F(p)) - img0(p)| (grey levels, bilinear) over the pixels whose target lies inside img1:
-    how well a flow [2, H, W] explains the second image (nan if no pixel does)."""
+def photometric_error(img0_u8: np.ndarray, img1_u8: np.ndarray, flow: torch.Tensor | np.ndarray) -> np.ndarray:
+    """|img1(p + F(p)) - img0(p)| per pixel [H, W] float32 (grey levels, bilinear) of a flow [2, H, W];
+    255 where p + F(p) leaves img1."""
     f = flow.detach().cpu().numpy() if torch.is_tensor(flow) else np.asarray(flow)
     H, W = img0_u8.shape
     gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     mx, my = gx + f[0].astype(np.float32), gy + f[1].astype(np.float32)
     inside = (mx >= 0) & (my >= 0) & (mx <= W - 1) & (my <= H - 1)
-    if not inside.any():
-        return float("nan")
     warped = cv2.remap(img1_u8.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return float(np.abs(warped - img0_u8.astype(np.float32))[inside].mean())
+    err = np.abs(warped - img0_u8.astype(np.float32))
+    err[~inside] = 255.0
+    return err
+
+
+def photometric_residual(img0_u8: np.ndarray, img1_u8: np.ndarray, flow: torch.Tensor | np.ndarray) -> float:
+    """Mean photometric error (`photometric_error`) over the pixels whose target lies inside img1 (nan if none)."""
+    err = photometric_error(img0_u8, img1_u8, flow)
+    inside = err < 255.0
+    return float(err[inside].mean()) if inside.any() else float("nan")
+
+
+def fuse_flows(
+    img0_u8: np.ndarray,
+    img1_u8: np.ndarray,
+    flows: list[torch.Tensor],
+    window_px: int = 9,
+    keep_first_ratio: float = 1.0,
+) -> tuple[torch.Tensor, np.ndarray]:
+    """Per pixel, the candidate flow [2, H, W] whose photometric error, averaged over a window_px box
+    around the pixel, is the smallest, the first candidate's error counted x keep_first_ratio (< 1: the
+    first is kept unless another is clearly better): ([2, H, W] fused flow, [H, W] chosen candidate)."""
+    errs = np.stack([cv2.blur(photometric_error(img0_u8, img1_u8, f), (window_px, window_px)) for f in flows], 0)
+    errs[0] *= keep_first_ratio
+    choice = np.argmin(errs, axis=0)
+    stacked = torch.stack([f.float() for f in flows], 0)  # [C, 2, H, W]
+    idx = torch.from_numpy(choice)[None, None].expand(1, 2, *choice.shape)
+    return torch.gather(stacked, 0, idx)[0], choice
+
+
+def seed_helps(seed: torch.Tensor, patch_px: int = 8, min_px: int = 8, size_hw: tuple[int, int] | None = None) -> bool:
+    """Whether DIS needs the previous flow as a seed: its 99th-percentile displacement exceeds a quarter of
+    what DIS's coarsest patch search reaches from zero (patch / 2 x 2^coarsest level, the level OpenCV
+    picks from the image size). Below that, DIS from zero finds the flow by itself (an EuRoC-like room)."""
+    H, W = size_hw if size_hw is not None else tuple(seed.shape[-2:])
+    coarsest = min(int(np.log2(max(W, H) / (4.0 * patch_px)) + 0.5), int(np.log2(min(W, H) / patch_px)))
+    reach = patch_px / 2 * 2 ** max(coarsest, 0)
+    mag = torch.linalg.vector_norm(seed.float(), dim=0).flatten()
+    return bool(torch.quantile(mag[:: max(1, mag.numel() // 20000)], 0.99) > max(min_px, reach / 4))
 
 
 def shrink(image_u8: np.ndarray, scale: int) -> np.ndarray:

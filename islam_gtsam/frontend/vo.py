@@ -52,8 +52,9 @@ from islam_gtsam.frontend.flow import (
     DISFlow,
     FlowEstimator,
     make_flow_estimator,
-    photometric_residual,
+    fuse_flows,
     pool_flow,
+    seed_helps,
     shrink,
 )
 from islam_gtsam.frontend.posenet import (
@@ -120,11 +121,6 @@ class VOMeasurements:
     num_pixels: np.ndarray
     rms_px: np.ndarray
 
-
-RESEED_RATIO = 1.3
-"""A seeded flow whose photometric residual exceeds this x the median of the last RESEED_HISTORY is redone
-from zero (StereoVO._temporal_flow); a false alarm costs one more DIS call, never accuracy."""
-RESEED_HISTORY = 8
 
 STAGES = ("resize", "flow", "disparity", "edges", "pose net", "scale")
 """Stages timed by StereoVO.timer (resize: working-size and shrunk images, once per frame)."""
@@ -291,8 +287,8 @@ class StereoVO:
         self.threads = int(threads)
         self.temporal_flow = bool(temporal_flow) and bool(getattr(flow, "accepts_initial", False))
         self._last_flow: tuple[_FrameImages, torch.Tensor] | None = None  # (left k+1, flow k -> k+1) of the last pair
-        self._flow_residuals: list[float] = []  # photometric residuals of the last accepted flows (temporal_flow)
-        self.flow_reseeds = 0  # seeded flows re-done from zero (temporal_flow), for diagnostics
+        # diagnostics of temporal_flow: pairs that also ran seeded, and the summed share of pixels taking the seeded flow
+        self.flow_seeded_pairs, self.flow_seeded_share = 0, 0.0
         self.timer = StageTimer()
         self._frames: list[_FrameImages] = []  # the last two frames seen (left k+1 of one pair is left k of the next)
         self._workers: ThreadPoolExecutor | None = None
@@ -364,30 +360,27 @@ class StereoVO:
             return pool_flow(flow, self.factor // s)
 
     def _temporal_flow(self, frame_k: _FrameImages, frame_k1: _FrameImages, s: int) -> torch.Tensor:
-        """[2, H, W] flow k -> k+1 at compute scale s, seeded by the flow of k-1 -> k at the same pixels.
+        """[2, H, W] flow k -> k+1 at compute scale s: DIS from zero and, where the last pair moved pixels
+        beyond what DIS finds from zero (flow.seed_helps), also DIS seeded by the flow of k-1 -> k at the
+        same pixels, fused per pixel by their local photometric error (flow.fuse_flows).
 
-        DIS takes the seed as its temporal candidate (flow.DISFlow.estimate): a driving camera's flow
-        field changes little from one pair to the next, and a highway's 2.5 m per frame moves the road
-        by more than DIS finds from zero. A wrong seed (a sudden turn, a stop) can mislead DIS, and a
-        wrong flow would seed the next pair: so when the seeded flow explains the second image worse
-        than the recent flows did (photometric residual over RESEED_RATIO x their median), the pair is
-        redone from zero and the flow with the smaller residual is kept.
+        Why: a driving camera's flow field changes little from one pair to the next, and a highway's
+        2.5 m per frame moves the road by more than DIS's pyramid finds from zero (KITTI 01 render: the
+        stereo scale of 13 of 40 pairs came out < 0.85 of the true step, 1 of 40 seeded). But a seed can
+        also mislead DIS, where the flow field changes fast (sharp turns at low speed: KITTI 00), and a
+        wrong flow would seed the next pair; the zero-start candidate beside it keeps both failure
+        modes out, per pixel, for one more DIS call where seeding is needed at all.
         """
         a, b = frame_k.images[s], frame_k1.images[s]
         last = self._last_flow
         seed = last[1] if last is not None and last[0] is frame_k else None
-        flow = self.flow.estimate(a, b, initial=seed).float()
-        residual = photometric_residual(a, b, flow)
-        history = self._flow_residuals
-        if seed is not None and history and not residual <= RESEED_RATIO * float(np.median(history)):
-            fresh = self.flow.estimate(a, b, initial=None).float()
-            fresh_residual = photometric_residual(a, b, fresh)
-            if fresh_residual < residual or not np.isfinite(residual):
-                flow, residual = fresh, fresh_residual
-                self.flow_reseeds += 1
+        flow = self.flow.estimate(a, b, initial=None).float()
+        if seed is not None and seed_helps(seed):
+            seeded = self.flow.estimate(a, b, initial=seed).float()
+            flow, choice = fuse_flows(a, b, [flow, seeded])
+            self.flow_seeded_pairs += 1
+            self.flow_seeded_share += float(choice.mean())
         self._last_flow = (frame_k1, flow)
-        if np.isfinite(residual):
-            self._flow_residuals = (history + [residual])[-RESEED_HISTORY:]
         return flow
 
     def _stereo_part(self, frame_k: _FrameImages, right: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:

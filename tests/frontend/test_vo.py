@@ -310,7 +310,7 @@ def _moved(img, du):
 def test_temporal_flow_reaches_displacements_dis_misses_and_recovers_from_a_wrong_seed():
     """DIS from zero loses a 90 px shift on 640x192 (its coarsest level is 1/16); seeded by the previous
     pair's flow (the same motion before) it finds it. When the motion reverses, the seed is wrong: the
-    photometric guard redoes the pair from zero and keeps the right flow."""
+    candidate from zero beside it wins on the photometric error, pixel by pixel."""
     cam = PinholeCamera(370.0, 370.0, 319.5, 95.5, 640, 192)
     vo = StereoVO(cam, 0.54, np.eye(4), DISFlow("medium"), SGBMDisparity(), PoseNet(), (640, 192), temporal_flow=True)
     plain = StereoVO(cam, 0.54, np.eye(4), DISFlow("medium"), SGBMDisparity(), PoseNet(), (640, 192))
@@ -327,5 +327,5 @@ def test_temporal_flow_reaches_displacements_dis_misses_and_recovers_from_a_wron
     assert abs(plain_90 - 90.0) > 10.0  # from zero, DIS misses it
     assert got[0] == pytest.approx(60.0, abs=0.5)  # from zero: within DIS's reach
     assert got[1] == pytest.approx(90.0, abs=0.5) and got[2] == pytest.approx(90.0, abs=0.5)
-    assert got[3] == pytest.approx(-20.0, abs=0.5)  # the +90 seed was wrong: redone from zero
-    assert vo.flow_reseeds == 1
+    assert got[3] == pytest.approx(-20.0, abs=0.5)  # the +90 seed was wrong: the zero start wins
+    assert vo.flow_seeded_pairs == 3
