@@ -127,56 +127,6 @@ class DISFlow:
         return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
 
 
-def photometric_error(img0_u8: np.ndarray, img1_u8: np.ndarray, flow: torch.Tensor | np.ndarray) -> np.ndarray:
-    """|img1(p + F(p)) - img0(p)| per pixel [H, W] float32 (grey levels, bilinear) of a flow [2, H, W];
-    255 where p + F(p) leaves img1."""
-    f = flow.detach().cpu().numpy() if torch.is_tensor(flow) else np.asarray(flow)
-    H, W = img0_u8.shape
-    gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    mx, my = gx + f[0].astype(np.float32), gy + f[1].astype(np.float32)
-    inside = (mx >= 0) & (my >= 0) & (mx <= W - 1) & (my <= H - 1)
-    warped = cv2.remap(img1_u8.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    err = np.abs(warped - img0_u8.astype(np.float32))
-    err[~inside] = 255.0
-    return err
-
-
-def photometric_residual(img0_u8: np.ndarray, img1_u8: np.ndarray, flow: torch.Tensor | np.ndarray) -> float:
-    """Mean photometric error (`photometric_error`) over the pixels whose target lies inside img1 (nan if none)."""
-    err = photometric_error(img0_u8, img1_u8, flow)
-    inside = err < 255.0
-    return float(err[inside].mean()) if inside.any() else float("nan")
-
-
-def fuse_flows(
-    img0_u8: np.ndarray,
-    img1_u8: np.ndarray,
-    flows: list[torch.Tensor],
-    window_px: int = 9,
-    keep_first_ratio: float = 1.0,
-) -> tuple[torch.Tensor, np.ndarray]:
-    """Per pixel, the candidate flow [2, H, W] whose photometric error, averaged over a window_px box
-    around the pixel, is the smallest, the first candidate's error counted x keep_first_ratio (< 1: the
-    first is kept unless another is clearly better): ([2, H, W] fused flow, [H, W] chosen candidate)."""
-    errs = np.stack([cv2.blur(photometric_error(img0_u8, img1_u8, f), (window_px, window_px)) for f in flows], 0)
-    errs[0] *= keep_first_ratio
-    choice = np.argmin(errs, axis=0)
-    stacked = torch.stack([f.float() for f in flows], 0)  # [C, 2, H, W]
-    idx = torch.from_numpy(choice)[None, None].expand(1, 2, *choice.shape)
-    return torch.gather(stacked, 0, idx)[0], choice
-
-
-def seed_helps(seed: torch.Tensor, patch_px: int = 8, min_px: int = 8, size_hw: tuple[int, int] | None = None) -> bool:
-    """Whether DIS needs the previous flow as a seed: its 99th-percentile displacement exceeds a quarter of
-    what DIS's coarsest patch search reaches from zero (patch / 2 x 2^coarsest level, the level OpenCV
-    picks from the image size). Below that, DIS from zero finds the flow by itself (an EuRoC-like room)."""
-    H, W = size_hw if size_hw is not None else tuple(seed.shape[-2:])
-    coarsest = min(int(np.log2(max(W, H) / (4.0 * patch_px)) + 0.5), int(np.log2(min(W, H) / patch_px)))
-    reach = patch_px / 2 * 2 ** max(coarsest, 0)
-    mag = torch.linalg.vector_norm(seed.float(), dim=0).flatten()
-    return bool(torch.quantile(mag[:: max(1, mag.numel() // 20000)], 0.99) > max(min_px, reach / 4))
-
-
 def shrink(image_u8: np.ndarray, scale: int) -> np.ndarray:
     """A uint8 image [H, W] shrunk by an integer factor -> [H / scale, W / scale] (block means, INTER_AREA)."""
     if scale == 1:

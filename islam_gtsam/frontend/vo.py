@@ -52,9 +52,7 @@ from islam_gtsam.frontend.flow import (
     DISFlow,
     FlowEstimator,
     make_flow_estimator,
-    fuse_flows,
     pool_flow,
-    seed_helps,
     shrink,
 )
 from islam_gtsam.frontend.posenet import (
@@ -287,8 +285,6 @@ class StereoVO:
         self.threads = int(threads)
         self.temporal_flow = bool(temporal_flow) and bool(getattr(flow, "accepts_initial", False))
         self._last_flow: tuple[_FrameImages, torch.Tensor] | None = None  # (left k+1, flow k -> k+1) of the last pair
-        # diagnostics of temporal_flow: pairs that also ran seeded, and the summed share of pixels taking the seeded flow
-        self.flow_seeded_pairs, self.flow_seeded_share = 0, 0.0
         self.timer = StageTimer()
         self._frames: list[_FrameImages] = []  # the last two frames seen (left k+1 of one pair is left k of the next)
         self._workers: ThreadPoolExecutor | None = None
@@ -360,26 +356,18 @@ class StereoVO:
             return pool_flow(flow, self.factor // s)
 
     def _temporal_flow(self, frame_k: _FrameImages, frame_k1: _FrameImages, s: int) -> torch.Tensor:
-        """[2, H, W] flow k -> k+1 at compute scale s: DIS from zero and, where the last pair moved pixels
-        beyond what DIS finds from zero (flow.seed_helps), also DIS seeded by the flow of k-1 -> k at the
-        same pixels, fused per pixel by their local photometric error (flow.fuse_flows).
+        """[2, H, W] flow k -> k+1 at compute scale s, seeded by the flow of k-1 -> k at the same pixels.
 
-        Why: a driving camera's flow field changes little from one pair to the next, and a highway's
-        2.5 m per frame moves the road by more than DIS's pyramid finds from zero (KITTI 01 render: the
-        stereo scale of 13 of 40 pairs came out < 0.85 of the true step, 1 of 40 seeded). But a seed can
-        also mislead DIS, where the flow field changes fast (sharp turns at low speed: KITTI 00), and a
-        wrong flow would seed the next pair; the zero-start candidate beside it keeps both failure
-        modes out, per pixel, for one more DIS call where seeding is needed at all.
+        DIS takes the seed as its temporal candidate (flow.DISFlow.estimate): a driving camera's flow
+        field changes little from one pair to the next, and a highway's 2.5 m per frame moves the road
+        by more than DIS's pyramid finds from zero (KITTI 01 render, frames 250-290: the stereo scale of
+        13 of 40 pairs came out < 0.85 of the true step from zero, 1 of 40 seeded; docs/frontend.md).
+        The first pair, and a pair whose first frame is not the last pair's second, start from zero.
         """
         a, b = frame_k.images[s], frame_k1.images[s]
         last = self._last_flow
         seed = last[1] if last is not None and last[0] is frame_k else None
-        flow = self.flow.estimate(a, b, initial=None).float()
-        if seed is not None and seed_helps(seed):
-            seeded = self.flow.estimate(a, b, initial=seed).float()
-            flow, choice = fuse_flows(a, b, [flow, seeded])
-            self.flow_seeded_pairs += 1
-            self.flow_seeded_share += float(choice.mean())
+        flow = self.flow.estimate(a, b, initial=seed).float()
         self._last_flow = (frame_k1, flow)
         return flow
 
