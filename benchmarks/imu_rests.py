@@ -51,7 +51,7 @@ def main() -> None:
     cfg = load_config(args.config, dict(kv.split("=", 1) for kv in args.set))
     seq = open_sequence(Path(args.render), cfg.data)
     prior = denoiser_prior(cfg)
-    denoiser, src = load_model("imu_denoiser", cfg.frontend.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c}))
+    denoiser, src = load_model("imu_denoiser", cfg.frontend.imu.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c}))
     denoiser.eval()
     fe = build_imu_frontend(cfg, denoiser)
     imu = imu_window(seq)

@@ -98,7 +98,7 @@ def main() -> None:
     overrides.update({"data.start_frame": args.start, "data.max_frames": args.frames})
     cfg = load_config(args.config, overrides)
     seq = open_sequence(Path(args.render), cfg.data)
-    posenet, _ = load_model("posenet", cfg.frontend.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
+    posenet, _ = load_model("posenet", cfg.frontend.vo.pose_checkpoint, lambda c: PoseNet(**posenet_kwargs(c)))
     posenet.eval()
     vo = build_vo(cfg, seq, posenet)
     gt = interpolate_groundtruth(seq.groundtruth, seq.t_ns)
