@@ -51,7 +51,9 @@ def main() -> None:
     cfg = load_config(args.config, dict(kv.split("=", 1) for kv in args.set))
     seq = open_sequence(Path(args.render), cfg.data)
     prior = denoiser_prior(cfg)
-    denoiser, src = load_model("imu_denoiser", cfg.frontend.imu.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c}))
+    denoiser, src = load_model(
+        "imu_denoiser", cfg.frontend.imu.denoiser_checkpoint, lambda c: ImuDenoiser(**{**prior, **c})
+    )
     denoiser.eval()
     fe = build_imu_frontend(cfg, denoiser)
     imu = imu_window(seq)
@@ -98,9 +100,7 @@ def main() -> None:
     rows = np.array(rows)
     moving = rows[:, 2] > args.moving_m_s
     ev_g, ev_a = rows[:, 5] > 0, rows[:, 6] > 0
-    print(
-        f"{Path(args.render).name}: {n_win} windows of {W} samples; denoiser {src}; VO veto: {args.vo or 'none'}"
-    )
+    print(f"{Path(args.render).name}: {n_win} windows of {W} samples; denoiser {src}; VO veto: {args.vo or 'none'}")
     print(
         f"gyro evidence in {int(ev_g.sum())} windows ({int((ev_g & moving).sum())} while moving > {args.moving_m_s} m/s, "
         f"{int((ev_g & ~moving).sum())} of {int((~moving).sum())} truly slow); accel evidence in {int(ev_a.sum())} "
@@ -111,7 +111,9 @@ def main() -> None:
             f"gyro bias error of the filter (|b_hat - b_true|, rad/s): median {np.median(err_g):.5f}, max {err_g.max():.5f};"
             f" with no correction: median {np.median(np.linalg.norm(true_g, axis=1)):.5f}"
         )
-    print("| window | t s | true speed m/s | true rate rad/s | mean p(rest, gyro) | gyro evidence sigma rad/s | accel evidence sigma m/s^2 |")
+    print(
+        "| window | t s | true speed m/s | true rate rad/s | mean p(rest, gyro) | gyro evidence sigma rad/s | accel evidence sigma m/s^2 |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|")
     idx = range(len(rows)) if args.rows <= 0 else np.unique(np.linspace(0, len(rows) - 1, args.rows).astype(int))
     idx = sorted(set(idx) | set(np.nonzero(ev_g | ev_a)[0].tolist()))  # every window with evidence

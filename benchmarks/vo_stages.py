@@ -89,7 +89,7 @@ def main() -> None:
 
     from islam_gtsam.data.detect import open_sequence
     from islam_gtsam.data.interpolate import interpolate_groundtruth
-    from islam_gtsam.frontend.posenet import PoseNet, invert_motion
+    from islam_gtsam.frontend.posenet import PoseNet
     from islam_gtsam.frontend.scale import scale_mask, solve_scale
     from islam_gtsam.frontend.vo import build_vo
     from islam_gtsam.learning.checkpoint import load_model, posenet_kwargs

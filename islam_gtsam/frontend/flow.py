@@ -30,6 +30,21 @@ class FlowEstimator(Protocol):
     def estimate(self, img0: np.ndarray | torch.Tensor, img1: np.ndarray | torch.Tensor) -> torch.Tensor: ...
 
 
+@runtime_checkable
+class SeededFlowEstimator(Protocol):
+    """A FlowEstimator that also takes an initial flow [2, H, W] (DISFlow; StereoVO's temporal flow)."""
+
+    name: str
+    accepts_initial: bool
+
+    def estimate(
+        self,
+        img0: np.ndarray | torch.Tensor,
+        img1: np.ndarray | torch.Tensor,
+        initial: torch.Tensor | np.ndarray | None = None,
+    ) -> torch.Tensor: ...
+
+
 def to_gray_u8(img: np.ndarray | torch.Tensor) -> np.ndarray:
     """A grayscale image as contiguous uint8 [H, W] (torch floats are taken in [0, 1])."""
     if torch.is_tensor(img):

@@ -273,9 +273,7 @@ class ImuFrontend:
         self.dtype = dtype
         self.smooth_bias = bool(smooth_bias)
         if not config.rest_max_vo_speed_m_s > 0:
-            raise IslamError(
-                f"frontend.imu.rest_max_vo_speed_m_s must be positive, got {config.rest_max_vo_speed_m_s}"
-            )
+            raise IslamError(f"frontend.imu.rest_max_vo_speed_m_s must be positive, got {config.rest_max_vo_speed_m_s}")
         self.rest_max_vo_speed_m_s = float(config.rest_max_vo_speed_m_s)
         self._vo_moving: tuple[np.ndarray, np.ndarray] | None = None  # (t_cam_ns [N], moving [N - 1])
 

@@ -34,7 +34,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -52,6 +52,7 @@ from islam_gtsam.frontend.disparity import (
 from islam_gtsam.frontend.flow import (
     DISFlow,
     FlowEstimator,
+    SeededFlowEstimator,
     make_flow_estimator,
     pool_flow,
     shrink,
@@ -367,7 +368,8 @@ class StereoVO:
         a, b = frame_k.images[s], frame_k1.images[s]
         last = self._last_flow
         seed = last[1] if last is not None and last[0] is frame_k else None
-        flow = self.flow.estimate(a, b, initial=seed).float()
+        estimator = cast(SeededFlowEstimator, self.flow)  # temporal_flow is on only where accepts_initial
+        flow = estimator.estimate(a, b, initial=seed).float()
         self._last_flow = (frame_k1, flow)
         return flow
 
