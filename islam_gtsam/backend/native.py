@@ -232,7 +232,7 @@ def build_native_graph(
     values = gtsam.Values()
     G.insert_states(values, T0, v0)
     for k in bias_keys(problem, has_bias, models):
-        values.insert(B(k), gtsam.imuBias.ConstantBias())
+        values.insert(j=B(k), constant_bias=gtsam.imuBias.ConstantBias())
     if validate:
         check_graph(graph, values)
     return graph, values, index
@@ -267,30 +267,23 @@ def make_result(
     solver: str,
     info: dict,
 ) -> PVGOResult:
-    T, v = G.extract_states(values, range(problem.num_frames))
-    bias = G.extract_biases(values, range(problem.num_frames)) if index.has_bias else None
     sums = residual_sums(graph, index, values)
     cost = 2.0 * graph.error(values)
-    if not converged:
-        log.warning(
-            "PVGO %s (native) did not converge (%s); cost %.6g -> %.6g",
-            solver,
-            info.get("reason", "?"),
-            cost_initial,
-            cost,
-        )
-    return PVGOResult(
-        T_world_body=T,
-        v_world=v,
-        cost=cost,
-        cost_initial=cost_initial,
-        residual_norms=sums,
-        iterations=iterations,
-        converged=converged,
-        time_s=time.perf_counter() - t0,
-        solver=solver,
-        info=dict(info, formulation="native"),
-        bias=bias,
+    info = dict(info, formulation="native")
+    return G.result_from_values(
+        problem,
+        values,
+        index.has_bias,
+        sums,
+        cost,
+        cost_initial,
+        iterations,
+        converged,
+        t0,
+        solver,
+        info,
+        f"{solver} (native)",
+        log,
     )
 
 
@@ -349,10 +342,32 @@ def solve_lm_native(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
 
 # ---------------------------------------------------------------- iSAM2
 def isam2_params(cfg: BackendConfig, qr: bool = False) -> gtsam.ISAM2Params:
-    """iSAM2's parameters from the config; QR when `qr` or backend.isam2_factorization is 'qr'."""
+    """iSAM2's parameters from the config; QR when `qr` or backend.isam2_factorization is 'qr'.
+
+    Wildfire threshold = the relinearization threshold (GTSAM's default 0.001 is 10x below our 0.01):
+    after an update iSAM2 back-substitutes into a subtree only while its delta changed by more than
+    this. The newest frame's variables sit in the root clique, which is always solved exactly, so the
+    current pose does not depend on it; only older variables' deltas may lag by up to this much between
+    relinearization checks (calculateBestEstimate, used for every full estimate, back-substitutes all).
+    Measured at 1500 KITTI frames without loops: the per-frame back-substitution behind the current
+    pose took 1.6 ms CPU at 0.001 and 0.24 ms at 0.01 (the weakly observed drift direction moves every
+    old variable by a little at each frame); docs/online.md."""
     params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(cfg.isam2_relinearize_threshold)
+    rot = float(cfg.isam2_relinearize_threshold)
+    lin = getattr(cfg, "isam2_relinearize_threshold_linear", None)
+    lin = rot if lin is None else float(lin)
+    if lin == rot:
+        params.setRelinearizeThreshold(rot)
+    else:  # per variable type: X = [omega, v] (rotation, translation), V (velocity), B (bias)
+        thresholds = gtsam.ISAM2ThresholdMap()
+        thresholds.insert(("x", np.array([rot, rot, rot, lin, lin, lin])))
+        thresholds.insert(("v", np.full(3, lin)))
+        thresholds.insert(("b", np.full(6, lin)))
+        params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = cfg.isam2_relinearize_skip
+    gauss_newton = gtsam.ISAM2GaussNewtonParams()
+    gauss_newton.setWildfireThreshold(max(min(rot, lin), 1e-12))
+    params.setOptimizationParams(gauss_newton)
     if qr or getattr(cfg, "isam2_factorization", "qr") == "qr":
         params.setFactorization("QR")
     return params
@@ -400,6 +415,9 @@ class NativeIsam2:
         self.build_s: list[float] = []  # wall time of building the frame's factors and values
         self.update_cpu_s: list[float] = []  # the same as this thread's CPU time (robust to a loaded machine)
         self.build_cpu_s: list[float] = []
+        # per update, from GTSAM's ISAM2Result: variables relinearized, variables re-eliminated
+        self.relinearized: list[int] = []
+        self.reeliminated: list[int] = []
         self._T = np.asarray(problem.T_world_body0, dtype=np.float64)
         self._v = G.initial_velocity0(problem)
         self._b = np.zeros(6)
@@ -424,7 +442,7 @@ class NativeIsam2:
                 self.index.append("prior", 0, 0)
             T_pred, v_pred = self._T, self._v
             if self.has_bias:
-                values.insert(B(0), gtsam.imuBias.ConstantBias())
+                values.insert(j=B(0), constant_bias=gtsam.imuBias.ConstantBias())
         else:
             add_pair(new, self.index, problem, models, k - 1)
             if models.base.enabled("loop"):
@@ -432,22 +450,28 @@ class NativeIsam2:
                     add_loop(new, self.index, problem, models, n)
             T_pred, v_pred = G.predict_next(problem, self.cfg, k - 1, self._T, self._v)
             if self.has_bias:  # a random walk: the new bias starts at the last estimate
-                values.insert(B(k), gtsam.imuBias.ConstantBias(self._b[:3].copy(), self._b[3:].copy()))
+                values.insert(j=B(k), constant_bias=gtsam.imuBias.ConstantBias(self._b[:3].copy(), self._b[3:].copy()))
             elif self.index.kinds[first:].count("imu") and not self.initial.exists(B(unused_bias_frame(k - 1))):
-                values.insert(B(unused_bias_frame(k - 1)), gtsam.imuBias.ConstantBias())
-        values.insert(X(k), gtsam.Pose3(gtsam.Rot3(T_pred[:3, :3]), T_pred[:3, 3].copy()))
+                values.insert(j=B(unused_bias_frame(k - 1)), constant_bias=gtsam.imuBias.ConstantBias())
+        # keywords pick the overload at once: gtsam.Values.insert has ~50, and a ConstantBias passed
+        # positionally is tried against each (measured 280 us against 90 us; Pose3 40 against 22 us)
+        values.insert(j=X(k), pose3=gtsam.Pose3(gtsam.Rot3(T_pred[:3, :3]), T_pred[:3, 3].copy()))
         values.insert(V(k), np.asarray(v_pred, dtype=np.float64).copy())
         self.initial.insert(values)
         self.graph.push_back(new)
         t_built, c_built = time.perf_counter(), time.thread_time()
+        relin = reelim = -1  # -1: the update failed (a restart, _recover)
         try:
-            self.isam.update(new, values)
+            result = self.isam.update(new, values)
+            relin, reelim = result.getVariablesRelinearized(), result.getVariablesReeliminated()
             self._T = self.isam.calculateEstimatePose3(X(k)).matrix()
             self._v = np.asarray(self.isam.calculateEstimatePoint3(V(k)), dtype=np.float64)
             if self.has_bias:
                 self._b = self.isam.calculateEstimateConstantBias(B(k)).vector()
         except RuntimeError as exc:
             self._recover(k, exc)
+        self.relinearized.append(relin)
+        self.reeliminated.append(reelim)
         self.num_frames = k + 1
         done, c_done = time.perf_counter(), time.thread_time()
         self.build_s.append(t_built - t)
