@@ -44,7 +44,7 @@ def one(run: Path, overrides: dict, verbose: bool) -> str:
     gt = read_tum(run / "groundtruth.tum")
     imu = p["dR_imu"] if "dR_imu" in p.files else None
     odo = loop_odometry(
-        p["T_vo"], p["vo_valid"], cfg.loop, p["dt_s"], imu, p["imu_valid"], cfg.frontend.gyro_noise_density
+        p["T_vo"], p["vo_valid"], cfg.loop, p["dt_s"], imu, p["imu_valid"], cfg.frontend.imu.gyro_noise_density
     )
     gate = chi2_quantile(cfg.loop.consistency_probability)
     n = len(odo)

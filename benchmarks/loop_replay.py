@@ -72,7 +72,7 @@ def replay(run: Path, sequence: Path, overrides: dict, verbose: bool = False) ->
         problem["dt_s"],
         problem["dR_imu"] if seq.imu is not None else None,
         problem["imu_valid"],
-        cfg.frontend.gyro_noise_density,
+        cfg.frontend.imu.gyro_noise_density,
     )
     check_candidates(cands, ids, cfg.loop, odometry, stats)
     gt = seq.groundtruth_at_frames()

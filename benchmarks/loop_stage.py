@@ -56,7 +56,7 @@ def run_one(
         problem["dt_s"],
         problem["dR_imu"] if seq.imu is not None else None,
         problem["imu_valid"],
-        cfg.frontend.gyro_noise_density,
+        cfg.frontend.imu.gyro_noise_density,
     )
     prof = cProfile.Profile() if profile else None
     cpu0, wall0 = time.process_time(), time.perf_counter()

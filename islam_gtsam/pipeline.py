@@ -435,7 +435,7 @@ def _loop_stage(ctx: _Ctx, sequence, problem, proposals=None, vo=None):
         problem.dt_s,
         problem.dR_imu if sequence.imu is not None else None,
         problem.imu_valid,
-        ctx.cfg.frontend.gyro_noise_density,
+        ctx.cfg.frontend.imu.gyro_noise_density,
     )
     detection = detect_loops(sequence, ctx.cfg.loop, seed=ctx.cfg.seed, odometry=odometry, proposals=proposals)
     network = None

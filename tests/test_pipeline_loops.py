@@ -25,6 +25,11 @@ RUN = {
     "loop.min_frame_gap": GAP,
     "loop.vocabulary_words": 200,
     "loop.vocabulary_samples": 8000,
+    # this 4 Hz, 376x240 render's VO errs by 0.35 deg and up to 8 cm (27 % of the 0.29 m step) per frame
+    # pair, far worse than the loop checks' default drift model (0.2 deg / 1 cm white): the per-pair sigmas
+    # set to what it does (docs/loop.md, Limits: a VO much worse needs larger loop.odometry_* values)
+    "loop.odometry_sigma_rot_deg": 0.5,
+    "loop.odometry_sigma_trans_m": 0.08,
 }
 
 
