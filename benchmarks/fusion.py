@@ -486,6 +486,58 @@ def true_bias_mean(render_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
     return np.asarray(gt.bias_acc).mean(0), np.asarray(gt.bias_gyro).mean(0)
 
 
+def problem_bias_hat_mean(run_dir: Path) -> np.ndarray | None:
+    """[6] ([acc, gyro]) mean over frames of the biases the run's preintegration removed (problem.npz's
+    bias_hat, frame k taking pair k's and the last frame the last pair's, as PVGOResult.bias_hat), or None
+    (no capture, or a capture without bias_hat)."""
+    path = run_dir / "problem.npz"
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        if "bias_hat" not in z.files:
+            return None
+        b = np.asarray(z["bias_hat"], dtype=np.float64).reshape(-1, 6)
+    return np.concatenate([b, b[-1:]]).mean(0)
+
+
+def bias_errors(
+    backend: dict, truth: tuple[np.ndarray, np.ndarray], bias_hat_mean: np.ndarray | None = None
+) -> tuple[float, float]:
+    """(|acc error|, |gyro error|) of the mean absolute bias a run estimated against the render's true
+    mean bias (truth: (acc [3], gyro [3])).
+
+    The bias states are relative to the biases the preintegration removed (PVGOProblem.bias_hat: the
+    denoiser's correction plus any given bias), so the estimate of the sensor's bias is b_hat + B: the
+    run's `bias_abs_mean` where it reports one; else its `bias_mean` (the states alone) plus
+    `bias_hat_mean` (the capture's, problem_bias_hat_mean) when given, or the states alone (no bias removed)."""
+    if backend.get("bias_abs_mean") is not None:
+        est = np.asarray(backend["bias_abs_mean"], dtype=np.float64)
+    else:
+        est = np.asarray(backend["bias_mean"], dtype=np.float64)
+        if bias_hat_mean is not None:
+            est = est + np.asarray(bias_hat_mean, dtype=np.float64)
+    acc, gyro = np.asarray(truth[0], dtype=np.float64), np.asarray(truth[1], dtype=np.float64)
+    return float(np.linalg.norm(est[:3] - acc)), float(np.linalg.norm(est[3:] - gyro))
+
+
+BACKEND_REJECTIONS = ("dcs", "gnc")  # loops.json rejected_by of an edge the back-end switched off
+
+
+def split_switched_off(loops: dict) -> tuple[list[dict], list[dict]]:
+    """(edges in effect, edges the back-end switched off) of a loops.json: its `edges` are every edge the
+    graph held; one whose candidate says rejected_by dcs / gnc (weight ~0 after the robust solve) pulls
+    nothing and is counted apart."""
+    edges = loops.get("edges", loops.get("accepted", []))
+    off_pairs = {
+        (int(c["i"]), int(c["j"]))
+        for c in loops.get("candidates", [])
+        if c.get("rejected_by") in BACKEND_REJECTIONS and not c.get("accepted", False)
+    }
+    kept = [e for e in edges if (int(e["i"]), int(e["j"])) not in off_pairs]
+    off = [e for e in edges if (int(e["i"]), int(e["j"])) in off_pairs]
+    return kept, off
+
+
 def _find_bias_error(metrics: dict) -> dict:
     """Bias errors the run reports (the bias branch's keys are not fixed here): every numeric leaf
     whose path names a bias and an error."""
@@ -520,6 +572,8 @@ def read_row(spec: Spec, render_dir: Path, out_dir: Path) -> dict:
         "r_rel": nan,
         "loops": None,
         "loops_wrong": None,
+        "loops_off": 0,
+        "loops_off_wrong": None,
         "loop_err_max": "",
         "bias_gyro": nan,
         "bias_acc": nan,
@@ -547,21 +601,20 @@ def read_row(spec: Spec, render_dir: Path, out_dir: Path) -> dict:
     loops_path = out_dir / "loops.json"
     if loops_path.is_file():
         loops = json.loads(loops_path.read_text())
-        edges = loops.get("edges", loops.get("accepted", []))
-        row["loops"] = len(edges)
+        edges, off = split_switched_off(loops)
+        row["loops"], row["loops_off"] = len(edges), len(off)
         T_gt = frame_groundtruth(render_dir)
         if T_gt is not None:
-            errs = loop_edge_errors(edges, T_gt)
             max_deg, max_m = WRONG_EDGE[spec.preset]
+            errs = loop_edge_errors(edges, T_gt)
             row["loops_wrong"] = sum(1 for r, t in errs if not (r <= max_deg and t <= max_m))
+            row["loops_off_wrong"] = sum(1 for r, t in loop_edge_errors(off, T_gt) if not (r <= max_deg and t <= max_m))
             if errs:
                 row["loop_err_max"] = f"{max(r for r, _ in errs):.1f} deg / {max(t for _, t in errs):.2f} m"
-    bias_mean = _get(m, "backend", "bias_mean")  # the bias branch: estimated [acc, gyro] on top of the denoiser's
-    if bias_mean is not None:
+    if _get(m, "backend", "bias_mean") is not None:
         truth = true_bias_mean(render_dir)
         if truth is not None:
-            row["bias_acc"] = float(np.linalg.norm(np.asarray(bias_mean[:3]) - truth[0]))
-            row["bias_gyro"] = float(np.linalg.norm(np.asarray(bias_mean[3:]) - truth[1]))
+            row["bias_acc"], row["bias_gyro"] = bias_errors(m["backend"], truth, problem_bias_hat_mean(out_dir))
     for path, value in _find_bias_error(m).items():
         p = path.lower()
         if "gyro" in p or "_w" in p or "omega" in p:
@@ -619,6 +672,9 @@ def format_table(rows: list[dict]) -> str:
 
     def line(r: dict, label: str | None = None) -> str:
         loops = "-" if r["loops"] is None else f"{r['loops']} ({'?' if r['loops_wrong'] is None else r['loops_wrong']})"
+        if r.get("loops_off"):
+            wrong_off = r.get("loops_off_wrong")
+            loops += f" + {r['loops_off']} off ({'?' if wrong_off is None else wrong_off} wrong)"
         bias = (
             "-"
             if not (np.isfinite(r["bias_gyro"]) or np.isfinite(r["bias_acc"]))

@@ -124,13 +124,20 @@ def evaluate(t_ns: np.ndarray, T_gt: np.ndarray, T_est: np.ndarray, kitti: bool)
     return out
 
 
-def resolve(problem, backend_changes: dict, base_preset: str):
+ROBUST = "kernel"  # --robust: how re-solves with loop edges treat them (loop.robust of the pipeline)
+
+
+def resolve(problem, backend_changes: dict, base_preset: str, robust: str | None = None):
+    """Solve `problem` with the preset's back-end and `backend_changes`; loop edges as loop.robust `robust`
+    (default --robust: 'kernel', the backend.loop_robust M-estimator alone; 'dcs' / 'gnc' reweight them as
+    a run does, the presets' loop.robust being dcs)."""
     from islam_gtsam.backend import solve
     from islam_gtsam.config import load_config
 
-    cfg = load_config(base_preset).backend
-    cfg = dataclasses.replace(cfg, **backend_changes)
-    return solve(problem, cfg)
+    full = load_config(base_preset)
+    cfg = dataclasses.replace(full.backend, **backend_changes)
+    loop_cfg = dataclasses.replace(full.loop, robust=robust or ROBUST)
+    return solve(problem, cfg, loop_cfg=loop_cfg)
 
 
 def study(run_dir: Path, weight_specs: list[str], extra: dict, loop_modes=("none", "right", "all")) -> list[dict]:
@@ -556,6 +563,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="sets", action="append", default=[], help="backend.KEY=VALUE for every re-solve")
     p.add_argument("--loops", default="none,right,all")
     p.add_argument(
+        "--robust",
+        choices=("kernel", "dcs", "gnc"),
+        default="kernel",
+        help="re-solves with loop edges: 'kernel' = the backend.loop_robust M-estimator only (default, as "
+        "before); 'dcs' / 'gnc' = switchable edges as a run with the presets' loop.robust does",
+    )
+    p.add_argument(
         "--derive", default="", help="print the derived weights of this preset (euroc | kitti) from RUNS' VO"
     )
     p.add_argument("--horizon-s", type=float, default=30.0, help="--derive: horizon of the bias term (s)")
@@ -590,8 +604,8 @@ def main(argv: list[str] | None = None) -> int:
         "the ground truth, for each weight set",
     )
     args = p.parse_args(argv)
-    global BIAS_HAT
-    BIAS_HAT = args.bias_hat
+    global BIAS_HAT, ROBUST
+    BIAS_HAT, ROBUST = args.bias_hat, args.robust
     if args.bias_from:
         args.bias_gyro, args.bias_acc = bias_per_axis_from_groundtruth(args.bias_from)
     if args.derive:

@@ -209,6 +209,14 @@ class BackendConfig:
     )
     loop_robust: Literal["none", "huber", "cauchy"] = _f("huber", "Robust kernel on loop edges.")
     loop_robust_k: float = _f(1.345, "Parameter of the loop-edge robust kernel (whitened units).")
+    loop_robust_start: Literal["odometry", "all"] = _f(
+        "odometry",
+        "loop.robust gnc / dcs: where the reweighting starts. 'odometry': solve without loop edges first, then "
+        "weigh each edge (DCS rule) by its Mahalanobis distance from that solution under its covariance plus the "
+        "odometry's marginal uncertainty of the relative pose, so a wrong edge never pulls at full weight "
+        "(KITTI 03 / 02 full: one 449 m off, three 180 m off, folded the least-squares start; docs/fusion.md). "
+        "'all': the least-squares solution with every edge at full weight (GNC's textbook start).",
+    )
     prior_sigma_rot: float = _f(1e-3, "Sigma (rad) of the prior on the first rotation.")
     prior_sigma_pos_m: float = _f(1e-3, "Sigma (m) of the prior on the first position.")
     prior_sigma_vel_m_s: float = _f(0.1, "Sigma (m/s) of the prior on the first velocity.")

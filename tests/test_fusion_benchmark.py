@@ -262,3 +262,41 @@ def test_sweep_on_1_and_2_workers_gives_the_same_table_and_a_rerun_skips(tmp_pat
         )
         assert [r.status for r in again.results] == ["skipped"] * 3
     assert tables[0] == tables[1] and "| flaky | 5 | 0.500 |" in tables[0]
+
+
+def test_bias_error_is_against_the_absolute_bias(tmp_path):
+    """The bias column compares b_hat + B with the true bias: the run's bias_abs_mean, or its bias_mean plus
+    the capture's mean bias_hat (frame k: pair k's, the last frame the last pair's)."""
+    truth = (np.array([0.1, 0.0, -0.1]), np.array([0.01, 0.0, 0.0]))
+    abs_est = {"bias_mean": [0.0] * 6, "bias_abs_mean": [0.1, 0.0, -0.1, 0.01, 0.0, 0.003]}
+    acc, gyro = fusion.bias_errors(abs_est, truth)
+    assert acc == pytest.approx(0.0) and gyro == pytest.approx(0.003)
+    rel = {"bias_mean": [0.05, 0.0, -0.05, 0.005, 0.0, 0.0]}
+    b_hat = np.tile([0.05, 0.0, -0.05, 0.005, 0.0, 0.0], (4, 1))
+    b_hat[-1] = [0.05, 0.0, -0.05, 0.009, 0.0, 0.0]  # counted twice: frames 3 and 4
+    np.savez(tmp_path / "problem.npz", bias_hat=b_hat)
+    mean = fusion.problem_bias_hat_mean(tmp_path)
+    assert mean[3] == pytest.approx((3 * 0.005 + 2 * 0.009) / 5)
+    acc, gyro = fusion.bias_errors(rel, truth, mean)
+    assert acc == pytest.approx(0.0, abs=1e-12) and gyro == pytest.approx(abs(0.005 + mean[3] - 0.01))
+    acc, _ = fusion.bias_errors(rel, truth)  # no b_hat known: the states alone
+    assert acc == pytest.approx(np.linalg.norm([0.05, 0.0, -0.05]))
+    assert fusion.problem_bias_hat_mean(tmp_path / "none") is None
+
+
+def test_edges_the_back_end_switched_off_are_counted_apart():
+    """loops.json lists every edge the graph held; one whose candidate the back-end's DCS / GNC rejected
+    pulls nothing and is not an accepted edge (KITTI 03 full on d696a50: its one wrong edge at weight 1.5e-9)."""
+    T = np.eye(4).tolist()
+    loops = {
+        "edges": [{"i": 1, "j": 50, "T_bi_bj": T}, {"i": 2, "j": 60, "T_bi_bj": T}],
+        "candidates": [
+            {"i": 1, "j": 50, "accepted": True},
+            {"i": 2, "j": 60, "accepted": False, "rejected_by": "dcs"},
+            {"i": 3, "j": 70, "accepted": False, "rejected_by": "pcm"},
+        ],
+    }
+    kept, off = fusion.split_switched_off(loops)
+    assert [(e["i"], e["j"]) for e in kept] == [(1, 50)] and [(e["i"], e["j"]) for e in off] == [(2, 60)]
+    kept, off = fusion.split_switched_off({"edges": loops["edges"]})  # no candidates: every edge counts
+    assert len(kept) == 2 and not off

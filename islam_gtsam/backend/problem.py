@@ -92,6 +92,15 @@ class PVGOProblem:
         return ~np.asarray(self.imu_valid, dtype=bool).reshape(self.num_frames - 1)
 
 
+def frame_bias_hat(problem: PVGOProblem) -> np.ndarray | None:
+    """[N, 6] per frame the biases the preintegration removed: pair k's bias_hat for frame k, the last
+    pair's for the last frame (as graph.bias_steps pairs them with the bias states), or None."""
+    if problem.bias_hat is None:
+        return None
+    b = np.asarray(problem.bias_hat, dtype=np.float64).reshape(problem.num_frames - 1, 6)
+    return np.concatenate([b, b[-1:]])
+
+
 @dataclass
 class PVGOResult:
     """The solved graph P* and how the solve went.
@@ -109,6 +118,9 @@ class PVGOResult:
         time_s: wall time of the solve.
         solver: 'lm' | 'isam2' | 'window' | 'pypose-lm'.
         info: solver-specific extras (e.g. iSAM2 per-update latencies).
+        bias_hat: [N, 6] per frame, the biases the preintegration removed (PVGOProblem.bias_hat of
+            pair k for frame k, the last pair's for the last frame; `frame_bias_hat`), or None (zero):
+            `bias_hat + bias` is the estimate of the sensor's absolute bias. solvers.solve sets it.
     """
 
     T_world_body: np.ndarray
@@ -122,6 +134,13 @@ class PVGOResult:
     solver: str
     info: dict = field(default_factory=dict)
     bias: np.ndarray | None = None
+    bias_hat: np.ndarray | None = None
+
+    def absolute_bias(self) -> np.ndarray | None:
+        """[N, 6] the estimated absolute biases ([acc, gyro]): bias_hat + bias, or None without bias states."""
+        if self.bias is None:
+            return None
+        return self.bias if self.bias_hat is None else self.bias + self.bias_hat
 
     def summary(self) -> dict:
         """The JSON-able summary of the solve (metrics.json 'backend', report.md)."""
@@ -133,6 +152,8 @@ class PVGOResult:
                 "bias_first": self.bias[0].tolist(),
                 "bias_last": self.bias[-1].tolist(),
                 "bias_mean": self.bias.mean(0).tolist(),
+                # the absolute bias (b_hat + B, what the sensor's bias is estimated to be), mean over frames
+                "bias_abs_mean": self.absolute_bias().mean(0).tolist(),
             }
         )
         return {

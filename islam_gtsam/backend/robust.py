@@ -127,6 +127,38 @@ class _LoopResiduals:
         return np.array([2.0 * f.error(values) for f in self.factors])
 
 
+def odometry_consistency(runner: "_Rounds", values: gtsam.Values, loops: list[LoopEdge], covs: list[np.ndarray]):
+    """[n] squared Mahalanobis distance of each loop edge from the loop-free solution `values`:
+    r^T (I + A Sigma A^T)^-1 r, with r and A = [A_i, A_j] the residual and Jacobians of the edge's
+    BetweenFactorPose3 whitened by its covariance, and Sigma the joint marginal covariance of X(i), X(j)
+    under the loop-free graph linearized at `values` (first order: the edge's covariance plus the
+    odometry's uncertainty of the relative pose T_i^-1 T_j). An edge the odometry explains has d2 ~ chi2(6)
+    even after a long drift; one hundreds of metres off has d2 in the thousands."""
+    gfg = runner.objective.linearize(values)
+    try:
+        marginals = gtsam.Marginals(gfg, values)
+    except RuntimeError as exc:  # a loop-free graph that cannot be factorized: no odometry covariance
+        log.warning(
+            "robust loops: no marginals of the loop-free solution (%s); every edge starts at full weight",
+            " ".join(str(exc).split())[:200],
+        )
+        return np.zeros(len(loops))
+    out = np.empty(len(loops))
+    for n, (e, c) in enumerate(zip(loops, covs)):
+        factor = gtsam.BetweenFactorPose3(
+            X(e.i), X(e.j), gtsam.Pose3(np.asarray(e.T_bi_bj)), gtsam.noiseModel.Gaussian.Covariance(c)
+        )
+        A, b = factor.linearize(values).jacobian()  # whitened: A delta - b, delta = [xi_i, xi_j]
+        keys = gtsam.KeyVector([X(e.i), X(e.j)])
+        joint = marginals.jointMarginalCovariance(keys)
+        S = np.block(
+            [[joint.at(X(e.i), X(e.i)), joint.at(X(e.i), X(e.j))], [joint.at(X(e.j), X(e.i)), joint.at(X(e.j), X(e.j))]]
+        )
+        M = np.eye(6) + A @ S @ A.T
+        out[n] = float(b @ np.linalg.solve(0.5 * (M + M.T), b))
+    return out
+
+
 ROUND_LM_ITERATIONS = 4  # LM iterations of an intermediate round (GNC needs no exact inner solve)
 
 
@@ -224,12 +256,41 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
     residuals = _LoopResiduals(problem.loops, covs)
     n = len(problem.loops)
     runner = _Rounds(problem, cfg, covs)
-    weights = np.ones(n)
-    cost_initial = 2.0 * (runner.objective.error(runner.initial) + runner.loop_graph(weights).error(runner.initial))
-    values, stats, _ = runner.solve(weights, None)
-    iterations = stats.iterations
+    ones = np.ones(n)
+    cost_initial = 2.0 * (runner.objective.error(runner.initial) + runner.loop_graph(ones).error(runner.initial))
+    start = getattr(backend_cfg, "loop_robust_start", "odometry")
+    iterations, odometry = 0, None
+    if start == "odometry":
+        # The odometry optimum first (no loop edge), and each edge's consistency with it under the loop's
+        # covariance plus the odometry's own uncertainty of the relative pose: the first round weighs the
+        # edges by it, so a wrong edge (hundreds of metres off) never pulls the graph at full weight.
+        values, stats, _ = runner.solve(np.zeros(n), None)
+        iterations += stats.iterations
+        d2 = odometry_consistency(runner, values, problem.loops, covs)
+        weights = dcs_weights(d2, c2)
+        odometry = {
+            "lm_iterations": stats.iterations,
+            "converged": stats.converged,
+            "d2": [float(x) for x in d2],
+            "weights": [float(w) for w in weights],
+        }
+        log.info(
+            "robust loops: odometry optimum in %d LM iterations; %d of %d loop edges consistent with it (d2 <= %.1f)",
+            stats.iterations,
+            int(np.sum(d2 <= c2)),
+            n,
+            c2,
+        )
+    elif start == "all":
+        values, weights = None, ones
+    else:
+        raise IslamError(f"unknown backend.loop_robust_start '{start}'; choose odometry or all")
+    values, stats, _ = runner.solve(weights, values)
+    iterations += stats.iterations
     r2 = residuals(values)
-    rounds = [{"mu": None, "weights_sum": float(n), "max_r2": float(r2.max()), "lm_iterations": stats.iterations}]
+    rounds = [
+        {"mu": None, "weights_sum": float(weights.sum()), "max_r2": float(r2.max()), "lm_iterations": stats.iterations}
+    ]
     mu = c2 / max(2.0 * float(r2.max()) - c2, 1e-12) if settings.method == "gnc" else None
     if settings.method == "gnc" and r2.max() <= c2:
         log.info("GNC: every loop edge is within the inlier threshold of the least-squares solution")
@@ -275,6 +336,7 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
             time_s=0.0,
             solver="lm",
             info={"reason": stats.reason, "lambda_final": stats.lambda_final},
+            bias=G.extract_biases(values, range(problem.num_frames)) if runner.index.has_bias else None,
         )
     else:
         result = solve(_weighted_problem(problem, covs, weights), cfg)
@@ -288,6 +350,8 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
         "r2": [float(x) for x in r2],
         "switched_off": switched_off,
         "edges": [[e.i, e.j] for e in problem.loops],
+        "start": start,
+        "odometry": odometry,
     }
     log.info(
         "%s over %d loop edges: %d switched off, %d rounds, %.2f s",

@@ -23,7 +23,7 @@ from factors import pvgo
 from factors.pvgo import B, V, X
 from islam_gtsam.backend import graph as G
 from islam_gtsam.backend.batched import GraphObjective, PVGOObjective
-from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
+from islam_gtsam.backend.problem import PVGOProblem, PVGOResult, frame_bias_hat
 from islam_gtsam.backend.validate import check_graph, validate_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
@@ -996,6 +996,13 @@ def solve(problem: PVGOProblem, backend_cfg: BackendConfig, loop_cfg=None) -> PV
     loop_cfg (a LoopConfig, optional): with loop_cfg.robust 'gnc' or 'dcs' and loop edges in the
     problem, the loop edges are reweighted by backend/robust.py (a wrong edge switched off).
     """
+    result = _dispatch(problem, backend_cfg, loop_cfg)
+    if result.bias is not None and result.bias_hat is None:
+        result.bias_hat = frame_bias_hat(problem)
+    return result
+
+
+def _dispatch(problem: PVGOProblem, backend_cfg: BackendConfig, loop_cfg) -> PVGOResult:
     if loop_cfg is not None and problem.loops and getattr(loop_cfg, "robust", "kernel") != "kernel":
         from islam_gtsam.backend.robust import RobustLoopSettings, solve_robust_loops
 

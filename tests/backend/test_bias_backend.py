@@ -221,3 +221,29 @@ def test_front_end_bias_hat_is_the_time_average_of_what_it_removed():
     meas = ImuFrontend().measure(imu, cam, bias_gyro=np.r_[0.01, 0.02, 0.03], bias_acc=np.r_[0.1, 0.2, 0.3])
     np.testing.assert_allclose(meas.bias_hat, np.tile([0.1, 0.2, 0.3, 0.01, 0.02, 0.03], (10, 1)), atol=1e-12)
     assert ImuFrontend().measure(imu, cam).bias_hat is None  # nothing removed
+
+
+@pytest.mark.parametrize("robust", [None, "dcs"])
+def test_the_absolute_bias_is_bias_hat_plus_the_states_on_every_solve_path(robust):
+    """The front-end removed part of the sensor's bias (bias_hat): the states estimate the rest, and the
+    result reports b_hat + B (PVGOResult.absolute_bias, summary 'bias_abs_mean') at the sensor's bias,
+    also through the robust loop solve (which returned no bias before)."""
+    from islam_gtsam.backend.problem import LoopEdge
+    from islam_gtsam.config import LoopConfig
+
+    b_hat = np.array([0.05, -0.02, 0.06, 0.004, -0.001, 0.002])
+    problem, T = biased_flight(seconds=5.0, bias=B_TRUE - b_hat, vo_noise=1e-3)
+    problem = dataclasses.replace(problem, bias_hat=np.tile(b_hat, (problem.num_frames - 1, 1)))
+    loop_cfg = None
+    if robust:
+        i, j = 2, problem.num_frames - 3
+        cov = np.diag([1e-6] * 3 + [1e-4] * 3)
+        problem = dataclasses.replace(problem, loops=[LoopEdge(i, j, invert_se3(T[i]) @ T[j], cov)])
+        loop_cfg = LoopConfig(robust=robust)
+    res = solve(problem, _cfg(), loop_cfg)
+    assert res.bias is not None and res.bias_hat is not None
+    np.testing.assert_allclose(res.bias.mean(0)[3:], (B_TRUE - b_hat)[3:], atol=1.5e-3)
+    est = np.asarray(res.summary()["bias_abs_mean"])
+    np.testing.assert_allclose(est, res.absolute_bias().mean(0))
+    np.testing.assert_allclose(est[3:], B_TRUE[3:], atol=1.5e-3)
+    np.testing.assert_allclose(est[:3], B_TRUE[:3], atol=1.5e-2)
