@@ -221,7 +221,11 @@ class BackendConfig:
     prior_sigma_pos_m: float = _f(1e-3, "Sigma (m) of the prior on the first position.")
     prior_sigma_vel_m_s: float = _f(0.1, "Sigma (m/s) of the prior on the first velocity.")
     window_size: int = _f(8, "Frames per window for solver 'window' (the authors' N = 8).")
-    max_iterations: int = _f(50, "Most LM iterations.")
+    max_iterations: int = _f(
+        100,
+        "Most LM iterations (KITTI 03 full, 799 frames, needs 54 to its certified optimum, KITTI 01 full more; "
+        "a converged solve stops earlier).",
+    )
     relative_tolerance: float = _f(1e-8, "LM stops when the relative cost decrease is below this.")
     lm_lambda_initial: float = _f(
         1e-9,

@@ -81,3 +81,62 @@ def test_robust_weights_reach_the_isam2_solver(outlier_problem):
     result = solve(sp.problem, cfg, LoopConfig(robust="gnc"))
     assert result.solver == "isam2"
     assert set(result.info["robust_loops"]["switched_off"]) == set(np.flatnonzero(sp.loop_outlier).tolist())
+
+
+@pytest.fixture(scope="module")
+def far_wrong_edge():
+    """300 KITTI 00 frames (no revisit) and one loop edge 160 m and 40 deg off with a PnP-like covariance
+    of centimetres: KITTI 03 full's kind of wrong edge (449 m off), which folded the least-squares start."""
+    from islam_gtsam.backend.problem import LoopEdge
+    from islam_gtsam.geometry.lie import invert_se3, so3_exp
+    from islam_gtsam.testing.problems import make_synthetic_problem
+
+    sp = make_synthetic_problem("kitti", 300, seed=3)
+    off = np.eye(4)
+    off[:3, :3], off[:3, 3] = so3_exp(np.array([0.0, 0.0, 0.7])), [150.0, -60.0, 2.0]
+    T = sp.T_world_body
+    edge = LoopEdge(30, 270, invert_se3(T[30]) @ T[270] @ off, np.diag([5e-5] * 3 + [1e-2] * 3))
+    return sp, dataclasses.replace(sp.problem, loops=[edge])
+
+
+@pytest.mark.slow
+def test_a_far_wrong_edge_never_pulls_from_the_odometry_start(far_wrong_edge):
+    """backend.loop_robust_start 'odometry' (default): the edge is switched off and the solution is the
+    loop-free optimum, which GTSAM's own LevenbergMarquardtOptimizer confirms on the same graph; the old
+    least-squares start ('all') is left far from it by the edge's first pull."""
+    import gtsam
+
+    from islam_gtsam.backend.graph import build_graph, extract_states
+
+    sp, problem = far_wrong_edge
+    cfg = BackendConfig(use_covariances=True, max_iterations=200)
+    loop_cfg = LoopConfig(robust="dcs")
+    new = solve(problem, cfg, loop_cfg)
+    info = new.info["robust_loops"]
+    assert info["switched_off"] == [0] and info["odometry"]["d2"][0] > 1e3
+    assert new.converged
+    graph, values, _ = build_graph(sp.problem, cfg)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(200)
+    params.setRelativeErrorTol(1e-10)
+    T_gtsam, _ = extract_states(gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize(), range(300))
+    assert ate(new.T_world_body, T_gtsam) < 1e-3
+    old = solve(problem, dataclasses.replace(cfg, loop_robust_start="all"), loop_cfg)
+    assert ate(old.T_world_body, T_gtsam) > 100 * max(ate(new.T_world_body, T_gtsam), 1e-4)
+
+
+def test_odometry_consistency_separates_right_and_wrong_edges(outlier_problem):
+    """d2 of a right edge under its covariance plus the odometry's marginal is about chi2(6) (mean 6),
+    however far the odometry drifted between its frames; the random wrong edges are far beyond the gate."""
+    from islam_gtsam.backend.robust import _base_covariances, _Rounds, chi2_quantile, odometry_consistency
+
+    sp = outlier_problem
+    cfg = BackendConfig(use_covariances=True, loop_robust="none")
+    covs = _base_covariances(sp.problem, cfg)
+    runner = _Rounds(sp.problem, cfg, covs)
+    values, stats, _ = runner.solve(np.zeros(len(covs)), None)
+    assert stats.converged
+    d2 = odometry_consistency(runner, values, sp.problem.loops, covs)
+    wrong = np.asarray(sp.loop_outlier, dtype=bool)
+    assert np.median(d2[~wrong]) < 12.0 and np.all(d2[~wrong] < chi2_quantile(0.9999))
+    assert np.all(d2[wrong] > 10 * chi2_quantile(0.99))
