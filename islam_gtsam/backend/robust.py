@@ -18,6 +18,17 @@ r_n^2 = Log(Z_n^-1 T_i^-1 T_j)^T Sigma_n^-1 Log(...) of the current solution.
 - 'dcs' (Agarwal et al., ICRA 2013, dynamic covariance scaling): iteratively reweighted with
   w = min(1, 2 Phi / (Phi + r^2))^2, Phi = c^2 (an edge within the gate keeps full weight).
 
+Where the rounds start (backend.loop_robust_start):
+- 'odometry' (default): the loop-free optimum P0 first; each edge's squared Mahalanobis distance d2_n from
+  P0 under its covariance plus the odometry's marginal covariance of T_i^-1 T_j (odometry_consistency)
+  gives the first round's weights by the DCS rule, min(1, 2 c^2 / (c^2 + d2))^2. An edge the odometry
+  explains, even after a long drift, starts near full weight; one far off (KITTI 03 full: 449 m; KITTI 02
+  full: three 180 m off) starts near zero, so it never folds the trajectory. The later rounds reweigh from
+  the loop residuals alone, as before.
+- 'all': the least-squares solution with every edge at full weight, GNC's textbook start. A gross
+  outlier at a centimetre covariance folds that solution (KITTI 03 full: 1.75 m VO, 29.3 m PVGO with
+  the edge switched off afterwards), and no local solver unfolds it.
+
 Each round is our own LM (backend.solvers.levenberg_marquardt over PVGOObjective, DESIGN.md
 section 7), warm-started from the previous round; only the loop noise models change. With
 backend.solver 'lm' the last round is the result; other solvers (iSAM2, window, PyPose) solve once
@@ -294,6 +305,7 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
     mu = c2 / max(2.0 * float(r2.max()) - c2, 1e-12) if settings.method == "gnc" else None
     if settings.method == "gnc" and r2.max() <= c2:
         log.info("GNC: every loop edge is within the inlier threshold of the least-squares solution")
+        weights = ones  # all inliers (the odometry start's first weights may have been soft)
     else:
         for _ in range(settings.max_iterations):
             new = tls_weights(r2, mu, c2) if settings.method == "gnc" else dcs_weights(r2, c2)
