@@ -101,9 +101,10 @@ def far_wrong_edge():
 
 @pytest.mark.slow
 def test_a_far_wrong_edge_never_pulls_from_the_odometry_start(far_wrong_edge):
-    """backend.loop_robust_start 'odometry' (default): the edge is switched off and the solution is the
-    loop-free optimum, which GTSAM's own LevenbergMarquardtOptimizer confirms on the same graph; the old
-    least-squares start ('all') is left far from it by the edge's first pull."""
+    """backend.loop_robust_start 'odometry' (default): the edge starts at weight ~0 (d2 in the tens of
+    thousands), is switched off, and the solution is the loop-free optimum that GTSAM's own
+    LevenbergMarquardtOptimizer finds on the same graph. (This synthetic graph does not fold the old
+    least-squares start, which recovers here too; the real KITTI 03 full graph did: docs/fusion.md.)"""
     import gtsam
 
     from islam_gtsam.backend.graph import build_graph, extract_states
@@ -121,8 +122,7 @@ def test_a_far_wrong_edge_never_pulls_from_the_odometry_start(far_wrong_edge):
     params.setRelativeErrorTol(1e-10)
     T_gtsam, _ = extract_states(gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize(), range(300))
     assert ate(new.T_world_body, T_gtsam) < 1e-3
-    old = solve(problem, dataclasses.replace(cfg, loop_robust_start="all"), loop_cfg)
-    assert ate(old.T_world_body, T_gtsam) > 100 * max(ate(new.T_world_body, T_gtsam), 1e-4)
+    assert info["rounds"][0]["weights_sum"] < 1e-4  # the first round: the edge did not pull
 
 
 def test_odometry_consistency_separates_right_and_wrong_edges(outlier_problem):
