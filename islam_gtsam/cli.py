@@ -61,8 +61,10 @@ def config_cmd(
     from islam_gtsam.config import field_help, load_config, to_yaml
 
     if fields:
-        for key, default, help_text in field_help():
-            typer.echo(f"{key:34s} {default:12s} {help_text}")
+        rows = field_help()
+        width = max(len(key) for key, _, _ in rows)
+        for key, default, help_text in rows:
+            typer.echo(f"{key:{width}s} {default:12s} {help_text}")
         return
     typer.echo(to_yaml(load_config(config, parse_overrides(set_))), nl=False)
 

@@ -120,3 +120,16 @@ def test_components_take_their_typed_config():
     assert imu.gyro_psd == d.imu.gyro_noise_density**2 == ImuDenoiser().config["gyro_psd"]
     kitti = load_config("kitti")
     assert build_imu_frontend(kitti).acc_psd == kitti.frontend.imu.accel_noise_density**2 != imu.acc_psd
+
+
+def test_fields_listing_shows_every_nested_key(capsys):
+    from tests.conftest import run_cli
+
+    code, out, _ = run_cli(["config", "--fields"], capsys)
+    lines = out.splitlines()
+    assert code == 0 and len(lines) == len(LEAVES)
+    starts = {line.split(" ", 1)[0] for line in lines}
+    assert set(MOVED_KEYS.values()) <= starts and "frontend.device" in starts
+    # the defaults start in one column (the longest key decides it)
+    columns = {len(line) - len(line.split(" ", 1)[1].lstrip()) for line in lines}
+    assert len(columns) == 1
