@@ -81,6 +81,11 @@ class VOConfig:
     dis_preset: Literal["ultrafast", "fast", "medium"] = _f(
         "medium", "OpenCV DIS preset of the 'dis' flow (speed vs accuracy)."
     )
+    flow_temporal_init: bool = _f(
+        True,
+        "DIS flow of a frame pair starts from the previous pair's flow as a candidate (the large displacements "
+        "of fast driving, docs/frontend.md); false: every pair from zero.",
+    )
     flow_compute_scale: Literal[0, 1, 2, 4] = _f(
         0,
         "Flow runs on the working-size images shrunk by this factor and is pooled to the 1/4 grid the pose net "
@@ -146,6 +151,11 @@ class ImuConfig:
     denoiser_checkpoint: str = _f("", "IMU-denoiser checkpoint ('' = the shipped one).")
     window: int = _f(200, "IMU samples seen by the denoiser per window.")
     context: int = _f(20, "Samples before each denoiser window that warm up its GRU (discarded).")
+    rest_max_vo_speed_m_s: float = _f(
+        0.1,
+        "The denoiser's bias filter takes no rest evidence from camera intervals where the VO moves faster than "
+        "this (to an IMU, a car driving straight at a constant speed is at rest).",
+    )
     preintegration_scheme: Literal["euler", "midpoint"] = _f(
         "euler", "IMU integration per sample: 'euler' (gtsam's scheme) or 'midpoint' (VINS-Mono's)."
     )
@@ -298,6 +308,13 @@ class BackendConfig:
     isam2_relinearize_threshold: float = _f(
         0.01,
         "solver 'isam2': relinearize a variable when its tangent update exceeds this (GTSAM's default 0.1 is loose).",
+    )
+    isam2_relinearize_threshold_linear: float | None = _f(
+        0.1,
+        "solver 'isam2' (native formulation): the relinearization threshold of translations (m), velocities (m/s) "
+        "and biases, which enter the residuals linearly for fixed rotations (GTSAM's default 0.1); "
+        "isam2_relinearize_threshold then applies to rotations (rad) only. null = isam2_relinearize_threshold for "
+        "every variable (docs/online.md: the tail latency it costs).",
     )
     isam2_relinearize_skip: int = _f(
         10, "solver 'isam2': check for relinearization every this many updates (GTSAM default)."
@@ -786,6 +803,7 @@ RANGES: dict[str, tuple] = {
     "frontend.vo.max_speed_m_s": _POS,
     "frontend.vo.max_rotation_rad": _POS,
     "frontend.imu.context": _NONNEG,
+    "frontend.imu.rest_max_vo_speed_m_s": _POS,
     "frontend.stereo.sgbm_max_disparity_px": (">=", 16),
     "frontend.vo.threads": (">=", 1),
     "frontend.imu.gyro_noise_density": _POS,
@@ -809,6 +827,7 @@ RANGES: dict[str, tuple] = {
     "backend.lm_lambda_initial": _POS,
     "backend.lm_lambda_factor": (">", 1),
     "backend.isam2_relinearize_threshold": _NONNEG,
+    "backend.isam2_relinearize_threshold_linear": _NONNEG,
     "backend.isam2_relinearize_skip": (">=", 1),
     "backend.isam2_final_updates": _NONNEG,
     "backend.isam2_tolerance": _NONNEG,

@@ -34,7 +34,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -52,6 +52,7 @@ from islam_gtsam.frontend.disparity import (
 from islam_gtsam.frontend.flow import (
     DISFlow,
     FlowEstimator,
+    SeededFlowEstimator,
     make_flow_estimator,
     pool_flow,
     shrink,
@@ -283,6 +284,8 @@ class StereoVO:
         self.flow_scale, self.edge_scale = int(flow_scale), int(edge_scale)
         self.disparity_scale = int(stereo.compute_scale)
         self.threads = int(vo.threads)
+        self.temporal_flow = bool(vo.flow_temporal_init) and bool(getattr(flow, "accepts_initial", False))
+        self._last_flow: tuple[_FrameImages, torch.Tensor] | None = None  # (left k+1, flow k -> k+1) of the last pair
         self.timer = StageTimer()
         self._frames: list[_FrameImages] = []  # the last two frames seen (left k+1 of one pair is left k of the next)
         self._workers: ThreadPoolExecutor | None = None
@@ -347,8 +350,28 @@ class StereoVO:
         """[1, 2, h, w] flow on the 1/4 grid, in its pixels (the chain of flow.flow_on_grid)."""
         s = self.flow_scale
         with self.timer("flow"):
-            flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s]).float()[None]
+            if self.temporal_flow:
+                flow = self._temporal_flow(frame_k, frame_k1, s)[None]
+            else:
+                flow = self.flow.estimate(frame_k.images[s], frame_k1.images[s]).float()[None]
             return pool_flow(flow, self.factor // s)
+
+    def _temporal_flow(self, frame_k: _FrameImages, frame_k1: _FrameImages, s: int) -> torch.Tensor:
+        """[2, H, W] flow k -> k+1 at compute scale s, seeded by the flow of k-1 -> k at the same pixels.
+
+        DIS takes the seed as its temporal candidate (flow.DISFlow.estimate): a driving camera's flow
+        field changes little from one pair to the next, and a highway's 2.5 m per frame moves the road
+        by more than DIS's pyramid finds from zero (KITTI 01 render, frames 250-290: the stereo scale of
+        13 of 40 pairs came out < 0.85 of the true step from zero, 1 of 40 seeded; docs/frontend.md).
+        The first pair, and a pair whose first frame is not the last pair's second, start from zero.
+        """
+        a, b = frame_k.images[s], frame_k1.images[s]
+        last = self._last_flow
+        seed = last[1] if last is not None and last[0] is frame_k else None
+        estimator = cast(SeededFlowEstimator, self.flow)  # temporal_flow is on only where accepts_initial
+        flow = estimator.estimate(a, b, initial=seed).float()
+        self._last_flow = (frame_k1, flow)
+        return flow
 
     def _stereo_part(self, frame_k: _FrameImages, right: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """([1, h, w] disparity in 1/4-grid px, NaN invalid; [1, h, w] bool edges)."""

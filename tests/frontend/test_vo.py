@@ -304,3 +304,41 @@ def test_compute_scales_that_do_not_divide_the_grid_are_user_errors():
         )
     with pytest.raises(IslamError, match="threads"):
         StereoVO(KITTI_CAM, KITTI_BASELINE_M, np.eye(4), DISFlow(), SGBMDisparity(), PoseNet(), vo=VOConfig(threads=0))
+
+
+def _dis_texture(h=192, w=640, seed=7):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 2.0)
+    return ((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)
+
+
+def _moved(img, du):
+    M = np.float32([[1, 0, du], [0, 1, 0]])
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_temporal_flow_reaches_displacements_dis_misses():
+    """DIS from zero loses a 90 px shift on 640x192 (its coarsest level is 1/16); seeded by the previous
+    pair's flow (the same motion before) it finds it; a pair that does not follow the last one starts
+    from zero. A wrong seed is the method's known weakness: a reversal of 20 px after 90 px is found from
+    zero but not from the seed (docs/frontend.md: sharp turns at low speed on KITTI 00)."""
+    cam = PinholeCamera(370.0, 370.0, 319.5, 95.5, 640, 192)
+    seeded_cfg, plain_cfg = (VOConfig(flow_compute_scale=1, flow_temporal_init=on) for on in (True, False))
+    vo = StereoVO(cam, 0.54, np.eye(4), DISFlow("medium"), SGBMDisparity(), PoseNet(), (640, 192), vo=seeded_cfg)
+    plain = StereoVO(cam, 0.54, np.eye(4), DISFlow("medium"), SGBMDisparity(), PoseNet(), (640, 192), vo=plain_cfg)
+    inner = (slice(10, -10), slice(30, -30))  # 1/4 grid, away from the borders the shift uncovers
+    frames = [_dis_texture()]
+    for du in (60.0, 90.0, 90.0, -20.0):
+        frames.append(_moved(frames[-1], du))
+
+    def flow_px(v, k0, k1):
+        return float(v._flow_part(v._frame(frames[k0]), v._frame(frames[k1]))[0, 0][inner].median()) * 4
+
+    got = [flow_px(vo, k, k + 1) for k in range(3)]
+    assert abs(flow_px(plain, 1, 2) - 90.0) > 10.0  # from zero, DIS misses it
+    assert got[0] == pytest.approx(60.0, abs=0.5)  # from zero: within DIS's reach
+    assert got[1] == pytest.approx(90.0, abs=0.5) and got[2] == pytest.approx(90.0, abs=0.5)
+    assert flow_px(plain, 3, 4) == pytest.approx(-20.0, abs=0.5)
+    assert abs(flow_px(vo, 3, 4) + 20.0) > 5.0  # misled by the +90 seed
+    # not a continuation: from zero again (frames 1 -> 2 after 3 -> 4)
+    assert abs(flow_px(vo, 1, 2) - 90.0) > 10.0
