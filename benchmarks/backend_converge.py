@@ -33,8 +33,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
 
-from fusion import WRONG_EDGE, loop_edge_errors  # noqa: E402
-from fusion_weights import _chain, evaluate, load_run_problem, run_info  # noqa: E402
+from fusion import WRONG_EDGE, loop_edge_errors
+from fusion_weights import _chain, evaluate, load_run_problem, run_info
 
 log = logging.getLogger("backend_converge")
 
