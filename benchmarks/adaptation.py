@@ -81,7 +81,10 @@ GAPS: dict[str, dict[str, float]] = {
     "local-imu": IMU_GAP,
     "local-photo-imu": {**PHOTOMETRIC, **IMU_GAP},
 }
-DEFAULT_GAP = "local-photo-imu"
+# 'real': each dataset's own synth preset (simulator.md): euroc_real on the EuRoC-like renders,
+# kitti_real on the KITTI-like ones; any other synth --gap preset name applies to every render.
+REAL_GAP = {"euroc": "euroc_real", "kitti": "kitti_real"}
+DEFAULT_GAP = "real"
 
 MODES = {"epipolar": {}, "regression": {"frontend.pose_refine_iterations": 0}}
 VARIANTS: dict[str, dict] = {
@@ -89,6 +92,16 @@ VARIANTS: dict[str, dict] = {
     "safe": {"learning.safe_step": True},  # accept a step only if U* falls
     "head": {"learning.safe_step": True, "learning.vo_trainable": "head"},  # ... on the pose head alone
     "sgd": {"learning.safe_step": True, "learning.optimizer": "sgd"},  # plain gradient steps (--sgd-lr)
+    # validation in U: a quarter of the pairs (blocks of 10) teach nothing; a step must not raise
+    # their U* (nor the training pairs')
+    "val": {"learning.safe_step": True, "learning.validation_fraction": 0.25},
+    "headval": {"learning.safe_step": True, "learning.vo_trainable": "head", "learning.validation_fraction": 0.25},
+    # the epipolar refinement's per-pixel weights alone (3.3 k parameters, attached at zero)
+    "conf": {"learning.safe_step": True, "learning.vo_trainable": "confidence"},
+    "confval": {"learning.safe_step": True, "learning.vo_trainable": "confidence", "learning.validation_fraction": 0.25},
+    # a robust upper level: each pair's dU/dz clipped to 3x the median pair's
+    "clip": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0},
+    "clipval": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0, "learning.validation_fraction": 0.25},
 }
 DEFAULT_VARIANTS = "adam,safe,head"
 EPOCHS = {"euroc": 17, "kitti": 13}  # the authors' scripts
@@ -121,18 +134,23 @@ def synth_has_gap_option(python: str) -> bool:
     return "--gap" in out.stdout
 
 
-def gap_args(name: str, python: str) -> tuple[str, ...]:
-    """synth arguments of gap `name`: a local GAPS entry, or `--gap NAME` where synth has presets."""
+def gap_args(name: str, python: str) -> dict[str, tuple[str, tuple[str, ...]]]:
+    """Per dataset ('euroc', 'kitti'): (the gap's name in render folders, synth arguments) of gap
+    `name`: a local GAPS entry, 'none', 'real' (each dataset's own synth preset, REAL_GAP), or any
+    other `synth --gap` preset, passed through to every render."""
     if name in GAPS:
-        return tuple(x for k, v in GAPS[name].items() for x in ("--set", f"{k}={v}"))
+        a = tuple(x for k, v in GAPS[name].items() for x in ("--set", f"{k}={v}"))
+        return {d: (name, a) for d in EPOCHS}
     if name == "none":
-        return ()
-    if synth_has_gap_option(python):
-        return ("--gap", name)
-    raise SystemExit(
-        f"unknown gap '{name}': choose one of {', '.join([*GAPS, 'none'])} "
-        "(synth has no --gap presets in this checkout)"
-    )
+        return {d: (name, ()) for d in EPOCHS}
+    if not synth_has_gap_option(python):
+        raise SystemExit(
+            f"unknown gap '{name}': choose one of {', '.join([*GAPS, 'none'])} "
+            "(synth has no --gap presets in this checkout)"
+        )
+    if name == "real":
+        return {d: (REAL_GAP[d], ("--gap", REAL_GAP[d])) for d in EPOCHS}
+    return {d: (name, ("--gap", name)) for d in EPOCHS}
 
 
 def _spec(
@@ -153,7 +171,8 @@ def _spec(
     )
 
 
-def specs_for(tier: str, gap: str, args: tuple[str, ...]) -> list[GapSpec]:
+def specs_for(tier: str, gaps: dict[str, tuple[str, tuple[str, ...]]]) -> list[GapSpec]:
+    """The tier's sequences; gaps = gap_args(...): per dataset, (gap name, synth arguments)."""
     root = fusion.data_root()
     euroc_gt = {
         "MH_01": "MH_01_easy.txt",
@@ -188,14 +207,13 @@ def specs_for(tier: str, gap: str, args: tuple[str, ...]) -> list[GapSpec]:
                 start.get(n, "flight"),
                 *e_size,
                 seed,
-                gap,
-                args,
+                *gaps["euroc"],
             )
         )
         seed += 1
     for n in kitti:
         out.append(
-            _spec(f"kitti_{n}", root / "kitti" / "poses" / f"{n}.txt", "kitti", k_s, 0.0, *k_size, seed, gap, args)
+            _spec(f"kitti_{n}", root / "kitti" / "poses" / f"{n}.txt", "kitti", k_s, 0.0, *k_size, seed, *gaps["kitti"])
         )
         seed += 1
     return out
@@ -284,6 +302,8 @@ def read_run(out_dir: Path) -> dict:
                 "IMU": _num(r["ate_imu_m"]),
                 "PVGO": _num(r["ate_pvgo_m"]),
                 "step": _num(r.get("step_fraction", "")),
+                "U_val": _num(r.get("U_val", "")),
+                "top5": _num(r.get("grad_top5_share", "")),
             }
             for r in rows
         ]
@@ -569,6 +589,12 @@ def table_curves(rows: list[dict]) -> str:
             vals = [c[e] for c in r["curve"]] + [r["after"][e]]
             lines.append(f"  {e}: " + " ".join(_f(v) for v in vals))
         lines.append("  U: " + " ".join(_f(c["U"], ".4g") for c in r["curve"]))
+        if any(math.isfinite(c.get("U_val", float("nan"))) for c in r["curve"]):
+            lines.append("  U of the held-out pairs: " + " ".join(_f(c["U_val"], ".4g") for c in r["curve"]))
+        if any(math.isfinite(c.get("top5", float("nan"))) for c in r["curve"]):
+            lines.append(
+                "  share of |dU/dz|^2 in the top 5 % of pairs: " + " ".join(_f(c["top5"], ".2f") for c in r["curve"])
+            )
     return "\n".join(lines)
 
 
@@ -726,7 +752,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"unknown variant {v}; choose from {', '.join(VARIANTS)}")
     args.epochs = {"euroc": args.epochs_euroc, "kitti": args.epochs_kitti}
     tier = "quick" if args.quick else "full"
-    specs = specs_for(tier, args.gap, gap_args(args.gap, args.python))
+    specs = specs_for(tier, gap_args(args.gap, args.python))
     if args.only:
         keep = set(args.only.split(","))
         specs = [s for s in specs if label(s) in keep]
@@ -745,7 +771,7 @@ def main(argv: list[str] | None = None) -> int:
     text = [
         f"# adaptation benchmark, {tier} tier, gap {args.gap}, code {args.code} (git {fusion._git_rev(args.code)})",
         "",
-        (f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: {' '.join(specs[0].gap_args) or '(none)'}"),
+        (f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: {'; '.join(sorted({' '.join(s.gap_args) or '(none)' for s in specs}))}"),
         (
             f"- epochs: EuRoC {args.epochs['euroc']}, KITTI {args.epochs['kitti']}; lr {args.lr:g} "
             f"(sgd variant {args.sgd_lr:g}); schedule alternate (VO epoch first)"

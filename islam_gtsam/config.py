@@ -289,16 +289,33 @@ class LearningConfig:
         "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu). An accepted step costs nothing extra (its check is the next iteration's solve); see docs/imperative.md for the measurement behind the default.",
     )
     safe_step_backtracks: int = _f(3, "learning.safe_step: step halvings tried before a step is rejected.")
-    vo_trainable: Literal["all", "head"] = _f(
+    vo_trainable: Literal["all", "head", "confidence"] = _f(
         "all",
-        "Pose-network parameters learning moves: all, or only the head (the MLP after the convolutional "
-        "encoder and the rotation / translation outputs; the encoder stays as pretrained).",
+        "Pose-network parameters learning moves: all; head (the MLP after the convolutional encoder and the "
+        "rotation / translation outputs; the encoder stays as pretrained); or confidence (only the per-pixel "
+        "weights of the epipolar refinement, a 3.3 k-parameter head attached at zero where the checkpoint "
+        "has none, so learning starts from exactly the unweighted refinement).",
     )
     optimizer: Literal["adam", "sgd"] = _f(
         "adam",
         "Optimizer of imperative learning: Adam (the paper's; its first steps move every weight by about "
         "the learning rate, whatever the gradient's size) or plain SGD (a step proportional to the gradient; "
         "lr_vo / lr_imu are then SGD rates, on another scale than Adam's).",
+    )
+    validation_fraction: float = _f(
+        0.0,
+        "Share of the frame pairs held out from the gradient, in contiguous blocks of validation_block pairs "
+        "spread over the sequence (0 = none). Their measurements stay in the graph; with safe_step a step is "
+        "accepted only if neither U of the training pairs nor U of the held-out pairs rises at the re-solved "
+        "optimum (validation in U: no ground truth), so a step that fits the training pairs at the held-out "
+        "ones' expense is halved or rejected.",
+    )
+    validation_block: int = _f(10, "learning.validation_fraction: frame pairs per held-out block.")
+    pair_grad_clip: float = _f(
+        0.0,
+        "Clip each frame pair's dU/dz (its VO part and its IMU part separately) to this multiple of the "
+        "median over the pairs before the pull-back (0 = no clipping): a robust upper-level loss, so that a "
+        "few pairs with large residuals cannot steer the whole network.",
     )
     input_cache: Literal["auto", "memory", "disk"] = _f(
         "auto",
@@ -753,6 +770,9 @@ RANGES: dict[str, tuple] = {
     "learning.max_grad_norm": _NONNEG,
     "learning.safe_step_backtracks": _NONNEG,
     "learning.input_cache_memory_mb": _NONNEG,
+    "learning.validation_fraction": ("in", 0, 0.5),
+    "learning.validation_block": (">=", 1),
+    "learning.pair_grad_clip": _NONNEG,
     "loop.min_frame_gap": (">=", 1),
     "loop.min_inliers": (">=", 3),
     "loop.keyframe_stride": _NONNEG,

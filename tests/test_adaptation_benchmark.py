@@ -17,7 +17,9 @@ def test_local_gaps_are_sim_options_that_exist():
     from islam_gtsam.config import load_config
 
     for name in adaptation.GAPS:
-        args = adaptation.gap_args(name, sys.executable)
+        gaps = adaptation.gap_args(name, sys.executable)
+        assert gaps["euroc"] == gaps["kitti"] and gaps["euroc"][0] == name
+        args = gaps["euroc"][1]
         overrides = dict(a.split("=", 1) for a in args[1::2])
         cfg = load_config("synthetic", overrides)  # an unknown key would raise
         for key, value in overrides.items():
@@ -26,7 +28,7 @@ def test_local_gaps_are_sim_options_that_exist():
 
 def test_tiers_cover_both_datasets_with_distinct_world_seeds():
     for tier, (min_n, min_s) in {"quick": (3, 10.0), "full": (6, 30.0)}.items():
-        specs = adaptation.specs_for(tier, "local-photo", ())
+        specs = adaptation.specs_for(tier, {d: ("local-photo", ()) for d in ("euroc", "kitti")})
         assert len(specs) >= min_n and {s.preset for s in specs} == {"euroc", "kitti"}
         assert all(s.duration_s >= min_s for s in specs)
         assert len({s.seed for s in specs}) == len(specs) and min(s.seed for s in specs) >= 100
@@ -35,9 +37,25 @@ def test_tiers_cover_both_datasets_with_distinct_world_seeds():
 
 
 def test_gap_args_follow_the_spec_arguments():
-    spec = adaptation.specs_for("quick", "x", ("--gap", "x"))[0]
+    spec = adaptation.specs_for("quick", {d: ("x", ("--gap", "x")) for d in ("euroc", "kitti")})[0]
     args = spec.synth_args()
     assert args[-2:] == ["--gap", "x"] and "--trajectory" in args
+
+
+def test_the_real_gap_gives_each_dataset_its_own_synth_preset():
+    from islam_gtsam.sim.gap import GAP_PRESETS
+
+    gaps = adaptation.gap_args("real", sys.executable)
+    assert gaps == {"euroc": ("euroc_real", ("--gap", "euroc_real")), "kitti": ("kitti_real", ("--gap", "kitti_real"))}
+    assert all(g[0] in GAP_PRESETS for g in gaps.values())
+    specs = adaptation.specs_for("quick", gaps)
+    for s in specs:
+        want = "euroc_real" if s.preset == "euroc" else "kitti_real"
+        assert s.synth_args()[-2:] == ["--gap", want] and s.name.endswith(want)
+    # a named synth preset goes to every render
+    one = adaptation.gap_args("strong", sys.executable)
+    assert one["euroc"] == one["kitti"] == ("strong", ("--gap", "strong"))
+    assert adaptation.DEFAULT_GAP == "real"
 
 
 def test_half_splits_swap_the_halves():
@@ -81,10 +99,10 @@ def test_a_missing_run_reads_as_not_run(tmp_path):
     assert r["status"] == "not run" and r["curve"] == []
 
 
-def test_the_demo_renders_with_the_benchmarks_default_gap():
+def test_the_demo_renders_with_the_benchmarks_local_gap():
     from islam_gtsam.demo import DEMO_GAP
 
-    assert adaptation.GAPS[adaptation.DEFAULT_GAP] == DEMO_GAP
+    assert adaptation.GAPS["local-photo-imu"] == DEMO_GAP
 
 
 def test_every_variant_sets_the_safe_step_explicitly():

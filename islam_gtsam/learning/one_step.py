@@ -29,6 +29,7 @@ shape the solve (as in the paper, whose U uses the fixed weights w1..w4).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -290,3 +291,89 @@ def measurement_gradient(
     grad.w_rot[:], grad.dp[:], grad.dv[:] = got["w_rot"], got["dp"], got["dv"]
     grad.xi_loop = got.get("xi_loop")
     return grad, parts
+
+
+# ---------------------------------------------------------------------------------------------
+# per frame pair: U's share, a held-out portion, a robust (clipped) dU/dz
+
+PAIR_GROUPS = ("vo", "imu_rot", "tv", "dv", "bias")  # residual groups that belong to one frame pair
+
+
+def pair_costs(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig) -> np.ndarray:
+    """Each frame pair's share of U at the solved P* [K]: its VO factor, its IMU rotation, translation
+    and velocity terms and (with bias states) its bias random walk. Loop edges and priors belong to
+    no pair, so sum(pair_costs) = U - U_loop - U_prior."""
+    from islam_gtsam.backend.pypose_backend import problem_weights, pvgo_residuals_torch
+
+    K = problem.num_frames - 1
+    bias = getattr(result, "bias", None)
+    with torch.no_grad():
+        meas, _ = live_tensors(problem, tangents=zero_tangents(problem, requires_grad=False))
+        T, v = state_tensors(result.T_world_body, result.v_world)
+        b = None if bias is None else torch.as_tensor(np.asarray(bias), dtype=torch.float64)
+        r = pvgo_residuals_torch(meas, T, v, problem_weights(problem, cfg), cfg.imu_frame, bias=b)
+    out = np.zeros(K)
+    np.add.at(out, meas.vo_index.numpy(), r["vo"].square().sum(-1).numpy())
+    for key in PAIR_GROUPS[1:]:
+        if key in r and r[key].shape[0] == K:
+            out += r[key].square().sum(-1).numpy()
+    return out
+
+
+def validation_pairs(K: int, fraction: float, block: int) -> np.ndarray:
+    """[K] bool: the frame pairs held out from the gradient, contiguous blocks of `block` pairs spread
+    evenly over the sequence (block b is held out where floor((b+1) f) > floor(b f)), so that about
+    `fraction` of the pairs, from every part of the trajectory, are held out. All False for
+    fraction 0 or fewer than two blocks' pairs."""
+    mask = np.zeros(K, bool)
+    if fraction <= 0 or K < 2 * block:
+        return mask
+    nblocks = -(-K // block)
+    for b in range(nblocks):
+        if math.floor((b + 1) * fraction) > math.floor(b * fraction):
+            mask[b * block : (b + 1) * block] = True
+    if mask.all():  # a tiny sequence: keep at least one training block
+        mask[:block] = False
+    return mask
+
+
+def hold_out(grad: MeasurementGradient, held: np.ndarray) -> MeasurementGradient:
+    """dU/dz with the rows of the held-out pairs zeroed (they are in the graph but teach nothing)."""
+    if not held.any():
+        return grad
+    for arr in (grad.xi_vo, grad.w_rot, grad.dp, grad.dv):
+        arr[held] = 0.0
+    return grad
+
+
+def clip_pair_gradients(grad: MeasurementGradient, factor: float) -> tuple[MeasurementGradient, dict[str, float]]:
+    """Each pair's dU/dz clipped to `factor` x the median norm over the pairs whose norm is not 0,
+    separately for its VO part (xi_vo [6]) and its IMU part ([w_rot, dp, dv], 9): a Huber-like upper
+    level, in which no pair's pull exceeds a multiple of the typical pair's. In place; returns the
+    gradient and, per part, the share of pairs clipped. factor 0: no clipping."""
+    info: dict[str, float] = {}
+    if factor <= 0:
+        return grad, info
+    parts = {"vo": [grad.xi_vo], "imu": [grad.w_rot, grad.dp, grad.dv]}
+    for name, arrays in parts.items():
+        norm = np.sqrt(sum(np.square(a).sum(-1) for a in arrays))
+        nz = norm > 0
+        if not nz.any():
+            continue
+        cap = factor * float(np.median(norm[nz]))
+        scale = np.where(norm > cap, cap / np.maximum(norm, 1e-300), 1.0)
+        for a in arrays:
+            a *= scale[:, None]
+        info[name] = float(np.mean(norm[nz] > cap))
+    return grad, info
+
+
+def top_pair_share(grad: MeasurementGradient, share: float = 0.05) -> float:
+    """Share of sum_k |dU/dz_k|^2 (all measurement kinds of pair k) held by the largest `share` of
+    the pairs: near `share` when every pair pulls alike, near 1 when a few pairs dominate."""
+    sq = sum(np.square(a).sum(-1) for a in (grad.xi_vo, grad.w_rot, grad.dp, grad.dv))
+    total = float(sq.sum())
+    if total <= 0:
+        return float("nan")
+    n = max(1, int(math.ceil(share * sq.size)))
+    return float(np.sort(sq)[-n:].sum() / total)

@@ -75,6 +75,11 @@ CSV_COLUMNS = (
     "ate_pvgo_m",
     "step_fraction",
     "U_after_step",
+    "U_val",
+    "U_val_after_step",
+    "grad_top5_share",
+    "pairs_clipped_vo",
+    "pairs_clipped_imu",
 )
 
 
@@ -166,14 +171,45 @@ def _grad_norm(params: list[nn.Parameter]) -> float:
 HEAD_MODULES = ("head", "rot", "trans")  # PoseNet's layers after the encoder
 
 
+def attach_confidence_head(module: nn.Module) -> nn.Module:
+    """The pose net's per-pixel confidence head of the epipolar refinement (frontend/posenet.py,
+    ConfidenceHead), attached fresh where the checkpoint has none. Its output layer starts at zero, so
+    the refined pose is exactly the unweighted one until learning moves it; the exported checkpoint
+    records weight_head, so an adapted network loads with its head."""
+    from islam_gtsam.frontend.posenet import ConfidenceHead
+
+    if not hasattr(module, "weight_head") or not hasattr(module, "config"):
+        raise IslamError(
+            "learning.vo_trainable confidence needs the pose network of frontend/posenet.py; "
+            "use learning.vo_trainable=all"
+        )
+    if getattr(module, "refine_iterations", 0) == 0:
+        raise IslamError(
+            "learning.vo_trainable confidence weights the epipolar refinement, which is off "
+            "(frontend.pose_refine_iterations=0); use learning.vo_trainable=all or head"
+        )
+    if module.weight_head is None:
+        ref = next(module.parameters())
+        module.weight_head = ConfidenceHead().to(device=ref.device, dtype=ref.dtype)
+        module.config["weight_head"] = True
+        log.info("attached a fresh confidence head to the pose network (weights exactly 1 until it learns)")
+    return module.weight_head
+
+
 def trainable_parameters(name: str, module: nn.Module, vo_trainable: str = "all") -> list[nn.Parameter]:
     """The parameters of network `name` ('vo' | 'imu') that learning moves (learning.vo_trainable:
-    'all', or 'head' = the pose net's MLP head and its rotation / translation outputs). The others
-    are frozen (requires_grad False), so the batchwise backward stops at the head."""
-    if vo_trainable not in ("all", "head"):
-        raise IslamError(f"unknown learning.vo_trainable '{vo_trainable}'; choose all or head")
+    'all'; 'head' = the pose net's MLP head and its rotation / translation outputs; 'confidence' =
+    the per-pixel weights of its epipolar refinement alone, attached fresh where the checkpoint has
+    none). The others are frozen (requires_grad False), so the batchwise backward stops early."""
+    if vo_trainable not in ("all", "head", "confidence"):
+        raise IslamError(f"unknown learning.vo_trainable '{vo_trainable}'; choose all, head or confidence")
     if name != "vo" or vo_trainable == "all":
         return [p for p in module.parameters()]
+    if vo_trainable == "confidence":
+        keep = {id(p) for p in attach_confidence_head(module).parameters()}
+        for p in module.parameters():
+            p.requires_grad_(id(p) in keep)
+        return [p for p in module.parameters() if id(p) in keep]
     parts = [getattr(module, m, None) for m in HEAD_MODULES]
     if any(not isinstance(m, nn.Module) for m in parts):
         raise IslamError(
@@ -309,6 +345,9 @@ class ImperativeTrainer:
                         "vo_trainable",
                         "optimizer",
                         "safe_step",
+                        "validation_fraction",
+                        "validation_block",
+                        "pair_grad_clip",
                     )
                 },
             },
@@ -405,6 +444,7 @@ class ImperativeTrainer:
             self._sync_gradients(train)
             parts = {"U": float(out.objective.U.detach()), **out.objective.parts_float()}
             T_star, solver_its, converged = out.T_world_body, self.cfg.unrolled_iterations, None
+            shaped = {}
         elif self.cfg.gradient == "one_step":
             from islam_gtsam.learning.one_step import measurement_gradient
 
@@ -416,6 +456,7 @@ class ImperativeTrainer:
                 result = solve(problem, self.backend_cfg)
                 t2 = time.perf_counter()
             grad, parts = measurement_gradient(problem, result, self.backend_cfg, method=self.cfg.one_step_method)
+            shaped = self._shape_gradient(problem, result, grad)
             self._pull_back(problem, grad, train)
             T_star, solver_its, converged = result.T_world_body, result.iterations, bool(result.converged)
         else:
@@ -424,10 +465,10 @@ class ImperativeTrainer:
         norms = {name: _grad_norm(self.params[name]) if name in train else None for name in ("vo", "imu")}
         self._evaluated = None
         if self.cfg.safe_step and self.cfg.gradient == "one_step" and train:
-            safe = self._safe_step(train, norms, result.cost)
+            safe = self._safe_step(train, norms, result.cost, shaped.get("U_val"))
         else:
             self._optimizer_step(train, norms)
-            safe = {"step_fraction": None, "U_after_step": None}
+            safe = {"step_fraction": None, "U_after_step": None, "U_val_after_step": None}
         row = {
             "iteration": it,
             "epoch": it // self.cfg.epoch_iterations,
@@ -443,6 +484,7 @@ class ImperativeTrainer:
             "backward_time_s": t3 - t2,
         }
         row.update(self._ate_columns(problem, T_star))
+        row.update(shaped)
         row.update(safe)
         row["iteration_time_s"] = time.perf_counter() - t0
         self.iteration += 1
@@ -462,13 +504,43 @@ class ImperativeTrainer:
         t = time.perf_counter()
         return problem, (solve(problem, self.backend_cfg) if solve_too else None), t
 
-    def _safe_step(self, train: frozenset[str], norms: dict[str, float | None], U_before: float) -> dict[str, Any]:
+    def held_out(self, K: int) -> np.ndarray:
+        """[K] bool: the frame pairs learning.validation_fraction holds out from the gradient."""
+        from islam_gtsam.learning.one_step import validation_pairs
+
+        return validation_pairs(K, self.cfg.validation_fraction, self.cfg.validation_block)
+
+    def _shape_gradient(self, problem, result, grad) -> dict[str, Any]:
+        """The upper level's dU/dz before the pull-back: the held-out pairs' rows zeroed
+        (learning.validation_fraction; their U is returned as U_val, the safe step's validation),
+        then each pair clipped (learning.pair_grad_clip). Also how concentrated dU/dz is
+        (grad_top5_share: the largest 5 % of the pairs' share of |dU/dz|^2, before any change)."""
+        from islam_gtsam.learning.one_step import clip_pair_gradients, hold_out, pair_costs, top_pair_share
+
+        out: dict[str, Any] = {"grad_top5_share": top_pair_share(grad), "U_val": None}
+        held = self.held_out(problem.num_frames - 1)
+        if held.any():
+            out["U_val"] = float(pair_costs(problem, result, self.backend_cfg)[held].sum())
+            hold_out(grad, held)
+        _, clipped = clip_pair_gradients(grad, self.cfg.pair_grad_clip)
+        out["pairs_clipped_vo"], out["pairs_clipped_imu"] = clipped.get("vo"), clipped.get("imu")
+        return out
+
+    def _safe_step(
+        self, train: frozenset[str], norms: dict[str, float | None], U_before: float, U_val_before: float | None = None
+    ) -> dict[str, Any]:
         """The optimizer's step, kept only if U* (L at the re-solved optimum) does not rise; otherwise
         the step is halved up to safe_step_backtracks times, then rejected (parameters and optimizer
         states restored). The learning rate follows the step that worked (a trust region in
         parameter space, capped at the configured rate). The accepted evaluation is reused by the
-        next iteration, so an accepted full step costs no extra solve."""
+        next iteration, so an accepted full step costs no extra solve.
+
+        With held-out pairs (learning.validation_fraction, U_val_before given), U* splits into the
+        training pairs' part (U* - U_val, loops and priors included) and the held-out pairs' U_val:
+        the step must raise neither (validation in U, no ground truth)."""
         import copy
+
+        from islam_gtsam.learning.one_step import pair_costs
 
         params = {n: [p.detach().clone() for p in self.params[n]] for n in train}
         opt_states = {n: copy.deepcopy(self.optimizers[n].state_dict()) for n in train}
@@ -479,13 +551,22 @@ class ImperativeTrainer:
             problem, result, _ = self._evaluate()
             # under torchrun: the step must lower the sum of the ranks' U*, and all ranks decide alike
             ctx = distributed.context()
-            cost, before = distributed.sum_scalar(result.cost, ctx), distributed.sum_scalar(U_before, ctx)
-            if math.isfinite(cost) and cost <= before:
+            val = None
+            if U_val_before is None:
+                cost, before = distributed.sum_scalar(result.cost, ctx), distributed.sum_scalar(U_before, ctx)
+                ok = math.isfinite(cost) and cost <= before
+            else:
+                val = float(pair_costs(problem, result, self.backend_cfg)[self.held_out(problem.num_frames - 1)].sum())
+                cost = distributed.sum_scalar(result.cost - val, ctx)
+                before = distributed.sum_scalar(U_before - U_val_before, ctx)
+                val_sum, val_before = distributed.sum_scalar(val, ctx), distributed.sum_scalar(U_val_before, ctx)
+                ok = math.isfinite(cost) and math.isfinite(val_sum) and cost <= before and val_sum <= val_before
+            if ok:
                 self._evaluated = (problem, result)
                 # a trust region on the learning rate: shrink it to the step that worked, grow it back
                 # (at most to the configured rate) after a full step
                 self._scale_lr(train, fraction if fraction < 1 else 2.0)
-                return {"step_fraction": fraction, "U_after_step": float(result.cost)}
+                return {"step_fraction": fraction, "U_after_step": float(result.cost), "U_val_after_step": val}
             fraction *= 0.5
             with torch.no_grad():
                 for n in train:
@@ -495,7 +576,7 @@ class ImperativeTrainer:
             self.optimizers[n].load_state_dict(opt_states[n])
         self._scale_lr(train, fraction)
         log.info("iteration %d: no step of the %s update lowered U*; rejected", self.iteration, "+".join(sorted(train)))
-        return {"step_fraction": 0.0, "U_after_step": None}
+        return {"step_fraction": 0.0, "U_after_step": None, "U_val_after_step": None}
 
     def _scale_lr(self, train: frozenset[str], factor: float) -> None:
         """Learning rates of the networks in `train` times factor, capped at the configured rates
