@@ -99,6 +99,8 @@ VARIANTS: dict[str, dict] = {
     # the epipolar refinement's per-pixel weights alone (3.3 k parameters, attached at zero)
     "conf": {"learning.safe_step": True, "learning.vo_trainable": "confidence"},
     "confval": {"learning.safe_step": True, "learning.vo_trainable": "confidence", "learning.validation_fraction": 0.25},
+    # pose-net steps that leave the mean VO rotation unchanged (U cannot see it with gyro bias states)
+    "hold": {"learning.safe_step": True, "learning.vo_hold_mean_rotation": True},
     # a robust upper level: each pair's dU/dz clipped to 3x the median pair's
     "clip": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0},
     "clipval": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0, "learning.validation_fraction": 0.25},

@@ -317,6 +317,14 @@ class LearningConfig:
         "median over the pairs before the pull-back (0 = no clipping): a robust upper-level loss, so that a "
         "few pairs with large residuals cannot steer the whole network.",
     )
+    vo_hold_mean_rotation: bool = _f(
+        False,
+        "Project each pose-net step onto the parameter directions that leave the sequence mean of the VO "
+        "rotation unchanged (to first order): with the gyro bias a state of the graph (backend.imu_bias "
+        "estimate), a constant rotation offset of every VO pair is absorbed by the bias and U cannot see "
+        "it, so a step may drift along it at no cost in U (docs/imperative.md). Costs three more "
+        "pose-net pull-backs per VO iteration.",
+    )
     input_cache: Literal["auto", "memory", "disk"] = _f(
         "auto",
         "Where the cached front-end inputs of learning live: memory, disk (the run folder), or auto (disk above input_cache_memory_mb).",

@@ -42,7 +42,7 @@ from torch import nn
 
 from islam_gtsam.config import BackendConfig, LearningConfig
 from islam_gtsam.errors import IslamError
-from islam_gtsam.frontend.measurements import Measurements, backward_measurements
+from islam_gtsam.frontend.measurements import MeasurementGradient, Measurements, backward_measurements
 from islam_gtsam.geometry.lie import compose_chain
 from islam_gtsam.io_utils import write_text_atomic
 from islam_gtsam.learning import distributed
@@ -280,6 +280,7 @@ class ImperativeTrainer:
         }
         self.iteration = 0  # iterations completed
         self._evaluated = None  # (problem, result) at the current parameters, from the safe step's check
+        self._hold = None  # [3, P] Jacobian of the mean VO rotation (learning.vo_hold_mean_rotation)
         self.rows: list[dict[str, Any]] = []
         if resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
             self.load(self.checkpoint_path)
@@ -348,6 +349,7 @@ class ImperativeTrainer:
                         "validation_fraction",
                         "validation_block",
                         "pair_grad_clip",
+                        "vo_hold_mean_rotation",
                     )
                 },
             },
@@ -426,6 +428,7 @@ class ImperativeTrainer:
 
         t0 = time.perf_counter()
         it = self.iteration
+        self._hold = None
         train = trained_modules(self.cfg.schedule, it, self.cfg.epoch_iterations, set(self.modules))
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
@@ -457,6 +460,7 @@ class ImperativeTrainer:
                 t2 = time.perf_counter()
             grad, parts = measurement_gradient(problem, result, self.backend_cfg, method=self.cfg.one_step_method)
             shaped = self._shape_gradient(problem, result, grad)
+            self._hold = self._mean_rotation_jacobian(problem, train)
             self._pull_back(problem, grad, train)
             T_star, solver_its, converged = result.T_world_body, result.iterations, bool(result.converged)
         else:
@@ -605,6 +609,50 @@ class ImperativeTrainer:
             for name in sorted(train):
                 distributed.average_gradients(self.modules[name].parameters(), ctx)
 
+    def _mean_rotation_jacobian(self, problem, train: frozenset[str]) -> torch.Tensor | None:
+        """[3, P] d(mean over the valid pairs of the VO rotation tangent)/d(trainable pose-net
+        parameters), by three pull-backs of a unit dU/dz on every pair's rotation (the same batchwise
+        route as U's gradient); None unless learning.vo_hold_mean_rotation and the pose net trains."""
+        if not self.cfg.vo_hold_mean_rotation or "vo" not in train:
+            return None
+        K = problem.num_frames - 1
+        valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
+        if not valid.any():
+            return None
+        rows = []
+        for axis in range(3):
+            unit = MeasurementGradient.zeros(K)
+            unit.xi_vo[valid, 3 + axis] = 1.0 / valid.sum()  # PYPOSE order [tau, phi]
+            self.optimizers["vo"].zero_grad(set_to_none=True)
+            self._pull_back(problem, unit, frozenset({"vo"}))
+            rows.append(
+                torch.cat(
+                    [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in self.params["vo"]]
+                ).to(torch.float64)
+            )
+        self.optimizers["vo"].zero_grad(set_to_none=True)
+        return torch.stack(rows)
+
+    def _project_step(self, name: str, before: list[torch.Tensor]) -> None:
+        """The pose net's step minus its component along the rows of the mean-rotation Jacobian:
+        delta <- delta - J^T (J J^T)^-1 J delta, so the step leaves the mean VO rotation unchanged to
+        first order (learning.vo_hold_mean_rotation)."""
+        J = self._hold
+        if name != "vo" or J is None:
+            return
+        with torch.no_grad():
+            delta = torch.cat([(p.detach() - p0).reshape(-1) for p, p0 in zip(self.params[name], before)]).to(
+                torch.float64
+            )
+            gram = J @ J.T
+            gram = gram + 1e-12 * torch.trace(gram) * torch.eye(3, dtype=gram.dtype)
+            delta = delta - J.T @ torch.linalg.solve(gram, J @ delta)
+            i = 0
+            for p, p0 in zip(self.params[name], before):
+                n = p.numel()
+                p.copy_(p0 + delta[i : i + n].reshape(p.shape).to(p.dtype))
+                i += n
+
     def _optimizer_step(self, train: frozenset[str], norms: dict[str, float | None]) -> None:
         for name in train:
             norm = norms[name]
@@ -614,7 +662,10 @@ class ImperativeTrainer:
                 continue
             if self.cfg.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(self.params[name], self.cfg.max_grad_norm)
+            before = [p.detach().clone() for p in self.params[name]] if (name == "vo" and self._hold is not None) else None
             self.optimizers[name].step()
+            if before is not None:
+                self._project_step(name, before)
 
     # ------------------------------------------------------------------ the loop
     def run(

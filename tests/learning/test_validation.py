@@ -195,3 +195,24 @@ def test_confidence_subset_starts_at_the_unweighted_refinement_and_trains_only_t
     net.refine_iterations = 0
     with pytest.raises(IslamError, match="refinement"):
         trainable_parameters("vo", PoseNet(channels=(8, 8), hidden=16, refine_iterations=0), "confidence")
+
+
+@needs_gt
+@pytest.mark.parametrize("safe", [False, True])
+def test_holding_the_mean_rotation_removes_exactly_the_constant_rotation_offset_from_the_step(safe):
+    """The stand-in pose net's rot_offset is a constant right-rotation of every pair: the direction
+    learning.vo_hold_mean_rotation takes out of the step. Its translation gains still learn."""
+    from tests.learning._standin import make_trainer
+
+    torch.set_num_threads(1)
+    moved = {}
+    for hold in (False, True):
+        trainer = make_trainer(None, 1, schedule="vo", safe_step=safe, vo_hold_mean_rotation=hold, lr_vo=1e-2)
+        vo = trainer.modules["vo"]
+        r0, g0 = vo.rot_offset.detach().clone(), vo.log_gain.detach().clone()
+        row = trainer.run()[0]
+        assert row["step_fraction"] is None or row["step_fraction"] > 0
+        moved[hold] = (float((vo.rot_offset.detach() - r0).norm()), float((vo.log_gain.detach() - g0).norm()))
+    assert moved[False][0] > 1e-3  # without the hold the offset moves by about the learning rate
+    assert moved[True][0] < 1e-6 * max(1.0, moved[False][0]) + 1e-8
+    assert moved[True][1] > 1e-3  # the observable parameters still learn
