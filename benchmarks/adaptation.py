@@ -100,7 +100,8 @@ VARIANTS: dict[str, dict] = {
     "conf": {"learning.safe_step": True, "learning.vo_trainable": "confidence"},
     "confval": {"learning.safe_step": True, "learning.vo_trainable": "confidence", "learning.validation_fraction": 0.25},
     # pose-net steps that leave the mean VO rotation unchanged (U cannot see it with gyro bias states)
-    "hold": {"learning.safe_step": True, "learning.vo_hold_mean_rotation": True},
+    "hold": {"learning.safe_step": True, "learning.vo_hold_mean": "rotation"},
+    "holdm": {"learning.safe_step": True, "learning.vo_hold_mean": "motion"},  # ... and the mean translation
     # a robust upper level: each pair's dU/dz clipped to 3x the median pair's
     "clip": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0},
     "clipval": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0, "learning.validation_fraction": 0.25},

@@ -317,12 +317,14 @@ class LearningConfig:
         "median over the pairs before the pull-back (0 = no clipping): a robust upper-level loss, so that a "
         "few pairs with large residuals cannot steer the whole network.",
     )
-    vo_hold_mean_rotation: bool = _f(
-        False,
+    vo_hold_mean: Literal["none", "rotation", "motion"] = _f(
+        "none",
         "Project each pose-net step onto the parameter directions that leave the sequence mean of the VO "
-        "rotation unchanged (to first order): with the gyro bias a state of the graph (backend.imu_bias "
-        "estimate), a constant rotation offset of every VO pair is absorbed by the bias and U cannot see "
-        "it, so a step may drift along it at no cost in U (docs/imperative.md). Costs three more "
+        "rotation ('rotation') or of the VO rotation and translation ('motion') unchanged, to first order. "
+        "With the IMU biases states of the graph (backend.imu_bias estimate), a constant rotation offset of "
+        "every VO pair is absorbed by the gyro bias, and at nearly constant velocity a VO scale error is "
+        "hardly seen by the accelerometer: U is (nearly) flat along them, so a step that lowers U elsewhere "
+        "may drift along them (docs/imperative.md). Costs three ('rotation') or six ('motion') more "
         "pose-net pull-backs per VO iteration.",
     )
     input_cache: Literal["auto", "memory", "disk"] = _f(

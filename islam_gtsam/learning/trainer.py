@@ -280,7 +280,7 @@ class ImperativeTrainer:
         }
         self.iteration = 0  # iterations completed
         self._evaluated = None  # (problem, result) at the current parameters, from the safe step's check
-        self._hold = None  # [3, P] Jacobian of the mean VO rotation (learning.vo_hold_mean_rotation)
+        self._hold = None  # [3 or 6, P] Jacobian of the mean VO motion (learning.vo_hold_mean)
         self.rows: list[dict[str, Any]] = []
         if resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
             self.load(self.checkpoint_path)
@@ -349,7 +349,7 @@ class ImperativeTrainer:
                         "validation_fraction",
                         "validation_block",
                         "pair_grad_clip",
-                        "vo_hold_mean_rotation",
+                        "vo_hold_mean",
                     )
                 },
             },
@@ -610,19 +610,26 @@ class ImperativeTrainer:
                 distributed.average_gradients(self.modules[name].parameters(), ctx)
 
     def _mean_rotation_jacobian(self, problem, train: frozenset[str]) -> torch.Tensor | None:
-        """[3, P] d(mean over the valid pairs of the VO rotation tangent)/d(trainable pose-net
-        parameters), by three pull-backs of a unit dU/dz on every pair's rotation (the same batchwise
-        route as U's gradient); None unless learning.vo_hold_mean_rotation and the pose net trains."""
-        if not self.cfg.vo_hold_mean_rotation or "vo" not in train:
+        """[3 or 6, P] d(mean over the valid pairs of the VO rotation tangent, and with 'motion' of the
+        translation tangent)/d(trainable pose-net parameters), by one pull-back per component of a
+        unit dU/dz on every valid pair (the same batchwise route as U's gradient); None unless
+        learning.vo_hold_mean is set and the pose net trains."""
+        hold = self.cfg.vo_hold_mean
+        if hold not in ("rotation", "motion"):
+            if hold != "none":
+                raise IslamError(f"unknown learning.vo_hold_mean '{hold}'; choose none, rotation or motion")
+            return None
+        if "vo" not in train:
             return None
         K = problem.num_frames - 1
         valid = np.ones(K, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
         if not valid.any():
             return None
         rows = []
-        for axis in range(3):
+        # PYPOSE order [tau, phi]: columns 3..5 rotation, 0..2 translation
+        for col in (3, 4, 5) if hold == "rotation" else (3, 4, 5, 0, 1, 2):
             unit = MeasurementGradient.zeros(K)
-            unit.xi_vo[valid, 3 + axis] = 1.0 / valid.sum()  # PYPOSE order [tau, phi]
+            unit.xi_vo[valid, col] = 1.0 / valid.sum()
             self.optimizers["vo"].zero_grad(set_to_none=True)
             self._pull_back(problem, unit, frozenset({"vo"}))
             rows.append(
@@ -634,9 +641,9 @@ class ImperativeTrainer:
         return torch.stack(rows)
 
     def _project_step(self, name: str, before: list[torch.Tensor]) -> None:
-        """The pose net's step minus its component along the rows of the mean-rotation Jacobian:
-        delta <- delta - J^T (J J^T)^-1 J delta, so the step leaves the mean VO rotation unchanged to
-        first order (learning.vo_hold_mean_rotation)."""
+        """The pose net's step minus its component along the rows of the mean-motion Jacobian:
+        delta <- delta - J^T (J J^T)^-1 J delta, so the step leaves the mean VO rotation (and
+        translation) unchanged to first order (learning.vo_hold_mean)."""
         J = self._hold
         if name != "vo" or J is None:
             return
@@ -645,7 +652,7 @@ class ImperativeTrainer:
                 torch.float64
             )
             gram = J @ J.T
-            gram = gram + 1e-12 * torch.trace(gram) * torch.eye(3, dtype=gram.dtype)
+            gram = gram + 1e-12 * torch.trace(gram) * torch.eye(J.shape[0], dtype=gram.dtype)
             delta = delta - J.T @ torch.linalg.solve(gram, J @ delta)
             i = 0
             for p, p0 in zip(self.params[name], before):

@@ -201,13 +201,13 @@ def test_confidence_subset_starts_at_the_unweighted_refinement_and_trains_only_t
 @pytest.mark.parametrize("safe", [False, True])
 def test_holding_the_mean_rotation_removes_exactly_the_constant_rotation_offset_from_the_step(safe):
     """The stand-in pose net's rot_offset is a constant right-rotation of every pair: the direction
-    learning.vo_hold_mean_rotation takes out of the step. Its translation gains still learn."""
+    learning.vo_hold_mean takes out of the step. Its translation gains still learn."""
     from tests.learning._standin import make_trainer
 
     torch.set_num_threads(1)
     moved = {}
     for hold in (False, True):
-        trainer = make_trainer(None, 1, schedule="vo", safe_step=safe, vo_hold_mean_rotation=hold, lr_vo=1e-2)
+        trainer = make_trainer(None, 1, schedule="vo", safe_step=safe, vo_hold_mean="rotation" if hold else "none", lr_vo=1e-2)
         vo = trainer.modules["vo"]
         r0, g0 = vo.rot_offset.detach().clone(), vo.log_gain.detach().clone()
         row = trainer.run()[0]
