@@ -216,3 +216,18 @@ def test_holding_the_mean_rotation_removes_exactly_the_constant_rotation_offset_
     assert moved[False][0] > 1e-3  # without the hold the offset moves by about the learning rate
     assert moved[True][0] < 1e-6 * max(1.0, moved[False][0]) + 1e-8
     assert moved[True][1] > 1e-3  # the observable parameters still learn
+
+
+@needs_gt
+def test_holding_the_mean_motion_also_holds_the_mean_translation():
+    """With 'motion' the three translation gains of the stand-in (which only scale the mean
+    translation) are held as well: its six parameters meet six constraints, so nothing moves."""
+    from tests.learning._standin import make_trainer
+
+    torch.set_num_threads(1)
+    trainer = make_trainer(None, 1, schedule="vo", safe_step=False, vo_hold_mean="motion", lr_vo=1e-2)
+    vo = trainer.modules["vo"]
+    before = torch.cat([p.detach().clone().reshape(-1) for p in vo.parameters()])
+    trainer.run()
+    after = torch.cat([p.detach().reshape(-1) for p in vo.parameters()])
+    assert float((after - before).norm()) < 1e-6
