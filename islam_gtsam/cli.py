@@ -10,6 +10,7 @@ import errno
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -60,8 +61,10 @@ def config_cmd(
     from islam_gtsam.config import field_help, load_config, to_yaml
 
     if fields:
-        for key, default, help_text in field_help():
-            typer.echo(f"{key:34s} {default:12s} {help_text}")
+        rows = field_help()
+        width = max(len(key) for key, _, _ in rows)
+        for key, default, help_text in rows:
+            typer.echo(f"{key:{width}s} {default:12s} {help_text}")
         return
     typer.echo(to_yaml(load_config(config, parse_overrides(set_))), nl=False)
 
@@ -138,7 +141,7 @@ def loops_cmd(
     if is_pairs:
         # isolated pairs (0, 1), (2, 3), ...: no neighbouring frames for the temporal check, and a
         # pair's frames are 1 apart
-        changes = {}
+        changes: dict[str, Any] = {}
         if loop_cfg.temporal_min_support:
             changes["temporal_min_support"] = 0
         if loop_cfg.min_frame_gap > 1:
@@ -632,7 +635,7 @@ def _verbose_first(argv: list[str]) -> list[str]:
     return flags + [a for a in argv[:end] if a not in ("-v", "--verbose")] + argv[end:]
 
 
-def _interrupted(exc: BaseException) -> bool:
+def _interrupted(exc: BaseException | None) -> bool:
     """Whether exc is (or was caused by) a KeyboardInterrupt: typer turns Ctrl-C into SystemExit(130)."""
     seen = set()
     while exc is not None and id(exc) not in seen:

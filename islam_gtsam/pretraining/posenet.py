@@ -45,6 +45,7 @@ from islam_gtsam.io_utils import provenance
 from islam_gtsam.learning import distributed
 from islam_gtsam.learning.checkpoint import load_checkpoint, plain, save_checkpoint
 from islam_gtsam.pretraining import data as pdata
+from islam_gtsam.pretraining.steps import train_steps, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,7 @@ def make_scenes(
     for i, kind in enumerate(_scene_kinds(rng, n, street_fraction)):
         if i % scenes_per_texture == 0:
             textures = pdata.make_textures(rng)
+        assert textures is not None  # made at i = 0
         scenes.append(pdata.make_scene(rng, kind, textures))
     return scenes
 
@@ -133,6 +135,7 @@ def generate_pairs(
             out.append(pdata.sample_gt_pair(rng, scene, size))
         else:
             size = dis_q_sizes[int(rng.integers(0, len(dis_q_sizes)))]
+            assert dis is not None  # n_dis > 0 here
             out.append(pdata.sample_dis_pair(rng, scene, size, dis))
         if progress is not None:
             progress(stage, i + 1, total)
@@ -378,54 +381,23 @@ def train(
     rng = np.random.default_rng(seed)
     model = PoseNet(tuple(settings.channels), settings.hidden, settings.refine_iterations, settings.refine_stride)
     opt = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
-    warmup = max(1, settings.steps // 20)
-
-    def lr_at(step: int) -> float:  # linear warm-up, cosine decay to 5 %
-        if step < warmup:
-            return (step + 1) / warmup
-        x = (step - warmup) / max(1, settings.steps - warmup)
-        return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * x))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(settings.steps))  # linear warm-up, cosine to 5 %
     buckets = list(_buckets(pairs).values())
     weights = np.array([len(b) for b in buckets], dtype=np.float64)
-    history: list[dict[str, float]] = []
-    model.train()
     ctx = distributed.context()  # under torchrun: every rank draws the same batch and trains on its shard
-    t0 = time.perf_counter()
-    for step in range(settings.steps):
+
+    def step_loss(step: int) -> tuple[torch.Tensor | None, float, dict[str, float]]:
         batch = _sample_batch(rng, buckets, weights, pairs, settings.batch_size)
         if ctx.enabled:
-            loss, parts = _shard_loss(model, batch, settings, ctx)
-            opt.zero_grad(set_to_none=True)
-            if loss is not None:
-                loss.backward()
-            distributed.sum_gradients(model.parameters(), ctx)  # = the global batch's gradient
-            loss_value = settings.w_rot * parts["rot_rad"] + parts["dir"]
-        else:
-            h, w = batch["flow"].shape[-2:]
-            # the regression is trained; the refinement layer has no weights and would only slow this down
-            omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
-            loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            loss_value = loss.item()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-        opt.step()
-        sched.step()
-        if not math.isfinite(loss_value):
-            raise RuntimeError(f"pose-network pretraining diverged at step {step} (loss {loss_value})")
-        history.append({"step": step, "loss": loss_value, **parts})
-        if progress is not None:
-            progress("posenet train", step + 1, settings.steps)
-    log.info(
-        "posenet: %d steps in %.0f s, last loss %.4f",
-        settings.steps,
-        time.perf_counter() - t0,
-        float(np.mean([h["loss"] for h in history[-20:]])),
-    )
-    distributed.assert_in_sync(model, ctx)
-    model.eval()
+            shard_loss, parts = _shard_loss(model, batch, settings, ctx)
+            return shard_loss, settings.w_rot * parts["rot_rad"] + parts["dir"], parts
+        h, w = batch["flow"].shape[-2:]
+        # the regression is trained; the refinement layer has no weights and would only slow this down
+        omega_hat, t_hat = model.regress(batch["flow"], intrinsics_layer(batch["K"], h, w))
+        loss, parts = pose_loss(omega_hat, t_hat, batch["omega"], batch["t"], settings.w_rot)
+        return loss, loss.item(), parts
+
+    history = train_steps(model, opt, sched, settings.steps, step_loss, "posenet", ctx, progress)
     return model, history
 
 
@@ -512,7 +484,7 @@ def refinement_sensitivity(model: PoseNet, pairs: list[pdata.PairSample]) -> dic
         y = torch.cat([o, t], -1)[0]
         o_m, t_m = model(flow, intr)
         y_m = torch.cat([o_m, t_m], -1)[0]
-        rows = {
+        rows: dict[str, list[float]] = {
             k: []
             for k in (
                 "d_pose_d_network_output",
@@ -534,6 +506,24 @@ def refinement_sensitivity(model: PoseNet, pairs: list[pdata.PairSample]) -> dic
     return {k: {"median": float(np.median(v)), "max": float(np.max(v))} for k, v in out.items()}
 
 
+def _with_fresh_weight_head(payload: dict[str, Any], source: str | Path) -> PoseNet:
+    """The checkpoint's PoseNet (its regression weights) with a fresh confidence head."""
+    config = dict(payload.get("model_config") or {})
+    config["channels"] = tuple(config.get("channels", PoseNet().config["channels"]))
+    config["weight_head"] = True
+    if not config.get("refine_iterations"):
+        raise IslamError(
+            f"checkpoint {source} has no epipolar refinement (refine_iterations 0): "
+            "a weight head needs one; give a refined posenet.pt"
+        )
+    model = PoseNet(**config)
+    regression = {k: v for k, v in payload["state_dict"].items() if not k.startswith("weight_head.")}
+    missing, unexpected = model.load_state_dict(regression, strict=False)
+    if unexpected or any(not k.startswith("weight_head.") for k in missing):
+        raise IslamError(f"checkpoint {source} does not fit PoseNet({config}); was it made with another version?")
+    return model
+
+
 def pretrain_weight_head(
     source: str | Path,
     out: str | Path,
@@ -550,19 +540,7 @@ def pretrain_weight_head(
     also stored in the checkpoint's meta["weight_head"].
     """
     payload = load_checkpoint(source, "posenet")
-    config = dict(payload.get("model_config") or {})
-    config["channels"] = tuple(config.get("channels", PoseNet().config["channels"]))
-    config["weight_head"] = True
-    if not config.get("refine_iterations"):
-        raise IslamError(
-            f"checkpoint {source} has no epipolar refinement (refine_iterations 0): "
-            "a weight head needs one; give a refined posenet.pt"
-        )
-    model = PoseNet(**config)
-    regression = {k: v for k, v in payload["state_dict"].items() if not k.startswith("weight_head.")}
-    missing, unexpected = model.load_state_dict(regression, strict=False)
-    if unexpected or any(not k.startswith("weight_head.") for k in missing):
-        raise IslamError(f"checkpoint {source} does not fit PoseNet({config}); was it made with another version?")
+    model = _with_fresh_weight_head(payload, source)
     seeds = pdata.seeds(seed)
     t0 = time.perf_counter()
     data_rng = np.random.default_rng(seeds["posenet_data"])
@@ -591,6 +569,8 @@ def pretrain_weight_head(
     dis_eval = [p for p in eval_pairs if p.source == "dis"][:8]
     sens_before = refinement_sensitivity(model, dis_eval)
     model, history = train_weight_head(model, train_pairs, settings, seed, progress)
+    head = model.weight_head
+    assert head is not None
     after = evaluate(model, eval_pairs, *mean)
     report = {
         "seed": seed,
@@ -602,7 +582,7 @@ def pretrain_weight_head(
         "heldout": after,
         "sensitivity_before": sens_before,
         "sensitivity": refinement_sensitivity(model, dis_eval),
-        "head_parameters": sum(p.numel() for p in model.weight_head.parameters()),
+        "head_parameters": sum(p.numel() for p in head.parameters()),
         "first_loss": float(np.mean([h["loss"] for h in history[:20]])),
         "final_loss": float(np.mean([h["loss"] for h in history[-20:]])),
     }
