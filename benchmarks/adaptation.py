@@ -98,7 +98,11 @@ VARIANTS: dict[str, dict] = {
     "headval": {"learning.safe_step": True, "learning.vo_trainable": "head", "learning.validation_fraction": 0.25},
     # the epipolar refinement's per-pixel weights alone (3.3 k parameters, attached at zero)
     "conf": {"learning.safe_step": True, "learning.vo_trainable": "confidence"},
-    "confval": {"learning.safe_step": True, "learning.vo_trainable": "confidence", "learning.validation_fraction": 0.25},
+    "confval": {
+        "learning.safe_step": True,
+        "learning.vo_trainable": "confidence",
+        "learning.validation_fraction": 0.25,
+    },
     # pose-net steps that leave the mean VO rotation unchanged (U cannot see it with gyro bias states)
     "hold": {"learning.safe_step": True, "learning.vo_hold_mean": "rotation"},
     "holdm": {"learning.safe_step": True, "learning.vo_hold_mean": "motion"},  # ... and the mean translation
@@ -774,7 +778,9 @@ def main(argv: list[str] | None = None) -> int:
     text = [
         f"# adaptation benchmark, {tier} tier, gap {args.gap}, code {args.code} (git {fusion._git_rev(args.code)})",
         "",
-        (f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: {'; '.join(sorted({' '.join(s.gap_args) or '(none)' for s in specs}))}"),
+        (
+            f"- renders: {', '.join(sizes)}; world seeds 100+; gap synth args: {'; '.join(sorted({' '.join(s.gap_args) or '(none)' for s in specs}))}"
+        ),
         (
             f"- epochs: EuRoC {args.epochs['euroc']}, KITTI {args.epochs['kitti']}; lr {args.lr:g} "
             f"(sgd variant {args.sgd_lr:g}); schedule alternate (VO epoch first)"

@@ -326,7 +326,7 @@ def validation_pairs(K: int, fraction: float, block: int) -> np.ndarray:
     `fraction` of the pairs, from every part of the trajectory, are held out. All False for
     fraction 0 or fewer than two blocks' pairs."""
     mask = np.zeros(K, bool)
-    if fraction <= 0 or K < 2 * block:
+    if fraction <= 0 or 2 * block > K:
         return mask
     nblocks = -(-K // block)
     for b in range(nblocks):

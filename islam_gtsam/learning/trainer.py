@@ -669,7 +669,9 @@ class ImperativeTrainer:
                 continue
             if self.cfg.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(self.params[name], self.cfg.max_grad_norm)
-            before = [p.detach().clone() for p in self.params[name]] if (name == "vo" and self._hold is not None) else None
+            before = (
+                [p.detach().clone() for p in self.params[name]] if (name == "vo" and self._hold is not None) else None
+            )
             self.optimizers[name].step()
             if before is not None:
                 self._project_step(name, before)

@@ -207,7 +207,9 @@ def test_holding_the_mean_rotation_removes_exactly_the_constant_rotation_offset_
     torch.set_num_threads(1)
     moved = {}
     for hold in (False, True):
-        trainer = make_trainer(None, 1, schedule="vo", safe_step=safe, vo_hold_mean="rotation" if hold else "none", lr_vo=1e-2)
+        trainer = make_trainer(
+            None, 1, schedule="vo", safe_step=safe, vo_hold_mean="rotation" if hold else "none", lr_vo=1e-2
+        )
         vo = trainer.modules["vo"]
         r0, g0 = vo.rot_offset.detach().clone(), vo.log_gain.detach().clone()
         row = trainer.run()[0]
