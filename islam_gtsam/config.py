@@ -277,11 +277,23 @@ class BackendConfig:
     )
     loop_robust: Literal["none", "huber", "cauchy"] = _f("huber", "Robust kernel on loop edges.")
     loop_robust_k: float = _f(1.345, "Parameter of the loop-edge robust kernel (whitened units).")
+    loop_robust_start: Literal["odometry", "all"] = _f(
+        "odometry",
+        "loop.robust gnc / dcs: where the reweighting starts. 'odometry': solve without loop edges first, then "
+        "weigh each edge (DCS rule) by its Mahalanobis distance from that solution under its covariance plus the "
+        "odometry's marginal uncertainty of the relative pose, so a wrong edge never pulls at full weight "
+        "(KITTI 03 / 02 full: one 449 m off, three 180 m off, folded the least-squares start; docs/fusion.md). "
+        "'all': the least-squares solution with every edge at full weight (GNC's textbook start).",
+    )
     prior_sigma_rot: float = _f(1e-3, "Sigma (rad) of the prior on the first rotation.")
     prior_sigma_pos_m: float = _f(1e-3, "Sigma (m) of the prior on the first position.")
     prior_sigma_vel_m_s: float = _f(0.1, "Sigma (m/s) of the prior on the first velocity.")
     window_size: int = _f(8, "Frames per window for solver 'window' (the authors' N = 8).")
-    max_iterations: int = _f(50, "Most LM iterations.")
+    max_iterations: int = _f(
+        100,
+        "Most LM iterations (KITTI 03 full, 799 frames, needs 54 to its certified optimum, KITTI 01 full more; "
+        "a converged solve stops earlier).",
+    )
     relative_tolerance: float = _f(1e-8, "LM stops when the relative cost decrease is below this.")
     lm_lambda_initial: float = _f(
         1e-9,
@@ -364,16 +376,43 @@ class LearningConfig:
         "Accept a parameter step only if it does not raise U at the re-solved optimum; else halve it (safe_step_backtracks times), then reject it. The learning rate follows the accepted step (capped at lr_vo / lr_imu). An accepted step costs nothing extra (its check is the next iteration's solve); see docs/imperative.md for the measurement behind the default.",
     )
     safe_step_backtracks: int = _f(3, "learning.safe_step: step halvings tried before a step is rejected.")
-    vo_trainable: Literal["all", "head"] = _f(
+    vo_trainable: Literal["all", "head", "confidence"] = _f(
         "all",
-        "Pose-network parameters learning moves: all, or only the head (the MLP after the convolutional "
-        "encoder and the rotation / translation outputs; the encoder stays as pretrained).",
+        "Pose-network parameters learning moves: all; head (the MLP after the convolutional encoder and the "
+        "rotation / translation outputs; the encoder stays as pretrained); or confidence (only the per-pixel "
+        "weights of the epipolar refinement, a 3.3 k-parameter head attached at zero where the checkpoint "
+        "has none, so learning starts from exactly the unweighted refinement).",
     )
     optimizer: Literal["adam", "sgd"] = _f(
         "adam",
         "Optimizer of imperative learning: Adam (the paper's; its first steps move every weight by about "
         "the learning rate, whatever the gradient's size) or plain SGD (a step proportional to the gradient; "
         "lr_vo / lr_imu are then SGD rates, on another scale than Adam's).",
+    )
+    validation_fraction: float = _f(
+        0.0,
+        "Share of the frame pairs held out from the gradient, in contiguous blocks of validation_block pairs "
+        "spread over the sequence (0 = none). Their measurements stay in the graph; with safe_step a step is "
+        "accepted only if neither U of the training pairs nor U of the held-out pairs rises at the re-solved "
+        "optimum (validation in U: no ground truth), so a step that fits the training pairs at the held-out "
+        "ones' expense is halved or rejected.",
+    )
+    validation_block: int = _f(10, "learning.validation_fraction: frame pairs per held-out block.")
+    pair_grad_clip: float = _f(
+        0.0,
+        "Clip each frame pair's dU/dz (its VO part and its IMU part separately) to this multiple of the "
+        "median over the pairs before the pull-back (0 = no clipping): a robust upper-level loss, so that a "
+        "few pairs with large residuals cannot steer the whole network.",
+    )
+    vo_hold_mean: Literal["none", "rotation", "motion"] = _f(
+        "none",
+        "Project each pose-net step onto the parameter directions that leave the sequence mean of the VO "
+        "rotation ('rotation') or of the VO rotation and translation ('motion') unchanged, to first order. "
+        "With the IMU biases states of the graph (backend.imu_bias estimate), a constant rotation offset of "
+        "every VO pair is absorbed by the gyro bias, and at nearly constant velocity a VO scale error is "
+        "hardly seen by the accelerometer: U is (nearly) flat along them, so a step that lowers U elsewhere "
+        "may drift along them (docs/imperative.md). Costs three ('rotation') or six ('motion') more "
+        "pose-net pull-backs per VO iteration.",
     )
     input_cache: Literal["auto", "memory", "disk"] = _f(
         "auto",
@@ -851,6 +890,9 @@ RANGES: dict[str, tuple] = {
     "learning.max_grad_norm": _NONNEG,
     "learning.safe_step_backtracks": _NONNEG,
     "learning.input_cache_memory_mb": _NONNEG,
+    "learning.validation_fraction": ("in", 0, 0.5),
+    "learning.validation_block": (">=", 1),
+    "learning.pair_grad_clip": _NONNEG,
     "loop.min_frame_gap": (">=", 1),
     "loop.min_inliers": (">=", 3),
     "loop.keyframe_stride": _NONNEG,

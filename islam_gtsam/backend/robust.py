@@ -18,6 +18,17 @@ r_n^2 = Log(Z_n^-1 T_i^-1 T_j)^T Sigma_n^-1 Log(...) of the current solution.
 - 'dcs' (Agarwal et al., ICRA 2013, dynamic covariance scaling): iteratively reweighted with
   w = min(1, 2 Phi / (Phi + r^2))^2, Phi = c^2 (an edge within the gate keeps full weight).
 
+Where the rounds start (backend.loop_robust_start):
+- 'odometry' (default): the loop-free optimum P0 first; each edge's squared Mahalanobis distance d2_n from
+  P0 under its covariance plus the odometry's marginal covariance of T_i^-1 T_j (odometry_consistency)
+  gives the first round's weights by the DCS rule, min(1, 2 c^2 / (c^2 + d2))^2. An edge the odometry
+  explains, even after a long drift, starts near full weight; one far off (KITTI 03 full: 449 m; KITTI 02
+  full: three 180 m off) starts near zero, so it never folds the trajectory. The later rounds reweigh from
+  the loop residuals alone, as before.
+- 'all': the least-squares solution with every edge at full weight, GNC's textbook start. A gross
+  outlier at a centimetre covariance folds that solution (KITTI 03 full: 1.75 m VO, 29.3 m PVGO with
+  the edge switched off afterwards), and no local solver unfolds it.
+
 Each round is our own LM (backend.solvers.levenberg_marquardt over PVGOObjective, DESIGN.md
 section 7), warm-started from the previous round; only the loop noise models change. With
 backend.solver 'lm' the last round is the result; other solvers (iSAM2, window, PyPose) solve once
@@ -127,6 +138,38 @@ class _LoopResiduals:
         return np.array([2.0 * f.error(values) for f in self.factors])
 
 
+def odometry_consistency(runner: "_Rounds", values: gtsam.Values, loops: list[LoopEdge], covs: list[np.ndarray]):
+    """[n] squared Mahalanobis distance of each loop edge from the loop-free solution `values`:
+    r^T (I + A Sigma A^T)^-1 r, with r and A = [A_i, A_j] the residual and Jacobians of the edge's
+    BetweenFactorPose3 whitened by its covariance, and Sigma the joint marginal covariance of X(i), X(j)
+    under the loop-free graph linearized at `values` (first order: the edge's covariance plus the
+    odometry's uncertainty of the relative pose T_i^-1 T_j). An edge the odometry explains has d2 ~ chi2(6)
+    even after a long drift; one hundreds of metres off has d2 in the thousands."""
+    gfg = runner.objective.linearize(values)
+    try:
+        marginals = gtsam.Marginals(gfg, values)
+    except RuntimeError as exc:  # a loop-free graph that cannot be factorized: no odometry covariance
+        log.warning(
+            "robust loops: no marginals of the loop-free solution (%s); every edge starts at full weight",
+            " ".join(str(exc).split())[:200],
+        )
+        return np.zeros(len(loops))
+    out = np.empty(len(loops))
+    for n, (e, c) in enumerate(zip(loops, covs)):
+        factor = gtsam.BetweenFactorPose3(
+            X(e.i), X(e.j), gtsam.Pose3(np.asarray(e.T_bi_bj)), gtsam.noiseModel.Gaussian.Covariance(c)
+        )
+        A, b = factor.linearize(values).jacobian()  # whitened: A delta - b, delta = [xi_i, xi_j]
+        keys = gtsam.KeyVector([X(e.i), X(e.j)])
+        joint = marginals.jointMarginalCovariance(keys)
+        S = np.block(
+            [[joint.at(X(e.i), X(e.i)), joint.at(X(e.i), X(e.j))], [joint.at(X(e.j), X(e.i)), joint.at(X(e.j), X(e.j))]]
+        )
+        M = np.eye(6) + A @ S @ A.T
+        out[n] = float(b @ np.linalg.solve(0.5 * (M + M.T), b))
+    return out
+
+
 ROUND_LM_ITERATIONS = 4  # LM iterations of an intermediate round (GNC needs no exact inner solve)
 
 
@@ -224,15 +267,45 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
     residuals = _LoopResiduals(problem.loops, covs)
     n = len(problem.loops)
     runner = _Rounds(problem, cfg, covs)
-    weights = np.ones(n)
-    cost_initial = 2.0 * (runner.objective.error(runner.initial) + runner.loop_graph(weights).error(runner.initial))
-    values, stats, _ = runner.solve(weights, None)
-    iterations = stats.iterations
+    ones = np.ones(n)
+    cost_initial = 2.0 * (runner.objective.error(runner.initial) + runner.loop_graph(ones).error(runner.initial))
+    start = getattr(backend_cfg, "loop_robust_start", "odometry")
+    iterations, odometry = 0, None
+    if start == "odometry":
+        # The odometry optimum first (no loop edge), and each edge's consistency with it under the loop's
+        # covariance plus the odometry's own uncertainty of the relative pose: the first round weighs the
+        # edges by it, so a wrong edge (hundreds of metres off) never pulls the graph at full weight.
+        values, stats, _ = runner.solve(np.zeros(n), None)
+        iterations += stats.iterations
+        d2 = odometry_consistency(runner, values, problem.loops, covs)
+        weights = dcs_weights(d2, c2)
+        odometry = {
+            "lm_iterations": stats.iterations,
+            "converged": stats.converged,
+            "d2": [float(x) for x in d2],
+            "weights": [float(w) for w in weights],
+        }
+        log.info(
+            "robust loops: odometry optimum in %d LM iterations; %d of %d loop edges consistent with it (d2 <= %.1f)",
+            stats.iterations,
+            int(np.sum(d2 <= c2)),
+            n,
+            c2,
+        )
+    elif start == "all":
+        values, weights = None, ones
+    else:
+        raise IslamError(f"unknown backend.loop_robust_start '{start}'; choose odometry or all")
+    values, stats, _ = runner.solve(weights, values)
+    iterations += stats.iterations
     r2 = residuals(values)
-    rounds = [{"mu": None, "weights_sum": float(n), "max_r2": float(r2.max()), "lm_iterations": stats.iterations}]
+    rounds = [
+        {"mu": None, "weights_sum": float(weights.sum()), "max_r2": float(r2.max()), "lm_iterations": stats.iterations}
+    ]
     mu = c2 / max(2.0 * float(r2.max()) - c2, 1e-12) if settings.method == "gnc" else None
     if settings.method == "gnc" and r2.max() <= c2:
         log.info("GNC: every loop edge is within the inlier threshold of the least-squares solution")
+        weights = ones  # all inliers (the odometry start's first weights may have been soft)
     else:
         for _ in range(settings.max_iterations):
             new = tls_weights(r2, mu, c2) if settings.method == "gnc" else dcs_weights(r2, c2)
@@ -275,6 +348,7 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
             time_s=0.0,
             solver="lm",
             info={"reason": stats.reason, "lambda_final": stats.lambda_final},
+            bias=G.extract_biases(values, range(problem.num_frames)) if runner.index.has_bias else None,
         )
     else:
         result = solve(_weighted_problem(problem, covs, weights), cfg)
@@ -288,6 +362,8 @@ def solve_robust_loops(problem: PVGOProblem, backend_cfg: BackendConfig, setting
         "r2": [float(x) for x in r2],
         "switched_off": switched_off,
         "edges": [[e.i, e.j] for e in problem.loops],
+        "start": start,
+        "odometry": odometry,
     }
     log.info(
         "%s over %d loop edges: %d switched off, %d rounds, %.2f s",
