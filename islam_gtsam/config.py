@@ -858,6 +858,8 @@ RANGES: dict[str, tuple] = {
     "frontend.imu.accel_noise_density": _POS,
     "backend.init_velocity_window_s": _POS,
     "backend.w_vo": _POS,
+    "backend.w_vo_rot": _POS,
+    "backend.w_vo_trans": _POS,
     "backend.w_dv": _POS,
     "backend.w_imu_rot": _POS,
     "backend.w_tv": _POS,

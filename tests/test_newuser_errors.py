@@ -282,6 +282,7 @@ def test_bad_config_value_stops_run_before_reading(tmp_path, capsys, monkeypatch
 def test_every_numeric_field_has_a_range():
     """A new int / float field (or tuple of them) must say its range; Literal fields check themselves."""
     import dataclasses
+    import types
     import typing
 
     from islam_gtsam.config import RANGES, Config
@@ -290,6 +291,9 @@ def test_every_numeric_field_has_a_range():
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
             hint = hints[f.name]
+            optional = [a for a in typing.get_args(hint) if a is not type(None)]
+            if typing.get_origin(hint) in (typing.Union, types.UnionType) and len(optional) == 1:
+                hint = optional[0]  # float | None: None means "unset", the number still needs a range
             if dataclasses.is_dataclass(hint):
                 yield from numeric(hint, f"{prefix}{f.name}.")
             elif hint in (int, float) or (
