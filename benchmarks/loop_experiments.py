@@ -1,6 +1,7 @@
 """Loop-closure experiments: what loop closure buys, with and without imperative learning, per loop mode.
 
     PYTHONPATH=. .venv/bin/python benchmarks/loop_experiments.py --quick [--iterations 3] [--out runs/loop_exp]
+    PYTHONPATH=. .venv/bin/python benchmarks/loop_experiments.py --tiers aliasing --modes pnp,network --learning off
     PYTHONPATH=. .venv/bin/python benchmarks/loop_experiments.py            # + KITTI 00 f0-2000 (hours)
 
 Per sequence (cached renders under $ISLAM_RENDERS, default /work/cache/renders, see benchmarks/fusion.py)
@@ -42,17 +43,34 @@ DEFAULT_RENDERS = Path(os.environ.get("ISLAM_RENDERS", "/work/cache/renders"))
 MODES = ("none", "pnp", "network")
 
 
-def specs(quick: bool) -> list[tuple[Spec, str]]:
-    """(spec, cached render folder name): sequences that revisit places."""
-    dummy = Path("/dev/null")
-    out = [
-        (Spec("demo_room_5s", dummy, "euroc", 5.0, width=320, height=224), "demo_room_5s_320x224_seed0"),
-        (Spec("euroc_MH_01_30s", dummy, "euroc", 30.0), "euroc_MH_01_30s"),
-        (Spec("euroc_V1_01_30s", dummy, "euroc", 30.0), "euroc_V1_01_30s"),
-    ]
-    if not quick:
-        out.append((Spec("kitti_00_f0-2000", dummy, "kitti", 0.0), "kitti_00_f0-2000"))
-    return out
+# (spec, cached render folder, tier): sequences that revisit places. "quick": the EuRoC-like renders and
+# the KITTI 00 segment with revisits; "aliasing": renders of the aliasing world (sim.aliasing_period_m,
+# docs/simulator.md) along the same trajectories; "full": KITTI 00 frames 0-2000 (2074 frames).
+_DUMMY = Path("/dev/null")
+CATALOGUE: list[tuple[Spec, str, str]] = [
+    (Spec("demo_room_5s", _DUMMY, "euroc", 5.0, width=320, height=224), "demo_room_5s_320x224_seed0", "demo"),
+    (Spec("euroc_MH_01_30s", _DUMMY, "euroc", 30.0), "euroc_MH_01_30s", "quick"),
+    (Spec("euroc_V1_01_30s", _DUMMY, "euroc", 30.0), "euroc_V1_01_30s", "quick"),
+    # KITTI 00 frames 2330-3430: frames 2341-2469 are revisited at 3276-3429 (the shortest stretch of
+    # KITTI 00 with a revisit inside it; no 800-frame window has one)
+    (Spec("kitti_00_f2330-3430", _DUMMY, "kitti", 110.0, width=640, height=192), "kitti_00_f2330-3430_640x192_seed0", "quick"),
+    (
+        Spec("euroc_MH_01_t30-60s_alias2m", _DUMMY, "euroc", 30.0),
+        "euroc_MH_01_t30-60s_640x448_seed0_alias2m",
+        "aliasing",
+    ),
+    (
+        Spec("kitti_00_f2330-3430_alias24m", _DUMMY, "kitti", 110.0, width=640, height=192),
+        "kitti_00_f2330-3430_640x192_seed0_alias24m",
+        "aliasing",
+    ),
+    (Spec("kitti_00_f0-2000", _DUMMY, "kitti", 0.0), "kitti_00_f0-2000", "full"),
+]
+
+
+def specs(tiers: set[str]) -> list[tuple[Spec, str]]:
+    """(spec, cached render folder name) of the catalogue's sequences in `tiers`."""
+    return [(spec, folder) for spec, folder, tier in CATALOGUE if tier in tiers]
 
 
 def run_args(mode: str, iterations: int) -> list[str]:
@@ -211,7 +229,8 @@ def plot_run(render_dir: Path, out_dir: Path, path: Path, title: str) -> Path | 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="the demo room and the EuRoC renders only")
+    p.add_argument("--quick", action="store_true", help="tiers demo, quick and aliasing (not KITTI 00 f0-2000)")
+    p.add_argument("--tiers", default="", help="comma-separated tiers of the catalogue (demo, quick, aliasing, full)")
     p.add_argument("--only", default="", help="comma-separated sequence names")
     p.add_argument("--modes", default=",".join(MODES), help="loop modes (none, pnp, network)")
     p.add_argument("--learning", default="off,on", help="learning off / on")
@@ -226,7 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     only = {s for s in args.only.split(",") if s}
     rows = []
-    for spec, folder in specs(args.quick):
+    tiers = {t for t in args.tiers.split(",") if t} or (
+        {"demo", "quick", "aliasing"} if args.quick else {"demo", "quick", "aliasing", "full"}
+    )
+    for spec, folder in specs(tiers):
         if only and spec.name not in only:
             continue
         render_dir = args.renders / folder
@@ -254,7 +276,13 @@ def main(argv: list[str] | None = None) -> int:
                 out_dir = args.out / spec.name / f"{mode}_nolearn"
                 if plot_run(render_dir, out_dir, args.plot / f"loops_{spec.name}.png", f"{spec.name}: loops {mode}"):
                     break
-    print(format_table(rows))
+    table = format_table(rows)
+    print(table)
+    if rows:
+        from islam_gtsam.io_utils import write_text_atomic
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(args.out / "table.md", table + "\n")
     return 0
 
 

@@ -633,6 +633,12 @@ class SimConfig:
     supersample: int = _f(
         1, "Odd sub-pixel factor for edge anti-aliasing (3 = 9 rays per pixel, 9x the cost); depth stays exact."
     )
+    aliasing_period_m: float = _f(
+        0.0,
+        "Perceptual-aliasing world (0 = off): the world repeats every this many metres. Street: the facades "
+        "and parked cars of one block (rounded to whole 8 m road tiles) repeat along the road; room: the "
+        "clutter and wall panels of one cell repeat on a lattice and the textures become periodic.",
+    )
     gap: GapConfig = field(
         default_factory=GapConfig, metadata={"help": "Domain gap to the pretraining renders (synth --gap NAME)."}
     )
@@ -817,6 +823,7 @@ RANGES: dict[str, tuple] = {
     "sim.motion_blur_samples": (">=", 1),
     "sim.exposure_time_s": _NONNEG,
     "sim.supersample": (">=", 1),
+    "sim.aliasing_period_m": _NONNEG,
     "loop.threads": (">=", 1),
     "loop.max_error_probability": ("oi", 0, 1),
     "loop.max_error_rot_deg": _POS,

@@ -205,7 +205,7 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     if len(frame_t) < 2:
         raise IslamError("the trajectory is too short for two frames; give a longer file or sim.duration_s")
     world = _world(sim, src, spline, t_origin, frame_t, preset, rng["world"])
-    textures = make_material_textures(rng["textures"], world.materials)
+    textures = make_material_textures(rng["textures"], world.materials, period_m=sim.aliasing_period_m)
     gains = _exposure_gains(len(frame_t), rate, sim.exposure_change, rng["exposure"])
     gap_plan = None
     if gap_on:
@@ -240,6 +240,7 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
             "boxes": len(world.boxes),
             "materials": list(world.materials),
             "textures": "procedural (seeded value-noise fBm and patterns), trilinear mipmapped lookup",
+            **({"aliasing": _aliasing_note(sim.aliasing_period_m, world.kind)} if sim.aliasing_period_m > 0 else {}),
         },
         "camera": {
             "preset": preset.name,
@@ -298,6 +299,7 @@ def _validate(sim: SimConfig) -> None:
         (sim.supersample >= 1 and sim.supersample % 2 == 1, "sim.supersample must be an odd number >= 1 (1, 3, 5)"),
         (sim.image_noise_dn >= 0 and sim.exposure_change >= 0, "image noise and exposure change must be >= 0"),
         (not sim.real_imu or bool(sim.trajectory), "--real-imu needs --trajectory with a recorded IMU log"),
+        (sim.aliasing_period_m >= 0, "sim.aliasing_period_m must be >= 0 (0 = no aliasing)"),
     ]
     for ok, message in checks:
         if not ok:
@@ -385,9 +387,25 @@ def _world(sim, src, spline, t_origin, frame_t, preset, rng) -> World:
         else:
             extent = np.ptp(path[:, :2], axis=0).max()
             kind = "street" if src.format == "kitti" or extent > 40.0 else "room"
+    period = sim.aliasing_period_m
     if kind == "room":
+        if period > 0:
+            return room_world(path, rng, n_clutter=sim.clutter, period_m=period)
         return room_world(path, rng, n_clutter=sim.clutter)
+    if period > 0:
+        return street_world(T_wb[:, :3, 3], rng, preset.body_height_m, period_m=period)
     return street_world(T_wb[:, :3, 3], rng, preset.body_height_m)
+
+
+def _aliasing_note(period_m: float, kind: str) -> dict[str, Any]:
+    """metadata.json's world.aliasing: what repeats, and at which period."""
+    if kind == "room":
+        what = "clutter and wall panels of one cell on a lattice, wall/floor/ceiling textures periodic"
+        period = period_m
+    else:
+        period = 8.0 * max(1, round(period_m / 8.0))
+        what = "facades and parked cars of one block of road tiles repeated along the road"
+    return {"period_m": period, "asked_period_m": period_m, "repeats": what}
 
 
 def _exposure_gains(n: int, rate: float, change: float, rng: np.random.Generator) -> np.ndarray:
@@ -531,6 +549,8 @@ def fingerprint(sim: SimConfig, seed: int) -> str:
     settings = to_dict(sim)
     if gapmod.is_default(sim.gap):
         del settings["gap"]  # renders without a gap keep the fingerprint they had before it existed
+    if not sim.aliasing_period_m:
+        del settings["aliasing_period_m"]  # likewise renders without aliasing
     h = hashlib.sha256(
         json.dumps({"sim": settings, "seed": seed, "version": provenance()["package_version"]}, sort_keys=True).encode()
     )

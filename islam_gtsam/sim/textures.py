@@ -166,13 +166,25 @@ def build_mip(img: np.ndarray, metres_per_tile: float) -> MipTexture:
     return MipTexture(tuple(levels), metres_per_tile, flat, offsets, sizes)
 
 
+def periodic_tile_m(metres_per_tile: float, period_m: float) -> float:
+    """The tile size nearest metres_per_tile that divides period_m (period_m / n, n >= 1 whole tiles)."""
+    return period_m / max(1, round(period_m / metres_per_tile))
+
+
 def make_material_textures(
-    rng: np.random.Generator, names: tuple[str, ...], size: int = TEXTURE_SIZE
+    rng: np.random.Generator, names: tuple[str, ...], size: int = TEXTURE_SIZE, period_m: float = 0.0
 ) -> dict[str, MipTexture]:
-    """One seeded texture per material name."""
+    """One seeded texture per material name.
+
+    period_m > 0 (the aliasing world) scales each material's tile to `periodic_tile_m`, so that a
+    surface longer than the period (a room's wall or floor) repeats exactly every period_m; the images
+    are the same draws.
+    """
     out = {}
     for name in names:
         gen, metres = MATERIALS[name]
+        if period_m > 0:
+            metres = periodic_tile_m(metres, period_m)
         out[name] = build_mip(gen(rng, size).astype(np.float32), metres)
     return out
 
