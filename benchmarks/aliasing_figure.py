@@ -2,10 +2,11 @@
 
     PYTHONPATH=. .venv/bin/python benchmarks/aliasing_figure.py RENDER_DIR OUT.png [--pair I,J] [--min-gap 100]
 
-Without --pair the pair of frames is found from the ground truth: the camera orientations within 2 deg,
+Without --pair the pair of frames is found from the ground truth: the camera orientations within 2 deg
+(--max-rot-deg),
 and the camera moved by a whole number (not 0) of periods: on the lattice in world x-y (room), or along
-its viewing axis (street), within 0.15 m / 0.4 m; of those, the pair with the smallest residual whose
-frames are at least --min-gap frames apart. The left images of both frames are shown with the true
+its viewing axis (street), within 0.15 m / 0.6 m, the frames at least --min-gap frames apart; of the 300
+with the smallest residual, the pair whose images differ least. The left images of both frames are shown with the true
 offset between them: a loop detector that sees only the images cannot tell the two places apart.
 """
 
@@ -27,14 +28,16 @@ def _rot_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def find_pair(T_wc: np.ndarray, period_m: float, kind: str, min_gap: int, step: int = 2) -> tuple[int, int, float]:
-    """(i, j, residual m) of the best aliased pair of cam0 poses T_wc [N, 4, 4] (see the module doc)."""
+def lattice_pairs(
+    T_wc: np.ndarray, period_m: float, kind: str, min_gap: int, step: int = 2, max_rot_deg: float = 2.0, tol_m: float = 0.0
+) -> list[tuple[int, int, float]]:
+    """(i, j, residual m) of the aliased pairs of cam0 poses T_wc [N, 4, 4] (see the module doc), best first."""
     idx = np.arange(0, len(T_wc), step)
-    best = (-1, -1, np.inf)
+    out = []
     for a in idx:
         for b in idx[idx >= a + min_gap]:
             R = T_wc[a, :3, :3].T @ T_wc[b, :3, :3]
-            if _rot_deg(R) > 2.0:
+            if _rot_deg(R) > max_rot_deg:
                 continue
             d = T_wc[b, :3, 3] - T_wc[a, :3, 3]
             if kind == "room":
@@ -42,16 +45,43 @@ def find_pair(T_wc: np.ndarray, period_m: float, kind: str, min_gap: int, step: 
                 if not k.any():
                     continue
                 res = float(np.hypot(*(d[:2] - k * period_m)) + abs(d[2]))
-                tol = 0.15
+                tol = tol_m or 0.15
             else:
                 local = T_wc[a, :3, :3].T @ d  # camera axes: z forward
                 k = np.round(local[2] / period_m)
                 if k == 0:
                     continue
                 res = float(np.hypot(local[0], local[1]) + abs(local[2] - k * period_m))
-                tol = 0.4
-            if res < tol and res < best[2]:
-                best = (int(a), int(b), res)
+                tol = tol_m or 0.6
+            if res < tol:
+                out.append((int(a), int(b), res))
+    return sorted(out, key=lambda x: x[2])
+
+
+def find_pair(T_wc: np.ndarray, period_m: float, kind: str, min_gap: int, step: int = 2, **kw) -> tuple[int, int, float]:
+    """The best aliased pair by pose alone (`lattice_pairs`), or (-1, -1, inf)."""
+    pairs = lattice_pairs(T_wc, period_m, kind, min_gap, step, **kw)
+    return pairs[0] if pairs else (-1, -1, float("inf"))
+
+
+def most_alike(seq, pairs: list[tuple[int, int, float]], n: int = 300) -> tuple[int, int, float]:
+    """Of the first n pairs, the one whose left images differ least (mean absolute difference at a
+    quarter size): a lattice offset toward a wall or out of the street changes the view, one along
+    the lattice in view does not."""
+    import cv2
+
+    def small(k):
+        im = seq.left(k).astype(np.float32)
+        return cv2.resize(im, (im.shape[1] // 4, im.shape[0] // 4), interpolation=cv2.INTER_AREA)
+
+    cache: dict[int, np.ndarray] = {}
+    best, best_d = pairs[0], np.inf
+    for i, j, res in pairs[:n]:
+        a = cache.setdefault(i, small(i))
+        b = cache.setdefault(j, small(j))
+        d = float(np.abs(a - b).mean())
+        if d < best_d:
+            best, best_d = (i, j, res), d
     return best
 
 
@@ -61,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("out", type=Path)
     p.add_argument("--pair", default="", help="I,J: the frames to show (default: found from the ground truth)")
     p.add_argument("--min-gap", type=int, default=100, help="least frame distance of a found pair")
+    p.add_argument("--max-rot-deg", type=float, default=2.0, help="largest rotation between a found pair's cameras")
+    p.add_argument("--tol-m", type=float, default=0.0, help="largest residual to the lattice (0: 0.15 m room, 0.6 m street)")
     args = p.parse_args(argv)
     import matplotlib
 
@@ -81,9 +113,18 @@ def main(argv: list[str] | None = None) -> int:
         i, j = (int(x) for x in args.pair.split(","))
         res = float("nan")
     else:
-        i, j, res = find_pair(T_wc, float(alias["period_m"]), meta["world"]["kind"], args.min_gap)
-        if i < 0:
+        pairs = lattice_pairs(
+            T_wc,
+            float(alias["period_m"]),
+            meta["world"]["kind"],
+            args.min_gap,
+            step=1 if meta["world"]["kind"] == "street" else 2,  # a car moves ~1 m a frame
+            max_rot_deg=args.max_rot_deg,
+            tol_m=args.tol_m,
+        )
+        if not pairs:
             raise SystemExit("no aliased pair found; give --pair or a smaller --min-gap")
+        i, j, res = most_alike(seq, pairs)
     d = T_wc[j, :3, 3] - T_wc[i, :3, 3]
     rot = _rot_deg(T_wc[i, :3, :3].T @ T_wc[j, :3, :3])
     imgs = [seq.left(k) for k in (i, j)]

@@ -83,15 +83,15 @@ def test_catalogue_tiers():
 
 
 def test_find_pair_finds_the_lattice_offset_in_a_room():
-    # a camera moving along x at constant orientation, then back 2.05 m further on in y
+    # a camera moving 1.5 m along x at constant orientation, then back 2.05 m further on in y
     n = 300
     T = np.repeat(np.eye(4)[None], n, 0)
-    T[:150, 0, 3] = np.linspace(0, 3, 150)
-    T[150:, 0, 3] = np.linspace(3, 0, 150)
+    T[:150, 0, 3] = np.linspace(0, 1.5, 150)
+    T[150:, 0, 3] = np.linspace(1.5, 0, 150)
     T[150:, 1, 3] = 2.05
     i, j, res = aliasing_figure.find_pair(T, 2.0, "room", min_gap=50, step=1)
     assert i >= 0 and j - i >= 50
     d = T[j, :3, 3] - T[i, :3, 3]
-    assert d[1] == pytest.approx(2.05) and abs(d[0] - 2.0 * round(d[0] / 2.0)) < 0.1 and res < 0.15
+    assert d[1] == pytest.approx(2.05) and abs(d[0]) < 0.1 and res < 0.15
     # no pair at a period that the motion never spans
     assert aliasing_figure.find_pair(T, 7.0, "room", min_gap=50, step=3)[0] == -1
