@@ -110,6 +110,7 @@ def read_cell(spec: Spec, render_dir: Path, out_dir: Path, mode: str, learning: 
         "r_rel": nan,
         "proposed": None,
         "verified": None,
+        "verified_wrong": None,
         "accepted": None,
         "wrong": None,
         "how": "",
@@ -141,6 +142,7 @@ def read_cell(spec: Spec, render_dir: Path, out_dir: Path, mode: str, learning: 
         lj = json.loads(loops_path.read_text())
         gt = lj.get("groundtruth") or {}
         row["proposed"], row["verified"] = gt.get("proposed"), gt.get("verified")
+        row["verified_wrong"] = gt.get("verified_wrong")
         row["accepted"] = len(lj.get("edges", []))
         row["loop_s"] = lj.get("stage_seconds") or nan
         T_gt = frame_groundtruth(render_dir)
@@ -163,7 +165,7 @@ def _f(x, fmt: str) -> str:
 def format_table(rows: list[dict]) -> str:
     head = (
         "| sequence | loops | learning | VO ATE before -> after (m) | PVGO ATE before -> after (m) | t_rel % | "
-        "r_rel deg/100m | proposed / verified / accepted / wrong | net / pnp-fallback / dropped | loop stage s | "
+        "r_rel deg/100m | proposed / verified (wrong) / accepted / wrong | net / pnp-fallback / dropped | loop stage s | "
         "U share of loops | status |"
     )
     lines = [head, "|" + "---|" * 12]
@@ -171,7 +173,8 @@ def format_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['sequence']} | {r['loops']} | {r['learning']} | {_f(r['vo_before'], '.5f')} -> {_f(r['vo'], '.5f')} | "
             f"{_f(r['pvgo_before'], '.5f')} -> {_f(r['pvgo'], '.5f')} | {_f(r['t_rel'], '.2f')} | {_f(r['r_rel'], '.2f')} | "
-            f"{_f(r['proposed'], 'd')} / {_f(r['verified'], 'd')} / {_f(r['accepted'], 'd')} / {_f(r['wrong'], 'd')} | "
+            f"{_f(r['proposed'], 'd')} / {_f(r['verified'], 'd')} ({_f(r['verified_wrong'], 'd')}) / {_f(r['accepted'], 'd')} / "
+            f"{_f(r['wrong'], 'd')} | "
             f"{r['how'] or '-'} | {_f(r['loop_s'], '.1f')} | {_f(r['U_loop_share'], '.3f')} | {r['status']} |"
         )
     return "\n".join(lines)

@@ -37,7 +37,7 @@ def _run_folder(tmp_path: Path, T: np.ndarray) -> Path:
     ]
     loops = {
         "edges": edges,
-        "groundtruth": {"proposed": 30, "verified": 12},
+        "groundtruth": {"proposed": 30, "verified": 12, "verified_wrong": 4},
         "stage_seconds": 4.5,
         "edge_measurements": {"counts": {"network": 1, "pnp-fallback": 1, "dropped": 3}},
     }
@@ -67,7 +67,7 @@ def test_read_cell_counts_wrong_edges_and_measurements(tmp_path, monkeypatch):
     kitti = next(s for s, _, tier in loop_experiments.CATALOGUE if s.preset == "kitti")
     assert loop_experiments.read_cell(kitti, tmp_path, run, "network", True)["wrong"] == 0  # 0.5 m for KITTI
     line = loop_experiments.format_table([row]).splitlines()[-1]
-    assert "| 30 / 12 / 2 / 1 |" in line and "| 1/1/3 |" in line
+    assert "| 30 / 12 (4) / 2 / 1 |" in line and "| 1/1/3 |" in line
 
 
 def test_a_missing_run_is_a_row_marked_not_run(tmp_path):
