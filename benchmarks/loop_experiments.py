@@ -59,6 +59,11 @@ CATALOGUE: list[tuple[Spec, str, str]] = [
         "euroc_MH_01_t30-60s_640x448_seed0_alias2m",
         "aliasing",
     ),
+    (  # MH_01 90-120 s: 172 of 601 samples (10 Hz) come back within 1 m of a place left >= 10 s before
+        Spec("euroc_MH_01_t90-120s_alias2m", _DUMMY, "euroc", 30.0),
+        "euroc_MH_01_t90-120s_640x448_seed0_alias2m",
+        "aliasing",
+    ),
     (
         Spec("kitti_00_f2330-3430_alias24m", _DUMMY, "kitti", 110.0, width=640, height=192),
         "kitti_00_f2330-3430_640x192_seed0_alias24m",

@@ -80,14 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", help="RUN_DIR:RENDER_DIR (a run folder of islam-gtsam run --loops and its render)")
     p.add_argument("-o", "--out", type=Path, required=True)
-    p.add_argument("--titles", default="", help="comma-separated panel titles (default: the run folders)")
+    p.add_argument("--titles", default="", help="panel titles separated by ; (default: the run folders)")
     args = p.parse_args(argv)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    titles = [t for t in args.titles.split(",") if t]
+    titles = [t.strip() for t in args.titles.split(";") if t.strip()]
     fig, axes = plt.subplots(1, len(args.runs), figsize=(3.6 * len(args.runs), 3.4), dpi=100, squeeze=False)
     for n, (ax, spec) in enumerate(zip(axes[0], args.runs)):
         run, render = spec.split(":", 1)

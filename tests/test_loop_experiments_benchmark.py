@@ -78,7 +78,7 @@ def test_a_missing_run_is_a_row_marked_not_run(tmp_path):
 
 def test_catalogue_tiers():
     names = {s.name for s, _ in loop_experiments.specs({"aliasing"})}
-    assert names == {"euroc_MH_01_t30-60s_alias2m", "kitti_00_f2330-3430_alias24m"}
+    assert names == {"euroc_MH_01_t30-60s_alias2m", "euroc_MH_01_t90-120s_alias2m", "kitti_00_f2330-3430_alias24m"}
     assert "kitti_00_f0-2000" not in {s.name for s, _ in loop_experiments.specs({"quick", "aliasing"})}
 
 
