@@ -118,6 +118,7 @@ def read_cell(spec: Spec, render_dir: Path, out_dir: Path, mode: str, learning: 
         "verified_wrong": None,
         "accepted": None,
         "wrong": None,
+        "wrong_on": None,
         "how": "",
         "loop_s": nan,
         "U_loop_share": nan,
@@ -153,8 +154,13 @@ def read_cell(spec: Spec, render_dir: Path, out_dir: Path, mode: str, learning: 
         T_gt = frame_groundtruth(render_dir)
         if T_gt is not None:
             max_deg, max_m = WRONG_EDGE[spec.preset]
-            errs = loop_edge_errors(lj.get("edges", []), T_gt)
-            row["wrong"] = sum(1 for r, t in errs if not (r <= max_deg and t <= max_m))
+            edges = lj.get("edges", [])
+            errs = loop_edge_errors(edges, T_gt)
+            bad = [not (r <= max_deg and t <= max_m) for r, t in errs]
+            row["wrong"] = sum(bad)
+            # the back-end's robust kernel (loop.robust) may switch an edge off: rejected_by 'dcs' / 'gnc'
+            off = {(c["i"], c["j"]) for c in lj.get("candidates", []) if c.get("rejected_by") in ("dcs", "gnc")}
+            row["wrong_on"] = sum(1 for e, b in zip(edges, bad) if b and (e["i"], e["j"]) not in off)
         counts = _get(lj, "edge_measurements", "counts")
         if counts:
             row["how"] = "/".join(str(counts.get(k, 0)) for k in ("network", "pnp-fallback", "dropped"))
@@ -170,7 +176,7 @@ def _f(x, fmt: str) -> str:
 def format_table(rows: list[dict]) -> str:
     head = (
         "| sequence | loops | learning | VO ATE before -> after (m) | PVGO ATE before -> after (m) | t_rel % | "
-        "r_rel deg/100m | proposed / verified (wrong) / accepted / wrong | net / pnp-fallback / dropped | loop stage s | "
+        "r_rel deg/100m | proposed / verified (wrong) / in graph / wrong (left on) | net / pnp-fallback / dropped | loop stage s | "
         "U share of loops | status |"
     )
     lines = [head, "|" + "---|" * 12]
@@ -179,7 +185,7 @@ def format_table(rows: list[dict]) -> str:
             f"| {r['sequence']} | {r['loops']} | {r['learning']} | {_f(r['vo_before'], '.5f')} -> {_f(r['vo'], '.5f')} | "
             f"{_f(r['pvgo_before'], '.5f')} -> {_f(r['pvgo'], '.5f')} | {_f(r['t_rel'], '.2f')} | {_f(r['r_rel'], '.2f')} | "
             f"{_f(r['proposed'], 'd')} / {_f(r['verified'], 'd')} ({_f(r['verified_wrong'], 'd')}) / {_f(r['accepted'], 'd')} / "
-            f"{_f(r['wrong'], 'd')} | "
+            f"{_f(r['wrong'], 'd')} ({_f(r['wrong_on'], 'd')}) | "
             f"{r['how'] or '-'} | {_f(r['loop_s'], '.1f')} | {_f(r['U_loop_share'], '.3f')} | {r['status']} |"
         )
     return "\n".join(lines)

@@ -5,7 +5,8 @@
 Each panel: the ground truth (black), the VO (blue, dashed) and the PVGO (orange) in x-y, and every loop
 edge of the run's loops.json drawn between the PVGO poses of its two frames: green when the VO network
 measured it, magenta when PnP did (mode pnp, or the network's PnP fallback), red when it is wrong against
-the ground truth (benchmarks/fusion.py's thresholds: 2 deg / 0.2 m EuRoC-like, 2 deg / 0.5 m KITTI-like).
+the ground truth (benchmarks/fusion.py's thresholds: 2 deg / 0.2 m EuRoC-like, 2 deg / 0.5 m KITTI-like),
+dashed when the back-end's robust kernel switched it off (loops.json: rejected_by dcs / gnc).
 """
 
 from __future__ import annotations
@@ -45,30 +46,46 @@ def panel(ax, run_dir: Path, render_dir: Path, title: str) -> dict:
     lj_path = run_dir / "loops.json"
     if p is None or not lj_path.is_file():
         return counts
-    edges = json.loads(lj_path.read_text()).get("edges", [])
+    lj = json.loads(lj_path.read_text())
+    edges = lj.get("edges", [])
+    off = {(c["i"], c["j"]) for c in lj.get("candidates", []) if c.get("rejected_by") in ("dcs", "gnc")}
     wrong = [False] * len(edges)
     if T_gt is not None:
         max_deg, max_m = WRONG_EDGE[_preset(render_dir)]
         wrong = [not (r <= max_deg and t <= max_m) for r, t in loop_edge_errors(edges, T_gt)]
-    styles = {"network": ("g", 1.0), "pnp": ("m", 0.6), "wrong": ("r", 1.6)}
+    styles = {"network": ("g", 1.0, "-"), "pnp": ("m", 0.6, "-"), "wrong": ("r", 1.6, "-"), "wrong_off": ("r", 1.0, "--")}
+    names = {
+        "network": "loop: network",
+        "pnp": "loop: PnP",
+        "wrong": "loop: wrong",
+        "wrong_off": "loop: wrong, switched off by the back-end",
+    }
     labelled = set()
+    counts["wrong_off"] = 0
     for e, bad in sorted(zip(edges, wrong), key=lambda x: x[1]):  # wrong edges drawn last, on top
-        kind = "wrong" if bad else ("network" if e.get("measured_by") == "network" else "pnp")
-        counts[kind] += 1
-        color, lw = styles[kind]
+        kind = "network" if e.get("measured_by") == "network" else "pnp"
+        if bad:
+            kind = "wrong_off" if (e["i"], e["j"]) in off else "wrong"
+            counts["wrong"] += 1
+        counts[kind] += kind != "wrong"
+        color, lw, ls = styles[kind]
         ax.plot(
             [p[e["i"], 0], p[e["j"], 0]],
             [p[e["i"], 1], p[e["j"], 1]],
-            "-",
+            ls,
             color=color,
             lw=lw,
             alpha=0.7,
             zorder=3,
-            label=None if kind in labelled else {"network": "loop: network", "pnp": "loop: PnP", "wrong": "loop: wrong"}[kind],
+            label=None if kind in labelled else names[kind],
         )
         labelled.add(kind)
     ax.set_aspect("equal", "datalim")
-    ax.set_title(f"{title}\nloop edges: {counts['network']} network, {counts['pnp']} PnP, {counts['wrong']} wrong", fontsize=7)
+    ax.set_title(
+        f"{title}\nloop edges: {counts['network']} network, {counts['pnp']} PnP, "
+        f"{counts['wrong']} wrong ({counts['wrong_off']} switched off)",
+        fontsize=7,
+    )
     ax.tick_params(labelsize=6)
     ax.set_xlabel("x (m)", fontsize=7)
     ax.set_ylabel("y (m)", fontsize=7)

@@ -40,6 +40,7 @@ def _run_folder(tmp_path: Path, T: np.ndarray) -> Path:
         "groundtruth": {"proposed": 30, "verified": 12, "verified_wrong": 4},
         "stage_seconds": 4.5,
         "edge_measurements": {"counts": {"network": 1, "pnp-fallback": 1, "dropped": 3}},
+        "candidates": [{"i": 5, "j": 45, "rejected_by": "dcs"}, {"i": 2, "j": 40, "rejected_by": None}],
     }
     (run / "loops.json").write_text(json.dumps(loops))
     metrics = {
@@ -62,12 +63,13 @@ def test_read_cell_counts_wrong_edges_and_measurements(tmp_path, monkeypatch):
     assert (row["vo_before"], row["vo"], row["pvgo_before"], row["pvgo"]) == (0.6, 0.5, 0.25, 0.2)
     assert (row["proposed"], row["verified"], row["accepted"]) == (30, 12, 2)
     assert row["wrong"] == 1  # 0.3 m > 0.2 m (EuRoC-like threshold); the other edge is exact
+    assert row["wrong_on"] == 0  # the back-end's DCS switched it off
     assert row["how"] == "1/1/3"
     assert row["U_loop_share"] == pytest.approx(0.1)
     kitti = next(s for s, _, tier in loop_experiments.CATALOGUE if s.preset == "kitti")
     assert loop_experiments.read_cell(kitti, tmp_path, run, "network", True)["wrong"] == 0  # 0.5 m for KITTI
     line = loop_experiments.format_table([row]).splitlines()[-1]
-    assert "| 30 / 12 (4) / 2 / 1 |" in line and "| 1/1/3 |" in line
+    assert "| 30 / 12 (4) / 2 / 1 (0) |" in line and "| 1/1/3 |" in line
 
 
 def test_a_missing_run_is_a_row_marked_not_run(tmp_path):
