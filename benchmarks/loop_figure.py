@@ -2,7 +2,7 @@
 
     PYTHONPATH=. .venv/bin/python benchmarks/loop_figure.py RUN_DIR:RENDER_DIR [RUN_DIR:RENDER_DIR ...] -o OUT.png
 
-Each panel: the ground truth (black), the VO (blue, dashed) and the PVGO (orange) in x-y, and every loop
+Each panel: the ground truth (black; the run's groundtruth.tum, in the frame of its estimates), the VO (blue, dashed) and the PVGO (orange) in x-y, and every loop
 edge of the run's loops.json drawn between the PVGO poses of its two frames: green when the VO network
 measured it, magenta when PnP did (mode pnp, or the network's PnP fallback), red when it is wrong against
 the ground truth (benchmarks/fusion.py's thresholds: 2 deg / 0.2 m EuRoC-like, 2 deg / 0.5 m KITTI-like),
@@ -32,8 +32,12 @@ def panel(ax, run_dir: Path, render_dir: Path, title: str) -> dict:
     """Draw one run on ax; returns the edge counts drawn."""
     from islam_gtsam.data.trajectory_io import read_trajectory
 
-    T_gt = frame_groundtruth(render_dir)
-    if T_gt is not None:
+    T_gt = frame_groundtruth(render_dir)  # for the edge errors (relative poses: any world frame)
+    gt_tum = run_dir / "groundtruth.tum"  # the run's ground truth, in the frame of its estimates
+    if gt_tum.is_file():
+        xyz = read_trajectory(gt_tum).T_world_body[:, :3, 3]
+        ax.plot(xyz[:, 0], xyz[:, 1], "k-", lw=0.8, label="ground truth")
+    elif T_gt is not None:
         ax.plot(T_gt[:, 0, 3], T_gt[:, 1, 3], "k-", lw=0.8, label="ground truth")
     p = None
     for name, style in (("vo", "C0--"), ("pvgo", "C1-")):
