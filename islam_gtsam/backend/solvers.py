@@ -23,7 +23,7 @@ from factors import pvgo
 from factors.pvgo import B, V, X
 from islam_gtsam.backend import graph as G
 from islam_gtsam.backend.batched import GraphObjective, PVGOObjective
-from islam_gtsam.backend.problem import PVGOProblem, PVGOResult
+from islam_gtsam.backend.problem import PVGOProblem, PVGOResult, frame_bias_hat
 from islam_gtsam.backend.validate import check_graph, validate_problem
 from islam_gtsam.config import BackendConfig
 from islam_gtsam.errors import IslamError
@@ -300,30 +300,21 @@ def _result(
     solver: str,
     info: dict,
 ) -> PVGOResult:
-    T, v = G.extract_states(values, range(problem.num_frames))
-    bias = G.extract_biases(values, range(problem.num_frames)) if index.has_bias else None
     sums = _residual_sums(graph, index, problem, cfg, values)
-    cost = sum(sums.values())
-    if not converged:
-        log.warning(
-            "PVGO %s solve did not converge (%s); cost %.6g -> %.6g",
-            solver,
-            info.get("reason", "?"),
-            cost_initial,
-            cost,
-        )
-    return PVGOResult(
-        T_world_body=T,
-        v_world=v,
-        cost=cost,
-        cost_initial=cost_initial,
-        residual_norms=sums,
-        iterations=iterations,
-        converged=converged,
-        time_s=time.perf_counter() - t0,
-        solver=solver,
-        info=info,
-        bias=bias,
+    return G.result_from_values(
+        problem,
+        values,
+        index.has_bias,
+        sums,
+        sum(sums.values()),
+        cost_initial,
+        iterations,
+        converged,
+        t0,
+        solver,
+        info,
+        f"{solver} solve",
+        log,
     )
 
 
@@ -996,6 +987,13 @@ def solve(problem: PVGOProblem, backend_cfg: BackendConfig, loop_cfg=None) -> PV
     loop_cfg (a LoopConfig, optional): with loop_cfg.robust 'gnc' or 'dcs' and loop edges in the
     problem, the loop edges are reweighted by backend/robust.py (a wrong edge switched off).
     """
+    result = _dispatch(problem, backend_cfg, loop_cfg)
+    if result.bias is not None and result.bias_hat is None:
+        result.bias_hat = frame_bias_hat(problem)
+    return result
+
+
+def _dispatch(problem: PVGOProblem, backend_cfg: BackendConfig, loop_cfg) -> PVGOResult:
     if loop_cfg is not None and problem.loops and getattr(loop_cfg, "robust", "kernel") != "kernel":
         from islam_gtsam.backend.robust import RobustLoopSettings, solve_robust_loops
 

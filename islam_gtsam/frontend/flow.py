@@ -30,6 +30,21 @@ class FlowEstimator(Protocol):
     def estimate(self, img0: np.ndarray | torch.Tensor, img1: np.ndarray | torch.Tensor) -> torch.Tensor: ...
 
 
+@runtime_checkable
+class SeededFlowEstimator(Protocol):
+    """A FlowEstimator that also takes an initial flow [2, H, W] (DISFlow; StereoVO's temporal flow)."""
+
+    name: str
+    accepts_initial: bool
+
+    def estimate(
+        self,
+        img0: np.ndarray | torch.Tensor,
+        img1: np.ndarray | torch.Tensor,
+        initial: torch.Tensor | np.ndarray | None = None,
+    ) -> torch.Tensor: ...
+
+
 def to_gray_u8(img: np.ndarray | torch.Tensor) -> np.ndarray:
     """A grayscale image as contiguous uint8 [H, W] (torch floats are taken in [0, 1])."""
     if torch.is_tensor(img):
@@ -71,8 +86,10 @@ class DISFlow:
         finest_scale: finest pyramid level DIS computes (0 = the input size; None = the preset's:
             'medium' stops at 1/2 of its input, 'fast' / 'ultrafast' at 1/4) before upsampling the
             flow to the input size. On images shrunk to 1/2 of the working size, 'medium' therefore
-            finishes on the 1/4 grid the pose network sees (`flow_on_grid`, FrontendConfig.flow_compute_scale).
+            finishes on the 1/4 grid the pose network sees (`flow_on_grid`, frontend.vo.flow_compute_scale).
     """
+
+    accepts_initial = True  # estimate(..., initial=): StereoVO passes the previous pair's flow
 
     _PRESETS = {
         "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -88,16 +105,40 @@ class DISFlow:
         if finest_scale is not None and finest_scale < 0:
             raise IslamError(f"DIS finest_scale must be >= 0, got {finest_scale}")
         self.name = f"dis-{preset}"
-        self._dis = cv2.DISOpticalFlow_create(self._PRESETS[preset])
-        if variational_iterations is not None:
-            self._dis.setVariationalRefinementIterations(int(variational_iterations))
-        if finest_scale is not None:
-            self._dis.setFinestScale(int(finest_scale))
+        self._settings = (self._PRESETS[preset], variational_iterations, finest_scale)
+        self._dis = self._make()
+        self._dis_seeded = None  # the instance of seeded calls, made on the first (estimate)
 
-    def estimate(self, img0, img1) -> torch.Tensor:
+    def _make(self):
+        preset, variational_iterations, finest_scale = self._settings
+        dis = cv2.DISOpticalFlow_create(preset)
+        if variational_iterations is not None:
+            dis.setVariationalRefinementIterations(int(variational_iterations))
+        if finest_scale is not None:
+            dis.setFinestScale(int(finest_scale))
+        return dis
+
+    def estimate(self, img0, img1, initial: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
+        """Flow [2, H, W] of img0 -> img1; `initial` [2, H, W] (px, e.g. the previous frame pair's flow)
+        is DIS's temporal candidate: at every pyramid level each patch starts from whichever of it and
+        the coarser level's flow matches better (SSD), so a good guess extends DIS's reach to the large
+        displacements of fast forward motion (and a bad one can mislead it: `StereoVO._temporal_flow`).
+
+        Seeded calls run on a second DIS instance: OpenCV's DIS keeps the temporal candidates of its last
+        seeded call, and even a zero seed is not neutral (a zero candidate at every level pulls
+        ambiguous patches to zero), so the instance for unseeded calls is never given one."""
         a, b = to_gray_u8(img0), to_gray_u8(img1)
         _check_pair(a, b)
-        flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
+        if initial is None:
+            flow = self._dis.calc(a, b, None)  # [H, W, 2] float32
+            return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
+        init = np.asarray(initial.detach().cpu().numpy() if torch.is_tensor(initial) else initial, np.float32)
+        if init.shape != (2,) + a.shape:
+            raise IslamError(f"initial flow must be [2, {a.shape[0]}, {a.shape[1]}], got {tuple(init.shape)}")
+        init = np.ascontiguousarray(np.nan_to_num(init, nan=0.0, posinf=0.0, neginf=0.0).transpose(1, 2, 0))
+        if self._dis_seeded is None:
+            self._dis_seeded = self._make()
+        flow = self._dis_seeded.calc(a, b, init)  # [H, W, 2] float32, written into init
         return torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
 
 
@@ -170,9 +211,9 @@ class TorchFlowEstimator:
 
 
 def make_flow_estimator(name: str) -> FlowEstimator:
-    """The estimator named by FrontendConfig.flow ('dis'; 'learned' needs a module: use TorchFlowEstimator)."""
+    """The estimator named by frontend.vo.flow ('dis'; 'learned' needs a module: use TorchFlowEstimator)."""
     if name == "dis":
         return DISFlow()
     if name == "learned":
-        raise IslamError("frontend.flow 'learned' needs a flow network; none is shipped yet, use 'dis'")
+        raise IslamError("frontend.vo.flow 'learned' needs a flow network; none is shipped yet, use 'dis'")
     raise IslamError(f"unknown flow estimator '{name}'; use 'dis'")

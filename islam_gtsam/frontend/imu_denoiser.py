@@ -49,6 +49,7 @@ import math
 import torch
 from torch import nn
 
+from islam_gtsam.config import ImuConfig
 from islam_gtsam.data.sequence import GRAVITY_M_S2
 
 # inputs are compressed with fixed, physically meaningful scales (no learned statistics), so one model
@@ -66,7 +67,8 @@ class ImuDenoiser(nn.Module):
 
     Args:
         gyro_psd, acc_psd: white-noise PSDs ((rad/s)^2/Hz, (m/s^2)^2/Hz): the variance head's prior and
-            the per-sample measurement noise of the bias filter (defaults: EuRoC's ADIS16448 densities squared).
+            the per-sample measurement noise of the bias filter (defaults: frontend.imu's densities squared,
+            EuRoC's ADIS16448).
         hidden: channels of the encoder and of each direction of the GRU.
         kernel: temporal kernel of the convolutions (odd; 'same' padding keeps T).
         max_correction: the bias estimate is clamped to +- this (gyro rad/s; accel 10x this, m/s^2).
@@ -103,8 +105,8 @@ class ImuDenoiser(nn.Module):
 
     def __init__(
         self,
-        gyro_psd: float = 1.6968e-4**2,
-        acc_psd: float = 2.0e-3**2,
+        gyro_psd: float = ImuConfig.gyro_noise_density**2,
+        acc_psd: float = ImuConfig.accel_noise_density**2,
         hidden: int = 48,
         kernel: int = 7,
         max_correction: float = 0.2,
@@ -390,9 +392,13 @@ def filter_bias(
     return torch.stack(smoothed[::-1], 0)
 
 
-def sequence_windows(raw: torch.Tensor, window: int, context: int) -> tuple[torch.Tensor, torch.Tensor]:
+def sequence_windows(
+    raw: torch.Tensor, window: int, context: int, sample_mask: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The windows `denoise_sequence` runs the network on: ([W, window + context, 6] samples, [W, window +
-    context] bool evidence mask) of raw [M, 6]; padding and context samples never count as evidence."""
+    context] bool evidence mask) of raw [M, 6]; padding and context samples never count as evidence, nor
+    do the samples where `sample_mask` [M] (bool, None = all) is False (e.g. where the VO says the body
+    moves: ImuFrontend.set_vo_motion)."""
     M = raw.shape[0]
     n_win = math.ceil(M / window)
     total = n_win * window
@@ -402,6 +408,17 @@ def sequence_windows(raw: torch.Tensor, window: int, context: int) -> tuple[torc
     idx = starts[:, None] + torch.arange(window + context, device=raw.device)[None]  # [n_win, window+context]
     real = (idx >= context) & (idx < context + M)
     evidence_mask = real & (torch.arange(window + context, device=raw.device)[None] >= context)
+    if sample_mask is not None:
+        if tuple(sample_mask.shape) != (M,):
+            raise ValueError(f"sample_mask must be [{M}], got {tuple(sample_mask.shape)}")
+        allowed = torch.cat(
+            [
+                torch.zeros(context, dtype=torch.bool, device=raw.device),
+                sample_mask.to(device=raw.device, dtype=torch.bool),
+                torch.zeros(total - M, dtype=torch.bool, device=raw.device),
+            ]
+        )
+        evidence_mask = evidence_mask & allowed[idx]
     return padded[idx], evidence_mask
 
 
@@ -414,6 +431,7 @@ def denoise_sequence(
     carry_bias: bool = True,
     smooth: bool = False,
     evidence=None,
+    sample_mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run the denoiser over a whole log in windows, batched, keeping gradients.
 
@@ -429,6 +447,7 @@ def denoise_sequence(
         evidence: optional (lam [W, 2, 3, 3], eta [W, 2, 3], psd [W, window + context, 6]) of the
             windows of `sequence_windows`, used instead of running the network (e.g. leaves of a
             batchwise vector-Jacobian product, frontend/cached.py).
+        sample_mask: [M] bool, samples that may count as rest evidence (None = all; `sequence_windows`).
     Returns:
         (gyro corrected [M, 3], accel corrected [M, 3], noise PSD [M, 6] in [gyro, accel] order).
     """
@@ -443,7 +462,7 @@ def denoise_sequence(
     n_win = math.ceil(M / window)
     total = n_win * window
     if evidence is None:
-        lam, eta, _, psd = model.evidence(*sequence_windows(raw, window, context))
+        lam, eta, _, psd = model.evidence(*sequence_windows(raw, window, context, sample_mask))
     else:
         lam, eta, psd = evidence
     if carry_bias:
