@@ -1,6 +1,7 @@
 """Loop-closure experiments: what loop closure buys, with and without imperative learning, per loop mode.
 
     PYTHONPATH=. .venv/bin/python benchmarks/loop_experiments.py --quick [--iterations 3] [--out runs/loop_exp]
+    PYTHONPATH=. .venv/bin/python benchmarks/loop_experiments.py --tiers aliasing --modes pnp,network --learning off
     PYTHONPATH=. .venv/bin/python benchmarks/loop_experiments.py            # + KITTI 00 f0-2000 (hours)
 
 Per sequence (cached renders under $ISLAM_RENDERS, default /work/cache/renders, see benchmarks/fusion.py)
@@ -42,17 +43,39 @@ DEFAULT_RENDERS = Path(os.environ.get("ISLAM_RENDERS", "/work/cache/renders"))
 MODES = ("none", "pnp", "network")
 
 
-def specs(quick: bool) -> list[tuple[Spec, str]]:
-    """(spec, cached render folder name): sequences that revisit places."""
-    dummy = Path("/dev/null")
-    out = [
-        (Spec("demo_room_5s", dummy, "euroc", 5.0, width=320, height=224), "demo_room_5s_320x224_seed0"),
-        (Spec("euroc_MH_01_30s", dummy, "euroc", 30.0), "euroc_MH_01_30s"),
-        (Spec("euroc_V1_01_30s", dummy, "euroc", 30.0), "euroc_V1_01_30s"),
-    ]
-    if not quick:
-        out.append((Spec("kitti_00_f0-2000", dummy, "kitti", 0.0), "kitti_00_f0-2000"))
-    return out
+# (spec, cached render folder, tier): sequences that revisit places. "quick": the EuRoC-like renders and
+# the KITTI 00 segment with revisits; "aliasing": renders of the aliasing world (sim.aliasing_period_m,
+# docs/simulator.md) along the same trajectories; "full": KITTI 00 frames 0-2000 (2074 frames).
+_DUMMY = Path("/dev/null")
+CATALOGUE: list[tuple[Spec, str, str]] = [
+    (Spec("demo_room_5s", _DUMMY, "euroc", 5.0, width=320, height=224), "demo_room_5s_320x224_seed0", "demo"),
+    (Spec("euroc_MH_01_30s", _DUMMY, "euroc", 30.0), "euroc_MH_01_30s", "quick"),
+    (Spec("euroc_V1_01_30s", _DUMMY, "euroc", 30.0), "euroc_V1_01_30s", "quick"),
+    # KITTI 00 frames 2330-3430: frames 2341-2469 are revisited at 3276-3429 (the shortest stretch of
+    # KITTI 00 with a revisit inside it; no 800-frame window has one)
+    (Spec("kitti_00_f2330-3430", _DUMMY, "kitti", 110.0, width=640, height=192), "kitti_00_f2330-3430_640x192_seed0", "quick"),
+    (
+        Spec("euroc_MH_01_t30-60s_alias2m", _DUMMY, "euroc", 30.0),
+        "euroc_MH_01_t30-60s_640x448_seed0_alias2m",
+        "aliasing",
+    ),
+    (  # MH_01 90-120 s: 172 of 601 samples (10 Hz) come back within 1 m of a place left >= 10 s before
+        Spec("euroc_MH_01_t90-120s_alias2m", _DUMMY, "euroc", 30.0),
+        "euroc_MH_01_t90-120s_640x448_seed0_alias2m",
+        "aliasing",
+    ),
+    (
+        Spec("kitti_00_f2330-3430_alias24m", _DUMMY, "kitti", 110.0, width=640, height=192),
+        "kitti_00_f2330-3430_640x192_seed0_alias24m",
+        "aliasing",
+    ),
+    (Spec("kitti_00_f0-2000", _DUMMY, "kitti", 0.0), "kitti_00_f0-2000", "full"),
+]
+
+
+def specs(tiers: set[str]) -> list[tuple[Spec, str]]:
+    """(spec, cached render folder name) of the catalogue's sequences in `tiers`."""
+    return [(spec, folder) for spec, folder, tier in CATALOGUE if tier in tiers]
 
 
 def run_args(mode: str, iterations: int) -> list[str]:
@@ -92,8 +115,10 @@ def read_cell(spec: Spec, render_dir: Path, out_dir: Path, mode: str, learning: 
         "r_rel": nan,
         "proposed": None,
         "verified": None,
+        "verified_wrong": None,
         "accepted": None,
         "wrong": None,
+        "wrong_on": None,
         "how": "",
         "loop_s": nan,
         "U_loop_share": nan,
@@ -123,13 +148,19 @@ def read_cell(spec: Spec, render_dir: Path, out_dir: Path, mode: str, learning: 
         lj = json.loads(loops_path.read_text())
         gt = lj.get("groundtruth") or {}
         row["proposed"], row["verified"] = gt.get("proposed"), gt.get("verified")
+        row["verified_wrong"] = gt.get("verified_wrong")
         row["accepted"] = len(lj.get("edges", []))
         row["loop_s"] = lj.get("stage_seconds") or nan
         T_gt = frame_groundtruth(render_dir)
         if T_gt is not None:
             max_deg, max_m = WRONG_EDGE[spec.preset]
-            errs = loop_edge_errors(lj.get("edges", []), T_gt)
-            row["wrong"] = sum(1 for r, t in errs if not (r <= max_deg and t <= max_m))
+            edges = lj.get("edges", [])
+            errs = loop_edge_errors(edges, T_gt)
+            bad = [not (r <= max_deg and t <= max_m) for r, t in errs]
+            row["wrong"] = sum(bad)
+            # the back-end's robust kernel (loop.robust) may switch an edge off: rejected_by 'dcs' / 'gnc'
+            off = {(c["i"], c["j"]) for c in lj.get("candidates", []) if c.get("rejected_by") in ("dcs", "gnc")}
+            row["wrong_on"] = sum(1 for e, b in zip(edges, bad) if b and (e["i"], e["j"]) not in off)
         counts = _get(lj, "edge_measurements", "counts")
         if counts:
             row["how"] = "/".join(str(counts.get(k, 0)) for k in ("network", "pnp-fallback", "dropped"))
@@ -145,7 +176,7 @@ def _f(x, fmt: str) -> str:
 def format_table(rows: list[dict]) -> str:
     head = (
         "| sequence | loops | learning | VO ATE before -> after (m) | PVGO ATE before -> after (m) | t_rel % | "
-        "r_rel deg/100m | proposed / verified / accepted / wrong | net / pnp-fallback / dropped | loop stage s | "
+        "r_rel deg/100m | proposed / verified (wrong) / in graph / wrong (left on) | net / pnp-fallback / dropped | loop stage s | "
         "U share of loops | status |"
     )
     lines = [head, "|" + "---|" * 12]
@@ -153,7 +184,8 @@ def format_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['sequence']} | {r['loops']} | {r['learning']} | {_f(r['vo_before'], '.5f')} -> {_f(r['vo'], '.5f')} | "
             f"{_f(r['pvgo_before'], '.5f')} -> {_f(r['pvgo'], '.5f')} | {_f(r['t_rel'], '.2f')} | {_f(r['r_rel'], '.2f')} | "
-            f"{_f(r['proposed'], 'd')} / {_f(r['verified'], 'd')} / {_f(r['accepted'], 'd')} / {_f(r['wrong'], 'd')} | "
+            f"{_f(r['proposed'], 'd')} / {_f(r['verified'], 'd')} ({_f(r['verified_wrong'], 'd')}) / {_f(r['accepted'], 'd')} / "
+            f"{_f(r['wrong'], 'd')} ({_f(r['wrong_on'], 'd')}) | "
             f"{r['how'] or '-'} | {_f(r['loop_s'], '.1f')} | {_f(r['U_loop_share'], '.3f')} | {r['status']} |"
         )
     return "\n".join(lines)
@@ -211,7 +243,8 @@ def plot_run(render_dir: Path, out_dir: Path, path: Path, title: str) -> Path | 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="the demo room and the EuRoC renders only")
+    p.add_argument("--quick", action="store_true", help="tiers demo, quick and aliasing (not KITTI 00 f0-2000)")
+    p.add_argument("--tiers", default="", help="comma-separated tiers of the catalogue (demo, quick, aliasing, full)")
     p.add_argument("--only", default="", help="comma-separated sequence names")
     p.add_argument("--modes", default=",".join(MODES), help="loop modes (none, pnp, network)")
     p.add_argument("--learning", default="off,on", help="learning off / on")
@@ -226,7 +259,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     only = {s for s in args.only.split(",") if s}
     rows = []
-    for spec, folder in specs(args.quick):
+    tiers = {t for t in args.tiers.split(",") if t} or (
+        {"demo", "quick", "aliasing"} if args.quick else {"demo", "quick", "aliasing", "full"}
+    )
+    for spec, folder in specs(tiers):
         if only and spec.name not in only:
             continue
         render_dir = args.renders / folder
@@ -254,7 +290,13 @@ def main(argv: list[str] | None = None) -> int:
                 out_dir = args.out / spec.name / f"{mode}_nolearn"
                 if plot_run(render_dir, out_dir, args.plot / f"loops_{spec.name}.png", f"{spec.name}: loops {mode}"):
                     break
-    print(format_table(rows))
+    table = format_table(rows)
+    print(table)
+    if rows:
+        from islam_gtsam.io_utils import write_text_atomic
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(args.out / "table.md", table + "\n")
     return 0
 
 
