@@ -29,7 +29,13 @@ def _rot_deg(R: np.ndarray) -> float:
 
 
 def lattice_pairs(
-    T_wc: np.ndarray, period_m: float, kind: str, min_gap: int, step: int = 2, max_rot_deg: float = 2.0, tol_m: float = 0.0
+    T_wc: np.ndarray,
+    period_m: float,
+    kind: str,
+    min_gap: int,
+    step: int = 2,
+    max_rot_deg: float = 2.0,
+    tol_m: float = 0.0,
 ) -> list[tuple[int, int, float]]:
     """(i, j, residual m) of the aliased pairs of cam0 poses T_wc [N, 4, 4] (see the module doc), best first."""
     idx = np.arange(0, len(T_wc), step)
@@ -58,7 +64,9 @@ def lattice_pairs(
     return sorted(out, key=lambda x: x[2])
 
 
-def find_pair(T_wc: np.ndarray, period_m: float, kind: str, min_gap: int, step: int = 2, **kw) -> tuple[int, int, float]:
+def find_pair(
+    T_wc: np.ndarray, period_m: float, kind: str, min_gap: int, step: int = 2, **kw
+) -> tuple[int, int, float]:
     """The best aliased pair by pose alone (`lattice_pairs`), or (-1, -1, inf)."""
     pairs = lattice_pairs(T_wc, period_m, kind, min_gap, step, **kw)
     return pairs[0] if pairs else (-1, -1, float("inf"))
@@ -92,7 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pair", default="", help="I,J: the frames to show (default: found from the ground truth)")
     p.add_argument("--min-gap", type=int, default=100, help="least frame distance of a found pair")
     p.add_argument("--max-rot-deg", type=float, default=2.0, help="largest rotation between a found pair's cameras")
-    p.add_argument("--tol-m", type=float, default=0.0, help="largest residual to the lattice (0: 0.15 m room, 0.6 m street)")
+    p.add_argument(
+        "--tol-m", type=float, default=0.0, help="largest residual to the lattice (0: 0.15 m room, 0.6 m street)"
+    )
     args = p.parse_args(argv)
     import matplotlib
 

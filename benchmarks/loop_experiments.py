@@ -53,7 +53,11 @@ CATALOGUE: list[tuple[Spec, str, str]] = [
     (Spec("euroc_V1_01_30s", _DUMMY, "euroc", 30.0), "euroc_V1_01_30s", "quick"),
     # KITTI 00 frames 2330-3430: frames 2341-2469 are revisited at 3276-3429 (the shortest stretch of
     # KITTI 00 with a revisit inside it; no 800-frame window has one)
-    (Spec("kitti_00_f2330-3430", _DUMMY, "kitti", 110.0, width=640, height=192), "kitti_00_f2330-3430_640x192_seed0", "quick"),
+    (
+        Spec("kitti_00_f2330-3430", _DUMMY, "kitti", 110.0, width=640, height=192),
+        "kitti_00_f2330-3430_640x192_seed0",
+        "quick",
+    ),
     (
         Spec("euroc_MH_01_t30-60s_alias2m", _DUMMY, "euroc", 30.0),
         "euroc_MH_01_t30-60s_640x448_seed0_alias2m",

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
 
-from benchmarks.fusion import WRONG_EDGE, frame_groundtruth, loop_edge_errors  # noqa: E402
+from benchmarks.fusion import WRONG_EDGE, frame_groundtruth, loop_edge_errors
 
 
 def _preset(render_dir: Path) -> str:
@@ -57,7 +57,12 @@ def panel(ax, run_dir: Path, render_dir: Path, title: str) -> dict:
     if T_gt is not None:
         max_deg, max_m = WRONG_EDGE[_preset(render_dir)]
         wrong = [not (r <= max_deg and t <= max_m) for r, t in loop_edge_errors(edges, T_gt)]
-    styles = {"network": ("g", 1.0, "-"), "pnp": ("m", 0.6, "-"), "wrong": ("r", 1.6, "-"), "wrong_off": ("r", 1.0, "--")}
+    styles = {
+        "network": ("g", 1.0, "-"),
+        "pnp": ("m", 0.6, "-"),
+        "wrong": ("r", 1.6, "-"),
+        "wrong_off": ("r", 1.0, "--"),
+    }
     names = {
         "network": "loop: network",
         "pnp": "loop: PnP",
@@ -99,7 +104,9 @@ def panel(ax, run_dir: Path, render_dir: Path, title: str) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", help="RUN_DIR:RENDER_DIR (a run folder of islam-gtsam run --loops and its render)")
+    p.add_argument(
+        "runs", nargs="+", help="RUN_DIR:RENDER_DIR (a run folder of islam-gtsam run --loops and its render)"
+    )
     p.add_argument("-o", "--out", type=Path, required=True)
     p.add_argument("--titles", default="", help="panel titles separated by ; (default: the run folders)")
     args = p.parse_args(argv)

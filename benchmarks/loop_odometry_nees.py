@@ -65,7 +65,9 @@ def one(run: Path, overrides: dict, verbose: bool) -> str:
     j = np.array([c["j"] for c in C])
     Z = np.stack([np.asarray(c["T_bi_bj"]).reshape(4, 4) for c in C])
     E = invert_se3(invert_se3(gt[i]) @ gt[j]) @ Z
-    wrong = (np.degrees(np.linalg.norm(so3_log(E[:, :3, :3]), axis=1)) > 2) | (np.linalg.norm(E[:, :3, 3], axis=1) > thr)
+    wrong = (np.degrees(np.linalg.norm(so3_log(E[:, :3, :3]), axis=1)) > 2) | (
+        np.linalg.norm(E[:, :3, 3], axis=1) > thr
+    )
     acc = np.array([c["rejected_by"] in ("", "dcs", "gnc") for c in C])
     cov = np.tile(np.diag([np.radians(0.3) ** 2] * 3 + [0.03**2] * 3), (len(C), 1, 1))
     d2 = odometry_distances(i, j, Z, cov, odo)

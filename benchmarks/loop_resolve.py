@@ -29,15 +29,15 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from fusion import WRONG_EDGE, loop_edge_errors  # noqa: E402
-from fusion_capture import load_problem  # noqa: E402
-from fusion_weights import evaluate  # noqa: E402
-from loop_stage import run_one  # noqa: E402
+from fusion import WRONG_EDGE, loop_edge_errors
+from fusion_capture import load_problem
+from fusion_weights import evaluate
+from loop_stage import run_one
 
-from islam_gtsam.backend import solve  # noqa: E402
-from islam_gtsam.backend.problem import LoopEdge  # noqa: E402
-from islam_gtsam.config import load_config  # noqa: E402
-from islam_gtsam.data.detect import open_sequence  # noqa: E402
+from islam_gtsam.backend import solve
+from islam_gtsam.backend.problem import LoopEdge
+from islam_gtsam.config import load_config
+from islam_gtsam.data.detect import open_sequence
 
 
 def _wrong(edges, T_gt, preset: str) -> tuple[int, str]:

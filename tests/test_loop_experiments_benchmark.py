@@ -22,7 +22,9 @@ def _poses(n: int) -> np.ndarray:
     out = []
     for k in range(n):
         a = 2 * np.pi * k / n
-        out.append(make_se3(so3_exp(np.array([0.0, 0.0, a + np.pi / 2])), np.array([10 * np.cos(a), 10 * np.sin(a), 0.0])))
+        out.append(
+            make_se3(so3_exp(np.array([0.0, 0.0, a + np.pi / 2])), np.array([10 * np.cos(a), 10 * np.sin(a), 0.0]))
+        )
     return np.array(out)
 
 

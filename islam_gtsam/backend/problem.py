@@ -144,16 +144,17 @@ class PVGOResult:
 
     def summary(self) -> dict:
         """The JSON-able summary of the solve (metrics.json 'backend', report.md)."""
+        absolute = self.absolute_bias()
         extra = (
             {}
-            if self.bias is None
+            if self.bias is None or absolute is None
             else {
                 # estimated IMU biases ([acc, gyro], on top of the denoiser's correction): first and last frame, mean
                 "bias_first": self.bias[0].tolist(),
                 "bias_last": self.bias[-1].tolist(),
                 "bias_mean": self.bias.mean(0).tolist(),
                 # the absolute bias (b_hat + B, what the sensor's bias is estimated to be), mean over frames
-                "bias_abs_mean": self.absolute_bias().mean(0).tolist(),
+                "bias_abs_mean": absolute.mean(0).tolist(),
             }
         )
         return {

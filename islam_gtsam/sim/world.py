@@ -179,7 +179,7 @@ def _aliasing_room(
                 if np.any(c[:2] - ext < lo[:2] - 1e-9) or np.any(c[:2] + ext > hi[:2] + 1e-9):
                     continue
                 if _clear_of_path(c, R, half, path_world, clearance_m):
-                    boxes.append(Box(c, R, half, mat, uv_offset_m=tuple(float(x) for x in uv)))
+                    boxes.append(Box(c, R, half, mat, uv_offset_m=(float(uv[0]), float(uv[1]))))
     log.debug("aliasing room %s m, period %.2f m: %d boxes", np.round(size, 2), P, len(boxes) - 1)
     return World("room", tuple(boxes), light_dir_world=_unit(0.3, 0.2, 0.93))
 
@@ -243,7 +243,9 @@ def street_world(
     # Sidewalk strips, facades and cars on both sides, rejected where they would block the path.
     path_xy = path_world[:: max(1, len(path_world) // 4000)]
     if period_m > 0:
-        boxes += _aliasing_street_items(pts, heading, rng, body_height_m, clearance_m, road_half_width_m, tile_len, period_m, path_xy)
+        boxes += _aliasing_street_items(
+            pts, heading, rng, body_height_m, clearance_m, road_half_width_m, tile_len, period_m, path_xy
+        )
         log.debug("aliasing street, period %.0f m, with %d boxes", period_m, len(boxes))
         return World("street", tuple(boxes), light_dir_world=_unit(0.4, -0.3, 0.87), sky=True)
     along = 0.0
@@ -299,7 +301,9 @@ def _aliasing_street_items(
                 offset = road_half_width_m + rng.uniform(2.0, 5.0) + depth / 2
                 local = np.array([rng.uniform(0, tile_len), side * offset, height / 2])
                 half = np.array([length / 2, depth / 2, height / 2])
-                items.append(("brick", local, half, 0.0, tuple(float(x) for x in rng.uniform(0, 12, 2)), clearance_m + 2.0))
+                items.append(
+                    ("brick", local, half, 0.0, tuple(float(x) for x in rng.uniform(0, 12, 2)), clearance_m + 2.0)
+                )
             if rng.random() < 0.45:
                 half = np.array([rng.uniform(1.9, 2.4), rng.uniform(0.85, 1.0), rng.uniform(0.7, 0.8)])
                 offset = road_half_width_m - rng.uniform(0.8, 1.6)
@@ -316,5 +320,5 @@ def _aliasing_street_items(
             c[2] = ground + local[2]
             Rb = R @ _yaw(yaw) if yaw else R
             if _clear_of_path(c, Rb, half, path_xy, clear):
-                boxes.append(Box(c, Rb, half, mat, uv_offset_m=uv))
+                boxes.append(Box(c, Rb, half, mat, uv_offset_m=(float(uv[0]), float(uv[1]))))
     return boxes

@@ -50,7 +50,12 @@ def test_room_copies_share_everything_but_their_lattice_offset():
     assert len(world.boxes) > 30
     keys = {}
     for b in world.boxes[1:]:
-        key = (tuple(np.round(b.half_extent_m, 9)), b.material, b.uv_offset_m, tuple(np.round(b.R_world_box.ravel(), 9)))
+        key = (
+            tuple(np.round(b.half_extent_m, 9)),
+            b.material,
+            b.uv_offset_m,
+            tuple(np.round(b.R_world_box.ravel(), 9)),
+        )
         keys.setdefault(key, []).append(b.centre_world)
     repeated = 0
     for centres in keys.values():
@@ -117,8 +122,10 @@ def test_option_off_keeps_renders_and_fingerprints(tmp_path):
 
 
 def test_street_period_is_whole_road_tiles_and_negative_is_an_error():
-    plan = make_plan(SimConfig(profile="street", camera="kitti", width_px=64, height_px=20, duration_s=0.3,
-                               aliasing_period_m=30.0), 0)
+    plan = make_plan(
+        SimConfig(profile="street", camera="kitti", width_px=64, height_px=20, duration_s=0.3, aliasing_period_m=30.0),
+        0,
+    )
     assert plan.metadata["world"]["aliasing"]["period_m"] == 32.0
     with pytest.raises(IslamError, match="aliasing_period_m"):
         load_config(None, {"sim.aliasing_period_m": "-1"})
