@@ -20,7 +20,7 @@ pair):
 
 Usage:
     python benchmarks/vo_stages.py RENDER [-c kitti] [--start 150] [--frames 100] [--block 10]
-        [-s frontend.flow_compute_scale=1 ...] [--per-pair] [--json out.json]
+        [-s frontend.vo.flow_compute_scale=1 ...] [--per-pair] [--json out.json]
 
 RENDER is a render of `islam-gtsam synth` (its ground truth in mav0/state_groundtruth_estimate0).
 """
