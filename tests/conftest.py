@@ -7,7 +7,10 @@ folder skips with a reason; under CI (CI=true) it is a failure, so a wrong path 
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -56,3 +59,15 @@ def one_line_error(code: int, err: str, *needles: str) -> str:
     for needle in needles:
         assert needle in lines[0], lines[0]
     return lines[0]
+
+
+def wait_for_stage(proc: subprocess.Popen, out: Path, stage: str, timeout_s: float = 120.0) -> None:
+    """Poll OUT/run.json until the child run reports STAGE (or ends, or TIMEOUT_S passes)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if json.loads((out / "run.json").read_text()).get("stage") == stage:
+                return
+        except (OSError, ValueError):
+            pass  # not written yet, or caught mid-replace
+        time.sleep(0.02)

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from tests.conftest import one_line_error, run_cli
+from tests.conftest import one_line_error, run_cli, wait_for_stage
 
 
 def test_missing_sequence_folder(tmp_path, capsys):
@@ -142,14 +142,7 @@ def test_ctrl_c_leaves_an_interrupted_folder(real_data, tmp_path):
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                if json.loads((out / "run.json").read_text()).get("stage") == "vo":
-                    break
-            except (OSError, ValueError):
-                pass
-            time.sleep(0.02)
+        wait_for_stage(proc, out, "vo")
         assert proc.poll() is None, "the run ended before it could be interrupted"
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)

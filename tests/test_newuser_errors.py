@@ -21,7 +21,7 @@ import pytest
 
 from islam_gtsam.config import load_config
 from islam_gtsam.errors import IslamError
-from tests.conftest import one_line_error, run_cli
+from tests.conftest import one_line_error, run_cli, wait_for_stage
 from tests.data.builders import write_csv, write_euroc
 
 
@@ -446,7 +446,6 @@ def test_sigkill_then_rerun_marks_the_run_killed_and_finishes(real_data, tmp_pat
     """A real SIGKILL during `run` leaves run.json 'running'; the next start sees the dead owner, marks
     it, removes the temporary files of the interrupted writes, and completes the folder."""
     import signal
-    import time
 
     out = tmp_path / "out"
     cmd = [
@@ -466,14 +465,7 @@ def test_sigkill_then_rerun_marks_the_run_killed_and_finishes(real_data, tmp_pat
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.getcwd())
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                if json.loads((out / "run.json").read_text()).get("stage") == "vo":
-                    break
-            except (OSError, ValueError):
-                pass
-            time.sleep(0.02)
+        wait_for_stage(proc, out, "vo")
         assert proc.poll() is None, "the run ended before it could be killed"
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
