@@ -13,6 +13,7 @@ names its render in config.yaml / run.json). For each it prints
 A weight set is a preset / YAML file (its backend.* keys) or `name:w_vo,w_dv,w_imu_rot,w_tv[,w_vo_rot,w_vo_trans]`.
 
     --derive PRESET RUN...   the preset's weights from the runs' residuals at the ground truth (docs/fusion.md)
+    --vo-statistics robust   --derive: VO sigmas from MAD / median (a preset with backend.vo_robust)
     --cost-at-gt             model or solver: the graph's cost per constraint at the truth and at LM's solution
 """
 
@@ -420,6 +421,22 @@ def white_systematic_sigma(per_run: list[np.ndarray], dt_s: float, horizon_s: fl
     return {"white": white, "systematic": systematic, "sigma": float(np.sqrt(white**2 + k * systematic**2))}
 
 
+def robust_white_systematic_sigma(per_run: list[np.ndarray], dt_s: float, horizon_s: float) -> dict[str, float]:
+    """white_systematic_sigma with robust statistics, for a block under a robust kernel (backend.vo_robust):
+    white = the RMS over components of 1.4826 MAD (the Gaussian sigma of the inliers; the pairs of all runs
+    pooled, each component about its median), systematic = the RMS over components and runs of each run's
+    median residual. A heavy-tailed VO (EuRoC-like 60 s renders: 15 % of the pairs beyond 3 MAD sigmas, 1 %
+    holding ~30 % of the squared error) otherwise sets the sigma by its outliers, which the kernel then
+    treats as inliers."""
+    pooled = np.concatenate(per_run, axis=0)
+    med = np.median(pooled, axis=0)
+    mad_sigma = 1.4826 * np.median(np.abs(pooled - med), axis=0)
+    white = float(np.sqrt(np.mean(mad_sigma**2)))
+    systematic = float(np.sqrt(np.mean(np.square([np.median(e, axis=0) for e in per_run]))))
+    k = max(1.0, horizon_s / dt_s) if horizon_s > 0 else 0.0
+    return {"white": white, "systematic": systematic, "sigma": float(np.sqrt(white**2 + k * systematic**2))}
+
+
 def _gt_of_run(run: Path):
     from islam_gtsam.data.detect import open_sequence
 
@@ -427,10 +444,12 @@ def _gt_of_run(run: Path):
     return open_sequence(render).groundtruth_at_frames()
 
 
-def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0) -> dict[str, dict[str, float] | float]:
-    """The VO sigmas from the VO's residuals at the ground truth of `runs` (white_systematic_sigma):
-    'rot' (rad) and 'trans' (m) per block, for backend.w_vo_rot / w_vo_trans, and the pooled isotropic one
-    over all six components (white, systematic, sigma at the top level: the paper's single w_vo)."""
+def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0, robust: bool = False) -> dict[str, dict[str, float] | float]:
+    """The VO sigmas from the VO's residuals at the ground truth of `runs` (white_systematic_sigma, or with
+    `robust` robust_white_systematic_sigma): 'rot' (rad) and 'trans' (m) per block, for backend.w_vo_rot /
+    w_vo_trans, and the pooled isotropic one over all six components (white, systematic, sigma at the top
+    level: the paper's single w_vo)."""
+    rule = robust_white_systematic_sigma if robust else white_systematic_sigma
     rot, trans, both, dts = [], [], [], []
     for run in runs:
         problem = load_problem(run / "problem.npz", with_loops=False)
@@ -441,12 +460,8 @@ def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0) -> dict[str, dict[
         both.append(np.concatenate([e["vo_rot"], e["vo_trans"]], axis=1))
         dts.append(float(np.median(problem.dt_s)))
     dt = float(np.median(dts))
-    pooled = white_systematic_sigma(both, dt, horizon_s)
-    return {
-        **pooled,
-        "rot": white_systematic_sigma(rot, dt, horizon_s),
-        "trans": white_systematic_sigma(trans, dt, horizon_s),
-    }
+    pooled = rule(both, dt, horizon_s)
+    return {**pooled, "rot": rule(rot, dt, horizon_s), "trans": rule(trans, dt, horizon_s)}
 
 
 def imu_sigmas_after_bias_states(runs: list[Path], preset: str, horizon_s: float) -> dict[str, dict[str, float]]:
@@ -511,6 +526,7 @@ def derive(
     bias_gyro: float | None,
     bias_acc: float | None,
     imu_bias: str = "estimate",
+    vo_statistics: str = "rms",
 ) -> dict:
     """The preset's weights from first principles.
 
@@ -527,9 +543,15 @@ def derive(
     cfg = load_config(preset)
     sim = SimConfig()
     dt = 1.0 / camera_preset("kitti" if preset.startswith("kitti") else "euroc").rate_hz
-    vo = pooled_vo_sigma(runs, horizon_s)
+    vo = pooled_vo_sigma(runs, horizon_s, robust=vo_statistics == "robust")
     sig = {"vo": vo["sigma"], "vo_rot": vo["rot"]["sigma"], "vo_trans": vo["trans"]["sigma"]}
-    inputs: dict = {"vo": vo, "runs": [r.name for r in runs], "imu_bias": imu_bias, "horizon_s": horizon_s}
+    inputs: dict = {
+        "vo": vo,
+        "vo_statistics": vo_statistics,
+        "runs": [r.name for r in runs],
+        "imu_bias": imu_bias,
+        "horizon_s": horizon_s,
+    }
     if imu_bias == "none":
         imu = dict(
             dt_s=dt,
@@ -598,6 +620,13 @@ def main(argv: list[str] | None = None) -> int:
         help="--derive: the back-end's bias mode the weights are for (default: estimate, the presets')",
     )
     p.add_argument(
+        "--vo-statistics",
+        choices=("rms", "robust"),
+        default="rms",
+        help="--derive: the VO sigmas from RMS / mean (the Gaussian rule) or from MAD / median (for a preset "
+        "with backend.vo_robust: the inliers' scale; robust_white_systematic_sigma)",
+    )
+    p.add_argument(
         "--cost-at-gt",
         action="store_true",
         help="model or solver: per-constraint cost (no loops) at the initial values, LM's solution and "
@@ -609,7 +638,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.bias_from:
         args.bias_gyro, args.bias_acc = bias_per_axis_from_groundtruth(args.bias_from)
     if args.derive:
-        d = derive(args.derive, args.runs, args.horizon_s, args.bias_gyro, args.bias_acc, args.imu_bias)
+        d = derive(
+            args.derive, args.runs, args.horizon_s, args.bias_gyro, args.bias_acc, args.imu_bias, args.vo_statistics
+        )
         print(json.dumps(d, indent=1))
         print("backend:\n" + "".join(f"  {k}: {v:.4g}\n" for k, v in d["weights"].items()))
         return 0

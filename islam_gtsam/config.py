@@ -275,6 +275,16 @@ class BackendConfig:
     bias_random_walk_acc: float = _f(
         3.0e-3, "Accelerometer bias random walk (m/s^3/sqrt(Hz)) between consecutive bias states; EuRoC's value."
     )
+    vo_robust: Literal["none", "huber", "cauchy"] = _f(
+        "none",
+        "Robust kernel on the C_VO edges (frame pairs), on the norm of each edge's whitened 6-D residual: a VO "
+        "outlier pair (a flow / pose failure; EuRoC-like 60 s renders: 1 % of the pairs carry ~30 % of the VO's "
+        "squared error) is then bridged by the IMU instead of bending the trajectory (docs/fusion.md). Every "
+        "solver honours it (LM, iSAM2, windows, PyPose, the loop reweighting) and so does the learning's U.",
+    )
+    vo_robust_k: float = _f(
+        1.0, "Parameter of the C_VO robust kernel (whitened units: an edge k sigmas off starts to lose weight)."
+    )
     loop_robust: Literal["none", "huber", "cauchy"] = _f("huber", "Robust kernel on loop edges.")
     loop_robust_k: float = _f(1.345, "Parameter of the loop-edge robust kernel (whitened units).")
     loop_robust_start: Literal["odometry", "all"] = _f(
@@ -873,6 +883,7 @@ RANGES: dict[str, tuple] = {
     "backend.bias_prior_sigma_acc": _POS,
     "backend.bias_random_walk_gyro": _POS,
     "backend.bias_random_walk_acc": _POS,
+    "backend.vo_robust_k": _POS,
     "backend.loop_robust_k": _POS,
     "backend.prior_sigma_rot": _POS,
     "backend.prior_sigma_pos_m": _POS,

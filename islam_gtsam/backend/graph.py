@@ -208,6 +208,10 @@ class NoiseModels:
             "dv": noise.isotropic(cfg.w_dv, 3) if cfg.w_dv > 0 else None,
             "imu_rot": noise.rotation_only_pose3(cfg.w_imu_rot) if cfg.w_imu_rot > 0 else None,
         }
+        # C_VO's shared model, in the VO kernel (backend.vo_robust; 'none' = the Gaussian model itself)
+        self._vo_iso = (
+            noise.robust(self._iso["vo"], cfg.vo_robust, cfg.vo_robust_k) if self._iso["vo"] is not None else None
+        )
         self._loop_iso = (
             noise.robust(self._iso["vo"], cfg.loop_robust, cfg.loop_robust_k) if self._iso["vo"] is not None else None
         )
@@ -229,9 +233,12 @@ class NoiseModels:
         return True
 
     def vo(self, k: int) -> gtsam.noiseModel.Base:
+        """C_VO of pair k: its covariance or the weights, in backend.vo_robust's kernel (if any)."""
         if self.cov_vo is not None:
-            return noise.gaussian(self.cov_vo[k], f"frame {k} factor vo")
-        return self._iso["vo"]
+            return noise.robust(
+                noise.gaussian(self.cov_vo[k], f"frame {k} factor vo"), self.cfg.vo_robust, self.cfg.vo_robust_k
+            )
+        return self._vo_iso
 
     def loop(self, n: int) -> gtsam.noiseModel.Base:
         edge = self.problem.loops[n]

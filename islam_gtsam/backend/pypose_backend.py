@@ -103,7 +103,8 @@ class PVGOWeights:
 
     loop_robust / loop_robust_k: the loop-edge kernel ('none' | 'huber' | 'cauchy'), applied to
     the squared whitened norm s of each edge as rho(s) = 2 * gtsam's loss(sqrt(s)), so the cost
-    is exactly 2 * graph.error() of the GTSAM graph.
+    is exactly 2 * graph.error() of the GTSAM graph. vo_robust / vo_robust_k: the same for the C_VO
+    edges (backend.vo_robust).
     """
 
     vo: Any
@@ -115,6 +116,8 @@ class PVGOWeights:
     prior_vel: Any
     loop_robust: str = "none"
     loop_robust_k: float = 1.345
+    vo_robust: str = "none"
+    vo_robust_k: float = 1.0
     bias: Any = 1.0  # random walk B(k) -> B(k+1): [M, 6, 6] diagonal square-root information ([acc, gyro])
     prior_bias: Any = 1.0  # weak prior on B(0): [1, 6, 6]
 
@@ -254,6 +257,8 @@ def _config_weights(
         loop=loop_w,
         loop_robust=cfg.loop_robust,
         loop_robust_k=cfg.loop_robust_k,
+        vo_robust=cfg.vo_robust,
+        vo_robust_k=cfg.vo_robust_k,
     )
     if G.bias_enabled(problem, cfg):  # the graph's own noise models: one place for the bias sigmas
         models = G.NoiseModels(problem, cfg, G.imu_constants(problem))
@@ -390,8 +395,17 @@ def pvgo_residuals_torch(
     return {key: _whiten(val, getattr(weights, key)) for key, val in r.items()}
 
 
+def robust_kernel(weights: PVGOWeights, key: str) -> tuple[str, float]:
+    """(kind, k) of the robust kernel on residual group `key` ('loop': loop_robust, 'vo': vo_robust, else none)."""
+    if key == "loop":
+        return weights.loop_robust, float(weights.loop_robust_k)
+    if key == "vo":
+        return getattr(weights, "vo_robust", "none"), float(getattr(weights, "vo_robust_k", 1.0))
+    return "none", 1.0
+
+
 def robust_rho(squared: "torch.Tensor", kind: str, k: float) -> "torch.Tensor":
-    """rho(s) of the loop kernel on squared whitened norms s: 2 * gtsam mEstimator loss(sqrt(s))."""
+    """rho(s) of a kernel on squared whitened norms s: 2 * gtsam mEstimator loss(sqrt(s))."""
     import torch
 
     if kind == "none":
@@ -405,12 +419,13 @@ def robust_rho(squared: "torch.Tensor", kind: str, k: float) -> "torch.Tensor":
 
 
 def pvgo_cost_torch(whitened: dict[str, "torch.Tensor"], weights: PVGOWeights) -> dict[str, "torch.Tensor"]:
-    """Contribution of each residual group to L (robust kernel on loops). Sum = L = 2 * graph.error()."""
+    """Contribution of each residual group to L (robust kernels on loops and C_VO). Sum = L = 2 * graph.error()."""
     out = {}
     for key, val in whitened.items():
         s = val.square().sum(-1)
-        if key == "loop":
-            s = robust_rho(s, weights.loop_robust, weights.loop_robust_k)
+        kind, k = robust_kernel(weights, key)
+        if kind != "none":
+            s = robust_rho(s, kind, k)
         out[key] = s.sum()
     return out
 
@@ -556,17 +571,22 @@ def _cost(model: Any, meas: PVGOTensors, weights: PVGOWeights, cfg: BackendConfi
 
 
 def _kernel_arguments(keys: tuple[str, ...], weights: PVGOWeights) -> dict:
-    """kernel / corrector lists for pypose.optim.LM: the robust kernel on the loop group only."""
-    if weights.loop_robust == "none" or "loop" not in keys:
+    """kernel / corrector lists for pypose.optim.LM: the robust kernels on the loop and C_VO groups."""
+    if all(robust_kernel(weights, key)[0] == "none" for key in keys):
         return {}
     import pypose as pp
 
-    k = float(weights.loop_robust_k)
-    if not math.isfinite(k) or k <= 0:
-        raise IslamError(f"backend.loop_robust_k must be positive, got {k}")
-    kernel_type = {"huber": pp.optim.kernel.Huber, "cauchy": pp.optim.kernel.Cauchy}.get(weights.loop_robust)
-    if kernel_type is None:
-        raise IslamError(f"unknown robust kernel '{weights.loop_robust}'; choose none, huber or cauchy")
-    kernels = [kernel_type(delta=k) if key == "loop" else None for key in keys]
+    kernels = []
+    for key in keys:
+        kind, k = robust_kernel(weights, key)
+        if kind == "none":
+            kernels.append(None)
+            continue
+        if not math.isfinite(k) or k <= 0:
+            raise IslamError(f"backend.{key}_robust_k must be positive, got {k}")
+        kernel_type = {"huber": pp.optim.kernel.Huber, "cauchy": pp.optim.kernel.Cauchy}.get(kind)
+        if kernel_type is None:
+            raise IslamError(f"unknown robust kernel '{kind}'; choose none, huber or cauchy")
+        kernels.append(kernel_type(delta=k))
     correctors = [pp.optim.corrector.FastTriggs(kernel) if kernel is not None else None for kernel in kernels]
     return {"kernel": kernels, "corrector": correctors}

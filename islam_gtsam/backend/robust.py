@@ -195,10 +195,14 @@ class _Rounds:
 
         self.problem, self.cfg, self.covs = problem, cfg, covs
         base = dataclasses.replace(problem, loops=[])
+        from islam_gtsam.backend.solvers import gaussian_vo_start
+
         self.graph, self.initial, self.index = G.build_graph(base, cfg)
         self.objective = PVGOObjective(
             self.graph, self.index, base, cfg.imu_frame, G.imu_constants(base), np.arange(problem.num_frames)
         )
+        # a robust C_VO kernel (backend.vo_robust): every round starts from the Gaussian-VO optimum without loops
+        self.initial, self.start_iterations = gaussian_vo_start(base, cfg, self.initial)
         self.params = lm_params_from(cfg)
         self.ordering_graph = gtsam.NonlinearFactorGraph()  # the same structure every round: one ordering
         self.ordering_graph.push_back(self.graph)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -341,6 +342,22 @@ def _residual_sums(
     return sums
 
 
+def gaussian_vo_start(problem: PVGOProblem, cfg: BackendConfig, values: gtsam.Values) -> tuple[gtsam.Values, int]:
+    """Where a solve with a robust C_VO kernel (backend.vo_robust) starts: the optimum of the same graph with
+    Gaussian C_VO edges, from `values`; (that optimum, its LM iterations). `values` itself when vo_robust is
+    'none'. A redescending kernel (Cauchy) started at the chained VO converges slowly (EuRoC-like MH_04 60 s:
+    100 LM iterations without converging, docs/fusion.md); from the Gaussian optimum the IMU has already
+    pulled the trajectory where the outlier pairs stand out."""
+    if cfg.vo_robust == "none":
+        return values, 0
+    plain = dataclasses.replace(cfg, vo_robust="none")
+    graph, _, index = G.build_graph(problem, plain, validate=False)
+    objective = PVGOObjective(graph, index, problem, plain.imu_frame, G.imu_constants(problem), np.arange(problem.num_frames))
+    optimized, stats = levenberg_marquardt(graph, values, lm_params_from(plain), check=False, objective=objective)
+    log.info("robust C_VO (%s): Gaussian start in %d LM iterations", cfg.vo_robust, stats.iterations)
+    return optimized, stats.iterations
+
+
 def solve_lm(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     """Batch LM over the whole trajectory (GTSAM's own LM on the native graph with backend.formulation
     'native', backend/native.py)."""
@@ -354,9 +371,11 @@ def solve_lm(problem: PVGOProblem, cfg: BackendConfig) -> PVGOResult:
     objective = PVGOObjective(
         graph, index, problem, cfg.imu_frame, G.imu_constants(problem), np.arange(problem.num_frames)
     )
+    values, start_iterations = gaussian_vo_start(problem, cfg, values)
     optimized, stats = levenberg_marquardt(graph, values, lm_params_from(cfg), check=False, objective=objective)
     info = {
         "reason": stats.reason,
+        "vo_robust_start_iterations": start_iterations,
         "build_s": t_build,
         "linearize_s": stats.linearize_s,
         "linear_solve_s": stats.solve_s,

@@ -54,17 +54,18 @@ class UnrolledResult:
 
 
 def _stacked_residual(meas, weights, imu_frame: str, T, v):
-    """Stacked whitened residual vector r(T, v) [R] (loop rows IRLS-weighted by the robust kernel)."""
-    from islam_gtsam.backend.pypose_backend import pvgo_residuals_torch
+    """Stacked whitened residual vector r(T, v) [R] (loop and C_VO rows IRLS-weighted by their robust kernels)."""
+    from islam_gtsam.backend.pypose_backend import pvgo_residuals_torch, robust_kernel
 
     r = pvgo_residuals_torch(meas, T, v, weights, imu_frame)
     rows = []
     for key, val in r.items():
         if val.numel() == 0:
             continue
-        if key == "loop" and weights.loop_robust != "none":
+        kind, k = robust_kernel(weights, key)
+        if kind != "none":
             s = val.detach().square().sum(-1, keepdim=True)
-            rows.append(val * _irls_sqrt_weight(s, weights.loop_robust, weights.loop_robust_k))
+            rows.append(val * _irls_sqrt_weight(s, kind, k))
         else:
             rows.append(val)
     return torch.cat([x.reshape(-1) for x in rows])
