@@ -251,10 +251,40 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
 def ate_rotation_deg(T_gt: np.ndarray, T_est_aligned: np.ndarray) -> dict[str, float]:
     """Absolute rotation error (deg): angle of R_gt^T R_est per pose, with evo's statistics.
 
+    On position-aligned poses this is evo_ape's `-r angle_deg -a` (tested against the CLI): for an
+    estimate whose positions drift, the alignment's rotation dominates it; see
+    ate_rotation_orientation_aligned_deg for the orientation drift alone.
+
     The same quantity as evo's APE with PoseRelation.rotation_angle_deg (tested equal), computed
     vectorized: evo's per-pose scipy conversion costs ~0.3 ms a pose (2.5 s on KITTI 00).
     """
     R_err = np.swapaxes(T_gt[:, :3, :3], 1, 2) @ T_est_aligned[:, :3, :3]
+    return _array_stats(rotation_angle_deg(R_err))
+
+
+def orientation_alignment(R_gt: np.ndarray, R_est: np.ndarray) -> np.ndarray:
+    """The rotation R_a [3, 3] that best maps the estimate's orientations onto the ground truth's,
+    R_gt_k ~ R_a R_est_k (least squares in the chordal metric: the SO(3) projection of sum_k R_gt_k R_est_k^T)."""
+    M = np.einsum("kij,klj->il", np.asarray(R_gt, dtype=np.float64), np.asarray(R_est, dtype=np.float64))
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def ate_rotation_orientation_aligned_deg(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
+    """Absolute rotation error (deg) after the estimate's orientations alone are aligned
+    (orientation_alignment), with evo's statistics.
+
+    `ate_rotation_deg` (evo's APE rotation_angle_deg with `-a`) measures the orientations after the
+    Umeyama alignment of the *positions*: for an estimate whose positions drift (a VO or IMU dead
+    reckoning metres off) that rotation is set by the position fit, not by the orientations, and the
+    error can reach 170-180 deg while the orientations themselves drifted by a few degrees (EuRoC-like
+    MH_04 60 s: IMU 169.6 deg after the position alignment, 1.3 deg unaligned; docs/fusion.md). This
+    one is the orientation drift itself, independent of the positions and of the world frame's gauge.
+    """
+    R_gt, R_est = T_gt[:, :3, :3], T_est[:, :3, :3]
+    R_a = orientation_alignment(R_gt, R_est)
+    R_err = np.swapaxes(R_gt, 1, 2) @ (R_a @ R_est)
     return _array_stats(rotation_angle_deg(R_err))
 
 

@@ -30,6 +30,7 @@ from islam_gtsam.evaluation.metrics import (
     associate,
     ate,
     ate_rotation_deg,
+    ate_rotation_orientation_aligned_deg,
     path_length_m,
     rpe,
 )
@@ -82,6 +83,8 @@ def evaluate_estimate(
         "alignment": transform.to_dict(),
         "ate_m": ate_stats,
         "ate_rotation_deg": ate_rotation_deg(pair.T_gt, T_aligned),
+        # the orientations' own drift (the position alignment's rotation left out; metrics.py)
+        "ate_rotation_orientation_aligned_deg": ate_rotation_orientation_aligned_deg(pair.T_gt, pair.T_est),
         "rpe": rpe(pair.T_gt, T_aligned, rpe_delta_frames) if len(pair) > rpe_delta_frames else None,
         "kitti_drift": kitti_drift(pair.T_gt, T_aligned, kitti_lengths_m, kitti_step_frames),
         "rme": relative_motion_error(pair.T_gt, T_aligned, scale_align=rme_scale_align),

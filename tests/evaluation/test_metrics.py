@@ -15,6 +15,7 @@ import pytest
 from islam_gtsam.data.trajectory_io import Trajectory, read_kitti_poses, read_trajectory, read_tum
 from islam_gtsam.errors import IslamError
 from islam_gtsam.evaluation.metrics import (
+    STAT_KEYS,
     align,
     associate,
     ate,
@@ -207,3 +208,54 @@ def test_rpe_equals_evo_rpe_in_translation_and_rotation(real_data):
         evo_rpe.process_data((PosePath3D(poses_se3=list(T_gt)), PosePath3D(poses_se3=list(T_est))))
         for stat, value in ours[key].items():
             assert value == pytest.approx(evo_rpe.get_statistic(metrics.StatisticsType(stat)), rel=1e-6, abs=1e-9)
+
+
+def _drifting_estimate(n: int = 300, seed: int = 5):
+    """A ground truth (a loop with yaw, pitch and roll motion) and an estimate whose positions drift by
+    metres (a growing scale and a bent path) while its orientations drift by a few degrees about a
+    fixed axis, then seen in another world frame (a rigid rotation about a tilted axis)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 30.0, n)
+    T_gt = np.tile(np.eye(4), (n, 1, 1))
+    T_gt[:, :3, 3] = np.stack([3 * np.cos(0.3 * t), 2 * np.sin(0.3 * t), 0.2 * np.sin(t)], axis=1)
+    T_gt[:, :3, :3] = so3_exp(np.stack([0.1 * np.sin(0.5 * t), 0.1 * np.cos(0.4 * t), 0.3 * t], axis=1))
+    drift = so3_exp(np.outer(np.linspace(0.0, np.radians(4.0), n), [0.3, 0.2, 0.93]))
+    T_est = T_gt.copy()
+    T_est[:, :3, :3] = T_gt[:, :3, :3] @ drift
+    T_est[:, :3, 3] = T_gt[:, :3, 3] * (1 + 0.05 * t[:, None]) + 0.02 * t[:, None] ** 2 * np.array([1.0, -0.5, 0.3])
+    T_est[:, :3, 3] += rng.normal(0, 0.01, (n, 3))
+    G = make_se3(so3_exp(np.array([[0.4, -1.2, 2.0]]))[0], np.array([5.0, -3.0, 1.0]))
+    return t, T_gt, G @ T_est, drift
+
+
+@pytest.mark.slow
+def test_ate_rotation_equals_evo_ape_cli_and_orientation_aligned_is_the_drift(tmp_path):
+    """The rotation ATE of metrics.json is evo_ape's `-r angle_deg -a` (same numbers from evo's own CLI on
+    TUM files), i.e. orientations after the *position* alignment; for an estimate whose positions drift,
+    that alignment's rotation dominates it, while ate_rotation_orientation_aligned_deg gives the
+    orientation drift itself (here 0-4 deg by construction, whatever the world frame)."""
+    from islam_gtsam.evaluation.metrics import ate_rotation_orientation_aligned_deg
+    from islam_gtsam.evaluation.report import evaluate_estimate
+
+    t, T_gt, T_est, drift = _drifting_estimate()
+
+    from islam_gtsam.data.trajectory_io import write_tum
+
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    gt_file = write_tum(tmp_path / "gt.tum", t_ns, T_gt)
+    est_file = write_tum(tmp_path / "est.tum", t_ns, T_est)
+    evo_stats = run_evo_ape(tmp_path, "tum", gt_file, est_file, "-r", "angle_deg", "-a")
+    res = evaluate_estimate(Trajectory(T_gt, t_ns, "memory", "gt"), Trajectory(T_est, t_ns, "memory", "est"))
+    ours = res.metrics["ate_rotation_deg"]
+    for key in STAT_KEYS:
+        assert ours[key] == pytest.approx(evo_stats[key], rel=1e-6, abs=1e-6), key
+    assert ours["rmse"] > 10.0  # the position fit's rotation, not the orientations' 0-4 deg drift
+    own = res.metrics["ate_rotation_orientation_aligned_deg"]
+    assert own == ate_rotation_orientation_aligned_deg(T_gt, T_est)
+    true_drift = rotation_angle_deg(drift)
+    # the best single rotation takes out the ramp's mean: errors below the 0-4 deg drift itself
+    assert own["max"] < true_drift.max() and own["rmse"] < 0.7 * np.sqrt(np.mean(true_drift**2))
+    # and it is the drift itself where the estimate's orientations are the truth's in another frame
+    Tr = T_est.copy()
+    Tr[:, :3, :3] = T_est[:, :3, :3] @ np.swapaxes(drift, 1, 2)
+    assert ate_rotation_orientation_aligned_deg(T_gt, Tr)["max"] < 1e-6
