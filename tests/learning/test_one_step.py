@@ -24,6 +24,10 @@ CONFIGS = {
     "covariances": BackendConfig(use_covariances=True),
     "dead_reckoning": BackendConfig(imu_frame="dead_reckoning"),
     "diagonal_vo": BackendConfig(w_vo_rot=40.0, w_vo_trans=3.0),  # separate rotation / translation weights
+    # a Cauchy kernel on C_VO (backend.vo_robust), k below the VO edges' whitened norms where the finite-
+    # difference test below solves (~0.1 there: IRLS weights below 0.5; the weights rho'(e)/e fixed at P* give
+    # the robust cost's gradient)
+    "vo_cauchy": BackendConfig(vo_robust="cauchy", vo_robust_k=0.03),
 }
 
 
@@ -131,7 +135,7 @@ def _U_star(frontend, cfg) -> float:
     return res.cost
 
 
-@pytest.mark.parametrize("name", ["weights", "covariances"])
+@pytest.mark.parametrize("name", ["weights", "covariances", "vo_cauchy"])
 def test_one_step_equals_finite_differences_of_U_star(synth, name):
     """The paper's stationarity argument, checked: d U*(theta) / d theta (re-solving P* for each theta)
     equals the one-step gradient (P* held fixed)."""
@@ -146,6 +150,11 @@ def test_one_step_equals_finite_differences_of_U_star(synth, name):
     problem = to_problem(live, ProblemExtras.from_problem(synth.problem))
     res = solve(problem, cfg)
     assert res.converged
+    if cfg.vo_robust != "none":  # the kernel is active at P*, not a quadratic in disguise
+        from islam_gtsam.backend import measurement_linearization
+
+        w = measurement_linearization(problem, cfg, res.T_world_body, res.v_world)["vo"].robust_weight
+        assert np.median(w) < 0.9
     one_step_backward(problem, res, cfg, live)
     g_one_step = torch.cat([p.grad.reshape(-1) for p in params]).numpy()
     h = 1e-5
