@@ -444,7 +444,9 @@ def _gt_of_run(run: Path):
     return open_sequence(render).groundtruth_at_frames()
 
 
-def pooled_vo_sigma(runs: list[Path], horizon_s: float = 0.0, robust: bool = False) -> dict[str, dict[str, float] | float]:
+def pooled_vo_sigma(
+    runs: list[Path], horizon_s: float = 0.0, robust: bool = False
+) -> dict[str, dict[str, float] | float]:
     """The VO sigmas from the VO's residuals at the ground truth of `runs` (white_systematic_sigma, or with
     `robust` robust_white_systematic_sigma): 'rot' (rad) and 'trans' (m) per block, for backend.w_vo_rot /
     w_vo_trans, and the pooled isotropic one over all six components (white, systematic, sigma at the top

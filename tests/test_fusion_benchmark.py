@@ -158,7 +158,17 @@ def test_paper_presets_keep_the_authors_weights_and_differ_from_their_preset_onl
     assert (b.w_vo, b.w_dv, b.w_imu_rot, b.w_tv) == weights  # DESIGN.md section 2
     assert b.vo_robust == "none"  # the paper's Gaussian C_VO (the euroc preset adds a kernel)
     default = load_config(preset.removesuffix("_paper"))
-    keys = ("w_vo", "w_dv", "w_imu_rot", "w_tv", "w_vo_rot", "w_vo_trans", "use_covariances", "vo_robust", "vo_robust_k")
+    keys = (
+        "w_vo",
+        "w_dv",
+        "w_imu_rot",
+        "w_tv",
+        "w_vo_rot",
+        "w_vo_trans",
+        "use_covariances",
+        "vo_robust",
+        "vo_robust_k",
+    )
     strip = lambda c: {
         **c.__dict__,
         "preset": None,

@@ -10,10 +10,10 @@ rejected step (GTSAM's schedule). A damped system that cannot be factorized is a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -352,7 +352,9 @@ def gaussian_vo_start(problem: PVGOProblem, cfg: BackendConfig, values: gtsam.Va
         return values, 0
     plain = dataclasses.replace(cfg, vo_robust="none")
     graph, _, index = G.build_graph(problem, plain, validate=False)
-    objective = PVGOObjective(graph, index, problem, plain.imu_frame, G.imu_constants(problem), np.arange(problem.num_frames))
+    objective = PVGOObjective(
+        graph, index, problem, plain.imu_frame, G.imu_constants(problem), np.arange(problem.num_frames)
+    )
     optimized, stats = levenberg_marquardt(graph, values, lm_params_from(plain), check=False, objective=objective)
     log.info("robust C_VO (%s): Gaussian start in %d LM iterations", cfg.vo_robust, stats.iterations)
     return optimized, stats.iterations

@@ -84,8 +84,8 @@ def test_kernel_bridges_vo_outlier_pairs_with_lm_and_isam2(outlier_problem, kind
 
 def test_robust_loop_reweighting_keeps_the_vo_kernel(outlier_problem):
     """loop.robust dcs (the presets'): its rounds build the graph with the same VO kernel."""
-    from islam_gtsam.config import LoopConfig
     from islam_gtsam.backend.problem import LoopEdge
+    from islam_gtsam.config import LoopConfig
     from islam_gtsam.geometry.lie import invert_se3
 
     problem, T, _ = outlier_problem
