@@ -43,11 +43,49 @@ from islam_gtsam.frontend.torch_lie import hat, so3_exp, so3_log
 FLOW_SCALE_PX = 5.0  # flow at 1/4 resolution rarely exceeds ~20 px; TartanVO also rescales it
 
 
+# hat(v) = v @ _HAT_GEN reshaped: one product instead of a stack of nine entries (the refinement runs ~12
+# Gauss-Newton steps per pair, and at batch size 1 online their cost is the number of torch calls)
+_HAT_GEN = hat(torch.eye(3, dtype=torch.float64)).reshape(3, 9)  # row k: hat(e_k) flattened
+_AXES = torch.eye(3, dtype=torch.float64)
+
+
+def _hat(v: torch.Tensor) -> torch.Tensor:
+    """Skew matrices of v [..., 3] -> [..., 3, 3], as torch_lie.hat, in one product."""
+    return (v @ _HAT_GEN.to(v)).unflatten(-1, (3, 3))
+
+
+_SMALL_RAD = 1e-4  # torch_lie's series threshold
+
+
+def _exp(omega: torch.Tensor) -> torch.Tensor:
+    """torch_lie.so3_exp (Rodrigues, series below 1e-4 rad) in fewer torch calls: omega [B, 3] -> [B, 3, 3]."""
+    theta2 = (omega * omega).sum(-1, keepdim=True)[..., None]  # [B, 1, 1]
+    small = theta2 < _SMALL_RAD**2
+    theta = torch.where(small, torch.ones_like(theta2), theta2).sqrt()
+    a = torch.where(small, 1.0 - theta2 / 6.0, theta.sin() / theta)
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - theta.cos()) / (theta * theta))
+    K = _hat(omega)
+    return _AXES.to(omega) + a * K + b * (K @ K)
+
+
+_VEE_INDEX = torch.tensor([7, 2, 3])  # (R - R^T) flattened: entries (2, 1), (0, 2), (1, 0)
+
+
+def _log(R: torch.Tensor) -> torch.Tensor:
+    """torch_lie.so3_log (atan2 form, series below 1e-4 rad) in fewer torch calls: R [B, 3, 3] -> [B, 3]."""
+    vee = (R - R.transpose(-1, -2)).flatten(-2)[..., _VEE_INDEX]
+    cos_theta = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True) - 1.0)
+    sin2 = (vee * vee).sum(-1, keepdim=True)  # = (2 sin theta)^2
+    small = sin2 < (2 * _SMALL_RAD) ** 2
+    sin_theta = 0.5 * torch.where(small, torch.ones_like(sin2), sin2).sqrt()
+    theta = torch.atan2(sin_theta, cos_theta)
+    return torch.where(small, 0.5 + sin2 / 48.0, theta / (2.0 * sin_theta)) * vee
+
+
 def _tangent_basis(t_unit: torch.Tensor) -> torch.Tensor:
     """Two unit vectors orthogonal to each unit vector t [B, 3] -> [B, 3, 2]."""
-    ex = torch.tensor([1.0, 0.0, 0.0], dtype=t_unit.dtype, device=t_unit.device).expand_as(t_unit)
-    ey = torch.tensor([0.0, 1.0, 0.0], dtype=t_unit.dtype, device=t_unit.device).expand_as(t_unit)
-    ref = torch.where((t_unit[:, :1].abs() < 0.9), ex, ey)
+    axes = _AXES.to(t_unit)
+    ref = torch.where(t_unit[:, :1].abs() < 0.9, axes[0], axes[1])
     b1 = torch.linalg.cross(t_unit, ref)
     b1 = b1 / b1.norm(dim=-1, keepdim=True)
     return torch.stack([b1, torch.linalg.cross(t_unit, b1)], -1)
@@ -92,18 +130,43 @@ def _points(flow: torch.Tensor, intrinsics: torch.Tensor, stride: int):
     return x_a, x_b, (x_b[..., :, None] * x_a[..., None, :]).flatten(2), inv_f
 
 
+# _LINE_SEL[i, j, c]: entry E[i // 3, i % 3] -> row j of column c of the line maps (module of _residual_maps)
+_LINE_SEL = torch.zeros(9, 9, 4, dtype=torch.float64)
+for _k in range(3):
+    for _c in range(2):
+        _LINE_SEL[3 * _c + _k, 6 + _k, _c] = 1.0  # (x_a E^T)_c = sum_k x_a[k] E[c, k], x_a[k] = P[6 + k]
+        _LINE_SEL[3 * _k + _c, 3 * _k + 2, 2 + _c] = 1.0  # (x_b E)_c = sum_i x_b[i] E[i, c], x_b[i] = P[3 i + 2]
+_LINE_SEL = _LINE_SEL.reshape(9, 36)
+
+
+def _residual_maps(E: torch.Tensor, inv_f: torch.Tensor, dE: torch.Tensor | None = None) -> torch.Tensor:
+    """[B, 9, C]: the linear maps that give, from P = x_b x_a^T [B, N, 9] in one product G = P @ maps,
+    everything a Gauss-Newton step needs of the Sampson residual of essential matrices E [B, 3, 3].
+
+    Columns (C = 10 with dE [B, 5, 3, 3], else 5): [dE_0 .. dE_4 (the Jacobian's numerators, P vec(dE_m)),]
+    e = x_b^T E x_a = P vec(E), and the epipolar lines' first two coefficients scaled by 1/fx, 1/fy:
+    (x_a E^T)_0,1 and (x_b E)_0,1. Those are linear in P because the homogeneous coordinates are exactly
+    1: P[n, 6 + k] = x_a[n, k] and P[n, 3 i + 2] = x_b[n, i].
+    """
+    B = E.shape[0]
+    vec = E.reshape(B, 1, 9)
+    lines = (vec @ _LINE_SEL.to(E)).reshape(B, 9, 4) * inv_f.repeat(1, 2)[:, None]
+    parts = [vec.transpose(1, 2), lines]
+    if dE is not None:
+        parts.insert(0, dE.reshape(B, 5, 9).transpose(1, 2))
+    return torch.cat(parts, 2)
+
+
+def _sampson_from(G: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(e [B, N], Sampson gradient norm in px [B, N]) from the last five columns of G = P @ _residual_maps."""
+    line = G[..., -4:]
+    grad_px = (line.square().sum(-1)).clamp_min(1e-18).sqrt()
+    return G[..., -5], grad_px
+
+
 def _sampson_px(P, x_a, x_b, inv_f, E):
     """Sampson epipolar error in px [B, N] and its gradient norm [B, N] for essential matrices E [B, 3, 3]."""
-    B = E.shape[0]
-    e = (P @ E.reshape(B, 9, 1))[..., 0]
-    l_b = x_a @ E.transpose(1, 2)  # epipolar line of x_a in view b
-    l_a = x_b @ E  # and of x_b in view a
-    # line coefficients scaled by 1/fx, 1/fy: distances in px even for non-square pixels
-    grad_px = (
-        ((l_b[..., :2] * inv_f[:, None]).square().sum(-1) + (l_a[..., :2] * inv_f[:, None]).square().sum(-1))
-        .clamp_min(1e-18)
-        .sqrt()
-    )
+    e, grad_px = _sampson_from(P @ _residual_maps(E, inv_f))
     return e / grad_px, grad_px
 
 
@@ -111,27 +174,35 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
     """Robust GN steps from (R, t) with a Gaussian prior at (R_prior, t_prior); returns (R, t, weights [B, N]).
 
     conf [B, N] (or None): per-point confidences multiplying the Cauchy IRLS weights (learned, `PoseNet`).
+
+    Each step is two batched products over the N points: G = P @ maps [B, N, 10] (residual numerators,
+    Sampson line coefficients, Jacobian numerators: `_residual_maps`), then the normal equations
+    [J, r]^T W [J, r] [B, 6, 6] with J = G_dE / |grad|, r = e / |grad|.
     """
-    B = R.shape[0]
-    hat_axes = hat(torch.eye(3, dtype=R.dtype, device=R.device))  # [3, 3, 3]: hat(e_k)
+    minus_hat_axes = -_hat(_AXES.to(R))[None]  # [1, 3, 3, 3]: -hat(e_k)
     w = torch.ones(P.shape[:2], dtype=R.dtype, device=R.device)
+    last_width = len(robust_px) - 1
     for k in range(iterations):
-        c = robust_px[min(k, len(robust_px) - 1)]
+        c = robust_px[min(k, last_width)]
         Rt = R.transpose(1, 2)
-        E = Rt @ hat(t)
+        E = Rt @ _hat(t)
         basis = _tangent_basis(t)
-        r, grad_px = _sampson_px(P, x_a, x_b, inv_f, E)
         # dE/d_omega_k = -hat(e_k) E (R <- R Exp(d_omega)); dE/da_j = R^T hat(b_j) (t <- t + basis a)
-        dE = torch.cat([-(hat_axes[None] @ E[:, None]), Rt[:, None] @ hat(basis.transpose(1, 2))], 1)  # [B, 5, 3, 3]
-        J = (P @ dE.reshape(B, 5, 9).transpose(1, 2)) / grad_px[..., None]  # [B, N, 5]
+        dE = torch.cat([minus_hat_axes @ E[:, None], Rt[:, None] @ _hat(basis.transpose(1, 2))], 1)  # [B, 5, 3, 3]
+        G = P @ _residual_maps(E, inv_f, dE)  # [B, N, 10]
+        e, grad_px = _sampson_from(G)
+        r = e / grad_px
         w = 1.0 / (1.0 + (r / c).square()) / (c * c)  # Cauchy IRLS weight, residuals in units of c
         if conf is not None:
             w = w * conf
-        H = (J * w[..., None]).transpose(1, 2) @ J
-        g = ((w * r)[:, None] @ J)[:, 0]
-        deviation = torch.cat([so3_log(R_prior.transpose(1, 2) @ R), (basis * (t - t_prior)[..., None]).sum(1)], -1)
-        step = -torch.linalg.solve(H + prior, (g + (prior @ deviation[..., None])[..., 0]))
-        R = R @ so3_exp(step[:, :3])
+        # [J, r] = G[..., :6] / |grad| (column 5 of G is e): one product gives H = J^T W J and g = J^T W r
+        Jr = G[..., :6] / grad_px[..., None]
+        normal = (Jr * w[..., None]).transpose(1, 2) @ Jr  # [B, 6, 6]
+        H, g = normal[:, :5, :5], normal[:, :5, 5]
+        deviation = torch.cat([_log(R_prior.transpose(1, 2) @ R), (basis * (t - t_prior)[..., None]).sum(1)], -1)
+        # H + prior is symmetric positive definite: a Cholesky solve (one factorization, no pivoting)
+        step = -torch.cholesky_solve(g[..., None] + prior @ deviation[..., None], torch.linalg.cholesky(H + prior))[..., 0]
+        R = R @ _exp(step[:, :3])
         t = t + (basis @ step[:, 3:, None])[..., 0]
         t = t / t.norm(dim=-1, keepdim=True)
     return R, t, w
@@ -139,7 +210,7 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
 
 def _cauchy_cost(P, x_a, x_b, inv_f, R, t, c: float, conf=None) -> torch.Tensor:
     """Sum over points of (conf *) log(1 + (r / c)^2), the robust cost of (R, t) [B]."""
-    r, _ = _sampson_px(P, x_a, x_b, inv_f, R.transpose(1, 2) @ hat(t))
+    r, _ = _sampson_px(P, x_a, x_b, inv_f, R.transpose(1, 2) @ _hat(t))
     cost = torch.log1p((r / c).square())
     return (cost if conf is None else cost * conf).sum(-1)
 
