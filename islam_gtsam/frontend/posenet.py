@@ -200,8 +200,10 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
         normal = (Jr * w[..., None]).transpose(1, 2) @ Jr  # [B, 6, 6]
         H, g = normal[:, :5, :5], normal[:, :5, 5]
         deviation = torch.cat([_log(R_prior.transpose(1, 2) @ R), (basis * (t - t_prior)[..., None]).sum(1)], -1)
-        # H + prior is symmetric positive definite: a Cholesky solve (one factorization, no pivoting)
-        step = -torch.cholesky_solve(g[..., None] + prior @ deviation[..., None], torch.linalg.cholesky(H + prior))[..., 0]
+        # H + prior is symmetric positive definite: a Cholesky solve (no pivoting; _ex does not raise, so a pair
+        # with non-finite flow gets a non-finite step and keeps its initial value at the end, as with LU)
+        L = torch.linalg.cholesky_ex(H + prior).L
+        step = -torch.cholesky_solve(g[..., None] + prior @ deviation[..., None], L)[..., 0]
         R = R @ _exp(step[:, :3])
         t = t + (basis @ step[:, 3:, None])[..., 0]
         t = t / t.norm(dim=-1, keepdim=True)
