@@ -5,7 +5,9 @@ body frame of frame k, WITHOUT gravity and without the v_k * dt term (the back-e
 see islam_gtsam/backend/problem.py). All intervals of a sequence are integrated at once: the
 IMU samples are cut into segments at the camera timestamps, laid out as a padded [K, S] grid
 (K intervals, S = most segments in one interval; padding has dt = 0 and is an exact no-op),
-and one vectorized step per segment column is taken, so the cost is S small batched steps.
+and every segment of every interval is integrated at once: the recursions are sums (cumulative sums over
+the segments) but for the orientations, whose chain is a log-depth scan of batched 3 x 3 products
+(`_integrate`), so an interval of ~10 samples costs about what a whole sequence does.
 
 Two integration schemes (`scheme`):
 - 'euler' (default, as frontend.imu.preintegration_scheme): each segment holds the last sample at or before its start (zero-order hold) and
@@ -223,6 +225,21 @@ def _gather(x: torch.Tensor, idx: np.ndarray, w: np.ndarray | None = None) -> to
     return (1.0 - wt) * x[i] + wt * x[torch.clamp(i + 1, max=x.shape[0] - 1)]
 
 
+def _prefix_products(E: torch.Tensor) -> torch.Tensor:
+    """Ordered prefix products along dim 1: out[:, j] = E[:, 0] @ E[:, 1] @ ... @ E[:, j] for E [K, S, 3, 3],
+    in ceil(log2 S) batched products (Hillis-Steele scan: each step joins a block with the one before it)."""
+    out, d, S = E, 1, E.shape[1]
+    while d < S:
+        out = torch.cat([out[:, :d], out[:, :-d] @ out[:, d:]], 1)
+        d *= 2
+    return out
+
+
+def _exclusive_cumsum(x: torch.Tensor) -> torch.Tensor:
+    """Sums over dim 1 of the entries before each one: [K, S, ...] -> [K, S, ...] (0 at j = 0)."""
+    return torch.cat([torch.zeros_like(x[:, :1]), torch.cumsum(x, 1)[:, :-1]], 1)
+
+
 def _integrate(
     grid: SegmentGrid,
     gyro: torch.Tensor,
@@ -233,103 +250,106 @@ def _integrate(
     with_cov: bool,
     integration_var: float,
 ):
+    """Every segment of every interval at once: the per-segment recursions (module doc) in closed form.
+
+    Segment j of an interval has rotation E_j = Exp(w_j dt_j), orientation R_j = E_0 .. E_j-1 at its start
+    (R_j+1 at its end), body-frame-k acceleration a_k,j (R_j a_j, or the midpoint mean). Then
+    v = sum_j a_k,j dt_j, p = sum_j (v_j dt_j + a_k,j dt_j^2 / 2) with v_j the sum before j, and the
+    bias Jacobians are sums of the same form (J_R,j = -R_j^T sum_{i<j} R_i+1 Jr_i dt_i). The covariance is
+    the sum over segments i of G_i diag(noise_i) G_i^T, G_i the first-order map of segment i's gyro and
+    accelerometer noise to the end state, written in frame-k coordinates (theta = R phi, dp, dv):
+      theta <- R_i+1 Jr_i dt_i n_g;  dv <- -[U_i]x R_i+1 Jr_i dt_i n_g + R_i dt_i n_a;
+      dp <- -[W_i]x R_i+1 Jr_i dt_i n_g + R_i dt_i (dt_i / 2 + T_i) n_a,
+    with u_j = R_j a_j dt_j, U_i = sum_{j>i} u_j, T_i = sum_{j>i} dt_j and
+    W_i = sum_{j>i} dt_j (sum_{i<l<j} u_l + u_j / 2): the same linear map as propagating the 9 x 9
+    covariance segment by segment (first-order steps in NavState-local coordinates), composed. Only the orientations are a
+    chain, taken as a log-depth scan; padding segments (dt = 0) contribute nothing.
+    """
     K, S = grid.dt_s.shape
     dtype, device = gyro.dtype, gyro.device
-    dt_all = torch.as_tensor(grid.dt_s, dtype=dtype, device=device)
+    dt = torch.as_tensor(grid.dt_s, dtype=dtype, device=device)  # [K, S]
+    dt1, dt2 = dt[..., None], dt[..., None, None]
     if scheme == "euler":
         w0 = w1 = _gather(gyro, grid.idx0)
         a0 = a1 = _gather(acc, grid.idx0)
     else:
         w0, w1 = _gather(gyro, grid.idx_a, grid.w_a), _gather(gyro, grid.idx_b, grid.w_b)
         a0, a1 = _gather(acc, grid.idx_a, grid.w_a), _gather(acc, grid.idx_b, grid.w_b)
-    # white noise of PSD q averaged over a segment of length dt has variance q / dt (gtsam: aCov / dt);
-    # padding (dt = 0) gets 0, and its B matrices are 0 anyway
-    inv_dt = torch.where(
-        dt_all > 0, 1.0 / torch.where(dt_all > 0, dt_all, torch.ones_like(dt_all)), torch.zeros_like(dt_all)
-    )[..., None]
-    gv, av = _gather(gpsd, grid.idx0) * inv_dt, _gather(apsd, grid.idx0) * inv_dt
+    phi = 0.5 * (w0 + w1) * dt1  # [K, S, 3]
+    E = so3_exp(phi)
+    R_end = _prefix_products(E)  # R_j+1
     eye = torch.eye(3, dtype=dtype, device=device)
-    R = eye.expand(K, 3, 3)
-    p = torch.zeros((K, 3), dtype=dtype, device=device)
-    v = torch.zeros((K, 3), dtype=dtype, device=device)
-    cov = torch.zeros((K, 9, 9), dtype=dtype, device=device)
-    # bias Jacobians (module doc of Preintegrated.bias_jac): J_R = dphi/db_g, J_pa, J_pg, J_va, J_vg
-    zero3 = torch.zeros((K, 3, 3), dtype=dtype, device=device)
-    J_R, J_pa, J_pg, J_va, J_vg = zero3, zero3, zero3, zero3, zero3
-    for j in range(S):
-        dt = dt_all[:, j, None]
-        w_mid = 0.5 * (w0[:, j] + w1[:, j])
-        E = so3_exp(w_mid * dt)
-        R_next = R @ E
-        dt3 = dt[..., None]
-        # R(b) = R_hat Exp(J_R db_g); one step: J_R+ = E^T J_R - Jr(w dt) dt
-        J_R_next = E.transpose(-1, -2) @ J_R - so3_right_jacobian(w_mid * dt) * dt3
-        # body-frame-k acceleration over the segment: rotated at the start (Euler, as gtsam),
-        # or the mean of both ends, each rotated by its own orientation (midpoint)
-        if scheme == "euler":
-            a_k = (R @ a0[:, j, :, None])[..., 0]
-            A_a = -R  # d a_k / d b_a
-            A_g = -R @ hat(a0[:, j]) @ J_R  # d(R Exp(J_R db) a) / d b_g = -R [a]x J_R
-        else:
-            a_k = 0.5 * ((R @ a0[:, j, :, None]) + (R_next @ a1[:, j, :, None]))[..., 0]
-            A_a = -0.5 * (R + R_next)
-            A_g = -0.5 * (R @ hat(a0[:, j]) @ J_R + R_next @ hat(a1[:, j]) @ J_R_next)
-        if with_cov:
-            a_body = 0.5 * (a0[:, j] + a1[:, j])
-            cov = _propagate_cov(cov, E, a_body, w_mid, dt, gv[:, j], av[:, j], integration_var)
-        p = p + v * dt + 0.5 * a_k * dt * dt
-        v = v + a_k * dt
-        J_pa = J_pa + J_va * dt3 + 0.5 * A_a * dt3 * dt3
-        J_pg = J_pg + J_vg * dt3 + 0.5 * A_g * dt3 * dt3
-        J_va = J_va + A_a * dt3
-        J_vg = J_vg + A_g * dt3
-        R, J_R = R_next, J_R_next
-    if with_cov:
-        cov = _navstate_to_frame_k(cov, R)
+    R_start = torch.cat([eye.expand(K, 1, 3, 3), R_end[:, :-1]], 1)  # R_j
+    B_theta = R_end @ so3_right_jacobian(phi) * dt2  # R_j+1 Jr_j dt_j: gyro noise / bias -> theta
+    C = _exclusive_cumsum(B_theta)
+    J_R_start = -R_start.transpose(-1, -2) @ C  # J_R at the start of segment j
+    J_R_end = -R_end.transpose(-1, -2) @ (C + B_theta)
+    Ra0 = (R_start @ a0[..., None])[..., 0]
+    if scheme == "euler":
+        a_k = Ra0
+        A_a = -R_start  # d a_k / d b_a
+        A_g = -R_start @ hat(a0) @ J_R_start  # d(R Exp(J_R db) a) / d b_g = -R [a]x J_R
+    else:
+        a_k = 0.5 * (Ra0 + (R_end @ a1[..., None])[..., 0])
+        A_a = -0.5 * (R_start + R_end)
+        A_g = -0.5 * (R_start @ hat(a0) @ J_R_start + R_end @ hat(a1) @ J_R_end)
+    dv = a_k * dt1
+    v_before = _exclusive_cumsum(dv)
+    p = (v_before * dt1 + 0.5 * a_k * dt1 * dt1).sum(1)
+    v = dv.sum(1)
+    R = R_end[:, -1]
+    J = {}
+    for name, A in (("a", A_a), ("g", A_g)):
+        dJ_v = A * dt2
+        J["v" + name] = dJ_v.sum(1)
+        J["p" + name] = (_exclusive_cumsum(dJ_v) * dt2 + 0.5 * A * dt2 * dt2).sum(1)
     bias_jac = torch.zeros((K, 9, 6), dtype=dtype, device=device)
-    bias_jac[:, 0:3, 3:6] = J_R
-    bias_jac[:, 3:6, 0:3], bias_jac[:, 3:6, 3:6] = J_pa, J_pg
-    bias_jac[:, 6:9, 0:3], bias_jac[:, 6:9, 3:6] = J_va, J_vg
+    bias_jac[:, 0:3, 3:6] = J_R_end[:, -1]
+    bias_jac[:, 3:6, 0:3], bias_jac[:, 3:6, 3:6] = J["pa"], J["pg"]
+    bias_jac[:, 6:9, 0:3], bias_jac[:, 6:9, 3:6] = J["va"], J["vg"]
+    cov = torch.zeros((K, 9, 9), dtype=dtype, device=device)
+    if with_cov:
+        cov = _covariance(dt, R_start, B_theta, 0.5 * (a0 + a1), gpsd, apsd, grid, integration_var)
+        cov = _theta_to_phi(cov, R)
     return R, p, v, cov, bias_jac
 
 
-def _propagate_cov(
-    cov: torch.Tensor,
-    E: torch.Tensor,
-    a: torch.Tensor,
-    w: torch.Tensor,
-    dt: torch.Tensor,
-    gvar: torch.Tensor,
-    avar: torch.Tensor,
-    integration_var: float,
-) -> torch.Tensor:
-    """One first-order step in NavState-local coordinates (derivation in the module docstring).
-
-    phi+ = E^T phi + Jr(w dt) dt n_g;  dv+ = E^T (dv - [a]x phi dt + n_a dt);
-    dp+ = E^T (dp + dv dt - 1/2 [a]x phi dt^2 + 1/2 n_a dt^2).
-    """
-    K = cov.shape[0]
-    Et = E.transpose(-1, -2)
-    ax = hat(a)
-    dt3 = dt[..., None]
-    A = torch.zeros((K, 9, 9), dtype=cov.dtype, device=cov.device)
-    A[:, 0:3, 0:3] = Et
-    A[:, 3:6, 0:3] = -0.5 * Et @ ax * dt3 * dt3
-    A[:, 3:6, 3:6] = Et
-    A[:, 3:6, 6:9] = Et * dt3
-    A[:, 6:9, 0:3] = -Et @ ax * dt3
-    A[:, 6:9, 6:9] = Et
-    Bg = so3_right_jacobian(w * dt) * dt3  # [K, 3, 3] on phi
-    Ba_p, Ba_v = 0.5 * Et * dt3 * dt3, Et * dt3
-    new = A @ cov @ A.transpose(-1, -2)
-    noise = torch.zeros_like(cov)
-    noise[:, 0:3, 0:3] = Bg @ (gvar[..., None] * Bg.transpose(-1, -2))
-    Ba = torch.cat([Ba_p, Ba_v], 1)  # [K, 6, 3] on [dp, dv]
-    noise[:, 3:9, 3:9] = Ba @ (avar[..., None] * Ba.transpose(-1, -2))
+def _covariance(dt, R_start, B_theta, a_body, gpsd, apsd, grid: SegmentGrid, integration_var: float):
+    """[K, 9, 9] covariance of (theta, dp, dv) in frame k (`_integrate`'s doc), theta = dR phi."""
+    K, S = dt.shape
+    dt1, dt2 = dt[..., None], dt[..., None, None]
+    # white noise of PSD q averaged over a segment of length dt has variance q / dt (gtsam: aCov / dt);
+    # padding (dt = 0) gets 0, and its maps are 0 anyway
+    inv_dt = torch.where(dt > 0, 1.0 / torch.where(dt > 0, dt, torch.ones_like(dt)), torch.zeros_like(dt))[..., None]
+    noise = torch.cat([_gather(gpsd, grid.idx0), _gather(apsd, grid.idx0)], -1) * inv_dt  # [K, S, 6]
+    u = (R_start @ a_body[..., None])[..., 0] * dt1  # R_j a_j dt_j
+    U_incl = torch.cumsum(u, 1)
+    U_after = U_incl[:, -1:] - U_incl  # sum_{j>i} u_j
+    T_after = dt.sum(1, keepdim=True) - torch.cumsum(dt, 1)  # sum_{j>i} dt_j
+    q = dt1 * (U_incl - u + 0.5 * u)  # dt_j (sum_{l<j} u_l + u_j / 2)
+    Q_after = q.sum(1, keepdim=True) - torch.cumsum(q, 1)  # sum_{j>i} q_j
+    W = Q_after - U_incl * T_after[..., None]
+    G = torch.zeros((K, S, 9, 6), dtype=dt.dtype, device=dt.device)
+    G[..., 0:3, 0:3] = B_theta
+    G[..., 3:6, 0:3] = -hat(W) @ B_theta
+    G[..., 6:9, 0:3] = -hat(U_after) @ B_theta
+    G[..., 3:6, 3:6] = R_start * (dt2 * (0.5 * dt2 + T_after[..., None, None]))
+    G[..., 6:9, 3:6] = R_start * dt2
+    Gt = G.permute(0, 2, 1, 3).reshape(K, 9, S * 6)
+    cov = (Gt * noise.reshape(K, 1, S * 6)) @ Gt.transpose(1, 2)
     if integration_var:
-        noise[:, 3:6, 3:6] += integration_var * dt3 * _eye3_like(cov)
-    # padded segments have dt = 0: E = I, A = I and zero noise, so they change nothing
-    return new + noise
+        cov[:, 3:6, 3:6] = cov[:, 3:6, 3:6] + integration_var * dt.sum(1)[:, None, None] * _eye3_like(cov)
+    return cov
+
+
+def _theta_to_phi(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
+    """(theta, dp, dv) -> (phi, dp, dv) with theta = dR phi: J = blockdiag(dR^T, I, I)."""
+    K = cov.shape[0]
+    J = torch.zeros((K, 9, 9), dtype=cov.dtype, device=cov.device)
+    J[:, 0:3, 0:3] = dR.transpose(-1, -2)
+    J[:, 3:6, 3:6] = _eye3_like(cov)
+    J[:, 6:9, 6:9] = _eye3_like(cov)
+    return J @ cov @ J.transpose(-1, -2)
 
 
 def _eye3_like(t: torch.Tensor) -> torch.Tensor:
@@ -344,11 +364,6 @@ def _rotate_pv(cov: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
     J[:, 3:6, 3:6] = M
     J[:, 6:9, 6:9] = M
     return J @ cov @ J.transpose(-1, -2)
-
-
-def _navstate_to_frame_k(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
-    # NavState-local dp_true = dp_hat + dR_hat delta: the frame-k perturbation is dR_hat delta
-    return _rotate_pv(cov, dR)
 
 
 def covariance_to_navstate(cov: torch.Tensor, dR: torch.Tensor) -> torch.Tensor:
