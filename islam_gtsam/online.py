@@ -1,9 +1,10 @@
 """`islam-gtsam run --online`: the streaming system, one iSAM2 update per frame.
 
-Frame by frame: read (prefetched in a thread), flow + stereo + pose net + scale of the pair
-(k-1, k) (StereoVO.pair_inputs and its network, batch of one), the IMU front-end over the pair's
-samples (denoiser and preintegration), the pair's measurements sanitized exactly as the batch run
-does (learning.measurements.to_problem), then one update of the native iSAM2 (backend/native.py:
+Frame by frame: read (prefetched in a thread), flow + stereo of the pair (k-1, k) (StereoVO.pair_inputs;
+with frontend.vo.threads > 1 in a worker thread, beside the network of the pair before), pose net + scale
+(its network, batch of one), the IMU front-end over the pair's samples (the streaming denoiser,
+frontend.imu.StreamingDenoiser: each window of the log evaluated once; the pair's preintegration alone),
+the pair's measurements sanitized exactly as the batch run does (learning.measurements.to_problem), then one update of the native iSAM2 (backend/native.py:
 GTSAM's own factors, no Python in the solver). The current pose of frame k is known when its
 update returns (`OnlineFrame`, handed to an optional callback, e.g. the viewer).
 
@@ -15,8 +16,8 @@ and `online_latency.json` (per-frame latency by part; median, p99, max; real-tim
 What the batch run does that this one does not (stated in the report's notes):
 - imperative learning (it needs the whole sequence's converged graph): learning.iterations is ignored;
 - loop closure: loop.enabled is ignored (the loop stage trains its vocabulary on the sequence);
-- the IMU denoiser sees each pair's samples plus IMU_CONTEXT_S before them, not the whole log, so its
-  smoothing near a pair's start can differ slightly from the batch run's.
+- the IMU denoiser's bias filter is causal (the batch run smooths over the whole log) and the window
+  still being recorded gets the last complete window's bias (StreamingDenoiser's doc).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +38,6 @@ from islam_gtsam.io_utils import write_json_atomic
 
 log = logging.getLogger(__name__)
 
-IMU_CONTEXT_S = 1.0  # IMU samples before a pair's start the IMU front-end sees (denoiser context)
 CAUSAL_FILE = "pvgo_causal.tum"
 LATENCY_FILE = "online_latency.json"
 
@@ -59,56 +60,41 @@ class OnlineFrame:
     latency_s: float
 
 
-def imu_pair(frontend, imu, t_prev_ns: int, t_now_ns: int, context_ns: int):
-    """ImuMeasurements of one camera interval [t_prev, t_now]: the IMU front-end's denoiser over the
-    samples of [t_prev - context, t_now] (its context), then the preintegration of only the interval's
-    own samples (ImuFrontend.measure preintegrates every sample it is given, ~0.5 ms each here).
-
-    Same numbers as frontend.measure(that window, [t_prev, t_now]) (tests/test_online.py)."""
-    import torch
-
+def imu_pair(frontend, imu, t_prev_ns: int, t_now_ns: int, stream=None):
+    """ImuMeasurements of one camera interval [t_prev, t_now] of the IMU log `imu` (the run's imu_window):
+    the samples that reach into the interval (the one held at t_prev, two before it for the integrator's
+    neighbours, one after t_now), corrected by the streaming denoiser `stream` (frontend.imu.StreamingDenoiser:
+    each window of the log evaluated once, when complete; None without a denoiser: raw samples, the
+    datasheet PSDs), then preintegrated alone (frontend.preintegration: the same numbers as that interval of
+    a batch preintegration, tests/frontend/test_preintegration_fast.py)."""
+    from islam_gtsam.data.sequence import ImuSamples
     from islam_gtsam.frontend.imu import ImuMeasurements
-    from islam_gtsam.frontend.imu_denoiser import denoise_sequence
     from islam_gtsam.frontend.preintegration import preintegrate
 
-    window = imu.between(t_prev_ns - context_ns, t_now_ns + 1)
     t_cam = np.array([t_prev_ns, t_now_ns], dtype=np.int64)
-    gyro, acc = frontend.raw_tensors(window)
-    if frontend.denoiser is not None:
-        param = next(frontend.denoiser.parameters())
-        g, a, psd = denoise_sequence(
-            frontend.denoiser,
-            gyro.to(param),
-            acc.to(param),
-            frontend.window,
-            frontend.context,
-            smooth=frontend.smooth_bias,
-        )
-        gyro, acc, psd = g.to(frontend.dtype), a.to(frontend.dtype), psd.to(frontend.dtype)
+    i0 = max(int(np.searchsorted(imu.t_ns, t_prev_ns, side="right")) - 3, 0)
+    i1 = min(int(np.searchsorted(imu.t_ns, t_now_ns, side="left")) + 2, len(imu))
+    samples = ImuSamples(imu.t_ns[i0:i1], imu.gyro_rad_s[i0:i1], imu.accel_m_s2[i0:i1])
+    if stream is not None:
+        gyro, acc, psd = stream.corrected(i0, i1)
         gyro_psd, acc_psd = psd[:, :3], psd[:, 3:]
     else:
+        if frontend.denoiser is not None:
+            raise IslamError("imu_pair: a front-end with a denoiser needs its StreamingDenoiser")
+        gyro, acc = frontend.raw_tensors(samples)
         gyro_psd, acc_psd = frontend.gyro_psd, frontend.acc_psd
-    # the samples that reach into the interval: from the one held at t_prev (two before, for the
-    # integrator's neighbours) to one after t_now
-    i0 = max(int(np.searchsorted(window.t_ns, t_prev_ns, side="right")) - 3, 0)
-    i1 = min(int(np.searchsorted(window.t_ns, t_now_ns, side="left")) + 2, len(window))
-    sub = slice(i0, i1)
-    per_sample = lambda x: x[sub] if torch.is_tensor(x) and x.ndim == 2 else x
     pre = preintegrate(
-        window.t_ns[sub],
-        gyro[sub],
-        acc[sub],
+        samples.t_ns,
+        gyro,
+        acc,
         t_cam,
         None,
         None,
-        per_sample(gyro_psd),
-        per_sample(acc_psd),
+        gyro_psd,
+        acc_psd,
         scheme=frontend.scheme,
         max_gap_s=frontend.max_gap_s,
     )
-    from islam_gtsam.data.sequence import ImuSamples
-
-    samples = ImuSamples(window.t_ns[sub], window.gyro_rad_s[sub], window.accel_m_s2[sub])
     valid = pre.valid & frontend._plausible(pre) & frontend._samples_ok(samples, t_cam)
     return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid, pre.bias_jac)
 
@@ -281,54 +267,99 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
     imu_frontend = build_imu_frontend(cfg, models.denoiser)
     pp = _PairProblem(N, t_ns, sequence.gravity_world, T0, v0, cfg)
     isam = NativeIsam2(pp.problem, cfg.backend)
-    parts = {name: np.zeros(N) for name in ("read", "vo", "imu", "backend", "callback", "frame")}
+    stream = None
+    if imu_frontend.denoiser is not None:
+        from islam_gtsam.frontend.imu import StreamingDenoiser
+
+        stream = StreamingDenoiser(imu_frontend, imu, need_psd=cfg.backend.use_covariances)
+    parts = {name: np.zeros(N) for name in ("read", "inputs", "vo", "imu", "backend", "callback", "frame")}
     causal = np.empty((N, 4, 4))
-    ctx_ns = int(IMU_CONTEXT_S * 1e9)
+    # frontend.vo.threads > 1: the flow + disparity of pair k -> k+1 run in a worker thread (one after the
+    # other: two busy threads on two cores) while this thread runs the pose net, scale, IMU and back-end of
+    # pair k - 1 -> k, as the batch run overlaps batches; 1: all in this thread
+    pipelined = vo.threads > 1
+    vo.threads = 1
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="online-inputs") if pipelined else None
+
+    def inputs_job(prev_left, left, prev_right):
+        t = time.perf_counter()
+        with torch.inference_mode():
+            out = vo.pair_inputs(prev_left, left, prev_right)
+        return out, time.perf_counter() - t
+
+    def submit(prev, cur):
+        if pool is None:
+            done: Future = Future()
+            done.set_result(inputs_job(prev[0], cur[0], prev[1]))
+            return done
+        return pool.submit(inputs_job, prev[0], cur[0], prev[1])
+
     t_start = time.perf_counter()
     frames = ((left, right) for _, left, right in sequence.frames(prefetch=2, last_right=False))
-    prev_left = prev_right = None
+    arrived = np.zeros(N)  # when frame k was read: its latency runs from there
+
+    def read(k):
+        t = time.perf_counter()
+        frame = next(frames)
+        arrived[k] = time.perf_counter()
+        parts["read"][k] = arrived[k] - t
+        return frame
+
     ctx.progress("online", 0, N)
-    with torch.inference_mode():
-        for k in range(N):
-            t0 = time.perf_counter()
-            left, right = next(frames)
-            t1 = time.perf_counter()
-            parts["read"][k] = t1 - t0
-            inputs, T_vo = None, np.eye(4)
-            if k == 0:
-                T, _ = isam.add_frame(0)
-                t4 = time.perf_counter()
-            else:
-                inputs = vo.pair_inputs(prev_left, left, prev_right)
-                out = vo._network(inputs, dt_all[k - 1 : k])
-                valid = out.valid.numpy().astype(bool)
-                T_vo = out.T_body.double().numpy()
-                T_vo[~valid] = np.eye(4)  # as the batch run: never pass an unusable motion on
-                vo_meas = VOMeasurements(
-                    dt_all[k - 1 : k],
-                    T_vo,
-                    valid,
-                    out.scale.double().numpy(),
-                    out.num_pixels.numpy(),
-                    out.rms_px.double().numpy(),
-                )
-                T_vo = T_vo[0]
-                t2 = time.perf_counter()
-                imu_meas = imu_pair(imu_frontend, imu, int(t_ns[k - 1]), int(t_ns[k]), ctx_ns)
-                pair = P.build_problem(vo_meas, imu_meas, sequence.gravity_world, T0, v0, cfg.backend.use_covariances)
-                pp.fill(k - 1, pair)
-                t3 = time.perf_counter()
-                T, _ = isam.add_frame(k)
-                t4 = time.perf_counter()
-                parts["vo"][k], parts["imu"][k], parts["backend"][k] = t2 - t1, t3 - t2, t4 - t3
-            causal[k] = T
-            if on_frame is not None:
-                on_frame(OnlineFrame(k, int(t_ns[k]), T, T_vo, left, inputs, t4 - t0))
-            t5 = time.perf_counter()
-            parts["callback"][k] = t5 - t4
-            parts["frame"][k] = t5 - t0
-            prev_left, prev_right = left, right
-            ctx.progress("online", k + 1, N)
+    try:
+        with torch.inference_mode():
+            cur = read(0)
+            T, _ = isam.add_frame(0)
+            t4 = time.perf_counter()
+            pending = None
+            if N > 1:
+                nxt = read(1)
+                pending = submit(cur, nxt)
+            for k in range(N):
+                inputs, T_vo = None, np.eye(4)
+                if k > 0:
+                    inputs, parts["inputs"][k] = pending.result()
+                    prev, cur = cur, nxt
+                    if k + 1 < N:  # the next pair's flow and disparity beside this pair's network
+                        nxt = read(k + 1)
+                        pending = submit(cur, nxt)
+                    t1 = time.perf_counter()
+                    out = vo._network(inputs, dt_all[k - 1 : k])
+                    valid = out.valid.numpy().astype(bool)
+                    T_vo = out.T_body.double().numpy()
+                    T_vo[~valid] = np.eye(4)  # as the batch run: never pass an unusable motion on
+                    vo_meas = VOMeasurements(
+                        dt_all[k - 1 : k],
+                        T_vo,
+                        valid,
+                        out.scale.double().numpy(),
+                        out.num_pixels.numpy(),
+                        out.rms_px.double().numpy(),
+                    )
+                    T_vo = T_vo[0]
+                    t2 = time.perf_counter()
+                    if stream is not None:
+                        stream.add_vo(int(t_ns[k - 1]), int(t_ns[k]), T_vo, bool(valid[0]))
+                    imu_meas = imu_pair(imu_frontend, imu, int(t_ns[k - 1]), int(t_ns[k]), stream)
+                    pair = P.build_problem(
+                        vo_meas, imu_meas, sequence.gravity_world, T0, v0, cfg.backend.use_covariances
+                    )
+                    pp.fill(k - 1, pair)
+                    t3 = time.perf_counter()
+                    T, _ = isam.add_frame(k)
+                    t4 = time.perf_counter()
+                    parts["vo"][k], parts["imu"][k], parts["backend"][k] = t2 - t1, t3 - t2, t4 - t3
+                causal[k] = T
+                if on_frame is not None:
+                    on_frame(OnlineFrame(k, int(t_ns[k]), T, T_vo, cur[0], inputs, t4 - arrived[k]))
+                t5 = time.perf_counter()
+                parts["callback"][k] = t5 - t4
+                parts["frame"][k] = t5 - arrived[k]
+                ctx.progress("online", k + 1, N)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True)
+        vo.close()
     stream_s = time.perf_counter() - t_start
     t = time.perf_counter()
     estimate, info = isam.finish()
@@ -355,7 +386,7 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
             f"VO: {int((~problem.vo_valid).sum())} of {N - 1} frame pairs flagged unusable "
             "(IMU-only edges in the graph)"
         )
-    for stage in ("read", "vo", "imu", "backend"):
+    for stage in ("read", "inputs", "vo", "imu", "backend"):
         ctx.timings[stage] = RS.StageTiming(float(parts[stage].sum()), N if stage in ("read", "backend") else N - 1)
     ctx.timings["backend"] = RS.StageTiming(float(parts["backend"].sum()) + finish_s, N)
     duration_s = float((t_ns[-1] - t_ns[0]) * 1e-9)

@@ -426,3 +426,127 @@ class ImuFrontend:
 def build_imu_frontend(cfg, denoiser: ImuDenoiser | None = None) -> ImuFrontend:
     """An ImuFrontend from a resolved `Config` (frontend.imu; data.max_imu_gap_s)."""
     return ImuFrontend(denoiser, cfg.frontend.imu, max_gap_s=cfg.data.max_imu_gap_s)
+
+
+class StreamingDenoiser:
+    """The IMU denoiser over a log that arrives as it is recorded (`run --online`): each sample's network
+    evidence is computed once, on the batch run's own windows.
+
+    The log is cut into the windows of `imu_denoiser.sequence_windows` (window W samples, each with the
+    `context` samples before it; the first window's context replicates the first sample), exactly as
+    `ImuFrontend.measure` cuts the same `imu_window` log. A window is evaluated (rest evidence Lam, eta and
+    its samples' PSDs, one network call) as soon as its last sample has arrived, and its evidence enters a
+    causal Kalman filter of the bias (`imu_denoiser.filter_bias`'s recursion, one step per window). So a
+    pair of frames costs the network nothing, except the pair after which a window completes (one window
+    of W + context samples, every W / rate_hz s).
+
+    What the corrections are, against the batch run's `measure`:
+    - samples of a complete window: the bias is the causal filter's estimate after that window, the PSDs
+      are the window's own: equal to `denoise_sequence(..., smooth=False)` (tested) with the rest veto of
+      the VO known when the window completed. The batch run (`smooth_bias`) smooths over the whole log:
+      there a standstill also corrects the motion before it; online it cannot.
+    - samples of the window still being recorded: the filter's prediction (the last complete window's
+      bias; zero before the first), and, where `need_psd` (backend.use_covariances: the only consumer of
+      the PSDs in the graph), the PSDs of a network run over the window's samples so far; otherwise the
+      model's prior PSDs (what the preintegration's covariance then carries, checked for plausibility only).
+
+    The VO's rest veto (`ImuFrontend.set_vo_motion`, same rule) is fed pair by pair (`add_vo`).
+    """
+
+    def __init__(self, frontend: ImuFrontend, imu: ImuSamples, need_psd: bool = False):
+        if frontend.denoiser is None:
+            raise IslamError("StreamingDenoiser needs an IMU denoiser (frontend.imu_denoiser)")
+        self.model = frontend.denoiser
+        self.frontend = frontend
+        self.window, self.context = int(frontend.window), int(frontend.context)
+        param = next(self.model.parameters())
+        gyro, acc = frontend.raw_tensors(imu)
+        self.t_ns = np.asarray(imu.t_ns, dtype=np.int64)
+        self.raw = torch.cat([gyro, acc], 1).to(param)  # [M, 6] on the network's device
+        self.need_psd = bool(need_psd)
+        self._P_inv = self.model.prior_precision(self.raw.device)
+        q = torch.tensor(self.model.random_walk, dtype=torch.float64, device=self.raw.device) ** 2
+        self._Q = torch.eye(3, dtype=torch.float64, device=self.raw.device) * (q * self.window / self.model.rate_hz)[:, None, None]
+        self._m = torch.zeros(2, 3, dtype=torch.float64, device=self.raw.device)
+        self.bias: list[torch.Tensor] = []  # [2, 3] causal estimate after window w
+        self.psd: list[torch.Tensor] = []  # [W, 6] PSDs of window w's samples
+        self._t_cam: list[int] = []
+        self._moving: list[bool] = []  # per camera interval, before dilation
+        self.network_calls = 0
+
+    def add_vo(self, t_prev_ns: int, t_now_ns: int, T_vo: np.ndarray, valid: bool) -> None:
+        """The VO of the interval [t_prev, t_now] (any frame: only |t| / dt is read), for the rest veto."""
+        if not self._t_cam:
+            self._t_cam.append(int(t_prev_ns))
+        self._t_cam.append(int(t_now_ns))
+        dt = max((int(t_now_ns) - int(t_prev_ns)) * 1e-9, 1e-9)
+        with np.errstate(invalid="ignore"):
+            speed = float(np.linalg.norm(np.asarray(T_vo, dtype=np.float64)[:3, 3])) / dt
+        self._moving.append(bool(valid) and not (speed <= self.frontend.rest_max_vo_speed_m_s))
+
+    def _rest_mask(self, idx: np.ndarray) -> torch.Tensor:
+        """[n] bool for log samples idx: may count as rest evidence (ImuFrontend.rest_sample_mask's rule on
+        the intervals known so far; all True before any VO)."""
+        if not self._moving:
+            return torch.ones(len(idx), dtype=torch.bool, device=self.raw.device)
+        moving = np.asarray(self._moving)
+        dilated = moving.copy()
+        dilated[1:] |= moving[:-1]
+        dilated[:-1] |= moving[1:]
+        k = np.clip(np.searchsorted(np.asarray(self._t_cam), self.t_ns[idx], side="right") - 1, 0, len(moving) - 1)
+        return torch.as_tensor(~dilated[k], device=self.raw.device)
+
+    def _inputs(self, w: int, end: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Network input [1, T, 6] and evidence mask [1, T] of window w over its samples before `end`."""
+        lo, hi = w * self.window - self.context, min((w + 1) * self.window, end)
+        idx = np.arange(lo, hi)
+        x = self.raw[np.clip(idx, 0, None)]  # the first window's context replicates the first sample
+        mask = torch.as_tensor(idx >= w * self.window, device=self.raw.device)
+        mask[idx >= 0] &= self._rest_mask(idx[idx >= 0])
+        return x[None], mask[None]
+
+    def _advance(self, available: int) -> None:
+        """Evaluate every window whose last sample is before `available` and step the filter over it."""
+        n_complete = min(available, len(self.raw)) // self.window
+        new = range(len(self.bias), n_complete)
+        if not new:
+            return
+        xs, masks = zip(*(self._inputs(w, available) for w in new))
+        lam, eta, _, psd = self.model.evidence(torch.cat(xs), torch.cat(masks))
+        self.network_calls += 1
+        for n, w in enumerate(new):
+            if w:
+                self._P_inv = torch.linalg.inv(torch.linalg.inv(self._P_inv) + self._Q)  # predict: P += Q
+            info = self._P_inv @ self._m[..., None]
+            self._P_inv = self._P_inv + lam[n]
+            self._m = torch.linalg.solve(self._P_inv, info + eta[n][..., None])[..., 0]
+            self.bias.append(self._m)
+            self.psd.append(psd[n, self.context :])
+
+    def corrected(self, i0: int, i1: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(gyro [n, 3], accel [n, 3], PSD [n, 6]) of log samples i0 .. i1 - 1, in the front-end's dtype, with
+        every sample before i1 arrived (the class doc says what they equal)."""
+        self._advance(i1)
+        W = self.window
+        prior_psd = torch.exp(self.model.log_prior_psd.to(self.raw.dtype))
+        corr, psd = [], []
+        for w in range(i0 // W, (i1 - 1) // W + 1):
+            lo, hi = max(i0, w * W), min(i1, (w + 1) * W)
+            if w < len(self.bias):
+                bias, p = self.bias[w], self.psd[w][lo - w * W : hi - w * W]
+            else:  # still being recorded: the filter's prediction
+                bias = self.bias[-1] if self.bias else torch.zeros_like(self._m)
+                if self.need_psd:
+                    x, m = self._inputs(w, i1)
+                    p = self.model.rest_logits_and_psd(x)[1][0, self.context :][lo - w * W : hi - w * W]
+                    self.network_calls += 1
+                else:
+                    p = prior_psd.expand(hi - lo, 6)
+            c = -self.model.clamp_bias(bias + self.model.offset()).reshape(1, 6).to(self.raw.dtype)
+            corr.append(c.expand(hi - lo, 6))
+            psd.append(p)
+        out = self.raw[i0:i1] + torch.cat(corr)
+        dtype, home = self.frontend.dtype, torch.device("cpu")
+        psd_all = torch.cat(psd).to(device=home, dtype=dtype)
+        out = out.to(device=home, dtype=dtype)
+        return out[:, :3], out[:, 3:], psd_all
