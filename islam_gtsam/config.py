@@ -103,7 +103,8 @@ class VOConfig:
     threads: int = _f(
         2,
         "Threads of the VO: 2 runs flow beside disparity + edges (OpenCV releases the GIL) and the pose net beside "
-        "the next batch; 1 = sequential (same numbers); more than 2 adds nothing.",
+        "the next batch (run --online: the next pair's flow + disparity beside this pair's pose net, scale, IMU "
+        "and iSAM2 update); 1 = sequential (same numbers); more than 2 adds nothing.",
     )
 
 

@@ -1,8 +1,8 @@
 """`islam-gtsam run --online`: the streaming system, one iSAM2 update per frame.
 
-Frame by frame: read (prefetched in a thread), flow + stereo of the pair (k-1, k) (StereoVO.pair_inputs;
-with frontend.vo.threads > 1 in a worker thread, beside the network of the pair before), pose net + scale
-(its network, batch of one), the IMU front-end over the pair's samples (the streaming denoiser,
+Frame by frame: read (prefetched in a thread), flow + stereo of the pair (k-1, k) (StereoVO.pair_inputs)
+and the pose network's regression (with frontend.vo.threads > 1 in a worker thread, beside the rest of the
+pair before), the pose net's epipolar refinement + the scale fit (batch of one), the IMU front-end over the pair's samples (the streaming denoiser,
 frontend.imu.StreamingDenoiser: each window of the log evaluated once; the pair's preintegration alone),
 the pair's measurements sanitized exactly as the batch run does (learning.measurements.to_problem), then one update of the native iSAM2 (backend/native.py:
 GTSAM's own factors, no Python in the solver). The current pose of frame k is known when its
@@ -97,6 +97,30 @@ def imu_pair(frontend, imu, t_prev_ns: int, t_now_ns: int, stream=None):
     )
     valid = pre.valid & frontend._plausible(pre) & frontend._samples_ok(samples, t_cam)
     return ImuMeasurements(pre.dt_s, pre.dR, pre.dp, pre.dv, pre.cov, valid, pre.bias_jac)
+
+
+def _regress(vo, inputs):
+    """The pose network's regression of a pair (the first half of StereoVO.forward): (intrinsics layer,
+    omega [1, 3], t_unit [1, 3]) on the network's device."""
+    from islam_gtsam.frontend.posenet import intrinsics_layer
+
+    _, _, h, w = inputs.flow.shape
+    dev = next((p.device for p in vo.posenet.parameters()), inputs.flow.device)
+    flow, intr = inputs.flow.to(dev), intrinsics_layer(inputs.K, h, w).to(dev)
+    return (flow, intr, *vo.posenet.regress(flow, intr))
+
+
+def _refine_and_scale(vo, inputs, regressed, dt_s: np.ndarray):
+    """The rest of StereoVO.forward on a regressed pair: the epipolar refinement and the scale fit, the
+    same numbers as vo._network(inputs, dt_s) (tests/test_online.py)."""
+    import torch
+
+    flow, intr, omega, t_unit = regressed
+    with vo.timer("pose net"):
+        omega, t_unit = vo.posenet.refine(flow, intr, omega, t_unit)
+        omega, t_unit = omega.to(inputs.flow.device), t_unit.to(inputs.flow.device)
+    with vo.timer("scale"):
+        return vo._scaled_motion(inputs, omega, t_unit, torch.as_tensor(dt_s))
 
 
 def _latency_summary(x: np.ndarray) -> dict:
@@ -274,9 +298,9 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
         stream = StreamingDenoiser(imu_frontend, imu, need_psd=cfg.backend.use_covariances)
     parts = {name: np.zeros(N) for name in ("read", "inputs", "vo", "imu", "backend", "callback", "frame")}
     causal = np.empty((N, 4, 4))
-    # frontend.vo.threads > 1: the flow + disparity of pair k -> k+1 run in a worker thread (one after the
-    # other: two busy threads on two cores) while this thread runs the pose net, scale, IMU and back-end of
-    # pair k - 1 -> k, as the batch run overlaps batches; 1: all in this thread
+    # frontend.vo.threads > 1: the flow, disparity and pose-net regression of pair k -> k+1 run in a worker
+    # thread (one after the other: two busy threads on two cores) while this thread runs the refinement,
+    # scale, IMU and back-end of pair k - 1 -> k, as the batch run overlaps batches; 1: all in this thread
     pipelined = vo.threads > 1
     vo.threads = 1
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="online-inputs") if pipelined else None
@@ -284,8 +308,9 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
     def inputs_job(prev_left, left, prev_right):
         t = time.perf_counter()
         with torch.inference_mode():
-            out = vo.pair_inputs(prev_left, left, prev_right)
-        return out, time.perf_counter() - t
+            inputs = vo.pair_inputs(prev_left, left, prev_right)
+            regressed = _regress(vo, inputs)
+        return (inputs, regressed), time.perf_counter() - t
 
     def submit(prev, cur):
         if pool is None:
@@ -318,13 +343,13 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
             for k in range(N):
                 inputs, T_vo = None, np.eye(4)
                 if k > 0:
-                    inputs, parts["inputs"][k] = pending.result()
+                    (inputs, regressed), parts["inputs"][k] = pending.result()
                     prev, cur = cur, nxt
                     if k + 1 < N:  # the next pair's flow and disparity beside this pair's network
                         nxt = read(k + 1)
                         pending = submit(cur, nxt)
                     t1 = time.perf_counter()
-                    out = vo._network(inputs, dt_all[k - 1 : k])
+                    out = _refine_and_scale(vo, inputs, regressed, dt_all[k - 1 : k])
                     valid = out.valid.numpy().astype(bool)
                     T_vo = out.T_body.double().numpy()
                     T_vo[~valid] = np.eye(4)  # as the batch run: never pass an unusable motion on

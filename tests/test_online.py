@@ -227,3 +227,30 @@ def test_viewer_without_online_is_a_one_line_error(real_data, tmp_path, capsys):
         capsys,
     )
     assert code == 1 and "add --online" in err
+
+
+def test_split_network_equals_the_vo_network(real_data):
+    """The online run regresses a pair in its worker thread and refines + scales it in the main one:
+    the same outputs as StereoVO's network on the same inputs (real EuRoC frames, shipped pose net)."""
+    import torch
+
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.frontend.vo import build_vo
+    from islam_gtsam.learning.checkpoint import load_models
+    from islam_gtsam.online import _refine_and_scale, _regress
+
+    cfg = load_config("euroc", {"data.max_frames": 3})
+    seq = open_sequence(real_data("euroc/V1_01_easy_micro"), cfg.data)
+    vo = build_vo(cfg, seq, load_models(cfg, True, []).posenet)
+    vo.posenet.eval()
+    assert vo.posenet.refine_iterations > 0
+    frames = [(left, right) for _, left, right in seq.frames(prefetch=0)]
+    dt = np.diff(seq.t_ns).astype(np.float64) * 1e-9
+    with torch.inference_mode():
+        for k in (1, 2):
+            inputs = vo.pair_inputs(frames[k - 1][0], frames[k][0], frames[k - 1][1])
+            a = _refine_and_scale(vo, inputs, _regress(vo, inputs), dt[k - 1 : k])
+            b = vo._network(inputs, dt[k - 1 : k])
+            for f in ("T_body", "omega", "t_unit", "scale", "valid", "rms_px"):
+                assert torch.equal(getattr(a, f), getattr(b, f)), f

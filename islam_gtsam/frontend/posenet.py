@@ -469,17 +469,25 @@ class PoseNet(nn.Module):
         if intrinsics.shape != flow.shape:
             raise ValueError(f"intrinsics layer must be {tuple(flow.shape)}, got {tuple(intrinsics.shape)}")
         omega, t_unit = self.regress(flow, intrinsics)
-        if self.refine_iterations:
-            omega, t_unit = epipolar_refine(
-                flow,
-                intrinsics,
-                omega,
-                t_unit,
-                self.refine_iterations,
-                stride=self.refine_stride,
-                weights=self.confidence(flow, intrinsics),
-            )
-        return omega, t_unit
+        return self.refine(flow, intrinsics, omega, t_unit)
+
+    def refine(
+        self, flow: torch.Tensor, intrinsics: torch.Tensor, omega: torch.Tensor, t_unit: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The second half of `forward`: `epipolar_refine` of the regressed (omega, t_unit) [B, 3] with this
+        model's iterations, stride and learned weights (unchanged with refine_iterations 0). `run --online`
+        regresses a pair in one thread and refines it in another."""
+        if not self.refine_iterations:
+            return omega, t_unit
+        return epipolar_refine(
+            flow,
+            intrinsics,
+            omega,
+            t_unit,
+            self.refine_iterations,
+            stride=self.refine_stride,
+            weights=self.confidence(flow, intrinsics),
+        )
 
     def confidence(self, flow: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor | None:
         """Weights [B, 1, h, w] for `epipolar_refine` (None without a head): the head's sigmoid
