@@ -296,7 +296,11 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
         from islam_gtsam.frontend.imu import StreamingDenoiser
 
         stream = StreamingDenoiser(imu_frontend, imu, need_psd=cfg.backend.use_covariances)
-    parts = {name: np.zeros(N) for name in ("read", "inputs", "vo", "imu", "backend", "callback", "frame")}
+    # frame: from its read to its pose (in a replay faster than the pipeline clears frames this includes
+    # waiting behind the frame before); service: its own work, inputs + the rest (what a frame waits for
+    # when frames arrive no faster than the pipeline clears them, e.g. a 20 Hz camera on a fast machine)
+    names = ("read", "inputs", "vo", "imu", "backend", "callback", "frame", "service")
+    parts = {name: np.zeros(N) for name in names}
     causal = np.empty((N, 4, 4))
     # frontend.vo.threads > 1: the flow, disparity and pose-net regression of pair k -> k+1 run in a worker
     # thread (one after the other: two busy threads on two cores) while this thread runs the refinement,
@@ -335,7 +339,7 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
         with torch.inference_mode():
             cur = read(0)
             T, _ = isam.add_frame(0)
-            t4 = time.perf_counter()
+            t4 = t1 = time.perf_counter()
             pending = None
             if N > 1:
                 nxt = read(1)
@@ -344,7 +348,7 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
                 inputs, T_vo = None, np.eye(4)
                 if k > 0:
                     (inputs, regressed), parts["inputs"][k] = pending.result()
-                    prev, cur = cur, nxt
+                    cur = nxt
                     if k + 1 < N:  # the next pair's flow and disparity beside this pair's network
                         nxt = read(k + 1)
                         pending = submit(cur, nxt)
@@ -380,6 +384,7 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
                 t5 = time.perf_counter()
                 parts["callback"][k] = t5 - t4
                 parts["frame"][k] = t5 - arrived[k]
+                parts["service"][k] = parts["inputs"][k] + (t5 - t1 if k > 0 else t5 - arrived[k])
                 ctx.progress("online", k + 1, N)
     finally:
         if pool is not None:
@@ -456,9 +461,10 @@ def format_online(result) -> str:
     if not o:
         return ""
     f, u = o["latency"]["frame"], o["isam2_update"]
+    s = o["latency"].get("service") or f
     return (
         f"online: {o['frames']} frames in {o['stream_s']:.1f} s ({o['fps']:.1f} frames/s, real-time factor "
         f"{o['real_time_factor']:.2f}); frame latency median {f['median_ms']:.1f} ms, p99 {f['p99_ms']:.1f} ms, "
-        f"max {f['max_ms']:.1f} ms; iSAM2 update median {u['median_ms']:.2f} ms, p99 {u['p99_ms']:.2f} ms, "
+        f"max {f['max_ms']:.1f} ms (its own work: median {s['median_ms']:.1f}, p99 {s['p99_ms']:.1f} ms); iSAM2 update median {u['median_ms']:.2f} ms, p99 {u['p99_ms']:.2f} ms, "
         f"max {u['max_ms']:.1f} ms; final settle {o['finish_s']:.2f} s"
     )

@@ -466,7 +466,10 @@ class StreamingDenoiser:
         self.need_psd = bool(need_psd)
         self._P_inv = self.model.prior_precision(self.raw.device)
         q = torch.tensor(self.model.random_walk, dtype=torch.float64, device=self.raw.device) ** 2
-        self._Q = torch.eye(3, dtype=torch.float64, device=self.raw.device) * (q * self.window / self.model.rate_hz)[:, None, None]
+        self._Q = (
+            torch.eye(3, dtype=torch.float64, device=self.raw.device)
+            * (q * self.window / self.model.rate_hz)[:, None, None]
+        )
         self._m = torch.zeros(2, 3, dtype=torch.float64, device=self.raw.device)
         self.bias: list[torch.Tensor] = []  # [2, 3] causal estimate after window w
         self.psd: list[torch.Tensor] = []  # [W, 6] PSDs of window w's samples

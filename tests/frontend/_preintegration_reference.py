@@ -3,7 +3,6 @@ cfbee8d), kept verbatim as the reference the rewrite is tested against (tests/fr
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from islam_gtsam.frontend.preintegration import Scheme, SegmentGrid, _gather, _rotate_pv

@@ -35,7 +35,9 @@ def _batch(seed: int = 0, noise_px: float = 0.4):
     return torch.cat(flows), torch.cat(intrs), torch.tensor(np.array(om0)), torch.tensor(np.array(t0)), weights.double()
 
 
-@pytest.mark.parametrize("stride, multi_start, weighted", [(1, True, False), (2, True, True), (2, False, False), (3, True, True)])
+@pytest.mark.parametrize(
+    "stride, multi_start, weighted", [(1, True, False), (2, True, True), (2, False, False), (3, True, True)]
+)
 def test_refinement_equals_the_previous_implementation(stride, multi_start, weighted):
     flow, intr, om0, t0, weights = _batch()
     kw = dict(stride=stride, multi_start=multi_start, weights=weights if weighted else None)
@@ -45,8 +47,14 @@ def test_refinement_equals_the_previous_implementation(stride, multi_start, weig
     # one pair at a time (the online run's batch of one) gives the batch's numbers
     for b in range(flow.shape[0]):
         one = PN.epipolar_refine(
-            flow[b : b + 1], intr[b : b + 1], om0[b : b + 1], t0[b : b + 1], 8, stride=stride,
-            multi_start=multi_start, weights=weights[b : b + 1] if weighted else None,
+            flow[b : b + 1],
+            intr[b : b + 1],
+            om0[b : b + 1],
+            t0[b : b + 1],
+            8,
+            stride=stride,
+            multi_start=multi_start,
+            weights=weights[b : b + 1] if weighted else None,
         )
         assert torch.allclose(one[0], new[0][b : b + 1], rtol=0, atol=1e-12)
         assert torch.allclose(one[1], new[1][b : b + 1], rtol=0, atol=1e-12)
