@@ -140,8 +140,8 @@ _LINE_SEL = _LINE_SEL.reshape(9, 36)
 
 
 def _residual_maps(E: torch.Tensor, inv_f: torch.Tensor, dE: torch.Tensor | None = None) -> torch.Tensor:
-    """[B, 9, C]: the linear maps that give, from P = x_b x_a^T [B, N, 9] in one product G = P @ maps,
-    everything a Gauss-Newton step needs of the Sampson residual of essential matrices E [B, 3, 3].
+    """[B, 9, C]: the linear maps that give, from P = x_b x_a^T [B, N, 9] in one product (P @ maps, computed
+    transposed by `_products`), everything a Gauss-Newton step needs of the Sampson residual of essential matrices E [B, 3, 3].
 
     Columns (C = 10 with dE [B, 5, 3, 3], else 5): [dE_0 .. dE_4 (the Jacobian's numerators, P vec(dE_m)),]
     e = x_b^T E x_a = P vec(E), and the epipolar lines' first two coefficients scaled by 1/fx, 1/fy:
@@ -158,15 +158,21 @@ def _residual_maps(E: torch.Tensor, inv_f: torch.Tensor, dE: torch.Tensor | None
 
 
 def _sampson_from(G: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(e [B, N], Sampson gradient norm in px [B, N]) from the last five columns of G = P @ _residual_maps."""
-    line = G[..., -4:]
-    grad_px = (line.square().sum(-1)).clamp_min(1e-18).sqrt()
-    return G[..., -5], grad_px
+    """(e [B, N], Sampson gradient norm in px [B, N]) from the last five rows of G = maps^T @ P^T [B, C, N]."""
+    line = G[:, -4:]
+    grad_px = (line[:, 0].square() + line[:, 1].square() + line[:, 2].square() + line[:, 3].square()).clamp_min(1e-18)
+    return G[:, -5], grad_px.sqrt()
+
+
+def _products(P_t: torch.Tensor, maps: torch.Tensor) -> torch.Tensor:
+    """G [B, C, N] = maps^T [B, C, 9] @ P^T [B, 9, N]: rows contiguous over the points (a long inner loop per
+    row: several times faster at B = 1 than [B, N, 9] @ [B, 9, C])."""
+    return maps.transpose(1, 2) @ P_t
 
 
 def _sampson_px(P, x_a, x_b, inv_f, E):
     """Sampson epipolar error in px [B, N] and its gradient norm [B, N] for essential matrices E [B, 3, 3]."""
-    e, grad_px = _sampson_from(P @ _residual_maps(E, inv_f))
+    e, grad_px = _sampson_from(_products(P.transpose(1, 2), _residual_maps(E, inv_f)))
     return e / grad_px, grad_px
 
 
@@ -175,10 +181,11 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
 
     conf [B, N] (or None): per-point confidences multiplying the Cauchy IRLS weights (learned, `PoseNet`).
 
-    Each step is two batched products over the N points: G = P @ maps [B, N, 10] (residual numerators,
+    Each step is two batched products over the N points: G = maps^T P^T [B, 10, N] (residual numerators,
     Sampson line coefficients, Jacobian numerators: `_residual_maps`), then the normal equations
     [J, r]^T W [J, r] [B, 6, 6] with J = G_dE / |grad|, r = e / |grad|.
     """
+    P_t = P.transpose(1, 2).contiguous()  # [B, 9, N]
     minus_hat_axes = -_hat(_AXES.to(R))[None]  # [1, 3, 3, 3]: -hat(e_k)
     w = torch.ones(P.shape[:2], dtype=R.dtype, device=R.device)
     last_width = len(robust_px) - 1
@@ -189,15 +196,15 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
         basis = _tangent_basis(t)
         # dE/d_omega_k = -hat(e_k) E (R <- R Exp(d_omega)); dE/da_j = R^T hat(b_j) (t <- t + basis a)
         dE = torch.cat([minus_hat_axes @ E[:, None], Rt[:, None] @ _hat(basis.transpose(1, 2))], 1)  # [B, 5, 3, 3]
-        G = P @ _residual_maps(E, inv_f, dE)  # [B, N, 10]
+        G = _products(P_t, _residual_maps(E, inv_f, dE))  # [B, 10, N]
         e, grad_px = _sampson_from(G)
         r = e / grad_px
         w = 1.0 / (1.0 + (r / c).square()) / (c * c)  # Cauchy IRLS weight, residuals in units of c
         if conf is not None:
             w = w * conf
-        # [J, r] = G[..., :6] / |grad| (column 5 of G is e): one product gives H = J^T W J and g = J^T W r
-        Jr = G[..., :6] / grad_px[..., None]
-        normal = (Jr * w[..., None]).transpose(1, 2) @ Jr  # [B, 6, 6]
+        # [J, r] = G[:, :6] / |grad| (row 5 of G is e): one product gives H = J^T W J and g = J^T W r
+        Jr = G[:, :6] / grad_px[:, None]
+        normal = (Jr * w[:, None]) @ Jr.transpose(1, 2)  # [B, 6, 6]
         H, g = normal[:, :5, :5], normal[:, :5, 5]
         deviation = torch.cat([_log(R_prior.transpose(1, 2) @ R), (basis * (t - t_prior)[..., None]).sum(1)], -1)
         # H + prior is symmetric positive definite: a Cholesky solve (no pivoting; _ex does not raise, so a pair
