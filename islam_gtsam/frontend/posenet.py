@@ -49,9 +49,14 @@ _HAT_GEN = hat(torch.eye(3, dtype=torch.float64)).reshape(3, 9)  # row k: hat(e_
 _AXES = torch.eye(3, dtype=torch.float64)
 
 
+def _like(c: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Constant c in x's dtype and device (itself when they match: no torch call, the refinement's usual case)."""
+    return c if c.dtype == x.dtype and c.device == x.device else c.to(x)
+
+
 def _hat(v: torch.Tensor) -> torch.Tensor:
     """Skew matrices of v [..., 3] -> [..., 3, 3], as torch_lie.hat, in one product."""
-    return (v @ _HAT_GEN.to(v)).unflatten(-1, (3, 3))
+    return (v @ _like(_HAT_GEN, v)).unflatten(-1, (3, 3))
 
 
 _SMALL_RAD = 1e-4  # torch_lie's series threshold
@@ -65,7 +70,7 @@ def _exp(omega: torch.Tensor) -> torch.Tensor:
     a = torch.where(small, 1.0 - theta2 / 6.0, theta.sin() / theta)
     b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - theta.cos()) / (theta * theta))
     K = _hat(omega)
-    return _AXES.to(omega) + a * K + b * (K @ K)
+    return _like(_AXES, omega) + a * K + b * (K @ K)
 
 
 _VEE_INDEX = torch.tensor([7, 2, 3])  # (R - R^T) flattened: entries (2, 1), (0, 2), (1, 0)
@@ -84,7 +89,7 @@ def _log(R: torch.Tensor) -> torch.Tensor:
 
 def _tangent_basis(t_unit: torch.Tensor) -> torch.Tensor:
     """Two unit vectors orthogonal to each unit vector t [B, 3] -> [B, 3, 2]."""
-    axes = _AXES.to(t_unit)
+    axes = _like(_AXES, t_unit)
     ref = torch.where(t_unit[:, :1].abs() < 0.9, axes[0], axes[1])
     b1 = torch.linalg.cross(t_unit, ref)
     b1 = b1 / b1.norm(dim=-1, keepdim=True)
@@ -150,7 +155,7 @@ def _residual_maps(E: torch.Tensor, inv_f: torch.Tensor, dE: torch.Tensor | None
     """
     B = E.shape[0]
     vec = E.reshape(B, 1, 9)
-    lines = (vec @ _LINE_SEL.to(E)).reshape(B, 9, 4) * inv_f.repeat(1, 2)[:, None]
+    lines = (vec @ _like(_LINE_SEL, E)).reshape(B, 9, 4) * inv_f.repeat(1, 2)[:, None]
     parts = [vec.transpose(1, 2), lines]
     if dE is not None:
         parts.insert(0, dE.reshape(B, 5, 9).transpose(1, 2))
@@ -186,7 +191,7 @@ def _gauss_newton(P, x_a, x_b, inv_f, R, t, R_prior, t_prior, iterations, robust
     [J, r]^T W [J, r] [B, 6, 6] with J = G_dE / |grad|, r = e / |grad|.
     """
     P_t = P.transpose(1, 2).contiguous()  # [B, 9, N]
-    minus_hat_axes = -_hat(_AXES.to(R))[None]  # [1, 3, 3, 3]: -hat(e_k)
+    minus_hat_axes = -_hat(_like(_AXES, R))[None]  # [1, 3, 3, 3]: -hat(e_k)
     w = torch.ones(P.shape[:2], dtype=R.dtype, device=R.device)
     last_width = len(robust_px) - 1
     for k in range(iterations):
