@@ -66,7 +66,7 @@ def test_online_frames_reach_the_callback(real_data, tmp_path):
     np.testing.assert_allclose(seen[-1].T_world_body[:3, 3], result.trajectories["PVGO"][-1][:3, 3], atol=0.05)
 
 
-def _v102_imu(real_data, seconds: float = 12.0):
+def _v102_imu(real_data, seconds: float = 6.0):
     from islam_gtsam.data.sequence import ImuSamples
 
     root = real_data("euroc/V1_02_medium_40s/mav0")
