@@ -26,7 +26,7 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,6 +121,16 @@ def _refine_and_scale(vo, inputs, regressed, dt_s: np.ndarray):
         omega, t_unit = omega.to(inputs.flow.device), t_unit.to(inputs.flow.device)
     with vo.timer("scale"):
         return vo._scaled_motion(inputs, omega, t_unit, torch.as_tensor(dt_s))
+
+
+class _Deferred:
+    """A job run when its result is asked for (the sequential online run's stand-in for a Future)."""
+
+    def __init__(self, fn):
+        self._fn = fn
+
+    def result(self):
+        return self._fn()
 
 
 def _latency_summary(x: np.ndarray) -> dict:
@@ -316,13 +326,6 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
             regressed = _regress(vo, inputs)
         return (inputs, regressed), time.perf_counter() - t
 
-    def submit(prev, cur):
-        if pool is None:
-            done: Future = Future()
-            done.set_result(inputs_job(prev[0], cur[0], prev[1]))
-            return done
-        return pool.submit(inputs_job, prev[0], cur[0], prev[1])
-
     t_start = time.perf_counter()
     frames = ((left, right) for _, left, right in sequence.frames(prefetch=2, last_right=False))
     arrived = np.zeros(N)  # when frame k was read: its latency runs from there
@@ -334,24 +337,27 @@ def _stream(ctx, sequence, models, T0, v0, on_frame, P, NativeIsam2, build_imu_f
         parts["read"][k] = arrived[k] - t
         return frame
 
+    def start(k, prev):
+        """Begin pair k - 1 -> k: read frame k and compute the pair's inputs; result() gives (frame k,
+        (inputs, regression), seconds). Pipelined: read now, inputs in the worker; else both when asked."""
+        if pool is None:
+            return _Deferred(lambda: (lambda f: (f, *inputs_job(prev[0], f[0], prev[1])))(read(k)))
+        frame = read(k)
+        return pool.submit(lambda: (frame, *inputs_job(prev[0], frame[0], prev[1])))
+
     ctx.progress("online", 0, N)
     try:
         with torch.inference_mode():
             cur = read(0)
             T, _ = isam.add_frame(0)
             t4 = t1 = time.perf_counter()
-            pending = None
-            if N > 1:
-                nxt = read(1)
-                pending = submit(cur, nxt)
+            pending = start(1, cur) if N > 1 else None
             for k in range(N):
                 inputs, T_vo = None, np.eye(4)
                 if k > 0:
-                    (inputs, regressed), parts["inputs"][k] = pending.result()
-                    cur = nxt
-                    if k + 1 < N:  # the next pair's flow and disparity beside this pair's network
-                        nxt = read(k + 1)
-                        pending = submit(cur, nxt)
+                    cur, (inputs, regressed), parts["inputs"][k] = pending.result()
+                    if k + 1 < N:  # the next pair's flow, disparity and regression beside this pair's rest
+                        pending = start(k + 1, cur)
                     t1 = time.perf_counter()
                     out = _refine_and_scale(vo, inputs, regressed, dt_all[k - 1 : k])
                     valid = out.valid.numpy().astype(bool)
