@@ -4,7 +4,7 @@
 
 The run itself is unchanged (same code path, same outputs); the back-end's input is written as
 well, so benchmarks/fusion_weights.py can re-solve it with other weights without the front-end.
-Where the pipeline has no `_solve` hook (a future refactor), it runs without saving and says so.
+Where `islam_gtsam.stages.first_pass` has no `solve` hook (a future refactor), it runs without saving and says so.
 """
 
 from __future__ import annotations
@@ -64,11 +64,11 @@ def load_problem(path: str | Path, with_loops: bool = True):
 
 
 def _install(out_dir: Path) -> bool:
-    from islam_gtsam import pipeline
+    from islam_gtsam.stages import first_pass
 
-    original = getattr(pipeline, "_solve", None)
+    original = getattr(first_pass, "solve", None)
     if original is None:
-        log.warning("islam_gtsam.pipeline has no _solve: running without saving problem.npz")
+        log.warning("islam_gtsam.stages.first_pass has no solve: running without saving problem.npz")
         return False
 
     def solve_and_save(problem, cfg, notes, *args, **kwargs):
@@ -78,7 +78,7 @@ def _install(out_dir: Path) -> bool:
             np.savez_compressed(fh, **problem_arrays(problem))
         return original(problem, cfg, notes, *args, **kwargs)
 
-    pipeline._solve = solve_and_save
+    first_pass.solve = solve_and_save
     return True
 
 

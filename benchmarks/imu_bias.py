@@ -24,24 +24,25 @@ def _problem(seq_path: Path, cache: Path):
     from islam_gtsam import pipeline
     from islam_gtsam.backend.problem import PVGOProblem
     from islam_gtsam.config import load_config
+    from islam_gtsam.stages import first_pass
 
     fields = [f.name for f in dataclasses.fields(PVGOProblem) if f.name != "loops"]
     if cache.is_file():
         z = np.load(cache, allow_pickle=False)
         return PVGOProblem(**{k: (z[k] if k in z.files else None) for k in fields}), z["t_ns"]
     captured = {}
-    original = pipeline._solve
+    original = first_pass.solve
 
     def capture(problem, cfg, notes):
         captured.setdefault("problem", problem)
         return original(problem, cfg, notes)
 
-    pipeline._solve = capture
+    first_pass.solve = capture
     try:
         cfg = load_config(None, {"learning.iterations": 0, "eval.plots": False, "backend.use_covariances": True})
         result = pipeline.run_sequence(seq_path, cfg, cache.with_suffix(".run"))
     finally:
-        pipeline._solve = original
+        first_pass.solve = original
     problem = captured["problem"]
     arrays = {k: getattr(problem, k) for k in fields if getattr(problem, k) is not None}
     np.savez(cache, t_ns=result.t_ns, **arrays)

@@ -1,6 +1,6 @@
 """DESIGN.md section 3's import rules, enforced on the source (ast, so lazy imports count too).
 
-geometry <- data <- sim, frontend, backend, evaluation <- learning, loop <- pipeline <- cli
+geometry <- data <- sim, frontend, backend, evaluation <- learning, loop <- stages <- pipeline <- cli
 factors:  gtsam + numpy only (never torch, never islam_gtsam)
 frontend: never gtsam; only geometry converts between gtsam, numpy and torch
 testing:  fixtures for tests and benchmarks; no product unit imports them
@@ -36,10 +36,11 @@ RANK = {
     "testing": 8,
     "run_state": 8,
     "viewer": 8,
-    "pipeline": 9,
-    "demo": 10,
-    "online": 10,
-    "cli": 11,
+    "stages": 9,
+    "pipeline": 10,
+    "demo": 11,
+    "online": 11,
+    "cli": 12,
 }
 THIRD_PARTY = ("torch", "gtsam", "pypose")
 

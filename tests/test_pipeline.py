@@ -248,7 +248,7 @@ def test_build_problem_with_true_vo_is_solved_to_the_truth(tiny_sequence):
     and the conventions of PVGOProblem agree end to end)."""
     from islam_gtsam.backend import solve
     from islam_gtsam.frontend.vo import VOMeasurements
-    from islam_gtsam.pipeline import _run_imu
+    from islam_gtsam.stages.first_pass import run_imu
 
     cfg = load_config("smoke", SMOKE)
     seq = open_sequence(tiny_sequence, cfg.data)
@@ -257,7 +257,7 @@ def test_build_problem_with_true_vo_is_solved_to_the_truth(tiny_sequence):
     T_rel = np.stack([invert_se3(T[k]) @ T[k + 1] for k in range(len(T) - 1)])
     K = len(T_rel)
     vo = VOMeasurements(np.diff(seq.t_ns) * 1e-9, T_rel, np.ones(K, bool), np.ones(K), np.ones(K), np.zeros(K))
-    _, _, imu_arrays = _run_imu(cfg, seq, None, [])
+    _, _, imu_arrays = run_imu(cfg, seq, None, [])
     problem = build_problem(vo, imu_arrays, seq.gravity_world, T[0], gt.v_world[0], False)
     np.testing.assert_allclose(imu_dead_reckoning(problem, cfg)[:, :3, 3], T[:, :3, 3], atol=5e-3)
     solved = solve(problem, cfg.backend)

@@ -248,8 +248,9 @@ def test_loops_json_records_the_mode_and_how_each_edge_was_measured(tmp_path):
     from islam_gtsam.loop.network_edges import apply_to_detection, measure_loop_edges
     from islam_gtsam.loop.record import LoopRecord
     from islam_gtsam.loop.verify import Verification
-    from islam_gtsam.pipeline import LOOPS_FILE, _Ctx, _loops_after_solve, _write_loops
-    from islam_gtsam.run_state import RunState
+    from islam_gtsam.run_state import LOOPS_FILE, RunState
+    from islam_gtsam.stages.context import RunContext
+    from islam_gtsam.stages.loops import loops_after_solve, write_loops
 
     cfg = Config()
     cov = np.diag([1e-4] * 3 + [1e-3] * 3)
@@ -284,9 +285,9 @@ def test_loops_json_records_the_mode_and_how_each_edge_was_measured(tmp_path):
     assert det.edges[0].covariance is None  # C_VO's noise
     assert set(result.inputs) == {(0, 60)}
 
-    ctx = _Ctx(cfg, tmp_path, RunState(tmp_path, tmp_path / "seq", cfg), lambda *a: None)
+    ctx = RunContext(cfg, tmp_path, RunState(tmp_path, tmp_path / "seq", cfg), lambda *a: None)
     ctx.loops = LoopRecord(det, None, np.eye(4), 0.11, offset=0, measurement="network", measurements=result.as_dict())
-    _write_loops(ctx)
+    write_loops(ctx)
     payload = json.loads((tmp_path / LOOPS_FILE).read_text())
     assert payload["measurement"] == "network"
     assert [(e["i"], e["measured_by"]) for e in payload["edges"]] == [(0, "network"), (2, "pnp-fallback")]
@@ -298,7 +299,7 @@ def test_loops_json_records_the_mode_and_how_each_edge_was_measured(tmp_path):
     solved = SimpleNamespace(
         info={"robust_loops": {"method": "dcs", "weights": [1.0, 0.0], "switched_off": [1], "edges": []}}
     )
-    out = _loops_after_solve(ctx, _problem_with(det.edges), solved)
+    out = loops_after_solve(ctx, _problem_with(det.edges), solved)
     assert [(e.i, e.j) for e in out.loops] == [(0, 60)]
     assert json.loads((tmp_path / LOOPS_FILE).read_text())["stats"]["rejected_by"]["dcs"] == 1
 

@@ -12,13 +12,14 @@ from islam_gtsam.config import Config
 from islam_gtsam.loop.detector import Candidate, LoopDetection, LoopStats
 from islam_gtsam.loop.record import LoopRecord
 from islam_gtsam.loop.verify import Verification
-from islam_gtsam.pipeline import LOOPS_FILE, _Ctx, _loops_after_solve, _write_loops
-from islam_gtsam.run_state import RunState
+from islam_gtsam.run_state import LOOPS_FILE, RunState
+from islam_gtsam.stages.context import RunContext
+from islam_gtsam.stages.loops import loops_after_solve, write_loops
 
 
 def test_switched_off_edges_are_marked_and_dropped(tmp_path):
     cfg = Config()
-    ctx = _Ctx(cfg, tmp_path, RunState(tmp_path, tmp_path / "seq", cfg), lambda *a: None)
+    ctx = RunContext(cfg, tmp_path, RunState(tmp_path, tmp_path / "seq", cfg), lambda *a: None)
     T = np.eye(4)
     cands = [
         Candidate(i, i + 60, i, i + 60, 0.3, Verification(i, i + 60, True, "", 50, 40, 0.8, "", T, np.eye(6)))
@@ -29,7 +30,7 @@ def test_switched_off_edges_are_marked_and_dropped(tmp_path):
     )
     prior = LoopEdge(0, 5, T, np.eye(6))  # an edge the problem had before the loop stage
     ctx.loops = LoopRecord(det, None, np.eye(4), 0.11, offset=1)
-    _write_loops(ctx)
+    write_loops(ctx)
     problem = PVGOProblem(
         np.ones(69),
         np.tile(T, (69, 1, 1)),
@@ -41,7 +42,7 @@ def test_switched_off_edges_are_marked_and_dropped(tmp_path):
     solved = SimpleNamespace(
         info={"robust_loops": {"method": "gnc", "weights": [1.0, 1.0, 0.0, 1.0], "switched_off": [2], "edges": []}}
     )
-    out = _loops_after_solve(ctx, problem, solved)
+    out = loops_after_solve(ctx, problem, solved)
     assert [(e.i, e.j) for e in out.loops] == [(0, 5), (0, 60), (2, 62)]
     payload = json.loads((tmp_path / LOOPS_FILE).read_text())
     by = {(c["i"], c["j"]): c for c in payload["candidates"]}
