@@ -112,12 +112,19 @@ def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...j->...i", A, x)
 
 
+def _bias_delta(db: np.ndarray | None) -> np.ndarray:
+    """db [M, 6], which every kernel given a bias_jac needs."""
+    if db is None:
+        raise ValueError("bias_jac given without db (the bias minus b_hat, [M, 6])")
+    return db
+
+
 def _split_bias(bias_jac: np.ndarray | None, db: np.ndarray | None, rows: slice):
     """(J [M, 3, 6] of `rows` of bias_jac [M, 9, 6], J @ db [M, 3]) or (None, 0)."""
     if bias_jac is None:
         return None, 0.0
     J = bias_jac[:, rows, :]
-    return J, _mv(J, db)
+    return J, _mv(J, _bias_delta(db))
 
 
 # ---------------------------------------------------------------- the three IMU constraints
@@ -137,10 +144,9 @@ def imu_rot(
         r, and with `jacobians` the blocks (H_Xi [M, 3, 6], H_Xj [M, 3, 6], H_B [M, 3, 6] or None).
     """
     Rc = dR
-    x = None
     if bias_jac is not None:
         J = bias_jac[:, 0:3, :]
-        x = _mv(J, db)
+        x = _mv(J, _bias_delta(db))
         Rc = dR @ so3_exp(x)
     RiT_Rj = np.swapaxes(Ri, -1, -2) @ Rj
     Rerr = np.swapaxes(Rc, -1, -2) @ RiT_Rj

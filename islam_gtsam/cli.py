@@ -137,20 +137,7 @@ def loops_cmd(
         claim_outputs(out_file.parent, [out_file.name])
     is_pairs = (sequence / "groundtruth.yaml").is_file() and (sequence / "left_img_0.png").is_file()
     seq = read_loop_pairs(sequence).sequence if is_pairs else open_sequence(sequence, cfg.data)
-    loop_cfg = cfg.loop
-    if is_pairs:
-        # isolated pairs (0, 1), (2, 3), ...: no neighbouring frames for the temporal check, and a
-        # pair's frames are 1 apart
-        changes: dict[str, Any] = {}
-        if loop_cfg.temporal_min_support:
-            changes["temporal_min_support"] = 0
-        if loop_cfg.min_frame_gap > 1:
-            changes["min_frame_gap"] = 1
-        if changes:
-            typer.echo(
-                "loop-pair folder: " + ", ".join(f"loop.{k}={v}" for k, v in changes.items()) + " (isolated pairs)"
-            )
-            loop_cfg = dataclasses.replace(loop_cfg, **changes)
+    loop_cfg = _isolated_pairs_config(cfg.loop) if is_pairs else cfg.loop
     # a bar over the keyframes' feature extraction (each keyframe is read once)
     from tqdm import tqdm
 
@@ -169,6 +156,30 @@ def loops_cmd(
         det = detect_loops(seq, loop_cfg, seed=cfg.seed)
     finally:
         bar.close()
+    _echo_loops(det)
+    if out_file is not None:
+        write_json_atomic(out_file, detection_to_dict(det))
+        typer.echo(f"wrote {out_file}")
+
+
+def _isolated_pairs_config(loop_cfg):
+    """The loop config for a loop-pair folder: isolated pairs (0, 1), (2, 3), ... have no neighbouring
+    frames for the temporal check, and a pair's frames are 1 apart (the changes are printed)."""
+    import dataclasses
+
+    changes: dict[str, Any] = {}
+    if loop_cfg.temporal_min_support:
+        changes["temporal_min_support"] = 0
+    if loop_cfg.min_frame_gap > 1:
+        changes["min_frame_gap"] = 1
+    if not changes:
+        return loop_cfg
+    typer.echo("loop-pair folder: " + ", ".join(f"loop.{k}={v}" for k, v in changes.items()) + " (isolated pairs)")
+    return dataclasses.replace(loop_cfg, **changes)
+
+
+def _echo_loops(det) -> None:
+    """One line per accepted loop edge (frames, |t| m, PnP inliers, RMS px), then the detection's stats."""
     for e in det.edges:
         v = next(v for v in det.verifications if (v.match, v.query) == (e.i, e.j))
         typer.echo(
@@ -181,9 +192,6 @@ def loops_cmd(
         f"{s.ms_features_per_frame:.0f} ms/frame features, {s.ms_per_query:.0f} ms/query; "
         f"rejected by: {s.rejected_by or 'none'}"
     )
-    if out_file is not None:
-        write_json_atomic(out_file, detection_to_dict(det))
-        typer.echo(f"wrote {out_file}")
 
 
 @app.command("pretrain")
@@ -385,11 +393,9 @@ def run_cmd(
         "data.start_s": start_s,
         "data.duration_s": duration_s,
         "data.rosbag_topics": topics,
+        **({"backend.enabled": False, "learning.iterations": 0} if frontend_only else {}),
+        **({"loop.enabled": True} if loops else {}),
     }
-    if frontend_only:
-        flags.update({"backend.enabled": False, "learning.iterations": 0})
-    if loops:
-        flags["loop.enabled"] = True
     overrides = {
         **parse_overrides(set_),
         **{k: v for k, v in flags.items() if v is not None},
@@ -473,11 +479,8 @@ def synth_cmd(
     """Render a synthetic stereo-inertial sequence with ground truth (resumes an interrupted render)."""
     import os
 
-    from tqdm import tqdm
-
-    from islam_gtsam.config import load_config, to_yaml
+    from islam_gtsam.config import load_config
     from islam_gtsam.sim.gap import preset_overrides
-    from islam_gtsam.sim.synth import synthesize
 
     if (trajectory is None) == (profile is None):
         raise IslamError("give exactly one of --trajectory FILE or --profile room|street")
@@ -500,6 +503,17 @@ def synth_cmd(
         **{k: v for k, v in flags.items() if v is not None},
     }
     cfg = load_config(config, overrides)
+    typer.echo(f"wrote {_render(out, cfg, jobs if jobs != 0 else (os.cpu_count() or 1))}")
+
+
+def _render(out: Path, cfg, jobs: int) -> Path:
+    """synthesize(out, cfg.sim) with a progress bar over the frames; the folder written."""
+    from tqdm import tqdm
+
+    from islam_gtsam.config import to_yaml
+    from islam_gtsam.io_utils import ensure_writable_dir, write_error
+    from islam_gtsam.sim.synth import synthesize
+
     bars: list = []  # the bar opens with the first frame, after the plan (and its errors)
 
     def progress(done: int, total: int) -> None:
@@ -507,25 +521,15 @@ def synth_cmd(
             bars.append(tqdm(total=total, unit="frame", desc="synth"))
         bars[0].update(done - bars[0].n)
 
-    from islam_gtsam.io_utils import ensure_writable_dir, write_error
-
     # OUT.partial/ is made beside OUT, then renamed onto it: the parent must take files
     ensure_writable_dir(out.resolve().parent)
     try:
-        path = synthesize(
-            out,
-            cfg.sim,
-            cfg.seed,
-            progress=progress,
-            config_yaml=to_yaml(cfg),
-            jobs=jobs if jobs != 0 else (os.cpu_count() or 1),
-        )
+        return synthesize(out, cfg.sim, cfg.seed, progress=progress, config_yaml=to_yaml(cfg), jobs=jobs)
     except OSError as exc:  # e.g. a folder that cannot be made: the render so far is resumable
         raise write_error(exc.filename or out, exc) from None
     finally:
         for bar in bars:
             bar.close()
-    typer.echo(f"wrote {path}")
 
 
 @app.command("solve-g2o")

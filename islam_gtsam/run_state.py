@@ -51,8 +51,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
-from islam_gtsam.config import Config, to_yaml
+from islam_gtsam.config import Config, to_dict, to_yaml
 from islam_gtsam.data.trajectory_io import write_kitti_poses, write_tum
 from islam_gtsam.errors import IslamError
 from islam_gtsam.io_utils import ensure_writable_dir, provenance, write_json_atomic
@@ -443,6 +444,8 @@ def _check_matches(out_dir: Path, previous: dict[str, Any], fingerprint: str, cf
 
 def _trainer_iteration(path: Path) -> int:
     """The iteration of the trainer's resume state; a corrupt file is one line saying what to do."""
+    # lazy: learning.checkpoint imports torch and the networks; the commands that only claim a folder
+    # (eval -o, loops -o, solve-g2o -o) need neither
     from islam_gtsam.learning.checkpoint import load_checkpoint
 
     try:
@@ -458,10 +461,6 @@ def _trainer_iteration(path: Path) -> int:
 
 def _changed_keys(out_dir: Path, cfg: Any, limit: int = 4) -> str:
     """'learning.iterations 8 -> 2, ...': the keys where the folder's config.yaml differs from cfg."""
-    import yaml
-
-    from islam_gtsam.config import to_dict
-
     try:
         old = yaml.safe_load((out_dir / "config.yaml").read_text()) or {}
     except (OSError, yaml.YAMLError):

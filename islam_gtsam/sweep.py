@@ -297,32 +297,41 @@ def _run_processes(jobs: list[_Job], name: str, workers: int, retries: int, fini
                 if obj not in running:
                     continue
                 job, proc, conn = running.pop(obj)
-                proc.join()
-                if job.index not in messages and conn.poll():
-                    try:
-                        messages[job.index] = conn.recv()
-                    except (EOFError, OSError):
-                        pass
-                conn.close()
-                msg = messages.pop(job.index, None)
-                if msg is not None and msg[0] == "ok":
-                    finish(job, msg[1])
-                    continue
-                if msg is not None:
-                    job.errors.append(msg[1])
-                    log.debug("task %s: %s", job.task.name, msg[2])
-                else:
-                    job.errors.append(f"worker died (exit code {proc.exitcode})")
-                if job.attempt <= retries:
-                    log.warning("task %s failed (%s); retrying", job.task.name, job.errors[-1])
+                if not _settle_process(job, proc, conn, messages, retries, finish):
                     queue.insert(0, job)
-                else:
-                    finish(job, None)
     finally:
         for _, proc, conn in running.values():  # interrupted: stop the children of this sweep
             proc.terminate()
             proc.join(5)
             conn.close()
+
+
+def _settle_process(
+    job: _Job, proc: Any, conn: Any, messages: dict[int, tuple], retries: int, finish: Callable
+) -> bool:
+    """A task's process has exited: finish the job with its mark (or None once its retries are spent),
+    recording the error; returns False where the job is to be retried."""
+    proc.join()
+    if job.index not in messages and conn.poll():
+        try:
+            messages[job.index] = conn.recv()
+        except (EOFError, OSError):
+            pass
+    conn.close()
+    msg = messages.pop(job.index, None)
+    if msg is not None and msg[0] == "ok":
+        finish(job, msg[1])
+        return True
+    if msg is not None:
+        job.errors.append(msg[1])
+        log.debug("task %s: %s", job.task.name, msg[2])
+    else:
+        job.errors.append(f"worker died (exit code {proc.exitcode})")
+    if job.attempt <= retries:
+        log.warning("task %s failed (%s); retrying", job.task.name, job.errors[-1])
+        return False
+    finish(job, None)
+    return True
 
 
 def ray_available() -> bool:
@@ -340,6 +349,34 @@ def _ray_pythonpath() -> str:
     return os.pathsep.join(dict.fromkeys(paths))
 
 
+def _init_ray(ray: Any, workers: int, address: str | None) -> None:
+    """ray.init on the cluster at address, or a local one of `workers` CPUs, with this process's
+    PYTHONPATH and data / thread variables in the workers' environment."""
+    runtime_env = {
+        "env_vars": {
+            "PYTHONPATH": _ray_pythonpath(),
+            **{
+                k: os.environ[k]
+                for k in ("ISLAM_DATA", "ISLAM_RENDERS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+                if k in os.environ
+            },
+        }
+    }
+    kwargs: dict[str, Any] = {"runtime_env": runtime_env, "log_to_driver": False, "include_dashboard": False}
+    if address:
+        kwargs["address"] = address
+    else:
+        kwargs.update(num_cpus=workers, address="local")
+    log.info("starting ray (%s)", address or f"local, {workers} CPUs")
+    try:
+        ray.init(**kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise IslamError(
+            f"cannot reach the Ray cluster at {address}: {_error_line(exc)}; "
+            "check --address / RAY_ADDRESS or run without it"
+        ) from None
+
+
 def _run_ray(jobs: list[_Job], name: str, workers: int, retries: int, finish: Callable, address: str | None) -> None:
     try:
         import ray
@@ -347,32 +384,9 @@ def _run_ray(jobs: list[_Job], name: str, workers: int, retries: int, finish: Ca
         raise IslamError(
             "backend 'ray' needs Ray: pip install 'islam-gtsam[cluster]' (or use --backend process)"
         ) from None
-    started = False
-    if not ray.is_initialized():
-        runtime_env = {
-            "env_vars": {
-                "PYTHONPATH": _ray_pythonpath(),
-                **{
-                    k: os.environ[k]
-                    for k in ("ISLAM_DATA", "ISLAM_RENDERS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-                    if k in os.environ
-                },
-            }
-        }
-        kwargs: dict[str, Any] = {"runtime_env": runtime_env, "log_to_driver": False, "include_dashboard": False}
-        if address:
-            kwargs["address"] = address
-        else:
-            kwargs.update(num_cpus=workers, address="local")
-        log.info("starting ray (%s)", address or f"local, {workers} CPUs")
-        try:
-            ray.init(**kwargs)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise IslamError(
-                f"cannot reach the Ray cluster at {address}: {_error_line(exc)}; "
-                "check --address / RAY_ADDRESS or run without it"
-            ) from None
-        started = True
+    started = not ray.is_initialized()
+    if started:
+        _init_ray(ray, workers, address)
     remote = ray.remote(num_cpus=1, max_retries=0)(execute_task)
     pending: dict[Any, _Job] = {}
 

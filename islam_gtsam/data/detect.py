@@ -12,6 +12,8 @@ import json
 import logging
 from pathlib import Path
 
+import numpy as np
+
 from islam_gtsam.config import DataConfig
 from islam_gtsam.data import trajectory_io
 from islam_gtsam.data.euroc import read_euroc
@@ -136,8 +138,6 @@ def open_sequence(path: str | Path, data_cfg: DataConfig | None = None) -> Seque
 def _time_range(sequence: Sequence, cfg: DataConfig) -> tuple[int, int]:
     """(first frame, frame count after the stride) of data.start_s / data.duration_s, counted from
     frame data.start_frame; with data.max_frames the smaller count."""
-    import numpy as np
-
     t = sequence.t_ns
     base = int(t[cfg.start_frame])
     t_first = base + int(round(cfg.start_s * 1e9))

@@ -82,7 +82,41 @@ def read_g2o_3d(path: str | Path) -> PoseGraph3D:
     path = Path(path)
     if not path.is_file():
         raise IslamError(f"pose graph {path} does not exist")
-    ids, poses, edges, meas, infos = [], [], [], [], []
+    ids, poses, edges, meas, infos = _read_g2o_3d_lines(path)
+    if not ids:
+        raise IslamError(f"{path}: no VERTEX_SE3:QUAT lines; is it a 3D g2o pose graph?")
+    poses_a, meas_a = np.asarray(poses), np.asarray(meas).reshape(-1, 7)
+    table = np.concatenate([poses_a, meas_a]) if len(meas) else poses_a
+    if not np.all(np.isfinite(table)) or (infos and not np.all(np.isfinite(infos))):
+        raise IslamError(f"{path}: contains NaN or infinite numbers")
+    order = np.argsort(ids)
+    vertex_ids = np.asarray(ids, dtype=np.int64)[order]
+    if np.any(np.diff(vertex_ids) == 0):
+        raise IslamError(f"{path}: duplicate vertex ids")
+    position = {int(v): n for n, v in enumerate(vertex_ids)}
+    try:
+        ei = np.array([position[i] for i, _ in edges], dtype=np.int64)
+        ej = np.array([position[j] for _, j in edges], dtype=np.int64)
+    except KeyError as exc:
+        raise IslamError(f"{path}: an edge refers to vertex {exc.args[0]}, which the file does not define") from None
+    T_world = make_se3(quat_xyzw_to_rotmat(poses_a[order, 3:7]), poses_a[order, :3])
+    T_ij = make_se3(quat_xyzw_to_rotmat(meas_a[:, 3:7]), meas_a[:, :3]) if len(meas) else np.zeros((0, 4, 4))
+    info = (
+        information_g2o_to_gtsam(np.stack([_upper_to_full(np.asarray(x)) for x in infos]))
+        if infos
+        else np.zeros((0, 6, 6))
+    )
+    return PoseGraph3D(vertex_ids, T_world, ei, ej, T_ij, info, name=path.stem)
+
+
+def _read_g2o_3d_lines(path: Path) -> tuple[list, list, list, list, list]:
+    """(vertex ids, vertex [x y z qx qy qz qw], edges (i, j), edge [x y z qx qy qz qw], edge information
+    upper triangles [21]) as the lines of the file give them; other tags skipped (2D ones refused)."""
+    ids: list[int] = []
+    poses: list[list[float]] = []
+    edges: list[tuple[int, int]] = []
+    meas: list[list[float]] = []
+    infos: list[list[float]] = []
     skipped: dict[str, int] = {}
     with path.open() as handle:
         for line_no, line in enumerate(handle, 1):
@@ -110,30 +144,7 @@ def read_g2o_3d(path: str | Path) -> PoseGraph3D:
                 raise IslamError(f"{path} line {line_no}: malformed {tag} line ({exc})") from None
     for tag, count in skipped.items():
         log.info("%s: skipped %d '%s' lines", path.name, count, tag)
-    if not ids:
-        raise IslamError(f"{path}: no VERTEX_SE3:QUAT lines; is it a 3D g2o pose graph?")
-    poses_a, meas_a = np.asarray(poses), np.asarray(meas).reshape(-1, 7)
-    table = np.concatenate([poses_a, meas_a]) if len(meas) else poses_a
-    if not np.all(np.isfinite(table)) or (infos and not np.all(np.isfinite(infos))):
-        raise IslamError(f"{path}: contains NaN or infinite numbers")
-    order = np.argsort(ids)
-    vertex_ids = np.asarray(ids, dtype=np.int64)[order]
-    if np.any(np.diff(vertex_ids) == 0):
-        raise IslamError(f"{path}: duplicate vertex ids")
-    position = {int(v): n for n, v in enumerate(vertex_ids)}
-    try:
-        ei = np.array([position[i] for i, _ in edges], dtype=np.int64)
-        ej = np.array([position[j] for _, j in edges], dtype=np.int64)
-    except KeyError as exc:
-        raise IslamError(f"{path}: an edge refers to vertex {exc.args[0]}, which the file does not define") from None
-    T_world = make_se3(quat_xyzw_to_rotmat(poses_a[order, 3:7]), poses_a[order, :3])
-    T_ij = make_se3(quat_xyzw_to_rotmat(meas_a[:, 3:7]), meas_a[:, :3]) if len(meas) else np.zeros((0, 4, 4))
-    info = (
-        information_g2o_to_gtsam(np.stack([_upper_to_full(np.asarray(x)) for x in infos]))
-        if infos
-        else np.zeros((0, 6, 6))
-    )
-    return PoseGraph3D(vertex_ids, T_world, ei, ej, T_ij, info, name=path.stem)
+    return ids, poses, edges, meas, infos
 
 
 def non_positive_definite_edges(graph: PoseGraph3D) -> np.ndarray:

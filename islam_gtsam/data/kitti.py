@@ -189,22 +189,9 @@ _FRAME_RE = re.compile(r"^(?P<prefix>.+)-(?P<index>\d+)(?P<right>-R)?\.png$")
 
 def read_kitti_frames_excerpt(folder: Path) -> Sequence:
     """The sparse-frame excerpt layout (see the module docstring) -> Sequence of the frames present."""
-    calib_path = folder / "calib.yaml"
-    try:
-        calib = yaml.safe_load(calib_path.read_text())
-        fx, fy, cx, cy = (float(calib[k]) for k in ("fx", "fy", "cx", "cy"))
-        baseline_m, width, height = float(calib["baseline_m"]), int(calib["width"]), int(calib["height"])
-    except (yaml.YAMLError, KeyError, TypeError, ValueError):
-        raise IslamError(f"{calib_path}: needs fx, fy, cx, cy, baseline_m, width, height") from None
-    left: dict[int, Path] = {}
-    right: dict[int, Path] = {}
-    for p in folder.glob("*.png"):
-        m = _FRAME_RE.match(p.name)
-        if m:
-            (right if m["right"] else left)[int(m["index"])] = p
+    camera, baseline_m = _excerpt_calibration(folder / "calib.yaml")
+    left, right = _excerpt_frames(folder)
     index = np.array(sorted(left), dtype=np.int64)
-    if index.size == 0:
-        raise IslamError(f"{folder}: no left frames <prefix>-<N>.png")
     times_path, poses_path = _one_file(folder, "*_times.txt"), _one_file(folder, "*_poses.txt")
     assert times_path is not None  # _one_file raises for a missing timestamps file
     times_ns = read_kitti_times(times_path)
@@ -233,7 +220,7 @@ def read_kitti_frames_excerpt(folder: Path) -> Sequence:
         format="kitti",
         root=str(folder),
         t_ns=times_ns[index],
-        camera=PinholeCamera(fx, fy, cx, cy, width, height),
+        camera=camera,
         baseline_m=baseline_m,
         T_body_cam0=np.eye(4),
         load_stereo=load_stereo,
@@ -248,6 +235,30 @@ def read_kitti_frames_excerpt(folder: Path) -> Sequence:
         },
         load_left=lambda k: read_gray(left_files[k]),
     )
+
+
+def _excerpt_calibration(calib_path: Path) -> tuple[PinholeCamera, float]:
+    """(rectified cam0 PinholeCamera, baseline_m) of an excerpt's calib.yaml."""
+    try:
+        calib = yaml.safe_load(calib_path.read_text())
+        fx, fy, cx, cy = (float(calib[k]) for k in ("fx", "fy", "cx", "cy"))
+        baseline_m, width, height = float(calib["baseline_m"]), int(calib["width"]), int(calib["height"])
+    except (yaml.YAMLError, KeyError, TypeError, ValueError):
+        raise IslamError(f"{calib_path}: needs fx, fy, cx, cy, baseline_m, width, height") from None
+    return PinholeCamera(fx, fy, cx, cy, width, height), baseline_m
+
+
+def _excerpt_frames(folder: Path) -> tuple[dict[int, Path], dict[int, Path]]:
+    """(left, right): frame index -> <prefix>-<N>.png / <prefix>-<N>-R.png; at least one left frame."""
+    left: dict[int, Path] = {}
+    right: dict[int, Path] = {}
+    for p in folder.glob("*.png"):
+        m = _FRAME_RE.match(p.name)
+        if m:
+            (right if m["right"] else left)[int(m["index"])] = p
+    if not left:
+        raise IslamError(f"{folder}: no left frames <prefix>-<N>.png")
+    return left, right
 
 
 def _one_file(folder: Path, pattern: str) -> Path | None:

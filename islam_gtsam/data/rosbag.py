@@ -26,8 +26,17 @@ from pathlib import Path
 
 import numpy as np
 
+from islam_gtsam.data.euroc import (
+    _matrix_4x4,
+    _stereo_loader,
+    match_stereo,
+    read_asl_yaml,
+    read_camera_yaml,
+    rectify_stereo,
+)
 from islam_gtsam.data.sequence import GroundTruth, ImuSamples, Sequence, check_imu, check_increasing
 from islam_gtsam.errors import IslamError
+from islam_gtsam.geometry.lie import invert_se3, make_se3, quat_xyzw_to_rotmat
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +128,6 @@ def image_to_gray(msg, source: str) -> np.ndarray:
 
 def _pose_of(msg, msgtype: str) -> np.ndarray | None:
     """T_world_sensor [4, 4] of a pose-like message, or None for a position-only one."""
-    from islam_gtsam.geometry.lie import make_se3, quat_xyzw_to_rotmat
-
     if msgtype.endswith("TransformStamped"):
         t, q = msg.transform.translation, msg.transform.rotation
     elif msgtype.endswith("PoseWithCovarianceStamped") or msgtype.endswith("Odometry"):
@@ -182,62 +189,23 @@ def read_rosbag(
     path: str | Path, topics: str | dict | None = None, calibration: str = "", max_imu_gap_s: float = 0.05
 ) -> Sequence:
     """Read a ROS1 / ROS2 bag of a stereo-inertial recording -> rectified Sequence (module docstring)."""
-    from rosbags.highlevel import AnyReader
-
-    from islam_gtsam.data.euroc import (
-        _matrix_4x4,
-        _stereo_loader,
-        match_stereo,
-        read_asl_yaml,
-        read_camera_yaml,
-        rectify_stereo,
-    )
-    from islam_gtsam.geometry.lie import invert_se3
-
     bag = Path(path)
     if not bag.exists():
         raise IslamError(f"{bag}: file not found")
     names = parse_topics(topics) if not isinstance(topics, dict) else {**DEFAULT_TOPICS, **topics}
     calib = _calibration_dir(bag, calibration)
-    cam0 = read_camera_yaml(calib / "cam0" / "sensor.yaml")
-    cam1 = read_camera_yaml(calib / "cam1" / "sensor.yaml")
-    T_B_imu = np.eye(4)
-    if (calib / "imu0" / "sensor.yaml").is_file():
-        T_B_imu = _matrix_4x4(read_asl_yaml(calib / "imu0" / "sensor.yaml"), "T_BS", calib / "imu0" / "sensor.yaml")
-
-    try:
-        reader = AnyReader([bag])
-        reader.open()
-    except Exception as exc:  # rosbags raises its own error types for unreadable bags
-        raise IslamError(
-            f"{bag}: not a readable ROS bag ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-        ) from None
+    cam0, cam1, T_B_imu = _read_calibration(calib)
+    reader = _open_bag(bag)
     by_topic: dict[str, list] = {}
     for conn in reader.connections:
         by_topic.setdefault(conn.topic, []).append(conn)
 
-    def stream(role: str, required: bool) -> _Stream | None:
-        topic = names[role]
-        if topic not in by_topic:
-            if required:
-                reader.close()
-                raise IslamError(
-                    f"{bag}: no topic {topic} for {role} (topics: {', '.join(sorted(by_topic))}); "
-                    f"give --topics {role}=/your/topic"
-                )
-            return None
-        return _Stream(by_topic[topic], by_topic[topic][0].msgtype)
-
-    s0, s1, s_imu = stream("cam0", True), stream("cam1", True), stream("imu", False)
+    s0 = _stream(reader, by_topic, names, "cam0", bag)
+    s1 = _stream(reader, by_topic, names, "cam1", bag)
+    s_imu = _stream(reader, by_topic, names, "imu", bag, required=False)
     assert s0 is not None and s1 is not None  # a missing required stream raised
 
-    t0_ns, bag0_ns = _image_stamps(reader, s0)
-    t1_ns, bag1_ns = _image_stamps(reader, s1)
-    if len(t0_ns) == 0 or len(t1_ns) == 0:
-        reader.close()
-        raise IslamError(f"{bag}: the image topics {names['cam0']} / {names['cam1']} hold no messages")
-    check_increasing(t0_ns, f"{bag}:{names['cam0']}")
-    check_increasing(t1_ns, f"{bag}:{names['cam1']}")
+    t0_ns, bag0_ns, t1_ns, bag1_ns = _stereo_stamps(reader, s0, s1, names, bag)
     period_ns = int(np.median(np.diff(t0_ns))) if len(t0_ns) > 1 else 10**8
     i0, i1 = match_stereo(t0_ns, t1_ns, min(2_000_000, period_ns // 4), str(bag))
 
@@ -246,16 +214,9 @@ def read_rosbag(
         log.warning("%s: no IMU messages on %s; the sequence has no IMU", bag, names["imu"])
 
     groundtruth = _read_groundtruth(reader, by_topic, names, calib, T_B_imu, bag)
-    lock = threading.Lock()  # the VO's prefetch thread and the caller share the open reader
-
-    def read_image(s: _Stream, bag_t_ns: int, source: str) -> np.ndarray:
-        with lock:
-            for conn, _, raw in reader.messages(connections=s.connections, start=int(bag_t_ns), stop=int(bag_t_ns) + 1):
-                return image_to_gray(reader.deserialize(raw, conn.msgtype), source)
-        raise IslamError(f"{source}: the image at bag time {bag_t_ns} ns cannot be read back")
-
     rect = rectify_stereo(cam0, cam1)
     size = (rect.camera.height_px, rect.camera.width_px)
+    read_image = _image_reader(reader)
     files0 = [_BagImage(lambda t=int(bag0_ns[i]): read_image(s0, t, f"{bag}:{names['cam0']}"), size) for i in i0]
     files1 = [_BagImage(lambda t=int(bag1_ns[j]): read_image(s1, t, f"{bag}:{names['cam1']}"), size) for j in i1]
     load_stereo, load_left = _stereo_loader(files0, files1, rect, read=_BagImage.read)
@@ -283,6 +244,72 @@ def read_rosbag(
     )
 
 
+def _stream(reader, by_topic: dict[str, list], names: dict, role: str, bag: Path, required: bool = True):
+    """The _Stream of a role's topic (cam0, cam1, imu); None for a missing optional one, one IslamError
+    line (the reader closed) for a missing required one."""
+    topic = names[role]
+    if topic not in by_topic:
+        if required:
+            reader.close()
+            raise IslamError(
+                f"{bag}: no topic {topic} for {role} (topics: {', '.join(sorted(by_topic))}); "
+                f"give --topics {role}=/your/topic"
+            )
+        return None
+    return _Stream(by_topic[topic], by_topic[topic][0].msgtype)
+
+
+def _image_reader(reader):
+    """read_image(stream, bag_t_ns, source) -> grayscale uint8 [H, W] of the message at that bag time;
+    the VO's prefetch thread and the caller share the open reader, under one lock."""
+    lock = threading.Lock()
+
+    def read_image(s: _Stream, bag_t_ns: int, source: str) -> np.ndarray:
+        with lock:
+            for conn, _, raw in reader.messages(connections=s.connections, start=int(bag_t_ns), stop=int(bag_t_ns) + 1):
+                return image_to_gray(reader.deserialize(raw, conn.msgtype), source)
+        raise IslamError(f"{source}: the image at bag time {bag_t_ns} ns cannot be read back")
+
+    return read_image
+
+
+def _read_calibration(calib: Path):
+    """(cam0, cam1 CameraYaml, T_body_imu [4, 4]) of an ASL calibration folder (identity without imu0)."""
+    cam0 = read_camera_yaml(calib / "cam0" / "sensor.yaml")
+    cam1 = read_camera_yaml(calib / "cam1" / "sensor.yaml")
+    T_B_imu = np.eye(4)
+    if (calib / "imu0" / "sensor.yaml").is_file():
+        T_B_imu = _matrix_4x4(read_asl_yaml(calib / "imu0" / "sensor.yaml"), "T_BS", calib / "imu0" / "sensor.yaml")
+    return cam0, cam1, T_B_imu
+
+
+def _open_bag(bag: Path):
+    """An open rosbags AnyReader of the bag; an unreadable bag is one IslamError line."""
+    from rosbags.highlevel import AnyReader  # lazy: rosbags takes ~1.8 s to import, and most runs read no bag
+
+    try:
+        reader = AnyReader([bag])
+        reader.open()
+    except Exception as exc:  # rosbags raises its own error types for unreadable bags
+        raise IslamError(
+            f"{bag}: not a readable ROS bag ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from None
+    return reader
+
+
+def _stereo_stamps(reader, s0: _Stream, s1: _Stream, names: dict, bag: Path):
+    """(t0_ns, bag0_ns, t1_ns, bag1_ns): the header and bag stamps of both image streams, checked
+    non-empty and increasing (the reader is closed on failure)."""
+    t0_ns, bag0_ns = _image_stamps(reader, s0)
+    t1_ns, bag1_ns = _image_stamps(reader, s1)
+    if len(t0_ns) == 0 or len(t1_ns) == 0:
+        reader.close()
+        raise IslamError(f"{bag}: the image topics {names['cam0']} / {names['cam1']} hold no messages")
+    check_increasing(t0_ns, f"{bag}:{names['cam0']}")
+    check_increasing(t1_ns, f"{bag}:{names['cam1']}")
+    return t0_ns, bag0_ns, t1_ns, bag1_ns
+
+
 class _BagImage:
     """A frame in the bag, standing in for an image path in the ASL reader's loaders."""
 
@@ -298,9 +325,6 @@ class _BagImage:
 
 
 def _read_groundtruth(reader, by_topic, names, calib: Path, T_B_imu: np.ndarray, bag: Path) -> GroundTruth | None:
-    from islam_gtsam.data.euroc import _matrix_4x4, read_asl_yaml
-    from islam_gtsam.geometry.lie import invert_se3
-
     topic = names["groundtruth"]
     if topic and topic not in by_topic:
         raise IslamError(f"{bag}: no topic {topic} for groundtruth (topics: {', '.join(sorted(by_topic))})")

@@ -21,7 +21,7 @@ from islam_gtsam.evaluation.report import evaluate_with_config, format_loop_sect
 from islam_gtsam.io_utils import provenance
 
 ESTIMATES = ("VO", "IMU", "PVGO")
-SYSTEM_STAGES = ("read", "vo", "imu", "loops", "backend")  # the stages of the system frames/s (pipeline._system_fps)
+SYSTEM_STAGES = ("read", "vo", "imu", "loops", "backend")  # of the system frames/s (stages.outputs)
 
 
 def evaluate_estimates(
@@ -111,8 +111,28 @@ def format_report(
 
     result: a pipeline RunResult; models: its learning.checkpoint.Models (the weights' sources).
     """
+    lines = _header_lines(result, cfg, models) + _accuracy_lines(result)
+    if result.backend:
+        b = result.backend
+        lines += [
+            f"Back-end `{b['solver']}`: cost {b['cost_initial']:.4g} -> {b['cost']:.4g} in "
+            f"{b['iterations']} iterations, converged: {b['converged']}.",
+            "",
+        ]
+    lines += _speed_lines(result, torch_threads)
+    if result.learning.get("files"):
+        lines += _learning_lines(result.learning, learning_dir)
+    if result.loops is not None:
+        lines += format_loop_section(result.loops, loops_file)
+    if result.notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
+    return "\n".join(lines)
+
+
+def _header_lines(result: Any, cfg: Any, models: Any) -> list[str]:
+    """report.md's title and what ran: sequence, preset, solver, networks, provenance."""
     prov = provenance()
-    lines = [
+    return [
         f"# islam-gtsam run: {result.sequence_name}",
         "",
         f"- sequence: `{result.sequence_name}` ({result.sequence_format}), {result.num_frames} frames",
@@ -122,16 +142,20 @@ def format_report(
         f"- package {prov['package_version']}, git {prov['git_revision']}",
         "",
     ]
+
+
+def _accuracy_lines(result: Any) -> list[str]:
+    """The ATE RMSE table before / after learning (or why there is none) and the plots written."""
     learned = int(result.learning.get("iterations", 0) or 0) > 0
     if result.ate_m:
-        lines += [
+        lines = [
             f"## Accuracy (ATE RMSE, {result.ate_alignment} alignment)",
             "",
             format_ate_table(result.ate_before_m, result.ate_m, learned),
             "",
         ]
     else:
-        lines += ["## Accuracy", "", "No ground truth: nothing evaluated (give one with `-g FILE`).", ""]
+        lines = ["## Accuracy", "", "No ground truth: nothing evaluated (give one with `-g FILE`).", ""]
     plots = [
         f"`{name}`"
         for name in ("trajectories.png", "trajectories_3d.png", "ate_over_time.png")
@@ -139,19 +163,17 @@ def format_report(
     ]
     if plots:
         lines += [f"Plots: {', '.join(plots)}.", ""]
-    if result.backend:
-        b = result.backend
-        lines += [
-            f"Back-end `{b['solver']}`: cost {b['cost_initial']:.4g} -> {b['cost']:.4g} in "
-            f"{b['iterations']} iterations, converged: {b['converged']}.",
-            "",
-        ]
-    lines += ["## Speed", "", "| stage | frames | seconds | frames/s |", "|---|---:|---:|---:|"]
+    return lines
+
+
+def _speed_lines(result: Any, torch_threads: int) -> list[str]:
+    """The frames/s table: one row per stage and part, and the system's (SYSTEM_STAGES)."""
+    lines = ["## Speed", "", "| stage | frames | seconds | frames/s |", "|---|---:|---:|---:|"]
     for name, t in result.timings.items():
         label = f"{name} (overlapping)" if name.startswith("vo: ") else name
         lines.append(f"| {label} | {t.frames} | {t.seconds:.3f} | {t.fps:.1f} |")
     system = " + ".join(s for s in SYSTEM_STAGES if s in result.timings)
-    lines += [
+    return lines + [
         f"| **system** ({system}) | {result.num_frames} | "
         f"{result.num_frames / result.fps_system:.3f} | {result.fps_system:.1f} |",
         "",
@@ -161,20 +183,18 @@ def format_report(
         "batch), so they add up to more than the vo row.",
         "",
     ]
-    if result.learning.get("files"):
-        lines += [
-            "## Imperative learning",
-            "",
-            f"{result.learning['iterations']} iterations ({result.learning.get('resumed_from', 0)} resumed); "
-            f"U {_fmt(result.learning.get('U_first'))} -> {_fmt(result.learning.get('U_last'))} (first and last iteration); "
-            f"per-iteration figures in `{learning_dir}/metrics.csv`, curves in `{learning_dir}/learning.png`.",
-            "",
-        ]
-    if result.loops is not None:
-        lines += format_loop_section(result.loops, loops_file)
-    if result.notes:
-        lines += ["## Notes", ""] + [f"- {n}" for n in result.notes] + [""]
-    return "\n".join(lines)
+
+
+def _learning_lines(learning: dict[str, Any], learning_dir: str) -> list[str]:
+    """The imperative learning summary: iterations, U first -> last, where the curves are."""
+    return [
+        "## Imperative learning",
+        "",
+        f"{learning['iterations']} iterations ({learning.get('resumed_from', 0)} resumed); "
+        f"U {_fmt(learning.get('U_first'))} -> {_fmt(learning.get('U_last'))} (first and last iteration); "
+        f"per-iteration figures in `{learning_dir}/metrics.csv`, curves in `{learning_dir}/learning.png`.",
+        "",
+    ]
 
 
 def _fmt(x: float | None) -> str:

@@ -541,20 +541,8 @@ def pretrain_weight_head(
     """
     payload = load_checkpoint(source, "posenet")
     model = _with_fresh_weight_head(payload, source)
-    seeds = pdata.seeds(seed)
     t0 = time.perf_counter()
-    data_rng = np.random.default_rng(seeds["posenet_data"])
-    scenes = make_scenes(data_rng, settings.scenes, 0.5)
-    pairs = generate_pairs(
-        data_rng,
-        scenes,
-        settings.gt_pairs,
-        settings.dis_pairs,
-        PoseNetSettings().dis_q_sizes,
-        progress,
-        "weight head data",
-    )
-    eval_pairs = generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), PoseNetSettings(), progress)
+    pairs, eval_pairs = _weight_head_pairs(seed, settings, progress)
     t_data = time.perf_counter() - t0
     train_pairs = [p for p in pairs if p.source in settings.sources]
     if not train_pairs:
@@ -591,6 +579,29 @@ def pretrain_weight_head(
     meta["weight_head"] = plain({**report, "settings": dataclasses.asdict(settings)})
     meta.update(provenance())
     save_checkpoint(out, "posenet", model.state_dict(), model.config, meta)
+    _log_weight_head(out, report, before, after)
+    return report
+
+
+def _weight_head_pairs(seed: int, settings: WeightHeadSettings, progress: Progress | None):
+    """(training pairs of the seed's 'posenet_data' stream, held-out pairs of its 'posenet_eval' stream)."""
+    seeds = pdata.seeds(seed)
+    data_rng = np.random.default_rng(seeds["posenet_data"])
+    scenes = make_scenes(data_rng, settings.scenes, 0.5)
+    pairs = generate_pairs(
+        data_rng,
+        scenes,
+        settings.gt_pairs,
+        settings.dis_pairs,
+        PoseNetSettings().dis_q_sizes,
+        progress,
+        "weight head data",
+    )
+    eval_pairs = generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), PoseNetSettings(), progress)
+    return pairs, eval_pairs
+
+
+def _log_weight_head(out, report: dict[str, Any], before: dict[str, Any], after: dict[str, Any]) -> None:
     log.info(
         "posenet weight head: wrote %s (%.0f s); held-out rotation %.3f -> %.3f deg, direction %.2f -> %.2f deg",
         out,
@@ -600,7 +611,6 @@ def pretrain_weight_head(
         before["model"]["direction_deg"]["mean"],
         after["model"]["direction_deg"]["mean"],
     )
-    return report
 
 
 # ---------------------------------------------------------------------------------------- flow-source study

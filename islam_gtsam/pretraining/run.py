@@ -131,16 +131,7 @@ def pretrain_posenet_part(
         return done
     seeds = part_seeds(seed)
     t0 = time.perf_counter()
-    data_rng = np.random.default_rng(seeds["posenet_data"])
-    scenes = pretrain_posenet.make_scenes(data_rng, settings.scenes, settings.street_fraction)
-    pairs = pretrain_posenet.generate_pairs(
-        data_rng, scenes, settings.gt_pairs, settings.dis_pairs, settings.dis_q_sizes, progress
-    )
-    eval_pairs = (
-        pretrain_posenet.generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), settings, progress)
-        if ctx.is_main
-        else []
-    )
+    pairs, eval_pairs = _posenet_pairs(seeds, settings, progress, held_out=ctx.is_main)
     t_data = time.perf_counter() - t0
     model, history = pretrain_posenet.train(pairs, settings, seeds["posenet_train"], progress)
     if not ctx.is_main:  # rank 0 evaluates and writes; the others take its report
@@ -181,6 +172,21 @@ def pretrain_posenet_part(
         metrics["zero_motion"]["direction_deg"]["mean"],
     )
     return report
+
+
+def _posenet_pairs(seeds: dict[str, int], settings: pretrain_posenet.PoseNetSettings, progress, held_out: bool):
+    """(training pairs of the 'posenet_data' stream, held-out pairs of 'posenet_eval', [] unless held_out)."""
+    data_rng = np.random.default_rng(seeds["posenet_data"])
+    scenes = pretrain_posenet.make_scenes(data_rng, settings.scenes, settings.street_fraction)
+    pairs = pretrain_posenet.generate_pairs(
+        data_rng, scenes, settings.gt_pairs, settings.dis_pairs, settings.dis_q_sizes, progress
+    )
+    eval_pairs = (
+        pretrain_posenet.generate_eval_pairs(np.random.default_rng(seeds["posenet_eval"]), settings, progress)
+        if held_out
+        else []
+    )
+    return pairs, eval_pairs
 
 
 def pretrain_denoiser_part(

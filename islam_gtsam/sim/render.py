@@ -373,25 +373,11 @@ def _scratch(H: int, W: int) -> tuple[np.ndarray, ...]:
     return bufs[1]
 
 
-def render(
-    world: World,
-    textures: dict[str, MipTexture],
-    camera: PinholeCamera,
-    T_world_cam: np.ndarray,
-    rays_cam: np.ndarray | None = None,
-    far_m: float = FAR_M,
-) -> RenderOutput:
-    """Render intensity and z-depth of `world` seen from T_world_cam [4, 4].
-
-    rays_cam is accepted for compatibility and must be None or pixel_rays(camera): the caster
-    forms the same pixel-centre rays itself.
-    """
+def _visible_boxes(scene: PackedScene, camera: PinholeCamera, T_world_cam: np.ndarray, far_m: float):
+    """(box indices [K], their image rectangles [K, 4] px, their nearest z [K] m): the boxes within far_m
+    (or around the camera) whose screen bounds are not empty."""
     H, W = camera.height_px, camera.width_px
-    if rays_cam is not None and rays_cam.shape != (H * W, 3):
-        raise ValueError(f"rays_cam must be pixel_rays(camera) [{H * W}, 3], got {rays_cam.shape}")
-    scene = _packed(world, textures)
-    T_world_cam = np.asarray(T_world_cam, np.float64)
-    R_wc, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    o = T_world_cam[:3, 3]
     T_cam_world = np.linalg.inv(T_world_cam)
     R_cw, t_cw = np.ascontiguousarray(T_cam_world[:3, :3]), np.ascontiguousarray(T_cam_world[:3, 3])
     near_sphere = np.linalg.norm(scene.centre - o, axis=1) - scene.radius
@@ -417,7 +403,29 @@ def render(
         zmin,
     )
     seen = rects[:, 1] > rects[:, 0]
-    candidates, rects, zmin = candidates[seen], rects[seen], zmin[seen]
+    return candidates[seen], rects[seen], zmin[seen]
+
+
+def render(
+    world: World,
+    textures: dict[str, MipTexture],
+    camera: PinholeCamera,
+    T_world_cam: np.ndarray,
+    rays_cam: np.ndarray | None = None,
+    far_m: float = FAR_M,
+) -> RenderOutput:
+    """Render intensity and z-depth of `world` seen from T_world_cam [4, 4].
+
+    rays_cam is accepted for compatibility and must be None or pixel_rays(camera): the caster
+    forms the same pixel-centre rays itself.
+    """
+    H, W = camera.height_px, camera.width_px
+    if rays_cam is not None and rays_cam.shape != (H * W, 3):
+        raise ValueError(f"rays_cam must be pixel_rays(camera) [{H * W}, 3], got {rays_cam.shape}")
+    scene = _packed(world, textures)
+    T_world_cam = np.asarray(T_world_cam, np.float64)
+    R_wc, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    candidates, rects, zmin = _visible_boxes(scene, camera, T_world_cam, far_m)
     by_depth = np.argsort(zmin, kind="stable")
     R_bw = np.transpose(scene.R_world_box, (0, 2, 1))
     M = np.ascontiguousarray(R_bw @ R_wc)  # [N, 3, 3]: d_local = M d_cam

@@ -168,11 +168,7 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     rate = sim.camera_rate_hz or preset.rate_hz
     t_ns, T, src, described = _source(sim, preset.T_body_cam0, preset.body_height_m, rng["trajectory"])
     t_file0 = int(t_ns[0])
-    if sim.real_imu and (src is None or src.imu_csv is None):
-        raise IslamError(
-            "--real-imu needs a trajectory recorded with an IMU: an EuRoC ASL folder or its "
-            "mav0/*/data.csv next to mav0/imu0/data.csv"
-        )
+    _check_real_imu(sim, src)
     t_ns, T = _fit_window(t_ns, T, sim, src)
     t_origin = int(t_ns[0])
     t_s = (t_ns - t_origin) * 1e-9
@@ -180,13 +176,9 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
     noise = read_imu_yaml(sim.imu_yaml) if sim.imu_yaml else ImuNoise()
     noise = noise.scaled(sim.imu_noise_scale)
     t_lo, t_hi = _time_span(spline, t_origin, t_file0, sim, src)
-    if sim.real_imu:
-        frame_t, imu, gt_t, bg, ba, imu_note = _real_imu(src, t_lo, t_hi, rate)
-        imu_gap = None
-    else:
-        frame_t, imu, gt_t, bg, ba, imu_note, imu_gap = _synthetic_imu(
-            spline, t_origin, t_lo, t_hi, rate, sim, noise, rng["imu"], rng_gap.get("imu")
-        )
+    frame_t, imu, gt_t, bg, ba, imu_note, imu_gap = _imu_samples(
+        sim, src, spline, t_origin, t_lo, t_hi, rate, noise, rng["imu"], rng_gap.get("imu")
+    )
     if len(frame_t) < 2:
         raise IslamError("the trajectory is too short for two frames; give a longer file or sim.duration_s")
     world = _world(sim, src, spline, t_origin, frame_t, preset, rng["world"])
@@ -223,6 +215,23 @@ def make_plan(sim: SimConfig, seed: int) -> SynthPlan:
         meta,
         gap_plan,
     )
+
+
+def _check_real_imu(sim: SimConfig, src: SourceTrajectory | None) -> None:
+    if sim.real_imu and (src is None or src.imu_csv is None):
+        raise IslamError(
+            "--real-imu needs a trajectory recorded with an IMU: an EuRoC ASL folder or its "
+            "mav0/*/data.csv next to mav0/imu0/data.csv"
+        )
+
+
+def _imu_samples(sim: SimConfig, src, spline, t_origin: int, t_lo: int, t_hi: int, rate: float, noise, rng, rng_gap):
+    """(frame_t_ns, imu, gt_t_ns, bias_gyro, bias_acc, note, the IMU part of the domain gap or None):
+    the recorded IMU log with --real-imu, else the IMU simulated along the spline."""
+    if sim.real_imu:
+        frame_t, imu, gt_t, bg, ba, imu_note = _real_imu(src, t_lo, t_hi, rate)
+        return frame_t, imu, gt_t, bg, ba, imu_note, None
+    return _synthetic_imu(spline, t_origin, t_lo, t_hi, rate, sim, noise, rng, rng_gap)
 
 
 def _fit_trajectory(t_s: np.ndarray, T: np.ndarray, sim: SimConfig, src: SourceTrajectory | None):
@@ -300,31 +309,41 @@ def _metadata(
             **({"fit_residual": residual} if src is None else {}),
         },
         "supersample": sim.supersample,
-        "world": {
-            "kind": world.kind,
-            "boxes": len(world.boxes),
-            "materials": list(world.materials),
-            "textures": "procedural (seeded value-noise fBm and patterns), trilinear mipmapped lookup",
-            **({"aliasing": _aliasing_note(sim.aliasing_period_m, world.kind)} if sim.aliasing_period_m > 0 else {}),
-        },
-        "camera": {
-            "preset": preset.name,
-            "fx": camera.fx,
-            "fy": camera.fy,
-            "cx": camera.cx,
-            "cy": camera.cy,
-            "width_px": camera.width_px,
-            "height_px": camera.height_px,
-            "baseline_m": baseline,
-            "rate_hz": rate,
-            "T_body_cam0": preset.T_body_cam0,
-        },
+        "world": _world_metadata(sim, world),
+        "camera": _camera_metadata(preset, camera, baseline, rate),
         "seed": seed,
         "profile": sim.profile if src is None else None,
         "frames": len(frame_t),
         "imu_samples": len(imu),
         "duration_s": float((frame_t[-1] - frame_t[0]) * 1e-9),
         "versions": _versions(),
+    }
+
+
+def _world_metadata(sim: SimConfig, world) -> dict:
+    """metadata.json's world: its kind, boxes, materials, textures (and the aliasing pattern's period)."""
+    return {
+        "kind": world.kind,
+        "boxes": len(world.boxes),
+        "materials": list(world.materials),
+        "textures": "procedural (seeded value-noise fBm and patterns), trilinear mipmapped lookup",
+        **({"aliasing": _aliasing_note(sim.aliasing_period_m, world.kind)} if sim.aliasing_period_m > 0 else {}),
+    }
+
+
+def _camera_metadata(preset, camera, baseline: float, rate: float) -> dict:
+    """metadata.json's camera: the preset, pinhole intrinsics (px), baseline (m), rate (Hz), T_body_cam0."""
+    return {
+        "preset": preset.name,
+        "fx": camera.fx,
+        "fy": camera.fy,
+        "cx": camera.cx,
+        "cy": camera.cy,
+        "width_px": camera.width_px,
+        "height_px": camera.height_px,
+        "baseline_m": baseline,
+        "rate_hz": rate,
+        "T_body_cam0": preset.T_body_cam0,
     }
 
 
