@@ -25,6 +25,7 @@ from typing import Any
 from islam_gtsam.config import Config, DataConfig, load_config, to_yaml
 from islam_gtsam.errors import IslamError
 from islam_gtsam.pipeline import ProgressCallback, RunResult, run_sequence
+from islam_gtsam.sim.synth import fingerprint, synthesize
 
 log = logging.getLogger(__name__)
 
@@ -67,8 +68,6 @@ def demo_config(config: str | Path | None = None, overrides: Mapping[str, Any] |
 
 def ensure_sequence(sequence_dir: Path, cfg: Config, progress: ProgressCallback | None = None) -> Path:
     """Render the demo sequence into sequence_dir unless a complete render with the same settings is there."""
-    from islam_gtsam.sim.synth import fingerprint, synthesize
-
     wanted = fingerprint(cfg.sim, cfg.seed)
     meta_path = sequence_dir / "metadata.json"
     if meta_path.is_file():

@@ -19,6 +19,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from islam_gtsam import __version__
 from islam_gtsam.errors import IslamError
 
 # errno values that mean "this place cannot take the file" rather than a bug
@@ -147,6 +148,4 @@ def git_revision(repo_dir: str | os.PathLike | None = None) -> str:
 
 def provenance() -> dict[str, str]:
     """Package version and git revision, recorded in every run folder."""
-    from islam_gtsam import __version__
-
     return {"package_version": __version__, "git_revision": git_revision()}

@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from islam_gtsam.errors import IslamError
+from islam_gtsam.io_utils import _json_default as _io_json_default
 from islam_gtsam.io_utils import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -203,10 +204,8 @@ def execute_task(
 
 
 def _json_default(obj: Any) -> Any:
-    from islam_gtsam.io_utils import _json_default as base
-
     try:
-        return base(obj)
+        return _io_json_default(obj)
     except TypeError:
         if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
             return dataclasses.asdict(obj)

@@ -22,6 +22,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import yaml
 
@@ -36,6 +37,7 @@ from islam_gtsam.data.sequence import (
     check_rigid,
     read_gray,
 )
+from islam_gtsam.data.trajectory_io import read_euroc_csv
 from islam_gtsam.errors import IslamError
 from islam_gtsam.geometry.lie import invert_se3, make_se3
 
@@ -161,8 +163,6 @@ class StereoRectification:
 
 def rectify_stereo(cam0: CameraCalibration, cam1: CameraCalibration) -> StereoRectification:
     """Undistort + rectify with cv2.stereoRectify (zero disparity, alpha=0); maps computed once."""
-    import cv2
-
     if (cam0.width_px, cam0.height_px) != (cam1.width_px, cam1.height_px):
         raise IslamError(
             f"cam0 is {cam0.width_px}x{cam0.height_px} but cam1 is {cam1.width_px}x{cam1.height_px}; "
@@ -218,8 +218,6 @@ def read_groundtruth_csv(path: Path, T_body_sensor: np.ndarray | None = None) ->
     sensor (identity for EuRoC), and the poses are re-expressed for the body,
     T_world_body = T_world_sensor @ T_body_sensor^-1.
     """
-    from islam_gtsam.data.trajectory_io import read_euroc_csv
-
     path = Path(path)
     if not path.is_file():
         raise IslamError(f"{path}: file not found")
@@ -303,8 +301,6 @@ def match_stereo(t0_ns: np.ndarray, t1_ns: np.ndarray, tolerance_ns: int, source
 def _stereo_loader(files0: list, files1: list, rect: StereoRectification, read=None):
     """Loaders (k -> (left, right), k -> left) of rectified uint8 images [H, W], reading on each call;
     read(item) gives the raw grey image of one entry of files0 / files1 (default: a PNG path)."""
-    import cv2
-
     size = (rect.camera.height_px, rect.camera.width_px)
 
     def load_one(path, maps) -> np.ndarray:

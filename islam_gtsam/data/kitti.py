@@ -403,7 +403,7 @@ def read_gtsam_kitti_imu(path: str | Path | None = None, max_gap_s: float = 0.05
     validates with the usual gap check. Stamps are parsed exactly (Decimal) to int64 ns.
     """
     if path is None:
-        import gtsam
+        import gtsam  # lazy: only the file shipped in the gtsam wheel needs it; the readers stay numpy-only
 
         path = gtsam.findExampleDataFile("KittiEquivBiasedImu.txt")
     path = Path(path)
@@ -435,7 +435,7 @@ def read_gtsam_kitti_imu(path: str | Path | None = None, max_gap_s: float = 0.05
 def read_gtsam_kitti_imu_metadata(path: str | Path | None = None) -> dict[str, float]:
     """`KittiEquivBiasedImu_metadata.txt` -> {BodyPtx, ..., AccelerometerSigma, GyroscopeSigma, ...}."""
     if path is None:
-        import gtsam
+        import gtsam  # lazy: only the file shipped in the gtsam wheel needs it; the readers stay numpy-only
 
         path = gtsam.findExampleDataFile("KittiEquivBiasedImu_metadata.txt")
     lines = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]

@@ -24,6 +24,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from islam_gtsam.data.euroc import (
@@ -100,8 +101,6 @@ def _stamp_ns(msg, fallback_ns: int) -> int:
 
 def image_to_gray(msg, source: str) -> np.ndarray:
     """A sensor_msgs/Image as a grayscale uint8 [H, W] (mono8, mono16, rgb8, bgr8, rgba8, bgra8)."""
-    import cv2
-
     h, w, enc, step = int(msg.height), int(msg.width), str(msg.encoding).lower(), int(msg.step)
     data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data.tobytes(), np.uint8)
     channels = {"mono8": 1, "8uc1": 1, "mono16": 2, "16uc1": 2, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}

@@ -12,13 +12,16 @@ and Open3D read.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from islam_gtsam.data.detect import open_sequence
 from islam_gtsam.errors import IslamError
-from islam_gtsam.io_utils import atomic_open
+from islam_gtsam.io_utils import atomic_open, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +48,6 @@ def stereo_points(
     max_depth_m: float = np.inf,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(points in the rectified left camera [P, 3], grey levels [P] uint8) of one rectified pair."""
-    import cv2
-
     h, w = left.shape
     num_disp = int(min(256, max(16, 16 * int(np.ceil(w / 8 / 16)))))
     sgbm = cv2.StereoSGBM.create(
@@ -137,8 +138,6 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def export_run_map(sequence_path: str | Path, cfg, result, max_keyframes: int = 40) -> Path:
     """OUT/map.ply of a finished run: its sequence read again with the run's frame selection."""
-    from islam_gtsam.data.detect import open_sequence
-
     name = "PVGO" if "PVGO" in result.trajectories else "VO"
     sequence = open_sequence(sequence_path, cfg.data)
     xyz, grey = stereo_map(sequence, result.trajectories[name], max_keyframes=max_keyframes)
@@ -155,10 +154,6 @@ def export_run_map(sequence_path: str | Path, cfg, result, max_keyframes: int = 
 
 def _record_in_run_json(out_dir: Path, path: Path) -> None:
     """List map.ply among the run's files in run.json (written after the run finished)."""
-    import json
-
-    from islam_gtsam.io_utils import write_json_atomic
-
     try:
         run = json.loads((out_dir / "run.json").read_text())
     except (OSError, ValueError):

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from islam_gtsam.data.trajectory_io import Trajectory
+from islam_gtsam.data.trajectory_io import Trajectory, read_trajectory
 from islam_gtsam.errors import IslamError
 from islam_gtsam.evaluation.kitti_drift import KITTI_LENGTHS_M, KITTI_STEP_FRAMES, kitti_drift
 from islam_gtsam.evaluation.metrics import (
@@ -334,8 +334,6 @@ def evaluate_files(
     **kwargs: Any,
 ) -> dict[str, Any]:
     """Read a ground-truth file and estimate files (TUM, KITTI or EuRoC csv) and `evaluate` them."""
-    from islam_gtsam.data.trajectory_io import read_trajectory
-
     gt = read_trajectory(gt_path, fmt)
     paths = [Path(p) for p in est_paths]
     estimates = {name: read_trajectory(p, fmt, name=name) for name, p in zip(estimate_names(paths), paths)}
