@@ -62,11 +62,9 @@ def test_one_interval_at_a_time_equals_the_batch(real_data):
 
 
 def test_gradients_equal_the_loop(real_data, monkeypatch):
-    """Learning differentiates the deltas and covariances in the denoiser's corrections and PSDs.
-
-    (The gradient of the covariance and bias Jacobians with respect to the gyro is NaN in both
-    implementations wherever the grid has padding: torch_lie.so3_right_jacobian's unused branch divides by
-    the raw theta^2 = 0 there. Not compared here; the other gradients are.)"""
+    """Learning differentiates the deltas and covariances in the denoiser's corrections and PSDs, the
+    covariance and bias Jacobians with respect to the gyro included (finite on padding since
+    torch_lie's series branches take a safe angle; tests/frontend/test_torch_lie.py)."""
     t_ns, gyro, acc, _ = _euroc_v102(real_data)
     t_ns = t_ns[:120]
     t_cam = t_ns[[3, 40, 77, 110]] + 1_000_000
@@ -80,7 +78,7 @@ def test_gradients_equal_the_loop(real_data, monkeypatch):
             pre = PI.preintegrate(t_ns, g, a, t_cam, None, None, q, 4e-6, scheme="midpoint", max_gap_s=0.5)
         motion = pre.dp.sum() + pre.dv.square().sum() + pre.dR.sum()
         d_g, d_a = torch.autograd.grad(motion, (g, a), retain_graph=True)
-        d_q, d_a_cov = torch.autograd.grad(1e6 * pre.cov.sum() + pre.bias_jac.sum(), (q, a))
-        grads.append((d_g, d_a, d_q, d_a_cov))
+        d_q, d_a_cov, d_g_cov = torch.autograd.grad(1e6 * pre.cov.sum() + pre.bias_jac.sum(), (q, a, g))
+        grads.append((d_g, d_a, d_q, d_a_cov, d_g_cov))
     for x, y in zip(*grads):
         assert torch.isfinite(y).all() and _close(x[None], y[None], 1e-9)
