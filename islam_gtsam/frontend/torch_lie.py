@@ -159,7 +159,8 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
         Rs = torch.where(near_pi[..., None, None], R, dummy.expand(R.shape))
         vee_s = torch.where(near_pi[..., None], vee, torch.zeros_like(vee))
         cos_s = 0.5 * (Rs.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
-        aat = (0.5 * (Rs + Rs.transpose(-1, -2)) - cos_s[..., None, None] * _eye_like(Rs)) / (1.0 - cos_s)[..., None, None]
+        c = cos_s[..., None, None]
+        aat = (0.5 * (Rs + Rs.transpose(-1, -2)) - c * _eye_like(Rs)) / (1.0 - c)  # a a^T
         col = aat.diagonal(dim1=-2, dim2=-1).argmax(-1)  # its diagonal a_i^2 >= 1/3
         pick = torch.nn.functional.one_hot(col, 3).to(R.dtype)
         column = (aat * pick[..., None, :]).sum(-1)  # a_col * a

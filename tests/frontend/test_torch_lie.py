@@ -180,5 +180,10 @@ def test_preintegration_gradients_finite_and_correct_on_a_padded_grid(scheme):
         return torch.cat([o.flatten() for o in outputs(g_full, a_full)])
 
     assert torch.autograd.gradcheck(
-        flat, (gyro[sel].clone().requires_grad_(), acc[sel].clone().requires_grad_()), eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True
+        flat,
+        (gyro[sel].clone().requires_grad_(), acc[sel].clone().requires_grad_()),
+        eps=1e-6,
+        atol=1e-6,
+        rtol=1e-5,
+        fast_mode=True,
     )
