@@ -216,6 +216,46 @@ def run_imu_biases(run_dir: Path, problem) -> np.ndarray:
 
 
 BIAS_HAT = "auto"  # --bias-hat: 'auto' recomputes a capture's missing bias_hat, 'none' drops it
+SCHEME = "run"  # --preintegration: 'run' keeps the capture's IMU terms, 'euler' / 'midpoint' recompute them
+
+
+def run_imu_terms(run_dir: Path, problem, scheme: str):
+    """The problem with its IMU terms (dR, dp, dv, covariances, validity, bias Jacobians and b_hat)
+    recomputed from the render's raw IMU by the run's IMU front-end with
+    frontend.imu.preintegration_scheme `scheme` (the run's config.yaml, or the preset's where that no
+    longer loads); VO, loop edges and the rest as captured."""
+    import torch
+
+    from islam_gtsam.config import load_config
+    from islam_gtsam.data.detect import open_sequence
+    from islam_gtsam.errors import IslamError
+    from islam_gtsam.frontend.imu import build_imu_frontend, imu_window
+    from islam_gtsam.learning.checkpoint import load_models
+
+    render, preset = run_info(run_dir)
+    try:
+        cfg = load_config(run_dir / "config.yaml")
+    except IslamError:
+        log.warning("%s: config.yaml does not load here; the %s preset's IMU front-end", run_dir.name, preset)
+        cfg = load_config(preset)
+    cfg = dataclasses.replace(
+        cfg,
+        frontend=dataclasses.replace(
+            cfg.frontend, imu=dataclasses.replace(cfg.frontend.imu, preintegration_scheme=scheme)
+        ),
+    )
+    seq = open_sequence(render)
+    models = load_models(cfg, seq.imu is not None, [])
+    frontend = build_imu_frontend(cfg, models.denoiser)
+    with torch.no_grad():
+        meas = frontend.measure(imu_window(seq), np.asarray(seq.t_ns, dtype=np.int64))
+    arr = meas.to_problem_arrays()
+    if arr["bias_hat"] is None:
+        arr["bias_hat"] = np.zeros((problem.num_frames - 1, 6))
+    keep = {k: arr[k] for k in ("dR_imu", "dp_imu", "dv_imu", "imu_valid", "bias_jac", "bias_hat")}
+    if problem.cov_imu is not None:
+        keep["cov_imu"] = arr["cov_imu"]
+    return dataclasses.replace(problem, **keep)
 
 
 def load_run_problem(run_dir: Path, with_loops: bool = True):
@@ -223,6 +263,8 @@ def load_run_problem(run_dir: Path, with_loops: bool = True):
     the front-end removed are recomputed (run_imu_biases) unless --bias-hat none, which also drops a
     stored one (the random walk relative to them, as before PVGOProblem.bias_hat)."""
     problem = load_problem(run_dir / "problem.npz", with_loops=with_loops)
+    if SCHEME != "run":
+        problem = run_imu_terms(run_dir, problem, SCHEME)
     if BIAS_HAT == "none":
         return dataclasses.replace(problem, bias_hat=None)
     if problem.bias_hat is None and problem.bias_jac is not None:
@@ -603,9 +645,16 @@ def main(argv: list[str] | None = None) -> int:
         help="model or solver: per-constraint cost (no loops) at the initial values, LM's solution and "
         "the ground truth, for each weight set",
     )
+    p.add_argument(
+        "--preintegration",
+        choices=("run", "euler", "midpoint"),
+        default="run",
+        help="'run': the capture's IMU terms; 'euler' / 'midpoint': recompute them from the render's raw IMU "
+        "with that frontend.imu.preintegration_scheme (the run's IMU front-end otherwise)",
+    )
     args = p.parse_args(argv)
-    global BIAS_HAT, ROBUST
-    BIAS_HAT, ROBUST = args.bias_hat, args.robust
+    global BIAS_HAT, ROBUST, SCHEME
+    BIAS_HAT, ROBUST, SCHEME = args.bias_hat, args.robust, args.preintegration
     if args.bias_from:
         args.bias_gyro, args.bias_acc = bias_per_axis_from_groundtruth(args.bias_from)
     if args.derive:
