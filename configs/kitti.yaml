@@ -12,15 +12,21 @@ backend:
   w_vo: 42.9  # pooled VO sigma 0.0233 (rad and m per frame pair; used only where the next two are unset)
   w_vo_rot: 735.0  # VO rotation sigma 1.36e-3 rad per pair: white 1.23e-3, systematic 3.4e-5
   w_vo_trans: 30.4  # VO translation sigma 0.0329 m per pair: white 0.0236, systematic 1.3e-3
-  w_dv: 102.0  # dv sigma 9.8e-3 m/s (after the bias states)
-  w_imu_rot: 10570.0  # gyro sigma 9.5e-5 rad (after the bias states)
-  w_tv: 2108.0  # txv sigma 4.7e-4 m (after the bias states)
+  # IMU terms with frontend.imu.preintegration_scheme midpoint (below), after the bias states; fit_biases with
+  # these weights re-derives them within 3 % (a fixed point; the first iterate from the euler-era weights was
+  # w_dv 1016, w_imu_rot 19110, w_tv 17590)
+  w_dv: 1587.0  # dv sigma 6.3e-4 m/s: white 6.3e-4 (= the accelerometer's 2e-3 m/s^2/sqrt(Hz) over 0.1 s)
+  w_imu_rot: 19190.0  # gyro sigma 5.2e-5 rad
+  w_tv: 24690.0  # txv sigma 4.0e-5 m
 frontend:
   vo:
     # KITTI frames resized to 640 x 192 have 43 % of 640 x 448's pixels: flow at the full working size
     # (measured on KITTI 06 12->13 with the shipped pose net: step -0.6 %, against -5.2 % at half size)
     flow_compute_scale: 1
   imu:
+    # second-order (trapezoid) integration: the zero-order hold ('euler') leaves a dv error of 7.5e-3 m/s per
+    # 0.1 s on a car's jerky specific force, 12x the accelerometer's noise (docs/fusion.md, branch kscale)
+    preintegration_scheme: midpoint
     # KITTI's OXTS noise as gtsam ships it (KittiEquivBiasedImu_metadata.txt)
     gyro_noise_density: 1.75e-4
     accel_noise_density: 1.0e-2
