@@ -16,6 +16,8 @@ frontend:
     # (measured on KITTI 06 12->13 with the shipped pose net: step -0.6 %, against -5.2 % at half size)
     flow_compute_scale: 1
   imu:
+    # the front-end of configs/kitti.yaml (second-order integration; the authors' weights are far too loose for it to matter)
+    preintegration_scheme: midpoint
     # KITTI's OXTS noise as gtsam ships it (KittiEquivBiasedImu_metadata.txt)
     gyro_noise_density: 1.75e-4
     accel_noise_density: 1.0e-2
