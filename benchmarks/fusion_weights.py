@@ -14,6 +14,8 @@ A weight set is a preset / YAML file (its backend.* keys) or `name:w_vo,w_dv,w_i
 
     --derive PRESET RUN...   the preset's weights from the runs' residuals at the ground truth (docs/fusion.md)
     --cost-at-gt             model or solver: the graph's cost per constraint at the truth and at LM's solution
+    --preintegration midpoint|euler   recompute each capture's IMU terms from its render's raw IMU with that
+                             scheme (the run's IMU front-end otherwise), for --derive and the re-solves
 """
 
 from __future__ import annotations
