@@ -78,6 +78,22 @@ def vo_rotation_outliers(problem, T_gt: np.ndarray) -> dict:
     return out, deg
 
 
+def imu_residuals_at_truth(problem, gt) -> dict[str, float]:
+    """RMS per component of the bias-aware IMU residuals (rad, m, m/s) at the ground-truth poses and
+    velocities with the bias states at the render's true bias (relative to the preintegration's b_hat):
+    what is left is the preintegration's own error and the sensor's white noise."""
+    from fusion_weights import bias_aware_errors
+
+    if problem.bias_jac is None or gt.bias_gyro is None or gt.bias_acc is None:
+        return {}
+    b_true = np.concatenate([gt.bias_acc, gt.bias_gyro], 1)
+    if problem.bias_hat is not None:
+        b_hat = np.asarray(problem.bias_hat)
+        b_true = b_true - np.concatenate([b_hat, b_hat[-1:]])
+    e = bias_aware_errors(problem, gt.T_world_body, gt.v_world, b_true)
+    return {k: float(np.sqrt(np.mean(v**2))) for k, v in e.items()}
+
+
 def study(run_dir: Path, sets: dict, loops: bool, kernel: str, kernel_k: float, drop_deg: float) -> None:
     from factors import noise
     from islam_gtsam.backend import graph as G
@@ -92,6 +108,7 @@ def study(run_dir: Path, sets: dict, loops: bool, kernel: str, kernel_k: float, 
     full = load_config(run_dir / "config.yaml")
     cfg = dataclasses.replace(full.backend, **sets)
     out, deg = vo_rotation_outliers(problem, gt.T_world_body)
+    imu_gt = imu_residuals_at_truth(problem, gt)
     if drop_deg > 0:
         valid = np.ones(problem.num_frames - 1, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid)
         problem = dataclasses.replace(problem, vo_valid=valid & (deg <= drop_deg))
@@ -139,6 +156,11 @@ def study(run_dir: Path, sets: dict, loops: bool, kernel: str, kernel_k: float, 
             np.round(gt.bias_acc.mean(0), 4).tolist(),
             "estimated",
             np.round(ab[:, :3].mean(0), 4).tolist(),
+        )
+    if imu_gt:
+        print(
+            "IMU residuals at the ground truth with the true bias (RMS per component): "
+            + ", ".join(f"{k} {v:.3g}" for k, v in imu_gt.items())
         )
     print(
         f"VO yaw error accumulated {out['yaw_sum_deg']:.2f} deg; pairs > 0.2 deg: {out['>0.2deg'][0]} "
