@@ -35,8 +35,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
 
-import fusion_weights  # noqa: E402
-from fusion_weights import _chain, evaluate, load_run_problem, run_info  # noqa: E402
+import fusion_weights
+from fusion_weights import _chain, evaluate, load_run_problem, run_info
 
 log = logging.getLogger("fusion_drift")
 
@@ -123,9 +123,11 @@ def study(run_dir: Path, sets: dict, loops: bool, kernel: str, kernel_k: float, 
     kitti = preset == "kitti"
     print(f"\n## {run_dir.name} ({problem.num_frames} frames, {len(problem.loops)} loop edges)")
     print(f"settings: {json.dumps(sets)}, preintegration {fusion_weights.SCHEME}, VO kernel {kernel}, drop {drop_deg}")
-    print("| | ATE [m] | t_rel [%] | r_rel [deg/100m] | path / GT | yaw err 25/50/75/100 % [deg] | rot-rate err [rad/s] |")
+    print(
+        "| | ATE [m] | t_rel [%] | r_rel [deg/100m] | path / GT | yaw err 25/50/75/100 % [deg] | rot-rate err [rad/s] |"
+    )
     print("|---|---:|---:|---:|---:|---|---|")
-    steps = lambda T: np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)  # noqa: E731
+    steps = lambda T: np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
     s_gt = steps(T_gt)
     n = len(s_gt)
     q = [n // 4, n // 2, 3 * n // 4, n]
@@ -143,7 +145,9 @@ def study(run_dir: Path, sets: dict, loops: bool, kernel: str, kernel_k: float, 
     seg = []
     for a in range(0, n, 100):
         b = min(n, a + 100)
-        seg.append(f"{a}-{b}: {steps(T_vo)[a:b].sum() / s_gt[a:b].sum():.4f}/{steps(T_pv)[a:b].sum() / s_gt[a:b].sum():.4f}")
+        seg.append(
+            f"{a}-{b}: {steps(T_vo)[a:b].sum() / s_gt[a:b].sum():.4f}/{steps(T_pv)[a:b].sum() / s_gt[a:b].sum():.4f}"
+        )
     print("path / GT per 100 frames (VO/PVGO):", ", ".join(seg))
     ab = res.absolute_bias()
     if ab is not None and gt.bias_gyro is not None:
