@@ -14,7 +14,8 @@ RUN is a run folder with problem.npz (benchmarks/fusion_capture.py, `--loops`). 
    and for each: ATE with SE(3) alignment (the table's figure), with a position + yaw alignment (the four
    directions a visual-inertial estimate cannot observe), without alignment (the estimate starts at the
    true first pose), the SE(3) ATE of the frames no loop edge touches (after the last edge's frame j)
-   aligned on their own, the rotation error at the last frame, and the cost shares (imu_rot, dv, loop).
+   aligned on their own, the rotation error at the last frame, the error of the mean estimated gyro and accelerometer biases
+   (renders of `islam-gtsam synth`, whose true biases are in state_groundtruth_estimate0), and the costs (imu_rot, dv, loop).
 """
 
 from __future__ import annotations
@@ -77,6 +78,17 @@ def rotation_error_deg(T: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
     return np.degrees(np.linalg.norm(so3_log(np.einsum("nji,njk->nik", T_gt[:, :3, :3], T[:, :3, :3])), axis=-1))
 
 
+def true_bias(render: Path) -> np.ndarray | None:
+    """[6] mean true bias ([acc, gyro]) of a render of `islam-gtsam synth` (state_groundtruth_estimate0), or None."""
+    path = Path(render) / "mav0/state_groundtruth_estimate0/data.csv"
+    if not path.is_file():
+        return None
+    raw = np.loadtxt(path, delimiter=",", comments="#", ndmin=2)
+    if raw.shape[1] < 17:
+        return None
+    return np.r_[raw[:, 14:17].mean(0), raw[:, 11:14].mean(0)]
+
+
 def variants(problem, T_gt: np.ndarray, scales: list[float]) -> dict[str, list]:
     loops = list(problem.loops)
     out = {"no loops": [], "loops as measured": loops}
@@ -96,6 +108,7 @@ def study(run: Path, robust: str, scales: list[float]) -> None:
 
     render, preset = fw.run_info(run)
     T_gt = open_sequence(render).groundtruth_at_frames().T_world_body
+    b_true = true_bias(render)
     problem = fw.load_run_problem(run)
     n_pnp = sum(e.covariance is not None for e in problem.loops)
     print(f"\n## {run} ({preset}, {problem.num_frames} frames, {len(problem.loops)} loop edges, {n_pnp} with a covariance)")
@@ -117,18 +130,22 @@ def study(run: Path, robust: str, scales: list[float]) -> None:
     untouched = slice(last + 1, None) if last + 3 < problem.num_frames else None
     print(
         "\n| loop edges | ATE se3 (m) | ATE pos+yaw (m) | unaligned (m) | se3 of frames > last edge (m) | "
-        "rot err last frame (deg) | imu_rot | dv | loop |"
+        "rot err last frame (deg) | gyro bias err (rad/s) | acc bias err (m/s^2) | imu_rot | dv | loop |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name, loops in variants(problem, T_gt, scales).items():
         res = fw.resolve(dataclasses.replace(problem, loops=loops), {}, preset, robust=robust)
         T = res.T_world_body
         e = position_errors(T, T_gt)
         tail = position_errors(T[untouched], T_gt[untouched])["se3"] if untouched is not None else float("nan")
         r = res.residual_norms
+        b = res.absolute_bias()
+        b_err = (
+            np.full(6, np.nan) if b is None or b_true is None else np.asarray(b).mean(0) - b_true
+        )  # [acc, gyro], the mean over the frames
         print(
             f"| {name} | {e['se3']:.4f} | {e['posyaw']:.4f} | {e['none']:.4f} | {tail:.4f} | "
-            f"{rotation_error_deg(T, T_gt)[-1]:.2f} | {r.get('imu_rot', 0):.2f} | {r.get('dv', 0):.2f} | "
+            f"{rotation_error_deg(T, T_gt)[-1]:.2f} | {np.linalg.norm(b_err[3:]):.4f} | {np.linalg.norm(b_err[:3]):.3f} | {r.get('imu_rot', 0):.2f} | {r.get('dv', 0):.2f} | "
             f"{r.get('loop', 0):.2f} |",
             flush=True,
         )
