@@ -2,7 +2,7 @@
 sequence frame and what it accepts, against the render's ground truth.
 
     python benchmarks/loop_stage.py RUN:RENDER [RUN:RENDER ...] [--set loop.KEY=VALUE ...]
-        [--profile FILE] [--json FILE] [--loops-dir DIR] [--cache DIR]
+        [--profile FILE] [--json FILE] [--loops-dir DIR] [--cache DIR [--top-k K]]
 
 RUN is a run folder of `islam-gtsam run --loops` (its config.yaml and problem.npz: the VO that the
 odometry and PCM checks use), RENDER the sequence it ran on. Prints one row per sequence: frames,
@@ -38,6 +38,23 @@ from islam_gtsam.loop.evaluate import evaluate_candidates
 from islam_gtsam.loop.odometry import loop_odometry
 
 
+def _first_k_per_query(proposals, k: int):
+    """The cached proposals as loop.top_k = k would have retrieved them: each query's first k retrieved
+    candidates (retrieve() lists them by score). Exact for the checks, since a smaller top_k only removes
+    retrieved candidates (the temporal pre-check then skips a subset of what it skipped)."""
+    import copy
+
+    out = copy.copy(proposals)
+    seen: dict[int, int] = {}
+    kept = []
+    for c in proposals.candidates:
+        seen[c.query] = seen.get(c.query, 0) + 1
+        if seen[c.query] <= k:
+            kept.append(c)
+    out.candidates = kept
+    return out
+
+
 def run_one(
     run: Path,
     render: Path,
@@ -45,6 +62,7 @@ def run_one(
     profile: Path | None = None,
     loops_dir: Path | None = None,
     cache: Path | None = None,
+    top_k: int | None = None,
 ) -> dict:
     cfg = load_config(run / "config.yaml", overrides)
     seq = open_sequence(render, cfg.data)
@@ -58,7 +76,7 @@ def run_one(
         problem["imu_valid"],
         cfg.frontend.imu.gyro_noise_density,
     )
-    prof = cProfile.Profile() if profile else None
+    prof = cProfile.Profile(time.process_time) if profile else None  # CPU seconds: steadier under load
     cpu0, wall0 = time.process_time(), time.perf_counter()
     if prof:
         prof.enable()
@@ -72,6 +90,8 @@ def run_one(
             cache.mkdir(parents=True, exist_ok=True)
             cached.write_bytes(pickle.dumps(proposals))
         proposals_pristine = cached.read_bytes()
+    if proposals is not None and top_k is not None:
+        proposals = _first_k_per_query(proposals, top_k)
     det = detect_loops(seq, cfg.loop, seed=cfg.seed, odometry=odometry, proposals=proposals)
     if cached is not None:  # keep the backward checks computed here for the next run
         fresh = pickle.loads(proposals_pristine)
@@ -136,14 +156,49 @@ def run_one(
     return row
 
 
+PARTS = (  # (label, function name, file it must come from)
+    ("ORB, both images", "detectAndCompute", None),
+    ("stereo matching + sub-pixel disparity", "stereo_points", "features.py"),
+    ("bag of words (vocabulary, vectors)", "frame_vectors", "vocabulary.py"),
+    ("forward verification", "verify", "detector.py"),
+    ("checks (odometry ... PCM)", "check_candidates", "detector.py"),
+    ("- of which forward/backward", "_bidirectional", "detector.py"),
+    ("- of which the scipy.stats import", "<module>", "scipy/stats/__init__.py"),
+    ("descriptor matching, both directions", "match_descriptors", "verify.py"),
+    ("PnP RANSAC + LM, both directions", "_solve_pnp", "verify.py"),
+)
+
+
+def print_parts(profile: Path) -> None:
+    """CPU seconds per part of the loop stage from --profile's stats (cProfile's cumulative time of each
+    function; the last two rows cut across the others: matching and PnP of the forward verification and of
+    the backward one inside the forward/backward check)."""
+    import pstats
+
+    stats = pstats.Stats(str(profile)).stats
+    print("| part | CPU s (profiled) |\n|---|---:|")
+    for label, name, where in PARTS:
+        total = sum(
+            v[3]
+            for (path, _, fn), v in stats.items()
+            if (fn == name or f"'{name}'" in fn) and (where is None or where in path)
+        )
+        print(f"| {label} | {total:.2f} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("pairs", nargs="+", help="RUN:RENDER")
     p.add_argument("--set", dest="sets", action="append", default=[], help="loop.KEY=VALUE (repeatable)")
-    p.add_argument("--profile", type=Path, help="cProfile stats of the last sequence to this file")
+    p.add_argument(
+        "--profile", type=Path, help="cProfile stats (CPU time) of the last sequence to this file, and its parts"
+    )
     p.add_argument("--json", type=Path, help="write the rows as JSON")
     p.add_argument("--loops-dir", type=Path, help="write each sequence's loops.json record (with errors) here")
     p.add_argument("--cache", type=Path, help="cache of the proposals and backward checks (docstring)")
+    p.add_argument(
+        "--top-k", type=int, help="with --cache: keep each query's first K retrieved candidates (loop.top_k = K)"
+    )
     args = p.parse_args(argv)
     overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.sets)}
     rows = []
@@ -154,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for pair in args.pairs:
         run, render = (Path(x) for x in pair.split(":", 1))
-        r = run_one(run, render, overrides, args.profile, args.loops_dir, args.cache)
+        r = run_one(run, render, overrides, args.profile, args.loops_dir, args.cache, args.top_k)
         rows.append(r)
         worst = (
             f"{r['max_rot_err_deg']:.2f} deg / {r['max_trans_err_m']:.2f} m"
@@ -177,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['sequence']}: rejected_by {r['rejected_by']}; bidirectional checks {r['bidirectional_checked']}; "
             f"wrong edges {r.get('wrong_edges')}"
         )
+    if args.profile is not None:
+        print_parts(args.profile)
     if args.json:
         rows = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
         args.json.write_text(json.dumps(rows, indent=1, default=float))

@@ -445,6 +445,13 @@ class LoopConfig:
         "background thread while the VO runs; only the checks that need the VO's odometry wait for it "
         "(same edges; false = all after the VO).",
     )
+    beside_vo_nice: int = _f(
+        0,
+        "loop.beside_vo: how much lower the loop stage's threads run than the VO (a nice increment, 0-19, "
+        "Linux; 0 = the same priority): on an otherwise idle machine they then take the cycles the VO leaves "
+        "idle instead of slowing it; on a machine loaded by other processes they starve and the run waits for "
+        "them after the VO (docs/loop.md: 121 s on a 30 s render under load 20).",
+    )
     threads: int = _f(
         2,
         "Worker threads of the loop stage's feature extraction and verification (OpenCV releases the GIL); "
@@ -554,6 +561,35 @@ class LoopConfig:
         "IMU is absent or unusable): a model closer to the truth where the VO's rotation drifts more than a gyro (a "
         "drone turning fast), which keeps more long-gap revisits and also more aliases within the translation "
         "drift (docs/loop.md); the translation is the VO's either way.",
+    )
+    evidence_rescue: bool = _f(
+        True,
+        "An edge that fails the odometry check with loop.odometry_rotation vo but passes it with the gyro's "
+        "rotation (a model closer to the truth where the VO's rotation drifts, docs/loop.md) is kept when the "
+        "image evidence around it backs it: more neighbouring queries re-detect the same place consistently "
+        "(short cycles through the odometry within the gate) than show another place for the same view "
+        "(loop.evidence_*). Needs an IMU; off = the VO check alone.",
+    )
+    evidence_probability: float = _f(
+        0.9,
+        "Image evidence: chi-square quantile (6 dof) the gyro-rotation odometry's Mahalanobis^2 must stay within "
+        "for an edge to be kept against a failed VO check (stricter than loop.consistency_probability: the "
+        "edge overrides a check it failed; docs/loop.md).",
+    )
+    evidence_window: int = _f(
+        5,
+        "Image evidence: candidates of queries within this many keyframes, whose match frames lie within it too, "
+        "support a candidate when their cycle with it is within the odometry gate.",
+    )
+    evidence_conflict_window: int = _f(
+        10,
+        "Image evidence: candidates of queries within loop.evidence_window keyframes whose match frames lie within "
+        "this many keyframes conflict with a candidate when their cycle with it is outside the gate.",
+    )
+    evidence_ratio: float = _f(
+        1.0,
+        "Image evidence: a candidate is kept when its supporting queries number at least "
+        "loop.temporal_min_support and more than this times its conflicting queries.",
     )
     odometry_trans_drift: float = _f(
         0.10,
@@ -933,6 +969,10 @@ RANGES: dict[str, tuple] = {
     "loop.temporal_min_support": _NONNEG,
     "loop.consistency_probability": ("oi", 0, 1),
     "loop.pcm_max_candidates": (">=", 1),
+    "loop.evidence_probability": ("oi", 0, 1),
+    "loop.evidence_window": (">=", 1),
+    "loop.evidence_conflict_window": _NONNEG,
+    "loop.evidence_ratio": _NONNEG,
     "loop.odometry_trans_drift": _NONNEG,
     "loop.odometry_rot_drift_deg_per_m": _NONNEG,
     "loop.odometry_rot_drift_frac": _NONNEG,
@@ -970,6 +1010,7 @@ RANGES: dict[str, tuple] = {
     "sim.supersample": (">=", 1),
     "sim.aliasing_period_m": _NONNEG,
     "loop.threads": (">=", 1),
+    "loop.beside_vo_nice": ("in", 0, 19),
     "loop.max_error_probability": ("oi", 0, 1),
     "loop.max_error_rot_deg": _POS,
     "loop.max_error_trans_m": _NONNEG,

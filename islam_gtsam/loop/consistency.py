@@ -102,34 +102,93 @@ def odometry_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.nd
     return _mahalanobis2(_residual(D), cov)
 
 
+def cycle_distances(
+    a: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.ndarray, odo: Odometry
+) -> np.ndarray:
+    """[P] squared Mahalanobis distances of the cycles of the edge pairs (a[p], b[p]) (indices into the
+    edges i, j, Z [n, 4, 4], cov_Z [n, 6, 6]; module docstring): Z_a . O(j_a -> j_b) . Z_b^-1 . O(i_b -> i_a)."""
+    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    out = np.zeros(a.size)
+    if a.size == 0:
+        return out
+    for s in range(0, a.size, _PAIR_CHUNK):
+        aa, bb = a[s : s + _PAIR_CHUNK], b[s : s + _PAIR_CHUNK]
+        B = odo.segment(j[aa], j[bb])  # O(j -> l)
+        D = odo.segment(i[bb], i[aa])  # O(k -> i)
+        CD = invert_se3(Z[bb]) @ D.T_a_b
+        BCD = B.T_a_b @ CD
+        E = Z[aa] @ BCD
+        cov = (
+            _push(adjoint(invert_se3(BCD)), cov_Z[aa])
+            + _push(adjoint(invert_se3(CD)), B.cov)
+            + _push(adjoint(invert_se3(D.T_a_b)), _push(adjoint(Z[bb]), cov_Z[bb]))  # Z_b^-1's covariance
+            + D.cov
+        )
+        out[s : s + aa.size] = _mahalanobis2(_residual(E), cov)
+    return out
+
+
 def pairwise_distances(i: np.ndarray, j: np.ndarray, Z: np.ndarray, cov_Z: np.ndarray, odo: Odometry) -> np.ndarray:
     """[n, n] symmetric squared Mahalanobis distances of the cycles of every pair of edges
-    (module docstring); the diagonal is 0."""
+    (module docstring, cycle_distances); the diagonal is 0."""
     n = int(np.size(i))
     out = np.zeros((n, n))
     if n < 2:
         return out
-    a_all, b_all = np.triu_indices(n, 1)
-    Z_inv = invert_se3(Z)
-    cov_inv = _push(adjoint(Z), cov_Z)  # covariance of Z^-1 (right perturbation)
-    for s in range(0, a_all.size, _PAIR_CHUNK):
-        a, b = a_all[s : s + _PAIR_CHUNK], b_all[s : s + _PAIR_CHUNK]
-        B = odo.segment(j[a], j[b])  # O(j -> l)
-        D = odo.segment(i[b], i[a])  # O(k -> i)
-        C = Z_inv[b]
-        CD = C @ D.T_a_b
-        BCD = B.T_a_b @ CD
-        E = Z[a] @ BCD
-        cov = (
-            _push(adjoint(invert_se3(BCD)), cov_Z[a])
-            + _push(adjoint(invert_se3(CD)), B.cov)
-            + _push(adjoint(invert_se3(D.T_a_b)), cov_inv[b])
-            + D.cov
-        )
-        d2 = _mahalanobis2(_residual(E), cov)
-        out[a, b] = d2
-        out[b, a] = d2
+    a, b = np.triu_indices(n, 1)
+    d2 = cycle_distances(a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), Z, cov_Z, odo)
+    out[a, b] = d2
+    out[b, a] = d2
     return out
+
+
+def evidence_counts(
+    pool: np.ndarray,
+    pos_m: np.ndarray,
+    pos_q: np.ndarray,
+    i: np.ndarray,
+    j: np.ndarray,
+    Z: np.ndarray,
+    cov_Z: np.ndarray,
+    odo: Odometry,
+    gate: float,
+    window: int,
+    conflict_window: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Image evidence for each candidate of `pool` (indices into n verified candidates with keyframe
+    positions pos_m, pos_q [n] and edges i, j, Z, cov_Z): (support [P], conflicts [P]).
+
+    support: other queries q' (|q - q'| <= window keyframes) with a candidate (m', q'), |m - m'| <= window,
+    whose cycle with the candidate through the odometry is within the gate (the same revisit seen again,
+    consistently); conflicts: queries, the candidate's own included, with a candidate within window in q and
+    conflict_window in m whose cycle is outside the gate (another place hypothesis for the same view, e.g. a
+    repeated texture one period further on). Each query counts once. Both segments of such a cycle are short,
+    so the test is tight whatever the odometry's drift over the loop itself."""
+    pool = np.asarray(pool, np.int64)
+    pos_m, pos_q = np.asarray(pos_m, np.int64), np.asarray(pos_q, np.int64)
+    support = np.zeros(pool.size, np.int64)
+    conflicts = np.zeros(pool.size, np.int64)
+    reach = max(window, conflict_window)
+    pa, pb = [], []
+    for k in pool:
+        near = np.flatnonzero(
+            (np.abs(pos_q - pos_q[k]) <= window) & (np.abs(pos_m - pos_m[k]) <= reach) & (np.arange(pos_q.size) != k)
+        )
+        pa.append(np.full(near.size, k))
+        pb.append(near)
+    if not pa:
+        return support, conflicts
+    owner = np.repeat(np.arange(pool.size), [x.size for x in pb])
+    a, b = np.concatenate(pa), np.concatenate(pb)
+    d2 = cycle_distances(a, b, np.asarray(i, np.int64), np.asarray(j, np.int64), Z, cov_Z, odo)
+    dm = np.abs(pos_m[b] - pos_m[a])
+    for n in range(pool.size):
+        sel = owner == n
+        bq, ok, m_near = pos_q[b[sel]], d2[sel] <= gate, dm[sel]
+        own_q = pos_q[pool[n]]
+        support[n] = np.unique(bq[ok & (m_near <= window) & (bq != own_q)]).size
+        conflicts[n] = np.unique(bq[~ok & (m_near <= conflict_window)]).size
+    return support, conflicts
 
 
 def max_clique(adjacent: np.ndarray, max_nodes: int = 200_000) -> tuple[np.ndarray, bool]:
@@ -217,4 +276,13 @@ def _greedy_clique(adj: np.ndarray, deg: np.ndarray) -> list[int]:
     return best
 
 
-__all__ = ["adjoint", "chi2_quantile", "max_clique", "odometry_distances", "pairwise_distances", "temporal_support"]
+__all__ = [
+    "adjoint",
+    "chi2_quantile",
+    "cycle_distances",
+    "evidence_counts",
+    "max_clique",
+    "odometry_distances",
+    "pairwise_distances",
+    "temporal_support",
+]

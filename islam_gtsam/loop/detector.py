@@ -23,7 +23,10 @@ each reason is logged and counted in LoopStats. Config values that cannot work a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
+import math
+import os
 import threading
 import time
 from collections import Counter
@@ -38,6 +41,7 @@ from islam_gtsam.data.sequence import Sequence
 from islam_gtsam.errors import IslamError
 from islam_gtsam.loop.consistency import (
     chi2_quantile,
+    evidence_counts,
     max_clique,
     odometry_distances,
     pairwise_distances,
@@ -87,6 +91,7 @@ class LoopStats:
     bidirectional_skipped: int = 0  # ... of which the query had too few 3-D points (edge kept unchecked)
     ms_bidirectional_per_check: float = 0.0  # the backward PnP, the test and the joint refinement of one
     skipped_temporal: int = 0  # retrieved candidates not verified: they could not pass the temporal check
+    rescued: int = 0  # candidates the VO odometry check rejected that the image-evidence check kept
     wait_s: float | None = None  # detect_loops' wait for proposals started beside the VO (start_proposals)
 
     def as_dict(self) -> dict:
@@ -119,6 +124,9 @@ class Candidate:
     pcm_consistent: int | None = None
     weight: float | None = None
     bidirectional: Bidirectional | None = None
+    loose_d2: float | None = None  # odometry Mahalanobis^2 with the gyro's rotation (image-evidence check)
+    evidence: tuple[int, int] | None = None  # (supporting, conflicting) queries of the image-evidence check
+    rescued: bool = False  # failed the VO odometry check, kept on image evidence
 
     @property
     def accepted(self) -> bool:
@@ -143,6 +151,10 @@ class Candidate:
             "temporal_support": self.temporal_support,
             "pcm_consistent": self.pcm_consistent,
             "weight": self.weight,
+            "odometry_d2_gyro": self.loose_d2,
+            "evidence_support": None if self.evidence is None else self.evidence[0],
+            "evidence_conflicts": None if self.evidence is None else self.evidence[1],
+            "rescued": self.rescued,
             **_bidirectional_dict(self.bidirectional),
             "T_bi_bj": None if v is None or v.T_bm_bq is None else np.asarray(v.T_bm_bq).tolist(),
         }
@@ -462,14 +474,33 @@ def propose_loops(
     return out
 
 
+def _lower_thread_priority(increment: int) -> None:
+    """Raise the calling thread's nice value by `increment` (Linux: a thread's own; the threads it starts
+    inherit it), so that beside the VO the loop stage takes the cores the VO leaves idle instead of
+    slowing it; elsewhere, or when not permitted, nothing happens (logged)."""
+    if increment <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(increment)))
+    except OSError as exc:
+        log.debug("loop: could not lower the loop thread's priority (%s)", exc)
+
+
 def start_proposals(sequence: Sequence, cfg: LoopConfig, seed: int = 0) -> Future:
     """propose_loops in a background thread (a Future of LoopProposals for detect_loops(proposals=...)):
     the loop stage's features, vocabulary and verification then run while the VO does (OpenCV and
     most numpy work release the GIL), and only the odometry checks wait for the VO. CPU seconds in
     its stats are then the process's, VO included; wall_s is its own. The forward/backward check of
-    each query's best candidate runs there too (propose_loops' bidirectional_ahead)."""
+    each query's best candidate runs there too (propose_loops' bidirectional_ahead). The thread runs at
+    loop.beside_vo_nice lower priority (Linux; 0, the default, = the VO's)."""
+
+    def run() -> LoopProposals:
+        _lower_thread_priority(cfg.beside_vo_nice)
+        return propose_loops(sequence, cfg, None, seed, True)
+
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-proposals")
-    future = pool.submit(propose_loops, sequence, cfg, None, seed, True)
+    future = pool.submit(run)
     pool.shutdown(wait=False)
     return future
 
@@ -594,14 +625,36 @@ def error_bounds(cfg: LoopConfig, baseline_m: float) -> tuple[float, float]:
     return float(np.radians(cfg.max_error_rot_deg)), float(trans)
 
 
+@functools.lru_cache(maxsize=16)
+def chi2_quantile_3dof(probability: float) -> float:
+    """The chi-square quantile with 3 degrees of freedom, by bisection of its closed-form CDF
+    erf(sqrt(x/2)) - sqrt(2x/pi) exp(-x/2) (scipy.stats' import alone costs ~2 s of the loop stage)."""
+    if not 0.0 < probability < 1.0:
+        raise ValueError("chi2_quantile_3dof needs a probability in (0, 1)")
+
+    def cdf(x: float) -> float:
+        return math.erf(math.sqrt(0.5 * x)) - math.sqrt(2.0 * x / math.pi) * math.exp(-0.5 * x)
+
+    lo, hi = 0.0, 1.0
+    while cdf(hi) < probability:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if cdf(mid) < probability:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-13 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
 def predicted_error(covariance: np.ndarray, probability: float) -> tuple[float, float]:
     """Radii (rotation rad, translation m) of the probability confidence ellipsoids of an edge's rotation
     and translation errors under its own covariance [6, 6] (gtsam order [omega, v]): the largest
     standard deviation of each 3x3 block times sqrt(chi-square quantile, 3 dof). For T Exp(delta) the
     translation error is R v, so the v block is the translation's covariance."""
-    from scipy.stats import chi2
-
-    k = float(np.sqrt(chi2.ppf(probability, 3)))
+    k = float(np.sqrt(chi2_quantile_3dof(probability)))
     lam_rot = float(np.linalg.eigvalsh(covariance[:3, :3])[-1])
     lam_trans = float(np.linalg.eigvalsh(covariance[3:, 3:])[-1])
     return k * float(np.sqrt(max(lam_rot, 0.0))), k * float(np.sqrt(max(lam_trans, 0.0)))
@@ -619,6 +672,9 @@ def check_candidates(
     """The checks after geometric verification, cheapest first (each sees only what passed the ones before):
 
     1. odometry: the edge agrees with the chained odometry between its frames (loop/odometry.py);
+       1b. image evidence (loop.evidence_rescue, _evidence_rescue): a candidate 1 rejected is kept again
+       when the odometry's gyro-rotation twin (`odometry.loose`) agrees with it at loop.evidence_probability
+       and more neighbouring queries re-detect its place consistently than show another place;
     2. temporal: at least temporal_min_support other queries with a candidate that passed 1 lie
        within temporal_window keyframes of it in both match and query;
     3. per query, the query's candidates in order of inliers, until edges_per_query pass both:
@@ -640,12 +696,15 @@ def check_candidates(
     max_rot, max_trans = error_bounds(cfg, baseline_m)
     if odometry is None and (cfg.odometry_check or cfg.pcm) and alive:
         log.info("loop: no odometry given: the odometry and PCM checks are skipped")
+    loose = None if odometry is None else getattr(odometry, "loose", None)
     if odometry is not None and cfg.odometry_check and alive:
         d2 = odometry_distances(*_edge_arrays(alive), odometry)
         for c, d in zip(alive, d2):
             c.odometry_d2 = float(d)
             if not d <= gate:
                 c.reject("odometry", f"disagrees with the chained odometry: Mahalanobis^2 {d:.1f} > {gate:.1f}")
+        if cfg.evidence_rescue and loose is not None:
+            stats.rescued = _evidence_rescue(alive, cfg, loose, gate)
         alive = [c for c in alive if c.rejected_by == ""]
     if cfg.temporal_min_support > 0 and alive:
         support = temporal_support([c.pos_m for c in alive], [c.pos_q for c in alive], cfg.temporal_window)
@@ -704,6 +763,9 @@ def check_candidates(
                 c.reject("pcm", f"beyond pcm_max_candidates={cfg.pcm_max_candidates} (fewest inliers)")
             alive = alive[: cfg.pcm_max_candidates]
         d2 = pairwise_distances(*_edge_arrays(alive), odometry)
+        rescued = np.array([c.rescued for c in alive])
+        if rescued.any() and loose is not None:  # a kept-on-evidence edge is judged by the odometry that kept it
+            d2 = np.where(rescued[:, None] | rescued[None, :], pairwise_distances(*_edge_arrays(alive), loose), d2)
         clique, exact = max_clique(d2 <= gate)
         stats.pcm_exact = bool(exact)
         inside = np.zeros(len(alive), bool)
@@ -719,6 +781,50 @@ def check_candidates(
                 )
     rejected_by: Counter = Counter(c.rejected_by.split(":")[0] for c in candidates if c.rejected_by)
     stats.rejected_by = dict(rejected_by)
+
+
+def _evidence_rescue(verified: list[Candidate], cfg: LoopConfig, loose: Odometry, gate: float) -> int:
+    """The image-evidence check (loop.evidence_rescue) on the verified candidates after the odometry check:
+    each one the VO's odometry rejected that agrees with the gyro-rotation odometry `loose` (Mahalanobis^2
+    within the loop.evidence_probability quantile, stricter than the gate it failed) is kept when at least loop.temporal_min_support (and at least 1) neighbouring queries
+    re-detect its place consistently and those exceed loop.evidence_ratio times the queries showing another
+    place for the same view (consistency.evidence_counts, through `loose`); the others stay rejected, their
+    reason saying why. Returns how many were kept."""
+    pool = [n for n, c in enumerate(verified) if c.rejected_by == "odometry"]
+    if not pool:
+        return 0
+    i, j, Z, cov = _edge_arrays(verified)
+    pool = np.array(pool, np.int64)
+    d2 = odometry_distances(i[pool], j[pool], Z[pool], cov[pool], loose)
+    for n, d in zip(pool, d2):
+        verified[n].loose_d2 = float(d)
+    pool = pool[d2 <= chi2_quantile(cfg.evidence_probability)]
+    if pool.size == 0:
+        return 0
+    pos_m = np.array([c.pos_m for c in verified], np.int64)
+    pos_q = np.array([c.pos_q for c in verified], np.int64)
+    support, conflicts = evidence_counts(
+        pool, pos_m, pos_q, i, j, Z, cov, loose, gate, cfg.evidence_window, cfg.evidence_conflict_window
+    )
+    need = max(1, cfg.temporal_min_support)
+    kept = 0
+    for n, sp, cf in zip(pool, support, conflicts):
+        c = verified[n]
+        c.evidence = (int(sp), int(cf))
+        if sp >= need and sp > cfg.evidence_ratio * cf:
+            c.rescued = True
+            c.rejected_by = ""
+            c.reason = (
+                f"kept on image evidence: VO odometry Mahalanobis^2 {c.odometry_d2:.1f} > {gate:.1f}, gyro "
+                f"{c.loose_d2:.1f}; {sp} queries re-detect the place, {cf} show another"
+            )
+            kept += 1
+        else:
+            c.reason += (  # (a candidate outside the stricter gyro gate keeps the odometry check's reason alone)
+                f"; not kept on image evidence: gyro Mahalanobis^2 {c.loose_d2:.1f}, {sp} queries re-detect the "
+                f"place, {cf} show another (needs >= {need} and > {cfg.evidence_ratio:g} x)"
+            )
+    return kept
 
 
 def _bidirectional_dict(b: Bidirectional | None) -> dict:

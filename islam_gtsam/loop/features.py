@@ -74,6 +74,26 @@ def detect_orb(orb: cv2.ORB, image: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     return uv, octaves, descriptors
 
 
+def hamming_knn(query: np.ndarray, train: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest train descriptors [M, 32] uint8 of each query descriptor [N, 32] uint8 under the Hamming
+    distance, brute force (cv2.batchDistance): (distances [N, k] int32 ascending, indices [N, k] int64; -1 and
+    a distance above 256 where M < k), the lowest index on ties. (faiss-cpu's IndexBinaryFlat was 4.5x
+    faster on its own, but in the whole system its import cost ~14 s more process CPU on a 30 s render,
+    docs/loop.md, so it is not used.)"""
+    query = np.ascontiguousarray(query, np.uint8)
+    train = np.ascontiguousarray(train, np.uint8)
+    n = query.shape[0]
+    if n == 0 or train.shape[0] == 0:
+        return np.full((n, k), 1 << 20, np.int32), np.full((n, k), -1, np.int64)
+    dist, idx = cv2.batchDistance(query, train, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=k)
+    idx = idx.astype(np.int64)
+    if idx.shape[1] < k:  # fewer train rows than k
+        pad = k - idx.shape[1]
+        idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=-1)
+        dist = np.pad(dist, ((0, 0), (0, pad)))
+    return np.where(idx < 0, 1 << 20, dist).astype(np.int32), idx
+
+
 def hamming_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamming distances of paired descriptor rows a [P, 32], b [P, 32] uint8 -> [P] int32."""
     x = np.bitwise_xor(np.ascontiguousarray(a).view(np.uint64), np.ascontiguousarray(b).view(np.uint64))
@@ -161,11 +181,18 @@ def _refine_disparities(left: np.ndarray, right: np.ndarray, uv: np.ndarray, u_r
     rows = (v[idx, None] + dy)[:, :, None]  # [G, 11, 1]
     patch = left[rows, (u[idx, None] + dy)[:, None, :]].astype(np.float32)  # [G, 11, 11]
     strip = right[rows, (ur[idx, None] + np.arange(-r - s, r + s + 1))[:, None, :]].astype(np.float32)
-    windows = np.lib.stride_tricks.sliding_window_view(strip, 2 * r + 1, axis=2)  # [G, 11, 11 shifts, 11]
-    # Zero-mean patches, so an exposure difference between the cameras does not bias the SAD.
-    patch = patch - patch.mean(axis=(1, 2), keepdims=True)
-    windows = windows - windows.mean(axis=(1, 3), keepdims=True)
-    costs = np.abs(windows - patch[:, :, None, :]).sum(axis=(1, 3))  # [G, 11 shifts]
+    # Zero-mean patches, so an exposure difference between the cameras does not bias the SAD. One shift
+    # at a time on contiguous [G, 121] blocks (a [G, 11, 11 shifts, 11] strided view reduces ~10x slower).
+    n_px = (2 * r + 1) ** 2
+    patch = patch.reshape(-1, n_px)
+    patch = patch - patch.mean(axis=1, keepdims=True)
+    costs = np.empty((idx.size, 2 * s + 1), np.float32)  # [G, 11 shifts]
+    for shift in range(2 * s + 1):
+        window = np.ascontiguousarray(strip[:, :, shift : shift + 2 * r + 1]).reshape(-1, n_px)
+        window -= window.mean(axis=1, keepdims=True)
+        window -= patch
+        np.abs(window, out=window)
+        costs[:, shift] = window.sum(axis=1)
     best = np.argmin(costs, axis=1)
     interior = (best > 0) & (best < costs.shape[1] - 1)
     b = np.clip(best, 1, costs.shape[1] - 2)

@@ -134,6 +134,7 @@ class Odometry:
         self._white = np.concatenate([zero6, np.cumsum(white, 0)])  # [N, 6, 6]
         self._sys = np.concatenate([np.zeros((1, 6, sys.shape[2])), np.cumsum(sys, 0)])  # [N, 6, 11]
         self._dist = np.concatenate([np.zeros(1), np.cumsum(step_m)])  # distance travelled to frame k
+        self.loose: Odometry | None = None  # the gyro-rotation odometry of the image-evidence check (loop_odometry)
 
     def __len__(self) -> int:
         return int(self.T_world.shape[0])
@@ -198,8 +199,13 @@ def loop_odometry(
 ) -> Odometry:
     """The odometry the loop checks use: the VO, or with loop.odometry_rotation 'gyro' and an IMU the
     gyro's rotation (gyro_rotation_motions) with the VO's translation, whose white rotation sigma per
-    pair is then the gyro's, gyro_noise_density sqrt(dt) (the VO's loop.odometry_sigma_rot_deg otherwise)."""
-    if cfg.odometry_rotation == "gyro" and dR_imu is not None and dt_s is not None:
+    pair is then the gyro's, gyro_noise_density sqrt(dt) (the VO's loop.odometry_sigma_rot_deg otherwise).
+    With the VO's rotation, loop.evidence_rescue and an IMU, the gyro's odometry rides along as `.loose`
+    for the image-evidence check (detector.check_candidates)."""
+    have_gyro = dR_imu is not None and dt_s is not None
+
+    def gyro() -> Odometry:
+        assert dR_imu is not None and dt_s is not None  # have_gyro
         valid = np.ones(len(T_vo), bool) if vo_valid is None else np.asarray(vo_valid, bool)
         imu_ok = np.ones(len(T_vo), bool) if imu_valid is None else np.asarray(imu_valid, bool)
         motions, valid, bias = gyro_rotation_motions(T_vo, valid, dR_imu, imu_ok, dt_s)
@@ -208,7 +214,13 @@ def loop_odometry(
             white = float(np.degrees(gyro_noise_density * np.sqrt(np.median(dt_s))))
         log.info("loop: odometry with the gyro's rotation (bias fitted to the VO: %s rad/s)", np.round(bias, 5))
         return Odometry(motions, valid, cfg, dt_s=dt_s, sigma_rot_deg=white)
-    return Odometry(T_vo, vo_valid, cfg, dt_s=dt_s)
+
+    if cfg.odometry_rotation == "gyro" and have_gyro:
+        return gyro()
+    odometry = Odometry(T_vo, vo_valid, cfg, dt_s=dt_s)
+    if cfg.evidence_rescue and have_gyro:
+        odometry.loose = gyro()
+    return odometry
 
 
 __all__ = ["Odometry", "Segment", "adjoint", "gyro_rotation_motions", "loop_odometry"]

@@ -20,6 +20,7 @@ docs/loop.md compares it with the measured errors.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -29,7 +30,7 @@ import numpy as np
 from islam_gtsam.backend.robust import chi2_quantile
 from islam_gtsam.config import LoopConfig
 from islam_gtsam.geometry.lie import invert_se3, make_se3, se3_exp, se3_log
-from islam_gtsam.loop.features import FrameFeatures
+from islam_gtsam.loop.features import FrameFeatures, hamming_knn
 
 log = logging.getLogger(__name__)
 
@@ -89,21 +90,15 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_ha
     """Ratio-test matches of query [N, 32] to train [M, 32] descriptors -> [P, 2] (query index, train index),
     sorted by query index.
 
-    The two nearest train descriptors of every query one (cv2.batchDistance, brute force Hamming, the
+    The two nearest train descriptors of every query one (features.hamming_knn, brute force Hamming, the
     same neighbours as BFMatcher.knnMatch(k=2)); a match passes max_hamming and best < ratio * second,
     and each train feature keeps only its closest query feature (ties: the lower query index), so
     ambiguous repeats drop out.
     """
     if query.shape[0] == 0 or train.shape[0] < 2:
         return np.zeros((0, 2), np.int64)
-    dist, nidx = cv2.batchDistance(
-        np.ascontiguousarray(query, np.uint8),
-        np.ascontiguousarray(train, np.uint8),
-        cv2.CV_32S,
-        normType=cv2.NORM_HAMMING,
-        K=2,
-    )
-    best, second, t = dist[:, 0], dist[:, 1], nidx[:, 0].astype(np.int64)
+    dist, nidx = hamming_knn(query, train, 2)
+    best, second, t = dist[:, 0], dist[:, 1], nidx[:, 0]
     q = np.flatnonzero((best <= max_hamming) & (best < ratio * second) & (t >= 0))
     if q.size == 0:
         return np.zeros((0, 2), np.int64)
@@ -254,27 +249,44 @@ def _residuals_and_jacobian(K, T_bm_bq, T_body_cam0, observations):
       dp/d delta = R_C^T [y^, -I];
     - backward (query point X seen by the match): p = C^-1 T Exp(delta) z, z = C X, so
       dp/d delta = R_C^T R_T [-z^, I];
-    with C = T_body_cam0, T = T_bm_bq (tests/loop/test_verify.py checks them against central differences)."""
+    with C = T_body_cam0, T = T_bm_bq (tests/loop/test_verify.py checks them against central differences).
+    Each pixel row a^T of d pixel / d p times the rotation M in front of the bracket gives the row
+    [a^T M y^, -a^T M] = [(M^T a) x y, -M^T a] (forward), likewise backward, so no [n, 3, 6] block is formed."""
     C_inv = invert_se3(T_body_cam0)
     T_inv = invert_se3(T_bm_bq)
     R_Ct = C_inv[:3, :3]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     rs, Js = [], []
-    eye = np.eye(3)
     for o in observations:
         X = o.points
         if o.forward:
             A = T_inv @ T_body_cam0
-            y = X @ A[:3, :3].T + A[:3, 3]
-            d = np.concatenate([_skew(y), np.broadcast_to(-eye, y.shape[:1] + (3, 3))], axis=2)
-            dp = R_Ct @ d
+            lever = X @ A[:3, :3].T + A[:3, 3]  # y
+            M = R_Ct
             B = C_inv @ A
+            sign = 1.0
         else:
-            z = X @ T_body_cam0[:3, :3].T + T_body_cam0[:3, 3]
-            d = np.concatenate([-_skew(z), np.broadcast_to(eye, z.shape[:1] + (3, 3))], axis=2)
-            dp = (R_Ct @ T_bm_bq[:3, :3]) @ d
+            lever = X @ T_body_cam0[:3, :3].T + T_body_cam0[:3, 3]  # z
+            M = R_Ct @ T_bm_bq[:3, :3]
             B = C_inv @ T_bm_bq @ T_body_cam0
+            sign = -1.0
         p = X @ B[:3, :3].T + B[:3, 3]
-        uv, J = _project_with_jacobian(K, p, dp)
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iz = 1.0 / z
+            uv = np.stack([fx * x * iz + cx, fy * y * iz + cy], 1)
+            # rows of d pixel / d p: fx iz [1, 0, -x iz], fy iz [0, 1, -y iz]; times M: a = M^T row
+            a_u = (fx * iz)[:, None] * (M[0] - (x * iz)[:, None] * M[2])
+            a_v = (fy * iz)[:, None] * (M[1] - (y * iz)[:, None] * M[2])
+        uv[z <= 1e-9] = np.inf
+        J = np.empty((X.shape[0], 2, 6))
+        lx, ly, lz = lever[:, 0], lever[:, 1], lever[:, 2]
+        for row, a in ((0, a_u), (1, a_v)):  # sign * (a x lever), written out (np.cross costs ~10x here)
+            ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+            J[:, row, 0] = sign * (ay * lz - az * ly)
+            J[:, row, 1] = sign * (az * lx - ax * lz)
+            J[:, row, 2] = sign * (ax * ly - ay * lx)
+            J[:, row, 3:] = -sign * a
         rs.append(uv - o.uv)
         Js.append(J)
     return np.concatenate(rs), np.concatenate(Js)
@@ -616,6 +628,11 @@ def _adjoint(T: np.ndarray) -> np.ndarray:
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _chi2_quantile_cached(probability: float) -> float:
+    return chi2_quantile(probability, 6)
+
+
 def check_bidirectional(
     v: Verification,
     feats_m: FrameFeatures,
@@ -644,7 +661,7 @@ def check_bidirectional(
     """
     if not v.accepted or v.observations is None:
         raise ValueError("check_bidirectional needs an accepted Verification")
-    gate = chi2_quantile(cfg.bidirectional_probability, 6)
+    gate = _chi2_quantile_cached(cfg.bidirectional_probability)
     # The backward direction is a check, not the edge: its noise level enters S through its own
     # chi^2 / dof below, so its inlier RMS is not gated by max_rms_px (a backward RMS just above it
     # rejected correct edges whose two directions agreed); its inliers must still reach min_inliers.

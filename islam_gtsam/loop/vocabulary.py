@@ -16,11 +16,11 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy import sparse
 
 from islam_gtsam.errors import IslamError
+from islam_gtsam.loop.features import hamming_knn
 
 log = logging.getLogger(__name__)
 
@@ -39,14 +39,12 @@ def hamming_to_words(bits: np.ndarray, word_bits: np.ndarray) -> np.ndarray:
 
 def nearest_words(descriptors: np.ndarray, packed_words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(index [N] int64, Hamming distance [N] int32) of the nearest word of each descriptor [N, 32] uint8
-    among packed_words [K, 32] uint8 (cv2.batchDistance: brute force, the lowest index on ties, as
-    np.argmin of hamming_to_words; several times faster and it releases the GIL)."""
+    among packed_words [K, 32] uint8 (features.hamming_knn: brute force, the lowest index on ties, as
+    np.argmin of hamming_to_words, tested; several times faster and it releases the GIL)."""
     if descriptors.shape[0] == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int32)
-    dist, idx = cv2.batchDistance(
-        np.ascontiguousarray(descriptors, np.uint8), packed_words, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1
-    )
-    return idx[:, 0].astype(np.int64), dist[:, 0]
+    dist, idx = hamming_knn(descriptors, packed_words, 1)
+    return idx[:, 0], dist[:, 0]
 
 
 def pack_words(word_bits: np.ndarray) -> np.ndarray:

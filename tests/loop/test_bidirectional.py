@@ -174,7 +174,9 @@ def test_consistent_pair_passes_and_gets_the_joint_estimate():
     err = se3_log(invert_se3(b.T_bm_bq) @ T_BM_BQ)
     assert np.linalg.norm(err[:3]) < 2e-3 and np.linalg.norm(err[3:]) < 5e-3
     assert np.all(np.linalg.eigvalsh(b.covariance) > 0)
-    assert np.linalg.det(b.covariance) < np.linalg.det(v.covariance)  # both directions' residuals: tighter
+    # both directions' residuals: at least as tight (here every correspondence has stereo in both frames, so
+    # the forward refinement already had both residuals and the two agree to rounding)
+    assert np.linalg.det(b.covariance) <= np.linalg.det(v.covariance) * (1 + 1e-9)
 
 
 def test_a_corrupted_query_stereo_is_rejected():

@@ -8,6 +8,7 @@ aliased edges made as repeated facades make them: the same view one facade perio
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import gtsam
 import networkx as nx
@@ -423,3 +424,84 @@ def test_gyro_rotation_odometry_fits_the_gyro_bias_to_the_vo_and_keeps_the_vo_tr
     unfitted[:, :3, :3] = dR_imu
     assert 2 * drift_deg(gyro) < drift_deg(Odometry(unfitted, None, CFG))
     assert 2 * drift_deg(gyro) < drift_deg(plain)
+
+
+# ------------------------------------------------------------------ image evidence (loop.evidence_rescue)
+
+
+def test_chi2_quantile_3dof_matches_scipy():
+    from islam_gtsam.loop.detector import chi2_quantile_3dof
+
+    for p in (1e-3, 0.5, 0.9, 0.99, 0.999):
+        assert chi2_quantile_3dof(p) == pytest.approx(chi2.ppf(p, 3), rel=1e-9)
+
+
+def _evidence_scene(rng):
+    """A room revisit 300 frames (15 s at 20 Hz) after the match frame, seen by the queries 300-330;
+    the VO's heading drifts 4 mrad per frame (69 deg over the loop, a fast drone's VO: the VO check
+    rejects the revisit), the gyro's does not; queries 318-326 also match a frame two frames on whose edge
+    is 0.5 m off (a repeated texture: within the gyro odometry's drift, outside the wrong-edge bound)."""
+    T, motions = _room_loop(n=600)
+    vo = motions @ se3_exp(np.r_[0, 0, 4e-3, 0, 0, 0])[None]
+    dt = np.full(len(motions), 0.05)
+    odometry = Odometry(vo, None, CFG, dt_s=dt)
+    odometry.loose = Odometry(motions, None, CFG, dt_s=dt)  # what loop_odometry builds from the gyro
+    true, alias = [], []
+    for q in range(300, 331):
+        m = q - 300
+        Z = invert_se3(T[m]) @ T[q] @ se3_exp(np.r_[rng.normal(0, 0.001, 3), rng.normal(0, 0.005, 3)])
+        true.append(_candidate(m, q, Z, inliers=120))
+    for q in range(318, 327):
+        m = q - 298
+        Z = invert_se3(T[m]) @ make_se3(np.eye(3), [0.5, 0, 0]) @ T[q]  # a place 0.5 m off
+        alias.append(_candidate(m, q, Z, inliers=100))
+    return odometry, true, alias
+
+
+def test_image_evidence_keeps_a_revisit_the_drifting_vo_rejects_and_not_the_period_alias(rng):
+    odometry, true, alias = _evidence_scene(rng)
+    stats = LoopStats()
+    cfg = dataclasses.replace(CFG, bidirectional_check=False)
+    check_candidates(true + alias, np.arange(601), cfg, odometry, stats)
+    gate = chi2_quantile(CFG.consistency_probability)
+    assert all(c.odometry_d2 > gate for c in true)  # the VO's odometry alone rejects the true revisit
+    assert all(c.rescued and c.loose_d2 <= gate for c in true)
+    assert sum(c.accepted for c in true) >= 0.9 * len(true)
+    assert not any(c.accepted for c in alias)
+    assert all(c.loose_d2 <= gate and c.evidence[1] > c.evidence[0] for c in alias)
+    assert {c.rejected_by for c in alias} == {"odometry"}
+    assert stats.rescued == len(true)
+
+
+def test_image_evidence_off_is_the_vo_check_alone(rng):
+    odometry, true, alias = _evidence_scene(rng)
+    check_candidates(
+        true + alias,
+        np.arange(601),
+        dataclasses.replace(CFG, bidirectional_check=False, evidence_rescue=False),
+        odometry,
+        LoopStats(),
+    )
+    assert {c.rejected_by for c in true + alias} == {"odometry"}
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="thread priorities need os.setpriority (Linux)")
+def test_lower_thread_priority_lowers_only_the_calling_thread():
+    import threading
+
+    from islam_gtsam.loop.detector import _lower_thread_priority
+
+    seen = {}
+
+    def work():
+        tid = threading.get_native_id()
+        before = os.getpriority(os.PRIO_PROCESS, tid)
+        _lower_thread_priority(3)
+        seen["delta"] = os.getpriority(os.PRIO_PROCESS, tid) - before
+
+    main_before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    assert seen["delta"] == min(3, 19 - main_before)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_before

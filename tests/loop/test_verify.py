@@ -154,3 +154,24 @@ def test_an_edge_longer_than_the_stereo_range_is_rejected(rng):
     v = verify_pair(3, 90, match, query, K, T_BODY_CAM0, LoopConfig(), 0.005)
     assert not v.accepted and v.code == "translation" and "max_translation_baselines" in v.reason
     assert verify_pair(3, 90, match, query, K, T_BODY_CAM0, LoopConfig(max_translation_baselines=0), 0.005).accepted
+
+
+def test_hamming_knn_and_word_assignment_match_brute_force_with_ties():
+    """features.hamming_knn against numpy brute force: the same distances, and nearest_words keeps the
+    lowest index on ties (words repeated on purpose), as np.argmin does."""
+    from islam_gtsam.loop.features import hamming_knn
+    from islam_gtsam.loop.vocabulary import hamming_to_words, nearest_words, unpack_bits
+
+    rng = np.random.default_rng(5)
+    base = rng.integers(0, 256, (60, 32), dtype=np.uint8)
+    words = np.concatenate([base, base[:20], base[5:15]])  # exact duplicates: ties at every distance
+    flips = rng.random((400, 256)) < 0.08
+    query = np.packbits(unpack_bits(base[rng.integers(0, 60, 400)]).astype(bool) ^ flips, axis=1)
+    D = hamming_to_words(unpack_bits(query), unpack_bits(words))
+    idx, dist = nearest_words(query, words)
+    assert np.array_equal(idx, np.argmin(D, axis=1)) and np.array_equal(dist, D.min(1).astype(np.int32))
+    d2, i2 = hamming_knn(query, words, 2)
+    assert np.array_equal(d2, np.sort(D, axis=1)[:, :2].astype(np.int32))
+    assert np.all(D[np.arange(400)[:, None], i2] == d2)
+    d_none, i_none = hamming_knn(query[:3], words[:1], 2)  # fewer train rows than k
+    assert np.all(i_none[:, 1] == -1) and np.all(d_none[:, 1] > 256)
