@@ -30,9 +30,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import fusion_weights as fw  # noqa: E402
+import fusion_weights as fw
 
-from islam_gtsam.geometry.lie import invert_se3, se3_log, so3_log  # noqa: E402
+from islam_gtsam.geometry.lie import invert_se3, se3_log, so3_log
 
 log = logging.getLogger("loop_pvgo_diagnosis")
 
@@ -96,7 +96,8 @@ def variants(problem, T_gt: np.ndarray, scales: list[float]) -> dict[str, list]:
     out["gt meas, same cov"] = gt
     for s in scales:
         out[f"cov x{s:g}"] = [
-            e if e.covariance is None else dataclasses.replace(e, covariance=np.asarray(e.covariance) * s) for e in loops
+            e if e.covariance is None else dataclasses.replace(e, covariance=np.asarray(e.covariance) * s)
+            for e in loops
         ]
     out["C_VO weights"] = [dataclasses.replace(e, covariance=None) for e in loops]
     out["gt meas, C_VO weights"] = [dataclasses.replace(e, covariance=None) for e in gt]
@@ -111,7 +112,9 @@ def study(run: Path, robust: str, scales: list[float]) -> None:
     b_true = true_bias(render)
     problem = fw.load_run_problem(run)
     n_pnp = sum(e.covariance is not None for e in problem.loops)
-    print(f"\n## {run} ({preset}, {problem.num_frames} frames, {len(problem.loops)} loop edges, {n_pnp} with a covariance)")
+    print(
+        f"\n## {run} ({preset}, {problem.num_frames} frames, {len(problem.loops)} loop edges, {n_pnp} with a covariance)"
+    )
     if not problem.loops:
         print("no loop edges")
         return
