@@ -109,7 +109,17 @@ VARIANTS: dict[str, dict] = {
     # a robust upper level: each pair's dU/dz clipped to 3x the median pair's
     "clip": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0},
     "clipval": {"learning.safe_step": True, "learning.pair_grad_clip": 3.0, "learning.validation_fraction": 0.25},
+    # the bias states of the learning's lower level: a prior of the sensor spec's turn-on sigma on B(0)
+    # (learning.bias_prior_sigma_*: 5e-3 rad/s, 5e-2 m/s^2), or held at the pre-learning estimate
+    "prior": {"learning.safe_step": True, "learning.bias": "prior"},
+    "fixed": {"learning.safe_step": True, "learning.bias": "fixed"},
+    # a robust upper level: each pair's VO dU/dz weighted by the Cauchy kernel's rho' (width 2x the median)
+    "cauchy": {"learning.safe_step": True, "learning.upper_kernel": "cauchy"},
+    "priorcauchy": {"learning.safe_step": True, "learning.bias": "prior", "learning.upper_kernel": "cauchy"},
+    # the authors' protocol as their scripts run it: plain Adam at 3e-6 (whatever --lr), the pose head alone
+    "paper": {"learning.safe_step": False, "learning.vo_trainable": "head"},
 }
+VARIANT_LR = {"paper": 3e-6}  # variants with a rate of their own (sgd: --sgd-lr)
 DEFAULT_VARIANTS = "adam,safe,head"
 EPOCHS = {"euroc": 17, "kitti": 13}  # the authors' scripts
 
@@ -364,7 +374,14 @@ def base_overrides(spec: GapSpec, iterations: int, lr: float, mode: str, variant
     }
     if variant == "sgd":
         o["learning.lr_vo"] = o["learning.lr_imu"] = sgd_lr
+    elif variant in VARIANT_LR:
+        o["learning.lr_vo"] = o["learning.lr_imu"] = VARIANT_LR[variant]
     return o
+
+
+def variant_lr(variant: str, args) -> float:
+    """The learning rate a variant runs at: --sgd-lr for sgd, its own for VARIANT_LR, else --lr."""
+    return args.sgd_lr if variant == "sgd" else VARIANT_LR.get(variant, args.lr)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -373,7 +390,7 @@ def base_overrides(spec: GapSpec, iterations: int, lr: float, mode: str, variant
 
 def run_tag(mode: str, variant: str, args) -> str:
     """A run folder's name: pose-net mode (or 'imu'), step variant, learning rate, epochs."""
-    lr = args.sgd_lr if variant == "sgd" else args.lr
+    lr = variant_lr(variant, args)
     return f"{mode}_{variant}_lr{lr:g}_ep{args.epochs['euroc']}-{args.epochs['kitti']}"
 
 
@@ -392,7 +409,7 @@ def part_a(specs, renders, args, out: Path) -> list[dict]:
                         "preset": spec.preset,
                         "mode": mode,
                         "variant": variant,
-                        "lr": args.sgd_lr if variant == "sgd" else args.lr,
+                        "lr": variant_lr(variant, args),
                         "dir": str(d),
                         **read_run(d),
                     }
@@ -452,7 +469,7 @@ def part_b(specs, renders, args, out: Path, rows_a: list[dict]) -> list[dict]:
                                 "preset": preset,
                                 "mode": mode,
                                 "variant": variant,
-                                "lr": args.sgd_lr if variant == "sgd" else args.lr,
+                                "lr": variant_lr(variant, args),
                                 "before": shipped["before"],
                                 "after": got["after"],
                                 "wall_s": got["wall_s"],
@@ -488,7 +505,7 @@ def part_c(specs, renders, args, out: Path) -> list[dict]:
                     "preset": spec.preset,
                     "mode": "epipolar",
                     "variant": variant,
-                    "lr": args.sgd_lr if variant == "sgd" else args.lr,
+                    "lr": variant_lr(variant, args),
                     **read_run(d),
                 }
             )

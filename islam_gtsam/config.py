@@ -414,6 +414,38 @@ class LearningConfig:
         "may drift along them (docs/imperative.md). Costs three ('rotation') or six ('motion') more "
         "pose-net pull-backs per VO iteration.",
     )
+    bias: Literal["free", "prior", "fixed"] = _f(
+        "free",
+        "The IMU bias states (backend.imu_bias estimate) in the learning's lower-level problem, i.e. in the "
+        "solves whose U learning lowers (the first pass and the final solve are not changed): 'free' = the "
+        "back-end's own (a weak gauge prior on B(0)); 'prior' = a prior on B(0) of sigma "
+        "learning.bias_prior_sigma_gyro / _acc around the front-end's bias estimate (the sensor spec's turn-on "
+        "bias), so a constant rotation offset of every VO pair is no longer absorbed for free; 'fixed' = the bias "
+        "held at the estimate of the first learning solve (the pre-learning P*) in every learning solve. The "
+        "one-step gradient is exact for each (tested against finite differences of the re-solved U*).",
+    )
+    bias_prior_sigma_gyro: float = _f(
+        5e-3,
+        "learning.bias prior: sigma (rad/s) of the prior on the first gyro bias state (the simulator's turn-on "
+        "spread sim.bias0_gyro_sigma).",
+    )
+    bias_prior_sigma_acc: float = _f(
+        5e-2,
+        "learning.bias prior: sigma (m/s^2) of the prior on the first accelerometer bias state (sim.bias0_acc_sigma).",
+    )
+    upper_kernel: Literal["none", "cauchy", "huber"] = _f(
+        "none",
+        "A robust upper level on the VO terms: each pair's VO dU/dz weighted by rho'(|r_k|^2) of this kernel "
+        "(IRLS weights at P*, so a few outlier pairs cannot dominate the step) and the safe step's U* taken "
+        "with the same kernel. The lower level stays least squares, so the one-step gradient is then that "
+        "of the robust U at P* held fixed, not exact dU*/dtheta (exact where the back-end's VO edges carry "
+        "the same kernel).",
+    )
+    upper_kernel_width: float = _f(
+        2.0,
+        "learning.upper_kernel: the kernel's width as a multiple of the median VO whitened residual norm "
+        "over the pairs at the first learning solve (scale-free; held for the whole run).",
+    )
     input_cache: Literal["auto", "memory", "disk"] = _f(
         "auto",
         "Where the cached front-end inputs of learning live: memory, disk (the run folder), or auto (disk above input_cache_memory_mb).",
@@ -901,6 +933,9 @@ RANGES: dict[str, tuple] = {
     "learning.validation_fraction": ("in", 0, 0.5),
     "learning.validation_block": (">=", 1),
     "learning.pair_grad_clip": _NONNEG,
+    "learning.bias_prior_sigma_gyro": _POS,
+    "learning.bias_prior_sigma_acc": _POS,
+    "learning.upper_kernel_width": _POS,
     "loop.min_frame_gap": (">=", 1),
     "loop.min_inliers": (">=", 3),
     "loop.keyframe_stride": _NONNEG,

@@ -377,3 +377,91 @@ def top_pair_share(grad: MeasurementGradient, share: float = 0.05) -> float:
         return float("nan")
     n = max(1, int(math.ceil(share * sq.size)))
     return float(np.sort(sq)[-n:].sum() / total)
+
+
+# ---------------------------------------------------------------------------------------------
+# the bias states of the learning's lower level (learning.bias), a robust upper level (learning.upper_kernel)
+
+
+def fixed_bias_problem(problem: PVGOProblem, bias: np.ndarray) -> PVGOProblem:
+    """The problem with its IMU bias states held at `bias` [N, 6] ([acc, gyro], relative to the
+    front-end's biases, as PVGOResult.bias): the deltas corrected to first order exactly as the
+    bias-aware constraints do at those states (dR Exp(J_R b_k), dp + J_p b_k, dv + J_v b_k;
+    pypose_backend.pvgo_residuals_torch, factors/kernels.py), and no bias Jacobians, so a solve with
+    backend.imu_bias 'none' is the bias-state graph with every B(k) fixed at b_k (its random walk and
+    prior are then constants)."""
+    from islam_gtsam.geometry.lie import so3_exp
+
+    if problem.bias_jac is None:
+        raise IslamError("learning.bias fixed needs bias Jacobians in the problem (backend.imu_bias estimate)")
+    b = np.asarray(bias, dtype=np.float64)
+    K = problem.num_frames - 1
+    if b.shape != (K + 1, 6):
+        raise IslamError(f"learning.bias fixed: the held biases must be [{K + 1}, 6], got {b.shape}")
+    corr = np.einsum("kij,kj->ki", np.asarray(problem.bias_jac, float), b[:-1])  # [K, 9]: [dphi, dp, dv]
+    dR = np.asarray(problem.dR_imu, float) @ np.stack([so3_exp(c) for c in corr[:, 0:3]])
+    from dataclasses import replace
+
+    return replace(
+        problem,
+        dR_imu=dR,
+        dp_imu=np.asarray(problem.dp_imu, float) + corr[:, 3:6],
+        dv_imu=np.asarray(problem.dv_imu, float) + corr[:, 6:9],
+        bias_jac=None,
+    )
+
+
+def vo_pair_squares(problem: PVGOProblem, result: PVGOResult, cfg: BackendConfig) -> np.ndarray:
+    """[K] each pair's squared whitened VO residual |r_k|^2 at the solved P* (its share of U_vo; 0 where
+    the pair has no VO edge)."""
+    from islam_gtsam.backend.pypose_backend import problem_weights, pvgo_residuals_torch
+
+    K = problem.num_frames - 1
+    with torch.no_grad():
+        meas, _ = live_tensors(problem, tangents=zero_tangents(problem, requires_grad=False))
+        T, v = state_tensors(result.T_world_body, result.v_world)
+        r = pvgo_residuals_torch(meas, T, v, problem_weights(problem, cfg), cfg.imu_frame, bias=None)
+    out = np.zeros(K)
+    np.add.at(out, meas.vo_index.numpy(), r["vo"].square().sum(-1).numpy())
+    return out
+
+
+def kernel_rho(s: np.ndarray, kind: str, c: float) -> np.ndarray:
+    """rho(s) of the upper level's kernel on squared whitened norms s (rho(s) ~ s for s << c^2)."""
+    s = np.asarray(s, dtype=np.float64)
+    if kind == "none":
+        return s
+    if kind == "cauchy":
+        return c * c * np.log1p(s / (c * c))
+    if kind == "huber":
+        n = np.sqrt(s)
+        return np.where(n <= c, s, 2.0 * c * n - c * c)
+    raise IslamError(f"unknown learning.upper_kernel '{kind}'; choose none, cauchy or huber")
+
+
+def kernel_weight(s: np.ndarray, kind: str, c: float) -> np.ndarray:
+    """rho'(s) = d rho / d s: the IRLS weight of a pair with squared whitened norm s (1 for small s)."""
+    s = np.asarray(s, dtype=np.float64)
+    if kind == "none":
+        return np.ones_like(s)
+    if kind == "cauchy":
+        return 1.0 / (1.0 + s / (c * c))
+    if kind == "huber":
+        n = np.sqrt(s)
+        return np.where(n <= c, 1.0, c / np.maximum(n, 1e-300))
+    raise IslamError(f"unknown learning.upper_kernel '{kind}'; choose none, cauchy or huber")
+
+
+def robust_upper_cost(cost: float, squares: np.ndarray, kind: str, c: float) -> float:
+    """U with the VO terms under the kernel: the solve's cost with each pair's |r_k|^2 replaced by rho."""
+    if kind == "none":
+        return float(cost)
+    return float(cost - squares.sum() + kernel_rho(squares, kind, c).sum())
+
+
+def reweight_vo(grad: MeasurementGradient, squares: np.ndarray, kind: str, c: float) -> np.ndarray:
+    """Each pair's VO dU/dz times rho'(|r_k|^2) (the robust U's gradient at P* held fixed), in place;
+    returns the weights [K]."""
+    w = kernel_weight(squares, kind, c)
+    grad.xi_vo *= w[:, None]
+    return w

@@ -80,6 +80,10 @@ CSV_COLUMNS = (
     "grad_top5_share",
     "pairs_clipped_vo",
     "pairs_clipped_imu",
+    "U_upper",
+    "vo_kernel_weight_min",
+    "vo_kernel_downweighted",
+    "bias_gyro_norm",
 )
 
 
@@ -281,6 +285,14 @@ class ImperativeTrainer:
         self.iteration = 0  # iterations completed
         self._evaluated = None  # (problem, result) at the current parameters, from the safe step's check
         self._hold = None  # [3 or 6, P] Jacobian of the mean VO motion (learning.vo_hold_mean)
+        self._bias_fixed = None  # [N, 6] the bias states held in the learning solves (learning.bias fixed)
+        self._kernel_c = None  # the upper-level kernel's width (learning.upper_kernel), fixed at the first solve
+        if learning_cfg.bias not in ("free", "prior", "fixed"):
+            raise IslamError(f"unknown learning.bias '{learning_cfg.bias}'; choose free, prior or fixed")
+        if learning_cfg.upper_kernel not in ("none", "cauchy", "huber"):
+            raise IslamError(
+                f"unknown learning.upper_kernel '{learning_cfg.upper_kernel}'; choose none, cauchy or huber"
+            )
         self.rows: list[dict[str, Any]] = []
         if resume and self.checkpoint_path is not None and self.checkpoint_path.is_file():
             self.load(self.checkpoint_path)
@@ -350,8 +362,15 @@ class ImperativeTrainer:
                         "validation_block",
                         "pair_grad_clip",
                         "vo_hold_mean",
+                        "bias",
+                        "bias_prior_sigma_gyro",
+                        "bias_prior_sigma_acc",
+                        "upper_kernel",
+                        "upper_kernel_width",
                     )
                 },
+                "bias_fixed": None if self._bias_fixed is None else self._bias_fixed.tolist(),
+                "kernel_c": self._kernel_c,
             },
             optimizer=st["optimizers"],
         )
@@ -377,6 +396,8 @@ class ImperativeTrainer:
         self._evaluated = None
         self.iteration = int(meta["iteration"])
         self.rows = list(meta.get("rows", []))
+        self._bias_fixed = None if meta.get("bias_fixed") is None else np.asarray(meta["bias_fixed"], np.float64)
+        self._kernel_c = meta.get("kernel_c")
         _set_rng_state(meta["rng"])
         log.info("resumed imperative learning from %s after %d iterations", path, self.iteration)
 
@@ -424,8 +445,6 @@ class ImperativeTrainer:
 
     def step(self) -> dict[str, Any]:
         """One imperative iteration; returns its metrics row (U etc. at the parameters before the step)."""
-        from islam_gtsam.backend import solve
-
         t0 = time.perf_counter()
         it = self.iteration
         self._hold = None
@@ -456,9 +475,9 @@ class ImperativeTrainer:
                 t1 = t2 = time.perf_counter()
             else:
                 problem, result, t1 = self._evaluate(solve_too=False)
-                result = solve(problem, self.backend_cfg)
+                result = self._solve(problem)
                 t2 = time.perf_counter()
-            grad, parts = measurement_gradient(problem, result, self.backend_cfg, method=self.cfg.one_step_method)
+            grad, parts = measurement_gradient(problem, result, self.lower_cfg, method=self.cfg.one_step_method)
             shaped = self._shape_gradient(problem, result, grad)
             self._hold = self._mean_rotation_jacobian(problem, train)
             self._pull_back(problem, grad, train)
@@ -469,7 +488,7 @@ class ImperativeTrainer:
         norms = {name: _grad_norm(self.params[name]) if name in train else None for name in ("vo", "imu")}
         self._evaluated = None
         if self.cfg.safe_step and self.cfg.gradient == "one_step" and train:
-            safe = self._safe_step(train, norms, result.cost, shaped.get("U_val"))
+            safe = self._safe_step(train, norms, self._upper_cost(problem, result), shaped.get("U_val"))
         else:
             self._optimizer_step(train, norms)
             safe = {"step_fraction": None, "U_after_step": None, "U_val_after_step": None}
@@ -501,12 +520,70 @@ class ImperativeTrainer:
 
     def _evaluate(self, solve_too: bool = True):
         """(problem, result or None, time after the forward) at the current parameters, without a tape."""
-        from islam_gtsam.backend import solve
-
         with torch.no_grad():
             problem = to_problem(self.frontend.forward(frozenset()), self.extras, self.backend_cfg.use_covariances)
         t = time.perf_counter()
-        return problem, (solve(problem, self.backend_cfg) if solve_too else None), t
+        return problem, (self._solve(problem) if solve_too else None), t
+
+    @property
+    def lower_cfg(self) -> BackendConfig:
+        """The back-end config of the learning's lower-level problem (and of U): the run's, with
+        learning.bias prior's sigmas on the first bias state."""
+        if self.cfg.bias == "prior":
+            from dataclasses import replace
+
+            return replace(
+                self.backend_cfg,
+                bias_prior_sigma_gyro=self.cfg.bias_prior_sigma_gyro,
+                bias_prior_sigma_acc=self.cfg.bias_prior_sigma_acc,
+            )
+        return self.backend_cfg
+
+    def _solve(self, problem):
+        """A learning solve, P* of the lower-level problem learning.bias chooses. 'fixed': the first solve
+        is the back-end's own (the pre-learning estimate); its bias states are then held in every later
+        solve (backend.imu_bias 'none' on the deltas corrected at them, fixed_bias_problem), and the
+        result carries them, so U and its gradient are those of the bias-state graph at the held biases."""
+        from dataclasses import replace
+
+        from islam_gtsam.backend import solve
+        from islam_gtsam.backend.graph import bias_enabled
+        from islam_gtsam.backend.problem import frame_bias_hat
+        from islam_gtsam.learning.measurements import zero_tangents
+        from islam_gtsam.learning.one_step import fixed_bias_problem, one_step_objective
+
+        cfg = self.lower_cfg
+        if self.cfg.bias != "fixed" or not bias_enabled(problem, cfg):
+            return solve(problem, cfg)
+        if self._bias_fixed is None:
+            result = solve(problem, cfg)
+            if result.bias is not None:
+                self._bias_fixed = np.asarray(result.bias, np.float64).copy()
+                log.info(
+                    "learning.bias fixed: holding the bias states at the first solve's (gyro mean %s rad/s)",
+                    np.array2string(self._bias_fixed[:, 3:].mean(0), precision=5),
+                )
+            return result
+        result = solve(fixed_bias_problem(problem, self._bias_fixed), replace(cfg, imu_bias="none"))
+        result.bias = self._bias_fixed.copy()
+        result.bias_hat = frame_bias_hat(problem)
+        # the cost of the bias-state graph at (P*, the held biases): the solve's plus the (constant) random
+        # walk and prior of the held biases, so it compares with the first, free solve's
+        with torch.no_grad():
+            obj = one_step_objective(
+                problem, result.T_world_body, result.v_world, cfg, tangents=zero_tangents(problem), bias=result.bias
+            )
+        result.cost = float(obj.U)
+        return result
+
+    def _upper_cost(self, problem, result) -> float:
+        """U* as the safe step compares it: the solve's cost, with the VO terms under learning.upper_kernel."""
+        if self.cfg.upper_kernel == "none" or self._kernel_c is None:
+            return float(result.cost)
+        from islam_gtsam.learning.one_step import robust_upper_cost, vo_pair_squares
+
+        squares = vo_pair_squares(problem, result, self.lower_cfg)
+        return robust_upper_cost(result.cost, squares, self.cfg.upper_kernel, self._kernel_c)
 
     def held_out(self, K: int) -> np.ndarray:
         """[K] bool: the frame pairs learning.validation_fraction holds out from the gradient."""
@@ -522,9 +599,23 @@ class ImperativeTrainer:
         from islam_gtsam.learning.one_step import clip_pair_gradients, hold_out, pair_costs, top_pair_share
 
         out: dict[str, Any] = {"grad_top5_share": top_pair_share(grad), "U_val": None}
+        b = getattr(result, "bias", None)
+        out["bias_gyro_norm"] = None if b is None else float(np.linalg.norm(np.asarray(b)[:, 3:].mean(0)))
+        if self.cfg.upper_kernel != "none":
+            from islam_gtsam.learning.one_step import reweight_vo, vo_pair_squares
+
+            squares = vo_pair_squares(problem, result, self.lower_cfg)
+            if self._kernel_c is None:
+                valid = np.ones(squares.size, bool) if problem.vo_valid is None else np.asarray(problem.vo_valid, bool)
+                median = float(np.median(np.sqrt(squares[valid]))) if valid.any() else 0.0
+                self._kernel_c = self.cfg.upper_kernel_width * max(median, 1e-12)
+            w = reweight_vo(grad, squares, self.cfg.upper_kernel, self._kernel_c)
+            out["U_upper"] = self._upper_cost(problem, result)
+            out["vo_kernel_weight_min"] = float(w.min()) if w.size else None
+            out["vo_kernel_downweighted"] = float(np.mean(w < 0.5)) if w.size else None
         held = self.held_out(problem.num_frames - 1)
         if held.any():
-            out["U_val"] = float(pair_costs(problem, result, self.backend_cfg)[held].sum())
+            out["U_val"] = float(pair_costs(problem, result, self.lower_cfg)[held].sum())
             hold_out(grad, held)
         _, clipped = clip_pair_gradients(grad, self.cfg.pair_grad_clip)
         out["pairs_clipped_vo"], out["pairs_clipped_imu"] = clipped.get("vo"), clipped.get("imu")
@@ -557,11 +648,12 @@ class ImperativeTrainer:
             ctx = distributed.context()
             val = None
             if U_val_before is None:
-                cost, before = distributed.sum_scalar(result.cost, ctx), distributed.sum_scalar(U_before, ctx)
+                cost = distributed.sum_scalar(self._upper_cost(problem, result), ctx)
+                before = distributed.sum_scalar(U_before, ctx)
                 ok = math.isfinite(cost) and cost <= before
             else:
-                val = float(pair_costs(problem, result, self.backend_cfg)[self.held_out(problem.num_frames - 1)].sum())
-                cost = distributed.sum_scalar(result.cost - val, ctx)
+                val = float(pair_costs(problem, result, self.lower_cfg)[self.held_out(problem.num_frames - 1)].sum())
+                cost = distributed.sum_scalar(self._upper_cost(problem, result) - val, ctx)
                 before = distributed.sum_scalar(U_before - U_val_before, ctx)
                 val_sum, val_before = distributed.sum_scalar(val, ctx), distributed.sum_scalar(U_val_before, ctx)
                 ok = math.isfinite(cost) and math.isfinite(val_sum) and cost <= before and val_sum <= val_before
@@ -570,7 +662,11 @@ class ImperativeTrainer:
                 # a trust region on the learning rate: shrink it to the step that worked, grow it back
                 # (at most to the configured rate) after a full step
                 self._scale_lr(train, fraction if fraction < 1 else 2.0)
-                return {"step_fraction": fraction, "U_after_step": float(result.cost), "U_val_after_step": val}
+                return {
+                    "step_fraction": fraction,
+                    "U_after_step": self._upper_cost(problem, result),
+                    "U_val_after_step": val,
+                }
             fraction *= 0.5
             with torch.no_grad():
                 for n in train:
