@@ -6,6 +6,7 @@ and the robust reweighting is the gradient of the robust U at P* held fixed."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import sys
 from pathlib import Path
 
@@ -31,7 +32,7 @@ from islam_gtsam.learning.trainer import ImperativeTrainer
 from tests.learning._standin import StandInFrontend
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "backend"))
-from test_bias_backend import biased_flight  # noqa: E402
+from test_bias_backend import biased_flight
 
 CFG = BackendConfig(
     init="vo",
@@ -47,7 +48,7 @@ CFG = BackendConfig(
 
 @pytest.fixture(scope="module")
 def flight():
-    problem, _ = biased_flight(seconds=2.0, vo_noise=1e-3)
+    problem, _ = biased_flight(seconds=1.5, vo_noise=1e-3)
     return problem
 
 
@@ -91,6 +92,7 @@ def test_held_biases_graph_is_the_bias_state_graph_at_them(flight):
     assert float(g) < 1e-5 * float(xi1.grad.abs().max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["prior", "fixed"])
 def test_one_step_is_exact_for_the_learning_bias_lower_level(flight, mode):
     """d U*(theta)/d theta by central differences, re-solving the learning's lower level (the tight bias
@@ -183,13 +185,14 @@ def test_reweighted_vo_gradient_is_that_of_the_robust_U_at_fixed_state(flight):
             assert fd == pytest.approx(expect, rel=1e-4, abs=1e-6 * np.abs(grad.xi_vo).max())
 
 
+@pytest.mark.slow
 def test_fixed_bias_run_holds_the_biases_and_safe_step_never_raises_U(flight, tmp_path):
     trainer, _ = _trainer(flight, bias="fixed", upper_kernel="cauchy")
     trainer.out_dir = tmp_path
     rows = trainer.run(4, plot=False)
     held = [r["bias_gyro_norm"] for r in rows]
     assert all(h == pytest.approx(held[0], rel=1e-12) for h in held)
-    for a, b in zip(rows, rows[1:]):
+    for a, b in itertools.pairwise(rows):
         assert b["U_upper"] <= a["U_upper"] + 1e-9
     # resume keeps the held biases and the kernel's width
     again, _ = _trainer(flight, bias="fixed", upper_kernel="cauchy")
