@@ -116,6 +116,16 @@ VARIANTS: dict[str, dict] = {
     # a robust upper level: each pair's VO dU/dz weighted by the Cauchy kernel's rho' (width 2x the median)
     "cauchy": {"learning.safe_step": True, "learning.upper_kernel": "cauchy"},
     "priorcauchy": {"learning.safe_step": True, "learning.bias": "prior", "learning.upper_kernel": "cauchy"},
+    # plain gradient steps (--sgd-lr) with the options above: Adam's first steps move every weight by about
+    # its rate whatever the gradient, so a reweighted or re-posed dU/dz changes its step little
+    "sgdprior": {"learning.safe_step": True, "learning.optimizer": "sgd", "learning.bias": "prior"},
+    "sgdcauchy": {"learning.safe_step": True, "learning.optimizer": "sgd", "learning.upper_kernel": "cauchy"},
+    "sgdpc": {
+        "learning.safe_step": True,
+        "learning.optimizer": "sgd",
+        "learning.bias": "prior",
+        "learning.upper_kernel": "cauchy",
+    },
     # the authors' protocol as their scripts run it: plain Adam at 3e-6 (whatever --lr), the pose head alone
     "paper": {"learning.safe_step": False, "learning.vo_trainable": "head"},
 }
@@ -372,7 +382,7 @@ def base_overrides(spec: GapSpec, iterations: int, lr: float, mode: str, variant
         **MODES[mode],
         **VARIANTS[variant],
     }
-    if variant == "sgd":
+    if VARIANTS[variant].get("learning.optimizer") == "sgd":
         o["learning.lr_vo"] = o["learning.lr_imu"] = sgd_lr
     elif variant in VARIANT_LR:
         o["learning.lr_vo"] = o["learning.lr_imu"] = VARIANT_LR[variant]
@@ -380,8 +390,10 @@ def base_overrides(spec: GapSpec, iterations: int, lr: float, mode: str, variant
 
 
 def variant_lr(variant: str, args) -> float:
-    """The learning rate a variant runs at: --sgd-lr for sgd, its own for VARIANT_LR, else --lr."""
-    return args.sgd_lr if variant == "sgd" else VARIANT_LR.get(variant, args.lr)
+    """The learning rate a variant runs at: --sgd-lr for the sgd ones, its own for VARIANT_LR, else --lr."""
+    if VARIANTS[variant].get("learning.optimizer") == "sgd":
+        return args.sgd_lr
+    return VARIANT_LR.get(variant, args.lr)
 
 
 # ---------------------------------------------------------------------------------------------
