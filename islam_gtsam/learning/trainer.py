@@ -124,6 +124,17 @@ def ate_rmse(gt: GroundTruthPoses, T_est: np.ndarray, alignment: str = "se3") ->
     return float(ate(pair.T_gt, T_aligned)[0]["rmse"])
 
 
+def ate_or_nan(gt: GroundTruthPoses, T_est: np.ndarray, alignment: str = "se3") -> float:
+    """ate_rmse, or NaN (logged) where the estimate cannot be aligned (e.g. a network that learning drove
+    to a degenerate, standing-still trajectory): the ATE columns are diagnostics and must not stop a run."""
+    try:
+        value = ate_rmse(gt, T_est, alignment)
+    except (IslamError, ValueError, np.linalg.LinAlgError) as exc:
+        log.warning("ATE not computed (%s); recorded as NaN", str(exc).splitlines()[0] if str(exc) else exc)
+        return float("nan")
+    return value if math.isfinite(value) else float("nan")
+
+
 def trained_modules(schedule: str, iteration: int, epoch_iterations: int, available: set[str]) -> frozenset[str]:
     """Which networks iteration `iteration` (0-based) trains: 'alternate' = VO on even epochs, IMU on odd."""
     if epoch_iterations < 1:
@@ -438,9 +449,9 @@ class ImperativeTrainer:
         T_vo = chain_vo(problem.T_world_body0, problem.T_vo, problem.vo_valid)
         T_imu, _ = initial_states(problem, replace(self.backend_cfg, init="imu"))
         return {
-            "ate_vo_m": ate_rmse(self.groundtruth, T_vo, self.ate_alignment),
-            "ate_imu_m": ate_rmse(self.groundtruth, T_imu, self.ate_alignment),
-            "ate_pvgo_m": ate_rmse(self.groundtruth, result_T, self.ate_alignment),
+            "ate_vo_m": ate_or_nan(self.groundtruth, T_vo, self.ate_alignment),
+            "ate_imu_m": ate_or_nan(self.groundtruth, T_imu, self.ate_alignment),
+            "ate_pvgo_m": ate_or_nan(self.groundtruth, result_T, self.ate_alignment),
         }
 
     def step(self) -> dict[str, Any]:

@@ -211,3 +211,16 @@ def test_config_keys_and_bad_values():
     for key, bad in (("learning.bias", "loose"), ("learning.upper_kernel", "tukey")):
         with pytest.raises(IslamError):
             load_config(None, {key: bad})
+
+
+def test_a_degenerate_estimate_gives_a_nan_ate_not_an_error():
+    """A network learning drove to a standing-still trajectory: the ATE column is NaN, the run goes on."""
+    from islam_gtsam.learning.trainer import GroundTruthPoses, ate_or_nan
+
+    N = 12
+    gt = np.tile(np.eye(4), (N, 1, 1))
+    gt[:, 0, 3] = np.linspace(0, 5, N)
+    gt[:, 1, 3] = np.sin(np.linspace(0, 3, N))
+    truth = GroundTruthPoses(np.arange(N, dtype=np.int64) * 10**8, gt)
+    assert ate_or_nan(truth, gt) == pytest.approx(0.0, abs=1e-9)
+    assert np.isnan(ate_or_nan(truth, np.tile(np.eye(4), (N, 1, 1))))
