@@ -84,6 +84,7 @@ CSV_COLUMNS = (
     "vo_kernel_weight_min",
     "vo_kernel_downweighted",
     "bias_gyro_norm",
+    "vo_valid_pairs",
 )
 
 
@@ -610,6 +611,8 @@ class ImperativeTrainer:
         from islam_gtsam.learning.one_step import clip_pair_gradients, hold_out, pair_costs, top_pair_share
 
         out: dict[str, Any] = {"grad_top5_share": top_pair_share(grad), "U_val": None}
+        valid = problem.vo_valid
+        out["vo_valid_pairs"] = problem.num_frames - 1 if valid is None else int(np.asarray(valid, bool).sum())
         b = getattr(result, "bias", None)
         out["bias_gyro_norm"] = None if b is None else float(np.linalg.norm(np.asarray(b)[:, 3:].mean(0)))
         if self.cfg.upper_kernel != "none":
