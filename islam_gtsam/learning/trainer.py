@@ -125,6 +125,12 @@ def ate_rmse(gt: GroundTruthPoses, T_est: np.ndarray, alignment: str = "se3") ->
     return float(ate(pair.T_gt, T_aligned)[0]["rmse"])
 
 
+def vo_valid_count(problem) -> int:
+    """The frame pairs whose VO edge is in the graph (PVGOProblem.vo_valid; all when None)."""
+    valid = problem.vo_valid
+    return problem.num_frames - 1 if valid is None else int(np.asarray(valid, bool).sum())
+
+
 def ate_or_nan(gt: GroundTruthPoses, T_est: np.ndarray, alignment: str = "se3") -> float:
     """ate_rmse, or NaN (logged) where the estimate cannot be aligned (e.g. a network that learning drove
     to a degenerate, standing-still trajectory): the ATE columns are diagnostics and must not stop a run."""
@@ -500,7 +506,9 @@ class ImperativeTrainer:
         norms = {name: _grad_norm(self.params[name]) if name in train else None for name in ("vo", "imu")}
         self._evaluated = None
         if self.cfg.safe_step and self.cfg.gradient == "one_step" and train:
-            safe = self._safe_step(train, norms, self._upper_cost(problem, result), shaped.get("U_val"))
+            safe = self._safe_step(
+                train, norms, self._upper_cost(problem, result), shaped.get("U_val"), vo_valid_count(problem)
+            )
         else:
             self._optimizer_step(train, norms)
             safe = {"step_fraction": None, "U_after_step": None, "U_val_after_step": None}
@@ -611,8 +619,7 @@ class ImperativeTrainer:
         from islam_gtsam.learning.one_step import clip_pair_gradients, hold_out, pair_costs, top_pair_share
 
         out: dict[str, Any] = {"grad_top5_share": top_pair_share(grad), "U_val": None}
-        valid = problem.vo_valid
-        out["vo_valid_pairs"] = problem.num_frames - 1 if valid is None else int(np.asarray(valid, bool).sum())
+        out["vo_valid_pairs"] = vo_valid_count(problem)
         b = getattr(result, "bias", None)
         out["bias_gyro_norm"] = None if b is None else float(np.linalg.norm(np.asarray(b)[:, 3:].mean(0)))
         if self.cfg.upper_kernel != "none":
@@ -636,7 +643,12 @@ class ImperativeTrainer:
         return out
 
     def _safe_step(
-        self, train: frozenset[str], norms: dict[str, float | None], U_before: float, U_val_before: float | None = None
+        self,
+        train: frozenset[str],
+        norms: dict[str, float | None],
+        U_before: float,
+        U_val_before: float | None = None,
+        valid_before: int | None = None,
     ) -> dict[str, Any]:
         """The optimizer's step, kept only if U* (L at the re-solved optimum) does not rise; otherwise
         the step is halved up to safe_step_backtracks times, then rejected (parameters and optimizer
@@ -646,7 +658,12 @@ class ImperativeTrainer:
 
         With held-out pairs (learning.validation_fraction, U_val_before given), U* splits into the
         training pairs' part (U* - U_val, loops and priors included) and the held-out pairs' U_val:
-        the step must raise neither (validation in U, no ground truth)."""
+        the step must raise neither (validation in U, no ground truth).
+
+        A step must also keep every VO edge the graph had (valid_before, the valid VO pairs before the
+        step): a pair the front-end flags leaves the graph and takes its VO terms out of U, so U* over
+        fewer constraints is no comparison (measured: plain SGD steps lowered U 16x on a KITTI render
+        by making the pose net's output unusable on every pair, docs/imperative.md)."""
         import copy
 
         from islam_gtsam.learning.one_step import pair_costs
@@ -671,6 +688,8 @@ class ImperativeTrainer:
                 before = distributed.sum_scalar(U_before - U_val_before, ctx)
                 val_sum, val_before = distributed.sum_scalar(val, ctx), distributed.sum_scalar(U_val_before, ctx)
                 ok = math.isfinite(cost) and math.isfinite(val_sum) and cost <= before and val_sum <= val_before
+            if ok and valid_before is not None:
+                ok = distributed.sum_scalar(vo_valid_count(problem), ctx) >= distributed.sum_scalar(valid_before, ctx)
             if ok:
                 self._evaluated = (problem, result)
                 # a trust region on the learning rate: shrink it to the step that worked, grow it back

@@ -224,3 +224,47 @@ def test_a_degenerate_estimate_gives_a_nan_ate_not_an_error():
     truth = GroundTruthPoses(np.arange(N, dtype=np.int64) * 10**8, gt)
     assert ate_or_nan(truth, gt) == pytest.approx(0.0, abs=1e-9)
     assert np.isnan(ate_or_nan(truth, np.tile(np.eye(4), (N, 1, 1))))
+
+
+class _FlaggingFrontend(StandInFrontend):
+    """A stand-in whose VO output becomes unusable (flagged) on the first half of the pairs once its
+    rotation offset moves more than 1e-3 from where it started: the degenerate direction of U that
+    plain SGD found on a KITTI render (every pair flagged, U_vo = 0)."""
+
+    def forward(self, train=frozenset({"vo", "imu"})):
+        meas = super().forward(train)
+        if float((self.vo.rot_offset.detach() - self.start).abs().max()) > 1e-3:
+            valid = np.array(meas.vo_valid, bool, copy=True)
+            valid[: valid.size // 2] = False
+            meas = dataclasses.replace(meas, vo_valid=valid)
+        return meas
+
+
+def test_safe_step_rejects_a_step_that_lowers_U_by_dropping_vo_edges(monkeypatch):
+    from islam_gtsam.testing.problems import make_synthetic_problem
+
+    synth = make_synthetic_problem("euroc", 25, num_loops=0, seed=11, start_index=600)
+    fe = _FlaggingFrontend(synth.problem)
+    with torch.no_grad():
+        fe.vo.rot_offset.copy_(torch.tensor([0.02, -0.015, 0.01], dtype=torch.float64))  # miscalibrated
+    fe.start = fe.vo.rot_offset.detach().clone()
+    flagged = dataclasses.replace(fe.forward(frozenset()), vo_valid=np.arange(24) >= 12)
+    from islam_gtsam.backend import solve
+    from islam_gtsam.learning.measurements import to_problem
+
+    extras = ProblemExtras.from_problem(synth.problem)
+    U_full = solve(to_problem(fe.forward(frozenset()), extras), BackendConfig()).cost
+    assert solve(to_problem(flagged, extras), BackendConfig()).cost < 0.7 * U_full  # dropping edges lowers U
+    cfg = LearningConfig(iterations=1, schedule="vo", lr_vo=1e-2, optimizer="sgd", safe_step_backtracks=0)
+    trainer = ImperativeTrainer(fe, extras, BackendConfig(), cfg, None)
+    row = trainer.step()
+    assert row["vo_valid_pairs"] == 24
+    assert row["step_fraction"] == 0.0  # the step would flag 12 pairs: rejected, though U* fell
+    torch.testing.assert_close(fe.vo.rot_offset.detach(), fe.start)
+    # without the edge count, the same step is accepted: it lowered U* by dropping the 12 edges
+    import islam_gtsam.learning.trainer as trainer_module
+
+    monkeypatch.setattr(trainer_module, "vo_valid_count", lambda problem: 0)
+    again = ImperativeTrainer(fe, extras, BackendConfig(), cfg, None)
+    assert again.step()["step_fraction"] == 1.0
+    assert float((fe.vo.rot_offset.detach() - fe.start).abs().max()) > 1e-3
