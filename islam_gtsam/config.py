@@ -425,6 +425,38 @@ class LearningConfig:
         "may drift along them (docs/imperative.md). Costs three ('rotation') or six ('motion') more "
         "pose-net pull-backs per VO iteration.",
     )
+    bias: Literal["free", "prior", "fixed"] = _f(
+        "free",
+        "The IMU bias states (backend.imu_bias estimate) in the learning's lower-level problem, i.e. in the "
+        "solves whose U learning lowers (the first pass and the final solve are not changed): 'free' = the "
+        "back-end's own (a weak gauge prior on B(0)); 'prior' = a prior on B(0) of sigma "
+        "learning.bias_prior_sigma_gyro / _acc around the front-end's bias estimate (the sensor spec's turn-on "
+        "bias), so a constant rotation offset of every VO pair is no longer absorbed for free; 'fixed' = the bias "
+        "held at the estimate of the first learning solve (the pre-learning P*) in every learning solve. The "
+        "one-step gradient is exact for each (tested against finite differences of the re-solved U*).",
+    )
+    bias_prior_sigma_gyro: float = _f(
+        5e-3,
+        "learning.bias prior: sigma (rad/s) of the prior on the first gyro bias state (the simulator's turn-on "
+        "spread sim.bias0_gyro_sigma).",
+    )
+    bias_prior_sigma_acc: float = _f(
+        5e-2,
+        "learning.bias prior: sigma (m/s^2) of the prior on the first accelerometer bias state (sim.bias0_acc_sigma).",
+    )
+    upper_kernel: Literal["none", "cauchy", "huber"] = _f(
+        "none",
+        "A robust upper level on the VO terms: each pair's VO dU/dz weighted by rho'(|r_k|^2) of this kernel "
+        "(IRLS weights at P*, so a few outlier pairs cannot dominate the step) and the safe step's U* taken "
+        "with the same kernel. The lower level stays least squares, so the one-step gradient is then that "
+        "of the robust U at P* held fixed, not exact dU*/dtheta (exact where the back-end's VO edges carry "
+        "the same kernel).",
+    )
+    upper_kernel_width: float = _f(
+        2.0,
+        "learning.upper_kernel: the kernel's width as a multiple of the median VO whitened residual norm "
+        "over the pairs at the first learning solve (scale-free; held for the whole run).",
+    )
     input_cache: Literal["auto", "memory", "disk"] = _f(
         "auto",
         "Where the cached front-end inputs of learning live: memory, disk (the run folder), or auto (disk above input_cache_memory_mb).",
@@ -454,6 +486,13 @@ class LoopConfig:
         "islam-gtsam run: place recognition and forward verification (features, vocabulary, PnP) run in a "
         "background thread while the VO runs; only the checks that need the VO's odometry wait for it "
         "(same edges; false = all after the VO).",
+    )
+    beside_vo_nice: int = _f(
+        0,
+        "loop.beside_vo: how much lower the loop stage's threads run than the VO (a nice increment, 0-19, "
+        "Linux; 0 = the same priority): on an otherwise idle machine they then take the cycles the VO leaves "
+        "idle instead of slowing it; on a machine loaded by other processes they starve and the run waits for "
+        "them after the VO (docs/loop.md: 121 s on a 30 s render under load 20).",
     )
     threads: int = _f(
         2,
@@ -564,6 +603,35 @@ class LoopConfig:
         "IMU is absent or unusable): a model closer to the truth where the VO's rotation drifts more than a gyro (a "
         "drone turning fast), which keeps more long-gap revisits and also more aliases within the translation "
         "drift (docs/loop.md); the translation is the VO's either way.",
+    )
+    evidence_rescue: bool = _f(
+        True,
+        "An edge that fails the odometry check with loop.odometry_rotation vo but passes it with the gyro's "
+        "rotation (a model closer to the truth where the VO's rotation drifts, docs/loop.md) is kept when the "
+        "image evidence around it backs it: more neighbouring queries re-detect the same place consistently "
+        "(short cycles through the odometry within the gate) than show another place for the same view "
+        "(loop.evidence_*). Needs an IMU; off = the VO check alone.",
+    )
+    evidence_probability: float = _f(
+        0.9,
+        "Image evidence: chi-square quantile (6 dof) the gyro-rotation odometry's Mahalanobis^2 must stay within "
+        "for an edge to be kept against a failed VO check (stricter than loop.consistency_probability: the "
+        "edge overrides a check it failed; docs/loop.md).",
+    )
+    evidence_window: int = _f(
+        5,
+        "Image evidence: candidates of queries within this many keyframes, whose match frames lie within it too, "
+        "support a candidate when their cycle with it is within the odometry gate.",
+    )
+    evidence_conflict_window: int = _f(
+        10,
+        "Image evidence: candidates of queries within loop.evidence_window keyframes whose match frames lie within "
+        "this many keyframes conflict with a candidate when their cycle with it is outside the gate.",
+    )
+    evidence_ratio: float = _f(
+        1.0,
+        "Image evidence: a candidate is kept when its supporting queries number at least "
+        "loop.temporal_min_support and more than this times its conflicting queries.",
     )
     odometry_trans_drift: float = _f(
         0.10,
@@ -913,6 +981,9 @@ RANGES: dict[str, tuple] = {
     "learning.validation_fraction": ("in", 0, 0.5),
     "learning.validation_block": (">=", 1),
     "learning.pair_grad_clip": _NONNEG,
+    "learning.bias_prior_sigma_gyro": _POS,
+    "learning.bias_prior_sigma_acc": _POS,
+    "learning.upper_kernel_width": _POS,
     "loop.min_frame_gap": (">=", 1),
     "loop.min_inliers": (">=", 3),
     "loop.keyframe_stride": _NONNEG,
@@ -944,6 +1015,10 @@ RANGES: dict[str, tuple] = {
     "loop.temporal_min_support": _NONNEG,
     "loop.consistency_probability": ("oi", 0, 1),
     "loop.pcm_max_candidates": (">=", 1),
+    "loop.evidence_probability": ("oi", 0, 1),
+    "loop.evidence_window": (">=", 1),
+    "loop.evidence_conflict_window": _NONNEG,
+    "loop.evidence_ratio": _NONNEG,
     "loop.odometry_trans_drift": _NONNEG,
     "loop.odometry_rot_drift_deg_per_m": _NONNEG,
     "loop.odometry_rot_drift_frac": _NONNEG,
@@ -981,6 +1056,7 @@ RANGES: dict[str, tuple] = {
     "sim.supersample": (">=", 1),
     "sim.aliasing_period_m": _NONNEG,
     "loop.threads": (">=", 1),
+    "loop.beside_vo_nice": ("in", 0, 19),
     "loop.max_error_probability": ("oi", 0, 1),
     "loop.max_error_rot_deg": _POS,
     "loop.max_error_trans_m": _NONNEG,
