@@ -12,6 +12,14 @@ backend:
   w_vo: 42.9  # pooled VO sigma 0.0233 (rad and m per frame pair; used only where the next two are unset)
   w_vo_rot: 735.0  # VO rotation sigma 1.36e-3 rad per pair: white 1.23e-3, systematic 3.4e-5
   w_vo_trans: 30.4  # VO translation sigma 0.0329 m per pair: white 0.0236, systematic 1.3e-3
+  # a VO outlier pair (KITTI 03: 36 pairs > 0.2 deg off carry 11.6 of its 16.1 deg heading error, which the gyro
+  # bias state would spread over the run) is bridged by the IMU; Huber's 95 %-efficiency width (docs/fusion.md)
+  vo_robust: huber
+  vo_robust_k: 1.345
+  # a VO outlier pair (KITTI 03: 36 pairs > 0.2 deg off carry 11.6 of its 16.1 deg heading error, which the gyro
+  # bias state would spread over the run) is bridged by the IMU; Huber's 95 %-efficiency width (docs/fusion.md)
+  vo_robust: huber
+  vo_robust_k: 1.345
   # IMU terms with frontend.imu.preintegration_scheme midpoint (below), after the bias states; fit_biases with
   # these weights re-derives them within 3 % (a fixed point; the first iterate from the euler-era weights was
   # w_dv 1016, w_imu_rot 19110, w_tv 17590)
