@@ -51,6 +51,18 @@ def split_loops(problem, T_gt: np.ndarray, preset: str):
     return right, wrong
 
 
+def _as_row(res) -> dict:
+    """A PVGOResult as the dict the solvers below return (T, converged, iterations, cost, reason, info)."""
+    return {
+        "T": res.T_world_body,
+        "converged": res.converged,
+        "iterations": res.iterations,
+        "cost": res.cost,
+        "reason": res.info.get("reason", ""),
+        "info": res.info,
+    }
+
+
 def solve_variant(problem, cfg_all, solver: str, robust: str | None):
     """(PVGOResult-like dict: T, converged, iterations, cost, reason)."""
     from islam_gtsam.backend import solve
@@ -58,27 +70,13 @@ def solve_variant(problem, cfg_all, solver: str, robust: str | None):
     if solver == "ours":
         loop_cfg = dataclasses.replace(cfg_all.loop, robust=robust or "dcs")
         res = solve(problem, cfg_all.backend, loop_cfg=loop_cfg)
-        return {
-            "T": res.T_world_body,
-            "converged": res.converged,
-            "iterations": res.iterations,
-            "cost": res.cost,
-            "reason": res.info.get("reason", ""),
-            "info": res.info,
-        }
+        return _as_row(res)
     from islam_gtsam.backend import native
 
     cfg = dataclasses.replace(cfg_all.backend, formulation="native")
     if solver == "gtsam":
         res = native.solve_lm_native(problem, cfg)
-        return {
-            "T": res.T_world_body,
-            "converged": res.converged,
-            "iterations": res.iterations,
-            "cost": res.cost,
-            "reason": res.info.get("reason", ""),
-            "info": res.info,
-        }
+        return _as_row(res)
     import gtsam
 
     from islam_gtsam.backend import graph as G
